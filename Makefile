@@ -1,0 +1,58 @@
+# Yingzao developer commands. `make test` does all set-up on a fresh machine.
+#
+#   make test         lint, build the extension zip, run engine and add-on tests
+#   make env          create both virtual environments (idempotent, fast when present)
+#   make build        dist/yingzao-<version>.zip via Blender's extension build tool
+#   make validate     check the manifest with Blender's extension tool
+#   make lint         ruff check
+#   make clean        remove dist/ and caches (keeps the environments)
+
+PYTHON ?= python3.11
+ENGINE_VENV := .venv-engine
+BLENDER_VENV := .venv-blender
+ENGINE_PY := $(ENGINE_VENV)/bin/python
+BLENDER_PY := $(BLENDER_VENV)/bin/python
+BLENDER_EXT := $(BLENDER_VENV)/lib/python3.11/site-packages/bpy/5.0/scripts/addons_core/bl_pkg/cli/blender_ext.py
+VERSION := $(shell sed -n 's/^version = "\(.*\)"/\1/p' blender_manifest.toml)
+ZIP := dist/yingzao-$(VERSION).zip
+PYTEST_ARGS ?=
+
+.PHONY: test env env-engine env-blender build validate lint test-engine test-addon clean
+
+test: env lint build test-engine test-addon
+
+env: env-engine env-blender
+
+env-engine: $(ENGINE_VENV)/.installed
+env-blender: $(BLENDER_VENV)/.installed
+
+$(ENGINE_VENV)/.installed: engine/requirements.txt tests/requirements-engine.txt
+	test -x $(ENGINE_PY) || $(PYTHON) -m venv $(ENGINE_VENV)
+	$(ENGINE_PY) -m pip install --quiet -r tests/requirements-engine.txt
+	touch $@
+
+$(BLENDER_VENV)/.installed: tests/requirements-blender.txt
+	test -x $(BLENDER_PY) || $(PYTHON) -m venv $(BLENDER_VENV)
+	$(BLENDER_PY) -m pip install --quiet -r tests/requirements-blender.txt
+	touch $@
+
+build: env-blender
+	mkdir -p dist
+	rm -f $(ZIP)
+	$(BLENDER_PY) $(BLENDER_EXT) build --source-dir . --output-filepath $(ZIP)
+
+validate: env-blender
+	$(BLENDER_PY) $(BLENDER_EXT) validate .
+
+lint: env-engine
+	$(ENGINE_VENV)/bin/ruff check .
+
+test-engine: env-engine
+	$(ENGINE_VENV)/bin/pytest tests/engine $(PYTEST_ARGS)
+
+test-addon: env-blender env-engine
+	YINGZAO_ENGINE_PYTHON=$(abspath $(ENGINE_PY)) $(BLENDER_VENV)/bin/pytest tests/addon $(PYTEST_ARGS)
+
+clean:
+	rm -rf dist .pytest_cache .ruff_cache
+	find . -name __pycache__ -not -path './.venv*' -prune -exec rm -rf {} +

@@ -1,0 +1,68 @@
+"""Cooperative cancellation of a run.
+
+A :class:`CancelToken` is set by SIGTERM or SIGINT, by a line ``cancel`` on stdin, or
+by the death of the parent process (when the add-on that started the engine goes
+away). Stages call :meth:`CancelToken.raise_if_set` between iterations, images and
+steps; nothing is interrupted half-way, so the state written so far stays valid.
+"""
+
+import os
+import signal
+import sys
+import threading
+import time
+
+from .errors import CancelledRun
+
+
+class CancelToken:
+    """A flag that long-running work polls between steps."""
+
+    def __init__(self) -> None:
+        self._event = threading.Event()
+        self.reason = ""
+        self.requested_at: float | None = None
+        self._parent_pid: int | None = None
+
+    def set(self, reason: str) -> None:
+        if not self._event.is_set():
+            self.reason = reason
+            self.requested_at = time.monotonic()
+            self._event.set()
+
+    def is_set(self) -> bool:
+        if not self._event.is_set() and self._parent_pid is not None:
+            if os.getppid() != self._parent_pid:
+                self.set("the process that started the engine has exited")
+        return self._event.is_set()
+
+    def raise_if_set(self) -> None:
+        if self.is_set():
+            raise CancelledRun(self.reason)
+
+    def wait(self, seconds: float) -> bool:
+        """Sleep up to ``seconds``, waking early on cancel; True if cancelled."""
+        return self._event.wait(seconds) or self.is_set()
+
+    def install(self, *, watch_stdin: bool, stop_with_parent: bool) -> None:
+        """Connect the token to signals, stdin and (optionally) the parent's lifetime."""
+        for signum in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(signum, self._on_signal)
+        if stop_with_parent:
+            self._parent_pid = os.getppid()
+        if watch_stdin:
+            threading.Thread(target=self._read_stdin, name="cancel-stdin", daemon=True).start()
+
+    def _on_signal(self, signum: int, _frame: object) -> None:
+        self.set(f"received {signal.Signals(signum).name}")
+
+    def _read_stdin(self) -> None:
+        # EOF on stdin is not a cancel: a run started from a script with no stdin
+        # must go on. Only the word "cancel" stops it.
+        try:
+            for line in sys.stdin:
+                if line.strip().lower() == "cancel":
+                    self.set("cancel requested on stdin")
+                    return
+        except (OSError, ValueError):
+            return

@@ -1,0 +1,156 @@
+"""``python -m engine``: the engine's command line.
+
+    python -m engine run --job DIR --photos [NAME=]PATH [--photos ...]
+                         [--preset draft|standard|high] [--device auto|cpu|cuda]
+                         [--until STAGE] [--json] [--<stage>.<option> VALUE ...]
+    python -m engine <stage> --job DIR [--force] [--json] [--<stage>.<option> VALUE ...]
+
+``run`` creates or updates the job and runs every stage that is not already done;
+``<stage>`` runs one stage of an existing job. With ``--json`` stdout carries only
+protocol lines (engine/protocol.py); without it a person sees progress on stderr.
+Exit codes: 0 done, 1 failed (an ``error`` was sent), 2 bad command line,
+3 cancelled (SIGTERM, SIGINT or ``cancel`` on stdin; run again to resume).
+"""
+
+import argparse
+import logging
+import sys
+import traceback
+from pathlib import Path
+
+from . import __version__, protocol
+from .cancel import CancelToken
+from .config import DEVICES, PRESETS, add_config_arguments, overrides_from_args
+from .device import detect_device
+from .errors import CancelledRun, EngineError
+from .job import Job, parse_photos_argument
+from .reporting import Reporter
+from .runner import run_pipeline
+from .stages import BY_NAME
+
+log = logging.getLogger("engine")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="python -m engine",
+        description="Yingzao's INeRF-IPSA engine: photo sets to labelled, textured heritage models.",
+    )
+    parser.add_argument("--version", action="version", version=f"yingzao engine {__version__}")
+    commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    def common(sub: argparse.ArgumentParser) -> None:
+        sub.add_argument("--job", required=True, type=Path, help="the job folder (created if needed)")
+        sub.add_argument("--json", action="store_true",
+                         help="print only protocol lines (JSON, one per line) on stdout")
+        sub.add_argument("--stop-with-parent", action="store_true",
+                         help="cancel when the process that started the engine exits (used by the add-on)")
+        add_config_arguments(sub)
+
+    run = commands.add_parser("run", help="run the whole pipeline, skipping what is done",
+                              description="Run the whole pipeline, skipping stages already done.")
+    common(run)
+    run.add_argument("--photos", action="append", default=None, metavar="[NAME=]PATH",
+                     help="a photo-set folder, optionally named (repeat for several sets)")
+    run.add_argument("--preset", choices=sorted(PRESETS), default=None,
+                     help="the configuration preset (default: the job's, or draft for a new job)")
+    run.add_argument("--device", choices=DEVICES, default=None,
+                     help="compute device (default: the job's, or auto)")
+    run.add_argument("--until", choices=list(BY_NAME), default=None,
+                     help="stop after this stage")
+    for name, module in BY_NAME.items():
+        summary = (module.__doc__ or name).strip().splitlines()[0]
+        stage = commands.add_parser(name, help=summary, description=module.__doc__,
+                                    formatter_class=argparse.RawDescriptionHelpFormatter)
+        common(stage)
+        stage.add_argument("--force", action="store_true", help="redo the stage even if it is current")
+    return parser
+
+
+def _setup_logging(json_mode: bool) -> None:
+    root = logging.getLogger("engine")
+    root.setLevel(logging.DEBUG)
+    root.propagate = False
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setLevel(logging.INFO if json_mode else logging.CRITICAL + 1)
+    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
+    root.addHandler(handler)
+
+
+def _attach_log_file(path: Path) -> None:
+    handler = logging.FileHandler(path, encoding="utf-8")
+    handler.setLevel(logging.DEBUG)
+    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
+    logging.getLogger("engine").addHandler(handler)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    cancel = CancelToken()
+    cancel.install(watch_stdin=True, stop_with_parent=args.stop_with_parent)
+    _setup_logging(args.json)
+    reporter = Reporter(json_mode=args.json, cancel=cancel)
+    try:
+        return _main(args, reporter)
+    finally:
+        reporter.close()
+
+
+def _main(args: argparse.Namespace, reporter: Reporter) -> int:
+    try:
+        device_request = getattr(args, "device", None)
+        if args.command == "run":
+            photo_sets = [parse_photos_argument(p) for p in args.photos] if args.photos else None
+            job = Job.create_or_update(args.job, photo_sets, args.preset, device_request,
+                                       overrides_from_args(args))
+        else:
+            job = Job.open(args.job.expanduser().resolve())
+            overrides = overrides_from_args(args)
+            if overrides:
+                job = Job.create_or_update(job.root, None, None, None, overrides)
+        reporter.attach_events(job.events_file)
+        _attach_log_file(job.log_file)
+        with job.locked():
+            reporter.send(protocol.Hello(__version__, protocol.PROTOCOL_VERSION,
+                                         detect_device(job.spec.device)))
+            if args.command == "run":
+                run_pipeline(job, reporter, until=args.until)
+            else:
+                run_pipeline(job, reporter, only=args.command, force=args.force)
+        return protocol.EXIT_OK
+    except CancelledRun as cancelled:
+        log.info("cancelled: %s", cancelled)
+        reporter.send(protocol.Cancelled(reporter.current_stage or "start"))
+        return protocol.EXIT_CANCELLED
+    except EngineError as error:
+        reporter.send(protocol.Error(error.code, error.message, error.hint))
+        return protocol.EXIT_FAILED
+    except ModuleNotFoundError as exc:
+        reporter.send(protocol.Error(
+            "ENGINE_ENV_INCOMPLETE",
+            f"the engine's Python environment ({sys.executable}) lacks the module {exc.name!r}",
+            "run 'Set up engine' in the add-on's preferences, or "
+            "pip install -r engine/requirements.txt into that environment",
+            traceback.format_exc(),
+        ))
+        return protocol.EXIT_FAILED
+    except OSError as exc:
+        if exc.errno in (28, 13, 30):  # ENOSPC, EACCES, EROFS
+            reporter.send(protocol.Error(
+                "DISK_FULL", f"cannot write {exc.filename or args.job}: {exc.strerror}",
+                "free some disk space or choose a job folder you may write to; "
+                "then run again to resume", traceback.format_exc()))
+            return protocol.EXIT_FAILED
+        return _internal(reporter, exc)
+    except Exception as exc:  # a bug: say so, with the traceback, never silently
+        return _internal(reporter, exc)
+
+
+def _internal(reporter: Reporter, exc: BaseException) -> int:
+    reporter.send(protocol.Error(
+        "INTERNAL", f"the engine failed unexpectedly: {type(exc).__name__}: {exc}",
+        "this is a bug in Yingzao; please report it with the job's engine.log. "
+        "Running again resumes from the last finished step.",
+        traceback.format_exc(),
+    ))
+    return protocol.EXIT_FAILED

@@ -1,0 +1,147 @@
+"""Configuration: one dataclass per stage, grouped by presets.
+
+The same dataclasses are the command-line options (``--ingest.max-side 1024``), the
+``config`` section of ``job.json`` and what the add-on shows. Each field's
+``metadata["help"]`` is its documentation and its command-line help. A preset is a
+set of overrides over the defaults; a job stores its preset name and any further
+overrides, and the effective configuration is always recomputed from those, so that
+a rerun with the same inputs gets the same configuration.
+"""
+
+import argparse
+import dataclasses
+import typing
+from dataclasses import dataclass, field
+from typing import Any
+
+from .errors import EngineError
+
+
+def _opt(default: Any, doc: str, **kwargs: Any) -> Any:
+    return field(default=default, metadata={"help": doc, **kwargs})
+
+
+@dataclass
+class IngestConfig:
+    """Reading and normalising the photos of every photo set."""
+
+    max_side: int = _opt(1600, "long side of the working images in pixels (never upscaled)")
+    min_side: int = _opt(256, "photos whose short side is below this many pixels are rejected")
+    min_photos: int = _opt(3, "a photo set needs at least this many usable photos")
+    jpeg_quality: int = _opt(
+        0, "0 stores working images as lossless PNG; 1-100 stores JPEG of that quality"
+    )
+
+
+@dataclass
+class JobConfig:
+    """Every stage's configuration; one attribute per stage, named like the stage."""
+
+    ingest: IngestConfig = field(default_factory=IngestConfig)
+
+
+# Overrides per preset, as {stage: {field: value}} over the dataclass defaults.
+PRESETS: dict[str, dict[str, dict[str, Any]]] = {
+    # A laptop CPU: small working images, minutes not hours.
+    "draft": {"ingest": {"max_side": 1024}},
+    "standard": {"ingest": {"max_side": 1600}},
+    # A GPU machine: full detail.
+    "high": {"ingest": {"max_side": 3200}},
+}
+DEFAULT_PRESET = "draft"
+DEVICES = ("auto", "cpu", "cuda")
+
+
+def stage_sections() -> dict[str, type]:
+    """{stage name: its config dataclass} in pipeline order."""
+    return {f.name: f.type for f in dataclasses.fields(JobConfig)}  # type: ignore[misc]
+
+
+def build_config(preset: str, overrides: dict[str, dict[str, Any]] | None = None) -> JobConfig:
+    """The effective configuration of ``preset`` with ``overrides`` applied on top."""
+    if preset not in PRESETS:
+        raise EngineError(
+            "JOB_INVALID",
+            f"unknown preset {preset!r}",
+            f"choose one of {', '.join(PRESETS)}",
+        )
+    config = JobConfig()
+    for source in (PRESETS[preset], overrides or {}):
+        _apply(config, source)
+    return config
+
+
+def config_to_dict(config: JobConfig) -> dict[str, dict[str, Any]]:
+    return dataclasses.asdict(config)
+
+
+def _apply(config: JobConfig, overrides: dict[str, dict[str, Any]]) -> None:
+    sections = stage_sections()
+    for stage, values in overrides.items():
+        if stage not in sections or not isinstance(values, dict):
+            raise EngineError(
+                "JOB_INVALID",
+                f"configuration names an unknown stage {stage!r}",
+                f"stages with options: {', '.join(sections)}",
+            )
+        section = getattr(config, stage)
+        known = {f.name: f for f in dataclasses.fields(section)}
+        for name, value in values.items():
+            if name not in known:
+                raise EngineError(
+                    "JOB_INVALID",
+                    f"unknown option {stage}.{name}",
+                    f"{stage} options: {', '.join(known)}",
+                )
+            setattr(section, name, _coerce(f"{stage}.{name}", known[name], value))
+
+
+def _coerce(name: str, spec: dataclasses.Field, value: Any) -> Any:
+    kind = _field_type(spec)
+    if kind is bool:
+        if isinstance(value, bool):
+            return value
+        if isinstance(value, str) and value.lower() in ("1", "true", "yes", "on", "0", "false", "no", "off"):
+            return value.lower() in ("1", "true", "yes", "on")
+    elif kind in (int, float, str):
+        try:
+            if kind is int and isinstance(value, float) and not value.is_integer():
+                raise ValueError
+            return kind(value)
+        except (TypeError, ValueError):
+            pass
+    else:
+        return value
+    raise EngineError(
+        "JOB_INVALID", f"option {name} must be {kind.__name__}, got {value!r}", spec.metadata["help"]
+    )
+
+
+def _field_type(spec: dataclasses.Field) -> type:
+    hints = typing.get_type_hints(type("_", (), {"__annotations__": {"x": spec.type}}))
+    return hints["x"]
+
+
+def add_config_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add ``--<stage>.<option>`` for every configuration field."""
+    for stage, cls in stage_sections().items():
+        group = parser.add_argument_group(f"{stage} options", cls.__doc__)
+        for spec in dataclasses.fields(cls):
+            kind = _field_type(spec)
+            group.add_argument(
+                f"--{stage}.{spec.name.replace('_', '-')}",
+                dest=f"cfg__{stage}__{spec.name}",
+                metavar=kind.__name__.upper(),
+                default=None,
+                help=f"{spec.metadata['help']} (default {spec.default!r} before the preset)",
+            )
+
+
+def overrides_from_args(args: argparse.Namespace) -> dict[str, dict[str, Any]]:
+    """The ``--<stage>.<option>`` values given on the command line, as overrides."""
+    overrides: dict[str, dict[str, Any]] = {}
+    for key, value in vars(args).items():
+        if key.startswith("cfg__") and value is not None:
+            _, stage, name = key.split("__", 2)
+            overrides.setdefault(stage, {})[name] = value
+    return overrides

@@ -1,0 +1,314 @@
+"""The job folder: what a run reads, writes and resumes from.
+
+Layout::
+
+    JOB/job.json          the job's spec (photo sets, preset, device, overrides), the
+                          effective configuration and the versions that wrote it
+    JOB/events.jsonl      every protocol message any run of this job sent
+    JOB/engine.log        the engine's log
+    JOB/<stage>/          a finished stage's outputs, with record.json (what made them)
+    JOB/.<stage>.partial/ a stage in progress or cancelled: its checkpoint
+    JOB/.lock             held (flock) while an engine works on the job
+
+A stage's folder appears only complete: the stage writes into its partial folder,
+which is renamed into place once the record is written. A cancelled or crashed stage
+leaves its partial folder, and the next run resumes from it when the inputs and
+configuration that made it are unchanged.
+"""
+
+import contextlib
+import fcntl
+import hashlib
+import json
+import os
+import re
+import shutil
+import time
+from collections.abc import Iterator
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from . import __version__
+from .config import DEFAULT_PRESET, DEVICES, PRESETS, JobConfig, build_config, config_to_dict
+from .errors import EngineError
+from .protocol import PROTOCOL_VERSION
+
+JOB_SCHEMA = 1
+
+
+@dataclass
+class PhotoSet:
+    """One folder of photos of one part of a site, reconstructed on its own."""
+
+    name: str  # what the user calls it, e.g. "east wall"
+    path: str  # absolute folder path
+    id: str = ""  # folder-safe and unique within the job; derived from the name
+
+
+@dataclass
+class JobSpec:
+    """What the user asked for; everything else is derived from it."""
+
+    photo_sets: list[PhotoSet]
+    preset: str = DEFAULT_PRESET
+    device: str = "auto"
+    overrides: dict[str, dict[str, Any]] = field(default_factory=dict)
+
+
+def parse_photos_argument(text: str) -> PhotoSet:
+    """``PATH`` or ``NAME=PATH`` (a path that itself contains '=' is taken whole)."""
+    name, sep, path = text.partition("=")
+    if not sep or not name.strip() or Path(text).expanduser().exists():
+        name, path = "", text
+    folder = Path(path).expanduser().resolve()
+    return PhotoSet(name=name.strip() or default_set_name(folder), path=str(folder))
+
+
+_GENERIC_FOLDER_NAMES = {"images", "image", "photos", "photo", "pictures", "jpg", "jpeg", "png", "tif", "raw"}
+
+
+def default_set_name(folder: Path) -> str:
+    """The folder's name, or its parent's for generic names (``site/images`` -> ``site``)."""
+    if folder.name.lower() in _GENERIC_FOLDER_NAMES and folder.parent.name:
+        return folder.parent.name
+    return folder.name
+
+
+def slugify(name: str) -> str:
+    slug = re.sub(r"[^a-z0-9]+", "-", name.lower()).strip("-")
+    return slug[:48] or "set"
+
+
+def assign_set_ids(photo_sets: list[PhotoSet]) -> None:
+    """Give every set a unique id from its name; refuse two sets with the same name."""
+    seen: dict[str, str] = {}
+    for photo_set in photo_sets:
+        key = photo_set.name.strip().lower()
+        if key in seen:
+            raise EngineError(
+                "DUPLICATE_SET_NAME",
+                f"two photo sets are named {photo_set.name!r} ({seen[key]} and {photo_set.path})",
+                "give each photo set its own name, e.g. --photos 'east wall=/photos/east'",
+            )
+        seen[key] = photo_set.path
+    used: set[str] = set()
+    for photo_set in photo_sets:
+        base = slugify(photo_set.name)
+        candidate, n = base, 2
+        while candidate in used:
+            candidate, n = f"{base}-{n}", n + 1
+        photo_set.id = candidate
+        used.add(candidate)
+
+
+def fingerprint(payload: Any) -> str:
+    """A stable hash of a JSON-able description of a stage's inputs."""
+    text = json.dumps(payload, sort_keys=True, separators=(",", ":"), ensure_ascii=False)
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()
+
+
+def write_json_atomic(path: Path, payload: Any) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    with open(tmp, "w", encoding="utf-8") as stream:
+        json.dump(payload, stream, indent=2, ensure_ascii=False)
+        stream.write("\n")
+        stream.flush()
+        os.fsync(stream.fileno())
+    os.replace(tmp, path)
+
+
+class Job:
+    """A job folder on disk; see the module docstring for its layout."""
+
+    def __init__(self, root: Path, spec: JobSpec) -> None:
+        self.root = root
+        self.spec = spec
+        self.config: JobConfig = build_config(spec.preset, spec.overrides)
+
+    # ----------------------------------------------------------------- creation
+
+    @property
+    def job_file(self) -> Path:
+        return self.root / "job.json"
+
+    @property
+    def events_file(self) -> Path:
+        return self.root / "events.jsonl"
+
+    @property
+    def log_file(self) -> Path:
+        return self.root / "engine.log"
+
+    @classmethod
+    def open(cls, root: Path) -> "Job":
+        """The existing job at ``root``; JOB_INVALID if there is none or it is broken."""
+        job_file = root / "job.json"
+        try:
+            data = json.loads(job_file.read_text(encoding="utf-8"))
+            spec_data = data["spec"]
+            spec = JobSpec(
+                photo_sets=[PhotoSet(**s) for s in spec_data["photo_sets"]],
+                preset=spec_data["preset"],
+                device=spec_data["device"],
+                overrides=spec_data.get("overrides", {}),
+            )
+        except FileNotFoundError:
+            raise EngineError(
+                "JOB_INVALID",
+                f"{job_file} does not exist",
+                "create the job first: python -m engine run --job DIR --photos FOLDER",
+            ) from None
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            raise EngineError(
+                "JOB_INVALID",
+                f"{job_file} is unreadable ({exc})",
+                "delete the job folder and start the job again",
+            ) from None
+        if data.get("schema") != JOB_SCHEMA:
+            raise EngineError(
+                "JOB_INVALID",
+                f"{job_file} has schema {data.get('schema')!r}, this engine reads {JOB_SCHEMA}",
+                "start a new job folder with this engine version",
+            )
+        return cls(root, spec)
+
+    @classmethod
+    def create_or_update(
+        cls,
+        root: Path,
+        photo_sets: list[PhotoSet] | None,
+        preset: str | None,
+        device: str | None,
+        overrides: dict[str, dict[str, Any]],
+    ) -> "Job":
+        """Open the job at ``root`` (creating it) and apply what the command line gives.
+
+        Photo sets given replace the job's; options given are merged into its
+        overrides. Stages whose inputs change are redone; the others are skipped.
+        """
+        root = root.expanduser().resolve()
+        if (root / "job.json").exists():
+            spec = cls.open(root).spec
+        elif not photo_sets:
+            raise EngineError(
+                "JOB_INVALID",
+                f"{root} is not a job folder yet and no photo sets were given",
+                "add one or more --photos FOLDER (or NAME=FOLDER) arguments",
+            )
+        else:
+            spec = JobSpec(photo_sets=[])
+        if photo_sets:
+            assign_set_ids(photo_sets)
+            spec.photo_sets = photo_sets
+        if preset is not None:
+            spec.preset = preset
+        if device is not None:
+            if device not in DEVICES:
+                raise EngineError("JOB_INVALID", f"unknown device {device!r}", f"one of {DEVICES}")
+            spec.device = device
+        if spec.preset not in PRESETS:
+            raise EngineError("JOB_INVALID", f"unknown preset {spec.preset!r}", f"one of {', '.join(PRESETS)}")
+        merged = {stage: dict(values) for stage, values in spec.overrides.items()}
+        for stage, values in overrides.items():
+            merged.setdefault(stage, {}).update(values)
+        # Store coerced values (the command line gives strings).
+        config = build_config(spec.preset, merged)
+        spec.overrides = {
+            stage: {name: getattr(getattr(config, stage), name) for name in values}
+            for stage, values in merged.items()
+        }
+        job = cls(root, spec)
+        job.save()
+        return job
+
+    def save(self) -> None:
+        try:
+            self.root.mkdir(parents=True, exist_ok=True)
+            write_json_atomic(
+                self.job_file,
+                {
+                    "schema": JOB_SCHEMA,
+                    "engine_version": __version__,
+                    "protocol": PROTOCOL_VERSION,
+                    "updated": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+                    "spec": asdict(self.spec),
+                    "config": config_to_dict(self.config),
+                },
+            )
+        except OSError as exc:
+            raise EngineError(
+                "DISK_FULL",
+                f"cannot write {self.job_file} ({exc.strerror})",
+                "choose a job folder on a disk with free space that you may write to",
+            ) from None
+
+    # ------------------------------------------------------------------ locking
+
+    @contextlib.contextmanager
+    def locked(self) -> Iterator[None]:
+        """Hold the job's lock; JOB_BUSY if another engine process holds it."""
+        with open(self.root / ".lock", "a+") as lock:
+            try:
+                fcntl.flock(lock.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                lock.seek(0)
+                holder = lock.read().strip() or "unknown"
+                raise EngineError(
+                    "JOB_BUSY",
+                    f"another engine (pid {holder}) is working on {self.root}",
+                    "wait for it to finish or cancel it, or choose another job folder",
+                ) from None
+            lock.seek(0)
+            lock.truncate()
+            lock.write(str(os.getpid()))
+            lock.flush()
+            try:
+                yield
+            finally:
+                fcntl.flock(lock.fileno(), fcntl.LOCK_UN)
+
+    # ------------------------------------------------------------------- stages
+
+    def stage_dir(self, stage: str) -> Path:
+        return self.root / stage
+
+    def partial_dir(self, stage: str) -> Path:
+        return self.root / f".{stage}.partial"
+
+    def record(self, stage: str) -> dict[str, Any] | None:
+        """The record of a finished stage, or None if it has not finished."""
+        try:
+            return json.loads((self.stage_dir(stage) / "record.json").read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            return None
+
+    def begin_stage(self, stage: str, stage_fingerprint: str) -> tuple[Path, bool]:
+        """The partial folder to work in, and whether it resumes an earlier attempt.
+
+        A partial folder left by an attempt with other inputs is discarded.
+        """
+        partial = self.partial_dir(stage)
+        marker = partial / ".fingerprint"
+        if partial.is_dir():
+            if marker.is_file() and marker.read_text().strip() == stage_fingerprint:
+                return partial, True
+            shutil.rmtree(partial)
+        partial.mkdir(parents=True)
+        marker.write_text(stage_fingerprint + "\n")
+        return partial, False
+
+    def commit_stage(self, stage: str, record: dict[str, Any]) -> Path:
+        """Write the record into the partial folder and move it into place."""
+        partial = self.partial_dir(stage)
+        (partial / ".fingerprint").unlink(missing_ok=True)
+        write_json_atomic(partial / "record.json", record)
+        final = self.stage_dir(stage)
+        stale = self.root / f".{stage}.stale"
+        if stale.exists():
+            shutil.rmtree(stale)
+        if final.exists():
+            os.replace(final, stale)
+        os.replace(partial, final)
+        shutil.rmtree(stale, ignore_errors=True)
+        return final

@@ -1,0 +1,89 @@
+"""Running stages over a job: skip what is done, resume what was cut short.
+
+A stage is skipped when its record's fingerprint matches the fingerprint of its
+current inputs (its ``inputs()``, its configuration section, its version, and the
+fingerprints of the stages it depends on), so a change anywhere upstream redoes
+exactly the stages it affects.
+"""
+
+import dataclasses
+import time
+from types import ModuleType
+from typing import Any
+
+from . import __version__, protocol
+from .errors import EngineError
+from .job import Job, fingerprint
+from .reporting import Reporter, StageProgress
+from .stages import BY_NAME, PIPELINE
+
+
+def stage_fingerprint(job: Job, stage: ModuleType) -> tuple[str, dict[str, Any]]:
+    cfg = getattr(job.config, stage.NAME)
+    upstream = {}
+    for name in stage.DEPENDS:
+        record = job.record(name)
+        if record is None:
+            raise EngineError(
+                "STAGE_NOT_READY",
+                f"stage {stage.NAME!r} needs the outputs of {name!r}, which are not in {job.root}",
+                f"run the whole pipeline (python -m engine run --job {job.root}) "
+                f"or the {name!r} stage first",
+            )
+        upstream[name] = record["fingerprint"]
+    description = {
+        "stage": stage.NAME,
+        "version": stage.VERSION,
+        "config": dataclasses.asdict(cfg),
+        "upstream": upstream,
+        "inputs": stage.inputs(job, cfg),
+    }
+    return fingerprint(description), description
+
+
+def run_stage(job: Job, stage: ModuleType, reporter: Reporter, *, force: bool = False) -> dict[str, Any]:
+    """Run one stage unless its outputs are current; returns its record."""
+    reporter.cancel.raise_if_set()
+    stage_fp, description = stage_fingerprint(job, stage)
+    record = job.record(stage.NAME)
+    if not force and record is not None and record.get("fingerprint") == stage_fp:
+        reporter.send(protocol.Stage(stage.NAME, "skipped"))
+        return record
+    reporter.send(protocol.Stage(stage.NAME, "started"))
+    started = time.monotonic()
+    workdir, resumed = job.begin_stage(stage.NAME, stage_fp)
+    progress = StageProgress(stage.NAME, reporter, workdir, resumed)
+    outputs = stage.run(job, getattr(job.config, stage.NAME), progress)
+    seconds = round(time.monotonic() - started, 3)
+    record = {
+        "stage": stage.NAME,
+        "fingerprint": stage_fp,
+        "engine_version": __version__,
+        "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "seconds": seconds,
+        "resumed": resumed,
+        "made_from": description,
+        "outputs": outputs,
+    }
+    job.commit_stage(stage.NAME, record)
+    reporter.send(protocol.Stage(stage.NAME, "finished", seconds))
+    return record
+
+
+def run_pipeline(job: Job, reporter: Reporter, *, until: str | None = None,
+                 only: str | None = None, force: bool = False) -> None:
+    """Run the pipeline (or the single stage ``only``) and send the ``result``."""
+    if only is not None:
+        stages = [BY_NAME[only]]
+    else:
+        names = [s.NAME for s in PIPELINE]
+        last = names.index(until) if until else len(names) - 1
+        stages = list(PIPELINE[: last + 1])
+    last_record = None
+    for stage in stages:
+        reporter.current_stage = stage.NAME
+        last_record = run_stage(job, stage, reporter, force=force and stage is stages[-1])
+    assert last_record is not None
+    name = last_record["stage"]
+    manifest = last_record["outputs"].get("manifest", "record.json")
+    reporter.send(protocol.Result(str(job.stage_dir(name) / manifest), name))

@@ -1,0 +1,15 @@
+"""The pipeline's stages, in order.
+
+Each stage is a module with ``NAME``, ``VERSION`` (bumped when its outputs for the
+same inputs change), ``DEPENDS`` (the stages whose outputs it reads),
+``inputs(job, cfg) -> dict`` (a JSON-able description of what its outputs depend on)
+and ``run(job, cfg, progress) -> dict`` (writes into ``progress.workdir``, returns a
+summary for the stage record).
+"""
+
+from types import ModuleType
+
+from . import ingest
+
+PIPELINE: tuple[ModuleType, ...] = (ingest,)
+BY_NAME: dict[str, ModuleType] = {stage.NAME: stage for stage in PIPELINE}

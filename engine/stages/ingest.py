@@ -1,0 +1,388 @@
+"""Stage ``ingest``: read every photo set into working images the later stages trust.
+
+Per photo: read the bytes once (their SHA-256 finds duplicates), let Pillow identify
+and fully decode the file (which catches truncated and non-image files), read EXIF
+(orientation, focal length, camera), decode the pixels with OpenCV at their real bit
+depth (8 or 16 bit), apply the EXIF orientation, reject what is too small or a
+duplicate, downscale to the preset's working size and store the result. Each photo
+that cannot be used gets exactly one reason; the job goes on with the others.
+
+Outputs in ``ingest/``: ``images/<set id>/<name>.png`` (or .jpg) and ``ingest.json``
+with, per photo, the source path, sizes, scale factor, focal length and hashes.
+Resumable: every processed photo is appended to ``photos.jsonl`` in the partial
+folder, and a resumed run skips those.
+"""
+
+import hashlib
+import io
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from ..config import IngestConfig
+from ..errors import EngineError
+from ..reporting import StageProgress
+
+NAME = "ingest"
+VERSION = 1  # bump when the outputs for the same inputs change
+DEPENDS: tuple[str, ...] = ()
+
+SUPPORTED_FORMATS = {"JPEG": "JPEG", "MPO": "JPEG", "PNG": "PNG", "TIFF": "TIFF"}
+
+# EXIF tags (TIFF/EXIF 2.3 numbering).
+_ORIENTATION = 0x0112
+_MAKE = 0x010F
+_MODEL = 0x0110
+_EXIF_IFD = 0x8769
+_FOCAL_LENGTH = 0x920A
+_FOCAL_35MM = 0xA405
+
+
+@dataclass
+class Rejected(Exception):
+    """A photo that cannot be used, with a code and one human reason."""
+
+    code: str  # EMPTY, NOT_IMAGE, TRUNCATED, UNREADABLE, TOO_SMALL, DUPLICATE
+    reason: str
+
+
+def list_files(folder: Path) -> list[Path]:
+    """The candidate files of a photo set: regular, not hidden, sorted by name."""
+    return sorted(
+        (p for p in folder.iterdir() if p.is_file() and not p.name.startswith(".")),
+        key=lambda p: p.name,
+    )
+
+
+def check_folders(job: Any) -> dict[str, list[Path]]:
+    """{set id: files}; PHOTOS_NOT_FOUND or NO_IMAGES for a folder that cannot work."""
+    files: dict[str, list[Path]] = {}
+    for photo_set in job.spec.photo_sets:
+        folder = Path(photo_set.path)
+        if not folder.is_dir():
+            raise EngineError(
+                "PHOTOS_NOT_FOUND",
+                f"photo set {photo_set.name!r}: {folder} "
+                + ("is a file, not a folder" if folder.exists() else "does not exist"),
+                "choose the folder that holds the photos",
+            )
+        found = list_files(folder)
+        if not found:
+            raise EngineError(
+                "NO_IMAGES",
+                f"photo set {photo_set.name!r}: {folder} holds no files",
+                "copy the photos (JPEG, PNG or TIFF) into the folder, or choose another folder",
+            )
+        files[photo_set.id] = found
+    return files
+
+
+def inputs(job: Any, cfg: IngestConfig) -> dict[str, Any]:
+    """What the stage's outputs depend on: every candidate file's name, size and mtime."""
+    files = check_folders(job)
+    return {
+        "sets": [
+            {
+                "id": s.id,
+                "name": s.name,
+                "path": s.path,
+                "files": [[p.name, st.st_size, st.st_mtime_ns] for p in files[s.id] for st in [p.stat()]],
+            }
+            for s in job.spec.photo_sets
+        ]
+    }
+
+
+def run(job: Any, cfg: IngestConfig, progress: StageProgress) -> dict[str, Any]:
+    files = check_folders(job)
+    checkpoint = progress.workdir / "photos.jsonl"
+    done: dict[tuple[str, str], dict[str, Any]] = {}
+    if progress.resumed and checkpoint.exists():
+        for line in checkpoint.read_text(encoding="utf-8").splitlines():
+            try:
+                entry = json.loads(line)
+            except ValueError:
+                continue  # a line cut short by a crash: redo that photo
+            done[(entry["set"], entry["source_name"])] = entry
+    total = sum(len(f) for f in files.values())
+    count = 0
+    progress.update(len(done), total, "resuming" if done else "reading photos")
+    with open(checkpoint, "a", encoding="utf-8") as journal:
+        for photo_set in job.spec.photo_sets:
+            out_dir = progress.workdir / "images" / photo_set.id
+            out_dir.mkdir(parents=True, exist_ok=True)
+            seen: dict[str, str] = {}
+            for entry in done.values():
+                if entry["set"] == photo_set.id and entry["status"] == "used":
+                    seen[entry["sha256"]] = seen[entry["pixel_sha256"]] = entry["source_name"]
+            for path in files[photo_set.id]:
+                count += 1
+                if (photo_set.id, path.name) in done:
+                    continue
+                progress.check()
+                entry = _ingest_photo(path, photo_set.id, out_dir, progress.workdir, cfg, seen)
+                journal.write(json.dumps(entry, ensure_ascii=False) + "\n")
+                journal.flush()
+                done[(photo_set.id, path.name)] = entry
+                progress.update(len(done), total, f"{photo_set.name}: {path.name}")
+
+    manifest = _manifest(job, files, done)
+    for s in manifest["sets"]:
+        for r in s["rejected"]:
+            progress.warn("PHOTO_REJECTED", f"{r['source']}: {r['reason']}")
+    _check_counts(job, manifest, cfg)
+    _warn_cross_set_duplicates(manifest, progress)
+    totals = manifest["totals"]
+    progress.metric("photos_used", totals["used"])
+    progress.metric("photos_rejected", totals["rejected"])
+    with open(progress.workdir / "ingest.json", "w", encoding="utf-8") as stream:
+        json.dump(manifest, stream, indent=2, ensure_ascii=False)
+    checkpoint.unlink()
+    return {"manifest": "ingest.json", "photos_used": totals["used"], "photos_rejected": totals["rejected"]}
+
+
+def _ingest_photo(path: Path, set_id: str, out_dir: Path, stage_root: Path,
+                  cfg: IngestConfig, seen: dict[str, str]) -> dict[str, Any]:
+    entry: dict[str, Any] = {"set": set_id, "source": str(path), "source_name": path.name}
+    try:
+        rgb, info = read_photo(path, cfg)
+        if info["sha256"] in seen or info["pixel_sha256"] in seen:
+            original = seen.get(info["sha256"]) or seen[info["pixel_sha256"]]
+            raise Rejected("DUPLICATE", f"duplicate of {original} (same content)")
+        seen[info["sha256"]] = seen[info["pixel_sha256"]] = path.name
+        working, scale = downscale(rgb, cfg.max_side)
+        target = _unique_name(out_dir, path.stem, ".jpg" if cfg.jpeg_quality else ".png")
+        write_image(target, working, cfg.jpeg_quality)
+        height, width = working.shape[:2]
+        entry.update(info)
+        entry.update(
+            status="used",
+            file=target.relative_to(stage_root).as_posix(),
+            width=width,
+            height=height,
+            scale=scale,
+            focal_px=None if info["focal_px_original"] is None else info["focal_px_original"] * scale,
+        )
+    except Rejected as rejected:
+        entry.update(status="rejected", code=rejected.code, reason=rejected.reason)
+    return entry
+
+
+def read_photo(path: Path, cfg: IngestConfig) -> tuple[Any, dict[str, Any]]:
+    """The photo as an upright 8-bit RGB array [H, W, 3] and what is known about it.
+
+    Raises Rejected with one reason when the file cannot be used.
+    """
+    import numpy as np
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise Rejected("UNREADABLE", f"cannot be read ({exc.strerror})") from None
+    if not data:
+        raise Rejected("EMPTY", "the file is empty (0 bytes)")
+    try:
+        image = Image.open(io.BytesIO(data))
+    except UnidentifiedImageError:
+        raise Rejected("NOT_IMAGE", "not an image: the content is not JPEG, PNG or TIFF") from None
+    except Exception as exc:  # Pillow raises many kinds for broken headers
+        raise Rejected("UNREADABLE", f"the image header is broken ({exc})") from None
+    fmt = SUPPORTED_FORMATS.get(image.format or "")
+    if fmt is None:
+        raise Rejected("NOT_IMAGE", f"{image.format} images are not supported; use JPEG, PNG or TIFF")
+    try:
+        image.load()
+    except OSError as exc:
+        text = str(exc)
+        if "truncated" in text or "broken" in text or "EOF" in text:
+            raise Rejected("TRUNCATED", "the file is truncated (the download or copy was cut short)") from None
+        raise Rejected("UNREADABLE", f"the image data is corrupt ({text})") from None
+    except Exception as exc:
+        raise Rejected("UNREADABLE", f"the image data is corrupt ({exc})") from None
+    exif = _exif(image)
+    pixels, bit_depth = _decode_pixels(data, image)
+    pixels = apply_orientation(pixels, exif["orientation"])
+    height, width = pixels.shape[:2]
+    if min(height, width) < cfg.min_side:
+        raise Rejected(
+            "TOO_SMALL", f"{width}x{height} px is too small; the short side must be at least {cfg.min_side} px"
+        )
+    pixels = np.ascontiguousarray(pixels)
+    pixel_hash = hashlib.sha256(f"{width}x{height}".encode() + pixels.tobytes()).hexdigest()
+    focal_px = None
+    if exif["focal_35mm"]:
+        # 35 mm equivalent: the long side of the frame is 36 mm.
+        focal_px = exif["focal_35mm"] * max(width, height) / 36.0
+    info = {
+        "format": fmt,
+        "bit_depth": bit_depth,
+        "original_width": width,
+        "original_height": height,
+        "orientation": exif["orientation"],
+        "focal_mm": exif["focal_mm"],
+        "focal_35mm": exif["focal_35mm"],
+        "focal_px_original": focal_px,
+        "camera_make": exif["make"],
+        "camera_model": exif["model"],
+        "sha256": hashlib.sha256(data).hexdigest(),
+        "pixel_sha256": pixel_hash,
+    }
+    return pixels, info
+
+
+def _exif(image: Any) -> dict[str, Any]:
+    try:
+        exif = image.getexif()
+        sub = exif.get_ifd(_EXIF_IFD)
+    except Exception:
+        exif, sub = {}, {}
+
+    def number(value: Any) -> float | None:
+        try:
+            result = float(value)
+        except (TypeError, ValueError, ZeroDivisionError):
+            return None
+        return result if result > 0 else None
+
+    def text(value: Any) -> str:
+        if isinstance(value, bytes):
+            value = value.decode("utf-8", "replace")
+        return str(value).strip("\x00 ").strip() if value is not None else ""
+
+    orientation = exif.get(_ORIENTATION, 1)
+    if not isinstance(orientation, int) or not 1 <= orientation <= 8:
+        orientation = 1
+    return {
+        "orientation": orientation,
+        "focal_mm": number(sub.get(_FOCAL_LENGTH)),
+        "focal_35mm": number(sub.get(_FOCAL_35MM)),
+        "make": text(exif.get(_MAKE)),
+        "model": text(exif.get(_MODEL)),
+    }
+
+
+def _decode_pixels(data: bytes, image: Any) -> tuple[Any, int]:
+    """RGB uint8 [H, W, 3] in stored (not yet EXIF-rotated) orientation, and bit depth."""
+    import cv2
+    import numpy as np
+
+    array = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    if array is None:  # a TIFF variant OpenCV lacks: Pillow already decoded it
+        array = np.asarray(image.convert("RGB"))
+        return array, 8
+    if array.ndim == 3 and array.shape[2] == 4:
+        array = cv2.cvtColor(array, cv2.COLOR_BGRA2RGB)
+    elif array.ndim == 3 and array.shape[2] == 3:
+        array = cv2.cvtColor(array, cv2.COLOR_BGR2RGB)
+    elif array.ndim == 3 and array.shape[2] == 2:  # grey + alpha
+        array = array[:, :, 0]
+    if array.ndim == 2:
+        array = np.repeat(array[:, :, None], 3, axis=2)
+    if array.dtype == np.uint16:
+        return ((array.astype(np.float32) / 257.0) + 0.5).astype(np.uint8), 16
+    if array.dtype == np.uint8:
+        return array, 8
+    if array.dtype in (np.float32, np.float64):
+        return (np.clip(array, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8), 32
+    raise Rejected("UNREADABLE", f"{array.dtype} pixels are not supported; save as 8 or 16 bit")
+
+
+def apply_orientation(pixels: Any, orientation: int) -> Any:
+    """Turn stored pixels upright according to the EXIF orientation value (1-8)."""
+    import numpy as np
+
+    if orientation == 2:
+        return pixels[:, ::-1]
+    if orientation == 3:
+        return pixels[::-1, ::-1]
+    if orientation == 4:
+        return pixels[::-1, :]
+    if orientation == 5:
+        return np.transpose(pixels, (1, 0, 2))
+    if orientation == 6:
+        return np.rot90(pixels, k=-1)
+    if orientation == 7:
+        return np.rot90(pixels, k=1)[::-1, ::-1]
+    if orientation == 8:
+        return np.rot90(pixels, k=1)
+    return pixels
+
+
+def downscale(pixels: Any, max_side: int) -> tuple[Any, float]:
+    """Scale so the long side is at most ``max_side``; never upscales. Returns (image, scale)."""
+    import cv2
+
+    height, width = pixels.shape[:2]
+    scale = min(1.0, max_side / max(height, width))
+    if scale >= 1.0:
+        return pixels, 1.0
+    size = (max(1, round(width * scale)), max(1, round(height * scale)))
+    return cv2.resize(pixels, size, interpolation=cv2.INTER_AREA), size[0] / width
+
+
+def write_image(path: Path, rgb: Any, jpeg_quality: int) -> None:
+    import cv2
+
+    bgr = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
+    if jpeg_quality:
+        params = [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)]
+    else:
+        params = [cv2.IMWRITE_PNG_COMPRESSION, 1]
+    ok, encoded = cv2.imencode(path.suffix, bgr, params)
+    if not ok:
+        raise OSError(f"cannot encode {path.name}")
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_bytes(encoded.tobytes())
+    tmp.replace(path)
+
+
+def _unique_name(folder: Path, stem: str, suffix: str) -> Path:
+    candidate, n = folder / f"{stem}{suffix}", 2
+    while candidate.exists():
+        candidate, n = folder / f"{stem}-{n}{suffix}", n + 1
+    return candidate
+
+
+def _manifest(job: Any, files: dict[str, list[Path]], done: dict[tuple[str, str], dict[str, Any]]) -> dict[str, Any]:
+    sets = []
+    for photo_set in job.spec.photo_sets:
+        entries = [done[(photo_set.id, p.name)] for p in files[photo_set.id]]
+        photos = [{k: v for k, v in e.items() if k not in ("set", "status", "focal_px_original")}
+                  for e in entries if e["status"] == "used"]
+        rejected = [{"source": e["source"], "code": e["code"], "reason": e["reason"]}
+                    for e in entries if e["status"] == "rejected"]
+        sets.append({"id": photo_set.id, "name": photo_set.name, "source": photo_set.path,
+                     "photos": photos, "rejected": rejected})
+    used = sum(len(s["photos"]) for s in sets)
+    rejected_count = sum(len(s["rejected"]) for s in sets)
+    return {"schema": 1, "sets": sets, "totals": {"used": used, "rejected": rejected_count}}
+
+
+def _check_counts(job: Any, manifest: dict[str, Any], cfg: IngestConfig) -> None:
+    for s in manifest["sets"]:
+        if len(s["photos"]) >= cfg.min_photos:
+            continue
+        reasons: dict[str, int] = {}
+        for r in s["rejected"]:
+            reasons[r["code"]] = reasons.get(r["code"], 0) + 1
+        summary = ", ".join(f"{n} {code.lower().replace('_', ' ')}" for code, n in sorted(reasons.items()))
+        raise EngineError(
+            "TOO_FEW_IMAGES",
+            f"photo set {s['name']!r} ({s['source']}) has {len(s['photos'])} usable photo"
+            f"{'' if len(s['photos']) == 1 else 's'}, at least {cfg.min_photos} are needed"
+            + (f"; rejected: {summary}" if summary else ""),
+            "add overlapping photos of the same subject (20 or more work best), "
+            "or remove this set from the job",
+        )
+
+
+def _warn_cross_set_duplicates(manifest: dict[str, Any], progress: StageProgress) -> None:
+    owner: dict[str, str] = {}
+    for s in manifest["sets"]:
+        for p in s["photos"]:
+            if p["sha256"] in owner and owner[p["sha256"]] != s["name"]:
+                progress.warn("DUPLICATE_ACROSS_SETS",
+                              f"{p['source']} is also in photo set {owner[p['sha256']]!r}")
+            owner.setdefault(p["sha256"], s["name"])
