@@ -1,0 +1,107 @@
+"""Engine test helpers: run the real engine CLI as a subprocess and read its protocol."""
+
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import pytest
+
+from engine import protocol
+
+REPO = Path(__file__).resolve().parents[2]
+SHARED_DATA = REPO.parent / "shared" / "data"
+FOUNTAIN = SHARED_DATA / "strecha" / "fountain-P11" / "images"
+
+
+@dataclass
+class EngineRun:
+    returncode: int
+    messages: list = field(default_factory=list)
+    stderr: str = ""
+    stdout: str = ""
+
+    def of_type(self, cls):
+        return [m for m in self.messages if isinstance(m, cls)]
+
+    @property
+    def error(self):
+        errors = self.of_type(protocol.Error)
+        return errors[-1] if errors else None
+
+
+def engine_command(*args: str) -> list[str]:
+    return [sys.executable, "-m", "engine", *args]
+
+
+def run_engine(*args: str, timeout: float = 120, json_mode: bool = True) -> EngineRun:
+    """Run ``python -m engine ARGS`` to the end; decode every stdout line."""
+    argv = engine_command(*args, *(["--json"] if json_mode else []))
+    done = subprocess.run(argv, cwd=REPO, capture_output=True, text=True, timeout=timeout,
+                          stdin=subprocess.DEVNULL)
+    messages = [protocol.decode(line) for line in done.stdout.splitlines()] if json_mode else []
+    return EngineRun(done.returncode, messages, done.stderr, done.stdout)
+
+
+def start_engine(*args: str) -> subprocess.Popen:
+    return subprocess.Popen(engine_command(*args, "--json"), cwd=REPO, stdin=subprocess.PIPE,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, bufsize=1)
+
+
+def read_until(process: subprocess.Popen, predicate, timeout: float = 60) -> list:
+    """Read protocol messages until ``predicate(message)``; returns all read so far."""
+    messages = []
+    deadline = time.monotonic() + timeout
+    for line in process.stdout:
+        message = protocol.decode(line)
+        messages.append(message)
+        if predicate(message):
+            return messages
+        if time.monotonic() > deadline:
+            break
+    raise AssertionError(f"engine ended or timed out before the expected message; got {messages}")
+
+
+@pytest.fixture
+def fountain() -> Path:
+    if not FOUNTAIN.is_dir():
+        pytest.skip(f"real data not found: {FOUNTAIN} (../shared/data is absent on this machine)")
+    return FOUNTAIN
+
+
+def make_photos(folder: Path, count: int, size=(640, 480), prefix: str = "p", offset: int = 0) -> list[Path]:
+    """Writes ``count`` distinct textured JPEGs: crops of the fountain photos when present, else noise."""
+    import cv2
+    import numpy as np
+
+    folder.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(offset + count)
+    sources = sorted(FOUNTAIN.glob("*.jpg")) if FOUNTAIN.is_dir() else []
+    paths = []
+    for i in range(offset, offset + count):
+        if sources:
+            image = cv2.imread(str(sources[i % len(sources)]))
+            dx, dy = (i * 7) % 200, (i * 11) % 150
+            image = image[dy:dy + 800, dx:dx + 1200]
+        else:
+            image = (rng.random((600, 800, 3)) * 255).astype(np.uint8)
+            image = cv2.GaussianBlur(image, (0, 0), 3)
+        image = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
+        path = folder / f"{prefix}{i - offset:03d}.jpg"
+        cv2.imwrite(str(path), image, [cv2.IMWRITE_JPEG_QUALITY, 92])
+        paths.append(path)
+    return paths
+
+
+@pytest.fixture
+def photo_factory():
+    return make_photos
+
+
+@pytest.fixture(scope="session")
+def slow_set(tmp_path_factory) -> Path:
+    """Enough full-size photos that ingest takes several seconds (read-only: copy to change)."""
+    folder = tmp_path_factory.mktemp("slow") / "many"
+    make_photos(folder, 40, size=(1600, 1200))
+    return folder

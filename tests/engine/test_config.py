@@ -1,0 +1,47 @@
+"""Presets, overrides and the command-line options generated from the dataclasses."""
+
+import argparse
+
+import pytest
+
+from engine.config import PRESETS, add_config_arguments, build_config, overrides_from_args
+from engine.errors import EngineError
+
+
+def test_presets_differ_where_they_should():
+    sizes = {name: build_config(name).ingest.max_side for name in PRESETS}
+    assert sizes == {"draft": 1024, "standard": 1600, "high": 3200}
+
+
+def test_overrides_are_coerced_and_win_over_the_preset():
+    config = build_config("high", {"ingest": {"max_side": "512", "jpeg_quality": 90}})
+    assert config.ingest.max_side == 512 and config.ingest.jpeg_quality == 90
+
+
+@pytest.mark.parametrize(
+    ("overrides", "message"),
+    [
+        ({"sfm2": {"x": 1}}, "configuration names an unknown stage 'sfm2'"),
+        ({"ingest": {"max_sides": 1}}, "unknown option ingest.max_sides"),
+        ({"ingest": {"max_side": "big"}}, "option ingest.max_side must be int, got 'big'"),
+        ({"ingest": {"max_side": 1.5}}, "option ingest.max_side must be int, got 1.5"),
+    ],
+)
+def test_bad_overrides_are_refused(overrides, message):
+    with pytest.raises(EngineError) as info:
+        build_config("draft", overrides)
+    assert info.value.code == "JOB_INVALID" and info.value.message == message
+
+
+def test_unknown_preset():
+    with pytest.raises(EngineError) as info:
+        build_config("ultra")
+    assert info.value.hint == "choose one of draft, standard, high"
+
+
+def test_command_line_options_come_from_the_dataclasses():
+    parser = argparse.ArgumentParser()
+    add_config_arguments(parser)
+    args = parser.parse_args(["--ingest.max-side", "800", "--ingest.min-photos", "5"])
+    assert overrides_from_args(args) == {"ingest": {"max_side": "800", "min_photos": "5"}}
+    assert "long side of the working images" in parser.format_help()
