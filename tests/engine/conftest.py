@@ -9,10 +9,9 @@ from pathlib import Path
 import pytest
 
 from engine import protocol
+from tests.photos import FOUNTAIN, make_photos
 
 REPO = Path(__file__).resolve().parents[2]
-SHARED_DATA = REPO.parent / "shared" / "data"
-FOUNTAIN = SHARED_DATA / "strecha" / "fountain-P11" / "images"
 
 
 @dataclass
@@ -68,30 +67,6 @@ def fountain() -> Path:
     if not FOUNTAIN.is_dir():
         pytest.skip(f"real data not found: {FOUNTAIN} (../shared/data is absent on this machine)")
     return FOUNTAIN
-
-
-def make_photos(folder: Path, count: int, size=(640, 480), prefix: str = "p", offset: int = 0) -> list[Path]:
-    """Writes ``count`` distinct textured JPEGs: crops of the fountain photos when present, else noise."""
-    import cv2
-    import numpy as np
-
-    folder.mkdir(parents=True, exist_ok=True)
-    rng = np.random.default_rng(offset + count)
-    sources = sorted(FOUNTAIN.glob("*.jpg")) if FOUNTAIN.is_dir() else []
-    paths = []
-    for i in range(offset, offset + count):
-        if sources:
-            image = cv2.imread(str(sources[i % len(sources)]))
-            dx, dy = (i * 7) % 200, (i * 11) % 150
-            image = image[dy:dy + 800, dx:dx + 1200]
-        else:
-            image = (rng.random((600, 800, 3)) * 255).astype(np.uint8)
-            image = cv2.GaussianBlur(image, (0, 0), 3)
-        image = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
-        path = folder / f"{prefix}{i - offset:03d}.jpg"
-        cv2.imwrite(str(path), image, [cv2.IMWRITE_JPEG_QUALITY, 92])
-        paths.append(path)
-    return paths
 
 
 @pytest.fixture

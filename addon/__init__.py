@@ -1,0 +1,37 @@
+"""The Blender side of Yingzao: everything that imports bpy.
+
+Registration is cheap and symmetric; unregistering ends a running engine.
+"""
+
+import atexit
+
+import bpy
+
+from . import engine_client, engine_setup, operators, panel, preferences, properties
+
+CLASSES = (*properties.CLASSES, *preferences.CLASSES, *operators.CLASSES, *panel.CLASSES)
+
+
+def register() -> None:
+    for cls in CLASSES:
+        bpy.utils.register_class(cls)
+    properties.register_properties()
+    if engine_client.on_load_post not in bpy.app.handlers.load_post:
+        bpy.app.handlers.load_post.append(engine_client.on_load_post)
+    atexit.register(_at_exit)
+
+
+def unregister() -> None:
+    atexit.unregister(_at_exit)
+    _at_exit()
+    if engine_client.on_load_post in bpy.app.handlers.load_post:
+        bpy.app.handlers.load_post.remove(engine_client.on_load_post)
+    properties.unregister_properties()
+    for cls in reversed(CLASSES):
+        bpy.utils.unregister_class(cls)
+
+
+def _at_exit() -> None:
+    """Quitting Blender or disabling the add-on ends a running engine and set-up."""
+    engine_client.shutdown(grace_s=2.0)
+    engine_setup.cancel()

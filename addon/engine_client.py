@@ -1,0 +1,345 @@
+"""The one module that owns the engine process.
+
+:func:`start` launches ``python -m engine run ... --json`` with the engine
+interpreter (never Blender's Python), in its own process group, from the engine
+bundled in this extension. A reader thread queues its stdout lines; :func:`drain`
+runs on the main thread (from a ``bpy.app.timers`` callback, or called directly by
+tests, since the bpy module runs no timers), decodes the protocol messages and writes
+them into ``scene.yingzao``. Cancel is cooperative with a grace period, then the
+process group is killed; an engine that dies becomes a clear message with a hint.
+"""
+
+import os
+import re
+import signal
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import bpy
+
+from ..engine import protocol
+from .process import ManagedProcess
+
+ADDON_PACKAGE = __package__.rpartition(".")[0]  # the extension's package, e.g. bl_ext.user_default.yingzao
+EXTENSION_ROOT = Path(__file__).resolve().parent.parent  # holds engine/
+DRAIN_INTERVAL_S = 0.2
+DEFAULT_GRACE_S = 10.0
+
+
+class StartRefused(Exception):
+    """The run cannot start; the message says why and what to do."""
+
+
+@dataclass
+class EngineRun:
+    """A running (or just finished) engine process and what it has said."""
+
+    scene_name: str
+    job_dir: Path
+    process: ManagedProcess
+    started_at: float = field(default_factory=time.monotonic)
+    got_error: bool = False
+    got_result: bool = False
+    got_cancelled: bool = False
+    finished: bool = False
+    messages: list = field(default_factory=list)  # every decoded message, for callers and tests
+
+
+_active: EngineRun | None = None
+
+
+# --------------------------------------------------------------- engine interpreter
+
+
+def preferences():
+    addon = bpy.context.preferences.addons.get(ADDON_PACKAGE)
+    return addon.preferences if addon is not None else None
+
+
+def managed_env_dir() -> Path:
+    """The engine environment that "Set up engine" creates, in the extension's user folder."""
+    return Path(bpy.utils.extension_path_user(ADDON_PACKAGE, path="engine-env", create=False))
+
+
+def env_python(env_dir: Path) -> Path:
+    return env_dir / ("Scripts/python.exe" if sys.platform == "win32" else "bin/python")
+
+
+def engine_python() -> Path | None:
+    """The interpreter the engine runs with: the preference, else the set-up environment."""
+    prefs = preferences()
+    chosen = bpy.path.abspath(prefs.engine_python).strip() if prefs is not None else ""
+    if chosen:
+        return Path(chosen)
+    candidate = env_python(managed_env_dir())
+    return candidate if candidate.is_file() else None
+
+
+# ------------------------------------------------------------------------- start
+
+
+def default_job_dir(scene) -> Path:
+    """Next to the saved .blend (``<name>_yingzao/<scene>``), else in the user folder."""
+    scene_slug = re.sub(r"[^A-Za-z0-9_-]+", "_", scene.name).strip("_") or "scene"
+    if bpy.data.filepath:
+        blend = Path(bpy.data.filepath)
+        return blend.parent / f"{blend.stem}_yingzao" / scene_slug
+    return Path(bpy.utils.extension_path_user(ADDON_PACKAGE, path="jobs", create=True)) / scene_slug
+
+
+def active_run() -> EngineRun | None:
+    return _active
+
+
+def is_running() -> bool:
+    return _active is not None and not _active.finished
+
+
+def build_command(python: Path, job_dir: Path, state) -> list[str]:
+    argv = [str(python), "-m", "engine", "run", "--job", str(job_dir), "--json", "--stop-with-parent",
+            "--preset", state.preset, "--device", state.device]
+    for photo_set in state.photo_sets:
+        argv += ["--photos", f"{photo_set.name.strip()}={bpy.path.abspath(photo_set.path)}"]
+    return argv
+
+
+def check_photo_sets(state) -> None:
+    if not len(state.photo_sets):
+        raise StartRefused("Add at least one photo set (a folder of overlapping photos) before starting")
+    names = set()
+    for photo_set in state.photo_sets:
+        name = photo_set.name.strip()
+        if not name:
+            raise StartRefused("A photo set has no name; name each set, e.g. 'east wall'")
+        if name.lower() in names:
+            raise StartRefused(f"Two photo sets are named '{name}'; give each set its own name")
+        names.add(name.lower())
+        folder = Path(bpy.path.abspath(photo_set.path)) if photo_set.path else None
+        if folder is None or not folder.is_dir():
+            raise StartRefused(
+                f"Photo set '{name}': the folder {folder or '(none)'} does not exist; choose the folder of its photos"
+            )
+
+
+def start(scene) -> EngineRun:
+    """Start the engine on ``scene``'s photo sets; raises StartRefused with the reason."""
+    global _active
+    if is_running():
+        raise StartRefused("An engine run is already in progress; wait for it or cancel it first")
+    state = scene.yingzao
+    check_photo_sets(state)
+    python = engine_python()
+    if python is None or not python.is_file():
+        where = f" ({python} does not exist)" if python is not None else ""
+        raise StartRefused(
+            f"The engine is not set up{where}. Open Preferences > Add-ons > Yingzao and press "
+            "'Set up engine', or set 'Engine Python' to an interpreter with engine/requirements.txt installed"
+        )
+    job_dir = Path(bpy.path.abspath(state.job_dir)) if state.job_dir.strip() else default_job_dir(scene)
+    try:
+        job_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise StartRefused(f"Cannot create the job folder {job_dir} ({exc.strerror}); choose another") from None
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONHOME", "PYTHONPATH", "PYTHONSTARTUP")}
+    env["PYTHONPATH"] = str(EXTENSION_ROOT)
+    env["PYTHONUNBUFFERED"] = "1"
+    log_path = job_dir / "engine-stderr.log"
+    try:
+        process = ManagedProcess(build_command(python, job_dir, state), cwd=EXTENSION_ROOT, env=env,
+                                 log_path=log_path)
+    except OSError as exc:
+        raise StartRefused(f"Cannot start the engine with {python} ({exc.strerror}); check 'Engine Python'") from None
+    _active = EngineRun(scene.name, job_dir, process)
+    _reset_state(state, job_dir, log_path)
+    if not bpy.app.timers.is_registered(_timer):
+        bpy.app.timers.register(_timer, first_interval=DRAIN_INTERVAL_S, persistent=True)
+    return _active
+
+
+def _reset_state(state, job_dir: Path, log_path: Path) -> None:
+    state.status = "RUNNING"
+    state.job_dir_used = str(job_dir)
+    state.log_path = str(log_path)
+    state.stage, state.status_text = "", "Starting the engine"
+    state.done = state.total = 0
+    state.progress, state.eta_s = 0.0, -1.0
+    state.error_code = state.error_message = state.error_hint = ""
+    state.result_path = ""
+    state.messages.clear()
+
+
+# ------------------------------------------------------------------------ cancel
+
+
+def cancel() -> bool:
+    """Ask the running engine to stop; it saves its state. False if none is running."""
+    if not is_running():
+        return False
+    _active.process.request_stop()
+    state = _scene_state(_active)
+    if state is not None:
+        state.status = "CANCELLING"
+        state.status_text = "Cancelling: the engine is saving its state"
+    return True
+
+
+def shutdown(grace_s: float = 2.0) -> None:
+    """End any running engine now (unregister, quitting Blender); blocks at most ~grace_s."""
+    global _active
+    run = _active
+    if run is not None and not run.finished:
+        run.process.stop(grace_s)
+        drain()
+    _active = None
+    if bpy.app.timers.is_registered(_timer):
+        bpy.app.timers.unregister(_timer)
+
+
+# ------------------------------------------------------------------------- drain
+
+
+def drain() -> float | None:
+    """Apply what the engine said since the last call to its scene; main thread only.
+
+    Returns the interval until the next call, or None once the run has ended (the
+    timer's convention).
+    """
+    run = _active
+    if run is None:
+        return None
+    state = _scene_state(run)
+    prefs = preferences()
+    grace = prefs.cancel_grace_s if prefs is not None else DEFAULT_GRACE_S
+    if run.process.enforce_grace(grace) and state is not None:
+        state.push_message(f"The engine did not stop within {grace:.0f} s and was ended", "WARNING")
+    for kind, value in run.process.poll():
+        if kind == "line":
+            _apply_line(run, state, str(value))
+        else:
+            _apply_exit(run, state, int(value))
+    return None if run.finished else DRAIN_INTERVAL_S
+
+
+def _scene_state(run: EngineRun):
+    scene = bpy.data.scenes.get(run.scene_name)
+    return scene.yingzao if scene is not None else None
+
+
+def _apply_line(run: EngineRun, state, line: str) -> None:
+    if not line.strip():
+        return
+    try:
+        message = protocol.decode(line)
+    except protocol.ProtocolError as exc:
+        if state is not None:
+            state.push_message(f"Unreadable engine output ({exc})", "WARNING")
+        return
+    run.messages.append(message)
+    if state is None:  # the scene was deleted; the run goes on, nothing to show
+        return
+    if isinstance(message, protocol.Hello):
+        state.device_found = message.device
+        state.push_message(f"Engine {message.engine_version} on {message.device}")
+    elif isinstance(message, protocol.Stage):
+        state.stage = message.name
+        if message.state == "started":
+            state.done = state.total = 0
+            state.progress, state.eta_s = 0.0, -1.0
+            state.status_text = f"{message.name}: starting"
+        elif message.state == "skipped":
+            state.progress = 1.0
+            state.push_message(f"{message.name}: already done, skipped")
+        else:
+            state.progress = 1.0
+            state.push_message(f"{message.name}: finished in {message.seconds or 0:.1f} s")
+    elif isinstance(message, protocol.Progress):
+        state.stage = message.stage
+        state.done, state.total = message.done, message.total
+        state.progress = message.done / message.total if message.total else 0.0
+        state.eta_s = -1.0 if message.eta_s is None else message.eta_s
+        state.status_text = message.message
+    elif isinstance(message, protocol.Metric):
+        unit = f" {message.unit}" if message.unit else ""
+        value = f"{message.value:.4g}" if isinstance(message.value, float) else str(message.value)
+        state.push_message(f"{message.stage}: {message.name.replace('_', ' ')} {value}{unit}")
+    elif isinstance(message, protocol.WarningMessage):
+        state.push_message(message.message, "WARNING")
+    elif isinstance(message, protocol.Error):
+        run.got_error = True
+        state.error_code, state.error_message, state.error_hint = message.code, message.message, message.hint
+        state.push_message(message.message, "ERROR")
+    elif isinstance(message, protocol.Result):
+        run.got_result = True
+        state.result_path = message.path
+    elif isinstance(message, protocol.Cancelled):
+        run.got_cancelled = True
+
+
+def _apply_exit(run: EngineRun, state, code: int) -> None:
+    run.finished = True
+    if state is None:
+        return
+    log = run.process.log_path
+    if code == protocol.EXIT_OK:
+        state.status = "FINISHED"
+        state.status_text = f"Finished in {time.monotonic() - run.started_at:.0f} s"
+    elif code == protocol.EXIT_CANCELLED or (run.got_cancelled and code >= 0):
+        state.status = "CANCELLED"
+        state.status_text = f"Cancelled during {state.stage or 'start-up'}; Start resumes from there"
+    else:
+        state.status = "FAILED"
+        if not run.got_error:
+            state.error_code, state.error_message, state.error_hint = explain_exit(code, run.process.killed, log)
+            state.push_message(state.error_message, "ERROR")
+        state.status_text = f"Failed: {state.error_code}"
+
+
+def explain_exit(code: int, killed_by_us: bool, log: Path) -> tuple[str, str, str]:
+    """(code, message, hint) for an engine that ended without saying why."""
+    resume = "The job keeps every finished step; press Start to resume."
+    if code < 0:
+        try:
+            name = signal.Signals(-code).name
+        except ValueError:
+            name = f"signal {-code}"
+        if killed_by_us:
+            return ("ENGINE_KILLED", f"The engine did not stop in time after Cancel and was ended ({name})", resume)
+        return ("ENGINE_CRASHED", f"The engine stopped unexpectedly (killed by {name})",
+                f"It may have run out of memory, or something ended it. {resume} Log: {log}")
+    if code == protocol.EXIT_USAGE:
+        return ("ENGINE_MISMATCH", "The engine refused the add-on's command line (exit code 2)",
+                f"The engine and the add-on versions may differ: reinstall Yingzao. Log: {log}")
+    return ("ENGINE_CRASHED", f"The engine stopped unexpectedly (exit code {code})",
+            f"{resume} If it happens again, see the log: {log}")
+
+
+def _timer() -> float | None:
+    try:
+        interval = drain()
+    except Exception as exc:  # never let an exception kill the timer silently
+        print(f"Yingzao: could not read the engine's progress: {exc!r}", file=sys.stderr)
+        interval = DRAIN_INTERVAL_S if is_running() else None
+    _tag_redraw()
+    return interval
+
+
+def _tag_redraw() -> None:
+    wm = getattr(bpy.context, "window_manager", None)
+    for window in getattr(wm, "windows", ()):
+        for area in window.screen.areas:
+            if area.type == "VIEW_3D":
+                area.tag_redraw()
+
+
+@bpy.app.handlers.persistent
+def on_load_post(*_args) -> None:
+    """A file saved mid-run says RUNNING; say what really happened."""
+    for scene in bpy.data.scenes:
+        state = scene.yingzao
+        if state.status in ("RUNNING", "CANCELLING") and not (
+            is_running() and _active is not None and _active.scene_name == scene.name
+        ):
+            state.status = "CANCELLED"
+            state.status_text = "The engine is not running (the file was saved mid-run); Start resumes the job"

@@ -1,0 +1,132 @@
+"""Operators of the panel: photo sets, Start, Cancel, Open job folder."""
+
+from pathlib import Path
+
+import bpy
+from bpy.props import StringProperty
+
+from . import engine_client
+
+_GENERIC_FOLDER_NAMES = {"images", "image", "photos", "photo", "pictures", "jpg", "jpeg", "png", "tif", "raw"}
+
+
+def default_set_name(folder: Path) -> str:
+    """The folder's name, or its parent's for generic names (``site/images`` -> ``site``)."""
+    if folder.name.lower() in _GENERIC_FOLDER_NAMES and folder.parent.name:
+        return folder.parent.name
+    return folder.name or "photos"
+
+
+class YINGZAO_OT_photo_set_add(bpy.types.Operator):
+    """Add a folder of photos as a photo set"""
+
+    bl_idname = "yingzao.photo_set_add"
+    bl_label = "Add Photo Set"
+    bl_options = {"REGISTER", "UNDO"}
+
+    directory: StringProperty(subtype="DIR_PATH", name="Folder")
+    name: StringProperty(name="Name", description="What this part of the site is called; empty: the folder's name")
+
+    def invoke(self, context, event):
+        context.window_manager.fileselect_add(self)
+        return {"RUNNING_MODAL"}
+
+    def execute(self, context):
+        folder = Path(bpy.path.abspath(self.directory)) if self.directory else None
+        if folder is None or not folder.is_dir():
+            self.report({"ERROR"}, f"{folder or 'No folder'} is not a folder; choose the folder of the photos")
+            return {"CANCELLED"}
+        state = context.scene.yingzao
+        name = self.name.strip() or default_set_name(folder.resolve())
+        taken = {s.name.lower() for s in state.photo_sets}
+        base, n = name, 2
+        while name.lower() in taken:
+            name, n = f"{base} {n}", n + 1
+        item = state.photo_sets.add()
+        item.name, item.path = name, str(folder)
+        state.active_photo_set = len(state.photo_sets) - 1
+        return {"FINISHED"}
+
+
+class YINGZAO_OT_photo_set_remove(bpy.types.Operator):
+    """Remove the selected photo set from the list (the photos stay on disk)"""
+
+    bl_idname = "yingzao.photo_set_remove"
+    bl_label = "Remove Photo Set"
+    bl_options = {"REGISTER", "UNDO"}
+
+    @classmethod
+    def poll(cls, context):
+        state = context.scene.yingzao
+        return 0 <= state.active_photo_set < len(state.photo_sets) and not engine_client.is_running()
+
+    def execute(self, context):
+        state = context.scene.yingzao
+        state.photo_sets.remove(state.active_photo_set)
+        state.active_photo_set = max(0, min(state.active_photo_set, len(state.photo_sets) - 1))
+        return {"FINISHED"}
+
+
+class YINGZAO_OT_start(bpy.types.Operator):
+    """Run the engine on the photo sets (resumes a cancelled or failed job)"""
+
+    bl_idname = "yingzao.start"
+    bl_label = "Start"
+
+    @classmethod
+    def poll(cls, context):
+        return not engine_client.is_running()
+
+    def execute(self, context):
+        try:
+            engine_client.start(context.scene)
+        except engine_client.StartRefused as refused:
+            state = context.scene.yingzao
+            state.status, state.status_text = "FAILED", "Not started"
+            state.error_code, state.error_message, state.error_hint = "NOT_STARTED", str(refused), ""
+            self.report({"ERROR"}, str(refused))
+            return {"CANCELLED"}
+        return {"FINISHED"}
+
+
+class YINGZAO_OT_cancel(bpy.types.Operator):
+    """Stop the engine; it saves its state so that Start resumes it"""
+
+    bl_idname = "yingzao.cancel"
+    bl_label = "Cancel"
+
+    @classmethod
+    def poll(cls, context):
+        return engine_client.is_running()
+
+    def execute(self, context):
+        engine_client.cancel()
+        return {"FINISHED"}
+
+
+class YINGZAO_OT_open_job_folder(bpy.types.Operator):
+    """Open the job folder of the last run in the file manager"""
+
+    bl_idname = "yingzao.open_job_folder"
+    bl_label = "Open Job Folder"
+
+    @classmethod
+    def poll(cls, context):
+        return bool(context.scene.yingzao.job_dir_used)
+
+    def execute(self, context):
+        folder = context.scene.yingzao.job_dir_used
+        if not Path(folder).is_dir():
+            self.report({"ERROR"}, f"{folder} no longer exists")
+            return {"CANCELLED"}
+        bpy.ops.wm.path_open(filepath=folder)
+        return {"FINISHED"}
+
+
+CLASSES = (
+    YINGZAO_OT_photo_set_add,
+    YINGZAO_OT_photo_set_remove,
+    YINGZAO_OT_start,
+    YINGZAO_OT_cancel,
+    YINGZAO_OT_open_job_folder,
+)

@@ -1,0 +1,93 @@
+"""The "Yingzao" tab of the 3D view's sidebar."""
+
+import bpy
+
+from . import engine_client
+
+
+class YINGZAO_UL_photo_sets(bpy.types.UIList):
+    def draw_item(self, context, layout, data, item, icon, active_data, active_propname, index):
+        row = layout.row(align=True)
+        row.prop(item, "name", text="", emboss=False, icon="IMAGE_DATA")
+        row.label(text=bpy.path.basename(item.path.rstrip("/\\")) or "(no folder)")
+
+
+class YINGZAO_PT_main(bpy.types.Panel):
+    bl_label = "Yingzao"
+    bl_idname = "YINGZAO_PT_main"
+    bl_space_type = "VIEW_3D"
+    bl_region_type = "UI"
+    bl_category = "Yingzao"
+
+    def draw(self, context):
+        layout = self.layout
+        state = context.scene.yingzao
+        running = engine_client.is_running()
+
+        layout.label(text="Photo Sets")
+        row = layout.row()
+        row.template_list("YINGZAO_UL_photo_sets", "", state, "photo_sets", state, "active_photo_set", rows=3)
+        buttons = row.column(align=True)
+        buttons.operator("yingzao.photo_set_add", icon="ADD", text="")
+        buttons.operator("yingzao.photo_set_remove", icon="REMOVE", text="")
+        if 0 <= state.active_photo_set < len(state.photo_sets):
+            item = state.photo_sets[state.active_photo_set]
+            box = layout.box()
+            box.enabled = not running
+            box.prop(item, "name")
+            box.prop(item, "path")
+
+        col = layout.column()
+        col.enabled = not running
+        col.prop(state, "preset")
+        col.prop(state, "device")
+        col.prop(state, "job_dir")
+
+        row = layout.row(align=True)
+        row.scale_y = 1.4
+        if running:
+            row.operator("yingzao.cancel", icon="CANCEL")
+        else:
+            label = "Resume" if state.status in ("CANCELLED", "FAILED") and state.job_dir_used else "Start"
+            row.operator("yingzao.start", icon="PLAY", text=label)
+
+        if state.status != "IDLE":
+            self._draw_status(layout, state, running)
+
+    @staticmethod
+    def _draw_status(layout, state, running):
+        box = layout.box()
+        if running or state.status == "FINISHED":
+            eta = f" · about {state.eta_s:.0f} s left" if state.eta_s >= 0 and running else ""
+            count = f" {state.done}/{state.total}" if state.total else ""
+            box.progress(factor=state.progress, type="BAR", text=f"{state.stage or 'engine'}{count}{eta}")
+        icon = {"FAILED": "ERROR", "CANCELLED": "CANCEL", "FINISHED": "CHECKMARK"}.get(state.status, "TIME")
+        box.label(text=state.status_text or state.status.title(), icon=icon)
+        if state.status == "FAILED" and state.error_message:
+            col = box.column(align=True)
+            col.alert = True
+            for line in _wrap(state.error_message):
+                col.label(text=line)
+            for line in _wrap(state.error_hint):
+                box.label(text=line, icon="INFO")
+        if state.job_dir_used:
+            box.operator("yingzao.open_job_folder", icon="FILE_FOLDER")
+        if state.messages:
+            msgs = box.column(align=True)
+            for message in state.messages:
+                icon = {"WARNING": "ERROR", "ERROR": "CANCEL"}.get(message.level, "DOT")
+                msgs.label(text=message.text[:160], icon=icon)
+
+
+def _wrap(text: str, width: int = 60) -> list[str]:
+    lines, line = [], ""
+    for word in text.split():
+        if line and len(line) + 1 + len(word) > width:
+            lines.append(line)
+            line = word
+        else:
+            line = f"{line} {word}".strip()
+    return lines + ([line] if line else [])
+
+
+CLASSES = (YINGZAO_UL_photo_sets, YINGZAO_PT_main)

@@ -1,0 +1,94 @@
+"""Scene properties: the photo sets of a job, its options, and the state of its run.
+
+Everything lives under ``scene.yingzao``. The run state (status, stage, progress,
+messages) is written only by :func:`engine_client.drain` on the main thread.
+"""
+
+import bpy
+from bpy.props import (
+    CollectionProperty,
+    EnumProperty,
+    FloatProperty,
+    IntProperty,
+    PointerProperty,
+    StringProperty,
+)
+
+PRESET_ITEMS = [
+    ("draft", "Draft", "A laptop CPU: small working images, minutes rather than hours"),
+    ("standard", "Standard", "Balanced detail and time"),
+    ("high", "High", "Full detail, for a machine with a CUDA GPU"),
+]
+DEVICE_ITEMS = [
+    ("auto", "Auto", "A CUDA GPU when the engine finds one, else the CPU"),
+    ("cpu", "CPU", "Always the CPU"),
+    ("cuda", "CUDA", "A CUDA GPU; the run fails if there is none"),
+]
+STATUS_ITEMS = [
+    ("IDLE", "Idle", "No run yet"),
+    ("RUNNING", "Running", "The engine is working"),
+    ("CANCELLING", "Cancelling", "Waiting for the engine to save its state and stop"),
+    ("FINISHED", "Finished", "The last run finished"),
+    ("CANCELLED", "Cancelled", "The last run was cancelled; Start resumes it"),
+    ("FAILED", "Failed", "The last run failed; see the message"),
+]
+MAX_MESSAGES = 8
+
+
+class YINGZAO_PG_photo_set(bpy.types.PropertyGroup):
+    """One folder of photos of one part of the site, reconstructed on its own."""
+
+    name: StringProperty(name="Name", description="What this part of the site is called, e.g. east wall")
+    path: StringProperty(name="Folder", description="The folder that holds the photos", subtype="DIR_PATH")
+
+
+class YINGZAO_PG_message(bpy.types.PropertyGroup):
+    text: StringProperty()
+    level: StringProperty(default="INFO")  # INFO, WARNING or ERROR
+
+
+class YINGZAO_PG_scene(bpy.types.PropertyGroup):
+    photo_sets: CollectionProperty(type=YINGZAO_PG_photo_set)
+    active_photo_set: IntProperty(default=0)
+    preset: EnumProperty(name="Preset", items=PRESET_ITEMS, default="draft")
+    device: EnumProperty(name="Device", items=DEVICE_ITEMS, default="auto")
+    job_dir: StringProperty(
+        name="Job Folder",
+        description="Where the engine keeps this job's work and results; empty: next to the .blend file",
+        subtype="DIR_PATH",
+    )
+
+    # Run state, written by engine_client.drain().
+    status: EnumProperty(name="Status", items=STATUS_ITEMS, default="IDLE")
+    job_dir_used: StringProperty(name="Job folder of the last run", subtype="DIR_PATH")
+    device_found: StringProperty(name="Device the engine uses")
+    stage: StringProperty(name="Stage")
+    done: IntProperty(name="Done", min=0)
+    total: IntProperty(name="Total", min=0)
+    progress: FloatProperty(name="Progress", min=0.0, max=1.0, subtype="FACTOR")
+    eta_s: FloatProperty(name="Time left (s)", default=-1.0)
+    status_text: StringProperty(name="Status text")
+    error_code: StringProperty()
+    error_message: StringProperty()
+    error_hint: StringProperty()
+    result_path: StringProperty(subtype="FILE_PATH")
+    log_path: StringProperty(subtype="FILE_PATH")
+    messages: CollectionProperty(type=YINGZAO_PG_message)
+
+    def push_message(self, text: str, level: str = "INFO") -> None:
+        """Keep the last MAX_MESSAGES messages for the panel."""
+        item = self.messages.add()
+        item.text, item.level = text, level
+        while len(self.messages) > MAX_MESSAGES:
+            self.messages.remove(0)
+
+
+CLASSES = (YINGZAO_PG_photo_set, YINGZAO_PG_message, YINGZAO_PG_scene)
+
+
+def register_properties() -> None:
+    bpy.types.Scene.yingzao = PointerProperty(type=YINGZAO_PG_scene)
+
+
+def unregister_properties() -> None:
+    del bpy.types.Scene.yingzao

@@ -1,0 +1,173 @@
+"""The add-on drives the real engine process: Start, progress, cancel, crash, unregister."""
+
+import json
+import os
+import signal
+import time
+from pathlib import Path
+
+import bpy
+import pytest
+from conftest import PACKAGE, configure, describe, drain_until, make_photos
+
+
+def _add_set(path: Path, name: str = "") -> None:
+    assert bpy.ops.yingzao.photo_set_add(directory=str(path), name=name) == {"FINISHED"}
+
+
+def test_start_runs_the_engine_through_ingest(addon, state, fountain):
+    _add_set(fountain)
+    assert [(s.name, s.path) for s in state.photo_sets] == [("fountain-P11", str(fountain))]
+    assert bpy.ops.yingzao.start() == {"FINISHED"}
+    assert state.status == "RUNNING"
+    seen = []
+
+    def record():
+        if state.total:
+            seen.append((state.stage, state.done, state.total))
+
+    drain_until(addon, lambda: state.status != "RUNNING", on_drain=record)
+    assert state.status == "FINISHED", describe(state)
+    assert (state.stage, state.done, state.total, state.progress) == ("ingest", 11, 11, 1.0)
+    assert state.device_found == "cpu"
+    assert len({done for _, done, _ in seen}) >= 2, "no intermediate progress reached the scene"
+    assert all(stage == "ingest" and total == 11 for stage, _, total in seen)
+    assert Path(state.result_path) == Path(state.job_dir) / "ingest" / "ingest.json"
+    manifest = json.loads(Path(state.result_path).read_text())
+    assert manifest["sets"][0]["name"] == "fountain-P11" and len(manifest["sets"][0]["photos"]) == 11
+    texts = [m.text for m in state.messages]
+    assert texts[0] == "Engine 0.1.0 on cpu"
+    assert "ingest: photos used 11" in texts and texts[-1].startswith("ingest: finished in ")
+    assert state.status_text.startswith("Finished in ")
+
+    # Start again: the engine skips the finished stage.
+    assert bpy.ops.yingzao.start() == {"FINISHED"}
+    drain_until(addon, lambda: state.status != "RUNNING")
+    assert state.status == "FINISHED" and "ingest: already done, skipped" in [m.text for m in state.messages]
+
+
+def test_cancel_then_start_resumes(addon, state, slow_set):
+    _add_set(slow_set, "many photos")
+    state.preset = "high"
+    bpy.ops.yingzao.start()
+    drain_until(addon, lambda: state.done >= 2)
+    assert bpy.ops.yingzao.cancel() == {"FINISHED"}
+    assert state.status == "CANCELLING"
+    latency = drain_until(addon, lambda: state.status != "CANCELLING", timeout=10)
+    assert state.status == "CANCELLED", describe(state)
+    assert latency < 2.5
+    assert state.status_text == "Cancelled during ingest; Start resumes from there"
+    cancelled_at = state.done
+    assert 2 <= cancelled_at < 40
+
+    bpy.ops.yingzao.start()
+    drain_until(addon, lambda: state.status != "RUNNING")
+    assert state.status == "FINISHED", describe(state)
+    run = addon.engine_client.active_run()
+    first_progress = next(m for m in run.messages if type(m).__name__ == "Progress")
+    assert first_progress.message == "resuming" and first_progress.done >= cancelled_at
+    record = json.loads((Path(state.job_dir) / "ingest" / "record.json").read_text())
+    assert record["resumed"] is True and record["outputs"]["photos_used"] == 40
+
+
+def test_a_killed_engine_becomes_a_clear_error(addon, state, slow_set):
+    _add_set(slow_set)
+    state.preset = "high"
+    bpy.ops.yingzao.start()
+    drain_until(addon, lambda: state.stage == "ingest")
+    os.kill(addon.engine_client.active_run().process.pid, signal.SIGKILL)
+    drain_until(addon, lambda: state.status != "RUNNING", timeout=10)
+    assert state.status == "FAILED"
+    assert state.error_code == "ENGINE_CRASHED"
+    assert state.error_message == "The engine stopped unexpectedly (killed by SIGKILL)"
+    assert state.error_hint.startswith("It may have run out of memory") and "engine-stderr.log" in state.error_hint
+    assert state.messages[-1].level == "ERROR"
+
+
+def test_engine_errors_reach_the_panel(addon, state, tmp_path):
+    folder = make_photos(tmp_path / "two", 2)
+    _add_set(folder, "stele")
+    bpy.ops.yingzao.start()
+    drain_until(addon, lambda: state.status != "RUNNING")
+    assert state.status == "FAILED" and state.error_code == "TOO_FEW_IMAGES"
+    assert state.error_message == f"photo set 'stele' ({folder}) has 2 usable photos, at least 3 are needed"
+    assert state.error_hint.startswith("add overlapping photos")
+
+
+def test_start_refuses_what_cannot_work(addon, state, tmp_path):
+    with pytest.raises(RuntimeError, match="Add at least one photo set"):
+        bpy.ops.yingzao.start()
+    assert state.status == "FAILED" and state.error_code == "NOT_STARTED"
+    item = state.photo_sets.add()
+    item.name, item.path = "east wall", str(tmp_path / "gone")
+    with pytest.raises(RuntimeError) as info:
+        bpy.ops.yingzao.start()
+    assert f"Photo set 'east wall': the folder {tmp_path / 'gone'} does not exist" in str(info.value)
+    item.path = str(make_photos(tmp_path / "ok", 3))
+    prefs = addon.engine_client.preferences()
+    prefs.engine_python = str(tmp_path / "no-python")
+    try:
+        with pytest.raises(RuntimeError) as info:
+            bpy.ops.yingzao.start()
+        assert f"The engine is not set up ({tmp_path / 'no-python'} does not exist)" in str(info.value)
+    finally:
+        configure(addon)
+    assert not addon.engine_client.is_running()
+
+
+def test_photo_set_names(addon, state, fountain, tmp_path):
+    _add_set(fountain)
+    _add_set(fountain)
+    _add_set(fountain, "east wall")
+    assert [s.name for s in state.photo_sets] == ["fountain-P11", "fountain-P11 2", "east wall"]
+    state.active_photo_set = 1
+    assert bpy.ops.yingzao.photo_set_remove() == {"FINISHED"}
+    assert [s.name for s in state.photo_sets] == ["fountain-P11", "east wall"]
+    with pytest.raises(RuntimeError, match="is not a folder"):
+        bpy.ops.yingzao.photo_set_add(directory=str(tmp_path / "missing"))
+
+
+def test_a_file_saved_mid_run_says_the_engine_is_not_running(addon, state):
+    state.status = "RUNNING"
+    addon.engine_client.on_load_post()
+    assert state.status == "CANCELLED"
+    assert state.status_text.startswith("The engine is not running")
+
+
+def test_setup_engine_refuses_politely_when_offline(addon, state):
+    assert bpy.app.online_access is False
+    with pytest.raises(RuntimeError, match="Online access is off"):
+        bpy.ops.yingzao.setup_engine()
+    assert addon.engine_client.preferences().setup_status == addon.engine_setup.OFFLINE_MESSAGE
+
+
+def test_setup_engine_creates_an_environment(addon, tmp_path):
+    # What the operator does once online access is allowed, with a requirements file
+    # that needs no download: a venv made by this Python, then pip over the file.
+    requirements = tmp_path / "requirements.txt"
+    requirements.write_text("# nothing to download in a test\n")
+    env_dir = tmp_path / "engine-env"
+    setup = addon.engine_setup.start(env_dir=env_dir, requirements=requirements)
+    start = time.monotonic()
+    while addon.engine_setup.drain() is not None and time.monotonic() - start < 120:
+        time.sleep(0.05)
+    assert setup.finished and setup.returncode == 0, setup.lines
+    assert (env_dir / "bin" / "python").is_file()
+    assert addon.engine_client.preferences().setup_status == f"Engine ready: {env_dir / 'bin' / 'python'}"
+
+
+def test_unregister_ends_a_running_engine(addon, state, slow_set):
+    _add_set(slow_set)
+    state.preset = "high"
+    bpy.ops.yingzao.start()
+    drain_until(addon, lambda: state.stage == "ingest")
+    pid = addon.engine_client.active_run().process.pid
+    started = time.monotonic()
+    bpy.ops.preferences.addon_disable(module=PACKAGE)
+    assert time.monotonic() - started < 5
+    with pytest.raises(ProcessLookupError):
+        os.kill(pid, 0)  # gone and reaped, not a zombie
+    with pytest.raises(ProcessLookupError):
+        os.killpg(pid, 0)  # nothing left of its process group either
+    bpy.ops.preferences.addon_enable(module=PACKAGE)
+    configure(addon)

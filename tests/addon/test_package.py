@@ -1,0 +1,50 @@
+"""The extension package: what the zip holds, what Blender loads, and what it does not."""
+
+import json
+import os
+import subprocess
+import sys
+import zipfile
+
+import bpy
+from conftest import BLENDER_EXT, PACKAGE, REPO
+
+
+def test_zip_ships_the_engine_and_not_the_tests(extension_zip):
+    names = set(zipfile.ZipFile(extension_zip).namelist())
+    for required in ("blender_manifest.toml", "__init__.py", "addon/__init__.py", "addon/engine_client.py",
+                     "engine/__init__.py", "engine/protocol.py", "engine/stages/ingest.py",
+                     "engine/requirements.txt"):
+        assert required in names
+    assert not [n for n in names if n.startswith(("tests/", ".venv", "dist/", ".git")) or "__pycache__" in n]
+
+
+def test_manifest_validates_with_blenders_tool():
+    done = subprocess.run([sys.executable, str(BLENDER_EXT), "validate", str(REPO)], capture_output=True, text=True)
+    assert done.returncode == 0, done.stdout + done.stderr
+
+
+def test_installed_as_an_extension(addon):
+    assert addon.__name__ == PACKAGE + ".addon"
+    assert PACKAGE in bpy.context.preferences.addons
+    assert hasattr(bpy.types.Scene, "yingzao")
+    for op in ("start", "cancel", "photo_set_add", "photo_set_remove", "setup_engine", "open_job_folder"):
+        assert hasattr(bpy.ops.yingzao, op)
+    assert "YINGZAO_PT_main" in dir(bpy.types)
+
+
+def test_blender_side_loads_no_engine_stack(extension_zip, tmp_path):
+    # A fresh Blender process: install, enable, and list what got imported.
+    script = f"""
+import bpy, sys, json
+bpy.ops.extensions.package_install_files(filepath={str(extension_zip)!r}, repo="user_default",
+                                         enable_on_install=True)
+print(json.dumps(sorted(sys.modules)))
+"""
+    env = dict(os.environ, BLENDER_USER_RESOURCES=str(tmp_path))
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env, check=True)
+    loaded = set(json.loads(done.stdout.strip().splitlines()[-1]))
+    assert PACKAGE + ".addon.engine_client" in loaded
+    assert not loaded & {"torch", "cv2", "pycolmap", "PIL"}
+    engine_modules = {m for m in loaded if m.startswith(PACKAGE + ".engine")}
+    assert engine_modules == {PACKAGE + ".engine", PACKAGE + ".engine.protocol"}
