@@ -34,19 +34,44 @@ class IngestConfig:
 
 
 @dataclass
+class SfmConfig:
+    """Structure-from-motion: cameras and sparse points of every photo set (pycolmap)."""
+
+    max_features: int = _opt(8192, "SIFT features kept per image")
+    first_octave: int = _opt(
+        0, "SIFT's first octave: 0 starts at the working size (fast), -1 upsamples it first (finer, ~4x slower)"
+    )
+    camera_model: str = _opt("SIMPLE_RADIAL", "COLMAP camera model: SIMPLE_RADIAL, RADIAL or OPENCV")
+    share_intrinsics: str = _opt(
+        "auto", "one camera for the whole set: auto (when every photo has the same size and camera), yes, no"
+    )
+    exhaustive_max_images: int = _opt(
+        50, "match every pair of photos up to this many photos; beyond, sequential matching with loop pairs"
+    )
+    sequential_overlap: int = _opt(15, "sequential matching: each photo is matched with this many successors")
+    min_registered_fraction: float = _opt(0.5, "fail if fewer than this share of a set's photos register")
+    marker_dictionary: str = _opt("DICT_4X4_50", "ArUco dictionary of the scale markers (OpenCV name)")
+    marker_size_m: float = _opt(0.0, "side length of the ArUco markers in metres; 0: no markers")
+    scale_bar_ids: str = _opt("", "two marker ids at a known distance, e.g. '0,1'; empty: no scale bar")
+    scale_bar_m: float = _opt(0.0, "distance between the centres of the two scale-bar markers in metres")
+    seed: int = _opt(0, "random seed of the mapper, for repeatable results")
+
+
+@dataclass
 class JobConfig:
     """Every stage's configuration; one attribute per stage, named like the stage."""
 
     ingest: IngestConfig = field(default_factory=IngestConfig)
+    sfm: SfmConfig = field(default_factory=SfmConfig)
 
 
 # Overrides per preset, as {stage: {field: value}} over the dataclass defaults.
 PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     # A laptop CPU: small working images, minutes not hours.
-    "draft": {"ingest": {"max_side": 1024}},
-    "standard": {"ingest": {"max_side": 1600}},
+    "draft": {"ingest": {"max_side": 1024}, "sfm": {"max_features": 4096}},
+    "standard": {"ingest": {"max_side": 1600}, "sfm": {"max_features": 8192}},
     # A GPU machine: full detail.
-    "high": {"ingest": {"max_side": 3200}},
+    "high": {"ingest": {"max_side": 3200}, "sfm": {"max_features": 16384, "first_octave": -1}},
 }
 DEFAULT_PRESET = "draft"
 DEVICES = ("auto", "cpu", "cuda")

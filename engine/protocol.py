@@ -33,6 +33,8 @@ ERROR_CODES: dict[str, str] = {
     "JOB_INVALID": "the job folder or its job.json is unreadable or inconsistent",
     "JOB_BUSY": "another engine process is working on the same job folder",
     "STAGE_NOT_READY": "a stage was asked to run before the stages it depends on",
+    "SFM_TOO_FEW_REGISTERED": "structure-from-motion placed too few photos of a set",
+    "SFM_BAD_SCALE": "the markers or scale bar given for metric scale were not found or disagree",
     "ENGINE_ENV_INCOMPLETE": "the engine's Python environment lacks a required package",
     "DEVICE_UNAVAILABLE": "the requested compute device (e.g. CUDA) is not available",
     "DISK_FULL": "writing to the job folder failed for lack of space or permission",

@@ -9,7 +9,7 @@ summary for the stage record).
 
 from types import ModuleType
 
-from . import ingest
+from . import ingest, sfm
 
-PIPELINE: tuple[ModuleType, ...] = (ingest,)
+PIPELINE: tuple[ModuleType, ...] = (ingest, sfm)
 BY_NAME: dict[str, ModuleType] = {stage.NAME: stage for stage in PIPELINE}

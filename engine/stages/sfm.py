@@ -1,0 +1,230 @@
+"""Stage ``sfm``: cameras and sparse points for every photo set, in metres when markers say so.
+
+Each photo set is reconstructed on its own (pycolmap: SIFT, exhaustive or sequential
+matching, incremental mapping, keep the largest model, undistort), then scaled from
+ArUco markers or a scale bar when the job gives their size, and normalised into the
+unit box the field works in.
+
+Outputs in ``sfm/<set id>/``: ``sparse/`` (the COLMAP model with the original
+cameras), ``undistorted/images/`` (pinhole images), ``cameras.json`` (per photo: K,
+distortion, cam_from_world, size, near/far, or why it did not register),
+``points.ply`` (sparse points with colours) and ``sfm.json`` (quality report); and
+``sfm/sfm.json`` listing every set. A cancelled run resumes at the first set not done.
+"""
+
+import json
+import shutil
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..config import SfmConfig
+from ..errors import EngineError
+from ..reporting import StageProgress
+
+NAME = "sfm"
+VERSION = 1
+DEPENDS: tuple[str, ...] = ("ingest",)
+
+
+def inputs(job: Any, cfg: SfmConfig) -> dict[str, Any]:
+    return {}  # everything it reads is ingest's output, covered by ingest's fingerprint
+
+
+def run(job: Any, cfg: SfmConfig, progress: StageProgress) -> dict[str, Any]:
+    ingest = json.loads((job.stage_dir("ingest") / "ingest.json").read_text(encoding="utf-8"))
+    summaries = []
+    for photo_set in ingest["sets"]:
+        work = progress.workdir / photo_set["id"]
+        done_marker = work / "done.json"
+        if done_marker.is_file():
+            summaries.append(json.loads(done_marker.read_text(encoding="utf-8")))
+            continue
+        if work.exists():
+            shutil.rmtree(work)  # an interrupted set starts over; finished sets are kept
+        work.mkdir(parents=True)
+        summary = reconstruct_set(job, photo_set, cfg, progress, work)
+        done_marker.write_text(json.dumps(summary, indent=2), encoding="utf-8")
+        summaries.append(summary)
+    manifest = {"schema": 1, "sets": summaries}
+    (progress.workdir / "sfm.json").write_text(json.dumps(manifest, indent=2), encoding="utf-8")
+    return {"manifest": "sfm.json", "sets": {s["id"]: s["registered"] for s in summaries}}
+
+
+def reconstruct_set(job: Any, photo_set: dict[str, Any], cfg: SfmConfig, progress: StageProgress,
+                    work: Path) -> dict[str, Any]:
+    import pycolmap
+
+    from ..sfm import colmap, outputs, scale
+
+    name = photo_set["name"]
+    image_dir = job.stage_dir("ingest") / "images" / photo_set["id"]
+    photos = photo_set["photos"]
+    priors = [colmap.PhotoPrior(Path(p["file"]).name, p["width"], p["height"], p.get("focal_px"),
+                                f"{p.get('camera_make', '')} {p.get('camera_model', '')}".strip()) for p in photos]
+    names = [p.name for p in priors]
+    share = {"yes": True, "no": False}.get(cfg.share_intrinsics.lower(), colmap.shared_intrinsics(priors))
+    if cfg.camera_model not in ("SIMPLE_RADIAL", "RADIAL", "OPENCV"):
+        raise EngineError("JOB_INVALID", f"unknown camera model {cfg.camera_model!r}",
+                          "use SIMPLE_RADIAL, RADIAL or OPENCV")
+
+    def report(step: str):
+        return lambda done, total, message: progress.update(done, total, f"{name}: {message}")
+
+    database = work / "database.db"
+    timings: dict[str, float] = {}
+    timings["extract"] = colmap.extract(database, image_dir, priors, max_features=cfg.max_features,
+                                        first_octave=cfg.first_octave, camera_model=cfg.camera_model,
+                                        share=share, cancel=progress.cancel, report=report("features"))
+    mode, pairs = colmap.image_pairs(names, exhaustive_max=cfg.exhaustive_max_images,
+                                     overlap=cfg.sequential_overlap)
+    timings["match"] = colmap.match(database, pairs, work, cancel=progress.cancel, report=report("matching"))
+    models, timings["map"] = colmap.map_images(database, image_dir, work / "models", total=len(names),
+                                               seed=cfg.seed, cancel=progress.cancel, report=report("mapping"))
+    progress.check()
+
+    best = max(models.values(), key=lambda r: r.num_reg_images()) if models else None
+    registered = best.num_reg_images() if best is not None else 0
+    reasons = unregistered_reasons(database, image_dir, names, best)
+    if len(models) > 1:
+        sizes = sorted((m.num_reg_images() for m in models.values()), reverse=True)
+        progress.warn("SFM_SPLIT_MODEL", f"photo set {name!r} split into {len(models)} separate models "
+                      f"({', '.join(map(str, sizes))} photos); keeping the largest. Add photos that "
+                      "bridge the parts to join them")
+    needed = max(3, int(np.ceil(cfg.min_registered_fraction * len(names))))
+    if registered < needed:
+        listed = "; ".join(f"{n}: {r}" for n, r in list(reasons.items())[:5])
+        raise EngineError(
+            "SFM_TOO_FEW_REGISTERED",
+            f"photo set {name!r}: only {registered} of {len(names)} photos could be placed in 3D "
+            f"(at least {needed} needed)" + (f"; {listed}" if listed else ""),
+            "photos must overlap: take them a step apart (each pair sharing about two thirds of the view), "
+            "moving around the subject rather than turning on the spot, in steady light",
+        )
+    for image_name, reason in reasons.items():
+        progress.warn("PHOTO_NOT_REGISTERED", f"{name}: {image_name} was not placed: {reason}")
+
+    pinholes = colmap.pinhole_cameras(best)
+    undistorted = work / "undistorted" / "images"
+    timings["undistort"] = colmap.undistort(best, pinholes, image_dir, undistorted, cancel=progress.cancel,
+                                            report=report("undistorting"))
+    started = time.monotonic()
+    estimate = metric_scale(cfg, best, pinholes, undistorted, scale)
+    timings["scale"] = time.monotonic() - started
+    if estimate.metres_per_unit is not None:
+        # Scaling about the origin keeps rotations and image coordinates; lengths become metres.
+        best.transform(pycolmap.Sim3d(estimate.metres_per_unit, pycolmap.Rotation3d(), np.zeros(3)))
+    sparse = work / "sparse"
+    sparse.mkdir()
+    best.write(sparse)
+
+    unit_from_scene = outputs.normalisation(best)
+    cameras = outputs.camera_entries(best, pinholes, names, reasons)
+    xyz, rgb, error, track = outputs.points_array(best)
+    outputs.write_points_ply(work / "points.ply", xyz, rgb, error, track)
+    units = "metres" if estimate.metres_per_unit is not None else "model"
+    (work / "cameras.json").write_text(json.dumps({
+        "schema": 1,
+        "set": photo_set["id"],
+        "units": units,
+        "camera_model": cfg.camera_model,
+        "shared_intrinsics": share,
+        "unit_from_scene": unit_from_scene.matrix().tolist(),
+        "scene_from_unit": unit_from_scene.inverse().matrix().tolist(),
+        "images": cameras,
+    }, indent=1), encoding="utf-8")
+
+    quality = {
+        "id": photo_set["id"],
+        "name": name,
+        "registered": registered,
+        "total": len(names),
+        "models": len(models),
+        "matching": mode,
+        "pairs": len(pairs),
+        "shared_intrinsics": share,
+        "mean_reprojection_error_px": float(best.compute_mean_reprojection_error()),
+        "mean_track_length": float(best.compute_mean_track_length()),
+        "points": int(best.num_points3D()),
+        "units": units,
+        "scale": {"source": estimate.source, "metres_per_unit": estimate.metres_per_unit,
+                  "relative_uncertainty": estimate.relative_uncertainty, "markers": estimate.markers_used,
+                  "note": estimate.note},
+        "unregistered": reasons,
+        "seconds": {k: round(v, 2) for k, v in timings.items()},
+    }
+    (work / "sfm.json").write_text(json.dumps(quality, indent=2), encoding="utf-8")
+    progress.metric("registered", registered)
+    progress.metric("registered_share", registered / len(names))
+    progress.metric("reprojection_error", quality["mean_reprojection_error_px"], "px")
+    progress.metric("mean_track_length", quality["mean_track_length"])
+    progress.metric("points", quality["points"])
+    if estimate.metres_per_unit is not None:
+        progress.metric("metres_per_unit", estimate.metres_per_unit, "m")
+        if estimate.relative_uncertainty is not None and np.isfinite(estimate.relative_uncertainty):
+            progress.metric("scale_uncertainty", 100 * estimate.relative_uncertainty, "%")
+    elif cfg.marker_size_m > 0 or cfg.scale_bar_ids:
+        progress.warn("SFM_UNSCALED", f"{name}: {estimate.note}; the model stays in model units")
+    for step, seconds in timings.items():
+        progress.metric(f"seconds_{step}", round(seconds, 2), "s")
+    return quality
+
+
+def metric_scale(cfg: SfmConfig, model: Any, pinholes: dict, undistorted: Path, scale: Any) -> Any:
+    """The scale estimate from markers detected in the undistorted images."""
+    if cfg.marker_size_m <= 0 and not cfg.scale_bar_ids:
+        return scale.ScaleEstimate("unscaled", note="no markers or scale bar configured")
+    from ..sfm import outputs
+
+    projections = outputs.projection_matrices(model, pinholes)
+    images = {name: undistorted / name for name in projections}
+    try:
+        observations = scale.detect_markers(images, cfg.marker_dictionary)
+    except ValueError as exc:
+        raise EngineError("SFM_BAD_SCALE", str(exc), "use an OpenCV name such as DICT_4X4_50") from None
+    if cfg.scale_bar_ids:
+        try:
+            ids = tuple(int(v) for v in cfg.scale_bar_ids.split(","))
+            assert len(ids) == 2 and cfg.scale_bar_m > 0
+        except (ValueError, AssertionError):
+            raise EngineError("SFM_BAD_SCALE", f"scale bar {cfg.scale_bar_ids!r} / {cfg.scale_bar_m} m is not "
+                              "two marker ids and a positive distance",
+                              "e.g. --sfm.scale-bar-ids 0,1 --sfm.scale-bar-m 0.5") from None
+        estimate = scale.scale_from_bar(observations, projections, ids, cfg.scale_bar_m)
+    else:
+        estimate = scale.scale_from_markers(scale.triangulate_markers(observations, projections),
+                                            cfg.marker_size_m)
+    return estimate
+
+
+def unregistered_reasons(database: Path, image_dir: Path, names: list[str], best: Any) -> dict[str, str]:
+    """{photo name: the likely reason} for every photo not in the kept model."""
+    import cv2
+
+    placed = {image.name for image in best.images.values() if image.has_pose} if best is not None else set()
+    missing = [n for n in names if n not in placed]
+    if not missing:
+        return {}
+    from ..sfm.colmap import verified_matches_per_image
+
+    matches = verified_matches_per_image(database)
+
+    def sharpness(name: str) -> float:
+        gray = cv2.imread(str(image_dir / name), cv2.IMREAD_GRAYSCALE)
+        return float(cv2.Laplacian(gray, cv2.CV_64F).var()) if gray is not None else 0.0
+
+    reference = float(np.median([sharpness(n) for n in names])) or 1.0
+    reasons = {}
+    for name in missing:
+        blur = sharpness(name)
+        if blur < 0.35 * reference:
+            reasons[name] = f"blurred (sharpness {blur:.0f}, the set's median is {reference:.0f})"
+        elif matches.get(name, 0) < 100:
+            reasons[name] = f"too few matches with the other photos ({matches.get(name, 0)} verified matches)"
+        elif best is None:
+            reasons[name] = "no two photos gave a reliable start (too little parallax between them)"
+        else:
+            reasons[name] = "matched, but in a separate part of the set that did not join the largest model"
+    return reasons
