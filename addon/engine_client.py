@@ -100,6 +100,10 @@ def is_running() -> bool:
 def build_command(python: Path, job_dir: Path, state) -> list[str]:
     argv = [str(python), "-m", "engine", "run", "--job", str(job_dir), "--json", "--stop-with-parent",
             "--preset", state.preset, "--device", state.device]
+    if state.run_until != "all":
+        argv += ["--until", state.run_until]
+    if state.marker_size_mm > 0:
+        argv += ["--sfm.marker-size-m", f"{state.marker_size_mm / 1000.0:g}"]
     for photo_set in state.photo_sets:
         argv += ["--photos", f"{photo_set.name.strip()}={bpy.path.abspath(photo_set.path)}"]
     return argv
@@ -261,6 +265,8 @@ def _apply_line(run: EngineRun, state, line: str) -> None:
         state.eta_s = -1.0 if message.eta_s is None else message.eta_s
         state.status_text = message.message
     elif isinstance(message, protocol.Metric):
+        if message.name.startswith("seconds_"):
+            return  # step timings are for the log and the stage's report, not the panel
         unit = f" {message.unit}" if message.unit else ""
         value = f"{message.value:.4g}" if isinstance(message.value, float) else str(message.value)
         state.push_message(f"{message.stage}: {message.name.replace('_', ' ')} {value}{unit}")

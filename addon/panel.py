@@ -41,6 +41,8 @@ class YINGZAO_PT_main(bpy.types.Panel):
         col.enabled = not running
         col.prop(state, "preset")
         col.prop(state, "device")
+        col.prop(state, "run_until")
+        col.prop(state, "marker_size_mm")
         col.prop(state, "job_dir")
 
         row = layout.row(align=True)

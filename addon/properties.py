@@ -24,6 +24,11 @@ DEVICE_ITEMS = [
     ("cpu", "CPU", "Always the CPU"),
     ("cuda", "CUDA", "A CUDA GPU; the run fails if there is none"),
 ]
+RUN_UNTIL_ITEMS = [
+    ("all", "Everything", "Run every stage, up to the imported model"),
+    ("ingest", "Photos Only", "Stop after reading and checking the photos"),
+    ("sfm", "Cameras", "Stop after structure-from-motion, to check the cameras and the scale first"),
+]
 STATUS_ITEMS = [
     ("IDLE", "Idle", "No run yet"),
     ("RUNNING", "Running", "The engine is working"),
@@ -52,6 +57,12 @@ class YINGZAO_PG_scene(bpy.types.PropertyGroup):
     active_photo_set: IntProperty(default=0)
     preset: EnumProperty(name="Preset", items=PRESET_ITEMS, default="draft")
     device: EnumProperty(name="Device", items=DEVICE_ITEMS, default="auto")
+    run_until: EnumProperty(name="Run", items=RUN_UNTIL_ITEMS, default="all",
+                            description="How far the engine goes; Start again later continues from there")
+    marker_size_mm: FloatProperty(
+        name="Marker Size (mm)", min=0.0, default=0.0,
+        description="Side length of the ArUco markers (DICT_4X4_50) placed in the scene; 0: no markers",
+    )
     job_dir: StringProperty(
         name="Job Folder",
         description="Where the engine keeps this job's work and results; empty: next to the .blend file",

@@ -23,6 +23,7 @@ class CancelToken:
         self.reason = ""
         self.requested_at: float | None = None
         self._parent_pid: int | None = None
+        self.handles_signals = False  # True once install() connected the signals
 
     def set(self, reason: str) -> None:
         if not self._event.is_set():
@@ -46,12 +47,23 @@ class CancelToken:
 
     def install(self, *, watch_stdin: bool, stop_with_parent: bool) -> None:
         """Connect the token to signals, stdin and (optionally) the parent's lifetime."""
-        for signum in (signal.SIGTERM, signal.SIGINT):
-            signal.signal(signum, self._on_signal)
+        self.install_signal_handlers()
         if stop_with_parent:
             self._parent_pid = os.getppid()
         if watch_stdin:
             threading.Thread(target=self._read_stdin, name="cancel-stdin", daemon=True).start()
+
+    def install_signal_handlers(self) -> None:
+        """(Re)install our SIGTERM and SIGINT handlers.
+
+        Native libraries may replace them: pycolmap's glog installs a failure handler
+        for SIGTERM on import that prints a stack trace and kills the process, so the
+        SfM code calls this again before each pycolmap step.
+        """
+        if threading.current_thread() is threading.main_thread():
+            for signum in (signal.SIGTERM, signal.SIGINT):
+                signal.signal(signum, self._on_signal)
+        self.handles_signals = True
 
     def _on_signal(self, signum: int, _frame: object) -> None:
         self.set(f"received {signal.Signals(signum).name}")

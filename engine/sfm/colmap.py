@@ -40,6 +40,8 @@ def worker_threads() -> int:
 @contextmanager
 def colmap_token(cancel: CancelToken):
     """A pycolmap CancellationToken that follows ``cancel`` while the block runs."""
+    if cancel.handles_signals:
+        cancel.install_signal_handlers()  # pycolmap's glog takes SIGTERM over on import
     token = pycolmap.CancellationToken()
     done = threading.Event()
 

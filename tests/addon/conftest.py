@@ -76,6 +76,9 @@ def state(addon, tmp_path):
     scene_state.photo_sets.clear()
     scene_state.messages.clear()
     scene_state.status = "IDLE"
+    scene_state.run_until = "all"
+    scene_state.preset = "draft"
+    scene_state.marker_size_mm = 0.0
     scene_state.job_dir = str(tmp_path / "job")
     scene_state.job_dir_used = ""
     scene_state.error_code = scene_state.error_message = scene_state.error_hint = ""

@@ -15,7 +15,7 @@ def _add_set(path: Path, name: str = "") -> None:
     assert bpy.ops.yingzao.photo_set_add(directory=str(path), name=name) == {"FINISHED"}
 
 
-def test_start_runs_the_engine_through_ingest(addon, state, fountain):
+def test_start_runs_the_engine_through_sfm(addon, state, fountain):
     _add_set(fountain)
     assert [(s.name, s.path) for s in state.photo_sets] == [("fountain-P11", str(fountain))]
     assert bpy.ops.yingzao.start() == {"FINISHED"}
@@ -26,29 +26,35 @@ def test_start_runs_the_engine_through_ingest(addon, state, fountain):
         if state.total:
             seen.append((state.stage, state.done, state.total))
 
-    drain_until(addon, lambda: state.status != "RUNNING", on_drain=record)
+    drain_until(addon, lambda: state.status != "RUNNING", timeout=300, on_drain=record)
     assert state.status == "FINISHED", describe(state)
-    assert (state.stage, state.done, state.total, state.progress) == ("ingest", 11, 11, 1.0)
+    assert state.stage == "sfm" and state.progress == 1.0
     assert state.device_found == "cpu"
-    assert len({done for _, done, _ in seen}) >= 2, "no intermediate progress reached the scene"
-    assert all(stage == "ingest" and total == 11 for stage, _, total in seen)
-    assert Path(state.result_path) == Path(state.job_dir) / "ingest" / "ingest.json"
+    ingest_progress = [done for stage, done, total in seen if stage == "ingest"]
+    assert len(set(ingest_progress)) >= 2, "no intermediate progress reached the scene"
+    assert {s for s, _, _ in seen} == {"ingest", "sfm"}
+    run = addon.engine_client.active_run()
+    ingest_messages = [m for m in run.messages if type(m).__name__ == "Progress" and m.stage == "ingest"]
+    assert ingest_messages[-1].done == ingest_messages[-1].total == 11
+    assert Path(state.result_path) == Path(state.job_dir) / "sfm" / "sfm.json"
     manifest = json.loads(Path(state.result_path).read_text())
-    assert manifest["sets"][0]["name"] == "fountain-P11" and len(manifest["sets"][0]["photos"]) == 11
+    assert manifest["sets"][0]["name"] == "fountain-P11" and manifest["sets"][0]["registered"] == 11
     texts = [m.text for m in state.messages]
-    assert texts[0] == "Engine 0.1.0 on cpu"
-    assert "ingest: photos used 11" in texts and texts[-1].startswith("ingest: finished in ")
+    assert "sfm: registered 11" in texts and texts[-1].startswith("sfm: finished in ")
     assert state.status_text.startswith("Finished in ")
 
-    # Start again: the engine skips the finished stage.
+    # Start again: the engine skips the finished stages.
     assert bpy.ops.yingzao.start() == {"FINISHED"}
     drain_until(addon, lambda: state.status != "RUNNING")
-    assert state.status == "FINISHED" and "ingest: already done, skipped" in [m.text for m in state.messages]
+    texts = [m.text for m in state.messages]
+    assert state.status == "FINISHED" and texts[0] == "Engine 0.1.0 on cpu"
+    assert "ingest: already done, skipped" in texts and "sfm: already done, skipped" in texts
 
 
 def test_cancel_then_start_resumes(addon, state, slow_set):
     _add_set(slow_set, "many photos")
     state.preset = "high"
+    state.run_until = "ingest"
     bpy.ops.yingzao.start()
     drain_until(addon, lambda: state.done >= 2)
     assert bpy.ops.yingzao.cancel() == {"FINISHED"}
@@ -73,6 +79,7 @@ def test_cancel_then_start_resumes(addon, state, slow_set):
 def test_a_killed_engine_becomes_a_clear_error(addon, state, slow_set):
     _add_set(slow_set)
     state.preset = "high"
+    state.run_until = "ingest"
     bpy.ops.yingzao.start()
     drain_until(addon, lambda: state.stage == "ingest")
     os.kill(addon.engine_client.active_run().process.pid, signal.SIGKILL)
@@ -159,6 +166,7 @@ def test_setup_engine_creates_an_environment(addon, tmp_path):
 def test_unregister_ends_a_running_engine(addon, state, slow_set):
     _add_set(slow_set)
     state.preset = "high"
+    state.run_until = "ingest"
     bpy.ops.yingzao.start()
     drain_until(addon, lambda: state.stage == "ingest")
     pid = addon.engine_client.active_run().process.pid

@@ -12,6 +12,7 @@ from engine import protocol
 from tests.photos import FOUNTAIN, make_photos
 
 REPO = Path(__file__).resolve().parents[2]
+INGEST = ("run", "--until", "ingest")  # the pipeline up to ingest, for tests of ingest and the runner
 
 
 @dataclass

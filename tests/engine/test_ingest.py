@@ -7,7 +7,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from conftest import run_engine
+from conftest import INGEST, run_engine
 from PIL import Image
 
 from engine import protocol
@@ -19,7 +19,7 @@ def _ingest_manifest(job: Path) -> dict:
 
 def test_real_photo_set(tmp_path, fountain):
     job = tmp_path / "job"
-    run = run_engine("run", "--job", str(job), "--photos", f"fountain={fountain}", "--preset", "draft")
+    run = run_engine(*INGEST, "--job", str(job), "--photos", f"fountain={fountain}", "--preset", "draft")
     assert run.returncode == protocol.EXIT_OK, run.stderr
     manifest = _ingest_manifest(job)
     (photo_set,) = manifest["sets"]
@@ -85,7 +85,7 @@ def test_bad_inputs_get_one_reason_each(tmp_path, photo_factory):
     folder = tmp_path / "east wall"
     expected = _bad_corpus(folder, photo_factory)
     job = tmp_path / "job"
-    run = run_engine("run", "--job", str(job), "--photos", f"East Wall={folder}")
+    run = run_engine(*INGEST, "--job", str(job), "--photos", f"East Wall={folder}")
     assert run.returncode == protocol.EXIT_OK, run.stderr
     (photo_set,) = _ingest_manifest(job)["sets"]
     assert photo_set["id"] == "east-wall"
@@ -125,7 +125,7 @@ def test_tiff_8_and_16_bit(tmp_path, photo_factory):
     rgb8 = cv2.imread(str(next(folder.glob("*.jpg"))))
     cv2.imwrite(str(folder / "scan8.tiff"), cv2.flip(rgb8, 1))
     job = tmp_path / "job"
-    run = run_engine("run", "--job", str(job), "--photos", str(folder))
+    run = run_engine(*INGEST, "--job", str(job), "--photos", str(folder))
     assert run.returncode == 0, run.stderr
     photos = {Path(p["source"]).name: p for p in _ingest_manifest(job)["sets"][0]["photos"]}
     assert photos["scan16.tif"]["format"] == "TIFF" and photos["scan16.tif"]["bit_depth"] == 16
@@ -137,7 +137,7 @@ def test_tiff_8_and_16_bit(tmp_path, photo_factory):
 def test_empty_folder(tmp_path):
     folder = tmp_path / "nothing here"
     folder.mkdir()
-    run = run_engine("run", "--job", str(tmp_path / "job"), "--photos", str(folder))
+    run = run_engine(*INGEST, "--job", str(tmp_path / "job"), "--photos", str(folder))
     assert run.returncode == protocol.EXIT_FAILED
     assert run.error.code == "NO_IMAGES"
     assert run.error.message == f"photo set 'nothing here': {folder} holds no files"
@@ -146,7 +146,7 @@ def test_empty_folder(tmp_path):
 
 def test_missing_folder(tmp_path):
     folder = tmp_path / "typo"
-    run = run_engine("run", "--job", str(tmp_path / "job"), "--photos", f"wall={folder}")
+    run = run_engine(*INGEST, "--job", str(tmp_path / "job"), "--photos", f"wall={folder}")
     assert run.returncode == protocol.EXIT_FAILED
     assert (run.error.code, run.error.message) == ("PHOTOS_NOT_FOUND", f"photo set 'wall': {folder} does not exist")
 
@@ -156,7 +156,7 @@ def test_too_few_usable_photos(tmp_path, photo_factory):
     photos = photo_factory(folder, 2)
     shutil.copy(photos[0], folder / "again.jpg")
     (folder / "readme.txt").write_text("hello")
-    run = run_engine("run", "--job", str(tmp_path / "job"), "--photos", str(folder))
+    run = run_engine(*INGEST, "--job", str(tmp_path / "job"), "--photos", str(folder))
     assert run.returncode == protocol.EXIT_FAILED
     assert run.error.code == "TOO_FEW_IMAGES"
     assert run.error.message == (
@@ -172,7 +172,7 @@ def test_several_sets_and_duplicates_across_sets(tmp_path, photo_factory):
     photo_factory(west, 3, prefix="w", offset=3)
     shutil.copy(photos[0], west / "shared.jpg")
     job = tmp_path / "job"
-    run = run_engine("run", "--job", str(job), "--photos", str(east), "--photos", f"West side={west}")
+    run = run_engine(*INGEST, "--job", str(job), "--photos", str(east), "--photos", f"West side={west}")
     assert run.returncode == 0, run.stderr
     sets = _ingest_manifest(job)["sets"]
     summary = [(s["id"], s["name"], len(s["photos"])) for s in sets]
@@ -185,5 +185,5 @@ def test_two_sets_with_one_name_are_refused(tmp_path, photo_factory):
     a, b = tmp_path / "a", tmp_path / "b"
     photo_factory(a, 3)
     photo_factory(b, 3, offset=3)
-    run = run_engine("run", "--job", str(tmp_path / "job"), "--photos", f"wall={a}", "--photos", f"Wall={b}")
+    run = run_engine(*INGEST, "--job", str(tmp_path / "job"), "--photos", f"wall={a}", "--photos", f"Wall={b}")
     assert run.returncode == protocol.EXIT_FAILED and run.error.code == "DUPLICATE_SET_NAME"

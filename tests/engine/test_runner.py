@@ -6,7 +6,7 @@ import signal
 import time
 
 import pytest
-from conftest import read_until, run_engine, start_engine
+from conftest import INGEST, read_until, run_engine, start_engine
 
 from engine import protocol
 
@@ -19,24 +19,24 @@ def test_rerun_skips_a_finished_stage_and_redoes_it_when_inputs_change(tmp_path,
     folder = tmp_path / "photos"
     photo_factory(folder, 4)
     job = tmp_path / "job"
-    first = run_engine("run", "--job", str(job), "--photos", str(folder))
+    first = run_engine(*INGEST, "--job", str(job), "--photos", str(folder))
     assert first.returncode == 0 and _stage_states(first) == [("ingest", "started"), ("ingest", "finished")]
     assert isinstance(first.messages[0], protocol.Hello) and first.messages[0].device == "cpu"
     assert isinstance(first.messages[-1], protocol.Result)
     assert first.messages[-1].path == str(job.resolve() / "ingest" / "ingest.json")
     stamp = (job / "ingest" / "record.json").stat().st_mtime_ns
 
-    again = run_engine("run", "--job", str(job))  # photo sets come from job.json
+    again = run_engine(*INGEST, "--job", str(job))  # photo sets come from job.json
     assert again.returncode == 0 and _stage_states(again) == [("ingest", "skipped")]
     assert not again.of_type(protocol.Progress)
     assert (job / "ingest" / "record.json").stat().st_mtime_ns == stamp
 
     photo_factory(folder, 1, prefix="extra", offset=9)
-    changed = run_engine("run", "--job", str(job))
+    changed = run_engine(*INGEST, "--job", str(job))
     assert _stage_states(changed) == [("ingest", "started"), ("ingest", "finished")]
     assert len(json.loads((job / "ingest" / "ingest.json").read_text())["sets"][0]["photos"]) == 5
 
-    option = run_engine("run", "--job", str(job), "--ingest.max-side", "320")
+    option = run_engine(*INGEST, "--job", str(job), "--ingest.max-side", "320")
     assert _stage_states(option) == [("ingest", "started"), ("ingest", "finished")]
     spec = json.loads((job / "job.json").read_text())
     assert spec["spec"]["overrides"] == {"ingest": {"max_side": 320}}
@@ -53,7 +53,7 @@ def test_a_single_stage_runs_alone_and_force_redoes_it(tmp_path, photo_factory):
     folder = tmp_path / "photos"
     photo_factory(folder, 3)
     job = tmp_path / "job"
-    assert run_engine("run", "--job", str(job), "--photos", str(folder)).returncode == 0
+    assert run_engine(*INGEST, "--job", str(job), "--photos", str(folder)).returncode == 0
     assert _stage_states(run_engine("ingest", "--job", str(job))) == [("ingest", "skipped")]
     forced = run_engine("ingest", "--job", str(job), "--force")
     assert _stage_states(forced) == [("ingest", "started"), ("ingest", "finished")]
@@ -65,7 +65,7 @@ def test_a_single_stage_runs_alone_and_force_redoes_it(tmp_path, photo_factory):
 @pytest.mark.parametrize("how", ["sigterm", "stdin"])
 def test_cancel_stops_within_two_seconds_and_resumes(tmp_path, slow_set, how):
     job = tmp_path / "job"
-    process = start_engine("run", "--job", str(job), "--photos", str(slow_set), "--preset", "high")
+    process = start_engine(*INGEST, "--job", str(job), "--photos", str(slow_set), "--preset", "high")
     read_until(process, lambda m: isinstance(m, protocol.Progress) and m.done >= 3)
     asked = time.monotonic()
     if how == "sigterm":
@@ -83,7 +83,7 @@ def test_cancel_stops_within_two_seconds_and_resumes(tmp_path, slow_set, how):
     saved = len((job / ".ingest.partial" / "photos.jsonl").read_text().splitlines())
     assert 3 <= saved < 40
 
-    resumed = run_engine("run", "--job", str(job))
+    resumed = run_engine(*INGEST, "--job", str(job))
     assert resumed.returncode == 0
     progress = resumed.of_type(protocol.Progress)
     assert progress[0].done == saved and progress[0].message == "resuming" and progress[-1].done == 40
@@ -95,10 +95,10 @@ def test_a_busy_job_is_refused(tmp_path, photo_factory):
     folder = tmp_path / "photos"
     photo_factory(folder, 3)
     job = tmp_path / "job"
-    assert run_engine("run", "--job", str(job), "--photos", str(folder)).returncode == 0
+    assert run_engine(*INGEST, "--job", str(job), "--photos", str(folder)).returncode == 0
     with open(job / ".lock", "a+") as lock:
         fcntl.flock(lock.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-        busy = run_engine("run", "--job", str(job))
+        busy = run_engine(*INGEST, "--job", str(job))
     assert busy.returncode == protocol.EXIT_FAILED and busy.error.code == "JOB_BUSY"
     assert busy.error.message.startswith("another engine (pid ")
 
@@ -106,27 +106,27 @@ def test_a_busy_job_is_refused(tmp_path, photo_factory):
 def test_human_mode_prints_progress_and_no_protocol(tmp_path, photo_factory):
     folder = tmp_path / "photos"
     photo_factory(folder, 3)
-    run = run_engine("run", "--job", str(tmp_path / "job"), "--photos", str(folder), json_mode=False)
+    run = run_engine(*INGEST, "--job", str(tmp_path / "job"), "--photos", str(folder), json_mode=False)
     assert run.returncode == 0
     assert run.stdout == ""
     assert "== ingest" in run.stderr and "3/3" in run.stderr and "[####" in run.stderr
     assert "photos_used: 3" in run.stderr and '"v":' not in run.stderr
-    failed = run_engine("run", "--job", str(tmp_path / "job2"), "--photos", str(tmp_path / "nope"), json_mode=False)
+    failed = run_engine(*INGEST, "--job", str(tmp_path / "job2"), "--photos", str(tmp_path / "nope"), json_mode=False)
     assert failed.returncode == protocol.EXIT_FAILED
     assert f"error [PHOTOS_NOT_FOUND]: photo set 'nope': {tmp_path / 'nope'} does not exist" in failed.stderr
     assert "what to do: choose the folder that holds the photos" in failed.stderr
 
 
 def test_bad_command_lines_exit_with_usage_code(tmp_path):
-    assert run_engine("run", json_mode=False).returncode == protocol.EXIT_USAGE
-    assert run_engine("run", "--job", str(tmp_path), "--preset", "ultra", json_mode=False).returncode == 2
-    nothing = run_engine("run", "--job", str(tmp_path / "new"))
+    assert run_engine(*INGEST, json_mode=False).returncode == protocol.EXIT_USAGE
+    assert run_engine(*INGEST, "--job", str(tmp_path), "--preset", "ultra", json_mode=False).returncode == 2
+    nothing = run_engine(*INGEST, "--job", str(tmp_path / "new"))
     assert nothing.returncode == protocol.EXIT_FAILED and nothing.error.code == "JOB_INVALID"
     assert nothing.error.hint == "add one or more --photos FOLDER (or NAME=FOLDER) arguments"
 
 
 def test_stdout_closed_by_the_reader_cancels(tmp_path, slow_set):
-    process = start_engine("run", "--job", str(tmp_path / "job"), "--photos", str(slow_set), "--preset", "high")
+    process = start_engine(*INGEST, "--job", str(tmp_path / "job"), "--photos", str(slow_set), "--preset", "high")
     read_until(process, lambda m: isinstance(m, protocol.Progress) and m.done >= 1)
     process.stdout.close()
     assert process.wait(timeout=10) == protocol.EXIT_CANCELLED
