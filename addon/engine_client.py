@@ -102,11 +102,25 @@ def build_command(python: Path, job_dir: Path, state) -> list[str]:
             "--preset", state.preset, "--device", state.device]
     if state.run_until != "all":
         argv += ["--until", state.run_until]
-    if state.marker_size_mm > 0:
+    if state.scale_source == "MARKERS":
         argv += ["--sfm.marker-size-m", f"{state.marker_size_mm / 1000.0:g}"]
+    elif state.scale_source == "SCALE_BAR":
+        argv += ["--sfm.scale-bar-ids", state.scale_bar_ids.replace(" ", ""),
+                 "--sfm.scale-bar-m", f"{state.scale_bar_mm / 1000.0:g}"]
     for photo_set in state.photo_sets:
         argv += ["--photos", f"{photo_set.name.strip()}={bpy.path.abspath(photo_set.path)}"]
     return argv
+
+
+def check_scale(state) -> None:
+    if state.scale_source == "MARKERS" and state.marker_size_mm <= 0:
+        raise StartRefused("Set the side length of the ArUco markers (Marker Size), or choose Scale: Unscaled")
+    if state.scale_source == "SCALE_BAR":
+        parts = [p.strip() for p in state.scale_bar_ids.split(",")]
+        if len(parts) != 2 or not all(p.isdigit() for p in parts) or parts[0] == parts[1]:
+            raise StartRefused(f"Scale bar marker IDs '{state.scale_bar_ids}' must be two different numbers, e.g. 0,1")
+        if state.scale_bar_mm <= 0:
+            raise StartRefused("Set the distance between the scale-bar markers, or choose Scale: Unscaled")
 
 
 def check_photo_sets(state) -> None:
@@ -134,6 +148,7 @@ def start(scene) -> EngineRun:
         raise StartRefused("An engine run is already in progress; wait for it or cancel it first")
     state = scene.yingzao
     check_photo_sets(state)
+    check_scale(state)
     python = engine_python()
     if python is None or not python.is_file():
         where = f" ({python} does not exist)" if python is not None else ""

@@ -42,7 +42,13 @@ class YINGZAO_PT_main(bpy.types.Panel):
         col.prop(state, "preset")
         col.prop(state, "device")
         col.prop(state, "run_until")
-        col.prop(state, "marker_size_mm")
+        col.prop(state, "scale_source")
+        if state.scale_source == "MARKERS":
+            col.prop(state, "marker_size_mm")
+        elif state.scale_source == "SCALE_BAR":
+            row = col.row(align=True)
+            row.prop(state, "scale_bar_ids")
+            row.prop(state, "scale_bar_mm")
         col.prop(state, "job_dir")
 
         row = layout.row(align=True)

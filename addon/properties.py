@@ -29,6 +29,11 @@ RUN_UNTIL_ITEMS = [
     ("ingest", "Photos Only", "Stop after reading and checking the photos"),
     ("sfm", "Cameras", "Stop after structure-from-motion, to check the cameras and the scale first"),
 ]
+SCALE_ITEMS = [
+    ("NONE", "Unscaled", "No markers: measurements are in model units"),
+    ("MARKERS", "ArUco Markers", "Markers of one known size lie in the scene"),
+    ("SCALE_BAR", "Scale Bar", "Two markers at a known distance (a scale bar)"),
+]
 STATUS_ITEMS = [
     ("IDLE", "Idle", "No run yet"),
     ("RUNNING", "Running", "The engine is working"),
@@ -59,10 +64,16 @@ class YINGZAO_PG_scene(bpy.types.PropertyGroup):
     device: EnumProperty(name="Device", items=DEVICE_ITEMS, default="auto")
     run_until: EnumProperty(name="Run", items=RUN_UNTIL_ITEMS, default="all",
                             description="How far the engine goes; Start again later continues from there")
+    scale_source: EnumProperty(name="Scale", items=SCALE_ITEMS, default="NONE",
+                               description="Where the model's metric scale comes from")
     marker_size_mm: FloatProperty(
-        name="Marker Size (mm)", min=0.0, default=0.0,
-        description="Side length of the ArUco markers (DICT_4X4_50) placed in the scene; 0: no markers",
+        name="Marker Size (mm)", min=0.0, default=100.0,
+        description="Side length of the printed ArUco markers (dictionary 4x4_50), black square only",
     )
+    scale_bar_ids: StringProperty(name="Marker IDs", default="0,1",
+                                  description="The two ArUco ids at the ends of the scale bar, e.g. 0,1")
+    scale_bar_mm: FloatProperty(name="Distance (mm)", min=0.0, default=1000.0,
+                                description="Distance between the centres of the two scale-bar markers")
     job_dir: StringProperty(
         name="Job Folder",
         description="Where the engine keeps this job's work and results; empty: next to the .blend file",

@@ -78,7 +78,7 @@ def state(addon, tmp_path):
     scene_state.status = "IDLE"
     scene_state.run_until = "all"
     scene_state.preset = "draft"
-    scene_state.marker_size_mm = 0.0
+    scene_state.scale_source = "NONE"
     scene_state.job_dir = str(tmp_path / "job")
     scene_state.job_dir_used = ""
     scene_state.error_code = scene_state.error_message = scene_state.error_hint = ""

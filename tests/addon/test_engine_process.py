@@ -179,3 +179,22 @@ def test_unregister_ends_a_running_engine(addon, state, slow_set):
         os.killpg(pid, 0)  # nothing left of its process group either
     bpy.ops.preferences.addon_enable(module=PACKAGE)
     configure(addon)
+
+
+def test_scale_fields_reach_the_engine_command_line(addon, state, tmp_path):
+    item = state.photo_sets.add()
+    item.name, item.path = "stele", str(make_photos(tmp_path / "stele", 3))
+    python, job = Path("/engine/python"), Path("/jobs/j")
+    build = addon.engine_client.build_command
+    assert "--sfm.marker-size-m" not in build(python, job, state)
+    state.scale_source, state.marker_size_mm = "MARKERS", 150.0
+    argv = build(python, job, state)
+    assert argv[argv.index("--sfm.marker-size-m") + 1] == "0.15"
+    state.scale_source, state.scale_bar_ids, state.scale_bar_mm = "SCALE_BAR", " 3, 7", 1250.0
+    argv = build(python, job, state)
+    assert argv[argv.index("--sfm.scale-bar-ids") + 1] == "3,7"
+    assert argv[argv.index("--sfm.scale-bar-m") + 1] == "1.25"
+    assert argv[argv.index("--photos") + 1] == f"stele={tmp_path / 'stele'}"
+    state.scale_bar_ids = "3"
+    with pytest.raises(RuntimeError, match="Scale bar marker IDs '3' must be two different numbers"):
+        bpy.ops.yingzao.start()
