@@ -31,7 +31,7 @@ def test_real_photo_set(tmp_path, fountain):
         assert photo["scale"] == pytest.approx(1024 / 1536)
         image = cv2.imread(str(job / "ingest" / photo["file"]))
         assert image.shape == (683, 1024, 3)
-        assert Path(photo["source"]).parent == fountain
+        assert Path(photo["source"]).parent == fountain.resolve()
     # The working image is the original, downscaled: compare against our own resize.
     first = photo_set["photos"][0]
     original = cv2.imread(first["source"])

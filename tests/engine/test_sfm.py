@@ -202,3 +202,26 @@ def test_marker_triangulation_and_scale_are_exact_on_perfect_observations():
     assert estimate.source == "markers" and estimate.metres_per_unit == pytest.approx(2.5)
     assert estimate.markers_used == [7]
     assert scale_from_markers({}, 0.5).source == "unscaled"
+
+
+def test_pairs_are_exhaustive_for_small_sets_and_sequential_with_loops_beyond():
+    from engine.sfm.colmap import image_pairs
+
+    names = [f"{i:03d}.png" for i in range(10)]
+    mode, pairs = image_pairs(names, exhaustive_max=10, overlap=3)
+    assert mode == "exhaustive" and len(pairs) == 45 and len(set(pairs)) == 45
+    names = [f"{i:03d}.png" for i in range(100)]
+    mode, pairs = image_pairs(names, exhaustive_max=50, overlap=5)
+    assert mode == "sequential"
+    index = {n: i for i, n in enumerate(names)}
+    steps = {(index[b] - index[a]) % 100 for a, b in pairs} | {(index[a] - index[b]) % 100 for a, b in pairs}
+    assert {1, 2, 3, 4, 5, 10, 20, 40, 80} <= steps  # neighbours, then loop-closing jumps
+    assert ("000.png", "099.png") in pairs  # the loop around the object closes
+    assert len(pairs) < 100 * 9 and all(a < b for a, b in pairs)
+
+
+def test_exif_focal_length_becomes_the_camera_prior():
+    from engine.sfm.colmap import initial_params
+
+    assert initial_params("SIMPLE_RADIAL", 1200.0, 1600, 1200) == "1200.000,800.000,600.000,0"
+    assert initial_params("OPENCV", 900.0, 640, 480) == "900.000,900.000,320.000,240.000,0,0,0,0"
