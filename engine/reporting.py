@@ -153,16 +153,23 @@ class StageProgress:
         self._min_interval_s = min_interval_s
         self._last_sent = 0.0
         self._rate_start: tuple[float, int] | None = None
+        self._total = self._done = -1
 
     def check(self) -> None:
         """A cancellation point: raises CancelledRun if the run should stop."""
         self.cancel.raise_if_set()
 
     def update(self, done: int, total: int, message: str = "") -> None:
-        """Report ``done`` of ``total`` items; throttled, except the first and last."""
+        """Report ``done`` of ``total`` items; throttled, except the first and last.
+
+        A stage may report several phases one after the other (features, then
+        matching); a new ``total`` or a count going back starts a new phase, and the
+        time left is estimated from the current phase's own rate.
+        """
         now = time.monotonic()
-        if self._rate_start is None:
+        if self._rate_start is None or total != self._total or done < self._done:
             self._rate_start = (now, done)
+        self._total, self._done = total, done
         start_time, start_done = self._rate_start
         eta = None
         if done > start_done and total > done:

@@ -70,19 +70,19 @@ def reconstruct_set(job: Any, photo_set: dict[str, Any], cfg: SfmConfig, progres
         raise EngineError("JOB_INVALID", f"unknown camera model {cfg.camera_model!r}",
                           "use SIMPLE_RADIAL, RADIAL or OPENCV")
 
-    def report(step: str):
-        return lambda done, total, message: progress.update(done, total, f"{name}: {message}")
+    def report(done: int, total: int, message: str) -> None:
+        progress.update(done, total, f"{name}: {message}")
 
     database = work / "database.db"
     timings: dict[str, float] = {}
     timings["extract"] = colmap.extract(database, image_dir, priors, max_features=cfg.max_features,
                                         first_octave=cfg.first_octave, camera_model=cfg.camera_model,
-                                        share=share, cancel=progress.cancel, report=report("features"))
+                                        share=share, cancel=progress.cancel, report=report)
     mode, pairs = colmap.image_pairs(names, exhaustive_max=cfg.exhaustive_max_images,
                                      overlap=cfg.sequential_overlap)
-    timings["match"] = colmap.match(database, pairs, work, cancel=progress.cancel, report=report("matching"))
+    timings["match"] = colmap.match(database, pairs, work, cancel=progress.cancel, report=report)
     models, timings["map"] = colmap.map_images(database, image_dir, work / "models", total=len(names),
-                                               seed=cfg.seed, cancel=progress.cancel, report=report("mapping"))
+                                               seed=cfg.seed, cancel=progress.cancel, report=report)
     progress.check()
 
     best = max(models.values(), key=lambda r: r.num_reg_images()) if models else None
@@ -109,7 +109,7 @@ def reconstruct_set(job: Any, photo_set: dict[str, Any], cfg: SfmConfig, progres
     pinholes = colmap.pinhole_cameras(best)
     undistorted = work / "undistorted" / "images"
     timings["undistort"] = colmap.undistort(best, pinholes, image_dir, undistorted, cancel=progress.cancel,
-                                            report=report("undistorting"))
+                                            report=report)
     started = time.monotonic()
     estimate = metric_scale(cfg, best, pinholes, undistorted, scale)
     timings["scale"] = time.monotonic() - started
