@@ -7,7 +7,7 @@ import atexit
 
 import bpy
 
-from . import engine_client, engine_setup, operators, panel, preferences, properties
+from . import engine_client, engine_setup, operators, panel, preferences, properties, sample_render
 
 CLASSES = (*properties.CLASSES, *preferences.CLASSES, *operators.CLASSES, *panel.CLASSES)
 
@@ -35,3 +35,4 @@ def _at_exit() -> None:
     """Quitting Blender or disabling the add-on ends a running engine and set-up."""
     engine_client.shutdown(grace_s=2.0)
     engine_setup.cancel()
+    sample_render.cancel()

@@ -3,9 +3,9 @@
 from pathlib import Path
 
 import bpy
-from bpy.props import StringProperty
+from bpy.props import EnumProperty, FloatProperty, IntProperty, StringProperty
 
-from . import engine_client
+from . import engine_client, sample_render
 
 _GENERIC_FOLDER_NAMES = {"images", "image", "photos", "photo", "pictures", "jpg", "jpeg", "png", "tif", "raw"}
 
@@ -104,6 +104,48 @@ class YINGZAO_OT_cancel(bpy.types.Operator):
         return {"FINISHED"}
 
 
+class YINGZAO_OT_sample_add(bpy.types.Operator):
+    """Render a procedural heritage scene with exact ground truth and add its photos as a photo set"""
+
+    bl_idname = "yingzao.sample_add"
+    bl_label = "Add Sample Photo Set"
+
+    sample: EnumProperty(name="Scene", items=[
+        ("bracket", "Bracket Set", "A dougong bracket set on a lacquered column under a beam"),
+        ("wall", "City Wall", "A brick wall section with cracks, spalling, moss and weathering"),
+        ("stele", "Stele", "A stone stele with an inscription engraved 2 mm deep"),
+        ("street", "Historic Street", "Paving, two facades with doors and windows, a memorial archway"),
+    ])
+    photos: IntProperty(name="Photos", default=24, min=3, max=400)
+    width: IntProperty(name="Width", default=400, min=64, max=4096)
+    height: IntProperty(name="Height", default=300, min=48, max=4096)
+    samples: IntProperty(name="Samples", default=8, min=1, max=1024, description="Cycles samples per pixel")
+    seed: IntProperty(name="Variant", default=0, min=0, description="The same variant always gives the same scene")
+    marker_size_mm: FloatProperty(name="Markers (mm)", default=0.0, min=0.0,
+                                  description="Lay four ArUco markers of this size on the ground; 0: none")
+    directory: StringProperty(name="Folder", subtype="DIR_PATH",
+                              description="Where to render; empty: next to the .blend file")
+
+    @classmethod
+    def poll(cls, context):
+        return not sample_render.is_running()
+
+    def invoke(self, context, event):
+        return context.window_manager.invoke_props_dialog(self)
+
+    def execute(self, context):
+        out = Path(bpy.path.abspath(self.directory)) if self.directory else None
+        try:
+            sample_render.start(context.scene, self.sample, photos=self.photos, size=(self.width, self.height),
+                                samples=self.samples, seed=self.seed, marker_size_m=self.marker_size_mm / 1000.0,
+                                out=out)
+        except (OSError, RuntimeError) as exc:
+            self.report({"ERROR"}, f"Cannot render the sample: {exc}")
+            return {"CANCELLED"}
+        self.report({"INFO"}, f"Rendering {self.photos} photos of the {self.sample} sample in the background")
+        return {"FINISHED"}
+
+
 class YINGZAO_OT_open_job_folder(bpy.types.Operator):
     """Open the job folder of the last run in the file manager"""
 
@@ -129,4 +171,5 @@ CLASSES = (
     YINGZAO_OT_start,
     YINGZAO_OT_cancel,
     YINGZAO_OT_open_job_folder,
+    YINGZAO_OT_sample_add,
 )

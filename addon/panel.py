@@ -2,7 +2,7 @@
 
 import bpy
 
-from . import engine_client
+from . import engine_client, sample_render
 
 
 class YINGZAO_UL_photo_sets(bpy.types.UIList):
@@ -30,6 +30,12 @@ class YINGZAO_PT_main(bpy.types.Panel):
         buttons = row.column(align=True)
         buttons.operator("yingzao.photo_set_add", icon="ADD", text="")
         buttons.operator("yingzao.photo_set_remove", icon="REMOVE", text="")
+        job = sample_render.current()
+        if job is not None and not job.finished:
+            layout.progress(factor=job.done / max(1, job.total), type="BAR",
+                            text=f"Sample {job.sample}: {job.message or 'starting'}")
+        else:
+            layout.operator("yingzao.sample_add", icon="SCENE_DATA")
         if 0 <= state.active_photo_set < len(state.photo_sets):
             item = state.photo_sets[state.active_photo_set]
             box = layout.box()

@@ -1,0 +1,192 @@
+"""Building blocks of the sample scenes: labelled meshes and textured materials (bpy).
+
+Every mesh carries two integer face attributes, ``yz_element`` and ``yz_damage``
+(taxonomy ids), so the ground truth is per face and exact. Materials are procedural
+Cycles node trees with real texture detail (noise, grain, brick, wear) so that SIFT
+finds features in the renders.
+"""
+
+import math
+
+import bmesh
+import bpy
+from mathutils import Euler, Matrix, Vector
+
+from ...engine import taxonomy
+
+ELEMENT_ATTR = "yz_element"
+DAMAGE_ATTR = "yz_damage"
+
+
+def new_object(name: str, mesh: bpy.types.Mesh, collection: bpy.types.Collection) -> bpy.types.Object:
+    obj = bpy.data.objects.new(name, mesh)
+    collection.objects.link(obj)
+    return obj
+
+
+def set_labels(mesh: bpy.types.Mesh, element: str, damage: str = "none", faces=None) -> None:
+    """Label all faces of ``mesh`` (or the face indices ``faces``) with taxonomy keys."""
+    for attr, value in ((ELEMENT_ATTR, taxonomy.element(element).id), (DAMAGE_ATTR, taxonomy.damage(damage).id)):
+        layer = mesh.attributes.get(attr) or mesh.attributes.new(attr, "INT", "FACE")
+        values = [0] * len(mesh.polygons)
+        layer.data.foreach_get("value", values)
+        for index in faces if faces is not None else range(len(values)):
+            values[index] = value
+        layer.data.foreach_set("value", values)
+
+
+def box(name: str, size, location, collection, *, rotation=(0.0, 0.0, 0.0), element: str, damage: str = "none",
+        material=None, taper: float = 1.0) -> bpy.types.Object:
+    """A box of ``size`` (x, y, z metres) centred at ``location``; ``taper`` < 1 narrows its bottom."""
+    mesh = bpy.data.meshes.new(name)
+    bm = bmesh.new()
+    bmesh.ops.create_cube(bm, size=1.0)
+    for v in bm.verts:
+        scale = taper if v.co.z < 0 else 1.0
+        v.co = Vector((v.co.x * size[0] * scale, v.co.y * size[1] * scale, v.co.z * size[2]))
+    bm.to_mesh(mesh)
+    bm.free()
+    obj = new_object(name, mesh, collection)
+    obj.location = location
+    obj.rotation_euler = Euler(rotation)
+    set_labels(mesh, element, damage)
+    if material is not None:
+        mesh.materials.append(material)
+    return obj
+
+
+def cylinder(name: str, radius: float, height: float, location, collection, *, element: str,
+             material=None, segments: int = 32) -> bpy.types.Object:
+    mesh = bpy.data.meshes.new(name)
+    bm = bmesh.new()
+    bmesh.ops.create_cone(bm, cap_ends=True, segments=segments, radius1=radius, radius2=radius, depth=height)
+    bm.to_mesh(mesh)
+    bm.free()
+    obj = new_object(name, mesh, collection)
+    obj.location = location
+    set_labels(mesh, element)
+    if material is not None:
+        mesh.materials.append(material)
+    return obj
+
+
+def grid(name: str, width: float, height: float, cell: float, collection, *, element: str,
+         transform: Matrix, materials=()) -> bpy.types.Object:
+    """A flat grid in its local XY plane (x across, y up), ``cell`` metres per square."""
+    nx, ny = max(1, round(width / cell)), max(1, round(height / cell))
+    verts = [((i / nx - 0.5) * width, (j / ny - 0.5) * height, 0.0) for j in range(ny + 1) for i in range(nx + 1)]
+    faces = [(j * (nx + 1) + i, j * (nx + 1) + i + 1, (j + 1) * (nx + 1) + i + 1, (j + 1) * (nx + 1) + i)
+             for j in range(ny) for i in range(nx)]
+    mesh = bpy.data.meshes.new(name)
+    mesh.from_pydata(verts, [], faces)
+    mesh.transform(transform)
+    for material in materials:
+        mesh.materials.append(material)
+    obj = new_object(name, mesh, collection)
+    set_labels(mesh, element)
+    return obj
+
+
+def ribbon(name: str, points, width: float, normal, collection, *, element: str, damage: str,
+           material) -> bpy.types.Object:
+    """A thin strip along ``points`` (world), facing ``normal``: a crack drawn on a surface."""
+    normal = Vector(normal).normalized()
+    verts, faces = [], []
+    for i, p in enumerate(points):
+        p = Vector(p)
+        a = Vector(points[min(i + 1, len(points) - 1)]) - Vector(points[max(i - 1, 0)])
+        side = normal.cross(a).normalized() * (width / 2) * (0.6 + 0.8 * math.sin(i * 1.7) ** 2)
+        verts += [p - side, p + side]
+        if i:
+            faces.append((2 * i - 2, 2 * i - 1, 2 * i + 1, 2 * i))
+    mesh = bpy.data.meshes.new(name)
+    mesh.from_pydata([tuple(v) for v in verts], [], faces)
+    mesh.materials.append(material)
+    obj = new_object(name, mesh, collection)
+    set_labels(mesh, element, damage)
+    return obj
+
+
+# ------------------------------------------------------------------ materials
+
+
+def _principled(name: str):
+    material = bpy.data.materials.new(name)
+    material.use_nodes = True
+    nodes, links = material.node_tree.nodes, material.node_tree.links
+    return material, nodes, links, nodes["Principled BSDF"]
+
+
+def _ramp(nodes, colours):
+    ramp = nodes.new("ShaderNodeValToRGB")
+    elements = ramp.color_ramp.elements
+    for i, (position, colour) in enumerate(colours):
+        element = elements[i] if i < len(elements) else elements.new(position)
+        element.position = position
+        element.color = (*colour, 1.0)
+    return ramp
+
+
+def textured(name: str, dark, light, *, scale: float = 30.0, detail: float = 5.0, roughness: float = 0.7,
+             stretch=(1.0, 1.0, 1.0), seed: float = 0.0, bump: float = 0.2):
+    """A surface whose colour is high-contrast multi-scale noise between ``dark`` and ``light``."""
+    material, nodes, links, bsdf = _principled(name)
+    coords = nodes.new("ShaderNodeTexCoord")
+    mapping = nodes.new("ShaderNodeMapping")
+    mapping.inputs["Scale"].default_value = stretch
+    mapping.inputs["Location"].default_value = (seed, seed * 0.37, seed * 0.71)
+    noise = nodes.new("ShaderNodeTexNoise")
+    noise.inputs["Scale"].default_value = scale
+    noise.inputs["Detail"].default_value = detail
+    noise.inputs["Roughness"].default_value = 0.65
+    ramp = _ramp(nodes, [(0.3, dark), (0.7, light)])
+    links.new(coords.outputs["Object"], mapping.inputs["Vector"])
+    links.new(mapping.outputs["Vector"], noise.inputs["Vector"])
+    links.new(noise.outputs["Fac"], ramp.inputs["Fac"])
+    links.new(ramp.outputs["Color"], bsdf.inputs["Base Color"])
+    bsdf.inputs["Roughness"].default_value = roughness
+    if bump:
+        bump_node = nodes.new("ShaderNodeBump")
+        bump_node.inputs["Strength"].default_value = bump
+        links.new(noise.outputs["Fac"], bump_node.inputs["Height"])
+        links.new(bump_node.outputs["Normal"], bsdf.inputs["Normal"])
+    return material
+
+
+def brick(name: str, brick_colour, mortar_colour, *, brick_size=(0.24, 0.053)):
+    """Masonry: a brick pattern (metric brick size) with noise-varied bricks, on a wall in the XZ plane."""
+    material, nodes, links, bsdf = _principled(name)
+    object_coords = nodes.new("ShaderNodeTexCoord")
+    coords = nodes.new("ShaderNodeMapping")  # the brick texture is 2D in XY: turn the wall's Z into Y
+    coords.inputs["Rotation"].default_value = (math.pi / 2, 0.0, 0.0)
+    links.new(object_coords.outputs["Object"], coords.inputs["Vector"])
+    bricks = nodes.new("ShaderNodeTexBrick")
+    bricks.inputs["Scale"].default_value = 1.0
+    bricks.inputs["Brick Width"].default_value = brick_size[0]
+    bricks.inputs["Row Height"].default_value = brick_size[1]
+    bricks.inputs["Mortar Size"].default_value = 0.008
+    noise = nodes.new("ShaderNodeTexNoise")
+    noise.inputs["Scale"].default_value = 60.0
+    noise.inputs["Detail"].default_value = 5.0
+    ramp = _ramp(nodes, [(0.25, tuple(c * 0.55 for c in brick_colour)), (0.75, brick_colour)])
+    links.new(coords.outputs["Vector"], bricks.inputs["Vector"])
+    links.new(coords.outputs["Vector"], noise.inputs["Vector"])
+    links.new(noise.outputs["Fac"], ramp.inputs["Fac"])
+    links.new(ramp.outputs["Color"], bricks.inputs["Color1"])
+    bricks.inputs["Color2"].default_value = (*[c * 0.8 for c in brick_colour], 1.0)
+    bricks.inputs["Mortar"].default_value = (*mortar_colour, 1.0)
+    links.new(bricks.outputs["Color"], bsdf.inputs["Base Color"])
+    bsdf.inputs["Roughness"].default_value = 0.85
+    bump = nodes.new("ShaderNodeBump")
+    bump.inputs["Strength"].default_value = 0.4
+    links.new(bricks.outputs["Fac"], bump.inputs["Height"])
+    links.new(bump.outputs["Normal"], bsdf.inputs["Normal"])
+    return material
+
+
+def dark_diffuse(name: str):
+    """A matt, nearly black surface: cracks, marker squares."""
+    material, nodes, links, bsdf = _principled(name)
+    bsdf.inputs["Base Color"].default_value = (0.02, 0.018, 0.015, 1.0)
+    bsdf.inputs["Roughness"].default_value = 1.0
+    return material

@@ -1,0 +1,207 @@
+"""Sample scenes: classes in the masks, determinism, self-consistent ground truth, SfM on them."""
+
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import bpy
+import numpy as np
+import pytest
+from conftest import REPO, engine_python
+
+SIZE = (160, 120)
+EXPECTED = {  # element classes every small render must show, and the only ones it may show
+    "bracket": ({"background", "ground", "column", "bracket_set", "beam"}, set()),
+    "wall": ({"background", "ground", "wall"}, {"roof"}),
+    "stele": ({"background", "ground", "stele"}, {"ornament", "inscription"}),
+    "street": ({"ground", "wall", "opening", "roof"}, {"background", "column", "beam", "ornament", "inscription"}),
+}
+
+
+def render(out: Path, scene: str, *, photos=3, size=SIZE, samples=1, seed=0, markers=0.0) -> dict:
+    subprocess.run([sys.executable, str(REPO / "tools" / "samples.py"), "--scene", scene, "--out", str(out),
+                    "--photos", str(photos), "--size", f"{size[0]}x{size[1]}", "--samples", str(samples),
+                    "--seed", str(seed), "--marker-size-m", str(markers)], check=True, capture_output=True)
+    return json.loads((out / "manifest.json").read_text())
+
+
+@pytest.fixture(scope="session")
+def rendered(tmp_path_factory):
+    cache: dict[str, Path] = {}
+
+    def get(scene: str) -> Path:
+        if scene not in cache:
+            cache[scene] = tmp_path_factory.mktemp(scene) / "set"
+            render(cache[scene], scene)
+        return cache[scene]
+
+    return get
+
+
+def read_png(path: Path) -> np.ndarray:
+    image = bpy.data.images.load(str(path), check_existing=False)
+    try:
+        image.colorspace_settings.name = "Non-Color"
+        width, height = image.size
+        pixels = np.empty(width * height * 4, np.float32)
+        image.pixels.foreach_get(pixels)
+        return np.round(pixels.reshape(height, width, 4)[::-1, :, 0] * 255).astype(np.uint8)
+    finally:
+        bpy.data.images.remove(image)
+
+
+def read_mesh_ply(path: Path):
+    raw = path.read_bytes()
+    end = raw.index(b"end_header\n") + len(b"end_header\n")
+    header = raw[:end].decode().splitlines()
+    n_verts = int(next(line.split()[-1] for line in header if line.startswith("element vertex")))
+    n_faces = int(next(line.split()[-1] for line in header if line.startswith("element face")))
+    verts = np.frombuffer(raw[end:end + 12 * n_verts], "<f4").reshape(-1, 3).astype(float)
+    faces = np.frombuffer(raw[end + 12 * n_verts:], [("n", "u1"), ("v", "<i4", 3), ("element", "u1"),
+                                                      ("damage", "u1")], n_faces)
+    return verts, faces["v"].astype(int), faces["element"], faces["damage"]
+
+
+@pytest.mark.parametrize("scene", sorted(EXPECTED))
+def test_masks_hold_exactly_the_expected_classes(addon, rendered, scene):
+    from bl_ext.user_default.yingzao.engine import taxonomy  # the installed extension's taxonomy
+
+    out = rendered(scene)
+    manifest = json.loads((out / "manifest.json").read_text())
+    cameras = json.loads((out / "gt" / "cameras.json").read_text())
+    assert len(cameras["images"]) == 3 and len(list((out / "images").glob("*.png"))) == 3
+    seen = set()
+    for entry in cameras["images"]:
+        element = read_png(out / "gt" / entry["element_mask"])
+        damage = read_png(out / "gt" / entry["damage_mask"])
+        assert element.shape == (SIZE[1], SIZE[0]) and damage.shape == element.shape
+        assert damage[element == 0].max() == 0  # no damage on the sky
+        seen |= {taxonomy.ELEMENTS[i].key for i in np.unique(element)}
+        depth = np.load(out / "gt" / entry["depth"])
+        assert depth.shape == element.shape and (depth[element == 0] == 0).all() and (depth[element > 0] > 0).all()
+    must, may = EXPECTED[scene]
+    assert must <= seen <= must | may, f"{scene}: saw {sorted(seen)}"
+    assert set(manifest["element_pixel_share"]) == seen
+    assert sum(manifest["element_pixel_share"].values()) == pytest.approx(1.0, abs=1e-3)
+
+
+def test_wall_damage_regions(rendered):
+    out = rendered("wall")
+    regions = json.loads((out / "gt" / "damage.json").read_text())["regions"]
+    classes = {r["class"] for r in regions}
+    assert classes == {"crack", "spalling", "biological", "weathering"}
+    for region in regions:
+        assert region["area_m2"] > 0
+        x, y, z = region["centroid_m"]
+        assert -2.0 <= x <= 2.0 and -0.01 <= y <= 0.03 and 0.0 <= z <= 2.4  # on the wall's face
+    assert sum(r["class"] == "crack" for r in regions) == 3
+    spalled = [r for r in regions if r["class"] == "spalling"]
+    assert all(0.01 < r["area_m2"] < 0.2 for r in spalled)  # holes of 11-16 cm radius
+
+
+def test_same_seed_same_scene(rendered, tmp_path):
+    first = rendered("wall")
+    again = tmp_path / "again"
+    render(again, "wall")
+    assert (again / "gt" / "mesh.ply").read_bytes() == (first / "gt" / "mesh.ply").read_bytes()
+    for name in ("000_element.png", "002_damage.png"):
+        assert (again / "gt" / "labels" / name).read_bytes() == (first / "gt" / "labels" / name).read_bytes()
+    other = tmp_path / "other"
+    render(other, "wall", seed=1)
+    assert (other / "gt" / "mesh.ply").read_bytes() != (first / "gt" / "mesh.ply").read_bytes()
+
+
+def _ray_triangles(origin, directions, v0, e1, e2):
+    """Nearest hit (distance, triangle) of each ray, Moller-Trumbore, vectorised."""
+    p = np.cross(directions[:, None, :], e2[None])
+    det = np.einsum("tk,rtk->rt", e1, p)
+    ok = np.abs(det) > 1e-12
+    inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
+    s = origin[None, :] - v0
+    u = np.einsum("tk,rtk->rt", s, p) * inv
+    q = np.cross(s, e1)
+    v = np.einsum("rk,tk->rt", directions, q) * inv
+    t = np.einsum("tk,tk->t", e2, q)[None, :] * inv
+    hit = ok & (u >= 0) & (v >= 0) & (u + v <= 1) & (t > 1e-6)
+    t = np.where(hit, t, np.inf)
+    best = t.argmin(axis=1)
+    return t[np.arange(len(t)), best], best
+
+
+@pytest.mark.parametrize("scene", ["bracket", "wall"])
+def test_ground_truth_is_self_consistent(rendered, scene):
+    """Projecting gt/mesh.ply with gt/cameras.json (our own ray caster, not Blender's)
+    reproduces gt/labels and gt/depth."""
+    out = rendered(scene)
+    verts, tris, element, damage = read_mesh_ply(out / "gt" / "mesh.ply")
+    v0, e1, e2 = verts[tris[:, 0]], verts[tris[:, 1]] - verts[tris[:, 0]], verts[tris[:, 2]] - verts[tris[:, 0]]
+    rng = np.random.default_rng(0)
+    agree = total = 0
+    depth_errors = []
+    for entry in json.loads((out / "gt" / "cameras.json").read_text())["images"]:
+        k, pose = np.array(entry["K"]), np.array(entry["cam_from_world"])
+        labels_e = read_png(out / "gt" / entry["element_mask"])
+        labels_d = read_png(out / "gt" / entry["damage_mask"])
+        depth = np.load(out / "gt" / entry["depth"])
+        rows, cols = rng.integers(0, SIZE[1], 150), rng.integers(0, SIZE[0], 150)
+        rays = np.stack([cols + 0.5, rows + 0.5, np.ones(len(rows))], 1) @ np.linalg.inv(k).T
+        rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+        origin = -pose[:3, :3].T @ pose[:3, 3]
+        for start in range(0, len(rays), 25):
+            chunk = slice(start, start + 25)
+            distance, index = _ray_triangles(origin, rays[chunk] @ pose[:3, :3], v0, e1, e2)
+            hit = np.isfinite(distance)
+            want_e = np.where(hit, element[index], 0)
+            want_d = np.where(hit, damage[index], 0)
+            got_e, got_d = labels_e[rows[chunk], cols[chunk]], labels_d[rows[chunk], cols[chunk]]
+            same = (want_e == got_e) & (want_d == got_d)
+            agree += same.sum()
+            total += len(same)
+            both = same & hit
+            depth_errors += list(np.abs(distance[both] * rays[chunk][both, 2] - depth[rows[chunk], cols[chunk]][both]))
+    assert agree / total >= 0.99, f"{agree}/{total} pixels agree"
+    assert np.max(depth_errors) < 1e-3  # metres
+
+
+def test_photos_register_and_the_cameras_are_the_truth(tmp_path):
+    """pycolmap (the engine's SfM) places every photo of a small wall set, and its
+    cameras match gt/cameras.json up to a similarity: the renders are what the ground
+    truth says they are."""
+    out = tmp_path / "wall"
+    render(out, "wall", photos=12, size=(400, 300), samples=4)
+    job = tmp_path / "job"
+    subprocess.run([str(engine_python()), "-m", "engine", "run", "--job", str(job), "--photos", str(out / "images"),
+                    "--until", "sfm", "--json"], cwd=REPO, check=True, capture_output=True)
+    cameras = json.loads(next((job / "sfm").glob("*/cameras.json")).read_text())
+    assert all(c["registered"] for c in cameras["images"]) and len(cameras["images"]) == 12
+    truth = {e["name"]: np.array(e["cam_from_world"]) for e in json.loads((out / "gt" / "cameras.json").read_text())[
+        "images"]}
+    estimated = np.array([-np.array(c["cam_from_world"])[:3, :3].T @ np.array(c["cam_from_world"])[:3, 3]
+                          for c in cameras["images"]])
+    true = np.array([-truth[c["name"]][:3, :3].T @ truth[c["name"]][:3, 3] for c in cameras["images"]])
+    # Similarity alignment (Umeyama), in numpy: the residual is what is left of the pose error.
+    mu_e, mu_t = estimated.mean(0), true.mean(0)
+    u, d, vt = np.linalg.svd((true - mu_t).T @ (estimated - mu_e) / len(true))
+    sign = np.diag([1, 1, np.sign(np.linalg.det(u) * np.linalg.det(vt))])
+    rotation = u @ sign @ vt
+    scale = np.trace(np.diag(d) @ sign) / ((estimated - mu_e) ** 2).sum() * len(true)
+    aligned = scale * (estimated - mu_e) @ rotation.T + mu_t
+    assert np.linalg.norm(aligned - true, axis=1).mean() < 0.02  # metres, photos taken 2.6 m from the wall
+
+
+def test_the_operator_renders_and_adds_a_photo_set(addon, state, tmp_path):
+    from bl_ext.user_default.yingzao.addon import sample_render
+
+    assert bpy.ops.yingzao.sample_add(sample="stele", photos=3, width=96, height=72, samples=1,
+                                      directory=str(tmp_path / "stele")) == {"FINISHED"}
+    started = time.monotonic()
+    while sample_render.drain() is not None and time.monotonic() - started < 120:
+        time.sleep(0.1)
+    job = sample_render.current()
+    assert job.finished and job.returncode == 0, (job.out / "render.log").read_text()[-2000:]
+    assert (job.done, job.total) == (3, 3)
+    (photo_set,) = [s for s in state.photo_sets if s.name == "sample stele"]
+    assert Path(photo_set.path) == tmp_path / "stele" / "images"
+    assert len(list(Path(photo_set.path).glob("*.png"))) == 3
