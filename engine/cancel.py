@@ -14,6 +14,14 @@ import time
 
 from .errors import CancelledRun
 
+_signal_owner: "CancelToken | None" = None  # the token whose handlers this process installed
+
+
+def restore_signal_handlers() -> None:
+    """Put our SIGTERM/SIGINT handlers back after a native library replaced them."""
+    if _signal_owner is not None:
+        _signal_owner.install_signal_handlers()
+
 
 class CancelToken:
     """A flag that long-running work polls between steps."""
@@ -60,10 +68,12 @@ class CancelToken:
         for SIGTERM on import that prints a stack trace and kills the process, so the
         SfM code calls this again before each pycolmap step.
         """
+        global _signal_owner
         if threading.current_thread() is threading.main_thread():
             for signum in (signal.SIGTERM, signal.SIGINT):
                 signal.signal(signum, self._on_signal)
         self.handles_signals = True
+        _signal_owner = self
 
     def _on_signal(self, signum: int, _frame: object) -> None:
         self.set(f"received {signal.Signals(signum).name}")

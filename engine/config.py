@@ -41,6 +41,9 @@ class SfmConfig:
     first_octave: int = _opt(
         0, "SIFT's first octave: 0 starts at the working size (fast), -1 upsamples it first (finer, ~4x slower)"
     )
+    upsample_below_px: int = _opt(
+        1000, "photos whose long side is below this many pixels always start SIFT from the upsampled octave"
+    )
     camera_model: str = _opt("SIMPLE_RADIAL", "COLMAP camera model: SIMPLE_RADIAL, RADIAL or OPENCV")
     share_intrinsics: str = _opt(
         "auto", "one camera for the whole set: auto (when every photo has the same size and camera), yes, no"

@@ -128,22 +128,40 @@ def _ramp(nodes, colours):
 
 
 def textured(name: str, dark, light, *, scale: float = 30.0, detail: float = 5.0, roughness: float = 0.7,
-             stretch=(1.0, 1.0, 1.0), seed: float = 0.0, bump: float = 0.2):
-    """A surface whose colour is high-contrast multi-scale noise between ``dark`` and ``light``."""
+             stretch=(1.0, 1.0, 1.0), seed: float = 0.0, bump: float = 0.2, spots: float = 0.6):
+    """A surface between ``dark`` and ``light``: contrasty multi-scale noise, plus Voronoi
+    spots (grain, pores, paint wear; ``spots`` is their strength) so that SIFT finds
+    corners as well as blobs."""
     material, nodes, links, bsdf = _principled(name)
-    coords = nodes.new("ShaderNodeTexCoord")
+    # World-space coordinates: two blocks of one material must not wear the same
+    # pattern, or SfM matches the wrong block.
+    coords = nodes.new("ShaderNodeNewGeometry")
     mapping = nodes.new("ShaderNodeMapping")
     mapping.inputs["Scale"].default_value = stretch
     mapping.inputs["Location"].default_value = (seed, seed * 0.37, seed * 0.71)
     noise = nodes.new("ShaderNodeTexNoise")
     noise.inputs["Scale"].default_value = scale
     noise.inputs["Detail"].default_value = detail
-    noise.inputs["Roughness"].default_value = 0.65
-    ramp = _ramp(nodes, [(0.3, dark), (0.7, light)])
-    links.new(coords.outputs["Object"], mapping.inputs["Vector"])
+    noise.inputs["Roughness"].default_value = 0.7
+    ramp = _ramp(nodes, [(0.38, dark), (0.62, light)])
+    links.new(coords.outputs["Position"], mapping.inputs["Vector"])
     links.new(mapping.outputs["Vector"], noise.inputs["Vector"])
     links.new(noise.outputs["Fac"], ramp.inputs["Fac"])
-    links.new(ramp.outputs["Color"], bsdf.inputs["Base Color"])
+    colour = ramp.outputs["Color"]
+    if spots:
+        voronoi = nodes.new("ShaderNodeTexVoronoi")
+        voronoi.inputs["Scale"].default_value = scale * 1.5
+        links.new(mapping.outputs["Vector"], voronoi.inputs["Vector"])
+        spot_ramp = _ramp(nodes, [(0.12, (1.0 - spots,) * 3), (0.3, (1.0, 1.0, 1.0))])
+        links.new(voronoi.outputs["Distance"], spot_ramp.inputs["Fac"])
+        multiply = nodes.new("ShaderNodeMix")
+        multiply.data_type = "RGBA"
+        multiply.blend_type = "MULTIPLY"
+        multiply.inputs["Factor"].default_value = 1.0
+        links.new(colour, multiply.inputs["A"])
+        links.new(spot_ramp.outputs["Color"], multiply.inputs["B"])
+        colour = multiply.outputs["Result"]
+    links.new(colour, bsdf.inputs["Base Color"])
     bsdf.inputs["Roughness"].default_value = roughness
     if bump:
         bump_node = nodes.new("ShaderNodeBump")
@@ -156,10 +174,10 @@ def textured(name: str, dark, light, *, scale: float = 30.0, detail: float = 5.0
 def brick(name: str, brick_colour, mortar_colour, *, brick_size=(0.24, 0.053)):
     """Masonry: a brick pattern (metric brick size) with noise-varied bricks, on a wall in the XZ plane."""
     material, nodes, links, bsdf = _principled(name)
-    object_coords = nodes.new("ShaderNodeTexCoord")
+    world = nodes.new("ShaderNodeNewGeometry")
     coords = nodes.new("ShaderNodeMapping")  # the brick texture is 2D in XY: turn the wall's Z into Y
     coords.inputs["Rotation"].default_value = (math.pi / 2, 0.0, 0.0)
-    links.new(object_coords.outputs["Object"], coords.inputs["Vector"])
+    links.new(world.outputs["Position"], coords.inputs["Vector"])
     bricks = nodes.new("ShaderNodeTexBrick")
     bricks.inputs["Scale"].default_value = 1.0
     bricks.inputs["Brick Width"].default_value = brick_size[0]

@@ -49,12 +49,12 @@ def _materials(rng: random.Random) -> dict:
     s = rng.random() * 100
     return {
         "paving": build.textured("paving", (0.22, 0.21, 0.2), (0.62, 0.6, 0.56), scale=8, seed=s),
-        "lacquer": build.textured("lacquer", (0.28, 0.03, 0.02), (0.62, 0.12, 0.06), scale=25, seed=s + 1,
-                                  stretch=(1, 1, 0.15)),
-        "timber_green": build.textured("timber green", (0.02, 0.14, 0.1), (0.2, 0.45, 0.34), scale=22, seed=s + 2),
-        "timber_blue": build.textured("timber blue", (0.02, 0.07, 0.2), (0.25, 0.4, 0.6), scale=22, seed=s + 3),
-        "timber_red": build.textured("timber red", (0.25, 0.06, 0.03), (0.58, 0.25, 0.12), scale=18, seed=s + 4,
-                                     stretch=(0.2, 1, 1)),
+        "lacquer": build.textured("lacquer", (0.2, 0.02, 0.01), (0.7, 0.16, 0.08), scale=40, seed=s + 1,
+                                  stretch=(1, 1, 0.3)),
+        "timber_green": build.textured("timber green", (0.01, 0.1, 0.07), (0.3, 0.6, 0.45), scale=40, seed=s + 2),
+        "timber_blue": build.textured("timber blue", (0.01, 0.05, 0.16), (0.35, 0.5, 0.75), scale=40, seed=s + 3),
+        "timber_red": build.textured("timber red", (0.18, 0.04, 0.02), (0.7, 0.32, 0.15), scale=35, seed=s + 4,
+                                     stretch=(0.3, 1, 1)),
         "brick": build.brick("brick", (0.45, 0.2, 0.13), (0.62, 0.6, 0.55)),
         "brick_core": build.textured("spalled brick", (0.5, 0.3, 0.22), (0.85, 0.65, 0.5), scale=70, seed=s + 5,
                                      bump=0.8),
@@ -69,7 +69,7 @@ def _materials(rng: random.Random) -> dict:
                                stretch=(4, 1, 1)),
         "wood_dark": build.textured("dark wood", (0.08, 0.04, 0.02), (0.3, 0.17, 0.08), scale=20, seed=s + 12,
                                     stretch=(0.3, 1, 1)),
-        "white": build.textured("marker white", (0.92, 0.92, 0.92), (0.95, 0.95, 0.95), scale=1, bump=0),
+        "white": build.textured("marker white", (0.92, 0.92, 0.92), (0.95, 0.95, 0.95), scale=1, bump=0, spots=0),
         "black": build.dark_diffuse("marker black"),
     }
 
@@ -142,7 +142,7 @@ def bracket(collection, rng: random.Random) -> Layout:
         box(f"ang {side}", (1.5, 0.14, 0.14), (side * 0.7, 0, z - 0.2), collection, rotation=(0, side * 0.35, 0),
             element="bracket_set", material=m["timber_red"])
     box("beam", (3.2, 0.32, 0.36), (0, 0, z + 0.18), collection, element="beam", material=m["timber_red"])
-    return Layout("bracket", Rig("orbit", (0.0, 0.0, 2.5), radius=2.6, heights=(1.9, 3.0), lens_mm=30),
+    return Layout("bracket", Rig("orbit", (0.0, 0.0, 2.45), radius=2.4, heights=(2.0, 2.9), lens_mm=28),
                   marker_origin=(0.0, -0.9))
 
 

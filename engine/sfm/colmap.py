@@ -16,8 +16,12 @@ from pathlib import Path
 
 import pycolmap
 
-from ..cancel import CancelToken
+from ..cancel import CancelToken, restore_signal_handlers
 from ..errors import CancelledRun
+
+# Importing pycolmap installs glog's failure handler for SIGTERM (it prints a stack
+# trace and kills the process): take SIGTERM back at once, and again before each call.
+restore_signal_handlers()
 
 Report = Callable[[int, int, str], None]  # (done, total, message)
 

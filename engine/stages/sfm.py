@@ -73,10 +73,14 @@ def reconstruct_set(job: Any, photo_set: dict[str, Any], cfg: SfmConfig, progres
     def report(done: int, total: int, message: str) -> None:
         progress.update(done, total, f"{name}: {message}")
 
+    # Small photos hold too few features at their own scale (measured: a 24-photo
+    # 400x300 sample orbit registers 2 photos from octave 0 and all 24 from octave -1).
+    long_side = max(max(p.width, p.height) for p in priors)
+    first_octave = -1 if long_side < cfg.upsample_below_px else cfg.first_octave
     database = work / "database.db"
     timings: dict[str, float] = {}
     timings["extract"] = colmap.extract(database, image_dir, priors, max_features=cfg.max_features,
-                                        first_octave=cfg.first_octave, camera_model=cfg.camera_model,
+                                        first_octave=first_octave, camera_model=cfg.camera_model,
                                         share=share, cancel=progress.cancel, report=report)
     mode, pairs = colmap.image_pairs(names, exhaustive_max=cfg.exhaustive_max_images,
                                      overlap=cfg.sequential_overlap)

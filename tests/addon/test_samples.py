@@ -165,17 +165,18 @@ def test_ground_truth_is_self_consistent(rendered, scene):
     assert np.max(depth_errors) < 1e-3  # metres
 
 
-def test_photos_register_and_the_cameras_are_the_truth(tmp_path):
-    """pycolmap (the engine's SfM) places every photo of a small wall set, and its
-    cameras match gt/cameras.json up to a similarity: the renders are what the ground
-    truth says they are."""
-    out = tmp_path / "wall"
-    render(out, "wall", photos=12, size=(400, 300), samples=4)
+@pytest.mark.parametrize("scene", ["bracket", "wall"])
+def test_default_sets_register_and_the_cameras_are_the_truth(tmp_path, scene):
+    """The engine's SfM (pycolmap) places every photo of the default 24-photo 400x300
+    bracket and wall sets, and its cameras match gt/cameras.json up to a similarity:
+    the renders are what the ground truth says they are."""
+    out = tmp_path / scene
+    render(out, scene, photos=24, size=(400, 300), samples=8)
     job = tmp_path / "job"
     subprocess.run([str(engine_python()), "-m", "engine", "run", "--job", str(job), "--photos", str(out / "images"),
                     "--until", "sfm", "--json"], cwd=REPO, check=True, capture_output=True)
     cameras = json.loads(next((job / "sfm").glob("*/cameras.json")).read_text())
-    assert all(c["registered"] for c in cameras["images"]) and len(cameras["images"]) == 12
+    assert all(c["registered"] for c in cameras["images"]) and len(cameras["images"]) == 24
     truth = {e["name"]: np.array(e["cam_from_world"]) for e in json.loads((out / "gt" / "cameras.json").read_text())[
         "images"]}
     estimated = np.array([-np.array(c["cam_from_world"])[:3, :3].T @ np.array(c["cam_from_world"])[:3, 3]
@@ -188,7 +189,7 @@ def test_photos_register_and_the_cameras_are_the_truth(tmp_path):
     rotation = u @ sign @ vt
     scale = np.trace(np.diag(d) @ sign) / ((estimated - mu_e) ** 2).sum() * len(true)
     aligned = scale * (estimated - mu_e) @ rotation.T + mu_t
-    assert np.linalg.norm(aligned - true, axis=1).mean() < 0.02  # metres, photos taken 2.6 m from the wall
+    assert np.linalg.norm(aligned - true, axis=1).mean() < 0.02  # metres, photos taken 2.4-2.6 m away
 
 
 def test_the_operator_renders_and_adds_a_photo_set(addon, state, tmp_path):
