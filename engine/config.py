@@ -55,6 +55,9 @@ class SfmConfig:
     min_registered_fraction: float = _opt(0.5, "fail if fewer than this share of a set's photos register")
     marker_dictionary: str = _opt("DICT_4X4_50", "ArUco dictionary of the scale markers (OpenCV name)")
     marker_size_m: float = _opt(0.0, "side length of the ArUco markers in metres; 0: no markers")
+    marker_min_px: float = _opt(
+        20.0, "marker sightings whose shortest edge is below this many pixels are not used (too coarse to measure)"
+    )
     scale_bar_ids: str = _opt("", "two marker ids at a known distance, e.g. '0,1'; empty: no scale bar")
     scale_bar_m: float = _opt(0.0, "distance between the centres of the two scale-bar markers in metres")
     seed: int = _opt(0, "random seed of the mapper, for repeatable results")

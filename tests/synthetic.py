@@ -88,9 +88,12 @@ def render_scene(out: Path, *, views: int = 12, size=(640, 480), focal: float = 
             corners = [(c0, r0), (c0 + side_px, r0), (c0 + side_px, r0 + side_px), (c0, r0 + side_px)]
             scene.markers[marker_id] = np.array([[c / TEXELS_PER_M - FLOOR_HALF, FLOOR_HALF - r / TEXELS_PER_M, 0.0]
                                                  for c, r in corners])
-    width, height = size
-    k = np.array([[focal, 0, width / 2], [0, focal, height / 2], [0, 0, 1.0]])
-    scene.K = k
+    scene.K = np.array([[focal, 0, size[0] / 2], [0, focal, size[1] / 2], [0, 0, 1.0]])
+    # Rendered at twice the size and area-averaged down, like a camera's pixels: point
+    # samples of the fine texture would alias into features that no other view sees.
+    ss = 2
+    width, height = size[0] * ss, size[1] * ss
+    k = np.array([[focal * ss, 0, width / 2], [0, focal * ss, height / 2], [0, 0, 1.0]])
     target = np.array([0.0, 0.3, 0.4])
     u, v = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
     pixels = np.stack([u.ravel(), v.ravel(), np.ones(u.size)], 1)
@@ -121,7 +124,7 @@ def render_scene(out: Path, *, views: int = 12, size=(640, 480), focal: float = 
         cols = (hit[:, 0] + FLOOR_HALF) * TEXELS_PER_M - 0.5
         rows = (WALL_HEIGHT - hit[:, 2]) * TEXELS_PER_M - 0.5
         image[ok] = _sample(wall, cols, rows, (height, width))[ok]
-        picture = image.reshape(height, width)
+        picture = cv2.resize(image.reshape(height, width), size, interpolation=cv2.INTER_AREA)
         if identical:
             picture = picture + rng.normal(0, 1.5, picture.shape)
         picture = np.clip(picture + 0.5, 0, 255).astype(np.uint8)

@@ -37,8 +37,12 @@ class ScaleEstimate:
     note: str = ""
 
 
-def detect_markers(images: dict[str, Path], dictionary: str) -> list[MarkerObservation]:
-    """ArUco markers of ``dictionary`` (an OpenCV name such as DICT_4X4_50) in every image."""
+def detect_markers(images: dict[str, Path], dictionary: str, min_edge_px: float = 0.0) -> list[MarkerObservation]:
+    """ArUco markers of ``dictionary`` (an OpenCV name such as DICT_4X4_50) in every image.
+
+    Sightings whose shortest edge is below ``min_edge_px`` are dropped: measured on
+    rendered scenes, markers seen at 10-15 px triangulate about 2 % too small.
+    """
     import cv2
 
     aruco = cv2.aruco
@@ -58,8 +62,11 @@ def detect_markers(images: dict[str, Path], dictionary: str) -> list[MarkerObser
         if ids is None:
             continue
         for marker_corners, marker_id in zip(corners, ids.ravel()):
+            quad = marker_corners.reshape(4, 2).astype(float)
+            if np.linalg.norm(quad - np.roll(quad, -1, axis=0), axis=1).min() < min_edge_px:
+                continue
             # OpenCV puts pixel centres at integers; COLMAP at half-integers.
-            found.append(MarkerObservation(name, int(marker_id), marker_corners.reshape(4, 2).astype(float) + 0.5))
+            found.append(MarkerObservation(name, int(marker_id), quad + 0.5))
     return found
 
 
@@ -81,7 +88,8 @@ def triangulate_markers(observations: list[MarkerObservation], projections: dict
 
 def scale_from_markers(corners3d: dict[int, np.ndarray], side_m: float) -> ScaleEstimate:
     if not corners3d:
-        return ScaleEstimate("unscaled", note="no marker was seen in two or more registered photos")
+        return ScaleEstimate("unscaled", note="no marker was seen large enough to measure (see marker_min_px) in two "
+                                              "or more registered photos; use bigger markers or photograph them closer")
     per_marker = []
     for corners in corners3d.values():
         edges = np.linalg.norm(corners - np.roll(corners, -1, axis=0), axis=1)

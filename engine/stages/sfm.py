@@ -185,7 +185,7 @@ def metric_scale(cfg: SfmConfig, model: Any, pinholes: dict, undistorted: Path, 
     projections = outputs.projection_matrices(model, pinholes)
     images = {name: undistorted / name for name in projections}
     try:
-        observations = scale.detect_markers(images, cfg.marker_dictionary)
+        observations = scale.detect_markers(images, cfg.marker_dictionary, cfg.marker_min_px)
     except ValueError as exc:
         raise EngineError("SFM_BAD_SCALE", str(exc), "use an OpenCV name such as DICT_4X4_50") from None
     if cfg.scale_bar_ids:

@@ -165,6 +165,35 @@ def test_ground_truth_is_self_consistent(rendered, scene):
     assert np.max(depth_errors) < 1e-3  # metres
 
 
+def read_rgb(path: Path) -> np.ndarray:
+    image = bpy.data.images.load(str(path), check_existing=False)
+    try:
+        width, height = image.size
+        pixels = np.empty(width * height * 4, np.float32)
+        image.pixels.foreach_get(pixels)
+        return pixels.reshape(height, width, 4)[::-1, :, :3]
+    finally:
+        bpy.data.images.remove(image)
+
+
+def test_the_photos_show_what_the_labels_say(rendered):
+    """Where the labels say sky, the rendered photo shows the sky's flat colour, and
+    nowhere else (2 pixels of margin at outlines, for the pixel filter)."""
+    out = rendered("bracket")
+    for entry in json.loads((out / "gt" / "cameras.json").read_text())["images"]:
+        photo = read_rgb(out / "images" / entry["name"])
+        sky = read_png(out / "gt" / entry["element_mask"]) == 0
+        colour = np.median(photo[sky], axis=0)
+        looks_like_sky = np.abs(photo - colour).sum(axis=2) < 0.03
+        near_outline = np.zeros_like(sky)
+        for dy in range(-2, 3):
+            for dx in range(-2, 3):
+                near_outline |= np.roll(sky, (dy, dx), axis=(0, 1)) != sky
+        assert sky.sum() > 1000
+        assert (looks_like_sky[sky & ~near_outline]).mean() > 0.99
+        assert (looks_like_sky[~sky & ~near_outline]).mean() < 0.01
+
+
 @pytest.mark.parametrize("scene", ["bracket", "wall"])
 def test_default_sets_register_and_the_cameras_are_the_truth(tmp_path, scene):
     """The engine's SfM (pycolmap) places every photo of the default 24-photo 400x300

@@ -47,7 +47,8 @@ def test_scale_from_markers_is_within_half_a_percent(tmp_path, marker_scene):
     assert all(c["registered"] for c in cameras["images"]) and len(cameras["images"]) == 12
     assert abs(_scale_error(cameras, marker_scene)) < 0.005
     quality = json.loads((job / "sfm" / "floor" / "sfm.json").read_text())
-    assert quality["scale"]["source"] == "markers" and quality["scale"]["markers"] == [0, 1, 2, 3]
+    used = quality["scale"]["markers"]
+    assert quality["scale"]["source"] == "markers" and len(used) >= 2 and set(used) <= {0, 1, 2, 3}
     assert 0 < quality["scale"]["relative_uncertainty"] < 0.05
     metrics = {m.name: m for m in run.of_type(protocol.Metric)}
     assert metrics["registered"].value == 12 and metrics["reprojection_error"].unit == "px"
