@@ -9,7 +9,6 @@ them into ``scene.yingzao``. Cancel is cooperative with a grace period, then the
 process group is killed; an engine that dies becomes a clear message with a hint.
 """
 
-import os
 import re
 import signal
 import sys
@@ -20,7 +19,7 @@ from pathlib import Path
 import bpy
 
 from ..engine import protocol
-from .process import ManagedProcess
+from .process import ManagedProcess, child_environment
 
 ADDON_PACKAGE = __package__.rpartition(".")[0]  # the extension's package, e.g. bl_ext.user_default.yingzao
 EXTENSION_ROOT = Path(__file__).resolve().parent.parent  # holds engine/
@@ -161,9 +160,7 @@ def start(scene) -> EngineRun:
         job_dir.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise StartRefused(f"Cannot create the job folder {job_dir} ({exc.strerror}); choose another") from None
-    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONHOME", "PYTHONPATH", "PYTHONSTARTUP")}
-    env["PYTHONPATH"] = str(EXTENSION_ROOT)
-    env["PYTHONUNBUFFERED"] = "1"
+    env = child_environment(PYTHONPATH=str(EXTENSION_ROOT), PYTHONUNBUFFERED="1")
     log_path = job_dir / "engine-stderr.log"
     try:
         process = ManagedProcess(build_command(python, job_dir, state), cwd=EXTENSION_ROOT, env=env,

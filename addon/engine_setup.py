@@ -6,7 +6,6 @@ children, so Blender stays responsive; :func:`drain` (timer, or tests) copies th
 last output line into the preferences as progress.
 """
 
-import os
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -14,7 +13,7 @@ from pathlib import Path
 import bpy
 
 from .engine_client import EXTENSION_ROOT, env_python, managed_env_dir, preferences
-from .process import ManagedProcess
+from .process import ManagedProcess, child_environment
 
 OFFLINE_MESSAGE = (
     "Online access is off (Preferences > System > Network). Set up engine downloads the engine's "
@@ -76,11 +75,8 @@ def current() -> Setup | None:
 def _next_step(setup: Setup) -> None:
     argv = setup.steps.pop(0)
     setup.step_index += 1
-    setup.process = ManagedProcess(argv, cwd=setup.env_dir.parent, env=_clean_env(), log_path=setup.log_path)
-
-
-def _clean_env() -> dict[str, str]:
-    return {k: v for k, v in os.environ.items() if k not in ("PYTHONHOME", "PYTHONPATH", "PIP_REQUIRE_VIRTUALENV")}
+    setup.process = ManagedProcess(argv, cwd=setup.env_dir.parent, env=child_environment(),
+                                   log_path=setup.log_path)
 
 
 def drain() -> float | None:

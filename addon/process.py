@@ -16,6 +16,14 @@ from collections.abc import Sequence
 from pathlib import Path
 
 
+def child_environment(**extra: str) -> dict[str, str]:
+    """This process's environment for a child Python: without Blender's Python settings."""
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("PYTHONHOME", "PYTHONPATH", "PYTHONSTARTUP", "PIP_REQUIRE_VIRTUALENV")}
+    env.update(extra)
+    return env
+
+
 class ManagedProcess:
     """One child process with its stdout lines queued for the main thread."""
 

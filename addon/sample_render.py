@@ -14,7 +14,7 @@ from pathlib import Path
 import bpy
 
 from .engine_client import ADDON_PACKAGE, EXTENSION_ROOT
-from .process import ManagedProcess
+from .process import ManagedProcess, child_environment
 from .samples import LAUNCH_CODE
 
 PROGRESS_PREFIX = "YZ_PROGRESS "
@@ -62,17 +62,11 @@ def start(scene, sample: str, *, photos: int, size: tuple[int, int], samples: in
     out.mkdir(parents=True, exist_ok=True)
     args = ["--scene", sample, "--out", str(out), "--photos", str(photos), "--size", f"{size[0]}x{size[1]}",
             "--samples", str(samples), "--seed", str(seed), "--marker-size-m", str(marker_size_m)]
-    process = ManagedProcess(command(args), cwd=out, env=_env(), log_path=out / "render.log")
+    process = ManagedProcess(command(args), cwd=out, env=child_environment(), log_path=out / "render.log")
     _job = SampleJob(scene.name, sample, out, process, total=photos)
     if not bpy.app.timers.is_registered(_timer):
         bpy.app.timers.register(_timer, first_interval=0.5, persistent=True)
     return _job
-
-
-def _env() -> dict[str, str]:
-    import os
-
-    return {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "PYTHONHOME")}
 
 
 def is_running() -> bool:

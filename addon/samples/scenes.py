@@ -7,7 +7,7 @@ facade, as a surveyor would take them) and what the scene holds.
 
 import math
 import random
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import bpy
 from mathutils import Matrix, Vector
@@ -41,7 +41,6 @@ class Rig:
 class Layout:
     name: str
     rig: Rig
-    damage_regions: list = field(default_factory=list)  # filled by builders that place damage
     marker_origin: tuple[float, float] = (0.0, -1.2)  # where the optional markers lie on the ground
 
 
@@ -158,7 +157,6 @@ def wall(collection, rng: random.Random) -> Layout:
         material=m["brick"])
     box("coping", (width + 0.1, 0.6, 0.12), (0, 0.25, height + 0.06), collection, element="roof", material=m["roof"])
     mesh = face.data
-    regions = []
 
     def blob(cx, cz, radius):
         lobes = [rng.uniform(0.7, 1.3) for _ in range(5)]
@@ -195,7 +193,6 @@ def wall(collection, rng: random.Random) -> Layout:
                 hit, rel = inside(v.co.x, v.co.z)
                 if hit:
                     v.co.y += 0.02 * (1 - rel**2)
-        regions.append({"class": key, "object": face.name, "faces": faces})
     mesh.polygons.foreach_set("material_index", materials)
     for k in range(3):
         x, z = rng.uniform(-1.6, 1.6), rng.uniform(1.2, 2.2)
@@ -204,11 +201,10 @@ def wall(collection, rng: random.Random) -> Layout:
             points.append((x, -0.001, z))
             x += rng.uniform(-0.04, 0.04)
             z -= rng.uniform(0.04, 0.07)
-        crack = ribbon(f"crack {k}", points, 0.006, (0, -1, 0), collection, element="wall", damage="crack",
-                       material=m["crack"])
-        regions.append({"class": "crack", "object": crack.name, "faces": list(range(len(crack.data.polygons)))})
+        ribbon(f"crack {k}", points, 0.006, (0, -1, 0), collection, element="wall", damage="crack",
+               material=m["crack"])
     return Layout("wall", Rig("sweep", (0.0, 0.0, 1.2), heights=(1.0, 1.9), sweep_from=(-2.0, 2.0), sweep_y=-2.6,
-                              lens_mm=24), damage_regions=regions, marker_origin=(0.0, -0.9))
+                              lens_mm=24), marker_origin=(0.0, -0.9))
 
 
 def stele(collection, rng: random.Random) -> Layout:

@@ -219,10 +219,11 @@ def unregistered_reasons(database: Path, image_dir: Path, names: list[str], best
         gray = cv2.imread(str(image_dir / name), cv2.IMREAD_GRAYSCALE)
         return float(cv2.Laplacian(gray, cv2.CV_64F).var()) if gray is not None else 0.0
 
-    reference = float(np.median([sharpness(n) for n in names])) or 1.0
+    measured = {name: sharpness(name) for name in names}
+    reference = float(np.median(list(measured.values()))) or 1.0
     reasons = {}
     for name in missing:
-        blur = sharpness(name)
+        blur = measured[name]
         if blur < 0.35 * reference:
             reasons[name] = f"blurred (sharpness {blur:.0f}, the set's median is {reference:.0f})"
         elif matches.get(name, 0) < 100:
