@@ -1,0 +1,246 @@
+"""One photo set as the field sees it: views (photo, pinhole camera, near/far) in the
+unit box, optional label masks, and random ray batches across all training photos."""
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+import torch
+
+from .render import Rays
+
+IGNORE = 255  # label value of pixels without a label
+
+
+@dataclass
+class View:
+    name: str
+    image: np.ndarray  # [H, W, 3] uint8
+    K: np.ndarray  # [3, 3] pinhole intrinsics of ``image``
+    rotation: np.ndarray  # [3, 3] cam_from_unit rotation (OpenCV axes: x right, y down, z forward)
+    center: np.ndarray  # [3] camera centre in the unit frame
+    near: float  # z-depth range in unit-frame lengths
+    far: float
+    element: Optional[np.ndarray] = None  # [H, W] uint8 taxonomy ids, IGNORE where unknown
+    damage: Optional[np.ndarray] = None
+
+    @property
+    def size(self) -> tuple[int, int]:
+        return self.image.shape[1], self.image.shape[0]
+
+    def camera_dict(self) -> dict:
+        width, height = self.size
+        return {"K": self.K, "rotation": self.rotation, "center": self.center, "width": width, "height": height,
+                "near": self.near, "far": self.far}
+
+
+def pixel_rays(view: View, u: np.ndarray, v: np.ndarray, intrinsics: Optional[np.ndarray] = None) -> Rays:
+    """Rays through pixel centres (u + 0.5, v + 0.5) of ``view`` (or of ``intrinsics`` instead of its K)."""
+    k = view.K if intrinsics is None else intrinsics
+    cam = np.stack([(u + 0.5 - k[0, 2]) / k[0, 0], (v + 0.5 - k[1, 2]) / k[1, 1], np.ones_like(u, float)], -1)
+    length = np.linalg.norm(cam, axis=-1)
+    directions = (cam / length[:, None]) @ view.rotation  # R^T d for row vectors
+    origins = np.broadcast_to(view.center, directions.shape)
+    # near/far are z-depths; along a unit direction the distance is z * |(x, y, 1)|.
+    return Rays(torch.as_tensor(np.ascontiguousarray(origins), dtype=torch.float32),
+                torch.as_tensor(directions, dtype=torch.float32),
+                torch.as_tensor(view.near * length, dtype=torch.float32),
+                torch.as_tensor(view.far * length, dtype=torch.float32))
+
+
+@dataclass
+class Batch:
+    rays: Rays
+    rgb: torch.Tensor  # [N, 3] in [0, 1]
+    element: Optional[torch.Tensor] = None  # [N] long, IGNORE where unknown
+    damage: Optional[torch.Tensor] = None
+
+
+@dataclass
+class PhotoSet:
+    """Views of one set; ``eval_views`` are held out of training."""
+
+    views: list[View]
+    eval_views: list[int] = field(default_factory=list)
+    points: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # sparse points, unit frame
+    scene_from_unit: np.ndarray = field(default_factory=lambda: np.eye(4))
+
+    def __post_init__(self) -> None:
+        held = set(self.eval_views)
+        self.train_views = [i for i in range(len(self.views)) if i not in held]
+        if not self.train_views:
+            raise ValueError("no photos left to train on")
+        sizes = [self.views[i].image.shape[0] * self.views[i].image.shape[1] for i in self.train_views]
+        self._offsets = np.concatenate([[0], np.cumsum(sizes)])
+        self._pixels = torch.from_numpy(np.concatenate(
+            [self.views[i].image.reshape(-1, 3) for i in self.train_views]))
+        self.has_labels = any(self.views[i].element is not None for i in self.train_views)
+        self.has_damage = any(self.views[i].damage is not None for i in self.train_views)
+        self._element = self._labels("element") if self.has_labels else None
+        self._damage = self._labels("damage") if self.has_damage else None
+
+    def _labels(self, kind: str) -> torch.Tensor:
+        parts = []
+        for i in self.train_views:
+            view = self.views[i]
+            mask = getattr(view, kind)
+            parts.append(mask.reshape(-1) if mask is not None
+                         else np.full(view.image.shape[0] * view.image.shape[1], IGNORE, np.uint8))
+        return torch.from_numpy(np.concatenate(parts))
+
+    @property
+    def train_pixel_count(self) -> int:
+        return int(self._offsets[-1])
+
+    def sample(self, n: int, generator: torch.Generator) -> Batch:
+        """n rays drawn uniformly from every pixel of every training photo."""
+        flat = torch.randint(0, self.train_pixel_count, (n,), generator=generator)
+        return self.batch(flat)
+
+    def batch(self, flat: torch.Tensor) -> Batch:
+        """The rays and targets of training pixels ``flat`` (indices into all training pixels)."""
+        flat_np = flat.numpy()
+        which = np.searchsorted(self._offsets, flat_np, side="right") - 1
+        local = flat_np - self._offsets[which]
+        n = len(flat_np)
+        origins, directions = torch.empty(n, 3), torch.empty(n, 3)
+        near, far = torch.empty(n), torch.empty(n)
+        for slot in np.unique(which):
+            rows = torch.from_numpy(np.nonzero(which == slot)[0])
+            view = self.views[self.train_views[slot]]
+            pick = local[rows.numpy()]
+            width = view.image.shape[1]
+            rays = pixel_rays(view, (pick % width).astype(float), (pick // width).astype(float))
+            origins[rows], directions[rows], near[rows], far[rows] = (rays.origins, rays.directions, rays.near,
+                                                                      rays.far)
+        rgb = self._pixels[flat].float() / 255.0
+        element = self._element[flat].long() if self._element is not None else None
+        damage = self._damage[flat].long() if self._damage is not None else None
+        return Batch(Rays(origins, directions, near, far), rgb, element, damage)
+
+    def image_rays(self, index: int, scale: float = 1.0) -> tuple[Rays, tuple[int, int], np.ndarray]:
+        """(rays of every pixel, (width, height), the photo) of view ``index`` at ``scale`` of its size."""
+        view = self.views[index]
+        width, height = view.size
+        w, h = max(1, int(round(width * scale))), max(1, int(round(height * scale)))
+        k = view.K.copy()
+        k[0] *= w / width
+        k[1] *= h / height
+        v, u = np.mgrid[0:h, 0:w]
+        rays = pixel_rays(view, u.ravel().astype(float), v.ravel().astype(float), k)
+        image = view.image
+        if (w, h) != (width, height):
+            import cv2
+
+            image = cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA)
+        return rays, (w, h), image
+
+
+def holdout(count: int, every: int) -> list[int]:
+    """Indices held out for evaluation: one photo in ``every`` (the middle one of each run), none if every < 2."""
+    if every < 2 or count < 3:
+        return []
+    return [i for i in range(count) if i % every == every // 2]
+
+
+def load_sfm_set(set_dir: Path, *, eval_every: int = 8, labels: Optional[Path] = None,
+                 source_names: Optional[dict[str, str]] = None) -> PhotoSet:
+    """The photo set the sfm stage left in ``set_dir`` (cameras.json, undistorted images, points.ply).
+
+    ``labels``: a folder with ``<photo stem>_element.png`` (and optionally
+    ``<photo stem>_damage.png``) index masks in taxonomy ids, at the photos' original
+    size; ``source_names`` maps working image names to the user's file names for that match.
+    """
+    import cv2
+
+    from ..sfm.outputs import read_points_ply
+
+    cameras = json.loads((set_dir / "cameras.json").read_text(encoding="utf-8"))
+    unit_from_scene = np.array(cameras["unit_from_scene"])
+    scale = float(np.cbrt(np.linalg.det(unit_from_scene[:3, :3])))
+    views = []
+    for entry in cameras["images"]:
+        if not entry.get("registered"):
+            continue
+        bgr = cv2.imread(str(set_dir / entry["file"]), cv2.IMREAD_COLOR)
+        if bgr is None:
+            raise ValueError(f"cannot read {set_dir / entry['file']}")
+        pose = np.array(entry["cam_from_world"])
+        center = unit_from_scene[:3, :3] @ np.array(entry["center"]) + unit_from_scene[:3, 3]
+        view = View(entry["name"], cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), np.array(entry["K"]), pose[:3, :3],
+                    center, entry["near"] * scale, entry["far"] * scale)
+        if labels is not None:
+            stem = Path((source_names or {}).get(entry["name"], entry["name"])).stem
+            view.element = read_label_mask(labels / f"{stem}_element.png", entry)
+            view.damage = read_label_mask(labels / f"{stem}_damage.png", entry)
+        views.append(view)
+    points = np.zeros((0, 3))
+    if (set_dir / "points.ply").is_file():
+        xyz = read_points_ply(set_dir / "points.ply")["xyz"]
+        points = xyz @ unit_from_scene[:3, :3].T + unit_from_scene[:3, 3]
+    return PhotoSet(views, holdout(len(views), eval_every), points, np.array(cameras["scene_from_unit"]))
+
+
+def read_label_mask(path: Path, entry: dict) -> Optional[np.ndarray]:
+    """An index mask for one photo, warped like its photo: resized to the working size
+    and undistorted to the pinhole camera (nearest neighbour, so ids stay ids)."""
+    import cv2
+
+    if not path.is_file():
+        return None
+    mask = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if mask is None or mask.ndim != 2:
+        raise ValueError(f"{path} is not a single-channel index mask (8-bit PNG of taxonomy ids)")
+    distortion = entry["distortion"]
+    mask = cv2.resize(mask, (distortion["width"], distortion["height"]), interpolation=cv2.INTER_NEAREST)
+    import pycolmap
+
+    camera = pycolmap.Camera(model=distortion["model"], width=distortion["width"], height=distortion["height"],
+                             params=distortion["params"])
+    k = np.array(entry["K"])
+    v, u = np.mgrid[0:entry["height"], 0:entry["width"]]
+    cam = np.stack([(u.ravel() + 0.5 - k[0, 2]) / k[0, 0], (v.ravel() + 0.5 - k[1, 2]) / k[1, 1],
+                    np.ones(u.size)], 1)
+    source = camera.img_from_cam(cam, check_cheirality=False) if hasattr(camera, "img_from_cam") else None
+    map_x = (source[:, 0] - 0.5).reshape(entry["height"], entry["width"]).astype(np.float32)
+    map_y = (source[:, 1] - 0.5).reshape(entry["height"], entry["width"]).astype(np.float32)
+    return cv2.remap(mask.astype(np.uint8), map_x, map_y, interpolation=cv2.INTER_NEAREST,
+                     borderMode=cv2.BORDER_CONSTANT, borderValue=IGNORE)
+
+
+def load_sample_scene(scene_dir: Path, *, eval_every: int = 7, labels: bool = True) -> PhotoSet:
+    """A rendered sample scene (addon/samples) with its ground-truth cameras: the field on
+    exact poses, for benchmarks that measure the field apart from the SfM. The unit box is
+    the robust box of the ground-truth mesh's vertices, as the sfm stage would make it
+    from sparse points."""
+    import cv2
+
+    from ..geometry import unit_box_normalisation
+
+    gt = scene_dir / "gt"
+    cameras = json.loads((gt / "cameras.json").read_text(encoding="utf-8"))
+    raw = (gt / "mesh.ply").read_bytes()
+    end = raw.index(b"end_header\n") + len(b"end_header\n")
+    count = int(next(line.split()[-1] for line in raw[:end].decode().splitlines()
+                     if line.startswith("element vertex")))
+    vertices = np.frombuffer(raw[end:end + 12 * count], "<f4").reshape(count, 3).astype(float)
+    unit = unit_box_normalisation(vertices).matrix()
+    scale = float(np.cbrt(np.linalg.det(unit[:3, :3])))
+    views = []
+    for entry in cameras["images"]:
+        pose = np.array(entry["cam_from_world"])
+        center_world = -pose[:3, :3].T @ pose[:3, 3]
+        depth = np.load(gt / entry["depth"]) if entry.get("depth") else None
+        finite = depth[np.isfinite(depth) & (depth > 0)] if depth is not None else np.zeros(0)
+        near, far = (float(finite.min()) * 0.8, float(finite.max()) * 1.25) if len(finite) else (0.1, 100.0)
+        bgr = cv2.imread(str(scene_dir / "images" / entry["name"]), cv2.IMREAD_COLOR)
+        view = View(entry["name"], cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), np.array(entry["K"]), pose[:3, :3],
+                    unit[:3, :3] @ center_world + unit[:3, 3], near * scale, far * scale)
+        if labels:
+            view.element = cv2.imread(str(gt / entry["element_mask"]), cv2.IMREAD_UNCHANGED)
+            view.damage = cv2.imread(str(gt / entry["damage_mask"]), cv2.IMREAD_UNCHANGED)
+        views.append(view)
+    points = vertices @ unit[:3, :3].T + unit[:3, 3]
+    return PhotoSet(views, holdout(len(views), eval_every), points, np.linalg.inv(unit))

@@ -1,0 +1,204 @@
+"""Training one field on one photo set: the loop, the schedule, evaluation, checkpoints.
+
+Loss (paper Eq. 5-7, Semantic-NeRF): MSE of the coarse and of the fine render, plus
+``s3im_weight`` times S3IM of the fine render, plus ``semantic_weight`` times the
+soft-label cross-entropy of the coarse and fine semantic renders (elements and
+damage) where the photo has labels.
+"""
+
+import math
+import os
+import time
+from pathlib import Path
+from typing import Any, Optional
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from .. import taxonomy
+from ..config import FieldConfig
+from .data import IGNORE, PhotoSet
+from .losses import distortion, psnr, s3im, soft_cross_entropy, ssim
+from .model import FieldSpec, build_field
+from .occupancy import OccupancyGrid
+from .render import Rays, Sampling, render_chunked, render_rays
+
+
+def field_spec(cfg: FieldConfig) -> FieldSpec:
+    return FieldSpec(kind=cfg.kind, levels=cfg.levels, channels=cfg.channels,
+                     finest_resolution=cfg.finest_resolution, hidden=cfg.hidden,
+                     n_elements=len(taxonomy.ELEMENTS), n_damages=len(taxonomy.DAMAGES))
+
+
+def sampling_of(cfg: FieldConfig) -> Sampling:
+    return Sampling(cfg.n_coarse, cfg.n_fine, shared_field=cfg.kind == "grid")
+
+
+class Trainer:
+    def __init__(self, data: PhotoSet, settings: FieldConfig, device: str | torch.device = "cpu") -> None:
+        self.data, self.settings = data, settings
+        self.device = torch.device(device)
+        torch.manual_seed(settings.seed)
+        spec = field_spec(settings)
+        self.coarse = build_field(spec).to(self.device)
+        self.fine = self.coarse if settings.kind == "grid" else build_field(spec).to(self.device)
+        self.sampling = sampling_of(settings)
+        self.generator = torch.Generator().manual_seed(settings.seed)
+        self.step = 0
+        self.elapsed = 0.0  # training seconds so far, across resumes
+        params = list({id(p): p for m in (self.coarse, self.fine) for p in m.parameters()}.values())
+        grid = [p for p in params if p.dim() == 5]
+        other = [p for p in params if p.dim() != 5]
+        groups = [{"params": other, "weight_decay": settings.weight_decay}]
+        if grid:
+            groups.append({"params": grid, "weight_decay": 0.0})
+        optimizer = {"adam": torch.optim.Adam, "adamw": torch.optim.AdamW}.get(settings.optimizer)
+        if optimizer is None:
+            raise ValueError(f"unknown optimizer {settings.optimizer!r}: use adam or adamw")
+        eps = 1e-15 if settings.kind == "grid" else 1e-8  # tiny eps: rarely touched grid cells still move
+        self.optimizer = optimizer(groups, lr=settings.lr, betas=(0.9, 0.99), eps=eps)
+        self.occupancy: Optional[OccupancyGrid] = None
+        if settings.occupancy_resolution > 0:
+            self.occupancy = OccupancyGrid(settings.occupancy_resolution, self.device)
+            cameras = [self.data.views[i].camera_dict() for i in self.data.train_views]
+            self.occupancy.seed(torch.as_tensor(self.data.points, dtype=torch.float32), cameras)
+        self.autocast = settings.mixed_precision and self.device.type == "cuda" and torch.cuda.is_bf16_supported()
+
+    # -- training ---------------------------------------------------------------------------------
+
+    def learning_rate(self, progress: float) -> float:
+        """Exponential decay from lr to lr * lr_final_ratio over the run (NeRF's schedule), with a
+        short warm-up for the grid field."""
+        s = self.settings
+        ramp = max(1, min(50, s.steps // 20))
+        warmup = min(1.0, (self.step + 1) / ramp) if s.kind == "grid" else 1.0
+        return s.lr * warmup * s.lr_final_ratio ** min(1.0, progress)
+
+    def train_step(self, progress: Optional[float] = None) -> dict[str, float]:
+        s = self.settings
+        started = time.monotonic()
+        fraction = self.step / max(1, s.steps) if progress is None else progress
+        for group in self.optimizer.param_groups:
+            group["lr"] = self.learning_rate(fraction)
+        batch = self.data.sample(s.batch_rays, self.generator)
+        rays = batch.rays.to(self.device)
+        target = batch.rgb.to(self.device)
+        semantic = self.data.has_labels and s.semantic_weight > 0
+        with torch.autocast("cuda", dtype=torch.bfloat16, enabled=self.autocast):
+            out = render_rays(self.coarse, self.fine, rays, self.sampling, occupied=self.occupancy, jitter=True,
+                              semantic=semantic)
+        coarse, fine = out["coarse"], out["fine"]
+        mse_c = F.mse_loss(coarse["rgb"].float(), target)
+        mse_f = F.mse_loss(fine["rgb"].float(), target)
+        loss = mse_c + mse_f  # Eq. 5
+        terms = {"mse_coarse": float(mse_c.detach()), "mse_fine": float(mse_f.detach())}
+        if s.distortion_weight > 0:
+            term = distortion(fine["weights"], out["t"], out["far"])
+            loss = loss + s.distortion_weight * term
+            terms["distortion"] = float(term.detach())
+        if s.s3im_weight > 0:
+            term = s3im(fine["rgb"].float(), target, kernel=s.s3im_kernel, stride=s.s3im_stride,
+                        repeats=s.s3im_repeats, patch_height=s.s3im_patch_height, generator=self.generator)
+            loss = loss + s.s3im_weight * term
+            terms["s3im"] = float(term.detach())
+        if semantic:
+            term = self._semantic_loss(coarse, batch) + self._semantic_loss(fine, batch)
+            loss = loss + s.semantic_weight * term
+            terms["semantic"] = float(term.detach())
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        self.optimizer.step()
+        self.step += 1
+        if self.occupancy is not None and self.step >= s.occupancy_warmup and self.step % s.occupancy_every == 0:
+            terms["occupied"] = self.occupancy.update(self._density)
+        self.elapsed += time.monotonic() - started
+        terms.update(loss=float(loss.detach()), psnr=psnr(mse_f.detach()),
+                     samples_per_ray=float(out["samples"]["per_ray"]))
+        return terms
+
+    def _density(self, x: torch.Tensor) -> torch.Tensor:
+        with torch.autocast("cuda", dtype=torch.bfloat16, enabled=self.autocast):
+            return self.fine.density(x)
+
+    def _semantic_loss(self, render: dict[str, torch.Tensor], batch: Any) -> torch.Tensor:
+        logits = render["semantic"].float()
+        n_el = len(taxonomy.ELEMENTS)
+        total = logits.new_zeros(())
+        for labels, part, count in ((batch.element, logits[:, :n_el], n_el),
+                                    (batch.damage, logits[:, n_el:], len(taxonomy.DAMAGES))):
+            if labels is None:
+                continue
+            labels = labels.to(self.device)
+            valid = labels != IGNORE
+            target = F.one_hot(labels.clamp(max=count - 1), count).float()
+            total = total + soft_cross_entropy(part, target, valid)
+        return total
+
+    # -- rendering and evaluation -----------------------------------------------------------------
+
+    def render(self, rays: Rays, chunk: int = 8192) -> dict[str, torch.Tensor]:
+        was = self.coarse.training
+        self.coarse.eval()
+        self.fine.eval()
+        with torch.autocast("cuda", dtype=torch.bfloat16, enabled=self.autocast):
+            out = render_chunked(self.coarse, self.fine, rays.to(self.device), self.sampling,
+                                 occupied=self.occupancy, chunk=chunk, semantic=True)
+        self.coarse.train(was)
+        self.fine.train(was)
+        return {k: v.cpu() for k, v in out.items()}
+
+    def render_view(self, index: int, scale: float = 1.0) -> dict[str, Any]:
+        rays, (w, h), image = self.data.image_rays(index, scale)
+        out = self.render(rays)
+        result = {"rgb": out["rgb"].reshape(h, w, 3).clamp(0, 1).numpy(), "depth": out["depth"].reshape(h, w).numpy(),
+                  "opacity": out["opacity"].reshape(h, w).numpy(), "target": image}
+        if "semantic" in out:
+            result["semantic"] = out["semantic"].reshape(h, w, -1).numpy()
+        return result
+
+    def evaluate(self, views: Optional[list[int]] = None, scale: float = 1.0) -> dict[str, Any]:
+        """PSNR and SSIM of the held-out views (or ``views``) rendered at ``scale`` of their size."""
+        views = self.data.eval_views if views is None else views
+        rows = []
+        for index in views:
+            r = self.render_view(index, scale)
+            pred = torch.from_numpy(r["rgb"]).float()
+            truth = torch.from_numpy(r["target"]).float() / 255.0
+            mse = float(((pred - truth) ** 2).mean())
+            value = float(ssim(pred.permute(2, 0, 1)[None], truth.permute(2, 0, 1)[None]))
+            rows.append({"view": self.data.views[index].name, "psnr": psnr(mse), "ssim": value, "render": r})
+        summary = {"psnr": float(np.mean([r["psnr"] for r in rows])) if rows else math.nan,
+                   "ssim": float(np.mean([r["ssim"] for r in rows])) if rows else math.nan, "views": rows}
+        return summary
+
+    # -- checkpoints ------------------------------------------------------------------------------
+
+    def state_dict(self) -> dict[str, Any]:
+        state = {"step": self.step, "elapsed": self.elapsed, "coarse": self.coarse.state_dict(),
+                 "optimizer": self.optimizer.state_dict(), "generator": self.generator.get_state(),
+                 "torch_rng": torch.get_rng_state()}
+        if self.fine is not self.coarse:
+            state["fine"] = self.fine.state_dict()
+        if self.occupancy is not None:
+            state["occupancy"] = self.occupancy.state_dict()
+        return state
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.step, self.elapsed = int(state["step"]), float(state["elapsed"])
+        self.coarse.load_state_dict(state["coarse"])
+        if "fine" in state:
+            self.fine.load_state_dict(state["fine"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.generator.set_state(state["generator"])
+        torch.set_rng_state(state["torch_rng"])
+        if self.occupancy is not None and "occupancy" in state:
+            self.occupancy.load_state_dict(state["occupancy"])
+
+    def save_checkpoint(self, path: Path) -> None:
+        temporary = path.with_suffix(".tmp")
+        torch.save(self.state_dict(), temporary)
+        os.replace(temporary, path)
+
+    def load_checkpoint(self, path: Path) -> None:
+        self.load_state_dict(torch.load(path, map_location=self.device, weights_only=True))
