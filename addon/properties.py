@@ -28,6 +28,7 @@ RUN_UNTIL_ITEMS = [
     ("all", "Everything", "Run every stage, up to the imported model"),
     ("ingest", "Photos Only", "Stop after reading and checking the photos"),
     ("sfm", "Cameras", "Stop after structure-from-motion, to check the cameras and the scale first"),
+    ("field", "Field", "Stop after training the radiance field, to check its held-out renders first"),
 ]
 SCALE_ITEMS = [
     ("NONE", "Unscaled", "No markers: measurements are in model units"),

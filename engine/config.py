@@ -64,20 +64,62 @@ class SfmConfig:
 
 
 @dataclass
+class FieldConfig:
+    """The INeRF field: a radiance field with a semantic head, trained per photo set."""
+
+    kind: str = _opt("grid", "field: grid (multiresolution grid, fast) or frequency (the paper's vanilla NeRF MLP)")
+    steps: int = _opt(1000, "training steps")
+    batch_rays: int = _opt(2048, "rays per step, drawn at random from every training photo")
+    lr: float = _opt(1e-2, "peak learning rate (5e-4 suits the frequency field)")
+    lr_final_ratio: float = _opt(0.03, "the learning rate decays exponentially to this share of the peak")
+    optimizer: str = _opt("adam", "adam or adamw")
+    weight_decay: float = _opt(1e-6, "weight decay of the MLPs (not of the grid)")
+    levels: int = _opt(4, "grid field: resolution levels")
+    channels: int = _opt(4, "grid field: features per level")
+    finest_resolution: int = _opt(128, "grid field: cells along each axis of the finest level")
+    hidden: int = _opt(64, "grid field: width of the small MLPs")
+    n_coarse: int = _opt(32, "stratified samples per ray (coarse pass)")
+    n_fine: int = _opt(32, "importance samples per ray placed from the coarse weights (fine pass)")
+    occupancy_resolution: int = _opt(64, "cells along each axis of the occupancy grid; 0 turns skipping off")
+    occupancy_every: int = _opt(16, "refresh the occupancy grid from the field every this many steps")
+    occupancy_warmup: int = _opt(48, "steps before the first refresh")
+    s3im_weight: float = _opt(1.0, "weight eta of the S3IM loss (paper Eq. 7); 0 turns it off")
+    s3im_kernel: int = _opt(4, "S3IM: SSIM window size")
+    s3im_stride: int = _opt(4, "S3IM: SSIM window stride")
+    s3im_repeats: int = _opt(10, "S3IM: virtual patches per step (the first in batch order, then permutations)")
+    s3im_patch_height: int = _opt(64, "S3IM: rows of a virtual patch (columns: batch_rays / rows)")
+    distortion_weight: float = _opt(0.1, "weight of mip-NeRF 360's distortion loss (against fog and floaters)")
+    semantic_weight: float = _opt(0.04, "weight of the semantic cross-entropy (Semantic-NeRF's 0.04)")
+    labels: str = _opt("", "folder of label masks <photo>_element.png / <photo>_damage.png (taxonomy ids), "
+                       "or with one subfolder per photo set; empty: no labels")
+    eval_every: int = _opt(8, "hold out one photo in this many for evaluation (0: train on all)")
+    eval_scale: float = _opt(0.5, "held-out photos are rendered at this share of their size for PSNR/SSIM")
+    checkpoint_every: int = _opt(200, "save a checkpoint every this many steps (a cancel always saves one)")
+    mixed_precision: bool = _opt(True, "bfloat16 autocast on CUDA GPUs that support it")
+    seed: int = _opt(0, "random seed")
+
+
+@dataclass
 class JobConfig:
     """Every stage's configuration; one attribute per stage, named like the stage."""
 
     ingest: IngestConfig = field(default_factory=IngestConfig)
     sfm: SfmConfig = field(default_factory=SfmConfig)
+    field: FieldConfig = field(default_factory=FieldConfig)
 
 
 # Overrides per preset, as {stage: {field: value}} over the dataclass defaults.
 PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     # A laptop CPU: small working images, minutes not hours.
-    "draft": {"ingest": {"max_side": 1024}, "sfm": {"max_features": 4096}},
-    "standard": {"ingest": {"max_side": 1600}, "sfm": {"max_features": 8192}},
+    "draft": {"ingest": {"max_side": 1024}, "sfm": {"max_features": 4096},
+              "field": {"steps": 1000, "batch_rays": 2048}},
+    "standard": {"ingest": {"max_side": 1600}, "sfm": {"max_features": 8192},
+                 "field": {"steps": 5000, "batch_rays": 4096, "levels": 6, "finest_resolution": 256,
+                           "n_coarse": 48, "n_fine": 48}},
     # A GPU machine: full detail.
-    "high": {"ingest": {"max_side": 3200}, "sfm": {"max_features": 16384, "first_octave": -1}},
+    "high": {"ingest": {"max_side": 3200}, "sfm": {"max_features": 16384, "first_octave": -1},
+             "field": {"steps": 20000, "batch_rays": 8192, "levels": 8, "channels": 2, "finest_resolution": 512,
+                       "n_coarse": 64, "n_fine": 64, "occupancy_resolution": 128}},
 }
 DEFAULT_PRESET = "draft"
 DEVICES = ("auto", "cpu", "cuda")

@@ -9,7 +9,7 @@ summary for the stage record).
 
 from types import ModuleType
 
-from . import ingest, sfm
+from . import field, ingest, sfm
 
-PIPELINE: tuple[ModuleType, ...] = (ingest, sfm)
+PIPELINE: tuple[ModuleType, ...] = (ingest, sfm, field)
 BY_NAME: dict[str, ModuleType] = {stage.NAME: stage for stage in PIPELINE}

@@ -17,6 +17,7 @@ def _add_set(path: Path, name: str = "") -> None:
 
 def test_start_runs_the_engine_through_sfm(addon, state, fountain):
     _add_set(fountain)
+    state.run_until = "sfm"
     assert [(s.name, s.path) for s in state.photo_sets] == [("fountain-P11", str(fountain))]
     assert bpy.ops.yingzao.start() == {"FINISHED"}
     assert state.status == "RUNNING"

@@ -143,7 +143,7 @@ def test_cancel_during_sfm_and_resume(tmp_path, marker_scene):
     process.wait(timeout=30)
     assert time.monotonic() - asked < 5.0
     assert process.returncode == protocol.EXIT_CANCELLED and rest[-1] == protocol.Cancelled("sfm")
-    resumed = run_engine("run", "--job", str(job))
+    resumed = run_engine("run", "--job", str(job), "--until", "sfm")
     assert resumed.returncode == 0
     states = [(m.name, m.state) for m in resumed.of_type(protocol.Stage)]
     assert states == [("ingest", "skipped"), ("sfm", "started"), ("sfm", "finished")]

@@ -1,0 +1,171 @@
+"""Stage ``field``: an INeRF field (radiance + semantics) per photo set.
+
+For every set the sfm stage placed: load the undistorted photos and cameras in the
+unit box, hold out one photo in ``eval_every`` for evaluation, train (checkpoints
+every ``checkpoint_every`` steps and on cancel, so a rerun resumes at the saved step),
+then render the held-out photos for PSNR/SSIM and previews.
+
+Outputs in ``field/<set id>/``: ``field.pt`` (the weights with what rebuilds the
+field, loadable with ``torch.load(weights_only=True)``), ``field.json`` (settings,
+steps, time, held-out PSNR/SSIM per photo, the unit box), ``renders/`` (held-out
+photo | render | depth | element labels, one PNG each); and ``field/field.json``.
+"""
+
+import json
+import shutil
+import time
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..config import FieldConfig
+from ..errors import CancelledRun, EngineError
+from ..reporting import StageProgress
+
+NAME = "field"
+VERSION = 1
+DEPENDS: tuple[str, ...] = ("sfm",)
+
+
+def inputs(job: Any, cfg: FieldConfig) -> dict[str, Any]:
+    """The label masks it reads (name, size, mtime), so that new labels retrain."""
+    if not cfg.labels:
+        return {}
+    folder = Path(cfg.labels).expanduser()
+    if not folder.is_dir():
+        return {"labels": f"missing: {folder}"}
+    files = sorted(p for p in folder.rglob("*.png") if p.is_file())
+    return {"labels": [[str(p.relative_to(folder)), p.stat().st_size, int(p.stat().st_mtime)] for p in files]}
+
+
+def run(job: Any, cfg: FieldConfig, progress: StageProgress) -> dict[str, Any]:
+    from ..device import detect_device
+
+    device = "cuda" if detect_device(job.spec.device).startswith("cuda") else "cpu"
+    sfm = json.loads((job.stage_dir("sfm") / "sfm.json").read_text(encoding="utf-8"))
+    ingest = json.loads((job.stage_dir("ingest") / "ingest.json").read_text(encoding="utf-8"))
+    source_names = {s["id"]: {Path(p["file"]).name: p["source_name"] for p in s["photos"] if p.get("file")}
+                    for s in ingest["sets"]}
+    summaries = []
+    for photo_set in sfm["sets"]:
+        work = progress.workdir / photo_set["id"]
+        done_marker = work / "done.json"
+        if done_marker.is_file():
+            summaries.append(json.loads(done_marker.read_text(encoding="utf-8")))
+            continue
+        work.mkdir(parents=True, exist_ok=True)  # may hold the checkpoint of a cut-short run
+        summary = train_set(job, photo_set, cfg, progress, work, device, source_names.get(photo_set["id"], {}))
+        done_marker.write_text(json.dumps(summary, indent=2), encoding="utf-8")
+        summaries.append(summary)
+    manifest = {"schema": 1, "sets": summaries}
+    (progress.workdir / "field.json").write_text(json.dumps(manifest, indent=2), encoding="utf-8")
+    return {"manifest": "field.json", "psnr": {s["id"]: s["eval"]["psnr"] for s in summaries}}
+
+
+def label_folder(cfg: FieldConfig, set_name: str) -> Path | None:
+    if not cfg.labels:
+        return None
+    folder = Path(cfg.labels).expanduser()
+    if not folder.is_dir():
+        raise EngineError("FIELD_BAD_LABELS", f"the label folder {folder} does not exist",
+                          "give --field.labels a folder of <photo>_element.png masks, or leave it empty")
+    return folder / set_name if (folder / set_name).is_dir() else folder
+
+
+def train_set(job: Any, photo_set: dict[str, Any], cfg: FieldConfig, progress: StageProgress, work: Path,
+              device: str, source_names: dict[str, str]) -> dict[str, Any]:
+    import torch
+
+    from ..field.data import load_sfm_set
+    from ..field.train import Trainer, field_spec
+
+    name = photo_set["name"]
+    set_dir = job.stage_dir("sfm") / photo_set["id"]
+    labels = label_folder(cfg, name)
+    try:
+        data = load_sfm_set(set_dir, eval_every=cfg.eval_every, labels=labels, source_names=source_names)
+    except ValueError as exc:
+        raise EngineError("FIELD_BAD_LABELS" if labels else "FIELD_BAD_INPUT", str(exc),
+                          "label masks are single-channel 8-bit PNGs of taxonomy ids, named like the photos"
+                          ) from None
+    if cfg.batch_rays % cfg.s3im_patch_height and cfg.s3im_weight > 0:
+        raise EngineError("JOB_INVALID", f"field.batch_rays ({cfg.batch_rays}) must be a multiple of "
+                          f"field.s3im_patch_height ({cfg.s3im_patch_height})",
+                          "S3IM lays the batch out as patches of that many rows")
+    if labels is not None and not data.has_labels:
+        progress.warn("FIELD_NO_LABELS", f"{name}: no label mask in {labels} matches a photo of the set "
+                      "(expected <photo>_element.png); training without labels")
+    trainer = Trainer(data, cfg, device)
+    checkpoint = work / "checkpoint.pt"
+    if checkpoint.is_file():
+        trainer.load_checkpoint(checkpoint)
+        progress.warn("FIELD_RESUMED", f"{name}: resuming training at step {trainer.step} of {cfg.steps}")
+    last: dict[str, float] = {}
+    try:
+        while trainer.step < cfg.steps:
+            progress.check()
+            last = trainer.train_step()
+            if trainer.step % cfg.checkpoint_every == 0 and trainer.step < cfg.steps:
+                trainer.save_checkpoint(checkpoint)
+            progress.update(trainer.step, cfg.steps,
+                            f"{name}: training, PSNR {last['psnr']:.1f} dB, {last['samples_per_ray']:.0f} samples/ray")
+    except CancelledRun:
+        trainer.save_checkpoint(checkpoint)
+        raise
+    progress.update(0, len(data.eval_views), f"{name}: rendering held-out photos")
+    started = time.monotonic()
+    evaluation = trainer.evaluate(scale=cfg.eval_scale)
+    eval_seconds = time.monotonic() - started
+    renders = work / "renders"
+    if renders.exists():
+        shutil.rmtree(renders)
+    renders.mkdir()
+    for row in evaluation["views"]:
+        write_preview(renders / f"{Path(row['view']).stem}.png", row["render"])
+    state = {"spec": asdict(field_spec(cfg)), "n_coarse": cfg.n_coarse, "n_fine": cfg.n_fine,
+             "fields": {"coarse": trainer.coarse.state_dict(),
+                        **({"fine": trainer.fine.state_dict()} if trainer.fine is not trainer.coarse else {})},
+             "occupancy": trainer.occupancy.state_dict() if trainer.occupancy is not None else None,
+             "scene_from_unit": torch.as_tensor(data.scene_from_unit)}
+    torch.save(state, work / "field.pt")
+    checkpoint.unlink(missing_ok=True)
+    summary = {
+        "id": photo_set["id"], "name": name, "device": device, "steps": trainer.step,
+        "train_seconds": round(trainer.elapsed, 1), "eval_seconds": round(eval_seconds, 1),
+        "train_photos": len(data.train_views), "labels": bool(data.has_labels),
+        "final_train_psnr": last.get("psnr"), "samples_per_ray": last.get("samples_per_ray"),
+        "occupied_share": trainer.occupancy.occupied_share() if trainer.occupancy is not None else 1.0,
+        "eval": {"psnr": evaluation["psnr"], "ssim": evaluation["ssim"], "scale": cfg.eval_scale,
+                 "views": [{k: r[k] for k in ("view", "psnr", "ssim")} for r in evaluation["views"]]},
+        "scene_from_unit": data.scene_from_unit.tolist(),
+    }
+    (work / "field.json").write_text(json.dumps(summary, indent=2), encoding="utf-8")
+    if evaluation["views"]:
+        progress.metric("psnr", round(evaluation["psnr"], 2), "dB")
+        progress.metric("ssim", round(evaluation["ssim"], 4))
+    progress.metric("train_seconds", round(trainer.elapsed, 1), "s")
+    return summary
+
+
+def write_preview(path: Path, render: dict[str, Any]) -> None:
+    """photo | render | depth | element labels, side by side (RGB PNG)."""
+    import cv2
+
+    from .. import taxonomy
+
+    truth = render["target"]
+    rgb = (render["rgb"] * 255 + 0.5).astype(np.uint8)
+    depth = render["depth"]
+    opacity = render["opacity"]
+    valid = opacity > 0.5
+    lo, hi = (np.percentile(depth[valid], [2, 98]) if valid.any() else (0.0, 1.0))
+    scaled = np.clip((depth - lo) / max(hi - lo, 1e-6), 0, 1)
+    depth_rgb = cv2.applyColorMap((255 - scaled * 255).astype(np.uint8), cv2.COLORMAP_VIRIDIS)[..., ::-1]
+    depth_rgb = (depth_rgb * valid[..., None]).astype(np.uint8)
+    tiles = [truth, rgb, depth_rgb]
+    if "semantic" in render:
+        palette = np.array([c.colour for c in taxonomy.ELEMENTS], np.uint8)
+        tiles.append(palette[render["semantic"][..., :len(taxonomy.ELEMENTS)].argmax(-1)])
+    cv2.imwrite(str(path), cv2.cvtColor(np.concatenate(tiles, 1), cv2.COLOR_RGB2BGR))
