@@ -3,7 +3,7 @@
 import argparse
 import sys
 
-from . import sfm
+from . import field, sfm
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -14,8 +14,19 @@ def main(argv: list[str] | None = None) -> int:
     sfm_parser.add_argument("--preset", default="standard", help="the engine preset to measure")
     sfm_parser.add_argument("--out", help="the JSON file to write (default bench/out/sfm-<scene>.json)")
     sfm_parser.add_argument("--no-baseline", action="store_true", help="skip the pycolmap-defaults baseline")
+    field_parser = commands.add_parser("field", help="held-out PSNR/SSIM against time: fast field vs vanilla NeRF")
+    field_parser.add_argument("--scene", required=True, help="a folder with images/ (a sample scene or Strecha)")
+    field_parser.add_argument("--budget", type=float, default=300.0, help="training seconds per method")
+    field_parser.add_argument("--max-side", type=int, default=512, help="photos are reduced to this long side")
+    field_parser.add_argument("--eval-every", type=int, default=7, help="hold out one photo in this many")
+    field_parser.add_argument("--eval-scale", type=float, default=0.25, help="held-out renders at this share of size")
+    field_parser.add_argument("--probe-pixels", type=int, default=2048, help="held-out pixels of the PSNR curve")
+    field_parser.add_argument("--methods", default="grid+S3IM,grid,vanilla", help="comma-separated methods")
+    field_parser.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))
+    field_parser.add_argument("--work", help="folder for the SfM job (default: a new temporary folder)")
+    field_parser.add_argument("--out", help="the JSON file to write (default bench/out/field-<scene>.json)")
     args = parser.parse_args(argv)
-    return {"sfm": sfm.main}[args.benchmark](args)
+    return {"sfm": sfm.main, "field": field.main}[args.benchmark](args)
 
 
 sys.exit(main())
