@@ -1,0 +1,53 @@
+"""A tiny analytic scene for the field tests: a textured sphere seen by a ring of
+pinhole cameras, rendered exactly by ray-sphere intersection (numpy)."""
+
+import numpy as np
+
+from engine.field.data import PhotoSet, View
+
+
+def _look_at(center: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """cam_from_world rotation, OpenCV axes (x right, y down, z forward)."""
+    forward = target - center
+    forward /= np.linalg.norm(forward)
+    right = np.cross(forward, np.array([0.0, 0.0, 1.0]))
+    right /= np.linalg.norm(right)
+    down = np.cross(forward, right)
+    return np.stack([right, down, forward])
+
+
+def sphere_views(count: int = 8, size=(48, 36), radius: float = 0.5, distance: float = 2.5,
+                 labels: bool = True) -> list[View]:
+    width, height = size
+    focal = 0.9 * width
+    k = np.array([[focal, 0, width / 2], [0, focal, height / 2], [0, 0, 1.0]])
+    views = []
+    for i in range(count):
+        angle = 2 * np.pi * i / count
+        center = np.array([distance * np.cos(angle), distance * np.sin(angle), 0.4 * np.sin(3 * angle)])
+        rotation = _look_at(center, np.zeros(3))
+        v, u = np.mgrid[0:height, 0:width]
+        cam = np.stack([(u + 0.5 - k[0, 2]) / focal, (v + 0.5 - k[1, 2]) / focal, np.ones_like(u, float)], -1)
+        d = cam @ rotation
+        d /= np.linalg.norm(d, axis=-1, keepdims=True)
+        b = (d * center).sum(-1)
+        disc = b**2 - (center @ center - radius**2)
+        hit = disc > 0
+        t = -b - np.sqrt(np.where(hit, disc, 0))
+        p = center + d * t[..., None]
+        n = p / radius
+        # Colour bands by height and longitude: structure that a field has to learn.
+        colour = np.stack([0.5 + 0.4 * np.sin(6 * n[..., 2]), 0.5 + 0.4 * np.cos(4 * np.arctan2(n[..., 1], n[..., 0])),
+                           0.3 + 0.3 * n[..., 0]], -1)
+        image = np.where(hit[..., None], colour, np.array([0.9, 0.9, 1.0]))
+        element = np.where(hit, np.where(n[..., 2] > 0, 5, 2), 0).astype(np.uint8) if labels else None
+        views.append(View(f"{i:03d}.png", (image.clip(0, 1) * 255).round().astype(np.uint8), k, rotation, center,
+                          near=distance - 1.8, far=distance + 1.8, element=element))
+    return views
+
+
+def sphere_set(count: int = 8, eval_views=(3,), **kwargs) -> PhotoSet:
+    rng = np.random.default_rng(0)
+    points = rng.normal(size=(300, 3))
+    points = 0.5 * points / np.linalg.norm(points, axis=1, keepdims=True)
+    return PhotoSet(sphere_views(count, **kwargs), list(eval_views), points)
