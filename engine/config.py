@@ -83,7 +83,10 @@ class FieldConfig:
     occupancy_resolution: int = _opt(64, "cells along each axis of the occupancy grid; 0 turns skipping off")
     occupancy_every: int = _opt(16, "refresh the occupancy grid from the field every this many steps")
     occupancy_warmup: int = _opt(48, "steps before the first refresh")
-    s3im_weight: float = _opt(1.0, "weight eta of the S3IM loss (paper Eq. 7); 0 turns it off")
+    s3im_weight: float = _opt(
+        0.0, "weight eta of the S3IM loss (paper Eq. 7; the S3IM paper uses 1.0); 0 turns it off. Off by default: "
+        "at eta 1.0 it measured 0.5-0.7 dB lower held-out PSNR at the same time budget on the bracket sample "
+        "and fountain-P11 (python -m engine.bench field)")
     s3im_kernel: int = _opt(4, "S3IM: SSIM window size")
     s3im_stride: int = _opt(4, "S3IM: SSIM window stride")
     s3im_repeats: int = _opt(10, "S3IM: virtual patches per step (the first in batch order, then permutations)")

@@ -5,8 +5,8 @@ The scene's photos go through Yingzao's own ingest and sfm stages (draft preset,
 photos reduced to ``--max-side``), so every method trains on the SfM cameras a user
 gets. One photo in ``--eval-every`` is held out. Methods:
 
-  grid+S3IM   the default field (multiresolution grid, occupancy skipping, S3IM)
-  grid        the same without S3IM (eta = 0)
+  grid+S3IM   the grid field (multiresolution grid, occupancy skipping) with S3IM, eta = 1
+  grid        the same without S3IM (eta = 0, the default since this benchmark measured it)
   vanilla     the paper's NeRF: Eq. 1 frequency MLP 8x256, 64 coarse + 128 fine samples,
               separate coarse and fine networks, Adam 5e-4, 1024 rays a step
 
@@ -30,7 +30,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[2]
 
 METHODS: dict[str, dict[str, Any]] = {
-    "grid+S3IM": {},
+    "grid+S3IM": {"s3im_weight": 1.0},
     "grid": {"s3im_weight": 0.0},
     "vanilla": {"kind": "frequency", "n_coarse": 64, "n_fine": 128, "lr": 5e-4, "lr_final_ratio": 0.1,
                 "batch_rays": 1024, "occupancy_resolution": 0, "s3im_weight": 0.0, "distortion_weight": 0.0,

@@ -197,13 +197,16 @@ def read_label_mask(path: Path, entry: dict) -> Optional[np.ndarray]:
     mask = cv2.resize(mask, (distortion["width"], distortion["height"]), interpolation=cv2.INTER_NEAREST)
     import pycolmap
 
+    from ..cancel import restore_signal_handlers
+
+    restore_signal_handlers()  # pycolmap's glog takes SIGTERM on import
     camera = pycolmap.Camera(model=distortion["model"], width=distortion["width"], height=distortion["height"],
                              params=distortion["params"])
     k = np.array(entry["K"])
     v, u = np.mgrid[0:entry["height"], 0:entry["width"]]
     cam = np.stack([(u.ravel() + 0.5 - k[0, 2]) / k[0, 0], (v.ravel() + 0.5 - k[1, 2]) / k[1, 1],
                     np.ones(u.size)], 1)
-    source = camera.img_from_cam(cam, check_cheirality=False) if hasattr(camera, "img_from_cam") else None
+    source = camera.img_from_cam(cam, check_cheirality=False)
     map_x = (source[:, 0] - 0.5).reshape(entry["height"], entry["width"]).astype(np.float32)
     map_y = (source[:, 1] - 0.5).reshape(entry["height"], entry["width"]).astype(np.float32)
     return cv2.remap(mask.astype(np.uint8), map_x, map_y, interpolation=cv2.INTER_NEAREST,

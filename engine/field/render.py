@@ -16,7 +16,6 @@ import torch
 from .. import taxonomy
 
 N_ELEMENTS = len(taxonomy.ELEMENTS)
-BACKGROUND_LOGIT = 10.0
 
 
 @dataclass
@@ -105,10 +104,21 @@ def integrate(weights: torch.Tensor, t: torch.Tensor, values: dict[str, torch.Te
     out = {"opacity": opacity, "weights": weights,
            "depth": (weights * t).sum(-1) / opacity.clamp(min=1e-6)}
     out["rgb"] = (weights[..., None] * values["rgb"]).sum(-2) + (1.0 - opacity[:, None]) * background
-    if "semantic" in values:  # what is seen past the box is background (element id 0)
-        pass
     if "semantic" in values:
-        out["semantic"] = (weights[..., None] * values["semantic"]).sum(-2)
+        # Class probabilities are rendered, not logits: a pixel's label distribution is the
+        # mixture over where its ray ends, with what lies past the box counted as background
+        # and no damage (id 0 of each head; the heads come as elements, then damages).
+        # Returned as log-probabilities, so argmax and softmax read them like logits.
+        n = values["semantic"].shape[-1]
+        parts = []
+        for head in values["semantic"].split([min(n, N_ELEMENTS), n - min(n, N_ELEMENTS)], -1):
+            if head.shape[-1] == 0:
+                continue
+            mixed = (weights[..., None] * torch.softmax(head.float(), -1)).sum(-2)
+            past = torch.zeros_like(mixed)
+            past[:, 0] = 1.0 - opacity
+            parts.append(torch.log((mixed + past).clamp(min=1e-6)))
+        out["semantic"] = torch.cat(parts, -1)
     return out
 
 

@@ -11,7 +11,10 @@ from typing import Any
 import numpy as np
 import pycolmap
 
+from ..cancel import restore_signal_handlers
 from ..geometry import Similarity, unit_box_normalisation
+
+restore_signal_handlers()  # importing pycolmap hands SIGTERM to glog, which kills the process (see colmap.py)
 
 
 def pose_matrix(image: "pycolmap.Image") -> np.ndarray:
