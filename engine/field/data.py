@@ -212,38 +212,3 @@ def read_label_mask(path: Path, entry: dict) -> Optional[np.ndarray]:
     return cv2.remap(mask.astype(np.uint8), map_x, map_y, interpolation=cv2.INTER_NEAREST,
                      borderMode=cv2.BORDER_CONSTANT, borderValue=IGNORE)
 
-
-def load_sample_scene(scene_dir: Path, *, eval_every: int = 7, labels: bool = True) -> PhotoSet:
-    """A rendered sample scene (addon/samples) with its ground-truth cameras: the field on
-    exact poses, for benchmarks that measure the field apart from the SfM. The unit box is
-    the robust box of the ground-truth mesh's vertices, as the sfm stage would make it
-    from sparse points."""
-    import cv2
-
-    from ..geometry import unit_box_normalisation
-
-    gt = scene_dir / "gt"
-    cameras = json.loads((gt / "cameras.json").read_text(encoding="utf-8"))
-    raw = (gt / "mesh.ply").read_bytes()
-    end = raw.index(b"end_header\n") + len(b"end_header\n")
-    count = int(next(line.split()[-1] for line in raw[:end].decode().splitlines()
-                     if line.startswith("element vertex")))
-    vertices = np.frombuffer(raw[end:end + 12 * count], "<f4").reshape(count, 3).astype(float)
-    unit = unit_box_normalisation(vertices).matrix()
-    scale = float(np.cbrt(np.linalg.det(unit[:3, :3])))
-    views = []
-    for entry in cameras["images"]:
-        pose = np.array(entry["cam_from_world"])
-        center_world = -pose[:3, :3].T @ pose[:3, 3]
-        depth = np.load(gt / entry["depth"]) if entry.get("depth") else None
-        finite = depth[np.isfinite(depth) & (depth > 0)] if depth is not None else np.zeros(0)
-        near, far = (float(finite.min()) * 0.8, float(finite.max()) * 1.25) if len(finite) else (0.1, 100.0)
-        bgr = cv2.imread(str(scene_dir / "images" / entry["name"]), cv2.IMREAD_COLOR)
-        view = View(entry["name"], cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), np.array(entry["K"]), pose[:3, :3],
-                    unit[:3, :3] @ center_world + unit[:3, 3], near * scale, far * scale)
-        if labels:
-            view.element = cv2.imread(str(gt / entry["element_mask"]), cv2.IMREAD_UNCHANGED)
-            view.damage = cv2.imread(str(gt / entry["damage_mask"]), cv2.IMREAD_UNCHANGED)
-        views.append(view)
-    points = vertices @ unit[:3, :3].T + unit[:3, 3]
-    return PhotoSet(views, holdout(len(views), eval_every), points, np.linalg.inv(unit))
