@@ -47,7 +47,7 @@ def s3im(pred: torch.Tensor, target: torch.Tensor, *, kernel: int = 4, stride: i
     """
     n = pred.shape[0]
     usable = n - n % patch_height
-    if usable < patch_height * kernel // patch_height or usable // patch_height < kernel:
+    if usable // patch_height < kernel:
         raise ValueError(f"S3IM needs at least {patch_height * kernel} rays per batch for a "
                          f"{patch_height}-row patch and a {kernel}-tap window, got {n}")
     orders = [torch.arange(usable, device=pred.device)]

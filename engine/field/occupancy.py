@@ -28,16 +28,21 @@ class OccupancyGrid:
         self.visible = torch.ones(shape, dtype=torch.bool, device=self.device)
         self.forced = torch.zeros(shape, dtype=torch.bool, device=self.device)
         self.mask = torch.ones(shape, dtype=torch.bool, device=self.device)
+        self._centres: torch.Tensor | None = None
 
     def cell_index(self, points: torch.Tensor) -> torch.Tensor:
         """Integer (x, y, z) cell of points [N, 3] in [-1, 1]^3 (clamped)."""
         return ((points + 1.0) * (self.resolution / 2.0)).long().clamp(0, self.resolution - 1)
 
     def cell_centres(self) -> torch.Tensor:
+        """Centres of all cells [R^3, 3], in the order of ``density.reshape(-1)`` (made once)."""
+        if self._centres is not None:
+            return self._centres
         r = self.resolution
         axis = (torch.arange(r, device=self.device, dtype=torch.float32) + 0.5) * (2.0 / r) - 1.0
         x, y, z = torch.meshgrid(axis, axis, axis, indexing="ij")
-        return torch.stack([x, y, z], -1).reshape(-1, 3)
+        self._centres = torch.stack([x, y, z], -1).reshape(-1, 3)
+        return self._centres
 
     def __call__(self, points: torch.Tensor) -> torch.Tensor:
         """Occupied? bool [N] for points [N, 3]."""

@@ -23,6 +23,7 @@ import numpy as np
 from ..config import FieldConfig
 from ..errors import CancelledRun, EngineError
 from ..reporting import StageProgress
+from .per_set import run_sets
 
 NAME = "field"
 VERSION = 1
@@ -48,19 +49,11 @@ def run(job: Any, cfg: FieldConfig, progress: StageProgress) -> dict[str, Any]:
     ingest = json.loads((job.stage_dir("ingest") / "ingest.json").read_text(encoding="utf-8"))
     source_names = {s["id"]: {Path(p["file"]).name: p["source_name"] for p in s["photos"] if p.get("file")}
                     for s in ingest["sets"]}
-    summaries = []
-    for photo_set in sfm["sets"]:
-        work = progress.workdir / photo_set["id"]
-        done_marker = work / "done.json"
-        if done_marker.is_file():
-            summaries.append(json.loads(done_marker.read_text(encoding="utf-8")))
-            continue
-        work.mkdir(parents=True, exist_ok=True)  # may hold the checkpoint of a cut-short run
-        summary = train_set(job, photo_set, cfg, progress, work, device, source_names.get(photo_set["id"], {}))
-        done_marker.write_text(json.dumps(summary, indent=2), encoding="utf-8")
-        summaries.append(summary)
-    manifest = {"schema": 1, "sets": summaries}
-    (progress.workdir / "field.json").write_text(json.dumps(manifest, indent=2), encoding="utf-8")
+    # an unfinished set's folder may hold the checkpoint of a cut-short run: kept
+    summaries = run_sets(progress.workdir, sfm["sets"],
+                         lambda photo_set, work: train_set(job, photo_set, cfg, progress, work, device,
+                                                           source_names.get(photo_set["id"], {})),
+                         "field.json", keep_partial=True)
     return {"manifest": "field.json", "psnr": {s["id"]: s["eval"]["psnr"] for s in summaries}}
 
 

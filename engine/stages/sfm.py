@@ -13,7 +13,6 @@ distortion, cam_from_world, size, near/far, or why it did not register),
 """
 
 import json
-import shutil
 import time
 from pathlib import Path
 from typing import Any
@@ -23,6 +22,7 @@ import numpy as np
 from ..config import SfmConfig
 from ..errors import EngineError
 from ..reporting import StageProgress
+from .per_set import run_sets
 
 NAME = "sfm"
 VERSION = 1
@@ -35,21 +35,10 @@ def inputs(job: Any, cfg: SfmConfig) -> dict[str, Any]:
 
 def run(job: Any, cfg: SfmConfig, progress: StageProgress) -> dict[str, Any]:
     ingest = json.loads((job.stage_dir("ingest") / "ingest.json").read_text(encoding="utf-8"))
-    summaries = []
-    for photo_set in ingest["sets"]:
-        work = progress.workdir / photo_set["id"]
-        done_marker = work / "done.json"
-        if done_marker.is_file():
-            summaries.append(json.loads(done_marker.read_text(encoding="utf-8")))
-            continue
-        if work.exists():
-            shutil.rmtree(work)  # an interrupted set starts over; finished sets are kept
-        work.mkdir(parents=True)
-        summary = reconstruct_set(job, photo_set, cfg, progress, work)
-        done_marker.write_text(json.dumps(summary, indent=2), encoding="utf-8")
-        summaries.append(summary)
-    manifest = {"schema": 1, "sets": summaries}
-    (progress.workdir / "sfm.json").write_text(json.dumps(manifest, indent=2), encoding="utf-8")
+    # an interrupted set starts over; finished sets are kept
+    summaries = run_sets(progress.workdir, ingest["sets"],
+                         lambda photo_set, work: reconstruct_set(job, photo_set, cfg, progress, work), "sfm.json",
+                         keep_partial=False)
     return {"manifest": "sfm.json", "sets": {s["id"]: s["registered"] for s in summaries}}
 
 
