@@ -6,6 +6,8 @@
 #   make validate     check the manifest with Blender's extension tool
 #   make lint         ruff check
 #   make clean        remove dist/ and caches (keeps the environments)
+#   make ipsa-weights retrain engine/weights/ipsa.pt from scratch (renders the sample scenes first; ~1 h on 2 cores)
+#   make ipsa-ablation the IPSA ablation benchmark (5 variants, same budget; ~35 min on 2 cores)
 
 PYTHON ?= python3.11
 ENGINE_VENV := .venv-engine
@@ -16,8 +18,11 @@ BLENDER_EXT := $(BLENDER_VENV)/lib/python3.11/site-packages/bpy/5.0/scripts/addo
 VERSION := $(shell sed -n 's/^version = "\(.*\)"/\1/p' blender_manifest.toml)
 ZIP := dist/yingzao-$(VERSION).zip
 PYTEST_ARGS ?=
+IPSA_RENDERS ?= /tmp/yingzao-ipsa-renders
+IPSA_STEPS ?= 2000
 
-.PHONY: test env env-engine env-blender build validate lint test-engine test-addon clean
+.PHONY: test env env-engine env-blender build validate lint test-engine test-addon clean ipsa-renders ipsa-weights \
+	ipsa-ablation
 
 test: env lint build test-engine test-addon
 
@@ -52,6 +57,23 @@ test-engine: env-engine
 
 test-addon: env-blender env-engine
 	YINGZAO_ENGINE_PYTHON=$(abspath $(ENGINE_PY)) $(BLENDER_VENV)/bin/pytest tests/addon $(PYTEST_ARGS)
+
+# IPSA's training and test renders: seeds 1-4 of every sample scene train, seed 0 (the demo's) is held out.
+ipsa-renders: env-blender
+	for scene in bracket wall stele street; do \
+	  test -f $(IPSA_RENDERS)/train/$$scene-4/manifest.json || $(BLENDER_PY) tools/samples.py --scene $$scene \
+	    --photos 12 --size 400x300 --seed 1 --variants 4 --out $(IPSA_RENDERS)/train || exit 1; \
+	  test -f $(IPSA_RENDERS)/test/$$scene-0/manifest.json || $(BLENDER_PY) tools/samples.py --scene $$scene \
+	    --photos 8 --size 400x300 --seed 0 --out $(IPSA_RENDERS)/test/$$scene-0 || exit 1; \
+	done
+
+ipsa-weights: env-engine ipsa-renders
+	$(ENGINE_PY) -m engine.ipsa.train --renders $(IPSA_RENDERS)/train --test-renders $(IPSA_RENDERS)/test \
+	  --steps $(IPSA_STEPS) --out engine/weights/ipsa.pt
+
+ipsa-ablation: env-engine ipsa-renders
+	$(ENGINE_PY) -m engine.bench ipsa --renders $(IPSA_RENDERS)/train --test-renders $(IPSA_RENDERS)/test \
+	  --steps 400 --crop 192
 
 clean:
 	rm -rf dist .pytest_cache .ruff_cache

@@ -3,7 +3,8 @@
 import argparse
 import sys
 
-from . import field, sfm
+from . import field, ipsa, sfm
+from .field import REPO
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -25,8 +26,21 @@ def main(argv: list[str] | None = None) -> int:
     field_parser.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))
     field_parser.add_argument("--work", help="folder for the SfM job (default: a new temporary folder)")
     field_parser.add_argument("--out", help="the JSON file to write (default bench/out/field-<scene>.json)")
+    ipsa_parser = commands.add_parser("ipsa", help="ablation of IPSA's feature-enhancement module, same budget")
+    ipsa_parser.add_argument("--data", default=str(REPO.parent / "shared" / "data"),
+                             help="the shared data folder (cmp-facade/, masonry-cracks/)")
+    ipsa_parser.add_argument("--renders", required=True, help="sample-scene renders to train on")
+    ipsa_parser.add_argument("--test-renders", help="held-out sample-scene renders")
+    ipsa_parser.add_argument("--steps", type=int, default=600, help="training steps of every variant")
+    ipsa_parser.add_argument("--batch", type=int, default=8)
+    ipsa_parser.add_argument("--crop", type=int, default=256)
+    ipsa_parser.add_argument("--width", type=int, default=32)
+    ipsa_parser.add_argument("--seed", type=int, default=0)
+    ipsa_parser.add_argument("--variants", default="ipsa-parallel,ipsa-sequential,aspp,psa,none")
+    ipsa_parser.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))
+    ipsa_parser.add_argument("--out", help="the JSON file to write (default bench/out/ipsa-ablation.json)")
     args = parser.parse_args(argv)
-    return {"sfm": sfm.main, "field": field.main}[args.benchmark](args)
+    return {"sfm": sfm.main, "field": field.main, "ipsa": ipsa.main}[args.benchmark](args)
 
 
 sys.exit(main())
