@@ -23,7 +23,7 @@ from .cancel import CancelToken
 from .config import DEVICES, PRESETS, add_config_arguments, overrides_from_args
 from .device import detect_device
 from .errors import CancelledRun, EngineError
-from .job import Job, parse_photos_argument
+from .job import Job, attach_labels, parse_photos_argument
 from .reporting import Reporter
 from .runner import run_pipeline
 from .stages import BY_NAME
@@ -52,6 +52,9 @@ def build_parser() -> argparse.ArgumentParser:
     common(run)
     run.add_argument("--photos", action="append", default=None, metavar="[NAME=]PATH",
                      help="a photo-set folder, optionally named (repeat for several sets)")
+    run.add_argument("--labels", action="append", default=None, metavar="[NAME=]FOLDER",
+                     help="a folder of label masks for the photo set NAME (<photo>_element.png / _damage.png "
+                          "in taxonomy ids, or LabelMe <photo>.json); IPSA adapts to them")
     run.add_argument("--preset", choices=sorted(PRESETS), default=None,
                      help="the configuration preset (default: the job's, or draft for a new job)")
     run.add_argument("--device", choices=DEVICES, default=None,
@@ -101,6 +104,10 @@ def _main(args: argparse.Namespace, reporter: Reporter) -> int:
         device_request = getattr(args, "device", None)
         if args.command == "run":
             photo_sets = [parse_photos_argument(p) for p in args.photos] if args.photos else None
+            if args.labels:
+                if photo_sets is None:
+                    photo_sets = Job.open(args.job.expanduser().resolve()).spec.photo_sets
+                attach_labels(photo_sets, args.labels)
             job = Job.create_or_update(args.job, photo_sets, args.preset, device_request,
                                        overrides_from_args(args))
         else:

@@ -64,6 +64,24 @@ class SfmConfig:
 
 
 @dataclass
+class IpsaConfig:
+    """IPSA segmentation of every photo: element and damage probabilities, adapted to a
+    set's own label masks when it has some."""
+
+    weights: str = _opt("", "IPSA weights file; empty: the weights shipped in engine/weights/ipsa.pt")
+    input_side: int = _opt(512, "photos are segmented at this long side in pixels (the weights were trained "
+                           "on photos of 224-512 px)")
+    output_side: int = _opt(320, "long side in pixels of the stored probability maps and label masks")
+    min_confidence: float = _opt(
+        0.5, "pixels whose top class has less probability than this are left unlabelled for the field")
+    adapt_steps: int = _opt(150, "fine-tuning steps on a set's own label masks (0: never adapt)")
+    adapt_lr: float = _opt(5e-4, "learning rate of the fine-tuning")
+    adapt_batch: int = _opt(4, "crops per fine-tuning step")
+    adapt_crop: int = _opt(256, "side of the fine-tuning crops in pixels")
+    seed: int = _opt(0, "random seed of the fine-tuning crops")
+
+
+@dataclass
 class FieldConfig:
     """The INeRF field: a radiance field with a semantic head, trained per photo set."""
 
@@ -94,7 +112,7 @@ class FieldConfig:
     distortion_weight: float = _opt(0.1, "weight of mip-NeRF 360's distortion loss (against fog and floaters)")
     semantic_weight: float = _opt(0.04, "weight of the semantic cross-entropy (Semantic-NeRF's 0.04)")
     labels: str = _opt("", "folder of label masks <photo>_element.png / <photo>_damage.png (taxonomy ids), "
-                       "or with one subfolder per photo set; empty: no labels")
+                       "or with one subfolder per photo set; empty: the ipsa stage's predictions")
     eval_every: int = _opt(8, "hold out one photo in this many for evaluation (0: train on all)")
     eval_scale: float = _opt(0.5, "held-out photos are rendered at this share of their size for PSNR/SSIM")
     checkpoint_every: int = _opt(200, "save a checkpoint every this many steps (a cancel always saves one)")
@@ -108,6 +126,7 @@ class JobConfig:
 
     ingest: IngestConfig = field(default_factory=IngestConfig)
     sfm: SfmConfig = field(default_factory=SfmConfig)
+    ipsa: IpsaConfig = field(default_factory=IpsaConfig)
     field: FieldConfig = field(default_factory=FieldConfig)
 
 

@@ -44,6 +44,7 @@ class PhotoSet:
     name: str  # what the user calls it, e.g. "east wall"
     path: str  # absolute folder path
     id: str = ""  # folder-safe and unique within the job; derived from the name
+    labels: str = ""  # optional folder of the user's label masks for this set (absolute)
 
 
 @dataclass
@@ -63,6 +64,30 @@ def parse_photos_argument(text: str) -> PhotoSet:
         name, path = "", text
     folder = Path(path).expanduser().resolve()
     return PhotoSet(name=name.strip() or default_set_name(folder), path=str(folder))
+
+
+def attach_labels(photo_sets: list[PhotoSet], texts: list[str]) -> None:
+    """Apply ``--labels [NAME=]FOLDER`` arguments: the folder of a set's own label masks
+    (a bare FOLDER when the job has one set)."""
+    for text in texts:
+        name, sep, path = text.partition("=")
+        if not sep or Path(text).expanduser().exists():
+            name, path = "", text
+        folder = Path(path).expanduser().resolve()
+        if not folder.is_dir():
+            raise EngineError("PHOTOS_NOT_FOUND", f"the label folder {folder} does not exist",
+                              "give --labels NAME=FOLDER with a folder of <photo>_element.png masks or LabelMe .json")
+        if not name.strip():
+            if len(photo_sets) != 1:
+                raise EngineError("JOB_INVALID", f"--labels {text}: the job has {len(photo_sets)} photo sets",
+                                  "name the set: --labels 'east wall=/path/to/labels'")
+            photo_sets[0].labels = str(folder)
+            continue
+        matches = [s for s in photo_sets if s.name.strip().lower() == name.strip().lower()]
+        if not matches:
+            raise EngineError("JOB_INVALID", f"--labels {text}: no photo set is named {name.strip()!r}",
+                              f"photo sets: {', '.join(s.name for s in photo_sets)}")
+        matches[0].labels = str(folder)
 
 
 _GENERIC_FOLDER_NAMES = {"images", "image", "photos", "photo", "pictures", "jpg", "jpeg", "png", "tif", "raw"}

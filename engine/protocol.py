@@ -35,6 +35,8 @@ ERROR_CODES: dict[str, str] = {
     "STAGE_NOT_READY": "a stage was asked to run before the stages it depends on",
     "SFM_TOO_FEW_REGISTERED": "structure-from-motion placed too few photos of a set",
     "SFM_BAD_SCALE": "the markers or scale bar given for metric scale were not found or disagree",
+    "IPSA_BAD_WEIGHTS": "the IPSA weights file is missing or not IPSA weights",
+    "IPSA_BAD_LABELS": "a set's own label masks are unreadable, the wrong size or outside the taxonomy",
     "FIELD_BAD_LABELS": "a label mask given to the field stage is missing, unreadable or not an index mask",
     "FIELD_BAD_INPUT": "a photo or camera the field stage reads is unreadable",
     "ENGINE_ENV_INCOMPLETE": "the engine's Python environment lacks a required package",

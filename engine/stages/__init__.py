@@ -9,7 +9,7 @@ summary for the stage record).
 
 from types import ModuleType
 
-from . import field, ingest, sfm
+from . import field, ingest, ipsa, sfm
 
-PIPELINE: tuple[ModuleType, ...] = (ingest, sfm, field)
+PIPELINE: tuple[ModuleType, ...] = (ingest, sfm, ipsa, field)
 BY_NAME: dict[str, ModuleType] = {stage.NAME: stage for stage in PIPELINE}

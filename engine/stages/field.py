@@ -27,7 +27,7 @@ from .per_set import run_sets
 
 NAME = "field"
 VERSION = 1
-DEPENDS: tuple[str, ...] = ("sfm",)
+DEPENDS: tuple[str, ...] = ("sfm", "ipsa")  # ipsa: the labels the semantic head learns from
 
 
 def inputs(job: Any, cfg: FieldConfig) -> dict[str, Any]:
@@ -57,14 +57,18 @@ def run(job: Any, cfg: FieldConfig, progress: StageProgress) -> dict[str, Any]:
     return {"manifest": "field.json", "psnr": {s["id"]: s["eval"]["psnr"] for s in summaries}}
 
 
-def label_folder(cfg: FieldConfig, set_name: str) -> Path | None:
+def label_folder(job: Any, cfg: FieldConfig, photo_set: dict[str, Any]) -> tuple[Path | None, bool]:
+    """(the folder of the set's label masks, whether they are named after the user's
+    photos): ``field.labels`` when given, else the ipsa stage's predictions."""
     if not cfg.labels:
-        return None
+        predicted = job.stage_dir("ipsa") / photo_set["id"] / "labels"
+        return (predicted, False) if predicted.is_dir() else (None, False)
+    set_name = photo_set["name"]
     folder = Path(cfg.labels).expanduser()
     if not folder.is_dir():
         raise EngineError("FIELD_BAD_LABELS", f"the label folder {folder} does not exist",
                           "give --field.labels a folder of <photo>_element.png masks, or leave it empty")
-    return folder / set_name if (folder / set_name).is_dir() else folder
+    return (folder / set_name if (folder / set_name).is_dir() else folder), True
 
 
 def train_set(job: Any, photo_set: dict[str, Any], cfg: FieldConfig, progress: StageProgress, work: Path,
@@ -76,9 +80,10 @@ def train_set(job: Any, photo_set: dict[str, Any], cfg: FieldConfig, progress: S
 
     name = photo_set["name"]
     set_dir = job.stage_dir("sfm") / photo_set["id"]
-    labels = label_folder(cfg, name)
+    labels, named_by_user = label_folder(job, cfg, photo_set)
     try:
-        data = load_sfm_set(set_dir, eval_every=cfg.eval_every, labels=labels, source_names=source_names)
+        data = load_sfm_set(set_dir, eval_every=cfg.eval_every, labels=labels,
+                            source_names=source_names if named_by_user else None)
     except ValueError as exc:
         raise EngineError("FIELD_BAD_LABELS" if labels else "FIELD_BAD_INPUT", str(exc),
                           "label masks are single-channel 8-bit PNGs of taxonomy ids, named like the photos"

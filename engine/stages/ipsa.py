@@ -1,0 +1,213 @@
+"""Stage ``ipsa``: element and damage probabilities for every photo of every set.
+
+The IPSA network (engine/ipsa/, default weights in engine/weights/ipsa.pt) predicts
+each working photo of the ingest stage at ``input_side``. A set with its own label
+folder (``--labels NAME=FOLDER``: ``<photo>_element.png`` / ``<photo>_damage.png``
+index masks in taxonomy ids, or LabelMe ``<photo>.json``) first fine-tunes a copy of
+the network on those photos for ``adapt_steps`` steps.
+
+Outputs in ``ipsa/<set id>/``: ``probs/<photo>.npz`` (``element`` [12, h, w] and
+``damage`` [5, h, w] float16 probabilities at ``output_side``), ``labels/<photo>_element.png``
+and ``_damage.png`` (the top class, 255 below ``min_confidence``; the user's own labels
+where given; what the field's semantic head learns from), ``previews/<photo>.png``
+(photo | elements | damage), ``ipsa.json``; and ``ipsa/ipsa.json``.
+"""
+
+import hashlib
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..config import IpsaConfig
+from ..errors import EngineError
+from ..reporting import StageProgress
+from .per_set import run_sets
+
+NAME = "ipsa"
+VERSION = 1
+DEPENDS: tuple[str, ...] = ("ingest",)
+DEFAULT_WEIGHTS = Path(__file__).resolve().parents[1] / "weights" / "ipsa.pt"
+
+
+def weights_path(cfg: IpsaConfig) -> Path:
+    return Path(cfg.weights).expanduser() if cfg.weights else DEFAULT_WEIGHTS
+
+
+def inputs(job: Any, cfg: IpsaConfig) -> dict[str, Any]:
+    """The weights (by content) and every set's label files (name, size, mtime)."""
+    path = weights_path(cfg)
+    digest = hashlib.sha256(path.read_bytes()).hexdigest() if path.is_file() else f"missing: {path}"
+    labels = {}
+    for photo_set in job.spec.photo_sets:
+        folder = Path(photo_set.labels) if photo_set.labels else None
+        if folder is not None and folder.is_dir():
+            labels[photo_set.name] = [[p.name, p.stat().st_size, int(p.stat().st_mtime)] for p in
+                                      sorted(folder.iterdir()) if p.suffix.lower() in (".png", ".json")]
+        elif folder is not None:
+            labels[photo_set.name] = f"missing: {folder}"
+    return {"weights": digest, "labels": labels}
+
+
+def run(job: Any, cfg: IpsaConfig, progress: StageProgress) -> dict[str, Any]:
+    import torch
+
+    from ..device import detect_device
+    from ..ipsa.train import load_weights
+
+    device = "cuda" if detect_device(job.spec.device).startswith("cuda") else "cpu"
+    path = weights_path(cfg)
+    if not path.is_file():
+        raise EngineError("IPSA_BAD_WEIGHTS", f"the IPSA weights {path} do not exist",
+                          "leave ipsa.weights empty for the shipped weights, or train some with "
+                          "python -m engine.ipsa.train")
+    try:
+        net, meta = load_weights(path, device)
+    except ValueError as exc:
+        raise EngineError("IPSA_BAD_WEIGHTS", str(exc), "leave ipsa.weights empty for the shipped weights") from None
+    ingest = json.loads((job.stage_dir("ingest") / "ingest.json").read_text(encoding="utf-8"))
+    label_folders = {s.id: Path(s.labels) for s in job.spec.photo_sets if s.labels}
+    summaries = run_sets(progress.workdir, ingest["sets"],
+                         lambda photo_set, work: segment_set(job, photo_set, cfg, progress, work, net,
+                                                             label_folders.get(photo_set["id"]), device),
+                         "ipsa.json", keep_partial=False)
+    if device == "cuda":
+        torch.cuda.empty_cache()
+    return {"manifest": "ipsa.json", "weights": str(path), "weights_commit": meta.get("commit"),
+            "adapted": [s["id"] for s in summaries if s.get("adaptation")]}
+
+
+def segment_set(job: Any, photo_set: dict[str, Any], cfg: IpsaConfig, progress: StageProgress, work: Path,
+                base_net: Any, label_folder: Path | None, device: str) -> dict[str, Any]:
+    import copy
+
+    from .. import taxonomy
+    from ..ipsa.adapt import AdaptSettings, adapt, confident_labels
+    from ..ipsa.data import IGNORE, Sample, read_rgb, read_user_labels, shrink
+    from ..ipsa.evaluate import predict
+
+    name = photo_set["name"]
+    image_dir = job.stage_dir("ingest") / "images" / photo_set["id"]
+    photos = photo_set["photos"]
+    images = {}
+    for p in photos:
+        file = image_dir / Path(p["file"]).name
+        try:
+            images[p["file"]] = read_rgb(file, cfg.input_side)
+        except ValueError as exc:
+            raise EngineError("JOB_INVALID", str(exc),
+                              "rerun the ingest stage (python -m engine ingest --force)") from None
+    user: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    if label_folder is not None:
+        if not label_folder.is_dir():
+            raise EngineError("IPSA_BAD_LABELS", f"{name}: the label folder {label_folder} does not exist",
+                              "attach an existing folder of label masks to the set, or none")
+        for p in photos:
+            image = images[p["file"]]
+            size = (image.shape[1], image.shape[0])
+            try:
+                found = None
+                for stem in dict.fromkeys((Path(p["source_name"]).stem, Path(p["file"]).stem)):
+                    found = read_user_labels(label_folder, stem, size)
+                    if found is not None:
+                        break
+            except ValueError as exc:
+                raise EngineError("IPSA_BAD_LABELS", f"{name}: {exc}",
+                                  "label masks are 8-bit single-channel PNGs of taxonomy ids (255: unlabelled), "
+                                  "the shape of their photo; LabelMe labels are taxonomy keys") from None
+            if found is not None:
+                user[p["file"]] = found
+        if not user:
+            progress.warn("IPSA_NO_LABELS", f"{name}: no label file in {label_folder} matches a photo of the set "
+                          "(expected <photo>_element.png, <photo>_damage.png or <photo>.json); not adapting")
+    net = base_net
+    adaptation = None
+    if user and cfg.adapt_steps > 0:
+        net = copy.deepcopy(base_net)
+        samples = [Sample(f, images[f], *user[f], np.full(user[f][0].shape, IGNORE, np.uint8)) for f in user]
+
+        def report(step: int, terms: dict[str, float]) -> None:
+            progress.check()
+            progress.update(step, cfg.adapt_steps, f"{name}: adapting to {len(samples)} labelled photo"
+                            f"{'' if len(samples) == 1 else 's'}")
+
+        adaptation = adapt(net, samples, AdaptSettings(cfg.adapt_steps, cfg.adapt_lr, cfg.adapt_batch,
+                                                       cfg.adapt_crop, cfg.seed), device, report)
+        net.eval()
+        if adaptation["labelled_accuracy_after"] is not None:
+            progress.metric("adapted_labelled_accuracy", adaptation["labelled_accuracy_after"])
+    for folder in ("probs", "labels", "previews"):
+        (work / folder).mkdir()
+    element_share = np.zeros(len(taxonomy.ELEMENTS))
+    damage_share = np.zeros(len(taxonomy.DAMAGES))
+    started = time.monotonic()
+    for index, p in enumerate(photos):
+        progress.check()
+        progress.update(index, len(photos), f"{name}: segmenting photo {index + 1} of {len(photos)}")
+        stem = Path(p["file"]).stem
+        probs = predict(net, images[p["file"]], device)
+        element, damage = (resize_probabilities(probs[h], cfg.output_side) for h in ("element", "damage"))
+        np.savez_compressed(work / "probs" / f"{stem}.npz", element=element.astype(np.float16),
+                            damage=damage.astype(np.float16))
+        element_ids = confident_labels(element, cfg.min_confidence)
+        damage_ids = confident_labels(damage, cfg.min_confidence)
+        if p["file"] in user:  # the user's word wins where they gave one
+            for ids, given in zip((element_ids, damage_ids), user[p["file"]]):
+                given = shrink(given, cfg.output_side, nearest=True)
+                ids[given != IGNORE] = given[given != IGNORE]
+        write_index_png(work / "labels" / f"{stem}_element.png", element_ids)
+        write_index_png(work / "labels" / f"{stem}_damage.png", damage_ids)
+        write_preview(work / "previews" / f"{stem}.png", shrink(images[p["file"]], cfg.output_side),
+                      element.argmax(0), damage.argmax(0))
+        element_share += np.bincount(element.argmax(0).ravel(), minlength=len(element_share)) / element[0].size
+        damage_share += np.bincount(damage.argmax(0).ravel(), minlength=len(damage_share)) / damage[0].size
+    seconds = time.monotonic() - started
+    count = max(1, len(photos))
+    summary = {
+        "id": photo_set["id"], "name": name, "photos": len(photos), "device": device,
+        "seconds_per_photo": round(seconds / count, 3), "user_labelled_photos": len(user),
+        "adaptation": adaptation, "output_side": cfg.output_side, "min_confidence": cfg.min_confidence,
+        "element_share": {c.key: round(float(v / count), 4) for c, v in zip(taxonomy.ELEMENTS, element_share) if v},
+        "damage_share": {c.key: round(float(v / count), 4) for c, v in zip(taxonomy.DAMAGES, damage_share) if v},
+        "labels": "labels", "probabilities": "probs", "previews": "previews",
+    }
+    (work / "ipsa.json").write_text(json.dumps(summary, indent=2), encoding="utf-8")
+    progress.metric("seconds_per_photo", summary["seconds_per_photo"], "s")
+    return summary
+
+
+def resize_probabilities(probabilities: np.ndarray, side: int) -> np.ndarray:
+    """[classes, H, W] -> [classes, h, w] with the long side at most ``side`` (area-averaged, renormalised)."""
+    import cv2
+
+    classes, height, width = probabilities.shape
+    if max(height, width) <= side:
+        return probabilities
+    scale = side / max(height, width)
+    size = (max(1, round(width * scale)), max(1, round(height * scale)))
+    out = np.stack([cv2.resize(c, size, interpolation=cv2.INTER_AREA) for c in probabilities])
+    return out / np.maximum(out.sum(0, keepdims=True), 1e-6)
+
+
+def write_index_png(path: Path, ids: np.ndarray) -> None:
+    import cv2
+
+    if not cv2.imwrite(str(path), ids.astype(np.uint8)):
+        raise EngineError("DISK_FULL", f"cannot write {path}", "free space in the job folder")
+
+
+def write_preview(path: Path, image: np.ndarray, element: np.ndarray, damage: np.ndarray) -> None:
+    """photo | element colours | damage colours over a dimmed photo (RGB PNG)."""
+    import cv2
+
+    from .. import taxonomy
+
+    if element.shape != image.shape[:2]:
+        image = cv2.resize(image, (element.shape[1], element.shape[0]), interpolation=cv2.INTER_AREA)
+    element_rgb = np.array([c.colour for c in taxonomy.ELEMENTS], np.uint8)[element]
+    damage_rgb = np.array([c.colour for c in taxonomy.DAMAGES], np.uint8)[damage]
+    damage_tile = np.where((damage > 0)[..., None], damage_rgb, (image * 0.4).astype(np.uint8))
+    tiles = np.concatenate([image, element_rgb, damage_tile], 1)
+    cv2.imwrite(str(path), cv2.cvtColor(tiles, cv2.COLOR_RGB2BGR))
