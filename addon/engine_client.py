@@ -108,6 +108,9 @@ def build_command(python: Path, job_dir: Path, state) -> list[str]:
                  "--sfm.scale-bar-m", f"{state.scale_bar_mm / 1000.0:g}"]
     for photo_set in state.photo_sets:
         argv += ["--photos", f"{photo_set.name.strip()}={bpy.path.abspath(photo_set.path)}"]
+    for photo_set in state.photo_sets:
+        if photo_set.labels.strip():
+            argv += ["--labels", f"{photo_set.name.strip()}={bpy.path.abspath(photo_set.labels)}"]
     return argv
 
 
@@ -138,6 +141,10 @@ def check_photo_sets(state) -> None:
             raise StartRefused(
                 f"Photo set '{name}': the folder {folder or '(none)'} does not exist; choose the folder of its photos"
             )
+        labels = Path(bpy.path.abspath(photo_set.labels)) if photo_set.labels.strip() else None
+        if labels is not None and not labels.is_dir():
+            raise StartRefused(f"Photo set '{name}': the label folder {labels} does not exist; choose the folder "
+                               "of its label masks, or clear the field")
 
 
 def start(scene) -> EngineRun:

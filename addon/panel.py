@@ -42,6 +42,7 @@ class YINGZAO_PT_main(bpy.types.Panel):
             box.enabled = not running
             box.prop(item, "name")
             box.prop(item, "path")
+            box.prop(item, "labels")
 
         col = layout.column()
         col.enabled = not running

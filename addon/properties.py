@@ -28,6 +28,7 @@ RUN_UNTIL_ITEMS = [
     ("all", "Everything", "Run every stage, up to the imported model"),
     ("ingest", "Photos Only", "Stop after reading and checking the photos"),
     ("sfm", "Cameras", "Stop after structure-from-motion, to check the cameras and the scale first"),
+    ("ipsa", "Labels", "Stop after segmenting the photos, to check the label previews first"),
     ("field", "Field", "Stop after training the radiance field, to check its held-out renders first"),
 ]
 SCALE_ITEMS = [
@@ -51,6 +52,11 @@ class YINGZAO_PG_photo_set(bpy.types.PropertyGroup):
 
     name: StringProperty(name="Name", description="What this part of the site is called, e.g. east wall")
     path: StringProperty(name="Folder", description="The folder that holds the photos", subtype="DIR_PATH")
+    labels: StringProperty(
+        name="Labels", subtype="DIR_PATH",
+        description="Optional: a folder of label masks for a few of the photos (<photo>_element.png / "
+                    "<photo>_damage.png in Yingzao class ids, or LabelMe <photo>.json); the segmentation adapts "
+                    "to them before labelling the whole set")
 
 
 class YINGZAO_PG_message(bpy.types.PropertyGroup):

@@ -199,3 +199,17 @@ def test_scale_fields_reach_the_engine_command_line(addon, state, tmp_path):
     state.scale_bar_ids = "3"
     with pytest.raises(RuntimeError, match="Scale bar marker IDs '3' must be two different numbers"):
         bpy.ops.yingzao.start()
+
+
+def test_a_sets_label_folder_reaches_the_engine_and_a_missing_one_is_refused(addon, state, tmp_path):
+    item = state.photo_sets.add()
+    item.name, item.path = "gate", str(make_photos(tmp_path / "gate", 3))
+    build = addon.engine_client.build_command
+    assert "--labels" not in build(Path("/engine/python"), Path("/jobs/j"), state)
+    (tmp_path / "gate-labels").mkdir()
+    item.labels = str(tmp_path / "gate-labels")
+    argv = build(Path("/engine/python"), Path("/jobs/j"), state)
+    assert argv[argv.index("--labels") + 1] == f"gate={tmp_path / 'gate-labels'}"
+    item.labels = str(tmp_path / "no-such-labels")
+    with pytest.raises(RuntimeError, match=r"Photo set 'gate': the label folder .*no-such-labels does not exist"):
+        bpy.ops.yingzao.start()
