@@ -228,12 +228,12 @@ FIELD_ARGS = ("--field.steps", "40", "--field.batch-rays", "512", "--field.s3im-
 
 @pytest.fixture(scope="module")
 def sfm_job(tmp_path_factory):
-    """A job of 12 synthetic photos (floor and wall) taken through ingest and sfm once."""
+    """A job of 12 synthetic photos (floor and wall) taken through ingest, sfm and ipsa once."""
     root = tmp_path_factory.mktemp("field")
     scene = render_scene(root / "floor", views=12, size=(400, 300), focal=350.0)
     job = root / "job"
     run = run_engine("run", "--job", str(job), "--photos", f"floor={scene.images['view00.png'].parent}",
-                     "--until", "sfm", timeout=300)
+                     "--until", "ipsa", timeout=300)
     assert run.returncode == 0, run.stderr[-3000:]
     return job
 
@@ -249,10 +249,11 @@ def test_field_stage_trains_evaluates_and_saves(tmp_path, sfm_job):
     run = run_engine("run", "--job", str(job), "--until", "field", *FIELD_ARGS, timeout=300)
     assert run.returncode == 0, run.stderr[-3000:]
     assert [(s.name, s.state) for s in run.of_type(protocol.Stage)] == [
-        ("ingest", "skipped"), ("sfm", "skipped"), ("field", "started"), ("field", "finished")]
+        ("ingest", "skipped"), ("sfm", "skipped"), ("ipsa", "skipped"), ("field", "started"), ("field", "finished")]
     set_dir = job / "field" / "floor"
     summary = json.loads((set_dir / "field.json").read_text())
     assert summary["steps"] == 40 and summary["train_photos"] == 10
+    assert summary["labels"] is True  # the ipsa stage's labels, without --field.labels
     assert [v["view"] for v in summary["eval"]["views"]] == ["view03.png", "view09.png"]
     assert summary["eval"]["psnr"] > 10
     assert sorted(p.name for p in (set_dir / "renders").iterdir()) == ["view03.png", "view09.png"]
