@@ -14,9 +14,11 @@ def test_zip_ships_the_engine_and_not_the_tests(extension_zip):
     names = set(zipfile.ZipFile(extension_zip).namelist())
     for required in ("blender_manifest.toml", "__init__.py", "addon/__init__.py", "addon/engine_client.py",
                      "engine/__init__.py", "engine/protocol.py", "engine/stages/ingest.py",
-                     "engine/requirements.txt"):
+                     "engine/requirements.txt", "engine/stages/ipsa.py", "engine/weights/ipsa.pt",
+                     "engine/weights/ipsa.md"):
         assert required in names
-    assert not [n for n in names if n.startswith(("tests/", ".venv", "dist/", ".git")) or "__pycache__" in n]
+    assert not [n for n in names if n.startswith(("tests/", ".venv", "dist/", ".git")) or "__pycache__" in n
+                or n.endswith(".partial.pt")]
 
 
 def test_manifest_validates_with_blenders_tool():
