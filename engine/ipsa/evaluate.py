@@ -120,14 +120,10 @@ REFERENCE_PHOTOS = 8  # the fixed small sample a test checks the shipped weights
 def reference_metrics(net: IPSANet, data: Path, device: str = "cpu") -> dict[str, float]:
     """CMP 12-class pixel accuracy of the first 8 CMP test photos and crack F1 of the first
     8 crack test patches: recorded in the model card, checked by the tests."""
-    return {"cmp_pixel_acc": evaluate_cmp_accuracy(net, data, device),
-            "crack_f1": crack_scores(head_confusion(net, load_cracks(data / "masonry-cracks", "test")[
-                :REFERENCE_PHOTOS], "damage", device))["f1"]}
-
-
-def evaluate_cmp_accuracy(net: IPSANet, data: Path, device: str) -> float:
     cmp = load_cmp(data / "cmp-facade", "test")[:REFERENCE_PHOTOS]
-    return scores(head_confusion(net, cmp, "facade", device), CMP_CLASSES)["pixel_acc"]
+    cracks = load_cracks(data / "masonry-cracks", "test")[:REFERENCE_PHOTOS]
+    return {"cmp_pixel_acc": scores(head_confusion(net, cmp, "facade", device), CMP_CLASSES)["pixel_acc"],
+            "crack_f1": crack_scores(head_confusion(net, cracks, "damage", device))["f1"]}
 
 
 def headline(metrics: dict[str, Any]) -> dict[str, Optional[float]]:
@@ -201,6 +197,9 @@ def main(argv: Optional[list[str]] = None) -> int:
                         help="rewrite the model card next to the weights (<weights>.md / .json) with these metrics")
     parser.add_argument("--device", default="auto")
     args = parser.parse_args(argv)
+    if args.card and not ((args.data / "cmp-facade").is_dir() and (args.data / "masonry-cracks").is_dir()):
+        parser.error(f"--card needs the test splits: {args.data} has no cmp-facade/ and masonry-cracks/ "
+                     "(give --data the shared data folder)")
     device = "cuda" if detect_device(args.device).startswith("cuda") else "cpu"
     net, meta = load_weights(args.weights, device)
     metrics = evaluate(net, args.data, args.renders, device)
