@@ -56,13 +56,14 @@ def scores(matrix: np.ndarray, names: tuple[str, ...]) -> dict[str, Any]:
             else 0.0, "iou": {names[i]: round(float(iou[i]), 4) for i in range(len(names)) if present[i]}}
 
 
-def head_confusion(net: IPSANet, samples: list[Sample], head: str, device: str) -> np.ndarray:
-    classes = HEADS[head]
-    matrix = np.zeros((classes, classes), np.int64)
+def head_confusions(net: IPSANet, samples: list[Sample], heads: tuple[str, ...], device: str) -> list[np.ndarray]:
+    """One confusion matrix per head in ``heads``, from one prediction of each sample."""
+    matrices = [np.zeros((HEADS[h], HEADS[h]), np.int64) for h in heads]
     for sample in samples:
-        pred = predict(net, sample.image, device)[head].argmax(0)
-        matrix += confusion(pred, getattr(sample, head), classes)
-    return matrix
+        probs = predict(net, sample.image, device)
+        for matrix, head in zip(matrices, heads):
+            matrix += confusion(probs[head].argmax(0), getattr(sample, head), HEADS[head])
+    return matrices
 
 
 def crack_scores(matrix: np.ndarray) -> dict[str, float]:
@@ -97,19 +98,20 @@ def evaluate(net: IPSANet, data: Optional[Path], renders: Optional[Path], device
     element_names = tuple(c.key for c in taxonomy.ELEMENTS)
     if data is not None and (data / "cmp-facade").is_dir():
         cmp = load_cmp(data / "cmp-facade", "test")[:limit or None]
-        result["cmp"] = scores(head_confusion(net, cmp, "facade", device), CMP_CLASSES)
-        result["cmp_taxonomy"] = scores(head_confusion(net, cmp, "element", device), element_names)
+        facade, element = head_confusions(net, cmp, ("facade", "element"), device)
+        result["cmp"] = scores(facade, CMP_CLASSES)
+        result["cmp_taxonomy"] = scores(element, element_names)
         result["cmp"]["images"] = result["cmp_taxonomy"]["images"] = len(cmp)
     if data is not None and (data / "masonry-cracks").is_dir():
         cracks = load_cracks(data / "masonry-cracks", "test")[:limit or None]
-        result["cracks"] = {**crack_scores(head_confusion(net, cracks, "damage", device)), "images": len(cracks)}
+        (damage,) = head_confusions(net, cracks, ("damage",), device)
+        result["cracks"] = {**crack_scores(damage), "images": len(cracks)}
     if renders is not None and renders.is_dir():
         test = load_renders(renders)[:limit or None]
         if test:
-            result["renders"] = {**scores(head_confusion(net, test, "element", device), element_names),
-                                 "images": len(test)}
-            result["renders_damage"] = scores(head_confusion(net, test, "damage", device),
-                                              tuple(c.key for c in taxonomy.DAMAGES))
+            element, damage = head_confusions(net, test, ("element", "damage"), device)
+            result["renders"] = {**scores(element, element_names), "images": len(test)}
+            result["renders_damage"] = scores(damage, tuple(c.key for c in taxonomy.DAMAGES))
     result["seconds_per_photo"] = round(inference_seconds(net, device), 4)
     return result
 
@@ -122,8 +124,9 @@ def reference_metrics(net: IPSANet, data: Path, device: str = "cpu") -> dict[str
     8 crack test patches: recorded in the model card, checked by the tests."""
     cmp = load_cmp(data / "cmp-facade", "test")[:REFERENCE_PHOTOS]
     cracks = load_cracks(data / "masonry-cracks", "test")[:REFERENCE_PHOTOS]
-    return {"cmp_pixel_acc": scores(head_confusion(net, cmp, "facade", device), CMP_CLASSES)["pixel_acc"],
-            "crack_f1": crack_scores(head_confusion(net, cracks, "damage", device))["f1"]}
+    (facade,) = head_confusions(net, cmp, ("facade",), device)
+    (damage,) = head_confusions(net, cracks, ("damage",), device)
+    return {"cmp_pixel_acc": scores(facade, CMP_CLASSES)["pixel_acc"], "crack_f1": crack_scores(damage)["f1"]}
 
 
 def headline(metrics: dict[str, Any]) -> dict[str, Optional[float]]:

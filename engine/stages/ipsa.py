@@ -159,10 +159,11 @@ def segment_set(job: Any, photo_set: dict[str, Any], cfg: IpsaConfig, progress: 
                 ids[given != IGNORE] = given[given != IGNORE]
         write_index_png(work / "labels" / f"{stem}_element.png", element_ids)
         write_index_png(work / "labels" / f"{stem}_damage.png", damage_ids)
+        element_top, damage_top = element.argmax(0), damage.argmax(0)
         write_preview(work / "previews" / f"{stem}.png", shrink(images[p["file"]], cfg.output_side),
-                      element.argmax(0), damage.argmax(0))
-        element_share += np.bincount(element.argmax(0).ravel(), minlength=len(element_share)) / element[0].size
-        damage_share += np.bincount(damage.argmax(0).ravel(), minlength=len(damage_share)) / damage[0].size
+                      element_top, damage_top)
+        element_share += np.bincount(element_top.ravel(), minlength=len(element_share)) / element_top.size
+        damage_share += np.bincount(damage_top.ravel(), minlength=len(damage_share)) / damage_top.size
     seconds = time.monotonic() - started
     count = max(1, len(photos))
     summary = {
@@ -179,15 +180,13 @@ def segment_set(job: Any, photo_set: dict[str, Any], cfg: IpsaConfig, progress: 
 
 
 def resize_probabilities(probabilities: np.ndarray, side: int) -> np.ndarray:
-    """[classes, H, W] -> [classes, h, w] with the long side at most ``side`` (area-averaged, renormalised)."""
-    import cv2
+    """[classes, H, W] -> [classes, h, w] with the long side at most ``side`` (area-averaged, renormalised),
+    the size :func:`shrink` gives a photo or mask, so that labels and probabilities line up."""
+    from ..ipsa.data import shrink
 
-    classes, height, width = probabilities.shape
-    if max(height, width) <= side:
+    if max(probabilities.shape[1:]) <= side:
         return probabilities
-    scale = side / max(height, width)
-    size = (max(1, round(width * scale)), max(1, round(height * scale)))
-    out = np.stack([cv2.resize(c, size, interpolation=cv2.INTER_AREA) for c in probabilities])
+    out = np.stack([shrink(c, side) for c in probabilities])
     return out / np.maximum(out.sum(0, keepdims=True), 1e-6)
 
 
