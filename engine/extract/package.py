@@ -1,0 +1,104 @@
+"""The result package (DESIGN.md): ``manifest.json``, ``objects/*.glb``,
+``textures/*.png``, ``report.json`` and ``report.csv``, and the check every reader
+runs first: every path relative, inside the package and present.
+
+Pure standard library, so that the add-on (Blender's Python) can import it too.
+"""
+
+import csv
+import io
+import json
+from pathlib import Path, PurePosixPath
+from typing import Any
+
+SCHEMA = 1
+MANIFEST = "manifest.json"
+
+
+class PackageError(ValueError):
+    """A result package that must not be read: the message names the file and the fix."""
+
+
+def inside(root: Path, relative: str, what: str) -> Path:
+    """``root / relative`` after checking that ``relative`` is a relative path that stays
+    inside ``root``; PackageError otherwise."""
+    if not isinstance(relative, str) or not relative:
+        raise PackageError(f"{root / MANIFEST}: {what} has no path")
+    pure = PurePosixPath(relative.replace("\\", "/"))
+    if pure.is_absolute() or relative.startswith(("/", "\\")) or (len(relative) > 1 and relative[1] == ":"):
+        raise PackageError(f"{root / MANIFEST}: {what} {relative!r} is an absolute path; a result package "
+                           "holds only paths relative to its folder")
+    if ".." in pure.parts:
+        raise PackageError(f"{root / MANIFEST}: {what} {relative!r} points outside the package; "
+                           "a result package only refers to files inside its own folder")
+    path = (root / pure).resolve()
+    if not path.is_relative_to(root.resolve()):
+        raise PackageError(f"{root / MANIFEST}: {what} {relative!r} resolves outside the package "
+                           "(a link?); copy the file into the package instead")
+    return path
+
+
+def object_files(entry: dict[str, Any]) -> dict[str, str]:
+    """{role: relative path} of one manifest object: its .glb and its textures."""
+    files = {"glb": entry.get("glb", "")}
+    for key, value in (entry.get("textures") or {}).items():
+        files[f"texture {key}"] = value
+    return files
+
+
+def read_manifest(root: Path, check_files: bool = True) -> dict[str, Any]:
+    """The package's manifest after every check; PackageError naming what is wrong."""
+    root = Path(root)
+    path = root / MANIFEST
+    try:
+        manifest = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise PackageError(f"{path} does not exist: not a result package (run the engine's export stage)") from None
+    except (OSError, ValueError) as exc:
+        raise PackageError(f"{path} is unreadable ({exc}); export the job again") from None
+    if not isinstance(manifest, dict) or manifest.get("schema") != SCHEMA:
+        found = manifest.get("schema") if isinstance(manifest, dict) else None
+        raise PackageError(f"{path}: schema version {found!r}, this reader knows {SCHEMA}; "
+                           "use the add-on and engine of the same release")
+    if not isinstance(manifest.get("objects"), list):
+        raise PackageError(f"{path}: no object list")
+    for key in ("report", "report_csv"):
+        if key in manifest:
+            target = inside(root, manifest[key], key)
+            if check_files and not target.is_file():
+                raise PackageError(f"{path}: {key} {manifest[key]!r} is missing; export the job again")
+    for entry in manifest["objects"]:
+        for role, relative in object_files(entry).items():
+            target = inside(root, relative, f"object {entry.get('name', '?')!r} {role}")
+            if check_files and not target.is_file():
+                raise PackageError(f"{path}: object {entry.get('name', '?')!r} {role} {relative!r} is missing; "
+                                   "export the job again")
+    return manifest
+
+
+def write_json(path: Path, payload: Any) -> None:
+    temporary = path.with_suffix(path.suffix + ".tmp")
+    temporary.write_text(json.dumps(payload, indent=2), encoding="utf-8")
+    temporary.replace(path)
+
+
+def report_csv(report: dict[str, Any]) -> str:
+    """The report's objects as CSV rows: one per object (elements and damage regions)."""
+    damages = report["damage_classes"]
+    columns = ["set", "object", "kind", "label", "instance", "parent", "units", "area", "centroid_x", "centroid_y",
+               "centroid_z", "bbox_min_x", "bbox_min_y", "bbox_min_z", "bbox_max_x", "bbox_max_y", "bbox_max_z",
+               "confidence", "damage_regions"]
+    for key in damages:
+        columns += [f"{key}_area", f"{key}_share"]
+    out = io.StringIO()
+    writer = csv.writer(out, lineterminator="\n")
+    writer.writerow(columns)
+    for row in report["objects"]:
+        values = [row["set"], row["name"], row["kind"], row["label"], row["instance"], row.get("parent", ""),
+                  report["units"], row["area"], *row["centroid"], *row["bbox_min"], *row["bbox_max"],
+                  row.get("confidence", ""), row.get("damage_regions", 0)]
+        for key in damages:
+            entry = row.get("damage", {}).get(key, {"area": 0.0, "share": 0.0})
+            values += [entry["area"], entry["share"]]
+        writer.writerow(values)
+    return out.getvalue()

@@ -1,0 +1,68 @@
+"""One object per element label and connected instance, one per damage region."""
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .. import taxonomy
+from .surface import connected_labels
+
+
+@dataclass
+class MeshObject:
+    name: str  # unique within a photo set, e.g. "column_02", "crack_01"
+    kind: str  # "element" or "damage"
+    label: str  # taxonomy key
+    label_id: int
+    instance: int  # 1, 2, ... within (kind, label), largest first
+    faces: np.ndarray  # indices into the set's mesh faces
+    area: float  # in the mesh's units squared
+    parent: str = ""  # damage: the element object holding most of the region
+    extra: dict = field(default_factory=dict)
+
+
+def _components(mask: np.ndarray, labels: np.ndarray, adjacency: np.ndarray) -> np.ndarray:
+    """Component id per face among faces in ``mask`` joined when they share an edge and a label."""
+    a, b = adjacency[:, 0], adjacency[:, 1]
+    joined = mask[a] & mask[b] & (labels[a] == labels[b])
+    return connected_labels(len(labels), adjacency[joined])
+
+
+def split_objects(element: np.ndarray, damage: np.ndarray, adjacency: np.ndarray, areas: np.ndarray, *,
+                  keep_background: bool = False) -> list[MeshObject]:
+    """Element objects (background faces left out unless ``keep_background``) and damage
+    regions; each a connected set of faces of one label."""
+    objects: list[MeshObject] = []
+    owner = np.full(len(element), -1)
+    element_mask = np.ones(len(element), bool) if keep_background else element != 0
+    comp = _components(element_mask, element, adjacency)
+    for label in taxonomy.ELEMENTS:
+        pieces = np.unique(comp[element_mask & (element == label.id)])
+        faces_of = [np.flatnonzero((comp == p) & element_mask) for p in pieces]
+        faces_of.sort(key=lambda f: -areas[f].sum())
+        for n, faces in enumerate(faces_of, 1):
+            owner[faces] = len(objects)
+            objects.append(MeshObject(f"{label.key}_{n:02d}", "element", label.key, label.id, n, faces,
+                                      float(areas[faces].sum())))
+    damage_mask = damage != 0
+    comp = _components(damage_mask, damage, adjacency)
+    for label in taxonomy.DAMAGES[1:]:
+        pieces = np.unique(comp[damage_mask & (damage == label.id)])
+        faces_of = [np.flatnonzero(comp == p) for p in pieces]
+        faces_of.sort(key=lambda f: -areas[f].sum())
+        for n, faces in enumerate(faces_of, 1):
+            held = owner[faces]
+            parent = ""
+            if (held >= 0).any():
+                by_owner = np.bincount(held[held >= 0], weights=areas[faces][held >= 0])
+                parent = objects[int(by_owner.argmax())].name
+            objects.append(MeshObject(f"{label.key}_{n:02d}", "damage", label.key, label.id, n, faces,
+                                      float(areas[faces].sum()), parent))
+    return objects
+
+
+def submesh(vertices: np.ndarray, faces: np.ndarray, which: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(vertices, faces) of the faces ``which``, vertices renumbered."""
+    chosen = faces[which]
+    used, inverse = np.unique(chosen, return_inverse=True)
+    return vertices[used], inverse.reshape(-1, 3).astype(np.int64)

@@ -1,0 +1,394 @@
+"""The surface of a field: marching cubes on its density inside the region the photos
+cover, then clean-up (floaters, small holes) and quadric decimation.
+
+Everything here works in the field's unit box; ``to_scene`` maps the result to the
+scene frame (metres when the SfM stage found a scale).
+"""
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .field_io import SavedField
+
+
+@dataclass
+class Surface:
+    vertices: np.ndarray  # [V, 3] float64
+    faces: np.ndarray  # [F, 3] int64
+
+    @property
+    def areas(self) -> np.ndarray:
+        return face_areas(self.vertices, self.faces)
+
+    @property
+    def area(self) -> float:
+        return float(self.areas.sum())
+
+
+def face_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    a, b, c = (vertices[faces[:, i]] for i in range(3))
+    return 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+
+
+def face_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    a, b, c = (vertices[faces[:, i]] for i in range(3))
+    n = np.cross(b - a, c - a)
+    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-20)
+
+
+def coverage(cameras: list[dict], resolution: int, margin_cells: float = 1.0) -> np.ndarray:
+    """How many cameras see each cell centre of a ``resolution``^3 grid over [-1, 1]^3
+    (inside the image and the camera's near/far range): uint8 [R, R, R], indexed x, y, z."""
+    axis = (np.arange(resolution) + 0.5) * (2.0 / resolution) - 1.0
+    centres = np.stack(np.meshgrid(axis, axis, axis, indexing="ij"), -1).reshape(-1, 3)
+    margin = margin_cells * 2.0 / resolution
+    count = np.zeros(len(centres), np.uint8)
+    for camera in cameras:
+        k = np.asarray(camera["K"], float)
+        cam = (centres - np.asarray(camera["center"])) @ np.asarray(camera["rotation"]).T
+        z = cam[:, 2]
+        depth = np.maximum(z, 1e-6)
+        u = k[0, 0] * cam[:, 0] / depth + k[0, 2]
+        v = k[1, 1] * cam[:, 1] / depth + k[1, 2]
+        pad = margin * k[0, 0] / depth
+        seen = ((u > -pad) & (u < camera["width"] + pad) & (v > -pad) & (v < camera["height"] + pad)
+                & (z > camera["near"] - margin) & (z < camera["far"] + margin))
+        count += seen.astype(np.uint8)
+    return count.reshape((resolution,) * 3)
+
+
+@dataclass
+class Region:
+    """The part of the box worth meshing: a coarse mask (cells seen by enough cameras
+    where the field has mass, grown by a cell) and the fine lattice over its bounds."""
+
+    mask: np.ndarray  # bool [C, C, C] over [-1, 1]^3
+    origin: np.ndarray  # [3] first lattice point
+    spacing: float
+    counts: tuple[int, int, int]
+
+    def axes(self) -> list[np.ndarray]:
+        return [self.origin[i] + np.arange(self.counts[i]) * self.spacing for i in range(3)]
+
+    def contains(self, points: np.ndarray) -> np.ndarray:
+        c = self.mask.shape[0]
+        cell = np.clip(((points + 1.0) * (c / 2.0)).astype(int), 0, c - 1)
+        return self.mask[cell[:, 0], cell[:, 1], cell[:, 2]]
+
+    def slab_points(self, i: int) -> np.ndarray:
+        """Lattice points [ny * nz, 3] of slab x = axes[0][i], y-major."""
+        axes = self.axes()
+        yz = np.stack(np.meshgrid(axes[1], axes[2], indexing="ij"), -1).reshape(-1, 2)
+        return np.concatenate([np.full((len(yz), 1), axes[0][i]), yz], 1)
+
+
+def mesh_region(saved: SavedField, cameras: list[dict], resolution: int, min_views: int) -> Region:
+    coarse_res = saved.occupancy.resolution if saved.occupancy is not None else 64
+    occupied = (saved.occupancy.mask.cpu().numpy() if saved.occupancy is not None
+                else np.ones((coarse_res,) * 3, bool))
+    covered = coverage(cameras, coarse_res) >= min_views
+    region = covered & occupied
+    if not region.any():
+        raise ValueError("no part of the box is both seen by the cameras and occupied by the field")
+    # grow by one coarse cell: a surface right at a cell's edge keeps both sides
+    grown = np.zeros_like(region)
+    idx = np.argwhere(region)
+    for offset in np.stack(np.meshgrid(*([[-1, 0, 1]] * 3), indexing="ij"), -1).reshape(-1, 3):
+        j = np.clip(idx + offset, 0, coarse_res - 1)
+        grown[j[:, 0], j[:, 1], j[:, 2]] = True
+    region = grown & covered
+    cells = np.argwhere(region)
+    lo = -1.0 + cells.min(0) * (2.0 / coarse_res)
+    hi = -1.0 + (cells.max(0) + 1) * (2.0 / coarse_res)
+    spacing = 2.0 / resolution
+    counts = np.maximum(2, np.round((hi - lo) / spacing).astype(int) + 1)
+    return Region(region, lo, spacing, (int(counts[0]), int(counts[1]), int(counts[2])))
+
+
+def density_grid(saved: SavedField, region: Region, progress=None) -> np.ndarray:
+    """The field's density on the region's lattice [nx, ny, nz] (0 outside the region)."""
+    density = np.zeros(region.counts, np.float32)
+    for i in range(region.counts[0]):
+        points = region.slab_points(i)
+        inside = region.contains(points)
+        if inside.any():
+            values = np.zeros(len(points), np.float32)
+            values[inside] = saved.density(points[inside])
+            density[i] = values.reshape(region.counts[1], region.counts[2])
+        if progress is not None:
+            progress(i + 1, region.counts[0])
+    return density
+
+
+@dataclass
+class DepthView:
+    """A rendered depth map: the camera (unit frame, at the map's size) and z-depths
+    (inf where the ray ends on nothing)."""
+
+    camera: dict
+    depth: np.ndarray  # [H, W] float32 z-depth in unit lengths
+
+
+def render_depths(saved: SavedField, views: list, scale: float, min_opacity: float = 0.5,
+                  progress=None) -> list[DepthView]:
+    """The field's median depth seen from each of ``views`` (engine.field.data.View) at
+    ``scale`` of their size; rays with less than ``min_opacity`` end on nothing."""
+    from ..field.data import pixel_rays
+
+    out = []
+    for n, view in enumerate(views):
+        width, height = view.size
+        w, h = max(1, int(round(width * scale))), max(1, int(round(height * scale)))
+        k = view.K.copy()
+        k[0] *= w / width
+        k[1] *= h / height
+        v, u = np.mgrid[0:h, 0:w]
+        u, v = u.ravel().astype(float), v.ravel().astype(float)
+        rays = pixel_rays(view, u, v, k)
+        t, opacity = saved.depth(rays)
+        length = np.sqrt(((u + 0.5 - k[0, 2]) / k[0, 0]) ** 2 + ((v + 0.5 - k[1, 2]) / k[1, 1]) ** 2 + 1.0)
+        z = (t / length).astype(np.float32)
+        z[opacity < min_opacity] = np.inf
+        camera = dict(view.camera_dict(), K=k, width=w, height=h)
+        out.append(DepthView(camera, z.reshape(h, w)))
+        if progress is not None:
+            progress(n + 1, len(views))
+    return out
+
+
+def fuse_depths(depths: list[DepthView], region: Region, truncation: float,
+                progress=None) -> tuple[np.ndarray, np.ndarray]:
+    """Truncated signed distances (Curless & Levoy 1996) of the region's lattice from the
+    depth maps: (tsdf [nx, ny, nz] in [-1, 1], observation weight). A lattice point a view
+    sees in front of its depth (or where its ray ends on nothing) counts towards empty
+    space, one up to ``truncation`` behind it towards solid; points further behind stay
+    unobserved by that view."""
+    import torch
+
+    nx, ny, nz = region.counts
+    import cv2
+
+    cams = []
+    for view in depths:
+        c = view.camera
+        depth = view.depth.copy()
+        # a pixel whose ray ends on nothing next to one that hits: the voxels behind it may
+        # still be solid (the pixel is coarser than the lattice at the silhouette), so it
+        # carves nothing
+        empty = ~np.isfinite(depth)
+        near_hit = cv2.dilate((~empty).astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+        depth[empty & near_hit] = np.nan
+        cams.append((torch.as_tensor(np.asarray(c["rotation"]), dtype=torch.float32),
+                     torch.as_tensor(np.asarray(c["center"]), dtype=torch.float32),
+                     np.asarray(c["K"], float), c, torch.from_numpy(depth)))
+    # only the lattice points inside the region, slab by slab
+    lattice = []
+    for i in range(nx):
+        inside = np.flatnonzero(region.contains(region.slab_points(i)))
+        lattice.append(inside + i * ny * nz)
+    flat = np.concatenate(lattice)
+    total = torch.zeros(len(flat))
+    seen = torch.zeros(len(flat))
+    chunk = 2_000_000
+    for first in range(0, len(flat), chunk):
+        ijk = np.stack(np.unravel_index(flat[first:first + chunk], region.counts), 1)
+        x = torch.from_numpy((region.origin + ijk * region.spacing).astype(np.float32))
+        part_total, part_seen = total[first:first + chunk], seen[first:first + chunk]
+        for rotation, center, k, c, depth in cams:
+            cam = (x - center) @ rotation.T
+            z = cam[:, 2]
+            safe = z.clamp(min=1e-6)
+            u = torch.floor(float(k[0, 0]) * cam[:, 0] / safe + float(k[0, 2])).long()
+            v = torch.floor(float(k[1, 1]) * cam[:, 1] / safe + float(k[1, 2])).long()
+            valid = (z > c["near"]) & (u >= 0) & (u < c["width"]) & (v >= 0) & (v < c["height"])
+            index = valid.nonzero().squeeze(1)
+            sdf = depth[v[index], u[index]] - z[index]
+            keep = sdf > -truncation  # NaN (unknown) compares False: no update
+            index, value = index[keep], (sdf[keep] / truncation).clamp(-1.0, 1.0)
+            part_total.index_add_(0, index, value)
+            part_seen.index_add_(0, index, torch.ones_like(value))
+        if progress is not None:
+            progress(min(first + chunk, len(flat)), len(flat))
+    tsdf = np.ones(nx * ny * nz, np.float32)
+    weight = np.zeros(nx * ny * nz, np.float32)
+    tsdf[flat] = (total / seen.clamp(min=1)).numpy()
+    weight[flat] = seen.numpy()
+    return tsdf.reshape(region.counts), weight.reshape(region.counts)
+
+
+def fused_surface(tsdf: np.ndarray, weight: np.ndarray, region: Region, min_weight: float = 1.0) -> Surface:
+    """The zero level of the fused distances, only in cubes all of whose corners were observed."""
+    from scipy import ndimage
+    from skimage import measure
+
+    observed = weight >= min_weight
+    tsdf = tsdf.copy()
+    # space right behind an observed surface is solid even where no view's truncation band
+    # reached it: without it the cubes the surface passes through lose corners and it tears
+    ball = np.ones((3, 3, 3), bool)
+    behind = (ndimage.binary_dilation(observed & (tsdf < 0), ball) & ~observed
+              & ~ndimage.binary_dilation(observed & (tsdf > 0), ball))
+    tsdf[behind] = -1.0
+    observed = observed | behind
+    cube = observed[:-1, :-1, :-1].copy()
+    for dx in (0, 1):
+        for dy in (0, 1):
+            for dz in (0, 1):
+                cube &= observed[dx:observed.shape[0] - 1 + dx, dy:observed.shape[1] - 1 + dy,
+                                 dz:observed.shape[2] - 1 + dz]
+    values = np.where(observed, tsdf, 1.0).astype(np.float32)
+    if not ((values[observed] < 0).any() and (values[observed] > 0).any()):
+        raise ValueError("the fused depth maps hold no surface (no observed sign change)")
+    # contour everything (unobserved counts as empty), then keep the faces of fully
+    # observed cubes: scikit-image's own mask argument misplaces vertices next to
+    # masked cubes (measured: 0.5 lattice cells of error on an analytic sphere)
+    verts, faces, _, _ = measure.marching_cubes(values, level=0.0, spacing=(region.spacing,) * 3,
+                                                gradient_direction="descent", allow_degenerate=False)
+    centroid_cell = np.floor(verts[faces].mean(1) / region.spacing).astype(np.int64)
+    centroid_cell = np.clip(centroid_cell, 0, np.array(cube.shape) - 1)
+    keep = cube[centroid_cell[:, 0], centroid_cell[:, 1], centroid_cell[:, 2]]
+    return compact(Surface(verts.astype(np.float64) + region.origin, faces[keep].astype(np.int64)))
+
+
+def consistent_faces(surface: Surface, depths: list[DepthView], tolerance: float, min_support: int = 2) -> np.ndarray:
+    """Faces the depth maps agree on (bool [F]): at least ``min_support`` views end their
+    ray within ``tolerance`` of the face's centroid, and no more views see through it
+    (their ray goes on past it: the face hangs in space they saw empty). Fog and
+    floaters that one or two renders show fail; surfaces seen from many photos pass."""
+    centroids = surface.vertices[surface.faces].mean(1)
+    support = np.zeros(len(centroids), np.int32)
+    through = np.zeros(len(centroids), np.int32)
+    for view in depths:
+        c = view.camera
+        k = np.asarray(c["K"], float)
+        cam = (centroids - np.asarray(c["center"])) @ np.asarray(c["rotation"]).T
+        z = cam[:, 2]
+        safe = np.maximum(z, 1e-9)
+        u = np.floor(k[0, 0] * cam[:, 0] / safe + k[0, 2]).astype(np.int64)
+        v = np.floor(k[1, 1] * cam[:, 1] / safe + k[1, 2]).astype(np.int64)
+        h, w = view.depth.shape
+        ok = (z > c["near"]) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        d = np.full(len(z), np.nan)
+        d[ok] = view.depth[v[ok], u[ok]]
+        with np.errstate(invalid="ignore"):
+            support += (np.abs(d - z) <= tolerance)
+            through += (d - z > tolerance)
+    return (support >= min_support) & (through <= support)
+
+
+def marching_cubes(density: np.ndarray, origin: np.ndarray, spacing: float, level: float) -> Surface:
+    """The ``level`` iso-surface of ``density``, faces wound so normals point to lower
+    density (out of the object; scikit-image's "ascent")."""
+    from skimage import measure
+
+    if not (density.min() < level < density.max()):
+        raise ValueError(f"the field's density never crosses the surface level {level:g} in the region")
+    verts, faces, _, _ = measure.marching_cubes(density, level=level, spacing=(spacing,) * 3,
+                                                gradient_direction="ascent", allow_degenerate=False)
+    return Surface(verts.astype(np.float64) + origin, faces.astype(np.int64))
+
+
+def to_scene(surface: Surface, scene_from_unit: np.ndarray) -> Surface:
+    m = np.asarray(scene_from_unit, float)
+    return Surface(surface.vertices @ m[:3, :3].T + m[:3, 3], surface.faces.copy())
+
+
+def weld(surface: Surface) -> Surface:
+    """Merge duplicate vertices, drop degenerate and duplicate faces, unused vertices."""
+    import trimesh
+
+    mesh = trimesh.Trimesh(surface.vertices, surface.faces, process=True, validate=True)
+    return Surface(np.asarray(mesh.vertices, float), np.asarray(mesh.faces, np.int64))
+
+
+def face_components(faces: np.ndarray) -> np.ndarray:
+    """Component id [F] of every face (faces sharing an edge are connected)."""
+    import trimesh
+
+    adjacency = trimesh.graph.face_adjacency(faces)
+    return connected_labels(len(faces), adjacency)
+
+
+def connected_labels(n: int, pairs: np.ndarray) -> np.ndarray:
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    pairs = np.asarray(pairs, np.int64).reshape(-1, 2)
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+    return connected_components(graph, directed=False)[1]
+
+
+def remove_small_components(surface: Surface, min_share: float) -> tuple[Surface, int]:
+    """Drop connected pieces whose area is below ``min_share`` of the largest piece's
+    (floaters, specks of fog); returns the surface and how many pieces went."""
+    components = face_components(surface.faces)
+    areas = np.bincount(components, weights=surface.areas)
+    keep = areas >= min_share * areas.max()
+    kept_faces = surface.faces[keep[components]]
+    return compact(Surface(surface.vertices, kept_faces)), int((~keep).sum())
+
+
+def compact(surface: Surface) -> Surface:
+    used = np.unique(surface.faces)
+    remap = np.full(len(surface.vertices), -1, np.int64)
+    remap[used] = np.arange(len(used))
+    return Surface(surface.vertices[used], remap[surface.faces])
+
+
+def boundary_loops(faces: np.ndarray) -> list[np.ndarray]:
+    """The mesh's boundary loops as vertex sequences (edges used by one face only, walked
+    in their faces' direction; a loop that touches itself at a vertex is walked whole)."""
+    edges = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    key = np.sort(edges, 1)
+    _, inverse, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    boundary = edges[counts[inverse.ravel()] == 1]  # directed as in their face
+    outgoing: dict[int, list[int]] = {}
+    for a, b in boundary:
+        outgoing.setdefault(int(a), []).append(int(b))
+    loops = []
+    for start in list(outgoing):
+        while outgoing.get(start):
+            loop, v = [start], outgoing[start].pop()
+            while v != start and outgoing.get(v):
+                loop.append(v)
+                v = outgoing[v].pop()
+            if v == start and len(loop) >= 3:
+                loops.append(np.array(loop))
+    return loops
+
+
+def fill_small_holes(surface: Surface, max_edges: int) -> tuple[Surface, int]:
+    """Close boundary loops of at most ``max_edges`` edges with a fan around their centroid."""
+    vertices, new_faces, filled = list(surface.vertices), [], 0
+    for loop in boundary_loops(surface.faces):
+        if len(loop) > max_edges:
+            continue
+        centre = len(vertices)
+        vertices.append(surface.vertices[loop].mean(0))
+        # boundary edges run along their face; the hole's faces run the other way
+        for a, b in zip(loop, np.roll(loop, -1)):
+            new_faces.append((b, a, centre))
+        filled += 1
+    if not filled:
+        return surface, 0
+    return Surface(np.asarray(vertices), np.concatenate([surface.faces, np.asarray(new_faces, np.int64)])), filled
+
+
+def decimate(surface: Surface, max_faces: int) -> Surface:
+    """Quadric edge-collapse decimation (fast-simplification) down to ``max_faces``."""
+    if len(surface.faces) <= max_faces:
+        return surface
+    import fast_simplification
+
+    reduction = 1.0 - max_faces / len(surface.faces)
+    points, faces = fast_simplification.simplify(surface.vertices.astype(np.float32),
+                                                 surface.faces.astype(np.int32), target_reduction=reduction)
+    return weld(Surface(np.asarray(points, np.float64), np.asarray(faces, np.int64)))
+
+
+def default_level(finest_resolution: int) -> float:
+    """A density at which one grid-cell step of the field is half opaque."""
+    cell = 2.0 / finest_resolution
+    return -math.log(0.5) / cell

@@ -1,0 +1,395 @@
+"""3D extraction: surfaces from fields, per-face labels, objects, baking, the package."""
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+import torch
+from conftest import run_engine
+
+from engine import protocol, taxonomy
+from engine.config import FieldConfig
+from engine.extract import bake, gltf, labels, package, split
+from engine.extract import surface as extraction
+from engine.extract.field_io import SavedField
+from engine.extract.raster import rasterize
+from engine.field.render import Sampling
+from engine.field.train import field_spec
+from engine.stages.export import upright_transform
+from tests.field_scene import sphere_views
+
+RADIUS = 0.5
+
+
+class AnalyticSphere(torch.nn.Module):
+    """A solid sphere of radius 0.5 (density 2000 inside, half of it at the radius, the edge
+    about 4 / ``sharpness`` wide), grey, labelled
+    'column' on the upper half and 'wall' below."""
+
+    def __init__(self, sharpness: float = 2000.0) -> None:
+        super().__init__()
+        self.spec = field_spec(FieldConfig())
+        self.sharpness = sharpness
+
+    def density(self, x):
+        return 2000.0 * torch.sigmoid((RADIUS - x.norm(dim=-1)) * self.sharpness)
+
+    def forward(self, x, d, semantic=True):
+        out = {"sigma": self.density(x), "rgb": torch.full_like(x, 0.5)}
+        if semantic:
+            logits = torch.full((len(x), self.spec.n_semantic), -5.0)
+            upper = x[:, 2] > 0
+            logits[upper, taxonomy.element("column").id] = 5.0
+            logits[~upper, taxonomy.element("wall").id] = 5.0
+            logits[:, self.spec.n_elements] = 5.0  # damage: none
+            out["semantic"] = logits
+        return out
+
+
+def sphere_field(sharpness: float = 2000.0) -> SavedField:
+    model = AnalyticSphere(sharpness)
+    return SavedField(model, model, None, np.eye(4), Sampling(96, 64, True), torch.device("cpu"))
+
+
+def radii(surface: extraction.Surface) -> np.ndarray:
+    return np.linalg.norm(surface.vertices, axis=1)
+
+
+# ------------------------------------------------------------------ surfaces
+
+
+def test_density_iso_surface_of_an_analytic_sphere_has_its_radius():
+    saved = sphere_field(sharpness=100.0)  # smooth enough for the lattice (cell 0.021) to resolve
+    views = sphere_views(8)
+    region = extraction.mesh_region(saved, [v.camera_dict() for v in views], 96, 2)
+    density = extraction.density_grid(saved, region)
+    raw = extraction.marching_cubes(density, region.origin, region.spacing, 1000.0)
+    # normals point out of the object
+    outward = (extraction.face_normals(raw.vertices, raw.faces) * raw.vertices[raw.faces].mean(1))
+    surface = extraction.weld(raw)
+    assert np.abs(radii(surface) - RADIUS).max() < 0.004
+    assert (outward.sum(1) > 0).mean() > 0.99
+    assert surface.area == pytest.approx(4 * np.pi * RADIUS ** 2, rel=0.02)
+
+
+def test_fused_depths_of_an_analytic_sphere_have_its_radius():
+    saved = sphere_field()
+    views = sphere_views(12, size=(64, 48))
+    region = extraction.mesh_region(saved, [v.camera_dict() for v in views], 96, 2)
+    depths = extraction.render_depths(saved, views, 1.0)
+    hit = np.isfinite(depths[0].depth)
+    assert 0.1 < hit.mean() < 0.5  # the sphere fills part of each photo, the rest ends on nothing
+    tsdf, weight = extraction.fuse_depths(depths, region, 2 * region.spacing)
+    surface = extraction.fused_surface(tsdf, weight, region)
+    keep = extraction.consistent_faces(surface, depths, region.spacing, 3)
+    assert keep.mean() > 0.75  # the poles, seen by fewer than three photos, go
+    surface = extraction.weld(extraction.compact(extraction.Surface(surface.vertices, surface.faces[keep])))
+    error = np.abs(radii(surface) - RADIUS)
+    assert error.mean() < 0.005 and error.max() < 0.025  # lattice cell: 0.021
+    # the ring of cameras sees the polar caps only at grazing angles: three quarters of the sphere
+    assert 0.65 * 4 * np.pi * RADIUS ** 2 < surface.area < 1.02 * 4 * np.pi * RADIUS ** 2
+    outward = (extraction.face_normals(surface.vertices, surface.faces) * surface.vertices[surface.faces].mean(1))
+    assert (outward.sum(1) > 0).mean() > 0.99
+
+
+def test_floaters_go_and_small_holes_close():
+    import trimesh
+
+    sphere = trimesh.creation.icosphere(subdivisions=3, radius=1.0)
+    speck = trimesh.creation.icosphere(subdivisions=1, radius=0.05)
+    speck.apply_translation([3.0, 0, 0])
+    both = trimesh.util.concatenate([sphere, speck])
+    surface = extraction.Surface(np.asarray(both.vertices), np.asarray(both.faces))
+    kept, removed = extraction.remove_small_components(surface, 0.01)
+    assert removed == 1 and len(kept.faces) == len(sphere.faces)
+    around = (kept.faces == 0).any(1)  # vertex 0 is one of the icosahedron's, five faces meet there
+    holed = extraction.compact(extraction.Surface(kept.vertices, kept.faces[~around]))  # a hole of 5 edges
+    loops = extraction.boundary_loops(holed.faces)
+    assert [len(loop) for loop in loops] == [5]
+    filled, count = extraction.fill_small_holes(holed, 8)
+    assert count == 1 and extraction.boundary_loops(filled.faces) == []
+    assert trimesh.Trimesh(filled.vertices, filled.faces).is_watertight
+    assert extraction.fill_small_holes(holed, 4)[1] == 0  # larger than allowed: left open
+
+
+def test_decimation_keeps_the_shape_within_the_budget():
+    import trimesh
+
+    sphere = trimesh.creation.icosphere(subdivisions=5, radius=1.0)  # 20480 faces
+    surface = extraction.decimate(extraction.Surface(np.asarray(sphere.vertices), np.asarray(sphere.faces)), 2000)
+    assert 1800 <= len(surface.faces) <= 2000
+    assert np.abs(radii(surface) - 1.0).max() < 0.02
+
+
+# ------------------------------------------------------------------ labels and objects
+
+
+def grid_mesh(nx: int, ny: int, size: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """A flat nx x ny grid of squares (two triangles each) of side ``size`` in z = 0."""
+    x, y = np.meshgrid(np.arange(nx + 1) * size, np.arange(ny + 1) * size, indexing="ij")
+    vertices = np.stack([x.ravel(), y.ravel(), np.zeros(x.size)], 1)
+    index = lambda i, j: i * (ny + 1) + j  # noqa: E731
+    faces = []
+    for i in range(nx):
+        for j in range(ny):
+            a, b, c, d = index(i, j), index(i + 1, j), index(i + 1, j + 1), index(i, j + 1)
+            faces += [(a, b, c), (a, c, d)]
+    return vertices, np.array(faces)
+
+
+def test_splitting_a_two_label_mesh_gives_two_objects_with_their_areas():
+    vertices, faces = grid_mesh(4, 2, 0.5)  # 2 m x 1 m
+    centroids = vertices[faces].mean(1)
+    element = np.where(centroids[:, 0] < 0.5, taxonomy.element("column").id, taxonomy.element("wall").id)
+    damage = np.zeros(len(faces), int)
+    crack = (centroids[:, 0] > 1.5) & (centroids[:, 1] < 0.5)
+    damage[crack] = taxonomy.damage("crack").id
+    objects = split.split_objects(element, damage, labels.face_adjacency(faces),
+                                  extraction.face_areas(vertices, faces))
+    assert [(o.name, o.kind, round(o.area, 9)) for o in objects] == [
+        ("wall_01", "element", 1.5), ("column_01", "element", 0.5), ("crack_01", "damage", 0.25)]
+    assert objects[2].parent == "wall_01"
+
+
+def test_two_separate_pieces_of_one_label_are_two_instances():
+    left_v, left_f = grid_mesh(2, 2, 0.5)
+    right_v = left_v + [5.0, 0, 0]
+    vertices = np.concatenate([left_v, right_v, right_v[:1] + [0, 0, 0]])
+    faces = np.concatenate([left_f, left_f + len(left_v)])
+    element = np.full(len(faces), taxonomy.element("column").id)
+    element[len(left_f):len(left_f) + 2] = taxonomy.element("column").id
+    objects = split.split_objects(element, np.zeros(len(faces), int), labels.face_adjacency(faces),
+                                  extraction.face_areas(vertices, faces))
+    assert [(o.name, o.instance, len(o.faces)) for o in objects] == [("column_01", 1, 8), ("column_02", 2, 8)]
+
+
+def test_smoothing_removes_speckles_but_keeps_large_regions():
+    vertices, faces = grid_mesh(10, 10, 0.1)
+    centroids = vertices[faces].mean(1)
+    n = len(taxonomy.ELEMENTS)
+    p = np.full((len(faces), n), 0.01)
+    truth = np.where(centroids[:, 0] < 0.5, 4, 2)
+    p[np.arange(len(faces)), truth] = 0.9
+    rng = np.random.default_rng(0)
+    noisy = rng.choice(len(faces), 12, replace=False)
+    p[noisy] = 0.01
+    p[noisy, 6] = 0.9  # isolated faces that say "beam"
+    p /= p.sum(1, keepdims=True)
+    damage_p = np.zeros((len(faces), len(taxonomy.DAMAGES)))
+    damage_p[:, 0] = 1.0
+    result = labels.label_faces(p, damage_p, vertices, faces, smoothing=2, min_island_share=0.01,
+                                damage_threshold=0.5, min_damage_share=0.001)
+    assert (result.element == truth).all()
+    assert (result.damage == 0).all()
+
+
+# ------------------------------------------------------------------ rasterising and baking
+
+
+def test_rasterising_two_triangles_covers_every_pixel_once_and_keeps_the_nearer():
+    square = np.array([[[0, 0], [8, 0], [8, 6]], [[0, 0], [8, 6], [0, 6]]], float)
+    r = rasterize(square, 8, 6)
+    assert (r.face >= 0).all()
+    assert np.allclose(r.bary.sum(-1), 1.0, atol=1e-6)
+    near = np.array([[[2, 1], [6, 1], [4, 5]]], float)
+    both = np.concatenate([square, near])
+    depth = np.array([[5.0] * 3, [5.0] * 3, [2.0] * 3])
+    r = rasterize(both, 8, 6, depth=depth)
+    assert r.face[3, 4] == 2 and r.depth[3, 4] == pytest.approx(2.0)
+    assert r.face[0, 0] in (0, 1) and r.depth[0, 0] == pytest.approx(5.0)
+    # the far triangle drawn last still loses
+    r = rasterize(both[::-1], 8, 6, depth=depth[::-1])
+    assert r.face[3, 4] == 0 and r.depth[3, 4] == pytest.approx(2.0)
+
+
+def test_baking_a_plane_seen_by_one_photo_reproduces_its_pixels():
+    import cv2
+
+    rng = np.random.default_rng(1)
+    photo = cv2.resize(rng.integers(0, 256, (12, 16, 3), dtype=np.uint8), (160, 120), interpolation=cv2.INTER_CUBIC)
+    k = np.array([[200.0, 0, 80], [0, 200.0, 60], [0, 0, 1]])
+    rotation = np.diag([1.0, -1.0, -1.0])  # looking straight down from above
+    center = np.array([0.0, 0.0, 2.0])
+    camera = bake.Camera(photo, k, rotation, center, 0.1)
+    vertices, faces = grid_mesh(8, 8, 0.125)
+    vertices = vertices - [0.5, 0.5, 0.0]  # a 1 m square around the origin: 100 px in the photo's middle
+    assert (extraction.face_normals(vertices, faces)[:, 2] > 0).all()
+    depths = bake.depth_maps([camera], vertices, faces)
+    atlas = bake.unwrap(vertices, faces, 512)
+    baked = bake.bake(atlas, [camera], depths, np.ones((1, 3), np.float32), tolerance=0.01, top_views=3)
+    assert baked.seen > 0.98
+    image, covered = bake.render_textured(
+        [{"vertices": atlas.vertices, "faces": atlas.faces, "uvs": atlas.uvs, "texture": baked.colour}],
+        k, np.vstack([np.hstack([rotation, (-rotation @ center)[:, None]]), [0, 0, 0, 1]]), 160, 120)
+    inner = np.zeros_like(covered)
+    inner[14:106, 34:126] = True
+    assert covered[inner].all()
+    error = np.abs(image[inner] - photo[inner] / 255.0)
+    assert error.mean() < 0.02 and np.percentile(error, 99) < 0.12
+
+
+def test_exposure_gains_undo_a_brighter_photo():
+    rng = np.random.default_rng(2)
+    base = rng.integers(60, 200, (120, 160, 3)).astype(np.uint8)
+    brighter = np.clip(base.astype(float) * 1.3, 0, 255).astype(np.uint8)
+    k = np.array([[200.0, 0, 80], [0, 200.0, 60], [0, 0, 1]])
+    rotation = np.diag([1.0, -1.0, -1.0])
+    cams = [bake.Camera(img, k, rotation, np.array([0.0, 0.0, 2.0]), 0.1) for img in (base, brighter)]
+    vertices, faces = grid_mesh(8, 8, 0.25)
+    vertices = vertices - [1.0, 1.0, 0.0]
+    depths = bake.depth_maps(cams, vertices, faces)
+    points = rng.uniform(-0.9, 0.9, (2000, 3)) * [1, 1, 0]
+    normals = np.tile([0.0, 0.0, 1.0], (2000, 1))
+    gains = bake.exposure_gains(cams, depths, points, normals, 0.01)
+    assert gains[0] / gains[1] == pytest.approx(np.full(3, 1.3), rel=0.03)
+
+
+# ------------------------------------------------------------------ files
+
+
+def test_glb_round_trip(tmp_path):
+    vertices, faces = grid_mesh(2, 1, 0.5)
+    uvs = vertices[:, :2] / vertices[:, :2].max(0)
+    gltf.write_glb(tmp_path / "a.glb", "wall_01", vertices, faces, uvs, texture_uri="../textures/a.png",
+                   extras={"label": "wall", "area": 0.5})
+    back = gltf.read_glb(tmp_path / "a.glb")
+    assert back["name"] == "wall_01" and back["extras"] == {"label": "wall", "area": 0.5}
+    assert np.allclose(back["vertices"], vertices, atol=1e-6) and (back["faces"] == faces).all()
+    assert np.allclose(back["uvs"], uvs, atol=1e-6) and back["texture"] == "../textures/a.png"
+    assert np.allclose(back["normals"], [0, 0, 1], atol=1e-6)
+    raw = (tmp_path / "a.glb").read_bytes()
+    assert raw[:4] == b"glTF" and int.from_bytes(raw[8:12], "little") == len(raw)
+    (tmp_path / "bad.glb").write_bytes(b"nonsense")
+    with pytest.raises(ValueError, match="bad.glb is not a glTF binary"):
+        gltf.read_glb(tmp_path / "bad.glb")
+
+
+def write_package(root, objects):
+    root.mkdir(parents=True, exist_ok=True)
+    (root / "report.json").write_text("{}")
+    manifest = {"schema": package.SCHEMA, "objects": objects, "report": "report.json"}
+    (root / package.MANIFEST).write_text(json.dumps(manifest))
+
+
+def test_manifest_refuses_paths_outside_the_package(tmp_path):
+    root = tmp_path / "export"
+    (tmp_path / "outside.glb").write_bytes(b"x")
+    write_package(root, [{"name": "wall_01", "glb": "../outside.glb", "textures": {}}])
+    with pytest.raises(package.PackageError) as caught:
+        package.read_manifest(root)
+    assert str(caught.value) == (f"{root / 'manifest.json'}: object 'wall_01' glb '../outside.glb' points outside "
+                                 "the package; a result package only refers to files inside its own folder")
+    write_package(root, [{"name": "wall_01", "glb": str(tmp_path / "outside.glb"), "textures": {}}])
+    with pytest.raises(package.PackageError, match="is an absolute path"):
+        package.read_manifest(root)
+    (root / "objects").mkdir()
+    (root / "objects" / "link.glb").symlink_to(tmp_path / "outside.glb")
+    write_package(root, [{"name": "wall_01", "glb": "objects/link.glb", "textures": {}}])
+    with pytest.raises(package.PackageError, match="resolves outside the package"):
+        package.read_manifest(root)
+
+
+def test_manifest_refuses_missing_files_and_other_schemas(tmp_path):
+    root = tmp_path / "export"
+    write_package(root, [{"name": "wall_01", "glb": "objects/wall_01.glb", "textures": {"color": "textures/w.png"}}])
+    with pytest.raises(package.PackageError) as caught:
+        package.read_manifest(root)
+    assert str(caught.value) == (f"{root / 'manifest.json'}: object 'wall_01' glb 'objects/wall_01.glb' is "
+                                 "missing; export the job again")
+    (root / "objects").mkdir()
+    (root / "objects" / "wall_01.glb").write_bytes(b"x")
+    with pytest.raises(package.PackageError, match="texture color 'textures/w.png' is missing"):
+        package.read_manifest(root)
+    (root / package.MANIFEST).write_text(json.dumps({"schema": 99, "objects": []}))
+    with pytest.raises(package.PackageError, match="schema version 99, this reader knows 1"):
+        package.read_manifest(root)
+    with pytest.raises(package.PackageError, match="does not exist: not a result package"):
+        package.read_manifest(tmp_path / "nowhere")
+
+
+def test_upright_turns_the_cameras_up_to_plus_z_and_grounds_the_model():
+    # cameras whose image "up" (-y) is the scene's +x
+    tilt = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])  # rows: camera x, y, z in scene
+    points = np.array([[0.0, 0.0, 0.0], [2.0, 1.0, 1.0], [1.0, -1.0, 3.0]])
+    m = upright_transform([tilt, tilt], points)
+    up = m[:3, :3] @ -tilt[1]
+    assert np.allclose(up, [0, 0, 1])
+    moved = points @ m[:3, :3].T + m[:3, 3]
+    assert moved[:, 2].min() == pytest.approx(0.0)
+    assert np.allclose((moved[:, :2].min(0) + moved[:, :2].max(0)) / 2, 0.0)
+    assert np.allclose(m[:3, :3] @ m[:3, :3].T, np.eye(3))
+
+
+# ------------------------------------------------------------------ the stages, end to end
+
+EXTRACT_ARGS = ("--field.steps", "150", "--field.batch-rays", "1024", "--field.s3im-patch-height", "32",
+                "--field.levels", "3", "--field.finest-resolution", "48", "--field.eval-every", "6",
+                "--field.eval-scale", "0.25", "--field.checkpoint-every", "1000",
+                "--mesh.resolution", "64", "--mesh.depth-scale", "0.25", "--mesh.max-faces", "4000",
+                "--texture.texels", "150000", "--texture.max-size", "256", "--mesh.keep-background", "true")
+
+
+@pytest.fixture(scope="module")
+def extracted(sfm_job, tmp_path_factory):
+    job = tmp_path_factory.mktemp("extract") / "job"
+    shutil.copytree(sfm_job, job)
+    run = run_engine("run", "--job", str(job), *EXTRACT_ARGS, timeout=600)
+    assert run.returncode == 0, run.stderr[-3000:]
+    return job, run
+
+
+def test_the_pipeline_ends_in_a_checked_result_package(extracted):
+    job, run = extracted
+    stages = [(s.name, s.state) for s in run.of_type(protocol.Stage) if s.state != "skipped"]
+    assert stages[-6:] == [("mesh", "started"), ("mesh", "finished"), ("texture", "started"),
+                           ("texture", "finished"), ("export", "started"), ("export", "finished")]
+    (result,) = run.of_type(protocol.Result)
+    assert result.path == str(job / "export" / "manifest.json") and result.stage == "export"
+    manifest = package.read_manifest(job / "export")
+    assert manifest["units"] == "unscaled" and manifest["up"] == "+Z"
+    assert len(manifest["cameras"]) == 12 and {c["name"] for c in manifest["cameras"]} == {
+        f"view{i:02d}.png" for i in range(12)}
+    objects = manifest["objects"]
+    assert objects and all(o["kind"] in ("element", "damage") for o in objects)
+    mesh = json.loads((job / "mesh" / "floor" / "mesh.json").read_text())
+    assert [o["name"] for o in mesh["objects"]] == [o["name"] for o in objects]
+    for entry in objects:
+        glb = gltf.read_glb(job / "export" / entry["glb"])
+        assert glb["extras"]["label"] == entry["label"] and glb["extras"]["area"] == entry["area"]
+        assert glb["texture"] == f"../{entry['textures']['color']}"
+        assert glb["uvs"].min() >= 0 and glb["uvs"].max() <= 1 and len(glb["faces"]) == entry["faces"]
+        assert np.allclose(glb["vertices"].min(0), entry["bbox_min"], atol=1e-4)
+        assert set(entry["textures"]) == {"color", "label", "damage"}
+    lowest = min(o["bbox_min"][2] for o in objects)
+    assert lowest == pytest.approx(0.0, abs=1e-4)
+
+
+def test_the_report_areas_add_up_to_the_mesh_area(extracted):
+    job, _ = extracted
+    report = json.loads((job / "export" / "report.json").read_text())
+    (quality,) = report["quality"]
+    elements = [o for o in report["objects"] if o["kind"] == "element"]
+    # background kept as objects here, so element objects tile the whole surface
+    assert sum(o["area"] for o in elements) == pytest.approx(quality["surface_area"], rel=1e-4)
+    for o in elements:
+        damaged = sum(v["area"] for v in o["damage"].values())
+        assert damaged <= o["area"] + 1e-9
+        for v in o["damage"].values():
+            assert v["share"] == pytest.approx(v["area"] / o["area"], abs=1e-5)
+    rows = (job / "export" / "report.csv").read_text().splitlines()
+    assert rows[0].startswith("set,object,kind,label,instance,parent,units,area,")
+    assert len(rows) == 1 + len(report["objects"])
+    assert quality["held_out_psnr_db"] is not None and 0 < quality["texture_seen_share"] <= 1
+
+
+def test_a_rerun_skips_the_finished_extraction(extracted, tmp_path):
+    job, _ = extracted
+    copy = tmp_path / "job"
+    shutil.copytree(job, copy)
+    run = run_engine("run", "--job", str(copy), *EXTRACT_ARGS, timeout=120)
+    assert run.returncode == 0
+    assert {s.name for s in run.of_type(protocol.Stage) if s.state != "skipped"} == set()
+    rerun = run_engine("run", "--job", str(copy), *EXTRACT_ARGS, "--texture.max-size", "128", timeout=300)
+    assert rerun.returncode == 0, rerun.stderr[-2000:]
+    assert [s.name for s in rerun.of_type(protocol.Stage) if s.state == "finished"] == ["texture", "export"]
