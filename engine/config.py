@@ -121,6 +121,55 @@ class FieldConfig:
 
 
 @dataclass
+class MeshConfig:
+    """The surface of every field: depth fusion, clean-up, decimation, per-face labels, objects."""
+
+    method: str = _opt("fusion", "fusion (the field's rendered depths fused into a distance field; measured far "
+                       "more accurate) or density (marching cubes on the field's density at density-level)")
+    resolution: int = _opt(192, "lattice points along each axis of the field's box for marching cubes")
+    depth_scale: float = _opt(0.25, "fusion: the training photos' depths are rendered at this share of their size")
+    truncation: float = _opt(2.0, "fusion: truncation of the signed distance, in lattice cells")
+    min_support: int = _opt(3, "fusion: a face stays when at least this many photos' depths end on it and no more "
+                            "see through it (floaters and fog go)")
+    density_level: float = _opt(0.0, "density: the iso-level (per box length); 0: half opacity over a field cell")
+    min_views: int = _opt(2, "only space seen by at least this many photos is meshed")
+    min_component_share: float = _opt(
+        0.01, "pieces smaller than this share of the largest piece's area are removed (floaters)")
+    max_hole_edges: int = _opt(24, "holes bounded by at most this many edges are filled")
+    max_faces: int = _opt(30000, "decimate (quadric edge collapse) to at most this many faces per photo set")
+    smoothing: int = _opt(4, "rounds of label smoothing over neighbouring faces")
+    min_island_share: float = _opt(
+        0.002, "element label islands below this share of the mesh's area join their neighbour")
+    damage_threshold: float = _opt(0.5, "a face is damaged when the smoothed probability of any damage reaches this")
+    min_damage_share: float = _opt(0.0002, "damage regions below this share of the mesh's area are dropped")
+    keep_background: bool = _opt(False, "keep faces labelled background (surroundings) as objects of their own")
+
+
+@dataclass
+class TextureConfig:
+    """UV atlases and colour baked from the photos, per object."""
+
+    texels: int = _opt(2_000_000, "texels shared out over a photo set's objects by their area")
+    max_size: int = _opt(1024, "largest texture side in texels")
+    min_size: int = _opt(64, "smallest texture side in texels")
+    top_views: int = _opt(3, "each texel blends its best this many photos (by angle and distance)")
+    held_out: bool = _opt(False, "also bake from the photos the field held out for evaluation")
+    exposure: bool = _opt(True, "balance the photos' exposure (a gain per photo and channel) before blending")
+    label_maps: bool = _opt(True, "also write label and damage textures per object")
+    padding: int = _opt(4, "colours grow this many texels past every chart's edge")
+
+
+@dataclass
+class ExportConfig:
+    """The result package: .glb objects, textures, manifest and condition report."""
+
+    upright: bool = _opt(True, "turn the model so the photos' mean up direction is +Z and its lowest point z = 0 "
+                         "(SfM frames have no up of their own)")
+    damage_offset: float = _opt(
+        0.0005, "damage objects sit this share of the model's size off the surface (no z-fighting in renders)")
+
+
+@dataclass
 class JobConfig:
     """Every stage's configuration; one attribute per stage, named like the stage."""
 
@@ -128,6 +177,9 @@ class JobConfig:
     sfm: SfmConfig = field(default_factory=SfmConfig)
     ipsa: IpsaConfig = field(default_factory=IpsaConfig)
     field: FieldConfig = field(default_factory=FieldConfig)
+    mesh: MeshConfig = dataclasses.field(default_factory=MeshConfig)  # `field` is taken above
+    texture: TextureConfig = dataclasses.field(default_factory=TextureConfig)  # `field` is taken above
+    export: ExportConfig = dataclasses.field(default_factory=ExportConfig)  # `field` is taken above
 
 
 # Overrides per preset, as {stage: {field: value}} over the dataclass defaults.
@@ -137,11 +189,15 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
               "field": {"steps": 1000, "batch_rays": 2048}},
     "standard": {"ingest": {"max_side": 1600}, "sfm": {"max_features": 8192},
                  "field": {"steps": 5000, "batch_rays": 4096, "levels": 6, "finest_resolution": 256,
-                           "n_coarse": 48, "n_fine": 48}},
+                           "n_coarse": 48, "n_fine": 48},
+                 "mesh": {"resolution": 320, "depth_scale": 0.5, "max_faces": 150000},
+                 "texture": {"texels": 8_000_000, "max_size": 2048}},
     # A GPU machine: full detail.
     "high": {"ingest": {"max_side": 3200}, "sfm": {"max_features": 16384, "first_octave": -1},
              "field": {"steps": 20000, "batch_rays": 8192, "levels": 8, "channels": 2, "finest_resolution": 512,
-                       "n_coarse": 64, "n_fine": 64, "occupancy_resolution": 128}},
+                       "n_coarse": 64, "n_fine": 64, "occupancy_resolution": 128},
+             "mesh": {"resolution": 512, "depth_scale": 1.0, "max_faces": 500000},
+             "texture": {"texels": 32_000_000, "max_size": 4096}},
 }
 DEFAULT_PRESET = "draft"
 DEVICES = ("auto", "cpu", "cuda")

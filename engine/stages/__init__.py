@@ -9,7 +9,7 @@ summary for the stage record).
 
 from types import ModuleType
 
-from . import field, ingest, ipsa, sfm
+from . import export, field, ingest, ipsa, mesh, sfm, texture
 
-PIPELINE: tuple[ModuleType, ...] = (ingest, sfm, ipsa, field)
+PIPELINE: tuple[ModuleType, ...] = (ingest, sfm, ipsa, field, mesh, texture, export)
 BY_NAME: dict[str, ModuleType] = {stage.NAME: stage for stage in PIPELINE}

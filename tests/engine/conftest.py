@@ -81,3 +81,18 @@ def slow_set(tmp_path_factory) -> Path:
     folder = tmp_path_factory.mktemp("slow") / "many"
     make_photos(folder, 40, size=(1600, 1200))
     return folder
+
+
+@pytest.fixture(scope="session")
+def sfm_job(tmp_path_factory):
+    """A job of 12 synthetic photos (floor and wall) taken through ingest, sfm and ipsa
+    once per session (read-only: tests copy it)."""
+    from tests.synthetic import render_scene
+
+    root = tmp_path_factory.mktemp("field")
+    scene = render_scene(root / "floor", views=12, size=(400, 300), focal=350.0)
+    job = root / "job"
+    run = run_engine("run", "--job", str(job), "--photos", f"floor={scene.images['view00.png'].parent}",
+                     "--until", "ipsa", timeout=300)
+    assert run.returncode == 0, run.stderr[-3000:]
+    return job

@@ -18,7 +18,6 @@ from engine.field.losses import s3im, ssim
 from engine.field.render import Rays, Sampling, composite, integrate, render_rays
 from engine.field.train import Trainer
 from tests.field_scene import sphere_set
-from tests.synthetic import render_scene
 
 
 def tiny_config(**overrides) -> FieldConfig:
@@ -224,18 +223,6 @@ def test_training_on_cuda_lowers_the_loss():
 FIELD_ARGS = ("--field.steps", "40", "--field.batch-rays", "512", "--field.s3im-patch-height", "32",
               "--field.levels", "3", "--field.finest-resolution", "48", "--field.checkpoint-every", "10",
               "--field.eval-every", "6", "--field.eval-scale", "0.25")
-
-
-@pytest.fixture(scope="module")
-def sfm_job(tmp_path_factory):
-    """A job of 12 synthetic photos (floor and wall) taken through ingest, sfm and ipsa once."""
-    root = tmp_path_factory.mktemp("field")
-    scene = render_scene(root / "floor", views=12, size=(400, 300), focal=350.0)
-    job = root / "job"
-    run = run_engine("run", "--job", str(job), "--photos", f"floor={scene.images['view00.png'].parent}",
-                     "--until", "ipsa", timeout=300)
-    assert run.returncode == 0, run.stderr[-3000:]
-    return job
 
 
 def _copy(job, tmp_path):

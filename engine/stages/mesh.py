@@ -1,0 +1,194 @@
+"""Stage ``mesh``: the surface of every field, labelled per face and split into objects.
+
+Per photo set: the field's median depth is rendered from every training photo and
+fused into a truncated signed distance field over the region at least ``min_views``
+photos see (or, with ``method density``, the density itself is contoured); marching
+cubes; faces fewer than ``min_support`` depth maps end on, or that more maps see
+through, go (fog, floaters); pieces smaller than ``min_component_share`` of the largest go (floaters),
+small holes are filled, quadric decimation to ``max_faces``. The semantic head gives
+every face its element and damage probabilities, smoothed over neighbouring faces;
+then one object per element label and connected instance (each column its own) and
+one per damage region.
+
+Outputs in ``mesh/<set id>/`` (unit-box frame; ``scene_from_unit`` maps it to the
+scene): ``mesh.npz`` (vertices, faces, per-face element / damage / confidences /
+field colour, the objects' faces), ``mesh.json`` (objects, counts, times),
+``preview.png`` (a training photo | element labels | damage, rendered from the mesh).
+"""
+
+import json
+import time
+from typing import Any
+
+import numpy as np
+
+from ..config import MeshConfig
+from ..errors import EngineError
+from ..reporting import StageProgress
+from .per_set import run_sets
+
+NAME = "mesh"
+VERSION = 1
+DEPENDS: tuple[str, ...] = ("sfm", "field")
+
+
+def inputs(job: Any, cfg: MeshConfig) -> dict[str, Any]:
+    return {"eval_every": job.config.field.eval_every}
+
+
+def run(job: Any, cfg: MeshConfig, progress: StageProgress) -> dict[str, Any]:
+    if cfg.method not in ("fusion", "density"):
+        raise EngineError("JOB_INVALID", f"unknown mesh.method {cfg.method!r}", "use fusion or density")
+    field_summary = json.loads((job.stage_dir("field") / "field.json").read_text(encoding="utf-8"))
+    summaries = run_sets(progress.workdir, field_summary["sets"],
+                         lambda photo_set, work: mesh_set(job, photo_set, cfg, progress, work), "mesh.json",
+                         keep_partial=False)
+    return {"manifest": "mesh.json", "faces": {s["id"]: s["faces"] for s in summaries},
+            "objects": {s["id"]: len(s["objects"]) for s in summaries}}
+
+
+def mesh_set(job: Any, photo_set: dict[str, Any], cfg: MeshConfig, progress: StageProgress, work) -> dict[str, Any]:
+    import torch
+
+    from ..device import detect_device
+    from ..extract import labels as face_labels
+    from ..extract import surface as extraction
+    from ..extract.field_io import load_field
+    from ..extract.split import split_objects
+    from ..field.data import load_sfm_set
+
+    name, set_id = photo_set["name"], photo_set["id"]
+    device = "cuda" if detect_device(job.spec.device).startswith("cuda") else "cpu"
+    times: dict[str, float] = {}
+    clock = time.monotonic()
+
+    def lap(key: str) -> None:
+        nonlocal clock
+        now = time.monotonic()
+        times[key] = round(now - clock, 2)
+        clock = now
+
+    field_path = job.stage_dir("field") / set_id / "field.pt"
+    try:
+        saved = load_field(field_path, device)
+        data = load_sfm_set(job.stage_dir("sfm") / set_id, eval_every=job.config.field.eval_every)
+    except ValueError as exc:
+        raise EngineError("MESH_BAD_INPUT", str(exc), "rerun the field stage (python -m engine field --job "
+                          f"{job.root} --force)") from None
+    views = [data.views[i] for i in data.train_views]
+    cameras = [v.camera_dict() for v in views]
+    region = extraction.mesh_region(saved, cameras, cfg.resolution, cfg.min_views)
+    lap("region")
+    with torch.inference_mode():
+        try:
+            if cfg.method == "fusion":
+                depths = extraction.render_depths(saved, views, cfg.depth_scale, progress=lambda i, n: progress.update(
+                    i, n, f"{name}: rendering the field's depth from photo {i} of {n}"))
+                lap("depths")
+                tsdf, weight = extraction.fuse_depths(depths, region, cfg.truncation * region.spacing,
+                                             progress=lambda i, n: progress.update(i, n, f"{name}: fusing depths"))
+                lap("fusion")
+                surface = extraction.fused_surface(tsdf, weight, region)
+                keep = extraction.consistent_faces(surface, depths, region.spacing, cfg.min_support)
+                surface = extraction.compact(extraction.Surface(surface.vertices, surface.faces[keep]))
+            else:
+                density = extraction.density_grid(saved, region, progress=lambda i, n: progress.update(
+                    i, n, f"{name}: sampling the field's density"))
+                lap("density")
+                level = cfg.density_level or extraction.default_level(saved.field.spec.finest_resolution)
+                surface = extraction.marching_cubes(density, region.origin, region.spacing, level)
+        except ValueError as exc:
+            raise EngineError("MESH_EMPTY", f"{name}: {exc}",
+                              "the field learned no surface: check the field stage's renders "
+                              f"({job.stage_dir('field') / set_id / 'renders'}) and train longer") from None
+        lap("contour")
+        progress.update(0, 1, f"{name}: cleaning {len(surface.faces)} faces")
+        raw_faces = len(surface.faces)
+        surface = extraction.weld(surface)
+        surface, floaters = extraction.remove_small_components(surface, cfg.min_component_share)
+        surface, holes = extraction.fill_small_holes(surface, cfg.max_hole_edges)
+        surface = extraction.decimate(surface, cfg.max_faces)
+        surface, more = extraction.remove_small_components(surface, cfg.min_component_share)
+        lap("clean")
+        progress.update(0, 1, f"{name}: labelling {len(surface.faces)} faces")
+        cell = 2.0 / saved.field.spec.finest_resolution
+        query = face_labels.query_faces(saved, surface.vertices, surface.faces, 0.5 * cell)
+    result = face_labels.label_faces(query["element"], query["damage"], surface.vertices, surface.faces,
+                                     smoothing=cfg.smoothing, min_island_share=cfg.min_island_share,
+                                     damage_threshold=cfg.damage_threshold, min_damage_share=cfg.min_damage_share)
+    adjacency = face_labels.face_adjacency(surface.faces)
+    areas = surface.areas
+    objects = split_objects(result.element, result.damage, adjacency, areas, keep_background=cfg.keep_background)
+    lap("labels")
+    object_faces = [o.faces for o in objects]
+    np.savez_compressed(
+        work / "mesh.npz", vertices=surface.vertices.astype(np.float32), faces=surface.faces.astype(np.int32),
+        element=result.element, damage=result.damage, element_confidence=result.element_confidence,
+        damage_probability=result.damage_probability, face_rgb=query["rgb"].astype(np.float32),
+        object_faces=np.concatenate(object_faces).astype(np.int32) if objects else np.zeros(0, np.int32),
+        object_offsets=np.cumsum([0] + [len(f) for f in object_faces]).astype(np.int64),
+        scene_from_unit=saved.scene_from_unit)
+    write_preview(work / "preview.png", data, surface.vertices, surface.faces, result.element, result.damage)
+    lap("write")
+    unit_area = saved.unit_length ** 2
+    summary = {
+        "id": set_id, "name": name, "method": cfg.method, "resolution": cfg.resolution,
+        "lattice": list(region.counts), "raw_faces": raw_faces, "faces": int(len(surface.faces)),
+        "vertices": int(len(surface.vertices)), "floaters_removed": floaters + more, "holes_filled": holes,
+        "area_scene_units": round(float(areas.sum()) * unit_area, 6),
+        "background_share": round(float(areas[result.element == 0].sum() / max(areas.sum(), 1e-12)), 4),
+        "objects": [{"name": o.name, "kind": o.kind, "label": o.label, "label_id": o.label_id,
+                     "instance": o.instance, "faces": int(len(o.faces)), "parent": o.parent,
+                     "area_scene_units": round(o.area * unit_area, 6)} for o in objects],
+        "seconds": times, "scene_from_unit": saved.scene_from_unit.tolist(),
+    }
+    (work / "mesh.json").write_text(json.dumps(summary, indent=2), encoding="utf-8")
+    progress.metric("faces", int(len(surface.faces)))
+    progress.metric("objects", len(objects))
+    return summary
+
+
+def load_mesh(folder) -> dict[str, Any]:
+    """``mesh.npz`` and ``mesh.json`` of one set, with ``objects`` holding their face indices."""
+    with np.load(folder / "mesh.npz") as npz:
+        mesh = {k: npz[k] for k in npz.files}
+    summary = json.loads((folder / "mesh.json").read_text(encoding="utf-8"))
+    offsets = mesh.pop("object_offsets")
+    flat = mesh.pop("object_faces")
+    for n, entry in enumerate(summary["objects"]):
+        entry["face_index"] = flat[offsets[n]:offsets[n + 1]].astype(np.int64)
+    mesh["vertices"] = mesh["vertices"].astype(np.float64)
+    mesh["faces"] = mesh["faces"].astype(np.int64)
+    return {"mesh": mesh, "summary": summary}
+
+
+def write_preview(path, data: Any, vertices: np.ndarray, faces: np.ndarray, element: np.ndarray,
+                  damage: np.ndarray) -> None:
+    """A training photo | the mesh's element labels | its damage labels, seen from that photo."""
+    import cv2
+
+    from .. import taxonomy
+    from ..extract.bake import Camera
+    from ..extract.raster import rasterize
+    from ..extract.surface import face_normals
+
+    view = data.views[data.train_views[0]]
+    camera = Camera(view.image, view.K, view.rotation, view.center, view.near)
+    uv, z = camera.project(vertices)
+    front = (z[faces] > 0).all(1)
+    h, w = view.image.shape[:2]
+    raster = rasterize(uv[faces[front]], w, h, depth=z[faces[front]])
+    index = np.flatnonzero(front)
+    hit = raster.face >= 0
+    face = index[raster.face[hit]]
+    normals = face_normals(vertices, faces)[face]
+    to_camera = view.center - vertices[faces[face]].mean(1)
+    shade = 0.35 + 0.65 * np.abs((normals * to_camera).sum(1)) / np.linalg.norm(to_camera, axis=1)
+    tiles = [view.image]
+    for ids, classes in ((element, taxonomy.ELEMENTS), (damage, taxonomy.DAMAGES)):
+        palette = np.array([c.colour for c in classes], np.float32)
+        tile = np.full((h, w, 3), 255, np.uint8)
+        tile[hit] = np.clip(palette[ids[face]] * shade[:, None] + (ids[face] == 0)[:, None] * 60 * shade[:, None],
+                            0, 255).astype(np.uint8)
+        tiles.append(tile)
+    cv2.imwrite(str(path), cv2.cvtColor(np.concatenate(tiles, 1), cv2.COLOR_RGB2BGR))
