@@ -3,7 +3,7 @@
 import argparse
 import sys
 
-from . import field, ipsa, sfm
+from . import extract, field, ipsa, sfm
 from .field import REPO
 
 
@@ -39,8 +39,17 @@ def main(argv: list[str] | None = None) -> int:
     ipsa_parser.add_argument("--variants", default="ipsa-parallel,ipsa-sequential,aspp,psa,none")
     ipsa_parser.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))
     ipsa_parser.add_argument("--out", help="the JSON file to write (default bench/out/ipsa-ablation.json)")
+    extract_parser = commands.add_parser("extract", help="the result package against a sample scene's ground truth")
+    extract_parser.add_argument("--scene", required=True, help="a sample scene (tools/samples.py): images/ and gt/")
+    extract_parser.add_argument("--preset", default="draft", help="the engine preset to run")
+    extract_parser.add_argument("--work", help="folder for the job (default: a new temporary folder); reused")
+    extract_parser.add_argument("--pictures", help="write held-out photo | textured render PNGs here")
+    extract_parser.add_argument("--out",
+                                help="the JSON file to write (default bench/out/extract-<scene>-<preset>.json)")
+    extract_parser.add_argument("engine_args", nargs="*",
+                                help="more engine options after --, e.g. -- --mesh.resolution 256")
     args = parser.parse_args(argv)
-    return {"sfm": sfm.main, "field": field.main, "ipsa": ipsa.main}[args.benchmark](args)
+    return {"sfm": sfm.main, "field": field.main, "ipsa": ipsa.main, "extract": extract.main}[args.benchmark](args)
 
 
 sys.exit(main())

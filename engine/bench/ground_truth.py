@@ -48,3 +48,66 @@ def read_strecha_scene(scene: Path) -> dict[str, GroundTruthCamera]:
     if not cameras:
         raise FileNotFoundError(f"no ground-truth cameras (*.camera) in {scene / 'gt_cameras'}")
     return cameras
+
+
+@dataclass(frozen=True)
+class SampleTruth:
+    """A sample scene's ground truth (``gt/`` of tools/samples.py), metres."""
+
+    cameras: dict[str, GroundTruthCamera]
+    vertices: np.ndarray  # [V, 3]
+    faces: np.ndarray  # [F, 3]
+    element: np.ndarray  # [F] taxonomy ids
+    damage: np.ndarray  # [F]
+    folder: Path
+
+    def depth(self, name: str) -> np.ndarray:
+        """z-depth [H, W] in metres of photo ``name`` (0 where nothing was hit)."""
+        return np.load(self.folder / "depth" / f"{Path(name).stem}.npy")
+
+    def visible_points(self, names: list[str] | None = None, stride: int = 2) -> np.ndarray:
+        """Surface points [N, 3] the photos see: their depth maps back-projected (every
+        ``stride``-th pixel)."""
+        parts = []
+        for name in names or sorted(self.cameras):
+            camera = self.cameras[name]
+            depth = self.depth(name)
+            v, u = np.mgrid[0:depth.shape[0]:stride, 0:depth.shape[1]:stride]
+            z = depth[v, u]
+            hit = z > 0
+            k = camera.K
+            x = (u[hit] + 0.5 - k[0, 2]) / k[0, 0] * z[hit]
+            y = (v[hit] + 0.5 - k[1, 2]) / k[1, 1] * z[hit]
+            cam = np.stack([x, y, z[hit]], 1)
+            r, t = camera.cam_from_world[:3, :3], camera.cam_from_world[:3, 3]
+            parts.append((cam - t) @ r)
+        return np.concatenate(parts)
+
+
+def read_sample_truth(scene: Path) -> SampleTruth:
+    """The ``gt/`` folder of a sample scene: cameras.json and mesh.ply (binary, per-face
+    element and damage ids)."""
+    import json
+
+    folder = scene / "gt"
+    if not (folder / "mesh.ply").is_file():
+        raise FileNotFoundError(f"{folder / 'mesh.ply'} is missing: {scene} is not a sample scene "
+                                "(tools/samples.py writes one)")
+    data = json.loads((folder / "cameras.json").read_text(encoding="utf-8"))
+    cameras = {}
+    for entry in data["images"]:
+        cameras[entry["name"]] = GroundTruthCamera(entry["name"], np.array(entry["K"], float),
+                                                   np.array(entry["cam_from_world"], float),
+                                                   int(entry["width"]), int(entry["height"]))
+    raw = (folder / "mesh.ply").read_bytes()
+    end = raw.index(b"end_header\n") + len(b"end_header\n")
+    header = raw[:end].decode("ascii").splitlines()
+    n_vertices = int(next(h for h in header if h.startswith("element vertex")).split()[-1])
+    n_faces = int(next(h for h in header if h.startswith("element face")).split()[-1])
+    vertices = np.frombuffer(raw, "<f4", n_vertices * 3, end).reshape(-1, 3).astype(float)
+    record = np.dtype([("n", "u1"), ("v", "<i4", 3), ("element", "u1"), ("damage", "u1")])
+    faces = np.frombuffer(raw, record, n_faces, end + n_vertices * 12)
+    if not (faces["n"] == 3).all():
+        raise ValueError(f"{folder / 'mesh.ply'}: only triangles are expected")
+    return SampleTruth(cameras, vertices, faces["v"].astype(np.int64), faces["element"].copy(),
+                       faces["damage"].copy(), folder)

@@ -1,0 +1,258 @@
+"""``python -m engine.bench extract --scene DIR [--preset draft]``: the whole pipeline on a
+sample scene, its result package measured against the scene's exact ground truth.
+
+The scene's photos go through every stage (``python -m engine run``; the job is kept
+in ``--work`` and reused). The package's frame is aligned to the ground truth by the
+similarity between the manifest's camera centres and the true ones (Umeyama), so
+lengths are metres. Then:
+
+- surface: accuracy (mean distance from the result to the true surface), completeness
+  (share of the true surface the photos see, inside the field's box, within 5 mm of
+  the result), Chamfer distance and F-score at 5 mm; the same for the baseline, the
+  density iso-surface of the same field (``mesh.method density``) at the same face budget;
+- labels: per-face element accuracy and mIoU against the nearest true face, by area;
+- damage: each true damage region (connected true faces of one damage class) against
+  the nearest result region of its class: centroid distance (cm) and area error (%);
+- texture: the textured objects rendered from the held-out cameras (the photos the
+  field and the texture never saw) against those photos: PSNR and SSIM over the pixels
+  both the photo's true surface and the result cover;
+- time: the mesh, texture and export stages' seconds.
+
+Prints one table and writes JSON (``bench/out/extract-<scene>-<preset>.json``).
+"""
+
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .field import REPO
+
+THRESHOLD_M = 0.005
+
+
+def run_engine(scene: Path, job: Path, preset: str, extra: list[str]) -> None:
+    command = [sys.executable, "-m", "engine", "run", "--job", str(job), "--photos", f"{scene.name}={scene / 'images'}",
+               "--preset", preset, "--json", *extra]
+    done = subprocess.run(command, cwd=REPO, capture_output=True, text=True)
+    if done.returncode != 0:
+        raise RuntimeError(f"the engine failed on {scene}:\n{done.stdout[-3000:]}\n{done.stderr[-3000:]}")
+
+
+def ssim_map(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """SSIM (Wang et al. 2004: Gaussian window 11, sigma 1.5) per pixel, mean over channels; inputs in [0, 1]."""
+    import cv2
+
+    c1, c2 = 0.01 ** 2, 0.03 ** 2
+    blur = lambda x: cv2.GaussianBlur(x, (11, 11), 1.5)  # noqa: E731
+    mu_a, mu_b = blur(a), blur(b)
+    var_a = blur(a * a) - mu_a ** 2
+    var_b = blur(b * b) - mu_b ** 2
+    cov = blur(a * b) - mu_a * mu_b
+    value = ((2 * mu_a * mu_b + c1) * (2 * cov + c2)) / ((mu_a ** 2 + mu_b ** 2 + c1) * (var_a + var_b + c2))
+    return value.mean(-1) if value.ndim == 3 else value
+
+
+def damage_regions(vertices: np.ndarray, faces: np.ndarray, damage: np.ndarray) -> list[dict[str, Any]]:
+    """Connected faces of one damage class: class id, area, area-weighted centroid."""
+    from ..extract.labels import face_adjacency
+    from ..extract.surface import connected_labels, face_areas
+
+    areas = face_areas(vertices, faces)
+    adjacency = face_adjacency(faces)
+    a, b = adjacency[:, 0], adjacency[:, 1]
+    joined = (damage[a] != 0) & (damage[a] == damage[b])
+    comp = connected_labels(len(faces), adjacency[joined])
+    regions = []
+    for c in np.unique(comp[damage != 0]):
+        which = comp == c
+        centroid = np.average(vertices[faces[which]].mean(1), axis=0, weights=areas[which])
+        regions.append({"class": int(damage[which][0]), "area": float(areas[which].sum()), "centroid": centroid})
+    return regions
+
+
+def main(args: Any) -> int:
+    import cv2
+
+    from .. import taxonomy
+    from ..extract import surface as extraction
+    from ..extract.bake import render_textured
+    from ..extract.field_io import load_field
+    from ..extract.gltf import read_glb
+    from ..extract.package import read_manifest
+    from ..field.data import load_sfm_set
+    from ..geometry import align_similarity
+    from .ground_truth import read_sample_truth
+    from .surface_metrics import MeshDistance, sample_surface, surface_scores
+
+    scene = Path(args.scene).resolve()
+    truth = read_sample_truth(scene)
+    work = Path(args.work) if args.work else Path(tempfile.mkdtemp(prefix="yingzao-bench-extract-"))
+    job = work / f"{scene.name}-{args.preset}"
+    started = time.monotonic()
+    run_engine(scene, job, args.preset, args.engine_args or [])
+    pipeline_s = time.monotonic() - started
+    package = job / "export"
+    manifest = read_manifest(package)
+    (set_entry,) = manifest["sets"]
+    set_id = set_entry["id"]
+
+    # -- alignment: the package's frame onto the ground truth's (metres)
+    cams = [c for c in manifest["cameras"] if c["set"] == set_id and c["name"] in truth.cameras]
+    centres = np.array([-np.asarray(c["cam_from_world"])[:3, :3].T @ np.asarray(c["cam_from_world"])[:3, 3]
+                        for c in cams])
+    true_centres = np.array([truth.cameras[c["name"]].center for c in cams])
+    sim = align_similarity(centres, true_centres)
+    alignment_m = float(np.linalg.norm(sim.apply(centres) - true_centres, axis=1).mean())
+
+    objects = []
+    for entry in manifest["objects"]:
+        glb = read_glb(package / entry["glb"])
+        texture = cv2.cvtColor(cv2.imread(str(package / entry["textures"]["color"])), cv2.COLOR_BGR2RGB)
+        objects.append({**entry, "vertices": sim.apply(glb["vertices"]), "faces": glb["faces"], "uvs": glb["uvs"],
+                        "texture": texture})
+    elements = [o for o in objects if o["kind"] == "element"]
+    damages = [o for o in objects if o["kind"] == "damage"]
+
+    def combined(items: list[dict[str, Any]]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        offsets = np.cumsum([0] + [len(o["vertices"]) for o in items])
+        v = np.concatenate([o["vertices"] for o in items])
+        f = np.concatenate([o["faces"] + offsets[i] for i, o in enumerate(items)])
+        labels = np.concatenate([np.full(len(o["faces"]), o["label_id"]) for o in items])
+        return v, f, labels
+
+    vertices, faces, face_label = combined(elements)
+    rng = np.random.default_rng(0)
+
+    # -- the field's box in the ground truth's frame: completeness counts what could be meshed
+    mesh_npz = np.load(job / "mesh" / set_id / "mesh.npz")
+    gt_from_unit = sim.matrix() @ np.asarray(set_entry["export_from_sfm"]) @ mesh_npz["scene_from_unit"]
+    unit_from_gt = np.linalg.inv(gt_from_unit)
+    truth_points = truth.visible_points(stride=2)
+    in_box = (np.abs(truth_points @ unit_from_gt[:3, :3].T + unit_from_gt[:3, 3]) <= 1.0).all(1)
+    truth_points = truth_points[in_box]
+    truth_points = truth_points[rng.choice(len(truth_points), min(len(truth_points), 100_000), replace=False)]
+    to_truth = MeshDistance(truth.vertices, truth.faces)
+
+    def scores_of(v: np.ndarray, f: np.ndarray) -> dict[str, float]:
+        points, _ = sample_surface(v, f, 100_000, rng)
+        return surface_scores(points, to_truth, truth_points, MeshDistance(v, f, samples=300_000), THRESHOLD_M)
+
+    surface = scores_of(vertices, faces)
+
+    # -- baseline: the density iso-surface of the same field, same clean-up and face budget
+    config = manifest["config"]["mesh"]
+    saved = load_field(job / "field" / set_id / "field.pt")
+    data = load_sfm_set(job / "sfm" / set_id, eval_every=manifest["config"]["field"]["eval_every"])
+    region = extraction.mesh_region(saved, [data.views[i].camera_dict() for i in data.train_views],
+                                    config["resolution"], config["min_views"])
+    t0 = time.monotonic()
+    density = extraction.density_grid(saved, region)
+    base = extraction.marching_cubes(density, region.origin, region.spacing,
+                            extraction.default_level(saved.field.spec.finest_resolution))
+    base, _ = extraction.remove_small_components(extraction.weld(base), config["min_component_share"])
+    base = extraction.decimate(base, config["max_faces"])
+    baseline_s = time.monotonic() - t0
+    base_vertices = base.vertices @ gt_from_unit[:3, :3].T + gt_from_unit[:3, 3]
+    baseline = scores_of(base_vertices, base.faces)
+
+    # -- labels per face, by area, against the nearest true face
+    areas = extraction.face_areas(vertices, faces)
+    _, nearest = to_truth(vertices[faces].mean(1))
+    true_label = truth.element[nearest]
+    n = len(taxonomy.ELEMENTS)
+    confusion = np.zeros((n, n))
+    np.add.at(confusion, (true_label, face_label), areas)
+    present = confusion.sum(1) > 0
+    iou = np.diag(confusion) / np.maximum(confusion.sum(0) + confusion.sum(1) - np.diag(confusion), 1e-12)
+    labels = {"accuracy": float(np.trace(confusion) / confusion.sum()), "miou": float(iou[present].mean()),
+              "iou": {taxonomy.ELEMENTS[i].key: round(float(iou[i]), 4) for i in np.flatnonzero(present)}}
+
+    # -- damage regions
+    true_regions = damage_regions(truth.vertices, truth.faces, truth.damage)
+    found = []
+    for o in damages:
+        a = extraction.face_areas(o["vertices"], o["faces"])
+        found.append({"class": o["label_id"], "area": float(a.sum()),
+                      "centroid": np.average(o["vertices"][o["faces"]].mean(1), axis=0, weights=a)})
+    matches = []
+    for region_ in true_regions:
+        same = [f for f in found if f["class"] == region_["class"]]
+        row = {"class": taxonomy.DAMAGES[region_["class"]].key, "true_area_m2": region_["area"],
+               "true_centroid_m": region_["centroid"].round(4).tolist()}
+        if same:
+            best = min(same, key=lambda f: np.linalg.norm(f["centroid"] - region_["centroid"]))
+            row["error_cm"] = float(100 * np.linalg.norm(best["centroid"] - region_["centroid"]))
+            row["area_error_pct"] = float(100 * abs(best["area"] - region_["area"]) / region_["area"])
+            row["found_area_m2"] = best["area"]
+        matches.append(row)
+    located = [m for m in matches if "error_cm" in m]
+    damage = {"true_regions": len(true_regions), "found_regions": len(found), "matched": len(located),
+              "localisation_cm": float(np.mean([m["error_cm"] for m in located])) if located else None,
+              "area_error_pct": float(np.mean([m["area_error_pct"] for m in located])) if located else None,
+              "regions": matches}
+
+    # -- texture from the held-out cameras
+    field_summary = json.loads((job / "field" / set_id / "field.json").read_text(encoding="utf-8"))
+    ingest = json.loads((job / "ingest" / "ingest.json").read_text(encoding="utf-8"))
+    source = {Path(p["file"]).name: p["source_name"] for s in ingest["sets"] for p in s["photos"] if p.get("file")}
+    views = []
+    for row in field_summary["eval"]["views"]:
+        name = source.get(row["view"], row["view"])
+        camera = truth.cameras[name]
+        photo = cv2.cvtColor(cv2.imread(str(scene / "images" / name)), cv2.COLOR_BGR2RGB).astype(np.float32) / 255
+        image, covered = render_textured(elements + damages, camera.K, camera.cam_from_world, camera.width,
+                                         camera.height)
+        mask = covered & (truth.depth(name) > 0)
+        filled = np.where(mask[..., None], image, photo)
+        mse = float(((filled - photo) ** 2)[mask].mean())
+        views.append({"view": name, "psnr": float(10 * np.log10(1.0 / max(mse, 1e-12))),
+                      "ssim": float(ssim_map(filled, photo)[mask].mean()), "covered": float(mask.mean())})
+        if args.pictures:
+            out_png = Path(args.pictures) / f"{scene.name}-{args.preset}-{Path(name).stem}.png"
+            out_png.parent.mkdir(parents=True, exist_ok=True)
+            tile = np.concatenate([photo, np.where(covered[..., None], image, 1.0)], 1)
+            cv2.imwrite(str(out_png), cv2.cvtColor((tile * 255).astype(np.uint8), cv2.COLOR_RGB2BGR))
+    texture = {"psnr": float(np.mean([v["psnr"] for v in views])) if views else None,
+               "ssim": float(np.mean([v["ssim"] for v in views])) if views else None, "views": views}
+
+    seconds = {name: json.loads((job / name / "record.json").read_text())["seconds"]
+               for name in ("mesh", "texture", "export")}
+    report = {"scene": str(scene), "preset": args.preset, "job": str(job), "alignment_m": alignment_m,
+              "pipeline_s": round(pipeline_s, 1), "seconds": seconds, "faces": int(len(faces)),
+              "objects": {"element": len(elements), "damage": len(damages)}, "surface": surface,
+              "baseline": {"method": "density iso-surface", "seconds": round(baseline_s, 1), **baseline},
+              "labels": labels, "damage": damage, "texture": texture}
+    print_table(report)
+    out = Path(args.out) if args.out else REPO / "bench" / "out" / f"extract-{scene.name}-{args.preset}.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(report, indent=2, default=float))
+    print(f"wrote {out}")
+    return 0
+
+
+def print_table(r: dict[str, Any]) -> None:
+    s, b, lab, d, t = r["surface"], r["baseline"], r["labels"], r["damage"], r["texture"]
+    print(f"\nextract benchmark: {Path(r['scene']).name}, preset {r['preset']}, {r['faces']} faces, "
+          f"{r['objects']['element']} element + {r['objects']['damage']} damage objects, camera alignment "
+          f"{1000 * r['alignment_m']:.1f} mm")
+    print(f"{'surface':<22} {'acc mm':>7} {'med mm':>7} {'comp@5mm':>9} {'chamfer mm':>11} {'F@5mm':>6}")
+    for name, x in (("fusion (shipped)", s), ("density iso (baseline)", b)):
+        print(f"{name:<22} {1000 * x['accuracy']:>7.1f} {1000 * x['accuracy_median']:>7.1f} "
+              f"{100 * x['completeness']:>8.1f}% {1000 * x['chamfer']:>11.1f} {x['fscore']:>6.3f}")
+    ratio = b["accuracy"] / max(s["accuracy"], 1e-12)
+    print(f"baseline / shipped accuracy: {ratio:.1f}x")
+    loc = "-" if d["localisation_cm"] is None else f"{d['localisation_cm']:.1f}"
+    area = "-" if d["area_error_pct"] is None else f"{d['area_error_pct']:.0f}"
+    print(f"{'labels acc':>10} {'mIoU':>6} | {'damage found/true':>17} {'loc cm':>7} {'area err %':>10} | "
+          f"{'tex PSNR':>8} {'SSIM':>6} | {'mesh s':>6} {'texture s':>9} {'export s':>8}")
+    psnr = "-" if t["psnr"] is None else f"{t['psnr']:.2f}"
+    ssim = "-" if t["ssim"] is None else f"{t['ssim']:.3f}"
+    print(f"{100 * lab['accuracy']:>9.1f}% {100 * lab['miou']:>5.1f}% | {d['found_regions']:>8}/{d['true_regions']:<8} "
+          f"{loc:>7} {area:>10} | {psnr:>8} {ssim:>6} | {r['seconds']['mesh']:>6.1f} {r['seconds']['texture']:>9.1f} "
+          f"{r['seconds']['export']:>8.1f}")
