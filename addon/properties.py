@@ -30,6 +30,7 @@ RUN_UNTIL_ITEMS = [
     ("sfm", "Cameras", "Stop after structure-from-motion, to check the cameras and the scale first"),
     ("ipsa", "Labels", "Stop after segmenting the photos, to check the label previews first"),
     ("field", "Field", "Stop after training the radiance field, to check its held-out renders first"),
+    ("mesh", "Mesh", "Stop after extracting the labelled surface, to check its preview first"),
 ]
 SCALE_ITEMS = [
     ("NONE", "Unscaled", "No markers: measurements are in model units"),
