@@ -135,15 +135,11 @@ def render_depths(saved: SavedField, views: list, scale: float, min_opacity: flo
                   progress=None) -> list[DepthView]:
     """The field's median depth seen from each of ``views`` (engine.field.data.View) at
     ``scale`` of their size; rays with less than ``min_opacity`` end on nothing."""
-    from ..field.data import pixel_rays
+    from ..field.data import pixel_rays, scaled_camera
 
     out = []
     for n, view in enumerate(views):
-        width, height = view.size
-        w, h = max(1, int(round(width * scale))), max(1, int(round(height * scale)))
-        k = view.K.copy()
-        k[0] *= w / width
-        k[1] *= h / height
+        k, (w, h) = scaled_camera(view, scale)
         v, u = np.mgrid[0:h, 0:w]
         u, v = u.ravel().astype(float), v.ravel().astype(float)
         rays = pixel_rays(view, u, v, k)

@@ -50,6 +50,16 @@ def pixel_rays(view: View, u: np.ndarray, v: np.ndarray, intrinsics: Optional[np
                 torch.as_tensor(view.far * length, dtype=torch.float32))
 
 
+def scaled_camera(view: View, scale: float) -> tuple[np.ndarray, tuple[int, int]]:
+    """(intrinsics, (width, height)) of ``view``'s camera for an image ``scale`` times its size."""
+    width, height = view.size
+    w, h = max(1, int(round(width * scale))), max(1, int(round(height * scale)))
+    k = view.K.copy()
+    k[0] *= w / width
+    k[1] *= h / height
+    return k, (w, h)
+
+
 @dataclass
 class Batch:
     rays: Rays
@@ -124,10 +134,7 @@ class PhotoSet:
         """(rays of every pixel, (width, height), the photo) of view ``index`` at ``scale`` of its size."""
         view = self.views[index]
         width, height = view.size
-        w, h = max(1, int(round(width * scale))), max(1, int(round(height * scale)))
-        k = view.K.copy()
-        k[0] *= w / width
-        k[1] *= h / height
+        k, (w, h) = scaled_camera(view, scale)
         v, u = np.mgrid[0:h, 0:w]
         rays = pixel_rays(view, u.ravel().astype(float), v.ravel().astype(float), k)
         image = view.image

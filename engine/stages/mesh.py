@@ -75,6 +75,13 @@ def mesh_set(job: Any, photo_set: dict[str, Any], cfg: MeshConfig, progress: Sta
     except ValueError as exc:
         raise EngineError("MESH_BAD_INPUT", str(exc), "rerun the field stage (python -m engine field --job "
                           f"{job.root} --force)") from None
+    def reporting(message: str):
+        """A progress callback that is also a cancellation point."""
+        def report(done: int, total: int) -> None:
+            progress.check()
+            progress.update(done, total, message.format(done=done, total=total))
+        return report
+
     views = [data.views[i] for i in data.train_views]
     cameras = [v.camera_dict() for v in views]
     region = extraction.mesh_region(saved, cameras, cfg.resolution, cfg.min_views)
@@ -82,18 +89,18 @@ def mesh_set(job: Any, photo_set: dict[str, Any], cfg: MeshConfig, progress: Sta
     with torch.inference_mode():
         try:
             if cfg.method == "fusion":
-                depths = extraction.render_depths(saved, views, cfg.depth_scale, progress=lambda i, n: progress.update(
-                    i, n, f"{name}: rendering the field's depth from photo {i} of {n}"))
+                depths = extraction.render_depths(saved, views, cfg.depth_scale, progress=reporting(
+                    f"{name}: rendering the field's depth from photo {{done}} of {{total}}"))
                 lap("depths")
                 tsdf, weight = extraction.fuse_depths(depths, region, cfg.truncation * region.spacing,
-                                             progress=lambda i, n: progress.update(i, n, f"{name}: fusing depths"))
+                                                      progress=reporting(f"{name}: fusing depths"))
                 lap("fusion")
                 surface = extraction.fused_surface(tsdf, weight, region)
                 keep = extraction.consistent_faces(surface, depths, region.spacing, cfg.min_support)
                 surface = extraction.compact(extraction.Surface(surface.vertices, surface.faces[keep]))
             else:
-                density = extraction.density_grid(saved, region, progress=lambda i, n: progress.update(
-                    i, n, f"{name}: sampling the field's density"))
+                density = extraction.density_grid(saved, region,
+                                                  progress=reporting(f"{name}: sampling the field's density"))
                 lap("density")
                 level = cfg.density_level or extraction.default_level(saved.field.spec.finest_resolution)
                 surface = extraction.marching_cubes(density, region.origin, region.spacing, level)

@@ -393,3 +393,12 @@ def test_a_rerun_skips_the_finished_extraction(extracted, tmp_path):
     rerun = run_engine("run", "--job", str(copy), *EXTRACT_ARGS, "--texture.max-size", "128", timeout=300)
     assert rerun.returncode == 0, rerun.stderr[-2000:]
     assert [s.name for s in rerun.of_type(protocol.Stage) if s.state == "finished"] == ["texture", "export"]
+
+
+def test_a_field_without_a_surface_is_a_clear_error():
+    region = extraction.Region(np.ones((4, 4, 4), bool), np.full(3, -1.0), 0.5, (5, 5, 5))
+    empty = np.ones((5, 5, 5), np.float32)
+    with pytest.raises(ValueError, match=r"^the fused depth maps hold no surface \(no observed sign change\)$"):
+        extraction.fused_surface(empty, np.ones_like(empty), region)
+    with pytest.raises(ValueError, match="never crosses the surface level 50 in the region"):
+        extraction.marching_cubes(np.zeros((5, 5, 5), np.float32), region.origin, 0.5, 50.0)
