@@ -16,7 +16,7 @@ from typing import Any, Optional
 import numpy as np
 
 from .raster import rasterize
-from .surface import face_areas, face_normals  # noqa: F401  (re-exported for the stages)
+from .surface import face_normals
 
 
 @dataclass

@@ -59,18 +59,15 @@ def diffuse(probabilities: np.ndarray, adjacency: np.ndarray, weights: np.ndarra
 
 
 def remove_islands(labels: np.ndarray, adjacency: np.ndarray, areas: np.ndarray, min_area: float,
-                   protect: np.ndarray | None = None, max_rounds: int = 20) -> np.ndarray:
+                   max_rounds: int = 20) -> np.ndarray:
     """Label islands (connected faces of one label) smaller than ``min_area`` take the
-    label of the neighbour they share the most edges with; repeated until none is left.
-    Labels in ``protect`` (ids) are never taken over by small-island merging."""
+    label of the neighbour they share the most edges with; repeated until none is left."""
     labels = labels.copy()
     for _ in range(max_rounds):
         same = labels[adjacency[:, 0]] == labels[adjacency[:, 1]]
         islands = connected_labels(len(labels), adjacency[same])
         island_area = np.bincount(islands, weights=areas)
         small = island_area[islands] < min_area
-        if protect is not None:
-            small &= ~np.isin(labels, protect)
         if not small.any():
             break
         # votes from edges that leave a small island into another label
@@ -109,7 +106,6 @@ def label_faces(element_p: np.ndarray, damage_p: np.ndarray, vertices: np.ndarra
     damage = np.where(damaged >= damage_threshold, damage_s[:, 1:].argmax(1) + 1, 0)
     # small damage specks go (to "none" or a neighbouring damage class), regions that
     # pass the size stay as they are: undamaged surface never swallows a real region
-    damage = remove_islands(damage, adjacency, areas, min_damage_share * areas.sum(),
-                            protect=None)
+    damage = remove_islands(damage, adjacency, areas, min_damage_share * areas.sum())
     return FaceLabels(element.astype(np.uint8), damage.astype(np.uint8),
                       element_s[np.arange(len(element)), element].astype(np.float32), damaged.astype(np.float32))

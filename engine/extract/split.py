@@ -1,6 +1,6 @@
 """One object per element label and connected instance, one per damage region."""
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -18,7 +18,6 @@ class MeshObject:
     faces: np.ndarray  # indices into the set's mesh faces
     area: float  # in the mesh's units squared
     parent: str = ""  # damage: the element object holding most of the region
-    extra: dict = field(default_factory=dict)
 
 
 def _components(mask: np.ndarray, labels: np.ndarray, adjacency: np.ndarray) -> np.ndarray:

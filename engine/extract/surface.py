@@ -1,8 +1,8 @@
 """The surface of a field: marching cubes on its density inside the region the photos
 cover, then clean-up (floaters, small holes) and quadric decimation.
 
-Everything here works in the field's unit box; ``to_scene`` maps the result to the
-scene frame (metres when the SfM stage found a scale).
+Everything here works in the field's unit box; the export stage maps the result to
+the package's frame (metres when the SfM stage found a scale).
 """
 
 import math
@@ -284,11 +284,6 @@ def marching_cubes(density: np.ndarray, origin: np.ndarray, spacing: float, leve
     verts, faces, _, _ = measure.marching_cubes(density, level=level, spacing=(spacing,) * 3,
                                                 gradient_direction="ascent", allow_degenerate=False)
     return Surface(verts.astype(np.float64) + origin, faces.astype(np.int64))
-
-
-def to_scene(surface: Surface, scene_from_unit: np.ndarray) -> Surface:
-    m = np.asarray(scene_from_unit, float)
-    return Surface(surface.vertices @ m[:3, :3].T + m[:3, 3], surface.faces.copy())
 
 
 def weld(surface: Surface) -> Surface:

@@ -50,6 +50,7 @@ def texture_set(job: Any, photo_set: dict[str, Any], cfg: TextureConfig, progres
     from ..extract import bake
     from ..extract.field_io import load_field
     from ..extract.split import submesh
+    from ..extract.surface import face_areas, face_normals
     from ..field.data import load_sfm_set
     from .mesh import load_mesh
 
@@ -66,7 +67,7 @@ def texture_set(job: Any, photo_set: dict[str, Any], cfg: TextureConfig, progres
     tolerance = 2.0 * 2.0 / summary["resolution"]  # two lattice cells of the mesh stage
     progress.update(0, len(cameras), f"{name}: visibility from {len(cameras)} photos")
     depths = bake.depth_maps(cameras, vertices, faces)
-    normals = bake.face_normals(vertices, faces)
+    normals = face_normals(vertices, faces)
     centroids = vertices[faces].mean(1)
     rng = np.random.default_rng(0)
     sample = rng.choice(len(faces), min(len(faces), 40000), replace=False)
@@ -78,7 +79,7 @@ def texture_set(job: Any, photo_set: dict[str, Any], cfg: TextureConfig, progres
             return saved.query(points, -point_normals)["rgb"]
 
     objects = summary["objects"]
-    areas = bake.face_areas(vertices, faces)
+    areas = face_areas(vertices, faces)
     total_area = sum(float(areas[o["face_index"]].sum()) for o in objects)
     density = np.sqrt(cfg.texels * 0.7 / max(total_area, 1e-12))
     element_palette = np.array([c.colour for c in taxonomy.ELEMENTS], np.float32)
