@@ -22,6 +22,7 @@ import numpy as np
 
 from .. import __version__, taxonomy
 from ..config import ExportConfig, config_to_dict
+from ..errors import EngineError
 from ..extract import package
 from ..reporting import StageProgress
 
@@ -204,7 +205,11 @@ def run(job: Any, cfg: ExportConfig, progress: StageProgress) -> dict[str, Any]:
                                  for c in taxonomy.DAMAGES]},
     }
     package.write_json(out / package.MANIFEST, manifest)
-    package.read_manifest(out)  # what every reader checks, checked before anyone reads it
+    try:
+        package.read_manifest(out)  # what every reader checks, checked before anyone reads it
+    except package.PackageError as exc:
+        raise EngineError("PACKAGE_INVALID", str(exc), "this is a bug in the export stage; please report it "
+                          "with the job's engine.log") from None
     progress.metric("objects", len(manifest_objects))
     return {"manifest": package.MANIFEST, "objects": len(manifest_objects), "units": report["units"],
             "seconds": round(time.monotonic() - started, 2)}

@@ -96,7 +96,7 @@ def texture_set(job: Any, photo_set: dict[str, Any], cfg: TextureConfig, progres
             atlas = bake.unwrap(obj_vertices, obj_faces, side)
         except RuntimeError as exc:
             raise EngineError("TEXTURE_FAILED", f"{name}: {entry['name']}: {exc}",
-                              "lower texture.max-faces or raise texture.max-size") from None
+                              "lower mesh.max-faces (fewer faces per object) or raise texture.max-size") from None
         unwrap_s = time.monotonic() - t0
         baked = bake.bake(atlas, cameras, depths, gains, tolerance=tolerance, top_views=cfg.top_views,
                           fallback=fallback, padding=cfg.padding)
