@@ -17,12 +17,14 @@ DENSITY_OFFSET = 2.3
 
 
 class _TruncExp(torch.autograd.Function):
-    """exp(x) whose gradient uses exp(min(x, 15)): a density that cannot blow up the step."""
+    """exp(min(x, 15)), whose gradient still sees x: a density that can neither overflow
+    (exp(89) is inf in float32, and inf * 0 a NaN that ends training) nor blow up the
+    step, and that comes back down when the loss wants it lower."""
 
     @staticmethod
     def forward(ctx, x):  # type: ignore[override]
         ctx.save_for_backward(x)
-        return torch.exp(x)
+        return torch.exp(x.clamp(max=15))
 
     @staticmethod
     def backward(ctx, grad):  # type: ignore[override]

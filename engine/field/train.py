@@ -47,6 +47,7 @@ class Trainer:
         self.generator = torch.Generator().manual_seed(settings.seed)
         self.step = 0
         self.elapsed = 0.0  # training seconds so far, across resumes
+        self.skipped = 0  # steps whose loss was not finite (no update)
         params = list({id(p): p for m in (self.coarse, self.fine) for p in m.parameters()}.values())
         grid = [p for p in params if p.dim() == 5]
         other = [p for p in params if p.dim() != 5]
@@ -107,8 +108,11 @@ class Trainer:
             loss = loss + s.semantic_weight * term
             terms["semantic"] = float(term.detach())
         self.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        self.optimizer.step()
+        if torch.isfinite(loss):
+            loss.backward()
+            self.optimizer.step()
+        else:  # a batch that overflowed: its gradient would turn every weight into NaN
+            self.skipped += 1
         self.step += 1
         if self.occupancy is not None and self.step >= s.occupancy_warmup and self.step % s.occupancy_every == 0:
             terms["occupied"] = self.occupancy.update(self._density)

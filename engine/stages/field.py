@@ -116,6 +116,10 @@ def train_set(job: Any, photo_set: dict[str, Any], cfg: FieldConfig, progress: S
     started = time.monotonic()
     evaluation = trainer.evaluate(scale=cfg.eval_scale)
     eval_seconds = time.monotonic() - started
+    if evaluation["views"] and not np.isfinite(evaluation["psnr"]):
+        raise EngineError("FIELD_DIVERGED", f"{name}: training diverged (the held-out renders are not numbers; "
+                          f"{trainer.skipped} of {trainer.step} steps were skipped)",
+                          f"rerun the field stage with a lower learning rate, e.g. --field.lr {cfg.lr / 3:g} --force")
     renders = work / "renders"
     if renders.exists():
         shutil.rmtree(renders)
@@ -132,6 +136,7 @@ def train_set(job: Any, photo_set: dict[str, Any], cfg: FieldConfig, progress: S
     summary = {
         "id": photo_set["id"], "name": name, "device": device, "steps": trainer.step,
         "train_seconds": round(trainer.elapsed, 1), "eval_seconds": round(eval_seconds, 1),
+        "skipped_steps": trainer.skipped,
         "train_photos": len(data.train_views), "labels": bool(data.has_labels),
         "final_train_psnr": last.get("psnr"), "samples_per_ray": last.get("samples_per_ray"),
         "occupied_share": trainer.occupancy.occupied_share() if trainer.occupancy is not None else 1.0,

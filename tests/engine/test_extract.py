@@ -402,3 +402,40 @@ def test_a_field_without_a_surface_is_a_clear_error():
         extraction.fused_surface(empty, np.ones_like(empty), region)
     with pytest.raises(ValueError, match="never crosses the surface level 50 in the region"):
         extraction.marching_cubes(np.zeros((5, 5, 5), np.float32), region.origin, 0.5, 50.0)
+
+
+@pytest.fixture(scope="module")
+def metric_job(tmp_path_factory):
+    """The synthetic floor and wall with ArUco markers, through every stage in metres."""
+    from tests.synthetic import render_scene
+
+    root = tmp_path_factory.mktemp("metric")
+    scene = render_scene(root / "floor", views=12, marker_size=0.15)  # 640 x 480: markers big enough to read
+    job = root / "job"
+    run = run_engine("run", "--job", str(job), "--photos", f"floor={scene.images['view00.png'].parent}",
+                     "--sfm.marker-size-m", "0.15", *EXTRACT_ARGS, timeout=600)
+    assert run.returncode == 0, run.stderr[-3000:]
+    return job, scene
+
+
+def test_a_scaled_job_exports_metres(metric_job):
+    from engine.geometry import align_similarity
+
+    job, scene = metric_job
+    manifest = package.read_manifest(job / "export")
+    assert manifest["units"] == "metres" and manifest["sets"][0]["scale_source"] == "markers"
+    report = json.loads((job / "export" / "report.json").read_text())
+    assert report["units"] == "metres"
+    cameras = {c["name"]: np.asarray(c["cam_from_world"]) for c in manifest["cameras"]}
+    names = sorted(cameras)
+    ours = np.array([-cameras[n][:3, :3].T @ cameras[n][:3, 3] for n in names])
+    truth = np.array([scene.centers()[n] for n in names])
+    # the package is in metres: only a rigid move away from the true frame
+    assert align_similarity(ours, truth).scale == pytest.approx(1.0, abs=0.01)
+    areas = {}
+    for entry in manifest["objects"]:
+        glb = gltf.read_glb(job / "export" / entry["glb"])
+        areas[entry["id"]] = extraction.face_areas(glb["vertices"], glb["faces"]).sum()
+    for row in report["objects"]:
+        if row["kind"] == "element":  # damage copies sit a little off the surface: not compared
+            assert row["area"] == pytest.approx(areas[row["id"]], rel=1e-4)

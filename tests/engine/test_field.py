@@ -286,3 +286,15 @@ def test_field_config_defaults_are_the_s3im_papers():
     cfg = FieldConfig()
     assert (cfg.s3im_kernel, cfg.s3im_stride, cfg.s3im_repeats, cfg.s3im_patch_height) == (4, 4, 10, 64)
     assert dataclasses.asdict(cfg)["semantic_weight"] == 0.04
+
+
+def test_density_cannot_overflow_into_nan():
+    from engine.field.model import trunc_exp
+
+    x = torch.tensor([0.0, 50.0, 100.0, 1000.0], requires_grad=True)
+    y = trunc_exp(x)
+    value = y.detach()
+    assert torch.isfinite(value).all() and float(value[-1]) == pytest.approx(math.exp(15), rel=1e-5)
+    assert float(value[0]) == pytest.approx(1.0)
+    (y * 0.0 + y).sum().backward()
+    assert torch.isfinite(x.grad).all() and (x.grad > 0).all()  # the loss can still pull it down
