@@ -221,7 +221,8 @@ def damage_regions(verts, tris, damage, owners) -> list[dict]:
                 "class": taxonomy.DAMAGES[int(damage[members[0]])].key,
                 "object": name,
                 "area_m2": float(weight.sum()),
-                "centroid_m": (weight[:, None] * centres[members]).sum(0).tolist() if weight.sum() > 0 else None,
+                "centroid_m": ((weight[:, None] * centres[members]).sum(0) / weight.sum()).tolist()
+                if weight.sum() > 0 else None,
                 "triangles": len(members),
             })
     return sorted(regions, key=lambda r: (r["class"], r["object"], -r["area_m2"]))

@@ -96,6 +96,9 @@ def test_wall_damage_regions(rendered):
         assert region["area_m2"] > 0
         x, y, z = region["centroid_m"]
         assert -2.0 <= x <= 2.0 and -0.01 <= y <= 0.03 and 0.0 <= z <= 2.4  # on the wall's face
+    # area-weighted means, not sums: the regions spread over the 4 x 2.4 m face
+    xs, zs = [r["centroid_m"][0] for r in regions], [r["centroid_m"][2] for r in regions]
+    assert max(xs) - min(xs) > 1.5 and max(zs) > 0.8
     assert sum(r["class"] == "crack" for r in regions) == 3
     spalled = [r for r in regions if r["class"] == "spalling"]
     assert all(0.01 < r["area_m2"] < 0.2 for r in spalled)  # holes of 11-16 cm radius
