@@ -61,13 +61,11 @@ def ssim_map(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 def damage_regions(vertices: np.ndarray, faces: np.ndarray, damage: np.ndarray) -> list[dict[str, Any]]:
     """Connected faces of one damage class: class id, area, area-weighted centroid."""
     from ..extract.labels import face_adjacency
-    from ..extract.surface import connected_labels, face_areas
+    from ..extract.split import label_components
+    from ..extract.surface import face_areas
 
     areas = face_areas(vertices, faces)
-    adjacency = face_adjacency(faces)
-    a, b = adjacency[:, 0], adjacency[:, 1]
-    joined = (damage[a] != 0) & (damage[a] == damage[b])
-    comp = connected_labels(len(faces), adjacency[joined])
+    comp = label_components(damage != 0, damage, face_adjacency(faces))
     regions = []
     for c in np.unique(comp[damage != 0]):
         which = comp == c

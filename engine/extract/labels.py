@@ -93,11 +93,12 @@ def remove_islands(labels: np.ndarray, adjacency: np.ndarray, areas: np.ndarray,
 
 def label_faces(element_p: np.ndarray, damage_p: np.ndarray, vertices: np.ndarray, faces: np.ndarray, *,
                 smoothing: int, min_island_share: float, damage_threshold: float,
-                min_damage_share: float) -> FaceLabels:
+                min_damage_share: float, adjacency: np.ndarray | None = None) -> FaceLabels:
     """Smoothed labels from per-face probabilities ([F, 12] and [F, 5]); areas in the
-    mesh's own units (shares are of the whole mesh's area)."""
+    mesh's own units (shares are of the whole mesh's area). ``adjacency``: the faces'
+    ``face_adjacency``, when the caller has it already."""
     areas = face_areas(vertices, faces)
-    adjacency = face_adjacency(faces)
+    adjacency = face_adjacency(faces) if adjacency is None else adjacency
     element_s = diffuse(element_p, adjacency, areas, smoothing)
     element = element_s.argmax(1)
     element = remove_islands(element, adjacency, areas, min_island_share * areas.sum())

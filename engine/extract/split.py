@@ -20,7 +20,7 @@ class MeshObject:
     parent: str = ""  # damage: the element object holding most of the region
 
 
-def _components(mask: np.ndarray, labels: np.ndarray, adjacency: np.ndarray) -> np.ndarray:
+def label_components(mask: np.ndarray, labels: np.ndarray, adjacency: np.ndarray) -> np.ndarray:
     """Component id per face among faces in ``mask`` joined when they share an edge and a label."""
     a, b = adjacency[:, 0], adjacency[:, 1]
     joined = mask[a] & mask[b] & (labels[a] == labels[b])
@@ -34,7 +34,7 @@ def split_objects(element: np.ndarray, damage: np.ndarray, adjacency: np.ndarray
     objects: list[MeshObject] = []
     owner = np.full(len(element), -1)
     element_mask = np.ones(len(element), bool) if keep_background else element != 0
-    comp = _components(element_mask, element, adjacency)
+    comp = label_components(element_mask, element, adjacency)
     for label in taxonomy.ELEMENTS:
         pieces = np.unique(comp[element_mask & (element == label.id)])
         faces_of = [np.flatnonzero((comp == p) & element_mask) for p in pieces]
@@ -44,7 +44,7 @@ def split_objects(element: np.ndarray, damage: np.ndarray, adjacency: np.ndarray
             objects.append(MeshObject(f"{label.key}_{n:02d}", "element", label.key, label.id, n, faces,
                                       float(areas[faces].sum())))
     damage_mask = damage != 0
-    comp = _components(damage_mask, damage, adjacency)
+    comp = label_components(damage_mask, damage, adjacency)
     for label in taxonomy.DAMAGES[1:]:
         pieces = np.unique(comp[damage_mask & (damage == label.id)])
         faces_of = [np.flatnonzero(comp == p) for p in pieces]

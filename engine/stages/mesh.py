@@ -120,10 +120,11 @@ def mesh_set(job: Any, photo_set: dict[str, Any], cfg: MeshConfig, progress: Sta
         progress.update(0, 1, f"{name}: labelling {len(surface.faces)} faces")
         cell = 2.0 / saved.field.spec.finest_resolution
         query = face_labels.query_faces(saved, surface.vertices, surface.faces, 0.5 * cell)
+    adjacency = face_labels.face_adjacency(surface.faces)
     result = face_labels.label_faces(query["element"], query["damage"], surface.vertices, surface.faces,
                                      smoothing=cfg.smoothing, min_island_share=cfg.min_island_share,
-                                     damage_threshold=cfg.damage_threshold, min_damage_share=cfg.min_damage_share)
-    adjacency = face_labels.face_adjacency(surface.faces)
+                                     damage_threshold=cfg.damage_threshold, min_damage_share=cfg.min_damage_share,
+                                     adjacency=adjacency)
     areas = surface.areas
     objects = split_objects(result.element, result.damage, adjacency, areas, keep_background=cfg.keep_background)
     lap("labels")
