@@ -7,7 +7,7 @@ import atexit
 
 import bpy
 
-from . import engine_client, engine_setup, operators, panel, preferences, properties, sample_render
+from . import engine_client, engine_setup, importer, operators, panel, preferences, properties, sample_render
 
 CLASSES = (*properties.CLASSES, *preferences.CLASSES, *operators.CLASSES, *panel.CLASSES)
 
@@ -18,6 +18,8 @@ def register() -> None:
     properties.register_properties()
     if engine_client.on_load_post not in bpy.app.handlers.load_post:
         bpy.app.handlers.load_post.append(engine_client.on_load_post)
+    if importer.on_load_pre not in bpy.app.handlers.load_pre:
+        bpy.app.handlers.load_pre.append(importer.on_load_pre)
     atexit.register(_at_exit)
 
 
@@ -26,6 +28,9 @@ def unregister() -> None:
     _at_exit()
     if engine_client.on_load_post in bpy.app.handlers.load_post:
         bpy.app.handlers.load_post.remove(engine_client.on_load_post)
+    if importer.on_load_pre in bpy.app.handlers.load_pre:
+        bpy.app.handlers.load_pre.remove(importer.on_load_pre)
+    importer.cancel()
     properties.unregister_properties()
     for cls in reversed(CLASSES):
         bpy.utils.unregister_class(cls)

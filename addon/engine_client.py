@@ -10,6 +10,7 @@ process group is killed; an engine that dies becomes a clear message with a hint
 """
 
 import re
+import shlex
 import signal
 import sys
 import time
@@ -25,6 +26,7 @@ ADDON_PACKAGE = __package__.rpartition(".")[0]  # the extension's package, e.g. 
 EXTENSION_ROOT = Path(__file__).resolve().parent.parent  # holds engine/
 DRAIN_INTERVAL_S = 0.2
 DEFAULT_GRACE_S = 10.0
+RESERVED_OPTIONS = {"--job", "--json", "--stop-with-parent", "--preset", "--device", "--until", "--photos", "--labels"}
 
 
 class StartRefused(Exception):
@@ -106,12 +108,29 @@ def build_command(python: Path, job_dir: Path, state) -> list[str]:
     elif state.scale_source == "SCALE_BAR":
         argv += ["--sfm.scale-bar-ids", state.scale_bar_ids.replace(" ", ""),
                  "--sfm.scale-bar-m", f"{state.scale_bar_mm / 1000.0:g}"]
+    argv += engine_options(state)
     for photo_set in state.photo_sets:
         argv += ["--photos", f"{photo_set.name.strip()}={bpy.path.abspath(photo_set.path)}"]
     for photo_set in state.photo_sets:
         if photo_set.labels.strip():
             argv += ["--labels", f"{photo_set.name.strip()}={bpy.path.abspath(photo_set.labels)}"]
     return argv
+
+
+def engine_options(state) -> list[str]:
+    """The panel's extra engine options (e.g. ``--field.steps 3000``) as arguments."""
+    try:
+        options = shlex.split(state.engine_options)
+    except ValueError as exc:
+        raise StartRefused(f"Engine Options '{state.engine_options}' cannot be read ({exc}); "
+                           "check the quotes") from None
+    bad = [o for o in options if o.startswith("--") and o.split("=")[0] in RESERVED_OPTIONS]
+    if bad:
+        raise StartRefused(f"Engine Options: {bad[0]} is set by the panel; remove it from Engine Options")
+    if options and not options[0].startswith("--"):
+        raise StartRefused(f"Engine Options must be --name value pairs, e.g. --field.steps 3000; "
+                           f"'{options[0]}' is not an option")
+    return options
 
 
 def check_scale(state) -> None:
@@ -155,6 +174,7 @@ def start(scene) -> EngineRun:
     state = scene.yingzao
     check_photo_sets(state)
     check_scale(state)
+    engine_options(state)
     python = engine_python()
     if python is None or not python.is_file():
         where = f" ({python} does not exist)" if python is not None else ""
@@ -310,6 +330,7 @@ def _apply_exit(run: EngineRun, state, code: int) -> None:
     if code == protocol.EXIT_OK:
         state.status = "FINISHED"
         state.status_text = f"Finished in {time.monotonic() - run.started_at:.0f} s"
+        _auto_import(run, state)
     elif code == protocol.EXIT_CANCELLED or (run.got_cancelled and code >= 0):
         state.status = "CANCELLED"
         state.status_text = f"Cancelled during {state.stage or 'start-up'}; Start resumes from there"
@@ -319,6 +340,21 @@ def _apply_exit(run: EngineRun, state, code: int) -> None:
             state.error_code, state.error_message, state.error_hint = explain_exit(code, run.process.killed, log)
             state.push_message(state.error_message, "ERROR")
         state.status_text = f"Failed: {state.error_code}"
+
+
+def _auto_import(run: EngineRun, state) -> None:
+    """A run that ended with a result package imports it, when the preference says so."""
+    prefs = preferences()
+    if prefs is not None and not prefs.auto_import:
+        return
+    if not state.result_path or Path(state.result_path).name != "manifest.json":
+        return  # stopped before the export stage (Run: Cameras, Labels, ...)
+    from . import importer
+
+    scene = bpy.data.scenes.get(run.scene_name)
+    with_cameras = prefs.import_cameras if prefs is not None else True
+    pack = prefs.pack_textures if prefs is not None else False
+    importer.start(scene, run.job_dir, pack_textures=pack, with_cameras=with_cameras)
 
 
 def explain_exit(code: int, killed_by_us: bool, log: Path) -> tuple[str, str, str]:

@@ -1,11 +1,11 @@
-"""Operators of the panel: photo sets, Start, Cancel, Open job folder."""
+"""Operators of the panel: photo sets, Start, Cancel, Open job folder, Import, results."""
 
 from pathlib import Path
 
 import bpy
-from bpy.props import EnumProperty, FloatProperty, IntProperty, StringProperty
+from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, StringProperty
 
-from . import engine_client, sample_render
+from . import engine_client, importer, sample_render
 
 _GENERIC_FOLDER_NAMES = {"images", "image", "photos", "photo", "pictures", "jpg", "jpeg", "png", "tif", "raw"}
 
@@ -165,6 +165,102 @@ class YINGZAO_OT_open_job_folder(bpy.types.Operator):
         return {"FINISHED"}
 
 
+def _job_dir(context) -> Path | None:
+    folder = context.scene.yingzao.job_dir_used
+    return Path(bpy.path.abspath(folder)) if folder else None
+
+
+def import_preferences() -> dict:
+    prefs = engine_client.preferences()
+    if prefs is None:
+        return {"pack_textures": False, "with_cameras": True}
+    return {"pack_textures": prefs.pack_textures, "with_cameras": prefs.import_cameras}
+
+
+class YINGZAO_OT_import_result(bpy.types.Operator):
+    """Import the job's result into the scene; replaces an earlier import of the same job"""
+
+    bl_idname = "yingzao.import_result"
+    bl_label = "Import Result"
+
+    @classmethod
+    def poll(cls, context):
+        folder = _job_dir(context)
+        return (folder is not None and not importer.is_running() and not engine_client.is_running()
+                and (importer.package_dir(folder) / "manifest.json").is_file())
+
+    def execute(self, context):
+        importer.start(context.scene, _job_dir(context), **import_preferences())
+        self.report({"INFO"}, f"Importing {importer.package_dir(_job_dir(context))}")
+        return {"FINISHED"}
+
+
+class YINGZAO_OT_cancel_import(bpy.types.Operator):
+    """Stop the import; the scene stays as it was before it"""
+
+    bl_idname = "yingzao.cancel_import"
+    bl_label = "Cancel Import"
+
+    @classmethod
+    def poll(cls, context):
+        return importer.is_running()
+
+    def execute(self, context):
+        importer.cancel()
+        return {"FINISHED"}
+
+
+class YINGZAO_OT_select_result(bpy.types.Operator):
+    """Select the objects of this row (shift: add to the selection)"""
+
+    bl_idname = "yingzao.select_result"
+    bl_label = "Select Objects"
+    bl_options = {"REGISTER", "UNDO"}
+
+    index: IntProperty(default=-1)
+    extend: BoolProperty(default=False, description="Add to the selection")
+
+    def invoke(self, context, event):
+        self.extend = event.shift
+        return self.execute(context)
+
+    def execute(self, context):
+        state = context.scene.yingzao
+        if not 0 <= self.index < len(state.results):
+            return {"CANCELLED"}
+        row = state.results[self.index]
+        objects = importer.result_objects(context.scene, row.kind, row.key)
+        view_layer = context.view_layer
+        if not self.extend:
+            for obj in view_layer.objects:
+                obj.select_set(False)
+        chosen = [o for o in objects if o.name in view_layer.objects and o.visible_get(view_layer=view_layer)]
+        for obj in chosen:
+            obj.select_set(True)
+        if chosen:
+            view_layer.objects.active = chosen[0]
+        hidden = len(objects) - len(chosen)
+        note = f" ({hidden} hidden)" if hidden else ""
+        self.report({"INFO"}, f"Selected {len(chosen)} {row.name} object{'s' if len(chosen) != 1 else ''}{note}")
+        return {"FINISHED"}
+
+
+class YINGZAO_OT_open_report(bpy.types.Operator):
+    """Open the condition report (CSV: one row per object, with areas and damage shares)"""
+
+    bl_idname = "yingzao.open_report"
+    bl_label = "Open Report"
+
+    @classmethod
+    def poll(cls, context):
+        folder = _job_dir(context)
+        return folder is not None and (importer.package_dir(folder) / "report.csv").is_file()
+
+    def execute(self, context):
+        bpy.ops.wm.path_open(filepath=str(importer.package_dir(_job_dir(context)) / "report.csv"))
+        return {"FINISHED"}
+
+
 CLASSES = (
     YINGZAO_OT_photo_set_add,
     YINGZAO_OT_photo_set_remove,
@@ -172,4 +268,8 @@ CLASSES = (
     YINGZAO_OT_cancel,
     YINGZAO_OT_open_job_folder,
     YINGZAO_OT_sample_add,
+    YINGZAO_OT_import_result,
+    YINGZAO_OT_cancel_import,
+    YINGZAO_OT_select_result,
+    YINGZAO_OT_open_report,
 )

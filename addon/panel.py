@@ -2,7 +2,7 @@
 
 import bpy
 
-from . import engine_client, sample_render
+from . import engine_client, importer, sample_render
 
 
 class YINGZAO_UL_photo_sets(bpy.types.UIList):
@@ -57,6 +57,7 @@ class YINGZAO_PT_main(bpy.types.Panel):
             row.prop(state, "scale_bar_ids")
             row.prop(state, "scale_bar_mm")
         col.prop(state, "job_dir")
+        col.prop(state, "engine_options")
 
         row = layout.row(align=True)
         row.scale_y = 1.4
@@ -68,6 +69,65 @@ class YINGZAO_PT_main(bpy.types.Panel):
 
         if state.status != "IDLE":
             self._draw_status(layout, state, running)
+        self._draw_results(layout, context, state, running)
+
+    @staticmethod
+    def _draw_results(layout, context, state, running):
+        """After a run: Import, then the objects per label, the damage table and the toggles."""
+        job = importer.current()
+        has_package = bool(state.job_dir_used) and (
+            importer.package_dir(state.job_dir_used) / "manifest.json").is_file()
+        if not (has_package or state.import_status != "NONE"):
+            return
+        box = layout.box()
+        box.label(text="Result", icon="OUTLINER_COLLECTION")
+        if state.import_status == "IMPORTING" and job is not None:
+            row = box.row(align=True)
+            row.progress(factor=state.import_progress, type="BAR",
+                         text=f"Importing {job.done}/{job.total}")
+            row.operator("yingzao.cancel_import", icon="CANCEL", text="")
+            return
+        if state.import_status == "FAILED":
+            col = box.column(align=True)
+            col.alert = True
+            for line in _wrap(state.import_message):
+                col.label(text=line)
+        imported = state.import_status == "IMPORTED" and state.imported_collection is not None
+        if imported:
+            unit = "m²" if state.imported_units == "metres" else "units²"
+            col = box.column(align=True)
+            for index, row in enumerate(state.results):
+                if row.kind != "element":
+                    continue
+                op = col.operator("yingzao.select_result", emboss=False, icon="RESTRICT_SELECT_OFF",
+                                  text=f"{row.name}: {row.count} object{'s' if row.count != 1 else ''}, "
+                                       f"{row.area:.3g} {unit}")
+                op.index = index
+            damage_rows = [(i, r) for i, r in enumerate(state.results) if r.kind == "damage"]
+            if damage_rows:
+                table = box.column(align=True)
+                header = table.row()
+                header.label(text="Damage")
+                header.label(text="Regions")
+                header.label(text=f"Area ({unit})")
+                header.label(text="Share")
+                for index, row in damage_rows:
+                    line = table.row()
+                    op = line.operator("yingzao.select_result", emboss=False, text=row.name.split(" (")[0])
+                    op.index = index
+                    line.label(text=str(row.count))
+                    line.label(text=f"{row.area:.3g}")
+                    line.label(text=f"{100 * row.share:.2f} %")
+            toggles = box.row(align=True)
+            toggles.prop(state, "show_damage", toggle=True, icon="ERROR")
+            toggles.prop(state, "color_by_label", toggle=True, icon="COLOR")
+            if state.imported_units != "metres":
+                box.label(text="Unscaled: lengths are in model units (add markers for metres)", icon="INFO")
+        row = box.row(align=True)
+        row.enabled = not running
+        row.operator("yingzao.import_result", icon="IMPORT", text="Re-import" if imported else "Import")
+        row.operator("yingzao.open_report", icon="TEXT", text="Report")
+        row.operator("yingzao.open_job_folder", icon="FILE_FOLDER", text="Folder")
 
     @staticmethod
     def _draw_status(layout, state, running):

@@ -1,7 +1,7 @@
 """Add-on preferences: the engine interpreter and the "Set up engine" operator."""
 
 import bpy
-from bpy.props import FloatProperty, StringProperty
+from bpy.props import BoolProperty, FloatProperty, StringProperty
 
 from . import engine_client, engine_setup
 from .engine_client import ADDON_PACKAGE
@@ -27,6 +27,13 @@ class YINGZAO_AP_preferences(bpy.types.AddonPreferences):
         unit="TIME_ABSOLUTE",
     )
     setup_status: StringProperty(name="Set-up status")
+    auto_import: BoolProperty(name="Import When Finished", default=True,
+                              description="Import the result into the scene as soon as a run finishes")
+    pack_textures: BoolProperty(name="Pack Textures", default=False,
+                                description="Store the baked textures inside the .blend file; off: link them "
+                                            "from the job folder (smaller .blend, the job folder must stay)")
+    import_cameras: BoolProperty(name="Import Cameras", default=True,
+                                 description="Add the photos' cameras, in their own collection")
 
     def draw(self, context):
         layout = self.layout
@@ -45,6 +52,10 @@ class YINGZAO_AP_preferences(bpy.types.AddonPreferences):
         if self.setup_status:
             layout.label(text=self.setup_status)
         layout.prop(self, "cancel_grace_s")
+        col = layout.column(heading="Import")
+        col.prop(self, "auto_import")
+        col.prop(self, "pack_textures")
+        col.prop(self, "import_cameras")
 
 
 class YINGZAO_OT_setup_engine(bpy.types.Operator):

@@ -6,6 +6,7 @@ messages) is written only by :func:`engine_client.drain` on the main thread.
 
 import bpy
 from bpy.props import (
+    BoolProperty,
     CollectionProperty,
     EnumProperty,
     FloatProperty,
@@ -45,7 +46,19 @@ STATUS_ITEMS = [
     ("CANCELLED", "Cancelled", "The last run was cancelled; Start resumes it"),
     ("FAILED", "Failed", "The last run failed; see the message"),
 ]
+IMPORT_ITEMS = [
+    ("NONE", "None", "Nothing imported yet"),
+    ("IMPORTING", "Importing", "The result is being imported, a few objects per moment"),
+    ("IMPORTED", "Imported", "The result is in the scene"),
+    ("FAILED", "Failed", "The import failed; see the message"),
+]
 MAX_MESSAGES = 8
+
+
+def _view_changed(self, context) -> None:
+    from . import importer
+
+    importer.apply_view(context.scene)
 
 
 class YINGZAO_PG_photo_set(bpy.types.PropertyGroup):
@@ -63,6 +76,16 @@ class YINGZAO_PG_photo_set(bpy.types.PropertyGroup):
 class YINGZAO_PG_message(bpy.types.PropertyGroup):
     text: StringProperty()
     level: StringProperty(default="INFO")  # INFO, WARNING or ERROR
+
+
+class YINGZAO_PG_result_row(bpy.types.PropertyGroup):
+    """One row of the results box: the objects of one label, or the regions of one damage class."""
+
+    kind: StringProperty()  # element or damage
+    key: StringProperty()  # taxonomy key
+    count: IntProperty()  # objects (elements) or regions (damage)
+    area: FloatProperty()
+    share: FloatProperty()  # damage: of the element area
 
 
 class YINGZAO_PG_scene(bpy.types.PropertyGroup):
@@ -87,6 +110,10 @@ class YINGZAO_PG_scene(bpy.types.PropertyGroup):
         description="Where the engine keeps this job's work and results; empty: next to the .blend file",
         subtype="DIR_PATH",
     )
+    engine_options: StringProperty(
+        name="Engine Options",
+        description="Extra engine command-line options for experts, e.g. --field.steps 3000 "
+                    "(see python -m engine run --help)")
 
     # Run state, written by engine_client.drain().
     status: EnumProperty(name="Status", items=STATUS_ITEMS, default="IDLE")
@@ -105,6 +132,19 @@ class YINGZAO_PG_scene(bpy.types.PropertyGroup):
     log_path: StringProperty(subtype="FILE_PATH")
     messages: CollectionProperty(type=YINGZAO_PG_message)
 
+    # The imported result, written by importer.
+    import_status: EnumProperty(name="Import", items=IMPORT_ITEMS, default="NONE")
+    import_message: StringProperty()
+    import_progress: FloatProperty(min=0.0, max=1.0, subtype="FACTOR")
+    imported_collection: PointerProperty(type=bpy.types.Collection, name="Imported collection")
+    imported_units: StringProperty()
+    results: CollectionProperty(type=YINGZAO_PG_result_row)
+    show_damage: BoolProperty(name="Damage", default=True, update=_view_changed,
+                              description="Show the damage regions (viewport and render)")
+    color_by_label: BoolProperty(name="Colour by Label", default=False, update=_view_changed,
+                                 description="Shade the objects in their label's colour instead of their textures "
+                                             "(Solid view and Workbench renders)")
+
     def push_message(self, text: str, level: str = "INFO") -> None:
         """Keep the last MAX_MESSAGES messages for the panel."""
         item = self.messages.add()
@@ -113,7 +153,7 @@ class YINGZAO_PG_scene(bpy.types.PropertyGroup):
             self.messages.remove(0)
 
 
-CLASSES = (YINGZAO_PG_photo_set, YINGZAO_PG_message, YINGZAO_PG_scene)
+CLASSES = (YINGZAO_PG_photo_set, YINGZAO_PG_message, YINGZAO_PG_result_row, YINGZAO_PG_scene)
 
 
 def register_properties() -> None:

@@ -1,0 +1,552 @@
+"""Import a result package (``<job>/export``) into the scene, in steps.
+
+The package is checked first (``engine.extract.package.read_manifest``: schema, every
+path relative, inside the package and present), then built into a collection that is
+not yet in the scene: one child collection per label (and per photo set when a job has
+several), one for the damage regions, one for the cameras; one object per manifest
+object, its mesh made directly from the .glb's arrays (``engine.extract.gltf.read_glb``,
+numpy only), a Principled BSDF material on the baked colour texture, custom properties
+from the manifest. Only when every object is built is the new collection linked to the
+scene and an earlier import of the same job removed, so a failed or cancelled import
+leaves the scene as it was, and the whole import is one undo step.
+
+:class:`ImportJob` does one object per step; :func:`start` runs the steps from a timer
+with a time budget per tick, so a large package (hundreds of objects, a million
+triangles) never holds the interface for more than about a frame. The bpy module runs
+no timers: tests and the demo call :func:`finish` (or :func:`step`) directly.
+"""
+
+import json
+import sys
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import bpy
+import numpy as np
+from mathutils import Matrix
+
+from ..engine import taxonomy
+from ..engine.extract import gltf, package
+
+JOB_KEY = "yingzao_job"  # custom property on every datablock an import creates: the job folder
+ROLE_KEY = "yingzao_role"  # on collections: root, set, label, damage, cameras
+TOKEN_KEY = "yingzao_import"  # which import made it: an earlier import of the job is what a new one replaces
+TICK_BUDGET_S = 0.012  # work per timer tick; a frame at 60 Hz is 16 ms
+TICK_INTERVAL_S = 0.01
+OPENCV_TO_BLENDER_CAMERA = Matrix.Diagonal((1.0, -1.0, -1.0, 1.0))
+SENSOR_WIDTH_MM = 36.0
+
+
+class ImportFailed(Exception):
+    """The package cannot be imported; the message names the file and the fix."""
+
+
+def package_dir(job_dir: Path) -> Path:
+    return Path(job_dir) / "export"
+
+
+def job_key(job_dir: Path) -> str:
+    return str(Path(job_dir).resolve())
+
+
+def srgb_to_linear(colour: tuple[int, int, int]) -> tuple[float, float, float, float]:
+    def one(c: float) -> float:
+        c = c / 255.0
+        return c / 12.92 if c <= 0.04045 else ((c + 0.055) / 1.055) ** 2.4
+    return (*(one(c) for c in colour), 1.0)
+
+
+def label_colour(kind: str, label: str) -> tuple[float, float, float, float]:
+    table = taxonomy.DAMAGE_BY_KEY if kind == "damage" else taxonomy.ELEMENT_BY_KEY
+    entry = table.get(label)
+    return srgb_to_linear(entry.colour) if entry is not None else (0.8, 0.8, 0.8, 1.0)
+
+
+def label_name(kind: str, label: str) -> str:
+    table = taxonomy.DAMAGE_BY_KEY if kind == "damage" else taxonomy.ELEMENT_BY_KEY
+    entry = table.get(label)
+    return entry.name if entry is not None else label.replace("_", " ").title()
+
+
+def object_properties(entry: dict[str, Any], units: str) -> dict[str, Any]:
+    """The custom properties an imported object carries, straight from its manifest entry."""
+    props: dict[str, Any] = {
+        "yingzao_id": entry["id"], "set": entry["set"], "kind": entry["kind"], "label": entry["label"],
+        "label_id": int(entry["label_id"]), "instance": int(entry["instance"]), "parent": entry.get("parent", ""),
+        "area": float(entry["area"]), "confidence": float(entry.get("confidence", 0.0)), "units": units,
+        "faces": int(entry["faces"]), "centroid": [float(v) for v in entry["centroid"]],
+        "bbox_min": [float(v) for v in entry["bbox_min"]], "bbox_max": [float(v) for v in entry["bbox_max"]],
+    }
+    if entry["kind"] == "element":
+        props["damage_regions"] = int(entry.get("damage_regions", 0))
+        for key, value in (entry.get("damage") or {}).items():
+            props[f"damage_{key}_area"] = float(value["area"])
+            props[f"damage_{key}_share"] = float(value["share"])
+    return props
+
+
+def camera_matrices(entry: dict[str, Any]) -> tuple[Matrix, dict[str, float]]:
+    """A manifest camera (OpenCV: x right, y down, looking along +z; K in pixels) as a
+    Blender camera's world matrix and lens settings (horizontal sensor fit)."""
+    cam_from_world = Matrix([list(map(float, row)) for row in entry["cam_from_world"]])
+    world = cam_from_world.inverted() @ OPENCV_TO_BLENDER_CAMERA
+    k = entry["K"]
+    width, height = float(entry["width"]), float(entry["height"])
+    longest = max(width, height)
+    lens = {
+        "lens": float(k[0][0]) * SENSOR_WIDTH_MM / longest,
+        "shift_x": (width / 2.0 - float(k[0][2])) / longest,
+        "shift_y": (float(k[1][2]) - height / 2.0) / longest,
+    }
+    return world, lens
+
+
+@dataclass
+class ImportJob:
+    """One import of one job's package into one scene, done in :meth:`step` calls."""
+
+    scene_name: str
+    job_dir: Path
+    pack_textures: bool = False
+    with_cameras: bool = True
+    done: int = 0
+    total: int = 0
+    message: str = ""
+    finished: bool = False
+    failed: str = ""
+    created: list = field(default_factory=list)  # every datablock made so far, for clean-up on failure
+    token: str = field(default_factory=lambda: f"{time.time_ns():x}")
+    started_at: float = field(default_factory=time.monotonic)
+    _steps: Iterator[None] | None = None
+
+    @property
+    def root(self) -> Path:
+        return package_dir(self.job_dir)
+
+    def step(self, budget_s: float = TICK_BUDGET_S) -> bool:
+        """Work for about ``budget_s`` (at least one object); True once finished or failed."""
+        if self.finished:
+            return True
+        if self._steps is None:
+            self._steps = self._run()
+        deadline = time.perf_counter() + budget_s
+        try:
+            while True:
+                next(self._steps)
+                if time.perf_counter() >= deadline:
+                    return False
+        except StopIteration:
+            self.finished = True
+        except (ImportFailed, package.PackageError) as exc:
+            self._fail(str(exc))
+        except (ReferenceError, OSError, RuntimeError, ValueError, KeyError, TypeError) as exc:
+            self._fail(f"Cannot import {self.root}: {exc!r}; export the job again (Start with Run: Everything)")
+        return True
+
+    def cancel(self) -> None:
+        if not self.finished:
+            self._fail("Import cancelled; the scene is as it was")
+
+    # ---------------------------------------------------------------- the steps
+
+    def _run(self) -> Iterator[None]:
+        scene = bpy.data.scenes.get(self.scene_name)
+        if scene is None:
+            raise ImportFailed(f"The scene '{self.scene_name}' no longer exists")
+        manifest = package.read_manifest(self.root)
+        report = self._read_report(manifest)
+        objects = manifest["objects"]
+        cameras = manifest.get("cameras", []) if self.with_cameras else []
+        self.total = len(objects) + (1 if cameras else 0)
+        key = job_key(self.job_dir)
+        job_name = Path(self.job_dir).resolve().name
+        units = manifest.get("units", "unscaled")
+        sets = {s["id"]: s for s in manifest.get("sets", [])}
+        several_sets = len({o["set"] for o in objects}) > 1
+
+        root = self._collection(f"Yingzao {job_name}", key, "root")
+        root["units"] = units
+        root["engine_version"] = manifest.get("engine_version", "")
+        root["package"] = str(self.root)
+        groups: dict[tuple, bpy.types.Collection] = {}
+
+        def group(set_id: str, kind: str, label: str) -> bpy.types.Collection:
+            parent = root
+            if several_sets:
+                if (set_id,) not in groups:
+                    name = sets.get(set_id, {}).get("name", set_id)
+                    groups[(set_id,)] = self._collection(f"{job_name} · {name}", key, "set", parent=root)
+                parent = groups[(set_id,)]
+            where = (set_id if several_sets else "", kind, label if kind == "element" else "")
+            if where not in groups:
+                title = label_name(kind, label) if kind == "element" else "Damage"
+                prefix = f"{job_name} · {sets.get(set_id, {}).get('name', set_id)}" if several_sets else job_name
+                groups[where] = self._collection(f"{prefix} · {title}", key, "label" if kind == "element"
+                                                 else "damage", parent=parent)
+                groups[where]["label"] = label if kind == "element" else ""
+            return groups[where]
+
+        # elements first, grouped by label in taxonomy order, then damage regions
+        order = {c.key: c.id for c in taxonomy.ELEMENTS}
+        ordered = sorted(objects, key=lambda o: (o["kind"] != "element", order.get(o["label"], 99), o["id"]))
+        for entry in ordered:
+            self.message = f"Importing {entry['id']}"
+            obj = self._object(entry, units, several_sets)
+            group(entry["set"], entry["kind"], entry["label"]).objects.link(obj)
+            self.done += 1
+            yield
+        if cameras:
+            self.message = "Importing the cameras"
+            holder = self._collection(f"{job_name} · Cameras", key, "cameras", parent=root)
+            for entry in cameras:
+                holder.objects.link(self._camera(entry, key))
+            holder.hide_render = True
+            self.done += 1
+            yield
+        remove_import(key, keep_token=self.token)
+        scene.collection.children.link(root)
+        root.name = f"Yingzao {job_name}"  # free again now that the earlier import is gone
+        apply_view(scene)
+        store_results(scene, manifest, report, root)
+        self.created.clear()  # the scene owns them now
+        self.message = f"Imported {len(objects)} objects in {time.monotonic() - self.started_at:.1f} s"
+        push_undo(f"Import Yingzao result {job_name}")
+
+    def _read_report(self, manifest: dict[str, Any]) -> dict[str, Any]:
+        if "report" not in manifest:
+            return {}
+        path = package.inside(self.root, manifest["report"], "report")
+        try:
+            return json.loads(path.read_text(encoding="utf-8"))
+        except (OSError, ValueError) as exc:
+            raise ImportFailed(f"{path} is unreadable ({exc}); export the job again") from None
+
+    def _collection(self, name: str, key: str, role: str, parent=None) -> bpy.types.Collection:
+        collection = bpy.data.collections.new(name)
+        self._own(collection)
+        collection[ROLE_KEY] = role
+        if parent is not None:
+            parent.children.link(collection)
+        return collection
+
+    def _object(self, entry: dict[str, Any], units: str, several_sets: bool) -> bpy.types.Object:
+        files = package.object_files(entry)
+        glb = package.inside(self.root, files["glb"], f"object {entry['id']!r} glb")
+        try:
+            data = gltf.read_glb(glb)
+        except ValueError as exc:
+            raise ImportFailed(f"{exc}; export the job again") from None
+        vertices, faces = np.asarray(data["vertices"], np.float64), np.asarray(data["faces"], np.int64)
+        if len(faces) and (faces.min() < 0 or faces.max() >= len(vertices)):
+            raise ImportFailed(f"{glb}: a face refers to a vertex that does not exist; export the job again")
+        origin = np.asarray(entry["centroid"], np.float64)
+        name = entry["id"] if several_sets else entry["name"]
+        mesh = build_mesh(name, vertices - origin, faces, data["uvs"])
+        self._own(mesh)
+        mesh.materials.append(self._material(entry, name))
+        obj = bpy.data.objects.new(name, mesh)
+        self._own(obj)
+        obj.location = origin.tolist()
+        for prop, value in object_properties(entry, units).items():
+            obj[prop] = value
+        obj.color = label_colour(entry["kind"], entry["label"])
+        return obj
+
+    @property
+    def job_key(self) -> str:
+        return job_key(self.job_dir)
+
+    def _image(self, entry: dict[str, Any], role: str, colour_space: str) -> bpy.types.Image | None:
+        relative = (entry.get("textures") or {}).get(role)
+        if not relative:
+            return None
+        path = package.inside(self.root, relative, f"object {entry['id']!r} texture {role}")
+        if not path.is_file():
+            raise ImportFailed(f"{self.root / package.MANIFEST}: object {entry['id']!r} texture {role} "
+                               f"{relative!r} is missing; export the job again")
+        try:
+            image = bpy.data.images.load(str(path), check_existing=False)
+        except RuntimeError as exc:
+            raise ImportFailed(f"{path} is not a readable image ({exc}); export the job again") from None
+        self._own(image)
+        image.name = path.name
+        image.colorspace_settings.name = colour_space
+        if self.pack_textures:
+            image.pack()
+        return image
+
+    def _material(self, entry: dict[str, Any], name: str) -> bpy.types.Material:
+        material = bpy.data.materials.new(name)
+        self._own(material)
+        material.diffuse_color = label_colour(entry["kind"], entry["label"])
+        tree = material.node_tree
+        if tree is None:  # Blender < 5 makes the tree on request
+            material.use_nodes = True
+            tree = material.node_tree
+        nodes, links = tree.nodes, tree.links
+        bsdf = next((n for n in nodes if n.type == "BSDF_PRINCIPLED"), None) or nodes.new("ShaderNodeBsdfPrincipled")
+        output = next((n for n in nodes if n.type == "OUTPUT_MATERIAL"), None) or nodes.new("ShaderNodeOutputMaterial")
+        if not bsdf.outputs["BSDF"].links:
+            links.new(bsdf.outputs["BSDF"], output.inputs["Surface"])
+        bsdf.inputs["Roughness"].default_value = 0.85  # lime plaster, timber and stone are matte
+        bsdf.inputs["Metallic"].default_value = 0.0
+        colour = self._image(entry, "color", "sRGB")
+        if colour is not None:
+            node = nodes.new("ShaderNodeTexImage")
+            node.name = node.label = "Baked colour"
+            node.image = colour
+            node.location = (bsdf.location.x - 360, bsdf.location.y)
+            links.new(node.outputs["Color"], bsdf.inputs["Base Color"])
+            nodes.active = node
+        for n, (role, title) in enumerate((("label", "Label map"), ("damage", "Damage map"))):
+            image = self._image(entry, role, "Non-Color")
+            if image is not None:  # not wired: there for the modeler to use (masks, drafts)
+                node = nodes.new("ShaderNodeTexImage")
+                node.name = node.label = title
+                node.image = image
+                node.interpolation = "Closest"
+                node.location = (bsdf.location.x - 360, bsdf.location.y - 300 * (n + 1))
+        return material
+
+    def _camera(self, entry: dict[str, Any], key: str) -> bpy.types.Object:
+        world, lens = camera_matrices(entry)
+        data = bpy.data.cameras.new(f"{entry['set']}-{entry['name']}")
+        self._own(data)
+        data.sensor_fit = "HORIZONTAL" if entry["width"] >= entry["height"] else "VERTICAL"
+        data.sensor_width = data.sensor_height = SENSOR_WIDTH_MM
+        data.lens, data.shift_x, data.shift_y = lens["lens"], lens["shift_x"], lens["shift_y"]
+        data.display_size = 0.2
+        obj = bpy.data.objects.new(data.name, data)
+        self._own(obj)
+        obj.matrix_world = world
+        obj["photo"], obj["set"] = entry["name"], entry["set"]
+        obj["width"], obj["height"] = int(entry["width"]), int(entry["height"])
+        obj["K"] = [float(v) for row in entry["K"] for v in row]
+        return obj
+
+    def _own(self, datablock) -> None:
+        datablock[JOB_KEY] = self.job_key
+        datablock[TOKEN_KEY] = self.token
+        self.created.append(datablock)
+
+    def _fail(self, message: str) -> None:
+        self.failed = message
+        self.finished = True
+        self.message = message
+        removable = [d for d in self.created if _alive(d)]
+        self.created.clear()
+        if removable:
+            bpy.data.batch_remove(removable)
+
+
+def _alive(datablock) -> bool:
+    try:
+        return bool(datablock.name) or True
+    except ReferenceError:
+        return False
+
+
+def build_mesh(name: str, vertices: np.ndarray, faces: np.ndarray, uvs: np.ndarray | None) -> bpy.types.Mesh:
+    """A triangle mesh from arrays (glTF uvs: v = 0 is the image's top row), smooth shaded."""
+    mesh = bpy.data.meshes.new(name)
+    loops = faces.reshape(-1).astype(np.int32)
+    mesh.vertices.add(len(vertices))
+    mesh.vertices.foreach_set("co", vertices.astype(np.float32).ravel())
+    mesh.loops.add(len(loops))
+    mesh.loops.foreach_set("vertex_index", loops)
+    mesh.polygons.add(len(faces))
+    mesh.polygons.foreach_set("loop_start", np.arange(0, len(loops), 3, dtype=np.int32))
+    mesh.polygons.foreach_set("use_smooth", np.ones(len(faces), bool))
+    if uvs is not None and len(uvs) == len(vertices):
+        per_loop = np.asarray(uvs, np.float32)[loops]
+        per_loop[:, 1] = 1.0 - per_loop[:, 1]  # Blender's v = 0 is the image's bottom row
+        layer = mesh.uv_layers.new(name="UVMap")
+        layer.data.foreach_set("uv", per_loop.ravel())
+    mesh.update()
+    return mesh
+
+
+def imported_root(key: str, scene=None) -> bpy.types.Collection | None:
+    """The collection of the job's import (in ``scene`` when given)."""
+    for collection in bpy.data.collections:
+        if collection.get(JOB_KEY) == key and collection.get(ROLE_KEY) == "root":
+            if scene is None or collection.name in scene.collection.children:
+                return collection
+    return None
+
+
+def remove_import(key: str, keep_token: str = "") -> int:
+    """Remove every datablock that imports of the job made, except import ``keep_token``'s;
+    returns how many objects went."""
+    doomed = []
+    for pool in (bpy.data.objects, bpy.data.collections, bpy.data.meshes, bpy.data.materials, bpy.data.images,
+                 bpy.data.cameras):
+        doomed += [d for d in pool if d.get(JOB_KEY) == key and d.get(TOKEN_KEY) != keep_token]
+    objects = sum(1 for d in doomed if isinstance(d, bpy.types.Object))
+    if doomed:
+        bpy.data.batch_remove(doomed)
+    return objects
+
+
+def push_undo(message: str) -> None:
+    try:
+        bpy.ops.ed.undo_push(message=message)
+    except RuntimeError:  # no undo stack (some headless contexts): nothing to push to
+        pass
+
+
+# ----------------------------------------------------------- results, view toggles
+
+
+def store_results(scene, manifest: dict[str, Any], report: dict[str, Any], root) -> None:
+    """The panel's results table: objects per label, damage per class (from the report)."""
+    state = scene.yingzao
+    state.results.clear()
+    state.imported_collection = root
+    state.imported_units = manifest.get("units", "unscaled")
+    per_label: dict[str, list] = {}
+    for entry in manifest["objects"]:
+        if entry["kind"] == "element":
+            per_label.setdefault(entry["label"], []).append(entry)
+    order = {c.key: c.id for c in taxonomy.ELEMENTS}
+    for label in sorted(per_label, key=lambda k: order.get(k, 99)):
+        row = state.results.add()
+        row.kind, row.key, row.name = "element", label, label_name("element", label)
+        row.count = len(per_label[label])
+        row.area = sum(e["area"] for e in per_label[label])
+    damage: dict[str, dict[str, float]] = {}
+    for per_set in (report.get("damage") or {}).values():
+        for key, value in per_set.items():
+            bucket = damage.setdefault(key, {"area": 0.0, "regions": 0})
+            bucket["area"] += value["area"]
+            bucket["regions"] += value["regions"]
+    element_area = sum(r.area for r in state.results)
+    for d in taxonomy.DAMAGES[1:]:
+        if d.key in damage:
+            row = state.results.add()
+            row.kind, row.key, row.name = "damage", d.key, d.name
+            row.count = int(damage[d.key]["regions"])
+            row.area = damage[d.key]["area"]
+            row.share = row.area / element_area if element_area > 0 else 0.0
+
+
+def result_objects(scene, kind: str, key: str) -> list:
+    root = scene.yingzao.imported_collection
+    if root is None:
+        return []
+    return [o for o in root.all_objects if o.get("kind") == kind and o.get("label") == key]
+
+
+def damage_collections(scene) -> list:
+    root = scene.yingzao.imported_collection
+    if root is None:
+        return []
+    return [c for c in root.children_recursive if c.get(ROLE_KEY) == "damage"]
+
+
+def apply_view(scene) -> None:
+    """Show or hide the damage regions and colour by label, as the scene's toggles say."""
+    state = scene.yingzao
+    for collection in damage_collections(scene):
+        collection.hide_viewport = not state.show_damage
+        collection.hide_render = not state.show_damage
+    colour_type = "OBJECT" if state.color_by_label else "TEXTURE"
+    scene.display.shading.color_type = colour_type  # Workbench renders
+    wm = getattr(bpy.context, "window_manager", None)
+    for window in getattr(wm, "windows", ()):
+        for area in window.screen.areas:
+            if area.type == "VIEW_3D":
+                for space in area.spaces:
+                    if space.type == "VIEW_3D":
+                        space.shading.color_type = colour_type
+                area.tag_redraw()
+
+
+# ------------------------------------------------------------ the pending import
+
+
+_pending: ImportJob | None = None
+
+
+def current() -> ImportJob | None:
+    return _pending
+
+
+def is_running() -> bool:
+    return _pending is not None and not _pending.finished
+
+
+def start(scene, job_dir: Path, *, pack_textures: bool = False, with_cameras: bool = True) -> ImportJob:
+    """Begin importing ``job_dir``'s package into ``scene``; the timer does the rest."""
+    global _pending
+    if is_running():
+        _pending.cancel()
+    _pending = ImportJob(scene.name, Path(job_dir), pack_textures=pack_textures, with_cameras=with_cameras)
+    state = scene.yingzao
+    state.import_status, state.import_message = "IMPORTING", f"Reading {package_dir(job_dir)}"
+    state.import_progress = 0.0
+    if not bpy.app.timers.is_registered(_timer):
+        bpy.app.timers.register(_timer, first_interval=TICK_INTERVAL_S)
+    return _pending
+
+
+def step(budget_s: float = TICK_BUDGET_S) -> bool:
+    """One tick of the pending import; True when there is nothing more to do."""
+    job = _pending
+    if job is None:
+        return True
+    done = job.step(budget_s)
+    scene = bpy.data.scenes.get(job.scene_name)
+    if scene is not None:
+        state = scene.yingzao
+        state.import_progress = job.done / job.total if job.total else 0.0
+        state.import_message = job.message
+        if done:
+            state.import_status = "FAILED" if job.failed else "IMPORTED"
+    return done
+
+
+def finish(budget_s: float = TICK_BUDGET_S) -> ImportJob | None:
+    """Run the pending import to its end, tick by tick (tests, the demo, headless use)."""
+    while not step(budget_s):
+        pass
+    return _pending
+
+
+def cancel() -> None:
+    if is_running():
+        _pending.cancel()
+        step()
+
+
+def _timer() -> float | None:
+    try:
+        done = step()
+    except Exception as exc:  # never let an exception kill the timer silently
+        print(f"Yingzao: the import stopped: {exc!r}", file=sys.stderr)
+        if _pending is not None:
+            _pending._fail(f"The import stopped: {exc!r}")
+        done = True
+    _tag_redraw()
+    return None if done else TICK_INTERVAL_S
+
+
+def _tag_redraw() -> None:
+    wm = getattr(bpy.context, "window_manager", None)
+    for window in getattr(wm, "windows", ()):
+        for area in window.screen.areas:
+            if area.type == "VIEW_3D":
+                area.tag_redraw()
+
+
+@bpy.app.handlers.persistent
+def on_load_pre(*_args) -> None:
+    """Opening another file ends a pending import (its datablocks go with the old file)."""
+    global _pending
+    if _pending is not None and not _pending.finished:
+        _pending.created.clear()
+        _pending.finished, _pending.failed = True, "Import stopped: another file was opened"
+    _pending = None
