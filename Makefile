@@ -1,6 +1,7 @@
 # Yingzao developer commands. `make test` does all set-up on a fresh machine.
 #
 #   make test         lint, build the extension zip, run engine and add-on tests
+#   make demo         photos of the sample bracket set to demo/out/yingzao_demo.blend, preview.png, labels.png
 #   make env          create both virtual environments (idempotent, fast when present)
 #   make build        dist/yingzao-<version>.zip via Blender's extension build tool
 #   make validate     check the manifest with Blender's extension tool
@@ -21,12 +22,17 @@ PYTEST_ARGS ?=
 IPSA_RENDERS ?= /tmp/yingzao-ipsa-renders
 IPSA_STEPS ?= 2000
 
-.PHONY: test env env-engine env-blender build validate lint test-engine test-addon clean ipsa-renders ipsa-weights \
+.PHONY: test demo env env-engine env-blender build validate lint test-engine test-addon clean ipsa-renders ipsa-weights \
 	ipsa-ablation
 
 test: env lint build test-engine test-addon
 
 env: env-engine env-blender
+
+# The demo: render the bracket sample (cached in demo/cache), run the engine from the add-on's Start (draft, CPU),
+# import, save and render. DEMO_ARGS passes options, e.g. DEMO_ARGS="--samples 16".
+demo: env
+	$(BLENDER_PY) tools/demo.py --out demo/out $(DEMO_ARGS)
 
 env-engine: $(ENGINE_VENV)/.installed
 env-blender: $(BLENDER_VENV)/.installed

@@ -119,6 +119,8 @@ class ImportJob:
     failed: str = ""
     created: list = field(default_factory=list)  # every datablock made so far, for clean-up on failure
     token: str = field(default_factory=lambda: f"{time.time_ns():x}")
+    resolved_root: Path | None = None
+    files: dict = field(default_factory=dict)  # the current object's checked files
     started_at: float = field(default_factory=time.monotonic)
     _steps: Iterator[None] | None = None
 
@@ -156,13 +158,15 @@ class ImportJob:
         scene = bpy.data.scenes.get(self.scene_name)
         if scene is None:
             raise ImportFailed(f"The scene '{self.scene_name}' no longer exists")
-        manifest = package.read_manifest(self.root)
+        manifest = package.read_manifest(self.root, check_objects=False)  # each object's files: at its turn
+        self.resolved_root = self.root.resolve()
         report = self._read_report(manifest)
         objects = manifest["objects"]
         cameras = manifest.get("cameras", []) if self.with_cameras else []
         self.total = len(objects) + (1 if cameras else 0)
         key = job_key(self.job_dir)
-        job_name = Path(self.job_dir).resolve().name
+        job_name = " + ".join(s.get("name") or s["id"] for s in manifest.get("sets", [])) or \
+            Path(self.job_dir).resolve().name
         units = manifest.get("units", "unscaled")
         sets = {s["id"]: s for s in manifest.get("sets", [])}
         several_sets = len({o["set"] for o in objects}) > 1
@@ -206,13 +210,19 @@ class ImportJob:
             holder.hide_render = True
             self.done += 1
             yield
+        # the swap, each part its own tick: the earlier import goes, the new one comes in
+        self.message = "Replacing the earlier import"
+        yield
         remove_import(key, keep_token=self.token)
+        yield
         scene.collection.children.link(root)
         root.name = f"Yingzao {job_name}"  # free again now that the earlier import is gone
+        self.created.clear()  # the scene owns them now
+        yield
         apply_view(scene)
         store_results(scene, manifest, report, root)
-        self.created.clear()  # the scene owns them now
         self.message = f"Imported {len(objects)} objects in {time.monotonic() - self.started_at:.1f} s"
+        yield
         push_undo(f"Import Yingzao result {job_name}")
 
     def _read_report(self, manifest: dict[str, Any]) -> dict[str, Any]:
@@ -233,8 +243,9 @@ class ImportJob:
         return collection
 
     def _object(self, entry: dict[str, Any], units: str, several_sets: bool) -> bpy.types.Object:
-        files = package.object_files(entry)
-        glb = package.inside(self.root, files["glb"], f"object {entry['id']!r} glb")
+        files = package.check_object(self.root, entry, resolved_root=self.resolved_root)
+        glb = files["glb"]
+        self.files = files
         try:
             data = gltf.read_glb(glb)
         except ValueError as exc:
@@ -260,13 +271,9 @@ class ImportJob:
         return job_key(self.job_dir)
 
     def _image(self, entry: dict[str, Any], role: str, colour_space: str) -> bpy.types.Image | None:
-        relative = (entry.get("textures") or {}).get(role)
-        if not relative:
+        path = self.files.get(f"texture {role}")
+        if path is None:
             return None
-        path = package.inside(self.root, relative, f"object {entry['id']!r} texture {role}")
-        if not path.is_file():
-            raise ImportFailed(f"{self.root / package.MANIFEST}: object {entry['id']!r} texture {role} "
-                               f"{relative!r} is missing; export the job again")
         try:
             image = bpy.data.images.load(str(path), check_existing=False)
         except RuntimeError as exc:
@@ -425,7 +432,7 @@ def store_results(scene, manifest: dict[str, Any], report: dict[str, Any], root)
             bucket["regions"] += value["regions"]
     element_area = sum(r.area for r in state.results)
     for d in taxonomy.DAMAGES[1:]:
-        if d.key in damage:
+        if damage.get(d.key, {}).get("regions", 0) > 0:
             row = state.results.add()
             row.kind, row.key, row.name = "damage", d.key, d.name
             row.count = int(damage[d.key]["regions"])

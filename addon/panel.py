@@ -118,6 +118,8 @@ class YINGZAO_PT_main(bpy.types.Panel):
                     line.label(text=str(row.count))
                     line.label(text=f"{row.area:.3g}")
                     line.label(text=f"{100 * row.share:.2f} %")
+            else:
+                box.label(text="No damage regions found", icon="CHECKMARK")
             toggles = box.row(align=True)
             toggles.prop(state, "show_damage", toggle=True, icon="ERROR")
             toggles.prop(state, "color_by_label", toggle=True, icon="COLOR")

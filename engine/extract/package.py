@@ -19,9 +19,10 @@ class PackageError(ValueError):
     """A result package that must not be read: the message names the file and the fix."""
 
 
-def inside(root: Path, relative: str, what: str) -> Path:
+def inside(root: Path, relative: str, what: str, resolved_root: Path | None = None) -> Path:
     """``root / relative`` after checking that ``relative`` is a relative path that stays
-    inside ``root``; PackageError otherwise."""
+    inside ``root`` (``resolved_root``: ``root.resolve()``, when the caller has it);
+    PackageError otherwise."""
     if not isinstance(relative, str) or not relative:
         raise PackageError(f"{root / MANIFEST}: {what} has no path")
     pure = PurePosixPath(relative.replace("\\", "/"))
@@ -32,7 +33,7 @@ def inside(root: Path, relative: str, what: str) -> Path:
         raise PackageError(f"{root / MANIFEST}: {what} {relative!r} points outside the package; "
                            "a result package only refers to files inside its own folder")
     path = (root / pure).resolve()
-    if not path.is_relative_to(root.resolve()):
+    if not path.is_relative_to(resolved_root or root.resolve()):
         raise PackageError(f"{root / MANIFEST}: {what} {relative!r} resolves outside the package "
                            "(a link?); copy the file into the package instead")
     return path
@@ -46,8 +47,24 @@ def object_files(entry: dict[str, Any]) -> dict[str, str]:
     return files
 
 
-def read_manifest(root: Path, check_files: bool = True) -> dict[str, Any]:
-    """The package's manifest after every check; PackageError naming what is wrong."""
+def check_object(root: Path, entry: dict[str, Any], check_files: bool = True,
+                 resolved_root: Path | None = None) -> dict[str, Path]:
+    """{role: path} of one manifest object's files, each checked (inside the package,
+    present); PackageError naming the object, the file and the fix."""
+    paths = {}
+    for role, relative in object_files(entry).items():
+        target = inside(root, relative, f"object {entry.get('name', '?')!r} {role}", resolved_root)
+        if check_files and not target.is_file():
+            raise PackageError(f"{root / MANIFEST}: object {entry.get('name', '?')!r} {role} {relative!r} is missing; "
+                               "export the job again")
+        paths[role] = target
+    return paths
+
+
+def read_manifest(root: Path, check_files: bool = True, check_objects: bool = True) -> dict[str, Any]:
+    """The package's manifest after every check; PackageError naming what is wrong.
+    ``check_objects=False`` leaves the objects' files to :func:`check_object` (a reader
+    that takes them one at a time)."""
     root = Path(root)
     path = root / MANIFEST
     try:
@@ -67,12 +84,10 @@ def read_manifest(root: Path, check_files: bool = True) -> dict[str, Any]:
             target = inside(root, manifest[key], key)
             if check_files and not target.is_file():
                 raise PackageError(f"{path}: {key} {manifest[key]!r} is missing; export the job again")
-    for entry in manifest["objects"]:
-        for role, relative in object_files(entry).items():
-            target = inside(root, relative, f"object {entry.get('name', '?')!r} {role}")
-            if check_files and not target.is_file():
-                raise PackageError(f"{path}: object {entry.get('name', '?')!r} {role} {relative!r} is missing; "
-                                   "export the job again")
+    if check_objects:
+        resolved = root.resolve()
+        for entry in manifest["objects"]:
+            check_object(root, entry, check_files, resolved)
     return manifest
 
 

@@ -8,6 +8,7 @@ environment's interpreter (YINGZAO_ENGINE_PYTHON, default ``.venv-engine``).
 """
 
 import importlib
+import json
 import os
 import subprocess
 import sys
@@ -81,6 +82,7 @@ def state(addon, tmp_path):
     scene_state.scale_source = "NONE"
     scene_state.job_dir = str(tmp_path / "job")
     scene_state.job_dir_used = ""
+    scene_state.engine_options = ""
     scene_state.error_code = scene_state.error_message = scene_state.error_hint = ""
     yield scene_state
     addon.engine_client.shutdown()
@@ -114,6 +116,27 @@ def make_photos(folder: Path, count: int, width: int = 640, height: int = 480) -
 @pytest.fixture(scope="session")
 def slow_set(tmp_path_factory) -> Path:
     return make_photos(tmp_path_factory.mktemp("slow") / "many", 40, 1600, 1200)
+
+
+def render_sample(out: Path, scene: str, *, photos=3, size=(160, 120), samples=1, seed=0, markers=0.0) -> dict:
+    """A sample photo set rendered by tools/samples.py in a Blender process of its own."""
+    subprocess.run([sys.executable, str(REPO / "tools" / "samples.py"), "--scene", scene, "--out", str(out),
+                    "--photos", str(photos), "--size", f"{size[0]}x{size[1]}", "--samples", str(samples),
+                    "--seed", str(seed), "--marker-size-m", str(markers)], check=True, capture_output=True)
+    return json.loads((out / "manifest.json").read_text())
+
+
+@pytest.fixture(scope="session")
+def bracket_sample(tmp_path_factory) -> Path:
+    """The default bracket sample, 24 photos of 400 x 300 (read-only): SfM places all of them."""
+    out = tmp_path_factory.mktemp("bracket") / "set"
+    render_sample(out, "bracket", photos=24, size=(400, 300), samples=8)
+    return out
+
+
+@pytest.fixture(scope="session")
+def bracket_photos(bracket_sample) -> Path:
+    return bracket_sample / "images"
 
 
 @pytest.fixture

@@ -2,14 +2,13 @@
 
 import json
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import bpy
 import numpy as np
 import pytest
-from conftest import REPO, engine_python
+from conftest import REPO, engine_python, render_sample
 
 SIZE = (160, 120)
 EXPECTED = {  # element classes every small render must show, and the only ones it may show
@@ -21,10 +20,7 @@ EXPECTED = {  # element classes every small render must show, and the only ones 
 
 
 def render(out: Path, scene: str, *, photos=3, size=SIZE, samples=1, seed=0, markers=0.0) -> dict:
-    subprocess.run([sys.executable, str(REPO / "tools" / "samples.py"), "--scene", scene, "--out", str(out),
-                    "--photos", str(photos), "--size", f"{size[0]}x{size[1]}", "--samples", str(samples),
-                    "--seed", str(seed), "--marker-size-m", str(markers)], check=True, capture_output=True)
-    return json.loads((out / "manifest.json").read_text())
+    return render_sample(out, scene, photos=photos, size=size, samples=samples, seed=seed, markers=markers)
 
 
 @pytest.fixture(scope="session")
@@ -198,12 +194,15 @@ def test_the_photos_show_what_the_labels_say(rendered):
 
 
 @pytest.mark.parametrize("scene", ["bracket", "wall"])
-def test_default_sets_register_and_the_cameras_are_the_truth(tmp_path, scene):
+def test_default_sets_register_and_the_cameras_are_the_truth(tmp_path, scene, request):
     """The engine's SfM (pycolmap) places every photo of the default 24-photo 400x300
     bracket and wall sets, and its cameras match gt/cameras.json up to a similarity:
     the renders are what the ground truth says they are."""
-    out = tmp_path / scene
-    render(out, scene, photos=24, size=(400, 300), samples=8)
+    if scene == "bracket":
+        out = request.getfixturevalue("bracket_sample")  # the same render as the whole-flow test's
+    else:
+        out = tmp_path / scene
+        render(out, scene, photos=24, size=(400, 300), samples=8)
     job = tmp_path / "job"
     subprocess.run([str(engine_python()), "-m", "engine", "run", "--job", str(job), "--photos", str(out / "images"),
                     "--until", "sfm", "--json"], cwd=REPO, check=True, capture_output=True)

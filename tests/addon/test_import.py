@@ -1,0 +1,301 @@
+"""The whole flow in Blender: Start on a rendered sample, every stage, the automatic
+import, and the imported scene checked against the package the engine wrote; plus
+re-import, refused packages, the results box's operators and a saved .blend."""
+
+import json
+import shutil
+import sys
+import time
+from pathlib import Path
+
+import bpy
+import numpy as np
+import pytest
+from bpy_extras.object_utils import world_to_camera_view
+from conftest import REPO, describe, drain_until
+from mathutils import Vector
+
+sys.path.insert(0, str(REPO / "tools"))
+import packages  # noqa: E402
+
+# A field of 150 steps and a coarse extraction: the whole pipeline in about a minute.
+TINY = ("--field.steps 150 --field.batch-rays 1024 --field.s3im-patch-height 32 --field.levels 3 "
+        "--field.finest-resolution 48 --field.eval-every 6 --field.eval-scale 0.25 --field.checkpoint-every 1000 "
+        "--mesh.resolution 64 --mesh.depth-scale 0.25 --mesh.max-faces 4000 --texture.texels 150000 "
+        "--texture.max-size 256")
+STAGES = ["ingest", "sfm", "ipsa", "field", "mesh", "texture", "export"]
+
+
+def read_pixels(path: Path) -> np.ndarray:
+    """A PNG decoded by Blender, independently of any material (rows bottom first)."""
+    image = bpy.data.images.load(str(path), check_existing=False)
+    try:
+        pixels = np.empty(image.size[0] * image.size[1] * 4, np.float32)
+        image.pixels.foreach_get(pixels)
+        return pixels.reshape(image.size[1], image.size[0], 4)
+    finally:
+        bpy.data.images.remove(image)
+
+
+def image_pixels(image) -> np.ndarray:
+    pixels = np.empty(image.size[0] * image.size[1] * 4, np.float32)
+    image.pixels.foreach_get(pixels)
+    return pixels.reshape(image.size[1], image.size[0], 4)
+
+
+def imported_meshes(root) -> list:
+    return [o for o in root.all_objects if o.type == "MESH"]
+
+
+@pytest.fixture(scope="module")
+def pipeline(addon, bracket_photos, tmp_path_factory):
+    """Start on the 24-photo bracket sample, run to the end through the panel's
+    operators and the drain/import ticks the timers would run; what happened."""
+    addon.engine_client.shutdown()
+    state = bpy.context.scene.yingzao
+    state.photo_sets.clear()
+    state.messages.clear()
+    state.status, state.run_until, state.preset, state.device = "IDLE", "all", "draft", "cpu"
+    state.scale_source = "NONE"
+    state.job_dir = str(tmp_path_factory.mktemp("flow") / "job")
+    state.engine_options = TINY
+    assert bpy.ops.yingzao.photo_set_add(directory=str(bracket_photos), name="bracket") == {"FINISHED"}
+    started = time.monotonic()
+    assert bpy.ops.yingzao.start() == {"FINISHED"}
+    stages = []
+
+    def record():
+        if state.stage and (not stages or stages[-1] != state.stage):
+            stages.append(state.stage)
+
+    drain_until(addon, lambda: state.status != "RUNNING", timeout=280, on_drain=record)
+    assert state.status == "FINISHED", describe(state)
+    finished = addon.importer.finish()
+    seconds = time.monotonic() - started
+    state.engine_options = ""
+    return {"job": Path(state.job_dir), "seconds": seconds, "stages": stages, "import": finished}
+
+
+def test_start_runs_every_stage_and_imports_the_result_in_under_five_minutes(pipeline):
+    state = bpy.context.scene.yingzao
+    assert pipeline["stages"] == STAGES
+    assert pipeline["seconds"] < 300
+    assert pipeline["import"] is not None and not pipeline["import"].failed
+    assert state.import_status == "IMPORTED"
+    manifest = json.loads((pipeline["job"] / "export" / "manifest.json").read_text())
+    assert len(imported_meshes(state.imported_collection)) == len(manifest["objects"]) >= 1
+    assert state.imported_collection.name == "Yingzao bracket"
+
+
+def test_the_import_matches_the_package(pipeline):
+    state = bpy.context.scene.yingzao
+    job = pipeline["job"]
+    manifest = json.loads((job / "export" / "manifest.json").read_text())
+    root = state.imported_collection
+    assert root.name in bpy.context.scene.collection.children
+    by_id = {o["yingzao_id"]: o for o in imported_meshes(root)}
+    assert sorted(by_id) == sorted(e["id"] for e in manifest["objects"])
+    # one child collection per label, with that label's objects; the cameras in their own
+    labels = {e["label"] for e in manifest["objects"] if e["kind"] == "element"}
+    children = {c.get("label") or c["yingzao_role"]: c for c in root.children}
+    assert set(children) == labels | {"cameras"} | ({"damage"} if any(
+        e["kind"] == "damage" for e in manifest["objects"]) else set())
+    for label in labels:
+        assert sorted(o["yingzao_id"] for o in children[label].objects) == sorted(
+            e["id"] for e in manifest["objects"] if e["label"] == label and e["kind"] == "element")
+    for entry in manifest["objects"]:
+        obj = by_id[entry["id"]]
+        for key in ("set", "kind", "label", "label_id", "instance", "parent", "faces"):
+            assert obj[key] == entry[key], key
+        assert obj["area"] == pytest.approx(entry["area"]) and obj["confidence"] == pytest.approx(entry["confidence"])
+        assert obj["units"] == manifest["units"] == "unscaled"
+        for damage, value in entry.get("damage", {}).items():
+            assert obj[f"damage_{damage}_share"] == pytest.approx(value["share"])
+        assert len(obj.data.polygons) == entry["faces"]
+        world = np.array([obj.matrix_world @ v.co for v in obj.data.vertices])
+        assert world.min(0) == pytest.approx(entry["bbox_min"], abs=1e-4)
+        assert world.max(0) == pytest.approx(entry["bbox_max"], abs=1e-4)
+        assert obj.data.uv_layers.active is not None
+        # the material's image is the baked texture, pixel for pixel
+        material = obj.active_material
+        (node,) = [n for n in material.node_tree.nodes if n.type == "TEX_IMAGE" and n.label == "Baked colour"]
+        bsdf = next(n for n in material.node_tree.nodes if n.type == "BSDF_PRINCIPLED")
+        assert bsdf.inputs["Base Color"].links[0].from_node == node
+        baked = job / "texture" / entry["set"] / f"{entry['name']}_color.png"
+        expected = read_pixels(baked)
+        assert Path(bpy.path.abspath(node.image.filepath)).is_file()
+        got = image_pixels(node.image)
+        assert got.shape == expected.shape and np.abs(got - expected).max() < 1e-6
+        assert got[..., :3].std() > 0.02  # a real texture, not a flat fill
+    # the cameras: the photo's projection is Blender's
+    cameras = [o for o in root.all_objects if o.type == "CAMERA"]
+    assert sorted(c["photo"] for c in cameras) == sorted(c["name"] for c in manifest["cameras"])
+    scene = bpy.context.scene
+    point = np.array(next(iter(by_id.values()))["centroid"])
+    for entry in manifest["cameras"][:5]:
+        camera = next(c for c in cameras if c["photo"] == entry["name"])
+        scene.render.resolution_x, scene.render.resolution_y = entry["width"], entry["height"]
+        scene.render.resolution_percentage = 100
+        camera_point = np.array(entry["cam_from_world"]) @ [*point, 1.0]
+        pixel = np.array(entry["K"]) @ camera_point[:3]
+        u, v = pixel[0] / pixel[2], pixel[1] / pixel[2]
+        ndc = world_to_camera_view(scene, camera, Vector(point))
+        assert ndc.x * entry["width"] == pytest.approx(u, abs=0.05)
+        assert (1 - ndc.y) * entry["height"] == pytest.approx(v, abs=0.05)  # Blender's y is up
+
+
+def test_auto_import_off_leaves_the_scene_alone(addon, pipeline):
+    state = bpy.context.scene.yingzao
+    prefs = addon.engine_client.preferences()
+    before = addon.importer.current()
+    prefs.auto_import = False
+    try:
+        state.job_dir = str(pipeline["job"])
+        state.engine_options = TINY
+        assert bpy.ops.yingzao.start() == {"FINISHED"}
+        drain_until(addon, lambda: state.status != "RUNNING", timeout=120)
+        assert state.status == "FINISHED", describe(state)
+        texts = [m.text for m in state.messages]
+        assert "export: already done, skipped" in texts
+        assert addon.importer.current() is before  # no new import began
+    finally:
+        prefs.auto_import = True
+        state.engine_options = ""
+
+
+def _counts(key: str) -> dict:
+    pools = {"objects": bpy.data.objects, "meshes": bpy.data.meshes, "materials": bpy.data.materials,
+             "images": bpy.data.images, "collections": bpy.data.collections, "cameras": bpy.data.cameras}
+    return {name: sum(1 for d in pool if d.get("yingzao_job") == key) for name, pool in pools.items()}
+
+
+def test_reimport_leaves_one_copy(addon, pipeline):
+    state = bpy.context.scene.yingzao
+    state.job_dir_used = str(pipeline["job"])
+    key = addon.importer.job_key(pipeline["job"])
+    first = _counts(key)
+    assert first["objects"] > 0 and first["images"] == 3 * first["meshes"]
+    assert bpy.ops.yingzao.import_result() == {"FINISHED"}
+    assert not addon.importer.finish().failed
+    assert _counts(key) == first
+    roots = [c for c in bpy.data.collections if c.get("yingzao_job") == key and c["yingzao_role"] == "root"]
+    assert len(roots) == 1 and roots[0].name == "Yingzao bracket"
+
+
+def test_a_package_pointing_outside_or_missing_a_texture_is_refused_and_the_scene_kept(addon, pipeline, tmp_path):
+    state = bpy.context.scene.yingzao
+    job = tmp_path / "bad"
+    shutil.copytree(pipeline["job"] / "export", job / "export")
+    manifest_path = job / "export" / "manifest.json"
+    manifest = json.loads(manifest_path.read_text())
+    name = manifest["objects"][0]["name"]
+    objects_before = len(bpy.data.objects)
+
+    manifest["objects"][0]["glb"] = "../../secret.glb"
+    manifest_path.write_text(json.dumps(manifest))
+    addon.importer.start(bpy.context.scene, job)
+    assert addon.importer.finish().failed == (f"{manifest_path}: object {name!r} glb '../../secret.glb' points "
+                                               "outside the package; a result package only refers to files inside "
+                                               "its own folder")
+    assert state.import_status == "FAILED" and state.import_message.startswith(str(manifest_path))
+
+    manifest["objects"][0]["glb"] = f"objects/{manifest['objects'][0]['id']}.glb"
+    manifest_path.write_text(json.dumps(manifest))
+    texture = manifest["objects"][-1]["textures"]["color"]
+    (job / "export" / texture).unlink()
+    addon.importer.start(bpy.context.scene, job)
+    last = manifest["objects"][-1]["name"]
+    assert addon.importer.finish().failed == (f"{manifest_path}: object {last!r} texture color {texture!r} is "
+                                               "missing; export the job again")
+    # nothing of the failed imports is left; the earlier import is untouched
+    assert len(bpy.data.objects) == objects_before
+    assert _counts(addon.importer.job_key(job))["objects"] == 0
+    assert state.imported_collection is not None
+    assert state.imported_collection.name in bpy.context.scene.collection.children
+
+
+def test_the_import_is_built_off_scene_one_object_per_tick(addon, tmp_path):
+    manifest = packages.write_package(tmp_path / "job" / "export", elements=6, damage_every=2, cameras=3)
+    scene = bpy.context.scene
+    job = addon.importer.start(scene, tmp_path / "job")
+    ticks = 0
+    while not addon.importer.step(budget_s=0.0):
+        ticks += 1
+        if job.done < job.total:  # still building: nothing of it is in the scene yet
+            assert addon.importer.imported_root(addon.importer.job_key(tmp_path / "job"), scene) is None
+    assert not job.failed and job.done == job.total == len(manifest["objects"]) + 1
+    assert ticks >= len(manifest["objects"]) + 1
+    assert addon.importer.imported_root(addon.importer.job_key(tmp_path / "job"), scene) is not None
+
+
+def test_results_box_rows_selection_damage_toggle_and_colour_by_label(addon, tmp_path):
+    manifest = packages.write_package(tmp_path / "job" / "export", elements=6, damage_every=2, cameras=2)
+    scene = bpy.context.scene
+    state = scene.yingzao
+    state.job_dir_used = str(tmp_path / "job")
+    assert bpy.ops.yingzao.import_result() == {"FINISHED"}
+    assert not addon.importer.finish().failed
+    rows = [(r.kind, r.key, r.count) for r in state.results]
+    assert rows == [("element", "wall", 2), ("element", "column", 2), ("element", "beam", 2), ("damage", "crack", 3)]
+    cracks = [e for e in manifest["objects"] if e["kind"] == "damage"]
+    crack_row = state.results[3]
+    assert crack_row.area == pytest.approx(sum(e["area"] for e in cracks), rel=1e-6)
+    elements = sum(e["area"] for e in manifest["objects"] if e["kind"] == "element")
+    assert crack_row.share == pytest.approx(crack_row.area / elements, rel=1e-6)
+
+    assert bpy.ops.yingzao.select_result(index=1) == {"FINISHED"}
+    assert sorted(o["yingzao_id"] for o in bpy.context.selected_objects) == ["set-column_01", "set-column_02"]
+    assert bpy.ops.yingzao.select_result(index=3) == {"FINISHED"}
+    assert sorted(o["yingzao_id"] for o in bpy.context.selected_objects) == sorted(e["id"] for e in cracks)
+
+    (damage,) = [c for c in state.imported_collection.children if c["yingzao_role"] == "damage"]
+    state.show_damage = False
+    assert damage.hide_viewport and damage.hide_render
+    assert bpy.ops.yingzao.select_result(index=3) == {"FINISHED"}
+    assert not bpy.context.selected_objects  # hidden objects are not selected
+    state.show_damage = True
+    assert not damage.hide_viewport
+
+    state.color_by_label = True
+    assert scene.display.shading.color_type == "OBJECT"
+    column = next(o for o in state.imported_collection.all_objects if o.get("label") == "column")
+    assert tuple(column.color) == pytest.approx(addon.importer.srgb_to_linear((200, 40, 40)))
+    state.color_by_label = False
+    assert scene.display.shading.color_type == "TEXTURE"
+    # the cameras look where the manifest says: the principal point is off-centre by (10, -10) px
+    camera = next(o for o in state.imported_collection.all_objects
+                  if o.type == "CAMERA" and o["photo"] == manifest["cameras"][0]["name"])
+    assert camera.data.lens == pytest.approx(350.0 * 36.0 / 400.0)
+    assert camera.data.shift_x == pytest.approx(-10 / 400) and camera.data.shift_y == pytest.approx(-10 / 400)
+
+
+def test_a_saved_blend_keeps_the_import(addon, tmp_path):
+    packages.write_package(tmp_path / "job" / "export", elements=3, damage_every=3, cameras=2)
+    scene = bpy.context.scene
+    prefs = addon.engine_client.preferences()
+    prefs.pack_textures = True
+    try:
+        scene.yingzao.job_dir_used = str(tmp_path / "job")
+        assert bpy.ops.yingzao.import_result() == {"FINISHED"}
+        assert not addon.importer.finish().failed
+    finally:
+        prefs.pack_textures = False
+    root_name = scene.yingzao.imported_collection.name
+    expected = {o.name: (o["area"], o["label"], len(o.data.polygons)) for o in
+                scene.yingzao.imported_collection.all_objects if o.type == "MESH"}
+    colour = next(o for o in scene.yingzao.imported_collection.all_objects if o.type == "MESH").active_material
+    pixels = image_pixels(colour.node_tree.nodes["Baked colour"].image)
+    blend = tmp_path / "saved.blend"
+    assert bpy.ops.wm.save_as_mainfile(filepath=str(blend)) == {"FINISHED"}
+    shutil.rmtree(tmp_path / "job")  # packed: the .blend needs nothing else
+    assert bpy.ops.wm.open_mainfile(filepath=str(blend)) == {"FINISHED"}
+    scene = bpy.context.scene
+    assert scene.yingzao.imported_collection.name == root_name
+    got = {o.name: (o["area"], o["label"], len(o.data.polygons)) for o in
+           scene.yingzao.imported_collection.all_objects if o.type == "MESH"}
+    assert got == expected
+    obj = next(o for o in scene.yingzao.imported_collection.all_objects if o.type == "MESH")
+    image = obj.active_material.node_tree.nodes["Baked colour"].image
+    assert image.packed_file is not None
+    assert np.abs(image_pixels(image) - pixels).max() < 1e-6
+    assert [r.kind for r in scene.yingzao.results].count("damage") == 1
