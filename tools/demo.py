@@ -95,7 +95,9 @@ try:
         if (state.stage, step) != last and state.status_text:
             last = (state.stage, step)
             eta = f", about {state.eta_s:.0f} s left" if state.eta_s >= 0 else ""
-            say(f"  {state.stage}: {state.status_text}{eta}")
+            text = state.status_text if state.status_text.startswith(state.stage) else \
+                f"{state.stage}: {state.status_text}"
+            say(f"  {text}{eta}")
         time.sleep(0.2)
 except KeyboardInterrupt:
     say("cancelling: the engine saves its state; run the demo again to resume")
@@ -148,7 +150,7 @@ scene.collection.objects.link(ground_obj)
 
 sun = bpy.data.objects.new("Sun", bpy.data.lights.new("Sun", "SUN"))
 sun.data.energy, sun.data.angle = 3.5, math.radians(3)
-sun.rotation_euler = (math.radians(50), 0, math.radians(35))
+sun.rotation_euler = (math.radians(35), 0, math.radians(35))
 scene.collection.objects.link(sun)
 world = bpy.data.worlds.new("Sky") if scene.world is None else scene.world
 scene.world = world
@@ -166,7 +168,7 @@ camera = bpy.data.objects.new("Exhibition camera", bpy.data.cameras.new("Exhibit
 camera.data.lens = 50
 width, height = (int(v) for v in args.size.lower().split("x"))
 half_fov = math.atan(camera.data.sensor_width / 2 / camera.data.lens) * min(1.0, height / width)
-distance = 1.15 * radius / math.sin(half_fov)
+distance = 0.9 * radius / math.sin(half_fov)
 elevation = math.radians(18)
 camera.location = centre + distance * Vector((math.cos(azimuth) * math.cos(elevation),
                                              math.sin(azimuth) * math.cos(elevation), math.sin(elevation)))
@@ -204,13 +206,28 @@ bpy.ops.render.render(write_still=True)
 state.color_by_label = False
 timings["render_s"] = time.monotonic() - started
 
-if args.docs is not None:
+if args.docs is not None:  # the README's pictures: each step of the run, small
     args.docs.mkdir(parents=True, exist_ok=True)
-    for name in ("preview", "labels"):
-        image = bpy.data.images.load(str(args.out / f"{name}.png"))
-        image.scale(width // 2, height // 2)
+    job_dir = args.out / "job"
+    steps = {
+        "photo": sorted((sample / "images").glob("*.png"))[:1],
+        "ipsa": sorted((job_dir / "ipsa" / "bracket" / "previews").glob("*.png"))[:1],
+        "field": sorted((job_dir / "field" / "bracket" / "renders").glob("*.png"))[:1],
+        "mesh": [job_dir / "mesh" / "bracket" / "preview.png"],
+        "preview": [args.out / "preview.png"],
+        "labels": [args.out / "labels.png"],
+    }
+    for name, found in steps.items():
+        if not found or not found[0].is_file():
+            say(f"docs: no {name} picture found, skipped")
+            continue
+        image = bpy.data.images.load(str(found[0]))
+        scale = min(1.0, 960 / image.size[0]) if name in ("ipsa", "field", "mesh") else min(1.0, 480 / image.size[0])
+        image.scale(max(1, int(image.size[0] * scale)), max(1, int(image.size[1] * scale)))
         image.filepath_raw = str((args.docs / f"demo-{name}.png").resolve())
+        image.file_format = "PNG"
         image.save()
+        say(f"docs: {args.docs / f'demo-{name}.png'}")
 timings["total_s"] = time.monotonic() - began
 summary = {"photos": args.photos, "preset": args.preset, "device": args.device, "objects": len(meshes),
            "results": [{"kind": r.kind, "label": r.key, "count": r.count, "area": r.area} for r in state.results],

@@ -68,17 +68,33 @@ def pipeline(addon, bracket_photos, tmp_path_factory):
         if state.stage and (not stages or stages[-1] != state.stage):
             stages.append(state.stage)
 
-    drain_until(addon, lambda: state.status != "RUNNING", timeout=280, on_drain=record)
+    # Cancel in the middle of the field, as a modeler would, then Start resumes the job.
+    drain_until(addon, lambda: state.stage == "field" and state.done >= 20 or state.status != "RUNNING",
+                timeout=240, on_drain=record)
+    assert state.status == "RUNNING", describe(state)
+    assert bpy.ops.yingzao.cancel() == {"FINISHED"}
+    drain_until(addon, lambda: state.status not in ("RUNNING", "CANCELLING"), timeout=60, on_drain=record)
+    cancelled = (state.status, state.status_text, addon.importer.current())
+    assert bpy.ops.yingzao.start() == {"FINISHED"}
+    drain_until(addon, lambda: state.status != "RUNNING", timeout=240, on_drain=record)
     assert state.status == "FINISHED", describe(state)
+    resumed = [m.text for m in state.messages]
     finished = addon.importer.finish()
     seconds = time.monotonic() - started
     state.engine_options = ""
-    return {"job": Path(state.job_dir), "seconds": seconds, "stages": stages, "import": finished}
+    return {"job": Path(state.job_dir), "seconds": seconds, "stages": stages, "import": finished,
+            "cancelled": cancelled, "resumed": resumed}
 
 
 def test_start_runs_every_stage_and_imports_the_result_in_under_five_minutes(pipeline):
     state = bpy.context.scene.yingzao
-    assert pipeline["stages"] == STAGES
+    # cancelled during the field: nothing imported then; Start resumed from the field
+    status, text, pending_import = pipeline["cancelled"]
+    assert status == "CANCELLED" and text == "Cancelled during field; Start resumes from there"
+    assert pending_import is None
+    assert "sfm: already done, skipped" in pipeline["resumed"]
+    stages = pipeline["stages"]  # the resumed run passes the finished stages as skipped, quickly
+    assert stages[:4] == STAGES[:4] and stages[-4:] == STAGES[-4:] and set(stages) == set(STAGES)
     assert pipeline["seconds"] < 300
     assert pipeline["import"] is not None and not pipeline["import"].failed
     assert state.import_status == "IMPORTED"
@@ -267,6 +283,21 @@ def test_results_box_rows_selection_damage_toggle_and_colour_by_label(addon, tmp
                   if o.type == "CAMERA" and o["photo"] == manifest["cameras"][0]["name"])
     assert camera.data.lens == pytest.approx(350.0 * 36.0 / 400.0)
     assert camera.data.shift_x == pytest.approx(-10 / 400) and camera.data.shift_y == pytest.approx(-10 / 400)
+
+
+def test_the_import_is_one_undo_step(addon, tmp_path):
+    manifest = packages.write_package(tmp_path / "job" / "export", elements=4, damage_every=2, cameras=2)
+    key = addon.importer.job_key(tmp_path / "job")
+    assert bpy.ops.ed.undo_push(message="before the import") == {"FINISHED"}
+    before = set(bpy.data.objects.keys())
+    addon.importer.start(bpy.context.scene, tmp_path / "job")
+    assert not addon.importer.finish().failed
+    imported = _counts(key)
+    assert imported["objects"] == len(manifest["objects"]) + 2
+    assert bpy.ops.ed.undo() == {"FINISHED"}  # one step back: the whole import, not one object of it
+    assert _counts(key) == {name: 0 for name in imported} and set(bpy.data.objects.keys()) == before
+    assert bpy.ops.ed.redo() == {"FINISHED"}
+    assert _counts(key) == imported
 
 
 def test_a_saved_blend_keeps_the_import(addon, tmp_path):
