@@ -158,9 +158,9 @@ background = next(n for n in world.node_tree.nodes if n.type == "BACKGROUND")
 background.inputs["Color"].default_value = (0.55, 0.62, 0.72, 1.0)
 background.inputs["Strength"].default_value = 0.8
 
-# a three-quarter view from the side the photos were taken from, framing the objects
-photos = [o for o in root.all_objects if o.type == "CAMERA"]
-toward = sum((o.matrix_world.translation - centre for o in photos), Vector()) if photos else Vector((1, -1, 0))
+# a three-quarter view: the first photo's side, turned a little, framing the objects
+photos = sorted((o for o in root.all_objects if o.type == "CAMERA"), key=lambda o: o["photo"])
+toward = photos[0].matrix_world.translation - centre if photos else Vector((1, -1, 0))
 toward.z = 0
 toward = toward.normalized() if toward.length > 1e-9 else Vector((1, -1, 0)).normalized()
 azimuth = math.atan2(toward.y, toward.x) + math.radians(25)
