@@ -34,7 +34,7 @@ from ..engine.extract import gltf, package
 JOB_KEY = "yingzao_job"  # custom property on every datablock an import creates: the job folder
 ROLE_KEY = "yingzao_role"  # on collections: root, set, label, damage, cameras
 TOKEN_KEY = "yingzao_import"  # which import made it: an earlier import of the job is what a new one replaces
-TICK_BUDGET_S = 0.012  # work per timer tick; a frame at 60 Hz is 16 ms
+TICK_BUDGET_S = 0.014  # work per timer tick; a frame at 60 Hz is 16 ms
 TICK_INTERVAL_S = 0.01
 OPENCV_TO_BLENDER_CAMERA = Matrix.Diagonal((1.0, -1.0, -1.0, 1.0))
 SENSOR_WIDTH_MM = 36.0
@@ -129,16 +129,19 @@ class ImportJob:
         return package_dir(self.job_dir)
 
     def step(self, budget_s: float = TICK_BUDGET_S) -> bool:
-        """Work for about ``budget_s`` (at least one object); True once finished or failed."""
+        """Work for at most about ``budget_s`` (at least one step, one object); True once
+        finished or failed."""
         if self.finished:
             return True
         if self._steps is None:
             self._steps = self._run()
-        deadline = time.perf_counter() + budget_s
+        started = time.perf_counter()
         try:
             while True:
+                before = time.perf_counter()
                 next(self._steps)
-                if time.perf_counter() >= deadline:
+                now = time.perf_counter()
+                if now + (now - before) - started >= budget_s:  # another step like this one would overrun
                     return False
         except StopIteration:
             self.finished = True

@@ -78,12 +78,13 @@ def pipeline(addon, bracket_photos, tmp_path_factory):
     assert bpy.ops.yingzao.start() == {"FINISHED"}
     drain_until(addon, lambda: state.status != "RUNNING", timeout=240, on_drain=record)
     assert state.status == "FINISHED", describe(state)
-    resumed = [m.text for m in state.messages]
+    warnings = [m.message for m in addon.engine_client.active_run().messages if type(m).__name__ == "WarningMessage"]
+    resumed = [(m.name, m.state) for m in addon.engine_client.active_run().messages if type(m).__name__ == "Stage"]
     finished = addon.importer.finish()
     seconds = time.monotonic() - started
     state.engine_options = ""
     return {"job": Path(state.job_dir), "seconds": seconds, "stages": stages, "import": finished,
-            "cancelled": cancelled, "resumed": resumed}
+            "cancelled": cancelled, "resumed": resumed, "warnings": warnings}
 
 
 def test_start_runs_every_stage_and_imports_the_result_in_under_five_minutes(pipeline):
@@ -92,7 +93,9 @@ def test_start_runs_every_stage_and_imports_the_result_in_under_five_minutes(pip
     status, text, pending_import = pipeline["cancelled"]
     assert status == "CANCELLED" and text == "Cancelled during field; Start resumes from there"
     assert pending_import is None
-    assert "sfm: already done, skipped" in pipeline["resumed"]
+    assert pipeline["resumed"][:3] == [("ingest", "skipped"), ("sfm", "skipped"), ("ipsa", "skipped")]
+    assert pipeline["resumed"][3:] == [(name, when) for name in STAGES[3:] for when in ("started", "finished")]
+    assert any(text.startswith("bracket: resuming training at step ") for text in pipeline["warnings"])
     stages = pipeline["stages"]  # the resumed run passes the finished stages as skipped, quickly
     assert stages[:4] == STAGES[:4] and stages[-4:] == STAGES[-4:] and set(stages) == set(STAGES)
     assert pipeline["seconds"] < 300
