@@ -47,6 +47,11 @@ print(json.dumps(sorted(sys.modules)))
     done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env, check=True)
     loaded = set(json.loads(done.stdout.strip().splitlines()[-1]))
     assert PACKAGE + ".addon.engine_client" in loaded
-    assert not loaded & {"torch", "cv2", "pycolmap", "PIL"}
+    assert not loaded & {"torch", "cv2", "pycolmap", "PIL", "scipy", "skimage", "trimesh", "xatlas",
+                         "fast_simplification"}
+    # only the engine modules written for Blender's Python (standard library, numpy): the protocol,
+    # the taxonomy, and the result package's reader and glTF reader, which the importer uses
     engine_modules = {m for m in loaded if m.startswith(PACKAGE + ".engine")}
-    assert engine_modules == {PACKAGE + ".engine", PACKAGE + ".engine.protocol"}
+    assert engine_modules == {PACKAGE + ".engine", PACKAGE + ".engine.protocol", PACKAGE + ".engine.taxonomy",
+                              PACKAGE + ".engine.extract", PACKAGE + ".engine.extract.gltf",
+                              PACKAGE + ".engine.extract.package"}
