@@ -40,6 +40,9 @@ OPENCV_TO_BLENDER_CAMERA = Matrix.Diagonal((1.0, -1.0, -1.0, 1.0))
 SENSOR_WIDTH_MM = 36.0
 
 
+LABEL_ORDER = {c.key: c.id for c in taxonomy.ELEMENTS}  # collections and result rows in taxonomy order
+
+
 class ImportFailed(Exception):
     """The package cannot be imported; the message names the file and the fix."""
 
@@ -122,7 +125,11 @@ class ImportJob:
     resolved_root: Path | None = None
     files: dict = field(default_factory=dict)  # the current object's checked files
     started_at: float = field(default_factory=time.monotonic)
+    key: str = ""  # job_key(job_dir), on every datablock this import makes
     _steps: Iterator[None] | None = None
+
+    def __post_init__(self) -> None:
+        self.key = job_key(self.job_dir)
 
     @property
     def root(self) -> Path:
@@ -167,14 +174,13 @@ class ImportJob:
         objects = manifest["objects"]
         cameras = manifest.get("cameras", []) if self.with_cameras else []
         self.total = len(objects) + (1 if cameras else 0)
-        key = job_key(self.job_dir)
         job_name = " + ".join(s.get("name") or s["id"] for s in manifest.get("sets", [])) or \
             Path(self.job_dir).resolve().name
         units = manifest.get("units", "unscaled")
         sets = {s["id"]: s for s in manifest.get("sets", [])}
         several_sets = len({o["set"] for o in objects}) > 1
 
-        root = self._collection(f"Yingzao {job_name}", key, "root")
+        root = self._collection(f"Yingzao {job_name}", "root")
         root["units"] = units
         root["engine_version"] = manifest.get("engine_version", "")
         root["package"] = str(self.root)
@@ -185,20 +191,19 @@ class ImportJob:
             if several_sets:
                 if (set_id,) not in groups:
                     name = sets.get(set_id, {}).get("name", set_id)
-                    groups[(set_id,)] = self._collection(f"{job_name} · {name}", key, "set", parent=root)
+                    groups[(set_id,)] = self._collection(f"{job_name} · {name}", "set", parent=root)
                 parent = groups[(set_id,)]
             where = (set_id if several_sets else "", kind, label if kind == "element" else "")
             if where not in groups:
                 title = label_name(kind, label) if kind == "element" else "Damage"
                 prefix = f"{job_name} · {sets.get(set_id, {}).get('name', set_id)}" if several_sets else job_name
-                groups[where] = self._collection(f"{prefix} · {title}", key, "label" if kind == "element"
+                groups[where] = self._collection(f"{prefix} · {title}", "label" if kind == "element"
                                                  else "damage", parent=parent)
                 groups[where]["label"] = label if kind == "element" else ""
             return groups[where]
 
         # elements first, grouped by label in taxonomy order, then damage regions
-        order = {c.key: c.id for c in taxonomy.ELEMENTS}
-        ordered = sorted(objects, key=lambda o: (o["kind"] != "element", order.get(o["label"], 99), o["id"]))
+        ordered = sorted(objects, key=lambda o: (o["kind"] != "element", LABEL_ORDER.get(o["label"], 99), o["id"]))
         for entry in ordered:
             self.message = f"Importing {entry['id']}"
             obj = self._object(entry, units, several_sets)
@@ -207,16 +212,16 @@ class ImportJob:
             yield
         if cameras:
             self.message = "Importing the cameras"
-            holder = self._collection(f"{job_name} · Cameras", key, "cameras", parent=root)
+            holder = self._collection(f"{job_name} · Cameras", "cameras", parent=root)
             for entry in cameras:
-                holder.objects.link(self._camera(entry, key))
+                holder.objects.link(self._camera(entry))
             holder.hide_render = True
             self.done += 1
             yield
         # the swap, each part its own tick: the earlier import goes, the new one comes in
         self.message = "Replacing the earlier import"
         yield
-        remove_import(key, keep_token=self.token)
+        remove_import(self.key, keep_token=self.token)
         yield
         scene.collection.children.link(root)
         root.name = f"Yingzao {job_name}"  # free again now that the earlier import is gone
@@ -237,7 +242,7 @@ class ImportJob:
         except (OSError, ValueError) as exc:
             raise ImportFailed(f"{path} is unreadable ({exc}); export the job again") from None
 
-    def _collection(self, name: str, key: str, role: str, parent=None) -> bpy.types.Collection:
+    def _collection(self, name: str, role: str, parent=None) -> bpy.types.Collection:
         collection = bpy.data.collections.new(name)
         self._own(collection)
         collection[ROLE_KEY] = role
@@ -268,10 +273,6 @@ class ImportJob:
             obj[prop] = value
         obj.color = label_colour(entry["kind"], entry["label"])
         return obj
-
-    @property
-    def job_key(self) -> str:
-        return job_key(self.job_dir)
 
     def _image(self, entry: dict[str, Any], role: str, colour_space: str) -> bpy.types.Image | None:
         path = self.files.get(f"texture {role}")
@@ -321,7 +322,7 @@ class ImportJob:
                 node.location = (bsdf.location.x - 360, bsdf.location.y - 300 * (n + 1))
         return material
 
-    def _camera(self, entry: dict[str, Any], key: str) -> bpy.types.Object:
+    def _camera(self, entry: dict[str, Any]) -> bpy.types.Object:
         world, lens = camera_matrices(entry)
         data = bpy.data.cameras.new(f"{entry['set']}-{entry['name']}")
         self._own(data)
@@ -338,7 +339,7 @@ class ImportJob:
         return obj
 
     def _own(self, datablock) -> None:
-        datablock[JOB_KEY] = self.job_key
+        datablock[JOB_KEY] = self.key
         datablock[TOKEN_KEY] = self.token
         self.created.append(datablock)
 
@@ -421,8 +422,7 @@ def store_results(scene, manifest: dict[str, Any], report: dict[str, Any], root)
     for entry in manifest["objects"]:
         if entry["kind"] == "element":
             per_label.setdefault(entry["label"], []).append(entry)
-    order = {c.key: c.id for c in taxonomy.ELEMENTS}
-    for label in sorted(per_label, key=lambda k: order.get(k, 99)):
+    for label in sorted(per_label, key=lambda k: LABEL_ORDER.get(k, 99)):
         row = state.results.add()
         row.kind, row.key, row.name = "element", label, label_name("element", label)
         row.count = len(per_label[label])

@@ -2,6 +2,7 @@
 through the add-on exactly as a modeler uses it (`make demo` runs this).
 
     .venv-blender/bin/python tools/demo.py [--out demo/out] [--photos 24] [--preset draft]
+    .venv-blender/bin/python tools/demo.py --images ~/photos/east-wall --out /tmp/east   # your own photos
 
 1. renders the procedural bracket set (Cycles, 24 photos of 400 x 300; cached in
    demo/cache, so a second run skips it);
@@ -31,6 +32,8 @@ parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
 parser.add_argument("--out", type=Path, default=ROOT / "demo" / "out")
 parser.add_argument("--cache", type=Path, default=ROOT / "demo" / "cache")
 parser.add_argument("--photos", type=int, default=24)
+parser.add_argument("--images", type=Path, help="your own photo folder instead of the rendered sample")
+parser.add_argument("--name", default="", help="the photo set's name (default: bracket, or the folder's name)")
 parser.add_argument("--preset", default="draft", choices=["draft", "standard", "high"])
 parser.add_argument("--device", default="cpu", choices=["cpu", "cuda", "auto"])
 parser.add_argument("--samples", type=int, default=48, help="Cycles samples of the preview render")
@@ -61,7 +64,13 @@ import bpy  # noqa: E402
 # ------------------------------------------------------------------ 1. the photos
 started = time.monotonic()
 sample = args.cache / f"bracket-{args.photos}-400x300"
-if (sample / "manifest.json").is_file():
+images = sample / "images"
+if args.images is not None:
+    images = args.images.resolve()
+    if not images.is_dir():
+        fail(f"{images} is not a folder; pass the folder that holds the photos")
+    say(f"photos: {images}")
+elif (sample / "manifest.json").is_file():
     say(f"photos: using the cached render in {sample}")
 else:
     say(f"photos: rendering {args.photos} photos of the bracket sample into {sample} (about a minute)")
@@ -81,7 +90,8 @@ state = scene.yingzao
 state.preset, state.device, state.run_until = args.preset, args.device, "all"
 state.job_dir = str((args.out / "job").resolve())
 state.engine_options = args.engine_options
-if bpy.ops.yingzao.photo_set_add(directory=str((sample / "images").resolve()), name="bracket") != {"FINISHED"}:
+set_name = args.name or ("bracket" if args.images is None else "")
+if bpy.ops.yingzao.photo_set_add(directory=str(images.resolve()), name=set_name) != {"FINISHED"}:
     fail("could not add the photo set")
 started = time.monotonic()
 say(f"engine: Start ({args.preset} preset on {args.device}); job folder {state.job_dir}")
@@ -209,11 +219,12 @@ timings["render_s"] = time.monotonic() - started
 if args.docs is not None:  # the README's pictures: each step of the run, small
     args.docs.mkdir(parents=True, exist_ok=True)
     job_dir = args.out / "job"
+    set_id = next((job_dir / "mesh").iterdir()).name  # the set's folder name in the job
     steps = {
-        "photo": sorted((sample / "images").glob("*.png"))[:1],
-        "ipsa": sorted((job_dir / "ipsa" / "bracket" / "previews").glob("*.png"))[:1],
-        "field": sorted((job_dir / "field" / "bracket" / "renders").glob("*.png"))[:1],
-        "mesh": [job_dir / "mesh" / "bracket" / "preview.png"],
+        "photo": sorted(p for p in images.iterdir() if p.suffix.lower() in (".png", ".jpg", ".jpeg"))[:1],
+        "ipsa": sorted((job_dir / "ipsa" / set_id / "previews").glob("*.png"))[:1],
+        "field": sorted((job_dir / "field" / set_id / "renders").glob("*.png"))[:1],
+        "mesh": [job_dir / "mesh" / set_id / "preview.png"],
         "preview": [args.out / "preview.png"],
         "labels": [args.out / "labels.png"],
     }
