@@ -10,7 +10,8 @@ from the manifest. Only when every object is built is the new collection linked 
 scene and an earlier import of the same job removed, so a failed or cancelled import
 leaves the scene as it was, and the whole import is one undo step.
 
-:class:`ImportJob` does one object per step; :func:`start` runs the steps from a timer
+:class:`ImportJob` builds each object in a few steps (the .glb read, the mesh's vertices,
+loops, faces and UVs, the material); :func:`start` runs the steps from a timer
 with a time budget per tick, so a large package (hundreds of objects, a million
 triangles) never holds the interface for more than about a frame. The bpy module runs
 no timers: tests and the demo call :func:`finish` (or :func:`step`) directly.
@@ -206,7 +207,7 @@ class ImportJob:
         ordered = sorted(objects, key=lambda o: (o["kind"] != "element", LABEL_ORDER.get(o["label"], 99), o["id"]))
         for entry in ordered:
             self.message = f"Importing {entry['id']}"
-            obj = self._object(entry, units, several_sets)
+            obj = yield from self._object(entry, units, several_sets)
             group(entry["set"], entry["kind"], entry["label"]).objects.link(obj)
             self.done += 1
             yield
@@ -250,7 +251,8 @@ class ImportJob:
             parent.children.link(collection)
         return collection
 
-    def _object(self, entry: dict[str, Any], units: str, several_sets: bool) -> bpy.types.Object:
+    def _object(self, entry: dict[str, Any], units: str, several_sets: bool) -> Iterator[None]:
+        """Build one object over a few steps (its mesh's parts); returns it."""
         files = package.check_object(self.root, entry, resolved_root=self.resolved_root)
         glb = files["glb"]
         self.files = files
@@ -263,8 +265,10 @@ class ImportJob:
             raise ImportFailed(f"{glb}: a face refers to a vertex that does not exist; export the job again")
         origin = np.asarray(entry["centroid"], np.float64)
         name = entry["id"] if several_sets else entry["name"]
-        mesh = build_mesh(name, vertices - origin, faces, data["uvs"])
+        mesh = bpy.data.meshes.new(name)
         self._own(mesh)
+        yield
+        yield from fill_mesh(mesh, vertices - origin, faces, data["uvs"])
         mesh.materials.append(self._material(entry, name))
         obj = bpy.data.objects.new(name, mesh)
         self._own(obj)
@@ -360,24 +364,31 @@ def _alive(datablock) -> bool:
         return False
 
 
-def build_mesh(name: str, vertices: np.ndarray, faces: np.ndarray, uvs: np.ndarray | None) -> bpy.types.Mesh:
-    """A triangle mesh from arrays (glTF uvs: v = 0 is the image's top row), smooth shaded."""
-    mesh = bpy.data.meshes.new(name)
+def fill_mesh(mesh: bpy.types.Mesh, vertices: np.ndarray, faces: np.ndarray,
+              uvs: np.ndarray | None) -> Iterator[None]:
+    """Make the empty ``mesh`` a triangle mesh from arrays (glTF uvs: v = 0 is the
+    image's top row), smooth shaded; yields between its parts, so that a large mesh is
+    built over several ticks."""
     loops = faces.reshape(-1).astype(np.int32)
     mesh.vertices.add(len(vertices))
     mesh.vertices.foreach_set("co", vertices.astype(np.float32).ravel())
+    yield
     mesh.loops.add(len(loops))
     mesh.loops.foreach_set("vertex_index", loops)
+    yield
     mesh.polygons.add(len(faces))
     mesh.polygons.foreach_set("loop_start", np.arange(0, len(loops), 3, dtype=np.int32))
+    yield
     mesh.polygons.foreach_set("use_smooth", np.ones(len(faces), bool))
+    yield
     if uvs is not None and len(uvs) == len(vertices):
         per_loop = np.asarray(uvs, np.float32)[loops]
         per_loop[:, 1] = 1.0 - per_loop[:, 1]  # Blender's v = 0 is the image's bottom row
         layer = mesh.uv_layers.new(name="UVMap")
         layer.data.foreach_set("uv", per_loop.ravel())
+        yield
     mesh.update()
-    return mesh
+    yield
 
 
 def imported_root(key: str, scene=None) -> bpy.types.Collection | None:

@@ -233,7 +233,7 @@ def test_a_package_pointing_outside_or_missing_a_texture_is_refused_and_the_scen
     assert state.imported_collection.name in bpy.context.scene.collection.children
 
 
-def test_the_import_is_built_off_scene_one_object_per_tick(addon, tmp_path):
+def test_the_import_is_built_off_scene_in_small_steps(addon, tmp_path):
     manifest = packages.write_package(tmp_path / "job" / "export", elements=6, damage_every=2, cameras=3)
     scene = bpy.context.scene
     job = addon.importer.start(scene, tmp_path / "job")
@@ -243,7 +243,7 @@ def test_the_import_is_built_off_scene_one_object_per_tick(addon, tmp_path):
         if job.done < job.total:  # still building: nothing of it is in the scene yet
             assert addon.importer.imported_root(addon.importer.job_key(tmp_path / "job"), scene) is None
     assert not job.failed and job.done == job.total == len(manifest["objects"]) + 1
-    assert ticks >= len(manifest["objects"]) + 1
+    assert ticks >= 5 * len(manifest["objects"])  # read, vertices, loops, faces, uvs: each its own tick
     assert addon.importer.imported_root(addon.importer.job_key(tmp_path / "job"), scene) is not None
 
 
