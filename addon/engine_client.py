@@ -384,11 +384,12 @@ def _timer() -> float | None:
     except Exception as exc:  # never let an exception kill the timer silently
         print(f"Yingzao: could not read the engine's progress: {exc!r}", file=sys.stderr)
         interval = DRAIN_INTERVAL_S if is_running() else None
-    _tag_redraw()
+    tag_redraw()
     return interval
 
 
-def _tag_redraw() -> None:
+def tag_redraw() -> None:
+    """Redraw the 3D views (the panel lives there); nothing without a window."""
     wm = getattr(bpy.context, "window_manager", None)
     for window in getattr(wm, "windows", ()):
         for area in window.screen.areas:

@@ -31,6 +31,7 @@ from mathutils import Matrix
 
 from ..engine import taxonomy
 from ..engine.extract import gltf, package
+from .engine_client import tag_redraw
 
 JOB_KEY = "yingzao_job"  # custom property on every datablock an import creates: the job folder
 ROLE_KEY = "yingzao_role"  # on collections: root, set, label, damage, cameras
@@ -551,16 +552,8 @@ def _timer() -> float | None:
         if _pending is not None:
             _pending._fail(f"The import stopped: {exc!r}")
         done = True
-    _tag_redraw()
+    tag_redraw()
     return None if done else TICK_INTERVAL_S
-
-
-def _tag_redraw() -> None:
-    wm = getattr(bpy.context, "window_manager", None)
-    for window in getattr(wm, "windows", ()):
-        for area in window.screen.areas:
-            if area.type == "VIEW_3D":
-                area.tag_redraw()
 
 
 @bpy.app.handlers.persistent
