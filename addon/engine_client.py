@@ -352,11 +352,8 @@ def _auto_import(run: EngineRun, state) -> None:
     from . import importer
 
     scene = bpy.data.scenes.get(run.scene_name)
-    if scene is None:
-        return
-    with_cameras = prefs.import_cameras if prefs is not None else True
-    pack = prefs.pack_textures if prefs is not None else False
-    importer.start(scene, run.job_dir, pack_textures=pack, with_cameras=with_cameras)
+    if scene is not None:
+        importer.start(scene, run.job_dir)
 
 
 def explain_exit(code: int, killed_by_us: bool, log: Path) -> tuple[str, str, str]:

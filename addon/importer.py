@@ -31,7 +31,7 @@ from mathutils import Matrix
 
 from ..engine import taxonomy
 from ..engine.extract import gltf, package
-from .engine_client import tag_redraw
+from .engine_client import preferences, tag_redraw
 
 JOB_KEY = "yingzao_job"  # custom property on every datablock an import creates: the job folder
 ROLE_KEY = "yingzao_role"  # on collections: root, set, label, damage, cameras
@@ -501,11 +501,17 @@ def is_running() -> bool:
     return _pending is not None and not _pending.finished
 
 
-def start(scene, job_dir: Path, *, pack_textures: bool = False, with_cameras: bool = True) -> ImportJob:
-    """Begin importing ``job_dir``'s package into ``scene``; the timer does the rest."""
+def start(scene, job_dir: Path, *, pack_textures: bool | None = None, with_cameras: bool | None = None) -> ImportJob:
+    """Begin importing ``job_dir``'s package into ``scene``; the timer does the rest.
+    Options left None come from the add-on's preferences (Pack Textures, Import Cameras)."""
     global _pending
     if is_running():
         _pending.cancel()
+    prefs = preferences()
+    if pack_textures is None:
+        pack_textures = prefs.pack_textures if prefs is not None else False
+    if with_cameras is None:
+        with_cameras = prefs.import_cameras if prefs is not None else True
     _pending = ImportJob(scene.name, Path(job_dir), pack_textures=pack_textures, with_cameras=with_cameras)
     state = scene.yingzao
     state.import_status, state.import_message = "IMPORTING", f"Reading {package_dir(job_dir)}"

@@ -170,13 +170,6 @@ def _job_dir(context) -> Path | None:
     return Path(bpy.path.abspath(folder)) if folder else None
 
 
-def import_preferences() -> dict:
-    prefs = engine_client.preferences()
-    if prefs is None:
-        return {"pack_textures": False, "with_cameras": True}
-    return {"pack_textures": prefs.pack_textures, "with_cameras": prefs.import_cameras}
-
-
 class YINGZAO_OT_import_result(bpy.types.Operator):
     """Import the job's result into the scene; replaces an earlier import of the same job"""
 
@@ -190,7 +183,7 @@ class YINGZAO_OT_import_result(bpy.types.Operator):
                 and (importer.package_dir(folder) / "manifest.json").is_file())
 
     def execute(self, context):
-        importer.start(context.scene, _job_dir(context), **import_preferences())
+        importer.start(context.scene, _job_dir(context))
         self.report({"INFO"}, f"Importing {importer.package_dir(_job_dir(context))}")
         return {"FINISHED"}
 
