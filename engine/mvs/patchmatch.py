@@ -1,0 +1,312 @@
+"""Multi-view PatchMatch stereo with slanted planes, in plain torch (CPU and CUDA alike).
+
+Every pixel of a reference photo carries a plane hypothesis: its z-depth and a normal
+(camera frame). A hypothesis is scored by photo-consistency with the photo's
+neighbours: a window around the pixel is mapped through the plane's homography into
+each neighbour and compared by bilateral-weighted normalised cross-correlation; the
+cost of a hypothesis is the mean of its best ``best_k`` neighbour costs, so a
+neighbour that sees the point occluded does not spoil it. Hypotheses spread over the
+image by red-black (checkerboard) propagation and improve by random refinement with
+shrinking perturbations; this is the scheme of Gipuma (Galliani et al., ICCV 2015) and
+its successors (COLMAP's PatchMatch, ACMM), run coarse to fine over an image pyramid
+(ACMM, Xu & Tao, CVPR 2019) so that the coarse level settles large planes quickly.
+
+All tensors live on the device of the reference image; nothing here calls numpy in
+the inner loops, so the same code runs on a GPU.
+"""
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+from torch.nn import functional as F  # noqa: N812 (torch's own idiom)
+
+# The cost of a hypothesis that cannot be scored (leaves a neighbour's image, behind a
+# camera, outside the depth range): worse than any NCC cost (which lies in [0, 2]).
+INVALID_COST = 2.0
+
+
+@dataclass(frozen=True)
+class PatchMatchOptions:
+    window: int = 7  # side of the matching window in pixels (odd)
+    step: int = 2  # the window is sampled every ``step`` pixels (ACMM samples 11x11 at step 2)
+    levels: int = 3  # pyramid levels (1: full resolution only)
+    iterations: int = 4  # iterations at the coarsest level
+    fine_iterations: int = 1  # iterations at each finer level
+    best_k: int = 2  # a hypothesis' cost is the mean of its best this many neighbour costs
+    sigma_colour: float = 0.12  # bilateral weight: grey-level difference (image in [0, 1])
+    sigma_space: float = 3.0  # bilateral weight: distance in pixels
+    min_texture: float = 2e-4  # pixels whose window varies less than this (weighted variance) get no depth
+    chunk: int = 2048  # pixels scored at once (memory: chunk x hypotheses x window samples)
+
+
+@dataclass
+class Source:
+    """A neighbour photo as the matcher sees it at one pyramid level."""
+
+    image: torch.Tensor  # [1, 1, H, W] grey in [0, 1]
+    K: torch.Tensor  # [3, 3]
+    R: torch.Tensor  # [3, 3] source_from_reference rotation
+    t: torch.Tensor  # [3]
+
+    @property
+    def grid_K(self) -> torch.Tensor:
+        """K followed by the map from pixel coordinates to grid_sample's [-1, 1] (align_corners=False)."""
+        h, w = self.image.shape[-2:]
+        to_grid = torch.tensor([[2.0 / w, 0.0, -1.0], [0.0, 2.0 / h, -1.0], [0.0, 0.0, 1.0]],
+                               dtype=self.K.dtype, device=self.K.device)
+        return to_grid @ self.K
+
+
+@dataclass
+class PlaneMap:
+    depth: torch.Tensor  # [H, W] z-depth
+    normal: torch.Tensor  # [H, W, 3] camera frame, facing the camera
+    cost: torch.Tensor  # [H, W] aggregated 1 - NCC (INVALID_COST where unscored)
+
+
+class _Level:
+    """The reference photo at one pyramid level: pixel rays and window statistics."""
+
+    def __init__(self, grey: torch.Tensor, intrinsics: torch.Tensor, sources: list[Source],
+                 depth_range: tuple[float, float], options: PatchMatchOptions) -> None:
+        K = intrinsics  # noqa: N806
+        self.height, self.width = grey.shape
+        self.K, self.sources, self.options = K, sources, options
+        self.d_min, self.d_max = depth_range
+        device, dtype = grey.device, grey.dtype
+        v, u = torch.meshgrid(torch.arange(self.height, device=device, dtype=dtype),
+                              torch.arange(self.width, device=device, dtype=dtype), indexing="ij")
+        fx, fy, cx, cy = float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])
+        self.rays = torch.stack([(u.reshape(-1) + 0.5 - cx) / fx, (v.reshape(-1) + 0.5 - cy) / fy,
+                                 torch.ones(u.numel(), device=device, dtype=dtype)], 1)  # [HW, 3], z = 1
+        radius = options.window // 2
+        taps = torch.arange(-radius, radius + 1, options.step, device=device, dtype=dtype)
+        oy, ox = torch.meshgrid(taps, taps, indexing="ij")
+        # [1, ox, oy] per window tap, in ray units: a tap's ray is r_p + ox e_x + oy e_y
+        self.taps = torch.stack([torch.ones_like(ox.reshape(-1)), ox.reshape(-1) / fx, oy.reshape(-1) / fy])  # [3, S]
+        kernel = len(taps)
+        padded = F.pad(grey[None, None], (radius, radius, radius, radius), mode="replicate")
+        values = F.unfold(padded, kernel_size=kernel, dilation=options.step)[0].T  # [HW, S]
+        centre = grey.reshape(-1, 1)
+        distance2 = (ox.reshape(1, -1) ** 2 + oy.reshape(1, -1) ** 2)
+        weights = torch.exp(-((values - centre) ** 2) / (2 * options.sigma_colour ** 2)
+                            - distance2 / (2 * options.sigma_space ** 2))
+        self.weights = weights / weights.sum(1, keepdim=True)
+        mean = (self.weights * values).sum(1, keepdim=True)
+        self.centred = values - mean
+        self.variance = (self.weights * self.centred ** 2).sum(1)
+        self.weighted_centred = self.weights * self.centred
+        self.textured = self.variance > options.min_texture
+
+    def score(self, index: torch.Tensor, depth: torch.Tensor, normal: torch.Tensor) -> torch.Tensor:
+        """Costs [P, K] of hypotheses (depth [P, K], normal [P, K, 3]) at pixels ``index`` [P]."""
+        out = torch.empty_like(depth)
+        step = max(1, self.options.chunk)
+        for first in range(0, len(index), step):
+            part = slice(first, first + step)
+            out[part] = self._score(index[part], depth[part], normal[part])
+        return out
+
+    def _score(self, index: torch.Tensor, depth: torch.Tensor, normal: torch.Tensor) -> torch.Tensor:
+        p, k = depth.shape
+        rays = self.rays[index]  # [P, 3], z = 1
+        # the plane n . X = delta through the hypothesis' point X = d r_p, in the reference frame
+        delta = depth * (normal * rays[:, None]).sum(-1)  # [P, K]
+        ok = ((depth > self.d_min) & (depth < self.d_max) & (delta.abs() > 1e-9)
+              & self.textured[index][:, None])
+        safe_delta = torch.where(delta.abs() > 1e-9, delta, torch.full_like(delta, 1e-9))
+        weights = self.weights[index]  # [P, S]
+        pair = torch.stack([weights, self.weighted_centred[index]], -1)  # [P, S, 2]
+        variance = self.variance[index][:, None]
+        costs = []
+        for source in self.sources:
+            # H = N K_s (R + t n^T / delta) on ray coordinates (K^-1 already taken), N the map
+            # from pixels to grid_sample's [-1, 1]; linear in the window's ray offsets, so
+            # every window sample's homogeneous coordinate comes from one matmul
+            m = source.R[None, None] + source.t[None, None, :, None] * (normal / safe_delta[..., None])[..., None, :]
+            h = source.grid_K[None, None] @ m  # [P, K, 3, 3]
+            basis = torch.cat([(h @ rays[:, None, :, None]), h[..., :2]], -1)  # [P, K, 3, 3]: H r, H e_x, H e_y
+            xyz = (basis @ self.taps).transpose(-1, -2)  # [P, K, S, 3]
+            z = xyz[..., 2:]
+            front = (z > 1e-9).all(-2)[..., 0]
+            grid = xyz[..., :2] / z.clamp(min=1e-9)
+            sampled = F.grid_sample(source.image, grid.reshape(1, p * k, -1, 2), mode="bilinear",
+                                    padding_mode="border", align_corners=False).reshape(p, k, -1)
+            # weighted NCC without centring the source window: the reference window is
+            # centred already, so cov = sum w a_c b and var_b = sum w b^2 - (sum w b)^2
+            moments = sampled @ pair  # [P, K, 2]: sum w b, sum w a_c b
+            second = (sampled * sampled @ weights[..., None])[..., 0]
+            mean, covariance = moments[..., 0], moments[..., 1]
+            other_variance = (second - mean * mean).clamp(min=self.options.min_texture * 0.1)
+            ncc = covariance / torch.sqrt(variance * other_variance)
+            centre = grid.mean(-2)  # the window's centre (the taps are symmetric)
+            inside = front & (centre.abs() <= 1.0).all(-1)
+            costs.append(torch.where(ok & inside, 1.0 - ncc.clamp(-1.0, 1.0), torch.full_like(ncc, INVALID_COST)))
+        stacked = torch.stack(costs)  # [N, P, K]
+        best = min(self.options.best_k, len(self.sources))
+        return stacked.topk(best, dim=0, largest=False).values.mean(0)
+
+
+def _random_normals(rays: torch.Tensor, count: int, generator: torch.Generator) -> torch.Tensor:
+    """Random unit normals [P, count, 3] facing the camera (n . ray < 0), within 80 degrees of it."""
+    p = len(rays)
+    n = torch.randn(p, count, 3, generator=generator, device=rays.device, dtype=rays.dtype)
+    n = F.normalize(n, dim=-1)
+    towards = -F.normalize(rays, dim=-1)[:, None]
+    # bias the draw towards the camera: slanted surfaces are common, edge-on ones are not
+    n = F.normalize(n * 0.6 + towards, dim=-1)
+    return _facing(n, rays)
+
+
+def _facing(normal: torch.Tensor, rays: torch.Tensor) -> torch.Tensor:
+    flip = (normal * rays[:, None]).sum(-1, keepdim=True) > 0
+    return torch.where(flip, -normal, normal)
+
+
+def _random_depths(shape: tuple[int, ...], d_min: float, d_max: float, generator: torch.Generator,
+                   device: torch.device, dtype: torch.dtype) -> torch.Tensor:
+    """Depths uniform in inverse depth (near surfaces get the resolution they need)."""
+    r = torch.rand(shape, generator=generator, device=device, dtype=dtype)
+    return 1.0 / (1.0 / d_max + r * (1.0 / d_min - 1.0 / d_max))
+
+
+# Propagation neighbours of a checkerboard cell: all of the other colour (odd offsets).
+_PROPAGATION = ((0, -1), (0, 1), (-1, 0), (1, 0), (0, -5), (0, 5), (-5, 0), (5, 0))
+
+
+def _iterate(level: _Level, state: PlaneMap, generator: torch.Generator, spread: float, thorough: bool) -> None:
+    """One red-black sweep: propagation from the neighbours, then random refinement.
+
+    ``thorough`` (the coarsest level, where hypotheses still have to travel): eight
+    propagation neighbours and four refinement candidates, one of them a fresh random
+    plane; finer levels only polish an upsampled estimate: the four nearest neighbours
+    and two perturbations."""
+    h, w = level.height, level.width
+    device = state.depth.device
+    rows, cols = torch.meshgrid(torch.arange(h, device=device), torch.arange(w, device=device), indexing="ij")
+    depth, normal, cost = state.depth.view(-1), state.normal.view(-1, 3), state.cost.view(-1)
+    for colour in (0, 1):
+        mask = ((rows + cols) % 2 == colour).reshape(-1)
+        index = mask.nonzero().squeeze(1)
+        r, c = rows.reshape(-1)[index], cols.reshape(-1)[index]
+        rays = level.rays[index]
+        # propagation: the neighbour's plane, evaluated at this pixel
+        neighbours = []
+        for dr, dc in (_PROPAGATION if thorough else _PROPAGATION[:4]):
+            nr, nc = (r + dr).clamp(0, h - 1), (c + dc).clamp(0, w - 1)
+            neighbours.append(nr * w + nc)
+        nb = torch.stack(neighbours, 1)  # [P, 8]
+        nb_normal = normal[nb]  # [P, 8, 3]
+        nb_point = depth[nb][..., None] * level.rays[nb]  # [P, 8, 3]
+        denominator = (nb_normal * rays[:, None]).sum(-1)
+        candidate = (nb_normal * nb_point).sum(-1) / torch.where(denominator.abs() > 1e-9, denominator,
+                                                                 torch.full_like(denominator, -1e-9))
+        candidate = torch.where(candidate > 0, candidate, torch.full_like(candidate, -1.0))
+        _take_best(level, index, candidate, _facing(nb_normal, rays), depth, normal, cost)
+        # refinement: perturb depth and normal, and try one fresh random hypothesis
+        d_now, n_now = depth[index], normal[index]
+        inverse = 1.0 / d_now
+        span = spread * (1.0 / level.d_min - 1.0 / level.d_max)
+        shift = (torch.rand(len(index), 2, generator=generator, device=device, dtype=d_now.dtype) * 2 - 1) * span
+        d_perturbed = 1.0 / (inverse[:, None] + shift).clamp(min=1.0 / level.d_max, max=1.0 / level.d_min)
+        n_perturbed = _facing(F.normalize(n_now[:, None] + spread * 2.0 * torch.randn(
+            len(index), 2, 3, generator=generator, device=device, dtype=d_now.dtype), dim=-1), rays)
+        if thorough:
+            d_random = _random_depths((len(index), 1), level.d_min, level.d_max, generator, device, d_now.dtype)
+            n_random = _random_normals(rays, 1, generator)
+        if thorough:
+            cand_depth = torch.cat([d_perturbed[:, :1], d_now[:, None], d_perturbed[:, 1:], d_random], 1)
+            cand_normal = torch.cat([n_now[:, None], n_perturbed[:, :1], n_perturbed[:, 1:], n_random], 1)
+        else:
+            cand_depth = torch.cat([d_perturbed[:, :1], d_now[:, None]], 1)
+            cand_normal = torch.cat([n_now[:, None], n_perturbed[:, :1]], 1)
+        _take_best(level, index, cand_depth, cand_normal, depth, normal, cost)
+
+
+def _take_best(level: _Level, index: torch.Tensor, cand_depth: torch.Tensor, cand_normal: torch.Tensor,
+               depth: torch.Tensor, normal: torch.Tensor, cost: torch.Tensor) -> None:
+    scores = level.score(index, cand_depth, cand_normal)
+    best_score, best = scores.min(1)
+    better = best_score < cost[index]
+    chosen = index[better]
+    pick = best[better]
+    rows = torch.arange(len(index), device=index.device)[better]
+    depth[chosen] = cand_depth[rows, pick]
+    normal[chosen] = cand_normal[rows, pick]
+    cost[chosen] = best_score[better]
+
+
+def _resize(image: torch.Tensor, height: int, width: int) -> torch.Tensor:
+    if image.shape[-2:] == (height, width):
+        return image
+    return F.interpolate(image, size=(height, width), mode="area")
+
+
+def patch_match(reference: torch.Tensor, intrinsics: torch.Tensor, sources: list[Source],
+                depth_range: tuple[float, float],
+                options: PatchMatchOptions, *, seed: int = 0,
+                check: Callable[[], None] | None = None) -> PlaneMap:
+    """Depth, normal and cost maps of ``reference`` (grey [H, W] in [0, 1], ``intrinsics`` K)
+    against ``sources`` (their images at full resolution; each level resizes them).
+
+    ``depth_range``: (near, far) z-depths the scene lies in. ``check`` is called between
+    iterations (a cancellation point). Costs are INVALID_COST where nothing could be scored.
+    """
+    device, dtype = reference.device, reference.dtype
+    generator = torch.Generator(device=device)
+    generator.manual_seed(seed)
+    height, width = reference.shape
+    state: PlaneMap | None = None
+    levels = max(1, options.levels)
+    for level_index in range(levels):
+        factor = 2 ** (levels - 1 - level_index)
+        h, w = max(8, round(height / factor)), max(8, round(width / factor))
+        grey = _resize(reference[None, None], h, w)[0, 0]
+        k = intrinsics.clone()
+        k[0] *= w / width
+        k[1] *= h / height
+        level_sources = []
+        for s in sources:
+            sh, sw = s.image.shape[-2:]
+            th, tw = max(8, round(sh / factor)), max(8, round(sw / factor))
+            ks = s.K.clone()
+            ks[0] *= tw / sw
+            ks[1] *= th / sh
+            level_sources.append(Source(_resize(s.image, th, tw), ks, s.R, s.t))
+        level = _Level(grey, k, level_sources, depth_range, options)
+        if state is None:
+            depth = _random_depths((h * w,), depth_range[0], depth_range[1], generator, device, dtype)
+            normal = _random_normals(level.rays, 1, generator)[:, 0]
+            iterations = options.iterations
+        else:
+            depth = F.interpolate(state.depth[None, None], size=(h, w), mode="bilinear",
+                                  align_corners=False).reshape(-1)
+            normal = F.normalize(F.interpolate(state.normal.permute(2, 0, 1)[None], size=(h, w), mode="bilinear",
+                                               align_corners=False)[0].permute(1, 2, 0).reshape(-1, 3), dim=-1)
+            normal = _facing(normal[:, None], level.rays)[:, 0]
+            iterations = options.fine_iterations
+        everything = torch.arange(h * w, device=device)
+        cost = level.score(everything, depth[:, None], normal[:, None])[:, 0]
+        state = PlaneMap(depth.reshape(h, w), normal.reshape(h, w, 3), cost.reshape(h, w))
+        for iteration in range(iterations):
+            if check is not None:
+                check()
+            # perturbations shrink as the estimate settles (Gipuma halves them each iteration)
+            spread = 0.25 * 0.5 ** iteration if level_index == 0 else 0.03 * 0.5 ** iteration
+            _iterate(level, state, generator, spread, thorough=level_index == 0)
+    assert state is not None
+    return state
+
+
+def grey_tensor(image_rgb, device: str | torch.device = "cpu") -> torch.Tensor:
+    """A uint8 RGB photo [H, W, 3] as grey [H, W] float32 in [0, 1] on ``device``."""
+    tensor = torch.as_tensor(image_rgb, device=device).float() / 255.0
+    return tensor @ torch.tensor([0.299, 0.587, 0.114], device=device)
+
+
+def default_depth_range(near: float, far: float) -> tuple[float, float]:
+    if not (math.isfinite(near) and math.isfinite(far)) or near <= 0 or far <= near:
+        raise ValueError(f"no usable depth range (near {near}, far {far})")
+    return near, far
