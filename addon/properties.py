@@ -30,6 +30,7 @@ RUN_UNTIL_ITEMS = [
     ("ingest", "Photos Only", "Stop after reading and checking the photos"),
     ("sfm", "Cameras", "Stop after structure-from-motion, to check the cameras and the scale first"),
     ("ipsa", "Labels", "Stop after segmenting the photos, to check the label previews first"),
+    ("depth", "Depth", "Stop after multi-view stereo, to check the depth-map previews first"),
     ("field", "Field", "Stop after training the radiance field, to check its held-out renders first"),
     ("mesh", "Mesh", "Stop after extracting the labelled surface, to check its preview first"),
 ]

@@ -82,6 +82,27 @@ class IpsaConfig:
 
 
 @dataclass
+class DepthConfig:
+    """Dense multi-view stereo: a depth, normal and confidence map per photo (PatchMatch with
+    slanted planes against the photo's best neighbours), kept where other photos agree."""
+
+    max_side: int = _opt(384, "depth maps are estimated at this long side in pixels (never upscaled)")
+    neighbours: int = _opt(4, "each photo is matched against this many neighbours (best shared points and "
+                           "triangulation angle)")
+    window: int = _opt(7, "side of the matching window in pixels (odd)")
+    levels: int = _opt(2, "image pyramid levels (coarse to fine)")
+    iterations: int = _opt(3, "PatchMatch iterations at the coarsest level")
+    fine_iterations: int = _opt(2, "PatchMatch iterations at each finer level")
+    best_k: int = _opt(2, "a depth's cost is the mean of its best this many neighbour costs (occlusion-robust)")
+    max_cost: float = _opt(0.5, "depths whose cost (1 - NCC) is above this are dropped")
+    min_consistent: int = _opt(2, "a depth is kept when at least this many neighbours' maps agree with it")
+    max_reprojection_px: float = _opt(1.0, "agreement: the round trip through a neighbour's map lands within "
+                                      "this many pixels")
+    max_relative_depth: float = _opt(0.01, "agreement: and within this share of the depth")
+    seed: int = _opt(0, "random seed of the PatchMatch initialisation")
+
+
+@dataclass
 class FieldConfig:
     """The INeRF field: a radiance field with a semantic head, trained per photo set."""
 
@@ -124,8 +145,9 @@ class FieldConfig:
 class MeshConfig:
     """The surface of every field: depth fusion, clean-up, decimation, per-face labels, objects."""
 
-    method: str = _opt("fusion", "fusion (the field's rendered depths fused into a distance field; measured far "
-                       "more accurate) or density (marching cubes on the field's density at density-level)")
+    method: str = _opt("mvs", "mvs (the depth stage's multi-view stereo maps fused into a distance field), "
+                       "fusion (the field's rendered depths fused likewise) or density (marching cubes on the "
+                       "field's density at density-level)")
     resolution: int = _opt(192, "lattice points along each axis of the field's box for marching cubes")
     depth_scale: float = _opt(0.25, "fusion: the training photos' depths are rendered at this share of their size")
     truncation: float = _opt(2.0, "fusion: truncation of the signed distance, in lattice cells")
@@ -137,6 +159,8 @@ class MeshConfig:
         0.01, "pieces smaller than this share of the largest piece's area are removed (floaters)")
     max_hole_edges: int = _opt(24, "holes bounded by at most this many edges are filled")
     max_faces: int = _opt(30000, "decimate (quadric edge collapse) to at most this many faces per photo set")
+    label_source: str = _opt("both", "per-face labels from: both (the photos' IPSA maps by visibility, times the "
+                             "semantic field), photos, or field")
     smoothing: int = _opt(4, "rounds of label smoothing over neighbouring faces")
     min_island_share: float = _opt(
         0.002, "element label islands below this share of the mesh's area join their neighbour")
@@ -176,6 +200,7 @@ class JobConfig:
     ingest: IngestConfig = field(default_factory=IngestConfig)
     sfm: SfmConfig = field(default_factory=SfmConfig)
     ipsa: IpsaConfig = field(default_factory=IpsaConfig)
+    depth: DepthConfig = field(default_factory=DepthConfig)
     field: FieldConfig = field(default_factory=FieldConfig)
     mesh: MeshConfig = dataclasses.field(default_factory=MeshConfig)  # `field` is taken above
     texture: TextureConfig = dataclasses.field(default_factory=TextureConfig)  # `field` is taken above
@@ -190,12 +215,15 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     "standard": {"ingest": {"max_side": 1600}, "sfm": {"max_features": 8192},
                  "field": {"steps": 5000, "batch_rays": 4096, "levels": 6, "finest_resolution": 256,
                            "n_coarse": 48, "n_fine": 48},
+                 "depth": {"max_side": 800, "neighbours": 5, "window": 9, "levels": 3, "iterations": 4},
                  "mesh": {"resolution": 320, "depth_scale": 0.5, "max_faces": 150000},
                  "texture": {"texels": 8_000_000, "max_size": 2048}},
     # A GPU machine: full detail.
     "high": {"ingest": {"max_side": 3200}, "sfm": {"max_features": 16384, "first_octave": -1},
              "field": {"steps": 20000, "batch_rays": 8192, "levels": 8, "channels": 2, "finest_resolution": 512,
                        "n_coarse": 64, "n_fine": 64, "occupancy_resolution": 128},
+             "depth": {"max_side": 1600, "neighbours": 6, "window": 11, "levels": 3, "iterations": 4,
+                       "best_k": 3},
              "mesh": {"resolution": 512, "depth_scale": 1.0, "max_faces": 500000},
              "texture": {"texels": 32_000_000, "max_size": 4096}},
 }

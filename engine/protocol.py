@@ -40,6 +40,7 @@ ERROR_CODES: dict[str, str] = {
     "FIELD_BAD_LABELS": "a label mask given to the field stage is missing, unreadable or not an index mask",
     "FIELD_BAD_INPUT": "a photo or camera the field stage reads is unreadable",
     "FIELD_DIVERGED": "a field's training ended in numbers that are not finite",
+    "DEPTH_TOO_FEW_MAPS": "multi-view stereo found depth for fewer than three photos of a set",
     "MESH_BAD_INPUT": "the field or cameras the mesh stage reads are unreadable",
     "MESH_EMPTY": "a field holds no surface to extract in the region its photos cover",
     "TEXTURE_FAILED": "unwrapping or baking an object's texture failed",

@@ -253,6 +253,16 @@ def consistent_faces(surface: Surface, depths: list[DepthView], tolerance: float
     ray within ``tolerance`` of the face's centroid, and no more views see through it
     (their ray goes on past it: the face hangs in space they saw empty). Fog and
     floaters that one or two renders show fail; surfaces seen from many photos pass."""
+    support, through = _support(surface, depths, tolerance)
+    return (support >= min_support) & (through <= support)
+
+
+def face_support(surface: Surface, depths: list[DepthView], tolerance: float) -> np.ndarray:
+    """How many depth maps end their ray within ``tolerance`` of each face's centroid: int [F]."""
+    return _support(surface, depths, tolerance)[0]
+
+
+def _support(surface: Surface, depths: list[DepthView], tolerance: float) -> tuple[np.ndarray, np.ndarray]:
     centroids = surface.vertices[surface.faces].mean(1)
     support = np.zeros(len(centroids), np.int32)
     through = np.zeros(len(centroids), np.int32)
@@ -271,7 +281,7 @@ def consistent_faces(surface: Surface, depths: list[DepthView], tolerance: float
         with np.errstate(invalid="ignore"):
             support += (np.abs(d - z) <= tolerance)
             through += (d - z > tolerance)
-    return (support >= min_support) & (through <= support)
+    return support, through
 
 
 def marching_cubes(density: np.ndarray, origin: np.ndarray, spacing: float, level: float) -> Surface:
@@ -383,3 +393,53 @@ def default_level(finest_resolution: int) -> float:
     """A density at which one grid-cell step of the field is half opaque."""
     cell = 2.0 / finest_resolution
     return -math.log(0.5) / cell
+
+
+def points_region(points: np.ndarray, cameras: list[dict], resolution: int, min_views: int,
+                  coarse_res: int = 64, min_points: int = 4) -> Region:
+    """The region to mesh from measured surface points [N, 3] (the depth stage's maps,
+    unit box): coarse cells holding at least ``min_points`` of them and seen by
+    ``min_views`` cameras, grown by a cell. Empty space around the cameras holds no
+    measured points, so no camera sits inside what is meshed."""
+    inside = np.all(np.abs(points) < 1.0, axis=1)
+    cells = np.clip(((points[inside] + 1.0) * (coarse_res / 2.0)).astype(np.int64), 0, coarse_res - 1)
+    counts = np.zeros((coarse_res,) * 3, np.int64)
+    np.add.at(counts, (cells[:, 0], cells[:, 1], cells[:, 2]), 1)
+    occupied = counts >= min_points
+    covered = coverage(cameras, coarse_res) >= min_views
+    region = occupied & covered
+    if not region.any():
+        raise ValueError("no measured surface point lies where enough photos see it")
+    grown = np.zeros_like(region)
+    idx = np.argwhere(region)
+    for offset in np.stack(np.meshgrid(*([[-1, 0, 1]] * 3), indexing="ij"), -1).reshape(-1, 3):
+        j = np.clip(idx + offset, 0, coarse_res - 1)
+        grown[j[:, 0], j[:, 1], j[:, 2]] = True
+    region = grown & covered
+    cells = np.argwhere(region)
+    lo = -1.0 + cells.min(0) * (2.0 / coarse_res)
+    hi = -1.0 + (cells.max(0) + 1) * (2.0 / coarse_res)
+    spacing = 2.0 / resolution
+    counts3 = np.maximum(2, np.round((hi - lo) / spacing).astype(int) + 1)
+    return Region(region, lo, spacing, (int(counts3[0]), int(counts3[1]), int(counts3[2])))
+
+
+def measured_points(depths: list[DepthView], per_view: int = 200_000, seed: int = 0) -> np.ndarray:
+    """Points [N, 3] (unit box) behind the finite pixels of the depth maps, at most
+    ``per_view`` a map."""
+    from ..camera import PinholeCamera
+
+    rng = np.random.default_rng(seed)
+    out = []
+    for view in depths:
+        c = view.camera
+        pose = np.eye(4)
+        pose[:3, :3] = c["rotation"]
+        pose[:3, 3] = -np.asarray(c["rotation"]) @ np.asarray(c["center"])
+        camera = PinholeCamera(np.asarray(c["K"], float), pose, c["width"], c["height"])
+        flat = view.depth.reshape(-1)
+        valid = np.flatnonzero(np.isfinite(flat))
+        if len(valid) > per_view:
+            valid = rng.choice(valid, per_view, replace=False)
+        out.append(camera.unproject(camera.pixel_grid()[valid], flat[valid]))
+    return np.concatenate(out) if out else np.zeros((0, 3))

@@ -202,11 +202,20 @@ def read_label_mask(path: Path, entry: dict) -> Optional[np.ndarray]:
         raise ValueError(f"{path} is not a single-channel index mask (8-bit PNG of taxonomy ids)")
     distortion = entry["distortion"]
     mask = cv2.resize(mask, (distortion["width"], distortion["height"]), interpolation=cv2.INTER_NEAREST)
+    map_x, map_y = undistortion_maps(entry)
+    return cv2.remap(mask.astype(np.uint8), map_x, map_y, interpolation=cv2.INTER_NEAREST,
+                     borderMode=cv2.BORDER_CONSTANT, borderValue=IGNORE)
+
+
+def undistortion_maps(entry: dict) -> tuple[np.ndarray, np.ndarray]:
+    """cv2.remap maps from a photo at its working (distorted) size to its undistorted
+    pinhole image (``entry``: the photo's record in the sfm stage's cameras.json)."""
     import pycolmap
 
     from ..cancel import restore_signal_handlers
 
     restore_signal_handlers()  # pycolmap's glog takes SIGTERM on import
+    distortion = entry["distortion"]
     camera = pycolmap.Camera(model=distortion["model"], width=distortion["width"], height=distortion["height"],
                              params=distortion["params"])
     k = np.array(entry["K"])
@@ -216,6 +225,28 @@ def read_label_mask(path: Path, entry: dict) -> Optional[np.ndarray]:
     source = camera.img_from_cam(cam, check_cheirality=False)
     map_x = (source[:, 0] - 0.5).reshape(entry["height"], entry["width"]).astype(np.float32)
     map_y = (source[:, 1] - 0.5).reshape(entry["height"], entry["width"]).astype(np.float32)
-    return cv2.remap(mask.astype(np.uint8), map_x, map_y, interpolation=cv2.INTER_NEAREST,
-                     borderMode=cv2.BORDER_CONSTANT, borderValue=IGNORE)
+    return map_x, map_y
 
+
+def read_probability_maps(path: Path, entry: dict, max_side: int) -> dict[str, np.ndarray]:
+    """The ipsa stage's probability maps of one photo (``element`` [C, h, w], ``damage``
+    [D, h, w]) warped like its photo into the undistorted pinhole image and sized to a
+    long side of at most ``max_side``: {head: [classes, h', w'] float32}."""
+    import cv2
+
+    map_x, map_y = undistortion_maps(entry)
+    distortion = entry["distortion"]
+    factor = min(1.0, max_side / max(entry["width"], entry["height"]))
+    size = (max(1, round(entry["width"] * factor)), max(1, round(entry["height"] * factor)))
+    out = {}
+    with np.load(path) as npz:
+        for head in ("element", "damage"):
+            channels = []
+            for channel in npz[head].astype(np.float32):
+                full = cv2.resize(channel, (distortion["width"], distortion["height"]), interpolation=cv2.INTER_LINEAR)
+                warped = cv2.remap(full, map_x, map_y, interpolation=cv2.INTER_LINEAR,
+                                   borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+                channels.append(cv2.resize(warped, size, interpolation=cv2.INTER_AREA))
+            stack = np.stack(channels)
+            out[head] = stack / np.maximum(stack.sum(0, keepdims=True), 1e-6)
+    return out

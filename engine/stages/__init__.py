@@ -9,7 +9,7 @@ summary for the stage record).
 
 from types import ModuleType
 
-from . import export, field, ingest, ipsa, mesh, sfm, texture
+from . import depth, export, field, ingest, ipsa, mesh, sfm, texture
 
-PIPELINE: tuple[ModuleType, ...] = (ingest, sfm, ipsa, field, mesh, texture, export)
+PIPELINE: tuple[ModuleType, ...] = (ingest, sfm, ipsa, depth, field, mesh, texture, export)
 BY_NAME: dict[str, ModuleType] = {stage.NAME: stage for stage in PIPELINE}

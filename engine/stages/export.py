@@ -101,6 +101,7 @@ def run(job: Any, cfg: ExportConfig, progress: StageProgress) -> dict[str, Any]:
         to_export = export_from_scene @ scene_from_unit
         all_vertices = apply(to_export, mesh["vertices"])
         areas = face_areas(all_vertices, mesh["faces"])
+        mesh["measured"] = mesh["measured"].astype(bool) if "measured" in mesh else np.zeros(len(areas), bool)
         diagonal = float(np.linalg.norm(all_vertices.max(0) - all_vertices.min(0)))
         texture_rows = {r["name"]: r for r in texture_sets[set_id]["objects"]}
         for entry in camera_file["images"]:
@@ -143,6 +144,8 @@ def run(job: Any, cfg: ExportConfig, progress: StageProgress) -> dict[str, Any]:
                 "area": round(area, 6), "centroid": np.round(centroid, 5).tolist(),
                 "bbox_min": np.round(lo, 5).tolist(), "bbox_max": np.round(hi, 5).tolist(),
                 "faces": int(len(atlas_faces)),
+                # the share of the surface that multi-view stereo measured (the rest is inferred)
+                "measured_share": round(float(areas[which][mesh["measured"][which]].sum() / max(area, 1e-12)), 4),
             }
             if entry["kind"] == "element":
                 element_area += area

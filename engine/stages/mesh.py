@@ -18,6 +18,7 @@ field colour, the objects' faces), ``mesh.json`` (objects, counts, times),
 
 import json
 import time
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -28,8 +29,8 @@ from ..reporting import StageProgress
 from .per_set import run_sets
 
 NAME = "mesh"
-VERSION = 1
-DEPENDS: tuple[str, ...] = ("sfm", "field")
+VERSION = 2
+DEPENDS: tuple[str, ...] = ("sfm", "ipsa", "depth", "field")
 
 
 def inputs(job: Any, cfg: MeshConfig) -> dict[str, Any]:
@@ -37,8 +38,11 @@ def inputs(job: Any, cfg: MeshConfig) -> dict[str, Any]:
 
 
 def run(job: Any, cfg: MeshConfig, progress: StageProgress) -> dict[str, Any]:
-    if cfg.method not in ("fusion", "density"):
-        raise EngineError("JOB_INVALID", f"unknown mesh.method {cfg.method!r}", "use fusion or density")
+    if cfg.method not in ("mvs", "fusion", "density"):
+        raise EngineError("JOB_INVALID", f"unknown mesh.method {cfg.method!r}", "use mvs, fusion or density")
+    if cfg.label_source not in ("both", "photos", "field"):
+        raise EngineError("JOB_INVALID", f"unknown mesh.label-source {cfg.label_source!r}",
+                          "use both, photos or field")
     field_summary = json.loads((job.stage_dir("field") / "field.json").read_text(encoding="utf-8"))
     summaries = run_sets(progress.workdir, field_summary["sets"],
                          lambda photo_set, work: mesh_set(job, photo_set, cfg, progress, work), "mesh.json",
@@ -84,11 +88,25 @@ def mesh_set(job: Any, photo_set: dict[str, Any], cfg: MeshConfig, progress: Sta
 
     views = [data.views[i] for i in data.train_views]
     cameras = [v.camera_dict() for v in views]
-    region = extraction.mesh_region(saved, cameras, cfg.resolution, cfg.min_views)
+    measured = mvs_depths(job, set_id) if cfg.method == "mvs" or cfg.label_source != "field" else []
+    try:
+        region = (extraction.points_region(extraction.measured_points(measured), cameras, cfg.resolution,
+                                           cfg.min_views) if cfg.method == "mvs"
+                  else extraction.mesh_region(saved, cameras, cfg.resolution, cfg.min_views))
+    except ValueError as exc:
+        raise EngineError("MESH_EMPTY", f"{name}: {exc}", "check the depth stage's previews "
+                          f"({job.stage_dir('depth') / set_id / 'previews'}); take more overlapping photos") from None
     lap("region")
     with torch.inference_mode():
         try:
-            if cfg.method == "fusion":
+            if cfg.method == "mvs":
+                tsdf, weight = extraction.fuse_depths(measured, region, cfg.truncation * region.spacing,
+                                                      progress=reporting(f"{name}: fusing the depth maps"))
+                lap("fusion")
+                surface = extraction.fused_surface(tsdf, weight, region)
+                keep = extraction.consistent_faces(surface, measured, region.spacing, cfg.min_support)
+                surface = extraction.compact(extraction.Surface(surface.vertices, surface.faces[keep]))
+            elif cfg.method == "fusion":
                 depths = extraction.render_depths(saved, views, cfg.depth_scale, progress=reporting(
                     f"{name}: rendering the field's depth from photo {{done}} of {{total}}"))
                 lap("depths")
@@ -120,8 +138,14 @@ def mesh_set(job: Any, photo_set: dict[str, Any], cfg: MeshConfig, progress: Sta
         progress.update(0, 1, f"{name}: labelling {len(surface.faces)} faces")
         cell = 2.0 / saved.field.spec.finest_resolution
         query = face_labels.query_faces(saved, surface.vertices, surface.faces, 0.5 * cell)
+    element_p, damage_p = query["element"], query["damage"]
+    if cfg.label_source != "field":
+        element_p, damage_p = photo_probabilities(job, set_id, views, surface, element_p, damage_p,
+                                                  use_field=cfg.label_source == "both")
+    face_measured = (extraction.face_support(surface, measured, region.spacing) >= 1 if measured
+                     else np.zeros(len(surface.faces), bool))
     adjacency = face_labels.face_adjacency(surface.faces)
-    result = face_labels.label_faces(query["element"], query["damage"], surface.vertices, surface.faces,
+    result = face_labels.label_faces(element_p, damage_p, surface.vertices, surface.faces,
                                      smoothing=cfg.smoothing, min_island_share=cfg.min_island_share,
                                      damage_threshold=cfg.damage_threshold, min_damage_share=cfg.min_damage_share,
                                      adjacency=adjacency)
@@ -133,6 +157,7 @@ def mesh_set(job: Any, photo_set: dict[str, Any], cfg: MeshConfig, progress: Sta
         work / "mesh.npz", vertices=surface.vertices.astype(np.float32), faces=surface.faces.astype(np.int32),
         element=result.element, damage=result.damage, element_confidence=result.element_confidence,
         damage_probability=result.damage_probability, face_rgb=query["rgb"].astype(np.float32),
+        measured=face_measured,
         object_faces=np.concatenate(object_faces).astype(np.int32) if objects else np.zeros(0, np.int32),
         object_offsets=np.cumsum([0] + [len(f) for f in object_faces]).astype(np.int64),
         scene_from_unit=saved.scene_from_unit)
@@ -147,13 +172,50 @@ def mesh_set(job: Any, photo_set: dict[str, Any], cfg: MeshConfig, progress: Sta
         "background_share": round(float(areas[result.element == 0].sum() / max(areas.sum(), 1e-12)), 4),
         "objects": [{"name": o.name, "kind": o.kind, "label": o.label, "label_id": o.label_id,
                      "instance": o.instance, "faces": int(len(o.faces)), "parent": o.parent,
-                     "area_scene_units": round(o.area * unit_area, 6)} for o in objects],
+                     "area_scene_units": round(o.area * unit_area, 6),
+                     "measured_share": round(float(areas[o.faces][face_measured[o.faces]].sum()
+                                                   / max(areas[o.faces].sum(), 1e-12)), 4)} for o in objects],
+        "measured_share": round(float(areas[face_measured].sum() / max(areas.sum(), 1e-12)), 4),
         "seconds": times, "scene_from_unit": saved.scene_from_unit.tolist(),
     }
     (work / "mesh.json").write_text(json.dumps(summary, indent=2), encoding="utf-8")
     progress.metric("faces", int(len(surface.faces)))
     progress.metric("objects", len(objects))
     return summary
+
+
+def mvs_depths(job: Any, set_id: str) -> list:
+    """The depth stage's filtered maps of a set as fusion inputs (NaN: unknown, carves nothing)."""
+    from ..extract.surface import DepthView
+    from ..mvs.maps import DepthOutputs
+
+    return [DepthView(m.camera.as_dict(), m.depth) for m in DepthOutputs.load(job.stage_dir("depth"), set_id).maps()]
+
+
+def photo_probabilities(job: Any, set_id: str, views: list, surface: Any, field_element: np.ndarray,
+                        field_damage: np.ndarray, *, use_field: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Per-face element and damage probabilities from the ipsa stage's maps of the photos
+    that see each face, combined with the semantic field's (``use_field``)."""
+    from ..camera import PinholeCamera
+    from ..extract.photo_labels import PhotoProbabilities, combine, fuse_photo_probabilities
+    from ..field.data import read_probability_maps
+
+    entries = {e["name"]: e for e in json.loads((job.stage_dir("sfm") / set_id / "cameras.json").read_text(
+        encoding="utf-8"))["images"] if e.get("registered")}
+    photos = []
+    for view in views:
+        path = job.stage_dir("ipsa") / set_id / "probs" / f"{Path(view.name).stem}.npz"
+        if not path.is_file() or view.name not in entries:
+            continue
+        maps = read_probability_maps(path, entries[view.name], job.config.ipsa.output_side)
+        h, w = maps["element"].shape[1:]
+        photos.append(PhotoProbabilities(PinholeCamera.from_view(view).scaled(w, h), maps["element"], maps["damage"]))
+    if not photos:
+        return field_element, field_damage
+    fused = fuse_photo_probabilities(surface.vertices, surface.faces, photos)
+    seen = fused.views > 0
+    return (combine(fused.element, field_element if use_field else None, seen),
+            combine(fused.damage, field_damage if use_field else None, seen))
 
 
 def load_mesh(folder) -> dict[str, Any]:

@@ -22,8 +22,8 @@ import packages  # noqa: E402
 TINY = ("--field.steps 150 --field.batch-rays 1024 --field.s3im-patch-height 32 --field.levels 3 "
         "--field.finest-resolution 48 --field.eval-every 6 --field.eval-scale 0.25 --field.checkpoint-every 1000 "
         "--mesh.resolution 64 --mesh.depth-scale 0.25 --mesh.max-faces 4000 --texture.texels 150000 "
-        "--texture.max-size 256")
-STAGES = ["ingest", "sfm", "ipsa", "field", "mesh", "texture", "export"]
+        "--texture.max-size 256 --depth.max-side 200 --depth.iterations 2 --depth.fine-iterations 1")
+STAGES = ["ingest", "sfm", "ipsa", "depth", "field", "mesh", "texture", "export"]
 
 
 def read_pixels(path: Path) -> np.ndarray:
@@ -93,8 +93,9 @@ def test_start_runs_every_stage_and_imports_the_result_in_under_five_minutes(pip
     status, text, pending_import = pipeline["cancelled"]
     assert status == "CANCELLED" and text == "Cancelled during field; Start resumes from there"
     assert pending_import is None
-    assert pipeline["resumed"][:3] == [("ingest", "skipped"), ("sfm", "skipped"), ("ipsa", "skipped")]
-    assert pipeline["resumed"][3:] == [(name, when) for name in STAGES[3:] for when in ("started", "finished")]
+    assert pipeline["resumed"][:4] == [("ingest", "skipped"), ("sfm", "skipped"), ("ipsa", "skipped"),
+                                       ("depth", "skipped")]
+    assert pipeline["resumed"][4:] == [(name, when) for name in STAGES[4:] for when in ("started", "finished")]
     assert any(text.startswith("bracket: resuming training at step ") for text in pipeline["warnings"])
     stages = pipeline["stages"]  # the resumed run passes the finished stages as skipped, quickly
     assert stages[:4] == STAGES[:4] and stages[-4:] == STAGES[-4:] and set(stages) == set(STAGES)

@@ -327,7 +327,8 @@ EXTRACT_ARGS = ("--field.steps", "150", "--field.batch-rays", "1024", "--field.s
                 "--field.levels", "3", "--field.finest-resolution", "48", "--field.eval-every", "6",
                 "--field.eval-scale", "0.25", "--field.checkpoint-every", "1000",
                 "--mesh.resolution", "64", "--mesh.depth-scale", "0.25", "--mesh.max-faces", "4000",
-                "--texture.texels", "150000", "--texture.max-size", "256", "--mesh.keep-background", "true")
+                "--texture.texels", "150000", "--texture.max-size", "256", "--mesh.keep-background", "true",
+                "--depth.max-side", "200", "--depth.iterations", "2", "--depth.fine-iterations", "1")
 
 
 @pytest.fixture(scope="module")
