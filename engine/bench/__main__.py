@@ -3,7 +3,7 @@
 import argparse
 import sys
 
-from . import extract, field, ipsa, sfm
+from . import extract, field, heldout, ipsa, sfm
 from .field import REPO
 
 
@@ -48,8 +48,13 @@ def main(argv: list[str] | None = None) -> int:
                                 help="the JSON file to write (default bench/out/extract-<scene>-<preset>.json)")
     extract_parser.add_argument("engine_args", nargs="*",
                                 help="more engine options after --, e.g. -- --mesh.resolution 256")
+    heldout_parser = commands.add_parser("heldout", help="a finished job's package rendered into its held-out photos")
+    heldout_parser.add_argument("--job", required=True, help="a finished job folder (python -m engine run)")
+    heldout_parser.add_argument("--pictures", help="write held-out photo | textured render PNGs here")
+    heldout_parser.add_argument("--out", help="the JSON file to write (default bench/out/heldout-<job>.json)")
     args = parser.parse_args(argv)
-    return {"sfm": sfm.main, "field": field.main, "ipsa": ipsa.main, "extract": extract.main}[args.benchmark](args)
+    return {"sfm": sfm.main, "field": field.main, "ipsa": ipsa.main, "extract": extract.main,
+            "heldout": heldout.main}[args.benchmark](args)
 
 
 sys.exit(main())

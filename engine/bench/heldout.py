@@ -1,0 +1,71 @@
+"""``python -m engine.bench heldout --job JOB``: what a user sees of a finished job on real
+photos, where no true mesh exists: the result package's textured objects rendered into
+the photos that every stage held out (the field's evaluation photos: depth, field, mesh
+and texture never used them), against those photos.
+
+Per held-out photo: coverage (share of the photo the objects cover), PSNR and SSIM over
+the covered pixels; and the package's object count. Prints a table and writes JSON
+(``bench/out/heldout-<job name>.json``); ``--pictures DIR`` writes photo | render pairs.
+"""
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .extract import ssim_map
+from .field import REPO
+
+
+def main(args: Any) -> int:
+    import cv2
+
+    from ..extract.bake import render_textured
+    from ..extract.gltf import read_glb
+    from ..extract.package import read_manifest
+
+    job = Path(args.job).resolve()
+    manifest = read_manifest(job / "export")
+    rows = []
+    for photo_set in manifest["sets"]:
+        set_id = photo_set["id"]
+        objects = []
+        for entry in manifest["objects"]:
+            if entry["set"] != set_id or entry["kind"] != "element":
+                continue
+            glb = read_glb(job / "export" / entry["glb"])
+            texture = cv2.cvtColor(cv2.imread(str(job / "export" / entry["textures"]["color"])), cv2.COLOR_BGR2RGB)
+            objects.append({"vertices": glb["vertices"], "faces": glb["faces"], "uvs": glb["uvs"],
+                            "texture": texture})
+        cameras_file = json.loads((job / "sfm" / set_id / "cameras.json").read_text(encoding="utf-8"))
+        registered = [e for e in cameras_file["images"] if e.get("registered")]
+        in_package = [c for c in manifest["cameras"] if c["set"] == set_id]
+        by_name = dict(zip([e["name"] for e in registered], in_package))
+        field_summary = json.loads((job / "field" / set_id / "field.json").read_text(encoding="utf-8"))
+        for view in field_summary["eval"]["views"]:
+            entry = next(e for e in registered if e["name"] == view["view"])
+            camera = by_name[entry["name"]]
+            photo = cv2.cvtColor(cv2.imread(str(job / "sfm" / set_id / entry["file"])), cv2.COLOR_BGR2RGB)
+            photo = photo.astype(np.float32) / 255.0
+            image, covered = render_textured(objects, np.asarray(camera["K"]), np.asarray(camera["cam_from_world"]),
+                                             camera["width"], camera["height"])
+            filled = np.where(covered[..., None], image, photo)
+            mse = float(((filled - photo) ** 2)[covered].mean()) if covered.any() else float("nan")
+            rows.append({"set": set_id, "view": camera["name"], "coverage": float(covered.mean()),
+                         "psnr": float(10 * np.log10(1.0 / max(mse, 1e-12))),
+                         "ssim": float(ssim_map(filled, photo)[covered].mean()) if covered.any() else float("nan"),
+                         "objects": len(objects)})
+            if args.pictures:
+                out_png = Path(args.pictures) / f"{job.name}-{set_id}-{Path(camera['name']).stem}.png"
+                out_png.parent.mkdir(parents=True, exist_ok=True)
+                tile = np.concatenate([photo, np.where(covered[..., None], image, 1.0)], 1)
+                cv2.imwrite(str(out_png), cv2.cvtColor((tile * 255).astype(np.uint8), cv2.COLOR_RGB2BGR))
+    print(f"{'set':<14}{'held-out photo':<22}{'objects':>8}{'coverage':>10}{'PSNR dB':>9}{'SSIM':>7}")
+    for r in rows:
+        print(f"{r['set']:<14}{r['view']:<22}{r['objects']:>8}{r['coverage']:>10.3f}{r['psnr']:>9.2f}{r['ssim']:>7.3f}")
+    out = Path(args.out) if args.out else REPO / "bench" / "out" / f"heldout-{job.name}.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps({"job": str(job), "views": rows}, indent=2), encoding="utf-8")
+    print(f"wrote {out}")
+    return 0
