@@ -222,7 +222,8 @@ def test_training_on_cuda_lowers_the_loss():
 
 FIELD_ARGS = ("--field.steps", "40", "--field.batch-rays", "512", "--field.s3im-patch-height", "32",
               "--field.levels", "3", "--field.finest-resolution", "48", "--field.checkpoint-every", "10",
-              "--field.eval-every", "6", "--field.eval-scale", "0.25")
+              "--field.eval-every", "6", "--field.eval-scale", "0.25",
+              "--depth.max-side", "200", "--depth.iterations", "2", "--depth.fine-iterations", "1")
 
 
 def _copy(job, tmp_path):
@@ -236,7 +237,8 @@ def test_field_stage_trains_evaluates_and_saves(tmp_path, sfm_job):
     run = run_engine("run", "--job", str(job), "--until", "field", *FIELD_ARGS, timeout=300)
     assert run.returncode == 0, run.stderr[-3000:]
     assert [(s.name, s.state) for s in run.of_type(protocol.Stage)] == [
-        ("ingest", "skipped"), ("sfm", "skipped"), ("ipsa", "skipped"), ("field", "started"), ("field", "finished")]
+        ("ingest", "skipped"), ("sfm", "skipped"), ("ipsa", "skipped"), ("depth", "started"), ("depth", "finished"),
+        ("field", "started"), ("field", "finished")]
     set_dir = job / "field" / "floor"
     summary = json.loads((set_dir / "field.json").read_text())
     assert summary["steps"] == 40 and summary["train_photos"] == 10
