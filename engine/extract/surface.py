@@ -92,7 +92,13 @@ def mesh_region(saved: SavedField, cameras: list[dict], resolution: int, min_vie
     region = covered & occupied
     if not region.any():
         raise ValueError("no part of the box is both seen by the cameras and occupied by the field")
-    # grow by one coarse cell: a surface right at a cell's edge keeps both sides
+    return grown_region(region, covered, resolution)
+
+
+def grown_region(region: np.ndarray, covered: np.ndarray, resolution: int) -> Region:
+    """The coarse mask ``region`` grown by one cell (a surface right at a cell's edge keeps
+    both sides), kept inside ``covered``, with the fine lattice over its bounds."""
+    coarse_res = region.shape[0]
     grown = np.zeros_like(region)
     idx = np.argwhere(region)
     for offset in np.stack(np.meshgrid(*([[-1, 0, 1]] * 3), indexing="ij"), -1).reshape(-1, 3):
@@ -410,18 +416,7 @@ def points_region(points: np.ndarray, cameras: list[dict], resolution: int, min_
     region = occupied & covered
     if not region.any():
         raise ValueError("no measured surface point lies where enough photos see it")
-    grown = np.zeros_like(region)
-    idx = np.argwhere(region)
-    for offset in np.stack(np.meshgrid(*([[-1, 0, 1]] * 3), indexing="ij"), -1).reshape(-1, 3):
-        j = np.clip(idx + offset, 0, coarse_res - 1)
-        grown[j[:, 0], j[:, 1], j[:, 2]] = True
-    region = grown & covered
-    cells = np.argwhere(region)
-    lo = -1.0 + cells.min(0) * (2.0 / coarse_res)
-    hi = -1.0 + (cells.max(0) + 1) * (2.0 / coarse_res)
-    spacing = 2.0 / resolution
-    counts3 = np.maximum(2, np.round((hi - lo) / spacing).astype(int) + 1)
-    return Region(region, lo, spacing, (int(counts3[0]), int(counts3[1]), int(counts3[2])))
+    return grown_region(region, covered, resolution)
 
 
 def measured_points(depths: list[DepthView], per_view: int = 200_000, seed: int = 0) -> np.ndarray:
