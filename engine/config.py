@@ -17,8 +17,13 @@ from typing import Any
 from .errors import EngineError
 
 
-def _opt(default: Any, doc: str, **kwargs: Any) -> Any:
-    return field(default=default, metadata={"help": doc, **kwargs})
+def _opt(default: Any, doc: str, *, choices: tuple[str, ...] | None = None) -> Any:
+    """A configuration field: its default, its help and, for a choice, the values it takes
+    (checked when a job is built, so a wrong value is a clear error before any stage runs)."""
+    metadata: dict[str, Any] = {"help": doc}
+    if choices is not None:
+        metadata["choices"] = choices
+    return field(default=default, metadata=metadata)
 
 
 @dataclass
@@ -44,10 +49,11 @@ class SfmConfig:
     upsample_below_px: int = _opt(
         1000, "photos whose long side is below this many pixels always start SIFT from the upsampled octave"
     )
-    camera_model: str = _opt("SIMPLE_RADIAL", "COLMAP camera model: SIMPLE_RADIAL, RADIAL or OPENCV")
+    camera_model: str = _opt("SIMPLE_RADIAL", "COLMAP camera model: SIMPLE_RADIAL, RADIAL or OPENCV",
+                              choices=("SIMPLE_RADIAL", "RADIAL", "OPENCV"))
     share_intrinsics: str = _opt(
-        "auto", "one camera for the whole set: auto (when every photo has the same size and camera), yes, no"
-    )
+        "auto", "one camera for the whole set: auto (when every photo has the same size and camera), yes, no",
+        choices=("auto", "yes", "no"))
     exhaustive_max_images: int = _opt(
         50, "match every pair of photos up to this many photos; beyond, sequential matching with loop pairs"
     )
@@ -106,12 +112,13 @@ class DepthConfig:
 class FieldConfig:
     """The INeRF field: a radiance field with a semantic head, trained per photo set."""
 
-    kind: str = _opt("grid", "field: grid (multiresolution grid, fast) or frequency (the paper's vanilla NeRF MLP)")
+    kind: str = _opt("grid", "field: grid (multiresolution grid, fast) or frequency (the paper's vanilla NeRF MLP)",
+                      choices=("grid", "frequency"))
     steps: int = _opt(1000, "training steps")
     batch_rays: int = _opt(2048, "rays per step, drawn at random from every training photo")
     lr: float = _opt(1e-2, "peak learning rate (5e-4 suits the frequency field)")
     lr_final_ratio: float = _opt(0.03, "the learning rate decays exponentially to this share of the peak")
-    optimizer: str = _opt("adam", "adam or adamw")
+    optimizer: str = _opt("adam", "adam or adamw", choices=("adam", "adamw"))
     weight_decay: float = _opt(1e-6, "weight decay of the MLPs (not of the grid)")
     levels: int = _opt(4, "grid field: resolution levels")
     channels: int = _opt(4, "grid field: features per level")
@@ -147,7 +154,7 @@ class MeshConfig:
 
     method: str = _opt("mvs", "mvs (the depth stage's multi-view stereo maps fused into a distance field), "
                        "fusion (the field's rendered depths fused likewise) or density (marching cubes on the "
-                       "field's density at density-level)")
+                       "field's density at density-level)", choices=("mvs", "fusion", "density"))
     resolution: int = _opt(192, "lattice points along each axis of the field's box for marching cubes")
     depth_scale: float = _opt(0.25, "fusion: the training photos' depths are rendered at this share of their size")
     truncation: float = _opt(2.0, "fusion: truncation of the signed distance, in lattice cells")
@@ -160,7 +167,7 @@ class MeshConfig:
     max_hole_edges: int = _opt(24, "holes bounded by at most this many edges are filled")
     max_faces: int = _opt(30000, "decimate (quadric edge collapse) to at most this many faces per photo set")
     label_source: str = _opt("both", "per-face labels from: both (the photos' IPSA maps by visibility, times the "
-                             "semantic field), photos, or field")
+                             "semantic field), photos, or field", choices=("both", "photos", "field"))
     smoothing: int = _opt(4, "rounds of label smoothing over neighbouring faces")
     min_island_share: float = _opt(
         0.002, "element label islands below this share of the mesh's area join their neighbour")
@@ -277,6 +284,12 @@ def _apply(config: JobConfig, overrides: dict[str, dict[str, Any]]) -> None:
 
 def _coerce(name: str, spec: dataclasses.Field, value: Any) -> Any:
     kind = _field_type(spec)
+    choices = spec.metadata.get("choices")
+    if choices is not None:
+        if isinstance(value, str) and value in choices:
+            return value
+        raise EngineError("JOB_INVALID", f"option {name} must be one of {', '.join(choices)}, got {value!r}",
+                          spec.metadata["help"])
     if kind is bool:
         if isinstance(value, bool):
             return value
@@ -310,7 +323,7 @@ def add_config_arguments(parser: argparse.ArgumentParser) -> None:
             group.add_argument(
                 f"--{stage}.{spec.name.replace('_', '-')}",
                 dest=f"cfg__{stage}__{spec.name}",
-                metavar=kind.__name__.upper(),
+                metavar="|".join(spec.metadata["choices"]) if "choices" in spec.metadata else kind.__name__.upper(),
                 default=None,
                 help=f"{spec.metadata['help']} (default {spec.default!r} before the preset)",
             )

@@ -54,10 +54,7 @@ def reconstruct_set(job: Any, photo_set: dict[str, Any], cfg: SfmConfig, progres
     priors = [colmap.PhotoPrior(Path(p["file"]).name, p["width"], p["height"], p.get("focal_px"),
                                 f"{p.get('camera_make', '')} {p.get('camera_model', '')}".strip()) for p in photos]
     names = [p.name for p in priors]
-    share = {"yes": True, "no": False}.get(cfg.share_intrinsics.lower(), colmap.shared_intrinsics(priors))
-    if cfg.camera_model not in ("SIMPLE_RADIAL", "RADIAL", "OPENCV"):
-        raise EngineError("JOB_INVALID", f"unknown camera model {cfg.camera_model!r}",
-                          "use SIMPLE_RADIAL, RADIAL or OPENCV")
+    share = {"yes": True, "no": False}.get(cfg.share_intrinsics, colmap.shared_intrinsics(priors))
 
     def report(done: int, total: int, message: str) -> None:
         progress.update(done, total, f"{name}: {message}")

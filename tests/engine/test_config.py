@@ -25,6 +25,10 @@ def test_overrides_are_coerced_and_win_over_the_preset():
         ({"ingest": {"max_sides": 1}}, "unknown option ingest.max_sides"),
         ({"ingest": {"max_side": "big"}}, "option ingest.max_side must be int, got 'big'"),
         ({"ingest": {"max_side": 1.5}}, "option ingest.max_side must be int, got 1.5"),
+        ({"field": {"optimizer": "sgd"}}, "option field.optimizer must be one of adam, adamw, got 'sgd'"),
+        ({"sfm": {"share_intrinsics": "bogus"}},
+         "option sfm.share_intrinsics must be one of auto, yes, no, got 'bogus'"),
+        ({"mesh": {"method": 3}}, "option mesh.method must be one of mvs, fusion, density, got 3"),
     ],
 )
 def test_bad_overrides_are_refused(overrides, message):
@@ -45,3 +49,12 @@ def test_command_line_options_come_from_the_dataclasses():
     args = parser.parse_args(["--ingest.max-side", "800", "--ingest.min-photos", "5"])
     assert overrides_from_args(args) == {"ingest": {"max_side": "800", "min_photos": "5"}}
     assert "long side of the working images" in parser.format_help()
+
+
+def test_a_choice_option_shows_its_values_on_the_command_line():
+    parser = argparse.ArgumentParser()
+    add_config_arguments(parser)
+    help_text = parser.format_help()
+    assert "--mesh.method mvs|fusion|density" in help_text
+    assert "--field.optimizer adam|adamw" in help_text
+    assert build_config("draft", {"mesh": {"method": "density"}}).mesh.method == "density"
