@@ -8,8 +8,10 @@ lengths are metres. Then:
 
 - surface: accuracy (mean distance from the result to the true surface), completeness
   (share of the true surface the photos see, inside the field's box, within 5 mm of
-  the result), Chamfer distance and F-score at 5 mm; the same for the baseline, the
-  density iso-surface of the same field (``mesh.method density``) at the same face budget;
+  the result), Chamfer distance and F-score at 5 mm: for the shipped package and, side by
+  side, for the other two ``mesh.method`` surfaces of the same job (multi-view stereo,
+  field-depth fusion, density iso-surface; ``engine.extract.build``, same clean-up and
+  face budget);
 - labels: per-face element accuracy and mIoU against the nearest true face, by area;
 - damage: each true damage region (connected true faces of one damage class) against
   the nearest result region of its class: centroid distance (cm) and area error (%);
@@ -76,6 +78,7 @@ def damage_regions(vertices: np.ndarray, faces: np.ndarray, damage: np.ndarray) 
 
 def main(args: Any) -> int:
     import cv2
+    import torch
 
     from .. import taxonomy
     from ..extract import surface as extraction
@@ -143,21 +146,27 @@ def main(args: Any) -> int:
 
     surface = scores_of(vertices, faces)
 
-    # -- baseline: the density iso-surface of the same field, same clean-up and face budget
+    # -- the other surface methods on the same job, through the mesh stage's own builder
+    from ..config import MeshConfig
+    from ..extract.build import METHODS, build_surface
+
     config = manifest["config"]["mesh"]
+    cfg = MeshConfig(**{k: v for k, v in config.items() if k in MeshConfig.__dataclass_fields__})
     saved = load_field(job / "field" / set_id / "field.pt")
     data = load_sfm_set(job / "sfm" / set_id, eval_every=manifest["config"]["field"]["eval_every"])
-    region = extraction.mesh_region(saved, [data.views[i].camera_dict() for i in data.train_views],
-                                    config["resolution"], config["min_views"])
-    t0 = time.monotonic()
-    density = extraction.density_grid(saved, region)
-    base = extraction.marching_cubes(density, region.origin, region.spacing,
-                            extraction.default_level(saved.field.spec.finest_resolution))
-    base, _ = extraction.remove_small_components(extraction.weld(base), config["min_component_share"])
-    base = extraction.decimate(base, config["max_faces"])
-    baseline_s = time.monotonic() - t0
-    base_vertices = base.vertices @ gt_from_unit[:3, :3].T + gt_from_unit[:3, 3]
-    baseline = scores_of(base_vertices, base.faces)
+    views = [data.views[i] for i in data.train_views]
+    mesh_json = json.loads((job / "mesh" / set_id / "mesh.json").read_text(encoding="utf-8"))
+    shipped = mesh_json.get("method", cfg.method)
+    surfaces = [{"method": shipped, "shipped": True, "seconds": round(sum(mesh_json["seconds"].get(k, 0.0) for k in
+                                                                          ("region", "depths", "density", "fusion",
+                                                                           "contour", "clean")), 1),
+                 "faces": int(len(faces)), **surface}]
+    for method in (m for m in METHODS if m != shipped):
+        with torch.inference_mode():
+            built = build_surface(method, saved, views, [], cfg)
+        v = built.surface.vertices @ gt_from_unit[:3, :3].T + gt_from_unit[:3, 3]
+        surfaces.append({"method": method, "shipped": False, "seconds": round(sum(built.seconds.values()), 1),
+                         "faces": int(len(built.surface.faces)), **scores_of(v, built.surface.faces)})
 
     # -- labels per face, by area, against the nearest true face
     areas = extraction.face_areas(vertices, faces)
@@ -224,7 +233,7 @@ def main(args: Any) -> int:
     report = {"scene": str(scene), "preset": args.preset, "job": str(job), "alignment_m": alignment_m,
               "pipeline_s": round(pipeline_s, 1), "seconds": seconds, "faces": int(len(faces)),
               "objects": {"element": len(elements), "damage": len(damages)}, "surface": surface,
-              "baseline": {"method": "density iso-surface", "seconds": round(baseline_s, 1), **baseline},
+              "surfaces": surfaces,
               "labels": labels, "damage": damage, "texture": texture}
     print_table(report)
     out = Path(args.out) if args.out else REPO / "bench" / "out" / f"extract-{scene.name}-{args.preset}.json"
@@ -235,16 +244,18 @@ def main(args: Any) -> int:
 
 
 def print_table(r: dict[str, Any]) -> None:
-    s, b, lab, d, t = r["surface"], r["baseline"], r["labels"], r["damage"], r["texture"]
+    lab, d, t = r["labels"], r["damage"], r["texture"]
     print(f"\nextract benchmark: {Path(r['scene']).name}, preset {r['preset']}, {r['faces']} faces, "
           f"{r['objects']['element']} element + {r['objects']['damage']} damage objects, camera alignment "
           f"{1000 * r['alignment_m']:.1f} mm")
-    print(f"{'surface':<22} {'acc mm':>7} {'med mm':>7} {'comp@5mm':>9} {'chamfer mm':>11} {'F@5mm':>6}")
-    for name, x in (("fusion (shipped)", s), ("density iso (baseline)", b)):
-        print(f"{name:<22} {1000 * x['accuracy']:>7.1f} {1000 * x['accuracy_median']:>7.1f} "
-              f"{100 * x['completeness']:>8.1f}% {1000 * x['chamfer']:>11.1f} {x['fscore']:>6.3f}")
-    ratio = b["accuracy"] / max(s["accuracy"], 1e-12)
-    print(f"baseline / shipped accuracy: {ratio:.1f}x")
+    print(f"{'surface':<22} {'faces':>6} {'acc mm':>7} {'med mm':>7} {'comp@5mm':>9} {'chamfer mm':>11} "
+          f"{'F@5mm':>6} {'s':>6}")
+    names = {"mvs": "multi-view stereo", "fusion": "field-depth fusion", "density": "density iso-surface"}
+    for x in r["surfaces"]:
+        name = names.get(x["method"], x["method"]) + (" *" if x["shipped"] else "")
+        print(f"{name:<22} {x['faces']:>6} {1000 * x['accuracy']:>7.1f} {1000 * x['accuracy_median']:>7.1f} "
+              f"{100 * x['completeness']:>8.1f}% {1000 * x['chamfer']:>11.1f} {x['fscore']:>6.3f} {x['seconds']:>6.1f}")
+    print("* shipped (the package's element objects); seconds: building the surface, labels not included")
     loc = "-" if d["localisation_cm"] is None else f"{d['localisation_cm']:.1f}"
     area = "-" if d["area_error_pct"] is None else f"{d['area_error_pct']:.0f}"
     print(f"{'labels acc':>10} {'mIoU':>6} | {'damage found/true':>17} {'loc cm':>7} {'area err %':>10} | "

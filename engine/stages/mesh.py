@@ -1,19 +1,19 @@
-"""Stage ``mesh``: the surface of every field, labelled per face and split into objects.
+"""Stage ``mesh``: the surface of every photo set, labelled per face and split into objects.
 
-Per photo set: the field's median depth is rendered from every training photo and
-fused into a truncated signed distance field over the region at least ``min_views``
-photos see (or, with ``method density``, the density itself is contoured); marching
-cubes; faces fewer than ``min_support`` depth maps end on, or that more maps see
-through, go (fog, floaters); pieces smaller than ``min_component_share`` of the largest go (floaters),
-small holes are filled, quadric decimation to ``max_faces``. The semantic head gives
-every face its element and damage probabilities, smoothed over neighbouring faces;
-then one object per element label and connected instance (each column its own) and
-one per damage region.
+Per photo set, ``engine.extract.build.build_surface`` makes the surface from
+``mesh.method``: ``mvs`` (default) fuses the depth stage's multi-view stereo maps into a
+truncated signed distance field, ``fusion`` the field's rendered depths, ``density``
+contours the field's density; faces too few maps end on, or that more maps see through,
+go; floaters, small holes, quadric decimation to ``max_faces``. Every face takes its
+element and damage probabilities from the IPSA maps of the photos that see it, times the
+semantic field's (``label_source``), smoothed over neighbouring faces; then one object
+per element label and connected instance (each column its own) and one per damage
+region; each face records whether a depth map measured it.
 
 Outputs in ``mesh/<set id>/`` (unit-box frame; ``scene_from_unit`` maps it to the
 scene): ``mesh.npz`` (vertices, faces, per-face element / damage / confidences /
-field colour, the objects' faces), ``mesh.json`` (objects, counts, times),
-``preview.png`` (a training photo | element labels | damage, rendered from the mesh).
+field colour / measured, the objects' faces), ``mesh.json`` (objects with their measured
+share, counts, times), ``preview.png`` (a training photo | element labels | damage).
 """
 
 import json
@@ -38,11 +38,6 @@ def inputs(job: Any, cfg: MeshConfig) -> dict[str, Any]:
 
 
 def run(job: Any, cfg: MeshConfig, progress: StageProgress) -> dict[str, Any]:
-    if cfg.method not in ("mvs", "fusion", "density"):
-        raise EngineError("JOB_INVALID", f"unknown mesh.method {cfg.method!r}", "use mvs, fusion or density")
-    if cfg.label_source not in ("both", "photos", "field"):
-        raise EngineError("JOB_INVALID", f"unknown mesh.label-source {cfg.label_source!r}",
-                          "use both, photos or field")
     field_summary = json.loads((job.stage_dir("field") / "field.json").read_text(encoding="utf-8"))
     summaries = run_sets(progress.workdir, field_summary["sets"],
                          lambda photo_set, work: mesh_set(job, photo_set, cfg, progress, work), "mesh.json",
@@ -57,28 +52,20 @@ def mesh_set(job: Any, photo_set: dict[str, Any], cfg: MeshConfig, progress: Sta
     from ..device import detect_device
     from ..extract import labels as face_labels
     from ..extract import surface as extraction
+    from ..extract.build import build_surface
     from ..extract.field_io import load_field
     from ..extract.split import split_objects
     from ..field.data import load_sfm_set
 
     name, set_id = photo_set["name"], photo_set["id"]
     device = "cuda" if detect_device(job.spec.device).startswith("cuda") else "cpu"
-    times: dict[str, float] = {}
-    clock = time.monotonic()
-
-    def lap(key: str) -> None:
-        nonlocal clock
-        now = time.monotonic()
-        times[key] = round(now - clock, 2)
-        clock = now
-
-    field_path = job.stage_dir("field") / set_id / "field.pt"
     try:
-        saved = load_field(field_path, device)
+        saved = load_field(job.stage_dir("field") / set_id / "field.pt", device)
         data = load_sfm_set(job.stage_dir("sfm") / set_id, eval_every=job.config.field.eval_every)
     except ValueError as exc:
         raise EngineError("MESH_BAD_INPUT", str(exc), "rerun the field stage (python -m engine field --job "
                           f"{job.root} --force)") from None
+
     def reporting(message: str):
         """A progress callback that is also a cancellation point."""
         def report(done: int, total: int) -> None:
@@ -87,54 +74,14 @@ def mesh_set(job: Any, photo_set: dict[str, Any], cfg: MeshConfig, progress: Sta
         return report
 
     views = [data.views[i] for i in data.train_views]
-    cameras = [v.camera_dict() for v in views]
     measured = mvs_depths(job, set_id) if cfg.method == "mvs" or cfg.label_source != "field" else []
-    try:
-        region = (extraction.points_region(extraction.measured_points(measured), cameras, cfg.resolution,
-                                           cfg.min_views) if cfg.method == "mvs"
-                  else extraction.mesh_region(saved, cameras, cfg.resolution, cfg.min_views))
-    except ValueError as exc:
-        raise EngineError("MESH_EMPTY", f"{name}: {exc}", "check the depth stage's previews "
-                          f"({job.stage_dir('depth') / set_id / 'previews'}); take more overlapping photos") from None
-    lap("region")
+    started = time.monotonic()
     with torch.inference_mode():
         try:
-            if cfg.method == "mvs":
-                tsdf, weight = extraction.fuse_depths(measured, region, cfg.truncation * region.spacing,
-                                                      progress=reporting(f"{name}: fusing the depth maps"))
-                lap("fusion")
-                surface = extraction.fused_surface(tsdf, weight, region)
-                keep = extraction.consistent_faces(surface, measured, region.spacing, cfg.min_support)
-                surface = extraction.compact(extraction.Surface(surface.vertices, surface.faces[keep]))
-            elif cfg.method == "fusion":
-                depths = extraction.render_depths(saved, views, cfg.depth_scale, progress=reporting(
-                    f"{name}: rendering the field's depth from photo {{done}} of {{total}}"))
-                lap("depths")
-                tsdf, weight = extraction.fuse_depths(depths, region, cfg.truncation * region.spacing,
-                                                      progress=reporting(f"{name}: fusing depths"))
-                lap("fusion")
-                surface = extraction.fused_surface(tsdf, weight, region)
-                keep = extraction.consistent_faces(surface, depths, region.spacing, cfg.min_support)
-                surface = extraction.compact(extraction.Surface(surface.vertices, surface.faces[keep]))
-            else:
-                density = extraction.density_grid(saved, region,
-                                                  progress=reporting(f"{name}: sampling the field's density"))
-                lap("density")
-                level = cfg.density_level or extraction.default_level(saved.field.spec.finest_resolution)
-                surface = extraction.marching_cubes(density, region.origin, region.spacing, level)
+            built = build_surface(cfg.method, saved, views, measured, cfg, reporting, name)
         except ValueError as exc:
-            raise EngineError("MESH_EMPTY", f"{name}: {exc}",
-                              "the field learned no surface: check the field stage's renders "
-                              f"({job.stage_dir('field') / set_id / 'renders'}) and train longer") from None
-        lap("contour")
-        progress.update(0, 1, f"{name}: cleaning {len(surface.faces)} faces")
-        raw_faces = len(surface.faces)
-        surface = extraction.weld(surface)
-        surface, floaters = extraction.remove_small_components(surface, cfg.min_component_share)
-        surface, holes = extraction.fill_small_holes(surface, cfg.max_hole_edges)
-        surface = extraction.decimate(surface, cfg.max_faces)
-        surface, more = extraction.remove_small_components(surface, cfg.min_component_share)
-        lap("clean")
+            raise EngineError("MESH_EMPTY", f"{name}: {exc}", empty_fix(job, set_id, cfg.method)) from None
+        surface = built.surface
         progress.update(0, 1, f"{name}: labelling {len(surface.faces)} faces")
         cell = 2.0 / saved.field.spec.finest_resolution
         query = face_labels.query_faces(saved, surface.vertices, surface.faces, 0.5 * cell)
@@ -142,16 +89,36 @@ def mesh_set(job: Any, photo_set: dict[str, Any], cfg: MeshConfig, progress: Sta
     if cfg.label_source != "field":
         element_p, damage_p = photo_probabilities(job, set_id, views, surface, element_p, damage_p,
                                                   use_field=cfg.label_source == "both")
-    face_measured = (extraction.face_support(surface, measured, region.spacing) >= 1 if measured
+    face_measured = (extraction.face_support(surface, measured, built.region.spacing) >= 1 if measured
                      else np.zeros(len(surface.faces), bool))
     adjacency = face_labels.face_adjacency(surface.faces)
     result = face_labels.label_faces(element_p, damage_p, surface.vertices, surface.faces,
                                      smoothing=cfg.smoothing, min_island_share=cfg.min_island_share,
                                      damage_threshold=cfg.damage_threshold, min_damage_share=cfg.min_damage_share,
                                      adjacency=adjacency)
-    areas = surface.areas
-    objects = split_objects(result.element, result.damage, adjacency, areas, keep_background=cfg.keep_background)
-    lap("labels")
+    objects = split_objects(result.element, result.damage, adjacency, surface.areas,
+                            keep_background=cfg.keep_background)
+    built.seconds["labels"] = round(time.monotonic() - started - sum(built.seconds.values()), 2)
+    write_set(work, saved, data, built, query, result, face_measured, objects)
+    summary = set_summary(photo_set, cfg, saved, built, result, face_measured, objects)
+    (work / "mesh.json").write_text(json.dumps(summary, indent=2), encoding="utf-8")
+    progress.metric("faces", int(len(surface.faces)))
+    progress.metric("objects", len(objects))
+    return summary
+
+
+def empty_fix(job: Any, set_id: str, method: str) -> str:
+    if method == "mvs":
+        return (f"check the depth stage's previews ({job.stage_dir('depth') / set_id / 'previews'}); "
+                "take more overlapping photos")
+    return ("the field learned no surface: check the field stage's renders "
+            f"({job.stage_dir('field') / set_id / 'renders'}) and train longer")
+
+
+def write_set(work: Path, saved: Any, data: Any, built: Any, query: dict, result: Any, face_measured: np.ndarray,
+              objects: list) -> None:
+    """``mesh.npz`` and ``preview.png`` of one set."""
+    surface = built.surface
     object_faces = [o.faces for o in objects]
     np.savez_compressed(
         work / "mesh.npz", vertices=surface.vertices.astype(np.float32), faces=surface.faces.astype(np.int32),
@@ -162,26 +129,30 @@ def mesh_set(job: Any, photo_set: dict[str, Any], cfg: MeshConfig, progress: Sta
         object_offsets=np.cumsum([0] + [len(f) for f in object_faces]).astype(np.int64),
         scene_from_unit=saved.scene_from_unit)
     write_preview(work / "preview.png", data, surface.vertices, surface.faces, result.element, result.damage)
-    lap("write")
+
+
+def set_summary(photo_set: dict[str, Any], cfg: MeshConfig, saved: Any, built: Any, result: Any,
+                face_measured: np.ndarray, objects: list) -> dict[str, Any]:
+    """``mesh.json`` of one set: counts, objects with their measured share, times."""
+    surface, areas = built.surface, built.surface.areas
     unit_area = saved.unit_length ** 2
-    summary = {
-        "id": set_id, "name": name, "method": cfg.method, "resolution": cfg.resolution,
-        "lattice": list(region.counts), "raw_faces": raw_faces, "faces": int(len(surface.faces)),
-        "vertices": int(len(surface.vertices)), "floaters_removed": floaters + more, "holes_filled": holes,
-        "area_scene_units": round(float(areas.sum()) * unit_area, 6),
+
+    def measured_share(faces: np.ndarray) -> float:
+        return round(float(areas[faces][face_measured[faces]].sum() / max(areas[faces].sum(), 1e-12)), 4)
+
+    return {
+        "id": photo_set["id"], "name": photo_set["name"], "method": cfg.method, "resolution": cfg.resolution,
+        "lattice": list(built.region.counts), "raw_faces": built.raw_faces, "faces": int(len(surface.faces)),
+        "vertices": int(len(surface.vertices)), "floaters_removed": built.floaters_removed,
+        "holes_filled": built.holes_filled, "area_scene_units": round(float(areas.sum()) * unit_area, 6),
         "background_share": round(float(areas[result.element == 0].sum() / max(areas.sum(), 1e-12)), 4),
         "objects": [{"name": o.name, "kind": o.kind, "label": o.label, "label_id": o.label_id,
                      "instance": o.instance, "faces": int(len(o.faces)), "parent": o.parent,
                      "area_scene_units": round(o.area * unit_area, 6),
-                     "measured_share": round(float(areas[o.faces][face_measured[o.faces]].sum()
-                                                   / max(areas[o.faces].sum(), 1e-12)), 4)} for o in objects],
-        "measured_share": round(float(areas[face_measured].sum() / max(areas.sum(), 1e-12)), 4),
-        "seconds": times, "scene_from_unit": saved.scene_from_unit.tolist(),
+                     "measured_share": measured_share(o.faces)} for o in objects],
+        "measured_share": measured_share(np.arange(len(surface.faces))),
+        "seconds": built.seconds, "scene_from_unit": saved.scene_from_unit.tolist(),
     }
-    (work / "mesh.json").write_text(json.dumps(summary, indent=2), encoding="utf-8")
-    progress.metric("faces", int(len(surface.faces)))
-    progress.metric("objects", len(objects))
-    return summary
 
 
 def mvs_depths(job: Any, set_id: str) -> list:

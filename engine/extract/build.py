@@ -1,0 +1,91 @@
+"""One photo set's surface from one of three sources, cleaned to the preset's budget.
+
+The mesh stage and ``python -m engine.bench extract`` both call :func:`build_surface`,
+so the benchmark's three surfaces side by side are exactly what ``mesh.method`` ships:
+
+- ``mvs``: the depth stage's filtered multi-view stereo maps fused into a truncated
+  signed distance field over the region their points fill (no camera sits inside it);
+- ``fusion``: the field's median depth rendered from every training photo, fused the
+  same way over the region the field occupies;
+- ``density``: marching cubes on the field's density.
+
+Then the same clean-up for all three: welding, floaters (pieces below a share of the
+largest), small holes, quadric decimation to ``max_faces``.
+"""
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+from ..config import MeshConfig
+from . import surface as extraction
+from .field_io import SavedField
+
+METHODS = ("mvs", "fusion", "density")
+
+Report = Callable[[str], Callable[[int, int], None]]
+"""``report(message)`` gives a ``(done, total)`` callback (a cancellation point) for a long loop."""
+
+
+def quiet(message: str) -> Callable[[int, int], None]:
+    return lambda done, total: None
+
+
+@dataclass
+class BuiltSurface:
+    surface: extraction.Surface  # cleaned and decimated, unit box
+    region: extraction.Region
+    raw_faces: int  # straight out of marching cubes (after the support filter)
+    floaters_removed: int
+    holes_filled: int
+    seconds: dict[str, float] = field(default_factory=dict)
+
+
+def build_surface(method: str, saved: SavedField, views: list, measured: list[extraction.DepthView],
+                  cfg: MeshConfig, report: Report = quiet, name: str = "") -> BuiltSurface:
+    """The cleaned surface of ``method`` (one of :data:`METHODS`). ``views`` are the field's
+    training views (engine.field.data.View); ``measured`` the depth stage's maps (mvs only).
+    Raises ValueError when there is nothing to mesh."""
+    if method not in METHODS:
+        raise ValueError(f"unknown surface method {method!r} (use {', '.join(METHODS)})")
+    seconds: dict[str, float] = {}
+    clock = [time.monotonic()]
+
+    def lap(key: str) -> None:
+        now = time.monotonic()
+        seconds[key] = round(now - clock[0], 2)
+        clock[0] = now
+
+    cameras = [v.camera_dict() for v in views]
+    if method == "mvs":
+        region = extraction.points_region(extraction.measured_points(measured), cameras, cfg.resolution,
+                                          cfg.min_views)
+    else:
+        region = extraction.mesh_region(saved, cameras, cfg.resolution, cfg.min_views)
+    lap("region")
+    if method == "density":
+        density = extraction.density_grid(saved, region, progress=report(f"{name}: sampling the field's density"))
+        lap("density")
+        level = cfg.density_level or extraction.default_level(saved.field.spec.finest_resolution)
+        surface = extraction.marching_cubes(density, region.origin, region.spacing, level)
+    else:
+        depths = measured
+        if method == "fusion":
+            depths = extraction.render_depths(saved, views, cfg.depth_scale, progress=report(
+                f"{name}: rendering the field's depth from photo {{done}} of {{total}}"))
+            lap("depths")
+        tsdf, weight = extraction.fuse_depths(depths, region, cfg.truncation * region.spacing,
+                                              progress=report(f"{name}: fusing the depth maps"))
+        lap("fusion")
+        surface = extraction.fused_surface(tsdf, weight, region)
+        keep = extraction.consistent_faces(surface, depths, region.spacing, cfg.min_support)
+        surface = extraction.compact(extraction.Surface(surface.vertices, surface.faces[keep]))
+    lap("contour")
+    raw_faces = len(surface.faces)
+    surface = extraction.weld(surface)
+    surface, floaters = extraction.remove_small_components(surface, cfg.min_component_share)
+    surface, holes = extraction.fill_small_holes(surface, cfg.max_hole_edges)
+    surface = extraction.decimate(surface, cfg.max_faces)
+    surface, more = extraction.remove_small_components(surface, cfg.min_component_share)
+    lap("clean")
+    return BuiltSurface(surface, region, raw_faces, floaters + more, holes, seconds)
