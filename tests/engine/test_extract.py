@@ -14,9 +14,9 @@ from engine.extract import bake, gltf, labels, package, split
 from engine.extract import surface as extraction
 from engine.extract.field_io import SavedField
 from engine.extract.raster import rasterize
+from engine.extract.report import upright_transform
 from engine.field.render import Sampling
 from engine.field.train import field_spec
-from engine.stages.export import upright_transform
 from tests.field_scene import sphere_views
 
 RADIUS = 0.5

@@ -1,0 +1,178 @@
+"""The rows of the result package: cameras, objects, damage per class, quality per set.
+
+The export stage (``engine/stages/export.py``) reads the stages' outputs, calls these
+and writes the files; every figure a user reads in the manifest or the condition
+report (DESIGN.md, "Result package") is computed here. Lengths are in the package's
+frame: metres when the SfM stage found a scale, else model units.
+"""
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from .. import taxonomy
+
+
+def transform(m: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Points [N, 3] through the 4x4 transform ``m``."""
+    return points @ m[:3, :3].T + m[:3, 3]
+
+
+def upright_transform(rotations: list[np.ndarray], points: np.ndarray) -> np.ndarray:
+    """A rigid 4x4 transform turning the cameras' mean up direction (-y of each camera,
+    cam_from_scene ``rotations``) to +Z, then moving ``points`` [N, 3] so that their lowest
+    point has z = 0 and their x / y extent is centred on the origin."""
+    up = -np.mean([r[1] for r in rotations], axis=0)
+    up /= max(np.linalg.norm(up), 1e-12)
+    z = np.array([0.0, 0.0, 1.0])
+    axis = np.cross(up, z)
+    s, c = np.linalg.norm(axis), float(up @ z)
+    if s < 1e-9:
+        rotation = np.eye(3) if c > 0 else np.diag([1.0, -1.0, -1.0])
+    else:
+        k = axis / s
+        skew = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+        rotation = np.eye(3) + s * skew + (1 - c) * skew @ skew  # Rodrigues
+    turned = points @ rotation.T
+    lo, hi = turned.min(0), turned.max(0)
+    shift = np.array([-(lo[0] + hi[0]) / 2, -(lo[1] + hi[1]) / 2, -lo[2]])
+    m = np.eye(4)
+    m[:3, :3] = rotation
+    m[:3, 3] = shift
+    return m
+
+
+def units_of(sfm_set: dict[str, Any]) -> str:
+    return "metres" if sfm_set.get("units") == "metres" else "unscaled"
+
+
+def camera_rows(set_id: str, images: list[dict[str, Any]], export_from_scene: np.ndarray,
+                source_names: dict[str, str]) -> list[dict[str, Any]]:
+    """The registered photos of a set as the manifest's cameras (cam_from_world in the
+    package's frame, named by the user's file names)."""
+    to_scene = np.linalg.inv(export_from_scene)
+    return [{"set": set_id, "name": source_names.get(e["name"], e["name"]), "width": e["width"],
+             "height": e["height"], "K": e["K"],
+             "cam_from_world": (np.asarray(e["cam_from_world"]) @ to_scene).tolist()}
+            for e in images if e.get("registered")]
+
+
+@dataclass
+class SetMesh:
+    """One set's labelled mesh in the package's frame (engine/stages/mesh.py's outputs)."""
+
+    vertices: np.ndarray  # [V, 3]
+    faces: np.ndarray  # [F, 3]
+    areas: np.ndarray  # [F]
+    arrays: dict[str, np.ndarray]  # per-face element_confidence, damage, damage_probability, measured
+
+    def centroid(self, which: np.ndarray) -> np.ndarray:
+        centres = self.vertices[self.faces[which]].mean(1)
+        area = self.areas[which].sum()
+        return np.average(centres, axis=0, weights=self.areas[which]) if area > 0 else centres.mean(0)
+
+    def mean(self, key: str, which: np.ndarray) -> float:
+        if self.areas[which].sum() <= 0:
+            return 0.0
+        return round(float(np.average(self.arrays[key][which], weights=self.areas[which])), 4)
+
+
+def object_row(set_id: str, set_name: str, entry: dict[str, Any], mesh: SetMesh, object_vertices: np.ndarray,
+               object_faces: int, damage_regions: int) -> dict[str, Any]:
+    """The report's row of one object (``entry``: mesh.json's, with its ``face_index``)."""
+    which = entry["face_index"]
+    area = float(mesh.areas[which].sum())
+    lo, hi = object_vertices.min(0), object_vertices.max(0)
+    measured = mesh.arrays["measured"][which]
+    row: dict[str, Any] = {
+        "id": f"{set_id}-{entry['name']}", "name": entry["name"], "set": set_id, "set_name": set_name,
+        "kind": entry["kind"], "label": entry["label"], "label_id": entry["label_id"], "instance": entry["instance"],
+        "parent": f"{set_id}-{entry['parent']}" if entry["parent"] else "",
+        "area": round(area, 6), "centroid": np.round(mesh.centroid(which), 5).tolist(),
+        "bbox_min": np.round(lo, 5).tolist(), "bbox_max": np.round(hi, 5).tolist(), "faces": int(object_faces),
+        # the share of the surface that multi-view stereo measured (the rest is inferred)
+        "measured_share": round(float(mesh.areas[which][measured].sum() / max(area, 1e-12)), 4),
+    }
+    if entry["kind"] == "element":
+        row["confidence"] = mesh.mean("element_confidence", which)
+        row["damage"] = {}
+        for d in taxonomy.DAMAGES[1:]:
+            damaged = float(mesh.areas[which][mesh.arrays["damage"][which] == d.id].sum())
+            row["damage"][d.key] = {"area": round(damaged, 6), "share": round(damaged / max(area, 1e-12), 6)}
+        row["damage_regions"] = damage_regions
+    else:
+        row["confidence"] = mesh.mean("damage_probability", which)
+    return row
+
+
+def glb_extras(row: dict[str, Any], units: str) -> dict[str, Any]:
+    """What an object's glTF node carries of its row."""
+    extras = {k: row[k] for k in ("id", "set", "kind", "label", "label_id", "instance", "parent", "area",
+                                  "confidence") if k in row}
+    extras["units"] = units
+    if "damage" in row:
+        extras["damage_share"] = {k: v["share"] for k, v in row["damage"].items()}
+    return extras
+
+
+def damage_regions_of(objects: list[dict[str, Any]]) -> dict[str, int]:
+    """{element object name: how many damage objects it is the parent of}."""
+    counts: dict[str, int] = {}
+    for entry in objects:
+        if entry["kind"] == "damage" and entry["parent"]:
+            counts[entry["parent"]] = counts.get(entry["parent"], 0) + 1
+    return counts
+
+
+@dataclass
+class DamageTally:
+    """Per damage class of one set: the affected area, the regions, their centroids; the
+    share is of the set's element area."""
+
+    classes: dict[str, dict[str, Any]] = field(default_factory=lambda: {
+        d.key: {"area": 0.0, "regions": 0, "centroids": []} for d in taxonomy.DAMAGES[1:]})
+    element_area: float = 0.0
+
+    def add(self, row: dict[str, Any], area: float) -> None:
+        """Count an object's row; ``area``: its area unrounded."""
+        if row["kind"] == "element":
+            self.element_area += area
+            return
+        bucket = self.classes[row["label"]]
+        bucket["area"] += area
+        bucket["regions"] += 1
+        bucket["centroids"].append(row["centroid"])
+
+    def summary(self) -> dict[str, dict[str, Any]]:
+        for bucket in self.classes.values():
+            bucket["area"] = round(bucket["area"], 6)
+            bucket["share"] = round(bucket["area"] / max(self.element_area, 1e-12), 6)
+        return self.classes
+
+
+def quality_row(set_id: str, sfm_set: dict[str, Any], field_set: dict[str, Any], texture_set: dict[str, Any],
+                mesh_summary: dict[str, Any], mesh: SetMesh, element_area: float) -> dict[str, Any]:
+    """The report's quality figures of one set."""
+    evaluation = field_set.get("eval", {})
+    return {
+        "set": set_id, "photos": sfm_set.get("total"), "registered": sfm_set.get("registered"),
+        "reprojection_error_px": sfm_set.get("mean_reprojection_error_px"),
+        "held_out_psnr_db": evaluation.get("psnr"), "held_out_ssim": evaluation.get("ssim"),
+        "texture_seen_share": texture_set["seen"], "faces": mesh_summary["faces"],
+        "surface_area": round(float(mesh.areas.sum()), 6), "element_area": round(element_area, 6),
+        "background_share": mesh_summary["background_share"],
+    }
+
+
+def set_row(set_id: str, name: str, sfm_set: dict[str, Any], export_from_scene: np.ndarray) -> dict[str, Any]:
+    """The manifest's entry of one set: units, scale and its frame."""
+    scale = sfm_set.get("scale", {})
+    return {"id": set_id, "name": name, "units": units_of(sfm_set), "scale_source": scale.get("source", "unscaled"),
+            "metres_per_unit": scale.get("metres_per_unit"), "scale_uncertainty": scale.get("relative_uncertainty"),
+            "export_from_sfm": np.round(export_from_scene, 9).tolist()}
+
+
+def taxonomy_entry() -> dict[str, list[dict[str, Any]]]:
+    return {kind: [{"id": c.id, "key": c.key, "name": c.name, "colour": list(c.colour)} for c in classes]
+            for kind, classes in (("elements", taxonomy.ELEMENTS), ("damages", taxonomy.DAMAGES))}
