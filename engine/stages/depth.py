@@ -56,7 +56,8 @@ def depth_set(job: Any, photo_set: dict[str, Any], cfg: DepthConfig, progress: S
     inputs_ = SetInputs([v.name for v in views], [v.image for v in views],
                         [PinholeCamera.from_view(v) for v in views], data.points)
     options = PatchMatchOptions(window=cfg.window, levels=cfg.levels, iterations=cfg.iterations,
-                                fine_iterations=cfg.fine_iterations, best_k=cfg.best_k)
+                                fine_iterations=cfg.fine_iterations, best_k=cfg.best_k,
+                                min_texture=cfg.min_texture)
     settings = DepthSettings(cfg.max_side, cfg.neighbours, options, cfg.max_cost, cfg.min_consistent,
                              cfg.max_reprojection_px, cfg.max_relative_depth, cfg.seed)
     result = estimate_set(inputs_, settings, work, device,
