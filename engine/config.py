@@ -100,8 +100,9 @@ class DepthConfig:
     iterations: int = _opt(3, "PatchMatch iterations at the coarsest level")
     fine_iterations: int = _opt(2, "PatchMatch iterations at each finer level")
     best_k: int = _opt(2, "a depth's cost is the mean of its best this many neighbour costs (occlusion-robust)")
-    min_texture: float = _opt(2e-4, "pixels whose matching window varies less than this (grey-level variance, "
-                              "image in [0, 1]) get no depth: textureless and mirror-like regions stay holes")
+    min_texture: float = _opt(1e-5, "pixels whose matching window varies less than this (grey-level variance, "
+                              "image in [0, 1]) get no depth. Low on purpose: the consistency filter, not this, "
+                              "removes what flat regions mismatch (fountain-P11: 2e-4 left every brick face a hole)")
     max_cost: float = _opt(0.5, "depths whose cost (1 - NCC) is above this are dropped")
     min_consistent: int = _opt(2, "a depth is kept when at least this many neighbours' maps agree with it")
     max_reprojection_px: float = _opt(1.0, "agreement: the round trip through a neighbour's map lands within "

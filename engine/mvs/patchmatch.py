@@ -37,7 +37,7 @@ class PatchMatchOptions:
     best_k: int = 2  # a hypothesis' cost is the mean of its best this many neighbour costs
     sigma_colour: float = 0.12  # bilateral weight: grey-level difference (image in [0, 1])
     sigma_space: float = 3.0  # bilateral weight: distance in pixels
-    min_texture: float = 2e-4  # pixels whose window varies less than this (weighted variance) get no depth
+    min_texture: float = 1e-5  # pixels whose window varies less than this (weighted variance) get no depth
     chunk: int = 2048  # pixels scored at once (memory: chunk x hypotheses x window samples)
 
 

@@ -41,10 +41,17 @@ def texture(u: np.ndarray, v: np.ndarray) -> np.ndarray:
     return np.clip(128 + 50 * value, 0, 255)
 
 
-def render(camera: PinholeCamera, scene: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+FLAT_CENTRE, FLAT_RADIUS = np.array([0.25, 0.0, 0.1]), 0.5
+
+
+def in_flat_disc(points: np.ndarray) -> np.ndarray:
+    return np.linalg.norm(points - FLAT_CENTRE, axis=1) < FLAT_RADIUS
+
+
+def render(camera: PinholeCamera, scene: str, flat: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(RGB photo, true z-depth, true camera-frame normal) of ``scene``: 'plane' (the slanted
     plane PLANE . X = 0 that the cameras face) or 'sphere' (radius 0.6 at the origin, in
-    front of the wall y = 1)."""
+    front of the wall y = 1). ``flat``: a disc of the surface (in_flat_disc) is plain grey."""
     origins, directions = camera.rays(camera.pixel_grid())
     t = np.full(len(origins), np.inf)
     normal = np.zeros_like(origins)
@@ -66,6 +73,8 @@ def render(camera: PinholeCamera, scene: str) -> tuple[np.ndarray, np.ndarray, n
         normal[closer] = points[closer] / 0.6
     points = origins + t[:, None] * directions
     grey = texture(points[:, 0] + 0.3 * points[:, 1], points[:, 2] - 0.2 * points[:, 1])
+    if flat:
+        grey[in_flat_disc(points)] = 128.0
     photo = np.repeat(grey.reshape(camera.height, camera.width, 1), 3, 2).astype(np.uint8)
     cam_points = camera.to_camera(points)
     cam_normal = normal @ camera.R.T
@@ -184,6 +193,25 @@ def test_the_consistency_filter_removes_a_planted_outlier():
     both = both.reshape(agree.shape)
     both[60, 80] = both[20, 30] = False
     assert both.mean() > 0.5 and (agree[both] == 2).mean() > 0.99
+
+
+def test_a_textureless_patch_gets_a_hole_or_its_true_depth_never_a_floater():
+    cameras = [camera_at(c) for c in ARC[:4]]
+    renders = [render(c, "plane", flat=True) for c in cameras]
+    photos = [r[0] for r in renders]
+    depths = []
+    for ref in range(3):
+        result = estimate(cameras, photos, ref=ref)
+        depths.append(np.where(result.cost.numpy() < 0.5, result.depth.numpy(), np.nan).astype(np.float32))
+    agree = agreeing_views(cameras[0], depths[0], [(cameras[1], depths[1]), (cameras[2], depths[2])])
+    kept = np.isfinite(depths[0]) & (agree >= 2)
+    true_depth = renders[0][1]
+    flat = in_flat_disc(cameras[0].unproject(cameras[0].pixel_grid(), true_depth.reshape(-1))).reshape(kept.shape)
+    error = np.abs(depths[0] - true_depth) / true_depth
+    assert flat.sum() > 1000
+    assert (kept & flat & ~(error < 0.01)).sum() <= 0.01 * flat.sum()
+    # and the textured surface around it is kept (but near the edges, which both neighbours do not see)
+    assert (kept & ~flat).sum() > 0.7 * (~flat).sum()
 
 
 def test_fusion_of_exact_depth_maps_reproduces_the_plane():
