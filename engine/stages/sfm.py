@@ -44,17 +44,43 @@ def run(job: Any, cfg: SfmConfig, progress: StageProgress) -> dict[str, Any]:
 
 def reconstruct_set(job: Any, photo_set: dict[str, Any], cfg: SfmConfig, progress: StageProgress,
                     work: Path) -> dict[str, Any]:
-    import pycolmap
-
-    from ..sfm import colmap, outputs, scale
+    from ..sfm import colmap
 
     name = photo_set["name"]
     image_dir = job.stage_dir("ingest") / "images" / photo_set["id"]
-    photos = photo_set["photos"]
     priors = [colmap.PhotoPrior(Path(p["file"]).name, p["width"], p["height"], p.get("focal_px"),
-                                f"{p.get('camera_make', '')} {p.get('camera_model', '')}".strip()) for p in photos]
-    names = [p.name for p in priors]
+                                f"{p.get('camera_make', '')} {p.get('camera_model', '')}".strip())
+              for p in photo_set["photos"]]
     share = {"yes": True, "no": False}.get(cfg.share_intrinsics, colmap.shared_intrinsics(priors))
+    timings: dict[str, float] = {}
+    models, mode, pairs = register(cfg, priors, share, image_dir, work, progress, timings, name)
+    best = max(models.values(), key=lambda r: r.num_reg_images()) if models else None
+    names = [p.name for p in priors]
+    reasons = unregistered_reasons(work / "database.db", image_dir, names, best)
+    check_registered(cfg, name, names, models, best, reasons, progress)
+    pinholes, estimate = write_model(cfg, best, image_dir, work, progress, timings, name)
+    units = "metres" if estimate.metres_per_unit is not None else "model"
+    write_cameras(work, photo_set["id"], units, cfg.camera_model, share, best, pinholes, names, reasons)
+    quality = {
+        "id": photo_set["id"], "name": name, "registered": best.num_reg_images(), "total": len(names),
+        "models": len(models), "matching": mode, "pairs": len(pairs), "shared_intrinsics": share,
+        "mean_reprojection_error_px": float(best.compute_mean_reprojection_error()),
+        "mean_track_length": float(best.compute_mean_track_length()), "points": int(best.num_points3D()),
+        "units": units,
+        "scale": {"source": estimate.source, "metres_per_unit": estimate.metres_per_unit,
+                  "relative_uncertainty": estimate.relative_uncertainty, "markers": estimate.markers_used,
+                  "note": estimate.note},
+        "unregistered": reasons, "seconds": {k: round(v, 2) for k, v in timings.items()},
+    }
+    (work / "sfm.json").write_text(json.dumps(quality, indent=2), encoding="utf-8")
+    report_metrics(cfg, quality, estimate, timings, progress, name)
+    return quality
+
+
+def register(cfg: SfmConfig, priors: list, share: bool, image_dir: Path, work: Path, progress: StageProgress,
+             timings: dict[str, float], name: str) -> tuple[dict, str, list]:
+    """Features, matches and incremental mapping (pycolmap): (models, matching mode, pairs)."""
+    from ..sfm import colmap
 
     def report(done: int, total: int, message: str) -> None:
         progress.update(done, total, f"{name}: {message}")
@@ -64,7 +90,7 @@ def reconstruct_set(job: Any, photo_set: dict[str, Any], cfg: SfmConfig, progres
     long_side = max(max(p.width, p.height) for p in priors)
     first_octave = -1 if long_side < cfg.upsample_below_px else cfg.first_octave
     database = work / "database.db"
-    timings: dict[str, float] = {}
+    names = [p.name for p in priors]
     timings["extract"] = colmap.extract(database, image_dir, priors, max_features=cfg.max_features,
                                         first_octave=first_octave, camera_model=cfg.camera_model,
                                         share=share, cancel=progress.cancel, report=report)
@@ -74,10 +100,13 @@ def reconstruct_set(job: Any, photo_set: dict[str, Any], cfg: SfmConfig, progres
     models, timings["map"] = colmap.map_images(database, image_dir, work / "models", total=len(names),
                                                seed=cfg.seed, cancel=progress.cancel, report=report)
     progress.check()
+    return models, mode, pairs
 
-    best = max(models.values(), key=lambda r: r.num_reg_images()) if models else None
+
+def check_registered(cfg: SfmConfig, name: str, names: list[str], models: dict, best: Any, reasons: dict[str, str],
+                     progress: StageProgress) -> None:
+    """Warn of a split model and of photos left out; fail when too few photos are placed."""
     registered = best.num_reg_images() if best is not None else 0
-    reasons = unregistered_reasons(database, image_dir, names, best)
     if len(models) > 1:
         sizes = sorted((m.num_reg_images() for m in models.values()), reverse=True)
         progress.warn("SFM_SPLIT_MODEL", f"photo set {name!r} split into {len(models)} separate models "
@@ -96,10 +125,19 @@ def reconstruct_set(job: Any, photo_set: dict[str, Any], cfg: SfmConfig, progres
     for image_name, reason in reasons.items():
         progress.warn("PHOTO_NOT_REGISTERED", f"{name}: {image_name} was not placed: {reason}")
 
+
+def write_model(cfg: SfmConfig, best: Any, image_dir: Path, work: Path, progress: StageProgress,
+                timings: dict[str, float], name: str) -> tuple[dict, Any]:
+    """Undistorted photos, the metric scale (markers or a scale bar), the sparse model in
+    metres when scaled, and the points' PLY: (pinhole cameras, scale estimate)."""
+    import pycolmap
+
+    from ..sfm import colmap, outputs, scale
+
     pinholes = colmap.pinhole_cameras(best)
     undistorted = work / "undistorted" / "images"
     timings["undistort"] = colmap.undistort(best, pinholes, image_dir, undistorted, cancel=progress.cancel,
-                                            report=report)
+                                            report=lambda d, t, m: progress.update(d, t, f"{name}: {m}"))
     started = time.monotonic()
     estimate = metric_scale(cfg, best, pinholes, undistorted, scale)
     timings["scale"] = time.monotonic() - started
@@ -109,45 +147,29 @@ def reconstruct_set(job: Any, photo_set: dict[str, Any], cfg: SfmConfig, progres
     sparse = work / "sparse"
     sparse.mkdir()
     best.write(sparse)
-
-    unit_from_scene = outputs.normalisation(best)
-    cameras = outputs.camera_entries(best, pinholes, names, reasons)
     xyz, rgb, error, track = outputs.points_array(best)
     outputs.write_points_ply(work / "points.ply", xyz, rgb, error, track)
-    units = "metres" if estimate.metres_per_unit is not None else "model"
+    return pinholes, estimate
+
+
+def write_cameras(work: Path, set_id: str, units: str, camera_model: str, share: bool, best: Any, pinholes: dict,
+                  names: list[str], reasons: dict[str, str]) -> None:
+    """``cameras.json``: every photo's camera (registered or why not) and the unit-box frame."""
+    from ..sfm import outputs
+
+    unit_from_scene = outputs.normalisation(best)
     (work / "cameras.json").write_text(json.dumps({
-        "schema": 1,
-        "set": photo_set["id"],
-        "units": units,
-        "camera_model": cfg.camera_model,
-        "shared_intrinsics": share,
+        "schema": 1, "set": set_id, "units": units, "camera_model": camera_model, "shared_intrinsics": share,
         "unit_from_scene": unit_from_scene.matrix().tolist(),
         "scene_from_unit": unit_from_scene.inverse().matrix().tolist(),
-        "images": cameras,
+        "images": outputs.camera_entries(best, pinholes, names, reasons),
     }, indent=1), encoding="utf-8")
 
-    quality = {
-        "id": photo_set["id"],
-        "name": name,
-        "registered": registered,
-        "total": len(names),
-        "models": len(models),
-        "matching": mode,
-        "pairs": len(pairs),
-        "shared_intrinsics": share,
-        "mean_reprojection_error_px": float(best.compute_mean_reprojection_error()),
-        "mean_track_length": float(best.compute_mean_track_length()),
-        "points": int(best.num_points3D()),
-        "units": units,
-        "scale": {"source": estimate.source, "metres_per_unit": estimate.metres_per_unit,
-                  "relative_uncertainty": estimate.relative_uncertainty, "markers": estimate.markers_used,
-                  "note": estimate.note},
-        "unregistered": reasons,
-        "seconds": {k: round(v, 2) for k, v in timings.items()},
-    }
-    (work / "sfm.json").write_text(json.dumps(quality, indent=2), encoding="utf-8")
-    progress.metric("registered", registered)
-    progress.metric("registered_share", registered / len(names))
+
+def report_metrics(cfg: SfmConfig, quality: dict[str, Any], estimate: Any, timings: dict[str, float],
+                   progress: StageProgress, name: str) -> None:
+    progress.metric("registered", quality["registered"])
+    progress.metric("registered_share", quality["registered"] / quality["total"])
     progress.metric("reprojection_error", quality["mean_reprojection_error_px"], "px")
     progress.metric("mean_track_length", quality["mean_track_length"])
     progress.metric("points", quality["points"])
@@ -159,7 +181,6 @@ def reconstruct_set(job: Any, photo_set: dict[str, Any], cfg: SfmConfig, progres
         progress.warn("SFM_UNSCALED", f"{name}: {estimate.note}; the model stays in model units")
     for step, seconds in timings.items():
         progress.metric(f"seconds_{step}", round(seconds, 2), "s")
-    return quality
 
 
 def metric_scale(cfg: SfmConfig, model: Any, pinholes: dict, undistorted: Path, scale: Any) -> Any:
