@@ -183,13 +183,13 @@ def write_model_card(weights: Path, meta: dict[str, Any]) -> None:
         f"| sample renders pixel accuracy / mIoU (%) | {fmt(h['render_pixel_acc'])} / {fmt(h['render_miou'])} |",
         f"| inference, one 512x384 photo (s, {meta.get('device', '?')}) | {fmt(h['seconds_per_photo'], 3)} |", "",
         f"CMP IoU per class (%): {per_class}", "",
-        "Load with `engine.ipsa.train.load_weights` (torch.load(weights_only=True)).", ""]
+        "Load with `engine.ipsa.weights.load_weights` (torch.load(weights_only=True)).", ""]
     weights.with_suffix(".md").write_text("\n".join(lines), encoding="utf-8")
 
 
 def main(argv: Optional[list[str]] = None) -> int:
     from ..device import detect_device
-    from .train import load_weights
+    from .weights import load_weights
 
     parser = argparse.ArgumentParser(prog="python -m engine.ipsa.evaluate", description=__doc__.split("\n\n")[0])
     parser.add_argument("--weights", type=Path, default=Path(__file__).resolve().parents[1] / "weights" / "ipsa.pt")

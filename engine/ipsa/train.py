@@ -13,7 +13,6 @@ next to the weights (``ipsa.md`` and ``ipsa.json``).
 import argparse
 import math
 import os
-import pickle
 import subprocess
 import sys
 import time
@@ -27,6 +26,7 @@ import torch.nn.functional as F
 
 from .data import CRACK, IGNORE, Augment, Mix, Sample, load_cmp, load_cracks, load_renders
 from .model import HEADS, IPSANet, NetSpec, parameter_count
+from .weights import save_weights
 
 SHARES = {"cmp": 0.45, "cracks": 0.25, "renders": 0.30}  # of the crops in a batch, by source
 
@@ -101,32 +101,6 @@ def train(net: IPSANet, mix: Mix, settings: TrainSettings, device: str = "cpu",
         step = settings.steps
     net.eval()
     return {"seconds": round(time.monotonic() - started, 1), "steps": step, "last": last}
-
-
-def save_weights(net: IPSANet, path: Path, meta: dict[str, Any]) -> None:
-    """Weights in half precision with what rebuilds the net; loadable with weights_only=True."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    state = {k: v.detach().cpu().half() if v.is_floating_point() else v.detach().cpu()
-             for k, v in net.state_dict().items()}
-    tmp = path.with_suffix(".tmp")
-    torch.save({"format": "yingzao-ipsa", "version": 1, "spec": net.spec.to_dict(), "state": state,
-                "meta": meta}, tmp)
-    os.replace(tmp, path)
-
-
-def load_weights(path: Path, device: str = "cpu") -> tuple[IPSANet, dict[str, Any]]:
-    """(the network in eval mode, its meta) from a file written by :func:`save_weights`.
-
-    Raises ValueError naming the file when it is not IPSA weights."""
-    try:
-        payload = torch.load(path, map_location="cpu", weights_only=True)
-    except (OSError, RuntimeError, EOFError, ValueError, pickle.UnpicklingError) as exc:
-        raise ValueError(f"cannot read IPSA weights from {path}: {exc}") from None
-    if not isinstance(payload, dict) or payload.get("format") != "yingzao-ipsa":
-        raise ValueError(f"{path} is not an IPSA weights file (written by python -m engine.ipsa.train)")
-    net = IPSANet(NetSpec(**payload["spec"]))
-    net.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in payload["state"].items()})
-    return net.to(device).eval(), payload.get("meta", {})
 
 
 def training_sources(data: Optional[Path], renders: Optional[Path]) -> dict[str, list[Sample]]:

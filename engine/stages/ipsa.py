@@ -55,7 +55,7 @@ def run(job: Any, cfg: IpsaConfig, progress: StageProgress) -> dict[str, Any]:
     import torch
 
     from ..device import detect_device
-    from ..ipsa.train import load_weights
+    from ..ipsa.weights import load_weights
 
     device = "cuda" if detect_device(job.spec.device).startswith("cuda") else "cpu"
     path = weights_path(cfg)
@@ -81,63 +81,12 @@ def run(job: Any, cfg: IpsaConfig, progress: StageProgress) -> dict[str, Any]:
 
 def segment_set(job: Any, photo_set: dict[str, Any], cfg: IpsaConfig, progress: StageProgress, work: Path,
                 base_net: Any, label_folder: Path | None, device: str) -> dict[str, Any]:
-    import copy
-
     from .. import taxonomy
-    from ..ipsa.adapt import AdaptSettings, adapt, confident_labels
-    from ..ipsa.data import IGNORE, Sample, read_rgb, read_user_labels, shrink
-    from ..ipsa.evaluate import predict
 
-    name = photo_set["name"]
-    image_dir = job.stage_dir("ingest") / "images" / photo_set["id"]
-    photos = photo_set["photos"]
-    images = {}
-    for p in photos:
-        file = image_dir / Path(p["file"]).name
-        try:
-            images[p["file"]] = read_rgb(file, cfg.input_side)
-        except ValueError as exc:
-            raise EngineError("JOB_INVALID", str(exc),
-                              "rerun the ingest stage (python -m engine ingest --force)") from None
-    user: dict[str, tuple[np.ndarray, np.ndarray]] = {}
-    if label_folder is not None:
-        if not label_folder.is_dir():
-            raise EngineError("IPSA_BAD_LABELS", f"{name}: the label folder {label_folder} does not exist",
-                              "attach an existing folder of label masks to the set, or none")
-        for p in photos:
-            image = images[p["file"]]
-            size = (image.shape[1], image.shape[0])
-            try:
-                found = None
-                for stem in dict.fromkeys((Path(p["source_name"]).stem, Path(p["file"]).stem)):
-                    found = read_user_labels(label_folder, stem, size)
-                    if found is not None:
-                        break
-            except ValueError as exc:
-                raise EngineError("IPSA_BAD_LABELS", f"{name}: {exc}",
-                                  "label masks are 8-bit single-channel PNGs of taxonomy ids (255: unlabelled), "
-                                  "the shape of their photo; LabelMe labels are taxonomy keys") from None
-            if found is not None:
-                user[p["file"]] = found
-        if not user:
-            progress.warn("IPSA_NO_LABELS", f"{name}: no label file in {label_folder} matches a photo of the set "
-                          "(expected <photo>_element.png, <photo>_damage.png or <photo>.json); not adapting")
-    net = base_net
-    adaptation = None
-    if user and cfg.adapt_steps > 0:
-        net = copy.deepcopy(base_net)
-        samples = [Sample(f, images[f], *user[f], np.full(user[f][0].shape, IGNORE, np.uint8)) for f in user]
-
-        def report(step: int, terms: dict[str, float]) -> None:
-            progress.check()
-            progress.update(step, cfg.adapt_steps, f"{name}: adapting to {len(samples)} labelled photo"
-                            f"{'' if len(samples) == 1 else 's'}")
-
-        adaptation = adapt(net, samples, AdaptSettings(cfg.adapt_steps, cfg.adapt_lr, cfg.adapt_batch,
-                                                       cfg.adapt_crop, cfg.seed), device, report)
-        net.eval()
-        if adaptation["labelled_accuracy_after"] is not None:
-            progress.metric("adapted_labelled_accuracy", adaptation["labelled_accuracy_after"])
+    name, photos = photo_set["name"], photo_set["photos"]
+    images = read_images(job.stage_dir("ingest") / "images" / photo_set["id"], photos, cfg.input_side)
+    user = read_set_labels(name, photos, images, label_folder, progress) if label_folder is not None else {}
+    net, adaptation = adapted_net(base_net, user, images, cfg, device, progress, name)
     for folder in ("probs", "labels", "previews"):
         (work / folder).mkdir()
     element_share = np.zeros(len(taxonomy.ELEMENTS))
@@ -146,22 +95,8 @@ def segment_set(job: Any, photo_set: dict[str, Any], cfg: IpsaConfig, progress: 
     for index, p in enumerate(photos):
         progress.check()
         progress.update(index, len(photos), f"{name}: segmenting photo {index + 1} of {len(photos)}")
-        stem = Path(p["file"]).stem
-        probs = predict(net, images[p["file"]], device)
-        element, damage = (resize_probabilities(probs[h], cfg.output_side) for h in ("element", "damage"))
-        np.savez_compressed(work / "probs" / f"{stem}.npz", element=element.astype(np.float16),
-                            damage=damage.astype(np.float16))
-        element_ids = confident_labels(element, cfg.min_confidence)
-        damage_ids = confident_labels(damage, cfg.min_confidence)
-        if p["file"] in user:  # the user's word wins where they gave one
-            for ids, given in zip((element_ids, damage_ids), user[p["file"]]):
-                given = shrink(given, cfg.output_side, nearest=True)
-                ids[given != IGNORE] = given[given != IGNORE]
-        write_index_png(work / "labels" / f"{stem}_element.png", element_ids)
-        write_index_png(work / "labels" / f"{stem}_damage.png", damage_ids)
-        element_top, damage_top = element.argmax(0), damage.argmax(0)
-        write_preview(work / "previews" / f"{stem}.png", shrink(images[p["file"]], cfg.output_side),
-                      element_top, damage_top)
+        element_top, damage_top = segment_photo(net, images[p["file"]], user.get(p["file"]), Path(p["file"]).stem,
+                                                cfg, device, work)
         element_share += np.bincount(element_top.ravel(), minlength=len(element_share)) / element_top.size
         damage_share += np.bincount(damage_top.ravel(), minlength=len(damage_share)) / damage_top.size
     seconds = time.monotonic() - started
@@ -177,6 +112,102 @@ def segment_set(job: Any, photo_set: dict[str, Any], cfg: IpsaConfig, progress: 
     (work / "ipsa.json").write_text(json.dumps(summary, indent=2), encoding="utf-8")
     progress.metric("seconds_per_photo", summary["seconds_per_photo"], "s")
     return summary
+
+
+def read_images(image_dir: Path, photos: list[dict[str, Any]], side: int) -> dict[str, np.ndarray]:
+    """{photo file: RGB at ``side``} of the ingest stage's working images."""
+    from ..ipsa.data import read_rgb
+
+    images = {}
+    for p in photos:
+        try:
+            images[p["file"]] = read_rgb(image_dir / Path(p["file"]).name, side)
+        except ValueError as exc:
+            raise EngineError("JOB_INVALID", str(exc),
+                              "rerun the ingest stage (python -m engine ingest --force)") from None
+    return images
+
+
+def read_set_labels(name: str, photos: list[dict[str, Any]], images: dict[str, np.ndarray], label_folder: Path,
+                    progress: StageProgress) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """{photo file: (element ids, damage ids)} of the user's label masks in ``label_folder``,
+    found by the photo's own name or its working name."""
+    from ..ipsa.data import read_user_labels
+
+    if not label_folder.is_dir():
+        raise EngineError("IPSA_BAD_LABELS", f"{name}: the label folder {label_folder} does not exist",
+                          "attach an existing folder of label masks to the set, or none")
+    user = {}
+    for p in photos:
+        image = images[p["file"]]
+        size = (image.shape[1], image.shape[0])
+        try:
+            found = None
+            for stem in dict.fromkeys((Path(p["source_name"]).stem, Path(p["file"]).stem)):
+                found = read_user_labels(label_folder, stem, size)
+                if found is not None:
+                    break
+        except ValueError as exc:
+            raise EngineError("IPSA_BAD_LABELS", f"{name}: {exc}",
+                              "label masks are 8-bit single-channel PNGs of taxonomy ids (255: unlabelled), "
+                              "the shape of their photo; LabelMe labels are taxonomy keys") from None
+        if found is not None:
+            user[p["file"]] = found
+    if not user:
+        progress.warn("IPSA_NO_LABELS", f"{name}: no label file in {label_folder} matches a photo of the set "
+                      "(expected <photo>_element.png, <photo>_damage.png or <photo>.json); not adapting")
+    return user
+
+
+def adapted_net(base_net: Any, user: dict[str, tuple[np.ndarray, np.ndarray]], images: dict[str, np.ndarray],
+                cfg: IpsaConfig, device: str, progress: StageProgress, name: str) -> tuple[Any, dict | None]:
+    """The network fine-tuned on the set's own labelled photos (a copy), or the shipped one."""
+    import copy
+
+    from ..ipsa.adapt import AdaptSettings, adapt
+    from ..ipsa.data import IGNORE, Sample
+
+    if not user or cfg.adapt_steps <= 0:
+        return base_net, None
+    net = copy.deepcopy(base_net)
+    samples = [Sample(f, images[f], *user[f], np.full(user[f][0].shape, IGNORE, np.uint8)) for f in user]
+
+    def report(step: int, terms: dict[str, float]) -> None:
+        progress.check()
+        progress.update(step, cfg.adapt_steps, f"{name}: adapting to {len(samples)} labelled photo"
+                        f"{'' if len(samples) == 1 else 's'}")
+
+    adaptation = adapt(net, samples, AdaptSettings(cfg.adapt_steps, cfg.adapt_lr, cfg.adapt_batch,
+                                                   cfg.adapt_crop, cfg.seed), device, report)
+    net.eval()
+    if adaptation["labelled_accuracy_after"] is not None:
+        progress.metric("adapted_labelled_accuracy", adaptation["labelled_accuracy_after"])
+    return net, adaptation
+
+
+def segment_photo(net: Any, image: np.ndarray, user: tuple[np.ndarray, np.ndarray] | None, stem: str,
+                  cfg: IpsaConfig, device: str, work: Path) -> tuple[np.ndarray, np.ndarray]:
+    """One photo's probabilities, confident label masks (the user's word wins where they
+    gave one) and preview written; its top element and damage ids."""
+    from ..ipsa.adapt import confident_labels
+    from ..ipsa.data import IGNORE, shrink
+    from ..ipsa.evaluate import predict
+
+    probs = predict(net, image, device)
+    element, damage = (resize_probabilities(probs[h], cfg.output_side) for h in ("element", "damage"))
+    np.savez_compressed(work / "probs" / f"{stem}.npz", element=element.astype(np.float16),
+                        damage=damage.astype(np.float16))
+    element_ids = confident_labels(element, cfg.min_confidence)
+    damage_ids = confident_labels(damage, cfg.min_confidence)
+    if user is not None:
+        for ids, given in zip((element_ids, damage_ids), user):
+            given = shrink(given, cfg.output_side, nearest=True)
+            ids[given != IGNORE] = given[given != IGNORE]
+    write_index_png(work / "labels" / f"{stem}_element.png", element_ids)
+    write_index_png(work / "labels" / f"{stem}_damage.png", damage_ids)
+    element_top, damage_top = element.argmax(0), damage.argmax(0)
+    write_preview(work / "previews" / f"{stem}.png", shrink(image, cfg.output_side), element_top, damage_top)
+    return element_top, damage_top
 
 
 def resize_probabilities(probabilities: np.ndarray, side: int) -> np.ndarray:

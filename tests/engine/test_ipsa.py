@@ -23,7 +23,8 @@ from engine.ipsa.modules import (
     PolarizedSelfAttention,
     receptive_size,
 )
-from engine.ipsa.train import TrainSettings, load_weights, save_weights, train
+from engine.ipsa.train import TrainSettings, train
+from engine.ipsa.weights import load_weights, save_weights
 from tests.engine.conftest import run_engine
 from tests.ipsa_scene import BACKGROUND_CLASS, PATCH_CLASS, texture_photo
 
