@@ -20,6 +20,8 @@ def register() -> None:
         bpy.app.handlers.load_post.append(engine_client.on_load_post)
     if importer.on_load_pre not in bpy.app.handlers.load_pre:
         bpy.app.handlers.load_pre.append(importer.on_load_pre)
+    if importer.on_run_finished not in engine_client.FINISHED_HANDLERS:
+        engine_client.FINISHED_HANDLERS.append(importer.on_run_finished)
     atexit.register(_at_exit)
 
 
@@ -30,6 +32,8 @@ def unregister() -> None:
         bpy.app.handlers.load_post.remove(engine_client.on_load_post)
     if importer.on_load_pre in bpy.app.handlers.load_pre:
         bpy.app.handlers.load_pre.remove(importer.on_load_pre)
+    if importer.on_run_finished in engine_client.FINISHED_HANDLERS:
+        engine_client.FINISHED_HANDLERS.remove(importer.on_run_finished)
     importer.cancel()
     properties.unregister_properties()
     for cls in reversed(CLASSES):

@@ -14,16 +14,17 @@ import shlex
 import signal
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import bpy
 
 from ..engine import protocol
+from .extension import ADDON_PACKAGE, EXTENSION_ROOT, preferences, tag_redraw
 from .process import ManagedProcess, child_environment
 
-ADDON_PACKAGE = __package__.rpartition(".")[0]  # the extension's package, e.g. bl_ext.user_default.yingzao
-EXTENSION_ROOT = Path(__file__).resolve().parent.parent  # holds engine/
 DRAIN_INTERVAL_S = 0.2
 DEFAULT_GRACE_S = 10.0
 RESERVED_OPTIONS = {"--job", "--json", "--stop-with-parent", "--preset", "--device", "--until", "--photos", "--labels"}
@@ -50,13 +51,12 @@ class EngineRun:
 
 _active: EngineRun | None = None
 
+# Called as handler(run, state) on the main thread when a run finishes well; the add-on
+# registers the importer's here, so this module never imports the importer.
+FINISHED_HANDLERS: list[Callable[[EngineRun, Any], None]] = []
+
 
 # --------------------------------------------------------------- engine interpreter
-
-
-def preferences():
-    addon = bpy.context.preferences.addons.get(ADDON_PACKAGE)
-    return addon.preferences if addon is not None else None
 
 
 def managed_env_dir() -> Path:
@@ -330,7 +330,7 @@ def _apply_exit(run: EngineRun, state, code: int) -> None:
     if code == protocol.EXIT_OK:
         state.status = "FINISHED"
         state.status_text = f"Finished in {time.monotonic() - run.started_at:.0f} s"
-        _auto_import(run, state)
+        _finished(run, state)
     elif code == protocol.EXIT_CANCELLED or (run.got_cancelled and code >= 0):
         state.status = "CANCELLED"
         state.status_text = f"Cancelled during {state.stage or 'start-up'}; Start resumes from there"
@@ -342,18 +342,10 @@ def _apply_exit(run: EngineRun, state, code: int) -> None:
         state.status_text = f"Failed: {state.error_code}"
 
 
-def _auto_import(run: EngineRun, state) -> None:
-    """A run that ended with a result package imports it, when the preference says so."""
-    prefs = preferences()
-    if prefs is not None and not prefs.auto_import:
-        return
-    if not state.result_path or Path(state.result_path).name != "manifest.json":
-        return  # stopped before the export stage (Run: Cameras, Labels, ...)
-    from . import importer
-
-    scene = bpy.data.scenes.get(run.scene_name)
-    if scene is not None:
-        importer.start(scene, run.job_dir)
+def _finished(run: EngineRun, state) -> None:
+    """Tell whoever listens (the importer, registered by the add-on) that a run finished."""
+    for handler in list(FINISHED_HANDLERS):
+        handler(run, state)
 
 
 def explain_exit(code: int, killed_by_us: bool, log: Path) -> tuple[str, str, str]:
@@ -383,15 +375,6 @@ def _timer() -> float | None:
         interval = DRAIN_INTERVAL_S if is_running() else None
     tag_redraw()
     return interval
-
-
-def tag_redraw() -> None:
-    """Redraw the 3D views (the panel lives there); nothing without a window."""
-    wm = getattr(bpy.context, "window_manager", None)
-    for window in getattr(wm, "windows", ()):
-        for area in window.screen.areas:
-            if area.type == "VIEW_3D":
-                area.tag_redraw()
 
 
 @bpy.app.handlers.persistent

@@ -12,7 +12,8 @@ from pathlib import Path
 
 import bpy
 
-from .engine_client import EXTENSION_ROOT, env_python, managed_env_dir, preferences
+from .engine_client import env_python, managed_env_dir
+from .extension import EXTENSION_ROOT, preferences
 from .process import ManagedProcess, child_environment
 
 OFFLINE_MESSAGE = (

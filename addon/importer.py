@@ -31,7 +31,7 @@ from mathutils import Matrix
 
 from ..engine import taxonomy
 from ..engine.extract import gltf, package
-from .engine_client import preferences, tag_redraw
+from .extension import preferences, tag_redraw
 
 JOB_KEY = "yingzao_job"  # custom property on every datablock an import creates: the job folder
 ROLE_KEY = "yingzao_role"  # on collections: root, set, label, damage, cameras
@@ -499,6 +499,19 @@ def current() -> ImportJob | None:
 
 def is_running() -> bool:
     return _pending is not None and not _pending.finished
+
+
+def on_run_finished(run, state) -> None:
+    """An engine run that ended with a result package is imported, when the preference
+    says so (registered in engine_client.FINISHED_HANDLERS by the add-on)."""
+    prefs = preferences()
+    if prefs is not None and not prefs.auto_import:
+        return
+    if not state.result_path or Path(state.result_path).name != "manifest.json":
+        return  # stopped before the export stage (Run: Cameras, Labels, ...)
+    scene = bpy.data.scenes.get(run.scene_name)
+    if scene is not None:
+        start(scene, run.job_dir)
 
 
 def start(scene, job_dir: Path, *, pack_textures: bool | None = None, with_cameras: bool | None = None) -> ImportJob:

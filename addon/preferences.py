@@ -4,7 +4,7 @@ import bpy
 from bpy.props import BoolProperty, FloatProperty, StringProperty
 
 from . import engine_client, engine_setup
-from .engine_client import ADDON_PACKAGE
+from .extension import ADDON_PACKAGE, preferences
 
 
 class YINGZAO_AP_preferences(bpy.types.AddonPreferences):
@@ -65,7 +65,7 @@ class YINGZAO_OT_setup_engine(bpy.types.Operator):
     bl_label = "Set up engine"
 
     def execute(self, context):
-        prefs = engine_client.preferences()
+        prefs = preferences()
         if not bpy.app.online_access:
             if prefs is not None:
                 prefs.setup_status = engine_setup.OFFLINE_MESSAGE

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import bpy
 
-from .engine_client import ADDON_PACKAGE, EXTENSION_ROOT
+from .extension import ADDON_PACKAGE, EXTENSION_ROOT
 from .process import ManagedProcess, child_environment
 from .samples import LAUNCH_CODE
 

@@ -48,5 +48,5 @@ def load_addon(user_dir: Path, engine_python: Path | None = None):
         raise RuntimeError(f"installing {zip_path} failed: {result}")
     module = importlib.import_module(PACKAGE + ".addon")
     if engine_python is not None:
-        module.engine_client.preferences().engine_python = str(engine_python)
+        module.extension.preferences().engine_python = str(engine_python)
     return module

@@ -64,7 +64,7 @@ def addon(extension_zip):
 
 
 def configure(module) -> None:
-    prefs = module.engine_client.preferences()
+    prefs = module.extension.preferences()
     prefs.engine_python = str(engine_python())
     prefs.cancel_grace_s = 5.0
 

@@ -112,7 +112,7 @@ def test_start_refuses_what_cannot_work(addon, state, tmp_path):
         bpy.ops.yingzao.start()
     assert f"Photo set 'east wall': the folder {tmp_path / 'gone'} does not exist" in str(info.value)
     item.path = str(make_photos(tmp_path / "ok", 3))
-    prefs = addon.engine_client.preferences()
+    prefs = addon.extension.preferences()
     prefs.engine_python = str(tmp_path / "no-python")
     try:
         with pytest.raises(RuntimeError) as info:
@@ -146,7 +146,7 @@ def test_setup_engine_refuses_politely_when_offline(addon, state):
     assert bpy.app.online_access is False
     with pytest.raises(RuntimeError, match="Online access is off"):
         bpy.ops.yingzao.setup_engine()
-    assert addon.engine_client.preferences().setup_status == addon.engine_setup.OFFLINE_MESSAGE
+    assert addon.extension.preferences().setup_status == addon.engine_setup.OFFLINE_MESSAGE
 
 
 def test_setup_engine_creates_an_environment(addon, tmp_path):
@@ -161,7 +161,7 @@ def test_setup_engine_creates_an_environment(addon, tmp_path):
         time.sleep(0.05)
     assert setup.finished and setup.returncode == 0, setup.lines
     assert (env_dir / "bin" / "python").is_file()
-    assert addon.engine_client.preferences().setup_status == f"Engine ready: {env_dir / 'bin' / 'python'}"
+    assert addon.extension.preferences().setup_status == f"Engine ready: {env_dir / 'bin' / 'python'}"
 
 
 def test_unregister_ends_a_running_engine(addon, state, slow_set):

@@ -166,7 +166,7 @@ def test_the_import_matches_the_package(pipeline):
 
 def test_auto_import_off_leaves_the_scene_alone(addon, pipeline):
     state = bpy.context.scene.yingzao
-    prefs = addon.engine_client.preferences()
+    prefs = addon.extension.preferences()
     before = addon.importer.current()
     prefs.auto_import = False
     try:
@@ -307,7 +307,7 @@ def test_the_import_is_one_undo_step(addon, tmp_path):
 def test_a_saved_blend_keeps_the_import(addon, tmp_path):
     packages.write_package(tmp_path / "job" / "export", elements=3, damage_every=3, cameras=2)
     scene = bpy.context.scene
-    prefs = addon.engine_client.preferences()
+    prefs = addon.extension.preferences()
     prefs.pack_textures = True
     try:
         scene.yingzao.job_dir_used = str(tmp_path / "job")
