@@ -22,6 +22,7 @@ from typing import Any
 import bpy
 
 from ..engine import protocol
+from ..engine.names import parse_scale_bar
 from .extension import ADDON_PACKAGE, EXTENSION_ROOT, preferences, tag_redraw
 from .process import ManagedProcess, child_environment
 
@@ -137,8 +138,7 @@ def check_scale(state) -> None:
     if state.scale_source == "MARKERS" and state.marker_size_mm <= 0:
         raise StartRefused("Set the side length of the ArUco markers (Marker Size), or choose Scale: Unscaled")
     if state.scale_source == "SCALE_BAR":
-        parts = [p.strip() for p in state.scale_bar_ids.split(",")]
-        if len(parts) != 2 or not all(p.isdigit() for p in parts) or parts[0] == parts[1]:
+        if parse_scale_bar(state.scale_bar_ids) is None:
             raise StartRefused(f"Scale bar marker IDs '{state.scale_bar_ids}' must be two different numbers, e.g. 0,1")
         if state.scale_bar_mm <= 0:
             raise StartRefused("Set the distance between the scale-bar markers, or choose Scale: Unscaled")

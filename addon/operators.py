@@ -5,16 +5,8 @@ from pathlib import Path
 import bpy
 from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, StringProperty
 
+from ..engine.names import default_set_name
 from . import engine_client, importer, sample_render
-
-_GENERIC_FOLDER_NAMES = {"images", "image", "photos", "photo", "pictures", "jpg", "jpeg", "png", "tif", "raw"}
-
-
-def default_set_name(folder: Path) -> str:
-    """The folder's name, or its parent's for generic names (``site/images`` -> ``site``)."""
-    if folder.name.lower() in _GENERIC_FOLDER_NAMES and folder.parent.name:
-        return folder.parent.name
-    return folder.name or "photos"
 
 
 class YINGZAO_OT_photo_set_add(bpy.types.Operator):

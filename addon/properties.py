@@ -15,25 +15,11 @@ from bpy.props import (
     StringProperty,
 )
 
-PRESET_ITEMS = [
-    ("draft", "Draft", "A laptop CPU: small working images, minutes rather than hours"),
-    ("standard", "Standard", "Balanced detail and time"),
-    ("high", "High", "Full detail, for a machine with a CUDA GPU"),
-]
-DEVICE_ITEMS = [
-    ("auto", "Auto", "A CUDA GPU when the engine finds one, else the CPU"),
-    ("cpu", "CPU", "Always the CPU"),
-    ("cuda", "CUDA", "A CUDA GPU; the run fails if there is none"),
-]
-RUN_UNTIL_ITEMS = [
-    ("all", "Everything", "Run every stage, up to the imported model"),
-    ("ingest", "Photos Only", "Stop after reading and checking the photos"),
-    ("sfm", "Cameras", "Stop after structure-from-motion, to check the cameras and the scale first"),
-    ("ipsa", "Labels", "Stop after segmenting the photos, to check the label previews first"),
-    ("depth", "Depth", "Stop after multi-view stereo, to check the depth-map previews first"),
-    ("field", "Field", "Stop after training the radiance field, to check its held-out renders first"),
-    ("mesh", "Mesh", "Stop after extracting the labelled surface, to check its preview first"),
-]
+from ..engine import names
+
+PRESET_ITEMS = list(names.PRESETS)
+DEVICE_ITEMS = list(names.DEVICES)
+RUN_UNTIL_ITEMS = [("all", "Everything", "Run every stage, up to the imported model"), *names.STOP_AFTER]
 SCALE_ITEMS = [
     ("NONE", "Unscaled", "No markers: measurements are in model units"),
     ("MARKERS", "ArUco Markers", "Markers of one known size lie in the scene"),
@@ -92,7 +78,7 @@ class YINGZAO_PG_result_row(bpy.types.PropertyGroup):
 class YINGZAO_PG_scene(bpy.types.PropertyGroup):
     photo_sets: CollectionProperty(type=YINGZAO_PG_photo_set)
     active_photo_set: IntProperty(default=0)
-    preset: EnumProperty(name="Preset", items=PRESET_ITEMS, default="draft")
+    preset: EnumProperty(name="Preset", items=PRESET_ITEMS, default=names.DEFAULT_PRESET)
     device: EnumProperty(name="Device", items=DEVICE_ITEMS, default="auto")
     run_until: EnumProperty(name="Run", items=RUN_UNTIL_ITEMS, default="all",
                             description="How far the engine goes; Start again later continues from there")

@@ -14,7 +14,9 @@ import typing
 from dataclasses import dataclass, field
 from typing import Any
 
+from . import names
 from .errors import EngineError
+from .names import parse_scale_bar
 
 
 def _opt(default: Any, doc: str, *, choices: tuple[str, ...] | None = None) -> Any:
@@ -67,6 +69,13 @@ class SfmConfig:
     scale_bar_ids: str = _opt("", "two marker ids at a known distance, e.g. '0,1'; empty: no scale bar")
     scale_bar_m: float = _opt(0.0, "distance between the centres of the two scale-bar markers in metres")
     seed: int = _opt(0, "random seed of the mapper, for repeatable results")
+
+    def check(self) -> None:
+        """Refuse a scale bar that is not two marker ids and a positive distance, before any work."""
+        if self.scale_bar_ids and (parse_scale_bar(self.scale_bar_ids) is None or self.scale_bar_m <= 0):
+            raise EngineError("JOB_INVALID", f"the scale bar {self.scale_bar_ids!r} / {self.scale_bar_m} m is not "
+                              "two different marker ids and a positive distance",
+                              "e.g. --sfm.scale-bar-ids 0,1 --sfm.scale-bar-m 0.5")
 
 
 @dataclass
@@ -237,8 +246,9 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
              "mesh": {"resolution": 512, "depth_scale": 1.0, "max_faces": 500000},
              "texture": {"texels": 32_000_000, "max_size": 4096}},
 }
-DEFAULT_PRESET = "draft"
-DEVICES = ("auto", "cpu", "cuda")
+DEFAULT_PRESET = names.DEFAULT_PRESET
+DEVICES = tuple(name for name, _, _ in names.DEVICES)
+assert tuple(PRESETS) == tuple(name for name, _, _ in names.PRESETS), "engine/names.py lists the presets"
 
 
 def stage_sections() -> dict[str, type]:
@@ -257,6 +267,10 @@ def build_config(preset: str, overrides: dict[str, dict[str, Any]] | None = None
     config = JobConfig()
     for source in (PRESETS[preset], overrides or {}):
         _apply(config, source)
+    for stage in stage_sections():
+        check = getattr(getattr(config, stage), "check", None)
+        if check is not None:
+            check()
     return config
 
 

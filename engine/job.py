@@ -31,7 +31,8 @@ from typing import Any
 
 from . import __version__
 from .config import DEFAULT_PRESET, DEVICES, PRESETS, JobConfig, build_config, config_to_dict
-from .errors import EngineError
+from .errors import EngineError, write_refusal
+from .names import default_set_name
 from .protocol import PROTOCOL_VERSION
 
 JOB_SCHEMA = 1
@@ -88,16 +89,6 @@ def attach_labels(photo_sets: list[PhotoSet], texts: list[str]) -> None:
             raise EngineError("JOB_INVALID", f"--labels {text}: no photo set is named {name.strip()!r}",
                               f"photo sets: {', '.join(s.name for s in photo_sets)}")
         matches[0].labels = str(folder)
-
-
-_GENERIC_FOLDER_NAMES = {"images", "image", "photos", "photo", "pictures", "jpg", "jpeg", "png", "tif", "raw"}
-
-
-def default_set_name(folder: Path) -> str:
-    """The folder's name, or its parent's for generic names (``site/images`` -> ``site``)."""
-    if folder.name.lower() in _GENERIC_FOLDER_NAMES and folder.parent.name:
-        return folder.parent.name
-    return folder.name
 
 
 def slugify(name: str) -> str:
@@ -262,11 +253,10 @@ class Job:
                 },
             )
         except OSError as exc:
-            raise EngineError(
-                "DISK_FULL",
-                f"cannot write {self.job_file} ({exc.strerror})",
-                "choose a job folder on a disk with free space that you may write to",
-            ) from None
+            refused = write_refusal(exc, self.job_file)
+            if refused is None:
+                raise
+            raise refused from None
 
     # ------------------------------------------------------------------ locking
 

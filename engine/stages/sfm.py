@@ -21,6 +21,7 @@ import numpy as np
 
 from ..config import SfmConfig
 from ..errors import EngineError
+from ..names import parse_scale_bar
 from ..reporting import StageProgress
 from .per_set import run_sets
 
@@ -196,13 +197,8 @@ def metric_scale(cfg: SfmConfig, model: Any, pinholes: dict, undistorted: Path, 
     except ValueError as exc:
         raise EngineError("SFM_BAD_SCALE", str(exc), "use an OpenCV name such as DICT_4X4_50") from None
     if cfg.scale_bar_ids:
-        try:
-            ids = tuple(int(v) for v in cfg.scale_bar_ids.split(","))
-            assert len(ids) == 2 and cfg.scale_bar_m > 0
-        except (ValueError, AssertionError):
-            raise EngineError("SFM_BAD_SCALE", f"scale bar {cfg.scale_bar_ids!r} / {cfg.scale_bar_m} m is not "
-                              "two marker ids and a positive distance",
-                              "e.g. --sfm.scale-bar-ids 0,1 --sfm.scale-bar-m 0.5") from None
+        cfg.check()  # the job was checked when it was built; this keeps the stage safe on its own
+        ids = parse_scale_bar(cfg.scale_bar_ids)
         estimate = scale.scale_from_bar(observations, projections, ids, cfg.scale_bar_m)
     else:
         estimate = scale.scale_from_markers(scale.triangulate_markers(observations, projections),

@@ -5,6 +5,7 @@ import os
 import subprocess
 import sys
 import zipfile
+from pathlib import Path
 
 import bpy
 from conftest import BLENDER_EXT, PACKAGE, REPO
@@ -17,8 +18,8 @@ def test_zip_ships_the_engine_and_not_the_tests(extension_zip):
                      "engine/requirements.txt", "engine/stages/ipsa.py", "engine/weights/ipsa.pt",
                      "engine/weights/ipsa.md"):
         assert required in names
-    assert not [n for n in names if n.startswith(("tests/", ".venv", "dist/", ".git")) or "__pycache__" in n
-                or n.endswith(".partial.pt")]
+    assert not [n for n in names if n.startswith(("tests/", ".venv", "dist/", ".git", "bench/", "engine/bench/"))
+                or "__pycache__" in n or n.endswith(".partial.pt") or Path(n).name.startswith("test_")]
 
 
 def test_manifest_validates_with_blenders_tool():
@@ -50,8 +51,9 @@ print(json.dumps(sorted(sys.modules)))
     assert not loaded & {"torch", "cv2", "pycolmap", "PIL", "scipy", "skimage", "trimesh", "xatlas",
                          "fast_simplification"}
     # only the engine modules written for Blender's Python (standard library, numpy): the protocol,
-    # the taxonomy, and the result package's reader and glTF reader, which the importer uses
+    # the names both sides share, the taxonomy, and the result package's reader and glTF reader
     engine_modules = {m for m in loaded if m.startswith(PACKAGE + ".engine")}
-    assert engine_modules == {PACKAGE + ".engine", PACKAGE + ".engine.protocol", PACKAGE + ".engine.taxonomy",
+    assert engine_modules == {PACKAGE + ".engine", PACKAGE + ".engine.protocol", PACKAGE + ".engine.names",
+                              PACKAGE + ".engine.taxonomy",
                               PACKAGE + ".engine.extract", PACKAGE + ".engine.extract.gltf",
                               PACKAGE + ".engine.extract.package"}

@@ -1,6 +1,7 @@
 """Presets, overrides and the command-line options generated from the dataclasses."""
 
 import argparse
+from pathlib import Path
 
 import pytest
 
@@ -58,3 +59,15 @@ def test_a_choice_option_shows_its_values_on_the_command_line():
     assert "--mesh.method mvs|fusion|density" in help_text
     assert "--field.optimizer adam|adamw" in help_text
     assert build_config("draft", {"mesh": {"method": "density"}}).mesh.method == "density"
+
+
+def test_the_names_both_sides_share_match_the_engine():
+    from engine import names
+    from engine.stages import PIPELINE
+
+    assert tuple(PRESETS) == tuple(n for n, _, _ in names.PRESETS)
+    assert tuple(s.NAME for s in PIPELINE) == names.STAGES
+    assert [n for n, _, _ in names.STOP_AFTER] == list(names.STAGES[:-2])  # texture/export: run to the end
+    assert names.default_set_name(Path("/site/Images")) == "site" and names.default_set_name(Path("/")) == "photos"
+    assert names.parse_scale_bar(" 3, 7") == (3, 7)
+    assert names.parse_scale_bar("3,3") is None and names.parse_scale_bar("a,b") is None
