@@ -22,7 +22,7 @@ from . import __version__, protocol
 from .cancel import CancelToken
 from .config import DEVICES, PRESETS, add_config_arguments, overrides_from_args
 from .device import detect_device
-from .errors import CancelledRun, EngineError
+from .errors import CancelledRun, EngineError, write_refusal
 from .job import Job, attach_labels, parse_photos_argument
 from .reporting import Reporter
 from .runner import run_pipeline
@@ -31,8 +31,21 @@ from .stages import BY_NAME
 log = logging.getLogger("engine")
 
 
+class CommandLineError(Exception):
+    """argparse's refusal of the command line, raised instead of printing usage and exiting."""
+
+    def __init__(self, message: str, prog: str) -> None:
+        super().__init__(message)
+        self.prog = prog
+
+
+class Parser(argparse.ArgumentParser):
+    def error(self, message: str):  # type: ignore[override]
+        raise CommandLineError(message, self.prog)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = Parser(
         prog="python -m engine",
         description="Yingzao's INeRF-IPSA engine: photo sets to labelled, textured heritage models.",
     )
@@ -88,7 +101,16 @@ def _attach_log_file(path: Path) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else argv
+    try:
+        args = build_parser().parse_args(argv)
+    except CommandLineError as refused:
+        hint = f"{refused.prog} --help lists the options and the values they take"
+        if "--json" in argv:  # stdout carries protocol lines only, this refusal included
+            print(protocol.encode(protocol.Error("BAD_COMMAND_LINE", f"{refused.prog}: {refused}", hint)), flush=True)
+        else:
+            sys.stderr.write(f"{refused.prog}: error: {refused}\n{hint}\n")
+        return protocol.EXIT_USAGE
     cancel = CancelToken()
     cancel.install(watch_stdin=True, stop_with_parent=args.stop_with_parent)
     _setup_logging(args.json)
@@ -142,13 +164,11 @@ def _main(args: argparse.Namespace, reporter: Reporter) -> int:
         ))
         return protocol.EXIT_FAILED
     except OSError as exc:
-        if exc.errno in (28, 13, 30):  # ENOSPC, EACCES, EROFS
-            reporter.send(protocol.Error(
-                "DISK_FULL", f"cannot write {exc.filename or args.job}: {exc.strerror}",
-                "free some disk space or choose a job folder you may write to; "
-                "then run again to resume", traceback.format_exc()))
-            return protocol.EXIT_FAILED
-        return _internal(reporter, exc)
+        refused = write_refusal(exc, exc.filename or args.job)
+        if refused is None:
+            return _internal(reporter, exc)
+        reporter.send(protocol.Error(refused.code, refused.message, refused.hint, traceback.format_exc()))
+        return protocol.EXIT_FAILED
     except Exception as exc:  # a bug: say so, with the traceback, never silently
         return _internal(reporter, exc)
 

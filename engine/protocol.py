@@ -47,8 +47,18 @@ ERROR_CODES: dict[str, str] = {
     "PACKAGE_INVALID": "a result package's manifest is unreadable, or names paths outside the package or missing",
     "ENGINE_ENV_INCOMPLETE": "the engine's Python environment lacks a required package",
     "DEVICE_UNAVAILABLE": "the requested compute device (e.g. CUDA) is not available",
-    "DISK_FULL": "writing to the job folder failed for lack of space or permission",
+    "DISK_FULL": "writing to the job folder failed for lack of disk space",
+    "NO_WRITE_ACCESS": "the job folder, or a file in it, may not be written (permissions, a read-only disk)",
+    "BAD_COMMAND_LINE": "the command line names an unknown option or gives an option a value it does not take",
     "INTERNAL": "a bug in the engine; the traceback says where",
+}
+
+# What the add-on itself reports when the engine could not say why (never sent by the engine).
+CLIENT_ERROR_CODES: dict[str, str] = {
+    "NOT_STARTED": "Start was refused before the engine ran (no photo set, a bad option, a scale left unset)",
+    "ENGINE_KILLED": "the engine did not stop within the grace period after Cancel and was ended",
+    "ENGINE_CRASHED": "the engine ended without an error message (a signal, out of memory, a crash)",
+    "ENGINE_MISMATCH": "the engine refused the add-on's command line: the two are of different versions",
 }
 
 STAGE_STATES = ("started", "skipped", "finished")

@@ -86,7 +86,7 @@ def test_a_killed_engine_becomes_a_clear_error(addon, state, slow_set):
     os.kill(addon.engine_client.active_run().process.pid, signal.SIGKILL)
     drain_until(addon, lambda: state.status != "RUNNING", timeout=10)
     assert state.status == "FAILED"
-    assert state.error_code == "ENGINE_CRASHED"
+    assert state.error_code == "ENGINE_CRASHED" and state.error_code in addon.engine_client.protocol.CLIENT_ERROR_CODES
     assert state.error_message == "The engine stopped unexpectedly (killed by SIGKILL)"
     assert state.error_hint.startswith("It may have run out of memory") and "engine-stderr.log" in state.error_hint
     assert state.messages[-1].level == "ERROR"
@@ -106,6 +106,10 @@ def test_start_refuses_what_cannot_work(addon, state, tmp_path):
     with pytest.raises(RuntimeError, match="Add at least one photo set"):
         bpy.ops.yingzao.start()
     assert state.status == "FAILED" and state.error_code == "NOT_STARTED"
+    # every code the add-on reports by itself is registered beside the engine's
+    for code, _, _ in (addon.engine_client.explain_exit(c, k, tmp_path / "log") for c, k in
+                       ((-9, False), (-15, True), (2, False), (7, False))):
+        assert code in addon.engine_client.protocol.CLIENT_ERROR_CODES
     item = state.photo_sets.add()
     item.name, item.path = "east wall", str(tmp_path / "gone")
     with pytest.raises(RuntimeError) as info:

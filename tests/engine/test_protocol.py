@@ -84,3 +84,16 @@ def test_encode_refuses_foreign_objects_and_nan():
 def test_exit_codes_are_distinct():
     codes = [protocol.EXIT_OK, protocol.EXIT_FAILED, protocol.EXIT_USAGE, protocol.EXIT_CANCELLED]
     assert len(set(codes)) == 4 and protocol.EXIT_OK == 0
+
+
+def test_a_failed_write_says_whether_the_disk_is_full_or_the_folder_is_read_only(tmp_path):
+    import errno
+
+    from engine.errors import write_refusal
+
+    full = write_refusal(OSError(errno.ENOSPC, "No space left on device"), tmp_path / "job.json")
+    assert full.code == "DISK_FULL" and full.message == f"cannot write {tmp_path / 'job.json'}: the disk is full"
+    locked = write_refusal(OSError(errno.EROFS, "Read-only file system"), tmp_path)
+    assert locked.code == "NO_WRITE_ACCESS" and locked.message == f"cannot write {tmp_path}: Read-only file system"
+    assert write_refusal(OSError(errno.EIO, "I/O error"), tmp_path) is None  # a bug or a broken disk: INTERNAL
+    assert not set(protocol.CLIENT_ERROR_CODES) & set(protocol.ERROR_CODES)

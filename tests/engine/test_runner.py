@@ -120,6 +120,16 @@ def test_human_mode_prints_progress_and_no_protocol(tmp_path, photo_factory):
 def test_bad_command_lines_exit_with_usage_code(tmp_path):
     assert run_engine(*INGEST, json_mode=False).returncode == protocol.EXIT_USAGE
     assert run_engine(*INGEST, "--job", str(tmp_path), "--preset", "ultra", json_mode=False).returncode == 2
+    refused = run_engine(*INGEST, "--job", str(tmp_path), "--device", "gpu", json_mode=False)
+    assert refused.returncode == protocol.EXIT_USAGE and refused.stdout == ""
+    assert refused.stderr == ("python -m engine run: error: argument --device: invalid choice: 'gpu' (choose from "
+                              "'auto', 'cpu', 'cuda')\npython -m engine run --help lists the options and the values "
+                              "they take\n")
+    # with --json, argparse's refusal too is a protocol line, and the only line on stdout
+    as_json = run_engine(*INGEST, "--job", str(tmp_path), "--bogus", "1")
+    assert as_json.returncode == protocol.EXIT_USAGE and len(as_json.messages) == 1
+    assert as_json.error.code == "BAD_COMMAND_LINE"
+    assert as_json.error.message == "python -m engine: unrecognized arguments: --bogus 1"
     nothing = run_engine(*INGEST, "--job", str(tmp_path / "new"))
     assert nothing.returncode == protocol.EXIT_FAILED and nothing.error.code == "JOB_INVALID"
     assert nothing.error.hint == "add one or more --photos FOLDER (or NAME=FOLDER) arguments"
@@ -131,3 +141,27 @@ def test_stdout_closed_by_the_reader_cancels(tmp_path, slow_set):
     process.stdout.close()
     assert process.wait(timeout=10) == protocol.EXIT_CANCELLED
 
+
+
+@pytest.mark.parametrize(("option", "value", "message"), [
+    ("--field.optimizer", "sgd", "option field.optimizer must be one of adam, adamw, got 'sgd'"),
+    ("--sfm.share-intrinsics", "bogus", "option sfm.share_intrinsics must be one of auto, yes, no, got 'bogus'"),
+    ("--sfm.scale-bar-ids", "3", "the scale bar '3' / 0.0 m is not two different marker ids and a positive distance"),
+])
+def test_a_bad_option_is_refused_before_any_stage_runs_from_the_command_line_and_the_job_file(
+        tmp_path, photo_factory, option, value, message):
+    folder = tmp_path / "photos"
+    photo_factory(folder, 3)
+    job = tmp_path / "job"
+    refused = run_engine(*INGEST, "--job", str(job), "--photos", str(folder), option, value)
+    assert refused.returncode == protocol.EXIT_FAILED and refused.error.code == "JOB_INVALID"
+    assert refused.error.message == message and not refused.of_type(protocol.Stage)
+    # the same value written into an existing job's file by hand
+    assert run_engine(*INGEST, "--job", str(job), "--photos", str(folder)).returncode == 0
+    spec = json.loads((job / "job.json").read_text())
+    stage, name = option[2:].split(".")
+    spec["spec"]["overrides"] = {stage: {name.replace("-", "_"): value}}
+    (job / "job.json").write_text(json.dumps(spec))
+    from_file = run_engine(*INGEST, "--job", str(job))
+    assert from_file.returncode == protocol.EXIT_FAILED and from_file.error.code == "JOB_INVALID"
+    assert from_file.error.message == message
