@@ -26,6 +26,16 @@ restore_signal_handlers()
 Report = Callable[[int, int, str], None]  # (done, total, message)
 
 
+def route_logs(prefix: Path) -> None:
+    """COLMAP's own log (glog: hundreds of INFO lines a run) goes to files named
+    ``<prefix><date>-<time>.<pid>`` instead of stderr, where only its errors still appear:
+    the terminal keeps the engine's progress, the job folder keeps COLMAP's account."""
+    prefix.parent.mkdir(parents=True, exist_ok=True)
+    pycolmap.logging.alsologtostderr = False
+    pycolmap.logging.logtostderr = False
+    pycolmap.logging.set_log_destination(pycolmap.logging.INFO, str(prefix))
+
+
 @dataclass
 class PhotoPrior:
     """What ingest knows about one working image."""

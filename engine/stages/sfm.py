@@ -35,6 +35,9 @@ def inputs(job: Any, cfg: SfmConfig) -> dict[str, Any]:
 
 
 def run(job: Any, cfg: SfmConfig, progress: StageProgress) -> dict[str, Any]:
+    from ..sfm import colmap
+
+    colmap.route_logs(progress.workdir / "colmap-logs" / "colmap-")
     ingest = json.loads((job.stage_dir("ingest") / "ingest.json").read_text(encoding="utf-8"))
     # an interrupted set starts over; finished sets are kept
     summaries = run_sets(progress.workdir, ingest["sets"],

@@ -1,6 +1,7 @@
 """The sfm stage: registration, metric scale from markers, normalisation, bad inputs, cancel."""
 
 import json
+import re
 import signal
 import time
 from pathlib import Path
@@ -61,6 +62,9 @@ def test_scale_bar_is_within_half_a_percent(tmp_path, marker_scene):
     run = run_engine("run", "--job", str(job), "--photos", f"floor={marker_scene.images['view00.png'].parent}",
                      "--until", "sfm", "--sfm.scale-bar-ids", "0,1", "--sfm.scale-bar-m", "0.9")
     assert run.returncode == 0, run.stderr[-3000:]
+    # COLMAP's glog lines ("I20261216 17:42:49.902787 ...") went to the job folder, not to stderr
+    assert not re.search(r"^[IW]\d{8} \d\d:\d\d", run.stderr, re.MULTILINE), run.stderr[:2000]
+    assert any("feature_extraction" in f.read_text() for f in (job / "sfm" / "colmap-logs").iterdir())
     cameras = _cameras(job, "floor")
     assert abs(_scale_error(cameras, marker_scene)) < 0.005
     assert json.loads((job / "sfm" / "floor" / "sfm.json").read_text())["scale"]["source"] == "scale_bar"
