@@ -23,7 +23,7 @@ import bpy
 
 from ..engine import protocol
 from ..engine.names import parse_scale_bar
-from .extension import ADDON_PACKAGE, EXTENSION_ROOT, preferences, tag_redraw
+from .extension import ADDON_PACKAGE, EXTENSION_ROOT, forget_files, preferences, tag_redraw
 from .process import ManagedProcess, child_environment
 
 DRAIN_INTERVAL_S = 0.2
@@ -324,6 +324,7 @@ def _apply_line(run: EngineRun, state, line: str) -> None:
 
 def _apply_exit(run: EngineRun, state, code: int) -> None:
     run.finished = True
+    forget_files()
     if state is None:
         return
     log = run.process.log_path

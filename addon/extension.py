@@ -2,6 +2,7 @@
 redrawing the views its panel lives in. Every add-on module may import this one; it
 imports none of them."""
 
+import time
 from pathlib import Path
 
 import bpy
@@ -23,3 +24,23 @@ def tag_redraw() -> None:
         for area in window.screen.areas:
             if area.type == "VIEW_3D":
                 area.tag_redraw()
+
+
+_seen: dict[str, tuple[float, bool]] = {}
+FILE_CHECK_TTL_S = 1.0
+
+
+def is_file(path: Path) -> bool:
+    """``path.is_file()`` at most once a second per path: panels draw and operators poll
+    on every redraw, and a job folder may sit on a slow or network disk."""
+    key, now = str(path), time.monotonic()
+    checked = _seen.get(key)
+    if checked is None or now - checked[0] > FILE_CHECK_TTL_S:
+        checked = (now, Path(path).is_file())
+        _seen[key] = checked
+    return checked[1]
+
+
+def forget_files() -> None:
+    """Check again from now on (an engine run ended: its files may have appeared)."""
+    _seen.clear()

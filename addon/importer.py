@@ -359,10 +359,12 @@ class ImportJob:
 
 
 def _alive(datablock) -> bool:
+    """Whether a datablock still exists: reading anything of a removed one raises ReferenceError."""
     try:
-        return bool(datablock.name) or True
+        datablock.name  # noqa: B018 (the access is the test)
     except ReferenceError:
         return False
+    return True
 
 
 def fill_mesh(mesh: bpy.types.Mesh, vertices: np.ndarray, faces: np.ndarray,

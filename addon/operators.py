@@ -7,6 +7,7 @@ from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, St
 
 from ..engine.names import default_set_name
 from . import engine_client, importer, sample_render
+from .extension import is_file
 
 
 class YINGZAO_OT_photo_set_add(bpy.types.Operator):
@@ -172,7 +173,7 @@ class YINGZAO_OT_import_result(bpy.types.Operator):
     def poll(cls, context):
         folder = _job_dir(context)
         return (folder is not None and not importer.is_running() and not engine_client.is_running()
-                and (importer.package_dir(folder) / "manifest.json").is_file())
+                and is_file(importer.package_dir(folder) / "manifest.json"))
 
     def execute(self, context):
         importer.start(context.scene, _job_dir(context))
@@ -239,7 +240,7 @@ class YINGZAO_OT_open_report(bpy.types.Operator):
     @classmethod
     def poll(cls, context):
         folder = _job_dir(context)
-        return folder is not None and (importer.package_dir(folder) / "report.csv").is_file()
+        return folder is not None and is_file(importer.package_dir(folder) / "report.csv")
 
     def execute(self, context):
         bpy.ops.wm.path_open(filepath=str(importer.package_dir(_job_dir(context)) / "report.csv"))

@@ -3,6 +3,7 @@
 import bpy
 
 from . import engine_client, importer, sample_render
+from .extension import is_file
 
 
 class YINGZAO_UL_photo_sets(bpy.types.UIList):
@@ -75,8 +76,7 @@ class YINGZAO_PT_main(bpy.types.Panel):
     def _draw_results(layout, context, state, running):
         """After a run: Import, then the objects per label, the damage table and the toggles."""
         job = importer.current()
-        has_package = bool(state.job_dir_used) and (
-            importer.package_dir(state.job_dir_used) / "manifest.json").is_file()
+        has_package = bool(state.job_dir_used) and is_file(importer.package_dir(state.job_dir_used) / "manifest.json")
         if not (has_package or state.import_status != "NONE"):
             return
         box = layout.box()
