@@ -14,6 +14,7 @@ the unit box, faces, UVs, source vertex), ``<object>_color.png`` (and
 
 import json
 import time
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -42,14 +43,11 @@ def run(job: Any, cfg: TextureConfig, progress: StageProgress) -> dict[str, Any]
 
 def texture_set(job: Any, photo_set: dict[str, Any], cfg: TextureConfig, progress: StageProgress,
                 work) -> dict[str, Any]:
-    import cv2
     import torch
 
-    from .. import taxonomy
     from ..device import detect_device
     from ..extract import bake
     from ..extract.field_io import load_field
-    from ..extract.split import submesh
     from ..extract.surface import face_areas, face_normals
     from ..field.data import load_sfm_set
     from .mesh import load_mesh
@@ -82,39 +80,12 @@ def texture_set(job: Any, photo_set: dict[str, Any], cfg: TextureConfig, progres
     areas = face_areas(vertices, faces)
     total_area = sum(float(areas[o["face_index"]].sum()) for o in objects)
     density = np.sqrt(cfg.texels * 0.7 / max(total_area, 1e-12))
-    element_palette = np.array([c.colour for c in taxonomy.ELEMENTS], np.float32)
-    damage_palette = np.array([c.colour for c in taxonomy.DAMAGES], np.float32)
     rows = []
     for n, entry in enumerate(objects):
         progress.check()
         progress.update(n, len(objects), f"{name}: baking {entry['name']} ({n + 1} of {len(objects)})")
-        which = entry["face_index"]
-        obj_vertices, obj_faces = submesh(vertices, faces, which)
-        side = bake.texture_side(float(areas[which].sum()), density, cfg.min_size, cfg.max_size)
-        t0 = time.monotonic()
-        try:
-            atlas = bake.unwrap(obj_vertices, obj_faces, side)
-        except RuntimeError as exc:
-            raise EngineError("TEXTURE_FAILED", f"{name}: {entry['name']}: {exc}",
-                              "lower mesh.max-faces (fewer faces per object) or raise texture.max-size") from None
-        unwrap_s = time.monotonic() - t0
-        baked = bake.bake(atlas, cameras, depths, gains, tolerance=tolerance, top_views=cfg.top_views,
-                          fallback=fallback, padding=cfg.padding)
-        stem = entry["name"]
-        cv2.imwrite(str(work / f"{stem}_color.png"), cv2.cvtColor(baked.colour, cv2.COLOR_RGB2BGR))
-        maps = {"color": f"{stem}_color.png"}
-        if cfg.label_maps:
-            label_rgb = bake.label_map(atlas, baked.texels, element_palette[mesh["element"][which]], cfg.padding)
-            damage_rgb = bake.label_map(atlas, baked.texels, damage_palette[mesh["damage"][which]], cfg.padding)
-            for key, image in (("label", label_rgb), ("damage", damage_rgb)):
-                cv2.imwrite(str(work / f"{stem}_{key}.png"), cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
-                maps[key] = f"{stem}_{key}.png"
-        np.savez_compressed(work / f"{stem}.npz", vertices=atlas.vertices.astype(np.float32),
-                            faces=atlas.faces.astype(np.int32), uvs=atlas.uvs.astype(np.float32),
-                            source=atlas.source.astype(np.int32))
-        rows.append({"name": stem, "size": side, "faces": int(len(atlas.faces)),
-                     "uv_vertices": int(len(atlas.vertices)), "seen": round(baked.seen, 4), "maps": maps,
-                     "unwrap_seconds": round(unwrap_s, 2), "seconds": round(time.monotonic() - t0, 2)})
+        side = bake.texture_side(float(areas[entry["face_index"]].sum()), density, cfg.min_size, cfg.max_size)
+        rows.append(bake_object(name, entry, mesh, side, cameras, depths, gains, tolerance, fallback, cfg, work))
     texel_area = [r["size"] ** 2 for r in rows]
     seen = float(np.average([r["seen"] for r in rows], weights=texel_area)) if rows else 0.0
     result = {"id": set_id, "name": name, "photos": len(cameras), "objects": rows, "seen": round(seen, 4),
@@ -122,3 +93,42 @@ def texture_set(job: Any, photo_set: dict[str, Any], cfg: TextureConfig, progres
     (work / "texture.json").write_text(json.dumps(result, indent=2), encoding="utf-8")
     progress.metric("texture_seen", round(100 * seen, 1), "%")
     return result
+
+
+def bake_object(set_name: str, entry: dict[str, Any], mesh: dict[str, np.ndarray], side: int, cameras: list,
+                depths: list, gains: np.ndarray, tolerance: float, fallback: Any, cfg: TextureConfig,
+                work: Path) -> dict[str, Any]:
+    """One object unwrapped (xatlas) and baked from the photos into ``side``-texel maps
+    (colour; labels and damage with ``label_maps``), its atlas mesh saved; its row."""
+    import cv2
+
+    from .. import taxonomy
+    from ..extract import bake
+    from ..extract.split import submesh
+
+    which, stem = entry["face_index"], entry["name"]
+    obj_vertices, obj_faces = submesh(mesh["vertices"], mesh["faces"], which)
+    t0 = time.monotonic()
+    try:
+        atlas = bake.unwrap(obj_vertices, obj_faces, side)
+    except RuntimeError as exc:
+        raise EngineError("TEXTURE_FAILED", f"{set_name}: {stem}: {exc}",
+                          "lower mesh.max-faces (fewer faces per object) or raise texture.max-size") from None
+    unwrap_s = time.monotonic() - t0
+    baked = bake.bake(atlas, cameras, depths, gains, tolerance=tolerance, top_views=cfg.top_views,
+                      fallback=fallback, padding=cfg.padding)
+    cv2.imwrite(str(work / f"{stem}_color.png"), cv2.cvtColor(baked.colour, cv2.COLOR_RGB2BGR))
+    maps = {"color": f"{stem}_color.png"}
+    if cfg.label_maps:
+        for key, classes, ids in (("label", taxonomy.ELEMENTS, mesh["element"]),
+                                  ("damage", taxonomy.DAMAGES, mesh["damage"])):
+            palette = np.array([c.colour for c in classes], np.float32)
+            image = bake.label_map(atlas, baked.texels, palette[ids[which]], cfg.padding)
+            cv2.imwrite(str(work / f"{stem}_{key}.png"), cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
+            maps[key] = f"{stem}_{key}.png"
+    np.savez_compressed(work / f"{stem}.npz", vertices=atlas.vertices.astype(np.float32),
+                        faces=atlas.faces.astype(np.int32), uvs=atlas.uvs.astype(np.float32),
+                        source=atlas.source.astype(np.int32))
+    return {"name": stem, "size": side, "faces": int(len(atlas.faces)), "uv_vertices": int(len(atlas.vertices)),
+            "seen": round(baked.seen, 4), "maps": maps, "unwrap_seconds": round(unwrap_s, 2),
+            "seconds": round(time.monotonic() - t0, 2)}
