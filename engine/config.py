@@ -159,6 +159,12 @@ class FieldConfig:
     mixed_precision: bool = _opt(True, "bfloat16 autocast on CUDA GPUs that support it")
     seed: int = _opt(0, "random seed")
 
+    def check(self) -> None:
+        if self.s3im_weight > 0 and self.batch_rays % self.s3im_patch_height:
+            raise EngineError("JOB_INVALID", f"field.batch_rays ({self.batch_rays}) must be a multiple of "
+                              f"field.s3im_patch_height ({self.s3im_patch_height})",
+                              "S3IM lays the batch out as patches of that many rows")
+
 
 @dataclass
 class MeshConfig:

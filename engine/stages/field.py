@@ -73,10 +73,8 @@ def label_folder(job: Any, cfg: FieldConfig, photo_set: dict[str, Any]) -> tuple
 
 def train_set(job: Any, photo_set: dict[str, Any], cfg: FieldConfig, progress: StageProgress, work: Path,
               device: str, source_names: dict[str, str]) -> dict[str, Any]:
-    import torch
-
     from ..field.data import load_sfm_set
-    from ..field.train import Trainer, field_spec
+    from ..field.train import Trainer
 
     name = photo_set["name"]
     set_dir = job.stage_dir("sfm") / photo_set["id"]
@@ -88,30 +86,12 @@ def train_set(job: Any, photo_set: dict[str, Any], cfg: FieldConfig, progress: S
         raise EngineError("FIELD_BAD_LABELS" if labels else "FIELD_BAD_INPUT", str(exc),
                           "label masks are single-channel 8-bit PNGs of taxonomy ids, named like the photos"
                           ) from None
-    if cfg.batch_rays % cfg.s3im_patch_height and cfg.s3im_weight > 0:
-        raise EngineError("JOB_INVALID", f"field.batch_rays ({cfg.batch_rays}) must be a multiple of "
-                          f"field.s3im_patch_height ({cfg.s3im_patch_height})",
-                          "S3IM lays the batch out as patches of that many rows")
     if labels is not None and not data.has_labels:
         progress.warn("FIELD_NO_LABELS", f"{name}: no label mask in {labels} matches a photo of the set "
                       "(expected <photo>_element.png); training without labels")
     trainer = Trainer(data, cfg, device)
     checkpoint = work / "checkpoint.pt"
-    if checkpoint.is_file():
-        trainer.load_checkpoint(checkpoint)
-        progress.warn("FIELD_RESUMED", f"{name}: resuming training at step {trainer.step} of {cfg.steps}")
-    last: dict[str, float] = {}
-    try:
-        while trainer.step < cfg.steps:
-            progress.check()
-            last = trainer.train_step()
-            if trainer.step % cfg.checkpoint_every == 0 and trainer.step < cfg.steps:
-                trainer.save_checkpoint(checkpoint)
-            progress.update(trainer.step, cfg.steps,
-                            f"{name}: training, PSNR {last['psnr']:.1f} dB, {last['samples_per_ray']:.0f} samples/ray")
-    except CancelledRun:
-        trainer.save_checkpoint(checkpoint)
-        raise
+    last = train(trainer, cfg, checkpoint, progress, name)
     progress.update(0, len(data.eval_views), f"{name}: rendering held-out photos")
     started = time.monotonic()
     evaluation = trainer.evaluate(scale=cfg.eval_scale)
@@ -120,18 +100,7 @@ def train_set(job: Any, photo_set: dict[str, Any], cfg: FieldConfig, progress: S
         raise EngineError("FIELD_DIVERGED", f"{name}: training diverged (the held-out renders are not numbers; "
                           f"{trainer.skipped} of {trainer.step} steps were skipped)",
                           f"rerun the field stage with a lower learning rate, e.g. --field.lr {cfg.lr / 3:g} --force")
-    renders = work / "renders"
-    if renders.exists():
-        shutil.rmtree(renders)
-    renders.mkdir()
-    for row in evaluation["views"]:
-        write_preview(renders / f"{Path(row['view']).stem}.png", row["render"])
-    state = {"spec": asdict(field_spec(cfg)), "n_coarse": cfg.n_coarse, "n_fine": cfg.n_fine,
-             "fields": {"coarse": trainer.coarse.state_dict(),
-                        **({"fine": trainer.fine.state_dict()} if trainer.fine is not trainer.coarse else {})},
-             "occupancy": trainer.occupancy.state_dict() if trainer.occupancy is not None else None,
-             "scene_from_unit": torch.as_tensor(data.scene_from_unit)}
-    torch.save(state, work / "field.pt")
+    save_field(trainer, data, cfg, evaluation, work)
     checkpoint.unlink(missing_ok=True)
     summary = {
         "id": photo_set["id"], "name": name, "device": device, "steps": trainer.step,
@@ -150,6 +119,47 @@ def train_set(job: Any, photo_set: dict[str, Any], cfg: FieldConfig, progress: S
         progress.metric("ssim", round(evaluation["ssim"], 4))
     progress.metric("train_seconds", round(trainer.elapsed, 1), "s")
     return summary
+
+
+def train(trainer: Any, cfg: FieldConfig, checkpoint: Path, progress: StageProgress, name: str) -> dict[str, float]:
+    """Train to ``cfg.steps`` from the checkpoint if there is one, saving one every
+    ``checkpoint_every`` steps and on cancel; the last step's figures."""
+    if checkpoint.is_file():
+        trainer.load_checkpoint(checkpoint)
+        progress.warn("FIELD_RESUMED", f"{name}: resuming training at step {trainer.step} of {cfg.steps}")
+    last: dict[str, float] = {}
+    try:
+        while trainer.step < cfg.steps:
+            progress.check()
+            last = trainer.train_step()
+            if trainer.step % cfg.checkpoint_every == 0 and trainer.step < cfg.steps:
+                trainer.save_checkpoint(checkpoint)
+            progress.update(trainer.step, cfg.steps,
+                            f"{name}: training, PSNR {last['psnr']:.1f} dB, {last['samples_per_ray']:.0f} samples/ray")
+    except CancelledRun:
+        trainer.save_checkpoint(checkpoint)
+        raise
+    return last
+
+
+def save_field(trainer: Any, data: Any, cfg: FieldConfig, evaluation: dict[str, Any], work: Path) -> None:
+    """``field.pt`` (what rebuilds the field) and the held-out renders' previews."""
+    import torch
+
+    from ..field.train import field_spec
+
+    renders = work / "renders"
+    if renders.exists():
+        shutil.rmtree(renders)
+    renders.mkdir()
+    for row in evaluation["views"]:
+        write_preview(renders / f"{Path(row['view']).stem}.png", row["render"])
+    state = {"spec": asdict(field_spec(cfg)), "n_coarse": cfg.n_coarse, "n_fine": cfg.n_fine,
+             "fields": {"coarse": trainer.coarse.state_dict(),
+                        **({"fine": trainer.fine.state_dict()} if trainer.fine is not trainer.coarse else {})},
+             "occupancy": trainer.occupancy.state_dict() if trainer.occupancy is not None else None,
+             "scene_from_unit": torch.as_tensor(data.scene_from_unit)}
+    torch.save(state, work / "field.pt")
 
 
 def write_preview(path: Path, render: dict[str, Any]) -> None:

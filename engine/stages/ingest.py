@@ -175,32 +175,8 @@ def read_photo(path: Path, cfg: IngestConfig) -> tuple[Any, dict[str, Any]]:
     Raises Rejected with one reason when the file cannot be used.
     """
     import numpy as np
-    from PIL import Image, UnidentifiedImageError
 
-    try:
-        data = path.read_bytes()
-    except OSError as exc:
-        raise Rejected("UNREADABLE", f"cannot be read ({exc.strerror})") from None
-    if not data:
-        raise Rejected("EMPTY", "the file is empty (0 bytes)")
-    try:
-        image = Image.open(io.BytesIO(data))
-    except UnidentifiedImageError:
-        raise Rejected("NOT_IMAGE", "not an image: the content is not JPEG, PNG or TIFF") from None
-    except Exception as exc:  # Pillow raises many kinds for broken headers
-        raise Rejected("UNREADABLE", f"the image header is broken ({exc})") from None
-    fmt = SUPPORTED_FORMATS.get(image.format or "")
-    if fmt is None:
-        raise Rejected("NOT_IMAGE", f"{image.format} images are not supported; use JPEG, PNG or TIFF")
-    try:
-        image.load()
-    except OSError as exc:
-        text = str(exc)
-        if "truncated" in text or "broken" in text or "EOF" in text:
-            raise Rejected("TRUNCATED", "the file is truncated (the download or copy was cut short)") from None
-        raise Rejected("UNREADABLE", f"the image data is corrupt ({text})") from None
-    except Exception as exc:
-        raise Rejected("UNREADABLE", f"the image data is corrupt ({exc})") from None
+    data, image, fmt = _open_image(path)
     exif = _exif(image)
     pixels, bit_depth = _decode_pixels(data, image)
     pixels = apply_orientation(pixels, exif["orientation"])
@@ -230,6 +206,38 @@ def read_photo(path: Path, cfg: IngestConfig) -> tuple[Any, dict[str, Any]]:
         "pixel_sha256": pixel_hash,
     }
     return pixels, info
+
+
+def _open_image(path: Path) -> tuple[bytes, Any, str]:
+    """(the file's bytes, the decoded Pillow image, its format name); Rejected with one
+    reason when it cannot be read or decoded."""
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise Rejected("UNREADABLE", f"cannot be read ({exc.strerror})") from None
+    if not data:
+        raise Rejected("EMPTY", "the file is empty (0 bytes)")
+    try:
+        image = Image.open(io.BytesIO(data))
+    except UnidentifiedImageError:
+        raise Rejected("NOT_IMAGE", "not an image: the content is not JPEG, PNG or TIFF") from None
+    except Exception as exc:  # Pillow raises many kinds for broken headers
+        raise Rejected("UNREADABLE", f"the image header is broken ({exc})") from None
+    fmt = SUPPORTED_FORMATS.get(image.format or "")
+    if fmt is None:
+        raise Rejected("NOT_IMAGE", f"{image.format} images are not supported; use JPEG, PNG or TIFF")
+    try:
+        image.load()
+    except OSError as exc:
+        text = str(exc)
+        if "truncated" in text or "broken" in text or "EOF" in text:
+            raise Rejected("TRUNCATED", "the file is truncated (the download or copy was cut short)") from None
+        raise Rejected("UNREADABLE", f"the image data is corrupt ({text})") from None
+    except Exception as exc:
+        raise Rejected("UNREADABLE", f"the image data is corrupt ({exc})") from None
+    return data, image, fmt
 
 
 def _exif(image: Any) -> dict[str, Any]:
