@@ -34,7 +34,7 @@ parser.add_argument("--cache", type=Path, default=ROOT / "demo" / "cache")
 parser.add_argument("--photos", type=int, default=24)
 parser.add_argument("--images", type=Path, help="your own photo folder instead of the rendered sample")
 parser.add_argument("--name", default="", help="the photo set's name (default: bracket, or the folder's name)")
-parser.add_argument("--preset", default="draft", choices=["draft", "standard", "high"])
+parser.add_argument("--preset", default="draft", choices=["draft", "standard", "high"])  # engine/names.py
 parser.add_argument("--device", default="cpu", choices=["cpu", "cuda", "auto"])
 parser.add_argument("--samples", type=int, default=48, help="Cycles samples of the preview render")
 parser.add_argument("--size", default="960x720", help="size of the two renders")
@@ -223,6 +223,7 @@ if args.docs is not None:  # the README's pictures: each step of the run, small
     steps = {
         "photo": sorted(p for p in images.iterdir() if p.suffix.lower() in (".png", ".jpg", ".jpeg"))[:1],
         "ipsa": sorted((job_dir / "ipsa" / set_id / "previews").glob("*.png"))[:1],
+        "depth": sorted((job_dir / "depth" / set_id / "previews").glob("*.png"))[:1],
         "field": sorted((job_dir / "field" / set_id / "renders").glob("*.png"))[:1],
         "mesh": [job_dir / "mesh" / set_id / "preview.png"],
         "preview": [args.out / "preview.png"],
@@ -233,7 +234,8 @@ if args.docs is not None:  # the README's pictures: each step of the run, small
             say(f"docs: no {name} picture found, skipped")
             continue
         image = bpy.data.images.load(str(found[0]))
-        scale = min(1.0, 960 / image.size[0]) if name in ("ipsa", "field", "mesh") else min(1.0, 480 / image.size[0])
+        width = 960 if name in ("ipsa", "depth", "field", "mesh") else 480
+        scale = min(1.0, width / image.size[0])
         image.scale(max(1, int(image.size[0] * scale)), max(1, int(image.size[1] * scale)))
         image.filepath_raw = str((args.docs / f"demo-{name}.png").resolve())
         image.file_format = "PNG"
