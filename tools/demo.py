@@ -219,7 +219,7 @@ timings["render_s"] = time.monotonic() - started
 if args.docs is not None:  # the README's pictures: each step of the run, small
     args.docs.mkdir(parents=True, exist_ok=True)
     job_dir = args.out / "job"
-    set_id = next((job_dir / "mesh").iterdir()).name  # the set's folder name in the job
+    set_id = next(p for p in sorted((job_dir / "mesh").iterdir()) if p.is_dir()).name  # the set's folder
     steps = {
         "photo": sorted(p for p in images.iterdir() if p.suffix.lower() in (".png", ".jpg", ".jpeg"))[:1],
         "ipsa": sorted((job_dir / "ipsa" / set_id / "previews").glob("*.png"))[:1],
