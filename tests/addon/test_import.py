@@ -70,13 +70,13 @@ def pipeline(addon, bracket_photos, tmp_path_factory):
 
     # Cancel in the middle of the field, as a modeler would, then Start resumes the job.
     drain_until(addon, lambda: state.stage == "field" and state.done >= 20 or state.status != "RUNNING",
-                timeout=600, on_drain=record)
+                timeout=420, on_drain=record)
     assert state.status == "RUNNING", describe(state)
     assert bpy.ops.yingzao.cancel() == {"FINISHED"}
     drain_until(addon, lambda: state.status not in ("RUNNING", "CANCELLING"), timeout=60, on_drain=record)
     cancelled = (state.status, state.status_text, addon.importer.current())
     assert bpy.ops.yingzao.start() == {"FINISHED"}
-    drain_until(addon, lambda: state.status != "RUNNING", timeout=600, on_drain=record)
+    drain_until(addon, lambda: state.status != "RUNNING", timeout=420, on_drain=record)
     assert state.status == "FINISHED", describe(state)
     warnings = [m.message for m in addon.engine_client.active_run().messages if type(m).__name__ == "WarningMessage"]
     resumed = [(m.name, m.state) for m in addon.engine_client.active_run().messages if type(m).__name__ == "Stage"]
@@ -87,7 +87,7 @@ def pipeline(addon, bracket_photos, tmp_path_factory):
             "cancelled": cancelled, "resumed": resumed, "warnings": warnings}
 
 
-def test_start_runs_every_stage_and_imports_the_result_in_under_five_minutes(pipeline):
+def test_start_runs_every_stage_and_imports_the_result_in_under_seven_minutes(pipeline):
     state = bpy.context.scene.yingzao
     # cancelled during the field: nothing imported then; Start resumed from the field
     status, text, pending_import = pipeline["cancelled"]
@@ -99,7 +99,7 @@ def test_start_runs_every_stage_and_imports_the_result_in_under_five_minutes(pip
     assert any(text.startswith("bracket: resuming training at step ") for text in pipeline["warnings"])
     stages = pipeline["stages"]  # the resumed run passes the finished stages as skipped, quickly
     assert stages[:4] == STAGES[:4] and stages[-4:] == STAGES[-4:] and set(stages) == set(STAGES)
-    assert pipeline["seconds"] < 900  # was 300 before the depth stage: see issue 16 note
+    assert pipeline["seconds"] < 420  # measured 212 s on the 2-core machine, depth stage included
     assert pipeline["import"] is not None and not pipeline["import"].failed
     assert state.import_status == "IMPORTED"
     manifest = json.loads((pipeline["job"] / "export" / "manifest.json").read_text())
