@@ -18,7 +18,7 @@ from mathutils import Vector
 sys.path.insert(0, str(REPO / "tools"))
 import packages  # noqa: E402
 
-# A field of 150 steps and a coarse extraction: the whole pipeline in about a minute.
+# Small depth maps, a field of 150 steps and a coarse extraction: the whole flow in about 3.5 minutes.
 TINY = ("--field.steps 150 --field.batch-rays 1024 --field.s3im-patch-height 32 --field.levels 3 "
         "--field.finest-resolution 48 --field.eval-every 6 --field.eval-scale 0.25 --field.checkpoint-every 1000 "
         "--mesh.resolution 64 --mesh.depth-scale 0.25 --mesh.max-faces 4000 --texture.texels 150000 "
