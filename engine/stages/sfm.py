@@ -200,7 +200,6 @@ def metric_scale(cfg: SfmConfig, model: Any, pinholes: dict, undistorted: Path, 
     except ValueError as exc:
         raise EngineError("SFM_BAD_SCALE", str(exc), "use an OpenCV name such as DICT_4X4_50") from None
     if cfg.scale_bar_ids:
-        cfg.check()  # the job was checked when it was built; this keeps the stage safe on its own
         ids = parse_scale_bar(cfg.scale_bar_ids)
         estimate = scale.scale_from_bar(observations, projections, ids, cfg.scale_bar_m)
     else:
