@@ -7,8 +7,10 @@ are continuous with the top-left pixel's centre at (0.5, 0.5), so pixel (row i, 
 is the coordinate (j + 0.5, i + 0.5) and ``floor(u)`` is a column index. Depth is the
 camera-frame z, not the distance along the ray.
 
-New code (the depth stage, fusion of its maps) uses this type; issue 15 moves the older
-camera dicts over to it.
+Every stage uses this one type: the field's views, the depth stage's maps, the surface's
+coverage and fusion, the photo labels and the texture bake. A photo with its camera is
+``engine.field.data.View`` (unit frame) or ``engine.extract.bake.Photo`` (the mesh's
+frame); neither repeats the projection.
 """
 
 from dataclasses import dataclass
@@ -27,13 +29,14 @@ class PinholeCamera:
     far: float = float("inf")
 
     @classmethod
-    def from_view(cls, view: Any) -> "PinholeCamera":
-        """The camera of an ``engine.field.data.View`` (unit frame)."""
+    def from_center(cls, intrinsics: np.ndarray, rotation: np.ndarray, center: np.ndarray, width: int, height: int,
+                    near: float = 0.0, far: float = float("inf")) -> "PinholeCamera":
+        """The camera with cam_from_world rotation ``rotation`` [3, 3] whose centre is ``center`` [3]."""
+        rotation = np.asarray(rotation, float)
         pose = np.eye(4)
-        pose[:3, :3] = view.rotation
-        pose[:3, 3] = -np.asarray(view.rotation) @ np.asarray(view.center)
-        height, width = view.image.shape[:2]
-        return cls(np.asarray(view.K, float), pose, int(width), int(height), float(view.near), float(view.far))
+        pose[:3, :3] = rotation
+        pose[:3, 3] = -rotation @ np.asarray(center, float)
+        return cls(np.asarray(intrinsics, float), pose, int(width), int(height), float(near), float(far))
 
     @property
     def R(self) -> np.ndarray:
@@ -68,12 +71,13 @@ class PinholeCamera:
         """World points [N, 3] in the camera frame [N, 3]."""
         return points @ self.R.T + self.t
 
-    def project(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(pixel coordinates [N, 2], z-depth [N]) of world points [N, 3]; points behind the
-        camera get coordinates from a clamped depth, so callers mask with ``z > 0``."""
+    def project(self, points: np.ndarray, min_depth: float = 1e-12) -> tuple[np.ndarray, np.ndarray]:
+        """(pixel coordinates [N, 2], z-depth [N]) of world points [N, 3]. The division
+        uses max(z, ``min_depth``), so points behind the camera get finite coordinates far
+        outside the image; callers mask with ``z > near``."""
         cam = self.to_camera(np.asarray(points, float))
         z = cam[:, 2]
-        safe = np.where(np.abs(z) > 1e-12, z, 1e-12)
+        safe = np.maximum(z, min_depth)
         uv = np.stack([self.K[0, 0] * cam[:, 0] / safe + self.K[0, 2],
                        self.K[1, 1] * cam[:, 1] / safe + self.K[1, 2]], 1)
         return uv, z
@@ -105,22 +109,23 @@ class PinholeCamera:
         rotation = self.R @ other.R.T
         return rotation, self.t - rotation @ other.t
 
-    def as_dict(self) -> dict[str, Any]:
-        """The camera dict older extraction code takes (K, rotation, center, width, height, near, far)."""
-        return {"K": self.K, "rotation": self.R, "center": self.center, "width": self.width,
-                "height": self.height, "near": self.near, "far": self.far}
-
     # ------------------------------------------------------------------ torch
 
-    def project_torch(self, points: "Any") -> tuple["Any", "Any"]:
-        """``project`` for a torch tensor of points [..., 3] (any device); returns (uv [..., 2], z [...])."""
+    def to_camera_torch(self, points: "Any") -> "Any":
+        """``to_camera`` for a torch tensor of points [..., 3] (any device, its dtype)."""
         import torch
 
         r = torch.as_tensor(self.R, dtype=points.dtype, device=points.device)
         t = torch.as_tensor(self.t, dtype=points.dtype, device=points.device)
-        cam = points @ r.T + t
+        return points @ r.T + t
+
+    def project_torch(self, points: "Any", min_depth: float = 1e-12) -> tuple["Any", "Any"]:
+        """``project`` for a torch tensor of points [..., 3] (any device); returns (uv [..., 2], z [...])."""
+        import torch
+
+        cam = self.to_camera_torch(points)
         z = cam[..., 2]
-        safe = torch.where(z.abs() > 1e-12, z, torch.full_like(z, 1e-12))
+        safe = z.clamp(min=min_depth)
         u = float(self.K[0, 0]) * cam[..., 0] / safe + float(self.K[0, 2])
         v = float(self.K[1, 1]) * cam[..., 1] / safe + float(self.K[1, 2])
         return torch.stack([u, v], -1), z

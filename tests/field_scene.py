@@ -3,6 +3,7 @@ pinhole cameras, rendered exactly by ray-sphere intersection (numpy)."""
 
 import numpy as np
 
+from engine.camera import PinholeCamera
 from engine.field.data import PhotoSet, View
 
 
@@ -41,8 +42,9 @@ def sphere_views(count: int = 8, size=(48, 36), radius: float = 0.5, distance: f
                            0.3 + 0.3 * n[..., 0]], -1)
         image = np.where(hit[..., None], colour, np.array([0.9, 0.9, 1.0]))
         element = np.where(hit, np.where(n[..., 2] > 0, 5, 2), 0).astype(np.uint8) if labels else None
-        views.append(View(f"{i:03d}.png", (image.clip(0, 1) * 255).round().astype(np.uint8), k, rotation, center,
-                          near=distance - 1.8, far=distance + 1.8, element=element))
+        camera = PinholeCamera.from_center(k, rotation, center, width, height, distance - 1.8, distance + 1.8)
+        views.append(View(f"{i:03d}.png", (image.clip(0, 1) * 255).round().astype(np.uint8), camera,
+                          element=element))
     return views
 
 

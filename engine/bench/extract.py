@@ -83,11 +83,10 @@ def main(args: Any) -> int:
     from .. import taxonomy
     from ..extract import surface as extraction
     from ..extract.bake import render_textured
-    from ..extract.field_io import load_field
     from ..extract.gltf import read_glb
     from ..extract.package import read_manifest
-    from ..field.data import load_sfm_set
     from ..geometry import align_similarity
+    from ..stages import outputs
     from .ground_truth import read_sample_truth
     from .surface_metrics import MeshDistance, sample_surface, surface_scores
 
@@ -131,8 +130,8 @@ def main(args: Any) -> int:
     rng = np.random.default_rng(0)
 
     # -- the field's box in the ground truth's frame: completeness counts what could be meshed
-    mesh_npz = np.load(job / "mesh" / set_id / "mesh.npz")
-    gt_from_unit = sim.matrix() @ np.asarray(set_entry["export_from_sfm"]) @ mesh_npz["scene_from_unit"]
+    mesh_set = outputs.MeshSet.load(job, set_id)
+    gt_from_unit = sim.matrix() @ np.asarray(set_entry["export_from_sfm"]) @ mesh_set.arrays["scene_from_unit"]
     unit_from_gt = np.linalg.inv(gt_from_unit)
     truth_points = truth.visible_points(stride=2)
     in_box = (np.abs(truth_points @ unit_from_gt[:3, :3].T + unit_from_gt[:3, 3]) <= 1.0).all(1)
@@ -152,10 +151,11 @@ def main(args: Any) -> int:
 
     config = manifest["config"]["mesh"]
     cfg = MeshConfig(**{k: v for k, v in config.items() if k in MeshConfig.__dataclass_fields__})
-    saved = load_field(job / "field" / set_id / "field.pt")
-    data = load_sfm_set(job / "sfm" / set_id, eval_every=manifest["config"]["field"]["eval_every"])
+    field = outputs.FieldSet.load(job, set_id)
+    saved = field.field()
+    data = outputs.SfmSet.load(job, set_id).photo_set(field.held_out)
     views = [data.views[i] for i in data.train_views]
-    mesh_json = json.loads((job / "mesh" / set_id / "mesh.json").read_text(encoding="utf-8"))
+    mesh_json = mesh_set.summary
     shipped = mesh_json.get("method", cfg.method)
     surfaces = [{"method": shipped, "shipped": True, "seconds": round(sum(mesh_json["seconds"].get(k, 0.0) for k in
                                                                           ("region", "depths", "density", "fusion",
@@ -205,16 +205,13 @@ def main(args: Any) -> int:
               "regions": matches}
 
     # -- texture from the held-out cameras
-    field_summary = json.loads((job / "field" / set_id / "field.json").read_text(encoding="utf-8"))
-    ingest = json.loads((job / "ingest" / "ingest.json").read_text(encoding="utf-8"))
-    source = {Path(p["file"]).name: p["source_name"] for s in ingest["sets"] for p in s["photos"] if p.get("file")}
+    source = outputs.IngestOutputs.load(job).source_names(set_id)
     views = []
-    for row in field_summary["eval"]["views"]:
+    for row in field.summary["eval"]["views"]:
         name = source.get(row["view"], row["view"])
         camera = truth.cameras[name]
         photo = cv2.cvtColor(cv2.imread(str(scene / "images" / name)), cv2.COLOR_BGR2RGB).astype(np.float32) / 255
-        image, covered = render_textured(elements + damages, camera.K, camera.cam_from_world, camera.width,
-                                         camera.height)
+        image, covered = render_textured(elements + damages, camera)
         mask = covered & (truth.depth(name) > 0)
         filled = np.where(mask[..., None], image, photo)
         mse = float(((filled - photo) ** 2)[mask].mean())

@@ -54,7 +54,7 @@ def probe(data: Any, count: int, seed: int = 0) -> tuple[Any, np.ndarray]:
     """Fixed held-out pixels: (rays, true colours [N, 3] in 0-1)."""
     import torch
 
-    from ..field.data import pixel_rays
+    from ..field.data import camera_rays
     from ..field.render import Rays
 
     rng = np.random.default_rng(seed)
@@ -65,7 +65,7 @@ def probe(data: Any, count: int, seed: int = 0) -> tuple[Any, np.ndarray]:
         width, height = view.size
         flat = rng.choice(width * height, per_view, replace=False)
         u, v = flat % width, flat // width
-        parts.append(pixel_rays(view, u.astype(float), v.astype(float)))
+        parts.append(camera_rays(view.camera, u.astype(float), v.astype(float)))
         colours.append(view.image[v, u] / 255.0)
     rays = Rays(*(torch.cat([getattr(p, k) for p in parts]) for k in ("origins", "directions", "near", "far")))
     return rays, np.concatenate(colours)

@@ -5,22 +5,10 @@ from pathlib import Path
 
 import numpy as np
 
-
-@dataclass(frozen=True)
-class GroundTruthCamera:
-    name: str  # the image file name
-    K: np.ndarray  # [3, 3] pixels, COLMAP's convention (top-left pixel centre at 0.5, 0.5)
-    cam_from_world: np.ndarray  # [4, 4], metres
-    width: int
-    height: int
-
-    @property
-    def center(self) -> np.ndarray:
-        r, t = self.cam_from_world[:3, :3], self.cam_from_world[:3, 3]
-        return -r.T @ t
+from ..camera import PinholeCamera
 
 
-def read_strecha_camera(path: Path) -> GroundTruthCamera:
+def read_strecha_camera(path: Path) -> PinholeCamera:
     """One ``<image>.camera`` file: K, distortion (zeros), R (world_from_camera), C, size.
 
     A world point X projects as x ~ K R^T (X - C); K uses the pixel-centre-at-0
@@ -36,15 +24,14 @@ def read_strecha_camera(path: Path) -> GroundTruthCamera:
     cam_from_world = np.eye(4)
     cam_from_world[:3, :3] = world_from_camera.T
     cam_from_world[:3, 3] = -world_from_camera.T @ center
-    return GroundTruthCamera(path.name.removesuffix(".camera"), k, cam_from_world, width, height)
+    return PinholeCamera(k, cam_from_world, width, height)
 
 
-def read_strecha_scene(scene: Path) -> dict[str, GroundTruthCamera]:
+def read_strecha_scene(scene: Path) -> dict[str, PinholeCamera]:
     """{image name: camera} for a folder with ``images/`` and ``gt_cameras/``."""
     cameras = {}
     for path in sorted((scene / "gt_cameras").glob("*.camera")):
-        camera = read_strecha_camera(path)
-        cameras[camera.name] = camera
+        cameras[path.name.removesuffix(".camera")] = read_strecha_camera(path)
     if not cameras:
         raise FileNotFoundError(f"no ground-truth cameras (*.camera) in {scene / 'gt_cameras'}")
     return cameras
@@ -54,7 +41,7 @@ def read_strecha_scene(scene: Path) -> dict[str, GroundTruthCamera]:
 class SampleTruth:
     """A sample scene's ground truth (``gt/`` of tools/samples.py), metres."""
 
-    cameras: dict[str, GroundTruthCamera]
+    cameras: dict[str, PinholeCamera]  # by image name, metres
     vertices: np.ndarray  # [V, 3]
     faces: np.ndarray  # [F, 3]
     element: np.ndarray  # [F] taxonomy ids
@@ -75,12 +62,7 @@ class SampleTruth:
             v, u = np.mgrid[0:depth.shape[0]:stride, 0:depth.shape[1]:stride]
             z = depth[v, u]
             hit = z > 0
-            k = camera.K
-            x = (u[hit] + 0.5 - k[0, 2]) / k[0, 0] * z[hit]
-            y = (v[hit] + 0.5 - k[1, 2]) / k[1, 1] * z[hit]
-            cam = np.stack([x, y, z[hit]], 1)
-            r, t = camera.cam_from_world[:3, :3], camera.cam_from_world[:3, 3]
-            parts.append((cam - t) @ r)
+            parts.append(camera.unproject(np.stack([u[hit] + 0.5, v[hit] + 0.5], 1), z[hit]))
         return np.concatenate(parts)
 
 
@@ -96,9 +78,8 @@ def read_sample_truth(scene: Path) -> SampleTruth:
     data = json.loads((folder / "cameras.json").read_text(encoding="utf-8"))
     cameras = {}
     for entry in data["images"]:
-        cameras[entry["name"]] = GroundTruthCamera(entry["name"], np.array(entry["K"], float),
-                                                   np.array(entry["cam_from_world"], float),
-                                                   int(entry["width"]), int(entry["height"]))
+        cameras[entry["name"]] = PinholeCamera(np.array(entry["K"], float), np.array(entry["cam_from_world"], float),
+                                               int(entry["width"]), int(entry["height"]))
     raw = (folder / "mesh.ply").read_bytes()
     end = raw.index(b"end_header\n") + len(b"end_header\n")
     header = raw[:end].decode("ascii").splitlines()

@@ -21,9 +21,11 @@ from .field import REPO
 def main(args: Any) -> int:
     import cv2
 
+    from ..camera import PinholeCamera
     from ..extract.bake import render_textured
     from ..extract.gltf import read_glb
     from ..extract.package import read_manifest
+    from ..stages import outputs
 
     job = Path(args.job).resolve()
     manifest = read_manifest(job / "export")
@@ -38,18 +40,17 @@ def main(args: Any) -> int:
             texture = cv2.cvtColor(cv2.imread(str(job / "export" / entry["textures"]["color"])), cv2.COLOR_BGR2RGB)
             objects.append({"vertices": glb["vertices"], "faces": glb["faces"], "uvs": glb["uvs"],
                             "texture": texture})
-        cameras_file = json.loads((job / "sfm" / set_id / "cameras.json").read_text(encoding="utf-8"))
-        registered = [e for e in cameras_file["images"] if e.get("registered")]
+        registered = outputs.SfmSet.load(job, set_id).registered
         in_package = [c for c in manifest["cameras"] if c["set"] == set_id]
         by_name = dict(zip([e["name"] for e in registered], in_package))
-        field_summary = json.loads((job / "field" / set_id / "field.json").read_text(encoding="utf-8"))
-        for view in field_summary["eval"]["views"]:
+        for view in outputs.FieldSet.load(job, set_id).summary["eval"]["views"]:
             entry = next(e for e in registered if e["name"] == view["view"])
             camera = by_name[entry["name"]]
             photo = cv2.cvtColor(cv2.imread(str(job / "sfm" / set_id / entry["file"])), cv2.COLOR_BGR2RGB)
             photo = photo.astype(np.float32) / 255.0
-            image, covered = render_textured(objects, np.asarray(camera["K"]), np.asarray(camera["cam_from_world"]),
-                                             camera["width"], camera["height"])
+            image, covered = render_textured(objects, PinholeCamera(
+                np.asarray(camera["K"], float), np.asarray(camera["cam_from_world"], float), camera["width"],
+                camera["height"]))
             filled = np.where(covered[..., None], image, photo)
             mse = float(((filled - photo) ** 2)[covered].mean()) if covered.any() else float("nan")
             rows.append({"set": set_id, "view": camera["name"], "coverage": float(covered.mean()),

@@ -20,13 +20,14 @@ from typing import Any
 
 import numpy as np
 
+from ..camera import PinholeCamera
 from ..geometry import align_similarity, camera_center, rotation_angle_deg
-from .ground_truth import GroundTruthCamera, read_strecha_scene
+from .ground_truth import read_strecha_scene
 
 REPO = Path(__file__).resolve().parents[2]
 
 
-def evaluate(poses: dict[str, np.ndarray], gt: dict[str, GroundTruthCamera]) -> dict[str, Any]:
+def evaluate(poses: dict[str, np.ndarray], gt: dict[str, PinholeCamera]) -> dict[str, Any]:
     """Accuracy of estimated cam_from_world poses {gt image name: 4x4} against the ground truth."""
     names = sorted(n for n in poses if n in gt)
     result: dict[str, Any] = {"registered": len(names), "total": len(gt)}
@@ -52,13 +53,14 @@ def run_yingzao(scene: Path, preset: str, work: Path) -> dict[str, Any]:
     wall = time.monotonic() - started
     if done.returncode != 0:
         raise RuntimeError(f"the engine failed on {scene}:\n{done.stdout[-2000:]}\n{done.stderr[-2000:]}")
-    ingest = json.loads((job / "ingest" / "ingest.json").read_text())
-    (photo_set,) = ingest["sets"]
-    source_of = {Path(p["file"]).name: p["source_name"] for p in photo_set["photos"]}
-    set_dir = job / "sfm" / photo_set["id"]
-    cameras = json.loads((set_dir / "cameras.json").read_text())
-    quality = json.loads((set_dir / "sfm.json").read_text())
-    poses = {source_of[c["name"]]: np.array(c["cam_from_world"]) for c in cameras["images"] if c["registered"]}
+    from ..stages import outputs
+
+    ingest = outputs.IngestOutputs.load(job)
+    (photo_set,) = ingest.sets
+    source_of = ingest.source_names(photo_set["id"])
+    (quality,) = outputs.sfm_sets(job)
+    poses = {source_of[c["name"]]: np.array(c["cam_from_world"])
+             for c in outputs.SfmSet.load(job, photo_set["id"]).registered}
     ingest_seconds = json.loads((job / "ingest" / "record.json").read_text())["seconds"]
     seconds = {"ingest": ingest_seconds, **quality["seconds"], "total": wall}
     return {"poses": poses, "reprojection_error_px": quality["mean_reprojection_error_px"],

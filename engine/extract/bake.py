@@ -11,12 +11,16 @@ the empty background.
 """
 
 from dataclasses import dataclass
-from typing import Any, Optional
+from typing import TYPE_CHECKING, Any, Optional
 
 import numpy as np
 
+from ..camera import PinholeCamera
 from .raster import rasterize
 from .surface import face_normals
+
+if TYPE_CHECKING:  # a photo with its camera in the mesh's (unit) frame
+    from ..field.data import View
 
 
 @dataclass
@@ -26,25 +30,6 @@ class Atlas:
     uvs: np.ndarray  # [V', 2] glTF convention: (0, 0) is the image's top-left corner
     source: np.ndarray  # [V'] the input vertex each atlas vertex came from
     size: int  # the texture is size x size texels
-
-
-@dataclass
-class Camera:
-    """A photo and its pinhole camera in the frame of the mesh."""
-
-    image: np.ndarray  # [H, W, 3] uint8 RGB
-    K: np.ndarray
-    rotation: np.ndarray  # cam_from_frame
-    center: np.ndarray
-    near: float
-
-    def project(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(pixel coordinates [N, 2] in COLMAP's convention, z-depth [N])."""
-        cam = (points - self.center) @ self.rotation.T
-        z = cam[:, 2]
-        safe = np.where(np.abs(z) < 1e-9, 1e-9, z)
-        uv = cam[:, :2] / safe[:, None] * [self.K[0, 0], self.K[1, 1]] + self.K[:2, 2]
-        return uv, z
 
 
 def texture_side(area: float, texels_per_unit: float, minimum: int, maximum: int, fill: float = 0.7) -> int:
@@ -95,16 +80,16 @@ def atlas_texels(atlas: Atlas) -> Texels:
     return Texels(rows, cols, face, points, normals)
 
 
-def depth_maps(cameras: list[Camera], vertices: np.ndarray, faces: np.ndarray) -> list[np.ndarray]:
-    """The mesh's z-depth seen by each camera, 3 x 3 minimum-filtered (inf: nothing)."""
+def depth_maps(photos: "list[View]", vertices: np.ndarray, faces: np.ndarray) -> list[np.ndarray]:
+    """The mesh's z-depth seen by each photo's camera, 3 x 3 minimum-filtered (inf: nothing)."""
     import cv2
 
     maps = []
-    for camera in cameras:
-        uv, z = camera.project(vertices)
-        in_front = (z[faces] > camera.near * 0.5).all(1)
+    for photo in photos:
+        uv, z = photo.camera.project(vertices)
+        in_front = (z[faces] > photo.camera.near * 0.5).all(1)
         chosen = faces[in_front]
-        h, w = camera.image.shape[:2]
+        h, w = photo.image.shape[:2]
         raster = rasterize(uv[chosen], w, h, depth=z[chosen])
         depth = np.where(np.isfinite(raster.depth), raster.depth, 1e30).astype(np.float32)
         maps.append(cv2.erode(depth, np.ones((3, 3), np.uint8)))
@@ -126,12 +111,13 @@ def _sample(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
     return ((top * (1 - fy) + bottom * fy) / 255.0).astype(np.float32)
 
 
-def observations(cameras: list[Camera], depths: list[np.ndarray], points: np.ndarray, normals: np.ndarray,
+def observations(photos: "list[View]", depths: list[np.ndarray], points: np.ndarray, normals: np.ndarray,
                  tolerance: float, min_cos: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
-    """(weights [C, N] (0: that camera does not see the point), colours [C, N, 3])."""
-    weights = np.zeros((len(cameras), len(points)), np.float32)
-    colours = np.zeros((len(cameras), len(points), 3), np.float32)
-    for i, (camera, depth) in enumerate(zip(cameras, depths)):
+    """(weights [C, N] (0: that photo does not see the point), colours [C, N, 3])."""
+    weights = np.zeros((len(photos), len(points)), np.float32)
+    colours = np.zeros((len(photos), len(points), 3), np.float32)
+    for i, (photo, depth) in enumerate(zip(photos, depths)):
+        camera = photo.camera
         uv, z = camera.project(points)
         h, w = depth.shape
         inside = (uv[:, 0] >= 0.5) & (uv[:, 0] < w - 0.5) & (uv[:, 1] >= 0.5) & (uv[:, 1] < h - 0.5) & (z > 0)
@@ -147,7 +133,7 @@ def observations(cameras: list[Camera], depths: list[np.ndarray], points: np.nda
         visible = z[index] <= depth[row, col] + slack
         index = index[visible]
         weights[i, index] = (cos[index] ** 2 / np.maximum(distance[index], 1e-9) ** 2).astype(np.float32)
-        colours[i, index] = _sample(camera.image, uv[index])
+        colours[i, index] = _sample(photo.image, uv[index])
     return weights, colours
 
 
@@ -164,12 +150,12 @@ def blend(weights: np.ndarray, colours: np.ndarray, gains: np.ndarray, top_views
     return np.clip(mixed, 0.0, 1.0)
 
 
-def exposure_gains(cameras: list[Camera], depths: list[np.ndarray], points: np.ndarray, normals: np.ndarray,
+def exposure_gains(photos: "list[View]", depths: list[np.ndarray], points: np.ndarray, normals: np.ndarray,
                    tolerance: float, rounds: int = 3) -> np.ndarray:
     """Per-photo RGB gains [C, 3] that make the photos agree where they see the same
     surface: each photo's median ratio to the consensus colour, geometric mean 1."""
-    weights, colours = observations(cameras, depths, points, normals, tolerance)
-    gains = np.ones((len(cameras), 3), np.float32)
+    weights, colours = observations(photos, depths, points, normals, tolerance)
+    gains = np.ones((len(photos), 3), np.float32)
     seen_by = (weights > 0).sum(0)
     shared = seen_by >= 2
     if shared.sum() < 50:
@@ -177,7 +163,7 @@ def exposure_gains(cameras: list[Camera], depths: list[np.ndarray], points: np.n
     w, c = weights[:, shared], colours[:, shared]
     for _ in range(rounds):
         consensus = (w[..., None] * c * gains[:, None]).sum(0) / w.sum(0)[:, None]
-        for i in range(len(cameras)):
+        for i in range(len(photos)):
             mine = (w[i] > 0) & (consensus.mean(1) > 0.05) & (c[i].mean(1) > 0.02)
             if mine.sum() >= 30:
                 gains[i] = np.median(consensus[mine] / np.maximum(c[i][mine], 1e-3), axis=0)
@@ -210,7 +196,7 @@ class Baked:
     texels: Texels
 
 
-def bake(atlas: Atlas, cameras: list[Camera], depths: list[np.ndarray], gains: np.ndarray, *, tolerance: float,
+def bake(atlas: Atlas, photos: "list[View]", depths: list[np.ndarray], gains: np.ndarray, *, tolerance: float,
          top_views: int, fallback=None, padding: int = 4, chunk: int = 200_000) -> Baked:
     """The colour texture of ``atlas``. ``fallback(points, normals) -> [N, 3]`` colours
     the texels no photo sees (the field's colour); without it they take the mean."""
@@ -218,7 +204,7 @@ def bake(atlas: Atlas, cameras: list[Camera], depths: list[np.ndarray], gains: n
     colour = np.full((len(texels.face), 3), np.nan, np.float32)
     for start in range(0, len(texels.face), chunk):
         part = slice(start, start + chunk)
-        weights, colours = observations(cameras, depths, texels.points[part], texels.normals[part], tolerance)
+        weights, colours = observations(photos, depths, texels.points[part], texels.normals[part], tolerance)
         colour[part] = blend(weights, colours, gains, top_views)
     missing = np.isnan(colour[:, 0])
     seen = float(1.0 - missing.mean()) if len(missing) else 0.0
@@ -250,8 +236,7 @@ def label_map(atlas: Atlas, texels: Texels, face_colour: np.ndarray, padding: in
     return np.clip(image, 0, 255).astype(np.uint8)
 
 
-def render_textured(objects: list[dict[str, Any]], intrinsics: np.ndarray, cam_from_world: np.ndarray, width: int,
-                    height: int) -> tuple[np.ndarray, np.ndarray]:
+def render_textured(objects: list[dict[str, Any]], camera: PinholeCamera) -> tuple[np.ndarray, np.ndarray]:
     """(RGB [H, W, 3] in [0, 1], covered [H, W]): textured meshes (dicts with vertices,
     faces, uvs and an RGB uint8 texture) seen by a pinhole camera; nearest surface wins."""
     vertices = np.concatenate([o["vertices"] for o in objects])
@@ -259,10 +244,8 @@ def render_textured(objects: list[dict[str, Any]], intrinsics: np.ndarray, cam_f
     faces = np.concatenate([o["faces"] + offsets[i] for i, o in enumerate(objects)])
     owner = np.concatenate([np.full(len(o["faces"]), i) for i, o in enumerate(objects)])
     uvs = np.concatenate([o["uvs"] for o in objects])
-    cam = vertices @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
-    z = cam[:, 2]
-    pixel = cam[:, :2] / np.where(np.abs(z) < 1e-9, 1e-9, z)[:, None] * [intrinsics[0, 0], intrinsics[1, 1]] \
-        + intrinsics[:2, 2]
+    width, height = camera.size
+    pixel, z = camera.project(vertices)
     front = (z[faces] > 1e-3).all(1)
     chosen = np.flatnonzero(front)
     raster = rasterize(pixel[faces[chosen]], width, height, depth=z[faces[chosen]])

@@ -56,7 +56,7 @@ def build_surface(method: str, saved: SavedField, views: list, measured: list[ex
         seconds[key] = round(now - clock[0], 2)
         clock[0] = now
 
-    cameras = [v.camera_dict() for v in views]
+    cameras = [v.camera for v in views]
     if method == "mvs":
         region = extraction.points_region(extraction.measured_points(measured), cameras, cfg.resolution,
                                           cfg.min_views)

@@ -10,6 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..camera import PinholeCamera
 from .field_io import SavedField
 
 
@@ -38,7 +39,7 @@ def face_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-20)
 
 
-def coverage(cameras: list[dict], resolution: int, margin_cells: float = 1.0) -> np.ndarray:
+def coverage(cameras: list[PinholeCamera], resolution: int, margin_cells: float = 1.0) -> np.ndarray:
     """How many cameras see each cell centre of a ``resolution``^3 grid over [-1, 1]^3
     (inside the image and the camera's near/far range): uint8 [R, R, R], indexed x, y, z."""
     axis = (np.arange(resolution) + 0.5) * (2.0 / resolution) - 1.0
@@ -46,15 +47,11 @@ def coverage(cameras: list[dict], resolution: int, margin_cells: float = 1.0) ->
     margin = margin_cells * 2.0 / resolution
     count = np.zeros(len(centres), np.uint8)
     for camera in cameras:
-        k = np.asarray(camera["K"], float)
-        cam = (centres - np.asarray(camera["center"])) @ np.asarray(camera["rotation"]).T
-        z = cam[:, 2]
-        depth = np.maximum(z, 1e-6)
-        u = k[0, 0] * cam[:, 0] / depth + k[0, 2]
-        v = k[1, 1] * cam[:, 1] / depth + k[1, 2]
-        pad = margin * k[0, 0] / depth
-        seen = ((u > -pad) & (u < camera["width"] + pad) & (v > -pad) & (v < camera["height"] + pad)
-                & (z > camera["near"] - margin) & (z < camera["far"] + margin))
+        uv, z = camera.project(centres, min_depth=1e-6)
+        u, v = uv[:, 0], uv[:, 1]
+        pad = margin * camera.K[0, 0] / np.maximum(z, 1e-6)
+        seen = ((u > -pad) & (u < camera.width + pad) & (v > -pad) & (v < camera.height + pad)
+                & (z > camera.near - margin) & (z < camera.far + margin))
         count += seen.astype(np.uint8)
     return count.reshape((resolution,) * 3)
 
@@ -84,7 +81,7 @@ class Region:
         return np.concatenate([np.full((len(yz), 1), axes[0][i]), yz], 1)
 
 
-def mesh_region(saved: SavedField, cameras: list[dict], resolution: int, min_views: int) -> Region:
+def mesh_region(saved: SavedField, cameras: list[PinholeCamera], resolution: int, min_views: int) -> Region:
     coarse_res = saved.occupancy.resolution if saved.occupancy is not None else 64
     occupied = (saved.occupancy.mask.cpu().numpy() if saved.occupancy is not None
                 else np.ones((coarse_res,) * 3, bool))
@@ -133,7 +130,7 @@ class DepthView:
     """A rendered depth map: the camera (unit frame, at the map's size) and z-depths
     (inf where the ray ends on nothing)."""
 
-    camera: dict
+    camera: PinholeCamera
     depth: np.ndarray  # [H, W] float32 z-depth in unit lengths
 
 
@@ -141,19 +138,18 @@ def render_depths(saved: SavedField, views: list, scale: float, min_opacity: flo
                   progress=None) -> list[DepthView]:
     """The field's median depth seen from each of ``views`` (engine.field.data.View) at
     ``scale`` of their size; rays with less than ``min_opacity`` end on nothing."""
-    from ..field.data import pixel_rays, scaled_camera
+    from ..field.data import camera_rays, scaled_size
 
     out = []
     for n, view in enumerate(views):
-        k, (w, h) = scaled_camera(view, scale)
+        w, h = scaled_size(view, scale)
+        camera = view.camera.scaled(w, h)
         v, u = np.mgrid[0:h, 0:w]
         u, v = u.ravel().astype(float), v.ravel().astype(float)
-        rays = pixel_rays(view, u, v, k)
-        t, opacity = saved.depth(rays)
-        length = np.sqrt(((u + 0.5 - k[0, 2]) / k[0, 0]) ** 2 + ((v + 0.5 - k[1, 2]) / k[1, 1]) ** 2 + 1.0)
+        t, opacity = saved.depth(camera_rays(camera, u, v))
+        length = np.linalg.norm(camera.pixel_directions(np.stack([u + 0.5, v + 0.5], 1)), axis=1)
         z = (t / length).astype(np.float32)
         z[opacity < min_opacity] = np.inf
-        camera = dict(view.camera_dict(), K=k, width=w, height=h)
         out.append(DepthView(camera, z.reshape(h, w)))
         if progress is not None:
             progress(n + 1, len(views))
@@ -174,7 +170,6 @@ def fuse_depths(depths: list[DepthView], region: Region, truncation: float,
 
     cams = []
     for view in depths:
-        c = view.camera
         depth = view.depth.copy()
         # a pixel whose ray ends on nothing next to one that hits: the voxels behind it may
         # still be solid (the pixel is coarser than the lattice at the silhouette), so it
@@ -182,9 +177,7 @@ def fuse_depths(depths: list[DepthView], region: Region, truncation: float,
         empty = ~np.isfinite(depth)
         near_hit = cv2.dilate((~empty).astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
         depth[empty & near_hit] = np.nan
-        cams.append((torch.as_tensor(np.asarray(c["rotation"]), dtype=torch.float32),
-                     torch.as_tensor(np.asarray(c["center"]), dtype=torch.float32),
-                     np.asarray(c["K"], float), c, torch.from_numpy(depth)))
+        cams.append((view.camera, torch.from_numpy(depth)))
     # only the lattice points inside the region, slab by slab
     lattice = []
     for i in range(nx):
@@ -198,13 +191,10 @@ def fuse_depths(depths: list[DepthView], region: Region, truncation: float,
         ijk = np.stack(np.unravel_index(flat[first:first + chunk], region.counts), 1)
         x = torch.from_numpy((region.origin + ijk * region.spacing).astype(np.float32))
         part_total, part_seen = total[first:first + chunk], seen[first:first + chunk]
-        for rotation, center, k, c, depth in cams:
-            cam = (x - center) @ rotation.T
-            z = cam[:, 2]
-            safe = z.clamp(min=1e-6)
-            u = torch.floor(float(k[0, 0]) * cam[:, 0] / safe + float(k[0, 2])).long()
-            v = torch.floor(float(k[1, 1]) * cam[:, 1] / safe + float(k[1, 2])).long()
-            valid = (z > c["near"]) & (u >= 0) & (u < c["width"]) & (v >= 0) & (v < c["height"])
+        for camera, depth in cams:
+            uv, z = camera.project_torch(x, min_depth=1e-6)
+            u, v = torch.floor(uv[:, 0]).long(), torch.floor(uv[:, 1]).long()
+            valid = (z > camera.near) & (u >= 0) & (u < camera.width) & (v >= 0) & (v < camera.height)
             index = valid.nonzero().squeeze(1)
             sdf = depth[v[index], u[index]] - z[index]
             keep = sdf > -truncation  # NaN (unknown) compares False: no update
@@ -273,15 +263,10 @@ def _support(surface: Surface, depths: list[DepthView], tolerance: float) -> tup
     support = np.zeros(len(centroids), np.int32)
     through = np.zeros(len(centroids), np.int32)
     for view in depths:
-        c = view.camera
-        k = np.asarray(c["K"], float)
-        cam = (centroids - np.asarray(c["center"])) @ np.asarray(c["rotation"]).T
-        z = cam[:, 2]
-        safe = np.maximum(z, 1e-9)
-        u = np.floor(k[0, 0] * cam[:, 0] / safe + k[0, 2]).astype(np.int64)
-        v = np.floor(k[1, 1] * cam[:, 1] / safe + k[1, 2]).astype(np.int64)
+        uv, z = view.camera.project(centroids, min_depth=1e-9)
+        u, v = np.floor(uv[:, 0]).astype(np.int64), np.floor(uv[:, 1]).astype(np.int64)
         h, w = view.depth.shape
-        ok = (z > c["near"]) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        ok = (z > view.camera.near) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
         d = np.full(len(z), np.nan)
         d[ok] = view.depth[v[ok], u[ok]]
         with np.errstate(invalid="ignore"):
@@ -401,7 +386,7 @@ def default_level(finest_resolution: int) -> float:
     return -math.log(0.5) / cell
 
 
-def points_region(points: np.ndarray, cameras: list[dict], resolution: int, min_views: int,
+def points_region(points: np.ndarray, cameras: list[PinholeCamera], resolution: int, min_views: int,
                   coarse_res: int = 64, min_points: int = 4) -> Region:
     """The region to mesh from measured surface points [N, 3] (the depth stage's maps,
     unit box): coarse cells holding at least ``min_points`` of them and seen by
@@ -422,16 +407,10 @@ def points_region(points: np.ndarray, cameras: list[dict], resolution: int, min_
 def measured_points(depths: list[DepthView], per_view: int = 200_000, seed: int = 0) -> np.ndarray:
     """Points [N, 3] (unit box) behind the finite pixels of the depth maps, at most
     ``per_view`` a map."""
-    from ..camera import PinholeCamera
-
     rng = np.random.default_rng(seed)
     out = []
     for view in depths:
-        c = view.camera
-        pose = np.eye(4)
-        pose[:3, :3] = c["rotation"]
-        pose[:3, 3] = -np.asarray(c["rotation"]) @ np.asarray(c["center"])
-        camera = PinholeCamera(np.asarray(c["K"], float), pose, c["width"], c["height"])
+        camera = view.camera
         flat = view.depth.reshape(-1)
         valid = np.flatnonzero(np.isfinite(flat))
         if len(valid) > per_view:

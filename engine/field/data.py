@@ -9,6 +9,7 @@ from typing import Optional
 import numpy as np
 import torch
 
+from ..camera import PinholeCamera
 from .render import Rays
 
 IGNORE = 255  # label value of pixels without a label
@@ -16,13 +17,12 @@ IGNORE = 255  # label value of pixels without a label
 
 @dataclass
 class View:
+    """A photo of the set and its camera in the unit frame (at the photo's size; near and
+    far are the z-depth range of its content in unit-frame lengths)."""
+
     name: str
     image: np.ndarray  # [H, W, 3] uint8
-    K: np.ndarray  # [3, 3] pinhole intrinsics of ``image``
-    rotation: np.ndarray  # [3, 3] cam_from_unit rotation (OpenCV axes: x right, y down, z forward)
-    center: np.ndarray  # [3] camera centre in the unit frame
-    near: float  # z-depth range in unit-frame lengths
-    far: float
+    camera: PinholeCamera
     element: Optional[np.ndarray] = None  # [H, W] uint8 taxonomy ids, IGNORE where unknown
     damage: Optional[np.ndarray] = None
 
@@ -30,34 +30,23 @@ class View:
     def size(self) -> tuple[int, int]:
         return self.image.shape[1], self.image.shape[0]
 
-    def camera_dict(self) -> dict:
-        width, height = self.size
-        return {"K": self.K, "rotation": self.rotation, "center": self.center, "width": width, "height": height,
-                "near": self.near, "far": self.far}
 
-
-def pixel_rays(view: View, u: np.ndarray, v: np.ndarray, intrinsics: Optional[np.ndarray] = None) -> Rays:
-    """Rays through pixel centres (u + 0.5, v + 0.5) of ``view`` (or of ``intrinsics`` instead of its K)."""
-    k = view.K if intrinsics is None else intrinsics
-    cam = np.stack([(u + 0.5 - k[0, 2]) / k[0, 0], (v + 0.5 - k[1, 2]) / k[1, 1], np.ones_like(u, float)], -1)
-    length = np.linalg.norm(cam, axis=-1)
-    directions = (cam / length[:, None]) @ view.rotation  # R^T d for row vectors
-    origins = np.broadcast_to(view.center, directions.shape)
+def camera_rays(camera: PinholeCamera, u: np.ndarray, v: np.ndarray) -> Rays:
+    """Rays through pixel centres (u + 0.5, v + 0.5) of ``camera``, with its near/far
+    z-depths turned into distances along each ray."""
+    uv = np.stack([u + 0.5, v + 0.5], 1)
+    origins, directions = camera.rays(uv)
     # near/far are z-depths; along a unit direction the distance is z * |(x, y, 1)|.
-    return Rays(torch.as_tensor(np.ascontiguousarray(origins), dtype=torch.float32),
-                torch.as_tensor(directions, dtype=torch.float32),
-                torch.as_tensor(view.near * length, dtype=torch.float32),
-                torch.as_tensor(view.far * length, dtype=torch.float32))
+    length = np.linalg.norm(camera.pixel_directions(uv), axis=1)
+    return Rays(torch.as_tensor(origins, dtype=torch.float32), torch.as_tensor(directions, dtype=torch.float32),
+                torch.as_tensor(camera.near * length, dtype=torch.float32),
+                torch.as_tensor(camera.far * length, dtype=torch.float32))
 
 
-def scaled_camera(view: View, scale: float) -> tuple[np.ndarray, tuple[int, int]]:
-    """(intrinsics, (width, height)) of ``view``'s camera for an image ``scale`` times its size."""
+def scaled_size(view: View, scale: float) -> tuple[int, int]:
+    """(width, height) of ``view``'s photo at ``scale`` times its size."""
     width, height = view.size
-    w, h = max(1, int(round(width * scale))), max(1, int(round(height * scale)))
-    k = view.K.copy()
-    k[0] *= w / width
-    k[1] *= h / height
-    return k, (w, h)
+    return max(1, int(round(width * scale))), max(1, int(round(height * scale)))
 
 
 @dataclass
@@ -122,7 +111,7 @@ class PhotoSet:
             view = self.views[self.train_views[slot]]
             pick = local[rows.numpy()]
             width = view.image.shape[1]
-            rays = pixel_rays(view, (pick % width).astype(float), (pick // width).astype(float))
+            rays = camera_rays(view.camera, (pick % width).astype(float), (pick // width).astype(float))
             origins[rows], directions[rows], near[rows], far[rows] = (rays.origins, rays.directions, rays.near,
                                                                       rays.far)
         rgb = self._pixels[flat].float() / 255.0
@@ -134,9 +123,9 @@ class PhotoSet:
         """(rays of every pixel, (width, height), the photo) of view ``index`` at ``scale`` of its size."""
         view = self.views[index]
         width, height = view.size
-        k, (w, h) = scaled_camera(view, scale)
+        w, h = scaled_size(view, scale)
         v, u = np.mgrid[0:h, 0:w]
-        rays = pixel_rays(view, u.ravel().astype(float), v.ravel().astype(float), k)
+        rays = camera_rays(view.camera.scaled(w, h), u.ravel().astype(float), v.ravel().astype(float))
         image = view.image
         if (w, h) != (width, height):
             import cv2
@@ -152,9 +141,12 @@ def holdout(count: int, every: int) -> list[int]:
     return [i for i in range(count) if i % every == every // 2]
 
 
-def load_sfm_set(set_dir: Path, *, eval_every: int = 8, labels: Optional[Path] = None,
-                 source_names: Optional[dict[str, str]] = None) -> PhotoSet:
+def load_sfm_set(set_dir: Path, *, held_out: Optional[list[str]] = None, eval_every: int = 8,
+                 labels: Optional[Path] = None, source_names: Optional[dict[str, str]] = None) -> PhotoSet:
     """The photo set the sfm stage left in ``set_dir`` (cameras.json, undistorted images, points.ply).
+
+    ``held_out``: the names of the photos kept out of training (the field stage's record,
+    ``engine.stages.outputs.FieldSet.held_out``); without it, one in ``eval_every``.
 
     ``labels``: a folder with ``<photo stem>_element.png`` (and optionally
     ``<photo stem>_damage.png``) index masks in taxonomy ids, at the photos' original
@@ -166,7 +158,6 @@ def load_sfm_set(set_dir: Path, *, eval_every: int = 8, labels: Optional[Path] =
 
     cameras = json.loads((set_dir / "cameras.json").read_text(encoding="utf-8"))
     unit_from_scene = np.array(cameras["unit_from_scene"])
-    scale = float(np.cbrt(np.linalg.det(unit_from_scene[:3, :3])))
     views = []
     for entry in cameras["images"]:
         if not entry.get("registered"):
@@ -174,10 +165,10 @@ def load_sfm_set(set_dir: Path, *, eval_every: int = 8, labels: Optional[Path] =
         bgr = cv2.imread(str(set_dir / entry["file"]), cv2.IMREAD_COLOR)
         if bgr is None:
             raise ValueError(f"cannot read {set_dir / entry['file']}")
-        pose = np.array(entry["cam_from_world"])
-        center = unit_from_scene[:3, :3] @ np.array(entry["center"]) + unit_from_scene[:3, 3]
-        view = View(entry["name"], cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), np.array(entry["K"]), pose[:3, :3],
-                    center, entry["near"] * scale, entry["far"] * scale)
+        if bgr.shape[:2] != (entry["height"], entry["width"]):
+            raise ValueError(f"{set_dir / entry['file']} is {bgr.shape[1]} x {bgr.shape[0]} pixels, cameras.json says "
+                             f"{entry['width']} x {entry['height']}: run the sfm stage again with --force")
+        view = View(entry["name"], cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), unit_camera(entry, unit_from_scene))
         if labels is not None:
             stem = Path((source_names or {}).get(entry["name"], entry["name"])).stem
             view.element = read_label_mask(labels / f"{stem}_element.png", entry)
@@ -187,7 +178,25 @@ def load_sfm_set(set_dir: Path, *, eval_every: int = 8, labels: Optional[Path] =
     if (set_dir / "points.ply").is_file():
         xyz = read_points_ply(set_dir / "points.ply")["xyz"]
         points = xyz @ unit_from_scene[:3, :3].T + unit_from_scene[:3, 3]
-    return PhotoSet(views, holdout(len(views), eval_every), points, np.array(cameras["scene_from_unit"]))
+    if held_out is None:
+        eval_views = holdout(len(views), eval_every)
+    else:
+        index = {v.name: i for i, v in enumerate(views)}
+        missing = [n for n in held_out if n not in index]
+        if missing:
+            raise ValueError(f"{set_dir / 'cameras.json'} has no registered photo {missing[0]!r} that the field "
+                             "held out: run the field stage again with --force")
+        eval_views = sorted(index[n] for n in held_out)
+    return PhotoSet(views, eval_views, points, np.array(cameras["scene_from_unit"]))
+
+
+def unit_camera(entry: dict, unit_from_scene: np.ndarray) -> PinholeCamera:
+    """The camera of one photo's record in the sfm stage's cameras.json, in the unit frame
+    (the record's rotation with its centre and depth range mapped by ``unit_from_scene``)."""
+    scale = float(np.cbrt(np.linalg.det(unit_from_scene[:3, :3])))
+    center = unit_from_scene[:3, :3] @ np.array(entry["center"]) + unit_from_scene[:3, 3]
+    return PinholeCamera.from_center(entry["K"], np.array(entry["cam_from_world"])[:3, :3], center, entry["width"],
+                                     entry["height"], entry["near"] * scale, entry["far"] * scale)
 
 
 def read_label_mask(path: Path, entry: dict) -> Optional[np.ndarray]:

@@ -11,8 +11,9 @@ more than ``alpha_threshold`` opaque.
 
 import math
 
-import numpy as np
 import torch
+
+from ..camera import PinholeCamera
 
 
 class OccupancyGrid:
@@ -49,27 +50,20 @@ class OccupancyGrid:
         i = self.cell_index(points.detach())
         return self.mask[i[:, 0], i[:, 1], i[:, 2]]
 
-    def seed(self, points: torch.Tensor, cameras: list[dict], dilation: int = 2) -> None:
+    def seed(self, points: torch.Tensor, cameras: list[PinholeCamera], dilation: int = 2) -> None:
         """Mark cells no camera sees as empty; keep cells within ``dilation`` cells of ``points`` occupied.
 
-        ``cameras``: dicts with ``K`` [3, 3], ``rotation`` [3, 3] (cam_from_unit), ``center`` [3],
-        ``width``, ``height``, ``near``, ``far`` (z-depths in the unit frame).
+        ``cameras``: the training photos' cameras in the unit frame (near and far: z-depths).
         """
         centres = self.cell_centres()
         seen = torch.zeros(len(centres), dtype=torch.bool, device=self.device)
         margin = 2.0 / self.resolution * math.sqrt(3) / 2  # half a cell diagonal: a cell partly in view counts
         for camera in cameras:
-            rotation = torch.as_tensor(np.asarray(camera["rotation"]), dtype=torch.float32, device=self.device)
-            center = torch.as_tensor(np.asarray(camera["center"]), dtype=torch.float32, device=self.device)
-            k = np.asarray(camera["K"], dtype=float)
-            cam = (centres - center) @ rotation.T
-            z = cam[:, 2]
-            depth = z.clamp(min=1e-6)
-            u = k[0, 0] * cam[:, 0] / depth + k[0, 2]
-            v = k[1, 1] * cam[:, 1] / depth + k[1, 2]
-            pad = margin * float(k[0, 0]) / depth
-            seen |= ((z > -margin) & (u > -pad) & (u < camera["width"] + pad) & (v > -pad)
-                     & (v < camera["height"] + pad) & (z > camera["near"] - margin) & (z < camera["far"] + margin))
+            uv, z = camera.project_torch(centres, min_depth=1e-6)
+            pad = margin * float(camera.K[0, 0]) / z.clamp(min=1e-6)
+            u, v = uv[:, 0], uv[:, 1]
+            seen |= ((z > -margin) & (u > -pad) & (u < camera.width + pad) & (v > -pad)
+                     & (v < camera.height + pad) & (z > camera.near - margin) & (z < camera.far + margin))
         self.visible = seen.reshape(self.density.shape)
         if len(points):
             i = self.cell_index(points.to(self.device))

@@ -62,7 +62,7 @@ class Trainer:
         self.occupancy: Optional[OccupancyGrid] = None
         if settings.occupancy_resolution > 0:
             self.occupancy = OccupancyGrid(settings.occupancy_resolution, self.device)
-            cameras = [self.data.views[i].camera_dict() for i in self.data.train_views]
+            cameras = [self.data.views[i].camera for i in self.data.train_views]
             self.occupancy.seed(torch.as_tensor(self.data.points, dtype=torch.float32), cameras)
         self.autocast = settings.mixed_precision and self.device.type == "cuda" and torch.cuda.is_bf16_supported()
 

@@ -11,12 +11,16 @@ Outputs in ``depth/<set id>/``: ``maps/<photo>.npz`` (engine/mvs/maps.py),
 maps: a cancelled run resumes at the next photo without one), ``depth.json``.
 """
 
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from ..config import DepthConfig
 from ..errors import EngineError
 from ..reporting import StageProgress
-from .per_set import run_sets
+from . import outputs
+from .per_set import SetRun, run_sets
+
+if TYPE_CHECKING:
+    from ..job import Job
 
 NAME = "depth"
 VERSION = 1
@@ -24,57 +28,50 @@ DEPENDS: tuple[str, ...] = ("sfm",)
 MIN_MAPS = 3
 
 
-def inputs(job: Any, cfg: DepthConfig) -> dict[str, Any]:
+def inputs(job: "Job", cfg: DepthConfig) -> dict[str, Any]:
     return {"eval_every": job.config.field.eval_every}
 
 
-def run(job: Any, cfg: DepthConfig, progress: StageProgress) -> dict[str, Any]:
-    import json
-
-    sets = json.loads((job.stage_dir("sfm") / "sfm.json").read_text(encoding="utf-8"))["sets"]
-    summaries = run_sets(progress.workdir, sets, lambda photo_set, work: depth_set(job, photo_set, cfg, progress, work),
-                         "depth.json", keep_partial=True)
+def run(job: "Job", cfg: DepthConfig, progress: StageProgress) -> dict[str, Any]:
+    summaries = run_sets(job, progress, outputs.sfm_sets(job), lambda run: depth_set(run, cfg), "depth.json",
+                         keep_partial=True)
     return {"manifest": "depth.json",
             "maps": {s["id"]: sum(1 for p in s["photos"] if p.get("map")) for s in summaries}}
 
 
-def depth_set(job: Any, photo_set: dict[str, Any], cfg: DepthConfig, progress: StageProgress, work) -> dict[str, Any]:
+def depth_set(run: SetRun, cfg: DepthConfig) -> dict[str, Any]:
     import json
     import time
 
-    from ..camera import PinholeCamera
-    from ..device import detect_device
-    from ..field.data import load_sfm_set
     from ..mvs.patchmatch import PatchMatchOptions
     from ..mvs.pipeline import DepthSettings, SetInputs, estimate_set
 
-    name, set_id = photo_set["name"], photo_set["id"]
-    device = "cuda" if detect_device(job.spec.device).startswith("cuda") else "cpu"
     started = time.monotonic()
-    data = load_sfm_set(job.stage_dir("sfm") / set_id, eval_every=job.config.field.eval_every)
+    sfm = outputs.SfmSet.load(run.job, run.id)
+    held_out = outputs.held_out_names([e["name"] for e in sfm.registered], run.job.config.field.eval_every)
+    data = sfm.photo_set(held_out)
     views = [data.views[i] for i in data.train_views]
-    inputs_ = SetInputs([v.name for v in views], [v.image for v in views],
-                        [PinholeCamera.from_view(v) for v in views], data.points)
+    inputs_ = SetInputs([v.name for v in views], [v.image for v in views], [v.camera for v in views], data.points)
     options = PatchMatchOptions(window=cfg.window, levels=cfg.levels, iterations=cfg.iterations,
                                 fine_iterations=cfg.fine_iterations, best_k=cfg.best_k,
                                 min_texture=cfg.min_texture)
     settings = DepthSettings(cfg.max_side, cfg.neighbours, options, cfg.max_cost, cfg.min_consistent,
                              cfg.max_reprojection_px, cfg.max_relative_depth, cfg.seed)
-    result = estimate_set(inputs_, settings, work, device,
-                          report=lambda done, total, text: progress.update(done, total, f"{name}: {text}"),
-                          check=progress.check, warn=progress.warn)
+    result = estimate_set(inputs_, settings, run.work, run.device,
+                          report=lambda done, total, text: run.progress.update(done, total, f"{run.name}: {text}"),
+                          check=run.progress.check, warn=run.progress.warn)
     made = [p for p in result["photos"] if p.get("map")]
     if len(made) < MIN_MAPS:
         missing = ", ".join(p["name"] for p in result["photos"] if not p.get("map")) or "none"
         raise EngineError("DEPTH_TOO_FEW_MAPS",
-                          f"{name}: multi-view stereo found depth for {len(made)} of {len(result['photos'])} "
+                          f"{run.name}: multi-view stereo found depth for {len(made)} of {len(result['photos'])} "
                           f"photos (without depth: {missing})",
                           "take more photos that overlap each other by more than half, from a few steps apart")
     shares = [p["valid_share"] for p in made]
-    summary = {"id": set_id, "name": name, "photos": result["photos"], "maps": len(made),
+    summary = {"id": run.id, "name": run.name, "photos": result["photos"], "held_out": held_out, "maps": len(made),
                "mean_valid_share": round(sum(shares) / len(shares), 4),
-               "seconds": round(time.monotonic() - started, 2), "device": device}
-    (work / "depth.json").write_text(json.dumps(summary, indent=2), encoding="utf-8")
-    progress.metric("depth_maps", len(made))
-    progress.metric("depth_valid_share", summary["mean_valid_share"])
+               "seconds": round(time.monotonic() - started, 2), "device": run.device}
+    (run.work / "depth.json").write_text(json.dumps(summary, indent=2), encoding="utf-8")
+    run.progress.metric("depth_maps", len(made))
+    run.progress.metric("depth_valid_share", summary["mean_valid_share"])
     return summary

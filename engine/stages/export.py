@@ -12,11 +12,10 @@ The package's frame is z-up: turned so that the photos' mean up direction is +Z,
 lowest point at z = 0, centred in x and y (``export.upright``).
 """
 
-import json
 import shutil
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -26,17 +25,21 @@ from ..errors import EngineError
 from ..extract import package
 from ..extract import report as rows
 from ..reporting import StageProgress
+from . import outputs
+
+if TYPE_CHECKING:
+    from ..job import Job
 
 NAME = "export"
 VERSION = 1
 DEPENDS: tuple[str, ...] = ("ingest", "sfm", "field", "mesh", "texture")
 
 
-def inputs(job: Any, cfg: ExportConfig) -> dict[str, Any]:
+def inputs(job: "Job", cfg: ExportConfig) -> dict[str, Any]:
     return {}
 
 
-def run(job: Any, cfg: ExportConfig, progress: StageProgress) -> dict[str, Any]:
+def run(job: "Job", cfg: ExportConfig, progress: StageProgress) -> dict[str, Any]:
     started = time.monotonic()
     out = progress.workdir
     for folder in ("objects", "textures"):
@@ -76,51 +79,38 @@ def run(job: Any, cfg: ExportConfig, progress: StageProgress) -> dict[str, Any]:
             "seconds": round(time.monotonic() - started, 2)}
 
 
-def read_inputs(job: Any) -> dict[str, Any]:
+def read_inputs(job: "Job") -> dict[str, Any]:
     """The per-set summaries of the stages the package is made from."""
-    def sets_of(stage: str, file_name: str) -> dict[str, Any]:
-        summary = json.loads((job.stage_dir(stage) / file_name).read_text(encoding="utf-8"))
-        return {s["id"]: s for s in summary["sets"]}
-
-    ingest = json.loads((job.stage_dir("ingest") / "ingest.json").read_text(encoding="utf-8"))
-    return {"sfm": sets_of("sfm", "sfm.json"), "field": sets_of("field", "field.json"),
-            "texture": sets_of("texture", "texture.json"),
-            "mesh_sets": json.loads((job.stage_dir("mesh") / "mesh.json").read_text(encoding="utf-8"))["sets"],
-            "source_names": {s["id"]: {Path(p["file"]).name: p["source_name"] for p in s["photos"] if p.get("file")}
-                             for s in ingest["sets"]}}
+    return {"sfm": {s["id"]: s for s in outputs.sfm_sets(job)}, "field": {s["id"]: s for s in outputs.field_sets(job)},
+            "mesh_sets": outputs.mesh_sets(job), "ingest": outputs.IngestOutputs.load(job)}
 
 
-def export_set(job: Any, cfg: ExportConfig, inputs_: dict[str, Any], set_entry: dict[str, Any], out: Path,
+def export_set(job: "Job", cfg: ExportConfig, inputs_: dict[str, Any], set_entry: dict[str, Any], out: Path,
                progress: StageProgress) -> dict[str, Any]:
     """One set's objects (glb and textures written), cameras, damage, quality and manifest entry."""
     from ..extract.gltf import vertex_normals, write_glb
     from ..extract.surface import face_areas
-    from .mesh import load_mesh
 
     set_id, name = set_entry["id"], set_entry["name"]
-    sfm_set, texture_dir = inputs_["sfm"][set_id], job.stage_dir("texture") / set_id
-    loaded = load_mesh(job.stage_dir("mesh") / set_id)
-    arrays, summary = loaded["mesh"], loaded["summary"]
+    sfm_set, texture = inputs_["sfm"][set_id], outputs.TextureSet.load(job, set_id)
+    loaded = outputs.MeshSet.load(job, set_id)
+    arrays, summary = loaded.arrays, loaded.summary
     scene_from_unit = np.asarray(arrays["scene_from_unit"], float)
-    images = json.loads((job.stage_dir("sfm") / set_id / "cameras.json").read_text(encoding="utf-8"))["images"]
+    images = outputs.SfmSet.load(job, set_id).cameras["images"]
     export_from_scene = (rows.upright_transform([np.asarray(e["cam_from_world"])[:3, :3] for e in images
                                                  if e.get("registered")],
                                                 rows.transform(scene_from_unit, arrays["vertices"]))
                          if cfg.upright else np.eye(4))
     to_export = export_from_scene @ scene_from_unit
     vertices = rows.transform(to_export, arrays["vertices"])
-    if "measured" not in arrays:
-        arrays["measured"] = np.zeros(len(arrays["faces"]), bool)
-    arrays["measured"] = arrays["measured"].astype(bool)
     mesh = rows.SetMesh(vertices, arrays["faces"], face_areas(vertices, arrays["faces"]), arrays)
     diagonal = float(np.linalg.norm(vertices.max(0) - vertices.min(0)))
-    maps_of = {r["name"]: r["maps"] for r in inputs_["texture"][set_id]["objects"]}
+    maps_of = texture.maps
     regions_of = rows.damage_regions_of(summary["objects"])
     tally, objects = rows.DamageTally(), []
     for n, entry in enumerate(summary["objects"]):
         progress.update(n, len(summary["objects"]), f"{name}: writing {entry['name']}")
-        with np.load(texture_dir / f"{entry['name']}.npz") as npz:
-            atlas_vertices, atlas_faces, uvs = npz["vertices"].astype(float), npz["faces"], npz["uvs"]
+        atlas_vertices, atlas_faces, uvs = texture.atlas(entry["name"])
         object_vertices = rows.transform(to_export, atlas_vertices)
         if entry["kind"] == "damage":
             object_vertices = object_vertices + (vertex_normals(object_vertices, atlas_faces) * cfg.damage_offset
@@ -131,14 +121,14 @@ def export_set(job: Any, cfg: ExportConfig, inputs_: dict[str, Any], set_entry: 
         textures = {}
         for key, file_name in maps_of[entry["name"]].items():
             textures[key] = f"textures/{set_id}-{file_name}"
-            shutil.copyfile(texture_dir / file_name, out / textures[key])
+            shutil.copyfile(texture.folder / file_name, out / textures[key])
         glb = f"objects/{row['id']}.glb"
         write_glb(out / glb, row["id"], object_vertices, atlas_faces, uvs, texture_uri=f"../{textures['color']}",
                   extras=rows.glb_extras(row, rows.units_of(sfm_set)))
         objects.append({**row, "glb": glb, "textures": textures})
     damage = tally.summary()
     return {"objects": objects, "damage": damage,
-            "cameras": rows.camera_rows(set_id, images, export_from_scene, inputs_["source_names"].get(set_id, {})),
-            "quality": rows.quality_row(set_id, sfm_set, inputs_["field"].get(set_id, {}), inputs_["texture"][set_id],
+            "cameras": rows.camera_rows(set_id, images, export_from_scene, inputs_["ingest"].source_names(set_id)),
+            "quality": rows.quality_row(set_id, sfm_set, inputs_["field"].get(set_id, {}), texture.summary,
                                         summary, mesh, tally.element_area),
             "set": rows.set_row(set_id, name, sfm_set, export_from_scene)}

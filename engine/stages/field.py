@@ -1,7 +1,8 @@
 """Stage ``field``: an INeRF field (radiance + semantics) per photo set.
 
 For every set the sfm stage placed: load the undistorted photos and cameras in the
-unit box, hold out one photo in ``eval_every`` for evaluation, train (checkpoints
+unit box, hold out one photo in ``eval_every`` for evaluation (the names are recorded
+in ``field.json``: ``train`` and ``held_out``, what the later stages read), train (checkpoints
 every ``checkpoint_every`` steps and on cancel, so a rerun resumes at the saved step),
 then render the held-out photos for PSNR/SSIM and previews.
 
@@ -16,21 +17,25 @@ import shutil
 import time
 from dataclasses import asdict
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from ..config import FieldConfig
 from ..errors import CancelledRun, EngineError
 from ..reporting import StageProgress
-from .per_set import run_sets
+from . import outputs
+from .per_set import SetRun, run_sets
+
+if TYPE_CHECKING:
+    from ..job import Job
 
 NAME = "field"
 VERSION = 1
 DEPENDS: tuple[str, ...] = ("sfm", "ipsa")  # ipsa: the labels the semantic head learns from
 
 
-def inputs(job: Any, cfg: FieldConfig) -> dict[str, Any]:
+def inputs(job: "Job", cfg: FieldConfig) -> dict[str, Any]:
     """The label masks it reads (name, size, mtime), so that new labels retrain."""
     if not cfg.labels:
         return {}
@@ -41,58 +46,46 @@ def inputs(job: Any, cfg: FieldConfig) -> dict[str, Any]:
     return {"labels": [[str(p.relative_to(folder)), p.stat().st_size, int(p.stat().st_mtime)] for p in files]}
 
 
-def run(job: Any, cfg: FieldConfig, progress: StageProgress) -> dict[str, Any]:
-    from ..device import detect_device
-
-    device = "cuda" if detect_device(job.spec.device).startswith("cuda") else "cpu"
-    sfm = json.loads((job.stage_dir("sfm") / "sfm.json").read_text(encoding="utf-8"))
-    ingest = json.loads((job.stage_dir("ingest") / "ingest.json").read_text(encoding="utf-8"))
-    source_names = {s["id"]: {Path(p["file"]).name: p["source_name"] for p in s["photos"] if p.get("file")}
-                    for s in ingest["sets"]}
+def run(job: "Job", cfg: FieldConfig, progress: StageProgress) -> dict[str, Any]:
+    ingest = outputs.IngestOutputs.load(job)
     # an unfinished set's folder may hold the checkpoint of a cut-short run: kept
-    summaries = run_sets(progress.workdir, sfm["sets"],
-                         lambda photo_set, work: train_set(job, photo_set, cfg, progress, work, device,
-                                                           source_names.get(photo_set["id"], {})),
-                         "field.json", keep_partial=True)
+    summaries = run_sets(job, progress, outputs.sfm_sets(job), lambda run: train_set(run, cfg, ingest), "field.json",
+                         keep_partial=True)
     return {"manifest": "field.json", "psnr": {s["id"]: s["eval"]["psnr"] for s in summaries}}
 
 
-def label_folder(job: Any, cfg: FieldConfig, photo_set: dict[str, Any]) -> tuple[Path | None, bool]:
+def label_folder(run: SetRun, cfg: FieldConfig) -> tuple[Path | None, bool]:
     """(the folder of the set's label masks, whether they are named after the user's
     photos): ``field.labels`` when given, else the ipsa stage's predictions."""
     if not cfg.labels:
-        predicted = job.stage_dir("ipsa") / photo_set["id"] / "labels"
-        return (predicted, False) if predicted.is_dir() else (None, False)
-    set_name = photo_set["name"]
+        return outputs.IpsaSet.load(run.job, run.id).labels_dir, False
     folder = Path(cfg.labels).expanduser()
     if not folder.is_dir():
         raise EngineError("FIELD_BAD_LABELS", f"the label folder {folder} does not exist",
                           "give --field.labels a folder of <photo>_element.png masks, or leave it empty")
-    return (folder / set_name if (folder / set_name).is_dir() else folder), True
+    return (folder / run.name if (folder / run.name).is_dir() else folder), True
 
 
-def train_set(job: Any, photo_set: dict[str, Any], cfg: FieldConfig, progress: StageProgress, work: Path,
-              device: str, source_names: dict[str, str]) -> dict[str, Any]:
-    from ..field.data import load_sfm_set
+def train_set(run: SetRun, cfg: FieldConfig, ingest: outputs.IngestOutputs) -> dict[str, Any]:
     from ..field.train import Trainer
 
-    name = photo_set["name"]
-    set_dir = job.stage_dir("sfm") / photo_set["id"]
-    labels, named_by_user = label_folder(job, cfg, photo_set)
+    name = run.name
+    sfm = outputs.SfmSet.load(run.job, run.id)
+    held_out = outputs.held_out_names([e["name"] for e in sfm.registered], cfg.eval_every)
+    labels, named_by_user = label_folder(run, cfg)
     try:
-        data = load_sfm_set(set_dir, eval_every=cfg.eval_every, labels=labels,
-                            source_names=source_names if named_by_user else None)
+        data = sfm.photo_set(held_out, labels, ingest.source_names(run.id) if named_by_user else None)
     except ValueError as exc:
         raise EngineError("FIELD_BAD_LABELS" if labels else "FIELD_BAD_INPUT", str(exc),
                           "label masks are single-channel 8-bit PNGs of taxonomy ids, named like the photos"
                           ) from None
     if labels is not None and not data.has_labels:
-        progress.warn("FIELD_NO_LABELS", f"{name}: no label mask in {labels} matches a photo of the set "
-                      "(expected <photo>_element.png); training without labels")
-    trainer = Trainer(data, cfg, device)
-    checkpoint = work / "checkpoint.pt"
-    last = train(trainer, cfg, checkpoint, progress, name)
-    progress.update(0, len(data.eval_views), f"{name}: rendering held-out photos")
+        run.progress.warn("FIELD_NO_LABELS", f"{name}: no label mask in {labels} matches a photo of the set "
+                          "(expected <photo>_element.png); training without labels")
+    trainer = Trainer(data, cfg, run.device)
+    checkpoint = run.work / "checkpoint.pt"
+    last = train(trainer, cfg, checkpoint, run.progress, name)
+    run.progress.update(0, len(data.eval_views), f"{name}: rendering held-out photos")
     started = time.monotonic()
     evaluation = trainer.evaluate(scale=cfg.eval_scale)
     eval_seconds = time.monotonic() - started
@@ -100,12 +93,26 @@ def train_set(job: Any, photo_set: dict[str, Any], cfg: FieldConfig, progress: S
         raise EngineError("FIELD_DIVERGED", f"{name}: training diverged (the held-out renders are not numbers; "
                           f"{trainer.skipped} of {trainer.step} steps were skipped)",
                           f"rerun the field stage with a lower learning rate, e.g. --field.lr {cfg.lr / 3:g} --force")
-    save_field(trainer, data, cfg, evaluation, work)
+    save_field(trainer, data, cfg, evaluation, run.work)
     checkpoint.unlink(missing_ok=True)
-    summary = {
-        "id": photo_set["id"], "name": name, "device": device, "steps": trainer.step,
+    summary = set_summary(run, trainer, data, cfg, evaluation, eval_seconds, last)
+    (run.work / "field.json").write_text(json.dumps(summary, indent=2), encoding="utf-8")
+    if evaluation["views"]:
+        run.progress.metric("psnr", round(evaluation["psnr"], 2), "dB")
+        run.progress.metric("ssim", round(evaluation["ssim"], 4))
+    run.progress.metric("train_seconds", round(trainer.elapsed, 1), "s")
+    return summary
+
+
+def set_summary(run: SetRun, trainer: Any, data: Any, cfg: FieldConfig, evaluation: dict[str, Any],
+                eval_seconds: float, last: dict[str, float]) -> dict[str, Any]:
+    """``field.json`` of one set: the split it trained on, steps, time, held-out scores."""
+    return {
+        "id": run.id, "name": run.name, "device": run.device, "steps": trainer.step,
         "train_seconds": round(trainer.elapsed, 1), "eval_seconds": round(eval_seconds, 1),
         "skipped_steps": trainer.skipped,
+        "train": [data.views[i].name for i in data.train_views],
+        "held_out": [data.views[i].name for i in data.eval_views],
         "train_photos": len(data.train_views), "labels": bool(data.has_labels),
         "final_train_psnr": last.get("psnr"), "samples_per_ray": last.get("samples_per_ray"),
         "occupied_share": trainer.occupancy.occupied_share() if trainer.occupancy is not None else 1.0,
@@ -113,12 +120,6 @@ def train_set(job: Any, photo_set: dict[str, Any], cfg: FieldConfig, progress: S
                  "views": [{k: r[k] for k in ("view", "psnr", "ssim")} for r in evaluation["views"]]},
         "scene_from_unit": data.scene_from_unit.tolist(),
     }
-    (work / "field.json").write_text(json.dumps(summary, indent=2), encoding="utf-8")
-    if evaluation["views"]:
-        progress.metric("psnr", round(evaluation["psnr"], 2), "dB")
-        progress.metric("ssim", round(evaluation["ssim"], 4))
-    progress.metric("train_seconds", round(trainer.elapsed, 1), "s")
-    return summary
 
 
 def train(trainer: Any, cfg: FieldConfig, checkpoint: Path, progress: StageProgress, name: str) -> dict[str, float]:

@@ -18,11 +18,14 @@ import io
 import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from ..config import IngestConfig
 from ..errors import EngineError
 from ..reporting import StageProgress
+
+if TYPE_CHECKING:
+    from ..job import Job
 
 NAME = "ingest"
 VERSION = 1  # bump when the outputs for the same inputs change
@@ -55,7 +58,7 @@ def list_files(folder: Path) -> list[Path]:
     )
 
 
-def check_folders(job: Any) -> dict[str, list[Path]]:
+def check_folders(job: "Job") -> dict[str, list[Path]]:
     """{set id: files}; PHOTOS_NOT_FOUND or NO_IMAGES for a folder that cannot work."""
     files: dict[str, list[Path]] = {}
     for photo_set in job.spec.photo_sets:
@@ -78,7 +81,7 @@ def check_folders(job: Any) -> dict[str, list[Path]]:
     return files
 
 
-def inputs(job: Any, cfg: IngestConfig) -> dict[str, Any]:
+def inputs(job: "Job", cfg: IngestConfig) -> dict[str, Any]:
     """What the stage's outputs depend on: every candidate file's name, size and mtime."""
     files = check_folders(job)
     return {
@@ -94,7 +97,7 @@ def inputs(job: Any, cfg: IngestConfig) -> dict[str, Any]:
     }
 
 
-def run(job: Any, cfg: IngestConfig, progress: StageProgress) -> dict[str, Any]:
+def run(job: "Job", cfg: IngestConfig, progress: StageProgress) -> dict[str, Any]:
     files = check_folders(job)
     checkpoint = progress.workdir / "photos.jsonl"
     done: dict[tuple[str, str], dict[str, Any]] = {}
@@ -353,7 +356,7 @@ def _unique_name(folder: Path, stem: str, suffix: str) -> Path:
     return candidate
 
 
-def _manifest(job: Any, files: dict[str, list[Path]], done: dict[tuple[str, str], dict[str, Any]]) -> dict[str, Any]:
+def _manifest(job: "Job", files: dict[str, list[Path]], done: dict[tuple[str, str], dict[str, Any]]) -> dict[str, Any]:
     sets = []
     for photo_set in job.spec.photo_sets:
         entries = [done[(photo_set.id, p.name)] for p in files[photo_set.id]]
@@ -368,7 +371,7 @@ def _manifest(job: Any, files: dict[str, list[Path]], done: dict[tuple[str, str]
     return {"schema": 1, "sets": sets, "totals": {"used": used, "rejected": rejected_count}}
 
 
-def _check_counts(job: Any, manifest: dict[str, Any], cfg: IngestConfig) -> None:
+def _check_counts(job: "Job", manifest: dict[str, Any], cfg: IngestConfig) -> None:
     for s in manifest["sets"]:
         if len(s["photos"]) >= cfg.min_photos:
             continue

@@ -17,14 +17,18 @@ import hashlib
 import json
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from ..config import IpsaConfig
 from ..errors import EngineError
 from ..reporting import StageProgress
-from .per_set import run_sets
+from . import outputs
+from .per_set import SetRun, run_sets, torch_device
+
+if TYPE_CHECKING:
+    from ..job import Job
 
 NAME = "ipsa"
 VERSION = 1
@@ -36,7 +40,7 @@ def weights_path(cfg: IpsaConfig) -> Path:
     return Path(cfg.weights).expanduser() if cfg.weights else DEFAULT_WEIGHTS
 
 
-def inputs(job: Any, cfg: IpsaConfig) -> dict[str, Any]:
+def inputs(job: "Job", cfg: IpsaConfig) -> dict[str, Any]:
     """The weights (by content) and every set's label files (name, size, mtime)."""
     path = weights_path(cfg)
     digest = hashlib.sha256(path.read_bytes()).hexdigest() if path.is_file() else f"missing: {path}"
@@ -51,13 +55,12 @@ def inputs(job: Any, cfg: IpsaConfig) -> dict[str, Any]:
     return {"weights": digest, "labels": labels}
 
 
-def run(job: Any, cfg: IpsaConfig, progress: StageProgress) -> dict[str, Any]:
+def run(job: "Job", cfg: IpsaConfig, progress: StageProgress) -> dict[str, Any]:
     import torch
 
-    from ..device import detect_device
     from ..ipsa.weights import load_weights
 
-    device = "cuda" if detect_device(job.spec.device).startswith("cuda") else "cpu"
+    device = torch_device(job)
     path = weights_path(cfg)
     if not path.is_file():
         raise EngineError("IPSA_BAD_WEIGHTS", f"the IPSA weights {path} do not exist",
@@ -67,11 +70,10 @@ def run(job: Any, cfg: IpsaConfig, progress: StageProgress) -> dict[str, Any]:
         net, meta = load_weights(path, device)
     except ValueError as exc:
         raise EngineError("IPSA_BAD_WEIGHTS", str(exc), "leave ipsa.weights empty for the shipped weights") from None
-    ingest = json.loads((job.stage_dir("ingest") / "ingest.json").read_text(encoding="utf-8"))
+    ingest = outputs.IngestOutputs.load(job)
     label_folders = {s.id: Path(s.labels) for s in job.spec.photo_sets if s.labels}
-    summaries = run_sets(progress.workdir, ingest["sets"],
-                         lambda photo_set, work: segment_set(job, photo_set, cfg, progress, work, net,
-                                                             label_folders.get(photo_set["id"]), device),
+    summaries = run_sets(job, progress, ingest.sets,
+                         lambda run: segment_set(run, cfg, net, ingest.images_dir(run.id), label_folders.get(run.id)),
                          "ipsa.json", keep_partial=False)
     if device == "cuda":
         torch.cuda.empty_cache()
@@ -79,12 +81,12 @@ def run(job: Any, cfg: IpsaConfig, progress: StageProgress) -> dict[str, Any]:
             "adapted": [s["id"] for s in summaries if s.get("adaptation")]}
 
 
-def segment_set(job: Any, photo_set: dict[str, Any], cfg: IpsaConfig, progress: StageProgress, work: Path,
-                base_net: Any, label_folder: Path | None, device: str) -> dict[str, Any]:
+def segment_set(run: SetRun, cfg: IpsaConfig, base_net: Any, image_dir: Path,
+                label_folder: Path | None) -> dict[str, Any]:
     from .. import taxonomy
 
-    name, photos = photo_set["name"], photo_set["photos"]
-    images = read_images(job.stage_dir("ingest") / "images" / photo_set["id"], photos, cfg.input_side)
+    name, photos, progress, work, device = run.name, run.photo_set["photos"], run.progress, run.work, run.device
+    images = read_images(image_dir, photos, cfg.input_side)
     user = read_set_labels(name, photos, images, label_folder, progress) if label_folder is not None else {}
     net, adaptation = adapted_net(base_net, user, images, cfg, device, progress, name)
     for folder in ("probs", "labels", "previews"):
@@ -102,7 +104,7 @@ def segment_set(job: Any, photo_set: dict[str, Any], cfg: IpsaConfig, progress: 
     seconds = time.monotonic() - started
     count = max(1, len(photos))
     summary = {
-        "id": photo_set["id"], "name": name, "photos": len(photos), "device": device,
+        "id": run.id, "name": name, "photos": len(photos), "device": device,
         "seconds_per_photo": round(seconds / count, 3), "user_labelled_photos": len(user),
         "adaptation": adaptation, "output_side": cfg.output_side, "min_confidence": cfg.min_confidence,
         "element_share": {c.key: round(float(v / count), 4) for c, v in zip(taxonomy.ELEMENTS, element_share) if v},

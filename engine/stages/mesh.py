@@ -18,76 +18,68 @@ share, counts, times), ``preview.png`` (a training photo | element labels | dama
 
 import json
 import time
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from ..config import MeshConfig
 from ..errors import EngineError
 from ..reporting import StageProgress
-from .per_set import run_sets
+from . import outputs
+from .per_set import SetRun, run_sets
+
+if TYPE_CHECKING:
+    from ..job import Job
 
 NAME = "mesh"
 VERSION = 2
 DEPENDS: tuple[str, ...] = ("sfm", "ipsa", "depth", "field")
 
 
-def inputs(job: Any, cfg: MeshConfig) -> dict[str, Any]:
-    return {"eval_every": job.config.field.eval_every}
+def inputs(job: "Job", cfg: MeshConfig) -> dict[str, Any]:
+    return {}  # the split comes with the field's record (an upstream fingerprint)
 
 
-def run(job: Any, cfg: MeshConfig, progress: StageProgress) -> dict[str, Any]:
-    field_summary = json.loads((job.stage_dir("field") / "field.json").read_text(encoding="utf-8"))
-    summaries = run_sets(progress.workdir, field_summary["sets"],
-                         lambda photo_set, work: mesh_set(job, photo_set, cfg, progress, work), "mesh.json",
+def run(job: "Job", cfg: MeshConfig, progress: StageProgress) -> dict[str, Any]:
+    summaries = run_sets(job, progress, outputs.field_sets(job), lambda run: mesh_set(run, cfg), "mesh.json",
                          keep_partial=False)
     return {"manifest": "mesh.json", "faces": {s["id"]: s["faces"] for s in summaries},
             "objects": {s["id"]: len(s["objects"]) for s in summaries}}
 
 
-def mesh_set(job: Any, photo_set: dict[str, Any], cfg: MeshConfig, progress: StageProgress, work) -> dict[str, Any]:
+def mesh_set(run: SetRun, cfg: MeshConfig) -> dict[str, Any]:
     import torch
 
-    from ..device import detect_device
     from ..extract import labels as face_labels
     from ..extract import surface as extraction
     from ..extract.build import build_surface
-    from ..extract.field_io import load_field
     from ..extract.split import split_objects
-    from ..field.data import load_sfm_set
 
-    name, set_id = photo_set["name"], photo_set["id"]
-    device = "cuda" if detect_device(job.spec.device).startswith("cuda") else "cpu"
+    name = run.name
     try:
-        saved = load_field(job.stage_dir("field") / set_id / "field.pt", device)
-        data = load_sfm_set(job.stage_dir("sfm") / set_id, eval_every=job.config.field.eval_every)
+        field = outputs.FieldSet.load(run.job, run.id)
+        saved = field.field(run.device)
+        data = outputs.SfmSet.load(run.job, run.id).photo_set(field.held_out)
     except ValueError as exc:
         raise EngineError("MESH_BAD_INPUT", str(exc), "rerun the field stage (python -m engine field --job "
-                          f"{job.root} --force)") from None
-
-    def reporting(message: str):
-        """A progress callback that is also a cancellation point."""
-        def report(done: int, total: int) -> None:
-            progress.check()
-            progress.update(done, total, message.format(done=done, total=total))
-        return report
-
+                          f"{run.job.root} --force)") from None
     views = [data.views[i] for i in data.train_views]
-    measured = mvs_depths(job, set_id) if cfg.method == "mvs" or cfg.label_source != "field" else []
+    measured = mvs_depths(run) if cfg.method == "mvs" or cfg.label_source != "field" else []
     started = time.monotonic()
     with torch.inference_mode():
         try:
-            built = build_surface(cfg.method, saved, views, measured, cfg, reporting, name)
+            built = build_surface(cfg.method, saved, views, measured, cfg, run.reporter, name)
         except ValueError as exc:
-            raise EngineError("MESH_EMPTY", f"{name}: {exc}", empty_fix(job, set_id, cfg.method)) from None
+            raise EngineError("MESH_EMPTY", f"{name}: {exc}", empty_fix(run, cfg.method)) from None
         surface = built.surface
-        progress.update(0, 1, f"{name}: labelling {len(surface.faces)} faces")
+        run.progress.update(0, 1, f"{name}: labelling {len(surface.faces)} faces")
         cell = 2.0 / saved.field.spec.finest_resolution
         query = face_labels.query_faces(saved, surface.vertices, surface.faces, 0.5 * cell)
     element_p, damage_p = query["element"], query["damage"]
     if cfg.label_source != "field":
-        element_p, damage_p = photo_probabilities(job, set_id, views, surface, element_p, damage_p,
+        element_p, damage_p = photo_probabilities(run, views, surface, element_p, damage_p,
                                                   use_field=cfg.label_source == "both")
     face_measured = (extraction.face_support(surface, measured, built.region.spacing) >= 1 if measured
                      else np.zeros(len(surface.faces), bool))
@@ -99,25 +91,38 @@ def mesh_set(job: Any, photo_set: dict[str, Any], cfg: MeshConfig, progress: Sta
     objects = split_objects(result.element, result.damage, adjacency, surface.areas,
                             keep_background=cfg.keep_background)
     built.seconds["labels"] = round(time.monotonic() - started - sum(built.seconds.values()), 2)
-    write_set(work, saved, data, built, query, result, face_measured, objects)
-    summary = set_summary(photo_set, cfg, saved, built, result, face_measured, objects)
-    (work / "mesh.json").write_text(json.dumps(summary, indent=2), encoding="utf-8")
-    progress.metric("faces", int(len(surface.faces)))
-    progress.metric("objects", len(objects))
+    meshed = Meshed(built, query, result, face_measured, objects)
+    write_set(run.work, saved, data, meshed)
+    summary = set_summary(run.photo_set, cfg, saved, meshed)
+    (run.work / "mesh.json").write_text(json.dumps(summary, indent=2), encoding="utf-8")
+    run.progress.metric("faces", int(len(surface.faces)))
+    run.progress.metric("objects", len(objects))
     return summary
 
 
-def empty_fix(job: Any, set_id: str, method: str) -> str:
+def empty_fix(run: SetRun, method: str) -> str:
     if method == "mvs":
-        return (f"check the depth stage's previews ({job.stage_dir('depth') / set_id / 'previews'}); "
+        return (f"check the depth stage's previews ({run.job.stage_dir('depth') / run.id / 'previews'}); "
                 "take more overlapping photos")
     return ("the field learned no surface: check the field stage's renders "
-            f"({job.stage_dir('field') / set_id / 'renders'}) and train longer")
+            f"({run.job.stage_dir('field') / run.id / 'renders'}) and train longer")
 
 
-def write_set(work: Path, saved: Any, data: Any, built: Any, query: dict, result: Any, face_measured: np.ndarray,
-              objects: list) -> None:
+@dataclass
+class Meshed:
+    """One set's labelled surface as the mesh stage made it, before it is written."""
+
+    built: Any  # engine.extract.build.BuiltSurface
+    query: dict[str, np.ndarray]  # the field's per-face colour and probabilities
+    result: Any  # engine.extract.labels: per-face element / damage and confidences
+    face_measured: np.ndarray  # bool [F]: a depth map ends on the face
+    objects: list  # engine.extract.split objects
+
+
+def write_set(work: Path, saved: Any, data: Any, meshed: Meshed) -> None:
     """``mesh.npz`` and ``preview.png`` of one set."""
+    built, query, result, face_measured, objects = (meshed.built, meshed.query, meshed.result, meshed.face_measured,
+                                                    meshed.objects)
     surface = built.surface
     object_faces = [o.faces for o in objects]
     np.savez_compressed(
@@ -131,9 +136,9 @@ def write_set(work: Path, saved: Any, data: Any, built: Any, query: dict, result
     write_preview(work / "preview.png", data, surface.vertices, surface.faces, result.element, result.damage)
 
 
-def set_summary(photo_set: dict[str, Any], cfg: MeshConfig, saved: Any, built: Any, result: Any,
-                face_measured: np.ndarray, objects: list) -> dict[str, Any]:
+def set_summary(photo_set: dict[str, Any], cfg: MeshConfig, saved: Any, meshed: Meshed) -> dict[str, Any]:
     """``mesh.json`` of one set: counts, objects with their measured share, times."""
+    built, result, face_measured, objects = meshed.built, meshed.result, meshed.face_measured, meshed.objects
     surface, areas = built.surface, built.surface.areas
     unit_area = saved.unit_length ** 2
 
@@ -155,32 +160,30 @@ def set_summary(photo_set: dict[str, Any], cfg: MeshConfig, saved: Any, built: A
     }
 
 
-def mvs_depths(job: Any, set_id: str) -> list:
+def mvs_depths(run: SetRun) -> list:
     """The depth stage's filtered maps of a set as fusion inputs (NaN: unknown, carves nothing)."""
     from ..extract.surface import DepthView
-    from ..mvs.maps import DepthOutputs
 
-    return [DepthView(m.camera.as_dict(), m.depth) for m in DepthOutputs.load(job.stage_dir("depth"), set_id).maps()]
+    return [DepthView(m.camera, m.depth) for m in outputs.depth_outputs(run.job, run.id).maps()]
 
 
-def photo_probabilities(job: Any, set_id: str, views: list, surface: Any, field_element: np.ndarray,
+def photo_probabilities(run: SetRun, views: list, surface: Any, field_element: np.ndarray,
                         field_damage: np.ndarray, *, use_field: bool) -> tuple[np.ndarray, np.ndarray]:
     """Per-face element and damage probabilities from the ipsa stage's maps of the photos
     that see each face, combined with the semantic field's (``use_field``)."""
-    from ..camera import PinholeCamera
     from ..extract.photo_labels import PhotoProbabilities, combine, fuse_photo_probabilities
     from ..field.data import read_probability_maps
 
-    entries = {e["name"]: e for e in json.loads((job.stage_dir("sfm") / set_id / "cameras.json").read_text(
-        encoding="utf-8"))["images"] if e.get("registered")}
+    entries = outputs.SfmSet.load(run.job, run.id).by_name
+    ipsa = outputs.IpsaSet.load(run.job, run.id)
     photos = []
     for view in views:
-        path = job.stage_dir("ipsa") / set_id / "probs" / f"{Path(view.name).stem}.npz"
-        if not path.is_file() or view.name not in entries:
+        path = ipsa.probabilities(view.name)
+        if path is None or view.name not in entries:
             continue
-        maps = read_probability_maps(path, entries[view.name], job.config.ipsa.output_side)
+        maps = read_probability_maps(path, entries[view.name], run.job.config.ipsa.output_side)
         h, w = maps["element"].shape[1:]
-        photos.append(PhotoProbabilities(PinholeCamera.from_view(view).scaled(w, h), maps["element"], maps["damage"]))
+        photos.append(PhotoProbabilities(view.camera.scaled(w, h), maps["element"], maps["damage"]))
     if not photos:
         return field_element, field_damage
     fused = fuse_photo_probabilities(surface.vertices, surface.faces, photos)
@@ -189,33 +192,17 @@ def photo_probabilities(job: Any, set_id: str, views: list, surface: Any, field_
             combine(fused.damage, field_damage if use_field else None, seen))
 
 
-def load_mesh(folder) -> dict[str, Any]:
-    """``mesh.npz`` and ``mesh.json`` of one set, with ``objects`` holding their face indices."""
-    with np.load(folder / "mesh.npz") as npz:
-        mesh = {k: npz[k] for k in npz.files}
-    summary = json.loads((folder / "mesh.json").read_text(encoding="utf-8"))
-    offsets = mesh.pop("object_offsets")
-    flat = mesh.pop("object_faces")
-    for n, entry in enumerate(summary["objects"]):
-        entry["face_index"] = flat[offsets[n]:offsets[n + 1]].astype(np.int64)
-    mesh["vertices"] = mesh["vertices"].astype(np.float64)
-    mesh["faces"] = mesh["faces"].astype(np.int64)
-    return {"mesh": mesh, "summary": summary}
-
-
 def write_preview(path, data: Any, vertices: np.ndarray, faces: np.ndarray, element: np.ndarray,
                   damage: np.ndarray) -> None:
     """A training photo | the mesh's element labels | its damage labels, seen from that photo."""
     import cv2
 
     from .. import taxonomy
-    from ..extract.bake import Camera
     from ..extract.raster import rasterize
     from ..extract.surface import face_normals
 
     view = data.views[data.train_views[0]]
-    camera = Camera(view.image, view.K, view.rotation, view.center, view.near)
-    uv, z = camera.project(vertices)
+    uv, z = view.camera.project(vertices)
     front = (z[faces] > 0).all(1)
     h, w = view.image.shape[:2]
     raster = rasterize(uv[faces[front]], w, h, depth=z[faces[front]])
@@ -223,7 +210,7 @@ def write_preview(path, data: Any, vertices: np.ndarray, faces: np.ndarray, elem
     hit = raster.face >= 0
     face = index[raster.face[hit]]
     normals = face_normals(vertices, faces)[face]
-    to_camera = view.center - vertices[faces[face]].mean(1)
+    to_camera = view.camera.center - vertices[faces[face]].mean(1)
     shade = 0.35 + 0.65 * np.abs((normals * to_camera).sum(1)) / np.linalg.norm(to_camera, axis=1)
     tiles = [view.image]
     for ids, classes in ((element, taxonomy.ELEMENTS), (damage, taxonomy.DAMAGES)):

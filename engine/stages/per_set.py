@@ -1,15 +1,61 @@
-"""The loop every per-photo-set stage shares: one folder per set, finished sets kept."""
+"""The loop every per-photo-set stage shares: one folder per set, finished sets kept, and
+the one object a set's work gets (:class:`SetRun`)."""
 
 import json
 import shutil
 from collections.abc import Callable
+from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from ..job import Job
+    from ..reporting import StageProgress
 
 
-def run_sets(workdir: Path, sets: list[dict[str, Any]], work_on: Callable[[dict[str, Any], Path], dict[str, Any]],
-             manifest_name: str, *, keep_partial: bool) -> list[dict[str, Any]]:
-    """Run ``work_on(photo_set, folder)`` for every set not finished yet; write the manifest.
+def torch_device(job: "Job") -> str:
+    """"cuda" or "cpu": the device the job asked for (``--device``), as torch names it."""
+    from ..device import detect_device
+
+    return "cuda" if detect_device(job.spec.device).startswith("cuda") else "cpu"
+
+
+@dataclass
+class SetRun:
+    """One photo set's turn in a stage: the job, the set's entry in the previous stage's
+    manifest, the stage's progress (reporting and cancel) and the set's own folder."""
+
+    job: "Job"
+    photo_set: dict[str, Any]
+    progress: "StageProgress"
+    work: Path
+
+    @property
+    def id(self) -> str:
+        return self.photo_set["id"]
+
+    @property
+    def name(self) -> str:
+        return self.photo_set["name"]
+
+    @cached_property
+    def device(self) -> str:
+        return torch_device(self.job)
+
+    def reporter(self, message: str) -> Callable[[int, int], None]:
+        """A ``(done, total)`` progress callback that is also a cancellation point;
+        ``message`` may use ``{done}`` and ``{total}``."""
+        def report(done: int, total: int) -> None:
+            self.progress.check()
+            self.progress.update(done, total, message.format(done=done, total=total))
+        return report
+
+
+def run_sets(job: "Job", progress: "StageProgress", sets: list[dict[str, Any]],
+             work_on: Callable[[SetRun], dict[str, Any]], manifest_name: str, *,
+             keep_partial: bool) -> list[dict[str, Any]]:
+    """Run ``work_on(SetRun)`` for every set not finished yet; write the manifest.
 
     A set is finished when its folder holds ``done.json`` (its summary); a rerun keeps it.
     An unfinished set's folder is wiped first unless ``keep_partial`` (a stage that
@@ -17,7 +63,7 @@ def run_sets(workdir: Path, sets: list[dict[str, Any]], work_on: Callable[[dict[
     """
     summaries = []
     for photo_set in sets:
-        work = workdir / photo_set["id"]
+        work = progress.workdir / photo_set["id"]
         done_marker = work / "done.json"
         if done_marker.is_file():
             summaries.append(json.loads(done_marker.read_text(encoding="utf-8")))
@@ -25,9 +71,9 @@ def run_sets(workdir: Path, sets: list[dict[str, Any]], work_on: Callable[[dict[
         if work.exists() and not keep_partial:
             shutil.rmtree(work)
         work.mkdir(parents=True, exist_ok=True)
-        summary = work_on(photo_set, work)
+        summary = work_on(SetRun(job, photo_set, progress, work))
         done_marker.write_text(json.dumps(summary, indent=2), encoding="utf-8")
         summaries.append(summary)
     manifest = {"schema": 1, "sets": summaries}
-    (workdir / manifest_name).write_text(json.dumps(manifest, indent=2), encoding="utf-8")
+    (progress.workdir / manifest_name).write_text(json.dumps(manifest, indent=2), encoding="utf-8")
     return summaries

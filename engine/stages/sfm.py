@@ -15,7 +15,7 @@ distortion, cam_from_world, size, near/far, or why it did not register),
 import json
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -23,48 +23,50 @@ from ..config import SfmConfig
 from ..errors import EngineError
 from ..names import parse_scale_bar
 from ..reporting import StageProgress
-from .per_set import run_sets
+from . import outputs
+from .per_set import SetRun, run_sets
+
+if TYPE_CHECKING:
+    from ..job import Job
 
 NAME = "sfm"
 VERSION = 1
 DEPENDS: tuple[str, ...] = ("ingest",)
 
 
-def inputs(job: Any, cfg: SfmConfig) -> dict[str, Any]:
+def inputs(job: "Job", cfg: SfmConfig) -> dict[str, Any]:
     return {}  # everything it reads is ingest's output, covered by ingest's fingerprint
 
 
-def run(job: Any, cfg: SfmConfig, progress: StageProgress) -> dict[str, Any]:
+def run(job: "Job", cfg: SfmConfig, progress: StageProgress) -> dict[str, Any]:
     from ..sfm import colmap
 
     colmap.route_logs(progress.workdir / "colmap-logs" / "colmap-")
-    ingest = json.loads((job.stage_dir("ingest") / "ingest.json").read_text(encoding="utf-8"))
+    ingest = outputs.IngestOutputs.load(job)
     # an interrupted set starts over; finished sets are kept
-    summaries = run_sets(progress.workdir, ingest["sets"],
-                         lambda photo_set, work: reconstruct_set(job, photo_set, cfg, progress, work), "sfm.json",
+    summaries = run_sets(job, progress, ingest.sets, lambda run: reconstruct_set(run, cfg, ingest), "sfm.json",
                          keep_partial=False)
     return {"manifest": "sfm.json", "sets": {s["id"]: s["registered"] for s in summaries}}
 
 
-def reconstruct_set(job: Any, photo_set: dict[str, Any], cfg: SfmConfig, progress: StageProgress,
-                    work: Path) -> dict[str, Any]:
+def reconstruct_set(run: SetRun, cfg: SfmConfig, ingest: outputs.IngestOutputs) -> dict[str, Any]:
     from ..sfm import colmap
 
-    name = photo_set["name"]
-    image_dir = job.stage_dir("ingest") / "images" / photo_set["id"]
+    name, photo_set, work = run.name, run.photo_set, run.work
+    image_dir = ingest.images_dir(run.id)
     priors = [colmap.PhotoPrior(Path(p["file"]).name, p["width"], p["height"], p.get("focal_px"),
                                 f"{p.get('camera_make', '')} {p.get('camera_model', '')}".strip())
               for p in photo_set["photos"]]
     share = {"yes": True, "no": False}.get(cfg.share_intrinsics, colmap.shared_intrinsics(priors))
     timings: dict[str, float] = {}
-    models, mode, pairs = register(cfg, priors, share, image_dir, work, progress, timings, name)
+    models, mode, pairs = register(run, cfg, priors, share, image_dir, timings)
     best = max(models.values(), key=lambda r: r.num_reg_images()) if models else None
     names = [p.name for p in priors]
     reasons = unregistered_reasons(work / "database.db", image_dir, names, best)
-    check_registered(cfg, name, names, models, best, reasons, progress)
-    pinholes, estimate = write_model(cfg, best, image_dir, work, progress, timings, name)
+    check_registered(run, cfg, names, models, best, reasons)
+    pinholes, estimate = write_model(run, cfg, best, image_dir, timings)
     units = "metres" if estimate.metres_per_unit is not None else "model"
-    write_cameras(work, photo_set["id"], units, cfg.camera_model, share, best, pinholes, names, reasons)
+    write_cameras(run, cfg, units, share, best, pinholes, reasons)
     quality = {
         "id": photo_set["id"], "name": name, "registered": best.num_reg_images(), "total": len(names),
         "models": len(models), "matching": mode, "pairs": len(pairs), "shared_intrinsics": share,
@@ -77,14 +79,16 @@ def reconstruct_set(job: Any, photo_set: dict[str, Any], cfg: SfmConfig, progres
         "unregistered": reasons, "seconds": {k: round(v, 2) for k, v in timings.items()},
     }
     (work / "sfm.json").write_text(json.dumps(quality, indent=2), encoding="utf-8")
-    report_metrics(cfg, quality, estimate, timings, progress, name)
+    report_metrics(run, cfg, quality, estimate, timings)
     return quality
 
 
-def register(cfg: SfmConfig, priors: list, share: bool, image_dir: Path, work: Path, progress: StageProgress,
-             timings: dict[str, float], name: str) -> tuple[dict, str, list]:
+def register(run: SetRun, cfg: SfmConfig, priors: list, share: bool, image_dir: Path,
+             timings: dict[str, float]) -> tuple[dict, str, list]:
     """Features, matches and incremental mapping (pycolmap): (models, matching mode, pairs)."""
     from ..sfm import colmap
+
+    name, progress, work = run.name, run.progress, run.work
 
     def report(done: int, total: int, message: str) -> None:
         progress.update(done, total, f"{name}: {message}")
@@ -107,9 +111,10 @@ def register(cfg: SfmConfig, priors: list, share: bool, image_dir: Path, work: P
     return models, mode, pairs
 
 
-def check_registered(cfg: SfmConfig, name: str, names: list[str], models: dict, best: Any, reasons: dict[str, str],
-                     progress: StageProgress) -> None:
+def check_registered(run: SetRun, cfg: SfmConfig, names: list[str], models: dict, best: Any,
+                     reasons: dict[str, str]) -> None:
     """Warn of a split model and of photos left out; fail when too few photos are placed."""
+    name, progress = run.name, run.progress
     registered = best.num_reg_images() if best is not None else 0
     if len(models) > 1:
         sizes = sorted((m.num_reg_images() for m in models.values()), reverse=True)
@@ -130,14 +135,14 @@ def check_registered(cfg: SfmConfig, name: str, names: list[str], models: dict, 
         progress.warn("PHOTO_NOT_REGISTERED", f"{name}: {image_name} was not placed: {reason}")
 
 
-def write_model(cfg: SfmConfig, best: Any, image_dir: Path, work: Path, progress: StageProgress,
-                timings: dict[str, float], name: str) -> tuple[dict, Any]:
+def write_model(run: SetRun, cfg: SfmConfig, best: Any, image_dir: Path, timings: dict[str, float]) -> tuple[dict, Any]:
     """Undistorted photos, the metric scale (markers or a scale bar), the sparse model in
     metres when scaled, and the points' PLY: (pinhole cameras, scale estimate)."""
     import pycolmap
 
     from ..sfm import colmap, outputs, scale
 
+    name, progress, work = run.name, run.progress, run.work
     pinholes = colmap.pinhole_cameras(best)
     undistorted = work / "undistorted" / "images"
     timings["undistort"] = colmap.undistort(best, pinholes, image_dir, undistorted, cancel=progress.cancel,
@@ -156,22 +161,25 @@ def write_model(cfg: SfmConfig, best: Any, image_dir: Path, work: Path, progress
     return pinholes, estimate
 
 
-def write_cameras(work: Path, set_id: str, units: str, camera_model: str, share: bool, best: Any, pinholes: dict,
-                  names: list[str], reasons: dict[str, str]) -> None:
-    """``cameras.json``: every photo's camera (registered or why not) and the unit-box frame."""
+def write_cameras(run: SetRun, cfg: SfmConfig, units: str, share: bool, best: Any, pinholes: dict,
+                  reasons: dict[str, str]) -> None:
+    """``cameras.json``: every photo's camera (registered or why not, in ingest order) and
+    the unit-box frame."""
     from ..sfm import outputs
 
+    names = [Path(p["file"]).name for p in run.photo_set["photos"]]
     unit_from_scene = outputs.normalisation(best)
-    (work / "cameras.json").write_text(json.dumps({
-        "schema": 1, "set": set_id, "units": units, "camera_model": camera_model, "shared_intrinsics": share,
+    (run.work / "cameras.json").write_text(json.dumps({
+        "schema": 1, "set": run.id, "units": units, "camera_model": cfg.camera_model, "shared_intrinsics": share,
         "unit_from_scene": unit_from_scene.matrix().tolist(),
         "scene_from_unit": unit_from_scene.inverse().matrix().tolist(),
         "images": outputs.camera_entries(best, pinholes, names, reasons),
     }, indent=1), encoding="utf-8")
 
 
-def report_metrics(cfg: SfmConfig, quality: dict[str, Any], estimate: Any, timings: dict[str, float],
-                   progress: StageProgress, name: str) -> None:
+def report_metrics(run: SetRun, cfg: SfmConfig, quality: dict[str, Any], estimate: Any,
+                   timings: dict[str, float]) -> None:
+    name, progress = run.name, run.progress
     progress.metric("registered", quality["registered"])
     progress.metric("registered_share", quality["registered"] / quality["total"])
     progress.metric("reprojection_error", quality["mean_reprojection_error_px"], "px")

@@ -14,63 +14,61 @@ the unit box, faces, UVs, source vertex), ``<object>_color.png`` (and
 
 import json
 import time
-from pathlib import Path
-from typing import Any
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from ..config import TextureConfig
 from ..errors import EngineError
 from ..reporting import StageProgress
-from .per_set import run_sets
+from . import outputs
+from .per_set import SetRun, run_sets
+
+if TYPE_CHECKING:
+    from ..job import Job
 
 NAME = "texture"
 VERSION = 1
 DEPENDS: tuple[str, ...] = ("sfm", "field", "mesh")
 
 
-def inputs(job: Any, cfg: TextureConfig) -> dict[str, Any]:
-    return {"eval_every": job.config.field.eval_every}
+def inputs(job: "Job", cfg: TextureConfig) -> dict[str, Any]:
+    return {}  # the split comes with the field's record (an upstream fingerprint)
 
 
-def run(job: Any, cfg: TextureConfig, progress: StageProgress) -> dict[str, Any]:
-    mesh_summary = json.loads((job.stage_dir("mesh") / "mesh.json").read_text(encoding="utf-8"))
-    summaries = run_sets(progress.workdir, mesh_summary["sets"],
-                         lambda photo_set, work: texture_set(job, photo_set, cfg, progress, work), "texture.json",
+def run(job: "Job", cfg: TextureConfig, progress: StageProgress) -> dict[str, Any]:
+    summaries = run_sets(job, progress, outputs.mesh_sets(job), lambda run: texture_set(run, cfg), "texture.json",
                          keep_partial=False)
     return {"manifest": "texture.json", "seen": {s["id"]: s["seen"] for s in summaries}}
 
 
-def texture_set(job: Any, photo_set: dict[str, Any], cfg: TextureConfig, progress: StageProgress,
-                work) -> dict[str, Any]:
+def texture_set(run: SetRun, cfg: TextureConfig) -> dict[str, Any]:
     import torch
 
-    from ..device import detect_device
     from ..extract import bake
-    from ..extract.field_io import load_field
     from ..extract.surface import face_areas, face_normals
-    from ..field.data import load_sfm_set
-    from .mesh import load_mesh
 
-    name, set_id = photo_set["name"], photo_set["id"]
+    name, progress = run.name, run.progress
     started = time.monotonic()
-    device = "cuda" if detect_device(job.spec.device).startswith("cuda") else "cpu"
-    loaded = load_mesh(job.stage_dir("mesh") / set_id)
-    mesh, summary = loaded["mesh"], loaded["summary"]
+    loaded = outputs.MeshSet.load(run.job, run.id)
+    mesh, summary = loaded.arrays, loaded.summary
     vertices, faces = mesh["vertices"], mesh["faces"]
-    data = load_sfm_set(job.stage_dir("sfm") / set_id, eval_every=job.config.field.eval_every)
+    field = outputs.FieldSet.load(run.job, run.id)
+    data = outputs.SfmSet.load(run.job, run.id).photo_set(field.held_out)
     chosen = range(len(data.views)) if cfg.held_out else data.train_views
-    cameras = [bake.Camera(v.image, v.K, v.rotation, v.center, v.near) for v in (data.views[i] for i in chosen)]
-    saved = load_field(job.stage_dir("field") / set_id / "field.pt", device)
+    photos = [data.views[i] for i in chosen]
+    saved = field.field(run.device)
     tolerance = 2.0 * 2.0 / summary["resolution"]  # two lattice cells of the mesh stage
-    progress.update(0, len(cameras), f"{name}: visibility from {len(cameras)} photos")
-    depths = bake.depth_maps(cameras, vertices, faces)
+    progress.update(0, len(photos), f"{name}: visibility from {len(photos)} photos")
+    depths = bake.depth_maps(photos, vertices, faces)
     normals = face_normals(vertices, faces)
     centroids = vertices[faces].mean(1)
     rng = np.random.default_rng(0)
     sample = rng.choice(len(faces), min(len(faces), 40000), replace=False)
-    gains = (bake.exposure_gains(cameras, depths, centroids[sample], normals[sample], tolerance) if cfg.exposure
-             else np.ones((len(cameras), 3), np.float32))
+    gains = (bake.exposure_gains(photos, depths, centroids[sample], normals[sample], tolerance) if cfg.exposure
+             else np.ones((len(photos), 3), np.float32))
 
     def fallback(points: np.ndarray, point_normals: np.ndarray) -> np.ndarray:
         with torch.inference_mode():
@@ -85,19 +83,31 @@ def texture_set(job: Any, photo_set: dict[str, Any], cfg: TextureConfig, progres
         progress.check()
         progress.update(n, len(objects), f"{name}: baking {entry['name']} ({n + 1} of {len(objects)})")
         side = bake.texture_side(float(areas[entry["face_index"]].sum()), density, cfg.min_size, cfg.max_size)
-        rows.append(bake_object(name, entry, mesh, side, cameras, depths, gains, tolerance, fallback, cfg, work))
+        rows.append(bake_object(run, cfg, entry, side, SetPhotos(mesh, photos, depths, gains, tolerance, fallback)))
     texel_area = [r["size"] ** 2 for r in rows]
     seen = float(np.average([r["seen"] for r in rows], weights=texel_area)) if rows else 0.0
-    result = {"id": set_id, "name": name, "photos": len(cameras), "objects": rows, "seen": round(seen, 4),
+    result = {"id": run.id, "name": name, "photos": len(photos), "objects": rows, "seen": round(seen, 4),
               "gains": np.round(gains, 3).tolist(), "seconds": round(time.monotonic() - started, 1)}
-    (work / "texture.json").write_text(json.dumps(result, indent=2), encoding="utf-8")
+    (run.work / "texture.json").write_text(json.dumps(result, indent=2), encoding="utf-8")
     progress.metric("texture_seen", round(100 * seen, 1), "%")
     return result
 
 
-def bake_object(set_name: str, entry: dict[str, Any], mesh: dict[str, np.ndarray], side: int, cameras: list,
-                depths: list, gains: np.ndarray, tolerance: float, fallback: Any, cfg: TextureConfig,
-                work: Path) -> dict[str, Any]:
+@dataclass
+class SetPhotos:
+    """What baking any object of a set takes: the set's mesh arrays, the photos with the
+    mesh's depth from each (visibility) and their exposure gains, the depth tolerance of
+    the visibility test and the field's colour for texels no photo sees."""
+
+    mesh: dict[str, np.ndarray]
+    photos: list
+    depths: list[np.ndarray]
+    gains: np.ndarray
+    tolerance: float
+    fallback: Callable[[np.ndarray, np.ndarray], np.ndarray]
+
+
+def bake_object(run: SetRun, cfg: TextureConfig, entry: dict[str, Any], side: int, seen: SetPhotos) -> dict[str, Any]:
     """One object unwrapped (xatlas) and baked from the photos into ``side``-texel maps
     (colour; labels and damage with ``label_maps``), its atlas mesh saved; its row."""
     import cv2
@@ -106,6 +116,7 @@ def bake_object(set_name: str, entry: dict[str, Any], mesh: dict[str, np.ndarray
     from ..extract import bake
     from ..extract.split import submesh
 
+    mesh, work, set_name = seen.mesh, run.work, run.name
     which, stem = entry["face_index"], entry["name"]
     obj_vertices, obj_faces = submesh(mesh["vertices"], mesh["faces"], which)
     t0 = time.monotonic()
@@ -115,8 +126,8 @@ def bake_object(set_name: str, entry: dict[str, Any], mesh: dict[str, np.ndarray
         raise EngineError("TEXTURE_FAILED", f"{set_name}: {stem}: {exc}",
                           "lower mesh.max-faces (fewer faces per object) or raise texture.max-size") from None
     unwrap_s = time.monotonic() - t0
-    baked = bake.bake(atlas, cameras, depths, gains, tolerance=tolerance, top_views=cfg.top_views,
-                      fallback=fallback, padding=cfg.padding)
+    baked = bake.bake(atlas, seen.photos, seen.depths, seen.gains, tolerance=seen.tolerance, top_views=cfg.top_views,
+                      fallback=seen.fallback, padding=cfg.padding)
     cv2.imwrite(str(work / f"{stem}_color.png"), cv2.cvtColor(baked.colour, cv2.COLOR_RGB2BGR))
     maps = {"color": f"{stem}_color.png"}
     if cfg.label_maps:

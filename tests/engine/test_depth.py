@@ -105,7 +105,7 @@ ARC = [(-0.9, -3.2, 0.6), (0.0, -3.3, 0.4), (0.9, -3.2, 0.7), (-0.4, -3.1, 1.2),
 # ---------------------------------------------------------------------- camera
 
 
-def test_project_and_unproject_round_trip_and_match_the_old_camera_dicts():
+def test_project_and_unproject_round_trip_and_match_k_r_t_by_hand():
     camera = camera_at((0.4, -3.0, 1.0), size=(200, 100))
     rng = np.random.default_rng(0)
     points = rng.uniform(-1, 1, (50, 3))
@@ -122,8 +122,6 @@ def test_project_and_unproject_round_trip_and_match_the_old_camera_dicts():
     assert np.allclose(half.project(points)[0], uv / 2)
     torch_uv, torch_z = camera.project_torch(torch.tensor(points))
     assert np.allclose(torch_uv.numpy(), uv) and np.allclose(torch_z.numpy(), z)
-    as_dict = camera.as_dict()
-    assert np.allclose(as_dict["center"], camera.center) and as_dict["width"] == 200
 
 
 def test_neighbours_prefer_photos_with_a_useful_baseline():
@@ -216,7 +214,7 @@ def test_a_textureless_patch_gets_a_hole_or_its_true_depth_never_a_floater():
 
 def test_fusion_of_exact_depth_maps_reproduces_the_plane():
     cameras = [camera_at(c) for c in ARC]
-    views = [extraction.DepthView(c.as_dict(), render(c, "plane")[1].astype(np.float32)) for c in cameras]
+    views = [extraction.DepthView(c, render(c, "plane")[1].astype(np.float32)) for c in cameras]
     points = extraction.measured_points(views)
     region = extraction.points_region(points, [v.camera for v in views], 96, 2)
     tsdf, weight = extraction.fuse_depths(views, region, 2.0 * region.spacing)

@@ -9,12 +9,14 @@ import torch
 from conftest import run_engine
 
 from engine import protocol, taxonomy
+from engine.camera import PinholeCamera
 from engine.config import FieldConfig
 from engine.extract import bake, gltf, labels, package, split
 from engine.extract import surface as extraction
 from engine.extract.field_io import SavedField
 from engine.extract.raster import rasterize
 from engine.extract.report import upright_transform
+from engine.field.data import View
 from engine.field.render import Sampling
 from engine.field.train import field_spec
 from tests.field_scene import sphere_views
@@ -62,7 +64,7 @@ def radii(surface: extraction.Surface) -> np.ndarray:
 def test_density_iso_surface_of_an_analytic_sphere_has_its_radius():
     saved = sphere_field(sharpness=100.0)  # smooth enough for the lattice (cell 0.021) to resolve
     views = sphere_views(8)
-    region = extraction.mesh_region(saved, [v.camera_dict() for v in views], 96, 2)
+    region = extraction.mesh_region(saved, [v.camera for v in views], 96, 2)
     density = extraction.density_grid(saved, region)
     raw = extraction.marching_cubes(density, region.origin, region.spacing, 1000.0)
     # normals point out of the object
@@ -76,7 +78,7 @@ def test_density_iso_surface_of_an_analytic_sphere_has_its_radius():
 def test_fused_depths_of_an_analytic_sphere_have_its_radius():
     saved = sphere_field()
     views = sphere_views(12, size=(64, 48))
-    region = extraction.mesh_region(saved, [v.camera_dict() for v in views], 96, 2)
+    region = extraction.mesh_region(saved, [v.camera for v in views], 96, 2)
     depths = extraction.render_depths(saved, views, 1.0)
     hit = np.isfinite(depths[0].depth)
     assert 0.1 < hit.mean() < 0.5  # the sphere fills part of each photo, the rest ends on nothing
@@ -211,7 +213,7 @@ def test_baking_a_plane_seen_by_one_photo_reproduces_its_pixels():
     k = np.array([[200.0, 0, 80], [0, 200.0, 60], [0, 0, 1]])
     rotation = np.diag([1.0, -1.0, -1.0])  # looking straight down from above
     center = np.array([0.0, 0.0, 2.0])
-    camera = bake.Camera(photo, k, rotation, center, 0.1)
+    camera = View("top.png", photo, PinholeCamera.from_center(k, rotation, center, 160, 120, 0.1))
     vertices, faces = grid_mesh(8, 8, 0.125)
     vertices = vertices - [0.5, 0.5, 0.0]  # a 1 m square around the origin: 100 px in the photo's middle
     assert (extraction.face_normals(vertices, faces)[:, 2] > 0).all()
@@ -221,7 +223,7 @@ def test_baking_a_plane_seen_by_one_photo_reproduces_its_pixels():
     assert baked.seen > 0.98
     image, covered = bake.render_textured(
         [{"vertices": atlas.vertices, "faces": atlas.faces, "uvs": atlas.uvs, "texture": baked.colour}],
-        k, np.vstack([np.hstack([rotation, (-rotation @ center)[:, None]]), [0, 0, 0, 1]]), 160, 120)
+        camera.camera)
     inner = np.zeros_like(covered)
     inner[14:106, 34:126] = True
     assert covered[inner].all()
@@ -235,7 +237,8 @@ def test_exposure_gains_undo_a_brighter_photo():
     brighter = np.clip(base.astype(float) * 1.3, 0, 255).astype(np.uint8)
     k = np.array([[200.0, 0, 80], [0, 200.0, 60], [0, 0, 1]])
     rotation = np.diag([1.0, -1.0, -1.0])
-    cams = [bake.Camera(img, k, rotation, np.array([0.0, 0.0, 2.0]), 0.1) for img in (base, brighter)]
+    camera = PinholeCamera.from_center(k, rotation, [0.0, 0.0, 2.0], 160, 120, 0.1)
+    cams = [View(f"{n}.png", img, camera) for n, img in enumerate((base, brighter))]
     vertices, faces = grid_mesh(8, 8, 0.25)
     vertices = vertices - [1.0, 1.0, 0.0]
     depths = bake.depth_maps(cams, vertices, faces)
@@ -440,3 +443,23 @@ def test_a_scaled_job_exports_metres(metric_job):
     for row in report["objects"]:
         if row["kind"] == "element":  # damage copies sit a little off the surface: not compared
             assert row["area"] == pytest.approx(areas[row["id"]], rel=1e-4)
+
+
+def test_the_field_records_its_split_and_the_later_stages_follow_it(extracted, tmp_path):
+    job, _ = extracted
+    field = json.loads((job / "field" / "floor" / "field.json").read_text())
+    depth = json.loads((job / "depth" / "floor" / "depth.json").read_text())
+    # eval-every 6 of the 12 photos: the 4th and the 10th held out, by the depth stage and the field alike
+    assert field["held_out"] == depth["held_out"] == ["view03.png", "view09.png"]
+    assert field["train"] == [f"view{i:02d}.png" for i in range(12) if i not in (3, 9)]
+    assert [row["view"] for row in field["eval"]["views"]] == field["held_out"]
+    texture = json.loads((job / "texture" / "floor" / "texture.json").read_text())
+    assert texture["photos"] == 10
+    # the texture stage reads the split from the field's record, not from the configuration
+    copy = tmp_path / "job"
+    shutil.copytree(job, copy)
+    record = copy / "field" / "floor" / "field.json"
+    record.write_text(json.dumps({**field, "held_out": ["view00.png"]}))
+    run = run_engine("texture", "--job", str(copy), "--force", *EXTRACT_ARGS, timeout=300)
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert json.loads((copy / "texture" / "floor" / "texture.json").read_text())["photos"] == 11

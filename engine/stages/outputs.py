@@ -1,0 +1,243 @@
+"""What each stage leaves for the stages after it, as typed objects.
+
+The file layout of every stage's folder is known here and in the stage that writes it,
+nowhere else: a later stage (and the benchmarks) asks ``SfmSet.load(job, set_id)``,
+``FieldSet.load(job, set_id)``, ``MeshSet.load(job, set_id)`` ... for what it needs,
+instead of opening JSON files by name. ``job`` is an ``engine.job.Job`` or the root
+folder of one (the benchmarks read finished jobs by path).
+
+The train / held-out split of a set is decided once, by :func:`held_out_names` (the
+depth stage and the field stage, both from ``field.eval-every``), and recorded by the
+field stage in its ``field.json`` (``train`` and ``held_out``): the stages after the
+field read it from :class:`FieldSet` and never recompute it.
+"""
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Optional, Union
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from ..extract.field_io import SavedField
+    from ..field.data import PhotoSet
+    from ..job import Job
+    from ..mvs.maps import DepthOutputs
+
+JobLike = Union["Job", Path, str]
+
+
+def stage_folder(job: JobLike, stage: str) -> Path:
+    """The finished folder of ``stage`` in ``job``."""
+    if isinstance(job, (str, Path)):
+        return Path(job) / stage
+    return job.stage_dir(stage)
+
+
+def read_json(path: Path) -> Any:
+    return json.loads(path.read_text(encoding="utf-8"))
+
+
+def held_out_names(registered: list[str], every: int) -> list[str]:
+    """The photos held out of training and of the depth stage's maps (for evaluation):
+    one in ``every`` of the registered photos, in their order (``field.eval-every``)."""
+    from ..field.data import holdout
+
+    return [registered[i] for i in holdout(len(registered), every)]
+
+
+# ---------------------------------------------------------------------- ingest
+
+
+@dataclass
+class IngestOutputs:
+    folder: Path
+    summary: dict[str, Any]
+
+    @classmethod
+    def load(cls, job: JobLike) -> "IngestOutputs":
+        folder = stage_folder(job, "ingest")
+        return cls(folder, read_json(folder / "ingest.json"))
+
+    @property
+    def sets(self) -> list[dict[str, Any]]:
+        return self.summary["sets"]
+
+    def images_dir(self, set_id: str) -> Path:
+        return self.folder / "images" / set_id
+
+    def source_names(self, set_id: str) -> dict[str, str]:
+        """{working image name: the user's file name} of one set."""
+        for photo_set in self.sets:
+            if photo_set["id"] == set_id:
+                return {Path(p["file"]).name: p["source_name"] for p in photo_set["photos"] if p.get("file")}
+        return {}
+
+
+# ---------------------------------------------------------------------- sfm
+
+
+def sfm_sets(job: JobLike) -> list[dict[str, Any]]:
+    """The sfm stage's per-set summaries (``sfm/sfm.json``), in set order."""
+    return read_json(stage_folder(job, "sfm") / "sfm.json")["sets"]
+
+
+@dataclass
+class SfmSet:
+    """One set's cameras (``cameras.json``: per photo K, pose, depth range, distortion),
+    undistorted images and sparse points."""
+
+    folder: Path
+    cameras: dict[str, Any]
+
+    @classmethod
+    def load(cls, job: JobLike, set_id: str) -> "SfmSet":
+        folder = stage_folder(job, "sfm") / set_id
+        return cls(folder, read_json(folder / "cameras.json"))
+
+    @property
+    def registered(self) -> list[dict[str, Any]]:
+        """The records of the registered photos, in the order the field and depth stages use."""
+        return [e for e in self.cameras["images"] if e.get("registered")]
+
+    @property
+    def by_name(self) -> dict[str, dict[str, Any]]:
+        return {e["name"]: e for e in self.registered}
+
+    def photo_set(self, held_out: list[str], labels: Optional[Path] = None,
+                  source_names: Optional[dict[str, str]] = None) -> "PhotoSet":
+        """The views in the unit frame, ``held_out`` (names) kept out of training."""
+        from ..field.data import load_sfm_set
+
+        return load_sfm_set(self.folder, held_out=held_out, labels=labels, source_names=source_names)
+
+
+# ---------------------------------------------------------------------- ipsa
+
+
+@dataclass
+class IpsaSet:
+    folder: Path
+
+    @classmethod
+    def load(cls, job: JobLike, set_id: str) -> "IpsaSet":
+        return cls(stage_folder(job, "ipsa") / set_id)
+
+    @property
+    def labels_dir(self) -> Optional[Path]:
+        """The folder of ``<photo stem>_element.png`` / ``_damage.png`` masks, if any."""
+        folder = self.folder / "labels"
+        return folder if folder.is_dir() else None
+
+    def probabilities(self, name: str) -> Optional[Path]:
+        """The stored probability maps of photo ``name``, if the stage wrote them."""
+        path = self.folder / "probs" / f"{Path(name).stem}.npz"
+        return path if path.is_file() else None
+
+
+# ---------------------------------------------------------------------- depth
+
+
+def depth_outputs(job: JobLike, set_id: str) -> "DepthOutputs":
+    from ..mvs.maps import DepthOutputs
+
+    return DepthOutputs.load(stage_folder(job, "depth"), set_id)
+
+
+# ---------------------------------------------------------------------- field
+
+
+def field_sets(job: JobLike) -> list[dict[str, Any]]:
+    return read_json(stage_folder(job, "field") / "field.json")["sets"]
+
+
+@dataclass
+class FieldSet:
+    folder: Path
+    summary: dict[str, Any]  # the set's field.json
+
+    @classmethod
+    def load(cls, job: JobLike, set_id: str) -> "FieldSet":
+        folder = stage_folder(job, "field") / set_id
+        return cls(folder, read_json(folder / "field.json"))
+
+    @property
+    def held_out(self) -> list[str]:
+        """The photos the field never trained on (recorded by the field stage; a field.json
+        from before the record names them as its evaluation views)."""
+        if "held_out" in self.summary:
+            return list(self.summary["held_out"])
+        return [row["view"] for row in self.summary["eval"]["views"]]
+
+    def field(self, device: str = "cpu") -> "SavedField":
+        from ..extract.field_io import load_field
+
+        return load_field(self.folder / "field.pt", device)
+
+
+# ---------------------------------------------------------------------- mesh
+
+
+def mesh_sets(job: JobLike) -> list[dict[str, Any]]:
+    return read_json(stage_folder(job, "mesh") / "mesh.json")["sets"]
+
+
+@dataclass
+class MeshSet:
+    """One set's labelled surface: ``arrays`` from ``mesh.npz`` (vertices float64, faces
+    int64, per-face labels ...) and ``summary`` from ``mesh.json``, whose ``objects``
+    carry their ``face_index`` (int64 indices into the faces)."""
+
+    folder: Path
+    arrays: dict[str, np.ndarray]
+    summary: dict[str, Any]
+
+    @classmethod
+    def load(cls, job: JobLike, set_id: str) -> "MeshSet":
+        return cls.read(stage_folder(job, "mesh") / set_id)
+
+    @classmethod
+    def read(cls, folder: Path) -> "MeshSet":
+        with np.load(folder / "mesh.npz") as npz:
+            arrays = {k: npz[k] for k in npz.files}
+        summary = read_json(folder / "mesh.json")
+        offsets = arrays.pop("object_offsets")
+        flat = arrays.pop("object_faces")
+        for n, entry in enumerate(summary["objects"]):
+            entry["face_index"] = flat[offsets[n]:offsets[n + 1]].astype(np.int64)
+        arrays["vertices"] = arrays["vertices"].astype(np.float64)
+        arrays["faces"] = arrays["faces"].astype(np.int64)
+        if "measured" in arrays:
+            arrays["measured"] = arrays["measured"].astype(bool)
+        else:  # a mesh made before the depth stage existed: nothing measured
+            arrays["measured"] = np.zeros(len(arrays["faces"]), bool)
+        return cls(folder, arrays, summary)
+
+    @property
+    def objects(self) -> list[dict[str, Any]]:
+        return self.summary["objects"]
+
+
+# ---------------------------------------------------------------------- texture
+
+
+@dataclass
+class TextureSet:
+    folder: Path
+    summary: dict[str, Any]  # the set's texture.json
+
+    @classmethod
+    def load(cls, job: JobLike, set_id: str) -> "TextureSet":
+        folder = stage_folder(job, "texture") / set_id
+        return cls(folder, read_json(folder / "texture.json"))
+
+    @property
+    def maps(self) -> dict[str, dict[str, str]]:
+        """{object name: {"color" | "label" | "damage": file name in ``folder``}}."""
+        return {r["name"]: r["maps"] for r in self.summary["objects"]}
+
+    def atlas(self, name: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(vertices float64 [V, 3] unit frame, faces [F, 3], uvs [V, 2]) of object ``name``."""
+        with np.load(self.folder / f"{name}.npz") as npz:
+            return npz["vertices"].astype(float), npz["faces"], npz["uvs"]
