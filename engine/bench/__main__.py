@@ -29,13 +29,16 @@ def main(argv: list[str] | None = None) -> int:
     ipsa_parser = commands.add_parser("ipsa", help="ablation of IPSA's feature-enhancement module, same budget")
     ipsa_parser.add_argument("--data", default=str(REPO.parent / "shared" / "data"),
                              help="the shared data folder (cmp-facade/, masonry-cracks/)")
-    ipsa_parser.add_argument("--renders", required=True, help="sample-scene renders to train on")
+    ipsa_parser.add_argument("--renders", help="sample-scene renders to train on (without: CMP and cracks only)")
     ipsa_parser.add_argument("--test-renders", help="held-out sample-scene renders")
     ipsa_parser.add_argument("--steps", type=int, default=600, help="training steps of every variant")
     ipsa_parser.add_argument("--batch", type=int, default=8)
     ipsa_parser.add_argument("--crop", type=int, default=256)
     ipsa_parser.add_argument("--width", type=int, default=32)
-    ipsa_parser.add_argument("--seed", type=int, default=0)
+    ipsa_parser.add_argument("--seeds", default="0", help="comma-separated training seeds (3 for mean +- std)")
+    ipsa_parser.add_argument("--encoders", default="scratch", help="comma-separated: scratch, efficientnet-lite0")
+    ipsa_parser.add_argument("--encoder-lr-scale", type=float, default=0.25,
+                             help="a pretrained encoder's learning rate over the rest's")
     ipsa_parser.add_argument("--variants", default="ipsa-parallel,ipsa-sequential,aspp,psa,none")
     ipsa_parser.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))
     ipsa_parser.add_argument("--out", help="the JSON file to write (default bench/out/ipsa-ablation.json)")

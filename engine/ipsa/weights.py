@@ -34,5 +34,11 @@ def load_weights(path: Path, device: str = "cpu") -> tuple[IPSANet, dict[str, An
     if not isinstance(payload, dict) or payload.get("format") != "yingzao-ipsa":
         raise ValueError(f"{path} is not an IPSA weights file (written by python -m engine.ipsa.train)")
     net = IPSANet(NetSpec(**payload["spec"]))
-    net.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in payload["state"].items()})
+    state = {_current_key(k): v.float() if v.is_floating_point() else v for k, v in payload["state"].items()}
+    net.load_state_dict(state)
     return net.to(device).eval(), payload.get("meta", {})
+
+
+def _current_key(key: str) -> str:
+    """Files from before the encoder choice keep the scratch encoder at the top level."""
+    return f"encoder.{key}" if key.split(".", 1)[0] in ("stem", "layer1", "layer2", "layer3") else key
