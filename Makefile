@@ -21,6 +21,7 @@ ZIP := dist/yingzao-$(VERSION).zip
 PYTEST_ARGS ?=
 IPSA_RENDERS ?= /tmp/yingzao-ipsa-renders
 IPSA_STEPS ?= 2000
+IPSA_ENCODER ?= scratch
 
 .PHONY: test demo env env-engine env-blender build validate lint test-engine test-addon clean ipsa-renders ipsa-weights \
 	ipsa-ablation
@@ -75,7 +76,7 @@ ipsa-renders: env-blender
 
 ipsa-weights: env-engine ipsa-renders
 	$(ENGINE_PY) -m engine.ipsa.train --renders $(IPSA_RENDERS)/train --test-renders $(IPSA_RENDERS)/test \
-	  --steps $(IPSA_STEPS) --out engine/weights/ipsa.pt
+	  --steps $(IPSA_STEPS) --encoder $(IPSA_ENCODER) --out engine/weights/ipsa.pt
 
 ipsa-ablation: env-engine ipsa-renders
 	$(ENGINE_PY) -m engine.bench ipsa --renders $(IPSA_RENDERS)/train --test-renders $(IPSA_RENDERS)/test \

@@ -463,3 +463,35 @@ def test_weights_with_the_lite_encoder_round_trip_and_old_files_still_load(tmp_p
 def test_unknown_encoder_names_the_choices():
     with pytest.raises(ValueError, match="scratch, efficientnet-lite0"):
         NetSpec(encoder="resnet")
+
+
+@needs_pretrained
+@needs_data
+def test_fine_tuning_the_pretrained_encoder_beats_training_from_scratch_at_equal_steps():
+    # 8 CMP facades, 40 steps of 4 crops, 3 seeds each; pixel accuracy on 8 other facades
+    # (measured: scratch 0.18 / 0.38 / 0.26, pretrained 0.28 / 0.36 / 0.41)
+    from engine.ipsa.data import load_cmp
+
+    facades = load_cmp(DATA / "cmp-facade", "train", max_side=160)
+    train_on, test_on = facades[:8], facades[8:16]
+
+    def accuracy(net: IPSANet) -> float:
+        right = total = 0
+        for sample in test_on:
+            valid = sample.facade != IGNORE
+            right += int((predict(net, sample.image)["facade"].argmax(0)[valid] == sample.facade[valid]).sum())
+            total += int(valid.sum())
+        return right / total
+
+    means = {}
+    for encoder in ("scratch", "efficientnet-lite0"):
+        scores_ = []
+        for seed in (0, 1, 2):
+            torch.manual_seed(seed)
+            net = IPSANet(NetSpec(width=8, encoder=encoder), pretrained=encoder != "scratch")
+            mix = Mix({"cmp": train_on}, {"cmp": 1.0}, Augment(crop=128), seed=seed)
+            train(net, mix, TrainSettings(steps=40, batch=4, crop=128, lr=2e-3, warmup=5, seed=seed,
+                                          encoder_lr_scale=1.0 if encoder == "scratch" else 0.25))
+            scores_.append(accuracy(net))
+        means[encoder] = float(np.mean(scores_))
+    assert means["efficientnet-lite0"] > means["scratch"] + 0.03, means
