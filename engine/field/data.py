@@ -34,11 +34,13 @@ class View:
 def camera_rays(camera: PinholeCamera, u: np.ndarray, v: np.ndarray) -> Rays:
     """Rays through pixel centres (u + 0.5, v + 0.5) of ``camera``, with its near/far
     z-depths turned into distances along each ray."""
-    uv = np.stack([u + 0.5, v + 0.5], 1)
-    origins, directions = camera.rays(uv)
+    d = camera.pixel_directions(np.stack([u + 0.5, v + 0.5], 1))
     # near/far are z-depths; along a unit direction the distance is z * |(x, y, 1)|.
-    length = np.linalg.norm(camera.pixel_directions(uv), axis=1)
-    return Rays(torch.as_tensor(origins, dtype=torch.float32), torch.as_tensor(directions, dtype=torch.float32),
+    length = np.linalg.norm(d, axis=1)
+    directions = (d / length[:, None]) @ camera.R  # R^T d for row vectors
+    origins = np.broadcast_to(camera.center, directions.shape)
+    return Rays(torch.as_tensor(np.ascontiguousarray(origins), dtype=torch.float32),
+                torch.as_tensor(directions, dtype=torch.float32),
                 torch.as_tensor(camera.near * length, dtype=torch.float32),
                 torch.as_tensor(camera.far * length, dtype=torch.float32))
 

@@ -48,7 +48,7 @@ def depth_set(run: SetRun, cfg: DepthConfig) -> dict[str, Any]:
 
     started = time.monotonic()
     sfm = outputs.SfmSet.load(run.job, run.id)
-    held_out = outputs.held_out_names([e["name"] for e in sfm.registered], run.job.config.field.eval_every)
+    held_out = sfm.held_out(run.job.config.field.eval_every)
     data = sfm.photo_set(held_out)
     views = [data.views[i] for i in data.train_views]
     inputs_ = SetInputs([v.name for v in views], [v.image for v in views], [v.camera for v in views], data.points)

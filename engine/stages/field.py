@@ -71,7 +71,7 @@ def train_set(run: SetRun, cfg: FieldConfig, ingest: outputs.IngestOutputs) -> d
 
     name = run.name
     sfm = outputs.SfmSet.load(run.job, run.id)
-    held_out = outputs.held_out_names([e["name"] for e in sfm.registered], cfg.eval_every)
+    held_out = sfm.held_out(cfg.eval_every)
     labels, named_by_user = label_folder(run, cfg)
     try:
         data = sfm.photo_set(held_out, labels, ingest.source_names(run.id) if named_by_user else None)

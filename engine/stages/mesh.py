@@ -61,7 +61,8 @@ def mesh_set(run: SetRun, cfg: MeshConfig) -> dict[str, Any]:
     try:
         field = outputs.FieldSet.load(run.job, run.id)
         saved = field.field(run.device)
-        data = outputs.SfmSet.load(run.job, run.id).photo_set(field.held_out)
+        sfm = outputs.SfmSet.load(run.job, run.id)
+        data = sfm.photo_set(field.held_out)
     except ValueError as exc:
         raise EngineError("MESH_BAD_INPUT", str(exc), "rerun the field stage (python -m engine field --job "
                           f"{run.job.root} --force)") from None
@@ -79,7 +80,7 @@ def mesh_set(run: SetRun, cfg: MeshConfig) -> dict[str, Any]:
         query = face_labels.query_faces(saved, surface.vertices, surface.faces, 0.5 * cell)
     element_p, damage_p = query["element"], query["damage"]
     if cfg.label_source != "field":
-        element_p, damage_p = photo_probabilities(run, views, surface, element_p, damage_p,
+        element_p, damage_p = photo_probabilities(run, sfm, views, surface, element_p, damage_p,
                                                   use_field=cfg.label_source == "both")
     face_measured = (extraction.face_support(surface, measured, built.region.spacing) >= 1 if measured
                      else np.zeros(len(surface.faces), bool))
@@ -167,14 +168,14 @@ def mvs_depths(run: SetRun) -> list:
     return [DepthView(m.camera, m.depth) for m in outputs.depth_outputs(run.job, run.id).maps()]
 
 
-def photo_probabilities(run: SetRun, views: list, surface: Any, field_element: np.ndarray,
+def photo_probabilities(run: SetRun, sfm: outputs.SfmSet, views: list, surface: Any, field_element: np.ndarray,
                         field_damage: np.ndarray, *, use_field: bool) -> tuple[np.ndarray, np.ndarray]:
     """Per-face element and damage probabilities from the ipsa stage's maps of the photos
     that see each face, combined with the semantic field's (``use_field``)."""
     from ..extract.photo_labels import PhotoProbabilities, combine, fuse_photo_probabilities
     from ..field.data import read_probability_maps
 
-    entries = outputs.SfmSet.load(run.job, run.id).by_name
+    entries = sfm.by_name
     ipsa = outputs.IpsaSet.load(run.job, run.id)
     photos = []
     for view in views:

@@ -105,6 +105,10 @@ class SfmSet:
     def by_name(self) -> dict[str, dict[str, Any]]:
         return {e["name"]: e for e in self.registered}
 
+    def held_out(self, every: int) -> list[str]:
+        """The photos to hold out of training, one in ``every`` (``field.eval-every``)."""
+        return held_out_names([e["name"] for e in self.registered], every)
+
     def photo_set(self, held_out: list[str], labels: Optional[Path] = None,
                   source_names: Optional[dict[str, str]] = None) -> "PhotoSet":
         """The views in the unit frame, ``held_out`` (names) kept out of training."""
