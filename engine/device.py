@@ -25,3 +25,17 @@ def detect_device(requested: str) -> str:
     if requested in ("auto", "cuda") and has_cuda:
         return f"cuda:{torch.cuda.get_device_name(0)}"
     return "cpu"
+
+
+def cpu_threads() -> int:
+    """Threads for torch on the CPU: ``OMP_NUM_THREADS`` when set (to run two trainings side by side on
+    a small machine without oversubscribing it), else every core this process may use."""
+    import os
+
+    try:
+        wanted = int(os.environ.get("OMP_NUM_THREADS", "0"))
+    except ValueError:
+        wanted = 0
+    if wanted > 0:
+        return wanted
+    return max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1)

@@ -15,7 +15,6 @@ Prints a table and writes JSON (default bench/out/ipsa-ablation.json).
 """
 
 import json
-import os
 import sys
 import time
 from pathlib import Path
@@ -58,12 +57,12 @@ def table(rows: list[dict[str, Any]]) -> str:
 def main(args: Any) -> int:
     import torch
 
-    from ..device import detect_device
+    from ..device import cpu_threads, detect_device
     from ..ipsa.data import Augment, Mix
     from ..ipsa.train import SHARES, TrainSettings, training_sources
 
     device = "cuda" if detect_device(args.device).startswith("cuda") else "cpu"
-    torch.set_num_threads(os.cpu_count() or 1)
+    torch.set_num_threads(cpu_threads())
     data = Path(args.data)
     sources = training_sources(data, Path(args.renders) if args.renders else None)
     rows = []

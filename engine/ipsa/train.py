@@ -12,7 +12,6 @@ next to the weights (``ipsa.md`` and ``ipsa.json``).
 
 import argparse
 import math
-import os
 import subprocess
 import sys
 import time
@@ -131,7 +130,7 @@ def git_commit() -> str:
 
 
 def main(argv: Optional[list[str]] = None) -> int:
-    from ..device import detect_device
+    from ..device import cpu_threads, detect_device
     from .evaluate import evaluate, format_metrics, reference_metrics, write_model_card
 
     parser = argparse.ArgumentParser(prog="python -m engine.ipsa.train", description=__doc__.split("\n\n")[0])
@@ -155,7 +154,7 @@ def main(argv: Optional[list[str]] = None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
     device = "cuda" if detect_device(args.device).startswith("cuda") else "cpu"
-    torch.set_num_threads(os.cpu_count() or 1)
+    torch.set_num_threads(cpu_threads())
     scale = args.encoder_lr_scale if args.encoder_lr_scale is not None else (1.0 if args.encoder == "scratch" else 0.25)
     settings = TrainSettings(steps=args.steps, batch=args.batch, crop=args.crop, lr=args.lr, seed=args.seed,
                              encoder_lr_scale=scale)
@@ -179,6 +178,7 @@ def main(argv: Optional[list[str]] = None) -> int:
             "train_seconds": run["seconds"], "device": detect_device(args.device),
             "settings": vars(settings), "shares": SHARES, "images": {k: len(v) for k, v in sources.items()},
             "commit": git_commit(), "renders": str(args.renders),
+            "render_scenes": sorted({s.name.split("/")[0] for s in sources.get("renders", [])}),
             "command": " ".join(["python -m engine.ipsa.train", *sys.argv[1:]])}
     save_weights(net, args.out, meta)
     args.out.with_name(args.out.stem + ".partial.pt").unlink(missing_ok=True)
