@@ -1,0 +1,387 @@
+"""Robust fits of the primitives a restoration draft is drawn with: plane, cylinder, oriented box.
+
+Every fit takes oriented, weighted surface samples (face centroids, face normals and
+face areas of a scanned object) and works in two steps: RANSAC on minimal samples finds
+the primitive that most of the surface's *area* agrees with, within a tolerance, so that
+damage, neighbouring parts and floaters do not pull it (Fischler & Bolles, CACM 24(6),
+1981); then least squares on those inliers refines it. Minimal samples:
+
+- plane: three points;
+- cylinder: two oriented points: the axis is the cross product of their normals, the
+  centre is where the two normal lines meet in the plane across the axis;
+- box: its three axes from the normals alone (the dominant normal direction, then the
+  dominant one across it), refined by orthogonal Procrustes on every normal assigned to
+  its nearest axis; each face's offset is the weighted median of the points that face it.
+
+``deviation(fit, points)`` is the signed distance of points to the fitted surface
+(positive outside, in the frame's units); ``Fit.stats`` carries the RMS and largest
+deviation over the object's whole area, and the share of the area within the tolerance.
+"""
+
+from dataclasses import dataclass, field
+from typing import Optional, Union
+
+import numpy as np
+
+UP = np.array([0.0, 0.0, 1.0])
+
+
+@dataclass(frozen=True)
+class Samples:
+    """Oriented surface samples: points [N, 3], unit normals [N, 3], weights (areas) [N]."""
+
+    points: np.ndarray
+    normals: np.ndarray
+    weights: np.ndarray
+
+    @staticmethod
+    def from_mesh(vertices: np.ndarray, faces: np.ndarray, count: int = 20_000, seed: int = 0) -> "Samples":
+        """``count`` points spread uniformly over the surface (faces drawn by area, a uniform
+        barycentric point in each), with their face's unit normal and an equal share of the area."""
+        tri = np.asarray(vertices, float)[np.asarray(faces)]
+        cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        double_area = np.linalg.norm(cross, axis=1)
+        keep = double_area > 0
+        tri, cross, double_area = tri[keep], cross[keep], double_area[keep]
+        if len(tri) == 0:
+            raise ValueError("the mesh has no face with an area")
+        rng = np.random.default_rng(seed)
+        which = rng.choice(len(tri), count, p=double_area / double_area.sum())
+        a, b = rng.random((2, count))
+        flip = a + b > 1
+        a[flip], b[flip] = 1 - a[flip], 1 - b[flip]
+        t = tri[which]
+        points = t[:, 0] + a[:, None] * (t[:, 1] - t[:, 0]) + b[:, None] * (t[:, 2] - t[:, 0])
+        normals = cross[which] / double_area[which, None]
+        return Samples(points, normals, np.full(count, 0.5 * double_area.sum() / count))
+
+    def __len__(self) -> int:
+        return len(self.points)
+
+    def subset(self, mask: np.ndarray) -> "Samples":
+        return Samples(self.points[mask], self.normals[mask], self.weights[mask])
+
+
+@dataclass(frozen=True)
+class Stats:
+    """How well a fit matches the whole object (area-weighted)."""
+
+    rms: float  # root mean square deviation
+    max_abs: float  # largest |deviation| (the 99.5th area percentile: one stray face does not set it)
+    within: float  # share of the area within the tolerance
+    tolerance: float
+
+    def to_dict(self) -> dict[str, float]:
+        return {"rms": self.rms, "max": self.max_abs, "within_share": self.within, "tolerance": self.tolerance}
+
+
+@dataclass(frozen=True)
+class Plane:
+    origin: np.ndarray  # a point of the plane: the inliers' weighted centroid
+    normal: np.ndarray  # unit, oriented like most of the inliers' normals
+    stats: Optional[Stats] = field(default=None, compare=False)
+
+
+@dataclass(frozen=True)
+class Cylinder:
+    center: np.ndarray  # the middle of the axis segment the surface covers
+    axis: np.ndarray  # unit, pointing up (z >= 0)
+    radius: float
+    height: float  # extent of the inliers along the axis
+    stats: Optional[Stats] = field(default=None, compare=False)
+
+    @property
+    def lean_deg(self) -> float:
+        """Angle of the axis from the vertical (the frame's +z)."""
+        return float(np.degrees(np.arccos(np.clip(abs(self.axis @ UP), -1.0, 1.0))))
+
+
+@dataclass(frozen=True)
+class Box:
+    center: np.ndarray
+    axes: np.ndarray  # [3, 3], rows are the box's unit axes (a right-handed rotation)
+    size: np.ndarray  # [3], full extents along the axes
+    stats: Optional[Stats] = field(default=None, compare=False)
+
+
+Primitive = Union[Plane, Cylinder, Box]
+
+
+def deviation(fit: Primitive, points: np.ndarray) -> np.ndarray:
+    """Signed distance of ``points`` [N, 3] to the fitted surface: positive outside (in
+    front of a plane), negative inside."""
+    points = np.asarray(points, float)
+    if isinstance(fit, Plane):
+        return (points - fit.origin) @ fit.normal
+    if isinstance(fit, Cylinder):  # the capped cylinder
+        offset = points - fit.center
+        along = offset @ fit.axis
+        q = np.stack([np.linalg.norm(offset - np.outer(along, fit.axis), axis=1) - fit.radius,
+                      np.abs(along) - fit.height / 2], axis=1)
+        return np.linalg.norm(np.maximum(q, 0.0), axis=1) + np.minimum(q.max(1), 0.0)
+    local = (points - fit.center) @ fit.axes.T
+    q = np.abs(local) - fit.size / 2
+    outside = np.linalg.norm(np.maximum(q, 0.0), axis=1)
+    return outside + np.minimum(q.max(1), 0.0)
+
+
+def stats_of(fit: Primitive, samples: Samples, tolerance: float) -> Stats:
+    d = np.abs(deviation(fit, samples.points))
+    w = samples.weights / samples.weights.sum()
+    order = np.argsort(d)
+    cumulative = np.cumsum(w[order])
+    p995 = float(d[order][min(len(d) - 1, int(np.searchsorted(cumulative, 0.995)))])
+    return Stats(float(np.sqrt(w @ d ** 2)), p995, float(w[d <= tolerance].sum()), float(tolerance))
+
+
+def _check(samples: Samples, minimum: int, what: str) -> None:
+    if len(samples) < minimum:
+        raise ValueError(f"a {what} fit needs at least {minimum} surface samples, got {len(samples)}")
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+
+
+def _across(axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Two unit vectors that make a right-handed frame with ``axis``."""
+    helper = np.array([1.0, 0.0, 0.0]) if abs(axis[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 = _unit(np.cross(axis, helper))
+    return e1, np.cross(axis, e1)
+
+
+# --- plane ---------------------------------------------------------------------------------------------------------
+
+def _weighted_plane(points: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    centroid = weights @ points / weights.sum()
+    centred = (points - centroid) * np.sqrt(weights)[:, None]
+    return centroid, np.linalg.svd(centred, full_matrices=False)[2][2]
+
+
+def fit_plane(samples: Samples, tolerance: float, iterations: int = 300, seed: int = 0) -> Plane:
+    """The plane most of the area lies within ``tolerance`` of."""
+    _check(samples, 3, "plane")
+    rng = np.random.default_rng(seed)
+    p, w = samples.points, samples.weights
+    best, best_score = None, -1.0
+    for _ in range(iterations):
+        a, b, c = p[rng.choice(len(p), 3, replace=False)]
+        normal = np.cross(b - a, c - a)
+        length = np.linalg.norm(normal)
+        if length < 1e-12:
+            continue
+        normal /= length
+        score = w[np.abs((p - a) @ normal) <= tolerance].sum()
+        if score > best_score:
+            best, best_score = (a, normal), score
+    if best is None:
+        raise ValueError("a plane fit needs samples that are not all on one line")
+    origin, normal = best
+    for _ in range(3):  # least squares on the inliers, then the inliers of the refined plane
+        inliers = np.abs((p - origin) @ normal) <= tolerance
+        if inliers.sum() < 3:
+            break
+        origin, normal = _weighted_plane(p[inliers], w[inliers])
+    inliers = np.abs((p - origin) @ normal) <= tolerance
+    if w[inliers] @ (samples.normals[inliers] @ normal) < 0:
+        normal = -normal
+    plane = Plane(origin, normal)
+    return Plane(origin, normal, stats_of(plane, samples, tolerance))
+
+
+# --- cylinder ------------------------------------------------------------------------------------------------------
+
+def _cylinder_from_pair(p: np.ndarray, n: np.ndarray) -> Optional[tuple[np.ndarray, np.ndarray, float]]:
+    axis = np.cross(n[0], n[1])
+    length = np.linalg.norm(axis)
+    if length < 0.05:  # nearly parallel normals: no axis
+        return None
+    axis /= length
+    e1, e2 = _across(axis)
+    frame = np.stack([e1, e2])
+    p2, n2 = p @ frame.T, n @ frame.T  # both in the plane across the axis
+    # p2[0] + s n2[0] = p2[1] + t n2[1]
+    matrix = np.stack([n2[0], -n2[1]], axis=1)
+    if abs(np.linalg.det(matrix)) < 1e-9:
+        return None
+    s, t = np.linalg.solve(matrix, p2[1] - p2[0])
+    centre2 = 0.5 * (p2[0] + s * n2[0] + p2[1] + t * n2[1])
+    radius = 0.5 * (abs(s) + abs(t))
+    centre = centre2 @ frame + (p[0] @ axis) * axis
+    return centre, axis, float(radius)
+
+
+def _cylinder_residuals(p: np.ndarray, centre: np.ndarray, axis: np.ndarray, radius: float) -> np.ndarray:
+    offset = p - centre
+    radial = offset - np.outer(offset @ axis, axis)
+    return np.linalg.norm(radial, axis=1) - radius
+
+
+def _refine_cylinder(p: np.ndarray, w: np.ndarray, centre: np.ndarray, axis: np.ndarray,
+                     radius: float) -> tuple[np.ndarray, np.ndarray, float]:
+    """Weighted least squares over axis direction (2), axis position (2) and radius."""
+    from scipy.optimize import least_squares
+
+    e1, e2 = _across(axis)
+    root = np.sqrt(w / w.sum())
+
+    def unpack(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+        a = _unit(axis + x[0] * e1 + x[1] * e2)
+        return centre + x[2] * e1 + x[3] * e2, a, x[4]
+
+    def residuals(x: np.ndarray) -> np.ndarray:
+        c, a, r = unpack(x)
+        return root * _cylinder_residuals(p, c, a, r)
+
+    solution = least_squares(residuals, np.array([0.0, 0.0, 0.0, 0.0, radius]), method="lm", x_scale="jac")
+    return unpack(solution.x)
+
+
+def _covered_span(along: np.ndarray, weights: np.ndarray, step: float) -> tuple[float, float]:
+    """The longest run of ``step``-wide bins along an axis that the surface covers (every bin holding at
+    least a fifth of the median bin's area): the extent of the surface, not of a stray inlier off its end."""
+    if len(along) == 0:
+        return 0.0, 0.0
+    low = float(along.min())
+    bins = np.floor((along - low) / step).astype(int)
+    area = np.bincount(bins, weights=weights)
+    covered = area >= 0.2 * np.median(area[area > 0])
+    best, start, best_span = (0, 0), None, -1
+    for index, on in enumerate(np.append(covered, False)):
+        if on and start is None:
+            start = index
+        elif not on and start is not None:
+            if index - start > best_span:
+                best, best_span = (start, index), index - start
+            start = None
+    inside = (bins >= best[0]) & (bins < best[1])
+    return float(along[inside].min()), float(along[inside].max())
+
+
+def fit_cylinder(samples: Samples, tolerance: float, iterations: int = 400, seed: int = 0,
+                 max_normal_angle_deg: float = 30.0) -> Cylinder:
+    """The cylinder most of the area lies within ``tolerance`` of, with normals pointing
+    away from its axis within ``max_normal_angle_deg``."""
+    _check(samples, 6, "cylinder")
+    rng = np.random.default_rng(seed)
+    p, n, w = samples.points, samples.normals, samples.weights
+    cos_limit = np.cos(np.radians(max_normal_angle_deg))
+    extent = float(np.linalg.norm(p.max(0) - p.min(0)))
+
+    def inliers_of(centre: np.ndarray, axis: np.ndarray, radius: float) -> np.ndarray:
+        offset = p - centre
+        radial = offset - np.outer(offset @ axis, axis)
+        distance = np.linalg.norm(radial, axis=1)
+        facing = np.einsum("ij,ij->i", radial, n) >= cos_limit * np.maximum(distance, 1e-12)
+        return (np.abs(distance - radius) <= tolerance) & facing
+
+    best, best_score = None, -1.0
+    for _ in range(iterations):
+        pair = rng.choice(len(p), 2, replace=False)
+        model = _cylinder_from_pair(p[pair], n[pair])
+        if model is None or not (0 < model[2] < extent):
+            continue
+        score = w[inliers_of(*model)].sum()
+        if score > best_score:
+            best, best_score = model, score
+    if best is None:
+        raise ValueError("a cylinder fit needs samples whose normals point in different directions")
+    centre, axis, radius = best
+    for _ in range(3):
+        inliers = inliers_of(centre, axis, radius)
+        if inliers.sum() < 6:
+            break
+        centre, axis, radius = _refine_cylinder(p[inliers], w[inliers], centre, axis, radius)
+    inliers = inliers_of(centre, axis, radius)
+    if axis[2] < 0:
+        axis = -axis
+    low, high = _covered_span((p[inliers] - centre) @ axis, w[inliers], 2 * tolerance)
+    centre = centre + 0.5 * (low + high) * axis
+    cylinder = Cylinder(centre, axis, float(abs(radius)), high - low)
+    return Cylinder(centre, axis, float(abs(radius)), high - low, stats_of(cylinder, samples, tolerance))
+
+
+# --- oriented box --------------------------------------------------------------------------------------------------
+
+def _dominant_direction(normals: np.ndarray, weights: np.ndarray, cos_limit: float, rng: np.random.Generator,
+                        iterations: int) -> Optional[np.ndarray]:
+    """The direction (up to sign) that the most weight of ``normals`` lies within the cone of."""
+    if len(normals) == 0:
+        return None
+    best, best_score = None, -1.0
+    for index in rng.choice(len(normals), min(iterations, len(normals)), replace=False):
+        score = weights[np.abs(normals @ normals[index]) >= cos_limit].sum()
+        if score > best_score:
+            best, best_score = normals[index], score
+    return best
+
+
+def box_axes(samples: Samples, angle_deg: float = 15.0, iterations: int = 200, seed: int = 0) -> np.ndarray:
+    """Three orthogonal unit axes (rows, right-handed) that the surface's normals cluster along."""
+    rng = np.random.default_rng(seed)
+    n, w = samples.normals, samples.weights
+    cos_limit = np.cos(np.radians(angle_deg))
+    first = _dominant_direction(n, w, cos_limit, rng, iterations)
+    across = n - np.outer(n @ first, first)
+    length = np.linalg.norm(across, axis=1)
+    keep = length > np.sin(np.radians(60.0))  # normals well away from the first axis
+    second = _dominant_direction(across[keep] / length[keep, None], w[keep], cos_limit, rng, iterations)
+    if second is None:  # a single flat face: any perpendicular pair
+        second = _across(first)[0]
+    second = _unit(second - (second @ first) * first)
+    axes = np.stack([first, second, np.cross(first, second)])
+    for _ in range(5):  # Procrustes: rotate the frame onto the normals assigned to their nearest axis
+        dots = n @ axes.T
+        nearest = np.abs(dots).argmax(1)
+        good = np.abs(dots[np.arange(len(n)), nearest]) >= cos_limit
+        targets = np.zeros_like(n)
+        targets[np.arange(len(n)), nearest] = np.sign(dots[np.arange(len(n)), nearest])
+        m = (w[good, None] * targets[good]).T @ n[good]  # sum of w e_k n^T: rows of R map e_k onto n
+        u, _, vt = np.linalg.svd(m)
+        d = np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))])
+        axes = u @ d @ vt
+    return axes
+
+
+def _face_offset(along: np.ndarray, facing: np.ndarray, weights: np.ndarray) -> float:
+    """The weighted median of the projections of the samples on one face, or NaN when too
+    little of the surface faces that way."""
+    if weights[facing].sum() < 0.02 * weights.sum():
+        return float("nan")
+    values, w = along[facing], weights[facing]
+    order = np.argsort(values)
+    cumulative = np.cumsum(w[order])
+    return float(values[order][np.searchsorted(cumulative, 0.5 * cumulative[-1])])
+
+
+def fit_box(samples: Samples, tolerance: float, angle_deg: float = 15.0, seed: int = 0) -> Box:
+    """The oriented box whose faces most of the surface lies on: axes from the normals,
+    each face's offset from the samples facing it (faces nobody saw, like a base on the
+    ground, fall back to the surface's extent along that axis)."""
+    _check(samples, 6, "box")
+    axes = box_axes(samples, angle_deg, seed=seed)
+    p, n, w = samples.points, samples.normals, samples.weights
+    cos_limit = np.cos(np.radians(angle_deg))
+    along = p @ axes.T  # [N, 3]
+    facing = n @ axes.T
+    low, high = np.full(3, np.nan), np.full(3, np.nan)
+    for k in range(3):
+        low[k] = _face_offset(along[:, k], facing[:, k] <= -cos_limit, w)
+        high[k] = _face_offset(along[:, k], facing[:, k] >= cos_limit, w)
+    for k in range(3):  # a face nobody saw ends where the side faces that were seen end
+        if np.isnan(low[k]) or np.isnan(high[k]):
+            on_sides = np.zeros(len(p), bool)
+            for j in {0, 1, 2} - {k}:
+                for offset, sign in ((low[j], -1.0), (high[j], 1.0)):
+                    if not np.isnan(offset):
+                        on_sides |= (sign * facing[:, j] >= cos_limit) & (np.abs(along[:, j] - offset) <= tolerance)
+            side = on_sides if on_sides.any() else np.ones(len(p), bool)
+            start, end = _covered_span(along[side, k], w[side], 2 * tolerance)
+            low[k] = start if np.isnan(low[k]) else low[k]
+            high[k] = end if np.isnan(high[k]) else high[k]
+    order = np.argsort(low - high, kind="stable")  # longest first: length, width, height of a beam
+    axes, low, high = axes[order], low[order], high[order]
+    if np.linalg.det(axes) < 0:  # keep the frame right-handed: flip the shortest axis
+        axes[2], (low[2], high[2]) = -axes[2], (-high[2], -low[2])
+    box = Box(((low + high) / 2) @ axes, axes, high - low)
+    return Box(box.center, box.axes, box.size, stats_of(box, samples, tolerance))

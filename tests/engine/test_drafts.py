@@ -1,0 +1,101 @@
+"""Restoration-draft fits (engine/drafts/fit.py): exact primitives with 20 % outliers give back
+their parameters; the signed deviation is the distance to the ideal surface."""
+
+import numpy as np
+import pytest
+import trimesh
+
+from engine.drafts.fit import Box, Cylinder, Plane, Samples, deviation, fit_box, fit_cylinder, fit_plane
+
+
+def rotation(axis, degrees):
+    return trimesh.transformations.rotation_matrix(np.radians(degrees), axis)
+
+
+def samples_with_outliers(mesh: trimesh.Trimesh, share: float = 0.2, seed: int = 3) -> Samples:
+    """The mesh's surface samples plus ``share`` of the total as random oriented points around it."""
+    clean = Samples.from_mesh(mesh.vertices, mesh.faces, count=16_000, seed=seed)
+    rng = np.random.default_rng(seed)
+    k = int(len(clean) * share / (1 - share))
+    low, high = clean.points.min(0) - 0.3, clean.points.max(0) + 0.3
+    normals = rng.normal(size=(k, 3))
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    return Samples(np.vstack([clean.points, rng.uniform(low, high, (k, 3))]), np.vstack([clean.normals, normals]),
+                   np.concatenate([clean.weights, np.full(k, clean.weights[0])]))
+
+
+def test_mesh_samples_cover_the_surface_by_area():
+    box = trimesh.creation.box(extents=(2.0, 1.0, 0.5))
+    samples = Samples.from_mesh(box.vertices, box.faces, count=40_000)
+    assert samples.weights.sum() == pytest.approx(box.area)
+    top = samples.normals[:, 2] > 0.99
+    assert top.mean() == pytest.approx(2.0 / box.area, abs=0.01)  # the 2 x 1 top of a 7 m2 box
+    assert np.allclose(samples.points[top, 2], 0.25)
+
+
+def test_a_leaning_column_with_outliers_gives_radius_height_and_lean():
+    column = trimesh.creation.cylinder(radius=0.22, height=2.2, sections=256)
+    column.apply_transform(trimesh.transformations.translation_matrix((0.3, -0.2, 1.1)) @ rotation((1, 0, 0), 1.5))
+    fit = fit_cylinder(samples_with_outliers(column), tolerance=0.005)
+    assert isinstance(fit, Cylinder)
+    assert fit.radius == pytest.approx(0.22, rel=0.002)
+    assert fit.height == pytest.approx(2.2, rel=0.005)
+    assert fit.lean_deg == pytest.approx(1.5, abs=0.05)
+    assert np.allclose(fit.center, (0.3, -0.2, 1.1), atol=0.005)
+    assert fit.axis[2] > 0.99
+    assert fit.stats.within == pytest.approx(0.8, abs=0.02)  # the outliers are the 20 % off the surface
+
+
+def test_an_upright_column_has_no_lean():
+    column = trimesh.creation.cylinder(radius=0.18, height=4.0, sections=256)
+    fit = fit_cylinder(samples_with_outliers(column), tolerance=0.005)
+    assert fit.lean_deg < 0.05
+    assert fit.radius == pytest.approx(0.18, rel=0.002) and fit.height == pytest.approx(4.0, rel=0.005)
+
+
+def test_a_rotated_beam_with_outliers_gives_its_box():
+    beam = trimesh.creation.box(extents=(3.2, 0.32, 0.36))
+    turn = rotation((0, 0, 1), 17) @ rotation((1, 0, 0), 4)
+    beam.apply_transform(trimesh.transformations.translation_matrix((0.5, 0.1, 2.38)) @ turn)
+    fit = fit_box(samples_with_outliers(beam), tolerance=0.005)
+    assert isinstance(fit, Box)
+    assert np.allclose(fit.size, (3.2, 0.36, 0.32), rtol=0.005)  # longest first
+    assert np.allclose(fit.center, (0.5, 0.1, 2.38), atol=0.005)
+    assert abs(fit.axes[0] @ turn[:3, 0]) > np.cos(np.radians(0.2))  # the length runs along the beam
+    assert np.linalg.det(fit.axes) == pytest.approx(1.0)
+
+
+def test_a_box_on_the_ground_takes_its_unseen_base_from_the_extent():
+    slab = trimesh.creation.box(extents=(0.8, 0.19, 1.5))
+    slab.apply_transform(trimesh.transformations.translation_matrix((0, 0, 0.75)))
+    open_bottom = slab.faces[slab.face_normals[:, 2] > -0.5]  # the base is on the ground: never seen
+    fit = fit_box(samples_with_outliers(trimesh.Trimesh(slab.vertices, open_bottom)), tolerance=0.005)
+    assert np.allclose(fit.size, (1.5, 0.8, 0.19), rtol=0.01)
+    assert fit.center[2] == pytest.approx(0.75, abs=0.01)
+
+
+def test_a_tilted_wall_plane_with_outliers():
+    wall = trimesh.creation.box(extents=(4.0, 2.4, 1e-4)).subdivide()
+    turn = rotation((1, 0, 0), 88) @ rotation((0, 1, 0), 3)
+    wall.apply_transform(trimesh.transformations.translation_matrix((0, 0.03, 1.2)) @ turn)
+    fit = fit_plane(samples_with_outliers(wall), tolerance=0.005)
+    assert isinstance(fit, Plane)
+    assert np.degrees(np.arccos(abs(fit.normal @ turn[:3, 2]))) < 0.05
+    assert abs((fit.origin - (0, 0.03, 1.2)) @ fit.normal) < 1e-3
+
+
+def test_deviation_is_the_signed_distance_to_the_ideal_surface():
+    cylinder = Cylinder(np.zeros(3), np.array([0.0, 0.0, 1.0]), 0.5, 2.0)
+    assert np.allclose(deviation(cylinder, [[0.6, 0, 0.3], [0, 0.45, -0.7], [0, 0, 0]]), [0.1, -0.05, -0.5])
+    plane = Plane(np.array([0.0, 0.0, 1.0]), np.array([0.0, 0.0, 1.0]))
+    assert np.allclose(deviation(plane, [[5, 5, 1.02], [0, 0, 0.9]]), [0.02, -0.1])
+    box = Box(np.zeros(3), np.eye(3), np.array([2.0, 1.0, 0.5]))
+    assert np.allclose(deviation(box, [[1.1, 0, 0], [0, 0, 0.2], [1.3, 0.9, 0]]), [0.1, -0.05, 0.5])
+
+
+def test_degenerate_input_is_refused_with_a_message():
+    flat = Samples(np.zeros((10, 3)), np.tile([0.0, 0.0, 1.0], (10, 1)), np.ones(10))
+    with pytest.raises(ValueError, match="normals point in different directions"):
+        fit_cylinder(flat, 0.01)
+    with pytest.raises(ValueError, match="at least 3 surface samples"):
+        fit_plane(flat.subset(np.arange(10) < 2), 0.01)
