@@ -31,6 +31,7 @@ from mathutils import Matrix
 
 from ..engine import taxonomy
 from ..engine.extract import gltf, package
+from . import drafts
 from .extension import preferences, tag_redraw
 
 JOB_KEY = "yingzao_job"  # custom property on every datablock an import creates: the job folder
@@ -128,6 +129,8 @@ class ImportJob:
     files: dict = field(default_factory=dict)  # the current object's checked files
     started_at: float = field(default_factory=time.monotonic)
     key: str = ""  # job_key(job_dir), on every datablock this import makes
+    units: str = "unscaled"
+    deviation_range: float = 0.02  # package units at full deviation colour
     _steps: Iterator[None] | None = None
 
     def __post_init__(self) -> None:
@@ -175,10 +178,12 @@ class ImportJob:
         report = self._read_report(manifest)
         objects = manifest["objects"]
         cameras = manifest.get("cameras", []) if self.with_cameras else []
-        self.total = len(objects) + (1 if cameras else 0)
+        drafted = [o for o in objects if isinstance(o.get("draft"), dict) and "failed" not in o["draft"]]
+        self.total = len(objects) + (1 if cameras else 0) + (1 if drafted else 0)
+        self.deviation_range = scene.yingzao.deviation_range_mm / 1000.0
         job_name = " + ".join(s.get("name") or s["id"] for s in manifest.get("sets", [])) or \
             Path(self.job_dir).resolve().name
-        units = manifest.get("units", "unscaled")
+        units = self.units = manifest.get("units", "unscaled")
         sets = {s["id"]: s for s in manifest.get("sets", [])}
         several_sets = len({o["set"] for o in objects}) > 1
 
@@ -210,6 +215,14 @@ class ImportJob:
             self.message = f"Importing {entry['id']}"
             obj = yield from self._object(entry, units, several_sets)
             group(entry["set"], entry["kind"], entry["label"]).objects.link(obj)
+            self.done += 1
+            yield
+        if drafted:
+            self.message = "Importing the restoration drafts"
+            holder = self._collection(f"{job_name} · Draft", "drafts", parent=root)
+            for entry in drafted:
+                holder.objects.link(self._draft(entry, several_sets))
+            holder.hide_render = True  # drawing aids: not in exhibition renders unless asked for
             self.done += 1
             yield
         if cameras:
@@ -271,12 +284,38 @@ class ImportJob:
         yield
         yield from fill_mesh(mesh, vertices - origin, faces, data["uvs"])
         mesh.materials.append(self._material(entry, name))
+        draft = entry.get("draft")
+        if isinstance(draft, dict) and "failed" not in draft:
+            drafts.set_deviation(mesh, drafts.signed_deviation(draft, vertices), self.deviation_range)
         obj = bpy.data.objects.new(name, mesh)
         self._own(obj)
         obj.location = origin.tolist()
         for prop, value in object_properties(entry, units).items():
             obj[prop] = value
+        if isinstance(draft, dict) and "failed" not in draft:
+            obj["yz_draft"] = json.dumps(draft)
         obj.color = label_colour(entry["kind"], entry["label"])
+        return obj
+
+    def _draft(self, entry: dict[str, Any], several_sets: bool) -> bpy.types.Object:
+        """The clean primitive of one fitted element, named after it, its parameters as properties."""
+        draft = entry["draft"]
+        vertices, faces = drafts.primitive_mesh(draft)
+        origin = vertices.mean(0)
+        name = f"{entry['id'] if several_sets else entry['name']} draft"
+        mesh = bpy.data.meshes.new(name)
+        self._own(mesh)
+        mesh.from_pydata((vertices - origin).tolist(), [], faces)
+        mesh.validate()
+        obj = bpy.data.objects.new(name, mesh)
+        self._own(obj)
+        obj.location = origin.tolist()
+        for prop, value in drafts.draft_properties(draft).items():
+            obj[prop] = value
+        obj["draft_of"], obj["label"], obj["kind"] = entry["id"], entry["label"], "draft"
+        obj["units"] = self.units
+        obj.display_type = "WIRE"  # the scan shows through its draft
+        obj.color = label_colour("element", entry["label"])
         return obj
 
     def _image(self, entry: dict[str, Any], role: str, colour_space: str) -> bpy.types.Image | None:
@@ -432,6 +471,8 @@ def store_results(scene, manifest: dict[str, Any], report: dict[str, Any], root)
     state.results.clear()
     state.imported_collection = root
     state.imported_units = manifest.get("units", "unscaled")
+    state.has_drafts = any(isinstance(o.get("draft"), dict) and "failed" not in o["draft"]
+                           for o in manifest["objects"])
     per_label: dict[str, list] = {}
     for entry in manifest["objects"]:
         if entry["kind"] == "element":
@@ -477,7 +518,7 @@ def apply_view(scene) -> None:
     for collection in damage_collections(scene):
         collection.hide_viewport = not state.show_damage
         collection.hide_render = not state.show_damage
-    colour_type = "OBJECT" if state.color_by_label else "TEXTURE"
+    colour_type = "VERTEX" if state.show_deviation else "OBJECT" if state.color_by_label else "TEXTURE"
     scene.display.shading.color_type = colour_type  # Workbench renders
     wm = getattr(bpy.context, "window_manager", None)
     for window in getattr(wm, "windows", ()):

@@ -247,6 +247,38 @@ class YINGZAO_OT_open_report(bpy.types.Operator):
         return {"FINISHED"}
 
 
+class YINGZAO_OT_elevation(bpy.types.Operator):
+    """Render a true orthographic elevation of the selected wall (any object with a fitted plane) at a typed
+    scale, with a scale bar, into the job's elevations folder"""
+
+    bl_idname = "yingzao.elevation"
+    bl_label = "Elevation"
+    bl_options = {"REGISTER"}
+
+    mm_per_pixel: FloatProperty(name="mm per Pixel", default=5.0, min=0.01, soft_max=100.0,
+                                description="Millimetres on the wall per pixel of the drawing (5: a 4 m wall is "
+                                            "800 pixels wide)")
+
+    @classmethod
+    def poll(cls, context):
+        obj = context.active_object
+        return obj is not None and "yz_draft" in obj
+
+    def execute(self, context):
+        from . import elevation
+
+        scene = context.scene
+        job = scene.yingzao.job_dir_used or scene.yingzao.job_dir
+        folder = Path(bpy.path.abspath(job)) / "elevations" if job else Path(bpy.app.tempdir) / "elevations"
+        try:
+            out = elevation.render_elevation(scene, context.active_object, self.mm_per_pixel, folder)
+        except elevation.ElevationError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        self.report({"INFO"}, f"Elevation written to {out}")
+        return {"FINISHED"}
+
+
 CLASSES = (
     YINGZAO_OT_photo_set_add,
     YINGZAO_OT_photo_set_remove,
@@ -256,6 +288,8 @@ CLASSES = (
     YINGZAO_OT_sample_add,
     YINGZAO_OT_import_result,
     YINGZAO_OT_cancel_import,
+    YINGZAO_OT_elevation,
     YINGZAO_OT_select_result,
     YINGZAO_OT_open_report,
 )
+

@@ -123,6 +123,12 @@ class YINGZAO_PT_main(bpy.types.Panel):
             toggles = box.row(align=True)
             toggles.prop(state, "show_damage", toggle=True, icon="ERROR")
             toggles.prop(state, "color_by_label", toggle=True, icon="COLOR")
+            if state.has_drafts:
+                deviation = box.row(align=True)
+                deviation.prop(state, "show_deviation", toggle=True, icon="MOD_LENGTH")
+                deviation.prop(state, "deviation_range_mm",
+                               text="+- mm" if state.imported_units == "metres" else "+- 1/1000 unit")
+                box.operator("yingzao.elevation", icon="VIEW_ORTHO")
             if state.imported_units != "metres":
                 box.label(text="Unscaled: lengths are in model units (add markers for metres)", icon="INFO")
         row = box.row(align=True)

@@ -48,6 +48,14 @@ def _view_changed(self, context) -> None:
     importer.apply_view(context.scene)
 
 
+def _deviation_range_changed(self, context) -> None:
+    from . import drafts
+
+    root = self.imported_collection
+    if root is not None:
+        drafts.recolour(root.all_objects, self.deviation_range_mm / 1000.0)
+
+
 class YINGZAO_PG_photo_set(bpy.types.PropertyGroup):
     """One folder of photos of one part of the site, reconstructed on its own."""
 
@@ -131,6 +139,15 @@ class YINGZAO_PG_scene(bpy.types.PropertyGroup):
     color_by_label: BoolProperty(name="Colour by Label", default=False, update=_view_changed,
                                  description="Shade the objects in their label's colour instead of their textures "
                                              "(Solid view and Workbench renders)")
+    has_drafts: BoolProperty(name="The import has restoration drafts")
+    show_deviation: BoolProperty(name="Deviation", default=False, update=_view_changed,
+                                 description="Shade the scanned objects by their deviation from the fitted "
+                                             "restoration draft: blue inside, white on it, red outside (Solid view "
+                                             "and Workbench renders)")
+    deviation_range_mm: FloatProperty(name="Range (mm)", default=20.0, min=0.1, soft_max=200.0,
+                                      update=_deviation_range_changed,
+                                      description="Deviation at full colour, +- this many millimetres (thousandths "
+                                                  "of a unit for an unscaled model)")
 
     def push_message(self, text: str, level: str = "INFO") -> None:
         """Keep the last MAX_MESSAGES messages for the panel."""

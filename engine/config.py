@@ -209,6 +209,16 @@ class TextureConfig:
 
 
 @dataclass
+class DraftsConfig:
+    """Restoration drafts: the primitive each element's label implies, fitted robustly to its surface."""
+
+    tolerance: float = _opt(0.005, "metres: a scanned point this close to its fitted primitive counts as on it "
+                            "(RANSAC's inlier band, and the deviation statistics' 'within' share)")
+    tolerance_unscaled: float = _opt(0.002, "the same for an unscaled set, as a share of the set's bounding-box "
+                                     "diagonal")
+
+
+@dataclass
 class ExportConfig:
     """The result package: .glb objects, textures, manifest and condition report."""
 
@@ -229,6 +239,7 @@ class JobConfig:
     field: FieldConfig = field(default_factory=FieldConfig)
     mesh: MeshConfig = dataclasses.field(default_factory=MeshConfig)  # `field` is taken above
     texture: TextureConfig = dataclasses.field(default_factory=TextureConfig)  # `field` is taken above
+    drafts: DraftsConfig = dataclasses.field(default_factory=DraftsConfig)  # `field` is taken above
     export: ExportConfig = dataclasses.field(default_factory=ExportConfig)  # `field` is taken above
 
 

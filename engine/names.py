@@ -21,7 +21,7 @@ DEVICES = (
     ("cuda", "CUDA", "A CUDA GPU; the run fails if there is none"),
 )
 # The pipeline's stages in order (engine/stages/__init__.py checks it against PIPELINE).
-STAGES = ("ingest", "sfm", "ipsa", "depth", "field", "mesh", "texture", "export")
+STAGES = ("ingest", "sfm", "ipsa", "depth", "field", "mesh", "texture", "drafts", "export")
 # What the panel's Run menu offers: the stages a run may stop after, with what to check then.
 STOP_AFTER = (
     ("ingest", "Photos Only", "Stop after reading and checking the photos"),

@@ -11,12 +11,15 @@ through the add-on exactly as a modeler uses it (`make demo` runs this).
    the add-on imports the result when the run finishes (its default preference);
 3. adds a ground, a sun and a camera, saves ``demo/out/yingzao_demo.blend`` and renders
    ``demo/out/preview.png`` (Cycles, the baked textures) and ``demo/out/labels.png``
-   (Workbench, each object in its label's colour).
+   (Workbench, each object in its label's colour);
+4. draws the elevation of the largest object with a fitted plane (a wall, else the ground)
+   at ``--mm-per-pixel`` into ``demo/out/elevations/`` (``--scene wall`` for the wall sample).
 
 Ctrl-C cancels the engine cooperatively; running the command again resumes the job.
 """
 
 import argparse
+import importlib
 import json
 import math
 import subprocess
@@ -32,6 +35,9 @@ parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
 parser.add_argument("--out", type=Path, default=ROOT / "demo" / "out")
 parser.add_argument("--cache", type=Path, default=ROOT / "demo" / "cache")
 parser.add_argument("--photos", type=int, default=24)
+parser.add_argument("--scene", default="bracket", choices=["bracket", "wall", "stele", "street"],
+                    help="the sample scene to render (default: the bracket set)")
+parser.add_argument("--mm-per-pixel", type=float, default=5.0, help="scale of the elevation drawing")
 parser.add_argument("--images", type=Path, help="your own photo folder instead of the rendered sample")
 parser.add_argument("--name", default="", help="the photo set's name (default: bracket, or the folder's name)")
 parser.add_argument("--preset", default="draft", choices=["draft", "standard", "high"])  # engine/names.py
@@ -63,7 +69,8 @@ import bpy  # noqa: E402
 
 # ------------------------------------------------------------------ 1. the photos
 started = time.monotonic()
-sample = args.cache / f"bracket-{args.photos}-400x300"
+sample = args.cache / (f"bracket-{args.photos}-400x300" if args.scene == "bracket" else
+                       f"{args.scene}-{args.photos}-400x300")
 images = sample / "images"
 if args.images is not None:
     images = args.images.resolve()
@@ -73,8 +80,8 @@ if args.images is not None:
 elif (sample / "manifest.json").is_file():
     say(f"photos: using the cached render in {sample}")
 else:
-    say(f"photos: rendering {args.photos} photos of the bracket sample into {sample} (about a minute)")
-    done = subprocess.run([sys.executable, str(ROOT / "tools" / "samples.py"), "--scene", "bracket", "--photos",
+    say(f"photos: rendering {args.photos} photos of the {args.scene} sample into {sample} (about a minute)")
+    done = subprocess.run([sys.executable, str(ROOT / "tools" / "samples.py"), "--scene", args.scene, "--photos",
                            str(args.photos), "--size", "400x300", "--samples", "8", "--out", str(sample)],
                           capture_output=True, text=True)
     if done.returncode != 0:
@@ -90,7 +97,7 @@ state = scene.yingzao
 state.preset, state.device, state.run_until = args.preset, args.device, "all"
 state.job_dir = str((args.out / "job").resolve())
 state.engine_options = args.engine_options
-set_name = args.name or ("bracket" if args.images is None else "")
+set_name = args.name or (args.scene if args.images is None else "")
 if bpy.ops.yingzao.photo_set_add(directory=str(images.resolve()), name=set_name) != {"FINISHED"}:
     fail("could not add the photo set")
 started = time.monotonic()
@@ -128,7 +135,7 @@ job = addon.importer.finish()
 if job is None or job.failed:
     fail(job.failed if job is not None else "the add-on did not import the result")
 root = state.imported_collection
-meshes = [o for o in root.all_objects if o.type == "MESH"]
+meshes = [o for o in root.all_objects if o.type == "MESH" and o.get("kind") != "draft"]
 timings["import_s"] = time.monotonic() - started
 say(f"import: {job.message}")
 for row in state.results:
@@ -216,6 +223,19 @@ bpy.ops.render.render(write_still=True)
 state.color_by_label = False
 timings["render_s"] = time.monotonic() - started
 
+# ------------------------------------------------------------------ 5. an elevation drawing
+planes = [o for o in meshes if o.get("kind") == "element" and '"primitive": "plane"' in o.get("yz_draft", "")]
+planes.sort(key=lambda o: (o.get("label") != "wall", -o.get("area", 0.0)))  # the largest wall, else the ground
+if planes:
+    elevation = importlib.import_module(f"{blender_session.PACKAGE}.addon.elevation")
+    try:
+        drawn = elevation.render_elevation(scene, planes[0], args.mm_per_pixel, args.out / "elevations")
+        say(f"elevation: {drawn} ({planes[0].name}, {args.mm_per_pixel:g} mm per pixel)")
+    except elevation.ElevationError as exc:
+        say(f"elevation: skipped ({exc})")
+else:
+    say("elevation: skipped (no object with a fitted plane)")
+
 if args.docs is not None:  # the README's pictures: each step of the run, small
     args.docs.mkdir(parents=True, exist_ok=True)
     job_dir = args.out / "job"
@@ -228,6 +248,7 @@ if args.docs is not None:  # the README's pictures: each step of the run, small
         "mesh": [job_dir / "mesh" / set_id / "preview.png"],
         "preview": [args.out / "preview.png"],
         "labels": [args.out / "labels.png"],
+        "elevation": sorted((args.out / "elevations").glob("*.png"))[:1],
     }
     for name, found in steps.items():
         if not found or not found[0].is_file():

@@ -67,10 +67,31 @@ def write_png(path: Path, rgb: np.ndarray) -> None:
     bpy.data.images.remove(image)
 
 
+def box_draft(label: str, vertices: np.ndarray) -> dict:
+    """A draft near the box ``vertices`` span: its front (-y) face plane for a wall, the upright
+    cylinder inside it for a column, the box 2 % smaller for a beam; deviation figures made up."""
+    lo, hi = vertices.min(0), vertices.max(0)
+    centre, size = (lo + hi) / 2, hi - lo
+    stats = {"deviation": {"rms": 0.004, "max": 0.012, "within_share": 0.9, "tolerance": 0.005}, "outlier_share": 0.1}
+    if label == "wall":
+        return {"primitive": "plane", "origin": [float(centre[0]), float(lo[1]), float(centre[2])],
+                "normal": [0.0, -1.0, 0.0], "u_axis": [1.0, 0.0, 0.0], "v_axis": [0.0, 0.0, 1.0],
+                "outline_uv": [[-size[0] / 2, -size[2] / 2], [size[0] / 2, -size[2] / 2], [size[0] / 2, size[2] / 2],
+                               [-size[0] / 2, size[2] / 2]], "outline_area": float(size[0] * size[2]),
+                "thickness": float(size[1]), **stats}
+    if label == "column":
+        return {"primitive": "cylinder", "center": centre.tolist(), "axis": [0.0, 0.0, 1.0],
+                "radius": float(size[0] / 2), "height": float(size[2]), "lean_deg": 0.0, **stats}
+    return {"primitive": "box", "center": centre.tolist(), "axes": np.eye(3).tolist(), "size": (0.98 * size).tolist(),
+            **stats}
+
+
 def write_package(root: Path, *, elements: int = 3, damage_every: int = 2, subdivisions: int = 4,
-                  texture_size: int = 64, cameras: int = 2, units: str = "metres") -> dict:
+                  texture_size: int = 64, cameras: int = 2, units: str = "metres", drafts: bool = False) -> dict:
     """A result package of ``elements`` boxes (labels wall, column, beam in turn, 1 m
-    apart) and a crack region on every ``damage_every``-th one; returns the manifest."""
+    apart) and a crack region on every ``damage_every``-th one; returns the manifest.
+    With ``drafts`` every element carries a restoration draft that is close to its box but
+    not equal to it (``box_draft``): a plane for a wall, a cylinder for a column, a box for a beam."""
     package = _engine_module("extract/package")
     gltf = _engine_module("extract/gltf")
     root = Path(root)
@@ -110,6 +131,8 @@ def write_package(root: Path, *, elements: int = 3, damage_every: int = 2, subdi
             if kind == "element":
                 row["damage"] = {"crack": {"area": 0.0, "share": 0.0}}
                 row["damage_regions"] = 0
+                if drafts:
+                    row["draft"] = box_draft(key, v)
             glb = f"objects/{object_id}.glb"
             gltf.write_glb(root / glb, object_id, v, f, uv, texture_uri=f"../{textures['color']}",
                            extras={"label": key, "kind": kind})

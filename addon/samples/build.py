@@ -18,6 +18,11 @@ ELEMENT_ATTR = "yz_element"
 DAMAGE_ATTR = "yz_damage"
 
 
+# The custom property that records what a primitive was built as (its size in its own frame):
+# the sample's ground truth for the restoration-draft fits (gt/elements.json).
+PRIMITIVE = "yz_primitive"
+
+
 def new_object(name: str, mesh: bpy.types.Mesh, collection: bpy.types.Collection) -> bpy.types.Object:
     obj = bpy.data.objects.new(name, mesh)
     collection.objects.link(obj)
@@ -49,6 +54,8 @@ def box(name: str, size, location, collection, *, rotation=(0.0, 0.0, 0.0), elem
     obj = new_object(name, mesh, collection)
     obj.location = location
     obj.rotation_euler = Euler(rotation)
+    if taper == 1.0:  # a tapered block is no box: no truth for a box fit
+        obj[PRIMITIVE] = {"primitive": "box", "element": element, "size": [float(v) for v in size]}
     set_labels(mesh, element, damage)
     if material is not None:
         mesh.materials.append(material)
@@ -64,6 +71,8 @@ def cylinder(name: str, radius: float, height: float, location, collection, *, e
     bm.free()
     obj = new_object(name, mesh, collection)
     obj.location = location
+    obj[PRIMITIVE] = {"primitive": "cylinder", "element": element, "radius": float(radius), "height": float(height),
+                      "segments": segments}
     set_labels(mesh, element)
     if material is not None:
         mesh.materials.append(material)
@@ -83,6 +92,9 @@ def grid(name: str, width: float, height: float, cell: float, collection, *, ele
     for material in materials:
         mesh.materials.append(material)
     obj = new_object(name, mesh, collection)
+    obj[PRIMITIVE] = {"primitive": "plane", "element": element, "origin": list(transform @ Vector((0.0, 0.0, 0.0))),
+                      "normal": list((transform.to_3x3() @ Vector((0.0, 0.0, 1.0))).normalized()),
+                      "width": float(width), "height": float(height)}
     set_labels(mesh, element)
     return obj
 

@@ -9,6 +9,7 @@ Writes into OUT::
     gt/depth/NNN.npy       z-depth in metres (float32; 0 where the ray hits nothing)
     gt/damage.json         each damage region: class, area (m2), centroid (m), object
     gt/markers.json        ArUco marker corners (m), when markers were laid
+    gt/elements.json       what each primitive was built as: cylinders, boxes, flat grids (metres)
     manifest.json          scene, seed, settings, versions, class pixel shares, times
 
 This resets Blender's data (``read_factory_settings``), so it runs in a Blender
@@ -28,12 +29,13 @@ from pathlib import Path
 
 import bpy
 import numpy as np
+from mathutils import Vector
 from mathutils.bvhtree import BVHTree
 
 from ... import engine
 from ...engine import taxonomy
 from . import scenes
-from .build import DAMAGE_ATTR, ELEMENT_ATTR
+from .build import DAMAGE_ATTR, ELEMENT_ATTR, PRIMITIVE
 
 PROGRESS_PREFIX = "YZ_PROGRESS "
 
@@ -228,6 +230,30 @@ def damage_regions(verts, tris, damage, owners) -> list[dict]:
     return sorted(regions, key=lambda r: (r["class"], r["object"], -r["area_m2"]))
 
 
+def element_truth(scene) -> list[dict]:
+    """What every primitive of the scene was built as, in metres and world axes (``gt/elements.json``):
+    cylinders (centre, axis, radius, height), boxes (centre, unit axes as rows, size along them) and
+    flat grids (origin, normal, width, height)."""
+    elements = []
+    for obj in sorted(scene.objects, key=lambda o: o.name):
+        if PRIMITIVE not in obj:
+            continue
+        built = obj[PRIMITIVE].to_dict()
+        world = obj.matrix_world
+        rotation = world.to_3x3().normalized()
+        entry = {"name": obj.name, "label": built.pop("element"), **built}
+        if built["primitive"] == "cylinder":
+            entry.update(center=list(world.translation), axis=list(rotation @ Vector((0.0, 0.0, 1.0))))
+        elif built["primitive"] == "box":
+            entry.update(center=list(world.translation), axes=[list(rotation.col[i]) for i in range(3)])
+        else:
+            entry.update(origin=list(world @ Vector(built["origin"])),
+                         normal=list((rotation @ Vector(built["normal"])).normalized()),
+                         area=built["width"] * built["height"])
+        elements.append(entry)
+    return elements
+
+
 def render_sample(scene_key: str, out: Path, *, photos: int = 24, size=(400, 300), samples: int = 8,
                   seed: int = 0, marker_size_m: float = 0.0) -> dict:
     """Build ``scene_key`` from ``seed``, render it into ``out``; returns the manifest."""
@@ -277,6 +303,7 @@ def render_sample(scene_key: str, out: Path, *, photos: int = 24, size=(400, 300
     gt = out / "gt"
     (gt / "cameras.json").write_text(json.dumps({"units": "metres", "images": entries}, indent=1))
     write_mesh_ply(gt / "mesh.ply", verts, tris, element, damage)
+    (gt / "elements.json").write_text(json.dumps({"units": "metres", "elements": element_truth(scene)}, indent=1))
     (gt / "damage.json").write_text(json.dumps({"units": "metres",
                                                 "regions": damage_regions(verts, tris, damage, owners)}, indent=1))
     if marker_corners:

@@ -3,7 +3,7 @@
 import argparse
 import sys
 
-from . import extract, field, heldout, ipsa, sfm
+from . import drafts, extract, field, heldout, ipsa, sfm
 from .field import REPO
 
 
@@ -55,9 +55,16 @@ def main(argv: list[str] | None = None) -> int:
     heldout_parser.add_argument("--job", required=True, help="a finished job folder (python -m engine run)")
     heldout_parser.add_argument("--pictures", help="write held-out photo | textured render PNGs here")
     heldout_parser.add_argument("--out", help="the JSON file to write (default bench/out/heldout-<job>.json)")
+    drafts_parser = commands.add_parser("drafts", help="restoration drafts against a sample scene's primitives")
+    drafts_parser.add_argument("--scene", required=True, help="a sample scene (tools/samples.py): images/ and gt/")
+    drafts_parser.add_argument("--job", help="a finished job of that scene (default: run the engine on it)")
+    drafts_parser.add_argument("--preset", default="draft", help="the engine preset to run (without --job)")
+    drafts_parser.add_argument("--work", help="folder for the job (default bench/work); reused")
+    drafts_parser.add_argument("--out", help="the JSON file to write (default bench/out/drafts-<scene>.json)")
+    drafts_parser.add_argument("engine_args", nargs="*", help="more engine options after --")
     args = parser.parse_args(argv)
     return {"sfm": sfm.main, "field": field.main, "ipsa": ipsa.main, "extract": extract.main,
-            "heldout": heldout.main}[args.benchmark](args)
+            "heldout": heldout.main, "drafts": drafts.main}[args.benchmark](args)
 
 
 sys.exit(main())

@@ -85,9 +85,8 @@ def main(args: Any) -> int:
     from ..extract.bake import render_textured
     from ..extract.gltf import read_glb
     from ..extract.package import read_manifest
-    from ..geometry import align_similarity
     from ..stages import outputs
-    from .ground_truth import read_sample_truth
+    from .ground_truth import align_to_truth, read_sample_truth
     from .surface_metrics import MeshDistance, sample_surface, surface_scores
 
     scene = Path(args.scene).resolve()
@@ -103,12 +102,7 @@ def main(args: Any) -> int:
     set_id = set_entry["id"]
 
     # -- alignment: the package's frame onto the ground truth's (metres)
-    cams = [c for c in manifest["cameras"] if c["set"] == set_id and c["name"] in truth.cameras]
-    centres = np.array([-np.asarray(c["cam_from_world"])[:3, :3].T @ np.asarray(c["cam_from_world"])[:3, 3]
-                        for c in cams])
-    true_centres = np.array([truth.cameras[c["name"]].center for c in cams])
-    sim = align_similarity(centres, true_centres)
-    alignment_m = float(np.linalg.norm(sim.apply(centres) - true_centres, axis=1).mean())
+    sim, alignment_m = align_to_truth(manifest, set_id, truth.cameras)
 
     objects = []
     for entry in manifest["objects"]:

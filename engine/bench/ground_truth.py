@@ -2,10 +2,14 @@
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from ..camera import PinholeCamera
+
+if TYPE_CHECKING:
+    from ..geometry import Similarity
 
 
 def read_strecha_camera(path: Path) -> PinholeCamera:
@@ -92,3 +96,17 @@ def read_sample_truth(scene: Path) -> SampleTruth:
         raise ValueError(f"{folder / 'mesh.ply'}: only triangles are expected")
     return SampleTruth(cameras, vertices, faces["v"].astype(np.int64), faces["element"].copy(),
                        faces["damage"].copy(), folder)
+
+
+def align_to_truth(manifest: dict, set_id: str, cameras: dict[str, PinholeCamera]) -> tuple["Similarity", float]:
+    """The similarity taking a result package's frame (one set of it) onto the ground truth's,
+    from the manifest's camera centres and the true ones (Umeyama), and the cameras' mean
+    distance after it (metres)."""
+    from ..geometry import align_similarity
+
+    cams = [c for c in manifest["cameras"] if c["set"] == set_id and c["name"] in cameras]
+    centres = np.array([-np.asarray(c["cam_from_world"])[:3, :3].T @ np.asarray(c["cam_from_world"])[:3, 3]
+                        for c in cams])
+    true_centres = np.array([cameras[c["name"]].center for c in cams])
+    sim = align_similarity(centres, true_centres)
+    return sim, float(np.linalg.norm(sim.apply(centres) - true_centres, axis=1).mean())

@@ -102,9 +102,11 @@ class Box:
     axes: np.ndarray  # [3, 3], rows are the box's unit axes (a right-handed rotation)
     size: np.ndarray  # [3], full extents along the axes
     stats: Optional[Stats] = field(default=None, compare=False)
+    faces_seen: tuple[int, ...] = (2, 2, 2)  # per axis, how many of its two faces the surface shows: with
+    # fewer than two, that size is the extent of the faces that were seen (a lower bound)
 
 
-Primitive = Union[Plane, Cylinder, Box]
+Primitive = Union[Plane, Cylinder, Box, "Blocks"]
 
 
 def deviation(fit: Primitive, points: np.ndarray) -> np.ndarray:
@@ -119,6 +121,8 @@ def deviation(fit: Primitive, points: np.ndarray) -> np.ndarray:
         q = np.stack([np.linalg.norm(offset - np.outer(along, fit.axis), axis=1) - fit.radius,
                       np.abs(along) - fit.height / 2], axis=1)
         return np.linalg.norm(np.maximum(q, 0.0), axis=1) + np.minimum(q.max(1), 0.0)
+    if isinstance(fit, Blocks):  # the union of the boxes
+        return np.min([deviation(box, points) for box in fit.boxes], axis=0)
     local = (points - fit.center) @ fit.axes.T
     q = np.abs(local) - fit.size / 2
     outside = np.linalg.norm(np.maximum(q, 0.0), axis=1)
@@ -368,6 +372,7 @@ def fit_box(samples: Samples, tolerance: float, angle_deg: float = 15.0, seed: i
     for k in range(3):
         low[k] = _face_offset(along[:, k], facing[:, k] <= -cos_limit, w)
         high[k] = _face_offset(along[:, k], facing[:, k] >= cos_limit, w)
+    seen = [int(not np.isnan(low[k])) + int(not np.isnan(high[k])) for k in range(3)]
     for k in range(3):  # a face nobody saw ends where the side faces that were seen end
         if np.isnan(low[k]) or np.isnan(high[k]):
             on_sides = np.zeros(len(p), bool)
@@ -381,7 +386,169 @@ def fit_box(samples: Samples, tolerance: float, angle_deg: float = 15.0, seed: i
             high[k] = end if np.isnan(high[k]) else high[k]
     order = np.argsort(low - high, kind="stable")  # longest first: length, width, height of a beam
     axes, low, high = axes[order], low[order], high[order]
+    seen = [seen[k] for k in order]
     if np.linalg.det(axes) < 0:  # keep the frame right-handed: flip the shortest axis
         axes[2], (low[2], high[2]) = -axes[2], (-high[2], -low[2])
     box = Box(((low + high) / 2) @ axes, axes, high - low)
-    return Box(box.center, box.axes, box.size, stats_of(box, samples, tolerance))
+    return Box(box.center, box.axes, box.size, stats_of(box, samples, tolerance), tuple(seen))
+
+
+# --- a set of blocks (a bracket set) -------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Blocks:
+    """Oriented boxes sharing one frame (the blocks of a bracket set: dou, gong, ang)."""
+
+    boxes: tuple[Box, ...]
+    stats: Optional[Stats] = field(default=None, compare=False)
+
+
+def _solid_voxels(local: np.ndarray, normals: np.ndarray, lo: np.ndarray, cell: float,
+                  shape: tuple[int, int, int]) -> np.ndarray:
+    """The voxels inside the surface: along each axis, a line of voxels is inside between a
+    sample facing backwards (entering) and the next one facing forwards (leaving); a voxel is
+    solid when at least two of the three axes say so (faces never seen, like a block's base
+    on the column, leave one axis open)."""
+    from scipy.ndimage import binary_opening
+
+    index = np.clip(np.floor((local - lo) / cell).astype(int), 0, np.array(shape) - 1)
+    votes = np.zeros(shape, np.int8)
+    for k in range(3):
+        entering = np.zeros(shape, bool)
+        leaving = np.zeros(shape, bool)
+        facing = normals[:, k]
+        enter, leave = facing < -0.5, facing > 0.5
+        others = [j for j in range(3) if j != k]
+        for da in (-1, 0, 1):  # each sample marks its voxel's 3 x 3 neighbours across the line: no leaks
+            for db in (-1, 0, 1):  # between sparse samples
+                shifted = index.copy()
+                shifted[:, others[0]] += da
+                shifted[:, others[1]] += db
+                shifted = np.clip(shifted, 0, np.array(shape) - 1)
+                entering[tuple(shifted[enter].T)] = True
+                leaving[tuple(shifted[leave].T)] = True
+        moved_e, moved_l = np.moveaxis(entering, k, -1), np.moveaxis(leaving, k, -1)
+        inside = np.zeros_like(moved_e)
+        state = np.zeros(moved_e.shape[:-1], bool)
+        for step in range(moved_e.shape[-1]):
+            state |= moved_e[..., step]
+            inside[..., step] = state | moved_l[..., step]
+            state &= ~moved_l[..., step]
+        votes += np.moveaxis(inside, -1, k)
+    # the 3 x 3 marks thicken the solid by a voxel where two of them meet (under an overhang):
+    # an opening takes off every part thinner than three voxels and leaves boxes as they are
+    return binary_opening(votes >= 2, structure=np.ones((3, 3, 3), bool))
+
+
+def _grow_box(free: np.ndarray, seed: tuple[int, int, int], fill: float) -> tuple[np.ndarray, np.ndarray]:
+    """The box (low, high voxel indices, high exclusive) grown from ``seed`` one layer at a
+    time in whichever of the six directions keeps it at least ``fill`` solid, largest layer first."""
+    low, high = np.array(seed), np.array(seed) + 1
+    while True:
+        best, best_size = None, 0
+        for k in range(3):
+            for side in (0, 1):
+                lo2, hi2 = low.copy(), high.copy()
+                if side == 0:
+                    if lo2[k] == 0:
+                        continue
+                    lo2[k] -= 1
+                    layer_lo, layer_hi = lo2.copy(), hi2.copy()
+                    layer_hi[k] = lo2[k] + 1
+                else:
+                    if hi2[k] == free.shape[k]:
+                        continue
+                    hi2[k] += 1
+                    layer_lo, layer_hi = lo2.copy(), hi2.copy()
+                    layer_lo[k] = hi2[k] - 1
+                layer = free[layer_lo[0]:layer_hi[0], layer_lo[1]:layer_hi[1], layer_lo[2]:layer_hi[2]]
+                if layer.mean() >= fill and layer.size > best_size:
+                    best, best_size = (lo2, hi2), layer.size
+        if best is None:
+            return low, high
+        low, high = best
+
+
+def fit_blocks(samples: Samples, tolerance: float, max_blocks: int = 40, cells: int = 96,
+               seed: int = 0) -> Blocks:
+    """Split a composite element into the oriented boxes it is built of: its frame from the
+    normals (``box_axes``), its solid as voxels, then the largest box the solid holds, grown
+    from the voxel deepest inside, claimed, and again, until what is left is thinner than
+    three voxels or less than 2 % of the solid. Each box's faces are then moved onto the
+    surface samples that face them (their median), as in ``fit_box``."""
+    from scipy.ndimage import distance_transform_cdt
+
+    _check(samples, 20, "blocks")
+    axes = box_axes(samples, seed=seed)
+    local = samples.points @ axes.T
+    lo, hi = local.min(0), local.max(0)
+    cell = max(tolerance, float((hi - lo).max()) / cells)
+    shape = tuple(int(x) for x in np.ceil((hi - lo) / cell) + 1)
+    local_normals = samples.normals @ axes.T
+    solid = _solid_voxels(local, local_normals, lo, cell, shape)
+    free = solid.copy()
+    total = int(solid.sum())
+    boxes = []
+    found: list[tuple[np.ndarray, np.ndarray]] = []
+    while len(found) < max_blocks and free.sum() > 0.02 * total:
+        depth = distance_transform_cdt(np.pad(free, 1), metric="chessboard")[1:-1, 1:-1, 1:-1]
+        if depth.max() < 2:  # only slivers left
+            break
+        seed_voxel = tuple(int(i) for i in np.unravel_index(depth.argmax(), depth.shape))
+        low, high = _grow_box(free, seed_voxel, fill=0.9)
+        free[low[0]:high[0], low[1]:high[1], low[2]:high[2]] = False
+        if (high - low).min() >= 3:
+            found.append((low, high))
+    for low, high in _merge_collinear(found, solid):
+        boxes.append(_snap_box(lo + low * cell, lo + high * cell, local, local_normals, samples.weights, cell, axes))
+    if not boxes:
+        raise ValueError("a blocks fit found no box of at least three voxels in the surface")
+    blocks = Blocks(tuple(boxes))
+    return Blocks(blocks.boxes, stats_of(blocks, samples, tolerance))
+
+
+def _merge_collinear(found: list[tuple[np.ndarray, np.ndarray]], solid: np.ndarray,
+                     slack: int = 1) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Join boxes of the same cross-section (within ``slack`` voxels) that lie end to end along
+    the third axis with only solid between them: the two arms of a gong that another gong
+    crosses are one block."""
+    boxes = [(low.copy(), high.copy()) for low, high in found]
+    merged = True
+    while merged:
+        merged = False
+        for i in range(len(boxes)):
+            for j in range(i + 1, len(boxes)):
+                (lo_a, hi_a), (lo_b, hi_b) = boxes[i], boxes[j]
+                same = (np.abs(lo_a - lo_b) <= slack) & (np.abs(hi_a - hi_b) <= slack)
+                if same.sum() != 2:
+                    continue
+                k = int(np.flatnonzero(~same)[0])
+                start, end = min(lo_a[k], lo_b[k]), max(hi_a[k], hi_b[k])
+                low, high = np.minimum(lo_a, lo_b), np.maximum(hi_a, hi_b)
+                low[k], high[k] = start, end
+                between_lo, between_hi = np.maximum(lo_a, lo_b), np.minimum(hi_a, hi_b)  # the shared section
+                between_lo[k], between_hi[k] = min(hi_a[k], hi_b[k]), max(lo_a[k], lo_b[k])  # and the gap
+                gap = solid[tuple(slice(int(a), int(b)) for a, b in zip(between_lo, between_hi))]
+                if gap.size == 0 or gap.mean() >= 0.9:  # touching, overlapping or joined by solid
+                    boxes[i] = (low, high)
+                    del boxes[j]
+                    merged = True
+                    break
+            if merged:
+                break
+    return boxes
+
+
+def _snap_box(low: np.ndarray, high: np.ndarray, local: np.ndarray, normals: np.ndarray, weights: np.ndarray,
+              cell: float, axes: np.ndarray) -> Box:
+    """A voxel box with each face moved to the median of the samples facing it within two cells."""
+    low, high = low.copy(), high.copy()
+    for k in range(3):
+        others = [j for j in range(3) if j != k]
+        inside = np.all((local[:, others] >= low[others] - cell) & (local[:, others] <= high[others] + cell), axis=1)
+        for bound, sign in ((low, -1.0), (high, 1.0)):
+            near = inside & (np.abs(local[:, k] - bound[k]) <= 2 * cell) & (sign * normals[:, k] > 0.8)
+            if weights[near].sum() > 0:
+                bound[k] = float(np.median(local[near, k]))
+    centre = ((low + high) / 2) @ axes
+    return Box(centre, axes.copy(), high - low)

@@ -176,3 +176,28 @@ def set_row(set_id: str, name: str, sfm_set: dict[str, Any], export_from_scene: 
 def taxonomy_entry() -> dict[str, list[dict[str, Any]]]:
     return {kind: [{"id": c.id, "key": c.key, "name": c.name, "colour": list(c.colour)} for c in classes]
             for kind, classes in (("elements", taxonomy.ELEMENTS), ("damages", taxonomy.DAMAGES))}
+
+
+def draft_rows(objects: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The report's ``drafts`` section: per fitted element its primitive, its main
+    dimensions and how far the scan deviates from it."""
+    out = []
+    for entry in objects:
+        draft = entry.get("draft")
+        if not draft or "failed" in draft:
+            continue
+        row: dict[str, Any] = {"object": entry["id"], "label": entry["label"], "primitive": draft["primitive"]}
+        if draft["primitive"] == "cylinder":
+            row.update(radius=draft["radius"], diameter=2 * draft["radius"], height=draft["height"],
+                       lean_deg=draft["lean_deg"])
+        elif draft["primitive"] == "box":
+            row.update(size=draft["size"], faces_seen=draft.get("faces_seen"))
+        elif draft["primitive"] == "blocks":
+            row.update(blocks=len(draft["blocks"]), sizes=[b["size"] for b in draft["blocks"]])
+        else:
+            row.update(normal=draft["normal"], outline_area=draft.get("outline_area"), thickness=draft.get("thickness"))
+        row.update(rms=draft["deviation"]["rms"], max=draft["deviation"]["max"],
+                   within_share=draft["deviation"]["within_share"], tolerance=draft["deviation"]["tolerance"],
+                   outlier_share=draft["outlier_share"])
+        out.append(row)
+    return out

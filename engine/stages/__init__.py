@@ -10,8 +10,8 @@ summary for the stage record).
 from types import ModuleType
 
 from .. import names
-from . import depth, export, field, ingest, ipsa, mesh, sfm, texture
+from . import depth, drafts, export, field, ingest, ipsa, mesh, sfm, texture
 
-PIPELINE: tuple[ModuleType, ...] = (ingest, sfm, ipsa, depth, field, mesh, texture, export)
+PIPELINE: tuple[ModuleType, ...] = (ingest, sfm, ipsa, depth, field, mesh, texture, drafts, export)
 BY_NAME: dict[str, ModuleType] = {stage.NAME: stage for stage in PIPELINE}
 assert tuple(BY_NAME) == names.STAGES, "engine/names.py lists the stages in pipeline order"

@@ -32,7 +32,7 @@ if TYPE_CHECKING:
 
 NAME = "export"
 VERSION = 1
-DEPENDS: tuple[str, ...] = ("ingest", "sfm", "field", "mesh", "texture")
+DEPENDS: tuple[str, ...] = ("ingest", "sfm", "field", "mesh", "texture", "drafts")
 
 
 def inputs(job: "Job", cfg: ExportConfig) -> dict[str, Any]:
@@ -59,7 +59,7 @@ def run(job: "Job", cfg: ExportConfig, progress: StageProgress) -> dict[str, Any
     units = {s["units"] for s in sets}
     report = {"schema": package.SCHEMA, "units": "metres" if units == {"metres"} else "unscaled",
               "damage_classes": [d.key for d in taxonomy.DAMAGES[1:]], "objects": report_objects,
-              "damage": damage, "quality": quality}
+              "damage": damage, "quality": quality, "drafts": rows.draft_rows(objects)}
     package.write_json(out / "report.json", report)
     (out / "report.csv").write_text(package.report_csv(report), encoding="utf-8")
     manifest = {
@@ -82,7 +82,8 @@ def run(job: "Job", cfg: ExportConfig, progress: StageProgress) -> dict[str, Any
 def read_inputs(job: "Job") -> dict[str, Any]:
     """The per-set summaries of the stages the package is made from."""
     return {"sfm": {s["id"]: s for s in outputs.sfm_sets(job)}, "field": {s["id"]: s for s in outputs.field_sets(job)},
-            "mesh_sets": outputs.mesh_sets(job), "ingest": outputs.IngestOutputs.load(job)}
+            "mesh_sets": outputs.mesh_sets(job), "ingest": outputs.IngestOutputs.load(job),
+            "drafts": {s["id"]: s for s in outputs.draft_sets(job)}}
 
 
 def export_set(job: "Job", cfg: ExportConfig, inputs_: dict[str, Any], set_entry: dict[str, Any], out: Path,
@@ -95,18 +96,15 @@ def export_set(job: "Job", cfg: ExportConfig, inputs_: dict[str, Any], set_entry
     sfm_set, texture = inputs_["sfm"][set_id], outputs.TextureSet.load(job, set_id)
     loaded = outputs.MeshSet.load(job, set_id)
     arrays, summary = loaded.arrays, loaded.summary
-    scene_from_unit = np.asarray(arrays["scene_from_unit"], float)
     images = outputs.SfmSet.load(job, set_id).cameras["images"]
-    export_from_scene = (rows.upright_transform([np.asarray(e["cam_from_world"])[:3, :3] for e in images
-                                                 if e.get("registered")],
-                                                rows.transform(scene_from_unit, arrays["vertices"]))
-                         if cfg.upright else np.eye(4))
-    to_export = export_from_scene @ scene_from_unit
+    export_from_scene, to_export = loaded.package_frame(job, cfg.upright)
     vertices = rows.transform(to_export, arrays["vertices"])
     mesh = rows.SetMesh(vertices, arrays["faces"], face_areas(vertices, arrays["faces"]), arrays)
     diagonal = float(np.linalg.norm(vertices.max(0) - vertices.min(0)))
     maps_of = texture.maps
     regions_of = rows.damage_regions_of(summary["objects"])
+    drafts_of = {d["object"]: {k: v for k, v in d.items() if k not in ("object", "label", "instance")}
+                 for d in inputs_["drafts"].get(set_id, {}).get("drafts", [])}
     tally, objects = rows.DamageTally(), []
     for n, entry in enumerate(summary["objects"]):
         progress.update(n, len(summary["objects"]), f"{name}: writing {entry['name']}")
@@ -125,6 +123,9 @@ def export_set(job: "Job", cfg: ExportConfig, inputs_: dict[str, Any], set_entry
         glb = f"objects/{row['id']}.glb"
         write_glb(out / glb, row["id"], object_vertices, atlas_faces, uvs, texture_uri=f"../{textures['color']}",
                   extras=rows.glb_extras(row, rows.units_of(sfm_set)))
+        draft = drafts_of.get(entry["name"])
+        if draft is not None:
+            row = {**row, "draft": draft}
         objects.append({**row, "glb": glb, "textures": textures})
     damage = tally.summary()
     return {"objects": objects, "damage": damage,

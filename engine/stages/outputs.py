@@ -222,6 +222,26 @@ class MeshSet:
     def objects(self) -> list[dict[str, Any]]:
         return self.summary["objects"]
 
+    def package_frame(self, job: JobLike, upright: bool) -> tuple[np.ndarray, np.ndarray]:
+        """(export_from_scene, export_from_unit): the 4x4 transforms into the result
+        package's frame (z up from the photos' mean up direction, lowest point at z = 0,
+        centred in x and y; see ``export.upright``), from the scene and from the unit box."""
+        from ..extract.report import transform, upright_transform
+
+        scene_from_unit = np.asarray(self.arrays["scene_from_unit"], float)
+        export_from_scene = np.eye(4)
+        if upright:
+            rotations = [np.asarray(e["cam_from_world"])[:3, :3] for e in SfmSet.load(job, self.folder.name).registered]
+            export_from_scene = upright_transform(rotations, transform(scene_from_unit, self.arrays["vertices"]))
+        return export_from_scene, export_from_scene @ scene_from_unit
+
+
+def draft_sets(job: JobLike) -> list[dict[str, Any]]:
+    """The drafts stage's per-set summaries (units, tolerance, one record per fitted element);
+    none for a job whose drafts stage has not run (a package exported before it existed)."""
+    path = stage_folder(job, "drafts") / "drafts.json"
+    return read_json(path)["sets"] if path.is_file() else []
+
 
 # ---------------------------------------------------------------------- texture
 

@@ -23,7 +23,7 @@ TINY = ("--field.steps 150 --field.batch-rays 1024 --field.s3im-patch-height 32 
         "--field.finest-resolution 48 --field.eval-every 6 --field.eval-scale 0.25 --field.checkpoint-every 1000 "
         "--mesh.resolution 64 --mesh.depth-scale 0.25 --mesh.max-faces 4000 --texture.texels 150000 "
         "--texture.max-size 256 --depth.max-side 200 --depth.iterations 2 --depth.fine-iterations 1")
-STAGES = ["ingest", "sfm", "ipsa", "depth", "field", "mesh", "texture", "export"]
+STAGES = ["ingest", "sfm", "ipsa", "depth", "field", "mesh", "texture", "drafts", "export"]
 
 
 def read_pixels(path: Path) -> np.ndarray:
@@ -44,7 +44,8 @@ def image_pixels(image) -> np.ndarray:
 
 
 def imported_meshes(root) -> list:
-    return [o for o in root.all_objects if o.type == "MESH"]
+    """The scanned objects (not their restoration drafts)."""
+    return [o for o in root.all_objects if o.type == "MESH" and o.get("kind") != "draft"]
 
 
 @pytest.fixture(scope="module")
@@ -118,7 +119,7 @@ def test_the_import_matches_the_package(pipeline):
     # one child collection per label, with that label's objects; the cameras in their own
     labels = {e["label"] for e in manifest["objects"] if e["kind"] == "element"}
     children = {c.get("label") or c["yingzao_role"]: c for c in root.children}
-    assert set(children) == labels | {"cameras"} | ({"damage"} if any(
+    assert set(children) == labels | {"cameras", "drafts"} | ({"damage"} if any(
         e["kind"] == "damage" for e in manifest["objects"]) else set())
     for label in labels:
         assert sorted(o["yingzao_id"] for o in children[label].objects) == sorted(

@@ -100,6 +100,42 @@ def test_wall_damage_regions(rendered):
     assert all(0.01 < r["area_m2"] < 0.2 for r in spalled)  # holes of 11-16 cm radius
 
 
+@pytest.mark.parametrize("scene", ["bracket", "wall"])
+def test_element_truth_describes_the_ground_truth_mesh(rendered, scene):
+    """gt/elements.json (what each primitive was built as) against gt/mesh.ply: every vertex
+    of a cylinder lies on its circle and within its height, a box's within its size, a grid's on
+    its plane; and the bracket's column and beam are the sizes the scene builds."""
+    out = rendered(scene)
+    elements = json.loads((out / "gt" / "elements.json").read_text())
+    assert elements["units"] == "metres"
+    verts, _, _, _ = read_mesh_ply(out / "gt" / "mesh.ply")
+    by_name = {e["name"]: e for e in elements["elements"]}
+    for entry in elements["elements"]:
+        if entry["primitive"] == "cylinder":
+            offset = verts - np.array(entry["center"])
+            along = offset @ np.array(entry["axis"])
+            radial = np.linalg.norm(offset - np.outer(along, entry["axis"]), axis=1)
+            mine = (np.abs(along) <= entry["height"] / 2 + 1e-4) & (radial <= entry["radius"] + 1e-4)
+            on_rim = mine & (np.abs(radial - entry["radius"]) < 1e-4)
+            assert on_rim.sum() >= 2 * entry["segments"], entry["name"]
+        elif entry["primitive"] == "box":
+            local = (verts - np.array(entry["center"])) @ np.array(entry["axes"]).T
+            corners = (np.abs(np.abs(local) - np.array(entry["size"]) / 2) < 1e-4).all(1)
+            assert corners.sum() >= 8, entry["name"]
+        else:
+            distance = (verts - np.array(entry["origin"])) @ np.array(entry["normal"])
+            assert (np.abs(distance) < 1e-5).sum() >= 4, entry["name"]
+    if scene == "bracket":
+        column, beam = by_name["column"], by_name["beam"]
+        assert column["label"] == "column" and column["radius"] == 0.22 and column["height"] == 2.2
+        assert np.allclose(column["center"], (0, 0, 1.1)) and np.allclose(column["axis"], (0, 0, 1))
+        assert beam["label"] == "beam" and beam["size"] == pytest.approx([3.2, 0.32, 0.36])
+    else:
+        face = by_name["wall face"]
+        assert face["label"] == "wall" and face["area"] == pytest.approx(9.6)
+        assert np.allclose(np.abs(face["normal"]), (0, 1, 0), atol=1e-6)
+
+
 def test_same_seed_same_scene(rendered, tmp_path):
     first = rendered("wall")
     again = tmp_path / "again"

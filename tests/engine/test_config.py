@@ -67,7 +67,7 @@ def test_the_names_both_sides_share_match_the_engine():
 
     assert tuple(PRESETS) == tuple(n for n, _, _ in names.PRESETS)
     assert tuple(s.NAME for s in PIPELINE) == names.STAGES
-    assert [n for n, _, _ in names.STOP_AFTER] == list(names.STAGES[:-2])  # texture/export: run to the end
+    assert [n for n, _, _ in names.STOP_AFTER] == list(names.STAGES[:-3])  # texture/drafts/export: run to the end
     assert names.default_set_name(Path("/site/Images")) == "site" and names.default_set_name(Path("/")) == "photos"
     assert names.parse_scale_bar(" 3, 7") == (3, 7)
     assert names.parse_scale_bar("3,3") is None and names.parse_scale_bar("a,b") is None

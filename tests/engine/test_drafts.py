@@ -5,7 +5,18 @@ import numpy as np
 import pytest
 import trimesh
 
-from engine.drafts.fit import Box, Cylinder, Plane, Samples, deviation, fit_box, fit_cylinder, fit_plane
+from engine.drafts.fit import (
+    Blocks,
+    Box,
+    Cylinder,
+    Plane,
+    Samples,
+    deviation,
+    fit_blocks,
+    fit_box,
+    fit_cylinder,
+    fit_plane,
+)
 
 
 def rotation(axis, degrees):
@@ -62,7 +73,7 @@ def test_a_rotated_beam_with_outliers_gives_its_box():
     assert np.allclose(fit.size, (3.2, 0.36, 0.32), rtol=0.005)  # longest first
     assert np.allclose(fit.center, (0.5, 0.1, 2.38), atol=0.005)
     assert abs(fit.axes[0] @ turn[:3, 0]) > np.cos(np.radians(0.2))  # the length runs along the beam
-    assert np.linalg.det(fit.axes) == pytest.approx(1.0)
+    assert np.linalg.det(fit.axes) == pytest.approx(1.0) and fit.faces_seen == (2, 2, 2)
 
 
 def test_a_box_on_the_ground_takes_its_unseen_base_from_the_extent():
@@ -72,6 +83,7 @@ def test_a_box_on_the_ground_takes_its_unseen_base_from_the_extent():
     fit = fit_box(samples_with_outliers(trimesh.Trimesh(slab.vertices, open_bottom)), tolerance=0.005)
     assert np.allclose(fit.size, (1.5, 0.8, 0.19), rtol=0.01)
     assert fit.center[2] == pytest.approx(0.75, abs=0.01)
+    assert fit.faces_seen == (1, 2, 2)  # the height's base face was never seen: that size is what was seen
 
 
 def test_a_tilted_wall_plane_with_outliers():
@@ -99,3 +111,37 @@ def test_degenerate_input_is_refused_with_a_message():
         fit_cylinder(flat, 0.01)
     with pytest.raises(ValueError, match="at least 3 surface samples"):
         fit_plane(flat.subset(np.arange(10) < 2), 0.01)
+
+
+def test_a_bracket_set_splits_into_its_blocks():
+    """The sample bracket's blocks (a lu dou, two crossing gong, four dou; turned 17 degrees): the
+    big and the small blocks come out as boxes of their size, and the boxes cover the surface."""
+    turn = np.radians(17)
+
+    def placed(size, centre, angle):
+        mesh = trimesh.creation.box(extents=size)
+        x, y, z = centre
+        moved = (x * np.cos(turn) - y * np.sin(turn), x * np.sin(turn) + y * np.cos(turn), z)
+        mesh.apply_transform(trimesh.transformations.translation_matrix(moved) @ rotation((0, 0, 1),
+                                                                                          np.degrees(angle + turn)))
+        return mesh, Box(np.array(moved), rotation((0, 0, 1), np.degrees(angle + turn))[:3, :3].T, np.array(size))
+
+    parts = [placed((0.56, 0.56, 0.22), (0, 0, 2.31), 0.0), placed((1.3, 0.14, 0.16), (0, 0, 2.5), 0.0),
+             placed((1.3, 0.14, 0.16), (0, 0, 2.5), np.pi / 2)]
+    parts += [placed((0.2, 0.2, 0.12), (0.55 * np.cos(a), 0.55 * np.sin(a), 2.64), 0.0)
+              for a in np.arange(4) * np.pi / 2]
+    whole = trimesh.util.concatenate([mesh for mesh, _ in parts])
+    samples = Samples.from_mesh(whole.vertices, whole.faces, count=60_000)
+    outside_others = np.all([deviation(box, samples.points) > -1e-4 for _, box in parts], axis=0)
+    samples = samples.subset(outside_others)  # the union's surface: no faces inside another block
+    fit = fit_blocks(samples, tolerance=0.005)
+    assert isinstance(fit, Blocks) and 7 <= len(fit.boxes) <= 25
+
+    def found(size):
+        return [b for b in fit.boxes if np.allclose(np.sort(b.size), np.sort(size), atol=0.014)]
+
+    assert len(found((0.56, 0.56, 0.22))) == 1 and len(found((0.2, 0.2, 0.12))) >= 2
+    assert fit.stats.within >= 0.9
+    assert all(abs(abs(b.axes[0] @ [np.cos(turn), np.sin(turn), 0]) - 1) < 1e-3 or
+               abs(b.axes[0] @ [0, 0, 1]) > 0.999 or abs(abs(b.axes[0] @ [-np.sin(turn), np.cos(turn), 0]) - 1) < 1e-3
+               for b in fit.boxes)  # every block in the bracket's own frame

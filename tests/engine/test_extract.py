@@ -346,8 +346,9 @@ def extracted(sfm_job, tmp_path_factory):
 def test_the_pipeline_ends_in_a_checked_result_package(extracted):
     job, run = extracted
     stages = [(s.name, s.state) for s in run.of_type(protocol.Stage) if s.state != "skipped"]
-    assert stages[-6:] == [("mesh", "started"), ("mesh", "finished"), ("texture", "started"),
-                           ("texture", "finished"), ("export", "started"), ("export", "finished")]
+    assert stages[-8:] == [("mesh", "started"), ("mesh", "finished"), ("texture", "started"),
+                           ("texture", "finished"), ("drafts", "started"), ("drafts", "finished"),
+                           ("export", "started"), ("export", "finished")]
     (result,) = run.of_type(protocol.Result)
     assert result.path == str(job / "export" / "manifest.json") and result.stage == "export"
     manifest = package.read_manifest(job / "export")
@@ -367,6 +368,28 @@ def test_the_pipeline_ends_in_a_checked_result_package(extracted):
         assert set(entry["textures"]) == {"color", "label", "damage"}
     lowest = min(o["bbox_min"][2] for o in objects)
     assert lowest == pytest.approx(0.0, abs=1e-4)
+
+
+def test_every_element_with_a_primitive_gets_a_draft_in_the_package(extracted):
+    from engine.drafts.elements import PRIMITIVES, primitive_of
+    from engine.drafts.fit import deviation
+
+    job, _ = extracted
+    manifest = package.read_manifest(job / "export")
+    report = json.loads((job / "export" / "report.json").read_text())
+    drafted = [o for o in manifest["objects"] if o["kind"] == "element" and o["label"] in PRIMITIVES]
+    assert drafted, "the floor scene has walls or ground"
+    assert {o["id"] for o in manifest["objects"] if "draft" in o} == {o["id"] for o in drafted if o["faces"] >= 8}
+    fitted = [o for o in drafted if "draft" in o and "failed" not in o["draft"]]
+    assert [r["object"] for r in report["drafts"]] == [o["id"] for o in fitted]
+    for entry in fitted:
+        draft = entry["draft"]
+        assert draft["primitive"] == PRIMITIVES[entry["label"]]
+        # the deviation statistics are those of the object's exported surface (its package frame)
+        glb = gltf.read_glb(job / "export" / entry["glb"])
+        distance = np.abs(deviation(primitive_of(draft), glb["vertices"]))
+        assert np.median(distance) <= draft["deviation"]["max"] + 1e-9
+        assert 0.0 <= draft["outlier_share"] <= 1.0 and draft["deviation"]["tolerance"] > 0
 
 
 def test_the_report_areas_add_up_to_the_mesh_area(extracted):

@@ -1,0 +1,172 @@
+"""``python -m engine.bench drafts --scene DIR [--job JOB | --preset draft --work W]``: the
+restoration drafts of a sample scene against what the scene was built as.
+
+The job's package (run here as ``bench extract`` does, or an existing ``--job``) is
+aligned to the ground truth by its cameras (Umeyama similarity, so lengths are metres
+in the truth's frame, whose +z is true vertical). Every draft is matched to the true
+primitive of the same label and kind nearest to it (``gt/elements.json``, written by
+tools/samples.py), and compared:
+
+- cylinder: radius, height (relative error), lean from the true vertical (degrees; the
+  engine's own lean, against its photo-based up, is printed beside it), axis position;
+- box: the three dimensions (relative error, longest first; a size with fewer than two of its
+  faces seen is marked: it is the extent of what was seen);
+- plane: the angle between the normals (degrees), the outline area (relative error);
+- blocks (a bracket set): how many of its true untapered blocks a fitted block matches
+  (centre within 3 cm, every side within 1.5 cm), and their side errors.
+
+The true radius is the one the scene gave Blender; its polygonal cylinder (``segments``
+sides) is on average 0.3 % (32 sides) inside that circle.
+Prints one table and writes JSON (``bench/out/drafts-<scene>.json``).
+"""
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .field import REPO
+
+
+def true_elements(scene: Path) -> list[dict[str, Any]]:
+    path = scene / "gt" / "elements.json"
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} is missing: render the sample again with this release's tools/samples.py "
+                                "(it records what every primitive was built as)")
+    return json.loads(path.read_text(encoding="utf-8"))["elements"]
+
+
+def in_truth_frame(draft: dict[str, Any], sim: Any) -> dict[str, Any]:
+    """A draft's parameters moved by the similarity ``sim`` (package frame -> truth, metres)."""
+    rotation, scale = sim.rotation, sim.scale
+    kind = draft["primitive"]
+    if kind == "cylinder":
+        axis = rotation @ np.asarray(draft["axis"])
+        return {"center": sim.apply(np.asarray(draft["center"])[None])[0], "axis": axis * np.sign(axis[2] or 1.0),
+                "radius": scale * draft["radius"], "height": scale * draft["height"]}
+    if kind == "box":
+        return {"center": sim.apply(np.asarray(draft["center"])[None])[0],
+                "axes": np.asarray(draft["axes"]) @ rotation.T, "size": scale * np.asarray(draft["size"])}
+    area = draft.get("outline_area")
+    return {"center": sim.apply(np.asarray(draft["origin"])[None])[0], "normal": rotation @ np.asarray(draft["normal"]),
+            "area": None if area is None else scale ** 2 * area}
+
+
+def true_center(entry: dict[str, Any]) -> np.ndarray:
+    return np.asarray(entry.get("center", entry.get("origin")), float)
+
+
+def compare(label: str, kind: str, fitted: dict[str, Any], truth: dict[str, Any], draft: dict[str, Any]) -> list:
+    """(quantity, fitted, true, error, unit of the error) rows of one matched draft."""
+    rows = []
+    if kind == "cylinder":
+        lean = float(np.degrees(np.arccos(min(1.0, abs(fitted["axis"][2])))))
+        true_lean = float(np.degrees(np.arccos(min(1.0, abs(truth["axis"][2])))))
+        offset = fitted["center"] - np.asarray(truth["center"])
+        offset -= (offset @ np.asarray(truth["axis"])) * np.asarray(truth["axis"])
+        rows += [("radius m", fitted["radius"], truth["radius"], fitted["radius"] / truth["radius"] - 1, "rel"),
+                 ("height m", fitted["height"], truth["height"], fitted["height"] / truth["height"] - 1, "rel"),
+                 ("lean deg", lean, true_lean, lean - true_lean, "deg"),
+                 ("lean (engine's up) deg", draft["lean_deg"], true_lean, draft["lean_deg"] - true_lean, "deg"),
+                 ("axis offset m", float(np.linalg.norm(offset)), 0.0, float(np.linalg.norm(offset)), "m")]
+    elif kind == "box":
+        true_size = sorted(truth["size"], reverse=True)
+        seen = draft.get("faces_seen", (2, 2, 2))
+        for name, got, want, faces in zip(("length", "width", "height"), fitted["size"], true_size, seen):
+            note = "" if faces == 2 else f" ({faces} of 2 faces seen)"
+            rows.append((f"{name} m{note}", float(got), float(want), float(got) / float(want) - 1, "rel"))
+    else:
+        angle = float(np.degrees(np.arccos(min(1.0, abs(float(fitted["normal"] @ np.asarray(truth["normal"])))))))
+        rows.append(("normal deg", angle, 0.0, angle, "deg"))
+        if fitted["area"] is not None and "area" in truth:
+            rows.append(("outline area m2", fitted["area"], truth["area"], fitted["area"] / truth["area"] - 1, "rel"))
+    return rows
+
+
+def blocks_row(entry: dict[str, Any], draft: dict[str, Any], sim: Any, truths: list[dict[str, Any]]) -> dict:
+    """A bracket set's blocks against its true (untapered) blocks: how many of them a fitted block
+    matches (centre within 3 cm, every side within 1.5 cm) and the side errors of those."""
+    fitted = [in_truth_frame({"primitive": "box", **block}, sim) for block in draft["blocks"]]
+    errors, matched = [], 0
+    for truth in truths:
+        want = np.sort(truth["size"])
+        best = [np.abs(np.sort(f["size"]) - want) for f in fitted
+                if np.linalg.norm(f["center"] - np.asarray(truth["center"])) < 0.03]
+        best = [b for b in best if b.max() <= 0.015]
+        if best:
+            matched += 1
+            errors.append(min(best, key=lambda b: float(b.max())))
+    rows = [("true blocks matched", float(matched), float(len(truths)), float(matched - len(truths)), "count"),
+            ("fitted blocks", float(len(fitted)), float(len(truths)), float(len(fitted) - len(truths)), "count")]
+    if errors:
+        mean = float(np.mean(np.concatenate(errors)))
+        rows.append(("side error of matched m", mean, 0.0, mean, "m"))
+    return {"object": entry["id"], "label": entry["label"], "primitive": "blocks", "matched": f"{len(truths)} boxes",
+            "rms_mm": 1000 * sim.scale * draft["deviation"]["rms"], "within_share": draft["deviation"]["within_share"],
+            "rows": [dict(zip(("quantity", "fitted", "true", "error", "unit"), r)) for r in rows]}
+
+
+def main(args: Any) -> int:
+    from ..extract.package import read_manifest
+    from .extract import run_engine
+    from .ground_truth import align_to_truth, read_sample_truth
+
+    scene = Path(args.scene).resolve()
+    truth = read_sample_truth(scene)
+    elements = true_elements(scene)
+    if args.job:
+        job = Path(args.job)
+    else:
+        work = Path(args.work) if args.work else REPO / "bench" / "work"
+        job = work / f"{scene.name}-{args.preset}"
+        run_engine(scene, job, args.preset, args.engine_args or [])
+    manifest = read_manifest(job / "export")
+    (set_entry,) = manifest["sets"]
+    sim, alignment_m = align_to_truth(manifest, set_entry["id"], truth.cameras)
+    table: list[dict[str, Any]] = []
+    for entry in manifest["objects"]:
+        draft = entry.get("draft")
+        if not draft or "failed" in draft:
+            continue
+        kind = draft["primitive"]
+        if kind == "blocks":
+            table.append(blocks_row(entry, draft, sim, [e for e in elements if e["label"] == entry["label"]
+                                                        and e["primitive"] == "box"]))
+            continue
+        fitted = in_truth_frame(draft, sim)
+        candidates = [e for e in elements if e["label"] == entry["label"] and e["primitive"] == kind]
+        if not candidates:
+            table.append({"object": entry["id"], "label": entry["label"], "primitive": kind, "matched": None,
+                          "rms_mm": 1000 * sim.scale * draft["deviation"]["rms"], "rows": []})
+            continue
+        nearest = min(candidates, key=lambda e: float(np.linalg.norm(true_center(e) - fitted["center"])))
+        table.append({"object": entry["id"], "label": entry["label"], "primitive": kind, "matched": nearest["name"],
+                      "rms_mm": 1000 * sim.scale * draft["deviation"]["rms"],
+                      "within_share": draft["deviation"]["within_share"],
+                      "rows": [dict(zip(("quantity", "fitted", "true", "error", "unit"), r))
+                               for r in compare(entry["label"], kind, fitted, nearest, draft)]})
+    print_table(scene.name, alignment_m, table)
+    out = Path(args.out) if args.out else REPO / "bench" / "out" / f"drafts-{scene.name}.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps({"scene": str(scene), "job": str(job), "alignment_m": alignment_m, "drafts": table},
+                              indent=2, default=float), encoding="utf-8")
+    print(f"wrote {out}")
+    return 0
+
+
+def print_table(scene: str, alignment_m: float, table: list[dict[str, Any]]) -> None:
+    print(f"{scene}: package aligned to the truth by its cameras ({1000 * alignment_m:.1f} mm mean camera error)")
+    print(f"{'object':<22} {'primitive':<9} {'true element':<16} {'quantity':<34} {'fitted':>9} {'true':>9} "
+          f"{'error':>9} | {'RMS mm':>6} {'within':>6}")
+    for item in table:
+        head = f"{item['object']:<22} {item['primitive']:<9} {str(item['matched']):<16}"
+        tail = f"| {item['rms_mm']:6.1f} {100 * item.get('within_share', 0):5.0f}%"
+        if not item["rows"]:
+            print(f"{head} {'(no true element of this label)':<54} {tail}")
+        for n, row in enumerate(item["rows"]):
+            error = (f"{100 * row['error']:+8.2f}%" if row["unit"] == "rel" else
+                     f"{1000 * row['error']:+7.1f}mm" if row["unit"] == "m" else
+                     f"{row['error']:+9.0f}" if row["unit"] == "count" else f"{row['error']:+8.2f}d")
+            print(f"{head if n == 0 else ' ' * len(head)} {row['quantity']:<34} {row['fitted']:9.4f} "
+                  f"{row['true']:9.4f} {error:>9} {tail if n == 0 else ''}")

@@ -1,0 +1,67 @@
+"""Stage ``drafts``: restoration drafts, the clean primitive each scanned element implies.
+
+Per photo set, per element object of the mesh stage whose label has a primitive
+(``engine.drafts.elements``: column -> cylinder, wall / roof / ground -> plane patch,
+beam / stele -> oriented box), a robust fit (RANSAC, then least squares) in the result
+package's frame: z up, metres when the set is scaled. Each draft carries its parameters,
+its deviation statistics over the object's area and the share the fit left out.
+
+Outputs in ``drafts/<set id>/done.json`` and ``drafts/drafts.json``: per set its units,
+tolerance and drafts (``object`` names the mesh stage's object). The export stage puts
+them into the manifest (each object's ``draft``) and the report (``drafts``).
+"""
+
+import time
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from ..config import DraftsConfig
+from ..reporting import StageProgress
+from . import outputs
+from .per_set import SetRun, run_sets
+
+if TYPE_CHECKING:
+    from ..job import Job
+
+NAME = "drafts"
+VERSION = 1
+DEPENDS: tuple[str, ...] = ("sfm", "mesh")
+
+
+def inputs(job: "Job", cfg: DraftsConfig) -> dict[str, Any]:
+    return {"upright": job.config.export.upright}  # the fits are made in the package's frame
+
+
+def run(job: "Job", cfg: DraftsConfig, progress: StageProgress) -> dict[str, Any]:
+    summaries = run_sets(job, progress, outputs.mesh_sets(job), lambda run: draft_set(run, cfg), "drafts.json",
+                         keep_partial=False)
+    return {"manifest": "drafts.json", "drafts": {s["id"]: len(s["drafts"]) for s in summaries}}
+
+
+def draft_set(run: SetRun, cfg: DraftsConfig) -> dict[str, Any]:
+    from ..drafts.elements import PRIMITIVES, draft_of
+    from ..extract.report import transform, units_of
+    from ..extract.split import submesh
+
+    started = time.monotonic()
+    loaded = outputs.MeshSet.load(run.job, run.id)
+    units = units_of(next(s for s in outputs.sfm_sets(run.job) if s["id"] == run.id))
+    _, export_from_unit = loaded.package_frame(run.job, run.job.config.export.upright)
+    vertices = transform(export_from_unit, loaded.arrays["vertices"])
+    diagonal = float(np.linalg.norm(vertices.max(0) - vertices.min(0)))
+    tolerance = cfg.tolerance if units == "metres" else cfg.tolerance_unscaled * diagonal
+    elements = [o for o in loaded.objects if o["kind"] == "element" and o["label"] in PRIMITIVES]
+    report = run.reporter(f"{run.name}: fitting draft {{done}} of {{total}}")
+    drafts = []
+    for n, entry in enumerate(elements):
+        report(n, len(elements))
+        object_vertices, object_faces = submesh(vertices, loaded.arrays["faces"], entry["face_index"])
+        record = draft_of(entry["label"], object_vertices, object_faces, tolerance)
+        if record is not None:
+            drafts.append({"object": entry["name"], "label": entry["label"], "instance": entry["instance"], **record})
+    fitted = [d for d in drafts if "failed" not in d]
+    if fitted:
+        run.progress.metric("draft_rms", float(np.median([d["deviation"]["rms"] for d in fitted])))
+    return {"id": run.id, "name": run.name, "units": units, "tolerance": tolerance, "drafts": drafts,
+            "seconds": round(time.monotonic() - started, 2)}
