@@ -28,7 +28,8 @@ from .process import ManagedProcess, child_environment
 
 DRAIN_INTERVAL_S = 0.2
 DEFAULT_GRACE_S = 10.0
-RESERVED_OPTIONS = {"--job", "--json", "--stop-with-parent", "--preset", "--device", "--until", "--photos", "--labels"}
+RESERVED_OPTIONS = {"--job", "--json", "--stop-with-parent", "--preset", "--device", "--until", "--photos", "--labels",
+                    "--export.typed-scale"}
 
 
 class StartRefused(Exception):
@@ -109,6 +110,9 @@ def build_command(python: Path, job_dir: Path, state) -> list[str]:
     elif state.scale_source == "SCALE_BAR":
         argv += ["--sfm.scale-bar-ids", state.scale_bar_ids.replace(" ", ""),
                  "--sfm.scale-bar-m", f"{state.scale_bar_mm / 1000.0:g}"]
+    elif state.scale_source == "DISTANCE" and state.typed_scale and \
+            state.typed_scale_job == str(Path(job_dir).resolve()):  # typed for this job's sets
+        argv += ["--export.typed-scale", state.typed_scale]
     argv += engine_options(state)
     for photo_set in state.photo_sets:
         argv += ["--photos", f"{photo_set.name.strip()}={bpy.path.abspath(photo_set.path)}"]

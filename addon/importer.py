@@ -31,7 +31,7 @@ from mathutils import Matrix
 
 from ..engine import taxonomy
 from ..engine.extract import gltf, package
-from . import drafts
+from . import drafts, scale
 from .extension import preferences, tag_redraw
 
 JOB_KEY = "yingzao_job"  # custom property on every datablock an import creates: the job folder
@@ -191,6 +191,9 @@ class ImportJob:
         root["units"] = units
         root["engine_version"] = manifest.get("engine_version", "")
         root["package"] = str(self.root)
+        root["yz_set_scales"] = json.dumps({s["id"]: {"source": s.get("scale_source", "unscaled"),
+                                                      "metres_per_unit": s.get("metres_per_unit")}
+                                            for s in manifest.get("sets", [])})
         groups: dict[tuple, bpy.types.Collection] = {}
 
         def group(set_id: str, kind: str, label: str) -> bpy.types.Collection:
@@ -244,7 +247,9 @@ class ImportJob:
         yield
         apply_view(scene)
         store_results(scene, manifest, report, root)
-        self.message = f"Imported {len(objects)} objects in {time.monotonic() - self.started_at:.1f} s"
+        rescaled = scale.apply_typed_scale(scene, root, self.key, self.deviation_range)  # the modeler's scale
+        self.message = f"Imported {len(objects)} objects in {time.monotonic() - self.started_at:.1f} s" + (
+            f"; the typed scale applied to {', '.join(rescaled)}" if rescaled else "")
         yield
         push_undo(f"Import Yingzao result {job_name}")
 

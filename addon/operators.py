@@ -279,6 +279,37 @@ class YINGZAO_OT_elevation(bpy.types.Operator):
         return {"FINISHED"}
 
 
+class YINGZAO_OT_scale_from_distance(bpy.types.Operator):
+    """Scale the import so the two selected vertices are the distance you type apart; its units become metres,
+    and the next Start writes the package in metres"""
+
+    bl_idname = "yingzao.scale_from_distance"
+    bl_label = "Scale from Distance"
+    bl_options = {"REGISTER", "UNDO"}
+
+    distance_mm: FloatProperty(name="True Distance (mm)", default=1000.0, min=0.0,
+                               description="The real distance between the two selected vertices")
+
+    @classmethod
+    def poll(cls, context):
+        obj = context.active_object
+        return obj is not None and obj.mode == "EDIT" and obj.get("kind") in ("element", "damage")
+
+    def execute(self, context):
+        from . import scale
+
+        scene = context.scene
+        try:
+            factor = scale.scale_from_distance(scene, context.active_object, self.distance_mm,
+                                               scene.yingzao.deviation_range_mm / 1000.0)
+        except scale.ScaleError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        self.report({"INFO"}, f"Scaled by {factor:.6g}: lengths are in metres now; the next Start writes the "
+                              "package in metres")
+        return {"FINISHED"}
+
+
 CLASSES = (
     YINGZAO_OT_photo_set_add,
     YINGZAO_OT_photo_set_remove,
@@ -289,6 +320,7 @@ CLASSES = (
     YINGZAO_OT_import_result,
     YINGZAO_OT_cancel_import,
     YINGZAO_OT_elevation,
+    YINGZAO_OT_scale_from_distance,
     YINGZAO_OT_select_result,
     YINGZAO_OT_open_report,
 )

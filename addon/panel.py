@@ -57,6 +57,9 @@ class YINGZAO_PT_main(bpy.types.Panel):
             row = col.row(align=True)
             row.prop(state, "scale_bar_ids")
             row.prop(state, "scale_bar_mm")
+        elif state.scale_source == "DISTANCE":
+            col.label(text=f"Metres per unit: {state.typed_scale}" if state.typed_scale else
+                      "Type a distance on the import: Edit Mode, two vertices, Scale from Distance", icon="INFO")
         col.prop(state, "job_dir")
         col.prop(state, "engine_options")
 
@@ -130,7 +133,14 @@ class YINGZAO_PT_main(bpy.types.Panel):
                                text="+- mm" if state.imported_units == "metres" else "+- 1/1000 unit")
                 box.operator("yingzao.elevation", icon="VIEW_ORTHO")
             if state.imported_units != "metres":
-                box.label(text="Unscaled: lengths are in model units (add markers for metres)", icon="INFO")
+                box.label(text="Unscaled: lengths are in model units (add markers for metres, or select two "
+                               "vertices in Edit Mode and type their distance)", icon="INFO")
+            edit = context.active_object is not None and context.active_object.mode == "EDIT"
+            if edit:
+                row = box.row(align=True)
+                row.prop(state, "true_distance_mm")
+                row.operator("yingzao.scale_from_distance", icon="DRIVER_DISTANCE").distance_mm = \
+                    state.true_distance_mm
         row = box.row(align=True)
         row.enabled = not running
         row.operator("yingzao.import_result", icon="IMPORT", text="Re-import" if imported else "Import")

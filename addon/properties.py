@@ -24,6 +24,7 @@ SCALE_ITEMS = [
     ("NONE", "Unscaled", "No markers: measurements are in model units"),
     ("MARKERS", "ArUco Markers", "Markers of one known size lie in the scene"),
     ("SCALE_BAR", "Scale Bar", "Two markers at a known distance (a scale bar)"),
+    ("DISTANCE", "Typed Distance", "A distance typed between two vertices of the import (Scale from Distance)"),
 ]
 STATUS_ITEMS = [
     ("IDLE", "Idle", "No run yet"),
@@ -140,6 +141,11 @@ class YINGZAO_PG_scene(bpy.types.PropertyGroup):
                                  description="Shade the objects in their label's colour instead of their textures "
                                              "(Solid view and Workbench renders)")
     has_drafts: BoolProperty(name="The import has restoration drafts")
+    typed_scale: StringProperty(name="Typed Scale", description="Metres per model unit per photo set, from Scale "
+                                "from Distance (SET=FACTOR pairs); passed to the engine at Start")
+    typed_scale_job: StringProperty(description="The job the typed scale belongs to")
+    true_distance_mm: FloatProperty(name="True Distance (mm)", default=1000.0, min=0.0,
+                                    description="The real distance between the two selected vertices")
     show_deviation: BoolProperty(name="Deviation", default=False, update=_view_changed,
                                  description="Shade the scanned objects by their deviation from the fitted "
                                              "restoration draft: blue inside, white on it, red outside (Solid view "

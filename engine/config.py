@@ -16,7 +16,7 @@ from typing import Any
 
 from . import names
 from .errors import EngineError
-from .names import parse_scale_bar
+from .names import parse_scale_bar, parse_typed_scale
 
 
 def _opt(default: Any, doc: str, *, choices: tuple[str, ...] | None = None) -> Any:
@@ -226,6 +226,14 @@ class ExportConfig:
                          "(SfM frames have no up of their own)")
     damage_offset: float = _opt(
         0.0005, "damage objects sit this share of the model's size off the surface (no z-fighting in renders)")
+    typed_scale: str = _opt("", "metres per model unit of unscaled photo sets, from a distance the user typed "
+                            "(the add-on's Scale from Distance): 'SET=FACTOR' pairs, comma-separated; sets scaled "
+                            "by markers keep their scale")
+
+    def check(self) -> None:
+        if parse_typed_scale(self.typed_scale) is None:
+            raise EngineError("JOB_INVALID", f"export.typed_scale {self.typed_scale!r} is not SET=FACTOR pairs with "
+                              "positive factors", "e.g. --export.typed-scale east-wall=0.6532")
 
 
 @dataclass

@@ -49,3 +49,20 @@ def parse_scale_bar(ids: str) -> tuple[int, int] | None:
     if len(parts) != 2 or not all(p.isdigit() for p in parts) or parts[0] == parts[1]:
         return None
     return int(parts[0]), int(parts[1])
+
+
+def parse_typed_scale(text: str) -> dict[str, float] | None:
+    """A typed scale written "SET=METRES_PER_UNIT" pairs, comma-separated (what the add-on's
+    Scale from Distance records), as {set id: metres per unit}; {} for an empty text; None when
+    it is not such pairs of a name and a positive number."""
+    scales: dict[str, float] = {}
+    for part in (p.strip() for p in text.split(",") if p.strip()):
+        name, _, value = part.rpartition("=")
+        try:
+            factor = float(value)
+        except ValueError:
+            return None
+        if not name.strip() or not factor > 0 or factor == float("inf"):
+            return None
+        scales[name.strip()] = factor
+    return scales

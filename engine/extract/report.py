@@ -52,10 +52,15 @@ def camera_rows(set_id: str, images: list[dict[str, Any]], export_from_scene: np
     """The registered photos of a set as the manifest's cameras (cam_from_world in the
     package's frame, named by the user's file names)."""
     to_scene = np.linalg.inv(export_from_scene)
-    return [{"set": set_id, "name": source_names.get(e["name"], e["name"]), "width": e["width"],
-             "height": e["height"], "K": e["K"],
-             "cam_from_world": (np.asarray(e["cam_from_world"]) @ to_scene).tolist()}
-            for e in images if e.get("registered")]
+    rows = []
+    for e in images:
+        if not e.get("registered"):
+            continue
+        pose = np.asarray(e["cam_from_world"]) @ to_scene
+        pose[:3] /= np.cbrt(np.linalg.det(pose[:3, :3]))  # a scaled frame: the camera's axes stay unit vectors
+        rows.append({"set": set_id, "name": source_names.get(e["name"], e["name"]), "width": e["width"],
+                     "height": e["height"], "K": e["K"], "cam_from_world": pose.tolist()})
+    return rows
 
 
 @dataclass

@@ -30,7 +30,8 @@ DEPENDS: tuple[str, ...] = ("sfm", "mesh")
 
 
 def inputs(job: "Job", cfg: DraftsConfig) -> dict[str, Any]:
-    return {"upright": job.config.export.upright}  # the fits are made in the package's frame
+    # the fits are made in the package's frame
+    return {"upright": job.config.export.upright, "typed_scale": job.config.export.typed_scale}
 
 
 def run(job: "Job", cfg: DraftsConfig, progress: StageProgress) -> dict[str, Any]:
@@ -46,8 +47,9 @@ def draft_set(run: SetRun, cfg: DraftsConfig) -> dict[str, Any]:
 
     started = time.monotonic()
     loaded = outputs.MeshSet.load(run.job, run.id)
-    units = units_of(next(s for s in outputs.sfm_sets(run.job) if s["id"] == run.id))
-    _, export_from_unit = loaded.package_frame(run.job, run.job.config.export.upright)
+    sfm_set, scale = outputs.packaged_set(run.job, run.id)
+    units = units_of(sfm_set)
+    _, export_from_unit = loaded.package_frame(run.job, run.job.config.export.upright, scale)
     vertices = transform(export_from_unit, loaded.arrays["vertices"])
     diagonal = float(np.linalg.norm(vertices.max(0) - vertices.min(0)))
     tolerance = cfg.tolerance if units == "metres" else cfg.tolerance_unscaled * diagonal

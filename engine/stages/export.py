@@ -81,7 +81,8 @@ def run(job: "Job", cfg: ExportConfig, progress: StageProgress) -> dict[str, Any
 
 def read_inputs(job: "Job") -> dict[str, Any]:
     """The per-set summaries of the stages the package is made from."""
-    return {"sfm": {s["id"]: s for s in outputs.sfm_sets(job)}, "field": {s["id"]: s for s in outputs.field_sets(job)},
+    return {"sfm": {s["id"]: outputs.packaged_set(job, s["id"]) for s in outputs.sfm_sets(job)},
+            "field": {s["id"]: s for s in outputs.field_sets(job)},
             "mesh_sets": outputs.mesh_sets(job), "ingest": outputs.IngestOutputs.load(job),
             "drafts": {s["id"]: s for s in outputs.draft_sets(job)}}
 
@@ -93,11 +94,11 @@ def export_set(job: "Job", cfg: ExportConfig, inputs_: dict[str, Any], set_entry
     from ..extract.surface import face_areas
 
     set_id, name = set_entry["id"], set_entry["name"]
-    sfm_set, texture = inputs_["sfm"][set_id], outputs.TextureSet.load(job, set_id)
+    (sfm_set, scale), texture = inputs_["sfm"][set_id], outputs.TextureSet.load(job, set_id)
     loaded = outputs.MeshSet.load(job, set_id)
     arrays, summary = loaded.arrays, loaded.summary
     images = outputs.SfmSet.load(job, set_id).cameras["images"]
-    export_from_scene, to_export = loaded.package_frame(job, cfg.upright)
+    export_from_scene, to_export = loaded.package_frame(job, cfg.upright, scale)
     vertices = rows.transform(to_export, arrays["vertices"])
     mesh = rows.SetMesh(vertices, arrays["faces"], face_areas(vertices, arrays["faces"]), arrays)
     diagonal = float(np.linalg.norm(vertices.max(0) - vertices.min(0)))

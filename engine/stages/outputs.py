@@ -222,10 +222,11 @@ class MeshSet:
     def objects(self) -> list[dict[str, Any]]:
         return self.summary["objects"]
 
-    def package_frame(self, job: JobLike, upright: bool) -> tuple[np.ndarray, np.ndarray]:
+    def package_frame(self, job: JobLike, upright: bool, scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
         """(export_from_scene, export_from_unit): the 4x4 transforms into the result
         package's frame (z up from the photos' mean up direction, lowest point at z = 0,
-        centred in x and y; see ``export.upright``), from the scene and from the unit box."""
+        centred in x and y; see ``export.upright``; then ``scale``, a typed scale's metres per
+        unit), from the scene and from the unit box."""
         from ..extract.report import transform, upright_transform
 
         scene_from_unit = np.asarray(self.arrays["scene_from_unit"], float)
@@ -233,7 +234,21 @@ class MeshSet:
         if upright:
             rotations = [np.asarray(e["cam_from_world"])[:3, :3] for e in SfmSet.load(job, self.folder.name).registered]
             export_from_scene = upright_transform(rotations, transform(scene_from_unit, self.arrays["vertices"]))
+        export_from_scene = np.diag([scale, scale, scale, 1.0]) @ export_from_scene
         return export_from_scene, export_from_scene @ scene_from_unit
+
+
+def packaged_set(job: "Job", set_id: str) -> tuple[dict[str, Any], float]:
+    """A set's sfm summary as the package sees it, and the factor its frame is scaled by: a set
+    without markers that the user gave a distance for (``export.typed-scale``) is in metres,
+    its scale source "typed distance"; every other set is as the sfm stage left it (factor 1)."""
+    from ..names import parse_typed_scale
+
+    summary = next(s for s in sfm_sets(job) if s["id"] == set_id)
+    factor = (parse_typed_scale(job.config.export.typed_scale) or {}).get(set_id)
+    if factor is None or summary.get("units") == "metres":
+        return summary, 1.0
+    return {**summary, "units": "metres", "scale": {"source": "typed distance", "metres_per_unit": factor}}, factor
 
 
 def draft_sets(job: JobLike) -> list[dict[str, Any]]:

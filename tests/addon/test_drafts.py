@@ -2,6 +2,7 @@
 deviation map on each scanned object (real bpy; the package is tools/packages.py's, whose
 drafts are near their boxes but not equal to them)."""
 
+import json
 import math
 import sys
 
@@ -152,3 +153,101 @@ def test_the_elevation_of_a_wall_is_orthographic_at_the_typed_scale(imported, tm
     bpy.context.view_layer.objects.active = column
     with pytest.raises(RuntimeError, match="drafted as a cylinder, not a plane"):
         bpy.ops.yingzao.elevation(mm_per_pixel=2.0)
+
+
+def _select_two(obj, first: int, second: int) -> float:
+    """Edit Mode on ``obj`` with only vertices ``first`` and ``second`` selected; their world distance."""
+    import bmesh
+
+    for other in bpy.context.scene.objects:
+        other.select_set(False)
+    bpy.context.view_layer.objects.active = obj
+    obj.select_set(True)
+    bpy.ops.object.mode_set(mode="EDIT")
+    mesh = bmesh.from_edit_mesh(obj.data)
+    mesh.verts.ensure_lookup_table()
+    for v in mesh.verts:
+        v.select = False
+    mesh.verts[first].select = mesh.verts[second].select = True
+    bmesh.update_edit_mesh(obj.data)
+    return ((obj.matrix_world @ mesh.verts[first].co) - (obj.matrix_world @ mesh.verts[second].co)).length
+
+
+def test_scale_from_a_typed_distance_rescales_the_set_undoably_and_survives_a_reimport(addon, tmp_path):
+    manifest = packages.write_package(tmp_path / "job" / "export", elements=3, damage_every=2, cameras=2,
+                                      units="unscaled", drafts=True)
+    scene = bpy.context.scene
+    state = scene.yingzao
+    addon.importer.start(scene, tmp_path / "job")
+    assert not addon.importer.finish().failed
+    root = state.imported_collection
+    beam = next(o for o in root.all_objects if o.get("label") == "beam" and o.get("kind") == "element")
+    before = {o.name: (np.array([o.matrix_world @ v.co for v in o.data.vertices]), o.get("area", 0.0))
+              for o in root.all_objects if o.type == "MESH"}
+    cameras = {o.name: o.matrix_world.translation.copy() for o in root.all_objects if o.type == "CAMERA"}
+    areas = [r.area for r in state.results]
+    beam_before = before[beam.name][0]
+    measured = _select_two(beam, 0, 1)
+    # 2 m per unit; pressed in the panel, the operator pushes an undo step (from Python: undo=True)
+    assert bpy.ops.yingzao.scale_from_distance("EXEC_DEFAULT", True, distance_mm=2000.0 * measured) == {"FINISHED"}
+    assert beam.mode == "OBJECT"
+    for obj in root.all_objects:
+        if obj.type == "MESH":
+            world = np.array([obj.matrix_world @ v.co for v in obj.data.vertices])
+            assert np.allclose(world, 2.0 * before[obj.name][0], atol=1e-5), obj.name
+            assert obj.get("area", 0.0) == pytest.approx(4.0 * before[obj.name][1]) and tuple(obj.scale) == (1, 1, 1)
+            assert obj.get("units", "metres") == "metres"
+        elif obj.type == "CAMERA":
+            assert np.allclose(obj.matrix_world.translation, 2.0 * cameras[obj.name], atol=1e-6)
+    assert [r.area for r in state.results] == pytest.approx([4.0 * a for a in areas])
+    assert state.imported_units == "metres" and state.scale_source == "DISTANCE"
+    name, factor = state.typed_scale.split("=")
+    assert name == "set" and float(factor) == pytest.approx(2.0, rel=1e-6)
+    assert state.typed_scale_job == addon.importer.job_key(tmp_path / "job")
+    column_draft = next(o for o in root.all_objects if o.get("kind") == "draft" and o["primitive"] == "cylinder")
+    entry = next(e for e in manifest["objects"] if e["id"] == column_draft["draft_of"])
+    assert column_draft["radius"] == pytest.approx(2.0 * entry["draft"]["radius"])
+    assert json.loads(column_draft["yz_draft"])["center"] == pytest.approx([2.0 * x for x in entry["draft"]["center"]])
+    scanned = next(o for o in root.all_objects if o.get("yingzao_id") == entry["id"])
+    world = np.array([scanned.matrix_world @ v.co for v in scanned.data.vertices])
+    values = np.empty(len(world), np.float32)
+    scanned.data.attributes["yz_deviation"].data.foreach_get("value", values)
+    scaled = {**entry["draft"], "center": [2.0 * x for x in entry["draft"]["center"]],
+              "radius": 2.0 * entry["draft"]["radius"], "height": 2.0 * entry["draft"]["height"]}
+    assert np.abs(values - signed_distance(scaled, world)).max() < 1e-5
+    # the engine gets the scale at the next Start
+    command = addon.engine_client.build_command(REPO / "python", tmp_path / "job", state)
+    assert command[command.index("--export.typed-scale") + 1] == state.typed_scale
+    # one undo step back: the unscaled import and the panel as they were
+    assert bpy.ops.ed.undo() == {"FINISHED"}
+    state = bpy.context.scene.yingzao
+    root = state.imported_collection
+    beam = next(o for o in root.all_objects if o.get("label") == "beam" and o.get("kind") == "element")
+    assert np.allclose([beam.matrix_world @ v.co for v in beam.data.vertices], before[beam.name][0], atol=1e-6)
+    assert state.typed_scale == "" and state.imported_units == "unscaled"
+    assert bpy.ops.ed.redo() == {"FINISHED"}
+    state = bpy.context.scene.yingzao
+    assert state.typed_scale.startswith("set=2.0")
+    # a re-import of the (still unscaled) package applies the typed scale again
+    addon.importer.start(bpy.context.scene, tmp_path / "job")
+    job = addon.importer.finish()
+    assert not job.failed and "typed scale applied to set" in job.message
+    root = state.imported_collection
+    beam = next(o for o in root.all_objects if o.get("label") == "beam" and o.get("kind") == "element")
+    assert np.allclose([beam.matrix_world @ v.co for v in beam.data.vertices], 2.0 * beam_before, atol=1e-5)
+    state.scale_source, state.typed_scale, state.typed_scale_job = "NONE", "", ""
+
+
+def test_scale_from_distance_refuses_what_it_cannot_use(addon, tmp_path):
+    packages.write_package(tmp_path / "job" / "export", elements=1, damage_every=0, cameras=0, units="unscaled")
+    scene = bpy.context.scene
+    addon.importer.start(scene, tmp_path / "job")
+    assert not addon.importer.finish().failed
+    wall = next(o for o in scene.yingzao.imported_collection.all_objects if o.get("kind") == "element")
+    _select_two(wall, 0, 0)  # one vertex only
+    with pytest.raises(RuntimeError, match=r"Select exactly two vertices whose true distance you know \(1 are "):
+        bpy.ops.yingzao.scale_from_distance(distance_mm=1000.0)
+    _select_two(wall, 0, 1)
+    with pytest.raises(RuntimeError, match="type the true distance between the two vertices"):
+        bpy.ops.yingzao.scale_from_distance(distance_mm=0.0)
+    bpy.ops.object.mode_set(mode="OBJECT")

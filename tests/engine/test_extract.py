@@ -420,6 +420,33 @@ def test_a_rerun_skips_the_finished_extraction(extracted, tmp_path):
     rerun = run_engine("run", "--job", str(copy), *EXTRACT_ARGS, "--texture.max-size", "128", timeout=300)
     assert rerun.returncode == 0, rerun.stderr[-2000:]
     assert [s.name for s in rerun.of_type(protocol.Stage) if s.state == "finished"] == ["texture", "export"]
+    # a typed scale (the add-on's Scale from Distance) redoes only the package: metres, lengths x 2.5
+    before = package.read_manifest(copy / "export")
+    before_report = json.loads((copy / "export" / "report.json").read_text())
+    scaled = run_engine("run", "--job", str(copy), *EXTRACT_ARGS, "--texture.max-size", "128",
+                        "--export.typed-scale", "floor=2.5", timeout=300)
+    assert scaled.returncode == 0, scaled.stderr[-2000:]
+    assert [s.name for s in scaled.of_type(protocol.Stage) if s.state == "finished"] == ["drafts", "export"]
+    after = package.read_manifest(copy / "export")
+    report = json.loads((copy / "export" / "report.json").read_text())
+    (set_entry,) = after["sets"]
+    assert after["units"] == report["units"] == "metres" and set_entry["scale_source"] == "typed distance"
+    assert set_entry["metres_per_unit"] == 2.5
+    for old, new in zip(before["objects"], after["objects"]):
+        assert new["area"] == pytest.approx(6.25 * old["area"], rel=1e-4)
+        assert np.allclose(new["bbox_max"], 2.5 * np.array(old["bbox_max"]), atol=1e-4)
+        assert gltf.read_glb(copy / "export" / new["glb"])["extras"]["units"] == "metres"
+        if "draft" in new and "failed" not in new["draft"]:
+            assert new["draft"]["deviation"]["rms"] == pytest.approx(2.5 * old["draft"]["deviation"]["rms"],
+                                                                     rel=0.05)
+    for old, new in zip(before_report["damage"]["floor"].values(), report["damage"]["floor"].values()):
+        assert new["area"] == pytest.approx(6.25 * old["area"], rel=1e-4)
+    for old, new in zip(before["cameras"], after["cameras"]):  # rigid poses, the same photo projection
+        pose, old_pose = np.array(new["cam_from_world"]), np.array(old["cam_from_world"])
+        assert np.allclose(pose[:3, :3] @ pose[:3, :3].T, np.eye(3), atol=1e-6)
+        point = np.array([0.1, 0.2, 0.3, 1.0])
+        a, b = old_pose @ point, pose @ np.append(2.5 * point[:3], 1.0)
+        assert np.allclose(a[:2] / a[2], b[:2] / b[2], atol=1e-6)
 
 
 def test_a_field_without_a_surface_is_a_clear_error():
