@@ -138,7 +138,8 @@ def main(args: Any) -> int:
         candidates = [e for e in elements if e["label"] == entry["label"] and e["primitive"] == kind]
         if not candidates:
             table.append({"object": entry["id"], "label": entry["label"], "primitive": kind, "matched": None,
-                          "rms_mm": 1000 * sim.scale * draft["deviation"]["rms"], "rows": []})
+                          "rms_mm": 1000 * sim.scale * draft["deviation"]["rms"],
+                          "within_share": draft["deviation"]["within_share"], "rows": []})
             continue
         nearest = min(candidates, key=lambda e: float(np.linalg.norm(true_center(e) - fitted["center"])))
         table.append({"object": entry["id"], "label": entry["label"], "primitive": kind, "matched": nearest["name"],

@@ -7,7 +7,7 @@ frame: metres when the SfM stage found a scale, else model units.
 """
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Optional
 
 import numpy as np
 
@@ -19,12 +19,33 @@ def transform(m: np.ndarray, points: np.ndarray) -> np.ndarray:
     return points @ m[:3, :3].T + m[:3, 3]
 
 
-def upright_transform(rotations: list[np.ndarray], points: np.ndarray) -> np.ndarray:
-    """A rigid 4x4 transform turning the cameras' mean up direction (-y of each camera,
-    cam_from_scene ``rotations``) to +Z, then moving ``points`` [N, 3] so that their lowest
-    point has z = 0 and their x / y extent is centred on the origin."""
-    up = -np.mean([r[1] for r in rotations], axis=0)
-    up /= max(np.linalg.norm(up), 1e-12)
+def up_direction(rotations: list[np.ndarray], ground_normal: Optional[np.ndarray] = None) -> np.ndarray:
+    """The scene's up from its cameras (cam_from_scene ``rotations``). Photos are taken level
+    (no roll), so every camera's x axis is horizontal: when those axes point in directions
+    spread enough (an orbit, photos from several sides), up is the direction across all of
+    them, whatever each photo's pitch. When they are all nearly parallel (a sweep along a
+    wall), that leaves one direction free: up is then the ground's mean normal when the
+    scene has one (``ground_normal``), else the cameras' mean up (-y), each taken across the
+    x axes. The cameras' mean -y chooses the sign."""
+    xs = np.array([r[0] for r in rotations], float)
+    mean_up = -np.mean([r[1] for r in rotations], axis=0)
+    values, vectors = np.linalg.eigh(xs.T @ xs / len(xs))  # ascending
+    if values[1] > 0.05:  # the x axes spread over the horizontal plane (an arc of about 45 degrees or more)
+        up = vectors[:, 0]
+    else:
+        along = vectors[:, 2]  # the direction the x axes share
+        up = ground_normal if ground_normal is not None else mean_up
+        up = up - (up @ along) * along
+    up = up / max(np.linalg.norm(up), 1e-12)
+    return up if up @ mean_up >= 0 else -up
+
+
+def upright_transform(rotations: list[np.ndarray], points: np.ndarray,
+                      ground_normal: Optional[np.ndarray] = None) -> np.ndarray:
+    """A rigid 4x4 transform turning the scene's up (:func:`up_direction`) to +Z, then moving
+    ``points`` [N, 3] so that their lowest point has z = 0 and their x / y extent is centred
+    on the origin."""
+    up = up_direction(rotations, ground_normal)
     z = np.array([0.0, 0.0, 1.0])
     axis = np.cross(up, z)
     s, c = np.linalg.norm(axis), float(up @ z)

@@ -31,7 +31,7 @@ if TYPE_CHECKING:
     from ..job import Job
 
 NAME = "export"
-VERSION = 1
+VERSION = 2
 DEPENDS: tuple[str, ...] = ("ingest", "sfm", "field", "mesh", "texture", "drafts")
 
 

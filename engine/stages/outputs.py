@@ -222,6 +222,28 @@ class MeshSet:
     def objects(self) -> list[dict[str, Any]]:
         return self.summary["objects"]
 
+    def ground_normal(self, vertices: np.ndarray, min_share: float = 0.05) -> Optional[np.ndarray]:
+        """The area-weighted mean normal of the faces labelled ground (scene frame), when they are at
+        least ``min_share`` of the surface and flat (their normals agree): the scene's up, for
+        photo sets whose cameras cannot tell it (a sweep along a wall)."""
+        from ..extract.surface import face_areas, face_normals
+        from ..taxonomy import ELEMENT_BY_KEY
+
+        element = self.arrays.get("element")
+        if element is None:
+            return None
+        faces = self.arrays["faces"]
+        areas = face_areas(vertices, faces)
+        ground = element == ELEMENT_BY_KEY["ground"].id
+        if areas[ground].sum() < min_share * areas.sum():
+            return None
+        normals = face_normals(vertices, faces[ground])
+        weights = areas[ground]
+        mean = weights @ normals
+        if np.linalg.norm(mean) < 0.9 * weights.sum():  # not flat enough (or normals both ways)
+            return None
+        return mean / np.linalg.norm(mean)
+
     def package_frame(self, job: JobLike, upright: bool, scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
         """(export_from_scene, export_from_unit): the 4x4 transforms into the result
         package's frame (z up from the photos' mean up direction, lowest point at z = 0,
@@ -233,7 +255,8 @@ class MeshSet:
         export_from_scene = np.eye(4)
         if upright:
             rotations = [np.asarray(e["cam_from_world"])[:3, :3] for e in SfmSet.load(job, self.folder.name).registered]
-            export_from_scene = upright_transform(rotations, transform(scene_from_unit, self.arrays["vertices"]))
+            scene_vertices = transform(scene_from_unit, self.arrays["vertices"])
+            export_from_scene = upright_transform(rotations, scene_vertices, self.ground_normal(scene_vertices))
         export_from_scene = np.diag([scale, scale, scale, 1.0]) @ export_from_scene
         return export_from_scene, export_from_scene @ scene_from_unit
 

@@ -311,6 +311,30 @@ def test_manifest_refuses_missing_files_and_other_schemas(tmp_path):
         package.read_manifest(tmp_path / "nowhere")
 
 
+def level_camera(heading_deg: float, pitch_deg: float) -> np.ndarray:
+    """cam_from_scene rotation of a camera without roll, looking along ``heading`` (from +x,
+    about +z), pitched down by ``pitch``; rows: the camera's x, y (down in the image), z."""
+    a, p = np.radians(heading_deg), np.radians(pitch_deg)
+    forward = np.array([np.cos(a) * np.cos(p), np.sin(a) * np.cos(p), -np.sin(p)])
+    right = np.array([np.sin(a), -np.cos(a), 0.0])
+    return np.stack([right, np.cross(forward, right), forward])
+
+
+def test_up_comes_from_level_cameras_whatever_their_pitch():
+    from engine.extract.report import up_direction
+
+    half_orbit = [level_camera(h, 20.0) for h in np.linspace(0, 180, 9)]  # all looking down 20 degrees
+    assert np.allclose(up_direction(half_orbit), (0, 0, 1), atol=1e-9)
+    mean_up = -np.mean([r[1] for r in half_orbit], axis=0)
+    assert np.degrees(np.arccos(mean_up[2] / np.linalg.norm(mean_up))) > 5  # what the cameras' mean up says
+    sweep = [level_camera(90.0, 12.0) for _ in range(6)]  # along a wall, one heading: pitch is not observable
+    tilted = up_direction(sweep)
+    assert np.degrees(np.arccos(tilted[2])) == pytest.approx(12.0, abs=1e-6) and abs(tilted[0]) < 1e-9
+    ground = np.array([0.0, 0.0, 1.0])
+    assert np.allclose(up_direction(sweep, ground), (0, 0, 1), atol=1e-9)
+    assert np.allclose(up_direction(sweep, -ground), (0, 0, 1), atol=1e-9)  # the sign from the cameras
+
+
 def test_upright_turns_the_cameras_up_to_plus_z_and_grounds_the_model():
     # cameras whose image "up" (-y) is the scene's +x
     tilt = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])  # rows: camera x, y, z in scene
