@@ -137,7 +137,7 @@ def paint(mesh: bpy.types.Mesh, value_range: float) -> None:
 def recolour(objects, value_range: float) -> int:
     """Repaint every object's deviation colours at +-``value_range``; how many were painted."""
     painted = 0
-    for obj in objects:
+    for obj in list(objects):  # a list first: Blender rebuilds a collection's object cache under a live iterator
         if obj.type == "MESH" and DEVIATION in obj.data.attributes:
             paint(obj.data, value_range)
             painted += 1

@@ -157,7 +157,7 @@ def render_elevation(scene, obj, mm_per_pixel: float, out_dir: Path) -> Path:
     if "outline_uv" not in draft:
         raise ElevationError(f"'{obj.name}' has a fitted plane but no outline (too little of it was seen)")
     units = obj.get("units", "metres")
-    frame = frame_of(draft, mm_per_pixel, 0.001 if units == "metres" else 1.0)
+    frame = frame_of(draft, mm_per_pixel, 0.001)  # an unscaled model: thousandths of a unit per pixel
     root = scene.yingzao.imported_collection or scene.collection
     holder = next((c for c in root.children if c.get("yingzao_role") == "elevations"), None)
     if holder is None:
