@@ -7,8 +7,8 @@
 #   make validate     check the manifest with Blender's extension tool
 #   make lint         ruff check
 #   make clean        remove dist/ and caches (keeps the environments)
-#   make ipsa-weights retrain engine/weights/ipsa.pt from scratch (renders the sample scenes first; ~1 h on 2 cores)
-#   make ipsa-ablation the IPSA ablation benchmark (5 variants, same budget; ~35 min on 2 cores)
+#   make ipsa-weights retrain engine/weights/ipsa.pt (renders the sample scenes first; IPSA_STEPS=1500 ~1 h on 2 cores)
+#   make ipsa-ablation the IPSA ablation: 5 variants x 3 seeds on the pretrained encoder, same batches (~75 min)
 
 PYTHON ?= python3.11
 ENGINE_VENV := .venv-engine
@@ -20,8 +20,9 @@ VERSION := $(shell sed -n 's/^version = "\(.*\)"/\1/p' blender_manifest.toml)
 ZIP := dist/yingzao-$(VERSION).zip
 PYTEST_ARGS ?=
 IPSA_RENDERS ?= /tmp/yingzao-ipsa-renders
-IPSA_STEPS ?= 2000
-IPSA_ENCODER ?= scratch
+IPSA_STEPS ?= 1500
+IPSA_ENCODER ?= efficientnet-lite0
+IPSA_ABLATION_STEPS ?= 200
 
 .PHONY: test demo env env-engine env-blender build validate lint test-engine test-addon clean ipsa-renders ipsa-weights \
 	ipsa-ablation
@@ -78,9 +79,9 @@ ipsa-weights: env-engine ipsa-renders
 	$(ENGINE_PY) -m engine.ipsa.train --renders $(IPSA_RENDERS)/train --test-renders $(IPSA_RENDERS)/test \
 	  --steps $(IPSA_STEPS) --encoder $(IPSA_ENCODER) --out engine/weights/ipsa.pt
 
-ipsa-ablation: env-engine ipsa-renders
-	$(ENGINE_PY) -m engine.bench ipsa --renders $(IPSA_RENDERS)/train --test-renders $(IPSA_RENDERS)/test \
-	  --steps 400 --crop 192
+ipsa-ablation: env-engine
+	$(ENGINE_PY) -m engine.bench ipsa --encoders efficientnet-lite0 --seeds 0,1,2 --steps $(IPSA_ABLATION_STEPS) \
+	  --crop 160
 
 clean:
 	rm -rf dist .pytest_cache .ruff_cache

@@ -3,6 +3,7 @@ dicts with K, rotation, centre; the texture bake's own camera; the field's pixel
 written out here by hand on a fixed camera so that a change in convention shows."""
 
 import numpy as np
+import pytest
 import torch
 
 from engine.camera import PinholeCamera
@@ -96,6 +97,6 @@ def test_a_cameras_json_record_becomes_the_unit_frame_camera():
              "height": 120, "near": 0.8, "far": 8.0}
     camera = unit_camera(entry, unit_from_scene)
     assert np.allclose(camera.center, CENTER + [0.1, 0.0, -0.2]) and np.allclose(camera.R, ROTATION)
-    assert (camera.near, camera.far) == (0.4, 4.0)
+    assert (camera.near, camera.far) == pytest.approx((0.4, 4.0), rel=1e-12)  # det and cbrt round
     view = View("a.png", np.zeros((120, 160, 3), np.uint8), camera)
     assert view.size == camera.size
