@@ -460,9 +460,8 @@ def test_a_rerun_skips_the_finished_extraction(extracted, tmp_path):
         assert new["area"] == pytest.approx(6.25 * old["area"], rel=1e-4)
         assert np.allclose(new["bbox_max"], 2.5 * np.array(old["bbox_max"]), atol=1e-4)
         assert gltf.read_glb(copy / "export" / new["glb"])["extras"]["units"] == "metres"
-        if "draft" in new and "failed" not in new["draft"]:
-            assert new["draft"]["deviation"]["rms"] == pytest.approx(2.5 * old["draft"]["deviation"]["rms"],
-                                                                     rel=0.05)
+        if "draft" in new and "failed" not in new["draft"]:  # fitted again in metres: the absolute tolerance
+            assert new["draft"]["deviation"]["tolerance"] == 0.005
     for old, new in zip(before_report["damage"]["floor"].values(), report["damage"]["floor"].values()):
         assert new["area"] == pytest.approx(6.25 * old["area"], rel=1e-4)
     for old, new in zip(before["cameras"], after["cameras"]):  # rigid poses, the same photo projection

@@ -38,4 +38,4 @@ def test_requirements_pin_the_cpu_torch_and_numpy_2():
     lines = (REPO / "engine" / "requirements.txt").read_text().splitlines()
     pins = [line for line in lines if line and not line.startswith("#")]
     assert "torch==2.13.0" in pins and "pycolmap==4.2.1" in pins
-    assert any(line.startswith("numpy>=2") for line in pins)
+    assert any(line.startswith(("numpy>=2", "numpy==2.")) for line in pins)
