@@ -93,7 +93,7 @@ def test_start_runs_every_stage_and_imports_the_result_in_under_seven_minutes(pi
     # cancelled during the field: nothing imported then; Start resumed from the field
     status, text, pending_import = pipeline["cancelled"]
     assert status == "CANCELLED" and text == "Cancelled during field; Start resumes from there"
-    assert pending_import is None
+    assert pending_import is None or Path(pending_import.job_dir).resolve() != pipeline["job"].resolve()  # earlier test
     assert pipeline["resumed"][:4] == [("ingest", "skipped"), ("sfm", "skipped"), ("ipsa", "skipped"),
                                        ("depth", "skipped")]
     assert pipeline["resumed"][4:] == [(name, when) for name in STAGES[4:] for when in ("started", "finished")]
@@ -195,7 +195,8 @@ def test_reimport_leaves_one_copy(addon, pipeline):
     state.job_dir_used = str(pipeline["job"])
     key = addon.importer.job_key(pipeline["job"])
     first = _counts(key)
-    assert first["objects"] > 0 and first["images"] == 3 * first["meshes"]
+    # three maps per scanned object's material; the drafts' meshes have no material
+    assert first["objects"] > 0 and first["images"] == 3 * first["materials"] < 3 * first["meshes"]
     assert bpy.ops.yingzao.import_result() == {"FINISHED"}
     assert not addon.importer.finish().failed
     assert _counts(key) == first

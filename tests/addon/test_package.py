@@ -51,9 +51,11 @@ print(json.dumps(sorted(sys.modules)))
     assert not loaded & {"torch", "cv2", "pycolmap", "PIL", "scipy", "skimage", "trimesh", "xatlas",
                          "fast_simplification"}
     # only the engine modules written for Blender's Python (standard library, numpy): the protocol,
-    # the names both sides share, the taxonomy, and the result package's reader and glTF reader
+    # the names both sides share, the taxonomy, the result package's reader and glTF reader, and the
+    # drafts' primitives (the deviation map's signed distance; their fitting imports scipy only inside)
     engine_modules = {m for m in loaded if m.startswith(PACKAGE + ".engine")}
     assert engine_modules == {PACKAGE + ".engine", PACKAGE + ".engine.protocol", PACKAGE + ".engine.names",
                               PACKAGE + ".engine.taxonomy",
                               PACKAGE + ".engine.extract", PACKAGE + ".engine.extract.gltf",
-                              PACKAGE + ".engine.extract.package"}
+                              PACKAGE + ".engine.extract.package", PACKAGE + ".engine.drafts",
+                              PACKAGE + ".engine.drafts.fit", PACKAGE + ".engine.drafts.elements"}
