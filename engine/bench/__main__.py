@@ -61,6 +61,9 @@ def main(argv: list[str] | None = None) -> int:
     drafts_parser.add_argument("--preset", default="draft", help="the engine preset to run (without --job)")
     drafts_parser.add_argument("--work", help="folder for the job (default bench/work); reused")
     drafts_parser.add_argument("--out", help="the JSON file to write (default bench/out/drafts-<scene>.json)")
+    drafts_parser.add_argument("--typed-distance", action="store_true",
+                               help="then scale the unscaled job from a typed distance across its largest wall and "
+                                    "compare the report's areas (reruns drafts and export)")
     drafts_parser.add_argument("engine_args", nargs="*", help="more engine options after --")
     args = parser.parse_args(argv)
     return {"sfm": sfm.main, "field": field.main, "ipsa": ipsa.main, "extract": extract.main,

@@ -148,12 +148,62 @@ def main(args: Any) -> int:
                       "rows": [dict(zip(("quantity", "fitted", "true", "error", "unit"), r))
                                for r in compare(entry["label"], kind, fitted, nearest, draft)]})
     print_table(scene.name, alignment_m, table)
+    typed = typed_distance_check(job, manifest, sim, set_entry["id"], args.preset) if args.typed_distance else None
     out = Path(args.out) if args.out else REPO / "bench" / "out" / f"drafts-{scene.name}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"scene": str(scene), "job": str(job), "alignment_m": alignment_m, "drafts": table},
+    out.write_text(json.dumps({"scene": str(scene), "job": str(job), "alignment_m": alignment_m, "drafts": table,
+                               "typed_distance": typed},
                               indent=2, default=float), encoding="utf-8")
     print(f"wrote {out}")
     return 0
+
+
+def typed_distance_check(job: Path, manifest: dict[str, Any], sim: Any, set_id: str, preset: str) -> dict:
+    """Scale from a distance as a modeler would use it on an unscaled job: two vertices at the two
+    ends of the largest wall (or ground) at mid height, their true distance typed to the millimetre
+    (the truth frame's distance of those two surface points), ``--export.typed-scale`` at the next
+    run; then every area of the report against the same area in the truth's scale (the camera
+    alignment's), and the largest plane's outline area against the scene's."""
+    import subprocess
+    import sys
+
+    from ..extract.gltf import read_glb
+
+    if manifest["units"] != "unscaled":
+        raise SystemExit(f"--typed-distance needs an unscaled job; {job} is in {manifest['units']} (rerun it with "
+                         "--export.typed-scale '' first)")
+    planes = [o for o in manifest["objects"] if (o.get("draft") or {}).get("primitive") == "plane"
+              and "outline_area" in o["draft"]]
+    wall = max(planes, key=lambda o: (o["label"] == "wall", o["draft"]["outline_area"]))
+    draft = wall["draft"]
+    vertices = read_glb(job / "export" / wall["glb"])["vertices"]
+    uv = np.stack([(vertices - draft["origin"]) @ np.asarray(draft[k]) for k in ("u_axis", "v_axis")], axis=1)
+    middle = np.abs(uv[:, 1] - np.median(uv[:, 1])) < 0.05 * np.ptp(uv[:, 1])
+    ends = vertices[middle][[int(uv[middle, 0].argmin()), int(uv[middle, 0].argmax())]]
+    typed_m = round(float(np.linalg.norm(np.diff(sim.apply(ends), axis=0))), 3)
+    factor = typed_m / float(np.linalg.norm(ends[1] - ends[0]))
+    before = json.loads((job / "export" / "report.json").read_text(encoding="utf-8"))
+    done = subprocess.run([sys.executable, "-m", "engine", "run", "--job", str(job), "--preset", preset,
+                           "--export.typed-scale", f"{set_id}={factor:.9g}"], cwd=REPO, capture_output=True,
+                          text=True)
+    if done.returncode != 0:
+        raise RuntimeError(f"the typed-scale rerun failed:\n{done.stderr[-2000:]}")
+    after = json.loads((job / "export" / "report.json").read_text(encoding="utf-8"))
+    if [a["id"] for a in before["objects"]] != [b["id"] for b in after["objects"]]:
+        raise RuntimeError("the typed-scale rerun changed the objects: an earlier stage was out of date; run the job "
+                           "to the end first")
+    errors = [b["area"] / (a["area"] * sim.scale ** 2) - 1 for a, b in zip(before["objects"], after["objects"])
+              if a["area"] > 0]
+    outline = next(d for d in after["drafts"] if d["object"] == wall["id"])["outline_area"]
+    result = {"object": wall["id"], "typed_m": typed_m, "metres_per_unit": factor, "alignment_scale": sim.scale,
+              "scale_error": factor / sim.scale - 1, "area_errors": errors, "units": after["units"],
+              "outline_area_m2": outline}
+    print(f"scale from a distance: {wall['id']} end to end at mid height, typed {typed_m:.3f} m -> "
+          f"{factor:.6f} m per unit (camera alignment {sim.scale:.6f}, {100 * result['scale_error']:+.3f} %); "
+          f"{len(errors)} report areas off the truth's scale by {100 * min(errors):+.3f} to "
+          f"{100 * max(errors):+.3f} %; "
+          f"units {after['units']}; {wall['label']} outline {outline:.3f} m2")
+    return result
 
 
 def print_table(scene: str, alignment_m: float, table: list[dict[str, Any]]) -> None:
