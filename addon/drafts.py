@@ -19,18 +19,11 @@ import bpy
 import numpy as np
 
 from ..engine.drafts.elements import primitive_of
-from ..engine.drafts.fit import deviation
+from ..engine.drafts.fit import across, deviation
 
 DEVIATION = "yz_deviation"
 DEVIATION_COLOUR = "Deviation"
 CYLINDER_SEGMENTS = 32
-
-
-def _frame(axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    helper = np.array([1.0, 0.0, 0.0]) if abs(axis[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    e1 = np.cross(axis, helper)
-    e1 /= np.linalg.norm(e1)
-    return e1, np.cross(axis, e1)
 
 
 def primitive_mesh(draft: dict[str, Any]) -> tuple[np.ndarray, list[tuple[int, ...]]]:
@@ -39,7 +32,7 @@ def primitive_mesh(draft: dict[str, Any]) -> tuple[np.ndarray, list[tuple[int, .
     if kind == "cylinder":
         centre, axis, radius, height = (np.asarray(draft["center"]), np.asarray(draft["axis"]), draft["radius"],
                                         draft["height"])
-        e1, e2 = _frame(axis)
+        e1, e2 = across(axis)
         angles = np.linspace(0.0, 2 * np.pi, CYLINDER_SEGMENTS, endpoint=False)
         ring = radius * (np.outer(np.cos(angles), e1) + np.outer(np.sin(angles), e2))
         n = CYLINDER_SEGMENTS
@@ -62,7 +55,7 @@ def primitive_mesh(draft: dict[str, Any]) -> tuple[np.ndarray, list[tuple[int, .
             faces = [tuple(reversed(f)) for f in faces]
         return vertices, faces
     origin, normal = np.asarray(draft["origin"]), np.asarray(draft["normal"])
-    u, v = np.asarray(draft.get("u_axis", _frame(normal)[0])), np.asarray(draft.get("v_axis", _frame(normal)[1]))
+    u, v = np.asarray(draft.get("u_axis", across(normal)[0])), np.asarray(draft.get("v_axis", across(normal)[1]))
     polygon = np.asarray(draft.get("outline_uv") or [[-0.5, -0.5], [0.5, -0.5], [0.5, 0.5], [-0.5, 0.5]], float)
     vertices = origin + np.outer(polygon[:, 0], u) + np.outer(polygon[:, 1], v)
     counter_clockwise = _signed_area(polygon) > 0  # in (u, v): the face's normal is u x v

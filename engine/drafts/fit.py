@@ -18,7 +18,7 @@ damage, neighbouring parts and floaters do not pull it (Fischler & Bolles, CACM 
 deviation over the object's whole area, and the share of the area within the tolerance.
 """
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Optional, Union
 
 import numpy as np
@@ -132,10 +132,15 @@ def deviation(fit: Primitive, points: np.ndarray) -> np.ndarray:
 def stats_of(fit: Primitive, samples: Samples, tolerance: float) -> Stats:
     d = np.abs(deviation(fit, samples.points))
     w = samples.weights / samples.weights.sum()
-    order = np.argsort(d)
-    cumulative = np.cumsum(w[order])
-    p995 = float(d[order][min(len(d) - 1, int(np.searchsorted(cumulative, 0.995)))])
-    return Stats(float(np.sqrt(w @ d ** 2)), p995, float(w[d <= tolerance].sum()), float(tolerance))
+    return Stats(float(np.sqrt(w @ d ** 2)), weighted_quantile(d, w, 0.995), float(w[d <= tolerance].sum()),
+                 float(tolerance))
+
+
+def weighted_quantile(values: np.ndarray, weights: np.ndarray, q: float) -> float:
+    """The value below which a share ``q`` of the weight lies."""
+    order = np.argsort(values)
+    cumulative = np.cumsum(weights[order])
+    return float(values[order][min(len(values) - 1, int(np.searchsorted(cumulative, q * cumulative[-1])))])
 
 
 def _check(samples: Samples, minimum: int, what: str) -> None:
@@ -147,7 +152,7 @@ def _unit(v: np.ndarray) -> np.ndarray:
     return v / np.linalg.norm(v, axis=-1, keepdims=True)
 
 
-def _across(axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def across(axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Two unit vectors that make a right-handed frame with ``axis``."""
     helper = np.array([1.0, 0.0, 0.0]) if abs(axis[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
     e1 = _unit(np.cross(axis, helper))
@@ -190,7 +195,7 @@ def fit_plane(samples: Samples, tolerance: float, iterations: int = 300, seed: i
     if w[inliers] @ (samples.normals[inliers] @ normal) < 0:
         normal = -normal
     plane = Plane(origin, normal)
-    return Plane(origin, normal, stats_of(plane, samples, tolerance))
+    return replace(plane, stats=stats_of(plane, samples, tolerance))
 
 
 # --- cylinder ------------------------------------------------------------------------------------------------------
@@ -201,7 +206,7 @@ def _cylinder_from_pair(p: np.ndarray, n: np.ndarray) -> Optional[tuple[np.ndarr
     if length < 0.05:  # nearly parallel normals: no axis
         return None
     axis /= length
-    e1, e2 = _across(axis)
+    e1, e2 = across(axis)
     frame = np.stack([e1, e2])
     p2, n2 = p @ frame.T, n @ frame.T  # both in the plane across the axis
     # p2[0] + s n2[0] = p2[1] + t n2[1]
@@ -226,7 +231,7 @@ def _refine_cylinder(p: np.ndarray, w: np.ndarray, centre: np.ndarray, axis: np.
     """Weighted least squares over axis direction (2), axis position (2) and radius."""
     from scipy.optimize import least_squares
 
-    e1, e2 = _across(axis)
+    e1, e2 = across(axis)
     root = np.sqrt(w / w.sum())
 
     def unpack(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
@@ -302,7 +307,7 @@ def fit_cylinder(samples: Samples, tolerance: float, iterations: int = 400, seed
     low, high = _covered_span((p[inliers] - centre) @ axis, w[inliers], 2 * tolerance)
     centre = centre + 0.5 * (low + high) * axis
     cylinder = Cylinder(centre, axis, float(abs(radius)), high - low)
-    return Cylinder(centre, axis, float(abs(radius)), high - low, stats_of(cylinder, samples, tolerance))
+    return replace(cylinder, stats=stats_of(cylinder, samples, tolerance))
 
 
 # --- oriented box --------------------------------------------------------------------------------------------------
@@ -326,12 +331,12 @@ def box_axes(samples: Samples, angle_deg: float = 15.0, iterations: int = 200, s
     n, w = samples.normals, samples.weights
     cos_limit = np.cos(np.radians(angle_deg))
     first = _dominant_direction(n, w, cos_limit, rng, iterations)
-    across = n - np.outer(n @ first, first)
-    length = np.linalg.norm(across, axis=1)
+    sideways = n - np.outer(n @ first, first)
+    length = np.linalg.norm(sideways, axis=1)
     keep = length > np.sin(np.radians(60.0))  # normals well away from the first axis
-    second = _dominant_direction(across[keep] / length[keep, None], w[keep], cos_limit, rng, iterations)
+    second = _dominant_direction(sideways[keep] / length[keep, None], w[keep], cos_limit, rng, iterations)
     if second is None:  # a single flat face: any perpendicular pair
-        second = _across(first)[0]
+        second = across(first)[0]
     second = _unit(second - (second @ first) * first)
     axes = np.stack([first, second, np.cross(first, second)])
     for _ in range(5):  # Procrustes: rotate the frame onto the normals assigned to their nearest axis
@@ -352,10 +357,7 @@ def _face_offset(along: np.ndarray, facing: np.ndarray, weights: np.ndarray) -> 
     little of the surface faces that way."""
     if weights[facing].sum() < 0.02 * weights.sum():
         return float("nan")
-    values, w = along[facing], weights[facing]
-    order = np.argsort(values)
-    cumulative = np.cumsum(w[order])
-    return float(values[order][np.searchsorted(cumulative, 0.5 * cumulative[-1])])
+    return weighted_quantile(along[facing], weights[facing], 0.5)
 
 
 def fit_box(samples: Samples, tolerance: float, angle_deg: float = 15.0, seed: int = 0) -> Box:
@@ -389,8 +391,8 @@ def fit_box(samples: Samples, tolerance: float, angle_deg: float = 15.0, seed: i
     seen = [seen[k] for k in order]
     if np.linalg.det(axes) < 0:  # keep the frame right-handed: flip the shortest axis
         axes[2], (low[2], high[2]) = -axes[2], (-high[2], -low[2])
-    box = Box(((low + high) / 2) @ axes, axes, high - low)
-    return Box(box.center, box.axes, box.size, stats_of(box, samples, tolerance), tuple(seen))
+    box = Box(((low + high) / 2) @ axes, axes, high - low, faces_seen=tuple(seen))
+    return replace(box, stats=stats_of(box, samples, tolerance))
 
 
 # --- a set of blocks (a bracket set) -------------------------------------------------------------------------------
@@ -504,7 +506,7 @@ def fit_blocks(samples: Samples, tolerance: float, max_blocks: int = 40, cells: 
     if not boxes:
         raise ValueError("a blocks fit found no box of at least three voxels in the surface")
     blocks = Blocks(tuple(boxes))
-    return Blocks(blocks.boxes, stats_of(blocks, samples, tolerance))
+    return replace(blocks, stats=stats_of(blocks, samples, tolerance))
 
 
 def _merge_collinear(found: list[tuple[np.ndarray, np.ndarray]], solid: np.ndarray,

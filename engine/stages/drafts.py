@@ -47,7 +47,8 @@ def draft_set(run: SetRun, cfg: DraftsConfig) -> dict[str, Any]:
 
     started = time.monotonic()
     loaded = outputs.MeshSet.load(run.job, run.id)
-    sfm_set, scale = outputs.packaged_set(run.job, run.id)
+    summary = next(s for s in outputs.sfm_sets(run.job) if s["id"] == run.id)
+    sfm_set, scale = outputs.packaged_set(run.job, summary)
     units = units_of(sfm_set)
     _, export_from_unit = loaded.package_frame(run.job, run.job.config.export.upright, scale)
     vertices = transform(export_from_unit, loaded.arrays["vertices"])

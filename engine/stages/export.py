@@ -81,7 +81,7 @@ def run(job: "Job", cfg: ExportConfig, progress: StageProgress) -> dict[str, Any
 
 def read_inputs(job: "Job") -> dict[str, Any]:
     """The per-set summaries of the stages the package is made from."""
-    return {"sfm": {s["id"]: outputs.packaged_set(job, s["id"]) for s in outputs.sfm_sets(job)},
+    return {"sfm": {s["id"]: outputs.packaged_set(job, s) for s in outputs.sfm_sets(job)},
             "field": {s["id"]: s for s in outputs.field_sets(job)},
             "mesh_sets": outputs.mesh_sets(job), "ingest": outputs.IngestOutputs.load(job),
             "drafts": {s["id"]: s for s in outputs.draft_sets(job)}}

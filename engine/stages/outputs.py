@@ -261,14 +261,14 @@ class MeshSet:
         return export_from_scene, export_from_scene @ scene_from_unit
 
 
-def packaged_set(job: "Job", set_id: str) -> tuple[dict[str, Any], float]:
-    """A set's sfm summary as the package sees it, and the factor its frame is scaled by: a set
-    without markers that the user gave a distance for (``export.typed-scale``) is in metres,
-    its scale source "typed distance"; every other set is as the sfm stage left it (factor 1)."""
+def packaged_set(job: "Job", summary: dict[str, Any]) -> tuple[dict[str, Any], float]:
+    """A set's sfm summary (an entry of :func:`sfm_sets`) as the package sees it, and the factor
+    its frame is scaled by: a set without markers that the user gave a distance for
+    (``export.typed-scale``) is in metres, its scale source "typed distance"; every other set is
+    as the sfm stage left it (factor 1)."""
     from ..names import parse_typed_scale
 
-    summary = next(s for s in sfm_sets(job) if s["id"] == set_id)
-    factor = (parse_typed_scale(job.config.export.typed_scale) or {}).get(set_id)
+    factor = (parse_typed_scale(job.config.export.typed_scale) or {}).get(summary["id"])
     if factor is None or summary.get("units") == "metres":
         return summary, 1.0
     return {**summary, "units": "metres", "scale": {"source": "typed distance", "metres_per_unit": factor}}, factor
