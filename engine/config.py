@@ -136,11 +136,27 @@ class FieldConfig:
     channels: int = _opt(4, "grid field: features per level")
     finest_resolution: int = _opt(128, "grid field: cells along each axis of the finest level")
     hidden: int = _opt(64, "grid field: width of the small MLPs")
-    n_coarse: int = _opt(32, "stratified samples per ray (coarse pass)")
-    n_fine: int = _opt(32, "importance samples per ray placed from the coarse weights (fine pass)")
-    occupancy_resolution: int = _opt(64, "cells along each axis of the occupancy grid; 0 turns skipping off")
-    occupancy_every: int = _opt(16, "refresh the occupancy grid from the field every this many steps")
-    occupancy_warmup: int = _opt(48, "steps before the first refresh")
+    sampler: str = _opt("proposal", "proposal: the scene contracted around the region the depth maps measured, "
+                        "a proposal density placing a few field samples per ray (mip-NeRF 360); occupancy: the "
+                        "unit box with an occupancy grid and coarse-to-fine samples (the paper's NeRF)",
+                        choices=("proposal", "occupancy"))
+    samples: int = _opt(12, "proposal sampler: field samples per ray")
+    proposal_samples: str = _opt("64,32", "proposal sampler: proposal bins per ray, per round (comma-separated)")
+    interlevel_weight: float = _opt(1.0, "proposal sampler: weight of the proposal loss (mip-NeRF 360 Eq. 13)")
+    depth_weight: float = _opt(0.1, "proposal sampler: weight of the depth supervision from the depth stage's maps "
+                               "(0: none)")
+    depth_final_ratio: float = _opt(0.3, "the depth weight decays exponentially to this share of it over the run")
+    depth_margin: float = _opt(0.02, "depth supervision: weight more than this share of the measured depth before "
+                               "the surface counts as fog; the expected depth's Huber width")
+    depth_guided: bool = _opt(True, "proposal sampler, training: the field is also sampled on each ray's measured "
+                              "depth and half the depth margin either side (3 more samples on measured rays)")
+    n_coarse: int = _opt(32, "occupancy sampler: stratified samples per ray (coarse pass)")
+    n_fine: int = _opt(32, "occupancy sampler: importance samples per ray placed from the coarse weights (fine pass)")
+    occupancy_resolution: int = _opt(64, "occupancy sampler: cells along each axis of the occupancy grid; 0 turns "
+                                     "skipping off")
+    occupancy_every: int = _opt(16, "occupancy sampler: refresh the occupancy grid from the field every this many "
+                                "steps")
+    occupancy_warmup: int = _opt(48, "occupancy sampler: steps before the first refresh")
     s3im_weight: float = _opt(
         0.0, "weight eta of the S3IM loss (paper Eq. 7; the S3IM paper uses 1.0); 0 turns it off. Off by default: "
         "at eta 1.0 it measured 0.5-0.7 dB lower held-out PSNR at the same time budget on the bracket sample "
@@ -151,6 +167,8 @@ class FieldConfig:
     s3im_patch_height: int = _opt(64, "S3IM: rows of a virtual patch (columns: batch_rays / rows)")
     distortion_weight: float = _opt(0.1, "weight of mip-NeRF 360's distortion loss (against fog and floaters)")
     semantic_weight: float = _opt(0.04, "weight of the semantic cross-entropy (Semantic-NeRF's 0.04)")
+    soft_labels: bool = _opt(True, "without field.labels: the semantic head learns the ipsa stage's stored "
+                             "probabilities (soft targets) rather than its label masks")
     labels: str = _opt("", "folder of label masks <photo>_element.png / <photo>_damage.png (taxonomy ids), "
                        "or with one subfolder per photo set; empty: the ipsa stage's predictions")
     eval_every: int = _opt(8, "hold out one photo in this many for evaluation (0: train on all)")
@@ -160,6 +178,17 @@ class FieldConfig:
     seed: int = _opt(0, "random seed")
 
     def check(self) -> None:
+        if self.sampler == "proposal" and self.kind != "grid":
+            raise EngineError("JOB_INVALID", f"field.sampler proposal needs field.kind grid, not {self.kind!r}",
+                              "use --field.sampler occupancy with --field.kind frequency")
+        try:
+            counts = [int(v) for v in str(self.proposal_samples).split(",") if v.strip()]
+        except ValueError:
+            counts = []
+        if self.sampler == "proposal" and (not counts or min(counts) < 2 or self.samples < 2):
+            raise EngineError("JOB_INVALID", f"field.proposal_samples {self.proposal_samples!r} and field.samples "
+                              f"{self.samples} must be counts of at least 2",
+                              "e.g. --field.proposal-samples 64 --field.samples 12")
         if self.s3im_weight > 0 and self.batch_rays % self.s3im_patch_height:
             raise EngineError("JOB_INVALID", f"field.batch_rays ({self.batch_rays}) must be a multiple of "
                               f"field.s3im_patch_height ({self.s3im_patch_height})",
@@ -174,6 +203,10 @@ class MeshConfig:
                        "fusion (the field's rendered depths fused likewise) or density (marching cubes on the "
                        "field's density at density-level)", choices=("mvs", "fusion", "density"))
     resolution: int = _opt(192, "lattice points along each axis of the field's box for marching cubes")
+    fill_from_field: bool = _opt(True, "mvs: holes in the depth maps take the field's depth where the field is "
+                                 "opaque and agrees with the view's measured pixels; those faces are marked "
+                                 "source = field (inferred) in the package and the report")
+    field_min_opacity: float = _opt(0.95, "fill_from_field: the field's opacity a hole pixel needs")
     depth_scale: float = _opt(0.25, "fusion: the training photos' depths are rendered at this share of their size")
     truncation: float = _opt(2.0, "fusion: truncation of the signed distance, in lattice cells")
     min_support: int = _opt(3, "fusion: a face stays when at least this many photos' depths end on it and no more "
@@ -261,14 +294,15 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
               "field": {"steps": 300, "batch_rays": 2048}},
     "standard": {"ingest": {"max_side": 1600}, "sfm": {"max_features": 8192},
                  "field": {"steps": 5000, "batch_rays": 4096, "levels": 6, "finest_resolution": 256,
-                           "n_coarse": 48, "n_fine": 48},
+                           "samples": 16, "proposal_samples": "96", "n_coarse": 48, "n_fine": 48},
                  "depth": {"max_side": 800, "neighbours": 5, "window": 9, "levels": 3, "iterations": 4},
                  "mesh": {"resolution": 320, "depth_scale": 0.5, "max_faces": 150000},
                  "texture": {"texels": 8_000_000, "max_size": 2048}},
     # A GPU machine: full detail.
     "high": {"ingest": {"max_side": 3200}, "sfm": {"max_features": 16384, "first_octave": -1},
              "field": {"steps": 20000, "batch_rays": 8192, "levels": 8, "channels": 2, "finest_resolution": 512,
-                       "n_coarse": 64, "n_fine": 64, "occupancy_resolution": 128},
+                       "samples": 24, "proposal_samples": "128,64", "n_coarse": 64, "n_fine": 64,
+                       "occupancy_resolution": 128},
              "depth": {"max_side": 1600, "neighbours": 6, "window": 11, "levels": 3, "iterations": 4,
                        "best_k": 3},
              "mesh": {"resolution": 512, "depth_scale": 1.0, "max_faces": 500000},

@@ -53,3 +53,18 @@ def sphere_set(count: int = 8, eval_views=(3,), **kwargs) -> PhotoSet:
     points = rng.normal(size=(300, 3))
     points = 0.5 * points / np.linalg.norm(points, axis=1, keepdims=True)
     return PhotoSet(sphere_views(count, **kwargs), list(eval_views), points)
+
+
+def sphere_depth(view: View, radius: float = 0.5) -> np.ndarray:
+    """The exact z-depth map [H, W] of the sphere in ``view`` (NaN where a ray misses it)."""
+    camera = view.camera
+    height, width = view.image.shape[:2]
+    v, u = np.mgrid[0:height, 0:width]
+    cam = camera.pixel_directions(np.stack([u.ravel() + 0.5, v.ravel() + 0.5], 1))
+    length = np.linalg.norm(cam, axis=1)
+    d = (cam / length[:, None]) @ camera.R
+    centre = camera.center
+    b = d @ centre
+    disc = b**2 - (centre @ centre - radius**2)
+    t = -b - np.sqrt(np.where(disc > 0, disc, 0))
+    return np.where(disc > 0, t / length, np.nan).reshape(height, width).astype(np.float32)

@@ -1,23 +1,34 @@
-"""``python -m engine.bench field --scene DIR --budget SECONDS``: the fast field against the
-paper's vanilla NeRF, on the same photos, cameras and time budget.
+"""``python -m engine.bench field --scene DIR --budget SECONDS``: the field's variants on the
+same photos, cameras, depth maps and time budget, side by side.
 
-The scene's photos go through Yingzao's own ingest and sfm stages (draft preset, the
-photos reduced to ``--max-side``), so every method trains on the SfM cameras a user
-gets. One photo in ``--eval-every`` is held out. Methods:
+The scene's photos go through Yingzao's own ingest, sfm and depth stages (draft preset,
+the photos reduced to ``--max-side``), so every method trains on the SfM cameras and the
+multi-view stereo maps a user gets. One photo in ``--eval-every`` is held out (the
+depth stage makes no map of it either). Methods:
 
-  grid+S3IM   the grid field (multiresolution grid, occupancy skipping) with S3IM, eta = 1
-  grid        the same without S3IM (eta = 0, the default since this benchmark measured it)
+  guided      the default: the scene contracted around the region the depth maps measured,
+              the proposal sampler (12 field samples a ray), depth supervision
+  proposal    the same without depth supervision (depth_weight 0)
+  occupancy   the field as it was before: the unit box, occupancy grid, 32 + 32 samples, no depth
   vanilla     the paper's NeRF: Eq. 1 frequency MLP 8x256, 64 coarse + 128 fine samples,
               separate coarse and fine networks, Adam 5e-4, 1024 rays a step
 
+``--vary KEY=V1,V2,...`` runs every method at each value of one field option (for the S3IM
+table: ``--vary s3im_weight=0,0.1,0.3,1``), ``--seeds 0,1,2`` each with those seeds; a row
+is then the mean +- standard deviation over the seeds.
+
 Each trains for the same wall-clock budget (training time only: evaluation pauses
 the clock). Every budget/8 s the PSNR of a fixed set of held-out pixels is recorded;
-at the end all held-out photos are rendered at ``--eval-scale`` for PSNR and SSIM.
-Sample scenes (with ``gt/labels``) feed their ground-truth masks to the semantic
-head of the grid fields. Prints a table and writes JSON.
+at the end all held-out photos are rendered at ``--eval-scale`` for PSNR and SSIM and,
+on sample scenes (``gt/depth``), for the rendered depth's error against the true depth
+in millimetres (median over the pixels the render covers, the cameras aligned to the
+true ones by a similarity). Sample scenes (with ``gt/labels``) feed their ground-truth
+masks to the semantic head. ``--pictures DIR`` writes photo | render | depth | labels per
+held-out photo and method. Prints a table and writes JSON.
 """
 
 import json
+import math
 import subprocess
 import sys
 import tempfile
@@ -30,19 +41,21 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[2]
 
 METHODS: dict[str, dict[str, Any]] = {
-    "grid+S3IM": {"s3im_weight": 1.0},
-    "grid": {"s3im_weight": 0.0},
-    "vanilla": {"kind": "frequency", "n_coarse": 64, "n_fine": 128, "lr": 5e-4, "lr_final_ratio": 0.1,
-                "batch_rays": 1024, "occupancy_resolution": 0, "s3im_weight": 0.0, "distortion_weight": 0.0,
-                "semantic_weight": 0.0},
+    "guided": {},
+    "proposal": {"depth_weight": 0.0},
+    "occupancy": {"sampler": "occupancy"},
+    "grid+S3IM": {"sampler": "occupancy", "s3im_weight": 1.0},  # the table of issue 5
+    "vanilla": {"kind": "frequency", "sampler": "occupancy", "n_coarse": 64, "n_fine": 128, "lr": 5e-4,
+                "lr_final_ratio": 0.1, "batch_rays": 1024, "occupancy_resolution": 0, "s3im_weight": 0.0,
+                "distortion_weight": 0.0, "semantic_weight": 0.0},
 }
 
 
 def prepare(scene: Path, work: Path, max_side: int) -> Path:
-    """Ingest + sfm of the scene's photos; returns the sfm folder of its one set (cached in ``work``)."""
+    """Ingest, sfm and depth of the scene's photos; returns the sfm folder of its one set (cached in ``work``)."""
     job = work / "job"
     done = subprocess.run([sys.executable, "-m", "engine", "run", "--job", str(job), "--photos",
-                           f"{scene.name}={scene / 'images'}", "--preset", "draft", "--until", "sfm",
+                           f"{scene.name}={scene / 'images'}", "--preset", "draft", "--until", "depth",
                            "--ingest.max-side", str(max_side), "--json"], cwd=REPO, capture_output=True, text=True)
     if done.returncode != 0:
         raise RuntimeError(f"the engine failed on {scene}:\n{done.stdout[-2000:]}\n{done.stderr[-2000:]}")
@@ -72,7 +85,7 @@ def probe(data: Any, count: int, seed: int = 0) -> tuple[Any, np.ndarray]:
 
 
 def train_method(name: str, data: Any, overrides: dict[str, Any], budget: float, probe_set: tuple,
-                 eval_scale: float, device: str) -> dict[str, Any]:
+                 eval_scale: float, device: str, truth: Any = None, pictures: Path | None = None) -> dict[str, Any]:
     import torch
 
     from ..config import FieldConfig
@@ -80,29 +93,82 @@ def train_method(name: str, data: Any, overrides: dict[str, Any], budget: float,
     from ..field.train import Trainer
 
     cfg = FieldConfig(**{"steps": 10**9, **overrides})
+    cfg.check()
     trainer = Trainer(data, cfg, device)
     rays, colours = probe_set
     curve = []
     next_probe = 0.0
     peak_memory = 0
+    last: dict[str, float] = {}
     while trainer.elapsed < budget:
         if trainer.elapsed >= next_probe:
             rendered = trainer.render(rays)["rgb"].numpy()
             curve.append([round(trainer.elapsed, 2), trainer.step, psnr(float(((rendered - colours) ** 2).mean()))])
             next_probe += budget / 8
-        trainer.train_step(progress=trainer.elapsed / budget)
+        last = trainer.train_step(progress=trainer.elapsed / budget)
         peak_memory = max(peak_memory, _rss())
     rendered = trainer.render(rays)["rgb"].numpy()
     curve.append([round(trainer.elapsed, 2), trainer.step, psnr(float(((rendered - colours) ** 2).mean()))])
     started = time.monotonic()
     result = trainer.evaluate(scale=eval_scale)
-    print(f"  {name}: {trainer.step} steps in {trainer.elapsed:.0f} s, held-out PSNR {result['psnr']:.2f} dB "
-          f"(render {time.monotonic() - started:.0f} s)", flush=True)
+    depth = depth_errors(data, result["views"], truth) if truth is not None else None
+    # what a render evaluates per ray (training adds 3 on the measured depth of measured rays)
+    render_samples = trainer.sampling.n_fine if trainer.proposal else last.get("samples_per_ray")
+    if pictures is not None:
+        from ..stages.field import write_preview
+
+        pictures.mkdir(parents=True, exist_ok=True)
+        for row in result["views"]:
+            write_preview(pictures / f"{name}-{Path(row['view']).stem}.png", row["render"])
+    print(f"  {name}: {trainer.step} steps in {trainer.elapsed:.0f} s, held-out PSNR {result['psnr']:.2f} dB"
+          + (f", depth median error {depth['median_mm']:.1f} mm" if depth else "")
+          + f" (render {time.monotonic() - started:.0f} s)", flush=True)
     del trainer
     torch.cuda.empty_cache() if torch.cuda.is_available() else None
     return {"steps": curve[-1][1], "seconds": curve[-1][0], "psnr": result["psnr"], "ssim": result["ssim"],
+            "s_per_step": curve[-1][0] / max(1, curve[-1][1]),
+            "samples_per_ray": render_samples, "train_samples_per_ray": last.get("samples_per_ray"),
+            "proposal_samples_per_ray": last.get("proposal_samples"),
+            "depth": depth,
             "per_view": [{k: v[k] for k in ("view", "psnr", "ssim")} for v in result["views"]],
             "curve": curve, "peak_rss_gib": round(peak_memory / 2**30, 2), "config": overrides}
+
+
+def depth_errors(data: Any, rows: list[dict[str, Any]], truth: Any) -> dict[str, Any] | None:
+    """The held-out renders' depth against a sample scene's true depth, in mm: the cameras
+    of ``data`` (unit frame) aligned to the true ones by a similarity, each rendered
+    pixel's expected depth (where its opacity passes 0.5) against the true z-depth."""
+    from ..geometry import align_similarity
+
+    names = [v.name for v in data.views if v.name in truth.cameras]
+    if len(names) < 3:
+        return None
+    by_name = {v.name: v for v in data.views}
+    sim = align_similarity(np.array([by_name[n].camera.center for n in names]),
+                           np.array([truth.cameras[n].center for n in names]))
+    errors, covered, total = [], 0, 0
+    for row in rows:
+        render = row["render"]
+        h, w = render["depth"].shape
+        camera = by_name[row["view"]].camera.scaled(w, h)
+        true = truth.depth(row["view"])
+        v, u = np.mgrid[0:h, 0:w]
+        rows_true = np.minimum(((v + 0.5) * true.shape[0] / h).astype(int), true.shape[0] - 1)
+        cols_true = np.minimum(((u + 0.5) * true.shape[1] / w).astype(int), true.shape[1] - 1)
+        z_true = true[rows_true, cols_true]
+        length = np.linalg.norm(camera.pixel_directions(np.stack([u.ravel() + 0.5, v.ravel() + 0.5], 1)), axis=1)
+        z = render["depth"].ravel() / length * sim.scale
+        hit = (z_true.ravel() > 0)
+        shown = hit & (render["opacity"].ravel() > 0.5)
+        total += int(hit.sum())
+        covered += int(shown.sum())
+        errors.append(np.abs(z[shown] - z_true.ravel()[shown]))
+    values = np.concatenate(errors) * 1000.0
+    if not len(values):
+        return None
+    return {"median_mm": float(np.median(values)), "mean_mm": float(values.mean()),
+            "p90_mm": float(np.percentile(values, 90)), "within_20mm": float((values <= 20).mean()),
+            "coverage": covered / max(1, total)}
 
 
 def _rss() -> int:
@@ -129,10 +195,35 @@ def time_to_reach(curve: list[list[float]], target: float) -> float | None:
     return None
 
 
+def method_runs(args: Any) -> list[tuple[str, str, dict[str, Any]]]:
+    """(row name, method, overrides) of every run: methods x --vary values x --seeds."""
+    methods = [m for m in args.methods.split(",") if m]
+    unknown = [m for m in methods if m not in METHODS]
+    if unknown:
+        raise SystemExit(f"unknown field method {unknown[0]!r}: choose from {', '.join(METHODS)}")
+    values: list[tuple[str, Any]] = [("", None)]
+    if args.vary:
+        key, _, listed = args.vary.partition("=")
+        values = [(f" {key}={v}", (key, float(v) if "." in v or v.replace("-", "").isdigit() else v))
+                  for v in listed.split(",")]
+    seeds = [int(v) for v in str(args.seeds).split(",")]
+    runs = []
+    for method in methods:
+        for suffix, setting in values:
+            for seed in seeds:
+                overrides = dict(METHODS[method], seed=seed)
+                if setting is not None:
+                    overrides[setting[0]] = setting[1]
+                runs.append((method + suffix, method, overrides))
+    return runs
+
+
 def main(args: Any) -> int:
     import torch
 
     from ..field.data import load_sfm_set
+    from ..mvs.maps import DepthOutputs
+    from .ground_truth import read_sample_truth
 
     scene = Path(args.scene).resolve()
     device = "cuda" if args.device == "cuda" or (args.device == "auto" and torch.cuda.is_available()) else "cpu"
@@ -141,13 +232,19 @@ def main(args: Any) -> int:
     set_dir = prepare(scene, work, args.max_side)
     labels = scene / "gt" / "labels"
     data = load_sfm_set(set_dir, eval_every=args.eval_every, labels=labels if labels.is_dir() else None)
+    data.attach_depths(DepthOutputs.load(set_dir.parent.parent / "depth", set_dir.name).maps())
+    truth = read_sample_truth(scene) if (scene / "gt" / "depth").is_dir() else None
     print(f"{scene.name}: {len(data.views)} photos {data.views[0].size[0]}x{data.views[0].size[1]}, "
-          f"{len(data.train_views)} train / {len(data.eval_views)} held out, SfM {time.monotonic() - started:.0f} s, "
-          f"budget {args.budget:.0f} s each on {device}", flush=True)
+          f"{len(data.train_views)} train / {len(data.eval_views)} held out, {data.depth_views} depth maps, "
+          f"prepared in {time.monotonic() - started:.0f} s, budget {args.budget:.0f} s each on {device}", flush=True)
     probe_set = probe(data, args.probe_pixels)
-    results = {}
-    for name in args.methods.split(","):
-        results[name] = train_method(name, data, METHODS[name], args.budget, probe_set, args.eval_scale, device)
+    runs: dict[str, list[dict[str, Any]]] = {}
+    for row, method, overrides in method_runs(args):
+        label = row if len(str(args.seeds).split(",")) == 1 else f"{row} seed={overrides['seed']}"
+        pictures = Path(args.pictures) / scene.name if args.pictures and overrides["seed"] == 0 else None
+        runs.setdefault(row, []).append(train_method(label.replace(" ", "_"), data, overrides, args.budget,
+                                                     probe_set, args.eval_scale, device, truth, pictures))
+    results = {row: summarise(result) for row, result in runs.items()}
     vanilla = results.get("vanilla")
     if vanilla:
         target = vanilla["curve"][-1][2]
@@ -160,7 +257,8 @@ def main(args: Any) -> int:
                 if reached is not None and base else None
     report = {"scene": str(scene), "device": device, "budget_s": args.budget, "eval_scale": args.eval_scale,
               "photos": len(data.views), "held_out": [data.views[i].name for i in data.eval_views],
-              "size": list(data.views[0].size), "methods": results}
+              "depth_maps": data.depth_views, "size": list(data.views[0].size), "methods": results,
+              "region": {"centre": list(data.region.centre), "half": list(data.region.half)} if data.region else None}
     print_table(report)
     out = Path(args.out) if args.out else REPO / "bench" / "out" / f"field-{scene.name}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -169,22 +267,51 @@ def main(args: Any) -> int:
     return 0
 
 
+def summarise(runs: list[dict[str, Any]]) -> dict[str, Any]:
+    """One row from the runs of its seeds: the first run's record, with mean and standard
+    deviation of PSNR, SSIM and the depth error across the seeds."""
+    row = dict(runs[0])
+    row["seeds"] = len(runs)
+    row["runs"] = runs if len(runs) > 1 else None
+    for key, values in (("psnr", [r["psnr"] for r in runs]), ("ssim", [r["ssim"] for r in runs]),
+                        ("depth_median_mm", [r["depth"]["median_mm"] for r in runs if r.get("depth")])):
+        if values:
+            row[key] = float(np.mean(values))
+            row[f"{key}_std"] = float(np.std(values)) if len(values) > 1 else 0.0
+    return row
+
+
 def print_table(report: dict[str, Any]) -> None:
     methods = report["methods"]
     vanilla = methods.get("vanilla")
+    base = methods.get("occupancy")
     print(f"\nfield benchmark: {Path(report['scene']).name}, {report['photos']} photos {report['size'][0]}x"
-          f"{report['size'][1]}, budget {report['budget_s']:.0f} s each, {report['device']}, held-out renders at "
-          f"{report['eval_scale']}x")
-    print(f"{'method':<11} {'steps':>6} {'PSNR dB':>8} {'SSIM':>6} {'vs vanilla':>10} {'t to vanilla final':>19} "
-          f"{'speed-up':>9} {'peak RSS':>9}")
-    for name, r in methods.items():
-        delta = f"{r['psnr'] - vanilla['psnr']:+.2f}" if vanilla else "-"
-        reach = r.get("seconds_to_vanilla_final")
-        speed = r.get("speedup_to_vanilla_final")
-        reach_text = "never" if reach is None else ("at step 0" if reach == 0 else f"{reach:.1f} s")
-        speed_text = "-" if speed is None else ("inf" if speed == float("inf") else f"{speed:.1f}x")
-        print(f"{name:<11} {r['steps']:>6} {r['psnr']:>8.2f} {r['ssim']:>6.3f} {delta:>10} {reach_text:>19} "
-              f"{speed_text:>9} {r['peak_rss_gib']:>7.2f} G")
+          f"{report['size'][1]}, {report['depth_maps']} depth maps, budget {report['budget_s']:.0f} s each, "
+          f"{report['device']}, held-out renders at {report['eval_scale']}x")
+    header = (f"{'method':<26} {'seeds':>5} {'steps':>6} {'s/step':>6} {'PSNR dB':>13} {'vs occ.':>7} "
+              f"{'SSIM':>6} {'depth mm':>13} {'cover':>6} {'samples':>7} {'proposal':>8} {'peak RSS':>9}")
     if vanilla:
-        print("probe PSNR (fixed held-out pixels) at the end: "
-              + ", ".join(f"{n} {r['curve'][-1][2]:.2f} dB" for n, r in methods.items()))
+        header += f" {'t to vanilla':>12} {'speed-up':>8}"
+    print(header)
+    for name, r in methods.items():
+        spread = r.get("psnr_std", 0.0) if r["seeds"] > 1 else None
+        psnr_text = f"{r['psnr']:.2f}" + (f" +- {spread:.2f}" if spread is not None else "")
+        delta = f"{r['psnr'] - base['psnr']:+.2f}" if base else "-"
+        depth = r.get("depth")
+        depth_text = "-"
+        if depth:
+            depth_text = f"{r['depth_median_mm']:.1f}" + (f" +- {r['depth_median_mm_std']:.1f}" if r["seeds"] > 1
+                                                          else "")
+        samples = r.get("samples_per_ray")
+        proposal = r.get("proposal_samples_per_ray")
+        line = (f"{name:<26} {r['seeds']:>5} {r['steps']:>6} {r['s_per_step']:>6.3f} {psnr_text:>13} {delta:>7} "
+                f"{r['ssim']:>6.3f} {depth_text:>13} {depth['coverage'] if depth else math.nan:>6.2f} "
+                f"{samples if samples is not None else math.nan:>7.1f} "
+                f"{proposal if proposal is not None else math.nan:>8.1f} {r['peak_rss_gib']:>7.2f} G")
+        if vanilla:
+            reach = r.get("seconds_to_vanilla_final")
+            speed = r.get("speedup_to_vanilla_final")
+            reach_text = "never" if reach is None else ("at step 0" if reach == 0 else f"{reach:.1f} s")
+            speed_text = "-" if speed is None else ("inf" if speed == float("inf") else f"{speed:.1f}x")
+            line += f" {reach_text:>12} {speed_text:>8}"
+        print(line)

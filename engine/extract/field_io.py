@@ -7,7 +7,7 @@ from typing import Optional
 import numpy as np
 import torch
 
-from ..field.model import FieldSpec, build_field
+from ..field.model import FieldSpec, ProposalField, build_field
 from ..field.occupancy import OccupancyGrid
 from ..field.render import Rays, Sampling, render_rays
 
@@ -15,7 +15,7 @@ from ..field.render import Rays, Sampling, render_rays
 @dataclass
 class SavedField:
     field: torch.nn.Module  # the fine field (the one renders end with)
-    coarse: torch.nn.Module  # the coarse field (the same module for the grid field)
+    coarse: torch.nn.Module  # the coarse field (the same module for the grid field; the proposal density)
     occupancy: Optional[OccupancyGrid]
     scene_from_unit: np.ndarray  # [4, 4]
     sampling: Sampling
@@ -80,13 +80,16 @@ def load_field(path: Path, device: str = "cpu") -> SavedField:
         state = torch.load(path, map_location=device, weights_only=True)
         spec = FieldSpec(**state["spec"])
         fields = state["fields"]
-        coarse = build_field(spec).to(device)
+        proposal = bool(state.get("proposal", False))
+        coarse = (ProposalField(spec) if proposal else build_field(spec)).to(device)
         coarse.load_state_dict(fields["coarse"])
         field = coarse
         if "fine" in fields:
             field = build_field(spec).to(device)
             field.load_state_dict(fields["fine"])
-        sampling = Sampling(int(state["n_coarse"]), int(state["n_fine"]), shared_field="fine" not in fields)
+        sampling = Sampling(int(state["n_coarse"]), int(state["n_fine"]), shared_field="fine" not in fields,
+                            mode=str(state.get("sampler", "occupancy")),
+                            n_proposal=tuple(int(v) for v in state.get("n_proposal", [64])))
     except (OSError, RuntimeError, KeyError, TypeError, ValueError) as exc:
         raise ValueError(f"{path} is not a field saved by the field stage ({exc})") from None
     coarse.eval()

@@ -4,13 +4,14 @@ unit box, optional label masks, and random ray batches across all training photo
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Optional
+from typing import Any, Optional
 
 import numpy as np
 import torch
 
 from ..camera import PinholeCamera
 from .render import Rays
+from .scene import Region, region_of_points
 
 IGNORE = 255  # label value of pixels without a label
 
@@ -45,6 +46,11 @@ def camera_rays(camera: PinholeCamera, u: np.ndarray, v: np.ndarray) -> Rays:
                 torch.as_tensor(camera.far * length, dtype=torch.float32))
 
 
+def ray_lengths(camera: PinholeCamera, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """|(x, y, 1)| of the pixel centres: distance along the unit ray per unit of z-depth."""
+    return np.linalg.norm(camera.pixel_directions(np.stack([u + 0.5, v + 0.5], 1)), axis=1)
+
+
 def scaled_size(view: View, scale: float) -> tuple[int, int]:
     """(width, height) of ``view``'s photo at ``scale`` times its size."""
     width, height = view.size
@@ -57,16 +63,21 @@ class Batch:
     rgb: torch.Tensor  # [N, 3] in [0, 1]
     element: Optional[torch.Tensor] = None  # [N] long, IGNORE where unknown
     damage: Optional[torch.Tensor] = None
+    depth: Optional[torch.Tensor] = None  # [N] measured distance along the ray (unit frame), NaN where none
+    depth_confidence: Optional[torch.Tensor] = None  # [N] in [0, 1]
+    soft: Optional[torch.Tensor] = None  # [N, elements + damages] segmentation probabilities, NaN rows where none
 
 
 @dataclass
 class PhotoSet:
-    """Views of one set; ``eval_views`` are held out of training."""
+    """Views of one set; ``eval_views`` are held out of training. ``attach_depths`` adds the
+    depth stage's maps of the training photos and the region of interest they span."""
 
     views: list[View]
     eval_views: list[int] = field(default_factory=list)
     points: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # sparse points, unit frame
     scene_from_unit: np.ndarray = field(default_factory=lambda: np.eye(4))
+    region: Optional[Region] = None  # the subject's region of interest (engine/field/scene.py)
 
     def __post_init__(self) -> None:
         held = set(self.eval_views)
@@ -81,6 +92,64 @@ class PhotoSet:
         self.has_damage = any(self.views[i].damage is not None for i in self.train_views)
         self._element = self._labels("element") if self.has_labels else None
         self._damage = self._labels("damage") if self.has_damage else None
+        self._depth: Optional[torch.Tensor] = None  # z-depth per training pixel, NaN where none
+        self._confidence: Optional[torch.Tensor] = None
+        self.depth_views = 0
+        self._soft: dict[int, np.ndarray] = {}  # training slot -> [h, w, classes] float16 probabilities
+        self.soft_views = 0
+
+    def attach_probabilities(self, maps: dict[str, dict[str, np.ndarray]]) -> None:
+        """The segmentation network's probability maps of the training photos (``maps``: photo
+        name -> {'element': [C, h, w], 'damage': [D, h, w]}, each at its own small size, in
+        the undistorted photo's frame), kept at that size and looked up per ray (nearest):
+        the semantic head learns the network's soft distribution, not its argmax (issue 17)."""
+        self._soft = {}
+        for slot, i in enumerate(self.train_views):
+            found = maps.get(self.views[i].name)
+            if found is not None:
+                stacked = np.concatenate([found["element"], found["damage"]], 0)
+                self._soft[slot] = np.ascontiguousarray(stacked.transpose(1, 2, 0)).astype(np.float16)
+        self.soft_views = len(self._soft)
+        if self._soft:
+            self.has_labels = True
+
+    def attach_depths(self, maps: list[Any]) -> None:
+        """The depth stage's filtered maps (engine/mvs/maps.DepthMap, unit frame) of the training
+        photos, looked up per pixel (nearest map pixel); and, unless one is set, the region of
+        interest: the box of the points the maps measured, no camera inside (scene.region_of_points)."""
+        by_name = {m.name: m for m in maps}
+        depth_parts, confidence_parts, points = [], [], []
+        self.depth_views = 0
+        for i in self.train_views:
+            view = self.views[i]
+            h, w = view.image.shape[:2]
+            found = by_name.get(view.name)
+            if found is None:
+                depth_parts.append(np.full(h * w, np.nan, np.float32))
+                confidence_parts.append(np.zeros(h * w, np.float32))
+                continue
+            self.depth_views += 1
+            mh, mw = found.depth.shape
+            rows = np.minimum(((np.arange(h) + 0.5) * mh / h).astype(int), mh - 1)
+            cols = np.minimum(((np.arange(w) + 0.5) * mw / w).astype(int), mw - 1)
+            depth_parts.append(found.depth[rows[:, None], cols[None, :]].reshape(-1).astype(np.float32))
+            confidence_parts.append(np.nan_to_num(found.confidence[rows[:, None], cols[None, :]]).reshape(-1)
+                                    .astype(np.float32))
+            v, u = np.mgrid[0:mh:4, 0:mw:4]
+            z = found.depth[v, u]
+            hit = np.isfinite(z)
+            if hit.any():
+                points.append(found.camera.unproject(np.stack([u[hit] + 0.5, v[hit] + 0.5], 1), z[hit]))
+        if self.depth_views:
+            self._depth = torch.from_numpy(np.concatenate(depth_parts))
+            self._confidence = torch.from_numpy(np.concatenate(confidence_parts))
+        if self.region is None:
+            centres = np.array([self.views[i].camera.center for i in self.train_views])
+            self.region = region_of_points(np.concatenate(points) if points else self.points, cameras=centres)
+
+    @property
+    def has_depth(self) -> bool:
+        return self._depth is not None
 
     def _labels(self, kind: str) -> torch.Tensor:
         parts = []
@@ -108,18 +177,36 @@ class PhotoSet:
         n = len(flat_np)
         origins, directions = torch.empty(n, 3), torch.empty(n, 3)
         near, far = torch.empty(n), torch.empty(n)
+        lengths = torch.ones(n)
+        soft = None
+        if self._soft:
+            classes = next(iter(self._soft.values())).shape[-1]
+            soft = torch.full((n, classes), float("nan"))
         for slot in np.unique(which):
             rows = torch.from_numpy(np.nonzero(which == slot)[0])
             view = self.views[self.train_views[slot]]
             pick = local[rows.numpy()]
             width = view.image.shape[1]
-            rays = camera_rays(view.camera, (pick % width).astype(float), (pick // width).astype(float))
+            u, v = (pick % width).astype(float), (pick // width).astype(float)
+            rays = camera_rays(view.camera, u, v)
             origins[rows], directions[rows], near[rows], far[rows] = (rays.origins, rays.directions, rays.near,
                                                                       rays.far)
+            if self._depth is not None:
+                lengths[rows] = torch.as_tensor(ray_lengths(view.camera, u, v), dtype=torch.float32)
+            if soft is not None and slot in self._soft:
+                probabilities = self._soft[slot]
+                ph, pw = probabilities.shape[:2]
+                r = np.minimum(((v + 0.5) * ph / view.image.shape[0]).astype(int), ph - 1)
+                c = np.minimum(((u + 0.5) * pw / width).astype(int), pw - 1)
+                soft[rows] = torch.from_numpy(probabilities[r, c].astype(np.float32))
         rgb = self._pixels[flat].float() / 255.0
         element = self._element[flat].long() if self._element is not None else None
         damage = self._damage[flat].long() if self._damage is not None else None
-        return Batch(Rays(origins, directions, near, far), rgb, element, damage)
+        depth = confidence = None
+        if self._depth is not None:
+            depth = self._depth[flat] * lengths  # z-depth -> distance along the unit ray
+            confidence = self._confidence[flat]
+        return Batch(Rays(origins, directions, near, far), rgb, element, damage, depth, confidence, soft)
 
     def image_rays(self, index: int, scale: float = 1.0) -> tuple[Rays, tuple[int, int], np.ndarray]:
         """(rays of every pixel, (width, height), the photo) of view ``index`` at ``scale`` of its size."""

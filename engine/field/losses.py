@@ -86,3 +86,51 @@ def soft_cross_entropy(logits: torch.Tensor, target: torch.Tensor, valid: torch.
 def psnr(mse: torch.Tensor | float) -> float:
     value = float(mse)
     return float("inf") if value <= 0 else -10.0 * torch.log10(torch.tensor(value)).item()
+
+
+def interlevel(fine_edges: torch.Tensor, fine_weights: torch.Tensor, proposal_edges: torch.Tensor,
+               proposal_weights: torch.Tensor) -> torch.Tensor:
+    """mip-NeRF 360's proposal loss (Barron et al. 2022, Eq. 13): the proposal's weights, summed over
+    the proposal intervals that overlap each of the field's intervals, must bound the field's weight
+    there from above; sum_i max(0, w_i - bound_i)^2 / w_i, averaged over rays. The field's weights
+    are a fixed target (only the proposal learns from this). Edges [R, S + 1] sorted, in the same
+    ray coordinate; weights [R, S]."""
+    w = fine_weights.detach()
+    cumulative = torch.cat([torch.zeros_like(proposal_weights[:, :1]), torch.cumsum(proposal_weights, -1)], -1)
+    last = proposal_weights.shape[1]
+    low = (torch.searchsorted(proposal_edges.contiguous(), fine_edges[:, :-1].contiguous(), right=True) - 1
+           ).clamp(0, last)
+    high = torch.searchsorted(proposal_edges.contiguous(), fine_edges[:, 1:].contiguous(), right=False).clamp(0, last)
+    bound = cumulative.gather(1, high) - cumulative.gather(1, low)
+    return (torch.clamp(w - bound, min=0.0) ** 2 / (w + 1e-7)).sum(-1).mean()
+
+
+def depth_terms(weights: torch.Tensor, t: torch.Tensor, far_edges: torch.Tensor, depth: torch.Tensor,
+                confidence: torch.Tensor, margin: float = 0.02) -> dict[str, torch.Tensor]:
+    """Depth supervision of rays with a measured distance ``depth`` [R] (NaN: none), weighted by
+    the map's ``confidence`` [R]; ``weights`` [R, S] at sample distances ``t`` [R, S] whose
+    intervals end at ``far_edges`` [R, S] (each sample's interval's far end).
+
+    Two terms, each a mean over the measured rays (a line-of-sight loss as in Urban Radiance
+    Fields, Rematas et al. 2022, with the expected-depth term of depth-supervised NeRFs):
+    ``free``: the weight of intervals that end more than ``margin`` times the depth before the
+    measured surface (fog in front of it, which the photos alone cannot rule out), plus the
+    share of the ray that stays open (the surface is opaque);
+    ``depth``: |expected depth - measured| / measured, a Huber loss of width ``margin``, so a ray
+    ends on the surface, not as a mixture that averages to it.
+    """
+    valid = torch.isfinite(depth) & (confidence > 0)
+    if not valid.any():
+        zero = weights.sum() * 0.0
+        return {"free": zero, "depth": zero, "rays": torch.zeros(())}
+    w, ts, ends = weights[valid], t[valid], far_edges[valid]
+    measured, conf = depth[valid], confidence[valid]
+    before = ends < measured[:, None] * (1.0 - margin)
+    opacity = w.sum(-1)
+    free = (w * before).sum(-1) + (1.0 - opacity).clamp(min=0)
+    expected = (w * ts).sum(-1) / opacity.clamp(min=1e-3)
+    relative = (expected - measured) / measured
+    depth_loss = F.huber_loss(relative, torch.zeros_like(relative), reduction="none", delta=margin) / margin
+    norm = conf.sum().clamp(min=1e-6)
+    return {"free": (conf * free).sum() / norm, "depth": (conf * depth_loss).sum() / norm,
+            "rays": valid.sum().float()}

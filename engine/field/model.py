@@ -12,8 +12,15 @@ import torch.nn.functional as F
 from torch import nn
 
 from .encoding import FrequencyEncoding, GridEncoding, spherical_harmonics
+from .scene import INNER, Region, contract
 
 DENSITY_OFFSET = 2.3
+# In the contracted scene the shell's sample intervals are long (disparity spacing out to
+# scene.FAR times the region): at the starting density the shell would be opaque and paint
+# every photo's background as a wall of fog. The offset grows by this much from the region's
+# face to the shell's border (starting density there e^-SHELL_OFFSET as high), so the shell
+# starts clear and only holds what the photos need there.
+SHELL_OFFSET = 6.0
 
 
 class _TruncExp(torch.autograd.Function):
@@ -54,10 +61,49 @@ class FieldSpec:
     dir_frequencies: int = 4
     depth: int = 8
     width: int = 256
+    # the contracted scene (engine/field/scene.py): the grid covers all of space, the region
+    # of interest in most of its cells; off: the grid covers the unit box only
+    contracted: bool = False
+    region_centre: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    region_half: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    # the proposal density's grid (the proposal sampler's, engine/field/render.py)
+    proposal_levels: int = 3
+    proposal_channels: int = 2
+    proposal_resolution: int = 64
+
+    def __post_init__(self) -> None:  # a spec read back from JSON or a checkpoint has lists
+        object.__setattr__(self, "region_centre", tuple(float(v) for v in self.region_centre))
+        object.__setattr__(self, "region_half", tuple(float(v) for v in self.region_half))
 
     @property
     def n_semantic(self) -> int:
         return self.n_elements + self.n_damages
+
+    @property
+    def region(self) -> Region:
+        return Region(self.region_centre, self.region_half)
+
+
+class _Frame(nn.Module):
+    """Unit-frame points -> the grid's coordinates: contracted around the region, or as they are."""
+
+    def __init__(self, spec: FieldSpec) -> None:
+        super().__init__()
+        self.contracted = spec.contracted
+        centre, half = spec.region.tensors("cpu")
+        self.register_buffer("region_centre", centre, persistent=False)
+        self.register_buffer("region_half", half, persistent=False)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return contract(x, self.region_centre, self.region_half) if self.contracted else x
+
+    def offset(self, c: torch.Tensor) -> "torch.Tensor | float":
+        """The density offset at grid coordinates c [N, 3]: DENSITY_OFFSET in the region, rising
+        by SHELL_OFFSET across the shell."""
+        if not self.contracted:
+            return DENSITY_OFFSET
+        shell = ((c.abs().amax(-1) - INNER) / (1.0 - INNER)).clamp(0.0, 1.0)
+        return DENSITY_OFFSET + SHELL_OFFSET * shell
 
 
 def mlp(sizes: list[int]) -> nn.Sequential:
@@ -77,6 +123,7 @@ class GridField(nn.Module):
     def __init__(self, spec: FieldSpec) -> None:
         super().__init__()
         self.spec = spec
+        self.frame = _Frame(spec)
         self.encoding = GridEncoding(spec.levels, spec.channels, spec.base_resolution, spec.finest_resolution)
         self.density_net = mlp([self.encoding.out_dim, spec.hidden, 1 + spec.geo_features])
         self.colour_net = mlp([spec.geo_features + 16, spec.hidden, spec.hidden, 3])
@@ -89,11 +136,12 @@ class GridField(nn.Module):
         return torch.sigmoid(self.background_net(spherical_harmonics(d)))
 
     def geometry(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        raw = self.density_net(self.encoding(x))
+        c = self.frame(x)
+        raw = self.density_net(self.encoding(c))
         # The offset starts the field nearly empty (sigma ~ 0.1, below the occupancy
         # threshold), so that empty space is pruned as soon as the grid is refreshed and
         # early renders are not a fog that hides the surfaces being learned.
-        return trunc_exp(raw[:, 0] - DENSITY_OFFSET), raw[:, 1:]
+        return trunc_exp(raw[:, 0] - self.frame.offset(c)), raw[:, 1:]
 
     def density(self, x: torch.Tensor) -> torch.Tensor:
         return self.geometry(x)[0]
@@ -153,6 +201,27 @@ class FrequencyField(nn.Module):
         if semantic and self.semantic_net is not None:
             out["semantic"] = self.semantic_net(h)
         return out
+
+
+class ProposalField(nn.Module):
+    """The proposal density (mip-NeRF 360's proposal MLP, as a small grid like nerfacto's): a
+    coarse grid and a 16-wide layer to density alone, cheap enough to be evaluated at many
+    points a ray; trained only to bound the field's weights from above (losses.interlevel),
+    it says where along a ray the field's few samples go."""
+
+    def __init__(self, spec: FieldSpec) -> None:
+        super().__init__()
+        self.spec = spec
+        self.frame = _Frame(spec)
+        self.encoding = GridEncoding(spec.proposal_levels, spec.proposal_channels, 16, spec.proposal_resolution)
+        self.net = mlp([self.encoding.out_dim, 16, 1])
+
+    def density(self, x: torch.Tensor) -> torch.Tensor:
+        c = self.frame(x)
+        return trunc_exp(self.net(self.encoding(c))[:, 0] - self.frame.offset(c))
+
+    def forward(self, x: torch.Tensor, d: torch.Tensor, semantic: bool = True) -> dict[str, torch.Tensor]:
+        return {"sigma": self.density(x)}
 
 
 def build_field(spec: FieldSpec) -> nn.Module:

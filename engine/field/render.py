@@ -1,10 +1,19 @@
 """Rays, samples and volume rendering (paper Eq. 2-4), coarse to fine (Eq. 5).
 
-Rays live in the unit box frame; ``t`` is the distance along a unit direction. A ray
-is clipped to the box [-1, 1]^3 and to its camera's near/far, then sampled in
-``n_coarse`` stratified bins; the coarse weights place ``n_fine`` more samples by
-inverse-transform sampling (hierarchical sampling, as NeRF). Samples that fall in
-cells the occupancy grid marks empty are not evaluated (their density is 0).
+Rays live in the unit box frame; ``t`` is the distance along a unit direction. Two samplers:
+
+``proposal`` (the default, with the contracted scene of engine/field/scene.py): a ray runs
+from its camera's near bound through the region of interest out to the far shell; a cheap
+proposal density is evaluated in ``n_proposal`` bins spaced by scene.RaySpan, its weights
+place the bins of the next round (one round per entry of ``n_proposal``), and the last
+round's weights place the ``n_fine`` intervals at whose midpoints the field itself is
+evaluated (mip-NeRF 360's online distillation, Barron et al. 2022, Sec. 3). The proposal
+learns from losses.interlevel only.
+
+``occupancy`` (the unit box, as before): a ray is clipped to [-1, 1]^3 and to its camera's
+near/far, then sampled in ``n_coarse`` stratified bins; the coarse weights place ``n_fine``
+more samples by inverse-transform sampling (hierarchical sampling, as NeRF). Samples that
+fall in cells the occupancy grid marks empty are not evaluated (their density is 0).
 """
 
 from collections.abc import Callable
@@ -14,6 +23,7 @@ from typing import Optional
 import torch
 
 from .. import taxonomy
+from .scene import ray_span
 
 N_ELEMENTS = len(taxonomy.ELEMENTS)
 
@@ -43,6 +53,8 @@ class Sampling:
     n_fine: int = 48
     shared_field: bool = True  # the fine pass reuses the coarse samples (one field for both)
     background: float = 0.0  # the colour behind the box (0 black .. 1 white) for fields without their own
+    mode: str = "occupancy"  # or "proposal" (then n_coarse is unused and n_fine counts the field's samples)
+    n_proposal: tuple[int, ...] = (64,)  # proposal bins per ray, per round
 
 
 def clip_to_box(rays: Rays, bound: float = 1.0) -> Rays:
@@ -91,8 +103,13 @@ def composite(t: torch.Tensor, sigma: torch.Tensor, far: torch.Tensor) -> torch.
 
     ``t`` [R, S] sorted; delta_i = t_{i+1} - t_i, and the last sample's interval runs to ``far``.
     """
-    delta = torch.cat([t[:, 1:] - t[:, :-1], far[:, None] - t[:, -1:]], -1).clamp(min=0.0)
-    optical = sigma * delta
+    delta = torch.cat([t[:, 1:] - t[:, :-1], far[:, None] - t[:, -1:]], -1)
+    return interval_weights(sigma, delta)
+
+
+def interval_weights(sigma: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
+    """Eq. 2-3 over intervals of lengths ``delta`` [R, S] with densities ``sigma`` [R, S]."""
+    optical = sigma * delta.clamp(min=0.0)
     before = torch.cumsum(optical, -1) - optical  # exclusive sum
     return torch.exp(-before) * (1.0 - torch.exp(-optical))
 
@@ -147,11 +164,87 @@ def _background(field: torch.nn.Module, directions: torch.Tensor, sampling: Samp
     return field.background(directions) if hasattr(field, "background") else sampling.background
 
 
+def resample_edges(edges: torch.Tensor, weights: torch.Tensor, n: int, jitter: bool) -> torch.Tensor:
+    """n intervals' edges [R, n + 1], sorted, distributed like the histogram ``weights`` [R, S] over
+    ``edges`` [R, S + 1] (stratified: one edge in each n + 1-th of the distribution)."""
+    weights = weights + 1e-4 * weights.sum(-1, keepdim=True).clamp(min=1e-4) / weights.shape[1]
+    pdf = weights / weights.sum(-1, keepdim=True)
+    cdf = torch.cat([torch.zeros_like(pdf[:, :1]), torch.cumsum(pdf, -1)], -1).clamp(max=1.0)
+    cdf[:, -1] = 1.0
+    k = n + 1
+    offset = torch.rand(weights.shape[0], k, device=weights.device) if jitter else torch.full(
+        (weights.shape[0], k), 0.5, device=weights.device)
+    u = ((torch.arange(k, device=weights.device) + offset) / k).clamp(0.0, 1.0).contiguous()
+    index = torch.searchsorted(cdf, u, right=True)
+    below = (index - 1).clamp(0, cdf.shape[1] - 1)
+    above = index.clamp(0, cdf.shape[1] - 1)
+    cdf_below, cdf_above = cdf.gather(1, below), cdf.gather(1, above)
+    edge_below, edge_above = edges.gather(1, below), edges.gather(1, above)
+    span = torch.where(cdf_above - cdf_below < 1e-9, torch.ones_like(cdf_below), cdf_above - cdf_below)
+    return (edge_below + ((u - cdf_below) / span).clamp(0, 1) * (edge_above - edge_below)).sort(-1).values
+
+
+def render_proposal(proposal: torch.nn.Module, field: torch.nn.Module, rays: Rays, sampling: Sampling, *,
+                    jitter: bool = True, semantic: bool = True, guide: Optional[torch.Tensor] = None,
+                    band: float = 0.01) -> dict[str, dict[str, torch.Tensor]]:
+    """The proposal sampler (module text). 'coarse' holds the last proposal round's weights,
+    'proposals' every round's (s edges, weights) for losses.interlevel, 's' the field's
+    interval edges in the normalised ray coordinate.
+
+    ``guide`` [R]: a measured distance per ray (NaN: none), in training only: the field's
+    intervals are split at it and ``band`` of it either side, so the field is evaluated on
+    the measured surface from the first step instead of waiting for the proposal to find it
+    (depth-guided sampling, as Roessle et al. 2022, Dense Depth Priors for NeRF, Sec. 3.3).
+    Rays without a measurement get empty intervals at the far end."""
+    span = ray_span(rays.origins, rays.directions, rays.near, field.spec.region)
+    o, d = rays.origins, rays.directions
+    r = len(rays)
+    count = sampling.n_proposal[0]
+    s = torch.linspace(0.0, 1.0, count + 1, device=o.device).expand(r, count + 1)
+    if jitter:  # one random shift of the bins per ray, the first and last edge kept
+        shift = (torch.rand(r, 1, device=o.device) - 0.5) / count
+        s = torch.cat([s[:, :1], (s[:, 1:-1] + shift).clamp(0, 1), s[:, -1:]], -1)
+    rounds = []
+    evaluated_proposal = 0
+    for index, count in enumerate(sampling.n_proposal):
+        if index:
+            with torch.no_grad():
+                s = resample_edges(s, rounds[-1][1].detach(), count, jitter)
+        t = span.t_of(s)
+        middle = span.t_of((s[:, 1:] + s[:, :-1]) / 2)
+        sigma = proposal.density((o[:, None] + d[:, None] * middle[..., None]).reshape(-1, 3)).reshape(middle.shape)
+        rounds.append((s, interval_weights(sigma.float(), t[:, 1:] - t[:, :-1])))
+        evaluated_proposal += count
+    with torch.no_grad():
+        s = resample_edges(s, rounds[-1][1].detach(), sampling.n_fine, jitter)
+        if guide is not None:
+            known = torch.isfinite(guide)
+            at = torch.where(known, guide, span.far)[:, None] * torch.tensor([1.0 - band, 1.0, 1.0 + band],
+                                                                               device=o.device)
+            s = torch.cat([s, torch.where(known[:, None], span.s_of(at), torch.ones_like(at))], -1).sort(-1).values
+    t = span.t_of(s)
+    middle = span.t_of((s[:, 1:] + s[:, :-1]) / 2)
+    values = evaluate(field, o[:, None] + d[:, None] * middle[..., None], d, None, semantic)
+    weights = interval_weights(values["sigma"].float(), t[:, 1:] - t[:, :-1])
+    fine = integrate(weights, middle, values, _background(field, d, sampling))
+    last = rounds[-1]
+    return {"coarse": {"weights": last[1], "opacity": last[1].sum(-1)}, "fine": fine, "proposals": rounds,
+            "s": s, "t": middle, "t_edges": t, "far": t[:, -1],
+            "samples": {"per_ray": torch.tensor(float(s.shape[1] - 1)),
+                        "proposal_per_ray": torch.tensor(float(evaluated_proposal))}}
+
+
 def render_rays(coarse: torch.nn.Module, fine: torch.nn.Module, rays: Rays, sampling: Sampling, *,
                 occupied: Optional[Occupied] = None, jitter: bool = True,
-                semantic: bool = True) -> dict[str, dict[str, torch.Tensor]]:
+                semantic: bool = True, guide: Optional[torch.Tensor] = None,
+                band: float = 0.01) -> dict[str, dict[str, torch.Tensor]]:
     """{'coarse': ..., 'fine': ...} renders of ``rays``, each with rgb, depth, opacity, weights
-    (and semantic logits); plus 'samples' (evaluated samples per ray, for statistics)."""
+    (and semantic logits); plus 'samples' (evaluated samples per ray, for statistics).
+    With the proposal sampler ``coarse`` is the proposal density (render_proposal, which
+    alone reads ``guide`` and ``band``)."""
+    if sampling.mode == "proposal":
+        return render_proposal(coarse, fine, rays, sampling, jitter=jitter, semantic=semantic, guide=guide,
+                               band=band)
     rays = clip_to_box(rays)
     o, d = rays.origins, rays.directions
     t_c, edges = stratified(rays.near, rays.far, sampling.n_coarse, jitter)

@@ -4,6 +4,12 @@ Loss (paper Eq. 5-7, Semantic-NeRF): MSE of the coarse and of the fine render, p
 ``s3im_weight`` times S3IM of the fine render, plus ``semantic_weight`` times the
 soft-label cross-entropy of the coarse and fine semantic renders (elements and
 damage) where the photo has labels.
+
+With the proposal sampler (the default) there is no coarse render: MSE of the render,
+``interlevel_weight`` times the proposal loss (losses.interlevel), the distortion loss in
+the normalised ray coordinate, and where the depth stage measured the pixel
+``depth_weight`` (decaying to ``depth_final_ratio`` of it over the run) times the
+line-of-sight and expected-depth terms (losses.depth_terms).
 """
 
 import math
@@ -19,19 +25,32 @@ import torch.nn.functional as F
 from .. import taxonomy
 from ..config import FieldConfig
 from .data import IGNORE, PhotoSet
-from .losses import distortion, psnr, s3im, soft_cross_entropy, ssim
-from .model import FieldSpec, build_field
+from .losses import depth_terms, distortion, interlevel, psnr, s3im, soft_cross_entropy, ssim
+from .model import FieldSpec, ProposalField, build_field
 from .occupancy import OccupancyGrid
 from .render import Rays, Sampling, render_chunked, render_rays
+from .scene import Region
 
 
-def field_spec(cfg: FieldConfig) -> FieldSpec:
+def field_spec(cfg: FieldConfig, region: Optional[Region] = None) -> FieldSpec:
+    """The field's spec; with the proposal sampler the scene is contracted around ``region``."""
+    contracted = cfg.sampler == "proposal"
+    region = region or Region()
     return FieldSpec(kind=cfg.kind, levels=cfg.levels, channels=cfg.channels,
                      finest_resolution=cfg.finest_resolution, hidden=cfg.hidden,
-                     n_elements=len(taxonomy.ELEMENTS), n_damages=len(taxonomy.DAMAGES))
+                     n_elements=len(taxonomy.ELEMENTS), n_damages=len(taxonomy.DAMAGES), contracted=contracted,
+                     region_centre=region.centre if contracted else (0.0, 0.0, 0.0),
+                     region_half=region.half if contracted else (1.0, 1.0, 1.0))
+
+
+def proposal_counts(text: str) -> tuple[int, ...]:
+    return tuple(int(v) for v in str(text).split(",") if v.strip())
 
 
 def sampling_of(cfg: FieldConfig) -> Sampling:
+    if cfg.sampler == "proposal":
+        return Sampling(0, cfg.samples, shared_field=True, mode="proposal",
+                        n_proposal=proposal_counts(cfg.proposal_samples))
     return Sampling(cfg.n_coarse, cfg.n_fine, shared_field=cfg.kind == "grid")
 
 
@@ -40,9 +59,15 @@ class Trainer:
         self.data, self.settings = data, settings
         self.device = torch.device(device)
         torch.manual_seed(settings.seed)
-        spec = field_spec(settings)
-        self.coarse = build_field(spec).to(self.device)
-        self.fine = self.coarse if settings.kind == "grid" else build_field(spec).to(self.device)
+        self.proposal = settings.sampler == "proposal"
+        spec = field_spec(settings, data.region)
+        if self.proposal:  # coarse: the proposal density; fine: the field
+            self.coarse = ProposalField(spec).to(self.device)
+            self.fine = build_field(spec).to(self.device)
+        else:
+            self.coarse = build_field(spec).to(self.device)
+            self.fine = self.coarse if settings.kind == "grid" else build_field(spec).to(self.device)
+        self.spec = spec
         self.sampling = sampling_of(settings)
         self.generator = torch.Generator().manual_seed(settings.seed)
         self.step = 0
@@ -60,7 +85,7 @@ class Trainer:
         eps = 1e-15 if settings.kind == "grid" else 1e-8  # tiny eps: rarely touched grid cells still move
         self.optimizer = optimizer(groups, lr=settings.lr, betas=(0.9, 0.99), eps=eps)
         self.occupancy: Optional[OccupancyGrid] = None
-        if settings.occupancy_resolution > 0:
+        if settings.occupancy_resolution > 0 and not self.proposal:
             self.occupancy = OccupancyGrid(settings.occupancy_resolution, self.device)
             cameras = [self.data.views[i].camera for i in self.data.train_views]
             self.occupancy.seed(torch.as_tensor(self.data.points, dtype=torch.float32), cameras)
@@ -87,24 +112,46 @@ class Trainer:
         target = batch.rgb.to(self.device)
         semantic = self.data.has_labels and s.semantic_weight > 0
         with torch.autocast("cuda", dtype=torch.bfloat16, enabled=self.autocast):
+            guide = None
+            if self.proposal and s.depth_guided and batch.depth is not None:
+                guide = batch.depth.to(self.device)
             out = render_rays(self.coarse, self.fine, rays, self.sampling, occupied=self.occupancy, jitter=True,
-                              semantic=semantic)
+                              semantic=semantic, guide=guide, band=s.depth_margin / 2)
         coarse, fine = out["coarse"], out["fine"]
-        mse_c = F.mse_loss(coarse["rgb"].float(), target)
         mse_f = F.mse_loss(fine["rgb"].float(), target)
-        loss = mse_c + mse_f  # Eq. 5
-        terms = {"mse_coarse": float(mse_c.detach()), "mse_fine": float(mse_f.detach())}
-        if s.distortion_weight > 0:
-            term = distortion(fine["weights"], out["t"], out["far"])
-            loss = loss + s.distortion_weight * term
-            terms["distortion"] = float(term.detach())
+        terms = {"mse_fine": float(mse_f.detach())}
+        if self.proposal:
+            loss = mse_f
+            term = sum(interlevel(out["s"], fine["weights"], edges, weights) for edges, weights in out["proposals"])
+            loss = loss + s.interlevel_weight * term
+            terms["interlevel"] = float(term.detach())
+            if s.distortion_weight > 0:  # in the normalised ray coordinate: the far shell's long steps stay short
+                term = distortion(fine["weights"], out["s"][:, :-1], out["s"][:, -1])
+                loss = loss + s.distortion_weight * term
+                terms["distortion"] = float(term.detach())
+            if batch.depth is not None and s.depth_weight > 0:
+                depth = depth_terms(fine["weights"], out["t"], out["t_edges"][:, 1:], batch.depth.to(self.device),
+                                    batch.depth_confidence.to(self.device), s.depth_margin)
+                weight = s.depth_weight * s.depth_final_ratio ** min(1.0, fraction)
+                loss = loss + weight * (depth["free"] + depth["depth"])
+                terms.update(depth_free=float(depth["free"].detach()), depth_error=float(depth["depth"].detach()))
+        else:
+            mse_c = F.mse_loss(coarse["rgb"].float(), target)
+            loss = mse_c + mse_f  # Eq. 5
+            terms["mse_coarse"] = float(mse_c.detach())
+            if s.distortion_weight > 0:
+                term = distortion(fine["weights"], out["t"], out["far"])
+                loss = loss + s.distortion_weight * term
+                terms["distortion"] = float(term.detach())
         if s.s3im_weight > 0:
             term = s3im(fine["rgb"].float(), target, kernel=s.s3im_kernel, stride=s.s3im_stride,
                         repeats=s.s3im_repeats, patch_height=s.s3im_patch_height, generator=self.generator)
             loss = loss + s.s3im_weight * term
             terms["s3im"] = float(term.detach())
         if semantic:
-            term = self._semantic_loss(coarse, batch) + self._semantic_loss(fine, batch)
+            term = self._semantic_loss(fine, batch)
+            if not self.proposal:
+                term = term + self._semantic_loss(coarse, batch)
             loss = loss + s.semantic_weight * term
             terms["semantic"] = float(term.detach())
         self.optimizer.zero_grad(set_to_none=True)
@@ -119,6 +166,8 @@ class Trainer:
         self.elapsed += time.monotonic() - started
         terms.update(loss=float(loss.detach()), psnr=psnr(mse_f.detach()),
                      samples_per_ray=float(out["samples"]["per_ray"]))
+        if "proposal_per_ray" in out["samples"]:
+            terms["proposal_samples"] = float(out["samples"]["proposal_per_ray"])
         return terms
 
     def _density(self, x: torch.Tensor) -> torch.Tensor:
@@ -129,6 +178,12 @@ class Trainer:
         logits = render["semantic"].float()
         n_el = len(taxonomy.ELEMENTS)
         total = logits.new_zeros(())
+        if batch.soft is not None:  # the segmentation's probabilities as soft targets
+            soft = batch.soft.to(self.device)
+            valid = torch.isfinite(soft).all(-1)
+            soft = torch.nan_to_num(soft)
+            return (soft_cross_entropy(logits[:, :n_el], soft[:, :n_el], valid)
+                    + soft_cross_entropy(logits[:, n_el:], soft[:, n_el:], valid))
         for labels, part, count in ((batch.element, logits[:, :n_el], n_el),
                                     (batch.damage, logits[:, n_el:], len(taxonomy.DAMAGES))):
             if labels is None:

@@ -1,7 +1,9 @@
 """Stage ``field``: an INeRF field (radiance + semantics) per photo set.
 
 For every set the sfm stage placed: load the undistorted photos and cameras in the
-unit box, hold out one photo in ``eval_every`` for evaluation (the names are recorded
+unit box and the depth stage's maps of the training photos (the depth supervision, and
+the region of interest the scene is contracted around: the box of what they measured),
+hold out one photo in ``eval_every`` for evaluation (the names are recorded
 in ``field.json``: ``train`` and ``held_out``, what the later stages read), train (checkpoints
 every ``checkpoint_every`` steps and on cancel, so a rerun resumes at the saved step),
 then render the held-out photos for PSNR/SSIM and previews.
@@ -31,8 +33,9 @@ if TYPE_CHECKING:
     from ..job import Job
 
 NAME = "field"
-VERSION = 1
-DEPENDS: tuple[str, ...] = ("sfm", "ipsa")  # ipsa: the labels the semantic head learns from
+VERSION = 2
+# ipsa: the labels the semantic head learns from; depth: the maps that supervise the field
+DEPENDS: tuple[str, ...] = ("sfm", "ipsa", "depth")
 
 
 def inputs(job: "Job", cfg: FieldConfig) -> dict[str, Any]:
@@ -82,6 +85,10 @@ def train_set(run: SetRun, cfg: FieldConfig, ingest: outputs.IngestOutputs) -> d
     if labels is not None and not data.has_labels:
         run.progress.warn("FIELD_NO_LABELS", f"{name}: no label mask in {labels} matches a photo of the set "
                           "(expected <photo>_element.png); training without labels")
+    if cfg.sampler == "proposal":
+        data.attach_depths(depth_maps(run))
+    if not cfg.labels and cfg.soft_labels:
+        data.attach_probabilities(probability_maps(run, sfm))
     trainer = Trainer(data, cfg, run.device)
     checkpoint = run.work / "checkpoint.pt"
     last = train(trainer, cfg, checkpoint, run.progress, name)
@@ -104,6 +111,30 @@ def train_set(run: SetRun, cfg: FieldConfig, ingest: outputs.IngestOutputs) -> d
     return summary
 
 
+def probability_maps(run: SetRun, sfm: outputs.SfmSet) -> dict:
+    """The ipsa stage's stored probability maps of the set's photos, warped like the photos."""
+    from ..field.data import read_probability_maps
+
+    ipsa = outputs.IpsaSet.load(run.job, run.id)
+    side = run.job.config.ipsa.output_side
+    maps = {}
+    for name, entry in sfm.by_name.items():
+        path = ipsa.probabilities(name)
+        if path is not None:
+            maps[name] = read_probability_maps(path, entry, side)
+    return maps
+
+
+def depth_maps(run: SetRun) -> list:
+    """The depth stage's maps of the set (none when the stage left no record for it)."""
+    try:
+        return outputs.depth_outputs(run.job, run.id).maps()
+    except (OSError, ValueError, KeyError):
+        run.progress.warn("FIELD_NO_DEPTH", f"{run.name}: the depth stage left no maps; the field trains on the "
+                          "photos alone, around the sparse points")
+        return []
+
+
 def set_summary(run: SetRun, trainer: Any, data: Any, cfg: FieldConfig, evaluation: dict[str, Any],
                 eval_seconds: float, last: dict[str, float]) -> dict[str, Any]:
     """``field.json`` of one set: the split it trained on, steps, time, held-out scores."""
@@ -115,7 +146,10 @@ def set_summary(run: SetRun, trainer: Any, data: Any, cfg: FieldConfig, evaluati
         "held_out": [data.views[i].name for i in data.eval_views],
         "train_photos": len(data.train_views), "labels": bool(data.has_labels),
         "final_train_psnr": last.get("psnr"), "samples_per_ray": last.get("samples_per_ray"),
-        "occupied_share": trainer.occupancy.occupied_share() if trainer.occupancy is not None else 1.0,
+        "occupied_share": trainer.occupancy.occupied_share() if trainer.occupancy is not None else None,
+        "sampler": cfg.sampler, "depth_views": data.depth_views, "soft_label_views": data.soft_views,
+        "region": {"centre": list(trainer.spec.region_centre), "half": list(trainer.spec.region_half)}
+        if trainer.spec.contracted else None,
         "eval": {"psnr": evaluation["psnr"], "ssim": evaluation["ssim"], "scale": cfg.eval_scale,
                  "views": [{k: r[k] for k in ("view", "psnr", "ssim")} for r in evaluation["views"]]},
         "scene_from_unit": data.scene_from_unit.tolist(),
@@ -147,17 +181,19 @@ def save_field(trainer: Any, data: Any, cfg: FieldConfig, evaluation: dict[str, 
     """``field.pt`` (what rebuilds the field) and the held-out renders' previews."""
     import torch
 
-    from ..field.train import field_spec
-
     renders = work / "renders"
     if renders.exists():
         shutil.rmtree(renders)
     renders.mkdir()
     for row in evaluation["views"]:
         write_preview(renders / f"{Path(row['view']).stem}.png", row["render"])
-    state = {"spec": asdict(field_spec(cfg)), "n_coarse": cfg.n_coarse, "n_fine": cfg.n_fine,
+    sampling = trainer.sampling
+    state = {"spec": asdict(trainer.spec), "n_coarse": sampling.n_coarse, "n_fine": sampling.n_fine,
+             "sampler": sampling.mode, "n_proposal": list(sampling.n_proposal),
              "fields": {"coarse": trainer.coarse.state_dict(),
                         **({"fine": trainer.fine.state_dict()} if trainer.fine is not trainer.coarse else {})},
+             # the proposal sampler's coarse module is the proposal density, not a field
+             "proposal": trainer.proposal,
              "occupancy": trainer.occupancy.state_dict() if trainer.occupancy is not None else None,
              "scene_from_unit": torch.as_tensor(data.scene_from_unit)}
     torch.save(state, work / "field.pt")
