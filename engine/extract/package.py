@@ -102,7 +102,7 @@ def report_csv(report: dict[str, Any]) -> str:
     damages = report["damage_classes"]
     columns = ["set", "object", "kind", "label", "instance", "parent", "units", "area", "centroid_x", "centroid_y",
                "centroid_z", "bbox_min_x", "bbox_min_y", "bbox_min_z", "bbox_max_x", "bbox_max_y", "bbox_max_z",
-               "confidence", "damage_regions", "measured_share"]
+               "confidence", "damage_regions", "measured_share", "field_share"]
     for key in damages:
         columns += [f"{key}_area", f"{key}_share"]
     out = io.StringIO()
@@ -111,7 +111,8 @@ def report_csv(report: dict[str, Any]) -> str:
     for row in report["objects"]:
         values = [row["set"], row["name"], row["kind"], row["label"], row["instance"], row.get("parent", ""),
                   report["units"], row["area"], *row["centroid"], *row["bbox_min"], *row["bbox_max"],
-                  row.get("confidence", ""), row.get("damage_regions", 0), row.get("measured_share", "")]
+                  row.get("confidence", ""), row.get("damage_regions", 0), row.get("measured_share", ""),
+                  row.get("field_share", "")]
         for key in damages:
             entry = row.get("damage", {}).get(key, {"area": 0.0, "share": 0.0})
             values += [entry["area"], entry["share"]]

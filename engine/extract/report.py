@@ -120,6 +120,9 @@ def object_row(set_id: str, set_name: str, entry: dict[str, Any], mesh: SetMesh,
         # the share of the surface that multi-view stereo measured (the rest is inferred)
         "measured_share": round(float(mesh.areas[which][measured].sum() / max(area, 1e-12)), 4),
     }
+    if "source" in mesh.arrays:  # of the inferred rest, the share the field's depth filled (source = field)
+        from_field = mesh.arrays["source"][which] == 1
+        row["field_share"] = round(float(mesh.areas[which][from_field].sum() / max(area, 1e-12)), 4)
     if entry["kind"] == "element":
         row["confidence"] = mesh.mean("element_confidence", which)
         row["damage"] = {}

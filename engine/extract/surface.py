@@ -156,6 +156,51 @@ def render_depths(saved: SavedField, views: list, scale: float, min_opacity: flo
     return out
 
 
+def field_filled_depths(saved: SavedField, views: list, maps: dict, scale: float, min_opacity: float = 0.95,
+                        max_disagreement: float = 0.02) -> tuple[list[DepthView], list[DepthView], list[dict]]:
+    """The depth stage's maps with their holes filled by the field's depth (design: the mesh
+    fuses the field's depth only where multi-view stereo has none and the field is confident).
+
+    Per training view with a map (``maps``: view name -> DepthView at the map's size, NaN
+    where unmeasured): the field's median depth rendered at ``scale`` of the photo's size and
+    read at each map pixel. A hole pixel takes it where the field's opacity reaches
+    ``min_opacity``; a view whose field depth disagrees with its own measured pixels by more
+    than ``max_disagreement`` (median relative difference) is not filled at all: there the
+    field has not learned the surface. Returns (the filled maps, maps of the filled pixels
+    alone (for marking faces ``source = field``), a record per view)."""
+    from ..field.data import camera_rays, scaled_size
+
+    filled, only, records = [], [], []
+    for view in views:
+        measured = maps.get(view.name)
+        if measured is None:
+            continue
+        w, h = scaled_size(view, scale)
+        camera = view.camera.scaled(w, h)
+        v, u = np.mgrid[0:h, 0:w]
+        u, v = u.ravel().astype(float), v.ravel().astype(float)
+        t, opacity = saved.depth(camera_rays(camera, u, v))
+        length = np.linalg.norm(camera.pixel_directions(np.stack([u + 0.5, v + 0.5], 1)), axis=1)
+        z = (t / length).reshape(h, w)
+        opacity = opacity.reshape(h, w)
+        mh, mw = measured.depth.shape
+        rows = np.minimum(((np.arange(mh) + 0.5) * h / mh).astype(int), h - 1)
+        cols = np.minimum(((np.arange(mw) + 0.5) * w / mw).astype(int), w - 1)
+        z_map, opacity_map = z[rows[:, None], cols[None, :]], opacity[rows[:, None], cols[None, :]]
+        known = np.isfinite(measured.depth)
+        disagreement = (float(np.median(np.abs(z_map[known] - measured.depth[known]) / measured.depth[known]))
+                        if known.any() else float("inf"))
+        hole = ~known & (opacity_map >= min_opacity) & np.isfinite(z_map) & (z_map > 0)
+        if disagreement > max_disagreement:
+            hole[:] = False
+        depth = np.where(hole, z_map, measured.depth).astype(np.float32)
+        filled.append(DepthView(measured.camera, depth))
+        only.append(DepthView(measured.camera, np.where(hole, z_map, np.nan).astype(np.float32)))
+        records.append({"view": view.name, "filled_share": round(float(hole.mean()), 4),
+                        "disagreement": round(disagreement, 4)})
+    return filled, only, records
+
+
 def fuse_depths(depths: list[DepthView], region: Region, truncation: float,
                 progress=None) -> tuple[np.ndarray, np.ndarray]:
     """Truncated signed distances (Curless & Levoy 1996) of the region's lattice from the

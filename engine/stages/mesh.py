@@ -8,11 +8,14 @@ go; floaters, small holes, quadric decimation to ``max_faces``. Every face takes
 element and damage probabilities from the IPSA maps of the photos that see it, times the
 semantic field's (``label_source``), smoothed over neighbouring faces; then one object
 per element label and connected instance (each column its own) and one per damage
-region; each face records whether a depth map measured it.
+region; each face records whether a depth map measured it. With a depth-supervised field
+(``field.sampler proposal``) and ``fill_from_field``, the maps' holes first take the field's
+depth where it is opaque and agrees with the view's measured pixels; each face records its
+``source``: 0 measured, 1 field (inferred from the field's depth), 2 neither.
 
 Outputs in ``mesh/<set id>/`` (unit-box frame; ``scene_from_unit`` maps it to the
 scene): ``mesh.npz`` (vertices, faces, per-face element / damage / confidences /
-field colour / measured, the objects' faces), ``mesh.json`` (objects with their measured
+field colour / measured / source, the objects' faces), ``mesh.json`` (objects with their measured
 share, counts, times), ``preview.png`` (a training photo | element labels | damage).
 """
 
@@ -34,7 +37,7 @@ if TYPE_CHECKING:
     from ..job import Job
 
 NAME = "mesh"
-VERSION = 2
+VERSION = 3
 DEPENDS: tuple[str, ...] = ("sfm", "ipsa", "depth", "field")
 
 
@@ -67,11 +70,17 @@ def mesh_set(run: SetRun, cfg: MeshConfig) -> dict[str, Any]:
         raise EngineError("MESH_BAD_INPUT", str(exc), "rerun the field stage (python -m engine field --job "
                           f"{run.job.root} --force)") from None
     views = [data.views[i] for i in data.train_views]
-    measured = mvs_depths(run) if cfg.method == "mvs" or cfg.label_source != "field" else []
+    maps = mvs_depths(run) if cfg.method == "mvs" or cfg.label_source != "field" else {}
+    measured = list(maps.values())
     started = time.monotonic()
     with torch.inference_mode():
+        fused, field_only, fill = measured, [], []
+        if cfg.method == "mvs" and cfg.fill_from_field and saved.sampling.mode == "proposal" and measured:
+            run.progress.update(0, 1, f"{name}: filling the depth maps' holes from the field")
+            fused, field_only, fill = extraction.field_filled_depths(saved, views, maps, cfg.depth_scale,
+                                                                     cfg.field_min_opacity)
         try:
-            built = build_surface(cfg.method, saved, views, measured, cfg, run.reporter, name)
+            built = build_surface(cfg.method, saved, views, fused, cfg, run.reporter, name)
         except ValueError as exc:
             raise EngineError("MESH_EMPTY", f"{name}: {exc}", empty_fix(run, cfg.method)) from None
         surface = built.surface
@@ -84,6 +93,12 @@ def mesh_set(run: SetRun, cfg: MeshConfig) -> dict[str, Any]:
                                                   use_field=cfg.label_source == "both")
     face_measured = (extraction.face_support(surface, measured, built.region.spacing) >= 1 if measured
                      else np.zeros(len(surface.faces), bool))
+    # where each face's surface comes from: 0 measured (a depth map ends on it), 1 the field's
+    # depth filled a hole there (inferred), 2 neither (the mesh's own hole filling)
+    face_source = np.where(face_measured, 0, 2).astype(np.uint8)
+    if field_only:
+        from_field = extraction.face_support(surface, field_only, built.region.spacing) >= 1
+        face_source[~face_measured & from_field] = 1
     adjacency = face_labels.face_adjacency(surface.faces)
     result = face_labels.label_faces(element_p, damage_p, surface.vertices, surface.faces,
                                      smoothing=cfg.smoothing, min_island_share=cfg.min_island_share,
@@ -92,7 +107,7 @@ def mesh_set(run: SetRun, cfg: MeshConfig) -> dict[str, Any]:
     objects = split_objects(result.element, result.damage, adjacency, surface.areas,
                             keep_background=cfg.keep_background)
     built.seconds["labels"] = round(time.monotonic() - started - sum(built.seconds.values()), 2)
-    meshed = Meshed(built, query, result, face_measured, objects)
+    meshed = Meshed(built, query, result, face_measured, objects, face_source, fill)
     write_set(run.work, saved, data, meshed)
     summary = set_summary(run.photo_set, cfg, saved, meshed)
     (run.work / "mesh.json").write_text(json.dumps(summary, indent=2), encoding="utf-8")
@@ -118,6 +133,8 @@ class Meshed:
     result: Any  # engine.extract.labels: per-face element / damage and confidences
     face_measured: np.ndarray  # bool [F]: a depth map ends on the face
     objects: list  # engine.extract.split objects
+    face_source: np.ndarray  # uint8 [F]: 0 measured, 1 field (a hole filled from the field's depth), 2 neither
+    fill: list  # per view: the share of its map the field filled (extract.surface.field_filled_depths)
 
 
 def write_set(work: Path, saved: Any, data: Any, meshed: Meshed) -> None:
@@ -130,7 +147,7 @@ def write_set(work: Path, saved: Any, data: Any, meshed: Meshed) -> None:
         work / "mesh.npz", vertices=surface.vertices.astype(np.float32), faces=surface.faces.astype(np.int32),
         element=result.element, damage=result.damage, element_confidence=result.element_confidence,
         damage_probability=result.damage_probability, face_rgb=query["rgb"].astype(np.float32),
-        measured=face_measured,
+        measured=face_measured, source=meshed.face_source,
         object_faces=np.concatenate(object_faces).astype(np.int32) if objects else np.zeros(0, np.int32),
         object_offsets=np.cumsum([0] + [len(f) for f in object_faces]).astype(np.int64),
         scene_from_unit=saved.scene_from_unit)
@@ -146,6 +163,10 @@ def set_summary(photo_set: dict[str, Any], cfg: MeshConfig, saved: Any, meshed: 
     def measured_share(faces: np.ndarray) -> float:
         return round(float(areas[faces][face_measured[faces]].sum() / max(areas[faces].sum(), 1e-12)), 4)
 
+    def field_share(faces: np.ndarray) -> float:
+        inferred = meshed.face_source[faces] == 1
+        return round(float(areas[faces][inferred].sum() / max(areas[faces].sum(), 1e-12)), 4)
+
     return {
         "id": photo_set["id"], "name": photo_set["name"], "method": cfg.method, "resolution": cfg.resolution,
         "lattice": list(built.region.counts), "raw_faces": built.raw_faces, "faces": int(len(surface.faces)),
@@ -155,17 +176,22 @@ def set_summary(photo_set: dict[str, Any], cfg: MeshConfig, saved: Any, meshed: 
         "objects": [{"name": o.name, "kind": o.kind, "label": o.label, "label_id": o.label_id,
                      "instance": o.instance, "faces": int(len(o.faces)), "parent": o.parent,
                      "area_scene_units": round(o.area * unit_area, 6),
-                     "measured_share": measured_share(o.faces)} for o in objects],
+                     "measured_share": measured_share(o.faces), "field_share": field_share(o.faces)}
+                    for o in objects],
         "measured_share": measured_share(np.arange(len(surface.faces))),
+        "field_share": field_share(np.arange(len(surface.faces))),
+        "field_fill": {"views": len(meshed.fill),
+                       "mean_filled_share": round(float(np.mean([r["filled_share"] for r in meshed.fill])), 4)
+                       if meshed.fill else 0.0, "per_view": meshed.fill},
         "seconds": built.seconds, "scene_from_unit": saved.scene_from_unit.tolist(),
     }
 
 
-def mvs_depths(run: SetRun) -> list:
-    """The depth stage's filtered maps of a set as fusion inputs (NaN: unknown, carves nothing)."""
+def mvs_depths(run: SetRun) -> dict:
+    """The depth stage's filtered maps of a set as fusion inputs, by photo name (NaN: unknown, carves nothing)."""
     from ..extract.surface import DepthView
 
-    return [DepthView(m.camera, m.depth) for m in outputs.depth_outputs(run.job, run.id).maps()]
+    return {m.name: DepthView(m.camera, m.depth) for m in outputs.depth_outputs(run.job, run.id).maps()}
 
 
 def photo_probabilities(run: SetRun, sfm: outputs.SfmSet, views: list, surface: Any, field_element: np.ndarray,

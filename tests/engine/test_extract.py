@@ -95,6 +95,39 @@ def test_fused_depths_of_an_analytic_sphere_have_its_radius():
     assert (outward.sum(1) > 0).mean() > 0.99
 
 
+def test_holes_in_the_maps_take_the_fields_depth_and_their_faces_are_marked_as_the_fields():
+    """Maps of the sphere with a hole where multi-view stereo found nothing (the sphere's
+    upper half in every photo): the field fills the hole, and the faces only the filled
+    pixels end on are the field's (source = field); a view whose map disagrees with the
+    field by 10 % is left as it is."""
+    saved = sphere_field()
+    views = sphere_views(12, size=(64, 48))
+    exact = extraction.render_depths(saved, views, 1.0)
+    maps = {}
+    for view, rendered in zip(views, exact):
+        depth = np.where(np.isfinite(rendered.depth), rendered.depth, np.nan).astype(np.float32)
+        depth[:20] = np.nan  # the hole: the top rows
+        maps[view.name] = extraction.DepthView(rendered.camera, depth)
+    maps[views[5].name] = extraction.DepthView(exact[5].camera, maps[views[5].name].depth * 1.1)
+    filled, only, records = extraction.field_filled_depths(saved, views, maps, 1.0)
+    assert [r["view"] for r in records] == [v.name for v in views]
+    first = filled[0].depth
+    hole = np.isfinite(exact[0].depth[:20])
+    assert hole.any() and np.isfinite(first[:20][hole]).all()
+    assert np.allclose(first[:20][hole], exact[0].depth[:20][hole], rtol=1e-3)
+    assert np.isnan(only[0].depth[20:]).all() and np.isfinite(only[0].depth[:20][hole]).all()
+    assert records[5]["filled_share"] == 0.0 and records[5]["disagreement"] == pytest.approx(0.1, abs=0.01)
+    assert np.isnan(only[5].depth).all()
+    region = extraction.mesh_region(saved, [v.camera for v in views], 96, 2)
+    tsdf, weight = extraction.fuse_depths(filled, region, 2 * region.spacing)
+    surface = extraction.weld(extraction.fused_surface(tsdf, weight, region))
+    measured = extraction.face_support(surface, list(maps.values()), region.spacing) >= 1
+    from_field = ~measured & (extraction.face_support(surface, only, region.spacing) >= 1)
+    centroids = surface.vertices[surface.faces].mean(1)
+    assert from_field.mean() > 0.05 and measured.mean() > 0.3
+    assert (centroids[from_field][:, 2] > 0).mean() > 0.9  # the filled faces are the upper part (the hole)
+
+
 def test_floaters_go_and_small_holes_close():
     import trimesh
 
