@@ -146,8 +146,11 @@ class FieldConfig:
     depth_weight: float = _opt(0.1, "proposal sampler: weight of the depth supervision from the depth stage's maps "
                                "(0: none)")
     depth_final_ratio: float = _opt(0.3, "the depth weight decays exponentially to this share of it over the run")
-    depth_margin: float = _opt(0.02, "depth supervision: weight more than this share of the measured depth before "
-                               "the surface counts as fog; the expected depth's Huber width")
+    depth_margin: float = _opt(0.005, "depth supervision: weight more than this share of the measured depth before "
+                               "the surface counts as fog; the expected depth's Huber width; depth-guided samples "
+                               "go half of it either side of the measured depth. 0.005 measured 5.6 mm median "
+                               "depth error on the bracket sample and 3.0 mm on the wall, 0.02 9.5 and 32.8 mm "
+                               "(python -m engine.bench field --vary depth_margin=...)")
     depth_guided: bool = _opt(True, "proposal sampler, training: the field is also sampled on each ray's measured "
                               "depth and half the depth margin either side (3 more samples on measured rays)")
     n_coarse: int = _opt(32, "occupancy sampler: stratified samples per ray (coarse pass)")

@@ -15,7 +15,8 @@ def main(argv: list[str] | None = None) -> int:
     sfm_parser.add_argument("--preset", default="standard", help="the engine preset to measure")
     sfm_parser.add_argument("--out", help="the JSON file to write (default bench/out/sfm-<scene>.json)")
     sfm_parser.add_argument("--no-baseline", action="store_true", help="skip the pycolmap-defaults baseline")
-    field_parser = commands.add_parser("field", help="held-out PSNR/SSIM/depth at a time budget: the field's samplers, vanilla NeRF")
+    field_parser = commands.add_parser(
+        "field", help="held-out PSNR/SSIM/depth at a time budget: the field's samplers, vanilla NeRF")
     field_parser.add_argument("--scene", required=True, help="a folder with images/ (a sample scene or Strecha)")
     field_parser.add_argument("--budget", type=float, default=300.0, help="training seconds per method")
     field_parser.add_argument("--max-side", type=int, default=512, help="photos are reduced to this long side")

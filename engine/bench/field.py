@@ -239,7 +239,7 @@ def main(args: Any) -> int:
           f"prepared in {time.monotonic() - started:.0f} s, budget {args.budget:.0f} s each on {device}", flush=True)
     probe_set = probe(data, args.probe_pixels)
     runs: dict[str, list[dict[str, Any]]] = {}
-    for row, method, overrides in method_runs(args):
+    for row, _method, overrides in method_runs(args):
         label = row if len(str(args.seeds).split(",")) == 1 else f"{row} seed={overrides['seed']}"
         pictures = Path(args.pictures) / scene.name if args.pictures and overrides["seed"] == 0 else None
         runs.setdefault(row, []).append(train_method(label.replace(" ", "_"), data, overrides, args.budget,

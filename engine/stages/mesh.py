@@ -91,14 +91,7 @@ def mesh_set(run: SetRun, cfg: MeshConfig) -> dict[str, Any]:
     if cfg.label_source != "field":
         element_p, damage_p = photo_probabilities(run, sfm, views, surface, element_p, damage_p,
                                                   use_field=cfg.label_source == "both")
-    face_measured = (extraction.face_support(surface, measured, built.region.spacing) >= 1 if measured
-                     else np.zeros(len(surface.faces), bool))
-    # where each face's surface comes from: 0 measured (a depth map ends on it), 1 the field's
-    # depth filled a hole there (inferred), 2 neither (the mesh's own hole filling)
-    face_source = np.where(face_measured, 0, 2).astype(np.uint8)
-    if field_only:
-        from_field = extraction.face_support(surface, field_only, built.region.spacing) >= 1
-        face_source[~face_measured & from_field] = 1
+    face_measured, face_source = face_sources(surface, measured, field_only, built.region.spacing)
     adjacency = face_labels.face_adjacency(surface.faces)
     result = face_labels.label_faces(element_p, damage_p, surface.vertices, surface.faces,
                                      smoothing=cfg.smoothing, min_island_share=cfg.min_island_share,
@@ -114,6 +107,20 @@ def mesh_set(run: SetRun, cfg: MeshConfig) -> dict[str, Any]:
     run.progress.metric("faces", int(len(surface.faces)))
     run.progress.metric("objects", len(objects))
     return summary
+
+
+def face_sources(surface: Any, measured: list, field_only: list, spacing: float) -> tuple[np.ndarray, np.ndarray]:
+    """(measured: a depth map ends on the face, bool [F]; source uint8 [F]: 0 measured, 1 the
+    field's depth filled a hole there (inferred), 2 neither (the mesh's own hole filling))."""
+    from ..extract import surface as extraction
+
+    face_measured = (extraction.face_support(surface, measured, spacing) >= 1 if measured
+                     else np.zeros(len(surface.faces), bool))
+    face_source = np.where(face_measured, 0, 2).astype(np.uint8)
+    if field_only:
+        from_field = extraction.face_support(surface, field_only, spacing) >= 1
+        face_source[~face_measured & from_field] = 1
+    return face_measured, face_source
 
 
 def empty_fix(run: SetRun, method: str) -> str:

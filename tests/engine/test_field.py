@@ -22,8 +22,9 @@ from tests.field_scene import sphere_set
 
 def tiny_config(**overrides) -> FieldConfig:
     """The occupancy sampler's settings (test_field_guided.py tests the proposal sampler)."""
-    base = dict(sampler="occupancy", steps=60, batch_rays=512, s3im_weight=1.0, s3im_patch_height=32, levels=3, finest_resolution=32,
-                n_coarse=24, n_fine=16, occupancy_resolution=32, occupancy_warmup=8, occupancy_every=8,
+    base = dict(sampler="occupancy", steps=60, batch_rays=512, s3im_weight=1.0, s3im_patch_height=32, levels=3,
+                finest_resolution=32, n_coarse=24, n_fine=16, occupancy_resolution=32, occupancy_warmup=8,
+                occupancy_every=8,
                 checkpoint_every=1000)
     base.update(overrides)
     return FieldConfig(**base)
