@@ -289,12 +289,13 @@ class JobConfig:
 
 # Overrides per preset, as {stage: {field: value}} over the dataclass defaults.
 PRESETS: dict[str, dict[str, dict[str, Any]]] = {
-    # A laptop CPU: small working images, minutes not hours. The field trains 300 steps: the
-    # surface, the labels and the textures come from the photos (multi-view stereo, IPSA,
-    # baking); 1000 steps gave the bracket sample the same surface (2.4 mm), labels (99.1 vs
-    # 99.2 %) and texture (21.85 dB) for 3.3x the field's time (python -m engine.bench extract).
+    # A laptop CPU: small working images, minutes not hours. The surface, the labels and the
+    # textures come from the photos (multi-view stereo, IPSA, baking); the field fills the
+    # maps' holes. 600 steps of the guided field: 173 s of training on the demo's bracket set,
+    # held-out 23.8 dB (300 steps: 86 s, 21.7 dB; the occupancy field's 300 steps took 242 s
+    # for 23.3 dB).
     "draft": {"ingest": {"max_side": 1024}, "sfm": {"max_features": 4096},
-              "field": {"steps": 300, "batch_rays": 2048}},
+              "field": {"steps": 600, "batch_rays": 2048}},
     "standard": {"ingest": {"max_side": 1600}, "sfm": {"max_features": 8192},
                  "field": {"steps": 5000, "batch_rays": 4096, "levels": 6, "finest_resolution": 256,
                            "samples": 16, "proposal_samples": "96", "n_coarse": 48, "n_fine": 48},

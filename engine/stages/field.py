@@ -207,13 +207,12 @@ def write_preview(path: Path, render: dict[str, Any]) -> None:
 
     truth = render["target"]
     rgb = (render["rgb"] * 255 + 0.5).astype(np.uint8)
-    depth = render["depth"]
-    opacity = render["opacity"]
-    valid = opacity > 0.5
-    lo, hi = (np.percentile(depth[valid], [2, 98]) if valid.any() else (0.0, 1.0))
-    scaled = np.clip((depth - lo) / max(hi - lo, 1e-6), 0, 1)
-    depth_rgb = cv2.applyColorMap((255 - scaled * 255).astype(np.uint8), cv2.COLORMAP_VIRIDIS)[..., ::-1]
-    depth_rgb = (depth_rgb * valid[..., None]).astype(np.uint8)
+    from ..mvs.maps import colourise_depth
+
+    # by inverse depth, as the depth stage's previews: the contracted field's far shell (the
+    # background, hundreds of units away) does not flatten the subject into one colour
+    valid = render["opacity"] > 0.5
+    depth_rgb = colourise_depth(np.where(valid, render["depth"], np.nan).astype(np.float32))
     tiles = [truth, rgb, depth_rgb]
     if "semantic" in render:
         palette = np.array([c.colour for c in taxonomy.ELEMENTS], np.uint8)
