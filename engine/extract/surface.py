@@ -134,23 +134,30 @@ class DepthView:
     depth: np.ndarray  # [H, W] float32 z-depth in unit lengths
 
 
+def field_depth(saved: SavedField, view, scale: float) -> tuple[PinholeCamera, np.ndarray, np.ndarray]:
+    """(the camera at ``scale`` of ``view``'s size, the field's median z-depth [H, W] and opacity
+    [H, W] seen from it)."""
+    from ..field.data import camera_rays, scaled_size
+
+    w, h = scaled_size(view, scale)
+    camera = view.camera.scaled(w, h)
+    v, u = np.mgrid[0:h, 0:w]
+    u, v = u.ravel().astype(float), v.ravel().astype(float)
+    t, opacity = saved.depth(camera_rays(camera, u, v))
+    length = np.linalg.norm(camera.pixel_directions(np.stack([u + 0.5, v + 0.5], 1)), axis=1)
+    return camera, (t / length).reshape(h, w), opacity.reshape(h, w)
+
+
 def render_depths(saved: SavedField, views: list, scale: float, min_opacity: float = 0.5,
                   progress=None) -> list[DepthView]:
     """The field's median depth seen from each of ``views`` (engine.field.data.View) at
     ``scale`` of their size; rays with less than ``min_opacity`` end on nothing."""
-    from ..field.data import camera_rays, scaled_size
-
     out = []
     for n, view in enumerate(views):
-        w, h = scaled_size(view, scale)
-        camera = view.camera.scaled(w, h)
-        v, u = np.mgrid[0:h, 0:w]
-        u, v = u.ravel().astype(float), v.ravel().astype(float)
-        t, opacity = saved.depth(camera_rays(camera, u, v))
-        length = np.linalg.norm(camera.pixel_directions(np.stack([u + 0.5, v + 0.5], 1)), axis=1)
-        z = (t / length).astype(np.float32)
+        camera, z, opacity = field_depth(saved, view, scale)
+        z = z.astype(np.float32)
         z[opacity < min_opacity] = np.inf
-        out.append(DepthView(camera, z.reshape(h, w)))
+        out.append(DepthView(camera, z))
         if progress is not None:
             progress(n + 1, len(views))
     return out
@@ -168,21 +175,13 @@ def field_filled_depths(saved: SavedField, views: list, maps: dict, scale: float
     than ``max_disagreement`` (median relative difference) is not filled at all: there the
     field has not learned the surface. Returns (the filled maps, maps of the filled pixels
     alone (for marking faces ``source = field``), a record per view)."""
-    from ..field.data import camera_rays, scaled_size
-
     filled, only, records = [], [], []
     for view in views:
         measured = maps.get(view.name)
         if measured is None:
             continue
-        w, h = scaled_size(view, scale)
-        camera = view.camera.scaled(w, h)
-        v, u = np.mgrid[0:h, 0:w]
-        u, v = u.ravel().astype(float), v.ravel().astype(float)
-        t, opacity = saved.depth(camera_rays(camera, u, v))
-        length = np.linalg.norm(camera.pixel_directions(np.stack([u + 0.5, v + 0.5], 1)), axis=1)
-        z = (t / length).reshape(h, w)
-        opacity = opacity.reshape(h, w)
+        _, z, opacity = field_depth(saved, view, scale)
+        h, w = z.shape
         mh, mw = measured.depth.shape
         rows = np.minimum(((np.arange(mh) + 0.5) * h / mh).astype(int), h - 1)
         cols = np.minimum(((np.arange(mw) + 0.5) * w / mw).astype(int), w - 1)

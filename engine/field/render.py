@@ -88,14 +88,20 @@ def sample_pdf(edges: torch.Tensor, weights: torch.Tensor, n: int, jitter: bool)
         u = torch.rand(weights.shape[0], n, device=weights.device)
     else:
         u = torch.linspace(0.5 / n, 1 - 0.5 / n, n, device=weights.device).expand(weights.shape[0], n)
-    u = u.contiguous()
+    return invert_cdf(cdf, edges, u.contiguous(), 1e-6, clamp=False)
+
+
+def invert_cdf(cdf: torch.Tensor, edges: torch.Tensor, u: torch.Tensor, eps: float, clamp: bool) -> torch.Tensor:
+    """Positions [R, K] where the piecewise-linear ``cdf`` [R, S + 1] over ``edges`` [R, S + 1] reaches
+    ``u`` [R, K] (bins flatter than ``eps`` count as one step; ``clamp`` keeps each inside its bin)."""
     index = torch.searchsorted(cdf, u, right=True)
     below = (index - 1).clamp(0, cdf.shape[1] - 1)
     above = index.clamp(0, cdf.shape[1] - 1)
     cdf_below, cdf_above = cdf.gather(1, below), cdf.gather(1, above)
     edge_below, edge_above = edges.gather(1, below), edges.gather(1, above)
-    span = torch.where(cdf_above - cdf_below < 1e-6, torch.ones_like(cdf_below), cdf_above - cdf_below)
-    return edge_below + (u - cdf_below) / span * (edge_above - edge_below)
+    span = torch.where(cdf_above - cdf_below < eps, torch.ones_like(cdf_below), cdf_above - cdf_below)
+    fraction = (u - cdf_below) / span
+    return edge_below + (fraction.clamp(0, 1) if clamp else fraction) * (edge_above - edge_below)
 
 
 def composite(t: torch.Tensor, sigma: torch.Tensor, far: torch.Tensor) -> torch.Tensor:
@@ -175,13 +181,7 @@ def resample_edges(edges: torch.Tensor, weights: torch.Tensor, n: int, jitter: b
     offset = torch.rand(weights.shape[0], k, device=weights.device) if jitter else torch.full(
         (weights.shape[0], k), 0.5, device=weights.device)
     u = ((torch.arange(k, device=weights.device) + offset) / k).clamp(0.0, 1.0).contiguous()
-    index = torch.searchsorted(cdf, u, right=True)
-    below = (index - 1).clamp(0, cdf.shape[1] - 1)
-    above = index.clamp(0, cdf.shape[1] - 1)
-    cdf_below, cdf_above = cdf.gather(1, below), cdf.gather(1, above)
-    edge_below, edge_above = edges.gather(1, below), edges.gather(1, above)
-    span = torch.where(cdf_above - cdf_below < 1e-9, torch.ones_like(cdf_below), cdf_above - cdf_below)
-    return (edge_below + ((u - cdf_below) / span).clamp(0, 1) * (edge_above - edge_below)).sort(-1).values
+    return invert_cdf(cdf, edges, u, 1e-9, clamp=True).sort(-1).values
 
 
 def render_proposal(proposal: torch.nn.Module, field: torch.nn.Module, rays: Rays, sampling: Sampling, *,
