@@ -19,6 +19,8 @@ def main(argv: list[str] | None = None) -> int:
         "field", help="held-out PSNR/SSIM/depth at a time budget: the field's samplers, vanilla NeRF")
     field_parser.add_argument("--scene", required=True, help="a folder with images/ (a sample scene or Strecha)")
     field_parser.add_argument("--budget", type=float, default=300.0, help="training seconds per method")
+    field_parser.add_argument("--steps", type=int, default=0,
+                              help="train each method this many steps instead of for --budget seconds")
     field_parser.add_argument("--max-side", type=int, default=512, help="photos are reduced to this long side")
     field_parser.add_argument("--eval-every", type=int, default=7, help="hold out one photo in this many")
     field_parser.add_argument("--eval-scale", type=float, default=0.25, help="held-out renders at this share of size")
@@ -52,6 +54,9 @@ def main(argv: list[str] | None = None) -> int:
     extract_parser.add_argument("--preset", default="draft", help="the engine preset to run")
     extract_parser.add_argument("--work", help="folder for the job (default: a new temporary folder); reused")
     extract_parser.add_argument("--pictures", help="write held-out photo | textured render PNGs here")
+    extract_parser.add_argument("--label-sources",
+                                help="comma-separated mesh.label_source values to measure the labels of first "
+                                     "(photos, field, both)")
     extract_parser.add_argument("--out",
                                 help="the JSON file to write (default bench/out/extract-<scene>-<preset>.json)")
     extract_parser.add_argument("engine_args", nargs="*",

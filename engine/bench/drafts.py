@@ -15,6 +15,11 @@ tools/samples.py), and compared:
 - blocks (a bracket set): how many of its true untapered blocks a fitted block matches
   (centre within 3 cm, every side within 1.5 cm), and their side errors.
 
+A size or area the photos cover only in part (the sample's column runs out of the bottom of
+every photo) is also compared with the part that at least two photos see unoccluded (the row
+"..., photographed"; ``photographed`` finds it from the true depth maps): no method can
+reconstruct more than that.
+
 The true radius is the one the scene gave Blender; its polygonal cylinder (``segments``
 sides) is on average 0.3 % (32 sides) inside that circle.
 Prints one table and writes JSON (``bench/out/drafts-<scene>.json``).
@@ -53,12 +58,89 @@ def in_truth_frame(draft: dict[str, Any], sim: Any) -> dict[str, Any]:
             "area": None if area is None else scale ** 2 * area}
 
 
+SPACING = 0.01  # m between the surface samples of a true primitive
+
+
+def surface_samples(entry: dict[str, Any]) -> tuple[np.ndarray, np.ndarray, float]:
+    """Points [N, 3] on a true primitive's surface every ``SPACING``, their coordinates [N, k] in
+    the primitive's frame (cylinder: along the axis; box: along its three axes; plane: u, v),
+    and the area one point stands for."""
+    from ..drafts.fit import across
+
+    centre = true_center(entry)
+    if entry["primitive"] == "cylinder":
+        axis = np.asarray(entry["axis"], float)
+        e1, e2 = across(axis)
+        ring = max(16, round(2 * np.pi * entry["radius"] / SPACING))
+        a, h = np.meshgrid(np.linspace(0, 2 * np.pi, ring, endpoint=False),
+                           np.arange(-entry["height"] / 2, entry["height"] / 2, SPACING) + SPACING / 2)
+        a, h = a.ravel(), h.ravel()
+        points = centre + h[:, None] * axis + entry["radius"] * (np.cos(a)[:, None] * e1 + np.sin(a)[:, None] * e2)
+        return points, h[:, None], 2 * np.pi * entry["radius"] * SPACING / ring
+    if entry["primitive"] == "box":
+        axes, half = np.asarray(entry["axes"], float), np.asarray(entry["size"], float) / 2
+        local = []
+        for k in range(3):
+            i, j = [m for m in range(3) if m != k]
+            gi, gj = np.meshgrid(np.arange(-half[i], half[i], SPACING) + SPACING / 2,
+                                 np.arange(-half[j], half[j], SPACING) + SPACING / 2)
+            for side in (-1, 1):
+                face = np.zeros((gi.size, 3))
+                face[:, i], face[:, j], face[:, k] = gi.ravel(), gj.ravel(), side * half[k]
+                local.append(face)
+        local = np.concatenate(local)
+        return centre + local @ axes, local, SPACING ** 2
+    normal = np.asarray(entry["normal"], float)
+    u = np.cross([0.0, 0.0, 1.0], normal) if abs(normal[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
+    u /= np.linalg.norm(u)
+    v = np.cross(normal, u)
+    gu, gv = np.meshgrid(np.arange(-entry["width"] / 2, entry["width"] / 2, SPACING) + SPACING / 2,
+                         np.arange(-entry["height"] / 2, entry["height"] / 2, SPACING) + SPACING / 2)
+    local = np.stack([gu.ravel(), gv.ravel()], 1)
+    return centre + local @ np.stack([u, v]), local, SPACING ** 2
+
+
+def photographed(entry: dict[str, Any], truth: Any, min_views: int = 2) -> dict[str, Any]:
+    """What of a true primitive the photos can measure: its surface points that at least
+    ``min_views`` photos see unoccluded (the point's depth within 0.5 % of the true depth map
+    there), and their extent: the height of a cylinder, the three sizes of a box (longest
+    first, as the fits report them), the area of a plane. A part no two photos see cannot be
+    reconstructed by any method, so a fit is compared with this as well as with the whole."""
+    points, local, area = surface_samples(entry)
+    views = np.zeros(len(points), int)
+    for name, camera in truth.cameras.items():
+        depth = truth.depth(name)
+        uv, z = camera.project(points)
+        u, v = np.floor(uv[:, 0]).astype(int), np.floor(uv[:, 1]).astype(int)
+        inside = (z > 0) & (u >= 0) & (v >= 0) & (u < depth.shape[1]) & (v < depth.shape[0])
+        seen = np.zeros(len(points), bool)
+        d = depth[v[inside], u[inside]]
+        seen[inside] = (d > 0) & (np.abs(z[inside] - d) <= np.maximum(0.005 * d, 0.003))
+        views += seen
+    seen = views >= min_views
+    result: dict[str, Any] = {"share": float(seen.mean())}
+    if not seen.any():
+        return result
+    if entry["primitive"] == "cylinder":
+        result["height"] = float(np.ptp(local[seen, 0])) + SPACING
+    elif entry["primitive"] == "box":
+        order = np.argsort(entry["size"])[::-1]
+        result["size"] = [min(float(entry["size"][k]), float(np.ptp(local[seen, k])) + SPACING) for k in order]
+    else:
+        result["area"] = float(seen.sum() * area)
+    return result
+
+
 def true_center(entry: dict[str, Any]) -> np.ndarray:
     return np.asarray(entry.get("center", entry.get("origin")), float)
 
 
-def compare(label: str, kind: str, fitted: dict[str, Any], truth: dict[str, Any], draft: dict[str, Any]) -> list:
-    """(quantity, fitted, true, error, unit of the error) rows of one matched draft."""
+def compare(label: str, kind: str, fitted: dict[str, Any], truth: dict[str, Any], draft: dict[str, Any],
+            seen: dict[str, Any] | None = None) -> list:
+    """(quantity, fitted, true, error, unit of the error) rows of one matched draft; with ``seen``
+    (``photographed``), a size or area the photos cover only in part is compared with that part
+    too (the row "..., photographed")."""
+    seen = seen or {}
     rows = []
     if kind == "cylinder":
         lean = float(np.degrees(np.arccos(min(1.0, abs(fitted["axis"][2])))))
@@ -66,21 +148,31 @@ def compare(label: str, kind: str, fitted: dict[str, Any], truth: dict[str, Any]
         offset = fitted["center"] - np.asarray(truth["center"])
         offset -= (offset @ np.asarray(truth["axis"])) * np.asarray(truth["axis"])
         rows += [("radius m", fitted["radius"], truth["radius"], fitted["radius"] / truth["radius"] - 1, "rel"),
-                 ("height m", fitted["height"], truth["height"], fitted["height"] / truth["height"] - 1, "rel"),
-                 ("lean deg", lean, true_lean, lean - true_lean, "deg"),
+                 ("height m", fitted["height"], truth["height"], fitted["height"] / truth["height"] - 1, "rel")]
+        if seen.get("height") and seen["height"] < 0.99 * truth["height"]:
+            rows.append(("height m, photographed", fitted["height"], seen["height"],
+                         fitted["height"] / seen["height"] - 1, "rel"))
+        rows += [("lean deg", lean, true_lean, lean - true_lean, "deg"),
                  ("lean (engine's up) deg", draft["lean_deg"], true_lean, draft["lean_deg"] - true_lean, "deg"),
                  ("axis offset m", float(np.linalg.norm(offset)), 0.0, float(np.linalg.norm(offset)), "m")]
     elif kind == "box":
         true_size = sorted(truth["size"], reverse=True)
-        seen = draft.get("faces_seen", (2, 2, 2))
-        for name, got, want, faces in zip(("length", "width", "height"), fitted["size"], true_size, seen):
+        faces_seen = draft.get("faces_seen", (2, 2, 2))
+        for k, (name, got, want, faces) in enumerate(zip(("length", "width", "height"), fitted["size"], true_size,
+                                                         faces_seen)):
             note = "" if faces == 2 else f" ({faces} of 2 faces seen)"
             rows.append((f"{name} m{note}", float(got), float(want), float(got) / float(want) - 1, "rel"))
+            part = seen.get("size", true_size)[k]
+            if part < 0.99 * want:
+                rows.append((f"{name} m, photographed", float(got), part, float(got) / part - 1, "rel"))
     else:
         angle = float(np.degrees(np.arccos(min(1.0, abs(float(fitted["normal"] @ np.asarray(truth["normal"])))))))
         rows.append(("normal deg", angle, 0.0, angle, "deg"))
         if fitted["area"] is not None and "area" in truth:
             rows.append(("outline area m2", fitted["area"], truth["area"], fitted["area"] / truth["area"] - 1, "rel"))
+            if seen.get("area") and seen["area"] < 0.99 * truth["area"]:
+                rows.append(("outline area m2, photographed", fitted["area"], seen["area"],
+                             fitted["area"] / seen["area"] - 1, "rel"))
     return rows
 
 
@@ -146,7 +238,8 @@ def main(args: Any) -> int:
                       "rms_mm": 1000 * sim.scale * draft["deviation"]["rms"],
                       "within_share": draft["deviation"]["within_share"],
                       "rows": [dict(zip(("quantity", "fitted", "true", "error", "unit"), r))
-                               for r in compare(entry["label"], kind, fitted, nearest, draft)]})
+                               for r in compare(entry["label"], kind, fitted, nearest, draft,
+                                                photographed(nearest, truth))]})
     print_table(scene.name, alignment_m, table)
     typed = typed_distance_check(job, manifest, sim, set_entry["id"], args.preset) if args.typed_distance else None
     out = Path(args.out) if args.out else REPO / "bench" / "out" / f"drafts-{scene.name}.json"

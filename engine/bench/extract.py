@@ -12,7 +12,9 @@ lengths are metres. Then:
   side, for the other two ``mesh.method`` surfaces of the same job (multi-view stereo,
   field-depth fusion, density iso-surface; ``engine.extract.build``, same clean-up and
   face budget);
-- labels: per-face element accuracy and mIoU against the nearest true face, by area;
+- labels: per-face element accuracy and mIoU against the nearest true face, by area; with
+  ``--label-sources photos,field,both`` first for each of those ``mesh.label_source`` values
+  (the same job, the mesh stage and the ones after it rerun);
 - damage: each true damage region (connected true faces of one damage class) against
   the nearest result region of its class: centroid distance (cm) and area error (%);
 - texture: the textured objects rendered from the held-out cameras (the photos the
@@ -76,6 +78,40 @@ def damage_regions(vertices: np.ndarray, faces: np.ndarray, damage: np.ndarray) 
     return regions
 
 
+def element_faces(package: Path, manifest: dict[str, Any], sim: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The package's element objects as one mesh in the truth's frame: (vertices, faces, each
+    face's element label id)."""
+    from ..extract.gltf import read_glb
+
+    parts = []
+    for entry in manifest["objects"]:
+        if entry["kind"] == "element":
+            glb = read_glb(package / entry["glb"])
+            parts.append((sim.apply(glb["vertices"]), glb["faces"], entry["label_id"]))
+    offsets = np.cumsum([0] + [len(v) for v, _, _ in parts])
+    return (np.concatenate([v for v, _, _ in parts]), np.concatenate([f + offsets[i] for i, (_, f, _) in
+                                                                      enumerate(parts)]),
+            np.concatenate([np.full(len(f), label) for _, f, label in parts]))
+
+
+def label_scores(vertices: np.ndarray, faces: np.ndarray, face_label: np.ndarray, to_truth: Any,
+                 true_element: np.ndarray) -> dict[str, Any]:
+    """Per-face element accuracy and mIoU by area, each face against the nearest true face."""
+    from .. import taxonomy
+    from ..extract import surface as extraction
+
+    areas = extraction.face_areas(vertices, faces)
+    _, nearest = to_truth(vertices[faces].mean(1))
+    true_label = true_element[nearest]
+    n = len(taxonomy.ELEMENTS)
+    confusion = np.zeros((n, n))
+    np.add.at(confusion, (true_label, face_label), areas)
+    present = confusion.sum(1) > 0
+    iou = np.diag(confusion) / np.maximum(confusion.sum(0) + confusion.sum(1) - np.diag(confusion), 1e-12)
+    return {"accuracy": float(np.trace(confusion) / confusion.sum()), "miou": float(iou[present].mean()),
+            "iou": {taxonomy.ELEMENTS[i].key: round(float(iou[i]), 4) for i in np.flatnonzero(present)}}
+
+
 def main(args: Any) -> int:
     import cv2
     import torch
@@ -93,6 +129,17 @@ def main(args: Any) -> int:
     truth = read_sample_truth(scene)
     work = Path(args.work) if args.work else Path(tempfile.mkdtemp(prefix="yingzao-bench-extract-"))
     job = work / f"{scene.name}-{args.preset}"
+    to_truth = MeshDistance(truth.vertices, truth.faces)
+    by_source = {}
+    for source in [s for s in (args.label_sources or "").split(",") if s]:
+        # the same job with the labels from one source (mesh and the stages after it rerun)
+        run_engine(scene, job, args.preset, [*(args.engine_args or []), "--mesh.label-source", source])
+        manifest = read_manifest(job / "export")
+        sim, _ = align_to_truth(manifest, manifest["sets"][0]["id"], truth.cameras)
+        v, f, lab = element_faces(job / "export", manifest, sim)
+        by_source[source] = label_scores(v, f, lab, to_truth, truth.element)
+        print(f"labels from {source}: accuracy {100 * by_source[source]['accuracy']:.1f} %, mIoU "
+              f"{100 * by_source[source]['miou']:.1f} %", flush=True)
     started = time.monotonic()
     run_engine(scene, job, args.preset, args.engine_args or [])
     pipeline_s = time.monotonic() - started
@@ -131,7 +178,6 @@ def main(args: Any) -> int:
     in_box = (np.abs(truth_points @ unit_from_gt[:3, :3].T + unit_from_gt[:3, 3]) <= 1.0).all(1)
     truth_points = truth_points[in_box]
     truth_points = truth_points[rng.choice(len(truth_points), min(len(truth_points), 100_000), replace=False)]
-    to_truth = MeshDistance(truth.vertices, truth.faces)
 
     def scores_of(v: np.ndarray, f: np.ndarray) -> dict[str, float]:
         points, _ = sample_surface(v, f, 100_000, rng)
@@ -163,16 +209,8 @@ def main(args: Any) -> int:
                          "faces": int(len(built.surface.faces)), **scores_of(v, built.surface.faces)})
 
     # -- labels per face, by area, against the nearest true face
-    areas = extraction.face_areas(vertices, faces)
-    _, nearest = to_truth(vertices[faces].mean(1))
-    true_label = truth.element[nearest]
-    n = len(taxonomy.ELEMENTS)
-    confusion = np.zeros((n, n))
-    np.add.at(confusion, (true_label, face_label), areas)
-    present = confusion.sum(1) > 0
-    iou = np.diag(confusion) / np.maximum(confusion.sum(0) + confusion.sum(1) - np.diag(confusion), 1e-12)
-    labels = {"accuracy": float(np.trace(confusion) / confusion.sum()), "miou": float(iou[present].mean()),
-              "iou": {taxonomy.ELEMENTS[i].key: round(float(iou[i]), 4) for i in np.flatnonzero(present)}}
+    labels = label_scores(vertices, faces, face_label, to_truth, truth.element)
+    labels["sources"] = by_source
 
     # -- damage regions
     true_regions = damage_regions(truth.vertices, truth.faces, truth.damage)
@@ -256,3 +294,7 @@ def print_table(r: dict[str, Any]) -> None:
     print(f"{100 * lab['accuracy']:>9.1f}% {100 * lab['miou']:>5.1f}% | {d['found_regions']:>8}/{d['true_regions']:<8} "
           f"{loc:>7} {area:>10} | {psnr:>8} {ssim:>6} | {r['seconds']['mesh']:>6.1f} {r['seconds']['texture']:>9.1f} "
           f"{r['seconds']['export']:>8.1f}")
+    for source, scores in (lab.get("sources") or {}).items():
+        print(f"labels from {source:<7} accuracy {100 * scores['accuracy']:5.1f} %, "
+              f"mIoU {100 * scores['miou']:5.1f} %: "
+              + ", ".join(f"{key} {100 * value:.0f}" for key, value in scores["iou"].items()))

@@ -18,13 +18,14 @@ table: ``--vary s3im_weight=0,0.1,0.3,1``), ``--seeds 0,1,2`` each with those se
 is then the mean +- standard deviation over the seeds.
 
 Each trains for the same wall-clock budget (training time only: evaluation pauses
-the clock). Every budget/8 s the PSNR of a fixed set of held-out pixels is recorded;
-at the end all held-out photos are rendered at ``--eval-scale`` for PSNR and SSIM and,
-on sample scenes (``gt/depth``), for the rendered depth's error against the true depth
-in millimetres (median over the pixels the render covers, the cameras aligned to the
-true ones by a similarity). Sample scenes (with ``gt/labels``) feed their ground-truth
-masks to the semantic head. ``--pictures DIR`` writes photo | render | depth | labels per
-held-out photo and method. Prints a table and writes JSON.
+the clock), or with ``--steps N`` for the same number of steps (a preset's budget; the
+result then does not depend on what else the machine runs). Eight times a run the PSNR
+of a fixed set of held-out pixels is recorded; at the end all held-out photos are rendered
+at ``--eval-scale`` for PSNR and SSIM and, on sample scenes (``gt/depth``), for the
+rendered depth's error against the true depth in millimetres (median over the pixels
+the render covers, the cameras aligned to the true ones by a similarity). Sample
+scenes (with ``gt/labels``) feed their ground-truth masks to the semantic head.
+``--pictures DIR`` writes photo | render | depth | labels per held-out photo and method. Prints a table and writes JSON.
 """
 
 import json
@@ -85,7 +86,10 @@ def probe(data: Any, count: int, seed: int = 0) -> tuple[Any, np.ndarray]:
 
 
 def train_method(name: str, data: Any, overrides: dict[str, Any], budget: float, probe_set: tuple,
-                 eval_scale: float, device: str, truth: Any = None, pictures: Path | None = None) -> dict[str, Any]:
+                 eval_scale: float, device: str, truth: Any = None, pictures: Path | None = None,
+                 steps: int = 0) -> dict[str, Any]:
+    """Train one method for ``budget`` seconds of training, or for ``steps`` steps when given
+    (the schedule's progress then counts steps, as the stage's does)."""
     import torch
 
     from ..config import FieldConfig
@@ -100,12 +104,16 @@ def train_method(name: str, data: Any, overrides: dict[str, Any], budget: float,
     next_probe = 0.0
     peak_memory = 0
     last: dict[str, float] = {}
-    while trainer.elapsed < budget:
-        if trainer.elapsed >= next_probe:
+
+    def clock(of: Any) -> float:
+        return of.step / steps if steps else of.elapsed / budget
+
+    while clock(trainer) < 1.0:
+        if clock(trainer) >= next_probe:
             rendered = trainer.render(rays)["rgb"].numpy()
             curve.append([round(trainer.elapsed, 2), trainer.step, psnr(float(((rendered - colours) ** 2).mean()))])
-            next_probe += budget / 8
-        last = trainer.train_step(progress=trainer.elapsed / budget)
+            next_probe += 1 / 8
+        last = trainer.train_step(progress=clock(trainer))
         peak_memory = max(peak_memory, _rss())
     rendered = trainer.render(rays)["rgb"].numpy()
     curve.append([round(trainer.elapsed, 2), trainer.step, psnr(float(((rendered - colours) ** 2).mean()))])
@@ -236,14 +244,16 @@ def main(args: Any) -> int:
     truth = read_sample_truth(scene) if (scene / "gt" / "depth").is_dir() else None
     print(f"{scene.name}: {len(data.views)} photos {data.views[0].size[0]}x{data.views[0].size[1]}, "
           f"{len(data.train_views)} train / {len(data.eval_views)} held out, {data.depth_views} depth maps, "
-          f"prepared in {time.monotonic() - started:.0f} s, budget {args.budget:.0f} s each on {device}", flush=True)
+          f"prepared in {time.monotonic() - started:.0f} s, "
+          + (f"{args.steps} steps" if args.steps else f"budget {args.budget:.0f} s") + f" each on {device}", flush=True)
     probe_set = probe(data, args.probe_pixels)
     runs: dict[str, list[dict[str, Any]]] = {}
     for row, _method, overrides in method_runs(args):
         label = row if len(str(args.seeds).split(",")) == 1 else f"{row} seed={overrides['seed']}"
         pictures = Path(args.pictures) / scene.name if args.pictures and overrides["seed"] == 0 else None
         runs.setdefault(row, []).append(train_method(label.replace(" ", "_"), data, overrides, args.budget,
-                                                     probe_set, args.eval_scale, device, truth, pictures))
+                                                     probe_set, args.eval_scale, device, truth, pictures,
+                                                     steps=args.steps))
     results = {row: summarise(result) for row, result in runs.items()}
     vanilla = results.get("vanilla")
     if vanilla:
@@ -255,7 +265,8 @@ def main(args: Any) -> int:
             # reached == 0: the field is at vanilla's final PSNR before its first step
             result["speedup_to_vanilla_final"] = (base / reached if reached else float("inf")) \
                 if reached is not None and base else None
-    report = {"scene": str(scene), "device": device, "budget_s": args.budget, "eval_scale": args.eval_scale,
+    report = {"scene": str(scene), "device": device, "budget_s": None if args.steps else args.budget,
+              "steps": args.steps or None, "eval_scale": args.eval_scale,
               "photos": len(data.views), "held_out": [data.views[i].name for i in data.eval_views],
               "depth_maps": data.depth_views, "size": list(data.views[0].size), "methods": results,
               "region": {"centre": list(data.region.centre), "half": list(data.region.half)} if data.region else None}
@@ -286,8 +297,9 @@ def print_table(report: dict[str, Any]) -> None:
     vanilla = methods.get("vanilla")
     base = methods.get("occupancy")
     print(f"\nfield benchmark: {Path(report['scene']).name}, {report['photos']} photos {report['size'][0]}x"
-          f"{report['size'][1]}, {report['depth_maps']} depth maps, budget {report['budget_s']:.0f} s each, "
-          f"{report['device']}, held-out renders at {report['eval_scale']}x")
+          f"{report['size'][1]}, {report['depth_maps']} depth maps, "
+          + (f"{report['steps']} steps each, " if report.get("steps") else f"budget {report['budget_s']:.0f} s each, ")
+          + f"{report['device']}, held-out renders at {report['eval_scale']}x")
     header = (f"{'method':<26} {'seeds':>5} {'steps':>6} {'s/step':>6} {'PSNR dB':>13} {'vs occ.':>7} "
               f"{'SSIM':>6} {'depth mm':>13} {'cover':>6} {'samples':>7} {'proposal':>8} {'peak RSS':>9}")
     if vanilla:

@@ -39,12 +39,16 @@ def face_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-20)
 
 
-def coverage(cameras: list[PinholeCamera], resolution: int, margin_cells: float = 1.0) -> np.ndarray:
-    """How many cameras see each cell centre of a ``resolution``^3 grid over [-1, 1]^3
-    (inside the image and the camera's near/far range): uint8 [R, R, R], indexed x, y, z."""
-    axis = (np.arange(resolution) + 0.5) * (2.0 / resolution) - 1.0
-    centres = np.stack(np.meshgrid(axis, axis, axis, indexing="ij"), -1).reshape(-1, 3)
-    margin = margin_cells * 2.0 / resolution
+def coverage(cameras: list[PinholeCamera], resolution: int, margin_cells: float = 1.0,
+             extent: float = 1.0, cells: np.ndarray | None = None) -> np.ndarray:
+    """How many cameras see each cell centre of a ``resolution``^3 grid over
+    [-extent, extent]^3 (inside the image and the camera's near/far range): uint8 [R, R, R],
+    indexed x, y, z. With ``cells`` (a bool mask of the grid), only those are counted (0
+    elsewhere)."""
+    step = 2.0 * extent / resolution
+    index = np.argwhere(cells) if cells is not None else np.indices((resolution,) * 3).reshape(3, -1).T
+    centres = (index + 0.5) * step - extent
+    margin = margin_cells * step
     count = np.zeros(len(centres), np.uint8)
     for camera in cameras:
         uv, z = camera.project(centres, min_depth=1e-6)
@@ -53,7 +57,19 @@ def coverage(cameras: list[PinholeCamera], resolution: int, margin_cells: float 
         seen = ((u > -pad) & (u < camera.width + pad) & (v > -pad) & (v < camera.height + pad)
                 & (z > camera.near - margin) & (z < camera.far + margin))
         count += seen.astype(np.uint8)
-    return count.reshape((resolution,) * 3)
+    grid = np.zeros((resolution,) * 3, np.uint8)
+    grid[index[:, 0], index[:, 1], index[:, 2]] = count
+    return grid
+
+
+def dilated(mask: np.ndarray) -> np.ndarray:
+    """``mask`` grown by one cell in all 26 directions (within the grid)."""
+    grown = np.zeros_like(mask)
+    idx = np.argwhere(mask)
+    for offset in np.stack(np.meshgrid(*([[-1, 0, 1]] * 3), indexing="ij"), -1).reshape(-1, 3):
+        j = np.clip(idx + offset, 0, np.array(mask.shape) - 1)
+        grown[j[:, 0], j[:, 1], j[:, 2]] = True
+    return grown
 
 
 @dataclass
@@ -61,17 +77,18 @@ class Region:
     """The part of the box worth meshing: a coarse mask (cells seen by enough cameras
     where the field has mass, grown by a cell) and the fine lattice over its bounds."""
 
-    mask: np.ndarray  # bool [C, C, C] over [-1, 1]^3
+    mask: np.ndarray  # bool [C, C, C] over [-extent, extent]^3
     origin: np.ndarray  # [3] first lattice point
     spacing: float
     counts: tuple[int, int, int]
+    extent: float = 1.0  # half-side of the cube the mask covers (1: the unit box)
 
     def axes(self) -> list[np.ndarray]:
         return [self.origin[i] + np.arange(self.counts[i]) * self.spacing for i in range(3)]
 
     def contains(self, points: np.ndarray) -> np.ndarray:
         c = self.mask.shape[0]
-        cell = np.clip(((points + 1.0) * (c / 2.0)).astype(int), 0, c - 1)
+        cell = np.clip(((points + self.extent) * (c / (2.0 * self.extent))).astype(int), 0, c - 1)
         return self.mask[cell[:, 0], cell[:, 1], cell[:, 2]]
 
     def slab_points(self, i: int) -> np.ndarray:
@@ -92,22 +109,19 @@ def mesh_region(saved: SavedField, cameras: list[PinholeCamera], resolution: int
     return grown_region(region, covered, resolution)
 
 
-def grown_region(region: np.ndarray, covered: np.ndarray, resolution: int) -> Region:
-    """The coarse mask ``region`` grown by one cell (a surface right at a cell's edge keeps
-    both sides), kept inside ``covered``, with the fine lattice over its bounds."""
+def grown_region(region: np.ndarray, covered: np.ndarray, resolution: int, extent: float = 1.0) -> Region:
+    """The coarse mask ``region`` (over [-extent, extent]^3) grown by one cell (a surface
+    right at a cell's edge keeps both sides), kept inside ``covered``, with the fine lattice
+    (``resolution`` points across the unit box) over its bounds."""
     coarse_res = region.shape[0]
-    grown = np.zeros_like(region)
-    idx = np.argwhere(region)
-    for offset in np.stack(np.meshgrid(*([[-1, 0, 1]] * 3), indexing="ij"), -1).reshape(-1, 3):
-        j = np.clip(idx + offset, 0, coarse_res - 1)
-        grown[j[:, 0], j[:, 1], j[:, 2]] = True
-    region = grown & covered
+    region = dilated(region) & covered
     cells = np.argwhere(region)
-    lo = -1.0 + cells.min(0) * (2.0 / coarse_res)
-    hi = -1.0 + (cells.max(0) + 1) * (2.0 / coarse_res)
+    cell = 2.0 * extent / coarse_res
+    lo = -extent + cells.min(0) * cell
+    hi = -extent + (cells.max(0) + 1) * cell
     spacing = 2.0 / resolution
     counts = np.maximum(2, np.round((hi - lo) / spacing).astype(int) + 1)
-    return Region(region, lo, spacing, (int(counts[0]), int(counts[1]), int(counts[2])))
+    return Region(region, lo, spacing, (int(counts[0]), int(counts[1]), int(counts[2])), extent)
 
 
 def density_grid(saved: SavedField, region: Region, progress=None) -> np.ndarray:
@@ -163,6 +177,14 @@ def render_depths(saved: SavedField, views: list, scale: float, min_opacity: flo
     return out
 
 
+# How far out of the field's region of interest (times its half-size) hole filling reaches. On
+# the demo's bracket 76 % of the opaque hole pixels' field depths lie in the region, 82 % within
+# 1.25 of it (the column's foot, the beam's ends: the region is the 5-95th percentile box of
+# the measured points), 83 % within 2, and the rest 20 to 60 times out: the background the
+# shell paints.
+FILL_REACH = 1.5
+
+
 def field_filled_depths(saved: SavedField, views: list, maps: dict, scale: float, min_opacity: float = 0.95,
                         max_disagreement: float = 0.02) -> tuple[list[DepthView], list[DepthView], list[dict]]:
     """The depth stage's maps with their holes filled by the field's depth (design: the mesh
@@ -173,8 +195,12 @@ def field_filled_depths(saved: SavedField, views: list, maps: dict, scale: float
     read at each map pixel. A hole pixel takes it where the field's opacity reaches
     ``min_opacity``; a view whose field depth disagrees with its own measured pixels by more
     than ``max_disagreement`` (median relative difference) is not filled at all: there the
-    field has not learned the surface. Returns (the filled maps, maps of the filled pixels
-    alone (for marking faces ``source = field``), a record per view)."""
+    field has not learned the surface. Only depths within ``FILL_REACH`` times the field's
+    region of interest are taken (the box the depth maps measured, about its centre): far
+    beyond it the contracted shell paints the background. Returns (the filled maps, maps of
+    the filled pixels alone (for marking faces ``source = field``), a record per view)."""
+    region = saved.field.spec.region
+    centre, half = np.asarray(region.centre), FILL_REACH * np.asarray(region.half)
     filled, only, records = [], [], []
     for view in views:
         measured = maps.get(view.name)
@@ -190,6 +216,8 @@ def field_filled_depths(saved: SavedField, views: list, maps: dict, scale: float
         disagreement = (float(np.median(np.abs(z_map[known] - measured.depth[known]) / measured.depth[known]))
                         if known.any() else float("inf"))
         hole = ~known & (opacity_map >= min_opacity) & np.isfinite(z_map) & (z_map > 0)
+        points = measured.camera.unproject(measured.camera.pixel_grid(), np.where(hole, z_map, 0.0).reshape(-1))
+        hole &= np.all(np.abs(points - centre) <= half, axis=1).reshape(hole.shape)
         if disagreement > max_disagreement:
             hole[:] = False
         depth = np.where(hole, z_map, measured.depth).astype(np.float32)
@@ -430,22 +458,41 @@ def default_level(finest_resolution: int) -> float:
     return -math.log(0.5) / cell
 
 
+MAX_EXTENT = 2.0  # the mesh region reaches at most this far out of the unit box (half-side)
+
+
+def points_extent(points: np.ndarray, share: float = 99.9) -> float:
+    """The half-side of the cube about the unit box's centre that holds ``share`` % of the
+    measured points with a tenth to spare, 1 (the unit box) to ``MAX_EXTENT``. The unit box
+    is fitted to the SfM points' 2-98th percentiles, so an element at the edge of the photos
+    (a beam's ends) can be measured outside it."""
+    if not len(points):
+        return 1.0
+    reach = float(np.percentile(np.abs(points).max(1), share)) * 1.1
+    return float(np.clip(np.ceil(reach * 8) / 8, 1.0, MAX_EXTENT))
+
+
 def points_region(points: np.ndarray, cameras: list[PinholeCamera], resolution: int, min_views: int,
                   coarse_res: int = 64, min_points: int = 4) -> Region:
     """The region to mesh from measured surface points [N, 3] (the depth stage's maps,
-    unit box): coarse cells holding at least ``min_points`` of them and seen by
-    ``min_views`` cameras, grown by a cell. Empty space around the cameras holds no
-    measured points, so no camera sits inside what is meshed."""
-    inside = np.all(np.abs(points) < 1.0, axis=1)
-    cells = np.clip(((points[inside] + 1.0) * (coarse_res / 2.0)).astype(np.int64), 0, coarse_res - 1)
-    counts = np.zeros((coarse_res,) * 3, np.int64)
+    unit frame): coarse cells (``coarse_res`` across the unit box, over the cube of
+    ``points_extent``) holding at least ``min_points`` of them and seen by ``min_views``
+    cameras, grown by a cell. Empty space around the cameras holds no measured points, so
+    no camera sits inside what is meshed."""
+    extent = points_extent(points)
+    cells_across = int(round(coarse_res * extent))
+    inside = np.all(np.abs(points) < extent, axis=1)
+    cells = np.clip(((points[inside] + extent) * (cells_across / (2.0 * extent))).astype(np.int64), 0,
+                    cells_across - 1)
+    counts = np.zeros((cells_across,) * 3, np.int64)
     np.add.at(counts, (cells[:, 0], cells[:, 1], cells[:, 2]), 1)
     occupied = counts >= min_points
-    covered = coverage(cameras, coarse_res) >= min_views
+    # only where a grown region can reach: the occupied cells and their neighbours
+    covered = coverage(cameras, cells_across, extent=extent, cells=dilated(occupied)) >= min_views
     region = occupied & covered
     if not region.any():
         raise ValueError("no measured surface point lies where enough photos see it")
-    return grown_region(region, covered, resolution)
+    return grown_region(region, covered, resolution, extent)
 
 
 def measured_points(depths: list[DepthView], per_view: int = 200_000, seed: int = 0) -> np.ndarray:

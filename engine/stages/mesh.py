@@ -2,8 +2,9 @@
 
 Per photo set, ``engine.extract.build.build_surface`` makes the surface from
 ``mesh.method``: ``mvs`` (default) fuses the depth stage's multi-view stereo maps into a
-truncated signed distance field, ``fusion`` the field's rendered depths, ``density``
-contours the field's density; faces too few maps end on, or that more maps see through,
+truncated signed distance field over where the maps measured surface (out of the unit
+box where they reach beyond it, up to twice its size), ``fusion`` the field's rendered
+depths, ``density`` contours the field's density; faces too few maps end on, or that more maps see through,
 go; floaters, small holes, quadric decimation to ``max_faces``. Every face takes its
 element and damage probabilities from the IPSA maps of the photos that see it, times the
 semantic field's (``label_source``), smoothed over neighbouring faces; then one object
@@ -37,7 +38,7 @@ if TYPE_CHECKING:
     from ..job import Job
 
 NAME = "mesh"
-VERSION = 3
+VERSION = 4
 DEPENDS: tuple[str, ...] = ("sfm", "ipsa", "depth", "field")
 
 

@@ -225,6 +225,18 @@ def test_fusion_of_exact_depth_maps_reproduces_the_plane():
     # no camera inside the region that was meshed
     for c in cameras:
         assert not region.contains(c.center[None])[0]
+    # the photos see the plane out to |x| ~ 1.7: the region reaches out of the unit box to hold it
+    reach = np.percentile(np.abs(points).max(1), 99.9) * 1.1
+    assert region.extent == min(extraction.MAX_EXTENT, np.ceil(reach * 8) / 8) > 1.0
+    assert np.abs(result.vertices).max() > 1.3
+    assert np.abs(result.vertices).max() <= region.extent + region.spacing
+
+
+def test_the_mesh_region_stays_in_the_unit_box_when_the_points_do_and_is_capped_beyond():
+    points = np.random.default_rng(0).uniform(-0.6, 0.6, (5000, 3))
+    assert extraction.points_extent(points) == 1.0
+    assert extraction.points_extent(points * 10) == extraction.MAX_EXTENT
+    assert extraction.points_extent(points * 2.0) == 1.375  # 0.6 x 2 x 1.1, to the next eighth
 
 
 # ---------------------------------------------------------------------- labels by visibility

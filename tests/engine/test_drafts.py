@@ -145,3 +145,42 @@ def test_a_bracket_set_splits_into_its_blocks():
     assert all(abs(abs(b.axes[0] @ [np.cos(turn), np.sin(turn), 0]) - 1) < 1e-3 or
                abs(b.axes[0] @ [0, 0, 1]) > 0.999 or abs(abs(b.axes[0] @ [-np.sin(turn), np.cos(turn), 0]) - 1) < 1e-3
                for b in fit.boxes)  # every block in the bracket's own frame
+
+
+def test_the_benchmark_compares_a_column_with_the_part_the_photos_see():
+    """Four level cameras at 1.5 m, 2 m from a 2 m column: their lowest rays fall 0.5 per unit
+    of depth, and the lowest point two cameras see lies between them (45 degrees round, at depth
+    2 - 0.2 cos 45), so the photographed height is 2 - (1.5 - 0.5 x 1.859) = 1.429 m; a part
+    one camera alone sees does not count."""
+    from engine.bench.drafts import photographed
+    from engine.camera import PinholeCamera
+    from tests.synthetic import look_at
+
+    radius, height, size, focal = 0.2, 2.0, 100, 100.0
+    k = np.array([[focal, 0, size / 2], [0, focal, size / 2], [0, 0, 1.0]])
+    cameras = {f"{i}": PinholeCamera(k, look_at(np.array([2 * np.cos(a), 2 * np.sin(a), 1.5]),
+                                                 np.array([0.0, 0.0, 1.5])), size, size)
+               for i, a in enumerate(np.arange(4) * np.pi / 2)}
+
+    class Truth:  # the depth maps of the column alone, as a sample's gt/depth holds them
+        def __init__(self, cameras):
+            self.cameras = cameras
+
+        def depth(self, name):
+            camera = self.cameras[name]
+            origins, directions = camera.rays(camera.pixel_grid())
+            a = (directions[:, :2] ** 2).sum(1)
+            b = (origins[:, :2] * directions[:, :2]).sum(1)
+            c = (origins[:, :2] ** 2).sum(1) - radius ** 2
+            t = (-b - np.sqrt(np.maximum(b * b - a * c, 0))) / a
+            z = origins[:, 2] + t * directions[:, 2]
+            hit = (b * b - a * c > 0) & (z >= 0) & (z <= height)
+            depth = np.where(hit, camera.to_camera(origins + t[:, None] * directions)[:, 2], 0.0)
+            return depth.reshape(size, size)
+
+    column = {"primitive": "cylinder", "radius": radius, "height": height, "center": [0, 0, height / 2],
+              "axis": [0, 0, 1]}
+    seen = photographed(column, Truth(cameras))
+    assert seen["height"] == pytest.approx(2 - (1.5 - 0.5 * (2 - 0.2 * np.cos(np.pi / 4))), abs=0.015)
+    assert 0.2 < seen["share"] < 0.715  # at most the 1.43 m of 2 m the cameras see, less the grazing sides
+    assert "height" not in photographed(column, Truth(cameras), min_views=3)

@@ -126,6 +126,19 @@ def test_holes_in_the_maps_take_the_fields_depth_and_their_faces_are_marked_as_t
     centroids = surface.vertices[surface.faces].mean(1)
     assert from_field.mean() > 0.05 and measured.mean() > 0.3
     assert (centroids[from_field][:, 2] > 0).mean() > 0.9  # the filled faces are the upper part (the hole)
+    # a field whose region of interest reaches (FILL_REACH times its half-size) to z = 0 fills
+    # none of the upper hole
+    import dataclasses
+
+    reach = extraction.FILL_REACH
+    saved.field.spec = dataclasses.replace(saved.field.spec, region_centre=(0.0, 0.0, -0.5 * reach),
+                                           region_half=(1.0, 1.0, 0.5))
+    _, only, _ = extraction.field_filled_depths(saved, views, maps, 1.0)
+    for view in only:
+        pixels = np.isfinite(view.depth.reshape(-1))
+        points = view.camera.unproject(view.camera.pixel_grid()[pixels], view.depth.reshape(-1)[pixels])
+        assert (points[:, 2] <= 1e-6).all()
+    assert sum(np.isfinite(v.depth).sum() for v in only) < 0.05 * np.isfinite(filled[0].depth[:20]).sum()
 
 
 def test_floaters_go_and_small_holes_close():
