@@ -83,7 +83,10 @@ class Trainer:
         if optimizer is None:
             raise ValueError(f"unknown optimizer {settings.optimizer!r}: use adam or adamw")
         eps = 1e-15 if settings.kind == "grid" else 1e-8  # tiny eps: rarely touched grid cells still move
-        self.optimizer = optimizer(groups, lr=settings.lr, betas=(0.9, 0.99), eps=eps)
+        # fused: one pass over each parameter instead of a dozen element-wise kernels; the dense
+        # grids' Adam update was 19 % of a CPU step (bench: python -m engine.bench field)
+        self.optimizer = optimizer(groups, lr=settings.lr, betas=(0.9, 0.99), eps=eps,
+                                   fused=self.device.type in ("cpu", "cuda"))
         self.occupancy: Optional[OccupancyGrid] = None
         if settings.occupancy_resolution > 0 and not self.proposal:
             self.occupancy = OccupancyGrid(settings.occupancy_resolution, self.device)
