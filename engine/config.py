@@ -161,9 +161,10 @@ class FieldConfig:
                                 "steps")
     occupancy_warmup: int = _opt(48, "occupancy sampler: steps before the first refresh")
     s3im_weight: float = _opt(
-        0.0, "weight eta of the S3IM loss (paper Eq. 7; the S3IM paper uses 1.0); 0 turns it off. Off by default: "
-        "at eta 1.0 it measured 0.5-0.7 dB lower held-out PSNR at the same time budget on the bracket sample "
-        "and fountain-P11 (python -m engine.bench field)")
+        0.1, "weight eta of the S3IM loss (paper Eq. 7; the S3IM paper uses 1.0); 0 turns it off. On the bracket "
+        "sample at the draft's 600 steps (3 seeds, python -m engine.bench field): eta 0.1 +1.0 dB held-out PSNR "
+        "over 0 in every seed, 0.3 as good with more depth error, 1.0 unstable (one seed 6 cm off in depth); at "
+        "2400 steps eta 1.0 +2.4 dB (one seed)")
     s3im_kernel: int = _opt(4, "S3IM: SSIM window size")
     s3im_stride: int = _opt(4, "S3IM: SSIM window stride")
     s3im_repeats: int = _opt(10, "S3IM: virtual patches per step (the first in batch order, then permutations)")

@@ -216,7 +216,9 @@ except RuntimeError:  # a build without OpenImageDenoise
 scene.render.engine = "BLENDER_WORKBENCH"
 state.color_by_label = True
 shading = scene.display.shading
-shading.light, shading.show_shadows, shading.show_cavity = "STUDIO", True, True
+# no shadows: Workbench casts them with shadow volumes, which streak thin lines across the
+# ground from the open edges of a scanned (non-manifold) mesh; cavity shading shows the shape
+shading.light, shading.show_shadows, shading.show_cavity = "STUDIO", False, True
 scene.render.filepath = str((args.out / "labels.png").resolve())
 say("render: labels.png (Workbench, colour by label)")
 bpy.ops.render.render(write_still=True)

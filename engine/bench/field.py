@@ -7,9 +7,10 @@ multi-view stereo maps a user gets. One photo in ``--eval-every`` is held out (t
 depth stage makes no map of it either). Methods:
 
   guided      the default: the scene contracted around the region the depth maps measured,
-              the proposal sampler (12 field samples a ray), depth supervision
+              the proposal sampler (12 field samples a ray), depth supervision, S3IM at 0.1
   proposal    the same without depth supervision (depth_weight 0)
-  occupancy   the field as it was before: the unit box, occupancy grid, 32 + 32 samples, no depth
+  occupancy   the field as it was before: the unit box, occupancy grid, 32 + 32 samples, no depth,
+              no S3IM
   vanilla     the paper's NeRF: Eq. 1 frequency MLP 8x256, 64 coarse + 128 fine samples,
               separate coarse and fine networks, Adam 5e-4, 1024 rays a step
 
@@ -44,7 +45,7 @@ REPO = Path(__file__).resolve().parents[2]
 METHODS: dict[str, dict[str, Any]] = {
     "guided": {},
     "proposal": {"depth_weight": 0.0},
-    "occupancy": {"sampler": "occupancy"},
+    "occupancy": {"sampler": "occupancy", "s3im_weight": 0.0},
     "grid+S3IM": {"sampler": "occupancy", "s3im_weight": 1.0},  # the table of issue 5
     "vanilla": {"kind": "frequency", "sampler": "occupancy", "n_coarse": 64, "n_fine": 128, "lr": 5e-4,
                 "lr_final_ratio": 0.1, "batch_rays": 1024, "occupancy_resolution": 0, "s3im_weight": 0.0,
