@@ -78,20 +78,26 @@ def damage_regions(vertices: np.ndarray, faces: np.ndarray, damage: np.ndarray) 
     return regions
 
 
+def combined(items: list[dict[str, Any]]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Objects (dicts with vertices, faces, label_id) as one mesh: (vertices, faces, each
+    face's label id)."""
+    offsets = np.cumsum([0] + [len(o["vertices"]) for o in items])
+    v = np.concatenate([o["vertices"] for o in items])
+    f = np.concatenate([o["faces"] + offsets[i] for i, o in enumerate(items)])
+    labels = np.concatenate([np.full(len(o["faces"]), o["label_id"]) for o in items])
+    return v, f, labels
+
+
 def element_faces(package: Path, manifest: dict[str, Any], sim: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The package's element objects as one mesh in the truth's frame: (vertices, faces, each
-    face's element label id)."""
+    """The package's element objects as one mesh in the truth's frame (``combined``)."""
     from ..extract.gltf import read_glb
 
-    parts = []
+    items = []
     for entry in manifest["objects"]:
         if entry["kind"] == "element":
             glb = read_glb(package / entry["glb"])
-            parts.append((sim.apply(glb["vertices"]), glb["faces"], entry["label_id"]))
-    offsets = np.cumsum([0] + [len(v) for v, _, _ in parts])
-    return (np.concatenate([v for v, _, _ in parts]), np.concatenate([f + offsets[i] for i, (_, f, _) in
-                                                                      enumerate(parts)]),
-            np.concatenate([np.full(len(f), label) for _, f, label in parts]))
+            items.append({"vertices": sim.apply(glb["vertices"]), "faces": glb["faces"], "label_id": entry["label_id"]})
+    return combined(items)
 
 
 def label_scores(vertices: np.ndarray, faces: np.ndarray, face_label: np.ndarray, to_truth: Any,
@@ -159,13 +165,6 @@ def main(args: Any) -> int:
                         "texture": texture})
     elements = [o for o in objects if o["kind"] == "element"]
     damages = [o for o in objects if o["kind"] == "damage"]
-
-    def combined(items: list[dict[str, Any]]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        offsets = np.cumsum([0] + [len(o["vertices"]) for o in items])
-        v = np.concatenate([o["vertices"] for o in items])
-        f = np.concatenate([o["faces"] + offsets[i] for i, o in enumerate(items)])
-        labels = np.concatenate([np.full(len(o["faces"]), o["label_id"]) for o in items])
-        return v, f, labels
 
     vertices, faces, face_label = combined(elements)
     rng = np.random.default_rng(0)

@@ -64,12 +64,9 @@ def coverage(cameras: list[PinholeCamera], resolution: int, margin_cells: float 
 
 def dilated(mask: np.ndarray) -> np.ndarray:
     """``mask`` grown by one cell in all 26 directions (within the grid)."""
-    grown = np.zeros_like(mask)
-    idx = np.argwhere(mask)
-    for offset in np.stack(np.meshgrid(*([[-1, 0, 1]] * 3), indexing="ij"), -1).reshape(-1, 3):
-        j = np.clip(idx + offset, 0, np.array(mask.shape) - 1)
-        grown[j[:, 0], j[:, 1], j[:, 2]] = True
-    return grown
+    from scipy.ndimage import binary_dilation
+
+    return binary_dilation(mask, np.ones((3, 3, 3), bool))
 
 
 @dataclass
