@@ -31,14 +31,23 @@ def face_adjacency(faces: np.ndarray) -> np.ndarray:
     return np.asarray(trimesh.graph.face_adjacency(faces), np.int64).reshape(-1, 2)
 
 
-def query_faces(saved: SavedField, vertices_unit: np.ndarray, faces: np.ndarray,
-                offset: float) -> dict[str, np.ndarray]:
+def query_faces(saved: SavedField, vertices_unit: np.ndarray, faces: np.ndarray, offset: float,
+                progress=None, chunk: int = 16384) -> dict[str, np.ndarray]:
     """Semantic probabilities [F, C] per head and colour [F, 3] at the faces (unit box),
-    averaged over the centroid and +-``offset`` along the normal."""
+    averaged over the centroid and +-``offset`` along the normal; ``chunk`` faces at a time,
+    with ``progress(done, total)`` (a cancellation point) before each."""
     centroids = vertices_unit[faces].mean(1)
     normals = face_normals(vertices_unit, faces)
-    parts = [saved.query(centroids + s * offset * normals, -normals) for s in (-1.0, 0.0, 1.0)]
-    return {key: np.mean([p[key] for p in parts], 0) for key in parts[0]}
+    pieces = []
+    for start in range(0, len(faces), chunk):
+        if progress is not None:
+            progress(start, len(faces))
+        c, n = centroids[start:start + chunk], normals[start:start + chunk]
+        parts = [saved.query(c + s * offset * n, -n) for s in (-1.0, 0.0, 1.0)]
+        pieces.append({key: np.mean([p[key] for p in parts], 0) for key in parts[0]})
+    if not pieces:
+        return saved.query(centroids, normals)
+    return {key: np.concatenate([p[key] for p in pieces]) for key in pieces[0]}
 
 
 def diffuse(probabilities: np.ndarray, adjacency: np.ndarray, weights: np.ndarray, iterations: int) -> np.ndarray:

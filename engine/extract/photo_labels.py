@@ -33,10 +33,11 @@ class FusedProbabilities:
 
 
 def fuse_photo_probabilities(vertices: np.ndarray, faces: np.ndarray, photos: list[PhotoProbabilities],
-                             depth_tolerance: float = 0.01) -> FusedProbabilities:
+                             depth_tolerance: float = 0.01, progress=None) -> FusedProbabilities:
     """Visibility-weighted average of the photos' probabilities per face (unit frame);
     ``depth_tolerance``: share of the depth by which a centroid may lie behind the
-    z-buffer and still count as seen."""
+    z-buffer and still count as seen; ``progress(done, total)`` before each photo (a
+    cancellation point)."""
     centroids = vertices[faces].mean(1)
     normals = face_normals(vertices, faces)
     n_el, n_dm = photos[0].element.shape[0], photos[0].damage.shape[0]
@@ -44,7 +45,9 @@ def fuse_photo_probabilities(vertices: np.ndarray, faces: np.ndarray, photos: li
     damage = np.zeros((len(faces), n_dm))
     weight = np.zeros(len(faces))
     views = np.zeros(len(faces), np.int32)
-    for photo in photos:
+    for n, photo in enumerate(photos):
+        if progress is not None:
+            progress(n, len(photos))
         cam = photo.camera
         uv, z = cam.project(vertices)
         front = (z[faces] > 1e-6).all(1)

@@ -183,7 +183,8 @@ FILL_REACH = 1.5
 
 
 def field_filled_depths(saved: SavedField, views: list, maps: dict, scale: float, min_opacity: float = 0.95,
-                        max_disagreement: float = 0.02) -> tuple[list[DepthView], list[DepthView], list[dict]]:
+                        max_disagreement: float = 0.02,
+                        progress=None) -> tuple[list[DepthView], list[DepthView], list[dict]]:
     """The depth stage's maps with their holes filled by the field's depth (design: the mesh
     fuses the field's depth only where multi-view stereo has none and the field is confident).
 
@@ -199,7 +200,9 @@ def field_filled_depths(saved: SavedField, views: list, maps: dict, scale: float
     region = saved.field.spec.region
     centre, half = np.asarray(region.centre), FILL_REACH * np.asarray(region.half)
     filled, only, records = [], [], []
-    for view in views:
+    for n, view in enumerate(views):
+        if progress is not None:
+            progress(n, len(views))
         measured = maps.get(view.name)
         if measured is None:
             continue

@@ -77,27 +77,31 @@ def mesh_set(run: SetRun, cfg: MeshConfig) -> dict[str, Any]:
     with torch.inference_mode():
         fused, field_only, fill = measured, [], []
         if cfg.method == "mvs" and cfg.fill_from_field and saved.sampling.mode == "proposal" and measured:
-            run.progress.update(0, 1, f"{name}: filling the depth maps' holes from the field")
-            fused, field_only, fill = extraction.field_filled_depths(saved, views, maps, cfg.depth_scale,
-                                                                     cfg.field_min_opacity)
+            fused, field_only, fill = extraction.field_filled_depths(
+                saved, views, maps, cfg.depth_scale, cfg.field_min_opacity,
+                progress=run.reporter(f"{name}: filling the depth maps' holes from the field "
+                                      "({done} of {total} photos)"))
         try:
             built = build_surface(cfg.method, saved, views, fused, cfg, run.reporter, name)
         except ValueError as exc:
             raise EngineError("MESH_EMPTY", f"{name}: {exc}", empty_fix(run, cfg.method)) from None
         surface = built.surface
-        run.progress.update(0, 1, f"{name}: labelling {len(surface.faces)} faces")
         cell = 2.0 / saved.field.spec.finest_resolution
-        query = face_labels.query_faces(saved, surface.vertices, surface.faces, 0.5 * cell)
+        query = face_labels.query_faces(saved, surface.vertices, surface.faces, 0.5 * cell, progress=run.reporter(
+            f"{name}: the semantic field's labels of {{done}} of {{total}} faces"))
     element_p, damage_p = query["element"], query["damage"]
     if cfg.label_source != "field":
         element_p, damage_p = photo_probabilities(run, sfm, views, surface, element_p, damage_p,
                                                   use_field=cfg.label_source == "both")
+    run.progress.check()
     face_measured, face_source = face_sources(surface, measured, field_only, built.region.spacing)
+    run.progress.check()
     adjacency = face_labels.face_adjacency(surface.faces)
     result = face_labels.label_faces(element_p, damage_p, surface.vertices, surface.faces,
                                      smoothing=cfg.smoothing, min_island_share=cfg.min_island_share,
                                      damage_threshold=cfg.damage_threshold, min_damage_share=cfg.min_damage_share,
                                      adjacency=adjacency)
+    run.progress.check()
     objects = split_objects(result.element, result.damage, adjacency, surface.areas,
                             keep_background=cfg.keep_background)
     built.seconds["labels"] = round(time.monotonic() - started - sum(built.seconds.values()), 2)
@@ -221,7 +225,8 @@ def photo_probabilities(run: SetRun, sfm: outputs.SfmSet, views: list, surface: 
         photos.append(PhotoProbabilities(view.camera.scaled(w, h), maps["element"], maps["damage"]))
     if not photos:
         return field_element, field_damage
-    fused = fuse_photo_probabilities(surface.vertices, surface.faces, photos)
+    fused = fuse_photo_probabilities(surface.vertices, surface.faces, photos, progress=run.reporter(
+        f"{run.name}: the photos' labels of {len(surface.faces)} faces ({{done}} of {{total}} photos)"))
     seen = fused.views > 0
     return (combine(fused.element, field_element if use_field else None, seen),
             combine(fused.damage, field_damage if use_field else None, seen))

@@ -2,11 +2,12 @@
 
 import json
 import shutil
+import signal
 
 import numpy as np
 import pytest
 import torch
-from conftest import run_engine
+from conftest import read_until, run_engine, start_engine
 
 from engine import protocol, taxonomy
 from engine.camera import PinholeCamera
@@ -230,6 +231,63 @@ def test_smoothing_removes_speckles_but_keeps_large_regions():
                                 damage_threshold=0.5, min_damage_share=0.001)
     assert (result.element == truth).all()
     assert (result.damage == 0).all()
+
+
+class Cancelled(Exception):
+    pass
+
+
+def cancel_after(calls: int):
+    """A progress callback that records its calls and raises on the ``calls``-th (a cancel)."""
+    seen = []
+
+    def progress(done, total):
+        seen.append((done, total))
+        if len(seen) == calls:
+            raise Cancelled()
+    progress.seen = seen
+    return progress
+
+
+def test_the_mesh_stages_labelling_steps_are_cancellation_points():
+    """Labelling 133k faces ran for minutes without a cancellation point (SIGTERM was not
+    honoured for 13 s): the field's labels go in chunks of faces, the photos' labels and the
+    hole filling photo by photo, each step calling ``progress`` first."""
+    from engine.extract.photo_labels import PhotoProbabilities, fuse_photo_probabilities
+
+    saved = sphere_field(sharpness=100.0)
+    views = sphere_views(4, size=(32, 24))
+    region = extraction.mesh_region(saved, [v.camera for v in views], 32, 2)
+    density = extraction.density_grid(saved, region)
+    surface = extraction.weld(extraction.marching_cubes(density, region.origin, region.spacing, 1000.0))
+    n = len(surface.faces)
+    assert n > 1000
+    whole = labels.query_faces(saved, surface.vertices, surface.faces, 0.01)
+    progress = cancel_after(0)
+    chunked = labels.query_faces(saved, surface.vertices, surface.faces, 0.01, progress=progress, chunk=250)
+    assert progress.seen == [(start, n) for start in range(0, n, 250)]
+    for key in whole:
+        assert np.allclose(chunked[key], whole[key], atol=1e-6)
+    progress = cancel_after(2)
+    with pytest.raises(Cancelled):
+        labels.query_faces(saved, surface.vertices, surface.faces, 0.01, progress=progress, chunk=250)
+    assert len(progress.seen) == 2
+    photos = [PhotoProbabilities(v.camera, np.full((len(taxonomy.ELEMENTS), 24, 32), 1.0 / len(taxonomy.ELEMENTS)),
+                                 np.full((len(taxonomy.DAMAGES), 24, 32), 1.0 / len(taxonomy.DAMAGES)))
+              for v in views]
+    progress = cancel_after(0)
+    fused = fuse_photo_probabilities(surface.vertices, surface.faces, photos, progress=progress)
+    assert progress.seen == [(i, 4) for i in range(4)] and fused.views.max() >= 1
+    progress = cancel_after(3)
+    with pytest.raises(Cancelled):
+        fuse_photo_probabilities(surface.vertices, surface.faces, photos, progress=progress)
+    exact = extraction.render_depths(saved, views, 1.0)
+    maps = {v.name: extraction.DepthView(d.camera, np.where(np.isfinite(d.depth), d.depth, np.nan).astype(np.float32))
+            for v, d in zip(views, exact)}
+    progress = cancel_after(2)
+    with pytest.raises(Cancelled):
+        extraction.field_filled_depths(saved, views, maps, 1.0, progress=progress)
+    assert progress.seen == [(0, 4), (1, 4)]
 
 
 # ------------------------------------------------------------------ rasterising and baking
@@ -516,6 +574,25 @@ def test_a_rerun_skips_the_finished_extraction(extracted, tmp_path):
         point = np.array([0.1, 0.2, 0.3, 1.0])
         a, b = old_pose @ point, pose @ np.append(2.5 * point[:3], 1.0)
         assert np.allclose(a[:2] / a[2], b[:2] / b[2], atol=1e-6)
+
+
+def test_sigterm_while_labelling_cancels_the_mesh_stage_and_a_rerun_finishes_it(extracted, tmp_path):
+    job, _ = extracted
+    copy = tmp_path / "job"
+    shutil.copytree(job, copy)
+    args = (*EXTRACT_ARGS, "--mesh.smoothing", "3")  # a new mesh configuration: the stage runs again
+    process = start_engine("run", "--job", str(copy), *args)
+    read_until(process, lambda m: isinstance(m, protocol.Progress) and m.stage == "mesh"
+               and "semantic field's labels" in m.message, timeout=300)
+    process.send_signal(signal.SIGTERM)
+    rest = [protocol.decode(line) for line in process.stdout]
+    process.wait(timeout=30)
+    assert process.returncode == protocol.EXIT_CANCELLED and rest[-1] == protocol.Cancelled("mesh")
+    assert not [m for m in rest if isinstance(m, protocol.Stage) and m.state == "finished"]
+    rerun = run_engine("run", "--job", str(copy), *args, timeout=300)
+    assert rerun.returncode == 0, rerun.stderr[-2000:]
+    assert [s.name for s in rerun.of_type(protocol.Stage) if s.state == "finished"] == [
+        "mesh", "texture", "drafts", "export"]
 
 
 def test_a_field_without_a_surface_is_a_clear_error():
