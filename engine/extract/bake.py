@@ -80,12 +80,15 @@ def atlas_texels(atlas: Atlas) -> Texels:
     return Texels(rows, cols, face, points, normals)
 
 
-def depth_maps(photos: "list[View]", vertices: np.ndarray, faces: np.ndarray) -> list[np.ndarray]:
-    """The mesh's z-depth seen by each photo's camera, 3 x 3 minimum-filtered (inf: nothing)."""
+def depth_maps(photos: "list[View]", vertices: np.ndarray, faces: np.ndarray, progress=None) -> list[np.ndarray]:
+    """The mesh's z-depth seen by each photo's camera, 3 x 3 minimum-filtered (inf: nothing);
+    ``progress(done, total)`` before each photo (a cancellation point)."""
     import cv2
 
     maps = []
-    for photo in photos:
+    for n, photo in enumerate(photos):
+        if progress is not None:
+            progress(n, len(photos))
         uv, z = photo.camera.project(vertices)
         in_front = (z[faces] > photo.camera.near * 0.5).all(1)
         chosen = faces[in_front]

@@ -61,8 +61,8 @@ def texture_set(run: SetRun, cfg: TextureConfig) -> dict[str, Any]:
     photos = [data.views[i] for i in chosen]
     saved = field.field(run.device)
     tolerance = 2.0 * 2.0 / summary["resolution"]  # two lattice cells of the mesh stage
-    progress.update(0, len(photos), f"{name}: visibility from {len(photos)} photos")
-    depths = bake.depth_maps(photos, vertices, faces)
+    depths = bake.depth_maps(photos, vertices, faces, progress=run.reporter(
+        f"{name}: visibility from {{done}} of {{total}} photos"))
     normals = face_normals(vertices, faces)
     centroids = vertices[faces].mean(1)
     rng = np.random.default_rng(0)
