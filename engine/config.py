@@ -136,11 +136,6 @@ class FieldConfig:
     channels: int = _opt(4, "grid field: features per level")
     finest_resolution: int = _opt(128, "grid field: cells along each axis of the finest level")
     hidden: int = _opt(64, "grid field: width of the small MLPs")
-    plane_levels: int = _opt(0, "grid field: levels of K-Planes feature planes beside the dense grid (0: none); "
-                             "each level is three axis-aligned planes whose features are multiplied")
-    plane_channels: int = _opt(8, "grid field: features per plane level")
-    plane_resolution: int = _opt(512, "grid field: cells along each side of the finest plane level (each coarser "
-                                 "level has half as many)")
     sampler: str = _opt("proposal", "proposal: the scene contracted around the region the depth maps measured, "
                         "a proposal density placing a few field samples per ray (mip-NeRF 360); occupancy: the "
                         "unit box with an occupancy grid and coarse-to-fine samples (the paper's NeRF)",

@@ -78,42 +78,6 @@ class GridEncoding(nn.Module):
         return torch.cat(features, 0).t()[:n]
 
 
-class PlaneEncoding(nn.Module):
-    """Three axis-aligned feature planes (xy, xz, yz) per level, read bilinearly and multiplied
-    channel by channel: K-Planes' factorisation of a 3-D feature field (Fridovich-Keil et al.,
-    CVPR 2023), without its time planes. A plane cell is met by every ray sample on its
-    column, so at a CPU budget of a few hundred steps a 512^2 plane is trained where a
-    512^3 dense grid (or a 256^3 one) is touched once a cell. Levels are concatenated,
-    coarsest first; each halves the resolution of the next."""
-
-    PAIRS = ((0, 1), (0, 2), (1, 2))
-
-    def __init__(self, levels: int = 2, channels: int = 8, finest_resolution: int = 512) -> None:
-        super().__init__()
-        self.resolutions = [max(2, finest_resolution // 2 ** (levels - 1 - level)) for level in range(levels)]
-        self.channels = channels
-        # K-Planes' initialisation for a product: features away from zero, so that every plane's
-        # gradient is alive from the first step
-        self.planes = nn.ParameterList(
-            nn.Parameter(torch.empty(1, channels, r, r).uniform_(0.1, 0.5)) for r in self.resolutions for _ in range(3))
-        self.out_dim = levels * channels
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """x [N, 3] in [-1, 1] (outside is clamped to the border) -> features [N, levels * C]."""
-        features = []
-        for level in range(len(self.resolutions)):
-            product = None
-            for k, (a, b) in enumerate(self.PAIRS):
-                plane = self.planes[3 * level + k]
-                # grid_sample's (x, y) index the plane's (W, H): coordinate a runs along W, b along H
-                where = x[:, (a, b)].reshape(1, -1, 1, 2).to(plane.dtype)
-                sampled = F.grid_sample(plane, where, mode="bilinear", padding_mode="border",
-                                        align_corners=True)[0, :, :, 0]  # [C, N]
-                product = sampled if product is None else product * sampled
-            features.append(product)
-        return torch.cat(features, 0).t()
-
-
 def reference_grid_lookup(grid: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
     """Slow explicit trilinear interpolation of one (1, C, R, R, R) grid at x [N, 3]: the
     definition GridEncoding's fast path must match (tests compare values and gradients)."""

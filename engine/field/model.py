@@ -11,7 +11,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .encoding import FrequencyEncoding, GridEncoding, PlaneEncoding, spherical_harmonics
+from .encoding import FrequencyEncoding, GridEncoding, spherical_harmonics
 from .scene import INNER, Region, contract
 
 DENSITY_OFFSET = 2.3
@@ -53,10 +53,6 @@ class FieldSpec:
     base_resolution: int = 16
     finest_resolution: int = 256
     hidden: int = 64
-    # K-Planes feature planes beside the dense grid (engine/field/encoding.py); 0: none
-    plane_levels: int = 0
-    plane_channels: int = 8
-    plane_resolution: int = 512
     geo_features: int = 15
     n_elements: int = 12
     n_damages: int = 5
@@ -129,10 +125,7 @@ class GridField(nn.Module):
         self.spec = spec
         self.frame = _Frame(spec)
         self.encoding = GridEncoding(spec.levels, spec.channels, spec.base_resolution, spec.finest_resolution)
-        self.planes = (PlaneEncoding(spec.plane_levels, spec.plane_channels, spec.plane_resolution)
-                       if spec.plane_levels > 0 else None)
-        width = self.encoding.out_dim + (self.planes.out_dim if self.planes is not None else 0)
-        self.density_net = mlp([width, spec.hidden, 1 + spec.geo_features])
+        self.density_net = mlp([self.encoding.out_dim, spec.hidden, 1 + spec.geo_features])
         self.colour_net = mlp([spec.geo_features + 16, spec.hidden, spec.hidden, 3])
         self.semantic_net = mlp([spec.geo_features, spec.hidden, spec.n_semantic]) if spec.n_semantic else None
         self.background_net = mlp([16, 32, 3])
@@ -144,10 +137,7 @@ class GridField(nn.Module):
 
     def geometry(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         c = self.frame(x)
-        encoded = self.encoding(c)
-        if self.planes is not None:
-            encoded = torch.cat([encoded, self.planes(c)], -1)
-        raw = self.density_net(encoded)
+        raw = self.density_net(self.encoding(c))
         # The offset starts the field nearly empty (sigma ~ 0.1, below the occupancy
         # threshold), so that empty space is pruned as soon as the grid is refreshed and
         # early renders are not a fog that hides the surfaces being learned.

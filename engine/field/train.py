@@ -37,8 +37,7 @@ def field_spec(cfg: FieldConfig, region: Optional[Region] = None) -> FieldSpec:
     contracted = cfg.sampler == "proposal"
     region = region or Region()
     return FieldSpec(kind=cfg.kind, levels=cfg.levels, channels=cfg.channels,
-                     finest_resolution=cfg.finest_resolution, hidden=cfg.hidden, plane_levels=cfg.plane_levels,
-                     plane_channels=cfg.plane_channels, plane_resolution=cfg.plane_resolution,
+                     finest_resolution=cfg.finest_resolution, hidden=cfg.hidden,
                      n_elements=len(taxonomy.ELEMENTS), n_damages=len(taxonomy.DAMAGES), contracted=contracted,
                      region_centre=region.centre if contracted else (0.0, 0.0, 0.0),
                      region_half=region.half if contracted else (1.0, 1.0, 1.0))
@@ -75,8 +74,8 @@ class Trainer:
         self.elapsed = 0.0  # training seconds so far, across resumes
         self.skipped = 0  # steps whose loss was not finite (no update)
         params = list({id(p): p for m in (self.coarse, self.fine) for p in m.parameters()}.values())
-        grid = [p for p in params if p.dim() >= 4]  # the grids' [1, C, R, R, R] and the planes' [1, C, R, R]
-        other = [p for p in params if p.dim() < 4]
+        grid = [p for p in params if p.dim() == 5]
+        other = [p for p in params if p.dim() != 5]
         groups = [{"params": other, "weight_decay": settings.weight_decay}]
         if grid:
             groups.append({"params": grid, "weight_decay": 0.0})

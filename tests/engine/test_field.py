@@ -13,9 +13,8 @@ from conftest import read_until, run_engine, start_engine
 
 from engine import protocol
 from engine.config import FieldConfig
-from engine.field.encoding import FrequencyEncoding, GridEncoding, PlaneEncoding, reference_grid_lookup
+from engine.field.encoding import FrequencyEncoding, GridEncoding, reference_grid_lookup
 from engine.field.losses import s3im, ssim
-from engine.field.model import FieldSpec, build_field
 from engine.field.render import Rays, Sampling, composite, integrate, render_rays
 from engine.field.train import Trainer
 from tests.field_scene import sphere_set
@@ -61,45 +60,6 @@ def test_grid_encoding_matches_the_reference_in_value_and_gradient(count):
     for a, b in zip(grads_fast, grads_slow):
         assert torch.allclose(a, b, atol=1e-4), (a - b).abs().max()
     assert encoding.resolutions == [5, 7, 11]
-
-
-def test_plane_encoding_is_the_product_of_three_bilinear_planes():
-    """K-Planes: per level the xy, xz and yz planes read bilinearly (align_corners: -1 and +1 are
-    the first and last cells' centres) and multiplied; levels halve the resolution."""
-    torch.manual_seed(0)
-    encoding = PlaneEncoding(levels=2, channels=3, finest_resolution=9)
-    assert encoding.resolutions == [4, 9] and encoding.out_dim == 6
-    x = torch.tensor([[0.3, -0.7, 0.55], [-1.3, 0.2, 1.0], [1.0, 1.0, -1.0]])
-
-    def bilinear(plane, u, v):  # plane [C, R, R] indexed [C, row (v), column (u)]
-        r = plane.shape[-1]
-        pu, pv = (min(max(u, -1.0), 1.0) + 1) / 2 * (r - 1), (min(max(v, -1.0), 1.0) + 1) / 2 * (r - 1)
-        u0, v0 = min(int(math.floor(pu)), r - 2), min(int(math.floor(pv)), r - 2)
-        fu, fv = pu - u0, pv - v0
-        return ((1 - fu) * (1 - fv) * plane[:, v0, u0] + fu * (1 - fv) * plane[:, v0, u0 + 1]
-                + (1 - fu) * fv * plane[:, v0 + 1, u0] + fu * fv * plane[:, v0 + 1, u0 + 1])
-
-    out = encoding(x)
-    for n, point in enumerate(x.tolist()):
-        for level in range(2):
-            want = torch.ones(3)
-            for k, (a, b) in enumerate(((0, 1), (0, 2), (1, 2))):
-                want = want * bilinear(encoding.planes[3 * level + k][0].detach(), point[a], point[b])
-            assert torch.allclose(out[n, 3 * level:3 * level + 3], want, atol=1e-5)
-    grads = torch.autograd.grad(out.sum(), list(encoding.planes))
-    assert all(g.abs().sum() > 0 for g in grads)
-
-
-def test_a_grid_field_with_planes_feeds_them_to_the_density_net():
-    spec = FieldSpec(levels=2, channels=2, finest_resolution=16, plane_levels=2, plane_channels=4,
-                     plane_resolution=32)
-    field = build_field(spec)
-    assert field.density_net[0].in_features == 2 * 2 + 2 * 4
-    x = torch.rand(64, 3) * 2 - 1
-    sigma = field.density(x)
-    grads = torch.autograd.grad(sigma.sum(), list(field.planes.planes))
-    assert all(torch.isfinite(g).all() and g.abs().sum() > 0 for g in grads)
-    assert FieldSpec().plane_levels == 0 and build_field(FieldSpec()).planes is None
 
 
 # ------------------------------------------------------------------ rendering
