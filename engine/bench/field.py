@@ -204,6 +204,25 @@ def time_to_reach(curve: list[list[float]], target: float) -> float | None:
     return None
 
 
+def vary_value(key: str, text: str) -> Any:
+    """``text`` as the type of the field option ``key`` (an int option stays an int)."""
+    import dataclasses
+
+    from ..config import FieldConfig
+
+    kinds = {f.name: f.type for f in dataclasses.fields(FieldConfig)}
+    if key not in kinds:
+        raise SystemExit(f"--vary {key}: not a field option (python -m engine run --help lists them)")
+    kind = kinds[key] if isinstance(kinds[key], type) else {"int": int, "float": float, "bool": bool}.get(
+        str(kinds[key]), str)
+    try:
+        if kind is bool:
+            return text.strip().lower() in ("1", "true", "yes", "on")
+        return kind(text)
+    except ValueError:
+        raise SystemExit(f"--vary {key}={text}: not a {kind.__name__}") from None
+
+
 def method_runs(args: Any) -> list[tuple[str, str, dict[str, Any]]]:
     """(row name, method, overrides) of every run: methods x --vary values x --seeds."""
     methods = [m for m in args.methods.split(",") if m]
@@ -213,8 +232,7 @@ def method_runs(args: Any) -> list[tuple[str, str, dict[str, Any]]]:
     values: list[tuple[str, Any]] = [("", None)]
     if args.vary:
         key, _, listed = args.vary.partition("=")
-        values = [(f" {key}={v}", (key, float(v) if "." in v or v.replace("-", "").isdigit() else v))
-                  for v in listed.split(",")]
+        values = [(f" {key}={v}", (key, vary_value(key, v))) for v in listed.split(",")]
     seeds = [int(v) for v in str(args.seeds).split(",")]
     runs = []
     for method in methods:
