@@ -220,7 +220,7 @@ def vary_value(key: str, text: str) -> Any:
             return text.strip().lower() in ("1", "true", "yes", "on")
         return kind(text)
     except ValueError:
-        raise SystemExit(f"--vary {key}={text}: not a {kind.__name__}") from None
+        raise SystemExit(f"--vary {key}={text}: the option takes a value of type {kind.__name__}") from None
 
 
 def method_runs(args: Any) -> list[tuple[str, str, dict[str, Any]]]:

@@ -281,3 +281,15 @@ def test_guided_training_learns_held_out_views_and_the_spheres_depth():
     # on the sphere, not in front of it or behind it: within 6 % of the camera's distance after
     # 150 steps on 48 x 36 photos (the benchmark measures the real figure on the bracket sample)
     assert float(np.median(np.abs(z[hit] - truth[hit]))) < 0.15
+
+
+def test_the_field_benchmarks_vary_values_take_the_options_type():
+    from engine.bench.field import vary_value
+
+    assert vary_value("levels", "5") == 5 and isinstance(vary_value("levels", "5"), int)
+    assert vary_value("s3im_weight", "1") == 1.0 and isinstance(vary_value("s3im_weight", "1"), float)
+    assert vary_value("depth_guided", "false") is False and vary_value("sampler", "occupancy") == "occupancy"
+    with pytest.raises(SystemExit, match=r"^--vary no_such: not a field option"):
+        vary_value("no_such", "1")
+    with pytest.raises(SystemExit, match=r"^--vary levels=2.5: the option takes a value of type int$"):
+        vary_value("levels", "2.5")
