@@ -39,14 +39,12 @@ def query_faces(saved: SavedField, vertices_unit: np.ndarray, faces: np.ndarray,
     centroids = vertices_unit[faces].mean(1)
     normals = face_normals(vertices_unit, faces)
     pieces = []
-    for start in range(0, len(faces), chunk):
+    for start in range(0, max(1, len(faces)), chunk):  # one (empty) chunk for no faces
         if progress is not None:
             progress(start, len(faces))
         c, n = centroids[start:start + chunk], normals[start:start + chunk]
         parts = [saved.query(c + s * offset * n, -n) for s in (-1.0, 0.0, 1.0)]
         pieces.append({key: np.mean([p[key] for p in parts], 0) for key in parts[0]})
-    if not pieces:
-        return saved.query(centroids, normals)
     return {key: np.concatenate([p[key] for p in pieces]) for key in pieces[0]}
 
 

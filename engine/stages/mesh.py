@@ -80,7 +80,7 @@ def mesh_set(run: SetRun, cfg: MeshConfig) -> dict[str, Any]:
             fused, field_only, fill = extraction.field_filled_depths(
                 saved, views, maps, cfg.depth_scale, cfg.field_min_opacity,
                 progress=run.reporter(f"{name}: filling the depth maps' holes from the field "
-                                      "({done} of {total} photos)"))
+                                      f"({{done}} of {{total}} photos)"))
         try:
             built = build_surface(cfg.method, saved, views, fused, cfg, run.reporter, name)
         except ValueError as exc:
