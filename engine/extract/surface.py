@@ -7,6 +7,7 @@ the package's frame (metres when the SfM stage found a scale).
 
 import math
 from dataclasses import dataclass
+from typing import Optional
 
 import numpy as np
 
@@ -143,6 +144,13 @@ class DepthView:
 
     camera: PinholeCamera
     depth: np.ndarray  # [H, W] float32 z-depth in unit lengths
+    confidence: Optional[np.ndarray] = None  # [H, W] float32, a pixel's weight in fusion (None: 1)
+
+
+FIELD_WEIGHT = 0.1
+"""A hole pixel filled from the field weighs this much in fusion against a measured one, so that
+where a lattice point has measured votes too (another photo measured it) they set the surface:
+on the bracket sample's column the field's depth lies 4-7 mm inside the surface the maps measure."""
 
 
 def field_depth(saved: SavedField, view, scale: float) -> tuple[PinholeCamera, np.ndarray, np.ndarray]:
@@ -221,25 +229,68 @@ def field_filled_depths(saved: SavedField, views: list, maps: dict, scale: float
         if disagreement > max_disagreement:
             hole[:] = False
         depth = np.where(hole, z_map, measured.depth).astype(np.float32)
-        filled.append(DepthView(measured.camera, depth))
+        filled.append(DepthView(measured.camera, depth, np.where(hole, FIELD_WEIGHT, 1.0).astype(np.float32)))
         only.append(DepthView(measured.camera, np.where(hole, z_map, np.nan).astype(np.float32)))
         records.append({"view": view.name, "filled_share": round(float(hole.mean()), 4),
                         "disagreement": round(disagreement, 4)})
     return filled, only, records
 
 
+def incidence_weights(camera: PinholeCamera, depth: np.ndarray, power: float = 2.0,
+                      floor: float = 0.05) -> np.ndarray:
+    """Per pixel of a depth map, the weight of its samples in fusion: the cosine of the angle
+    between the pixel's ray and the normal of the map's own surface there (central
+    differences of the back-projected pixels), to ``power``, at least ``floor`` (also where a
+    neighbour is unknown). Curless & Levoy (1996) weight a range sample by this angle: a
+    pixel seen at grazing incidence, at a silhouette above all, stands for a patch many
+    lattice cells wide and its depth changes fastest there."""
+    h, w = depth.shape
+    points = camera.pixel_directions(camera.pixel_grid()).reshape(h, w, 3) * depth[..., None]  # the map's camera
+    along_u = np.full_like(points, np.nan)
+    along_v = np.full_like(points, np.nan)
+    along_u[:, 1:-1] = points[:, 2:] - points[:, :-2]
+    along_v[1:-1] = points[2:] - points[:-2]
+    normal = np.cross(along_u, along_v)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        cosine = np.abs((normal * points).sum(-1)) / (np.linalg.norm(normal, axis=-1) * np.linalg.norm(points, axis=-1))
+    return np.maximum(np.nan_to_num(cosine, nan=0.0) ** power, floor).astype(np.float32)
+
+
+EDGE_FAR_WEIGHT = 0.1
+"""The weight of a view's vote that a lattice point lies far (beyond the truncation) in front of
+its depth when it comes from a pixel next to a nearer surface (within a pixel of a depth edge).
+That pixel is coarser than the lattice: its ray may pass right beside a surface and cut a point
+the surface holds, which eroded convex parts. Other far votes weigh their pixel's incidence like
+the band's (1 where the ray ends on nothing), so open edges (a beam's end, a wall's top) do not
+grow. Measured on the bracket sample's column (standard preset, field-filled maps), the fused
+surface lay 1.9 mm inside it with equal weights and 1.0 mm with these."""
+
+
+def behind_edge(depth: np.ndarray, truncation: float) -> np.ndarray:
+    """Pixels (bool [H, W]) with a neighbour (3 x 3) nearer by more than ``truncation``: a
+    surface's silhouette lies within a pixel of their ray."""
+    import cv2
+
+    nearest = cv2.erode(np.where(np.isfinite(depth), depth, np.inf).astype(np.float32), np.ones((3, 3), np.uint8))
+    with np.errstate(invalid="ignore"):
+        return nearest < depth - truncation
+
+
 def fuse_depths(depths: list[DepthView], region: Region, truncation: float,
                 progress=None) -> tuple[np.ndarray, np.ndarray]:
     """Truncated signed distances (Curless & Levoy 1996) of the region's lattice from the
-    depth maps: (tsdf [nx, ny, nz] in [-1, 1], observation weight). A lattice point a view
+    depth maps: (tsdf [nx, ny, nz] in [-1, 1], observation count). A lattice point a view
     sees in front of its depth (or where its ray ends on nothing) counts towards empty
     space, one up to ``truncation`` behind it towards solid; points further behind stay
-    unobserved by that view."""
+    unobserved by that view. Each vote is weighted by its pixel's incidence
+    (:func:`incidence_weights`) times its ``confidence`` (a pixel filled from the field:
+    :data:`FIELD_WEIGHT`); a vote far in front of the surface weighs its pixel's incidence
+    (1 where the ray ends on nothing), or :data:`EDGE_FAR_WEIGHT` from a pixel next to a depth
+    edge (:func:`behind_edge`)."""
+    import cv2
     import torch
 
     nx, ny, nz = region.counts
-    import cv2
-
     cams = []
     for view in depths:
         depth = view.depth.copy()
@@ -249,36 +300,43 @@ def fuse_depths(depths: list[DepthView], region: Region, truncation: float,
         empty = ~np.isfinite(depth)
         near_hit = cv2.dilate((~empty).astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
         depth[empty & near_hit] = np.nan
-        cams.append((view.camera, torch.from_numpy(depth)))
+        weights = incidence_weights(view.camera, np.where(np.isfinite(depth), depth, np.nan))
+        if view.confidence is not None:
+            weights = weights * view.confidence
+        far = np.where(behind_edge(depth, truncation), EDGE_FAR_WEIGHT,
+                       np.where(np.isfinite(depth), weights, 1.0)).astype(np.float32)
+        cams.append((view.camera, torch.from_numpy(depth), torch.from_numpy(weights), torch.from_numpy(far)))
     # only the lattice points inside the region, slab by slab
     lattice = []
     for i in range(nx):
         inside = np.flatnonzero(region.contains(region.slab_points(i)))
         lattice.append(inside + i * ny * nz)
     flat = np.concatenate(lattice)
-    total = torch.zeros(len(flat))
-    seen = torch.zeros(len(flat))
+    total, weight_sum, count = torch.zeros(len(flat)), torch.zeros(len(flat)), torch.zeros(len(flat))
     chunk = 2_000_000
     for first in range(0, len(flat), chunk):
         ijk = np.stack(np.unravel_index(flat[first:first + chunk], region.counts), 1)
         x = torch.from_numpy((region.origin + ijk * region.spacing).astype(np.float32))
-        part_total, part_seen = total[first:first + chunk], seen[first:first + chunk]
-        for camera, depth in cams:
+        part = slice(first, first + chunk)
+        for camera, depth, pixel_weight, far_weight in cams:
             uv, z = camera.project_torch(x, min_depth=1e-6)
             u, v = torch.floor(uv[:, 0]).long(), torch.floor(uv[:, 1]).long()
             valid = (z > camera.near) & (u >= 0) & (u < camera.width) & (v >= 0) & (v < camera.height)
             index = valid.nonzero().squeeze(1)
-            sdf = depth[v[index], u[index]] - z[index]
+            u, v = u[index], v[index]
+            sdf = depth[v, u] - z[index]
             keep = sdf > -truncation  # NaN (unknown) compares False: no update
-            index, value = index[keep], (sdf[keep] / truncation).clamp(-1.0, 1.0)
-            part_total.index_add_(0, index, value)
-            part_seen.index_add_(0, index, torch.ones_like(value))
+            index, sdf, u, v = index[keep], sdf[keep], u[keep], v[keep]
+            w = torch.where(sdf > truncation, far_weight[v, u], pixel_weight[v, u])
+            total[part].index_add_(0, index, w * (sdf / truncation).clamp(-1.0, 1.0))
+            weight_sum[part].index_add_(0, index, w)
+            count[part].index_add_(0, index, torch.ones_like(w))
         if progress is not None:
             progress(min(first + chunk, len(flat)), len(flat))
     tsdf = np.ones(nx * ny * nz, np.float32)
     weight = np.zeros(nx * ny * nz, np.float32)
-    tsdf[flat] = (total / seen.clamp(min=1)).numpy()
-    weight[flat] = seen.numpy()
+    tsdf[flat] = (total / weight_sum.clamp(min=1e-12)).numpy()
+    weight[flat] = count.numpy()
     return tsdf.reshape(region.counts), weight.reshape(region.counts)
 
 

@@ -38,7 +38,7 @@ if TYPE_CHECKING:
     from ..job import Job
 
 NAME = "mesh"
-VERSION = 4
+VERSION = 5
 DEPENDS: tuple[str, ...] = ("sfm", "ipsa", "depth", "field")
 
 

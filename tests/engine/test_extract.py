@@ -89,11 +89,67 @@ def test_fused_depths_of_an_analytic_sphere_have_its_radius():
     assert keep.mean() > 0.75  # the poles, seen by fewer than three photos, go
     surface = extraction.weld(extraction.compact(extraction.Surface(surface.vertices, surface.faces[keep])))
     error = np.abs(radii(surface) - RADIUS)
-    assert error.mean() < 0.005 and error.max() < 0.025  # lattice cell: 0.021
+    # lattice cell 0.021; the votes weighted by incidence: mean 0.13 cells (0.18 weighted equally)
+    assert error.mean() < 0.15 * region.spacing and error.max() < 0.025
     # the ring of cameras sees the polar caps only at grazing angles: three quarters of the sphere
     assert 0.65 * 4 * np.pi * RADIUS ** 2 < surface.area < 1.02 * 4 * np.pi * RADIUS ** 2
     outward = (extraction.face_normals(surface.vertices, surface.faces) * surface.vertices[surface.faces].mean(1))
     assert (outward.sum(1) > 0).mean() > 0.99
+
+
+def test_a_fusion_vote_weighs_the_squared_cosine_of_its_pixels_incidence():
+    """A camera facing a plane tilted 60 degrees: at the principal point the map's own normal
+    makes 60 degrees with the ray, weight cos^2 = 0.25; a fronto-parallel plane weighs 1; a
+    pixel with an unknown neighbour (a hole's or the map's border) weighs the floor."""
+    camera = PinholeCamera(np.array([[100.0, 0, 32], [0, 100.0, 24], [0, 0, 1]]), np.eye(4), 64, 48)
+    v, u = np.mgrid[0:48, 0:64]
+    y = (v + 0.5 - 24) / 100.0
+    # the plane z = 2 + y tan(60 deg) (camera frame): along a ray (x, y, 1) t, t = 2 / (1 - y tan 60)
+    tilted = 2.0 / (1.0 - y * np.tan(np.radians(60)))
+    weights = extraction.incidence_weights(camera, tilted)
+    assert weights[24, 32] == pytest.approx(0.25, abs=0.01)
+    flat = np.full((48, 64), 3.0)
+    flat[10, 10] = np.nan
+    weights = extraction.incidence_weights(camera, flat)
+    assert weights[24, 32] == pytest.approx(1.0, abs=1e-3)
+    assert weights[10, 11] == weights[0, 5] == pytest.approx(0.05)
+
+
+def test_far_votes_next_to_a_depth_edge_are_the_ones_marked():
+    """A near square (depth 2) on a far background (depth 5): the background pixels within one
+    pixel of the square are behind an edge, the square's own pixels and the rest are not."""
+    depth = np.full((20, 20), 5.0, np.float32)
+    depth[5:10, 5:10] = 2.0
+    depth[15, 15] = np.nan
+    edge = extraction.behind_edge(depth, truncation=0.1)
+    ring = np.zeros((20, 20), bool)
+    ring[4:11, 4:11] = True
+    ring[5:10, 5:10] = False
+    assert np.array_equal(edge, ring)
+
+
+def test_where_measured_and_field_filled_votes_meet_the_measured_ones_set_the_surface():
+    """Half the photos' maps of the sphere are measured, the other half come from a field whose
+    depth lies 1.5 % short (in front of the sphere) and are marked as filled (confidence
+    FIELD_WEIGHT): the fused sphere keeps the measured radius (measured: 0.05 cells out); with the
+    filled maps at full weight it moves out by half a cell (0.48)."""
+    saved = sphere_field()
+    views = sphere_views(12, size=(64, 48))
+    region = extraction.mesh_region(saved, [v.camera for v in views], 96, 2)
+    exact = extraction.render_depths(saved, views, 1.0)
+
+    def mean_radius(confidence):
+        depths = [d if k % 2 else extraction.DepthView(d.camera, d.depth * 0.985,
+                                                        np.full(d.depth.shape, confidence, np.float32))
+                  for k, d in enumerate(exact)]
+        tsdf, weight = extraction.fuse_depths(depths, region, 2 * region.spacing)
+        surface = extraction.weld(extraction.fused_surface(tsdf, weight, region))
+        return float(np.median(radii(surface)))
+
+    measured_only = mean_radius(extraction.FIELD_WEIGHT)
+    equal = mean_radius(1.0)
+    assert abs(measured_only - RADIUS) < 0.1 * region.spacing
+    assert equal - RADIUS > 0.2 * region.spacing  # what the weights prevent
 
 
 def test_holes_in_the_maps_take_the_fields_depth_and_their_faces_are_marked_as_the_fields():
@@ -117,6 +173,8 @@ def test_holes_in_the_maps_take_the_fields_depth_and_their_faces_are_marked_as_t
     assert hole.any() and np.isfinite(first[:20][hole]).all()
     assert np.allclose(first[:20][hole], exact[0].depth[:20][hole], rtol=1e-3)
     assert np.isnan(only[0].depth[20:]).all() and np.isfinite(only[0].depth[:20][hole]).all()
+    assert np.all(filled[0].confidence[:20][hole] == extraction.FIELD_WEIGHT)
+    assert np.all(filled[0].confidence[20:] == 1.0)
     assert records[5]["filled_share"] == 0.0 and records[5]["disagreement"] == pytest.approx(0.1, abs=0.01)
     assert np.isnan(only[5].depth).all()
     region = extraction.mesh_region(saved, [v.camera for v in views], 96, 2)
