@@ -90,6 +90,8 @@ def draft_properties(draft: dict[str, Any]) -> dict[str, Any]:
     stats = draft.get("deviation", {})
     props.update({f"deviation_{k}": float(v) for k, v in stats.items()})
     props["outlier_share"] = float(draft.get("outlier_share", 0.0))
+    if draft.get("measured_share") is not None:
+        props["measured_share"] = float(draft["measured_share"])
     return props
 
 

@@ -91,13 +91,17 @@ def thickness_of(plane: Plane, samples: Samples, tolerance: float) -> Optional[f
 
 
 def draft_of(label: str, vertices: np.ndarray, faces: np.ndarray, tolerance: float,
-             seed: int = 0) -> Optional[dict[str, Any]]:
+             seed: int = 0, measured: Optional[np.ndarray] = None) -> Optional[dict[str, Any]]:
     """The fitted draft of one element object (None for labels without a primitive, or when
-    the object is too small to fit)."""
+    the object is too small to fit). ``measured`` (bool per face; None: all) says which faces
+    a depth map measured: a cylinder's or a plane's shape is fitted to those when they hold at
+    least half the area (``Samples.shape_samples``); the record's ``measured_share`` is their
+    share of the area."""
     kind = PRIMITIVES.get(label)
     if kind is None or len(faces) < 8:
         return None
-    samples = Samples.from_mesh(vertices, faces, count=60_000 if kind == "blocks" else 20_000, seed=seed)
+    samples = Samples.from_mesh(vertices, faces, count=60_000 if kind == "blocks" else 20_000, seed=seed,
+                                measured=measured)
     try:
         if kind == "cylinder":
             fit: Any = fit_cylinder(samples, tolerance, seed=seed)
@@ -110,7 +114,8 @@ def draft_of(label: str, vertices: np.ndarray, faces: np.ndarray, tolerance: flo
     except ValueError as exc:
         return {"primitive": kind, "failed": str(exc)}
     record: dict[str, Any] = {"primitive": kind, **parameters(fit), "deviation": fit.stats.to_dict(),
-                              "outlier_share": round(1.0 - fit.stats.within, 4)}
+                              "outlier_share": round(1.0 - fit.stats.within, 4),
+                              "measured_share": round(samples.measured_share(), 4)}
     if isinstance(fit, Plane):
         outline = outline_of(fit, vertices, faces, tolerance)
         if outline is not None:

@@ -24,25 +24,33 @@ from typing import Optional, Union
 import numpy as np
 
 UP = np.array([0.0, 0.0, 1.0])
+MIN_MEASURED_SHARE = 0.5  # a shape is fitted to the measured surface alone when it holds this share of the area
 
 
 @dataclass(frozen=True)
 class Samples:
-    """Oriented surface samples: points [N, 3], unit normals [N, 3], weights (areas) [N]."""
+    """Oriented surface samples: points [N, 3], unit normals [N, 3], weights (areas) [N], and
+    whether the surface each lies on was measured (bool [N]; False where it was inferred: a
+    depth-map hole filled from the field, or by the mesh's own hole filling)."""
 
     points: np.ndarray
     normals: np.ndarray
     weights: np.ndarray
+    measured: Optional[np.ndarray] = None  # None: all measured
 
     @staticmethod
-    def from_mesh(vertices: np.ndarray, faces: np.ndarray, count: int = 20_000, seed: int = 0) -> "Samples":
+    def from_mesh(vertices: np.ndarray, faces: np.ndarray, count: int = 20_000, seed: int = 0,
+                  measured: Optional[np.ndarray] = None) -> "Samples":
         """``count`` points spread uniformly over the surface (faces drawn by area, a uniform
-        barycentric point in each), with their face's unit normal and an equal share of the area."""
+        barycentric point in each), with their face's unit normal, an equal share of the area
+        and their face's ``measured`` flag (bool [F]; None: every face measured)."""
         tri = np.asarray(vertices, float)[np.asarray(faces)]
         cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
         double_area = np.linalg.norm(cross, axis=1)
         keep = double_area > 0
         tri, cross, double_area = tri[keep], cross[keep], double_area[keep]
+        if measured is not None:
+            measured = np.asarray(measured, bool)[keep]
         if len(tri) == 0:
             raise ValueError("the mesh has no face with an area")
         rng = np.random.default_rng(seed)
@@ -53,13 +61,30 @@ class Samples:
         t = tri[which]
         points = t[:, 0] + a[:, None] * (t[:, 1] - t[:, 0]) + b[:, None] * (t[:, 2] - t[:, 0])
         normals = cross[which] / double_area[which, None]
-        return Samples(points, normals, np.full(count, 0.5 * double_area.sum() / count))
+        return Samples(points, normals, np.full(count, 0.5 * double_area.sum() / count),
+                       None if measured is None else measured[which])
 
     def __len__(self) -> int:
         return len(self.points)
 
     def subset(self, mask: np.ndarray) -> "Samples":
-        return Samples(self.points[mask], self.normals[mask], self.weights[mask])
+        return Samples(self.points[mask], self.normals[mask], self.weights[mask],
+                       None if self.measured is None else self.measured[mask])
+
+    def shape_samples(self, min_share: float = MIN_MEASURED_SHARE) -> "Samples":
+        """The samples a primitive's shape is fitted to: the measured ones where they hold at
+        least ``min_share`` of the area, else all. Inferred surface (the field's depth in a
+        hole of the maps) is less accurate than measured (on the bracket sample's column, 4.5 mm
+        inside it where the measured faces are 1 mm): it may extend a fit, not bend it."""
+        if self.measured is None or self.weights[self.measured].sum() < min_share * self.weights.sum():
+            return self
+        return self.subset(self.measured)
+
+    def measured_share(self) -> float:
+        """The share of the area that was measured."""
+        if self.measured is None:
+            return 1.0
+        return float(self.weights[self.measured].sum() / self.weights.sum())
 
 
 @dataclass(frozen=True)
@@ -168,10 +193,12 @@ def _weighted_plane(points: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray
 
 
 def fit_plane(samples: Samples, tolerance: float, iterations: int = 300, seed: int = 0) -> Plane:
-    """The plane most of the area lies within ``tolerance`` of."""
+    """The plane most of the (measured: :meth:`Samples.shape_samples`) area lies within
+    ``tolerance`` of; its statistics over all the samples."""
     _check(samples, 3, "plane")
     rng = np.random.default_rng(seed)
-    p, w = samples.points, samples.weights
+    shape = samples.shape_samples()
+    p, w = shape.points, shape.weights
     best, best_score = None, -1.0
     for _ in range(iterations):
         a, b, c = p[rng.choice(len(p), 3, replace=False)]
@@ -192,7 +219,7 @@ def fit_plane(samples: Samples, tolerance: float, iterations: int = 300, seed: i
             break
         origin, normal = _weighted_plane(p[inliers], w[inliers])
     inliers = np.abs((p - origin) @ normal) <= tolerance
-    if w[inliers] @ (samples.normals[inliers] @ normal) < 0:
+    if w[inliers] @ (shape.normals[inliers] @ normal) < 0:
         normal = -normal
     plane = Plane(origin, normal)
     return replace(plane, stats=stats_of(plane, samples, tolerance))
@@ -269,19 +296,21 @@ def _covered_span(along: np.ndarray, weights: np.ndarray, step: float) -> tuple[
 
 def fit_cylinder(samples: Samples, tolerance: float, iterations: int = 400, seed: int = 0,
                  max_normal_angle_deg: float = 30.0) -> Cylinder:
-    """The cylinder most of the area lies within ``tolerance`` of, with normals pointing
-    away from its axis within ``max_normal_angle_deg``."""
+    """The cylinder most of the (measured: :meth:`Samples.shape_samples`) area lies within
+    ``tolerance`` of, with normals pointing away from its axis within ``max_normal_angle_deg``;
+    its height is the span all the samples cover on it, its statistics over all of them."""
     _check(samples, 6, "cylinder")
     rng = np.random.default_rng(seed)
-    p, n, w = samples.points, samples.normals, samples.weights
+    shape = samples.shape_samples()
+    p, n, w = shape.points, shape.normals, shape.weights
     cos_limit = np.cos(np.radians(max_normal_angle_deg))
     extent = float(np.linalg.norm(p.max(0) - p.min(0)))
 
-    def inliers_of(centre: np.ndarray, axis: np.ndarray, radius: float) -> np.ndarray:
-        offset = p - centre
+    def inliers_of(centre: np.ndarray, axis: np.ndarray, radius: float, of: Samples = shape) -> np.ndarray:
+        offset = of.points - centre
         radial = offset - np.outer(offset @ axis, axis)
         distance = np.linalg.norm(radial, axis=1)
-        facing = np.einsum("ij,ij->i", radial, n) >= cos_limit * np.maximum(distance, 1e-12)
+        facing = np.einsum("ij,ij->i", radial, of.normals) >= cos_limit * np.maximum(distance, 1e-12)
         return (np.abs(distance - radius) <= tolerance) & facing
 
     best, best_score = None, -1.0
@@ -301,10 +330,10 @@ def fit_cylinder(samples: Samples, tolerance: float, iterations: int = 400, seed
         if inliers.sum() < 6:
             break
         centre, axis, radius = _refine_cylinder(p[inliers], w[inliers], centre, axis, radius)
-    inliers = inliers_of(centre, axis, radius)
+    inliers = inliers_of(centre, axis, radius, samples)
     if axis[2] < 0:
         axis = -axis
-    low, high = _covered_span((p[inliers] - centre) @ axis, w[inliers], 2 * tolerance)
+    low, high = _covered_span((samples.points[inliers] - centre) @ axis, samples.weights[inliers], 2 * tolerance)
     centre = centre + 0.5 * (low + high) * axis
     cylinder = Cylinder(centre, axis, float(abs(radius)), high - low)
     return replace(cylinder, stats=stats_of(cylinder, samples, tolerance))

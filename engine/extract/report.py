@@ -227,6 +227,6 @@ def draft_rows(objects: list[dict[str, Any]]) -> list[dict[str, Any]]:
             row.update(normal=draft["normal"], outline_area=draft.get("outline_area"), thickness=draft.get("thickness"))
         row.update(rms=draft["deviation"]["rms"], max=draft["deviation"]["max"],
                    within_share=draft["deviation"]["within_share"], tolerance=draft["deviation"]["tolerance"],
-                   outlier_share=draft["outlier_share"])
+                   outlier_share=draft["outlier_share"], measured_share=draft.get("measured_share"))
         out.append(row)
     return out

@@ -3,8 +3,10 @@
 Per photo set, per element object of the mesh stage whose label has a primitive
 (``engine.drafts.elements``: column -> cylinder, wall / roof / ground -> plane patch,
 beam / stele -> oriented box), a robust fit (RANSAC, then least squares) in the result
-package's frame: z up, metres when the set is scaled. Each draft carries its parameters,
-its deviation statistics over the object's area and the share the fit left out.
+package's frame: z up, metres when the set is scaled. A cylinder's or plane's shape is
+fitted to the faces the depth maps measured (not those filled from the field) when they hold
+half the object's area. Each draft carries its parameters, its deviation statistics over
+the object's area, the share the fit left out and the share that was measured.
 
 Outputs in ``drafts/<set id>/done.json`` and ``drafts/drafts.json``: per set its units,
 tolerance and drafts (``object`` names the mesh stage's object). The export stage puts
@@ -25,7 +27,7 @@ if TYPE_CHECKING:
     from ..job import Job
 
 NAME = "drafts"
-VERSION = 1
+VERSION = 2
 DEPENDS: tuple[str, ...] = ("sfm", "mesh")
 
 
@@ -54,13 +56,17 @@ def draft_set(run: SetRun, cfg: DraftsConfig) -> dict[str, Any]:
     vertices = transform(export_from_unit, loaded.arrays["vertices"])
     diagonal = float(np.linalg.norm(vertices.max(0) - vertices.min(0)))
     tolerance = cfg.tolerance if units == "metres" else cfg.tolerance_unscaled * diagonal
+    # faces the depth maps measured (source 0); a mesh stage without sources: the faces a map ends on
+    source = loaded.arrays.get("source")
+    measured = source == 0 if source is not None else loaded.arrays["measured"]
     elements = [o for o in loaded.objects if o["kind"] == "element" and o["label"] in PRIMITIVES]
     report = run.reporter(f"{run.name}: fitting draft {{done}} of {{total}}")
     drafts = []
     for n, entry in enumerate(elements):
         report(n, len(elements))
         object_vertices, object_faces = submesh(vertices, loaded.arrays["faces"], entry["face_index"])
-        record = draft_of(entry["label"], object_vertices, object_faces, tolerance)
+        record = draft_of(entry["label"], object_vertices, object_faces, tolerance,
+                          measured=measured[entry["face_index"]])
         if record is not None:
             drafts.append({"object": entry["name"], "label": entry["label"], "instance": entry["instance"], **record})
     fitted = [d for d in drafts if "failed" not in d]

@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 import trimesh
 
+from engine.drafts.elements import draft_of
 from engine.drafts.fit import (
     Blocks,
     Box,
@@ -62,6 +63,37 @@ def test_an_upright_column_has_no_lean():
     fit = fit_cylinder(samples_with_outliers(column), tolerance=0.005)
     assert fit.lean_deg < 0.05
     assert fit.radius == pytest.approx(0.18, rel=0.002) and fit.height == pytest.approx(4.0, rel=0.005)
+
+
+def test_a_columns_shape_comes_from_its_measured_faces_and_its_height_from_all():
+    """The lower third of a column was not measured (a hole of the depth maps the field filled)
+    and lies 4 mm inside it, as the field's depth did on the bracket sample: fitted to every face
+    the radius comes out that much small; with the faces' measured flags it is exact, and the
+    height still spans the filled part."""
+    sections, rings = 256, np.linspace(0.0, 1.2, 25)
+    angle = np.arange(sections) * 2 * np.pi / sections
+    radius = np.where(rings < 0.42, 0.22 - 0.004, 0.22)  # the filled part: 4 mm inside
+    vertices = np.concatenate([np.stack([r * np.cos(angle), r * np.sin(angle), np.full(sections, z)], 1)
+                               for r, z in zip(radius, rings)])
+    i, k = np.meshgrid(np.arange(len(rings) - 1), np.arange(sections), indexing="ij")
+    a, b = i * sections + k, i * sections + (k + 1) % sections
+    faces = np.concatenate([np.stack([a, b, b + sections], -1), np.stack([a, b + sections, a + sections], -1)],
+                           1).reshape(-1, 3)
+    inferred = vertices[faces, 2].min(1) < 0.42  # the faces up to the ring at 0.45 m
+    assert 0.3 < inferred.mean() < 0.4
+    everything = fit_cylinder(Samples.from_mesh(vertices, faces, count=16_000), tolerance=0.005)
+    assert everything.radius < 0.22 * (1 - 0.004)  # pulled in by the filled third
+    samples = Samples.from_mesh(vertices, faces, count=16_000, measured=~inferred)
+    assert samples.measured_share() == pytest.approx(0.65, abs=0.02)  # 0.78 of the 1.2 m
+    fit = fit_cylinder(samples, tolerance=0.005)
+    assert fit.radius == pytest.approx(0.22, rel=0.0005)
+    assert fit.height == pytest.approx(1.2, rel=0.01)  # the filled part is within the tolerance: it counts
+    # the draft records the measured share; under half measured, every face shapes the fit
+    record = draft_of("column", vertices, faces, 0.005, measured=~inferred)
+    assert record["measured_share"] == pytest.approx(samples.measured_share(), abs=0.01)
+    assert record["radius"] == pytest.approx(0.22, rel=0.0005)
+    mostly_inferred = draft_of("column", vertices, faces, 0.005, measured=inferred)
+    assert mostly_inferred["radius"] == pytest.approx(everything.radius, rel=0.002)
 
 
 def test_a_rotated_beam_with_outliers_gives_its_box():
