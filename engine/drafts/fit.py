@@ -510,7 +510,7 @@ def fit_blocks(samples: Samples, tolerance: float, max_blocks: int = 40, cells: 
     from scipy.ndimage import distance_transform_cdt
 
     _check(samples, 20, "blocks")
-    axes = box_axes(samples, seed=seed)
+    axes = upright_frame(box_axes(samples, seed=seed))
     local = samples.points @ axes.T
     lo, hi = local.min(0), local.max(0)
     cell = max(tolerance, float((hi - lo).max()) / cells)
@@ -536,6 +536,20 @@ def fit_blocks(samples: Samples, tolerance: float, max_blocks: int = 40, cells: 
         raise ValueError("a blocks fit found no box of at least three voxels in the surface")
     blocks = Blocks(tuple(boxes))
     return replace(blocks, stats=stats_of(blocks, samples, tolerance))
+
+
+def upright_frame(axes: np.ndarray) -> np.ndarray:
+    """The same right-handed frame (rows) with its most vertical axis pointing up (that axis and
+    the next turned over together). The solid's line scan (``_solid_voxels``) runs from an
+    entering face to the next leaving one, and a scan's faces unseen from the photos are not the
+    same ones scanned downwards: on the bracket sample a frame with its vertical axis pointing
+    down gave a blocks RMS of 0.29 units where the same frame upright gave 0.07."""
+    k = int(np.abs(axes[:, 2]).argmax())
+    if axes[k, 2] >= 0:
+        return axes
+    flipped = axes.copy()
+    flipped[[k, (k + 1) % 3]] *= -1
+    return flipped
 
 
 def _merge_collinear(found: list[tuple[np.ndarray, np.ndarray]], solid: np.ndarray,

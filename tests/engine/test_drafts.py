@@ -17,6 +17,7 @@ from engine.drafts.fit import (
     fit_box,
     fit_cylinder,
     fit_plane,
+    upright_frame,
 )
 
 
@@ -177,6 +178,17 @@ def test_a_bracket_set_splits_into_its_blocks():
     assert all(abs(abs(b.axes[0] @ [np.cos(turn), np.sin(turn), 0]) - 1) < 1e-3 or
                abs(b.axes[0] @ [0, 0, 1]) > 0.999 or abs(abs(b.axes[0] @ [-np.sin(turn), np.cos(turn), 0]) - 1) < 1e-3
                for b in fit.boxes)  # every block in the bracket's own frame
+
+
+def test_a_blocks_frame_is_turned_upright_and_stays_right_handed():
+    turn = rotation((0, 0, 1), 25)[:3, :3].T
+    down = turn * np.array([[1.0], [-1.0], [-1.0]])  # the same axes, the second and the vertical one reversed
+    assert np.linalg.det(down) == pytest.approx(1.0)
+    upright = upright_frame(down)
+    assert upright[2] @ [0, 0, 1] == pytest.approx(1.0)
+    assert np.linalg.det(upright) == pytest.approx(1.0)
+    assert np.allclose(np.abs(upright), np.abs(turn))
+    assert np.array_equal(upright_frame(turn), turn)
 
 
 def test_the_benchmark_compares_a_column_with_the_part_the_photos_see():
