@@ -56,9 +56,7 @@ def draft_set(run: SetRun, cfg: DraftsConfig) -> dict[str, Any]:
     vertices = transform(export_from_unit, loaded.arrays["vertices"])
     diagonal = float(np.linalg.norm(vertices.max(0) - vertices.min(0)))
     tolerance = cfg.tolerance if units == "metres" else cfg.tolerance_unscaled * diagonal
-    # faces the depth maps measured (source 0); a mesh stage without sources: the faces a map ends on
-    source = loaded.arrays.get("source")
-    measured = source == 0 if source is not None else loaded.arrays["measured"]
+    measured = loaded.arrays["measured"]  # a depth map ends on the face (mesh source 0)
     elements = [o for o in loaded.objects if o["kind"] == "element" and o["label"] in PRIMITIVES]
     report = run.reporter(f"{run.name}: fitting draft {{done}} of {{total}}")
     drafts = []
