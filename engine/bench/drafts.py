@@ -13,7 +13,8 @@ tools/samples.py), and compared:
   faces seen is marked: it is the extent of what was seen);
 - plane: the angle between the normals (degrees), the outline area (relative error);
 - blocks (a bracket set): how many of its true untapered blocks a fitted block matches
-  (centre within 3 cm, every side within 1.5 cm), and their side errors.
+  one to one (centre within 3 cm, axes within 10 degrees, every side along the true block's
+  axes within 1.5 cm), and their side errors.
 
 A size or area the photos cover only in part (the sample's column runs out of the bottom of
 every photo) is also compared with the part that at least two photos see unoccluded (the row
@@ -176,27 +177,60 @@ def compare(label: str, kind: str, fitted: dict[str, Any], truth: dict[str, Any]
     return rows
 
 
+BLOCK_CENTRE_M, BLOCK_SIDE_M, BLOCK_ANGLE_DEG = 0.03, 0.015, 10.0  # a fitted block matches a true one within these
+
+
+def block_sides(fitted: dict[str, Any], truth: dict[str, Any]) -> np.ndarray | None:
+    """A fitted block's sides along the true block's axes, or None when its axes are more than
+    ``BLOCK_ANGLE_DEG`` off them (two crossing gong share a centre and a size, so a block must be
+    compared in its own orientation)."""
+    true_axes, axes = np.asarray(truth["axes"], float), np.asarray(fitted["axes"], float)
+    dots = np.abs(true_axes @ axes.T)  # [true axis, fitted axis]
+    order = dots.argmax(1)
+    if len(set(order.tolist())) < 3 or dots[np.arange(3), order].min() < np.cos(np.radians(BLOCK_ANGLE_DEG)):
+        return None
+    return np.asarray(fitted["size"], float)[order]
+
+
+def match_blocks(fitted: list[dict[str, Any]], truths: list[dict[str, Any]]) -> list[tuple[int, int, np.ndarray]]:
+    """One-to-one matches (true index, fitted index, side errors along the true axes) of fitted
+    blocks with true ones: centre within ``BLOCK_CENTRE_M``, axes within ``BLOCK_ANGLE_DEG``, every
+    side within ``BLOCK_SIDE_M``; the closest pairs (largest side error) are taken first."""
+    pairs = []
+    for t, truth in enumerate(truths):
+        for f, block in enumerate(fitted):
+            if np.linalg.norm(np.asarray(block["center"]) - np.asarray(truth["center"])) >= BLOCK_CENTRE_M:
+                continue
+            sides = block_sides(block, truth)
+            if sides is not None:
+                error = np.abs(sides - np.asarray(truth["size"], float))
+                if error.max() <= BLOCK_SIDE_M:
+                    pairs.append((float(error.max()), t, f, error))
+    matches, used_t, used_f = [], set(), set()
+    for _, t, f, error in sorted(pairs, key=lambda pair: pair[0]):
+        if t not in used_t and f not in used_f:
+            matches.append((t, f, error))
+            used_t.add(t)
+            used_f.add(f)
+    return sorted(matches, key=lambda match: match[0])
+
+
 def blocks_row(entry: dict[str, Any], draft: dict[str, Any], sim: Any, truths: list[dict[str, Any]]) -> dict:
     """A bracket set's blocks against its true (untapered) blocks: how many of them a fitted block
-    matches (centre within 3 cm, every side within 1.5 cm) and the side errors of those."""
+    matches one to one (``match_blocks``) and the side errors of those."""
     fitted = [in_truth_frame({"primitive": "box", **block}, sim) for block in draft["blocks"]]
-    errors, matched = [], 0
-    for truth in truths:
-        want = np.sort(truth["size"])
-        best = [np.abs(np.sort(f["size"]) - want) for f in fitted
-                if np.linalg.norm(f["center"] - np.asarray(truth["center"])) < 0.03]
-        best = [b for b in best if b.max() <= 0.015]
-        if best:
-            matched += 1
-            errors.append(min(best, key=lambda b: float(b.max())))
+    matches = match_blocks(fitted, truths)
+    matched = len(matches)
     rows = [("true blocks matched", float(matched), float(len(truths)), float(matched - len(truths)), "count"),
             ("fitted blocks", float(len(fitted)), float(len(truths)), float(len(fitted) - len(truths)), "count")]
-    if errors:
-        mean = float(np.mean(np.concatenate(errors)))
+    if matches:
+        mean = float(np.mean(np.concatenate([error for _, _, error in matches])))
         rows.append(("side error of matched m", mean, 0.0, mean, "m"))
-    return {"object": entry["id"], "label": entry["label"], "primitive": "blocks", "matched": f"{len(truths)} boxes",
-            "rms_mm": 1000 * sim.scale * draft["deviation"]["rms"], "within_share": draft["deviation"]["within_share"],
-            "rows": [dict(zip(("quantity", "fitted", "true", "error", "unit"), r)) for r in rows]}
+    row = {"object": entry["id"], "label": entry["label"], "primitive": "blocks", "matched": f"{len(truths)} boxes",
+           "rms_mm": 1000 * sim.scale * draft["deviation"]["rms"], "within_share": draft["deviation"]["within_share"],
+           "rows": [dict(zip(("quantity", "fitted", "true", "error", "unit"), r)) for r in rows]}
+    row["blocks"] = [truths[t]["name"] for t, _, _ in matches]
+    return row
 
 
 def main(args: Any) -> int:
@@ -314,3 +348,5 @@ def print_table(scene: str, alignment_m: float, table: list[dict[str, Any]]) -> 
                      f"{row['error']:+9.0f}" if row["unit"] == "count" else f"{row['error']:+8.2f}d")
             print(f"{head if n == 0 else ' ' * len(head)} {row['quantity']:<34} {row['fitted']:9.4f} "
                   f"{row['true']:9.4f} {error:>9} {tail if n == 0 else ''}")
+        if "blocks" in item:
+            print(f"{' ' * len(head)} matched: {', '.join(item['blocks']) or 'none'}")
