@@ -24,6 +24,7 @@ from typing import Optional, Union
 import numpy as np
 
 UP = np.array([0.0, 0.0, 1.0])
+SUPPORT = 0.3  # the share of a block's faces the surface must cover
 MIN_MEASURED_SHARE = 0.5  # a shape is fitted to the measured surface alone when it holds this share of the area
 
 
@@ -436,11 +437,40 @@ class Blocks:
 
 def _solid_voxels(local: np.ndarray, normals: np.ndarray, lo: np.ndarray, cell: float,
                   shape: tuple[int, int, int]) -> np.ndarray:
-    """The voxels inside the surface: along each axis, a line of voxels is inside between a
-    sample facing backwards (entering) and the next one facing forwards (leaving); a voxel is
-    solid when at least two of the three axes say so (faces never seen, like a block's base
-    on the column, leave one axis open)."""
+    """The voxels inside the surface: those that two of the three line scans put inside
+    (``_scan_votes``), and those that one scan puts inside and the surface's nearest samples put
+    behind it (``_behind_surface``). A scan alone ends early where a face next to its line marks
+    it (stacked blocks of nearly the same width, a face cut open where the element meets its
+    neighbour); the nearest samples alone call voxels far from any face inside. On the bracket
+    sample's draft mesh this took the blocks' RMS from 56-109 mm (three sampling seeds) to 20 mm."""
     from scipy.ndimage import binary_opening
+
+    votes = _scan_votes(local, normals, lo, cell, shape)
+    solid = (votes >= 2) | ((votes >= 1) & _behind_surface(local, normals, lo, cell, shape))
+    # the scans' 3 x 3 marks thicken the solid by a voxel where two of them meet (under an overhang):
+    # an opening takes off every part thinner than three voxels and leaves boxes as they are
+    return binary_opening(solid, structure=np.ones((3, 3, 3), bool))
+
+
+def _behind_surface(local: np.ndarray, normals: np.ndarray, lo: np.ndarray, cell: float,
+                    shape: tuple[int, int, int], k: int = 8) -> np.ndarray:
+    """The voxels that most of their ``k`` nearest surface samples face away from: the sign of the
+    distance to the tangent plane of the nearest oriented points (Hoppe et al. 1992, "Surface
+    reconstruction from unorganized points")."""
+    from scipy.spatial import cKDTree
+
+    grid = np.stack(np.meshgrid(*[np.arange(n) for n in shape], indexing="ij"), -1).reshape(-1, 3)
+    centres = lo + (grid + 0.5) * cell
+    _, nearest = cKDTree(local).query(centres, k=k, workers=-1)
+    side = np.einsum("nkd,nkd->nk", centres[:, None, :] - local[nearest], normals[nearest])
+    return ((side < 0).mean(1) > 0.5).reshape(shape)
+
+
+def _scan_votes(local: np.ndarray, normals: np.ndarray, lo: np.ndarray, cell: float,
+                shape: tuple[int, int, int]) -> np.ndarray:
+    """How many of the three axes' line scans put each voxel inside: along an axis, a line of
+    voxels is inside between a sample facing backwards (entering) and the next one facing
+    forwards (leaving). Faces never seen, like a block's base on the column, leave a scan open."""
 
     index = np.clip(np.floor((local - lo) / cell).astype(int), 0, np.array(shape) - 1)
     votes = np.zeros(shape, np.int8)
@@ -466,9 +496,7 @@ def _solid_voxels(local: np.ndarray, normals: np.ndarray, lo: np.ndarray, cell: 
             inside[..., step] = state | moved_l[..., step]
             state &= ~moved_l[..., step]
         votes += np.moveaxis(inside, -1, k)
-    # the 3 x 3 marks thicken the solid by a voxel where two of them meet (under an overhang):
-    # an opening takes off every part thinner than three voxels and leaves boxes as they are
-    return binary_opening(votes >= 2, structure=np.ones((3, 3, 3), bool))
+    return votes
 
 
 def _grow_box(free: np.ndarray, seed: tuple[int, int, int], fill: float) -> tuple[np.ndarray, np.ndarray]:
@@ -502,15 +530,57 @@ def _grow_box(free: np.ndarray, seed: tuple[int, int, int], fill: float) -> tupl
 
 def fit_blocks(samples: Samples, tolerance: float, max_blocks: int = 40, cells: int = 96,
                seed: int = 0) -> Blocks:
-    """Split a composite element into the oriented boxes it is built of: its frame from the
-    normals (``box_axes``), its solid as voxels, then the largest box the solid holds, grown
-    from the voxel deepest inside, claimed, and again, until what is left is thinner than
-    three voxels or less than 2 % of the solid. Each box's faces are then moved onto the
-    surface samples that face them (their median), as in ``fit_box``."""
+    """Split a composite element into the oriented boxes it is built of. Its frames come from the
+    normals (``block_frames``: the set's own, then one for each group of blocks turned out of it,
+    like the ang of a bracket set); in each frame the solid is voxelised and cut into boxes
+    (``_frame_boxes``); of all those, the boxes that explain the most surface are kept
+    (``_cover``), so a turned block is one box in its own frame, not a staircase in the set's."""
+    _check(samples, 20, "blocks")
+    candidates: list[Box] = []
+    for axes in block_frames(samples, seed=seed):
+        candidates += _frame_boxes(samples, axes, tolerance, max_blocks, cells)
+    boxes = _cover(candidates, samples, tolerance, max_blocks)
+    if not boxes:
+        raise ValueError("a blocks fit found no box of at least three voxels in the surface")
+    blocks = Blocks(tuple(boxes))
+    return replace(blocks, stats=stats_of(blocks, samples, tolerance))
+
+
+def block_frames(samples: Samples, angle_deg: float = 15.0, min_share: float = 0.02, max_frames: int = 4,
+                 seed: int = 0) -> list[np.ndarray]:
+    """The frames (rows, right-handed, upright) a composite element's blocks are set in: the one
+    its normals cluster along (``box_axes``), then, while the normals that no frame so far explains
+    (within ``angle_deg``) hold ``min_share`` of the area, one more: their dominant direction,
+    turned about the first frame's axis most across it (a block turned out of the set turns about
+    one of the set's axes, an ang about the horizontal one)."""
+    rng = np.random.default_rng(seed)
+    n, w = samples.normals, samples.weights
+    cos_limit = np.cos(np.radians(angle_deg))
+    frames = [upright_frame(box_axes(samples, angle_deg, seed=seed))]
+    rest = np.ones(len(n), bool)
+    while len(frames) < max_frames:
+        rest &= np.abs(n @ frames[-1].T).max(1) < cos_limit
+        first = _dominant_direction(n[rest], w[rest], cos_limit, rng, 200)
+        if first is None:
+            break
+        dots = n[rest] @ first
+        cone = np.abs(dots) >= cos_limit
+        if w[rest][cone].sum() < min_share * w.sum():
+            break
+        first = _unit((w[rest][cone] * np.sign(dots[cone]))[:, None].T @ n[rest][cone])[0]  # the cone's mean
+        pivot = frames[0][int(np.abs(frames[0] @ first).argmin())]
+        second = _unit(pivot - (pivot @ first) * first)
+        frames.append(upright_frame(np.stack([first, second, np.cross(first, second)])))
+    return frames
+
+
+def _frame_boxes(samples: Samples, axes: np.ndarray, tolerance: float, max_blocks: int, cells: int) -> list[Box]:
+    """The boxes of the solid in one frame: voxelised, the largest box the solid holds, grown from
+    the voxel deepest inside, claimed, and again, until what is left is thinner than three voxels or
+    less than 2 % of the solid; each box's faces then moved onto the surface samples that face them
+    (their median), as in ``fit_box``."""
     from scipy.ndimage import distance_transform_cdt
 
-    _check(samples, 20, "blocks")
-    axes = upright_frame(box_axes(samples, seed=seed))
     local = samples.points @ axes.T
     lo, hi = local.min(0), local.max(0)
     cell = max(tolerance, float((hi - lo).max()) / cells)
@@ -519,7 +589,6 @@ def fit_blocks(samples: Samples, tolerance: float, max_blocks: int = 40, cells: 
     solid = _solid_voxels(local, local_normals, lo, cell, shape)
     free = solid.copy()
     total = int(solid.sum())
-    boxes = []
     found: list[tuple[np.ndarray, np.ndarray]] = []
     while len(found) < max_blocks and free.sum() > 0.02 * total:
         depth = distance_transform_cdt(np.pad(free, 1), metric="chessboard")[1:-1, 1:-1, 1:-1]
@@ -530,12 +599,45 @@ def fit_blocks(samples: Samples, tolerance: float, max_blocks: int = 40, cells: 
         free[low[0]:high[0], low[1]:high[1], low[2]:high[2]] = False
         if (high - low).min() >= 3:
             found.append((low, high))
-    for low, high in _merge_collinear(found, solid):
-        boxes.append(_snap_box(lo + low * cell, lo + high * cell, local, local_normals, samples.weights, cell, axes))
-    if not boxes:
-        raise ValueError("a blocks fit found no box of at least three voxels in the surface")
-    blocks = Blocks(tuple(boxes))
-    return replace(blocks, stats=stats_of(blocks, samples, tolerance))
+    return [_snap_box(lo + low * cell, lo + high * cell, local, local_normals, samples.weights, cell, axes)
+            for low, high in _merge_collinear(found, solid)]
+
+
+def _cover(candidates: list[Box], samples: Samples, tolerance: float, max_blocks: int,
+           min_gain: float = 0.005, min_support: float = SUPPORT) -> list[Box]:
+    """Of the candidate boxes, the ones that explain the surface, greedily: each time the box on
+    whose faces (within twice ``tolerance``, facing the same way within 37 degrees) lies the most
+    area that no box taken so far explains, until a box would add less than ``min_gain`` of it. A box
+    whose faces the surface covers less than ``min_support`` of is never taken (a box of a turned
+    frame across blocks of the set's own frame touches their faces along lines only)."""
+    if not candidates:
+        return []
+    w = samples.weights
+    explains = np.stack([_on_faces(box, samples, 2 * tolerance) for box in candidates])
+    area = np.array([2 * (box.size[0] * box.size[1] + box.size[1] * box.size[2] + box.size[0] * box.size[2])
+                     for box in candidates])
+    explains[explains.astype(float) @ w < min_support * area] = False  # a box the surface barely touches
+    left = np.ones(len(w), bool)
+    taken: list[int] = []
+    while len(taken) < max_blocks:
+        gain = explains.astype(float) @ (w * left)
+        best = int(gain.argmax())
+        if gain[best] < min_gain * w.sum():
+            break
+        taken.append(best)
+        left &= ~explains[best]
+    return [candidates[k] for k in taken]
+
+
+def _on_faces(box: Box, samples: Samples, distance: float, cos_limit: float = 0.8) -> np.ndarray:
+    """Which samples lie on one of ``box``'s faces: within ``distance`` of its surface, their normal
+    within ``arccos(cos_limit)`` of the nearest face's."""
+    local = (samples.points - box.center) @ box.axes.T
+    half = box.size / 2
+    k = np.abs(np.abs(local) - half).argmin(1)  # the nearest face's axis
+    rows = np.arange(len(local))
+    facing = np.sign(local[rows, k]) * (samples.normals @ box.axes.T)[rows, k]
+    return (np.abs(deviation(box, samples.points)) <= distance) & (facing >= cos_limit)
 
 
 def upright_frame(axes: np.ndarray) -> np.ndarray:

@@ -12,6 +12,7 @@ from engine.drafts.fit import (
     Cylinder,
     Plane,
     Samples,
+    block_frames,
     deviation,
     fit_blocks,
     fit_box,
@@ -178,6 +179,59 @@ def test_a_bracket_set_splits_into_its_blocks():
     assert all(abs(abs(b.axes[0] @ [np.cos(turn), np.sin(turn), 0]) - 1) < 1e-3 or
                abs(b.axes[0] @ [0, 0, 1]) > 0.999 or abs(abs(b.axes[0] @ [-np.sin(turn), np.cos(turn), 0]) - 1) < 1e-3
                for b in fit.boxes)  # every block in the bracket's own frame
+
+
+def union_samples(parts, count=60_000) -> Samples:
+    """The surface samples of a union of boxes ((mesh, Box) pairs): none inside another block."""
+    whole = trimesh.util.concatenate([mesh for mesh, _ in parts])
+    samples = Samples.from_mesh(whole.vertices, whole.faces, count=count)
+    return samples.subset(np.all([deviation(box, samples.points) > -1e-4 for _, box in parts], axis=0))
+
+
+def turned_box(size, centre, transform):
+    mesh = trimesh.creation.box(extents=size)
+    mesh.apply_transform(trimesh.transformations.translation_matrix(centre) @ transform)
+    return mesh, Box(np.array(centre, float), transform[:3, :3].T, np.array(size, float))
+
+
+def test_a_block_turned_out_of_the_set_is_one_box_in_its_own_frame():
+    """A beam-like gong with an ang through it, turned 20 degrees about the gong's width: the ang
+    gets a frame of its own and comes out as one box of its size, not a staircase in the set's."""
+    parts = [turned_box((1.3, 0.14, 0.16), (0, 0, 2.5), np.eye(4)),
+             turned_box((0.56, 0.56, 0.22), (0, 0, 2.31), np.eye(4)),
+             turned_box((1.2, 0.14, 0.14), (0.5, 0, 2.62), rotation((0, 1, 0), 20))]
+    samples = union_samples(parts)
+    frames = block_frames(samples)
+    ang_axes = parts[2][1].axes
+    assert len(frames) == 2
+    assert np.abs(frames[1] @ ang_axes.T).max(1) == pytest.approx(np.ones(3), abs=2e-4)  # within about 1 degree
+    fit = fit_blocks(samples, tolerance=0.005)
+    turned = [b for b in fit.boxes if np.abs(b.axes @ ang_axes.T).max(1).min() > 0.9998]
+    long_ones = [b for b in turned if b.size.max() > 0.8]
+    assert len(long_ones) == 1
+    assert np.sort(long_ones[0].size) == pytest.approx([0.14, 0.14, 1.2], abs=0.015)
+    assert fit.stats.within >= 0.9
+
+
+def test_the_benchmark_matches_crossing_blocks_one_to_one_in_their_own_orientation():
+    """Two crossing gong share a centre and a size: one fitted box along x matches the gong along
+    x only, and a second along y is needed for the other; a box 20 degrees off matches neither."""
+    from engine.bench.drafts import match_blocks
+
+    along_x = {"name": "x", "center": [0, 0, 2.5], "size": [1.3, 0.14, 0.16], "axes": np.eye(3).tolist()}
+    along_y = {"name": "y", "center": [0, 0, 2.5], "size": [1.3, 0.14, 0.16],
+               "axes": rotation((0, 0, 1), 90)[:3, :3].T.tolist()}
+    fitted_x = {"center": np.array([0.01, 0, 2.5]), "axes": np.eye(3), "size": np.array([1.31, 0.15, 0.16])}
+    matches = match_blocks([fitted_x], [along_x, along_y])
+    assert [(t, f) for t, f, _ in matches] == [(0, 0)]
+    assert matches[0][2] == pytest.approx([0.01, 0.01, 0.0])
+    fitted_y = {"center": np.array([0, 0, 2.5]), "axes": np.eye(3)[[1, 0, 2]] * [[1], [-1], [1]],
+                "size": np.array([1.3, 0.14, 0.16])}
+    assert [(t, f) for t, f, _ in match_blocks([fitted_x, fitted_y], [along_x, along_y])] == [(0, 0), (1, 1)]
+    off = {"center": np.array([0, 0, 2.5]), "axes": rotation((0, 0, 1), 20)[:3, :3].T, "size": np.array([1.3, 0.14, 0.16])}
+    assert match_blocks([off], [along_x, along_y]) == []
+    too_long = {**fitted_x, "size": np.array([1.33, 0.14, 0.16])}
+    assert match_blocks([too_long], [along_x]) == []
 
 
 def test_a_blocks_frame_is_turned_upright_and_stays_right_handed():
