@@ -228,7 +228,8 @@ def test_the_benchmark_matches_crossing_blocks_one_to_one_in_their_own_orientati
     fitted_y = {"center": np.array([0, 0, 2.5]), "axes": np.eye(3)[[1, 0, 2]] * [[1], [-1], [1]],
                 "size": np.array([1.3, 0.14, 0.16])}
     assert [(t, f) for t, f, _ in match_blocks([fitted_x, fitted_y], [along_x, along_y])] == [(0, 0), (1, 1)]
-    off = {"center": np.array([0, 0, 2.5]), "axes": rotation((0, 0, 1), 20)[:3, :3].T, "size": np.array([1.3, 0.14, 0.16])}
+    off = {"center": np.array([0, 0, 2.5]), "axes": rotation((0, 0, 1), 20)[:3, :3].T,
+           "size": np.array([1.3, 0.14, 0.16])}
     assert match_blocks([off], [along_x, along_y]) == []
     too_long = {**fitted_x, "size": np.array([1.33, 0.14, 0.16])}
     assert match_blocks([too_long], [along_x]) == []
