@@ -24,7 +24,6 @@ from typing import Optional, Union
 import numpy as np
 
 UP = np.array([0.0, 0.0, 1.0])
-SUPPORT = 0.3  # the share of a block's faces the surface must cover
 MIN_MEASURED_SHARE = 0.5  # a shape is fitted to the measured surface alone when it holds this share of the area
 
 
@@ -441,29 +440,29 @@ def _solid_voxels(local: np.ndarray, normals: np.ndarray, lo: np.ndarray, cell: 
     (``_scan_votes``), and those that one scan puts inside and the surface's nearest samples put
     behind it (``_behind_surface``). A scan alone ends early where a face next to its line marks
     it (stacked blocks of nearly the same width, a face cut open where the element meets its
-    neighbour); the nearest samples alone call voxels far from any face inside. On the bracket
-    sample's draft mesh this took the blocks' RMS from 56-109 mm (three sampling seeds) to 20 mm."""
+    neighbour); the nearest samples alone call voxels far from any face inside."""
     from scipy.ndimage import binary_opening
 
     votes = _scan_votes(local, normals, lo, cell, shape)
-    solid = (votes >= 2) | ((votes >= 1) & _behind_surface(local, normals, lo, cell, shape))
+    solid = votes >= 2
+    undecided = np.argwhere(votes == 1)
+    solid[tuple(undecided.T)] = _behind_surface(local, normals, lo + (undecided + 0.5) * cell)
     # the scans' 3 x 3 marks thicken the solid by a voxel where two of them meet (under an overhang):
     # an opening takes off every part thinner than three voxels and leaves boxes as they are
     return binary_opening(solid, structure=np.ones((3, 3, 3), bool))
 
 
-def _behind_surface(local: np.ndarray, normals: np.ndarray, lo: np.ndarray, cell: float,
-                    shape: tuple[int, int, int], k: int = 8) -> np.ndarray:
-    """The voxels that most of their ``k`` nearest surface samples face away from: the sign of the
-    distance to the tangent plane of the nearest oriented points (Hoppe et al. 1992, "Surface
-    reconstruction from unorganized points")."""
+def _behind_surface(local: np.ndarray, normals: np.ndarray, points: np.ndarray, k: int = 8) -> np.ndarray:
+    """Whether most of the ``k`` surface samples nearest to each of ``points`` face away from it:
+    the sign of the distance to the tangent plane of the nearest oriented points (Hoppe et al.
+    1992, "Surface reconstruction from unorganized points")."""
     from scipy.spatial import cKDTree
 
-    grid = np.stack(np.meshgrid(*[np.arange(n) for n in shape], indexing="ij"), -1).reshape(-1, 3)
-    centres = lo + (grid + 0.5) * cell
-    _, nearest = cKDTree(local).query(centres, k=k, workers=-1)
-    side = np.einsum("nkd,nkd->nk", centres[:, None, :] - local[nearest], normals[nearest])
-    return ((side < 0).mean(1) > 0.5).reshape(shape)
+    if len(points) == 0:
+        return np.zeros(0, bool)
+    _, nearest = cKDTree(local).query(points, k=k, workers=-1)
+    side = np.einsum("nkd,nkd->nk", points[:, None, :] - local[nearest], normals[nearest])
+    return (side < 0).mean(1) > 0.5
 
 
 def _scan_votes(local: np.ndarray, normals: np.ndarray, lo: np.ndarray, cell: float,
@@ -534,7 +533,9 @@ def fit_blocks(samples: Samples, tolerance: float, max_blocks: int = 40, cells: 
     normals (``block_frames``: the set's own, then one for each group of blocks turned out of it,
     like the ang of a bracket set); in each frame the solid is voxelised and cut into boxes
     (``_frame_boxes``); of all those, the boxes that explain the most surface are kept
-    (``_cover``), so a turned block is one box in its own frame, not a staircase in the set's."""
+    (``_cover``), so a turned block is one box in its own frame, not a staircase in the set's. On
+    the bracket sample's draft mesh this took the blocks' RMS from 56-109 mm (three sampling seeds;
+    one frame, the line scans' solid, every box kept) to 14-17 mm."""
     _check(samples, 20, "blocks")
     candidates: list[Box] = []
     for axes in block_frames(samples, seed=seed):
@@ -604,19 +605,14 @@ def _frame_boxes(samples: Samples, axes: np.ndarray, tolerance: float, max_block
 
 
 def _cover(candidates: list[Box], samples: Samples, tolerance: float, max_blocks: int,
-           min_gain: float = 0.005, min_support: float = SUPPORT) -> list[Box]:
+           min_gain: float = 0.005) -> list[Box]:
     """Of the candidate boxes, the ones that explain the surface, greedily: each time the box on
     whose faces (within twice ``tolerance``, facing the same way within 37 degrees) lies the most
-    area that no box taken so far explains, until a box would add less than ``min_gain`` of it. A box
-    whose faces the surface covers less than ``min_support`` of is never taken (a box of a turned
-    frame across blocks of the set's own frame touches their faces along lines only)."""
+    area that no box taken so far explains, until a box would add less than ``min_gain`` of it."""
     if not candidates:
         return []
     w = samples.weights
     explains = np.stack([_on_faces(box, samples, 2 * tolerance) for box in candidates])
-    area = np.array([2 * (box.size[0] * box.size[1] + box.size[1] * box.size[2] + box.size[0] * box.size[2])
-                     for box in candidates])
-    explains[explains.astype(float) @ w < min_support * area] = False  # a box the surface barely touches
     left = np.ones(len(w), bool)
     taken: list[int] = []
     while len(taken) < max_blocks:
