@@ -6,7 +6,8 @@
     beam, stele            oriented box: centre, axes, length / width / height, and per axis
                            how many of its two faces were seen (a size with one or none is a
                            lower bound: the extent of what was seen)
-    bracket_set            its blocks (dou, gong, ...) as oriented boxes in the set's own frame
+    bracket_set            its blocks (dou, gong, ang) as oriented boxes, in the set's own frame or
+                           one turned out of it
 
 Other labels get no draft. Every draft records its fit in the package's frame (z up;
 metres when the set is scaled), its deviation statistics over the object's whole area

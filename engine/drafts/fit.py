@@ -428,7 +428,8 @@ def fit_box(samples: Samples, tolerance: float, angle_deg: float = 15.0, seed: i
 
 @dataclass(frozen=True)
 class Blocks:
-    """Oriented boxes sharing one frame (the blocks of a bracket set: dou, gong, ang)."""
+    """Oriented boxes (the blocks of a bracket set: dou, gong, ang), each in the set's frame or in
+    one turned out of it (``block_frames``)."""
 
     boxes: tuple[Box, ...]
     stats: Optional[Stats] = field(default=None, compare=False)
@@ -568,7 +569,7 @@ def block_frames(samples: Samples, angle_deg: float = 15.0, min_share: float = 0
         cone = np.abs(dots) >= cos_limit
         if w[rest][cone].sum() < min_share * w.sum():
             break
-        first = _unit((w[rest][cone] * np.sign(dots[cone]))[:, None].T @ n[rest][cone])[0]  # the cone's mean
+        first = _unit((w[rest][cone] * np.sign(dots[cone])) @ n[rest][cone])  # the cone's mean direction
         pivot = frames[0][int(np.abs(frames[0] @ first).argmin())]
         second = _unit(pivot - (pivot @ first) * first)
         frames.append(upright_frame(np.stack([first, second, np.cross(first, second)])))
