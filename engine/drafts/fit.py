@@ -499,10 +499,10 @@ def _scan_votes(local: np.ndarray, normals: np.ndarray, lo: np.ndarray, cell: fl
     return votes
 
 
-def _grow_box(free: np.ndarray, seed: tuple[int, int, int], fill: float) -> tuple[np.ndarray, np.ndarray]:
-    """The box (low, high voxel indices, high exclusive) grown from ``seed`` one layer at a
+def _grow_box(free: np.ndarray, low: np.ndarray, high: np.ndarray, fill: float) -> tuple[np.ndarray, np.ndarray]:
+    """The box (low, high voxel indices, high exclusive) grown from ``low``, ``high`` one layer at a
     time in whichever of the six directions keeps it at least ``fill`` solid, largest layer first."""
-    low, high = np.array(seed), np.array(seed) + 1
+    low, high = np.array(low), np.array(high)
     while True:
         best, best_size = None, 0
         for k in range(3):
@@ -528,7 +528,7 @@ def _grow_box(free: np.ndarray, seed: tuple[int, int, int], fill: float) -> tupl
         low, high = best
 
 
-def fit_blocks(samples: Samples, tolerance: float, max_blocks: int = 40, cells: int = 96,
+def fit_blocks(samples: Samples, tolerance: float, max_blocks: int = 40, cells: int = 192,
                seed: int = 0) -> Blocks:
     """Split a composite element into the oriented boxes it is built of. Its frames come from the
     normals (``block_frames``: the set's own, then one for each group of blocks turned out of it,
@@ -597,12 +597,15 @@ def _frame_boxes(samples: Samples, axes: np.ndarray, tolerance: float, max_block
         if depth.max() < 2:  # only slivers left
             break
         seed_voxel = tuple(int(i) for i in np.unravel_index(depth.argmax(), depth.shape))
-        low, high = _grow_box(free, seed_voxel, fill=0.9)
+        low, high = _grow_box(free, np.array(seed_voxel), np.array(seed_voxel) + 1, fill=0.9)
         free[low[0]:high[0], low[1]:high[1], low[2]:high[2]] = False
         if (high - low).min() >= 3:
             found.append((low, high))
+    # each box grown again in the whole solid: a block whose end another box claimed first (the
+    # stack of a gong's end, its dou and the next gong's end) or that another crosses gets it back
+    regrown = [_grow_box(solid, low, high, fill=0.9) for low, high in found]
     return [_snap_box(lo + low * cell, lo + high * cell, local, local_normals, samples.weights, cell, axes)
-            for low, high in _merge_collinear(found, solid)]
+            for low, high in _merge_collinear(regrown, solid)]
 
 
 def _cover(candidates: list[Box], samples: Samples, tolerance: float, max_blocks: int,
