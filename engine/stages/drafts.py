@@ -27,7 +27,7 @@ if TYPE_CHECKING:
     from ..job import Job
 
 NAME = "drafts"
-VERSION = 2
+VERSION = 3
 DEPENDS: tuple[str, ...] = ("sfm", "mesh")
 
 
