@@ -148,8 +148,9 @@ def test_degenerate_input_is_refused_with_a_message():
 
 
 def test_a_bracket_set_splits_into_its_blocks():
-    """The sample bracket's blocks (a lu dou, two crossing gong, four dou; turned 17 degrees): the
-    big and the small blocks come out as boxes of their size, and the boxes cover the surface."""
+    """The sample bracket's blocks (a lu dou, two crossing gong, four dou; turned 17 degrees): each
+    comes out as one box of its size, the two gong each whole across the other, and the boxes
+    cover the surface."""
     turn = np.radians(17)
 
     def placed(size, centre, angle):
@@ -169,13 +170,16 @@ def test_a_bracket_set_splits_into_its_blocks():
     outside_others = np.all([deviation(box, samples.points) > -1e-4 for _, box in parts], axis=0)
     samples = samples.subset(outside_others)  # the union's surface: no faces inside another block
     fit = fit_blocks(samples, tolerance=0.005)
-    assert isinstance(fit, Blocks) and 7 <= len(fit.boxes) <= 25
+    assert isinstance(fit, Blocks) and len(fit.boxes) == 7  # one box a block, the crossing gong both whole
 
     def found(size):
         return [b for b in fit.boxes if np.allclose(np.sort(b.size), np.sort(size), atol=0.014)]
 
-    assert len(found((0.56, 0.56, 0.22))) == 1 and len(found((0.2, 0.2, 0.12))) >= 2
-    assert fit.stats.within >= 0.9
+    assert len(found((0.56, 0.56, 0.22))) == 1 and len(found((0.2, 0.2, 0.12))) == 4
+    gong = found((1.3, 0.14, 0.16))
+    assert len(gong) == 2 and abs(gong[0].axes[gong[0].size.argmax()] @ gong[1].axes[gong[1].size.argmax()]) < 1e-3
+    assert all(np.linalg.norm(b.center - (0, 0, 2.5)) < 0.005 for b in gong)
+    assert fit.stats.within >= 0.99
     assert all(abs(abs(b.axes[0] @ [np.cos(turn), np.sin(turn), 0]) - 1) < 1e-3 or
                abs(b.axes[0] @ [0, 0, 1]) > 0.999 or abs(abs(b.axes[0] @ [-np.sin(turn), np.cos(turn), 0]) - 1) < 1e-3
                for b in fit.boxes)  # every block in the bracket's own frame
