@@ -536,7 +536,8 @@ def fit_blocks(samples: Samples, tolerance: float, max_blocks: int = 40, cells: 
     (``_frame_boxes``); of all those, the boxes that explain the most surface are kept
     (``_cover``), so a turned block is one box in its own frame, not a staircase in the set's. On
     the bracket sample's draft mesh this took the blocks' RMS from 56-109 mm (three sampling seeds;
-    one frame, the line scans' solid, every box kept) to 14-17 mm."""
+    one frame, the line scans' solid, every box kept) to 11.6-11.9 mm, and 0 of its 6 true
+    untapered blocks matched to 1-3."""
     _check(samples, 20, "blocks")
     candidates: list[Box] = []
     for axes in block_frames(samples, seed=seed):

@@ -147,6 +147,19 @@ def test_degenerate_input_is_refused_with_a_message():
         fit_plane(flat.subset(np.arange(10) < 2), 0.01)
 
 
+def union_samples(parts, count=60_000) -> Samples:
+    """The surface samples of a union of boxes ((mesh, Box) pairs): none inside another block."""
+    whole = trimesh.util.concatenate([mesh for mesh, _ in parts])
+    samples = Samples.from_mesh(whole.vertices, whole.faces, count=count)
+    return samples.subset(np.all([deviation(box, samples.points) > -1e-4 for _, box in parts], axis=0))
+
+
+def turned_box(size, centre, transform):
+    mesh = trimesh.creation.box(extents=size)
+    mesh.apply_transform(trimesh.transformations.translation_matrix(centre) @ transform)
+    return mesh, Box(np.array(centre, float), transform[:3, :3].T, np.array(size, float))
+
+
 def test_a_bracket_set_splits_into_its_blocks():
     """The sample bracket's blocks (a lu dou, two crossing gong, four dou; turned 17 degrees): each
     comes out as one box of its size, the two gong each whole across the other, and the boxes
@@ -154,22 +167,15 @@ def test_a_bracket_set_splits_into_its_blocks():
     turn = np.radians(17)
 
     def placed(size, centre, angle):
-        mesh = trimesh.creation.box(extents=size)
         x, y, z = centre
         moved = (x * np.cos(turn) - y * np.sin(turn), x * np.sin(turn) + y * np.cos(turn), z)
-        mesh.apply_transform(trimesh.transformations.translation_matrix(moved) @ rotation((0, 0, 1),
-                                                                                          np.degrees(angle + turn)))
-        return mesh, Box(np.array(moved), rotation((0, 0, 1), np.degrees(angle + turn))[:3, :3].T, np.array(size))
+        return turned_box(size, moved, rotation((0, 0, 1), np.degrees(angle + turn)))
 
     parts = [placed((0.56, 0.56, 0.22), (0, 0, 2.31), 0.0), placed((1.3, 0.14, 0.16), (0, 0, 2.5), 0.0),
              placed((1.3, 0.14, 0.16), (0, 0, 2.5), np.pi / 2)]
     parts += [placed((0.2, 0.2, 0.12), (0.55 * np.cos(a), 0.55 * np.sin(a), 2.64), 0.0)
               for a in np.arange(4) * np.pi / 2]
-    whole = trimesh.util.concatenate([mesh for mesh, _ in parts])
-    samples = Samples.from_mesh(whole.vertices, whole.faces, count=60_000)
-    outside_others = np.all([deviation(box, samples.points) > -1e-4 for _, box in parts], axis=0)
-    samples = samples.subset(outside_others)  # the union's surface: no faces inside another block
-    fit = fit_blocks(samples, tolerance=0.005)
+    fit = fit_blocks(union_samples(parts), tolerance=0.005)
     assert isinstance(fit, Blocks) and len(fit.boxes) == 7  # one box a block, the crossing gong both whole
 
     def found(size):
@@ -183,19 +189,6 @@ def test_a_bracket_set_splits_into_its_blocks():
     assert all(abs(abs(b.axes[0] @ [np.cos(turn), np.sin(turn), 0]) - 1) < 1e-3 or
                abs(b.axes[0] @ [0, 0, 1]) > 0.999 or abs(abs(b.axes[0] @ [-np.sin(turn), np.cos(turn), 0]) - 1) < 1e-3
                for b in fit.boxes)  # every block in the bracket's own frame
-
-
-def union_samples(parts, count=60_000) -> Samples:
-    """The surface samples of a union of boxes ((mesh, Box) pairs): none inside another block."""
-    whole = trimesh.util.concatenate([mesh for mesh, _ in parts])
-    samples = Samples.from_mesh(whole.vertices, whole.faces, count=count)
-    return samples.subset(np.all([deviation(box, samples.points) > -1e-4 for _, box in parts], axis=0))
-
-
-def turned_box(size, centre, transform):
-    mesh = trimesh.creation.box(extents=size)
-    mesh.apply_transform(trimesh.transformations.translation_matrix(centre) @ transform)
-    return mesh, Box(np.array(centre, float), transform[:3, :3].T, np.array(size, float))
 
 
 def test_a_block_turned_out_of_the_set_is_one_box_in_its_own_frame():
