@@ -22,10 +22,12 @@ Each trains for the same wall-clock budget (training time only: evaluation pause
 the clock), or with ``--steps N`` for the same number of steps (a preset's budget; the
 result then does not depend on what else the machine runs). Eight times a run the PSNR
 of a fixed set of held-out pixels is recorded; at the end all held-out photos are rendered
-at ``--eval-scale`` for PSNR and SSIM and, on sample scenes (``gt/depth``), for the
-rendered depth's error against the true depth in millimetres (median over the pixels
-the render covers, the cameras aligned to the true ones by a similarity). Sample
-scenes (with ``gt/labels``) feed their ground-truth masks to the semantic head.
+at ``--eval-scale`` for PSNR and SSIM (one ray a pixel, against the photo area-averaged
+to that size) and at full size for the area PSNR (the render area-averaged the same way,
+so a field that reproduces the texture is not marked down for point-sampling it), and on
+sample scenes (``gt/depth``) for the rendered depth's error against the true depth in
+millimetres (median over the pixels the render covers, the cameras aligned to the true
+ones by a similarity). Sample scenes (with ``gt/labels``) feed their ground-truth masks to the semantic head.
 ``--pictures DIR`` writes photo | render | depth | labels per held-out photo and method. Prints a table and writes JSON.
 """
 
@@ -119,7 +121,7 @@ def train_method(name: str, data: Any, overrides: dict[str, Any], budget: float,
     rendered = trainer.render(rays)["rgb"].numpy()
     curve.append([round(trainer.elapsed, 2), trainer.step, psnr(float(((rendered - colours) ** 2).mean()))])
     started = time.monotonic()
-    result = trainer.evaluate(scale=eval_scale)
+    result = trainer.evaluate(scale=eval_scale, area=True)
     depth = depth_errors(data, result["views"], truth) if truth is not None else None
     # what a render evaluates per ray (training adds 3 on the measured depth of measured rays)
     render_samples = trainer.sampling.n_fine if trainer.proposal else last.get("samples_per_ray")
@@ -135,11 +137,12 @@ def train_method(name: str, data: Any, overrides: dict[str, Any], budget: float,
     del trainer
     torch.cuda.empty_cache() if torch.cuda.is_available() else None
     return {"steps": curve[-1][1], "seconds": curve[-1][0], "psnr": result["psnr"], "ssim": result["ssim"],
+            "psnr_area": result.get("psnr_area", result["psnr"]),
             "s_per_step": curve[-1][0] / max(1, curve[-1][1]),
             "samples_per_ray": render_samples, "train_samples_per_ray": last.get("samples_per_ray"),
             "proposal_samples_per_ray": last.get("proposal_samples"),
             "depth": depth,
-            "per_view": [{k: v[k] for k in ("view", "psnr", "ssim")} for v in result["views"]],
+            "per_view": [{k: v[k] for k in ("view", "psnr", "psnr_area", "ssim") if k in v} for v in result["views"]],
             "curve": curve, "peak_rss_gib": round(peak_memory / 2**30, 2), "config": overrides}
 
 
@@ -304,6 +307,7 @@ def summarise(runs: list[dict[str, Any]]) -> dict[str, Any]:
     row["seeds"] = len(runs)
     row["runs"] = runs if len(runs) > 1 else None
     for key, values in (("psnr", [r["psnr"] for r in runs]), ("ssim", [r["ssim"] for r in runs]),
+                        ("psnr_area", [r["psnr_area"] for r in runs]),
                         ("depth_median_mm", [r["depth"]["median_mm"] for r in runs if r.get("depth")])):
         if values:
             row[key] = float(np.mean(values))
@@ -320,7 +324,8 @@ def print_table(report: dict[str, Any]) -> None:
           + (f"{report['steps']} steps each, " if report.get("steps") else f"budget {report['budget_s']:.0f} s each, ")
           + f"{report['device']}, held-out renders at {report['eval_scale']}x")
     header = (f"{'method':<26} {'seeds':>5} {'steps':>6} {'s/step':>6} {'PSNR dB':>13} {'vs occ.':>7} "
-              f"{'SSIM':>6} {'depth mm':>13} {'cover':>6} {'samples':>7} {'proposal':>8} {'peak RSS':>9}")
+              f"{'SSIM':>6} {'area PSNR':>9} {'depth mm':>13} {'cover':>6} {'samples':>7} {'proposal':>8} "
+              f"{'peak RSS':>9}")
     if vanilla:
         header += f" {'t to vanilla':>12} {'speed-up':>8}"
     print(header)
@@ -336,7 +341,8 @@ def print_table(report: dict[str, Any]) -> None:
         samples = r.get("samples_per_ray")
         proposal = r.get("proposal_samples_per_ray")
         line = (f"{name:<26} {r['seeds']:>5} {r['steps']:>6} {r['s_per_step']:>6.3f} {psnr_text:>13} {delta:>7} "
-                f"{r['ssim']:>6.3f} {depth_text:>13} {depth['coverage'] if depth else math.nan:>6.2f} "
+                f"{r['ssim']:>6.3f} {r['psnr_area']:>9.2f} {depth_text:>13} "
+                f"{depth['coverage'] if depth else math.nan:>6.2f} "
                 f"{samples if samples is not None else math.nan:>7.1f} "
                 f"{proposal if proposal is not None else math.nan:>8.1f} {r['peak_rss_gib']:>7.2f} G")
         if vanilla:

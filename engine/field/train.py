@@ -219,8 +219,12 @@ class Trainer:
             result["semantic"] = out["semantic"].reshape(h, w, -1).numpy()
         return result
 
-    def evaluate(self, views: Optional[list[int]] = None, scale: float = 1.0) -> dict[str, Any]:
-        """PSNR and SSIM of the held-out views (or ``views``) rendered at ``scale`` of their size."""
+    def evaluate(self, views: Optional[list[int]] = None, scale: float = 1.0, area: bool = False) -> dict[str, Any]:
+        """PSNR and SSIM of the held-out views (or ``views``) rendered at ``scale`` of their size,
+        one ray per pixel. The photo at that size is an area average of its pixels (INTER_AREA),
+        the render a point sample at each pixel's centre: on textured surfaces the two differ
+        even for a perfect field. With ``area`` (and ``scale`` < 1) each view is also rendered at
+        full size and area-averaged the same way: ``psnr_area`` compares like with like."""
         views = self.data.eval_views if views is None else views
         rows = []
         for index in views:
@@ -229,10 +233,24 @@ class Trainer:
             truth = torch.from_numpy(r["target"]).float() / 255.0
             mse = float(((pred - truth) ** 2).mean())
             value = float(ssim(pred.permute(2, 0, 1)[None], truth.permute(2, 0, 1)[None]))
-            rows.append({"view": self.data.views[index].name, "psnr": psnr(mse), "ssim": value, "render": r})
+            row = {"view": self.data.views[index].name, "psnr": psnr(mse), "ssim": value, "render": r}
+            if area and scale < 1.0:
+                row["psnr_area"] = self.area_psnr(index, truth.numpy())
+            rows.append(row)
         summary = {"psnr": float(np.mean([r["psnr"] for r in rows])) if rows else math.nan,
                    "ssim": float(np.mean([r["ssim"] for r in rows])) if rows else math.nan, "views": rows}
+        if rows and "psnr_area" in rows[0]:
+            summary["psnr_area"] = float(np.mean([r["psnr_area"] for r in rows]))
         return summary
+
+    def area_psnr(self, index: int, truth: np.ndarray) -> float:
+        """PSNR of view ``index`` rendered at full size and area-averaged to ``truth``'s size (0-1 RGB)."""
+        import cv2
+
+        full = self.render_view(index, 1.0)["rgb"].astype(np.float32)
+        height, width = truth.shape[:2]
+        pred = cv2.resize(full, (width, height), interpolation=cv2.INTER_AREA)
+        return psnr(float(((pred - truth) ** 2).mean()))
 
     # -- checkpoints ------------------------------------------------------------------------------
 

@@ -180,6 +180,18 @@ def test_training_learns_held_out_views_and_labels():
     trivial = 1 - on_sphere.mean()  # calling every pixel background
     assert (predicted == truth).mean() > trivial + 0.02
     assert (predicted[on_sphere] > 0).mean() > 0.3  # the sphere is told from the background
+    # at half size the area PSNR compares the full render area-averaged with the photo averaged alike
+    import cv2
+
+    half = trainer.evaluate(scale=0.5, area=True)
+    full = trainer.render_view(3)["rgb"].astype(np.float32)
+    small = cv2.resize(data.views[3].image, half["views"][0]["render"]["target"].shape[1::-1],
+                       interpolation=cv2.INTER_AREA) / 255.0
+    averaged = cv2.resize(full, small.shape[1::-1], interpolation=cv2.INTER_AREA)
+    assert small.shape[:2] == (data.views[3].image.shape[0] // 2, data.views[3].image.shape[1] // 2)
+    assert half["psnr_area"] == pytest.approx(-10 * np.log10(((averaged - small) ** 2).mean()), abs=1e-3)
+    assert abs(half["psnr_area"] - half["psnr"]) > 0.01  # not the point-sampled figure
+    assert "psnr_area" not in trainer.evaluate(scale=1.0, area=True)  # at full size there is nothing to average
 
 
 def test_resume_continues_from_the_saved_step(tmp_path):
