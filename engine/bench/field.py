@@ -24,7 +24,10 @@ result then does not depend on what else the machine runs). Eight times a run th
 of a fixed set of held-out pixels is recorded; at the end all held-out photos are rendered
 at ``--eval-scale`` for PSNR and SSIM (one ray a pixel, against the photo area-averaged
 to that size) and at full size for the area PSNR (the render area-averaged the same way,
-so a field that reproduces the texture is not marked down for point-sampling it), and on
+so a field that reproduces the texture is not marked down for point-sampling it) and the
+full PSNR (the render at full size against the photo). The header gives what a perfect
+field would score on the first (``point_sampling_bound``: on a brick wall at 0.25x, under
+25 dB), and on
 sample scenes (``gt/depth``) for the rendered depth's error against the true depth in
 millimetres (median over the pixels the render covers, the cameras aligned to the true
 ones by a similarity). Sample scenes (with ``gt/labels``) feed their ground-truth masks to the semantic head.
@@ -88,6 +91,25 @@ def probe(data: Any, count: int, seed: int = 0) -> tuple[Any, np.ndarray]:
     return rays, np.concatenate(colours)
 
 
+def point_sampling_bound(data: Any, scale: float) -> float:
+    """The held-out PSNR at ``scale`` of a perfect field rendered one ray a pixel: each held-out photo
+    read at the small picture's pixel centres (bilinear between its own pixels) against the same photo
+    area-averaged to that size, as the benchmark compares a render. On a fine texture (a brick wall's
+    mortar at 0.25x) the point samples alias, and no field scores above this."""
+    import cv2
+
+    values = []
+    for index in data.eval_views:
+        image = data.views[index].image.astype(np.float32) / 255.0
+        height, width = image.shape[:2]
+        w, h = max(1, round(width * scale)), max(1, round(height * scale))
+        area = cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA)
+        u, v = np.meshgrid((np.arange(w) + 0.5) * width / w - 0.5, (np.arange(h) + 0.5) * height / h - 0.5)
+        point = cv2.remap(image, u.astype(np.float32), v.astype(np.float32), cv2.INTER_LINEAR)
+        values.append(-10.0 * np.log10(max(float(((point - area) ** 2).mean()), 1e-12)))
+    return float(np.mean(values)) if values else math.nan
+
+
 def train_method(name: str, data: Any, overrides: dict[str, Any], budget: float, probe_set: tuple,
                  eval_scale: float, device: str, truth: Any = None, pictures: Path | None = None,
                  steps: int = 0) -> dict[str, Any]:
@@ -137,12 +159,13 @@ def train_method(name: str, data: Any, overrides: dict[str, Any], budget: float,
     del trainer
     torch.cuda.empty_cache() if torch.cuda.is_available() else None
     return {"steps": curve[-1][1], "seconds": curve[-1][0], "psnr": result["psnr"], "ssim": result["ssim"],
-            "psnr_area": result.get("psnr_area", result["psnr"]),
+            "psnr_area": result.get("psnr_area", result["psnr"]), "psnr_full": result.get("psnr_full", result["psnr"]),
             "s_per_step": curve[-1][0] / max(1, curve[-1][1]),
             "samples_per_ray": render_samples, "train_samples_per_ray": last.get("samples_per_ray"),
             "proposal_samples_per_ray": last.get("proposal_samples"),
             "depth": depth,
-            "per_view": [{k: v[k] for k in ("view", "psnr", "psnr_area", "ssim") if k in v} for v in result["views"]],
+            "per_view": [{k: v[k] for k in ("view", "psnr", "psnr_area", "psnr_full", "ssim") if k in v}
+                         for v in result["views"]],
             "curve": curve, "peak_rss_gib": round(peak_memory / 2**30, 2), "config": overrides}
 
 
@@ -269,6 +292,9 @@ def main(args: Any) -> int:
           f"prepared in {time.monotonic() - started:.0f} s, "
           + (f"{args.steps} steps" if args.steps else f"budget {args.budget:.0f} s") + f" each on {device}", flush=True)
     probe_set = probe(data, args.probe_pixels)
+    bound = point_sampling_bound(data, args.eval_scale)
+    print(f"a perfect field rendered one ray a pixel at {args.eval_scale}x would score {bound:.2f} dB "
+          "(the held-out photos point-sampled against their area average)", flush=True)
     runs: dict[str, list[dict[str, Any]]] = {}
     for row, _method, overrides in method_runs(args):
         label = row if len(str(args.seeds).split(",")) == 1 else f"{row} seed={overrides['seed']}"
@@ -291,6 +317,7 @@ def main(args: Any) -> int:
               "steps": args.steps or None, "eval_scale": args.eval_scale,
               "photos": len(data.views), "held_out": [data.views[i].name for i in data.eval_views],
               "depth_maps": data.depth_views, "size": list(data.views[0].size), "methods": results,
+              "point_sampling_bound_db": bound,
               "region": {"centre": list(data.region.centre), "half": list(data.region.half)} if data.region else None}
     print_table(report)
     out = Path(args.out) if args.out else REPO / "bench" / "out" / f"field-{scene.name}.json"
@@ -308,6 +335,7 @@ def summarise(runs: list[dict[str, Any]]) -> dict[str, Any]:
     row["runs"] = runs if len(runs) > 1 else None
     for key, values in (("psnr", [r["psnr"] for r in runs]), ("ssim", [r["ssim"] for r in runs]),
                         ("psnr_area", [r["psnr_area"] for r in runs]),
+                        ("psnr_full", [r["psnr_full"] for r in runs]),
                         ("depth_median_mm", [r["depth"]["median_mm"] for r in runs if r.get("depth")])):
         if values:
             row[key] = float(np.mean(values))
@@ -322,10 +350,11 @@ def print_table(report: dict[str, Any]) -> None:
     print(f"\nfield benchmark: {Path(report['scene']).name}, {report['photos']} photos {report['size'][0]}x"
           f"{report['size'][1]}, {report['depth_maps']} depth maps, "
           + (f"{report['steps']} steps each, " if report.get("steps") else f"budget {report['budget_s']:.0f} s each, ")
-          + f"{report['device']}, held-out renders at {report['eval_scale']}x")
+          + f"{report['device']}, held-out renders at {report['eval_scale']}x (a perfect field's point samples: "
+          f"{report.get('point_sampling_bound_db', math.nan):.2f} dB)")
     header = (f"{'method':<26} {'seeds':>5} {'steps':>6} {'s/step':>6} {'PSNR dB':>13} {'vs occ.':>7} "
-              f"{'SSIM':>6} {'area PSNR':>9} {'depth mm':>13} {'cover':>6} {'samples':>7} {'proposal':>8} "
-              f"{'peak RSS':>9}")
+              f"{'SSIM':>6} {'area PSNR':>9} {'full PSNR':>9} {'depth mm':>13} {'cover':>6} {'samples':>7} "
+              f"{'proposal':>8} {'peak RSS':>9}")
     if vanilla:
         header += f" {'t to vanilla':>12} {'speed-up':>8}"
     print(header)
@@ -341,7 +370,7 @@ def print_table(report: dict[str, Any]) -> None:
         samples = r.get("samples_per_ray")
         proposal = r.get("proposal_samples_per_ray")
         line = (f"{name:<26} {r['seeds']:>5} {r['steps']:>6} {r['s_per_step']:>6.3f} {psnr_text:>13} {delta:>7} "
-                f"{r['ssim']:>6.3f} {r['psnr_area']:>9.2f} {depth_text:>13} "
+                f"{r['ssim']:>6.3f} {r['psnr_area']:>9.2f} {r['psnr_full']:>9.2f} {depth_text:>13} "
                 f"{depth['coverage'] if depth else math.nan:>6.2f} "
                 f"{samples if samples is not None else math.nan:>7.1f} "
                 f"{proposal if proposal is not None else math.nan:>8.1f} {r['peak_rss_gib']:>7.2f} G")

@@ -224,7 +224,8 @@ class Trainer:
         one ray per pixel. The photo at that size is an area average of its pixels (INTER_AREA),
         the render a point sample at each pixel's centre: on textured surfaces the two differ
         even for a perfect field. With ``area`` (and ``scale`` < 1) each view is also rendered at
-        full size and area-averaged the same way: ``psnr_area`` compares like with like."""
+        full size and area-averaged the same way: ``psnr_area`` compares like with like, and
+        ``psnr_full`` is the full-size render against the photo."""
         views = self.data.eval_views if views is None else views
         rows = []
         for index in views:
@@ -235,22 +236,26 @@ class Trainer:
             value = float(ssim(pred.permute(2, 0, 1)[None], truth.permute(2, 0, 1)[None]))
             row = {"view": self.data.views[index].name, "psnr": psnr(mse), "ssim": value, "render": r}
             if area and scale < 1.0:
-                row["psnr_area"] = self.area_psnr(index, truth.numpy())
+                row["psnr_area"], row["psnr_full"] = self.full_size_psnr(index, truth.numpy())
             rows.append(row)
         summary = {"psnr": float(np.mean([r["psnr"] for r in rows])) if rows else math.nan,
                    "ssim": float(np.mean([r["ssim"] for r in rows])) if rows else math.nan, "views": rows}
         if rows and "psnr_area" in rows[0]:
             summary["psnr_area"] = float(np.mean([r["psnr_area"] for r in rows]))
+            summary["psnr_full"] = float(np.mean([r["psnr_full"] for r in rows]))
         return summary
 
-    def area_psnr(self, index: int, truth: np.ndarray) -> float:
-        """PSNR of view ``index`` rendered at full size and area-averaged to ``truth``'s size (0-1 RGB)."""
+    def full_size_psnr(self, index: int, truth: np.ndarray) -> tuple[float, float]:
+        """View ``index`` rendered at full size: (PSNR area-averaged to ``truth``'s size (0-1 RGB),
+        PSNR at full size against the photo, NeRF's usual protocol)."""
         import cv2
 
-        full = self.render_view(index, 1.0)["rgb"].astype(np.float32)
+        full = self.render_view(index, 1.0)
+        rgb = full["rgb"].astype(np.float32)
         height, width = truth.shape[:2]
-        pred = cv2.resize(full, (width, height), interpolation=cv2.INTER_AREA)
-        return psnr(float(((pred - truth) ** 2).mean()))
+        pred = cv2.resize(rgb, (width, height), interpolation=cv2.INTER_AREA)
+        photo = full["target"].astype(np.float32) / 255.0
+        return psnr(float(((pred - truth) ** 2).mean())), psnr(float(((rgb - photo) ** 2).mean()))
 
     # -- checkpoints ------------------------------------------------------------------------------
 

@@ -191,6 +191,8 @@ def test_training_learns_held_out_views_and_labels():
     assert small.shape[:2] == (data.views[3].image.shape[0] // 2, data.views[3].image.shape[1] // 2)
     assert half["psnr_area"] == pytest.approx(-10 * np.log10(((averaged - small) ** 2).mean()), abs=1e-3)
     assert abs(half["psnr_area"] - half["psnr"]) > 0.01  # not the point-sampled figure
+    photo = data.views[3].image / 255.0
+    assert half["psnr_full"] == pytest.approx(-10 * np.log10(((full - photo) ** 2).mean()), abs=1e-3)
     assert "psnr_area" not in trainer.evaluate(scale=1.0, area=True)  # at full size there is nothing to average
 
 
