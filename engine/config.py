@@ -170,6 +170,9 @@ class FieldConfig:
     s3im_repeats: int = _opt(10, "S3IM: virtual patches per step (the first in batch order, then permutations)")
     s3im_patch_height: int = _opt(64, "S3IM: rows of a virtual patch (columns: batch_rays / rows)")
     distortion_weight: float = _opt(0.1, "weight of mip-NeRF 360's distortion loss (against fog and floaters)")
+    view_degree: int = _opt(2, "grid field: spherical-harmonic bands (1-4) of the view direction its colour sees "
+                            "(1: colour independent of the view). 2 rather than 4 at 600 steps: +0.3 dB held-out on "
+                            "the bracket sample, +1.1 dB area PSNR on the wall (python -m engine.bench field)")
     semantic_weight: float = _opt(0.04, "weight of the semantic cross-entropy (Semantic-NeRF's 0.04)")
     soft_labels: bool = _opt(True, "without field.labels: the semantic head learns the ipsa stage's stored "
                              "probabilities (soft targets) rather than its label masks")
@@ -193,6 +196,9 @@ class FieldConfig:
             raise EngineError("JOB_INVALID", f"field.proposal_samples {self.proposal_samples!r} and field.samples "
                               f"{self.samples} must be counts of at least 2",
                               "e.g. --field.proposal-samples 64 --field.samples 12")
+        if not 1 <= self.view_degree <= 4:
+            raise EngineError("JOB_INVALID", f"field.view_degree {self.view_degree} is not a number of spherical-"
+                              "harmonic bands from 1 to 4", "e.g. --field.view-degree 2")
         if self.s3im_weight > 0 and self.batch_rays % self.s3im_patch_height:
             raise EngineError("JOB_INVALID", f"field.batch_rays ({self.batch_rays}) must be a multiple of "
                               f"field.s3im_patch_height ({self.s3im_patch_height})",

@@ -70,6 +70,9 @@ class FieldSpec:
     proposal_levels: int = 3
     proposal_channels: int = 2
     proposal_resolution: int = 64
+    # spherical-harmonic bands of the view direction the grid field's colour sees (1-4); 4, the
+    # fields saved before the option, read back without it
+    view_degree: int = 4
 
     def __post_init__(self) -> None:  # a spec read back from JSON or a checkpoint has lists
         object.__setattr__(self, "region_centre", tuple(float(v) for v in self.region_centre))
@@ -126,7 +129,7 @@ class GridField(nn.Module):
         self.frame = _Frame(spec)
         self.encoding = GridEncoding(spec.levels, spec.channels, spec.base_resolution, spec.finest_resolution)
         self.density_net = mlp([self.encoding.out_dim, spec.hidden, 1 + spec.geo_features])
-        self.colour_net = mlp([spec.geo_features + 16, spec.hidden, spec.hidden, 3])
+        self.colour_net = mlp([spec.geo_features + spec.view_degree**2, spec.hidden, spec.hidden, 3])
         self.semantic_net = mlp([spec.geo_features, spec.hidden, spec.n_semantic]) if spec.n_semantic else None
         self.background_net = mlp([16, 32, 3])
 
@@ -148,7 +151,7 @@ class GridField(nn.Module):
 
     def forward(self, x: torch.Tensor, d: torch.Tensor, semantic: bool = True) -> dict[str, torch.Tensor]:
         sigma, features = self.geometry(x)
-        rgb = torch.sigmoid(self.colour_net(torch.cat([features, spherical_harmonics(d)], -1)))
+        rgb = torch.sigmoid(self.colour_net(torch.cat([features, spherical_harmonics(d, self.spec.view_degree)], -1)))
         out = {"sigma": sigma, "rgb": rgb}
         if semantic and self.semantic_net is not None:
             out["semantic"] = self.semantic_net(features)

@@ -50,12 +50,18 @@ def contract(x: torch.Tensor, centre: torch.Tensor, half: torch.Tensor) -> torch
     return torch.where(norm <= 1.0, INNER * y, outer)
 
 
-def region_of_points(points: np.ndarray, *, low: float = 5.0, high: float = 95.0, pad: float = 0.15,
+def region_of_points(points: np.ndarray, *, low: float = 1.0, high: float = 99.0, pad: float = 0.15,
                      min_share: float = 0.25, cameras: Optional[np.ndarray] = None) -> Region:
     """The region around points [N, 3] (unit frame): their per-axis percentile box, padded by
     ``pad`` of its size on each side, no axis thinner than ``min_share`` of the longest (a
     wall's region still has depth); then shrunk (5 % a time, at most 20 times) until none of
-    the camera centres [M, 3] is inside it, so no camera stands in space the field must fill."""
+    the camera centres [M, 3] is inside it, so no camera stands in space the field must fill.
+
+    The 1st to 99th percentile rather than the 5th to 95th: the subject's far ends (a beam's,
+    the street beside a fountain) then get the region's fine cells, not the shell's coarse
+    ones. At 600 steps, with view_degree 2: +0.5 dB held-out PSNR on the bracket sample and
+    +0.8 dB on fountain-P11; on the wall sample, whose region grows more than its detail,
+    -1.4 dB area PSNR (python -m engine.bench field)."""
     if len(points) < 8:
         return Region()
     lo, hi = np.percentile(points, low, axis=0), np.percentile(points, high, axis=0)

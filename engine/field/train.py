@@ -40,7 +40,8 @@ def field_spec(cfg: FieldConfig, region: Optional[Region] = None) -> FieldSpec:
                      finest_resolution=cfg.finest_resolution, hidden=cfg.hidden,
                      n_elements=len(taxonomy.ELEMENTS), n_damages=len(taxonomy.DAMAGES), contracted=contracted,
                      region_centre=region.centre if contracted else (0.0, 0.0, 0.0),
-                     region_half=region.half if contracted else (1.0, 1.0, 1.0))
+                     region_half=region.half if contracted else (1.0, 1.0, 1.0),
+                     view_degree=cfg.view_degree)
 
 
 def proposal_counts(text: str) -> tuple[int, ...]:

@@ -211,6 +211,24 @@ def test_proposal_sampler_needs_the_grid_field():
         FieldConfig(kind="frequency").check()
     with pytest.raises(EngineError, match="must be counts of at least 2"):
         FieldConfig(proposal_samples="64,x").check()
+    with pytest.raises(EngineError, match=r"^field.view_degree 5 is not a number of spherical-harmonic bands from 1"):
+        FieldConfig(view_degree=5).check()
+
+
+def test_the_colour_sees_as_many_view_bands_as_the_option_asks():
+    """view_degree 1: the colour cannot change with the view direction; 2: it can, through 4 values."""
+    x = torch.zeros(2, 3)
+    d = torch.tensor([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    flat = GridField(FieldSpec(levels=2, finest_resolution=16, view_degree=1))
+    assert flat.colour_net[0].in_features == flat.spec.geo_features + 1
+    rgb = flat(x, d, semantic=False)["rgb"]
+    assert torch.allclose(rgb[0], rgb[1])
+    field = GridField(FieldSpec(levels=2, finest_resolution=16, view_degree=2))
+    assert field.colour_net[0].in_features == field.spec.geo_features + 4
+    rgb = field(x, d, semantic=False)["rgb"]
+    assert not torch.allclose(rgb[0], rgb[1])
+    assert FieldSpec().view_degree == 4  # fields saved before the option had 4 bands
+    assert FieldConfig().view_degree == 2
 
 
 def test_soft_labels_are_looked_up_per_ray_and_taught_to_the_semantic_head():
