@@ -98,15 +98,18 @@ def point_sampling_bound(data: Any, scale: float) -> float:
     mortar at 0.25x) the point samples alias, and no field scores above this."""
     import cv2
 
+    from ..field.data import scaled_size
+    from ..field.losses import psnr
+
     values = []
     for index in data.eval_views:
-        image = data.views[index].image.astype(np.float32) / 255.0
-        height, width = image.shape[:2]
-        w, h = max(1, round(width * scale)), max(1, round(height * scale))
+        view = data.views[index]
+        image = view.image.astype(np.float32) / 255.0
+        (width, height), (w, h) = view.size, scaled_size(view, scale)
         area = cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA)
         u, v = np.meshgrid((np.arange(w) + 0.5) * width / w - 0.5, (np.arange(h) + 0.5) * height / h - 0.5)
         point = cv2.remap(image, u.astype(np.float32), v.astype(np.float32), cv2.INTER_LINEAR)
-        values.append(-10.0 * np.log10(max(float(((point - area) ** 2).mean()), 1e-12)))
+        values.append(psnr(float(((point - area) ** 2).mean())))
     return float(np.mean(values)) if values else math.nan
 
 

@@ -40,7 +40,7 @@ def camera_rays(camera: PinholeCamera, u: np.ndarray, v: np.ndarray) -> Rays:
     length = np.linalg.norm(d, axis=1)
     directions = (d / length[:, None]) @ camera.R  # R^T d for row vectors
     origins = np.repeat(np.asarray(camera.center, dtype=float)[None], len(directions), 0)
-    return Rays(torch.as_tensor(np.ascontiguousarray(origins), dtype=torch.float32),
+    return Rays(torch.as_tensor(origins, dtype=torch.float32),
                 torch.as_tensor(directions, dtype=torch.float32),
                 torch.as_tensor(camera.near * length, dtype=torch.float32),
                 torch.as_tensor(camera.far * length, dtype=torch.float32))

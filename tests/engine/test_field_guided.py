@@ -313,19 +313,19 @@ def test_the_field_benchmarks_vary_values_take_the_options_type():
         vary_value("levels", "2.5")
 
 
-
 def test_the_point_sampling_bound_is_perfect_on_a_ramp_and_low_on_fine_texture():
     """What a perfect field scores one ray a pixel: on a linear ramp the point sample at the small
     pixel's centre is its area average (no loss); on pixel-fine noise it is far from it."""
     from types import SimpleNamespace
 
     from engine.bench.field import point_sampling_bound
+    from engine.field.data import View
 
     ramp = np.repeat(np.linspace(0, 255, 64)[None, :, None], 48, 0).repeat(3, 2).astype(np.uint8)
     noise = np.random.default_rng(0).integers(0, 256, (48, 64, 3)).astype(np.uint8)
 
     def photos(image):
-        return SimpleNamespace(eval_views=[0], views=[SimpleNamespace(image=image)])
+        return SimpleNamespace(eval_views=[0], views=[View("photo", image, None)])
 
     assert point_sampling_bound(photos(ramp), 0.25) > 60
     assert point_sampling_bound(photos(noise), 0.25) < 20
