@@ -6,8 +6,6 @@ stable code, a message naming the file concerned, and a hint. Any other exceptio
 is a bug and is reported as ``INTERNAL`` with its traceback.
 """
 
-import errno
-from typing import Any
 
 from .protocol import ERROR_CODES
 
@@ -26,14 +24,3 @@ class EngineError(Exception):
 
 class CancelledRun(Exception):
     """Raised at a cancellation point; the runner saves state and reports ``cancelled``."""
-
-
-def write_refusal(exc: OSError, path: Any) -> EngineError | None:
-    """The user-facing error for a failed write: a full disk, or no permission; None for others."""
-    if exc.errno == errno.ENOSPC:
-        return EngineError("DISK_FULL", f"cannot write {path}: the disk is full",
-                           "free some disk space (or choose a job folder on another disk); then run again to resume")
-    if exc.errno in (errno.EACCES, errno.EPERM, errno.EROFS):
-        return EngineError("NO_WRITE_ACCESS", f"cannot write {path}: {exc.strerror}",
-                           "choose a job folder you may write to (not on a read-only disk); then run again")
-    return None

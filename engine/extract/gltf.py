@@ -13,6 +13,8 @@ from typing import Any, Optional
 
 import numpy as np
 
+from .. import files
+
 GLB_MAGIC = 0x46546C67  # "glTF"
 CHUNK_JSON = 0x4E4F534A
 CHUNK_BIN = 0x004E4942
@@ -85,7 +87,7 @@ def write_glb(path: Path, name: str, vertices: np.ndarray, faces: np.ndarray, uv
     text += b" " * (-len(text) % 4)
     binary = b"".join(blobs)
     total = 12 + 8 + len(text) + 8 + len(binary)
-    with open(path, "wb") as stream:
+    with files.atomic_file(path) as stream:
         stream.write(struct.pack("<III", GLB_MAGIC, 2, total))
         stream.write(struct.pack("<II", len(text), CHUNK_JSON) + text)
         stream.write(struct.pack("<II", len(binary), CHUNK_BIN) + binary)

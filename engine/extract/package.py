@@ -11,6 +11,8 @@ import json
 from pathlib import Path, PurePosixPath
 from typing import Any
 
+from .. import files
+
 SCHEMA = 1
 MANIFEST = "manifest.json"
 
@@ -92,9 +94,7 @@ def read_manifest(root: Path, check_files: bool = True, check_objects: bool = Tr
 
 
 def write_json(path: Path, payload: Any) -> None:
-    temporary = path.with_suffix(path.suffix + ".tmp")
-    temporary.write_text(json.dumps(payload, indent=2), encoding="utf-8")
-    temporary.replace(path)
+    files.write_text(path, json.dumps(payload, indent=2))
 
 
 def report_csv(report: dict[str, Any]) -> str:

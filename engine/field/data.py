@@ -1,7 +1,6 @@
 """One photo set as the field sees it: views (photo, pinhole camera, near/far) in the
 unit box, optional label masks, and random ray batches across all training photos."""
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Optional
@@ -9,6 +8,7 @@ from typing import Any, Optional
 import numpy as np
 import torch
 
+from .. import files
 from ..camera import PinholeCamera
 from .render import Rays
 from .scene import Region, region_of_points
@@ -245,7 +245,7 @@ def load_sfm_set(set_dir: Path, *, held_out: Optional[list[str]] = None, eval_ev
 
     from ..sfm.outputs import read_points_ply
 
-    cameras = json.loads((set_dir / "cameras.json").read_text(encoding="utf-8"))
+    cameras = files.read_json(set_dir / "cameras.json")
     unit_from_scene = np.array(cameras["unit_from_scene"])
     views = []
     for entry in cameras["images"]:
@@ -337,14 +337,14 @@ def read_probability_maps(path: Path, entry: dict, max_side: int) -> dict[str, n
     factor = min(1.0, max_side / max(entry["width"], entry["height"]))
     size = (max(1, round(entry["width"] * factor)), max(1, round(entry["height"] * factor)))
     out = {}
-    with np.load(path) as npz:
-        for head in ("element", "damage"):
-            channels = []
-            for channel in npz[head].astype(np.float32):
-                full = cv2.resize(channel, (distortion["width"], distortion["height"]), interpolation=cv2.INTER_LINEAR)
-                warped = cv2.remap(full, map_x, map_y, interpolation=cv2.INTER_LINEAR,
-                                   borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
-                channels.append(cv2.resize(warped, size, interpolation=cv2.INTER_AREA))
-            stack = np.stack(channels)
-            out[head] = stack / np.maximum(stack.sum(0, keepdims=True), 1e-6)
+    npz = files.load_npz(path)
+    for head in ("element", "damage"):
+        channels = []
+        for channel in npz[head].astype(np.float32):
+            full = cv2.resize(channel, (distortion["width"], distortion["height"]), interpolation=cv2.INTER_LINEAR)
+            warped = cv2.remap(full, map_x, map_y, interpolation=cv2.INTER_LINEAR,
+                               borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+            channels.append(cv2.resize(warped, size, interpolation=cv2.INTER_AREA))
+        stack = np.stack(channels)
+        out[head] = stack / np.maximum(stack.sum(0, keepdims=True), 1e-6)
     return out

@@ -13,7 +13,6 @@ line-of-sight and expected-depth terms (losses.depth_terms).
 """
 
 import math
-import os
 import time
 from pathlib import Path
 from typing import Any, Optional
@@ -22,7 +21,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from .. import taxonomy
+from .. import files, taxonomy
 from ..config import FieldConfig
 from .data import IGNORE, PhotoSet
 from .losses import depth_terms, distortion, interlevel, psnr, s3im, soft_cross_entropy, ssim
@@ -282,9 +281,8 @@ class Trainer:
             self.occupancy.load_state_dict(state["occupancy"])
 
     def save_checkpoint(self, path: Path) -> None:
-        temporary = path.with_suffix(".tmp")
-        torch.save(self.state_dict(), temporary)
-        os.replace(temporary, path)
+        with files.atomic_file(path) as stream:
+            torch.save(self.state_dict(), stream)
 
     def load_checkpoint(self, path: Path) -> None:
         self.load_state_dict(torch.load(path, map_location=self.device, weights_only=True))

@@ -7,12 +7,12 @@ NaN where the stage has no depth), ``normal`` ([H, W, 3], camera frame), ``confi
 ``previews/<photo stem>.png`` shows photo | depth | normal | confidence.
 """
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from .. import files
 from ..camera import PinholeCamera
 
 
@@ -25,22 +25,20 @@ class DepthMap:
     confidence: np.ndarray  # [H, W] float32 in [0, 1] (0 where depth is NaN)
 
     def save(self, path: Path) -> None:
-        tmp = path.with_name(f".{path.stem}.tmp.npz")
-        np.savez_compressed(tmp, depth=self.depth.astype(np.float32), normal=self.normal.astype(np.float16),
+        files.save_npz(path, depth=self.depth.astype(np.float32), normal=self.normal.astype(np.float16),
                             confidence=self.confidence.astype(np.float16), K=self.camera.K,
                             cam_from_world=self.camera.cam_from_world, name=self.name,
                             near_far=np.array([self.camera.near, self.camera.far]))
-        tmp.replace(path)
 
     @classmethod
     def load(cls, path: Path) -> "DepthMap":
-        with np.load(path) as npz:
-            depth = npz["depth"].astype(np.float32)
-            near, far = (float(v) for v in npz["near_far"])
-            camera = PinholeCamera(npz["K"].astype(float), npz["cam_from_world"].astype(float), depth.shape[1],
-                                   depth.shape[0], near, far)
-            return cls(str(npz["name"]), camera, depth, npz["normal"].astype(np.float32),
-                       npz["confidence"].astype(np.float32))
+        npz = files.load_npz(path)
+        depth = npz["depth"].astype(np.float32)
+        near, far = (float(v) for v in npz["near_far"])
+        camera = PinholeCamera(npz["K"].astype(float), npz["cam_from_world"].astype(float), depth.shape[1],
+                               depth.shape[0], near, far)
+        return cls(str(npz["name"]), camera, depth, npz["normal"].astype(np.float32),
+                   npz["confidence"].astype(np.float32))
 
     @property
     def valid_share(self) -> float:
@@ -57,7 +55,7 @@ class DepthOutputs:
     @classmethod
     def load(cls, stage_dir: Path, set_id: str) -> "DepthOutputs":
         folder = stage_dir / set_id
-        return cls(folder, json.loads((folder / "depth.json").read_text(encoding="utf-8")))
+        return cls(folder, files.read_json(folder / "depth.json"))
 
     @property
     def names(self) -> list[str]:
@@ -99,4 +97,4 @@ def write_preview(path: Path, photo: np.ndarray, depth_map: DepthMap) -> None:
                                    cv2.COLORMAP_VIRIDIS)[..., ::-1].copy()
     confidence[~valid] = 0
     tiles = np.concatenate([image, colourise_depth(depth_map.depth), normal, confidence], 1)
-    cv2.imwrite(str(path), cv2.cvtColor(tiles, cv2.COLOR_RGB2BGR))
+    files.write_image(path, cv2.cvtColor(tiles, cv2.COLOR_RGB2BGR))

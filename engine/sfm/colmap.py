@@ -16,6 +16,7 @@ from pathlib import Path
 
 import pycolmap
 
+from .. import files
 from ..cancel import CancelToken, restore_signal_handlers
 from ..errors import CancelledRun
 
@@ -150,6 +151,15 @@ def image_pairs(names: list[str], *, exhaustive_max: int, overlap: int) -> tuple
     return "sequential", [(names[a], names[b]) for a, b in ordered]
 
 
+def pair_list(pairs: list[tuple[str, str]]) -> str:
+    """COLMAP's match list: one ``NAME1 NAME2`` line a pair, split at the space, so a name
+    holds no white space (ingest names the working images so: ``working_name``)."""
+    for name in (n for pair in pairs for n in pair):
+        if not name or any(c.isspace() for c in name):
+            raise ValueError(f"image name {name!r} cannot go into COLMAP's match list")
+    return "".join(f"{a} {b}\n" for a, b in pairs)
+
+
 def match(database: Path, pairs: list[tuple[str, str]], work: Path, *, cancel: CancelToken, report: Report,
           block: int | None = None) -> float:
     """Match and geometrically verify ``pairs``, a block at a time; returns seconds.
@@ -167,7 +177,7 @@ def match(database: Path, pairs: list[tuple[str, str]], work: Path, *, cancel: C
         cancel.raise_if_set()
         chunk = pairs[start:start + block]
         pair_file = work / "pairs.txt"
-        pair_file.write_text("".join(f"{a} {b}\n" for a, b in chunk))
+        files.write_text(pair_file, pair_list(chunk))
         pairing = pycolmap.ImportedPairingOptions()
         pairing.match_list_path = str(pair_file)
         with colmap_token(cancel) as token:
@@ -249,6 +259,6 @@ def undistort(model: "pycolmap.Reconstruction", pinholes: dict[int, "pycolmap.Ca
         picture = cv2.imread(str(image_dir / image.name), cv2.IMREAD_COLOR)
         warped = cv2.remap(picture, *maps[image.camera_id], interpolation=cv2.INTER_LINEAR,
                            borderMode=cv2.BORDER_CONSTANT)
-        cv2.imwrite(str(out_dir / image.name), warped, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+        files.write_image(out_dir / image.name, warped, [cv2.IMWRITE_PNG_COMPRESSION, 1])
         report(done + 1, len(images), f"undistorted {image.name}")
     return time.monotonic() - started

@@ -11,6 +11,7 @@ from typing import Any
 import numpy as np
 import pycolmap
 
+from .. import files
 from ..cancel import restore_signal_handlers
 from ..geometry import Similarity, unit_box_normalisation
 
@@ -65,7 +66,7 @@ def write_points_ply(path: Path, xyz: np.ndarray, rgb: np.ndarray, error: np.nda
         "property uchar red\nproperty uchar green\nproperty uchar blue\n"
         "property float error\nproperty int track\nend_header\n"
     )
-    with open(path, "wb") as stream:
+    with files.atomic_file(path) as stream:
         stream.write(header.encode("ascii"))
         stream.write(data.tobytes())
 

@@ -13,6 +13,7 @@ maps: a cancelled run resumes at the next photo without one), ``depth.json``.
 
 from typing import TYPE_CHECKING, Any
 
+from .. import files
 from ..config import DepthConfig
 from ..errors import EngineError
 from ..reporting import StageProgress
@@ -40,7 +41,6 @@ def run(job: "Job", cfg: DepthConfig, progress: StageProgress) -> dict[str, Any]
 
 
 def depth_set(run: SetRun, cfg: DepthConfig) -> dict[str, Any]:
-    import json
     import time
 
     from ..mvs.patchmatch import PatchMatchOptions
@@ -71,7 +71,7 @@ def depth_set(run: SetRun, cfg: DepthConfig) -> dict[str, Any]:
     summary = {"id": run.id, "name": run.name, "photos": result["photos"], "held_out": held_out, "maps": len(made),
                "mean_valid_share": round(sum(shares) / len(shares), 4),
                "seconds": round(time.monotonic() - started, 2), "device": run.device}
-    (run.work / "depth.json").write_text(json.dumps(summary, indent=2), encoding="utf-8")
+    files.write_json(run.work / "depth.json", summary)
     run.progress.metric("depth_maps", len(made))
     run.progress.metric("depth_valid_share", summary["mean_valid_share"])
     return summary

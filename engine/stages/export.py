@@ -19,7 +19,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from .. import __version__, taxonomy
+from .. import __version__, files, taxonomy
 from ..config import ExportConfig, config_to_dict
 from ..errors import EngineError
 from ..extract import package
@@ -61,7 +61,7 @@ def run(job: "Job", cfg: ExportConfig, progress: StageProgress) -> dict[str, Any
               "damage_classes": [d.key for d in taxonomy.DAMAGES[1:]], "objects": report_objects,
               "damage": damage, "quality": quality, "drafts": rows.draft_rows(objects)}
     package.write_json(out / "report.json", report)
-    (out / "report.csv").write_text(package.report_csv(report), encoding="utf-8")
+    files.write_text(out / "report.csv", package.report_csv(report))
     manifest = {
         "schema": package.SCHEMA, "engine_version": __version__, "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         "units": report["units"], "up": "+Z", "frame": "z-up; one frame per photo set (sets are not aligned)",

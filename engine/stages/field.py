@@ -14,7 +14,6 @@ steps, time, held-out PSNR/SSIM per photo, the unit box), ``renders/`` (held-out
 photo | render | depth | element labels, one PNG each); and ``field/field.json``.
 """
 
-import json
 import shutil
 import time
 from dataclasses import asdict
@@ -23,6 +22,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from .. import files
 from ..config import FieldConfig
 from ..errors import CancelledRun, EngineError
 from ..reporting import StageProgress
@@ -103,7 +103,7 @@ def train_set(run: SetRun, cfg: FieldConfig, ingest: outputs.IngestOutputs) -> d
     save_field(trainer, data, cfg, evaluation, run.work)
     checkpoint.unlink(missing_ok=True)
     summary = set_summary(run, trainer, data, cfg, evaluation, eval_seconds, last)
-    (run.work / "field.json").write_text(json.dumps(summary, indent=2), encoding="utf-8")
+    files.write_json(run.work / "field.json", summary)
     if evaluation["views"]:
         run.progress.metric("psnr", round(evaluation["psnr"], 2), "dB")
         run.progress.metric("ssim", round(evaluation["ssim"], 4))
@@ -196,7 +196,8 @@ def save_field(trainer: Any, data: Any, cfg: FieldConfig, evaluation: dict[str, 
              "proposal": trainer.proposal,
              "occupancy": trainer.occupancy.state_dict() if trainer.occupancy is not None else None,
              "scene_from_unit": torch.as_tensor(data.scene_from_unit)}
-    torch.save(state, work / "field.pt")
+    with files.atomic_file(work / "field.pt") as stream:
+        torch.save(state, stream)
 
 
 def write_preview(path: Path, render: dict[str, Any]) -> None:
@@ -217,4 +218,4 @@ def write_preview(path: Path, render: dict[str, Any]) -> None:
     if "semantic" in render:
         palette = np.array([c.colour for c in taxonomy.ELEMENTS], np.uint8)
         tiles.append(palette[render["semantic"][..., :len(taxonomy.ELEMENTS)].argmax(-1)])
-    cv2.imwrite(str(path), cv2.cvtColor(np.concatenate(tiles, 1), cv2.COLOR_RGB2BGR))
+    files.write_image(path, cv2.cvtColor(np.concatenate(tiles, 1), cv2.COLOR_RGB2BGR))

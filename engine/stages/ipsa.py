@@ -14,13 +14,13 @@ where given; what the field's semantic head learns from), ``previews/<photo>.png
 """
 
 import hashlib
-import json
 import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from .. import files
 from ..config import IpsaConfig
 from ..errors import EngineError
 from ..reporting import StageProgress
@@ -111,7 +111,7 @@ def segment_set(run: SetRun, cfg: IpsaConfig, base_net: Any, image_dir: Path,
         "damage_share": {c.key: round(float(v / count), 4) for c, v in zip(taxonomy.DAMAGES, damage_share) if v},
         "labels": "labels", "probabilities": "probs", "previews": "previews",
     }
-    (work / "ipsa.json").write_text(json.dumps(summary, indent=2), encoding="utf-8")
+    files.write_json(work / "ipsa.json", summary)
     progress.metric("seconds_per_photo", summary["seconds_per_photo"], "s")
     return summary
 
@@ -197,8 +197,8 @@ def segment_photo(net: Any, image: np.ndarray, user: tuple[np.ndarray, np.ndarra
 
     probs = predict(net, image, device)
     element, damage = (resize_probabilities(probs[h], cfg.output_side) for h in ("element", "damage"))
-    np.savez_compressed(work / "probs" / f"{stem}.npz", element=element.astype(np.float16),
-                        damage=damage.astype(np.float16))
+    files.save_npz(work / "probs" / f"{stem}.npz", element=element.astype(np.float16),
+                   damage=damage.astype(np.float16))
     element_ids = confident_labels(element, cfg.min_confidence)
     damage_ids = confident_labels(damage, cfg.min_confidence)
     if user is not None:
@@ -224,10 +224,7 @@ def resize_probabilities(probabilities: np.ndarray, side: int) -> np.ndarray:
 
 
 def write_index_png(path: Path, ids: np.ndarray) -> None:
-    import cv2
-
-    if not cv2.imwrite(str(path), ids.astype(np.uint8)):
-        raise EngineError("DISK_FULL", f"cannot write {path}", "free space in the job folder")
+    files.write_image(path, ids.astype(np.uint8))
 
 
 def write_preview(path: Path, image: np.ndarray, element: np.ndarray, damage: np.ndarray) -> None:
@@ -242,4 +239,4 @@ def write_preview(path: Path, image: np.ndarray, element: np.ndarray, damage: np
     damage_rgb = np.array([c.colour for c in taxonomy.DAMAGES], np.uint8)[damage]
     damage_tile = np.where((damage > 0)[..., None], damage_rgb, (image * 0.4).astype(np.uint8))
     tiles = np.concatenate([image, element_rgb, damage_tile], 1)
-    cv2.imwrite(str(path), cv2.cvtColor(tiles, cv2.COLOR_RGB2BGR))
+    files.write_image(path, cv2.cvtColor(tiles, cv2.COLOR_RGB2BGR))

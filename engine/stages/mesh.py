@@ -20,7 +20,6 @@ field colour / measured / source, the objects' faces), ``mesh.json`` (objects wi
 share, counts, times), ``preview.png`` (a training photo | element labels | damage).
 """
 
-import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,6 +27,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from .. import files
 from ..config import MeshConfig
 from ..errors import EngineError
 from ..reporting import StageProgress
@@ -108,7 +108,7 @@ def mesh_set(run: SetRun, cfg: MeshConfig) -> dict[str, Any]:
     meshed = Meshed(built, query, result, face_measured, objects, face_source, fill)
     write_set(run.work, saved, data, meshed)
     summary = set_summary(run.photo_set, cfg, saved, meshed)
-    (run.work / "mesh.json").write_text(json.dumps(summary, indent=2), encoding="utf-8")
+    files.write_json(run.work / "mesh.json", summary)
     run.progress.metric("faces", int(len(surface.faces)))
     run.progress.metric("objects", len(objects))
     return summary
@@ -155,7 +155,7 @@ def write_set(work: Path, saved: Any, data: Any, meshed: Meshed) -> None:
                                                     meshed.objects)
     surface = built.surface
     object_faces = [o.faces for o in objects]
-    np.savez_compressed(
+    files.save_npz(
         work / "mesh.npz", vertices=surface.vertices.astype(np.float32), faces=surface.faces.astype(np.int32),
         element=result.element, damage=result.damage, element_confidence=result.element_confidence,
         damage_probability=result.damage_probability, face_rgb=query["rgb"].astype(np.float32),
@@ -259,4 +259,4 @@ def write_preview(path, data: Any, vertices: np.ndarray, faces: np.ndarray, elem
         tile[hit] = np.clip(palette[ids[face]] * shade[:, None] + (ids[face] == 0)[:, None] * 60 * shade[:, None],
                             0, 255).astype(np.uint8)
         tiles.append(tile)
-    cv2.imwrite(str(path), cv2.cvtColor(np.concatenate(tiles, 1), cv2.COLOR_RGB2BGR))
+    files.write_image(path, cv2.cvtColor(np.concatenate(tiles, 1), cv2.COLOR_RGB2BGR))

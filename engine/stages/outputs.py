@@ -12,12 +12,13 @@ field stage in its ``field.json`` (``train`` and ``held_out``): the stages after
 field read it from :class:`FieldSet` and never recompute it.
 """
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Optional, Union
 
 import numpy as np
+
+from .. import files
 
 if TYPE_CHECKING:
     from ..extract.field_io import SavedField
@@ -36,7 +37,8 @@ def stage_folder(job: JobLike, stage: str) -> Path:
 
 
 def read_json(path: Path) -> Any:
-    return json.loads(path.read_text(encoding="utf-8"))
+    """A stage output's JSON; OUTPUT_DAMAGED naming the file when it is missing or cut short."""
+    return files.read_json(path)
 
 
 def held_out_names(registered: list[str], every: int) -> list[str]:
@@ -203,8 +205,7 @@ class MeshSet:
 
     @classmethod
     def read(cls, folder: Path) -> "MeshSet":
-        with np.load(folder / "mesh.npz") as npz:
-            arrays = {k: npz[k] for k in npz.files}
+        arrays = files.load_npz(folder / "mesh.npz")
         summary = read_json(folder / "mesh.json")
         offsets = arrays.pop("object_offsets")
         flat = arrays.pop("object_faces")
@@ -301,5 +302,5 @@ class TextureSet:
 
     def atlas(self, name: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(vertices float64 [V, 3] unit frame, faces [F, 3], uvs [V, 2]) of object ``name``."""
-        with np.load(self.folder / f"{name}.npz") as npz:
-            return npz["vertices"].astype(float), npz["faces"], npz["uvs"]
+        npz = files.load_npz(self.folder / f"{name}.npz")
+        return npz["vertices"].astype(float), npz["faces"], npz["uvs"]

@@ -9,6 +9,8 @@ from functools import cached_property
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from .. import files
+
 if TYPE_CHECKING:
     from ..job import Job
     from ..reporting import StageProgress
@@ -66,14 +68,17 @@ def run_sets(job: "Job", progress: "StageProgress", sets: list[dict[str, Any]],
         work = progress.workdir / photo_set["id"]
         done_marker = work / "done.json"
         if done_marker.is_file():
-            summaries.append(json.loads(done_marker.read_text(encoding="utf-8")))
-            continue
+            try:
+                summaries.append(json.loads(done_marker.read_text(encoding="utf-8")))
+                continue
+            except (OSError, ValueError):
+                pass  # a summary cut short: the set is redone
         if work.exists() and not keep_partial:
             shutil.rmtree(work)
         work.mkdir(parents=True, exist_ok=True)
         summary = work_on(SetRun(job, photo_set, progress, work))
-        done_marker.write_text(json.dumps(summary, indent=2), encoding="utf-8")
+        files.write_json(done_marker, summary)
         summaries.append(summary)
     manifest = {"schema": 1, "sets": summaries}
-    (progress.workdir / manifest_name).write_text(json.dumps(manifest, indent=2), encoding="utf-8")
+    files.write_json(progress.workdir / manifest_name, manifest)
     return summaries

@@ -12,13 +12,13 @@ distortion, cam_from_world, size, near/far, or why it did not register),
 ``sfm/sfm.json`` listing every set. A cancelled run resumes at the first set not done.
 """
 
-import json
 import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from .. import files
 from ..config import SfmConfig
 from ..errors import EngineError
 from ..names import parse_scale_bar
@@ -78,7 +78,7 @@ def reconstruct_set(run: SetRun, cfg: SfmConfig, ingest: outputs.IngestOutputs) 
                   "note": estimate.note},
         "unregistered": reasons, "seconds": {k: round(v, 2) for k, v in timings.items()},
     }
-    (work / "sfm.json").write_text(json.dumps(quality, indent=2), encoding="utf-8")
+    files.write_json(work / "sfm.json", quality)
     report_metrics(run, cfg, quality, estimate, timings)
     return quality
 
@@ -169,12 +169,12 @@ def write_cameras(run: SetRun, cfg: SfmConfig, units: str, share: bool, best: An
 
     names = [Path(p["file"]).name for p in run.photo_set["photos"]]
     unit_from_scene = outputs.normalisation(best)
-    (run.work / "cameras.json").write_text(json.dumps({
+    files.write_json(run.work / "cameras.json", {
         "schema": 1, "set": run.id, "units": units, "camera_model": cfg.camera_model, "shared_intrinsics": share,
         "unit_from_scene": unit_from_scene.matrix().tolist(),
         "scene_from_unit": unit_from_scene.inverse().matrix().tolist(),
         "images": outputs.camera_entries(best, pinholes, names, reasons),
-    }, indent=1), encoding="utf-8")
+    }, indent=1)
 
 
 def report_metrics(run: SetRun, cfg: SfmConfig, quality: dict[str, Any], estimate: Any,

@@ -12,7 +12,6 @@ the unit box, faces, UVs, source vertex), ``<object>_color.png`` (and
 ``_label.png``, ``_damage.png``), ``texture.json`` (sizes, photo coverage, times).
 """
 
-import json
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -20,6 +19,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from .. import files
 from ..config import TextureConfig
 from ..errors import EngineError
 from ..reporting import StageProgress
@@ -88,7 +88,7 @@ def texture_set(run: SetRun, cfg: TextureConfig) -> dict[str, Any]:
     seen = float(np.average([r["seen"] for r in rows], weights=texel_area)) if rows else 0.0
     result = {"id": run.id, "name": name, "photos": len(photos), "objects": rows, "seen": round(seen, 4),
               "gains": np.round(gains, 3).tolist(), "seconds": round(time.monotonic() - started, 1)}
-    (run.work / "texture.json").write_text(json.dumps(result, indent=2), encoding="utf-8")
+    files.write_json(run.work / "texture.json", result)
     progress.metric("texture_seen", round(100 * seen, 1), "%")
     return result
 
@@ -128,16 +128,16 @@ def bake_object(run: SetRun, cfg: TextureConfig, entry: dict[str, Any], side: in
     unwrap_s = time.monotonic() - t0
     baked = bake.bake(atlas, seen.photos, seen.depths, seen.gains, tolerance=seen.tolerance, top_views=cfg.top_views,
                       fallback=seen.fallback, padding=cfg.padding)
-    cv2.imwrite(str(work / f"{stem}_color.png"), cv2.cvtColor(baked.colour, cv2.COLOR_RGB2BGR))
+    files.write_image(work / f"{stem}_color.png", cv2.cvtColor(baked.colour, cv2.COLOR_RGB2BGR))
     maps = {"color": f"{stem}_color.png"}
     if cfg.label_maps:
         for key, classes, ids in (("label", taxonomy.ELEMENTS, mesh["element"]),
                                   ("damage", taxonomy.DAMAGES, mesh["damage"])):
             palette = np.array([c.colour for c in classes], np.float32)
             image = bake.label_map(atlas, baked.texels, palette[ids[which]], cfg.padding)
-            cv2.imwrite(str(work / f"{stem}_{key}.png"), cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
+            files.write_image(work / f"{stem}_{key}.png", cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
             maps[key] = f"{stem}_{key}.png"
-    np.savez_compressed(work / f"{stem}.npz", vertices=atlas.vertices.astype(np.float32),
+    files.save_npz(work / f"{stem}.npz", vertices=atlas.vertices.astype(np.float32),
                         faces=atlas.faces.astype(np.int32), uvs=atlas.uvs.astype(np.float32),
                         source=atlas.source.astype(np.int32))
     return {"name": stem, "size": side, "faces": int(len(atlas.faces)), "uv_vertices": int(len(atlas.vertices)),

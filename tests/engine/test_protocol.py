@@ -89,11 +89,13 @@ def test_exit_codes_are_distinct():
 def test_a_failed_write_says_whether_the_disk_is_full_or_the_folder_is_read_only(tmp_path):
     import errno
 
-    from engine.errors import write_refusal
+    from engine.files import os_error
 
-    full = write_refusal(OSError(errno.ENOSPC, "No space left on device"), tmp_path / "job.json")
+    full = os_error(OSError(errno.ENOSPC, "No space left on device"), tmp_path / "job.json")
     assert full.code == "DISK_FULL" and full.message == f"cannot write {tmp_path / 'job.json'}: the disk is full"
-    locked = write_refusal(OSError(errno.EROFS, "Read-only file system"), tmp_path)
+    locked = os_error(OSError(errno.EROFS, "Read-only file system"), tmp_path)
     assert locked.code == "NO_WRITE_ACCESS" and locked.message == f"cannot write {tmp_path}: Read-only file system"
-    assert write_refusal(OSError(errno.EIO, "I/O error"), tmp_path) is None  # a bug or a broken disk: INTERNAL
+    broken = os_error(OSError(errno.EIO, "I/O error"), tmp_path)  # a failing disk is named, never INTERNAL
+    assert broken.code == "FILE_ERROR" and broken.message == f"cannot use {tmp_path}: I/O error (errno 5)"
     assert not set(protocol.CLIENT_ERROR_CODES) & set(protocol.ERROR_CODES)
+
