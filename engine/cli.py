@@ -22,8 +22,9 @@ from . import __version__, protocol
 from .cancel import CancelToken
 from .config import DEVICES, PRESETS, add_config_arguments, overrides_from_args
 from .device import detect_device
-from .errors import CancelledRun, EngineError, write_refusal
-from .job import Job, attach_labels, parse_photos_argument
+from .errors import CancelledRun, EngineError
+from .files import os_error
+from .job import Job, attach_labels, claim_folder, job_lock, parse_photos_argument
 from .reporting import Reporter
 from .runner import run_pipeline
 from .stages import BY_NAME
@@ -47,6 +48,7 @@ class Parser(argparse.ArgumentParser):
 def build_parser() -> argparse.ArgumentParser:
     parser = Parser(
         prog="python -m engine",
+        allow_abbrev=False,  # '--pres' is an unknown option, not --preset
         description="Yingzao's INeRF-IPSA engine: photo sets to labelled, textured heritage models.",
     )
     parser.add_argument("--version", action="version", version=f"yingzao engine {__version__}")
@@ -60,7 +62,7 @@ def build_parser() -> argparse.ArgumentParser:
                          help="cancel when the process that started the engine exits (used by the add-on)")
         add_config_arguments(sub)
 
-    run = commands.add_parser("run", help="run the whole pipeline, skipping what is done",
+    run = commands.add_parser("run", help="run the whole pipeline, skipping what is done", allow_abbrev=False,
                               description="Run the whole pipeline, skipping stages already done.")
     common(run)
     run.add_argument("--photos", action="append", default=None, metavar="[NAME=]PATH",
@@ -76,7 +78,7 @@ def build_parser() -> argparse.ArgumentParser:
                      help="stop after this stage")
     for name, module in BY_NAME.items():
         summary = (module.__doc__ or name).strip().splitlines()[0]
-        stage = commands.add_parser(name, help=summary, description=module.__doc__,
+        stage = commands.add_parser(name, help=summary, description=module.__doc__, allow_abbrev=False,
                                     formatter_class=argparse.RawDescriptionHelpFormatter)
         common(stage)
         stage.add_argument("--force", action="store_true", help="redo the stage even if it is current")
@@ -94,7 +96,12 @@ def _setup_logging(json_mode: bool) -> None:
 
 
 def _attach_log_file(path: Path) -> None:
-    handler = logging.FileHandler(path, encoding="utf-8")
+    """Log to the job's engine.log; a log that cannot be opened (a full disk) is done without."""
+    logging.raiseExceptions = False  # a failed log write is dropped, never a traceback on stderr
+    try:
+        handler = logging.FileHandler(path, encoding="utf-8")
+    except OSError:
+        return
     handler.setLevel(logging.DEBUG)
     handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
     logging.getLogger("engine").addHandler(handler)
@@ -123,23 +130,18 @@ def main(argv: list[str] | None = None) -> int:
 
 def _main(args: argparse.Namespace, reporter: Reporter) -> int:
     try:
-        device_request = getattr(args, "device", None)
-        if args.command == "run":
-            photo_sets = [parse_photos_argument(p) for p in args.photos] if args.photos else None
-            if args.labels:
-                if photo_sets is None:
-                    photo_sets = Job.open(args.job.expanduser().resolve()).spec.photo_sets
-                attach_labels(photo_sets, args.labels)
-            job = Job.create_or_update(args.job, photo_sets, args.preset, device_request,
-                                       overrides_from_args(args))
-        else:
-            job = Job.open(args.job.expanduser().resolve())
-            overrides = overrides_from_args(args)
-            if overrides:
-                job = Job.create_or_update(job.root, None, None, None, overrides)
-        reporter.attach_events(job.events_file)
-        _attach_log_file(job.log_file)
-        with job.locked():
+        root = args.job.expanduser().resolve()
+        photo_sets = None
+        if args.command == "run" and args.photos:
+            photo_sets = [parse_photos_argument(p) for p in args.photos]
+        if args.command != "run" and not (root / "job.json").is_file():
+            Job.open(root)  # JOB_INVALID naming the missing job.json; creates nothing
+        claim_folder(root, photo_sets)
+        # The lock comes first: a refused second start changes nothing in the folder.
+        with job_lock(root):
+            job = _prepare_job(args, root, photo_sets)
+            reporter.attach_events(job.events_file)
+            _attach_log_file(job.log_file)
             reporter.send(protocol.Hello(__version__, protocol.PROTOCOL_VERSION,
                                          detect_device(job.spec.device)))
             if args.command == "run":
@@ -164,13 +166,27 @@ def _main(args: argparse.Namespace, reporter: Reporter) -> int:
         ))
         return protocol.EXIT_FAILED
     except OSError as exc:
-        refused = write_refusal(exc, exc.filename or args.job)
-        if refused is None:
+        if exc.filename is None:  # not a path of the user's: a bug
             return _internal(reporter, exc)
+        refused = os_error(exc)
         reporter.send(protocol.Error(refused.code, refused.message, refused.hint, traceback.format_exc()))
         return protocol.EXIT_FAILED
     except Exception as exc:  # a bug: say so, with the traceback, never silently
         return _internal(reporter, exc)
+
+
+def _prepare_job(args: argparse.Namespace, root: Path, photo_sets: list | None) -> Job:
+    """The job the command line asks for, created or updated (inside the job's lock)."""
+    if args.command == "run":
+        if args.labels:
+            if photo_sets is None:
+                photo_sets = Job.open(root).spec.photo_sets
+            attach_labels(photo_sets, args.labels)
+        return Job.create_or_update(root, photo_sets, args.preset, getattr(args, "device", None),
+                                    overrides_from_args(args))
+    job = Job.open(root)
+    overrides = overrides_from_args(args)
+    return Job.create_or_update(root, None, None, None, overrides) if overrides else job
 
 
 def _internal(reporter: Reporter, exc: BaseException) -> int:

@@ -10,10 +10,17 @@ Layout::
     JOB/.<stage>.partial/ a stage in progress or cancelled: its checkpoint
     JOB/.lock             held (flock) while an engine works on the job
 
+The folder is the engine's alone (``names.job_folder_problem``): a run refuses a
+non-empty folder that is not a job, and a stage refuses to replace a folder it did not
+write (one without its ``record.json``). The lock is taken before anything in the folder
+changes, so a refused second start changes nothing.
+
 A stage's folder appears only complete: the stage writes into its partial folder,
-which is renamed into place once the record is written. A cancelled or crashed stage
-leaves its partial folder, and the next run resumes from it when the inputs and
-configuration that made it are unchanged.
+which is renamed into place once the record is written. The record lists every file
+the stage wrote with its size and a cheap hash; a stage whose files no longer match is
+redone rather than skipped. A cancelled or crashed stage leaves its partial folder, and
+the next run resumes from it when the inputs and configuration that made it are
+unchanged; a crash inside the commit itself is finished by the next run.
 """
 
 import contextlib
@@ -31,8 +38,9 @@ from typing import Any
 
 from . import __version__
 from .config import DEFAULT_PRESET, DEVICES, PRESETS, JobConfig, build_config, config_to_dict
-from .errors import EngineError, write_refusal
-from .names import default_set_name
+from .errors import EngineError
+from .files import check_inventory, inventory, os_error, user_paths, write_json
+from .names import JOB_FILE, default_set_name, job_folder_problem, proposed_job_folder, set_name_problem
 from .protocol import PROTOCOL_VERSION
 
 JOB_SCHEMA = 1
@@ -125,13 +133,65 @@ def fingerprint(payload: Any) -> str:
 
 
 def write_json_atomic(path: Path, payload: Any) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "w", encoding="utf-8") as stream:
-        json.dump(payload, stream, indent=2, ensure_ascii=False)
-        stream.write("\n")
-        stream.flush()
-        os.fsync(stream.fileno())
-    os.replace(tmp, path)
+    write_json(path, payload)
+
+
+def claim_folder(root: Path, photo_sets: list[PhotoSet] | None = None) -> None:
+    """Refuse ``root`` as a job folder unless it is a job, empty or absent (see the module
+    docstring), and unless it is outside every photo set's folder."""
+    for photo_set in photo_sets or []:
+        folder = Path(photo_set.path)
+        if root == folder or folder.is_relative_to(root):
+            raise EngineError("JOB_FOLDER_NOT_EMPTY",
+                              f"the job folder {root} holds the photos of set {photo_set.name!r} ({folder})",
+                              f"choose a job folder outside the photos, e.g. {folder.parent / (folder.name + '-job')}")
+    problem = job_folder_problem(root)
+    if problem is None:
+        return
+    if root.exists() and not root.is_dir():
+        raise EngineError("PATH_WRONG_KIND", f"the job folder {problem}",
+                          "give --job a folder path (an empty or new folder, or an earlier job)")
+    raise EngineError("JOB_FOLDER_NOT_EMPTY", f"the job folder {problem}",
+                      f"choose an empty or new folder, e.g. {proposed_job_folder(root)}; the engine replaces "
+                      "what it writes in a job folder, so it never works in a folder of yours")
+
+
+@contextlib.contextmanager
+def job_lock(root: Path) -> Iterator[None]:
+    """Hold ``root``'s lock (creating the folder); JOB_BUSY if another engine process holds it.
+
+    A folder this call created is removed again if it is still empty of a job at the end
+    (a refused first start leaves nothing behind).
+    """
+    created = not root.exists()
+    with user_paths(root):
+        root.mkdir(parents=True, exist_ok=True)
+        lock = open(root / ".lock", "a+")
+    try:
+        try:
+            fcntl.flock(lock.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            lock.seek(0)
+            holder = lock.read().strip() or "unknown"
+            raise EngineError(
+                "JOB_BUSY",
+                f"another engine (pid {holder}) is working on {root}",
+                "wait for it to finish or cancel it, or choose another job folder",
+            ) from None
+        lock.seek(0)
+        lock.truncate()
+        lock.write(str(os.getpid()))
+        lock.flush()
+        try:
+            yield
+        finally:
+            fcntl.flock(lock.fileno(), fcntl.LOCK_UN)
+            if created and not (root / JOB_FILE).exists():
+                with contextlib.suppress(OSError):
+                    (root / ".lock").unlink()
+                    root.rmdir()
+    finally:
+        lock.close()
 
 
 class Job:
@@ -159,7 +219,7 @@ class Job:
     @classmethod
     def open(cls, root: Path) -> "Job":
         """The existing job at ``root``; JOB_INVALID if there is none or it is broken."""
-        job_file = root / "job.json"
+        job_file = root / JOB_FILE
         try:
             data = json.loads(job_file.read_text(encoding="utf-8"))
             spec_data = data["spec"]
@@ -175,11 +235,14 @@ class Job:
                 f"{job_file} does not exist",
                 "create the job first: python -m engine run --job DIR --photos FOLDER",
             ) from None
-        except (OSError, ValueError, KeyError, TypeError) as exc:
+        except OSError as exc:
+            raise os_error(exc, job_file) from None
+        except (ValueError, KeyError, TypeError, AttributeError) as exc:
             raise EngineError(
                 "JOB_INVALID",
-                f"{job_file} is unreadable ({exc})",
-                "delete the job folder and start the job again",
+                f"{job_file} is unreadable ({type(exc).__name__}: {exc})",
+                "run again with the job's --photos (the panel's Start does): the engine writes job.json anew and "
+                "keeps every stage whose inputs are unchanged",
             ) from None
         if data.get("schema") != JOB_SCHEMA:
             raise EngineError(
@@ -204,8 +267,13 @@ class Job:
         overrides. Stages whose inputs change are redone; the others are skipped.
         """
         root = root.expanduser().resolve()
-        if (root / "job.json").exists():
-            spec = cls.open(root).spec
+        if (root / JOB_FILE).exists():
+            try:
+                spec = cls.open(root).spec
+            except EngineError as broken:
+                if broken.code != "JOB_INVALID" or not photo_sets:
+                    raise
+                spec = JobSpec(photo_sets=[])  # a damaged job.json: the command line says it all again
         elif not photo_sets:
             raise EngineError(
                 "JOB_INVALID",
@@ -215,6 +283,15 @@ class Job:
         else:
             spec = JobSpec(photo_sets=[])
         if photo_sets:
+            for photo_set in photo_sets:
+                problem = set_name_problem(photo_set.name)
+                if problem is not None:
+                    raise EngineError("JOB_INVALID", problem, "rename the photo set")
+                folder = Path(photo_set.path)
+                if not folder.is_dir():  # before the job is written: a refused start leaves nothing
+                    raise EngineError("PHOTOS_NOT_FOUND", f"photo set {photo_set.name!r}: {folder} "
+                                      + ("is a file, not a folder" if folder.exists() else "does not exist"),
+                                      "choose the folder that holds the photos")
             assign_set_ids(photo_sets)
             spec.photo_sets = photo_sets
         if preset is not None:
@@ -239,9 +316,9 @@ class Job:
         return job
 
     def save(self) -> None:
-        try:
+        with user_paths(self.job_file):
             self.root.mkdir(parents=True, exist_ok=True)
-            write_json_atomic(
+            write_json(
                 self.job_file,
                 {
                     "schema": JOB_SCHEMA,
@@ -252,36 +329,12 @@ class Job:
                     "config": config_to_dict(self.config),
                 },
             )
-        except OSError as exc:
-            refused = write_refusal(exc, self.job_file)
-            if refused is None:
-                raise
-            raise refused from None
 
     # ------------------------------------------------------------------ locking
 
-    @contextlib.contextmanager
-    def locked(self) -> Iterator[None]:
+    def locked(self) -> contextlib.AbstractContextManager[None]:
         """Hold the job's lock; JOB_BUSY if another engine process holds it."""
-        with open(self.root / ".lock", "a+") as lock:
-            try:
-                fcntl.flock(lock.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except BlockingIOError:
-                lock.seek(0)
-                holder = lock.read().strip() or "unknown"
-                raise EngineError(
-                    "JOB_BUSY",
-                    f"another engine (pid {holder}) is working on {self.root}",
-                    "wait for it to finish or cancel it, or choose another job folder",
-                ) from None
-            lock.seek(0)
-            lock.truncate()
-            lock.write(str(os.getpid()))
-            lock.flush()
-            try:
-                yield
-            finally:
-                fcntl.flock(lock.fileno(), fcntl.LOCK_UN)
+        return job_lock(self.root)
 
     # ------------------------------------------------------------------- stages
 
@@ -292,38 +345,87 @@ class Job:
         return self.root / f".{stage}.partial"
 
     def record(self, stage: str) -> dict[str, Any] | None:
-        """The record of a finished stage, or None if it has not finished."""
+        """The record of a finished stage, or None if it has not finished (or its record is damaged)."""
         try:
-            return json.loads((self.stage_dir(stage) / "record.json").read_text(encoding="utf-8"))
+            record = json.loads((self.stage_dir(stage) / "record.json").read_text(encoding="utf-8"))
         except (OSError, ValueError):
             return None
+        return record if isinstance(record, dict) and record.get("stage") == stage else None
+
+    def damage(self, stage: str, record: dict[str, Any]) -> str | None:
+        """What is wrong with a finished stage's files (None: all there as written).
+
+        Records written before files were listed are taken as they are.
+        """
+        files = record.get("files")
+        if not isinstance(files, dict):
+            return None
+        return check_inventory(self.stage_dir(stage), files)
+
+    def _ours(self, folder: Path, stage: str) -> bool:
+        """Whether ``folder`` (a stage's final, partial or stale folder) was written by the engine."""
+        if not folder.is_dir():
+            return False
+        # Our marker files, whole or damaged: a user's folder named like a stage holds neither.
+        if (folder / ".fingerprint").is_file() or (folder / "record.json").is_file():
+            return True
+        try:
+            return not any(folder.iterdir())  # an empty folder holds nothing to lose
+        except OSError:
+            return False
+
+    def _refuse_foreign(self, folder: Path, stage: str) -> None:
+        if folder.exists() and not self._ours(folder, stage):
+            raise EngineError(
+                "JOB_FOLDER_CONFLICT",
+                f"{folder} is not the engine's: the {stage} stage writes its outputs there",
+                f"move {folder.name} out of the job folder {self.root} (nothing of yours is deleted); then run again",
+            )
+
+    def finish_commit(self, stage: str) -> None:
+        """Complete a commit that a crash cut short (the partial folder holds its record)."""
+        partial, final = self.partial_dir(stage), self.stage_dir(stage)
+        if (partial / "record.json").is_file() and not (partial / ".fingerprint").exists() and not final.exists():
+            with user_paths(final):
+                os.replace(partial, final)
 
     def begin_stage(self, stage: str, stage_fingerprint: str) -> tuple[Path, bool]:
         """The partial folder to work in, and whether it resumes an earlier attempt.
 
-        A partial folder left by an attempt with other inputs is discarded.
+        A partial folder left by an attempt with other inputs is discarded; a folder of
+        the user's where the stage writes is refused (JOB_FOLDER_CONFLICT), never removed.
         """
         partial = self.partial_dir(stage)
+        for folder in (self.stage_dir(stage), partial, self.root / f".{stage}.stale"):
+            self._refuse_foreign(folder, stage)
         marker = partial / ".fingerprint"
-        if partial.is_dir():
-            if marker.is_file() and marker.read_text().strip() == stage_fingerprint:
-                return partial, True
-            shutil.rmtree(partial)
-        partial.mkdir(parents=True)
-        marker.write_text(stage_fingerprint + "\n")
+        with user_paths(partial):
+            if partial.is_dir():
+                if marker.is_file() and marker.read_text().strip() == stage_fingerprint:
+                    for temporary in partial.rglob(".*.tmp"):  # a write a kill cut short (files.atomic_file)
+                        temporary.unlink()
+                    return partial, True
+                shutil.rmtree(partial)
+            partial.mkdir(parents=True)
+            marker.write_text(stage_fingerprint + "\n")
         return partial, False
 
     def commit_stage(self, stage: str, record: dict[str, Any]) -> Path:
-        """Write the record into the partial folder and move it into place."""
+        """List the partial folder's files in the record, write it there and move the folder into place."""
         partial = self.partial_dir(stage)
-        (partial / ".fingerprint").unlink(missing_ok=True)
-        write_json_atomic(partial / "record.json", record)
         final = self.stage_dir(stage)
         stale = self.root / f".{stage}.stale"
-        if stale.exists():
-            shutil.rmtree(stale)
-        if final.exists():
-            os.replace(final, stale)
-        os.replace(partial, final)
+        for folder in (final, stale):
+            self._refuse_foreign(folder, stage)
+        with user_paths(partial):
+            record = {**record, "files": inventory(partial, skip=("record.json", ".fingerprint"))}
+            write_json(partial / "record.json", record)  # then the marker goes: the folder is never unmarked
+            (partial / ".fingerprint").unlink(missing_ok=True)
+        with user_paths(final):
+            if stale.exists():
+                shutil.rmtree(stale)
+            if final.exists():
+                os.replace(final, stale)
+            os.replace(partial, final)
         shutil.rmtree(stale, ignore_errors=True)
         return final

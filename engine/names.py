@@ -6,6 +6,7 @@ engine's stack), so the panel offers exactly what the engine accepts and checks 
 the same way.
 """
 
+import json
 from pathlib import Path
 
 # (name, label, description); the engine's overrides per preset are in config.PRESETS
@@ -66,3 +67,79 @@ def parse_typed_scale(text: str) -> dict[str, float] | None:
             return None
         scales[name.strip()] = factor
     return scales
+
+
+# ------------------------------------------------------------------ job folders
+
+# What a job folder may hold before it is a job: the lock, the logs and the add-on's
+# stderr log are written before job.json. A folder holding anything else is the user's.
+JOB_FILE = "job.json"
+JOB_BOOKKEEPING = frozenset({".lock", "events.jsonl", "engine.log", "engine-stderr.log"})
+# Written by the desktop, not by the user: never a reason to refuse a folder.
+DESKTOP_CLUTTER = frozenset({".DS_Store", "Thumbs.db", "desktop.ini"})
+
+
+def job_folder_problem(folder: Path) -> str | None:
+    """Why ``folder`` cannot be a job folder, or None: it is a job already, empty, or absent.
+
+    A job folder is the engine's alone: it deletes and replaces the stage folders in it,
+    so a folder that holds a user's files and no ``job.json`` is refused rather than used.
+    """
+    if not folder.exists():
+        return None if not folder.is_symlink() else f"{folder} is a broken link"
+    if not folder.is_dir():
+        return f"{folder} is a file, not a folder"
+    if (folder / JOB_FILE).exists():
+        return None if is_our_job_file(folder) else f"{folder} holds a {JOB_FILE} that is not a Yingzao job's"
+    try:
+        others = sorted(p.name for p in folder.iterdir()
+                        if p.name not in JOB_BOOKKEEPING and p.name not in DESKTOP_CLUTTER)
+    except OSError as exc:
+        return f"{folder} cannot be read ({exc.strerror})"
+    if not others:
+        return None
+    shown = ", ".join(others[:3]) + (f" and {len(others) - 3} more" if len(others) > 3 else "")
+    return f"{folder} is not empty and not a Yingzao job (it holds {shown})"
+
+
+def is_our_job_file(folder: Path) -> bool:
+    """Whether ``folder/job.json`` is the engine's: it reads as a job, or, damaged, sits beside
+    the event log or a stage record that only the engine writes."""
+    path = folder / JOB_FILE
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+        if isinstance(data, dict) and "schema" in data and isinstance(data.get("spec"), dict):
+            return True
+    except (OSError, ValueError):
+        pass
+    if not path.is_file():
+        return False
+    return (folder / "events.jsonl").is_file() or any(folder.glob("*/record.json"))
+
+
+def proposed_job_folder(folder: Path) -> Path:
+    """A subfolder of ``folder`` that may be a job folder: ``yingzao-job``, ``yingzao-job-2``, ..."""
+    candidate, n = folder / "yingzao-job", 2
+    while job_folder_problem(candidate) is not None:
+        candidate, n = folder / f"yingzao-job-{n}", n + 1
+    return candidate
+
+
+# ------------------------------------------------------------------ set names
+
+
+def set_name_problem(name: str) -> str | None:
+    """Why ``name`` cannot name a photo set, or None. The command line writes a set as
+    ``NAME=FOLDER``, so a name holds no '=', and does not start with '-' (an option)."""
+    stripped = name.strip()
+    if not stripped:
+        return "a photo set has no name; name each set, e.g. 'east wall'"
+    if "=" in stripped:
+        return f"the photo set name {stripped!r} holds '='; use letters, digits, spaces and - _ . ( )"
+    if stripped.startswith("-"):
+        return f"the photo set name {stripped!r} starts with '-'; start it with a letter or a digit"
+    if any(ord(c) < 32 or c == "\x7f" for c in stripped):
+        return f"the photo set name {stripped!r} holds a control character (a tab or a line break)"
+    if len(stripped) > 120:
+        return f"the photo set name {stripped[:40]!r}... is {len(stripped)} characters long; 120 at most"
+    return None

@@ -31,29 +31,56 @@ class Reporter:
         self.human = human or sys.stderr
         self._events: IO[str] | None = None
         self._pending: list[str] = []
+        self._events_lost = False  # the event log failed: stdout alone from then on
         self._bar_open = False
         self._tty = bool(getattr(self.human, "isatty", lambda: False)())
         self._last_percent: dict[str, int] = {}
 
     def attach_events(self, path: Path) -> None:
-        """Append this run's messages (those sent so far too) to ``path``."""
-        self._events = open(path, "a", encoding="utf-8")
+        """Append this run's messages (those sent so far too) to ``path``.
+
+        The event log is a copy: when it cannot be written (a full disk) the run goes on
+        with stdout alone, and the error that the disk is full still reaches the user.
+        """
+        try:
+            self._events = open(path, "a", encoding="utf-8")
+        except OSError as exc:
+            log.warning("the event log %s cannot be opened (%s); messages go to stdout only", path, exc)
+            self._events_lost = True
+            self._pending.clear()
+            return
         for line in self._pending:
-            self._events.write(line + "\n")
+            self._write_event(line)
         self._pending.clear()
-        self._events.flush()
 
     def close(self) -> None:
         if self._events is not None:
-            self._events.close()
+            try:
+                self._events.close()
+            except OSError:
+                pass
             self._events = None
+
+    def _write_event(self, line: str) -> None:
+        if self._events is None:
+            return
+        try:
+            self._events.write(line + "\n")
+            self._events.flush()
+        except (OSError, ValueError) as exc:
+            events, self._events = self._events, None  # degrade to stdout; never raise from our own log
+            self._events_lost = True
+            try:
+                events.close()
+            except OSError:
+                pass
+            log.warning("the event log can no longer be written (%s); messages go to stdout only", exc)
 
     def send(self, message: protocol.Message) -> None:
         line = protocol.encode(message)
         if self._events is not None:
-            self._events.write(line + "\n")
-            self._events.flush()
-        else:
+            self._write_event(line)
+        elif not self._events_lost:
             self._pending.append(line)
         if self.json_mode:
             try:

@@ -3,7 +3,9 @@
 A stage is skipped when its record's fingerprint matches the fingerprint of its
 current inputs (its ``inputs()``, its configuration section, its version, and the
 fingerprints of the stages it depends on), so a change anywhere upstream redoes
-exactly the stages it affects.
+exactly the stages it affects. A stage whose files were damaged or deleted since it
+finished (its record lists them with sizes and hashes) is redone, with a warning, rather
+than skipped.
 """
 
 import dataclasses
@@ -30,6 +32,13 @@ def stage_fingerprint(job: Job, stage: ModuleType) -> tuple[str, dict[str, Any]]
                 f"run the whole pipeline (python -m engine run --job {job.root}) "
                 f"or the {name!r} stage first",
             )
+        damage = job.damage(name, record)
+        if damage is not None:
+            raise EngineError(
+                "OUTPUT_DAMAGED",
+                f"stage {stage.NAME!r} reads the outputs of {name!r}, and {damage}",
+                f"run the whole pipeline (python -m engine run --job {job.root}): it redoes {name!r} first",
+            )
         upstream[name] = record["fingerprint"]
     description = {
         "stage": stage.NAME,
@@ -44,11 +53,19 @@ def stage_fingerprint(job: Job, stage: ModuleType) -> tuple[str, dict[str, Any]]
 def run_stage(job: Job, stage: ModuleType, reporter: Reporter, *, force: bool = False) -> dict[str, Any]:
     """Run one stage unless its outputs are current; returns its record."""
     reporter.cancel.raise_if_set()
+    job.finish_commit(stage.NAME)
     stage_fp, description = stage_fingerprint(job, stage)
     record = job.record(stage.NAME)
     if not force and record is not None and record.get("fingerprint") == stage_fp:
-        reporter.send(protocol.Stage(stage.NAME, "skipped"))
-        return record
+        damage = job.damage(stage.NAME, record)
+        if damage is None:
+            reporter.send(protocol.Stage(stage.NAME, "skipped"))
+            return record
+        reporter.send(protocol.WarningMessage("OUTPUT_DAMAGED", f"{damage}; redoing the {stage.NAME} stage"))
+    elif not force and (job.stage_dir(stage.NAME) / "record.json").exists() and record is None:
+        record_file = job.stage_dir(stage.NAME) / "record.json"
+        reporter.send(protocol.WarningMessage("OUTPUT_DAMAGED",
+                                              f"{record_file} is damaged; redoing the {stage.NAME} stage"))
     reporter.send(protocol.Stage(stage.NAME, "started"))
     started = time.monotonic()
     workdir, resumed = job.begin_stage(stage.NAME, stage_fp)
