@@ -145,7 +145,7 @@ def test_stdout_closed_by_the_reader_cancels(tmp_path, slow_set):
 
 @pytest.mark.parametrize(("option", "value", "message"), [
     ("--field.optimizer", "sgd", "option field.optimizer must be one of adam, adamw, got 'sgd'"),
-    ("--sfm.share-intrinsics", "bogus", "option sfm.share_intrinsics must be one of auto, yes, no, got 'bogus'"),
+    ("--sfm.share-intrinsics", "bogus", "option sfm.share-intrinsics must be one of auto, yes, no, got 'bogus'"),
     ("--sfm.scale-bar-ids", "3", "the scale bar '3' / 0.0 m is not two different marker ids and a positive distance"),
 ])
 def test_a_bad_option_is_refused_before_any_stage_runs_from_the_command_line_and_the_job_file(
