@@ -1,11 +1,17 @@
 """Stage ``ingest``: read every photo set into working images the later stages trust.
 
-Per photo: read the bytes once (their SHA-256 finds duplicates), let Pillow identify
-and fully decode the file (which catches truncated and non-image files), read EXIF
+Per photo: let Pillow identify the file from its header alone (a non-image or a photo
+too large for memory is refused before its bytes are read), read the bytes once (their
+SHA-256 finds duplicates), let Pillow fully decode them (which catches truncated
+files), read EXIF
 (orientation, focal length, camera), decode the pixels with OpenCV at their real bit
 depth (8 or 16 bit), apply the EXIF orientation, reject what is too small or a
 duplicate, downscale to the preset's working size and store the result. Each photo
 that cannot be used gets exactly one reason; the job goes on with the others.
+
+The working images get names that any tool takes whole (:func:`working_name`: ASCII
+letters, digits, ``_ - .``): ``IMG 0001.jpg`` becomes ``IMG_0001.png``, and the user's
+own name stays in ``source_name``. COLMAP's match list, for one, splits at spaces.
 
 Outputs in ``ingest/``: ``images/<set id>/<name>.png`` (or .jpg) and ``ingest.json``
 with, per photo, the source path, sizes, scale factor, focal length and hashes.
@@ -16,10 +22,12 @@ folder, and a resumed run skips those.
 import hashlib
 import io
 import json
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from .. import files
 from ..config import IngestConfig
 from ..errors import EngineError
 from ..reporting import StageProgress
@@ -28,9 +36,12 @@ if TYPE_CHECKING:
     from ..job import Job
 
 NAME = "ingest"
-VERSION = 1  # bump when the outputs for the same inputs change
+VERSION = 2  # bump when the outputs for the same inputs change (2: working names, orientation 7)
 DEPENDS: tuple[str, ...] = ()
 
+# Decoding is bounded by ingest.max-megapixels, not by Pillow's decompression-bomb guard
+# (which refused a 180 MP photo as a "broken header").
+_MAX_FILE_BYTES = 2 << 30
 SUPPORTED_FORMATS = {"JPEG": "JPEG", "MPO": "JPEG", "PNG": "PNG", "TIFF": "TIFF"}
 
 # EXIF tags (TIFF/EXIF 2.3 numbering).
@@ -46,7 +57,7 @@ _FOCAL_35MM = 0xA405
 class Rejected(Exception):
     """A photo that cannot be used, with a code and one human reason."""
 
-    code: str  # EMPTY, NOT_IMAGE, TRUNCATED, UNREADABLE, TOO_SMALL, DUPLICATE
+    code: str  # EMPTY, NOT_IMAGE, TRUNCATED, UNREADABLE, TOO_SMALL, TOO_LARGE, DUPLICATE
     reason: str
 
 
@@ -83,14 +94,14 @@ def check_folders(job: "Job") -> dict[str, list[Path]]:
 
 def inputs(job: "Job", cfg: IngestConfig) -> dict[str, Any]:
     """What the stage's outputs depend on: every candidate file's name, size and mtime."""
-    files = check_folders(job)
+    found = check_folders(job)
     return {
         "sets": [
             {
                 "id": s.id,
                 "name": s.name,
                 "path": s.path,
-                "files": [[p.name, st.st_size, st.st_mtime_ns] for p in files[s.id] for st in [p.stat()]],
+                "files": [[p.name, st.st_size, st.st_mtime_ns] for p in found[s.id] for st in [p.stat()]],
             }
             for s in job.spec.photo_sets
         ]
@@ -98,7 +109,7 @@ def inputs(job: "Job", cfg: IngestConfig) -> dict[str, Any]:
 
 
 def run(job: "Job", cfg: IngestConfig, progress: StageProgress) -> dict[str, Any]:
-    files = check_folders(job)
+    found = check_folders(job)
     checkpoint = progress.workdir / "photos.jsonl"
     done: dict[tuple[str, str], dict[str, Any]] = {}
     if progress.resumed and checkpoint.exists():
@@ -108,10 +119,10 @@ def run(job: "Job", cfg: IngestConfig, progress: StageProgress) -> dict[str, Any
             except ValueError:
                 continue  # a line cut short by a crash: redo that photo
             done[(entry["set"], entry["source_name"])] = entry
-    total = sum(len(f) for f in files.values())
+    total = sum(len(f) for f in found.values())
     count = 0
     progress.update(len(done), total, "resuming" if done else "reading photos")
-    with open(checkpoint, "a", encoding="utf-8") as journal:
+    with files.user_paths(checkpoint), open(checkpoint, "a", encoding="utf-8") as journal:
         for photo_set in job.spec.photo_sets:
             out_dir = progress.workdir / "images" / photo_set.id
             out_dir.mkdir(parents=True, exist_ok=True)
@@ -119,7 +130,7 @@ def run(job: "Job", cfg: IngestConfig, progress: StageProgress) -> dict[str, Any
             for entry in done.values():
                 if entry["set"] == photo_set.id and entry["status"] == "used":
                     seen[entry["sha256"]] = seen[entry["pixel_sha256"]] = entry["source_name"]
-            for path in files[photo_set.id]:
+            for path in found[photo_set.id]:
                 count += 1
                 if (photo_set.id, path.name) in done:
                     continue
@@ -130,7 +141,7 @@ def run(job: "Job", cfg: IngestConfig, progress: StageProgress) -> dict[str, Any
                 done[(photo_set.id, path.name)] = entry
                 progress.update(len(done), total, f"{photo_set.name}: {path.name}")
 
-    manifest = _manifest(job, files, done)
+    manifest = _manifest(job, found, done)
     for s in manifest["sets"]:
         for r in s["rejected"]:
             progress.warn("PHOTO_REJECTED", f"{r['source']}: {r['reason']}")
@@ -139,8 +150,7 @@ def run(job: "Job", cfg: IngestConfig, progress: StageProgress) -> dict[str, Any
     totals = manifest["totals"]
     progress.metric("photos_used", totals["used"])
     progress.metric("photos_rejected", totals["rejected"])
-    with open(progress.workdir / "ingest.json", "w", encoding="utf-8") as stream:
-        json.dump(manifest, stream, indent=2, ensure_ascii=False)
+    files.write_json(progress.workdir / "ingest.json", manifest)
     checkpoint.unlink()
     return {"manifest": "ingest.json", "photos_used": totals["used"], "photos_rejected": totals["rejected"]}
 
@@ -155,7 +165,7 @@ def _ingest_photo(path: Path, set_id: str, out_dir: Path, stage_root: Path,
             raise Rejected("DUPLICATE", f"duplicate of {original} (same content)")
         seen[info["sha256"]] = seen[info["pixel_sha256"]] = path.name
         working, scale = downscale(rgb, cfg.max_side)
-        target = _unique_name(out_dir, path.stem, ".jpg" if cfg.jpeg_quality else ".png")
+        target = _unique_name(out_dir, working_name(path.stem), ".jpg" if cfg.jpeg_quality else ".png")
         write_image(target, working, cfg.jpeg_quality)
         height, width = working.shape[:2]
         entry.update(info)
@@ -179,7 +189,7 @@ def read_photo(path: Path, cfg: IngestConfig) -> tuple[Any, dict[str, Any]]:
     """
     import numpy as np
 
-    data, image, fmt = _open_image(path)
+    data, image, fmt = _open_image(path, cfg)
     exif = _exif(image)
     pixels, bit_depth = _decode_pixels(data, image)
     pixels = apply_orientation(pixels, exif["orientation"])
@@ -211,11 +221,17 @@ def read_photo(path: Path, cfg: IngestConfig) -> tuple[Any, dict[str, Any]]:
     return pixels, info
 
 
-def _open_image(path: Path) -> tuple[bytes, Any, str]:
+def _open_image(path: Path, cfg: IngestConfig) -> tuple[bytes, Any, str]:
     """(the file's bytes, the decoded Pillow image, its format name); Rejected with one
-    reason when it cannot be read or decoded."""
-    from PIL import Image, UnidentifiedImageError
+    reason when it cannot be read or decoded, or is too large to decode."""
+    from PIL import Image
 
+    fmt, width, height = _identify(path)
+    megapixels = width * height / 1e6
+    if megapixels > cfg.max_megapixels:
+        raise Rejected("TOO_LARGE", f"{width}x{height} px ({megapixels:.0f} MP) is more than ingest.max-megapixels "
+                       f"({cfg.max_megapixels:g} MP); downscale it, or raise --ingest.max-megapixels if the "
+                       "machine has the memory (about 10 bytes a pixel)")
     try:
         data = path.read_bytes()
     except OSError as exc:
@@ -224,14 +240,6 @@ def _open_image(path: Path) -> tuple[bytes, Any, str]:
         raise Rejected("EMPTY", "the file is empty (0 bytes)")
     try:
         image = Image.open(io.BytesIO(data))
-    except UnidentifiedImageError:
-        raise Rejected("NOT_IMAGE", "not an image: the content is not JPEG, PNG or TIFF") from None
-    except Exception as exc:  # Pillow raises many kinds for broken headers
-        raise Rejected("UNREADABLE", f"the image header is broken ({exc})") from None
-    fmt = SUPPORTED_FORMATS.get(image.format or "")
-    if fmt is None:
-        raise Rejected("NOT_IMAGE", f"{image.format} images are not supported; use JPEG, PNG or TIFF")
-    try:
         image.load()
     except OSError as exc:
         text = str(exc)
@@ -241,6 +249,39 @@ def _open_image(path: Path) -> tuple[bytes, Any, str]:
     except Exception as exc:
         raise Rejected("UNREADABLE", f"the image data is corrupt ({exc})") from None
     return data, image, fmt
+
+
+def _identify(path: Path) -> tuple[str, int, int]:
+    """(format, width, height) from the file's header alone; Rejected when it is no photo."""
+    import warnings
+
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        size = path.stat().st_size
+    except OSError as exc:
+        raise Rejected("UNREADABLE", f"cannot be read ({exc.strerror})") from None
+    if size == 0:
+        raise Rejected("EMPTY", "the file is empty (0 bytes)")
+    Image.MAX_IMAGE_PIXELS = None  # ingest.max-megapixels decides, before any decoding
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+            with Image.open(path) as probe:  # reads the header only
+                fmt_name, (width, height) = probe.format or "", probe.size
+    except UnidentifiedImageError:
+        raise Rejected("NOT_IMAGE", "not an image: the content is not JPEG, PNG or TIFF") from None
+    except OSError as exc:
+        raise Rejected("UNREADABLE", f"cannot be read ({exc.strerror or exc})") from None
+    except Exception as exc:  # Pillow raises many kinds for broken headers
+        raise Rejected("UNREADABLE", f"the image header is broken ({exc})") from None
+    fmt = SUPPORTED_FORMATS.get(fmt_name)
+    if fmt is None:
+        raise Rejected("NOT_IMAGE", f"{fmt_name} images are not supported; use JPEG, PNG or TIFF")
+    if size > _MAX_FILE_BYTES:
+        raise Rejected("TOO_LARGE", f"the file is {size / 2**30:.1f} GiB; photos of more than "
+                       f"{_MAX_FILE_BYTES / 2**30:.0f} GiB are not read (export it as JPEG or a smaller TIFF)")
+    return fmt, width, height
 
 
 def _exif(image: Any) -> dict[str, Any]:
@@ -314,8 +355,8 @@ def apply_orientation(pixels: Any, orientation: int) -> Any:
         return np.transpose(pixels, (1, 0, 2))
     if orientation == 6:
         return np.rot90(pixels, k=-1)
-    if orientation == 7:
-        return np.rot90(pixels, k=1)[::-1, ::-1]
+    if orientation == 7:  # transverse: the mirror across the anti-diagonal
+        return np.transpose(pixels[::-1, ::-1], (1, 0, 2))
     if orientation == 8:
         return np.rot90(pixels, k=1)
     return pixels
@@ -341,12 +382,14 @@ def write_image(path: Path, rgb: Any, jpeg_quality: int) -> None:
         params = [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)]
     else:
         params = [cv2.IMWRITE_PNG_COMPRESSION, 1]
-    ok, encoded = cv2.imencode(path.suffix, bgr, params)
-    if not ok:
-        raise OSError(f"cannot encode {path.name}")
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_bytes(encoded.tobytes())
-    tmp.replace(path)
+    files.write_image(path, bgr, params)
+
+
+def working_name(stem: str) -> str:
+    """A file stem any tool takes whole: ASCII letters, digits and ``_ - .``, other runs as one ``_``
+    (``IMG 0001`` -> ``IMG_0001``, ``x (2)`` -> ``x_2``, ``门楼 东`` -> ``photo``)."""
+    safe = re.sub(r"[^A-Za-z0-9_.-]+", "_", stem).strip("_.-")
+    return safe[:80] or "photo"
 
 
 def _unique_name(folder: Path, stem: str, suffix: str) -> Path:
