@@ -22,7 +22,7 @@ from typing import Any
 import bpy
 
 from ..engine import protocol
-from ..engine.names import parse_scale_bar
+from ..engine.names import STAGES, job_folder_problem, parse_scale_bar, proposed_job_folder, set_name_problem
 from .extension import ADDON_PACKAGE, EXTENSION_ROOT, forget_files, preferences, tag_redraw
 from .process import ManagedProcess, child_environment
 
@@ -135,7 +135,32 @@ def engine_options(state) -> list[str]:
     if options and not options[0].startswith("--"):
         raise StartRefused(f"Engine Options must be --name value pairs, e.g. --field.steps 3000; "
                            f"'{options[0]}' is not an option")
+    index = 0
+    while index < len(options):  # --name value or --name=value pairs; a value may be negative
+        option = options[index].split("=")[0]
+        stage, dot, name = option[2:].partition(".")
+        if not option.startswith("--") or not dot or stage not in STAGES or not name:
+            raise StartRefused(f"Engine Options: {option} is not a stage option; they are written "
+                               "--<stage>.<option> in full, e.g. --field.steps 3000 (python -m engine run --help)")
+        if "=" not in options[index] and index + 1 >= len(options):
+            raise StartRefused(f"Engine Options: {option} has no value, e.g. {option} 3000")
+        index += 1 if "=" in options[index] else 2
     return options
+
+
+def check_job_dir(job_dir: Path, state) -> None:
+    """Refuse a job folder the engine would refuse: a file, a folder of the user's, the photos' own."""
+    problem = job_folder_problem(job_dir)
+    if problem is not None:
+        if job_dir.is_dir():
+            problem += f"; choose an empty folder, e.g. {proposed_job_folder(job_dir)}"
+        raise StartRefused(f"Job Folder: {problem}")
+    resolved = job_dir.resolve()
+    for photo_set in state.photo_sets:
+        folder = Path(bpy.path.abspath(photo_set.path)).resolve()
+        if resolved == folder or folder.is_relative_to(resolved):
+            raise StartRefused(f"Job Folder: {job_dir} holds the photos of set '{photo_set.name.strip()}'; "
+                               "choose a job folder outside the photos")
 
 
 def check_scale(state) -> None:
@@ -154,8 +179,9 @@ def check_photo_sets(state) -> None:
     names = set()
     for photo_set in state.photo_sets:
         name = photo_set.name.strip()
-        if not name:
-            raise StartRefused("A photo set has no name; name each set, e.g. 'east wall'")
+        problem = set_name_problem(photo_set.name)
+        if problem is not None:  # the engine's own rule (engine/names.py)
+            raise StartRefused(problem[0].upper() + problem[1:])
         if name.lower() in names:
             raise StartRefused(f"Two photo sets are named '{name}'; give each set its own name")
         names.add(name.lower())
@@ -187,6 +213,7 @@ def start(scene) -> EngineRun:
             "'Set up engine', or set 'Engine Python' to an interpreter with engine/requirements.txt installed"
         )
     job_dir = Path(bpy.path.abspath(state.job_dir)) if state.job_dir.strip() else default_job_dir(scene)
+    check_job_dir(job_dir, state)
     try:
         job_dir.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
