@@ -217,3 +217,70 @@ def test_a_sets_label_folder_reaches_the_engine_and_a_missing_one_is_refused(add
     item.labels = str(tmp_path / "no-such-labels")
     with pytest.raises(RuntimeError, match=r"Photo set 'gate': the label folder .*no-such-labels does not exist"):
         bpy.ops.yingzao.start()
+
+
+def _job_is_a_users_folder(tmp_path, photos):
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "exhibition.blend").write_bytes(b"BLENDER")
+    return "", str(tmp_path / "mine"), "", (f"Job Folder: {tmp_path / 'mine'} is not empty and not a Yingzao job (it "
+                                            f"holds exhibition.blend); choose an empty folder, e.g. "
+                                            f"{tmp_path / 'mine' / 'yingzao-job'}")
+
+
+def _job_is_a_file(tmp_path, photos):
+    (tmp_path / "notes.txt").write_text("x")
+    return "", str(tmp_path / "notes.txt"), "", f"Job Folder: {tmp_path / 'notes.txt'} is a file, not a folder"
+
+
+def _job_is_the_photos(tmp_path, photos):
+    return "", str(photos.parent), "", None  # the photos' own parent holds them
+
+
+def _set_name_with_equals(tmp_path, photos):
+    return "east=wall", "", "", "The photo set name 'east=wall' holds '='; use letters, digits, spaces and - _ . ( )"
+
+
+def _set_name_with_dash(tmp_path, photos):
+    return "-east", "", "", "The photo set name '-east' starts with '-'; start it with a letter or a digit"
+
+
+def _abbreviated_option(tmp_path, photos):
+    return "", "", "--pres high", ("Engine Options: --pres is not a stage option; they are written --<stage>.<option> "
+                                   "in full, e.g. --field.steps 3000 (python -m engine run --help)")
+
+
+def _option_without_stage(tmp_path, photos):
+    return "", "", "--steps 3000", None
+
+
+def _option_without_value(tmp_path, photos):
+    return "", "", "--field.steps", "Engine Options: --field.steps has no value, e.g. --field.steps 3000"
+
+
+@pytest.mark.parametrize("case", [_job_is_a_users_folder, _job_is_a_file, _job_is_the_photos, _set_name_with_equals,
+                                  _set_name_with_dash, _abbreviated_option, _option_without_stage,
+                                  _option_without_value])
+def test_start_refuses_what_the_engine_would_and_changes_nothing(addon, state, tmp_path, case):
+    photos = make_photos(tmp_path / "site" / "stele", 3)
+    name, job, options, message = case(tmp_path, photos)
+    _add_set(photos, name or "stele")
+    if job:
+        state.job_dir = job
+    state.engine_options = options
+    before = sorted(tmp_path.rglob("*"))
+    with pytest.raises(RuntimeError) as info:
+        bpy.ops.yingzao.start()
+    if message:
+        assert message in str(info.value)
+    assert state.status == "FAILED" and state.error_code == "NOT_STARTED"
+    assert not addon.engine_client.is_running()
+    assert sorted(tmp_path.rglob("*")) == before  # no job folder, no log, nothing of the user's touched
+
+
+def test_a_negative_option_value_passes_the_panel_and_the_engine_checks_its_range(addon, state, tmp_path):
+    _add_set(make_photos(tmp_path / "stele", 3))
+    state.engine_options = "--field.steps -5"
+    assert bpy.ops.yingzao.start() == {"FINISHED"}
+    drain_until(addon, lambda: state.status != "RUNNING")
+    assert state.status == "FAILED" and state.error_code == "JOB_INVALID"
+    assert state.error_message == "option field.steps must be 1 to 10000000, got -5"
