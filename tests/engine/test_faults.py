@@ -630,7 +630,8 @@ def _png_header(width: int, height: int) -> bytes:
 
 
 @pytest.mark.parametrize(("name", "make", "code", "reason"), [
-    ("huge.jpg", lambda p: (p.write_bytes(b""), os.truncate(p, 3 << 30)), "NOT_IMAGE", "not an image: the content is not JPEG, PNG or TIFF"),
+    ("huge.jpg", lambda p: (p.write_bytes(b""), os.truncate(p, 3 << 30)), "NOT_IMAGE",
+     "not an image: the content is not JPEG, PNG or TIFF"),
     ("big-header.jpg", "jpeg-then-sparse", "TOO_LARGE", "the file is 3.0 GiB; photos of more than 2 GiB are not read "
      "(export it as JPEG or a smaller TIFF)"),
     ("300mp.png", lambda p: p.write_bytes(_png_header(20000, 15000)), "TOO_LARGE",
