@@ -7,13 +7,13 @@ texture image's top-left corner. Node ``extras`` carry the object's label and me
 """
 
 import json
+import os
 import struct
+import tempfile
 from pathlib import Path
 from typing import Any, Optional
 
 import numpy as np
-
-from .. import files
 
 GLB_MAGIC = 0x46546C67  # "glTF"
 CHUNK_JSON = 0x4E4F534A
@@ -87,10 +87,19 @@ def write_glb(path: Path, name: str, vertices: np.ndarray, faces: np.ndarray, uv
     text += b" " * (-len(text) % 4)
     binary = b"".join(blobs)
     total = 12 + 8 + len(text) + 8 + len(binary)
-    with files.atomic_file(path) as stream:
-        stream.write(struct.pack("<III", GLB_MAGIC, 2, total))
-        stream.write(struct.pack("<II", len(text), CHUNK_JSON) + text)
-        stream.write(struct.pack("<II", len(binary), CHUNK_BIN) + binary)
+    # Whole or absent: a uniquely named temporary beside it, renamed over it (as engine/files.py
+    # does; this module stays standalone, standard library and numpy, for the add-on and tools).
+    fd, temporary = tempfile.mkstemp(prefix=f".{Path(path).name}.", suffix=".tmp", dir=Path(path).parent)
+    try:
+        with os.fdopen(fd, "wb") as stream:
+            stream.write(struct.pack("<III", GLB_MAGIC, 2, total))
+            stream.write(struct.pack("<II", len(text), CHUNK_JSON) + text)
+            stream.write(struct.pack("<II", len(binary), CHUNK_BIN) + binary)
+        os.replace(temporary, path)
+    except BaseException:
+        if os.path.exists(temporary):
+            os.unlink(temporary)
+        raise
 
 
 def read_glb(path: Path) -> dict[str, Any]:

@@ -8,10 +8,10 @@ Pure standard library, so that the add-on (Blender's Python) can import it too.
 import csv
 import io
 import json
+import os
+import tempfile
 from pathlib import Path, PurePosixPath
 from typing import Any
-
-from .. import files
 
 SCHEMA = 1
 MANIFEST = "manifest.json"
@@ -94,7 +94,16 @@ def read_manifest(root: Path, check_files: bool = True, check_objects: bool = Tr
 
 
 def write_json(path: Path, payload: Any) -> None:
-    files.write_text(path, json.dumps(payload, indent=2))
+    # whole or absent, under a unique temporary name (standalone, like engine/files.py's writes)
+    fd, temporary = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as stream:
+            stream.write(json.dumps(payload, indent=2))
+        os.replace(temporary, path)
+    except BaseException:
+        if os.path.exists(temporary):
+            os.unlink(temporary)
+        raise
 
 
 def report_csv(report: dict[str, Any]) -> str:

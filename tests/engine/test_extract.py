@@ -20,6 +20,7 @@ from engine.extract.report import upright_transform
 from engine.field.data import View
 from engine.field.render import Sampling
 from engine.field.train import field_spec
+from engine.files import inventory
 from tests.field_scene import sphere_views
 
 RADIUS = 0.5
@@ -714,6 +715,9 @@ def test_the_field_records_its_split_and_the_later_stages_follow_it(extracted, t
     shutil.copytree(job, copy)
     record = copy / "field" / "floor" / "field.json"
     record.write_text(json.dumps({**field, "held_out": ["view00.png"]}))
+    # an edit by hand is damage to the engine (its record lists every file's size and hash): list it anew
+    stage_record = json.loads((copy / "field" / "record.json").read_text())
+    (copy / "field" / "record.json").write_text(json.dumps({**stage_record, "files": inventory(copy / "field")}))
     run = run_engine("texture", "--job", str(copy), "--force", *EXTRACT_ARGS, timeout=300)
     assert run.returncode == 0, run.stderr[-2000:]
     assert json.loads((copy / "texture" / "floor" / "texture.json").read_text())["photos"] == 11
