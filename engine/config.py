@@ -293,6 +293,11 @@ class MeshConfig:
                           lo=100, hi=100000000)
     label_source: str = _opt("both", "per-face labels from: both (the photos' IPSA maps by visibility, times the "
                              "semantic field), photos, or field", choices=("both", "photos", "field"))
+    ground_weight: float = _opt(0.8, "weight of the ground plane the surface shows (the lowest broad up-facing "
+                                "surface) against the photos' labels on the faces lying on it (0: photos alone)",
+                                lo=0, hi=1)
+    ground_band: float = _opt(0.02, "faces within this share of the model's height of the ground plane lie on it",
+                              lo=0, hi=0.5, lo_open=True)
     smoothing: int = _opt(4, "rounds of label smoothing over neighbouring faces", lo=0, hi=100)
     min_island_share: float = _opt(
         0.002, "element label islands below this share of the mesh's area join their neighbour", lo=0, hi=1)

@@ -38,7 +38,7 @@ if TYPE_CHECKING:
     from ..job import Job
 
 NAME = "mesh"
-VERSION = 5
+VERSION = 6  # 6: the ground plane from the geometry weighs in on the labels
 DEPENDS: tuple[str, ...] = ("sfm", "ipsa", "depth", "field")
 
 
@@ -93,7 +93,7 @@ def mesh_set(run: SetRun, cfg: MeshConfig) -> dict[str, Any]:
     if cfg.label_source != "field":
         element_p, damage_p = photo_probabilities(run, sfm, views, surface, element_p, damage_p,
                                                   use_field=cfg.label_source == "both")
-    run.progress.check()
+    element_p, ground = ground_from_geometry(cfg, views, surface, element_p)
     face_measured, face_source = face_sources(surface, measured, field_only, built.region.spacing)
     run.progress.check()
     adjacency = face_labels.face_adjacency(surface.faces)
@@ -107,11 +107,36 @@ def mesh_set(run: SetRun, cfg: MeshConfig) -> dict[str, Any]:
     built.seconds["labels"] = round(time.monotonic() - started - sum(built.seconds.values()), 2)
     meshed = Meshed(built, query, result, face_measured, objects, face_source, fill)
     write_set(run.work, saved, data, meshed)
-    summary = set_summary(run.photo_set, cfg, saved, meshed)
+    summary = {**set_summary(run.photo_set, cfg, saved, meshed), "ground": ground}
     files.write_json(run.work / "mesh.json", summary)
     run.progress.metric("faces", int(len(surface.faces)))
     run.progress.metric("objects", len(objects))
     return summary
+
+
+def ground_from_geometry(cfg: MeshConfig, views: list, surface: Any,
+                         element_p: np.ndarray) -> tuple[np.ndarray, dict[str, Any]]:
+    """The photos' element probabilities weighed against the ground plane the surface shows
+    (engine/extract/ground.py), and what was found, for mesh.json."""
+    from ..extract import ground
+    from ..extract.report import up_direction
+    from ..extract.surface import face_normals
+
+    if cfg.ground_weight <= 0 or not len(surface.faces):
+        return element_p, {"plane": False}
+    up = up_direction([view.camera.R for view in views])
+    centroids = surface.vertices[surface.faces].mean(1)
+    normals = face_normals(surface.vertices, surface.faces)
+    plane = ground.fit_ground_plane(centroids, normals, surface.areas, up, band=cfg.ground_band)
+    if plane is None:
+        return element_p, {"plane": False}
+    width = cfg.ground_band * float(np.ptp(centroids @ up))
+    cue = ground.ground_cue(centroids, normals, plane, width)
+    on = cue > 0.5
+    return ground.apply_ground_cue(element_p, cue, cfg.ground_weight), {
+        "plane": True, "normal": [round(float(x), 5) for x in plane.normal], "offset": round(plane.offset, 6),
+        "share_of_up_facing": round(plane.share, 4), "faces": int(on.sum()),
+        "area_share": round(float(surface.areas[on].sum() / max(surface.areas.sum(), 1e-12)), 4)}
 
 
 def face_sources(surface: Any, measured: list, field_only: list, spacing: float) -> tuple[np.ndarray, np.ndarray]:

@@ -1,0 +1,88 @@
+"""The ground from the geometry: a cue the photos' labels are weighed against (issue 34).
+
+A network trained on facades calls paving "wall" or "background" (fountain-P11's
+paving: mostly not ground). The surface says otherwise: the ground is the lowest broad
+surface that faces up, and everything else stands on it. Here:
+
+1. **up** is the cameras' (``report.up_direction``: photos are taken level);
+2. the **ground plane** is fitted to the faces that face up (within ``max_tilt_deg``) in
+   the lowest part of the model, then refitted to its inliers (area-weighted PCA), and
+   kept only when it is broad (``min_share`` of the up-facing area lies on it) and below
+   the model (``max_below`` of the whole area lies under it): a bracket set in the air, or a
+   wall with no paving in view, has none;
+3. the **cue** of a face is 1 on the plane (within ``band`` of it, up-facing), fading to
+   0 at twice the band: ``ground_cue``;
+4. the labels combine as a mixture (:func:`apply_ground_cue`): ``p' = (1 - w c) p + w c
+   onehot(ground)``, ``w = weight``. Where the cue is 0 the photos decide alone.
+
+Lengths are in the mesh's own units (the unit box); ``band`` is a share of the model's
+height along up.
+"""
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .. import taxonomy
+
+GROUND = taxonomy.ELEMENTS.index(taxonomy.element("ground"))
+
+
+@dataclass(frozen=True)
+class GroundPlane:
+    normal: np.ndarray  # [3] unit, pointing up
+    offset: float  # the plane is {x : normal . x = offset}
+    share: float  # share of the up-facing area on the plane
+    below: float  # share of the whole area under it (beyond the band)
+
+
+def fit_ground_plane(centroids: np.ndarray, normals: np.ndarray, areas: np.ndarray, up: np.ndarray, *,
+                     max_tilt_deg: float = 25.0, band: float = 0.02, lowest: float = 0.3, min_share: float = 0.15,
+                     max_below: float = 0.03) -> GroundPlane | None:
+    """The ground plane of a mesh (faces' ``centroids``, unit ``normals``, ``areas``), or None."""
+    heights = centroids @ up
+    span = float(np.ptp(heights)) if len(heights) else 0.0
+    facing = (normals @ up) >= np.cos(np.radians(max_tilt_deg))
+    if facing.sum() < 10 or span <= 0:
+        return None
+    width = band * span
+    low = facing & (heights <= np.quantile(heights[facing], lowest))
+    normal, offset = up.astype(float), float(np.median(heights[low]))
+    for _ in range(3):  # refit to the inliers: the paving may slope
+        inliers = facing & (np.abs(centroids @ normal - offset) < width)
+        if inliers.sum() < 3:
+            return None
+        normal, offset = _weighted_plane(centroids[inliers], areas[inliers], up)
+    distance = centroids @ normal - offset
+    on = facing & (np.abs(distance) < width)
+    share = float(areas[on].sum() / max(areas[facing].sum(), 1e-12))
+    below = float(areas[distance < -2 * width].sum() / max(areas.sum(), 1e-12))
+    if share < min_share or below > max_below:
+        return None
+    return GroundPlane(normal, offset, share, below)
+
+
+def _weighted_plane(points: np.ndarray, weights: np.ndarray, up: np.ndarray) -> tuple[np.ndarray, float]:
+    centre = (points * weights[:, None]).sum(0) / weights.sum()
+    d = points - centre
+    scatter = (d * weights[:, None]).T @ d
+    normal = np.linalg.eigh(scatter)[1][:, 0]
+    normal = normal if normal @ up >= 0 else -normal
+    return normal, float(normal @ centre)
+
+
+def ground_cue(centroids: np.ndarray, normals: np.ndarray, plane: GroundPlane, width: float, *,
+               max_tilt_deg: float = 25.0) -> np.ndarray:
+    """[F] in [0, 1]: 1 for an up-facing face within ``width`` of the plane, 0 beyond twice it."""
+    distance = np.abs(centroids @ plane.normal - plane.offset)
+    near = np.clip(2.0 - distance / max(width, 1e-12), 0.0, 1.0)
+    facing = (normals @ plane.normal) >= np.cos(np.radians(max_tilt_deg))
+    return np.where(facing, near, 0.0)
+
+
+def apply_ground_cue(element_p: np.ndarray, cue: np.ndarray, weight: float) -> np.ndarray:
+    """The mixture ``(1 - w c) p + w c onehot(ground)`` of the photos' [F, C] probabilities."""
+    mix = (weight * cue)[:, None]
+    onehot = np.zeros(element_p.shape[1], element_p.dtype)
+    onehot[GROUND] = 1.0
+    return (1.0 - mix) * element_p + mix * onehot
