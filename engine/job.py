@@ -132,10 +132,6 @@ def fingerprint(payload: Any) -> str:
     return hashlib.sha256(text.encode("utf-8")).hexdigest()
 
 
-def write_json_atomic(path: Path, payload: Any) -> None:
-    write_json(path, payload)
-
-
 def claim_folder(root: Path, photo_sets: list[PhotoSet] | None = None) -> None:
     """Refuse ``root`` as a job folder unless it is a job, empty or absent (see the module
     docstring), and unless it is outside every photo set's folder."""
