@@ -618,6 +618,9 @@ def test_every_exif_orientation_is_upright_as_pillow_turns_it(oriented, orientat
 # ----------------------------------------------------------- huge and non-image files
 
 
+MEMORY_LIMIT = 1536 << 20
+
+
 def _png_header(width: int, height: int) -> bytes:
     import struct
     import zlib
@@ -653,9 +656,14 @@ def test_a_file_is_identified_by_its_header_before_it_is_read(tmp_path, photo_fa
         make(target)
     from conftest import EngineRun
 
+    def memory_limit() -> None:  # 1.5 GiB of address space: reading the 3 GiB file whole would fail
+        import resource
+
+        resource.setrlimit(resource.RLIMIT_AS, (MEMORY_LIMIT, MEMORY_LIMIT))
+
     process = subprocess.Popen([sys.executable, "-m", "engine", *INGEST, "--job", str(tmp_path / "job"), "--photos",
                                 str(photos), "--json"], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
-                               stdin=subprocess.DEVNULL, text=True)
+                               stdin=subprocess.DEVNULL, text=True, preexec_fn=memory_limit)
     out = process.stdout.read()
     process.stdout.close()
     _, status, usage = os.wait4(process.pid, 0)  # this child's own peak, not the session's largest
