@@ -93,13 +93,20 @@ def job_folder_problem(folder: Path) -> str | None:
         return None if is_our_job_file(folder) else f"{folder} holds a {JOB_FILE} that is not a Yingzao job's"
     try:
         others = sorted(p.name for p in folder.iterdir()
-                        if p.name not in JOB_BOOKKEEPING and p.name not in DESKTOP_CLUTTER)
+                        if p.name not in JOB_BOOKKEEPING and p.name not in DESKTOP_CLUTTER
+                        and not _job_file_being_written(p.name))
     except OSError as exc:
         return f"{folder} cannot be read ({exc.strerror})"
     if not others:
         return None
     shown = ", ".join(others[:3]) + (f" and {len(others) - 3} more" if len(others) > 3 else "")
     return f"{folder} is not empty and not a Yingzao job (it holds {shown})"
+
+
+def _job_file_being_written(name: str) -> bool:
+    """``.job.json.<random>.tmp``: the engine writing job.json (engine/files.py), which a second
+    start that looks in the same moment must take for the job it is, not for a user's file."""
+    return name.startswith(f".{JOB_FILE}.") and name.endswith(".tmp")
 
 
 def is_our_job_file(folder: Path) -> bool:
