@@ -36,6 +36,7 @@ from conftest import INGEST, REPO, read_until, run_engine, start_engine
 
 from engine import config, protocol
 from engine.errors import EngineError
+from engine.geometry import align_similarity
 
 # The add-on tests' tiny pipeline: the whole pipeline on 12 photos of 400 x 300 in about a minute.
 TINY = ("--field.steps 150 --field.batch-rays 1024 --field.s3im-patch-height 32 --field.levels 3 "
@@ -353,19 +354,23 @@ def test_kill_9_at_each_stage_then_resume_gives_the_same_result(tmp_path, finish
     killed_in = []
     for stage in protocol_stages():
         process = start_engine(*args)
-        try:
+        try:  # at the stage's first progress (mid-work), or as it finishes when it reports none
             read_until(process, lambda m, s=stage: isinstance(m, protocol.Progress) and m.stage == s
-                       or isinstance(m, protocol.Stage) and m.name == s and m.state == "finished", timeout=300)
+                       or isinstance(m, protocol.Stage) and m.name == s and m.state in ("finished", "skipped")
+                       or isinstance(m, protocol.Result), timeout=300)
         except AssertionError:
-            pass
+            pass  # the run ended first
         process.kill()  # SIGKILL: no handler runs, no checkpoint is saved beyond what is on disk
         process.wait(timeout=30)
-        assert process.returncode == -signal.SIGKILL
         process.stdout.close(), process.stderr.close(), process.stdin.close()
-        killed_in.append(stage)
+        if process.returncode == -signal.SIGKILL:
+            killed_in.append(stage)
+        else:  # a fast last stage (export takes 0.1 s) may finish the run before the signal lands
+            assert process.returncode == 0, process.returncode
+    # every stage up to the texture was cut short (each reports progress or takes seconds)
+    assert list(protocol_stages())[:7] == killed_in[:7], killed_in
     final = run_engine(*args, timeout=600)
     assert_clean(final)
-    assert killed_in == list(protocol_stages())
     assert not list(job.glob(".*.partial")) and not list(job.glob(".*.stale"))
     same_result(job, finished_job)
 
@@ -378,9 +383,10 @@ def protocol_stages() -> tuple[str, ...]:
 
 def same_result(job: Path, reference: Path) -> None:
     """The resumed job's stages have the reference's fingerprints; its photos are the same
-    bytes, and its cameras, surface and labels agree within the run-to-run noise of the
-    multi-threaded SfM (measured between two uninterrupted runs: 0.03 % of the camera spread,
-    1.1 % of the area, 14 or 15 objects of the same three labels)."""
+    bytes, and its cameras (after the best similarity: an unscaled frame is arbitrary), surface
+    and labels agree within the run-to-run noise of the multi-threaded SfM (measured between
+    two uninterrupted runs: 0.03 % of the camera spread, 1.1 % of the area, 14 or 15 objects of
+    the same three labels)."""
     for stage in protocol_stages():
         ours, theirs = (json.loads((j / stage / "record.json").read_text()) for j in (job, reference))
         assert ours["fingerprint"] == theirs["fingerprint"], stage
@@ -395,9 +401,12 @@ def same_result(job: Path, reference: Path) -> None:
 
     a, b = centres(job), centres(reference)
     assert a.shape == b.shape == (12, 3)
-    assert np.abs(a - b).max() < 0.01 * np.ptp(b, 0).max()
+    # an unscaled SfM frame is arbitrary up to a similarity (a redone SfM may start from another
+    # pair): compare the cameras' layout, after the best similarity, and the area in that scale
+    similarity = align_similarity(a, b)
+    assert np.abs(similarity.apply(a) - b).max() < 0.01 * np.ptp(b, 0).max()
     area = [json.loads((j / "mesh" / set_id / "mesh.json").read_text())["area_scene_units"] for j in (job, reference)]
-    assert abs(area[0] - area[1]) < 0.03 * area[1]
+    assert abs(area[0] * similarity.scale ** 2 - area[1]) < 0.03 * area[1]
     labels = [sorted({o["label"] for o in json.loads((j / "export" / "report.json").read_text())["objects"]})
               for j in (job, reference)]
     assert labels[0] == labels[1]
