@@ -132,6 +132,20 @@ def fingerprint(payload: Any) -> str:
     return hashlib.sha256(text.encode("utf-8")).hexdigest()
 
 
+def check_photo_sets(photo_sets: list[PhotoSet]) -> None:
+    """Refuse a set name the command line cannot carry, or a folder that is not one, before
+    the job is written (a refused start leaves nothing)."""
+    for photo_set in photo_sets:
+        problem = set_name_problem(photo_set.name)
+        if problem is not None:
+            raise EngineError("JOB_INVALID", problem, "rename the photo set")
+        folder = Path(photo_set.path)
+        if not folder.is_dir():
+            raise EngineError("PHOTOS_NOT_FOUND", f"photo set {photo_set.name!r}: {folder} "
+                              + ("is a file, not a folder" if folder.exists() else "does not exist"),
+                              "choose the folder that holds the photos")
+
+
 def claim_folder(root: Path, photo_sets: list[PhotoSet] | None = None) -> None:
     """Refuse ``root`` as a job folder unless it is a job, empty or absent (see the module
     docstring), and unless it is outside every photo set's folder."""
@@ -279,15 +293,7 @@ class Job:
         else:
             spec = JobSpec(photo_sets=[])
         if photo_sets:
-            for photo_set in photo_sets:
-                problem = set_name_problem(photo_set.name)
-                if problem is not None:
-                    raise EngineError("JOB_INVALID", problem, "rename the photo set")
-                folder = Path(photo_set.path)
-                if not folder.is_dir():  # before the job is written: a refused start leaves nothing
-                    raise EngineError("PHOTOS_NOT_FOUND", f"photo set {photo_set.name!r}: {folder} "
-                                      + ("is a file, not a folder" if folder.exists() else "does not exist"),
-                                      "choose the folder that holds the photos")
+            check_photo_sets(photo_sets)
             assign_set_ids(photo_sets)
             spec.photo_sets = photo_sets
         if preset is not None:

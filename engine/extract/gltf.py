@@ -87,14 +87,19 @@ def write_glb(path: Path, name: str, vertices: np.ndarray, faces: np.ndarray, uv
     text += b" " * (-len(text) % 4)
     binary = b"".join(blobs)
     total = 12 + 8 + len(text) + 8 + len(binary)
-    # Whole or absent: a uniquely named temporary beside it, renamed over it (as engine/files.py
-    # does; this module stays standalone, standard library and numpy, for the add-on and tools).
-    fd, temporary = tempfile.mkstemp(prefix=f".{Path(path).name}.", suffix=".tmp", dir=Path(path).parent)
+    _write_whole(Path(path), [struct.pack("<III", GLB_MAGIC, 2, total),
+                              struct.pack("<II", len(text), CHUNK_JSON) + text,
+                              struct.pack("<II", len(binary), CHUNK_BIN) + binary])
+
+
+def _write_whole(path: Path, chunks: list[bytes]) -> None:
+    """Whole or absent: a uniquely named temporary beside ``path``, renamed over it (as
+    engine/files.py does; this module stays standalone, standard library and numpy)."""
+    fd, temporary = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as stream:
-            stream.write(struct.pack("<III", GLB_MAGIC, 2, total))
-            stream.write(struct.pack("<II", len(text), CHUNK_JSON) + text)
-            stream.write(struct.pack("<II", len(binary), CHUNK_BIN) + binary)
+            for chunk in chunks:
+                stream.write(chunk)
         os.replace(temporary, path)
     except BaseException:
         if os.path.exists(temporary):
