@@ -293,14 +293,21 @@ class MeshConfig:
                           lo=100, hi=100000000)
     label_source: str = _opt("both", "per-face labels from: both (the photos' IPSA maps by visibility, times the "
                              "semantic field), photos, or field", choices=("both", "photos", "field"))
-    ground_weight: float = _opt(0.8, "weight of the ground plane the surface shows (the lowest broad up-facing "
-                                "surface) against the photos' labels on the faces lying on it (0: photos alone)",
-                                lo=0, hi=1)
+    labelling: str = _opt("graphcut", "element labels chosen by: graphcut (the whole mesh at once: each face's "
+                          "probabilities against borders that follow the surface's creases) or diffuse (the "
+                          "probabilities averaged with the neighbours', smoothing rounds; the releases before)",
+                          choices=("graphcut", "diffuse"))
+    geometry_weight: float = _opt(1.0, "weight of what the surface's shape says (ground plane and steps, wall "
+                                  "planes, door recesses, columns: engine/extract/cues.py) against the photos' "
+                                  "labels (0: photos alone)", lo=0, hi=1)
     ground_band: float = _opt(0.02, "faces within this share of the model's height of the ground plane lie on it",
                               lo=0, hi=0.5, lo_open=True)
-    smoothing: int = _opt(4, "rounds of label smoothing over neighbouring faces", lo=0, hi=100)
+    smoothness: float = _opt(1.0, "graphcut: the price of a label border per face edge, against a face's "
+                             "-log probability (higher: fewer, larger elements)", lo=0, hi=100)
+    smoothing: int = _opt(4, "diffuse: rounds of label smoothing over neighbouring faces (damage: half as many)",
+                          lo=0, hi=100)
     min_island_share: float = _opt(
-        0.002, "element label islands below this share of the mesh's area join their neighbour", lo=0, hi=1)
+        0.0005, "element label islands below this share of the mesh's area join their neighbour", lo=0, hi=1)
     damage_threshold: float = _opt(0.5, "a face is damaged when the smoothed probability of any damage reaches this",
                                    lo=0, hi=1)
     min_damage_share: float = _opt(0.0002, "damage regions below this share of the mesh's area are dropped", lo=0, hi=1)

@@ -3,7 +3,7 @@
 import argparse
 import sys
 
-from . import drafts, extract, field, heldout, ipsa, sfm
+from . import drafts, extract, field, heldout, ipsa, labels, sfm
 from .field import REPO
 
 
@@ -61,6 +61,14 @@ def main(argv: list[str] | None = None) -> int:
                                 help="the JSON file to write (default bench/out/extract-<scene>-<preset>.json)")
     extract_parser.add_argument("engine_args", nargs="*",
                                 help="more engine options after --, e.g. -- --mesh.resolution 256")
+    labels_parser = commands.add_parser("labels", help="per-face labels of finished jobs, each cue on and off")
+    labels_parser.add_argument("--job", action="append", required=True, help="a job folder (the mesh stage finished)")
+    labels_parser.add_argument("--scene", help="the sample scene the jobs' photos are of (images/ and gt/): "
+                               "accuracy against its ground truth")
+    labels_parser.add_argument("--variants", default=",".join(labels.VARIANTS),
+                               help=f"comma-separated, of {', '.join(labels.VARIANTS)}")
+    labels_parser.add_argument("--out", help="the JSON file to write (default bench/out/labels.json)")
+    labels_parser.add_argument("--pictures", help="write photo | labels PNGs per set and variant here")
     heldout_parser = commands.add_parser("heldout", help="a finished job's package rendered into its held-out photos")
     heldout_parser.add_argument("--job", required=True, help="a finished job folder (python -m engine run)")
     heldout_parser.add_argument("--pictures", help="write held-out photo | textured render PNGs here")
@@ -76,7 +84,7 @@ def main(argv: list[str] | None = None) -> int:
                                     "compare the report's areas (reruns drafts and export)")
     drafts_parser.add_argument("engine_args", nargs="*", help="more engine options after --")
     args = parser.parse_args(argv)
-    return {"sfm": sfm.main, "field": field.main, "ipsa": ipsa.main, "extract": extract.main,
+    return {"sfm": sfm.main, "field": field.main, "ipsa": ipsa.main, "extract": extract.main, "labels": labels.main,
             "heldout": heldout.main, "drafts": drafts.main}[args.benchmark](args)
 
 

@@ -1,4 +1,4 @@
-"""The ground from the geometry: a cue the photos' labels are weighed against (issue 34).
+"""The ground plane from the geometry: the cue the photos' labels are weighed against (issue 34).
 
 A network trained on facades calls paving "wall" or "background" (fountain-P11's
 paving: mostly not ground). The surface says otherwise: the ground is the lowest broad
@@ -9,11 +9,10 @@ surface that faces up, and everything else stands on it. Here:
    the lowest part of the model, then refitted to its inliers (area-weighted PCA), and
    kept only when it is broad (``min_share`` of the up-facing area lies on it) and below
    the model (``max_below`` of the whole area lies under it): a bracket set in the air, or a
-   wall with no paving in view, has none;
-3. the **cue** of a face is 1 on the plane (within ``band`` of it, up-facing), fading to
-   0 at twice the band: ``ground_cue``;
-4. the labels combine as a mixture (:func:`apply_ground_cue`): ``p' = (1 - w c) p + w c
-   onehot(ground)``, ``w = weight``. Where the cue is 0 the photos decide alone.
+   wall with no paving in view, has none; a fit that tilts more than ``max_slope_deg`` from
+   up (the treads of a flight of steps pulling it) is replaced by the level plane;
+3. the cues on it (the paving, the steps above it, what is too high to be ground) and how
+   they weigh against the photos are engine/extract/cues.py's.
 
 Lengths are in the mesh's own units (the unit box); ``band`` is a share of the model's
 height along up.
@@ -22,10 +21,6 @@ height along up.
 from dataclasses import dataclass
 
 import numpy as np
-
-from .. import taxonomy
-
-GROUND = taxonomy.ELEMENTS.index(taxonomy.element("ground"))
 
 
 @dataclass(frozen=True)
@@ -38,7 +33,7 @@ class GroundPlane:
 
 def fit_ground_plane(centroids: np.ndarray, normals: np.ndarray, areas: np.ndarray, up: np.ndarray, *,
                      max_tilt_deg: float = 25.0, band: float = 0.02, lowest: float = 0.3, min_share: float = 0.15,
-                     max_below: float = 0.03) -> GroundPlane | None:
+                     max_below: float = 0.03, max_slope_deg: float = 25.0) -> GroundPlane | None:
     """The ground plane of a mesh (faces' ``centroids``, unit ``normals``, ``areas``), or None."""
     heights = centroids @ up
     span = float(np.ptp(heights)) if len(heights) else 0.0
@@ -53,6 +48,8 @@ def fit_ground_plane(centroids: np.ndarray, normals: np.ndarray, areas: np.ndarr
         if inliers.sum() < 3:
             return None
         normal, offset = _weighted_plane(centroids[inliers], areas[inliers], up)
+        if normal @ up < np.cos(np.radians(max_slope_deg)):  # steps or a kerb tilt the fit: stay level
+            normal, offset = up.astype(float), float(np.median(centroids[inliers] @ up))
     distance = centroids @ normal - offset
     on = facing & (np.abs(distance) < width)
     share = float(areas[on].sum() / max(areas[facing].sum(), 1e-12))
@@ -69,20 +66,3 @@ def _weighted_plane(points: np.ndarray, weights: np.ndarray, up: np.ndarray) -> 
     normal = np.linalg.eigh(scatter)[1][:, 0]
     normal = normal if normal @ up >= 0 else -normal
     return normal, float(normal @ centre)
-
-
-def ground_cue(centroids: np.ndarray, normals: np.ndarray, plane: GroundPlane, width: float, *,
-               max_tilt_deg: float = 25.0) -> np.ndarray:
-    """[F] in [0, 1]: 1 for an up-facing face within ``width`` of the plane, 0 beyond twice it."""
-    distance = np.abs(centroids @ plane.normal - plane.offset)
-    near = np.clip(2.0 - distance / max(width, 1e-12), 0.0, 1.0)
-    facing = (normals @ plane.normal) >= np.cos(np.radians(max_tilt_deg))
-    return np.where(facing, near, 0.0)
-
-
-def apply_ground_cue(element_p: np.ndarray, cue: np.ndarray, weight: float) -> np.ndarray:
-    """The mixture ``(1 - w c) p + w c onehot(ground)`` of the photos' [F, C] probabilities."""
-    mix = (weight * cue)[:, None]
-    onehot = np.zeros(element_p.shape[1], element_p.dtype)
-    onehot[GROUND] = 1.0
-    return (1.0 - mix) * element_p + mix * onehot

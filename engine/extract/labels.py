@@ -1,11 +1,17 @@
-"""Per-face element and damage labels from the semantic field, smoothed over the mesh.
+"""Per-face element and damage labels over the mesh.
 
 The semantic head is queried at each face's centroid and half a field cell either
 side along the face normal (the centroid lies where the fused depth put the surface,
-which is within a cell or so of where the field has its mass); the class
-probabilities are then diffused over face adjacency, and label islands smaller than
-a minimum area are given to the neighbour they share the most edges with, so that no
-speckles remain.
+which is within a cell or so of where the field has its mass). The element labels
+are then chosen for the whole mesh at once (``method="graphcut"``, the default): each
+face's cost of a class is minus the log of its probability (the photos', the field's and
+the geometry's, engine/extract/cues.py) times its area, and a border between two faces
+costs ``smoothness`` times the length of the edge they share, less across a crease
+(:func:`border_prices`), so that an element comes out whole and its borders follow the
+surface's edges; alpha-expansion minimises the sum (engine/extract/graphcut.py). The
+``diffuse`` method (the releases before) averages the probabilities with the neighbours'
+instead. Either way, label islands smaller than a minimum area then go to the neighbour
+they share the most edges with. Damage is diffused and thresholded.
 """
 
 from dataclasses import dataclass
@@ -29,6 +35,37 @@ def face_adjacency(faces: np.ndarray) -> np.ndarray:
     import trimesh
 
     return np.asarray(trimesh.graph.face_adjacency(faces), np.int64).reshape(-1, 2)
+
+
+def border_prices(vertices: np.ndarray, faces: np.ndarray, adjacency: np.ndarray, crease_deg: float = 30.0,
+                  floor: float = 0.2) -> np.ndarray:
+    """The price [E] of a label border between each pair of adjacent faces: the length of the
+    edge they share over the mean such length, times ``floor + (1 - floor) exp(-(angle /
+    crease_deg)^2)`` of the angle between their normals (a border along a crease, where a
+    column meets the wall or a step its riser, costs a fifth of one across a flat face)."""
+    if not len(adjacency):
+        return np.zeros(0)
+    a, b = faces[adjacency[:, 0]], faces[adjacency[:, 1]]
+    shared = (a[:, :, None] == b[:, None, :]).any(2)  # [E, 3]: which corners of face a face b has too
+    corners = np.where(shared.sum(1, keepdims=True) >= 2, shared, np.zeros_like(shared))
+    ends = np.argsort(~corners, axis=1, kind="stable")[:, :2]  # the two shared corners first
+    p = vertices[np.take_along_axis(a, ends, 1)]
+    length = np.linalg.norm(p[:, 0] - p[:, 1], axis=1)
+    length /= max(float(length.mean()), 1e-12)
+    normals = face_normals(vertices, faces)
+    cos = np.clip((normals[adjacency[:, 0]] * normals[adjacency[:, 1]]).sum(1), -1.0, 1.0)
+    angle = np.degrees(np.arccos(cos))
+    return length * (floor + (1.0 - floor) * np.exp(-(angle / crease_deg) ** 2))
+
+
+def graph_cut_labels(probabilities: np.ndarray, areas: np.ndarray, adjacency: np.ndarray, prices: np.ndarray,
+                     smoothness: float, progress=None) -> np.ndarray:
+    """The labelling [F] minimising sum_i area_i (-log p_i(l_i)) + smoothness sum_ij price_ij [l_i != l_j]
+    (areas over their mean; engine/extract/graphcut.py)."""
+    from .graphcut import alpha_expansion
+
+    cost = -np.log(np.clip(probabilities, 1e-4, None)) * (areas / max(float(areas.mean()), 1e-12))[:, None]
+    return alpha_expansion(cost, adjacency, smoothness * prices, progress=progress)
 
 
 def query_faces(saved: SavedField, vertices_unit: np.ndarray, faces: np.ndarray, offset: float,
@@ -100,14 +137,22 @@ def remove_islands(labels: np.ndarray, adjacency: np.ndarray, areas: np.ndarray,
 
 def label_faces(element_p: np.ndarray, damage_p: np.ndarray, vertices: np.ndarray, faces: np.ndarray, *,
                 smoothing: int, min_island_share: float, damage_threshold: float,
-                min_damage_share: float, adjacency: np.ndarray | None = None) -> FaceLabels:
-    """Smoothed labels from per-face probabilities ([F, 12] and [F, 5]); areas in the
-    mesh's own units (shares are of the whole mesh's area). ``adjacency``: the faces'
-    ``face_adjacency``, when the caller has it already."""
+                min_damage_share: float, adjacency: np.ndarray | None = None, method: str = "graphcut",
+                smoothness: float = 1.0, progress=None) -> FaceLabels:
+    """Labels from per-face probabilities ([F, 12] and [F, 5]); areas in the mesh's own
+    units (shares are of the whole mesh's area). ``adjacency``: the faces'
+    ``face_adjacency``, when the caller has it already. ``method``: ``graphcut`` (with
+    ``smoothness``) or ``diffuse`` (``smoothing`` rounds); ``progress(done, total)`` is a
+    cancellation point of the graph cut."""
     areas = face_areas(vertices, faces)
     adjacency = face_adjacency(faces) if adjacency is None else adjacency
-    element_s = diffuse(element_p, adjacency, areas, smoothing)
-    element = element_s.argmax(1)
+    if method == "graphcut":
+        element_s = element_p
+        element = graph_cut_labels(element_p, areas, adjacency, border_prices(vertices, faces, adjacency),
+                                   smoothness, progress)
+    else:
+        element_s = diffuse(element_p, adjacency, areas, smoothing)
+        element = element_s.argmax(1)
     element = remove_islands(element, adjacency, areas, min_island_share * areas.sum())
     damage_s = diffuse(damage_p, adjacency, areas, max(1, smoothing // 2))
     damaged = 1.0 - damage_s[:, 0]

@@ -27,14 +27,42 @@ def label_components(mask: np.ndarray, labels: np.ndarray, adjacency: np.ndarray
     return connected_labels(len(labels), adjacency[joined])
 
 
+def merge_by_group(comp: np.ndarray, mask: np.ndarray, groups: np.ndarray | None, areas: np.ndarray) -> np.ndarray:
+    """Components (ids [F]) of one label joined when most of each one's area lies on the same
+    primitive (``groups`` [F], -1: none; engine/extract/cues.Cues.groups)."""
+    if groups is None:
+        return comp
+    out = comp.copy()
+    ids = np.unique(comp[mask])
+    on = mask & (groups >= 0)
+    if not on.any():
+        return out
+    n_groups = int(groups.max()) + 1
+    mass = np.zeros((int(comp.max()) + 1, n_groups))
+    np.add.at(mass, (comp[on], groups[on]), areas[on])
+    total = np.bincount(comp[mask], weights=areas[mask], minlength=len(mass))
+    first: dict[int, int] = {}
+    for c in ids:
+        g = int(mass[c].argmax())
+        if mass[c, g] >= 0.5 * total[c]:
+            out[comp == c] = first.setdefault(g, int(c))
+    return out
+
+
 def split_objects(element: np.ndarray, damage: np.ndarray, adjacency: np.ndarray, areas: np.ndarray, *,
-                  keep_background: bool = False) -> list[MeshObject]:
+                  keep_background: bool = False, groups: dict[str, np.ndarray] | None = None) -> list[MeshObject]:
     """Element objects (background faces left out unless ``keep_background``) and damage
-    regions; each a connected set of faces of one label."""
+    regions; each a connected set of faces of one label, or several such sets that lie on
+    one primitive of that label's ``groups`` (engine/extract/cues.Cues.groups: the paving
+    around a fountain's basin, a facade between its doors)."""
     objects: list[MeshObject] = []
     owner = np.full(len(element), -1)
     element_mask = np.ones(len(element), bool) if keep_background else element != 0
     comp = label_components(element_mask, element, adjacency)
+    for label in taxonomy.ELEMENTS:
+        of_label = element_mask & (element == label.id)
+        by_primitive = (groups or {}).get(label.key)
+        comp = np.where(of_label, merge_by_group(comp, of_label, by_primitive, areas), comp)
     for label in taxonomy.ELEMENTS:
         pieces = np.unique(comp[element_mask & (element == label.id)])
         faces_of = [np.flatnonzero((comp == p) & element_mask) for p in pieces]

@@ -38,7 +38,7 @@ if TYPE_CHECKING:
     from ..job import Job
 
 NAME = "mesh"
-VERSION = 6  # 6: the ground plane from the geometry weighs in on the labels
+VERSION = 7  # 7: labels by graph cut with the surface's shape (ground, steps, walls, recesses, columns)
 DEPENDS: tuple[str, ...] = ("sfm", "ipsa", "depth", "field")
 
 
@@ -93,50 +93,44 @@ def mesh_set(run: SetRun, cfg: MeshConfig) -> dict[str, Any]:
     if cfg.label_source != "field":
         element_p, damage_p = photo_probabilities(run, sfm, views, surface, element_p, damage_p,
                                                   use_field=cfg.label_source == "both")
-    element_p, ground = ground_from_geometry(cfg, views, surface, element_p)
+    cues = geometry_cues(cfg, views, surface)
+    if cues is not None:
+        from ..extract.cues import apply_cues
+
+        element_p = apply_cues(element_p, cues, cfg.geometry_weight)
     face_measured, face_source = face_sources(surface, measured, field_only, built.region.spacing)
     run.progress.check()
     adjacency = face_labels.face_adjacency(surface.faces)
-    result = face_labels.label_faces(element_p, damage_p, surface.vertices, surface.faces,
-                                     smoothing=cfg.smoothing, min_island_share=cfg.min_island_share,
-                                     damage_threshold=cfg.damage_threshold, min_damage_share=cfg.min_damage_share,
-                                     adjacency=adjacency)
+    result = face_labels.label_faces(
+        element_p, damage_p, surface.vertices, surface.faces, smoothing=cfg.smoothing,
+        min_island_share=cfg.min_island_share, damage_threshold=cfg.damage_threshold,
+        min_damage_share=cfg.min_damage_share, adjacency=adjacency, method=cfg.labelling, smoothness=cfg.smoothness,
+        progress=run.reporter(f"{name}: labelling {len(surface.faces)} faces (graph cut move {{done}})"))
     run.progress.check()
     objects = split_objects(result.element, result.damage, adjacency, surface.areas,
-                            keep_background=cfg.keep_background)
+                            keep_background=cfg.keep_background, groups=cues.groups() if cues is not None else None)
     built.seconds["labels"] = round(time.monotonic() - started - sum(built.seconds.values()), 2)
     meshed = Meshed(built, query, result, face_measured, objects, face_source, fill)
     write_set(run.work, saved, data, meshed)
-    summary = {**set_summary(run.photo_set, cfg, saved, meshed), "ground": ground}
+    summary = {**set_summary(run.photo_set, cfg, saved, meshed),
+               "geometry": cues.summary(surface.areas) if cues is not None else None}
     files.write_json(run.work / "mesh.json", summary)
     run.progress.metric("faces", int(len(surface.faces)))
     run.progress.metric("objects", len(objects))
     return summary
 
 
-def ground_from_geometry(cfg: MeshConfig, views: list, surface: Any,
-                         element_p: np.ndarray) -> tuple[np.ndarray, dict[str, Any]]:
-    """The photos' element probabilities weighed against the ground plane the surface shows
-    (engine/extract/ground.py), and what was found, for mesh.json."""
-    from ..extract import ground
+def geometry_cues(cfg: MeshConfig, views: list, surface: Any) -> Any:
+    """What the surface's shape says about its labels (engine/extract/cues.py), or None when
+    ``geometry_weight`` is 0 or the surface is empty."""
+    from ..extract.cues import CueConfig, surface_cues
     from ..extract.report import up_direction
-    from ..extract.surface import face_normals
 
-    if cfg.ground_weight <= 0 or not len(surface.faces):
-        return element_p, {"plane": False}
+    if cfg.geometry_weight <= 0 or not len(surface.faces):
+        return None
     up = up_direction([view.camera.R for view in views])
-    centroids = surface.vertices[surface.faces].mean(1)
-    normals = face_normals(surface.vertices, surface.faces)
-    plane = ground.fit_ground_plane(centroids, normals, surface.areas, up, band=cfg.ground_band)
-    if plane is None:
-        return element_p, {"plane": False}
-    width = cfg.ground_band * float(np.ptp(centroids @ up))
-    cue = ground.ground_cue(centroids, normals, plane, width)
-    on = cue > 0.5
-    return ground.apply_ground_cue(element_p, cue, cfg.ground_weight), {
-        "plane": True, "normal": [round(float(x), 5) for x in plane.normal], "offset": round(plane.offset, 6),
-        "share_of_up_facing": round(plane.share, 4), "faces": int(on.sum()),
-        "area_share": round(float(surface.areas[on].sum() / max(surface.areas.sum(), 1e-12)), 4)}
+    centres = np.array([view.camera.center for view in views])
+    return surface_cues(surface.vertices, surface.faces, up, centres, CueConfig(ground_band=cfg.ground_band))
 
 
 def face_sources(surface: Any, measured: list, field_only: list, spacing: float) -> tuple[np.ndarray, np.ndarray]:

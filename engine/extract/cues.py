@@ -1,0 +1,365 @@
+"""What the surface's shape says about its labels: geometric evidence per face (issue 34).
+
+A network trained on facades does not know a column from a wall on a Romanesque portal;
+the mesh does. Each cue here is a number per face in [0, 1], from the mesh and gravity
+alone (no photo), and :func:`apply_cues` mixes them into the photos' probabilities per class
+before the graph cut (engine/extract/labels.py). Where a cue is 0 the photos decide alone.
+
+Up is the cameras' (``report.up_direction``); lengths are shares of the model's height
+along up (``span``), so the cues do not depend on the set's scale.
+
+- **ground**: up-facing faces on the ground plane (engine/extract/ground.py; 1 within its
+  band, fading to 0 at three bands: cobbles are bumpy).
+- **steps**: the treads of a flight of steps (up-facing faces no higher than ``step_height``
+  above the ground plane) and its risers (any face that low with treads making up at least
+  35 % of the area within ``riser_radius`` of it: a plinth beside the paving has none).
+- **wall**: vertical faces that lie on one of the dominant vertical planes (sequential
+  RANSAC over the vertical faces, area-weighted, each plane at least ``min_plane_share``
+  of their area).
+- **recess** (an opening: door or window set into the wall): vertical faces parallel to
+  the largest vertical plane and behind it (away from the cameras) by more than three
+  plane bands, in a connected region smaller than ``max_recess_share`` of the model and
+  framed by other faces (at most 30 % of its border open): a facade set back and running
+  off the model is wall, not a door. Only the recess's back is cued (the door itself);
+  what stands in front of the back inside it (**proud**: a column in a portal) is not
+  an opening.
+- **column**: faces on a vertical cylinder of plausible radius (``radius_range``, shares of
+  the span): a Hough vote of every vertical face for the axis one radius behind it along
+  its normal, peaks refined by a circle fit, kept when the faces on the circle face out
+  from it over at least ``min_arc_deg`` of arc, run up at least ``min_height_radii`` radii
+  and fit the circle within ``max_circle_residual`` of the radius (a flat wall, whose
+  noisy normals also vote, spreads its votes along a line and covers a narrow arc).
+- **high**: vertical or downward faces above the step height: not ground.
+"""
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .. import taxonomy
+from .ground import GroundPlane, fit_ground_plane
+from .surface import connected_labels, face_areas, face_normals
+
+ID = {c.key: c.id for c in taxonomy.ELEMENTS}
+
+# How far each cue at full strength pulls a face's probabilities to its class (the
+# labelling's model weights; issue 34 asks for them in the code): 0.8 on the ground
+# plane leaves the photos a fifth of the say; a wall plane only tips a face that the
+# photos find undecided.
+WEIGHTS = {"ground": 0.8, "steps": 0.7, "wall": 0.1, "recess": 0.6, "proud": 0.9, "column": 0.7, "high": 0.9}
+
+
+@dataclass
+class Cylinder:
+    centre: np.ndarray  # [2] in the horizontal plane's (e1, e2)
+    radius: float  # unit-box length
+    arc_deg: float
+    height: float  # unit-box length the faces on it span along up
+    faces: np.ndarray  # face indices on it
+
+
+@dataclass
+class Cues:
+    up: np.ndarray
+    span: float
+    ground_plane: GroundPlane | None
+    values: dict[str, np.ndarray]  # cue name -> [F] in [0, 1]
+    planes: list = field(default_factory=list)  # (normal [3], offset, area share of the vertical faces)
+    cylinders: list[Cylinder] = field(default_factory=list)
+    on_plane: np.ndarray | None = None  # [F] the vertical plane a face lies on, -1: none
+
+    def groups(self) -> dict[str, np.ndarray]:
+        """Per label, [F] the primitive of that label's draft each face lies on (-1: none), for
+        whole objects (engine/extract/split.py): ground, the ground plane (0); wall, the
+        vertical planes (their index); column, the cylinders (their index). Pieces of one label
+        on one primitive (paving cut by a kerb or a basin, a facade cut by its doors, a
+        column cut by a shadowed strip) are one element; doors and windows stay one each."""
+        n = len(self.values["ground"])
+        ground = np.where(self.values["ground"] > 0.5, 0, -1)
+        wall = self.on_plane.copy() if self.on_plane is not None else np.full(n, -1, np.int64)
+        column = np.full(n, -1, np.int64)
+        for k, cylinder in enumerate(self.cylinders):
+            column[cylinder.faces] = k
+        return {"ground": ground, "wall": wall, "column": column}
+
+    def summary(self, areas: np.ndarray) -> dict:
+        total = max(float(areas.sum()), 1e-12)
+        return {"up": [round(float(x), 5) for x in self.up],
+                "ground_plane": self.ground_plane is not None,
+                "vertical_planes": len(self.planes), "cylinders": len(self.cylinders),
+                "cylinder_radii_of_span": [round(c.radius / self.span, 4) for c in self.cylinders],
+                "area_share": {k: round(float((areas * (v > 0.5)).sum() / total), 4) for k, v in self.values.items()}}
+
+
+@dataclass(frozen=True)
+class CueConfig:
+    ground_band: float = 0.02  # share of the span
+    step_height: float = 0.15
+    riser_radius: float = 0.03
+    plane_band: float = 0.012
+    min_plane_share: float = 0.08
+    max_planes: int = 4
+    max_recess_share: float = 0.25
+    radius_range: tuple[float, float] = (0.01, 0.1)
+    min_arc_deg: float = 120.0
+    min_height_radii: float = 4.0
+    max_circle_residual: float = 0.1
+    vertical_cos: float = 0.35  # |n . up| below this: a vertical face
+
+
+def surface_cues(vertices: np.ndarray, faces: np.ndarray, up: np.ndarray, camera_centres: np.ndarray,
+                 config: CueConfig = CueConfig(), seed: int = 0) -> Cues:
+    """Every cue of a mesh (unit box) whose cameras' centres are ``camera_centres`` [N, 3]."""
+    centroids = vertices[faces].mean(1)
+    normals = face_normals(vertices, faces)
+    areas = face_areas(vertices, faces)
+    heights = centroids @ up
+    span = float(np.ptp(heights)) if len(heights) else 0.0
+    n_faces = len(faces)
+    values = {k: np.zeros(n_faces) for k in ("ground", "steps", "wall", "recess", "proud", "column", "high")}
+    if n_faces < 10 or span <= 0:
+        return Cues(up, span, None, values, on_plane=np.full(n_faces, -1, np.int64))
+    vertical = np.abs(normals @ up) < config.vertical_cos
+    plane = fit_ground_plane(centroids, normals, areas, up, band=config.ground_band)
+    if plane is not None:
+        # up-facing along the plane's own normal: a street may slope (or the photos' up tilt)
+        facing_up = normals @ plane.normal >= np.cos(np.radians(25.0))
+        above = centroids @ plane.normal - plane.offset
+        width = config.ground_band * span
+        values["ground"] = np.where(facing_up, np.clip(1.5 - 0.5 * np.abs(above) / width, 0, 1), 0.0)
+        values["steps"] = steps_cue(centroids, areas, facing_up, above, width, config.step_height * span,
+                                    config.riser_radius * span)
+        values["high"] = (~facing_up & (above > config.step_height * span)).astype(float)
+    rng = np.random.default_rng(seed)
+    planes, on_plane = vertical_planes(centroids, normals, areas, up, vertical, config.plane_band * span, config, rng)
+    values["wall"] = (on_plane >= 0).astype(float)
+    if planes:
+        band = config.plane_band * span
+        values["recess"], values["proud"] = recess_cue(centroids, normals, areas, faces, planes[0], camera_centres,
+                                                       up, 3 * band, band, config.max_recess_share)
+        values["wall"][(values["recess"] > 0) | (values["proud"] > 0)] = 0.0
+    cylinders = vertical_cylinders(centroids, normals, areas, up, vertical, span, config)
+    for cylinder in cylinders:
+        values["column"][cylinder.faces] = 1.0
+        values["wall"][cylinder.faces] = 0.0
+    return Cues(up, span, plane, values, planes, cylinders, on_plane)
+
+
+def apply_cues(probabilities: np.ndarray, cues: Cues, weight: float = 1.0) -> np.ndarray:
+    """The photos' per-face probabilities [F, C] with the cues mixed in, strongest last.
+
+    Each cue ``c`` (a face's value in [0, 1]) for class ``k`` at strength ``s`` (:data:`WEIGHTS`,
+    times ``weight``) makes ``p' = (1 - s c) p + s c onehot(k)``: where the shape is
+    unambiguous it outweighs a network that has never seen such a surface, however sure
+    that network is; where ``c`` is 0 the photos decide alone. Two cues take a class's share
+    away instead, ``p'(k) = (1 - s c) p(k)``, renormalised: ``high`` (a vertical or downward
+    face above the steps) from ground, ``proud`` (in front of a recess's back) from opening."""
+    p = probabilities.astype(np.float64, copy=True)
+    v = cues.values
+    for cue, key in (("high", "ground"), ("proud", "opening")):
+        p[:, ID[key]] *= 1.0 - min(1.0, weight * WEIGHTS[cue]) * v[cue]
+    p /= np.maximum(p.sum(1, keepdims=True), 1e-12)
+    for cue, key in (("wall", "wall"), ("recess", "opening"), ("column", "column"), ("steps", "ground"),
+                     ("ground", "ground")):
+        mix = (min(1.0, weight * WEIGHTS[cue]) * v[cue])[:, None]
+        onehot = np.zeros(p.shape[1])
+        onehot[ID[key]] = 1.0
+        p = (1.0 - mix) * p + mix * onehot
+    return p
+
+
+def steps_cue(centroids: np.ndarray, areas: np.ndarray, facing_up: np.ndarray, above: np.ndarray, band: float,
+              step_height: float, radius: float, min_tread_share: float = 0.35) -> np.ndarray:
+    """1 on the treads and risers of steps between the ground plane's band and ``step_height`` above it."""
+    from scipy.spatial import cKDTree
+
+    low = (above > band) & (above <= step_height)
+    tread = facing_up & low
+    out = tread.astype(float)
+    if not tread.any() or radius <= 0:
+        return out
+    candidates = np.flatnonzero(low & ~tread)
+    if not len(candidates):
+        return out
+    tree = cKDTree(centroids)
+    tread_area = areas * tread
+    for k, near in zip(candidates, tree.query_ball_point(centroids[candidates], radius)):
+        near = np.asarray(near, np.int64)
+        if tread_area[near].sum() >= min_tread_share * areas[near].sum():
+            out[k] = 1.0
+    return out
+
+
+def _horizontal_plane_fit(points: np.ndarray, weights: np.ndarray, up: np.ndarray) -> tuple[np.ndarray, float]:
+    """The vertical plane (normal perpendicular to up) best fitting ``points`` by weight."""
+    centre = (points * weights[:, None]).sum(0) / weights.sum()
+    d = points - centre
+    d = d - np.outer(d @ up, up)
+    scatter = (d * weights[:, None]).T @ d
+    values, vectors = np.linalg.eigh(scatter)
+    # the smallest of the two horizontal directions (up's own eigenvalue is ~0: skip it)
+    order = [k for k in np.argsort(values) if abs(vectors[:, k] @ up) < 0.5]
+    normal = vectors[:, order[0]]
+    normal = normal - (normal @ up) * up
+    normal /= np.linalg.norm(normal)
+    return normal, float(normal @ centre)
+
+
+def vertical_planes(centroids: np.ndarray, normals: np.ndarray, areas: np.ndarray, up: np.ndarray,
+                    vertical: np.ndarray, band: float, config: CueConfig, rng: np.random.Generator,
+                    hypotheses: int = 200) -> tuple[list, np.ndarray]:
+    """Dominant vertical planes, largest first, by sequential RANSAC over the vertical faces:
+    (normal, offset, share of the vertical area) each, and the plane each face lies on (-1: none)."""
+    free = vertical.copy()
+    total = float(areas[vertical].sum())
+    on_plane = np.full(len(areas), -1, np.int64)
+    planes = []
+    cos_limit = np.cos(np.radians(25.0))
+    while len(planes) < config.max_planes and free.sum() >= 10 and total > 0:
+        pool = np.flatnonzero(free)
+        picks = rng.choice(pool, size=min(hypotheses, len(pool)), replace=False,
+                           p=areas[pool] / areas[pool].sum())
+        best, best_area = None, 0.0
+        for k in picks:
+            n = normals[k] - (normals[k] @ up) * up
+            if np.linalg.norm(n) < 1e-6:
+                continue
+            n /= np.linalg.norm(n)
+            inliers = free & (np.abs((centroids - centroids[k]) @ n) < band) & (np.abs(normals @ n) > cos_limit)
+            area = float(areas[inliers].sum())
+            if area > best_area:
+                best, best_area = inliers, area
+        if best is None or best_area < config.min_plane_share * total:
+            break
+        normal, offset = _horizontal_plane_fit(centroids[best], areas[best], up)
+        inliers = free & (np.abs(centroids @ normal - offset) < band) & (np.abs(normals @ normal) > cos_limit)
+        if areas[inliers].sum() < config.min_plane_share * total:
+            break
+        on_plane[inliers] = len(planes)
+        planes.append((normal, offset, round(float(areas[inliers].sum() / total), 4)))
+        free &= ~inliers
+    return planes, on_plane
+
+
+def recess_cue(centroids: np.ndarray, normals: np.ndarray, areas: np.ndarray, faces: np.ndarray, plane: tuple,
+               camera_centres: np.ndarray, up: np.ndarray, min_depth: float, band: float, max_share: float,
+               max_open_share: float = 0.6) -> tuple[np.ndarray, np.ndarray]:
+    """(back, proud) [F] of the recesses behind ``plane`` (a door or window set into it).
+
+    A recess is a connected region of faces that lie more than ``min_depth`` behind the
+    plane (away from the cameras) and do not face up (its back, jambs and soffits: a
+    noisy wall's speckles do not make regions of their own), smaller than ``max_share``
+    of the model and framed by the wall around it: at most ``max_open_share`` of its
+    border edges are the mesh's own border (a setback wall running off the model has
+    80-90 %; a portal with holes in its dark door about 45 %). ``back``: its faces parallel
+    to the plane (within 40 degrees) within six ``band`` of its deepest part (the area-weighted 20th
+    percentile of their depth): the door or window itself. ``proud``: the rest of its
+    parallel faces, which stand in front of that back (a column in the portal)."""
+    from .labels import face_adjacency
+
+    normal, offset, _ = plane
+    if np.mean(camera_centres @ normal - offset) < 0:  # make the normal point to the cameras' side
+        normal, offset = -normal, -offset
+    depth = centroids @ normal - offset  # > 0 in front of the plane, < 0 behind it
+    parallel = (np.abs(normals @ up) < 0.35) & (normals @ normal > np.cos(np.radians(40.0)))
+    behind = (np.abs(normals @ up) < 0.9) & (depth < -min_depth)
+    back, proud = np.zeros(len(areas)), np.zeros(len(areas))
+    if not behind.any():
+        return back, proud
+    adjacency = face_adjacency(faces)
+    region = connected_labels(len(areas), adjacency[behind[adjacency[:, 0]] & behind[adjacency[:, 1]]])
+    region_area = np.bincount(region, weights=areas * behind)
+    degree = np.bincount(adjacency.ravel(), minlength=len(areas))
+    open_edges = np.bincount(region, weights=(3 - degree).clip(0) * behind, minlength=len(region_area))
+    leaving = behind[adjacency[:, 0]] != behind[adjacency[:, 1]]
+    inner = np.where(behind[adjacency[leaving, 0]], adjacency[leaving, 0], adjacency[leaving, 1])
+    framed_edges = np.bincount(region[inner], minlength=len(region_area)).astype(float)
+    framed = open_edges <= max_open_share * (open_edges + framed_edges)
+    kept = np.flatnonzero(framed & (region_area > 0) & (region_area <= max_share * areas.sum()))
+    for r in kept:
+        members = np.flatnonzero((region == r) & behind & parallel)
+        if not len(members):
+            continue
+        order = np.argsort(depth[members])
+        weight = np.cumsum(areas[members][order])
+        deepest = depth[members][order][np.searchsorted(weight, 0.2 * weight[-1])]
+        at_back = depth[members] <= deepest + 6 * band
+        back[members[at_back]] = 1.0
+        proud[members[~at_back]] = 1.0
+    return back, proud
+
+
+def _kasa(points: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, float]:
+    """Least-squares circle through 2D ``points`` (Kasa's algebraic fit), weighted."""
+    a = np.column_stack([2 * points, np.ones(len(points))])
+    b = (points ** 2).sum(1)
+    s = np.sqrt(weights)
+    x = np.linalg.lstsq(a * s[:, None], b * s, rcond=None)[0]
+    centre = x[:2]
+    return centre, float(np.sqrt(max(x[2] + centre @ centre, 1e-12)))
+
+
+def _longest_arc(angles_deg: np.ndarray, weights: np.ndarray, bin_deg: float = 15.0) -> float:
+    """Degrees of the longest run of arc bins holding at least a quarter of the fullest bin's weight."""
+    bins = int(round(360 / bin_deg))
+    mass = np.bincount((np.floor((angles_deg % 360.0) / bin_deg).astype(int)) % bins, weights=weights,
+                       minlength=bins)
+    occupied = mass > 0.25 * mass.max()
+    if occupied.all():
+        return 360.0
+    run = best = 0
+    for filled in np.concatenate([occupied, occupied]):
+        run = run + 1 if filled else 0
+        best = max(best, run)
+    return float(min(best, bins) * bin_deg)
+
+
+def vertical_cylinders(centroids: np.ndarray, normals: np.ndarray, areas: np.ndarray, up: np.ndarray,
+                       vertical: np.ndarray, span: float, config: CueConfig, radii_count: int = 12,
+                       peaks_per_radius: int = 30, max_cylinders: int = 24) -> list[Cylinder]:
+    """Vertical cylinders (columns) the vertical faces lie on, largest support first."""
+    e1 = np.cross(up, [1.0, 0.0, 0.0] if abs(up[0]) < 0.9 else [0.0, 1.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(up, e1)
+    p2 = np.stack([centroids @ e1, centroids @ e2], 1)
+    n2 = np.stack([normals @ e1, normals @ e2], 1)
+    n2 /= np.maximum(np.linalg.norm(n2, axis=1, keepdims=True), 1e-9)
+    heights = centroids @ up
+    radii = span * np.geomspace(*config.radius_range, radii_count)
+    candidates = []
+    for r in radii:
+        votes = p2[vertical] - r * n2[vertical]
+        key = np.floor(votes / max(r / 2, 1e-6)).astype(np.int64)
+        _, inverse = np.unique(key[:, 0] * 2_000_003 + key[:, 1], return_inverse=True)
+        mass = np.bincount(inverse, weights=areas[vertical])
+        for peak in np.argsort(-mass)[:peaks_per_radius]:
+            candidates.append((mass[peak] / r, r, votes[inverse == peak].mean(0)))
+    taken = np.zeros(len(areas), bool)
+    found: list[Cylinder] = []
+    for _, r, centre in sorted(candidates, key=lambda c: -c[0]):
+        support = None
+        for _ in range(3):  # gather the faces on the circle, refit it to them
+            offset = p2 - centre
+            distance = np.linalg.norm(offset, axis=1)
+            radial = offset / np.maximum(distance[:, None], 1e-12)
+            support = (vertical & ~taken & (np.abs(distance - r) < 0.25 * r)
+                       & ((radial * n2).sum(1) > np.cos(np.radians(30.0))))
+            if support.sum() < 20:
+                break
+            centre, r = _kasa(p2[support], areas[support])
+        if support is None or support.sum() < 20 or not (0.8 * radii[0] <= r <= 1.2 * radii[-1]):
+            continue
+        offset = p2[support] - centre
+        distance = np.linalg.norm(offset, axis=1)
+        w = areas[support]
+        residual = float(np.sqrt((w * (distance - r) ** 2).sum() / w.sum())) / r
+        arc = _longest_arc(np.degrees(np.arctan2(offset[:, 1], offset[:, 0])), w)
+        h = heights[support]
+        height = float(np.quantile(h, 0.95) - np.quantile(h, 0.05))
+        tall = height >= config.min_height_radii * r
+        if arc >= config.min_arc_deg and tall and residual <= config.max_circle_residual:
+            found.append(Cylinder(centre, float(r), arc, height, np.flatnonzero(support)))
+            taken |= support
+            if len(found) >= max_cylinders:
+                break
+    return found
