@@ -113,6 +113,11 @@ def build_command(python: Path, job_dir: Path, state) -> list[str]:
     elif state.scale_source == "DISTANCE" and state.typed_scale and \
             state.typed_scale_job == str(Path(job_dir).resolve()):  # typed for this job's sets
         argv += ["--export.typed-scale", state.typed_scale]
+    from . import labels
+
+    corrections = labels.request_file(state, job_dir)  # Set Label's, not yet in the job
+    if corrections is not None:
+        argv += ["--corrections", str(corrections)]
     argv += engine_options(state)
     for photo_set in state.photo_sets:
         argv += ["--photos", f"{photo_set.name.strip()}={bpy.path.abspath(photo_set.path)}"]

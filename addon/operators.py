@@ -5,6 +5,7 @@ from pathlib import Path
 import bpy
 from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, StringProperty
 
+from ..engine import taxonomy
 from ..engine.names import default_set_name
 from . import engine_client, importer, sample_render
 from .extension import is_file
@@ -310,6 +311,37 @@ class YINGZAO_OT_scale_from_distance(bpy.types.Operator):
         return {"FINISHED"}
 
 
+class YINGZAO_OT_set_label(bpy.types.Operator):
+    """Give the selected faces (Edit Mode) or objects an element label; the next Start re-splits, re-drafts
+    and reports with it, and keeps it in the job"""
+
+    bl_idname = "yingzao.set_label"
+    bl_label = "Set Label"
+    bl_options = {"REGISTER", "UNDO"}
+
+    label: EnumProperty(name="Label", items=[(c.key, c.name, f"Mark the selection as {c.name}")
+                                             for c in taxonomy.ELEMENTS if c.key != "background"],
+                        default="wall", description="The element the selection is")
+
+    @classmethod
+    def poll(cls, context):
+        obj = context.active_object
+        return obj is not None and obj.get("kind") == "element" and "yingzao_id" in obj
+
+    def execute(self, context):
+        from . import labels
+
+        try:
+            objects, faces = labels.set_label(context, self.label)
+        except labels.LabelError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        what = f"{faces} faces of {objects} object(s)" if faces else f"{objects} object(s)"
+        self.report({"INFO"}, f"Set Label: {what} marked {self.label}; press Start to re-split, re-draft and "
+                              "report with it")
+        return {"FINISHED"}
+
+
 CLASSES = (
     YINGZAO_OT_photo_set_add,
     YINGZAO_OT_photo_set_remove,
@@ -321,6 +353,7 @@ CLASSES = (
     YINGZAO_OT_cancel_import,
     YINGZAO_OT_elevation,
     YINGZAO_OT_scale_from_distance,
+    YINGZAO_OT_set_label,
     YINGZAO_OT_select_result,
     YINGZAO_OT_open_report,
 )

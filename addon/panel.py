@@ -141,6 +141,13 @@ class YINGZAO_PT_main(bpy.types.Panel):
                 row.prop(state, "true_distance_mm")
                 row.operator("yingzao.scale_from_distance", icon="DRIVER_DISTANCE").distance_mm = \
                     state.true_distance_mm
+            box.operator_menu_enum("yingzao.set_label", "label", icon="GROUP_VERTEX",
+                                   text="Set Label of Selected Faces" if edit else "Set Label of Selected Objects")
+            from .labels import pending
+
+            waiting = len(pending(state))
+            if waiting:
+                box.label(text=f"{waiting} label correction(s) wait for Start", icon="INFO")
         row = box.row(align=True)
         row.enabled = not running
         row.operator("yingzao.import_result", icon="IMPORT", text="Re-import" if imported else "Import")

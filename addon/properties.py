@@ -144,6 +144,11 @@ class YINGZAO_PG_scene(bpy.types.PropertyGroup):
     typed_scale: StringProperty(name="Typed Scale", description="Metres per model unit per photo set, from Scale "
                                 "from Distance (SET=FACTOR pairs); passed to the engine at Start")
     typed_scale_job: StringProperty(description="The job the typed scale belongs to")
+    label_corrections: StringProperty(name="Label Corrections", default="[]",
+                                      description="Set Label corrections not yet recorded in the job (JSON); "
+                                                  "passed to the engine at Start")
+    label_corrections_job: StringProperty(description="The job the pending label corrections belong to")
+    label_corrections_request: StringProperty(description="The id of the request that carries them to the engine")
     true_distance_mm: FloatProperty(name="True Distance (mm)", default=1000.0, min=0.0,
                                     description="The real distance between the two selected vertices")
     show_deviation: BoolProperty(name="Deviation", default=False, update=_view_changed,

@@ -76,6 +76,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="compute device (default: the job's, or auto)")
     run.add_argument("--until", choices=list(BY_NAME), default=None,
                      help="stop after this stage")
+    run.add_argument("--corrections", type=Path, default=None, metavar="FILE",
+                     help="label corrections to record in the job first (JSON from the add-on's Set Label: "
+                          "engine/corrections.py); the mesh stage and those after it follow them")
     for name, module in BY_NAME.items():
         summary = (module.__doc__ or name).strip().splitlines()[0]
         stage = commands.add_parser(name, help=summary, description=module.__doc__, allow_abbrev=False,
@@ -145,6 +148,8 @@ def _main(args: argparse.Namespace, reporter: Reporter) -> int:
             reporter.send(protocol.Hello(__version__, protocol.PROTOCOL_VERSION,
                                          detect_device(job.spec.device)))
             if args.command == "run":
+                if args.corrections is not None:
+                    record_corrections(job, args.corrections)
                 run_pipeline(job, reporter, until=args.until)
             else:
                 run_pipeline(job, reporter, only=args.command, force=args.force)
@@ -173,6 +178,16 @@ def _main(args: argparse.Namespace, reporter: Reporter) -> int:
         return protocol.EXIT_FAILED
     except Exception as exc:  # a bug: say so, with the traceback, never silently
         return _internal(reporter, exc)
+
+
+def record_corrections(job: Job, path: Path) -> None:
+    """Resolve the request file's label corrections against the job's surfaces and keep them."""
+    from . import corrections
+
+    resolved = corrections.resolve(job, corrections.read_request(path.expanduser()))
+    corrections.record(job, resolved)
+    log.info("recorded %d label corrections (%d faces) from %s", len(resolved),
+             sum(len(r["centroids"]) for r in resolved), path)
 
 
 def _prepare_job(args: argparse.Namespace, root: Path, photo_sets: list | None) -> Job:

@@ -74,7 +74,7 @@ def parse_typed_scale(text: str) -> dict[str, float] | None:
 # What a job folder may hold before it is a job: the lock, the logs and the add-on's
 # stderr log are written before job.json. A folder holding anything else is the user's.
 JOB_FILE = "job.json"
-JOB_BOOKKEEPING = frozenset({".lock", "events.jsonl", "engine.log", "engine-stderr.log"})
+JOB_BOOKKEEPING = frozenset({".lock", "events.jsonl", "engine.log", "engine-stderr.log", "corrections.json"})
 # Written by the desktop, not by the user: never a reason to refuse a folder.
 DESKTOP_CLUTTER = frozenset({".DS_Store", "Thumbs.db", "desktop.ini"})
 

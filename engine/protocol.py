@@ -45,6 +45,7 @@ ERROR_CODES: dict[str, str] = {
     "DEPTH_TOO_FEW_MAPS": "multi-view stereo found depth for fewer than three photos of a set",
     "MESH_BAD_INPUT": "the field or cameras the mesh stage reads are unreadable",
     "MESH_EMPTY": "a field holds no surface to extract in the region its photos cover",
+    "CORRECTIONS_INVALID": "a label corrections file is unreadable, or names a set, object or label the job lacks",
     "TEXTURE_FAILED": "unwrapping or baking an object's texture failed",
     "PACKAGE_INVALID": "a result package's manifest is unreadable, or names paths outside the package or missing",
     "ENGINE_ENV_INCOMPLETE": "the engine's Python environment lacks a required package",

@@ -43,7 +43,11 @@ DEPENDS: tuple[str, ...] = ("sfm", "ipsa", "depth", "field")
 
 
 def inputs(job: "Job", cfg: MeshConfig) -> dict[str, Any]:
-    return {}  # the split comes with the field's record (an upstream fingerprint)
+    from .. import corrections
+
+    # the split comes with the field's record (an upstream fingerprint); the modeler's label
+    # corrections (engine/corrections.py) are the job's own
+    return {"corrections": corrections.fingerprint(job.root)}
 
 
 def run(job: "Job", cfg: MeshConfig, progress: StageProgress) -> dict[str, Any]:
@@ -106,18 +110,31 @@ def mesh_set(run: SetRun, cfg: MeshConfig) -> dict[str, Any]:
         min_island_share=cfg.min_island_share, damage_threshold=cfg.damage_threshold,
         min_damage_share=cfg.min_damage_share, adjacency=adjacency, method=cfg.labelling, smoothness=cfg.smoothness,
         progress=run.reporter(f"{name}: labelling {len(surface.faces)} faces (graph cut move {{done}})"))
+    corrected = follow_corrections(run, surface, result, 1.5 * built.region.spacing)
     run.progress.check()
     objects = split_objects(result.element, result.damage, adjacency, surface.areas,
                             keep_background=cfg.keep_background, groups=cues.groups() if cues is not None else None)
     built.seconds["labels"] = round(time.monotonic() - started - sum(built.seconds.values()), 2)
     meshed = Meshed(built, query, result, face_measured, objects, face_source, fill)
     write_set(run.work, saved, data, meshed)
-    summary = {**set_summary(run.photo_set, cfg, saved, meshed),
+    summary = {**set_summary(run.photo_set, cfg, saved, meshed), "corrected_faces": corrected,
                "geometry": cues.summary(surface.areas) if cues is not None else None}
     files.write_json(run.work / "mesh.json", summary)
     run.progress.metric("faces", int(len(surface.faces)))
     run.progress.metric("objects", len(objects))
     return summary
+
+
+def follow_corrections(run: SetRun, surface: Any, result: Any, radius: float) -> int:
+    """The modeler's corrections of this set laid over the labels (in place); faces changed."""
+    from .. import corrections
+
+    entries = corrections.load(run.job.root)
+    element, changed = corrections.apply(entries, run.id, surface.vertices, surface.faces, result.element, radius)
+    if changed:
+        result.element_confidence[element != result.element] = 1.0
+        result.element = element.astype(result.element.dtype)
+    return changed
 
 
 def geometry_cues(cfg: MeshConfig, views: list, surface: Any) -> Any:

@@ -144,3 +144,15 @@ def fountain() -> Path:
     if not FOUNTAIN.is_dir():
         pytest.skip(f"real data not found: {FOUNTAIN} (../shared/data is absent on this machine)")
     return FOUNTAIN
+
+
+def edit_mode(obj):
+    """Edit Mode on ``obj`` alone (active, the only object selected); its bmesh."""
+    import bmesh
+
+    for other in bpy.context.scene.objects:
+        other.select_set(False)
+    bpy.context.view_layer.objects.active = obj
+    obj.select_set(True)
+    bpy.ops.object.mode_set(mode="EDIT")
+    return bmesh.from_edit_mesh(obj.data)

@@ -9,7 +9,7 @@ import sys
 import bpy
 import numpy as np
 import pytest
-from conftest import REPO
+from conftest import REPO, edit_mode
 from mathutils import Vector
 
 sys.path.insert(0, str(REPO / "tools"))
@@ -159,12 +159,7 @@ def _select_two(obj, first: int, second: int) -> float:
     """Edit Mode on ``obj`` with only vertices ``first`` and ``second`` selected; their world distance."""
     import bmesh
 
-    for other in bpy.context.scene.objects:
-        other.select_set(False)
-    bpy.context.view_layer.objects.active = obj
-    obj.select_set(True)
-    bpy.ops.object.mode_set(mode="EDIT")
-    mesh = bmesh.from_edit_mesh(obj.data)
+    mesh = edit_mode(obj)
     mesh.verts.ensure_lookup_table()
     for v in mesh.verts:
         v.select = False

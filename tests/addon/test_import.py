@@ -12,7 +12,7 @@ import bpy
 import numpy as np
 import pytest
 from bpy_extras.object_utils import world_to_camera_view
-from conftest import REPO, describe, drain_until
+from conftest import REPO, describe, drain_until, edit_mode
 from mathutils import Vector
 
 sys.path.insert(0, str(REPO / "tools"))
@@ -202,6 +202,86 @@ def test_reimport_leaves_one_copy(addon, pipeline):
     assert _counts(key) == first
     roots = [c for c in bpy.data.collections if c.get("yingzao_job") == key and c["yingzao_role"] == "root"]
     assert len(roots) == 1 and roots[0].name == "Yingzao bracket"
+
+
+def _select_faces(obj, which) -> int:
+    """Edit Mode on ``obj`` with the faces ``which(centre)`` selected (world centres); how many."""
+    import bmesh
+
+    mesh = edit_mode(obj)
+    for face in mesh.faces:
+        face.select = bool(which(obj.matrix_world @ face.calc_center_median()))
+    bmesh.update_edit_mesh(obj.data)
+    return sum(f.select for f in mesh.faces)
+
+
+def _elements(manifest: dict) -> list[dict]:
+    return [e for e in manifest["objects"] if e["kind"] == "element"]
+
+
+def test_set_label_on_an_object_and_a_face_group_survives_start_reimport_and_undo(addon, pipeline):
+    state = bpy.context.scene.yingzao
+    job = pipeline["job"]
+    before = json.loads((job / "export" / "manifest.json").read_text())
+    root = state.imported_collection
+    scanned = sorted((o for o in root.all_objects if o.get("kind") == "element"), key=lambda o: -o["area"])
+    whole = next(o for o in scanned if o["label"] in ("beam", "bracket_set", "ground"))
+    part = next(o for o in scanned if o is not whole and o["label"] != whole["label"])
+    whole_entry = next(e for e in before["objects"] if e["id"] == whole["yingzao_id"])
+    # a whole object (Object Mode), one undo step
+    for other in bpy.context.scene.objects:
+        other.select_set(False)
+    whole.select_set(True)
+    bpy.context.view_layer.objects.active = whole
+    assert bpy.ops.yingzao.set_label("EXEC_DEFAULT", True, label="column") == {"FINISHED"}
+    assert whole["label"] == "column" and len(addon.labels.pending(state)) == 1
+    # the upper half of another object's faces (Edit Mode)
+    heights = np.array([(part.matrix_world @ v.co).z for v in part.data.vertices])
+    middle = float(np.median(heights))
+    selected = _select_faces(part, lambda centre: centre.z > middle)
+    assert selected > 0
+    assert bpy.ops.yingzao.set_label("EXEC_DEFAULT", True, label="ornament") == {"FINISHED"}
+    assert part.mode == "OBJECT" and part["label"] != "ornament"  # a face group: the object keeps its label
+    corrections = addon.labels.pending(bpy.context.scene.yingzao)
+    assert [c["label"] for c in corrections] == ["column", "ornament"] and len(corrections[1]["points"]) == selected
+    assert "points" not in corrections[0] and corrections[0]["object"] == whole_entry["name"]
+    assert bpy.ops.ed.undo() == {"FINISHED"}  # the face group's step
+    assert [c["label"] for c in addon.labels.pending(bpy.context.scene.yingzao)] == ["column"]
+    assert bpy.ops.ed.redo() == {"FINISHED"}
+    state = bpy.context.scene.yingzao
+    assert len(addon.labels.pending(state)) == 2
+    # Start: the engine records them, labels again, re-splits, re-drafts, reports; the import follows
+    command = addon.engine_client.build_command(REPO / "python", job, state)
+    request = Path(command[command.index("--corrections") + 1])
+    assert json.loads(request.read_text())["corrections"] == addon.labels.pending(state)
+    state.job_dir = str(job)
+    state.engine_options = TINY
+    try:
+        assert bpy.ops.yingzao.start() == {"FINISHED"}
+        drain_until(addon, lambda: state.status != "RUNNING", timeout=300)
+        assert state.status == "FINISHED", describe(state)
+        finished = addon.importer.finish()
+        assert finished is not None and not finished.failed
+    finally:
+        state.engine_options = ""
+    assert addon.labels.pending(state) == [] and state.label_corrections_request == ""  # the job holds them
+    recorded = json.loads((job / "corrections.json").read_text())["corrections"]
+    assert [c["label"] for c in recorded] == ["column", "ornament"]
+    after = json.loads((job / "export" / "manifest.json").read_text())
+    near = min((e for e in _elements(after) if e["label"] == "column"),
+               key=lambda e: np.linalg.norm(np.subtract(e["centroid"], whole_entry["centroid"])))
+    assert near["area"] == pytest.approx(whole_entry["area"], rel=0.05)
+    assert near["draft"]["primitive"] == "cylinder"  # the draft follows the label
+    ornaments = [e for e in _elements(after) if e["label"] == "ornament" and e["centroid"][2] > middle]
+    assert ornaments, [(e["label"], e["centroid"]) for e in _elements(after)]
+    report = json.loads((job / "export" / "report.json").read_text())
+    assert any(r["object"] == near["id"] and r["primitive"] == "cylinder" for r in report["drafts"])
+    # a re-import keeps them: they are the job's now
+    assert bpy.ops.yingzao.import_result() == {"FINISHED"}
+    assert not addon.importer.finish().failed
+    labels_now = {o["yingzao_id"]: o["label"] for o in state.imported_collection.all_objects
+                  if o.get("kind") == "element"}
+    assert labels_now[near["id"]] == "column"
 
 
 def test_a_package_pointing_outside_or_missing_a_texture_is_refused_and_the_scene_kept(addon, pipeline, tmp_path):

@@ -9,7 +9,9 @@ import numpy as np
 import pytest
 import trimesh
 
+from engine import corrections
 from engine.bench.labels import element_table, true_elements
+from engine.errors import EngineError
 from engine.extract import ground
 from engine.extract.cues import apply_cues, surface_cues
 from engine.extract.graphcut import alpha_expansion, energy
@@ -132,3 +134,33 @@ def test_cues_weigh_nothing_at_weight_zero_and_keep_probabilities_normalised(sce
     assert np.allclose(apply_cues(p, cues, 0.0), p)
     mixed = apply_cues(p, cues)
     assert np.allclose(mixed.sum(1), 1.0) and (mixed >= 0).all()
+
+
+def test_a_correction_relabels_the_faces_it_was_made_on_and_the_later_one_wins(scene, tmp_path):
+    vertices, faces, truth, _, _ = scene
+    column = np.flatnonzero(truth == ID["column"])
+    centroids = vertices[faces[column]].mean(1)
+    entries = [{"set": "s", "label": "stele", "centroids": centroids.tolist()},
+               {"set": "s", "label": "ornament", "centroids": centroids[:10].tolist()},
+               {"set": "other", "label": "roof", "centroids": centroids.tolist()},
+               {"set": "s", "label": "roof", "centroids": [[50.0, 50.0, 50.0]]}]  # nowhere near a face
+    element, changed = corrections.apply(entries, "s", vertices, faces, truth.copy(), radius=0.05)
+    assert changed == len(column)
+    assert (element[column[:10]] == ID["ornament"]).all() and (element[column[10:]] == ID["stele"]).all()
+    assert (element[truth != ID["column"]] == truth[truth != ID["column"]]).all()
+
+
+@pytest.mark.parametrize("text, message", [
+    ("{not json", "is not JSON"),
+    ('{"corrections": {}}', 'has no list "corrections"'),
+    ('{"corrections": [{"set": "s", "object": "wall_01"}]}', 'needs "set", "object" and "label" names'),
+    ('{"corrections": [{"set": "s", "object": "wall_01", "label": "pagoda"}]}', "unknown element label 'pagoda'"),
+    ('{"corrections": [{"set": "s", "object": "wall_01", "label": "wall", "points": [[1, 2]]}]}',
+     'must be a list of \\[x, y, z\\]'),
+])
+def test_a_bad_corrections_file_is_refused_naming_it(tmp_path, text, message):
+    path = tmp_path / "fix.json"
+    path.write_text(text, encoding="utf-8")
+    with pytest.raises(EngineError, match=message) as refused:
+        corrections.read_request(path)
+    assert refused.value.code == "CORRECTIONS_INVALID" and str(path) in refused.value.message
