@@ -2,8 +2,9 @@
 
 A network trained on facades does not know a column from a wall on a Romanesque portal;
 the mesh does. Each cue here is a number per face in [0, 1], from the mesh and gravity
-alone (no photo), and :func:`apply_cues` mixes them into the photos' probabilities per class
-before the graph cut (engine/extract/labels.py). Where a cue is 0 the photos decide alone.
+alone (no photo), and :func:`apply_cues` lays them into the photos' probabilities per class
+(as certainties, odds or vetoes: :data:`MIXTURE`, :data:`ODDS`, :data:`VETO`) before the
+graph cut (engine/extract/labels.py). Where a cue is 0 the photos decide alone.
 
 Up is the cameras' (``report.up_direction``); lengths are shares of the model's height
 along up (``span``), so the cues do not depend on the set's scale.
@@ -15,7 +16,8 @@ along up (``span``), so the cues do not depend on the set's scale.
   35 % of the area within ``riser_radius`` of it: a plinth beside the paving has none).
 - **wall**: vertical faces that lie on one of the dominant vertical planes (sequential
   RANSAC over the vertical faces, area-weighted, each plane at least ``min_plane_share``
-  of their area).
+  of their area): the reference of the recesses and of whole wall objects; it only
+  breaks ties between classes.
 - **recess** (an opening: door or window set into the wall): vertical faces parallel to
   the largest vertical plane and behind it (away from the cameras) by more than three
   plane bands, in a connected region smaller than ``max_recess_share`` of the model and
@@ -42,11 +44,23 @@ from .surface import connected_labels, face_areas, face_normals
 
 ID = {c.key: c.id for c in taxonomy.ELEMENTS}
 
-# How far each cue at full strength pulls a face's probabilities to its class (the
-# labelling's model weights; issue 34 asks for them in the code): 0.8 on the ground
-# plane leaves the photos a fifth of the say; a wall plane only tips a face that the
-# photos find undecided.
-WEIGHTS = {"ground": 0.8, "steps": 0.7, "wall": 0.1, "recess": 0.6, "proud": 0.9, "column": 0.7, "high": 0.9}
+# The labelling's model weights (issue 34 asks for them in the code), three kinds:
+# - MIXTURE: what the shape makes certain. The ground plane and the steps on it pull a
+#   face's probabilities that far towards ground, whatever the photos say (a network
+#   trained on facades calls paving "wall" at 0.99): 0.8 leaves the photos a fifth of the say.
+# - ODDS: what the shape makes likely. A door recess's back and a cylinder multiply the
+#   odds of their class by that much: they decide where the photos are unsure (a portal
+#   column the network calls opening 66 %, column 11 %) and lose where the photos are sure
+#   (a bracket set's blocks that a noisy surface makes look round: as a mixture, 0.7, they
+#   cost the demo's bracket 5.6 points of accuracy). A wall plane only breaks ties (1.2:
+#   odds of 2 cost the street sample's doors, which stand on the facade's plane, 1.6
+#   points of IoU for nothing); the planes serve the recesses and whole objects.
+# - VETO: what the shape rules out: ``high`` (a vertical or downward face above the
+#   steps) keeps a tenth of its ground probability, ``proud`` (in front of a recess's
+#   back) a tenth of its opening probability.
+MIXTURE = {"ground": 0.8, "steps": 0.7}
+ODDS = {"wall": 1.2, "recess": 10.0, "column": 20.0}
+VETO = {"high": 0.9, "proud": 0.9}
 
 
 @dataclass
@@ -146,24 +160,28 @@ def surface_cues(vertices: np.ndarray, faces: np.ndarray, up: np.ndarray, camera
 
 
 def apply_cues(probabilities: np.ndarray, cues: Cues, weight: float = 1.0) -> np.ndarray:
-    """The photos' per-face probabilities [F, C] with the cues mixed in, strongest last.
+    """The photos' per-face probabilities [F, C] with the cues laid in; ``weight`` scales them all.
 
-    Each cue ``c`` (a face's value in [0, 1]) for class ``k`` at strength ``s`` (:data:`WEIGHTS`,
-    times ``weight``) makes ``p' = (1 - s c) p + s c onehot(k)``: where the shape is
-    unambiguous it outweighs a network that has never seen such a surface, however sure
-    that network is; where ``c`` is 0 the photos decide alone. Two cues take a class's share
-    away instead, ``p'(k) = (1 - s c) p(k)``, renormalised: ``high`` (a vertical or downward
-    face above the steps) from ground, ``proud`` (in front of a recess's back) from opening."""
-    p = probabilities.astype(np.float64, copy=True)
+    A face's cue value ``c`` in [0, 1] for class ``k``: a :data:`VETO` of strength ``s`` makes
+    ``p(k) (1 - w s c)``; an :data:`ODDS` ratio ``r`` makes ``p(k) (1 + w (r - 1) c)``; both
+    renormalised; then a :data:`MIXTURE` of strength ``s`` makes ``(1 - w s c) p + w s c
+    onehot(k)``. Where every cue is 0 the photos decide alone."""
+    if weight <= 0:
+        return probabilities
+    p = np.clip(probabilities.astype(np.float64), 1e-3, None)  # no class is ever ruled out by the photos
+    p /= p.sum(1, keepdims=True)
     v = cues.values
+    factor = np.ones_like(p)
     for cue, key in (("high", "ground"), ("proud", "opening")):
-        p[:, ID[key]] *= 1.0 - min(1.0, weight * WEIGHTS[cue]) * v[cue]
+        factor[:, ID[key]] *= 1.0 - min(1.0, weight * VETO[cue]) * v[cue]
+    for cue, key in (("wall", "wall"), ("recess", "opening"), ("column", "column")):
+        factor[:, ID[key]] *= 1.0 + weight * (ODDS[cue] - 1.0) * v[cue]
+    p *= factor
     p /= np.maximum(p.sum(1, keepdims=True), 1e-12)
-    for cue, key in (("wall", "wall"), ("recess", "opening"), ("column", "column"), ("steps", "ground"),
-                     ("ground", "ground")):
-        mix = (min(1.0, weight * WEIGHTS[cue]) * v[cue])[:, None]
+    for cue in ("steps", "ground"):
+        mix = (min(1.0, weight * MIXTURE[cue]) * v[cue])[:, None]
         onehot = np.zeros(p.shape[1])
-        onehot[ID[key]] = 1.0
+        onehot[ID["ground"]] = 1.0
         p = (1.0 - mix) * p + mix * onehot
     return p
 

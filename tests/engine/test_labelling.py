@@ -91,17 +91,26 @@ def test_each_cue_lies_on_its_element(scene):
     assert np.linalg.norm(cues.cylinders[0].centre - [1.2, -1.2]) < 0.02  # (x, y) in the (up x X, up x (up x X)) frame
 
 
-def test_the_shape_alone_labels_the_portal_and_outweighs_photos_that_call_it_all_wall(scene):
+def test_the_shape_alone_labels_the_portal_and_decides_where_the_photos_are_unsure(scene):
     vertices, faces, truth, areas, cues = scene
     alone = _label(apply_cues(np.full((len(faces), 12), 1 / 12), cues), vertices, faces)
     assert _share(areas, alone.element == truth, np.ones(len(faces), bool)) > 0.97
-    wrong = np.zeros((len(faces), 12))
-    wrong[:, ID["wall"]], wrong[:, ID["ornament"]] = 0.9, 0.1
-    both = _label(apply_cues(wrong, cues), vertices, faces)
-    for key in ("column", "opening"):
-        assert _share(areas, both.element == ID[key], truth == ID[key]) > 0.99, key
+    # photos sure it is all wall: the ground plane and the steps still win (a certainty) ...
+    sure = np.zeros((len(faces), 12))
+    sure[:, ID["wall"]], sure[:, ID["ornament"]] = 0.9, 0.1
+    both = _label(apply_cues(sure, cues), vertices, faces)
     assert _share(areas, both.element == ID["ground"], truth == ID["ground"]) > 0.85
-    photos_only = _label(wrong, vertices, faces)
+    # ... the column and the door's recess only make their class likelier: sure photos keep them
+    for key in ("column", "opening"):
+        assert _share(areas, both.element == ID["wall"], truth == ID[key]) > 0.99, key
+    # photos unsure between wall, ornament, opening and column: the shape decides
+    unsure = np.full((len(faces), 12), 0.02)
+    unsure[:, ID["wall"]], unsure[:, ID["ornament"]] = 0.35, 0.25
+    unsure[:, ID["opening"]], unsure[:, ID["column"]] = 0.1, 0.1
+    both = _label(apply_cues(unsure / unsure.sum(1, keepdims=True), cues), vertices, faces)
+    for key in ("column", "opening", "ground"):
+        assert _share(areas, both.element == ID[key], truth == ID[key]) > 0.9, key
+    photos_only = _label(sure, vertices, faces)
     assert (photos_only.element == ID["wall"]).all()  # without the cues, all wall: the cues did it
 
 
@@ -131,7 +140,7 @@ def test_pieces_of_paving_on_one_plane_are_one_object_and_doors_stay_apart():
 def test_cues_weigh_nothing_at_weight_zero_and_keep_probabilities_normalised(scene):
     _, faces, _, _, cues = scene
     p = np.random.default_rng(0).dirichlet(np.ones(12), len(faces))
-    assert np.allclose(apply_cues(p, cues, 0.0), p)
+    assert apply_cues(p, cues, 0.0) is p
     mixed = apply_cues(p, cues)
     assert np.allclose(mixed.sum(1), 1.0) and (mixed >= 0).all()
 
