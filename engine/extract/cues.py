@@ -225,7 +225,7 @@ def _horizontal_plane_fit(points: np.ndarray, weights: np.ndarray, up: np.ndarra
 
 def vertical_planes(centroids: np.ndarray, normals: np.ndarray, areas: np.ndarray, up: np.ndarray,
                     vertical: np.ndarray, band: float, config: CueConfig, rng: np.random.Generator,
-                    hypotheses: int = 200) -> tuple[list, np.ndarray]:
+                    hypotheses: int = 200, score_faces: int = 20000) -> tuple[list, np.ndarray]:
     """Dominant vertical planes, largest first, by sequential RANSAC over the vertical faces:
     (normal, offset, share of the vertical area) each, and the plane each face lies on (-1: none)."""
     free = vertical.copy()
@@ -235,18 +235,21 @@ def vertical_planes(centroids: np.ndarray, normals: np.ndarray, areas: np.ndarra
     cos_limit = np.cos(np.radians(25.0))
     while len(planes) < config.max_planes and free.sum() >= 10 and total > 0:
         pool = np.flatnonzero(free)
-        picks = rng.choice(pool, size=min(hypotheses, len(pool)), replace=False,
-                           p=areas[pool] / areas[pool].sum())
+        weights = areas[pool] / areas[pool].sum()
+        picks = rng.choice(pool, size=min(hypotheses, len(pool)), replace=False, p=weights)
+        # each hypothesis scored on at most ``score_faces`` of the free faces, drawn by area
+        scored = pool if len(pool) <= score_faces else rng.choice(pool, size=score_faces, replace=False, p=weights)
+        scale = float(areas[pool].sum() / areas[scored].sum())
         best, best_area = None, 0.0
         for k in picks:
             n = normals[k] - (normals[k] @ up) * up
             if np.linalg.norm(n) < 1e-6:
                 continue
             n /= np.linalg.norm(n)
-            inliers = free & (np.abs((centroids - centroids[k]) @ n) < band) & (np.abs(normals @ n) > cos_limit)
-            area = float(areas[inliers].sum())
+            hit = (np.abs((centroids[scored] - centroids[k]) @ n) < band) & (np.abs(normals[scored] @ n) > cos_limit)
+            area = scale * float(areas[scored][hit].sum())
             if area > best_area:
-                best, best_area = inliers, area
+                best, best_area = scored[hit], area
         if best is None or best_area < config.min_plane_share * total:
             break
         normal, offset = _horizontal_plane_fit(centroids[best], areas[best], up)
@@ -350,22 +353,29 @@ def vertical_cylinders(centroids: np.ndarray, normals: np.ndarray, areas: np.nda
         key = np.floor(votes / max(r / 2, 1e-6)).astype(np.int64)
         _, inverse = np.unique(key[:, 0] * 2_000_003 + key[:, 1], return_inverse=True)
         mass = np.bincount(inverse, weights=areas[vertical])
+        count = np.bincount(inverse).astype(float)
+        mean = np.stack([np.bincount(inverse, weights=votes[:, k]) for k in (0, 1)], 1) / count[:, None]
         for peak in np.argsort(-mass)[:peaks_per_radius]:
-            candidates.append((mass[peak] / r, r, votes[inverse == peak].mean(0)))
+            candidates.append((mass[peak] / r, r, mean[peak]))
+    from scipy.spatial import cKDTree
+
+    pool = np.flatnonzero(vertical)
+    tree = cKDTree(p2[pool]) if len(pool) else None
     taken = np.zeros(len(areas), bool)
     found: list[Cylinder] = []
     for _, r, centre in sorted(candidates, key=lambda c: -c[0]):
-        support = None
-        for _ in range(3):  # gather the faces on the circle, refit it to them
-            offset = p2 - centre
+        support = np.zeros(0, np.int64)
+        for _ in range(3):  # gather the faces on the circle (those within 1.25 r of its centre), refit
+            near = pool[tree.query_ball_point(centre, 1.25 * r)] if tree is not None else pool
+            offset = p2[near] - centre
             distance = np.linalg.norm(offset, axis=1)
             radial = offset / np.maximum(distance[:, None], 1e-12)
-            support = (vertical & ~taken & (np.abs(distance - r) < 0.25 * r)
-                       & ((radial * n2).sum(1) > np.cos(np.radians(30.0))))
-            if support.sum() < 20:
+            support = near[~taken[near] & (np.abs(distance - r) < 0.25 * r)
+                           & ((radial * n2[near]).sum(1) > np.cos(np.radians(30.0)))]
+            if len(support) < 20:
                 break
             centre, r = _kasa(p2[support], areas[support])
-        if support is None or support.sum() < 20 or not (0.8 * radii[0] <= r <= 1.2 * radii[-1]):
+        if len(support) < 20 or not (0.8 * radii[0] <= r <= 1.2 * radii[-1]):
             continue
         offset = p2[support] - centre
         distance = np.linalg.norm(offset, axis=1)
@@ -376,8 +386,8 @@ def vertical_cylinders(centroids: np.ndarray, normals: np.ndarray, areas: np.nda
         height = float(np.quantile(h, 0.95) - np.quantile(h, 0.05))
         tall = height >= config.min_height_radii * r
         if arc >= config.min_arc_deg and tall and residual <= config.max_circle_residual:
-            found.append(Cylinder(centre, float(r), arc, height, np.flatnonzero(support)))
-            taken |= support
+            found.append(Cylinder(centre, float(r), arc, height, np.sort(support)))
+            taken[support] = True
             if len(found) >= max_cylinders:
                 break
     return found
