@@ -3,13 +3,14 @@ border prices, the ground plane, the surface's cues on a portal of known labels,
 labels and objects that come out whole even where the photos are confidently wrong."""
 
 import itertools
+import json
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
 import trimesh
 
-from engine import corrections
+from engine import corrections, protocol
 from engine.bench.labels import element_table, true_elements
 from engine.errors import EngineError
 from engine.extract import ground
@@ -18,6 +19,8 @@ from engine.extract.graphcut import alpha_expansion, energy
 from engine.extract.labels import border_prices, face_adjacency, label_faces
 from engine.extract.split import split_objects
 from engine.extract.surface import face_areas, face_normals
+from tests.engine.conftest import INGEST, run_engine
+from tests.photos import make_photos
 from tests.portal_scene import CAMERAS, ID, UP, portal
 
 NO_DAMAGE = np.array([1.0, 0.0, 0.0, 0.0, 0.0])
@@ -173,3 +176,18 @@ def test_a_bad_corrections_file_is_refused_naming_it(tmp_path, text, message):
     with pytest.raises(EngineError, match=message) as refused:
         corrections.read_request(path)
     assert refused.value.code == "CORRECTIONS_INVALID" and str(path) in refused.value.message
+
+
+def test_corrections_before_any_surface_are_refused_by_the_cli_and_nothing_is_recorded(tmp_path):
+    photos = tmp_path / "photos"
+    make_photos(photos, 3)
+    job = tmp_path / "job"
+    assert run_engine("run", "--job", str(job), "--photos", f"site={photos}", *INGEST[1:]).returncode == 0
+    request = tmp_path / "fix.json"
+    request.write_text(json.dumps({"request": "r1", "corrections": [
+        {"set": "site", "object": "wall_01", "label": "column"}]}), encoding="utf-8")
+    run = run_engine("run", "--job", str(job), "--corrections", str(request), "--until", "ingest")
+    assert run.returncode == protocol.EXIT_FAILED and run.error.code == "CORRECTIONS_INVALID"
+    assert run.error.message == "correction 1: photo set 'site' has no labelled surface in this job yet"
+    assert run.error.hint == "run the job (Start) once before correcting labels"
+    assert not (job / "corrections.json").exists()
