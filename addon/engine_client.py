@@ -363,6 +363,9 @@ def _apply_exit(run: EngineRun, state, code: int) -> None:
     forget_files()
     if state is None:
         return
+    from . import labels
+
+    labels.settle(state, run.job_dir)  # Set Label's corrections the job now holds (even if a later stage failed)
     log = run.process.log_path
     if code == protocol.EXIT_OK:
         state.status = "FINISHED"

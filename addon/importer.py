@@ -31,7 +31,7 @@ from mathutils import Matrix
 
 from ..engine import taxonomy
 from ..engine.extract import gltf, package
-from . import drafts, labels, scale
+from . import drafts, scale
 from .extension import preferences, tag_redraw
 
 JOB_KEY = "yingzao_job"  # custom property on every datablock an import creates: the job folder
@@ -248,7 +248,6 @@ class ImportJob:
         apply_view(scene)
         store_results(scene, manifest, report, root)
         rescaled = scale.apply_typed_scale(scene, root, self.key, self.deviation_range)  # the modeler's scale
-        labels.settle(scene.yingzao, self.job_dir)  # Set Label's corrections this run recorded
         self.message = f"Imported {len(objects)} objects in {time.monotonic() - self.started_at:.1f} s" + (
             f"; the typed scale applied to {', '.join(rescaled)}" if rescaled else "")
         yield

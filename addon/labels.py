@@ -9,9 +9,9 @@ Start hands the pending corrections to the engine (``run --corrections FILE``; t
 carries a request id), which records them in the job (``corrections.json``): labels,
 objects, drafts and the report of the new results follow them, and they outlive every
 later run. Once the job holds the request, the scene's pending list is cleared
-(:func:`settle`). The operator is one undo step (from Edit Mode it returns to Object
-Mode, as Scale from Distance does, so the step is the scene's); the pending list is scene
-data, so a re-import keeps it.
+(:func:`settle`, when the run ends and before the next Start). The operator is one undo
+step (from Edit Mode it returns to Object Mode, as Scale from Distance does, so the step
+is the scene's); the pending list is scene data, so a re-import keeps it.
 """
 
 import json

@@ -63,7 +63,6 @@ def mesh_set(run: SetRun, cfg: MeshConfig) -> dict[str, Any]:
     from ..extract import labels as face_labels
     from ..extract import surface as extraction
     from ..extract.build import build_surface
-    from ..extract.split import split_objects
 
     name = run.name
     try:
@@ -97,23 +96,10 @@ def mesh_set(run: SetRun, cfg: MeshConfig) -> dict[str, Any]:
     if cfg.label_source != "field":
         element_p, damage_p = photo_probabilities(run, sfm, views, surface, element_p, damage_p,
                                                   use_field=cfg.label_source == "both")
-    cues = geometry_cues(cfg, views, surface)
-    if cues is not None:
-        from ..extract.cues import apply_cues
-
-        element_p = apply_cues(element_p, cues, cfg.geometry_weight)
     face_measured, face_source = face_sources(surface, measured, field_only, built.region.spacing)
     run.progress.check()
-    adjacency = face_labels.face_adjacency(surface.faces)
-    result = face_labels.label_faces(
-        element_p, damage_p, surface.vertices, surface.faces, smoothing=cfg.smoothing,
-        min_island_share=cfg.min_island_share, damage_threshold=cfg.damage_threshold,
-        min_damage_share=cfg.min_damage_share, adjacency=adjacency, method=cfg.labelling, smoothness=cfg.smoothness,
-        progress=run.reporter(f"{name}: labelling {len(surface.faces)} faces (graph cut move {{done}})"))
-    corrected = follow_corrections(run, surface, result, 1.5 * built.region.spacing)
-    run.progress.check()
-    objects = split_objects(result.element, result.damage, adjacency, surface.areas,
-                            keep_background=cfg.keep_background, groups=cues.groups() if cues is not None else None)
+    result, objects, cues, corrected = label_and_split(run, cfg, views, surface, element_p, damage_p,
+                                                       built.region.spacing)
     built.seconds["labels"] = round(time.monotonic() - started - sum(built.seconds.values()), 2)
     meshed = Meshed(built, query, result, face_measured, objects, face_source, fill)
     write_set(run.work, saved, data, meshed)
@@ -123,6 +109,31 @@ def mesh_set(run: SetRun, cfg: MeshConfig) -> dict[str, Any]:
     run.progress.metric("faces", int(len(surface.faces)))
     run.progress.metric("objects", len(objects))
     return summary
+
+
+def label_and_split(run: SetRun, cfg: MeshConfig, views: list, surface: Any, element_p: np.ndarray,
+                    damage_p: np.ndarray, spacing: float) -> tuple[Any, list, Any, int]:
+    """The faces' labels (the photos' probabilities, the shape's cues, the graph cut, the
+    modeler's corrections) and the objects: (labels, objects, cues or None, faces corrected)."""
+    from ..extract import labels as face_labels
+    from ..extract.split import split_objects
+
+    cues = geometry_cues(cfg, views, surface)
+    if cues is not None:
+        from ..extract.cues import apply_cues
+
+        element_p = apply_cues(element_p, cues, cfg.geometry_weight)
+    adjacency = face_labels.face_adjacency(surface.faces)
+    result = face_labels.label_faces(
+        element_p, damage_p, surface.vertices, surface.faces, smoothing=cfg.smoothing,
+        min_island_share=cfg.min_island_share, damage_threshold=cfg.damage_threshold,
+        min_damage_share=cfg.min_damage_share, adjacency=adjacency, method=cfg.labelling, smoothness=cfg.smoothness,
+        progress=run.reporter(f"{run.name}: labelling {len(surface.faces)} faces (graph cut move {{done}})"))
+    corrected = follow_corrections(run, surface, result, 1.5 * spacing)
+    run.progress.check()
+    objects = split_objects(result.element, result.damage, adjacency, surface.areas,
+                            keep_background=cfg.keep_background, groups=cues.groups() if cues is not None else None)
+    return result, objects, cues, corrected
 
 
 def follow_corrections(run: SetRun, surface: Any, result: Any, radius: float) -> int:
