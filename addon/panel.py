@@ -141,13 +141,7 @@ class YINGZAO_PT_main(bpy.types.Panel):
                 row.prop(state, "true_distance_mm")
                 row.operator("yingzao.scale_from_distance", icon="DRIVER_DISTANCE").distance_mm = \
                     state.true_distance_mm
-            box.operator_menu_enum("yingzao.set_label", "label", icon="GROUP_VERTEX",
-                                   text="Set Label of Selected Faces" if edit else "Set Label of Selected Objects")
-            from .labels import pending
-
-            waiting = len(pending(state))
-            if waiting:
-                box.label(text=f"{waiting} label correction(s) wait for Start", icon="INFO")
+            _draw_set_label(box, state, edit)
         row = box.row(align=True)
         row.enabled = not running
         row.operator("yingzao.import_result", icon="IMPORT", text="Re-import" if imported else "Import")
@@ -188,6 +182,17 @@ def _wrap(text: str, width: int = 60) -> list[str]:
         else:
             line = f"{line} {word}".strip()
     return lines + ([line] if line else [])
+
+
+def _draw_set_label(box, state, edit: bool) -> None:
+    """Set Label and how many of its corrections wait for Start."""
+    from .labels import pending
+
+    box.operator_menu_enum("yingzao.set_label", "label", icon="GROUP_VERTEX",
+                           text="Set Label of Selected Faces" if edit else "Set Label of Selected Objects")
+    waiting = len(pending(state))
+    if waiting:
+        box.label(text=f"{waiting} label correction(s) wait for Start", icon="INFO")
 
 
 CLASSES = (YINGZAO_UL_photo_sets, YINGZAO_PT_main)

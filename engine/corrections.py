@@ -74,6 +74,7 @@ def resolve(job: "Job", entries: list[dict[str, Any]]) -> list[dict[str, Any]]:
 
     resolved = []
     meshes: dict[str, Any] = {}
+    frames: dict[str, np.ndarray] = {}  # per set: unit_from_export, read once
     for n, entry in enumerate(entries, 1):
         set_id = entry["set"]
         if set_id not in meshes:
@@ -90,25 +91,26 @@ def resolve(job: "Job", entries: list[dict[str, Any]]) -> list[dict[str, Any]]:
         faces = objects[entry["object"]]["face_index"]
         centroids = mesh.arrays["vertices"][mesh.arrays["faces"][faces]].mean(1)
         if entry.get("points") is not None:
-            unit = _package_to_unit(job, set_id, mesh, np.asarray(entry["points"], float).reshape(-1, 3))
             from scipy.spatial import cKDTree
 
-            chosen = np.unique(cKDTree(centroids).query(unit)[1])
-            centroids = centroids[chosen]
+            if set_id not in frames:
+                frames[set_id] = _unit_from_package(job, set_id, mesh)
+            frame = frames[set_id]
+            unit = np.asarray(entry["points"], float).reshape(-1, 3) @ frame[:3, :3].T + frame[:3, 3]
+            centroids = centroids[np.unique(cKDTree(centroids).query(unit)[1])]
         resolved.append({"set": set_id, "label": entry["label"], "object": entry["object"],
                          "request": entry.get("request", ""), "centroids": np.round(centroids, 6).tolist()})
     return resolved
 
 
-def _package_to_unit(job: "Job", set_id: str, mesh: Any, points: np.ndarray) -> np.ndarray:
-    """Points in the result package's frame (what Blender shows) back in the surface's own frame."""
+def _unit_from_package(job: "Job", set_id: str, mesh: Any) -> np.ndarray:
+    """The 4x4 taking the result package's frame (what Blender shows) back to the surface's own."""
     from .stages import outputs
 
     summary = next(s for s in outputs.sfm_sets(job) if s["id"] == set_id)
     _, scale = outputs.packaged_set(job, summary)
     _, export_from_unit = mesh.package_frame(job, job.config.export.upright, scale)
-    unit_from_export = np.linalg.inv(np.asarray(export_from_unit, float))
-    return points @ unit_from_export[:3, :3].T + unit_from_export[:3, 3]
+    return np.linalg.inv(np.asarray(export_from_unit, float))
 
 
 def load(job_root: Path) -> list[dict[str, Any]]:

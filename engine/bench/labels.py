@@ -53,33 +53,24 @@ class _Quiet:
 
 
 def probabilities(job: Any, photo_set: dict[str, Any]) -> dict[str, Any]:
-    """The mesh of one set and its faces' element and damage probabilities before any cue,
-    as the mesh stage makes them."""
-    import torch
-
-    from ..extract import labels as face_labels
+    """The mesh of one set, its faces' adjacency and their element and damage probabilities
+    before any cue, as the mesh stage makes them (``stages.mesh.face_probabilities``)."""
+    from ..extract.labels import face_adjacency
     from ..extract.surface import Surface
     from ..stages import outputs
-    from ..stages.mesh import photo_probabilities
+    from ..stages.mesh import face_probabilities
     from ..stages.per_set import SetRun
 
     mesh = outputs.MeshSet.load(job, photo_set["id"])
     field = outputs.FieldSet.load(job, photo_set["id"])
-    saved = field.field("cpu")
     sfm = outputs.SfmSet.load(job, photo_set["id"])
     data = sfm.photo_set(field.held_out)
     views = [data.views[i] for i in data.train_views]
     surface = Surface(mesh.arrays["vertices"], mesh.arrays["faces"])
-    cell = 2.0 / saved.field.spec.finest_resolution
-    with torch.inference_mode():
-        query = face_labels.query_faces(saved, surface.vertices, surface.faces, 0.5 * cell)
-    element, damage = query["element"], query["damage"]
-    cfg = job.config.mesh
-    if cfg.label_source != "field":
-        run = SetRun(job, photo_set, _Quiet(), Path(mesh.folder))
-        element, damage = photo_probabilities(run, sfm, views, surface, element, damage,
-                                              use_field=cfg.label_source == "both")
-    return {"surface": surface, "views": views, "data": data, "element": element, "damage": damage}
+    run = SetRun(job, photo_set, _Quiet(), Path(mesh.folder))
+    _, element, damage = face_probabilities(run, job.config.mesh, field.field("cpu"), sfm, views, surface)
+    return {"surface": surface, "views": views, "data": data, "element": element, "damage": damage,
+            "adjacency": face_adjacency(surface.faces)}
 
 
 def paving(vertices: np.ndarray, faces: np.ndarray, up: np.ndarray) -> np.ndarray:
@@ -96,25 +87,22 @@ def paving(vertices: np.ndarray, faces: np.ndarray, up: np.ndarray) -> np.ndarra
 
 
 def label_variant(variant: str, inputs: dict[str, Any], cues: Any, cfg: Any) -> tuple[Any, list, float]:
-    """(engine.extract.labels.FaceLabels, objects, seconds) of one variant on one set's mesh."""
-    from ..extract import labels as face_labels
-    from ..extract.cues import apply_cues
-    from ..extract.split import split_objects
+    """(engine.extract.labels.FaceLabels, objects, seconds) of one variant on one set's mesh,
+    by the mesh stage's own labelling (``stages.mesh.label_faces_and_split``)."""
+    from dataclasses import replace
 
-    surface = inputs["surface"]
+    from ..stages.mesh import label_faces_and_split
+
     started = time.monotonic()
     p = inputs["element"]
-    if variant == "geometry":
-        p = apply_cues(np.full_like(p, 1.0 / p.shape[1]), cues)
-    elif variant in ("both", "diffuse"):
-        p = apply_cues(p, cues, cfg.geometry_weight)
-    adjacency = face_labels.face_adjacency(surface.faces)
-    result = face_labels.label_faces(
-        p, inputs["damage"], surface.vertices, surface.faces, smoothing=cfg.smoothing,
-        min_island_share=cfg.min_island_share, damage_threshold=cfg.damage_threshold,
-        min_damage_share=cfg.min_damage_share, adjacency=adjacency,
-        method="diffuse" if variant == "diffuse" else "graphcut", smoothness=cfg.smoothness)
-    objects = split_objects(result.element, result.damage, adjacency, surface.areas, groups=cues.groups())
+    if variant == "photos":
+        cfg = replace(cfg, labelling="graphcut", geometry_weight=0.0)  # the cues still join pieces into objects
+    elif variant == "geometry":
+        p = np.full_like(p, 1.0 / p.shape[1])
+        cfg = replace(cfg, labelling="graphcut", geometry_weight=1.0)
+    else:
+        cfg = replace(cfg, labelling="diffuse" if variant == "diffuse" else "graphcut")
+    result, objects, _ = label_faces_and_split(cfg, inputs["surface"], p, inputs["damage"], cues, inputs["adjacency"])
     return result, objects, time.monotonic() - started
 
 
@@ -219,7 +207,7 @@ def measure_set(job: Any, photo_set: dict[str, Any], truth: Any, variants: list[
     up = up_direction([v.camera.R for v in views])
     started = time.monotonic()
     cues = surface_cues(surface.vertices, surface.faces, up, np.array([v.camera.center for v in views]),
-                        CueConfig(ground_band=cfg.ground_band))
+                        CueConfig(ground_band=cfg.ground_band), adjacency=inputs["adjacency"])
     cues_s = time.monotonic() - started
     areas = face_areas(surface.vertices, surface.faces)
     low = paving(surface.vertices, surface.faces, up)

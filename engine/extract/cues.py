@@ -122,8 +122,9 @@ class CueConfig:
 
 
 def surface_cues(vertices: np.ndarray, faces: np.ndarray, up: np.ndarray, camera_centres: np.ndarray,
-                 config: CueConfig = CueConfig(), seed: int = 0) -> Cues:
-    """Every cue of a mesh (unit box) whose cameras' centres are ``camera_centres`` [N, 3]."""
+                 config: CueConfig = CueConfig(), seed: int = 0, adjacency: np.ndarray | None = None) -> Cues:
+    """Every cue of a mesh (unit box) whose cameras' centres are ``camera_centres`` [N, 3];
+    ``adjacency``: the faces' ``labels.face_adjacency``, when the caller has it."""
     centroids = vertices[faces].mean(1)
     normals = face_normals(vertices, faces)
     areas = face_areas(vertices, faces)
@@ -145,11 +146,15 @@ def surface_cues(vertices: np.ndarray, faces: np.ndarray, up: np.ndarray, camera
                                     config.riser_radius * span)
         values["high"] = (~facing_up & (above > config.step_height * span)).astype(float)
     rng = np.random.default_rng(seed)
-    planes, on_plane = vertical_planes(centroids, normals, areas, up, vertical, config.plane_band * span, config, rng)
+    band = config.plane_band * span
+    planes, on_plane = vertical_planes(centroids, normals, areas, up, vertical, band, config, rng)
     values["wall"] = (on_plane >= 0).astype(float)
     if planes:
-        band = config.plane_band * span
-        values["recess"], values["proud"] = recess_cue(centroids, normals, areas, faces, planes[0], camera_centres,
+        if adjacency is None:
+            from .labels import face_adjacency
+
+            adjacency = face_adjacency(faces)
+        values["recess"], values["proud"] = recess_cue(centroids, normals, areas, adjacency, planes[0], camera_centres,
                                                        up, 3 * band, band, config.max_recess_share)
         values["wall"][(values["recess"] > 0) | (values["proud"] > 0)] = 0.0
     cylinders = vertical_cylinders(centroids, normals, areas, up, vertical, span, config)
@@ -262,7 +267,7 @@ def vertical_planes(centroids: np.ndarray, normals: np.ndarray, areas: np.ndarra
     return planes, on_plane
 
 
-def recess_cue(centroids: np.ndarray, normals: np.ndarray, areas: np.ndarray, faces: np.ndarray, plane: tuple,
+def recess_cue(centroids: np.ndarray, normals: np.ndarray, areas: np.ndarray, adjacency: np.ndarray, plane: tuple,
                camera_centres: np.ndarray, up: np.ndarray, min_depth: float, band: float, max_share: float,
                max_open_share: float = 0.6) -> tuple[np.ndarray, np.ndarray]:
     """(back, proud) [F] of the recesses behind ``plane`` (a door or window set into it).
@@ -275,9 +280,8 @@ def recess_cue(centroids: np.ndarray, normals: np.ndarray, areas: np.ndarray, fa
     80-90 %; a portal with holes in its dark door about 45 %). ``back``: its faces parallel
     to the plane (within 40 degrees) within six ``band`` of its deepest part (the area-weighted 20th
     percentile of their depth): the door or window itself. ``proud``: the rest of its
-    parallel faces, which stand in front of that back (a column in the portal)."""
-    from .labels import face_adjacency
-
+    parallel faces, which stand in front of that back (a column in the portal). ``adjacency``:
+    the faces' pairs that share an edge."""
     normal, offset, _ = plane
     if np.mean(camera_centres @ normal - offset) < 0:  # make the normal point to the cameras' side
         normal, offset = -normal, -offset
@@ -287,7 +291,6 @@ def recess_cue(centroids: np.ndarray, normals: np.ndarray, areas: np.ndarray, fa
     back, proud = np.zeros(len(areas)), np.zeros(len(areas))
     if not behind.any():
         return back, proud
-    adjacency = face_adjacency(faces)
     region = connected_labels(len(areas), adjacency[behind[adjacency[:, 0]] & behind[adjacency[:, 1]]])
     region_area = np.bincount(region, weights=areas * behind)
     degree = np.bincount(adjacency.ravel(), minlength=len(areas))

@@ -32,21 +32,22 @@ def merge_by_group(comp: np.ndarray, mask: np.ndarray, groups: np.ndarray | None
     primitive (``groups`` [F], -1: none; engine/extract/cues.Cues.groups)."""
     if groups is None:
         return comp
-    out = comp.copy()
-    ids = np.unique(comp[mask])
     on = mask & (groups >= 0)
     if not on.any():
-        return out
-    n_groups = int(groups.max()) + 1
-    mass = np.zeros((int(comp.max()) + 1, n_groups))
+        return comp
+    n_comp, n_groups = int(comp.max()) + 1, int(groups.max()) + 1
+    mass = np.zeros((n_comp, n_groups))
     np.add.at(mass, (comp[on], groups[on]), areas[on])
-    total = np.bincount(comp[mask], weights=areas[mask], minlength=len(mass))
-    first: dict[int, int] = {}
-    for c in ids:
-        g = int(mass[c].argmax())
-        if mass[c, g] >= 0.5 * total[c]:
-            out[comp == c] = first.setdefault(g, int(c))
-    return out
+    total = np.bincount(comp[mask], weights=areas[mask], minlength=n_comp)
+    best = mass.argmax(1)
+    joined = mass[np.arange(n_comp), best] >= 0.5 * np.maximum(total, 1e-300)
+    joined &= total > 0
+    # each joined component goes to the first (lowest id) joined component of its primitive
+    first = np.full(n_groups, n_comp)
+    np.minimum.at(first, best[joined], np.flatnonzero(joined))
+    target = np.arange(n_comp)
+    target[joined] = first[best[joined]]
+    return np.where(mask, target[comp], comp)
 
 
 def split_objects(element: np.ndarray, damage: np.ndarray, adjacency: np.ndarray, areas: np.ndarray, *,

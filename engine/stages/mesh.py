@@ -60,7 +60,6 @@ def run(job: "Job", cfg: MeshConfig, progress: StageProgress) -> dict[str, Any]:
 def mesh_set(run: SetRun, cfg: MeshConfig) -> dict[str, Any]:
     import torch
 
-    from ..extract import labels as face_labels
     from ..extract import surface as extraction
     from ..extract.build import build_surface
 
@@ -89,13 +88,7 @@ def mesh_set(run: SetRun, cfg: MeshConfig) -> dict[str, Any]:
         except ValueError as exc:
             raise EngineError("MESH_EMPTY", f"{name}: {exc}", empty_fix(run, cfg.method)) from None
         surface = built.surface
-        cell = 2.0 / saved.field.spec.finest_resolution
-        query = face_labels.query_faces(saved, surface.vertices, surface.faces, 0.5 * cell, progress=run.reporter(
-            f"{name}: the semantic field's labels of {{done}} of {{total}} faces"))
-    element_p, damage_p = query["element"], query["damage"]
-    if cfg.label_source != "field":
-        element_p, damage_p = photo_probabilities(run, sfm, views, surface, element_p, damage_p,
-                                                  use_field=cfg.label_source == "both")
+    query, element_p, damage_p = face_probabilities(run, cfg, saved, sfm, views, surface)
     face_measured, face_source = face_sources(surface, measured, field_only, built.region.spacing)
     run.progress.check()
     result, objects, cues, corrected = label_and_split(run, cfg, views, surface, element_p, damage_p,
@@ -111,29 +104,64 @@ def mesh_set(run: SetRun, cfg: MeshConfig) -> dict[str, Any]:
     return summary
 
 
+def face_probabilities(run: SetRun, cfg: MeshConfig, saved: Any, sfm: outputs.SfmSet, views: list,
+                       surface: Any) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
+    """(the semantic field's per-face query, element and damage probabilities from ``mesh.label-source``)."""
+    import torch
+
+    from ..extract.labels import query_faces
+
+    cell = 2.0 / saved.field.spec.finest_resolution
+    with torch.inference_mode():
+        query = query_faces(saved, surface.vertices, surface.faces, 0.5 * cell, progress=run.reporter(
+            f"{run.name}: the semantic field's labels of {{done}} of {{total}} faces"))
+    element_p, damage_p = query["element"], query["damage"]
+    if cfg.label_source != "field":
+        element_p, damage_p = photo_probabilities(run, sfm, views, surface, element_p, damage_p,
+                                                  use_field=cfg.label_source == "both")
+    return query, element_p, damage_p
+
+
 def label_and_split(run: SetRun, cfg: MeshConfig, views: list, surface: Any, element_p: np.ndarray,
                     damage_p: np.ndarray, spacing: float) -> tuple[Any, list, Any, int]:
     """The faces' labels (the photos' probabilities, the shape's cues, the graph cut, the
     modeler's corrections) and the objects: (labels, objects, cues or None, faces corrected)."""
+    from ..extract.labels import face_adjacency
+
+    adjacency = face_adjacency(surface.faces)
+    cues = geometry_cues(cfg, views, surface, adjacency)
+
+    def correct(labels: Any) -> int:
+        changed = follow_corrections(run, surface, labels, 1.5 * spacing)
+        run.progress.check()  # a cancellation point before the split
+        return changed
+
+    result, objects, corrected = label_faces_and_split(
+        cfg, surface, element_p, damage_p, cues, adjacency, correct=correct,
+        progress=run.reporter(f"{run.name}: labelling {len(surface.faces)} faces (graph cut move {{done}})"))
+    return result, objects, cues, corrected
+
+
+def label_faces_and_split(cfg: MeshConfig, surface: Any, element_p: np.ndarray, damage_p: np.ndarray, cues: Any,
+                          adjacency: np.ndarray, *, correct=None, progress=None) -> tuple[Any, list, int]:
+    """Labels and objects of a surface from its probabilities and cues (None: none):
+    (engine.extract.labels.FaceLabels, objects, faces ``correct(labels)`` changed in place)."""
     from ..extract import labels as face_labels
     from ..extract.split import split_objects
 
-    cues = geometry_cues(cfg, views, surface)
     if cues is not None:
         from ..extract.cues import apply_cues
 
         element_p = apply_cues(element_p, cues, cfg.geometry_weight)
-    adjacency = face_labels.face_adjacency(surface.faces)
     result = face_labels.label_faces(
         element_p, damage_p, surface.vertices, surface.faces, smoothing=cfg.smoothing,
         min_island_share=cfg.min_island_share, damage_threshold=cfg.damage_threshold,
         min_damage_share=cfg.min_damage_share, adjacency=adjacency, method=cfg.labelling, smoothness=cfg.smoothness,
-        progress=run.reporter(f"{run.name}: labelling {len(surface.faces)} faces (graph cut move {{done}})"))
-    corrected = follow_corrections(run, surface, result, 1.5 * spacing)
-    run.progress.check()
+        progress=progress)
+    corrected = correct(result) if correct is not None else 0
     objects = split_objects(result.element, result.damage, adjacency, surface.areas,
                             keep_background=cfg.keep_background, groups=cues.groups() if cues is not None else None)
-    return result, objects, cues, corrected
+    return result, objects, corrected
 
 
 def follow_corrections(run: SetRun, surface: Any, result: Any, radius: float) -> int:
@@ -148,9 +176,9 @@ def follow_corrections(run: SetRun, surface: Any, result: Any, radius: float) ->
     return changed
 
 
-def geometry_cues(cfg: MeshConfig, views: list, surface: Any) -> Any:
+def geometry_cues(cfg: MeshConfig, views: list, surface: Any, adjacency: np.ndarray | None = None) -> Any:
     """What the surface's shape says about its labels (engine/extract/cues.py), or None when
-    ``geometry_weight`` is 0 or the surface is empty."""
+    ``geometry_weight`` is 0 or the surface is empty; ``adjacency``: the faces', when known."""
     from ..extract.cues import CueConfig, surface_cues
     from ..extract.report import up_direction
 
@@ -158,7 +186,8 @@ def geometry_cues(cfg: MeshConfig, views: list, surface: Any) -> Any:
         return None
     up = up_direction([view.camera.R for view in views])
     centres = np.array([view.camera.center for view in views])
-    return surface_cues(surface.vertices, surface.faces, up, centres, CueConfig(ground_band=cfg.ground_band))
+    return surface_cues(surface.vertices, surface.faces, up, centres, CueConfig(ground_band=cfg.ground_band),
+                        adjacency=adjacency)
 
 
 def face_sources(surface: Any, measured: list, field_only: list, spacing: float) -> tuple[np.ndarray, np.ndarray]:
