@@ -43,7 +43,7 @@ def pending(state) -> list[dict]:
 def _package_name(obj) -> str:
     """The object's name in its package (``wall_03``), from its id (``<set>-wall_03``)."""
     ident, set_id = obj.get("yingzao_id", ""), obj.get("set", "")
-    return ident[len(set_id) + 1:] if ident.startswith(f"{set_id}-") else ident
+    return ident[len(set_id) + 1 :] if ident.startswith(f"{set_id}-") else ident
 
 
 def _blender_per_package(root, set_id: str) -> float:
@@ -61,8 +61,10 @@ def _targets(context) -> list:
         raise LabelError("Select imported objects (Object Mode) or their faces (Edit Mode) to set a label")
     foreign = [o.name for o in objects if o.get("kind") != "element" or "yingzao_id" not in o]
     if foreign:
-        raise LabelError(f"{foreign[0]} is not an element object of a Yingzao import (damage regions and drafts "
-                         "follow their elements)")
+        raise LabelError(
+            f"{foreign[0]} is not an element object of a Yingzao import (damage regions and drafts "
+            "follow their elements)"
+        )
     return objects
 
 
@@ -70,8 +72,9 @@ def _selected_face_points(obj, scale: float) -> list[list[float]]:
     """Centres of the selected faces of ``obj`` (in Edit Mode) in the package's frame."""
     mesh = bmesh.from_edit_mesh(obj.data)
     origin = Vector(obj.get("centroid", (0.0, 0.0, 0.0)))
-    return [[round(float(x) / scale, 6) for x in (face.calc_center_median() + origin)]
-            for face in mesh.faces if face.select]
+    return [
+        [round(float(x) / scale, 6) for x in (face.calc_center_median() + origin)] for face in mesh.faces if face.select
+    ]
 
 
 def set_label(context, label: str) -> tuple[int, int]:
@@ -118,8 +121,7 @@ def request_file(state, job_dir: Path) -> Path | None:
     if not state.label_corrections_request:
         state.label_corrections_request = uuid.uuid4().hex
     path = Path(tempfile.gettempdir()) / f"yingzao-corrections-{state.label_corrections_request}.json"
-    path.write_text(json.dumps({"request": state.label_corrections_request, "corrections": entries}),
-                    encoding="utf-8")
+    path.write_text(json.dumps({"request": state.label_corrections_request, "corrections": entries}), encoding="utf-8")
     return path
 
 

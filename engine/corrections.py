@@ -32,8 +32,10 @@ if TYPE_CHECKING:
     from .job import Job
 
 FILE = "corrections.json"
-FIX = ('give a JSON file {"corrections": [{"set": SET, "object": OBJECT, "label": LABEL, '
-       '"points": [[x, y, z], ...]}]} (no "points": the whole object)')
+FIX = (
+    'give a JSON file {"corrections": [{"set": SET, "object": OBJECT, "label": LABEL, '
+    '"points": [[x, y, z], ...]}]} (no "points": the whole object)'
+)
 
 
 def read_request(path: Path) -> list[dict[str, Any]]:
@@ -41,20 +43,24 @@ def read_request(path: Path) -> list[dict[str, Any]]:
     try:
         data = json.loads(Path(path).read_text(encoding="utf-8"))
     except OSError as exc:
-        raise EngineError("CORRECTIONS_INVALID", f"the corrections file {path} cannot be read ({exc.strerror})",
-                          FIX) from None
+        raise EngineError(
+            "CORRECTIONS_INVALID", f"the corrections file {path} cannot be read ({exc.strerror})", FIX
+        ) from None
     except ValueError as exc:
         raise EngineError("CORRECTIONS_INVALID", f"the corrections file {path} is not JSON ({exc})", FIX) from None
     entries = data.get("corrections") if isinstance(data, dict) else None
     if not isinstance(entries, list):
-        raise EngineError("CORRECTIONS_INVALID", f"{path} has no list \"corrections\"", FIX)
+        raise EngineError("CORRECTIONS_INVALID", f'{path} has no list "corrections"', FIX)
     for n, entry in enumerate(entries, 1):
         where = f"{path}, correction {n}"
         if not isinstance(entry, dict) or not all(isinstance(entry.get(k), str) for k in ("set", "object", "label")):
-            raise EngineError("CORRECTIONS_INVALID", f"{where} needs \"set\", \"object\" and \"label\" names", FIX)
+            raise EngineError("CORRECTIONS_INVALID", f'{where} needs "set", "object" and "label" names', FIX)
         if entry["label"] not in taxonomy.ELEMENT_BY_KEY:
-            raise EngineError("CORRECTIONS_INVALID", f"{where}: unknown element label {entry['label']!r}",
-                              f"use one of {', '.join(taxonomy.ELEMENT_BY_KEY)}")
+            raise EngineError(
+                "CORRECTIONS_INVALID",
+                f"{where}: unknown element label {entry['label']!r}",
+                f"use one of {', '.join(taxonomy.ELEMENT_BY_KEY)}",
+            )
         points = entry.get("points")
         if points is not None:
             try:
@@ -62,7 +68,7 @@ def read_request(path: Path) -> list[dict[str, Any]]:
             except (TypeError, ValueError):
                 array = None
             if array is None or not len(array) or not np.isfinite(array).all():
-                raise EngineError("CORRECTIONS_INVALID", f"{where}: \"points\" must be a list of [x, y, z]", FIX)
+                raise EngineError("CORRECTIONS_INVALID", f'{where}: "points" must be a list of [x, y, z]', FIX)
     request = str(data.get("request", ""))
     return [{**entry, "request": request} for entry in entries]
 
@@ -79,15 +85,20 @@ def resolve(job: "Job", entries: list[dict[str, Any]]) -> list[dict[str, Any]]:
         set_id = entry["set"]
         if set_id not in meshes:
             if not (job.stage_dir("mesh") / set_id / "mesh.npz").is_file():
-                raise EngineError("CORRECTIONS_INVALID", f"correction {n}: photo set {set_id!r} has no labelled "
-                                  "surface in this job yet", "run the job (Start) once before correcting labels")
+                raise EngineError(
+                    "CORRECTIONS_INVALID",
+                    f"correction {n}: photo set {set_id!r} has no labelled surface in this job yet",
+                    "run the job (Start) once before correcting labels",
+                )
             meshes[set_id] = outputs.MeshSet.load(job, set_id)
         mesh = meshes[set_id]
         objects = {o["name"]: o for o in mesh.objects if o["kind"] == "element"}
         if entry["object"] not in objects:
-            raise EngineError("CORRECTIONS_INVALID", f"correction {n}: set {set_id!r} has no element object "
-                              f"{entry['object']!r}", "correct an imported object of this job's latest results "
-                              "(import them again after a run)")
+            raise EngineError(
+                "CORRECTIONS_INVALID",
+                f"correction {n}: set {set_id!r} has no element object {entry['object']!r}",
+                "correct an imported object of this job's latest results (import them again after a run)",
+            )
         faces = objects[entry["object"]]["face_index"]
         centroids = mesh.arrays["vertices"][mesh.arrays["faces"][faces]].mean(1)
         if entry.get("points") is not None:
@@ -98,8 +109,15 @@ def resolve(job: "Job", entries: list[dict[str, Any]]) -> list[dict[str, Any]]:
             frame = frames[set_id]
             unit = np.asarray(entry["points"], float).reshape(-1, 3) @ frame[:3, :3].T + frame[:3, 3]
             centroids = centroids[np.unique(cKDTree(centroids).query(unit)[1])]
-        resolved.append({"set": set_id, "label": entry["label"], "object": entry["object"],
-                         "request": entry.get("request", ""), "centroids": np.round(centroids, 6).tolist()})
+        resolved.append(
+            {
+                "set": set_id,
+                "label": entry["label"],
+                "object": entry["object"],
+                "request": entry.get("request", ""),
+                "centroids": np.round(centroids, 6).tolist(),
+            }
+        )
     return resolved
 
 
@@ -132,8 +150,14 @@ def fingerprint(job_root: Path) -> str:
     return hashlib.sha256(json.dumps(load(job_root), sort_keys=True).encode()).hexdigest()[:16]
 
 
-def apply(entries: list[dict[str, Any]], set_id: str, vertices: np.ndarray, faces: np.ndarray,
-          element: np.ndarray, radius: float) -> tuple[np.ndarray, int]:
+def apply(
+    entries: list[dict[str, Any]],
+    set_id: str,
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    element: np.ndarray,
+    radius: float,
+) -> tuple[np.ndarray, int]:
     """``element`` [F] with the corrections of ``set_id`` laid over it (each centroid's label to
     the nearest face within ``radius``, later over earlier), and how many faces changed."""
     from scipy.spatial import cKDTree

@@ -84,8 +84,11 @@ def _outward(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     n = face_normals(vertices, faces)
     c = vertices[faces].mean(1)
     (cx, cy), _, _ = COLUMN
-    out = np.where((np.abs(n[:, 2]) > 0.5)[:, None], np.array([0, 0, 1.0])[None].repeat(len(n), 0),
-                   np.array([0, -1.0, 0])[None].repeat(len(n), 0))
+    out = np.where(
+        (np.abs(n[:, 2]) > 0.5)[:, None],
+        np.array([0, 0, 1.0])[None].repeat(len(n), 0),
+        np.array([0, -1.0, 0])[None].repeat(len(n), 0),
+    )
     on_column = np.hypot(c[:, 0] - cx, c[:, 1] - cy) < COLUMN[1] + 1e-3
     radial = np.stack([c[:, 0] - cx, c[:, 1] - cy, np.zeros(len(c))], 1)
     out[on_column] = radial[on_column]

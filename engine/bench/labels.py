@@ -69,8 +69,14 @@ def probabilities(job: Any, photo_set: dict[str, Any]) -> dict[str, Any]:
     surface = Surface(mesh.arrays["vertices"], mesh.arrays["faces"])
     run = SetRun(job, photo_set, _Quiet(), Path(mesh.folder))
     _, element, damage = face_probabilities(run, job.config.mesh, field.field("cpu"), sfm, views, surface)
-    return {"surface": surface, "views": views, "data": data, "element": element, "damage": damage,
-            "adjacency": face_adjacency(surface.faces)}
+    return {
+        "surface": surface,
+        "views": views,
+        "data": data,
+        "element": element,
+        "damage": damage,
+        "adjacency": face_adjacency(surface.faces),
+    }
 
 
 def paving(vertices: np.ndarray, faces: np.ndarray, up: np.ndarray) -> np.ndarray:
@@ -132,8 +138,14 @@ def true_elements(truth: Any) -> tuple[np.ndarray, np.ndarray]:
     return piece, labels
 
 
-def element_table(objects: list, nearest: np.ndarray, areas: np.ndarray, truth: Any,
-                  pieces: tuple[np.ndarray, np.ndarray], min_true_area: float) -> dict[str, Any]:
+def element_table(
+    objects: list,
+    nearest: np.ndarray,
+    areas: np.ndarray,
+    truth: Any,
+    pieces: tuple[np.ndarray, np.ndarray],
+    min_true_area: float,
+) -> dict[str, Any]:
     """True elements matched / split / merged / missed by the result's objects."""
     piece_of_face, piece_label = pieces
     true_piece = piece_of_face[nearest]  # the true piece under each result face
@@ -151,8 +163,11 @@ def element_table(objects: list, nearest: np.ndarray, areas: np.ndarray, truth: 
         best = max(share, key=share.get) if share else None
         label_share = sum(share.values())
         if best is not None and share[best] >= 0.5:
-            other = [q for q in range(n_pieces) if q != p and piece_area[q] >= min_true_area
-                     and held[best, q] >= 0.5 * piece_area[q]]
+            other = [
+                q
+                for q in range(n_pieces)
+                if q != p and piece_area[q] >= min_true_area and held[best, q] >= 0.5 * piece_area[q]
+            ]
             own = float(areas[elements[best].faces].sum())
             verdict = "merged" if other or held[best, p] < 0.5 * own else "matched"
         elif label_share >= 0.5:
@@ -160,8 +175,14 @@ def element_table(objects: list, nearest: np.ndarray, areas: np.ndarray, truth: 
         else:
             verdict = "missed"
         counts[verdict] += 1
-        rows.append({"label": _key(piece_label[p]), "area": round(float(piece_area[p]), 6), "verdict": verdict,
-                     "best_share": round(float(share[best]) if best is not None else 0.0, 3)})
+        rows.append(
+            {
+                "label": _key(piece_label[p]),
+                "area": round(float(piece_area[p]), 6),
+                "verdict": verdict,
+                "best_share": round(float(share[best]) if best is not None else 0.0, 3),
+            }
+        )
     return {"counts": dict(counts), "elements": rows}
 
 
@@ -171,8 +192,9 @@ def _key(label_id: int) -> str:
     return taxonomy.ELEMENTS[int(label_id)].key
 
 
-def picture(path: Path, view: Any, vertices: np.ndarray, faces: np.ndarray, element: np.ndarray,
-            width: int = 1400) -> None:
+def picture(
+    path: Path, view: Any, vertices: np.ndarray, faces: np.ndarray, element: np.ndarray, width: int = 1400
+) -> None:
     """The photo | the same photo with the faces' element colours laid over it (60 %)."""
     import cv2
 
@@ -192,8 +214,9 @@ def picture(path: Path, view: Any, vertices: np.ndarray, faces: np.ndarray, elem
     files.write_image(path, cv2.cvtColor(both, cv2.COLOR_RGB2BGR))
 
 
-def measure_set(job: Any, photo_set: dict[str, Any], truth: Any, variants: list[str],
-                pictures: Path | None = None) -> dict[str, Any]:
+def measure_set(
+    job: Any, photo_set: dict[str, Any], truth: Any, variants: list[str], pictures: Path | None = None
+) -> dict[str, Any]:
     from .. import taxonomy
     from ..extract.cues import CueConfig, surface_cues
     from ..extract.report import up_direction
@@ -206,8 +229,14 @@ def measure_set(job: Any, photo_set: dict[str, Any], truth: Any, variants: list[
     surface, views, cfg = inputs["surface"], inputs["views"], job.config.mesh
     up = up_direction([v.camera.R for v in views])
     started = time.monotonic()
-    cues = surface_cues(surface.vertices, surface.faces, up, np.array([v.camera.center for v in views]),
-                        CueConfig(ground_band=cfg.ground_band), adjacency=inputs["adjacency"])
+    cues = surface_cues(
+        surface.vertices,
+        surface.faces,
+        up,
+        np.array([v.camera.center for v in views]),
+        CueConfig(ground_band=cfg.ground_band),
+        adjacency=inputs["adjacency"],
+    )
     cues_s = time.monotonic() - started
     areas = face_areas(surface.vertices, surface.faces)
     low = paving(surface.vertices, surface.faces, up)
@@ -216,15 +245,22 @@ def measure_set(job: Any, photo_set: dict[str, Any], truth: Any, variants: list[
         from .surface_metrics import MeshDistance
 
         names = [v.name for v in inputs["data"].views if v.name in truth.cameras]
-        sim = align_similarity(np.array([v.camera.center for v in inputs["data"].views if v.name in truth.cameras]),
-                               np.array([truth.cameras[n].center for n in names]))
+        sim = align_similarity(
+            np.array([v.camera.center for v in inputs["data"].views if v.name in truth.cameras]),
+            np.array([truth.cameras[n].center for n in names]),
+        )
         _, nearest = MeshDistance(truth.vertices, truth.faces)(sim.apply(surface.vertices[surface.faces].mean(1)))
         scale = sim.scale
         pieces = true_elements(truth)
     # the drafts stage's tolerance for an unscaled set: a share of the bounding box's diagonal
     tolerance = job.config.drafts.tolerance_unscaled * float(np.linalg.norm(np.ptp(surface.vertices, axis=0)))
-    out = {"id": photo_set["id"], "faces": int(len(surface.faces)), "cues": cues.summary(areas),
-           "seconds": {"inputs": round(inputs_s, 2), "cues": round(cues_s, 2)}, "variants": {}}
+    out = {
+        "id": photo_set["id"],
+        "faces": int(len(surface.faces)),
+        "cues": cues.summary(areas),
+        "seconds": {"inputs": round(inputs_s, 2), "cues": round(cues_s, 2)},
+        "variants": {},
+    }
     for variant in variants:
         result, objects, seconds = label_variant(variant, inputs, cues, cfg)
         element = result.element
@@ -232,22 +268,34 @@ def measure_set(job: Any, photo_set: dict[str, Any], truth: Any, variants: list[
             picture(pictures / f"{photo_set['id']}-{variant}.png", views[0], surface.vertices, surface.faces, element)
         big = [o for o in objects if o.kind == "element" and o.area >= MIN_OBJECT_SHARE * areas.sum()]
         columns, fitted = column_drafts(big, surface, tolerance)
-        row = {"seconds": round(seconds, 2),
-               "area_share": {taxonomy.ELEMENTS[k].key: round(float(areas[element == k].sum() / areas.sum()), 4)
-                              for k in np.unique(element)},
-               "objects": dict(Counter(o.label for o in big)), "columns_with_cylinder": fitted,
-               "damage_share": round(float(areas[result.damage != 0].sum() / areas.sum()), 4),
-               "damage_objects": dict(Counter(o.label for o in objects if o.kind == "damage")),
-               "paving_ground": round(float(areas[low & (element == 1)].sum() / max(areas[low].sum(), 1e-12)), 4)
-               if low.any() else None}
+        row = {
+            "seconds": round(seconds, 2),
+            "area_share": {
+                taxonomy.ELEMENTS[k].key: round(float(areas[element == k].sum() / areas.sum()), 4)
+                for k in np.unique(element)
+            },
+            "objects": dict(Counter(o.label for o in big)),
+            "columns_with_cylinder": fitted,
+            "damage_share": round(float(areas[result.damage != 0].sum() / areas.sum()), 4),
+            "damage_objects": dict(Counter(o.label for o in objects if o.kind == "damage")),
+            "paving_ground": round(float(areas[low & (element == 1)].sum() / max(areas[low].sum(), 1e-12)), 4)
+            if low.any()
+            else None,
+        }
         if truth is not None:
-            row.update(_truth_scores(element, objects, nearest, areas * scale ** 2, truth, pieces))
+            row.update(_truth_scores(element, objects, nearest, areas * scale**2, truth, pieces))
         out["variants"][variant] = row
     return out
 
 
-def _truth_scores(element: np.ndarray, objects: list, nearest: np.ndarray, areas: np.ndarray, truth: Any,
-                  pieces: tuple[np.ndarray, np.ndarray]) -> dict[str, Any]:
+def _truth_scores(
+    element: np.ndarray,
+    objects: list,
+    nearest: np.ndarray,
+    areas: np.ndarray,
+    truth: Any,
+    pieces: tuple[np.ndarray, np.ndarray],
+) -> dict[str, Any]:
     from .. import taxonomy
 
     n = len(taxonomy.ELEMENTS)
@@ -255,19 +303,25 @@ def _truth_scores(element: np.ndarray, objects: list, nearest: np.ndarray, areas
     np.add.at(confusion, (truth.element[nearest], element), areas)
     present = confusion.sum(1) > 0
     iou = np.diag(confusion) / np.maximum(confusion.sum(0) + confusion.sum(1) - np.diag(confusion), 1e-12)
-    return {"accuracy": round(float(np.trace(confusion) / confusion.sum()), 4),
-            "miou": round(float(iou[present].mean()), 4),
-            "iou": {taxonomy.ELEMENTS[i].key: round(float(iou[i]), 3) for i in np.flatnonzero(present)},
-            "true_elements": element_table(objects, nearest, areas, truth, pieces, 0.002 * areas.sum())}
+    return {
+        "accuracy": round(float(np.trace(confusion) / confusion.sum()), 4),
+        "miou": round(float(iou[present].mean()), 4),
+        "iou": {taxonomy.ELEMENTS[i].key: round(float(iou[i]), 3) for i in np.flatnonzero(present)},
+        "true_elements": element_table(objects, nearest, areas, truth, pieces, 0.002 * areas.sum()),
+    }
 
 
 def print_set(name: str, result: dict[str, Any]) -> None:
     cues = result["cues"]
-    print(f"\n{name} / {result['id']}: {result['faces']} faces; cues {result['seconds']['cues']} s: ground plane "
-          f"{'yes' if cues['ground_plane'] else 'no'}, {cues['vertical_planes']} wall planes, "
-          f"{cues['cylinders']} cylinders; cue area shares {cues['area_share']}")
-    print(f"{'variant':<9} {'acc %':>6} {'mIoU %':>6} {'paving':>7} {'cols':>4} {'cyl':>3} "
-          f"{'true m/s/g/x':>12} {'damage':>6}  {'s':>5}  objects")
+    print(
+        f"\n{name} / {result['id']}: {result['faces']} faces; cues {result['seconds']['cues']} s: ground plane "
+        f"{'yes' if cues['ground_plane'] else 'no'}, {cues['vertical_planes']} wall planes, "
+        f"{cues['cylinders']} cylinders; cue area shares {cues['area_share']}"
+    )
+    print(
+        f"{'variant':<9} {'acc %':>6} {'mIoU %':>6} {'paving':>7} {'cols':>4} {'cyl':>3} "
+        f"{'true m/s/g/x':>12} {'damage':>6}  {'s':>5}  objects"
+    )
     for variant, row in result["variants"].items():
         acc = f"{100 * row['accuracy']:6.1f}" if "accuracy" in row else f"{'-':>6}"
         miou = f"{100 * row['miou']:6.1f}" if "miou" in row else f"{'-':>6}"
@@ -275,9 +329,11 @@ def print_set(name: str, result: dict[str, Any]) -> None:
         table = row.get("true_elements", {}).get("counts", {})
         msgx = "/".join(str(table.get(k, 0)) for k in ("matched", "split", "merged", "missed")) if table else "-"
         objects = ", ".join(f"{k} {v}" for k, v in sorted(row["objects"].items()))
-        print(f"{variant:<9} {acc} {miou} {pave} {row['objects'].get('column', 0):>4} "
-              f"{row['columns_with_cylinder']:>3} {msgx:>12} {100 * row['damage_share']:5.2f}%  {row['seconds']:5.1f}  "
-              f"{objects}")
+        print(
+            f"{variant:<9} {acc} {miou} {pave} {row['objects'].get('column', 0):>4} "
+            f"{row['columns_with_cylinder']:>3} {msgx:>12} {100 * row['damage_share']:5.2f}%  {row['seconds']:5.1f}  "
+            f"{objects}"
+        )
 
 
 def main(args: Any) -> int:

@@ -98,11 +98,14 @@ class Cues:
 
     def summary(self, areas: np.ndarray) -> dict:
         total = max(float(areas.sum()), 1e-12)
-        return {"up": [round(float(x), 5) for x in self.up],
-                "ground_plane": self.ground_plane is not None,
-                "vertical_planes": len(self.planes), "cylinders": len(self.cylinders),
-                "cylinder_radii_of_span": [round(c.radius / self.span, 4) for c in self.cylinders],
-                "area_share": {k: round(float((areas * (v > 0.5)).sum() / total), 4) for k, v in self.values.items()}}
+        return {
+            "up": [round(float(x), 5) for x in self.up],
+            "ground_plane": self.ground_plane is not None,
+            "vertical_planes": len(self.planes),
+            "cylinders": len(self.cylinders),
+            "cylinder_radii_of_span": [round(c.radius / self.span, 4) for c in self.cylinders],
+            "area_share": {k: round(float((areas * (v > 0.5)).sum() / total), 4) for k, v in self.values.items()},
+        }
 
 
 @dataclass(frozen=True)
@@ -121,8 +124,15 @@ class CueConfig:
     vertical_cos: float = 0.35  # |n . up| below this: a vertical face
 
 
-def surface_cues(vertices: np.ndarray, faces: np.ndarray, up: np.ndarray, camera_centres: np.ndarray,
-                 config: CueConfig = CueConfig(), seed: int = 0, adjacency: np.ndarray | None = None) -> Cues:
+def surface_cues(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    up: np.ndarray,
+    camera_centres: np.ndarray,
+    config: CueConfig = CueConfig(),
+    seed: int = 0,
+    adjacency: np.ndarray | None = None,
+) -> Cues:
     """Every cue of a mesh (unit box) whose cameras' centres are ``camera_centres`` [N, 3];
     ``adjacency``: the faces' ``labels.face_adjacency``, when the caller has it."""
     centroids = vertices[faces].mean(1)
@@ -142,8 +152,9 @@ def surface_cues(vertices: np.ndarray, faces: np.ndarray, up: np.ndarray, camera
         above = centroids @ plane.normal - plane.offset
         width = config.ground_band * span
         values["ground"] = np.where(facing_up, np.clip(1.5 - 0.5 * np.abs(above) / width, 0, 1), 0.0)
-        values["steps"] = steps_cue(centroids, areas, facing_up, above, width, config.step_height * span,
-                                    config.riser_radius * span)
+        values["steps"] = steps_cue(
+            centroids, areas, facing_up, above, width, config.step_height * span, config.riser_radius * span
+        )
         values["high"] = (~facing_up & (above > config.step_height * span)).astype(float)
     rng = np.random.default_rng(seed)
     band = config.plane_band * span
@@ -154,8 +165,9 @@ def surface_cues(vertices: np.ndarray, faces: np.ndarray, up: np.ndarray, camera
             from .labels import face_adjacency
 
             adjacency = face_adjacency(faces)
-        values["recess"], values["proud"] = recess_cue(centroids, normals, areas, adjacency, planes[0], camera_centres,
-                                                       up, 3 * band, band, config.max_recess_share)
+        values["recess"], values["proud"] = recess_cue(
+            centroids, normals, areas, adjacency, planes[0], camera_centres, up, 3 * band, band, config.max_recess_share
+        )
         values["wall"][(values["recess"] > 0) | (values["proud"] > 0)] = 0.0
     cylinders = vertical_cylinders(centroids, normals, areas, up, vertical, span, config)
     for cylinder in cylinders:
@@ -191,8 +203,16 @@ def apply_cues(probabilities: np.ndarray, cues: Cues, weight: float = 1.0) -> np
     return p
 
 
-def steps_cue(centroids: np.ndarray, areas: np.ndarray, facing_up: np.ndarray, above: np.ndarray, band: float,
-              step_height: float, radius: float, min_tread_share: float = 0.35) -> np.ndarray:
+def steps_cue(
+    centroids: np.ndarray,
+    areas: np.ndarray,
+    facing_up: np.ndarray,
+    above: np.ndarray,
+    band: float,
+    step_height: float,
+    radius: float,
+    min_tread_share: float = 0.35,
+) -> np.ndarray:
     """1 on the treads and risers of steps between the ground plane's band and ``step_height`` above it."""
     from scipy.spatial import cKDTree
 
@@ -228,9 +248,18 @@ def _horizontal_plane_fit(points: np.ndarray, weights: np.ndarray, up: np.ndarra
     return normal, float(normal @ centre)
 
 
-def vertical_planes(centroids: np.ndarray, normals: np.ndarray, areas: np.ndarray, up: np.ndarray,
-                    vertical: np.ndarray, band: float, config: CueConfig, rng: np.random.Generator,
-                    hypotheses: int = 200, score_faces: int = 20000) -> tuple[list, np.ndarray]:
+def vertical_planes(
+    centroids: np.ndarray,
+    normals: np.ndarray,
+    areas: np.ndarray,
+    up: np.ndarray,
+    vertical: np.ndarray,
+    band: float,
+    config: CueConfig,
+    rng: np.random.Generator,
+    hypotheses: int = 200,
+    score_faces: int = 20000,
+) -> tuple[list, np.ndarray]:
     """Dominant vertical planes, largest first, by sequential RANSAC over the vertical faces:
     (normal, offset, share of the vertical area) each, and the plane each face lies on (-1: none)."""
     free = vertical.copy()
@@ -267,9 +296,19 @@ def vertical_planes(centroids: np.ndarray, normals: np.ndarray, areas: np.ndarra
     return planes, on_plane
 
 
-def recess_cue(centroids: np.ndarray, normals: np.ndarray, areas: np.ndarray, adjacency: np.ndarray, plane: tuple,
-               camera_centres: np.ndarray, up: np.ndarray, min_depth: float, band: float, max_share: float,
-               max_open_share: float = 0.6) -> tuple[np.ndarray, np.ndarray]:
+def recess_cue(
+    centroids: np.ndarray,
+    normals: np.ndarray,
+    areas: np.ndarray,
+    adjacency: np.ndarray,
+    plane: tuple,
+    camera_centres: np.ndarray,
+    up: np.ndarray,
+    min_depth: float,
+    band: float,
+    max_share: float,
+    max_open_share: float = 0.6,
+) -> tuple[np.ndarray, np.ndarray]:
     """(back, proud) [F] of the recesses behind ``plane`` (a door or window set into it).
 
     A recess is a connected region of faces that lie more than ``min_depth`` behind the
@@ -316,7 +355,7 @@ def recess_cue(centroids: np.ndarray, normals: np.ndarray, areas: np.ndarray, ad
 def _kasa(points: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, float]:
     """Least-squares circle through 2D ``points`` (Kasa's algebraic fit), weighted."""
     a = np.column_stack([2 * points, np.ones(len(points))])
-    b = (points ** 2).sum(1)
+    b = (points**2).sum(1)
     s = np.sqrt(weights)
     x = np.linalg.lstsq(a * s[:, None], b * s, rcond=None)[0]
     centre = x[:2]
@@ -326,8 +365,7 @@ def _kasa(points: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, float]:
 def _longest_arc(angles_deg: np.ndarray, weights: np.ndarray, bin_deg: float = 15.0) -> float:
     """Degrees of the longest run of arc bins holding at least a quarter of the fullest bin's weight."""
     bins = int(round(360 / bin_deg))
-    mass = np.bincount((np.floor((angles_deg % 360.0) / bin_deg).astype(int)) % bins, weights=weights,
-                       minlength=bins)
+    mass = np.bincount((np.floor((angles_deg % 360.0) / bin_deg).astype(int)) % bins, weights=weights, minlength=bins)
     occupied = mass > 0.25 * mass.max()
     if occupied.all():
         return 360.0
@@ -338,9 +376,18 @@ def _longest_arc(angles_deg: np.ndarray, weights: np.ndarray, bin_deg: float = 1
     return float(min(best, bins) * bin_deg)
 
 
-def vertical_cylinders(centroids: np.ndarray, normals: np.ndarray, areas: np.ndarray, up: np.ndarray,
-                       vertical: np.ndarray, span: float, config: CueConfig, radii_count: int = 12,
-                       peaks_per_radius: int = 30, max_cylinders: int = 24) -> list[Cylinder]:
+def vertical_cylinders(
+    centroids: np.ndarray,
+    normals: np.ndarray,
+    areas: np.ndarray,
+    up: np.ndarray,
+    vertical: np.ndarray,
+    span: float,
+    config: CueConfig,
+    radii_count: int = 12,
+    peaks_per_radius: int = 30,
+    max_cylinders: int = 24,
+) -> list[Cylinder]:
     """Vertical cylinders (columns) the vertical faces lie on, largest support first."""
     e1 = np.cross(up, [1.0, 0.0, 0.0] if abs(up[0]) < 0.9 else [0.0, 1.0, 0.0])
     e1 /= np.linalg.norm(e1)
@@ -373,8 +420,11 @@ def vertical_cylinders(centroids: np.ndarray, normals: np.ndarray, areas: np.nda
             offset = p2[near] - centre
             distance = np.linalg.norm(offset, axis=1)
             radial = offset / np.maximum(distance[:, None], 1e-12)
-            support = near[~taken[near] & (np.abs(distance - r) < 0.25 * r)
-                           & ((radial * n2[near]).sum(1) > np.cos(np.radians(30.0)))]
+            support = near[
+                ~taken[near]
+                & (np.abs(distance - r) < 0.25 * r)
+                & ((radial * n2[near]).sum(1) > np.cos(np.radians(30.0)))
+            ]
             if len(support) < 20:
                 break
             centre, r = _kasa(p2[support], areas[support])

@@ -64,8 +64,16 @@ def _linear(take: np.ndarray, keep: np.ndarray, node: np.ndarray, coefficient: n
     np.add.at(keep, node, np.maximum(-coefficient, 0.0))
 
 
-def alpha_expansion(unary: np.ndarray, pairs: np.ndarray, weights: np.ndarray, *, labels: np.ndarray | None = None,
-                    candidates: np.ndarray | None = None, max_cycles: int = 5, progress=None) -> np.ndarray:
+def alpha_expansion(
+    unary: np.ndarray,
+    pairs: np.ndarray,
+    weights: np.ndarray,
+    *,
+    labels: np.ndarray | None = None,
+    candidates: np.ndarray | None = None,
+    max_cycles: int = 5,
+    progress=None,
+) -> np.ndarray:
     """A low-energy labelling [F] (int64) of costs ``unary`` [F, L]: cycles of expansion moves
     over ``candidates`` (default: every label that is some face's cheapest or second
     cheapest) until a cycle lowers the energy by less than 1e-6 of it, or ``max_cycles``.

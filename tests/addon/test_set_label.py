@@ -17,8 +17,7 @@ import packages  # noqa: E402
 
 @pytest.fixture
 def imported(addon, tmp_path):
-    manifest = packages.write_package(tmp_path / "job" / "export", elements=3, damage_every=1, cameras=0,
-                                      drafts=True)
+    manifest = packages.write_package(tmp_path / "job" / "export", elements=3, damage_every=1, cameras=0, drafts=True)
     scene = bpy.context.scene
     scene.yingzao.label_corrections, scene.yingzao.label_corrections_job = "[]", ""
     addon.importer.start(scene, tmp_path / "job")
@@ -85,8 +84,11 @@ def test_set_label_refuses_what_it_cannot_use(addon, imported):
     wall = _element(root, "wall")
     _only(wall)
     draft.select_set(True)
-    with pytest.raises(RuntimeError, match=rf"{draft.name} is not an element object of a Yingzao import "
-                                           r"\(damage regions and drafts follow their elements\)"):
+    with pytest.raises(
+        RuntimeError,
+        match=rf"{draft.name} is not an element object of a Yingzao import "
+        r"\(damage regions and drafts follow their elements\)",
+    ):
         bpy.ops.yingzao.set_label(label="column")
     mesh = edit_mode(wall)
     for face in mesh.faces:
@@ -106,8 +108,23 @@ def test_start_hands_the_pending_corrections_over_and_a_recorded_request_clears_
     request = json.loads(open(command[command.index("--corrections") + 1], encoding="utf-8").read())
     assert request["request"] == state.label_corrections_request and len(request["corrections"]) == 1
     # the engine recorded it (its corrections.json carries the request id): nothing is pending any more
-    (job / "corrections.json").write_text(json.dumps({"schema": 1, "corrections": [
-        {"set": "set", "label": "column", "object": "beam_01", "request": request["request"], "centroids": []}]}))
+    (job / "corrections.json").write_text(
+        json.dumps(
+            {
+                "schema": 1,
+                "corrections": [
+                    {
+                        "set": "set",
+                        "label": "column",
+                        "object": "beam_01",
+                        "request": request["request"],
+                        "centroids": [],
+                    }
+                ],
+            }
+        )
+    )
     assert addon.labels.settle(state, job)
     assert addon.labels.pending(state) == [] and "--corrections" not in addon.engine_client.build_command(
-        REPO / "python", job, state)
+        REPO / "python", job, state
+    )

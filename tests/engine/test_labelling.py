@@ -33,8 +33,16 @@ def scene():
 
 
 def _label(p, vertices, faces):
-    return label_faces(p, np.tile(NO_DAMAGE, (len(faces), 1)), vertices, faces, smoothing=4, min_island_share=0.0005,
-                       damage_threshold=0.5, min_damage_share=0.0002)
+    return label_faces(
+        p,
+        np.tile(NO_DAMAGE, (len(faces), 1)),
+        vertices,
+        faces,
+        smoothing=4,
+        min_island_share=0.0005,
+        damage_threshold=0.5,
+        min_damage_share=0.0002,
+    )
 
 
 def _share(areas, mask, of):
@@ -122,8 +130,9 @@ def test_every_element_is_one_object_of_its_label(scene):
     labels = _label(apply_cues(np.full((len(faces), 12), 1 / 12), cues), vertices, faces)
     objects = split_objects(labels.element, labels.damage, face_adjacency(faces), areas, groups=cues.groups())
     mesh_truth = SimpleNamespace(element=truth, faces=faces)
-    table = element_table(objects, np.arange(len(faces)), areas, mesh_truth, true_elements(mesh_truth),
-                          0.002 * areas.sum())
+    table = element_table(
+        objects, np.arange(len(faces)), areas, mesh_truth, true_elements(mesh_truth), 0.002 * areas.sum()
+    )
     # paving and steps, the door's sill, the wall, the door, the column
     assert table["counts"] == {"matched": 5}, table["elements"]
     big = sorted(o.label for o in objects if o.area > 0.002 * areas.sum())
@@ -134,8 +143,11 @@ def test_pieces_of_paving_on_one_plane_are_one_object_and_doors_stay_apart():
     element = np.array([1, 1, 7, 7])  # two paving pieces, two doors, none adjacent
     groups = {"ground": np.array([0, 0, -1, -1]), "wall": np.array([-1, -1, 0, 0]), "column": np.full(4, -1)}
     objects = split_objects(element, np.zeros(4, np.uint8), np.zeros((0, 2), np.int64), np.ones(4), groups=groups)
-    assert [(o.name, list(o.faces)) for o in objects] == [("ground_01", [0, 1]), ("opening_01", [2]),
-                                                          ("opening_02", [3])]
+    assert [(o.name, list(o.faces)) for o in objects] == [
+        ("ground_01", [0, 1]),
+        ("opening_01", [2]),
+        ("opening_02", [3]),
+    ]
     alone = split_objects(element, np.zeros(4, np.uint8), np.zeros((0, 2), np.int64), np.ones(4))
     assert [o.name for o in alone] == ["ground_01", "ground_02", "opening_01", "opening_02"]
 
@@ -152,24 +164,31 @@ def test_a_correction_relabels_the_faces_it_was_made_on_and_the_later_one_wins(s
     vertices, faces, truth, _, _ = scene
     column = np.flatnonzero(truth == ID["column"])
     centroids = vertices[faces[column]].mean(1)
-    entries = [{"set": "s", "label": "stele", "centroids": centroids.tolist()},
-               {"set": "s", "label": "ornament", "centroids": centroids[:10].tolist()},
-               {"set": "other", "label": "roof", "centroids": centroids.tolist()},
-               {"set": "s", "label": "roof", "centroids": [[50.0, 50.0, 50.0]]}]  # nowhere near a face
+    entries = [
+        {"set": "s", "label": "stele", "centroids": centroids.tolist()},
+        {"set": "s", "label": "ornament", "centroids": centroids[:10].tolist()},
+        {"set": "other", "label": "roof", "centroids": centroids.tolist()},
+        {"set": "s", "label": "roof", "centroids": [[50.0, 50.0, 50.0]]},
+    ]  # nowhere near a face
     element, changed = corrections.apply(entries, "s", vertices, faces, truth.copy(), radius=0.05)
     assert changed == len(column)
     assert (element[column[:10]] == ID["ornament"]).all() and (element[column[10:]] == ID["stele"]).all()
     assert (element[truth != ID["column"]] == truth[truth != ID["column"]]).all()
 
 
-@pytest.mark.parametrize("text, message", [
-    ("{not json", "is not JSON"),
-    ('{"corrections": {}}', 'has no list "corrections"'),
-    ('{"corrections": [{"set": "s", "object": "wall_01"}]}', 'needs "set", "object" and "label" names'),
-    ('{"corrections": [{"set": "s", "object": "wall_01", "label": "pagoda"}]}', "unknown element label 'pagoda'"),
-    ('{"corrections": [{"set": "s", "object": "wall_01", "label": "wall", "points": [[1, 2]]}]}',
-     'must be a list of \\[x, y, z\\]'),
-])
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ("{not json", "is not JSON"),
+        ('{"corrections": {}}', 'has no list "corrections"'),
+        ('{"corrections": [{"set": "s", "object": "wall_01"}]}', 'needs "set", "object" and "label" names'),
+        ('{"corrections": [{"set": "s", "object": "wall_01", "label": "pagoda"}]}', "unknown element label 'pagoda'"),
+        (
+            '{"corrections": [{"set": "s", "object": "wall_01", "label": "wall", "points": [[1, 2]]}]}',
+            "must be a list of \\[x, y, z\\]",
+        ),
+    ],
+)
 def test_a_bad_corrections_file_is_refused_naming_it(tmp_path, text, message):
     path = tmp_path / "fix.json"
     path.write_text(text, encoding="utf-8")
@@ -184,8 +203,10 @@ def test_corrections_before_any_surface_are_refused_by_the_cli_and_nothing_is_re
     job = tmp_path / "job"
     assert run_engine("run", "--job", str(job), "--photos", f"site={photos}", *INGEST[1:]).returncode == 0
     request = tmp_path / "fix.json"
-    request.write_text(json.dumps({"request": "r1", "corrections": [
-        {"set": "site", "object": "wall_01", "label": "column"}]}), encoding="utf-8")
+    request.write_text(
+        json.dumps({"request": "r1", "corrections": [{"set": "site", "object": "wall_01", "label": "column"}]}),
+        encoding="utf-8",
+    )
     run = run_engine("run", "--job", str(job), "--corrections", str(request), "--until", "ingest")
     assert run.returncode == protocol.EXIT_FAILED and run.error.code == "CORRECTIONS_INVALID"
     assert run.error.message == "correction 1: photo set 'site' has no labelled surface in this job yet"
