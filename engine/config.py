@@ -306,11 +306,21 @@ class MeshConfig:
                              "-log probability (higher: fewer, larger elements)", lo=0, hi=100)
     smoothing: int = _opt(4, "diffuse: rounds of label smoothing over neighbouring faces (damage: half as many)",
                           lo=0, hi=100)
+    teach_steps: int = _opt(60, "the mesh's labels, drawn into the training photos, fine-tune a copy of the IPSA "
+                            "network for this many steps (its decoder; lr, batch, crop and seed: ipsa.adapt-*), "
+                            "which then labels the photos again (0: never)", lo=0, hi=1000000)
+    teach_min_confidence: float = _opt(0.6, "teach: faces whose label has less probability than this teach "
+                                       "nothing (the modeler's corrections always do)", lo=0, hi=1)
     min_island_share: float = _opt(
         0.0005, "element label islands below this share of the mesh's area join their neighbour", lo=0, hi=1)
     damage_threshold: float = _opt(0.5, "a face is damaged when the smoothed probability of any damage reaches this",
                                    lo=0, hi=1)
     min_damage_share: float = _opt(0.0002, "damage regions below this share of the mesh's area are dropped", lo=0, hi=1)
+    damage_checks: bool = _opt(True, "a damage region stays only where the surface supports it (engine/extract/"
+                               "damage.py): its colour differs from its surroundings', a crack is a line, and on "
+                               "carving or relief the photos are sure")
+    damage_min_contrast: float = _opt(6.0, "damage_checks: the Delta E (CIE76) between a damage region's mean "
+                                      "colour and its surroundings' it needs", lo=0, hi=100)
     keep_background: bool = _opt(False, "keep faces labelled background (surroundings) as objects of their own")
 
 

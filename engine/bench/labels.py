@@ -9,6 +9,9 @@ times the semantic field), then labelled again on the same mesh by each variant:
     geometry    the cues alone (uniform probabilities), graph cut
     both        the shipped default: photos and cues, graph cut
     diffuse     photos and cues, the releases' diffusion instead of the graph cut
+    unchecked   both, the damage regions not checked against the surface (mesh.damage-checks false)
+    taught      both, then the network taught by both's labels labels the photos again and
+                the faces are labelled again (mesh.teach-steps; the variant's seconds include it)
 
 Measured per variant: each label's share of the area; the objects per label (pieces of
 at least 0.2 % of the area, joined on their primitive as the mesh stage joins them); the
@@ -35,7 +38,7 @@ import numpy as np
 
 from .field import REPO
 
-VARIANTS = ("photos", "geometry", "both", "diffuse")
+VARIANTS = ("photos", "geometry", "both", "diffuse", "taught", "unchecked")
 MIN_OBJECT_SHARE = 0.002
 
 
@@ -68,8 +71,10 @@ def probabilities(job: Any, photo_set: dict[str, Any]) -> dict[str, Any]:
     views = [data.views[i] for i in data.train_views]
     surface = Surface(mesh.arrays["vertices"], mesh.arrays["faces"])
     run = SetRun(job, photo_set, _Quiet(), Path(mesh.folder))
-    _, element, damage = face_probabilities(run, job.config.mesh, field.field("cpu"), sfm, views, surface)
+    query, element, damage = face_probabilities(run, job.config.mesh, field.field("cpu"), sfm, views, surface)
     return {
+        "run": run,
+        "query": query,
         "surface": surface,
         "views": views,
         "data": data,
@@ -97,18 +102,30 @@ def label_variant(variant: str, inputs: dict[str, Any], cues: Any, cfg: Any) -> 
     by the mesh stage's own labelling (``stages.mesh.label_faces_and_split``)."""
     from dataclasses import replace
 
-    from ..stages.mesh import label_faces_and_split
+    from ..stages.mesh import label_faces_and_split, taught_probabilities
 
     started = time.monotonic()
     p = inputs["element"]
-    if variant == "photos":
+    if variant == "taught":
+        first, _, _ = label_faces_and_split(
+            cfg, inputs["surface"], p, inputs["damage"], cues, inputs["adjacency"], rgb=inputs["query"]["rgb"]
+        )
+        p, teaching = taught_probabilities(
+            inputs["run"], cfg, inputs["data"], inputs["surface"], first, inputs["query"]
+        )
+        inputs["teaching"] = teaching
+    elif variant == "photos":
         cfg = replace(cfg, labelling="graphcut", geometry_weight=0.0)  # the cues still join pieces into objects
     elif variant == "geometry":
         p = np.full_like(p, 1.0 / p.shape[1])
         cfg = replace(cfg, labelling="graphcut", geometry_weight=1.0)
+    elif variant == "unchecked":
+        cfg = replace(cfg, labelling="graphcut", damage_checks=False)
     else:
         cfg = replace(cfg, labelling="diffuse" if variant == "diffuse" else "graphcut")
-    result, objects, _ = label_faces_and_split(cfg, inputs["surface"], p, inputs["damage"], cues, inputs["adjacency"])
+    result, objects, _ = label_faces_and_split(
+        cfg, inputs["surface"], p, inputs["damage"], cues, inputs["adjacency"], rgb=inputs["query"]["rgb"]
+    )
     return result, objects, time.monotonic() - started
 
 
@@ -277,6 +294,14 @@ def measure_set(
             "objects": dict(Counter(o.label for o in big)),
             "columns_with_cylinder": fitted,
             "damage_share": round(float(areas[result.damage != 0].sum() / areas.sum()), 4),
+            "teaching": inputs.pop("teaching", None),
+            "damage_checks": [
+                {k: r[k] for k in ("class", "faces", "contrast", "thinness", "relief", "kept")}
+                for r in result.damage_checks
+            ],
+            "damage_on_ornament": round(
+                float(areas[(element == 8) & (result.damage != 0)].sum() / max(areas[element == 8].sum(), 1e-12)), 4
+            ),
             "damage_objects": dict(Counter(o.label for o in objects if o.kind == "damage")),
             "paving_ground": round(float(areas[low & (element == 1)].sum() / max(areas[low].sum(), 1e-12)), 4)
             if low.any()

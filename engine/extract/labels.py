@@ -14,7 +14,7 @@ instead. Either way, label islands smaller than a minimum area then go to the ne
 they share the most edges with. Damage is diffused and thresholded.
 """
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -28,6 +28,7 @@ class FaceLabels:
     damage: np.ndarray  # [F] taxonomy damage ids
     element_confidence: np.ndarray  # [F] smoothed probability of the chosen element
     damage_probability: np.ndarray  # [F] smoothed probability of any damage
+    damage_checks: list = field(default_factory=list)  # engine/extract/damage.py: one record per region
 
 
 def face_adjacency(faces: np.ndarray) -> np.ndarray:

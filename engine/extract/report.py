@@ -184,6 +184,7 @@ def quality_row(set_id: str, sfm_set: dict[str, Any], field_set: dict[str, Any],
                 mesh_summary: dict[str, Any], mesh: SetMesh, element_area: float) -> dict[str, Any]:
     """The report's quality figures of one set."""
     evaluation = field_set.get("eval", {})
+    teaching, checks = mesh_summary.get("teaching"), mesh_summary.get("damage_checks")
     return {
         "set": set_id, "photos": sfm_set.get("total"), "registered": sfm_set.get("registered"),
         "reprojection_error_px": sfm_set.get("mean_reprojection_error_px"),
@@ -191,6 +192,10 @@ def quality_row(set_id: str, sfm_set: dict[str, Any], field_set: dict[str, Any],
         "texture_seen_share": texture_set["seen"], "faces": mesh_summary["faces"],
         "surface_area": round(float(mesh.areas.sum()), 6), "element_area": round(element_area, 6),
         "background_share": mesh_summary["background_share"],
+        # how the labels were checked (mesh.json): the network taught by the mesh, the damage regions that went
+        "label_teaching": {k: v for k, v in teaching.items() if k in (
+            "faces_changed", "held_out_agreement_before", "held_out_agreement_after")} if teaching else None,
+        "damage_checks": {k: v for k, v in checks.items() if k != "per_region"} if checks else None,
     }
 
 

@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 from .. import taxonomy
-from .data import CRACK, IGNORE, Sample, load_cmp, load_cracks, load_renders
+from .data import CRACK, IGNORE, Sample, load_cmp, load_cracks, load_renders, shrink
 from .model import CMP_CLASSES, HEADS, IPSANet, parameter_count
 
 HEAD_INDEX = {head: i for i, head in enumerate(HEADS)}
@@ -36,6 +36,15 @@ def predict(net: IPSANet, image: np.ndarray, device: str = "cpu") -> dict[str, n
     with torch.autocast("cuda", dtype=torch.bfloat16, enabled=device.startswith("cuda")):
         logits = net(x)
     return {head: torch.softmax(v[0].float(), 0).cpu().numpy() for head, v in logits.items()}
+
+
+def resize_probabilities(probabilities: np.ndarray, side: int) -> np.ndarray:
+    """[classes, H, W] -> [classes, h, w] with the long side at most ``side`` (area-averaged, renormalised),
+    the size :func:`shrink` gives a photo or mask, so that labels and probabilities line up."""
+    if max(probabilities.shape[1:]) <= side:
+        return probabilities
+    out = np.stack([shrink(c, side) for c in probabilities])
+    return out / np.maximum(out.sum(0, keepdims=True), 1e-6)
 
 
 def confusion(pred: np.ndarray, truth: np.ndarray, classes: int) -> np.ndarray:

@@ -193,7 +193,7 @@ def segment_photo(net: Any, image: np.ndarray, user: tuple[np.ndarray, np.ndarra
     gave one) and preview written; its top element and damage ids."""
     from ..ipsa.adapt import confident_labels
     from ..ipsa.data import IGNORE, shrink
-    from ..ipsa.evaluate import predict
+    from ..ipsa.evaluate import predict, resize_probabilities
 
     probs = predict(net, image, device)
     element, damage = (resize_probabilities(probs[h], cfg.output_side) for h in ("element", "damage"))
@@ -210,17 +210,6 @@ def segment_photo(net: Any, image: np.ndarray, user: tuple[np.ndarray, np.ndarra
     element_top, damage_top = element.argmax(0), damage.argmax(0)
     write_preview(work / "previews" / f"{stem}.png", shrink(image, cfg.output_side), element_top, damage_top)
     return element_top, damage_top
-
-
-def resize_probabilities(probabilities: np.ndarray, side: int) -> np.ndarray:
-    """[classes, H, W] -> [classes, h, w] with the long side at most ``side`` (area-averaged, renormalised),
-    the size :func:`shrink` gives a photo or mask, so that labels and probabilities line up."""
-    from ..ipsa.data import shrink
-
-    if max(probabilities.shape[1:]) <= side:
-        return probabilities
-    out = np.stack([shrink(c, side) for c in probabilities])
-    return out / np.maximum(out.sum(0, keepdims=True), 1e-6)
 
 
 def write_index_png(path: Path, ids: np.ndarray) -> None:

@@ -38,7 +38,7 @@ if TYPE_CHECKING:
     from ..job import Job
 
 NAME = "mesh"
-VERSION = 7  # 7: labels by graph cut with the surface's shape (ground, steps, walls, recesses, columns)
+VERSION = 8  # 7: labels by graph cut with the surface's shape; 8: the network taught by them labels again
 DEPENDS: tuple[str, ...] = ("sfm", "ipsa", "depth", "field")
 
 
@@ -91,17 +91,24 @@ def mesh_set(run: SetRun, cfg: MeshConfig) -> dict[str, Any]:
     query, element_p, damage_p = face_probabilities(run, cfg, saved, sfm, views, surface)
     face_measured, face_source = face_sources(surface, measured, field_only, built.region.spacing)
     run.progress.check()
-    result, objects, cues, corrected = label_and_split(run, cfg, views, surface, element_p, damage_p,
-                                                       built.region.spacing)
+    result, objects, cues, corrected, teaching = label_and_teach(run, cfg, data, surface, query, element_p,
+                                                                 damage_p, built.region.spacing)
     built.seconds["labels"] = round(time.monotonic() - started - sum(built.seconds.values()), 2)
     meshed = Meshed(built, query, result, face_measured, objects, face_source, fill)
     write_set(run.work, saved, data, meshed)
     summary = {**set_summary(run.photo_set, cfg, saved, meshed), "corrected_faces": corrected,
-               "geometry": cues.summary(surface.areas) if cues is not None else None}
+               "geometry": cues.summary(surface.areas) if cues is not None else None, "teaching": teaching,
+               "damage_checks": damage_summary(result.damage_checks) if cfg.damage_checks else None}
     files.write_json(run.work / "mesh.json", summary)
     run.progress.metric("faces", int(len(surface.faces)))
     run.progress.metric("objects", len(objects))
     return summary
+
+
+def damage_summary(records: list) -> dict[str, Any]:
+    from ..extract.damage import summary
+
+    return summary(records)
 
 
 def face_probabilities(run: SetRun, cfg: MeshConfig, saved: Any, sfm: outputs.SfmSet, views: list,
@@ -122,29 +129,80 @@ def face_probabilities(run: SetRun, cfg: MeshConfig, saved: Any, sfm: outputs.Sf
     return query, element_p, damage_p
 
 
-def label_and_split(run: SetRun, cfg: MeshConfig, views: list, surface: Any, element_p: np.ndarray,
-                    damage_p: np.ndarray, spacing: float) -> tuple[Any, list, Any, int]:
-    """The faces' labels (the photos' probabilities, the shape's cues, the graph cut, the
-    modeler's corrections) and the objects: (labels, objects, cues or None, faces corrected)."""
+def label_and_teach(run: SetRun, cfg: MeshConfig, data: Any, surface: Any, query: dict[str, np.ndarray],
+                    element_p: np.ndarray, damage_p: np.ndarray, spacing: float) -> tuple[Any, list, Any, int, Any]:
+    """The faces' labels and objects (:func:`label_and_split`); then, with ``teach_steps``, the
+    IPSA network taught by those labels (engine/extract/teach.py) labels the photos again
+    and the faces are labelled again from it: (labels, objects, cues or None, faces
+    corrected, what the teaching did or None)."""
     from ..extract.labels import face_adjacency
 
     adjacency = face_adjacency(surface.faces)
-    cues = geometry_cues(cfg, views, surface, adjacency)
+    cues = geometry_cues(cfg, [data.views[i] for i in data.train_views], surface, adjacency)
+    rgb = query["rgb"]
+    result, objects, corrected = label_and_split(run, cfg, surface, element_p, damage_p, cues, adjacency, spacing,
+                                                 rgb)
+    if cfg.teach_steps <= 0 or cfg.label_source == "field" or not len(surface.faces):
+        return result, objects, cues, corrected, None
+    taught, teaching = taught_probabilities(run, cfg, data, surface, result, query)
+    second, objects, corrected = label_and_split(run, cfg, surface, taught, damage_p, cues, adjacency, spacing, rgb)
+    changed = second.element != result.element
+    teaching.update(faces_changed=int(changed.sum()), area_changed_share=round(
+        float(surface.areas[changed].sum() / max(float(surface.areas.sum()), 1e-12)), 4))
+    run.progress.metric("taught_faces_changed", teaching["faces_changed"])
+    return second, objects, cues, corrected, teaching
+
+
+def label_and_split(run: SetRun, cfg: MeshConfig, surface: Any, element_p: np.ndarray, damage_p: np.ndarray,
+                    cues: Any, adjacency: np.ndarray, spacing: float, rgb: np.ndarray) -> tuple[Any, list, int]:
+    """The faces' labels (the photos' probabilities, the shape's cues, the graph cut, the
+    modeler's corrections) and the objects: (labels, objects, faces corrected)."""
 
     def correct(labels: Any) -> int:
         changed = follow_corrections(run, surface, labels, 1.5 * spacing)
         run.progress.check()  # a cancellation point before the split
         return changed
 
-    result, objects, corrected = label_faces_and_split(
-        cfg, surface, element_p, damage_p, cues, adjacency, correct=correct,
+    return label_faces_and_split(
+        cfg, surface, element_p, damage_p, cues, adjacency, rgb=rgb, correct=correct,
         progress=run.reporter(f"{run.name}: labelling {len(surface.faces)} faces (graph cut move {{done}})"))
-    return result, objects, cues, corrected
+
+
+def taught_probabilities(run: SetRun, cfg: MeshConfig, data: Any, surface: Any, result: Any,
+                         query: dict[str, np.ndarray]) -> tuple[np.ndarray, dict[str, Any]]:
+    """Per-face element probabilities from the photos as a copy of the IPSA network sees them
+    once the mesh's ``result`` has taught it, combined with the field's like the first time;
+    and what the teaching did (mesh.json's ``teaching``)."""
+    from ..extract.photo_labels import combine, fuse_photo_probabilities
+    from ..extract.teach import TeachSettings, predicted_photos, teach, teach_view
+    from ..ipsa.weights import load_weights
+    from .ipsa import weights_path
+
+    ipsa = run.job.config.ipsa
+    net, _ = load_weights(weights_path(ipsa), run.device)
+    train = [teach_view(data.views[i].name, data.views[i].image, data.views[i].camera, ipsa.input_side)
+             for i in data.train_views]
+    held = [teach_view(data.views[i].name, data.views[i].image, data.views[i].camera, ipsa.input_side)
+            for i in data.eval_views]
+    settings = TeachSettings(cfg.teach_steps, ipsa.adapt_lr, ipsa.adapt_batch, ipsa.adapt_crop, ipsa.seed,
+                             ipsa.input_side, cfg.teach_min_confidence)
+    step = run.reporter(f"{run.name}: the network learns this scene's labels (step {{done}} of {{total}})")
+    teaching = teach(net, train, held, surface.vertices, surface.faces, result.element,
+                     result.element_confidence >= cfg.teach_min_confidence, settings, run.device,
+                     report=lambda done, terms: step(done, settings.steps))
+    photos = predicted_photos(net, train, ipsa.output_side, run.device, progress=run.reporter(
+        f"{run.name}: the taught network labels photo {{done}} of {{total}}"))
+    fused = fuse_photo_probabilities(surface.vertices, surface.faces, photos, progress=run.reporter(
+        f"{run.name}: the taught labels of {len(surface.faces)} faces ({{done}} of {{total}} photos)"))
+    field = query["element"] if cfg.label_source == "both" else None
+    return combine(fused.element, field, fused.views > 0), teaching
 
 
 def label_faces_and_split(cfg: MeshConfig, surface: Any, element_p: np.ndarray, damage_p: np.ndarray, cues: Any,
-                          adjacency: np.ndarray, *, correct=None, progress=None) -> tuple[Any, list, int]:
-    """Labels and objects of a surface from its probabilities and cues (None: none):
+                          adjacency: np.ndarray, *, rgb: np.ndarray | None = None, correct=None,
+                          progress=None) -> tuple[Any, list, int]:
+    """Labels and objects of a surface from its probabilities and cues (None: none), the
+    damage checked against the faces' colour ``rgb`` [F, 3] (sRGB 0-1) where given:
     (engine.extract.labels.FaceLabels, objects, faces ``correct(labels)`` changed in place)."""
     from ..extract import labels as face_labels
     from ..extract.split import split_objects
@@ -158,6 +216,12 @@ def label_faces_and_split(cfg: MeshConfig, surface: Any, element_p: np.ndarray, 
         min_island_share=cfg.min_island_share, damage_threshold=cfg.damage_threshold,
         min_damage_share=cfg.min_damage_share, adjacency=adjacency, method=cfg.labelling, smoothness=cfg.smoothness,
         progress=progress)
+    if cfg.damage_checks and rgb is not None:
+        from ..extract.damage import DamageChecks, check_damage
+
+        result.damage, result.damage_checks = check_damage(
+            surface.vertices, surface.faces, adjacency, surface.areas, result.damage, result.damage_probability, rgb,
+            result.element, DamageChecks(min_contrast=cfg.damage_min_contrast))
     corrected = correct(result) if correct is not None else 0
     objects = split_objects(result.element, result.damage, adjacency, surface.areas,
                             keep_background=cfg.keep_background, groups=cues.groups() if cues is not None else None)

@@ -22,7 +22,8 @@ import packages  # noqa: E402
 TINY = ("--field.steps 150 --field.batch-rays 1024 --field.s3im-patch-height 32 --field.levels 3 "
         "--field.finest-resolution 48 --field.eval-every 6 --field.eval-scale 0.25 --field.checkpoint-every 1000 "
         "--mesh.resolution 64 --mesh.depth-scale 0.25 --mesh.max-faces 4000 --texture.texels 150000 "
-        "--texture.max-size 256 --depth.max-side 200 --depth.iterations 2 --depth.fine-iterations 1")
+        "--texture.max-size 256 --depth.max-side 200 --depth.iterations 2 --depth.fine-iterations 1 "
+        "--mesh.teach-steps 4 --ipsa.adapt-crop 128")
 STAGES = ["ingest", "sfm", "ipsa", "depth", "field", "mesh", "texture", "drafts", "export"]
 
 

@@ -518,7 +518,8 @@ EXTRACT_ARGS = ("--field.steps", "150", "--field.batch-rays", "1024", "--field.s
                 "--field.eval-scale", "0.25", "--field.checkpoint-every", "1000",
                 "--mesh.resolution", "64", "--mesh.depth-scale", "0.25", "--mesh.max-faces", "4000",
                 "--texture.texels", "150000", "--texture.max-size", "256", "--mesh.keep-background", "true",
-                "--depth.max-side", "200", "--depth.iterations", "2", "--depth.fine-iterations", "1")
+                "--depth.max-side", "200", "--depth.iterations", "2", "--depth.fine-iterations", "1",
+                "--mesh.teach-steps", "12", "--ipsa.adapt-crop", "128")
 
 
 @pytest.fixture(scope="module")
@@ -555,6 +556,29 @@ def test_the_pipeline_ends_in_a_checked_result_package(extracted):
         assert set(entry["textures"]) == {"color", "label", "damage"}
     lowest = min(o["bbox_min"][2] for o in objects)
     assert lowest == pytest.approx(0.0, abs=1e-4)
+
+
+def test_the_mesh_labels_teach_the_network_which_labels_again(extracted):
+    job, _ = extracted
+    mesh = json.loads((job / "mesh" / "floor" / "mesh.json").read_text())
+    field = json.loads((job / "field" / "floor" / "field.json").read_text())
+    teaching = mesh["teaching"]
+    held = len(field["held_out"])
+    assert held >= 1 and teaching["held_out_photos"] == held and teaching["photos"] == 12 - held
+    assert teaching["steps"] == 12 and teaching["seconds"] > 0
+    assert 0.2 < teaching["labelled_share"] <= 1.0
+    for key in ("held_out_agreement_before", "held_out_agreement_after", "train_agreement_before",
+                "train_agreement_after"):
+        assert 0.0 <= teaching[key] <= 1.0, key
+    assert 0 <= teaching["faces_changed"] <= mesh["faces"] and 0.0 <= teaching["area_changed_share"] <= 1.0
+    checks = mesh["damage_checks"]
+    assert checks["regions"] == len(checks["per_region"]) and checks["kept"] + sum(checks["gone"].values()) == \
+        checks["regions"]
+    # the condition report says both
+    (quality,) = json.loads((job / "export" / "report.json").read_text())["quality"]
+    assert quality["label_teaching"] == {k: teaching[k] for k in ("faces_changed", "held_out_agreement_before",
+                                                                 "held_out_agreement_after")}
+    assert quality["damage_checks"] == {k: v for k, v in checks.items() if k != "per_region"}
 
 
 def test_every_element_with_a_primitive_gets_a_draft_in_the_package(extracted):

@@ -42,7 +42,8 @@ from engine.geometry import align_similarity
 TINY = ("--field.steps 150 --field.batch-rays 1024 --field.s3im-patch-height 32 --field.levels 3 "
         "--field.finest-resolution 48 --field.eval-every 6 --field.eval-scale 0.25 --field.checkpoint-every 1000 "
         "--mesh.resolution 64 --mesh.depth-scale 0.25 --mesh.max-faces 4000 --texture.texels 150000 "
-        "--texture.max-size 256 --depth.max-side 200 --depth.iterations 2 --depth.fine-iterations 1").split()
+        "--texture.max-size 256 --depth.max-side 200 --depth.iterations 2 --depth.fine-iterations 1 "
+        "--mesh.teach-steps 4 --ipsa.adapt-crop 128").split()
 # What users name photos: spaces, copies of copies, quotes, non-ASCII, a name that differs only in '_'.
 ODD_NAMES = ["IMG 0001.png", "IMG_0001.png", "Photo (2).png", "x (2).png", "门楼 东.png", "it's \"quoted\".png",
              "café – façade.png", "  leading space.png", "a,b;c.png", "#7 & more!.png", "UPPER.PNG", "ümlaut ß.png"]
