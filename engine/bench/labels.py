@@ -234,11 +234,8 @@ def picture(
 def measure_set(
     job: Any, photo_set: dict[str, Any], truth: Any, variants: list[str], pictures: Path | None = None
 ) -> dict[str, Any]:
-    from .. import taxonomy
     from ..extract.cues import CueConfig, surface_cues
     from ..extract.report import up_direction
-    from ..extract.surface import face_areas
-    from ..geometry import align_similarity
 
     started = time.monotonic()
     inputs = probabilities(job, photo_set)
@@ -246,71 +243,85 @@ def measure_set(
     surface, views, cfg = inputs["surface"], inputs["views"], job.config.mesh
     up = up_direction([v.camera.R for v in views])
     started = time.monotonic()
+    centres = np.array([v.camera.center for v in views])
     cues = surface_cues(
         surface.vertices,
         surface.faces,
         up,
-        np.array([v.camera.center for v in views]),
+        centres,
         CueConfig(ground_band=cfg.ground_band),
         adjacency=inputs["adjacency"],
     )
     cues_s = time.monotonic() - started
-    areas = face_areas(surface.vertices, surface.faces)
-    low = paving(surface.vertices, surface.faces, up)
-    nearest = scale = None
-    if truth is not None:
-        from .surface_metrics import MeshDistance
-
-        names = [v.name for v in inputs["data"].views if v.name in truth.cameras]
-        sim = align_similarity(
-            np.array([v.camera.center for v in inputs["data"].views if v.name in truth.cameras]),
-            np.array([truth.cameras[n].center for n in names]),
-        )
-        _, nearest = MeshDistance(truth.vertices, truth.faces)(sim.apply(surface.vertices[surface.faces].mean(1)))
-        scale = sim.scale
-        pieces = true_elements(truth)
+    matched = truth_match(inputs["data"], surface, truth) if truth is not None else None
     # the drafts stage's tolerance for an unscaled set: a share of the bounding box's diagonal
     tolerance = job.config.drafts.tolerance_unscaled * float(np.linalg.norm(np.ptp(surface.vertices, axis=0)))
     out = {
         "id": photo_set["id"],
         "faces": int(len(surface.faces)),
-        "cues": cues.summary(areas),
+        "cues": cues.summary(surface.areas),
         "seconds": {"inputs": round(inputs_s, 2), "cues": round(cues_s, 2)},
         "variants": {},
     }
+    low = paving(surface.vertices, surface.faces, up)
     for variant in variants:
         result, objects, seconds = label_variant(variant, inputs, cues, cfg)
-        element = result.element
         if pictures is not None:
-            picture(pictures / f"{photo_set['id']}-{variant}.png", views[0], surface.vertices, surface.faces, element)
-        big = [o for o in objects if o.kind == "element" and o.area >= MIN_OBJECT_SHARE * areas.sum()]
-        columns, fitted = column_drafts(big, surface, tolerance)
-        row = {
-            "seconds": round(seconds, 2),
-            "area_share": {
-                taxonomy.ELEMENTS[k].key: round(float(areas[element == k].sum() / areas.sum()), 4)
-                for k in np.unique(element)
-            },
-            "objects": dict(Counter(o.label for o in big)),
-            "columns_with_cylinder": fitted,
-            "damage_share": round(float(areas[result.damage != 0].sum() / areas.sum()), 4),
-            "teaching": inputs.pop("teaching", None),
-            "damage_checks": [
-                {k: r[k] for k in ("class", "faces", "contrast", "thinness", "relief", "kept")}
-                for r in result.damage_checks
-            ],
-            "damage_on_ornament": round(
-                float(areas[(element == 8) & (result.damage != 0)].sum() / max(areas[element == 8].sum(), 1e-12)), 4
-            ),
-            "damage_objects": dict(Counter(o.label for o in objects if o.kind == "damage")),
-            "paving_ground": round(float(areas[low & (element == 1)].sum() / max(areas[low].sum(), 1e-12)), 4)
-            if low.any()
-            else None,
-        }
-        if truth is not None:
-            row.update(_truth_scores(element, objects, nearest, areas * scale**2, truth, pieces))
+            picture(
+                pictures / f"{photo_set['id']}-{variant}.png", views[0], surface.vertices, surface.faces, result.element
+            )
+        row = variant_row(result, objects, surface, low, tolerance)
+        row.update(seconds=round(seconds, 2), teaching=inputs.pop("teaching", None))
+        if matched is not None:
+            nearest, scale, pieces = matched
+            row.update(_truth_scores(result.element, objects, nearest, surface.areas * scale**2, truth, pieces))
         out["variants"][variant] = row
     return out
+
+
+def truth_match(data: Any, surface: Any, truth: Any) -> tuple[np.ndarray, float, tuple[np.ndarray, np.ndarray]]:
+    """(the nearest true face of each face, the scale onto the truth's frame, the true elements),
+    the result aligned to the truth by its camera centres."""
+    from ..geometry import align_similarity
+    from .surface_metrics import MeshDistance
+
+    names = [v.name for v in data.views if v.name in truth.cameras]
+    sim = align_similarity(
+        np.array([v.camera.center for v in data.views if v.name in truth.cameras]),
+        np.array([truth.cameras[n].center for n in names]),
+    )
+    _, nearest = MeshDistance(truth.vertices, truth.faces)(sim.apply(surface.vertices[surface.faces].mean(1)))
+    return nearest, sim.scale, true_elements(truth)
+
+
+def variant_row(result: Any, objects: list, surface: Any, low: np.ndarray, tolerance: float) -> dict[str, Any]:
+    """One variant's figures without truth: label shares, objects, drafts, damage, paving."""
+    from .. import taxonomy
+
+    element, areas = result.element, surface.areas
+    big = [o for o in objects if o.kind == "element" and o.area >= MIN_OBJECT_SHARE * areas.sum()]
+    _, fitted = column_drafts(big, surface, tolerance)
+    ornament = element == taxonomy.ELEMENT_BY_KEY["ornament"].id
+    return {
+        "area_share": {
+            taxonomy.ELEMENTS[k].key: round(float(areas[element == k].sum() / areas.sum()), 4)
+            for k in np.unique(element)
+        },
+        "objects": dict(Counter(o.label for o in big)),
+        "columns_with_cylinder": fitted,
+        "damage_share": round(float(areas[result.damage != 0].sum() / areas.sum()), 4),
+        "damage_checks": [
+            {k: r[k] for k in ("class", "faces", "contrast", "thinness", "relief", "kept")}
+            for r in result.damage_checks
+        ],
+        "damage_on_ornament": round(
+            float(areas[ornament & (result.damage != 0)].sum() / max(areas[ornament].sum(), 1e-12)), 4
+        ),
+        "damage_objects": dict(Counter(o.label for o in objects if o.kind == "damage")),
+        "paving_ground": round(float(areas[low & (element == 1)].sum() / max(areas[low].sum(), 1e-12)), 4)
+        if low.any()
+        else None,
+    }
 
 
 def _truth_scores(

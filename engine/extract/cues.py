@@ -35,6 +35,7 @@ along up (``span``), so the cues do not depend on the set's scale.
 """
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -389,6 +390,8 @@ def vertical_cylinders(
     max_cylinders: int = 24,
 ) -> list[Cylinder]:
     """Vertical cylinders (columns) the vertical faces lie on, largest support first."""
+    from scipy.spatial import cKDTree
+
     e1 = np.cross(up, [1.0, 0.0, 0.0] if abs(up[0]) < 0.9 else [0.0, 1.0, 0.0])
     e1 /= np.linalg.norm(e1)
     e2 = np.cross(up, e1)
@@ -397,37 +400,13 @@ def vertical_cylinders(
     n2 /= np.maximum(np.linalg.norm(n2, axis=1, keepdims=True), 1e-9)
     heights = centroids @ up
     radii = span * np.geomspace(*config.radius_range, radii_count)
-    candidates = []
-    for r in radii:
-        votes = p2[vertical] - r * n2[vertical]
-        key = np.floor(votes / max(r / 2, 1e-6)).astype(np.int64)
-        _, inverse = np.unique(key[:, 0] * 2_000_003 + key[:, 1], return_inverse=True)
-        mass = np.bincount(inverse, weights=areas[vertical])
-        count = np.bincount(inverse).astype(float)
-        mean = np.stack([np.bincount(inverse, weights=votes[:, k]) for k in (0, 1)], 1) / count[:, None]
-        for peak in np.argsort(-mass)[:peaks_per_radius]:
-            candidates.append((mass[peak] / r, r, mean[peak]))
-    from scipy.spatial import cKDTree
-
+    candidates = _axis_votes(p2[vertical], n2[vertical], areas[vertical], radii, peaks_per_radius)
     pool = np.flatnonzero(vertical)
     tree = cKDTree(p2[pool]) if len(pool) else None
     taken = np.zeros(len(areas), bool)
     found: list[Cylinder] = []
     for _, r, centre in sorted(candidates, key=lambda c: -c[0]):
-        support = np.zeros(0, np.int64)
-        for _ in range(3):  # gather the faces on the circle (those within 1.25 r of its centre), refit
-            near = pool[tree.query_ball_point(centre, 1.25 * r)] if tree is not None else pool
-            offset = p2[near] - centre
-            distance = np.linalg.norm(offset, axis=1)
-            radial = offset / np.maximum(distance[:, None], 1e-12)
-            support = near[
-                ~taken[near]
-                & (np.abs(distance - r) < 0.25 * r)
-                & ((radial * n2[near]).sum(1) > np.cos(np.radians(30.0)))
-            ]
-            if len(support) < 20:
-                break
-            centre, r = _kasa(p2[support], areas[support])
+        support, centre, r = _circle_support(centre, r, p2, n2, areas, pool, tree, taken)
         if len(support) < 20 or not (0.8 * radii[0] <= r <= 1.2 * radii[-1]):
             continue
         offset = p2[support] - centre
@@ -444,3 +423,49 @@ def vertical_cylinders(
             if len(found) >= max_cylinders:
                 break
     return found
+
+
+def _axis_votes(
+    p2: np.ndarray, n2: np.ndarray, areas: np.ndarray, radii: np.ndarray, peaks_per_radius: int
+) -> list[tuple[float, float, np.ndarray]]:
+    """Hough candidates (votes per radius, radius, axis): each vertical face votes for the
+    axis one radius behind it, in cells of half a radius; the strongest cells per radius."""
+    candidates = []
+    for r in radii:
+        votes = p2 - r * n2
+        key = np.floor(votes / max(r / 2, 1e-6)).astype(np.int64)
+        _, inverse = np.unique(key[:, 0] * 2_000_003 + key[:, 1], return_inverse=True)
+        mass = np.bincount(inverse, weights=areas)
+        count = np.bincount(inverse).astype(float)
+        mean = np.stack([np.bincount(inverse, weights=votes[:, k]) for k in (0, 1)], 1) / count[:, None]
+        for peak in np.argsort(-mass)[:peaks_per_radius]:
+            candidates.append((mass[peak] / r, r, mean[peak]))
+    return candidates
+
+
+def _circle_support(
+    centre: np.ndarray,
+    r: float,
+    p2: np.ndarray,
+    n2: np.ndarray,
+    areas: np.ndarray,
+    pool: np.ndarray,
+    tree: Any,
+    taken: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """(the faces on a candidate circle, its refitted centre and radius): three rounds of
+    gathering the untaken faces within 1.25 r of the centre, near the circle and facing out
+    from it, and a Kasa fit; fewer than 20 faces end it."""
+    support = np.zeros(0, np.int64)
+    for _ in range(3):
+        near = pool[tree.query_ball_point(centre, 1.25 * r)] if tree is not None else pool
+        offset = p2[near] - centre
+        distance = np.linalg.norm(offset, axis=1)
+        radial = offset / np.maximum(distance[:, None], 1e-12)
+        support = near[
+            ~taken[near] & (np.abs(distance - r) < 0.25 * r) & ((radial * n2[near]).sum(1) > np.cos(np.radians(30.0)))
+        ]
+        if len(support) < 20:
+            break
+        centre, r = _kasa(p2[support], areas[support])
+    return support, centre, r

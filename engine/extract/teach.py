@@ -96,11 +96,9 @@ def teach(
     device: str = "cpu",
     report: Optional[Callable[[int, dict[str, float]], None]] = None,
 ) -> dict[str, Any]:
-    """Fine-tune ``net`` in place on the mesh's labels drawn into the ``train`` photos; its
-    encoder stays as it is (the scene's few photos teach the decoder and heads: 20 % faster
-    a step on 2 cores, and the ImageNet features are not worn down by a few hundred crops).
-    Returns what it did: photos, labelled share, steps, seconds, held-out agreement before / after."""
-    from ..ipsa.adapt import AdaptSettings, adapt
+    """Fine-tune ``net`` in place on the mesh's labels drawn into the ``train`` photos
+    (:func:`adapt_decoder`). Returns what it did: photos, labelled share, steps, seconds,
+    the agreement with the mesh's labels of the train and held-out photos before / after."""
     from ..ipsa.data import IGNORE, Sample
 
     def targets(views: list[TeachView]) -> list[np.ndarray]:
@@ -122,20 +120,7 @@ def teach(
             "held_out_agreement_before": before,
             "held_out_agreement_after": before,
         }
-    frozen = [p for p in net.encoder.parameters() if p.requires_grad]
-    for p in frozen:
-        p.requires_grad_(False)
-    try:
-        run = adapt(
-            net,
-            samples,
-            AdaptSettings(settings.steps, settings.lr, settings.batch, settings.crop, settings.seed),
-            device,
-            report,
-        )
-    finally:
-        for p in frozen:
-            p.requires_grad_(True)
+    run = adapt_decoder(net, samples, settings, device, report)
     net.eval()
     after = agreement(net, held_out, held_targets, device) if held_out else None
     return {
@@ -149,6 +134,28 @@ def teach(
         "held_out_agreement_before": None if before is None else round(before, 4),
         "held_out_agreement_after": None if after is None else round(after, 4),
     }
+
+
+def adapt_decoder(net: Any, samples: list, settings: TeachSettings, device: str, report=None) -> dict[str, Any]:
+    """``engine.ipsa.adapt.adapt`` with the encoder left as it is: the scene's few photos teach
+    the decoder and heads (20 % faster a step on 2 cores, and the ImageNet features are not
+    worn down by a few hundred crops)."""
+    from ..ipsa.adapt import AdaptSettings, adapt
+
+    frozen = [p for p in net.encoder.parameters() if p.requires_grad]
+    for p in frozen:
+        p.requires_grad_(False)
+    try:
+        return adapt(
+            net,
+            samples,
+            AdaptSettings(settings.steps, settings.lr, settings.batch, settings.crop, settings.seed),
+            device,
+            report,
+        )
+    finally:
+        for p in frozen:
+            p.requires_grad_(True)
 
 
 def predicted_photos(

@@ -74,10 +74,44 @@ def test_no_module_imports_itself_through_others():
     assert circles(graph) == []
 
 
+# Functions over 60 lines outside the stages, at their length when the rule went tree-wide
+# (issue 33). The list may only shrink: an entry may not grow, and one that is split goes.
+LONG_FUNCTIONS = {
+    "engine/bench/__main__.py:main": 79,
+    "engine/bench/extract.py:main": 151,
+    "engine/extract/raster.py:rasterize": 80,
+    "engine/extract/surface.py:fuse_depths": 62,
+    "engine/field/train.py:train_step": 68,
+    "engine/ipsa/train.py:main": 61,
+    "engine/mvs/pipeline.py:estimate_set": 73,
+    "addon/elevation.py:render_elevation": 71,
+    "addon/importer.py:_run": 83,
+    "addon/panel.py:_draw_results": 71,
+    "addon/samples/render.py:render_sample": 76,
+}
+
+
+def function_lengths() -> dict[str, int]:
+    """{"path:function": lines} of every function in engine/ and addon/."""
+    lengths = {}
+    for root in ("engine", "addon"):
+        for path in sorted((REPO / root).rglob("*.py")):
+            for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+                if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                    key = f"{path.relative_to(REPO).as_posix()}:{node.name}"
+                    lengths[key] = max(lengths.get(key, 0), node.end_lineno - node.lineno + 1)
+    return lengths
+
+
 def test_no_function_in_the_stages_is_over_sixty_lines():
-    long = []
-    for path in sorted((REPO / "engine" / "stages").glob("*.py")):
-        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
-            if isinstance(node, ast.FunctionDef) and node.end_lineno - node.lineno + 1 > 60:
-                long.append(f"{path.name}:{node.name} ({node.end_lineno - node.lineno + 1} lines)")
+    long = [k for k, n in function_lengths().items() if k.startswith("engine/stages/") and n > 60]
     assert long == []
+
+
+def test_no_function_is_over_sixty_lines_but_the_shrinking_few():
+    lengths = function_lengths()
+    over = {k: n for k, n in lengths.items() if n > 60}
+    assert {k: n for k, n in over.items() if k not in LONG_FUNCTIONS} == {}, "split these (60 lines at most)"
+    assert {k: n for k, n in over.items() if n > LONG_FUNCTIONS.get(k, 60)} == {}, "these grew: split them"
+    stale = [k for k in LONG_FUNCTIONS if lengths.get(k, 0) <= 60]
+    assert stale == [], "these are 60 lines or fewer now (or gone): take them off LONG_FUNCTIONS"
