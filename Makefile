@@ -68,7 +68,7 @@ test-addon: env-blender env-engine
 
 # IPSA's training and test renders: seeds 1-4 of every sample scene train, seed 0 (the demo's) is held out.
 ipsa-renders: env-blender
-	for scene in bracket wall stele street; do \
+	for scene in bracket wall stele street portal; do \
 	  test -f $(IPSA_RENDERS)/train/$$scene-4/manifest.json || $(BLENDER_PY) tools/samples.py --scene $$scene \
 	    --photos 12 --size 400x300 --seed 1 --variants 4 --out $(IPSA_RENDERS)/train || exit 1; \
 	  test -f $(IPSA_RENDERS)/test/$$scene-0/manifest.json || $(BLENDER_PY) tools/samples.py --scene $$scene \

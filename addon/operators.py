@@ -109,6 +109,7 @@ class YINGZAO_OT_sample_add(bpy.types.Operator):
         ("wall", "City Wall", "A brick wall section with cracks, spalling, moss and weathering"),
         ("stele", "Stele", "A stone stele with an inscription engraved 2 mm deep"),
         ("street", "Historic Street", "Paving, two facades with doors and windows, a memorial archway"),
+        ("portal", "Church Portal", "Cobbles, steps to a recessed door, two free-standing columns, shrubs"),
     ])
     photos: IntProperty(name="Photos", default=24, min=3, max=400)
     width: IntProperty(name="Width", default=400, min=64, max=4096)

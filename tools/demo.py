@@ -35,7 +35,7 @@ parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
 parser.add_argument("--out", type=Path, default=ROOT / "demo" / "out")
 parser.add_argument("--cache", type=Path, default=ROOT / "demo" / "cache")
 parser.add_argument("--photos", type=int, default=24)
-parser.add_argument("--scene", default="bracket", choices=["bracket", "wall", "stele", "street"],
+parser.add_argument("--scene", default="bracket", choices=["bracket", "wall", "stele", "street", "portal"],
                     help="the sample scene to render (default: the bracket set)")
 parser.add_argument("--mm-per-pixel", type=float, default=5.0, help="scale of the elevation drawing")
 parser.add_argument("--images", type=Path, help="your own photo folder instead of the rendered sample")

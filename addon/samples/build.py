@@ -119,6 +119,23 @@ def ribbon(name: str, points, width: float, normal, collection, *, element: str,
     return obj
 
 
+def bush(name: str, radius: float, location, collection, rng, *, material) -> bpy.types.Object:
+    """A shrub: an icosphere pushed in and out per vertex, flattened at the foot (vegetation)."""
+    mesh = bpy.data.meshes.new(name)
+    bm = bmesh.new()
+    bmesh.ops.create_icosphere(bm, subdivisions=3, radius=radius)
+    for v in bm.verts:
+        v.co *= rng.uniform(0.75, 1.15)
+        v.co.z = max(v.co.z, -0.6 * radius)
+    bm.to_mesh(mesh)
+    bm.free()
+    obj = new_object(name, mesh, collection)
+    obj.location = location
+    set_labels(mesh, "vegetation")
+    mesh.materials.append(material)
+    return obj
+
+
 # ------------------------------------------------------------------ materials
 
 
@@ -210,6 +227,40 @@ def brick(name: str, brick_colour, mortar_colour, *, brick_size=(0.24, 0.053)):
     bump = nodes.new("ShaderNodeBump")
     bump.inputs["Strength"].default_value = 0.4
     links.new(bricks.outputs["Fac"], bump.inputs["Height"])
+    links.new(bump.outputs["Normal"], bsdf.inputs["Normal"])
+    return material
+
+
+def cobbles(name: str, dark, light, *, size: float = 0.12, seed: float = 0.0):
+    """Cobblestone paving: Voronoi cells of about ``size`` metres, each its own shade between
+    ``dark`` and ``light``, dark sunken joints between them (a street, not a render's floor)."""
+    material, nodes, links, bsdf = _principled(name)
+    coords = nodes.new("ShaderNodeNewGeometry")
+    mapping = nodes.new("ShaderNodeMapping")
+    mapping.inputs["Location"].default_value = (seed, seed * 0.53, 0.0)
+    links.new(coords.outputs["Position"], mapping.inputs["Vector"])
+    cells = nodes.new("ShaderNodeTexVoronoi")
+    cells.inputs["Scale"].default_value = 1.0 / size
+    links.new(mapping.outputs["Vector"], cells.inputs["Vector"])
+    edges = nodes.new("ShaderNodeTexVoronoi")
+    edges.feature = "DISTANCE_TO_EDGE"
+    edges.inputs["Scale"].default_value = 1.0 / size
+    links.new(mapping.outputs["Vector"], edges.inputs["Vector"])
+    shade = _ramp(nodes, [(0.0, dark), (1.0, light)])
+    links.new(cells.outputs["Color"], shade.inputs["Fac"])
+    joints = _ramp(nodes, [(0.03, (0.05, 0.045, 0.04)), (0.09, (1.0, 1.0, 1.0))])
+    links.new(edges.outputs["Distance"], joints.inputs["Fac"])
+    multiply = nodes.new("ShaderNodeMix")
+    multiply.data_type = "RGBA"
+    multiply.blend_type = "MULTIPLY"
+    multiply.inputs["Factor"].default_value = 1.0
+    links.new(shade.outputs["Color"], multiply.inputs["A"])
+    links.new(joints.outputs["Color"], multiply.inputs["B"])
+    links.new(multiply.outputs["Result"], bsdf.inputs["Base Color"])
+    bsdf.inputs["Roughness"].default_value = 0.9
+    bump = nodes.new("ShaderNodeBump")
+    bump.inputs["Strength"].default_value = 0.6
+    links.new(edges.outputs["Distance"], bump.inputs["Height"])
     links.new(bump.outputs["Normal"], bsdf.inputs["Normal"])
     return material
 

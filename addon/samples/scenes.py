@@ -294,7 +294,67 @@ def street(collection, rng: random.Random) -> Layout:
                                 lens_mm=20), marker_origin=(-2.5, -0.6))
 
 
-SCENES = {"bracket": bracket, "wall": wall, "stele": stele, "street": street}
+def portal(collection, rng: random.Random) -> Layout:
+    """A church portal on a cobbled square: a flight of three steps up to a door recessed
+    into an ashlar wall, a carved tympanum over it, two free-standing columns before the
+    jambs, windows, a roof, and shrubs at the wall's foot (the classes the facades lack)."""
+    m = _materials(rng)
+    tone = rng.uniform(0.85, 1.15)
+    paving = build.cobbles("cobbles", (0.16 * tone, 0.15 * tone, 0.14), (0.5 * tone, 0.47 * tone, 0.43),
+                           size=rng.uniform(0.09, 0.16), seed=rng.random() * 50)
+    ashlar = rng.choice([  # the wall: ashlar blocks, plaster or rough stone
+        lambda: build.brick("ashlar", (0.7 * tone, 0.62, 0.5 * tone), (0.4, 0.38, 0.35),
+                            brick_size=(rng.uniform(0.45, 0.7), rng.uniform(0.25, 0.35))),
+        lambda: m["plaster"], lambda: m["stone"]])()
+    stone = build.textured("step stone", (0.38 * tone, 0.35, 0.3), (0.72, 0.68 * tone, 0.6), scale=14,
+                           seed=rng.random() * 50, bump=0.4)
+    leaves = build.textured("leaves", (0.03, 0.09, 0.02), (0.22, 0.42, 0.1), scale=120, seed=rng.random() * 50,
+                            bump=1.0, spots=0.8)
+    grid("square", 12.0, 8.0, 0.5, collection, element="ground", transform=Matrix.Translation((0, -3.0, 0)),
+         materials=[paving])
+    door_w, door_h, rise = rng.uniform(1.4, 1.9), rng.uniform(2.4, 2.9), 0.15
+    for k in range(3):  # the steps, each 35 cm deep, the top one at the wall
+        box(f"step {k}", (door_w + 2.4 - 0.4 * k, 0.35 * (3 - k), rise), (0, -0.175 * (3 - k), rise * (k + 0.5)),
+            collection, element="ground", material=stone)
+    _portal_front(collection, m, ashlar, door_w, door_h, 3 * rise)
+    for side in (-1, 1):  # the free-standing columns on the top step, their capitals carved
+        x = side * (door_w / 2 + 0.45)
+        cylinder(f"portal column {side}", 0.16, door_h, (x, -0.3, 3 * rise + door_h / 2), collection,
+                 element="column", material=stone)
+        box(f"capital {side}", (0.42, 0.42, 0.22), (x, -0.3, 3 * rise + door_h + 0.11), collection,
+            element="ornament", material=m["stone"], taper=0.75)
+        for k in range(rng.randint(1, 3)):
+            build.bush(f"shrub {side} {k}", rng.uniform(0.35, 0.6), (side * rng.uniform(2.6, 4.2),
+                       -rng.uniform(0.5, 0.9), 0.25), collection, rng, material=leaves)
+    return Layout("portal", Rig("sweep", (0.0, 0.0, 2.0), heights=(1.4, 2.2), sweep_from=(-3.5, 3.5), sweep_y=-6.5,
+                                lens_mm=24), marker_origin=(0.0, -2.0))
+
+
+def _portal_front(collection, m, ashlar, door_w: float, door_h: float, sill: float) -> None:
+    """The wall around a door recessed 0.4 m, the door leaf, the tympanum, windows and roof."""
+    wall_w, wall_h, depth, recess = 9.0, 4.6, 0.6, 0.4
+    side_w = (wall_w - door_w) / 2
+    for side in (-1, 1):
+        box(f"wall {side}", (side_w, depth, wall_h), (side * (door_w + side_w) / 2, depth / 2, wall_h / 2),
+            collection, element="wall", material=ashlar)
+        box(f"window {side}", (0.9, 0.05, 1.4), (side * 3.0, -0.02, 3.2), collection, element="opening",
+            material=m["wood_dark"])
+    top = sill + door_h
+    box("wall over the door", (door_w, depth, wall_h - top), (0, depth / 2, (wall_h + top) / 2), collection,
+        element="wall", material=ashlar)
+    box("door sill", (door_w, depth - recess, sill), (0, recess + (depth - recess) / 2, sill / 2), collection,
+        element="wall", material=ashlar)
+    box("threshold", (door_w, recess, sill), (0, recess / 2, sill / 2), collection, element="ground",
+        material=m["stone"])
+    box("door", (door_w, depth - recess, door_h), (0, recess + (depth - recess) / 2, sill + door_h / 2), collection,
+        element="opening", material=m["wood_dark"])
+    box("tympanum", (door_w + 0.5, 0.12, 0.7), (0, -0.06, top + 0.5), collection, element="ornament",
+        material=build.textured("carving", (0.3, 0.27, 0.24), (0.75, 0.7, 0.62), scale=25, bump=1.0, spots=0.9))
+    box("roof", (wall_w + 0.6, 2.2, 0.3), (0, 0.5, wall_h + 0.3), collection, rotation=(-0.35, 0, 0),
+        element="roof", material=m["roof"])
+
+
+SCENES = {"bracket": bracket, "wall": wall, "stele": stele, "street": street, "portal": portal}
 
 
 def camera_poses(rig: Rig, photos: int) -> list[tuple[Vector, Vector]]:

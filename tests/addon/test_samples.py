@@ -16,6 +16,7 @@ EXPECTED = {  # element classes every small render must show, and the only ones 
     "wall": ({"background", "ground", "wall"}, {"roof"}),
     "stele": ({"background", "ground", "stele"}, {"ornament", "inscription"}),
     "street": ({"ground", "wall", "opening", "roof"}, {"background", "column", "beam", "ornament", "inscription"}),
+    "portal": ({"ground", "wall", "column", "opening", "vegetation"}, {"background", "roof", "ornament"}),
 }
 
 

@@ -82,7 +82,6 @@ LONG_FUNCTIONS = {
     "engine/extract/raster.py:rasterize": 80,
     "engine/extract/surface.py:fuse_depths": 62,
     "engine/field/train.py:train_step": 68,
-    "engine/ipsa/train.py:main": 61,
     "engine/mvs/pipeline.py:estimate_set": 73,
     "addon/elevation.py:render_elevation": 71,
     "addon/importer.py:_run": 83,
