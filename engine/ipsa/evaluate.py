@@ -179,6 +179,14 @@ def render_scenes(meta: dict[str, Any]) -> str:
     return ", ".join(scenes) if scenes else "seeds 1-4 of each scene"
 
 
+def init_lines(init: Optional[dict[str, Any]]) -> list[str]:
+    """The model card's line on the weights training started from (``--init``), if any."""
+    if not init:
+        return []
+    return [f"- Started from the weights `{init.get('file')}` of commit {init.get('commit')} "
+            f"({init.get('steps')} steps, `{init.get('command')}`), not from ImageNet's encoder alone"]
+
+
 def write_model_card(weights: Path, meta: dict[str, Any]) -> None:
     """``<weights>.json`` (everything) and ``<weights>.md`` (what a reader needs)."""
     weights.with_suffix(".json").write_text(json.dumps(meta, indent=2), encoding="utf-8")
@@ -193,6 +201,7 @@ def write_model_card(weights: Path, meta: dict[str, Any]) -> None:
         f"# IPSA default weights ({weights.name})", "",
         provenance(meta), "",
         f"- Command: `{meta.get('command', '')}`",
+        *init_lines(meta.get("init")),
         f"- Commit: {meta.get('commit', 'unknown')}; device: {meta.get('device', '?')}; "
         f"{meta.get('steps', '?')} steps in {meta.get('train_seconds', '?')} s",
         f"- Network: {meta.get('spec', '')}, {meta.get('parameters', '?')} parameters, stored as float16",
