@@ -156,6 +156,25 @@ def _ramp(nodes, colours):
     return ramp
 
 
+def _multiply(nodes, links, a, b):
+    """A colour ``a`` times ``b`` (a Mix node in Multiply mode); its output socket."""
+    multiply = nodes.new("ShaderNodeMix")
+    multiply.data_type = "RGBA"
+    multiply.blend_type = "MULTIPLY"
+    multiply.inputs["Factor"].default_value = 1.0
+    links.new(a, multiply.inputs["A"])
+    links.new(b, multiply.inputs["B"])
+    return multiply.outputs["Result"]
+
+
+def _bump(nodes, links, height, bsdf, strength: float) -> None:
+    """``height`` (a socket) as the BSDF's bump of ``strength``."""
+    bump = nodes.new("ShaderNodeBump")
+    bump.inputs["Strength"].default_value = strength
+    links.new(height, bump.inputs["Height"])
+    links.new(bump.outputs["Normal"], bsdf.inputs["Normal"])
+
+
 def textured(name: str, dark, light, *, scale: float = 30.0, detail: float = 5.0, roughness: float = 0.7,
              stretch=(1.0, 1.0, 1.0), seed: float = 0.0, bump: float = 0.2, spots: float = 0.6):
     """A surface between ``dark`` and ``light``: contrasty multi-scale noise, plus Voronoi
@@ -183,20 +202,11 @@ def textured(name: str, dark, light, *, scale: float = 30.0, detail: float = 5.0
         links.new(mapping.outputs["Vector"], voronoi.inputs["Vector"])
         spot_ramp = _ramp(nodes, [(0.12, (1.0 - spots,) * 3), (0.3, (1.0, 1.0, 1.0))])
         links.new(voronoi.outputs["Distance"], spot_ramp.inputs["Fac"])
-        multiply = nodes.new("ShaderNodeMix")
-        multiply.data_type = "RGBA"
-        multiply.blend_type = "MULTIPLY"
-        multiply.inputs["Factor"].default_value = 1.0
-        links.new(colour, multiply.inputs["A"])
-        links.new(spot_ramp.outputs["Color"], multiply.inputs["B"])
-        colour = multiply.outputs["Result"]
+        colour = _multiply(nodes, links, colour, spot_ramp.outputs["Color"])
     links.new(colour, bsdf.inputs["Base Color"])
     bsdf.inputs["Roughness"].default_value = roughness
     if bump:
-        bump_node = nodes.new("ShaderNodeBump")
-        bump_node.inputs["Strength"].default_value = bump
-        links.new(noise.outputs["Fac"], bump_node.inputs["Height"])
-        links.new(bump_node.outputs["Normal"], bsdf.inputs["Normal"])
+        _bump(nodes, links, noise.outputs["Fac"], bsdf, bump)
     return material
 
 
@@ -224,10 +234,7 @@ def brick(name: str, brick_colour, mortar_colour, *, brick_size=(0.24, 0.053)):
     bricks.inputs["Mortar"].default_value = (*mortar_colour, 1.0)
     links.new(bricks.outputs["Color"], bsdf.inputs["Base Color"])
     bsdf.inputs["Roughness"].default_value = 0.85
-    bump = nodes.new("ShaderNodeBump")
-    bump.inputs["Strength"].default_value = 0.4
-    links.new(bricks.outputs["Fac"], bump.inputs["Height"])
-    links.new(bump.outputs["Normal"], bsdf.inputs["Normal"])
+    _bump(nodes, links, bricks.outputs["Fac"], bsdf, 0.4)
     return material
 
 
@@ -250,18 +257,9 @@ def cobbles(name: str, dark, light, *, size: float = 0.12, seed: float = 0.0):
     links.new(cells.outputs["Color"], shade.inputs["Fac"])
     joints = _ramp(nodes, [(0.03, (0.05, 0.045, 0.04)), (0.09, (1.0, 1.0, 1.0))])
     links.new(edges.outputs["Distance"], joints.inputs["Fac"])
-    multiply = nodes.new("ShaderNodeMix")
-    multiply.data_type = "RGBA"
-    multiply.blend_type = "MULTIPLY"
-    multiply.inputs["Factor"].default_value = 1.0
-    links.new(shade.outputs["Color"], multiply.inputs["A"])
-    links.new(joints.outputs["Color"], multiply.inputs["B"])
-    links.new(multiply.outputs["Result"], bsdf.inputs["Base Color"])
+    links.new(_multiply(nodes, links, shade.outputs["Color"], joints.outputs["Color"]), bsdf.inputs["Base Color"])
     bsdf.inputs["Roughness"].default_value = 0.9
-    bump = nodes.new("ShaderNodeBump")
-    bump.inputs["Strength"].default_value = 0.6
-    links.new(edges.outputs["Distance"], bump.inputs["Height"])
-    links.new(bump.outputs["Normal"], bsdf.inputs["Normal"])
+    _bump(nodes, links, edges.outputs["Distance"], bsdf, 0.6)
     return material
 
 

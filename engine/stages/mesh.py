@@ -60,6 +60,7 @@ def run(job: "Job", cfg: MeshConfig, progress: StageProgress) -> dict[str, Any]:
 def mesh_set(run: SetRun, cfg: MeshConfig) -> dict[str, Any]:
     import torch
 
+    from ..extract import damage
     from ..extract import surface as extraction
     from ..extract.build import build_surface
 
@@ -98,17 +99,11 @@ def mesh_set(run: SetRun, cfg: MeshConfig) -> dict[str, Any]:
     write_set(run.work, saved, data, meshed)
     summary = {**set_summary(run.photo_set, cfg, saved, meshed), "corrected_faces": corrected,
                "geometry": cues.summary(surface.areas) if cues is not None else None, "teaching": teaching,
-               "damage_checks": damage_summary(result.damage_checks) if cfg.damage_checks else None}
+               "damage_checks": damage.summary(result.damage_checks) if cfg.damage_checks else None}
     files.write_json(run.work / "mesh.json", summary)
     run.progress.metric("faces", int(len(surface.faces)))
     run.progress.metric("objects", len(objects))
     return summary
-
-
-def damage_summary(records: list) -> dict[str, Any]:
-    from ..extract.damage import summary
-
-    return summary(records)
 
 
 def face_probabilities(run: SetRun, cfg: MeshConfig, saved: Any, sfm: outputs.SfmSet, views: list,
