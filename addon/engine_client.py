@@ -10,9 +10,6 @@ process group is killed; an engine that dies becomes a clear message with a hint
 """
 
 import re
-import shlex
-import signal
-import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -21,7 +18,7 @@ from typing import Any
 
 import bpy
 
-from ..engine import protocol
+from ..engine import portable, protocol
 from ..engine.names import STAGES, job_folder_problem, parse_scale_bar, proposed_job_folder, set_name_problem
 from .extension import ADDON_PACKAGE, EXTENSION_ROOT, forget_files, preferences, tag_redraw
 from .process import ManagedProcess, child_environment
@@ -67,7 +64,7 @@ def managed_env_dir() -> Path:
 
 
 def env_python(env_dir: Path) -> Path:
-    return env_dir / ("Scripts/python.exe" if sys.platform == "win32" else "bin/python")
+    return portable.venv_python(env_dir)
 
 
 def engine_python() -> Path | None:
@@ -130,7 +127,7 @@ def build_command(python: Path, job_dir: Path, state) -> list[str]:
 def engine_options(state) -> list[str]:
     """The panel's extra engine options (e.g. ``--field.steps 3000``) as arguments."""
     try:
-        options = shlex.split(state.engine_options)
+        options = portable.split_options(state.engine_options)
     except ValueError as exc:
         raise StartRefused(f"Engine Options '{state.engine_options}' cannot be read ({exc}); "
                            "check the quotes") from None
@@ -391,14 +388,12 @@ def _finished(run: EngineRun, state) -> None:
 def explain_exit(code: int, killed_by_us: bool, log: Path) -> tuple[str, str, str]:
     """(code, message, hint) for an engine that ended without saying why."""
     resume = "The job keeps every finished step; press Start to resume."
-    if code < 0:
-        try:
-            name = signal.Signals(-code).name
-        except ValueError:
-            name = f"signal {-code}"
-        if killed_by_us:
-            return ("ENGINE_KILLED", f"The engine did not stop in time after Cancel and was ended ({name})", resume)
-        return ("ENGINE_CRASHED", f"The engine stopped unexpectedly (killed by {name})",
+    name = portable.how_it_ended(code)  # "killed by SIGKILL", "crashed with ...", or None
+    if killed_by_us and code != 0:  # on Windows, taskkill leaves exit code 1
+        return ("ENGINE_KILLED", "The engine did not stop in time after Cancel and was ended "
+                f"({name or f'exit code {code}'})", resume)
+    if name is not None:
+        return ("ENGINE_CRASHED", f"The engine stopped unexpectedly ({name})",
                 f"It may have run out of memory, or something ended it. {resume} Log: {log}")
     if code == protocol.EXIT_USAGE:
         return ("ENGINE_MISMATCH", "The engine refused the add-on's command line (exit code 2)",

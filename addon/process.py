@@ -2,18 +2,20 @@
 
 No bpy here. A :class:`ManagedProcess` starts a command in its own process group,
 reads its stdout on a thread into a queue (the thread never touches bpy), sends its
-stderr to a log file, and stops it cooperatively with a grace period before killing
-the whole group. The main thread collects lines with :meth:`ManagedProcess.poll`.
+stderr to a log file, and stops it cooperatively with a grace period before ending
+the whole group. The main thread collects lines with :meth:`ManagedProcess.poll`. What
+differs between Windows and POSIX (process groups, stopping, ending) is ``engine.portable``'s.
 """
 
 import os
 import queue
-import signal
 import subprocess
 import threading
 import time
 from collections.abc import Sequence
 from pathlib import Path
+
+from ..engine import portable
 
 
 def child_environment(**extra: str) -> dict[str, str]:
@@ -44,7 +46,7 @@ class ManagedProcess:
                 stdin=subprocess.PIPE,
                 stdout=subprocess.PIPE,
                 stderr=self._log,
-                start_new_session=True,  # its own process group: kill it and its children together
+                **portable.group_options(),  # its own process group: end it and its children together
             )
         except BaseException:
             self._log.close()
@@ -86,11 +88,12 @@ class ManagedProcess:
             pass
 
     def request_stop(self) -> None:
-        """Ask the process to stop (``cancel`` on stdin and SIGTERM); see enforce_grace."""
+        """Ask the process to stop (``cancel`` on stdin, and SIGTERM or Ctrl+Break); see enforce_grace."""
         if self.stop_requested_at is None:
             self.stop_requested_at = time.monotonic()
         self.send_line("cancel")
-        self._signal(signal.SIGTERM, group=False)
+        if self.running:
+            portable.ask_to_stop(self.pid)
 
     def enforce_grace(self, grace_s: float) -> bool:
         """Kill the process group once ``grace_s`` has passed since request_stop; True if killed."""
@@ -102,7 +105,7 @@ class ManagedProcess:
 
     def kill(self) -> None:
         self.killed = True
-        self._signal(signal.SIGKILL, group=True)
+        portable.end_group(self.pid)
 
     def stop(self, grace_s: float) -> None:
         """Stop now, blocking at most about ``grace_s`` seconds, and reap the process."""
@@ -112,22 +115,13 @@ class ManagedProcess:
                 self._popen.wait(timeout=grace_s)
             except subprocess.TimeoutExpired:
                 self.kill()
-        self._signal(signal.SIGKILL, group=True)  # children it may have left behind
+        portable.end_group(self.pid)  # children it may have left behind
         try:
             self._popen.wait(timeout=5)
         except subprocess.TimeoutExpired:
             pass
         self._reader.join(timeout=2)
         self._close_log()
-
-    def _signal(self, signum: int, *, group: bool) -> None:
-        try:
-            if group:
-                os.killpg(self.pid, signum)
-            else:
-                os.kill(self.pid, signum)
-        except (ProcessLookupError, PermissionError):
-            pass
 
     def _close_log(self) -> None:
         if not self._log.closed:

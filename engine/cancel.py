@@ -12,6 +12,7 @@ import sys
 import threading
 import time
 
+from . import portable
 from .errors import CancelledRun
 
 _signal_owner: "CancelToken | None" = None  # the token whose handlers this process installed
@@ -41,7 +42,7 @@ class CancelToken:
 
     def is_set(self) -> bool:
         if not self._event.is_set() and self._parent_pid is not None:
-            if os.getppid() != self._parent_pid:
+            if portable.parent_gone(self._parent_pid):
                 self.set("the process that started the engine has exited")
         return self._event.is_set()
 
@@ -70,7 +71,7 @@ class CancelToken:
         """
         global _signal_owner
         if threading.current_thread() is threading.main_thread():
-            for signum in (signal.SIGTERM, signal.SIGINT):
+            for signum in portable.stop_signals():
                 signal.signal(signum, self._on_signal)
         self.handles_signals = True
         _signal_owner = self

@@ -8,7 +8,7 @@ Layout::
     JOB/engine.log        the engine's log
     JOB/<stage>/          a finished stage's outputs, with record.json (what made them)
     JOB/.<stage>.partial/ a stage in progress or cancelled: its checkpoint
-    JOB/.lock             held (flock) while an engine works on the job
+    JOB/.lock             held (``portable.try_lock``) while an engine works on the job
 
 The folder is the engine's alone (``names.job_folder_problem``): a run refuses a
 non-empty folder that is not a job, and a stage refuses to replace a folder it did not
@@ -24,7 +24,6 @@ unchanged; a crash inside the commit itself is finished by the next run.
 """
 
 import contextlib
-import fcntl
 import hashlib
 import json
 import os
@@ -36,7 +35,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from . import __version__
+from . import __version__, portable
 from .config import DEFAULT_PRESET, DEVICES, PRESETS, JobConfig, build_config, config_to_dict
 from .errors import EngineError
 from .files import check_inventory, inventory, os_error, user_paths, write_json
@@ -178,9 +177,7 @@ def job_lock(root: Path) -> Iterator[None]:
         root.mkdir(parents=True, exist_ok=True)
         lock = open(root / ".lock", "a+")
     try:
-        try:
-            fcntl.flock(lock.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
+        if not portable.try_lock(lock):
             lock.seek(0)
             holder = lock.read().strip() or "unknown"
             raise EngineError(
@@ -195,7 +192,7 @@ def job_lock(root: Path) -> Iterator[None]:
         try:
             yield
         finally:
-            fcntl.flock(lock.fileno(), fcntl.LOCK_UN)
+            portable.unlock(lock)
             if created and not (root / JOB_FILE).exists():
                 with contextlib.suppress(OSError):
                     (root / ".lock").unlink()

@@ -114,3 +114,45 @@ def test_no_function_is_over_sixty_lines_but_the_shrinking_few():
     assert {k: n for k, n in over.items() if n > LONG_FUNCTIONS.get(k, 60)} == {}, "these grew: split them"
     stale = [k for k in LONG_FUNCTIONS if lengths.get(k, 0) <= 60]
     assert stale == [], "these are 60 lines or fewer now (or gone): take them off LONG_FUNCTIONS"
+
+
+# What differs between Windows and POSIX lives in engine/portable.py alone (issue 35).
+OS_SPECIFIC_IMPORTS = {"fcntl", "msvcrt", "termios", "pwd", "grp", "winreg", "_winapi"}
+OS_SPECIFIC_CALLS = {("os", "killpg"), ("os", "setsid"), ("os", "setpgrp"), ("os", "getpgid"), ("os", "fork"),
+                     ("signal", "SIGKILL"), ("signal", "SIGBREAK"), ("signal", "CTRL_BREAK_EVENT")}
+
+
+def os_specific_uses(path: Path) -> list[str]:
+    """Every OS-specific import, call or constant in ``path`` (and any ``shell=True``)."""
+    found = []
+    for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+        if isinstance(node, ast.Import):
+            found += [a.name for a in node.names if a.name.split(".")[0] in OS_SPECIFIC_IMPORTS]
+        elif isinstance(node, ast.ImportFrom) and node.module and node.module.split(".")[0] in OS_SPECIFIC_IMPORTS:
+            found.append(node.module)
+        elif isinstance(node, ast.ImportFrom) and node.module in ("os", "signal"):
+            found += [f"{node.module}.{a.name}" for a in node.names if (node.module, a.name) in OS_SPECIFIC_CALLS]
+        elif isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name):
+            if (node.value.id, node.attr) in OS_SPECIFIC_CALLS:
+                found.append(f"{node.value.id}.{node.attr}")
+        elif isinstance(node, ast.keyword) and node.arg == "shell":
+            found.append("shell=")
+        elif isinstance(node, ast.Attribute) and node.attr in ("startfile", "system", "popen") and \
+                isinstance(node.value, ast.Name) and node.value.id == "os":
+            found.append(f"os.{node.attr}")
+    return [f"{path.name if not path.is_relative_to(REPO) else path.relative_to(REPO)}: {use}" for use in found]
+
+
+def test_the_finder_of_os_specific_code_finds_each_kind(tmp_path):
+    planted = tmp_path / "planted.py"
+    planted.write_text("import fcntl\nfrom msvcrt import locking\nimport os, signal, subprocess\n"
+                       "os.killpg(1, signal.SIGKILL)\nsubprocess.run('ls', shell=True)\n", encoding="utf-8")
+    assert os_specific_uses(planted) == [f"planted.py: {use}" for use in
+                                         ("fcntl", "msvcrt", "os.killpg", "signal.SIGKILL", "shell=")]
+
+
+def test_only_the_portable_module_touches_the_operating_system():
+    sources = [*(REPO / "engine").rglob("*.py"), *(REPO / "addon").rglob("*.py"), *(REPO / "tools").rglob("*.py"),
+               REPO / "__init__.py"]
+    uses = [use for path in sources if path != REPO / "engine" / "portable.py" for use in os_specific_uses(path)]
+    assert uses == []

@@ -1,6 +1,5 @@
 """The job runner through the real CLI: skip, resume, cancel, locking, output modes."""
 
-import fcntl
 import json
 import signal
 import time
@@ -8,7 +7,7 @@ import time
 import pytest
 from conftest import INGEST, read_until, run_engine, start_engine
 
-from engine import protocol
+from engine import portable, protocol
 
 
 def _stage_states(run) -> list[tuple[str, str]]:
@@ -97,7 +96,7 @@ def test_a_busy_job_is_refused(tmp_path, photo_factory):
     job = tmp_path / "job"
     assert run_engine(*INGEST, "--job", str(job), "--photos", str(folder)).returncode == 0
     with open(job / ".lock", "a+") as lock:
-        fcntl.flock(lock.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        assert portable.try_lock(lock)
         busy = run_engine(*INGEST, "--job", str(job))
     assert busy.returncode == protocol.EXIT_FAILED and busy.error.code == "JOB_BUSY"
     assert busy.error.message.startswith("another engine (pid ")
