@@ -366,6 +366,8 @@ class ExportConfig:
     typed_scale: str = _opt("", "metres per model unit of unscaled photo sets, from a distance the user typed "
                             "(the add-on's Scale from Distance): 'SET=FACTOR' pairs, comma-separated; sets scaled "
                             "by markers keep their scale")
+    photo_side: int = _opt(2048, "the package carries each camera's undistorted photo (the add-on's camera "
+                           "backgrounds) at most this many pixels on its long side; 0: no photos", lo=0, hi=16384)
 
     def check(self) -> None:
         if parse_typed_scale(self.typed_scale) is None:

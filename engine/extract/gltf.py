@@ -10,6 +10,7 @@ import json
 import os
 import struct
 import tempfile
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Optional
 
@@ -34,62 +35,108 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return normals / np.where(length > 0, length, 1.0)
 
 
+@dataclass
+class GltfMesh:
+    """One node of a .glb: a z-up mesh with its material's base colour, a texture or a flat colour."""
+
+    name: str
+    vertices: np.ndarray  # [V, 3] z-up
+    faces: np.ndarray  # [F, 3]
+    uvs: Optional[np.ndarray] = None  # [V, 2], glTF's: (0, 0) is the image's top-left corner
+    texture_uri: Optional[str] = None  # an image beside the file (relative to the .glb) ...
+    texture_png: Optional[bytes] = None  # ... or a PNG carried inside it
+    extras: dict[str, Any] = field(default_factory=dict)
+    colour: tuple[float, float, float] = (0.8, 0.8, 0.8)
+    roughness: float = 0.85
+
+
 def write_glb(path: Path, name: str, vertices: np.ndarray, faces: np.ndarray, uvs: Optional[np.ndarray] = None,
               texture_uri: Optional[str] = None, extras: Optional[dict[str, Any]] = None,
               colour: tuple[float, float, float] = (0.8, 0.8, 0.8), roughness: float = 0.85) -> None:
     """One mesh (z-up ``vertices`` [V, 3], ``faces`` [F, 3], optional ``uvs`` [V, 2]) with
     a material whose base colour is ``texture_uri`` (relative to the .glb) or ``colour``."""
-    positions = (np.asarray(vertices, float) @ Z_UP_TO_Y_UP.T).astype(np.float32)
-    normals = (vertex_normals(np.asarray(vertices, float), faces) @ Z_UP_TO_Y_UP.T).astype(np.float32)
-    indices = np.asarray(faces, np.uint32).reshape(-1)
-    blobs: list[bytes] = []
-    views: list[dict] = []
-    accessors: list[dict] = []
+    write_scene_glb(path, [GltfMesh(name, vertices, faces, uvs, texture_uri, None, extras or {}, colour, roughness)])
 
-    def add(array: np.ndarray, kind: str, component: int, target: int, bounds: bool = False) -> int:
-        offset = sum(len(b) for b in blobs)
-        data = array.tobytes()
-        blobs.append(data + b"\0" * (-len(data) % 4))
-        views.append({"buffer": 0, "byteOffset": offset, "byteLength": len(data), "target": target})
-        accessor = {"bufferView": len(views) - 1, "componentType": component, "count": int(len(array)),
-                    "type": kind}
-        if bounds:
-            accessor["min"] = [float(v) for v in array.min(0)]
-            accessor["max"] = [float(v) for v in array.max(0)]
-        accessors.append(accessor)
-        return len(accessors) - 1
 
-    attributes = {"POSITION": add(positions, "VEC3", FLOAT, ARRAY_BUFFER, bounds=True),
-                  "NORMAL": add(normals, "VEC3", FLOAT, ARRAY_BUFFER)}
-    if uvs is not None:
-        attributes["TEXCOORD_0"] = add(np.asarray(uvs, np.float32), "VEC2", FLOAT, ARRAY_BUFFER)
-    index_accessor = add(indices, "SCALAR", UINT32, ELEMENT_ARRAY_BUFFER)
-    material: dict[str, Any] = {"name": name, "doubleSided": False,
-                                "pbrMetallicRoughness": {"metallicFactor": 0.0, "roughnessFactor": roughness}}
-    document: dict[str, Any] = {
-        "asset": {"version": "2.0", "generator": "Yingzao engine"},
-        "scene": 0, "scenes": [{"nodes": [0]}],
-        "nodes": [{"name": name, "mesh": 0, "extras": extras or {}}],
-        "meshes": [{"name": name, "primitives": [{"attributes": attributes, "indices": index_accessor,
-                                                  "material": 0, "mode": 4}]}],
-        "materials": [material],
-        "accessors": accessors, "bufferViews": views,
-        "buffers": [{"byteLength": sum(len(b) for b in blobs)}],
-    }
-    if texture_uri is not None:
-        material["pbrMetallicRoughness"]["baseColorTexture"] = {"index": 0, "texCoord": 0}
-        document["textures"] = [{"source": 0, "sampler": 0}]
-        document["images"] = [{"uri": texture_uri, "mimeType": "image/png"}]
-        document["samplers"] = [{"magFilter": 9729, "minFilter": 9987, "wrapS": 33071, "wrapT": 33071}]
-    else:
-        material["pbrMetallicRoughness"]["baseColorFactor"] = [*colour, 1.0]
-    text = json.dumps(document, separators=(",", ":")).encode("utf-8")
-    text += b" " * (-len(text) % 4)
-    binary = b"".join(blobs)
+def write_scene_glb(path: Path, meshes: list[GltfMesh], scene_name: str = "", extras: Optional[dict] = None) -> None:
+    """Every mesh as a node of one scene in one .glb; a mesh's ``texture_png`` is embedded,
+    so a scene whose meshes all carry theirs is one self-contained file."""
+    builder = _GlbBuilder()
+    for mesh in meshes:
+        builder.add_mesh(mesh)
+    text, binary = builder.chunks(scene_name, extras or {})
     total = 12 + 8 + len(text) + 8 + len(binary)
     _write_whole(Path(path), [struct.pack("<III", GLB_MAGIC, 2, total),
                               struct.pack("<II", len(text), CHUNK_JSON) + text,
                               struct.pack("<II", len(binary), CHUNK_BIN) + binary])
+
+
+class _GlbBuilder:
+    """The JSON document and the binary chunk of a .glb, one mesh at a time."""
+
+    def __init__(self) -> None:
+        self.blobs: list[bytes] = []
+        self.doc: dict[str, Any] = {"asset": {"version": "2.0", "generator": "Yingzao engine"}, "scene": 0,
+                                    "nodes": [], "meshes": [], "materials": [], "textures": [], "images": [],
+                                    "accessors": [], "bufferViews": []}
+
+    def view(self, data: bytes, target: Optional[int]) -> int:
+        view = {"buffer": 0, "byteOffset": sum(len(b) for b in self.blobs), "byteLength": len(data)}
+        if target is not None:
+            view["target"] = target
+        self.blobs.append(data + b"\0" * (-len(data) % 4))
+        self.doc["bufferViews"].append(view)
+        return len(self.doc["bufferViews"]) - 1
+
+    def accessor(self, array: np.ndarray, kind: str, component: int, target: int, bounds: bool = False) -> int:
+        accessor = {"bufferView": self.view(array.tobytes(), target), "componentType": component,
+                    "count": int(len(array)), "type": kind}
+        if bounds:
+            accessor["min"] = [float(v) for v in array.min(0)]
+            accessor["max"] = [float(v) for v in array.max(0)]
+        self.doc["accessors"].append(accessor)
+        return len(self.doc["accessors"]) - 1
+
+    def add_mesh(self, mesh: GltfMesh) -> None:
+        vertices = np.asarray(mesh.vertices, float)
+        attributes = {
+            "POSITION": self.accessor((vertices @ Z_UP_TO_Y_UP.T).astype(np.float32), "VEC3", FLOAT, ARRAY_BUFFER,
+                                      bounds=True),
+            "NORMAL": self.accessor((vertex_normals(vertices, mesh.faces) @ Z_UP_TO_Y_UP.T).astype(np.float32),
+                                    "VEC3", FLOAT, ARRAY_BUFFER)}
+        if mesh.uvs is not None:
+            attributes["TEXCOORD_0"] = self.accessor(np.asarray(mesh.uvs, np.float32), "VEC2", FLOAT, ARRAY_BUFFER)
+        indices = self.accessor(np.asarray(mesh.faces, np.uint32).reshape(-1), "SCALAR", UINT32,
+                                ELEMENT_ARRAY_BUFFER)
+        pbr: dict[str, Any] = {"metallicFactor": 0.0, "roughnessFactor": mesh.roughness}
+        if mesh.texture_uri is not None or mesh.texture_png is not None:
+            image: dict[str, Any] = {"name": mesh.name, "mimeType": "image/png"}
+            if mesh.texture_png is not None:
+                image["bufferView"] = self.view(mesh.texture_png, None)
+            else:
+                image["uri"] = mesh.texture_uri
+            self.doc["images"].append(image)
+            self.doc["textures"].append({"source": len(self.doc["images"]) - 1, "sampler": 0})
+            pbr["baseColorTexture"] = {"index": len(self.doc["textures"]) - 1, "texCoord": 0}
+        else:
+            pbr["baseColorFactor"] = [*mesh.colour, 1.0]
+        n = len(self.doc["meshes"])
+        self.doc["materials"].append({"name": mesh.name, "doubleSided": False, "pbrMetallicRoughness": pbr})
+        self.doc["meshes"].append({"name": mesh.name, "primitives": [{"attributes": attributes, "indices": indices,
+                                                                      "material": n, "mode": 4}]})
+        self.doc["nodes"].append({"name": mesh.name, "mesh": n, "extras": mesh.extras})
+
+    def chunks(self, scene_name: str, extras: dict[str, Any]) -> tuple[bytes, bytes]:
+        """(the JSON chunk, the binary chunk), each padded to 4 bytes."""
+        doc = dict(self.doc)
+        doc["scenes"] = [{"name": scene_name, "nodes": list(range(len(doc["nodes"]))), "extras": extras}]
+        if doc["textures"]:
+            doc["samplers"] = [{"magFilter": 9729, "minFilter": 9987, "wrapS": 33071, "wrapT": 33071}]
+        else:
+            del doc["textures"], doc["images"]
+        doc["buffers"] = [{"byteLength": sum(len(b) for b in self.blobs)}]
+        text = json.dumps(doc, separators=(",", ":")).encode("utf-8")
+        return text + b" " * (-len(text) % 4), b"".join(self.blobs)
 
 
 def _write_whole(path: Path, chunks: list[bytes]) -> None:

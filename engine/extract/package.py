@@ -1,4 +1,4 @@
-"""The result package (DESIGN.md): ``manifest.json``, ``objects/*.glb``,
+"""The result package (docs/guide.md, "The result package"): ``manifest.json``, ``objects/*.glb``,
 ``textures/*.png``, ``report.json`` and ``report.csv``, and the check every reader
 runs first: every path relative, inside the package and present.
 
@@ -86,6 +86,20 @@ def read_manifest(root: Path, check_files: bool = True, check_objects: bool = Tr
             target = inside(root, manifest[key], key)
             if check_files and not target.is_file():
                 raise PackageError(f"{path}: {key} {manifest[key]!r} is missing; export the job again")
+    for camera in manifest.get("cameras", []):
+        if camera.get("photo"):
+            target = inside(root, camera["photo"], f"camera {camera.get('name', '?')!r} photo")
+            if check_files and not target.is_file():
+                raise PackageError(f"{path}: camera {camera.get('name', '?')!r} photo {camera['photo']!r} is missing; "
+                                   "export the job again")
+    for entry in manifest.get("sets", []):
+        for key, relative in (entry.get("exchange") or {}).items():
+            if not isinstance(relative, str):
+                continue  # a count, not a file
+            target = inside(root, relative, f"set {entry.get('id', '?')!r} {key}")
+            if check_files and not target.exists():
+                raise PackageError(f"{path}: set {entry.get('id', '?')!r} {key} {relative!r} is missing; "
+                                   "export the job again")
     if check_objects:
         resolved = root.resolve()
         for entry in manifest["objects"]:
@@ -107,13 +121,15 @@ def write_json(path: Path, payload: Any) -> None:
 
 
 def report_csv(report: dict[str, Any]) -> str:
-    """The report's objects as CSV rows: one per object (elements and damage regions)."""
+    """The report's objects as CSV rows: one per object (elements and damage regions), with
+    each element's restoration draft (its primitive, dimensions and deviation) when it has one."""
     damages = report["damage_classes"]
     columns = ["set", "object", "kind", "label", "instance", "parent", "units", "area", "centroid_x", "centroid_y",
                "centroid_z", "bbox_min_x", "bbox_min_y", "bbox_min_z", "bbox_max_x", "bbox_max_y", "bbox_max_z",
                "confidence", "damage_regions", "measured_share", "field_share"]
     for key in damages:
         columns += [f"{key}_area", f"{key}_share"]
+    columns += [f"draft_{key}" for key in DRAFT_COLUMNS]
     out = io.StringIO()
     writer = csv.writer(out, lineterminator="\n")
     writer.writerow(columns)
@@ -125,5 +141,31 @@ def report_csv(report: dict[str, Any]) -> str:
         for key in damages:
             entry = row.get("damage", {}).get(key, {"area": 0.0, "share": 0.0})
             values += [entry["area"], entry["share"]]
-        writer.writerow(values)
+        draft = draft_values(row.get("draft"))
+        writer.writerow(values + [draft.get(key, "") for key in DRAFT_COLUMNS])
     return out.getvalue()
+
+
+DRAFT_COLUMNS = ("primitive", "radius", "diameter", "height", "lean_deg", "size_x", "size_y", "size_z", "blocks",
+                 "normal_x", "normal_y", "normal_z", "thickness", "outline_area", "rms", "max", "within_share",
+                 "tolerance", "outlier_share", "measured_share")
+
+
+def draft_values(draft: Any) -> dict[str, Any]:
+    """One draft (an object's ``draft``, engine/drafts/fit.py) as report.csv's draft columns."""
+    if not isinstance(draft, dict) or "failed" in draft or "primitive" not in draft:
+        return {}
+    values: dict[str, Any] = {"primitive": draft["primitive"]}
+    if "radius" in draft:
+        values.update(radius=draft["radius"], diameter=2 * draft["radius"])
+    values.update({k: draft[k] for k in ("height", "lean_deg", "thickness", "outline_area")
+                   if draft.get(k) is not None})
+    for prefix, key in (("size", "size"), ("normal", "normal")):
+        if isinstance(draft.get(key), list) and len(draft[key]) == 3:
+            values.update({f"{prefix}_{axis}": v for axis, v in zip("xyz", draft[key])})
+    if isinstance(draft.get("blocks"), list):
+        values["blocks"] = len(draft["blocks"])
+    deviation = draft.get("deviation") or {}
+    values.update({k: deviation[k] for k in ("rms", "max", "within_share", "tolerance") if k in deviation})
+    values.update({k: draft[k] for k in ("outlier_share", "measured_share") if draft.get(k) is not None})
+    return values

@@ -2,7 +2,7 @@
 
 The export stage (``engine/stages/export.py``) reads the stages' outputs, calls these
 and writes the files; every figure a user reads in the manifest or the condition
-report (DESIGN.md, "Result package") is computed here. Lengths are in the package's
+report (docs/guide.md, "The result package") is computed here. Lengths are in the package's
 frame: metres when the SfM stage found a scale, else model units.
 """
 
@@ -69,9 +69,10 @@ def units_of(sfm_set: dict[str, Any]) -> str:
 
 
 def camera_rows(set_id: str, images: list[dict[str, Any]], export_from_scene: np.ndarray,
-                source_names: dict[str, str]) -> list[dict[str, Any]]:
+                source_names: dict[str, str], photos: dict[str, str] | None = None) -> list[dict[str, Any]]:
     """The registered photos of a set as the manifest's cameras (cam_from_world in the
-    package's frame, named by the user's file names)."""
+    package's frame, named by the user's file names; ``photos``: per working name the
+    package's copy of the undistorted photo the camera describes)."""
     to_scene = np.linalg.inv(export_from_scene)
     rows = []
     for e in images:
@@ -79,8 +80,11 @@ def camera_rows(set_id: str, images: list[dict[str, Any]], export_from_scene: np
             continue
         pose = np.asarray(e["cam_from_world"]) @ to_scene
         pose[:3] /= np.cbrt(np.linalg.det(pose[:3, :3]))  # a scaled frame: the camera's axes stay unit vectors
-        rows.append({"set": set_id, "name": source_names.get(e["name"], e["name"]), "width": e["width"],
-                     "height": e["height"], "K": e["K"], "cam_from_world": pose.tolist()})
+        row = {"set": set_id, "name": source_names.get(e["name"], e["name"]), "width": e["width"],
+               "height": e["height"], "K": e["K"], "cam_from_world": pose.tolist()}
+        if photos and e["name"] in photos:
+            row["photo"] = photos[e["name"]]
+        rows.append(row)
     return rows
 
 

@@ -1,13 +1,16 @@
 """Stage ``export``: the result package and the condition report.
 
-Writes into ``export/`` (DESIGN.md, "Result package"): ``objects/<set>-<object>.glb``
+Writes into ``export/`` (docs/guide.md, "The result package"): ``objects/<set>-<object>.glb``
 (one textured mesh each, node extras with label, instance and metrics),
 ``textures/*.png``, ``manifest.json`` (schema, units and scale source, engine
 version, configuration, cameras, objects) and the condition report ``report.json`` /
-``report.csv``: per object its label, instance, area, bounding box and centroid; per
-damage class the affected area, its share of the surface, the regions and their
-centroids; quality figures (reprojection error, held-out PSNR / SSIM, texture
-coverage). Lengths are metres when the SfM stage found a scale, else model units.
+``report.csv``: per object its label, instance, area, bounding box and centroid, its
+draft's primitive and dimensions; per damage class the affected area, its share of the
+surface, the regions and their centroids; quality figures (reprojection error, held-out
+PSNR / SSIM, texture coverage). Per set, ``sets/<set id>/`` holds what other tools open
+(engine/extract/exchange.py): one self-contained .glb, OBJ + MTL with textures, the dense
+point cloud as PLY and LAZ, and the COLMAP model as text, all in the package's frame.
+Lengths are metres when the SfM stage found a scale, else model units.
 The package's frame is z-up: turned so that the photos' mean up direction is +Z, the
 lowest point at z = 0, centred in x and y (``export.upright``).
 """
@@ -24,6 +27,7 @@ from ..config import ExportConfig, config_to_dict
 from ..errors import EngineError
 from ..extract import package
 from ..extract import report as rows
+from ..extract.exchange import ExchangeObject
 from ..reporting import StageProgress
 from . import outputs
 
@@ -31,8 +35,8 @@ if TYPE_CHECKING:
     from ..job import Job
 
 NAME = "export"
-VERSION = 2
-DEPENDS: tuple[str, ...] = ("ingest", "sfm", "field", "mesh", "texture", "drafts")
+VERSION = 3  # 3: sets/<set id>/ (self-contained .glb, OBJ, point clouds, COLMAP text), drafts in report.csv
+DEPENDS: tuple[str, ...] = ("ingest", "sfm", "depth", "field", "mesh", "texture", "drafts")
 
 
 def inputs(job: "Job", cfg: ExportConfig) -> dict[str, Any]:
@@ -42,7 +46,7 @@ def inputs(job: "Job", cfg: ExportConfig) -> dict[str, Any]:
 def run(job: "Job", cfg: ExportConfig, progress: StageProgress) -> dict[str, Any]:
     started = time.monotonic()
     out = progress.workdir
-    for folder in ("objects", "textures"):
+    for folder in ("objects", "textures", "sets"):
         if (out / folder).exists():
             shutil.rmtree(out / folder)
         (out / folder).mkdir()
@@ -106,7 +110,7 @@ def export_set(job: "Job", cfg: ExportConfig, inputs_: dict[str, Any], set_entry
     regions_of = rows.damage_regions_of(summary["objects"])
     drafts_of = {d["object"]: {k: v for k, v in d.items() if k not in ("object", "label", "instance")}
                  for d in inputs_["drafts"].get(set_id, {}).get("drafts", [])}
-    tally, objects = rows.DamageTally(), []
+    tally, objects, exchanged = rows.DamageTally(), [], []
     for n, entry in enumerate(summary["objects"]):
         progress.update(n, len(summary["objects"]), f"{name}: writing {entry['name']}")
         atlas_vertices, atlas_faces, uvs = texture.atlas(entry["name"])
@@ -124,13 +128,83 @@ def export_set(job: "Job", cfg: ExportConfig, inputs_: dict[str, Any], set_entry
         glb = f"objects/{row['id']}.glb"
         write_glb(out / glb, row["id"], object_vertices, atlas_faces, uvs, texture_uri=f"../{textures['color']}",
                   extras=rows.glb_extras(row, rows.units_of(sfm_set)))
+        exchanged.append(ExchangeObject(row["id"], object_vertices, atlas_faces, uvs, out / textures["color"],
+                                        rows.glb_extras(row, rows.units_of(sfm_set))))
         draft = drafts_of.get(entry["name"])
         if draft is not None:
             row = {**row, "draft": draft}
         objects.append({**row, "glb": glb, "textures": textures})
     damage = tally.summary()
+    set_row = rows.set_row(set_id, name, sfm_set, export_from_scene)
+    set_row["exchange"] = write_exchange(job, set_row, exchanged, (export_from_scene, to_export), out, progress)
+    photos = write_photos(outputs.SfmSet.load(job, set_id), out, f"sets/{set_id}/photos", cfg.photo_side)
     return {"objects": objects, "damage": damage,
-            "cameras": rows.camera_rows(set_id, images, export_from_scene, inputs_["ingest"].source_names(set_id)),
+            "cameras": rows.camera_rows(set_id, images, export_from_scene, inputs_["ingest"].source_names(set_id),
+                                        photos),
             "quality": rows.quality_row(set_id, sfm_set, inputs_["field"].get(set_id, {}), texture.summary,
                                         summary, mesh, tally.element_area),
-            "set": rows.set_row(set_id, name, sfm_set, export_from_scene)}
+            "set": set_row}
+
+
+def write_photos(sfm: "outputs.SfmSet", out: Path, relative: str, max_side: int) -> dict[str, str]:
+    """The undistorted photos the manifest's cameras describe, as JPEG (long side at most
+    ``max_side``; 0: none), for the cameras' background images; {working name: path}."""
+    import cv2
+
+    if max_side <= 0:
+        return {}
+    (out / relative).mkdir(parents=True, exist_ok=True)
+    written = {}
+    for entry in sfm.registered:
+        image = cv2.imread(str(sfm.folder / entry["file"]), cv2.IMREAD_COLOR)
+        if image is None:
+            continue
+        factor = min(1.0, max_side / max(image.shape[:2]))
+        if factor < 1.0:
+            size = (max(1, round(image.shape[1] * factor)), max(1, round(image.shape[0] * factor)))
+            image = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
+        path = f"{relative}/{Path(entry['name']).stem}.jpg"
+        files.write_image(out / path, image, [cv2.IMWRITE_JPEG_QUALITY, 90])
+        written[entry["name"]] = path
+    return written
+
+
+def write_exchange(job: "Job", set_row: dict[str, Any], objects: list["ExchangeObject"],
+                   frames: tuple[np.ndarray, np.ndarray], out: Path, progress: StageProgress) -> dict[str, Any]:
+    """``sets/<set id>/``: the files other tools open (engine/extract/exchange.py); their paths,
+    relative to the package, and counts."""
+    import cv2
+    import pycolmap
+
+    from ..extract import exchange
+    from ..mvs import fusion
+    from ..sfm.colmap_text import write_text_model
+
+    set_id, (export_from_scene, export_from_unit) = set_row["id"], frames
+    folder = out / "sets" / set_id
+    folder.mkdir(parents=True)
+    relative = f"sets/{set_id}"
+    units = set_row["units"]
+    header = f"Yingzao {__version__}: photo set {set_row['name']!r}; z up, {units}"
+    progress.update(0, 4, f"{set_row['name']}: one .glb and OBJ of every object")
+    exchange.write_set_glb(folder / f"{set_id}.glb", set_row["name"], objects, {"set": set_id, "units": units})
+    obj_files = exchange.write_obj(folder, set_id, objects, header)
+    progress.update(1, 4, f"{set_row['name']}: the dense point cloud from the depth maps")
+    sfm = outputs.SfmSet.load(job, set_id)
+    maps = outputs.depth_outputs(job, set_id).maps()
+    photos = [cv2.cvtColor(cv2.imread(str(sfm.folder / sfm.by_name[m.name]["file"]), cv2.IMREAD_COLOR),
+                           cv2.COLOR_BGR2RGB) for m in maps]
+    cloud = fusion.fuse(maps, photos).transformed(export_from_unit)
+    exchange.write_ply(folder / f"{set_id}-points.ply", cloud, header)
+    exchange.write_laz(folder / f"{set_id}-points.laz", cloud, metres=units == "metres")
+    progress.update(3, 4, f"{set_row['name']}: the COLMAP model")
+    ingest = outputs.IngestOutputs.load(job)
+    names = ingest.source_names(set_id)
+    counts = write_text_model(pycolmap.Reconstruction(str(sfm.folder / "sparse")), folder / "colmap",
+                              export_from_scene, names, ingest.working_scales(set_id))
+    renamed = sorted(name for name in names.values() if any(c.isspace() for c in name))
+    return {"glb": f"{relative}/{set_id}.glb", "obj": f"{relative}/{obj_files[0]}",
+            "mtl": f"{relative}/{obj_files[1]}", "points_ply": f"{relative}/{set_id}-points.ply",
+            "points_laz": f"{relative}/{set_id}-points.laz", "colmap": f"{relative}/colmap",
+            "points": len(cloud), "point_spacing": round(cloud.cell, 9), "colmap_counts": counts,
+            "colmap_renamed": renamed}

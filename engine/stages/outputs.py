@@ -76,6 +76,13 @@ class IngestOutputs:
                 return {Path(p["file"]).name: p["source_name"] for p in photo_set["photos"] if p.get("file")}
         return {}
 
+    def working_scales(self, set_id: str) -> dict[str, float]:
+        """{working image name: its size over the photo's own size} of one set."""
+        for photo_set in self.sets:
+            if photo_set["id"] == set_id:
+                return {Path(p["file"]).name: float(p.get("scale", 1.0)) for p in photo_set["photos"] if p.get("file")}
+        return {}
+
 
 # ---------------------------------------------------------------------- sfm
 

@@ -327,3 +327,36 @@ def test_the_depth_stage_on_a_pipeline_job(sfm_job, tmp_path):
     assert np.isnan(depth_map.depth).any() or depth_map.valid_share == 1.0
     metrics = {m.name: m.value for m in run.of_type(protocol.Metric)}
     assert metrics["depth_maps"] == 11
+
+
+def test_fused_maps_of_a_plane_lie_on_it_one_point_per_cell_seen_by_both():
+    from engine.mvs.fusion import fuse
+    from engine.mvs.maps import DepthMap
+
+    # two cameras 0.5125 apart (a quarter cell off the grid) look down +z at the plane z = 5
+    maps, photos = [], []
+    for x in (0.0, 0.5125):
+        pose = np.eye(4)
+        pose[:3, 3] = [-x, 0.0, 0.0]
+        camera = PinholeCamera(np.array([[100.0, 0, 40], [0, 100.0, 30], [0, 0, 1]]), pose, 80, 60)
+        depth = np.full((60, 80), 5.0, np.float32)
+        depth[:5] = np.nan  # a hole
+        normal = np.zeros((60, 80, 3), np.float32)
+        normal[..., 2] = -1.0
+        maps.append(DepthMap("a.png", camera, depth, normal, np.isfinite(depth).astype(np.float32)))
+        photos.append(np.full((120, 160, 3), (200, 100, 50) if x == 0.0 else (100, 100, 50), np.uint8))
+    cloud = fuse(maps, photos)
+    assert cloud.cell == pytest.approx(5.0 / 100.0)  # the pixel footprint at depth 5
+    assert np.allclose(cloud.points[:, 2], 5.0) and np.allclose(cloud.normals, [0, 0, -1], atol=1e-6)
+    # the maps cover 4.51 x 2.75 units (x in [-2, 2.51], y in [-1.5 + 0.25, 1.5]): about a point per 0.05 cell
+    assert len(cloud) == pytest.approx((4.5125 / 0.05) * (2.75 / 0.05), rel=0.1)
+    both = cloud.views == 2  # where they overlap, x in [-1.49, 2]: both photos' colours mixed
+    assert cloud.points[both, 0].min() >= 0.5125 - 2.0 - 0.05 and cloud.points[both, 0].max() <= 2.0 + 0.05
+    assert both.mean() == pytest.approx(3.4875 / 4.5125, abs=0.1) and set(cloud.views) == {1, 2}
+    left, right = cloud.points[:, 0] < -1.55, cloud.points[:, 0] > 2.05  # one photo's alone: its colour
+    assert set(cloud.colours[left, 0]) == {200} and set(cloud.colours[right, 0]) == {100}
+    assert np.all((cloud.colours[both, 0] > 100) & (cloud.colours[both, 0] < 200))
+    strict = fuse(maps, photos, min_views=2)
+    assert (strict.views == 2).all() and len(strict) < len(cloud)
+    moved = cloud.transformed(np.diag([2.0, 2.0, 2.0, 1.0]))
+    assert moved.cell == pytest.approx(0.1) and np.allclose(moved.points[:, 2], 10.0)

@@ -558,6 +558,113 @@ def test_the_pipeline_ends_in_a_checked_result_package(extracted):
     assert lowest == pytest.approx(0.0, abs=1e-4)
 
 
+def glb_document(path) -> dict:
+    """The JSON chunk of a .glb, read with nothing of ours."""
+    import struct
+
+    raw = path.read_bytes()
+    (length,) = struct.unpack_from("<I", raw, 12)
+    return json.loads(raw[20:20 + length])
+
+
+def test_each_set_exports_files_that_other_tools_open(extracted):
+    import laspy
+    import pycolmap
+    import trimesh
+
+    job, _ = extracted
+    root = job / "export"
+    manifest = package.read_manifest(root)
+    (set_entry,) = manifest["sets"]
+    files_of = set_entry["exchange"]
+    objects = {o["id"]: o for o in manifest["objects"]}
+    # one self-contained .glb: a node per object with its extras, every texture inside the file
+    document = glb_document(root / files_of["glb"])
+    assert [n["name"] for n in document["nodes"]] == list(objects)
+    assert all("uri" not in image and "bufferView" in image for image in document["images"])
+    assert [n["extras"]["label"] for n in document["nodes"]] == [o["label"] for o in objects.values()]
+    scene = trimesh.load(root / files_of["glb"])
+    assert sorted(scene.geometry) == sorted(objects)
+    for name, geometry in scene.geometry.items():
+        entry = objects[name]
+        assert len(geometry.faces) == entry["faces"]
+        texture = geometry.visual.material.baseColorTexture
+        assert texture.size == tuple(png_size(root / entry["textures"]["color"]))
+        y_up = geometry.vertices  # trimesh keeps glTF's y-up (x, z, -y): back to z-up
+        z_up = np.stack([y_up[:, 0], -y_up[:, 2], y_up[:, 1]], 1)
+        assert np.allclose(z_up.min(0), entry["bbox_min"], atol=1e-4)
+    # OBJ + MTL: the same objects, textured, z-up as the package
+    obj = trimesh.load(root / files_of["obj"])  # a geometry per material: one per object
+    assert sorted(obj.geometry) == sorted(objects)
+    for name, geometry in obj.geometry.items():
+        assert len(geometry.faces) == objects[name]["faces"]
+        assert geometry.visual.material.image.size == tuple(png_size(root / objects[name]["textures"]["color"]))
+        assert np.allclose(geometry.bounds[0], objects[name]["bbox_min"], atol=1e-4)
+    # the dense cloud: PLY and LAZ hold the same points, near the exported surface
+    cloud = trimesh.load(root / files_of["points_ply"])
+    laz = laspy.read(root / files_of["points_laz"])
+    assert len(cloud.vertices) == laz.header.point_count == files_of["points"] > 1000
+    assert np.abs(np.stack([laz.x, laz.y, laz.z], 1) - cloud.vertices).max() <= laz.header.scales.max()
+    assert np.array_equal(np.asarray(laz.red) // 257, cloud.colors[:, 0])
+    mesh = trimesh.util.concatenate([g for name, g in obj.geometry.items() if objects[name]["kind"] == "element"])
+    sample = cloud.vertices[np.random.default_rng(0).choice(len(cloud.vertices), 2000, replace=False)]
+    from scipy.spatial import cKDTree
+
+    surface, _ = trimesh.sample.sample_surface(mesh, 200000, seed=0)
+    distance, _ = cKDTree(surface).query(sample)
+    diagonal = float(np.linalg.norm(mesh.bounds[1] - mesh.bounds[0]))
+    assert np.median(distance) < 0.01 * diagonal and files_of["point_spacing"] < 0.02 * diagonal
+    # COLMAP's own reader takes the model: cameras where the manifest has them, points reproject
+    model = pycolmap.Reconstruction(str(root / files_of["colmap"]))
+    cameras = {c["name"]: np.asarray(c["cam_from_world"]) for c in manifest["cameras"]}
+    assert sorted(i.name for i in model.images.values()) == sorted(cameras)
+    for image in model.images.values():
+        expected = cameras[image.name]
+        assert np.allclose(image.projection_center(), -expected[:3, :3].T @ expected[:3, 3], atol=1e-6)
+        assert np.allclose(image.cam_from_world().rotation.matrix(), expected[:3, :3], atol=1e-6)
+    errors = reprojection_errors(model)
+    assert len(model.points3D) == files_of["colmap_counts"]["points"] > 50 and np.median(errors) < 1.0
+
+
+def reprojection_errors(model) -> np.ndarray:
+    return np.array([np.linalg.norm(model.images[e.image_id].project_point(p.xyz) -
+                                    model.images[e.image_id].points2D[e.point2D_idx].xy)
+                     for p in model.points3D.values() for e in p.track.elements])
+
+
+def test_the_colmap_model_goes_to_the_photos_own_size_and_names(extracted, tmp_path):
+    import pycolmap
+
+    from engine.sfm.colmap_text import write_text_model
+
+    job, _ = extracted
+    solved = pycolmap.Reconstruction(str(job / "sfm" / "floor" / "sparse"))
+    names = {i.name: f"IMG {n:04d}.JPG" for n, i in enumerate(solved.images.values())}
+    scales = dict.fromkeys(names, 0.5)  # the working images were half the photos' size
+    similarity = np.eye(4)
+    similarity[:3, :3] = 2.0 * np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    similarity[:3, 3] = [1.0, 2.0, 3.0]
+    counts = write_text_model(solved, tmp_path, similarity, names, scales)
+    model = pycolmap.Reconstruction(str(tmp_path))
+    assert counts == {"cameras": 1, "images": len(names), "points": len(solved.points3D)}
+    (camera,), (original,) = model.cameras.values(), solved.cameras.values()
+    assert (camera.width, camera.height) == (2 * original.width, 2 * original.height)
+    assert camera.params[0] == pytest.approx(2 * original.params[0])
+    for image in solved.images.values():
+        moved = next(i for i in model.images.values() if i.name == names[image.name].replace(" ", "_"))
+        expected = similarity[:3, :3] @ image.projection_center() + similarity[:3, 3]
+        assert np.allclose(moved.projection_center(), expected, atol=1e-6)
+    assert np.median(reprojection_errors(model)) == pytest.approx(2 * np.median(reprojection_errors(solved)),
+                                                                  rel=1e-3)
+
+
+def png_size(path) -> tuple[int, int]:
+    from PIL import Image
+
+    with Image.open(path) as image:
+        return image.size
+
+
 def test_the_mesh_labels_teach_the_network_which_labels_again(extracted):
     job, _ = extracted
     mesh = json.loads((job / "mesh" / "floor" / "mesh.json").read_text())
@@ -601,6 +708,19 @@ def test_every_element_with_a_primitive_gets_a_draft_in_the_package(extracted):
         distance = np.abs(deviation(primitive_of(draft), glb["vertices"]))
         assert np.median(distance) <= draft["deviation"]["max"] + 1e-9
         assert 0.0 <= draft["outlier_share"] <= 1.0 and draft["deviation"]["tolerance"] > 0
+    import csv
+
+    with open(job / "export" / "report.csv", newline="") as stream:
+        csv_rows = {(row["set"], row["object"]): row for row in csv.DictReader(stream)}
+    for entry in manifest["objects"]:
+        row, draft = csv_rows[entry["set"], entry["name"]], entry.get("draft")
+        if draft is None or "failed" in draft:
+            assert row["draft_primitive"] == "" and row["draft_rms"] == ""
+            continue
+        assert row["draft_primitive"] == draft["primitive"]
+        assert float(row["draft_rms"]) == pytest.approx(draft["deviation"]["rms"], rel=1e-9)
+        if draft["primitive"] == "plane":
+            assert [float(row[f"draft_normal_{a}"]) for a in "xyz"] == pytest.approx(draft["normal"])
 
 
 def test_the_report_areas_add_up_to_the_mesh_area(extracted):
@@ -722,6 +842,17 @@ def test_a_scaled_job_exports_metres(metric_job):
     for row in report["objects"]:
         if row["kind"] == "element":  # damage copies sit a little off the surface: not compared
             assert row["area"] == pytest.approx(areas[row["id"]], rel=1e-4)
+    # the dense cloud is in metres too: moved onto the true frame, it lies on the floor and the wall
+    import laspy
+
+    from tests.synthetic import WALL_Y
+
+    move = align_similarity(ours, truth)
+    laz = laspy.read(job / "export" / manifest["sets"][0]["exchange"]["points_laz"])
+    assert laz.header.scales.tolist() == [1e-4] * 3
+    points = move.apply(np.stack([laz.x, laz.y, laz.z], 1))
+    off_surface = np.minimum(np.abs(points[:, 2]), np.abs(points[:, 1] - WALL_Y))
+    assert len(points) > 1000 and np.median(off_surface) < 0.01 and np.mean(off_surface < 0.05) > 0.95
 
 
 def test_the_field_records_its_split_and_the_later_stages_follow_it(extracted, tmp_path):
