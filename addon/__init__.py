@@ -16,6 +16,7 @@ def register() -> None:
     for cls in CLASSES:
         bpy.utils.register_class(cls)
     properties.register_properties()
+    bpy.types.TOPBAR_MT_file_import.append(operators.menu_import)
     if engine_client.on_load_post not in bpy.app.handlers.load_post:
         bpy.app.handlers.load_post.append(engine_client.on_load_post)
     if importer.on_load_pre not in bpy.app.handlers.load_pre:
@@ -35,6 +36,7 @@ def unregister() -> None:
     if importer.on_run_finished in engine_client.FINISHED_HANDLERS:
         engine_client.FINISHED_HANDLERS.remove(importer.on_run_finished)
     importer.cancel()
+    bpy.types.TOPBAR_MT_file_import.remove(operators.menu_import)
     properties.unregister_properties()
     for cls in reversed(CLASSES):
         bpy.utils.unregister_class(cls)

@@ -31,7 +31,7 @@ from mathutils import Matrix
 
 from ..engine import taxonomy
 from ..engine.extract import gltf, package
-from . import drafts, scale
+from . import drafts, points, scale
 from .extension import preferences, tag_redraw
 
 JOB_KEY = "yingzao_job"  # custom property on every datablock an import creates: the job folder
@@ -56,6 +56,23 @@ def package_dir(job_dir: Path) -> Path:
 
 def job_key(job_dir: Path) -> str:
     return str(Path(job_dir).resolve())
+
+
+def locate_package(path: Path) -> tuple[Path, Path]:
+    """(job folder, package folder) of a package picked by its ``manifest.json`` (or its
+    folder), wherever it lies: a job's ``export/``, or a package copied anywhere (then it is
+    its own "job", and corrections made on it stay with it). ImportFailed naming the fix."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / package.MANIFEST
+    if path.name != package.MANIFEST:
+        raise ImportFailed(f"{path} is not a Yingzao package: pick the manifest.json of a result package "
+                           "(a job's export folder)")
+    if not path.is_file():
+        raise ImportFailed(f"{path} does not exist: pick the manifest.json of a result package")
+    root = path.parent
+    in_job = root.name == "export" and (root.parent / "job.json").is_file()
+    return (root.parent if in_job else root), root
 
 
 def srgb_to_linear(colour: tuple[int, int, int]) -> tuple[float, float, float, float]:
@@ -116,8 +133,10 @@ class ImportJob:
 
     scene_name: str
     job_dir: Path
+    package_root: Path | None = None  # where the package is when it is not ``job_dir/export``
     pack_textures: bool = False
     with_cameras: bool = True
+    with_points: bool = True
     done: int = 0
     total: int = 0
     message: str = ""
@@ -138,7 +157,7 @@ class ImportJob:
 
     @property
     def root(self) -> Path:
-        return package_dir(self.job_dir)
+        return self.package_root if self.package_root is not None else package_dir(self.job_dir)
 
     def step(self, budget_s: float = TICK_BUDGET_S) -> bool:
         """Work for at most about ``budget_s`` (at least one step, one object); True once
@@ -179,7 +198,8 @@ class ImportJob:
         objects = manifest["objects"]
         cameras = manifest.get("cameras", []) if self.with_cameras else []
         drafted = [o for o in objects if isinstance(o.get("draft"), dict) and "failed" not in o["draft"]]
-        self.total = len(objects) + (1 if cameras else 0) + (1 if drafted else 0)
+        clouds = self._clouds(manifest) if self.with_points else []
+        self.total = len(objects) + (1 if cameras else 0) + (1 if drafted else 0) + len(clouds)
         self.deviation_range = scene.yingzao.deviation_range_mm / 1000.0
         job_name = " + ".join(s.get("name") or s["id"] for s in manifest.get("sets", [])) or \
             Path(self.job_dir).resolve().name
@@ -220,6 +240,28 @@ class ImportJob:
             group(entry["set"], entry["kind"], entry["label"]).objects.link(obj)
             self.done += 1
             yield
+        yield from self._aids(root, job_name, drafted, cameras, clouds, several_sets)
+        # the swap, each part its own tick: the earlier import goes, the new one comes in
+        self.message = "Replacing the earlier import"
+        yield
+        remove_import(self.key, keep_token=self.token)
+        yield
+        scene.collection.children.link(root)
+        hide_points(scene, self.token)
+        root.name = f"Yingzao {job_name}"  # free again now that the earlier import is gone
+        self.created.clear()  # the scene owns them now
+        yield
+        apply_view(scene)
+        store_results(scene, manifest, report, root)
+        rescaled = scale.apply_typed_scale(scene, root, self.key, self.deviation_range)  # the modeler's scale
+        self.message = f"Imported {len(objects)} objects in {time.monotonic() - self.started_at:.1f} s" + (
+            f"; the typed scale applied to {', '.join(rescaled)}" if rescaled else "")
+        yield
+        push_undo(f"Import Yingzao result {job_name}")
+
+    def _aids(self, root, job_name: str, drafted: list, cameras: list, clouds: list,
+              several_sets: bool) -> Iterator[None]:
+        """The drafts, the cameras and the point clouds, each in its collection (hidden in renders)."""
         if drafted:
             self.message = "Importing the restoration drafts"
             holder = self._collection(f"{job_name} · Draft", "drafts", parent=root)
@@ -236,22 +278,42 @@ class ImportJob:
             holder.hide_render = True
             self.done += 1
             yield
-        # the swap, each part its own tick: the earlier import goes, the new one comes in
-        self.message = "Replacing the earlier import"
-        yield
-        remove_import(self.key, keep_token=self.token)
-        yield
-        scene.collection.children.link(root)
-        root.name = f"Yingzao {job_name}"  # free again now that the earlier import is gone
-        self.created.clear()  # the scene owns them now
-        yield
-        apply_view(scene)
-        store_results(scene, manifest, report, root)
-        rescaled = scale.apply_typed_scale(scene, root, self.key, self.deviation_range)  # the modeler's scale
-        self.message = f"Imported {len(objects)} objects in {time.monotonic() - self.started_at:.1f} s" + (
-            f"; the typed scale applied to {', '.join(rescaled)}" if rescaled else "")
-        yield
-        push_undo(f"Import Yingzao result {job_name}")
+        if clouds:
+            holder = self._collection(f"{job_name} · Points", "points", parent=root)
+            holder.hide_render = True
+            for set_id, kind, path, radius in clouds:
+                self.message = f"Importing the {kind} points of {set_id}"
+                holder.objects.link(self._cloud(set_id, kind, path, radius))
+                self.done += 1
+                yield
+
+    def _clouds(self, manifest: dict[str, Any]) -> list[tuple[str, str, Path, float]]:
+        """(set id, "dense" | "sparse", file, point radius) of every cloud the package has."""
+        clouds = []
+        for entry in manifest.get("sets", []):
+            exchange = entry.get("exchange") or {}
+            spacing = float(exchange.get("point_spacing") or 0.01)
+            if exchange.get("points_ply"):
+                clouds.append((entry["id"], "dense", package.inside(self.root, exchange["points_ply"], "points",
+                                                                    self.resolved_root), 0.6 * spacing))
+            if exchange.get("colmap"):
+                path = package.inside(self.root, exchange["colmap"], "colmap", self.resolved_root) / "points3D.txt"
+                if path.is_file():
+                    clouds.append((entry["id"], "sparse", path, 2.0 * spacing))
+        return clouds
+
+    def _cloud(self, set_id: str, kind: str, path: Path, radius: float) -> bpy.types.Object:
+        try:
+            vertices, colours = points.read_cloud(path, kind)
+        except (OSError, ValueError) as exc:
+            raise ImportFailed(f"{path} cannot be read ({exc}); export the job again") from None
+        mesh = points.cloud_mesh(f"{set_id}-{kind} points", vertices, colours)
+        self._own(mesh)
+        obj = bpy.data.objects.new(mesh.name, mesh)
+        self._own(obj)
+        points.show_as_points(obj, radius)
+        obj["set"], obj["kind"], obj["points"] = set_id, f"{kind} points", len(vertices)
+        return obj
 
     def _read_report(self, manifest: dict[str, Any]) -> dict[str, Any]:
         if "report" not in manifest:
@@ -385,6 +447,19 @@ class ImportJob:
         obj["photo"], obj["set"] = entry["name"], entry["set"]
         obj["width"], obj["height"] = int(entry["width"]), int(entry["height"])
         obj["K"] = [float(v) for row in entry["K"] for v in row]
+        if entry.get("photo"):  # the undistorted photo this camera took: seen through the camera
+            path = package.inside(self.root, entry["photo"], f"camera {entry['name']!r} photo", self.resolved_root)
+            try:
+                image = bpy.data.images.load(str(path), check_existing=False)
+            except RuntimeError as exc:
+                raise ImportFailed(f"{path} is not a readable image ({exc}); export the job again") from None
+            self._own(image)
+            image.name = f"{entry['set']}-{path.name}"
+            if self.pack_textures:
+                image.pack()
+            background = data.background_images.new()
+            background.image, background.alpha, background.frame_method = image, 0.6, "FIT"
+            data.show_background_images = True
         return obj
 
     def _own(self, datablock) -> None:
@@ -400,6 +475,19 @@ class ImportJob:
         self.created.clear()
         if removable:
             bpy.data.batch_remove(removable)
+
+
+def hide_points(scene, token: str) -> None:
+    """Hide the point clouds import ``token`` made in every view layer (the eye in the
+    outliner): one click away, while the textured surface is what one sees first."""
+    def visit(layer) -> None:
+        if layer.collection.get(ROLE_KEY) == "points" and layer.collection.get(TOKEN_KEY) == token:
+            layer.hide_viewport = True
+        for child in layer.children:
+            visit(child)
+
+    for view_layer in scene.view_layers:
+        visit(view_layer.layer_collection)
 
 
 def _alive(datablock) -> bool:
@@ -562,9 +650,11 @@ def on_run_finished(run, state) -> None:
         start(scene, run.job_dir)
 
 
-def start(scene, job_dir: Path, *, pack_textures: bool | None = None, with_cameras: bool | None = None) -> ImportJob:
-    """Begin importing ``job_dir``'s package into ``scene``; the timer does the rest.
-    Options left None come from the add-on's preferences (Pack Textures, Import Cameras)."""
+def start(scene, job_dir: Path, *, pack_textures: bool | None = None, with_cameras: bool | None = None,
+          package_root: Path | None = None) -> ImportJob:
+    """Begin importing ``job_dir``'s package (or the one at ``package_root``) into ``scene``;
+    the timer does the rest. Options left None come from the add-on's preferences (Pack
+    Textures, Import Cameras)."""
     global _pending
     if is_running():
         _pending.cancel()
@@ -573,9 +663,11 @@ def start(scene, job_dir: Path, *, pack_textures: bool | None = None, with_camer
         pack_textures = prefs.pack_textures if prefs is not None else False
     if with_cameras is None:
         with_cameras = prefs.import_cameras if prefs is not None else True
-    _pending = ImportJob(scene.name, Path(job_dir), pack_textures=pack_textures, with_cameras=with_cameras)
+    with_points = prefs.import_points if prefs is not None else True
+    _pending = ImportJob(scene.name, Path(job_dir), package_root, pack_textures=pack_textures,
+                         with_cameras=with_cameras, with_points=with_points)
     state = scene.yingzao
-    state.import_status, state.import_message = "IMPORTING", f"Reading {package_dir(job_dir)}"
+    state.import_status, state.import_message = "IMPORTING", f"Reading {_pending.root}"
     state.import_progress = 0.0
     if not bpy.app.timers.is_registered(_timer):
         bpy.app.timers.register(_timer, first_interval=TICK_INTERVAL_S)

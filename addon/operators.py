@@ -183,6 +183,55 @@ class YINGZAO_OT_import_result(bpy.types.Operator):
         return {"FINISHED"}
 
 
+class YINGZAO_OT_import_package(bpy.types.Operator):
+    """Import a Yingzao result package (its manifest.json) into this scene, from any job or folder"""
+
+    bl_idname = "yingzao.import_package"
+    bl_label = "Import Yingzao Package"
+    bl_options = {"REGISTER"}  # the import pushes its own undo step when it is built (importer.push_undo)
+
+    filepath: bpy.props.StringProperty(subtype="FILE_PATH", options={"SKIP_SAVE"})  # type: ignore[valid-type]
+    filter_glob: bpy.props.StringProperty(default="manifest.json", options={"HIDDEN"})  # type: ignore[valid-type]
+
+    @classmethod
+    def poll(cls, context):
+        return context.scene is not None and not importer.is_running()
+
+    def invoke(self, context, event):
+        if self.filepath:  # dropped on the window (the file handler): no browser
+            return self.execute(context)
+        context.window_manager.fileselect_add(self)
+        return {"RUNNING_MODAL"}
+
+    def execute(self, context):
+        picked = bpy.path.abspath(self.filepath)
+        try:
+            job_dir, root = importer.locate_package(Path(picked))
+        except importer.ImportFailed as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        importer.start(context.scene, job_dir, package_root=root)
+        self.report({"INFO"}, f"Importing {root}")
+        return {"FINISHED"}
+
+
+class YINGZAO_FH_package(bpy.types.FileHandler):
+    """Drop a package's manifest.json on the 3D viewport or the outliner to import it."""
+
+    bl_idname = "YINGZAO_FH_package"
+    bl_label = "Yingzao Package"
+    bl_import_operator = "yingzao.import_package"
+    bl_file_extensions = ".json"
+
+    @classmethod
+    def poll_drop(cls, context):
+        return context.area is not None and context.area.type in ("VIEW_3D", "OUTLINER")
+
+
+def menu_import(self, context) -> None:
+    self.layout.operator(YINGZAO_OT_import_package.bl_idname, text="Yingzao Package (manifest.json)")
+
+
 class YINGZAO_OT_cancel_import(bpy.types.Operator):
     """Stop the import; the scene stays as it was before it"""
 
@@ -255,11 +304,11 @@ class YINGZAO_OT_elevation(bpy.types.Operator):
 
     bl_idname = "yingzao.elevation"
     bl_label = "Elevation"
-    bl_options = {"REGISTER"}
+    bl_options = {"REGISTER", "UNDO"}  # its camera comes and goes in one undo step
 
     mm_per_pixel: FloatProperty(name="mm per Pixel", default=5.0, min=0.01, soft_max=100.0,
-                                description="Millimetres on the wall per pixel of the drawing (5: a 4 m wall is "
-                                            "800 pixels wide)")
+                                description="Millimetres on the wall per pixel of the drawing; not given: the "
+                                            "panel's mm per Pixel")
 
     @classmethod
     def poll(cls, context):
@@ -272,6 +321,8 @@ class YINGZAO_OT_elevation(bpy.types.Operator):
         scene = context.scene
         job = scene.yingzao.job_dir_used or scene.yingzao.job_dir
         folder = Path(bpy.path.abspath(job)) / "elevations" if job else Path(bpy.app.tempdir) / "elevations"
+        if not self.properties.is_property_set("mm_per_pixel"):
+            self.mm_per_pixel = scene.yingzao.elevation_mm_per_pixel
         try:
             out = elevation.render_elevation(scene, context.active_object, self.mm_per_pixel, folder)
         except elevation.ElevationError as exc:
@@ -351,6 +402,8 @@ CLASSES = (
     YINGZAO_OT_open_job_folder,
     YINGZAO_OT_sample_add,
     YINGZAO_OT_import_result,
+    YINGZAO_OT_import_package,
+    YINGZAO_FH_package,
     YINGZAO_OT_cancel_import,
     YINGZAO_OT_elevation,
     YINGZAO_OT_scale_from_distance,

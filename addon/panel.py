@@ -106,32 +106,12 @@ class YINGZAO_PT_main(bpy.types.Panel):
                                   text=f"{row.name}: {row.count} object{'s' if row.count != 1 else ''}, "
                                        f"{row.area:.3g} {unit}")
                 op.index = index
-            damage_rows = [(i, r) for i, r in enumerate(state.results) if r.kind == "damage"]
-            if damage_rows:
-                table = box.column(align=True)
-                header = table.row()
-                header.label(text="Damage")
-                header.label(text="Regions")
-                header.label(text=f"Area ({unit})")
-                header.label(text="Share")
-                for index, row in damage_rows:
-                    line = table.row()
-                    op = line.operator("yingzao.select_result", emboss=False, text=row.name.split(" (")[0])
-                    op.index = index
-                    line.label(text=str(row.count))
-                    line.label(text=f"{row.area:.3g}")
-                    line.label(text=f"{100 * row.share:.2f} %")
-            else:
-                box.label(text="No damage regions found", icon="CHECKMARK")
+            _draw_damage_table(box, state, unit)
             toggles = box.row(align=True)
             toggles.prop(state, "show_damage", toggle=True, icon="ERROR")
             toggles.prop(state, "color_by_label", toggle=True, icon="COLOR")
             if state.has_drafts:
-                deviation = box.row(align=True)
-                deviation.prop(state, "show_deviation", toggle=True, icon="MOD_LENGTH")
-                deviation.prop(state, "deviation_range_mm",
-                               text="+- mm" if state.imported_units == "metres" else "+- 1/1000 unit")
-                box.operator("yingzao.elevation", icon="VIEW_ORTHO")
+                _draw_draft_tools(box, state)
             if state.imported_units != "metres":
                 box.label(text="Unscaled: lengths are in model units (add markers for metres, or select two "
                                "vertices in Edit Mode and type their distance)", icon="INFO")
@@ -182,6 +162,38 @@ def _wrap(text: str, width: int = 60) -> list[str]:
         else:
             line = f"{line} {word}".strip()
     return lines + ([line] if line else [])
+
+
+def _draw_damage_table(box, state, unit: str) -> None:
+    """The condition report's damage classes: regions, area and share; a click selects a class."""
+    damage_rows = [(i, r) for i, r in enumerate(state.results) if r.kind == "damage"]
+    if not damage_rows:
+        box.label(text="No damage regions found", icon="CHECKMARK")
+        return
+    table = box.column(align=True)
+    header = table.row()
+    header.label(text="Damage")
+    header.label(text="Regions")
+    header.label(text=f"Area ({unit})")
+    header.label(text="Share")
+    for index, row in damage_rows:
+        line = table.row()
+        op = line.operator("yingzao.select_result", emboss=False, text=row.name.split(" (")[0])
+        op.index = index
+        line.label(text=str(row.count))
+        line.label(text=f"{row.area:.3g}")
+        line.label(text=f"{100 * row.share:.2f} %")
+
+
+def _draw_draft_tools(box, state) -> None:
+    """Deviation shading with its range, and Elevation at the typed mm per pixel."""
+    metres = state.imported_units == "metres"
+    deviation = box.row(align=True)
+    deviation.prop(state, "show_deviation", toggle=True, icon="MOD_LENGTH")
+    deviation.prop(state, "deviation_range_mm", text="+- mm" if metres else "+- 1/1000 unit")
+    elevation = box.row(align=True)
+    elevation.prop(state, "elevation_mm_per_pixel", text="mm/px" if metres else "1/1000 unit/px")
+    elevation.operator("yingzao.elevation", icon="VIEW_ORTHO")
 
 
 def _draw_set_label(box, state, edit: bool) -> None:

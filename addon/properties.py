@@ -155,6 +155,10 @@ class YINGZAO_PG_scene(bpy.types.PropertyGroup):
                                  description="Shade the scanned objects by their deviation from the fitted "
                                              "restoration draft: blue inside, white on it, red outside (Solid view "
                                              "and Workbench renders)")
+    elevation_mm_per_pixel: FloatProperty(name="mm per Pixel", default=5.0, min=0.01, soft_max=100.0,
+                                          description="Elevation: millimetres on the wall per pixel of the drawing "
+                                                      "(thousandths of a unit when unscaled; 5: a 4 m wall is 800 "
+                                                      "pixels wide)")
     deviation_range_mm: FloatProperty(name="Range (mm)", default=20.0, min=0.1, soft_max=200.0,
                                       update=_deviation_range_changed,
                                       description="Deviation at full colour, +- this many millimetres (thousandths "

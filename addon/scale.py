@@ -20,7 +20,7 @@ import numpy as np
 from mathutils import Matrix
 
 from ..engine.names import parse_typed_scale
-from . import drafts
+from . import drafts, points
 
 LENGTHS = ("radius", "height", "diameter", "thickness", "deviation_rms", "deviation_max", "deviation_tolerance")
 LENGTH_LISTS = ("centroid", "bbox_min", "bbox_max", "center", "origin", "size", "block_sizes")
@@ -101,6 +101,7 @@ def scale_set(scene, root, set_id: str, factor: float, value_range: float) -> in
                 values = np.empty(len(obj.data.vertices), np.float32)
                 obj.data.attributes[drafts.DEVIATION].data.foreach_get("value", values)
                 drafts.set_deviation(obj.data, values * factor, value_range)
+            points.rescale(obj, factor)
         obj.location = obj.location * factor
         _scale_properties(obj, factor)
     root["units"] = "metres"

@@ -40,7 +40,7 @@ def imported(addon, tmp_path):
     job = addon.importer.finish()
     assert job is not None and not job.failed, job.failed if job else None
     yield manifest, scene.yingzao.imported_collection
-    scene.yingzao.show_deviation = False
+    bpy.context.scene.yingzao.show_deviation = False  # the scene itself: an undo may have replaced ``scene``
 
 
 def test_the_draft_collection_holds_one_clean_primitive_per_fit(imported):
@@ -153,6 +153,30 @@ def test_the_elevation_of_a_wall_is_orthographic_at_the_typed_scale(imported, tm
     bpy.context.view_layer.objects.active = column
     with pytest.raises(RuntimeError, match="drafted as a cylinder, not a plane"):
         bpy.ops.yingzao.elevation(mm_per_pixel=2.0)
+
+
+def test_the_panels_typed_scale_makes_the_elevation_and_one_undo_takes_it_back(imported, tmp_path):
+    manifest, root = imported
+    scene = bpy.context.scene
+    wall = next(o for o in root.all_objects if o.get("label") == "wall" and o.get("kind") == "element")
+    scene.yingzao.job_dir_used = str(tmp_path / "job")
+    earlier = bpy.data.objects.get(f"Elevation {wall.name}")  # the test before made one
+    if earlier is not None:
+        bpy.data.objects.remove(earlier)
+    bpy.context.view_layer.objects.active = wall
+    scene.yingzao.elevation_mm_per_pixel = 2.0  # typed in the panel, beside the button
+    assert bpy.ops.ed.undo_push(message="before the elevation") == {"FINISHED"}
+    before = set(bpy.data.objects.keys())
+    assert bpy.ops.yingzao.elevation() == {"FINISHED"}  # the button passes nothing: the panel's value
+    camera = bpy.data.objects[f"Elevation {wall.name}"]
+    (out,) = (tmp_path / "job" / "elevations").glob("*.png")
+    image = bpy.data.images.load(str(out), check_existing=False)
+    width, height = image.size
+    bpy.data.images.remove(image)
+    assert camera["mm_per_pixel"] == 2.0 and camera.data.ortho_scale / max(width, height) == pytest.approx(0.002)
+    name = f"Elevation {wall.name}"
+    assert bpy.ops.ed.undo() == {"FINISHED"}  # one step (and every Python reference is stale after it)
+    assert set(bpy.data.objects.keys()) == before and name not in before  # the camera is gone again
 
 
 def _select_two(obj, first: int, second: int) -> float:

@@ -45,8 +45,8 @@ def image_pixels(image) -> np.ndarray:
 
 
 def imported_meshes(root) -> list:
-    """The scanned objects (not their restoration drafts)."""
-    return [o for o in root.all_objects if o.type == "MESH" and o.get("kind") != "draft"]
+    """The scanned objects (not their restoration drafts, not the point clouds)."""
+    return [o for o in root.all_objects if o.type == "MESH" and o.get("kind") in ("element", "damage")]
 
 
 @pytest.fixture(scope="module")
@@ -120,7 +120,7 @@ def test_the_import_matches_the_package(pipeline):
     # one child collection per label, with that label's objects; the cameras in their own
     labels = {e["label"] for e in manifest["objects"] if e["kind"] == "element"}
     children = {c.get("label") or c["yingzao_role"]: c for c in root.children}
-    assert set(children) == labels | {"cameras", "drafts"} | ({"damage"} if any(
+    assert set(children) == labels | {"cameras", "drafts", "points"} | ({"damage"} if any(
         e["kind"] == "damage" for e in manifest["objects"]) else set())
     for label in labels:
         assert sorted(o["yingzao_id"] for o in children[label].objects) == sorted(
@@ -196,8 +196,9 @@ def test_reimport_leaves_one_copy(addon, pipeline):
     state.job_dir_used = str(pipeline["job"])
     key = addon.importer.job_key(pipeline["job"])
     first = _counts(key)
-    # three maps per scanned object's material; the drafts' meshes have no material
-    assert first["objects"] > 0 and first["images"] == 3 * first["materials"] < 3 * first["meshes"]
+    # three maps per scanned object's material (the drafts' meshes have none), a photo per camera
+    assert first["objects"] > 0 and 3 * first["materials"] < 3 * first["meshes"]
+    assert first["images"] == 3 * first["materials"] + first["cameras"] and first["cameras"] > 0
     assert bpy.ops.yingzao.import_result() == {"FINISHED"}
     assert not addon.importer.finish().failed
     assert _counts(key) == first
@@ -417,3 +418,84 @@ def test_a_saved_blend_keeps_the_import(addon, tmp_path):
     assert image.packed_file is not None
     assert np.abs(image_pixels(image) - pixels).max() < 1e-6
     assert [r.kind for r in scene.yingzao.results].count("damage") == 1
+
+
+def _png_size(path: Path) -> tuple[int, int]:
+    import struct
+
+    with open(path, "rb") as stream:
+        header = stream.read(24)
+    return struct.unpack(">II", header[16:24])
+
+
+@pytest.fixture
+def new_blend():
+    """An empty .blend for the test, and an empty one again after it (its objects' names stay
+    out of the tests that follow)."""
+    assert bpy.ops.wm.read_homefile(use_empty=True) == {"FINISHED"}
+    yield bpy.context.scene
+    bpy.ops.wm.read_homefile(use_empty=True)
+
+
+def test_blenders_own_gltf_importer_opens_the_sets_one_file_textured(addon, pipeline, new_blend, tmp_path):
+    manifest = json.loads((pipeline["job"] / "export" / "manifest.json").read_text())
+    (set_entry,) = manifest["sets"]
+    alone = tmp_path / "alone.glb"  # one file, nothing beside it
+    shutil.copyfile(pipeline["job"] / "export" / set_entry["exchange"]["glb"], alone)
+    assert bpy.ops.import_scene.gltf(filepath=str(alone)) == {"FINISHED"}
+    meshes = {o.name: o for o in bpy.context.scene.objects if o.type == "MESH"}
+    entries = {e["id"]: e for e in manifest["objects"]}
+    assert sorted(meshes) == sorted(entries)
+    for name, obj in meshes.items():
+        assert obj["label"] == entries[name]["label"] and obj["area"] == pytest.approx(entries[name]["area"])
+        assert len(obj.data.polygons) == entries[name]["faces"]
+        (texture,) = [n for n in obj.active_material.node_tree.nodes if n.type == "TEX_IMAGE"]
+        assert texture.image.packed_file is not None  # carried inside the .glb
+        colour = pipeline["job"] / "export" / entries[name]["textures"]["color"]
+        assert tuple(texture.image.size) == _png_size(colour)
+
+
+def test_file_import_opens_a_package_copied_anywhere_in_a_new_blend(addon, pipeline, new_blend, tmp_path):
+    copied = tmp_path / "from a colleague" / "bracket package"
+    shutil.copytree(pipeline["job"] / "export", copied)
+    manifest = json.loads((copied / "manifest.json").read_text())
+    assert any(f is addon.operators.menu_import for f in bpy.types.TOPBAR_MT_file_import._dyn_ui_initialize())
+    assert hasattr(bpy.types, "YINGZAO_FH_package")
+    scene = new_blend
+    assert scene.yingzao.job_dir_used == "" and len(scene.objects) == 0  # no run, no earlier import
+    with pytest.raises(RuntimeError, match=r"report\.json is not a Yingzao package: pick the manifest\.json"):
+        bpy.ops.yingzao.import_package(filepath=str(copied / "report.json"))
+    assert bpy.ops.yingzao.import_package(filepath=str(copied / "manifest.json")) == {"FINISHED"}
+    job = addon.importer.finish()
+    assert job is not None and not job.failed, job.failed
+    root = scene.yingzao.imported_collection
+    assert root["package"] == str(copied) and root["yingzao_job"] == str(copied.resolve())
+    assert sorted(o["yingzao_id"] for o in imported_meshes(root)) == sorted(e["id"] for e in manifest["objects"])
+    cameras = {o["photo"]: o for o in root.all_objects if o.type == "CAMERA"}
+    assert sorted(cameras) == sorted(c["name"] for c in manifest["cameras"])
+    for entry in manifest["cameras"]:  # each camera shows the photo it took, from inside the copied package
+        (background,) = cameras[entry["name"]].data.background_images
+        assert cameras[entry["name"]].data.show_background_images
+        assert Path(background.image.filepath).resolve() == (copied / entry["photo"]).resolve()
+        assert tuple(background.image.size) == (entry["width"], entry["height"])
+    # the dense and the sparse points, hidden at first, drawn as points with their colours
+    (set_entry,) = manifest["sets"]
+    (holder,) = [c for c in root.children if c["yingzao_role"] == "points"]
+    layer = next(lc for lc in bpy.context.view_layer.layer_collection.children[root.name].children
+                 if lc.collection == holder)
+    assert layer.hide_viewport and holder.hide_render
+    layer.hide_viewport = False
+    depsgraph = bpy.context.evaluated_depsgraph_get()
+    clouds = {o["kind"]: o for o in holder.objects}
+    expected = {"dense points": set_entry["exchange"]["points"],
+                "sparse points": set_entry["exchange"]["colmap_counts"]["points"]}
+    assert sorted(clouds) == sorted(expected)
+    for kind, count in expected.items():
+        geometry = clouds[kind].evaluated_get(depsgraph).evaluated_geometry()
+        assert len(geometry.pointcloud.points) == count == clouds[kind]["points"] > 0
+        assert "Col" in geometry.pointcloud.attributes
+    low = np.min([e["bbox_min"] for e in manifest["objects"]], 0)
+    high = np.max([e["bbox_max"] for e in manifest["objects"]], 0)
+    dense = np.array([v.co for v in clouds["dense points"].data.vertices])
+    inside = np.all((dense >= low - 0.05 * (high - low)) & (dense <= high + 0.05 * (high - low)), 1)
+    assert inside.mean() > 0.95  # the cloud lies where the surface is
