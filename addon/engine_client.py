@@ -10,6 +10,7 @@ process group is killed; an engine that dies becomes a clear message with a hint
 """
 
 import re
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -20,6 +21,7 @@ import bpy
 
 from ..engine import portable, protocol
 from ..engine.names import STAGES, job_folder_problem, parse_scale_bar, proposed_job_folder, set_name_problem
+from .engine_setup import env_python, environment_problem, managed_env_dir
 from .extension import ADDON_PACKAGE, EXTENSION_ROOT, forget_files, preferences, tag_redraw
 from .process import ManagedProcess, child_environment
 
@@ -56,15 +58,6 @@ FINISHED_HANDLERS: list[Callable[[EngineRun, Any], None]] = []
 
 
 # --------------------------------------------------------------- engine interpreter
-
-
-def managed_env_dir() -> Path:
-    """The engine environment that "Set up engine" creates, in the extension's user folder."""
-    return Path(bpy.utils.extension_path_user(ADDON_PACKAGE, path="engine-env", create=False))
-
-
-def env_python(env_dir: Path) -> Path:
-    return portable.venv_python(env_dir)
 
 
 def engine_python() -> Path | None:
@@ -214,6 +207,10 @@ def start(scene) -> EngineRun:
             f"The engine is not set up{where}. Open Preferences > Add-ons > Yingzao and press "
             "'Set up engine', or set 'Engine Python' to an interpreter with engine/requirements.txt installed"
         )
+    if python == env_python(managed_env_dir()):  # the set-up's own environment: it knows what it installed
+        problem = environment_problem(managed_env_dir())
+        if problem is not None:
+            raise StartRefused(problem)
     job_dir = Path(bpy.path.abspath(state.job_dir)) if state.job_dir.strip() else default_job_dir(scene)
     check_job_dir(job_dir, state)
     try:

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import bpy
 import pytest
-from conftest import PACKAGE, configure, describe, drain_until, make_photos
+from conftest import PACKAGE, REPO, configure, describe, drain_until, make_photos
 
 
 def _add_set(path: Path, name: str = "") -> None:
@@ -153,19 +153,68 @@ def test_setup_engine_refuses_politely_when_offline(addon, state):
     assert addon.extension.preferences().setup_status == addon.engine_setup.OFFLINE_MESSAGE
 
 
-def test_setup_engine_creates_an_environment(addon, tmp_path):
-    # What the operator does once online access is allowed, with a requirements file
-    # that needs no download: a venv made by this Python, then pip over the file.
-    requirements = tmp_path / "requirements.txt"
-    requirements.write_text("# nothing to download in a test\n")
-    env_dir = tmp_path / "engine-env"
-    setup = addon.engine_setup.start(env_dir=env_dir, requirements=requirements)
+def _run_setup(addon, **kwargs):
+    setup = addon.engine_setup.start(**kwargs)
     start = time.monotonic()
     while addon.engine_setup.drain() is not None and time.monotonic() - start < 120:
         time.sleep(0.05)
+    return setup
+
+
+def test_setup_engine_creates_an_environment_records_it_and_repairs_and_removes_it(addon, tmp_path):
+    # What the operator does once online access is allowed, with a requirements file that
+    # needs no download and no torch step: a venv made by this Python, then pip over the file.
+    engine_setup = addon.engine_setup
+    requirements = tmp_path / "requirements.txt"
+    requirements.write_text("# nothing to download in a test\n")
+    env_dir = tmp_path / "engine-env"
+    assert "does not exist" in engine_setup.environment_problem(env_dir, requirements)
+    setup = _run_setup(addon, env_dir=env_dir, requirements=requirements, torch_build=None)
     assert setup.finished and setup.returncode == 0, setup.lines
-    assert (env_dir / "bin" / "python").is_file()
-    assert addon.extension.preferences().setup_status == f"Engine ready: {env_dir / 'bin' / 'python'}"
+    python = env_dir / "bin" / "python"
+    assert python.is_file()
+    prefs = addon.extension.preferences()
+    assert prefs.setup_status == f"Engine ready: {python}" and prefs.setup_progress == 1.0
+    record = engine_setup.read_record(env_dir)
+    assert record["requirements_sha256"] == engine_setup.requirements_hash(requirements)
+    assert engine_setup.environment_problem(env_dir, requirements) is None
+    # another release's requirements: named before a run, and Repair installs into the same venv
+    requirements.write_text("# a newer release\npip\n")
+    assert "press 'Repair'" in engine_setup.environment_problem(env_dir, requirements)
+    repaired = _run_setup(addon, env_dir=env_dir, requirements=requirements, torch_build=None, repair=True)
+    assert repaired.returncode == 0 and repaired.total_steps == 1, repaired.lines  # no new venv
+    assert engine_setup.environment_problem(env_dir, requirements) is None
+    assert engine_setup.remove(env_dir) == f"Removed {env_dir}" and not env_dir.exists()
+    assert engine_setup.remove(env_dir) == f"No engine environment at {env_dir}"
+
+
+def test_setup_installs_the_chosen_torch_build_before_the_requirements(addon, tmp_path):
+    steps = addon.engine_setup.setup_steps(tmp_path / "env", tmp_path / "req.txt", "CUDA", base_python="py")
+    python = str(tmp_path / "env" / "bin" / "python")
+    pip = [python, "-m", "pip", "install", "--progress-bar", "off", "--disable-pip-version-check"]
+    assert steps == [["py", "-m", "venv", str(tmp_path / "env")],
+                     [*pip, "torch==2.13.0", "--index-url", "https://download.pytorch.org/whl/cu128"],
+                     [*pip, "-r", str(tmp_path / "req.txt")]]
+    cpu = addon.engine_setup.setup_steps(tmp_path / "env", tmp_path / "req.txt", "CPU", create=False)
+    assert [s[-1] for s in cpu] == ["https://download.pytorch.org/whl/cpu", str(tmp_path / "req.txt")]
+    requirements = (REPO / "engine" / "requirements.txt").read_text()
+    assert "torch==2.13.0" in requirements.splitlines()  # the same pin the torch step installs
+
+
+def test_start_names_a_stale_setup_environment_before_the_engine_runs(addon, state, tmp_path):
+    _add_set(make_photos(tmp_path / "photos", 3))
+    prefs = addon.extension.preferences()
+    env_dir = addon.engine_setup.managed_env_dir()
+    (env_dir / "bin").mkdir(parents=True, exist_ok=True)
+    (env_dir / "bin" / "python").write_text("")  # an interrupted set-up: an interpreter, no record
+    saved, prefs.engine_python = prefs.engine_python, ""
+    try:
+        with pytest.raises(RuntimeError, match="has no record of a finished set-up .*press 'Repair'"):
+            bpy.ops.yingzao.start()
+        assert not (tmp_path / "job").exists()  # refused before anything was made
+    finally:
+        prefs.engine_python = saved
+        addon.engine_setup.remove(env_dir)
 
 
 def test_unregister_ends_a_running_engine(addon, state, slow_set):
