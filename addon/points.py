@@ -30,12 +30,14 @@ def cloud_mesh(name: str, points: np.ndarray, colours: np.ndarray, max_points: i
     rgba[:, :3] = np.asarray(colours, np.float32) / 255.0
     attribute = mesh.color_attributes.new("Col", "BYTE_COLOR", "POINT")
     attribute.data.foreach_set("color_srgb", rgba.reshape(-1))
+    mesh.color_attributes.active_color = attribute  # what Solid view's Attribute colour shows
     mesh.update()
     return mesh
 
 
 def point_material() -> bpy.types.Material:
-    """The material that shows a cloud's ``Col`` (shared by every cloud)."""
+    """The material that shows a cloud's ``Col`` as it was photographed: unlit (an emission of
+    the colour), so the points read the same under any light (shared by every cloud)."""
     material = bpy.data.materials.get(MATERIAL)
     if material is not None:
         return material
@@ -43,15 +45,17 @@ def point_material() -> bpy.types.Material:
     if material.node_tree is None:  # Blender < 5 makes the tree on request
         material.use_nodes = True
     nodes, links = material.node_tree.nodes, material.node_tree.links
-    bsdf = next((n for n in nodes if n.type == "BSDF_PRINCIPLED"), None) or nodes.new("ShaderNodeBsdfPrincipled")
+    for node in [n for n in nodes if n.type != "OUTPUT_MATERIAL"]:
+        nodes.remove(node)
     output = next((n for n in nodes if n.type == "OUTPUT_MATERIAL"), None) or nodes.new("ShaderNodeOutputMaterial")
-    if not bsdf.outputs["BSDF"].links:
-        links.new(bsdf.outputs["BSDF"], output.inputs["Surface"])
     colour = nodes.new("ShaderNodeAttribute")
     colour.attribute_name, colour.attribute_type = "Col", "GEOMETRY"
-    colour.location = (bsdf.location.x - 300, bsdf.location.y)
-    links.new(colour.outputs["Color"], bsdf.inputs["Base Color"])
-    bsdf.inputs["Roughness"].default_value = 1.0
+    emission = nodes.new("ShaderNodeEmission")
+    emission.inputs["Strength"].default_value = 1.0
+    colour.location, emission.location = (output.location.x - 500, output.location.y), (output.location.x - 250,
+                                                                                          output.location.y)
+    links.new(colour.outputs["Color"], emission.inputs["Color"])
+    links.new(emission.outputs["Emission"], output.inputs["Surface"])
     return material
 
 
