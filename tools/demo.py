@@ -135,7 +135,7 @@ job = addon.importer.finish()
 if job is None or job.failed:
     fail(job.failed if job is not None else "the add-on did not import the result")
 root = state.imported_collection
-meshes = [o for o in root.all_objects if o.type == "MESH" and o.get("kind") != "draft"]
+meshes = [o for o in root.all_objects if o.type == "MESH" and o.get("kind") in ("element", "damage")]  # no points
 timings["import_s"] = time.monotonic() - started
 say(f"import: {job.message}")
 for row in state.results:

@@ -48,14 +48,15 @@ print(json.dumps(sorted(sys.modules)))
     done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env, check=True)
     loaded = set(json.loads(done.stdout.strip().splitlines()[-1]))
     assert PACKAGE + ".addon.engine_client" in loaded
-    assert not loaded & {"torch", "cv2", "pycolmap", "PIL", "scipy", "skimage", "trimesh", "xatlas",
+    assert not loaded & {"torch", "cv2", "pycolmap", "PIL", "scipy", "skimage", "trimesh", "xatlas", "laspy",
                          "fast_simplification"}
     # only the engine modules written for Blender's Python (standard library, numpy): the protocol,
-    # the names both sides share, the taxonomy, the result package's reader and glTF reader, and the
+    # the names both sides share, the taxonomy, the result package's reader and glTF reader, the
     # drafts' primitives (the deviation map's signed distance; their fitting imports scipy only inside)
+    # and the operating-system layer (processes, locks)
     engine_modules = {m for m in loaded if m.startswith(PACKAGE + ".engine")}
     assert engine_modules == {PACKAGE + ".engine", PACKAGE + ".engine.protocol", PACKAGE + ".engine.names",
-                              PACKAGE + ".engine.taxonomy",
+                              PACKAGE + ".engine.taxonomy", PACKAGE + ".engine.portable",
                               PACKAGE + ".engine.extract", PACKAGE + ".engine.extract.gltf",
                               PACKAGE + ".engine.extract.package", PACKAGE + ".engine.drafts",
                               PACKAGE + ".engine.drafts.fit", PACKAGE + ".engine.drafts.elements"}

@@ -100,11 +100,23 @@ def test_a_failed_write_says_whether_the_disk_is_full_or_the_folder_is_read_only
     assert not set(protocol.CLIENT_ERROR_CODES) & set(protocol.ERROR_CODES)
 
 
-def test_the_readme_says_what_to_do_about_every_error_code():
+def test_the_guide_says_what_to_do_about_every_error_code():
     from pathlib import Path
 
-    readme = (Path(__file__).resolve().parents[2] / "README.md").read_text(encoding="utf-8")
-    section = readme.split("## Troubleshooting: every error code and what to do", 1)[1].split("\n## ", 1)[0]
+    guide = (Path(__file__).resolve().parents[2] / "docs" / "guide.md").read_text(encoding="utf-8")
+    section = guide.split("## Troubleshooting: every error code and what to do", 1)[1].split("\n## ", 1)[0]
     rows = {line.split("|")[1].strip().strip("`"): line for line in section.splitlines() if line.startswith("| `")}
     assert set(rows) == set(protocol.ERROR_CODES) | set(protocol.CLIENT_ERROR_CODES)
     assert all(len(line.split("|")[3].strip()) > 10 for line in rows.values())  # a real "what to do"
+
+
+def test_the_readme_is_short_and_its_links_lead_somewhere():
+    import re
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    readme = (root / "README.md").read_text(encoding="utf-8")
+    assert len(readme.splitlines()) <= 250  # for a modeler; the reference is in docs/
+    targets = re.findall(r"\]\(([^)#]+)(?:#[^)]*)?\)", readme)
+    assert {"docs/guide.md", "docs/benchmarks.md", "docs/design.md", "CHANGELOG.md"} <= set(targets)
+    assert [t for t in targets if not (root / t).exists()] == []
