@@ -7,7 +7,18 @@ import atexit
 
 import bpy
 
-from . import engine_client, engine_setup, importer, operators, panel, preferences, properties, sample_render
+from . import (
+    engine_client,
+    engine_setup,
+    importer,
+    operators,
+    panel,
+    preferences,
+    properties,
+    sample_render,
+    translations,
+)
+from .extension import ADDON_PACKAGE
 
 CLASSES = (*properties.CLASSES, *preferences.CLASSES, *operators.CLASSES, *panel.CLASSES)
 
@@ -16,6 +27,7 @@ def register() -> None:
     for cls in CLASSES:
         bpy.utils.register_class(cls)
     properties.register_properties()
+    translations.register(ADDON_PACKAGE)
     bpy.types.TOPBAR_MT_file_import.append(operators.menu_import)
     if engine_client.on_load_post not in bpy.app.handlers.load_post:
         bpy.app.handlers.load_post.append(engine_client.on_load_post)
@@ -37,6 +49,7 @@ def unregister() -> None:
         engine_client.FINISHED_HANDLERS.remove(importer.on_run_finished)
     importer.cancel()
     bpy.types.TOPBAR_MT_file_import.remove(operators.menu_import)
+    translations.unregister(ADDON_PACKAGE)
     properties.unregister_properties()
     for cls in reversed(CLASSES):
         bpy.utils.unregister_class(cls)

@@ -327,6 +327,8 @@ def _apply_line(run: EngineRun, state, line: str) -> None:
         else:
             state.progress = 1.0
             state.push_message(f"{message.name}: finished in {message.seconds or 0:.1f} s")
+        if message.name == "ingest" and message.state in ("skipped", "finished"):
+            read_ingest(state, run.job_dir)
     elif isinstance(message, protocol.Progress):
         state.stage = message.stage
         state.done, state.total = message.done, message.total
@@ -374,6 +376,30 @@ def _apply_exit(run: EngineRun, state, code: int) -> None:
             state.error_code, state.error_message, state.error_hint = explain_exit(code, run.process.killed, log)
             state.push_message(state.error_message, "ERROR")
         state.status_text = f"Failed: {state.error_code}"
+
+
+def read_ingest(state, job_dir: Path) -> None:
+    """Each photo set's used and rejected photo counts (and why) from the job's ingest record."""
+    import json
+
+    try:
+        sets = json.loads((Path(job_dir) / "ingest" / "ingest.json").read_text(encoding="utf-8"))["sets"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return  # the panel goes without the counts; the run itself reports what matters
+    by_name = {entry.get("name"): entry for entry in sets if isinstance(entry, dict)}
+    for item in state.photo_sets:
+        entry = by_name.get(item.name.strip())
+        if entry is None:
+            continue
+        rejected = entry.get("rejected") or []
+        photos = entry.get("photos")
+        item.photos_used = len(photos) if isinstance(photos, list) else int(photos or 0)
+        item.photos_rejected = len(rejected) if isinstance(rejected, list) else int(rejected)
+        reasons: dict[str, int] = {}
+        for r in rejected if isinstance(rejected, list) else []:
+            code = str(r.get("code", "unreadable")).lower().replace("_", " ")
+            reasons[code] = reasons.get(code, 0) + 1
+        item.rejected_reasons = ", ".join(f"{n} {code}" for code, n in sorted(reasons.items()))
 
 
 def _finished(run: EngineRun, state) -> None:

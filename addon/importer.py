@@ -31,7 +31,7 @@ from mathutils import Matrix
 
 from ..engine import taxonomy
 from ..engine.extract import gltf, package
-from . import drafts, points, scale
+from . import drafts, photo_planes, points, scale
 from .extension import preferences, tag_redraw
 
 JOB_KEY = "yingzao_job"  # custom property on every datablock an import creates: the job folder
@@ -137,6 +137,8 @@ class ImportJob:
     pack_textures: bool = False
     with_cameras: bool = True
     with_points: bool = True
+    with_planes: bool = False  # each camera's photo as a plane in the scene, too (addon/photo_planes.py)
+    manifest_objects: list = field(default_factory=list)
     done: int = 0
     total: int = 0
     message: str = ""
@@ -195,7 +197,7 @@ class ImportJob:
         manifest = package.read_manifest(self.root, check_objects=False)  # each object's files: at its turn
         self.resolved_root = self.root.resolve()
         report = self._read_report(manifest)
-        objects = manifest["objects"]
+        objects = self.manifest_objects = manifest["objects"]
         cameras = manifest.get("cameras", []) if self.with_cameras else []
         drafted = [o for o in objects if isinstance(o.get("draft"), dict) and "failed" not in o["draft"]]
         clouds = self._clouds(manifest) if self.with_points else []
@@ -273,8 +275,14 @@ class ImportJob:
         if cameras:
             self.message = "Importing the cameras"
             holder = self._collection(f"{job_name} · Cameras", "cameras", parent=root)
+            centroids = {s: np.array([o["centroid"] for o in self.manifest_objects
+                                      if o["set"] == s and "centroid" in o]) for s in {c["set"] for c in cameras}}
             for entry in cameras:
-                holder.objects.link(self._camera(entry))
+                camera = self._camera(entry)
+                holder.objects.link(camera)
+                if self.with_planes and camera.data.background_images:
+                    plane = self._plane(entry, camera, centroids[entry["set"]])
+                    holder.objects.link(plane)
             holder.hide_render = True
             self.done += 1
             yield
@@ -286,6 +294,17 @@ class ImportJob:
                 holder.objects.link(self._cloud(set_id, kind, path, radius))
                 self.done += 1
                 yield
+
+    def _plane(self, entry: dict[str, Any], camera: bpy.types.Object, centroids: np.ndarray) -> bpy.types.Object:
+        image = camera.data.background_images[0].image
+        plane = photo_planes.photo_plane(f"{camera.name} photo", entry, image,
+                                         photo_planes.plane_depth(entry, centroids.reshape(-1, 3)))
+        self._own(plane.data)
+        self._own(plane.active_material)
+        self._own(plane)
+        plane.parent = camera  # it moves with its camera
+        plane.matrix_parent_inverse = camera.matrix_world.inverted()
+        return plane
 
     def _clouds(self, manifest: dict[str, Any]) -> list[tuple[str, str, Path, float]]:
         """(set id, "dense" | "sparse", file, point radius) of every cloud the package has."""
@@ -664,8 +683,9 @@ def start(scene, job_dir: Path, *, pack_textures: bool | None = None, with_camer
     if with_cameras is None:
         with_cameras = prefs.import_cameras if prefs is not None else True
     with_points = prefs.import_points if prefs is not None else True
+    with_planes = prefs.import_photo_planes if prefs is not None else False
     _pending = ImportJob(scene.name, Path(job_dir), package_root, pack_textures=pack_textures,
-                         with_cameras=with_cameras, with_points=with_points)
+                         with_cameras=with_cameras, with_points=with_points, with_planes=with_planes)
     state = scene.yingzao
     state.import_status, state.import_message = "IMPORTING", f"Reading {_pending.root}"
     state.import_progress = 0.0

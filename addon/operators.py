@@ -215,6 +215,58 @@ class YINGZAO_OT_import_package(bpy.types.Operator):
         return {"FINISHED"}
 
 
+PREVIEWS = {  # per stage, the pictures it leaves in each set's folder (glob patterns)
+    "ipsa": ("previews/*.png",), "depth": ("previews/*.png",), "field": ("renders/*.png", "renders/*.jpg"),
+    "mesh": ("preview.png",),
+}
+
+
+def stage_previews(job_dir: Path, stage: str) -> list[Path]:
+    """The pictures ``stage`` left in the job, set by set, in name order."""
+    folder = Path(job_dir) / stage
+    if not folder.is_dir():
+        return []
+    found = []
+    for set_dir in sorted(p for p in folder.iterdir() if p.is_dir()):
+        for pattern in PREVIEWS[stage]:
+            found += sorted(set_dir.glob(pattern))
+    return found
+
+
+class YINGZAO_OT_open_previews(bpy.types.Operator):
+    """Open the pictures a stage left in the job (segmentation, depth maps, held-out renders, mesh) in an
+    Image Editor"""
+
+    bl_idname = "yingzao.open_previews"
+    bl_label = "Open Previews"
+
+    stage: bpy.props.EnumProperty(items=[("ipsa", "Labels", "The segmentation of every photo"),  # type: ignore
+                                         ("depth", "Depth", "The depth map of every photo"),
+                                         ("field", "Renders", "The field's renders of the held-out photos"),
+                                         ("mesh", "Mesh", "The labelled mesh")], name="Stage")
+
+    @classmethod
+    def poll(cls, context):
+        return _job_dir(context) is not None
+
+    def execute(self, context):
+        pictures = stage_previews(_job_dir(context), self.stage)
+        if not pictures:
+            self.report({"ERROR"}, f"The {self.stage} stage has left no pictures in {_job_dir(context)} yet; "
+                                   "run it first (Start)")
+            return {"CANCELLED"}
+        images = [bpy.data.images.load(str(path), check_existing=True) for path in pictures]
+        shown = False
+        for area in (context.screen.areas if context.screen is not None else ()):
+            if area.type == "IMAGE_EDITOR":
+                area.spaces.active.image = images[0]
+                shown = True
+                break
+        where = "in the Image Editor" if shown else "(open an Image Editor: they are in its list of images)"
+        self.report({"INFO"}, f"{len(images)} {self.stage} pictures loaded {where}; the first: {pictures[0].name}")
+        return {"FINISHED"}
+
+
 class YINGZAO_FH_package(bpy.types.FileHandler):
     """Drop a package's manifest.json on the 3D viewport or the outliner to import it."""
 
@@ -404,6 +456,7 @@ CLASSES = (
     YINGZAO_OT_import_result,
     YINGZAO_OT_import_package,
     YINGZAO_FH_package,
+    YINGZAO_OT_open_previews,
     YINGZAO_OT_cancel_import,
     YINGZAO_OT_elevation,
     YINGZAO_OT_scale_from_distance,

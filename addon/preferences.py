@@ -45,6 +45,10 @@ class YINGZAO_AP_preferences(bpy.types.AddonPreferences):
     import_cameras: BoolProperty(name="Import Cameras", default=True,
                                  description="Add the photos' cameras, each showing its photo, in their own "
                                              "collection")
+    import_photo_planes: BoolProperty(name="Photo Planes", default=False,
+                                      description="Also place each camera's photo as a plane in front of it, at "
+                                                  "the model's depth, to compare the model with the photo from "
+                                                  "any viewpoint")
     import_points: BoolProperty(name="Import Points", default=True,
                                 description="Add each set's dense point cloud (from the depth maps) and sparse "
                                             "points (from structure-from-motion), hidden, in their own collection")
@@ -67,6 +71,7 @@ class YINGZAO_AP_preferences(bpy.types.AddonPreferences):
         col.prop(self, "auto_import")
         col.prop(self, "pack_textures")
         col.prop(self, "import_cameras")
+        col.prop(self, "import_photo_planes")
         col.prop(self, "import_points")
 
 

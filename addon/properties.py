@@ -40,7 +40,8 @@ IMPORT_ITEMS = [
     ("IMPORTED", "Imported", "The result is in the scene"),
     ("FAILED", "Failed", "The import failed; see the message"),
 ]
-MAX_MESSAGES = 8
+MAX_MESSAGES = 1000  # the run's log in the panel (its Log sub-panel scrolls); the job's events.jsonl has all
+STATUS_MESSAGES = 8  # the status box shows the last few
 
 
 def _view_changed(self, context) -> None:
@@ -67,6 +68,10 @@ class YINGZAO_PG_photo_set(bpy.types.PropertyGroup):
         description="Optional: a folder of label masks for a few of the photos (<photo>_element.png / "
                     "<photo>_damage.png in Yingzao class ids, or LabelMe <photo>.json); the segmentation adapts "
                     "to them before labelling the whole set")
+    # What the last run's ingest stage made of the folder (engine_client.read_ingest); -1: not yet run.
+    photos_used: IntProperty(name="Photos used", default=-1)
+    photos_rejected: IntProperty(name="Photos rejected", default=0)
+    rejected_reasons: StringProperty(name="Why", description="The rejected files' reasons, counted")
 
 
 class YINGZAO_PG_message(bpy.types.PropertyGroup):
@@ -127,6 +132,7 @@ class YINGZAO_PG_scene(bpy.types.PropertyGroup):
     result_path: StringProperty(subtype="FILE_PATH")
     log_path: StringProperty(subtype="FILE_PATH")
     messages: CollectionProperty(type=YINGZAO_PG_message)
+    active_message: IntProperty(name="Message", default=0)
 
     # The imported result, written by importer.
     import_status: EnumProperty(name="Import", items=IMPORT_ITEMS, default="NONE")
@@ -165,7 +171,7 @@ class YINGZAO_PG_scene(bpy.types.PropertyGroup):
                                                   "of a unit for an unscaled model)")
 
     def push_message(self, text: str, level: str = "INFO") -> None:
-        """Keep the last MAX_MESSAGES messages for the panel."""
+        """Keep the last MAX_MESSAGES messages for the panel's log."""
         item = self.messages.add()
         item.text, item.level = text, level
         while len(self.messages) > MAX_MESSAGES:

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import bpy
 
-from .extension import ADDON_PACKAGE, EXTENSION_ROOT
+from .extension import ADDON_PACKAGE, EXTENSION_ROOT, tag_redraw
 from .process import ManagedProcess, child_environment
 from .samples import LAUNCH_CODE
 
@@ -120,7 +120,9 @@ def cancel() -> None:
 
 def _timer() -> float | None:
     try:
-        return drain()
+        interval = drain()
     except Exception as exc:
         print(f"Yingzao: sample render: {exc!r}", file=sys.stderr)
-        return None
+        interval = None
+    tag_redraw()  # the panel's sample progress bar repaints with every line
+    return interval

@@ -333,3 +333,17 @@ def test_a_negative_option_value_passes_the_panel_and_the_engine_checks_its_rang
     drain_until(addon, lambda: state.status != "RUNNING")
     assert state.status == "FAILED" and state.error_code == "JOB_INVALID"
     assert state.error_message == "option field.steps must be 1 to 10000000, got -5"
+
+
+def test_each_set_shows_its_used_and_rejected_photos_after_the_ingest(addon, state, tmp_path):
+    folder = make_photos(tmp_path / "photos", 3)
+    (folder / "notes.jpg").write_text("not a photo")
+    (folder / "empty.png").write_bytes(b"")
+    _add_set(folder, "east wall")
+    state.run_until = "ingest"
+    assert bpy.ops.yingzao.start() == {"FINISHED"}
+    drain_until(addon, lambda: state.status != "RUNNING", timeout=120)
+    assert state.status == "FINISHED", describe(state)
+    (photo_set,) = state.photo_sets
+    assert (photo_set.photos_used, photo_set.photos_rejected) == (3, 2)
+    assert photo_set.rejected_reasons == "1 empty, 1 not image"

@@ -109,6 +109,21 @@ def test_start_runs_every_stage_and_imports_the_result_in_under_seven_minutes(pi
     assert state.imported_collection.name == "Yingzao bracket"
 
 
+def test_the_panel_keeps_the_whole_log_the_device_and_the_sets_photo_count(addon, pipeline):
+    state = bpy.context.scene.yingzao
+    assert state.device_found == "cpu"
+    (photo_set,) = state.photo_sets
+    assert (photo_set.photos_used, photo_set.photos_rejected, photo_set.rejected_reasons) == (24, 0, "")
+    texts = [m.text for m in state.messages]  # the resumed run's log, whole: more than the status box shows
+    assert len(texts) > addon.properties.STATUS_MESSAGES and texts[0] == "Engine 0.1.0 on cpu"
+    assert "ingest: already done, skipped" in texts and any(t.startswith("export: finished in") for t in texts)
+    # the stage previews open from the panel (Advanced): every depth preview of the job, as images
+    previews = sorted((pipeline["job"] / "depth" / "bracket" / "previews").glob("*.png"))
+    assert bpy.ops.yingzao.open_previews(stage="depth") == {"FINISHED"}
+    loaded = {Path(i.filepath).resolve() for i in bpy.data.images if i.filepath}
+    assert previews and set(p.resolve() for p in previews) <= loaded
+
+
 def test_the_import_matches_the_package(pipeline):
     state = bpy.context.scene.yingzao
     job = pipeline["job"]
@@ -465,8 +480,13 @@ def test_file_import_opens_a_package_copied_anywhere_in_a_new_blend(addon, pipel
     assert scene.yingzao.job_dir_used == "" and len(scene.objects) == 0  # no run, no earlier import
     with pytest.raises(RuntimeError, match=r"report\.json is not a Yingzao package: pick the manifest\.json"):
         bpy.ops.yingzao.import_package(filepath=str(copied / "report.json"))
-    assert bpy.ops.yingzao.import_package(filepath=str(copied / "manifest.json")) == {"FINISHED"}
-    job = addon.importer.finish()
+    prefs = addon.extension.preferences()
+    prefs.import_photo_planes = True
+    try:
+        assert bpy.ops.yingzao.import_package(filepath=str(copied / "manifest.json")) == {"FINISHED"}
+        job = addon.importer.finish()
+    finally:
+        prefs.import_photo_planes = False
     assert job is not None and not job.failed, job.failed
     root = scene.yingzao.imported_collection
     assert root["package"] == str(copied) and root["yingzao_job"] == str(copied.resolve())
@@ -478,6 +498,16 @@ def test_file_import_opens_a_package_copied_anywhere_in_a_new_blend(addon, pipel
         assert cameras[entry["name"]].data.show_background_images
         assert Path(background.image.filepath).resolve() == (copied / entry["photo"]).resolve()
         assert tuple(background.image.size) == (entry["width"], entry["height"])
+        # and, asked for, a plane in front of it that its photo covers exactly, seen through it
+        (plane,) = cameras[entry["name"]].children
+        assert plane.active_material.node_tree.nodes["Image Texture"].image == background.image
+        pose, k = np.array(entry["cam_from_world"]), np.array(entry["K"])
+        corners = np.array([tuple(plane.matrix_world @ v.co) for v in plane.data.vertices])
+        seen = (corners @ pose[:3, :3].T + pose[:3, 3]) @ k.T
+        assert np.allclose(seen[:, :2] / seen[:, 2:], [[0, 0], [entry["width"], 0],
+                                                       [entry["width"], entry["height"]], [0, entry["height"]]],
+                           atol=0.01)  # float32 vertices
+        assert seen[0, 2] == pytest.approx(plane["depth"], rel=1e-5) and plane["depth"] > 0
     # the dense and the sparse points, hidden at first, drawn as points with their colours
     (set_entry,) = manifest["sets"]
     (holder,) = [c for c in root.children if c["yingzao_role"] == "points"]

@@ -60,3 +60,24 @@ print(json.dumps(sorted(sys.modules)))
                               PACKAGE + ".engine.extract", PACKAGE + ".engine.extract.gltf",
                               PACKAGE + ".engine.extract.package", PACKAGE + ".engine.drafts",
                               PACKAGE + ".engine.drafts.fit", PACKAGE + ".engine.drafts.elements"}
+
+
+def test_the_panel_is_sub_panels_and_every_name_has_its_chinese(addon):
+    panels = {name: getattr(bpy.types, name) for name in ("YINGZAO_PT_photo_sets", "YINGZAO_PT_options",
+                                                          "YINGZAO_PT_result", "YINGZAO_PT_log",
+                                                          "YINGZAO_PT_advanced")}
+    assert {cls.bl_parent_id for cls in panels.values()} == {"YINGZAO_PT_main"}
+    closed = {name for name, cls in panels.items() if "DEFAULT_CLOSED" in getattr(cls, "bl_options", set())}
+    assert closed == {"YINGZAO_PT_log", "YINGZAO_PT_advanced"}
+    # Simplified Chinese: every operator's and panel's name (the bpy module has no locales to show them in,
+    # so the table is what can be checked here), and every class of the taxonomy
+    entries = addon.translations.table()["zh_HANS"]
+    labels = {cls.__dict__["bl_label"] for cls in addon.CLASSES if cls.__dict__.get("bl_label")}
+    assert labels and [label for label in labels if ("Operator", label) not in entries] == []
+    assert [label for label in labels if ("*", label) not in entries] == []
+    from importlib import import_module
+
+    taxonomy = import_module(PACKAGE + ".engine.taxonomy")
+    names = [c.name for c in (*taxonomy.ELEMENTS, *taxonomy.DAMAGES)]
+    assert [n for n in names if ("*", n) not in entries] == [] and entries[("*", "Bracket set (dougong)")] == "斗拱"
+    assert all(any("\u4e00" <= ch <= "\u9fff" for ch in text) for key, text in entries.items() if key[1] != "PyTorch")

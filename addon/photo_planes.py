@@ -1,0 +1,63 @@
+"""A camera's photo as a plane in the scene: the quad its image covers at a chosen depth in
+front of the camera, textured with the photo (unlit), so a modeler can compare the model
+with the photo from any viewpoint, not only through the camera (Import Photo Planes).
+
+The plane's corners are the photo's corners back-projected through the camera's K and pose
+(OpenCV convention, the manifest's): pixel (u, v) at depth d is d * ((u - cx) / fx,
+(v - cy) / fy, 1) in the camera frame, so looking through the camera the plane covers the
+photo exactly.
+"""
+
+from typing import Any
+
+import bpy
+import numpy as np
+from mathutils import Matrix
+
+
+def plane_depth(entry: dict[str, Any], centroids: np.ndarray, fallback: float = 1.0) -> float:
+    """The median camera-frame depth of the set's object centroids in front of the camera."""
+    pose = np.asarray(entry["cam_from_world"], float)
+    if len(centroids) == 0:
+        return fallback
+    depths = (centroids @ pose[:3, :3].T + pose[:3, 3])[:, 2]
+    ahead = depths[depths > 0]
+    return float(np.median(ahead)) if len(ahead) else fallback
+
+
+def plane_corners(entry: dict[str, Any], depth: float) -> np.ndarray:
+    """The photo's four corners (top-left, top-right, bottom-right, bottom-left) at ``depth``, in the world."""
+    k = np.asarray(entry["K"], float)
+    width, height = float(entry["width"]), float(entry["height"])
+    pixels = np.array([[0.0, 0.0], [width, 0.0], [width, height], [0.0, height]])
+    camera = np.column_stack([(pixels[:, 0] - k[0, 2]) / k[0, 0], (pixels[:, 1] - k[1, 2]) / k[1, 1],
+                              np.ones(4)]) * depth
+    pose = np.asarray(entry["cam_from_world"], float)
+    return (camera - pose[:3, 3]) @ pose[:3, :3]  # R^T (x - t)
+
+
+def photo_plane(name: str, entry: dict[str, Any], image: bpy.types.Image, depth: float) -> bpy.types.Object:
+    """The plane object (mesh and unlit material made here; the caller owns and links them)."""
+    mesh = bpy.data.meshes.new(name)
+    mesh.from_pydata([tuple(c) for c in plane_corners(entry, depth)], [], [(3, 2, 1, 0)])
+    uv = mesh.uv_layers.new(name="UVMap")
+    corners_uv = {0: (0.0, 1.0), 1: (1.0, 1.0), 2: (1.0, 0.0), 3: (0.0, 0.0)}  # Blender's v runs up the image
+    for loop in mesh.loops:
+        uv.data[loop.index].uv = corners_uv[loop.vertex_index]
+    material = bpy.data.materials.new(name)
+    if material.node_tree is None:  # Blender < 5 makes the tree on request
+        material.use_nodes = True
+    nodes, links = material.node_tree.nodes, material.node_tree.links
+    for node in [n for n in nodes if n.type != "OUTPUT_MATERIAL"]:
+        nodes.remove(node)
+    output = next((n for n in nodes if n.type == "OUTPUT_MATERIAL"), None) or nodes.new("ShaderNodeOutputMaterial")
+    texture = nodes.new("ShaderNodeTexImage")
+    texture.image = image
+    emission = nodes.new("ShaderNodeEmission")
+    links.new(texture.outputs["Color"], emission.inputs["Color"])
+    links.new(emission.outputs["Emission"], output.inputs["Surface"])
+    mesh.materials.append(material)
+    obj = bpy.data.objects.new(name, mesh)
+    obj.matrix_world = Matrix.Identity(4)
+    obj["photo"], obj["depth"] = entry["name"], depth
+    return obj
