@@ -24,7 +24,7 @@ from pathlib import Path
 import bpy
 
 from ..engine import portable
-from .extension import ADDON_PACKAGE, EXTENSION_ROOT, preferences
+from .extension import ADDON_PACKAGE, EXTENSION_ROOT, preferences, tag_redraw
 from .process import ManagedProcess, child_environment
 
 RECORD = "yingzao-environment.json"
@@ -222,15 +222,7 @@ def _report(text: str, progress: float) -> None:
     if prefs is not None:
         prefs.setup_status = text
         prefs.setup_progress = progress
-    _repaint_preferences()
-
-
-def _repaint_preferences() -> None:
-    wm = getattr(bpy.context, "window_manager", None)
-    for window in getattr(wm, "windows", ()):
-        for area in window.screen.areas:
-            if area.type == "PREFERENCES":
-                area.tag_redraw()
+    tag_redraw("PREFERENCES")
 
 
 def _timer() -> float | None:

@@ -17,12 +17,13 @@ def preferences():
     return addon.preferences if addon is not None else None
 
 
-def tag_redraw() -> None:
-    """Redraw the 3D views (the panel lives there); nothing without a window."""
+def tag_redraw(area_type: str = "VIEW_3D") -> None:
+    """Redraw the 3D views (the panel lives there), or the areas of ``area_type`` (the
+    preferences: "PREFERENCES"); nothing without a window."""
     wm = getattr(bpy.context, "window_manager", None)
     for window in getattr(wm, "windows", ()):
         for area in window.screen.areas:
-            if area.type == "VIEW_3D":
+            if area.type == area_type:
                 area.tag_redraw()
 
 

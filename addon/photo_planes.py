@@ -14,6 +14,8 @@ import bpy
 import numpy as np
 from mathutils import Matrix
 
+from .points import unlit_material
+
 
 def plane_depth(entry: dict[str, Any], centroids: np.ndarray, fallback: float = 1.0) -> float:
     """The median camera-frame depth of the set's object centroids in front of the camera."""
@@ -44,18 +46,11 @@ def photo_plane(name: str, entry: dict[str, Any], image: bpy.types.Image, depth:
     corners_uv = {0: (0.0, 1.0), 1: (1.0, 1.0), 2: (1.0, 0.0), 3: (0.0, 0.0)}  # Blender's v runs up the image
     for loop in mesh.loops:
         uv.data[loop.index].uv = corners_uv[loop.vertex_index]
-    material = bpy.data.materials.new(name)
-    if material.node_tree is None:  # Blender < 5 makes the tree on request
-        material.use_nodes = True
-    nodes, links = material.node_tree.nodes, material.node_tree.links
-    for node in [n for n in nodes if n.type != "OUTPUT_MATERIAL"]:
-        nodes.remove(node)
-    output = next((n for n in nodes if n.type == "OUTPUT_MATERIAL"), None) or nodes.new("ShaderNodeOutputMaterial")
-    texture = nodes.new("ShaderNodeTexImage")
+    material, colour_input = unlit_material(name)
+    texture = material.node_tree.nodes.new("ShaderNodeTexImage")
     texture.image = image
-    emission = nodes.new("ShaderNodeEmission")
-    links.new(texture.outputs["Color"], emission.inputs["Color"])
-    links.new(emission.outputs["Emission"], output.inputs["Surface"])
+    texture.location = (colour_input.node.location.x - 300, colour_input.node.location.y)
+    material.node_tree.links.new(texture.outputs["Color"], colour_input)
     mesh.materials.append(material)
     obj = bpy.data.objects.new(name, mesh)
     obj.matrix_world = Matrix.Identity(4)

@@ -41,22 +41,29 @@ def point_material() -> bpy.types.Material:
     material = bpy.data.materials.get(MATERIAL)
     if material is not None:
         return material
-    material = bpy.data.materials.new(MATERIAL)
+    material, colour_input = unlit_material(MATERIAL)
+    colour = material.node_tree.nodes.new("ShaderNodeAttribute")
+    colour.attribute_name, colour.attribute_type = "Col", "GEOMETRY"
+    colour.location = (colour_input.node.location.x - 250, colour_input.node.location.y)
+    material.node_tree.links.new(colour.outputs["Color"], colour_input)
+    return material
+
+
+def unlit_material(name: str) -> tuple[bpy.types.Material, bpy.types.NodeSocket]:
+    """A new material that shows a colour as it is, whatever the light (an emission of strength 1),
+    and the socket to plug that colour into (points, photo planes)."""
+    material = bpy.data.materials.new(name)
     if material.node_tree is None:  # Blender < 5 makes the tree on request
         material.use_nodes = True
     nodes, links = material.node_tree.nodes, material.node_tree.links
     for node in [n for n in nodes if n.type != "OUTPUT_MATERIAL"]:
         nodes.remove(node)
     output = next((n for n in nodes if n.type == "OUTPUT_MATERIAL"), None) or nodes.new("ShaderNodeOutputMaterial")
-    colour = nodes.new("ShaderNodeAttribute")
-    colour.attribute_name, colour.attribute_type = "Col", "GEOMETRY"
     emission = nodes.new("ShaderNodeEmission")
     emission.inputs["Strength"].default_value = 1.0
-    colour.location, emission.location = (output.location.x - 500, output.location.y), (output.location.x - 250,
-                                                                                          output.location.y)
-    links.new(colour.outputs["Color"], emission.inputs["Color"])
+    emission.location = (output.location.x - 250, output.location.y)
     links.new(emission.outputs["Emission"], output.inputs["Surface"])
-    return material
+    return material, emission.inputs["Color"]
 
 
 def point_group() -> bpy.types.NodeTree:
