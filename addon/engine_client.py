@@ -9,6 +9,7 @@ them into ``scene.yingzao``. Cancel is cooperative with a grace period, then the
 process group is killed; an engine that dies becomes a clear message with a hint.
 """
 
+import json
 import re
 import sys
 import time
@@ -380,8 +381,6 @@ def _apply_exit(run: EngineRun, state, code: int) -> None:
 
 def read_ingest(state, job_dir: Path) -> None:
     """Each photo set's used and rejected photo counts (and why) from the job's ingest record."""
-    import json
-
     try:
         sets = json.loads((Path(job_dir) / "ingest" / "ingest.json").read_text(encoding="utf-8"))["sets"]
     except (OSError, ValueError, KeyError, TypeError):

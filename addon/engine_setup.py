@@ -13,6 +13,7 @@ named before the engine fails on an import (**Repair** installs the requirements
 into it; **Remove** deletes it).
 """
 
+import functools
 import hashlib
 import json
 import shutil
@@ -59,7 +60,14 @@ def requirements_file() -> Path:
 
 
 def requirements_hash(requirements: Path) -> str:
-    """SHA-256 of the requirements' lines that name a package (comments and blanks do not count)."""
+    """SHA-256 of the requirements' lines that name a package (comments and blanks do not count);
+    read again only when the file changes (the preferences ask on every redraw)."""
+    stat = Path(requirements).stat()
+    return _hash_of(Path(requirements), stat.st_mtime_ns, stat.st_size)
+
+
+@functools.lru_cache(maxsize=8)
+def _hash_of(requirements: Path, _mtime_ns: int, _size: int) -> str:
     lines = [line.split("#", 1)[0].strip() for line in requirements.read_text(encoding="utf-8").splitlines()]
     return hashlib.sha256("\n".join(sorted(line for line in lines if line)).encode("utf-8")).hexdigest()
 

@@ -209,13 +209,7 @@ class ImportJob:
         sets = {s["id"]: s for s in manifest.get("sets", [])}
         several_sets = len({o["set"] for o in objects}) > 1
 
-        root = self._collection(f"Yingzao {job_name}", "root")
-        root["units"] = units
-        root["engine_version"] = manifest.get("engine_version", "")
-        root["package"] = str(self.root)
-        root["yz_set_scales"] = json.dumps({s["id"]: {"source": s.get("scale_source", "unscaled"),
-                                                      "metres_per_unit": s.get("metres_per_unit")}
-                                            for s in manifest.get("sets", [])})
+        root = self._root_collection(manifest, job_name)
         groups: dict[tuple, bpy.types.Collection] = {}
 
         def group(set_id: str, kind: str, label: str) -> bpy.types.Collection:
@@ -243,7 +237,20 @@ class ImportJob:
             self.done += 1
             yield
         yield from self._aids(root, job_name, drafted, cameras, clouds, several_sets)
-        # the swap, each part its own tick: the earlier import goes, the new one comes in
+        yield from self._swap_in(scene, root, manifest, report, job_name)
+
+    def _root_collection(self, manifest: dict[str, Any], job_name: str) -> bpy.types.Collection:
+        root = self._collection(f"Yingzao {job_name}", "root")
+        root["units"] = self.units
+        root["engine_version"] = manifest.get("engine_version", "")
+        root["package"] = str(self.root)
+        root["yz_set_scales"] = json.dumps({s["id"]: {"source": s.get("scale_source", "unscaled"),
+                                                      "metres_per_unit": s.get("metres_per_unit")}
+                                            for s in manifest.get("sets", [])})
+        return root
+
+    def _swap_in(self, scene, root, manifest: dict[str, Any], report: dict[str, Any], job_name: str) -> Iterator[None]:
+        """The swap, each part its own tick: the earlier import goes, the new one comes in."""
         self.message = "Replacing the earlier import"
         yield
         remove_import(self.key, keep_token=self.token)
@@ -256,8 +263,8 @@ class ImportJob:
         apply_view(scene)
         store_results(scene, manifest, report, root)
         rescaled = scale.apply_typed_scale(scene, root, self.key, self.deviation_range)  # the modeler's scale
-        self.message = f"Imported {len(objects)} objects in {time.monotonic() - self.started_at:.1f} s" + (
-            f"; the typed scale applied to {', '.join(rescaled)}" if rescaled else "")
+        self.message = f"Imported {len(manifest['objects'])} objects in {time.monotonic() - self.started_at:.1f} s" \
+            + (f"; the typed scale applied to {', '.join(rescaled)}" if rescaled else "")
         yield
         push_undo(f"Import Yingzao result {job_name}")
 

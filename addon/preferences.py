@@ -1,6 +1,7 @@
 """Add-on preferences: the engine interpreter, its environment (Set up, Repair, Remove) and
 the import options."""
 
+import functools
 import shutil
 
 import bpy
@@ -80,7 +81,7 @@ class YINGZAO_AP_preferences(bpy.types.AddonPreferences):
         row = box.row()
         row.prop(self, "torch_build")
         row.label(text=engine_setup.TORCH_BUILDS[self.torch_build][2])
-        if self.torch_build == "CPU" and shutil.which("nvidia-smi"):
+        if self.torch_build == "CPU" and _nvidia_driver():
             box.label(text="An NVIDIA driver is installed: choose the CUDA build to use the GPU", icon="INFO")
         row = box.row()
         if engine_setup.is_running():
@@ -95,6 +96,12 @@ class YINGZAO_AP_preferences(bpy.types.AddonPreferences):
                 box.label(text=problem, icon="ERROR")
         if self.setup_status:
             box.label(text=self.setup_status)
+
+
+@functools.lru_cache(maxsize=1)
+def _nvidia_driver() -> bool:
+    """Whether NVIDIA's driver tools are installed (looked up once, not on every redraw)."""
+    return shutil.which("nvidia-smi") is not None
 
 
 def _start_setup(operator, repair: bool) -> set:

@@ -46,7 +46,7 @@ def write_text_model(reconstruction: Any, folder: Path, export_from_scene: np.nd
         if key not in camera_of:
             camera_of[key] = len(cameras) + 1
             cameras.append(_camera_line(camera_of[key], reconstruction.cameras[image.camera_id], key[1]))
-    names = {working: re.sub(r"\s", "_", source) for working, source in names.items()}
+    names = {working: colmap_name(source) for working, source in names.items()}
     image_lines, image_id_of = [], {}
     for n, image in enumerate(registered, start=1):
         image_id_of[image.image_id] = n
@@ -82,6 +82,11 @@ def write_text_model(reconstruction: Any, folder: Path, export_from_scene: np.nd
          "  POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)",
          f"Number of points: {len(point_lines)}"], point_lines))
     return {"cameras": len(cameras), "images": len(registered), "points": len(point_lines)}
+
+
+def colmap_name(source: str) -> str:
+    """A photo's name as COLMAP's text format can hold it: a space (any whitespace) becomes ``_``."""
+    return re.sub(r"\s", "_", source)
 
 
 def _camera_line(camera_id: int, camera: Any, working_scale: float) -> str:

@@ -101,7 +101,7 @@ def export_set(job: "Job", cfg: ExportConfig, inputs_: dict[str, Any], set_entry
     (sfm_set, scale), texture = inputs_["sfm"][set_id], outputs.TextureSet.load(job, set_id)
     loaded = outputs.MeshSet.load(job, set_id)
     arrays, summary = loaded.arrays, loaded.summary
-    images = outputs.SfmSet.load(job, set_id).cameras["images"]
+    sfm = outputs.SfmSet.load(job, set_id)
     export_from_scene, to_export = loaded.package_frame(job, cfg.upright, scale)
     vertices = rows.transform(to_export, arrays["vertices"])
     mesh = rows.SetMesh(vertices, arrays["faces"], face_areas(vertices, arrays["faces"]), arrays)
@@ -126,38 +126,50 @@ def export_set(job: "Job", cfg: ExportConfig, inputs_: dict[str, Any], set_entry
             textures[key] = f"textures/{set_id}-{file_name}"
             shutil.copyfile(texture.folder / file_name, out / textures[key])
         glb = f"objects/{row['id']}.glb"
+        extras = rows.glb_extras(row, rows.units_of(sfm_set))
         write_glb(out / glb, row["id"], object_vertices, atlas_faces, uvs, texture_uri=f"../{textures['color']}",
-                  extras=rows.glb_extras(row, rows.units_of(sfm_set)))
-        exchanged.append(ExchangeObject(row["id"], object_vertices, atlas_faces, uvs, out / textures["color"],
-                                        rows.glb_extras(row, rows.units_of(sfm_set))))
+                  extras=extras)
+        exchanged.append(ExchangeObject(row["id"], object_vertices, atlas_faces, uvs, out / textures["color"], extras))
         draft = drafts_of.get(entry["name"])
         if draft is not None:
             row = {**row, "draft": draft}
         objects.append({**row, "glb": glb, "textures": textures})
     damage = tally.summary()
     set_row = rows.set_row(set_id, name, sfm_set, export_from_scene)
-    set_row["exchange"] = write_exchange(job, set_row, exchanged, (export_from_scene, to_export), out, progress)
-    photos = write_photos(outputs.SfmSet.load(job, set_id), out, f"sets/{set_id}/photos", cfg.photo_side)
+    maps = outputs.depth_outputs(job, set_id).maps()
+    photos, map_photos = write_photos(sfm, out, f"sets/{set_id}/photos", cfg.photo_side,
+                                      {m.name: m.depth.shape[::-1] for m in maps})
+    set_row["exchange"] = write_exchange(sfm, inputs_["ingest"], set_row, exchanged, (maps, map_photos),
+                                         (export_from_scene, to_export), out, progress)
     return {"objects": objects, "damage": damage,
-            "cameras": rows.camera_rows(set_id, images, export_from_scene, inputs_["ingest"].source_names(set_id),
-                                        photos),
+            "cameras": rows.camera_rows(set_id, sfm.cameras["images"], export_from_scene,
+                                        inputs_["ingest"].source_names(set_id), photos),
             "quality": rows.quality_row(set_id, sfm_set, inputs_["field"].get(set_id, {}), texture.summary,
                                         summary, mesh, tally.element_area),
             "set": set_row}
 
 
-def write_photos(sfm: "outputs.SfmSet", out: Path, relative: str, max_side: int) -> dict[str, str]:
+def write_photos(sfm: "outputs.SfmSet", out: Path, relative: str, max_side: int,
+                 map_sizes: dict[str, tuple[int, int]]) -> tuple[dict[str, str], dict[str, np.ndarray]]:
     """The undistorted photos the manifest's cameras describe, as JPEG (long side at most
-    ``max_side``; 0: none), for the cameras' background images; {working name: path}."""
+    ``max_side``; 0: none), for the cameras' background images, each photo read once: ({working
+    name: path}, {working name: the RGB photo at its depth map's ``map_sizes`` (w, h)}, for the
+    dense cloud's colours)."""
     import cv2
 
-    if max_side <= 0:
-        return {}
-    (out / relative).mkdir(parents=True, exist_ok=True)
-    written = {}
+    if max_side > 0:
+        (out / relative).mkdir(parents=True, exist_ok=True)
+    written, small = {}, {}
     for entry in sfm.registered:
+        if max_side <= 0 and entry["name"] not in map_sizes:
+            continue
         image = cv2.imread(str(sfm.folder / entry["file"]), cv2.IMREAD_COLOR)
         if image is None:
+            continue
+        if entry["name"] in map_sizes:
+            small[entry["name"]] = cv2.cvtColor(cv2.resize(image, tuple(map_sizes[entry["name"]]),
+                                                           interpolation=cv2.INTER_AREA), cv2.COLOR_BGR2RGB)
+        if max_side <= 0:
             continue
         factor = min(1.0, max_side / max(image.shape[:2]))
         if factor < 1.0:
@@ -166,23 +178,23 @@ def write_photos(sfm: "outputs.SfmSet", out: Path, relative: str, max_side: int)
         path = f"{relative}/{Path(entry['name']).stem}.jpg"
         files.write_image(out / path, image, [cv2.IMWRITE_JPEG_QUALITY, 90])
         written[entry["name"]] = path
-    return written
+    return written, small
 
 
-def write_exchange(job: "Job", set_row: dict[str, Any], objects: list["ExchangeObject"],
+def write_exchange(sfm: "outputs.SfmSet", ingest: "outputs.IngestOutputs", set_row: dict[str, Any],
+                   objects: list["ExchangeObject"], depth: tuple[list, dict[str, np.ndarray]],
                    frames: tuple[np.ndarray, np.ndarray], out: Path, progress: StageProgress) -> dict[str, Any]:
     """``sets/<set id>/``: the files other tools open (engine/extract/exchange.py); their paths,
-    relative to the package, and counts."""
-    import cv2
+    relative to the package, and counts. ``depth``: the set's depth maps and each one's photo."""
     import pycolmap
 
     from ..extract import exchange
     from ..mvs import fusion
-    from ..sfm.colmap_text import write_text_model
+    from ..sfm.colmap_text import colmap_name, write_text_model
 
     set_id, (export_from_scene, export_from_unit) = set_row["id"], frames
     folder = out / "sets" / set_id
-    folder.mkdir(parents=True)
+    folder.mkdir(parents=True, exist_ok=True)  # the photos are already there
     relative = f"sets/{set_id}"
     units = set_row["units"]
     header = f"Yingzao {__version__}: photo set {set_row['name']!r}; z up, {units}"
@@ -190,19 +202,16 @@ def write_exchange(job: "Job", set_row: dict[str, Any], objects: list["ExchangeO
     exchange.write_set_glb(folder / f"{set_id}.glb", set_row["name"], objects, {"set": set_id, "units": units})
     obj_files = exchange.write_obj(folder, set_id, objects, header)
     progress.update(1, 4, f"{set_row['name']}: the dense point cloud from the depth maps")
-    sfm = outputs.SfmSet.load(job, set_id)
-    maps = outputs.depth_outputs(job, set_id).maps()
-    photos = [cv2.cvtColor(cv2.imread(str(sfm.folder / sfm.by_name[m.name]["file"]), cv2.IMREAD_COLOR),
-                           cv2.COLOR_BGR2RGB) for m in maps]
-    cloud = fusion.fuse(maps, photos).transformed(export_from_unit)
+    maps, map_photos = depth
+    seen = [m for m in maps if m.name in map_photos]
+    cloud = fusion.fuse(seen, [map_photos[m.name] for m in seen]).transformed(export_from_unit)
     exchange.write_ply(folder / f"{set_id}-points.ply", cloud, header)
     exchange.write_laz(folder / f"{set_id}-points.laz", cloud, metres=units == "metres")
     progress.update(3, 4, f"{set_row['name']}: the COLMAP model")
-    ingest = outputs.IngestOutputs.load(job)
     names = ingest.source_names(set_id)
     counts = write_text_model(pycolmap.Reconstruction(str(sfm.folder / "sparse")), folder / "colmap",
                               export_from_scene, names, ingest.working_scales(set_id))
-    renamed = sorted(name for name in names.values() if any(c.isspace() for c in name))
+    renamed = sorted(name for name in names.values() if colmap_name(name) != name)
     return {"glb": f"{relative}/{set_id}.glb", "obj": f"{relative}/{obj_files[0]}",
             "mtl": f"{relative}/{obj_files[1]}", "points_ply": f"{relative}/{set_id}-points.ply",
             "points_laz": f"{relative}/{set_id}-points.laz", "colmap": f"{relative}/colmap",

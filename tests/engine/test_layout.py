@@ -84,7 +84,6 @@ LONG_FUNCTIONS = {
     "engine/field/train.py:train_step": 68,
     "engine/mvs/pipeline.py:estimate_set": 73,
     "addon/elevation.py:render_elevation": 71,
-    "addon/importer.py:_run": 70,
     "addon/samples/render.py:render_sample": 76,
 }
 
