@@ -18,8 +18,7 @@ from typing import Any
 import bpy
 import numpy as np
 
-from ..engine.drafts.elements import primitive_of
-from ..engine.drafts.fit import across, deviation
+from ..engine.core.primitives import across, deviation, primitive_of
 
 DEVIATION = "yz_deviation"
 DEVIATION_COLOUR = "Deviation"

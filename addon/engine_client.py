@@ -20,8 +20,8 @@ from typing import Any
 
 import bpy
 
-from ..engine import portable, protocol
-from ..engine.names import STAGES, job_folder_problem, parse_scale_bar, proposed_job_folder, set_name_problem
+from ..engine.core import portable, protocol
+from ..engine.core.names import STAGES, job_folder_problem, parse_scale_bar, proposed_job_folder, set_name_problem
 from .engine_setup import env_python, environment_problem, managed_env_dir
 from .extension import ADDON_PACKAGE, EXTENSION_ROOT, forget_files, preferences, tag_redraw
 from .process import ManagedProcess, child_environment
@@ -176,7 +176,7 @@ def check_photo_sets(state) -> None:
     for photo_set in state.photo_sets:
         name = photo_set.name.strip()
         problem = set_name_problem(photo_set.name)
-        if problem is not None:  # the engine's own rule (engine/names.py)
+        if problem is not None:  # the engine's own rule (engine/core/names.py)
             raise StartRefused(problem[0].upper() + problem[1:])
         if name.lower() in names:
             raise StartRefused(f"Two photo sets are named '{name}'; give each set its own name")

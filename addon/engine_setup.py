@@ -24,7 +24,7 @@ from pathlib import Path
 
 import bpy
 
-from ..engine import portable
+from ..engine.core import portable
 from .extension import ADDON_PACKAGE, EXTENSION_ROOT, preferences, tag_redraw
 from .process import ManagedProcess, child_environment
 

@@ -1,10 +1,10 @@
 """Import a result package (``<job>/export``) into the scene, in steps.
 
-The package is checked first (``engine.extract.package.read_manifest``: schema, every
+The package is checked first (``engine.core.package.read_manifest``: schema, every
 path relative, inside the package and present), then built into a collection that is
 not yet in the scene: one child collection per label (and per photo set when a job has
 several), one for the damage regions, one for the cameras; one object per manifest
-object, its mesh made directly from the .glb's arrays (``engine.extract.gltf.read_glb``,
+object, its mesh made directly from the .glb's arrays (``engine.core.gltf.read_glb``,
 numpy only), a Principled BSDF material on the baked colour texture, custom properties
 from the manifest. Only when every object is built is the new collection linked to the
 scene and an earlier import of the same job removed, so a failed or cancelled import
@@ -29,8 +29,7 @@ import bpy
 import numpy as np
 from mathutils import Matrix
 
-from ..engine import taxonomy
-from ..engine.extract import gltf, package
+from ..engine.core import gltf, package, taxonomy
 from . import drafts, photo_planes, points, scale
 from .extension import preferences, tag_redraw
 

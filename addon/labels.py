@@ -23,7 +23,7 @@ import bmesh
 import bpy
 from mathutils import Vector
 
-from ..engine import taxonomy
+from ..engine.core import taxonomy
 
 CORRECTIONS_FILE = "corrections.json"  # in the job folder, written by the engine (engine/corrections.py)
 

@@ -5,8 +5,8 @@ from pathlib import Path
 import bpy
 from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, StringProperty
 
-from ..engine import taxonomy
-from ..engine.names import default_set_name
+from ..engine.core import taxonomy
+from ..engine.core.names import default_set_name
 from . import engine_client, importer, sample_render
 from .extension import is_file
 

@@ -13,6 +13,8 @@ from pathlib import Path
 import bpy
 import numpy as np
 
+from ..engine.core import points as point_files
+
 GROUP = "Yingzao points"
 MATERIAL = "Yingzao point colour"
 MAX_POINTS = 2_000_000  # more are thinned evenly: the viewport stays interactive
@@ -106,6 +108,4 @@ def rescale(obj: bpy.types.Object, factor: float) -> None:
 
 def read_cloud(path: Path, kind: str) -> tuple[np.ndarray, np.ndarray]:
     """(points, colours) of a package's dense PLY (``kind`` "dense") or COLMAP points3D.txt ("sparse")."""
-    from ..engine.extract import exchange
-
-    return exchange.read_ply_points(path) if kind == "dense" else exchange.read_colmap_points(path)
+    return point_files.read_ply_points(path) if kind == "dense" else point_files.read_colmap_points(path)

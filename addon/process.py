@@ -4,7 +4,7 @@ No bpy here. A :class:`ManagedProcess` starts a command in its own process group
 reads its stdout on a thread into a queue (the thread never touches bpy), sends its
 stderr to a log file, and stops it cooperatively with a grace period before ending
 the whole group. The main thread collects lines with :meth:`ManagedProcess.poll`. What
-differs between Windows and POSIX (process groups, stopping, ending) is ``engine.portable``'s.
+differs between Windows and POSIX (process groups, stopping, ending) is ``engine.core.portable``'s.
 """
 
 import os
@@ -15,7 +15,7 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from ..engine import portable
+from ..engine.core import portable
 
 
 def child_environment(**extra: str) -> dict[str, str]:

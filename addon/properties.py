@@ -15,7 +15,7 @@ from bpy.props import (
     StringProperty,
 )
 
-from ..engine import names
+from ..engine.core import names
 
 PRESET_ITEMS = list(names.PRESETS)
 DEVICE_ITEMS = list(names.DEVICES)

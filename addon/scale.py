@@ -19,7 +19,7 @@ import bpy
 import numpy as np
 from mathutils import Matrix
 
-from ..engine.names import parse_typed_scale
+from ..engine.core.names import parse_typed_scale
 from . import drafts, points
 
 LENGTHS = ("radius", "height", "diameter", "thickness", "deviation_rms", "deviation_max", "deviation_tolerance")

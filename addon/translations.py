@@ -9,7 +9,7 @@ the element and damage classes. Messages built at run time (progress, errors) st
 
 import bpy
 
-from ..engine import taxonomy
+from ..engine.core import taxonomy
 
 LOCALE = "zh_HANS"
 

@@ -12,7 +12,7 @@ import sys
 import threading
 import time
 
-from . import portable
+from .core import portable
 from .errors import CancelledRun
 
 _signal_owner: "CancelToken | None" = None  # the token whose handlers this process installed

@@ -7,7 +7,7 @@
 
 ``run`` creates or updates the job and runs every stage that is not already done;
 ``<stage>`` runs one stage of an existing job. With ``--json`` stdout carries only
-protocol lines (engine/protocol.py); without it a person sees progress on stderr.
+protocol lines (engine/core/protocol.py); without it a person sees progress on stderr.
 Exit codes: 0 done, 1 failed (an ``error`` was sent), 2 bad command line,
 3 cancelled (SIGTERM, SIGINT or ``cancel`` on stdin; run again to resume).
 """
@@ -18,9 +18,10 @@ import sys
 import traceback
 from pathlib import Path
 
-from . import __version__, protocol
+from . import __version__
 from .cancel import CancelToken
 from .config import DEVICES, PRESETS, add_config_arguments, overrides_from_args
+from .core import protocol
 from .device import detect_device
 from .errors import CancelledRun, EngineError
 from .files import os_error

@@ -15,9 +15,9 @@ import typing
 from dataclasses import dataclass, field
 from typing import Any
 
-from . import names
+from .core import names
+from .core.names import parse_scale_bar, parse_typed_scale
 from .errors import EngineError
-from .names import parse_scale_bar, parse_typed_scale
 
 
 def _opt(default: Any, doc: str, *, choices: tuple[str, ...] | None = None, lo: float | None = None,
@@ -417,7 +417,7 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
 }
 DEFAULT_PRESET = names.DEFAULT_PRESET
 DEVICES = tuple(name for name, _, _ in names.DEVICES)
-assert tuple(PRESETS) == tuple(name for name, _, _ in names.PRESETS), "engine/names.py lists the presets"
+assert tuple(PRESETS) == tuple(name for name, _, _ in names.PRESETS), "engine/core/names.py lists the presets"
 
 
 def stage_sections() -> dict[str, type]:

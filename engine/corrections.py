@@ -25,7 +25,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from . import files, taxonomy
+from . import files
+from .core import taxonomy
 from .errors import EngineError
 
 if TYPE_CHECKING:

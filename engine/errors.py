@@ -7,7 +7,7 @@ is a bug and is reported as ``INTERNAL`` with its traceback.
 """
 
 
-from .protocol import ERROR_CODES
+from .core.protocol import ERROR_CODES
 
 
 class EngineError(Exception):

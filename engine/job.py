@@ -35,12 +35,13 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from . import __version__, portable
+from . import __version__
 from .config import DEFAULT_PRESET, DEVICES, PRESETS, JobConfig, build_config, config_to_dict
+from .core import portable
+from .core.names import JOB_FILE, default_set_name, job_folder_problem, proposed_job_folder, set_name_problem
+from .core.protocol import PROTOCOL_VERSION
 from .errors import EngineError
 from .files import check_inventory, inventory, os_error, user_paths, write_json
-from .names import JOB_FILE, default_set_name, job_folder_problem, proposed_job_folder, set_name_problem
-from .protocol import PROTOCOL_VERSION
 
 JOB_SCHEMA = 1
 

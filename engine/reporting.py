@@ -13,8 +13,8 @@ import time
 from pathlib import Path
 from typing import IO, Any
 
-from . import protocol
 from .cancel import CancelToken
+from .core import protocol
 
 log = logging.getLogger("engine")
 

@@ -13,7 +13,8 @@ import time
 from types import ModuleType
 from typing import Any
 
-from . import __version__, protocol
+from . import __version__
+from .core import protocol
 from .errors import EngineError
 from .job import Job, fingerprint
 from .reporting import Reporter, StageProgress

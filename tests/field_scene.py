@@ -3,7 +3,7 @@ pinhole cameras, rendered exactly by ray-sphere intersection (numpy)."""
 
 import numpy as np
 
-from engine.camera import PinholeCamera
+from engine.core.camera import PinholeCamera
 from engine.field.data import PhotoSet, View
 
 

@@ -7,7 +7,7 @@ steps another) and a cylinder, every triangle about 5 cm, each with its true ele
 
 import numpy as np
 
-from engine import taxonomy
+from engine.core import taxonomy
 
 ID = {c.key: c.id for c in taxonomy.ELEMENTS}
 WALL_Y = 2.0  # the wall's face

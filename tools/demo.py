@@ -40,7 +40,7 @@ parser.add_argument("--scene", default="bracket", choices=["bracket", "wall", "s
 parser.add_argument("--mm-per-pixel", type=float, default=5.0, help="scale of the elevation drawing")
 parser.add_argument("--images", type=Path, help="your own photo folder instead of the rendered sample")
 parser.add_argument("--name", default="", help="the photo set's name (default: bracket, or the folder's name)")
-parser.add_argument("--preset", default="draft", choices=["draft", "standard", "high"])  # engine/names.py
+parser.add_argument("--preset", default="draft", choices=["draft", "standard", "high"])  # engine/core/names.py
 parser.add_argument("--device", default="cpu", choices=["cpu", "cuda", "auto"])
 parser.add_argument("--samples", type=int, default=48, help="Cycles samples of the preview render")
 parser.add_argument("--size", default="960x720", help="size of the two renders")

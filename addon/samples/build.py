@@ -12,7 +12,7 @@ import bmesh
 import bpy
 from mathutils import Euler, Matrix, Vector
 
-from ...engine import taxonomy
+from ...engine.core import taxonomy
 
 ELEMENT_ATTR = "yz_element"
 DAMAGE_ATTR = "yz_damage"

@@ -33,7 +33,7 @@ from mathutils import Vector
 from mathutils.bvhtree import BVHTree
 
 from ... import engine
-from ...engine import taxonomy
+from ...engine.core import taxonomy
 from . import scenes
 from .build import DAMAGE_ATTR, ELEMENT_ATTR, PRIMITIVE
 

@@ -66,7 +66,7 @@ def surface_samples(entry: dict[str, Any]) -> tuple[np.ndarray, np.ndarray, floa
     """Points [N, 3] on a true primitive's surface every ``SPACING``, their coordinates [N, k] in
     the primitive's frame (cylinder: along the axis; box: along its three axes; plane: u, v),
     and the area one point stands for."""
-    from ..drafts.fit import across
+    from ..core.primitives import across
 
     centre = true_center(entry)
     if entry["primitive"] == "cylinder":
@@ -234,7 +234,7 @@ def blocks_row(entry: dict[str, Any], draft: dict[str, Any], sim: Any, truths: l
 
 
 def main(args: Any) -> int:
-    from ..extract.package import read_manifest
+    from ..core.package import read_manifest
     from .extract import run_engine
     from .ground_truth import align_to_truth, read_sample_truth
 
@@ -294,7 +294,7 @@ def typed_distance_check(job: Path, manifest: dict[str, Any], sim: Any, set_id: 
     import subprocess
     import sys
 
-    from ..extract.gltf import read_glb
+    from ..core.gltf import read_glb
 
     if manifest["units"] != "unscaled":
         raise SystemExit(f"--typed-distance needs an unscaled job; {job} is in {manifest['units']} (rerun it with "

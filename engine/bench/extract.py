@@ -90,7 +90,7 @@ def combined(items: list[dict[str, Any]]) -> tuple[np.ndarray, np.ndarray, np.nd
 
 def element_faces(package: Path, manifest: dict[str, Any], sim: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The package's element objects as one mesh in the truth's frame (``combined``)."""
-    from ..extract.gltf import read_glb
+    from ..core.gltf import read_glb
 
     items = []
     for entry in manifest["objects"]:
@@ -103,7 +103,7 @@ def element_faces(package: Path, manifest: dict[str, Any], sim: Any) -> tuple[np
 def label_scores(vertices: np.ndarray, faces: np.ndarray, face_label: np.ndarray, to_truth: Any,
                  true_element: np.ndarray) -> dict[str, Any]:
     """Per-face element accuracy and mIoU by area, each face against the nearest true face."""
-    from .. import taxonomy
+    from ..core import taxonomy
     from ..extract import surface as extraction
 
     areas = extraction.face_areas(vertices, faces)
@@ -122,11 +122,11 @@ def main(args: Any) -> int:
     import cv2
     import torch
 
-    from .. import taxonomy
+    from ..core import taxonomy
+    from ..core.gltf import read_glb
+    from ..core.package import read_manifest
     from ..extract import surface as extraction
     from ..extract.bake import render_textured
-    from ..extract.gltf import read_glb
-    from ..extract.package import read_manifest
     from ..stages import outputs
     from .ground_truth import align_to_truth, read_sample_truth
     from .surface_metrics import MeshDistance, sample_surface, surface_scores

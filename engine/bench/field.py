@@ -176,7 +176,7 @@ def depth_errors(data: Any, rows: list[dict[str, Any]], truth: Any) -> dict[str,
     """The held-out renders' depth against a sample scene's true depth, in mm: the cameras
     of ``data`` (unit frame) aligned to the true ones by a similarity, each rendered
     pixel's expected depth (where its opacity passes 0.5) against the true z-depth."""
-    from ..geometry import align_similarity
+    from ..core.geometry import align_similarity
 
     names = [v.name for v in data.views if v.name in truth.cameras]
     if len(names) < 3:

@@ -6,10 +6,10 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ..camera import PinholeCamera
+from ..core.camera import PinholeCamera
 
 if TYPE_CHECKING:
-    from ..geometry import Similarity
+    from ..core.geometry import Similarity
 
 
 def read_strecha_camera(path: Path) -> PinholeCamera:
@@ -102,7 +102,7 @@ def align_to_truth(manifest: dict, set_id: str, cameras: dict[str, PinholeCamera
     """The similarity taking a result package's frame (one set of it) onto the ground truth's,
     from the manifest's camera centres and the true ones (Umeyama), and the cameras' mean
     distance after it (metres)."""
-    from ..geometry import align_similarity
+    from ..core.geometry import align_similarity
 
     cams = [c for c in manifest["cameras"] if c["set"] == set_id and c["name"] in cameras]
     centres = np.array([-np.asarray(c["cam_from_world"])[:3, :3].T @ np.asarray(c["cam_from_world"])[:3, 3]

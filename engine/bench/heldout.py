@@ -21,10 +21,10 @@ from .field import REPO
 def main(args: Any) -> int:
     import cv2
 
-    from ..camera import PinholeCamera
+    from ..core.camera import PinholeCamera
+    from ..core.gltf import read_glb
+    from ..core.package import read_manifest
     from ..extract.bake import render_textured
-    from ..extract.gltf import read_glb
-    from ..extract.package import read_manifest
     from ..stages import outputs
 
     job = Path(args.job).resolve()

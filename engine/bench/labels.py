@@ -204,7 +204,7 @@ def element_table(
 
 
 def _key(label_id: int) -> str:
-    from .. import taxonomy
+    from ..core import taxonomy
 
     return taxonomy.ELEMENTS[int(label_id)].key
 
@@ -215,7 +215,8 @@ def picture(
     """The photo | the same photo with the faces' element colours laid over it (60 %)."""
     import cv2
 
-    from .. import files, taxonomy
+    from .. import files
+    from ..core import taxonomy
     from ..extract.raster import rasterize
 
     uv, z = view.camera.project(vertices)
@@ -282,7 +283,7 @@ def measure_set(
 def truth_match(data: Any, surface: Any, truth: Any) -> tuple[np.ndarray, float, tuple[np.ndarray, np.ndarray]]:
     """(the nearest true face of each face, the scale onto the truth's frame, the true elements),
     the result aligned to the truth by its camera centres."""
-    from ..geometry import align_similarity
+    from ..core.geometry import align_similarity
     from .surface_metrics import MeshDistance
 
     names = [v.name for v in data.views if v.name in truth.cameras]
@@ -296,7 +297,7 @@ def truth_match(data: Any, surface: Any, truth: Any) -> tuple[np.ndarray, float,
 
 def variant_row(result: Any, objects: list, surface: Any, low: np.ndarray, tolerance: float) -> dict[str, Any]:
     """One variant's figures without truth: label shares, objects, drafts, damage, paving."""
-    from .. import taxonomy
+    from ..core import taxonomy
 
     element, areas = result.element, surface.areas
     big = [o for o in objects if o.kind == "element" and o.area >= MIN_OBJECT_SHARE * areas.sum()]
@@ -332,7 +333,7 @@ def _truth_scores(
     truth: Any,
     pieces: tuple[np.ndarray, np.ndarray],
 ) -> dict[str, Any]:
-    from .. import taxonomy
+    from ..core import taxonomy
 
     n = len(taxonomy.ELEMENTS)
     confusion = np.zeros((n, n))

@@ -20,8 +20,8 @@ from typing import Any
 
 import numpy as np
 
-from ..camera import PinholeCamera
-from ..geometry import align_similarity, camera_center, rotation_angle_deg
+from ..core.camera import PinholeCamera
+from ..core.geometry import align_similarity, camera_center, rotation_angle_deg
 from .ground_truth import read_strecha_scene
 
 REPO = Path(__file__).resolve().parents[2]

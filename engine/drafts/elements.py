@@ -20,10 +20,8 @@ from typing import Any, Optional
 
 import numpy as np
 
-from .fit import Blocks, Box, Cylinder, Plane, Samples, deviation, fit_blocks, fit_box, fit_cylinder, fit_plane
-
-PRIMITIVES = {"column": "cylinder", "wall": "plane", "roof": "plane", "ground": "plane", "beam": "box",
-              "stele": "box", "bracket_set": "blocks"}
+from ..core.primitives import PRIMITIVES, Plane, deviation, parameters
+from .fit import Samples, fit_blocks, fit_box, fit_cylinder, fit_plane
 
 
 @dataclass(frozen=True)
@@ -124,29 +122,3 @@ def draft_of(label: str, vertices: np.ndarray, faces: np.ndarray, tolerance: flo
                           outline_uv=np.round(outline.polygon_uv, 6).tolist(), outline_area=outline.area)
         record["thickness"] = thickness_of(fit, samples, tolerance)
     return record
-
-
-def parameters(fit: Any) -> dict[str, Any]:
-    """A fit's parameters as JSON-able lists and numbers."""
-    if isinstance(fit, Cylinder):
-        return {"center": fit.center.tolist(), "axis": fit.axis.tolist(), "radius": fit.radius, "height": fit.height,
-                "lean_deg": fit.lean_deg}
-    if isinstance(fit, Box):
-        return {"center": fit.center.tolist(), "axes": fit.axes.tolist(), "size": fit.size.tolist(),
-                "faces_seen": list(fit.faces_seen)}
-    if isinstance(fit, Blocks):
-        return {"blocks": [parameters(box) for box in fit.boxes]}
-    return {"origin": fit.origin.tolist(), "normal": fit.normal.tolist()}
-
-
-def primitive_of(record: dict[str, Any]) -> Any:
-    """The fit back from a draft record (for the deviation of other points)."""
-    kind = record["primitive"]
-    if kind == "cylinder":
-        return Cylinder(np.asarray(record["center"]), np.asarray(record["axis"]), record["radius"], record["height"])
-    if kind == "box":
-        return Box(np.asarray(record["center"]), np.asarray(record["axes"]), np.asarray(record["size"]),
-                   faces_seen=tuple(record.get("faces_seen", (2, 2, 2))))
-    if kind == "blocks":
-        return Blocks(tuple(primitive_of({"primitive": "box", **block}) for block in record["blocks"]))
-    return Plane(np.asarray(record["origin"]), np.asarray(record["normal"]))

@@ -18,12 +18,13 @@ damage, neighbouring parts and floaters do not pull it (Fischler & Bolles, CACM 
 deviation over the object's whole area, and the share of the area within the tolerance.
 """
 
-from dataclasses import dataclass, field, replace
-from typing import Optional, Union
+from dataclasses import dataclass, replace
+from typing import Optional
 
 import numpy as np
 
-UP = np.array([0.0, 0.0, 1.0])
+from ..core.primitives import Blocks, Box, Cylinder, Plane, Primitive, Stats, across, deviation, unit
+
 MIN_MEASURED_SHARE = 0.5  # a shape is fitted to the measured surface alone when it holds this share of the area
 
 
@@ -87,73 +88,6 @@ class Samples:
         return float(self.weights[self.measured].sum() / self.weights.sum())
 
 
-@dataclass(frozen=True)
-class Stats:
-    """How well a fit matches the whole object (area-weighted)."""
-
-    rms: float  # root mean square deviation
-    max_abs: float  # largest |deviation| (the 99.5th area percentile: one stray face does not set it)
-    within: float  # share of the area within the tolerance
-    tolerance: float
-
-    def to_dict(self) -> dict[str, float]:
-        return {"rms": self.rms, "max": self.max_abs, "within_share": self.within, "tolerance": self.tolerance}
-
-
-@dataclass(frozen=True)
-class Plane:
-    origin: np.ndarray  # a point of the plane: the inliers' weighted centroid
-    normal: np.ndarray  # unit, oriented like most of the inliers' normals
-    stats: Optional[Stats] = field(default=None, compare=False)
-
-
-@dataclass(frozen=True)
-class Cylinder:
-    center: np.ndarray  # the middle of the axis segment the surface covers
-    axis: np.ndarray  # unit, pointing up (z >= 0)
-    radius: float
-    height: float  # extent of the inliers along the axis
-    stats: Optional[Stats] = field(default=None, compare=False)
-
-    @property
-    def lean_deg(self) -> float:
-        """Angle of the axis from the vertical (the frame's +z)."""
-        return float(np.degrees(np.arccos(np.clip(abs(self.axis @ UP), -1.0, 1.0))))
-
-
-@dataclass(frozen=True)
-class Box:
-    center: np.ndarray
-    axes: np.ndarray  # [3, 3], rows are the box's unit axes (a right-handed rotation)
-    size: np.ndarray  # [3], full extents along the axes
-    stats: Optional[Stats] = field(default=None, compare=False)
-    faces_seen: tuple[int, ...] = (2, 2, 2)  # per axis, how many of its two faces the surface shows: with
-    # fewer than two, that size is the extent of the faces that were seen (a lower bound)
-
-
-Primitive = Union[Plane, Cylinder, Box, "Blocks"]
-
-
-def deviation(fit: Primitive, points: np.ndarray) -> np.ndarray:
-    """Signed distance of ``points`` [N, 3] to the fitted surface: positive outside (in
-    front of a plane), negative inside."""
-    points = np.asarray(points, float)
-    if isinstance(fit, Plane):
-        return (points - fit.origin) @ fit.normal
-    if isinstance(fit, Cylinder):  # the capped cylinder
-        offset = points - fit.center
-        along = offset @ fit.axis
-        q = np.stack([np.linalg.norm(offset - np.outer(along, fit.axis), axis=1) - fit.radius,
-                      np.abs(along) - fit.height / 2], axis=1)
-        return np.linalg.norm(np.maximum(q, 0.0), axis=1) + np.minimum(q.max(1), 0.0)
-    if isinstance(fit, Blocks):  # the union of the boxes
-        return np.min([deviation(box, points) for box in fit.boxes], axis=0)
-    local = (points - fit.center) @ fit.axes.T
-    q = np.abs(local) - fit.size / 2
-    outside = np.linalg.norm(np.maximum(q, 0.0), axis=1)
-    return outside + np.minimum(q.max(1), 0.0)
-
-
 def stats_of(fit: Primitive, samples: Samples, tolerance: float) -> Stats:
     d = np.abs(deviation(fit, samples.points))
     w = samples.weights / samples.weights.sum()
@@ -171,17 +105,6 @@ def weighted_quantile(values: np.ndarray, weights: np.ndarray, q: float) -> floa
 def _check(samples: Samples, minimum: int, what: str) -> None:
     if len(samples) < minimum:
         raise ValueError(f"a {what} fit needs at least {minimum} surface samples, got {len(samples)}")
-
-
-def _unit(v: np.ndarray) -> np.ndarray:
-    return v / np.linalg.norm(v, axis=-1, keepdims=True)
-
-
-def across(axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Two unit vectors that make a right-handed frame with ``axis``."""
-    helper = np.array([1.0, 0.0, 0.0]) if abs(axis[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    e1 = _unit(np.cross(axis, helper))
-    return e1, np.cross(axis, e1)
 
 
 # --- plane ---------------------------------------------------------------------------------------------------------
@@ -262,7 +185,7 @@ def _refine_cylinder(p: np.ndarray, w: np.ndarray, centre: np.ndarray, axis: np.
     root = np.sqrt(w / w.sum())
 
     def unpack(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
-        a = _unit(axis + x[0] * e1 + x[1] * e2)
+        a = unit(axis + x[0] * e1 + x[1] * e2)
         return centre + x[2] * e1 + x[3] * e2, a, x[4]
 
     def residuals(x: np.ndarray) -> np.ndarray:
@@ -366,7 +289,7 @@ def box_axes(samples: Samples, angle_deg: float = 15.0, iterations: int = 200, s
     second = _dominant_direction(sideways[keep] / length[keep, None], w[keep], cos_limit, rng, iterations)
     if second is None:  # a single flat face: any perpendicular pair
         second = across(first)[0]
-    second = _unit(second - (second @ first) * first)
+    second = unit(second - (second @ first) * first)
     axes = np.stack([first, second, np.cross(first, second)])
     for _ in range(5):  # Procrustes: rotate the frame onto the normals assigned to their nearest axis
         dots = n @ axes.T
@@ -425,15 +348,6 @@ def fit_box(samples: Samples, tolerance: float, angle_deg: float = 15.0, seed: i
 
 
 # --- a set of blocks (a bracket set) -------------------------------------------------------------------------------
-
-@dataclass(frozen=True)
-class Blocks:
-    """Oriented boxes (the blocks of a bracket set: dou, gong, ang), each in the set's frame or in
-    one turned out of it (``block_frames``)."""
-
-    boxes: tuple[Box, ...]
-    stats: Optional[Stats] = field(default=None, compare=False)
-
 
 def _solid_voxels(local: np.ndarray, normals: np.ndarray, lo: np.ndarray, cell: float,
                   shape: tuple[int, int, int]) -> np.ndarray:
@@ -570,9 +484,9 @@ def block_frames(samples: Samples, angle_deg: float = 15.0, min_share: float = 0
         cone = np.abs(dots) >= cos_limit
         if w[rest][cone].sum() < min_share * w.sum():
             break
-        first = _unit((w[rest][cone] * np.sign(dots[cone])) @ n[rest][cone])  # the cone's mean direction
+        first = unit((w[rest][cone] * np.sign(dots[cone])) @ n[rest][cone])  # the cone's mean direction
         pivot = frames[0][int(np.abs(frames[0] @ first).argmin())]
-        second = _unit(pivot - (pivot @ first) * first)
+        second = unit(pivot - (pivot @ first) * first)
         frames.append(upright_frame(np.stack([first, second, np.cross(first, second)])))
     return frames
 

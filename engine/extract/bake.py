@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING, Any, Optional
 
 import numpy as np
 
-from ..camera import PinholeCamera
+from ..core.camera import PinholeCamera
 from .raster import rasterize
 from .surface import face_normals
 

@@ -39,7 +39,7 @@ from typing import Any
 
 import numpy as np
 
-from .. import taxonomy
+from ..core import taxonomy
 from .ground import GroundPlane, fit_ground_plane
 from .surface import connected_labels, face_areas, face_normals
 

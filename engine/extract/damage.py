@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from .. import taxonomy
+from ..core import taxonomy
 
 CARVED = frozenset(taxonomy.ELEMENT_BY_KEY[k].id for k in ("ornament", "inscription", "bracket_set", "stele"))
 CRACK = taxonomy.DAMAGE_BY_KEY["crack"].id

@@ -11,7 +11,7 @@ from typing import Any, Optional
 
 import numpy as np
 
-from .. import taxonomy
+from ..core import taxonomy
 
 
 def transform(m: np.ndarray, points: np.ndarray) -> np.ndarray:

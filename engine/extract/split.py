@@ -4,7 +4,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .. import taxonomy
+from ..core import taxonomy
 from .surface import connected_labels
 
 

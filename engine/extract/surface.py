@@ -11,7 +11,7 @@ from typing import Optional
 
 import numpy as np
 
-from ..camera import PinholeCamera
+from ..core.camera import PinholeCamera
 from .field_io import SavedField
 
 

@@ -20,7 +20,7 @@ from typing import Any, Optional
 
 import numpy as np
 
-from ..camera import PinholeCamera
+from ..core.camera import PinholeCamera
 from .photo_labels import PhotoProbabilities
 from .raster import rasterize
 

@@ -9,7 +9,7 @@ import numpy as np
 import torch
 
 from .. import files
-from ..camera import PinholeCamera
+from ..core.camera import PinholeCamera
 from .render import Rays
 from .scene import Region, region_of_points
 

@@ -13,7 +13,7 @@ import math
 
 import torch
 
-from ..camera import PinholeCamera
+from ..core.camera import PinholeCamera
 
 
 class OccupancyGrid:

@@ -22,7 +22,7 @@ from typing import Optional
 
 import torch
 
-from .. import taxonomy
+from ..core import taxonomy
 from .scene import ray_span
 
 N_ELEMENTS = len(taxonomy.ELEMENTS)

@@ -21,8 +21,9 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from .. import files, taxonomy
+from .. import files
 from ..config import FieldConfig
+from ..core import taxonomy
 from .data import IGNORE, PhotoSet
 from .losses import depth_terms, distortion, interlevel, psnr, s3im, soft_cross_entropy, ssim
 from .model import FieldSpec, ProposalField, build_field

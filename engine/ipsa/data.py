@@ -15,7 +15,7 @@ from typing import Optional
 
 import numpy as np
 
-from .. import taxonomy
+from ..core import taxonomy
 
 IGNORE = 255
 

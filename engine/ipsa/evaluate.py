@@ -22,7 +22,7 @@ from typing import Any, Optional
 import numpy as np
 import torch
 
-from .. import taxonomy
+from ..core import taxonomy
 from .data import CRACK, IGNORE, Sample, load_cmp, load_cracks, load_renders, shrink
 from .model import CMP_CLASSES, HEADS, IPSANet, parameter_count
 

@@ -3,7 +3,7 @@ trained from scratch; ``efficientnet-lite0``: ImageNet-pretrained EfficientNet-L
 engine/ipsa/efficientnet.py), the feature-enhancement module of Fig. 6 at 1/16
 resolution, a decoder with skip connections at 1/8, 1/4 and 1/2, and three 1x1 heads:
 
-- ``element``: the taxonomy's building elements (engine/taxonomy.py ELEMENTS),
+- ``element``: the taxonomy's building elements (engine/core/taxonomy.py ELEMENTS),
 - ``damage``: the taxonomy's damage classes (DAMAGES),
 - ``facade``: the 12 classes of the CMP Facade Database, trained on CMP only, so that
   the network can be compared with the facade-parsing literature.
@@ -17,7 +17,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .. import taxonomy
+from ..core import taxonomy
 from .modules import ENHANCEMENTS, FeatureEnhancement, conv_norm_act, group_norm
 
 CMP_CLASSES = ("background", "facade", "window", "door", "cornice", "sill", "balcony", "blind", "deco", "molding",

@@ -11,7 +11,7 @@ needs ``min_views`` agreeing neighbours.
 import numpy as np
 import torch
 
-from ..camera import PinholeCamera
+from ..core.camera import PinholeCamera
 
 
 def agreeing_views(camera: PinholeCamera, depth: np.ndarray, others: list[tuple[PinholeCamera, np.ndarray]],

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import files
-from ..camera import PinholeCamera
+from ..core.camera import PinholeCamera
 
 
 @dataclass

@@ -9,7 +9,7 @@ Photo Collections", ICCV 2007, used by COLMAP's and OpenMVS's view selection too
 
 import numpy as np
 
-from ..camera import PinholeCamera
+from ..core.camera import PinholeCamera
 
 
 def angle_weight(angle_deg: np.ndarray, best_deg: float = 10.0) -> np.ndarray:

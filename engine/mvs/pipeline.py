@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from ..camera import PinholeCamera
+from ..core.camera import PinholeCamera
 from .consistency import agreeing_views
 from .maps import DepthMap, write_preview
 from .neighbours import select_neighbours

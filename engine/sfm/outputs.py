@@ -13,7 +13,7 @@ import pycolmap
 
 from .. import files
 from ..cancel import restore_signal_handlers
-from ..geometry import Similarity, unit_box_normalisation
+from ..core.geometry import Similarity, unit_box_normalisation
 
 restore_signal_handlers()  # importing pycolmap hands SIGTERM to glog, which kills the process (see colmap.py)
 

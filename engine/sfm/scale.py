@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..geometry import triangulate
+from ..core.geometry import triangulate
 
 
 @dataclass(frozen=True)

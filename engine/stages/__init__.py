@@ -9,9 +9,9 @@ summary for the stage record).
 
 from types import ModuleType
 
-from .. import names
+from ..core import names
 from . import depth, drafts, export, field, ingest, ipsa, mesh, sfm, texture
 
 PIPELINE: tuple[ModuleType, ...] = (ingest, sfm, ipsa, depth, field, mesh, texture, drafts, export)
 BY_NAME: dict[str, ModuleType] = {stage.NAME: stage for stage in PIPELINE}
-assert tuple(BY_NAME) == names.STAGES, "engine/names.py lists the stages in pipeline order"
+assert tuple(BY_NAME) == names.STAGES, "engine/core/names.py lists the stages in pipeline order"

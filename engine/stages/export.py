@@ -22,10 +22,10 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from .. import __version__, files, taxonomy
+from .. import __version__, files
 from ..config import ExportConfig, config_to_dict
+from ..core import package, taxonomy
 from ..errors import EngineError
-from ..extract import package
 from ..extract import report as rows
 from ..extract.exchange import ExchangeObject
 from ..reporting import StageProgress
@@ -94,7 +94,7 @@ def read_inputs(job: "Job") -> dict[str, Any]:
 def export_set(job: "Job", cfg: ExportConfig, inputs_: dict[str, Any], set_entry: dict[str, Any], out: Path,
                progress: StageProgress) -> dict[str, Any]:
     """One set's objects (glb and textures written), cameras, damage, quality and manifest entry."""
-    from ..extract.gltf import vertex_normals, write_glb
+    from ..core.gltf import vertex_normals, write_glb
     from ..extract.surface import face_areas
 
     set_id, name = set_entry["id"], set_entry["name"]

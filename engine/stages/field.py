@@ -204,7 +204,7 @@ def write_preview(path: Path, render: dict[str, Any]) -> None:
     """photo | render | depth | element labels, side by side (RGB PNG)."""
     import cv2
 
-    from .. import taxonomy
+    from ..core import taxonomy
 
     truth = render["target"]
     rgb = (render["rgb"] * 255 + 0.5).astype(np.uint8)

@@ -83,7 +83,7 @@ def run(job: "Job", cfg: IpsaConfig, progress: StageProgress) -> dict[str, Any]:
 
 def segment_set(run: SetRun, cfg: IpsaConfig, base_net: Any, image_dir: Path,
                 label_folder: Path | None) -> dict[str, Any]:
-    from .. import taxonomy
+    from ..core import taxonomy
 
     name, photos, progress, work, device = run.name, run.photo_set["photos"], run.progress, run.work, run.device
     images = read_images(image_dir, photos, cfg.input_side)
@@ -220,7 +220,7 @@ def write_preview(path: Path, image: np.ndarray, element: np.ndarray, damage: np
     """photo | element colours | damage colours over a dimmed photo (RGB PNG)."""
     import cv2
 
-    from .. import taxonomy
+    from ..core import taxonomy
 
     if element.shape != image.shape[:2]:
         image = cv2.resize(image, (element.shape[1], element.shape[0]), interpolation=cv2.INTER_AREA)

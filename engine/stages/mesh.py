@@ -372,7 +372,7 @@ def write_preview(path, data: Any, vertices: np.ndarray, faces: np.ndarray, elem
     """A training photo | the mesh's element labels | its damage labels, seen from that photo."""
     import cv2
 
-    from .. import taxonomy
+    from ..core import taxonomy
     from ..extract.raster import rasterize
     from ..extract.surface import face_normals
 

@@ -234,8 +234,8 @@ class MeshSet:
         """The area-weighted mean normal of the faces labelled ground (scene frame), when they are at
         least ``min_share`` of the surface and flat (their normals agree): the scene's up, for
         photo sets whose cameras cannot tell it (a sweep along a wall)."""
+        from ..core.taxonomy import ELEMENT_BY_KEY
         from ..extract.surface import face_areas, face_normals
-        from ..taxonomy import ELEMENT_BY_KEY
 
         element = self.arrays.get("element")
         if element is None:
@@ -274,7 +274,7 @@ def packaged_set(job: "Job", summary: dict[str, Any]) -> tuple[dict[str, Any], f
     its frame is scaled by: a set without markers that the user gave a distance for
     (``export.typed-scale``) is in metres, its scale source "typed distance"; every other set is
     as the sfm stage left it (factor 1)."""
-    from ..names import parse_typed_scale
+    from ..core.names import parse_typed_scale
 
     factor = (parse_typed_scale(job.config.export.typed_scale) or {}).get(summary["id"])
     if factor is None or summary.get("units") == "metres":

@@ -20,8 +20,8 @@ import numpy as np
 
 from .. import files
 from ..config import SfmConfig
+from ..core.names import parse_scale_bar
 from ..errors import EngineError
-from ..names import parse_scale_bar
 from ..reporting import StageProgress
 from . import outputs
 from .per_set import SetRun, run_sets

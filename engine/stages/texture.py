@@ -112,7 +112,7 @@ def bake_object(run: SetRun, cfg: TextureConfig, entry: dict[str, Any], side: in
     (colour; labels and damage with ``label_maps``), its atlas mesh saved; its row."""
     import cv2
 
-    from .. import taxonomy
+    from ..core import taxonomy
     from ..extract import bake
     from ..extract.split import submesh
 

@@ -14,7 +14,7 @@ from conftest import BLENDER_EXT, PACKAGE, REPO
 def test_zip_ships_the_engine_and_not_the_tests(extension_zip):
     names = set(zipfile.ZipFile(extension_zip).namelist())
     for required in ("blender_manifest.toml", "__init__.py", "addon/__init__.py", "addon/engine_client.py",
-                     "engine/__init__.py", "engine/protocol.py", "engine/stages/ingest.py",
+                     "engine/__init__.py", "engine/core/protocol.py", "engine/stages/ingest.py",
                      "engine/requirements.txt", "engine/stages/ipsa.py", "engine/weights/ipsa.pt",
                      "engine/weights/ipsa.md"):
         assert required in names
@@ -50,16 +50,13 @@ print(json.dumps(sorted(sys.modules)))
     assert PACKAGE + ".addon.engine_client" in loaded
     assert not loaded & {"torch", "cv2", "pycolmap", "PIL", "scipy", "skimage", "trimesh", "xatlas", "laspy",
                          "fast_simplification"}
-    # only the engine modules written for Blender's Python (standard library, numpy): the protocol,
-    # the names both sides share, the taxonomy, the result package's reader and glTF reader, the
-    # drafts' primitives (the deviation map's signed distance; their fitting imports scipy only inside)
-    # and the operating-system layer (processes, locks)
-    engine_modules = {m for m in loaded if m.startswith(PACKAGE + ".engine")}
-    assert engine_modules == {PACKAGE + ".engine", PACKAGE + ".engine.protocol", PACKAGE + ".engine.names",
-                              PACKAGE + ".engine.taxonomy", PACKAGE + ".engine.portable",
-                              PACKAGE + ".engine.extract", PACKAGE + ".engine.extract.gltf",
-                              PACKAGE + ".engine.extract.package", PACKAGE + ".engine.drafts",
-                              PACKAGE + ".engine.drafts.fit", PACKAGE + ".engine.drafts.elements"}
+    # only the engine's light core (standard library and numpy, engine/core/): the protocol, the names
+    # both sides share, the taxonomy, the result package's and glTF's readers, the drafts' primitives
+    # (the deviation map's signed distance), the point-cloud readers and the operating-system layer
+    engine_modules = {m.removeprefix(PACKAGE + ".") for m in loaded if m.startswith(PACKAGE + ".engine")}
+    assert engine_modules == {"engine", "engine.core", "engine.core.protocol", "engine.core.names",
+                              "engine.core.taxonomy", "engine.core.portable", "engine.core.gltf",
+                              "engine.core.package", "engine.core.primitives", "engine.core.points"}
 
 
 def test_the_panel_is_sub_panels_and_every_name_has_its_chinese(addon):
@@ -77,7 +74,7 @@ def test_the_panel_is_sub_panels_and_every_name_has_its_chinese(addon):
     assert [label for label in labels if ("*", label) not in entries] == []
     from importlib import import_module
 
-    taxonomy = import_module(PACKAGE + ".engine.taxonomy")
+    taxonomy = import_module(PACKAGE + ".engine.core.taxonomy")
     names = [c.name for c in (*taxonomy.ELEMENTS, *taxonomy.DAMAGES)]
     assert [n for n in names if ("*", n) not in entries] == [] and entries[("*", "Bracket set (dougong)")] == "斗拱"
     assert all(any("\u4e00" <= ch <= "\u9fff" for ch in text) for key, text in entries.items() if key[1] != "PyTorch")

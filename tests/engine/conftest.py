@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from engine import protocol
+from engine.core import protocol
 from tests.photos import FOUNTAIN, make_photos
 
 REPO = Path(__file__).resolve().parents[2]

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from engine.camera import PinholeCamera
+from engine.core.camera import PinholeCamera
 from engine.extract.surface import coverage
 from engine.field.data import View, camera_rays, unit_camera
 from engine.field.occupancy import OccupancyGrid

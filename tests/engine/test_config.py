@@ -62,7 +62,7 @@ def test_a_choice_option_shows_its_values_on_the_command_line():
 
 
 def test_the_names_both_sides_share_match_the_engine():
-    from engine import names
+    from engine.core import names
     from engine.stages import PIPELINE
 
     assert tuple(PRESETS) == tuple(n for n, _, _ in names.PRESETS)

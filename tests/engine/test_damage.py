@@ -5,7 +5,7 @@ ornament and a region the colour of its wall go, each for its reason."""
 import numpy as np
 import pytest
 
-from engine import taxonomy
+from engine.core import taxonomy
 from engine.extract.damage import DamageChecks, check_damage, srgb_to_lab, summary
 from engine.extract.labels import face_adjacency
 from engine.extract.surface import face_areas

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 import torch
 
-from engine import protocol
-from engine.camera import PinholeCamera
+from engine.core import protocol
+from engine.core.camera import PinholeCamera
 from engine.errors import CancelledRun
 from engine.extract import surface as extraction
 from engine.extract.photo_labels import PhotoProbabilities, fuse_photo_probabilities

@@ -5,21 +5,9 @@ import numpy as np
 import pytest
 import trimesh
 
+from engine.core.primitives import Blocks, Box, Cylinder, Plane, deviation
 from engine.drafts.elements import draft_of
-from engine.drafts.fit import (
-    Blocks,
-    Box,
-    Cylinder,
-    Plane,
-    Samples,
-    block_frames,
-    deviation,
-    fit_blocks,
-    fit_box,
-    fit_cylinder,
-    fit_plane,
-    upright_frame,
-)
+from engine.drafts.fit import Samples, block_frames, fit_blocks, fit_box, fit_cylinder, fit_plane, upright_frame
 
 
 def rotation(axis, degrees):
@@ -249,7 +237,7 @@ def test_the_benchmark_compares_a_column_with_the_part_the_photos_see():
     2 - 0.2 cos 45), so the photographed height is 2 - (1.5 - 0.5 x 1.859) = 1.429 m; a part
     one camera alone sees does not count."""
     from engine.bench.drafts import photographed
-    from engine.camera import PinholeCamera
+    from engine.core.camera import PinholeCamera
     from tests.synthetic import look_at
 
     radius, height, size, focal = 0.2, 2.0, 100, 100.0

@@ -9,10 +9,10 @@ import pytest
 import torch
 from conftest import read_until, run_engine, start_engine
 
-from engine import protocol, taxonomy
-from engine.camera import PinholeCamera
 from engine.config import FieldConfig
-from engine.extract import bake, gltf, labels, package, split
+from engine.core import gltf, package, protocol, taxonomy
+from engine.core.camera import PinholeCamera
+from engine.extract import bake, labels, split
 from engine.extract import surface as extraction
 from engine.extract.field_io import SavedField
 from engine.extract.raster import rasterize
@@ -689,8 +689,7 @@ def test_the_mesh_labels_teach_the_network_which_labels_again(extracted):
 
 
 def test_every_element_with_a_primitive_gets_a_draft_in_the_package(extracted):
-    from engine.drafts.elements import PRIMITIVES, primitive_of
-    from engine.drafts.fit import deviation
+    from engine.core.primitives import PRIMITIVES, deviation, primitive_of
 
     job, _ = extracted
     manifest = package.read_manifest(job / "export")
@@ -822,7 +821,7 @@ def metric_job(tmp_path_factory):
 
 
 def test_a_scaled_job_exports_metres(metric_job):
-    from engine.geometry import align_similarity
+    from engine.core.geometry import align_similarity
 
     job, scene = metric_job
     manifest = package.read_manifest(job / "export")

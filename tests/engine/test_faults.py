@@ -34,9 +34,10 @@ import numpy as np
 import pytest
 from conftest import INGEST, REPO, read_until, run_engine, start_engine
 
-from engine import config, protocol
+from engine import config
+from engine.core import protocol
+from engine.core.geometry import align_similarity
 from engine.errors import EngineError
-from engine.geometry import align_similarity
 
 # The add-on tests' tiny pipeline: the whole pipeline on 12 photos of 400 x 300 in about a minute.
 TINY = ("--field.steps 150 --field.batch-rays 1024 --field.s3im-patch-height 32 --field.levels 3 "
@@ -377,7 +378,7 @@ def test_kill_9_at_each_stage_then_resume_gives_the_same_result(tmp_path, finish
 
 
 def protocol_stages() -> tuple[str, ...]:
-    from engine.names import STAGES
+    from engine.core.names import STAGES
 
     return STAGES
 

@@ -11,8 +11,8 @@ import pytest
 import torch
 from conftest import read_until, run_engine, start_engine
 
-from engine import protocol
 from engine.config import FieldConfig
+from engine.core import protocol
 from engine.field.encoding import FrequencyEncoding, GridEncoding, reference_grid_lookup
 from engine.field.losses import s3im, ssim
 from engine.field.render import Rays, Sampling, composite, integrate, render_rays

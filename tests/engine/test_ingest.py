@@ -10,7 +10,7 @@ import pytest
 from conftest import INGEST, run_engine
 from PIL import Image
 
-from engine import protocol
+from engine.core import protocol
 
 
 def _ingest_manifest(job: Path) -> dict:

@@ -10,7 +10,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from engine import taxonomy
+from engine.core import taxonomy
 from engine.ipsa import data as ipsa_data
 from engine.ipsa.adapt import AdaptSettings, adapt, confident_labels, labelled_accuracy
 from engine.ipsa.data import IGNORE, Augment, Mix, Sample, cmp_ids, read_user_labels

@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 import trimesh
 
-from engine import corrections, protocol
+from engine import corrections
 from engine.bench.labels import element_table, true_elements
+from engine.core import protocol
 from engine.errors import EngineError
 from engine.extract import ground
 from engine.extract.cues import apply_cues, surface_cues

@@ -70,7 +70,7 @@ def test_the_circle_finder_finds_a_planted_circle():
 
 def test_no_module_imports_itself_through_others():
     graph = module_imports()
-    assert {"engine.stages.outputs", "engine.camera", "addon.importer"} <= set(graph)
+    assert {"engine.stages.outputs", "engine.core.camera", "addon.importer"} <= set(graph)
     assert circles(graph) == []
 
 
@@ -114,7 +114,7 @@ def test_no_function_is_over_sixty_lines_but_the_shrinking_few():
     assert stale == [], "these are 60 lines or fewer now (or gone): take them off LONG_FUNCTIONS"
 
 
-# What differs between Windows and POSIX lives in engine/portable.py alone (issue 35).
+# What differs between Windows and POSIX lives in engine/core/portable.py alone (issue 35).
 OS_SPECIFIC_IMPORTS = {"fcntl", "msvcrt", "termios", "pwd", "grp", "winreg", "_winapi"}
 OS_SPECIFIC_CALLS = {("os", "killpg"), ("os", "setsid"), ("os", "setpgrp"), ("os", "getpgid"), ("os", "fork"),
                      ("signal", "SIGKILL"), ("signal", "SIGBREAK"), ("signal", "CTRL_BREAK_EVENT")}
@@ -152,5 +152,50 @@ def test_the_finder_of_os_specific_code_finds_each_kind(tmp_path):
 def test_only_the_portable_module_touches_the_operating_system():
     sources = [*(REPO / "engine").rglob("*.py"), *(REPO / "addon").rglob("*.py"), *(REPO / "tools").rglob("*.py"),
                REPO / "__init__.py"]
-    uses = [use for path in sources if path != REPO / "engine" / "portable.py" for use in os_specific_uses(path)]
+    portable = REPO / "engine" / "core" / "portable.py"
+    uses = [use for path in sources if path != portable for use in os_specific_uses(path)]
     assert uses == []
+
+
+# The light core (issue 33): what Blender's Python loads of the engine is engine/core/ alone, and the
+# core needs the standard library and numpy alone.
+def imports_of(path: Path) -> list[tuple[int, str]]:
+    """(line, absolute name) of every import in ``path``, inside functions too (``from a import b``
+    gives ``a.b``); relative imports are resolved against the file's package."""
+    name = ".".join(path.relative_to(REPO).with_suffix("").parts)
+    package = name.removesuffix(".__init__") if path.name == "__init__.py" else name.rsplit(".", 1)[0]
+    found = []
+    for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+        if isinstance(node, ast.ImportFrom):
+            parts = package.split(".")
+            base = ".".join(parts[:len(parts) - (node.level - 1)]) if node.level else ""
+            module = ".".join(p for p in (base, node.module or "") if p)
+            found += [(node.lineno, f"{module}.{a.name}" if module else a.name) for a in node.names]
+        elif isinstance(node, ast.Import):
+            found += [(node.lineno, a.name) for a in node.names]
+    return found
+
+
+def test_the_addon_imports_nothing_of_the_engine_but_its_core():
+    outside = [f"{path.relative_to(REPO)}:{line}: {module}"
+               for path in sorted((REPO / "addon").rglob("*.py")) for line, module in imports_of(path)
+               if module.startswith("engine.") and not module.startswith("engine.core")]
+    assert outside == []
+
+
+def test_the_core_needs_the_standard_library_and_numpy_alone():
+    import sys
+
+    allowed = set(sys.stdlib_module_names) | {"numpy"}
+    foreign = [f"{path.relative_to(REPO)}:{line}: {module}"
+               for path in sorted((REPO / "engine" / "core").rglob("*.py")) for line, module in imports_of(path)
+               if not module.startswith("engine.core") and module.split(".")[0] not in allowed]
+    assert (REPO / "engine" / "core" / "camera.py").exists() and foreign == []
+
+
+def test_the_import_finder_resolves_relative_imports():
+    # the add-on is the engine's sibling package in the repository (and in the extension)
+    process = [module for _, module in imports_of(REPO / "addon" / "process.py")]
+    assert "engine.core.portable" in process and "subprocess" in process
+    errors = [module for _, module in imports_of(REPO / "engine" / "errors.py")]
+    assert errors == ["engine.core.protocol.ERROR_CODES"]

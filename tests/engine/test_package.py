@@ -26,9 +26,18 @@ def test_engine_never_loads_bpy():
 
 
 def test_the_protocol_module_is_standard_library_only():
-    # The add-on imports engine.protocol inside Blender, where none of these exist.
-    loaded = _modules_after("import engine.protocol")
+    # The add-on imports engine.core.protocol inside Blender, where none of these exist.
+    loaded = _modules_after("import engine.core.protocol")
     assert not loaded & {"numpy", "torch", "cv2", "PIL", "pycolmap"}
+
+
+def test_the_core_loads_no_heavy_package():
+    # every module of engine/core/ together: Blender's Python has numpy (< 2) and nothing heavier
+    core = sorted(p.stem for p in (REPO / "engine" / "core").glob("*.py") if p.stem != "__init__")
+    assert {"camera", "gltf", "package", "primitives", "protocol", "taxonomy"} <= set(core)
+    loaded = _modules_after("import " + ", ".join(f"engine.core.{name}" for name in core))
+    assert {f"engine.core.{name}" for name in core} <= loaded
+    assert not loaded & {"torch", "cv2", "PIL", "pycolmap", "scipy", "skimage", "trimesh", "xatlas", "laspy"}
 
 
 def test_manifest_version_matches_the_engine():

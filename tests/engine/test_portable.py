@@ -1,4 +1,4 @@
-"""engine/portable.py: the POSIX branch for real, the Windows branch with its system calls recorded
+"""engine/core/portable.py: the POSIX branch for real, the Windows branch with its system calls recorded
 (the machines here are Linux), issue 35."""
 
 import os
@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from engine import portable
+from engine.core import portable
 
 POSIX_ONLY = pytest.mark.skipif(portable.WINDOWS, reason="the POSIX branch runs on Linux and macOS")
 
@@ -93,7 +93,7 @@ def test_windows_sees_a_parent_that_has_ended(windows):
 def test_posix_lock_is_exclusive_between_processes(tmp_path):
     lock_path = tmp_path / ".lock"
     holder = subprocess.Popen(
-        [sys.executable, "-c", "import sys, time; sys.path.insert(0, sys.argv[2]); from engine import portable\n"
+        [sys.executable, "-c", "import sys, time; sys.path.insert(0, sys.argv[2]); from engine.core import portable\n"
          "h = open(sys.argv[1], 'a+'); assert portable.try_lock(h); print('held', flush=True); time.sleep(30)",
          str(lock_path), str(Path(__file__).resolve().parents[2])], stdout=subprocess.PIPE, text=True)
     try:

@@ -4,8 +4,8 @@ import json
 
 import pytest
 
-from engine import protocol
-from engine.protocol import ProtocolError, decode, encode
+from engine.core import protocol
+from engine.core.protocol import ProtocolError, decode, encode
 
 EXAMPLES = [
     protocol.Hello("0.1.0", 1, "cuda:NVIDIA H100"),

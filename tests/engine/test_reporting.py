@@ -3,8 +3,8 @@
 import io
 import time
 
-from engine import protocol
 from engine.cancel import CancelToken
+from engine.core import protocol
 from engine.reporting import Reporter, StageProgress
 
 

@@ -7,7 +7,7 @@ import time
 import pytest
 from conftest import INGEST, read_until, run_engine, start_engine
 
-from engine import portable, protocol
+from engine.core import portable, protocol
 
 
 def _stage_states(run) -> list[tuple[str, str]]:

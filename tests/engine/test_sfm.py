@@ -12,8 +12,8 @@ import pycolmap
 import pytest
 from conftest import read_until, run_engine, start_engine
 
-from engine import protocol
-from engine.geometry import Similarity, align_similarity, camera_center, triangulate, unit_box_normalisation
+from engine.core import protocol
+from engine.core.geometry import Similarity, align_similarity, camera_center, triangulate, unit_box_normalisation
 from engine.sfm.outputs import read_points_ply
 from engine.sfm.scale import MarkerObservation, scale_from_markers, triangulate_markers
 from tests.synthetic import render_scene

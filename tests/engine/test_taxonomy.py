@@ -2,7 +2,7 @@
 
 import pytest
 
-from engine import taxonomy
+from engine.core import taxonomy
 
 
 @pytest.mark.parametrize("classes", [taxonomy.ELEMENTS, taxonomy.DAMAGES])

@@ -4,7 +4,7 @@ drawn into the photos, and a network fine-tuned on one column labelling its twin
 import numpy as np
 import pytest
 
-from engine.camera import PinholeCamera
+from engine.core.camera import PinholeCamera
 from engine.extract.teach import TeachSettings, TeachView, predicted_photos, pseudo_labels, teach
 from engine.ipsa.data import IGNORE
 from tests.synthetic import look_at

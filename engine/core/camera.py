@@ -112,20 +112,14 @@ class PinholeCamera:
     # ------------------------------------------------------------------ torch
 
     def to_camera_torch(self, points: "Any") -> "Any":
-        """``to_camera`` for a torch tensor of points [..., 3] (any device, its dtype)."""
-        import torch
-
-        r = torch.as_tensor(self.R, dtype=points.dtype, device=points.device)
-        t = torch.as_tensor(self.t, dtype=points.dtype, device=points.device)
-        return points @ r.T + t
+        """``to_camera`` for a torch tensor of points [..., 3] (any device, its dtype). The
+        tensor's own methods make the constants, so this module never imports torch."""
+        return points @ points.new_tensor(self.R).T + points.new_tensor(self.t)
 
     def project_torch(self, points: "Any", min_depth: float = 1e-12) -> tuple["Any", "Any"]:
         """``project`` for a torch tensor of points [..., 3] (any device); returns (uv [..., 2], z [...])."""
-        import torch
-
         cam = self.to_camera_torch(points)
         z = cam[..., 2]
-        safe = z.clamp(min=min_depth)
-        u = float(self.K[0, 0]) * cam[..., 0] / safe + float(self.K[0, 2])
-        v = float(self.K[1, 1]) * cam[..., 1] / safe + float(self.K[1, 2])
-        return torch.stack([u, v], -1), z
+        focal = points.new_tensor([self.K[0, 0], self.K[1, 1]])
+        principal = points.new_tensor([self.K[0, 2], self.K[1, 2]])
+        return cam[..., :2] / z.clamp(min=min_depth)[..., None] * focal + principal, z

@@ -152,7 +152,7 @@ DRAFT_COLUMNS = ("primitive", "radius", "diameter", "height", "lean_deg", "size_
 
 
 def draft_values(draft: Any) -> dict[str, Any]:
-    """One draft (an object's ``draft``, engine/drafts/fit.py) as report.csv's draft columns."""
+    """One draft (an object's ``draft``, engine/core/primitives.py) as report.csv's draft columns."""
     if not isinstance(draft, dict) or "failed" in draft or "primitive" not in draft:
         return {}
     values: dict[str, Any] = {"primitive": draft["primitive"]}
