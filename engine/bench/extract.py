@@ -35,6 +35,7 @@ from typing import Any
 
 import numpy as np
 
+from ..core import metrics
 from .field import REPO
 
 THRESHOLD_M = 0.005
@@ -46,20 +47,6 @@ def run_engine(scene: Path, job: Path, preset: str, extra: list[str]) -> None:
     done = subprocess.run(command, cwd=REPO, capture_output=True, text=True)
     if done.returncode != 0:
         raise RuntimeError(f"the engine failed on {scene}:\n{done.stdout[-3000:]}\n{done.stderr[-3000:]}")
-
-
-def ssim_map(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """SSIM (Wang et al. 2004: Gaussian window 11, sigma 1.5) per pixel, mean over channels; inputs in [0, 1]."""
-    import cv2
-
-    c1, c2 = 0.01 ** 2, 0.03 ** 2
-    blur = lambda x: cv2.GaussianBlur(x, (11, 11), 1.5)  # noqa: E731
-    mu_a, mu_b = blur(a), blur(b)
-    var_a = blur(a * a) - mu_a ** 2
-    var_b = blur(b * b) - mu_b ** 2
-    cov = blur(a * b) - mu_a * mu_b
-    value = ((2 * mu_a * mu_b + c1) * (2 * cov + c2)) / ((mu_a ** 2 + mu_b ** 2 + c1) * (var_a + var_b + c2))
-    return value.mean(-1) if value.ndim == 3 else value
 
 
 def damage_regions(vertices: np.ndarray, faces: np.ndarray, damage: np.ndarray) -> list[dict[str, Any]]:
@@ -245,9 +232,8 @@ def main(args: Any) -> int:
         image, covered = render_textured(elements + damages, camera)
         mask = covered & (truth.depth(name) > 0)
         filled = np.where(mask[..., None], image, photo)
-        mse = float(((filled - photo) ** 2)[mask].mean())
-        views.append({"view": name, "psnr": float(10 * np.log10(1.0 / max(mse, 1e-12))),
-                      "ssim": float(ssim_map(filled, photo)[mask].mean()), "covered": float(mask.mean())})
+        views.append({"view": name, "psnr": metrics.psnr_of(filled, photo, mask),
+                      "ssim": metrics.ssim_of(filled, photo, mask), "covered": float(mask.mean())})
         if args.pictures:
             out_png = Path(args.pictures) / f"{scene.name}-{args.preset}-{Path(name).stem}.png"
             out_png.parent.mkdir(parents=True, exist_ok=True)

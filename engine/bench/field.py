@@ -98,8 +98,8 @@ def point_sampling_bound(data: Any, scale: float) -> float:
     mortar at 0.25x) the point samples alias, and no field scores above this."""
     import cv2
 
+    from ..core.metrics import psnr
     from ..field.data import scaled_size
-    from ..field.losses import psnr
 
     values = []
     for index in data.eval_views:
@@ -121,7 +121,7 @@ def train_method(name: str, data: Any, overrides: dict[str, Any], budget: float,
     import torch
 
     from ..config import FieldConfig
-    from ..field.losses import psnr
+    from ..core.metrics import psnr
     from ..field.train import Trainer
 
     cfg = FieldConfig(**{"steps": 10**9, **overrides})

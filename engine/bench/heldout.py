@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from .extract import ssim_map
+from ..core import metrics
 from .field import REPO
 
 
@@ -52,10 +52,9 @@ def main(args: Any) -> int:
                 np.asarray(camera["K"], float), np.asarray(camera["cam_from_world"], float), camera["width"],
                 camera["height"]))
             filled = np.where(covered[..., None], image, photo)
-            mse = float(((filled - photo) ** 2)[covered].mean()) if covered.any() else float("nan")
             rows.append({"set": set_id, "view": camera["name"], "coverage": float(covered.mean()),
-                         "psnr": float(10 * np.log10(1.0 / max(mse, 1e-12))),
-                         "ssim": float(ssim_map(filled, photo)[covered].mean()) if covered.any() else float("nan"),
+                         "psnr": metrics.psnr_of(filled, photo, covered),
+                         "ssim": metrics.ssim_of(filled, photo, covered),
                          "objects": len(objects)})
             if args.pictures:
                 out_png = Path(args.pictures) / f"{job.name}-{set_id}-{Path(camera['name']).stem}.png"

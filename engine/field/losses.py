@@ -1,4 +1,7 @@
-"""Training losses: photometric MSE (Eq. 5), S3IM (Eq. 6-7), soft-label semantic cross-entropy."""
+"""Training losses: photometric MSE (Eq. 5), S3IM (Eq. 6-7), soft-label semantic cross-entropy.
+
+The SSIM here is S3IM's, in torch over batches of virtual patches; images are evaluated with
+``engine.core.metrics`` (PSNR, and SSIM as scikit-image computes it)."""
 
 import torch
 import torch.nn.functional as F
@@ -13,7 +16,8 @@ def gaussian_window(size: int, sigma: float = 1.5, device: torch.device | str = 
 
 def ssim(x: torch.Tensor, y: torch.Tensor, kernel: int = 11, stride: int = 1, sigma: float = 1.5,
          data_range: float = 1.0) -> torch.Tensor:
-    """Mean SSIM of images x, y [B, C, H, W] with a Gaussian window of ``kernel`` taps moved by ``stride``."""
+    """Mean SSIM of images x, y [B, C, H, W] with a Gaussian window of ``kernel`` taps moved by ``stride``
+    (differentiable: S3IM's; for evaluation use ``engine.core.metrics.ssim``)."""
     c = x.shape[1]
     window = gaussian_window(kernel, sigma, x.device).to(x.dtype).expand(c, 1, kernel, kernel).contiguous()
 
@@ -81,11 +85,6 @@ def soft_cross_entropy(logits: torch.Tensor, target: torch.Tensor, valid: torch.
             return logits.sum() * 0.0
         loss = loss[valid]
     return loss.mean()
-
-
-def psnr(mse: torch.Tensor | float) -> float:
-    value = float(mse)
-    return float("inf") if value <= 0 else -10.0 * torch.log10(torch.tensor(value)).item()
 
 
 def interlevel(fine_edges: torch.Tensor, fine_weights: torch.Tensor, proposal_edges: torch.Tensor,

@@ -23,9 +23,9 @@ import torch.nn.functional as F
 
 from .. import files
 from ..config import FieldConfig
-from ..core import taxonomy
+from ..core import metrics, taxonomy
 from .data import IGNORE, PhotoSet
-from .losses import depth_terms, distortion, interlevel, psnr, s3im, soft_cross_entropy, ssim
+from .losses import depth_terms, distortion, interlevel, s3im, soft_cross_entropy
 from .model import FieldSpec, ProposalField, build_field
 from .occupancy import OccupancyGrid
 from .render import Rays, Sampling, render_chunked, render_rays
@@ -168,7 +168,7 @@ class Trainer:
         if self.occupancy is not None and self.step >= s.occupancy_warmup and self.step % s.occupancy_every == 0:
             terms["occupied"] = self.occupancy.update(self._density)
         self.elapsed += time.monotonic() - started
-        terms.update(loss=float(loss.detach()), psnr=psnr(mse_f.detach()),
+        terms.update(loss=float(loss.detach()), psnr=metrics.psnr(mse_f.detach()),
                      samples_per_ray=float(out["samples"]["per_ray"]))
         if "proposal_per_ray" in out["samples"]:
             terms["proposal_samples"] = float(out["samples"]["proposal_per_ray"])
@@ -231,13 +231,11 @@ class Trainer:
         rows = []
         for index in views:
             r = self.render_view(index, scale)
-            pred = torch.from_numpy(r["rgb"]).float()
-            truth = torch.from_numpy(r["target"]).float() / 255.0
-            mse = float(((pred - truth) ** 2).mean())
-            value = float(ssim(pred.permute(2, 0, 1)[None], truth.permute(2, 0, 1)[None]))
-            row = {"view": self.data.views[index].name, "psnr": psnr(mse), "ssim": value, "render": r}
+            truth = r["target"].astype(np.float32) / 255.0
+            row = {"view": self.data.views[index].name, "psnr": metrics.psnr_of(r["rgb"], truth),
+                   "ssim": metrics.ssim(r["rgb"], truth), "render": r}
             if area and scale < 1.0:
-                row["psnr_area"], row["psnr_full"] = self.full_size_psnr(index, truth.numpy())
+                row["psnr_area"], row["psnr_full"] = self.full_size_psnr(index, truth)
             rows.append(row)
         summary = {"psnr": float(np.mean([r["psnr"] for r in rows])) if rows else math.nan,
                    "ssim": float(np.mean([r["ssim"] for r in rows])) if rows else math.nan, "views": rows}
@@ -256,7 +254,7 @@ class Trainer:
         height, width = truth.shape[:2]
         pred = cv2.resize(rgb, (width, height), interpolation=cv2.INTER_AREA)
         photo = full["target"].astype(np.float32) / 255.0
-        return psnr(float(((pred - truth) ** 2).mean())), psnr(float(((rgb - photo) ** 2).mean()))
+        return metrics.psnr_of(pred, truth), metrics.psnr_of(rgb, photo)
 
     # -- checkpoints ------------------------------------------------------------------------------
 
