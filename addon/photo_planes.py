@@ -3,9 +3,8 @@ front of the camera, textured with the photo (unlit), so a modeler can compare t
 with the photo from any viewpoint, not only through the camera (Import Photo Planes).
 
 The plane's corners are the photo's corners back-projected through the camera's K and pose
-(OpenCV convention, the manifest's): pixel (u, v) at depth d is d * ((u - cx) / fx,
-(v - cy) / fy, 1) in the camera frame, so looking through the camera the plane covers the
-photo exactly.
+(OpenCV convention, the manifest's; ``engine.core.camera.PinholeCamera.unproject``), so looking
+through the camera the plane covers the photo exactly.
 """
 
 from typing import Any
@@ -14,28 +13,25 @@ import bpy
 import numpy as np
 from mathutils import Matrix
 
+from ..engine.core.camera import PinholeCamera
 from .points import unlit_material
 
 
 def plane_depth(entry: dict[str, Any], centroids: np.ndarray, fallback: float = 1.0) -> float:
     """The median camera-frame depth of the set's object centroids in front of the camera."""
-    pose = np.asarray(entry["cam_from_world"], float)
     if len(centroids) == 0:
         return fallback
-    depths = (centroids @ pose[:3, :3].T + pose[:3, 3])[:, 2]
+    depths = PinholeCamera.from_record(entry).to_camera(centroids)[:, 2]
     ahead = depths[depths > 0]
     return float(np.median(ahead)) if len(ahead) else fallback
 
 
 def plane_corners(entry: dict[str, Any], depth: float) -> np.ndarray:
     """The photo's four corners (top-left, top-right, bottom-right, bottom-left) at ``depth``, in the world."""
-    k = np.asarray(entry["K"], float)
-    width, height = float(entry["width"]), float(entry["height"])
+    camera = PinholeCamera.from_record(entry)
+    width, height = float(camera.width), float(camera.height)
     pixels = np.array([[0.0, 0.0], [width, 0.0], [width, height], [0.0, height]])
-    camera = np.column_stack([(pixels[:, 0] - k[0, 2]) / k[0, 0], (pixels[:, 1] - k[1, 2]) / k[1, 1],
-                              np.ones(4)]) * depth
-    pose = np.asarray(entry["cam_from_world"], float)
-    return (camera - pose[:3, 3]) @ pose[:3, :3]  # R^T (x - t)
+    return camera.unproject(pixels, np.full(4, depth))
 
 
 def photo_plane(name: str, entry: dict[str, Any], image: bpy.types.Image, depth: float) -> bpy.types.Object:

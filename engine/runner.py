@@ -10,7 +10,6 @@ than skipped.
 
 import dataclasses
 import time
-from types import ModuleType
 from typing import Any
 
 from . import __version__
@@ -19,9 +18,10 @@ from .errors import EngineError
 from .job import Job, fingerprint
 from .reporting import Reporter, StageProgress
 from .stages import BY_NAME, PIPELINE
+from .stages.stage import Stage
 
 
-def stage_fingerprint(job: Job, stage: ModuleType) -> tuple[str, dict[str, Any]]:
+def stage_fingerprint(job: Job, stage: Stage) -> tuple[str, dict[str, Any]]:
     cfg = getattr(job.config, stage.NAME)
     upstream = {}
     for name in stage.DEPENDS:
@@ -51,7 +51,7 @@ def stage_fingerprint(job: Job, stage: ModuleType) -> tuple[str, dict[str, Any]]
     return fingerprint(description), description
 
 
-def run_stage(job: Job, stage: ModuleType, reporter: Reporter, *, force: bool = False) -> dict[str, Any]:
+def run_stage(job: Job, stage: Stage, reporter: Reporter, *, force: bool = False) -> dict[str, Any]:
     """Run one stage unless its outputs are current; returns its record."""
     reporter.cancel.raise_if_set()
     job.finish_commit(stage.NAME)

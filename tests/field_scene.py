@@ -9,12 +9,7 @@ from engine.field.data import PhotoSet, View
 
 def _look_at(center: np.ndarray, target: np.ndarray) -> np.ndarray:
     """cam_from_world rotation, OpenCV axes (x right, y down, z forward)."""
-    forward = target - center
-    forward /= np.linalg.norm(forward)
-    right = np.cross(forward, np.array([0.0, 0.0, 1.0]))
-    right /= np.linalg.norm(right)
-    down = np.cross(forward, right)
-    return np.stack([right, down, forward])
+    return PinholeCamera.look_at(center, target, np.eye(3), 1, 1).R
 
 
 def sphere_views(count: int = 8, size=(48, 36), radius: float = 0.5, distance: float = 2.5,

@@ -12,6 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
+from engine.core.camera import PinholeCamera
+
 FLOOR_HALF = 1.5  # the floor spans [-1.5, 1.5] m in x and y
 WALL_Y = 1.5
 WALL_HEIGHT = 2.0
@@ -43,14 +45,7 @@ def _noise_texture(rng: np.random.Generator, height: int, width: int) -> np.ndar
 
 def look_at(center: np.ndarray, target: np.ndarray) -> np.ndarray:
     """cam_from_world (OpenCV axes: x right, y down, z forward) for a camera at ``center``."""
-    forward = (target - center) / np.linalg.norm(target - center)
-    right = np.cross(forward, [0.0, 0.0, 1.0])
-    right /= np.linalg.norm(right)
-    down = np.cross(forward, right)
-    rotation = np.stack([right, down, forward])
-    pose = np.eye(4)
-    pose[:3, :3], pose[:3, 3] = rotation, -rotation @ center
-    return pose
+    return PinholeCamera.look_at(center, target, np.eye(3), 1, 1).cam_from_world
 
 
 def render_scene(out: Path, *, views: int = 12, size=(640, 480), focal: float = 560.0, marker_size: float = 0.0,

@@ -92,8 +92,9 @@ def write_package(root: Path, *, elements: int = 3, damage_every: int = 2, subdi
     apart) and a crack region on every ``damage_every``-th one; returns the manifest.
     With ``drafts`` every element carries a restoration draft that is close to its box but
     not equal to it (``box_draft``): a plane for a wall, a cylinder for a column, a box for a beam."""
-    package = _engine_module("extract/package")
-    gltf = _engine_module("extract/gltf")
+    package = _engine_module("core/package")
+    gltf = _engine_module("core/gltf")
+    camera_type = _engine_module("core/camera").PinholeCamera
     root = Path(root)
     (root / "objects").mkdir(parents=True, exist_ok=True)
     (root / "textures").mkdir(exist_ok=True)
@@ -155,16 +156,9 @@ def write_package(root: Path, *, elements: int = 3, damage_every: int = 2, subdi
     for n in range(cameras):
         angle = 2 * np.pi * n / max(cameras, 1)
         centre = np.array([6 * np.cos(angle), 6 * np.sin(angle), 1.5])
-        forward = -centre / np.linalg.norm(centre)
-        right = np.cross(forward, [0.0, 0.0, 1.0])
-        right /= np.linalg.norm(right)
-        down = np.cross(forward, right)
-        rotation = np.stack([right, down, forward])
-        cam_from_world = np.eye(4)
-        cam_from_world[:3, :3], cam_from_world[:3, 3] = rotation, -rotation @ centre
-        camera_rows.append({"set": "set", "name": f"{n:03d}.jpg", "width": 400, "height": 300,
-                            "K": [[350.0, 0, 210.0], [0, 350.0, 140.0], [0, 0, 1]],
-                            "cam_from_world": cam_from_world.tolist()})
+        k = np.array([[350.0, 0, 210.0], [0, 350.0, 140.0], [0, 0, 1]])
+        camera = camera_type.look_at(centre, np.zeros(3), k, 400, 300)
+        camera_rows.append({"set": "set", "name": f"{n:03d}.jpg", **camera.to_record()})
     manifest = {"schema": package.SCHEMA, "engine_version": "test", "units": units, "up": "+Z",
                 "sets": [{"id": "set", "name": "site", "units": units}], "cameras": camera_rows, "objects": objects,
                 "report": "report.json", "report_csv": "report.csv"}

@@ -176,6 +176,7 @@ def depth_errors(data: Any, rows: list[dict[str, Any]], truth: Any) -> dict[str,
     """The held-out renders' depth against a sample scene's true depth, in mm: the cameras
     of ``data`` (unit frame) aligned to the true ones by a similarity, each rendered
     pixel's expected depth (where its opacity passes 0.5) against the true z-depth."""
+    from ..core.camera import pixel_centres
     from ..core.geometry import align_similarity
 
     names = [v.name for v in data.views if v.name in truth.cameras]
@@ -194,7 +195,7 @@ def depth_errors(data: Any, rows: list[dict[str, Any]], truth: Any) -> dict[str,
         rows_true = np.minimum(((v + 0.5) * true.shape[0] / h).astype(int), true.shape[0] - 1)
         cols_true = np.minimum(((u + 0.5) * true.shape[1] / w).astype(int), true.shape[1] - 1)
         z_true = true[rows_true, cols_true]
-        length = np.linalg.norm(camera.pixel_directions(np.stack([u.ravel() + 0.5, v.ravel() + 0.5], 1)), axis=1)
+        length = camera.ray_lengths(pixel_centres(u.ravel(), v.ravel()))
         z = render["depth"].ravel() / length * sim.scale
         hit = (z_true.ravel() > 0)
         shown = hit & (render["opacity"].ravel() > 0.5)

@@ -25,10 +25,7 @@ def read_strecha_camera(path: Path) -> PinholeCamera:
     width, height = (int(v) for v in rows[8][:2])
     k[0, 2] += 0.5
     k[1, 2] += 0.5
-    cam_from_world = np.eye(4)
-    cam_from_world[:3, :3] = world_from_camera.T
-    cam_from_world[:3, 3] = -world_from_camera.T @ center
-    return PinholeCamera(k, cam_from_world, width, height)
+    return PinholeCamera.from_center(k, world_from_camera.T, center, width, height)
 
 
 def read_strecha_scene(scene: Path) -> dict[str, PinholeCamera]:
@@ -80,10 +77,7 @@ def read_sample_truth(scene: Path) -> SampleTruth:
         raise FileNotFoundError(f"{folder / 'mesh.ply'} is missing: {scene} is not a sample scene "
                                 "(tools/samples.py writes one)")
     data = json.loads((folder / "cameras.json").read_text(encoding="utf-8"))
-    cameras = {}
-    for entry in data["images"]:
-        cameras[entry["name"]] = PinholeCamera(np.array(entry["K"], float), np.array(entry["cam_from_world"], float),
-                                               int(entry["width"]), int(entry["height"]))
+    cameras = {entry["name"]: PinholeCamera.from_record(entry) for entry in data["images"]}
     raw = (folder / "mesh.ply").read_bytes()
     end = raw.index(b"end_header\n") + len(b"end_header\n")
     header = raw[:end].decode("ascii").splitlines()
@@ -105,8 +99,7 @@ def align_to_truth(manifest: dict, set_id: str, cameras: dict[str, PinholeCamera
     from ..core.geometry import align_similarity
 
     cams = [c for c in manifest["cameras"] if c["set"] == set_id and c["name"] in cameras]
-    centres = np.array([-np.asarray(c["cam_from_world"])[:3, :3].T @ np.asarray(c["cam_from_world"])[:3, 3]
-                        for c in cams])
+    centres = np.array([PinholeCamera.from_record(c).center for c in cams])
     true_centres = np.array([cameras[c["name"]].center for c in cams])
     sim = align_similarity(centres, true_centres)
     return sim, float(np.linalg.norm(sim.apply(centres) - true_centres, axis=1).mean())

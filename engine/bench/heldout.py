@@ -42,15 +42,13 @@ def main(args: Any) -> int:
                             "texture": texture})
         registered = outputs.SfmSet.load(job, set_id).registered
         in_package = [c for c in manifest["cameras"] if c["set"] == set_id]
-        by_name = dict(zip([e["name"] for e in registered], in_package))
+        by_name = dict(zip([e.name for e in registered], in_package))
         for view in outputs.FieldSet.load(job, set_id).summary["eval"]["views"]:
-            entry = next(e for e in registered if e["name"] == view["view"])
-            camera = by_name[entry["name"]]
-            photo = cv2.cvtColor(cv2.imread(str(job / "sfm" / set_id / entry["file"])), cv2.COLOR_BGR2RGB)
+            entry = next(e for e in registered if e.name == view["view"])
+            camera = by_name[entry.name]
+            photo = cv2.cvtColor(cv2.imread(str(job / "sfm" / set_id / entry.file)), cv2.COLOR_BGR2RGB)
             photo = photo.astype(np.float32) / 255.0
-            image, covered = render_textured(objects, PinholeCamera(
-                np.asarray(camera["K"], float), np.asarray(camera["cam_from_world"], float), camera["width"],
-                camera["height"]))
+            image, covered = render_textured(objects, PinholeCamera.from_record(camera))
             filled = np.where(covered[..., None], image, photo)
             rows.append({"set": set_id, "view": camera["name"], "coverage": float(covered.mean()),
                          "psnr": metrics.psnr_of(filled, photo, covered),

@@ -59,8 +59,7 @@ def run_yingzao(scene: Path, preset: str, work: Path) -> dict[str, Any]:
     (photo_set,) = ingest.sets
     source_of = ingest.source_names(photo_set["id"])
     (quality,) = outputs.sfm_sets(job)
-    poses = {source_of[c["name"]]: np.array(c["cam_from_world"])
-             for c in outputs.SfmSet.load(job, photo_set["id"]).registered}
+    poses = {source_of[c.name]: c.cam_from_world for c in outputs.SfmSet.load(job, photo_set["id"]).registered}
     ingest_seconds = json.loads((job / "ingest" / "record.json").read_text())["seconds"]
     seconds = {"ingest": ingest_seconds, **quality["seconds"], "total": wall}
     return {"poses": poses, "reprojection_error_px": quality["mean_reprojection_error_px"],

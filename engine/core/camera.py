@@ -19,6 +19,11 @@ from typing import Any
 import numpy as np
 
 
+def pixel_centres(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """The coordinates [N, 2] of the centres of pixels in columns ``u`` and rows ``v`` [N]."""
+    return np.stack([np.asarray(u, float) + 0.5, np.asarray(v, float) + 0.5], 1)
+
+
 @dataclass(frozen=True)
 class PinholeCamera:
     K: np.ndarray  # [3, 3] intrinsics in pixels
@@ -37,6 +42,39 @@ class PinholeCamera:
         pose[:3, :3] = rotation
         pose[:3, 3] = -rotation @ np.asarray(center, float)
         return cls(np.asarray(intrinsics, float), pose, int(width), int(height), float(near), float(far))
+
+    @classmethod
+    def look_at(cls, center: np.ndarray, target: np.ndarray, intrinsics: np.ndarray, width: int, height: int,
+                up: tuple[float, float, float] = (0.0, 0.0, 1.0), near: float = 0.0,
+                far: float = float("inf")) -> "PinholeCamera":
+        """The camera at ``center`` looking at ``target``, its x axis level (across ``up``) and its y axis
+        down the image (OpenCV axes). Refuses a view along ``up``, which has no level x axis."""
+        center = np.asarray(center, float)
+        forward = np.asarray(target, float) - center
+        forward /= np.linalg.norm(forward)
+        right = np.cross(forward, np.asarray(up, float))
+        if np.linalg.norm(right) < 1e-9:
+            raise ValueError("look_at: the view is along the up direction, so no level x axis exists")
+        right /= np.linalg.norm(right)
+        return cls.from_center(intrinsics, np.stack([right, np.cross(forward, right), forward]), center, width, height,
+                               near, far)
+
+    @classmethod
+    def from_record(cls, record: dict[str, Any]) -> "PinholeCamera":
+        """The camera of a JSON record with ``K``, ``cam_from_world``, ``width`` and ``height`` (a result
+        package's camera, a sample scene's ground truth); ``near``/``far`` when it has them."""
+        return cls(np.asarray(record["K"], float), np.asarray(record["cam_from_world"], float), int(record["width"]),
+                   int(record["height"]), float(record.get("near", 0.0)), float(record.get("far", float("inf"))))
+
+    def to_record(self) -> dict[str, Any]:
+        """The JSON record :meth:`from_record` reads (without the depth range)."""
+        return {"width": self.width, "height": self.height, "K": self.K.tolist(),
+                "cam_from_world": self.cam_from_world.tolist()}
+
+    @property
+    def projection_matrix(self) -> np.ndarray:
+        """K [R | t] [3, 4]: world points (homogeneous) to pixel coordinates (homogeneous)."""
+        return self.K @ self.cam_from_world[:3]
 
     @property
     def R(self) -> np.ndarray:
@@ -92,6 +130,11 @@ class PinholeCamera:
         uv = np.asarray(uv, float)
         return np.stack([(uv[:, 0] - self.K[0, 2]) / self.K[0, 0], (uv[:, 1] - self.K[1, 2]) / self.K[1, 1],
                          np.ones(len(uv))], 1)
+
+    def ray_lengths(self, uv: np.ndarray) -> np.ndarray:
+        """|(x, y, 1)| through pixel coordinates [N, 2]: the distance along each unit ray per unit of
+        z-depth (a z-depth times it is the distance from the centre)."""
+        return np.linalg.norm(self.pixel_directions(uv), axis=1)
 
     def pixel_grid(self) -> np.ndarray:
         """Coordinates [H * W, 2] of every pixel centre, row-major."""

@@ -56,7 +56,10 @@ def gaussian_blur(image: np.ndarray, sigma: float = SIGMA, radius: int = RADIUS)
         pad[axis] = (radius, radius)
         padded = np.pad(out, pad, mode="symmetric")
         length = out.shape[axis]
-        out = sum(w * np.take(padded, np.arange(k, k + length), axis=axis) for k, w in enumerate(taps))
+        blurred = np.zeros_like(out)
+        for k, w in enumerate(taps):
+            blurred += w * np.take(padded, np.arange(k, k + length), axis=axis)
+        out = blurred
     return out
 
 

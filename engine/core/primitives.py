@@ -123,8 +123,12 @@ def primitive_of(record: dict[str, Any]) -> "Primitive":
     if kind == "cylinder":
         return Cylinder(np.asarray(record["center"]), np.asarray(record["axis"]), record["radius"], record["height"])
     if kind == "box":
-        return Box(np.asarray(record["center"]), np.asarray(record["axes"]), np.asarray(record["size"]),
-                   faces_seen=tuple(record.get("faces_seen", (2, 2, 2))))
+        return _box(record)
     if kind == "blocks":
-        return Blocks(tuple(primitive_of({"primitive": "box", **block}) for block in record["blocks"]))
+        return Blocks(tuple(_box(block) for block in record["blocks"]))
     return Plane(np.asarray(record["origin"]), np.asarray(record["normal"]))
+
+
+def _box(record: dict[str, Any]) -> Box:
+    return Box(np.asarray(record["center"]), np.asarray(record["axes"]), np.asarray(record["size"]),
+               faces_seen=tuple(record.get("faces_seen", (2, 2, 2))))

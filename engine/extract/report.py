@@ -6,12 +6,15 @@ report (docs/guide.md, "The result package") is computed here. Lengths are in th
 frame: metres when the SfM stage found a scale, else model units.
 """
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any, Optional
 
 import numpy as np
 
 from ..core import taxonomy
+from ..core.camera import PinholeCamera
+from ..records import CameraRecord
 
 
 def transform(m: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -68,7 +71,7 @@ def units_of(sfm_set: dict[str, Any]) -> str:
     return "metres" if sfm_set.get("units") == "metres" else "unscaled"
 
 
-def camera_rows(set_id: str, images: list[dict[str, Any]], export_from_scene: np.ndarray,
+def camera_rows(set_id: str, images: Sequence[CameraRecord], export_from_scene: np.ndarray,
                 source_names: dict[str, str], photos: dict[str, str] | None = None) -> list[dict[str, Any]]:
     """The registered photos of a set as the manifest's cameras (cam_from_world in the
     package's frame, named by the user's file names; ``photos``: per working name the
@@ -76,14 +79,14 @@ def camera_rows(set_id: str, images: list[dict[str, Any]], export_from_scene: np
     to_scene = np.linalg.inv(export_from_scene)
     rows = []
     for e in images:
-        if not e.get("registered"):
+        if not e.registered:
             continue
-        pose = np.asarray(e["cam_from_world"]) @ to_scene
+        pose = e.cam_from_world @ to_scene
         pose[:3] /= np.cbrt(np.linalg.det(pose[:3, :3]))  # a scaled frame: the camera's axes stay unit vectors
-        row = {"set": set_id, "name": source_names.get(e["name"], e["name"]), "width": e["width"],
-               "height": e["height"], "K": e["K"], "cam_from_world": pose.tolist()}
-        if photos and e["name"] in photos:
-            row["photo"] = photos[e["name"]]
+        camera = PinholeCamera(e.K, pose, e.width, e.height)
+        row = {"set": set_id, "name": source_names.get(e.name, e.name), **camera.to_record()}
+        if photos and e.name in photos:
+            row["photo"] = photos[e.name]
         rows.append(row)
     return rows
 

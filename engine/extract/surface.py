@@ -11,7 +11,7 @@ from typing import Optional
 
 import numpy as np
 
-from ..core.camera import PinholeCamera
+from ..core.camera import PinholeCamera, pixel_centres
 from .field_io import SavedField
 
 
@@ -163,7 +163,7 @@ def field_depth(saved: SavedField, view, scale: float) -> tuple[PinholeCamera, n
     v, u = np.mgrid[0:h, 0:w]
     u, v = u.ravel().astype(float), v.ravel().astype(float)
     t, opacity = saved.depth(camera_rays(camera, u, v))
-    length = np.linalg.norm(camera.pixel_directions(np.stack([u + 0.5, v + 0.5], 1)), axis=1)
+    length = camera.ray_lengths(pixel_centres(u, v))
     return camera, (t / length).reshape(h, w), opacity.reshape(h, w)
 
 

@@ -9,7 +9,8 @@ import numpy as np
 import torch
 
 from .. import files
-from ..core.camera import PinholeCamera
+from ..core.camera import PinholeCamera, pixel_centres
+from ..records import CameraRecord, SfmCameras
 from .render import Rays
 from .scene import Region, region_of_points
 
@@ -35,7 +36,7 @@ class View:
 def camera_rays(camera: PinholeCamera, u: np.ndarray, v: np.ndarray) -> Rays:
     """Rays through pixel centres (u + 0.5, v + 0.5) of ``camera``, with its near/far
     z-depths turned into distances along each ray."""
-    d = camera.pixel_directions(np.stack([u + 0.5, v + 0.5], 1))
+    d = camera.pixel_directions(pixel_centres(u, v))
     # near/far are z-depths; along a unit direction the distance is z * |(x, y, 1)|.
     length = np.linalg.norm(d, axis=1)
     directions = (d / length[:, None]) @ camera.R  # R^T d for row vectors
@@ -44,11 +45,6 @@ def camera_rays(camera: PinholeCamera, u: np.ndarray, v: np.ndarray) -> Rays:
                 torch.as_tensor(directions, dtype=torch.float32),
                 torch.as_tensor(camera.near * length, dtype=torch.float32),
                 torch.as_tensor(camera.far * length, dtype=torch.float32))
-
-
-def ray_lengths(camera: PinholeCamera, u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """|(x, y, 1)| of the pixel centres: distance along the unit ray per unit of z-depth."""
-    return np.linalg.norm(camera.pixel_directions(np.stack([u + 0.5, v + 0.5], 1)), axis=1)
 
 
 def scaled_size(view: View, scale: float) -> tuple[int, int]:
@@ -192,7 +188,7 @@ class PhotoSet:
             origins[rows], directions[rows], near[rows], far[rows] = (rays.origins, rays.directions, rays.near,
                                                                       rays.far)
             if self._depth is not None:
-                lengths[rows] = torch.as_tensor(ray_lengths(view.camera, u, v), dtype=torch.float32)
+                lengths[rows] = torch.as_tensor(view.camera.ray_lengths(pixel_centres(u, v)), dtype=torch.float32)
             if soft is not None and slot in self._soft:
                 probabilities = self._soft[slot]
                 ph, pw = probabilities.shape[:2]
@@ -245,21 +241,19 @@ def load_sfm_set(set_dir: Path, *, held_out: Optional[list[str]] = None, eval_ev
 
     from ..sfm.outputs import read_points_ply
 
-    cameras = files.read_json(set_dir / "cameras.json")
-    unit_from_scene = np.array(cameras["unit_from_scene"])
+    cameras = SfmCameras.read(set_dir)
+    unit_from_scene = cameras.unit_from_scene
     views = []
-    for entry in cameras["images"]:
-        if not entry.get("registered"):
-            continue
-        bgr = cv2.imread(str(set_dir / entry["file"]), cv2.IMREAD_COLOR)
+    for entry in cameras.registered:
+        bgr = cv2.imread(str(set_dir / entry.file), cv2.IMREAD_COLOR)
         if bgr is None:
-            raise ValueError(f"cannot read {set_dir / entry['file']}")
-        if bgr.shape[:2] != (entry["height"], entry["width"]):
-            raise ValueError(f"{set_dir / entry['file']} is {bgr.shape[1]} x {bgr.shape[0]} pixels, cameras.json says "
-                             f"{entry['width']} x {entry['height']}: run the sfm stage again with --force")
-        view = View(entry["name"], cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), unit_camera(entry, unit_from_scene))
+            raise ValueError(f"cannot read {set_dir / entry.file}")
+        if bgr.shape[:2] != (entry.height, entry.width):
+            raise ValueError(f"{set_dir / entry.file} is {bgr.shape[1]} x {bgr.shape[0]} pixels, {SfmCameras.FILE} "
+                             f"says {entry.width} x {entry.height}: run the sfm stage again with --force")
+        view = View(entry.name, cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), entry.unit_camera(unit_from_scene))
         if labels is not None:
-            stem = Path((source_names or {}).get(entry["name"], entry["name"])).stem
+            stem = Path((source_names or {}).get(entry.name, entry.name)).stem
             view.element = read_label_mask(labels / f"{stem}_element.png", entry)
             view.damage = read_label_mask(labels / f"{stem}_damage.png", entry)
         views.append(view)
@@ -273,22 +267,13 @@ def load_sfm_set(set_dir: Path, *, held_out: Optional[list[str]] = None, eval_ev
         index = {v.name: i for i, v in enumerate(views)}
         missing = [n for n in held_out if n not in index]
         if missing:
-            raise ValueError(f"{set_dir / 'cameras.json'} has no registered photo {missing[0]!r} that the field "
+            raise ValueError(f"{set_dir / SfmCameras.FILE} has no registered photo {missing[0]!r} that the field "
                              "held out: run the field stage again with --force")
         eval_views = sorted(index[n] for n in held_out)
-    return PhotoSet(views, eval_views, points, np.array(cameras["scene_from_unit"]))
+    return PhotoSet(views, eval_views, points, cameras.scene_from_unit)
 
 
-def unit_camera(entry: dict, unit_from_scene: np.ndarray) -> PinholeCamera:
-    """The camera of one photo's record in the sfm stage's cameras.json, in the unit frame
-    (the record's rotation with its centre and depth range mapped by ``unit_from_scene``)."""
-    scale = float(np.cbrt(np.linalg.det(unit_from_scene[:3, :3])))
-    center = unit_from_scene[:3, :3] @ np.array(entry["center"]) + unit_from_scene[:3, 3]
-    return PinholeCamera.from_center(entry["K"], np.array(entry["cam_from_world"])[:3, :3], center, entry["width"],
-                                     entry["height"], entry["near"] * scale, entry["far"] * scale)
-
-
-def read_label_mask(path: Path, entry: dict) -> Optional[np.ndarray]:
+def read_label_mask(path: Path, entry: CameraRecord) -> Optional[np.ndarray]:
     """An index mask for one photo, warped like its photo: resized to the working size
     and undistorted to the pinhole camera (nearest neighbour, so ids stay ids)."""
     import cv2
@@ -298,50 +283,50 @@ def read_label_mask(path: Path, entry: dict) -> Optional[np.ndarray]:
     mask = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if mask is None or mask.ndim != 2:
         raise ValueError(f"{path} is not a single-channel index mask (8-bit PNG of taxonomy ids)")
-    distortion = entry["distortion"]
-    mask = cv2.resize(mask, (distortion["width"], distortion["height"]), interpolation=cv2.INTER_NEAREST)
+    distortion = entry.distortion
+    mask = cv2.resize(mask, (distortion.width, distortion.height), interpolation=cv2.INTER_NEAREST)
     map_x, map_y = undistortion_maps(entry)
     return cv2.remap(mask.astype(np.uint8), map_x, map_y, interpolation=cv2.INTER_NEAREST,
                      borderMode=cv2.BORDER_CONSTANT, borderValue=IGNORE)
 
 
-def undistortion_maps(entry: dict) -> tuple[np.ndarray, np.ndarray]:
+def undistortion_maps(entry: CameraRecord) -> tuple[np.ndarray, np.ndarray]:
     """cv2.remap maps from a photo at its working (distorted) size to its undistorted
-    pinhole image (``entry``: the photo's record in the sfm stage's cameras.json)."""
+    pinhole image (``entry``: the photo's record of the sfm stage)."""
     import pycolmap
 
     from ..cancel import restore_signal_handlers
 
     restore_signal_handlers()  # pycolmap's glog takes SIGTERM on import
-    distortion = entry["distortion"]
-    camera = pycolmap.Camera(model=distortion["model"], width=distortion["width"], height=distortion["height"],
-                             params=distortion["params"])
-    k = np.array(entry["K"])
-    v, u = np.mgrid[0:entry["height"], 0:entry["width"]]
+    distortion = entry.distortion
+    camera = pycolmap.Camera(model=distortion.model, width=distortion.width, height=distortion.height,
+                             params=list(distortion.params))
+    k = entry.K
+    v, u = np.mgrid[0:entry.height, 0:entry.width]
     cam = np.stack([(u.ravel() + 0.5 - k[0, 2]) / k[0, 0], (v.ravel() + 0.5 - k[1, 2]) / k[1, 1],
                     np.ones(u.size)], 1)
     source = camera.img_from_cam(cam, check_cheirality=False)
-    map_x = (source[:, 0] - 0.5).reshape(entry["height"], entry["width"]).astype(np.float32)
-    map_y = (source[:, 1] - 0.5).reshape(entry["height"], entry["width"]).astype(np.float32)
+    map_x = (source[:, 0] - 0.5).reshape(entry.height, entry.width).astype(np.float32)
+    map_y = (source[:, 1] - 0.5).reshape(entry.height, entry.width).astype(np.float32)
     return map_x, map_y
 
 
-def read_probability_maps(path: Path, entry: dict, max_side: int) -> dict[str, np.ndarray]:
+def read_probability_maps(path: Path, entry: CameraRecord, max_side: int) -> dict[str, np.ndarray]:
     """The ipsa stage's probability maps of one photo (``element`` [C, h, w], ``damage``
     [D, h, w]) warped like its photo into the undistorted pinhole image and sized to a
     long side of at most ``max_side``: {head: [classes, h', w'] float32}."""
     import cv2
 
     map_x, map_y = undistortion_maps(entry)
-    distortion = entry["distortion"]
-    factor = min(1.0, max_side / max(entry["width"], entry["height"]))
-    size = (max(1, round(entry["width"] * factor)), max(1, round(entry["height"] * factor)))
+    distortion = entry.distortion
+    factor = min(1.0, max_side / max(entry.width, entry.height))
+    size = (max(1, round(entry.width * factor)), max(1, round(entry.height * factor)))
     out = {}
     npz = files.load_npz(path)
     for head in ("element", "damage"):
         channels = []
         for channel in npz[head].astype(np.float32):
-            full = cv2.resize(channel, (distortion["width"], distortion["height"]), interpolation=cv2.INTER_LINEAR)
+            full = cv2.resize(channel, (distortion.width, distortion.height), interpolation=cv2.INTER_LINEAR)
             warped = cv2.remap(full, map_x, map_y, interpolation=cv2.INTER_LINEAR,
                                borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
             channels.append(cv2.resize(warped, size, interpolation=cv2.INTER_AREA))

@@ -6,7 +6,6 @@ so the photographed region fills the box [-1, 1]^3 that the field works in.
 """
 
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import pycolmap
@@ -14,6 +13,7 @@ import pycolmap
 from .. import files
 from ..cancel import restore_signal_handlers
 from ..core.geometry import Similarity, unit_box_normalisation
+from ..records import CameraRecord, Distortion
 
 restore_signal_handlers()  # importing pycolmap hands SIGTERM to glog, which kills the process (see colmap.py)
 
@@ -99,7 +99,7 @@ def depth_range(reconstruction: "pycolmap.Reconstruction", image: "pycolmap.Imag
 
 
 def camera_entries(reconstruction: "pycolmap.Reconstruction", pinholes: dict[int, "pycolmap.Camera"],
-                   all_names: list[str], reasons: dict[str, str]) -> list[dict[str, Any]]:
+                   all_names: list[str], reasons: dict[str, str]) -> list[CameraRecord]:
     """Per photo of the set, in ingest order: the registered camera, or why it is missing.
 
     K, width and height are those of the undistorted image; ``distortion`` is the
@@ -116,28 +116,18 @@ def camera_entries(reconstruction: "pycolmap.Reconstruction", pinholes: dict[int
     for name in all_names:
         image = by_name.get(name)
         if image is None:
-            entries.append({"name": name, "registered": False,
-                            "reason": reasons.get(name, "not registered")})
+            entries.append(CameraRecord(name, False, reasons.get(name, "not registered")))
             continue
         camera = pinholes[image.camera_id]
         original = reconstruction.cameras[image.camera_id]
         near, far, seen = depth_range(reconstruction, image, fallback)
         pose = pose_matrix(image)
-        entries.append({
-            "name": name,
-            "registered": True,
-            "file": f"undistorted/images/{name}",
-            "width": camera.width,
-            "height": camera.height,
-            "K": intrinsics(camera).tolist(),
-            "distortion": {"model": original.model.name, "params": [float(v) for v in original.params],
-                           "width": original.width, "height": original.height},
-            "cam_from_world": pose.tolist(),
-            "center": image.projection_center().tolist(),
-            "near": near,
-            "far": far,
-            "points_seen": seen,
-        })
+        entries.append(CameraRecord(
+            name, True, file=f"undistorted/images/{name}", width=int(camera.width), height=int(camera.height),
+            K=intrinsics(camera), cam_from_world=pose, center=np.asarray(image.projection_center(), float),
+            near=float(near), far=float(far), points_seen=int(seen),
+            distortion=Distortion(original.model.name, tuple(float(v) for v in original.params),
+                                  int(original.width), int(original.height))))
     return entries
 
 

@@ -142,7 +142,7 @@ def export_set(job: "Job", cfg: ExportConfig, inputs_: dict[str, Any], set_entry
     set_row["exchange"] = write_exchange(sfm, inputs_["ingest"], set_row, exchanged, (maps, map_photos),
                                          (export_from_scene, to_export), out, progress)
     return {"objects": objects, "damage": damage,
-            "cameras": rows.camera_rows(set_id, sfm.cameras["images"], export_from_scene,
+            "cameras": rows.camera_rows(set_id, sfm.cameras.images, export_from_scene,
                                         inputs_["ingest"].source_names(set_id), photos),
             "quality": rows.quality_row(set_id, sfm_set, inputs_["field"].get(set_id, {}), texture.summary,
                                         summary, mesh, tally.element_area),
@@ -161,13 +161,13 @@ def write_photos(sfm: "outputs.SfmSet", out: Path, relative: str, max_side: int,
         (out / relative).mkdir(parents=True, exist_ok=True)
     written, small = {}, {}
     for entry in sfm.registered:
-        if max_side <= 0 and entry["name"] not in map_sizes:
+        if max_side <= 0 and entry.name not in map_sizes:
             continue
-        image = cv2.imread(str(sfm.folder / entry["file"]), cv2.IMREAD_COLOR)
+        image = cv2.imread(str(sfm.folder / entry.file), cv2.IMREAD_COLOR)
         if image is None:
             continue
-        if entry["name"] in map_sizes:
-            small[entry["name"]] = cv2.cvtColor(cv2.resize(image, tuple(map_sizes[entry["name"]]),
+        if entry.name in map_sizes:
+            small[entry.name] = cv2.cvtColor(cv2.resize(image, tuple(map_sizes[entry.name]),
                                                            interpolation=cv2.INTER_AREA), cv2.COLOR_BGR2RGB)
         if max_side <= 0:
             continue
@@ -175,9 +175,9 @@ def write_photos(sfm: "outputs.SfmSet", out: Path, relative: str, max_side: int,
         if factor < 1.0:
             size = (max(1, round(image.shape[1] * factor)), max(1, round(image.shape[0] * factor)))
             image = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
-        path = f"{relative}/{Path(entry['name']).stem}.jpg"
+        path = f"{relative}/{Path(entry.name).stem}.jpg"
         files.write_image(out / path, image, [cv2.IMWRITE_JPEG_QUALITY, 90])
-        written[entry["name"]] = path
+        written[entry.name] = path
     return written, small
 
 

@@ -34,8 +34,9 @@ if TYPE_CHECKING:
 
 NAME = "field"
 VERSION = 2
-# ipsa: the labels the semantic head learns from; depth: the maps that supervise the field
-DEPENDS: tuple[str, ...] = ("sfm", "ipsa", "depth")
+# ingest: the user's file names (a set's label masks are named by them); ipsa: the labels the semantic
+# head learns from; depth: the maps that supervise the field
+DEPENDS: tuple[str, ...] = ("ingest", "sfm", "ipsa", "depth")
 
 
 def inputs(job: "Job", cfg: FieldConfig) -> dict[str, Any]:

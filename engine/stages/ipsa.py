@@ -44,7 +44,7 @@ def inputs(job: "Job", cfg: IpsaConfig) -> dict[str, Any]:
     """The weights (by content) and every set's label files (name, size, mtime)."""
     path = weights_path(cfg)
     digest = hashlib.sha256(path.read_bytes()).hexdigest() if path.is_file() else f"missing: {path}"
-    labels = {}
+    labels: dict[str, Any] = {}
     for photo_set in job.spec.photo_sets:
         folder = Path(photo_set.labels) if photo_set.labels else None
         if folder is not None and folder.is_dir():
@@ -103,7 +103,7 @@ def segment_set(run: SetRun, cfg: IpsaConfig, base_net: Any, image_dir: Path,
         damage_share += np.bincount(damage_top.ravel(), minlength=len(damage_share)) / damage_top.size
     seconds = time.monotonic() - started
     count = max(1, len(photos))
-    summary = {
+    summary: dict[str, Any] = {
         "id": run.id, "name": name, "photos": len(photos), "device": device,
         "seconds_per_photo": round(seconds / count, 3), "user_labelled_photos": len(user),
         "adaptation": adaptation, "output_side": cfg.output_side, "min_confidence": cfg.min_confidence,

@@ -78,7 +78,9 @@ def mesh_set(run: SetRun, cfg: MeshConfig) -> dict[str, Any]:
     measured = list(maps.values())
     started = time.monotonic()
     with torch.inference_mode():
-        fused, field_only, fill = measured, [], []
+        field_only: list[Any] = []
+        fill: list[Any] = []
+        fused = measured
         if cfg.method == "mvs" and cfg.fill_from_field and saved.sampling.mode == "proposal" and measured:
             fused, field_only, fill = extraction.field_filled_depths(
                 saved, views, maps, cfg.depth_scale, cfg.field_min_opacity,

@@ -19,6 +19,7 @@ from typing import TYPE_CHECKING, Any, Optional, Union
 import numpy as np
 
 from .. import files
+from ..records import CameraRecord, SfmCameras
 
 if TYPE_CHECKING:
     from ..extract.field_io import SavedField
@@ -94,29 +95,29 @@ def sfm_sets(job: JobLike) -> list[dict[str, Any]]:
 
 @dataclass
 class SfmSet:
-    """One set's cameras (``cameras.json``: per photo K, pose, depth range, distortion),
-    undistorted images and sparse points."""
+    """One set's cameras (:class:`engine.records.SfmCameras`: per photo K, pose, depth range,
+    distortion), undistorted images and sparse points."""
 
     folder: Path
-    cameras: dict[str, Any]
+    cameras: SfmCameras
 
     @classmethod
     def load(cls, job: JobLike, set_id: str) -> "SfmSet":
         folder = stage_folder(job, "sfm") / set_id
-        return cls(folder, read_json(folder / "cameras.json"))
+        return cls(folder, SfmCameras.read(folder))
 
     @property
-    def registered(self) -> list[dict[str, Any]]:
+    def registered(self) -> list[CameraRecord]:
         """The records of the registered photos, in the order the field and depth stages use."""
-        return [e for e in self.cameras["images"] if e.get("registered")]
+        return self.cameras.registered
 
     @property
-    def by_name(self) -> dict[str, dict[str, Any]]:
-        return {e["name"]: e for e in self.registered}
+    def by_name(self) -> dict[str, CameraRecord]:
+        return self.cameras.by_name
 
     def held_out(self, every: int) -> list[str]:
         """The photos to hold out of training, one in ``every`` (``field.eval-every``)."""
-        return held_out_names([e["name"] for e in self.registered], every)
+        return held_out_names([e.name for e in self.registered], every)
 
     def photo_set(self, held_out: list[str], labels: Optional[Path] = None,
                   source_names: Optional[dict[str, str]] = None) -> "PhotoSet":
@@ -262,7 +263,7 @@ class MeshSet:
         scene_from_unit = np.asarray(self.arrays["scene_from_unit"], float)
         export_from_scene = np.eye(4)
         if upright:
-            rotations = [np.asarray(e["cam_from_world"])[:3, :3] for e in SfmSet.load(job, self.folder.name).registered]
+            rotations = [e.cam_from_world[:3, :3] for e in SfmSet.load(job, self.folder.name).registered]
             scene_vertices = transform(scene_from_unit, self.arrays["vertices"])
             export_from_scene = upright_transform(rotations, scene_vertices, self.ground_normal(scene_vertices))
         export_from_scene = np.diag([scale, scale, scale, 1.0]) @ export_from_scene

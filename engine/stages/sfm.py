@@ -22,6 +22,7 @@ from .. import files
 from ..config import SfmConfig
 from ..core.names import parse_scale_bar
 from ..errors import EngineError
+from ..records import SfmCameras
 from ..reporting import StageProgress
 from . import outputs
 from .per_set import SetRun, run_sets
@@ -64,6 +65,7 @@ def reconstruct_set(run: SetRun, cfg: SfmConfig, ingest: outputs.IngestOutputs) 
     names = [p.name for p in priors]
     reasons = unregistered_reasons(work / "database.db", image_dir, names, best)
     check_registered(run, cfg, names, models, best, reasons)
+    assert best is not None  # check_registered refuses a set with no model
     pinholes, estimate = write_model(run, cfg, best, image_dir, timings)
     units = "metres" if estimate.metres_per_unit is not None else "model"
     write_cameras(run, cfg, units, share, best, pinholes, reasons)
@@ -169,12 +171,8 @@ def write_cameras(run: SetRun, cfg: SfmConfig, units: str, share: bool, best: An
 
     names = [Path(p["file"]).name for p in run.photo_set["photos"]]
     unit_from_scene = outputs.normalisation(best)
-    files.write_json(run.work / "cameras.json", {
-        "schema": 1, "set": run.id, "units": units, "camera_model": cfg.camera_model, "shared_intrinsics": share,
-        "unit_from_scene": unit_from_scene.matrix().tolist(),
-        "scene_from_unit": unit_from_scene.inverse().matrix().tolist(),
-        "images": outputs.camera_entries(best, pinholes, names, reasons),
-    }, indent=1)
+    SfmCameras(run.id, units, cfg.camera_model, share, unit_from_scene.matrix(), unit_from_scene.inverse().matrix(),
+               tuple(outputs.camera_entries(best, pinholes, names, reasons))).write(run.work)
 
 
 def report_metrics(run: SetRun, cfg: SfmConfig, quality: dict[str, Any], estimate: Any,

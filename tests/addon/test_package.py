@@ -56,7 +56,8 @@ print(json.dumps(sorted(sys.modules)))
     engine_modules = {m.removeprefix(PACKAGE + ".") for m in loaded if m.startswith(PACKAGE + ".engine")}
     assert engine_modules == {"engine", "engine.core", "engine.core.protocol", "engine.core.names",
                               "engine.core.taxonomy", "engine.core.portable", "engine.core.gltf",
-                              "engine.core.package", "engine.core.primitives", "engine.core.points"}
+                              "engine.core.package", "engine.core.primitives", "engine.core.points",
+                              "engine.core.camera"}
 
 
 def test_the_panel_is_sub_panels_and_every_name_has_its_chinese(addon):

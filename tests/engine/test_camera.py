@@ -6,10 +6,12 @@ import numpy as np
 import pytest
 import torch
 
-from engine.core.camera import PinholeCamera
+from engine.core.camera import PinholeCamera, pixel_centres
+from engine.errors import EngineError
 from engine.extract.surface import coverage
-from engine.field.data import View, camera_rays, unit_camera
+from engine.field.data import View, camera_rays
 from engine.field.occupancy import OccupancyGrid
+from engine.records import CameraRecord, SfmCameras
 
 K = np.array([[180.0, 0.0, 81.0], [0.0, 175.0, 59.5], [0.0, 0.0, 1.0]])
 ANGLE = 0.3
@@ -93,10 +95,56 @@ def test_a_cameras_json_record_becomes_the_unit_frame_camera():
     pose = np.eye(4)
     pose[:3, :3] = ROTATION
     pose[:3, 3] = -ROTATION @ (2 * CENTER)
-    entry = {"K": K.tolist(), "cam_from_world": pose.tolist(), "center": (2 * CENTER).tolist(), "width": 160,
-             "height": 120, "near": 0.8, "far": 8.0}
-    camera = unit_camera(entry, unit_from_scene)
+    entry = CameraRecord.from_json({"name": "a.png", "registered": True, "file": "undistorted/images/a.png",
+                                    "K": K.tolist(), "cam_from_world": pose.tolist(), "center": (2 * CENTER).tolist(),
+                                    "width": 160, "height": 120, "near": 0.8, "far": 8.0})
+    camera = entry.unit_camera(unit_from_scene)
     assert np.allclose(camera.center, CENTER + [0.1, 0.0, -0.2]) and np.allclose(camera.R, ROTATION)
     assert (camera.near, camera.far) == pytest.approx((0.4, 4.0), rel=1e-12)  # det and cbrt round
     view = View("a.png", np.zeros((120, 160, 3), np.uint8), camera)
     assert view.size == camera.size
+
+
+def test_the_sfm_cameras_record_reads_back_what_it_wrote(tmp_path):
+    pose = np.eye(4)
+    pose[:3, :3] = ROTATION
+    pose[:3, 3] = -ROTATION @ CENTER
+    entry = CameraRecord("a b.png", True, file="undistorted/images/a b.png", width=160, height=120, K=K,
+                         cam_from_world=pose, center=CENTER, near=0.5, far=6.0, points_seen=42)
+    cameras = SfmCameras("east-wall", "metres", "SIMPLE_RADIAL", True, np.eye(4), np.eye(4),
+                         (entry, CameraRecord("c.png", False, "too few matches")))
+    assert cameras.write(tmp_path) == tmp_path / "cameras.json"
+    again = SfmCameras.read(tmp_path)
+    assert [r.name for r in again.registered] == ["a b.png"] and again.images[1].reason == "too few matches"
+    camera = again.by_name["a b.png"].camera()
+    assert np.allclose(camera.K, K) and np.allclose(camera.center, CENTER) and (camera.near, camera.far) == (0.5, 6.0)
+    with pytest.raises(ValueError, match="c.png did not register \\(too few matches\\)"):
+        again.images[1].camera()
+
+
+def test_a_damaged_cameras_record_names_its_file_and_field(tmp_path):
+    (tmp_path / "cameras.json").write_text('{"set": "s", "units": "model"}', encoding="utf-8")
+    with pytest.raises(EngineError) as caught:
+        SfmCameras.read(tmp_path)
+    assert caught.value.code == "OUTPUT_DAMAGED" and str(tmp_path / "cameras.json") in caught.value.message
+    assert "'camera_model'" in caught.value.message
+
+
+def test_look_at_projection_matrix_and_the_record_agree():
+    camera = PinholeCamera.look_at([4.0, -3.0, 1.5], [0.0, 0.0, 0.5], K, 160, 120, near=0.5, far=9.0)
+    uv, z = camera.project(np.array([[0.0, 0.0, 0.5]]))
+    assert np.allclose(uv, [[K[0, 2], K[1, 2]]]) and z[0] == pytest.approx(np.linalg.norm([4.0, -3.0, 1.0]))
+    assert abs(camera.R[0] @ [0.0, 0.0, 1.0]) < 1e-12 and camera.R[1] @ [0.0, 0.0, 1.0] < 0  # level x, y down
+    points = np.array([[0.3, -0.2, 1.0], [1.0, 1.0, 0.0]])
+    homogeneous = np.c_[points, np.ones(2)] @ camera.projection_matrix.T
+    assert np.allclose(homogeneous[:, :2] / homogeneous[:, 2:], camera.project(points)[0])
+    again = PinholeCamera.from_record(camera.to_record())
+    assert np.allclose(again.cam_from_world, camera.cam_from_world) and again.size == (160, 120)
+    with pytest.raises(ValueError, match="along the up direction"):
+        PinholeCamera.look_at([0.0, 0.0, 3.0], [0.0, 0.0, 0.0], K, 160, 120)
+
+
+def test_ray_lengths_turn_z_depth_into_distance():
+    uv = pixel_centres(np.array([0, 80, 159]), np.array([0, 60, 119]))
+    points = CAMERA.unproject(uv, np.full(3, 2.0))
+    assert np.allclose(np.linalg.norm(points - CAMERA.center, axis=1), 2.0 * CAMERA.ray_lengths(uv))

@@ -5,6 +5,7 @@ import pytest
 import torch
 
 from engine.config import FieldConfig
+from engine.core.camera import pixel_centres
 from engine.errors import EngineError
 from engine.field.losses import depth_terms, interlevel
 from engine.field.model import FieldSpec, GridField, ProposalField
@@ -199,7 +200,7 @@ def test_attach_depths_looks_maps_up_per_pixel_and_sets_the_region():
     z[8:16, 10:22] = np.nan
     camera = data.views[data.train_views[0]].camera
     v, u = np.mgrid[0:24, 0:32]
-    length = np.linalg.norm(camera.pixel_directions(np.stack([u.ravel() + 0.5, v.ravel() + 0.5], 1)), axis=1)
+    length = camera.ray_lengths(pixel_centres(u.ravel(), v.ravel()))
     got = batch.depth.numpy()
     assert np.allclose(got[np.isfinite(z.ravel())], (z.ravel() * length)[np.isfinite(z.ravel())], rtol=1e-5)
     assert np.isnan(got[~np.isfinite(z.ravel())]).all()
@@ -294,7 +295,7 @@ def test_guided_training_learns_held_out_views_and_the_spheres_depth():
     hit = np.isfinite(truth)
     camera = data.views[3].camera
     v, u = np.mgrid[0:truth.shape[0], 0:truth.shape[1]]
-    length = np.linalg.norm(camera.pixel_directions(np.stack([u.ravel() + 0.5, v.ravel() + 0.5], 1)), axis=1)
+    length = camera.ray_lengths(pixel_centres(u.ravel(), v.ravel()))
     z = (render["depth"].ravel() / length).reshape(truth.shape)
     # on the sphere, not in front of it or behind it: within 6 % of the camera's distance after
     # 150 steps on 48 x 36 photos (the benchmark measures the real figure on the bracket sample)

@@ -199,3 +199,36 @@ def test_the_import_finder_resolves_relative_imports():
     assert "engine.core.portable" in process and "subprocess" in process
     errors = [module for _, module in imports_of(REPO / "engine" / "errors.py")]
     assert errors == ["engine.core.protocol.ERROR_CODES"]
+
+
+# Every stage has the one interface (engine/stages/stage.py), and reads only stages before it.
+def test_every_stage_module_has_the_stage_interface_and_reads_only_earlier_stages():
+    import inspect
+
+    from engine.core import names
+    from engine.stages import PIPELINE
+    from engine.stages.stage import Stage
+
+    assert tuple(stage.NAME for stage in PIPELINE) == names.STAGES
+    for position, stage in enumerate(PIPELINE):
+        assert isinstance(stage, Stage), stage.__name__
+        assert isinstance(stage.VERSION, int) and stage.VERSION >= 1, stage.NAME
+        assert set(stage.DEPENDS) <= set(names.STAGES[:position]), f"{stage.NAME} reads a later stage"
+        assert list(inspect.signature(stage.inputs).parameters) == ["job", "cfg"], stage.NAME
+        assert list(inspect.signature(stage.run).parameters) == ["job", "cfg", "progress"], stage.NAME
+    # and a module without the interface is not one
+    assert not isinstance(inspect, Stage)
+
+
+def test_a_stage_reads_the_files_of_the_stages_it_declares():
+    # stages/outputs.py names the stage folder it opens (stage_folder(job, "x")); a stage module that calls
+    # outputs.<reader> of a stage must list that stage in DEPENDS
+    from engine.stages import PIPELINE
+
+    readers = {"IngestOutputs": "ingest", "sfm_sets": "sfm", "SfmSet": "sfm", "IpsaSet": "ipsa",
+               "depth_outputs": "depth", "field_sets": "field", "FieldSet": "field", "mesh_sets": "mesh",
+               "MeshSet": "mesh", "TextureSet": "texture", "draft_sets": "drafts"}
+    for stage in PIPELINE:
+        source = Path(stage.__file__).read_text(encoding="utf-8")
+        used = {stage_name for reader, stage_name in readers.items() if f"outputs.{reader}" in source}
+        assert used - {stage.NAME} <= set(stage.DEPENDS), f"{stage.NAME} reads {used} but DEPENDS {stage.DEPENDS}"
