@@ -24,10 +24,12 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from . import files
 from .core import taxonomy
 from .errors import EngineError
+from .stages import outputs
 
 if TYPE_CHECKING:
     from .job import Job
@@ -77,8 +79,6 @@ def read_request(path: Path) -> list[dict[str, Any]]:
 def resolve(job: "Job", entries: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """Each request entry as the faces it means: their centroids in the surface's frame (the
     unit box), with the label. Needs the mesh stage's output of the entry's set."""
-    from .stages import outputs
-
     resolved = []
     meshes: dict[str, Any] = {}
     frames: dict[str, np.ndarray] = {}  # per set: unit_from_export, read once
@@ -103,8 +103,6 @@ def resolve(job: "Job", entries: list[dict[str, Any]]) -> list[dict[str, Any]]:
         faces = objects[entry["object"]]["face_index"]
         centroids = mesh.arrays["vertices"][mesh.arrays["faces"][faces]].mean(1)
         if entry.get("points") is not None:
-            from scipy.spatial import cKDTree
-
             if set_id not in frames:
                 frames[set_id] = _unit_from_package(job, set_id, mesh)
             frame = frames[set_id]
@@ -124,8 +122,6 @@ def resolve(job: "Job", entries: list[dict[str, Any]]) -> list[dict[str, Any]]:
 
 def _unit_from_package(job: "Job", set_id: str, mesh: Any) -> np.ndarray:
     """The 4x4 taking the result package's frame (what Blender shows) back to the surface's own."""
-    from .stages import outputs
-
     summary = next(s for s in outputs.sfm_sets(job) if s["id"] == set_id)
     _, scale = outputs.packaged_set(job, summary)
     _, export_from_unit = mesh.package_frame(job, job.config.export.upright, scale)
@@ -161,8 +157,6 @@ def apply(
 ) -> tuple[np.ndarray, int]:
     """``element`` [F] with the corrections of ``set_id`` laid over it (each centroid's label to
     the nearest face within ``radius``, later over earlier), and how many faces changed."""
-    from scipy.spatial import cKDTree
-
     out = element.copy()
     mine = [e for e in entries if e["set"] == set_id]
     if not mine or not len(faces):

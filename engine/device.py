@@ -1,5 +1,7 @@
 """Choosing the compute device: ``auto`` takes CUDA when torch sees a GPU."""
 
+import os
+
 from .errors import EngineError
 
 
@@ -30,8 +32,6 @@ def detect_device(requested: str) -> str:
 def cpu_threads() -> int:
     """Threads for torch on the CPU: ``OMP_NUM_THREADS`` when set (to run two trainings side by side on
     a small machine without oversubscribing it), else every core this process may use."""
-    import os
-
     try:
         wanted = int(os.environ.get("OMP_NUM_THREADS", "0"))
     except ValueError:

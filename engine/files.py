@@ -17,9 +17,12 @@ import hashlib
 import json
 import os
 import tempfile
+import zipfile
 from collections.abc import Iterator
 from pathlib import Path
 from typing import IO, Any
+
+import numpy as np
 
 from .errors import EngineError
 
@@ -103,31 +106,8 @@ def write_json(path: Path, payload: Any, *, indent: int | None = 2) -> None:
         stream.write("\n")
 
 
-def write_image(path: Path, image: Any, params: list[int] | None = None) -> None:
-    """Encode ``image`` (OpenCV's channel order: BGR, grey, or BGRA) by ``path``'s suffix."""
-    import cv2
-
-    path = Path(path)
-    ok, encoded = cv2.imencode(path.suffix, image, params or [])
-    if not ok:
-        raise EngineError("FILE_ERROR", f"cannot encode {path} as {path.suffix} (OpenCV refused the "
-                          f"{getattr(image, 'shape', '?')} {getattr(image, 'dtype', '')} image)",
-                          "this is a bug in Yingzao if it repeats; please report it with the job's engine.log")
-    write_bytes(path, encoded.tobytes())
-
-
-def write_rgb(path: Path, rgb: Any, params: list[int] | None = None) -> None:
-    """Encode an RGB (or RGBA) array; OpenCV wants BGR."""
-    import cv2
-
-    code = cv2.COLOR_RGBA2BGRA if rgb.ndim == 3 and rgb.shape[2] == 4 else cv2.COLOR_RGB2BGR
-    write_image(path, cv2.cvtColor(rgb, code), params)
-
-
 def save_npz(path: Path, *, compressed: bool = True, **arrays: Any) -> None:
     """``np.savez(_compressed)`` through a temporary file, so ``path`` is whole or absent."""
-    import numpy as np
-
     with atomic_file(path, "wb") as stream:
         (np.savez_compressed if compressed else np.savez)(stream, **arrays)
 
@@ -154,10 +134,6 @@ def read_json(path: Path) -> Any:
 
 def load_npz(path: Path) -> dict[str, Any]:
     """Every array of a stage output's ``.npz``, read now; OUTPUT_DAMAGED when it is not whole."""
-    import zipfile
-
-    import numpy as np
-
     try:
         with np.load(path, allow_pickle=False) as archive:
             return {key: archive[key] for key in archive.files}

@@ -215,9 +215,9 @@ def picture(
     """The photo | the same photo with the faces' element colours laid over it (60 %)."""
     import cv2
 
-    from .. import files
     from ..core import taxonomy
     from ..extract.raster import rasterize
+    from ..image_files import write_image
 
     uv, z = view.camera.project(vertices)
     front = (z[faces] > 0).all(1)
@@ -229,7 +229,7 @@ def picture(
     tinted[hit] = 0.4 * tinted[hit] + 0.6 * palette[element[np.flatnonzero(front)[raster.face[hit]]]]
     both = np.concatenate([view.image, tinted.astype(np.uint8)], 1)
     both = cv2.resize(both, (width, round(both.shape[0] * width / both.shape[1])), interpolation=cv2.INTER_AREA)
-    files.write_image(path, cv2.cvtColor(both, cv2.COLOR_RGB2BGR))
+    write_image(path, cv2.cvtColor(both, cv2.COLOR_RGB2BGR))
 
 
 def measure_set(

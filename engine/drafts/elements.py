@@ -18,6 +18,7 @@ area the robust fit left out (outliers: damage, neighbouring parts, floaters).
 from dataclasses import dataclass
 from typing import Any, Optional
 
+import cv2
 import numpy as np
 
 from ..core.primitives import PRIMITIVES, Plane, deviation, parameters
@@ -50,8 +51,6 @@ def outline_of(plane: Plane, vertices: np.ndarray, faces: np.ndarray, tolerance:
                max_cells: int = 1500) -> Optional[Outline]:
     """The outline of the faces that lie on ``plane``: their projections rasterised in the
     plane, holes filled, the outer contour simplified to within two cells."""
-    import cv2
-
     u, v = plane_axes(plane.normal)
     near = np.abs(deviation(plane, vertices)) <= 3 * tolerance
     on = faces[near[faces].all(1)]

@@ -22,6 +22,9 @@ from dataclasses import dataclass, replace
 from typing import Optional
 
 import numpy as np
+from scipy.ndimage import binary_opening, distance_transform_cdt
+from scipy.optimize import least_squares
+from scipy.spatial import cKDTree
 
 from ..core.primitives import Blocks, Box, Cylinder, Plane, Primitive, Stats, across, deviation, unit
 
@@ -179,8 +182,6 @@ def _cylinder_residuals(p: np.ndarray, centre: np.ndarray, axis: np.ndarray, rad
 def _refine_cylinder(p: np.ndarray, w: np.ndarray, centre: np.ndarray, axis: np.ndarray,
                      radius: float) -> tuple[np.ndarray, np.ndarray, float]:
     """Weighted least squares over axis direction (2), axis position (2) and radius."""
-    from scipy.optimize import least_squares
-
     e1, e2 = across(axis)
     root = np.sqrt(w / w.sum())
 
@@ -356,8 +357,6 @@ def _solid_voxels(local: np.ndarray, normals: np.ndarray, lo: np.ndarray, cell: 
     behind it (``_behind_surface``). A scan alone ends early where a face next to its line marks
     it (stacked blocks of nearly the same width, a face cut open where the element meets its
     neighbour); the nearest samples alone call voxels far from any face inside."""
-    from scipy.ndimage import binary_opening
-
     votes = _scan_votes(local, normals, lo, cell, shape)
     solid = votes >= 2
     undecided = np.argwhere(votes == 1)
@@ -371,8 +370,6 @@ def _behind_surface(local: np.ndarray, normals: np.ndarray, points: np.ndarray, 
     """Whether most of the ``k`` surface samples nearest to each of ``points`` face away from it:
     the sign of the distance to the tangent plane of the nearest oriented points (Hoppe et al.
     1992, "Surface reconstruction from unorganized points")."""
-    from scipy.spatial import cKDTree
-
     if len(points) == 0:
         return np.zeros(0, bool)
     _, nearest = cKDTree(local).query(points, k=k, workers=-1)
@@ -496,8 +493,6 @@ def _frame_boxes(samples: Samples, axes: np.ndarray, tolerance: float, max_block
     the voxel deepest inside, claimed, and again, until what is left is thinner than three voxels or
     less than 2 % of the solid; each box's faces then moved onto the surface samples that face them
     (their median), as in ``fit_box``."""
-    from scipy.ndimage import distance_transform_cdt
-
     local = samples.points @ axes.T
     lo, hi = local.min(0), local.max(0)
     cell = max(tolerance, float((hi - lo).max()) / cells)

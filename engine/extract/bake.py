@@ -13,7 +13,9 @@ the empty background.
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Optional
 
+import cv2
 import numpy as np
+import xatlas
 
 from ..core.camera import PinholeCamera
 from .raster import rasterize
@@ -41,8 +43,6 @@ def texture_side(area: float, texels_per_unit: float, minimum: int, maximum: int
 
 def unwrap(vertices: np.ndarray, faces: np.ndarray, size: int, padding: int = 2) -> Atlas:
     """A UV atlas of one object filling a ``size`` x ``size`` texture (xatlas)."""
-    import xatlas
-
     atlas = xatlas.Atlas()
     atlas.add_mesh(vertices.astype(np.float32), faces.astype(np.uint32))
     pack = xatlas.PackOptions()
@@ -83,8 +83,6 @@ def atlas_texels(atlas: Atlas) -> Texels:
 def depth_maps(photos: "list[View]", vertices: np.ndarray, faces: np.ndarray, progress=None) -> list[np.ndarray]:
     """The mesh's z-depth seen by each photo's camera, 3 x 3 minimum-filtered (inf: nothing);
     ``progress(done, total)`` before each photo (a cancellation point)."""
-    import cv2
-
     maps = []
     for n, photo in enumerate(photos):
         if progress is not None:
@@ -176,8 +174,6 @@ def exposure_gains(photos: "list[View]", depths: list[np.ndarray], points: np.nd
 
 def grow(image: np.ndarray, filled: np.ndarray, iterations: int) -> tuple[np.ndarray, np.ndarray]:
     """Spread colours from filled texels into empty neighbours, ``iterations`` texels far."""
-    import cv2
-
     image = image.copy()
     filled = filled.copy()
     kernel = np.ones((3, 3), np.float32)

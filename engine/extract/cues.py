@@ -38,9 +38,11 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from ..core import taxonomy
 from .ground import GroundPlane, fit_ground_plane
+from .labels import face_adjacency
 from .surface import connected_labels, face_areas, face_normals
 
 ID = {c.key: c.id for c in taxonomy.ELEMENTS}
@@ -163,8 +165,6 @@ def surface_cues(
     values["wall"] = (on_plane >= 0).astype(float)
     if planes:
         if adjacency is None:
-            from .labels import face_adjacency
-
             adjacency = face_adjacency(faces)
         values["recess"], values["proud"] = recess_cue(
             centroids, normals, areas, adjacency, planes[0], camera_centres, up, 3 * band, band, config.max_recess_share
@@ -215,8 +215,6 @@ def steps_cue(
     min_tread_share: float = 0.35,
 ) -> np.ndarray:
     """1 on the treads and risers of steps between the ground plane's band and ``step_height`` above it."""
-    from scipy.spatial import cKDTree
-
     low = (above > band) & (above <= step_height)
     tread = facing_up & low
     out = tread.astype(float)
@@ -390,8 +388,6 @@ def vertical_cylinders(
     max_cylinders: int = 24,
 ) -> list[Cylinder]:
     """Vertical cylinders (columns) the vertical faces lie on, largest support first."""
-    from scipy.spatial import cKDTree
-
     e1 = np.cross(up, [1.0, 0.0, 0.0] if abs(up[0]) < 0.9 else [0.0, 1.0, 0.0])
     e1 /= np.linalg.norm(e1)
     e2 = np.cross(up, e1)

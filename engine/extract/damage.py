@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from ..core import taxonomy
+from .split import label_components
 
 CARVED = frozenset(taxonomy.ELEMENT_BY_KEY[k].id for k in ("ornament", "inscription", "bracket_set", "stele"))
 CRACK = taxonomy.DAMAGE_BY_KEY["crack"].id
@@ -91,8 +92,6 @@ def check_damage(
 ) -> tuple[np.ndarray, list[dict[str, Any]]]:
     """(damage ids [F] with the regions that fail the checks set to none, one record per
     region: class, faces, the measures and ``kept`` or the ``reason`` it went)."""
-    from .split import label_components
-
     damage = damage.copy()
     damaged = damage > 0
     if not damaged.any():

@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+import laspy
 import numpy as np
 
 from .. import files
@@ -98,8 +99,6 @@ def write_ply(path: Path, cloud: "PointCloud", comment: str) -> None:
 def write_laz(path: Path, cloud: "PointCloud", metres: bool) -> None:
     """LAZ (LAS 1.4, point format 7: xyz, RGB) at 0.1 mm resolution in metres, else a
     millionth of the cloud's extent; written whole or not at all."""
-    import laspy
-
     header = laspy.LasHeader(point_format=7, version="1.4")
     low = cloud.points.min(0) if len(cloud) else np.zeros(3)
     extent = float(np.ptp(cloud.points, axis=0).max()) if len(cloud) else 1.0

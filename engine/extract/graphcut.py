@@ -14,6 +14,7 @@ solvable (Kolmogorov & Zabih, PAMI 2004: the pair terms are submodular), and the
 within a factor 2 of the global minimum. The cuts are PyMaxflow's (Boykov-Kolmogorov).
 """
 
+import maxflow
 import numpy as np
 
 
@@ -31,8 +32,6 @@ def expand(unary: np.ndarray, pairs: np.ndarray, weights: np.ndarray, labels: np
     takes), C = w[a != l_j] (i takes), D = 0, written as A + (C - A) x_i + (D - C) x_j +
     (B + C - A - D)(1 - x_i) x_j: the last term is an edge i -> j, the rest unary.
     """
-    import maxflow
-
     n = len(labels)
     take = unary[:, alpha].astype(np.float64).copy()  # cost when x_i = 1 (sink side: source edge cut)
     keep = unary[np.arange(n), labels].astype(np.float64).copy()  # cost when x_i = 0

@@ -17,8 +17,11 @@ they share the most edges with. Damage is diffused and thresholded.
 from dataclasses import dataclass, field
 
 import numpy as np
+import trimesh
+from scipy.sparse import coo_matrix
 
 from .field_io import SavedField
+from .graphcut import alpha_expansion
 from .surface import connected_labels, face_areas, face_normals
 
 
@@ -33,8 +36,6 @@ class FaceLabels:
 
 def face_adjacency(faces: np.ndarray) -> np.ndarray:
     """Pairs [E, 2] of faces that share an edge."""
-    import trimesh
-
     return np.asarray(trimesh.graph.face_adjacency(faces), np.int64).reshape(-1, 2)
 
 
@@ -63,8 +64,6 @@ def graph_cut_labels(probabilities: np.ndarray, areas: np.ndarray, adjacency: np
                      smoothness: float, progress=None) -> np.ndarray:
     """The labelling [F] minimising sum_i area_i (-log p_i(l_i)) + smoothness sum_ij price_ij [l_i != l_j]
     (areas over their mean; engine/extract/graphcut.py)."""
-    from .graphcut import alpha_expansion
-
     cost = -np.log(np.clip(probabilities, 1e-4, None)) * (areas / max(float(areas.mean()), 1e-12))[:, None]
     return alpha_expansion(cost, adjacency, smoothness * prices, progress=progress)
 
@@ -88,8 +87,6 @@ def query_faces(saved: SavedField, vertices_unit: np.ndarray, faces: np.ndarray,
 
 def diffuse(probabilities: np.ndarray, adjacency: np.ndarray, weights: np.ndarray, iterations: int) -> np.ndarray:
     """Each face's probabilities averaged with its neighbours', by area, ``iterations`` times."""
-    from scipy.sparse import coo_matrix
-
     n = len(probabilities)
     if iterations <= 0 or not len(adjacency):
         return probabilities

@@ -9,9 +9,19 @@ import math
 from dataclasses import dataclass
 from typing import Optional
 
+import cv2
+import fast_simplification
 import numpy as np
+import torch
+import trimesh
+from scipy import ndimage
+from scipy.ndimage import binary_dilation
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from skimage import measure
 
 from ..core.camera import PinholeCamera, pixel_centres
+from ..field.data import camera_rays, scaled_size
 from .field_io import SavedField
 
 
@@ -65,8 +75,6 @@ def coverage(cameras: list[PinholeCamera], resolution: int, margin_cells: float 
 
 def dilated(mask: np.ndarray) -> np.ndarray:
     """``mask`` grown by one cell in all 26 directions (within the grid)."""
-    from scipy.ndimage import binary_dilation
-
     return binary_dilation(mask, np.ones((3, 3, 3), bool))
 
 
@@ -156,8 +164,6 @@ on the bracket sample's column the field's depth lies 4-7 mm inside the surface 
 def field_depth(saved: SavedField, view, scale: float) -> tuple[PinholeCamera, np.ndarray, np.ndarray]:
     """(the camera at ``scale`` of ``view``'s size, the field's median z-depth [H, W] and opacity
     [H, W] seen from it)."""
-    from ..field.data import camera_rays, scaled_size
-
     w, h = scaled_size(view, scale)
     camera = view.camera.scaled(w, h)
     v, u = np.mgrid[0:h, 0:w]
@@ -269,8 +275,6 @@ surface lay 1.9 mm inside it with equal weights and 1.0 mm with these."""
 def behind_edge(depth: np.ndarray, truncation: float) -> np.ndarray:
     """Pixels (bool [H, W]) with a neighbour (3 x 3) nearer by more than ``truncation``: a
     surface's silhouette lies within a pixel of their ray."""
-    import cv2
-
     nearest = cv2.erode(np.where(np.isfinite(depth), depth, np.inf).astype(np.float32), np.ones((3, 3), np.uint8))
     with np.errstate(invalid="ignore"):
         return nearest < depth - truncation
@@ -287,9 +291,6 @@ def fuse_depths(depths: list[DepthView], region: Region, truncation: float,
     :data:`FIELD_WEIGHT`); a vote far in front of the surface weighs its pixel's incidence
     (1 where the ray ends on nothing), or :data:`EDGE_FAR_WEIGHT` from a pixel next to a depth
     edge (:func:`behind_edge`)."""
-    import cv2
-    import torch
-
     nx, ny, nz = region.counts
     cams = []
     for view in depths:
@@ -342,9 +343,6 @@ def fuse_depths(depths: list[DepthView], region: Region, truncation: float,
 
 def fused_surface(tsdf: np.ndarray, weight: np.ndarray, region: Region, min_weight: float = 1.0) -> Surface:
     """The zero level of the fused distances, only in cubes all of whose corners were observed."""
-    from scipy import ndimage
-    from skimage import measure
-
     observed = weight >= min_weight
     tsdf = tsdf.copy()
     # space right behind an observed surface is solid even where no view's truncation band
@@ -408,8 +406,6 @@ def _support(surface: Surface, depths: list[DepthView], tolerance: float) -> tup
 def marching_cubes(density: np.ndarray, origin: np.ndarray, spacing: float, level: float) -> Surface:
     """The ``level`` iso-surface of ``density``, faces wound so normals point to lower
     density (out of the object; scikit-image's "ascent")."""
-    from skimage import measure
-
     if not (density.min() < level < density.max()):
         raise ValueError(f"the field's density never crosses the surface level {level:g} in the region")
     verts, faces, _, _ = measure.marching_cubes(density, level=level, spacing=(spacing,) * 3,
@@ -419,24 +415,17 @@ def marching_cubes(density: np.ndarray, origin: np.ndarray, spacing: float, leve
 
 def weld(surface: Surface) -> Surface:
     """Merge duplicate vertices, drop degenerate and duplicate faces, unused vertices."""
-    import trimesh
-
     mesh = trimesh.Trimesh(surface.vertices, surface.faces, process=True, validate=True)
     return Surface(np.asarray(mesh.vertices, float), np.asarray(mesh.faces, np.int64))
 
 
 def face_components(faces: np.ndarray) -> np.ndarray:
     """Component id [F] of every face (faces sharing an edge are connected)."""
-    import trimesh
-
     adjacency = trimesh.graph.face_adjacency(faces)
     return connected_labels(len(faces), adjacency)
 
 
 def connected_labels(n: int, pairs: np.ndarray) -> np.ndarray:
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
     pairs = np.asarray(pairs, np.int64).reshape(-1, 2)
     graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
     return connected_components(graph, directed=False)[1]
@@ -502,8 +491,6 @@ def decimate(surface: Surface, max_faces: int) -> Surface:
     """Quadric edge-collapse decimation (fast-simplification) down to ``max_faces``."""
     if len(surface.faces) <= max_faces:
         return surface
-    import fast_simplification
-
     reduction = 1.0 - max_faces / len(surface.faces)
     points, faces = fast_simplification.simplify(surface.vertices.astype(np.float32),
                                                  surface.faces.astype(np.int32), target_reduction=reduction)

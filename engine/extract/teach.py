@@ -18,9 +18,14 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Optional
 
+import cv2
 import numpy as np
+import torch
 
 from ..core.camera import PinholeCamera
+from ..ipsa.adapt import AdaptSettings, adapt, labelled_accuracy
+from ..ipsa.data import IGNORE, Sample, shrink
+from ..ipsa.evaluate import predict, resize_probabilities
 from .photo_labels import PhotoProbabilities
 from .raster import rasterize
 
@@ -57,10 +62,6 @@ def pseudo_labels(
     """The mesh's labels as a photo sees them: [H, W] uint8 element ids at the camera's size,
     IGNORE (255) where no face is seen, on faces not ``trusted`` and within ``border_px`` of
     a label border or the outline (where a pixel's class is a guess)."""
-    import cv2
-
-    from ..ipsa.data import IGNORE
-
     uv, z = camera.project(vertices)
     front = np.flatnonzero((z[faces] > 1e-6).all(1))
     raster = rasterize(uv[faces[front]], camera.width, camera.height, depth=z[faces[front]])
@@ -77,9 +78,6 @@ def pseudo_labels(
 
 def agreement(net: Any, views: list[TeachView], targets: list[np.ndarray], device: str) -> Optional[float]:
     """The share of the labelled pixels of ``targets`` where the network's top element agrees."""
-    from ..ipsa.adapt import labelled_accuracy
-    from ..ipsa.data import Sample
-
     samples = [Sample.unlabelled(v.name, v.image, element=t) for v, t in zip(views, targets)]
     return labelled_accuracy(net, samples, device)
 
@@ -99,8 +97,6 @@ def teach(
     """Fine-tune ``net`` in place on the mesh's labels drawn into the ``train`` photos
     (:func:`adapt_decoder`). Returns what it did: photos, labelled share, steps, seconds,
     the agreement with the mesh's labels of the train and held-out photos before / after."""
-    from ..ipsa.data import IGNORE, Sample
-
     def targets(views: list[TeachView]) -> list[np.ndarray]:
         return [pseudo_labels(vertices, faces, labels, trusted, v.camera, settings.border_px) for v in views]
 
@@ -140,8 +136,6 @@ def adapt_decoder(net: Any, samples: list, settings: TeachSettings, device: str,
     """``engine.ipsa.adapt.adapt`` with the encoder left as it is: the scene's few photos teach
     the decoder and heads (20 % faster a step on 2 cores, and the ImageNet features are not
     worn down by a few hundred crops)."""
-    from ..ipsa.adapt import AdaptSettings, adapt
-
     frozen = [p for p in net.encoder.parameters() if p.requires_grad]
     for p in frozen:
         p.requires_grad_(False)
@@ -167,10 +161,6 @@ def predicted_photos(
 ) -> list[PhotoProbabilities]:
     """The network's element and damage probabilities of each view, at a long side of at most
     ``output_side``, with the camera at that size (what ``fuse_photo_probabilities`` takes)."""
-    import torch
-
-    from ..ipsa.evaluate import predict, resize_probabilities
-
     photos = []
     with torch.inference_mode():
         for index, view in enumerate(views):
@@ -185,7 +175,5 @@ def predicted_photos(
 
 def teach_view(name: str, image: np.ndarray, camera: PinholeCamera, side: int) -> TeachView:
     """A photo at a long side of at most ``side`` with its camera scaled to match."""
-    from ..ipsa.data import shrink
-
     small = shrink(image, side)
     return TeachView(name, small, camera.scaled(small.shape[1], small.shape[0]))

@@ -5,14 +5,20 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Optional
 
+import cv2
 import numpy as np
+import pycolmap
 import torch
 
 from .. import files
+from ..cancel import restore_signal_handlers
 from ..core.camera import PinholeCamera, pixel_centres
 from ..records import CameraRecord, SfmCameras
+from ..sfm.outputs import read_points_ply
 from .render import Rays
 from .scene import Region, region_of_points
+
+restore_signal_handlers()  # importing pycolmap hands SIGTERM to glog (see engine/sfm/colmap.py)
 
 IGNORE = 255  # label value of pixels without a label
 
@@ -213,8 +219,6 @@ class PhotoSet:
         rays = camera_rays(view.camera.scaled(w, h), u.ravel().astype(float), v.ravel().astype(float))
         image = view.image
         if (w, h) != (width, height):
-            import cv2
-
             image = cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA)
         return rays, (w, h), image
 
@@ -237,10 +241,6 @@ def load_sfm_set(set_dir: Path, *, held_out: Optional[list[str]] = None, eval_ev
     ``<photo stem>_damage.png``) index masks in taxonomy ids, at the photos' original
     size; ``source_names`` maps working image names to the user's file names for that match.
     """
-    import cv2
-
-    from ..sfm.outputs import read_points_ply
-
     cameras = SfmCameras.read(set_dir)
     unit_from_scene = cameras.unit_from_scene
     views = []
@@ -276,8 +276,6 @@ def load_sfm_set(set_dir: Path, *, held_out: Optional[list[str]] = None, eval_ev
 def read_label_mask(path: Path, entry: CameraRecord) -> Optional[np.ndarray]:
     """An index mask for one photo, warped like its photo: resized to the working size
     and undistorted to the pinhole camera (nearest neighbour, so ids stay ids)."""
-    import cv2
-
     if not path.is_file():
         return None
     mask = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
@@ -293,11 +291,6 @@ def read_label_mask(path: Path, entry: CameraRecord) -> Optional[np.ndarray]:
 def undistortion_maps(entry: CameraRecord) -> tuple[np.ndarray, np.ndarray]:
     """cv2.remap maps from a photo at its working (distorted) size to its undistorted
     pinhole image (``entry``: the photo's record of the sfm stage)."""
-    import pycolmap
-
-    from ..cancel import restore_signal_handlers
-
-    restore_signal_handlers()  # pycolmap's glog takes SIGTERM on import
     distortion = entry.distortion
     camera = pycolmap.Camera(model=distortion.model, width=distortion.width, height=distortion.height,
                              params=list(distortion.params))
@@ -315,8 +308,6 @@ def read_probability_maps(path: Path, entry: CameraRecord, max_side: int) -> dic
     """The ipsa stage's probability maps of one photo (``element`` [C, h, w], ``damage``
     [D, h, w]) warped like its photo into the undistorted pinhole image and sized to a
     long side of at most ``max_side``: {head: [classes, h', w'] float32}."""
-    import cv2
-
     map_x, map_y = undistortion_maps(entry)
     distortion = entry.distortion
     factor = min(1.0, max_side / max(entry.width, entry.height))

@@ -17,6 +17,7 @@ import time
 from pathlib import Path
 from typing import Any, Optional
 
+import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -247,8 +248,6 @@ class Trainer:
     def full_size_psnr(self, index: int, truth: np.ndarray) -> tuple[float, float]:
         """View ``index`` rendered at full size: (PSNR area-averaged to ``truth``'s size (0-1 RGB),
         PSNR at full size against the photo, NeRF's usual protocol)."""
-        import cv2
-
         full = self.render_view(index, 1.0)
         rgb = full["rgb"].astype(np.float32)
         height, width = truth.shape[:2]

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional
 
+import cv2
 import numpy as np
 
 from ..core import taxonomy
@@ -46,8 +47,6 @@ class Sample:
 
 def read_rgb(path: Path, max_side: int = 0) -> np.ndarray:
     """A photo as [H, W, 3] uint8 RGB, shrunk so that its long side is at most ``max_side`` (0: as is)."""
-    import cv2
-
     bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if bgr is None:
         raise ValueError(f"cannot read the image {path}")
@@ -55,8 +54,6 @@ def read_rgb(path: Path, max_side: int = 0) -> np.ndarray:
 
 
 def shrink(image: np.ndarray, max_side: int, nearest: bool = False) -> np.ndarray:
-    import cv2
-
     height, width = image.shape[:2]
     if not max_side or max(height, width) <= max_side:
         return image
@@ -100,8 +97,6 @@ def load_cmp(root: Path, split: str, max_side: int = 512) -> list[Sample]:
 def load_cracks(root: Path, split: str) -> list[Sample]:
     """The masonry crack patches of ``split`` (sorted by name, index % 5 == 4 is the test split):
     damage crack / none from the mask, every pixel masonry wall."""
-    import cv2
-
     images = sorted((root / "images").glob("*.png"))
     if not images:
         raise FileNotFoundError(f"no masonry-crack patches in {root / 'images'}")
@@ -136,8 +131,6 @@ def load_renders(root: Path) -> list[Sample]:
 
 
 def read_index_mask(path: Path) -> np.ndarray:
-    import cv2
-
     mask = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if mask is None:
         raise ValueError(f"cannot read the label mask {path}")
@@ -158,8 +151,6 @@ def read_user_labels(folder: Path, photo_stem: str, size: tuple[int, int]) -> Op
     element). None when the folder has neither for this photo. Raises ValueError naming
     the file when a mask has the wrong size or an id or key outside the taxonomy.
     """
-    import cv2
-
     width, height = size
     element_png, damage_png = folder / f"{photo_stem}_element.png", folder / f"{photo_stem}_damage.png"
     labelme = folder / f"{photo_stem}.json"
@@ -184,8 +175,6 @@ def read_user_labels(folder: Path, photo_stem: str, size: tuple[int, int]) -> Op
 
 
 def _labelme(path: Path, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
-    import cv2
-
     width, height = size
     try:
         doc = json.loads(path.read_text(encoding="utf-8"))
@@ -231,8 +220,6 @@ class Augment:
 def augmented_crop(sample: Sample, aug: Augment, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
     """One random crop of ``sample``: (image [3, S, S] float32 in [0, 1], labels [3, S, S] uint8
     in head order element, damage, facade), padded with IGNORE where the crop leaves the image."""
-    import cv2
-
     labels = np.stack([sample.element, sample.damage, sample.facade], -1)
     image = sample.image
     scale = rng.uniform(*aug.scale)

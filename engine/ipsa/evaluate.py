@@ -23,8 +23,10 @@ import numpy as np
 import torch
 
 from ..core import taxonomy
+from ..device import detect_device
 from .data import CRACK, IGNORE, Sample, load_cmp, load_cracks, load_renders, shrink
 from .model import CMP_CLASSES, HEADS, IPSANet, parameter_count
+from .weights import load_weights
 
 HEAD_INDEX = {head: i for i, head in enumerate(HEADS)}
 
@@ -223,9 +225,6 @@ def write_model_card(weights: Path, meta: dict[str, Any]) -> None:
 
 
 def main(argv: Optional[list[str]] = None) -> int:
-    from ..device import detect_device
-    from .weights import load_weights
-
     parser = argparse.ArgumentParser(prog="python -m engine.ipsa.evaluate", description=__doc__.split("\n\n")[0])
     parser.add_argument("--weights", type=Path, default=Path(__file__).resolve().parents[1] / "weights" / "ipsa.pt")
     parser.add_argument("--data", type=Path, default=Path(__file__).resolve().parents[3] / "shared" / "data")

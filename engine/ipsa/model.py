@@ -18,6 +18,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..core import taxonomy
+from . import efficientnet
 from .modules import ENHANCEMENTS, FeatureEnhancement, conv_norm_act, group_norm
 
 CMP_CLASSES = ("background", "facade", "window", "door", "cornice", "sill", "balcony", "blind", "deco", "molding",
@@ -94,8 +95,6 @@ class IPSANet(nn.Module):
             self.encoder = ScratchEncoder(w)
             mean, std = MEAN, STD
         else:
-            from . import efficientnet
-
             self.encoder = efficientnet.LiteEncoder(pretrained)
             mean, std = efficientnet.MEAN, efficientnet.STD
         c1, c2, c3, c4 = self.encoder.channels

@@ -23,9 +23,11 @@ from typing import Any, Optional
 import torch
 import torch.nn.functional as F
 
+from ..device import cpu_threads, detect_device
 from .data import CRACK, IGNORE, Augment, Mix, Sample, load_cmp, load_cracks, load_renders
+from .evaluate import evaluate, format_metrics, reference_metrics, write_model_card
 from .model import ENCODERS, HEADS, IPSANet, NetSpec, parameter_count
-from .weights import save_weights
+from .weights import load_weights, save_weights
 
 SHARES = {"cmp": 0.45, "cracks": 0.25, "renders": 0.30}  # of the crops in a batch, by source
 
@@ -159,17 +161,12 @@ def initial_net(args: argparse.Namespace, device: str) -> tuple[IPSANet, Optiona
     if args.init is None:
         return IPSANet(NetSpec(width=args.width, enhancement=args.enhancement, encoder=args.encoder),
                        pretrained=args.encoder != "scratch"), None
-    from .weights import load_weights
-
     net, meta = load_weights(args.init, device)
     return net, {"file": args.init.name, "commit": meta.get("commit"), "steps": meta.get("steps"),
                  "command": meta.get("command")}
 
 
 def main(argv: Optional[list[str]] = None) -> int:
-    from ..device import cpu_threads, detect_device
-    from .evaluate import evaluate, format_metrics, reference_metrics, write_model_card
-
     args = build_parser().parse_args(argv)
     device = "cuda" if detect_device(args.device).startswith("cuda") else "cpu"
     torch.set_num_threads(cpu_threads())

@@ -10,10 +10,12 @@ NaN where the stage has no depth), ``normal`` ([H, W, 3], camera frame), ``confi
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from .. import files
 from ..core.camera import PinholeCamera
+from ..image_files import write_image
 
 
 @dataclass
@@ -67,8 +69,6 @@ class DepthOutputs:
 
 def colourise_depth(depth: np.ndarray) -> np.ndarray:
     """RGB uint8 [H, W, 3]: near red, far blue (turbo), black where unknown."""
-    import cv2
-
     valid = np.isfinite(depth)
     out = np.zeros(depth.shape + (3,), np.uint8)
     if not valid.any():
@@ -84,8 +84,6 @@ def colourise_depth(depth: np.ndarray) -> np.ndarray:
 
 def write_preview(path: Path, photo: np.ndarray, depth_map: DepthMap) -> None:
     """photo | depth | normal | confidence, at the map's size."""
-    import cv2
-
     h, w = depth_map.depth.shape
     image = cv2.resize(photo, (w, h), interpolation=cv2.INTER_AREA)
     valid = np.isfinite(depth_map.depth)
@@ -97,4 +95,4 @@ def write_preview(path: Path, photo: np.ndarray, depth_map: DepthMap) -> None:
                                    cv2.COLORMAP_VIRIDIS)[..., ::-1].copy()
     confidence[~valid] = 0
     tiles = np.concatenate([image, colourise_depth(depth_map.depth), normal, confidence], 1)
-    files.write_image(path, cv2.cvtColor(tiles, cv2.COLOR_RGB2BGR))
+    write_image(path, cv2.cvtColor(tiles, cv2.COLOR_RGB2BGR))

@@ -7,7 +7,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
+import torch
 
 from ..core.camera import PinholeCamera
 from .consistency import agreeing_views
@@ -47,9 +49,6 @@ def estimate_set(inputs: SetInputs, settings: DepthSettings, work: Path, device:
                  warn: Callable[[str, str], None]) -> dict[str, Any]:
     """Raw PatchMatch maps in ``work/raw`` (kept across a cancel), filtered maps in
     ``work/maps``, previews in ``work/previews``; returns the set's summary."""
-    import cv2
-    import torch
-
     cameras = [c.scaled_to_side(settings.max_side) for c in inputs.cameras]
     neighbours = select_neighbours(cameras, inputs.points, settings.neighbours)
     for folder in ("raw", "maps", "previews"):

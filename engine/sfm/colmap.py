@@ -14,11 +14,14 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
+import numpy as np
 import pycolmap
 
 from .. import files
 from ..cancel import CancelToken, restore_signal_handlers
 from ..errors import CancelledRun
+from ..image_files import write_image
 
 # Importing pycolmap installs glog's failure handler for SIGTERM (it prints a stack
 # trace and kills the process): take SIGTERM back at once, and again before each call.
@@ -239,9 +242,6 @@ def undistort(model: "pycolmap.Reconstruction", pinholes: dict[int, "pycolmap.Ca
     Our own remap (OpenCV, fast PNG) instead of pycolmap.undistort_images, which
     spends most of its time compressing PNGs and gives no progress.
     """
-    import cv2
-    import numpy as np
-
     started = time.monotonic()
     out_dir.mkdir(parents=True, exist_ok=True)
     maps: dict[int, tuple] = {}
@@ -259,6 +259,6 @@ def undistort(model: "pycolmap.Reconstruction", pinholes: dict[int, "pycolmap.Ca
         picture = cv2.imread(str(image_dir / image.name), cv2.IMREAD_COLOR)
         warped = cv2.remap(picture, *maps[image.camera_id], interpolation=cv2.INTER_LINEAR,
                            borderMode=cv2.BORDER_CONSTANT)
-        files.write_image(out_dir / image.name, warped, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+        write_image(out_dir / image.name, warped, [cv2.IMWRITE_PNG_COMPRESSION, 1])
         report(done + 1, len(images), f"undistorted {image.name}")
     return time.monotonic() - started

@@ -25,8 +25,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pycolmap
 
 from .. import files
+from ..cancel import restore_signal_handlers
+
+restore_signal_handlers()  # importing pycolmap hands SIGTERM to glog (see engine/sfm/colmap.py)
 
 
 def write_text_model(reconstruction: Any, folder: Path, export_from_scene: np.ndarray, names: dict[str, str],
@@ -34,8 +38,6 @@ def write_text_model(reconstruction: Any, folder: Path, export_from_scene: np.nd
     """Write ``reconstruction`` (a pycolmap.Reconstruction) into ``folder``; ``names`` and
     ``scales``: per working image name its source name and its working/original size ratio.
     Returns the counts written."""
-    import pycolmap
-
     similarity = np.asarray(export_from_scene, float)
     scale = float(np.cbrt(np.linalg.det(similarity[:3, :3])))
     rotation, translation = similarity[:3, :3] / scale, similarity[:3, 3]

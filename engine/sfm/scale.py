@@ -16,6 +16,7 @@ Without markers the job stays in model units ("unscaled").
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from ..core.geometry import triangulate
@@ -43,8 +44,6 @@ def detect_markers(images: dict[str, Path], dictionary: str, min_edge_px: float 
     Sightings whose shortest edge is below ``min_edge_px`` are dropped: measured on
     rendered scenes, markers seen at 10-15 px triangulate about 2 % too small.
     """
-    import cv2
-
     aruco = cv2.aruco
     if not hasattr(aruco, dictionary):
         raise ValueError(f"unknown ArUco dictionary {dictionary!r}")

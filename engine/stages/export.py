@@ -157,6 +157,8 @@ def write_photos(sfm: "outputs.SfmSet", out: Path, relative: str, max_side: int,
     dense cloud's colours)."""
     import cv2
 
+    from ..image_files import write_image
+
     if max_side > 0:
         (out / relative).mkdir(parents=True, exist_ok=True)
     written, small = {}, {}
@@ -176,7 +178,7 @@ def write_photos(sfm: "outputs.SfmSet", out: Path, relative: str, max_side: int,
             size = (max(1, round(image.shape[1] * factor)), max(1, round(image.shape[0] * factor)))
             image = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
         path = f"{relative}/{Path(entry.name).stem}.jpg"
-        files.write_image(out / path, image, [cv2.IMWRITE_JPEG_QUALITY, 90])
+        write_image(out / path, image, [cv2.IMWRITE_JPEG_QUALITY, 90])
         written[entry.name] = path
     return written, small
 

@@ -206,6 +206,7 @@ def write_preview(path: Path, render: dict[str, Any]) -> None:
     import cv2
 
     from ..core import taxonomy
+    from ..image_files import write_image
 
     truth = render["target"]
     rgb = (render["rgb"] * 255 + 0.5).astype(np.uint8)
@@ -219,4 +220,4 @@ def write_preview(path: Path, render: dict[str, Any]) -> None:
     if "semantic" in render:
         palette = np.array([c.colour for c in taxonomy.ELEMENTS], np.uint8)
         tiles.append(palette[render["semantic"][..., :len(taxonomy.ELEMENTS)].argmax(-1)])
-    files.write_image(path, cv2.cvtColor(np.concatenate(tiles, 1), cv2.COLOR_RGB2BGR))
+    write_image(path, cv2.cvtColor(np.concatenate(tiles, 1), cv2.COLOR_RGB2BGR))

@@ -377,12 +377,14 @@ def downscale(pixels: Any, max_side: int) -> tuple[Any, float]:
 def write_image(path: Path, rgb: Any, jpeg_quality: int) -> None:
     import cv2
 
+    from .. import image_files
+
     bgr = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
     if jpeg_quality:
         params = [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)]
     else:
         params = [cv2.IMWRITE_PNG_COMPRESSION, 1]
-    files.write_image(path, bgr, params)
+    image_files.write_image(path, bgr, params)
 
 
 def working_name(stem: str) -> str:

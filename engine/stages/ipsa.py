@@ -213,7 +213,8 @@ def segment_photo(net: Any, image: np.ndarray, user: tuple[np.ndarray, np.ndarra
 
 
 def write_index_png(path: Path, ids: np.ndarray) -> None:
-    files.write_image(path, ids.astype(np.uint8))
+    from ..image_files import write_image
+    write_image(path, ids.astype(np.uint8))
 
 
 def write_preview(path: Path, image: np.ndarray, element: np.ndarray, damage: np.ndarray) -> None:
@@ -221,6 +222,7 @@ def write_preview(path: Path, image: np.ndarray, element: np.ndarray, damage: np
     import cv2
 
     from ..core import taxonomy
+    from ..image_files import write_image
 
     if element.shape != image.shape[:2]:
         image = cv2.resize(image, (element.shape[1], element.shape[0]), interpolation=cv2.INTER_AREA)
@@ -228,4 +230,4 @@ def write_preview(path: Path, image: np.ndarray, element: np.ndarray, damage: np
     damage_rgb = np.array([c.colour for c in taxonomy.DAMAGES], np.uint8)[damage]
     damage_tile = np.where((damage > 0)[..., None], damage_rgb, (image * 0.4).astype(np.uint8))
     tiles = np.concatenate([image, element_rgb, damage_tile], 1)
-    files.write_image(path, cv2.cvtColor(tiles, cv2.COLOR_RGB2BGR))
+    write_image(path, cv2.cvtColor(tiles, cv2.COLOR_RGB2BGR))

@@ -377,6 +377,7 @@ def write_preview(path, data: Any, vertices: np.ndarray, faces: np.ndarray, elem
     from ..core import taxonomy
     from ..extract.raster import rasterize
     from ..extract.surface import face_normals
+    from ..image_files import write_image
 
     view = data.views[data.train_views[0]]
     uv, z = view.camera.project(vertices)
@@ -396,4 +397,4 @@ def write_preview(path, data: Any, vertices: np.ndarray, faces: np.ndarray, elem
         tile[hit] = np.clip(palette[ids[face]] * shade[:, None] + (ids[face] == 0)[:, None] * 60 * shade[:, None],
                             0, 255).astype(np.uint8)
         tiles.append(tile)
-    files.write_image(path, cv2.cvtColor(np.concatenate(tiles, 1), cv2.COLOR_RGB2BGR))
+    write_image(path, cv2.cvtColor(np.concatenate(tiles, 1), cv2.COLOR_RGB2BGR))

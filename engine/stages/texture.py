@@ -115,6 +115,7 @@ def bake_object(run: SetRun, cfg: TextureConfig, entry: dict[str, Any], side: in
     from ..core import taxonomy
     from ..extract import bake
     from ..extract.split import submesh
+    from ..image_files import write_image
 
     mesh, work, set_name = seen.mesh, run.work, run.name
     which, stem = entry["face_index"], entry["name"]
@@ -128,14 +129,14 @@ def bake_object(run: SetRun, cfg: TextureConfig, entry: dict[str, Any], side: in
     unwrap_s = time.monotonic() - t0
     baked = bake.bake(atlas, seen.photos, seen.depths, seen.gains, tolerance=seen.tolerance, top_views=cfg.top_views,
                       fallback=seen.fallback, padding=cfg.padding)
-    files.write_image(work / f"{stem}_color.png", cv2.cvtColor(baked.colour, cv2.COLOR_RGB2BGR))
+    write_image(work / f"{stem}_color.png", cv2.cvtColor(baked.colour, cv2.COLOR_RGB2BGR))
     maps = {"color": f"{stem}_color.png"}
     if cfg.label_maps:
         for key, classes, ids in (("label", taxonomy.ELEMENTS, mesh["element"]),
                                   ("damage", taxonomy.DAMAGES, mesh["damage"])):
             palette = np.array([c.colour for c in classes], np.float32)
             image = bake.label_map(atlas, baked.texels, palette[ids[which]], cfg.padding)
-            files.write_image(work / f"{stem}_{key}.png", cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
+            write_image(work / f"{stem}_{key}.png", cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
             maps[key] = f"{stem}_{key}.png"
     files.save_npz(work / f"{stem}.npz", vertices=atlas.vertices.astype(np.float32),
                         faces=atlas.faces.astype(np.int32), uvs=atlas.uvs.astype(np.float32),

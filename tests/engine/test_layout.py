@@ -80,7 +80,6 @@ LONG_FUNCTIONS = {
     "engine/bench/__main__.py:main": 79,
     "engine/bench/extract.py:main": 151,
     "engine/extract/raster.py:rasterize": 80,
-    "engine/extract/surface.py:fuse_depths": 62,
     "engine/field/train.py:train_step": 68,
     "engine/mvs/pipeline.py:estimate_set": 73,
     "addon/elevation.py:render_elevation": 71,
@@ -232,3 +231,41 @@ def test_a_stage_reads_the_files_of_the_stages_it_declares():
         source = Path(stage.__file__).read_text(encoding="utf-8")
         used = {stage_name for reader, stage_name in readers.items() if f"outputs.{reader}" in source}
         assert used - {stage.NAME} <= set(stage.DEPENDS), f"{stage.NAME} reads {used} but DEPENDS {stage.DEPENDS}"
+
+
+# Libraries import what they need at the top (issue 33): an import inside a function is for the entry
+# points alone (the stages, which the runner loads before it knows which will run, the command line and
+# the benchmark commands), an environment check (inside try: ... except ImportError) or the one
+# operating-system module of two (engine/core/portable.py).
+ENTRY_POINTS = ("engine/stages/", "engine/bench/", "engine/cli.py", "engine/__main__.py")
+OS_MODULES = {"fcntl", "msvcrt"}
+
+
+def imports_inside_functions(path: Path) -> list[str]:
+    tree = ast.parse(path.read_text(encoding="utf-8"))
+    guarded = {id(node) for t in ast.walk(tree) if isinstance(t, ast.Try) for stmt in t.body
+               for node in ast.walk(stmt)}
+    found = []
+    for function in ast.walk(tree):
+        if isinstance(function, (ast.FunctionDef, ast.AsyncFunctionDef)):
+            for node in ast.walk(function):
+                if isinstance(node, (ast.Import, ast.ImportFrom)) and id(node) not in guarded:
+                    modules = [a.name for a in node.names] if isinstance(node, ast.Import) else [node.module or "."]
+                    if not {m.split(".")[0] for m in modules} <= OS_MODULES:
+                        found.append(f"{path.name}:{node.lineno}: {', '.join(modules)}")
+    return sorted(set(found))
+
+
+def test_the_finder_of_imports_inside_functions_finds_them(tmp_path):
+    planted = tmp_path / "planted.py"
+    planted.write_text("import os\n\ndef f():\n    import cv2\n    try:\n        import torch\n"
+                       "    except ImportError:\n        pass\n    import fcntl\n    from ..x import y\n",
+                       encoding="utf-8")
+    assert imports_inside_functions(planted) == ["planted.py:10: x", "planted.py:4: cv2"]
+
+
+def test_libraries_import_at_the_top():
+    lazy = [f"{path.relative_to(REPO).parent}/{use}" for path in sorted((REPO / "engine").rglob("*.py"))
+            if not path.relative_to(REPO).as_posix().startswith(ENTRY_POINTS)
+            for use in imports_inside_functions(path)]
+    assert lazy == []
