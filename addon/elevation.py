@@ -159,14 +159,9 @@ def render_elevation(scene, obj, mm_per_pixel: float, out_dir: Path) -> Path:
     units = obj.get("units", "metres")
     frame = frame_of(draft, mm_per_pixel, 0.001)  # an unscaled model: thousandths of a unit per pixel
     root = scene.yingzao.imported_collection or scene.collection
-    holder = next((c for c in root.children if c.get("yingzao_role") == "elevations"), None)
-    if holder is None:
-        holder = bpy.data.collections.new(f"{root.name.removeprefix('Yingzao ')} · Elevations")
-        holder["yingzao_role"] = "elevations"
-        root.children.link(holder)
     name = obj.name.removesuffix(" draft")
     extent = float(np.linalg.norm(frame["hi"] - frame["lo"]))
-    camera = _camera(f"Elevation {name}", frame, 2.0 * extent, holder)
+    camera = _camera(f"Elevation {name}", frame, 2.0 * extent, _elevations_collection(root))
     temporary = bpy.data.collections.new("yz elevation annotations")
     scene.collection.children.link(temporary)
     made = _annotations(frame, name, units, 0.5 * extent, temporary)
@@ -181,23 +176,8 @@ def render_elevation(scene, obj, mm_per_pixel: float, out_dir: Path) -> Path:
         for o, _ in hidden:
             o.hide_render = True
         scene.camera = camera
-        render = scene.render
-        render.engine = "BLENDER_WORKBENCH"
-        render.resolution_x, render.resolution_y = (int(x) for x in frame["resolution"])
-        render.resolution_percentage = 100
-        render.film_transparent = False
-        render.image_settings.file_format = "PNG"
-        render.image_settings.color_mode = "RGB"
-        shading = scene.display.shading
-        shading.light, shading.color_type = "FLAT", "TEXTURE"
-        shading.background_type = "VIEWPORT"
-        shading.background_color = (1.0, 1.0, 1.0)
-        if scene.world is None:
-            scene.world = made_world = bpy.data.worlds.new("yz elevation white")
-        scene.world.color = (1.0, 1.0, 1.0)
-        scene.display_settings.display_device = "sRGB"
-        scene.view_settings.view_transform = "Standard"
-        render.filepath = str(out)
+        made_world = _white_workbench(scene, frame["resolution"])
+        scene.render.filepath = str(out)
         bpy.ops.render.render(write_still=True)
     finally:
         _restore(scene, saved)
@@ -206,19 +186,57 @@ def render_elevation(scene, obj, mm_per_pixel: float, out_dir: Path) -> Path:
             bpy.data.worlds.remove(made_world)
         for o, was in hidden:
             o.hide_render = was
-        data = [o.data for o in made]
-        materials = [m for d in data for m in d.materials if m is not None]
-        for o in made:
-            bpy.data.objects.remove(o)
-        for d in data:
-            bpy.data.meshes.remove(d)
-        for m in materials:
-            bpy.data.materials.remove(m)
-        bpy.data.collections.remove(temporary)
-        bpy.context.view_layer.update()
+        _remove(made, temporary)
     camera["mm_per_pixel"] = float(mm_per_pixel)
     camera["elevation"] = str(out)
     return out
+
+
+def _elevations_collection(root):
+    """The import's collection of elevation cameras (made the first time)."""
+    holder = next((c for c in root.children if c.get("yingzao_role") == "elevations"), None)
+    if holder is None:
+        holder = bpy.data.collections.new(f"{root.name.removeprefix('Yingzao ')} · Elevations")
+        holder["yingzao_role"] = "elevations"
+        root.children.link(holder)
+    return holder
+
+
+def _white_workbench(scene, resolution):
+    """Workbench, flat texture colours on white, at ``resolution`` (x, y) pixels, sRGB as is; returns the
+    world made for it when the scene had none (the caller removes it)."""
+    render = scene.render
+    render.engine = "BLENDER_WORKBENCH"
+    render.resolution_x, render.resolution_y = (int(x) for x in resolution)
+    render.resolution_percentage = 100
+    render.film_transparent = False
+    render.image_settings.file_format = "PNG"
+    render.image_settings.color_mode = "RGB"
+    shading = scene.display.shading
+    shading.light, shading.color_type = "FLAT", "TEXTURE"
+    shading.background_type = "VIEWPORT"
+    shading.background_color = (1.0, 1.0, 1.0)
+    made_world = None
+    if scene.world is None:
+        scene.world = made_world = bpy.data.worlds.new("yz elevation white")
+    scene.world.color = (1.0, 1.0, 1.0)
+    scene.display_settings.display_device = "sRGB"
+    scene.view_settings.view_transform = "Standard"
+    return made_world
+
+
+def _remove(made, temporary) -> None:
+    """The annotation objects, their meshes and materials, and their collection."""
+    data = [o.data for o in made]
+    materials = [m for d in data for m in d.materials if m is not None]
+    for o in made:
+        bpy.data.objects.remove(o)
+    for d in data:
+        bpy.data.meshes.remove(d)
+    for m in materials:
+        bpy.data.materials.remove(m)
+    bpy.data.collections.remove(temporary)
+    bpy.context.view_layer.update()
 
 
 def _render_settings(scene) -> dict:

@@ -271,44 +271,13 @@ def render_sample(scene_key: str, out: Path, *, photos: int = 24, size=(400, 300
                                                              "black": bpy.data.materials["marker black"]},
                                         layout.marker_origin, marker_size_m)
     cameras = add_cameras(scene, layout.rig, photos)
-    depsgraph = bpy.context.evaluated_depsgraph_get()
-    verts, tris, element, damage, owners = scene_mesh(depsgraph)
-    bvh = BVHTree.FromPolygons(verts.tolist(), tris.tolist())
+    truth = SceneTruth(*scene_mesh(bpy.context.evaluated_depsgraph_get()))
     for folder in ("images", "gt/labels", "gt/depth"):
         (out / folder).mkdir(parents=True, exist_ok=True)
-    entries = []
-    shares_e = np.zeros(len(taxonomy.ELEMENTS))
-    shares_d = np.zeros(len(taxonomy.DAMAGES))
     built = time.monotonic() - started
-    render_seconds = 0.0
-    for i, camera in enumerate(cameras):
-        name = f"{i:03d}"
-        report(i, len(cameras), f"rendering photo {i + 1} of {len(cameras)}")
-        scene.camera = camera
-        scene.render.filepath = str(out / "images" / f"{name}.png")
-        t0 = time.monotonic()
-        bpy.ops.render.render(write_still=True)
-        render_seconds += time.monotonic() - t0
-        k, pose = intrinsics(camera, size), cam_from_world(camera)
-        labels_e, labels_d, depth = ray_cast_labels(bvh, k, pose, size, element, damage)
-        write_png_gray(out / "gt" / "labels" / f"{name}_element.png", labels_e)
-        write_png_gray(out / "gt" / "labels" / f"{name}_damage.png", labels_d)
-        np.save(out / "gt" / "depth" / f"{name}.npy", depth)
-        shares_e += np.bincount(labels_e.ravel(), minlength=len(shares_e))[: len(shares_e)]
-        shares_d += np.bincount(labels_d.ravel(), minlength=len(shares_d))[: len(shares_d)]
-        entries.append({"name": f"{name}.png", "width": size[0], "height": size[1], "K": k.tolist(),
-                        "cam_from_world": pose.tolist(), "element_mask": f"labels/{name}_element.png",
-                        "damage_mask": f"labels/{name}_damage.png", "depth": f"depth/{name}.npy"})
+    entries, shares_e, shares_d, render_seconds = render_photos(scene, cameras, truth, size, out)
     report(len(cameras), len(cameras), "writing ground truth")
-    gt = out / "gt"
-    (gt / "cameras.json").write_text(json.dumps({"units": "metres", "images": entries}, indent=1))
-    write_mesh_ply(gt / "mesh.ply", verts, tris, element, damage)
-    (gt / "elements.json").write_text(json.dumps({"units": "metres", "elements": element_truth(scene)}, indent=1))
-    (gt / "damage.json").write_text(json.dumps({"units": "metres",
-                                                "regions": damage_regions(verts, tris, damage, owners)}, indent=1))
-    if marker_corners:
-        (gt / "markers.json").write_text(json.dumps({"dictionary": "DICT_4X4_50", "side_m": marker_size_m,
-                                                     "corners": {str(k): v for k, v in marker_corners.items()}}))
+    write_truth(out / "gt", scene, truth, entries, marker_corners, marker_size_m)
     total_pixels = max(1.0, shares_e.sum())
     manifest = {
         "schema": 1,
@@ -320,7 +289,7 @@ def render_sample(scene_key: str, out: Path, *, photos: int = 24, size=(400, 300
         "marker_size_m": marker_size_m,
         "blender": bpy.app.version_string,
         "yingzao": engine.__version__,
-        "triangles": int(len(tris)),
+        "triangles": int(len(truth.tris)),
         "element_pixel_share": {taxonomy.ELEMENTS[i].key: round(float(v / total_pixels), 5)
                                 for i, v in enumerate(shares_e) if v},
         "damage_pixel_share": {taxonomy.DAMAGES[i].key: round(float(v / total_pixels), 5)
@@ -330,6 +299,56 @@ def render_sample(scene_key: str, out: Path, *, photos: int = 24, size=(400, 300
     }
     (out / "manifest.json").write_text(json.dumps(manifest, indent=2))
     return manifest
+
+
+class SceneTruth:
+    """The built scene as one triangle mesh: vertices, triangles, per-triangle element and damage ids,
+    each triangle's object, and a BVH to cast the cameras' rays into."""
+
+    def __init__(self, verts: np.ndarray, tris: np.ndarray, element: np.ndarray, damage: np.ndarray, owners) -> None:
+        self.verts, self.tris, self.element, self.damage, self.owners = verts, tris, element, damage, owners
+        self.bvh = BVHTree.FromPolygons(verts.tolist(), tris.tolist())
+
+
+def render_photos(scene, cameras: list, truth: SceneTruth, size,
+                  out: Path) -> tuple[list, np.ndarray, np.ndarray, float]:
+    """Render every camera's photo into ``out/images`` with its true labels and depth (ray cast) in
+    ``out/gt``; returns (the cameras' ground-truth entries, element and damage pixel counts, render seconds)."""
+    entries = []
+    shares_e = np.zeros(len(taxonomy.ELEMENTS))
+    shares_d = np.zeros(len(taxonomy.DAMAGES))
+    render_seconds = 0.0
+    for i, camera in enumerate(cameras):
+        name = f"{i:03d}"
+        report(i, len(cameras), f"rendering photo {i + 1} of {len(cameras)}")
+        scene.camera = camera
+        scene.render.filepath = str(out / "images" / f"{name}.png")
+        t0 = time.monotonic()
+        bpy.ops.render.render(write_still=True)
+        render_seconds += time.monotonic() - t0
+        k, pose = intrinsics(camera, size), cam_from_world(camera)
+        labels_e, labels_d, depth = ray_cast_labels(truth.bvh, k, pose, size, truth.element, truth.damage)
+        write_png_gray(out / "gt" / "labels" / f"{name}_element.png", labels_e)
+        write_png_gray(out / "gt" / "labels" / f"{name}_damage.png", labels_d)
+        np.save(out / "gt" / "depth" / f"{name}.npy", depth)
+        shares_e += np.bincount(labels_e.ravel(), minlength=len(shares_e))[: len(shares_e)]
+        shares_d += np.bincount(labels_d.ravel(), minlength=len(shares_d))[: len(shares_d)]
+        entries.append({"name": f"{name}.png", "width": size[0], "height": size[1], "K": k.tolist(),
+                        "cam_from_world": pose.tolist(), "element_mask": f"labels/{name}_element.png",
+                        "damage_mask": f"labels/{name}_damage.png", "depth": f"depth/{name}.npy"})
+    return entries, shares_e, shares_d, render_seconds
+
+
+def write_truth(gt: Path, scene, truth: SceneTruth, entries: list, marker_corners: dict, marker_size_m: float) -> None:
+    """``gt/``: the cameras, the labelled mesh, the elements' primitives, the damage regions, the markers."""
+    (gt / "cameras.json").write_text(json.dumps({"units": "metres", "images": entries}, indent=1))
+    write_mesh_ply(gt / "mesh.ply", truth.verts, truth.tris, truth.element, truth.damage)
+    (gt / "elements.json").write_text(json.dumps({"units": "metres", "elements": element_truth(scene)}, indent=1))
+    regions = damage_regions(truth.verts, truth.tris, truth.damage, truth.owners)
+    (gt / "damage.json").write_text(json.dumps({"units": "metres", "regions": regions}, indent=1))
+    if marker_corners:
+        (gt / "markers.json").write_text(json.dumps({"dictionary": "DICT_4X4_50", "side_m": marker_size_m,
+                                                     "corners": {str(k): v for k, v in marker_corners.items()}}))
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -26,6 +26,7 @@ sides) is on average 0.3 % (32 sides) inside that circle.
 Prints one table and writes JSON (``bench/out/drafts-<scene>.json``).
 """
 
+import argparse
 import json
 from pathlib import Path
 from typing import Any
@@ -33,6 +34,21 @@ from typing import Any
 import numpy as np
 
 from .field import REPO
+
+HELP = "restoration drafts against a sample scene's primitives"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """This benchmark's command-line options (``python -m engine.bench drafts --help``)."""
+    parser.add_argument("--scene", required=True, help="a sample scene (tools/samples.py): images/ and gt/")
+    parser.add_argument("--job", help="a finished job of that scene (default: run the engine on it)")
+    parser.add_argument("--preset", default="draft", help="the engine preset to run (without --job)")
+    parser.add_argument("--work", help="folder for the job (default bench/work); reused")
+    parser.add_argument("--out", help="the JSON file to write (default bench/out/drafts-<scene>.json)")
+    parser.add_argument("--typed-distance", action="store_true",
+                        help="then scale the unscaled job from a typed distance across its largest wall and "
+                             "compare the report's areas (reruns drafts and export)")
+    parser.add_argument("engine_args", nargs="*", help="more engine options after --")
 
 
 def true_elements(scene: Path) -> list[dict[str, Any]]:

@@ -25,11 +25,13 @@ lengths are metres. Then:
 Prints one table and writes JSON (``bench/out/extract-<scene>-<preset>.json``).
 """
 
+import argparse
 import json
 import subprocess
 import sys
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -39,6 +41,24 @@ from ..core import metrics
 from .field import REPO
 
 THRESHOLD_M = 0.005
+
+
+HELP = "the result package against a sample scene's ground truth"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """This benchmark's command-line options (``python -m engine.bench extract --help``)."""
+    parser.add_argument("--scene", required=True, help="a sample scene (tools/samples.py): images/ and gt/")
+    parser.add_argument("--preset", default="draft", help="the engine preset to run")
+    parser.add_argument("--work", help="folder for the job (default: a new temporary folder); reused")
+    parser.add_argument("--pictures", help="write held-out photo | textured render PNGs here")
+    parser.add_argument("--label-sources",
+                        help="comma-separated mesh.label_source values to measure the labels of first "
+                             "(photos, field, both)")
+    parser.add_argument("--out",
+                        help="the JSON file to write (default bench/out/extract-<scene>-<preset>.json)")
+    parser.add_argument("engine_args", nargs="*",
+                        help="more engine options after --, e.g. -- --mesh.resolution 256")
 
 
 def run_engine(scene: Path, job: Path, preset: str, extra: list[str]) -> None:
@@ -106,26 +126,45 @@ def label_scores(vertices: np.ndarray, faces: np.ndarray, face_label: np.ndarray
 
 
 def main(args: Any) -> int:
-    import cv2
-    import torch
-
-    from ..core import taxonomy
-    from ..core.gltf import read_glb
-    from ..core.package import read_manifest
-    from ..extract import surface as extraction
-    from ..extract.bake import render_textured
-    from ..stages import outputs
-    from .ground_truth import align_to_truth, read_sample_truth
-    from .surface_metrics import MeshDistance, sample_surface, surface_scores
+    from .ground_truth import read_sample_truth
+    from .surface_metrics import MeshDistance
 
     scene = Path(args.scene).resolve()
     truth = read_sample_truth(scene)
     work = Path(args.work) if args.work else Path(tempfile.mkdtemp(prefix="yingzao-bench-extract-"))
     job = work / f"{scene.name}-{args.preset}"
     to_truth = MeshDistance(truth.vertices, truth.faces)
+    by_source = labels_by_source(args, scene, job, truth, to_truth)
+    started = time.monotonic()
+    run_engine(scene, job, args.preset, args.engine_args or [])
+    pipeline_s = time.monotonic() - started
+    package = read_package(job, truth)
+    vertices, faces, face_label = combined(package.elements)
+    surface, surfaces = surface_scores_of(job, package, truth, to_truth, vertices, faces)
+    labels = {**label_scores(vertices, faces, face_label, to_truth, truth.element), "sources": by_source}
+    seconds = {name: json.loads((job / name / "record.json").read_text())["seconds"]
+               for name in ("mesh", "texture", "export")}
+    report = {"scene": str(scene), "preset": args.preset, "job": str(job), "alignment_m": package.alignment_m,
+              "pipeline_s": round(pipeline_s, 1), "seconds": seconds, "faces": int(len(faces)),
+              "objects": {"element": len(package.elements), "damage": len(package.damages)}, "surface": surface,
+              "surfaces": surfaces, "labels": labels, "damage": damage_scores(truth, package.damages),
+              "texture": texture_scores(args, scene, job, package, truth)}
+    print_table(report)
+    out = Path(args.out) if args.out else REPO / "bench" / "out" / f"extract-{scene.name}-{args.preset}.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(report, indent=2, default=float))
+    print(f"wrote {out}")
+    return 0
+
+
+def labels_by_source(args: Any, scene: Path, job: Path, truth: Any, to_truth: Any) -> dict[str, Any]:
+    """The same job with the labels from each of ``--label-sources`` (the mesh stage and those after
+    it rerun), scored against the truth."""
+    from ..core.package import read_manifest
+    from .ground_truth import align_to_truth
+
     by_source = {}
     for source in [s for s in (args.label_sources or "").split(",") if s]:
-        # the same job with the labels from one source (mesh and the stages after it rerun)
         run_engine(scene, job, args.preset, [*(args.engine_args or []), "--mesh.label-source", source])
         manifest = read_manifest(job / "export")
         sim, _ = align_to_truth(manifest, manifest["sets"][0]["id"], truth.cameras)
@@ -133,36 +172,62 @@ def main(args: Any) -> int:
         by_source[source] = label_scores(v, f, lab, to_truth, truth.element)
         print(f"labels from {source}: accuracy {100 * by_source[source]['accuracy']:.1f} %, mIoU "
               f"{100 * by_source[source]['miou']:.1f} %", flush=True)
-    started = time.monotonic()
-    run_engine(scene, job, args.preset, args.engine_args or [])
-    pipeline_s = time.monotonic() - started
-    package = job / "export"
-    manifest = read_manifest(package)
+    return by_source
+
+
+@dataclass
+class Package:
+    """A finished job's result package in the ground truth's frame."""
+
+    manifest: dict[str, Any]
+    set_entry: dict[str, Any]
+    sim: Any  # the similarity from the package's frame onto the truth's (metres)
+    alignment_m: float  # the cameras' mean distance after it
+    elements: list[dict[str, Any]]  # each object's manifest entry with its vertices (truth frame), faces, uvs, texture
+    damages: list[dict[str, Any]]
+
+
+def read_package(job: Path, truth: Any) -> Package:
+    import cv2
+
+    from ..core.gltf import read_glb
+    from ..core.package import read_manifest
+    from .ground_truth import align_to_truth
+
+    folder = job / "export"
+    manifest = read_manifest(folder)
     (set_entry,) = manifest["sets"]
-    set_id = set_entry["id"]
-
-    # -- alignment: the package's frame onto the ground truth's (metres)
-    sim, alignment_m = align_to_truth(manifest, set_id, truth.cameras)
-
+    sim, alignment_m = align_to_truth(manifest, set_entry["id"], truth.cameras)
     objects = []
     for entry in manifest["objects"]:
-        glb = read_glb(package / entry["glb"])
-        texture = cv2.cvtColor(cv2.imread(str(package / entry["textures"]["color"])), cv2.COLOR_BGR2RGB)
+        glb = read_glb(folder / entry["glb"])
+        texture = cv2.cvtColor(cv2.imread(str(folder / entry["textures"]["color"])), cv2.COLOR_BGR2RGB)
         objects.append({**entry, "vertices": sim.apply(glb["vertices"]), "faces": glb["faces"], "uvs": glb["uvs"],
                         "texture": texture})
-    elements = [o for o in objects if o["kind"] == "element"]
-    damages = [o for o in objects if o["kind"] == "damage"]
+    return Package(manifest, set_entry, sim, alignment_m, [o for o in objects if o["kind"] == "element"],
+                   [o for o in objects if o["kind"] == "damage"])
 
-    vertices, faces, face_label = combined(elements)
+
+def surface_scores_of(job: Path, package: Package, truth: Any, to_truth: Any, vertices: np.ndarray,
+                      faces: np.ndarray) -> tuple[dict[str, float], list[dict[str, Any]]]:
+    """The shipped surface's accuracy and completeness, and every other surface method's on the same job
+    (through the mesh stage's own builder). Completeness counts the truth inside the field's box, what
+    could be meshed."""
+    import torch
+
+    from ..config import MeshConfig
+    from ..extract.build import METHODS, build_surface
+    from ..stages import outputs
+    from .surface_metrics import MeshDistance, sample_surface, surface_scores
+
+    set_id = package.set_entry["id"]
     rng = np.random.default_rng(0)
-
-    # -- the field's box in the ground truth's frame: completeness counts what could be meshed
     mesh_set = outputs.MeshSet.load(job, set_id)
-    gt_from_unit = sim.matrix() @ np.asarray(set_entry["export_from_sfm"]) @ mesh_set.arrays["scene_from_unit"]
+    gt_from_unit = (package.sim.matrix() @ np.asarray(package.set_entry["export_from_sfm"])
+                    @ mesh_set.arrays["scene_from_unit"])
     unit_from_gt = np.linalg.inv(gt_from_unit)
     truth_points = truth.visible_points(stride=2)
-    in_box = (np.abs(truth_points @ unit_from_gt[:3, :3].T + unit_from_gt[:3, 3]) <= 1.0).all(1)
-    truth_points = truth_points[in_box]
+    truth_points = truth_points[(np.abs(truth_points @ unit_from_gt[:3, :3].T + unit_from_gt[:3, 3]) <= 1.0).all(1)]
     truth_points = truth_points[rng.choice(len(truth_points), min(len(truth_points), 100_000), replace=False)]
 
     def scores_of(v: np.ndarray, f: np.ndarray) -> dict[str, float]:
@@ -170,35 +235,31 @@ def main(args: Any) -> int:
         return surface_scores(points, to_truth, truth_points, MeshDistance(v, f, samples=300_000), THRESHOLD_M)
 
     surface = scores_of(vertices, faces)
-
-    # -- the other surface methods on the same job, through the mesh stage's own builder
-    from ..config import MeshConfig
-    from ..extract.build import METHODS, build_surface
-
-    config = manifest["config"]["mesh"]
+    config = package.manifest["config"]["mesh"]
     cfg = MeshConfig(**{k: v for k, v in config.items() if k in MeshConfig.__dataclass_fields__})
     field = outputs.FieldSet.load(job, set_id)
     saved = field.field()
     data = outputs.SfmSet.load(job, set_id).photo_set(field.held_out)
     views = [data.views[i] for i in data.train_views]
-    mesh_json = mesh_set.summary
-    shipped = mesh_json.get("method", cfg.method)
-    surfaces = [{"method": shipped, "shipped": True, "seconds": round(sum(mesh_json["seconds"].get(k, 0.0) for k in
-                                                                          ("region", "depths", "density", "fusion",
-                                                                           "contour", "clean")), 1),
-                 "faces": int(len(faces)), **surface}]
+    shipped = mesh_set.summary.get("method", cfg.method)
+    stage_seconds = sum(mesh_set.summary["seconds"].get(k, 0.0)
+                        for k in ("region", "depths", "density", "fusion", "contour", "clean"))
+    surfaces = [{"method": shipped, "shipped": True, "seconds": round(stage_seconds, 1), "faces": int(len(faces)),
+                 **surface}]
     for method in (m for m in METHODS if m != shipped):
         with torch.inference_mode():
             built = build_surface(method, saved, views, [], cfg)
         v = built.surface.vertices @ gt_from_unit[:3, :3].T + gt_from_unit[:3, 3]
         surfaces.append({"method": method, "shipped": False, "seconds": round(sum(built.seconds.values()), 1),
                          "faces": int(len(built.surface.faces)), **scores_of(v, built.surface.faces)})
+    return surface, surfaces
 
-    # -- labels per face, by area, against the nearest true face
-    labels = label_scores(vertices, faces, face_label, to_truth, truth.element)
-    labels["sources"] = by_source
 
-    # -- damage regions
+def damage_scores(truth: Any, damages: list[dict[str, Any]]) -> dict[str, Any]:
+    """The true damage regions each matched with the nearest found region of its class."""
+    from ..core import taxonomy
+    from ..extract import surface as extraction
+
     true_regions = damage_regions(truth.vertices, truth.faces, truth.damage)
     found = []
     for o in damages:
@@ -217,19 +278,26 @@ def main(args: Any) -> int:
             row["found_area_m2"] = best["area"]
         matches.append(row)
     located = [m for m in matches if "error_cm" in m]
-    damage = {"true_regions": len(true_regions), "found_regions": len(found), "matched": len(located),
-              "localisation_cm": float(np.mean([m["error_cm"] for m in located])) if located else None,
-              "area_error_pct": float(np.mean([m["area_error_pct"] for m in located])) if located else None,
-              "regions": matches}
+    return {"true_regions": len(true_regions), "found_regions": len(found), "matched": len(located),
+            "localisation_cm": float(np.mean([m["error_cm"] for m in located])) if located else None,
+            "area_error_pct": float(np.mean([m["area_error_pct"] for m in located])) if located else None,
+            "regions": matches}
 
-    # -- texture from the held-out cameras
+
+def texture_scores(args: Any, scene: Path, job: Path, package: Package, truth: Any) -> dict[str, Any]:
+    """The package rendered into the field's held-out photos (true cameras), where the truth has surface."""
+    import cv2
+
+    from ..extract.bake import render_textured
+    from ..stages import outputs
+
+    set_id = package.set_entry["id"]
     source = outputs.IngestOutputs.load(job).source_names(set_id)
     views = []
-    for row in field.summary["eval"]["views"]:
+    for row in outputs.FieldSet.load(job, set_id).summary["eval"]["views"]:
         name = source.get(row["view"], row["view"])
-        camera = truth.cameras[name]
         photo = cv2.cvtColor(cv2.imread(str(scene / "images" / name)), cv2.COLOR_BGR2RGB).astype(np.float32) / 255
-        image, covered = render_textured(elements + damages, camera)
+        image, covered = render_textured(package.elements + package.damages, truth.cameras[name])
         mask = covered & (truth.depth(name) > 0)
         filled = np.where(mask[..., None], image, photo)
         views.append({"view": name, "psnr": metrics.psnr_of(filled, photo, mask),
@@ -239,22 +307,8 @@ def main(args: Any) -> int:
             out_png.parent.mkdir(parents=True, exist_ok=True)
             tile = np.concatenate([photo, np.where(covered[..., None], image, 1.0)], 1)
             cv2.imwrite(str(out_png), cv2.cvtColor((tile * 255).astype(np.uint8), cv2.COLOR_RGB2BGR))
-    texture = {"psnr": float(np.mean([v["psnr"] for v in views])) if views else None,
-               "ssim": float(np.mean([v["ssim"] for v in views])) if views else None, "views": views}
-
-    seconds = {name: json.loads((job / name / "record.json").read_text())["seconds"]
-               for name in ("mesh", "texture", "export")}
-    report = {"scene": str(scene), "preset": args.preset, "job": str(job), "alignment_m": alignment_m,
-              "pipeline_s": round(pipeline_s, 1), "seconds": seconds, "faces": int(len(faces)),
-              "objects": {"element": len(elements), "damage": len(damages)}, "surface": surface,
-              "surfaces": surfaces,
-              "labels": labels, "damage": damage, "texture": texture}
-    print_table(report)
-    out = Path(args.out) if args.out else REPO / "bench" / "out" / f"extract-{scene.name}-{args.preset}.json"
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(report, indent=2, default=float))
-    print(f"wrote {out}")
-    return 0
+    return {"psnr": float(np.mean([v["psnr"] for v in views])) if views else None,
+            "ssim": float(np.mean([v["ssim"] for v in views])) if views else None, "views": views}
 
 
 def print_table(r: dict[str, Any]) -> None:

@@ -34,6 +34,7 @@ ones by a similarity). Sample scenes (with ``gt/labels``) feed their ground-trut
 ``--pictures DIR`` writes photo | render | depth | labels per held-out photo and method. Prints a table and writes JSON.
 """
 
+import argparse
 import json
 import math
 import subprocess
@@ -56,6 +57,29 @@ METHODS: dict[str, dict[str, Any]] = {
                 "lr_final_ratio": 0.1, "batch_rays": 1024, "occupancy_resolution": 0, "s3im_weight": 0.0,
                 "distortion_weight": 0.0, "semantic_weight": 0.0},
 }
+
+
+HELP = "held-out PSNR/SSIM/depth at a time budget: the field's samplers, vanilla NeRF"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """This benchmark's command-line options (``python -m engine.bench field --help``)."""
+    parser.add_argument("--scene", required=True, help="a folder with images/ (a sample scene or Strecha)")
+    parser.add_argument("--budget", type=float, default=300.0, help="training seconds per method")
+    parser.add_argument("--steps", type=int, default=0,
+                        help="train each method this many steps instead of for --budget seconds")
+    parser.add_argument("--max-side", type=int, default=512, help="photos are reduced to this long side")
+    parser.add_argument("--eval-every", type=int, default=7, help="hold out one photo in this many")
+    parser.add_argument("--eval-scale", type=float, default=0.25, help="held-out renders at this share of size")
+    parser.add_argument("--probe-pixels", type=int, default=2048, help="held-out pixels of the PSNR curve")
+    parser.add_argument("--methods", default="occupancy,proposal,guided",
+                        help="comma-separated: guided, proposal, occupancy, grid+S3IM, vanilla")
+    parser.add_argument("--vary", help="KEY=V1,V2,...: every method at each value of a field option")
+    parser.add_argument("--seeds", default="0", help="comma-separated seeds (3 for mean +- std)")
+    parser.add_argument("--pictures", help="write held-out photo | render | depth | labels PNGs here")
+    parser.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))
+    parser.add_argument("--work", help="folder for the SfM job (default: a new temporary folder)")
+    parser.add_argument("--out", help="the JSON file to write (default bench/out/field-<scene>.json)")
 
 
 def prepare(scene: Path, work: Path, max_side: int) -> Path:

@@ -8,6 +8,7 @@ the covered pixels; and the package's object count. Prints a table and writes JS
 (``bench/out/heldout-<job name>.json``); ``--pictures DIR`` writes photo | render pairs.
 """
 
+import argparse
 import json
 from pathlib import Path
 from typing import Any
@@ -16,6 +17,15 @@ import numpy as np
 
 from ..core import metrics
 from .field import REPO
+
+HELP = "a finished job's package rendered into its held-out photos"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """This benchmark's command-line options (``python -m engine.bench heldout --help``)."""
+    parser.add_argument("--job", required=True, help="a finished job folder (python -m engine run)")
+    parser.add_argument("--pictures", help="write held-out photo | textured render PNGs here")
+    parser.add_argument("--out", help="the JSON file to write (default bench/out/heldout-<job>.json)")
 
 
 def main(args: Any) -> int:

@@ -14,6 +14,7 @@ Without ``--renders`` the variants train on CMP and the cracks only.
 Prints a table and writes JSON (default bench/out/ipsa-ablation.json).
 """
 
+import argparse
 import json
 import sys
 import time
@@ -24,6 +25,28 @@ REPO = Path(__file__).resolve().parents[2]
 COLUMNS = (("cmp_miou", "CMP mIoU %"), ("cmp_pixel_acc", "CMP acc %"), ("taxonomy_miou", "taxonomy mIoU %"),
            ("crack_f1", "crack F1"), ("crack_iou", "crack IoU %"), ("render_pixel_acc", "render acc %"),
            ("render_miou", "render mIoU %"), ("seconds_per_photo", "s/photo"))
+
+
+HELP = "ablation of IPSA's feature-enhancement module, same budget"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """This benchmark's command-line options (``python -m engine.bench ipsa --help``)."""
+    parser.add_argument("--data", default=str(REPO.parent / "shared" / "data"),
+                        help="the shared data folder (cmp-facade/, masonry-cracks/)")
+    parser.add_argument("--renders", help="sample-scene renders to train on (without: CMP and cracks only)")
+    parser.add_argument("--test-renders", help="held-out sample-scene renders")
+    parser.add_argument("--steps", type=int, default=600, help="training steps of every variant")
+    parser.add_argument("--batch", type=int, default=8)
+    parser.add_argument("--crop", type=int, default=256)
+    parser.add_argument("--width", type=int, default=32)
+    parser.add_argument("--seeds", default="0", help="comma-separated training seeds (3 for mean +- std)")
+    parser.add_argument("--encoders", default="scratch", help="comma-separated: scratch, efficientnet-lite0")
+    parser.add_argument("--encoder-lr-scale", type=float, default=0.25,
+                        help="a pretrained encoder's learning rate over the rest's")
+    parser.add_argument("--variants", default="ipsa-parallel,ipsa-sequential,aspp,psa,none")
+    parser.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))
+    parser.add_argument("--out", help="the JSON file to write (default bench/out/ipsa-ablation.json)")
 
 
 def table(rows: list[dict[str, Any]]) -> str:

@@ -9,6 +9,7 @@ photos, camera-centre error (mean and max, mm), rotation error (deg), reprojecti
 error (px), wall time per step. Prints a table with ratios and writes JSON.
 """
 
+import argparse
 import json
 import shutil
 import subprocess
@@ -25,6 +26,17 @@ from ..core.geometry import align_similarity, camera_center, rotation_angle_deg
 from .ground_truth import read_strecha_scene
 
 REPO = Path(__file__).resolve().parents[2]
+
+
+HELP = "camera accuracy and time against pycolmap's defaults"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """This benchmark's command-line options (``python -m engine.bench sfm --help``)."""
+    parser.add_argument("--scene", required=True, help="a folder with images/ and gt_cameras/ (Strecha format)")
+    parser.add_argument("--preset", default="standard", help="the engine preset to measure")
+    parser.add_argument("--out", help="the JSON file to write (default bench/out/sfm-<scene>.json)")
+    parser.add_argument("--no-baseline", action="store_true", help="skip the pycolmap-defaults baseline")
 
 
 def evaluate(poses: dict[str, np.ndarray], gt: dict[str, PinholeCamera]) -> dict[str, Any]:

@@ -107,58 +107,23 @@ class Trainer:
         return s.lr * warmup * s.lr_final_ratio ** min(1.0, progress)
 
     def train_step(self, progress: Optional[float] = None) -> dict[str, float]:
+        """One optimisation step on a batch of rays; returns each loss term's value and the step's figures."""
         s = self.settings
         started = time.monotonic()
         fraction = self.step / max(1, s.steps) if progress is None else progress
         for group in self.optimizer.param_groups:
             group["lr"] = self.learning_rate(fraction)
         batch = self.data.sample(s.batch_rays, self.generator)
-        rays = batch.rays.to(self.device)
-        target = batch.rgb.to(self.device)
         semantic = self.data.has_labels and s.semantic_weight > 0
         with torch.autocast("cuda", dtype=torch.bfloat16, enabled=self.autocast):
             guide = None
             if self.proposal and s.depth_guided and batch.depth is not None:
                 guide = batch.depth.to(self.device)
-            out = render_rays(self.coarse, self.fine, rays, self.sampling, occupied=self.occupancy, jitter=True,
-                              semantic=semantic, guide=guide, band=s.depth_margin / 2)
-        coarse, fine = out["coarse"], out["fine"]
-        mse_f = F.mse_loss(fine["rgb"].float(), target)
-        terms = {"mse_fine": float(mse_f.detach())}
-        if self.proposal:
-            loss = mse_f
-            term = sum(interlevel(out["s"], fine["weights"], edges, weights) for edges, weights in out["proposals"])
-            loss = loss + s.interlevel_weight * term
-            terms["interlevel"] = float(term.detach())
-            if s.distortion_weight > 0:  # in the normalised ray coordinate: the far shell's long steps stay short
-                term = distortion(fine["weights"], out["s"][:, :-1], out["s"][:, -1])
-                loss = loss + s.distortion_weight * term
-                terms["distortion"] = float(term.detach())
-            if batch.depth is not None and s.depth_weight > 0:
-                depth = depth_terms(fine["weights"], out["t"], out["t_edges"][:, 1:], batch.depth.to(self.device),
-                                    batch.depth_confidence.to(self.device), s.depth_margin)
-                weight = s.depth_weight * s.depth_final_ratio ** min(1.0, fraction)
-                loss = loss + weight * (depth["free"] + depth["depth"])
-                terms.update(depth_free=float(depth["free"].detach()), depth_error=float(depth["depth"].detach()))
-        else:
-            mse_c = F.mse_loss(coarse["rgb"].float(), target)
-            loss = mse_c + mse_f  # Eq. 5
-            terms["mse_coarse"] = float(mse_c.detach())
-            if s.distortion_weight > 0:
-                term = distortion(fine["weights"], out["t"], out["far"])
-                loss = loss + s.distortion_weight * term
-                terms["distortion"] = float(term.detach())
-        if s.s3im_weight > 0:
-            term = s3im(fine["rgb"].float(), target, kernel=s.s3im_kernel, stride=s.s3im_stride,
-                        repeats=s.s3im_repeats, patch_height=s.s3im_patch_height, generator=self.generator)
-            loss = loss + s.s3im_weight * term
-            terms["s3im"] = float(term.detach())
-        if semantic:
-            term = self._semantic_loss(fine, batch)
-            if not self.proposal:
-                term = term + self._semantic_loss(coarse, batch)
-            loss = loss + s.semantic_weight * term
-            terms["semantic"] = float(term.detach())
+            out = render_rays(self.coarse, self.fine, batch.rays.to(self.device), self.sampling,
+                              occupied=self.occupancy, jitter=True, semantic=semantic, guide=guide,
+                              band=s.depth_margin / 2)
+        losses = self.loss_terms(out, batch, fraction, semantic)
+        loss = sum(weight * term for weight, term in losses.values())
         self.optimizer.zero_grad(set_to_none=True)
         if torch.isfinite(loss):
             loss.backward()
@@ -166,13 +131,57 @@ class Trainer:
         else:  # a batch that overflowed: its gradient would turn every weight into NaN
             self.skipped += 1
         self.step += 1
+        terms = {name: float(term.detach()) for name, (_, term) in losses.items()}
         if self.occupancy is not None and self.step >= s.occupancy_warmup and self.step % s.occupancy_every == 0:
             terms["occupied"] = self.occupancy.update(self._density)
         self.elapsed += time.monotonic() - started
-        terms.update(loss=float(loss.detach()), psnr=metrics.psnr(mse_f.detach()),
+        terms.update(loss=float(loss.detach()), psnr=metrics.psnr(terms["mse_fine"]),
                      samples_per_ray=float(out["samples"]["per_ray"]))
         if "proposal_per_ray" in out["samples"]:
             terms["proposal_samples"] = float(out["samples"]["proposal_per_ray"])
+        return terms
+
+    def loss_terms(self, out: dict[str, Any], batch: Any, fraction: float,
+                   semantic: bool) -> dict[str, tuple[float, torch.Tensor]]:
+        """The objective as named terms, each with its weight; the loss is their weighted sum (as
+        nerfstudio's ``get_loss_dict``). The photometric MSE of the fine rendering and, with a coarse
+        network, of the coarse one (Eq. 5); with proposal sampling the interlevel bound and the depth
+        maps' supervision; distortion; S3IM (Eq. 6-7); the semantic cross-entropy."""
+        s = self.settings
+        target = batch.rgb.to(self.device)
+        coarse, fine = out["coarse"], out["fine"]
+        terms = {"mse_fine": (1.0, F.mse_loss(fine["rgb"].float(), target))}
+        if self.proposal:
+            terms.update(self._proposal_terms(out, batch, fraction))
+        else:
+            terms["mse_coarse"] = (1.0, F.mse_loss(coarse["rgb"].float(), target))
+            if s.distortion_weight > 0:
+                terms["distortion"] = (s.distortion_weight, distortion(fine["weights"], out["t"], out["far"]))
+        if s.s3im_weight > 0:
+            terms["s3im"] = (s.s3im_weight, s3im(fine["rgb"].float(), target, kernel=s.s3im_kernel,
+                                                 stride=s.s3im_stride, repeats=s.s3im_repeats,
+                                                 patch_height=s.s3im_patch_height, generator=self.generator))
+        if semantic:
+            term = self._semantic_loss(fine, batch)
+            if not self.proposal:
+                term = term + self._semantic_loss(coarse, batch)
+            terms["semantic"] = (s.semantic_weight, term)
+        return terms
+
+    def _proposal_terms(self, out: dict[str, Any], batch: Any, fraction: float) -> dict[str, tuple[float, Any]]:
+        """Proposal sampling's terms: the interlevel bound (mip-NeRF 360), distortion in the normalised
+        ray coordinate (the far shell's long steps stay short), and the depth maps' free-space and depth
+        terms, their weight decaying to ``depth_final_ratio`` over training."""
+        s, fine = self.settings, out["fine"]
+        terms: dict[str, tuple[float, Any]] = {"interlevel": (s.interlevel_weight, sum(
+            interlevel(out["s"], fine["weights"], edges, weights) for edges, weights in out["proposals"]))}
+        if s.distortion_weight > 0:
+            terms["distortion"] = (s.distortion_weight, distortion(fine["weights"], out["s"][:, :-1], out["s"][:, -1]))
+        if batch.depth is not None and s.depth_weight > 0:
+            depth = depth_terms(fine["weights"], out["t"], out["t_edges"][:, 1:], batch.depth.to(self.device),
+                                batch.depth_confidence.to(self.device), s.depth_margin)
+            weight = s.depth_weight * s.depth_final_ratio ** min(1.0, fraction)
+            terms.update(depth_free=(weight, depth["free"]), depth_error=(weight, depth["depth"]))
         return terms
 
     def _density(self, x: torch.Tensor) -> torch.Tensor:

@@ -74,17 +74,9 @@ def test_no_module_imports_itself_through_others():
     assert circles(graph) == []
 
 
-# Functions over 60 lines outside the stages, at their length when the rule went tree-wide
-# (issue 33). The list may only shrink: an entry may not grow, and one that is split goes.
-LONG_FUNCTIONS = {
-    "engine/bench/__main__.py:main": 79,
-    "engine/bench/extract.py:main": 151,
-    "engine/extract/raster.py:rasterize": 80,
-    "engine/field/train.py:train_step": 68,
-    "engine/mvs/pipeline.py:estimate_set": 73,
-    "addon/elevation.py:render_elevation": 71,
-    "addon/samples/render.py:render_sample": 76,
-}
+# Functions over 60 lines, at their length when the rule went tree-wide (issue 33). The list may only
+# shrink (an entry may not grow, and one that is split goes); it is empty now: keep it so.
+LONG_FUNCTIONS: dict[str, int] = {}
 
 
 def function_lengths() -> dict[str, int]:
