@@ -5,7 +5,7 @@
 #   make env          create both virtual environments (idempotent, fast when present)
 #   make build        dist/yingzao-<version>.zip via Blender's extension build tool
 #   make validate     check the manifest with Blender's extension tool
-#   make lint         ruff check, and mypy on the core, the records, the stages and the runner
+#   make lint         ruff check, ruff format --check, and mypy on the core, the records, the stages and the runner
 #   make clean        remove dist/ and caches (keeps the environments)
 #   make ipsa-weights retrain engine/weights/ipsa.pt (renders the sample scenes first; IPSA_STEPS=1500 ~1 h on 2 cores)
 #   make ipsa-ablation the IPSA ablation: 5 variants x 3 seeds on the pretrained encoder, same batches (~75 min)
@@ -59,6 +59,7 @@ validate: env-blender
 
 lint: env-engine
 	$(ENGINE_VENV)/bin/ruff check .
+	$(ENGINE_VENV)/bin/ruff format --check .
 	$(ENGINE_VENV)/bin/mypy
 
 test-engine: env-engine

@@ -29,8 +29,12 @@ def primitive_mesh(draft: dict[str, Any]) -> tuple[np.ndarray, list[tuple[int, .
     """The draft's vertices [N, 3] (package frame) and faces (quads and n-gons)."""
     kind = draft["primitive"]
     if kind == "cylinder":
-        centre, axis, radius, height = (np.asarray(draft["center"]), np.asarray(draft["axis"]), draft["radius"],
-                                        draft["height"])
+        centre, axis, radius, height = (
+            np.asarray(draft["center"]),
+            np.asarray(draft["axis"]),
+            draft["radius"],
+            draft["height"],
+        )
         e1, e2 = across(axis)
         angles = np.linspace(0.0, 2 * np.pi, CYLINDER_SEGMENTS, endpoint=False)
         ring = radius * (np.outer(np.cos(angles), e1) + np.outer(np.sin(angles), e2))
@@ -122,8 +126,9 @@ def paint(mesh: bpy.types.Mesh, value_range: float) -> None:
         return
     values = np.empty(len(mesh.vertices), np.float32)
     mesh.attributes[DEVIATION].data.foreach_get("value", values)
-    colours = mesh.color_attributes.get(DEVIATION_COLOUR) or mesh.color_attributes.new(DEVIATION_COLOUR,
-                                                                                       "FLOAT_COLOR", "POINT")
+    colours = mesh.color_attributes.get(DEVIATION_COLOUR) or mesh.color_attributes.new(
+        DEVIATION_COLOUR, "FLOAT_COLOR", "POINT"
+    )
     colours.data.foreach_set("color", deviation_colours(values, value_range).ravel())
     mesh.color_attributes.active_color = colours
 

@@ -33,12 +33,16 @@ def plane_draft(obj) -> dict:
     """The plane draft of ``obj`` (a scanned object or its draft), or ElevationError."""
     raw = obj.get("yz_draft") if obj is not None else None
     if raw is None:
-        raise ElevationError(f"'{obj.name if obj else 'nothing'}' has no restoration draft: select an imported wall "
-                             "(or its draft); run the engine to the end so its drafts are fitted")
+        raise ElevationError(
+            f"'{obj.name if obj else 'nothing'}' has no restoration draft: select an imported wall "
+            "(or its draft); run the engine to the end so its drafts are fitted"
+        )
     draft = json.loads(raw)
     if draft.get("primitive") != "plane":
-        raise ElevationError(f"'{obj.name}' is drafted as a {draft.get('primitive')}, not a plane: elevations are "
-                             "drawn of walls, roofs and ground (objects with a fitted plane)")
+        raise ElevationError(
+            f"'{obj.name}' is drafted as a {draft.get('primitive')}, not a plane: elevations are "
+            "drawn of walls, roofs and ground (objects with a fitted plane)"
+        )
     return draft
 
 
@@ -46,8 +50,8 @@ def nice_length(limit: float) -> float:
     """The largest 1, 2 or 5 x 10^k not above ``limit``."""
     exponent = np.floor(np.log10(limit))
     for step in (5.0, 2.0, 1.0):
-        if step * 10 ** exponent <= limit:
-            return float(step * 10 ** exponent)
+        if step * 10**exponent <= limit:
+            return float(step * 10**exponent)
     return float(10 ** (exponent - 1) * 5)
 
 
@@ -64,12 +68,24 @@ def frame_of(draft: dict, mm_per_pixel: float, units_per_mm: float) -> dict:
     pixel = mm_per_pixel * units_per_mm
     resolution = np.maximum(1, np.round(np.array([width, height]) / pixel)).astype(int)
     if resolution.max() > MAX_PIXELS:
-        raise ElevationError(f"{mm_per_pixel:g} mm per pixel makes a {resolution[0]} x {resolution[1]} image; "
-                             f"choose at least {mm_per_pixel * resolution.max() / MAX_PIXELS:.2g} mm per pixel")
+        raise ElevationError(
+            f"{mm_per_pixel:g} mm per pixel makes a {resolution[0]} x {resolution[1]} image; "
+            f"choose at least {mm_per_pixel * resolution.max() / MAX_PIXELS:.2g} mm per pixel"
+        )
     centre_uv = (lo + hi) / 2
     centre = origin + centre_uv[0] * u + centre_uv[1] * v
-    return {"centre": centre, "u": u, "v": v, "normal": normal, "resolution": resolution,
-            "ortho_scale": float(resolution.max() * pixel), "lo": lo, "hi": hi, "origin": origin, "pixel": pixel}
+    return {
+        "centre": centre,
+        "u": u,
+        "v": v,
+        "normal": normal,
+        "resolution": resolution,
+        "ortho_scale": float(resolution.max() * pixel),
+        "lo": lo,
+        "hi": hi,
+        "origin": origin,
+        "pixel": pixel,
+    }
 
 
 def _camera(name: str, frame: dict, depth: float, collection) -> bpy.types.Object:
@@ -100,6 +116,26 @@ def _flat(name: str, corners: list, colour, collection) -> bpy.types.Object:
     return obj
 
 
+def _caption(body: str, size: float, colour: tuple, collection):
+    """A line of text as a mesh object with a flat ``colour`` material (Workbench draws a text curve in
+    grey whatever its material), linked to ``collection``."""
+    text = bpy.data.curves.new("yz elevation caption", "FONT")
+    text.body = body
+    text.size = size
+    letters = bpy.data.objects.new("yz elevation caption letters", text)
+    collection.objects.link(letters)
+    glyphs = bpy.data.meshes.new_from_object(letters.evaluated_get(bpy.context.evaluated_depsgraph_get()))
+    bpy.data.objects.remove(letters)
+    bpy.data.curves.remove(text)
+    material = bpy.data.materials.new("yz elevation caption")
+    material.diffuse_color = colour
+    glyphs.materials.clear()
+    glyphs.materials.append(material)
+    caption = bpy.data.objects.new("yz elevation caption", glyphs)
+    collection.objects.link(caption)
+    return caption
+
+
 def _annotations(frame: dict, title: str, units: str, lift: float, collection) -> list:
     """Scale bar and caption in the footer, ``lift`` in front of the plane; their datablocks."""
     u, v, n, origin = frame["u"], frame["v"], frame["normal"], frame["origin"]
@@ -115,33 +151,37 @@ def _annotations(frame: dict, title: str, units: str, lift: float, collection) -
 
     border = 0.15 * thickness
     black, white = (0.0, 0.0, 0.0, 1.0), (1.0, 1.0, 1.0, 1.0)
-    made.append(_flat("yz elevation bar", [at(x0 - border, y0 - border), at(x0 + bar + border, y0 - border),
-                                           at(x0 + bar + border, y0 + thickness + border),
-                                           at(x0 - border, y0 + thickness + border)], black, collection))
+    made.append(
+        _flat(
+            "yz elevation bar",
+            [
+                at(x0 - border, y0 - border),
+                at(x0 + bar + border, y0 - border),
+                at(x0 + bar + border, y0 + thickness + border),
+                at(x0 - border, y0 + thickness + border),
+            ],
+            black,
+            collection,
+        )
+    )
     lift_white = lift + 0.01 * thickness  # the white segments just in front of the black bar
     for k in (1, 3):
         a, b = x0 + k * bar / 5, x0 + (k + 1) * bar / 5
-        corners = [at(a, y0 + border), at(b, y0 + border), at(b, y0 + thickness - border),
-                   at(a, y0 + thickness - border)]
-        made.append(_flat(f"yz elevation bar {k}", [c + (lift_white - lift) * n for c in corners], white,
-                          collection))
+        corners = [
+            at(a, y0 + border),
+            at(b, y0 + border),
+            at(b, y0 + thickness - border),
+            at(a, y0 + thickness - border),
+        ]
+        made.append(_flat(f"yz elevation bar {k}", [c + (lift_white - lift) * n for c in corners], white, collection))
     label = f"{bar:g} m" if units == "metres" else f"{bar:g} units"
-    text = bpy.data.curves.new("yz elevation caption", "FONT")
-    text.body = f"{title}    scale bar {label}    {frame['pixel'] * (1000 if units == 'metres' else 1):g} " \
-                f"{'mm' if units == 'metres' else 'units'} per pixel"
-    text.size = 0.045 * height
-    letters = bpy.data.objects.new("yz elevation caption letters", text)
-    collection.objects.link(letters)
-    # as a mesh with a black material: Workbench draws a text curve in grey whatever its material
-    glyphs = bpy.data.meshes.new_from_object(letters.evaluated_get(bpy.context.evaluated_depsgraph_get()))
-    bpy.data.objects.remove(letters)
-    bpy.data.curves.remove(text)
-    material = bpy.data.materials.new("yz elevation caption")
-    material.diffuse_color = black
-    glyphs.materials.clear()
-    glyphs.materials.append(material)
-    caption = bpy.data.objects.new("yz elevation caption", glyphs)
-    collection.objects.link(caption)
+    caption = _caption(
+        f"{title}    scale bar {label}    {frame['pixel'] * (1000 if units == 'metres' else 1):g} "
+        f"{'mm' if units == 'metres' else 'units'} per pixel",
+        0.045 * height,
+        black,
+        collection,
+    )
     rotation = Matrix((Vector(u.tolist()), Vector(v.tolist()), Vector(n.tolist()))).transposed().to_4x4()
     caption.matrix_world = Matrix.Translation(Vector(at(x0 + bar + 0.04 * width, y0).tolist())) @ rotation
     made.append(caption)
@@ -241,12 +281,23 @@ def _remove(made, temporary) -> None:
 
 def _render_settings(scene) -> dict:
     r, s = scene.render, scene.display.shading
-    return {"camera": scene.camera, "engine": r.engine, "x": r.resolution_x, "y": r.resolution_y,
-            "pct": r.resolution_percentage, "transparent": r.film_transparent, "format": r.image_settings.file_format,
-            "mode": r.image_settings.color_mode, "path": r.filepath, "light": s.light, "colour": s.color_type,
-            "bg_type": s.background_type, "bg": tuple(s.background_color),
-            "view": scene.view_settings.view_transform,
-            "world": tuple(scene.world.color) if scene.world is not None else None}
+    return {
+        "camera": scene.camera,
+        "engine": r.engine,
+        "x": r.resolution_x,
+        "y": r.resolution_y,
+        "pct": r.resolution_percentage,
+        "transparent": r.film_transparent,
+        "format": r.image_settings.file_format,
+        "mode": r.image_settings.color_mode,
+        "path": r.filepath,
+        "light": s.light,
+        "colour": s.color_type,
+        "bg_type": s.background_type,
+        "bg": tuple(s.background_color),
+        "view": scene.view_settings.view_transform,
+        "world": tuple(scene.world.color) if scene.world is not None else None,
+    }
 
 
 def _restore(scene, saved: dict) -> None:
@@ -256,8 +307,12 @@ def _restore(scene, saved: dict) -> None:
     r.resolution_percentage, r.film_transparent = saved["pct"], saved["transparent"]
     r.image_settings.file_format, r.image_settings.color_mode = saved["format"], saved["mode"]
     r.filepath = saved["path"]
-    s.light, s.color_type, s.background_type, s.background_color = (saved["light"], saved["colour"],
-                                                                     saved["bg_type"], saved["bg"])
+    s.light, s.color_type, s.background_type, s.background_color = (
+        saved["light"],
+        saved["colour"],
+        saved["bg_type"],
+        saved["bg"],
+    )
     scene.view_settings.view_transform = saved["view"]
     if scene.world is not None and saved["world"] is not None:
         scene.world.color = saved["world"]

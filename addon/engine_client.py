@@ -28,8 +28,17 @@ from .process import ManagedProcess, child_environment
 
 DRAIN_INTERVAL_S = 0.2
 DEFAULT_GRACE_S = 10.0
-RESERVED_OPTIONS = {"--job", "--json", "--stop-with-parent", "--preset", "--device", "--until", "--photos", "--labels",
-                    "--export.typed-scale"}
+RESERVED_OPTIONS = {
+    "--job",
+    "--json",
+    "--stop-with-parent",
+    "--preset",
+    "--device",
+    "--until",
+    "--photos",
+    "--labels",
+    "--export.typed-scale",
+}
 
 
 class StartRefused(Exception):
@@ -92,17 +101,34 @@ def is_running() -> bool:
 
 
 def build_command(python: Path, job_dir: Path, state) -> list[str]:
-    argv = [str(python), "-m", "engine", "run", "--job", str(job_dir), "--json", "--stop-with-parent",
-            "--preset", state.preset, "--device", state.device]
+    argv = [
+        str(python),
+        "-m",
+        "engine",
+        "run",
+        "--job",
+        str(job_dir),
+        "--json",
+        "--stop-with-parent",
+        "--preset",
+        state.preset,
+        "--device",
+        state.device,
+    ]
     if state.run_until != "all":
         argv += ["--until", state.run_until]
     if state.scale_source == "MARKERS":
         argv += ["--sfm.marker-size-m", f"{state.marker_size_mm / 1000.0:g}"]
     elif state.scale_source == "SCALE_BAR":
-        argv += ["--sfm.scale-bar-ids", state.scale_bar_ids.replace(" ", ""),
-                 "--sfm.scale-bar-m", f"{state.scale_bar_mm / 1000.0:g}"]
-    elif state.scale_source == "DISTANCE" and state.typed_scale and \
-            state.typed_scale_job == str(Path(job_dir).resolve()):  # typed for this job's sets
+        argv += [
+            "--sfm.scale-bar-ids",
+            state.scale_bar_ids.replace(" ", ""),
+            "--sfm.scale-bar-m",
+            f"{state.scale_bar_mm / 1000.0:g}",
+        ]
+    elif (
+        state.scale_source == "DISTANCE" and state.typed_scale and state.typed_scale_job == str(Path(job_dir).resolve())
+    ):  # typed for this job's sets
         argv += ["--export.typed-scale", state.typed_scale]
     from . import labels
 
@@ -123,21 +149,25 @@ def engine_options(state) -> list[str]:
     try:
         options = portable.split_options(state.engine_options)
     except ValueError as exc:
-        raise StartRefused(f"Engine Options '{state.engine_options}' cannot be read ({exc}); "
-                           "check the quotes") from None
+        raise StartRefused(
+            f"Engine Options '{state.engine_options}' cannot be read ({exc}); check the quotes"
+        ) from None
     bad = [o for o in options if o.startswith("--") and o.split("=")[0] in RESERVED_OPTIONS]
     if bad:
         raise StartRefused(f"Engine Options: {bad[0]} is set by the panel; remove it from Engine Options")
     if options and not options[0].startswith("--"):
-        raise StartRefused(f"Engine Options must be --name value pairs, e.g. --field.steps 3000; "
-                           f"'{options[0]}' is not an option")
+        raise StartRefused(
+            f"Engine Options must be --name value pairs, e.g. --field.steps 3000; '{options[0]}' is not an option"
+        )
     index = 0
     while index < len(options):  # --name value or --name=value pairs; a value may be negative
         option = options[index].split("=")[0]
         stage, dot, name = option[2:].partition(".")
         if not option.startswith("--") or not dot or stage not in STAGES or not name:
-            raise StartRefused(f"Engine Options: {option} is not a stage option; they are written "
-                               "--<stage>.<option> in full, e.g. --field.steps 3000 (python -m engine run --help)")
+            raise StartRefused(
+                f"Engine Options: {option} is not a stage option; they are written "
+                "--<stage>.<option> in full, e.g. --field.steps 3000 (python -m engine run --help)"
+            )
         if "=" not in options[index] and index + 1 >= len(options):
             raise StartRefused(f"Engine Options: {option} has no value, e.g. {option} 3000")
         index += 1 if "=" in options[index] else 2
@@ -155,8 +185,10 @@ def check_job_dir(job_dir: Path, state) -> None:
     for photo_set in state.photo_sets:
         folder = Path(bpy.path.abspath(photo_set.path)).resolve()
         if resolved == folder or folder.is_relative_to(resolved):
-            raise StartRefused(f"Job Folder: {job_dir} holds the photos of set '{photo_set.name.strip()}'; "
-                               "choose a job folder outside the photos")
+            raise StartRefused(
+                f"Job Folder: {job_dir} holds the photos of set '{photo_set.name.strip()}'; "
+                "choose a job folder outside the photos"
+            )
 
 
 def check_scale(state) -> None:
@@ -188,8 +220,10 @@ def check_photo_sets(state) -> None:
             )
         labels = Path(bpy.path.abspath(photo_set.labels)) if photo_set.labels.strip() else None
         if labels is not None and not labels.is_dir():
-            raise StartRefused(f"Photo set '{name}': the label folder {labels} does not exist; choose the folder "
-                               "of its label masks, or clear the field")
+            raise StartRefused(
+                f"Photo set '{name}': the label folder {labels} does not exist; choose the folder "
+                "of its label masks, or clear the field"
+            )
 
 
 def start(scene) -> EngineRun:
@@ -221,8 +255,7 @@ def start(scene) -> EngineRun:
     env = child_environment(PYTHONPATH=str(EXTENSION_ROOT), PYTHONUNBUFFERED="1")
     log_path = job_dir / "engine-stderr.log"
     try:
-        process = ManagedProcess(build_command(python, job_dir, state), cwd=EXTENSION_ROOT, env=env,
-                                 log_path=log_path)
+        process = ManagedProcess(build_command(python, job_dir, state), cwd=EXTENSION_ROOT, env=env, log_path=log_path)
     except OSError as exc:
         raise StartRefused(f"Cannot start the engine with {python} ({exc.strerror}); check 'Engine Python'") from None
     _active = EngineRun(scene.name, job_dir, process)
@@ -412,16 +445,28 @@ def explain_exit(code: int, killed_by_us: bool, log: Path) -> tuple[str, str, st
     resume = "The job keeps every finished step; press Start to resume."
     name = portable.how_it_ended(code)  # "killed by SIGKILL", "crashed with ...", or None
     if killed_by_us and code != 0:  # on Windows, taskkill leaves exit code 1
-        return ("ENGINE_KILLED", "The engine did not stop in time after Cancel and was ended "
-                f"({name or f'exit code {code}'})", resume)
+        return (
+            "ENGINE_KILLED",
+            f"The engine did not stop in time after Cancel and was ended ({name or f'exit code {code}'})",
+            resume,
+        )
     if name is not None:
-        return ("ENGINE_CRASHED", f"The engine stopped unexpectedly ({name})",
-                f"It may have run out of memory, or something ended it. {resume} Log: {log}")
+        return (
+            "ENGINE_CRASHED",
+            f"The engine stopped unexpectedly ({name})",
+            f"It may have run out of memory, or something ended it. {resume} Log: {log}",
+        )
     if code == protocol.EXIT_USAGE:
-        return ("ENGINE_MISMATCH", "The engine refused the add-on's command line (exit code 2)",
-                f"The engine and the add-on versions may differ: reinstall Yingzao. Log: {log}")
-    return ("ENGINE_CRASHED", f"The engine stopped unexpectedly (exit code {code})",
-            f"{resume} If it happens again, see the log: {log}")
+        return (
+            "ENGINE_MISMATCH",
+            "The engine refused the add-on's command line (exit code 2)",
+            f"The engine and the add-on versions may differ: reinstall Yingzao. Log: {log}",
+        )
+    return (
+        "ENGINE_CRASHED",
+        f"The engine stopped unexpectedly (exit code {code})",
+        f"{resume} If it happens again, see the log: {log}",
+    )
 
 
 def _timer() -> float | None:

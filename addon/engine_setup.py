@@ -34,10 +34,12 @@ TORCH = "torch==2.13.0"
 # (.venv-engine: 1.5 GB installed, torch 754 MB of it); the CUDA wheels bring NVIDIA's
 # libraries (cuDNN, cuBLAS, ...), PyTorch's own published sizes, not measured here.
 TORCH_BUILDS = {
-    "CPU": ("CPU only", "https://download.pytorch.org/whl/cpu",
-            "about 0.6 GB to download, 1.5 GB on disk"),
-    "CUDA": ("NVIDIA GPU (CUDA 12.8)", "https://download.pytorch.org/whl/cu128",
-             "about 3 GB to download, 6 GB on disk"),
+    "CPU": ("CPU only", "https://download.pytorch.org/whl/cpu", "about 0.6 GB to download, 1.5 GB on disk"),
+    "CUDA": (
+        "NVIDIA GPU (CUDA 12.8)",
+        "https://download.pytorch.org/whl/cu128",
+        "about 3 GB to download, 6 GB on disk",
+    ),
 }
 OFFLINE_MESSAGE = (
     "Online access is off (Preferences > System > Network). Set up engine downloads the engine's "
@@ -84,15 +86,21 @@ def environment_problem(env_dir: Path, requirements: Path | None = None) -> str 
     """Why the set-up's environment at ``env_dir`` cannot run this release's engine, or None."""
     requirements = requirements or requirements_file()
     if not env_python(env_dir).is_file():
-        return (f"The engine is not set up ({env_python(env_dir)} does not exist). Open Preferences > Add-ons > "
-                "Yingzao and press 'Set up engine'")
+        return (
+            f"The engine is not set up ({env_python(env_dir)} does not exist). Open Preferences > Add-ons > "
+            "Yingzao and press 'Set up engine'"
+        )
     record = read_record(env_dir)
     if record is None:
-        return (f"The engine environment {env_dir} has no record of a finished set-up (it was interrupted, or "
-                "made by another release): press 'Repair' in Preferences > Add-ons > Yingzao")
+        return (
+            f"The engine environment {env_dir} has no record of a finished set-up (it was interrupted, or "
+            "made by another release): press 'Repair' in Preferences > Add-ons > Yingzao"
+        )
     if record.get("requirements_sha256") != requirements_hash(requirements):
-        return (f"The engine environment {env_dir} was set up for other packages than this release of Yingzao "
-                "needs: press 'Repair' in Preferences > Add-ons > Yingzao (it installs what changed)")
+        return (
+            f"The engine environment {env_dir} was set up for other packages than this release of Yingzao "
+            "needs: press 'Repair' in Preferences > Add-ons > Yingzao (it installs what changed)"
+        )
     return None
 
 
@@ -115,8 +123,14 @@ class Setup:
 _setup: Setup | None = None
 
 
-def setup_steps(env_dir: Path, requirements: Path, torch_build: str | None = "CPU", *, create: bool = True,
-                base_python: str | None = None) -> list[list[str]]:
+def setup_steps(
+    env_dir: Path,
+    requirements: Path,
+    torch_build: str | None = "CPU",
+    *,
+    create: bool = True,
+    base_python: str | None = None,
+) -> list[list[str]]:
     """The commands of a set-up (``create``: the venv too; ``torch_build`` None: no torch step)."""
     python = str(env_python(env_dir))
     pip = [python, "-m", "pip", "install", "--progress-bar", "off", "--disable-pip-version-check"]
@@ -127,8 +141,13 @@ def setup_steps(env_dir: Path, requirements: Path, torch_build: str | None = "CP
     return steps
 
 
-def start(env_dir: Path | None = None, requirements: Path | None = None, torch_build: str | None = "CPU",
-          *, repair: bool = False) -> Setup:
+def start(
+    env_dir: Path | None = None,
+    requirements: Path | None = None,
+    torch_build: str | None = "CPU",
+    *,
+    repair: bool = False,
+) -> Setup:
     """Start creating (or, ``repair``, re-installing into) the engine environment; online
     access must have been checked. ``torch_build`` None leaves torch to the requirements."""
     global _setup
@@ -141,8 +160,14 @@ def start(env_dir: Path | None = None, requirements: Path | None = None, torch_b
     steps = setup_steps(env_dir, requirements, torch_build, create=create)
     if env_dir.is_dir():
         (env_dir / RECORD).unlink(missing_ok=True)  # a record only once every step has succeeded
-    _setup = Setup(steps=steps, env_dir=env_dir, log_path=env_dir.parent / "engine-setup.log",
-                   requirements=requirements, torch_build=torch_build or "requirements", total_steps=len(steps))
+    _setup = Setup(
+        steps=steps,
+        env_dir=env_dir,
+        log_path=env_dir.parent / "engine-setup.log",
+        requirements=requirements,
+        torch_build=torch_build or "requirements",
+        total_steps=len(steps),
+    )
     _next_step(_setup)
     if not bpy.app.timers.is_registered(_timer):
         bpy.app.timers.register(_timer, first_interval=0.2, persistent=True)
@@ -173,8 +198,7 @@ def current() -> Setup | None:
 def _next_step(setup: Setup) -> None:
     argv = setup.steps.pop(0)
     setup.step_index += 1
-    setup.process = ManagedProcess(argv, cwd=setup.env_dir.parent, env=child_environment(),
-                                   log_path=setup.log_path)
+    setup.process = ManagedProcess(argv, cwd=setup.env_dir.parent, env=child_environment(), log_path=setup.log_path)
 
 
 def drain() -> float | None:
@@ -189,8 +213,11 @@ def drain() -> float | None:
         code = int(value)
         if code != 0:
             setup.finished, setup.returncode = True, code
-            _report(f"Engine set-up failed at step {setup.step_index} of {setup.total_steps} (exit code {code}); "
-                    f"see {setup.log_path}", 0.0)
+            _report(
+                f"Engine set-up failed at step {setup.step_index} of {setup.total_steps} (exit code {code}); "
+                f"see {setup.log_path}",
+                0.0,
+            )
             return None
         if setup.steps:
             _next_step(setup)
@@ -211,8 +238,12 @@ def _progress_line(setup: Setup, text: str) -> None:
 
 
 def _finish(setup: Setup) -> None:
-    record = {"requirements_sha256": requirements_hash(setup.requirements), "torch": setup.torch_build,
-              "installed": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "python": str(env_python(setup.env_dir))}
+    record = {
+        "requirements_sha256": requirements_hash(setup.requirements),
+        "torch": setup.torch_build,
+        "installed": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "python": str(env_python(setup.env_dir)),
+    }
     (setup.env_dir / RECORD).write_text(json.dumps(record, indent=2), encoding="utf-8")
     setup.finished, setup.returncode = True, 0
     _report(f"Engine ready: {env_python(setup.env_dir)}", 1.0)

@@ -65,8 +65,9 @@ def locate_package(path: Path) -> tuple[Path, Path]:
     if path.is_dir():
         path = path / package.MANIFEST
     if path.name != package.MANIFEST:
-        raise ImportFailed(f"{path} is not a Yingzao package: pick the manifest.json of a result package "
-                           "(a job's export folder)")
+        raise ImportFailed(
+            f"{path} is not a Yingzao package: pick the manifest.json of a result package (a job's export folder)"
+        )
     if not path.is_file():
         raise ImportFailed(f"{path} does not exist: pick the manifest.json of a result package")
     root = path.parent
@@ -78,6 +79,7 @@ def srgb_to_linear(colour: tuple[int, int, int]) -> tuple[float, float, float, f
     def one(c: float) -> float:
         c = c / 255.0
         return c / 12.92 if c <= 0.04045 else ((c + 0.055) / 1.055) ** 2.4
+
     return (*(one(c) for c in colour), 1.0)
 
 
@@ -96,11 +98,20 @@ def label_name(kind: str, label: str) -> str:
 def object_properties(entry: dict[str, Any], units: str) -> dict[str, Any]:
     """The custom properties an imported object carries, straight from its manifest entry."""
     props: dict[str, Any] = {
-        "yingzao_id": entry["id"], "set": entry["set"], "kind": entry["kind"], "label": entry["label"],
-        "label_id": int(entry["label_id"]), "instance": int(entry["instance"]), "parent": entry.get("parent", ""),
-        "area": float(entry["area"]), "confidence": float(entry.get("confidence", 0.0)), "units": units,
-        "faces": int(entry["faces"]), "centroid": [float(v) for v in entry["centroid"]],
-        "bbox_min": [float(v) for v in entry["bbox_min"]], "bbox_max": [float(v) for v in entry["bbox_max"]],
+        "yingzao_id": entry["id"],
+        "set": entry["set"],
+        "kind": entry["kind"],
+        "label": entry["label"],
+        "label_id": int(entry["label_id"]),
+        "instance": int(entry["instance"]),
+        "parent": entry.get("parent", ""),
+        "area": float(entry["area"]),
+        "confidence": float(entry.get("confidence", 0.0)),
+        "units": units,
+        "faces": int(entry["faces"]),
+        "centroid": [float(v) for v in entry["centroid"]],
+        "bbox_min": [float(v) for v in entry["bbox_min"]],
+        "bbox_max": [float(v) for v in entry["bbox_max"]],
     }
     if entry["kind"] == "element":
         props["damage_regions"] = int(entry.get("damage_regions", 0))
@@ -202,8 +213,9 @@ class ImportJob:
         clouds = self._clouds(manifest) if self.with_points else []
         self.total = len(objects) + (1 if cameras else 0) + (1 if drafted else 0) + len(clouds)
         self.deviation_range = scene.yingzao.deviation_range_mm / 1000.0
-        job_name = " + ".join(s.get("name") or s["id"] for s in manifest.get("sets", [])) or \
-            Path(self.job_dir).resolve().name
+        job_name = (
+            " + ".join(s.get("name") or s["id"] for s in manifest.get("sets", [])) or Path(self.job_dir).resolve().name
+        )
         units = self.units = manifest.get("units", "unscaled")
         sets = {s["id"]: s for s in manifest.get("sets", [])}
         several_sets = len({o["set"] for o in objects}) > 1
@@ -222,8 +234,9 @@ class ImportJob:
             if where not in groups:
                 title = label_name(kind, label) if kind == "element" else "Damage"
                 prefix = f"{job_name} · {sets.get(set_id, {}).get('name', set_id)}" if several_sets else job_name
-                groups[where] = self._collection(f"{prefix} · {title}", "label" if kind == "element"
-                                                 else "damage", parent=parent)
+                groups[where] = self._collection(
+                    f"{prefix} · {title}", "label" if kind == "element" else "damage", parent=parent
+                )
                 groups[where]["label"] = label if kind == "element" else ""
             return groups[where]
 
@@ -243,9 +256,12 @@ class ImportJob:
         root["units"] = self.units
         root["engine_version"] = manifest.get("engine_version", "")
         root["package"] = str(self.root)
-        root["yz_set_scales"] = json.dumps({s["id"]: {"source": s.get("scale_source", "unscaled"),
-                                                      "metres_per_unit": s.get("metres_per_unit")}
-                                            for s in manifest.get("sets", [])})
+        root["yz_set_scales"] = json.dumps(
+            {
+                s["id"]: {"source": s.get("scale_source", "unscaled"), "metres_per_unit": s.get("metres_per_unit")}
+                for s in manifest.get("sets", [])
+            }
+        )
         return root
 
     def _swap_in(self, scene, root, manifest: dict[str, Any], report: dict[str, Any], job_name: str) -> Iterator[None]:
@@ -262,13 +278,15 @@ class ImportJob:
         apply_view(scene)
         store_results(scene, manifest, report, root)
         rescaled = scale.apply_typed_scale(scene, root, self.key, self.deviation_range)  # the modeler's scale
-        self.message = f"Imported {len(manifest['objects'])} objects in {time.monotonic() - self.started_at:.1f} s" \
-            + (f"; the typed scale applied to {', '.join(rescaled)}" if rescaled else "")
+        self.message = f"Imported {len(manifest['objects'])} objects in {time.monotonic() - self.started_at:.1f} s" + (
+            f"; the typed scale applied to {', '.join(rescaled)}" if rescaled else ""
+        )
         yield
         push_undo(f"Import Yingzao result {job_name}")
 
-    def _aids(self, root, job_name: str, drafted: list, cameras: list, clouds: list,
-              several_sets: bool) -> Iterator[None]:
+    def _aids(
+        self, root, job_name: str, drafted: list, cameras: list, clouds: list, several_sets: bool
+    ) -> Iterator[None]:
         """The drafts, the cameras and the point clouds, each in its collection (hidden in renders)."""
         if drafted:
             self.message = "Importing the restoration drafts"
@@ -281,8 +299,10 @@ class ImportJob:
         if cameras:
             self.message = "Importing the cameras"
             holder = self._collection(f"{job_name} · Cameras", "cameras", parent=root)
-            centroids = {s: np.array([o["centroid"] for o in self.manifest_objects
-                                      if o["set"] == s and "centroid" in o]) for s in {c["set"] for c in cameras}}
+            centroids = {
+                s: np.array([o["centroid"] for o in self.manifest_objects if o["set"] == s and "centroid" in o])
+                for s in {c["set"] for c in cameras}
+            }
             for entry in cameras:
                 camera = self._camera(entry)
                 holder.objects.link(camera)
@@ -303,8 +323,9 @@ class ImportJob:
 
     def _plane(self, entry: dict[str, Any], camera: bpy.types.Object, centroids: np.ndarray) -> bpy.types.Object:
         image = camera.data.background_images[0].image
-        plane = photo_planes.photo_plane(f"{camera.name} photo", entry, image,
-                                         photo_planes.plane_depth(entry, centroids.reshape(-1, 3)))
+        plane = photo_planes.photo_plane(
+            f"{camera.name} photo", entry, image, photo_planes.plane_depth(entry, centroids.reshape(-1, 3))
+        )
         self._own(plane.data)
         self._own(plane.active_material)
         self._own(plane)
@@ -319,8 +340,14 @@ class ImportJob:
             exchange = entry.get("exchange") or {}
             spacing = float(exchange.get("point_spacing") or 0.01)
             if exchange.get("points_ply"):
-                clouds.append((entry["id"], "dense", package.inside(self.root, exchange["points_ply"], "points",
-                                                                    self.resolved_root), 0.6 * spacing))
+                clouds.append(
+                    (
+                        entry["id"],
+                        "dense",
+                        package.inside(self.root, exchange["points_ply"], "points", self.resolved_root),
+                        0.6 * spacing,
+                    )
+                )
             if exchange.get("colmap"):
                 path = package.inside(self.root, exchange["colmap"], "colmap", self.resolved_root) / "points3D.txt"
                 if path.is_file():
@@ -505,6 +532,7 @@ class ImportJob:
 def hide_points(scene, token: str) -> None:
     """Hide the point clouds import ``token`` made in every view layer (the eye in the
     outliner): one click away, while the textured surface is what one sees first."""
+
     def visit(layer) -> None:
         if layer.collection.get(ROLE_KEY) == "points" and layer.collection.get(TOKEN_KEY) == token:
             layer.hide_viewport = True
@@ -524,8 +552,7 @@ def _alive(datablock) -> bool:
     return True
 
 
-def fill_mesh(mesh: bpy.types.Mesh, vertices: np.ndarray, faces: np.ndarray,
-              uvs: np.ndarray | None) -> Iterator[None]:
+def fill_mesh(mesh: bpy.types.Mesh, vertices: np.ndarray, faces: np.ndarray, uvs: np.ndarray | None) -> Iterator[None]:
     """Make the empty ``mesh`` a triangle mesh from arrays (glTF uvs: v = 0 is the
     image's top row), smooth shaded; yields between its parts, so that a large mesh is
     built over several ticks."""
@@ -564,8 +591,14 @@ def remove_import(key: str, keep_token: str = "") -> int:
     """Remove every datablock that imports of the job made, except import ``keep_token``'s;
     returns how many objects went."""
     doomed = []
-    for pool in (bpy.data.objects, bpy.data.collections, bpy.data.meshes, bpy.data.materials, bpy.data.images,
-                 bpy.data.cameras):
+    for pool in (
+        bpy.data.objects,
+        bpy.data.collections,
+        bpy.data.meshes,
+        bpy.data.materials,
+        bpy.data.images,
+        bpy.data.cameras,
+    ):
         doomed += [d for d in pool if d.get(JOB_KEY) == key and d.get(TOKEN_KEY) != keep_token]
     objects = sum(1 for d in doomed if isinstance(d, bpy.types.Object))
     if doomed:
@@ -589,8 +622,7 @@ def store_results(scene, manifest: dict[str, Any], report: dict[str, Any], root)
     state.results.clear()
     state.imported_collection = root
     state.imported_units = manifest.get("units", "unscaled")
-    state.has_drafts = any(isinstance(o.get("draft"), dict) and "failed" not in o["draft"]
-                           for o in manifest["objects"])
+    state.has_drafts = any(isinstance(o.get("draft"), dict) and "failed" not in o["draft"] for o in manifest["objects"])
     per_label: dict[str, list] = {}
     for entry in manifest["objects"]:
         if entry["kind"] == "element":
@@ -675,8 +707,14 @@ def on_run_finished(run, state) -> None:
         start(scene, run.job_dir)
 
 
-def start(scene, job_dir: Path, *, pack_textures: bool | None = None, with_cameras: bool | None = None,
-          package_root: Path | None = None) -> ImportJob:
+def start(
+    scene,
+    job_dir: Path,
+    *,
+    pack_textures: bool | None = None,
+    with_cameras: bool | None = None,
+    package_root: Path | None = None,
+) -> ImportJob:
     """Begin importing ``job_dir``'s package (or the one at ``package_root``) into ``scene``;
     the timer does the rest. Options left None come from the add-on's preferences (Pack
     Textures, Import Cameras)."""
@@ -690,8 +728,15 @@ def start(scene, job_dir: Path, *, pack_textures: bool | None = None, with_camer
         with_cameras = prefs.import_cameras if prefs is not None else True
     with_points = prefs.import_points if prefs is not None else True
     with_planes = prefs.import_photo_planes if prefs is not None else False
-    _pending = ImportJob(scene.name, Path(job_dir), package_root, pack_textures=pack_textures,
-                         with_cameras=with_cameras, with_points=with_points, with_planes=with_planes)
+    _pending = ImportJob(
+        scene.name,
+        Path(job_dir),
+        package_root,
+        pack_textures=pack_textures,
+        with_cameras=with_cameras,
+        with_points=with_points,
+        with_planes=with_planes,
+    )
     state = scene.yingzao
     state.import_status, state.import_message = "IMPORTING", f"Reading {_pending.root}"
     state.import_progress = 0.0

@@ -104,22 +104,30 @@ class YINGZAO_OT_sample_add(bpy.types.Operator):
     bl_idname = "yingzao.sample_add"
     bl_label = "Add Sample Photo Set"
 
-    sample: EnumProperty(name="Scene", items=[
-        ("bracket", "Bracket Set", "A dougong bracket set on a lacquered column under a beam"),
-        ("wall", "City Wall", "A brick wall section with cracks, spalling, moss and weathering"),
-        ("stele", "Stele", "A stone stele with an inscription engraved 2 mm deep"),
-        ("street", "Historic Street", "Paving, two facades with doors and windows, a memorial archway"),
-        ("portal", "Church Portal", "Cobbles, steps to a recessed door, two free-standing columns, shrubs"),
-    ])
+    sample: EnumProperty(
+        name="Scene",
+        items=[
+            ("bracket", "Bracket Set", "A dougong bracket set on a lacquered column under a beam"),
+            ("wall", "City Wall", "A brick wall section with cracks, spalling, moss and weathering"),
+            ("stele", "Stele", "A stone stele with an inscription engraved 2 mm deep"),
+            ("street", "Historic Street", "Paving, two facades with doors and windows, a memorial archway"),
+            ("portal", "Church Portal", "Cobbles, steps to a recessed door, two free-standing columns, shrubs"),
+        ],
+    )
     photos: IntProperty(name="Photos", default=24, min=3, max=400)
     width: IntProperty(name="Width", default=400, min=64, max=4096)
     height: IntProperty(name="Height", default=300, min=48, max=4096)
     samples: IntProperty(name="Samples", default=8, min=1, max=1024, description="Cycles samples per pixel")
     seed: IntProperty(name="Variant", default=0, min=0, description="The same variant always gives the same scene")
-    marker_size_mm: FloatProperty(name="Markers (mm)", default=0.0, min=0.0,
-                                  description="Lay four ArUco markers of this size on the ground; 0: none")
-    directory: StringProperty(name="Folder", subtype="DIR_PATH",
-                              description="Where to render; empty: next to the .blend file")
+    marker_size_mm: FloatProperty(
+        name="Markers (mm)",
+        default=0.0,
+        min=0.0,
+        description="Lay four ArUco markers of this size on the ground; 0: none",
+    )
+    directory: StringProperty(
+        name="Folder", subtype="DIR_PATH", description="Where to render; empty: next to the .blend file"
+    )
 
     @classmethod
     def poll(cls, context):
@@ -131,9 +139,16 @@ class YINGZAO_OT_sample_add(bpy.types.Operator):
     def execute(self, context):
         out = Path(bpy.path.abspath(self.directory)) if self.directory else None
         try:
-            sample_render.start(context.scene, self.sample, photos=self.photos, size=(self.width, self.height),
-                                samples=self.samples, seed=self.seed, marker_size_m=self.marker_size_mm / 1000.0,
-                                out=out)
+            sample_render.start(
+                context.scene,
+                self.sample,
+                photos=self.photos,
+                size=(self.width, self.height),
+                samples=self.samples,
+                seed=self.seed,
+                marker_size_m=self.marker_size_mm / 1000.0,
+                out=out,
+            )
         except (OSError, RuntimeError) as exc:
             self.report({"ERROR"}, f"Cannot render the sample: {exc}")
             return {"CANCELLED"}
@@ -174,8 +189,12 @@ class YINGZAO_OT_import_result(bpy.types.Operator):
     @classmethod
     def poll(cls, context):
         folder = _job_dir(context)
-        return (folder is not None and not importer.is_running() and not engine_client.is_running()
-                and is_file(importer.package_dir(folder) / "manifest.json"))
+        return (
+            folder is not None
+            and not importer.is_running()
+            and not engine_client.is_running()
+            and is_file(importer.package_dir(folder) / "manifest.json")
+        )
 
     def execute(self, context):
         importer.start(context.scene, _job_dir(context))
@@ -216,7 +235,9 @@ class YINGZAO_OT_import_package(bpy.types.Operator):
 
 
 PREVIEWS = {  # per stage, the pictures it leaves in each set's folder (glob patterns)
-    "ipsa": ("previews/*.png",), "depth": ("previews/*.png",), "field": ("renders/*.png", "renders/*.jpg"),
+    "ipsa": ("previews/*.png",),
+    "depth": ("previews/*.png",),
+    "field": ("renders/*.png", "renders/*.jpg"),
     "mesh": ("preview.png",),
 }
 
@@ -240,10 +261,15 @@ class YINGZAO_OT_open_previews(bpy.types.Operator):
     bl_idname = "yingzao.open_previews"
     bl_label = "Open Previews"
 
-    stage: bpy.props.EnumProperty(items=[("ipsa", "Labels", "The segmentation of every photo"),  # type: ignore
-                                         ("depth", "Depth", "The depth map of every photo"),
-                                         ("field", "Renders", "The field's renders of the held-out photos"),
-                                         ("mesh", "Mesh", "The labelled mesh")], name="Stage")
+    stage: bpy.props.EnumProperty(
+        items=[
+            ("ipsa", "Labels", "The segmentation of every photo"),  # type: ignore
+            ("depth", "Depth", "The depth map of every photo"),
+            ("field", "Renders", "The field's renders of the held-out photos"),
+            ("mesh", "Mesh", "The labelled mesh"),
+        ],
+        name="Stage",
+    )
 
     @classmethod
     def poll(cls, context):
@@ -252,12 +278,14 @@ class YINGZAO_OT_open_previews(bpy.types.Operator):
     def execute(self, context):
         pictures = stage_previews(_job_dir(context), self.stage)
         if not pictures:
-            self.report({"ERROR"}, f"The {self.stage} stage has left no pictures in {_job_dir(context)} yet; "
-                                   "run it first (Start)")
+            self.report(
+                {"ERROR"},
+                f"The {self.stage} stage has left no pictures in {_job_dir(context)} yet; run it first (Start)",
+            )
             return {"CANCELLED"}
         images = [bpy.data.images.load(str(path), check_existing=True) for path in pictures]
         shown = False
-        for area in (context.screen.areas if context.screen is not None else ()):
+        for area in context.screen.areas if context.screen is not None else ():
             if area.type == "IMAGE_EDITOR":
                 area.spaces.active.image = images[0]
                 shown = True
@@ -358,9 +386,13 @@ class YINGZAO_OT_elevation(bpy.types.Operator):
     bl_label = "Elevation"
     bl_options = {"REGISTER", "UNDO"}  # its camera comes and goes in one undo step
 
-    mm_per_pixel: FloatProperty(name="mm per Pixel", default=5.0, min=0.01, soft_max=100.0,
-                                description="Millimetres on the wall per pixel of the drawing; not given: the "
-                                            "panel's mm per Pixel")
+    mm_per_pixel: FloatProperty(
+        name="mm per Pixel",
+        default=5.0,
+        min=0.01,
+        soft_max=100.0,
+        description="Millimetres on the wall per pixel of the drawing; not given: the panel's mm per Pixel",
+    )
 
     @classmethod
     def poll(cls, context):
@@ -392,8 +424,12 @@ class YINGZAO_OT_scale_from_distance(bpy.types.Operator):
     bl_label = "Scale from Distance"
     bl_options = {"REGISTER", "UNDO"}
 
-    distance_mm: FloatProperty(name="True Distance (mm)", default=1000.0, min=0.0,
-                               description="The real distance between the two selected vertices")
+    distance_mm: FloatProperty(
+        name="True Distance (mm)",
+        default=1000.0,
+        min=0.0,
+        description="The real distance between the two selected vertices",
+    )
 
     @classmethod
     def poll(cls, context):
@@ -405,13 +441,15 @@ class YINGZAO_OT_scale_from_distance(bpy.types.Operator):
 
         scene = context.scene
         try:
-            factor = scale.scale_from_distance(scene, context.active_object, self.distance_mm,
-                                               scene.yingzao.deviation_range_mm / 1000.0)
+            factor = scale.scale_from_distance(
+                scene, context.active_object, self.distance_mm, scene.yingzao.deviation_range_mm / 1000.0
+            )
         except scale.ScaleError as exc:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}
-        self.report({"INFO"}, f"Scaled by {factor:.6g}: lengths are in metres now; the next Start writes the "
-                              "package in metres")
+        self.report(
+            {"INFO"}, f"Scaled by {factor:.6g}: lengths are in metres now; the next Start writes the package in metres"
+        )
         return {"FINISHED"}
 
 
@@ -423,9 +461,12 @@ class YINGZAO_OT_set_label(bpy.types.Operator):
     bl_label = "Set Label"
     bl_options = {"REGISTER", "UNDO"}
 
-    label: EnumProperty(name="Label", items=[(c.key, c.name, f"Mark the selection as {c.name}")
-                                             for c in taxonomy.ELEMENTS if c.key != "background"],
-                        default="wall", description="The element the selection is")
+    label: EnumProperty(
+        name="Label",
+        items=[(c.key, c.name, f"Mark the selection as {c.name}") for c in taxonomy.ELEMENTS if c.key != "background"],
+        default="wall",
+        description="The element the selection is",
+    )
 
     @classmethod
     def poll(cls, context):
@@ -441,8 +482,9 @@ class YINGZAO_OT_set_label(bpy.types.Operator):
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}
         what = f"{faces} faces of {objects} object(s)" if faces else f"{objects} object(s)"
-        self.report({"INFO"}, f"Set Label: {what} marked {self.label}; press Start to re-split, re-draft and "
-                              "report with it")
+        self.report(
+            {"INFO"}, f"Set Label: {what} marked {self.label}; press Start to re-split, re-draft and report with it"
+        )
         return {"FINISHED"}
 
 
@@ -464,4 +506,3 @@ CLASSES = (
     YINGZAO_OT_select_result,
     YINGZAO_OT_open_report,
 )
-

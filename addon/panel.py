@@ -65,8 +65,11 @@ class YINGZAO_PT_photo_sets(_Tab, bpy.types.Panel):
         buttons.operator("yingzao.photo_set_remove", icon="REMOVE", text="")
         job = sample_render.current()
         if job is not None and not job.finished:
-            layout.progress(factor=job.done / max(1, job.total), type="BAR",
-                            text=f"Sample {job.sample}: {job.message or 'starting'}")
+            layout.progress(
+                factor=job.done / max(1, job.total),
+                type="BAR",
+                text=f"Sample {job.sample}: {job.message or 'starting'}",
+            )
         else:
             layout.operator("yingzao.sample_add", icon="SCENE_DATA")
         if 0 <= state.active_photo_set < len(state.photo_sets):
@@ -103,8 +106,12 @@ class YINGZAO_PT_options(_Tab, bpy.types.Panel):
             row.prop(state, "scale_bar_ids")
             row.prop(state, "scale_bar_mm")
         elif state.scale_source == "DISTANCE":
-            col.label(text=f"Metres per unit: {state.typed_scale}" if state.typed_scale else
-                      "Type a distance on the import: Edit Mode, two vertices, Scale from Distance", icon="INFO")
+            col.label(
+                text=f"Metres per unit: {state.typed_scale}"
+                if state.typed_scale
+                else "Type a distance on the import: Edit Mode, two vertices, Scale from Distance",
+                icon="INFO",
+            )
         col.prop(state, "job_dir")
 
 
@@ -162,8 +169,7 @@ def _draw_results(layout, context, state, running):
     box = layout.column()
     if state.import_status == "IMPORTING" and job is not None:
         row = box.row(align=True)
-        row.progress(factor=state.import_progress, type="BAR",
-                     text=f"Importing {job.done}/{job.total}")
+        row.progress(factor=state.import_progress, type="BAR", text=f"Importing {job.done}/{job.total}")
         row.operator("yingzao.cancel_import", icon="CANCEL", text="")
         return
     if state.import_status == "FAILED":
@@ -178,9 +184,12 @@ def _draw_results(layout, context, state, running):
         for index, row in enumerate(state.results):
             if row.kind != "element":
                 continue
-            op = col.operator("yingzao.select_result", emboss=False, icon="RESTRICT_SELECT_OFF",
-                              text=f"{row.name}: {row.count} object{'s' if row.count != 1 else ''}, "
-                                   f"{row.area:.3g} {unit}")
+            op = col.operator(
+                "yingzao.select_result",
+                emboss=False,
+                icon="RESTRICT_SELECT_OFF",
+                text=f"{row.name}: {row.count} object{'s' if row.count != 1 else ''}, {row.area:.3g} {unit}",
+            )
             op.index = index
         _draw_damage_table(box, state, unit)
         toggles = box.row(align=True)
@@ -189,14 +198,16 @@ def _draw_results(layout, context, state, running):
         if state.has_drafts:
             _draw_draft_tools(box, state)
         if state.imported_units != "metres":
-            box.label(text="Unscaled: lengths are in model units (add markers for metres, or select two "
-                           "vertices in Edit Mode and type their distance)", icon="INFO")
+            box.label(
+                text="Unscaled: lengths are in model units (add markers for metres, or select two "
+                "vertices in Edit Mode and type their distance)",
+                icon="INFO",
+            )
         edit = context.active_object is not None and context.active_object.mode == "EDIT"
         if edit:
             row = box.row(align=True)
             row.prop(state, "true_distance_mm")
-            row.operator("yingzao.scale_from_distance", icon="DRIVER_DISTANCE").distance_mm = \
-                state.true_distance_mm
+            row.operator("yingzao.scale_from_distance", icon="DRIVER_DISTANCE").distance_mm = state.true_distance_mm
         _draw_set_label(box, state, edit)
     row = box.row(align=True)
     row.enabled = not running
@@ -276,12 +287,24 @@ def _draw_set_label(box, state, edit: bool) -> None:
     """Set Label and how many of its corrections wait for Start."""
     from .labels import pending
 
-    box.operator_menu_enum("yingzao.set_label", "label", icon="GROUP_VERTEX",
-                           text="Set Label of Selected Faces" if edit else "Set Label of Selected Objects")
+    box.operator_menu_enum(
+        "yingzao.set_label",
+        "label",
+        icon="GROUP_VERTEX",
+        text="Set Label of Selected Faces" if edit else "Set Label of Selected Objects",
+    )
     waiting = len(pending(state))
     if waiting:
         box.label(text=f"{waiting} label correction(s) wait for Start", icon="INFO")
 
 
-CLASSES = (YINGZAO_UL_photo_sets, YINGZAO_UL_messages, YINGZAO_PT_main, YINGZAO_PT_photo_sets, YINGZAO_PT_options,
-           YINGZAO_PT_result, YINGZAO_PT_log, YINGZAO_PT_advanced)
+CLASSES = (
+    YINGZAO_UL_photo_sets,
+    YINGZAO_UL_messages,
+    YINGZAO_PT_main,
+    YINGZAO_PT_photo_sets,
+    YINGZAO_PT_options,
+    YINGZAO_PT_result,
+    YINGZAO_PT_log,
+    YINGZAO_PT_advanced,
+)

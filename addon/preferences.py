@@ -38,21 +38,35 @@ class YINGZAO_AP_preferences(bpy.types.AddonPreferences):
         items=[(key, label, f"{label}: {cost}") for key, (label, _index, cost) in engine_setup.TORCH_BUILDS.items()],
         default="CPU",
     )
-    auto_import: BoolProperty(name="Import When Finished", default=True,
-                              description="Import the result into the scene as soon as a run finishes")
-    pack_textures: BoolProperty(name="Pack Textures", default=False,
-                                description="Store the baked textures inside the .blend file; off: link them "
-                                            "from the job folder (smaller .blend, the job folder must stay)")
-    import_cameras: BoolProperty(name="Import Cameras", default=True,
-                                 description="Add the photos' cameras, each showing its photo, in their own "
-                                             "collection")
-    import_photo_planes: BoolProperty(name="Photo Planes", default=False,
-                                      description="Also place each camera's photo as a plane in front of it, at "
-                                                  "the model's depth, to compare the model with the photo from "
-                                                  "any viewpoint")
-    import_points: BoolProperty(name="Import Points", default=True,
-                                description="Add each set's dense point cloud (from the depth maps) and sparse "
-                                            "points (from structure-from-motion), hidden, in their own collection")
+    auto_import: BoolProperty(
+        name="Import When Finished",
+        default=True,
+        description="Import the result into the scene as soon as a run finishes",
+    )
+    pack_textures: BoolProperty(
+        name="Pack Textures",
+        default=False,
+        description="Store the baked textures inside the .blend file; off: link them "
+        "from the job folder (smaller .blend, the job folder must stay)",
+    )
+    import_cameras: BoolProperty(
+        name="Import Cameras",
+        default=True,
+        description="Add the photos' cameras, each showing its photo, in their own collection",
+    )
+    import_photo_planes: BoolProperty(
+        name="Photo Planes",
+        default=False,
+        description="Also place each camera's photo as a plane in front of it, at "
+        "the model's depth, to compare the model with the photo from "
+        "any viewpoint",
+    )
+    import_points: BoolProperty(
+        name="Import Points",
+        default=True,
+        description="Add each set's dense point cloud (from the depth maps) and sparse "
+        "points (from structure-from-motion), hidden, in their own collection",
+    )
 
     def draw(self, context):
         layout = self.layout
@@ -74,7 +88,6 @@ class YINGZAO_AP_preferences(bpy.types.AddonPreferences):
         col.prop(self, "import_cameras")
         col.prop(self, "import_photo_planes")
         col.prop(self, "import_points")
-
 
     def _draw_setup(self, layout) -> None:
         box = layout.box()
@@ -123,8 +136,10 @@ def _start_setup(operator, repair: bool) -> set:
     except OSError as exc:
         operator.report({"ERROR"}, f"Cannot start the engine set-up: {exc}")
         return {"CANCELLED"}
-    operator.report({"INFO"}, f"{'Repairing' if repair else 'Setting up'} the engine; this downloads "
-                              f"{engine_setup.TORCH_BUILDS[build][2]}")
+    operator.report(
+        {"INFO"},
+        f"{'Repairing' if repair else 'Setting up'} the engine; this downloads {engine_setup.TORCH_BUILDS[build][2]}",
+    )
     return {"FINISHED"}
 
 
@@ -178,5 +193,10 @@ class YINGZAO_OT_setup_engine_cancel(bpy.types.Operator):
         return {"FINISHED"}
 
 
-CLASSES = (YINGZAO_AP_preferences, YINGZAO_OT_setup_engine, YINGZAO_OT_setup_engine_cancel, YINGZAO_OT_repair_engine,
-           YINGZAO_OT_remove_engine)
+CLASSES = (
+    YINGZAO_AP_preferences,
+    YINGZAO_OT_setup_engine,
+    YINGZAO_OT_setup_engine_cancel,
+    YINGZAO_OT_repair_engine,
+    YINGZAO_OT_remove_engine,
+)

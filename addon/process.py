@@ -20,8 +20,11 @@ from ..engine.core import portable
 
 def child_environment(**extra: str) -> dict[str, str]:
     """This process's environment for a child Python: without Blender's Python settings."""
-    env = {k: v for k, v in os.environ.items()
-           if k not in ("PYTHONHOME", "PYTHONPATH", "PYTHONSTARTUP", "PIP_REQUIRE_VIRTUALENV")}
+    env = {
+        k: v
+        for k, v in os.environ.items()
+        if k not in ("PYTHONHOME", "PYTHONPATH", "PYTHONSTARTUP", "PIP_REQUIRE_VIRTUALENV")
+    }
     env.update(extra)
     return env
 

@@ -64,10 +64,12 @@ class YINGZAO_PG_photo_set(bpy.types.PropertyGroup):
     name: StringProperty(name="Name", description="What this part of the site is called, e.g. east wall")
     path: StringProperty(name="Folder", description="The folder that holds the photos", subtype="DIR_PATH")
     labels: StringProperty(
-        name="Labels", subtype="DIR_PATH",
+        name="Labels",
+        subtype="DIR_PATH",
         description="Optional: a folder of label masks for a few of the photos (<photo>_element.png / "
-                    "<photo>_damage.png in Yingzao class ids, or LabelMe <photo>.json); the segmentation adapts "
-                    "to them before labelling the whole set")
+        "<photo>_damage.png in Yingzao class ids, or LabelMe <photo>.json); the segmentation adapts "
+        "to them before labelling the whole set",
+    )
     # What the last run's ingest stage made of the folder (engine_client.read_ingest); -1: not yet run.
     photos_used: IntProperty(name="Photos used", default=-1)
     photos_rejected: IntProperty(name="Photos rejected", default=0)
@@ -94,18 +96,30 @@ class YINGZAO_PG_scene(bpy.types.PropertyGroup):
     active_photo_set: IntProperty(default=0)
     preset: EnumProperty(name="Preset", items=PRESET_ITEMS, default=names.DEFAULT_PRESET)
     device: EnumProperty(name="Device", items=DEVICE_ITEMS, default="auto")
-    run_until: EnumProperty(name="Run", items=RUN_UNTIL_ITEMS, default="all",
-                            description="How far the engine goes; Start again later continues from there")
-    scale_source: EnumProperty(name="Scale", items=SCALE_ITEMS, default="NONE",
-                               description="Where the model's metric scale comes from")
+    run_until: EnumProperty(
+        name="Run",
+        items=RUN_UNTIL_ITEMS,
+        default="all",
+        description="How far the engine goes; Start again later continues from there",
+    )
+    scale_source: EnumProperty(
+        name="Scale", items=SCALE_ITEMS, default="NONE", description="Where the model's metric scale comes from"
+    )
     marker_size_mm: FloatProperty(
-        name="Marker Size (mm)", min=0.0, default=100.0,
+        name="Marker Size (mm)",
+        min=0.0,
+        default=100.0,
         description="Side length of the printed ArUco markers (dictionary 4x4_50), black square only",
     )
-    scale_bar_ids: StringProperty(name="Marker IDs", default="0,1",
-                                  description="The two ArUco ids at the ends of the scale bar, e.g. 0,1")
-    scale_bar_mm: FloatProperty(name="Distance (mm)", min=0.0, default=1000.0,
-                                description="Distance between the centres of the two scale-bar markers")
+    scale_bar_ids: StringProperty(
+        name="Marker IDs", default="0,1", description="The two ArUco ids at the ends of the scale bar, e.g. 0,1"
+    )
+    scale_bar_mm: FloatProperty(
+        name="Distance (mm)",
+        min=0.0,
+        default=1000.0,
+        description="Distance between the centres of the two scale-bar markers",
+    )
     job_dir: StringProperty(
         name="Job Folder",
         description="Where the engine keeps this job's work and results; empty: next to the .blend file",
@@ -114,7 +128,8 @@ class YINGZAO_PG_scene(bpy.types.PropertyGroup):
     engine_options: StringProperty(
         name="Engine Options",
         description="Extra engine command-line options for experts, e.g. --field.steps 3000 "
-                    "(see python -m engine run --help)")
+        "(see python -m engine run --help)",
+    )
 
     # Run state, written by engine_client.drain().
     status: EnumProperty(name="Status", items=STATUS_ITEMS, default="IDLE")
@@ -141,34 +156,61 @@ class YINGZAO_PG_scene(bpy.types.PropertyGroup):
     imported_collection: PointerProperty(type=bpy.types.Collection, name="Imported collection")
     imported_units: StringProperty()
     results: CollectionProperty(type=YINGZAO_PG_result_row)
-    show_damage: BoolProperty(name="Damage", default=True, update=_view_changed,
-                              description="Show the damage regions (viewport and render)")
-    color_by_label: BoolProperty(name="Colour by Label", default=False, update=_view_changed,
-                                 description="Shade the objects in their label's colour instead of their textures "
-                                             "(Solid view and Workbench renders)")
+    show_damage: BoolProperty(
+        name="Damage", default=True, update=_view_changed, description="Show the damage regions (viewport and render)"
+    )
+    color_by_label: BoolProperty(
+        name="Colour by Label",
+        default=False,
+        update=_view_changed,
+        description="Shade the objects in their label's colour instead of their textures "
+        "(Solid view and Workbench renders)",
+    )
     has_drafts: BoolProperty(name="The import has restoration drafts")
-    typed_scale: StringProperty(name="Typed Scale", description="Metres per model unit per photo set, from Scale "
-                                "from Distance (SET=FACTOR pairs); passed to the engine at Start")
+    typed_scale: StringProperty(
+        name="Typed Scale",
+        description="Metres per model unit per photo set, from Scale "
+        "from Distance (SET=FACTOR pairs); passed to the engine at Start",
+    )
     typed_scale_job: StringProperty(description="The job the typed scale belongs to")
-    label_corrections: StringProperty(name="Label Corrections", default="[]",
-                                      description="Set Label corrections not yet recorded in the job (JSON); "
-                                                  "passed to the engine at Start")
+    label_corrections: StringProperty(
+        name="Label Corrections",
+        default="[]",
+        description="Set Label corrections not yet recorded in the job (JSON); passed to the engine at Start",
+    )
     label_corrections_job: StringProperty(description="The job the pending label corrections belong to")
     label_corrections_request: StringProperty(description="The id of the request that carries them to the engine")
-    true_distance_mm: FloatProperty(name="True Distance (mm)", default=1000.0, min=0.0,
-                                    description="The real distance between the two selected vertices")
-    show_deviation: BoolProperty(name="Deviation", default=False, update=_view_changed,
-                                 description="Shade the scanned objects by their deviation from the fitted "
-                                             "restoration draft: blue inside, white on it, red outside (Solid view "
-                                             "and Workbench renders)")
-    elevation_mm_per_pixel: FloatProperty(name="mm per Pixel", default=5.0, min=0.01, soft_max=100.0,
-                                          description="Elevation: millimetres on the wall per pixel of the drawing "
-                                                      "(thousandths of a unit when unscaled; 5: a 4 m wall is 800 "
-                                                      "pixels wide)")
-    deviation_range_mm: FloatProperty(name="Range (mm)", default=20.0, min=0.1, soft_max=200.0,
-                                      update=_deviation_range_changed,
-                                      description="Deviation at full colour, +- this many millimetres (thousandths "
-                                                  "of a unit for an unscaled model)")
+    true_distance_mm: FloatProperty(
+        name="True Distance (mm)",
+        default=1000.0,
+        min=0.0,
+        description="The real distance between the two selected vertices",
+    )
+    show_deviation: BoolProperty(
+        name="Deviation",
+        default=False,
+        update=_view_changed,
+        description="Shade the scanned objects by their deviation from the fitted "
+        "restoration draft: blue inside, white on it, red outside (Solid view "
+        "and Workbench renders)",
+    )
+    elevation_mm_per_pixel: FloatProperty(
+        name="mm per Pixel",
+        default=5.0,
+        min=0.01,
+        soft_max=100.0,
+        description="Elevation: millimetres on the wall per pixel of the drawing "
+        "(thousandths of a unit when unscaled; 5: a 4 m wall is 800 "
+        "pixels wide)",
+    )
+    deviation_range_mm: FloatProperty(
+        name="Range (mm)",
+        default=20.0,
+        min=0.1,
+        soft_max=200.0,
+        update=_deviation_range_changed,
+        description="Deviation at full colour, +- this many millimetres (thousandths of a unit for an unscaled model)",
+    )
 
     def push_message(self, text: str, level: str = "INFO") -> None:
         """Keep the last MAX_MESSAGES messages for the panel's log."""

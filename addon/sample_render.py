@@ -48,20 +48,51 @@ def command(args: list[str]) -> list[str]:
     binary = bpy.app.binary_path
     tail = ["--", str(EXTENSION_ROOT), *args]
     if binary and Path(binary).name.lower().startswith("blender"):
-        return [binary, "--background", "--factory-startup", "--python-exit-code", "1",
-                "--python-expr", LAUNCH_CODE, *tail]
+        return [
+            binary,
+            "--background",
+            "--factory-startup",
+            "--python-exit-code",
+            "1",
+            "--python-expr",
+            LAUNCH_CODE,
+            *tail,
+        ]
     return [sys.executable, "-c", LAUNCH_CODE, *tail]
 
 
-def start(scene, sample: str, *, photos: int, size: tuple[int, int], samples: int, seed: int,
-          marker_size_m: float, out: Path | None = None) -> SampleJob:
+def start(
+    scene,
+    sample: str,
+    *,
+    photos: int,
+    size: tuple[int, int],
+    samples: int,
+    seed: int,
+    marker_size_m: float,
+    out: Path | None = None,
+) -> SampleJob:
     global _job
     if is_running():
         raise RuntimeError("a sample photo set is already being rendered")
     out = out or default_out(sample, seed)
     out.mkdir(parents=True, exist_ok=True)
-    args = ["--scene", sample, "--out", str(out), "--photos", str(photos), "--size", f"{size[0]}x{size[1]}",
-            "--samples", str(samples), "--seed", str(seed), "--marker-size-m", str(marker_size_m)]
+    args = [
+        "--scene",
+        sample,
+        "--out",
+        str(out),
+        "--photos",
+        str(photos),
+        "--size",
+        f"{size[0]}x{size[1]}",
+        "--samples",
+        str(samples),
+        "--seed",
+        str(seed),
+        "--marker-size-m",
+        str(marker_size_m),
+    ]
     process = ManagedProcess(command(args), cwd=out, env=child_environment(), log_path=out / "render.log")
     _job = SampleJob(scene.name, sample, out, process, total=photos)
     if not bpy.app.timers.is_registered(_timer):
@@ -84,7 +115,7 @@ def drain() -> float | None:
         return None
     for kind, value in job.process.poll():
         if kind == "line" and str(value).startswith(PROGRESS_PREFIX):
-            update = json.loads(str(value)[len(PROGRESS_PREFIX):])
+            update = json.loads(str(value)[len(PROGRESS_PREFIX) :])
             job.done, job.total, job.message = update["done"], update["total"], update["message"]
         elif kind == "exit":
             job.finished, job.returncode = True, int(value)
@@ -108,8 +139,10 @@ def _finish(job: SampleJob) -> None:
         state.active_photo_set = len(state.photo_sets) - 1
         state.push_message(f"Sample '{job.sample}' rendered to {job.out}")
     else:
-        state.push_message(f"Rendering the sample '{job.sample}' failed (exit code {job.returncode}); "
-                           f"see {job.out / 'render.log'}", "ERROR")
+        state.push_message(
+            f"Rendering the sample '{job.sample}' failed (exit code {job.returncode}); see {job.out / 'render.log'}",
+            "ERROR",
+        )
 
 
 def cancel() -> None:

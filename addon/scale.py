@@ -58,10 +58,11 @@ def scale_record(record: dict, factor: float) -> dict:
     if "outline_uv" in out:
         out["outline_uv"] = [[x * factor for x in p] for p in out["outline_uv"]]
     if out.get("outline_area") is not None:
-        out["outline_area"] = out["outline_area"] * factor ** 2
+        out["outline_area"] = out["outline_area"] * factor**2
     if "deviation" in out:
-        out["deviation"] = {k: (v * factor if k in ("rms", "max", "tolerance") else v)
-                            for k, v in out["deviation"].items()}
+        out["deviation"] = {
+            k: (v * factor if k in ("rms", "max", "tolerance") else v) for k, v in out["deviation"].items()
+        }
     if "blocks" in out:
         out["blocks"] = [scale_record(block, factor) for block in out["blocks"]]
     return out
@@ -76,10 +77,10 @@ def _scale_properties(obj, factor: float) -> None:
             obj[key] = [x * factor for x in obj[key]]
     for key in AREAS:
         if key in obj:
-            obj[key] = obj[key] * factor ** 2
+            obj[key] = obj[key] * factor**2
     for key in list(obj.keys()):
         if key.startswith("damage_") and key.endswith("_area"):
-            obj[key] = obj[key] * factor ** 2
+            obj[key] = obj[key] * factor**2
     if "yz_draft" in obj:
         obj["yz_draft"] = json.dumps(scale_record(json.loads(obj["yz_draft"]), factor))
     if "units" in obj:
@@ -107,7 +108,7 @@ def scale_set(scene, root, set_id: str, factor: float, value_range: float) -> in
     root["units"] = "metres"
     state = scene.yingzao
     for row in state.results:
-        row.area *= factor ** 2
+        row.area *= factor**2
     state.imported_units = "metres"
     return len(objects)
 
@@ -160,8 +161,10 @@ def scale_from_distance(scene, obj, true_mm: float, value_range: float) -> float
     scales = set_scales(root)
     current = scales.get(set_id, {"source": "unscaled", "metres_per_unit": 1.0})
     if current.get("source") not in ("unscaled", "typed distance"):
-        raise ScaleError(f"The set '{set_id}' is scaled by its {current.get('source')}; Scale from Distance is for "
-                         "sets without markers")
+        raise ScaleError(
+            f"The set '{set_id}' is scaled by its {current.get('source')}; Scale from Distance is for "
+            "sets without markers"
+        )
     factor = true_mm / 1000.0 / measured
     bpy.ops.object.mode_set(mode="OBJECT")
     scale_set(scene, root, set_id, factor, value_range)

@@ -54,39 +54,73 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"yingzao engine {__version__}")
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-
-    def common(sub: argparse.ArgumentParser) -> None:
-        sub.add_argument("--job", required=True, type=Path, help="the job folder (created if needed)")
-        sub.add_argument("--json", action="store_true",
-                         help="print only protocol lines (JSON, one per line) on stdout")
-        sub.add_argument("--stop-with-parent", action="store_true",
-                         help="cancel when the process that started the engine exits (used by the add-on)")
-        add_config_arguments(sub)
-
-    run = commands.add_parser("run", help="run the whole pipeline, skipping what is done", allow_abbrev=False,
-                              description="Run the whole pipeline, skipping stages already done.")
-    common(run)
-    run.add_argument("--photos", action="append", default=None, metavar="[NAME=]PATH",
-                     help="a photo-set folder, optionally named (repeat for several sets)")
-    run.add_argument("--labels", action="append", default=None, metavar="[NAME=]FOLDER",
-                     help="a folder of label masks for the photo set NAME (<photo>_element.png / _damage.png "
-                          "in taxonomy ids, or LabelMe <photo>.json); IPSA adapts to them")
-    run.add_argument("--preset", choices=sorted(PRESETS), default=None,
-                     help="the configuration preset (default: the job's, or draft for a new job)")
-    run.add_argument("--device", choices=DEVICES, default=None,
-                     help="compute device (default: the job's, or auto)")
-    run.add_argument("--until", choices=list(BY_NAME), default=None,
-                     help="stop after this stage")
-    run.add_argument("--corrections", type=Path, default=None, metavar="FILE",
-                     help="label corrections to record in the job first (JSON from the add-on's Set Label: "
-                          "engine/corrections.py); the mesh stage and those after it follow them")
+    run = commands.add_parser(
+        "run",
+        help="run the whole pipeline, skipping what is done",
+        allow_abbrev=False,
+        description="Run the whole pipeline, skipping stages already done.",
+    )
+    _common_arguments(run)
+    _run_arguments(run)
     for name, module in BY_NAME.items():
         summary = (module.__doc__ or name).strip().splitlines()[0]
-        stage = commands.add_parser(name, help=summary, description=module.__doc__, allow_abbrev=False,
-                                    formatter_class=argparse.RawDescriptionHelpFormatter)
-        common(stage)
+        stage = commands.add_parser(
+            name,
+            help=summary,
+            description=module.__doc__,
+            allow_abbrev=False,
+            formatter_class=argparse.RawDescriptionHelpFormatter,
+        )
+        _common_arguments(stage)
         stage.add_argument("--force", action="store_true", help="redo the stage even if it is current")
     return parser
+
+
+def _common_arguments(sub: argparse.ArgumentParser) -> None:
+    """The job, the output mode and every stage's options: what ``run`` and each stage command take."""
+    sub.add_argument("--job", required=True, type=Path, help="the job folder (created if needed)")
+    sub.add_argument("--json", action="store_true", help="print only protocol lines (JSON, one per line) on stdout")
+    sub.add_argument(
+        "--stop-with-parent",
+        action="store_true",
+        help="cancel when the process that started the engine exits (used by the add-on)",
+    )
+    add_config_arguments(sub)
+
+
+def _run_arguments(run: argparse.ArgumentParser) -> None:
+    """``run``'s own options: the photo sets, their labels, the preset, the device, where to stop, corrections."""
+    run.add_argument(
+        "--photos",
+        action="append",
+        default=None,
+        metavar="[NAME=]PATH",
+        help="a photo-set folder, optionally named (repeat for several sets)",
+    )
+    run.add_argument(
+        "--labels",
+        action="append",
+        default=None,
+        metavar="[NAME=]FOLDER",
+        help="a folder of label masks for the photo set NAME (<photo>_element.png / _damage.png "
+        "in taxonomy ids, or LabelMe <photo>.json); IPSA adapts to them",
+    )
+    run.add_argument(
+        "--preset",
+        choices=sorted(PRESETS),
+        default=None,
+        help="the configuration preset (default: the job's, or draft for a new job)",
+    )
+    run.add_argument("--device", choices=DEVICES, default=None, help="compute device (default: the job's, or auto)")
+    run.add_argument("--until", choices=list(BY_NAME), default=None, help="stop after this stage")
+    run.add_argument(
+        "--corrections",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="label corrections to record in the job first (JSON from the add-on's Set Label: "
+        "engine/corrections.py); the mesh stage and those after it follow them",
+    )
 
 
 def _setup_logging(json_mode: bool) -> None:
@@ -146,8 +180,7 @@ def _main(args: argparse.Namespace, reporter: Reporter) -> int:
             job = _prepare_job(args, root, photo_sets)
             reporter.attach_events(job.events_file)
             _attach_log_file(job.log_file)
-            reporter.send(protocol.Hello(__version__, protocol.PROTOCOL_VERSION,
-                                         detect_device(job.spec.device)))
+            reporter.send(protocol.Hello(__version__, protocol.PROTOCOL_VERSION, detect_device(job.spec.device)))
             if args.command == "run":
                 if args.corrections is not None:
                     record_corrections(job, args.corrections)
@@ -163,13 +196,15 @@ def _main(args: argparse.Namespace, reporter: Reporter) -> int:
         reporter.send(protocol.Error(error.code, error.message, error.hint))
         return protocol.EXIT_FAILED
     except ModuleNotFoundError as exc:
-        reporter.send(protocol.Error(
-            "ENGINE_ENV_INCOMPLETE",
-            f"the engine's Python environment ({sys.executable}) lacks the module {exc.name!r}",
-            "run 'Set up engine' in the add-on's preferences, or "
-            "pip install -r engine/requirements.txt into that environment",
-            traceback.format_exc(),
-        ))
+        reporter.send(
+            protocol.Error(
+                "ENGINE_ENV_INCOMPLETE",
+                f"the engine's Python environment ({sys.executable}) lacks the module {exc.name!r}",
+                "run 'Set up engine' in the add-on's preferences, or "
+                "pip install -r engine/requirements.txt into that environment",
+                traceback.format_exc(),
+            )
+        )
         return protocol.EXIT_FAILED
     except OSError as exc:
         if exc.filename is None:  # not a path of the user's: a bug
@@ -187,8 +222,12 @@ def record_corrections(job: Job, path: Path) -> None:
 
     resolved = corrections.resolve(job, corrections.read_request(path.expanduser()))
     corrections.record(job, resolved)
-    log.info("recorded %d label corrections (%d faces) from %s", len(resolved),
-             sum(len(r["centroids"]) for r in resolved), path)
+    log.info(
+        "recorded %d label corrections (%d faces) from %s",
+        len(resolved),
+        sum(len(r["centroids"]) for r in resolved),
+        path,
+    )
 
 
 def _prepare_job(args: argparse.Namespace, root: Path, photo_sets: list | None) -> Job:
@@ -198,18 +237,22 @@ def _prepare_job(args: argparse.Namespace, root: Path, photo_sets: list | None) 
             if photo_sets is None:
                 photo_sets = Job.open(root).spec.photo_sets
             attach_labels(photo_sets, args.labels)
-        return Job.create_or_update(root, photo_sets, args.preset, getattr(args, "device", None),
-                                    overrides_from_args(args))
+        return Job.create_or_update(
+            root, photo_sets, args.preset, getattr(args, "device", None), overrides_from_args(args)
+        )
     job = Job.open(root)
     overrides = overrides_from_args(args)
     return Job.create_or_update(root, None, None, None, overrides) if overrides else job
 
 
 def _internal(reporter: Reporter, exc: BaseException) -> int:
-    reporter.send(protocol.Error(
-        "INTERNAL", f"the engine failed unexpectedly: {type(exc).__name__}: {exc}",
-        "this is a bug in Yingzao; please report it with the job's engine.log. "
-        "Running again resumes from the last finished step.",
-        traceback.format_exc(),
-    ))
+    reporter.send(
+        protocol.Error(
+            "INTERNAL",
+            f"the engine failed unexpectedly: {type(exc).__name__}: {exc}",
+            "this is a bug in Yingzao; please report it with the job's engine.log. "
+            "Running again resumes from the last finished step.",
+            traceback.format_exc(),
+        )
+    )
     return protocol.EXIT_FAILED

@@ -20,8 +20,16 @@ from .core.names import parse_scale_bar, parse_typed_scale
 from .errors import EngineError
 
 
-def _opt(default: Any, doc: str, *, choices: tuple[str, ...] | None = None, lo: float | None = None,
-         hi: float | None = None, lo_open: bool = False, odd: bool = False) -> Any:
+def _opt(
+    default: Any,
+    doc: str,
+    *,
+    choices: tuple[str, ...] | None = None,
+    lo: float | None = None,
+    hi: float | None = None,
+    lo_open: bool = False,
+    odd: bool = False,
+) -> Any:
     """A configuration field: its default, its help and the values it takes: a choice's
     values, or a number's range (``lo`` to ``hi``, above ``lo`` with ``lo_open``; odd with
     ``odd``; a float is always finite). Checked when a job is built, from the command
@@ -58,15 +66,21 @@ def _num(value: float) -> str:
 
 def _check_range(name: str, spec: dataclasses.Field, value: Any) -> Any:
     if isinstance(value, float) and not math.isfinite(value):
-        raise EngineError("JOB_INVALID", f"option {name} must be a finite number, got {value!r}",
-                          f"{name}: {describe_range(spec) or 'a number'}")
+        raise EngineError(
+            "JOB_INVALID",
+            f"option {name} must be a finite number, got {value!r}",
+            f"{name}: {describe_range(spec) or 'a number'}",
+        )
     lo, hi, lo_open = spec.metadata.get("range", (None, None, False))
     below = lo is not None and (value <= lo if lo_open else value < lo)
     above = hi is not None and value > hi
     even = spec.metadata.get("odd") and value % 2 == 0
     if below or above or even:
-        raise EngineError("JOB_INVALID", f"option {name} must be {describe_range(spec)}, got {value!r}",
-                          f"{name}: {spec.metadata['help']}")
+        raise EngineError(
+            "JOB_INVALID",
+            f"option {name} must be {describe_range(spec)}, got {value!r}",
+            f"{name}: {spec.metadata['help']}",
+        )
     return value
 
 
@@ -78,9 +92,16 @@ class IngestConfig:
     min_side: int = _opt(256, "photos whose short side is below this many pixels are rejected", lo=16, hi=10000)
     min_photos: int = _opt(3, "a photo set needs at least this many usable photos", lo=2, hi=100000)
     jpeg_quality: int = _opt(
-        0, "0 stores working images as lossless PNG; 1-100 stores JPEG of that quality", lo=0, hi=100)
-    max_megapixels: float = _opt(250.0, "photos of more pixels than this many million are refused before they are "
-                                 "decoded (decoding takes about 10 bytes a pixel)", lo=0, hi=2000, lo_open=True)
+        0, "0 stores working images as lossless PNG; 1-100 stores JPEG of that quality", lo=0, hi=100
+    )
+    max_megapixels: float = _opt(
+        250.0,
+        "photos of more pixels than this many million are refused before they are "
+        "decoded (decoding takes about 10 bytes a pixel)",
+        lo=0,
+        hi=2000,
+        lo_open=True,
+    )
 
 
 @dataclass
@@ -89,39 +110,62 @@ class SfmConfig:
 
     max_features: int = _opt(8192, "SIFT features kept per image", lo=256, hi=1000000)
     first_octave: int = _opt(
-        0, "SIFT's first octave: 0 starts at the working size (fast), -1 upsamples it first (finer, ~4x slower)",
-        lo=-1, hi=3)
+        0,
+        "SIFT's first octave: 0 starts at the working size (fast), -1 upsamples it first (finer, ~4x slower)",
+        lo=-1,
+        hi=3,
+    )
     upsample_below_px: int = _opt(
-        1000, "photos whose long side is below this many pixels always start SIFT from the upsampled octave",
-        lo=0, hi=100000)
-    camera_model: str = _opt("SIMPLE_RADIAL", "COLMAP camera model: SIMPLE_RADIAL, RADIAL or OPENCV",
-                              choices=("SIMPLE_RADIAL", "RADIAL", "OPENCV"))
+        1000,
+        "photos whose long side is below this many pixels always start SIFT from the upsampled octave",
+        lo=0,
+        hi=100000,
+    )
+    camera_model: str = _opt(
+        "SIMPLE_RADIAL",
+        "COLMAP camera model: SIMPLE_RADIAL, RADIAL or OPENCV",
+        choices=("SIMPLE_RADIAL", "RADIAL", "OPENCV"),
+    )
     share_intrinsics: str = _opt(
-        "auto", "one camera for the whole set: auto (when every photo has the same size and camera), yes, no",
-        choices=("auto", "yes", "no"))
+        "auto",
+        "one camera for the whole set: auto (when every photo has the same size and camera), yes, no",
+        choices=("auto", "yes", "no"),
+    )
     exhaustive_max_images: int = _opt(
-        50, "match every pair of photos up to this many photos; beyond, sequential matching with loop pairs",
-        lo=2, hi=100000)
-    sequential_overlap: int = _opt(15, "sequential matching: each photo is matched with this many successors",
-                                   lo=1, hi=1000)
-    min_registered_fraction: float = _opt(0.5, "fail if fewer than this share of a set's photos register",
-                                          lo=0, hi=1, lo_open=True)
+        50,
+        "match every pair of photos up to this many photos; beyond, sequential matching with loop pairs",
+        lo=2,
+        hi=100000,
+    )
+    sequential_overlap: int = _opt(
+        15, "sequential matching: each photo is matched with this many successors", lo=1, hi=1000
+    )
+    min_registered_fraction: float = _opt(
+        0.5, "fail if fewer than this share of a set's photos register", lo=0, hi=1, lo_open=True
+    )
     marker_dictionary: str = _opt("DICT_4X4_50", "ArUco dictionary of the scale markers (OpenCV name)")
     marker_size_m: float = _opt(0.0, "side length of the ArUco markers in metres; 0: no markers", lo=0, hi=100)
     marker_min_px: float = _opt(
-        20.0, "marker sightings whose shortest edge is below this many pixels are not used (too coarse to measure)",
-        lo=1, hi=10000)
+        20.0,
+        "marker sightings whose shortest edge is below this many pixels are not used (too coarse to measure)",
+        lo=1,
+        hi=10000,
+    )
     scale_bar_ids: str = _opt("", "two marker ids at a known distance, e.g. '0,1'; empty: no scale bar")
-    scale_bar_m: float = _opt(0.0, "distance between the centres of the two scale-bar markers in metres",
-                              lo=0, hi=10000)
+    scale_bar_m: float = _opt(
+        0.0, "distance between the centres of the two scale-bar markers in metres", lo=0, hi=10000
+    )
     seed: int = _opt(0, "random seed of the mapper, for repeatable results", lo=0, hi=2147483647)
 
     def check(self) -> None:
         """Refuse a scale bar that is not two marker ids and a positive distance, before any work."""
         if self.scale_bar_ids and (parse_scale_bar(self.scale_bar_ids) is None or self.scale_bar_m <= 0):
-            raise EngineError("JOB_INVALID", f"the scale bar {self.scale_bar_ids!r} / {self.scale_bar_m} m is not "
-                              "two different marker ids and a positive distance",
-                              "e.g. --sfm.scale-bar-ids 0,1 --sfm.scale-bar-m 0.5")
+            raise EngineError(
+                "JOB_INVALID",
+                f"the scale bar {self.scale_bar_ids!r} / {self.scale_bar_m} m is not "
+                "two different marker ids and a positive distance",
+                "e.g. --sfm.scale-bar-ids 0,1 --sfm.scale-bar-m 0.5",
+            )
 
 
 @dataclass
@@ -130,11 +174,16 @@ class IpsaConfig:
     set's own label masks when it has some."""
 
     weights: str = _opt("", "IPSA weights file; empty: the weights shipped in engine/weights/ipsa.pt")
-    input_side: int = _opt(512, "photos are segmented at this long side in pixels (the weights were trained "
-                           "on photos of 224-512 px)", lo=64, hi=4096)
+    input_side: int = _opt(
+        512,
+        "photos are segmented at this long side in pixels (the weights were trained on photos of 224-512 px)",
+        lo=64,
+        hi=4096,
+    )
     output_side: int = _opt(320, "long side in pixels of the stored probability maps and label masks", lo=16, hi=4096)
     min_confidence: float = _opt(
-        0.5, "pixels whose top class has less probability than this are left unlabelled for the field", lo=0, hi=1)
+        0.5, "pixels whose top class has less probability than this are left unlabelled for the field", lo=0, hi=1
+    )
     adapt_steps: int = _opt(150, "fine-tuning steps on a set's own label masks (0: never adapt)", lo=0, hi=1000000)
     adapt_lr: float = _opt(5e-4, "learning rate of the fine-tuning", lo=0, hi=1, lo_open=True)
     adapt_batch: int = _opt(4, "crops per fine-tuning step", lo=1, hi=1024)
@@ -148,22 +197,36 @@ class DepthConfig:
     slanted planes against the photo's best neighbours), kept where other photos agree."""
 
     max_side: int = _opt(384, "depth maps are estimated at this long side in pixels (never upscaled)", lo=32, hi=20000)
-    neighbours: int = _opt(4, "each photo is matched against this many neighbours (best shared points and "
-                           "triangulation angle)", lo=1, hi=64)
+    neighbours: int = _opt(
+        4,
+        "each photo is matched against this many neighbours (best shared points and triangulation angle)",
+        lo=1,
+        hi=64,
+    )
     window: int = _opt(7, "side of the matching window in pixels (odd)", lo=3, hi=63, odd=True)
     levels: int = _opt(2, "image pyramid levels (coarse to fine)", lo=1, hi=8)
     iterations: int = _opt(3, "PatchMatch iterations at the coarsest level", lo=1, hi=100)
     fine_iterations: int = _opt(2, "PatchMatch iterations at each finer level", lo=0, hi=100)
-    best_k: int = _opt(2, "a depth's cost is the mean of its best this many neighbour costs (occlusion-robust)",
-                       lo=1, hi=64)
-    min_texture: float = _opt(1e-5, "pixels whose matching window varies less than this (grey-level variance, "
-                              "image in [0, 1]) get no depth. Low on purpose: the consistency filter, not this, "
-                              "removes what flat regions mismatch (fountain-P11: 2e-4 left every brick face a hole)",
-                              lo=0, hi=1)
+    best_k: int = _opt(
+        2, "a depth's cost is the mean of its best this many neighbour costs (occlusion-robust)", lo=1, hi=64
+    )
+    min_texture: float = _opt(
+        1e-5,
+        "pixels whose matching window varies less than this (grey-level variance, "
+        "image in [0, 1]) get no depth. Low on purpose: the consistency filter, not this, "
+        "removes what flat regions mismatch (fountain-P11: 2e-4 left every brick face a hole)",
+        lo=0,
+        hi=1,
+    )
     max_cost: float = _opt(0.5, "depths whose cost (1 - NCC) is above this are dropped", lo=0, hi=2, lo_open=True)
     min_consistent: int = _opt(2, "a depth is kept when at least this many neighbours' maps agree with it", lo=0, hi=64)
-    max_reprojection_px: float = _opt(1.0, "agreement: the round trip through a neighbour's map lands within "
-                                      "this many pixels", lo=0, hi=100, lo_open=True)
+    max_reprojection_px: float = _opt(
+        1.0,
+        "agreement: the round trip through a neighbour's map lands within this many pixels",
+        lo=0,
+        hi=100,
+        lo_open=True,
+    )
     max_relative_depth: float = _opt(0.01, "agreement: and within this share of the depth", lo=0, hi=1, lo_open=True)
     seed: int = _opt(0, "random seed of the PatchMatch initialisation", lo=0, hi=2147483647)
 
@@ -172,155 +235,262 @@ class DepthConfig:
 class FieldConfig:
     """The INeRF field: a radiance field with a semantic head, trained per photo set."""
 
-    kind: str = _opt("grid", "field: grid (multiresolution grid, fast) or frequency (the paper's vanilla NeRF MLP)",
-                      choices=("grid", "frequency"))
+    kind: str = _opt(
+        "grid",
+        "field: grid (multiresolution grid, fast) or frequency (the paper's vanilla NeRF MLP)",
+        choices=("grid", "frequency"),
+    )
     steps: int = _opt(1000, "training steps", lo=1, hi=10000000)
     batch_rays: int = _opt(2048, "rays per step, drawn at random from every training photo", lo=64, hi=4194304)
     lr: float = _opt(1e-2, "peak learning rate (5e-4 suits the frequency field)", lo=0, hi=10, lo_open=True)
-    lr_final_ratio: float = _opt(0.03, "the learning rate decays exponentially to this share of the peak",
-                                 lo=0, hi=1, lo_open=True)
+    lr_final_ratio: float = _opt(
+        0.03, "the learning rate decays exponentially to this share of the peak", lo=0, hi=1, lo_open=True
+    )
     optimizer: str = _opt("adam", "adam or adamw", choices=("adam", "adamw"))
     weight_decay: float = _opt(1e-6, "weight decay of the MLPs (not of the grid)", lo=0, hi=1)
     levels: int = _opt(4, "grid field: resolution levels", lo=1, hi=16)
     channels: int = _opt(4, "grid field: features per level", lo=1, hi=16)
     finest_resolution: int = _opt(128, "grid field: cells along each axis of the finest level", lo=4, hi=8192)
     hidden: int = _opt(64, "grid field: width of the small MLPs", lo=8, hi=1024)
-    sampler: str = _opt("proposal", "proposal: the scene contracted around the region the depth maps measured, "
-                        "a proposal density placing a few field samples per ray (mip-NeRF 360); occupancy: the "
-                        "unit box with an occupancy grid and coarse-to-fine samples (the paper's NeRF)",
-                        choices=("proposal", "occupancy"))
+    sampler: str = _opt(
+        "proposal",
+        "proposal: the scene contracted around the region the depth maps measured, "
+        "a proposal density placing a few field samples per ray (mip-NeRF 360); occupancy: the "
+        "unit box with an occupancy grid and coarse-to-fine samples (the paper's NeRF)",
+        choices=("proposal", "occupancy"),
+    )
     samples: int = _opt(12, "proposal sampler: field samples per ray", lo=2, hi=1024)
     proposal_samples: str = _opt("64,32", "proposal sampler: proposal bins per ray, per round (comma-separated)")
-    interlevel_weight: float = _opt(1.0, "proposal sampler: weight of the proposal loss (mip-NeRF 360 Eq. 13)",
-                                    lo=0, hi=100)
-    depth_weight: float = _opt(0.1, "proposal sampler: weight of the depth supervision from the depth stage's maps "
-                               "(0: none)", lo=0, hi=100)
-    depth_final_ratio: float = _opt(0.3, "the depth weight decays exponentially to this share of it over the run",
-                                    lo=0, hi=1)
-    depth_margin: float = _opt(0.005, "depth supervision: weight more than this share of the measured depth before "
-                               "the surface counts as fog; the expected depth's Huber width; depth-guided samples "
-                               "go half of it either side of the measured depth. 0.005 measured 5.6 mm median "
-                               "depth error on the bracket sample and 3.0 mm on the wall, 0.02 9.5 and 32.8 mm "
-                               "(python -m engine.bench field --vary depth_margin=...)", lo=0, hi=1)
-    depth_guided: bool = _opt(True, "proposal sampler, training: the field is also sampled on each ray's measured "
-                              "depth and half the depth margin either side (3 more samples on measured rays)")
+    interlevel_weight: float = _opt(
+        1.0, "proposal sampler: weight of the proposal loss (mip-NeRF 360 Eq. 13)", lo=0, hi=100
+    )
+    depth_weight: float = _opt(
+        0.1, "proposal sampler: weight of the depth supervision from the depth stage's maps (0: none)", lo=0, hi=100
+    )
+    depth_final_ratio: float = _opt(
+        0.3, "the depth weight decays exponentially to this share of it over the run", lo=0, hi=1
+    )
+    depth_margin: float = _opt(
+        0.005,
+        "depth supervision: weight more than this share of the measured depth before "
+        "the surface counts as fog; the expected depth's Huber width; depth-guided samples "
+        "go half of it either side of the measured depth. 0.005 measured 5.6 mm median "
+        "depth error on the bracket sample and 3.0 mm on the wall, 0.02 9.5 and 32.8 mm "
+        "(python -m engine.bench field --vary depth_margin=...)",
+        lo=0,
+        hi=1,
+    )
+    depth_guided: bool = _opt(
+        True,
+        "proposal sampler, training: the field is also sampled on each ray's measured "
+        "depth and half the depth margin either side (3 more samples on measured rays)",
+    )
     n_coarse: int = _opt(32, "occupancy sampler: stratified samples per ray (coarse pass)", lo=2, hi=1024)
-    n_fine: int = _opt(32, "occupancy sampler: importance samples per ray placed from the coarse weights (fine pass)",
-                       lo=0, hi=1024)
-    occupancy_resolution: int = _opt(64, "occupancy sampler: cells along each axis of the occupancy grid; 0 turns "
-                                     "skipping off", lo=0, hi=1024)
-    occupancy_every: int = _opt(16, "occupancy sampler: refresh the occupancy grid from the field every this many "
-                                "steps", lo=1, hi=1000000)
+    n_fine: int = _opt(
+        32, "occupancy sampler: importance samples per ray placed from the coarse weights (fine pass)", lo=0, hi=1024
+    )
+    occupancy_resolution: int = _opt(
+        64, "occupancy sampler: cells along each axis of the occupancy grid; 0 turns skipping off", lo=0, hi=1024
+    )
+    occupancy_every: int = _opt(
+        16, "occupancy sampler: refresh the occupancy grid from the field every this many steps", lo=1, hi=1000000
+    )
     occupancy_warmup: int = _opt(48, "occupancy sampler: steps before the first refresh", lo=0, hi=10000000)
     s3im_weight: float = _opt(
-        0.1, "weight eta of the S3IM loss (paper Eq. 7; the S3IM paper uses 1.0); 0 turns it off. On the bracket "
+        0.1,
+        "weight eta of the S3IM loss (paper Eq. 7; the S3IM paper uses 1.0); 0 turns it off. On the bracket "
         "sample at the draft's 600 steps (3 seeds, python -m engine.bench field): eta 0.1 +1.0 dB held-out PSNR "
         "over 0 in every seed, 0.3 as good with more depth error, 1.0 unstable (one seed 6 cm off in depth); at "
-        "2400 steps eta 1.0 +2.4 dB (one seed)", lo=0, hi=100)
+        "2400 steps eta 1.0 +2.4 dB (one seed)",
+        lo=0,
+        hi=100,
+    )
     s3im_kernel: int = _opt(4, "S3IM: SSIM window size", lo=1, hi=64)
     s3im_stride: int = _opt(4, "S3IM: SSIM window stride", lo=1, hi=64)
-    s3im_repeats: int = _opt(10, "S3IM: virtual patches per step (the first in batch order, then permutations)",
-                             lo=1, hi=100)
+    s3im_repeats: int = _opt(
+        10, "S3IM: virtual patches per step (the first in batch order, then permutations)", lo=1, hi=100
+    )
     s3im_patch_height: int = _opt(64, "S3IM: rows of a virtual patch (columns: batch_rays / rows)", lo=1, hi=4096)
-    distortion_weight: float = _opt(0.1, "weight of mip-NeRF 360's distortion loss (against fog and floaters)",
-                                    lo=0, hi=100)
-    view_degree: int = _opt(2, "grid field: spherical-harmonic bands (1-4) of the view direction its colour sees "
-                            "(1: colour independent of the view). 2 rather than 4 at 600 steps: +0.3 dB held-out on "
-                            "the bracket sample, +1.1 dB area PSNR on the wall (python -m engine.bench field)",
-                            lo=1, hi=4)
+    distortion_weight: float = _opt(
+        0.1, "weight of mip-NeRF 360's distortion loss (against fog and floaters)", lo=0, hi=100
+    )
+    view_degree: int = _opt(
+        2,
+        "grid field: spherical-harmonic bands (1-4) of the view direction its colour sees "
+        "(1: colour independent of the view). 2 rather than 4 at 600 steps: +0.3 dB held-out on "
+        "the bracket sample, +1.1 dB area PSNR on the wall (python -m engine.bench field)",
+        lo=1,
+        hi=4,
+    )
     semantic_weight: float = _opt(0.04, "weight of the semantic cross-entropy (Semantic-NeRF's 0.04)", lo=0, hi=100)
-    soft_labels: bool = _opt(True, "without field.labels: the semantic head learns the ipsa stage's stored "
-                             "probabilities (soft targets) rather than its label masks")
-    labels: str = _opt("", "folder of label masks <photo>_element.png / <photo>_damage.png (taxonomy ids), "
-                       "or with one subfolder per photo set; empty: the ipsa stage's predictions")
+    soft_labels: bool = _opt(
+        True,
+        "without field.labels: the semantic head learns the ipsa stage's stored "
+        "probabilities (soft targets) rather than its label masks",
+    )
+    labels: str = _opt(
+        "",
+        "folder of label masks <photo>_element.png / <photo>_damage.png (taxonomy ids), "
+        "or with one subfolder per photo set; empty: the ipsa stage's predictions",
+    )
     eval_every: int = _opt(8, "hold out one photo in this many for evaluation (0: train on all)", lo=0, hi=1000000)
-    eval_scale: float = _opt(0.5, "held-out photos are rendered at this share of their size for PSNR/SSIM",
-                             lo=0, hi=1, lo_open=True)
-    checkpoint_every: int = _opt(200, "save a checkpoint every this many steps (a cancel always saves one)",
-                                 lo=1, hi=10000000)
+    eval_scale: float = _opt(
+        0.5, "held-out photos are rendered at this share of their size for PSNR/SSIM", lo=0, hi=1, lo_open=True
+    )
+    checkpoint_every: int = _opt(
+        200, "save a checkpoint every this many steps (a cancel always saves one)", lo=1, hi=10000000
+    )
     mixed_precision: bool = _opt(True, "bfloat16 autocast on CUDA GPUs that support it")
     seed: int = _opt(0, "random seed", lo=0, hi=2147483647)
 
     def check(self) -> None:
         if self.sampler == "proposal" and self.kind != "grid":
-            raise EngineError("JOB_INVALID", f"field.sampler proposal needs field.kind grid, not {self.kind!r}",
-                              "use --field.sampler occupancy with --field.kind frequency")
+            raise EngineError(
+                "JOB_INVALID",
+                f"field.sampler proposal needs field.kind grid, not {self.kind!r}",
+                "use --field.sampler occupancy with --field.kind frequency",
+            )
         try:
             counts = [int(v) for v in str(self.proposal_samples).split(",") if v.strip()]
         except ValueError:
             counts = []
         if self.sampler == "proposal" and (not counts or min(counts) < 2 or self.samples < 2):
-            raise EngineError("JOB_INVALID", f"field.proposal_samples {self.proposal_samples!r} and field.samples "
-                              f"{self.samples} must be counts of at least 2",
-                              "e.g. --field.proposal-samples 64 --field.samples 12")
+            raise EngineError(
+                "JOB_INVALID",
+                f"field.proposal_samples {self.proposal_samples!r} and field.samples "
+                f"{self.samples} must be counts of at least 2",
+                "e.g. --field.proposal-samples 64 --field.samples 12",
+            )
         if self.eval_every == 1:
-            raise EngineError("JOB_INVALID", "field.eval_every 1 would hold every photo out of training",
-                              "0 trains on every photo; 2 or more holds out one photo in that many")
+            raise EngineError(
+                "JOB_INVALID",
+                "field.eval_every 1 would hold every photo out of training",
+                "0 trains on every photo; 2 or more holds out one photo in that many",
+            )
         if not 1 <= self.view_degree <= 4:
-            raise EngineError("JOB_INVALID", f"field.view_degree {self.view_degree} is not a number of spherical-"
-                              "harmonic bands from 1 to 4", "e.g. --field.view-degree 2")
+            raise EngineError(
+                "JOB_INVALID",
+                f"field.view_degree {self.view_degree} is not a number of spherical-harmonic bands from 1 to 4",
+                "e.g. --field.view-degree 2",
+            )
         if self.s3im_weight > 0 and self.batch_rays % self.s3im_patch_height:
-            raise EngineError("JOB_INVALID", f"field.batch_rays ({self.batch_rays}) must be a multiple of "
-                              f"field.s3im_patch_height ({self.s3im_patch_height})",
-                              "S3IM lays the batch out as patches of that many rows")
+            raise EngineError(
+                "JOB_INVALID",
+                f"field.batch_rays ({self.batch_rays}) must be a multiple of "
+                f"field.s3im_patch_height ({self.s3im_patch_height})",
+                "S3IM lays the batch out as patches of that many rows",
+            )
 
 
 @dataclass
 class MeshConfig:
     """The surface of every field: depth fusion, clean-up, decimation, per-face labels, objects."""
 
-    method: str = _opt("mvs", "mvs (the depth stage's multi-view stereo maps fused into a distance field), "
-                       "fusion (the field's rendered depths fused likewise) or density (marching cubes on the "
-                       "field's density at density-level)", choices=("mvs", "fusion", "density"))
+    method: str = _opt(
+        "mvs",
+        "mvs (the depth stage's multi-view stereo maps fused into a distance field), "
+        "fusion (the field's rendered depths fused likewise) or density (marching cubes on the "
+        "field's density at density-level)",
+        choices=("mvs", "fusion", "density"),
+    )
     resolution: int = _opt(192, "lattice points along each axis of the field's box for marching cubes", lo=16, hi=2048)
-    fill_from_field: bool = _opt(True, "mvs: holes in the depth maps take the field's depth where the field is "
-                                 "opaque and agrees with the view's measured pixels; those faces are marked "
-                                 "source = field (inferred) in the package and the report")
+    fill_from_field: bool = _opt(
+        True,
+        "mvs: holes in the depth maps take the field's depth where the field is "
+        "opaque and agrees with the view's measured pixels; those faces are marked "
+        "source = field (inferred) in the package and the report",
+    )
     field_min_opacity: float = _opt(0.95, "fill_from_field: the field's opacity a hole pixel needs", lo=0, hi=1)
-    depth_scale: float = _opt(0.25, "fusion: the training photos' depths are rendered at this share of their size",
-                              lo=0, hi=1, lo_open=True)
-    truncation: float = _opt(2.0, "fusion: truncation of the signed distance, in lattice cells",
-                             lo=0, hi=100, lo_open=True)
-    min_support: int = _opt(3, "fusion: a face stays when at least this many photos' depths end on it and no more "
-                            "see through it (floaters and fog go)", lo=0, hi=1000)
-    density_level: float = _opt(0.0, "density: the iso-level (per box length); 0: half opacity over a field cell",
-                                lo=-1000, hi=1000)
+    depth_scale: float = _opt(
+        0.25, "fusion: the training photos' depths are rendered at this share of their size", lo=0, hi=1, lo_open=True
+    )
+    truncation: float = _opt(
+        2.0, "fusion: truncation of the signed distance, in lattice cells", lo=0, hi=100, lo_open=True
+    )
+    min_support: int = _opt(
+        3,
+        "fusion: a face stays when at least this many photos' depths end on it and no more "
+        "see through it (floaters and fog go)",
+        lo=0,
+        hi=1000,
+    )
+    density_level: float = _opt(
+        0.0, "density: the iso-level (per box length); 0: half opacity over a field cell", lo=-1000, hi=1000
+    )
     min_views: int = _opt(2, "only space seen by at least this many photos is meshed", lo=1, hi=1000)
     min_component_share: float = _opt(
-        0.01, "pieces smaller than this share of the largest piece's area are removed (floaters)", lo=0, hi=1)
+        0.01, "pieces smaller than this share of the largest piece's area are removed (floaters)", lo=0, hi=1
+    )
     max_hole_edges: int = _opt(24, "holes bounded by at most this many edges are filled", lo=0, hi=100000)
-    max_faces: int = _opt(30000, "decimate (quadric edge collapse) to at most this many faces per photo set",
-                          lo=100, hi=100000000)
-    label_source: str = _opt("both", "per-face labels from: both (the photos' IPSA maps by visibility, times the "
-                             "semantic field), photos, or field", choices=("both", "photos", "field"))
-    labelling: str = _opt("graphcut", "element labels chosen by: graphcut (the whole mesh at once: each face's "
-                          "probabilities against borders that follow the surface's creases) or diffuse (the "
-                          "probabilities averaged with the neighbours', smoothing rounds; the releases before)",
-                          choices=("graphcut", "diffuse"))
-    geometry_weight: float = _opt(1.0, "weight of what the surface's shape says (ground plane and steps, wall "
-                                  "planes, door recesses, columns: engine/extract/cues.py) against the photos' "
-                                  "labels (0: photos alone)", lo=0, hi=1)
-    ground_band: float = _opt(0.02, "faces within this share of the model's height of the ground plane lie on it",
-                              lo=0, hi=0.5, lo_open=True)
-    smoothness: float = _opt(1.0, "graphcut: the price of a label border per face edge, against a face's "
-                             "-log probability (higher: fewer, larger elements)", lo=0, hi=100)
-    smoothing: int = _opt(4, "diffuse: rounds of label smoothing over neighbouring faces (damage: half as many)",
-                          lo=0, hi=100)
-    teach_steps: int = _opt(60, "the mesh's labels, drawn into the training photos, fine-tune a copy of the IPSA "
-                            "network for this many steps (its decoder; lr, batch, crop and seed: ipsa.adapt-*), "
-                            "which then labels the photos again (0: never)", lo=0, hi=1000000)
-    teach_min_confidence: float = _opt(0.6, "teach: faces whose label has less probability than this teach "
-                                       "nothing (the modeler's corrections always do)", lo=0, hi=1)
+    max_faces: int = _opt(
+        30000, "decimate (quadric edge collapse) to at most this many faces per photo set", lo=100, hi=100000000
+    )
+    label_source: str = _opt(
+        "both",
+        "per-face labels from: both (the photos' IPSA maps by visibility, times the semantic field), photos, or field",
+        choices=("both", "photos", "field"),
+    )
+    labelling: str = _opt(
+        "graphcut",
+        "element labels chosen by: graphcut (the whole mesh at once: each face's "
+        "probabilities against borders that follow the surface's creases) or diffuse (the "
+        "probabilities averaged with the neighbours', smoothing rounds; the releases before)",
+        choices=("graphcut", "diffuse"),
+    )
+    geometry_weight: float = _opt(
+        1.0,
+        "weight of what the surface's shape says (ground plane and steps, wall "
+        "planes, door recesses, columns: engine/extract/cues.py) against the photos' "
+        "labels (0: photos alone)",
+        lo=0,
+        hi=1,
+    )
+    ground_band: float = _opt(
+        0.02, "faces within this share of the model's height of the ground plane lie on it", lo=0, hi=0.5, lo_open=True
+    )
+    smoothness: float = _opt(
+        1.0,
+        "graphcut: the price of a label border per face edge, against a face's "
+        "-log probability (higher: fewer, larger elements)",
+        lo=0,
+        hi=100,
+    )
+    smoothing: int = _opt(
+        4, "diffuse: rounds of label smoothing over neighbouring faces (damage: half as many)", lo=0, hi=100
+    )
+    teach_steps: int = _opt(
+        60,
+        "the mesh's labels, drawn into the training photos, fine-tune a copy of the IPSA "
+        "network for this many steps (its decoder; lr, batch, crop and seed: ipsa.adapt-*), "
+        "which then labels the photos again (0: never)",
+        lo=0,
+        hi=1000000,
+    )
+    teach_min_confidence: float = _opt(
+        0.6,
+        "teach: faces whose label has less probability than this teach nothing (the modeler's corrections always do)",
+        lo=0,
+        hi=1,
+    )
     min_island_share: float = _opt(
-        0.0005, "element label islands below this share of the mesh's area join their neighbour", lo=0, hi=1)
-    damage_threshold: float = _opt(0.5, "a face is damaged when the smoothed probability of any damage reaches this",
-                                   lo=0, hi=1)
+        0.0005, "element label islands below this share of the mesh's area join their neighbour", lo=0, hi=1
+    )
+    damage_threshold: float = _opt(
+        0.5, "a face is damaged when the smoothed probability of any damage reaches this", lo=0, hi=1
+    )
     min_damage_share: float = _opt(0.0002, "damage regions below this share of the mesh's area are dropped", lo=0, hi=1)
-    damage_checks: bool = _opt(True, "a damage region stays only where the surface supports it (engine/extract/"
-                               "damage.py): its colour differs from its surroundings', a crack is a line, and on "
-                               "carving or relief the photos are sure")
-    damage_min_contrast: float = _opt(6.0, "damage_checks: the Delta E (CIE76) between a damage region's mean "
-                                      "colour and its surroundings' it needs", lo=0, hi=100)
+    damage_checks: bool = _opt(
+        True,
+        "a damage region stays only where the surface supports it (engine/extract/"
+        "damage.py): its colour differs from its surroundings', a crack is a line, and on "
+        "carving or relief the photos are sure",
+    )
+    damage_min_contrast: float = _opt(
+        6.0,
+        "damage_checks: the Delta E (CIE76) between a damage region's mean colour and its surroundings' it needs",
+        lo=0,
+        hi=100,
+    )
     keep_background: bool = _opt(False, "keep faces labelled background (surroundings) as objects of their own")
 
 
@@ -339,40 +509,66 @@ class TextureConfig:
 
     def check(self) -> None:
         if self.min_size > self.max_size:
-            raise EngineError("JOB_INVALID", f"texture.min_size ({self.min_size}) is more than texture.max_size "
-                              f"({self.max_size})", "e.g. --texture.min-size 64 --texture.max-size 1024")
+            raise EngineError(
+                "JOB_INVALID",
+                f"texture.min_size ({self.min_size}) is more than texture.max_size ({self.max_size})",
+                "e.g. --texture.min-size 64 --texture.max-size 1024",
+            )
 
 
 @dataclass
 class DraftsConfig:
     """Restoration drafts: the primitive each element's label implies, fitted robustly to its surface."""
 
-    tolerance: float = _opt(0.005, "metres: a scanned point this close to its fitted primitive counts as on it "
-                            "(RANSAC's inlier band, and the deviation statistics' 'within' share)",
-                            lo=0, hi=10, lo_open=True)
-    tolerance_unscaled: float = _opt(0.002, "the same for an unscaled set, as a share of the set's bounding-box "
-                                     "diagonal", lo=0, hi=1, lo_open=True)
+    tolerance: float = _opt(
+        0.005,
+        "metres: a scanned point this close to its fitted primitive counts as on it "
+        "(RANSAC's inlier band, and the deviation statistics' 'within' share)",
+        lo=0,
+        hi=10,
+        lo_open=True,
+    )
+    tolerance_unscaled: float = _opt(
+        0.002, "the same for an unscaled set, as a share of the set's bounding-box diagonal", lo=0, hi=1, lo_open=True
+    )
 
 
 @dataclass
 class ExportConfig:
     """The result package: .glb objects, textures, manifest and condition report."""
 
-    upright: bool = _opt(True, "turn the model so the photos' mean up direction is +Z and its lowest point z = 0 "
-                         "(SfM frames have no up of their own)")
+    upright: bool = _opt(
+        True,
+        "turn the model so the photos' mean up direction is +Z and its lowest point z = 0 "
+        "(SfM frames have no up of their own)",
+    )
     damage_offset: float = _opt(
-        0.0005, "damage objects sit this share of the model's size off the surface (no z-fighting in renders)",
-        lo=0, hi=0.1)
-    typed_scale: str = _opt("", "metres per model unit of unscaled photo sets, from a distance the user typed "
-                            "(the add-on's Scale from Distance): 'SET=FACTOR' pairs, comma-separated; sets scaled "
-                            "by markers keep their scale")
-    photo_side: int = _opt(2048, "the package carries each camera's undistorted photo (the add-on's camera "
-                           "backgrounds) at most this many pixels on its long side; 0: no photos", lo=0, hi=16384)
+        0.0005,
+        "damage objects sit this share of the model's size off the surface (no z-fighting in renders)",
+        lo=0,
+        hi=0.1,
+    )
+    typed_scale: str = _opt(
+        "",
+        "metres per model unit of unscaled photo sets, from a distance the user typed "
+        "(the add-on's Scale from Distance): 'SET=FACTOR' pairs, comma-separated; sets scaled "
+        "by markers keep their scale",
+    )
+    photo_side: int = _opt(
+        2048,
+        "the package carries each camera's undistorted photo (the add-on's camera "
+        "backgrounds) at most this many pixels on its long side; 0: no photos",
+        lo=0,
+        hi=16384,
+    )
 
     def check(self) -> None:
         if parse_typed_scale(self.typed_scale) is None:
-            raise EngineError("JOB_INVALID", f"export.typed_scale {self.typed_scale!r} is not SET=FACTOR pairs with "
-                              "positive factors", "e.g. --export.typed-scale east-wall=0.6532")
+            raise EngineError(
+                "JOB_INVALID",
+                f"export.typed_scale {self.typed_scale!r} is not SET=FACTOR pairs with positive factors",
+                "e.g. --export.typed-scale east-wall=0.6532",
+            )
 
 
 @dataclass
@@ -397,23 +593,44 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     # maps' holes. 600 steps of the guided field: 173 s of training on the demo's bracket set,
     # held-out 23.8 dB (300 steps: 86 s, 21.7 dB; the occupancy field's 300 steps took 242 s
     # for 23.3 dB).
-    "draft": {"ingest": {"max_side": 1024}, "sfm": {"max_features": 4096},
-              "field": {"steps": 600, "batch_rays": 2048}},
-    "standard": {"ingest": {"max_side": 1600}, "sfm": {"max_features": 8192},
-                 "field": {"steps": 5000, "batch_rays": 4096, "levels": 6, "finest_resolution": 256,
-                           "samples": 16, "proposal_samples": "96", "n_coarse": 48, "n_fine": 48},
-                 "depth": {"max_side": 800, "neighbours": 5, "window": 9, "levels": 3, "iterations": 4},
-                 "mesh": {"resolution": 320, "depth_scale": 0.5, "max_faces": 150000},
-                 "texture": {"texels": 8_000_000, "max_size": 2048}},
+    "draft": {"ingest": {"max_side": 1024}, "sfm": {"max_features": 4096}, "field": {"steps": 600, "batch_rays": 2048}},
+    "standard": {
+        "ingest": {"max_side": 1600},
+        "sfm": {"max_features": 8192},
+        "field": {
+            "steps": 5000,
+            "batch_rays": 4096,
+            "levels": 6,
+            "finest_resolution": 256,
+            "samples": 16,
+            "proposal_samples": "96",
+            "n_coarse": 48,
+            "n_fine": 48,
+        },
+        "depth": {"max_side": 800, "neighbours": 5, "window": 9, "levels": 3, "iterations": 4},
+        "mesh": {"resolution": 320, "depth_scale": 0.5, "max_faces": 150000},
+        "texture": {"texels": 8_000_000, "max_size": 2048},
+    },
     # A GPU machine: full detail.
-    "high": {"ingest": {"max_side": 3200}, "sfm": {"max_features": 16384, "first_octave": -1},
-             "field": {"steps": 20000, "batch_rays": 8192, "levels": 8, "channels": 2, "finest_resolution": 512,
-                       "samples": 24, "proposal_samples": "128,64", "n_coarse": 64, "n_fine": 64,
-                       "occupancy_resolution": 128},
-             "depth": {"max_side": 1600, "neighbours": 6, "window": 11, "levels": 3, "iterations": 4,
-                       "best_k": 3},
-             "mesh": {"resolution": 512, "depth_scale": 1.0, "max_faces": 500000},
-             "texture": {"texels": 32_000_000, "max_size": 4096}},
+    "high": {
+        "ingest": {"max_side": 3200},
+        "sfm": {"max_features": 16384, "first_octave": -1},
+        "field": {
+            "steps": 20000,
+            "batch_rays": 8192,
+            "levels": 8,
+            "channels": 2,
+            "finest_resolution": 512,
+            "samples": 24,
+            "proposal_samples": "128,64",
+            "n_coarse": 64,
+            "n_fine": 64,
+            "occupancy_resolution": 128,
+        },
+        "depth": {"max_side": 1600, "neighbours": 6, "window": 11, "levels": 3, "iterations": 4, "best_k": 3},
+        "mesh": {"resolution": 512, "depth_scale": 1.0, "max_faces": 500000},
+        "texture": {"texels": 32_000_000, "max_size": 4096},
+    },
 }
 DEFAULT_PRESET = names.DEFAULT_PRESET
 DEVICES = tuple(name for name, _, _ in names.DEVICES)
@@ -474,8 +691,9 @@ def _coerce(name: str, spec: dataclasses.Field, value: Any) -> Any:
     if choices is not None:
         if isinstance(value, str) and value in choices:
             return value
-        raise EngineError("JOB_INVALID", f"option {name} must be one of {', '.join(choices)}, got {value!r}",
-                          spec.metadata["help"])
+        raise EngineError(
+            "JOB_INVALID", f"option {name} must be one of {', '.join(choices)}, got {value!r}", spec.metadata["help"]
+        )
     if kind is bool:
         if isinstance(value, bool):
             return value
@@ -494,9 +712,7 @@ def _coerce(name: str, spec: dataclasses.Field, value: Any) -> Any:
             return coerced if kind is str else _check_range(name, spec, coerced)
     else:
         return value
-    raise EngineError(
-        "JOB_INVALID", f"option {name} must be {kind.__name__}, got {value!r}", spec.metadata["help"]
-    )
+    raise EngineError("JOB_INVALID", f"option {name} must be {kind.__name__}, got {value!r}", spec.metadata["help"])
 
 
 def _field_type(spec: dataclasses.Field) -> type:

@@ -6,7 +6,7 @@ from .errors import EngineError
 
 
 def detect_device(requested: str) -> str:
-    """"cpu" or "cuda:<GPU name>" for the requested "auto", "cpu" or "cuda"."""
+    """ "cpu" or "cuda:<GPU name>" for the requested "auto", "cpu" or "cuda"."""
     try:
         import torch
     except ImportError as exc:

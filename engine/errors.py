@@ -6,7 +6,6 @@ stable code, a message naming the file concerned, and a hint. Any other exceptio
 is a bug and is reported as ``INTERNAL`` with its traceback.
 """
 
-
 from .core.protocol import ERROR_CODES
 
 

@@ -38,24 +38,40 @@ def os_error(exc: OSError, path: Any = None) -> EngineError:
     cause = exc.strerror or str(exc)
     number = exc.errno
     if number in (errno.ENOSPC, getattr(errno, "EDQUOT", -1)):
-        return EngineError("DISK_FULL", f"cannot write {where}: the disk is full",
-                           "free some disk space (or choose a job folder on another disk); then run again to resume")
+        return EngineError(
+            "DISK_FULL",
+            f"cannot write {where}: the disk is full",
+            "free some disk space (or choose a job folder on another disk); then run again to resume",
+        )
     if number in (errno.EACCES, errno.EPERM, errno.EROFS):
-        return EngineError("NO_WRITE_ACCESS", f"cannot write {where}: {cause}",
-                           "choose a job folder you may write to (not on a read-only disk); then run again")
+        return EngineError(
+            "NO_WRITE_ACCESS",
+            f"cannot write {where}: {cause}",
+            "choose a job folder you may write to (not on a read-only disk); then run again",
+        )
     if number in (errno.EEXIST, errno.ENOTDIR, errno.EISDIR, errno.ENOTEMPTY):
-        return EngineError("PATH_WRONG_KIND", f"{where}: {cause} (a file stands where a folder is needed, or the "
-                           "other way round)", "choose a folder path that is a folder, or move the file away; "
-                           "then run again")
+        return EngineError(
+            "PATH_WRONG_KIND",
+            f"{where}: {cause} (a file stands where a folder is needed, or the other way round)",
+            "choose a folder path that is a folder, or move the file away; then run again",
+        )
     if number == errno.ENAMETOOLONG:
-        return EngineError("PATH_TOO_LONG", f"{where}: the path is too long for this file system",
-                           "choose a job folder with a shorter path")
+        return EngineError(
+            "PATH_TOO_LONG",
+            f"{where}: the path is too long for this file system",
+            "choose a job folder with a shorter path",
+        )
     if number == errno.ENOENT:
-        return EngineError("PATH_MISSING", f"{where} does not exist (it was moved or deleted while the engine "
-                           "worked)", "put it back or choose it again; then run again to resume")
-    return EngineError("FILE_ERROR", f"cannot use {where}: {cause} (errno {number})",
-                       "check the disk and the folder (a network drive that went away, a failing disk); "
-                       "then run again to resume")
+        return EngineError(
+            "PATH_MISSING",
+            f"{where} does not exist (it was moved or deleted while the engine worked)",
+            "put it back or choose it again; then run again to resume",
+        )
+    return EngineError(
+        "FILE_ERROR",
+        f"cannot use {where}: {cause} (errno {number})",
+        "check the disk and the folder (a network drive that went away, a failing disk); then run again to resume",
+    )
 
 
 @contextlib.contextmanager
@@ -116,8 +132,11 @@ def save_npz(path: Path, *, compressed: bool = True, **arrays: Any) -> None:
 
 
 def damaged(path: Path, what: str = "") -> EngineError:
-    return EngineError("OUTPUT_DAMAGED", f"{path} is damaged or incomplete{': ' + what if what else ''}",
-                       "run the same command again: the engine redoes the stage that wrote it")
+    return EngineError(
+        "OUTPUT_DAMAGED",
+        f"{path} is damaged or incomplete{': ' + what if what else ''}",
+        "run the same command again: the engine redoes the stage that wrote it",
+    )
 
 
 def read_json(path: Path) -> Any:
@@ -193,4 +212,3 @@ def check_inventory(folder: Path, files: dict[str, list[Any]]) -> str | None:
         except OSError as exc:
             return f"{path} cannot be read ({exc.strerror})"
     return None
-

@@ -14,9 +14,12 @@ def write_image(path: Path, image: Any, params: list[int] | None = None) -> None
     path = Path(path)
     ok, encoded = cv2.imencode(path.suffix, image, params or [])
     if not ok:
-        raise EngineError("FILE_ERROR", f"cannot encode {path} as {path.suffix} (OpenCV refused the "
-                          f"{getattr(image, 'shape', '?')} {getattr(image, 'dtype', '')} image)",
-                          "this is a bug in Yingzao if it repeats; please report it with the job's engine.log")
+        raise EngineError(
+            "FILE_ERROR",
+            f"cannot encode {path} as {path.suffix} (OpenCV refused the "
+            f"{getattr(image, 'shape', '?')} {getattr(image, 'dtype', '')} image)",
+            "this is a bug in Yingzao if it repeats; please report it with the job's engine.log",
+        )
     write_bytes(path, encoded.tobytes())
 
 

@@ -84,18 +84,27 @@ def attach_labels(photo_sets: list[PhotoSet], texts: list[str]) -> None:
             name, path = "", text
         folder = Path(path).expanduser().resolve()
         if not folder.is_dir():
-            raise EngineError("PHOTOS_NOT_FOUND", f"the label folder {folder} does not exist",
-                              "give --labels NAME=FOLDER with a folder of <photo>_element.png masks or LabelMe .json")
+            raise EngineError(
+                "PHOTOS_NOT_FOUND",
+                f"the label folder {folder} does not exist",
+                "give --labels NAME=FOLDER with a folder of <photo>_element.png masks or LabelMe .json",
+            )
         if not name.strip():
             if len(photo_sets) != 1:
-                raise EngineError("JOB_INVALID", f"--labels {text}: the job has {len(photo_sets)} photo sets",
-                                  "name the set: --labels 'east wall=/path/to/labels'")
+                raise EngineError(
+                    "JOB_INVALID",
+                    f"--labels {text}: the job has {len(photo_sets)} photo sets",
+                    "name the set: --labels 'east wall=/path/to/labels'",
+                )
             photo_sets[0].labels = str(folder)
             continue
         matches = [s for s in photo_sets if s.name.strip().lower() == name.strip().lower()]
         if not matches:
-            raise EngineError("JOB_INVALID", f"--labels {text}: no photo set is named {name.strip()!r}",
-                              f"photo sets: {', '.join(s.name for s in photo_sets)}")
+            raise EngineError(
+                "JOB_INVALID",
+                f"--labels {text}: no photo set is named {name.strip()!r}",
+                f"photo sets: {', '.join(s.name for s in photo_sets)}",
+            )
         matches[0].labels = str(folder)
 
 
@@ -141,9 +150,12 @@ def check_photo_sets(photo_sets: list[PhotoSet]) -> None:
             raise EngineError("JOB_INVALID", problem, "rename the photo set")
         folder = Path(photo_set.path)
         if not folder.is_dir():
-            raise EngineError("PHOTOS_NOT_FOUND", f"photo set {photo_set.name!r}: {folder} "
-                              + ("is a file, not a folder" if folder.exists() else "does not exist"),
-                              "choose the folder that holds the photos")
+            raise EngineError(
+                "PHOTOS_NOT_FOUND",
+                f"photo set {photo_set.name!r}: {folder} "
+                + ("is a file, not a folder" if folder.exists() else "does not exist"),
+                "choose the folder that holds the photos",
+            )
 
 
 def claim_folder(root: Path, photo_sets: list[PhotoSet] | None = None) -> None:
@@ -152,18 +164,26 @@ def claim_folder(root: Path, photo_sets: list[PhotoSet] | None = None) -> None:
     for photo_set in photo_sets or []:
         folder = Path(photo_set.path)
         if root == folder or folder.is_relative_to(root):
-            raise EngineError("JOB_FOLDER_NOT_EMPTY",
-                              f"the job folder {root} holds the photos of set {photo_set.name!r} ({folder})",
-                              f"choose a job folder outside the photos, e.g. {folder.parent / (folder.name + '-job')}")
+            raise EngineError(
+                "JOB_FOLDER_NOT_EMPTY",
+                f"the job folder {root} holds the photos of set {photo_set.name!r} ({folder})",
+                f"choose a job folder outside the photos, e.g. {folder.parent / (folder.name + '-job')}",
+            )
     problem = job_folder_problem(root)
     if problem is None:
         return
     if root.exists() and not root.is_dir():
-        raise EngineError("PATH_WRONG_KIND", f"the job folder {problem}",
-                          "give --job a folder path (an empty or new folder, or an earlier job)")
-    raise EngineError("JOB_FOLDER_NOT_EMPTY", f"the job folder {problem}",
-                      f"choose an empty or new folder, e.g. {proposed_job_folder(root)}; the engine replaces "
-                      "what it writes in a job folder, so it never works in a folder of yours")
+        raise EngineError(
+            "PATH_WRONG_KIND",
+            f"the job folder {problem}",
+            "give --job a folder path (an empty or new folder, or an earlier job)",
+        )
+    raise EngineError(
+        "JOB_FOLDER_NOT_EMPTY",
+        f"the job folder {problem}",
+        f"choose an empty or new folder, e.g. {proposed_job_folder(root)}; the engine replaces "
+        "what it writes in a job folder, so it never works in a folder of yours",
+    )
 
 
 @contextlib.contextmanager
@@ -308,8 +328,7 @@ class Job:
         # Store coerced values (the command line gives strings).
         config = build_config(spec.preset, merged)
         spec.overrides = {
-            stage: {name: getattr(getattr(config, stage), name) for name in values}
-            for stage, values in merged.items()
+            stage: {name: getattr(getattr(config, stage), name) for name in values} for stage, values in merged.items()
         }
         job = cls(root, spec)
         job.save()

@@ -37,8 +37,7 @@ class Distortion:
 
     @classmethod
     def from_json(cls, data: dict[str, Any]) -> "Distortion":
-        return cls(str(data["model"]), tuple(float(v) for v in data["params"]), int(data["width"]),
-                   int(data["height"]))
+        return cls(str(data["model"]), tuple(float(v) for v in data["params"]), int(data["width"]), int(data["height"]))
 
 
 @dataclass(frozen=True)
@@ -72,8 +71,9 @@ class CameraRecord:
         self._require_pose()
         scale = float(np.cbrt(np.linalg.det(unit_from_scene[:3, :3])))
         center = unit_from_scene[:3, :3] @ self.center + unit_from_scene[:3, 3]
-        return PinholeCamera.from_center(self.K, self.cam_from_world[:3, :3], center, self.width, self.height,
-                                         self.near * scale, self.far * scale)
+        return PinholeCamera.from_center(
+            self.K, self.cam_from_world[:3, :3], center, self.width, self.height, self.near * scale, self.far * scale
+        )
 
     def _require_pose(self) -> None:
         if not self.registered:
@@ -82,10 +82,20 @@ class CameraRecord:
     def to_json(self) -> dict[str, Any]:
         if not self.registered:
             return {"name": self.name, "registered": False, "reason": self.reason}
-        return {"name": self.name, "registered": True, "file": self.file, "width": self.width, "height": self.height,
-                "K": self.K.tolist(), "distortion": self.distortion.to_json() if self.distortion else None,
-                "cam_from_world": self.cam_from_world.tolist(), "center": self.center.tolist(), "near": self.near,
-                "far": self.far, "points_seen": self.points_seen}
+        return {
+            "name": self.name,
+            "registered": True,
+            "file": self.file,
+            "width": self.width,
+            "height": self.height,
+            "K": self.K.tolist(),
+            "distortion": self.distortion.to_json() if self.distortion else None,
+            "cam_from_world": self.cam_from_world.tolist(),
+            "center": self.center.tolist(),
+            "near": self.near,
+            "far": self.far,
+            "points_seen": self.points_seen,
+        }
 
     @classmethod
     def from_json(cls, data: dict[str, Any]) -> "CameraRecord":
@@ -94,9 +104,21 @@ class CameraRecord:
         pose = np.asarray(data["cam_from_world"], float)
         center = np.asarray(data["center"], float) if "center" in data else -pose[:3, :3].T @ pose[:3, 3]
         distortion = Distortion.from_json(data["distortion"]) if data.get("distortion") else None
-        return cls(str(data["name"]), True, "", str(data["file"]), int(data["width"]), int(data["height"]),
-                   np.asarray(data["K"], float), pose, center, float(data["near"]), float(data["far"]),
-                   int(data.get("points_seen", 0)), distortion)
+        return cls(
+            str(data["name"]),
+            True,
+            "",
+            str(data["file"]),
+            int(data["width"]),
+            int(data["height"]),
+            np.asarray(data["K"], float),
+            pose,
+            center,
+            float(data["near"]),
+            float(data["far"]),
+            int(data.get("points_seen", 0)),
+            distortion,
+        )
 
 
 @dataclass(frozen=True)
@@ -130,11 +152,20 @@ class SfmCameras:
 
     def write(self, folder: Path) -> Path:
         path = Path(folder) / self.FILE
-        files.write_json(path, {
-            "schema": self.SCHEMA, "set": self.set_id, "units": self.units, "camera_model": self.camera_model,
-            "shared_intrinsics": self.shared_intrinsics, "unit_from_scene": np.asarray(self.unit_from_scene).tolist(),
-            "scene_from_unit": np.asarray(self.scene_from_unit).tolist(),
-            "images": [record.to_json() for record in self.images]}, indent=1)
+        files.write_json(
+            path,
+            {
+                "schema": self.SCHEMA,
+                "set": self.set_id,
+                "units": self.units,
+                "camera_model": self.camera_model,
+                "shared_intrinsics": self.shared_intrinsics,
+                "unit_from_scene": np.asarray(self.unit_from_scene).tolist(),
+                "scene_from_unit": np.asarray(self.scene_from_unit).tolist(),
+                "images": [record.to_json() for record in self.images],
+            },
+            indent=1,
+        )
         return path
 
     @classmethod
@@ -142,9 +173,14 @@ class SfmCameras:
         path = Path(folder) / cls.FILE
         data = files.read_json(path)
         try:
-            return cls(str(data["set"]), str(data["units"]), str(data["camera_model"]),
-                       bool(data["shared_intrinsics"]), np.asarray(data["unit_from_scene"], float),
-                       np.asarray(data["scene_from_unit"], float),
-                       tuple(CameraRecord.from_json(entry) for entry in data["images"]))
+            return cls(
+                str(data["set"]),
+                str(data["units"]),
+                str(data["camera_model"]),
+                bool(data["shared_intrinsics"]),
+                np.asarray(data["unit_from_scene"], float),
+                np.asarray(data["scene_from_unit"], float),
+                tuple(CameraRecord.from_json(entry) for entry in data["images"]),
+            )
         except (KeyError, TypeError, ValueError) as exc:
             raise files.damaged(path, f"its field {exc} is missing or malformed") from None

@@ -22,8 +22,9 @@ log = logging.getLogger("engine")
 class Reporter:
     """Sends protocol messages to stdout or a person, and to the job's event log."""
 
-    def __init__(self, *, json_mode: bool, cancel: CancelToken, out: IO[str] | None = None,
-                 human: IO[str] | None = None) -> None:
+    def __init__(
+        self, *, json_mode: bool, cancel: CancelToken, out: IO[str] | None = None, human: IO[str] | None = None
+    ) -> None:
         self.json_mode = json_mode
         self.cancel = cancel
         self.current_stage = ""  # for the ``cancelled`` message
@@ -159,8 +160,13 @@ class Reporter:
         if isinstance(message, protocol.Progress):
             log.debug("progress %s %d/%d %s", message.stage, message.done, message.total, message.message)
         elif isinstance(message, protocol.Error):
-            log.error("%s: %s (%s)%s", message.code, message.message, message.hint,
-                      "\n" + message.traceback if message.traceback else "")
+            log.error(
+                "%s: %s (%s)%s",
+                message.code,
+                message.message,
+                message.hint,
+                "\n" + message.traceback if message.traceback else "",
+            )
         elif isinstance(message, protocol.WarningMessage):
             log.warning("%s: %s", message.code, message.message)
         else:
@@ -170,8 +176,9 @@ class Reporter:
 class StageProgress:
     """What a stage's ``run`` gets as ``progress``: reporting, cancel and its folder."""
 
-    def __init__(self, stage: str, reporter: Reporter, workdir: Path, resumed: bool,
-                 min_interval_s: float = 0.1) -> None:
+    def __init__(
+        self, stage: str, reporter: Reporter, workdir: Path, resumed: bool, min_interval_s: float = 0.1
+    ) -> None:
         self.stage = stage
         self.reporter = reporter
         self.cancel = reporter.cancel
@@ -204,8 +211,7 @@ class StageProgress:
         if done not in (start_done, total) and now - self._last_sent < self._min_interval_s:
             return
         self._last_sent = now
-        self.reporter.send(protocol.Progress(self.stage, done, total, message,
-                                             None if eta is None else round(eta, 1)))
+        self.reporter.send(protocol.Progress(self.stage, done, total, message, None if eta is None else round(eta, 1)))
 
     def warn(self, code: str, message: str) -> None:
         self.reporter.send(protocol.WarningMessage(code, message))

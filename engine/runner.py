@@ -30,8 +30,7 @@ def stage_fingerprint(job: Job, stage: Stage) -> tuple[str, dict[str, Any]]:
             raise EngineError(
                 "STAGE_NOT_READY",
                 f"stage {stage.NAME!r} needs the outputs of {name!r}, which are not in {job.root}",
-                f"run the whole pipeline (python -m engine run --job {job.root}) "
-                f"or the {name!r} stage first",
+                f"run the whole pipeline (python -m engine run --job {job.root}) or the {name!r} stage first",
             )
         damage = job.damage(name, record)
         if damage is not None:
@@ -65,8 +64,9 @@ def run_stage(job: Job, stage: Stage, reporter: Reporter, *, force: bool = False
         reporter.send(protocol.WarningMessage("OUTPUT_DAMAGED", f"{damage}; redoing the {stage.NAME} stage"))
     elif not force and (job.stage_dir(stage.NAME) / "record.json").exists() and record is None:
         record_file = job.stage_dir(stage.NAME) / "record.json"
-        reporter.send(protocol.WarningMessage("OUTPUT_DAMAGED",
-                                              f"{record_file} is damaged; redoing the {stage.NAME} stage"))
+        reporter.send(
+            protocol.WarningMessage("OUTPUT_DAMAGED", f"{record_file} is damaged; redoing the {stage.NAME} stage")
+        )
     reporter.send(protocol.Stage(stage.NAME, "started"))
     started = time.monotonic()
     workdir, resumed = job.begin_stage(stage.NAME, stage_fp)
@@ -88,8 +88,9 @@ def run_stage(job: Job, stage: Stage, reporter: Reporter, *, force: bool = False
     return record
 
 
-def run_pipeline(job: Job, reporter: Reporter, *, until: str | None = None,
-                 only: str | None = None, force: bool = False) -> None:
+def run_pipeline(
+    job: Job, reporter: Reporter, *, until: str | None = None, only: str | None = None, force: bool = False
+) -> None:
     """Run the pipeline (or the single stage ``only``) and send the ``result``."""
     if only is not None:
         stages = [BY_NAME[only]]

@@ -12,8 +12,9 @@ def _look_at(center: np.ndarray, target: np.ndarray) -> np.ndarray:
     return PinholeCamera.look_at(center, target, np.eye(3), 1, 1).R
 
 
-def sphere_views(count: int = 8, size=(48, 36), radius: float = 0.5, distance: float = 2.5,
-                 labels: bool = True) -> list[View]:
+def sphere_views(
+    count: int = 8, size=(48, 36), radius: float = 0.5, distance: float = 2.5, labels: bool = True
+) -> list[View]:
     width, height = size
     focal = 0.9 * width
     k = np.array([[focal, 0, width / 2], [0, focal, height / 2], [0, 0, 1.0]])
@@ -33,13 +34,18 @@ def sphere_views(count: int = 8, size=(48, 36), radius: float = 0.5, distance: f
         p = center + d * t[..., None]
         n = p / radius
         # Colour bands by height and longitude: structure that a field has to learn.
-        colour = np.stack([0.5 + 0.4 * np.sin(6 * n[..., 2]), 0.5 + 0.4 * np.cos(4 * np.arctan2(n[..., 1], n[..., 0])),
-                           0.3 + 0.3 * n[..., 0]], -1)
+        colour = np.stack(
+            [
+                0.5 + 0.4 * np.sin(6 * n[..., 2]),
+                0.5 + 0.4 * np.cos(4 * np.arctan2(n[..., 1], n[..., 0])),
+                0.3 + 0.3 * n[..., 0],
+            ],
+            -1,
+        )
         image = np.where(hit[..., None], colour, np.array([0.9, 0.9, 1.0]))
         element = np.where(hit, np.where(n[..., 2] > 0, 5, 2), 0).astype(np.uint8) if labels else None
         camera = PinholeCamera.from_center(k, rotation, center, width, height, distance - 1.8, distance + 1.8)
-        views.append(View(f"{i:03d}.png", (image.clip(0, 1) * 255).round().astype(np.uint8), camera,
-                          element=element))
+        views.append(View(f"{i:03d}.png", (image.clip(0, 1) * 255).round().astype(np.uint8), camera, element=element))
     return views
 
 

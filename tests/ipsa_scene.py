@@ -21,7 +21,7 @@ def texture_photo(rng: np.random.Generator, width: int, height: int, patches: in
     for _ in range(patches):
         w, h = int(rng.integers(width // 6, width // 3)), int(rng.integers(height // 6, height // 3))
         x, y = int(rng.integers(0, width - w)), int(rng.integers(0, height - h))
-        labels[y:y + h, x:x + w] = PATCH_CLASS
+        labels[y : y + h, x : x + w] = PATCH_CLASS
     patch = labels == PATCH_CLASS
     grey = np.where(patch, 0.25 + 0.5 * checker, 0.35 + 0.3 * stripes)
     tint = np.where(patch[..., None], [0.9, 0.8, 0.6], [0.7, 0.75, 0.8])

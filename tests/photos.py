@@ -28,7 +28,7 @@ def make_photos(folder: Path, count: int, size=(640, 480), prefix: str = "p", of
         if sources:
             image = cv2.imread(str(sources[i % len(sources)]))
             dx, dy = (i * 7) % 200, (i * 11) % 150
-            image = image[dy:dy + 800, dx:dx + 1200]
+            image = image[dy : dy + 800, dx : dx + 1200]
         else:
             image = (rng.random((600, 800, 3)) * 255).astype(np.uint8)
             image = cv2.GaussianBlur(image, (0, 0), 3)

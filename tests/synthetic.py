@@ -48,10 +48,19 @@ def look_at(center: np.ndarray, target: np.ndarray) -> np.ndarray:
     return PinholeCamera.look_at(center, target, np.eye(3), 1, 1).cam_from_world
 
 
-def render_scene(out: Path, *, views: int = 12, size=(640, 480), focal: float = 560.0, marker_size: float = 0.0,
-                 marker_positions=((-0.45, -0.35), (0.45, -0.35), (-0.45, 0.35), (0.45, 0.35)),
-                 dictionary: str = "DICT_4X4_50", seed: int = 0, arc_deg: float = 70.0,
-                 identical: bool = False) -> SyntheticScene:
+def render_scene(
+    out: Path,
+    *,
+    views: int = 12,
+    size=(640, 480),
+    focal: float = 560.0,
+    marker_size: float = 0.0,
+    marker_positions=((-0.45, -0.35), (0.45, -0.35), (-0.45, 0.35), (0.45, 0.35)),
+    dictionary: str = "DICT_4X4_50",
+    seed: int = 0,
+    arc_deg: float = 70.0,
+    identical: bool = False,
+) -> SyntheticScene:
     """Render ``views`` photos into ``out``; with ``marker_size`` > 0, markers 0, 1, ... on the floor.
 
     ``identical`` puts every camera at the same spot (a set without parallax).
@@ -71,18 +80,20 @@ def render_scene(out: Path, *, views: int = 12, size=(640, 480), focal: float = 
         border = max(4, side_px // 6)
         for marker_id, (x, y) in enumerate(marker_positions):
             tile = np.full((side_px + 2 * border, side_px + 2 * border), 255, np.uint8)
-            tile[border:border + side_px, border:border + side_px] = aruco.generateImageMarker(vocabulary, marker_id,
-                                                                                               side_px)
+            tile[border : border + side_px, border : border + side_px] = aruco.generateImageMarker(
+                vocabulary, marker_id, side_px
+            )
             # Texture row r holds y = FLOOR_HALF - r / TEXELS_PER_M (north up in the texture).
             col0 = int(round((x + FLOOR_HALF) * TEXELS_PER_M - side_px / 2)) - border
             row0 = int(round((FLOOR_HALF - y) * TEXELS_PER_M - side_px / 2)) - border
-            floor[row0:row0 + tile.shape[0], col0:col0 + tile.shape[1]] = tile
+            floor[row0 : row0 + tile.shape[0], col0 : col0 + tile.shape[1]] = tile
             # The marker's outer corners (its black square), in the order OpenCV reports them:
             # top-left, top-right, bottom-right, bottom-left of the texture image.
             c0, r0 = col0 + border, row0 + border
             corners = [(c0, r0), (c0 + side_px, r0), (c0 + side_px, r0 + side_px), (c0, r0 + side_px)]
-            scene.markers[marker_id] = np.array([[c / TEXELS_PER_M - FLOOR_HALF, FLOOR_HALF - r / TEXELS_PER_M, 0.0]
-                                                 for c, r in corners])
+            scene.markers[marker_id] = np.array(
+                [[c / TEXELS_PER_M - FLOOR_HALF, FLOOR_HALF - r / TEXELS_PER_M, 0.0] for c, r in corners]
+            )
     scene.K = np.array([[focal, 0, size[0] / 2], [0, focal, size[1] / 2], [0, 0, 1.0]])
     # Rendered at twice the size and area-averaged down, like a camera's pixels: point
     # samples of the fine texture would alias into features that no other view sees.
@@ -114,8 +125,13 @@ def render_scene(out: Path, *, views: int = 12, size=(640, 480), focal: float = 
         # Wall: y = WALL_Y.
         t_wall = (WALL_Y - center[1]) / np.where(np.abs(rays[:, 1]) > 1e-9, rays[:, 1], np.nan)
         hit = center + t_wall[:, None] * rays
-        ok = (t_wall > 0) & (t_wall < depth) & (np.abs(hit[:, 0]) < FLOOR_HALF) & (hit[:, 2] > 0) & (
-            hit[:, 2] < WALL_HEIGHT)
+        ok = (
+            (t_wall > 0)
+            & (t_wall < depth)
+            & (np.abs(hit[:, 0]) < FLOOR_HALF)
+            & (hit[:, 2] > 0)
+            & (hit[:, 2] < WALL_HEIGHT)
+        )
         cols = (hit[:, 0] + FLOOR_HALF) * TEXELS_PER_M - 0.5
         rows = (WALL_HEIGHT - hit[:, 2]) * TEXELS_PER_M - 0.5
         image[ok] = _sample(wall, cols, rows, (height, width))[ok]
@@ -136,5 +152,4 @@ def _sample(texture: np.ndarray, cols: np.ndarray, rows: np.ndarray, shape: tupl
 
     map_x = np.nan_to_num(cols, nan=-1.0).astype(np.float32).reshape(shape)
     map_y = np.nan_to_num(rows, nan=-1.0).astype(np.float32).reshape(shape)
-    return cv2.remap(texture, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT).ravel().astype(
-        np.float32)
+    return cv2.remap(texture, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT).ravel().astype(np.float32)

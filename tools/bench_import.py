@@ -33,11 +33,15 @@ import packages  # noqa: E402
 addon = blender_session.load_addon(work / "user")
 job = work / "job"
 started = time.perf_counter()
-manifest = packages.write_package(job / "export", elements=args.objects, damage_every=0,
-                                  subdivisions=args.subdivisions, texture_size=64, cameras=20)
+manifest = packages.write_package(
+    job / "export", elements=args.objects, damage_every=0, subdivisions=args.subdivisions, texture_size=64, cameras=20
+)
 triangles = sum(o["faces"] for o in manifest["objects"])
-print(f"package: {len(manifest['objects'])} objects, {triangles} triangles, written in "
-      f"{time.perf_counter() - started:.1f} s", file=sys.stderr)
+print(
+    f"package: {len(manifest['objects'])} objects, {triangles} triangles, written in "
+    f"{time.perf_counter() - started:.1f} s",
+    file=sys.stderr,
+)
 
 scene = bpy.context.scene
 holds = []
@@ -69,21 +73,39 @@ def p95(values: list) -> float:
     return sorted(values)[int(0.95 * (len(values) - 1))]
 
 
-rows = [("yingzao importer (stepped)", stepped, longest, p95(holds), steps),
-        ("glTF importer, one call per object", baseline, baseline_longest, p95(baseline_holds), len(baseline_holds))]
+rows = [
+    ("yingzao importer (stepped)", stepped, longest, p95(holds), steps),
+    ("glTF importer, one call per object", baseline, baseline_longest, p95(baseline_holds), len(baseline_holds)),
+]
 machine = f"{platform.machine()}, {__import__('os').cpu_count()} cores, Blender {bpy.app.version_string}"
-print(f"import benchmark: {len(manifest['objects'])} objects, {triangles} triangles, {imported} mesh objects "
-      f"imported; {machine}")
+print(
+    f"import benchmark: {len(manifest['objects'])} objects, {triangles} triangles, {imported} mesh objects "
+    f"imported; {machine}"
+)
 print(f"{'importer':38s} {'total s':>8s} {'longest hold ms':>16s} {'p95 hold ms':>12s} {'steps':>6s}")
 for name, total, hold, typical, count in rows:
     print(f"{name:38s} {total:8.2f} {1000 * hold:16.1f} {1000 * typical:12.1f} {count:6d}")
 print(f"baseline / yingzao total time: {baseline / stepped:.1f}x; longest hold: {baseline_longest / longest:.1f}x")
 args.out.parent.mkdir(parents=True, exist_ok=True)
-args.out.write_text(json.dumps({
-    "machine": machine, "objects": len(manifest["objects"]), "triangles": triangles,
-    "yingzao": {"seconds": round(stepped, 3), "longest_hold_ms": round(1000 * longest, 2),
-                "p95_hold_ms": round(1000 * p95(holds), 2), "steps": steps},
-    "gltf_baseline": {"seconds": round(baseline, 3), "longest_hold_ms": round(1000 * baseline_longest, 2),
-                      "p95_hold_ms": round(1000 * p95(baseline_holds), 2)},
-}, indent=2))
+args.out.write_text(
+    json.dumps(
+        {
+            "machine": machine,
+            "objects": len(manifest["objects"]),
+            "triangles": triangles,
+            "yingzao": {
+                "seconds": round(stepped, 3),
+                "longest_hold_ms": round(1000 * longest, 2),
+                "p95_hold_ms": round(1000 * p95(holds), 2),
+                "steps": steps,
+            },
+            "gltf_baseline": {
+                "seconds": round(baseline, 3),
+                "longest_hold_ms": round(1000 * baseline_longest, 2),
+                "p95_hold_ms": round(1000 * p95(baseline_holds), 2),
+            },
+        },
+        indent=2,
+    )
+)
 print(f"wrote {args.out}")

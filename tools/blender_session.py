@@ -28,12 +28,19 @@ def build_zip(out_dir: Path) -> Path:
     import bpy
 
     tool = Path(bpy.utils.system_resource("SCRIPTS")) / "addons_core" / "bl_pkg" / "cli" / "blender_ext.py"
-    version = next(line.split('"')[1] for line in (ROOT / "blender_manifest.toml").read_text().splitlines()
-                   if line.startswith("version ="))
+    version = next(
+        line.split('"')[1]
+        for line in (ROOT / "blender_manifest.toml").read_text().splitlines()
+        if line.startswith("version =")
+    )
     target = Path(out_dir) / f"yingzao-{version}.zip"
     target.parent.mkdir(parents=True, exist_ok=True)
-    subprocess.run([sys.executable, str(tool), "build", "--source-dir", str(ROOT), "--output-filepath",
-                    str(target)], check=True, capture_output=True, text=True)
+    subprocess.run(
+        [sys.executable, str(tool), "build", "--source-dir", str(ROOT), "--output-filepath", str(target)],
+        check=True,
+        capture_output=True,
+        text=True,
+    )
     return target
 
 
@@ -42,8 +49,9 @@ def load_addon(user_dir: Path, engine_python: Path | None = None):
     import bpy
 
     zip_path = build_zip(Path(user_dir) / "dist")
-    result = bpy.ops.extensions.package_install_files(filepath=str(zip_path), repo="user_default",
-                                                      enable_on_install=True)
+    result = bpy.ops.extensions.package_install_files(
+        filepath=str(zip_path), repo="user_default", enable_on_install=True
+    )
     if result != {"FINISHED"}:
         raise RuntimeError(f"installing {zip_path} failed: {result}")
     module = importlib.import_module(PACKAGE + ".addon")

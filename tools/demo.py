@@ -35,8 +35,12 @@ parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
 parser.add_argument("--out", type=Path, default=ROOT / "demo" / "out")
 parser.add_argument("--cache", type=Path, default=ROOT / "demo" / "cache")
 parser.add_argument("--photos", type=int, default=24)
-parser.add_argument("--scene", default="bracket", choices=["bracket", "wall", "stele", "street", "portal"],
-                    help="the sample scene to render (default: the bracket set)")
+parser.add_argument(
+    "--scene",
+    default="bracket",
+    choices=["bracket", "wall", "stele", "street", "portal"],
+    help="the sample scene to render (default: the bracket set)",
+)
 parser.add_argument("--mm-per-pixel", type=float, default=5.0, help="scale of the elevation drawing")
 parser.add_argument("--images", type=Path, help="your own photo folder instead of the rendered sample")
 parser.add_argument("--name", default="", help="the photo set's name (default: bracket, or the folder's name)")
@@ -69,8 +73,9 @@ import bpy  # noqa: E402
 
 # ------------------------------------------------------------------ 1. the photos
 started = time.monotonic()
-sample = args.cache / (f"bracket-{args.photos}-400x300" if args.scene == "bracket" else
-                       f"{args.scene}-{args.photos}-400x300")
+sample = args.cache / (
+    f"bracket-{args.photos}-400x300" if args.scene == "bracket" else f"{args.scene}-{args.photos}-400x300"
+)
 images = sample / "images"
 if args.images is not None:
     images = args.images.resolve()
@@ -81,9 +86,24 @@ elif (sample / "manifest.json").is_file():
     say(f"photos: using the cached render in {sample}")
 else:
     say(f"photos: rendering {args.photos} photos of the {args.scene} sample into {sample} (about a minute)")
-    done = subprocess.run([sys.executable, str(ROOT / "tools" / "samples.py"), "--scene", args.scene, "--photos",
-                           str(args.photos), "--size", "400x300", "--samples", "8", "--out", str(sample)],
-                          capture_output=True, text=True)
+    done = subprocess.run(
+        [
+            sys.executable,
+            str(ROOT / "tools" / "samples.py"),
+            "--scene",
+            args.scene,
+            "--photos",
+            str(args.photos),
+            "--size",
+            "400x300",
+            "--samples",
+            "8",
+            "--out",
+            str(sample),
+        ],
+        capture_output=True,
+        text=True,
+    )
     if done.returncode != 0:
         fail(f"rendering the sample failed:\n{done.stderr[-2000:]}")
 timings["photos_s"] = time.monotonic() - started
@@ -112,8 +132,11 @@ try:
         if (state.stage, step) != last and state.status_text:
             last = (state.stage, step)
             eta = f", about {state.eta_s:.0f} s left" if state.eta_s >= 0 else ""
-            text = state.status_text if state.status_text.startswith(state.stage) else \
-                f"{state.stage}: {state.status_text}"
+            text = (
+                state.status_text
+                if state.status_text.startswith(state.stage)
+                else f"{state.stage}: {state.status_text}"
+            )
             say(f"  {text}{eta}")
         time.sleep(0.2)
 except KeyboardInterrupt:
@@ -187,8 +210,9 @@ width, height = (int(v) for v in args.size.lower().split("x"))
 half_fov = math.atan(camera.data.sensor_width / 2 / camera.data.lens) * min(1.0, height / width)
 distance = 0.9 * radius / math.sin(half_fov)
 elevation = math.radians(18)
-camera.location = centre + distance * Vector((math.cos(azimuth) * math.cos(elevation),
-                                             math.sin(azimuth) * math.cos(elevation), math.sin(elevation)))
+camera.location = centre + distance * Vector(
+    (math.cos(azimuth) * math.cos(elevation), math.sin(azimuth) * math.cos(elevation), math.sin(elevation))
+)
 camera.rotation_euler = (centre - camera.location).to_track_quat("-Z", "Y").to_euler()
 camera.data.clip_end = 10 * distance
 scene.collection.objects.link(camera)
@@ -265,8 +289,14 @@ if args.docs is not None:  # the README's pictures: each step of the run, small
         image.save()
         say(f"docs: {args.docs / f'demo-{name}.png'}")
 timings["total_s"] = time.monotonic() - began
-summary = {"photos": args.photos, "preset": args.preset, "device": args.device, "objects": len(meshes),
-           "results": [{"kind": r.kind, "label": r.key, "count": r.count, "area": r.area} for r in state.results],
-           "units": state.imported_units, **{k: round(v, 1) for k, v in timings.items()}}
+summary = {
+    "photos": args.photos,
+    "preset": args.preset,
+    "device": args.device,
+    "objects": len(meshes),
+    "results": [{"kind": r.kind, "label": r.key, "count": r.count, "area": r.area} for r in state.results],
+    "units": state.imported_units,
+    **{k: round(v, 1) for k, v in timings.items()},
+}
 (args.out / "demo.json").write_text(json.dumps(summary, indent=2))
 say(f"done in {timings['total_s']:.0f} s: {blend}, {args.out / 'preview.png'}, {args.out / 'labels.png'}")

@@ -39,9 +39,12 @@ def box(size: float, subdivisions: int) -> tuple[np.ndarray, np.ndarray, np.ndar
     grid_faces = (cell[:, None, None] + quad[None]).reshape(-1, 3)
     vertices, faces, uvs = [], [], []
     sides = [  # (origin, u axis, v axis) of each side, outward winding
-        ((0, 0, 0), (0, 1, 0), (1, 0, 0)), ((0, 0, 1), (1, 0, 0), (0, 1, 0)),
-        ((0, 0, 0), (1, 0, 0), (0, 0, 1)), ((0, 1, 0), (0, 0, 1), (1, 0, 0)),
-        ((0, 0, 0), (0, 0, 1), (0, 1, 0)), ((1, 0, 0), (0, 1, 0), (0, 0, 1)),
+        ((0, 0, 0), (0, 1, 0), (1, 0, 0)),
+        ((0, 0, 1), (1, 0, 0), (0, 1, 0)),
+        ((0, 0, 0), (1, 0, 0), (0, 0, 1)),
+        ((0, 1, 0), (0, 0, 1), (1, 0, 0)),
+        ((0, 0, 0), (0, 0, 1), (0, 1, 0)),
+        ((1, 0, 0), (0, 1, 0), (0, 0, 1)),
     ]
     for k, (origin, u_axis, v_axis) in enumerate(sides):
         o, a, b = (np.array(x, float) for x in (origin, u_axis, v_axis))
@@ -74,20 +77,52 @@ def box_draft(label: str, vertices: np.ndarray) -> dict:
     centre, size = (lo + hi) / 2, hi - lo
     stats = {"deviation": {"rms": 0.004, "max": 0.012, "within_share": 0.9, "tolerance": 0.005}, "outlier_share": 0.1}
     if label == "wall":
-        return {"primitive": "plane", "origin": [float(centre[0]), float(lo[1]), float(centre[2])],
-                "normal": [0.0, -1.0, 0.0], "u_axis": [1.0, 0.0, 0.0], "v_axis": [0.0, 0.0, 1.0],
-                "outline_uv": [[-size[0] / 2, -size[2] / 2], [size[0] / 2, -size[2] / 2], [size[0] / 2, size[2] / 2],
-                               [-size[0] / 2, size[2] / 2]], "outline_area": float(size[0] * size[2]),
-                "thickness": float(size[1]), **stats}
+        return {
+            "primitive": "plane",
+            "origin": [float(centre[0]), float(lo[1]), float(centre[2])],
+            "normal": [0.0, -1.0, 0.0],
+            "u_axis": [1.0, 0.0, 0.0],
+            "v_axis": [0.0, 0.0, 1.0],
+            "outline_uv": [
+                [-size[0] / 2, -size[2] / 2],
+                [size[0] / 2, -size[2] / 2],
+                [size[0] / 2, size[2] / 2],
+                [-size[0] / 2, size[2] / 2],
+            ],
+            "outline_area": float(size[0] * size[2]),
+            "thickness": float(size[1]),
+            **stats,
+        }
     if label == "column":
-        return {"primitive": "cylinder", "center": centre.tolist(), "axis": [0.0, 0.0, 1.0],
-                "radius": float(size[0] / 2), "height": float(size[2]), "lean_deg": 0.0, **stats}
-    return {"primitive": "box", "center": centre.tolist(), "axes": np.eye(3).tolist(), "size": (0.98 * size).tolist(),
-            **stats}
+        return {
+            "primitive": "cylinder",
+            "center": centre.tolist(),
+            "axis": [0.0, 0.0, 1.0],
+            "radius": float(size[0] / 2),
+            "height": float(size[2]),
+            "lean_deg": 0.0,
+            **stats,
+        }
+    return {
+        "primitive": "box",
+        "center": centre.tolist(),
+        "axes": np.eye(3).tolist(),
+        "size": (0.98 * size).tolist(),
+        **stats,
+    }
 
 
-def write_package(root: Path, *, elements: int = 3, damage_every: int = 2, subdivisions: int = 4,
-                  texture_size: int = 64, cameras: int = 2, units: str = "metres", drafts: bool = False) -> dict:
+def write_package(
+    root: Path,
+    *,
+    elements: int = 3,
+    damage_every: int = 2,
+    subdivisions: int = 4,
+    texture_size: int = 64,
+    cameras: int = 2,
+    units: str = "metres",
+    drafts: bool = False,
+) -> dict:
     """A result package of ``elements`` boxes (labels wall, column, beam in turn, 1 m
     apart) and a crack region on every ``damage_every``-th one; returns the manifest.
     With ``drafts`` every element carries a restoration draft that is close to its box but
@@ -110,11 +145,21 @@ def write_package(root: Path, *, elements: int = 3, damage_every: int = 2, subdi
         vertices = vertices + [1.5 * (index % 10), 1.5 * (index // 10), 0.0]
         entries = [("element", label, label_id, f"{label}_{counts[label]:02d}", vertices, faces, uvs, "")]
         if damage_every and index % damage_every == 0:
-            top = faces[len(faces) // 6: len(faces) // 3]  # the top side
+            top = faces[len(faces) // 6 : len(faces) // 3]  # the top side
             used, inverse = np.unique(top, return_inverse=True)
             patch = vertices[used] + [0.0, 0.0, 0.002]
-            entries.append(("damage", "crack", 1, f"crack_{index + 1:02d}", patch, inverse.reshape(-1, 3),
-                            uvs[used], f"set-{label}_{counts[label]:02d}"))
+            entries.append(
+                (
+                    "damage",
+                    "crack",
+                    1,
+                    f"crack_{index + 1:02d}",
+                    patch,
+                    inverse.reshape(-1, 3),
+                    uvs[used],
+                    f"set-{label}_{counts[label]:02d}",
+                )
+            )
         for kind, key, key_id, name, v, f, uv, parent in entries:
             object_id = f"set-{name}"
             area = float(0.5 * np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1).sum())
@@ -124,19 +169,38 @@ def write_package(root: Path, *, elements: int = 3, damage_every: int = 2, subdi
                 target = f"textures/{object_id}_{role}.png"
                 write_png(root / target, rgb)
                 textures[role] = target
-            row = {"id": object_id, "name": name, "set": "set", "set_name": "site", "kind": kind, "label": key,
-                   "label_id": key_id, "instance": int(name.rsplit("_", 1)[1]), "parent": parent,
-                   "area": round(area, 6), "centroid": np.round(v.mean(0), 5).tolist(),
-                   "bbox_min": np.round(v.min(0), 5).tolist(), "bbox_max": np.round(v.max(0), 5).tolist(),
-                   "faces": int(len(f)), "confidence": 0.9}
+            row = {
+                "id": object_id,
+                "name": name,
+                "set": "set",
+                "set_name": "site",
+                "kind": kind,
+                "label": key,
+                "label_id": key_id,
+                "instance": int(name.rsplit("_", 1)[1]),
+                "parent": parent,
+                "area": round(area, 6),
+                "centroid": np.round(v.mean(0), 5).tolist(),
+                "bbox_min": np.round(v.min(0), 5).tolist(),
+                "bbox_max": np.round(v.max(0), 5).tolist(),
+                "faces": int(len(f)),
+                "confidence": 0.9,
+            }
             if kind == "element":
                 row["damage"] = {"crack": {"area": 0.0, "share": 0.0}}
                 row["damage_regions"] = 0
                 if drafts:
                     row["draft"] = box_draft(key, v)
             glb = f"objects/{object_id}.glb"
-            gltf.write_glb(root / glb, object_id, v, f, uv, texture_uri=f"../{textures['color']}",
-                           extras={"label": key, "kind": kind})
+            gltf.write_glb(
+                root / glb,
+                object_id,
+                v,
+                f,
+                uv,
+                texture_uri=f"../{textures['color']}",
+                extras={"label": key, "kind": kind},
+            )
             objects.append({**row, "glb": glb, "textures": textures})
             report_objects.append(row)
     for row in objects:
@@ -146,10 +210,23 @@ def write_package(root: Path, *, elements: int = 3, damage_every: int = 2, subdi
             parent["damage_regions"] = 1
     element_area = sum(o["area"] for o in objects if o["kind"] == "element")
     crack_area = sum(o["area"] for o in objects if o["kind"] == "damage")
-    report = {"schema": package.SCHEMA, "units": units, "damage_classes": ["crack"], "objects": report_objects,
-              "damage": {"set": {"crack": {"area": crack_area, "regions": sum(o["kind"] == "damage" for o in objects),
-                                           "share": crack_area / element_area, "centroids": []}}},
-              "quality": []}
+    report = {
+        "schema": package.SCHEMA,
+        "units": units,
+        "damage_classes": ["crack"],
+        "objects": report_objects,
+        "damage": {
+            "set": {
+                "crack": {
+                    "area": crack_area,
+                    "regions": sum(o["kind"] == "damage" for o in objects),
+                    "share": crack_area / element_area,
+                    "centroids": [],
+                }
+            }
+        },
+        "quality": [],
+    }
     package.write_json(root / "report.json", report)
     (root / "report.csv").write_text("set,object\n", encoding="utf-8")
     camera_rows = []
@@ -159,8 +236,16 @@ def write_package(root: Path, *, elements: int = 3, damage_every: int = 2, subdi
         k = np.array([[350.0, 0, 210.0], [0, 350.0, 140.0], [0, 0, 1]])
         camera = camera_type.look_at(centre, np.zeros(3), k, 400, 300)
         camera_rows.append({"set": "set", "name": f"{n:03d}.jpg", **camera.to_record()})
-    manifest = {"schema": package.SCHEMA, "engine_version": "test", "units": units, "up": "+Z",
-                "sets": [{"id": "set", "name": "site", "units": units}], "cameras": camera_rows, "objects": objects,
-                "report": "report.json", "report_csv": "report.csv"}
+    manifest = {
+        "schema": package.SCHEMA,
+        "engine_version": "test",
+        "units": units,
+        "up": "+Z",
+        "sets": [{"id": "set", "name": "site", "units": units}],
+        "cameras": camera_rows,
+        "objects": objects,
+        "report": "report.json",
+        "report_csv": "report.csv",
+    }
     (root / "manifest.json").write_text(json.dumps(manifest, indent=1), encoding="utf-8")
     return manifest

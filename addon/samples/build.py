@@ -40,8 +40,18 @@ def set_labels(mesh: bpy.types.Mesh, element: str, damage: str = "none", faces=N
         layer.data.foreach_set("value", values)
 
 
-def box(name: str, size, location, collection, *, rotation=(0.0, 0.0, 0.0), element: str, damage: str = "none",
-        material=None, taper: float = 1.0) -> bpy.types.Object:
+def box(
+    name: str,
+    size,
+    location,
+    collection,
+    *,
+    rotation=(0.0, 0.0, 0.0),
+    element: str,
+    damage: str = "none",
+    material=None,
+    taper: float = 1.0,
+) -> bpy.types.Object:
     """A box of ``size`` (x, y, z metres) centred at ``location``; ``taper`` < 1 narrows its bottom."""
     mesh = bpy.data.meshes.new(name)
     bm = bmesh.new()
@@ -62,8 +72,9 @@ def box(name: str, size, location, collection, *, rotation=(0.0, 0.0, 0.0), elem
     return obj
 
 
-def cylinder(name: str, radius: float, height: float, location, collection, *, element: str,
-             material=None, segments: int = 32) -> bpy.types.Object:
+def cylinder(
+    name: str, radius: float, height: float, location, collection, *, element: str, material=None, segments: int = 32
+) -> bpy.types.Object:
     mesh = bpy.data.meshes.new(name)
     bm = bmesh.new()
     bmesh.ops.create_cone(bm, cap_ends=True, segments=segments, radius1=radius, radius2=radius, depth=height)
@@ -71,36 +82,51 @@ def cylinder(name: str, radius: float, height: float, location, collection, *, e
     bm.free()
     obj = new_object(name, mesh, collection)
     obj.location = location
-    obj[PRIMITIVE] = {"primitive": "cylinder", "element": element, "radius": float(radius), "height": float(height),
-                      "segments": segments}
+    obj[PRIMITIVE] = {
+        "primitive": "cylinder",
+        "element": element,
+        "radius": float(radius),
+        "height": float(height),
+        "segments": segments,
+    }
     set_labels(mesh, element)
     if material is not None:
         mesh.materials.append(material)
     return obj
 
 
-def grid(name: str, width: float, height: float, cell: float, collection, *, element: str,
-         transform: Matrix, materials=()) -> bpy.types.Object:
+def grid(
+    name: str, width: float, height: float, cell: float, collection, *, element: str, transform: Matrix, materials=()
+) -> bpy.types.Object:
     """A flat grid in its local XY plane (x across, y up), ``cell`` metres per square."""
     nx, ny = max(1, round(width / cell)), max(1, round(height / cell))
     verts = [((i / nx - 0.5) * width, (j / ny - 0.5) * height, 0.0) for j in range(ny + 1) for i in range(nx + 1)]
-    faces = [(j * (nx + 1) + i, j * (nx + 1) + i + 1, (j + 1) * (nx + 1) + i + 1, (j + 1) * (nx + 1) + i)
-             for j in range(ny) for i in range(nx)]
+    faces = [
+        (j * (nx + 1) + i, j * (nx + 1) + i + 1, (j + 1) * (nx + 1) + i + 1, (j + 1) * (nx + 1) + i)
+        for j in range(ny)
+        for i in range(nx)
+    ]
     mesh = bpy.data.meshes.new(name)
     mesh.from_pydata(verts, [], faces)
     mesh.transform(transform)
     for material in materials:
         mesh.materials.append(material)
     obj = new_object(name, mesh, collection)
-    obj[PRIMITIVE] = {"primitive": "plane", "element": element, "origin": list(transform @ Vector((0.0, 0.0, 0.0))),
-                      "normal": list((transform.to_3x3() @ Vector((0.0, 0.0, 1.0))).normalized()),
-                      "width": float(width), "height": float(height)}
+    obj[PRIMITIVE] = {
+        "primitive": "plane",
+        "element": element,
+        "origin": list(transform @ Vector((0.0, 0.0, 0.0))),
+        "normal": list((transform.to_3x3() @ Vector((0.0, 0.0, 1.0))).normalized()),
+        "width": float(width),
+        "height": float(height),
+    }
     set_labels(mesh, element)
     return obj
 
 
-def ribbon(name: str, points, width: float, normal, collection, *, element: str, damage: str,
-           material) -> bpy.types.Object:
+def ribbon(
+    name: str, points, width: float, normal, collection, *, element: str, damage: str, material
+) -> bpy.types.Object:
     """A thin strip along ``points`` (world), facing ``normal``: a crack drawn on a surface."""
     normal = Vector(normal).normalized()
     verts, faces = [], []
@@ -175,8 +201,19 @@ def _bump(nodes, links, height, bsdf, strength: float) -> None:
     links.new(bump.outputs["Normal"], bsdf.inputs["Normal"])
 
 
-def textured(name: str, dark, light, *, scale: float = 30.0, detail: float = 5.0, roughness: float = 0.7,
-             stretch=(1.0, 1.0, 1.0), seed: float = 0.0, bump: float = 0.2, spots: float = 0.6):
+def textured(
+    name: str,
+    dark,
+    light,
+    *,
+    scale: float = 30.0,
+    detail: float = 5.0,
+    roughness: float = 0.7,
+    stretch=(1.0, 1.0, 1.0),
+    seed: float = 0.0,
+    bump: float = 0.2,
+    spots: float = 0.6,
+):
     """A surface between ``dark`` and ``light``: contrasty multi-scale noise, plus Voronoi
     spots (grain, pores, paint wear; ``spots`` is their strength) so that SIFT finds
     corners as well as blobs."""

@@ -151,10 +151,12 @@ def scene_mesh(depsgraph) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarra
 
 def write_mesh_ply(path: Path, verts: np.ndarray, tris: np.ndarray, element: np.ndarray, damage: np.ndarray) -> None:
     """Binary PLY: float vertices; faces with a vertex list and uchar element and damage ids."""
-    header = (f"ply\nformat binary_little_endian 1.0\ncomment yingzao sample ground truth, metres\n"
-              f"element vertex {len(verts)}\nproperty float x\nproperty float y\nproperty float z\n"
-              f"element face {len(tris)}\nproperty list uchar int vertex_indices\n"
-              "property uchar element\nproperty uchar damage\nend_header\n")
+    header = (
+        f"ply\nformat binary_little_endian 1.0\ncomment yingzao sample ground truth, metres\n"
+        f"element vertex {len(verts)}\nproperty float x\nproperty float y\nproperty float z\n"
+        f"element face {len(tris)}\nproperty list uchar int vertex_indices\n"
+        "property uchar element\nproperty uchar damage\nend_header\n"
+    )
     faces = np.empty(len(tris), dtype=[("n", "u1"), ("v", "<i4", 3), ("element", "u1"), ("damage", "u1")])
     faces["n"], faces["v"], faces["element"], faces["damage"] = 3, tris, element, damage
     with open(path, "wb") as stream:
@@ -190,8 +192,9 @@ def ray_cast_labels(bvh, k: np.ndarray, pose: np.ndarray, size, element: np.ndar
 def damage_regions(verts, tris, damage, owners) -> list[dict]:
     """Connected damaged areas per object and class: class, area (m2), centroid (m)."""
     regions = []
-    areas = 0.5 * np.linalg.norm(np.cross(verts[tris[:, 1]] - verts[tris[:, 0]], verts[tris[:, 2]] - verts[tris[:, 0]]),
-                                 axis=1)
+    areas = 0.5 * np.linalg.norm(
+        np.cross(verts[tris[:, 1]] - verts[tris[:, 0]], verts[tris[:, 2]] - verts[tris[:, 0]]), axis=1
+    )
     centres = verts[tris].mean(axis=1)
     start = 0
     for name, poly, _, _ in owners:
@@ -219,14 +222,17 @@ def damage_regions(verts, tris, damage, owners) -> list[dict]:
             groups.setdefault(find(int(t)), []).append(int(t))
         for members in groups.values():
             weight = areas[members]
-            regions.append({
-                "class": taxonomy.DAMAGES[int(damage[members[0]])].key,
-                "object": name,
-                "area_m2": float(weight.sum()),
-                "centroid_m": ((weight[:, None] * centres[members]).sum(0) / weight.sum()).tolist()
-                if weight.sum() > 0 else None,
-                "triangles": len(members),
-            })
+            regions.append(
+                {
+                    "class": taxonomy.DAMAGES[int(damage[members[0]])].key,
+                    "object": name,
+                    "area_m2": float(weight.sum()),
+                    "centroid_m": ((weight[:, None] * centres[members]).sum(0) / weight.sum()).tolist()
+                    if weight.sum() > 0
+                    else None,
+                    "triangles": len(members),
+                }
+            )
     return sorted(regions, key=lambda r: (r["class"], r["object"], -r["area_m2"]))
 
 
@@ -247,15 +253,25 @@ def element_truth(scene) -> list[dict]:
         elif built["primitive"] == "box":
             entry.update(center=list(world.translation), axes=[list(rotation.col[i]) for i in range(3)])
         else:
-            entry.update(origin=list(world @ Vector(built["origin"])),
-                         normal=list((rotation @ Vector(built["normal"])).normalized()),
-                         area=built["width"] * built["height"])
+            entry.update(
+                origin=list(world @ Vector(built["origin"])),
+                normal=list((rotation @ Vector(built["normal"])).normalized()),
+                area=built["width"] * built["height"],
+            )
         elements.append(entry)
     return elements
 
 
-def render_sample(scene_key: str, out: Path, *, photos: int = 24, size=(400, 300), samples: int = 8,
-                  seed: int = 0, marker_size_m: float = 0.0) -> dict:
+def render_sample(
+    scene_key: str,
+    out: Path,
+    *,
+    photos: int = 24,
+    size=(400, 300),
+    samples: int = 8,
+    seed: int = 0,
+    marker_size_m: float = 0.0,
+) -> dict:
     """Build ``scene_key`` from ``seed``, render it into ``out``; returns the manifest."""
     if scene_key not in scenes.SCENES:
         raise ValueError(f"unknown sample scene {scene_key!r}; one of {', '.join(scenes.SCENES)}")
@@ -265,11 +281,7 @@ def render_sample(scene_key: str, out: Path, *, photos: int = 24, size=(400, 300
     scene.unit_settings.system = "METRIC"
     setup_render(scene, size, samples)
     layout = scenes.SCENES[scene_key](scene.collection, random.Random(seed))
-    marker_corners = {}
-    if marker_size_m > 0:
-        marker_corners = scenes.markers(scene.collection, {"white": bpy.data.materials["marker white"],
-                                                             "black": bpy.data.materials["marker black"]},
-                                        layout.marker_origin, marker_size_m)
+    marker_corners = _markers(scene, layout, marker_size_m) if marker_size_m > 0 else {}
     cameras = add_cameras(scene, layout.rig, photos)
     truth = SceneTruth(*scene_mesh(bpy.context.evaluated_depsgraph_get()))
     for folder in ("images", "gt/labels", "gt/depth"):
@@ -290,15 +302,26 @@ def render_sample(scene_key: str, out: Path, *, photos: int = 24, size=(400, 300
         "blender": bpy.app.version_string,
         "yingzao": engine.__version__,
         "triangles": int(len(truth.tris)),
-        "element_pixel_share": {taxonomy.ELEMENTS[i].key: round(float(v / total_pixels), 5)
-                                for i, v in enumerate(shares_e) if v},
-        "damage_pixel_share": {taxonomy.DAMAGES[i].key: round(float(v / total_pixels), 5)
-                               for i, v in enumerate(shares_d) if v},
-        "seconds": {"build": round(built, 2), "render": round(render_seconds, 2),
-                    "total": round(time.monotonic() - started, 2)},
+        "element_pixel_share": {
+            taxonomy.ELEMENTS[i].key: round(float(v / total_pixels), 5) for i, v in enumerate(shares_e) if v
+        },
+        "damage_pixel_share": {
+            taxonomy.DAMAGES[i].key: round(float(v / total_pixels), 5) for i, v in enumerate(shares_d) if v
+        },
+        "seconds": {
+            "build": round(built, 2),
+            "render": round(render_seconds, 2),
+            "total": round(time.monotonic() - started, 2),
+        },
     }
     (out / "manifest.json").write_text(json.dumps(manifest, indent=2))
     return manifest
+
+
+def _markers(scene, layout, marker_size_m: float) -> dict:
+    """The scale markers on the scene's floor: {marker id: its corners}."""
+    materials = {"white": bpy.data.materials["marker white"], "black": bpy.data.materials["marker black"]}
+    return scenes.markers(scene.collection, materials, layout.marker_origin, marker_size_m)
 
 
 class SceneTruth:
@@ -310,8 +333,9 @@ class SceneTruth:
         self.bvh = BVHTree.FromPolygons(verts.tolist(), tris.tolist())
 
 
-def render_photos(scene, cameras: list, truth: SceneTruth, size,
-                  out: Path) -> tuple[list, np.ndarray, np.ndarray, float]:
+def render_photos(
+    scene, cameras: list, truth: SceneTruth, size, out: Path
+) -> tuple[list, np.ndarray, np.ndarray, float]:
     """Render every camera's photo into ``out/images`` with its true labels and depth (ray cast) in
     ``out/gt``; returns (the cameras' ground-truth entries, element and damage pixel counts, render seconds)."""
     entries = []
@@ -333,9 +357,18 @@ def render_photos(scene, cameras: list, truth: SceneTruth, size,
         np.save(out / "gt" / "depth" / f"{name}.npy", depth)
         shares_e += np.bincount(labels_e.ravel(), minlength=len(shares_e))[: len(shares_e)]
         shares_d += np.bincount(labels_d.ravel(), minlength=len(shares_d))[: len(shares_d)]
-        entries.append({"name": f"{name}.png", "width": size[0], "height": size[1], "K": k.tolist(),
-                        "cam_from_world": pose.tolist(), "element_mask": f"labels/{name}_element.png",
-                        "damage_mask": f"labels/{name}_damage.png", "depth": f"depth/{name}.npy"})
+        entries.append(
+            {
+                "name": f"{name}.png",
+                "width": size[0],
+                "height": size[1],
+                "K": k.tolist(),
+                "cam_from_world": pose.tolist(),
+                "element_mask": f"labels/{name}_element.png",
+                "damage_mask": f"labels/{name}_damage.png",
+                "depth": f"depth/{name}.npy",
+            }
+        )
     return entries, shares_e, shares_d, render_seconds
 
 
@@ -347,8 +380,15 @@ def write_truth(gt: Path, scene, truth: SceneTruth, entries: list, marker_corner
     regions = damage_regions(truth.verts, truth.tris, truth.damage, truth.owners)
     (gt / "damage.json").write_text(json.dumps({"units": "metres", "regions": regions}, indent=1))
     if marker_corners:
-        (gt / "markers.json").write_text(json.dumps({"dictionary": "DICT_4X4_50", "side_m": marker_size_m,
-                                                     "corners": {str(k): v for k, v in marker_corners.items()}}))
+        (gt / "markers.json").write_text(
+            json.dumps(
+                {
+                    "dictionary": "DICT_4X4_50",
+                    "side_m": marker_size_m,
+                    "corners": {str(k): v for k, v in marker_corners.items()},
+                }
+            )
+        )
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -359,8 +399,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--size", default="400x300", help="WIDTHxHEIGHT in pixels")
     parser.add_argument("--samples", type=int, default=8, help="Cycles samples per pixel (denoised)")
     parser.add_argument("--seed", type=int, default=0, help="the variant: same seed, same scene")
-    parser.add_argument("--variants", type=int, default=1,
-                        help="render this many seeds (seed, seed+1, ...) into OUT/<scene>-<seed>")
+    parser.add_argument(
+        "--variants", type=int, default=1, help="render this many seeds (seed, seed+1, ...) into OUT/<scene>-<seed>"
+    )
     parser.add_argument("--marker-size-m", type=float, default=0.0, help="lay ArUco markers of this side length")
     args = parser.parse_args(argv)
     try:
@@ -369,8 +410,17 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--size must be WIDTHxHEIGHT, e.g. 400x300, not {args.size!r}")
     for seed in range(args.seed, args.seed + args.variants):
         out = args.out if args.variants == 1 else args.out / f"{args.scene}-{seed}"
-        manifest = render_sample(args.scene, out, photos=args.photos, size=(width, height), samples=args.samples,
-                                 seed=seed, marker_size_m=args.marker_size_m)
-        print(f"{args.scene} seed {seed}: {args.photos} photos in {manifest['seconds']['total']:.0f} s -> {out}",
-              file=sys.stderr)
+        manifest = render_sample(
+            args.scene,
+            out,
+            photos=args.photos,
+            size=(width, height),
+            samples=args.samples,
+            seed=seed,
+            marker_size_m=args.marker_size_m,
+        )
+        print(
+            f"{args.scene} seed {seed}: {args.photos} photos in {manifest['seconds']['total']:.0f} s -> {out}",
+            file=sys.stderr,
+        )
     return 0

@@ -48,34 +48,48 @@ def _materials(rng: random.Random) -> dict:
     s = rng.random() * 100
     return {
         "paving": build.textured("paving", (0.22, 0.21, 0.2), (0.62, 0.6, 0.56), scale=8, seed=s),
-        "lacquer": build.textured("lacquer", (0.2, 0.02, 0.01), (0.7, 0.16, 0.08), scale=40, seed=s + 1,
-                                  stretch=(1, 1, 0.3)),
+        "lacquer": build.textured(
+            "lacquer", (0.2, 0.02, 0.01), (0.7, 0.16, 0.08), scale=40, seed=s + 1, stretch=(1, 1, 0.3)
+        ),
         "timber_green": build.textured("timber green", (0.01, 0.1, 0.07), (0.3, 0.6, 0.45), scale=40, seed=s + 2),
         "timber_blue": build.textured("timber blue", (0.01, 0.05, 0.16), (0.35, 0.5, 0.75), scale=40, seed=s + 3),
-        "timber_red": build.textured("timber red", (0.18, 0.04, 0.02), (0.7, 0.32, 0.15), scale=35, seed=s + 4,
-                                     stretch=(0.3, 1, 1)),
+        "timber_red": build.textured(
+            "timber red", (0.18, 0.04, 0.02), (0.7, 0.32, 0.15), scale=35, seed=s + 4, stretch=(0.3, 1, 1)
+        ),
         "brick": build.brick("brick", (0.45, 0.2, 0.13), (0.62, 0.6, 0.55)),
-        "brick_core": build.textured("spalled brick", (0.5, 0.3, 0.22), (0.85, 0.65, 0.5), scale=70, seed=s + 5,
-                                     bump=0.8),
+        "brick_core": build.textured(
+            "spalled brick", (0.5, 0.3, 0.22), (0.85, 0.65, 0.5), scale=70, seed=s + 5, bump=0.8
+        ),
         "moss": build.textured("moss", (0.05, 0.12, 0.02), (0.3, 0.45, 0.08), scale=90, seed=s + 6, bump=0.6),
-        "stain": build.textured("weathering stain", (0.12, 0.1, 0.08), (0.3, 0.26, 0.2), scale=35, seed=s + 7,
-                                stretch=(1, 1, 0.2)),
+        "stain": build.textured(
+            "weathering stain", (0.12, 0.1, 0.08), (0.3, 0.26, 0.2), scale=35, seed=s + 7, stretch=(1, 1, 0.2)
+        ),
         "crack": build.dark_diffuse("crack"),
         "stone": build.textured("stone", (0.3, 0.3, 0.29), (0.7, 0.69, 0.65), scale=40, seed=s + 8),
         "groove": build.textured("engraved stone", (0.08, 0.08, 0.08), (0.2, 0.2, 0.19), scale=60, seed=s + 9),
         "plaster": build.textured("plaster", (0.5, 0.45, 0.38), (0.85, 0.8, 0.7), scale=15, seed=s + 10),
-        "roof": build.textured("roof tiles", (0.08, 0.08, 0.09), (0.35, 0.35, 0.38), scale=14, seed=s + 11,
-                               stretch=(4, 1, 1)),
-        "wood_dark": build.textured("dark wood", (0.08, 0.04, 0.02), (0.3, 0.17, 0.08), scale=20, seed=s + 12,
-                                    stretch=(0.3, 1, 1)),
+        "roof": build.textured(
+            "roof tiles", (0.08, 0.08, 0.09), (0.35, 0.35, 0.38), scale=14, seed=s + 11, stretch=(4, 1, 1)
+        ),
+        "wood_dark": build.textured(
+            "dark wood", (0.08, 0.04, 0.02), (0.3, 0.17, 0.08), scale=20, seed=s + 12, stretch=(0.3, 1, 1)
+        ),
         "white": build.textured("marker white", (0.92, 0.92, 0.92), (0.95, 0.95, 0.95), scale=1, bump=0, spots=0),
         "black": build.dark_diffuse("marker black"),
     }
 
 
 def ground(collection, m, size=(5.0, 5.0), cell=0.25):
-    return grid("ground", size[0], size[1], cell, collection, element="ground", transform=Matrix.Identity(4),
-                materials=[m["paving"]])
+    return grid(
+        "ground",
+        size[0],
+        size[1],
+        cell,
+        collection,
+        element="ground",
+        transform=Matrix.Identity(4),
+        materials=[m["paving"]],
+    )
 
 
 def markers(collection, m, origin, side: float) -> dict[int, list]:
@@ -91,8 +105,12 @@ def markers(collection, m, origin, side: float) -> dict[int, list]:
             for i in range(8):
                 x0, y0 = cx + (i - 4) * cell, cy + (4 - j) * cell  # row j counts down from the top (+y)
                 k = len(verts)
-                verts += [(x0, y0 - cell, 0.002), (x0 + cell, y0 - cell, 0.002), (x0 + cell, y0, 0.002),
-                          (x0, y0, 0.002)]
+                verts += [
+                    (x0, y0 - cell, 0.002),
+                    (x0 + cell, y0 - cell, 0.002),
+                    (x0 + cell, y0, 0.002),
+                    (x0, y0, 0.002),
+                ]
                 faces.append((k, k + 1, k + 2, k + 3))
                 inner = 2 <= i <= 5 and 2 <= j <= 5
                 white = i in (0, 7) or j in (0, 7) or (inner and bits[j - 2][i - 2] == "1")
@@ -105,12 +123,48 @@ def markers(collection, m, origin, side: float) -> dict[int, list]:
         build.new_object(f"marker {marker_id}", mesh, collection)
         set_labels(mesh, "ground")
         half = 3 * cell
-        corners[marker_id] = [(cx - half, cy + half, 0.002), (cx + half, cy + half, 0.002),
-                              (cx + half, cy - half, 0.002), (cx - half, cy - half, 0.002)]
+        corners[marker_id] = [
+            (cx - half, cy + half, 0.002),
+            (cx + half, cy + half, 0.002),
+            (cx + half, cy - half, 0.002),
+            (cx - half, cy - half, 0.002),
+        ]
     return corners
 
 
 # --------------------------------------------------------------------- scenes
+
+
+def _bracket_tiers(collection, m: dict, z: float) -> float:
+    """The bracket set's two tiers from height ``z``: crossed gong arms, a dou block at each arm's end;
+    returns the height of the top."""
+    tiers = [(1.3, 0.55), (1.9, 0.85)]
+    for tier, (length, reach) in enumerate(tiers):
+        material = m["timber_blue"] if tier % 2 == 0 else m["timber_green"]
+        for angle in (0.0, math.pi / 2):
+            box(
+                f"gong {tier} {angle:.1f}",
+                (length, 0.14, 0.16),
+                (0, 0, z + 0.08),
+                collection,
+                rotation=(0, 0, angle),
+                element="bracket_set",
+                material=material,
+            )
+        z += 0.16
+        for k in range(4):
+            a = k * math.pi / 2
+            box(
+                f"dou {tier} {k}",
+                (0.2, 0.2, 0.12),
+                (reach * math.cos(a), reach * math.sin(a), z + 0.06),
+                collection,
+                element="bracket_set",
+                material=m["timber_green"],
+                taper=0.75,
+            )
+        z += 0.12
+    return z
 
 
 def bracket(collection, rng: random.Random) -> Layout:
@@ -119,65 +173,64 @@ def bracket(collection, rng: random.Random) -> Layout:
     ground(collection, m)
     column_h = 2.2
     cylinder("column", 0.22, column_h, (0, 0, column_h / 2), collection, element="column", material=m["lacquer"])
-    ribbon("column crack", [(0.05 * math.sin(t * 3.1), -0.2205 - 0.0005 * t, 0.5 + 0.12 * t) for t in range(9)],
-           0.004, (0, -1, 0), collection, element="column", damage="crack", material=m["crack"])
+    ribbon(
+        "column crack",
+        [(0.05 * math.sin(t * 3.1), -0.2205 - 0.0005 * t, 0.5 + 0.12 * t) for t in range(9)],
+        0.004,
+        (0, -1, 0),
+        collection,
+        element="column",
+        damage="crack",
+        material=m["crack"],
+    )
     z = column_h
-    box("lu dou", (0.56, 0.56, 0.22), (0, 0, z + 0.11), collection, element="bracket_set", material=m["timber_green"],
-        taper=0.8)
+    box(
+        "lu dou",
+        (0.56, 0.56, 0.22),
+        (0, 0, z + 0.11),
+        collection,
+        element="bracket_set",
+        material=m["timber_green"],
+        taper=0.8,
+    )
     z += 0.22
-    tiers = [(1.3, 0.55), (1.9, 0.85)]
-    for tier, (length, reach) in enumerate(tiers):
-        material = m["timber_blue"] if tier % 2 == 0 else m["timber_green"]
-        for angle in (0.0, math.pi / 2):
-            box(f"gong {tier} {angle:.1f}", (length, 0.14, 0.16), (0, 0, z + 0.08), collection,
-                rotation=(0, 0, angle), element="bracket_set", material=material)
-        z += 0.16
-        for k in range(4):
-            a = k * math.pi / 2
-            box(f"dou {tier} {k}", (0.2, 0.2, 0.12), (reach * math.cos(a), reach * math.sin(a), z + 0.06), collection,
-                element="bracket_set", material=m["timber_green"], taper=0.75)
-        z += 0.12
+    z = _bracket_tiers(collection, m, z)
     for side in (-1, 1):
-        box(f"ang {side}", (1.5, 0.14, 0.14), (side * 0.7, 0, z - 0.2), collection, rotation=(0, side * 0.35, 0),
-            element="bracket_set", material=m["timber_red"])
+        box(
+            f"ang {side}",
+            (1.5, 0.14, 0.14),
+            (side * 0.7, 0, z - 0.2),
+            collection,
+            rotation=(0, side * 0.35, 0),
+            element="bracket_set",
+            material=m["timber_red"],
+        )
     box("beam", (3.2, 0.32, 0.36), (0, 0, z + 0.18), collection, element="beam", material=m["timber_red"])
-    return Layout("bracket", Rig("orbit", (0.0, 0.0, 2.45), radius=2.4, heights=(2.0, 2.9), lens_mm=28),
-                  marker_origin=(0.0, -0.9))
+    return Layout(
+        "bracket", Rig("orbit", (0.0, 0.0, 2.45), radius=2.4, heights=(2.0, 2.9), lens_mm=28), marker_origin=(0.0, -0.9)
+    )
 
 
-def wall(collection, rng: random.Random) -> Layout:
-    """A brick city-wall section with cracks, spalled holes, moss and weathering stains."""
-    m = _materials(rng)
-    ground(collection, m, size=(6.0, 4.0))
-    width, height, cell = 4.0, 2.4, 0.02
-    to_world = Matrix.Translation((0, 0, height / 2)) @ Matrix.Rotation(math.pi / 2, 4, "X")
-    face = grid("wall face", width, height, cell, collection, element="wall", transform=to_world,
-                materials=[m["brick"], m["brick_core"], m["moss"], m["stain"]])
-    box("wall body", (width, 0.45, height), (0, 0.03 + 0.225, height / 2), collection, element="wall",
-        material=m["brick"])
-    box("coping", (width + 0.1, 0.6, 0.12), (0, 0.25, height + 0.06), collection, element="roof", material=m["roof"])
-    mesh = face.data
+def _blob(cx: float, cz: float, radius: float, rng: random.Random):
+    """A lobed region of the wall's face around (cx, cz): inside(x, z) -> (inside?, distance / local radius)."""
+    lobes = [rng.uniform(0.7, 1.3) for _ in range(5)]
+    phase = rng.uniform(0, math.tau)
 
-    def blob(cx, cz, radius):
-        lobes = [rng.uniform(0.7, 1.3) for _ in range(5)]
-        phase = rng.uniform(0, math.tau)
+    def inside(x, z):
+        angle = math.atan2(z - cz, x - cx)
+        r = radius * (1 + 0.25 * sum(math.sin(k * angle + phase) * lobes[k] for k in range(1, 4)) / 3)
+        return math.hypot(x - cx, z - cz) < r, math.hypot(x - cx, z - cz) / r
 
-        def inside(x, z):
-            angle = math.atan2(z - cz, x - cx)
-            r = radius * (1 + 0.25 * sum(math.sin(k * angle + phase) * lobes[k] for k in range(1, 4)) / 3)
-            return math.hypot(x - cx, z - cz) < r, math.hypot(x - cx, z - cz) / r
+    return inside
 
-        return inside
 
-    plans = [("spalling", 1, rng.uniform(-1.2, -0.6), rng.uniform(0.8, 1.6), 0.16),
-             ("spalling", 1, rng.uniform(0.8, 1.4), rng.uniform(1.4, 1.9), 0.11),
-             ("biological", 2, rng.uniform(-1.6, -0.2), rng.uniform(0.15, 0.35), 0.3),
-             ("biological", 2, rng.uniform(0.4, 1.6), 2.2, 0.22),
-             ("weathering", 3, rng.uniform(-0.2, 0.5), rng.uniform(0.7, 1.3), 0.35)]
+def _damage_patches(mesh, plans: list, rng: random.Random) -> None:
+    """Each planned (damage, material, centre x, centre z, radius) patch labelled on the wall face's
+    polygons not yet damaged; a spall also sinks the surface up to 2 cm."""
     damage = [0] * len(mesh.polygons)
     materials = [0] * len(mesh.polygons)
     for key, material_index, cx, cz, radius in plans:
-        inside = blob(cx, cz, radius)
+        inside = _blob(cx, cz, radius, rng)
         faces = []
         for poly in mesh.polygons:
             c = poly.center
@@ -194,6 +247,10 @@ def wall(collection, rng: random.Random) -> Layout:
                 if hit:
                     v.co.y += 0.02 * (1 - rel**2)
     mesh.polygons.foreach_set("material_index", materials)
+
+
+def _cracks(collection, m: dict, rng: random.Random) -> None:
+    """Three thin cracks running down the wall's face."""
     for k in range(3):
         x, z = rng.uniform(-1.6, 1.6), rng.uniform(1.2, 2.2)
         points = []
@@ -201,28 +258,55 @@ def wall(collection, rng: random.Random) -> Layout:
             points.append((x, -0.001, z))
             x += rng.uniform(-0.04, 0.04)
             z -= rng.uniform(0.04, 0.07)
-        ribbon(f"crack {k}", points, 0.006, (0, -1, 0), collection, element="wall", damage="crack",
-               material=m["crack"])
-    return Layout("wall", Rig("sweep", (0.0, 0.0, 1.2), heights=(1.0, 1.9), sweep_from=(-2.0, 2.0), sweep_y=-2.6,
-                              lens_mm=24), marker_origin=(0.0, -0.9))
+        ribbon(f"crack {k}", points, 0.006, (0, -1, 0), collection, element="wall", damage="crack", material=m["crack"])
 
 
-def stele(collection, rng: random.Random) -> Layout:
-    """A stone stele on a plinth with a carved crown and an inscription engraved 2 mm deep."""
+def wall(collection, rng: random.Random) -> Layout:
+    """A brick city-wall section with cracks, spalled holes, moss and weathering stains."""
     m = _materials(rng)
-    ground(collection, m)
-    box("plinth", (1.1, 0.6, 0.35), (0, 0, 0.175), collection, element="stele", material=m["stone"])
-    width, height, cell, depth = 0.8, 1.5, 0.005, 0.002
-    bottom = 0.35
-    # The slab's body sits 1 cm behind its carved front face (a separate fine grid).
-    box("slab", (width, 0.19, height), (0, 0.005, bottom + height / 2), collection, element="stele",
-        material=m["stone"])
-    to_world = Matrix.Translation((0, -0.1, bottom + height / 2)) @ Matrix.Rotation(math.pi / 2, 4, "X")
-    face = grid("stele face", width, height, cell, collection, element="stele", transform=to_world,
-                materials=[m["stone"], m["groove"]])
-    box("crown", (0.92, 0.26, 0.32), (0, 0.03, bottom + height + 0.16), collection, element="ornament",
-        material=m["stone"])
-    # Glyphs: 4 columns of 8 characters, each 3-6 strokes 12 mm wide.
+    ground(collection, m, size=(6.0, 4.0))
+    width, height, cell = 4.0, 2.4, 0.02
+    to_world = Matrix.Translation((0, 0, height / 2)) @ Matrix.Rotation(math.pi / 2, 4, "X")
+    face = grid(
+        "wall face",
+        width,
+        height,
+        cell,
+        collection,
+        element="wall",
+        transform=to_world,
+        materials=[m["brick"], m["brick_core"], m["moss"], m["stain"]],
+    )
+    box(
+        "wall body",
+        (width, 0.45, height),
+        (0, 0.03 + 0.225, height / 2),
+        collection,
+        element="wall",
+        material=m["brick"],
+    )
+    box("coping", (width + 0.1, 0.6, 0.12), (0, 0.25, height + 0.06), collection, element="roof", material=m["roof"])
+    mesh = face.data
+
+    plans = [
+        ("spalling", 1, rng.uniform(-1.2, -0.6), rng.uniform(0.8, 1.6), 0.16),
+        ("spalling", 1, rng.uniform(0.8, 1.4), rng.uniform(1.4, 1.9), 0.11),
+        ("biological", 2, rng.uniform(-1.6, -0.2), rng.uniform(0.15, 0.35), 0.3),
+        ("biological", 2, rng.uniform(0.4, 1.6), 2.2, 0.22),
+        ("weathering", 3, rng.uniform(-0.2, 0.5), rng.uniform(0.7, 1.3), 0.35),
+    ]
+    _damage_patches(mesh, plans, rng)
+    _cracks(collection, m, rng)
+    return Layout(
+        "wall",
+        Rig("sweep", (0.0, 0.0, 1.2), heights=(1.0, 1.9), sweep_from=(-2.0, 2.0), sweep_y=-2.6, lens_mm=24),
+        marker_origin=(0.0, -0.9),
+    )
+
+
+def _glyph_strokes(bottom: float, height: float, rng: random.Random):
+    """The inscription's glyphs, 4 columns of 8 characters of 3-6 strokes 12 mm wide, as a test:
+    on_stroke(x, z, half) is whether (x, z) on the face lies within ``half`` of a stroke."""
     strokes = []
     for col in range(4):
         for row in range(8):
@@ -244,6 +328,40 @@ def stele(collection, rng: random.Random) -> Layout:
                 return True
         return False
 
+    return on_stroke
+
+
+def stele(collection, rng: random.Random) -> Layout:
+    """A stone stele on a plinth with a carved crown and an inscription engraved 2 mm deep."""
+    m = _materials(rng)
+    ground(collection, m)
+    box("plinth", (1.1, 0.6, 0.35), (0, 0, 0.175), collection, element="stele", material=m["stone"])
+    width, height, cell, depth = 0.8, 1.5, 0.005, 0.002
+    bottom = 0.35
+    # The slab's body sits 1 cm behind its carved front face (a separate fine grid).
+    box(
+        "slab", (width, 0.19, height), (0, 0.005, bottom + height / 2), collection, element="stele", material=m["stone"]
+    )
+    to_world = Matrix.Translation((0, -0.1, bottom + height / 2)) @ Matrix.Rotation(math.pi / 2, 4, "X")
+    face = grid(
+        "stele face",
+        width,
+        height,
+        cell,
+        collection,
+        element="stele",
+        transform=to_world,
+        materials=[m["stone"], m["groove"]],
+    )
+    box(
+        "crown",
+        (0.92, 0.26, 0.32),
+        (0, 0.03, bottom + height + 0.16),
+        collection,
+        element="ornament",
+        material=m["stone"],
+    )
+    on_stroke = _glyph_strokes(bottom, height, rng)
     mesh = face.data
     for v in mesh.vertices:
         if on_stroke(v.co.x, v.co.z, 0.0065):
@@ -256,8 +374,61 @@ def stele(collection, rng: random.Random) -> Layout:
     mesh.polygons.foreach_set("material_index", materials)
     lichen = [p.index for p in mesh.polygons if math.hypot(p.center.x - 0.3, p.center.z - (bottom + 0.15)) < 0.12]
     set_labels(mesh, "stele", "biological", [i for i in lichen if i not in set(carved)])
-    return Layout("stele", Rig("orbit", (0.0, 0.0, 1.1), radius=2.0, heights=(1.0, 1.8), arc_deg=200, lens_mm=28),
-                  marker_origin=(0.0, -0.8))
+    return Layout(
+        "stele",
+        Rig("orbit", (0.0, 0.0, 1.1), radius=2.0, heights=(1.0, 1.8), arc_deg=200, lens_mm=28),
+        marker_origin=(0.0, -0.8),
+    )
+
+
+def _facade(collection, m: dict, side: int, rng: random.Random) -> None:
+    """One side's plastered facade along the street with its roof, doors, windows and upper windows."""
+    y = side * 3.2
+    box(
+        f"facade {side}",
+        (10.0, 0.4, 4.5),
+        (0, y + side * 0.2, 2.25),
+        collection,
+        element="wall",
+        material=m["plaster"],
+    )
+    box(
+        f"roof {side}",
+        (10.4, 1.4, 0.25),
+        (0, y + side * 0.3, 4.6),
+        collection,
+        rotation=(side * 0.35, 0, 0),
+        element="roof",
+        material=m["roof"],
+    )
+    for k in range(-2, 3):
+        x = k * 2.0 + rng.uniform(-0.2, 0.2)
+        if k % 2 == 0:
+            box(
+                f"door {side} {k}",
+                (1.2, 0.06, 2.3),
+                (x, y - side * 0.03, 1.15),
+                collection,
+                element="opening",
+                material=m["wood_dark"],
+            )
+        else:
+            box(
+                f"window {side} {k}",
+                (1.0, 0.06, 1.1),
+                (x, y - side * 0.03, 1.7),
+                collection,
+                element="opening",
+                material=m["wood_dark"],
+            )
+        box(
+            f"upper window {side} {k}",
+            (0.9, 0.06, 0.9),
+            (x, y - side * 0.03, 3.4),
+            collection,
+            element="opening",
+            material=m["wood_dark"],
+        )
 
 
 def street(collection, rng: random.Random) -> Layout:
@@ -265,33 +436,92 @@ def street(collection, rng: random.Random) -> Layout:
     m = _materials(rng)
     ground(collection, m, size=(12.0, 8.0), cell=0.5)
     for side in (-1, 1):
-        y = side * 3.2
-        box(f"facade {side}", (10.0, 0.4, 4.5), (0, y + side * 0.2, 2.25), collection, element="wall",
-            material=m["plaster"])
-        box(f"roof {side}", (10.4, 1.4, 0.25), (0, y + side * 0.3, 4.6), collection, rotation=(side * 0.35, 0, 0),
-            element="roof", material=m["roof"])
-        for k in range(-2, 3):
-            x = k * 2.0 + rng.uniform(-0.2, 0.2)
-            if k % 2 == 0:
-                box(f"door {side} {k}", (1.2, 0.06, 2.3), (x, y - side * 0.03, 1.15), collection, element="opening",
-                    material=m["wood_dark"])
-            else:
-                box(f"window {side} {k}", (1.0, 0.06, 1.1), (x, y - side * 0.03, 1.7), collection, element="opening",
-                    material=m["wood_dark"])
-            box(f"upper window {side} {k}", (0.9, 0.06, 0.9), (x, y - side * 0.03, 3.4), collection,
-                element="opening", material=m["wood_dark"])
+        _facade(collection, m, side, rng)
     # The memorial archway spans the street; the photographer walks under it.
     for side in (-1, 1):
-        cylinder(f"archway column {side}", 0.18, 4.0, (1.0, side * 2.4, 2.0), collection, element="column",
-                 material=m["lacquer"])
+        cylinder(
+            f"archway column {side}",
+            0.18,
+            4.0,
+            (1.0, side * 2.4, 2.0),
+            collection,
+            element="column",
+            material=m["lacquer"],
+        )
     box("archway beam", (0.3, 5.2, 0.4), (1.0, 0, 3.8), collection, element="beam", material=m["timber_red"])
-    box("archway plaque", (0.08, 1.0, 0.4), (0.82, 0, 3.25), collection, element="inscription",
-        material=m["groove"])
-    box("archway frieze", (0.12, 4.4, 0.3), (1.0, 0, 2.9), collection, element="ornament",
-        material=m["timber_green"])
+    box("archway plaque", (0.08, 1.0, 0.4), (0.82, 0, 3.25), collection, element="inscription", material=m["groove"])
+    box("archway frieze", (0.12, 4.4, 0.3), (1.0, 0, 2.9), collection, element="ornament", material=m["timber_green"])
     box("archway roof", (1.0, 5.6, 0.3), (1.0, 0, 4.2), collection, element="roof", material=m["roof"])
-    return Layout("street", Rig("sweep", (0.0, 3.2, 2.0), heights=(1.6, 2.4), sweep_from=(-3.5, 3.5), sweep_y=-1.2,
-                                lens_mm=20), marker_origin=(-2.5, -0.6))
+    return Layout(
+        "street",
+        Rig("sweep", (0.0, 3.2, 2.0), heights=(1.6, 2.4), sweep_from=(-3.5, 3.5), sweep_y=-1.2, lens_mm=20),
+        marker_origin=(-2.5, -0.6),
+    )
+
+
+def _portal_materials(m: dict, tone: float, rng: random.Random) -> tuple:
+    """The portal's cobbles, its wall (ashlar blocks, plaster or rough stone), step stone and leaves."""
+    paving = build.cobbles(
+        "cobbles",
+        (0.16 * tone, 0.15 * tone, 0.14),
+        (0.5 * tone, 0.47 * tone, 0.43),
+        size=rng.uniform(0.09, 0.16),
+        seed=rng.random() * 50,
+    )
+    ashlar = rng.choice(
+        [  # the wall: ashlar blocks, plaster or rough stone
+            lambda: build.brick(
+                "ashlar",
+                (0.7 * tone, 0.62, 0.5 * tone),
+                (0.4, 0.38, 0.35),
+                brick_size=(rng.uniform(0.45, 0.7), rng.uniform(0.25, 0.35)),
+            ),
+            lambda: m["plaster"],
+            lambda: m["stone"],
+        ]
+    )()
+    stone = build.textured(
+        "step stone", (0.38 * tone, 0.35, 0.3), (0.72, 0.68 * tone, 0.6), scale=14, seed=rng.random() * 50, bump=0.4
+    )
+    leaves = build.textured(
+        "leaves", (0.03, 0.09, 0.02), (0.22, 0.42, 0.1), scale=120, seed=rng.random() * 50, bump=1.0, spots=0.8
+    )
+    return paving, ashlar, stone, leaves
+
+
+def _portal_columns(
+    collection, m: dict, stone, leaves, door_w: float, door_h: float, sill: float, rng: random.Random
+) -> None:
+    """The two free-standing columns on the top step (``sill`` high), their carved capitals, and shrubs."""
+    for side in (-1, 1):  # the free-standing columns on the top step, their capitals carved
+        x = side * (door_w / 2 + 0.45)
+        cylinder(
+            f"portal column {side}",
+            0.16,
+            door_h,
+            (x, -0.3, sill + door_h / 2),
+            collection,
+            element="column",
+            material=stone,
+        )
+        box(
+            f"capital {side}",
+            (0.42, 0.42, 0.22),
+            (x, -0.3, sill + door_h + 0.11),
+            collection,
+            element="ornament",
+            material=m["stone"],
+            taper=0.75,
+        )
+        for k in range(rng.randint(1, 3)):
+            build.bush(
+                f"shrub {side} {k}",
+                rng.uniform(0.35, 0.6),
+                (side * rng.uniform(2.6, 4.2), -rng.uniform(0.5, 0.9), 0.25),
+                collection,
+                rng,
+                material=leaves,
+            )
 
 
 def portal(collection, rng: random.Random) -> Layout:
@@ -300,34 +530,62 @@ def portal(collection, rng: random.Random) -> Layout:
     jambs, windows, a roof, and shrubs at the wall's foot (the classes the facades lack)."""
     m = _materials(rng)
     tone = rng.uniform(0.85, 1.15)
-    paving = build.cobbles("cobbles", (0.16 * tone, 0.15 * tone, 0.14), (0.5 * tone, 0.47 * tone, 0.43),
-                           size=rng.uniform(0.09, 0.16), seed=rng.random() * 50)
-    ashlar = rng.choice([  # the wall: ashlar blocks, plaster or rough stone
-        lambda: build.brick("ashlar", (0.7 * tone, 0.62, 0.5 * tone), (0.4, 0.38, 0.35),
-                            brick_size=(rng.uniform(0.45, 0.7), rng.uniform(0.25, 0.35))),
-        lambda: m["plaster"], lambda: m["stone"]])()
-    stone = build.textured("step stone", (0.38 * tone, 0.35, 0.3), (0.72, 0.68 * tone, 0.6), scale=14,
-                           seed=rng.random() * 50, bump=0.4)
-    leaves = build.textured("leaves", (0.03, 0.09, 0.02), (0.22, 0.42, 0.1), scale=120, seed=rng.random() * 50,
-                            bump=1.0, spots=0.8)
-    grid("square", 12.0, 8.0, 0.5, collection, element="ground", transform=Matrix.Translation((0, -3.0, 0)),
-         materials=[paving])
+    paving, ashlar, stone, leaves = _portal_materials(m, tone, rng)
+    grid(
+        "square",
+        12.0,
+        8.0,
+        0.5,
+        collection,
+        element="ground",
+        transform=Matrix.Translation((0, -3.0, 0)),
+        materials=[paving],
+    )
     door_w, door_h, rise = rng.uniform(1.4, 1.9), rng.uniform(2.4, 2.9), 0.15
     for k in range(3):  # the steps, each 35 cm deep, the top one at the wall
-        box(f"step {k}", (door_w + 2.4 - 0.4 * k, 0.35 * (3 - k), rise), (0, -0.175 * (3 - k), rise * (k + 0.5)),
-            collection, element="ground", material=stone)
+        box(
+            f"step {k}",
+            (door_w + 2.4 - 0.4 * k, 0.35 * (3 - k), rise),
+            (0, -0.175 * (3 - k), rise * (k + 0.5)),
+            collection,
+            element="ground",
+            material=stone,
+        )
     _portal_front(collection, m, ashlar, door_w, door_h, 3 * rise)
-    for side in (-1, 1):  # the free-standing columns on the top step, their capitals carved
-        x = side * (door_w / 2 + 0.45)
-        cylinder(f"portal column {side}", 0.16, door_h, (x, -0.3, 3 * rise + door_h / 2), collection,
-                 element="column", material=stone)
-        box(f"capital {side}", (0.42, 0.42, 0.22), (x, -0.3, 3 * rise + door_h + 0.11), collection,
-            element="ornament", material=m["stone"], taper=0.75)
-        for k in range(rng.randint(1, 3)):
-            build.bush(f"shrub {side} {k}", rng.uniform(0.35, 0.6), (side * rng.uniform(2.6, 4.2),
-                       -rng.uniform(0.5, 0.9), 0.25), collection, rng, material=leaves)
-    return Layout("portal", Rig("sweep", (0.0, 0.0, 2.0), heights=(1.4, 2.2), sweep_from=(-3.5, 3.5), sweep_y=-6.5,
-                                lens_mm=24), marker_origin=(0.0, -2.0))
+    _portal_columns(collection, m, stone, leaves, door_w, door_h, 3 * rise, rng)
+    return Layout(
+        "portal",
+        Rig("sweep", (0.0, 0.0, 2.0), heights=(1.4, 2.2), sweep_from=(-3.5, 3.5), sweep_y=-6.5, lens_mm=24),
+        marker_origin=(0.0, -2.0),
+    )
+
+
+def _portal_door(collection, m, ashlar, door_w: float, door_h: float, sill: float, depth: float, recess: float) -> None:
+    """The door ``recess`` into the wall: the sill under it, the threshold in front, the door leaf."""
+    box(
+        "door sill",
+        (door_w, depth - recess, sill),
+        (0, recess + (depth - recess) / 2, sill / 2),
+        collection,
+        element="wall",
+        material=ashlar,
+    )
+    box(
+        "threshold",
+        (door_w, recess, sill),
+        (0, recess / 2, sill / 2),
+        collection,
+        element="ground",
+        material=m["stone"],
+    )
+    box(
+        "door",
+        (door_w, depth - recess, door_h),
+        (0, recess + (depth - recess) / 2, sill + door_h / 2),
+        collection,
+        element="opening",
+        material=m["wood_dark"],
+    )
 
 
 def _portal_front(collection, m, ashlar, door_w: float, door_h: float, sill: float) -> None:
@@ -335,23 +593,49 @@ def _portal_front(collection, m, ashlar, door_w: float, door_h: float, sill: flo
     wall_w, wall_h, depth, recess = 9.0, 4.6, 0.6, 0.4
     side_w = (wall_w - door_w) / 2
     for side in (-1, 1):
-        box(f"wall {side}", (side_w, depth, wall_h), (side * (door_w + side_w) / 2, depth / 2, wall_h / 2),
-            collection, element="wall", material=ashlar)
-        box(f"window {side}", (0.9, 0.05, 1.4), (side * 3.0, -0.02, 3.2), collection, element="opening",
-            material=m["wood_dark"])
+        box(
+            f"wall {side}",
+            (side_w, depth, wall_h),
+            (side * (door_w + side_w) / 2, depth / 2, wall_h / 2),
+            collection,
+            element="wall",
+            material=ashlar,
+        )
+        box(
+            f"window {side}",
+            (0.9, 0.05, 1.4),
+            (side * 3.0, -0.02, 3.2),
+            collection,
+            element="opening",
+            material=m["wood_dark"],
+        )
     top = sill + door_h
-    box("wall over the door", (door_w, depth, wall_h - top), (0, depth / 2, (wall_h + top) / 2), collection,
-        element="wall", material=ashlar)
-    box("door sill", (door_w, depth - recess, sill), (0, recess + (depth - recess) / 2, sill / 2), collection,
-        element="wall", material=ashlar)
-    box("threshold", (door_w, recess, sill), (0, recess / 2, sill / 2), collection, element="ground",
-        material=m["stone"])
-    box("door", (door_w, depth - recess, door_h), (0, recess + (depth - recess) / 2, sill + door_h / 2), collection,
-        element="opening", material=m["wood_dark"])
-    box("tympanum", (door_w + 0.5, 0.12, 0.7), (0, -0.06, top + 0.5), collection, element="ornament",
-        material=build.textured("carving", (0.3, 0.27, 0.24), (0.75, 0.7, 0.62), scale=25, bump=1.0, spots=0.9))
-    box("roof", (wall_w + 0.6, 2.2, 0.3), (0, 0.5, wall_h + 0.3), collection, rotation=(-0.35, 0, 0),
-        element="roof", material=m["roof"])
+    box(
+        "wall over the door",
+        (door_w, depth, wall_h - top),
+        (0, depth / 2, (wall_h + top) / 2),
+        collection,
+        element="wall",
+        material=ashlar,
+    )
+    _portal_door(collection, m, ashlar, door_w, door_h, sill, depth, recess)
+    box(
+        "tympanum",
+        (door_w + 0.5, 0.12, 0.7),
+        (0, -0.06, top + 0.5),
+        collection,
+        element="ornament",
+        material=build.textured("carving", (0.3, 0.27, 0.24), (0.75, 0.7, 0.62), scale=25, bump=1.0, spots=0.9),
+    )
+    box(
+        "roof",
+        (wall_w + 0.6, 2.2, 0.3),
+        (0, 0.5, wall_h + 0.3),
+        collection,
+        rotation=(-0.35, 0, 0),
+        element="roof",
+        material=m["roof"],
+    )
 
 
 SCENES = {"bracket": bracket, "wall": wall, "stele": stele, "street": street, "portal": portal}
@@ -370,8 +654,13 @@ def camera_poses(rig: Rig, photos: int) -> list[tuple[Vector, Vector]]:
                     angle = 2 * math.pi * t
                 else:
                     angle = math.radians(-rig.arc_deg / 2 + rig.arc_deg * (i + 0.5 * ring) / max(1, count - 0.5))
-                location = Vector((target.x + rig.radius * math.sin(angle), target.y - rig.radius * math.cos(angle),
-                                   rig.heights[ring]))
+                location = Vector(
+                    (
+                        target.x + rig.radius * math.sin(angle),
+                        target.y - rig.radius * math.cos(angle),
+                        rig.heights[ring],
+                    )
+                )
                 poses.append((location, target))
             else:
                 x0, x1 = rig.sweep_from

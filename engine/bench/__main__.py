@@ -6,8 +6,15 @@ import sys
 
 from . import drafts, extract, field, heldout, ipsa, labels, sfm
 
-BENCHMARKS = {"sfm": sfm, "field": field, "ipsa": ipsa, "extract": extract, "labels": labels, "heldout": heldout,
-              "drafts": drafts}
+BENCHMARKS = {
+    "sfm": sfm,
+    "field": field,
+    "ipsa": ipsa,
+    "extract": extract,
+    "labels": labels,
+    "heldout": heldout,
+    "drafts": drafts,
+}
 
 
 def main(argv: list[str] | None = None) -> int:

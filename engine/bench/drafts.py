@@ -45,17 +45,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--preset", default="draft", help="the engine preset to run (without --job)")
     parser.add_argument("--work", help="folder for the job (default bench/work); reused")
     parser.add_argument("--out", help="the JSON file to write (default bench/out/drafts-<scene>.json)")
-    parser.add_argument("--typed-distance", action="store_true",
-                        help="then scale the unscaled job from a typed distance across its largest wall and "
-                             "compare the report's areas (reruns drafts and export)")
+    parser.add_argument(
+        "--typed-distance",
+        action="store_true",
+        help="then scale the unscaled job from a typed distance across its largest wall and "
+        "compare the report's areas (reruns drafts and export)",
+    )
     parser.add_argument("engine_args", nargs="*", help="more engine options after --")
 
 
 def true_elements(scene: Path) -> list[dict[str, Any]]:
     path = scene / "gt" / "elements.json"
     if not path.is_file():
-        raise FileNotFoundError(f"{path} is missing: render the sample again with this release's tools/samples.py "
-                                "(it records what every primitive was built as)")
+        raise FileNotFoundError(
+            f"{path} is missing: render the sample again with this release's tools/samples.py "
+            "(it records what every primitive was built as)"
+        )
     return json.loads(path.read_text(encoding="utf-8"))["elements"]
 
 
@@ -65,14 +70,24 @@ def in_truth_frame(draft: dict[str, Any], sim: Any) -> dict[str, Any]:
     kind = draft["primitive"]
     if kind == "cylinder":
         axis = rotation @ np.asarray(draft["axis"])
-        return {"center": sim.apply(np.asarray(draft["center"])[None])[0], "axis": axis * np.sign(axis[2] or 1.0),
-                "radius": scale * draft["radius"], "height": scale * draft["height"]}
+        return {
+            "center": sim.apply(np.asarray(draft["center"])[None])[0],
+            "axis": axis * np.sign(axis[2] or 1.0),
+            "radius": scale * draft["radius"],
+            "height": scale * draft["height"],
+        }
     if kind == "box":
-        return {"center": sim.apply(np.asarray(draft["center"])[None])[0],
-                "axes": np.asarray(draft["axes"]) @ rotation.T, "size": scale * np.asarray(draft["size"])}
+        return {
+            "center": sim.apply(np.asarray(draft["center"])[None])[0],
+            "axes": np.asarray(draft["axes"]) @ rotation.T,
+            "size": scale * np.asarray(draft["size"]),
+        }
     area = draft.get("outline_area")
-    return {"center": sim.apply(np.asarray(draft["origin"])[None])[0], "normal": rotation @ np.asarray(draft["normal"]),
-            "area": None if area is None else scale ** 2 * area}
+    return {
+        "center": sim.apply(np.asarray(draft["origin"])[None])[0],
+        "normal": rotation @ np.asarray(draft["normal"]),
+        "area": None if area is None else scale**2 * area,
+    }
 
 
 SPACING = 0.01  # m between the surface samples of a true primitive
@@ -89,8 +104,10 @@ def surface_samples(entry: dict[str, Any]) -> tuple[np.ndarray, np.ndarray, floa
         axis = np.asarray(entry["axis"], float)
         e1, e2 = across(axis)
         ring = max(16, round(2 * np.pi * entry["radius"] / SPACING))
-        a, h = np.meshgrid(np.linspace(0, 2 * np.pi, ring, endpoint=False),
-                           np.arange(-entry["height"] / 2, entry["height"] / 2, SPACING) + SPACING / 2)
+        a, h = np.meshgrid(
+            np.linspace(0, 2 * np.pi, ring, endpoint=False),
+            np.arange(-entry["height"] / 2, entry["height"] / 2, SPACING) + SPACING / 2,
+        )
         a, h = a.ravel(), h.ravel()
         points = centre + h[:, None] * axis + entry["radius"] * (np.cos(a)[:, None] * e1 + np.sin(a)[:, None] * e2)
         return points, h[:, None], 2 * np.pi * entry["radius"] * SPACING / ring
@@ -99,22 +116,25 @@ def surface_samples(entry: dict[str, Any]) -> tuple[np.ndarray, np.ndarray, floa
         local = []
         for k in range(3):
             i, j = [m for m in range(3) if m != k]
-            gi, gj = np.meshgrid(np.arange(-half[i], half[i], SPACING) + SPACING / 2,
-                                 np.arange(-half[j], half[j], SPACING) + SPACING / 2)
+            gi, gj = np.meshgrid(
+                np.arange(-half[i], half[i], SPACING) + SPACING / 2, np.arange(-half[j], half[j], SPACING) + SPACING / 2
+            )
             for side in (-1, 1):
                 face = np.zeros((gi.size, 3))
                 face[:, i], face[:, j], face[:, k] = gi.ravel(), gj.ravel(), side * half[k]
                 local.append(face)
         local = np.concatenate(local)
-        return centre + local @ axes, local, SPACING ** 2
+        return centre + local @ axes, local, SPACING**2
     normal = np.asarray(entry["normal"], float)
     u = np.cross([0.0, 0.0, 1.0], normal) if abs(normal[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
     u /= np.linalg.norm(u)
     v = np.cross(normal, u)
-    gu, gv = np.meshgrid(np.arange(-entry["width"] / 2, entry["width"] / 2, SPACING) + SPACING / 2,
-                         np.arange(-entry["height"] / 2, entry["height"] / 2, SPACING) + SPACING / 2)
+    gu, gv = np.meshgrid(
+        np.arange(-entry["width"] / 2, entry["width"] / 2, SPACING) + SPACING / 2,
+        np.arange(-entry["height"] / 2, entry["height"] / 2, SPACING) + SPACING / 2,
+    )
     local = np.stack([gu.ravel(), gv.ravel()], 1)
-    return centre + local @ np.stack([u, v]), local, SPACING ** 2
+    return centre + local @ np.stack([u, v]), local, SPACING**2
 
 
 def photographed(entry: dict[str, Any], truth: Any, min_views: int = 2) -> dict[str, Any]:
@@ -152,31 +172,48 @@ def true_center(entry: dict[str, Any]) -> np.ndarray:
     return np.asarray(entry.get("center", entry.get("origin")), float)
 
 
-def compare(label: str, kind: str, fitted: dict[str, Any], truth: dict[str, Any], draft: dict[str, Any],
-            seen: dict[str, Any] | None = None) -> list:
+def cylinder_rows(fitted: dict[str, Any], truth: dict[str, Any], draft: dict[str, Any], seen: dict[str, Any]) -> list:
+    """A column's rows: radius, height (and the photographed part's), lean, the engine's lean, axis offset."""
+    lean = float(np.degrees(np.arccos(min(1.0, abs(fitted["axis"][2])))))
+    true_lean = float(np.degrees(np.arccos(min(1.0, abs(truth["axis"][2])))))
+    offset = fitted["center"] - np.asarray(truth["center"])
+    offset -= (offset @ np.asarray(truth["axis"])) * np.asarray(truth["axis"])
+    rows = [
+        ("radius m", fitted["radius"], truth["radius"], fitted["radius"] / truth["radius"] - 1, "rel"),
+        ("height m", fitted["height"], truth["height"], fitted["height"] / truth["height"] - 1, "rel"),
+    ]
+    if seen.get("height") and seen["height"] < 0.99 * truth["height"]:
+        rows.append(
+            ("height m, photographed", fitted["height"], seen["height"], fitted["height"] / seen["height"] - 1, "rel")
+        )
+    return rows + [
+        ("lean deg", lean, true_lean, lean - true_lean, "deg"),
+        ("lean (engine's up) deg", draft["lean_deg"], true_lean, draft["lean_deg"] - true_lean, "deg"),
+        ("axis offset m", float(np.linalg.norm(offset)), 0.0, float(np.linalg.norm(offset)), "m"),
+    ]
+
+
+def compare(
+    label: str,
+    kind: str,
+    fitted: dict[str, Any],
+    truth: dict[str, Any],
+    draft: dict[str, Any],
+    seen: dict[str, Any] | None = None,
+) -> list:
     """(quantity, fitted, true, error, unit of the error) rows of one matched draft; with ``seen``
     (``photographed``), a size or area the photos cover only in part is compared with that part
     too (the row "..., photographed")."""
     seen = seen or {}
     rows = []
     if kind == "cylinder":
-        lean = float(np.degrees(np.arccos(min(1.0, abs(fitted["axis"][2])))))
-        true_lean = float(np.degrees(np.arccos(min(1.0, abs(truth["axis"][2])))))
-        offset = fitted["center"] - np.asarray(truth["center"])
-        offset -= (offset @ np.asarray(truth["axis"])) * np.asarray(truth["axis"])
-        rows += [("radius m", fitted["radius"], truth["radius"], fitted["radius"] / truth["radius"] - 1, "rel"),
-                 ("height m", fitted["height"], truth["height"], fitted["height"] / truth["height"] - 1, "rel")]
-        if seen.get("height") and seen["height"] < 0.99 * truth["height"]:
-            rows.append(("height m, photographed", fitted["height"], seen["height"],
-                         fitted["height"] / seen["height"] - 1, "rel"))
-        rows += [("lean deg", lean, true_lean, lean - true_lean, "deg"),
-                 ("lean (engine's up) deg", draft["lean_deg"], true_lean, draft["lean_deg"] - true_lean, "deg"),
-                 ("axis offset m", float(np.linalg.norm(offset)), 0.0, float(np.linalg.norm(offset)), "m")]
+        rows += cylinder_rows(fitted, truth, draft, seen)
     elif kind == "box":
         true_size = sorted(truth["size"], reverse=True)
         faces_seen = draft.get("faces_seen", (2, 2, 2))
-        for k, (name, got, want, faces) in enumerate(zip(("length", "width", "height"), fitted["size"], true_size,
-                                                         faces_seen)):
+        for k, (name, got, want, faces) in enumerate(
+            zip(("length", "width", "height"), fitted["size"], true_size, faces_seen)
+        ):
             note = "" if faces == 2 else f" ({faces} of 2 faces seen)"
             rows.append((f"{name} m{note}", float(got), float(want), float(got) / float(want) - 1, "rel"))
             part = seen.get("size", true_size)[k]
@@ -188,8 +225,15 @@ def compare(label: str, kind: str, fitted: dict[str, Any], truth: dict[str, Any]
         if fitted["area"] is not None and "area" in truth:
             rows.append(("outline area m2", fitted["area"], truth["area"], fitted["area"] / truth["area"] - 1, "rel"))
             if seen.get("area") and seen["area"] < 0.99 * truth["area"]:
-                rows.append(("outline area m2, photographed", fitted["area"], seen["area"],
-                             fitted["area"] / seen["area"] - 1, "rel"))
+                rows.append(
+                    (
+                        "outline area m2, photographed",
+                        fitted["area"],
+                        seen["area"],
+                        fitted["area"] / seen["area"] - 1,
+                        "rel",
+                    )
+                )
     return rows
 
 
@@ -237,15 +281,53 @@ def blocks_row(entry: dict[str, Any], draft: dict[str, Any], sim: Any, truths: l
     fitted = [in_truth_frame({"primitive": "box", **block}, sim) for block in draft["blocks"]]
     matches = match_blocks(fitted, truths)
     matched = len(matches)
-    rows = [("true blocks matched", float(matched), float(len(truths)), float(matched - len(truths)), "count"),
-            ("fitted blocks", float(len(fitted)), float(len(truths)), float(len(fitted) - len(truths)), "count")]
+    rows = [
+        ("true blocks matched", float(matched), float(len(truths)), float(matched - len(truths)), "count"),
+        ("fitted blocks", float(len(fitted)), float(len(truths)), float(len(fitted) - len(truths)), "count"),
+    ]
     if matches:
         mean = float(np.mean(np.concatenate([error for _, _, error in matches])))
         rows.append(("side error of matched m", mean, 0.0, mean, "m"))
-    row = {"object": entry["id"], "label": entry["label"], "primitive": "blocks", "matched": f"{len(truths)} boxes",
-           "rms_mm": 1000 * sim.scale * draft["deviation"]["rms"], "within_share": draft["deviation"]["within_share"],
-           "rows": [dict(zip(("quantity", "fitted", "true", "error", "unit"), r)) for r in rows]}
+    row = {
+        "object": entry["id"],
+        "label": entry["label"],
+        "primitive": "blocks",
+        "matched": f"{len(truths)} boxes",
+        "rms_mm": 1000 * sim.scale * draft["deviation"]["rms"],
+        "within_share": draft["deviation"]["within_share"],
+        "rows": [dict(zip(("quantity", "fitted", "true", "error", "unit"), r)) for r in rows],
+    }
     row["blocks"] = [truths[t]["name"] for t, _, _ in matches]
+    return row
+
+
+def draft_row(entry: dict[str, Any], elements: list[dict[str, Any]], sim: Any, truth: Any) -> dict[str, Any] | None:
+    """One object's draft against the nearest true element of its label and primitive (None: no draft)."""
+    draft = entry.get("draft")
+    if not draft or "failed" in draft:
+        return None
+    kind = draft["primitive"]
+    if kind == "blocks":
+        boxes = [e for e in elements if e["label"] == entry["label"] and e["primitive"] == "box"]
+        return blocks_row(entry, draft, sim, boxes)
+    fitted = in_truth_frame(draft, sim)
+    candidates = [e for e in elements if e["label"] == entry["label"] and e["primitive"] == kind]
+    row = {
+        "object": entry["id"],
+        "label": entry["label"],
+        "primitive": kind,
+        "matched": None,
+        "rms_mm": 1000 * sim.scale * draft["deviation"]["rms"],
+        "within_share": draft["deviation"]["within_share"],
+        "rows": [],
+    }
+    if candidates:
+        nearest = min(candidates, key=lambda e: float(np.linalg.norm(true_center(e) - fitted["center"])))
+        compared = compare(entry["label"], kind, fitted, nearest, draft, photographed(nearest, truth))
+        row.update(
+            matched=nearest["name"],
+            rows=[dict(zip(("quantity", "fitted", "true", "error", "unit"), r)) for r in compared],
+        )
     return row
 
 
@@ -266,39 +348,67 @@ def main(args: Any) -> int:
     manifest = read_manifest(job / "export")
     (set_entry,) = manifest["sets"]
     sim, alignment_m = align_to_truth(manifest, set_entry["id"], truth.cameras)
-    table: list[dict[str, Any]] = []
-    for entry in manifest["objects"]:
-        draft = entry.get("draft")
-        if not draft or "failed" in draft:
-            continue
-        kind = draft["primitive"]
-        if kind == "blocks":
-            table.append(blocks_row(entry, draft, sim, [e for e in elements if e["label"] == entry["label"]
-                                                        and e["primitive"] == "box"]))
-            continue
-        fitted = in_truth_frame(draft, sim)
-        candidates = [e for e in elements if e["label"] == entry["label"] and e["primitive"] == kind]
-        if not candidates:
-            table.append({"object": entry["id"], "label": entry["label"], "primitive": kind, "matched": None,
-                          "rms_mm": 1000 * sim.scale * draft["deviation"]["rms"],
-                          "within_share": draft["deviation"]["within_share"], "rows": []})
-            continue
-        nearest = min(candidates, key=lambda e: float(np.linalg.norm(true_center(e) - fitted["center"])))
-        table.append({"object": entry["id"], "label": entry["label"], "primitive": kind, "matched": nearest["name"],
-                      "rms_mm": 1000 * sim.scale * draft["deviation"]["rms"],
-                      "within_share": draft["deviation"]["within_share"],
-                      "rows": [dict(zip(("quantity", "fitted", "true", "error", "unit"), r))
-                               for r in compare(entry["label"], kind, fitted, nearest, draft,
-                                                photographed(nearest, truth))]})
+    table = [row for entry in manifest["objects"] if (row := draft_row(entry, elements, sim, truth)) is not None]
     print_table(scene.name, alignment_m, table)
     typed = typed_distance_check(job, manifest, sim, set_entry["id"], args.preset) if args.typed_distance else None
     out = Path(args.out) if args.out else REPO / "bench" / "out" / f"drafts-{scene.name}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"scene": str(scene), "job": str(job), "alignment_m": alignment_m, "drafts": table,
-                               "typed_distance": typed},
-                              indent=2, default=float), encoding="utf-8")
+    out.write_text(
+        json.dumps(
+            {
+                "scene": str(scene),
+                "job": str(job),
+                "alignment_m": alignment_m,
+                "drafts": table,
+                "typed_distance": typed,
+            },
+            indent=2,
+            default=float,
+        ),
+        encoding="utf-8",
+    )
     print(f"wrote {out}")
     return 0
+
+
+def wall_ends(job: Path, manifest: dict[str, Any]) -> tuple[dict[str, Any], np.ndarray]:
+    """The largest wall (or other outlined plane) object and two of its vertices at mid height, one at
+    each end along it."""
+    from ..core.gltf import read_glb
+
+    planes = [
+        o
+        for o in manifest["objects"]
+        if (o.get("draft") or {}).get("primitive") == "plane" and "outline_area" in o["draft"]
+    ]
+    wall = max(planes, key=lambda o: (o["label"] == "wall", o["draft"]["outline_area"]))
+    draft = wall["draft"]
+    vertices = read_glb(job / "export" / wall["glb"])["vertices"]
+    uv = np.stack([(vertices - draft["origin"]) @ np.asarray(draft[k]) for k in ("u_axis", "v_axis")], axis=1)
+    middle = np.abs(uv[:, 1] - np.median(uv[:, 1])) < 0.05 * np.ptp(uv[:, 1])
+    return wall, vertices[middle][[int(uv[middle, 0].argmin()), int(uv[middle, 0].argmax())]]
+
+
+def rerun_with_typed_scale(job: Path, preset: str, set_id: str, factor: float) -> None:
+    """``python -m engine run`` on the job again with the typed metres per unit for the set."""
+    import subprocess
+    import sys
+
+    command = [
+        sys.executable,
+        "-m",
+        "engine",
+        "run",
+        "--job",
+        str(job),
+        "--preset",
+        preset,
+        "--export.typed-scale",
+        f"{set_id}={factor:.9g}",
+    ]
+    done = subprocess.run(command, cwd=REPO, capture_output=True, text=True)
+    if done.returncode != 0:
+        raise RuntimeError(f"the typed-scale rerun failed:\n{done.stderr[-2000:]}")
 
 
 def typed_distance_check(job: Path, manifest: dict[str, Any], sim: Any, set_id: str, preset: str) -> dict:
@@ -307,62 +417,69 @@ def typed_distance_check(job: Path, manifest: dict[str, Any], sim: Any, set_id: 
     (the truth frame's distance of those two surface points), ``--export.typed-scale`` at the next
     run; then every area of the report against the same area in the truth's scale (the camera
     alignment's), and the largest plane's outline area against the scene's."""
-    import subprocess
-    import sys
-
-    from ..core.gltf import read_glb
-
     if manifest["units"] != "unscaled":
-        raise SystemExit(f"--typed-distance needs an unscaled job; {job} is in {manifest['units']} (rerun it with "
-                         "--export.typed-scale '' first)")
-    planes = [o for o in manifest["objects"] if (o.get("draft") or {}).get("primitive") == "plane"
-              and "outline_area" in o["draft"]]
-    wall = max(planes, key=lambda o: (o["label"] == "wall", o["draft"]["outline_area"]))
-    draft = wall["draft"]
-    vertices = read_glb(job / "export" / wall["glb"])["vertices"]
-    uv = np.stack([(vertices - draft["origin"]) @ np.asarray(draft[k]) for k in ("u_axis", "v_axis")], axis=1)
-    middle = np.abs(uv[:, 1] - np.median(uv[:, 1])) < 0.05 * np.ptp(uv[:, 1])
-    ends = vertices[middle][[int(uv[middle, 0].argmin()), int(uv[middle, 0].argmax())]]
+        raise SystemExit(
+            f"--typed-distance needs an unscaled job; {job} is in {manifest['units']} (rerun it with "
+            "--export.typed-scale '' first)"
+        )
+    wall, ends = wall_ends(job, manifest)
     typed_m = round(float(np.linalg.norm(np.diff(sim.apply(ends), axis=0))), 3)
     factor = typed_m / float(np.linalg.norm(ends[1] - ends[0]))
     before = json.loads((job / "export" / "report.json").read_text(encoding="utf-8"))
-    done = subprocess.run([sys.executable, "-m", "engine", "run", "--job", str(job), "--preset", preset,
-                           "--export.typed-scale", f"{set_id}={factor:.9g}"], cwd=REPO, capture_output=True,
-                          text=True)
-    if done.returncode != 0:
-        raise RuntimeError(f"the typed-scale rerun failed:\n{done.stderr[-2000:]}")
+    rerun_with_typed_scale(job, preset, set_id, factor)
     after = json.loads((job / "export" / "report.json").read_text(encoding="utf-8"))
     if [a["id"] for a in before["objects"]] != [b["id"] for b in after["objects"]]:
-        raise RuntimeError("the typed-scale rerun changed the objects: an earlier stage was out of date; run the job "
-                           "to the end first")
-    errors = [b["area"] / (a["area"] * sim.scale ** 2) - 1 for a, b in zip(before["objects"], after["objects"])
-              if a["area"] > 0]
+        raise RuntimeError(
+            "the typed-scale rerun changed the objects: an earlier stage was out of date; run the job to the end first"
+        )
+    errors = [
+        b["area"] / (a["area"] * sim.scale**2) - 1 for a, b in zip(before["objects"], after["objects"]) if a["area"] > 0
+    ]
     outline = next(d for d in after["drafts"] if d["object"] == wall["id"])["outline_area"]
-    result = {"object": wall["id"], "typed_m": typed_m, "metres_per_unit": factor, "alignment_scale": sim.scale,
-              "scale_error": factor / sim.scale - 1, "area_errors": errors, "units": after["units"],
-              "outline_area_m2": outline}
-    print(f"scale from a distance: {wall['id']} end to end at mid height, typed {typed_m:.3f} m -> "
-          f"{factor:.6f} m per unit (camera alignment {sim.scale:.6f}, {100 * result['scale_error']:+.3f} %); "
-          f"{len(errors)} report areas off the truth's scale by {100 * min(errors):+.3f} to "
-          f"{100 * max(errors):+.3f} %; "
-          f"units {after['units']}; {wall['label']} outline {outline:.3f} m2")
+    result = {
+        "object": wall["id"],
+        "typed_m": typed_m,
+        "metres_per_unit": factor,
+        "alignment_scale": sim.scale,
+        "scale_error": factor / sim.scale - 1,
+        "area_errors": errors,
+        "units": after["units"],
+        "outline_area_m2": outline,
+    }
+    print(
+        f"scale from a distance: {wall['id']} end to end at mid height, typed {typed_m:.3f} m -> "
+        f"{factor:.6f} m per unit (camera alignment {sim.scale:.6f}, {100 * result['scale_error']:+.3f} %); "
+        f"{len(errors)} report areas off the truth's scale by {100 * min(errors):+.3f} to "
+        f"{100 * max(errors):+.3f} %; "
+        f"units {after['units']}; {wall['label']} outline {outline:.3f} m2"
+    )
     return result
 
 
 def print_table(scene: str, alignment_m: float, table: list[dict[str, Any]]) -> None:
     print(f"{scene}: package aligned to the truth by its cameras ({1000 * alignment_m:.1f} mm mean camera error)")
-    print(f"{'object':<22} {'primitive':<9} {'true element':<16} {'quantity':<34} {'fitted':>9} {'true':>9} "
-          f"{'error':>9} | {'RMS mm':>6} {'within':>6}")
+    print(
+        f"{'object':<22} {'primitive':<9} {'true element':<16} {'quantity':<34} {'fitted':>9} {'true':>9} "
+        f"{'error':>9} | {'RMS mm':>6} {'within':>6}"
+    )
     for item in table:
         head = f"{item['object']:<22} {item['primitive']:<9} {str(item['matched']):<16}"
         tail = f"| {item['rms_mm']:6.1f} {100 * item.get('within_share', 0):5.0f}%"
         if not item["rows"]:
             print(f"{head} {'(no true element of this label)':<54} {tail}")
         for n, row in enumerate(item["rows"]):
-            error = (f"{100 * row['error']:+8.2f}%" if row["unit"] == "rel" else
-                     f"{1000 * row['error']:+7.1f}mm" if row["unit"] == "m" else
-                     f"{row['error']:+9.0f}" if row["unit"] == "count" else f"{row['error']:+8.2f}d")
-            print(f"{head if n == 0 else ' ' * len(head)} {row['quantity']:<34} {row['fitted']:9.4f} "
-                  f"{row['true']:9.4f} {error:>9} {tail if n == 0 else ''}")
+            error = (
+                f"{100 * row['error']:+8.2f}%"
+                if row["unit"] == "rel"
+                else f"{1000 * row['error']:+7.1f}mm"
+                if row["unit"] == "m"
+                else f"{row['error']:+9.0f}"
+                if row["unit"] == "count"
+                else f"{row['error']:+8.2f}d"
+            )
+            print(
+                f"{head if n == 0 else ' ' * len(head)} {row['quantity']:<34} {row['fitted']:9.4f} "
+                f"{row['true']:9.4f} {error:>9} {tail if n == 0 else ''}"
+            )
         if "blocks" in item:
             print(f"{' ' * len(head)} matched: {', '.join(item['blocks']) or 'none'}")

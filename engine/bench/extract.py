@@ -52,18 +52,29 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--preset", default="draft", help="the engine preset to run")
     parser.add_argument("--work", help="folder for the job (default: a new temporary folder); reused")
     parser.add_argument("--pictures", help="write held-out photo | textured render PNGs here")
-    parser.add_argument("--label-sources",
-                        help="comma-separated mesh.label_source values to measure the labels of first "
-                             "(photos, field, both)")
-    parser.add_argument("--out",
-                        help="the JSON file to write (default bench/out/extract-<scene>-<preset>.json)")
-    parser.add_argument("engine_args", nargs="*",
-                        help="more engine options after --, e.g. -- --mesh.resolution 256")
+    parser.add_argument(
+        "--label-sources",
+        help="comma-separated mesh.label_source values to measure the labels of first (photos, field, both)",
+    )
+    parser.add_argument("--out", help="the JSON file to write (default bench/out/extract-<scene>-<preset>.json)")
+    parser.add_argument("engine_args", nargs="*", help="more engine options after --, e.g. -- --mesh.resolution 256")
 
 
 def run_engine(scene: Path, job: Path, preset: str, extra: list[str]) -> None:
-    command = [sys.executable, "-m", "engine", "run", "--job", str(job), "--photos", f"{scene.name}={scene / 'images'}",
-               "--preset", preset, "--json", *extra]
+    command = [
+        sys.executable,
+        "-m",
+        "engine",
+        "run",
+        "--job",
+        str(job),
+        "--photos",
+        f"{scene.name}={scene / 'images'}",
+        "--preset",
+        preset,
+        "--json",
+        *extra,
+    ]
     done = subprocess.run(command, cwd=REPO, capture_output=True, text=True)
     if done.returncode != 0:
         raise RuntimeError(f"the engine failed on {scene}:\n{done.stdout[-3000:]}\n{done.stderr[-3000:]}")
@@ -107,8 +118,9 @@ def element_faces(package: Path, manifest: dict[str, Any], sim: Any) -> tuple[np
     return combined(items)
 
 
-def label_scores(vertices: np.ndarray, faces: np.ndarray, face_label: np.ndarray, to_truth: Any,
-                 true_element: np.ndarray) -> dict[str, Any]:
+def label_scores(
+    vertices: np.ndarray, faces: np.ndarray, face_label: np.ndarray, to_truth: Any, true_element: np.ndarray
+) -> dict[str, Any]:
     """Per-face element accuracy and mIoU by area, each face against the nearest true face."""
     from ..core import taxonomy
     from ..extract import surface as extraction
@@ -121,8 +133,11 @@ def label_scores(vertices: np.ndarray, faces: np.ndarray, face_label: np.ndarray
     np.add.at(confusion, (true_label, face_label), areas)
     present = confusion.sum(1) > 0
     iou = np.diag(confusion) / np.maximum(confusion.sum(0) + confusion.sum(1) - np.diag(confusion), 1e-12)
-    return {"accuracy": float(np.trace(confusion) / confusion.sum()), "miou": float(iou[present].mean()),
-            "iou": {taxonomy.ELEMENTS[i].key: round(float(iou[i]), 4) for i in np.flatnonzero(present)}}
+    return {
+        "accuracy": float(np.trace(confusion) / confusion.sum()),
+        "miou": float(iou[present].mean()),
+        "iou": {taxonomy.ELEMENTS[i].key: round(float(iou[i]), 4) for i in np.flatnonzero(present)},
+    }
 
 
 def main(args: Any) -> int:
@@ -142,13 +157,24 @@ def main(args: Any) -> int:
     vertices, faces, face_label = combined(package.elements)
     surface, surfaces = surface_scores_of(job, package, truth, to_truth, vertices, faces)
     labels = {**label_scores(vertices, faces, face_label, to_truth, truth.element), "sources": by_source}
-    seconds = {name: json.loads((job / name / "record.json").read_text())["seconds"]
-               for name in ("mesh", "texture", "export")}
-    report = {"scene": str(scene), "preset": args.preset, "job": str(job), "alignment_m": package.alignment_m,
-              "pipeline_s": round(pipeline_s, 1), "seconds": seconds, "faces": int(len(faces)),
-              "objects": {"element": len(package.elements), "damage": len(package.damages)}, "surface": surface,
-              "surfaces": surfaces, "labels": labels, "damage": damage_scores(truth, package.damages),
-              "texture": texture_scores(args, scene, job, package, truth)}
+    seconds = {
+        name: json.loads((job / name / "record.json").read_text())["seconds"] for name in ("mesh", "texture", "export")
+    }
+    report = {
+        "scene": str(scene),
+        "preset": args.preset,
+        "job": str(job),
+        "alignment_m": package.alignment_m,
+        "pipeline_s": round(pipeline_s, 1),
+        "seconds": seconds,
+        "faces": int(len(faces)),
+        "objects": {"element": len(package.elements), "damage": len(package.damages)},
+        "surface": surface,
+        "surfaces": surfaces,
+        "labels": labels,
+        "damage": damage_scores(truth, package.damages),
+        "texture": texture_scores(args, scene, job, package, truth),
+    }
     print_table(report)
     out = Path(args.out) if args.out else REPO / "bench" / "out" / f"extract-{scene.name}-{args.preset}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -170,8 +196,11 @@ def labels_by_source(args: Any, scene: Path, job: Path, truth: Any, to_truth: An
         sim, _ = align_to_truth(manifest, manifest["sets"][0]["id"], truth.cameras)
         v, f, lab = element_faces(job / "export", manifest, sim)
         by_source[source] = label_scores(v, f, lab, to_truth, truth.element)
-        print(f"labels from {source}: accuracy {100 * by_source[source]['accuracy']:.1f} %, mIoU "
-              f"{100 * by_source[source]['miou']:.1f} %", flush=True)
+        print(
+            f"labels from {source}: accuracy {100 * by_source[source]['accuracy']:.1f} %, mIoU "
+            f"{100 * by_source[source]['miou']:.1f} %",
+            flush=True,
+        )
     return by_source
 
 
@@ -202,14 +231,28 @@ def read_package(job: Path, truth: Any) -> Package:
     for entry in manifest["objects"]:
         glb = read_glb(folder / entry["glb"])
         texture = cv2.cvtColor(cv2.imread(str(folder / entry["textures"]["color"])), cv2.COLOR_BGR2RGB)
-        objects.append({**entry, "vertices": sim.apply(glb["vertices"]), "faces": glb["faces"], "uvs": glb["uvs"],
-                        "texture": texture})
-    return Package(manifest, set_entry, sim, alignment_m, [o for o in objects if o["kind"] == "element"],
-                   [o for o in objects if o["kind"] == "damage"])
+        objects.append(
+            {
+                **entry,
+                "vertices": sim.apply(glb["vertices"]),
+                "faces": glb["faces"],
+                "uvs": glb["uvs"],
+                "texture": texture,
+            }
+        )
+    return Package(
+        manifest,
+        set_entry,
+        sim,
+        alignment_m,
+        [o for o in objects if o["kind"] == "element"],
+        [o for o in objects if o["kind"] == "damage"],
+    )
 
 
-def surface_scores_of(job: Path, package: Package, truth: Any, to_truth: Any, vertices: np.ndarray,
-                      faces: np.ndarray) -> tuple[dict[str, float], list[dict[str, Any]]]:
+def surface_scores_of(
+    job: Path, package: Package, truth: Any, to_truth: Any, vertices: np.ndarray, faces: np.ndarray
+) -> tuple[dict[str, float], list[dict[str, Any]]]:
     """The shipped surface's accuracy and completeness, and every other surface method's on the same job
     (through the mesh stage's own builder). Completeness counts the truth inside the field's box, what
     could be meshed."""
@@ -223,8 +266,9 @@ def surface_scores_of(job: Path, package: Package, truth: Any, to_truth: Any, ve
     set_id = package.set_entry["id"]
     rng = np.random.default_rng(0)
     mesh_set = outputs.MeshSet.load(job, set_id)
-    gt_from_unit = (package.sim.matrix() @ np.asarray(package.set_entry["export_from_sfm"])
-                    @ mesh_set.arrays["scene_from_unit"])
+    gt_from_unit = (
+        package.sim.matrix() @ np.asarray(package.set_entry["export_from_sfm"]) @ mesh_set.arrays["scene_from_unit"]
+    )
     unit_from_gt = np.linalg.inv(gt_from_unit)
     truth_points = truth.visible_points(stride=2)
     truth_points = truth_points[(np.abs(truth_points @ unit_from_gt[:3, :3].T + unit_from_gt[:3, 3]) <= 1.0).all(1)]
@@ -242,16 +286,25 @@ def surface_scores_of(job: Path, package: Package, truth: Any, to_truth: Any, ve
     data = outputs.SfmSet.load(job, set_id).photo_set(field.held_out)
     views = [data.views[i] for i in data.train_views]
     shipped = mesh_set.summary.get("method", cfg.method)
-    stage_seconds = sum(mesh_set.summary["seconds"].get(k, 0.0)
-                        for k in ("region", "depths", "density", "fusion", "contour", "clean"))
-    surfaces = [{"method": shipped, "shipped": True, "seconds": round(stage_seconds, 1), "faces": int(len(faces)),
-                 **surface}]
+    stage_seconds = sum(
+        mesh_set.summary["seconds"].get(k, 0.0) for k in ("region", "depths", "density", "fusion", "contour", "clean")
+    )
+    surfaces = [
+        {"method": shipped, "shipped": True, "seconds": round(stage_seconds, 1), "faces": int(len(faces)), **surface}
+    ]
     for method in (m for m in METHODS if m != shipped):
         with torch.inference_mode():
             built = build_surface(method, saved, views, [], cfg)
         v = built.surface.vertices @ gt_from_unit[:3, :3].T + gt_from_unit[:3, 3]
-        surfaces.append({"method": method, "shipped": False, "seconds": round(sum(built.seconds.values()), 1),
-                         "faces": int(len(built.surface.faces)), **scores_of(v, built.surface.faces)})
+        surfaces.append(
+            {
+                "method": method,
+                "shipped": False,
+                "seconds": round(sum(built.seconds.values()), 1),
+                "faces": int(len(built.surface.faces)),
+                **scores_of(v, built.surface.faces),
+            }
+        )
     return surface, surfaces
 
 
@@ -264,13 +317,21 @@ def damage_scores(truth: Any, damages: list[dict[str, Any]]) -> dict[str, Any]:
     found = []
     for o in damages:
         a = extraction.face_areas(o["vertices"], o["faces"])
-        found.append({"class": o["label_id"], "area": float(a.sum()),
-                      "centroid": np.average(o["vertices"][o["faces"]].mean(1), axis=0, weights=a)})
+        found.append(
+            {
+                "class": o["label_id"],
+                "area": float(a.sum()),
+                "centroid": np.average(o["vertices"][o["faces"]].mean(1), axis=0, weights=a),
+            }
+        )
     matches = []
     for region_ in true_regions:
         same = [f for f in found if f["class"] == region_["class"]]
-        row = {"class": taxonomy.DAMAGES[region_["class"]].key, "true_area_m2": region_["area"],
-               "true_centroid_m": region_["centroid"].round(4).tolist()}
+        row = {
+            "class": taxonomy.DAMAGES[region_["class"]].key,
+            "true_area_m2": region_["area"],
+            "true_centroid_m": region_["centroid"].round(4).tolist(),
+        }
         if same:
             best = min(same, key=lambda f: np.linalg.norm(f["centroid"] - region_["centroid"]))
             row["error_cm"] = float(100 * np.linalg.norm(best["centroid"] - region_["centroid"]))
@@ -278,10 +339,14 @@ def damage_scores(truth: Any, damages: list[dict[str, Any]]) -> dict[str, Any]:
             row["found_area_m2"] = best["area"]
         matches.append(row)
     located = [m for m in matches if "error_cm" in m]
-    return {"true_regions": len(true_regions), "found_regions": len(found), "matched": len(located),
-            "localisation_cm": float(np.mean([m["error_cm"] for m in located])) if located else None,
-            "area_error_pct": float(np.mean([m["area_error_pct"] for m in located])) if located else None,
-            "regions": matches}
+    return {
+        "true_regions": len(true_regions),
+        "found_regions": len(found),
+        "matched": len(located),
+        "localisation_cm": float(np.mean([m["error_cm"] for m in located])) if located else None,
+        "area_error_pct": float(np.mean([m["area_error_pct"] for m in located])) if located else None,
+        "regions": matches,
+    }
 
 
 def texture_scores(args: Any, scene: Path, job: Path, package: Package, truth: Any) -> dict[str, Any]:
@@ -300,40 +365,61 @@ def texture_scores(args: Any, scene: Path, job: Path, package: Package, truth: A
         image, covered = render_textured(package.elements + package.damages, truth.cameras[name])
         mask = covered & (truth.depth(name) > 0)
         filled = np.where(mask[..., None], image, photo)
-        views.append({"view": name, "psnr": metrics.psnr_of(filled, photo, mask),
-                      "ssim": metrics.ssim_of(filled, photo, mask), "covered": float(mask.mean())})
+        views.append(
+            {
+                "view": name,
+                "psnr": metrics.psnr_of(filled, photo, mask),
+                "ssim": metrics.ssim_of(filled, photo, mask),
+                "covered": float(mask.mean()),
+            }
+        )
         if args.pictures:
             out_png = Path(args.pictures) / f"{scene.name}-{args.preset}-{Path(name).stem}.png"
             out_png.parent.mkdir(parents=True, exist_ok=True)
             tile = np.concatenate([photo, np.where(covered[..., None], image, 1.0)], 1)
             cv2.imwrite(str(out_png), cv2.cvtColor((tile * 255).astype(np.uint8), cv2.COLOR_RGB2BGR))
-    return {"psnr": float(np.mean([v["psnr"] for v in views])) if views else None,
-            "ssim": float(np.mean([v["ssim"] for v in views])) if views else None, "views": views}
+    return {
+        "psnr": float(np.mean([v["psnr"] for v in views])) if views else None,
+        "ssim": float(np.mean([v["ssim"] for v in views])) if views else None,
+        "views": views,
+    }
 
 
 def print_table(r: dict[str, Any]) -> None:
     lab, d, t = r["labels"], r["damage"], r["texture"]
-    print(f"\nextract benchmark: {Path(r['scene']).name}, preset {r['preset']}, {r['faces']} faces, "
-          f"{r['objects']['element']} element + {r['objects']['damage']} damage objects, camera alignment "
-          f"{1000 * r['alignment_m']:.1f} mm")
-    print(f"{'surface':<22} {'faces':>6} {'acc mm':>7} {'med mm':>7} {'comp@5mm':>9} {'chamfer mm':>11} "
-          f"{'F@5mm':>6} {'s':>6}")
+    print(
+        f"\nextract benchmark: {Path(r['scene']).name}, preset {r['preset']}, {r['faces']} faces, "
+        f"{r['objects']['element']} element + {r['objects']['damage']} damage objects, camera alignment "
+        f"{1000 * r['alignment_m']:.1f} mm"
+    )
+    print(
+        f"{'surface':<22} {'faces':>6} {'acc mm':>7} {'med mm':>7} {'comp@5mm':>9} {'chamfer mm':>11} "
+        f"{'F@5mm':>6} {'s':>6}"
+    )
     names = {"mvs": "multi-view stereo", "fusion": "field-depth fusion", "density": "density iso-surface"}
     for x in r["surfaces"]:
         name = names.get(x["method"], x["method"]) + (" *" if x["shipped"] else "")
-        print(f"{name:<22} {x['faces']:>6} {1000 * x['accuracy']:>7.1f} {1000 * x['accuracy_median']:>7.1f} "
-              f"{100 * x['completeness']:>8.1f}% {1000 * x['chamfer']:>11.1f} {x['fscore']:>6.3f} {x['seconds']:>6.1f}")
+        print(
+            f"{name:<22} {x['faces']:>6} {1000 * x['accuracy']:>7.1f} {1000 * x['accuracy_median']:>7.1f} "
+            f"{100 * x['completeness']:>8.1f}% {1000 * x['chamfer']:>11.1f} {x['fscore']:>6.3f} {x['seconds']:>6.1f}"
+        )
     print("* shipped (the package's element objects); seconds: building the surface, labels not included")
     loc = "-" if d["localisation_cm"] is None else f"{d['localisation_cm']:.1f}"
     area = "-" if d["area_error_pct"] is None else f"{d['area_error_pct']:.0f}"
-    print(f"{'labels acc':>10} {'mIoU':>6} | {'damage found/true':>17} {'loc cm':>7} {'area err %':>10} | "
-          f"{'tex PSNR':>8} {'SSIM':>6} | {'mesh s':>6} {'texture s':>9} {'export s':>8}")
+    print(
+        f"{'labels acc':>10} {'mIoU':>6} | {'damage found/true':>17} {'loc cm':>7} {'area err %':>10} | "
+        f"{'tex PSNR':>8} {'SSIM':>6} | {'mesh s':>6} {'texture s':>9} {'export s':>8}"
+    )
     psnr = "-" if t["psnr"] is None else f"{t['psnr']:.2f}"
     ssim = "-" if t["ssim"] is None else f"{t['ssim']:.3f}"
-    print(f"{100 * lab['accuracy']:>9.1f}% {100 * lab['miou']:>5.1f}% | {d['found_regions']:>8}/{d['true_regions']:<8} "
-          f"{loc:>7} {area:>10} | {psnr:>8} {ssim:>6} | {r['seconds']['mesh']:>6.1f} {r['seconds']['texture']:>9.1f} "
-          f"{r['seconds']['export']:>8.1f}")
+    print(
+        f"{100 * lab['accuracy']:>9.1f}% {100 * lab['miou']:>5.1f}% | {d['found_regions']:>8}/{d['true_regions']:<8} "
+        f"{loc:>7} {area:>10} | {psnr:>8} {ssim:>6} | {r['seconds']['mesh']:>6.1f} {r['seconds']['texture']:>9.1f} "
+        f"{r['seconds']['export']:>8.1f}"
+    )
     for source, scores in (lab.get("sources") or {}).items():
-        print(f"labels from {source:<7} accuracy {100 * scores['accuracy']:5.1f} %, "
-              f"mIoU {100 * scores['miou']:5.1f} %: "
-              + ", ".join(f"{key} {100 * value:.0f}" for key, value in scores["iou"].items()))
+        print(
+            f"labels from {source:<7} accuracy {100 * scores['accuracy']:5.1f} %, "
+            f"mIoU {100 * scores['miou']:5.1f} %: "
+            + ", ".join(f"{key} {100 * value:.0f}" for key, value in scores["iou"].items())
+        )

@@ -53,9 +53,19 @@ METHODS: dict[str, dict[str, Any]] = {
     "proposal": {"depth_weight": 0.0},
     "occupancy": {"sampler": "occupancy", "s3im_weight": 0.0},
     "grid+S3IM": {"sampler": "occupancy", "s3im_weight": 1.0},  # the table of issue 5
-    "vanilla": {"kind": "frequency", "sampler": "occupancy", "n_coarse": 64, "n_fine": 128, "lr": 5e-4,
-                "lr_final_ratio": 0.1, "batch_rays": 1024, "occupancy_resolution": 0, "s3im_weight": 0.0,
-                "distortion_weight": 0.0, "semantic_weight": 0.0},
+    "vanilla": {
+        "kind": "frequency",
+        "sampler": "occupancy",
+        "n_coarse": 64,
+        "n_fine": 128,
+        "lr": 5e-4,
+        "lr_final_ratio": 0.1,
+        "batch_rays": 1024,
+        "occupancy_resolution": 0,
+        "s3im_weight": 0.0,
+        "distortion_weight": 0.0,
+        "semantic_weight": 0.0,
+    },
 }
 
 
@@ -66,14 +76,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """This benchmark's command-line options (``python -m engine.bench field --help``)."""
     parser.add_argument("--scene", required=True, help="a folder with images/ (a sample scene or Strecha)")
     parser.add_argument("--budget", type=float, default=300.0, help="training seconds per method")
-    parser.add_argument("--steps", type=int, default=0,
-                        help="train each method this many steps instead of for --budget seconds")
+    parser.add_argument(
+        "--steps", type=int, default=0, help="train each method this many steps instead of for --budget seconds"
+    )
     parser.add_argument("--max-side", type=int, default=512, help="photos are reduced to this long side")
     parser.add_argument("--eval-every", type=int, default=7, help="hold out one photo in this many")
     parser.add_argument("--eval-scale", type=float, default=0.25, help="held-out renders at this share of size")
     parser.add_argument("--probe-pixels", type=int, default=2048, help="held-out pixels of the PSNR curve")
-    parser.add_argument("--methods", default="occupancy,proposal,guided",
-                        help="comma-separated: guided, proposal, occupancy, grid+S3IM, vanilla")
+    parser.add_argument(
+        "--methods",
+        default="occupancy,proposal,guided",
+        help="comma-separated: guided, proposal, occupancy, grid+S3IM, vanilla",
+    )
     parser.add_argument("--vary", help="KEY=V1,V2,...: every method at each value of a field option")
     parser.add_argument("--seeds", default="0", help="comma-separated seeds (3 for mean +- std)")
     parser.add_argument("--pictures", help="write held-out photo | render | depth | labels PNGs here")
@@ -85,9 +99,28 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def prepare(scene: Path, work: Path, max_side: int) -> Path:
     """Ingest, sfm and depth of the scene's photos; returns the sfm folder of its one set (cached in ``work``)."""
     job = work / "job"
-    done = subprocess.run([sys.executable, "-m", "engine", "run", "--job", str(job), "--photos",
-                           f"{scene.name}={scene / 'images'}", "--preset", "draft", "--until", "depth",
-                           "--ingest.max-side", str(max_side), "--json"], cwd=REPO, capture_output=True, text=True)
+    done = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "engine",
+            "run",
+            "--job",
+            str(job),
+            "--photos",
+            f"{scene.name}={scene / 'images'}",
+            "--preset",
+            "draft",
+            "--until",
+            "depth",
+            "--ingest.max-side",
+            str(max_side),
+            "--json",
+        ],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+    )
     if done.returncode != 0:
         raise RuntimeError(f"the engine failed on {scene}:\n{done.stdout[-2000:]}\n{done.stderr[-2000:]}")
     (set_dir,) = [p.parent for p in (job / "sfm").glob("*/cameras.json")]
@@ -137,22 +170,15 @@ def point_sampling_bound(data: Any, scale: float) -> float:
     return float(np.mean(values)) if values else math.nan
 
 
-def train_method(name: str, data: Any, overrides: dict[str, Any], budget: float, probe_set: tuple,
-                 eval_scale: float, device: str, truth: Any = None, pictures: Path | None = None,
-                 steps: int = 0) -> dict[str, Any]:
-    """Train one method for ``budget`` seconds of training, or for ``steps`` steps when given
-    (the schedule's progress then counts steps, as the stage's does)."""
-    import torch
-
-    from ..config import FieldConfig
+def train_with_probes(
+    trainer: Any, probe_set: tuple, budget: float, steps: int
+) -> tuple[list[list[float]], dict[str, float], int]:
+    """Train until ``budget`` seconds (or ``steps`` steps) pass, the probe pixels' PSNR measured at every
+    eighth of it and at the end: (curve of [seconds, step, PSNR], the last step's terms, peak RSS bytes)."""
     from ..core.metrics import psnr
-    from ..field.train import Trainer
 
-    cfg = FieldConfig(**{"steps": 10**9, **overrides})
-    cfg.check()
-    trainer = Trainer(data, cfg, device)
     rays, colours = probe_set
-    curve = []
+    curve: list[list[float]] = []
     next_probe = 0.0
     peak_memory = 0
     last: dict[str, float] = {}
@@ -160,15 +186,74 @@ def train_method(name: str, data: Any, overrides: dict[str, Any], budget: float,
     def clock(of: Any) -> float:
         return of.step / steps if steps else of.elapsed / budget
 
+    def probe() -> None:
+        rendered = trainer.render(rays)["rgb"].numpy()
+        curve.append([round(trainer.elapsed, 2), trainer.step, psnr(float(((rendered - colours) ** 2).mean()))])
+
     while clock(trainer) < 1.0:
         if clock(trainer) >= next_probe:
-            rendered = trainer.render(rays)["rgb"].numpy()
-            curve.append([round(trainer.elapsed, 2), trainer.step, psnr(float(((rendered - colours) ** 2).mean()))])
+            probe()
             next_probe += 1 / 8
         last = trainer.train_step(progress=clock(trainer))
         peak_memory = max(peak_memory, _rss())
-    rendered = trainer.render(rays)["rgb"].numpy()
-    curve.append([round(trainer.elapsed, 2), trainer.step, psnr(float(((rendered - colours) ** 2).mean()))])
+    probe()
+    return curve, last, peak_memory
+
+
+def method_row(
+    curve: list,
+    result: dict[str, Any],
+    render_samples: Any,
+    last: dict[str, float],
+    depth: Any,
+    peak_memory: int,
+    overrides: dict[str, Any],
+) -> dict[str, Any]:
+    """One trained method's figures for the report."""
+    return {
+        "steps": curve[-1][1],
+        "seconds": curve[-1][0],
+        "psnr": result["psnr"],
+        "ssim": result["ssim"],
+        "psnr_area": result.get("psnr_area", result["psnr"]),
+        "psnr_full": result.get("psnr_full", result["psnr"]),
+        "s_per_step": curve[-1][0] / max(1, curve[-1][1]),
+        "samples_per_ray": render_samples,
+        "train_samples_per_ray": last.get("samples_per_ray"),
+        "proposal_samples_per_ray": last.get("proposal_samples"),
+        "depth": depth,
+        "per_view": [
+            {k: v[k] for k in ("view", "psnr", "psnr_area", "psnr_full", "ssim") if k in v} for v in result["views"]
+        ],
+        "curve": curve,
+        "peak_rss_gib": round(peak_memory / 2**30, 2),
+        "config": overrides,
+    }
+
+
+def train_method(
+    name: str,
+    data: Any,
+    overrides: dict[str, Any],
+    budget: float,
+    probe_set: tuple,
+    eval_scale: float,
+    device: str,
+    truth: Any = None,
+    pictures: Path | None = None,
+    steps: int = 0,
+) -> dict[str, Any]:
+    """Train one method for ``budget`` seconds of training, or for ``steps`` steps when given
+    (the schedule's progress then counts steps, as the stage's does)."""
+    import torch
+
+    from ..config import FieldConfig
+    from ..field.train import Trainer
+
+    cfg = FieldConfig(**{"steps": 10**9, **overrides})
+    cfg.check()
+    trainer = Trainer(data, cfg, device)
+    curve, last, peak_memory = train_with_probes(trainer, probe_set, budget, steps)
     started = time.monotonic()
     result = trainer.evaluate(scale=eval_scale, area=True)
     depth = depth_errors(data, result["views"], truth) if truth is not None else None
@@ -180,20 +265,15 @@ def train_method(name: str, data: Any, overrides: dict[str, Any], budget: float,
         pictures.mkdir(parents=True, exist_ok=True)
         for row in result["views"]:
             write_preview(pictures / f"{name}-{Path(row['view']).stem}.png", row["render"])
-    print(f"  {name}: {trainer.step} steps in {trainer.elapsed:.0f} s, held-out PSNR {result['psnr']:.2f} dB"
-          + (f", depth median error {depth['median_mm']:.1f} mm" if depth else "")
-          + f" (render {time.monotonic() - started:.0f} s)", flush=True)
+    print(
+        f"  {name}: {trainer.step} steps in {trainer.elapsed:.0f} s, held-out PSNR {result['psnr']:.2f} dB"
+        + (f", depth median error {depth['median_mm']:.1f} mm" if depth else "")
+        + f" (render {time.monotonic() - started:.0f} s)",
+        flush=True,
+    )
     del trainer
     torch.cuda.empty_cache() if torch.cuda.is_available() else None
-    return {"steps": curve[-1][1], "seconds": curve[-1][0], "psnr": result["psnr"], "ssim": result["ssim"],
-            "psnr_area": result.get("psnr_area", result["psnr"]), "psnr_full": result.get("psnr_full", result["psnr"]),
-            "s_per_step": curve[-1][0] / max(1, curve[-1][1]),
-            "samples_per_ray": render_samples, "train_samples_per_ray": last.get("samples_per_ray"),
-            "proposal_samples_per_ray": last.get("proposal_samples"),
-            "depth": depth,
-            "per_view": [{k: v[k] for k in ("view", "psnr", "psnr_area", "psnr_full", "ssim") if k in v}
-                         for v in result["views"]],
-            "curve": curve, "peak_rss_gib": round(peak_memory / 2**30, 2), "config": overrides}
+    return method_row(curve, result, render_samples, last, depth, peak_memory, overrides)
 
 
 def depth_errors(data: Any, rows: list[dict[str, Any]], truth: Any) -> dict[str, Any] | None:
@@ -207,8 +287,9 @@ def depth_errors(data: Any, rows: list[dict[str, Any]], truth: Any) -> dict[str,
     if len(names) < 3:
         return None
     by_name = {v.name: v for v in data.views}
-    sim = align_similarity(np.array([by_name[n].camera.center for n in names]),
-                           np.array([truth.cameras[n].center for n in names]))
+    sim = align_similarity(
+        np.array([by_name[n].camera.center for n in names]), np.array([truth.cameras[n].center for n in names])
+    )
     errors, covered, total = [], 0, 0
     for row in rows:
         render = row["render"]
@@ -221,7 +302,7 @@ def depth_errors(data: Any, rows: list[dict[str, Any]], truth: Any) -> dict[str,
         z_true = true[rows_true, cols_true]
         length = camera.ray_lengths(pixel_centres(u.ravel(), v.ravel()))
         z = render["depth"].ravel() / length * sim.scale
-        hit = (z_true.ravel() > 0)
+        hit = z_true.ravel() > 0
         shown = hit & (render["opacity"].ravel() > 0.5)
         total += int(hit.sum())
         covered += int(shown.sum())
@@ -229,9 +310,13 @@ def depth_errors(data: Any, rows: list[dict[str, Any]], truth: Any) -> dict[str,
     values = np.concatenate(errors) * 1000.0
     if not len(values):
         return None
-    return {"median_mm": float(np.median(values)), "mean_mm": float(values.mean()),
-            "p90_mm": float(np.percentile(values, 90)), "within_20mm": float((values <= 20).mean()),
-            "coverage": covered / max(1, total)}
+    return {
+        "median_mm": float(np.median(values)),
+        "mean_mm": float(values.mean()),
+        "p90_mm": float(np.percentile(values, 90)),
+        "within_20mm": float((values <= 20).mean()),
+        "coverage": covered / max(1, total),
+    }
 
 
 def _rss() -> int:
@@ -267,8 +352,11 @@ def vary_value(key: str, text: str) -> Any:
     kinds = {f.name: f.type for f in dataclasses.fields(FieldConfig)}
     if key not in kinds:
         raise SystemExit(f"--vary {key}: not a field option (python -m engine run --help lists them)")
-    kind = kinds[key] if isinstance(kinds[key], type) else {"int": int, "float": float, "bool": bool}.get(
-        str(kinds[key]), str)
+    kind = (
+        kinds[key]
+        if isinstance(kinds[key], type)
+        else {"int": int, "float": float, "bool": bool}.get(str(kinds[key]), str)
+    )
     try:
         if kind is bool:
             return text.strip().lower() in ("1", "true", "yes", "on")
@@ -299,54 +387,102 @@ def method_runs(args: Any) -> list[tuple[str, str, dict[str, Any]]]:
     return runs
 
 
-def main(args: Any) -> int:
-    import torch
+def add_speedups(results: dict[str, dict[str, Any]]) -> None:
+    """Each method's seconds to reach vanilla NeRF's final held-out PSNR, and its speed-up over vanilla."""
+    vanilla = results.get("vanilla")
+    if not vanilla:
+        return
+    target = vanilla["curve"][-1][2]
+    base = time_to_reach(vanilla["curve"], target)
+    for result in results.values():
+        reached = time_to_reach(result["curve"], target)
+        result["seconds_to_vanilla_final"] = reached
+        # reached == 0: the field is at vanilla's final PSNR before its first step
+        result["speedup_to_vanilla_final"] = (
+            (base / reached if reached else float("inf")) if reached is not None and base else None
+        )
 
+
+def prepared_set(args: Any, scene: Path) -> Any:
+    """The scene's photo set through the engine's sfm and depth stages (in ``--work``), held-out photos
+    one in ``--eval-every``, the scene's true labels when it has them, the depth maps attached."""
     from ..field.data import load_sfm_set
     from ..mvs.maps import DepthOutputs
-    from .ground_truth import read_sample_truth
 
-    scene = Path(args.scene).resolve()
-    device = "cuda" if args.device == "cuda" or (args.device == "auto" and torch.cuda.is_available()) else "cpu"
     work = Path(args.work) if args.work else Path(tempfile.mkdtemp(prefix="yingzao-bench-field-"))
-    started = time.monotonic()
     set_dir = prepare(scene, work, args.max_side)
     labels = scene / "gt" / "labels"
     data = load_sfm_set(set_dir, eval_every=args.eval_every, labels=labels if labels.is_dir() else None)
     data.attach_depths(DepthOutputs.load(set_dir.parent.parent / "depth", set_dir.name).maps())
-    truth = read_sample_truth(scene) if (scene / "gt" / "depth").is_dir() else None
-    print(f"{scene.name}: {len(data.views)} photos {data.views[0].size[0]}x{data.views[0].size[1]}, "
-          f"{len(data.train_views)} train / {len(data.eval_views)} held out, {data.depth_views} depth maps, "
-          f"prepared in {time.monotonic() - started:.0f} s, "
-          + (f"{args.steps} steps" if args.steps else f"budget {args.budget:.0f} s") + f" each on {device}", flush=True)
-    probe_set = probe(data, args.probe_pixels)
-    bound = point_sampling_bound(data, args.eval_scale)
-    print(f"a perfect field rendered one ray a pixel at {args.eval_scale}x would score {bound:.2f} dB "
-          "(the held-out photos point-sampled against their area average)", flush=True)
+    return data
+
+
+def train_methods(
+    args: Any, scene: Path, data: Any, probe_set: tuple, device: str, truth: Any
+) -> dict[str, list[dict[str, Any]]]:
+    """Every method (and seed, and value of ``--vary``) trained in turn: {table row: its runs}."""
     runs: dict[str, list[dict[str, Any]]] = {}
     for row, _method, overrides in method_runs(args):
         label = row if len(str(args.seeds).split(",")) == 1 else f"{row} seed={overrides['seed']}"
         pictures = Path(args.pictures) / scene.name if args.pictures and overrides["seed"] == 0 else None
-        runs.setdefault(row, []).append(train_method(label.replace(" ", "_"), data, overrides, args.budget,
-                                                     probe_set, args.eval_scale, device, truth, pictures,
-                                                     steps=args.steps))
+        result = train_method(
+            label.replace(" ", "_"),
+            data,
+            overrides,
+            args.budget,
+            probe_set,
+            args.eval_scale,
+            device,
+            truth,
+            pictures,
+            steps=args.steps,
+        )
+        runs.setdefault(row, []).append(result)
+    return runs
+
+
+def main(args: Any) -> int:
+    import torch
+
+    from .ground_truth import read_sample_truth
+
+    scene = Path(args.scene).resolve()
+    device = "cuda" if args.device == "cuda" or (args.device == "auto" and torch.cuda.is_available()) else "cpu"
+    started = time.monotonic()
+    data = prepared_set(args, scene)
+    truth = read_sample_truth(scene) if (scene / "gt" / "depth").is_dir() else None
+    print(
+        f"{scene.name}: {len(data.views)} photos {data.views[0].size[0]}x{data.views[0].size[1]}, "
+        f"{len(data.train_views)} train / {len(data.eval_views)} held out, {data.depth_views} depth maps, "
+        f"prepared in {time.monotonic() - started:.0f} s, "
+        + (f"{args.steps} steps" if args.steps else f"budget {args.budget:.0f} s")
+        + f" each on {device}",
+        flush=True,
+    )
+    probe_set = probe(data, args.probe_pixels)
+    bound = point_sampling_bound(data, args.eval_scale)
+    print(
+        f"a perfect field rendered one ray a pixel at {args.eval_scale}x would score {bound:.2f} dB "
+        "(the held-out photos point-sampled against their area average)",
+        flush=True,
+    )
+    runs = train_methods(args, scene, data, probe_set, device, truth)
     results = {row: summarise(result) for row, result in runs.items()}
-    vanilla = results.get("vanilla")
-    if vanilla:
-        target = vanilla["curve"][-1][2]
-        base = time_to_reach(vanilla["curve"], target)
-        for result in results.values():
-            reached = time_to_reach(result["curve"], target)
-            result["seconds_to_vanilla_final"] = reached
-            # reached == 0: the field is at vanilla's final PSNR before its first step
-            result["speedup_to_vanilla_final"] = (base / reached if reached else float("inf")) \
-                if reached is not None and base else None
-    report = {"scene": str(scene), "device": device, "budget_s": None if args.steps else args.budget,
-              "steps": args.steps or None, "eval_scale": args.eval_scale,
-              "photos": len(data.views), "held_out": [data.views[i].name for i in data.eval_views],
-              "depth_maps": data.depth_views, "size": list(data.views[0].size), "methods": results,
-              "point_sampling_bound_db": bound,
-              "region": {"centre": list(data.region.centre), "half": list(data.region.half)} if data.region else None}
+    add_speedups(results)
+    report = {
+        "scene": str(scene),
+        "device": device,
+        "budget_s": None if args.steps else args.budget,
+        "steps": args.steps or None,
+        "eval_scale": args.eval_scale,
+        "photos": len(data.views),
+        "held_out": [data.views[i].name for i in data.eval_views],
+        "depth_maps": data.depth_views,
+        "size": list(data.views[0].size),
+        "methods": results,
+        "point_sampling_bound_db": bound,
+        "region": {"centre": list(data.region.centre), "half": list(data.region.half)} if data.region else None,
+    }
     print_table(report)
     out = Path(args.out) if args.out else REPO / "bench" / "out" / f"field-{scene.name}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -361,10 +497,13 @@ def summarise(runs: list[dict[str, Any]]) -> dict[str, Any]:
     row = dict(runs[0])
     row["seeds"] = len(runs)
     row["runs"] = runs if len(runs) > 1 else None
-    for key, values in (("psnr", [r["psnr"] for r in runs]), ("ssim", [r["ssim"] for r in runs]),
-                        ("psnr_area", [r["psnr_area"] for r in runs]),
-                        ("psnr_full", [r["psnr_full"] for r in runs]),
-                        ("depth_median_mm", [r["depth"]["median_mm"] for r in runs if r.get("depth")])):
+    for key, values in (
+        ("psnr", [r["psnr"] for r in runs]),
+        ("ssim", [r["ssim"] for r in runs]),
+        ("psnr_area", [r["psnr_area"] for r in runs]),
+        ("psnr_full", [r["psnr_full"] for r in runs]),
+        ("depth_median_mm", [r["depth"]["median_mm"] for r in runs if r.get("depth")]),
+    ):
         if values:
             row[key] = float(np.mean(values))
             row[f"{key}_std"] = float(np.std(values)) if len(values) > 1 else 0.0
@@ -375,14 +514,18 @@ def print_table(report: dict[str, Any]) -> None:
     methods = report["methods"]
     vanilla = methods.get("vanilla")
     base = methods.get("occupancy")
-    print(f"\nfield benchmark: {Path(report['scene']).name}, {report['photos']} photos {report['size'][0]}x"
-          f"{report['size'][1]}, {report['depth_maps']} depth maps, "
-          + (f"{report['steps']} steps each, " if report.get("steps") else f"budget {report['budget_s']:.0f} s each, ")
-          + f"{report['device']}, held-out renders at {report['eval_scale']}x (a perfect field's point samples: "
-          f"{report.get('point_sampling_bound_db', math.nan):.2f} dB)")
-    header = (f"{'method':<26} {'seeds':>5} {'steps':>6} {'s/step':>6} {'PSNR dB':>13} {'vs occ.':>7} "
-              f"{'SSIM':>6} {'area PSNR':>9} {'full PSNR':>9} {'depth mm':>13} {'cover':>6} {'samples':>7} "
-              f"{'proposal':>8} {'peak RSS':>9}")
+    print(
+        f"\nfield benchmark: {Path(report['scene']).name}, {report['photos']} photos {report['size'][0]}x"
+        f"{report['size'][1]}, {report['depth_maps']} depth maps, "
+        + (f"{report['steps']} steps each, " if report.get("steps") else f"budget {report['budget_s']:.0f} s each, ")
+        + f"{report['device']}, held-out renders at {report['eval_scale']}x (a perfect field's point samples: "
+        f"{report.get('point_sampling_bound_db', math.nan):.2f} dB)"
+    )
+    header = (
+        f"{'method':<26} {'seeds':>5} {'steps':>6} {'s/step':>6} {'PSNR dB':>13} {'vs occ.':>7} "
+        f"{'SSIM':>6} {'area PSNR':>9} {'full PSNR':>9} {'depth mm':>13} {'cover':>6} {'samples':>7} "
+        f"{'proposal':>8} {'peak RSS':>9}"
+    )
     if vanilla:
         header += f" {'t to vanilla':>12} {'speed-up':>8}"
     print(header)
@@ -393,15 +536,18 @@ def print_table(report: dict[str, Any]) -> None:
         depth = r.get("depth")
         depth_text = "-"
         if depth:
-            depth_text = f"{r['depth_median_mm']:.1f}" + (f" +- {r['depth_median_mm_std']:.1f}" if r["seeds"] > 1
-                                                          else "")
+            depth_text = f"{r['depth_median_mm']:.1f}" + (
+                f" +- {r['depth_median_mm_std']:.1f}" if r["seeds"] > 1 else ""
+            )
         samples = r.get("samples_per_ray")
         proposal = r.get("proposal_samples_per_ray")
-        line = (f"{name:<26} {r['seeds']:>5} {r['steps']:>6} {r['s_per_step']:>6.3f} {psnr_text:>13} {delta:>7} "
-                f"{r['ssim']:>6.3f} {r['psnr_area']:>9.2f} {r['psnr_full']:>9.2f} {depth_text:>13} "
-                f"{depth['coverage'] if depth else math.nan:>6.2f} "
-                f"{samples if samples is not None else math.nan:>7.1f} "
-                f"{proposal if proposal is not None else math.nan:>8.1f} {r['peak_rss_gib']:>7.2f} G")
+        line = (
+            f"{name:<26} {r['seeds']:>5} {r['steps']:>6} {r['s_per_step']:>6.3f} {psnr_text:>13} {delta:>7} "
+            f"{r['ssim']:>6.3f} {r['psnr_area']:>9.2f} {r['psnr_full']:>9.2f} {depth_text:>13} "
+            f"{depth['coverage'] if depth else math.nan:>6.2f} "
+            f"{samples if samples is not None else math.nan:>7.1f} "
+            f"{proposal if proposal is not None else math.nan:>8.1f} {r['peak_rss_gib']:>7.2f} G"
+        )
         if vanilla:
             reach = r.get("seconds_to_vanilla_final")
             speed = r.get("speedup_to_vanilla_final")

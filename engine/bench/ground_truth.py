@@ -60,7 +60,7 @@ class SampleTruth:
         for name in names or sorted(self.cameras):
             camera = self.cameras[name]
             depth = self.depth(name)
-            v, u = np.mgrid[0:depth.shape[0]:stride, 0:depth.shape[1]:stride]
+            v, u = np.mgrid[0 : depth.shape[0] : stride, 0 : depth.shape[1] : stride]
             z = depth[v, u]
             hit = z > 0
             parts.append(camera.unproject(np.stack([u[hit] + 0.5, v[hit] + 0.5], 1), z[hit]))
@@ -74,8 +74,9 @@ def read_sample_truth(scene: Path) -> SampleTruth:
 
     folder = scene / "gt"
     if not (folder / "mesh.ply").is_file():
-        raise FileNotFoundError(f"{folder / 'mesh.ply'} is missing: {scene} is not a sample scene "
-                                "(tools/samples.py writes one)")
+        raise FileNotFoundError(
+            f"{folder / 'mesh.ply'} is missing: {scene} is not a sample scene (tools/samples.py writes one)"
+        )
     data = json.loads((folder / "cameras.json").read_text(encoding="utf-8"))
     cameras = {entry["name"]: PinholeCamera.from_record(entry) for entry in data["images"]}
     raw = (folder / "mesh.ply").read_bytes()
@@ -88,8 +89,9 @@ def read_sample_truth(scene: Path) -> SampleTruth:
     faces = np.frombuffer(raw, record, n_faces, end + n_vertices * 12)
     if not (faces["n"] == 3).all():
         raise ValueError(f"{folder / 'mesh.ply'}: only triangles are expected")
-    return SampleTruth(cameras, vertices, faces["v"].astype(np.int64), faces["element"].copy(),
-                       faces["damage"].copy(), folder)
+    return SampleTruth(
+        cameras, vertices, faces["v"].astype(np.int64), faces["element"].copy(), faces["damage"].copy(), folder
+    )
 
 
 def align_to_truth(manifest: dict, set_id: str, cameras: dict[str, PinholeCamera]) -> tuple["Similarity", float]:

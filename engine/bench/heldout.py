@@ -48,8 +48,7 @@ def main(args: Any) -> int:
                 continue
             glb = read_glb(job / "export" / entry["glb"])
             texture = cv2.cvtColor(cv2.imread(str(job / "export" / entry["textures"]["color"])), cv2.COLOR_BGR2RGB)
-            objects.append({"vertices": glb["vertices"], "faces": glb["faces"], "uvs": glb["uvs"],
-                            "texture": texture})
+            objects.append({"vertices": glb["vertices"], "faces": glb["faces"], "uvs": glb["uvs"], "texture": texture})
         registered = outputs.SfmSet.load(job, set_id).registered
         in_package = [c for c in manifest["cameras"] if c["set"] == set_id]
         by_name = dict(zip([e.name for e in registered], in_package))
@@ -60,10 +59,16 @@ def main(args: Any) -> int:
             photo = photo.astype(np.float32) / 255.0
             image, covered = render_textured(objects, PinholeCamera.from_record(camera))
             filled = np.where(covered[..., None], image, photo)
-            rows.append({"set": set_id, "view": camera["name"], "coverage": float(covered.mean()),
-                         "psnr": metrics.psnr_of(filled, photo, covered),
-                         "ssim": metrics.ssim_of(filled, photo, covered),
-                         "objects": len(objects)})
+            rows.append(
+                {
+                    "set": set_id,
+                    "view": camera["name"],
+                    "coverage": float(covered.mean()),
+                    "psnr": metrics.psnr_of(filled, photo, covered),
+                    "ssim": metrics.ssim_of(filled, photo, covered),
+                    "objects": len(objects),
+                }
+            )
             if args.pictures:
                 out_png = Path(args.pictures) / f"{job.name}-{set_id}-{Path(camera['name']).stem}.png"
                 out_png.parent.mkdir(parents=True, exist_ok=True)

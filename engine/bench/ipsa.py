@@ -22,9 +22,16 @@ from pathlib import Path
 from typing import Any
 
 REPO = Path(__file__).resolve().parents[2]
-COLUMNS = (("cmp_miou", "CMP mIoU %"), ("cmp_pixel_acc", "CMP acc %"), ("taxonomy_miou", "taxonomy mIoU %"),
-           ("crack_f1", "crack F1"), ("crack_iou", "crack IoU %"), ("render_pixel_acc", "render acc %"),
-           ("render_miou", "render mIoU %"), ("seconds_per_photo", "s/photo"))
+COLUMNS = (
+    ("cmp_miou", "CMP mIoU %"),
+    ("cmp_pixel_acc", "CMP acc %"),
+    ("taxonomy_miou", "taxonomy mIoU %"),
+    ("crack_f1", "crack F1"),
+    ("crack_iou", "crack IoU %"),
+    ("render_pixel_acc", "render acc %"),
+    ("render_miou", "render mIoU %"),
+    ("seconds_per_photo", "s/photo"),
+)
 
 
 HELP = "ablation of IPSA's feature-enhancement module, same budget"
@@ -32,8 +39,11 @@ HELP = "ablation of IPSA's feature-enhancement module, same budget"
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """This benchmark's command-line options (``python -m engine.bench ipsa --help``)."""
-    parser.add_argument("--data", default=str(REPO.parent / "shared" / "data"),
-                        help="the shared data folder (cmp-facade/, masonry-cracks/)")
+    parser.add_argument(
+        "--data",
+        default=str(REPO.parent / "shared" / "data"),
+        help="the shared data folder (cmp-facade/, masonry-cracks/)",
+    )
     parser.add_argument("--renders", help="sample-scene renders to train on (without: CMP and cracks only)")
     parser.add_argument("--test-renders", help="held-out sample-scene renders")
     parser.add_argument("--steps", type=int, default=600, help="training steps of every variant")
@@ -42,8 +52,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--width", type=int, default=32)
     parser.add_argument("--seeds", default="0", help="comma-separated training seeds (3 for mean +- std)")
     parser.add_argument("--encoders", default="scratch", help="comma-separated: scratch, efficientnet-lite0")
-    parser.add_argument("--encoder-lr-scale", type=float, default=0.25,
-                        help="a pretrained encoder's learning rate over the rest's")
+    parser.add_argument(
+        "--encoder-lr-scale", type=float, default=0.25, help="a pretrained encoder's learning rate over the rest's"
+    )
     parser.add_argument("--variants", default="ipsa-parallel,ipsa-sequential,aspp,psa,none")
     parser.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))
     parser.add_argument("--out", help="the JSON file to write (default bench/out/ipsa-ablation.json)")
@@ -59,8 +70,13 @@ def table(rows: list[dict[str, Any]]) -> str:
     for row in rows:
         groups.setdefault((row["encoder"], row["variant"]), []).append(row)
     for (encoder, variant), group in groups.items():
-        cells = [encoder, variant, str(len(group)), f"{group[0]['params'] / 1e6:.2f}M",
-                 f"{np.mean([r['train_seconds'] for r in group]):.0f}"]
+        cells = [
+            encoder,
+            variant,
+            str(len(group)),
+            f"{group[0]['params'] / 1e6:.2f}M",
+            f"{np.mean([r['train_seconds'] for r in group]):.0f}",
+        ]
         for key, _ in COLUMNS:
             values = [r["headline"].get(key) for r in group if r["headline"].get(key) is not None]
             digits = 3 if key in ("crack_f1", "seconds_per_photo") else 1
@@ -91,8 +107,12 @@ def main(args: Any) -> int:
     rows = []
     for seed in (int(s) for s in str(args.seeds).split(",")):  # seed outermost: a cut-short run has every variant
         for encoder in args.encoders.split(","):
-            settings = TrainSettings(steps=args.steps, batch=args.batch, crop=args.crop,
-                                     encoder_lr_scale=1.0 if encoder == "scratch" else args.encoder_lr_scale)
+            settings = TrainSettings(
+                steps=args.steps,
+                batch=args.batch,
+                crop=args.crop,
+                encoder_lr_scale=1.0 if encoder == "scratch" else args.encoder_lr_scale,
+            )
             for variant in args.variants.split(","):
                 mix = Mix(sources, SHARES, Augment(crop=args.crop), seed=seed)  # the same batches for every variant
                 rows.append(run_variant(args, encoder, variant, seed, mix, settings, device))
@@ -100,15 +120,28 @@ def main(args: Any) -> int:
     print(table(rows))
     out = Path(args.out) if args.out else REPO / "bench" / "out" / "ipsa-ablation.json"
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"device": detect_device(args.device), "steps": args.steps, "batch": args.batch,
-                               "crop": args.crop, "shares": SHARES, "images": {k: len(v) for k, v in sources.items()},
-                               "rows": rows}, indent=2), encoding="utf-8")
+    out.write_text(
+        json.dumps(
+            {
+                "device": detect_device(args.device),
+                "steps": args.steps,
+                "batch": args.batch,
+                "crop": args.crop,
+                "shares": SHARES,
+                "images": {k: len(v) for k, v in sources.items()},
+                "rows": rows,
+            },
+            indent=2,
+        ),
+        encoding="utf-8",
+    )
     print(f"wrote {out}")
     return 0
 
 
-def run_variant(args: Any, encoder: str, variant: str, seed: int, mix: Any, settings: Any,
-                device: str) -> dict[str, Any]:
+def run_variant(
+    args: Any, encoder: str, variant: str, seed: int, mix: Any, settings: Any, device: str
+) -> dict[str, Any]:
     """One variant trained (``settings`` with ``seed``) and evaluated: its row."""
     from dataclasses import replace
 
@@ -125,10 +158,22 @@ def run_variant(args: Any, encoder: str, variant: str, seed: int, mix: Any, sett
 
     def report(step: int, terms: dict[str, float]) -> None:
         if step % 100 == 0:
-            print(f"{label}: step {step}/{settings.steps} {time.monotonic() - started:.0f} s "
-                  + " ".join(f"{k} {v:.3f}" for k, v in terms.items()), file=sys.stderr, flush=True)
+            print(
+                f"{label}: step {step}/{settings.steps} {time.monotonic() - started:.0f} s "
+                + " ".join(f"{k} {v:.3f}" for k, v in terms.items()),
+                file=sys.stderr,
+                flush=True,
+            )
 
     run = train(net, mix, replace(settings, seed=seed), device, report)
     metrics = evaluate(net, Path(args.data), Path(args.test_renders) if args.test_renders else None, device)
-    return {"encoder": encoder, "variant": variant, "seed": seed, "params": parameter_count(net),
-            "train_seconds": run["seconds"], "steps": run["steps"], "headline": headline(metrics), "metrics": metrics}
+    return {
+        "encoder": encoder,
+        "variant": variant,
+        "seed": seed,
+        "params": parameter_count(net),
+        "train_seconds": run["seconds"],
+        "steps": run["steps"],
+        "headline": headline(metrics),
+        "metrics": metrics,
+    }

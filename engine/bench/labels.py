@@ -49,10 +49,10 @@ HELP = "per-face labels of finished jobs, each cue on and off"
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """This benchmark's command-line options (``python -m engine.bench labels --help``)."""
     parser.add_argument("--job", action="append", required=True, help="a job folder (the mesh stage finished)")
-    parser.add_argument("--scene", help="the sample scene the jobs' photos are of (images/ and gt/): "
-                        "accuracy against its ground truth")
-    parser.add_argument("--variants", default=",".join(VARIANTS),
-                        help=f"comma-separated, of {', '.join(VARIANTS)}")
+    parser.add_argument(
+        "--scene", help="the sample scene the jobs' photos are of (images/ and gt/): accuracy against its ground truth"
+    )
+    parser.add_argument("--variants", default=",".join(VARIANTS), help=f"comma-separated, of {', '.join(VARIANTS)}")
     parser.add_argument("--out", help="the JSON file to write (default bench/out/labels.json)")
     parser.add_argument("--pictures", help="write photo | labels PNGs per set and variant here")
 

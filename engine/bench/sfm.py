@@ -49,19 +49,40 @@ def evaluate(poses: dict[str, np.ndarray], gt: dict[str, PinholeCamera]) -> dict
     truth = np.array([gt[n].center for n in names])
     sim = align_similarity(estimated, truth)
     errors_mm = np.linalg.norm(sim.apply(estimated) - truth, axis=1) * 1000.0
-    rotation_errors = [rotation_angle_deg(poses[n][:3, :3] @ sim.rotation.T, gt[n].cam_from_world[:3, :3])
-                       for n in names]
-    result.update(center_error_mean_mm=float(errors_mm.mean()), center_error_max_mm=float(errors_mm.max()),
-                  rotation_error_mean_deg=float(np.mean(rotation_errors)))
+    rotation_errors = [
+        rotation_angle_deg(poses[n][:3, :3] @ sim.rotation.T, gt[n].cam_from_world[:3, :3]) for n in names
+    ]
+    result.update(
+        center_error_mean_mm=float(errors_mm.mean()),
+        center_error_max_mm=float(errors_mm.max()),
+        rotation_error_mean_deg=float(np.mean(rotation_errors)),
+    )
     return result
 
 
 def run_yingzao(scene: Path, preset: str, work: Path) -> dict[str, Any]:
     job = work / "job"
     started = time.monotonic()
-    done = subprocess.run([sys.executable, "-m", "engine", "run", "--job", str(job), "--photos",
-                           f"{scene.name}={scene / 'images'}", "--preset", preset, "--until", "sfm", "--json"],
-                          cwd=REPO, capture_output=True, text=True)
+    done = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "engine",
+            "run",
+            "--job",
+            str(job),
+            "--photos",
+            f"{scene.name}={scene / 'images'}",
+            "--preset",
+            preset,
+            "--until",
+            "sfm",
+            "--json",
+        ],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+    )
     wall = time.monotonic() - started
     if done.returncode != 0:
         raise RuntimeError(f"the engine failed on {scene}:\n{done.stdout[-2000:]}\n{done.stderr[-2000:]}")
@@ -74,8 +95,12 @@ def run_yingzao(scene: Path, preset: str, work: Path) -> dict[str, Any]:
     poses = {source_of[c.name]: c.cam_from_world for c in outputs.SfmSet.load(job, photo_set["id"]).registered}
     ingest_seconds = json.loads((job / "ingest" / "record.json").read_text())["seconds"]
     seconds = {"ingest": ingest_seconds, **quality["seconds"], "total": wall}
-    return {"poses": poses, "reprojection_error_px": quality["mean_reprojection_error_px"],
-            "points": quality["points"], "seconds": seconds}
+    return {
+        "poses": poses,
+        "reprojection_error_px": quality["mean_reprojection_error_px"],
+        "points": quality["points"],
+        "seconds": seconds,
+    }
 
 
 def run_baseline(scene: Path, work: Path) -> dict[str, Any]:
@@ -102,8 +127,12 @@ def run_baseline(scene: Path, work: Path) -> dict[str, Any]:
             pose = np.eye(4)
             pose[:3, :4] = image.cam_from_world().matrix()
             poses[image.name] = pose
-    return {"poses": poses, "reprojection_error_px": float(best.compute_mean_reprojection_error()),
-            "points": int(best.num_points3D()), "seconds": seconds}
+    return {
+        "poses": poses,
+        "reprojection_error_px": float(best.compute_mean_reprojection_error()),
+        "points": int(best.num_points3D()),
+        "seconds": seconds,
+    }
 
 
 ROWS = [
@@ -143,9 +172,13 @@ def machine() -> dict[str, Any]:
 
     import pycolmap
 
-    return {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
-            "cpus": len(os.sched_getaffinity(0)), "python": platform.python_version(),
-            "pycolmap": pycolmap.__version__}
+    return {
+        "platform": platform.platform(),
+        "processor": platform.processor() or platform.machine(),
+        "cpus": len(os.sched_getaffinity(0)),
+        "python": platform.python_version(),
+        "pycolmap": pycolmap.__version__,
+    }
 
 
 def main(args: Any) -> int:
@@ -162,7 +195,11 @@ def main(args: Any) -> int:
     print(table(scene.name, ours, base))
     out = Path(args.out) if args.out else REPO / "bench" / "out" / f"sfm-{scene.name}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"scene": str(scene), "preset": args.preset, "machine": machine(),
-                               "yingzao": ours, "baseline": base}, indent=2))
+    out.write_text(
+        json.dumps(
+            {"scene": str(scene), "preset": args.preset, "machine": machine(), "yingzao": ours, "baseline": base},
+            indent=2,
+        )
+    )
     print(f"\nwritten: {out}")
     return 0

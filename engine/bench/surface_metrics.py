@@ -5,8 +5,9 @@ surface samples, accuracy / completeness / Chamfer / F-score."""
 import numpy as np
 
 
-def sample_surface(vertices: np.ndarray, faces: np.ndarray, count: int,
-                   rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+def sample_surface(
+    vertices: np.ndarray, faces: np.ndarray, count: int, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
     """(points [count, 3], their face [count]) spread uniformly by area."""
     a, b, c = (vertices[faces[:, i]] for i in range(3))
     areas = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
@@ -70,7 +71,7 @@ class MeshDistance:
         distance = np.empty(len(query))
         nearest = np.empty(len(query), np.int64)
         for start in range(0, len(query), chunk):
-            q = query[start:start + chunk]
+            q = query[start : start + chunk]
             _, index = self.tree.query(q, k=k)
             candidates = self.face_of[index]  # [n, k]
             n = len(q)
@@ -80,13 +81,18 @@ class MeshDistance:
             closest = closest_on_triangles(p, tri[:, 0], tri[:, 1], tri[:, 2])
             d = np.linalg.norm(closest - p, axis=1).reshape(n, k)
             best = d.argmin(1)
-            distance[start:start + chunk] = d[np.arange(n), best]
-            nearest[start:start + chunk] = candidates[np.arange(n), best]
+            distance[start : start + chunk] = d[np.arange(n), best]
+            nearest[start : start + chunk] = candidates[np.arange(n), best]
         return distance, nearest
 
 
-def surface_scores(result_points: np.ndarray, to_truth: MeshDistance, truth_points: np.ndarray,
-                   to_result: MeshDistance, threshold: float) -> dict[str, float]:
+def surface_scores(
+    result_points: np.ndarray,
+    to_truth: MeshDistance,
+    truth_points: np.ndarray,
+    to_result: MeshDistance,
+    threshold: float,
+) -> dict[str, float]:
     """Accuracy (mean result -> truth distance), completeness (share of truth points
     within ``threshold`` of the result), Chamfer (mean of both mean distances),
     precision / recall / F-score at ``threshold``; lengths in the inputs' unit."""
@@ -95,9 +101,12 @@ def surface_scores(result_points: np.ndarray, to_truth: MeshDistance, truth_poin
     precision = float((accuracy_d < threshold).mean())
     recall = float((completeness_d < threshold).mean())
     return {
-        "accuracy": float(accuracy_d.mean()), "accuracy_median": float(np.median(accuracy_d)),
-        "completeness_distance": float(completeness_d.mean()), "completeness": recall,
+        "accuracy": float(accuracy_d.mean()),
+        "accuracy_median": float(np.median(accuracy_d)),
+        "completeness_distance": float(completeness_d.mean()),
+        "completeness": recall,
         "chamfer": float(0.5 * (accuracy_d.mean() + completeness_d.mean())),
-        "precision": precision, "recall": recall,
+        "precision": precision,
+        "recall": recall,
         "fscore": 2 * precision * recall / max(precision + recall, 1e-12),
     }

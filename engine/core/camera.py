@@ -34,8 +34,16 @@ class PinholeCamera:
     far: float = float("inf")
 
     @classmethod
-    def from_center(cls, intrinsics: np.ndarray, rotation: np.ndarray, center: np.ndarray, width: int, height: int,
-                    near: float = 0.0, far: float = float("inf")) -> "PinholeCamera":
+    def from_center(
+        cls,
+        intrinsics: np.ndarray,
+        rotation: np.ndarray,
+        center: np.ndarray,
+        width: int,
+        height: int,
+        near: float = 0.0,
+        far: float = float("inf"),
+    ) -> "PinholeCamera":
         """The camera with cam_from_world rotation ``rotation`` [3, 3] whose centre is ``center`` [3]."""
         rotation = np.asarray(rotation, float)
         pose = np.eye(4)
@@ -44,9 +52,17 @@ class PinholeCamera:
         return cls(np.asarray(intrinsics, float), pose, int(width), int(height), float(near), float(far))
 
     @classmethod
-    def look_at(cls, center: np.ndarray, target: np.ndarray, intrinsics: np.ndarray, width: int, height: int,
-                up: tuple[float, float, float] = (0.0, 0.0, 1.0), near: float = 0.0,
-                far: float = float("inf")) -> "PinholeCamera":
+    def look_at(
+        cls,
+        center: np.ndarray,
+        target: np.ndarray,
+        intrinsics: np.ndarray,
+        width: int,
+        height: int,
+        up: tuple[float, float, float] = (0.0, 0.0, 1.0),
+        near: float = 0.0,
+        far: float = float("inf"),
+    ) -> "PinholeCamera":
         """The camera at ``center`` looking at ``target``, its x axis level (across ``up``) and its y axis
         down the image (OpenCV axes). Refuses a view along ``up``, which has no level x axis."""
         center = np.asarray(center, float)
@@ -56,20 +72,31 @@ class PinholeCamera:
         if np.linalg.norm(right) < 1e-9:
             raise ValueError("look_at: the view is along the up direction, so no level x axis exists")
         right /= np.linalg.norm(right)
-        return cls.from_center(intrinsics, np.stack([right, np.cross(forward, right), forward]), center, width, height,
-                               near, far)
+        return cls.from_center(
+            intrinsics, np.stack([right, np.cross(forward, right), forward]), center, width, height, near, far
+        )
 
     @classmethod
     def from_record(cls, record: dict[str, Any]) -> "PinholeCamera":
         """The camera of a JSON record with ``K``, ``cam_from_world``, ``width`` and ``height`` (a result
         package's camera, a sample scene's ground truth); ``near``/``far`` when it has them."""
-        return cls(np.asarray(record["K"], float), np.asarray(record["cam_from_world"], float), int(record["width"]),
-                   int(record["height"]), float(record.get("near", 0.0)), float(record.get("far", float("inf"))))
+        return cls(
+            np.asarray(record["K"], float),
+            np.asarray(record["cam_from_world"], float),
+            int(record["width"]),
+            int(record["height"]),
+            float(record.get("near", 0.0)),
+            float(record.get("far", float("inf"))),
+        )
 
     def to_record(self) -> dict[str, Any]:
         """The JSON record :meth:`from_record` reads (without the depth range)."""
-        return {"width": self.width, "height": self.height, "K": self.K.tolist(),
-                "cam_from_world": self.cam_from_world.tolist()}
+        return {
+            "width": self.width,
+            "height": self.height,
+            "K": self.K.tolist(),
+            "cam_from_world": self.cam_from_world.tolist(),
+        }
 
     @property
     def projection_matrix(self) -> np.ndarray:
@@ -116,8 +143,9 @@ class PinholeCamera:
         cam = self.to_camera(np.asarray(points, float))
         z = cam[:, 2]
         safe = np.maximum(z, min_depth)
-        uv = np.stack([self.K[0, 0] * cam[:, 0] / safe + self.K[0, 2],
-                       self.K[1, 1] * cam[:, 1] / safe + self.K[1, 2]], 1)
+        uv = np.stack(
+            [self.K[0, 0] * cam[:, 0] / safe + self.K[0, 2], self.K[1, 1] * cam[:, 1] / safe + self.K[1, 2]], 1
+        )
         return uv, z
 
     def unproject(self, uv: np.ndarray, depth: np.ndarray) -> np.ndarray:
@@ -128,8 +156,9 @@ class PinholeCamera:
     def pixel_directions(self, uv: np.ndarray) -> np.ndarray:
         """Camera-frame directions [N, 3] with z = 1 through pixel coordinates [N, 2]."""
         uv = np.asarray(uv, float)
-        return np.stack([(uv[:, 0] - self.K[0, 2]) / self.K[0, 0], (uv[:, 1] - self.K[1, 2]) / self.K[1, 1],
-                         np.ones(len(uv))], 1)
+        return np.stack(
+            [(uv[:, 0] - self.K[0, 2]) / self.K[0, 0], (uv[:, 1] - self.K[1, 2]) / self.K[1, 1], np.ones(len(uv))], 1
+        )
 
     def ray_lengths(self, uv: np.ndarray) -> np.ndarray:
         """|(x, y, 1)| through pixel coordinates [N, 2]: the distance along each unit ray per unit of
@@ -138,7 +167,7 @@ class PinholeCamera:
 
     def pixel_grid(self) -> np.ndarray:
         """Coordinates [H * W, 2] of every pixel centre, row-major."""
-        v, u = np.mgrid[0:self.height, 0:self.width]
+        v, u = np.mgrid[0 : self.height, 0 : self.width]
         return np.stack([u.ravel() + 0.5, v.ravel() + 0.5], 1).astype(float)
 
     def rays(self, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

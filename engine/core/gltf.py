@@ -50,9 +50,17 @@ class GltfMesh:
     roughness: float = 0.85
 
 
-def write_glb(path: Path, name: str, vertices: np.ndarray, faces: np.ndarray, uvs: Optional[np.ndarray] = None,
-              texture_uri: Optional[str] = None, extras: Optional[dict[str, Any]] = None,
-              colour: tuple[float, float, float] = (0.8, 0.8, 0.8), roughness: float = 0.85) -> None:
+def write_glb(
+    path: Path,
+    name: str,
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    uvs: Optional[np.ndarray] = None,
+    texture_uri: Optional[str] = None,
+    extras: Optional[dict[str, Any]] = None,
+    colour: tuple[float, float, float] = (0.8, 0.8, 0.8),
+    roughness: float = 0.85,
+) -> None:
     """One mesh (z-up ``vertices`` [V, 3], ``faces`` [F, 3], optional ``uvs`` [V, 2]) with
     a material whose base colour is ``texture_uri`` (relative to the .glb) or ``colour``."""
     write_scene_glb(path, [GltfMesh(name, vertices, faces, uvs, texture_uri, None, extras or {}, colour, roughness)])
@@ -66,9 +74,14 @@ def write_scene_glb(path: Path, meshes: list[GltfMesh], scene_name: str = "", ex
         builder.add_mesh(mesh)
     text, binary = builder.chunks(scene_name, extras or {})
     total = 12 + 8 + len(text) + 8 + len(binary)
-    _write_whole(Path(path), [struct.pack("<III", GLB_MAGIC, 2, total),
-                              struct.pack("<II", len(text), CHUNK_JSON) + text,
-                              struct.pack("<II", len(binary), CHUNK_BIN) + binary])
+    _write_whole(
+        Path(path),
+        [
+            struct.pack("<III", GLB_MAGIC, 2, total),
+            struct.pack("<II", len(text), CHUNK_JSON) + text,
+            struct.pack("<II", len(binary), CHUNK_BIN) + binary,
+        ],
+    )
 
 
 class _GlbBuilder:
@@ -76,9 +89,17 @@ class _GlbBuilder:
 
     def __init__(self) -> None:
         self.blobs: list[bytes] = []
-        self.doc: dict[str, Any] = {"asset": {"version": "2.0", "generator": "Yingzao engine"}, "scene": 0,
-                                    "nodes": [], "meshes": [], "materials": [], "textures": [], "images": [],
-                                    "accessors": [], "bufferViews": []}
+        self.doc: dict[str, Any] = {
+            "asset": {"version": "2.0", "generator": "Yingzao engine"},
+            "scene": 0,
+            "nodes": [],
+            "meshes": [],
+            "materials": [],
+            "textures": [],
+            "images": [],
+            "accessors": [],
+            "bufferViews": [],
+        }
 
     def view(self, data: bytes, target: Optional[int]) -> int:
         view = {"buffer": 0, "byteOffset": sum(len(b) for b in self.blobs), "byteLength": len(data)}
@@ -89,8 +110,12 @@ class _GlbBuilder:
         return len(self.doc["bufferViews"]) - 1
 
     def accessor(self, array: np.ndarray, kind: str, component: int, target: int, bounds: bool = False) -> int:
-        accessor = {"bufferView": self.view(array.tobytes(), target), "componentType": component,
-                    "count": int(len(array)), "type": kind}
+        accessor = {
+            "bufferView": self.view(array.tobytes(), target),
+            "componentType": component,
+            "count": int(len(array)),
+            "type": kind,
+        }
         if bounds:
             accessor["min"] = [float(v) for v in array.min(0)]
             accessor["max"] = [float(v) for v in array.max(0)]
@@ -100,14 +125,16 @@ class _GlbBuilder:
     def add_mesh(self, mesh: GltfMesh) -> None:
         vertices = np.asarray(mesh.vertices, float)
         attributes = {
-            "POSITION": self.accessor((vertices @ Z_UP_TO_Y_UP.T).astype(np.float32), "VEC3", FLOAT, ARRAY_BUFFER,
-                                      bounds=True),
-            "NORMAL": self.accessor((vertex_normals(vertices, mesh.faces) @ Z_UP_TO_Y_UP.T).astype(np.float32),
-                                    "VEC3", FLOAT, ARRAY_BUFFER)}
+            "POSITION": self.accessor(
+                (vertices @ Z_UP_TO_Y_UP.T).astype(np.float32), "VEC3", FLOAT, ARRAY_BUFFER, bounds=True
+            ),
+            "NORMAL": self.accessor(
+                (vertex_normals(vertices, mesh.faces) @ Z_UP_TO_Y_UP.T).astype(np.float32), "VEC3", FLOAT, ARRAY_BUFFER
+            ),
+        }
         if mesh.uvs is not None:
             attributes["TEXCOORD_0"] = self.accessor(np.asarray(mesh.uvs, np.float32), "VEC2", FLOAT, ARRAY_BUFFER)
-        indices = self.accessor(np.asarray(mesh.faces, np.uint32).reshape(-1), "SCALAR", UINT32,
-                                ELEMENT_ARRAY_BUFFER)
+        indices = self.accessor(np.asarray(mesh.faces, np.uint32).reshape(-1), "SCALAR", UINT32, ELEMENT_ARRAY_BUFFER)
         pbr: dict[str, Any] = {"metallicFactor": 0.0, "roughnessFactor": mesh.roughness}
         if mesh.texture_uri is not None or mesh.texture_png is not None:
             image: dict[str, Any] = {"name": mesh.name, "mimeType": "image/png"}
@@ -122,8 +149,12 @@ class _GlbBuilder:
             pbr["baseColorFactor"] = [*mesh.colour, 1.0]
         n = len(self.doc["meshes"])
         self.doc["materials"].append({"name": mesh.name, "doubleSided": False, "pbrMetallicRoughness": pbr})
-        self.doc["meshes"].append({"name": mesh.name, "primitives": [{"attributes": attributes, "indices": indices,
-                                                                      "material": n, "mode": 4}]})
+        self.doc["meshes"].append(
+            {
+                "name": mesh.name,
+                "primitives": [{"attributes": attributes, "indices": indices, "material": n, "mode": 4}],
+            }
+        )
         self.doc["nodes"].append({"name": mesh.name, "mesh": n, "extras": mesh.extras})
 
     def chunks(self, scene_name: str, extras: dict[str, Any]) -> tuple[bytes, bytes]:
@@ -163,13 +194,13 @@ def read_glb(path: Path) -> dict[str, Any]:
     length, kind = struct.unpack_from("<II", raw, 12)
     if kind != CHUNK_JSON:
         raise ValueError(f"{path}: the first chunk is not glTF JSON")
-    document = json.loads(raw[20:20 + length])
+    document = json.loads(raw[20 : 20 + length])
     offset = 20 + length
     binary = b""
     if offset + 8 <= len(raw):
         bin_length, bin_kind = struct.unpack_from("<II", raw, offset)
         if bin_kind == CHUNK_BIN:
-            binary = raw[offset + 8:offset + 8 + bin_length]
+            binary = raw[offset + 8 : offset + 8 + bin_length]
 
     def accessor(index: int) -> np.ndarray:
         spec = document["accessors"][index]
@@ -186,9 +217,11 @@ def read_glb(path: Path) -> dict[str, Any]:
         attributes = primitive["attributes"]
         y_up_to_z_up = Z_UP_TO_Y_UP.T
         result: dict[str, Any] = {
-            "name": node.get("name", ""), "extras": node.get("extras", {}),
+            "name": node.get("name", ""),
+            "extras": node.get("extras", {}),
             "vertices": accessor(attributes["POSITION"]).astype(float) @ y_up_to_z_up.T,
-            "normals": accessor(attributes["NORMAL"]).astype(float) @ y_up_to_z_up.T if "NORMAL" in attributes
+            "normals": accessor(attributes["NORMAL"]).astype(float) @ y_up_to_z_up.T
+            if "NORMAL" in attributes
             else None,
             "uvs": accessor(attributes["TEXCOORD_0"]).astype(float) if "TEXCOORD_0" in attributes else None,
             "faces": accessor(primitive["indices"]).astype(np.int64).reshape(-1, 3),

@@ -71,10 +71,10 @@ def ssim_map(a: np.ndarray, b: np.ndarray, data_range: float = 1.0) -> np.ndarra
         raise ValueError(f"SSIM of images of different shapes: {a.shape} and {b.shape}")
     c1, c2 = (0.01 * data_range) ** 2, (0.03 * data_range) ** 2
     mu_a, mu_b = gaussian_blur(a), gaussian_blur(b)
-    var_a = gaussian_blur(a * a) - mu_a ** 2
-    var_b = gaussian_blur(b * b) - mu_b ** 2
+    var_a = gaussian_blur(a * a) - mu_a**2
+    var_b = gaussian_blur(b * b) - mu_b**2
     cov = gaussian_blur(a * b) - mu_a * mu_b
-    value = ((2 * mu_a * mu_b + c1) * (2 * cov + c2)) / ((mu_a ** 2 + mu_b ** 2 + c1) * (var_a + var_b + c2))
+    value = ((2 * mu_a * mu_b + c1) * (2 * cov + c2)) / ((mu_a**2 + mu_b**2 + c1) * (var_a + var_b + c2))
     return value.mean(-1) if value.ndim == 3 else value
 
 

@@ -92,9 +92,11 @@ def job_folder_problem(folder: Path) -> str | None:
     if (folder / JOB_FILE).exists():
         return None if is_our_job_file(folder) else f"{folder} holds a {JOB_FILE} that is not a Yingzao job's"
     try:
-        others = sorted(p.name for p in folder.iterdir()
-                        if p.name not in JOB_BOOKKEEPING and p.name not in DESKTOP_CLUTTER
-                        and not _job_file_being_written(p.name))
+        others = sorted(
+            p.name
+            for p in folder.iterdir()
+            if p.name not in JOB_BOOKKEEPING and p.name not in DESKTOP_CLUTTER and not _job_file_being_written(p.name)
+        )
     except OSError as exc:
         return f"{folder} cannot be read ({exc.strerror})"
     if not others:

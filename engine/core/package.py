@@ -29,15 +29,21 @@ def inside(root: Path, relative: str, what: str, resolved_root: Path | None = No
         raise PackageError(f"{root / MANIFEST}: {what} has no path")
     pure = PurePosixPath(relative.replace("\\", "/"))
     if pure.is_absolute() or relative.startswith(("/", "\\")) or (len(relative) > 1 and relative[1] == ":"):
-        raise PackageError(f"{root / MANIFEST}: {what} {relative!r} is an absolute path; a result package "
-                           "holds only paths relative to its folder")
+        raise PackageError(
+            f"{root / MANIFEST}: {what} {relative!r} is an absolute path; a result package "
+            "holds only paths relative to its folder"
+        )
     if ".." in pure.parts:
-        raise PackageError(f"{root / MANIFEST}: {what} {relative!r} points outside the package; "
-                           "a result package only refers to files inside its own folder")
+        raise PackageError(
+            f"{root / MANIFEST}: {what} {relative!r} points outside the package; "
+            "a result package only refers to files inside its own folder"
+        )
     path = (root / pure).resolve()
     if not path.is_relative_to(resolved_root or root.resolve()):
-        raise PackageError(f"{root / MANIFEST}: {what} {relative!r} resolves outside the package "
-                           "(a link?); copy the file into the package instead")
+        raise PackageError(
+            f"{root / MANIFEST}: {what} {relative!r} resolves outside the package "
+            "(a link?); copy the file into the package instead"
+        )
     return path
 
 
@@ -49,16 +55,19 @@ def object_files(entry: dict[str, Any]) -> dict[str, str]:
     return files
 
 
-def check_object(root: Path, entry: dict[str, Any], check_files: bool = True,
-                 resolved_root: Path | None = None) -> dict[str, Path]:
+def check_object(
+    root: Path, entry: dict[str, Any], check_files: bool = True, resolved_root: Path | None = None
+) -> dict[str, Path]:
     """{role: path} of one manifest object's files, each checked (inside the package,
     present); PackageError naming the object, the file and the fix."""
     paths = {}
     for role, relative in object_files(entry).items():
         target = inside(root, relative, f"object {entry.get('name', '?')!r} {role}", resolved_root)
         if check_files and not target.is_file():
-            raise PackageError(f"{root / MANIFEST}: object {entry.get('name', '?')!r} {role} {relative!r} is missing; "
-                               "export the job again")
+            raise PackageError(
+                f"{root / MANIFEST}: object {entry.get('name', '?')!r} {role} {relative!r} is missing; "
+                "export the job again"
+            )
         paths[role] = target
     return paths
 
@@ -77,8 +86,10 @@ def read_manifest(root: Path, check_files: bool = True, check_objects: bool = Tr
         raise PackageError(f"{path} is unreadable ({exc}); export the job again") from None
     if not isinstance(manifest, dict) or manifest.get("schema") != SCHEMA:
         found = manifest.get("schema") if isinstance(manifest, dict) else None
-        raise PackageError(f"{path}: schema version {found!r}, this reader knows {SCHEMA}; "
-                           "use the add-on and engine of the same release")
+        raise PackageError(
+            f"{path}: schema version {found!r}, this reader knows {SCHEMA}; "
+            "use the add-on and engine of the same release"
+        )
     if not isinstance(manifest.get("objects"), list):
         raise PackageError(f"{path}: no object list")
     for key in ("report", "report_csv"):
@@ -90,16 +101,19 @@ def read_manifest(root: Path, check_files: bool = True, check_objects: bool = Tr
         if camera.get("photo"):
             target = inside(root, camera["photo"], f"camera {camera.get('name', '?')!r} photo")
             if check_files and not target.is_file():
-                raise PackageError(f"{path}: camera {camera.get('name', '?')!r} photo {camera['photo']!r} is missing; "
-                                   "export the job again")
+                raise PackageError(
+                    f"{path}: camera {camera.get('name', '?')!r} photo {camera['photo']!r} is missing; "
+                    "export the job again"
+                )
     for entry in manifest.get("sets", []):
         for key, relative in (entry.get("exchange") or {}).items():
             if not isinstance(relative, str):
                 continue  # a count, not a file
             target = inside(root, relative, f"set {entry.get('id', '?')!r} {key}")
             if check_files and not target.exists():
-                raise PackageError(f"{path}: set {entry.get('id', '?')!r} {key} {relative!r} is missing; "
-                                   "export the job again")
+                raise PackageError(
+                    f"{path}: set {entry.get('id', '?')!r} {key} {relative!r} is missing; export the job again"
+                )
     if check_objects:
         resolved = root.resolve()
         for entry in manifest["objects"]:
@@ -124,9 +138,29 @@ def report_csv(report: dict[str, Any]) -> str:
     """The report's objects as CSV rows: one per object (elements and damage regions), with
     each element's restoration draft (its primitive, dimensions and deviation) when it has one."""
     damages = report["damage_classes"]
-    columns = ["set", "object", "kind", "label", "instance", "parent", "units", "area", "centroid_x", "centroid_y",
-               "centroid_z", "bbox_min_x", "bbox_min_y", "bbox_min_z", "bbox_max_x", "bbox_max_y", "bbox_max_z",
-               "confidence", "damage_regions", "measured_share", "field_share"]
+    columns = [
+        "set",
+        "object",
+        "kind",
+        "label",
+        "instance",
+        "parent",
+        "units",
+        "area",
+        "centroid_x",
+        "centroid_y",
+        "centroid_z",
+        "bbox_min_x",
+        "bbox_min_y",
+        "bbox_min_z",
+        "bbox_max_x",
+        "bbox_max_y",
+        "bbox_max_z",
+        "confidence",
+        "damage_regions",
+        "measured_share",
+        "field_share",
+    ]
     for key in damages:
         columns += [f"{key}_area", f"{key}_share"]
     columns += [f"draft_{key}" for key in DRAFT_COLUMNS]
@@ -134,10 +168,23 @@ def report_csv(report: dict[str, Any]) -> str:
     writer = csv.writer(out, lineterminator="\n")
     writer.writerow(columns)
     for row in report["objects"]:
-        values = [row["set"], row["name"], row["kind"], row["label"], row["instance"], row.get("parent", ""),
-                  report["units"], row["area"], *row["centroid"], *row["bbox_min"], *row["bbox_max"],
-                  row.get("confidence", ""), row.get("damage_regions", 0), row.get("measured_share", ""),
-                  row.get("field_share", "")]
+        values = [
+            row["set"],
+            row["name"],
+            row["kind"],
+            row["label"],
+            row["instance"],
+            row.get("parent", ""),
+            report["units"],
+            row["area"],
+            *row["centroid"],
+            *row["bbox_min"],
+            *row["bbox_max"],
+            row.get("confidence", ""),
+            row.get("damage_regions", 0),
+            row.get("measured_share", ""),
+            row.get("field_share", ""),
+        ]
         for key in damages:
             entry = row.get("damage", {}).get(key, {"area": 0.0, "share": 0.0})
             values += [entry["area"], entry["share"]]
@@ -146,9 +193,28 @@ def report_csv(report: dict[str, Any]) -> str:
     return out.getvalue()
 
 
-DRAFT_COLUMNS = ("primitive", "radius", "diameter", "height", "lean_deg", "size_x", "size_y", "size_z", "blocks",
-                 "normal_x", "normal_y", "normal_z", "thickness", "outline_area", "rms", "max", "within_share",
-                 "tolerance", "outlier_share", "measured_share")
+DRAFT_COLUMNS = (
+    "primitive",
+    "radius",
+    "diameter",
+    "height",
+    "lean_deg",
+    "size_x",
+    "size_y",
+    "size_z",
+    "blocks",
+    "normal_x",
+    "normal_y",
+    "normal_z",
+    "thickness",
+    "outline_area",
+    "rms",
+    "max",
+    "within_share",
+    "tolerance",
+    "outlier_share",
+    "measured_share",
+)
 
 
 def draft_values(draft: Any) -> dict[str, Any]:
@@ -158,8 +224,9 @@ def draft_values(draft: Any) -> dict[str, Any]:
     values: dict[str, Any] = {"primitive": draft["primitive"]}
     if "radius" in draft:
         values.update(radius=draft["radius"], diameter=2 * draft["radius"])
-    values.update({k: draft[k] for k in ("height", "lean_deg", "thickness", "outline_area")
-                   if draft.get(k) is not None})
+    values.update(
+        {k: draft[k] for k in ("height", "lean_deg", "thickness", "outline_area") if draft.get(k) is not None}
+    )
     for prefix, key in (("size", "size"), ("normal", "normal")):
         if isinstance(draft.get(key), list) and len(draft[key]) == 3:
             values.update({f"{prefix}_{axis}": v for axis, v in zip("xyz", draft[key])})

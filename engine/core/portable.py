@@ -146,8 +146,9 @@ class Windows:
 
     def end_group(self, pid: int) -> None:
         try:
-            self.run(["taskkill", "/T", "/F", "/PID", str(pid)], capture_output=True, check=False,
-                     creationflags=0x08000000)  # CREATE_NO_WINDOW: no console flashes up
+            self.run(
+                ["taskkill", "/T", "/F", "/PID", str(pid)], capture_output=True, check=False, creationflags=0x08000000
+            )  # CREATE_NO_WINDOW: no console flashes up
         except OSError:
             pass
 
@@ -252,4 +253,3 @@ def venv_python(env_dir: Path) -> Path:
 def split_options(text: str) -> list[str]:
     """A typed option line as arguments; ValueError on an unclosed quote."""
     return SYSTEM.split_options(text)
-

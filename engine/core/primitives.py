@@ -13,8 +13,15 @@ import numpy as np
 
 UP = np.array([0.0, 0.0, 1.0])
 
-PRIMITIVES = {"column": "cylinder", "wall": "plane", "roof": "plane", "ground": "plane", "beam": "box",
-              "stele": "box", "bracket_set": "blocks"}
+PRIMITIVES = {
+    "column": "cylinder",
+    "wall": "plane",
+    "roof": "plane",
+    "ground": "plane",
+    "beam": "box",
+    "stele": "box",
+    "bracket_set": "blocks",
+}
 
 
 @dataclass(frozen=True)
@@ -73,8 +80,10 @@ def deviation(fit: Primitive, points: np.ndarray) -> np.ndarray:
     if isinstance(fit, Cylinder):  # the capped cylinder
         offset = points - fit.center
         along = offset @ fit.axis
-        q = np.stack([np.linalg.norm(offset - np.outer(along, fit.axis), axis=1) - fit.radius,
-                      np.abs(along) - fit.height / 2], axis=1)
+        q = np.stack(
+            [np.linalg.norm(offset - np.outer(along, fit.axis), axis=1) - fit.radius, np.abs(along) - fit.height / 2],
+            axis=1,
+        )
         return np.linalg.norm(np.maximum(q, 0.0), axis=1) + np.minimum(q.max(1), 0.0)
     if isinstance(fit, Blocks):  # the union of the boxes
         return np.min([deviation(box, points) for box in fit.boxes], axis=0)
@@ -107,11 +116,20 @@ def across(axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def parameters(fit: "Primitive") -> dict[str, Any]:
     """A fit's parameters as JSON-able lists and numbers."""
     if isinstance(fit, Cylinder):
-        return {"center": fit.center.tolist(), "axis": fit.axis.tolist(), "radius": fit.radius, "height": fit.height,
-                "lean_deg": fit.lean_deg}
+        return {
+            "center": fit.center.tolist(),
+            "axis": fit.axis.tolist(),
+            "radius": fit.radius,
+            "height": fit.height,
+            "lean_deg": fit.lean_deg,
+        }
     if isinstance(fit, Box):
-        return {"center": fit.center.tolist(), "axes": fit.axes.tolist(), "size": fit.size.tolist(),
-                "faces_seen": list(fit.faces_seen)}
+        return {
+            "center": fit.center.tolist(),
+            "axes": fit.axes.tolist(),
+            "size": fit.size.tolist(),
+            "faces_seen": list(fit.faces_seen),
+        }
     if isinstance(fit, Blocks):
         return {"blocks": [parameters(box) for box in fit.boxes]}
     return {"origin": fit.origin.tolist(), "normal": fit.normal.tolist()}
@@ -130,5 +148,9 @@ def primitive_of(record: dict[str, Any]) -> "Primitive":
 
 
 def _box(record: dict[str, Any]) -> Box:
-    return Box(np.asarray(record["center"]), np.asarray(record["axes"]), np.asarray(record["size"]),
-               faces_seen=tuple(record.get("faces_seen", (2, 2, 2))))
+    return Box(
+        np.asarray(record["center"]),
+        np.asarray(record["axes"]),
+        np.asarray(record["size"]),
+        faces_seen=tuple(record.get("faces_seen", (2, 2, 2))),
+    )

@@ -47,8 +47,9 @@ def plane_axes(normal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return u, v
 
 
-def outline_of(plane: Plane, vertices: np.ndarray, faces: np.ndarray, tolerance: float,
-               max_cells: int = 1500) -> Optional[Outline]:
+def outline_of(
+    plane: Plane, vertices: np.ndarray, faces: np.ndarray, tolerance: float, max_cells: int = 1500
+) -> Optional[Outline]:
     """The outline of the faces that lie on ``plane``: their projections rasterised in the
     plane, holes filled, the outer contour simplified to within two cells."""
     u, v = plane_axes(plane.normal)
@@ -79,7 +80,8 @@ def thickness_of(plane: Plane, samples: Samples, tolerance: float) -> Optional[f
     """The distance to the back face when enough of it was seen: a parallel plane behind
     ``plane`` (normals opposite within 10 degrees) holding at least 5 % of the area."""
     behind = (samples.normals @ plane.normal <= -np.cos(np.radians(10.0))) & (
-        deviation(plane, samples.points) < -3 * tolerance)
+        deviation(plane, samples.points) < -3 * tolerance
+    )
     if samples.weights[behind].sum() < 0.05 * samples.weights.sum() or behind.sum() < 20:
         return None
     back = fit_plane(samples.subset(behind), tolerance)
@@ -88,8 +90,14 @@ def thickness_of(plane: Plane, samples: Samples, tolerance: float) -> Optional[f
     return float(-deviation(plane, back.origin[None])[0])
 
 
-def draft_of(label: str, vertices: np.ndarray, faces: np.ndarray, tolerance: float,
-             seed: int = 0, measured: Optional[np.ndarray] = None) -> Optional[dict[str, Any]]:
+def draft_of(
+    label: str,
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    tolerance: float,
+    seed: int = 0,
+    measured: Optional[np.ndarray] = None,
+) -> Optional[dict[str, Any]]:
     """The fitted draft of one element object (None for labels without a primitive, or when
     the object is too small to fit). ``measured`` (bool per face; None: all) says which faces
     a depth map measured: a cylinder's or a plane's shape is fitted to those when they hold at
@@ -98,8 +106,9 @@ def draft_of(label: str, vertices: np.ndarray, faces: np.ndarray, tolerance: flo
     kind = PRIMITIVES.get(label)
     if kind is None or len(faces) < 8:
         return None
-    samples = Samples.from_mesh(vertices, faces, count=60_000 if kind == "blocks" else 20_000, seed=seed,
-                                measured=measured)
+    samples = Samples.from_mesh(
+        vertices, faces, count=60_000 if kind == "blocks" else 20_000, seed=seed, measured=measured
+    )
     try:
         if kind == "cylinder":
             fit: Any = fit_cylinder(samples, tolerance, seed=seed)
@@ -111,13 +120,21 @@ def draft_of(label: str, vertices: np.ndarray, faces: np.ndarray, tolerance: flo
             fit = fit_box(samples, tolerance, seed=seed)
     except ValueError as exc:
         return {"primitive": kind, "failed": str(exc)}
-    record: dict[str, Any] = {"primitive": kind, **parameters(fit), "deviation": fit.stats.to_dict(),
-                              "outlier_share": round(1.0 - fit.stats.within, 4),
-                              "measured_share": round(samples.measured_share(), 4)}
+    record: dict[str, Any] = {
+        "primitive": kind,
+        **parameters(fit),
+        "deviation": fit.stats.to_dict(),
+        "outlier_share": round(1.0 - fit.stats.within, 4),
+        "measured_share": round(samples.measured_share(), 4),
+    }
     if isinstance(fit, Plane):
         outline = outline_of(fit, vertices, faces, tolerance)
         if outline is not None:
-            record.update(u_axis=outline.u_axis.tolist(), v_axis=outline.v_axis.tolist(),
-                          outline_uv=np.round(outline.polygon_uv, 6).tolist(), outline_area=outline.area)
+            record.update(
+                u_axis=outline.u_axis.tolist(),
+                v_axis=outline.v_axis.tolist(),
+                outline_uv=np.round(outline.polygon_uv, 6).tolist(),
+                outline_area=outline.area,
+            )
         record["thickness"] = thickness_of(fit, samples, tolerance)
     return record

@@ -43,8 +43,13 @@ class Samples:
     measured: Optional[np.ndarray] = None  # None: all measured
 
     @staticmethod
-    def from_mesh(vertices: np.ndarray, faces: np.ndarray, count: int = 20_000, seed: int = 0,
-                  measured: Optional[np.ndarray] = None) -> "Samples":
+    def from_mesh(
+        vertices: np.ndarray,
+        faces: np.ndarray,
+        count: int = 20_000,
+        seed: int = 0,
+        measured: Optional[np.ndarray] = None,
+    ) -> "Samples":
         """``count`` points spread uniformly over the surface (faces drawn by area, a uniform
         barycentric point in each), with their face's unit normal, an equal share of the area
         and their face's ``measured`` flag (bool [F]; None: every face measured)."""
@@ -65,15 +70,23 @@ class Samples:
         t = tri[which]
         points = t[:, 0] + a[:, None] * (t[:, 1] - t[:, 0]) + b[:, None] * (t[:, 2] - t[:, 0])
         normals = cross[which] / double_area[which, None]
-        return Samples(points, normals, np.full(count, 0.5 * double_area.sum() / count),
-                       None if measured is None else measured[which])
+        return Samples(
+            points,
+            normals,
+            np.full(count, 0.5 * double_area.sum() / count),
+            None if measured is None else measured[which],
+        )
 
     def __len__(self) -> int:
         return len(self.points)
 
     def subset(self, mask: np.ndarray) -> "Samples":
-        return Samples(self.points[mask], self.normals[mask], self.weights[mask],
-                       None if self.measured is None else self.measured[mask])
+        return Samples(
+            self.points[mask],
+            self.normals[mask],
+            self.weights[mask],
+            None if self.measured is None else self.measured[mask],
+        )
 
     def shape_samples(self, min_share: float = MIN_MEASURED_SHARE) -> "Samples":
         """The samples a primitive's shape is fitted to: the measured ones where they hold at
@@ -94,8 +107,9 @@ class Samples:
 def stats_of(fit: Primitive, samples: Samples, tolerance: float) -> Stats:
     d = np.abs(deviation(fit, samples.points))
     w = samples.weights / samples.weights.sum()
-    return Stats(float(np.sqrt(w @ d ** 2)), weighted_quantile(d, w, 0.995), float(w[d <= tolerance].sum()),
-                 float(tolerance))
+    return Stats(
+        float(np.sqrt(w @ d**2)), weighted_quantile(d, w, 0.995), float(w[d <= tolerance].sum()), float(tolerance)
+    )
 
 
 def weighted_quantile(values: np.ndarray, weights: np.ndarray, q: float) -> float:
@@ -111,6 +125,7 @@ def _check(samples: Samples, minimum: int, what: str) -> None:
 
 
 # --- plane ---------------------------------------------------------------------------------------------------------
+
 
 def _weighted_plane(points: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     centroid = weights @ points / weights.sum()
@@ -153,6 +168,7 @@ def fit_plane(samples: Samples, tolerance: float, iterations: int = 300, seed: i
 
 # --- cylinder ------------------------------------------------------------------------------------------------------
 
+
 def _cylinder_from_pair(p: np.ndarray, n: np.ndarray) -> Optional[tuple[np.ndarray, np.ndarray, float]]:
     axis = np.cross(n[0], n[1])
     length = np.linalg.norm(axis)
@@ -179,8 +195,9 @@ def _cylinder_residuals(p: np.ndarray, centre: np.ndarray, axis: np.ndarray, rad
     return np.linalg.norm(radial, axis=1) - radius
 
 
-def _refine_cylinder(p: np.ndarray, w: np.ndarray, centre: np.ndarray, axis: np.ndarray,
-                     radius: float) -> tuple[np.ndarray, np.ndarray, float]:
+def _refine_cylinder(
+    p: np.ndarray, w: np.ndarray, centre: np.ndarray, axis: np.ndarray, radius: float
+) -> tuple[np.ndarray, np.ndarray, float]:
     """Weighted least squares over axis direction (2), axis position (2) and radius."""
     e1, e2 = across(axis)
     root = np.sqrt(w / w.sum())
@@ -218,8 +235,9 @@ def _covered_span(along: np.ndarray, weights: np.ndarray, step: float) -> tuple[
     return float(along[inside].min()), float(along[inside].max())
 
 
-def fit_cylinder(samples: Samples, tolerance: float, iterations: int = 400, seed: int = 0,
-                 max_normal_angle_deg: float = 30.0) -> Cylinder:
+def fit_cylinder(
+    samples: Samples, tolerance: float, iterations: int = 400, seed: int = 0, max_normal_angle_deg: float = 30.0
+) -> Cylinder:
     """The cylinder most of the (measured: :meth:`Samples.shape_samples`) area lies within
     ``tolerance`` of, with normals pointing away from its axis within ``max_normal_angle_deg``;
     its height is the span all the samples cover on it, its statistics over all of them."""
@@ -265,8 +283,10 @@ def fit_cylinder(samples: Samples, tolerance: float, iterations: int = 400, seed
 
 # --- oriented box --------------------------------------------------------------------------------------------------
 
-def _dominant_direction(normals: np.ndarray, weights: np.ndarray, cos_limit: float, rng: np.random.Generator,
-                        iterations: int) -> Optional[np.ndarray]:
+
+def _dominant_direction(
+    normals: np.ndarray, weights: np.ndarray, cos_limit: float, rng: np.random.Generator, iterations: int
+) -> Optional[np.ndarray]:
     """The direction (up to sign) that the most weight of ``normals`` lies within the cone of."""
     if len(normals) == 0:
         return None
@@ -350,8 +370,10 @@ def fit_box(samples: Samples, tolerance: float, angle_deg: float = 15.0, seed: i
 
 # --- a set of blocks (a bracket set) -------------------------------------------------------------------------------
 
-def _solid_voxels(local: np.ndarray, normals: np.ndarray, lo: np.ndarray, cell: float,
-                  shape: tuple[int, int, int]) -> np.ndarray:
+
+def _solid_voxels(
+    local: np.ndarray, normals: np.ndarray, lo: np.ndarray, cell: float, shape: tuple[int, int, int]
+) -> np.ndarray:
     """The voxels inside the surface: those that two of the three line scans put inside
     (``_scan_votes``), and those that one scan puts inside and the surface's nearest samples put
     behind it (``_behind_surface``). A scan alone ends early where a face next to its line marks
@@ -377,8 +399,9 @@ def _behind_surface(local: np.ndarray, normals: np.ndarray, points: np.ndarray, 
     return (side < 0).mean(1) > 0.5
 
 
-def _scan_votes(local: np.ndarray, normals: np.ndarray, lo: np.ndarray, cell: float,
-                shape: tuple[int, int, int]) -> np.ndarray:
+def _scan_votes(
+    local: np.ndarray, normals: np.ndarray, lo: np.ndarray, cell: float, shape: tuple[int, int, int]
+) -> np.ndarray:
     """How many of the three axes' line scans put each voxel inside: along an axis, a line of
     voxels is inside between a sample facing backwards (entering) and the next one facing
     forwards (leaving). Faces never seen, like a block's base on the column, leave a scan open."""
@@ -431,7 +454,7 @@ def _grow_box(free: np.ndarray, low: np.ndarray, high: np.ndarray, fill: float) 
                     hi2[k] += 1
                     layer_lo, layer_hi = lo2.copy(), hi2.copy()
                     layer_lo[k] = hi2[k] - 1
-                layer = free[layer_lo[0]:layer_hi[0], layer_lo[1]:layer_hi[1], layer_lo[2]:layer_hi[2]]
+                layer = free[layer_lo[0] : layer_hi[0], layer_lo[1] : layer_hi[1], layer_lo[2] : layer_hi[2]]
                 if layer.mean() >= fill and layer.size > best_size:
                     best, best_size = (lo2, hi2), layer.size
         if best is None:
@@ -439,8 +462,7 @@ def _grow_box(free: np.ndarray, low: np.ndarray, high: np.ndarray, fill: float) 
         low, high = best
 
 
-def fit_blocks(samples: Samples, tolerance: float, max_blocks: int = 40, cells: int = 192,
-               seed: int = 0) -> Blocks:
+def fit_blocks(samples: Samples, tolerance: float, max_blocks: int = 40, cells: int = 192, seed: int = 0) -> Blocks:
     """Split a composite element into the oriented boxes it is built of. Its frames come from the
     normals (``block_frames``: the set's own, then one for each group of blocks turned out of it,
     like the ang of a bracket set); in each frame the solid is voxelised and cut into boxes
@@ -460,8 +482,9 @@ def fit_blocks(samples: Samples, tolerance: float, max_blocks: int = 40, cells: 
     return replace(blocks, stats=stats_of(blocks, samples, tolerance))
 
 
-def block_frames(samples: Samples, angle_deg: float = 15.0, min_share: float = 0.02, max_frames: int = 4,
-                 seed: int = 0) -> list[np.ndarray]:
+def block_frames(
+    samples: Samples, angle_deg: float = 15.0, min_share: float = 0.02, max_frames: int = 4, seed: int = 0
+) -> list[np.ndarray]:
     """The frames (rows, right-handed, upright) a composite element's blocks are set in: the one
     its normals cluster along (``box_axes``), then, while the normals that no frame so far explains
     (within ``angle_deg``) hold ``min_share`` of the area, one more: their dominant direction,
@@ -508,18 +531,21 @@ def _frame_boxes(samples: Samples, axes: np.ndarray, tolerance: float, max_block
             break
         seed_voxel = tuple(int(i) for i in np.unravel_index(depth.argmax(), depth.shape))
         low, high = _grow_box(free, np.array(seed_voxel), np.array(seed_voxel) + 1, fill=0.9)
-        free[low[0]:high[0], low[1]:high[1], low[2]:high[2]] = False
+        free[low[0] : high[0], low[1] : high[1], low[2] : high[2]] = False
         if (high - low).min() >= 3:
             found.append((low, high))
     # each box grown again in the whole solid: a block whose end another box claimed first (the
     # stack of a gong's end, its dou and the next gong's end) or that another crosses gets it back
     regrown = [_grow_box(solid, low, high, fill=0.9) for low, high in found]
-    return [_snap_box(lo + low * cell, lo + high * cell, local, local_normals, samples.weights, cell, axes)
-            for low, high in _merge_collinear(regrown, solid)]
+    return [
+        _snap_box(lo + low * cell, lo + high * cell, local, local_normals, samples.weights, cell, axes)
+        for low, high in _merge_collinear(regrown, solid)
+    ]
 
 
-def _cover(candidates: list[Box], samples: Samples, tolerance: float, max_blocks: int,
-           min_gain: float = 0.005) -> list[Box]:
+def _cover(
+    candidates: list[Box], samples: Samples, tolerance: float, max_blocks: int, min_gain: float = 0.005
+) -> list[Box]:
     """Of the candidate boxes, the ones that explain the surface, greedily: each time the box on
     whose faces (within twice ``tolerance``, facing the same way within 37 degrees) lies the most
     area that no box taken so far explains, until a box would add less than ``min_gain`` of it."""
@@ -564,8 +590,9 @@ def upright_frame(axes: np.ndarray) -> np.ndarray:
     return flipped
 
 
-def _merge_collinear(found: list[tuple[np.ndarray, np.ndarray]], solid: np.ndarray,
-                     slack: int = 1) -> list[tuple[np.ndarray, np.ndarray]]:
+def _merge_collinear(
+    found: list[tuple[np.ndarray, np.ndarray]], solid: np.ndarray, slack: int = 1
+) -> list[tuple[np.ndarray, np.ndarray]]:
     """Join boxes of the same cross-section (within ``slack`` voxels) that lie end to end along
     the third axis with only solid between them: the two arms of a gong that another gong
     crosses are one block."""
@@ -596,8 +623,15 @@ def _merge_collinear(found: list[tuple[np.ndarray, np.ndarray]], solid: np.ndarr
     return boxes
 
 
-def _snap_box(low: np.ndarray, high: np.ndarray, local: np.ndarray, normals: np.ndarray, weights: np.ndarray,
-              cell: float, axes: np.ndarray) -> Box:
+def _snap_box(
+    low: np.ndarray,
+    high: np.ndarray,
+    local: np.ndarray,
+    normals: np.ndarray,
+    weights: np.ndarray,
+    cell: float,
+    axes: np.ndarray,
+) -> Box:
     """A voxel box with each face moved to the median of the samples facing it within two cells."""
     low, high = low.copy(), high.copy()
     for k in range(3):

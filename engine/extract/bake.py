@@ -36,7 +36,7 @@ class Atlas:
 
 def texture_side(area: float, texels_per_unit: float, minimum: int, maximum: int, fill: float = 0.7) -> int:
     """The power-of-two side of a square texture holding ``area`` at ``texels_per_unit``."""
-    needed = np.sqrt(max(area, 1e-12) * texels_per_unit ** 2 / fill)
+    needed = np.sqrt(max(area, 1e-12) * texels_per_unit**2 / fill)
     side = 1 << int(np.ceil(np.log2(max(needed, 1.0))))
     return int(np.clip(side, minimum, maximum))
 
@@ -112,8 +112,14 @@ def _sample(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
     return ((top * (1 - fy) + bottom * fy) / 255.0).astype(np.float32)
 
 
-def observations(photos: "list[View]", depths: list[np.ndarray], points: np.ndarray, normals: np.ndarray,
-                 tolerance: float, min_cos: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
+def observations(
+    photos: "list[View]",
+    depths: list[np.ndarray],
+    points: np.ndarray,
+    normals: np.ndarray,
+    tolerance: float,
+    min_cos: float = 0.1,
+) -> tuple[np.ndarray, np.ndarray]:
     """(weights [C, N] (0: that photo does not see the point), colours [C, N, 3])."""
     weights = np.zeros((len(photos), len(points)), np.float32)
     colours = np.zeros((len(photos), len(points), 3), np.float32)
@@ -151,8 +157,14 @@ def blend(weights: np.ndarray, colours: np.ndarray, gains: np.ndarray, top_views
     return np.clip(mixed, 0.0, 1.0)
 
 
-def exposure_gains(photos: "list[View]", depths: list[np.ndarray], points: np.ndarray, normals: np.ndarray,
-                   tolerance: float, rounds: int = 3) -> np.ndarray:
+def exposure_gains(
+    photos: "list[View]",
+    depths: list[np.ndarray],
+    points: np.ndarray,
+    normals: np.ndarray,
+    tolerance: float,
+    rounds: int = 3,
+) -> np.ndarray:
     """Per-photo RGB gains [C, 3] that make the photos agree where they see the same
     surface: each photo's median ratio to the consensus colour, geometric mean 1."""
     weights, colours = observations(photos, depths, points, normals, tolerance)
@@ -195,8 +207,18 @@ class Baked:
     texels: Texels
 
 
-def bake(atlas: Atlas, photos: "list[View]", depths: list[np.ndarray], gains: np.ndarray, *, tolerance: float,
-         top_views: int, fallback=None, padding: int = 4, chunk: int = 200_000) -> Baked:
+def bake(
+    atlas: Atlas,
+    photos: "list[View]",
+    depths: list[np.ndarray],
+    gains: np.ndarray,
+    *,
+    tolerance: float,
+    top_views: int,
+    fallback=None,
+    padding: int = 4,
+    chunk: int = 200_000,
+) -> Baked:
     """The colour texture of ``atlas``. ``fallback(points, normals) -> [N, 3]`` colours
     the texels no photo sees (the field's colour); without it they take the mean."""
     texels = atlas_texels(atlas)
@@ -222,8 +244,9 @@ def bake(atlas: Atlas, photos: "list[View]", depths: list[np.ndarray], gains: np
     return Baked((np.clip(image, 0, 1) * 255 + 0.5).astype(np.uint8), seen, texels)
 
 
-def label_map(atlas: Atlas, texels: Texels, face_colour: np.ndarray, padding: int = 4,
-              background: Optional[np.ndarray] = None) -> np.ndarray:
+def label_map(
+    atlas: Atlas, texels: Texels, face_colour: np.ndarray, padding: int = 4, background: Optional[np.ndarray] = None
+) -> np.ndarray:
     """A texture [S, S, 3] uint8 painting each texel with its face's colour (``face_colour`` [F, 3])."""
     image = np.zeros((atlas.size, atlas.size, 3), np.float32)
     filled = np.zeros((atlas.size, atlas.size), bool)

@@ -41,8 +41,15 @@ class BuiltSurface:
     seconds: dict[str, float] = field(default_factory=dict)
 
 
-def build_surface(method: str, saved: SavedField, views: list, measured: list[extraction.DepthView],
-                  cfg: MeshConfig, report: Report = quiet, name: str = "") -> BuiltSurface:
+def build_surface(
+    method: str,
+    saved: SavedField,
+    views: list,
+    measured: list[extraction.DepthView],
+    cfg: MeshConfig,
+    report: Report = quiet,
+    name: str = "",
+) -> BuiltSurface:
     """The cleaned surface of ``method`` (one of :data:`METHODS`). ``views`` are the field's
     training views (engine.field.data.View); ``measured`` the depth stage's maps (mvs only).
     Raises ValueError when there is nothing to mesh."""
@@ -58,8 +65,7 @@ def build_surface(method: str, saved: SavedField, views: list, measured: list[ex
 
     cameras = [v.camera for v in views]
     if method == "mvs":
-        region = extraction.points_region(extraction.measured_points(measured), cameras, cfg.resolution,
-                                          cfg.min_views)
+        region = extraction.points_region(extraction.measured_points(measured), cameras, cfg.resolution, cfg.min_views)
     else:
         region = extraction.mesh_region(saved, cameras, cfg.resolution, cfg.min_views)
     lap("region")
@@ -71,11 +77,16 @@ def build_surface(method: str, saved: SavedField, views: list, measured: list[ex
     else:
         depths = measured
         if method == "fusion":
-            depths = extraction.render_depths(saved, views, cfg.depth_scale, progress=report(
-                f"{name}: rendering the field's depth from photo {{done}} of {{total}}"))
+            depths = extraction.render_depths(
+                saved,
+                views,
+                cfg.depth_scale,
+                progress=report(f"{name}: rendering the field's depth from photo {{done}} of {{total}}"),
+            )
             lap("depths")
-        tsdf, weight = extraction.fuse_depths(depths, region, cfg.truncation * region.spacing,
-                                              progress=report(f"{name}: fusing the depth maps"))
+        tsdf, weight = extraction.fuse_depths(
+            depths, region, cfg.truncation * region.spacing, progress=report(f"{name}: fusing the depth maps")
+        )
         lap("fusion")
         surface = extraction.fused_surface(tsdf, weight, region)
         keep = extraction.consistent_faces(surface, depths, region.spacing, cfg.min_support)

@@ -47,8 +47,10 @@ class ExchangeObject:
 
 
 def write_set_glb(path: Path, set_name: str, objects: list[ExchangeObject], extras: dict[str, Any]) -> None:
-    meshes = [GltfMesh(o.name, o.vertices, o.faces, o.uvs, texture_png=o.color_texture.read_bytes(),
-                       extras=o.extras) for o in objects]
+    meshes = [
+        GltfMesh(o.name, o.vertices, o.faces, o.uvs, texture_png=o.color_texture.read_bytes(), extras=o.extras)
+        for o in objects
+    ]
     write_scene_glb(path, meshes, scene_name=set_name, extras=extras)
 
 
@@ -79,8 +81,20 @@ def write_obj(folder: Path, stem: str, objects: list[ExchangeObject], header: st
 
 def write_ply(path: Path, cloud: "PointCloud", comment: str) -> None:
     """Binary little-endian PLY: x y z (float64), nx ny nz (float32), red green blue (uchar), views (ushort)."""
-    record = np.dtype([("x", "<f8"), ("y", "<f8"), ("z", "<f8"), ("nx", "<f4"), ("ny", "<f4"), ("nz", "<f4"),
-                       ("red", "u1"), ("green", "u1"), ("blue", "u1"), ("views", "<u2")])
+    record = np.dtype(
+        [
+            ("x", "<f8"),
+            ("y", "<f8"),
+            ("z", "<f8"),
+            ("nx", "<f4"),
+            ("ny", "<f4"),
+            ("nz", "<f4"),
+            ("red", "u1"),
+            ("green", "u1"),
+            ("blue", "u1"),
+            ("views", "<u2"),
+        ]
+    )
     rows = np.zeros(len(cloud), record)
     for k, axis in enumerate("xyz"):
         rows[axis] = cloud.points[:, k]
@@ -89,10 +103,23 @@ def write_ply(path: Path, cloud: "PointCloud", comment: str) -> None:
         rows[channel] = cloud.colours[:, k]
     rows["views"] = cloud.views
     ascii_lines = comment.encode("ascii", "backslashreplace").decode("ascii").splitlines()  # PLY headers are ASCII
-    header = ["ply", "format binary_little_endian 1.0", *(f"comment {line}" for line in ascii_lines),
-              f"element vertex {len(cloud)}", "property double x", "property double y", "property double z",
-              "property float nx", "property float ny", "property float nz", "property uchar red",
-              "property uchar green", "property uchar blue", "property ushort views", "end_header"]
+    header = [
+        "ply",
+        "format binary_little_endian 1.0",
+        *(f"comment {line}" for line in ascii_lines),
+        f"element vertex {len(cloud)}",
+        "property double x",
+        "property double y",
+        "property double z",
+        "property float nx",
+        "property float ny",
+        "property float nz",
+        "property uchar red",
+        "property uchar green",
+        "property uchar blue",
+        "property ushort views",
+        "end_header",
+    ]
     files.write_bytes(path, ("\n".join(header) + "\n").encode("ascii") + rows.tobytes())
 
 

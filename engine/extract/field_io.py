@@ -33,8 +33,9 @@ class SavedField:
         depths, opacities = [], []
         for start in range(0, len(rays), chunk):
             part = rays.slice(start, start + chunk).to(self.device)
-            out = render_rays(self.coarse, self.field, part, self.sampling, occupied=self.occupancy,
-                              jitter=False, semantic=False)
+            out = render_rays(
+                self.coarse, self.field, part, self.sampling, occupied=self.occupancy, jitter=False, semantic=False
+            )
             weights, t = out["fine"]["weights"], out["t"]
             cumulative = torch.cumsum(weights, -1)
             index = (cumulative < 0.5 * cumulative[:, -1:]).sum(-1).clamp(max=t.shape[1] - 1)
@@ -47,8 +48,8 @@ class SavedField:
         """sigma [N] (per unit-box length) at unit-box points [N, 3]."""
         out = np.empty(len(points), np.float32)
         for start in range(0, len(points), chunk):
-            x = torch.as_tensor(points[start:start + chunk], dtype=torch.float32, device=self.device)
-            out[start:start + chunk] = self.field.density(x).float().cpu().numpy()
+            x = torch.as_tensor(points[start : start + chunk], dtype=torch.float32, device=self.device)
+            out[start : start + chunk] = self.field.density(x).float().cpu().numpy()
         return out
 
     @torch.no_grad()
@@ -60,17 +61,17 @@ class SavedField:
         element = np.empty((len(points), spec.n_elements), np.float32)
         damage = np.empty((len(points), spec.n_damages), np.float32)
         for start in range(0, len(points), chunk):
-            x = torch.as_tensor(points[start:start + chunk], dtype=torch.float32, device=self.device)
-            d = torch.as_tensor(directions[start:start + chunk], dtype=torch.float32, device=self.device)
+            x = torch.as_tensor(points[start : start + chunk], dtype=torch.float32, device=self.device)
+            d = torch.as_tensor(directions[start : start + chunk], dtype=torch.float32, device=self.device)
             out = self.field(x, torch.nn.functional.normalize(d, dim=-1), True)
-            rgb[start:start + chunk] = out["rgb"].float().cpu().numpy()
+            rgb[start : start + chunk] = out["rgb"].float().cpu().numpy()
             if "semantic" in out:
                 logits = out["semantic"].float()
-                element[start:start + chunk] = torch.softmax(logits[:, :spec.n_elements], -1).cpu().numpy()
-                damage[start:start + chunk] = torch.softmax(logits[:, spec.n_elements:], -1).cpu().numpy()
+                element[start : start + chunk] = torch.softmax(logits[:, : spec.n_elements], -1).cpu().numpy()
+                damage[start : start + chunk] = torch.softmax(logits[:, spec.n_elements :], -1).cpu().numpy()
             else:
-                element[start:start + chunk] = 1.0 / spec.n_elements
-                damage[start:start + chunk] = 1.0 / spec.n_damages
+                element[start : start + chunk] = 1.0 / spec.n_elements
+                damage[start : start + chunk] = 1.0 / spec.n_damages
         return {"rgb": rgb, "element": element, "damage": damage}
 
 
@@ -87,9 +88,13 @@ def load_field(path: Path, device: str = "cpu") -> SavedField:
         if "fine" in fields:
             field = build_field(spec).to(device)
             field.load_state_dict(fields["fine"])
-        sampling = Sampling(int(state["n_coarse"]), int(state["n_fine"]), shared_field="fine" not in fields,
-                            mode=str(state.get("sampler", "occupancy")),
-                            n_proposal=tuple(int(v) for v in state.get("n_proposal", [64])))
+        sampling = Sampling(
+            int(state["n_coarse"]),
+            int(state["n_fine"]),
+            shared_field="fine" not in fields,
+            mode=str(state.get("sampler", "occupancy")),
+            n_proposal=tuple(int(v) for v in state.get("n_proposal", [64])),
+        )
     except (OSError, RuntimeError, KeyError, TypeError, ValueError) as exc:
         raise ValueError(f"{path} is not a field saved by the field stage ({exc})") from None
     coarse.eval()
@@ -99,5 +104,6 @@ def load_field(path: Path, device: str = "cpu") -> SavedField:
         grid = state["occupancy"]
         occupancy = OccupancyGrid(int(grid["density"].shape[0]), device)
         occupancy.load_state_dict(grid)
-    return SavedField(field, coarse, occupancy, np.asarray(state["scene_from_unit"], float), sampling,
-                      torch.device(device))
+    return SavedField(
+        field, coarse, occupancy, np.asarray(state["scene_from_unit"], float), sampling, torch.device(device)
+    )

@@ -31,9 +31,19 @@ class GroundPlane:
     below: float  # share of the whole area under it (beyond the band)
 
 
-def fit_ground_plane(centroids: np.ndarray, normals: np.ndarray, areas: np.ndarray, up: np.ndarray, *,
-                     max_tilt_deg: float = 25.0, band: float = 0.02, lowest: float = 0.3, min_share: float = 0.15,
-                     max_below: float = 0.03, max_slope_deg: float = 25.0) -> GroundPlane | None:
+def fit_ground_plane(
+    centroids: np.ndarray,
+    normals: np.ndarray,
+    areas: np.ndarray,
+    up: np.ndarray,
+    *,
+    max_tilt_deg: float = 25.0,
+    band: float = 0.02,
+    lowest: float = 0.3,
+    min_share: float = 0.15,
+    max_below: float = 0.03,
+    max_slope_deg: float = 25.0,
+) -> GroundPlane | None:
     """The ground plane of a mesh (faces' ``centroids``, unit ``normals``, ``areas``), or None."""
     heights = centroids @ up
     span = float(np.ptp(heights)) if len(heights) else 0.0

@@ -39,8 +39,9 @@ def face_adjacency(faces: np.ndarray) -> np.ndarray:
     return np.asarray(trimesh.graph.face_adjacency(faces), np.int64).reshape(-1, 2)
 
 
-def border_prices(vertices: np.ndarray, faces: np.ndarray, adjacency: np.ndarray, crease_deg: float = 30.0,
-                  floor: float = 0.2) -> np.ndarray:
+def border_prices(
+    vertices: np.ndarray, faces: np.ndarray, adjacency: np.ndarray, crease_deg: float = 30.0, floor: float = 0.2
+) -> np.ndarray:
     """The price [E] of a label border between each pair of adjacent faces: the length of the
     edge they share over the mean such length, times ``floor + (1 - floor) exp(-(angle /
     crease_deg)^2)`` of the angle between their normals (a border along a crease, where a
@@ -57,19 +58,26 @@ def border_prices(vertices: np.ndarray, faces: np.ndarray, adjacency: np.ndarray
     normals = face_normals(vertices, faces)
     cos = np.clip((normals[adjacency[:, 0]] * normals[adjacency[:, 1]]).sum(1), -1.0, 1.0)
     angle = np.degrees(np.arccos(cos))
-    return length * (floor + (1.0 - floor) * np.exp(-(angle / crease_deg) ** 2))
+    return length * (floor + (1.0 - floor) * np.exp(-((angle / crease_deg) ** 2)))
 
 
-def graph_cut_labels(probabilities: np.ndarray, areas: np.ndarray, adjacency: np.ndarray, prices: np.ndarray,
-                     smoothness: float, progress=None) -> np.ndarray:
+def graph_cut_labels(
+    probabilities: np.ndarray,
+    areas: np.ndarray,
+    adjacency: np.ndarray,
+    prices: np.ndarray,
+    smoothness: float,
+    progress=None,
+) -> np.ndarray:
     """The labelling [F] minimising sum_i area_i (-log p_i(l_i)) + smoothness sum_ij price_ij [l_i != l_j]
     (areas over their mean; engine/extract/graphcut.py)."""
     cost = -np.log(np.clip(probabilities, 1e-4, None)) * (areas / max(float(areas.mean()), 1e-12))[:, None]
     return alpha_expansion(cost, adjacency, smoothness * prices, progress=progress)
 
 
-def query_faces(saved: SavedField, vertices_unit: np.ndarray, faces: np.ndarray, offset: float,
-                progress=None, chunk: int = 16384) -> dict[str, np.ndarray]:
+def query_faces(
+    saved: SavedField, vertices_unit: np.ndarray, faces: np.ndarray, offset: float, progress=None, chunk: int = 16384
+) -> dict[str, np.ndarray]:
     """Semantic probabilities [F, C] per head and colour [F, 3] at the faces (unit box),
     averaged over the centroid and +-``offset`` along the normal; ``chunk`` faces at a time,
     with ``progress(done, total)`` (a cancellation point) before each."""
@@ -79,7 +87,7 @@ def query_faces(saved: SavedField, vertices_unit: np.ndarray, faces: np.ndarray,
     for start in range(0, max(1, len(faces)), chunk):  # one (empty) chunk for no faces
         if progress is not None:
             progress(start, len(faces))
-        c, n = centroids[start:start + chunk], normals[start:start + chunk]
+        c, n = centroids[start : start + chunk], normals[start : start + chunk]
         parts = [saved.query(c + s * offset * n, -n) for s in (-1.0, 0.0, 1.0)]
         pieces.append({key: np.mean([p[key] for p in parts], 0) for key in parts[0]})
     return {key: np.concatenate([p[key] for p in pieces]) for key in pieces[0]}
@@ -100,8 +108,9 @@ def diffuse(probabilities: np.ndarray, adjacency: np.ndarray, weights: np.ndarra
     return p
 
 
-def remove_islands(labels: np.ndarray, adjacency: np.ndarray, areas: np.ndarray, min_area: float,
-                   max_rounds: int = 20) -> np.ndarray:
+def remove_islands(
+    labels: np.ndarray, adjacency: np.ndarray, areas: np.ndarray, min_area: float, max_rounds: int = 20
+) -> np.ndarray:
     """Label islands (connected faces of one label) smaller than ``min_area`` take the
     label of the neighbour they share the most edges with; repeated until none is left."""
     labels = labels.copy()
@@ -133,10 +142,21 @@ def remove_islands(labels: np.ndarray, adjacency: np.ndarray, areas: np.ndarray,
     return labels
 
 
-def label_faces(element_p: np.ndarray, damage_p: np.ndarray, vertices: np.ndarray, faces: np.ndarray, *,
-                smoothing: int, min_island_share: float, damage_threshold: float,
-                min_damage_share: float, adjacency: np.ndarray | None = None, method: str = "graphcut",
-                smoothness: float = 1.0, progress=None) -> FaceLabels:
+def label_faces(
+    element_p: np.ndarray,
+    damage_p: np.ndarray,
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    *,
+    smoothing: int,
+    min_island_share: float,
+    damage_threshold: float,
+    min_damage_share: float,
+    adjacency: np.ndarray | None = None,
+    method: str = "graphcut",
+    smoothness: float = 1.0,
+    progress=None,
+) -> FaceLabels:
     """Labels from per-face probabilities ([F, 12] and [F, 5]); areas in the mesh's own
     units (shares are of the whole mesh's area). ``adjacency``: the faces'
     ``face_adjacency``, when the caller has it already. ``method``: ``graphcut`` (with
@@ -146,8 +166,9 @@ def label_faces(element_p: np.ndarray, damage_p: np.ndarray, vertices: np.ndarra
     adjacency = face_adjacency(faces) if adjacency is None else adjacency
     if method == "graphcut":
         element_s = element_p
-        element = graph_cut_labels(element_p, areas, adjacency, border_prices(vertices, faces, adjacency),
-                                   smoothness, progress)
+        element = graph_cut_labels(
+            element_p, areas, adjacency, border_prices(vertices, faces, adjacency), smoothness, progress
+        )
     else:
         element_s = diffuse(element_p, adjacency, areas, smoothing)
         element = element_s.argmax(1)
@@ -158,5 +179,9 @@ def label_faces(element_p: np.ndarray, damage_p: np.ndarray, vertices: np.ndarra
     # small damage specks go (to "none" or a neighbouring damage class), regions that
     # pass the size stay as they are: undamaged surface never swallows a real region
     damage = remove_islands(damage, adjacency, areas, min_damage_share * areas.sum())
-    return FaceLabels(element.astype(np.uint8), damage.astype(np.uint8),
-                      element_s[np.arange(len(element)), element].astype(np.float32), damaged.astype(np.float32))
+    return FaceLabels(
+        element.astype(np.uint8),
+        damage.astype(np.uint8),
+        element_s[np.arange(len(element)), element].astype(np.float32),
+        damaged.astype(np.float32),
+    )

@@ -32,8 +32,13 @@ class FusedProbabilities:
     views: np.ndarray  # [F] how many photos see each face
 
 
-def fuse_photo_probabilities(vertices: np.ndarray, faces: np.ndarray, photos: list[PhotoProbabilities],
-                             depth_tolerance: float = 0.01, progress=None) -> FusedProbabilities:
+def fuse_photo_probabilities(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    photos: list[PhotoProbabilities],
+    depth_tolerance: float = 0.01,
+    progress=None,
+) -> FusedProbabilities:
     """Visibility-weighted average of the photos' probabilities per face (unit frame);
     ``depth_tolerance``: share of the depth by which a centroid may lie behind the
     z-buffer and still count as seen; ``progress(done, total)`` before each photo (a

@@ -20,8 +20,14 @@ class Raster:
     depth: np.ndarray  # [H, W] float32, inf where empty
 
 
-def rasterize(xy: np.ndarray, width: int, height: int, depth: Optional[np.ndarray] = None,
-              conservative: float = 0.0, budget: int = 4_000_000) -> Raster:
+def rasterize(
+    xy: np.ndarray,
+    width: int,
+    height: int,
+    depth: Optional[np.ndarray] = None,
+    conservative: float = 0.0,
+    budget: int = 4_000_000,
+) -> Raster:
     """Rasterise triangles ``xy`` [F, 3, 2] (pixel units; the centre of pixel (i, j) is
     (i + 0.5, j + 0.5)) into a ``width`` x ``height`` image.
 
@@ -44,7 +50,7 @@ def rasterize(xy: np.ndarray, width: int, height: int, depth: Optional[np.ndarra
             members = np.flatnonzero(boxes.alive & (boxes.bucket == level))
             step = max(1, budget // (side * side))
             for start in range(0, len(members), step):
-                tri = members[start:start + step]
+                tri = members[start : start + step]
                 pixel, weights, owner = _covered(xy, boxes, tri, side, width, conservative)
                 if depth is not None:
                     pixel, weights, owner, z = _nearest(pixel, weights, owner, depth, best)
@@ -80,8 +86,9 @@ class _Boxes:
         return cls(lo, hi, bucket, alive & (np.abs(area) > 1e-12), area)
 
 
-def _covered(xy: np.ndarray, boxes: _Boxes, tri: np.ndarray, side: int, width: int,
-             conservative: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _covered(
+    xy: np.ndarray, boxes: _Boxes, tri: np.ndarray, side: int, width: int, conservative: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(pixel index, barycentrics [N, 3], triangle) of every pixel centre the triangles ``tri`` cover,
     each searched over a ``side`` x ``side`` window from its box's corner."""
     oy, ox = np.divmod(np.arange(side * side), side)
@@ -96,8 +103,9 @@ def _covered(xy: np.ndarray, boxes: _Boxes, tri: np.ndarray, side: int, width: i
     w2 = 1.0 - w0 - w1
     if conservative > 0:
         # an edge function in pixels: barycentric times the opposite edge's height
-        lengths = np.stack([np.linalg.norm(tc - tb, axis=1), np.linalg.norm(ta - tc, axis=1),
-                            np.linalg.norm(tb - ta, axis=1)], 1)
+        lengths = np.stack(
+            [np.linalg.norm(tc - tb, axis=1), np.linalg.norm(ta - tc, axis=1), np.linalg.norm(tb - ta, axis=1)], 1
+        )
         heights = np.abs(boxes.area[tri])[:, None] / np.maximum(lengths, 1e-12)
         tol = conservative / np.maximum(heights, 1e-12)
         inside = inside_box & (w0 >= -tol[:, :1]) & (w1 >= -tol[:, 1:2]) & (w2 >= -tol[:, 2:])
@@ -112,8 +120,9 @@ def _covered(xy: np.ndarray, boxes: _Boxes, tri: np.ndarray, side: int, width: i
     return pixel, weights, tri[t_idx]
 
 
-def _nearest(pixel: np.ndarray, weights: np.ndarray, owner: np.ndarray, depth: np.ndarray,
-             best: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def _nearest(
+    pixel: np.ndarray, weights: np.ndarray, owner: np.ndarray, depth: np.ndarray, best: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The covered pixels where a triangle is nearer than ``best`` (and the nearest of this chunk's),
     with perspective-correct barycentrics and the depth there."""
     inv_z = weights / depth[owner]

@@ -43,8 +43,9 @@ def up_direction(rotations: list[np.ndarray], ground_normal: Optional[np.ndarray
     return up if up @ mean_up >= 0 else -up
 
 
-def upright_transform(rotations: list[np.ndarray], points: np.ndarray,
-                      ground_normal: Optional[np.ndarray] = None) -> np.ndarray:
+def upright_transform(
+    rotations: list[np.ndarray], points: np.ndarray, ground_normal: Optional[np.ndarray] = None
+) -> np.ndarray:
     """A rigid 4x4 transform turning the scene's up (:func:`up_direction`) to +Z, then moving
     ``points`` [N, 3] so that their lowest point has z = 0 and their x / y extent is centred
     on the origin."""
@@ -71,8 +72,13 @@ def units_of(sfm_set: dict[str, Any]) -> str:
     return "metres" if sfm_set.get("units") == "metres" else "unscaled"
 
 
-def camera_rows(set_id: str, images: Sequence[CameraRecord], export_from_scene: np.ndarray,
-                source_names: dict[str, str], photos: dict[str, str] | None = None) -> list[dict[str, Any]]:
+def camera_rows(
+    set_id: str,
+    images: Sequence[CameraRecord],
+    export_from_scene: np.ndarray,
+    source_names: dict[str, str],
+    photos: dict[str, str] | None = None,
+) -> list[dict[str, Any]]:
     """The registered photos of a set as the manifest's cameras (cam_from_world in the
     package's frame, named by the user's file names; ``photos``: per working name the
     package's copy of the undistorted photo the camera describes)."""
@@ -111,19 +117,35 @@ class SetMesh:
         return round(float(np.average(self.arrays[key][which], weights=self.areas[which])), 4)
 
 
-def object_row(set_id: str, set_name: str, entry: dict[str, Any], mesh: SetMesh, object_vertices: np.ndarray,
-               object_faces: int, damage_regions: int) -> dict[str, Any]:
+def object_row(
+    set_id: str,
+    set_name: str,
+    entry: dict[str, Any],
+    mesh: SetMesh,
+    object_vertices: np.ndarray,
+    object_faces: int,
+    damage_regions: int,
+) -> dict[str, Any]:
     """The report's row of one object (``entry``: mesh.json's, with its ``face_index``)."""
     which = entry["face_index"]
     area = float(mesh.areas[which].sum())
     lo, hi = object_vertices.min(0), object_vertices.max(0)
     measured = mesh.arrays["measured"][which]
     row: dict[str, Any] = {
-        "id": f"{set_id}-{entry['name']}", "name": entry["name"], "set": set_id, "set_name": set_name,
-        "kind": entry["kind"], "label": entry["label"], "label_id": entry["label_id"], "instance": entry["instance"],
+        "id": f"{set_id}-{entry['name']}",
+        "name": entry["name"],
+        "set": set_id,
+        "set_name": set_name,
+        "kind": entry["kind"],
+        "label": entry["label"],
+        "label_id": entry["label_id"],
+        "instance": entry["instance"],
         "parent": f"{set_id}-{entry['parent']}" if entry["parent"] else "",
-        "area": round(area, 6), "centroid": np.round(mesh.centroid(which), 5).tolist(),
-        "bbox_min": np.round(lo, 5).tolist(), "bbox_max": np.round(hi, 5).tolist(), "faces": int(object_faces),
+        "area": round(area, 6),
+        "centroid": np.round(mesh.centroid(which), 5).tolist(),
+        "bbox_min": np.round(lo, 5).tolist(),
+        "bbox_max": np.round(hi, 5).tolist(),
+        "faces": int(object_faces),
         # the share of the surface that multi-view stereo measured (the rest is inferred)
         "measured_share": round(float(mesh.areas[which][measured].sum() / max(area, 1e-12)), 4),
     }
@@ -144,8 +166,11 @@ def object_row(set_id: str, set_name: str, entry: dict[str, Any], mesh: SetMesh,
 
 def glb_extras(row: dict[str, Any], units: str) -> dict[str, Any]:
     """What an object's glTF node carries of its row."""
-    extras = {k: row[k] for k in ("id", "set", "kind", "label", "label_id", "instance", "parent", "area",
-                                  "confidence") if k in row}
+    extras = {
+        k: row[k]
+        for k in ("id", "set", "kind", "label", "label_id", "instance", "parent", "area", "confidence")
+        if k in row
+    }
     extras["units"] = units
     if "damage" in row:
         extras["damage_share"] = {k: v["share"] for k, v in row["damage"].items()}
@@ -166,8 +191,9 @@ class DamageTally:
     """Per damage class of one set: the affected area, the regions, their centroids; the
     share is of the set's element area."""
 
-    classes: dict[str, dict[str, Any]] = field(default_factory=lambda: {
-        d.key: {"area": 0.0, "regions": 0, "centroids": []} for d in taxonomy.DAMAGES[1:]})
+    classes: dict[str, dict[str, Any]] = field(
+        default_factory=lambda: {d.key: {"area": 0.0, "regions": 0, "centroids": []} for d in taxonomy.DAMAGES[1:]}
+    )
     element_area: float = 0.0
 
     def add(self, row: dict[str, Any], area: float) -> None:
@@ -187,21 +213,38 @@ class DamageTally:
         return self.classes
 
 
-def quality_row(set_id: str, sfm_set: dict[str, Any], field_set: dict[str, Any], texture_set: dict[str, Any],
-                mesh_summary: dict[str, Any], mesh: SetMesh, element_area: float) -> dict[str, Any]:
+def quality_row(
+    set_id: str,
+    sfm_set: dict[str, Any],
+    field_set: dict[str, Any],
+    texture_set: dict[str, Any],
+    mesh_summary: dict[str, Any],
+    mesh: SetMesh,
+    element_area: float,
+) -> dict[str, Any]:
     """The report's quality figures of one set."""
     evaluation = field_set.get("eval", {})
     teaching, checks = mesh_summary.get("teaching"), mesh_summary.get("damage_checks")
     return {
-        "set": set_id, "photos": sfm_set.get("total"), "registered": sfm_set.get("registered"),
+        "set": set_id,
+        "photos": sfm_set.get("total"),
+        "registered": sfm_set.get("registered"),
         "reprojection_error_px": sfm_set.get("mean_reprojection_error_px"),
-        "held_out_psnr_db": evaluation.get("psnr"), "held_out_ssim": evaluation.get("ssim"),
-        "texture_seen_share": texture_set["seen"], "faces": mesh_summary["faces"],
-        "surface_area": round(float(mesh.areas.sum()), 6), "element_area": round(element_area, 6),
+        "held_out_psnr_db": evaluation.get("psnr"),
+        "held_out_ssim": evaluation.get("ssim"),
+        "texture_seen_share": texture_set["seen"],
+        "faces": mesh_summary["faces"],
+        "surface_area": round(float(mesh.areas.sum()), 6),
+        "element_area": round(element_area, 6),
         "background_share": mesh_summary["background_share"],
         # how the labels were checked (mesh.json): the network taught by the mesh, the damage regions that went
-        "label_teaching": {k: v for k, v in teaching.items() if k in (
-            "faces_changed", "held_out_agreement_before", "held_out_agreement_after")} if teaching else None,
+        "label_teaching": {
+            k: v
+            for k, v in teaching.items()
+            if k in ("faces_changed", "held_out_agreement_before", "held_out_agreement_after")
+        }
+        if teaching
+        else None,
         "damage_checks": {k: v for k, v in checks.items() if k != "per_region"} if checks else None,
     }
 
@@ -209,14 +252,22 @@ def quality_row(set_id: str, sfm_set: dict[str, Any], field_set: dict[str, Any],
 def set_row(set_id: str, name: str, sfm_set: dict[str, Any], export_from_scene: np.ndarray) -> dict[str, Any]:
     """The manifest's entry of one set: units, scale and its frame."""
     scale = sfm_set.get("scale", {})
-    return {"id": set_id, "name": name, "units": units_of(sfm_set), "scale_source": scale.get("source", "unscaled"),
-            "metres_per_unit": scale.get("metres_per_unit"), "scale_uncertainty": scale.get("relative_uncertainty"),
-            "export_from_sfm": np.round(export_from_scene, 9).tolist()}
+    return {
+        "id": set_id,
+        "name": name,
+        "units": units_of(sfm_set),
+        "scale_source": scale.get("source", "unscaled"),
+        "metres_per_unit": scale.get("metres_per_unit"),
+        "scale_uncertainty": scale.get("relative_uncertainty"),
+        "export_from_sfm": np.round(export_from_scene, 9).tolist(),
+    }
 
 
 def taxonomy_entry() -> dict[str, list[dict[str, Any]]]:
-    return {kind: [{"id": c.id, "key": c.key, "name": c.name, "colour": list(c.colour)} for c in classes]
-            for kind, classes in (("elements", taxonomy.ELEMENTS), ("damages", taxonomy.DAMAGES))}
+    return {
+        kind: [{"id": c.id, "key": c.key, "name": c.name, "colour": list(c.colour)} for c in classes]
+        for kind, classes in (("elements", taxonomy.ELEMENTS), ("damages", taxonomy.DAMAGES))
+    }
 
 
 def draft_rows(objects: list[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -229,16 +280,22 @@ def draft_rows(objects: list[dict[str, Any]]) -> list[dict[str, Any]]:
             continue
         row: dict[str, Any] = {"object": entry["id"], "label": entry["label"], "primitive": draft["primitive"]}
         if draft["primitive"] == "cylinder":
-            row.update(radius=draft["radius"], diameter=2 * draft["radius"], height=draft["height"],
-                       lean_deg=draft["lean_deg"])
+            row.update(
+                radius=draft["radius"], diameter=2 * draft["radius"], height=draft["height"], lean_deg=draft["lean_deg"]
+            )
         elif draft["primitive"] == "box":
             row.update(size=draft["size"], faces_seen=draft.get("faces_seen"))
         elif draft["primitive"] == "blocks":
             row.update(blocks=len(draft["blocks"]), sizes=[b["size"] for b in draft["blocks"]])
         else:
             row.update(normal=draft["normal"], outline_area=draft.get("outline_area"), thickness=draft.get("thickness"))
-        row.update(rms=draft["deviation"]["rms"], max=draft["deviation"]["max"],
-                   within_share=draft["deviation"]["within_share"], tolerance=draft["deviation"]["tolerance"],
-                   outlier_share=draft["outlier_share"], measured_share=draft.get("measured_share"))
+        row.update(
+            rms=draft["deviation"]["rms"],
+            max=draft["deviation"]["max"],
+            within_share=draft["deviation"]["within_share"],
+            tolerance=draft["deviation"]["tolerance"],
+            outlier_share=draft["outlier_share"],
+            measured_share=draft.get("measured_share"),
+        )
         out.append(row)
     return out

@@ -50,8 +50,15 @@ def merge_by_group(comp: np.ndarray, mask: np.ndarray, groups: np.ndarray | None
     return np.where(mask, target[comp], comp)
 
 
-def split_objects(element: np.ndarray, damage: np.ndarray, adjacency: np.ndarray, areas: np.ndarray, *,
-                  keep_background: bool = False, groups: dict[str, np.ndarray] | None = None) -> list[MeshObject]:
+def split_objects(
+    element: np.ndarray,
+    damage: np.ndarray,
+    adjacency: np.ndarray,
+    areas: np.ndarray,
+    *,
+    keep_background: bool = False,
+    groups: dict[str, np.ndarray] | None = None,
+) -> list[MeshObject]:
     """Element objects (background faces left out unless ``keep_background``) and damage
     regions; each a connected set of faces of one label, or several such sets that lie on
     one primitive of that label's ``groups`` (engine/extract/cues.Cues.groups: the paving
@@ -70,8 +77,9 @@ def split_objects(element: np.ndarray, damage: np.ndarray, adjacency: np.ndarray
         faces_of.sort(key=lambda f: -areas[f].sum())
         for n, faces in enumerate(faces_of, 1):
             owner[faces] = len(objects)
-            objects.append(MeshObject(f"{label.key}_{n:02d}", "element", label.key, label.id, n, faces,
-                                      float(areas[faces].sum())))
+            objects.append(
+                MeshObject(f"{label.key}_{n:02d}", "element", label.key, label.id, n, faces, float(areas[faces].sum()))
+            )
     damage_mask = damage != 0
     comp = label_components(damage_mask, damage, adjacency)
     for label in taxonomy.DAMAGES[1:]:
@@ -84,8 +92,11 @@ def split_objects(element: np.ndarray, damage: np.ndarray, adjacency: np.ndarray
             if (held >= 0).any():
                 by_owner = np.bincount(held[held >= 0], weights=areas[faces][held >= 0])
                 parent = objects[int(by_owner.argmax())].name
-            objects.append(MeshObject(f"{label.key}_{n:02d}", "damage", label.key, label.id, n, faces,
-                                      float(areas[faces].sum()), parent))
+            objects.append(
+                MeshObject(
+                    f"{label.key}_{n:02d}", "damage", label.key, label.id, n, faces, float(areas[faces].sum()), parent
+                )
+            )
     return objects
 
 

@@ -50,8 +50,13 @@ def face_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-20)
 
 
-def coverage(cameras: list[PinholeCamera], resolution: int, margin_cells: float = 1.0,
-             extent: float = 1.0, cells: np.ndarray | None = None) -> np.ndarray:
+def coverage(
+    cameras: list[PinholeCamera],
+    resolution: int,
+    margin_cells: float = 1.0,
+    extent: float = 1.0,
+    cells: np.ndarray | None = None,
+) -> np.ndarray:
     """How many cameras see each cell centre of a ``resolution``^3 grid over
     [-extent, extent]^3 (inside the image and the camera's near/far range): uint8 [R, R, R],
     indexed x, y, z. With ``cells`` (a bool mask of the grid), only those are counted (0
@@ -65,8 +70,14 @@ def coverage(cameras: list[PinholeCamera], resolution: int, margin_cells: float 
         uv, z = camera.project(centres, min_depth=1e-6)
         u, v = uv[:, 0], uv[:, 1]
         pad = margin * camera.K[0, 0] / np.maximum(z, 1e-6)
-        seen = ((u > -pad) & (u < camera.width + pad) & (v > -pad) & (v < camera.height + pad)
-                & (z > camera.near - margin) & (z < camera.far + margin))
+        seen = (
+            (u > -pad)
+            & (u < camera.width + pad)
+            & (v > -pad)
+            & (v < camera.height + pad)
+            & (z > camera.near - margin)
+            & (z < camera.far + margin)
+        )
         count += seen.astype(np.uint8)
     grid = np.zeros((resolution,) * 3, np.uint8)
     grid[index[:, 0], index[:, 1], index[:, 2]] = count
@@ -106,8 +117,7 @@ class Region:
 
 def mesh_region(saved: SavedField, cameras: list[PinholeCamera], resolution: int, min_views: int) -> Region:
     coarse_res = saved.occupancy.resolution if saved.occupancy is not None else 64
-    occupied = (saved.occupancy.mask.cpu().numpy() if saved.occupancy is not None
-                else np.ones((coarse_res,) * 3, bool))
+    occupied = saved.occupancy.mask.cpu().numpy() if saved.occupancy is not None else np.ones((coarse_res,) * 3, bool)
     covered = coverage(cameras, coarse_res) >= min_views
     region = covered & occupied
     if not region.any():
@@ -173,8 +183,9 @@ def field_depth(saved: SavedField, view, scale: float) -> tuple[PinholeCamera, n
     return camera, (t / length).reshape(h, w), opacity.reshape(h, w)
 
 
-def render_depths(saved: SavedField, views: list, scale: float, min_opacity: float = 0.5,
-                  progress=None) -> list[DepthView]:
+def render_depths(
+    saved: SavedField, views: list, scale: float, min_opacity: float = 0.5, progress=None
+) -> list[DepthView]:
     """The field's median depth seen from each of ``views`` (engine.field.data.View) at
     ``scale`` of their size; rays with less than ``min_opacity`` end on nothing."""
     out = []
@@ -196,9 +207,15 @@ def render_depths(saved: SavedField, views: list, scale: float, min_opacity: flo
 FILL_REACH = 1.5
 
 
-def field_filled_depths(saved: SavedField, views: list, maps: dict, scale: float, min_opacity: float = 0.95,
-                        max_disagreement: float = 0.02,
-                        progress=None) -> tuple[list[DepthView], list[DepthView], list[dict]]:
+def field_filled_depths(
+    saved: SavedField,
+    views: list,
+    maps: dict,
+    scale: float,
+    min_opacity: float = 0.95,
+    max_disagreement: float = 0.02,
+    progress=None,
+) -> tuple[list[DepthView], list[DepthView], list[dict]]:
     """The depth stage's maps with their holes filled by the field's depth (design: the mesh
     fuses the field's depth only where multi-view stereo has none and the field is confident).
 
@@ -227,8 +244,11 @@ def field_filled_depths(saved: SavedField, views: list, maps: dict, scale: float
         cols = np.minimum(((np.arange(mw) + 0.5) * w / mw).astype(int), w - 1)
         z_map, opacity_map = z[rows[:, None], cols[None, :]], opacity[rows[:, None], cols[None, :]]
         known = np.isfinite(measured.depth)
-        disagreement = (float(np.median(np.abs(z_map[known] - measured.depth[known]) / measured.depth[known]))
-                        if known.any() else float("inf"))
+        disagreement = (
+            float(np.median(np.abs(z_map[known] - measured.depth[known]) / measured.depth[known]))
+            if known.any()
+            else float("inf")
+        )
         hole = ~known & (opacity_map >= min_opacity) & np.isfinite(z_map) & (z_map > 0)
         points = measured.camera.unproject(measured.camera.pixel_grid(), np.where(hole, z_map, 0.0).reshape(-1))
         hole &= np.all(np.abs(points - centre) <= half, axis=1).reshape(hole.shape)
@@ -237,13 +257,13 @@ def field_filled_depths(saved: SavedField, views: list, maps: dict, scale: float
         depth = np.where(hole, z_map, measured.depth).astype(np.float32)
         filled.append(DepthView(measured.camera, depth, np.where(hole, FIELD_WEIGHT, 1.0).astype(np.float32)))
         only.append(DepthView(measured.camera, np.where(hole, z_map, np.nan).astype(np.float32)))
-        records.append({"view": view.name, "filled_share": round(float(hole.mean()), 4),
-                        "disagreement": round(disagreement, 4)})
+        records.append(
+            {"view": view.name, "filled_share": round(float(hole.mean()), 4), "disagreement": round(disagreement, 4)}
+        )
     return filled, only, records
 
 
-def incidence_weights(camera: PinholeCamera, depth: np.ndarray, power: float = 2.0,
-                      floor: float = 0.05) -> np.ndarray:
+def incidence_weights(camera: PinholeCamera, depth: np.ndarray, power: float = 2.0, floor: float = 0.05) -> np.ndarray:
     """Per pixel of a depth map, the weight of its samples in fusion: the cosine of the angle
     between the pixel's ray and the normal of the map's own surface there (central
     differences of the back-projected pixels), to ``power``, at least ``floor`` (also where a
@@ -280,8 +300,26 @@ def behind_edge(depth: np.ndarray, truncation: float) -> np.ndarray:
         return nearest < depth - truncation
 
 
-def fuse_depths(depths: list[DepthView], region: Region, truncation: float,
-                progress=None) -> tuple[np.ndarray, np.ndarray]:
+def _voting_view(view: DepthView, truncation: float) -> tuple:
+    """(camera, depth, per-pixel vote weight, far-vote weight) of one depth map, as tensors. A pixel whose
+    ray ends on nothing next to one that hits carves nothing: the voxels behind it may still be solid
+    (the pixel is coarser than the lattice at the silhouette)."""
+    depth = view.depth.copy()
+    empty = ~np.isfinite(depth)
+    near_hit = cv2.dilate((~empty).astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+    depth[empty & near_hit] = np.nan
+    weights = incidence_weights(view.camera, np.where(np.isfinite(depth), depth, np.nan))
+    if view.confidence is not None:
+        weights = weights * view.confidence
+    far = np.where(behind_edge(depth, truncation), EDGE_FAR_WEIGHT, np.where(np.isfinite(depth), weights, 1.0)).astype(
+        np.float32
+    )
+    return view.camera, torch.from_numpy(depth), torch.from_numpy(weights), torch.from_numpy(far)
+
+
+def fuse_depths(
+    depths: list[DepthView], region: Region, truncation: float, progress=None
+) -> tuple[np.ndarray, np.ndarray]:
     """Truncated signed distances (Curless & Levoy 1996) of the region's lattice from the
     depth maps: (tsdf [nx, ny, nz] in [-1, 1], observation count). A lattice point a view
     sees in front of its depth (or where its ray ends on nothing) counts towards empty
@@ -292,21 +330,7 @@ def fuse_depths(depths: list[DepthView], region: Region, truncation: float,
     (1 where the ray ends on nothing), or :data:`EDGE_FAR_WEIGHT` from a pixel next to a depth
     edge (:func:`behind_edge`)."""
     nx, ny, nz = region.counts
-    cams = []
-    for view in depths:
-        depth = view.depth.copy()
-        # a pixel whose ray ends on nothing next to one that hits: the voxels behind it may
-        # still be solid (the pixel is coarser than the lattice at the silhouette), so it
-        # carves nothing
-        empty = ~np.isfinite(depth)
-        near_hit = cv2.dilate((~empty).astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
-        depth[empty & near_hit] = np.nan
-        weights = incidence_weights(view.camera, np.where(np.isfinite(depth), depth, np.nan))
-        if view.confidence is not None:
-            weights = weights * view.confidence
-        far = np.where(behind_edge(depth, truncation), EDGE_FAR_WEIGHT,
-                       np.where(np.isfinite(depth), weights, 1.0)).astype(np.float32)
-        cams.append((view.camera, torch.from_numpy(depth), torch.from_numpy(weights), torch.from_numpy(far)))
+    cams = [_voting_view(view, truncation) for view in depths]
     # only the lattice points inside the region, slab by slab
     lattice = []
     for i in range(nx):
@@ -316,7 +340,7 @@ def fuse_depths(depths: list[DepthView], region: Region, truncation: float,
     total, weight_sum, count = torch.zeros(len(flat)), torch.zeros(len(flat)), torch.zeros(len(flat))
     chunk = 2_000_000
     for first in range(0, len(flat), chunk):
-        ijk = np.stack(np.unravel_index(flat[first:first + chunk], region.counts), 1)
+        ijk = np.stack(np.unravel_index(flat[first : first + chunk], region.counts), 1)
         x = torch.from_numpy((region.origin + ijk * region.spacing).astype(np.float32))
         part = slice(first, first + chunk)
         for camera, depth, pixel_weight, far_weight in cams:
@@ -348,24 +372,29 @@ def fused_surface(tsdf: np.ndarray, weight: np.ndarray, region: Region, min_weig
     # space right behind an observed surface is solid even where no view's truncation band
     # reached it: without it the cubes the surface passes through lose corners and it tears
     ball = np.ones((3, 3, 3), bool)
-    behind = (ndimage.binary_dilation(observed & (tsdf < 0), ball) & ~observed
-              & ~ndimage.binary_dilation(observed & (tsdf > 0), ball))
+    behind = (
+        ndimage.binary_dilation(observed & (tsdf < 0), ball)
+        & ~observed
+        & ~ndimage.binary_dilation(observed & (tsdf > 0), ball)
+    )
     tsdf[behind] = -1.0
     observed = observed | behind
     cube = observed[:-1, :-1, :-1].copy()
     for dx in (0, 1):
         for dy in (0, 1):
             for dz in (0, 1):
-                cube &= observed[dx:observed.shape[0] - 1 + dx, dy:observed.shape[1] - 1 + dy,
-                                 dz:observed.shape[2] - 1 + dz]
+                cube &= observed[
+                    dx : observed.shape[0] - 1 + dx, dy : observed.shape[1] - 1 + dy, dz : observed.shape[2] - 1 + dz
+                ]
     values = np.where(observed, tsdf, 1.0).astype(np.float32)
     if not ((values[observed] < 0).any() and (values[observed] > 0).any()):
         raise ValueError("the fused depth maps hold no surface (no observed sign change)")
     # contour everything (unobserved counts as empty), then keep the faces of fully
     # observed cubes: scikit-image's own mask argument misplaces vertices next to
     # masked cubes (measured: 0.5 lattice cells of error on an analytic sphere)
-    verts, faces, _, _ = measure.marching_cubes(values, level=0.0, spacing=(region.spacing,) * 3,
-                                                gradient_direction="descent", allow_degenerate=False)
+    verts, faces, _, _ = measure.marching_cubes(
+        values, level=0.0, spacing=(region.spacing,) * 3, gradient_direction="descent", allow_degenerate=False
+    )
     centroid_cell = np.floor(verts[faces].mean(1) / region.spacing).astype(np.int64)
     centroid_cell = np.clip(centroid_cell, 0, np.array(cube.shape) - 1)
     keep = cube[centroid_cell[:, 0], centroid_cell[:, 1], centroid_cell[:, 2]]
@@ -398,8 +427,8 @@ def _support(surface: Surface, depths: list[DepthView], tolerance: float) -> tup
         d = np.full(len(z), np.nan)
         d[ok] = view.depth[v[ok], u[ok]]
         with np.errstate(invalid="ignore"):
-            support += (np.abs(d - z) <= tolerance)
-            through += (d - z > tolerance)
+            support += np.abs(d - z) <= tolerance
+            through += d - z > tolerance
     return support, through
 
 
@@ -408,8 +437,9 @@ def marching_cubes(density: np.ndarray, origin: np.ndarray, spacing: float, leve
     density (out of the object; scikit-image's "ascent")."""
     if not (density.min() < level < density.max()):
         raise ValueError(f"the field's density never crosses the surface level {level:g} in the region")
-    verts, faces, _, _ = measure.marching_cubes(density, level=level, spacing=(spacing,) * 3,
-                                                gradient_direction="ascent", allow_degenerate=False)
+    verts, faces, _, _ = measure.marching_cubes(
+        density, level=level, spacing=(spacing,) * 3, gradient_direction="ascent", allow_degenerate=False
+    )
     return Surface(verts.astype(np.float64) + origin, faces.astype(np.int64))
 
 
@@ -492,8 +522,9 @@ def decimate(surface: Surface, max_faces: int) -> Surface:
     if len(surface.faces) <= max_faces:
         return surface
     reduction = 1.0 - max_faces / len(surface.faces)
-    points, faces = fast_simplification.simplify(surface.vertices.astype(np.float32),
-                                                 surface.faces.astype(np.int32), target_reduction=reduction)
+    points, faces = fast_simplification.simplify(
+        surface.vertices.astype(np.float32), surface.faces.astype(np.int32), target_reduction=reduction
+    )
     return weld(Surface(np.asarray(points, np.float64), np.asarray(faces, np.int64)))
 
 
@@ -517,8 +548,14 @@ def points_extent(points: np.ndarray, share: float = 99.9) -> float:
     return float(np.clip(np.ceil(reach * 8) / 8, 1.0, MAX_EXTENT))
 
 
-def points_region(points: np.ndarray, cameras: list[PinholeCamera], resolution: int, min_views: int,
-                  coarse_res: int = 64, min_points: int = 4) -> Region:
+def points_region(
+    points: np.ndarray,
+    cameras: list[PinholeCamera],
+    resolution: int,
+    min_views: int,
+    coarse_res: int = 64,
+    min_points: int = 4,
+) -> Region:
     """The region to mesh from measured surface points [N, 3] (the depth stage's maps,
     unit frame): coarse cells (``coarse_res`` across the unit box, over the cube of
     ``points_extent``) holding at least ``min_points`` of them and seen by ``min_views``
@@ -527,8 +564,7 @@ def points_region(points: np.ndarray, cameras: list[PinholeCamera], resolution: 
     extent = points_extent(points)
     cells_across = int(round(coarse_res * extent))
     inside = np.all(np.abs(points) < extent, axis=1)
-    cells = np.clip(((points[inside] + extent) * (cells_across / (2.0 * extent))).astype(np.int64), 0,
-                    cells_across - 1)
+    cells = np.clip(((points[inside] + extent) * (cells_across / (2.0 * extent))).astype(np.int64), 0, cells_across - 1)
     counts = np.zeros((cells_across,) * 3, np.int64)
     np.add.at(counts, (cells[:, 0], cells[:, 1], cells[:, 2]), 1)
     occupied = counts >= min_points

@@ -97,6 +97,7 @@ def teach(
     """Fine-tune ``net`` in place on the mesh's labels drawn into the ``train`` photos
     (:func:`adapt_decoder`). Returns what it did: photos, labelled share, steps, seconds,
     the agreement with the mesh's labels of the train and held-out photos before / after."""
+
     def targets(views: list[TeachView]) -> list[np.ndarray]:
         return [pseudo_labels(vertices, faces, labels, trusted, v.camera, settings.border_px) for v in views]
 

@@ -47,10 +47,12 @@ def camera_rays(camera: PinholeCamera, u: np.ndarray, v: np.ndarray) -> Rays:
     length = np.linalg.norm(d, axis=1)
     directions = (d / length[:, None]) @ camera.R  # R^T d for row vectors
     origins = np.repeat(np.asarray(camera.center, dtype=float)[None], len(directions), 0)
-    return Rays(torch.as_tensor(origins, dtype=torch.float32),
-                torch.as_tensor(directions, dtype=torch.float32),
-                torch.as_tensor(camera.near * length, dtype=torch.float32),
-                torch.as_tensor(camera.far * length, dtype=torch.float32))
+    return Rays(
+        torch.as_tensor(origins, dtype=torch.float32),
+        torch.as_tensor(directions, dtype=torch.float32),
+        torch.as_tensor(camera.near * length, dtype=torch.float32),
+        torch.as_tensor(camera.far * length, dtype=torch.float32),
+    )
 
 
 def scaled_size(view: View, scale: float) -> tuple[int, int]:
@@ -88,8 +90,7 @@ class PhotoSet:
             raise ValueError("no photos left to train on")
         sizes = [self.views[i].image.shape[0] * self.views[i].image.shape[1] for i in self.train_views]
         self._offsets = np.concatenate([[0], np.cumsum(sizes)])
-        self._pixels = torch.from_numpy(np.concatenate(
-            [self.views[i].image.reshape(-1, 3) for i in self.train_views]))
+        self._pixels = torch.from_numpy(np.concatenate([self.views[i].image.reshape(-1, 3) for i in self.train_views]))
         self.has_labels = any(self.views[i].element is not None for i in self.train_views)
         self.has_damage = any(self.views[i].damage is not None for i in self.train_views)
         self._element = self._labels("element") if self.has_labels else None
@@ -135,8 +136,9 @@ class PhotoSet:
             rows = np.minimum(((np.arange(h) + 0.5) * mh / h).astype(int), mh - 1)
             cols = np.minimum(((np.arange(w) + 0.5) * mw / w).astype(int), mw - 1)
             depth_parts.append(found.depth[rows[:, None], cols[None, :]].reshape(-1).astype(np.float32))
-            confidence_parts.append(np.nan_to_num(found.confidence[rows[:, None], cols[None, :]]).reshape(-1)
-                                    .astype(np.float32))
+            confidence_parts.append(
+                np.nan_to_num(found.confidence[rows[:, None], cols[None, :]]).reshape(-1).astype(np.float32)
+            )
             v, u = np.mgrid[0:mh:4, 0:mw:4]
             z = found.depth[v, u]
             hit = np.isfinite(z)
@@ -158,8 +160,11 @@ class PhotoSet:
         for i in self.train_views:
             view = self.views[i]
             mask = getattr(view, kind)
-            parts.append(mask.reshape(-1) if mask is not None
-                         else np.full(view.image.shape[0] * view.image.shape[1], IGNORE, np.uint8))
+            parts.append(
+                mask.reshape(-1)
+                if mask is not None
+                else np.full(view.image.shape[0] * view.image.shape[1], IGNORE, np.uint8)
+            )
         return torch.from_numpy(np.concatenate(parts))
 
     @property
@@ -191,8 +196,12 @@ class PhotoSet:
             width = view.image.shape[1]
             u, v = (pick % width).astype(float), (pick // width).astype(float)
             rays = camera_rays(view.camera, u, v)
-            origins[rows], directions[rows], near[rows], far[rows] = (rays.origins, rays.directions, rays.near,
-                                                                      rays.far)
+            origins[rows], directions[rows], near[rows], far[rows] = (
+                rays.origins,
+                rays.directions,
+                rays.near,
+                rays.far,
+            )
             if self._depth is not None:
                 lengths[rows] = torch.as_tensor(view.camera.ray_lengths(pixel_centres(u, v)), dtype=torch.float32)
             if soft is not None and slot in self._soft:
@@ -230,8 +239,14 @@ def holdout(count: int, every: int) -> list[int]:
     return [i for i in range(count) if i % every == every // 2]
 
 
-def load_sfm_set(set_dir: Path, *, held_out: Optional[list[str]] = None, eval_every: int = 8,
-                 labels: Optional[Path] = None, source_names: Optional[dict[str, str]] = None) -> PhotoSet:
+def load_sfm_set(
+    set_dir: Path,
+    *,
+    held_out: Optional[list[str]] = None,
+    eval_every: int = 8,
+    labels: Optional[Path] = None,
+    source_names: Optional[dict[str, str]] = None,
+) -> PhotoSet:
     """The photo set the sfm stage left in ``set_dir`` (cameras.json, undistorted images, points.ply).
 
     ``held_out``: the names of the photos kept out of training (the field stage's record,
@@ -249,8 +264,10 @@ def load_sfm_set(set_dir: Path, *, held_out: Optional[list[str]] = None, eval_ev
         if bgr is None:
             raise ValueError(f"cannot read {set_dir / entry.file}")
         if bgr.shape[:2] != (entry.height, entry.width):
-            raise ValueError(f"{set_dir / entry.file} is {bgr.shape[1]} x {bgr.shape[0]} pixels, {SfmCameras.FILE} "
-                             f"says {entry.width} x {entry.height}: run the sfm stage again with --force")
+            raise ValueError(
+                f"{set_dir / entry.file} is {bgr.shape[1]} x {bgr.shape[0]} pixels, {SfmCameras.FILE} "
+                f"says {entry.width} x {entry.height}: run the sfm stage again with --force"
+            )
         view = View(entry.name, cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), entry.unit_camera(unit_from_scene))
         if labels is not None:
             stem = Path((source_names or {}).get(entry.name, entry.name)).stem
@@ -267,8 +284,10 @@ def load_sfm_set(set_dir: Path, *, held_out: Optional[list[str]] = None, eval_ev
         index = {v.name: i for i, v in enumerate(views)}
         missing = [n for n in held_out if n not in index]
         if missing:
-            raise ValueError(f"{set_dir / SfmCameras.FILE} has no registered photo {missing[0]!r} that the field "
-                             "held out: run the field stage again with --force")
+            raise ValueError(
+                f"{set_dir / SfmCameras.FILE} has no registered photo {missing[0]!r} that the field "
+                "held out: run the field stage again with --force"
+            )
         eval_views = sorted(index[n] for n in held_out)
     return PhotoSet(views, eval_views, points, cameras.scene_from_unit)
 
@@ -284,20 +303,26 @@ def read_label_mask(path: Path, entry: CameraRecord) -> Optional[np.ndarray]:
     distortion = entry.distortion
     mask = cv2.resize(mask, (distortion.width, distortion.height), interpolation=cv2.INTER_NEAREST)
     map_x, map_y = undistortion_maps(entry)
-    return cv2.remap(mask.astype(np.uint8), map_x, map_y, interpolation=cv2.INTER_NEAREST,
-                     borderMode=cv2.BORDER_CONSTANT, borderValue=IGNORE)
+    return cv2.remap(
+        mask.astype(np.uint8),
+        map_x,
+        map_y,
+        interpolation=cv2.INTER_NEAREST,
+        borderMode=cv2.BORDER_CONSTANT,
+        borderValue=IGNORE,
+    )
 
 
 def undistortion_maps(entry: CameraRecord) -> tuple[np.ndarray, np.ndarray]:
     """cv2.remap maps from a photo at its working (distorted) size to its undistorted
     pinhole image (``entry``: the photo's record of the sfm stage)."""
     distortion = entry.distortion
-    camera = pycolmap.Camera(model=distortion.model, width=distortion.width, height=distortion.height,
-                             params=list(distortion.params))
+    camera = pycolmap.Camera(
+        model=distortion.model, width=distortion.width, height=distortion.height, params=list(distortion.params)
+    )
     k = entry.K
-    v, u = np.mgrid[0:entry.height, 0:entry.width]
-    cam = np.stack([(u.ravel() + 0.5 - k[0, 2]) / k[0, 0], (v.ravel() + 0.5 - k[1, 2]) / k[1, 1],
-                    np.ones(u.size)], 1)
+    v, u = np.mgrid[0 : entry.height, 0 : entry.width]
+    cam = np.stack([(u.ravel() + 0.5 - k[0, 2]) / k[0, 0], (v.ravel() + 0.5 - k[1, 2]) / k[1, 1], np.ones(u.size)], 1)
     source = camera.img_from_cam(cam, check_cheirality=False)
     map_x = (source[:, 0] - 0.5).reshape(entry.height, entry.width).astype(np.float32)
     map_y = (source[:, 1] - 0.5).reshape(entry.height, entry.width).astype(np.float32)
@@ -318,8 +343,9 @@ def read_probability_maps(path: Path, entry: CameraRecord, max_side: int) -> dic
         channels = []
         for channel in npz[head].astype(np.float32):
             full = cv2.resize(channel, (distortion.width, distortion.height), interpolation=cv2.INTER_LINEAR)
-            warped = cv2.remap(full, map_x, map_y, interpolation=cv2.INTER_LINEAR,
-                               borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+            warped = cv2.remap(
+                full, map_x, map_y, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0.0
+            )
             channels.append(cv2.resize(warped, size, interpolation=cv2.INTER_AREA))
         stack = np.stack(channels)
         out[head] = stack / np.maximum(stack.sum(0, keepdims=True), 1e-6)

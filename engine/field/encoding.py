@@ -17,8 +17,9 @@ class FrequencyEncoding(nn.Module):
     def __init__(self, in_dim: int, n_frequencies: int, include_input: bool = True) -> None:
         super().__init__()
         self.in_dim, self.n_frequencies, self.include_input = in_dim, n_frequencies, include_input
-        self.register_buffer("scales", math.pi * 2.0 ** torch.arange(n_frequencies, dtype=torch.float32),
-                             persistent=False)
+        self.register_buffer(
+            "scales", math.pi * 2.0 ** torch.arange(n_frequencies, dtype=torch.float32), persistent=False
+        )
         self.out_dim = in_dim * (2 * n_frequencies + int(include_input))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -47,14 +48,20 @@ class GridEncoding(nn.Module):
     level bounds the detail; memory is C * R^3 floats per level (256^3 x 4: 256 MiB).
     """
 
-    def __init__(self, levels: int = 6, channels: int = 4, base_resolution: int = 16,
-                 finest_resolution: int = 256, init_scale: float = 1e-4) -> None:
+    def __init__(
+        self,
+        levels: int = 6,
+        channels: int = 4,
+        base_resolution: int = 16,
+        finest_resolution: int = 256,
+        init_scale: float = 1e-4,
+    ) -> None:
         super().__init__()
         self.resolutions = grid_resolutions(levels, base_resolution, finest_resolution)
         self.channels = channels
         self.grids = nn.ParameterList(
-            nn.Parameter(torch.empty(1, channels, r, r, r).uniform_(-init_scale, init_scale))
-            for r in self.resolutions)
+            nn.Parameter(torch.empty(1, channels, r, r, r).uniform_(-init_scale, init_scale)) for r in self.resolutions
+        )
         self.out_dim = levels * channels
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -72,8 +79,9 @@ class GridEncoding(nn.Module):
         where = x.reshape(parts, -1, 1, 1, 3).to(self.grids[0].dtype)
         features = []
         for grid in self.grids:
-            sampled = F.grid_sample(grid.expand(parts, -1, -1, -1, -1), where, mode="bilinear",
-                                    padding_mode="border", align_corners=True)  # [parts, C, n / parts, 1, 1]
+            sampled = F.grid_sample(
+                grid.expand(parts, -1, -1, -1, -1), where, mode="bilinear", padding_mode="border", align_corners=True
+            )  # [parts, C, n / parts, 1, 1]
             features.append(sampled.reshape(parts, self.channels, -1).permute(1, 0, 2).reshape(self.channels, -1))
         return torch.cat(features, 0).t()[:n]
 
@@ -90,8 +98,11 @@ def reference_grid_lookup(grid: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
     for dx in (0, 1):
         for dy in (0, 1):
             for dz in (0, 1):
-                weight = ((frac[:, 0] if dx else 1 - frac[:, 0]) * (frac[:, 1] if dy else 1 - frac[:, 1])
-                          * (frac[:, 2] if dz else 1 - frac[:, 2]))
+                weight = (
+                    (frac[:, 0] if dx else 1 - frac[:, 0])
+                    * (frac[:, 1] if dy else 1 - frac[:, 1])
+                    * (frac[:, 2] if dz else 1 - frac[:, 2])
+                )
                 corner = volume[:, low[:, 2] + dz, low[:, 1] + dy, low[:, 0] + dx]  # [C, N]
                 out = out + weight[:, None] * corner.t()
     return out
@@ -105,14 +116,23 @@ def spherical_harmonics(d: torch.Tensor, degree: int = 4) -> torch.Tensor:
         out += [-0.48860251190291987 * y, 0.48860251190291987 * z, -0.48860251190291987 * x]
     if degree > 2:
         xx, yy, zz = x * x, y * y, z * z
-        out += [1.0925484305920792 * x * y, -1.0925484305920792 * y * z,
-                0.94617469575755997 * zz - 0.31539156525251999, -1.0925484305920792 * x * z,
-                0.54627421529603959 * (xx - yy)]
+        out += [
+            1.0925484305920792 * x * y,
+            -1.0925484305920792 * y * z,
+            0.94617469575755997 * zz - 0.31539156525251999,
+            -1.0925484305920792 * x * z,
+            0.54627421529603959 * (xx - yy),
+        ]
     if degree > 3:
-        out += [0.59004358992664352 * y * (-3.0 * xx + yy), 2.8906114426405538 * x * y * z,
-                0.45704579946446572 * y * (1.0 - 5.0 * zz), 0.3731763325901154 * z * (5.0 * zz - 3.0),
-                0.45704579946446572 * x * (1.0 - 5.0 * zz), 1.4453057213202769 * z * (xx - yy),
-                0.59004358992664352 * x * (-xx + 3.0 * yy)]
+        out += [
+            0.59004358992664352 * y * (-3.0 * xx + yy),
+            2.8906114426405538 * x * y * z,
+            0.45704579946446572 * y * (1.0 - 5.0 * zz),
+            0.3731763325901154 * z * (5.0 * zz - 3.0),
+            0.45704579946446572 * x * (1.0 - 5.0 * zz),
+            1.4453057213202769 * z * (xx - yy),
+            0.59004358992664352 * x * (-xx + 3.0 * yy),
+        ]
     if degree > 4:
         raise ValueError("spherical harmonics are implemented up to degree 4")
     return torch.stack(out, -1)

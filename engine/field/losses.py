@@ -14,8 +14,9 @@ def gaussian_window(size: int, sigma: float = 1.5, device: torch.device | str = 
     return g[:, None] * g[None, :]
 
 
-def ssim(x: torch.Tensor, y: torch.Tensor, kernel: int = 11, stride: int = 1, sigma: float = 1.5,
-         data_range: float = 1.0) -> torch.Tensor:
+def ssim(
+    x: torch.Tensor, y: torch.Tensor, kernel: int = 11, stride: int = 1, sigma: float = 1.5, data_range: float = 1.0
+) -> torch.Tensor:
     """Mean SSIM of images x, y [B, C, H, W] with a Gaussian window of ``kernel`` taps moved by ``stride``
     (differentiable: S3IM's; for evaluation use ``engine.core.metrics.ssim``)."""
     c = x.shape[1]
@@ -39,8 +40,16 @@ def virtual_patches(values: torch.Tensor, order: torch.Tensor, patch_height: int
     return picked.t().reshape(1, values.shape[1], patch_height, -1)
 
 
-def s3im(pred: torch.Tensor, target: torch.Tensor, *, kernel: int = 4, stride: int = 4, repeats: int = 10,
-         patch_height: int = 64, generator: torch.Generator | None = None) -> torch.Tensor:
+def s3im(
+    pred: torch.Tensor,
+    target: torch.Tensor,
+    *,
+    kernel: int = 4,
+    stride: int = 4,
+    repeats: int = 10,
+    patch_height: int = 64,
+    generator: torch.Generator | None = None,
+) -> torch.Tensor:
     """Eq. 6-7: 1 - SSIM over virtual patches made of the batch's rays.
 
     The batch [N, 3] (rays from many images, in random order) is laid out as a
@@ -52,14 +61,20 @@ def s3im(pred: torch.Tensor, target: torch.Tensor, *, kernel: int = 4, stride: i
     n = pred.shape[0]
     usable = n - n % patch_height
     if usable // patch_height < kernel:
-        raise ValueError(f"S3IM needs at least {patch_height * kernel} rays per batch for a "
-                         f"{patch_height}-row patch and a {kernel}-tap window, got {n}")
+        raise ValueError(
+            f"S3IM needs at least {patch_height * kernel} rays per batch for a "
+            f"{patch_height}-row patch and a {kernel}-tap window, got {n}"
+        )
     orders = [torch.arange(usable, device=pred.device)]
     for _ in range(repeats - 1):
         orders.append(torch.randperm(n, device=pred.device, generator=generator)[:usable])
     order = torch.cat(orders)
-    return 1.0 - ssim(virtual_patches(pred, order, patch_height), virtual_patches(target, order, patch_height),
-                      kernel=kernel, stride=stride)
+    return 1.0 - ssim(
+        virtual_patches(pred, order, patch_height),
+        virtual_patches(target, order, patch_height),
+        kernel=kernel,
+        stride=stride,
+    )
 
 
 def distortion(weights: torch.Tensor, t: torch.Tensor, far: torch.Tensor) -> torch.Tensor:
@@ -87,8 +102,9 @@ def soft_cross_entropy(logits: torch.Tensor, target: torch.Tensor, valid: torch.
     return loss.mean()
 
 
-def interlevel(fine_edges: torch.Tensor, fine_weights: torch.Tensor, proposal_edges: torch.Tensor,
-               proposal_weights: torch.Tensor) -> torch.Tensor:
+def interlevel(
+    fine_edges: torch.Tensor, fine_weights: torch.Tensor, proposal_edges: torch.Tensor, proposal_weights: torch.Tensor
+) -> torch.Tensor:
     """mip-NeRF 360's proposal loss (Barron et al. 2022, Eq. 13): the proposal's weights, summed over
     the proposal intervals that overlap each of the field's intervals, must bound the field's weight
     there from above; sum_i max(0, w_i - bound_i)^2 / w_i, averaged over rays. The field's weights
@@ -97,15 +113,22 @@ def interlevel(fine_edges: torch.Tensor, fine_weights: torch.Tensor, proposal_ed
     w = fine_weights.detach()
     cumulative = torch.cat([torch.zeros_like(proposal_weights[:, :1]), torch.cumsum(proposal_weights, -1)], -1)
     last = proposal_weights.shape[1]
-    low = (torch.searchsorted(proposal_edges.contiguous(), fine_edges[:, :-1].contiguous(), right=True) - 1
-           ).clamp(0, last)
+    low = (torch.searchsorted(proposal_edges.contiguous(), fine_edges[:, :-1].contiguous(), right=True) - 1).clamp(
+        0, last
+    )
     high = torch.searchsorted(proposal_edges.contiguous(), fine_edges[:, 1:].contiguous(), right=False).clamp(0, last)
     bound = cumulative.gather(1, high) - cumulative.gather(1, low)
     return (torch.clamp(w - bound, min=0.0) ** 2 / (w + 1e-7)).sum(-1).mean()
 
 
-def depth_terms(weights: torch.Tensor, t: torch.Tensor, far_edges: torch.Tensor, depth: torch.Tensor,
-                confidence: torch.Tensor, margin: float = 0.02) -> dict[str, torch.Tensor]:
+def depth_terms(
+    weights: torch.Tensor,
+    t: torch.Tensor,
+    far_edges: torch.Tensor,
+    depth: torch.Tensor,
+    confidence: torch.Tensor,
+    margin: float = 0.02,
+) -> dict[str, torch.Tensor]:
     """Depth supervision of rays with a measured distance ``depth`` [R] (NaN: none), weighted by
     the map's ``confidence`` [R]; ``weights`` [R, S] at sample distances ``t`` [R, S] whose
     intervals end at ``far_edges`` [R, S] (each sample's interval's far end).
@@ -131,5 +154,4 @@ def depth_terms(weights: torch.Tensor, t: torch.Tensor, far_edges: torch.Tensor,
     relative = (expected - measured) / measured
     depth_loss = F.huber_loss(relative, torch.zeros_like(relative), reduction="none", delta=margin) / margin
     norm = conf.sum().clamp(min=1e-6)
-    return {"free": (conf * free).sum() / norm, "depth": (conf * depth_loss).sum() / norm,
-            "rays": valid.sum().float()}
+    return {"free": (conf * free).sum() / norm, "depth": (conf * depth_loss).sum() / norm, "rays": valid.sum().float()}

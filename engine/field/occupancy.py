@@ -17,8 +17,13 @@ from ..core.camera import PinholeCamera
 
 
 class OccupancyGrid:
-    def __init__(self, resolution: int = 64, device: torch.device | str = "cpu", decay: float = 0.95,
-                 alpha_threshold: float = 0.01) -> None:
+    def __init__(
+        self,
+        resolution: int = 64,
+        device: torch.device | str = "cpu",
+        decay: float = 0.95,
+        alpha_threshold: float = 0.01,
+    ) -> None:
         self.resolution = resolution
         self.device = torch.device(device)
         self.decay = decay
@@ -62,8 +67,15 @@ class OccupancyGrid:
             uv, z = camera.project_torch(centres, min_depth=1e-6)
             pad = margin * float(camera.K[0, 0]) / z.clamp(min=1e-6)
             u, v = uv[:, 0], uv[:, 1]
-            seen |= ((z > -margin) & (u > -pad) & (u < camera.width + pad) & (v > -pad)
-                     & (v < camera.height + pad) & (z > camera.near - margin) & (z < camera.far + margin))
+            seen |= (
+                (z > -margin)
+                & (u > -pad)
+                & (u < camera.width + pad)
+                & (v > -pad)
+                & (v < camera.height + pad)
+                & (z > camera.near - margin)
+                & (z < camera.far + margin)
+            )
         self.visible = seen.reshape(self.density.shape)
         if len(points):
             i = self.cell_index(points.to(self.device))
@@ -86,7 +98,7 @@ class OccupancyGrid:
         values.zero_()
         index = candidates.nonzero().squeeze(1)
         for start in range(0, len(index), chunk):
-            part = index[start:start + chunk]
+            part = index[start : start + chunk]
             values[part] = density_fn(centres[part] + jitter[part]).float()
         previous = torch.where(torch.isinf(self.density), torch.zeros_like(self.density), self.density)
         self.density = torch.maximum(previous * self.decay, values.reshape(self.density.shape))

@@ -18,7 +18,7 @@ fall in cells the occupancy grid marks empty are not evaluated (their density is
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Optional
+from typing import Any, Optional
 
 import torch
 
@@ -39,12 +39,10 @@ class Rays:
         return self.origins.shape[0]
 
     def slice(self, start: int, stop: int) -> "Rays":
-        return Rays(self.origins[start:stop], self.directions[start:stop], self.near[start:stop],
-                    self.far[start:stop])
+        return Rays(self.origins[start:stop], self.directions[start:stop], self.near[start:stop], self.far[start:stop])
 
     def to(self, device: torch.device) -> "Rays":
-        return Rays(self.origins.to(device), self.directions.to(device), self.near.to(device),
-                    self.far.to(device))
+        return Rays(self.origins.to(device), self.directions.to(device), self.near.to(device), self.far.to(device))
 
 
 @dataclass(frozen=True)
@@ -74,8 +72,11 @@ def stratified(near: torch.Tensor, far: torch.Tensor, n: int, jitter: bool) -> t
     """(t [R, n], bin edges [R, n + 1]): one sample in each of n equal bins."""
     steps = torch.linspace(0.0, 1.0, n + 1, device=near.device)
     edges = near[:, None] + (far - near)[:, None] * steps
-    u = torch.rand(near.shape[0], n, device=near.device) if jitter else torch.full((near.shape[0], n), 0.5,
-                                                                                   device=near.device)
+    u = (
+        torch.rand(near.shape[0], n, device=near.device)
+        if jitter
+        else torch.full((near.shape[0], n), 0.5, device=near.device)
+    )
     return edges[:, :-1] + (edges[:, 1:] - edges[:, :-1]) * u, edges
 
 
@@ -120,12 +121,12 @@ def interval_weights(sigma: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
     return torch.exp(-before) * (1.0 - torch.exp(-optical))
 
 
-def integrate(weights: torch.Tensor, t: torch.Tensor, values: dict[str, torch.Tensor],
-              background: "float | torch.Tensor") -> dict[str, torch.Tensor]:
+def integrate(
+    weights: torch.Tensor, t: torch.Tensor, values: dict[str, torch.Tensor], background: "float | torch.Tensor"
+) -> dict[str, torch.Tensor]:
     """Eq. 4: the ray's colour, expected depth, opacity and semantic logits from the weights."""
     opacity = weights.sum(-1)
-    out = {"opacity": opacity, "weights": weights,
-           "depth": (weights * t).sum(-1) / opacity.clamp(min=1e-6)}
+    out = {"opacity": opacity, "weights": weights, "depth": (weights * t).sum(-1) / opacity.clamp(min=1e-6)}
     out["rgb"] = (weights[..., None] * values["rgb"]).sum(-2) + (1.0 - opacity[:, None]) * background
     if "semantic" in values:
         # Class probabilities are rendered, not logits: a pixel's label distribution is the
@@ -148,8 +149,9 @@ def integrate(weights: torch.Tensor, t: torch.Tensor, values: dict[str, torch.Te
 Occupied = Callable[[torch.Tensor], torch.Tensor]  # points [N, 3] -> bool [N]
 
 
-def evaluate(field: torch.nn.Module, points: torch.Tensor, directions: torch.Tensor,
-             mask: Optional[torch.Tensor], semantic: bool) -> dict[str, torch.Tensor]:
+def evaluate(
+    field: torch.nn.Module, points: torch.Tensor, directions: torch.Tensor, mask: Optional[torch.Tensor], semantic: bool
+) -> dict[str, torch.Tensor]:
     """The field at points [R, S, 3] where ``mask`` [R, S] is set; density 0 elsewhere."""
     r, s, _ = points.shape
     flat = points.reshape(-1, 3)
@@ -178,15 +180,52 @@ def resample_edges(edges: torch.Tensor, weights: torch.Tensor, n: int, jitter: b
     cdf = torch.cat([torch.zeros_like(pdf[:, :1]), torch.cumsum(pdf, -1)], -1).clamp(max=1.0)
     cdf[:, -1] = 1.0
     k = n + 1
-    offset = torch.rand(weights.shape[0], k, device=weights.device) if jitter else torch.full(
-        (weights.shape[0], k), 0.5, device=weights.device)
+    offset = (
+        torch.rand(weights.shape[0], k, device=weights.device)
+        if jitter
+        else torch.full((weights.shape[0], k), 0.5, device=weights.device)
+    )
     u = ((torch.arange(k, device=weights.device) + offset) / k).clamp(0.0, 1.0).contiguous()
     return invert_cdf(cdf, edges, u, 1e-9, clamp=True).sort(-1).values
 
 
-def render_proposal(proposal: torch.nn.Module, field: torch.nn.Module, rays: Rays, sampling: Sampling, *,
-                    jitter: bool = True, semantic: bool = True, guide: Optional[torch.Tensor] = None,
-                    band: float = 0.01) -> dict[str, dict[str, torch.Tensor]]:
+def _proposal_rounds(
+    proposal: torch.nn.Module, span: Any, o: torch.Tensor, d: torch.Tensor, sampling: Sampling, jitter: bool
+) -> tuple[torch.Tensor, list, int]:
+    """The proposal network's rounds: uniform bins first (one random shift per ray with ``jitter``, the
+    first and last edge kept), then each round's edges resampled from the last round's weights. Returns
+    the last edges, every round's (edges, weights) and the number of proposal evaluations per ray."""
+    r = len(o)
+    count = sampling.n_proposal[0]
+    s = torch.linspace(0.0, 1.0, count + 1, device=o.device).expand(r, count + 1)
+    if jitter:
+        shift = (torch.rand(r, 1, device=o.device) - 0.5) / count
+        s = torch.cat([s[:, :1], (s[:, 1:-1] + shift).clamp(0, 1), s[:, -1:]], -1)
+    rounds: list = []
+    evaluated = 0
+    for index, count in enumerate(sampling.n_proposal):
+        if index:
+            with torch.no_grad():
+                s = resample_edges(s, rounds[-1][1].detach(), count, jitter)
+        t = span.t_of(s)
+        middle = span.t_of((s[:, 1:] + s[:, :-1]) / 2)
+        sigma = proposal.density((o[:, None] + d[:, None] * middle[..., None]).reshape(-1, 3)).reshape(middle.shape)
+        rounds.append((s, interval_weights(sigma.float(), t[:, 1:] - t[:, :-1])))
+        evaluated += count
+    return s, rounds, evaluated
+
+
+def render_proposal(
+    proposal: torch.nn.Module,
+    field: torch.nn.Module,
+    rays: Rays,
+    sampling: Sampling,
+    *,
+    jitter: bool = True,
+    semantic: bool = True,
+    guide: Optional[torch.Tensor] = None,
+    band: float = 0.01,
+) -> dict[str, dict[str, torch.Tensor]]:
     """The proposal sampler (module text). 'coarse' holds the last proposal round's weights,
     'proposals' every round's (s edges, weights) for losses.interlevel, 's' the field's
     interval edges in the normalised ray coordinate.
@@ -198,29 +237,14 @@ def render_proposal(proposal: torch.nn.Module, field: torch.nn.Module, rays: Ray
     Rays without a measurement get empty intervals at the far end."""
     span = ray_span(rays.origins, rays.directions, rays.near, field.spec.region)
     o, d = rays.origins, rays.directions
-    r = len(rays)
-    count = sampling.n_proposal[0]
-    s = torch.linspace(0.0, 1.0, count + 1, device=o.device).expand(r, count + 1)
-    if jitter:  # one random shift of the bins per ray, the first and last edge kept
-        shift = (torch.rand(r, 1, device=o.device) - 0.5) / count
-        s = torch.cat([s[:, :1], (s[:, 1:-1] + shift).clamp(0, 1), s[:, -1:]], -1)
-    rounds = []
-    evaluated_proposal = 0
-    for index, count in enumerate(sampling.n_proposal):
-        if index:
-            with torch.no_grad():
-                s = resample_edges(s, rounds[-1][1].detach(), count, jitter)
-        t = span.t_of(s)
-        middle = span.t_of((s[:, 1:] + s[:, :-1]) / 2)
-        sigma = proposal.density((o[:, None] + d[:, None] * middle[..., None]).reshape(-1, 3)).reshape(middle.shape)
-        rounds.append((s, interval_weights(sigma.float(), t[:, 1:] - t[:, :-1])))
-        evaluated_proposal += count
+    s, rounds, evaluated_proposal = _proposal_rounds(proposal, span, o, d, sampling, jitter)
     with torch.no_grad():
         s = resample_edges(s, rounds[-1][1].detach(), sampling.n_fine, jitter)
         if guide is not None:
             known = torch.isfinite(guide)
-            at = torch.where(known, guide, span.far)[:, None] * torch.tensor([1.0 - band, 1.0, 1.0 + band],
-                                                                               device=o.device)
+            at = torch.where(known, guide, span.far)[:, None] * torch.tensor(
+                [1.0 - band, 1.0, 1.0 + band], device=o.device
+            )
             s = torch.cat([s, torch.where(known[:, None], span.s_of(at), torch.ones_like(at))], -1).sort(-1).values
     t = span.t_of(s)
     middle = span.t_of((s[:, 1:] + s[:, :-1]) / 2)
@@ -228,23 +252,39 @@ def render_proposal(proposal: torch.nn.Module, field: torch.nn.Module, rays: Ray
     weights = interval_weights(values["sigma"].float(), t[:, 1:] - t[:, :-1])
     fine = integrate(weights, middle, values, _background(field, d, sampling))
     last = rounds[-1]
-    return {"coarse": {"weights": last[1], "opacity": last[1].sum(-1)}, "fine": fine, "proposals": rounds,
-            "s": s, "t": middle, "t_edges": t, "far": t[:, -1],
-            "samples": {"per_ray": torch.tensor(float(s.shape[1] - 1)),
-                        "proposal_per_ray": torch.tensor(float(evaluated_proposal))}}
+    return {
+        "coarse": {"weights": last[1], "opacity": last[1].sum(-1)},
+        "fine": fine,
+        "proposals": rounds,
+        "s": s,
+        "t": middle,
+        "t_edges": t,
+        "far": t[:, -1],
+        "samples": {
+            "per_ray": torch.tensor(float(s.shape[1] - 1)),
+            "proposal_per_ray": torch.tensor(float(evaluated_proposal)),
+        },
+    }
 
 
-def render_rays(coarse: torch.nn.Module, fine: torch.nn.Module, rays: Rays, sampling: Sampling, *,
-                occupied: Optional[Occupied] = None, jitter: bool = True,
-                semantic: bool = True, guide: Optional[torch.Tensor] = None,
-                band: float = 0.01) -> dict[str, dict[str, torch.Tensor]]:
+def render_rays(
+    coarse: torch.nn.Module,
+    fine: torch.nn.Module,
+    rays: Rays,
+    sampling: Sampling,
+    *,
+    occupied: Optional[Occupied] = None,
+    jitter: bool = True,
+    semantic: bool = True,
+    guide: Optional[torch.Tensor] = None,
+    band: float = 0.01,
+) -> dict[str, dict[str, torch.Tensor]]:
     """{'coarse': ..., 'fine': ...} renders of ``rays``, each with rgb, depth, opacity, weights
     (and semantic logits); plus 'samples' (evaluated samples per ray, for statistics).
     With the proposal sampler ``coarse`` is the proposal density (render_proposal, which
     alone reads ``guide`` and ``band``)."""
     if sampling.mode == "proposal":
-        return render_proposal(coarse, fine, rays, sampling, jitter=jitter, semantic=semantic, guide=guide,
-                               band=band)
+        return render_proposal(coarse, fine, rays, sampling, jitter=jitter, semantic=semantic, guide=guide, band=band)
     rays = clip_to_box(rays)
     o, d = rays.origins, rays.directions
     t_c, edges = stratified(rays.near, rays.far, sampling.n_coarse, jitter)
@@ -270,8 +310,7 @@ def render_rays(coarse: torch.nn.Module, fine: torch.nn.Module, rays: Rays, samp
         mask_all = torch.cat([mask_c, mask_f], -1)
         merged = evaluate(fine, p_all, d, mask_all, semantic)
         evaluated = evaluated + mask_all.sum()
-    values = {k: v.gather(1, order.view(*order.shape, *([1] * (v.dim() - 2))).expand_as(v))
-              for k, v in merged.items()}
+    values = {k: v.gather(1, order.view(*order.shape, *([1] * (v.dim() - 2))).expand_as(v)) for k, v in merged.items()}
     w_f = composite(t_all, values["sigma"], rays.far)
     result["fine"] = integrate(w_f, t_all, values, _background(fine, d, sampling))
     result["samples"] = {"per_ray": evaluated.float() / max(1, len(rays))}
@@ -280,14 +319,23 @@ def render_rays(coarse: torch.nn.Module, fine: torch.nn.Module, rays: Rays, samp
 
 
 @torch.no_grad()
-def render_chunked(coarse: torch.nn.Module, fine: torch.nn.Module, rays: Rays, sampling: Sampling, *,
-                   occupied: Optional[Occupied] = None, chunk: int = 8192, semantic: bool = True,
-                   keep: tuple[str, ...] = ("rgb", "depth", "opacity", "semantic")) -> dict[str, torch.Tensor]:
+def render_chunked(
+    coarse: torch.nn.Module,
+    fine: torch.nn.Module,
+    rays: Rays,
+    sampling: Sampling,
+    *,
+    occupied: Optional[Occupied] = None,
+    chunk: int = 8192,
+    semantic: bool = True,
+    keep: tuple[str, ...] = ("rgb", "depth", "opacity", "semantic"),
+) -> dict[str, torch.Tensor]:
     """The fine render of many rays in chunks of ``chunk`` rays: bounded memory for a whole image."""
     parts: dict[str, list[torch.Tensor]] = {k: [] for k in keep}
     for start in range(0, len(rays), chunk):
-        out = render_rays(coarse, fine, rays.slice(start, start + chunk), sampling, occupied=occupied,
-                          jitter=False, semantic=semantic)["fine"]
+        out = render_rays(
+            coarse, fine, rays.slice(start, start + chunk), sampling, occupied=occupied, jitter=False, semantic=semantic
+        )["fine"]
         for key in keep:
             if key in out:
                 parts[key].append(out[key].float())

@@ -38,8 +38,10 @@ class Region:
     half: tuple[float, float, float] = (1.0, 1.0, 1.0)
 
     def tensors(self, device: torch.device | str) -> tuple[torch.Tensor, torch.Tensor]:
-        return (torch.tensor(self.centre, dtype=torch.float32, device=device),
-                torch.tensor(self.half, dtype=torch.float32, device=device))
+        return (
+            torch.tensor(self.centre, dtype=torch.float32, device=device),
+            torch.tensor(self.half, dtype=torch.float32, device=device),
+        )
 
 
 def contract(x: torch.Tensor, centre: torch.Tensor, half: torch.Tensor) -> torch.Tensor:
@@ -50,8 +52,15 @@ def contract(x: torch.Tensor, centre: torch.Tensor, half: torch.Tensor) -> torch
     return torch.where(norm <= 1.0, INNER * y, outer)
 
 
-def region_of_points(points: np.ndarray, *, low: float = 1.0, high: float = 99.0, pad: float = 0.15,
-                     min_share: float = 0.25, cameras: Optional[np.ndarray] = None) -> Region:
+def region_of_points(
+    points: np.ndarray,
+    *,
+    low: float = 1.0,
+    high: float = 99.0,
+    pad: float = 0.15,
+    min_share: float = 0.25,
+    cameras: Optional[np.ndarray] = None,
+) -> Region:
     """The region around points [N, 3] (unit frame): their per-axis percentile box, padded by
     ``pad`` of its size on each side, no axis thinner than ``min_share`` of the longest (a
     wall's region still has depth); then shrunk (5 % a time, at most 20 times) until none of
@@ -78,8 +87,9 @@ def region_of_points(points: np.ndarray, *, low: float = 1.0, high: float = 99.0
     return Region(tuple(float(v) for v in centre), tuple(float(v) for v in half))
 
 
-def ray_box(origins: torch.Tensor, directions: torch.Tensor, centre: torch.Tensor,
-            half: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def ray_box(
+    origins: torch.Tensor, directions: torch.Tensor, centre: torch.Tensor, half: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
     """(enter, leave) distances [R] of rays through the box; leave < enter where they miss it.
     Origins inside the box enter at a negative distance."""
     safe = torch.where(directions.abs() < 1e-9, torch.full_like(directions, 1e-9), directions)

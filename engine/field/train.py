@@ -37,12 +37,19 @@ def field_spec(cfg: FieldConfig, region: Optional[Region] = None) -> FieldSpec:
     """The field's spec; with the proposal sampler the scene is contracted around ``region``."""
     contracted = cfg.sampler == "proposal"
     region = region or Region()
-    return FieldSpec(kind=cfg.kind, levels=cfg.levels, channels=cfg.channels,
-                     finest_resolution=cfg.finest_resolution, hidden=cfg.hidden,
-                     n_elements=len(taxonomy.ELEMENTS), n_damages=len(taxonomy.DAMAGES), contracted=contracted,
-                     region_centre=region.centre if contracted else (0.0, 0.0, 0.0),
-                     region_half=region.half if contracted else (1.0, 1.0, 1.0),
-                     view_degree=cfg.view_degree)
+    return FieldSpec(
+        kind=cfg.kind,
+        levels=cfg.levels,
+        channels=cfg.channels,
+        finest_resolution=cfg.finest_resolution,
+        hidden=cfg.hidden,
+        n_elements=len(taxonomy.ELEMENTS),
+        n_damages=len(taxonomy.DAMAGES),
+        contracted=contracted,
+        region_centre=region.centre if contracted else (0.0, 0.0, 0.0),
+        region_half=region.half if contracted else (1.0, 1.0, 1.0),
+        view_degree=cfg.view_degree,
+    )
 
 
 def proposal_counts(text: str) -> tuple[int, ...]:
@@ -51,8 +58,9 @@ def proposal_counts(text: str) -> tuple[int, ...]:
 
 def sampling_of(cfg: FieldConfig) -> Sampling:
     if cfg.sampler == "proposal":
-        return Sampling(0, cfg.samples, shared_field=True, mode="proposal",
-                        n_proposal=proposal_counts(cfg.proposal_samples))
+        return Sampling(
+            0, cfg.samples, shared_field=True, mode="proposal", n_proposal=proposal_counts(cfg.proposal_samples)
+        )
     return Sampling(cfg.n_coarse, cfg.n_fine, shared_field=cfg.kind == "grid")
 
 
@@ -87,8 +95,9 @@ class Trainer:
         eps = 1e-15 if settings.kind == "grid" else 1e-8  # tiny eps: rarely touched grid cells still move
         # fused: one pass over each parameter instead of a dozen element-wise kernels; the dense
         # grids' Adam update was 19 % of a CPU step (bench: python -m engine.bench field)
-        self.optimizer = optimizer(groups, lr=settings.lr, betas=(0.9, 0.99), eps=eps,
-                                   fused=self.device.type in ("cpu", "cuda"))
+        self.optimizer = optimizer(
+            groups, lr=settings.lr, betas=(0.9, 0.99), eps=eps, fused=self.device.type in ("cpu", "cuda")
+        )
         self.occupancy: Optional[OccupancyGrid] = None
         if settings.occupancy_resolution > 0 and not self.proposal:
             self.occupancy = OccupancyGrid(settings.occupancy_resolution, self.device)
@@ -119,9 +128,17 @@ class Trainer:
             guide = None
             if self.proposal and s.depth_guided and batch.depth is not None:
                 guide = batch.depth.to(self.device)
-            out = render_rays(self.coarse, self.fine, batch.rays.to(self.device), self.sampling,
-                              occupied=self.occupancy, jitter=True, semantic=semantic, guide=guide,
-                              band=s.depth_margin / 2)
+            out = render_rays(
+                self.coarse,
+                self.fine,
+                batch.rays.to(self.device),
+                self.sampling,
+                occupied=self.occupancy,
+                jitter=True,
+                semantic=semantic,
+                guide=guide,
+                band=s.depth_margin / 2,
+            )
         losses = self.loss_terms(out, batch, fraction, semantic)
         loss = sum(weight * term for weight, term in losses.values())
         self.optimizer.zero_grad(set_to_none=True)
@@ -135,14 +152,18 @@ class Trainer:
         if self.occupancy is not None and self.step >= s.occupancy_warmup and self.step % s.occupancy_every == 0:
             terms["occupied"] = self.occupancy.update(self._density)
         self.elapsed += time.monotonic() - started
-        terms.update(loss=float(loss.detach()), psnr=metrics.psnr(terms["mse_fine"]),
-                     samples_per_ray=float(out["samples"]["per_ray"]))
+        terms.update(
+            loss=float(loss.detach()),
+            psnr=metrics.psnr(terms["mse_fine"]),
+            samples_per_ray=float(out["samples"]["per_ray"]),
+        )
         if "proposal_per_ray" in out["samples"]:
             terms["proposal_samples"] = float(out["samples"]["proposal_per_ray"])
         return terms
 
-    def loss_terms(self, out: dict[str, Any], batch: Any, fraction: float,
-                   semantic: bool) -> dict[str, tuple[float, torch.Tensor]]:
+    def loss_terms(
+        self, out: dict[str, Any], batch: Any, fraction: float, semantic: bool
+    ) -> dict[str, tuple[float, torch.Tensor]]:
         """The objective as named terms, each with its weight; the loss is their weighted sum (as
         nerfstudio's ``get_loss_dict``). The photometric MSE of the fine rendering and, with a coarse
         network, of the coarse one (Eq. 5); with proposal sampling the interlevel bound and the depth
@@ -158,9 +179,18 @@ class Trainer:
             if s.distortion_weight > 0:
                 terms["distortion"] = (s.distortion_weight, distortion(fine["weights"], out["t"], out["far"]))
         if s.s3im_weight > 0:
-            terms["s3im"] = (s.s3im_weight, s3im(fine["rgb"].float(), target, kernel=s.s3im_kernel,
-                                                 stride=s.s3im_stride, repeats=s.s3im_repeats,
-                                                 patch_height=s.s3im_patch_height, generator=self.generator))
+            terms["s3im"] = (
+                s.s3im_weight,
+                s3im(
+                    fine["rgb"].float(),
+                    target,
+                    kernel=s.s3im_kernel,
+                    stride=s.s3im_stride,
+                    repeats=s.s3im_repeats,
+                    patch_height=s.s3im_patch_height,
+                    generator=self.generator,
+                ),
+            )
         if semantic:
             term = self._semantic_loss(fine, batch)
             if not self.proposal:
@@ -173,13 +203,23 @@ class Trainer:
         ray coordinate (the far shell's long steps stay short), and the depth maps' free-space and depth
         terms, their weight decaying to ``depth_final_ratio`` over training."""
         s, fine = self.settings, out["fine"]
-        terms: dict[str, tuple[float, Any]] = {"interlevel": (s.interlevel_weight, sum(
-            interlevel(out["s"], fine["weights"], edges, weights) for edges, weights in out["proposals"]))}
+        terms: dict[str, tuple[float, Any]] = {
+            "interlevel": (
+                s.interlevel_weight,
+                sum(interlevel(out["s"], fine["weights"], edges, weights) for edges, weights in out["proposals"]),
+            )
+        }
         if s.distortion_weight > 0:
             terms["distortion"] = (s.distortion_weight, distortion(fine["weights"], out["s"][:, :-1], out["s"][:, -1]))
         if batch.depth is not None and s.depth_weight > 0:
-            depth = depth_terms(fine["weights"], out["t"], out["t_edges"][:, 1:], batch.depth.to(self.device),
-                                batch.depth_confidence.to(self.device), s.depth_margin)
+            depth = depth_terms(
+                fine["weights"],
+                out["t"],
+                out["t_edges"][:, 1:],
+                batch.depth.to(self.device),
+                batch.depth_confidence.to(self.device),
+                s.depth_margin,
+            )
             weight = s.depth_weight * s.depth_final_ratio ** min(1.0, fraction)
             terms.update(depth_free=(weight, depth["free"]), depth_error=(weight, depth["depth"]))
         return terms
@@ -196,10 +236,13 @@ class Trainer:
             soft = batch.soft.to(self.device)
             valid = torch.isfinite(soft).all(-1)
             soft = torch.nan_to_num(soft)
-            return (soft_cross_entropy(logits[:, :n_el], soft[:, :n_el], valid)
-                    + soft_cross_entropy(logits[:, n_el:], soft[:, n_el:], valid))
-        for labels, part, count in ((batch.element, logits[:, :n_el], n_el),
-                                    (batch.damage, logits[:, n_el:], len(taxonomy.DAMAGES))):
+            return soft_cross_entropy(logits[:, :n_el], soft[:, :n_el], valid) + soft_cross_entropy(
+                logits[:, n_el:], soft[:, n_el:], valid
+            )
+        for labels, part, count in (
+            (batch.element, logits[:, :n_el], n_el),
+            (batch.damage, logits[:, n_el:], len(taxonomy.DAMAGES)),
+        ):
             if labels is None:
                 continue
             labels = labels.to(self.device)
@@ -215,8 +258,15 @@ class Trainer:
         self.coarse.eval()
         self.fine.eval()
         with torch.autocast("cuda", dtype=torch.bfloat16, enabled=self.autocast):
-            out = render_chunked(self.coarse, self.fine, rays.to(self.device), self.sampling,
-                                 occupied=self.occupancy, chunk=chunk, semantic=True)
+            out = render_chunked(
+                self.coarse,
+                self.fine,
+                rays.to(self.device),
+                self.sampling,
+                occupied=self.occupancy,
+                chunk=chunk,
+                semantic=True,
+            )
         self.coarse.train(was)
         self.fine.train(was)
         return {k: v.cpu() for k, v in out.items()}
@@ -224,8 +274,12 @@ class Trainer:
     def render_view(self, index: int, scale: float = 1.0) -> dict[str, Any]:
         rays, (w, h), image = self.data.image_rays(index, scale)
         out = self.render(rays)
-        result = {"rgb": out["rgb"].reshape(h, w, 3).clamp(0, 1).numpy(), "depth": out["depth"].reshape(h, w).numpy(),
-                  "opacity": out["opacity"].reshape(h, w).numpy(), "target": image}
+        result = {
+            "rgb": out["rgb"].reshape(h, w, 3).clamp(0, 1).numpy(),
+            "depth": out["depth"].reshape(h, w).numpy(),
+            "opacity": out["opacity"].reshape(h, w).numpy(),
+            "target": image,
+        }
         if "semantic" in out:
             result["semantic"] = out["semantic"].reshape(h, w, -1).numpy()
         return result
@@ -242,13 +296,20 @@ class Trainer:
         for index in views:
             r = self.render_view(index, scale)
             truth = r["target"].astype(np.float32) / 255.0
-            row = {"view": self.data.views[index].name, "psnr": metrics.psnr_of(r["rgb"], truth),
-                   "ssim": metrics.ssim(r["rgb"], truth), "render": r}
+            row = {
+                "view": self.data.views[index].name,
+                "psnr": metrics.psnr_of(r["rgb"], truth),
+                "ssim": metrics.ssim(r["rgb"], truth),
+                "render": r,
+            }
             if area and scale < 1.0:
                 row["psnr_area"], row["psnr_full"] = self.full_size_psnr(index, truth)
             rows.append(row)
-        summary = {"psnr": float(np.mean([r["psnr"] for r in rows])) if rows else math.nan,
-                   "ssim": float(np.mean([r["ssim"] for r in rows])) if rows else math.nan, "views": rows}
+        summary = {
+            "psnr": float(np.mean([r["psnr"] for r in rows])) if rows else math.nan,
+            "ssim": float(np.mean([r["ssim"] for r in rows])) if rows else math.nan,
+            "views": rows,
+        }
         if rows and "psnr_area" in rows[0]:
             summary["psnr_area"] = float(np.mean([r["psnr_area"] for r in rows]))
             summary["psnr_full"] = float(np.mean([r["psnr_full"] for r in rows]))
@@ -267,9 +328,14 @@ class Trainer:
     # -- checkpoints ------------------------------------------------------------------------------
 
     def state_dict(self) -> dict[str, Any]:
-        state = {"step": self.step, "elapsed": self.elapsed, "coarse": self.coarse.state_dict(),
-                 "optimizer": self.optimizer.state_dict(), "generator": self.generator.get_state(),
-                 "torch_rng": torch.get_rng_state()}
+        state = {
+            "step": self.step,
+            "elapsed": self.elapsed,
+            "coarse": self.coarse.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "generator": self.generator.get_state(),
+            "torch_rng": torch.get_rng_state(),
+        }
         if self.fine is not self.coarse:
             state["fine"] = self.fine.state_dict()
         if self.occupancy is not None:

@@ -35,20 +35,40 @@ def labelled_accuracy(net: IPSANet, samples: list[Sample], device: str = "cpu") 
     return right / total if total else None
 
 
-def adapt(net: IPSANet, samples: list[Sample], settings: AdaptSettings, device: str = "cpu",
-          report: Optional[Callable[[int, dict[str, float]], None]] = None) -> dict[str, Any]:
+def adapt(
+    net: IPSANet,
+    samples: list[Sample],
+    settings: AdaptSettings,
+    device: str = "cpu",
+    report: Optional[Callable[[int, dict[str, float]], None]] = None,
+) -> dict[str, Any]:
     """Fine-tune ``net`` in place on ``samples``; returns the steps, seconds and the
     labelled-pixel accuracy before and after (on the same photos: a check that it fit,
     not a held-out score)."""
     before = labelled_accuracy(net, samples, device)
     mix = Mix({"scene": samples}, {"scene": 1.0}, Augment(crop=settings.crop, scale=(0.7, 1.3)), seed=settings.seed)
-    run = train(net, mix, TrainSettings(steps=settings.steps, batch=settings.batch, crop=settings.crop,
-                                        lr=settings.lr, warmup=max(1, min(20, settings.steps // 5)),
-                                        seed=settings.seed), device, report)
+    run = train(
+        net,
+        mix,
+        TrainSettings(
+            steps=settings.steps,
+            batch=settings.batch,
+            crop=settings.crop,
+            lr=settings.lr,
+            warmup=max(1, min(20, settings.steps // 5)),
+            seed=settings.seed,
+        ),
+        device,
+        report,
+    )
     after = labelled_accuracy(net, samples, device)
-    return {"photos": len(samples), "steps": run["steps"], "seconds": run["seconds"],
-            "labelled_accuracy_before": None if before is None else round(before, 4),
-            "labelled_accuracy_after": None if after is None else round(after, 4)}
+    return {
+        "photos": len(samples),
+        "steps": run["steps"],
+        "seconds": run["seconds"],
+        "labelled_accuracy_before": None if before is None else round(before, 4),
+        "labelled_accuracy_after": None if after is None else round(after, 4),
+    }
 
 
 def confident_labels(probabilities: np.ndarray, min_confidence: float) -> np.ndarray:

@@ -22,8 +22,20 @@ IGNORE = 255
 
 # The CMP Facade Database's label PNGs are colour images: label id k (1-12, in
 # label_names.txt order) is drawn in the k-th colour of a 12-step jet palette.
-CMP_PALETTE = ((0, 0, 170), (0, 0, 255), (0, 85, 255), (0, 170, 255), (0, 255, 255), (85, 255, 170),
-               (170, 255, 85), (255, 255, 0), (255, 170, 0), (255, 85, 0), (255, 0, 0), (170, 0, 0))
+CMP_PALETTE = (
+    (0, 0, 170),
+    (0, 0, 255),
+    (0, 85, 255),
+    (0, 170, 255),
+    (0, 255, 255),
+    (85, 255, 170),
+    (170, 255, 85),
+    (255, 255, 0),
+    (255, 170, 0),
+    (255, 85, 0),
+    (255, 0, 0),
+    (170, 0, 0),
+)
 CMP_TRAIN = 300  # the first 300 images by name train, the rest are the test split (data/README.md)
 WALL = taxonomy.ELEMENT_BY_KEY["wall"].id
 CRACK = taxonomy.DAMAGE_BY_KEY["crack"].id
@@ -89,8 +101,9 @@ def load_cmp(root: Path, split: str, max_side: int = 512) -> list[Sample]:
         if label.shape[:2] != image.shape[:2]:
             raise ValueError(f"{root / 'labels' / path.name} is not the size of its photo")
         facade = shrink(cmp_ids(label), max_side, nearest=True)
-        samples.append(Sample.unlabelled(path.stem, shrink(image, max_side), facade=facade,
-                                         element=CMP_TO_ELEMENT[facade]))
+        samples.append(
+            Sample.unlabelled(path.stem, shrink(image, max_side), facade=facade, element=CMP_TO_ELEMENT[facade])
+        )
     return samples
 
 
@@ -108,8 +121,9 @@ def load_cracks(root: Path, split: str) -> list[Sample]:
         if mask is None:
             raise ValueError(f"no crack mask {root / 'masks' / path.name} for {path}")
         damage = np.where(mask > 127, CRACK, NO_DAMAGE).astype(np.uint8)
-        samples.append(Sample.unlabelled(path.stem, read_rgb(path), damage=damage,
-                                         element=np.full(mask.shape, WALL, np.uint8)))
+        samples.append(
+            Sample.unlabelled(path.stem, read_rgb(path), damage=damage, element=np.full(mask.shape, WALL, np.uint8))
+        )
     return samples
 
 
@@ -125,8 +139,11 @@ def load_renders(root: Path) -> list[Sample]:
         for image_path in sorted((scene / "images").glob("*.png")):
             element = read_index_mask(labels / f"{image_path.stem}_element.png")
             damage = read_index_mask(labels / f"{image_path.stem}_damage.png")
-            samples.append(Sample.unlabelled(f"{scene.name}/{image_path.stem}", read_rgb(image_path),
-                                             element=element, damage=damage))
+            samples.append(
+                Sample.unlabelled(
+                    f"{scene.name}/{image_path.stem}", read_rgb(image_path), element=element, damage=damage
+                )
+            )
     return samples
 
 
@@ -162,8 +179,9 @@ def read_user_labels(folder: Path, photo_stem: str, size: tuple[int, int]) -> Op
                 continue
             mask = read_index_mask(path)
             if mask.shape[1] * height != mask.shape[0] * width:
-                raise ValueError(f"{path} is {mask.shape[1]}x{mask.shape[0]}, not the shape of its photo "
-                                 f"({width}x{height})")
+                raise ValueError(
+                    f"{path} is {mask.shape[1]}x{mask.shape[0]}, not the shape of its photo ({width}x{height})"
+                )
             bad = np.setdiff1d(np.unique(mask), [*range(count), IGNORE])
             if bad.size:
                 raise ValueError(f"{path} holds ids {bad.tolist()} outside the taxonomy (0-{count - 1}, 255)")
@@ -192,8 +210,10 @@ def _labelme(path: Path, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]
         elif key in taxonomy.DAMAGE_BY_KEY:
             target, value = damage, taxonomy.DAMAGE_BY_KEY[key].id
         else:
-            raise ValueError(f"{path}: the label {shape.get('label')!r} is not a taxonomy class; use one of "
-                             f"{', '.join([*taxonomy.ELEMENT_BY_KEY, *taxonomy.DAMAGE_BY_KEY])}")
+            raise ValueError(
+                f"{path}: the label {shape.get('label')!r} is not a taxonomy class; use one of "
+                f"{', '.join([*taxonomy.ELEMENT_BY_KEY, *taxonomy.DAMAGE_BY_KEY])}"
+            )
         points = np.asarray(shape.get("points", []), float)
         if points.ndim != 2 or points.shape[0] < 3 or points.shape[1] != 2:
             continue  # lines and points carry no area
@@ -232,9 +252,9 @@ def augmented_crop(sample: Sample, aug: Augment, rng: np.random.Generator) -> tu
     out_labels = np.full((s, s, 3), IGNORE, np.uint8)
     y0 = int(rng.integers(0, max(1, size[1] - s + 1)))
     x0 = int(rng.integers(0, max(1, size[0] - s + 1)))
-    patch = image[y0:y0 + s, x0:x0 + s].astype(np.float32) / 255.0
-    out_image[:patch.shape[0], :patch.shape[1]] = patch
-    out_labels[:patch.shape[0], :patch.shape[1]] = labels[y0:y0 + s, x0:x0 + s]
+    patch = image[y0 : y0 + s, x0 : x0 + s].astype(np.float32) / 255.0
+    out_image[: patch.shape[0], : patch.shape[1]] = patch
+    out_labels[: patch.shape[0], : patch.shape[1]] = labels[y0 : y0 + s, x0 : x0 + s]
     if aug.flip and rng.random() < 0.5:
         out_image, out_labels = out_image[:, ::-1], out_labels[:, ::-1]
     if aug.jitter > 0:
@@ -246,8 +266,10 @@ def augmented_crop(sample: Sample, aug: Augment, rng: np.random.Generator) -> tu
     if aug.blur > 0 and rng.random() < aug.blur:
         out_image = cv2.GaussianBlur(np.ascontiguousarray(out_image), (0, 0), rng.uniform(0.5, 1.5))
     out_image = np.clip(out_image, 0.0, 1.0)
-    return (np.ascontiguousarray(out_image.transpose(2, 0, 1), dtype=np.float32),
-            np.ascontiguousarray(out_labels.transpose(2, 0, 1)))
+    return (
+        np.ascontiguousarray(out_image.transpose(2, 0, 1), dtype=np.float32),
+        np.ascontiguousarray(out_labels.transpose(2, 0, 1)),
+    )
 
 
 class Mix:

@@ -21,8 +21,20 @@ from ..core import taxonomy
 from . import efficientnet
 from .modules import ENHANCEMENTS, FeatureEnhancement, conv_norm_act, group_norm
 
-CMP_CLASSES = ("background", "facade", "window", "door", "cornice", "sill", "balcony", "blind", "deco", "molding",
-               "pillar", "shop")  # CMP label ids 1-12, stored 0-11 here
+CMP_CLASSES = (
+    "background",
+    "facade",
+    "window",
+    "door",
+    "cornice",
+    "sill",
+    "balcony",
+    "blind",
+    "deco",
+    "molding",
+    "pillar",
+    "shop",
+)  # CMP label ids 1-12, stored 0-11 here
 HEADS = {"element": len(taxonomy.ELEMENTS), "damage": len(taxonomy.DAMAGES), "facade": len(CMP_CLASSES)}
 
 # Photos are normalised with these for the scratch encoder (ImageNet's statistics; any
@@ -116,8 +128,10 @@ class IPSANet(nn.Module):
         y = self.up2(torch.cat([_resize(y, s2), s2], 1))
         y = self.up1(torch.cat([_resize(y, s1), s1], 1))
         # the heads run at 1/2 resolution; their logits are upsampled (cheaper than the features)
-        return {name: F.interpolate(head(y), size=image.shape[2:], mode="bilinear", align_corners=False)
-                for name, head in self.heads.items()}
+        return {
+            name: F.interpolate(head(y), size=image.shape[2:], mode="bilinear", align_corners=False)
+            for name, head in self.heads.items()
+        }
 
 
 def _resize(x: torch.Tensor, like: torch.Tensor) -> torch.Tensor:

@@ -19,7 +19,9 @@ def group_norm(channels: int) -> nn.GroupNorm:
 def conv_norm_act(c_in: int, c_out: int, kernel: int = 3, stride: int = 1, dilation: int = 1) -> nn.Sequential:
     return nn.Sequential(
         nn.Conv2d(c_in, c_out, kernel, stride, padding=dilation * (kernel - 1) // 2, dilation=dilation, bias=False),
-        group_norm(c_out), nn.ReLU(inplace=True))
+        group_norm(c_out),
+        nn.ReLU(inplace=True),
+    )
 
 
 class ChannelAttention(nn.Module):
@@ -99,10 +101,15 @@ class ASPP(nn.Module):
 
     def __init__(self, c_in: int, c_branch: int, rates: tuple[int, ...] = (2, 4, 6)) -> None:
         super().__init__()
-        self.branches = nn.ModuleList([conv_norm_act(c_in, c_branch, 1)]
-                                      + [conv_norm_act(c_in, c_branch, 3, dilation=r) for r in rates])
-        self.pool = nn.Sequential(nn.AdaptiveAvgPool2d(1), nn.Conv2d(c_in, c_branch, 1, bias=False),
-                                  group_norm(c_branch), nn.ReLU(inplace=True))
+        self.branches = nn.ModuleList(
+            [conv_norm_act(c_in, c_branch, 1)] + [conv_norm_act(c_in, c_branch, 3, dilation=r) for r in rates]
+        )
+        self.pool = nn.Sequential(
+            nn.AdaptiveAvgPool2d(1),
+            nn.Conv2d(c_in, c_branch, 1, bias=False),
+            group_norm(c_branch),
+            nn.ReLU(inplace=True),
+        )
         self.out_channels = c_branch * (len(rates) + 2)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:

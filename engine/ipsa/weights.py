@@ -15,11 +15,11 @@ from .model import IPSANet, NetSpec
 def save_weights(net: IPSANet, path: Path, meta: dict[str, Any]) -> None:
     """Weights in half precision with what rebuilds the net; loadable with weights_only=True."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    state = {k: v.detach().cpu().half() if v.is_floating_point() else v.detach().cpu()
-             for k, v in net.state_dict().items()}
+    state = {
+        k: v.detach().cpu().half() if v.is_floating_point() else v.detach().cpu() for k, v in net.state_dict().items()
+    }
     tmp = path.with_suffix(".tmp")
-    torch.save({"format": "yingzao-ipsa", "version": 1, "spec": net.spec.to_dict(), "state": state,
-                "meta": meta}, tmp)
+    torch.save({"format": "yingzao-ipsa", "version": 1, "spec": net.spec.to_dict(), "state": state, "meta": meta}, tmp)
     os.replace(tmp, path)
 
 

@@ -14,8 +14,13 @@ import torch
 from ..core.camera import PinholeCamera
 
 
-def agreeing_views(camera: PinholeCamera, depth: np.ndarray, others: list[tuple[PinholeCamera, np.ndarray]],
-                   max_reprojection_px: float = 1.0, max_relative_depth: float = 0.01) -> np.ndarray:
+def agreeing_views(
+    camera: PinholeCamera,
+    depth: np.ndarray,
+    others: list[tuple[PinholeCamera, np.ndarray]],
+    max_reprojection_px: float = 1.0,
+    max_relative_depth: float = 0.01,
+) -> np.ndarray:
     """How many of ``others`` (camera, depth map with NaN where unknown) agree with each
     pixel of ``depth`` [H, W] (NaN: no depth): int [H, W]."""
     h, w = depth.shape

@@ -37,8 +37,13 @@ class PointCloud:
         linear = np.asarray(matrix, float)[:3, :3]
         scale = float(np.cbrt(abs(np.linalg.det(linear))))
         normals = self.normals @ (linear / scale).T
-        return PointCloud(self.points @ linear.T + np.asarray(matrix, float)[:3, 3], self.colours,
-                          normals.astype(np.float32), self.views, self.cell * scale)
+        return PointCloud(
+            self.points @ linear.T + np.asarray(matrix, float)[:3, 3],
+            self.colours,
+            normals.astype(np.float32),
+            self.views,
+            self.cell * scale,
+        )
 
 
 def lifted(depth_map: DepthMap, photo: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -58,15 +63,21 @@ def lifted(depth_map: DepthMap, photo: np.ndarray) -> tuple[np.ndarray, np.ndarr
     return points, photo[rows, cols, :3].astype(np.uint8), normals, footprint
 
 
-def fuse(maps: list[DepthMap], photos: list[np.ndarray], min_views: int = 1,
-         cell: Optional[float] = None) -> PointCloud:
+def fuse(
+    maps: list[DepthMap], photos: list[np.ndarray], min_views: int = 1, cell: Optional[float] = None
+) -> PointCloud:
     """One cloud from the maps (``photos[i]`` the RGB image of ``maps[i]``), merged on a
     grid of ``cell`` (default: the median pixel footprint over all maps)."""
     parts = [lifted(m, p) for m, p in zip(maps, photos)]
     parts = [(n, *part) for n, part in enumerate(parts) if len(part[0])]
     if not parts:
-        return PointCloud(np.zeros((0, 3)), np.zeros((0, 3), np.uint8), np.zeros((0, 3), np.float32),
-                          np.zeros(0, np.uint16), float(cell or 0.0))
+        return PointCloud(
+            np.zeros((0, 3)),
+            np.zeros((0, 3), np.uint8),
+            np.zeros((0, 3), np.float32),
+            np.zeros(0, np.uint16),
+            float(cell or 0.0),
+        )
     points = np.concatenate([p[1] for p in parts])
     colours = np.concatenate([p[2] for p in parts]).astype(float)
     normals = np.concatenate([p[3] for p in parts])
@@ -88,11 +99,17 @@ def fuse(maps: list[DepthMap], photos: list[np.ndarray], min_views: int = 1,
     np.add.at(views, seen // len(maps), 1)
 
     def mean(values: np.ndarray) -> np.ndarray:
-        return np.stack([np.bincount(inverse, values[:, k], cells) for k in range(values.shape[1])], 1) / \
-            counts[:, None]
+        return (
+            np.stack([np.bincount(inverse, values[:, k], cells) for k in range(values.shape[1])], 1) / counts[:, None]
+        )
 
     merged_normals = mean(normals)
     merged_normals /= np.maximum(np.linalg.norm(merged_normals, axis=1, keepdims=True), 1e-12)
     keep = views >= min_views
-    return PointCloud(mean(points)[keep], np.clip(np.round(mean(colours)), 0, 255).astype(np.uint8)[keep],
-                      merged_normals[keep].astype(np.float32), views[keep].astype(np.uint16), cell)
+    return PointCloud(
+        mean(points)[keep],
+        np.clip(np.round(mean(colours)), 0, 255).astype(np.uint8)[keep],
+        merged_normals[keep].astype(np.float32),
+        views[keep].astype(np.uint16),
+        cell,
+    )

@@ -27,20 +27,28 @@ class DepthMap:
     confidence: np.ndarray  # [H, W] float32 in [0, 1] (0 where depth is NaN)
 
     def save(self, path: Path) -> None:
-        files.save_npz(path, depth=self.depth.astype(np.float32), normal=self.normal.astype(np.float16),
-                            confidence=self.confidence.astype(np.float16), K=self.camera.K,
-                            cam_from_world=self.camera.cam_from_world, name=self.name,
-                            near_far=np.array([self.camera.near, self.camera.far]))
+        files.save_npz(
+            path,
+            depth=self.depth.astype(np.float32),
+            normal=self.normal.astype(np.float16),
+            confidence=self.confidence.astype(np.float16),
+            K=self.camera.K,
+            cam_from_world=self.camera.cam_from_world,
+            name=self.name,
+            near_far=np.array([self.camera.near, self.camera.far]),
+        )
 
     @classmethod
     def load(cls, path: Path) -> "DepthMap":
         npz = files.load_npz(path)
         depth = npz["depth"].astype(np.float32)
         near, far = (float(v) for v in npz["near_far"])
-        camera = PinholeCamera(npz["K"].astype(float), npz["cam_from_world"].astype(float), depth.shape[1],
-                               depth.shape[0], near, far)
-        return cls(str(npz["name"]), camera, depth, npz["normal"].astype(np.float32),
-                   npz["confidence"].astype(np.float32))
+        camera = PinholeCamera(
+            npz["K"].astype(float), npz["cam_from_world"].astype(float), depth.shape[1], depth.shape[0], near, far
+        )
+        return cls(
+            str(npz["name"]), camera, depth, npz["normal"].astype(np.float32), npz["confidence"].astype(np.float32)
+        )
 
     @property
     def valid_share(self) -> float:
@@ -91,8 +99,9 @@ def write_preview(path: Path, photo: np.ndarray, depth_map: DepthMap) -> None:
     # camera frame: x right, y down, z forward; shown as the usual normal-map colours
     shown = depth_map.normal * np.array([1.0, -1.0, -1.0])
     normal[valid] = np.clip((shown[valid] + 1) * 127.5, 0, 255).astype(np.uint8)
-    confidence = cv2.applyColorMap((255 * np.clip(depth_map.confidence, 0, 1)).astype(np.uint8),
-                                   cv2.COLORMAP_VIRIDIS)[..., ::-1].copy()
+    confidence = cv2.applyColorMap((255 * np.clip(depth_map.confidence, 0, 1)).astype(np.uint8), cv2.COLORMAP_VIRIDIS)[
+        ..., ::-1
+    ].copy()
     confidence[~valid] = 0
     tiles = np.concatenate([image, colourise_depth(depth_map.depth), normal, confidence], 1)
     write_image(path, cv2.cvtColor(tiles, cv2.COLOR_RGB2BGR))

@@ -52,8 +52,9 @@ def pair_scores(cameras: list[PinholeCamera], points: np.ndarray, min_angle_deg:
     return scores
 
 
-def select_neighbours(cameras: list[PinholeCamera], points: np.ndarray, count: int,
-                      min_score_share: float = 0.05) -> list[list[int]]:
+def select_neighbours(
+    cameras: list[PinholeCamera], points: np.ndarray, count: int, min_score_share: float = 0.05
+) -> list[list[int]]:
     """For every camera, up to ``count`` neighbour indices, best first; a neighbour whose
     score is below ``min_score_share`` of the photo's best pair is left out (it shares
     almost nothing). A photo sharing nothing with any other gets an empty list."""

@@ -54,8 +54,9 @@ class Source:
     def grid_K(self) -> torch.Tensor:
         """K followed by the map from pixel coordinates to grid_sample's [-1, 1] (align_corners=False)."""
         h, w = self.image.shape[-2:]
-        to_grid = torch.tensor([[2.0 / w, 0.0, -1.0], [0.0, 2.0 / h, -1.0], [0.0, 0.0, 1.0]],
-                               dtype=self.K.dtype, device=self.K.device)
+        to_grid = torch.tensor(
+            [[2.0 / w, 0.0, -1.0], [0.0, 2.0 / h, -1.0], [0.0, 0.0, 1.0]], dtype=self.K.dtype, device=self.K.device
+        )
         return to_grid @ self.K
 
 
@@ -69,18 +70,33 @@ class PlaneMap:
 class _Level:
     """The reference photo at one pyramid level: pixel rays and window statistics."""
 
-    def __init__(self, grey: torch.Tensor, intrinsics: torch.Tensor, sources: list[Source],
-                 depth_range: tuple[float, float], options: PatchMatchOptions) -> None:
+    def __init__(
+        self,
+        grey: torch.Tensor,
+        intrinsics: torch.Tensor,
+        sources: list[Source],
+        depth_range: tuple[float, float],
+        options: PatchMatchOptions,
+    ) -> None:
         K = intrinsics  # noqa: N806
         self.height, self.width = grey.shape
         self.K, self.sources, self.options = K, sources, options
         self.d_min, self.d_max = depth_range
         device, dtype = grey.device, grey.dtype
-        v, u = torch.meshgrid(torch.arange(self.height, device=device, dtype=dtype),
-                              torch.arange(self.width, device=device, dtype=dtype), indexing="ij")
+        v, u = torch.meshgrid(
+            torch.arange(self.height, device=device, dtype=dtype),
+            torch.arange(self.width, device=device, dtype=dtype),
+            indexing="ij",
+        )
         fx, fy, cx, cy = float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])
-        self.rays = torch.stack([(u.reshape(-1) + 0.5 - cx) / fx, (v.reshape(-1) + 0.5 - cy) / fy,
-                                 torch.ones(u.numel(), device=device, dtype=dtype)], 1)  # [HW, 3], z = 1
+        self.rays = torch.stack(
+            [
+                (u.reshape(-1) + 0.5 - cx) / fx,
+                (v.reshape(-1) + 0.5 - cy) / fy,
+                torch.ones(u.numel(), device=device, dtype=dtype),
+            ],
+            1,
+        )  # [HW, 3], z = 1
         radius = options.window // 2
         taps = torch.arange(-radius, radius + 1, options.step, device=device, dtype=dtype)
         oy, ox = torch.meshgrid(taps, taps, indexing="ij")
@@ -90,13 +106,14 @@ class _Level:
         padded = F.pad(grey[None, None], (radius, radius, radius, radius), mode="replicate")
         values = F.unfold(padded, kernel_size=kernel, dilation=options.step)[0].T  # [HW, S]
         centre = grey.reshape(-1, 1)
-        distance2 = (ox.reshape(1, -1) ** 2 + oy.reshape(1, -1) ** 2)
-        weights = torch.exp(-((values - centre) ** 2) / (2 * options.sigma_colour ** 2)
-                            - distance2 / (2 * options.sigma_space ** 2))
+        distance2 = ox.reshape(1, -1) ** 2 + oy.reshape(1, -1) ** 2
+        weights = torch.exp(
+            -((values - centre) ** 2) / (2 * options.sigma_colour**2) - distance2 / (2 * options.sigma_space**2)
+        )
         self.weights = weights / weights.sum(1, keepdim=True)
         mean = (self.weights * values).sum(1, keepdim=True)
         self.centred = values - mean
-        self.variance = (self.weights * self.centred ** 2).sum(1)
+        self.variance = (self.weights * self.centred**2).sum(1)
         self.weighted_centred = self.weights * self.centred
         self.textured = self.variance > options.min_texture
 
@@ -114,8 +131,7 @@ class _Level:
         rays = self.rays[index]  # [P, 3], z = 1
         # the plane n . X = delta through the hypothesis' point X = d r_p, in the reference frame
         delta = depth * (normal * rays[:, None]).sum(-1)  # [P, K]
-        ok = ((depth > self.d_min) & (depth < self.d_max) & (delta.abs() > 1e-9)
-              & self.textured[index][:, None])
+        ok = (depth > self.d_min) & (depth < self.d_max) & (delta.abs() > 1e-9) & self.textured[index][:, None]
         safe_delta = torch.where(delta.abs() > 1e-9, delta, torch.full_like(delta, 1e-9))
         weights = self.weights[index]  # [P, S]
         pair = torch.stack([weights, self.weighted_centred[index]], -1)  # [P, S, 2]
@@ -132,8 +148,9 @@ class _Level:
             z = xyz[..., 2:]
             front = (z > 1e-9).all(-2)[..., 0]
             grid = xyz[..., :2] / z.clamp(min=1e-9)
-            sampled = F.grid_sample(source.image, grid.reshape(1, p * k, -1, 2), mode="bilinear",
-                                    padding_mode="border", align_corners=False).reshape(p, k, -1)
+            sampled = F.grid_sample(
+                source.image, grid.reshape(1, p * k, -1, 2), mode="bilinear", padding_mode="border", align_corners=False
+            ).reshape(p, k, -1)
             # weighted NCC without centring the source window: the reference window is
             # centred already, so cov = sum w a_c b and var_b = sum w b^2 - (sum w b)^2
             moments = sampled @ pair  # [P, K, 2]: sum w b, sum w a_c b
@@ -165,8 +182,14 @@ def _facing(normal: torch.Tensor, rays: torch.Tensor) -> torch.Tensor:
     return torch.where(flip, -normal, normal)
 
 
-def _random_depths(shape: tuple[int, ...], d_min: float, d_max: float, generator: torch.Generator,
-                   device: torch.device, dtype: torch.dtype) -> torch.Tensor:
+def _random_depths(
+    shape: tuple[int, ...],
+    d_min: float,
+    d_max: float,
+    generator: torch.Generator,
+    device: torch.device,
+    dtype: torch.dtype,
+) -> torch.Tensor:
     """Depths uniform in inverse depth (near surfaces get the resolution they need)."""
     r = torch.rand(shape, generator=generator, device=device, dtype=dtype)
     return 1.0 / (1.0 / d_max + r * (1.0 / d_min - 1.0 / d_max))
@@ -194,15 +217,16 @@ def _iterate(level: _Level, state: PlaneMap, generator: torch.Generator, spread:
         rays = level.rays[index]
         # propagation: the neighbour's plane, evaluated at this pixel
         neighbours = []
-        for dr, dc in (_PROPAGATION if thorough else _PROPAGATION[:4]):
+        for dr, dc in _PROPAGATION if thorough else _PROPAGATION[:4]:
             nr, nc = (r + dr).clamp(0, h - 1), (c + dc).clamp(0, w - 1)
             neighbours.append(nr * w + nc)
         nb = torch.stack(neighbours, 1)  # [P, 8]
         nb_normal = normal[nb]  # [P, 8, 3]
         nb_point = depth[nb][..., None] * level.rays[nb]  # [P, 8, 3]
         denominator = (nb_normal * rays[:, None]).sum(-1)
-        candidate = (nb_normal * nb_point).sum(-1) / torch.where(denominator.abs() > 1e-9, denominator,
-                                                                 torch.full_like(denominator, -1e-9))
+        candidate = (nb_normal * nb_point).sum(-1) / torch.where(
+            denominator.abs() > 1e-9, denominator, torch.full_like(denominator, -1e-9)
+        )
         candidate = torch.where(candidate > 0, candidate, torch.full_like(candidate, -1.0))
         _take_best(level, index, candidate, _facing(nb_normal, rays), depth, normal, cost)
         # refinement: perturb depth and normal, and try one fresh random hypothesis
@@ -211,8 +235,14 @@ def _iterate(level: _Level, state: PlaneMap, generator: torch.Generator, spread:
         span = spread * (1.0 / level.d_min - 1.0 / level.d_max)
         shift = (torch.rand(len(index), 2, generator=generator, device=device, dtype=d_now.dtype) * 2 - 1) * span
         d_perturbed = 1.0 / (inverse[:, None] + shift).clamp(min=1.0 / level.d_max, max=1.0 / level.d_min)
-        n_perturbed = _facing(F.normalize(n_now[:, None] + spread * 2.0 * torch.randn(
-            len(index), 2, 3, generator=generator, device=device, dtype=d_now.dtype), dim=-1), rays)
+        n_perturbed = _facing(
+            F.normalize(
+                n_now[:, None]
+                + spread * 2.0 * torch.randn(len(index), 2, 3, generator=generator, device=device, dtype=d_now.dtype),
+                dim=-1,
+            ),
+            rays,
+        )
         if thorough:
             d_random = _random_depths((len(index), 1), level.d_min, level.d_max, generator, device, d_now.dtype)
             n_random = _random_normals(rays, 1, generator)
@@ -225,8 +255,15 @@ def _iterate(level: _Level, state: PlaneMap, generator: torch.Generator, spread:
         _take_best(level, index, cand_depth, cand_normal, depth, normal, cost)
 
 
-def _take_best(level: _Level, index: torch.Tensor, cand_depth: torch.Tensor, cand_normal: torch.Tensor,
-               depth: torch.Tensor, normal: torch.Tensor, cost: torch.Tensor) -> None:
+def _take_best(
+    level: _Level,
+    index: torch.Tensor,
+    cand_depth: torch.Tensor,
+    cand_normal: torch.Tensor,
+    depth: torch.Tensor,
+    normal: torch.Tensor,
+    cost: torch.Tensor,
+) -> None:
     scores = level.score(index, cand_depth, cand_normal)
     best_score, best = scores.min(1)
     better = best_score < cost[index]
@@ -244,10 +281,45 @@ def _resize(image: torch.Tensor, height: int, width: int) -> torch.Tensor:
     return F.interpolate(image, size=(height, width), mode="area")
 
 
-def patch_match(reference: torch.Tensor, intrinsics: torch.Tensor, sources: list[Source],
-                depth_range: tuple[float, float],
-                options: PatchMatchOptions, *, seed: int = 0,
-                check: Callable[[], None] | None = None) -> PlaneMap:
+def _scaled_inputs(
+    reference: torch.Tensor, intrinsics: torch.Tensor, sources: list[Source], factor: int, h: int, w: int
+) -> tuple[torch.Tensor, torch.Tensor, list[Source]]:
+    """The reference at ``h`` x ``w`` with its K, and every source reduced by ``factor`` with its K."""
+    height, width = reference.shape
+    grey = _resize(reference[None, None], h, w)[0, 0]
+    k = intrinsics.clone()
+    k[0] *= w / width
+    k[1] *= h / height
+    level_sources = []
+    for s in sources:
+        sh, sw = s.image.shape[-2:]
+        th, tw = max(8, round(sh / factor)), max(8, round(sw / factor))
+        ks = s.K.clone()
+        ks[0] *= tw / sw
+        ks[1] *= th / sh
+        level_sources.append(Source(_resize(s.image, th, tw), ks, s.R, s.t))
+    return grey, k, level_sources
+
+
+def _upsampled(state: PlaneMap, level: "_Level", h: int, w: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The coarser level's depths and normals, bilinearly up to ``h`` x ``w`` (flat), the normals made
+    unit again and turned to face the level's rays."""
+    depth = F.interpolate(state.depth[None, None], size=(h, w), mode="bilinear", align_corners=False).reshape(-1)
+    normals = F.interpolate(state.normal.permute(2, 0, 1)[None], size=(h, w), mode="bilinear", align_corners=False)
+    normal = F.normalize(normals[0].permute(1, 2, 0).reshape(-1, 3), dim=-1)
+    return depth, _facing(normal[:, None], level.rays)[:, 0]
+
+
+def patch_match(
+    reference: torch.Tensor,
+    intrinsics: torch.Tensor,
+    sources: list[Source],
+    depth_range: tuple[float, float],
+    options: PatchMatchOptions,
+    *,
+    seed: int = 0,
+    check: Callable[[], None] | None = None,
+) -> PlaneMap:
     """Depth, normal and cost maps of ``reference`` (grey [H, W] in [0, 1], ``intrinsics`` K)
     against ``sources`` (their images at full resolution; each level resizes them).
 
@@ -263,29 +335,14 @@ def patch_match(reference: torch.Tensor, intrinsics: torch.Tensor, sources: list
     for level_index in range(levels):
         factor = 2 ** (levels - 1 - level_index)
         h, w = max(8, round(height / factor)), max(8, round(width / factor))
-        grey = _resize(reference[None, None], h, w)[0, 0]
-        k = intrinsics.clone()
-        k[0] *= w / width
-        k[1] *= h / height
-        level_sources = []
-        for s in sources:
-            sh, sw = s.image.shape[-2:]
-            th, tw = max(8, round(sh / factor)), max(8, round(sw / factor))
-            ks = s.K.clone()
-            ks[0] *= tw / sw
-            ks[1] *= th / sh
-            level_sources.append(Source(_resize(s.image, th, tw), ks, s.R, s.t))
+        grey, k, level_sources = _scaled_inputs(reference, intrinsics, sources, factor, h, w)
         level = _Level(grey, k, level_sources, depth_range, options)
         if state is None:
             depth = _random_depths((h * w,), depth_range[0], depth_range[1], generator, device, dtype)
             normal = _random_normals(level.rays, 1, generator)[:, 0]
             iterations = options.iterations
         else:
-            depth = F.interpolate(state.depth[None, None], size=(h, w), mode="bilinear",
-                                  align_corners=False).reshape(-1)
-            normal = F.normalize(F.interpolate(state.normal.permute(2, 0, 1)[None], size=(h, w), mode="bilinear",
-                                               align_corners=False)[0].permute(1, 2, 0).reshape(-1, 3), dim=-1)
-            normal = _facing(normal[:, None], level.rays)[:, 0]
+            depth, normal = _upsampled(state, level, h, w)
             iterations = options.fine_iterations
         everything = torch.arange(h * w, device=device)
         cost = level.score(everything, depth[:, None], normal[:, None])[:, 0]
@@ -294,7 +351,7 @@ def patch_match(reference: torch.Tensor, intrinsics: torch.Tensor, sources: list
             if check is not None:
                 check()
             # perturbations shrink as the estimate settles (Gipuma halves them each iteration)
-            spread = 0.25 * 0.5 ** iteration if level_index == 0 else 0.03 * 0.5 ** iteration
+            spread = 0.25 * 0.5**iteration if level_index == 0 else 0.03 * 0.5**iteration
             _iterate(level, state, generator, spread, thorough=level_index == 0)
     assert state is not None
     return state

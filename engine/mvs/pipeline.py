@@ -44,9 +44,16 @@ def stem(name: str) -> str:
     return Path(name).stem
 
 
-def estimate_set(inputs: SetInputs, settings: DepthSettings, work: Path, device: str, *,
-                 report: Callable[[int, int, str], None], check: Callable[[], None],
-                 warn: Callable[[str, str], None]) -> dict[str, Any]:
+def estimate_set(
+    inputs: SetInputs,
+    settings: DepthSettings,
+    work: Path,
+    device: str,
+    *,
+    report: Callable[[int, int, str], None],
+    check: Callable[[], None],
+    warn: Callable[[str, str], None],
+) -> dict[str, Any]:
     """Raw PatchMatch maps in ``work/raw`` (kept across a cancel), filtered maps in
     ``work/maps``, previews in ``work/previews``; returns the set's summary."""
     cameras = [c.scaled_to_side(settings.max_side) for c in inputs.cameras]
@@ -64,15 +71,21 @@ def estimate_set(inputs: SetInputs, settings: DepthSettings, work: Path, device:
         if raw_path.is_file():
             continue  # finished before a cancel
         if not neighbours[i]:
-            warn("DEPTH_NO_NEIGHBOURS", f"{name} shares no sparse points with any other photo of the set: "
-                 "it gets no depth map (take photos that overlap it by more than half)")
+            warn(
+                "DEPTH_NO_NEIGHBOURS",
+                f"{name} shares no sparse points with any other photo of the set: "
+                "it gets no depth map (take photos that overlap it by more than half)",
+            )
             continue
         started = time.monotonic()
         raw_map(name, i, neighbours[i], cameras, greys, settings, device, check).save(raw_path)
         entry["seconds"] = round(time.monotonic() - started, 2)
     report(total, total, "filtering the depth maps across photos")
-    raw = {i: DepthMap.load(work / "raw" / f"{stem(n)}.npz") for i, n in enumerate(inputs.names)
-           if (work / "raw" / f"{stem(n)}.npz").is_file()}
+    raw = {
+        i: DepthMap.load(work / "raw" / f"{stem(n)}.npz")
+        for i, n in enumerate(inputs.names)
+        if (work / "raw" / f"{stem(n)}.npz").is_file()
+    }
     for i, entry in enumerate(photos):
         check()
         if i not in raw:
@@ -82,8 +95,14 @@ def estimate_set(inputs: SetInputs, settings: DepthSettings, work: Path, device:
         path = Path("maps") / f"{stem(filtered.name)}.npz"
         filtered.save(work / path)
         write_preview(work / "previews" / f"{stem(filtered.name)}.png", inputs.images[i], filtered)
-        entry.update({"map": str(path), "valid_share": round(filtered.valid_share, 4),
-                      "raw_share": round(raw[i].valid_share, 4), "size": list(raw[i].camera.size)})
+        entry.update(
+            {
+                "map": str(path),
+                "valid_share": round(filtered.valid_share, 4),
+                "raw_share": round(raw[i].valid_share, 4),
+                "size": list(raw[i].camera.size),
+            }
+        )
     return {"photos": photos}
 
 
@@ -101,32 +120,58 @@ class _Greys:
         return self.made[i]
 
 
-def raw_map(name: str, i: int, neighbours: list[int], cameras: list[PinholeCamera], greys: _Greys,
-            settings: DepthSettings, device: str, check: Callable[[], None]) -> DepthMap:
+def raw_map(
+    name: str,
+    i: int,
+    neighbours: list[int],
+    cameras: list[PinholeCamera],
+    greys: _Greys,
+    settings: DepthSettings,
+    device: str,
+    check: Callable[[], None],
+) -> DepthMap:
     """Photo ``i``'s PatchMatch map against its neighbours: depth (NaN where the matching cost is over
     ``settings.max_cost``), normals, confidence 1 - cost."""
     ref = cameras[i]
     sources = []
     for j in neighbours:
         rotation, translation = cameras[j].relative_to(ref)
-        sources.append(Source(greys(j)[None, None], torch.tensor(cameras[j].K, dtype=torch.float32, device=device),
-                              torch.tensor(rotation, dtype=torch.float32, device=device),
-                              torch.tensor(translation, dtype=torch.float32, device=device)))
+        sources.append(
+            Source(
+                greys(j)[None, None],
+                torch.tensor(cameras[j].K, dtype=torch.float32, device=device),
+                torch.tensor(rotation, dtype=torch.float32, device=device),
+                torch.tensor(translation, dtype=torch.float32, device=device),
+            )
+        )
     with torch.inference_mode():
-        planes = patch_match(greys(i), torch.tensor(ref.K, dtype=torch.float32, device=device), sources,
-                             (ref.near, ref.far), settings.options, seed=settings.seed + i, check=check)
+        planes = patch_match(
+            greys(i),
+            torch.tensor(ref.K, dtype=torch.float32, device=device),
+            sources,
+            (ref.near, ref.far),
+            settings.options,
+            seed=settings.seed + i,
+            check=check,
+        )
     cost = planes.cost.float().cpu().numpy()
     depth = planes.depth.float().cpu().numpy()
     depth[cost > settings.max_cost] = np.nan
-    return DepthMap(name, ref, depth, planes.normal.float().cpu().numpy(),
-                    np.clip(1.0 - cost, 0.0, 1.0).astype(np.float32))
+    return DepthMap(
+        name, ref, depth, planes.normal.float().cpu().numpy(), np.clip(1.0 - cost, 0.0, 1.0).astype(np.float32)
+    )
 
 
 def filtered_map(own: DepthMap, others: list[DepthMap], settings: DepthSettings) -> DepthMap:
     """``own`` where at least ``settings.min_consistent`` of its neighbours' maps agree (or all of them,
     when fewer), its confidence scaled by the share that agree."""
-    agree = agreeing_views(own.camera, own.depth, [(o.camera, o.depth) for o in others],
-                           settings.max_reprojection_px, settings.max_relative_depth)
+    agree = agreeing_views(
+        own.camera,
+        own.depth,
+        [(o.camera, o.depth) for o in others],
+        settings.max_reprojection_px,
+        settings.max_relative_depth,
+    )
     needed = max(1, min(settings.min_consistent, len(others)))
     keep = np.isfinite(own.depth) & (agree >= needed)
     depth = np.where(keep, own.depth, np.nan).astype(np.float32)

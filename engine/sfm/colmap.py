@@ -85,8 +85,18 @@ def shared_intrinsics(priors: list[PhotoPrior]) -> bool:
     return len({(p.width, p.height, p.camera) for p in priors}) == 1
 
 
-def extract(database: Path, image_dir: Path, priors: list[PhotoPrior], *, max_features: int, first_octave: int,
-            camera_model: str, share: bool, cancel: CancelToken, report: Report) -> float:
+def extract(
+    database: Path,
+    image_dir: Path,
+    priors: list[PhotoPrior],
+    *,
+    max_features: int,
+    first_octave: int,
+    camera_model: str,
+    share: bool,
+    cancel: CancelToken,
+    report: Report,
+) -> float:
     """SIFT features for every image into ``database``; returns seconds."""
     started = time.monotonic()
     options = pycolmap.FeatureExtractionOptions()
@@ -98,7 +108,7 @@ def extract(database: Path, image_dir: Path, priors: list[PhotoPrior], *, max_fe
     report(0, len(names), "extracting features")
     for start in range(0, len(names), batch):
         cancel.raise_if_set()
-        chunk = priors[start:start + batch]
+        chunk = priors[start : start + batch]
         reader = pycolmap.ImageReaderOptions()
         reader.camera_model = camera_model
         if share and start > 0:
@@ -109,9 +119,16 @@ def extract(database: Path, image_dir: Path, priors: list[PhotoPrior], *, max_fe
             reader.camera_params = initial_params(camera_model, focal, chunk[0].width, chunk[0].height)
         mode = pycolmap.CameraMode.SINGLE if share else pycolmap.CameraMode.PER_IMAGE
         with colmap_token(cancel) as token:
-            pycolmap.extract_features(database, image_dir, image_names=[p.name for p in chunk], camera_mode=mode,
-                                      reader_options=reader, extraction_options=options,
-                                      device=pycolmap.Device.cpu, cancellation_token=token)
+            pycolmap.extract_features(
+                database,
+                image_dir,
+                image_names=[p.name for p in chunk],
+                camera_mode=mode,
+                reader_options=reader,
+                extraction_options=options,
+                device=pycolmap.Device.cpu,
+                cancellation_token=token,
+            )
         report(min(start + batch, len(names)), len(names), f"features: {chunk[-1].name}")
     return time.monotonic() - started
 
@@ -163,8 +180,15 @@ def pair_list(pairs: list[tuple[str, str]]) -> str:
     return "".join(f"{a} {b}\n" for a, b in pairs)
 
 
-def match(database: Path, pairs: list[tuple[str, str]], work: Path, *, cancel: CancelToken, report: Report,
-          block: int | None = None) -> float:
+def match(
+    database: Path,
+    pairs: list[tuple[str, str]],
+    work: Path,
+    *,
+    cancel: CancelToken,
+    report: Report,
+    block: int | None = None,
+) -> float:
     """Match and geometrically verify ``pairs``, a block at a time; returns seconds.
 
     Each call costs about half a second of set-up on 2 cores (measured: 55 pairs of
@@ -178,20 +202,26 @@ def match(database: Path, pairs: list[tuple[str, str]], work: Path, *, cancel: C
     options.num_threads = -1
     for start in range(0, len(pairs), block):
         cancel.raise_if_set()
-        chunk = pairs[start:start + block]
+        chunk = pairs[start : start + block]
         pair_file = work / "pairs.txt"
         files.write_text(pair_file, pair_list(chunk))
         pairing = pycolmap.ImportedPairingOptions()
         pairing.match_list_path = str(pair_file)
         with colmap_token(cancel) as token:
-            pycolmap.match_image_pairs(database, matching_options=options, pairing_options=pairing,
-                                       device=pycolmap.Device.cpu, cancellation_token=token)
+            pycolmap.match_image_pairs(
+                database,
+                matching_options=options,
+                pairing_options=pairing,
+                device=pycolmap.Device.cpu,
+                cancellation_token=token,
+            )
         report(start + len(chunk), len(pairs), f"matched {start + len(chunk)} of {len(pairs)} pairs")
     return time.monotonic() - started
 
 
-def map_images(database: Path, image_dir: Path, out: Path, *, total: int, seed: int, cancel: CancelToken,
-               report: Report) -> tuple[dict[int, "pycolmap.Reconstruction"], float]:
+def map_images(
+    database: Path, image_dir: Path, out: Path, *, total: int, seed: int, cancel: CancelToken, report: Report
+) -> tuple[dict[int, "pycolmap.Reconstruction"], float]:
     """Incremental mapping; every model found, and seconds. Progress counts registered images."""
     started = time.monotonic()
     options = pycolmap.IncrementalPipelineOptions()
@@ -207,8 +237,9 @@ def map_images(database: Path, image_dir: Path, out: Path, *, total: int, seed: 
     pycolmap.set_random_seed(seed)
     out.mkdir(parents=True, exist_ok=True)
     with colmap_token(cancel) as token:
-        models = pycolmap.incremental_mapping(database, image_dir, out, options=options,
-                                              next_image_callback=next_image, cancellation_token=token)
+        models = pycolmap.incremental_mapping(
+            database, image_dir, out, options=options, next_image_callback=next_image, cancellation_token=token
+        )
     return models, time.monotonic() - started
 
 
@@ -235,8 +266,15 @@ def pinhole_cameras(model: "pycolmap.Reconstruction") -> dict[int, "pycolmap.Cam
     return {cid: pycolmap.undistort_camera(options, camera) for cid, camera in model.cameras.items()}
 
 
-def undistort(model: "pycolmap.Reconstruction", pinholes: dict[int, "pycolmap.Camera"], image_dir: Path,
-              out_dir: Path, *, cancel: CancelToken, report: Report) -> float:
+def undistort(
+    model: "pycolmap.Reconstruction",
+    pinholes: dict[int, "pycolmap.Camera"],
+    image_dir: Path,
+    out_dir: Path,
+    *,
+    cancel: CancelToken,
+    report: Report,
+) -> float:
     """Write every registered image undistorted to its pinhole camera; returns seconds.
 
     Our own remap (OpenCV, fast PNG) instead of pycolmap.undistort_images, which
@@ -257,8 +295,9 @@ def undistort(model: "pycolmap.Reconstruction", pinholes: dict[int, "pycolmap.Ca
             map_y = (source[:, 1] - 0.5).reshape(pinhole.height, pinhole.width).astype(np.float32)
             maps[image.camera_id] = cv2.convertMaps(map_x, map_y, cv2.CV_16SC2)
         picture = cv2.imread(str(image_dir / image.name), cv2.IMREAD_COLOR)
-        warped = cv2.remap(picture, *maps[image.camera_id], interpolation=cv2.INTER_LINEAR,
-                           borderMode=cv2.BORDER_CONSTANT)
+        warped = cv2.remap(
+            picture, *maps[image.camera_id], interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT
+        )
         write_image(out_dir / image.name, warped, [cv2.IMWRITE_PNG_COMPRESSION, 1])
         report(done + 1, len(images), f"undistorted {image.name}")
     return time.monotonic() - started

@@ -33,14 +33,15 @@ from ..cancel import restore_signal_handlers
 restore_signal_handlers()  # importing pycolmap hands SIGTERM to glog (see engine/sfm/colmap.py)
 
 
-def write_text_model(reconstruction: Any, folder: Path, export_from_scene: np.ndarray, names: dict[str, str],
-                     scales: dict[str, float]) -> dict[str, int]:
+def write_text_model(
+    reconstruction: Any, folder: Path, export_from_scene: np.ndarray, names: dict[str, str], scales: dict[str, float]
+) -> dict[str, int]:
     """Write ``reconstruction`` (a pycolmap.Reconstruction) into ``folder``; ``names`` and
     ``scales``: per working image name its source name and its working/original size ratio.
     Returns the counts written."""
     similarity = np.asarray(export_from_scene, float)
     scale = float(np.cbrt(np.linalg.det(similarity[:3, :3])))
-    rotation, translation = similarity[:3, :3] / scale, similarity[:3, 3]
+    frame = (scale, similarity[:3, :3] / scale, similarity[:3, 3])
     registered = sorted((i for i in reconstruction.images.values() if i.has_pose), key=lambda i: i.name)
     camera_of, cameras = {}, []
     for image in registered:
@@ -49,6 +50,50 @@ def write_text_model(reconstruction: Any, folder: Path, export_from_scene: np.nd
             camera_of[key] = len(cameras) + 1
             cameras.append(_camera_line(camera_of[key], reconstruction.cameras[image.camera_id], key[1]))
     names = {working: colmap_name(source) for working, source in names.items()}
+    image_lines, image_id_of = _image_lines(registered, frame, camera_of, names, scales)
+    mean_scale = float(np.mean([scales.get(i.name, 1.0) for i in registered])) if registered else 1.0
+    point_lines = _point_lines(reconstruction, frame, image_id_of, mean_scale)
+    folder.mkdir(parents=True, exist_ok=True)
+    for file_name, header, lines in (
+        (
+            "cameras.txt",
+            [
+                "Camera list with one line of data per camera:",
+                "  CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]",
+                f"Number of cameras: {len(cameras)}",
+            ],
+            cameras,
+        ),
+        (
+            "images.txt",
+            [
+                "Image list with two lines of data per image:",
+                "  IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME",
+                "  POINTS2D[] as (X, Y, POINT3D_ID)",
+                f"Number of images: {len(registered)}",
+            ],
+            image_lines,
+        ),
+        (
+            "points3D.txt",
+            [
+                "3D point list with one line of data per point:",
+                "  POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)",
+                f"Number of points: {len(point_lines)}",
+            ],
+            point_lines,
+        ),
+    ):
+        files.write_text(folder / file_name, _with_header(header, lines))
+    return {"cameras": len(cameras), "images": len(registered), "points": len(point_lines)}
+
+
+def _image_lines(
+    registered: list, frame: tuple, camera_of: dict, names: dict[str, str], scales: dict[str, float]
+) -> tuple[list[str], dict[int, int]]:
+    """images.txt's two lines per image (its pose in the package's frame; its keypoints at the photo's own
+    size), and {pycolmap image id: the file's image id}."""
+    scale, rotation, translation = frame
     image_lines, image_id_of = [], {}
     for n, image in enumerate(registered, start=1):
         image_id_of[image.image_id] = n
@@ -58,32 +103,33 @@ def write_text_model(reconstruction: Any, folder: Path, export_from_scene: np.nd
         t_new = scale * pose[:3, 3] - r_new @ translation
         x, y, z, w = pycolmap.Rotation3d(r_new).quat
         camera = camera_of[(image.camera_id, round(s_image, 9))]
-        image_lines.append(f"{n} {w:.12g} {x:.12g} {y:.12g} {z:.12g} {t_new[0]:.12g} {t_new[1]:.12g} "
-                           f"{t_new[2]:.12g} {camera} {names.get(image.name, image.name)}")
-        image_lines.append(" ".join(
-            f"{p.xy[0] / s_image:.4f} {p.xy[1] / s_image:.4f} {p.point3D_id if p.has_point3D() else -1}"
-            for p in image.points2D))
-    mean_scale = float(np.mean([scales.get(i.name, 1.0) for i in registered])) if registered else 1.0
+        image_lines.append(
+            f"{n} {w:.12g} {x:.12g} {y:.12g} {z:.12g} {t_new[0]:.12g} {t_new[1]:.12g} "
+            f"{t_new[2]:.12g} {camera} {names.get(image.name, image.name)}"
+        )
+        image_lines.append(
+            " ".join(
+                f"{p.xy[0] / s_image:.4f} {p.xy[1] / s_image:.4f} {p.point3D_id if p.has_point3D() else -1}"
+                for p in image.points2D
+            )
+        )
+    return image_lines, image_id_of
+
+
+def _point_lines(reconstruction: Any, frame: tuple, image_id_of: dict[int, int], mean_scale: float) -> list[str]:
+    """points3D.txt's line per point: in the package's frame, its error at the photos' own size."""
+    scale, rotation, translation = frame
     point_lines = []
     for point_id, point in sorted(reconstruction.points3D.items()):
         xyz = scale * rotation @ np.asarray(point.xyz, float) + translation
-        track = " ".join(f"{image_id_of[e.image_id]} {e.point2D_idx}" for e in point.track.elements
-                         if e.image_id in image_id_of)
+        track = " ".join(
+            f"{image_id_of[e.image_id]} {e.point2D_idx}" for e in point.track.elements if e.image_id in image_id_of
+        )
         r, g, b = (int(c) for c in point.color)
-        point_lines.append(f"{point_id} {xyz[0]:.9g} {xyz[1]:.9g} {xyz[2]:.9g} {r} {g} {b} "
-                           f"{point.error / mean_scale:.6g} {track}")
-    folder.mkdir(parents=True, exist_ok=True)
-    files.write_text(folder / "cameras.txt", _with_header(
-        ["Camera list with one line of data per camera:", "  CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]",
-         f"Number of cameras: {len(cameras)}"], cameras))
-    files.write_text(folder / "images.txt", _with_header(
-        ["Image list with two lines of data per image:", "  IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME",
-         "  POINTS2D[] as (X, Y, POINT3D_ID)", f"Number of images: {len(registered)}"], image_lines))
-    files.write_text(folder / "points3D.txt", _with_header(
-        ["3D point list with one line of data per point:",
-         "  POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)",
-         f"Number of points: {len(point_lines)}"], point_lines))
-    return {"cameras": len(cameras), "images": len(registered), "points": len(point_lines)}
+        point_lines.append(
+            f"{point_id} {xyz[0]:.9g} {xyz[1]:.9g} {xyz[2]:.9g} {r} {g} {b} {point.error / mean_scale:.6g} {track}"
+        )
+    return point_lines
 
 
 def colmap_name(source: str) -> str:

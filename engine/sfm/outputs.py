@@ -29,8 +29,9 @@ def intrinsics(camera: "pycolmap.Camera") -> np.ndarray:
     return np.asarray(camera.calibration_matrix(), dtype=float)
 
 
-def projection_matrices(model: "pycolmap.Reconstruction", pinholes: dict[int, "pycolmap.Camera"]
-                        ) -> dict[str, np.ndarray]:
+def projection_matrices(
+    model: "pycolmap.Reconstruction", pinholes: dict[int, "pycolmap.Camera"]
+) -> dict[str, np.ndarray]:
     """{image name: K [R|t] (3x4)} of every registered image, for its undistorted (pinhole) image."""
     result = {}
     for image in model.images.values():
@@ -53,8 +54,18 @@ def points_array(reconstruction: "pycolmap.Reconstruction") -> tuple[np.ndarray,
 
 def write_points_ply(path: Path, xyz: np.ndarray, rgb: np.ndarray, error: np.ndarray, track: np.ndarray) -> None:
     """Binary little-endian PLY: x y z (float32), red green blue (uchar), error, track."""
-    dtype = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1"),
-                      ("error", "<f4"), ("track", "<i4")])
+    dtype = np.dtype(
+        [
+            ("x", "<f4"),
+            ("y", "<f4"),
+            ("z", "<f4"),
+            ("red", "u1"),
+            ("green", "u1"),
+            ("blue", "u1"),
+            ("error", "<f4"),
+            ("track", "<i4"),
+        ]
+    )
     data = np.empty(len(xyz), dtype)
     data["x"], data["y"], data["z"] = xyz.T if len(xyz) else ([], [], [])
     data["red"], data["green"], data["blue"] = rgb.T if len(rgb) else ([], [], [])
@@ -76,16 +87,30 @@ def read_points_ply(path: Path) -> dict[str, np.ndarray]:
     raw = path.read_bytes()
     end = raw.index(b"end_header\n") + len(b"end_header\n")
     count = int(next(line.split()[-1] for line in raw[:end].decode().splitlines() if line.startswith("element")))
-    dtype = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1"),
-                      ("error", "<f4"), ("track", "<i4")])
+    dtype = np.dtype(
+        [
+            ("x", "<f4"),
+            ("y", "<f4"),
+            ("z", "<f4"),
+            ("red", "u1"),
+            ("green", "u1"),
+            ("blue", "u1"),
+            ("error", "<f4"),
+            ("track", "<i4"),
+        ]
+    )
     data = np.frombuffer(raw[end:], dtype, count)
-    return {"xyz": np.stack([data["x"], data["y"], data["z"]], 1).astype(float),
-            "rgb": np.stack([data["red"], data["green"], data["blue"]], 1), "error": data["error"].astype(float),
-            "track": data["track"].astype(int)}
+    return {
+        "xyz": np.stack([data["x"], data["y"], data["z"]], 1).astype(float),
+        "rgb": np.stack([data["red"], data["green"], data["blue"]], 1),
+        "error": data["error"].astype(float),
+        "track": data["track"].astype(int),
+    }
 
 
-def depth_range(reconstruction: "pycolmap.Reconstruction", image: "pycolmap.Image",
-                fallback: tuple[float, float]) -> tuple[float, float, int]:
+def depth_range(
+    reconstruction: "pycolmap.Reconstruction", image: "pycolmap.Image", fallback: tuple[float, float]
+) -> tuple[float, float, int]:
     """(near, far, points seen) for one image from the depths of the points it observes."""
     pose = pose_matrix(image)
     xyz = [reconstruction.points3D[p.point3D_id].xyz for p in image.points2D if p.has_point3D()]
@@ -98,8 +123,12 @@ def depth_range(reconstruction: "pycolmap.Reconstruction", image: "pycolmap.Imag
     return float(np.percentile(depth, 1) * 0.8), float(np.percentile(depth, 99) * 1.25), len(xyz)
 
 
-def camera_entries(reconstruction: "pycolmap.Reconstruction", pinholes: dict[int, "pycolmap.Camera"],
-                   all_names: list[str], reasons: dict[str, str]) -> list[CameraRecord]:
+def camera_entries(
+    reconstruction: "pycolmap.Reconstruction",
+    pinholes: dict[int, "pycolmap.Camera"],
+    all_names: list[str],
+    reasons: dict[str, str],
+) -> list[CameraRecord]:
     """Per photo of the set, in ingest order: the registered camera, or why it is missing.
 
     K, width and height are those of the undistorted image; ``distortion`` is the
@@ -122,12 +151,27 @@ def camera_entries(reconstruction: "pycolmap.Reconstruction", pinholes: dict[int
         original = reconstruction.cameras[image.camera_id]
         near, far, seen = depth_range(reconstruction, image, fallback)
         pose = pose_matrix(image)
-        entries.append(CameraRecord(
-            name, True, file=f"undistorted/images/{name}", width=int(camera.width), height=int(camera.height),
-            K=intrinsics(camera), cam_from_world=pose, center=np.asarray(image.projection_center(), float),
-            near=float(near), far=float(far), points_seen=int(seen),
-            distortion=Distortion(original.model.name, tuple(float(v) for v in original.params),
-                                  int(original.width), int(original.height))))
+        entries.append(
+            CameraRecord(
+                name,
+                True,
+                file=f"undistorted/images/{name}",
+                width=int(camera.width),
+                height=int(camera.height),
+                K=intrinsics(camera),
+                cam_from_world=pose,
+                center=np.asarray(image.projection_center(), float),
+                near=float(near),
+                far=float(far),
+                points_seen=int(seen),
+                distortion=Distortion(
+                    original.model.name,
+                    tuple(float(v) for v in original.params),
+                    int(original.width),
+                    int(original.height),
+                ),
+            )
+        )
     return entries
 
 

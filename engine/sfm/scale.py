@@ -69,8 +69,9 @@ def detect_markers(images: dict[str, Path], dictionary: str, min_edge_px: float 
     return found
 
 
-def triangulate_markers(observations: list[MarkerObservation], projections: dict[str, np.ndarray],
-                        exclude_view: str | None = None) -> dict[int, np.ndarray]:
+def triangulate_markers(
+    observations: list[MarkerObservation], projections: dict[str, np.ndarray], exclude_view: str | None = None
+) -> dict[int, np.ndarray]:
     """{marker id: corners [4, 3]} for markers seen in at least two registered views."""
     by_marker: dict[int, list[MarkerObservation]] = {}
     for obs in observations:
@@ -87,8 +88,11 @@ def triangulate_markers(observations: list[MarkerObservation], projections: dict
 
 def scale_from_markers(corners3d: dict[int, np.ndarray], side_m: float) -> ScaleEstimate:
     if not corners3d:
-        return ScaleEstimate("unscaled", note="no marker was seen large enough to measure (see marker_min_px) in two "
-                                              "or more registered photos; use bigger markers or photograph them closer")
+        return ScaleEstimate(
+            "unscaled",
+            note="no marker was seen large enough to measure (see marker_min_px) in two "
+            "or more registered photos; use bigger markers or photograph them closer",
+        )
     per_marker = []
     for corners in corners3d.values():
         edges = np.linalg.norm(corners - np.roll(corners, -1, axis=0), axis=1)
@@ -102,8 +106,9 @@ def scale_from_markers(corners3d: dict[int, np.ndarray], side_m: float) -> Scale
     return ScaleEstimate("markers", scale, spread / scale, sorted(corners3d))
 
 
-def scale_from_bar(observations: list[MarkerObservation], projections: dict[str, np.ndarray],
-                   ids: tuple[int, int], distance_m: float) -> ScaleEstimate:
+def scale_from_bar(
+    observations: list[MarkerObservation], projections: dict[str, np.ndarray], ids: tuple[int, int], distance_m: float
+) -> ScaleEstimate:
     def estimate(exclude: str | None) -> float | None:
         corners3d = triangulate_markers(observations, projections, exclude)
         if ids[0] not in corners3d or ids[1] not in corners3d:
@@ -113,8 +118,10 @@ def scale_from_bar(observations: list[MarkerObservation], projections: dict[str,
 
     full = estimate(None)
     if full is None:
-        return ScaleEstimate("unscaled", note=f"the scale-bar markers {ids[0]} and {ids[1]} were not both "
-                                              "seen in two or more registered photos")
+        return ScaleEstimate(
+            "unscaled",
+            note=f"the scale-bar markers {ids[0]} and {ids[1]} were not both seen in two or more registered photos",
+        )
     views = sorted({o.image for o in observations if o.marker_id in ids and o.image in projections})
     samples = [s for s in (estimate(v) for v in views) if s is not None]
     uncertainty = float("nan")

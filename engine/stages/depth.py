@@ -22,6 +22,7 @@ from .per_set import SetRun, run_sets
 
 if TYPE_CHECKING:
     from ..job import Job
+    from ..mvs.pipeline import DepthSettings
 
 NAME = "depth"
 VERSION = 1
@@ -34,17 +35,16 @@ def inputs(job: "Job", cfg: DepthConfig) -> dict[str, Any]:
 
 
 def run(job: "Job", cfg: DepthConfig, progress: StageProgress) -> dict[str, Any]:
-    summaries = run_sets(job, progress, outputs.sfm_sets(job), lambda run: depth_set(run, cfg), "depth.json",
-                         keep_partial=True)
-    return {"manifest": "depth.json",
-            "maps": {s["id"]: sum(1 for p in s["photos"] if p.get("map")) for s in summaries}}
+    summaries = run_sets(
+        job, progress, outputs.sfm_sets(job), lambda run: depth_set(run, cfg), "depth.json", keep_partial=True
+    )
+    return {"manifest": "depth.json", "maps": {s["id"]: sum(1 for p in s["photos"] if p.get("map")) for s in summaries}}
 
 
 def depth_set(run: SetRun, cfg: DepthConfig) -> dict[str, Any]:
     import time
 
-    from ..mvs.patchmatch import PatchMatchOptions
-    from ..mvs.pipeline import DepthSettings, SetInputs, estimate_set
+    from ..mvs.pipeline import SetInputs, estimate_set
 
     started = time.monotonic()
     sfm = outputs.SfmSet.load(run.job, run.id)
@@ -52,26 +52,62 @@ def depth_set(run: SetRun, cfg: DepthConfig) -> dict[str, Any]:
     data = sfm.photo_set(held_out)
     views = [data.views[i] for i in data.train_views]
     inputs_ = SetInputs([v.name for v in views], [v.image for v in views], [v.camera for v in views], data.points)
-    options = PatchMatchOptions(window=cfg.window, levels=cfg.levels, iterations=cfg.iterations,
-                                fine_iterations=cfg.fine_iterations, best_k=cfg.best_k,
-                                min_texture=cfg.min_texture)
-    settings = DepthSettings(cfg.max_side, cfg.neighbours, options, cfg.max_cost, cfg.min_consistent,
-                             cfg.max_reprojection_px, cfg.max_relative_depth, cfg.seed)
-    result = estimate_set(inputs_, settings, run.work, run.device,
-                          report=lambda done, total, text: run.progress.update(done, total, f"{run.name}: {text}"),
-                          check=run.progress.check, warn=run.progress.warn)
+    settings = depth_settings(cfg)
+    result = estimate_set(
+        inputs_,
+        settings,
+        run.work,
+        run.device,
+        report=lambda done, total, text: run.progress.update(done, total, f"{run.name}: {text}"),
+        check=run.progress.check,
+        warn=run.progress.warn,
+    )
     made = [p for p in result["photos"] if p.get("map")]
     if len(made) < MIN_MAPS:
         missing = ", ".join(p["name"] for p in result["photos"] if not p.get("map")) or "none"
-        raise EngineError("DEPTH_TOO_FEW_MAPS",
-                          f"{run.name}: multi-view stereo found depth for {len(made)} of {len(result['photos'])} "
-                          f"photos (without depth: {missing})",
-                          "take more photos that overlap each other by more than half, from a few steps apart")
+        raise EngineError(
+            "DEPTH_TOO_FEW_MAPS",
+            f"{run.name}: multi-view stereo found depth for {len(made)} of {len(result['photos'])} "
+            f"photos (without depth: {missing})",
+            "take more photos that overlap each other by more than half, from a few steps apart",
+        )
     shares = [p["valid_share"] for p in made]
-    summary = {"id": run.id, "name": run.name, "photos": result["photos"], "held_out": held_out, "maps": len(made),
-               "mean_valid_share": round(sum(shares) / len(shares), 4),
-               "seconds": round(time.monotonic() - started, 2), "device": run.device}
+    summary = {
+        "id": run.id,
+        "name": run.name,
+        "photos": result["photos"],
+        "held_out": held_out,
+        "maps": len(made),
+        "mean_valid_share": round(sum(shares) / len(shares), 4),
+        "seconds": round(time.monotonic() - started, 2),
+        "device": run.device,
+    }
     files.write_json(run.work / "depth.json", summary)
     run.progress.metric("depth_maps", len(made))
     run.progress.metric("depth_valid_share", summary["mean_valid_share"])
     return summary
+
+
+def depth_settings(cfg: DepthConfig) -> "DepthSettings":
+    """The multi-view stereo library's settings from the stage's options."""
+    from ..mvs.patchmatch import PatchMatchOptions
+    from ..mvs.pipeline import DepthSettings
+
+    options = PatchMatchOptions(
+        window=cfg.window,
+        levels=cfg.levels,
+        iterations=cfg.iterations,
+        fine_iterations=cfg.fine_iterations,
+        best_k=cfg.best_k,
+        min_texture=cfg.min_texture,
+    )
+    return DepthSettings(
+        cfg.max_side,
+        cfg.neighbours,
+        options,
+        cfg.max_cost,
+        cfg.min_consistent,
+        cfg.max_reprojection_px,
+        cfg.max_relative_depth,
+        cfg.seed,
+    )

@@ -37,8 +37,9 @@ def inputs(job: "Job", cfg: DraftsConfig) -> dict[str, Any]:
 
 
 def run(job: "Job", cfg: DraftsConfig, progress: StageProgress) -> dict[str, Any]:
-    summaries = run_sets(job, progress, outputs.mesh_sets(job), lambda run: draft_set(run, cfg), "drafts.json",
-                         keep_partial=False)
+    summaries = run_sets(
+        job, progress, outputs.mesh_sets(job), lambda run: draft_set(run, cfg), "drafts.json", keep_partial=False
+    )
     return {"manifest": "drafts.json", "drafts": {s["id"]: len(s["drafts"]) for s in summaries}}
 
 
@@ -63,12 +64,19 @@ def draft_set(run: SetRun, cfg: DraftsConfig) -> dict[str, Any]:
     for n, entry in enumerate(elements):
         report(n, len(elements))
         object_vertices, object_faces = submesh(vertices, loaded.arrays["faces"], entry["face_index"])
-        record = draft_of(entry["label"], object_vertices, object_faces, tolerance,
-                          measured=measured[entry["face_index"]])
+        record = draft_of(
+            entry["label"], object_vertices, object_faces, tolerance, measured=measured[entry["face_index"]]
+        )
         if record is not None:
             drafts.append({"object": entry["name"], "label": entry["label"], "instance": entry["instance"], **record})
     fitted = [d for d in drafts if "failed" not in d]
     if fitted:
         run.progress.metric("draft_rms", float(np.median([d["deviation"]["rms"] for d in fitted])))
-    return {"id": run.id, "name": run.name, "units": units, "tolerance": tolerance, "drafts": drafts,
-            "seconds": round(time.monotonic() - started, 2)}
+    return {
+        "id": run.id,
+        "name": run.name,
+        "units": units,
+        "tolerance": tolerance,
+        "drafts": drafts,
+        "seconds": round(time.monotonic() - started, 2),
+    }

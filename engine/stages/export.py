@@ -17,6 +17,7 @@ lowest point at z = 0, centred in x and y (``export.upright``).
 
 import shutil
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -27,11 +28,11 @@ from ..config import ExportConfig, config_to_dict
 from ..core import package, taxonomy
 from ..errors import EngineError
 from ..extract import report as rows
-from ..extract.exchange import ExchangeObject
 from ..reporting import StageProgress
 from . import outputs
 
 if TYPE_CHECKING:
+    from ..extract.exchange import ExchangeObject
     from ..job import Job
 
 NAME = "export"
@@ -61,40 +62,68 @@ def run(job: "Job", cfg: ExportConfig, progress: StageProgress) -> dict[str, Any
         sets.append(written["set"])
         damage[set_entry["id"]] = written["damage"]
     units = {s["units"] for s in sets}
-    report = {"schema": package.SCHEMA, "units": "metres" if units == {"metres"} else "unscaled",
-              "damage_classes": [d.key for d in taxonomy.DAMAGES[1:]], "objects": report_objects,
-              "damage": damage, "quality": quality, "drafts": rows.draft_rows(objects)}
+    report = {
+        "schema": package.SCHEMA,
+        "units": "metres" if units == {"metres"} else "unscaled",
+        "damage_classes": [d.key for d in taxonomy.DAMAGES[1:]],
+        "objects": report_objects,
+        "damage": damage,
+        "quality": quality,
+        "drafts": rows.draft_rows(objects),
+    }
     package.write_json(out / "report.json", report)
     files.write_text(out / "report.csv", package.report_csv(report))
     manifest = {
-        "schema": package.SCHEMA, "engine_version": __version__, "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-        "units": report["units"], "up": "+Z", "frame": "z-up; one frame per photo set (sets are not aligned)",
-        "sets": sets, "config": config_to_dict(job.config), "cameras": cameras, "objects": objects,
-        "report": "report.json", "report_csv": "report.csv", "taxonomy": rows.taxonomy_entry(),
+        "schema": package.SCHEMA,
+        "engine_version": __version__,
+        "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "units": report["units"],
+        "up": "+Z",
+        "frame": "z-up; one frame per photo set (sets are not aligned)",
+        "sets": sets,
+        "config": config_to_dict(job.config),
+        "cameras": cameras,
+        "objects": objects,
+        "report": "report.json",
+        "report_csv": "report.csv",
+        "taxonomy": rows.taxonomy_entry(),
     }
     package.write_json(out / package.MANIFEST, manifest)
     try:
         package.read_manifest(out)  # what every reader checks, checked before anyone reads it
     except package.PackageError as exc:
-        raise EngineError("PACKAGE_INVALID", str(exc), "this is a bug in the export stage; please report it "
-                          "with the job's engine.log") from None
+        raise EngineError(
+            "PACKAGE_INVALID", str(exc), "this is a bug in the export stage; please report it with the job's engine.log"
+        ) from None
     progress.metric("objects", len(objects))
-    return {"manifest": package.MANIFEST, "objects": len(objects), "units": report["units"],
-            "seconds": round(time.monotonic() - started, 2)}
+    return {
+        "manifest": package.MANIFEST,
+        "objects": len(objects),
+        "units": report["units"],
+        "seconds": round(time.monotonic() - started, 2),
+    }
 
 
 def read_inputs(job: "Job") -> dict[str, Any]:
     """The per-set summaries of the stages the package is made from."""
-    return {"sfm": {s["id"]: outputs.packaged_set(job, s) for s in outputs.sfm_sets(job)},
-            "field": {s["id"]: s for s in outputs.field_sets(job)},
-            "mesh_sets": outputs.mesh_sets(job), "ingest": outputs.IngestOutputs.load(job),
-            "drafts": {s["id"]: s for s in outputs.draft_sets(job)}}
+    return {
+        "sfm": {s["id"]: outputs.packaged_set(job, s) for s in outputs.sfm_sets(job)},
+        "field": {s["id"]: s for s in outputs.field_sets(job)},
+        "mesh_sets": outputs.mesh_sets(job),
+        "ingest": outputs.IngestOutputs.load(job),
+        "drafts": {s["id"]: s for s in outputs.draft_sets(job)},
+    }
 
 
-def export_set(job: "Job", cfg: ExportConfig, inputs_: dict[str, Any], set_entry: dict[str, Any], out: Path,
-               progress: StageProgress) -> dict[str, Any]:
+def export_set(
+    job: "Job",
+    cfg: ExportConfig,
+    inputs_: dict[str, Any],
+    set_entry: dict[str, Any],
+    out: Path,
+    progress: StageProgress,
+) -> dict[str, Any]:
     """One set's objects (glb and textures written), cameras, damage, quality and manifest entry."""
-    from ..core.gltf import vertex_normals, write_glb
     from ..extract.surface import face_areas
 
     set_id, name = set_entry["id"], set_entry["name"]
@@ -106,51 +135,102 @@ def export_set(job: "Job", cfg: ExportConfig, inputs_: dict[str, Any], set_entry
     vertices = rows.transform(to_export, arrays["vertices"])
     mesh = rows.SetMesh(vertices, arrays["faces"], face_areas(vertices, arrays["faces"]), arrays)
     diagonal = float(np.linalg.norm(vertices.max(0) - vertices.min(0)))
-    maps_of = texture.maps
     regions_of = rows.damage_regions_of(summary["objects"])
-    drafts_of = {d["object"]: {k: v for k, v in d.items() if k not in ("object", "label", "instance")}
-                 for d in inputs_["drafts"].get(set_id, {}).get("drafts", [])}
+    drafts_of = {
+        d["object"]: {k: v for k, v in d.items() if k not in ("object", "label", "instance")}
+        for d in inputs_["drafts"].get(set_id, {}).get("drafts", [])
+    }
+    context = _SetObjects(
+        set_id, name, texture, to_export, mesh, diagonal, regions_of, drafts_of, rows.units_of(sfm_set), out, cfg
+    )
     tally, objects, exchanged = rows.DamageTally(), [], []
     for n, entry in enumerate(summary["objects"]):
         progress.update(n, len(summary["objects"]), f"{name}: writing {entry['name']}")
-        atlas_vertices, atlas_faces, uvs = texture.atlas(entry["name"])
-        object_vertices = rows.transform(to_export, atlas_vertices)
-        if entry["kind"] == "damage":
-            object_vertices = object_vertices + (vertex_normals(object_vertices, atlas_faces) * cfg.damage_offset
-                                                 * diagonal)
-        row = rows.object_row(set_id, name, entry, mesh, object_vertices, len(atlas_faces),
-                              regions_of.get(entry["name"], 0))
+        row, exchange_object = context.write(entry)
         tally.add(row, float(mesh.areas[entry["face_index"]].sum()))
-        textures = {}
-        for key, file_name in maps_of[entry["name"]].items():
-            textures[key] = f"textures/{set_id}-{file_name}"
-            shutil.copyfile(texture.folder / file_name, out / textures[key])
-        glb = f"objects/{row['id']}.glb"
-        extras = rows.glb_extras(row, rows.units_of(sfm_set))
-        write_glb(out / glb, row["id"], object_vertices, atlas_faces, uvs, texture_uri=f"../{textures['color']}",
-                  extras=extras)
-        exchanged.append(ExchangeObject(row["id"], object_vertices, atlas_faces, uvs, out / textures["color"], extras))
-        draft = drafts_of.get(entry["name"])
-        if draft is not None:
-            row = {**row, "draft": draft}
-        objects.append({**row, "glb": glb, "textures": textures})
+        objects.append(row)
+        exchanged.append(exchange_object)
     damage = tally.summary()
     set_row = rows.set_row(set_id, name, sfm_set, export_from_scene)
     maps = outputs.depth_outputs(job, set_id).maps()
-    photos, map_photos = write_photos(sfm, out, f"sets/{set_id}/photos", cfg.photo_side,
-                                      {m.name: m.depth.shape[::-1] for m in maps})
-    set_row["exchange"] = write_exchange(sfm, inputs_["ingest"], set_row, exchanged, (maps, map_photos),
-                                         (export_from_scene, to_export), out, progress)
-    return {"objects": objects, "damage": damage,
-            "cameras": rows.camera_rows(set_id, sfm.cameras.images, export_from_scene,
-                                        inputs_["ingest"].source_names(set_id), photos),
-            "quality": rows.quality_row(set_id, sfm_set, inputs_["field"].get(set_id, {}), texture.summary,
-                                        summary, mesh, tally.element_area),
-            "set": set_row}
+    photos, map_photos = write_photos(
+        sfm, out, f"sets/{set_id}/photos", cfg.photo_side, {m.name: m.depth.shape[::-1] for m in maps}
+    )
+    set_row["exchange"] = write_exchange(
+        sfm, inputs_["ingest"], set_row, exchanged, (maps, map_photos), (export_from_scene, to_export), out, progress
+    )
+    return {
+        "objects": objects,
+        "damage": damage,
+        "cameras": rows.camera_rows(
+            set_id, sfm.cameras.images, export_from_scene, inputs_["ingest"].source_names(set_id), photos
+        ),
+        "quality": rows.quality_row(
+            set_id, sfm_set, inputs_["field"].get(set_id, {}), texture.summary, summary, mesh, tally.element_area
+        ),
+        "set": set_row,
+    }
 
 
-def write_photos(sfm: "outputs.SfmSet", out: Path, relative: str, max_side: int,
-                 map_sizes: dict[str, tuple[int, int]]) -> tuple[dict[str, str], dict[str, np.ndarray]]:
+@dataclass
+class _SetObjects:
+    """What writing one set's objects into the package needs (the set's frame, mesh, textures, drafts)."""
+
+    set_id: str
+    name: str
+    texture: "outputs.TextureSet"
+    to_export: np.ndarray  # 4x4, the unit frame to the package's
+    mesh: Any  # rows.SetMesh in the package's frame
+    diagonal: float
+    regions_of: dict[str, int]
+    drafts_of: dict[str, dict[str, Any]]
+    units: str
+    out: Path
+    cfg: ExportConfig
+
+    def write(self, entry: dict[str, Any]) -> tuple[dict[str, Any], "ExchangeObject"]:
+        """One object's textures copied and .glb written: (its manifest row, its exchange object). A damage
+        region is lifted off the surface by ``export.damage-offset`` of the set's diagonal."""
+        from ..core.gltf import vertex_normals, write_glb
+        from ..extract.exchange import ExchangeObject
+
+        atlas_vertices, atlas_faces, uvs = self.texture.atlas(entry["name"])
+        object_vertices = rows.transform(self.to_export, atlas_vertices)
+        if entry["kind"] == "damage":
+            lift = vertex_normals(object_vertices, atlas_faces) * self.cfg.damage_offset * self.diagonal
+            object_vertices = object_vertices + lift
+        row = rows.object_row(
+            self.set_id,
+            self.name,
+            entry,
+            self.mesh,
+            object_vertices,
+            len(atlas_faces),
+            self.regions_of.get(entry["name"], 0),
+        )
+        textures = {}
+        for key, file_name in self.texture.maps[entry["name"]].items():
+            textures[key] = f"textures/{self.set_id}-{file_name}"
+            shutil.copyfile(self.texture.folder / file_name, self.out / textures[key])
+        glb = f"objects/{row['id']}.glb"
+        extras = rows.glb_extras(row, self.units)
+        write_glb(
+            self.out / glb,
+            row["id"],
+            object_vertices,
+            atlas_faces,
+            uvs,
+            texture_uri=f"../{textures['color']}",
+            extras=extras,
+        )
+        exchanged = ExchangeObject(row["id"], object_vertices, atlas_faces, uvs, self.out / textures["color"], extras)
+        draft = self.drafts_of.get(entry["name"])
+        return {**row, **({"draft": draft} if draft is not None else {}), "glb": glb, "textures": textures}, exchanged
+
+
+def write_photos(
+    sfm: "outputs.SfmSet", out: Path, relative: str, max_side: int, map_sizes: dict[str, tuple[int, int]]
+) -> tuple[dict[str, str], dict[str, np.ndarray]]:
     """The undistorted photos the manifest's cameras describe, as JPEG (long side at most
     ``max_side``; 0: none), for the cameras' background images, each photo read once: ({working
     name: path}, {working name: the RGB photo at its depth map's ``map_sizes`` (w, h)}, for the
@@ -169,8 +249,9 @@ def write_photos(sfm: "outputs.SfmSet", out: Path, relative: str, max_side: int,
         if image is None:
             continue
         if entry.name in map_sizes:
-            small[entry.name] = cv2.cvtColor(cv2.resize(image, tuple(map_sizes[entry.name]),
-                                                           interpolation=cv2.INTER_AREA), cv2.COLOR_BGR2RGB)
+            small[entry.name] = cv2.cvtColor(
+                cv2.resize(image, tuple(map_sizes[entry.name]), interpolation=cv2.INTER_AREA), cv2.COLOR_BGR2RGB
+            )
         if max_side <= 0:
             continue
         factor = min(1.0, max_side / max(image.shape[:2]))
@@ -183,9 +264,16 @@ def write_photos(sfm: "outputs.SfmSet", out: Path, relative: str, max_side: int,
     return written, small
 
 
-def write_exchange(sfm: "outputs.SfmSet", ingest: "outputs.IngestOutputs", set_row: dict[str, Any],
-                   objects: list["ExchangeObject"], depth: tuple[list, dict[str, np.ndarray]],
-                   frames: tuple[np.ndarray, np.ndarray], out: Path, progress: StageProgress) -> dict[str, Any]:
+def write_exchange(
+    sfm: "outputs.SfmSet",
+    ingest: "outputs.IngestOutputs",
+    set_row: dict[str, Any],
+    objects: list["ExchangeObject"],
+    depth: tuple[list, dict[str, np.ndarray]],
+    frames: tuple[np.ndarray, np.ndarray],
+    out: Path,
+    progress: StageProgress,
+) -> dict[str, Any]:
     """``sets/<set id>/``: the files other tools open (engine/extract/exchange.py); their paths,
     relative to the package, and counts. ``depth``: the set's depth maps and each one's photo."""
     import pycolmap
@@ -211,11 +299,23 @@ def write_exchange(sfm: "outputs.SfmSet", ingest: "outputs.IngestOutputs", set_r
     exchange.write_laz(folder / f"{set_id}-points.laz", cloud, metres=units == "metres")
     progress.update(3, 4, f"{set_row['name']}: the COLMAP model")
     names = ingest.source_names(set_id)
-    counts = write_text_model(pycolmap.Reconstruction(str(sfm.folder / "sparse")), folder / "colmap",
-                              export_from_scene, names, ingest.working_scales(set_id))
+    counts = write_text_model(
+        pycolmap.Reconstruction(str(sfm.folder / "sparse")),
+        folder / "colmap",
+        export_from_scene,
+        names,
+        ingest.working_scales(set_id),
+    )
     renamed = sorted(name for name in names.values() if colmap_name(name) != name)
-    return {"glb": f"{relative}/{set_id}.glb", "obj": f"{relative}/{obj_files[0]}",
-            "mtl": f"{relative}/{obj_files[1]}", "points_ply": f"{relative}/{set_id}-points.ply",
-            "points_laz": f"{relative}/{set_id}-points.laz", "colmap": f"{relative}/colmap",
-            "points": len(cloud), "point_spacing": round(cloud.cell, 9), "colmap_counts": counts,
-            "colmap_renamed": renamed}
+    return {
+        "glb": f"{relative}/{set_id}.glb",
+        "obj": f"{relative}/{obj_files[0]}",
+        "mtl": f"{relative}/{obj_files[1]}",
+        "points_ply": f"{relative}/{set_id}-points.ply",
+        "points_laz": f"{relative}/{set_id}-points.laz",
+        "colmap": f"{relative}/colmap",
+        "points": len(cloud),
+        "point_spacing": round(cloud.cell, 9),
+        "colmap_counts": counts,
+        "colmap_renamed": renamed,
+    }

@@ -53,8 +53,9 @@ def inputs(job: "Job", cfg: FieldConfig) -> dict[str, Any]:
 def run(job: "Job", cfg: FieldConfig, progress: StageProgress) -> dict[str, Any]:
     ingest = outputs.IngestOutputs.load(job)
     # an unfinished set's folder may hold the checkpoint of a cut-short run: kept
-    summaries = run_sets(job, progress, outputs.sfm_sets(job), lambda run: train_set(run, cfg, ingest), "field.json",
-                         keep_partial=True)
+    summaries = run_sets(
+        job, progress, outputs.sfm_sets(job), lambda run: train_set(run, cfg, ingest), "field.json", keep_partial=True
+    )
     return {"manifest": "field.json", "psnr": {s["id"]: s["eval"]["psnr"] for s in summaries}}
 
 
@@ -65,8 +66,11 @@ def label_folder(run: SetRun, cfg: FieldConfig) -> tuple[Path | None, bool]:
         return outputs.IpsaSet.load(run.job, run.id).labels_dir, False
     folder = Path(cfg.labels).expanduser()
     if not folder.is_dir():
-        raise EngineError("FIELD_BAD_LABELS", f"the label folder {folder} does not exist",
-                          "give --field.labels a folder of <photo>_element.png masks, or leave it empty")
+        raise EngineError(
+            "FIELD_BAD_LABELS",
+            f"the label folder {folder} does not exist",
+            "give --field.labels a folder of <photo>_element.png masks, or leave it empty",
+        )
     return (folder / run.name if (folder / run.name).is_dir() else folder), True
 
 
@@ -80,12 +84,17 @@ def train_set(run: SetRun, cfg: FieldConfig, ingest: outputs.IngestOutputs) -> d
     try:
         data = sfm.photo_set(held_out, labels, ingest.source_names(run.id) if named_by_user else None)
     except ValueError as exc:
-        raise EngineError("FIELD_BAD_LABELS" if labels else "FIELD_BAD_INPUT", str(exc),
-                          "label masks are single-channel 8-bit PNGs of taxonomy ids, named like the photos"
-                          ) from None
+        raise EngineError(
+            "FIELD_BAD_LABELS" if labels else "FIELD_BAD_INPUT",
+            str(exc),
+            "label masks are single-channel 8-bit PNGs of taxonomy ids, named like the photos",
+        ) from None
     if labels is not None and not data.has_labels:
-        run.progress.warn("FIELD_NO_LABELS", f"{name}: no label mask in {labels} matches a photo of the set "
-                          "(expected <photo>_element.png); training without labels")
+        run.progress.warn(
+            "FIELD_NO_LABELS",
+            f"{name}: no label mask in {labels} matches a photo of the set "
+            "(expected <photo>_element.png); training without labels",
+        )
     if cfg.sampler == "proposal":
         data.attach_depths(depth_maps(run))
     if not cfg.labels and cfg.soft_labels:
@@ -98,9 +107,12 @@ def train_set(run: SetRun, cfg: FieldConfig, ingest: outputs.IngestOutputs) -> d
     evaluation = trainer.evaluate(scale=cfg.eval_scale)
     eval_seconds = time.monotonic() - started
     if evaluation["views"] and not np.isfinite(evaluation["psnr"]):
-        raise EngineError("FIELD_DIVERGED", f"{name}: training diverged (the held-out renders are not numbers; "
-                          f"{trainer.skipped} of {trainer.step} steps were skipped)",
-                          f"rerun the field stage with a lower learning rate, e.g. --field.lr {cfg.lr / 3:g} --force")
+        raise EngineError(
+            "FIELD_DIVERGED",
+            f"{name}: training diverged (the held-out renders are not numbers; "
+            f"{trainer.skipped} of {trainer.step} steps were skipped)",
+            f"rerun the field stage with a lower learning rate, e.g. --field.lr {cfg.lr / 3:g} --force",
+        )
     save_field(trainer, data, cfg, evaluation, run.work)
     checkpoint.unlink(missing_ok=True)
     summary = set_summary(run, trainer, data, cfg, evaluation, eval_seconds, last)
@@ -131,28 +143,50 @@ def depth_maps(run: SetRun) -> list:
     try:
         return outputs.depth_outputs(run.job, run.id).maps()
     except (OSError, ValueError, KeyError):
-        run.progress.warn("FIELD_NO_DEPTH", f"{run.name}: the depth stage left no maps; the field trains on the "
-                          "photos alone, around the sparse points")
+        run.progress.warn(
+            "FIELD_NO_DEPTH",
+            f"{run.name}: the depth stage left no maps; the field trains on the photos alone, around the sparse points",
+        )
         return []
 
 
-def set_summary(run: SetRun, trainer: Any, data: Any, cfg: FieldConfig, evaluation: dict[str, Any],
-                eval_seconds: float, last: dict[str, float]) -> dict[str, Any]:
+def set_summary(
+    run: SetRun,
+    trainer: Any,
+    data: Any,
+    cfg: FieldConfig,
+    evaluation: dict[str, Any],
+    eval_seconds: float,
+    last: dict[str, float],
+) -> dict[str, Any]:
     """``field.json`` of one set: the split it trained on, steps, time, held-out scores."""
     return {
-        "id": run.id, "name": run.name, "device": run.device, "steps": trainer.step,
-        "train_seconds": round(trainer.elapsed, 1), "eval_seconds": round(eval_seconds, 1),
+        "id": run.id,
+        "name": run.name,
+        "device": run.device,
+        "steps": trainer.step,
+        "train_seconds": round(trainer.elapsed, 1),
+        "eval_seconds": round(eval_seconds, 1),
         "skipped_steps": trainer.skipped,
         "train": [data.views[i].name for i in data.train_views],
         "held_out": [data.views[i].name for i in data.eval_views],
-        "train_photos": len(data.train_views), "labels": bool(data.has_labels),
-        "final_train_psnr": last.get("psnr"), "samples_per_ray": last.get("samples_per_ray"),
+        "train_photos": len(data.train_views),
+        "labels": bool(data.has_labels),
+        "final_train_psnr": last.get("psnr"),
+        "samples_per_ray": last.get("samples_per_ray"),
         "occupied_share": trainer.occupancy.occupied_share() if trainer.occupancy is not None else None,
-        "sampler": cfg.sampler, "depth_views": data.depth_views, "soft_label_views": data.soft_views,
+        "sampler": cfg.sampler,
+        "depth_views": data.depth_views,
+        "soft_label_views": data.soft_views,
         "region": {"centre": list(trainer.spec.region_centre), "half": list(trainer.spec.region_half)}
-        if trainer.spec.contracted else None,
-        "eval": {"psnr": evaluation["psnr"], "ssim": evaluation["ssim"], "scale": cfg.eval_scale,
-                 "views": [{k: r[k] for k in ("view", "psnr", "ssim")} for r in evaluation["views"]]},
+        if trainer.spec.contracted
+        else None,
+        "eval": {
+            "psnr": evaluation["psnr"],
+            "ssim": evaluation["ssim"],
+            "scale": cfg.eval_scale,
+            "views": [{k: r[k] for k in ("view", "psnr", "ssim")} for r in evaluation["views"]],
+        },
         "scene_from_unit": data.scene_from_unit.tolist(),
     }
 
@@ -170,8 +204,11 @@ def train(trainer: Any, cfg: FieldConfig, checkpoint: Path, progress: StageProgr
             last = trainer.train_step()
             if trainer.step % cfg.checkpoint_every == 0 and trainer.step < cfg.steps:
                 trainer.save_checkpoint(checkpoint)
-            progress.update(trainer.step, cfg.steps,
-                            f"{name}: training, PSNR {last['psnr']:.1f} dB, {last['samples_per_ray']:.0f} samples/ray")
+            progress.update(
+                trainer.step,
+                cfg.steps,
+                f"{name}: training, PSNR {last['psnr']:.1f} dB, {last['samples_per_ray']:.0f} samples/ray",
+            )
     except CancelledRun:
         trainer.save_checkpoint(checkpoint)
         raise
@@ -189,14 +226,21 @@ def save_field(trainer: Any, data: Any, cfg: FieldConfig, evaluation: dict[str, 
     for row in evaluation["views"]:
         write_preview(renders / f"{Path(row['view']).stem}.png", row["render"])
     sampling = trainer.sampling
-    state = {"spec": asdict(trainer.spec), "n_coarse": sampling.n_coarse, "n_fine": sampling.n_fine,
-             "sampler": sampling.mode, "n_proposal": list(sampling.n_proposal),
-             "fields": {"coarse": trainer.coarse.state_dict(),
-                        **({"fine": trainer.fine.state_dict()} if trainer.fine is not trainer.coarse else {})},
-             # the proposal sampler's coarse module is the proposal density, not a field
-             "proposal": trainer.proposal,
-             "occupancy": trainer.occupancy.state_dict() if trainer.occupancy is not None else None,
-             "scene_from_unit": torch.as_tensor(data.scene_from_unit)}
+    state = {
+        "spec": asdict(trainer.spec),
+        "n_coarse": sampling.n_coarse,
+        "n_fine": sampling.n_fine,
+        "sampler": sampling.mode,
+        "n_proposal": list(sampling.n_proposal),
+        "fields": {
+            "coarse": trainer.coarse.state_dict(),
+            **({"fine": trainer.fine.state_dict()} if trainer.fine is not trainer.coarse else {}),
+        },
+        # the proposal sampler's coarse module is the proposal density, not a field
+        "proposal": trainer.proposal,
+        "occupancy": trainer.occupancy.state_dict() if trainer.occupancy is not None else None,
+        "scene_from_unit": torch.as_tensor(data.scene_from_unit),
+    }
     with files.atomic_file(work / "field.pt") as stream:
         torch.save(state, stream)
 
@@ -219,5 +263,5 @@ def write_preview(path: Path, render: dict[str, Any]) -> None:
     tiles = [truth, rgb, depth_rgb]
     if "semantic" in render:
         palette = np.array([c.colour for c in taxonomy.ELEMENTS], np.uint8)
-        tiles.append(palette[render["semantic"][..., :len(taxonomy.ELEMENTS)].argmax(-1)])
+        tiles.append(palette[render["semantic"][..., : len(taxonomy.ELEMENTS)].argmax(-1)])
     write_image(path, cv2.cvtColor(np.concatenate(tiles, 1), cv2.COLOR_RGB2BGR))

@@ -155,8 +155,9 @@ def run(job: "Job", cfg: IngestConfig, progress: StageProgress) -> dict[str, Any
     return {"manifest": "ingest.json", "photos_used": totals["used"], "photos_rejected": totals["rejected"]}
 
 
-def _ingest_photo(path: Path, set_id: str, out_dir: Path, stage_root: Path,
-                  cfg: IngestConfig, seen: dict[str, str]) -> dict[str, Any]:
+def _ingest_photo(
+    path: Path, set_id: str, out_dir: Path, stage_root: Path, cfg: IngestConfig, seen: dict[str, str]
+) -> dict[str, Any]:
     entry: dict[str, Any] = {"set": set_id, "source": str(path), "source_name": path.name}
     try:
         rgb, info = read_photo(path, cfg)
@@ -229,9 +230,12 @@ def _open_image(path: Path, cfg: IngestConfig) -> tuple[bytes, Any, str]:
     fmt, width, height = _identify(path)
     megapixels = width * height / 1e6
     if megapixels > cfg.max_megapixels:
-        raise Rejected("TOO_LARGE", f"{width}x{height} px ({megapixels:.0f} MP) is more than ingest.max-megapixels "
-                       f"({cfg.max_megapixels:g} MP); downscale it, or raise --ingest.max-megapixels if the "
-                       "machine has the memory (about 10 bytes a pixel)")
+        raise Rejected(
+            "TOO_LARGE",
+            f"{width}x{height} px ({megapixels:.0f} MP) is more than ingest.max-megapixels "
+            f"({cfg.max_megapixels:g} MP); downscale it, or raise --ingest.max-megapixels if the "
+            "machine has the memory (about 10 bytes a pixel)",
+        )
     try:
         data = path.read_bytes()
     except OSError as exc:
@@ -279,8 +283,11 @@ def _identify(path: Path) -> tuple[str, int, int]:
     if fmt is None:
         raise Rejected("NOT_IMAGE", f"{fmt_name} images are not supported; use JPEG, PNG or TIFF")
     if size > _MAX_FILE_BYTES:
-        raise Rejected("TOO_LARGE", f"the file is {size / 2**30:.1f} GiB; photos of more than "
-                       f"{_MAX_FILE_BYTES / 2**30:.0f} GiB are not read (export it as JPEG or a smaller TIFF)")
+        raise Rejected(
+            "TOO_LARGE",
+            f"the file is {size / 2**30:.1f} GiB; photos of more than "
+            f"{_MAX_FILE_BYTES / 2**30:.0f} GiB are not read (export it as JPEG or a smaller TIFF)",
+        )
     return fmt, width, height
 
 
@@ -405,12 +412,25 @@ def _manifest(job: "Job", files: dict[str, list[Path]], done: dict[tuple[str, st
     sets = []
     for photo_set in job.spec.photo_sets:
         entries = [done[(photo_set.id, p.name)] for p in files[photo_set.id]]
-        photos = [{k: v for k, v in e.items() if k not in ("set", "status", "focal_px_original")}
-                  for e in entries if e["status"] == "used"]
-        rejected = [{"source": e["source"], "code": e["code"], "reason": e["reason"]}
-                    for e in entries if e["status"] == "rejected"]
-        sets.append({"id": photo_set.id, "name": photo_set.name, "source": photo_set.path,
-                     "photos": photos, "rejected": rejected})
+        photos = [
+            {k: v for k, v in e.items() if k not in ("set", "status", "focal_px_original")}
+            for e in entries
+            if e["status"] == "used"
+        ]
+        rejected = [
+            {"source": e["source"], "code": e["code"], "reason": e["reason"]}
+            for e in entries
+            if e["status"] == "rejected"
+        ]
+        sets.append(
+            {
+                "id": photo_set.id,
+                "name": photo_set.name,
+                "source": photo_set.path,
+                "photos": photos,
+                "rejected": rejected,
+            }
+        )
     used = sum(len(s["photos"]) for s in sets)
     rejected_count = sum(len(s["rejected"]) for s in sets)
     return {"schema": 1, "sets": sets, "totals": {"used": used, "rejected": rejected_count}}
@@ -429,8 +449,7 @@ def _check_counts(job: "Job", manifest: dict[str, Any], cfg: IngestConfig) -> No
             f"photo set {s['name']!r} ({s['source']}) has {len(s['photos'])} usable photo"
             f"{'' if len(s['photos']) == 1 else 's'}, at least {cfg.min_photos} are needed"
             + (f"; rejected: {summary}" if summary else ""),
-            "add overlapping photos of the same subject (20 or more work best), "
-            "or remove this set from the job",
+            "add overlapping photos of the same subject (20 or more work best), or remove this set from the job",
         )
 
 
@@ -439,6 +458,5 @@ def _warn_cross_set_duplicates(manifest: dict[str, Any], progress: StageProgress
     for s in manifest["sets"]:
         for p in s["photos"]:
             if p["sha256"] in owner and owner[p["sha256"]] != s["name"]:
-                progress.warn("DUPLICATE_ACROSS_SETS",
-                              f"{p['source']} is also in photo set {owner[p['sha256']]!r}")
+                progress.warn("DUPLICATE_ACROSS_SETS", f"{p['source']} is also in photo set {owner[p['sha256']]!r}")
             owner.setdefault(p["sha256"], s["name"])

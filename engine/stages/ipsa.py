@@ -48,8 +48,11 @@ def inputs(job: "Job", cfg: IpsaConfig) -> dict[str, Any]:
     for photo_set in job.spec.photo_sets:
         folder = Path(photo_set.labels) if photo_set.labels else None
         if folder is not None and folder.is_dir():
-            labels[photo_set.name] = [[p.name, p.stat().st_size, int(p.stat().st_mtime)] for p in
-                                      sorted(folder.iterdir()) if p.suffix.lower() in (".png", ".json")]
+            labels[photo_set.name] = [
+                [p.name, p.stat().st_size, int(p.stat().st_mtime)]
+                for p in sorted(folder.iterdir())
+                if p.suffix.lower() in (".png", ".json")
+            ]
         elif folder is not None:
             labels[photo_set.name] = f"missing: {folder}"
     return {"weights": digest, "labels": labels}
@@ -63,26 +66,38 @@ def run(job: "Job", cfg: IpsaConfig, progress: StageProgress) -> dict[str, Any]:
     device = torch_device(job)
     path = weights_path(cfg)
     if not path.is_file():
-        raise EngineError("IPSA_BAD_WEIGHTS", f"the IPSA weights {path} do not exist",
-                          "leave ipsa.weights empty for the shipped weights, or train some with "
-                          "python -m engine.ipsa.train")
+        raise EngineError(
+            "IPSA_BAD_WEIGHTS",
+            f"the IPSA weights {path} do not exist",
+            "leave ipsa.weights empty for the shipped weights, or train some with python -m engine.ipsa.train",
+        )
     try:
         net, meta = load_weights(path, device)
     except ValueError as exc:
         raise EngineError("IPSA_BAD_WEIGHTS", str(exc), "leave ipsa.weights empty for the shipped weights") from None
     ingest = outputs.IngestOutputs.load(job)
     label_folders = {s.id: Path(s.labels) for s in job.spec.photo_sets if s.labels}
-    summaries = run_sets(job, progress, ingest.sets,
-                         lambda run: segment_set(run, cfg, net, ingest.images_dir(run.id), label_folders.get(run.id)),
-                         "ipsa.json", keep_partial=False)
+    summaries = run_sets(
+        job,
+        progress,
+        ingest.sets,
+        lambda run: segment_set(run, cfg, net, ingest.images_dir(run.id), label_folders.get(run.id)),
+        "ipsa.json",
+        keep_partial=False,
+    )
     if device == "cuda":
         torch.cuda.empty_cache()
-    return {"manifest": "ipsa.json", "weights": str(path), "weights_commit": meta.get("commit"),
-            "adapted": [s["id"] for s in summaries if s.get("adaptation")]}
+    return {
+        "manifest": "ipsa.json",
+        "weights": str(path),
+        "weights_commit": meta.get("commit"),
+        "adapted": [s["id"] for s in summaries if s.get("adaptation")],
+    }
 
 
-def segment_set(run: SetRun, cfg: IpsaConfig, base_net: Any, image_dir: Path,
-                label_folder: Path | None) -> dict[str, Any]:
+def segment_set(
+    run: SetRun, cfg: IpsaConfig, base_net: Any, image_dir: Path, label_folder: Path | None
+) -> dict[str, Any]:
     from ..core import taxonomy
 
     name, photos, progress, work, device = run.name, run.photo_set["photos"], run.progress, run.work, run.device
@@ -97,19 +112,28 @@ def segment_set(run: SetRun, cfg: IpsaConfig, base_net: Any, image_dir: Path,
     for index, p in enumerate(photos):
         progress.check()
         progress.update(index, len(photos), f"{name}: segmenting photo {index + 1} of {len(photos)}")
-        element_top, damage_top = segment_photo(net, images[p["file"]], user.get(p["file"]), Path(p["file"]).stem,
-                                                cfg, device, work)
+        element_top, damage_top = segment_photo(
+            net, images[p["file"]], user.get(p["file"]), Path(p["file"]).stem, cfg, device, work
+        )
         element_share += np.bincount(element_top.ravel(), minlength=len(element_share)) / element_top.size
         damage_share += np.bincount(damage_top.ravel(), minlength=len(damage_share)) / damage_top.size
     seconds = time.monotonic() - started
     count = max(1, len(photos))
     summary: dict[str, Any] = {
-        "id": run.id, "name": name, "photos": len(photos), "device": device,
-        "seconds_per_photo": round(seconds / count, 3), "user_labelled_photos": len(user),
-        "adaptation": adaptation, "output_side": cfg.output_side, "min_confidence": cfg.min_confidence,
+        "id": run.id,
+        "name": name,
+        "photos": len(photos),
+        "device": device,
+        "seconds_per_photo": round(seconds / count, 3),
+        "user_labelled_photos": len(user),
+        "adaptation": adaptation,
+        "output_side": cfg.output_side,
+        "min_confidence": cfg.min_confidence,
         "element_share": {c.key: round(float(v / count), 4) for c, v in zip(taxonomy.ELEMENTS, element_share) if v},
         "damage_share": {c.key: round(float(v / count), 4) for c, v in zip(taxonomy.DAMAGES, damage_share) if v},
-        "labels": "labels", "probabilities": "probs", "previews": "previews",
+        "labels": "labels",
+        "probabilities": "probs",
+        "previews": "previews",
     }
     files.write_json(work / "ipsa.json", summary)
     progress.metric("seconds_per_photo", summary["seconds_per_photo"], "s")
@@ -125,20 +149,25 @@ def read_images(image_dir: Path, photos: list[dict[str, Any]], side: int) -> dic
         try:
             images[p["file"]] = read_rgb(image_dir / Path(p["file"]).name, side)
         except ValueError as exc:
-            raise EngineError("JOB_INVALID", str(exc),
-                              "rerun the ingest stage (python -m engine ingest --force)") from None
+            raise EngineError(
+                "JOB_INVALID", str(exc), "rerun the ingest stage (python -m engine ingest --force)"
+            ) from None
     return images
 
 
-def read_set_labels(name: str, photos: list[dict[str, Any]], images: dict[str, np.ndarray], label_folder: Path,
-                    progress: StageProgress) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+def read_set_labels(
+    name: str, photos: list[dict[str, Any]], images: dict[str, np.ndarray], label_folder: Path, progress: StageProgress
+) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """{photo file: (element ids, damage ids)} of the user's label masks in ``label_folder``,
     found by the photo's own name or its working name."""
     from ..ipsa.data import read_user_labels
 
     if not label_folder.is_dir():
-        raise EngineError("IPSA_BAD_LABELS", f"{name}: the label folder {label_folder} does not exist",
-                          "attach an existing folder of label masks to the set, or none")
+        raise EngineError(
+            "IPSA_BAD_LABELS",
+            f"{name}: the label folder {label_folder} does not exist",
+            "attach an existing folder of label masks to the set, or none",
+        )
     user = {}
     for p in photos:
         image = images[p["file"]]
@@ -150,19 +179,32 @@ def read_set_labels(name: str, photos: list[dict[str, Any]], images: dict[str, n
                 if found is not None:
                     break
         except ValueError as exc:
-            raise EngineError("IPSA_BAD_LABELS", f"{name}: {exc}",
-                              "label masks are 8-bit single-channel PNGs of taxonomy ids (255: unlabelled), "
-                              "the shape of their photo; LabelMe labels are taxonomy keys") from None
+            raise EngineError(
+                "IPSA_BAD_LABELS",
+                f"{name}: {exc}",
+                "label masks are 8-bit single-channel PNGs of taxonomy ids (255: unlabelled), "
+                "the shape of their photo; LabelMe labels are taxonomy keys",
+            ) from None
         if found is not None:
             user[p["file"]] = found
     if not user:
-        progress.warn("IPSA_NO_LABELS", f"{name}: no label file in {label_folder} matches a photo of the set "
-                      "(expected <photo>_element.png, <photo>_damage.png or <photo>.json); not adapting")
+        progress.warn(
+            "IPSA_NO_LABELS",
+            f"{name}: no label file in {label_folder} matches a photo of the set "
+            "(expected <photo>_element.png, <photo>_damage.png or <photo>.json); not adapting",
+        )
     return user
 
 
-def adapted_net(base_net: Any, user: dict[str, tuple[np.ndarray, np.ndarray]], images: dict[str, np.ndarray],
-                cfg: IpsaConfig, device: str, progress: StageProgress, name: str) -> tuple[Any, dict | None]:
+def adapted_net(
+    base_net: Any,
+    user: dict[str, tuple[np.ndarray, np.ndarray]],
+    images: dict[str, np.ndarray],
+    cfg: IpsaConfig,
+    device: str,
+    progress: StageProgress,
+    name: str,
+) -> tuple[Any, dict | None]:
     """The network fine-tuned on the set's own labelled photos (a copy), or the shipped one."""
     import copy
 
@@ -176,19 +218,34 @@ def adapted_net(base_net: Any, user: dict[str, tuple[np.ndarray, np.ndarray]], i
 
     def report(step: int, terms: dict[str, float]) -> None:
         progress.check()
-        progress.update(step, cfg.adapt_steps, f"{name}: adapting to {len(samples)} labelled photo"
-                        f"{'' if len(samples) == 1 else 's'}")
+        progress.update(
+            step,
+            cfg.adapt_steps,
+            f"{name}: adapting to {len(samples)} labelled photo{'' if len(samples) == 1 else 's'}",
+        )
 
-    adaptation = adapt(net, samples, AdaptSettings(cfg.adapt_steps, cfg.adapt_lr, cfg.adapt_batch,
-                                                   cfg.adapt_crop, cfg.seed), device, report)
+    adaptation = adapt(
+        net,
+        samples,
+        AdaptSettings(cfg.adapt_steps, cfg.adapt_lr, cfg.adapt_batch, cfg.adapt_crop, cfg.seed),
+        device,
+        report,
+    )
     net.eval()
     if adaptation["labelled_accuracy_after"] is not None:
         progress.metric("adapted_labelled_accuracy", adaptation["labelled_accuracy_after"])
     return net, adaptation
 
 
-def segment_photo(net: Any, image: np.ndarray, user: tuple[np.ndarray, np.ndarray] | None, stem: str,
-                  cfg: IpsaConfig, device: str, work: Path) -> tuple[np.ndarray, np.ndarray]:
+def segment_photo(
+    net: Any,
+    image: np.ndarray,
+    user: tuple[np.ndarray, np.ndarray] | None,
+    stem: str,
+    cfg: IpsaConfig,
+    device: str,
+    work: Path,
+) -> tuple[np.ndarray, np.ndarray]:
     """One photo's probabilities, confident label masks (the user's word wins where they
     gave one) and preview written; its top element and damage ids."""
     from ..ipsa.adapt import confident_labels
@@ -197,8 +254,7 @@ def segment_photo(net: Any, image: np.ndarray, user: tuple[np.ndarray, np.ndarra
 
     probs = predict(net, image, device)
     element, damage = (resize_probabilities(probs[h], cfg.output_side) for h in ("element", "damage"))
-    files.save_npz(work / "probs" / f"{stem}.npz", element=element.astype(np.float16),
-                   damage=damage.astype(np.float16))
+    files.save_npz(work / "probs" / f"{stem}.npz", element=element.astype(np.float16), damage=damage.astype(np.float16))
     element_ids = confident_labels(element, cfg.min_confidence)
     damage_ids = confident_labels(damage, cfg.min_confidence)
     if user is not None:
@@ -214,6 +270,7 @@ def segment_photo(net: Any, image: np.ndarray, user: tuple[np.ndarray, np.ndarra
 
 def write_index_png(path: Path, ids: np.ndarray) -> None:
     from ..image_files import write_image
+
     write_image(path, ids.astype(np.uint8))
 
 

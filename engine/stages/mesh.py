@@ -51,10 +51,27 @@ def inputs(job: "Job", cfg: MeshConfig) -> dict[str, Any]:
 
 
 def run(job: "Job", cfg: MeshConfig, progress: StageProgress) -> dict[str, Any]:
-    summaries = run_sets(job, progress, outputs.field_sets(job), lambda run: mesh_set(run, cfg), "mesh.json",
-                         keep_partial=False)
-    return {"manifest": "mesh.json", "faces": {s["id"]: s["faces"] for s in summaries},
-            "objects": {s["id"]: len(s["objects"]) for s in summaries}}
+    summaries = run_sets(
+        job, progress, outputs.field_sets(job), lambda run: mesh_set(run, cfg), "mesh.json", keep_partial=False
+    )
+    return {
+        "manifest": "mesh.json",
+        "faces": {s["id"]: s["faces"] for s in summaries},
+        "objects": {s["id"]: len(s["objects"]) for s in summaries},
+    }
+
+
+def field_inputs(run: SetRun) -> tuple[Any, outputs.SfmSet, Any]:
+    """The set's trained field, its cameras and its photo set with the field's held-out photos."""
+    try:
+        field = outputs.FieldSet.load(run.job, run.id)
+        saved = field.field(run.device)
+        sfm = outputs.SfmSet.load(run.job, run.id)
+        return saved, sfm, sfm.photo_set(field.held_out)
+    except ValueError as exc:
+        raise EngineError(
+            "MESH_BAD_INPUT", str(exc), f"rerun the field stage (python -m engine field --job {run.job.root} --force)"
+        ) from None
 
 
 def mesh_set(run: SetRun, cfg: MeshConfig) -> dict[str, Any]:
@@ -65,14 +82,7 @@ def mesh_set(run: SetRun, cfg: MeshConfig) -> dict[str, Any]:
     from ..extract.build import build_surface
 
     name = run.name
-    try:
-        field = outputs.FieldSet.load(run.job, run.id)
-        saved = field.field(run.device)
-        sfm = outputs.SfmSet.load(run.job, run.id)
-        data = sfm.photo_set(field.held_out)
-    except ValueError as exc:
-        raise EngineError("MESH_BAD_INPUT", str(exc), "rerun the field stage (python -m engine field --job "
-                          f"{run.job.root} --force)") from None
+    saved, sfm, data = field_inputs(run)
     views = [data.views[i] for i in data.train_views]
     maps = mvs_depths(run) if cfg.method == "mvs" or cfg.label_source != "field" else {}
     measured = list(maps.values())
@@ -83,9 +93,15 @@ def mesh_set(run: SetRun, cfg: MeshConfig) -> dict[str, Any]:
         fused = measured
         if cfg.method == "mvs" and cfg.fill_from_field and saved.sampling.mode == "proposal" and measured:
             fused, field_only, fill = extraction.field_filled_depths(
-                saved, views, maps, cfg.depth_scale, cfg.field_min_opacity,
-                progress=run.reporter(f"{name}: filling the depth maps' holes from the field "
-                                      f"({{done}} of {{total}} photos)"))
+                saved,
+                views,
+                maps,
+                cfg.depth_scale,
+                cfg.field_min_opacity,
+                progress=run.reporter(
+                    f"{name}: filling the depth maps' holes from the field ({{done}} of {{total}} photos)"
+                ),
+            )
         try:
             built = build_surface(cfg.method, saved, views, fused, cfg, run.reporter, name)
         except ValueError as exc:
@@ -94,22 +110,28 @@ def mesh_set(run: SetRun, cfg: MeshConfig) -> dict[str, Any]:
     query, element_p, damage_p = face_probabilities(run, cfg, saved, sfm, views, surface)
     face_measured, face_source = face_sources(surface, measured, field_only, built.region.spacing)
     run.progress.check()
-    result, objects, cues, corrected, teaching = label_and_teach(run, cfg, data, surface, query, element_p,
-                                                                 damage_p, built.region.spacing)
+    result, objects, cues, corrected, teaching = label_and_teach(
+        run, cfg, data, surface, query, element_p, damage_p, built.region.spacing
+    )
     built.seconds["labels"] = round(time.monotonic() - started - sum(built.seconds.values()), 2)
     meshed = Meshed(built, query, result, face_measured, objects, face_source, fill)
     write_set(run.work, saved, data, meshed)
-    summary = {**set_summary(run.photo_set, cfg, saved, meshed), "corrected_faces": corrected,
-               "geometry": cues.summary(surface.areas) if cues is not None else None, "teaching": teaching,
-               "damage_checks": damage.summary(result.damage_checks) if cfg.damage_checks else None}
+    summary = {
+        **set_summary(run.photo_set, cfg, saved, meshed),
+        "corrected_faces": corrected,
+        "geometry": cues.summary(surface.areas) if cues is not None else None,
+        "teaching": teaching,
+        "damage_checks": damage.summary(result.damage_checks) if cfg.damage_checks else None,
+    }
     files.write_json(run.work / "mesh.json", summary)
     run.progress.metric("faces", int(len(surface.faces)))
     run.progress.metric("objects", len(objects))
     return summary
 
 
-def face_probabilities(run: SetRun, cfg: MeshConfig, saved: Any, sfm: outputs.SfmSet, views: list,
-                       surface: Any) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
+def face_probabilities(
+    run: SetRun, cfg: MeshConfig, saved: Any, sfm: outputs.SfmSet, views: list, surface: Any
+) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
     """(the semantic field's per-face query, element and damage probabilities from ``mesh.label-source``)."""
     import torch
 
@@ -117,17 +139,31 @@ def face_probabilities(run: SetRun, cfg: MeshConfig, saved: Any, sfm: outputs.Sf
 
     cell = 2.0 / saved.field.spec.finest_resolution
     with torch.inference_mode():
-        query = query_faces(saved, surface.vertices, surface.faces, 0.5 * cell, progress=run.reporter(
-            f"{run.name}: the semantic field's labels of {{done}} of {{total}} faces"))
+        query = query_faces(
+            saved,
+            surface.vertices,
+            surface.faces,
+            0.5 * cell,
+            progress=run.reporter(f"{run.name}: the semantic field's labels of {{done}} of {{total}} faces"),
+        )
     element_p, damage_p = query["element"], query["damage"]
     if cfg.label_source != "field":
-        element_p, damage_p = photo_probabilities(run, sfm, views, surface, element_p, damage_p,
-                                                  use_field=cfg.label_source == "both")
+        element_p, damage_p = photo_probabilities(
+            run, sfm, views, surface, element_p, damage_p, use_field=cfg.label_source == "both"
+        )
     return query, element_p, damage_p
 
 
-def label_and_teach(run: SetRun, cfg: MeshConfig, data: Any, surface: Any, query: dict[str, np.ndarray],
-                    element_p: np.ndarray, damage_p: np.ndarray, spacing: float) -> tuple[Any, list, Any, int, Any]:
+def label_and_teach(
+    run: SetRun,
+    cfg: MeshConfig,
+    data: Any,
+    surface: Any,
+    query: dict[str, np.ndarray],
+    element_p: np.ndarray,
+    damage_p: np.ndarray,
+    spacing: float,
+) -> tuple[Any, list, Any, int, Any]:
     """The faces' labels and objects (:func:`label_and_split`); then, with ``teach_steps``, the
     IPSA network taught by those labels (engine/extract/teach.py) labels the photos again
     and the faces are labelled again from it: (labels, objects, cues or None, faces
@@ -137,21 +173,31 @@ def label_and_teach(run: SetRun, cfg: MeshConfig, data: Any, surface: Any, query
     adjacency = face_adjacency(surface.faces)
     cues = geometry_cues(cfg, [data.views[i] for i in data.train_views], surface, adjacency)
     rgb = query["rgb"]
-    result, objects, corrected = label_and_split(run, cfg, surface, element_p, damage_p, cues, adjacency, spacing,
-                                                 rgb)
+    result, objects, corrected = label_and_split(run, cfg, surface, element_p, damage_p, cues, adjacency, spacing, rgb)
     if cfg.teach_steps <= 0 or cfg.label_source == "field" or not len(surface.faces):
         return result, objects, cues, corrected, None
     taught, teaching = taught_probabilities(run, cfg, data, surface, result, query)
     second, objects, corrected = label_and_split(run, cfg, surface, taught, damage_p, cues, adjacency, spacing, rgb)
     changed = second.element != result.element
-    teaching.update(faces_changed=int(changed.sum()), area_changed_share=round(
-        float(surface.areas[changed].sum() / max(float(surface.areas.sum()), 1e-12)), 4))
+    teaching.update(
+        faces_changed=int(changed.sum()),
+        area_changed_share=round(float(surface.areas[changed].sum() / max(float(surface.areas.sum()), 1e-12)), 4),
+    )
     run.progress.metric("taught_faces_changed", teaching["faces_changed"])
     return second, objects, cues, corrected, teaching
 
 
-def label_and_split(run: SetRun, cfg: MeshConfig, surface: Any, element_p: np.ndarray, damage_p: np.ndarray,
-                    cues: Any, adjacency: np.ndarray, spacing: float, rgb: np.ndarray) -> tuple[Any, list, int]:
+def label_and_split(
+    run: SetRun,
+    cfg: MeshConfig,
+    surface: Any,
+    element_p: np.ndarray,
+    damage_p: np.ndarray,
+    cues: Any,
+    adjacency: np.ndarray,
+    spacing: float,
+    rgb: np.ndarray,
+) -> tuple[Any, list, int]:
     """The faces' labels (the photos' probabilities, the shape's cues, the graph cut, the
     modeler's corrections) and the objects: (labels, objects, faces corrected)."""
 
@@ -161,12 +207,21 @@ def label_and_split(run: SetRun, cfg: MeshConfig, surface: Any, element_p: np.nd
         return changed
 
     return label_faces_and_split(
-        cfg, surface, element_p, damage_p, cues, adjacency, rgb=rgb, correct=correct,
-        progress=run.reporter(f"{run.name}: labelling {len(surface.faces)} faces (graph cut move {{done}})"))
+        cfg,
+        surface,
+        element_p,
+        damage_p,
+        cues,
+        adjacency,
+        rgb=rgb,
+        correct=correct,
+        progress=run.reporter(f"{run.name}: labelling {len(surface.faces)} faces (graph cut move {{done}})"),
+    )
 
 
-def taught_probabilities(run: SetRun, cfg: MeshConfig, data: Any, surface: Any, result: Any,
-                         query: dict[str, np.ndarray]) -> tuple[np.ndarray, dict[str, Any]]:
+def taught_probabilities(
+    run: SetRun, cfg: MeshConfig, data: Any, surface: Any, result: Any, query: dict[str, np.ndarray]
+) -> tuple[np.ndarray, dict[str, Any]]:
     """Per-face element probabilities from the photos as a copy of the IPSA network sees them
     once the mesh's ``result`` has taught it, combined with the field's like the first time;
     and what the teaching did (mesh.json's ``teaching``)."""
@@ -177,27 +232,67 @@ def taught_probabilities(run: SetRun, cfg: MeshConfig, data: Any, surface: Any, 
 
     ipsa = run.job.config.ipsa
     net, _ = load_weights(weights_path(ipsa), run.device)
-    train = [teach_view(data.views[i].name, data.views[i].image, data.views[i].camera, ipsa.input_side)
-             for i in data.train_views]
-    held = [teach_view(data.views[i].name, data.views[i].image, data.views[i].camera, ipsa.input_side)
-            for i in data.eval_views]
-    settings = TeachSettings(cfg.teach_steps, ipsa.adapt_lr, ipsa.adapt_batch, ipsa.adapt_crop, ipsa.seed,
-                             ipsa.input_side, cfg.teach_min_confidence)
+    train = [
+        teach_view(data.views[i].name, data.views[i].image, data.views[i].camera, ipsa.input_side)
+        for i in data.train_views
+    ]
+    held = [
+        teach_view(data.views[i].name, data.views[i].image, data.views[i].camera, ipsa.input_side)
+        for i in data.eval_views
+    ]
+    settings = TeachSettings(
+        cfg.teach_steps,
+        ipsa.adapt_lr,
+        ipsa.adapt_batch,
+        ipsa.adapt_crop,
+        ipsa.seed,
+        ipsa.input_side,
+        cfg.teach_min_confidence,
+    )
     step = run.reporter(f"{run.name}: the network learns this scene's labels (step {{done}} of {{total}})")
-    teaching = teach(net, train, held, surface.vertices, surface.faces, result.element,
-                     result.element_confidence >= cfg.teach_min_confidence, settings, run.device,
-                     report=lambda done, terms: step(done, settings.steps))
-    photos = predicted_photos(net, train, ipsa.output_side, run.device, progress=run.reporter(
-        f"{run.name}: the taught network labels photo {{done}} of {{total}}"))
-    fused = fuse_photo_probabilities(surface.vertices, surface.faces, photos, progress=run.reporter(
-        f"{run.name}: the taught labels of {len(surface.faces)} faces ({{done}} of {{total}} photos)"))
+    teaching = teach(
+        net,
+        train,
+        held,
+        surface.vertices,
+        surface.faces,
+        result.element,
+        result.element_confidence >= cfg.teach_min_confidence,
+        settings,
+        run.device,
+        report=lambda done, terms: step(done, settings.steps),
+    )
+    photos = predicted_photos(
+        net,
+        train,
+        ipsa.output_side,
+        run.device,
+        progress=run.reporter(f"{run.name}: the taught network labels photo {{done}} of {{total}}"),
+    )
+    fused = fuse_photo_probabilities(
+        surface.vertices,
+        surface.faces,
+        photos,
+        progress=run.reporter(
+            f"{run.name}: the taught labels of {len(surface.faces)} faces ({{done}} of {{total}} photos)"
+        ),
+    )
     field = query["element"] if cfg.label_source == "both" else None
     return combine(fused.element, field, fused.views > 0), teaching
 
 
-def label_faces_and_split(cfg: MeshConfig, surface: Any, element_p: np.ndarray, damage_p: np.ndarray, cues: Any,
-                          adjacency: np.ndarray, *, rgb: np.ndarray | None = None, correct=None,
-                          progress=None) -> tuple[Any, list, int]:
+def label_faces_and_split(
+    cfg: MeshConfig,
+    surface: Any,
+    element_p: np.ndarray,
+    damage_p: np.ndarray,
+    cues: Any,
+    adjacency: np.ndarray,
+    *,
+    rgb: np.ndarray | None = None,
+    correct=None,
+    progress=None,
+) -> tuple[Any, list, int]:
     """Labels and objects of a surface from its probabilities and cues (None: none), the
     damage checked against the faces' colour ``rgb`` [F, 3] (sRGB 0-1) where given:
     (engine.extract.labels.FaceLabels, objects, faces ``correct(labels)`` changed in place)."""
@@ -209,19 +304,42 @@ def label_faces_and_split(cfg: MeshConfig, surface: Any, element_p: np.ndarray, 
 
         element_p = apply_cues(element_p, cues, cfg.geometry_weight)
     result = face_labels.label_faces(
-        element_p, damage_p, surface.vertices, surface.faces, smoothing=cfg.smoothing,
-        min_island_share=cfg.min_island_share, damage_threshold=cfg.damage_threshold,
-        min_damage_share=cfg.min_damage_share, adjacency=adjacency, method=cfg.labelling, smoothness=cfg.smoothness,
-        progress=progress)
+        element_p,
+        damage_p,
+        surface.vertices,
+        surface.faces,
+        smoothing=cfg.smoothing,
+        min_island_share=cfg.min_island_share,
+        damage_threshold=cfg.damage_threshold,
+        min_damage_share=cfg.min_damage_share,
+        adjacency=adjacency,
+        method=cfg.labelling,
+        smoothness=cfg.smoothness,
+        progress=progress,
+    )
     if cfg.damage_checks and rgb is not None:
         from ..extract.damage import DamageChecks, check_damage
 
         result.damage, result.damage_checks = check_damage(
-            surface.vertices, surface.faces, adjacency, surface.areas, result.damage, result.damage_probability, rgb,
-            result.element, DamageChecks(min_contrast=cfg.damage_min_contrast))
+            surface.vertices,
+            surface.faces,
+            adjacency,
+            surface.areas,
+            result.damage,
+            result.damage_probability,
+            rgb,
+            result.element,
+            DamageChecks(min_contrast=cfg.damage_min_contrast),
+        )
     corrected = correct(result) if correct is not None else 0
-    objects = split_objects(result.element, result.damage, adjacency, surface.areas,
-                            keep_background=cfg.keep_background, groups=cues.groups() if cues is not None else None)
+    objects = split_objects(
+        result.element,
+        result.damage,
+        adjacency,
+        surface.areas,
+        keep_background=cfg.keep_background,
+        groups=cues.groups() if cues is not None else None,
+    )
     return result, objects, corrected
 
 
@@ -247,8 +365,9 @@ def geometry_cues(cfg: MeshConfig, views: list, surface: Any, adjacency: np.ndar
         return None
     up = up_direction([view.camera.R for view in views])
     centres = np.array([view.camera.center for view in views])
-    return surface_cues(surface.vertices, surface.faces, up, centres, CueConfig(ground_band=cfg.ground_band),
-                        adjacency=adjacency)
+    return surface_cues(
+        surface.vertices, surface.faces, up, centres, CueConfig(ground_band=cfg.ground_band), adjacency=adjacency
+    )
 
 
 def face_sources(surface: Any, measured: list, field_only: list, spacing: float) -> tuple[np.ndarray, np.ndarray]:
@@ -256,8 +375,9 @@ def face_sources(surface: Any, measured: list, field_only: list, spacing: float)
     field's depth filled a hole there (inferred), 2 neither (the mesh's own hole filling))."""
     from ..extract import surface as extraction
 
-    face_measured = (extraction.face_support(surface, measured, spacing) >= 1 if measured
-                     else np.zeros(len(surface.faces), bool))
+    face_measured = (
+        extraction.face_support(surface, measured, spacing) >= 1 if measured else np.zeros(len(surface.faces), bool)
+    )
     face_source = np.where(face_measured, 0, 2).astype(np.uint8)
     if field_only:
         from_field = extraction.face_support(surface, field_only, spacing) >= 1
@@ -267,10 +387,14 @@ def face_sources(surface: Any, measured: list, field_only: list, spacing: float)
 
 def empty_fix(run: SetRun, method: str) -> str:
     if method == "mvs":
-        return (f"check the depth stage's previews ({run.job.stage_dir('depth') / run.id / 'previews'}); "
-                "take more overlapping photos")
-    return ("the field learned no surface: check the field stage's renders "
-            f"({run.job.stage_dir('field') / run.id / 'renders'}) and train longer")
+        return (
+            f"check the depth stage's previews ({run.job.stage_dir('depth') / run.id / 'previews'}); "
+            "take more overlapping photos"
+        )
+    return (
+        "the field learned no surface: check the field stage's renders "
+        f"({run.job.stage_dir('field') / run.id / 'renders'}) and train longer"
+    )
 
 
 @dataclass
@@ -288,18 +412,30 @@ class Meshed:
 
 def write_set(work: Path, saved: Any, data: Any, meshed: Meshed) -> None:
     """``mesh.npz`` and ``preview.png`` of one set."""
-    built, query, result, face_measured, objects = (meshed.built, meshed.query, meshed.result, meshed.face_measured,
-                                                    meshed.objects)
+    built, query, result, face_measured, objects = (
+        meshed.built,
+        meshed.query,
+        meshed.result,
+        meshed.face_measured,
+        meshed.objects,
+    )
     surface = built.surface
     object_faces = [o.faces for o in objects]
     files.save_npz(
-        work / "mesh.npz", vertices=surface.vertices.astype(np.float32), faces=surface.faces.astype(np.int32),
-        element=result.element, damage=result.damage, element_confidence=result.element_confidence,
-        damage_probability=result.damage_probability, face_rgb=query["rgb"].astype(np.float32),
-        measured=face_measured, source=meshed.face_source,
+        work / "mesh.npz",
+        vertices=surface.vertices.astype(np.float32),
+        faces=surface.faces.astype(np.int32),
+        element=result.element,
+        damage=result.damage,
+        element_confidence=result.element_confidence,
+        damage_probability=result.damage_probability,
+        face_rgb=query["rgb"].astype(np.float32),
+        measured=face_measured,
+        source=meshed.face_source,
         object_faces=np.concatenate(object_faces).astype(np.int32) if objects else np.zeros(0, np.int32),
         object_offsets=np.cumsum([0] + [len(f) for f in object_faces]).astype(np.int64),
-        scene_from_unit=saved.scene_from_unit)
+        scene_from_unit=saved.scene_from_unit,
+    )
     write_preview(work / "preview.png", data, surface.vertices, surface.faces, result.element, result.damage)
 
 
@@ -307,7 +443,7 @@ def set_summary(photo_set: dict[str, Any], cfg: MeshConfig, saved: Any, meshed: 
     """``mesh.json`` of one set: counts, objects with their measured share, times."""
     built, result, face_measured, objects = meshed.built, meshed.result, meshed.face_measured, meshed.objects
     surface, areas = built.surface, built.surface.areas
-    unit_area = saved.unit_length ** 2
+    unit_area = saved.unit_length**2
 
     def measured_share(faces: np.ndarray) -> float:
         return round(float(areas[faces][face_measured[faces]].sum() / max(areas[faces].sum(), 1e-12)), 4)
@@ -317,22 +453,44 @@ def set_summary(photo_set: dict[str, Any], cfg: MeshConfig, saved: Any, meshed: 
         return round(float(areas[faces][inferred].sum() / max(areas[faces].sum(), 1e-12)), 4)
 
     return {
-        "id": photo_set["id"], "name": photo_set["name"], "method": cfg.method, "resolution": cfg.resolution,
-        "lattice": list(built.region.counts), "raw_faces": built.raw_faces, "faces": int(len(surface.faces)),
-        "vertices": int(len(surface.vertices)), "floaters_removed": built.floaters_removed,
-        "holes_filled": built.holes_filled, "area_scene_units": round(float(areas.sum()) * unit_area, 6),
+        "id": photo_set["id"],
+        "name": photo_set["name"],
+        "method": cfg.method,
+        "resolution": cfg.resolution,
+        "lattice": list(built.region.counts),
+        "raw_faces": built.raw_faces,
+        "faces": int(len(surface.faces)),
+        "vertices": int(len(surface.vertices)),
+        "floaters_removed": built.floaters_removed,
+        "holes_filled": built.holes_filled,
+        "area_scene_units": round(float(areas.sum()) * unit_area, 6),
         "background_share": round(float(areas[result.element == 0].sum() / max(areas.sum(), 1e-12)), 4),
-        "objects": [{"name": o.name, "kind": o.kind, "label": o.label, "label_id": o.label_id,
-                     "instance": o.instance, "faces": int(len(o.faces)), "parent": o.parent,
-                     "area_scene_units": round(o.area * unit_area, 6),
-                     "measured_share": measured_share(o.faces), "field_share": field_share(o.faces)}
-                    for o in objects],
+        "objects": [
+            {
+                "name": o.name,
+                "kind": o.kind,
+                "label": o.label,
+                "label_id": o.label_id,
+                "instance": o.instance,
+                "faces": int(len(o.faces)),
+                "parent": o.parent,
+                "area_scene_units": round(o.area * unit_area, 6),
+                "measured_share": measured_share(o.faces),
+                "field_share": field_share(o.faces),
+            }
+            for o in objects
+        ],
         "measured_share": measured_share(np.arange(len(surface.faces))),
         "field_share": field_share(np.arange(len(surface.faces))),
-        "field_fill": {"views": len(meshed.fill),
-                       "mean_filled_share": round(float(np.mean([r["filled_share"] for r in meshed.fill])), 4)
-                       if meshed.fill else 0.0, "per_view": meshed.fill},
-        "seconds": built.seconds, "scene_from_unit": saved.scene_from_unit.tolist(),
+        "field_fill": {
+            "views": len(meshed.fill),
+            "mean_filled_share": round(float(np.mean([r["filled_share"] for r in meshed.fill])), 4)
+            if meshed.fill
+            else 0.0,
+            "per_view": meshed.fill,
+        },
+        "seconds": built.seconds,
+        "scene_from_unit": saved.scene_from_unit.tolist(),
     }
 
 
@@ -343,8 +501,16 @@ def mvs_depths(run: SetRun) -> dict:
     return {m.name: DepthView(m.camera, m.depth) for m in outputs.depth_outputs(run.job, run.id).maps()}
 
 
-def photo_probabilities(run: SetRun, sfm: outputs.SfmSet, views: list, surface: Any, field_element: np.ndarray,
-                        field_damage: np.ndarray, *, use_field: bool) -> tuple[np.ndarray, np.ndarray]:
+def photo_probabilities(
+    run: SetRun,
+    sfm: outputs.SfmSet,
+    views: list,
+    surface: Any,
+    field_element: np.ndarray,
+    field_damage: np.ndarray,
+    *,
+    use_field: bool,
+) -> tuple[np.ndarray, np.ndarray]:
     """Per-face element and damage probabilities from the ipsa stage's maps of the photos
     that see each face, combined with the semantic field's (``use_field``)."""
     from ..extract.photo_labels import PhotoProbabilities, combine, fuse_photo_probabilities
@@ -362,15 +528,24 @@ def photo_probabilities(run: SetRun, sfm: outputs.SfmSet, views: list, surface: 
         photos.append(PhotoProbabilities(view.camera.scaled(w, h), maps["element"], maps["damage"]))
     if not photos:
         return field_element, field_damage
-    fused = fuse_photo_probabilities(surface.vertices, surface.faces, photos, progress=run.reporter(
-        f"{run.name}: the photos' labels of {len(surface.faces)} faces ({{done}} of {{total}} photos)"))
+    fused = fuse_photo_probabilities(
+        surface.vertices,
+        surface.faces,
+        photos,
+        progress=run.reporter(
+            f"{run.name}: the photos' labels of {len(surface.faces)} faces ({{done}} of {{total}} photos)"
+        ),
+    )
     seen = fused.views > 0
-    return (combine(fused.element, field_element if use_field else None, seen),
-            combine(fused.damage, field_damage if use_field else None, seen))
+    return (
+        combine(fused.element, field_element if use_field else None, seen),
+        combine(fused.damage, field_damage if use_field else None, seen),
+    )
 
 
-def write_preview(path, data: Any, vertices: np.ndarray, faces: np.ndarray, element: np.ndarray,
-                  damage: np.ndarray) -> None:
+def write_preview(
+    path, data: Any, vertices: np.ndarray, faces: np.ndarray, element: np.ndarray, damage: np.ndarray
+) -> None:
     """A training photo | the mesh's element labels | its damage labels, seen from that photo."""
     import cv2
 
@@ -394,7 +569,8 @@ def write_preview(path, data: Any, vertices: np.ndarray, faces: np.ndarray, elem
     for ids, classes in ((element, taxonomy.ELEMENTS), (damage, taxonomy.DAMAGES)):
         palette = np.array([c.colour for c in classes], np.float32)
         tile = np.full((h, w, 3), 255, np.uint8)
-        tile[hit] = np.clip(palette[ids[face]] * shade[:, None] + (ids[face] == 0)[:, None] * 60 * shade[:, None],
-                            0, 255).astype(np.uint8)
+        tile[hit] = np.clip(
+            palette[ids[face]] * shade[:, None] + (ids[face] == 0)[:, None] * 60 * shade[:, None], 0, 255
+        ).astype(np.uint8)
         tiles.append(tile)
     write_image(path, cv2.cvtColor(np.concatenate(tiles, 1), cv2.COLOR_RGB2BGR))

@@ -119,8 +119,9 @@ class SfmSet:
         """The photos to hold out of training, one in ``every`` (``field.eval-every``)."""
         return held_out_names([e.name for e in self.registered], every)
 
-    def photo_set(self, held_out: list[str], labels: Optional[Path] = None,
-                  source_names: Optional[dict[str, str]] = None) -> "PhotoSet":
+    def photo_set(
+        self, held_out: list[str], labels: Optional[Path] = None, source_names: Optional[dict[str, str]] = None
+    ) -> "PhotoSet":
         """The views in the unit frame, ``held_out`` (names) kept out of training."""
         from ..field.data import load_sfm_set
 
@@ -218,7 +219,7 @@ class MeshSet:
         offsets = arrays.pop("object_offsets")
         flat = arrays.pop("object_faces")
         for n, entry in enumerate(summary["objects"]):
-            entry["face_index"] = flat[offsets[n]:offsets[n + 1]].astype(np.int64)
+            entry["face_index"] = flat[offsets[n] : offsets[n + 1]].astype(np.int64)
         arrays["vertices"] = arrays["vertices"].astype(np.float64)
         arrays["faces"] = arrays["faces"].astype(np.int64)
         if "measured" in arrays:

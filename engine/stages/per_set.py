@@ -17,7 +17,7 @@ if TYPE_CHECKING:
 
 
 def torch_device(job: "Job") -> str:
-    """"cuda" or "cpu": the device the job asked for (``--device``), as torch names it."""
+    """ "cuda" or "cpu": the device the job asked for (``--device``), as torch names it."""
     from ..device import detect_device
 
     return "cuda" if detect_device(job.spec.device).startswith("cuda") else "cpu"
@@ -48,15 +48,23 @@ class SetRun:
     def reporter(self, message: str) -> Callable[[int, int], None]:
         """A ``(done, total)`` progress callback that is also a cancellation point;
         ``message`` may use ``{done}`` and ``{total}``."""
+
         def report(done: int, total: int) -> None:
             self.progress.check()
             self.progress.update(done, total, message.format(done=done, total=total))
+
         return report
 
 
-def run_sets(job: "Job", progress: "StageProgress", sets: list[dict[str, Any]],
-             work_on: Callable[[SetRun], dict[str, Any]], manifest_name: str, *,
-             keep_partial: bool) -> list[dict[str, Any]]:
+def run_sets(
+    job: "Job",
+    progress: "StageProgress",
+    sets: list[dict[str, Any]],
+    work_on: Callable[[SetRun], dict[str, Any]],
+    manifest_name: str,
+    *,
+    keep_partial: bool,
+) -> list[dict[str, Any]]:
     """Run ``work_on(SetRun)`` for every set not finished yet; write the manifest.
 
     A set is finished when its folder holds ``done.json`` (its summary); a rerun keeps it.

@@ -45,8 +45,9 @@ def run(job: "Job", cfg: SfmConfig, progress: StageProgress) -> dict[str, Any]:
     colmap.route_logs(progress.workdir / "colmap-logs" / "colmap-")
     ingest = outputs.IngestOutputs.load(job)
     # an interrupted set starts over; finished sets are kept
-    summaries = run_sets(job, progress, ingest.sets, lambda run: reconstruct_set(run, cfg, ingest), "sfm.json",
-                         keep_partial=False)
+    summaries = run_sets(
+        job, progress, ingest.sets, lambda run: reconstruct_set(run, cfg, ingest), "sfm.json", keep_partial=False
+    )
     return {"manifest": "sfm.json", "sets": {s["id"]: s["registered"] for s in summaries}}
 
 
@@ -55,9 +56,16 @@ def reconstruct_set(run: SetRun, cfg: SfmConfig, ingest: outputs.IngestOutputs) 
 
     name, photo_set, work = run.name, run.photo_set, run.work
     image_dir = ingest.images_dir(run.id)
-    priors = [colmap.PhotoPrior(Path(p["file"]).name, p["width"], p["height"], p.get("focal_px"),
-                                f"{p.get('camera_make', '')} {p.get('camera_model', '')}".strip())
-              for p in photo_set["photos"]]
+    priors = [
+        colmap.PhotoPrior(
+            Path(p["file"]).name,
+            p["width"],
+            p["height"],
+            p.get("focal_px"),
+            f"{p.get('camera_make', '')} {p.get('camera_model', '')}".strip(),
+        )
+        for p in photo_set["photos"]
+    ]
     share = {"yes": True, "no": False}.get(cfg.share_intrinsics, colmap.shared_intrinsics(priors))
     timings: dict[str, float] = {}
     models, mode, pairs = register(run, cfg, priors, share, image_dir, timings)
@@ -70,23 +78,36 @@ def reconstruct_set(run: SetRun, cfg: SfmConfig, ingest: outputs.IngestOutputs) 
     units = "metres" if estimate.metres_per_unit is not None else "model"
     write_cameras(run, cfg, units, share, best, pinholes, reasons)
     quality = {
-        "id": photo_set["id"], "name": name, "registered": best.num_reg_images(), "total": len(names),
-        "models": len(models), "matching": mode, "pairs": len(pairs), "shared_intrinsics": share,
+        "id": photo_set["id"],
+        "name": name,
+        "registered": best.num_reg_images(),
+        "total": len(names),
+        "models": len(models),
+        "matching": mode,
+        "pairs": len(pairs),
+        "shared_intrinsics": share,
         "mean_reprojection_error_px": float(best.compute_mean_reprojection_error()),
-        "mean_track_length": float(best.compute_mean_track_length()), "points": int(best.num_points3D()),
+        "mean_track_length": float(best.compute_mean_track_length()),
+        "points": int(best.num_points3D()),
         "units": units,
-        "scale": {"source": estimate.source, "metres_per_unit": estimate.metres_per_unit,
-                  "relative_uncertainty": estimate.relative_uncertainty, "markers": estimate.markers_used,
-                  "note": estimate.note},
-        "unregistered": reasons, "seconds": {k: round(v, 2) for k, v in timings.items()},
+        "scale": {
+            "source": estimate.source,
+            "metres_per_unit": estimate.metres_per_unit,
+            "relative_uncertainty": estimate.relative_uncertainty,
+            "markers": estimate.markers_used,
+            "note": estimate.note,
+        },
+        "unregistered": reasons,
+        "seconds": {k: round(v, 2) for k, v in timings.items()},
     }
     files.write_json(work / "sfm.json", quality)
     report_metrics(run, cfg, quality, estimate, timings)
     return quality
 
 
-def register(run: SetRun, cfg: SfmConfig, priors: list, share: bool, image_dir: Path,
-             timings: dict[str, float]) -> tuple[dict, str, list]:
+def register(
+    run: SetRun, cfg: SfmConfig, priors: list, share: bool, image_dir: Path, timings: dict[str, float]
+) -> tuple[dict, str, list]:
     """Features, matches and incremental mapping (pycolmap): (models, matching mode, pairs)."""
     from ..sfm import colmap
 
@@ -101,28 +122,40 @@ def register(run: SetRun, cfg: SfmConfig, priors: list, share: bool, image_dir: 
     first_octave = -1 if long_side < cfg.upsample_below_px else cfg.first_octave
     database = work / "database.db"
     names = [p.name for p in priors]
-    timings["extract"] = colmap.extract(database, image_dir, priors, max_features=cfg.max_features,
-                                        first_octave=first_octave, camera_model=cfg.camera_model,
-                                        share=share, cancel=progress.cancel, report=report)
-    mode, pairs = colmap.image_pairs(names, exhaustive_max=cfg.exhaustive_max_images,
-                                     overlap=cfg.sequential_overlap)
+    timings["extract"] = colmap.extract(
+        database,
+        image_dir,
+        priors,
+        max_features=cfg.max_features,
+        first_octave=first_octave,
+        camera_model=cfg.camera_model,
+        share=share,
+        cancel=progress.cancel,
+        report=report,
+    )
+    mode, pairs = colmap.image_pairs(names, exhaustive_max=cfg.exhaustive_max_images, overlap=cfg.sequential_overlap)
     timings["match"] = colmap.match(database, pairs, work, cancel=progress.cancel, report=report)
-    models, timings["map"] = colmap.map_images(database, image_dir, work / "models", total=len(names),
-                                               seed=cfg.seed, cancel=progress.cancel, report=report)
+    models, timings["map"] = colmap.map_images(
+        database, image_dir, work / "models", total=len(names), seed=cfg.seed, cancel=progress.cancel, report=report
+    )
     progress.check()
     return models, mode, pairs
 
 
-def check_registered(run: SetRun, cfg: SfmConfig, names: list[str], models: dict, best: Any,
-                     reasons: dict[str, str]) -> None:
+def check_registered(
+    run: SetRun, cfg: SfmConfig, names: list[str], models: dict, best: Any, reasons: dict[str, str]
+) -> None:
     """Warn of a split model and of photos left out; fail when too few photos are placed."""
     name, progress = run.name, run.progress
     registered = best.num_reg_images() if best is not None else 0
     if len(models) > 1:
         sizes = sorted((m.num_reg_images() for m in models.values()), reverse=True)
-        progress.warn("SFM_SPLIT_MODEL", f"photo set {name!r} split into {len(models)} separate models "
-                      f"({', '.join(map(str, sizes))} photos); keeping the largest. Add photos that "
-                      "bridge the parts to join them")
+        progress.warn(
+            "SFM_SPLIT_MODEL",
+            f"photo set {name!r} split into {len(models)} separate models "
+            f"({', '.join(map(str, sizes))} photos); keeping the largest. Add photos that "
+            "bridge the parts to join them",
+        )
     needed = max(3, int(np.ceil(cfg.min_registered_fraction * len(names))))
     if registered < needed:
         listed = "; ".join(f"{n}: {r}" for n, r in list(reasons.items())[:5])
@@ -147,8 +180,14 @@ def write_model(run: SetRun, cfg: SfmConfig, best: Any, image_dir: Path, timings
     name, progress, work = run.name, run.progress, run.work
     pinholes = colmap.pinhole_cameras(best)
     undistorted = work / "undistorted" / "images"
-    timings["undistort"] = colmap.undistort(best, pinholes, image_dir, undistorted, cancel=progress.cancel,
-                                            report=lambda d, t, m: progress.update(d, t, f"{name}: {m}"))
+    timings["undistort"] = colmap.undistort(
+        best,
+        pinholes,
+        image_dir,
+        undistorted,
+        cancel=progress.cancel,
+        report=lambda d, t, m: progress.update(d, t, f"{name}: {m}"),
+    )
     started = time.monotonic()
     estimate = metric_scale(cfg, best, pinholes, undistorted, scale)
     timings["scale"] = time.monotonic() - started
@@ -163,20 +202,29 @@ def write_model(run: SetRun, cfg: SfmConfig, best: Any, image_dir: Path, timings
     return pinholes, estimate
 
 
-def write_cameras(run: SetRun, cfg: SfmConfig, units: str, share: bool, best: Any, pinholes: dict,
-                  reasons: dict[str, str]) -> None:
+def write_cameras(
+    run: SetRun, cfg: SfmConfig, units: str, share: bool, best: Any, pinholes: dict, reasons: dict[str, str]
+) -> None:
     """``cameras.json``: every photo's camera (registered or why not, in ingest order) and
     the unit-box frame."""
     from ..sfm import outputs
 
     names = [Path(p["file"]).name for p in run.photo_set["photos"]]
     unit_from_scene = outputs.normalisation(best)
-    SfmCameras(run.id, units, cfg.camera_model, share, unit_from_scene.matrix(), unit_from_scene.inverse().matrix(),
-               tuple(outputs.camera_entries(best, pinholes, names, reasons))).write(run.work)
+    SfmCameras(
+        run.id,
+        units,
+        cfg.camera_model,
+        share,
+        unit_from_scene.matrix(),
+        unit_from_scene.inverse().matrix(),
+        tuple(outputs.camera_entries(best, pinholes, names, reasons)),
+    ).write(run.work)
 
 
-def report_metrics(run: SetRun, cfg: SfmConfig, quality: dict[str, Any], estimate: Any,
-                   timings: dict[str, float]) -> None:
+def report_metrics(
+    run: SetRun, cfg: SfmConfig, quality: dict[str, Any], estimate: Any, timings: dict[str, float]
+) -> None:
     name, progress = run.name, run.progress
     progress.metric("registered", quality["registered"])
     progress.metric("registered_share", quality["registered"] / quality["total"])
@@ -209,8 +257,7 @@ def metric_scale(cfg: SfmConfig, model: Any, pinholes: dict, undistorted: Path, 
         ids = parse_scale_bar(cfg.scale_bar_ids)
         estimate = scale.scale_from_bar(observations, projections, ids, cfg.scale_bar_m)
     else:
-        estimate = scale.scale_from_markers(scale.triangulate_markers(observations, projections),
-                                            cfg.marker_size_m)
+        estimate = scale.scale_from_markers(scale.triangulate_markers(observations, projections), cfg.marker_size_m)
     return estimate
 
 

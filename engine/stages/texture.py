@@ -15,6 +15,7 @@ the unit box, faces, UVs, source vertex), ``<object>_color.png`` (and
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -39,8 +40,9 @@ def inputs(job: "Job", cfg: TextureConfig) -> dict[str, Any]:
 
 
 def run(job: "Job", cfg: TextureConfig, progress: StageProgress) -> dict[str, Any]:
-    summaries = run_sets(job, progress, outputs.mesh_sets(job), lambda run: texture_set(run, cfg), "texture.json",
-                         keep_partial=False)
+    summaries = run_sets(
+        job, progress, outputs.mesh_sets(job), lambda run: texture_set(run, cfg), "texture.json", keep_partial=False
+    )
     return {"manifest": "texture.json", "seen": {s["id"]: s["seen"] for s in summaries}}
 
 
@@ -61,14 +63,18 @@ def texture_set(run: SetRun, cfg: TextureConfig) -> dict[str, Any]:
     photos = [data.views[i] for i in chosen]
     saved = field.field(run.device)
     tolerance = 2.0 * 2.0 / summary["resolution"]  # two lattice cells of the mesh stage
-    depths = bake.depth_maps(photos, vertices, faces, progress=run.reporter(
-        f"{name}: visibility from {{done}} of {{total}} photos"))
+    depths = bake.depth_maps(
+        photos, vertices, faces, progress=run.reporter(f"{name}: visibility from {{done}} of {{total}} photos")
+    )
     normals = face_normals(vertices, faces)
     centroids = vertices[faces].mean(1)
     rng = np.random.default_rng(0)
     sample = rng.choice(len(faces), min(len(faces), 40000), replace=False)
-    gains = (bake.exposure_gains(photos, depths, centroids[sample], normals[sample], tolerance) if cfg.exposure
-             else np.ones((len(photos), 3), np.float32))
+    gains = (
+        bake.exposure_gains(photos, depths, centroids[sample], normals[sample], tolerance)
+        if cfg.exposure
+        else np.ones((len(photos), 3), np.float32)
+    )
 
     def fallback(points: np.ndarray, point_normals: np.ndarray) -> np.ndarray:
         with torch.inference_mode():
@@ -86,8 +92,15 @@ def texture_set(run: SetRun, cfg: TextureConfig) -> dict[str, Any]:
         rows.append(bake_object(run, cfg, entry, side, SetPhotos(mesh, photos, depths, gains, tolerance, fallback)))
     texel_area = [r["size"] ** 2 for r in rows]
     seen = float(np.average([r["seen"] for r in rows], weights=texel_area)) if rows else 0.0
-    result = {"id": run.id, "name": name, "photos": len(photos), "objects": rows, "seen": round(seen, 4),
-              "gains": np.round(gains, 3).tolist(), "seconds": round(time.monotonic() - started, 1)}
+    result = {
+        "id": run.id,
+        "name": name,
+        "photos": len(photos),
+        "objects": rows,
+        "seen": round(seen, 4),
+        "gains": np.round(gains, 3).tolist(),
+        "seconds": round(time.monotonic() - started, 1),
+    }
     files.write_json(run.work / "texture.json", result)
     progress.metric("texture_seen", round(100 * seen, 1), "%")
     return result
@@ -110,12 +123,8 @@ class SetPhotos:
 def bake_object(run: SetRun, cfg: TextureConfig, entry: dict[str, Any], side: int, seen: SetPhotos) -> dict[str, Any]:
     """One object unwrapped (xatlas) and baked from the photos into ``side``-texel maps
     (colour; labels and damage with ``label_maps``), its atlas mesh saved; its row."""
-    import cv2
-
-    from ..core import taxonomy
     from ..extract import bake
     from ..extract.split import submesh
-    from ..image_files import write_image
 
     mesh, work, set_name = seen.mesh, run.work, run.name
     which, stem = entry["face_index"], entry["name"]
@@ -124,23 +133,61 @@ def bake_object(run: SetRun, cfg: TextureConfig, entry: dict[str, Any], side: in
     try:
         atlas = bake.unwrap(obj_vertices, obj_faces, side)
     except RuntimeError as exc:
-        raise EngineError("TEXTURE_FAILED", f"{set_name}: {stem}: {exc}",
-                          "lower mesh.max-faces (fewer faces per object) or raise texture.max-size") from None
+        raise EngineError(
+            "TEXTURE_FAILED",
+            f"{set_name}: {stem}: {exc}",
+            "lower mesh.max-faces (fewer faces per object) or raise texture.max-size",
+        ) from None
     unwrap_s = time.monotonic() - t0
-    baked = bake.bake(atlas, seen.photos, seen.depths, seen.gains, tolerance=seen.tolerance, top_views=cfg.top_views,
-                      fallback=seen.fallback, padding=cfg.padding)
+    baked = bake.bake(
+        atlas,
+        seen.photos,
+        seen.depths,
+        seen.gains,
+        tolerance=seen.tolerance,
+        top_views=cfg.top_views,
+        fallback=seen.fallback,
+        padding=cfg.padding,
+    )
+    maps = write_maps(work, stem, atlas, baked, mesh, which, cfg)
+    files.save_npz(
+        work / f"{stem}.npz",
+        vertices=atlas.vertices.astype(np.float32),
+        faces=atlas.faces.astype(np.int32),
+        uvs=atlas.uvs.astype(np.float32),
+        source=atlas.source.astype(np.int32),
+    )
+    return {
+        "name": stem,
+        "size": side,
+        "faces": int(len(atlas.faces)),
+        "uv_vertices": int(len(atlas.vertices)),
+        "seen": round(baked.seen, 4),
+        "maps": maps,
+        "unwrap_seconds": round(unwrap_s, 2),
+        "seconds": round(time.monotonic() - t0, 2),
+    }
+
+
+def write_maps(
+    work: Path, stem: str, atlas: Any, baked: Any, mesh: dict[str, Any], which: np.ndarray, cfg: TextureConfig
+) -> dict[str, str]:
+    """The object's baked colour map, and with ``label_maps`` its label and damage maps: {map: file name}."""
+    import cv2
+
+    from ..core import taxonomy
+    from ..extract import bake
+    from ..image_files import write_image
+
     write_image(work / f"{stem}_color.png", cv2.cvtColor(baked.colour, cv2.COLOR_RGB2BGR))
     maps = {"color": f"{stem}_color.png"}
     if cfg.label_maps:
-        for key, classes, ids in (("label", taxonomy.ELEMENTS, mesh["element"]),
-                                  ("damage", taxonomy.DAMAGES, mesh["damage"])):
+        for key, classes, ids in (
+            ("label", taxonomy.ELEMENTS, mesh["element"]),
+            ("damage", taxonomy.DAMAGES, mesh["damage"]),
+        ):
             palette = np.array([c.colour for c in classes], np.float32)
             image = bake.label_map(atlas, baked.texels, palette[ids[which]], cfg.padding)
             write_image(work / f"{stem}_{key}.png", cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
             maps[key] = f"{stem}_{key}.png"
-    files.save_npz(work / f"{stem}.npz", vertices=atlas.vertices.astype(np.float32),
-                        faces=atlas.faces.astype(np.int32), uvs=atlas.uvs.astype(np.float32),
-                        source=atlas.source.astype(np.int32))
-    return {"name": stem, "size": side, "faces": int(len(atlas.faces)), "uv_vertices": int(len(atlas.vertices)),
-            "seen": round(baked.seen, 4), "maps": maps, "unwrap_seconds": round(unwrap_s, 2),
-            "seconds": round(time.monotonic() - t0, 2)}
+    return maps

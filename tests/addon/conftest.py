@@ -38,8 +38,12 @@ def build_zip(out_dir: Path) -> Path:
     manifest = (REPO / "blender_manifest.toml").read_text()
     version = next(line.split('"')[1] for line in manifest.splitlines() if line.startswith("version ="))
     target = out_dir / f"yingzao-{version}.zip"
-    subprocess.run([sys.executable, str(BLENDER_EXT), "build", "--source-dir", str(REPO),
-                    "--output-filepath", str(target)], check=True, capture_output=True, text=True)
+    subprocess.run(
+        [sys.executable, str(BLENDER_EXT), "build", "--source-dir", str(REPO), "--output-filepath", str(target)],
+        check=True,
+        capture_output=True,
+        text=True,
+    )
     return target
 
 
@@ -54,8 +58,9 @@ def addon(extension_zip):
     python = engine_python()
     if not python.is_file():
         pytest.skip(f"engine environment not found at {python}; run `make env-engine` (make test does)")
-    result = bpy.ops.extensions.package_install_files(filepath=str(extension_zip), repo="user_default",
-                                                      enable_on_install=True)
+    result = bpy.ops.extensions.package_install_files(
+        filepath=str(extension_zip), repo="user_default", enable_on_install=True
+    )
     assert result == {"FINISHED"}
     module = importlib.import_module(PACKAGE + ".addon")
     configure(module)
@@ -102,14 +107,19 @@ def drain_until(addon, predicate, timeout: float = 120.0, on_drain=None) -> floa
 
 
 def describe(state) -> str:
-    return (f"status={state.status} stage={state.stage} {state.done}/{state.total} "
-            f"error={state.error_code}: {state.error_message} messages={[m.text for m in state.messages]}")
+    return (
+        f"status={state.status} stage={state.stage} {state.done}/{state.total} "
+        f"error={state.error_code}: {state.error_message} messages={[m.text for m in state.messages]}"
+    )
 
 
 def make_photos(folder: Path, count: int, width: int = 640, height: int = 480) -> Path:
     """Photos made by the engine interpreter (Blender's side has no OpenCV)."""
-    subprocess.run([str(engine_python()), "-m", "tests.photos", str(folder), str(count), str(width), str(height)],
-                   cwd=REPO, check=True)
+    subprocess.run(
+        [str(engine_python()), "-m", "tests.photos", str(folder), str(count), str(width), str(height)],
+        cwd=REPO,
+        check=True,
+    )
     return folder
 
 
@@ -120,9 +130,28 @@ def slow_set(tmp_path_factory) -> Path:
 
 def render_sample(out: Path, scene: str, *, photos=3, size=(160, 120), samples=1, seed=0, markers=0.0) -> dict:
     """A sample photo set rendered by tools/samples.py in a Blender process of its own."""
-    subprocess.run([sys.executable, str(REPO / "tools" / "samples.py"), "--scene", scene, "--out", str(out),
-                    "--photos", str(photos), "--size", f"{size[0]}x{size[1]}", "--samples", str(samples),
-                    "--seed", str(seed), "--marker-size-m", str(markers)], check=True, capture_output=True)
+    subprocess.run(
+        [
+            sys.executable,
+            str(REPO / "tools" / "samples.py"),
+            "--scene",
+            scene,
+            "--out",
+            str(out),
+            "--photos",
+            str(photos),
+            "--size",
+            f"{size[0]}x{size[1]}",
+            "--samples",
+            str(samples),
+            "--seed",
+            str(seed),
+            "--marker-size-m",
+            str(markers),
+        ],
+        check=True,
+        capture_output=True,
+    )
     return json.loads((out / "manifest.json").read_text())
 
 

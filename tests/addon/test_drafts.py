@@ -32,8 +32,7 @@ def signed_distance(draft: dict, points: np.ndarray) -> np.ndarray:
 
 @pytest.fixture
 def imported(addon, tmp_path):
-    manifest = packages.write_package(tmp_path / "job" / "export", elements=3, damage_every=0, cameras=0,
-                                      drafts=True)
+    manifest = packages.write_package(tmp_path / "job" / "export", elements=3, damage_every=0, cameras=0, drafts=True)
     scene = bpy.context.scene
     scene.yingzao.deviation_range_mm = 20.0
     addon.importer.start(scene, tmp_path / "job")
@@ -57,7 +56,8 @@ def test_the_draft_collection_holds_one_clean_primitive_per_fit(imported):
         sides = sorted(len(p.vertices) for p in obj.data.polygons)
         if draft["primitive"] == "cylinder":
             assert obj["radius"] == pytest.approx(draft["radius"]) and obj["diameter"] == pytest.approx(
-                2 * draft["radius"])
+                2 * draft["radius"]
+            )
             assert sides == [4] * 32 + [32, 32]  # quads around, two n-gon caps
             radial = np.hypot(world[:, 0] - draft["center"][0], world[:, 1] - draft["center"][1])
             assert np.allclose(radial, draft["radius"], atol=1e-5)
@@ -144,7 +144,7 @@ def test_the_elevation_of_a_wall_is_orthographic_at_the_typed_scale(imported, tm
     outline = np.array(draft["outline_uv"])
     assert width == round((outline[:, 0].ptp()) * 1.12 / 0.002)  # the outline and a 6 % margin each side
     pixels = pixels.reshape(height, width, 4)[::-1, :, :3]  # rows top first
-    footer = pixels[int(0.9 * height):]
+    footer = pixels[int(0.9 * height) :]
     assert footer.min() < 0.05 and footer.max() > 0.95  # the black and white scale bar
     assert scene.render.engine == engine_before and "yz elevation caption" not in bpy.data.objects
     wall_draft = next(o for o in root.all_objects if o.get("draft_of") == wall["yingzao_id"])
@@ -193,16 +193,20 @@ def _select_two(obj, first: int, second: int) -> float:
 
 
 def test_scale_from_a_typed_distance_rescales_the_set_undoably_and_survives_a_reimport(addon, tmp_path):
-    manifest = packages.write_package(tmp_path / "job" / "export", elements=3, damage_every=2, cameras=2,
-                                      units="unscaled", drafts=True)
+    manifest = packages.write_package(
+        tmp_path / "job" / "export", elements=3, damage_every=2, cameras=2, units="unscaled", drafts=True
+    )
     scene = bpy.context.scene
     state = scene.yingzao
     addon.importer.start(scene, tmp_path / "job")
     assert not addon.importer.finish().failed
     root = state.imported_collection
     beam = next(o for o in root.all_objects if o.get("label") == "beam" and o.get("kind") == "element")
-    before = {o.name: (np.array([o.matrix_world @ v.co for v in o.data.vertices]), o.get("area", 0.0))
-              for o in root.all_objects if o.type == "MESH"}
+    before = {
+        o.name: (np.array([o.matrix_world @ v.co for v in o.data.vertices]), o.get("area", 0.0))
+        for o in root.all_objects
+        if o.type == "MESH"
+    }
     cameras = {o.name: o.matrix_world.translation.copy() for o in root.all_objects if o.type == "CAMERA"}
     areas = [r.area for r in state.results]
     beam_before = before[beam.name][0]
@@ -231,8 +235,12 @@ def test_scale_from_a_typed_distance_rescales_the_set_undoably_and_survives_a_re
     world = np.array([scanned.matrix_world @ v.co for v in scanned.data.vertices])
     values = np.empty(len(world), np.float32)
     scanned.data.attributes["yz_deviation"].data.foreach_get("value", values)
-    scaled = {**entry["draft"], "center": [2.0 * x for x in entry["draft"]["center"]],
-              "radius": 2.0 * entry["draft"]["radius"], "height": 2.0 * entry["draft"]["height"]}
+    scaled = {
+        **entry["draft"],
+        "center": [2.0 * x for x in entry["draft"]["center"]],
+        "radius": 2.0 * entry["draft"]["radius"],
+        "height": 2.0 * entry["draft"]["height"],
+    }
     assert np.abs(values - signed_distance(scaled, world)).max() < 1e-5
     # the engine gets the scale at the next Start
     command = addon.engine_client.build_command(REPO / "python", tmp_path / "job", state)

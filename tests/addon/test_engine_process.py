@@ -107,8 +107,10 @@ def test_start_refuses_what_cannot_work(addon, state, tmp_path):
         bpy.ops.yingzao.start()
     assert state.status == "FAILED" and state.error_code == "NOT_STARTED"
     # every code the add-on reports by itself is registered beside the engine's
-    for code, _, _ in (addon.engine_client.explain_exit(c, k, tmp_path / "log") for c, k in
-                       ((-9, False), (-15, True), (2, False), (7, False))):
+    for code, _, _ in (
+        addon.engine_client.explain_exit(c, k, tmp_path / "log")
+        for c, k in ((-9, False), (-15, True), (2, False), (7, False))
+    ):
         assert code in addon.engine_client.protocol.CLIENT_ERROR_CODES
     item = state.photo_sets.add()
     item.name, item.path = "east wall", str(tmp_path / "gone")
@@ -192,9 +194,11 @@ def test_setup_installs_the_chosen_torch_build_before_the_requirements(addon, tm
     steps = addon.engine_setup.setup_steps(tmp_path / "env", tmp_path / "req.txt", "CUDA", base_python="py")
     python = str(tmp_path / "env" / "bin" / "python")
     pip = [python, "-m", "pip", "install", "--progress-bar", "off", "--disable-pip-version-check"]
-    assert steps == [["py", "-m", "venv", str(tmp_path / "env")],
-                     [*pip, "torch==2.13.0", "--index-url", "https://download.pytorch.org/whl/cu128"],
-                     [*pip, "-r", str(tmp_path / "req.txt")]]
+    assert steps == [
+        ["py", "-m", "venv", str(tmp_path / "env")],
+        [*pip, "torch==2.13.0", "--index-url", "https://download.pytorch.org/whl/cu128"],
+        [*pip, "-r", str(tmp_path / "req.txt")],
+    ]
     cpu = addon.engine_setup.setup_steps(tmp_path / "env", tmp_path / "req.txt", "CPU", create=False)
     assert [s[-1] for s in cpu] == ["https://download.pytorch.org/whl/cpu", str(tmp_path / "req.txt")]
     requirements = (REPO / "engine" / "requirements.txt").read_text()
@@ -271,9 +275,16 @@ def test_a_sets_label_folder_reaches_the_engine_and_a_missing_one_is_refused(add
 def _job_is_a_users_folder(tmp_path, photos):
     (tmp_path / "mine").mkdir()
     (tmp_path / "mine" / "exhibition.blend").write_bytes(b"BLENDER")
-    return "", str(tmp_path / "mine"), "", (f"Job Folder: {tmp_path / 'mine'} is not empty and not a Yingzao job (it "
-                                            f"holds exhibition.blend); choose an empty folder, e.g. "
-                                            f"{tmp_path / 'mine' / 'yingzao-job'}")
+    return (
+        "",
+        str(tmp_path / "mine"),
+        "",
+        (
+            f"Job Folder: {tmp_path / 'mine'} is not empty and not a Yingzao job (it "
+            f"holds exhibition.blend); choose an empty folder, e.g. "
+            f"{tmp_path / 'mine' / 'yingzao-job'}"
+        ),
+    )
 
 
 def _job_is_a_file(tmp_path, photos):
@@ -294,8 +305,15 @@ def _set_name_with_dash(tmp_path, photos):
 
 
 def _abbreviated_option(tmp_path, photos):
-    return "", "", "--pres high", ("Engine Options: --pres is not a stage option; they are written --<stage>.<option> "
-                                   "in full, e.g. --field.steps 3000 (python -m engine run --help)")
+    return (
+        "",
+        "",
+        "--pres high",
+        (
+            "Engine Options: --pres is not a stage option; they are written --<stage>.<option> "
+            "in full, e.g. --field.steps 3000 (python -m engine run --help)"
+        ),
+    )
 
 
 def _option_without_stage(tmp_path, photos):
@@ -306,9 +324,19 @@ def _option_without_value(tmp_path, photos):
     return "", "", "--field.steps", "Engine Options: --field.steps has no value, e.g. --field.steps 3000"
 
 
-@pytest.mark.parametrize("case", [_job_is_a_users_folder, _job_is_a_file, _job_is_the_photos, _set_name_with_equals,
-                                  _set_name_with_dash, _abbreviated_option, _option_without_stage,
-                                  _option_without_value])
+@pytest.mark.parametrize(
+    "case",
+    [
+        _job_is_a_users_folder,
+        _job_is_a_file,
+        _job_is_the_photos,
+        _set_name_with_equals,
+        _set_name_with_dash,
+        _abbreviated_option,
+        _option_without_stage,
+        _option_without_value,
+    ],
+)
 def test_start_refuses_what_the_engine_would_and_changes_nothing(addon, state, tmp_path, case):
     photos = make_photos(tmp_path / "site" / "stele", 3)
     name, job, options, message = case(tmp_path, photos)

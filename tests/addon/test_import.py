@@ -19,11 +19,13 @@ sys.path.insert(0, str(REPO / "tools"))
 import packages  # noqa: E402
 
 # Small depth maps, a field of 150 steps and a coarse extraction: the whole flow in about 3.5 minutes.
-TINY = ("--field.steps 150 --field.batch-rays 1024 --field.s3im-patch-height 32 --field.levels 3 "
-        "--field.finest-resolution 48 --field.eval-every 6 --field.eval-scale 0.25 --field.checkpoint-every 1000 "
-        "--mesh.resolution 64 --mesh.depth-scale 0.25 --mesh.max-faces 4000 --texture.texels 150000 "
-        "--texture.max-size 256 --depth.max-side 200 --depth.iterations 2 --depth.fine-iterations 1 "
-        "--mesh.teach-steps 4 --ipsa.adapt-crop 128")
+TINY = (
+    "--field.steps 150 --field.batch-rays 1024 --field.s3im-patch-height 32 --field.levels 3 "
+    "--field.finest-resolution 48 --field.eval-every 6 --field.eval-scale 0.25 --field.checkpoint-every 1000 "
+    "--mesh.resolution 64 --mesh.depth-scale 0.25 --mesh.max-faces 4000 --texture.texels 150000 "
+    "--texture.max-size 256 --depth.max-side 200 --depth.iterations 2 --depth.fine-iterations 1 "
+    "--mesh.teach-steps 4 --ipsa.adapt-crop 128"
+)
 STAGES = ["ingest", "sfm", "ipsa", "depth", "field", "mesh", "texture", "drafts", "export"]
 
 
@@ -71,8 +73,12 @@ def pipeline(addon, bracket_photos, tmp_path_factory):
             stages.append(state.stage)
 
     # Cancel in the middle of the field, as a modeler would, then Start resumes the job.
-    drain_until(addon, lambda: state.stage == "field" and state.done >= 20 or state.status != "RUNNING",
-                timeout=420, on_drain=record)
+    drain_until(
+        addon,
+        lambda: state.stage == "field" and state.done >= 20 or state.status != "RUNNING",
+        timeout=420,
+        on_drain=record,
+    )
     assert state.status == "RUNNING", describe(state)
     assert bpy.ops.yingzao.cancel() == {"FINISHED"}
     drain_until(addon, lambda: state.status not in ("RUNNING", "CANCELLING"), timeout=60, on_drain=record)
@@ -85,8 +91,15 @@ def pipeline(addon, bracket_photos, tmp_path_factory):
     finished = addon.importer.finish()
     seconds = time.monotonic() - started
     state.engine_options = ""
-    return {"job": Path(state.job_dir), "seconds": seconds, "stages": stages, "import": finished,
-            "cancelled": cancelled, "resumed": resumed, "warnings": warnings}
+    return {
+        "job": Path(state.job_dir),
+        "seconds": seconds,
+        "stages": stages,
+        "import": finished,
+        "cancelled": cancelled,
+        "resumed": resumed,
+        "warnings": warnings,
+    }
 
 
 def test_start_runs_every_stage_and_imports_the_result_in_under_seven_minutes(pipeline):
@@ -95,8 +108,12 @@ def test_start_runs_every_stage_and_imports_the_result_in_under_seven_minutes(pi
     status, text, pending_import = pipeline["cancelled"]
     assert status == "CANCELLED" and text == "Cancelled during field; Start resumes from there"
     assert pending_import is None or Path(pending_import.job_dir).resolve() != pipeline["job"].resolve()  # earlier test
-    assert pipeline["resumed"][:4] == [("ingest", "skipped"), ("sfm", "skipped"), ("ipsa", "skipped"),
-                                       ("depth", "skipped")]
+    assert pipeline["resumed"][:4] == [
+        ("ingest", "skipped"),
+        ("sfm", "skipped"),
+        ("ipsa", "skipped"),
+        ("depth", "skipped"),
+    ]
     assert pipeline["resumed"][4:] == [(name, when) for name in STAGES[4:] for when in ("started", "finished")]
     assert any(text.startswith("bracket: resuming training at step ") for text in pipeline["warnings"])
     stages = pipeline["stages"]  # the resumed run passes the finished stages as skipped, quickly
@@ -135,11 +152,13 @@ def test_the_import_matches_the_package(pipeline):
     # one child collection per label, with that label's objects; the cameras in their own
     labels = {e["label"] for e in manifest["objects"] if e["kind"] == "element"}
     children = {c.get("label") or c["yingzao_role"]: c for c in root.children}
-    assert set(children) == labels | {"cameras", "drafts", "points"} | ({"damage"} if any(
-        e["kind"] == "damage" for e in manifest["objects"]) else set())
+    assert set(children) == labels | {"cameras", "drafts", "points"} | (
+        {"damage"} if any(e["kind"] == "damage" for e in manifest["objects"]) else set()
+    )
     for label in labels:
         assert sorted(o["yingzao_id"] for o in children[label].objects) == sorted(
-            e["id"] for e in manifest["objects"] if e["label"] == label and e["kind"] == "element")
+            e["id"] for e in manifest["objects"] if e["label"] == label and e["kind"] == "element"
+        )
     for entry in manifest["objects"]:
         obj = by_id[entry["id"]]
         for key in ("set", "kind", "label", "label_id", "instance", "parent", "faces"):
@@ -201,8 +220,14 @@ def test_auto_import_off_leaves_the_scene_alone(addon, pipeline):
 
 
 def _counts(key: str) -> dict:
-    pools = {"objects": bpy.data.objects, "meshes": bpy.data.meshes, "materials": bpy.data.materials,
-             "images": bpy.data.images, "collections": bpy.data.collections, "cameras": bpy.data.cameras}
+    pools = {
+        "objects": bpy.data.objects,
+        "meshes": bpy.data.meshes,
+        "materials": bpy.data.materials,
+        "images": bpy.data.images,
+        "collections": bpy.data.collections,
+        "cameras": bpy.data.cameras,
+    }
     return {name: sum(1 for d in pool if d.get("yingzao_job") == key) for name, pool in pools.items()}
 
 
@@ -285,8 +310,10 @@ def test_set_label_on_an_object_and_a_face_group_survives_start_reimport_and_und
     recorded = json.loads((job / "corrections.json").read_text())["corrections"]
     assert [c["label"] for c in recorded] == ["column", "ornament"]
     after = json.loads((job / "export" / "manifest.json").read_text())
-    near = min((e for e in _elements(after) if e["label"] == "column"),
-               key=lambda e: np.linalg.norm(np.subtract(e["centroid"], whole_entry["centroid"])))
+    near = min(
+        (e for e in _elements(after) if e["label"] == "column"),
+        key=lambda e: np.linalg.norm(np.subtract(e["centroid"], whole_entry["centroid"])),
+    )
     assert near["area"] == pytest.approx(whole_entry["area"], rel=0.05)
     assert near["draft"]["primitive"] == "cylinder"  # the draft follows the label
     ornaments = [e for e in _elements(after) if e["label"] == "ornament" and e["centroid"][2] > middle]
@@ -296,8 +323,9 @@ def test_set_label_on_an_object_and_a_face_group_survives_start_reimport_and_und
     # a re-import keeps them: they are the job's now
     assert bpy.ops.yingzao.import_result() == {"FINISHED"}
     assert not addon.importer.finish().failed
-    labels_now = {o["yingzao_id"]: o["label"] for o in state.imported_collection.all_objects
-                  if o.get("kind") == "element"}
+    labels_now = {
+        o["yingzao_id"]: o["label"] for o in state.imported_collection.all_objects if o.get("kind") == "element"
+    }
     assert labels_now[near["id"]] == "column"
 
 
@@ -313,9 +341,11 @@ def test_a_package_pointing_outside_or_missing_a_texture_is_refused_and_the_scen
     manifest["objects"][0]["glb"] = "../../secret.glb"
     manifest_path.write_text(json.dumps(manifest))
     addon.importer.start(bpy.context.scene, job)
-    assert addon.importer.finish().failed == (f"{manifest_path}: object {name!r} glb '../../secret.glb' points "
-                                               "outside the package; a result package only refers to files inside "
-                                               "its own folder")
+    assert addon.importer.finish().failed == (
+        f"{manifest_path}: object {name!r} glb '../../secret.glb' points "
+        "outside the package; a result package only refers to files inside "
+        "its own folder"
+    )
     assert state.import_status == "FAILED" and state.import_message.startswith(str(manifest_path))
 
     manifest["objects"][0]["glb"] = f"objects/{manifest['objects'][0]['id']}.glb"
@@ -324,8 +354,9 @@ def test_a_package_pointing_outside_or_missing_a_texture_is_refused_and_the_scen
     (job / "export" / texture).unlink()
     addon.importer.start(bpy.context.scene, job)
     last = manifest["objects"][-1]["name"]
-    assert addon.importer.finish().failed == (f"{manifest_path}: object {last!r} texture color {texture!r} is "
-                                               "missing; export the job again")
+    assert addon.importer.finish().failed == (
+        f"{manifest_path}: object {last!r} texture color {texture!r} is missing; export the job again"
+    )
     # nothing of the failed imports is left; the earlier import is untouched
     assert len(bpy.data.objects) == objects_before
     assert _counts(addon.importer.job_key(job))["objects"] == 0
@@ -382,8 +413,11 @@ def test_results_box_rows_selection_damage_toggle_and_colour_by_label(addon, tmp
     state.color_by_label = False
     assert scene.display.shading.color_type == "TEXTURE"
     # the cameras look where the manifest says: the principal point is off-centre by (10, -10) px
-    camera = next(o for o in state.imported_collection.all_objects
-                  if o.type == "CAMERA" and o["photo"] == manifest["cameras"][0]["name"])
+    camera = next(
+        o
+        for o in state.imported_collection.all_objects
+        if o.type == "CAMERA" and o["photo"] == manifest["cameras"][0]["name"]
+    )
     assert camera.data.lens == pytest.approx(350.0 * 36.0 / 400.0)
     assert camera.data.shift_x == pytest.approx(-10 / 400) and camera.data.shift_y == pytest.approx(-10 / 400)
 
@@ -415,8 +449,11 @@ def test_a_saved_blend_keeps_the_import(addon, tmp_path):
     finally:
         prefs.pack_textures = False
     root_name = scene.yingzao.imported_collection.name
-    expected = {o.name: (o["area"], o["label"], len(o.data.polygons)) for o in
-                scene.yingzao.imported_collection.all_objects if o.type == "MESH"}
+    expected = {
+        o.name: (o["area"], o["label"], len(o.data.polygons))
+        for o in scene.yingzao.imported_collection.all_objects
+        if o.type == "MESH"
+    }
     colour = next(o for o in scene.yingzao.imported_collection.all_objects if o.type == "MESH").active_material
     pixels = image_pixels(colour.node_tree.nodes["Baked colour"].image)
     blend = tmp_path / "saved.blend"
@@ -425,8 +462,11 @@ def test_a_saved_blend_keeps_the_import(addon, tmp_path):
     assert bpy.ops.wm.open_mainfile(filepath=str(blend)) == {"FINISHED"}
     scene = bpy.context.scene
     assert scene.yingzao.imported_collection.name == root_name
-    got = {o.name: (o["area"], o["label"], len(o.data.polygons)) for o in
-           scene.yingzao.imported_collection.all_objects if o.type == "MESH"}
+    got = {
+        o.name: (o["area"], o["label"], len(o.data.polygons))
+        for o in scene.yingzao.imported_collection.all_objects
+        if o.type == "MESH"
+    }
     assert got == expected
     obj = next(o for o in scene.yingzao.imported_collection.all_objects if o.type == "MESH")
     image = obj.active_material.node_tree.nodes["Baked colour"].image
@@ -504,21 +544,26 @@ def test_file_import_opens_a_package_copied_anywhere_in_a_new_blend(addon, pipel
         pose, k = np.array(entry["cam_from_world"]), np.array(entry["K"])
         corners = np.array([tuple(plane.matrix_world @ v.co) for v in plane.data.vertices])
         seen = (corners @ pose[:3, :3].T + pose[:3, 3]) @ k.T
-        assert np.allclose(seen[:, :2] / seen[:, 2:], [[0, 0], [entry["width"], 0],
-                                                       [entry["width"], entry["height"]], [0, entry["height"]]],
-                           atol=0.01)  # float32 vertices
+        assert np.allclose(
+            seen[:, :2] / seen[:, 2:],
+            [[0, 0], [entry["width"], 0], [entry["width"], entry["height"]], [0, entry["height"]]],
+            atol=0.01,
+        )  # float32 vertices
         assert seen[0, 2] == pytest.approx(plane["depth"], rel=1e-5) and plane["depth"] > 0
     # the dense and the sparse points, hidden at first, drawn as points with their colours
     (set_entry,) = manifest["sets"]
     (holder,) = [c for c in root.children if c["yingzao_role"] == "points"]
-    layer = next(lc for lc in bpy.context.view_layer.layer_collection.children[root.name].children
-                 if lc.collection == holder)
+    layer = next(
+        lc for lc in bpy.context.view_layer.layer_collection.children[root.name].children if lc.collection == holder
+    )
     assert layer.hide_viewport and holder.hide_render
     layer.hide_viewport = False
     depsgraph = bpy.context.evaluated_depsgraph_get()
     clouds = {o["kind"]: o for o in holder.objects}
-    expected = {"dense points": set_entry["exchange"]["points"],
-                "sparse points": set_entry["exchange"]["colmap_counts"]["points"]}
+    expected = {
+        "dense points": set_entry["exchange"]["points"],
+        "sparse points": set_entry["exchange"]["colmap_counts"]["points"],
+    }
     assert sorted(clouds) == sorted(expected)
     for kind, count in expected.items():
         geometry = clouds[kind].evaluated_get(depsgraph).evaluated_geometry()

@@ -13,13 +13,28 @@ from conftest import BLENDER_EXT, PACKAGE, REPO
 
 def test_zip_ships_the_engine_and_not_the_tests(extension_zip):
     names = set(zipfile.ZipFile(extension_zip).namelist())
-    for required in ("blender_manifest.toml", "__init__.py", "addon/__init__.py", "addon/engine_client.py",
-                     "engine/__init__.py", "engine/core/protocol.py", "engine/stages/ingest.py",
-                     "engine/requirements.txt", "engine/stages/ipsa.py", "engine/weights/ipsa.pt",
-                     "engine/weights/ipsa.md"):
+    for required in (
+        "blender_manifest.toml",
+        "__init__.py",
+        "addon/__init__.py",
+        "addon/engine_client.py",
+        "engine/__init__.py",
+        "engine/core/protocol.py",
+        "engine/stages/ingest.py",
+        "engine/requirements.txt",
+        "engine/stages/ipsa.py",
+        "engine/weights/ipsa.pt",
+        "engine/weights/ipsa.md",
+    ):
         assert required in names
-    assert not [n for n in names if n.startswith(("tests/", ".venv", "dist/", ".git", "bench/", "engine/bench/"))
-                or "__pycache__" in n or n.endswith(".partial.pt") or Path(n).name.startswith("test_")]
+    assert not [
+        n
+        for n in names
+        if n.startswith(("tests/", ".venv", "dist/", ".git", "bench/", "engine/bench/"))
+        or "__pycache__" in n
+        or n.endswith(".partial.pt")
+        or Path(n).name.startswith("test_")
+    ]
 
 
 def test_manifest_validates_with_blenders_tool():
@@ -48,22 +63,48 @@ print(json.dumps(sorted(sys.modules)))
     done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env, check=True)
     loaded = set(json.loads(done.stdout.strip().splitlines()[-1]))
     assert PACKAGE + ".addon.engine_client" in loaded
-    assert not loaded & {"torch", "cv2", "pycolmap", "PIL", "scipy", "skimage", "trimesh", "xatlas", "laspy",
-                         "fast_simplification"}
+    assert not loaded & {
+        "torch",
+        "cv2",
+        "pycolmap",
+        "PIL",
+        "scipy",
+        "skimage",
+        "trimesh",
+        "xatlas",
+        "laspy",
+        "fast_simplification",
+    }
     # only the engine's light core (standard library and numpy, engine/core/): the protocol, the names
     # both sides share, the taxonomy, the result package's and glTF's readers, the drafts' primitives
     # (the deviation map's signed distance), the point-cloud readers and the operating-system layer
     engine_modules = {m.removeprefix(PACKAGE + ".") for m in loaded if m.startswith(PACKAGE + ".engine")}
-    assert engine_modules == {"engine", "engine.core", "engine.core.protocol", "engine.core.names",
-                              "engine.core.taxonomy", "engine.core.portable", "engine.core.gltf",
-                              "engine.core.package", "engine.core.primitives", "engine.core.points",
-                              "engine.core.camera"}
+    assert engine_modules == {
+        "engine",
+        "engine.core",
+        "engine.core.protocol",
+        "engine.core.names",
+        "engine.core.taxonomy",
+        "engine.core.portable",
+        "engine.core.gltf",
+        "engine.core.package",
+        "engine.core.primitives",
+        "engine.core.points",
+        "engine.core.camera",
+    }
 
 
 def test_the_panel_is_sub_panels_and_every_name_has_its_chinese(addon):
-    panels = {name: getattr(bpy.types, name) for name in ("YINGZAO_PT_photo_sets", "YINGZAO_PT_options",
-                                                          "YINGZAO_PT_result", "YINGZAO_PT_log",
-                                                          "YINGZAO_PT_advanced")}
+    panels = {
+        name: getattr(bpy.types, name)
+        for name in (
+            "YINGZAO_PT_photo_sets",
+            "YINGZAO_PT_options",
+            "YINGZAO_PT_result",
+            "YINGZAO_PT_log",
+            "YINGZAO_PT_advanced",
+        )
+    }
     assert {cls.bl_parent_id for cls in panels.values()} == {"YINGZAO_PT_main"}
     closed = {name for name, cls in panels.items() if "DEFAULT_CLOSED" in getattr(cls, "bl_options", set())}
     assert closed == {"YINGZAO_PT_log", "YINGZAO_PT_advanced"}

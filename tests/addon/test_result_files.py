@@ -28,10 +28,29 @@ def test_engine_glb_opens_in_blender_upright_with_texture_and_extras(addon, tmp_
     image.file_format = "PNG"
     image.save()
     bpy.data.images.remove(image)
-    gltf.write_glb(tmp_path / "objects" / "wall_01.glb", "set-wall_01", vertices, faces, uvs,
-                   texture_uri="../textures/wall_01_color.png", extras={"label": "wall", "area": 2.0})
-    (tmp_path / "manifest.json").write_text(json.dumps({"schema": package.SCHEMA, "objects": [
-        {"name": "wall_01", "glb": "objects/wall_01.glb", "textures": {"color": "textures/wall_01_color.png"}}]}))
+    gltf.write_glb(
+        tmp_path / "objects" / "wall_01.glb",
+        "set-wall_01",
+        vertices,
+        faces,
+        uvs,
+        texture_uri="../textures/wall_01_color.png",
+        extras={"label": "wall", "area": 2.0},
+    )
+    (tmp_path / "manifest.json").write_text(
+        json.dumps(
+            {
+                "schema": package.SCHEMA,
+                "objects": [
+                    {
+                        "name": "wall_01",
+                        "glb": "objects/wall_01.glb",
+                        "textures": {"color": "textures/wall_01_color.png"},
+                    }
+                ],
+            }
+        )
+    )
     assert package.read_manifest(tmp_path)["objects"][0]["name"] == "wall_01"
 
     before = set(bpy.data.objects)

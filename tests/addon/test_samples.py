@@ -55,9 +55,10 @@ def read_mesh_ply(path: Path):
     header = raw[:end].decode().splitlines()
     n_verts = int(next(line.split()[-1] for line in header if line.startswith("element vertex")))
     n_faces = int(next(line.split()[-1] for line in header if line.startswith("element face")))
-    verts = np.frombuffer(raw[end:end + 12 * n_verts], "<f4").reshape(-1, 3).astype(float)
-    faces = np.frombuffer(raw[end + 12 * n_verts:], [("n", "u1"), ("v", "<i4", 3), ("element", "u1"),
-                                                      ("damage", "u1")], n_faces)
+    verts = np.frombuffer(raw[end : end + 12 * n_verts], "<f4").reshape(-1, 3).astype(float)
+    faces = np.frombuffer(
+        raw[end + 12 * n_verts :], [("n", "u1"), ("v", "<i4", 3), ("element", "u1"), ("damage", "u1")], n_faces
+    )
     return verts, faces["v"].astype(int), faces["element"], faces["damage"]
 
 
@@ -241,14 +242,33 @@ def test_default_sets_register_and_the_cameras_are_the_truth(tmp_path, scene, re
         out = tmp_path / scene
         render(out, scene, photos=24, size=(400, 300), samples=8)
     job = tmp_path / "job"
-    subprocess.run([str(engine_python()), "-m", "engine", "run", "--job", str(job), "--photos", str(out / "images"),
-                    "--until", "sfm", "--json"], cwd=REPO, check=True, capture_output=True)
+    subprocess.run(
+        [
+            str(engine_python()),
+            "-m",
+            "engine",
+            "run",
+            "--job",
+            str(job),
+            "--photos",
+            str(out / "images"),
+            "--until",
+            "sfm",
+            "--json",
+        ],
+        cwd=REPO,
+        check=True,
+        capture_output=True,
+    )
     cameras = json.loads(next((job / "sfm").glob("*/cameras.json")).read_text())
     assert all(c["registered"] for c in cameras["images"]) and len(cameras["images"]) == 24
-    truth = {e["name"]: np.array(e["cam_from_world"]) for e in json.loads((out / "gt" / "cameras.json").read_text())[
-        "images"]}
-    estimated = np.array([-np.array(c["cam_from_world"])[:3, :3].T @ np.array(c["cam_from_world"])[:3, 3]
-                          for c in cameras["images"]])
+    truth = {
+        e["name"]: np.array(e["cam_from_world"])
+        for e in json.loads((out / "gt" / "cameras.json").read_text())["images"]
+    }
+    estimated = np.array(
+        [-np.array(c["cam_from_world"])[:3, :3].T @ np.array(c["cam_from_world"])[:3, 3] for c in cameras["images"]]
+    )
     true = np.array([-truth[c["name"]][:3, :3].T @ truth[c["name"]][:3, 3] for c in cameras["images"]])
     # Similarity alignment (Umeyama), in numpy: the residual is what is left of the pose error.
     mu_e, mu_t = estimated.mean(0), true.mean(0)
@@ -263,8 +283,9 @@ def test_default_sets_register_and_the_cameras_are_the_truth(tmp_path, scene, re
 def test_the_operator_renders_and_adds_a_photo_set(addon, state, tmp_path):
     from bl_ext.user_default.yingzao.addon import sample_render
 
-    assert bpy.ops.yingzao.sample_add(sample="stele", photos=3, width=96, height=72, samples=1,
-                                      directory=str(tmp_path / "stele")) == {"FINISHED"}
+    assert bpy.ops.yingzao.sample_add(
+        sample="stele", photos=3, width=96, height=72, samples=1, directory=str(tmp_path / "stele")
+    ) == {"FINISHED"}
     started = time.monotonic()
     while sample_render.drain() is not None and time.monotonic() - started < 120:
         time.sleep(0.1)

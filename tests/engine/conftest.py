@@ -38,15 +38,21 @@ def engine_command(*args: str) -> list[str]:
 def run_engine(*args: str, timeout: float = 120, json_mode: bool = True) -> EngineRun:
     """Run ``python -m engine ARGS`` to the end; decode every stdout line."""
     argv = engine_command(*args, *(["--json"] if json_mode else []))
-    done = subprocess.run(argv, cwd=REPO, capture_output=True, text=True, timeout=timeout,
-                          stdin=subprocess.DEVNULL)
+    done = subprocess.run(argv, cwd=REPO, capture_output=True, text=True, timeout=timeout, stdin=subprocess.DEVNULL)
     messages = [protocol.decode(line) for line in done.stdout.splitlines()] if json_mode else []
     return EngineRun(done.returncode, messages, done.stderr, done.stdout)
 
 
 def start_engine(*args: str) -> subprocess.Popen:
-    return subprocess.Popen(engine_command(*args, "--json"), cwd=REPO, stdin=subprocess.PIPE,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, bufsize=1)
+    return subprocess.Popen(
+        engine_command(*args, "--json"),
+        cwd=REPO,
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        bufsize=1,
+    )
 
 
 def read_until(process: subprocess.Popen, predicate, timeout: float = 60) -> list:
@@ -92,7 +98,15 @@ def sfm_job(tmp_path_factory):
     root = tmp_path_factory.mktemp("field")
     scene = render_scene(root / "floor", views=12, size=(400, 300), focal=350.0)
     job = root / "job"
-    run = run_engine("run", "--job", str(job), "--photos", f"floor={scene.images['view00.png'].parent}",
-                     "--until", "ipsa", timeout=300)
+    run = run_engine(
+        "run",
+        "--job",
+        str(job),
+        "--photos",
+        f"floor={scene.images['view00.png'].parent}",
+        "--until",
+        "ipsa",
+        timeout=300,
+    )
     assert run.returncode == 0, run.stderr[-3000:]
     return job

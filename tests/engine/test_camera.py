@@ -15,8 +15,9 @@ from engine.records import CameraRecord, SfmCameras
 
 K = np.array([[180.0, 0.0, 81.0], [0.0, 175.0, 59.5], [0.0, 0.0, 1.0]])
 ANGLE = 0.3
-ROTATION = np.array([[np.cos(ANGLE), 0.0, -np.sin(ANGLE)], [0.0, 1.0, 0.0], [np.sin(ANGLE), 0.0, np.cos(ANGLE)]]) \
-    @ np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])  # looking along +y, tilted
+ROTATION = np.array(
+    [[np.cos(ANGLE), 0.0, -np.sin(ANGLE)], [0.0, 1.0, 0.0], [np.sin(ANGLE), 0.0, np.cos(ANGLE)]]
+) @ np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])  # looking along +y, tilted
 CENTER = np.array([0.2, -2.5, 0.3])
 CAMERA = PinholeCamera.from_center(K, ROTATION, CENTER, 160, 120, 0.4, 4.0)
 
@@ -76,15 +77,22 @@ def test_coverage_and_occupancy_seed_agree_with_the_old_dict_formula():
     depth = np.maximum(z, 1e-6)
     u, v = K[0, 0] * cam[:, 0] / depth + K[0, 2], K[1, 1] * cam[:, 1] / depth + K[1, 2]
     pad = margin * K[0, 0] / depth
-    old = ((u > -pad) & (u < 160 + pad) & (v > -pad) & (v < 120 + pad) & (z > 0.4 - margin) & (z < 4.0 + margin))
+    old = (u > -pad) & (u < 160 + pad) & (v > -pad) & (v < 120 + pad) & (z > 0.4 - margin) & (z < 4.0 + margin)
     assert 0 < old.sum() < len(old)
     assert np.array_equal(coverage([CAMERA], resolution).reshape(-1) > 0, old)
     grid = OccupancyGrid(resolution)
     grid.seed(torch.zeros(0, 3), [CAMERA])
     half_diagonal = margin * np.sqrt(3) / 2
     pad = half_diagonal * K[0, 0] / depth
-    seen = ((z > -half_diagonal) & (u > -pad) & (u < 160 + pad) & (v > -pad) & (v < 120 + pad)
-            & (z > 0.4 - half_diagonal) & (z < 4.0 + half_diagonal))
+    seen = (
+        (z > -half_diagonal)
+        & (u > -pad)
+        & (u < 160 + pad)
+        & (v > -pad)
+        & (v < 120 + pad)
+        & (z > 0.4 - half_diagonal)
+        & (z < 4.0 + half_diagonal)
+    )
     assert np.array_equal(grid.visible.reshape(-1).numpy(), seen)
 
 
@@ -95,9 +103,20 @@ def test_a_cameras_json_record_becomes_the_unit_frame_camera():
     pose = np.eye(4)
     pose[:3, :3] = ROTATION
     pose[:3, 3] = -ROTATION @ (2 * CENTER)
-    entry = CameraRecord.from_json({"name": "a.png", "registered": True, "file": "undistorted/images/a.png",
-                                    "K": K.tolist(), "cam_from_world": pose.tolist(), "center": (2 * CENTER).tolist(),
-                                    "width": 160, "height": 120, "near": 0.8, "far": 8.0})
+    entry = CameraRecord.from_json(
+        {
+            "name": "a.png",
+            "registered": True,
+            "file": "undistorted/images/a.png",
+            "K": K.tolist(),
+            "cam_from_world": pose.tolist(),
+            "center": (2 * CENTER).tolist(),
+            "width": 160,
+            "height": 120,
+            "near": 0.8,
+            "far": 8.0,
+        }
+    )
     camera = entry.unit_camera(unit_from_scene)
     assert np.allclose(camera.center, CENTER + [0.1, 0.0, -0.2]) and np.allclose(camera.R, ROTATION)
     assert (camera.near, camera.far) == pytest.approx((0.4, 4.0), rel=1e-12)  # det and cbrt round
@@ -109,10 +128,28 @@ def test_the_sfm_cameras_record_reads_back_what_it_wrote(tmp_path):
     pose = np.eye(4)
     pose[:3, :3] = ROTATION
     pose[:3, 3] = -ROTATION @ CENTER
-    entry = CameraRecord("a b.png", True, file="undistorted/images/a b.png", width=160, height=120, K=K,
-                         cam_from_world=pose, center=CENTER, near=0.5, far=6.0, points_seen=42)
-    cameras = SfmCameras("east-wall", "metres", "SIMPLE_RADIAL", True, np.eye(4), np.eye(4),
-                         (entry, CameraRecord("c.png", False, "too few matches")))
+    entry = CameraRecord(
+        "a b.png",
+        True,
+        file="undistorted/images/a b.png",
+        width=160,
+        height=120,
+        K=K,
+        cam_from_world=pose,
+        center=CENTER,
+        near=0.5,
+        far=6.0,
+        points_seen=42,
+    )
+    cameras = SfmCameras(
+        "east-wall",
+        "metres",
+        "SIMPLE_RADIAL",
+        True,
+        np.eye(4),
+        np.eye(4),
+        (entry, CameraRecord("c.png", False, "too few matches")),
+    )
     assert cameras.write(tmp_path) == tmp_path / "cameras.json"
     again = SfmCameras.read(tmp_path)
     assert [r.name for r in again.registered] == ["a b.png"] and again.images[1].reason == "too few matches"

@@ -27,8 +27,10 @@ def test_overrides_are_coerced_and_win_over_the_preset():
         ({"ingest": {"max_side": "big"}}, "option ingest.max-side must be int, got 'big'"),
         ({"ingest": {"max_side": 1.5}}, "option ingest.max-side must be int, got 1.5"),
         ({"field": {"optimizer": "sgd"}}, "option field.optimizer must be one of adam, adamw, got 'sgd'"),
-        ({"sfm": {"share_intrinsics": "bogus"}},
-         "option sfm.share-intrinsics must be one of auto, yes, no, got 'bogus'"),
+        (
+            {"sfm": {"share_intrinsics": "bogus"}},
+            "option sfm.share-intrinsics must be one of auto, yes, no, got 'bogus'",
+        ),
         ({"mesh": {"method": 3}}, "option mesh.method must be one of mvs, fusion, density, got 3"),
     ],
 )

@@ -36,8 +36,12 @@ def camera_at(center, target=(0.0, 0.0, 0.0), size=SIZE, focal=FOCAL) -> Pinhole
 
 def texture(u: np.ndarray, v: np.ndarray) -> np.ndarray:
     """A smooth, richly textured grey pattern on surface coordinates (no aliasing at our sizes)."""
-    value = (np.sin(9.1 * u) * np.cos(7.3 * v) + 0.6 * np.sin(23.0 * u + 5.0 * v) + 0.4 * np.cos(17.0 * v - 11.0 * u)
-             + 0.3 * np.sin(41.0 * u * v))
+    value = (
+        np.sin(9.1 * u) * np.cos(7.3 * v)
+        + 0.6 * np.sin(23.0 * u + 5.0 * v)
+        + 0.4 * np.cos(17.0 * v - 11.0 * u)
+        + 0.3 * np.sin(41.0 * u * v)
+    )
     return np.clip(128 + 50 * value, 0, 255)
 
 
@@ -63,7 +67,7 @@ def render(camera: PinholeCamera, scene: str, flat: bool = False) -> tuple[np.nd
         t_plane = -(origins @ n - 1.0) / (directions @ n)
         t, normal[:] = t_plane, -n
         b = (origins * directions).sum(1)
-        c = (origins ** 2).sum(1) - 0.36
+        c = (origins**2).sum(1) - 0.36
         disc = b * b - c
         hit = disc > 0
         t_sphere = np.where(hit, -b - np.sqrt(np.maximum(disc, 0)), np.inf)
@@ -78,8 +82,11 @@ def render(camera: PinholeCamera, scene: str, flat: bool = False) -> tuple[np.nd
     photo = np.repeat(grey.reshape(camera.height, camera.width, 1), 3, 2).astype(np.uint8)
     cam_points = camera.to_camera(points)
     cam_normal = normal @ camera.R.T
-    return photo, cam_points[:, 2].reshape(camera.height, camera.width), cam_normal.reshape(camera.height,
-                                                                                              camera.width, 3)
+    return (
+        photo,
+        cam_points[:, 2].reshape(camera.height, camera.width),
+        cam_normal.reshape(camera.height, camera.width, 3),
+    )
 
 
 TEST_OPTIONS = PatchMatchOptions(levels=2, iterations=4, fine_iterations=2)
@@ -92,11 +99,22 @@ def estimate(cameras, photos, ref=0, options=TEST_OPTIONS):
         if j == ref:
             continue
         rotation, translation = cam.relative_to(reference)
-        sources.append(Source(grey_tensor(photos[j])[None, None], torch.tensor(cam.K, dtype=torch.float32),
-                              torch.tensor(rotation, dtype=torch.float32),
-                              torch.tensor(translation, dtype=torch.float32)))
-    return patch_match(grey_tensor(photos[ref]), torch.tensor(reference.K, dtype=torch.float32), sources,
-                       (reference.near, reference.far), options, seed=1)
+        sources.append(
+            Source(
+                grey_tensor(photos[j])[None, None],
+                torch.tensor(cam.K, dtype=torch.float32),
+                torch.tensor(rotation, dtype=torch.float32),
+                torch.tensor(translation, dtype=torch.float32),
+            )
+        )
+    return patch_match(
+        grey_tensor(photos[ref]),
+        torch.tensor(reference.K, dtype=torch.float32),
+        sources,
+        (reference.near, reference.far),
+        options,
+        seed=1,
+    )
 
 
 ARC = [(-0.9, -3.2, 0.6), (0.0, -3.3, 0.4), (0.9, -3.2, 0.7), (-0.4, -3.1, 1.2), (0.5, -3.0, -0.2)]
@@ -166,7 +184,7 @@ def test_patch_match_recovers_a_sphere_in_front_of_a_wall():
     # the sphere itself (its pixels in the photo), not only the wall around it
     uv, _ = cameras[1].project(np.zeros((1, 3)))
     col, row = int(uv[0, 0]), int(uv[0, 1])
-    patch = error[row - 10:row + 10, col - 10:col + 10]
+    patch = error[row - 10 : row + 10, col - 10 : col + 10]
     assert np.median(patch) < 0.003
 
 
@@ -186,8 +204,9 @@ def test_the_consistency_filter_removes_a_planted_outlier():
     both = np.ones(len(points), bool)
     for other in cameras[1:]:
         uv, z = other.project(points)
-        both &= ((z > 0) & (uv[:, 0] >= 1) & (uv[:, 0] < other.width - 1) & (uv[:, 1] >= 1)
-                 & (uv[:, 1] < other.height - 1))
+        both &= (
+            (z > 0) & (uv[:, 0] >= 1) & (uv[:, 0] < other.width - 1) & (uv[:, 1] >= 1) & (uv[:, 1] < other.height - 1)
+        )
     both = both.reshape(agree.shape)
     both[60, 80] = both[20, 30] = False
     assert both.mean() > 0.5 and (agree[both] == 2).mean() > 0.99
@@ -290,14 +309,22 @@ def test_a_cancelled_set_resumes_at_the_next_photo_without_a_map(tmp_path):
             raise CancelledRun()
 
     with pytest.raises(CancelledRun):
-        estimate_set(inputs, settings, tmp_path, "cpu", report=lambda *a: None, check=cancel_on_third_photo,
-                     warn=lambda *a: None)
+        estimate_set(
+            inputs, settings, tmp_path, "cpu", report=lambda *a: None, check=cancel_on_third_photo, warn=lambda *a: None
+        )
     done = sorted(p.name for p in (tmp_path / "raw").iterdir() if not p.name.startswith("."))
     assert done == ["p0.npz", "p1.npz"]
     kept = {n: (tmp_path / "raw" / n).stat().st_mtime_ns for n in done}
     reported = []
-    summary = estimate_set(inputs, settings, tmp_path, "cpu", report=lambda d, t, m: reported.append(m),
-                           check=lambda: None, warn=lambda *a: None)
+    summary = estimate_set(
+        inputs,
+        settings,
+        tmp_path,
+        "cpu",
+        report=lambda d, t, m: reported.append(m),
+        check=lambda: None,
+        warn=lambda *a: None,
+    )
     assert {n: (tmp_path / "raw" / n).stat().st_mtime_ns for n in done} == kept  # not redone
     assert [p["name"] for p in summary["photos"] if p.get("map")] == inputs.names
     assert "seconds" not in summary["photos"][0] and "seconds" in summary["photos"][2]
@@ -311,8 +338,18 @@ def test_a_cancelled_set_resumes_at_the_next_photo_without_a_map(tmp_path):
 def test_the_depth_stage_on_a_pipeline_job(sfm_job, tmp_path):
     job = tmp_path / "job"
     shutil.copytree(sfm_job, job)
-    run = run_engine("depth", "--job", str(job), "--depth.max-side", "200", "--depth.iterations", "2",
-                     "--depth.fine-iterations", "1", timeout=300)
+    run = run_engine(
+        "depth",
+        "--job",
+        str(job),
+        "--depth.max-side",
+        "200",
+        "--depth.iterations",
+        "2",
+        "--depth.fine-iterations",
+        "1",
+        timeout=300,
+    )
     assert run.returncode == 0, run.stderr[-3000:]
     stages = [(s.name, s.state) for s in run.of_type(protocol.Stage)]
     assert stages == [("depth", "started"), ("depth", "finished")]

@@ -22,8 +22,11 @@ def samples_with_outliers(mesh: trimesh.Trimesh, share: float = 0.2, seed: int =
     low, high = clean.points.min(0) - 0.3, clean.points.max(0) + 0.3
     normals = rng.normal(size=(k, 3))
     normals /= np.linalg.norm(normals, axis=1, keepdims=True)
-    return Samples(np.vstack([clean.points, rng.uniform(low, high, (k, 3))]), np.vstack([clean.normals, normals]),
-                   np.concatenate([clean.weights, np.full(k, clean.weights[0])]))
+    return Samples(
+        np.vstack([clean.points, rng.uniform(low, high, (k, 3))]),
+        np.vstack([clean.normals, normals]),
+        np.concatenate([clean.weights, np.full(k, clean.weights[0])]),
+    )
 
 
 def test_mesh_samples_cover_the_surface_by_area():
@@ -63,12 +66,14 @@ def test_a_columns_shape_comes_from_its_measured_faces_and_its_height_from_all()
     sections, rings = 256, np.linspace(0.0, 1.2, 25)
     angle = np.arange(sections) * 2 * np.pi / sections
     radius = np.where(rings < 0.42, 0.22 - 0.004, 0.22)  # the filled part: 4 mm inside
-    vertices = np.concatenate([np.stack([r * np.cos(angle), r * np.sin(angle), np.full(sections, z)], 1)
-                               for r, z in zip(radius, rings)])
+    vertices = np.concatenate(
+        [np.stack([r * np.cos(angle), r * np.sin(angle), np.full(sections, z)], 1) for r, z in zip(radius, rings)]
+    )
     i, k = np.meshgrid(np.arange(len(rings) - 1), np.arange(sections), indexing="ij")
     a, b = i * sections + k, i * sections + (k + 1) % sections
-    faces = np.concatenate([np.stack([a, b, b + sections], -1), np.stack([a, b + sections, a + sections], -1)],
-                           1).reshape(-1, 3)
+    faces = np.concatenate(
+        [np.stack([a, b, b + sections], -1), np.stack([a, b + sections, a + sections], -1)], 1
+    ).reshape(-1, 3)
     inferred = vertices[faces, 2].min(1) < 0.42  # the faces up to the ring at 0.45 m
     assert 0.3 < inferred.mean() < 0.4
     everything = fit_cylinder(Samples.from_mesh(vertices, faces, count=16_000), tolerance=0.005)
@@ -159,10 +164,14 @@ def test_a_bracket_set_splits_into_its_blocks():
         moved = (x * np.cos(turn) - y * np.sin(turn), x * np.sin(turn) + y * np.cos(turn), z)
         return turned_box(size, moved, rotation((0, 0, 1), np.degrees(angle + turn)))
 
-    parts = [placed((0.56, 0.56, 0.22), (0, 0, 2.31), 0.0), placed((1.3, 0.14, 0.16), (0, 0, 2.5), 0.0),
-             placed((1.3, 0.14, 0.16), (0, 0, 2.5), np.pi / 2)]
-    parts += [placed((0.2, 0.2, 0.12), (0.55 * np.cos(a), 0.55 * np.sin(a), 2.64), 0.0)
-              for a in np.arange(4) * np.pi / 2]
+    parts = [
+        placed((0.56, 0.56, 0.22), (0, 0, 2.31), 0.0),
+        placed((1.3, 0.14, 0.16), (0, 0, 2.5), 0.0),
+        placed((1.3, 0.14, 0.16), (0, 0, 2.5), np.pi / 2),
+    ]
+    parts += [
+        placed((0.2, 0.2, 0.12), (0.55 * np.cos(a), 0.55 * np.sin(a), 2.64), 0.0) for a in np.arange(4) * np.pi / 2
+    ]
     fit = fit_blocks(union_samples(parts), tolerance=0.005)
     assert isinstance(fit, Blocks) and len(fit.boxes) == 7  # one box a block, the crossing gong both whole
 
@@ -174,17 +183,22 @@ def test_a_bracket_set_splits_into_its_blocks():
     assert len(gong) == 2 and abs(gong[0].axes[gong[0].size.argmax()] @ gong[1].axes[gong[1].size.argmax()]) < 1e-3
     assert all(np.linalg.norm(b.center - (0, 0, 2.5)) < 0.005 for b in gong)
     assert fit.stats.within >= 0.99
-    assert all(abs(abs(b.axes[0] @ [np.cos(turn), np.sin(turn), 0]) - 1) < 1e-3 or
-               abs(b.axes[0] @ [0, 0, 1]) > 0.999 or abs(abs(b.axes[0] @ [-np.sin(turn), np.cos(turn), 0]) - 1) < 1e-3
-               for b in fit.boxes)  # every block in the bracket's own frame
+    assert all(
+        abs(abs(b.axes[0] @ [np.cos(turn), np.sin(turn), 0]) - 1) < 1e-3
+        or abs(b.axes[0] @ [0, 0, 1]) > 0.999
+        or abs(abs(b.axes[0] @ [-np.sin(turn), np.cos(turn), 0]) - 1) < 1e-3
+        for b in fit.boxes
+    )  # every block in the bracket's own frame
 
 
 def test_a_block_turned_out_of_the_set_is_one_box_in_its_own_frame():
     """A beam-like gong with an ang through it, turned 20 degrees about the gong's width: the ang
     gets a frame of its own and comes out as one box of its size, not a staircase in the set's."""
-    parts = [turned_box((1.3, 0.14, 0.16), (0, 0, 2.5), np.eye(4)),
-             turned_box((0.56, 0.56, 0.22), (0, 0, 2.31), np.eye(4)),
-             turned_box((1.2, 0.14, 0.14), (0.5, 0, 2.62), rotation((0, 1, 0), 20))]
+    parts = [
+        turned_box((1.3, 0.14, 0.16), (0, 0, 2.5), np.eye(4)),
+        turned_box((0.56, 0.56, 0.22), (0, 0, 2.31), np.eye(4)),
+        turned_box((1.2, 0.14, 0.14), (0.5, 0, 2.62), rotation((0, 1, 0), 20)),
+    ]
     samples = union_samples(parts)
     frames = block_frames(samples)
     ang_axes = parts[2][1].axes
@@ -204,17 +218,27 @@ def test_the_benchmark_matches_crossing_blocks_one_to_one_in_their_own_orientati
     from engine.bench.drafts import match_blocks
 
     along_x = {"name": "x", "center": [0, 0, 2.5], "size": [1.3, 0.14, 0.16], "axes": np.eye(3).tolist()}
-    along_y = {"name": "y", "center": [0, 0, 2.5], "size": [1.3, 0.14, 0.16],
-               "axes": rotation((0, 0, 1), 90)[:3, :3].T.tolist()}
+    along_y = {
+        "name": "y",
+        "center": [0, 0, 2.5],
+        "size": [1.3, 0.14, 0.16],
+        "axes": rotation((0, 0, 1), 90)[:3, :3].T.tolist(),
+    }
     fitted_x = {"center": np.array([0.01, 0, 2.5]), "axes": np.eye(3), "size": np.array([1.31, 0.15, 0.16])}
     matches = match_blocks([fitted_x], [along_x, along_y])
     assert [(t, f) for t, f, _ in matches] == [(0, 0)]
     assert matches[0][2] == pytest.approx([0.01, 0.01, 0.0])
-    fitted_y = {"center": np.array([0, 0, 2.5]), "axes": np.eye(3)[[1, 0, 2]] * [[1], [-1], [1]],
-                "size": np.array([1.3, 0.14, 0.16])}
+    fitted_y = {
+        "center": np.array([0, 0, 2.5]),
+        "axes": np.eye(3)[[1, 0, 2]] * [[1], [-1], [1]],
+        "size": np.array([1.3, 0.14, 0.16]),
+    }
     assert [(t, f) for t, f, _ in match_blocks([fitted_x, fitted_y], [along_x, along_y])] == [(0, 0), (1, 1)]
-    off = {"center": np.array([0, 0, 2.5]), "axes": rotation((0, 0, 1), 20)[:3, :3].T,
-           "size": np.array([1.3, 0.14, 0.16])}
+    off = {
+        "center": np.array([0, 0, 2.5]),
+        "axes": rotation((0, 0, 1), 20)[:3, :3].T,
+        "size": np.array([1.3, 0.14, 0.16]),
+    }
     assert match_blocks([off], [along_x, along_y]) == []
     too_long = {**fitted_x, "size": np.array([1.33, 0.14, 0.16])}
     assert match_blocks([too_long], [along_x]) == []
@@ -242,9 +266,12 @@ def test_the_benchmark_compares_a_column_with_the_part_the_photos_see():
 
     radius, height, size, focal = 0.2, 2.0, 100, 100.0
     k = np.array([[focal, 0, size / 2], [0, focal, size / 2], [0, 0, 1.0]])
-    cameras = {f"{i}": PinholeCamera(k, look_at(np.array([2 * np.cos(a), 2 * np.sin(a), 1.5]),
-                                                 np.array([0.0, 0.0, 1.5])), size, size)
-               for i, a in enumerate(np.arange(4) * np.pi / 2)}
+    cameras = {
+        f"{i}": PinholeCamera(
+            k, look_at(np.array([2 * np.cos(a), 2 * np.sin(a), 1.5]), np.array([0.0, 0.0, 1.5])), size, size
+        )
+        for i, a in enumerate(np.arange(4) * np.pi / 2)
+    }
 
     class Truth:  # the depth maps of the column alone, as a sample's gt/depth holds them
         def __init__(self, cameras):
@@ -255,15 +282,20 @@ def test_the_benchmark_compares_a_column_with_the_part_the_photos_see():
             origins, directions = camera.rays(camera.pixel_grid())
             a = (directions[:, :2] ** 2).sum(1)
             b = (origins[:, :2] * directions[:, :2]).sum(1)
-            c = (origins[:, :2] ** 2).sum(1) - radius ** 2
+            c = (origins[:, :2] ** 2).sum(1) - radius**2
             t = (-b - np.sqrt(np.maximum(b * b - a * c, 0))) / a
             z = origins[:, 2] + t * directions[:, 2]
             hit = (b * b - a * c > 0) & (z >= 0) & (z <= height)
             depth = np.where(hit, camera.to_camera(origins + t[:, None] * directions)[:, 2], 0.0)
             return depth.reshape(size, size)
 
-    column = {"primitive": "cylinder", "radius": radius, "height": height, "center": [0, 0, height / 2],
-              "axis": [0, 0, 1]}
+    column = {
+        "primitive": "cylinder",
+        "radius": radius,
+        "height": height,
+        "center": [0, 0, height / 2],
+        "axis": [0, 0, 1],
+    }
     seen = photographed(column, Truth(cameras))
     assert seen["height"] == pytest.approx(2 - (1.5 - 0.5 * (2 - 0.2 * np.cos(np.pi / 4))), abs=0.015)
     assert 0.2 < seen["share"] < 0.715  # at most the 1.43 m of 2 m the cameras see, less the grazing sides

@@ -70,11 +70,11 @@ def test_density_iso_surface_of_an_analytic_sphere_has_its_radius():
     density = extraction.density_grid(saved, region)
     raw = extraction.marching_cubes(density, region.origin, region.spacing, 1000.0)
     # normals point out of the object
-    outward = (extraction.face_normals(raw.vertices, raw.faces) * raw.vertices[raw.faces].mean(1))
+    outward = extraction.face_normals(raw.vertices, raw.faces) * raw.vertices[raw.faces].mean(1)
     surface = extraction.weld(raw)
     assert np.abs(radii(surface) - RADIUS).max() < 0.004
     assert (outward.sum(1) > 0).mean() > 0.99
-    assert surface.area == pytest.approx(4 * np.pi * RADIUS ** 2, rel=0.02)
+    assert surface.area == pytest.approx(4 * np.pi * RADIUS**2, rel=0.02)
 
 
 def test_fused_depths_of_an_analytic_sphere_have_its_radius():
@@ -93,8 +93,8 @@ def test_fused_depths_of_an_analytic_sphere_have_its_radius():
     # lattice cell 0.021; the votes weighted by incidence: mean 0.13 cells (0.18 weighted equally)
     assert error.mean() < 0.15 * region.spacing and error.max() < 0.025
     # the ring of cameras sees the polar caps only at grazing angles: three quarters of the sphere
-    assert 0.65 * 4 * np.pi * RADIUS ** 2 < surface.area < 1.02 * 4 * np.pi * RADIUS ** 2
-    outward = (extraction.face_normals(surface.vertices, surface.faces) * surface.vertices[surface.faces].mean(1))
+    assert 0.65 * 4 * np.pi * RADIUS**2 < surface.area < 1.02 * 4 * np.pi * RADIUS**2
+    outward = extraction.face_normals(surface.vertices, surface.faces) * surface.vertices[surface.faces].mean(1)
     assert (outward.sum(1) > 0).mean() > 0.99
 
 
@@ -140,9 +140,12 @@ def test_where_measured_and_field_filled_votes_meet_the_measured_ones_set_the_su
     exact = extraction.render_depths(saved, views, 1.0)
 
     def mean_radius(confidence):
-        depths = [d if k % 2 else extraction.DepthView(d.camera, d.depth * 0.985,
-                                                        np.full(d.depth.shape, confidence, np.float32))
-                  for k, d in enumerate(exact)]
+        depths = [
+            d
+            if k % 2
+            else extraction.DepthView(d.camera, d.depth * 0.985, np.full(d.depth.shape, confidence, np.float32))
+            for k, d in enumerate(exact)
+        ]
         tsdf, weight = extraction.fuse_depths(depths, region, 2 * region.spacing)
         surface = extraction.weld(extraction.fused_surface(tsdf, weight, region))
         return float(np.median(radii(surface)))
@@ -191,8 +194,9 @@ def test_holes_in_the_maps_take_the_fields_depth_and_their_faces_are_marked_as_t
     import dataclasses
 
     reach = extraction.FILL_REACH
-    saved.field.spec = dataclasses.replace(saved.field.spec, region_centre=(0.0, 0.0, -0.5 * reach),
-                                           region_half=(1.0, 1.0, 0.5))
+    saved.field.spec = dataclasses.replace(
+        saved.field.spec, region_centre=(0.0, 0.0, -0.5 * reach), region_half=(1.0, 1.0, 0.5)
+    )
     _, only, _ = extraction.field_filled_depths(saved, views, maps, 1.0)
     for view in only:
         pixels = np.isfinite(view.depth.reshape(-1))
@@ -253,10 +257,12 @@ def test_splitting_a_two_label_mesh_gives_two_objects_with_their_areas():
     damage = np.zeros(len(faces), int)
     crack = (centroids[:, 0] > 1.5) & (centroids[:, 1] < 0.5)
     damage[crack] = taxonomy.damage("crack").id
-    objects = split.split_objects(element, damage, labels.face_adjacency(faces),
-                                  extraction.face_areas(vertices, faces))
+    objects = split.split_objects(element, damage, labels.face_adjacency(faces), extraction.face_areas(vertices, faces))
     assert [(o.name, o.kind, round(o.area, 9)) for o in objects] == [
-        ("wall_01", "element", 1.5), ("column_01", "element", 0.5), ("crack_01", "damage", 0.25)]
+        ("wall_01", "element", 1.5),
+        ("column_01", "element", 0.5),
+        ("crack_01", "damage", 0.25),
+    ]
     assert objects[2].parent == "wall_01"
 
 
@@ -266,9 +272,10 @@ def test_two_separate_pieces_of_one_label_are_two_instances():
     vertices = np.concatenate([left_v, right_v, right_v[:1] + [0, 0, 0]])
     faces = np.concatenate([left_f, left_f + len(left_v)])
     element = np.full(len(faces), taxonomy.element("column").id)
-    element[len(left_f):len(left_f) + 2] = taxonomy.element("column").id
-    objects = split.split_objects(element, np.zeros(len(faces), int), labels.face_adjacency(faces),
-                                  extraction.face_areas(vertices, faces))
+    element[len(left_f) : len(left_f) + 2] = taxonomy.element("column").id
+    objects = split.split_objects(
+        element, np.zeros(len(faces), int), labels.face_adjacency(faces), extraction.face_areas(vertices, faces)
+    )
     assert [(o.name, o.instance, len(o.faces)) for o in objects] == [("column_01", 1, 8), ("column_02", 2, 8)]
 
 
@@ -286,8 +293,9 @@ def test_smoothing_removes_speckles_but_keeps_large_regions():
     p /= p.sum(1, keepdims=True)
     damage_p = np.zeros((len(faces), len(taxonomy.DAMAGES)))
     damage_p[:, 0] = 1.0
-    result = labels.label_faces(p, damage_p, vertices, faces, smoothing=2, min_island_share=0.01,
-                                damage_threshold=0.5, min_damage_share=0.001)
+    result = labels.label_faces(
+        p, damage_p, vertices, faces, smoothing=2, min_island_share=0.01, damage_threshold=0.5, min_damage_share=0.001
+    )
     assert (result.element == truth).all()
     assert (result.damage == 0).all()
 
@@ -304,6 +312,7 @@ def cancel_after(calls: int):
         seen.append((done, total))
         if len(seen) == calls:
             raise Cancelled()
+
     progress.seen = seen
     return progress
 
@@ -331,9 +340,14 @@ def test_the_mesh_stages_labelling_steps_are_cancellation_points():
     with pytest.raises(Cancelled):
         labels.query_faces(saved, surface.vertices, surface.faces, 0.01, progress=progress, chunk=250)
     assert len(progress.seen) == 2
-    photos = [PhotoProbabilities(v.camera, np.full((len(taxonomy.ELEMENTS), 24, 32), 1.0 / len(taxonomy.ELEMENTS)),
-                                 np.full((len(taxonomy.DAMAGES), 24, 32), 1.0 / len(taxonomy.DAMAGES)))
-              for v in views]
+    photos = [
+        PhotoProbabilities(
+            v.camera,
+            np.full((len(taxonomy.ELEMENTS), 24, 32), 1.0 / len(taxonomy.ELEMENTS)),
+            np.full((len(taxonomy.DAMAGES), 24, 32), 1.0 / len(taxonomy.DAMAGES)),
+        )
+        for v in views
+    ]
     progress = cancel_after(0)
     fused = fuse_photo_probabilities(surface.vertices, surface.faces, photos, progress=progress)
     assert progress.seen == [(i, 4) for i in range(4)] and fused.views.max() >= 1
@@ -341,8 +355,10 @@ def test_the_mesh_stages_labelling_steps_are_cancellation_points():
     with pytest.raises(Cancelled):
         fuse_photo_probabilities(surface.vertices, surface.faces, photos, progress=progress)
     exact = extraction.render_depths(saved, views, 1.0)
-    maps = {v.name: extraction.DepthView(d.camera, np.where(np.isfinite(d.depth), d.depth, np.nan).astype(np.float32))
-            for v, d in zip(views, exact)}
+    maps = {
+        v.name: extraction.DepthView(d.camera, np.where(np.isfinite(d.depth), d.depth, np.nan).astype(np.float32))
+        for v, d in zip(views, exact)
+    }
     progress = cancel_after(2)
     with pytest.raises(Cancelled):
         extraction.field_filled_depths(saved, views, maps, 1.0, progress=progress)
@@ -385,8 +401,8 @@ def test_baking_a_plane_seen_by_one_photo_reproduces_its_pixels():
     baked = bake.bake(atlas, [camera], depths, np.ones((1, 3), np.float32), tolerance=0.01, top_views=3)
     assert baked.seen > 0.98
     image, covered = bake.render_textured(
-        [{"vertices": atlas.vertices, "faces": atlas.faces, "uvs": atlas.uvs, "texture": baked.colour}],
-        camera.camera)
+        [{"vertices": atlas.vertices, "faces": atlas.faces, "uvs": atlas.uvs, "texture": baked.colour}], camera.camera
+    )
     inner = np.zeros_like(covered)
     inner[14:106, 34:126] = True
     assert covered[inner].all()
@@ -417,8 +433,15 @@ def test_exposure_gains_undo_a_brighter_photo():
 def test_glb_round_trip(tmp_path):
     vertices, faces = grid_mesh(2, 1, 0.5)
     uvs = vertices[:, :2] / vertices[:, :2].max(0)
-    gltf.write_glb(tmp_path / "a.glb", "wall_01", vertices, faces, uvs, texture_uri="../textures/a.png",
-                   extras={"label": "wall", "area": 0.5})
+    gltf.write_glb(
+        tmp_path / "a.glb",
+        "wall_01",
+        vertices,
+        faces,
+        uvs,
+        texture_uri="../textures/a.png",
+        extras={"label": "wall", "area": 0.5},
+    )
     back = gltf.read_glb(tmp_path / "a.glb")
     assert back["name"] == "wall_01" and back["extras"] == {"label": "wall", "area": 0.5}
     assert np.allclose(back["vertices"], vertices, atol=1e-6) and (back["faces"] == faces).all()
@@ -444,8 +467,10 @@ def test_manifest_refuses_paths_outside_the_package(tmp_path):
     write_package(root, [{"name": "wall_01", "glb": "../outside.glb", "textures": {}}])
     with pytest.raises(package.PackageError) as caught:
         package.read_manifest(root)
-    assert str(caught.value) == (f"{root / 'manifest.json'}: object 'wall_01' glb '../outside.glb' points outside "
-                                 "the package; a result package only refers to files inside its own folder")
+    assert str(caught.value) == (
+        f"{root / 'manifest.json'}: object 'wall_01' glb '../outside.glb' points outside "
+        "the package; a result package only refers to files inside its own folder"
+    )
     write_package(root, [{"name": "wall_01", "glb": str(tmp_path / "outside.glb"), "textures": {}}])
     with pytest.raises(package.PackageError, match="is an absolute path"):
         package.read_manifest(root)
@@ -461,8 +486,9 @@ def test_manifest_refuses_missing_files_and_other_schemas(tmp_path):
     write_package(root, [{"name": "wall_01", "glb": "objects/wall_01.glb", "textures": {"color": "textures/w.png"}}])
     with pytest.raises(package.PackageError) as caught:
         package.read_manifest(root)
-    assert str(caught.value) == (f"{root / 'manifest.json'}: object 'wall_01' glb 'objects/wall_01.glb' is "
-                                 "missing; export the job again")
+    assert str(caught.value) == (
+        f"{root / 'manifest.json'}: object 'wall_01' glb 'objects/wall_01.glb' is missing; export the job again"
+    )
     (root / "objects").mkdir()
     (root / "objects" / "wall_01.glb").write_bytes(b"x")
     with pytest.raises(package.PackageError, match="texture color 'textures/w.png' is missing"):
@@ -513,13 +539,46 @@ def test_upright_turns_the_cameras_up_to_plus_z_and_grounds_the_model():
 
 # ------------------------------------------------------------------ the stages, end to end
 
-EXTRACT_ARGS = ("--field.steps", "150", "--field.batch-rays", "1024", "--field.s3im-patch-height", "32",
-                "--field.levels", "3", "--field.finest-resolution", "48", "--field.eval-every", "6",
-                "--field.eval-scale", "0.25", "--field.checkpoint-every", "1000",
-                "--mesh.resolution", "64", "--mesh.depth-scale", "0.25", "--mesh.max-faces", "4000",
-                "--texture.texels", "150000", "--texture.max-size", "256", "--mesh.keep-background", "true",
-                "--depth.max-side", "200", "--depth.iterations", "2", "--depth.fine-iterations", "1",
-                "--mesh.teach-steps", "12", "--ipsa.adapt-crop", "128")
+EXTRACT_ARGS = (
+    "--field.steps",
+    "150",
+    "--field.batch-rays",
+    "1024",
+    "--field.s3im-patch-height",
+    "32",
+    "--field.levels",
+    "3",
+    "--field.finest-resolution",
+    "48",
+    "--field.eval-every",
+    "6",
+    "--field.eval-scale",
+    "0.25",
+    "--field.checkpoint-every",
+    "1000",
+    "--mesh.resolution",
+    "64",
+    "--mesh.depth-scale",
+    "0.25",
+    "--mesh.max-faces",
+    "4000",
+    "--texture.texels",
+    "150000",
+    "--texture.max-size",
+    "256",
+    "--mesh.keep-background",
+    "true",
+    "--depth.max-side",
+    "200",
+    "--depth.iterations",
+    "2",
+    "--depth.fine-iterations",
+    "1",
+    "--mesh.teach-steps",
+    "12",
+    "--ipsa.adapt-crop",
+    "128",
+)
 
 
 @pytest.fixture(scope="module")
@@ -534,15 +593,23 @@ def extracted(sfm_job, tmp_path_factory):
 def test_the_pipeline_ends_in_a_checked_result_package(extracted):
     job, run = extracted
     stages = [(s.name, s.state) for s in run.of_type(protocol.Stage) if s.state != "skipped"]
-    assert stages[-8:] == [("mesh", "started"), ("mesh", "finished"), ("texture", "started"),
-                           ("texture", "finished"), ("drafts", "started"), ("drafts", "finished"),
-                           ("export", "started"), ("export", "finished")]
+    assert stages[-8:] == [
+        ("mesh", "started"),
+        ("mesh", "finished"),
+        ("texture", "started"),
+        ("texture", "finished"),
+        ("drafts", "started"),
+        ("drafts", "finished"),
+        ("export", "started"),
+        ("export", "finished"),
+    ]
     (result,) = run.of_type(protocol.Result)
     assert result.path == str(job / "export" / "manifest.json") and result.stage == "export"
     manifest = package.read_manifest(job / "export")
     assert manifest["units"] == "unscaled" and manifest["up"] == "+Z"
     assert len(manifest["cameras"]) == 12 and {c["name"] for c in manifest["cameras"]} == {
-        f"view{i:02d}.png" for i in range(12)}
+        f"view{i:02d}.png" for i in range(12)
+    }
     objects = manifest["objects"]
     assert objects and all(o["kind"] in ("element", "damage") for o in objects)
     mesh = json.loads((job / "mesh" / "floor" / "mesh.json").read_text())
@@ -564,7 +631,7 @@ def glb_document(path) -> dict:
 
     raw = path.read_bytes()
     (length,) = struct.unpack_from("<I", raw, 12)
-    return json.loads(raw[20:20 + length])
+    return json.loads(raw[20 : 20 + length])
 
 
 def test_each_set_exports_files_that_other_tools_open(extracted):
@@ -627,9 +694,15 @@ def test_each_set_exports_files_that_other_tools_open(extracted):
 
 
 def reprojection_errors(model) -> np.ndarray:
-    return np.array([np.linalg.norm(model.images[e.image_id].project_point(p.xyz) -
-                                    model.images[e.image_id].points2D[e.point2D_idx].xy)
-                     for p in model.points3D.values() for e in p.track.elements])
+    return np.array(
+        [
+            np.linalg.norm(
+                model.images[e.image_id].project_point(p.xyz) - model.images[e.image_id].points2D[e.point2D_idx].xy
+            )
+            for p in model.points3D.values()
+            for e in p.track.elements
+        ]
+    )
 
 
 def test_the_colmap_model_goes_to_the_photos_own_size_and_names(extracted, tmp_path):
@@ -654,8 +727,7 @@ def test_the_colmap_model_goes_to_the_photos_own_size_and_names(extracted, tmp_p
         moved = next(i for i in model.images.values() if i.name == names[image.name].replace(" ", "_"))
         expected = similarity[:3, :3] @ image.projection_center() + similarity[:3, 3]
         assert np.allclose(moved.projection_center(), expected, atol=1e-6)
-    assert np.median(reprojection_errors(model)) == pytest.approx(2 * np.median(reprojection_errors(solved)),
-                                                                  rel=1e-3)
+    assert np.median(reprojection_errors(model)) == pytest.approx(2 * np.median(reprojection_errors(solved)), rel=1e-3)
 
 
 def png_size(path) -> tuple[int, int]:
@@ -674,17 +746,24 @@ def test_the_mesh_labels_teach_the_network_which_labels_again(extracted):
     assert held >= 1 and teaching["held_out_photos"] == held and teaching["photos"] == 12 - held
     assert teaching["steps"] == 12 and teaching["seconds"] > 0
     assert 0.2 < teaching["labelled_share"] <= 1.0
-    for key in ("held_out_agreement_before", "held_out_agreement_after", "train_agreement_before",
-                "train_agreement_after"):
+    for key in (
+        "held_out_agreement_before",
+        "held_out_agreement_after",
+        "train_agreement_before",
+        "train_agreement_after",
+    ):
         assert 0.0 <= teaching[key] <= 1.0, key
     assert 0 <= teaching["faces_changed"] <= mesh["faces"] and 0.0 <= teaching["area_changed_share"] <= 1.0
     checks = mesh["damage_checks"]
-    assert checks["regions"] == len(checks["per_region"]) and checks["kept"] + sum(checks["gone"].values()) == \
-        checks["regions"]
+    assert (
+        checks["regions"] == len(checks["per_region"])
+        and checks["kept"] + sum(checks["gone"].values()) == checks["regions"]
+    )
     # the condition report says both
     (quality,) = json.loads((job / "export" / "report.json").read_text())["quality"]
-    assert quality["label_teaching"] == {k: teaching[k] for k in ("faces_changed", "held_out_agreement_before",
-                                                                 "held_out_agreement_after")}
+    assert quality["label_teaching"] == {
+        k: teaching[k] for k in ("faces_changed", "held_out_agreement_before", "held_out_agreement_after")
+    }
     assert quality["damage_checks"] == {k: v for k, v in checks.items() if k != "per_region"}
 
 
@@ -753,8 +832,17 @@ def test_a_rerun_skips_the_finished_extraction(extracted, tmp_path):
     # a typed scale (the add-on's Scale from Distance) redoes only the package: metres, lengths x 2.5
     before = package.read_manifest(copy / "export")
     before_report = json.loads((copy / "export" / "report.json").read_text())
-    scaled = run_engine("run", "--job", str(copy), *EXTRACT_ARGS, "--texture.max-size", "128",
-                        "--export.typed-scale", "floor=2.5", timeout=300)
+    scaled = run_engine(
+        "run",
+        "--job",
+        str(copy),
+        *EXTRACT_ARGS,
+        "--texture.max-size",
+        "128",
+        "--export.typed-scale",
+        "floor=2.5",
+        timeout=300,
+    )
     assert scaled.returncode == 0, scaled.stderr[-2000:]
     assert [s.name for s in scaled.of_type(protocol.Stage) if s.state == "finished"] == ["drafts", "export"]
     after = package.read_manifest(copy / "export")
@@ -784,8 +872,11 @@ def test_sigterm_while_labelling_cancels_the_mesh_stage_and_a_rerun_finishes_it(
     shutil.copytree(job, copy)
     args = (*EXTRACT_ARGS, "--mesh.smoothing", "3")  # a new mesh configuration: the stage runs again
     process = start_engine("run", "--job", str(copy), *args)
-    read_until(process, lambda m: isinstance(m, protocol.Progress) and m.stage == "mesh"
-               and "semantic field's labels" in m.message, timeout=300)
+    read_until(
+        process,
+        lambda m: isinstance(m, protocol.Progress) and m.stage == "mesh" and "semantic field's labels" in m.message,
+        timeout=300,
+    )
     process.send_signal(signal.SIGTERM)
     rest = [protocol.decode(line) for line in process.stdout]
     process.wait(timeout=30)
@@ -794,7 +885,11 @@ def test_sigterm_while_labelling_cancels_the_mesh_stage_and_a_rerun_finishes_it(
     rerun = run_engine("run", "--job", str(copy), *args, timeout=300)
     assert rerun.returncode == 0, rerun.stderr[-2000:]
     assert [s.name for s in rerun.of_type(protocol.Stage) if s.state == "finished"] == [
-        "mesh", "texture", "drafts", "export"]
+        "mesh",
+        "texture",
+        "drafts",
+        "export",
+    ]
 
 
 def test_a_field_without_a_surface_is_a_clear_error():
@@ -814,8 +909,17 @@ def metric_job(tmp_path_factory):
     root = tmp_path_factory.mktemp("metric")
     scene = render_scene(root / "floor", views=12, marker_size=0.15)  # 640 x 480: markers big enough to read
     job = root / "job"
-    run = run_engine("run", "--job", str(job), "--photos", f"floor={scene.images['view00.png'].parent}",
-                     "--sfm.marker-size-m", "0.15", *EXTRACT_ARGS, timeout=600)
+    run = run_engine(
+        "run",
+        "--job",
+        str(job),
+        "--photos",
+        f"floor={scene.images['view00.png'].parent}",
+        "--sfm.marker-size-m",
+        "0.15",
+        *EXTRACT_ARGS,
+        timeout=600,
+    )
     assert run.returncode == 0, run.stderr[-3000:]
     return job, scene
 

@@ -40,14 +40,28 @@ from engine.core.geometry import align_similarity
 from engine.errors import EngineError
 
 # The add-on tests' tiny pipeline: the whole pipeline on 12 photos of 400 x 300 in about a minute.
-TINY = ("--field.steps 150 --field.batch-rays 1024 --field.s3im-patch-height 32 --field.levels 3 "
-        "--field.finest-resolution 48 --field.eval-every 6 --field.eval-scale 0.25 --field.checkpoint-every 1000 "
-        "--mesh.resolution 64 --mesh.depth-scale 0.25 --mesh.max-faces 4000 --texture.texels 150000 "
-        "--texture.max-size 256 --depth.max-side 200 --depth.iterations 2 --depth.fine-iterations 1 "
-        "--mesh.teach-steps 4 --ipsa.adapt-crop 128").split()
+TINY = (
+    "--field.steps 150 --field.batch-rays 1024 --field.s3im-patch-height 32 --field.levels 3 "
+    "--field.finest-resolution 48 --field.eval-every 6 --field.eval-scale 0.25 --field.checkpoint-every 1000 "
+    "--mesh.resolution 64 --mesh.depth-scale 0.25 --mesh.max-faces 4000 --texture.texels 150000 "
+    "--texture.max-size 256 --depth.max-side 200 --depth.iterations 2 --depth.fine-iterations 1 "
+    "--mesh.teach-steps 4 --ipsa.adapt-crop 128"
+).split()
 # What users name photos: spaces, copies of copies, quotes, non-ASCII, a name that differs only in '_'.
-ODD_NAMES = ["IMG 0001.png", "IMG_0001.png", "Photo (2).png", "x (2).png", "门楼 东.png", "it's \"quoted\".png",
-             "café – façade.png", "  leading space.png", "a,b;c.png", "#7 & more!.png", "UPPER.PNG", "ümlaut ß.png"]
+ODD_NAMES = [
+    "IMG 0001.png",
+    "IMG_0001.png",
+    "Photo (2).png",
+    "x (2).png",
+    "门楼 东.png",
+    'it\'s "quoted".png',
+    "café – façade.png",
+    "  leading space.png",
+    "a,b;c.png",
+    "#7 & more!.png",
+    "UPPER.PNG",
+    "ümlaut ß.png",
+]
 SET_NAME = "Portal (west) 门"
 
 
@@ -66,19 +80,29 @@ def assert_clean(run, *, code: str | None = None) -> None:
 
 def snapshot(folder: Path) -> dict[str, str]:
     """{relative path: sha256} of every file under ``folder`` (a user's files, to prove none is lost)."""
-    return {p.relative_to(folder).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(folder.rglob("*")) if p.is_file()}
+    return {
+        p.relative_to(folder).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(folder.rglob("*"))
+        if p.is_file()
+    }
 
 
 def fault_engine(*args: str, env: dict[str, str], timeout: float = 300):
     """Like run_engine, through tests.fault_engine with the fault named in ``env``."""
     from conftest import EngineRun
 
-    done = subprocess.run([sys.executable, "-m", "tests.fault_engine", *args, "--json"], cwd=REPO,
-                          capture_output=True, text=True, timeout=timeout, stdin=subprocess.DEVNULL,
-                          env={**os.environ, **env})
-    return EngineRun(done.returncode, [protocol.decode(line) for line in done.stdout.splitlines()],
-                     done.stderr, done.stdout)
+    done = subprocess.run(
+        [sys.executable, "-m", "tests.fault_engine", *args, "--json"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        stdin=subprocess.DEVNULL,
+        env={**os.environ, **env},
+    )
+    return EngineRun(
+        done.returncode, [protocol.decode(line) for line in done.stdout.splitlines()], done.stderr, done.stdout
+    )
 
 
 def states(run) -> dict[str, list[str]]:
@@ -146,21 +170,40 @@ def test_the_match_list_refuses_a_name_it_would_split():
         pair_list([("IMG 1.png", "b.png")])
 
 
-@pytest.mark.parametrize(("stem", "working"), [
-    ("IMG 0001", "IMG_0001"), ("x (2)", "x_2"), ("门楼 东", "photo"), ("café", "caf"), ("a.b", "a.b"),
-    ("--x--", "x"), ("it's \"q\"", "it_s_q"),
-])
+@pytest.mark.parametrize(
+    ("stem", "working"),
+    [
+        ("IMG 0001", "IMG_0001"),
+        ("x (2)", "x_2"),
+        ("门楼 东", "photo"),
+        ("café", "caf"),
+        ("a.b", "a.b"),
+        ("--x--", "x"),
+        ('it\'s "q"', "it_s_q"),
+    ],
+)
 def test_working_names(stem, working):
     from engine.stages.ingest import working_name
 
     assert working_name(stem) == working
 
 
-@pytest.mark.parametrize(("argument", "code", "message"), [
-    ("=x={photos}", "JOB_INVALID", None),
-    ("-east={photos}", "JOB_INVALID", "the photo set name '-east' starts with '-'; start it with a letter or a digit"),
-    ("a\tb={photos}", "JOB_INVALID", "the photo set name 'a\\tb' holds a control character (a tab or a line break)"),
-])
+@pytest.mark.parametrize(
+    ("argument", "code", "message"),
+    [
+        ("=x={photos}", "JOB_INVALID", None),
+        (
+            "-east={photos}",
+            "JOB_INVALID",
+            "the photo set name '-east' starts with '-'; start it with a letter or a digit",
+        ),
+        (
+            "a\tb={photos}",
+            "JOB_INVALID",
+            "the photo set name 'a\\tb' holds a control character (a tab or a line break)",
+        ),
+    ],
+)
 def test_set_names_the_command_line_cannot_carry_are_refused(tmp_path, photo_factory, argument, code, message):
     photos = tmp_path / "photos"
     photo_factory(photos, 3)
@@ -207,8 +250,17 @@ def _wrong_foreign_job_json(tmp, photos):
     return tmp / "mine", "JOB_FOLDER_NOT_EMPTY", "the job folder {job} holds a job.json that is not a Yingzao job's"
 
 
-@pytest.mark.parametrize("case", [_wrong_job_is_a_file, _wrong_job_under_a_file, _wrong_job_is_the_photos,
-                                  _wrong_photos_in_the_job, _wrong_user_folder, _wrong_foreign_job_json])
+@pytest.mark.parametrize(
+    "case",
+    [
+        _wrong_job_is_a_file,
+        _wrong_job_under_a_file,
+        _wrong_job_is_the_photos,
+        _wrong_photos_in_the_job,
+        _wrong_user_folder,
+        _wrong_foreign_job_json,
+    ],
+)
 def test_a_job_folder_that_cannot_be_ours_is_refused_and_nothing_changes(tmp_path, photo_factory, case):
     photos = tmp_path / "stele"
     photo_factory(photos, 3)
@@ -248,8 +300,9 @@ def test_labels_that_are_a_file_and_a_stage_run_on_no_job(tmp_path, photo_factor
     photos = tmp_path / "photos"
     photo_factory(photos, 3)
     (tmp_path / "labels.txt").write_text("x")
-    run = run_engine(*INGEST, "--job", str(tmp_path / "job"), "--photos", str(photos),
-                     "--labels", str(tmp_path / "labels.txt"))
+    run = run_engine(
+        *INGEST, "--job", str(tmp_path / "job"), "--photos", str(photos), "--labels", str(tmp_path / "labels.txt")
+    )
     assert_clean(run, code="PHOTOS_NOT_FOUND")
     alone = run_engine("sfm", "--job", str(tmp_path / "nothing"))
     assert_clean(alone, code="JOB_INVALID")
@@ -328,8 +381,9 @@ def test_a_single_stage_on_damaged_inputs_names_the_file(tmp_path, finished_job)
     run = run_engine("texture", "--job", str(job), "--force")
     assert_clean(run, code="OUTPUT_DAMAGED")
     written = json.loads((job / "mesh" / "record.json").read_text())["files"][f"{target.parent.name}/mesh.npz"][0]
-    assert run.error.message == (f"stage 'texture' reads the outputs of 'mesh', and {target} has 4 bytes, "
-                                 f"{written} were written")
+    assert run.error.message == (
+        f"stage 'texture' reads the outputs of 'mesh', and {target} has 4 bytes, {written} were written"
+    )
 
 
 @pytest.mark.parametrize("with_photos", [True, False])
@@ -357,9 +411,18 @@ def test_kill_9_at_each_stage_then_resume_gives_the_same_result(tmp_path, finish
     for stage in protocol_stages():
         process = start_engine(*args)
         try:  # at the stage's first progress (mid-work), or as it finishes when it reports none
-            read_until(process, lambda m, s=stage: isinstance(m, protocol.Progress) and m.stage == s
-                       or isinstance(m, protocol.Stage) and m.name == s and m.state in ("finished", "skipped")
-                       or isinstance(m, protocol.Result), timeout=300)
+            read_until(
+                process,
+                lambda m, s=stage: (
+                    isinstance(m, protocol.Progress)
+                    and m.stage == s
+                    or isinstance(m, protocol.Stage)
+                    and m.name == s
+                    and m.state in ("finished", "skipped")
+                    or isinstance(m, protocol.Result)
+                ),
+                timeout=300,
+            )
         except AssertionError:
             pass  # the run ended first
         process.kill()  # SIGKILL: no handler runs, no checkpoint is saved beyond what is on disk
@@ -393,8 +456,9 @@ def same_result(job: Path, reference: Path) -> None:
         ours, theirs = (json.loads((j / stage / "record.json").read_text()) for j in (job, reference))
         assert ours["fingerprint"] == theirs["fingerprint"], stage
     ours, theirs = (json.loads((j / "ingest" / "record.json").read_text())["files"] for j in (job, reference))
-    assert {k: v for k, v in ours.items() if k.startswith("images/")} == \
-        {k: v for k, v in theirs.items() if k.startswith("images/")}
+    assert {k: v for k, v in ours.items() if k.startswith("images/")} == {
+        k: v for k, v in theirs.items() if k.startswith("images/")
+    }
     set_id = json.loads((reference / "ingest" / "ingest.json").read_text())["sets"][0]["id"]
 
     def centres(j: Path) -> np.ndarray:
@@ -408,9 +472,11 @@ def same_result(job: Path, reference: Path) -> None:
     similarity = align_similarity(a, b)
     assert np.abs(similarity.apply(a) - b).max() < 0.01 * np.ptp(b, 0).max()
     area = [json.loads((j / "mesh" / set_id / "mesh.json").read_text())["area_scene_units"] for j in (job, reference)]
-    assert abs(area[0] * similarity.scale ** 2 - area[1]) < 0.03 * area[1]
-    labels = [sorted({o["label"] for o in json.loads((j / "export" / "report.json").read_text())["objects"]})
-              for j in (job, reference)]
+    assert abs(area[0] * similarity.scale**2 - area[1]) < 0.03 * area[1]
+    labels = [
+        sorted({o["label"] for o in json.loads((j / "export" / "report.json").read_text())["objects"]})
+        for j in (job, reference)
+    ]
     assert labels[0] == labels[1]
 
 
@@ -420,10 +486,29 @@ def same_result(job: Path, reference: Path) -> None:
 @pytest.mark.parametrize("count", [2, 3])
 def test_simultaneous_starts_one_works_the_others_are_refused_and_change_nothing(tmp_path, slow_set, count):
     job = tmp_path / "job"
-    processes = [subprocess.Popen([sys.executable, "-m", "engine", *INGEST, "--job", str(job), "--photos",
-                                   str(slow_set), "--ingest.max-side", str(1000 + i), "--json"], cwd=REPO,
-                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, stdin=subprocess.DEVNULL, text=True)
-                 for i in range(count)]
+    processes = [
+        subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "engine",
+                *INGEST,
+                "--job",
+                str(job),
+                "--photos",
+                str(slow_set),
+                "--ingest.max-side",
+                str(1000 + i),
+                "--json",
+            ],
+            cwd=REPO,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            stdin=subprocess.DEVNULL,
+            text=True,
+        )
+        for i in range(count)
+    ]
     outcomes = []
     for process in processes:
         out, err = process.communicate(timeout=300)
@@ -448,8 +533,9 @@ def test_simultaneous_starts_one_works_the_others_are_refused_and_change_nothing
 def _mount_tmpfs(path: Path, megabytes: int) -> bool:
     path.mkdir(parents=True, exist_ok=True)
     try:
-        done = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={megabytes}m", "tmpfs", str(path)],
-                              capture_output=True, timeout=30)
+        done = subprocess.run(
+            ["mount", "-t", "tmpfs", "-o", f"size={megabytes}m", "tmpfs", str(path)], capture_output=True, timeout=30
+        )
     except (OSError, subprocess.TimeoutExpired):
         return False
     return done.returncode == 0
@@ -477,10 +563,18 @@ def test_a_real_full_disk_is_named_and_the_run_resumes_once_there_is_room(tmp_pa
 # (Nth atomic write of an ingest run of 3 photos: 1 job.json, 2-4 the working images,
 # 5 ingest.json, 6 the stage record; errno) -> the code the user sees
 WRITE_FAULTS = [
-    (1, "ENOSPC", "DISK_FULL"), (2, "ENOSPC", "DISK_FULL"), (4, "ENOSPC", "DISK_FULL"), (5, "ENOSPC", "DISK_FULL"),
-    (6, "ENOSPC", "DISK_FULL"), (3, "EDQUOT", "DISK_FULL"), (2, "EACCES", "NO_WRITE_ACCESS"),
-    (2, "EROFS", "NO_WRITE_ACCESS"), (2, "EIO", "FILE_ERROR"), (2, "ENAMETOOLONG", "PATH_TOO_LONG"),
-    (5, "ENOTDIR", "PATH_WRONG_KIND"), (5, "ENOENT", "PATH_MISSING"),
+    (1, "ENOSPC", "DISK_FULL"),
+    (2, "ENOSPC", "DISK_FULL"),
+    (4, "ENOSPC", "DISK_FULL"),
+    (5, "ENOSPC", "DISK_FULL"),
+    (6, "ENOSPC", "DISK_FULL"),
+    (3, "EDQUOT", "DISK_FULL"),
+    (2, "EACCES", "NO_WRITE_ACCESS"),
+    (2, "EROFS", "NO_WRITE_ACCESS"),
+    (2, "EIO", "FILE_ERROR"),
+    (2, "ENAMETOOLONG", "PATH_TOO_LONG"),
+    (5, "ENOTDIR", "PATH_WRONG_KIND"),
+    (5, "ENOENT", "PATH_MISSING"),
 ]
 
 
@@ -490,8 +584,9 @@ def test_a_failed_write_anywhere_is_named_and_the_next_run_resumes(tmp_path, pho
     photo_factory(photos, 3)
     job = tmp_path / "job"
     before = snapshot(photos)
-    run = fault_engine(*INGEST, "--job", str(job), "--photos", str(photos),
-                       env={"YZ_FAULT_WRITE": str(nth), "YZ_FAULT_ERRNO": name})
+    run = fault_engine(
+        *INGEST, "--job", str(job), "--photos", str(photos), env={"YZ_FAULT_WRITE": str(nth), "YZ_FAULT_ERRNO": name}
+    )
     assert_clean(run, code=code)
     assert str(job) in run.error.message
     assert snapshot(photos) == before
@@ -555,19 +650,23 @@ def test_a_value_outside_its_range_is_refused_naming_the_option_and_the_range(st
         assert info.value.message == f"option {option} must be {config.describe_range(spec)}, got {value!r}"
 
 
-@pytest.mark.parametrize(("option", "value", "message"), [
-    ("--field.steps", "-5", "option field.steps must be 1 to 10000000, got -5"),
-    ("--depth.window", "0", "option depth.window must be 3 to 63, odd, got 0"),
-    ("--depth.window", "8", "option depth.window must be 3 to 63, odd, got 8"),
-    ("--ingest.max-side", "0", "option ingest.max-side must be 256 to 20000, got 0"),
-    ("--ingest.jpeg-quality", "-3", "option ingest.jpeg-quality must be 0 to 100, got -3"),
-    ("--field.lr", "nan", "option field.lr must be a finite number, got nan"),
-    ("--field.lr", "0", "option field.lr must be more than 0 up to 10, got 0.0"),
-    ("--field.eval-every", "1", "field.eval_every 1 would hold every photo out of training"),
-    ("--texture.min-size", "2048", "texture.min_size (2048) is more than texture.max_size (1024)"),
-])
-def test_a_bad_value_on_the_command_line_is_refused_before_anything_changes(tmp_path, photo_factory, option,
-                                                                            value, message):
+@pytest.mark.parametrize(
+    ("option", "value", "message"),
+    [
+        ("--field.steps", "-5", "option field.steps must be 1 to 10000000, got -5"),
+        ("--depth.window", "0", "option depth.window must be 3 to 63, odd, got 0"),
+        ("--depth.window", "8", "option depth.window must be 3 to 63, odd, got 8"),
+        ("--ingest.max-side", "0", "option ingest.max-side must be 256 to 20000, got 0"),
+        ("--ingest.jpeg-quality", "-3", "option ingest.jpeg-quality must be 0 to 100, got -3"),
+        ("--field.lr", "nan", "option field.lr must be a finite number, got nan"),
+        ("--field.lr", "0", "option field.lr must be more than 0 up to 10, got 0.0"),
+        ("--field.eval-every", "1", "field.eval_every 1 would hold every photo out of training"),
+        ("--texture.min-size", "2048", "texture.min_size (2048) is more than texture.max_size (1024)"),
+    ],
+)
+def test_a_bad_value_on_the_command_line_is_refused_before_anything_changes(
+    tmp_path, photo_factory, option, value, message
+):
     photos = tmp_path / "photos"
     photo_factory(photos, 3)
     job = tmp_path / "job"
@@ -580,8 +679,14 @@ def test_a_bad_value_on_the_command_line_is_refused_before_anything_changes(tmp_
 
 
 def test_help_shows_the_ranges_and_abbreviations_are_refused(tmp_path):
-    shown = subprocess.run([sys.executable, "-m", "engine", "run", "--help"], cwd=REPO, capture_output=True,
-                           text=True, timeout=60, env={**os.environ, "COLUMNS": "400"})
+    shown = subprocess.run(
+        [sys.executable, "-m", "engine", "run", "--help"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env={**os.environ, "COLUMNS": "400"},
+    )
     assert "side of the matching window in pixels (odd) (3 to 63, odd; default 7 before the preset)" in shown.stdout
     abbreviated = run_engine("run", "--job", str(tmp_path / "job"), "--photos", str(tmp_path), "--pres", "high")
     assert abbreviated.returncode == protocol.EXIT_USAGE and abbreviated.error.code == "BAD_COMMAND_LINE"
@@ -617,8 +722,11 @@ def test_every_exif_orientation_is_upright_as_pillow_turns_it(oriented, orientat
     from PIL import Image, ImageOps
 
     photos, job = oriented
-    entry = next(p for p in json.loads((job / "ingest" / "ingest.json").read_text())["sets"][0]["photos"]
-                 if p["source_name"] == f"o{orientation}.jpg")
+    entry = next(
+        p
+        for p in json.loads((job / "ingest" / "ingest.json").read_text())["sets"][0]["photos"]
+        if p["source_name"] == f"o{orientation}.jpg"
+    )
     assert entry["orientation"] == orientation
     ours = cv2.cvtColor(cv2.imread(str(job / "ingest" / entry["file"])), cv2.COLOR_BGR2RGB)
     reference = np.asarray(ImageOps.exif_transpose(Image.open(photos / f"o{orientation}.jpg")).convert("RGB"))
@@ -643,19 +751,38 @@ def _png_header(width: int, height: int) -> bytes:
     return b"\x89PNG\r\n\x1a\n" + header + chunk(b"IDAT", zlib.compress(bytes(1000))[:50])  # cut short
 
 
-@pytest.mark.parametrize(("name", "make", "code", "reason"), [
-    ("huge.jpg", lambda p: (p.write_bytes(b""), os.truncate(p, 3 << 30)), "NOT_IMAGE",
-     "not an image: the content is not JPEG, PNG or TIFF"),
-    ("big-header.jpg", "jpeg-then-sparse", "TOO_LARGE", "the file is 3.0 GiB; photos of more than 2 GiB are not read "
-     "(export it as JPEG or a smaller TIFF)"),
-    ("300mp.png", lambda p: p.write_bytes(_png_header(20000, 15000)), "TOO_LARGE",
-     "20000x15000 px (300 MP) is more than ingest.max-megapixels (250 MP); downscale it, or raise "
-     "--ingest.max-megapixels if the machine has the memory (about 10 bytes a pixel)"),
-    ("180mp.png", lambda p: p.write_bytes(_png_header(15000, 12000)), "TRUNCATED",
-     "the file is truncated (the download or copy was cut short)"),
-    ("notes.jpg", lambda p: p.write_text("shopping list"), "NOT_IMAGE", None),
-    ("empty.jpg", lambda p: p.write_bytes(b""), "EMPTY", "the file is empty (0 bytes)"),
-])
+@pytest.mark.parametrize(
+    ("name", "make", "code", "reason"),
+    [
+        (
+            "huge.jpg",
+            lambda p: (p.write_bytes(b""), os.truncate(p, 3 << 30)),
+            "NOT_IMAGE",
+            "not an image: the content is not JPEG, PNG or TIFF",
+        ),
+        (
+            "big-header.jpg",
+            "jpeg-then-sparse",
+            "TOO_LARGE",
+            "the file is 3.0 GiB; photos of more than 2 GiB are not read (export it as JPEG or a smaller TIFF)",
+        ),
+        (
+            "300mp.png",
+            lambda p: p.write_bytes(_png_header(20000, 15000)),
+            "TOO_LARGE",
+            "20000x15000 px (300 MP) is more than ingest.max-megapixels (250 MP); downscale it, or raise "
+            "--ingest.max-megapixels if the machine has the memory (about 10 bytes a pixel)",
+        ),
+        (
+            "180mp.png",
+            lambda p: p.write_bytes(_png_header(15000, 12000)),
+            "TRUNCATED",
+            "the file is truncated (the download or copy was cut short)",
+        ),
+        ("notes.jpg", lambda p: p.write_text("shopping list"), "NOT_IMAGE", None),
+        ("empty.jpg", lambda p: p.write_bytes(b""), "EMPTY", "the file is empty (0 bytes)"),
+    ],
+)
 def test_a_file_is_identified_by_its_header_before_it_is_read(tmp_path, photo_factory, name, make, code, reason):
     photos = tmp_path / "photos"
     photo_factory(photos, 3)
@@ -672,9 +799,15 @@ def test_a_file_is_identified_by_its_header_before_it_is_read(tmp_path, photo_fa
 
         resource.setrlimit(resource.RLIMIT_AS, (MEMORY_LIMIT, MEMORY_LIMIT))
 
-    process = subprocess.Popen([sys.executable, "-m", "engine", *INGEST, "--job", str(tmp_path / "job"), "--photos",
-                                str(photos), "--json"], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
-                               stdin=subprocess.DEVNULL, text=True, preexec_fn=memory_limit)
+    process = subprocess.Popen(
+        [sys.executable, "-m", "engine", *INGEST, "--job", str(tmp_path / "job"), "--photos", str(photos), "--json"],
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        stdin=subprocess.DEVNULL,
+        text=True,
+        preexec_fn=memory_limit,
+    )
     out = process.stdout.read()
     process.stdout.close()
     _, status, usage = os.wait4(process.pid, 0)  # this child's own peak, not the session's largest

@@ -22,10 +22,21 @@ from tests.field_scene import sphere_set
 
 def tiny_config(**overrides) -> FieldConfig:
     """The occupancy sampler's settings (test_field_guided.py tests the proposal sampler)."""
-    base = dict(sampler="occupancy", steps=60, batch_rays=512, s3im_weight=1.0, s3im_patch_height=32, levels=3,
-                finest_resolution=32, n_coarse=24, n_fine=16, occupancy_resolution=32, occupancy_warmup=8,
-                occupancy_every=8,
-                checkpoint_every=1000)
+    base = dict(
+        sampler="occupancy",
+        steps=60,
+        batch_rays=512,
+        s3im_weight=1.0,
+        s3im_patch_height=32,
+        levels=3,
+        finest_resolution=32,
+        n_coarse=24,
+        n_fine=16,
+        occupancy_resolution=32,
+        occupancy_warmup=8,
+        occupancy_every=8,
+        checkpoint_every=1000,
+    )
     base.update(overrides)
     return FieldConfig(**base)
 
@@ -95,8 +106,12 @@ class _Slab(torch.nn.Module):
 
 
 def test_render_rays_hits_the_slab_where_expected():
-    rays = Rays(torch.tensor([[-3.0, 0.0, 0.0], [-3.0, 0.5, 1.5]]), torch.tensor([[1.0, 0.0, 0.0], [1.0, 0.0, 0.0]]),
-                torch.tensor([0.1, 0.1]), torch.tensor([6.0, 6.0]))
+    rays = Rays(
+        torch.tensor([[-3.0, 0.0, 0.0], [-3.0, 0.5, 1.5]]),
+        torch.tensor([[1.0, 0.0, 0.0], [1.0, 0.0, 0.0]]),
+        torch.tensor([0.1, 0.1]),
+        torch.tensor([6.0, 6.0]),
+    )
     out = render_rays(_Slab(), _Slab(), rays, Sampling(64, 64, background=1.0), jitter=False)
     fine = out["fine"]
     assert float(fine["opacity"][0]) > 0.99  # crosses 0.4 of density 30: transmittance e^-12
@@ -129,15 +144,21 @@ def test_s3im_is_one_minus_ssim_of_a_hand_built_patch():
         a = pred[:, channel].reshape(4, 8)
         b = target[:, channel].reshape(4, 8)
         for col in (0, 4):
-            x, y = a[:, col:col + 4], b[:, col:col + 4]
+            x, y = a[:, col : col + 4], b[:, col : col + 4]
             mx, my = (w * x).sum(), (w * y).sum()
             vx, vy = (w * x * x).sum() - mx**2, (w * y * y).sum() - my**2
             cov = (w * x * y).sum() - mx * my
             c1, c2 = 0.01**2, 0.03**2
             values.append((2 * mx * my + c1) * (2 * cov + c2) / ((mx**2 + my**2 + c1) * (vx + vy + c2)))
     expected = 1 - np.mean(values)
-    got = s3im(torch.tensor(pred, dtype=torch.float32), torch.tensor(target, dtype=torch.float32), kernel=4,
-               stride=4, repeats=1, patch_height=4)
+    got = s3im(
+        torch.tensor(pred, dtype=torch.float32),
+        torch.tensor(target, dtype=torch.float32),
+        kernel=4,
+        stride=4,
+        repeats=1,
+        patch_height=4,
+    )
     assert float(got) == pytest.approx(expected, abs=1e-5)
     assert float(got) > 0.01
 
@@ -185,8 +206,10 @@ def test_training_learns_held_out_views_and_labels():
 
     half = trainer.evaluate(scale=0.5, area=True)
     full = trainer.render_view(3)["rgb"].astype(np.float32)
-    small = cv2.resize(data.views[3].image, half["views"][0]["render"]["target"].shape[1::-1],
-                       interpolation=cv2.INTER_AREA) / 255.0
+    small = (
+        cv2.resize(data.views[3].image, half["views"][0]["render"]["target"].shape[1::-1], interpolation=cv2.INTER_AREA)
+        / 255.0
+    )
     averaged = cv2.resize(full, small.shape[1::-1], interpolation=cv2.INTER_AREA)
     assert small.shape[:2] == (data.views[3].image.shape[0] // 2, data.views[3].image.shape[1] // 2)
     assert half["psnr_area"] == pytest.approx(-10 * np.log10(((averaged - small) ** 2).mean()), abs=1e-3)
@@ -215,9 +238,12 @@ def test_resume_continues_from_the_saved_step(tmp_path):
 
 
 def test_vanilla_nerf_trains_with_separate_coarse_and_fine_networks():
-    trainer = Trainer(sphere_set(count=6, size=(24, 18)),
-                      tiny_config(kind="frequency", lr=5e-4, batch_rays=256, n_coarse=16, n_fine=16,
-                                  occupancy_resolution=0, s3im_weight=0.0))
+    trainer = Trainer(
+        sphere_set(count=6, size=(24, 18)),
+        tiny_config(
+            kind="frequency", lr=5e-4, batch_rays=256, n_coarse=16, n_fine=16, occupancy_resolution=0, s3im_weight=0.0
+        ),
+    )
     assert trainer.fine is not trainer.coarse
     assert len(trainer.coarse.trunk) == 8 and trainer.coarse.trunk[1].out_features == 256
     losses = [trainer.train_step()["loss"] for _ in range(8)]
@@ -236,10 +262,30 @@ def test_training_on_cuda_lowers_the_loss():
 # ------------------------------------------------------------------ the stage
 
 
-FIELD_ARGS = ("--field.steps", "40", "--field.batch-rays", "512", "--field.s3im-patch-height", "32",
-              "--field.levels", "3", "--field.finest-resolution", "48", "--field.checkpoint-every", "10",
-              "--field.eval-every", "6", "--field.eval-scale", "0.25",
-              "--depth.max-side", "200", "--depth.iterations", "2", "--depth.fine-iterations", "1")
+FIELD_ARGS = (
+    "--field.steps",
+    "40",
+    "--field.batch-rays",
+    "512",
+    "--field.s3im-patch-height",
+    "32",
+    "--field.levels",
+    "3",
+    "--field.finest-resolution",
+    "48",
+    "--field.checkpoint-every",
+    "10",
+    "--field.eval-every",
+    "6",
+    "--field.eval-scale",
+    "0.25",
+    "--depth.max-side",
+    "200",
+    "--depth.iterations",
+    "2",
+    "--depth.fine-iterations",
+    "1",
+)
 
 
 def _copy(job, tmp_path):
@@ -253,8 +299,14 @@ def test_field_stage_trains_evaluates_and_saves(tmp_path, sfm_job):
     run = run_engine("run", "--job", str(job), "--until", "field", *FIELD_ARGS, timeout=300)
     assert run.returncode == 0, run.stderr[-3000:]
     assert [(s.name, s.state) for s in run.of_type(protocol.Stage)] == [
-        ("ingest", "skipped"), ("sfm", "skipped"), ("ipsa", "skipped"), ("depth", "started"), ("depth", "finished"),
-        ("field", "started"), ("field", "finished")]
+        ("ingest", "skipped"),
+        ("sfm", "skipped"),
+        ("ipsa", "skipped"),
+        ("depth", "started"),
+        ("depth", "finished"),
+        ("field", "started"),
+        ("field", "finished"),
+    ]
     set_dir = job / "field" / "floor"
     summary = json.loads((set_dir / "field.json").read_text())
     assert summary["steps"] == 40 and summary["train_photos"] == 10
@@ -274,8 +326,7 @@ def test_cancel_during_training_and_resume(tmp_path, sfm_job):
     job = _copy(sfm_job, tmp_path)
     args = [a if a != "40" else "150" for a in FIELD_ARGS]
     process = start_engine("run", "--job", str(job), "--until", "field", *args)
-    read_until(process, lambda m: isinstance(m, protocol.Progress) and m.stage == "field" and m.done >= 3,
-               timeout=240)
+    read_until(process, lambda m: isinstance(m, protocol.Progress) and m.stage == "field" and m.done >= 3, timeout=240)
     process.send_signal(signal.SIGTERM)
     rest = [protocol.decode(line) for line in process.stdout]
     process.wait(timeout=30)
@@ -293,8 +344,9 @@ def test_cancel_during_training_and_resume(tmp_path, sfm_job):
 def test_bad_label_folder_is_a_clear_error(tmp_path, sfm_job):
     job = _copy(sfm_job, tmp_path)
     missing = tmp_path / "no-such-labels"
-    run = run_engine("run", "--job", str(job), "--until", "field", *FIELD_ARGS, "--field.labels", str(missing),
-                     timeout=300)
+    run = run_engine(
+        "run", "--job", str(job), "--until", "field", *FIELD_ARGS, "--field.labels", str(missing), timeout=300
+    )
     assert run.returncode == protocol.EXIT_FAILED
     assert run.error.code == "FIELD_BAD_LABELS"
     assert run.error.message == f"the label folder {missing} does not exist"

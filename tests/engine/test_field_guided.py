@@ -20,18 +20,26 @@ REGION = Region((0.5, 0.0, 0.0), (1.0, 2.0, 1.0))
 
 def test_contraction_keeps_the_region_and_pulls_far_points_into_the_shell():
     centre, half = REGION.tensors("cpu")
-    x = torch.tensor([[1.0, -1.0, 0.25],  # y = (0.5, -0.5, 0.25): inside
-                      [1.5, 1.0, 0.0],  # y = (1, 0.5, 0): on the region's face
-                      [4.5, 0.0, 0.0],  # y = (4, 0, 0): the shell
-                      [0.5, -8.0, 2.0],  # y = (0, -4, 2): |y|_inf = 4
-                      [1e9, 0.0, 0.0]])
+    x = torch.tensor(
+        [
+            [1.0, -1.0, 0.25],  # y = (0.5, -0.5, 0.25): inside
+            [1.5, 1.0, 0.0],  # y = (1, 0.5, 0): on the region's face
+            [4.5, 0.0, 0.0],  # y = (4, 0, 0): the shell
+            [0.5, -8.0, 2.0],  # y = (0, -4, 2): |y|_inf = 4
+            [1e9, 0.0, 0.0],
+        ]
+    )
     got = contract(x, centre, half)
     shell = INNER + (1 - INNER) * (1 - 1 / 4)  # 0.9375 at |y|_inf = 4
-    expected = torch.tensor([[INNER * 0.5, -INNER * 0.5, INNER * 0.25],
-                             [INNER, INNER * 0.5, 0.0],
-                             [shell, 0.0, 0.0],
-                             [0.0, -shell, shell / 2],
-                             [1.0, 0.0, 0.0]])
+    expected = torch.tensor(
+        [
+            [INNER * 0.5, -INNER * 0.5, INNER * 0.25],
+            [INNER, INNER * 0.5, 0.0],
+            [shell, 0.0, 0.0],
+            [0.0, -shell, shell / 2],
+            [1.0, 0.0, 0.0],
+        ]
+    )
     assert torch.allclose(got, expected, atol=1e-6)
     # continuous across the region's face and monotonic outwards
     r = torch.linspace(0.5, 50.0, 500)
@@ -40,8 +48,9 @@ def test_contraction_keeps_the_region_and_pulls_far_points_into_the_shell():
 
 
 def test_the_field_reads_its_grid_at_the_contracted_point():
-    spec = FieldSpec(levels=2, finest_resolution=16, contracted=True, region_centre=REGION.centre,
-                     region_half=list(REGION.half))  # a list, as read back from JSON
+    spec = FieldSpec(
+        levels=2, finest_resolution=16, contracted=True, region_centre=REGION.centre, region_half=list(REGION.half)
+    )  # a list, as read back from JSON
     field = GridField(spec)
     assert spec.region_half == (1.0, 2.0, 1.0)
     x = torch.tensor([[4.5, 0.0, 0.0], [0.5, 0.0, 0.0]])
@@ -85,8 +94,12 @@ class _Wall(torch.nn.Module):
 def _rays(count: int) -> Rays:
     g = torch.Generator().manual_seed(0)
     origins = torch.cat([torch.full((count, 1), -2.0), (torch.rand(count, 2, generator=g) - 0.5)], 1)
-    return Rays(origins, torch.tensor([[1.0, 0.0, 0.0]]).expand(count, 3).contiguous(), torch.full((count,), 0.2),
-                torch.full((count,), 10.0))
+    return Rays(
+        origins,
+        torch.tensor([[1.0, 0.0, 0.0]]).expand(count, 3).contiguous(),
+        torch.full((count,), 0.2),
+        torch.full((count,), 10.0),
+    )
 
 
 def test_proposal_sampler_concentrates_the_fields_samples_near_a_planted_surface():
@@ -150,8 +163,15 @@ def _plane_set():
         camera = data.views[i].camera
         depth = np.full((24, 32), 2.3, np.float32)
         depth[8:16, 10:22] = np.nan
-        maps.append(DepthMap(data.views[i].name, camera, depth, np.zeros((24, 32, 3), np.float32),
-                             np.where(np.isfinite(depth), 1.0, 0.0).astype(np.float32)))
+        maps.append(
+            DepthMap(
+                data.views[i].name,
+                camera,
+                depth,
+                np.zeros((24, 32, 3), np.float32),
+                np.where(np.isfinite(depth), 1.0, 0.0).astype(np.float32),
+            )
+        )
     data.attach_depths(maps)
     return data
 
@@ -257,8 +277,18 @@ def test_soft_labels_are_looked_up_per_ray_and_taught_to_the_semantic_head():
             v, u = np.mgrid[0:24, 0:32]
             expected = maps[data.views[data.train_views[0]].name]["element"][:, v // 2, u // 2].reshape(12, -1).T
             assert np.allclose(batch.soft[:, :12].numpy(), expected, atol=1e-3)
-        trainer = Trainer(data, FieldConfig(steps=150, batch_rays=512, levels=3, finest_resolution=32,
-                                            semantic_weight=0.5, sampler="occupancy", occupancy_resolution=32))
+        trainer = Trainer(
+            data,
+            FieldConfig(
+                steps=150,
+                batch_rays=512,
+                levels=3,
+                finest_resolution=32,
+                semantic_weight=0.5,
+                sampler="occupancy",
+                occupancy_resolution=32,
+            ),
+        )
         for _ in range(150):
             trainer.train_step()
         render = trainer.render_view(data.train_views[0])
@@ -276,14 +306,25 @@ def test_guided_training_learns_held_out_views_and_the_spheres_depth():
     for i in data.train_views:
         view = data.views[i]
         depth = sphere_depth(view)
-        maps.append(DepthMap(view.name, view.camera, depth, np.zeros(depth.shape + (3,), np.float32),
-                             np.isfinite(depth).astype(np.float32)))
+        maps.append(
+            DepthMap(
+                view.name,
+                view.camera,
+                depth,
+                np.zeros(depth.shape + (3,), np.float32),
+                np.isfinite(depth).astype(np.float32),
+            )
+        )
     data.attach_depths(maps)
     assert max(data.region.half) < 0.8  # around the sphere (radius 0.5), not the cameras (2.5 away)
     # S3IM on, as in test_field.py's settings: on these 48 x 36 photos of colour bands the MSE
     # alone sits at the mean colour for the first few hundred steps (either sampler)
-    trainer = Trainer(data, FieldConfig(steps=150, batch_rays=512, levels=3, finest_resolution=48, seed=0,
-                                        s3im_weight=1.0, s3im_patch_height=32))
+    trainer = Trainer(
+        data,
+        FieldConfig(
+            steps=150, batch_rays=512, levels=3, finest_resolution=48, seed=0, s3im_weight=1.0, s3im_patch_height=32
+        ),
+    )
     for _ in range(150):
         trainer.train_step()
     result = trainer.evaluate()
@@ -294,7 +335,7 @@ def test_guided_training_learns_held_out_views_and_the_spheres_depth():
     truth = sphere_depth(data.views[3])
     hit = np.isfinite(truth)
     camera = data.views[3].camera
-    v, u = np.mgrid[0:truth.shape[0], 0:truth.shape[1]]
+    v, u = np.mgrid[0 : truth.shape[0], 0 : truth.shape[1]]
     length = camera.ray_lengths(pixel_centres(u.ravel(), v.ravel()))
     z = (render["depth"].ravel() / length).reshape(truth.shape)
     # on the sphere, not in front of it or behind it: within 6 % of the camera's distance after

@@ -160,8 +160,7 @@ def test_too_few_usable_photos(tmp_path, photo_factory):
     assert run.returncode == protocol.EXIT_FAILED
     assert run.error.code == "TOO_FEW_IMAGES"
     assert run.error.message == (
-        f"photo set 'stele' ({folder}) has 2 usable photos, at least 3 are needed; "
-        "rejected: 1 duplicate, 1 not image"
+        f"photo set 'stele' ({folder}) has 2 usable photos, at least 3 are needed; rejected: 1 duplicate, 1 not image"
     )
     assert run.error.hint.startswith("add overlapping photos")
 

@@ -21,7 +21,7 @@ def module_imports() -> dict[str, set[str]]:
         deps = set()
         for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
             if isinstance(node, ast.ImportFrom):
-                base = package.split(".")[:len(package.split(".")) - (node.level - 1)] if node.level else []
+                base = package.split(".")[: len(package.split(".")) - (node.level - 1)] if node.level else []
                 module = ".".join(base + ([node.module] if node.module else []))
                 for alias in node.names:
                     target = f"{module}.{alias.name}"
@@ -107,8 +107,16 @@ def test_no_function_is_over_sixty_lines_but_the_shrinking_few():
 
 # What differs between Windows and POSIX lives in engine/core/portable.py alone (issue 35).
 OS_SPECIFIC_IMPORTS = {"fcntl", "msvcrt", "termios", "pwd", "grp", "winreg", "_winapi"}
-OS_SPECIFIC_CALLS = {("os", "killpg"), ("os", "setsid"), ("os", "setpgrp"), ("os", "getpgid"), ("os", "fork"),
-                     ("signal", "SIGKILL"), ("signal", "SIGBREAK"), ("signal", "CTRL_BREAK_EVENT")}
+OS_SPECIFIC_CALLS = {
+    ("os", "killpg"),
+    ("os", "setsid"),
+    ("os", "setpgrp"),
+    ("os", "getpgid"),
+    ("os", "fork"),
+    ("signal", "SIGKILL"),
+    ("signal", "SIGBREAK"),
+    ("signal", "CTRL_BREAK_EVENT"),
+}
 
 
 def os_specific_uses(path: Path) -> list[str]:
@@ -126,23 +134,35 @@ def os_specific_uses(path: Path) -> list[str]:
                 found.append(f"{node.value.id}.{node.attr}")
         elif isinstance(node, ast.keyword) and node.arg == "shell":
             found.append("shell=")
-        elif isinstance(node, ast.Attribute) and node.attr in ("startfile", "system", "popen") and \
-                isinstance(node.value, ast.Name) and node.value.id == "os":
+        elif (
+            isinstance(node, ast.Attribute)
+            and node.attr in ("startfile", "system", "popen")
+            and isinstance(node.value, ast.Name)
+            and node.value.id == "os"
+        ):
             found.append(f"os.{node.attr}")
     return [f"{path.name if not path.is_relative_to(REPO) else path.relative_to(REPO)}: {use}" for use in found]
 
 
 def test_the_finder_of_os_specific_code_finds_each_kind(tmp_path):
     planted = tmp_path / "planted.py"
-    planted.write_text("import fcntl\nfrom msvcrt import locking\nimport os, signal, subprocess\n"
-                       "os.killpg(1, signal.SIGKILL)\nsubprocess.run('ls', shell=True)\n", encoding="utf-8")
-    assert os_specific_uses(planted) == [f"planted.py: {use}" for use in
-                                         ("fcntl", "msvcrt", "os.killpg", "signal.SIGKILL", "shell=")]
+    planted.write_text(
+        "import fcntl\nfrom msvcrt import locking\nimport os, signal, subprocess\n"
+        "os.killpg(1, signal.SIGKILL)\nsubprocess.run('ls', shell=True)\n",
+        encoding="utf-8",
+    )
+    assert os_specific_uses(planted) == [
+        f"planted.py: {use}" for use in ("fcntl", "msvcrt", "os.killpg", "signal.SIGKILL", "shell=")
+    ]
 
 
 def test_only_the_portable_module_touches_the_operating_system():
-    sources = [*(REPO / "engine").rglob("*.py"), *(REPO / "addon").rglob("*.py"), *(REPO / "tools").rglob("*.py"),
-               REPO / "__init__.py"]
+    sources = [
+        *(REPO / "engine").rglob("*.py"),
+        *(REPO / "addon").rglob("*.py"),
+        *(REPO / "tools").rglob("*.py"),
+        REPO / "__init__.py",
+    ]
     portable = REPO / "engine" / "core" / "portable.py"
     uses = [use for path in sources if path != portable for use in os_specific_uses(path)]
     assert uses == []
@@ -159,7 +179,7 @@ def imports_of(path: Path) -> list[tuple[int, str]]:
     for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
         if isinstance(node, ast.ImportFrom):
             parts = package.split(".")
-            base = ".".join(parts[:len(parts) - (node.level - 1)]) if node.level else ""
+            base = ".".join(parts[: len(parts) - (node.level - 1)]) if node.level else ""
             module = ".".join(p for p in (base, node.module or "") if p)
             found += [(node.lineno, f"{module}.{a.name}" if module else a.name) for a in node.names]
         elif isinstance(node, ast.Import):
@@ -168,9 +188,12 @@ def imports_of(path: Path) -> list[tuple[int, str]]:
 
 
 def test_the_addon_imports_nothing_of_the_engine_but_its_core():
-    outside = [f"{path.relative_to(REPO)}:{line}: {module}"
-               for path in sorted((REPO / "addon").rglob("*.py")) for line, module in imports_of(path)
-               if module.startswith("engine.") and not module.startswith("engine.core")]
+    outside = [
+        f"{path.relative_to(REPO)}:{line}: {module}"
+        for path in sorted((REPO / "addon").rglob("*.py"))
+        for line, module in imports_of(path)
+        if module.startswith("engine.") and not module.startswith("engine.core")
+    ]
     assert outside == []
 
 
@@ -178,9 +201,12 @@ def test_the_core_needs_the_standard_library_and_numpy_alone():
     import sys
 
     allowed = set(sys.stdlib_module_names) | {"numpy"}
-    foreign = [f"{path.relative_to(REPO)}:{line}: {module}"
-               for path in sorted((REPO / "engine" / "core").rglob("*.py")) for line, module in imports_of(path)
-               if not module.startswith("engine.core") and module.split(".")[0] not in allowed]
+    foreign = [
+        f"{path.relative_to(REPO)}:{line}: {module}"
+        for path in sorted((REPO / "engine" / "core").rglob("*.py"))
+        for line, module in imports_of(path)
+        if not module.startswith("engine.core") and module.split(".")[0] not in allowed
+    ]
     assert (REPO / "engine" / "core" / "camera.py").exists() and foreign == []
 
 
@@ -216,9 +242,19 @@ def test_a_stage_reads_the_files_of_the_stages_it_declares():
     # outputs.<reader> of a stage must list that stage in DEPENDS
     from engine.stages import PIPELINE
 
-    readers = {"IngestOutputs": "ingest", "sfm_sets": "sfm", "SfmSet": "sfm", "IpsaSet": "ipsa",
-               "depth_outputs": "depth", "field_sets": "field", "FieldSet": "field", "mesh_sets": "mesh",
-               "MeshSet": "mesh", "TextureSet": "texture", "draft_sets": "drafts"}
+    readers = {
+        "IngestOutputs": "ingest",
+        "sfm_sets": "sfm",
+        "SfmSet": "sfm",
+        "IpsaSet": "ipsa",
+        "depth_outputs": "depth",
+        "field_sets": "field",
+        "FieldSet": "field",
+        "mesh_sets": "mesh",
+        "MeshSet": "mesh",
+        "TextureSet": "texture",
+        "draft_sets": "drafts",
+    }
     for stage in PIPELINE:
         source = Path(stage.__file__).read_text(encoding="utf-8")
         used = {stage_name for reader, stage_name in readers.items() if f"outputs.{reader}" in source}
@@ -235,8 +271,7 @@ OS_MODULES = {"fcntl", "msvcrt"}
 
 def imports_inside_functions(path: Path) -> list[str]:
     tree = ast.parse(path.read_text(encoding="utf-8"))
-    guarded = {id(node) for t in ast.walk(tree) if isinstance(t, ast.Try) for stmt in t.body
-               for node in ast.walk(stmt)}
+    guarded = {id(node) for t in ast.walk(tree) if isinstance(t, ast.Try) for stmt in t.body for node in ast.walk(stmt)}
     found = []
     for function in ast.walk(tree):
         if isinstance(function, (ast.FunctionDef, ast.AsyncFunctionDef)):
@@ -250,14 +285,19 @@ def imports_inside_functions(path: Path) -> list[str]:
 
 def test_the_finder_of_imports_inside_functions_finds_them(tmp_path):
     planted = tmp_path / "planted.py"
-    planted.write_text("import os\n\ndef f():\n    import cv2\n    try:\n        import torch\n"
-                       "    except ImportError:\n        pass\n    import fcntl\n    from ..x import y\n",
-                       encoding="utf-8")
+    planted.write_text(
+        "import os\n\ndef f():\n    import cv2\n    try:\n        import torch\n"
+        "    except ImportError:\n        pass\n    import fcntl\n    from ..x import y\n",
+        encoding="utf-8",
+    )
     assert imports_inside_functions(planted) == ["planted.py:10: x", "planted.py:4: cv2"]
 
 
 def test_libraries_import_at_the_top():
-    lazy = [f"{path.relative_to(REPO).parent}/{use}" for path in sorted((REPO / "engine").rglob("*.py"))
-            if not path.relative_to(REPO).as_posix().startswith(ENTRY_POINTS)
-            for use in imports_inside_functions(path)]
+    lazy = [
+        f"{path.relative_to(REPO).parent}/{use}"
+        for path in sorted((REPO / "engine").rglob("*.py"))
+        if not path.relative_to(REPO).as_posix().startswith(ENTRY_POINTS)
+        for use in imports_inside_functions(path)
+    ]
     assert lazy == []

@@ -21,15 +21,23 @@ def pair(shape, seed=0):
 def test_ssim_is_scikit_images_gaussian_ssim(shape):
     a, b = pair(shape)
     ours = metrics.ssim(a, b)
-    theirs = structural_similarity(a, b, gaussian_weights=True, sigma=1.5, use_sample_covariance=False,
-                                   data_range=1.0, channel_axis=-1 if len(shape) == 3 else None)
+    theirs = structural_similarity(
+        a,
+        b,
+        gaussian_weights=True,
+        sigma=1.5,
+        use_sample_covariance=False,
+        data_range=1.0,
+        channel_axis=-1 if len(shape) == 3 else None,
+    )
     assert 0.05 < theirs < 0.95 and abs(ours - theirs) < 1e-9
 
 
 def test_ssim_map_is_scikit_images_full_map():
     a, b = pair((30, 31))
-    _, full = structural_similarity(a, b, gaussian_weights=True, sigma=1.5, use_sample_covariance=False,
-                                    data_range=1.0, full=True)
+    _, full = structural_similarity(
+        a, b, gaussian_weights=True, sigma=1.5, use_sample_covariance=False, data_range=1.0, full=True
+    )
     assert np.abs(metrics.ssim_map(a, b) - full).max() < 1e-9
 
 

@@ -15,8 +15,13 @@ import engine
 
 
 def _modules_after(code: str) -> set[str]:
-    out = subprocess.run([sys.executable, "-c", f"{code}\nimport sys, json; print(json.dumps(sorted(sys.modules)))"],
-                         cwd=REPO, capture_output=True, text=True, check=True)
+    out = subprocess.run(
+        [sys.executable, "-c", f"{code}\nimport sys, json; print(json.dumps(sorted(sys.modules)))"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        check=True,
+    )
     return set(json.loads(out.stdout))
 
 
@@ -29,6 +34,14 @@ def test_the_protocol_module_is_standard_library_only():
     # The add-on imports engine.core.protocol inside Blender, where none of these exist.
     loaded = _modules_after("import engine.core.protocol")
     assert not loaded & {"numpy", "torch", "cv2", "PIL", "pycolmap"}
+
+
+def test_the_engine_starts_with_numpy_alone():
+    # the command line, the runner and every stage module load before the engine knows what it runs: the
+    # libraries (torch, OpenCV, pycolmap, laspy, ...) come with the stage that runs
+    loaded = _modules_after("import engine.cli, engine.runner, engine.stages")
+    heavy = {"torch", "cv2", "PIL", "pycolmap", "scipy", "skimage", "trimesh", "xatlas", "laspy", "maxflow"}
+    assert "numpy" in loaded and not loaded & heavy
 
 
 def test_the_core_loads_no_heavy_package():
@@ -60,8 +73,23 @@ def test_the_engine_builds_as_a_wheel_that_runs_on_its_own(tmp_path):
     source = tmp_path / "source"
     shutil.copytree(REPO / "engine", source / "engine", ignore=shutil.ignore_patterns("__pycache__"))
     shutil.copy(REPO / "pyproject.toml", source)
-    built = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q",
-                            str(source), "-w", str(tmp_path / "dist")], capture_output=True, text=True, timeout=300)
+    built = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "wheel",
+            "--no-deps",
+            "--no-build-isolation",
+            "-q",
+            str(source),
+            "-w",
+            str(tmp_path / "dist"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert built.returncode == 0, built.stderr[-2000:]
     (wheel,) = (tmp_path / "dist").glob("yingzao_engine-0.1.0-*.whl")
     names = zipfile.ZipFile(wheel).namelist()
@@ -71,13 +99,26 @@ def test_the_engine_builds_as_a_wheel_that_runs_on_its_own(tmp_path):
     pins = [line.split("#")[0].strip() for line in (REPO / "engine" / "requirements.txt").read_text().splitlines()]
     assert {f"Requires-Dist: {p}" for p in pins if p} <= set(metadata.splitlines())
     installed = tmp_path / "site"
-    subprocess.run([sys.executable, "-m", "pip", "install", "--no-deps", "-q", "--target", str(installed),
-                    str(wheel)], check=True, capture_output=True, timeout=300)
+    subprocess.run(
+        [sys.executable, "-m", "pip", "install", "--no-deps", "-q", "--target", str(installed), str(wheel)],
+        check=True,
+        capture_output=True,
+        timeout=300,
+    )
     script = (installed / "bin" / "yingzao-engine").read_text()
     assert "from engine.cli import main" in script
-    run = subprocess.run([sys.executable, "-c", "import engine, sys; print(engine.__file__); "
-                          "from engine.cli import main; sys.exit(main(['--version']))"], capture_output=True,
-                         text=True, cwd=tmp_path, env={**os.environ, "PYTHONPATH": str(installed)}, timeout=120)
+    run = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            "import engine, sys; print(engine.__file__); from engine.cli import main; sys.exit(main(['--version']))",
+        ],
+        capture_output=True,
+        text=True,
+        cwd=tmp_path,
+        env={**os.environ, "PYTHONPATH": str(installed)},
+        timeout=120,
+    )
     where, version = run.stdout.strip().splitlines()
     assert run.returncode == 0 and version.endswith("0.1.0"), run.stderr[-2000:]
     assert Path(where).is_relative_to(installed)  # the wheel's engine, not the checkout's

@@ -78,8 +78,12 @@ def test_windows_names_crashes_stops_on_break_and_finds_its_interpreter(windows)
     assert windows.how_it_ended(1) is None
     assert windows.stop_signals()[-1] == getattr(signal, "SIGBREAK", 21)
     assert windows.venv_python(Path("env")) == Path("env") / "Scripts" / "python.exe"
-    assert windows.split_options(r'--ipsa.weights "C:\My Weights\a.pt" --field.steps 300') == \
-        ["--ipsa.weights", r"C:\My Weights\a.pt", "--field.steps", "300"]
+    assert windows.split_options(r'--ipsa.weights "C:\My Weights\a.pt" --field.steps 300') == [
+        "--ipsa.weights",
+        r"C:\My Weights\a.pt",
+        "--field.steps",
+        "300",
+    ]
 
 
 def test_windows_sees_a_parent_that_has_ended(windows):
@@ -93,9 +97,17 @@ def test_windows_sees_a_parent_that_has_ended(windows):
 def test_posix_lock_is_exclusive_between_processes(tmp_path):
     lock_path = tmp_path / ".lock"
     holder = subprocess.Popen(
-        [sys.executable, "-c", "import sys, time; sys.path.insert(0, sys.argv[2]); from engine.core import portable\n"
-         "h = open(sys.argv[1], 'a+'); assert portable.try_lock(h); print('held', flush=True); time.sleep(30)",
-         str(lock_path), str(Path(__file__).resolve().parents[2])], stdout=subprocess.PIPE, text=True)
+        [
+            sys.executable,
+            "-c",
+            "import sys, time; sys.path.insert(0, sys.argv[2]); from engine.core import portable\n"
+            "h = open(sys.argv[1], 'a+'); assert portable.try_lock(h); print('held', flush=True); time.sleep(30)",
+            str(lock_path),
+            str(Path(__file__).resolve().parents[2]),
+        ],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
     try:
         assert holder.stdout.readline().strip() == "held"
         with open(lock_path, "a+") as handle:
@@ -113,11 +125,19 @@ def test_posix_lock_is_exclusive_between_processes(tmp_path):
 def test_posix_asks_one_process_and_ends_its_whole_group():
     # The child starts a grandchild and waits; SIGTERM reaches the child alone, end_group both.
     child = subprocess.Popen(
-        [sys.executable, "-c", "import signal, subprocess, sys, time\n"
-         "g = subprocess.Popen([sys.executable, '-c', 'import time; time.sleep(60)'])\n"
-         "print(g.pid, flush=True)\n"
-         "signal.signal(signal.SIGTERM, lambda *a: print('asked', flush=True))\n"
-         "time.sleep(60)"], stdout=subprocess.PIPE, text=True, **portable.group_options())
+        [
+            sys.executable,
+            "-c",
+            "import signal, subprocess, sys, time\n"
+            "g = subprocess.Popen([sys.executable, '-c', 'import time; time.sleep(60)'])\n"
+            "print(g.pid, flush=True)\n"
+            "signal.signal(signal.SIGTERM, lambda *a: print('asked', flush=True))\n"
+            "time.sleep(60)",
+        ],
+        stdout=subprocess.PIPE,
+        text=True,
+        **portable.group_options(),
+    )
     grandchild = int(child.stdout.readline())
     portable.ask_to_stop(child.pid)
     assert child.stdout.readline().strip() == "asked" and child.poll() is None
@@ -147,8 +167,11 @@ def test_posix_names_signals_and_plain_exits():
     assert portable.how_it_ended(3) is None
     assert portable.stop_signals() == (signal.SIGTERM, signal.SIGINT)
     assert portable.venv_python(Path("env")) == Path("env") / "bin" / "python"
-    assert portable.split_options("--sfm.matcher 'exhaustive' --a=\"b c\"") == \
-        ["--sfm.matcher", "exhaustive", "--a=b c"]
+    assert portable.split_options("--sfm.matcher 'exhaustive' --a=\"b c\"") == [
+        "--sfm.matcher",
+        "exhaustive",
+        "--a=b c",
+    ]
     assert portable.parent_gone(os.getppid()) is False
     with pytest.raises(ValueError):
         portable.split_options("--a 'unclosed")

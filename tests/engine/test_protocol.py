@@ -52,14 +52,22 @@ def test_unicode_survives():
         ('{"v": 1, "stage": "x"}', "unknown message type None"),
         ('{"v": 1, "type": "cancelled"}', "cancelled message lacks fields ['stage']"),
         ('{"v": 1, "type": "cancelled", "stage": "x", "why": 1}', "cancelled message has unknown fields ['why']"),
-        ('{"v": 1, "type": "progress", "stage": "x", "done": "3", "total": 4}',
-         "progress.done must be int, got str '3'"),
-        ('{"v": 1, "type": "progress", "stage": "x", "done": true, "total": 4}',
-         "progress.done must be int, got bool True"),
-        ('{"v": 1, "type": "stage", "name": "x", "state": "paused"}',
-         "stage.state must be one of ('started', 'skipped', 'finished'), got 'paused'"),
-        ('{"v": 1, "type": "metric", "stage": "x", "name": "n", "value": null}',
-         "metric.value must be int or float, got NoneType None"),
+        (
+            '{"v": 1, "type": "progress", "stage": "x", "done": "3", "total": 4}',
+            "progress.done must be int, got str '3'",
+        ),
+        (
+            '{"v": 1, "type": "progress", "stage": "x", "done": true, "total": 4}',
+            "progress.done must be int, got bool True",
+        ),
+        (
+            '{"v": 1, "type": "stage", "name": "x", "state": "paused"}',
+            "stage.state must be one of ('started', 'skipped', 'finished'), got 'paused'",
+        ),
+        (
+            '{"v": 1, "type": "metric", "stage": "x", "name": "n", "value": null}',
+            "metric.value must be int or float, got NoneType None",
+        ),
     ],
 )
 def test_bad_lines_are_refused_with_a_reason(line, expected):

@@ -121,9 +121,11 @@ def test_bad_command_lines_exit_with_usage_code(tmp_path):
     assert run_engine(*INGEST, "--job", str(tmp_path), "--preset", "ultra", json_mode=False).returncode == 2
     refused = run_engine(*INGEST, "--job", str(tmp_path), "--device", "gpu", json_mode=False)
     assert refused.returncode == protocol.EXIT_USAGE and refused.stdout == ""
-    assert refused.stderr == ("python -m engine run: error: argument --device: invalid choice: 'gpu' (choose from "
-                              "'auto', 'cpu', 'cuda')\npython -m engine run --help lists the options and the values "
-                              "they take\n")
+    assert refused.stderr == (
+        "python -m engine run: error: argument --device: invalid choice: 'gpu' (choose from "
+        "'auto', 'cpu', 'cuda')\npython -m engine run --help lists the options and the values "
+        "they take\n"
+    )
     # with --json, argparse's refusal too is a protocol line, and the only line on stdout
     as_json = run_engine(*INGEST, "--job", str(tmp_path), "--bogus", "1")
     assert as_json.returncode == protocol.EXIT_USAGE and len(as_json.messages) == 1
@@ -141,14 +143,21 @@ def test_stdout_closed_by_the_reader_cancels(tmp_path, slow_set):
     assert process.wait(timeout=10) == protocol.EXIT_CANCELLED
 
 
-
-@pytest.mark.parametrize(("option", "value", "message"), [
-    ("--field.optimizer", "sgd", "option field.optimizer must be one of adam, adamw, got 'sgd'"),
-    ("--sfm.share-intrinsics", "bogus", "option sfm.share-intrinsics must be one of auto, yes, no, got 'bogus'"),
-    ("--sfm.scale-bar-ids", "3", "the scale bar '3' / 0.0 m is not two different marker ids and a positive distance"),
-])
+@pytest.mark.parametrize(
+    ("option", "value", "message"),
+    [
+        ("--field.optimizer", "sgd", "option field.optimizer must be one of adam, adamw, got 'sgd'"),
+        ("--sfm.share-intrinsics", "bogus", "option sfm.share-intrinsics must be one of auto, yes, no, got 'bogus'"),
+        (
+            "--sfm.scale-bar-ids",
+            "3",
+            "the scale bar '3' / 0.0 m is not two different marker ids and a positive distance",
+        ),
+    ],
+)
 def test_a_bad_option_is_refused_before_any_stage_runs_from_the_command_line_and_the_job_file(
-        tmp_path, photo_factory, option, value, message):
+    tmp_path, photo_factory, option, value, message
+):
     folder = tmp_path / "photos"
     photo_factory(folder, 3)
     job = tmp_path / "job"

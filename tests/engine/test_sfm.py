@@ -40,8 +40,17 @@ def _scale_error(cameras: dict, scene) -> float:
 
 def test_scale_from_markers_is_within_half_a_percent(tmp_path, marker_scene):
     job = tmp_path / "job"
-    run = run_engine("run", "--job", str(job), "--photos", f"floor={marker_scene.images['view00.png'].parent}",
-                     "--until", "sfm", "--sfm.marker-size-m", str(MARKER_SIZE))
+    run = run_engine(
+        "run",
+        "--job",
+        str(job),
+        "--photos",
+        f"floor={marker_scene.images['view00.png'].parent}",
+        "--until",
+        "sfm",
+        "--sfm.marker-size-m",
+        str(MARKER_SIZE),
+    )
     assert run.returncode == 0, run.stderr[-3000:]
     cameras = _cameras(job, "floor")
     assert cameras["units"] == "metres"
@@ -59,8 +68,19 @@ def test_scale_from_markers_is_within_half_a_percent(tmp_path, marker_scene):
 
 def test_scale_bar_is_within_half_a_percent(tmp_path, marker_scene):
     job = tmp_path / "job"
-    run = run_engine("run", "--job", str(job), "--photos", f"floor={marker_scene.images['view00.png'].parent}",
-                     "--until", "sfm", "--sfm.scale-bar-ids", "0,1", "--sfm.scale-bar-m", "0.9")
+    run = run_engine(
+        "run",
+        "--job",
+        str(job),
+        "--photos",
+        f"floor={marker_scene.images['view00.png'].parent}",
+        "--until",
+        "sfm",
+        "--sfm.scale-bar-ids",
+        "0,1",
+        "--sfm.scale-bar-m",
+        "0.9",
+    )
     assert run.returncode == 0, run.stderr[-3000:]
     # COLMAP's glog lines ("I20261216 17:42:49.902787 ...") went to the job folder, not to stderr
     assert not re.search(r"^[IW]\d{8} \d\d:\d\d", run.stderr, re.MULTILINE), run.stderr[:2000]
@@ -72,8 +92,9 @@ def test_scale_bar_is_within_half_a_percent(tmp_path, marker_scene):
 
 def test_unscaled_cameras_points_and_normalisation(tmp_path, marker_scene):
     job = tmp_path / "job"
-    run = run_engine("run", "--job", str(job), "--photos", f"floor={marker_scene.images['view00.png'].parent}",
-                     "--until", "sfm")
+    run = run_engine(
+        "run", "--job", str(job), "--photos", f"floor={marker_scene.images['view00.png'].parent}", "--until", "sfm"
+    )
     assert run.returncode == 0, run.stderr[-3000:]
     cameras = _cameras(job, "floor")
     assert cameras["units"] == "model" and cameras["shared_intrinsics"] is True
@@ -104,8 +125,17 @@ def test_real_subset_registers(tmp_path, fountain):
     for name in ("0003.jpg", "0004.jpg", "0005.jpg", "0006.jpg", "0007.jpg"):
         (folder / name).symlink_to(fountain / name)
     started = time.monotonic()
-    run = run_engine("run", "--job", str(tmp_path / "job"), "--photos", f"fountain={folder}", "--until", "sfm",
-                     "--ingest.max-side", "768")
+    run = run_engine(
+        "run",
+        "--job",
+        str(tmp_path / "job"),
+        "--photos",
+        f"fountain={folder}",
+        "--until",
+        "sfm",
+        "--ingest.max-side",
+        "768",
+    )
     elapsed = time.monotonic() - started
     assert run.returncode == 0, run.stderr[-3000:]
     metrics = {m.name: m.value for m in run.of_type(protocol.Metric)}
@@ -129,8 +159,9 @@ def test_photos_without_overlap(tmp_path):
 
 def test_photos_from_one_spot(tmp_path):
     scene = render_scene(tmp_path / "spot", views=5, identical=True, seed=3)
-    run = run_engine("run", "--job", str(tmp_path / "job"), "--photos", str(scene.images["view00.png"].parent),
-                     "--until", "sfm")
+    run = run_engine(
+        "run", "--job", str(tmp_path / "job"), "--photos", str(scene.images["view00.png"].parent), "--until", "sfm"
+    )
     assert run.returncode == protocol.EXIT_FAILED
     assert run.error.code == "SFM_TOO_FEW_REGISTERED"
     assert "photos could be placed in 3D (at least 3 needed)" in run.error.message
@@ -200,8 +231,10 @@ def test_marker_triangulation_and_scale_are_exact_on_perfect_observations():
         observations.append(MarkerObservation(f"v{i}", 7, pixels[:, :2] / pixels[:, 2:]))
     corners = triangulate_markers(observations, projections)
     assert np.allclose(corners[7], square, atol=1e-9)
-    assert np.allclose(triangulate([projections["v0"], projections["v1"]],
-                                   [observations[0].corners[2], observations[1].corners[2]]), square[2])
+    assert np.allclose(
+        triangulate([projections["v0"], projections["v1"]], [observations[0].corners[2], observations[1].corners[2]]),
+        square[2],
+    )
     # The square is 0.2 units wide; if it really is 0.5 m wide, a unit is 2.5 m.
     estimate = scale_from_markers(corners, 0.5)
     assert estimate.source == "markers" and estimate.metres_per_unit == pytest.approx(2.5)

@@ -14,8 +14,19 @@ def test_ids_are_dense_and_keys_and_colours_unique(classes):
 
 
 def test_the_issue_lists_classes_exist():
-    for key in ("background", "ground", "wall", "roof", "column", "bracket_set", "beam", "opening", "ornament",
-                "inscription", "vegetation"):
+    for key in (
+        "background",
+        "ground",
+        "wall",
+        "roof",
+        "column",
+        "bracket_set",
+        "beam",
+        "opening",
+        "ornament",
+        "inscription",
+        "vegetation",
+    ):
         taxonomy.element(key)
     assert [d.key for d in taxonomy.DAMAGES] == ["none", "crack", "spalling", "biological", "weathering"]
     with pytest.raises(KeyError, match="unknown element class 'dougong'; one of background, ground"):
