@@ -13,31 +13,39 @@ import dataclasses
 import math
 import typing
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal, get_args, get_origin
 
 from .core import names
 from .core.names import parse_scale_bar, parse_typed_scale
 from .errors import EngineError
+
+# The options that take one of a few words: the type is the list of them (--help, checks and the
+# add-on's menus read it from here).
+CameraModel = Literal["SIMPLE_RADIAL", "RADIAL", "OPENCV"]
+ShareIntrinsics = Literal["auto", "yes", "no"]
+FieldKind = Literal["grid", "frequency"]
+Optimizer = Literal["adam", "adamw"]
+Sampler = Literal["proposal", "occupancy"]
+SurfaceMethod = Literal["mvs", "fusion", "density"]
+LabelSource = Literal["both", "photos", "field"]
+Labelling = Literal["graphcut", "diffuse"]
 
 
 def _opt(
     default: Any,
     doc: str,
     *,
-    choices: tuple[str, ...] | None = None,
     lo: float | None = None,
     hi: float | None = None,
     lo_open: bool = False,
     odd: bool = False,
 ) -> Any:
-    """A configuration field: its default, its help and the values it takes: a choice's
-    values, or a number's range (``lo`` to ``hi``, above ``lo`` with ``lo_open``; odd with
-    ``odd``; a float is always finite). Checked when a job is built, from the command
-    line, job.json and the panel alike, so a wrong value is a clear error before any
-    stage runs; ``--help`` shows it."""
+    """A configuration field: its default, its help and, for a number, its range (``lo`` to
+    ``hi``, above ``lo`` with ``lo_open``; odd with ``odd``; a float is always finite). A
+    word option's values are its ``Literal`` type (:func:`choices_of`). Checked when a job is
+    built, from the command line, job.json and the panel alike, so a wrong value is the same
+    clear error before any stage runs; ``--help`` shows the values."""
     metadata: dict[str, Any] = {"help": doc}
-    if choices is not None:
-        metadata["choices"] = choices
     if lo is not None or hi is not None:
         metadata["range"] = (lo, hi, lo_open)
     if odd:
@@ -121,15 +129,13 @@ class SfmConfig:
         lo=0,
         hi=100000,
     )
-    camera_model: str = _opt(
+    camera_model: CameraModel = _opt(
         "SIMPLE_RADIAL",
         "COLMAP camera model: SIMPLE_RADIAL, RADIAL or OPENCV",
-        choices=("SIMPLE_RADIAL", "RADIAL", "OPENCV"),
     )
-    share_intrinsics: str = _opt(
+    share_intrinsics: ShareIntrinsics = _opt(
         "auto",
         "one camera for the whole set: auto (when every photo has the same size and camera), yes, no",
-        choices=("auto", "yes", "no"),
     )
     exhaustive_max_images: int = _opt(
         50,
@@ -235,10 +241,9 @@ class DepthConfig:
 class FieldConfig:
     """The INeRF field: a radiance field with a semantic head, trained per photo set."""
 
-    kind: str = _opt(
+    kind: FieldKind = _opt(
         "grid",
         "field: grid (multiresolution grid, fast) or frequency (the paper's vanilla NeRF MLP)",
-        choices=("grid", "frequency"),
     )
     steps: int = _opt(1000, "training steps", lo=1, hi=10000000)
     batch_rays: int = _opt(2048, "rays per step, drawn at random from every training photo", lo=64, hi=4194304)
@@ -246,18 +251,17 @@ class FieldConfig:
     lr_final_ratio: float = _opt(
         0.03, "the learning rate decays exponentially to this share of the peak", lo=0, hi=1, lo_open=True
     )
-    optimizer: str = _opt("adam", "adam or adamw", choices=("adam", "adamw"))
+    optimizer: Optimizer = _opt("adam", "adam or adamw")
     weight_decay: float = _opt(1e-6, "weight decay of the MLPs (not of the grid)", lo=0, hi=1)
     levels: int = _opt(4, "grid field: resolution levels", lo=1, hi=16)
     channels: int = _opt(4, "grid field: features per level", lo=1, hi=16)
     finest_resolution: int = _opt(128, "grid field: cells along each axis of the finest level", lo=4, hi=8192)
     hidden: int = _opt(64, "grid field: width of the small MLPs", lo=8, hi=1024)
-    sampler: str = _opt(
+    sampler: Sampler = _opt(
         "proposal",
         "proposal: the scene contracted around the region the depth maps measured, "
         "a proposal density placing a few field samples per ray (mip-NeRF 360); occupancy: the "
         "unit box with an occupancy grid and coarse-to-fine samples (the paper's NeRF)",
-        choices=("proposal", "occupancy"),
     )
     samples: int = _opt(12, "proposal sampler: field samples per ray", lo=2, hi=1024)
     proposal_samples: str = _opt("64,32", "proposal sampler: proposal bins per ray, per round (comma-separated)")
@@ -386,12 +390,11 @@ class FieldConfig:
 class MeshConfig:
     """The surface of every field: depth fusion, clean-up, decimation, per-face labels, objects."""
 
-    method: str = _opt(
+    method: SurfaceMethod = _opt(
         "mvs",
         "mvs (the depth stage's multi-view stereo maps fused into a distance field), "
         "fusion (the field's rendered depths fused likewise) or density (marching cubes on the "
         "field's density at density-level)",
-        choices=("mvs", "fusion", "density"),
     )
     resolution: int = _opt(192, "lattice points along each axis of the field's box for marching cubes", lo=16, hi=2048)
     fill_from_field: bool = _opt(
@@ -425,17 +428,15 @@ class MeshConfig:
     max_faces: int = _opt(
         30000, "decimate (quadric edge collapse) to at most this many faces per photo set", lo=100, hi=100000000
     )
-    label_source: str = _opt(
+    label_source: LabelSource = _opt(
         "both",
         "per-face labels from: both (the photos' IPSA maps by visibility, times the semantic field), photos, or field",
-        choices=("both", "photos", "field"),
     )
-    labelling: str = _opt(
+    labelling: Labelling = _opt(
         "graphcut",
         "element labels chosen by: graphcut (the whole mesh at once: each face's "
         "probabilities against borders that follow the surface's creases) or diffuse (the "
         "probabilities averaged with the neighbours', smoothing rounds; the releases before)",
-        choices=("graphcut", "diffuse"),
     )
     geometry_weight: float = _opt(
         1.0,
@@ -685,9 +686,15 @@ def _apply(config: JobConfig, overrides: dict[str, dict[str, Any]]) -> None:
             setattr(section, name, _coerce(f"{stage}.{name.replace('_', '-')}", known[name], value))
 
 
+def choices_of(spec: dataclasses.Field) -> tuple[str, ...] | None:
+    """The words a ``Literal`` option takes, in order (None for any other option)."""
+    kind = _field_type(spec)
+    return tuple(get_args(kind)) if get_origin(kind) is Literal else None
+
+
 def _coerce(name: str, spec: dataclasses.Field, value: Any) -> Any:
     kind = _field_type(spec)
-    choices = spec.metadata.get("choices")
+    choices = choices_of(spec)
     if choices is not None:
         if isinstance(value, str) and value in choices:
             return value
@@ -729,7 +736,7 @@ def add_config_arguments(parser: argparse.ArgumentParser) -> None:
             group.add_argument(
                 f"--{stage}.{spec.name.replace('_', '-')}",
                 dest=f"cfg__{stage}__{spec.name}",
-                metavar="|".join(spec.metadata["choices"]) if "choices" in spec.metadata else kind.__name__.upper(),
+                metavar="|".join(choices) if (choices := choices_of(spec)) else kind.__name__.upper(),
                 default=None,
                 help=f"{spec.metadata['help']} ({_help_values(spec)}default {spec.default!r} before the preset)",
             )

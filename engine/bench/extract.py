@@ -261,6 +261,7 @@ def surface_scores_of(
     from ..config import MeshConfig
     from ..extract.build import METHODS, build_surface
     from ..stages import outputs
+    from ..stages.mesh import surface_settings
     from .surface_metrics import MeshDistance, sample_surface, surface_scores
 
     set_id = package.set_entry["id"]
@@ -294,7 +295,7 @@ def surface_scores_of(
     ]
     for method in (m for m in METHODS if m != shipped):
         with torch.inference_mode():
-            built = build_surface(method, saved, views, [], cfg)
+            built = build_surface(method, saved, views, [], surface_settings(cfg))
         v = built.surface.vertices @ gt_from_unit[:3, :3].T + gt_from_unit[:3, 3]
         surfaces.append(
             {

@@ -17,7 +17,6 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-from ..config import MeshConfig
 from . import surface as extraction
 from .field_io import SavedField
 
@@ -29,6 +28,21 @@ Report = Callable[[str], Callable[[int, int], None]]
 
 def quiet(message: str) -> Callable[[int, int], None]:
     return lambda done, total: None
+
+
+@dataclass(frozen=True)
+class SurfaceSettings:
+    """What building a surface takes (the mesh stage makes it from its options: ``engine.stages.mesh``)."""
+
+    resolution: int  # lattice points along each axis of the region
+    min_views: int  # photos that must see a lattice point for the region to reach it
+    density_level: float  # density's iso-level (0: the field's own default)
+    depth_scale: float  # rendered depth maps' size over the photos' (fusion)
+    truncation: float  # the signed distance's band, in lattice spacings
+    min_support: int  # depth maps that must agree with a face (mvs)
+    min_component_share: float  # pieces below this share of the largest are floaters
+    max_hole_edges: int  # holes with up to this many boundary edges are filled
+    max_faces: int  # decimation's target
 
 
 @dataclass
@@ -46,7 +60,7 @@ def build_surface(
     saved: SavedField,
     views: list,
     measured: list[extraction.DepthView],
-    cfg: MeshConfig,
+    cfg: SurfaceSettings,
     report: Report = quiet,
     name: str = "",
 ) -> BuiltSurface:

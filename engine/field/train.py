@@ -23,7 +23,6 @@ import torch
 import torch.nn.functional as F
 
 from .. import files
-from ..config import FieldConfig
 from ..core import metrics, taxonomy
 from .data import IGNORE, PhotoSet
 from .losses import depth_terms, distortion, interlevel, s3im, soft_cross_entropy
@@ -31,9 +30,10 @@ from .model import FieldSpec, ProposalField, build_field
 from .occupancy import OccupancyGrid
 from .render import Rays, Sampling, render_chunked, render_rays
 from .scene import Region
+from .settings import TrainSettings
 
 
-def field_spec(cfg: FieldConfig, region: Optional[Region] = None) -> FieldSpec:
+def field_spec(cfg: TrainSettings, region: Optional[Region] = None) -> FieldSpec:
     """The field's spec; with the proposal sampler the scene is contracted around ``region``."""
     contracted = cfg.sampler == "proposal"
     region = region or Region()
@@ -56,7 +56,7 @@ def proposal_counts(text: str) -> tuple[int, ...]:
     return tuple(int(v) for v in str(text).split(",") if v.strip())
 
 
-def sampling_of(cfg: FieldConfig) -> Sampling:
+def sampling_of(cfg: TrainSettings) -> Sampling:
     if cfg.sampler == "proposal":
         return Sampling(
             0, cfg.samples, shared_field=True, mode="proposal", n_proposal=proposal_counts(cfg.proposal_samples)
@@ -65,7 +65,7 @@ def sampling_of(cfg: FieldConfig) -> Sampling:
 
 
 class Trainer:
-    def __init__(self, data: PhotoSet, settings: FieldConfig, device: str | torch.device = "cpu") -> None:
+    def __init__(self, data: PhotoSet, settings: TrainSettings, device: str | torch.device = "cpu") -> None:
         self.data, self.settings = data, settings
         self.device = torch.device(device)
         torch.manual_seed(settings.seed)

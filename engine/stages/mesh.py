@@ -35,6 +35,7 @@ from . import outputs
 from .per_set import SetRun, run_sets
 
 if TYPE_CHECKING:
+    from ..extract.build import SurfaceSettings
     from ..job import Job
 
 NAME = "mesh"
@@ -103,7 +104,7 @@ def mesh_set(run: SetRun, cfg: MeshConfig) -> dict[str, Any]:
                 ),
             )
         try:
-            built = build_surface(cfg.method, saved, views, fused, cfg, run.reporter, name)
+            built = build_surface(cfg.method, saved, views, fused, surface_settings(cfg), run.reporter, name)
         except ValueError as exc:
             raise EngineError("MESH_EMPTY", f"{name}: {exc}", empty_fix(run, cfg.method)) from None
         surface = built.surface
@@ -574,3 +575,20 @@ def write_preview(
         ).astype(np.uint8)
         tiles.append(tile)
     write_image(path, cv2.cvtColor(np.concatenate(tiles, 1), cv2.COLOR_RGB2BGR))
+
+
+def surface_settings(cfg: MeshConfig) -> "SurfaceSettings":
+    """The surface builder's settings from the stage's options."""
+    from ..extract.build import SurfaceSettings
+
+    return SurfaceSettings(
+        resolution=cfg.resolution,
+        min_views=cfg.min_views,
+        density_level=cfg.density_level,
+        depth_scale=cfg.depth_scale,
+        truncation=cfg.truncation,
+        min_support=cfg.min_support,
+        min_component_share=cfg.min_component_share,
+        max_hole_edges=cfg.max_hole_edges,
+        max_faces=cfg.max_faces,
+    )

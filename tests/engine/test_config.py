@@ -73,3 +73,22 @@ def test_the_names_both_sides_share_match_the_engine():
     assert names.default_set_name(Path("/site/Images")) == "site" and names.default_set_name(Path("/")) == "photos"
     assert names.parse_scale_bar(" 3, 7") == (3, 7)
     assert names.parse_scale_bar("3,3") is None and names.parse_scale_bar("a,b") is None
+
+
+def test_word_options_take_the_words_of_their_type():
+    import dataclasses
+
+    from engine.config import choices_of, stage_sections
+
+    words = {
+        f"{stage}.{spec.name}": choices_of(spec)
+        for stage, cls in stage_sections().items()
+        for spec in dataclasses.fields(cls)
+        if choices_of(spec)
+    }
+    assert words["field.optimizer"] == ("adam", "adamw") and words["mesh.method"] == ("mvs", "fusion", "density")
+    assert len(words) == 8
+    for stage, cls in stage_sections().items():
+        for spec in dataclasses.fields(cls):
+            if choices_of(spec):
+                assert spec.default in choices_of(spec), f"{stage}.{spec.name}"

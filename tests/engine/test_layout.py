@@ -301,3 +301,19 @@ def test_libraries_import_at_the_top():
         for use in imports_inside_functions(path)
     ]
     assert lazy == []
+
+
+# A library takes its own small settings (engine/extract/build.py's SurfaceSettings, engine/field/settings.py's
+# TrainSettings), made by its stage: it never imports the job's configuration (issue 33).
+JOB_LAYER = ("engine/config.py", "engine/job.py", "engine/runner.py", "engine/corrections.py")
+
+
+def test_no_library_imports_the_jobs_configuration():
+    importers = [
+        f"{path.relative_to(REPO)}:{line}"
+        for path in sorted((REPO / "engine").rglob("*.py"))
+        if not path.relative_to(REPO).as_posix().startswith(ENTRY_POINTS + JOB_LAYER)
+        for line, module in imports_of(path)
+        if module == "engine.config" or module.startswith("engine.config.")
+    ]
+    assert importers == []
