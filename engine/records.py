@@ -10,6 +10,7 @@ The layers: ``engine.core`` (standard library and numpy) < ``engine.records`` < 
 libraries (``sfm``, ``mvs``, ``field``, ``extract``, ...) < ``engine.stages``.
 """
 
+import dataclasses
 import math
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -182,5 +183,241 @@ class SfmCameras:
                 np.asarray(data["scene_from_unit"], float),
                 tuple(CameraRecord.from_json(entry) for entry in data["images"]),
             )
+        except (KeyError, TypeError, ValueError) as exc:
+            raise files.damaged(path, f"its field {exc} is missing or malformed") from None
+
+
+# ---------------------------------------------------------------------- the photo sets
+
+
+@dataclass(frozen=True)
+class SetRef:
+    """A photo set as every per-set stage names it: its id (its folders' name) and the user's name."""
+
+    id: str
+    name: str
+
+
+@dataclass(frozen=True)
+class StageSets:
+    """``<stage>/<stage>.json``, the manifest of a stage that works set by set: the summary each set's
+    work returned, in set order (``engine.stages.per_set.run_sets`` writes it)."""
+
+    SCHEMA: ClassVar[int] = 1
+
+    stage: str
+    sets: tuple[dict[str, Any], ...]
+
+    @staticmethod
+    def file_name(stage: str) -> str:
+        return f"{stage}.json"
+
+    @property
+    def refs(self) -> list[SetRef]:
+        return [SetRef(str(s["id"]), str(s["name"])) for s in self.sets]
+
+    def summary(self, set_id: str) -> dict[str, Any]:
+        """One set's summary (KeyError naming the set when the stage has none)."""
+        for summary in self.sets:
+            if summary["id"] == set_id:
+                return summary
+        raise KeyError(f"the {self.stage} stage has no photo set {set_id!r}")
+
+    def write(self, folder: Path) -> Path:
+        path = Path(folder) / self.file_name(self.stage)
+        files.write_json(path, {"schema": self.SCHEMA, "sets": list(self.sets)})
+        return path
+
+    @classmethod
+    def read(cls, folder: Path, stage: str) -> "StageSets":
+        path = Path(folder) / cls.file_name(stage)
+        data = files.read_json(path)
+        try:
+            sets = tuple(data["sets"])
+            for summary in sets:
+                str(summary["id"]), str(summary["name"])
+        except (KeyError, TypeError) as exc:
+            raise files.damaged(path, f"its field {exc} is missing or malformed") from None
+        return cls(stage, sets)
+
+
+@dataclass(frozen=True)
+class IngestPhoto:
+    """One photo the ingest stage took: the user's file, what is known of it, and its working copy
+    (``file``, relative to the ingest folder; ``scale``: its size over the photo's own)."""
+
+    source: str
+    source_name: str
+    format: str
+    bit_depth: int
+    original_width: int
+    original_height: int
+    orientation: int
+    focal_mm: Optional[float]
+    focal_35mm: Optional[float]
+    camera_make: str
+    camera_model: str
+    sha256: str
+    pixel_sha256: str
+    file: str
+    width: int
+    height: int
+    scale: float
+    focal_px: Optional[float]  # at the working size, from the 35 mm equivalent focal length
+
+    @property
+    def name(self) -> str:
+        """The working image's name (the sfm stage's and every later stage's name of the photo)."""
+        return Path(self.file).name
+
+    def to_json(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_json(cls, data: dict[str, Any]) -> "IngestPhoto":
+        known = {f.name for f in dataclasses.fields(cls)}
+        values = {k: v for k, v in data.items() if k in known}
+        values.setdefault("scale", 1.0)
+        for optional in ("focal_mm", "focal_35mm", "focal_px"):
+            values.setdefault(optional, None)
+        return cls(**values)
+
+
+@dataclass(frozen=True)
+class RejectedPhoto:
+    source: str
+    code: str  # PHOTO_REJECTED's reason code: DUPLICATE, TOO_SMALL, UNREADABLE, ...
+    reason: str
+
+
+@dataclass(frozen=True)
+class IngestSet:
+    id: str
+    name: str
+    source: str  # the folder the user gave
+    photos: tuple[IngestPhoto, ...]
+    rejected: tuple[RejectedPhoto, ...]
+
+    @property
+    def ref(self) -> SetRef:
+        return SetRef(self.id, self.name)
+
+    def source_names(self) -> dict[str, str]:
+        """{working image name: the user's file name}."""
+        return {p.name: p.source_name for p in self.photos}
+
+    def working_scales(self) -> dict[str, float]:
+        """{working image name: its size over the photo's own size}."""
+        return {p.name: p.scale for p in self.photos}
+
+
+@dataclass(frozen=True)
+class IngestRecord:
+    """``ingest/ingest.json``: every photo set's photos taken (with their working copies) and refused."""
+
+    FILE: ClassVar[str] = "ingest.json"
+    SCHEMA: ClassVar[int] = 1
+
+    sets: tuple[IngestSet, ...]
+
+    @property
+    def used(self) -> int:
+        return sum(len(s.photos) for s in self.sets)
+
+    @property
+    def rejected(self) -> int:
+        return sum(len(s.rejected) for s in self.sets)
+
+    def set(self, set_id: str) -> IngestSet:
+        for photo_set in self.sets:
+            if photo_set.id == set_id:
+                return photo_set
+        raise KeyError(f"the ingest stage has no photo set {set_id!r}")
+
+    def write(self, folder: Path) -> Path:
+        path = Path(folder) / self.FILE
+        sets = [
+            {
+                "id": s.id,
+                "name": s.name,
+                "source": s.source,
+                "photos": [p.to_json() for p in s.photos],
+                "rejected": [dataclasses.asdict(r) for r in s.rejected],
+            }
+            for s in self.sets
+        ]
+        files.write_json(
+            path, {"schema": self.SCHEMA, "sets": sets, "totals": {"used": self.used, "rejected": self.rejected}}
+        )
+        return path
+
+    @classmethod
+    def read(cls, folder: Path) -> "IngestRecord":
+        path = Path(folder) / cls.FILE
+        data = files.read_json(path)
+        try:
+            return cls(
+                tuple(
+                    IngestSet(
+                        str(s["id"]),
+                        str(s["name"]),
+                        str(s["source"]),
+                        tuple(IngestPhoto.from_json(p) for p in s["photos"]),
+                        tuple(RejectedPhoto(str(r["source"]), str(r["code"]), str(r["reason"])) for r in s["rejected"]),
+                    )
+                    for s in data["sets"]
+                )
+            )
+        except (KeyError, TypeError, ValueError) as exc:
+            raise files.damaged(path, f"its field {exc} is missing or malformed") from None
+
+
+# ---------------------------------------------------------------------- depth
+
+
+@dataclass(frozen=True)
+class DepthPhoto:
+    """One training photo's depth map as the depth stage recorded it (``map``: its file relative to
+    the set's folder, None when the photo got none)."""
+
+    name: str
+    map: Optional[str]
+    neighbours: tuple[str, ...] = ()
+    valid_share: float = 0.0  # of its pixels, after the filter across photos
+    raw_share: float = 0.0  # before it
+
+
+@dataclass(frozen=True)
+class DepthSet:
+    """``depth/<set>/depth.json``: the set's depth maps and the photos held out of them."""
+
+    folder: Path
+    photos: tuple[DepthPhoto, ...]
+    held_out: tuple[str, ...]
+
+    @property
+    def names(self) -> list[str]:
+        """The photos that have a map."""
+        return [p.name for p in self.photos if p.map]
+
+    def map_paths(self) -> list[Path]:
+        return [self.folder / p.map for p in self.photos if p.map]
+
+    @classmethod
+    def read(cls, folder: Path) -> "DepthSet":
+        path = Path(folder) / StageSets.file_name("depth")
+        data = files.read_json(path)
+        try:
+            photos = tuple(
+                DepthPhoto(
+                    str(p["name"]),
+                    p.get("map"),
+                    tuple(p.get("neighbours", ())),
+                    float(p.get("valid_share", 0.0)),
+                    float(p.get("raw_share", 0.0)),
+                )
+                for p in data["photos"]
+            )
+            return cls(Path(folder), photos, tuple(data.get("held_out", ())))
         except (KeyError, TypeError, ValueError) as exc:
             raise files.damaged(path, f"its field {exc} is missing or malformed") from None

@@ -407,13 +407,16 @@ def prepared_set(args: Any, scene: Path) -> Any:
     """The scene's photo set through the engine's sfm and depth stages (in ``--work``), held-out photos
     one in ``--eval-every``, the scene's true labels when it has them, the depth maps attached."""
     from ..field.data import load_sfm_set
-    from ..mvs.maps import DepthOutputs
+    from ..mvs.maps import DepthMap
+    from ..records import DepthSet
 
     work = Path(args.work) if args.work else Path(tempfile.mkdtemp(prefix="yingzao-bench-field-"))
     set_dir = prepare(scene, work, args.max_side)
     labels = scene / "gt" / "labels"
     data = load_sfm_set(set_dir, eval_every=args.eval_every, labels=labels if labels.is_dir() else None)
-    data.attach_depths(DepthOutputs.load(set_dir.parent.parent / "depth", set_dir.name).maps())
+    data.attach_depths(
+        [DepthMap.load(p) for p in DepthSet.read(set_dir.parent.parent / "depth" / set_dir.name).map_paths()]
+    )
     return data
 
 

@@ -70,7 +70,7 @@ class _Quiet:
         pass
 
 
-def probabilities(job: Any, photo_set: dict[str, Any]) -> dict[str, Any]:
+def probabilities(job: Any, photo_set: Any) -> dict[str, Any]:
     """The mesh of one set, its faces' adjacency and their element and damage probabilities
     before any cue, as the mesh stage makes them (``stages.mesh.face_probabilities``)."""
     from ..extract.labels import face_adjacency
@@ -79,9 +79,9 @@ def probabilities(job: Any, photo_set: dict[str, Any]) -> dict[str, Any]:
     from ..stages.mesh import face_probabilities
     from ..stages.per_set import SetRun
 
-    mesh = outputs.MeshSet.load(job, photo_set["id"])
-    field = outputs.FieldSet.load(job, photo_set["id"])
-    sfm = outputs.SfmSet.load(job, photo_set["id"])
+    mesh = outputs.MeshSet.load(job, photo_set.id)
+    field = outputs.FieldSet.load(job, photo_set.id)
+    sfm = outputs.SfmSet.load(job, photo_set.id)
     data = sfm.photo_set(field.held_out)
     views = [data.views[i] for i in data.train_views]
     surface = Surface(mesh.arrays["vertices"], mesh.arrays["faces"])
@@ -248,7 +248,7 @@ def picture(
 
 
 def measure_set(
-    job: Any, photo_set: dict[str, Any], truth: Any, variants: list[str], pictures: Path | None = None
+    job: Any, photo_set: Any, truth: Any, variants: list[str], pictures: Path | None = None
 ) -> dict[str, Any]:
     from ..extract.cues import CueConfig, surface_cues
     from ..extract.report import up_direction
@@ -273,7 +273,7 @@ def measure_set(
     # the drafts stage's tolerance for an unscaled set: a share of the bounding box's diagonal
     tolerance = job.config.drafts.tolerance_unscaled * float(np.linalg.norm(np.ptp(surface.vertices, axis=0)))
     out = {
-        "id": photo_set["id"],
+        "id": photo_set.id,
         "faces": int(len(surface.faces)),
         "cues": cues.summary(surface.areas),
         "seconds": {"inputs": round(inputs_s, 2), "cues": round(cues_s, 2)},
@@ -284,7 +284,7 @@ def measure_set(
         result, objects, seconds = label_variant(variant, inputs, cues, cfg)
         if pictures is not None:
             picture(
-                pictures / f"{photo_set['id']}-{variant}.png", views[0], surface.vertices, surface.faces, result.element
+                pictures / f"{photo_set.id}-{variant}.png", views[0], surface.vertices, surface.faces, result.element
             )
         row = variant_row(result, objects, surface, low, tolerance)
         row.update(seconds=round(seconds, 2), teaching=inputs.pop("teaching", None))
@@ -401,7 +401,7 @@ def main(args: Any) -> int:
     results = []
     for folder in args.job:
         job = Job.open(Path(folder).resolve())
-        for photo_set in outputs.field_sets(job):
+        for photo_set in outputs.stage_sets(job, "field").refs:
             result = measure_set(job, photo_set, truth, variants, Path(args.pictures) if args.pictures else None)
             result["job"] = str(folder)
             print_set(Path(folder).name, result)

@@ -90,9 +90,9 @@ def run_yingzao(scene: Path, preset: str, work: Path) -> dict[str, Any]:
 
     ingest = outputs.IngestOutputs.load(job)
     (photo_set,) = ingest.sets
-    source_of = ingest.source_names(photo_set["id"])
+    source_of = ingest.source_names(photo_set.id)
     (quality,) = outputs.sfm_sets(job)
-    poses = {source_of[c.name]: c.cam_from_world for c in outputs.SfmSet.load(job, photo_set["id"]).registered}
+    poses = {source_of[c.name]: c.cam_from_world for c in outputs.SfmSet.load(job, photo_set.id).registered}
     ingest_seconds = json.loads((job / "ingest" / "record.json").read_text())["seconds"]
     seconds = {"ingest": ingest_seconds, **quality["seconds"], "total": wall}
     return {

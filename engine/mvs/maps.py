@@ -55,26 +55,6 @@ class DepthMap:
         return float(np.isfinite(self.depth).mean())
 
 
-@dataclass
-class DepthOutputs:
-    """What the depth stage left for one photo set: a map per photo that got one."""
-
-    folder: Path
-    summary: dict
-
-    @classmethod
-    def load(cls, stage_dir: Path, set_id: str) -> "DepthOutputs":
-        folder = stage_dir / set_id
-        return cls(folder, files.read_json(folder / "depth.json"))
-
-    @property
-    def names(self) -> list[str]:
-        return [p["name"] for p in self.summary["photos"] if p.get("map")]
-
-    def maps(self) -> list[DepthMap]:
-        return [DepthMap.load(self.folder / p["map"]) for p in self.summary["photos"] if p.get("map")]
-
-
 def colourise_depth(depth: np.ndarray) -> np.ndarray:
     """RGB uint8 [H, W, 3]: near red, far blue (turbo), black where unknown."""
     valid = np.isfinite(depth)

@@ -13,9 +13,9 @@ maps: a cancelled run resumes at the next photo without one), ``depth.json``.
 
 from typing import TYPE_CHECKING, Any
 
-from .. import files
 from ..config import DepthConfig
 from ..errors import EngineError
+from ..records import StageSets
 from ..reporting import StageProgress
 from . import outputs
 from .per_set import SetRun, run_sets
@@ -35,10 +35,12 @@ def inputs(job: "Job", cfg: DepthConfig) -> dict[str, Any]:
 
 
 def run(job: "Job", cfg: DepthConfig, progress: StageProgress) -> dict[str, Any]:
-    summaries = run_sets(
-        job, progress, outputs.sfm_sets(job), lambda run: depth_set(run, cfg), "depth.json", keep_partial=True
-    )
-    return {"manifest": "depth.json", "maps": {s["id"]: sum(1 for p in s["photos"] if p.get("map")) for s in summaries}}
+    refs = outputs.stage_sets(job, "sfm").refs
+    summaries = run_sets(job, progress, refs, lambda run: depth_set(run, cfg), keep_partial=True)
+    return {
+        "manifest": StageSets.file_name(NAME),
+        "maps": {s["id"]: sum(1 for p in s["photos"] if p.get("map")) for s in summaries},
+    }
 
 
 def depth_set(run: SetRun, cfg: DepthConfig) -> dict[str, Any]:
@@ -82,7 +84,6 @@ def depth_set(run: SetRun, cfg: DepthConfig) -> dict[str, Any]:
         "seconds": round(time.monotonic() - started, 2),
         "device": run.device,
     }
-    files.write_json(run.work / "depth.json", summary)
     run.progress.metric("depth_maps", len(made))
     run.progress.metric("depth_valid_share", summary["mean_valid_share"])
     return summary

@@ -19,6 +19,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from ..config import DraftsConfig
+from ..records import StageSets
 from ..reporting import StageProgress
 from . import outputs
 from .per_set import SetRun, run_sets
@@ -37,10 +38,9 @@ def inputs(job: "Job", cfg: DraftsConfig) -> dict[str, Any]:
 
 
 def run(job: "Job", cfg: DraftsConfig, progress: StageProgress) -> dict[str, Any]:
-    summaries = run_sets(
-        job, progress, outputs.mesh_sets(job), lambda run: draft_set(run, cfg), "drafts.json", keep_partial=False
-    )
-    return {"manifest": "drafts.json", "drafts": {s["id"]: len(s["drafts"]) for s in summaries}}
+    refs = outputs.stage_sets(job, "mesh").refs
+    summaries = run_sets(job, progress, refs, lambda run: draft_set(run, cfg), keep_partial=False)
+    return {"manifest": StageSets.file_name(NAME), "drafts": {s["id"]: len(s["drafts"]) for s in summaries}}
 
 
 def draft_set(run: SetRun, cfg: DraftsConfig) -> dict[str, Any]:

@@ -152,7 +152,7 @@ def export_set(
         exchanged.append(exchange_object)
     damage = tally.summary()
     set_row = rows.set_row(set_id, name, sfm_set, export_from_scene)
-    maps = outputs.depth_outputs(job, set_id).maps()
+    maps = outputs.depth_maps(job, set_id)
     photos, map_photos = write_photos(
         sfm, out, f"sets/{set_id}/photos", cfg.photo_side, {m.name: m.depth.shape[::-1] for m in maps}
     )

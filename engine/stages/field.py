@@ -25,6 +25,7 @@ import numpy as np
 from .. import files
 from ..config import FieldConfig
 from ..errors import CancelledRun, EngineError
+from ..records import StageSets
 from ..reporting import StageProgress
 from . import outputs
 from .per_set import SetRun, run_sets
@@ -53,10 +54,9 @@ def inputs(job: "Job", cfg: FieldConfig) -> dict[str, Any]:
 def run(job: "Job", cfg: FieldConfig, progress: StageProgress) -> dict[str, Any]:
     ingest = outputs.IngestOutputs.load(job)
     # an unfinished set's folder may hold the checkpoint of a cut-short run: kept
-    summaries = run_sets(
-        job, progress, outputs.sfm_sets(job), lambda run: train_set(run, cfg, ingest), "field.json", keep_partial=True
-    )
-    return {"manifest": "field.json", "psnr": {s["id"]: s["eval"]["psnr"] for s in summaries}}
+    refs = outputs.stage_sets(job, "sfm").refs
+    summaries = run_sets(job, progress, refs, lambda run: train_set(run, cfg, ingest), keep_partial=True)
+    return {"manifest": StageSets.file_name(NAME), "psnr": {s["id"]: s["eval"]["psnr"] for s in summaries}}
 
 
 def label_folder(run: SetRun, cfg: FieldConfig) -> tuple[Path | None, bool]:
@@ -116,7 +116,6 @@ def train_set(run: SetRun, cfg: FieldConfig, ingest: outputs.IngestOutputs) -> d
     save_field(trainer, data, cfg, evaluation, run.work)
     checkpoint.unlink(missing_ok=True)
     summary = set_summary(run, trainer, data, cfg, evaluation, eval_seconds, last)
-    files.write_json(run.work / "field.json", summary)
     if evaluation["views"]:
         run.progress.metric("psnr", round(evaluation["psnr"], 2), "dB")
         run.progress.metric("ssim", round(evaluation["ssim"], 4))
@@ -141,7 +140,7 @@ def probability_maps(run: SetRun, sfm: outputs.SfmSet) -> dict:
 def depth_maps(run: SetRun) -> list:
     """The depth stage's maps of the set (none when the stage left no record for it)."""
     try:
-        return outputs.depth_outputs(run.job, run.id).maps()
+        return outputs.depth_maps(run.job, run.id)
     except (OSError, ValueError, KeyError):
         run.progress.warn(
             "FIELD_NO_DEPTH",

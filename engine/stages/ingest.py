@@ -30,6 +30,7 @@ from typing import TYPE_CHECKING, Any
 from .. import files
 from ..config import IngestConfig
 from ..errors import EngineError
+from ..records import IngestPhoto, IngestRecord, IngestSet, RejectedPhoto
 from ..reporting import StageProgress
 
 if TYPE_CHECKING:
@@ -142,17 +143,16 @@ def run(job: "Job", cfg: IngestConfig, progress: StageProgress) -> dict[str, Any
                 progress.update(len(done), total, f"{photo_set.name}: {path.name}")
 
     manifest = _manifest(job, found, done)
-    for s in manifest["sets"]:
-        for r in s["rejected"]:
-            progress.warn("PHOTO_REJECTED", f"{r['source']}: {r['reason']}")
+    for s in manifest.sets:
+        for r in s.rejected:
+            progress.warn("PHOTO_REJECTED", f"{r.source}: {r.reason}")
     _check_counts(job, manifest, cfg)
     _warn_cross_set_duplicates(manifest, progress)
-    totals = manifest["totals"]
-    progress.metric("photos_used", totals["used"])
-    progress.metric("photos_rejected", totals["rejected"])
-    files.write_json(progress.workdir / "ingest.json", manifest)
+    progress.metric("photos_used", manifest.used)
+    progress.metric("photos_rejected", manifest.rejected)
+    manifest.write(progress.workdir)
     checkpoint.unlink()
-    return {"manifest": "ingest.json", "photos_used": totals["used"], "photos_rejected": totals["rejected"]}
+    return {"manifest": IngestRecord.FILE, "photos_used": manifest.used, "photos_rejected": manifest.rejected}
 
 
 def _ingest_photo(
@@ -408,55 +408,39 @@ def _unique_name(folder: Path, stem: str, suffix: str) -> Path:
     return candidate
 
 
-def _manifest(job: "Job", files: dict[str, list[Path]], done: dict[tuple[str, str], dict[str, Any]]) -> dict[str, Any]:
+def _manifest(job: "Job", files: dict[str, list[Path]], done: dict[tuple[str, str], dict[str, Any]]) -> IngestRecord:
     sets = []
     for photo_set in job.spec.photo_sets:
         entries = [done[(photo_set.id, p.name)] for p in files[photo_set.id]]
-        photos = [
-            {k: v for k, v in e.items() if k not in ("set", "status", "focal_px_original")}
-            for e in entries
-            if e["status"] == "used"
-        ]
-        rejected = [
-            {"source": e["source"], "code": e["code"], "reason": e["reason"]}
-            for e in entries
-            if e["status"] == "rejected"
-        ]
-        sets.append(
-            {
-                "id": photo_set.id,
-                "name": photo_set.name,
-                "source": photo_set.path,
-                "photos": photos,
-                "rejected": rejected,
-            }
+        photos = tuple(IngestPhoto.from_json(e) for e in entries if e["status"] == "used")
+        rejected = tuple(
+            RejectedPhoto(e["source"], e["code"], e["reason"]) for e in entries if e["status"] == "rejected"
         )
-    used = sum(len(s["photos"]) for s in sets)
-    rejected_count = sum(len(s["rejected"]) for s in sets)
-    return {"schema": 1, "sets": sets, "totals": {"used": used, "rejected": rejected_count}}
+        sets.append(IngestSet(photo_set.id, photo_set.name, photo_set.path, photos, rejected))
+    return IngestRecord(tuple(sets))
 
 
-def _check_counts(job: "Job", manifest: dict[str, Any], cfg: IngestConfig) -> None:
-    for s in manifest["sets"]:
-        if len(s["photos"]) >= cfg.min_photos:
+def _check_counts(job: "Job", manifest: IngestRecord, cfg: IngestConfig) -> None:
+    for s in manifest.sets:
+        if len(s.photos) >= cfg.min_photos:
             continue
         reasons: dict[str, int] = {}
-        for r in s["rejected"]:
-            reasons[r["code"]] = reasons.get(r["code"], 0) + 1
+        for r in s.rejected:
+            reasons[r.code] = reasons.get(r.code, 0) + 1
         summary = ", ".join(f"{n} {code.lower().replace('_', ' ')}" for code, n in sorted(reasons.items()))
         raise EngineError(
             "TOO_FEW_IMAGES",
-            f"photo set {s['name']!r} ({s['source']}) has {len(s['photos'])} usable photo"
-            f"{'' if len(s['photos']) == 1 else 's'}, at least {cfg.min_photos} are needed"
+            f"photo set {s.name!r} ({s.source}) has {len(s.photos)} usable photo"
+            f"{'' if len(s.photos) == 1 else 's'}, at least {cfg.min_photos} are needed"
             + (f"; rejected: {summary}" if summary else ""),
             "add overlapping photos of the same subject (20 or more work best), or remove this set from the job",
         )
 
 
-def _warn_cross_set_duplicates(manifest: dict[str, Any], progress: StageProgress) -> None:
+def _warn_cross_set_duplicates(manifest: IngestRecord, progress: StageProgress) -> None:
     owner: dict[str, str] = {}
-    for s in manifest["sets"]:
-        for p in s["photos"]:
-            if p["sha256"] in owner and owner[p["sha256"]] != s["name"]:
-                progress.warn("DUPLICATE_ACROSS_SETS", f"{p['source']} is also in photo set {owner[p['sha256']]!r}")
-            owner.setdefault(p["sha256"], s["name"])
+    for s in manifest.sets:
+        for p in s.photos:
+            if p.sha256 in owner and owner[p.sha256] != s.name:
+                progress.warn("DUPLICATE_ACROSS_SETS", f"{p.source} is also in photo set {owner[p.sha256]!r}")
+            owner.setdefault(p.sha256, s.name)

@@ -15,6 +15,7 @@ where given; what the field's semantic head learns from), ``previews/<photo>.png
 
 import hashlib
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -23,6 +24,7 @@ import numpy as np
 from .. import files
 from ..config import IpsaConfig
 from ..errors import EngineError
+from ..records import IngestPhoto, StageSets
 from ..reporting import StageProgress
 from . import outputs
 from .per_set import SetRun, run_sets, torch_device
@@ -80,15 +82,14 @@ def run(job: "Job", cfg: IpsaConfig, progress: StageProgress) -> dict[str, Any]:
     summaries = run_sets(
         job,
         progress,
-        ingest.sets,
-        lambda run: segment_set(run, cfg, net, ingest.images_dir(run.id), label_folders.get(run.id)),
-        "ipsa.json",
+        [s.ref for s in ingest.sets],
+        lambda run: segment_set(run, cfg, net, ingest, label_folders.get(run.id)),
         keep_partial=False,
     )
     if device == "cuda":
         torch.cuda.empty_cache()
     return {
-        "manifest": "ipsa.json",
+        "manifest": StageSets.file_name(NAME),
         "weights": str(path),
         "weights_commit": meta.get("commit"),
         "adapted": [s["id"] for s in summaries if s.get("adaptation")],
@@ -96,12 +97,13 @@ def run(job: "Job", cfg: IpsaConfig, progress: StageProgress) -> dict[str, Any]:
 
 
 def segment_set(
-    run: SetRun, cfg: IpsaConfig, base_net: Any, image_dir: Path, label_folder: Path | None
+    run: SetRun, cfg: IpsaConfig, base_net: Any, ingest: outputs.IngestOutputs, label_folder: Path | None
 ) -> dict[str, Any]:
     from ..core import taxonomy
 
-    name, photos, progress, work, device = run.name, run.photo_set["photos"], run.progress, run.work, run.device
-    images = read_images(image_dir, photos, cfg.input_side)
+    name, progress, work, device = run.name, run.progress, run.work, run.device
+    photos = ingest.record.set(run.id).photos
+    images = read_images(ingest.images_dir(run.id), photos, cfg.input_side)
     user = read_set_labels(name, photos, images, label_folder, progress) if label_folder is not None else {}
     net, adaptation = adapted_net(base_net, user, images, cfg, device, progress, name)
     for folder in ("probs", "labels", "previews"):
@@ -113,7 +115,7 @@ def segment_set(
         progress.check()
         progress.update(index, len(photos), f"{name}: segmenting photo {index + 1} of {len(photos)}")
         element_top, damage_top = segment_photo(
-            net, images[p["file"]], user.get(p["file"]), Path(p["file"]).stem, cfg, device, work
+            net, images[p.file], user.get(p.file), Path(p.file).stem, cfg, device, work
         )
         element_share += np.bincount(element_top.ravel(), minlength=len(element_share)) / element_top.size
         damage_share += np.bincount(damage_top.ravel(), minlength=len(damage_share)) / damage_top.size
@@ -135,19 +137,18 @@ def segment_set(
         "probabilities": "probs",
         "previews": "previews",
     }
-    files.write_json(work / "ipsa.json", summary)
     progress.metric("seconds_per_photo", summary["seconds_per_photo"], "s")
     return summary
 
 
-def read_images(image_dir: Path, photos: list[dict[str, Any]], side: int) -> dict[str, np.ndarray]:
+def read_images(image_dir: Path, photos: Sequence[IngestPhoto], side: int) -> dict[str, np.ndarray]:
     """{photo file: RGB at ``side``} of the ingest stage's working images."""
     from ..ipsa.data import read_rgb
 
     images = {}
     for p in photos:
         try:
-            images[p["file"]] = read_rgb(image_dir / Path(p["file"]).name, side)
+            images[p.file] = read_rgb(image_dir / p.name, side)
         except ValueError as exc:
             raise EngineError(
                 "JOB_INVALID", str(exc), "rerun the ingest stage (python -m engine ingest --force)"
@@ -156,7 +157,7 @@ def read_images(image_dir: Path, photos: list[dict[str, Any]], side: int) -> dic
 
 
 def read_set_labels(
-    name: str, photos: list[dict[str, Any]], images: dict[str, np.ndarray], label_folder: Path, progress: StageProgress
+    name: str, photos: Sequence[IngestPhoto], images: dict[str, np.ndarray], label_folder: Path, progress: StageProgress
 ) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """{photo file: (element ids, damage ids)} of the user's label masks in ``label_folder``,
     found by the photo's own name or its working name."""
@@ -170,11 +171,11 @@ def read_set_labels(
         )
     user = {}
     for p in photos:
-        image = images[p["file"]]
+        image = images[p.file]
         size = (image.shape[1], image.shape[0])
         try:
             found = None
-            for stem in dict.fromkeys((Path(p["source_name"]).stem, Path(p["file"]).stem)):
+            for stem in dict.fromkeys((Path(p.source_name).stem, Path(p.file).stem)):
                 found = read_user_labels(label_folder, stem, size)
                 if found is not None:
                     break
@@ -186,7 +187,7 @@ def read_set_labels(
                 "the shape of their photo; LabelMe labels are taxonomy keys",
             ) from None
         if found is not None:
-            user[p["file"]] = found
+            user[p.file] = found
     if not user:
         progress.warn(
             "IPSA_NO_LABELS",

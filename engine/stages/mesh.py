@@ -30,6 +30,7 @@ import numpy as np
 from .. import files
 from ..config import MeshConfig
 from ..errors import EngineError
+from ..records import SetRef, StageSets
 from ..reporting import StageProgress
 from . import outputs
 from .per_set import SetRun, run_sets
@@ -52,11 +53,10 @@ def inputs(job: "Job", cfg: MeshConfig) -> dict[str, Any]:
 
 
 def run(job: "Job", cfg: MeshConfig, progress: StageProgress) -> dict[str, Any]:
-    summaries = run_sets(
-        job, progress, outputs.field_sets(job), lambda run: mesh_set(run, cfg), "mesh.json", keep_partial=False
-    )
+    refs = outputs.stage_sets(job, "field").refs
+    summaries = run_sets(job, progress, refs, lambda run: mesh_set(run, cfg), keep_partial=False)
     return {
-        "manifest": "mesh.json",
+        "manifest": StageSets.file_name(NAME),
         "faces": {s["id"]: s["faces"] for s in summaries},
         "objects": {s["id"]: len(s["objects"]) for s in summaries},
     }
@@ -118,13 +118,12 @@ def mesh_set(run: SetRun, cfg: MeshConfig) -> dict[str, Any]:
     meshed = Meshed(built, query, result, face_measured, objects, face_source, fill)
     write_set(run.work, saved, data, meshed)
     summary = {
-        **set_summary(run.photo_set, cfg, saved, meshed),
+        **set_summary(run.set, cfg, saved, meshed),
         "corrected_faces": corrected,
         "geometry": cues.summary(surface.areas) if cues is not None else None,
         "teaching": teaching,
         "damage_checks": damage.summary(result.damage_checks) if cfg.damage_checks else None,
     }
-    files.write_json(run.work / "mesh.json", summary)
     run.progress.metric("faces", int(len(surface.faces)))
     run.progress.metric("objects", len(objects))
     return summary
@@ -440,7 +439,7 @@ def write_set(work: Path, saved: Any, data: Any, meshed: Meshed) -> None:
     write_preview(work / "preview.png", data, surface.vertices, surface.faces, result.element, result.damage)
 
 
-def set_summary(photo_set: dict[str, Any], cfg: MeshConfig, saved: Any, meshed: Meshed) -> dict[str, Any]:
+def set_summary(photo_set: SetRef, cfg: MeshConfig, saved: Any, meshed: Meshed) -> dict[str, Any]:
     """``mesh.json`` of one set: counts, objects with their measured share, times."""
     built, result, face_measured, objects = meshed.built, meshed.result, meshed.face_measured, meshed.objects
     surface, areas = built.surface, built.surface.areas
@@ -454,8 +453,8 @@ def set_summary(photo_set: dict[str, Any], cfg: MeshConfig, saved: Any, meshed: 
         return round(float(areas[faces][inferred].sum() / max(areas[faces].sum(), 1e-12)), 4)
 
     return {
-        "id": photo_set["id"],
-        "name": photo_set["name"],
+        "id": photo_set.id,
+        "name": photo_set.name,
         "method": cfg.method,
         "resolution": cfg.resolution,
         "lattice": list(built.region.counts),
@@ -499,7 +498,7 @@ def mvs_depths(run: SetRun) -> dict:
     """The depth stage's filtered maps of a set as fusion inputs, by photo name (NaN: unknown, carves nothing)."""
     from ..extract.surface import DepthView
 
-    return {m.name: DepthView(m.camera, m.depth) for m in outputs.depth_outputs(run.job, run.id).maps()}
+    return {m.name: DepthView(m.camera, m.depth) for m in outputs.depth_maps(run.job, run.id)}
 
 
 def photo_probabilities(

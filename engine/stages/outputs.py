@@ -19,13 +19,13 @@ from typing import TYPE_CHECKING, Any, Optional, Union
 import numpy as np
 
 from .. import files
-from ..records import CameraRecord, SfmCameras
+from ..records import CameraRecord, DepthSet, IngestRecord, IngestSet, SfmCameras, StageSets
 
 if TYPE_CHECKING:
     from ..extract.field_io import SavedField
     from ..field.data import PhotoSet
     from ..job import Job
-    from ..mvs.maps import DepthOutputs
+    from ..mvs.maps import DepthMap
 
 JobLike = Union["Job", Path, str]
 
@@ -55,42 +55,43 @@ def held_out_names(registered: list[str], every: int) -> list[str]:
 
 @dataclass
 class IngestOutputs:
+    """The ingest stage's photo sets (:class:`engine.records.IngestRecord`) and working images."""
+
     folder: Path
-    summary: dict[str, Any]
+    record: IngestRecord
 
     @classmethod
     def load(cls, job: JobLike) -> "IngestOutputs":
         folder = stage_folder(job, "ingest")
-        return cls(folder, read_json(folder / "ingest.json"))
+        return cls(folder, IngestRecord.read(folder))
 
     @property
-    def sets(self) -> list[dict[str, Any]]:
-        return self.summary["sets"]
+    def sets(self) -> tuple[IngestSet, ...]:
+        return self.record.sets
 
     def images_dir(self, set_id: str) -> Path:
         return self.folder / "images" / set_id
 
     def source_names(self, set_id: str) -> dict[str, str]:
         """{working image name: the user's file name} of one set."""
-        for photo_set in self.sets:
-            if photo_set["id"] == set_id:
-                return {Path(p["file"]).name: p["source_name"] for p in photo_set["photos"] if p.get("file")}
-        return {}
+        return self.record.set(set_id).source_names()
 
     def working_scales(self, set_id: str) -> dict[str, float]:
         """{working image name: its size over the photo's own size} of one set."""
-        for photo_set in self.sets:
-            if photo_set["id"] == set_id:
-                return {Path(p["file"]).name: float(p.get("scale", 1.0)) for p in photo_set["photos"] if p.get("file")}
-        return {}
+        return self.record.set(set_id).working_scales()
+
+
+def stage_sets(job: JobLike, stage: str) -> StageSets:
+    """A per-set stage's manifest: each set's summary, in set order."""
+    return StageSets.read(stage_folder(job, stage), stage)
 
 
 # ---------------------------------------------------------------------- sfm
 
 
 def sfm_sets(job: JobLike) -> list[dict[str, Any]]:
-    """The sfm stage's per-set summaries (``sfm/sfm.json``), in set order."""
-    return read_json(stage_folder(job, "sfm") / "sfm.json")["sets"]
+    """The sfm stage's per-set summaries, in set order."""
+    return list(stage_sets(job, "sfm").sets)
 
 
 @dataclass
@@ -154,17 +155,23 @@ class IpsaSet:
 # ---------------------------------------------------------------------- depth
 
 
-def depth_outputs(job: JobLike, set_id: str) -> "DepthOutputs":
-    from ..mvs.maps import DepthOutputs
+def depth_set(job: JobLike, set_id: str) -> DepthSet:
+    """One set's depth maps as the depth stage recorded them."""
+    return DepthSet.read(stage_folder(job, "depth") / set_id)
 
-    return DepthOutputs.load(stage_folder(job, "depth"), set_id)
+
+def depth_maps(job: JobLike, set_id: str) -> list["DepthMap"]:
+    """One set's depth maps, read."""
+    from ..mvs.maps import DepthMap
+
+    return [DepthMap.load(path) for path in depth_set(job, set_id).map_paths()]
 
 
 # ---------------------------------------------------------------------- field
 
 
 def field_sets(job: JobLike) -> list[dict[str, Any]]:
-    return read_json(stage_folder(job, "field") / "field.json")["sets"]
+    return list(stage_sets(job, "field").sets)
 
 
 @dataclass
@@ -175,7 +182,7 @@ class FieldSet:
     @classmethod
     def load(cls, job: JobLike, set_id: str) -> "FieldSet":
         folder = stage_folder(job, "field") / set_id
-        return cls(folder, read_json(folder / "field.json"))
+        return cls(folder, read_json(folder / StageSets.file_name("field")))
 
     @property
     def held_out(self) -> list[str]:
@@ -195,7 +202,7 @@ class FieldSet:
 
 
 def mesh_sets(job: JobLike) -> list[dict[str, Any]]:
-    return read_json(stage_folder(job, "mesh") / "mesh.json")["sets"]
+    return list(stage_sets(job, "mesh").sets)
 
 
 @dataclass
@@ -215,7 +222,7 @@ class MeshSet:
     @classmethod
     def read(cls, folder: Path) -> "MeshSet":
         arrays = files.load_npz(folder / "mesh.npz")
-        summary = read_json(folder / "mesh.json")
+        summary = read_json(folder / StageSets.file_name("mesh"))
         offsets = arrays.pop("object_offsets")
         flat = arrays.pop("object_faces")
         for n, entry in enumerate(summary["objects"]):
@@ -287,8 +294,8 @@ def packaged_set(job: "Job", summary: dict[str, Any]) -> tuple[dict[str, Any], f
 def draft_sets(job: JobLike) -> list[dict[str, Any]]:
     """The drafts stage's per-set summaries (units, tolerance, one record per fitted element);
     none for a job whose drafts stage has not run (a package exported before it existed)."""
-    path = stage_folder(job, "drafts") / "drafts.json"
-    return read_json(path)["sets"] if path.is_file() else []
+    folder = stage_folder(job, "drafts")
+    return list(stage_sets(job, "drafts").sets) if (folder / StageSets.file_name("drafts")).is_file() else []
 
 
 # ---------------------------------------------------------------------- texture
@@ -302,7 +309,7 @@ class TextureSet:
     @classmethod
     def load(cls, job: JobLike, set_id: str) -> "TextureSet":
         folder = stage_folder(job, "texture") / set_id
-        return cls(folder, read_json(folder / "texture.json"))
+        return cls(folder, read_json(folder / StageSets.file_name("texture")))
 
     @property
     def maps(self) -> dict[str, dict[str, str]]:

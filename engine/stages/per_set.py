@@ -3,13 +3,14 @@ the one object a set's work gets (:class:`SetRun`)."""
 
 import json
 import shutil
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from .. import files
+from ..records import SetRef, StageSets
 
 if TYPE_CHECKING:
     from ..job import Job
@@ -25,21 +26,21 @@ def torch_device(job: "Job") -> str:
 
 @dataclass
 class SetRun:
-    """One photo set's turn in a stage: the job, the set's entry in the previous stage's
-    manifest, the stage's progress (reporting and cancel) and the set's own folder."""
+    """One photo set's turn in a stage: the job, the set, the stage's progress (reporting and
+    cancel) and the set's own folder."""
 
     job: "Job"
-    photo_set: dict[str, Any]
+    set: SetRef
     progress: "StageProgress"
     work: Path
 
     @property
     def id(self) -> str:
-        return self.photo_set["id"]
+        return self.set.id
 
     @property
     def name(self) -> str:
-        return self.photo_set["name"]
+        return self.set.name
 
     @cached_property
     def device(self) -> str:
@@ -59,21 +60,22 @@ class SetRun:
 def run_sets(
     job: "Job",
     progress: "StageProgress",
-    sets: list[dict[str, Any]],
+    sets: Sequence[SetRef],
     work_on: Callable[[SetRun], dict[str, Any]],
-    manifest_name: str,
     *,
     keep_partial: bool,
 ) -> list[dict[str, Any]]:
-    """Run ``work_on(SetRun)`` for every set not finished yet; write the manifest.
+    """Run ``work_on(SetRun)`` for every set not finished yet; write the stage's manifest
+    (:class:`engine.records.StageSets`, ``<stage>.json``).
 
-    A set is finished when its folder holds ``done.json`` (its summary); a rerun keeps it.
+    Each set's summary goes into its folder as ``<stage>.json`` (what later stages read) and
+    ``done.json``: a set is finished when its folder holds ``done.json``; a rerun keeps it.
     An unfinished set's folder is wiped first unless ``keep_partial`` (a stage that
     resumes from a checkpoint inside it). Returns the summaries in set order.
     """
     summaries = []
-    for photo_set in sets:
-        work = progress.workdir / photo_set["id"]
+    for ref in sets:
+        work = progress.workdir / ref.id
         done_marker = work / "done.json"
         if done_marker.is_file():
             try:
@@ -84,9 +86,9 @@ def run_sets(
         if work.exists() and not keep_partial:
             shutil.rmtree(work)
         work.mkdir(parents=True, exist_ok=True)
-        summary = work_on(SetRun(job, photo_set, progress, work))
+        summary = work_on(SetRun(job, ref, progress, work))
+        files.write_json(work / StageSets.file_name(progress.stage), summary)  # what the later stages read
         files.write_json(done_marker, summary)
         summaries.append(summary)
-    manifest = {"schema": 1, "sets": summaries}
-    files.write_json(progress.workdir / manifest_name, manifest)
+    StageSets(progress.stage, tuple(summaries)).write(progress.workdir)
     return summaries

@@ -18,11 +18,10 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from .. import files
 from ..config import SfmConfig
 from ..core.names import parse_scale_bar
 from ..errors import EngineError
-from ..records import SfmCameras
+from ..records import SfmCameras, StageSets
 from ..reporting import StageProgress
 from . import outputs
 from .per_set import SetRun, run_sets
@@ -45,26 +44,19 @@ def run(job: "Job", cfg: SfmConfig, progress: StageProgress) -> dict[str, Any]:
     colmap.route_logs(progress.workdir / "colmap-logs" / "colmap-")
     ingest = outputs.IngestOutputs.load(job)
     # an interrupted set starts over; finished sets are kept
-    summaries = run_sets(
-        job, progress, ingest.sets, lambda run: reconstruct_set(run, cfg, ingest), "sfm.json", keep_partial=False
-    )
-    return {"manifest": "sfm.json", "sets": {s["id"]: s["registered"] for s in summaries}}
+    refs = [s.ref for s in ingest.sets]
+    summaries = run_sets(job, progress, refs, lambda run: reconstruct_set(run, cfg, ingest), keep_partial=False)
+    return {"manifest": StageSets.file_name(NAME), "sets": {s["id"]: s["registered"] for s in summaries}}
 
 
 def reconstruct_set(run: SetRun, cfg: SfmConfig, ingest: outputs.IngestOutputs) -> dict[str, Any]:
     from ..sfm import colmap
 
-    name, photo_set, work = run.name, run.photo_set, run.work
+    name, work = run.name, run.work
     image_dir = ingest.images_dir(run.id)
     priors = [
-        colmap.PhotoPrior(
-            Path(p["file"]).name,
-            p["width"],
-            p["height"],
-            p.get("focal_px"),
-            f"{p.get('camera_make', '')} {p.get('camera_model', '')}".strip(),
-        )
-        for p in photo_set["photos"]
+        colmap.PhotoPrior(p.name, p.width, p.height, p.focal_px, f"{p.camera_make} {p.camera_model}".strip())
+        for p in ingest.record.set(run.id).photos
     ]
     share = {"yes": True, "no": False}.get(cfg.share_intrinsics, colmap.shared_intrinsics(priors))
     timings: dict[str, float] = {}
@@ -76,9 +68,9 @@ def reconstruct_set(run: SetRun, cfg: SfmConfig, ingest: outputs.IngestOutputs) 
     assert best is not None  # check_registered refuses a set with no model
     pinholes, estimate = write_model(run, cfg, best, image_dir, timings)
     units = "metres" if estimate.metres_per_unit is not None else "model"
-    write_cameras(run, cfg, units, share, best, pinholes, reasons)
+    write_cameras(run, cfg, units, share, best, pinholes, reasons, names)
     quality = {
-        "id": photo_set["id"],
+        "id": run.id,
         "name": name,
         "registered": best.num_reg_images(),
         "total": len(names),
@@ -100,7 +92,6 @@ def reconstruct_set(run: SetRun, cfg: SfmConfig, ingest: outputs.IngestOutputs) 
         "unregistered": reasons,
         "seconds": {k: round(v, 2) for k, v in timings.items()},
     }
-    files.write_json(work / "sfm.json", quality)
     report_metrics(run, cfg, quality, estimate, timings)
     return quality
 
@@ -203,13 +194,19 @@ def write_model(run: SetRun, cfg: SfmConfig, best: Any, image_dir: Path, timings
 
 
 def write_cameras(
-    run: SetRun, cfg: SfmConfig, units: str, share: bool, best: Any, pinholes: dict, reasons: dict[str, str]
+    run: SetRun,
+    cfg: SfmConfig,
+    units: str,
+    share: bool,
+    best: Any,
+    pinholes: dict,
+    reasons: dict[str, str],
+    names: list[str],
 ) -> None:
-    """``cameras.json``: every photo's camera (registered or why not, in ingest order) and
+    """``cameras.json``: every photo's camera (registered or why not, in ingest order: ``names``) and
     the unit-box frame."""
     from ..sfm import outputs
 
-    names = [Path(p["file"]).name for p in run.photo_set["photos"]]
     unit_from_scene = outputs.normalisation(best)
     SfmCameras(
         run.id,

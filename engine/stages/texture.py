@@ -23,6 +23,7 @@ import numpy as np
 from .. import files
 from ..config import TextureConfig
 from ..errors import EngineError
+from ..records import StageSets
 from ..reporting import StageProgress
 from . import outputs
 from .per_set import SetRun, run_sets
@@ -40,10 +41,9 @@ def inputs(job: "Job", cfg: TextureConfig) -> dict[str, Any]:
 
 
 def run(job: "Job", cfg: TextureConfig, progress: StageProgress) -> dict[str, Any]:
-    summaries = run_sets(
-        job, progress, outputs.mesh_sets(job), lambda run: texture_set(run, cfg), "texture.json", keep_partial=False
-    )
-    return {"manifest": "texture.json", "seen": {s["id"]: s["seen"] for s in summaries}}
+    refs = outputs.stage_sets(job, "mesh").refs
+    summaries = run_sets(job, progress, refs, lambda run: texture_set(run, cfg), keep_partial=False)
+    return {"manifest": StageSets.file_name(NAME), "seen": {s["id"]: s["seen"] for s in summaries}}
 
 
 def texture_set(run: SetRun, cfg: TextureConfig) -> dict[str, Any]:
@@ -101,7 +101,6 @@ def texture_set(run: SetRun, cfg: TextureConfig) -> dict[str, Any]:
         "gains": np.round(gains, 3).tolist(),
         "seconds": round(time.monotonic() - started, 1),
     }
-    files.write_json(run.work / "texture.json", result)
     progress.metric("texture_seen", round(100 * seen, 1), "%")
     return result
 

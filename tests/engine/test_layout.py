@@ -3,6 +3,7 @@ the project's modules (imports inside functions count too), and stage functions 
 enough to read as orchestrators."""
 
 import ast
+import re
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[2]
@@ -247,7 +248,8 @@ def test_a_stage_reads_the_files_of_the_stages_it_declares():
         "sfm_sets": "sfm",
         "SfmSet": "sfm",
         "IpsaSet": "ipsa",
-        "depth_outputs": "depth",
+        "depth_set": "depth",
+        "depth_maps": "depth",
         "field_sets": "field",
         "FieldSet": "field",
         "mesh_sets": "mesh",
@@ -258,6 +260,7 @@ def test_a_stage_reads_the_files_of_the_stages_it_declares():
     for stage in PIPELINE:
         source = Path(stage.__file__).read_text(encoding="utf-8")
         used = {stage_name for reader, stage_name in readers.items() if f"outputs.{reader}" in source}
+        used |= set(re.findall(r'outputs\.stage_sets\([a-z_.]+, "([a-z]+)"\)', source))
         assert used - {stage.NAME} <= set(stage.DEPENDS), f"{stage.NAME} reads {used} but DEPENDS {stage.DEPENDS}"
 
 
