@@ -278,9 +278,7 @@ class FieldConfig:
         0.005,
         "depth supervision: weight more than this share of the measured depth before "
         "the surface counts as fog; the expected depth's Huber width; depth-guided samples "
-        "go half of it either side of the measured depth. 0.005 measured 5.6 mm median "
-        "depth error on the bracket sample and 3.0 mm on the wall, 0.02 9.5 and 32.8 mm "
-        "(python -m engine.bench field --vary depth_margin=...)",
+        "go half of it either side of the measured depth",
         lo=0,
         hi=1,
     )
@@ -302,10 +300,7 @@ class FieldConfig:
     occupancy_warmup: int = _opt(48, "occupancy sampler: steps before the first refresh", lo=0, hi=10000000)
     s3im_weight: float = _opt(
         0.1,
-        "weight eta of the S3IM loss (paper Eq. 7; the S3IM paper uses 1.0); 0 turns it off. On the bracket "
-        "sample at the draft's 600 steps (3 seeds, python -m engine.bench field): eta 0.1 +1.0 dB held-out PSNR "
-        "over 0 in every seed, 0.3 as good with more depth error, 1.0 unstable (one seed 6 cm off in depth); at "
-        "2400 steps eta 1.0 +2.4 dB (one seed)",
+        "weight eta of the S3IM loss (paper Eq. 7; the S3IM paper uses 1.0); 0 turns it off",
         lo=0,
         hi=100,
     )
@@ -321,8 +316,7 @@ class FieldConfig:
     view_degree: int = _opt(
         2,
         "grid field: spherical-harmonic bands (1-4) of the view direction its colour sees "
-        "(1: colour independent of the view). 2 rather than 4 at 600 steps: +0.3 dB held-out on "
-        "the bracket sample, +1.1 dB area PSNR on the wall (python -m engine.bench field)",
+        "(1: colour independent of the view)",
         lo=1,
         hi=4,
     )

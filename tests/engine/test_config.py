@@ -92,3 +92,20 @@ def test_word_options_take_the_words_of_their_type():
         for spec in dataclasses.fields(cls):
             if choices_of(spec):
                 assert spec.default in choices_of(spec), f"{stage}.{spec.name}"
+
+
+def test_help_texts_say_what_an_option_does_not_what_it_measured():
+    # measured figures go stale in --help; they live in docs/benchmarks.md
+    import dataclasses
+    import re
+
+    from engine.config import stage_sections
+
+    figures = re.compile(r"\bdB\b|engine\.bench|\d+(\.\d+)? ?mm\b|\d seeds\b")
+    stale = [
+        f"{stage}.{spec.name}"
+        for stage, cls in stage_sections().items()
+        for spec in dataclasses.fields(cls)
+        if figures.search(spec.metadata["help"])
+    ]
+    assert stale == []
