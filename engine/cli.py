@@ -22,6 +22,7 @@ from . import __version__
 from .cancel import CancelToken
 from .config import DEVICES, PRESETS, add_config_arguments, overrides_from_args
 from .core import protocol
+from .core.names import JOB_FILE
 from .device import detect_device
 from .errors import CancelledRun, EngineError
 from .files import os_error
@@ -172,7 +173,7 @@ def _main(args: argparse.Namespace, reporter: Reporter) -> int:
         photo_sets = None
         if args.command == "run" and args.photos:
             photo_sets = [parse_photos_argument(p) for p in args.photos]
-        if args.command != "run" and not (root / "job.json").is_file():
+        if args.command != "run" and not (root / JOB_FILE).is_file():
             Job.open(root)  # JOB_INVALID naming the missing job.json; creates nothing
         claim_folder(root, photo_sets)
         # The lock comes first: a refused second start changes nothing in the folder.

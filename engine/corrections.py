@@ -28,13 +28,15 @@ from scipy.spatial import cKDTree
 
 from . import files
 from .core import taxonomy
+from .core.names import CORRECTIONS_FILE
 from .errors import EngineError
+from .records import MESH_ARRAYS
 from .stages import outputs
 
 if TYPE_CHECKING:
     from .job import Job
 
-FILE = "corrections.json"
+FILE = CORRECTIONS_FILE
 FIX = (
     'give a JSON file {"corrections": [{"set": SET, "object": OBJECT, "label": LABEL, '
     '"points": [[x, y, z], ...]}]} (no "points": the whole object)'
@@ -85,7 +87,7 @@ def resolve(job: "Job", entries: list[dict[str, Any]]) -> list[dict[str, Any]]:
     for n, entry in enumerate(entries, 1):
         set_id = entry["set"]
         if set_id not in meshes:
-            if not (job.stage_dir("mesh") / set_id / "mesh.npz").is_file():
+            if not (job.stage_dir("mesh") / set_id / MESH_ARRAYS).is_file():
                 raise EngineError(
                     "CORRECTIONS_INVALID",
                     f"correction {n}: photo set {set_id!r} has no labelled surface in this job yet",

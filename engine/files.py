@@ -24,6 +24,7 @@ from typing import IO, Any
 
 import numpy as np
 
+from .core.names import STAGE_RECORD
 from .errors import EngineError
 
 # ------------------------------------------------------------------ failures
@@ -186,7 +187,7 @@ def cheap_hash(path: Path, size: int) -> str:
 LOG_FOLDERS = frozenset({"colmap-logs"})
 
 
-def inventory(folder: Path, skip: tuple[str, ...] = ("record.json",)) -> dict[str, list[Any]]:
+def inventory(folder: Path, skip: tuple[str, ...] = (STAGE_RECORD,)) -> dict[str, list[Any]]:
     """{relative path: [size, cheap hash]} of every file under ``folder`` but its log folders."""
     files: dict[str, list[Any]] = {}
     for path in sorted(Path(folder).rglob("*")):

@@ -38,7 +38,15 @@ from typing import Any
 from . import __version__
 from .config import DEFAULT_PRESET, DEVICES, PRESETS, JobConfig, build_config, config_to_dict
 from .core import portable
-from .core.names import JOB_FILE, default_set_name, job_folder_problem, proposed_job_folder, set_name_problem
+from .core.names import (
+    EVENTS_FILE,
+    JOB_FILE,
+    STAGE_RECORD,
+    default_set_name,
+    job_folder_problem,
+    proposed_job_folder,
+    set_name_problem,
+)
 from .core.protocol import PROTOCOL_VERSION
 from .errors import EngineError
 from .files import check_inventory, inventory, os_error, user_paths, write_json
@@ -234,11 +242,11 @@ class Job:
 
     @property
     def job_file(self) -> Path:
-        return self.root / "job.json"
+        return self.root / JOB_FILE
 
     @property
     def events_file(self) -> Path:
-        return self.root / "events.jsonl"
+        return self.root / EVENTS_FILE
 
     @property
     def log_file(self) -> Path:
@@ -366,7 +374,7 @@ class Job:
     def record(self, stage: str) -> dict[str, Any] | None:
         """The record of a finished stage, or None if it has not finished (or its record is damaged)."""
         try:
-            record = json.loads((self.stage_dir(stage) / "record.json").read_text(encoding="utf-8"))
+            record = json.loads((self.stage_dir(stage) / STAGE_RECORD).read_text(encoding="utf-8"))
         except (OSError, ValueError):
             return None
         return record if isinstance(record, dict) and record.get("stage") == stage else None
@@ -386,7 +394,7 @@ class Job:
         if not folder.is_dir():
             return False
         # Our marker files, whole or damaged: a user's folder named like a stage holds neither.
-        if (folder / ".fingerprint").is_file() or (folder / "record.json").is_file():
+        if (folder / ".fingerprint").is_file() or (folder / STAGE_RECORD).is_file():
             return True
         try:
             return not any(folder.iterdir())  # an empty folder holds nothing to lose
@@ -404,7 +412,7 @@ class Job:
     def finish_commit(self, stage: str) -> None:
         """Complete a commit that a crash cut short (the partial folder holds its record)."""
         partial, final = self.partial_dir(stage), self.stage_dir(stage)
-        if (partial / "record.json").is_file() and not (partial / ".fingerprint").exists() and not final.exists():
+        if (partial / STAGE_RECORD).is_file() and not (partial / ".fingerprint").exists() and not final.exists():
             with user_paths(final):
                 os.replace(partial, final)
 
@@ -437,8 +445,8 @@ class Job:
         for folder in (final, stale):
             self._refuse_foreign(folder, stage)
         with user_paths(partial):
-            record = {**record, "files": inventory(partial, skip=("record.json", ".fingerprint"))}
-            write_json(partial / "record.json", record)  # then the marker goes: the folder is never unmarked
+            record = {**record, "files": inventory(partial, skip=(STAGE_RECORD, ".fingerprint"))}
+            write_json(partial / STAGE_RECORD, record)  # then the marker goes: the folder is never unmarked
             (partial / ".fingerprint").unlink(missing_ok=True)
         with user_paths(final):
             if stale.exists():

@@ -187,6 +187,14 @@ class SfmCameras:
             raise files.damaged(path, f"its field {exc} is missing or malformed") from None
 
 
+# Files that stay in their own formats, named once here: the sfm stage's sparse points (binary PLY,
+# engine.sfm.outputs), the field stage's weights (torch, engine.extract.field_io) and the mesh
+# stage's arrays (npz: vertices, faces, per-face labels and sources, the objects' faces).
+SPARSE_POINTS = "points.ply"
+FIELD_WEIGHTS = "field.pt"
+MESH_ARRAYS = "mesh.npz"
+
+
 # ---------------------------------------------------------------------- the photo sets
 
 

@@ -14,6 +14,7 @@ from typing import Any
 
 from . import __version__
 from .core import protocol
+from .core.names import STAGE_RECORD
 from .errors import EngineError
 from .job import Job, fingerprint
 from .reporting import Reporter, StageProgress
@@ -62,8 +63,8 @@ def run_stage(job: Job, stage: Stage, reporter: Reporter, *, force: bool = False
             reporter.send(protocol.Stage(stage.NAME, "skipped"))
             return record
         reporter.send(protocol.WarningMessage("OUTPUT_DAMAGED", f"{damage}; redoing the {stage.NAME} stage"))
-    elif not force and (job.stage_dir(stage.NAME) / "record.json").exists() and record is None:
-        record_file = job.stage_dir(stage.NAME) / "record.json"
+    elif not force and (job.stage_dir(stage.NAME) / STAGE_RECORD).exists() and record is None:
+        record_file = job.stage_dir(stage.NAME) / STAGE_RECORD
         reporter.send(
             protocol.WarningMessage("OUTPUT_DAMAGED", f"{record_file} is damaged; redoing the {stage.NAME} stage")
         )
@@ -104,5 +105,5 @@ def run_pipeline(
         last_record = run_stage(job, stage, reporter, force=force and stage is stages[-1])
     assert last_record is not None
     name = last_record["stage"]
-    manifest = last_record["outputs"].get("manifest", "record.json")
+    manifest = last_record["outputs"].get("manifest", STAGE_RECORD)
     reporter.send(protocol.Result(str(job.stage_dir(name) / manifest), name))

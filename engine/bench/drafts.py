@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from ..core import package
 from .field import REPO
 
 HELP = "restoration drafts against a sample scene's primitives"
@@ -425,9 +426,9 @@ def typed_distance_check(job: Path, manifest: dict[str, Any], sim: Any, set_id: 
     wall, ends = wall_ends(job, manifest)
     typed_m = round(float(np.linalg.norm(np.diff(sim.apply(ends), axis=0))), 3)
     factor = typed_m / float(np.linalg.norm(ends[1] - ends[0]))
-    before = json.loads((job / "export" / "report.json").read_text(encoding="utf-8"))
+    before = json.loads((job / "export" / package.REPORT).read_text(encoding="utf-8"))
     rerun_with_typed_scale(job, preset, set_id, factor)
-    after = json.loads((job / "export" / "report.json").read_text(encoding="utf-8"))
+    after = json.loads((job / "export" / package.REPORT).read_text(encoding="utf-8"))
     if [a["id"] for a in before["objects"]] != [b["id"] for b in after["objects"]]:
         raise RuntimeError(
             "the typed-scale rerun changed the objects: an earlier stage was out of date; run the job to the end first"

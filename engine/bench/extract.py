@@ -38,6 +38,7 @@ from typing import Any
 import numpy as np
 
 from ..core import metrics
+from ..core.names import STAGE_RECORD
 from .field import REPO
 
 THRESHOLD_M = 0.005
@@ -158,7 +159,7 @@ def main(args: Any) -> int:
     surface, surfaces = surface_scores_of(job, package, truth, to_truth, vertices, faces)
     labels = {**label_scores(vertices, faces, face_label, to_truth, truth.element), "sources": by_source}
     seconds = {
-        name: json.loads((job / name / "record.json").read_text())["seconds"] for name in ("mesh", "texture", "export")
+        name: json.loads((job / name / STAGE_RECORD).read_text())["seconds"] for name in ("mesh", "texture", "export")
     }
     report = {
         "scene": str(scene),

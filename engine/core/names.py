@@ -74,7 +74,10 @@ def parse_typed_scale(text: str) -> dict[str, float] | None:
 # What a job folder may hold before it is a job: the lock, the logs and the add-on's
 # stderr log are written before job.json. A folder holding anything else is the user's.
 JOB_FILE = "job.json"
-JOB_BOOKKEEPING = frozenset({".lock", "events.jsonl", "engine.log", "engine-stderr.log", "corrections.json"})
+EVENTS_FILE = "events.jsonl"  # every protocol message of the job's runs
+STAGE_RECORD = "record.json"  # in each finished stage's folder: its fingerprint, outputs and files
+CORRECTIONS_FILE = "corrections.json"  # the modeler's label corrections (engine/corrections.py)
+JOB_BOOKKEEPING = frozenset({".lock", EVENTS_FILE, "engine.log", "engine-stderr.log", CORRECTIONS_FILE})
 # Written by the desktop, not by the user: never a reason to refuse a folder.
 DESKTOP_CLUTTER = frozenset({".DS_Store", "Thumbs.db", "desktop.ini"})
 
@@ -123,7 +126,7 @@ def is_our_job_file(folder: Path) -> bool:
         pass
     if not path.is_file():
         return False
-    return (folder / "events.jsonl").is_file() or any(folder.glob("*/record.json"))
+    return (folder / EVENTS_FILE).is_file() or any(folder.glob(f"*/{STAGE_RECORD}"))
 
 
 def proposed_job_folder(folder: Path) -> Path:

@@ -15,6 +15,8 @@ from typing import Any
 
 SCHEMA = 1
 MANIFEST = "manifest.json"
+REPORT = "report.json"  # the condition report, as the manifest's "report" names it
+REPORT_CSV = "report.csv"
 
 
 class PackageError(ValueError):

@@ -13,7 +13,7 @@ import torch
 from .. import files
 from ..cancel import restore_signal_handlers
 from ..core.camera import PinholeCamera, pixel_centres
-from ..records import CameraRecord, SfmCameras
+from ..records import SPARSE_POINTS, CameraRecord, SfmCameras
 from ..sfm.outputs import read_points_ply
 from .render import Rays
 from .scene import Region, region_of_points
@@ -275,8 +275,8 @@ def load_sfm_set(
             view.damage = read_label_mask(labels / f"{stem}_damage.png", entry)
         views.append(view)
     points = np.zeros((0, 3))
-    if (set_dir / "points.ply").is_file():
-        xyz = read_points_ply(set_dir / "points.ply")["xyz"]
+    if (set_dir / SPARSE_POINTS).is_file():
+        xyz = read_points_ply(set_dir / SPARSE_POINTS)["xyz"]
         points = xyz @ unit_from_scene[:3, :3].T + unit_from_scene[:3, 3]
     if held_out is None:
         eval_views = holdout(len(views), eval_every)

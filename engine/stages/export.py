@@ -71,8 +71,8 @@ def run(job: "Job", cfg: ExportConfig, progress: StageProgress) -> dict[str, Any
         "quality": quality,
         "drafts": rows.draft_rows(objects),
     }
-    package.write_json(out / "report.json", report)
-    files.write_text(out / "report.csv", package.report_csv(report))
+    package.write_json(out / package.REPORT, report)
+    files.write_text(out / package.REPORT_CSV, package.report_csv(report))
     manifest = {
         "schema": package.SCHEMA,
         "engine_version": __version__,
@@ -84,8 +84,8 @@ def run(job: "Job", cfg: ExportConfig, progress: StageProgress) -> dict[str, Any
         "config": config_to_dict(job.config),
         "cameras": cameras,
         "objects": objects,
-        "report": "report.json",
-        "report_csv": "report.csv",
+        "report": package.REPORT,
+        "report_csv": package.REPORT_CSV,
         "taxonomy": rows.taxonomy_entry(),
     }
     package.write_json(out / package.MANIFEST, manifest)

@@ -25,7 +25,7 @@ import numpy as np
 from .. import files
 from ..config import FieldConfig
 from ..errors import CancelledRun, EngineError
-from ..records import StageSets
+from ..records import FIELD_WEIGHTS, StageSets
 from ..reporting import StageProgress
 from . import outputs
 from .per_set import SetRun, run_sets
@@ -240,7 +240,7 @@ def save_field(trainer: Any, data: Any, cfg: FieldConfig, evaluation: dict[str, 
         "occupancy": trainer.occupancy.state_dict() if trainer.occupancy is not None else None,
         "scene_from_unit": torch.as_tensor(data.scene_from_unit),
     }
-    with files.atomic_file(work / "field.pt") as stream:
+    with files.atomic_file(work / FIELD_WEIGHTS) as stream:
         torch.save(state, stream)
 
 

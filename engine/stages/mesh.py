@@ -30,7 +30,7 @@ import numpy as np
 from .. import files
 from ..config import MeshConfig
 from ..errors import EngineError
-from ..records import SetRef, StageSets
+from ..records import MESH_ARRAYS, SetRef, StageSets
 from ..reporting import StageProgress
 from . import outputs
 from .per_set import SetRun, run_sets
@@ -422,7 +422,7 @@ def write_set(work: Path, saved: Any, data: Any, meshed: Meshed) -> None:
     surface = built.surface
     object_faces = [o.faces for o in objects]
     files.save_npz(
-        work / "mesh.npz",
+        work / MESH_ARRAYS,
         vertices=surface.vertices.astype(np.float32),
         faces=surface.faces.astype(np.int32),
         element=result.element,

@@ -19,7 +19,16 @@ from typing import TYPE_CHECKING, Any, Optional, Union
 import numpy as np
 
 from .. import files
-from ..records import CameraRecord, DepthSet, IngestRecord, IngestSet, SfmCameras, StageSets
+from ..records import (
+    FIELD_WEIGHTS,
+    MESH_ARRAYS,
+    CameraRecord,
+    DepthSet,
+    IngestRecord,
+    IngestSet,
+    SfmCameras,
+    StageSets,
+)
 
 if TYPE_CHECKING:
     from ..extract.field_io import SavedField
@@ -195,7 +204,7 @@ class FieldSet:
     def field(self, device: str = "cpu") -> "SavedField":
         from ..extract.field_io import load_field
 
-        return load_field(self.folder / "field.pt", device)
+        return load_field(self.folder / FIELD_WEIGHTS, device)
 
 
 # ---------------------------------------------------------------------- mesh
@@ -221,7 +230,7 @@ class MeshSet:
 
     @classmethod
     def read(cls, folder: Path) -> "MeshSet":
-        arrays = files.load_npz(folder / "mesh.npz")
+        arrays = files.load_npz(folder / MESH_ARRAYS)
         summary = read_json(folder / StageSets.file_name("mesh"))
         offsets = arrays.pop("object_offsets")
         flat = arrays.pop("object_faces")

@@ -21,7 +21,7 @@ import numpy as np
 from ..config import SfmConfig
 from ..core.names import parse_scale_bar
 from ..errors import EngineError
-from ..records import SfmCameras, StageSets
+from ..records import SPARSE_POINTS, SfmCameras, StageSets
 from ..reporting import StageProgress
 from . import outputs
 from .per_set import SetRun, run_sets
@@ -32,6 +32,7 @@ if TYPE_CHECKING:
 NAME = "sfm"
 VERSION = 1
 DEPENDS: tuple[str, ...] = ("ingest",)
+DATABASE = "database.db"  # the set's COLMAP feature and match database, in its work folder
 
 
 def inputs(job: "Job", cfg: SfmConfig) -> dict[str, Any]:
@@ -63,7 +64,7 @@ def reconstruct_set(run: SetRun, cfg: SfmConfig, ingest: outputs.IngestOutputs) 
     models, mode, pairs = register(run, cfg, priors, share, image_dir, timings)
     best = max(models.values(), key=lambda r: r.num_reg_images()) if models else None
     names = [p.name for p in priors]
-    reasons = unregistered_reasons(work / "database.db", image_dir, names, best)
+    reasons = unregistered_reasons(work / DATABASE, image_dir, names, best)
     check_registered(run, cfg, names, models, best, reasons)
     assert best is not None  # check_registered refuses a set with no model
     pinholes, estimate = write_model(run, cfg, best, image_dir, timings)
@@ -111,7 +112,7 @@ def register(
     # 400x300 sample orbit registers 2 photos from octave 0 and all 24 from octave -1).
     long_side = max(max(p.width, p.height) for p in priors)
     first_octave = -1 if long_side < cfg.upsample_below_px else cfg.first_octave
-    database = work / "database.db"
+    database = work / DATABASE
     names = [p.name for p in priors]
     timings["extract"] = colmap.extract(
         database,
@@ -189,7 +190,7 @@ def write_model(run: SetRun, cfg: SfmConfig, best: Any, image_dir: Path, timings
     sparse.mkdir()
     best.write(sparse)
     xyz, rgb, error, track = outputs.points_array(best)
-    outputs.write_points_ply(work / "points.ply", xyz, rgb, error, track)
+    outputs.write_points_ply(work / SPARSE_POINTS, xyz, rgb, error, track)
     return pinholes, estimate
 
 
