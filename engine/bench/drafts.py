@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 
 from ..core import package
-from .field import REPO
+from .engine_run import REPO, run_engine
 
 HELP = "restoration drafts against a sample scene's primitives"
 
@@ -392,24 +392,7 @@ def wall_ends(job: Path, manifest: dict[str, Any]) -> tuple[dict[str, Any], np.n
 
 def rerun_with_typed_scale(job: Path, preset: str, set_id: str, factor: float) -> None:
     """``python -m engine run`` on the job again with the typed metres per unit for the set."""
-    import subprocess
-    import sys
-
-    command = [
-        sys.executable,
-        "-m",
-        "engine",
-        "run",
-        "--job",
-        str(job),
-        "--preset",
-        preset,
-        "--export.typed-scale",
-        f"{set_id}={factor:.9g}",
-    ]
-    done = subprocess.run(command, cwd=REPO, capture_output=True, text=True)
-    if done.returncode != 0:
-        raise RuntimeError(f"the typed-scale rerun failed:\n{done.stderr[-2000:]}")
+    run_engine(job, "--preset", preset, "--export.typed-scale", f"{set_id}={factor:.9g}", what="the typed-scale rerun")
 
 
 def typed_distance_check(job: Path, manifest: dict[str, Any], sim: Any, set_id: str, preset: str) -> dict:

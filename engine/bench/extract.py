@@ -27,8 +27,6 @@ Prints one table and writes JSON (``bench/out/extract-<scene>-<preset>.json``).
 
 import argparse
 import json
-import subprocess
-import sys
 import tempfile
 import time
 from dataclasses import dataclass
@@ -39,7 +37,8 @@ import numpy as np
 
 from ..core import metrics
 from ..core.names import STAGE_RECORD
-from .field import REPO
+from . import engine_run
+from .engine_run import REPO
 
 THRESHOLD_M = 0.005
 
@@ -62,23 +61,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run_engine(scene: Path, job: Path, preset: str, extra: list[str]) -> None:
-    command = [
-        sys.executable,
-        "-m",
-        "engine",
-        "run",
-        "--job",
-        str(job),
-        "--photos",
-        f"{scene.name}={scene / 'images'}",
-        "--preset",
-        preset,
-        "--json",
-        *extra,
-    ]
-    done = subprocess.run(command, cwd=REPO, capture_output=True, text=True)
-    if done.returncode != 0:
-        raise RuntimeError(f"the engine failed on {scene}:\n{done.stdout[-3000:]}\n{done.stderr[-3000:]}")
+    """The engine on the scene's photos with ``preset`` and ``extra`` options."""
+    engine_run.run_engine(
+        job, "--photos", f"{scene.name}={scene / 'images'}", "--preset", preset, *extra, what=str(scene)
+    )
 
 
 def damage_regions(vertices: np.ndarray, faces: np.ndarray, damage: np.ndarray) -> list[dict[str, Any]]:

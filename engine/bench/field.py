@@ -37,8 +37,6 @@ ones by a similarity). Sample scenes (with ``gt/labels``) feed their ground-trut
 import argparse
 import json
 import math
-import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -46,7 +44,8 @@ from typing import Any
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[2]
+from ..records import SfmCameras
+from .engine_run import REPO, run_engine
 
 METHODS: dict[str, dict[str, Any]] = {
     "guided": {},
@@ -99,31 +98,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def prepare(scene: Path, work: Path, max_side: int) -> Path:
     """Ingest, sfm and depth of the scene's photos; returns the sfm folder of its one set (cached in ``work``)."""
     job = work / "job"
-    done = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "engine",
-            "run",
-            "--job",
-            str(job),
-            "--photos",
-            f"{scene.name}={scene / 'images'}",
-            "--preset",
-            "draft",
-            "--until",
-            "depth",
-            "--ingest.max-side",
-            str(max_side),
-            "--json",
-        ],
-        cwd=REPO,
-        capture_output=True,
-        text=True,
+    photos = f"{scene.name}={scene / 'images'}"
+    run_engine(
+        job,
+        "--photos",
+        photos,
+        "--preset",
+        "draft",
+        "--until",
+        "depth",
+        "--ingest.max-side",
+        str(max_side),
+        what=str(scene),
     )
-    if done.returncode != 0:
-        raise RuntimeError(f"the engine failed on {scene}:\n{done.stdout[-2000:]}\n{done.stderr[-2000:]}")
-    (set_dir,) = [p.parent for p in (job / "sfm").glob("*/cameras.json")]
+    (set_dir,) = [p.parent for p in (job / "sfm").glob(f"*/{SfmCameras.FILE}")]
     return set_dir
 
 

@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from ..core import metrics
-from .field import REPO
+from .engine_run import REPO
 
 HELP = "a finished job's package rendered into its held-out photos"
 

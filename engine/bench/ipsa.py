@@ -21,7 +21,8 @@ import time
 from pathlib import Path
 from typing import Any
 
-REPO = Path(__file__).resolve().parents[2]
+from .engine_run import REPO
+
 COLUMNS = (
     ("cmp_miou", "CMP mIoU %"),
     ("cmp_pixel_acc", "CMP acc %"),

@@ -37,7 +37,7 @@ from typing import Any
 
 import numpy as np
 
-from .field import REPO
+from .engine_run import REPO
 
 VARIANTS = ("photos", "geometry", "both", "diffuse", "taught", "unchecked")
 MIN_OBJECT_SHARE = 0.002

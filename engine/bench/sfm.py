@@ -12,8 +12,6 @@ error (px), wall time per step. Prints a table with ratios and writes JSON.
 import argparse
 import json
 import shutil
-import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -24,10 +22,8 @@ import numpy as np
 from ..core.camera import PinholeCamera
 from ..core.geometry import align_similarity, camera_center, rotation_angle_deg
 from ..core.names import STAGE_RECORD
+from .engine_run import REPO, run_engine
 from .ground_truth import read_strecha_scene
-
-REPO = Path(__file__).resolve().parents[2]
-
 
 HELP = "camera accuracy and time against pycolmap's defaults"
 
@@ -64,29 +60,10 @@ def evaluate(poses: dict[str, np.ndarray], gt: dict[str, PinholeCamera]) -> dict
 def run_yingzao(scene: Path, preset: str, work: Path) -> dict[str, Any]:
     job = work / "job"
     started = time.monotonic()
-    done = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "engine",
-            "run",
-            "--job",
-            str(job),
-            "--photos",
-            f"{scene.name}={scene / 'images'}",
-            "--preset",
-            preset,
-            "--until",
-            "sfm",
-            "--json",
-        ],
-        cwd=REPO,
-        capture_output=True,
-        text=True,
+    run_engine(
+        job, "--photos", f"{scene.name}={scene / 'images'}", "--preset", preset, "--until", "sfm", what=str(scene)
     )
     wall = time.monotonic() - started
-    if done.returncode != 0:
-        raise RuntimeError(f"the engine failed on {scene}:\n{done.stdout[-2000:]}\n{done.stderr[-2000:]}")
     from ..stages import outputs
 
     ingest = outputs.IngestOutputs.load(job)
