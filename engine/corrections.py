@@ -95,14 +95,14 @@ def resolve(job: "Job", entries: list[dict[str, Any]]) -> list[dict[str, Any]]:
                 )
             meshes[set_id] = outputs.MeshSet.load(job, set_id)
         mesh = meshes[set_id]
-        objects = {o["name"]: o for o in mesh.objects if o["kind"] == "element"}
+        objects = {o.name: o for o in mesh.objects if o.kind == "element"}
         if entry["object"] not in objects:
             raise EngineError(
                 "CORRECTIONS_INVALID",
                 f"correction {n}: set {set_id!r} has no element object {entry['object']!r}",
                 "correct an imported object of this job's latest results (import them again after a run)",
             )
-        faces = objects[entry["object"]]["face_index"]
+        faces = objects[entry["object"]].face_index
         centroids = mesh.arrays["vertices"][mesh.arrays["faces"][faces]].mean(1)
         if entry.get("points") is not None:
             if set_id not in frames:

@@ -429,3 +429,44 @@ class DepthSet:
             return cls(Path(folder), photos, tuple(data.get("held_out", ())))
         except (KeyError, TypeError, ValueError) as exc:
             raise files.damaged(path, f"its field {exc} is missing or malformed") from None
+
+
+# ---------------------------------------------------------------------- mesh
+
+
+@dataclass(frozen=True)
+class MeshObject:
+    """One object of a set's labelled surface (``mesh/<set>/mesh.json``'s ``objects``): an element
+    of one label and instance, or a damage region on one (``parent``); ``face_index``: its faces
+    in the set's mesh (int64, from ``mesh.npz``)."""
+
+    name: str
+    kind: str  # "element" or "damage"
+    label: str
+    label_id: int
+    instance: int
+    faces: int
+    parent: str  # a damage region's element ("" for an element)
+    area_scene_units: float
+    measured_share: float  # of its area, measured by the depth maps
+    field_share: float  # of its area, filled from the field
+    face_index: np.ndarray = field(compare=False, repr=False, default_factory=lambda: np.zeros(0, np.int64))
+
+    def to_json(self) -> dict[str, Any]:
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "face_index"}
+
+    @classmethod
+    def from_json(cls, data: dict[str, Any], face_index: np.ndarray) -> "MeshObject":
+        return cls(
+            str(data["name"]),
+            str(data["kind"]),
+            str(data["label"]),
+            int(data["label_id"]),
+            int(data["instance"]),
+            int(data["faces"]),
+            str(data.get("parent", "")),
+            float(data.get("area_scene_units", 0.0)),
+            float(data.get("measured_share", 0.0)),
+            float(data.get("field_share", 0.0)),
+            np.asarray(face_index, np.int64),
+        )

@@ -14,7 +14,7 @@ import numpy as np
 
 from ..core import taxonomy
 from ..core.camera import PinholeCamera
-from ..records import CameraRecord
+from ..records import CameraRecord, MeshObject
 
 
 def transform(m: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -120,27 +120,27 @@ class SetMesh:
 def object_row(
     set_id: str,
     set_name: str,
-    entry: dict[str, Any],
+    entry: MeshObject,
     mesh: SetMesh,
     object_vertices: np.ndarray,
     object_faces: int,
     damage_regions: int,
 ) -> dict[str, Any]:
-    """The report's row of one object (``entry``: mesh.json's, with its ``face_index``)."""
-    which = entry["face_index"]
+    """The report's row of one object of the mesh stage."""
+    which = entry.face_index
     area = float(mesh.areas[which].sum())
     lo, hi = object_vertices.min(0), object_vertices.max(0)
     measured = mesh.arrays["measured"][which]
     row: dict[str, Any] = {
-        "id": f"{set_id}-{entry['name']}",
-        "name": entry["name"],
+        "id": f"{set_id}-{entry.name}",
+        "name": entry.name,
         "set": set_id,
         "set_name": set_name,
-        "kind": entry["kind"],
-        "label": entry["label"],
-        "label_id": entry["label_id"],
-        "instance": entry["instance"],
-        "parent": f"{set_id}-{entry['parent']}" if entry["parent"] else "",
+        "kind": entry.kind,
+        "label": entry.label,
+        "label_id": entry.label_id,
+        "instance": entry.instance,
+        "parent": f"{set_id}-{entry.parent}" if entry.parent else "",
         "area": round(area, 6),
         "centroid": np.round(mesh.centroid(which), 5).tolist(),
         "bbox_min": np.round(lo, 5).tolist(),
@@ -152,7 +152,7 @@ def object_row(
     if "source" in mesh.arrays:  # of the inferred rest, the share the field's depth filled (source = field)
         from_field = mesh.arrays["source"][which] == 1
         row["field_share"] = round(float(mesh.areas[which][from_field].sum() / max(area, 1e-12)), 4)
-    if entry["kind"] == "element":
+    if entry.kind == "element":
         row["confidence"] = mesh.mean("element_confidence", which)
         row["damage"] = {}
         for d in taxonomy.DAMAGES[1:]:
@@ -177,12 +177,12 @@ def glb_extras(row: dict[str, Any], units: str) -> dict[str, Any]:
     return extras
 
 
-def damage_regions_of(objects: list[dict[str, Any]]) -> dict[str, int]:
+def damage_regions_of(objects: Sequence[MeshObject]) -> dict[str, int]:
     """{element object name: how many damage objects it is the parent of}."""
     counts: dict[str, int] = {}
     for entry in objects:
-        if entry["kind"] == "damage" and entry["parent"]:
-            counts[entry["parent"]] = counts.get(entry["parent"], 0) + 1
+        if entry.kind == "damage" and entry.parent:
+            counts[entry.parent] = counts.get(entry.parent, 0) + 1
     return counts
 
 

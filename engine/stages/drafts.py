@@ -58,17 +58,15 @@ def draft_set(run: SetRun, cfg: DraftsConfig) -> dict[str, Any]:
     diagonal = float(np.linalg.norm(vertices.max(0) - vertices.min(0)))
     tolerance = cfg.tolerance if units == "metres" else cfg.tolerance_unscaled * diagonal
     measured = loaded.arrays["measured"]  # a depth map ends on the face (mesh source 0)
-    elements = [o for o in loaded.objects if o["kind"] == "element" and o["label"] in PRIMITIVES]
+    elements = [o for o in loaded.objects if o.kind == "element" and o.label in PRIMITIVES]
     report = run.reporter(f"{run.name}: fitting draft {{done}} of {{total}}")
     drafts = []
     for n, entry in enumerate(elements):
         report(n, len(elements))
-        object_vertices, object_faces = submesh(vertices, loaded.arrays["faces"], entry["face_index"])
-        record = draft_of(
-            entry["label"], object_vertices, object_faces, tolerance, measured=measured[entry["face_index"]]
-        )
+        object_vertices, object_faces = submesh(vertices, loaded.arrays["faces"], entry.face_index)
+        record = draft_of(entry.label, object_vertices, object_faces, tolerance, measured=measured[entry.face_index])
         if record is not None:
-            drafts.append({"object": entry["name"], "label": entry["label"], "instance": entry["instance"], **record})
+            drafts.append({"object": entry.name, "label": entry.label, "instance": entry.instance, **record})
     fitted = [d for d in drafts if "failed" not in d]
     if fitted:
         run.progress.metric("draft_rms", float(np.median([d["deviation"]["rms"] for d in fitted])))

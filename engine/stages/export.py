@@ -28,6 +28,7 @@ from ..config import ExportConfig, config_to_dict
 from ..core import package, taxonomy
 from ..errors import EngineError
 from ..extract import report as rows
+from ..records import MeshObject
 from ..reporting import StageProgress
 from . import outputs
 
@@ -135,7 +136,7 @@ def export_set(
     vertices = rows.transform(to_export, arrays["vertices"])
     mesh = rows.SetMesh(vertices, arrays["faces"], face_areas(vertices, arrays["faces"]), arrays)
     diagonal = float(np.linalg.norm(vertices.max(0) - vertices.min(0)))
-    regions_of = rows.damage_regions_of(summary["objects"])
+    regions_of = rows.damage_regions_of(loaded.objects)
     drafts_of = {
         d["object"]: {k: v for k, v in d.items() if k not in ("object", "label", "instance")}
         for d in inputs_["drafts"].get(set_id, {}).get("drafts", [])
@@ -144,10 +145,10 @@ def export_set(
         set_id, name, texture, to_export, mesh, diagonal, regions_of, drafts_of, rows.units_of(sfm_set), out, cfg
     )
     tally, objects, exchanged = rows.DamageTally(), [], []
-    for n, entry in enumerate(summary["objects"]):
-        progress.update(n, len(summary["objects"]), f"{name}: writing {entry['name']}")
+    for n, entry in enumerate(loaded.objects):
+        progress.update(n, len(loaded.objects), f"{name}: writing {entry.name}")
         row, exchange_object = context.write(entry)
-        tally.add(row, float(mesh.areas[entry["face_index"]].sum()))
+        tally.add(row, float(mesh.areas[entry.face_index].sum()))
         objects.append(row)
         exchanged.append(exchange_object)
     damage = tally.summary()
@@ -188,15 +189,15 @@ class _SetObjects:
     out: Path
     cfg: ExportConfig
 
-    def write(self, entry: dict[str, Any]) -> tuple[dict[str, Any], "ExchangeObject"]:
+    def write(self, entry: MeshObject) -> tuple[dict[str, Any], "ExchangeObject"]:
         """One object's textures copied and .glb written: (its manifest row, its exchange object). A damage
         region is lifted off the surface by ``export.damage-offset`` of the set's diagonal."""
         from ..core.gltf import vertex_normals, write_glb
         from ..extract.exchange import ExchangeObject
 
-        atlas_vertices, atlas_faces, uvs = self.texture.atlas(entry["name"])
+        atlas_vertices, atlas_faces, uvs = self.texture.atlas(entry.name)
         object_vertices = rows.transform(self.to_export, atlas_vertices)
-        if entry["kind"] == "damage":
+        if entry.kind == "damage":
             lift = vertex_normals(object_vertices, atlas_faces) * self.cfg.damage_offset * self.diagonal
             object_vertices = object_vertices + lift
         row = rows.object_row(
@@ -206,10 +207,10 @@ class _SetObjects:
             self.mesh,
             object_vertices,
             len(atlas_faces),
-            self.regions_of.get(entry["name"], 0),
+            self.regions_of.get(entry.name, 0),
         )
         textures = {}
-        for key, file_name in self.texture.maps[entry["name"]].items():
+        for key, file_name in self.texture.maps[entry.name].items():
             textures[key] = f"textures/{self.set_id}-{file_name}"
             shutil.copyfile(self.texture.folder / file_name, self.out / textures[key])
         glb = f"objects/{row['id']}.glb"
@@ -224,7 +225,7 @@ class _SetObjects:
             extras=extras,
         )
         exchanged = ExchangeObject(row["id"], object_vertices, atlas_faces, uvs, self.out / textures["color"], extras)
-        draft = self.drafts_of.get(entry["name"])
+        draft = self.drafts_of.get(entry.name)
         return {**row, **({"draft": draft} if draft is not None else {}), "glb": glb, "textures": textures}, exchanged
 
 

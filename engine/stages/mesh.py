@@ -30,7 +30,7 @@ import numpy as np
 from .. import files
 from ..config import MeshConfig
 from ..errors import EngineError
-from ..records import MESH_ARRAYS, SetRef, StageSets
+from ..records import MESH_ARRAYS, MeshObject, SetRef, StageSets
 from ..reporting import StageProgress
 from . import outputs
 from .per_set import SetRun, run_sets
@@ -466,18 +466,18 @@ def set_summary(photo_set: SetRef, cfg: MeshConfig, saved: Any, meshed: Meshed) 
         "area_scene_units": round(float(areas.sum()) * unit_area, 6),
         "background_share": round(float(areas[result.element == 0].sum() / max(areas.sum(), 1e-12)), 4),
         "objects": [
-            {
-                "name": o.name,
-                "kind": o.kind,
-                "label": o.label,
-                "label_id": o.label_id,
-                "instance": o.instance,
-                "faces": int(len(o.faces)),
-                "parent": o.parent,
-                "area_scene_units": round(o.area * unit_area, 6),
-                "measured_share": measured_share(o.faces),
-                "field_share": field_share(o.faces),
-            }
+            MeshObject(
+                o.name,
+                o.kind,
+                o.label,
+                o.label_id,
+                o.instance,
+                int(len(o.faces)),
+                o.parent,
+                round(o.area * unit_area, 6),
+                measured_share(o.faces),
+                field_share(o.faces),
+            ).to_json()
             for o in objects
         ],
         "measured_share": measured_share(np.arange(len(surface.faces))),

@@ -26,6 +26,7 @@ from ..records import (
     DepthSet,
     IngestRecord,
     IngestSet,
+    MeshObject,
     SfmCameras,
     StageSets,
 )
@@ -222,7 +223,8 @@ class MeshSet:
 
     folder: Path
     arrays: dict[str, np.ndarray]
-    summary: dict[str, Any]
+    summary: dict[str, Any]  # mesh.json
+    objects: list[MeshObject]  # its objects, each with its faces
 
     @classmethod
     def load(cls, job: JobLike, set_id: str) -> "MeshSet":
@@ -234,19 +236,16 @@ class MeshSet:
         summary = read_json(folder / StageSets.file_name("mesh"))
         offsets = arrays.pop("object_offsets")
         flat = arrays.pop("object_faces")
-        for n, entry in enumerate(summary["objects"]):
-            entry["face_index"] = flat[offsets[n] : offsets[n + 1]].astype(np.int64)
+        objects = [
+            MeshObject.from_json(entry, flat[offsets[n] : offsets[n + 1]]) for n, entry in enumerate(summary["objects"])
+        ]
         arrays["vertices"] = arrays["vertices"].astype(np.float64)
         arrays["faces"] = arrays["faces"].astype(np.int64)
         if "measured" in arrays:
             arrays["measured"] = arrays["measured"].astype(bool)
         else:  # a mesh made before the depth stage existed: nothing measured
             arrays["measured"] = np.zeros(len(arrays["faces"]), bool)
-        return cls(folder, arrays, summary)
-
-    @property
-    def objects(self) -> list[dict[str, Any]]:
-        return self.summary["objects"]
+        return cls(folder, arrays, summary, objects)
 
     def ground_normal(self, vertices: np.ndarray, min_share: float = 0.05) -> Optional[np.ndarray]:
         """The area-weighted mean normal of the faces labelled ground (scene frame), when they are at

@@ -23,7 +23,7 @@ import numpy as np
 from .. import files
 from ..config import TextureConfig
 from ..errors import EngineError
-from ..records import StageSets
+from ..records import MeshObject, StageSets
 from ..reporting import StageProgress
 from . import outputs
 from .per_set import SetRun, run_sets
@@ -80,15 +80,15 @@ def texture_set(run: SetRun, cfg: TextureConfig) -> dict[str, Any]:
         with torch.inference_mode():
             return saved.query(points, -point_normals)["rgb"]
 
-    objects = summary["objects"]
+    objects = loaded.objects
     areas = face_areas(vertices, faces)
-    total_area = sum(float(areas[o["face_index"]].sum()) for o in objects)
+    total_area = sum(float(areas[o.face_index].sum()) for o in objects)
     density = np.sqrt(cfg.texels * 0.7 / max(total_area, 1e-12))
     rows = []
     for n, entry in enumerate(objects):
         progress.check()
-        progress.update(n, len(objects), f"{name}: baking {entry['name']} ({n + 1} of {len(objects)})")
-        side = bake.texture_side(float(areas[entry["face_index"]].sum()), density, cfg.min_size, cfg.max_size)
+        progress.update(n, len(objects), f"{name}: baking {entry.name} ({n + 1} of {len(objects)})")
+        side = bake.texture_side(float(areas[entry.face_index].sum()), density, cfg.min_size, cfg.max_size)
         rows.append(bake_object(run, cfg, entry, side, SetPhotos(mesh, photos, depths, gains, tolerance, fallback)))
     texel_area = [r["size"] ** 2 for r in rows]
     seen = float(np.average([r["seen"] for r in rows], weights=texel_area)) if rows else 0.0
@@ -119,14 +119,14 @@ class SetPhotos:
     fallback: Callable[[np.ndarray, np.ndarray], np.ndarray]
 
 
-def bake_object(run: SetRun, cfg: TextureConfig, entry: dict[str, Any], side: int, seen: SetPhotos) -> dict[str, Any]:
+def bake_object(run: SetRun, cfg: TextureConfig, entry: MeshObject, side: int, seen: SetPhotos) -> dict[str, Any]:
     """One object unwrapped (xatlas) and baked from the photos into ``side``-texel maps
     (colour; labels and damage with ``label_maps``), its atlas mesh saved; its row."""
     from ..extract import bake
     from ..extract.split import submesh
 
     mesh, work, set_name = seen.mesh, run.work, run.name
-    which, stem = entry["face_index"], entry["name"]
+    which, stem = entry.face_index, entry.name
     obj_vertices, obj_faces = submesh(mesh["vertices"], mesh["faces"], which)
     t0 = time.monotonic()
     try:
