@@ -240,13 +240,10 @@ class StageSets:
     def read(cls, folder: Path, stage: str) -> "StageSets":
         path = Path(folder) / cls.file_name(stage)
         data = files.read_json(path)
-        try:
-            sets = tuple(data["sets"])
-            for summary in sets:
-                str(summary["id"]), str(summary["name"])
-        except (KeyError, TypeError) as exc:
-            raise files.damaged(path, f"its field {exc} is missing or malformed") from None
-        return cls(stage, sets)
+        sets = data.get("sets") if isinstance(data, dict) else None
+        if not isinstance(sets, list) or not all(isinstance(s, dict) and "id" in s and "name" in s for s in sets):
+            raise files.damaged(path, "its sets (each with an id and a name) are missing or malformed")
+        return cls(stage, tuple(sets))
 
 
 @dataclass(frozen=True)
