@@ -30,7 +30,7 @@ def test_zip_ships_the_engine_and_not_the_tests(extension_zip):
     assert not [
         n
         for n in names
-        if n.startswith(("tests/", ".venv", "dist/", ".git", "bench/", "engine/bench/"))
+        if n.startswith(("tests/", ".venv", "dist/", ".git", "bench/", "engine/bench/", ".mypy_cache", ".ruff_cache"))
         or "__pycache__" in n
         or n.endswith(".partial.pt")
         or Path(n).name.startswith("test_")
