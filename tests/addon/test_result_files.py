@@ -10,7 +10,7 @@ import pytest
 
 
 def test_engine_glb_opens_in_blender_upright_with_texture_and_extras(addon, tmp_path):
-    from bl_ext.user_default.yingzao.engine.extract import gltf, package
+    from bl_ext.user_default.yingzao.engine.core import gltf, package
 
     # a 2 x 1 m wall standing on the ground (z up), textured by a 4 x 2 image
     vertices = np.array([[0, 0, 0], [2, 0, 0], [2, 0, 1], [0, 0, 1]], float)
