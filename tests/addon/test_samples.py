@@ -64,7 +64,7 @@ def read_mesh_ply(path: Path):
 
 @pytest.mark.parametrize("scene", sorted(EXPECTED))
 def test_masks_hold_exactly_the_expected_classes(addon, rendered, scene):
-    from bl_ext.user_default.yingzao.engine import taxonomy  # the installed extension's taxonomy
+    from bl_ext.user_default.yingzao.engine.core import taxonomy  # the installed extension's taxonomy
 
     out = rendered(scene)
     manifest = json.loads((out / "manifest.json").read_text())
