@@ -12,7 +12,7 @@ libraries (``sfm``, ``mvs``, ``field``, ``extract``, ...) < ``engine.stages``.
 
 import dataclasses
 import math
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar, Optional
@@ -21,6 +21,16 @@ import numpy as np
 
 from . import files
 from .core.camera import PinholeCamera
+
+
+def _parsed(path: Path, parse: Callable[[Any], Any]) -> Any:
+    """``parse`` of the JSON file at ``path``; OUTPUT_DAMAGED naming the file and the field when a field
+    is missing or malformed (and when the file is missing or cut short: ``engine.files.read_json``)."""
+    data = files.read_json(path)
+    try:
+        return parse(data)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise files.damaged(path, f"its field {exc} is missing or malformed") from None
 
 
 @dataclass(frozen=True)
@@ -172,8 +182,8 @@ class SfmCameras:
     @classmethod
     def read(cls, folder: Path) -> "SfmCameras":
         path = Path(folder) / cls.FILE
-        data = files.read_json(path)
-        try:
+
+        def parse(data: Any) -> Any:
             return cls(
                 str(data["set"]),
                 str(data["units"]),
@@ -183,8 +193,8 @@ class SfmCameras:
                 np.asarray(data["scene_from_unit"], float),
                 tuple(CameraRecord.from_json(entry) for entry in data["images"]),
             )
-        except (KeyError, TypeError, ValueError) as exc:
-            raise files.damaged(path, f"its field {exc} is missing or malformed") from None
+
+        return _parsed(path, parse)
 
 
 # Files that stay in their own formats, named once here: the sfm stage's sparse points (binary PLY,
@@ -359,8 +369,8 @@ class IngestRecord:
     @classmethod
     def read(cls, folder: Path) -> "IngestRecord":
         path = Path(folder) / cls.FILE
-        data = files.read_json(path)
-        try:
+
+        def parse(data: Any) -> Any:
             return cls(
                 tuple(
                     IngestSet(
@@ -373,8 +383,8 @@ class IngestRecord:
                     for s in data["sets"]
                 )
             )
-        except (KeyError, TypeError, ValueError) as exc:
-            raise files.damaged(path, f"its field {exc} is missing or malformed") from None
+
+        return _parsed(path, parse)
 
 
 # ---------------------------------------------------------------------- depth
@@ -411,8 +421,8 @@ class DepthSet:
     @classmethod
     def read(cls, folder: Path) -> "DepthSet":
         path = Path(folder) / StageSets.file_name("depth")
-        data = files.read_json(path)
-        try:
+
+        def parse(data: Any) -> Any:
             photos = tuple(
                 DepthPhoto(
                     str(p["name"]),
@@ -424,8 +434,8 @@ class DepthSet:
                 for p in data["photos"]
             )
             return cls(Path(folder), photos, tuple(data.get("held_out", ())))
-        except (KeyError, TypeError, ValueError) as exc:
-            raise files.damaged(path, f"its field {exc} is missing or malformed") from None
+
+        return _parsed(path, parse)
 
 
 # ---------------------------------------------------------------------- mesh

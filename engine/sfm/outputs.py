@@ -52,21 +52,24 @@ def points_array(reconstruction: "pycolmap.Reconstruction") -> tuple[np.ndarray,
     return xyz, rgb, error, track
 
 
+# One sparse point in points.ply (binary little-endian): position, colour, reprojection error, track length.
+POINT_RECORD = np.dtype(
+    [
+        ("x", "<f4"),
+        ("y", "<f4"),
+        ("z", "<f4"),
+        ("red", "u1"),
+        ("green", "u1"),
+        ("blue", "u1"),
+        ("error", "<f4"),
+        ("track", "<i4"),
+    ]
+)
+
+
 def write_points_ply(path: Path, xyz: np.ndarray, rgb: np.ndarray, error: np.ndarray, track: np.ndarray) -> None:
     """Binary little-endian PLY: x y z (float32), red green blue (uchar), error, track."""
-    dtype = np.dtype(
-        [
-            ("x", "<f4"),
-            ("y", "<f4"),
-            ("z", "<f4"),
-            ("red", "u1"),
-            ("green", "u1"),
-            ("blue", "u1"),
-            ("error", "<f4"),
-            ("track", "<i4"),
-        ]
-    )
-    data = np.empty(len(xyz), dtype)
+    data = np.empty(len(xyz), POINT_RECORD)
     data["x"], data["y"], data["z"] = xyz.T if len(xyz) else ([], [], [])
     data["red"], data["green"], data["blue"] = rgb.T if len(rgb) else ([], [], [])
     data["error"], data["track"] = error, track
@@ -87,19 +90,7 @@ def read_points_ply(path: Path) -> dict[str, np.ndarray]:
     raw = path.read_bytes()
     end = raw.index(b"end_header\n") + len(b"end_header\n")
     count = int(next(line.split()[-1] for line in raw[:end].decode().splitlines() if line.startswith("element")))
-    dtype = np.dtype(
-        [
-            ("x", "<f4"),
-            ("y", "<f4"),
-            ("z", "<f4"),
-            ("red", "u1"),
-            ("green", "u1"),
-            ("blue", "u1"),
-            ("error", "<f4"),
-            ("track", "<i4"),
-        ]
-    )
-    data = np.frombuffer(raw[end:], dtype, count)
+    data = np.frombuffer(raw[end:], POINT_RECORD, count)
     return {
         "xyz": np.stack([data["x"], data["y"], data["z"]], 1).astype(float),
         "rgb": np.stack([data["red"], data["green"], data["blue"]], 1),
