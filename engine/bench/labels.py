@@ -398,6 +398,8 @@ def main(args: Any) -> int:
     unknown = [v for v in variants if v not in VARIANTS]
     if unknown:
         raise SystemExit(f"--variants: unknown {unknown[0]!r}; one or more of {', '.join(VARIANTS)}")
+    if args.pictures:
+        Path(args.pictures).mkdir(parents=True, exist_ok=True)
     results = []
     for folder in args.job:
         job = Job.open(Path(folder).resolve())

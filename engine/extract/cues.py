@@ -27,10 +27,15 @@ along up (``span``), so the cues do not depend on the set's scale.
   an opening.
 - **column**: faces on a vertical cylinder of plausible radius (``radius_range``, shares of
   the span): a Hough vote of every vertical face for the axis one radius behind it along
-  its normal, peaks refined by a circle fit, kept when the faces on the circle face out
-  from it over at least ``min_arc_deg`` of arc, run up at least ``min_height_radii`` radii
-  and fit the circle within ``max_circle_residual`` of the radius (a flat wall, whose
-  noisy normals also vote, spreads its votes along a line and covers a narrow arc).
+  its normal; the strongest cells whose voters' normals turn (a wall's line of votes,
+  whose every cell outweighs a slender column's, is left out), refined by a circle fit;
+  kept when the faces on the circle face out from it over at least ``min_arc_deg`` of arc
+  with their positions and ``min_turn_deg`` with their normals, run up at least
+  ``min_height_radii`` radii and fit the circle within ``max_circle_residual`` of the
+  radius (a wall's corner, a jamb or a pier's edge, lies near a circle too, but its
+  normals keep its two walls' directions). Of two cylinders closer than the
+  larger one's diameter, the one with more surface is the column (a draft surface fuses
+  a portal's column to the jamb beside it, which then looks like a second, thinner one).
 - **high**: vertical or downward faces above the step height: not ground.
 """
 
@@ -123,7 +128,8 @@ class CueConfig:
     radius_range: tuple[float, float] = (0.01, 0.1)
     min_arc_deg: float = 120.0
     min_height_radii: float = 4.0
-    max_circle_residual: float = 0.1
+    min_turn_deg: float = 45.0
+    max_circle_residual: float = 0.15
     vertical_cos: float = 0.35  # |n . up| below this: a vertical face
 
 
@@ -405,27 +411,83 @@ def vertical_cylinders(
         support, centre, r = _circle_support(centre, r, p2, n2, areas, pool, tree, taken)
         if len(support) < 20 or not (0.8 * radii[0] <= r <= 1.2 * radii[-1]):
             continue
-        offset = p2[support] - centre
-        distance = np.linalg.norm(offset, axis=1)
-        w = areas[support]
-        residual = float(np.sqrt((w * (distance - r) ** 2).sum() / w.sum())) / r
-        arc = _longest_arc(np.degrees(np.arctan2(offset[:, 1], offset[:, 0])), w)
-        h = heights[support]
-        height = float(np.quantile(h, 0.95) - np.quantile(h, 0.05))
-        tall = height >= config.min_height_radii * r
-        if arc >= config.min_arc_deg and tall and residual <= config.max_circle_residual:
-            found.append(Cylinder(centre, float(r), arc, height, np.sort(support)))
-            taken[support] = True
-            if len(found) >= max_cylinders:
-                break
-    return found
+        cylinder = _cylinder_test(p2, n2, areas, heights, support, centre, float(r), config)
+        if cylinder is None:
+            continue
+        crowded = [kept for kept in found if _crowds(cylinder, kept)]
+        if any(areas[kept.faces].sum() >= areas[support].sum() for kept in crowded):
+            continue
+        for kept in crowded:  # the larger surface is the column; what stood beside it goes
+            taken[kept.faces] = False
+        found = [kept for kept in found if all(kept is not other for other in crowded)]
+        found.append(cylinder)
+        taken[support] = True
+        if len(found) >= max_cylinders:
+            break
+    return sorted(found, key=lambda c: -float(areas[c.faces].sum()))
+
+
+def _crowds(one: Cylinder, other: Cylinder) -> bool:
+    """Whether two cylinders stand closer than the larger one's diameter: then the one with
+    less surface is a piece of the other's surroundings (the jamb beside a portal's column
+    that the draft surface fuses to the wall, a roll moulding beside it, the pier the shaft
+    stands on), not a column of its own. Columns of a colonnade stand at least a diameter
+    apart."""
+    gap = float(np.linalg.norm(one.centre - other.centre)) - one.radius - other.radius
+    return gap < 2.0 * max(one.radius, other.radius)
+
+
+def _cylinder_test(
+    p2: np.ndarray,
+    n2: np.ndarray,
+    areas: np.ndarray,
+    heights: np.ndarray,
+    support: np.ndarray,
+    centre: np.ndarray,
+    r: float,
+    config: CueConfig,
+) -> Cylinder | None:
+    """The candidate circle through the ``support`` faces (``p2``, ``n2``: their centroids and
+    unit normals in the horizontal plane) as a :class:`Cylinder`, or None where it is not one.
+
+    Kept when its faces fit the circle within ``max_circle_residual`` of the radius, run up
+    at least ``min_height_radii`` radii, and cover at least ``min_arc_deg`` of arc with
+    their positions *and* ``min_turn_deg`` with their normals. The last tells a column from
+    a wall's corner (a door's jamb, a pier's edge, the turn of a splayed portal), whose
+    faces also lie near a circle on a draft surface, but whose normals keep its two walls'
+    directions (on Herz-Jesus-P8 it drops two such, of 656 and 503 faces)."""
+    offset = p2[support] - centre
+    distance = np.linalg.norm(offset, axis=1)
+    w = areas[support]
+    residual = float(np.sqrt((w * (distance - r) ** 2).sum() / w.sum())) / r
+    arc = _longest_arc(np.degrees(np.arctan2(offset[:, 1], offset[:, 0])), w)
+    turn = _longest_arc(np.degrees(np.arctan2(n2[support, 1], n2[support, 0])), w)
+    h = heights[support]
+    low, high = float(np.quantile(h, 0.05)), float(np.quantile(h, 0.95))
+    if (
+        residual > config.max_circle_residual
+        or high - low < config.min_height_radii * r
+        or arc < config.min_arc_deg
+        or turn < config.min_turn_deg
+    ):
+        return None
+    return Cylinder(centre, r, arc, high - low, np.sort(support))
 
 
 def _axis_votes(
-    p2: np.ndarray, n2: np.ndarray, areas: np.ndarray, radii: np.ndarray, peaks_per_radius: int
+    p2: np.ndarray,
+    n2: np.ndarray,
+    areas: np.ndarray,
+    radii: np.ndarray,
+    peaks_per_radius: int,
+    max_resultant: float = 0.9,
 ) -> list[tuple[float, float, np.ndarray]]:
     """Hough candidates (votes per radius, radius, axis): each vertical face votes for the
-    axis one radius behind it, in cells of half a radius; the strongest cells per radius."""
+    axis one radius behind it, in cells of half a radius; the strongest cells per radius
+    whose voters' normals turn (their mean normal at most ``max_resultant`` long: 0.9 for
+    a 90 degree arc, 0.83 for 120, nearly 1 for a wall). A tall wall's faces pile their
+    votes along a line whose every cell outweighs a slender column's; without this the
+    strongest cells are all walls and a column never becomes a candidate."""
     candidates = []
     for r in radii:
         votes = p2 - r * n2
@@ -434,7 +496,12 @@ def _axis_votes(
         mass = np.bincount(inverse, weights=areas)
         count = np.bincount(inverse).astype(float)
         mean = np.stack([np.bincount(inverse, weights=votes[:, k]) for k in (0, 1)], 1) / count[:, None]
+        pull = np.stack([np.bincount(inverse, weights=areas * n2[:, k]) for k in (0, 1)], 1)
+        resultant = np.linalg.norm(pull, axis=1) / np.maximum(mass, 1e-12)
+        mass = np.where(resultant <= max_resultant, mass, 0.0)
         for peak in np.argsort(-mass)[:peaks_per_radius]:
+            if mass[peak] <= 0:
+                break
             candidates.append((mass[peak] / r, r, mean[peak]))
     return candidates
 
