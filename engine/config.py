@@ -236,6 +236,18 @@ class DepthConfig:
     max_relative_depth: float = _opt(0.01, "agreement: and within this share of the depth", lo=0, hi=1, lo_open=True)
     seed: int = _opt(0, "random seed of the PatchMatch initialisation", lo=0, hi=2147483647)
 
+    def check(self) -> None:
+        """Refuse a cost or an agreement that counts more neighbours than each photo is matched
+        against: the maps would silently use all of them (no occlusion robustness, a weaker filter)."""
+        for option, value in (("best-k", self.best_k), ("min-consistent", self.min_consistent)):
+            if value > self.neighbours:
+                raise EngineError(
+                    "JOB_INVALID",
+                    f"depth.{option} ({value}) is more than depth.neighbours ({self.neighbours}), "
+                    "the photos each photo is matched against",
+                    f"raise --depth.neighbours to at least {value}, or lower --depth.{option}",
+                )
+
 
 @dataclass
 class FieldConfig:

@@ -32,6 +32,14 @@ def test_overrides_are_coerced_and_win_over_the_preset():
             "option sfm.share-intrinsics must be one of auto, yes, no, got 'bogus'",
         ),
         ({"mesh": {"method": 3}}, "option mesh.method must be one of mvs, fusion, density, got 3"),
+        (
+            {"depth": {"best_k": 5}},
+            "depth.best-k (5) is more than depth.neighbours (4), the photos each photo is matched against",
+        ),
+        (
+            {"depth": {"neighbours": 2, "min_consistent": 3}},
+            "depth.min-consistent (3) is more than depth.neighbours (2), the photos each photo is matched against",
+        ),
     ],
 )
 def test_bad_overrides_are_refused(overrides, message):
