@@ -21,7 +21,14 @@ from typing import Any
 import bpy
 
 from ..engine.core import portable, protocol
-from ..engine.core.names import STAGES, job_folder_problem, parse_scale_bar, proposed_job_folder, set_name_problem
+from ..engine.core.names import (
+    INGEST_RECORD,
+    STAGES,
+    job_folder_problem,
+    parse_scale_bar,
+    proposed_job_folder,
+    set_name_problem,
+)
 from .engine_setup import env_python, environment_problem, managed_env_dir
 from .extension import ADDON_PACKAGE, EXTENSION_ROOT, forget_files, preferences, tag_redraw
 from .process import ManagedProcess, child_environment
@@ -415,7 +422,7 @@ def _apply_exit(run: EngineRun, state, code: int) -> None:
 def read_ingest(state, job_dir: Path) -> None:
     """Each photo set's used and rejected photo counts (and why) from the job's ingest record."""
     try:
-        sets = json.loads((Path(job_dir) / "ingest" / "ingest.json").read_text(encoding="utf-8"))["sets"]
+        sets = json.loads((Path(job_dir) / "ingest" / INGEST_RECORD).read_text(encoding="utf-8"))["sets"]
     except (OSError, ValueError, KeyError, TypeError):
         return  # the panel goes without the counts; the run itself reports what matters
     by_name = {entry.get("name"): entry for entry in sets if isinstance(entry, dict)}

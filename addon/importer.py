@@ -53,6 +53,11 @@ def package_dir(job_dir: Path) -> Path:
     return Path(job_dir) / "export"
 
 
+def package_manifest(job_dir: Path) -> Path:
+    """The manifest of a job's result package (there once its export stage has run)."""
+    return package_dir(job_dir) / package.MANIFEST
+
+
 def job_key(job_dir: Path) -> str:
     return str(Path(job_dir).resolve())
 
@@ -700,7 +705,7 @@ def on_run_finished(run, state) -> None:
     prefs = preferences()
     if prefs is not None and not prefs.auto_import:
         return
-    if not state.result_path or Path(state.result_path).name != "manifest.json":
+    if not state.result_path or Path(state.result_path).name != package.MANIFEST:
         return  # stopped before the export stage (Run: Cameras, Labels, ...)
     scene = bpy.data.scenes.get(run.scene_name)
     if scene is not None:

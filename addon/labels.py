@@ -24,8 +24,7 @@ import bpy
 from mathutils import Vector
 
 from ..engine.core import taxonomy
-
-CORRECTIONS_FILE = "corrections.json"  # in the job folder, written by the engine (engine/corrections.py)
+from ..engine.core.names import CORRECTIONS_FILE  # in the job folder, written by the engine (engine/corrections.py)
 
 
 class LabelError(Exception):

@@ -5,7 +5,7 @@ from pathlib import Path
 import bpy
 from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, StringProperty
 
-from ..engine.core import taxonomy
+from ..engine.core import package, taxonomy
 from ..engine.core.names import default_set_name
 from . import engine_client, importer, sample_render
 from .extension import is_file
@@ -193,7 +193,7 @@ class YINGZAO_OT_import_result(bpy.types.Operator):
             folder is not None
             and not importer.is_running()
             and not engine_client.is_running()
-            and is_file(importer.package_dir(folder) / "manifest.json")
+            and is_file(importer.package_manifest(folder))
         )
 
     def execute(self, context):
@@ -210,7 +210,7 @@ class YINGZAO_OT_import_package(bpy.types.Operator):
     bl_options = {"REGISTER"}  # the import pushes its own undo step when it is built (importer.push_undo)
 
     filepath: bpy.props.StringProperty(subtype="FILE_PATH", options={"SKIP_SAVE"})  # type: ignore[valid-type]
-    filter_glob: bpy.props.StringProperty(default="manifest.json", options={"HIDDEN"})  # type: ignore[valid-type]
+    filter_glob: bpy.props.StringProperty(default=package.MANIFEST, options={"HIDDEN"})  # type: ignore[valid-type]
 
     @classmethod
     def poll(cls, context):

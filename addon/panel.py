@@ -161,7 +161,7 @@ class YINGZAO_PT_advanced(_Tab, bpy.types.Panel):
 def _draw_results(layout, context, state, running):
     """After a run: Import, then the objects per label, the damage table and the toggles."""
     job = importer.current()
-    has_package = bool(state.job_dir_used) and is_file(importer.package_dir(state.job_dir_used) / "manifest.json")
+    has_package = bool(state.job_dir_used) and is_file(importer.package_manifest(state.job_dir_used))
     if not (has_package or state.import_status != "NONE"):
         layout.label(text="No result yet: press Start, or import a package")
         layout.operator("yingzao.import_package", icon="IMPORT", text="Import Package…")

@@ -20,6 +20,7 @@ from typing import Any, ClassVar, Optional
 import numpy as np
 
 from . import files
+from .core import names
 from .core.camera import PinholeCamera
 
 
@@ -330,7 +331,7 @@ class IngestSet:
 class IngestRecord:
     """``ingest/ingest.json``: every photo set's photos taken (with their working copies) and refused."""
 
-    FILE: ClassVar[str] = "ingest.json"
+    FILE: ClassVar[str] = names.INGEST_RECORD
     SCHEMA: ClassVar[int] = 1
 
     sets: tuple[IngestSet, ...]

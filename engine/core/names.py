@@ -77,6 +77,7 @@ JOB_FILE = "job.json"
 EVENTS_FILE = "events.jsonl"  # every protocol message of the job's runs
 STAGE_RECORD = "record.json"  # in each finished stage's folder: its fingerprint, outputs and files
 CORRECTIONS_FILE = "corrections.json"  # the modeler's label corrections (engine/corrections.py)
+INGEST_RECORD = "ingest.json"  # in the ingest stage's folder: each set's used and rejected photos (engine/records.py)
 JOB_BOOKKEEPING = frozenset({".lock", EVENTS_FILE, "engine.log", "engine-stderr.log", CORRECTIONS_FILE})
 # Written by the desktop, not by the user: never a reason to refuse a folder.
 DESKTOP_CLUTTER = frozenset({".DS_Store", "Thumbs.db", "desktop.ini"})
