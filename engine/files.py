@@ -63,6 +63,14 @@ def os_error(exc: OSError, path: Any = None) -> EngineError:
             "choose a job folder with a shorter path",
         )
     if number == errno.ENOENT:
+        folder = Path(path).parent if isinstance(path, (str, os.PathLike)) else None
+        if folder is not None and not os.path.isdir(folder):  # where a file was to be made
+            return EngineError(
+                "PATH_MISSING",
+                f"cannot make {where}: the folder {folder} does not exist (it was never made, "
+                "or it was moved or deleted while the engine worked)",
+                "make the folder, or choose one that exists; then run again",
+            )
         return EngineError(
             "PATH_MISSING",
             f"{where} does not exist (it was moved or deleted while the engine worked)",

@@ -54,7 +54,10 @@ ERROR_CODES: dict[str, str] = {
     "NO_WRITE_ACCESS": "the job folder, or a file in it, may not be written (permissions, a read-only disk)",
     "PATH_WRONG_KIND": "a path is a file where a folder is needed, or a folder where a file is needed",
     "PATH_TOO_LONG": "a path is longer than the file system allows",
-    "PATH_MISSING": "a file or folder the engine works with was moved or deleted while it worked",
+    "PATH_MISSING": (
+        "a file or folder the engine works with was moved or deleted while it worked, "
+        "or a folder to write into does not exist"
+    ),
     "FILE_ERROR": "reading or writing a file failed for another reason (a failing disk, a network drive gone)",
     "OUTPUT_DAMAGED": "a stage's output file is damaged or missing; running again redoes that stage",
     "BAD_COMMAND_LINE": "the command line names an unknown option or gives an option a value it does not take",

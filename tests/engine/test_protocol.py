@@ -108,6 +108,24 @@ def test_a_failed_write_says_whether_the_disk_is_full_or_the_folder_is_read_only
     assert not set(protocol.CLIENT_ERROR_CODES) & set(protocol.ERROR_CODES)
 
 
+def test_a_missing_file_and_a_missing_folder_to_write_into_are_told_apart(tmp_path):
+    import errno
+
+    from engine.files import os_error
+
+    gone = os_error(FileNotFoundError(errno.ENOENT, "No such file or directory"), tmp_path / "job.json")
+    assert gone.code == "PATH_MISSING"
+    assert gone.message == f"{tmp_path / 'job.json'} does not exist (it was moved or deleted while the engine worked)"
+    target = tmp_path / "pictures" / "a.png"
+    never = os_error(FileNotFoundError(errno.ENOENT, "No such file or directory"), target)
+    assert never.code == "PATH_MISSING"
+    assert never.message == (
+        f"cannot make {target}: the folder {tmp_path / 'pictures'} does not exist (it was never made, "
+        "or it was moved or deleted while the engine worked)"
+    )
+    assert never.hint == "make the folder, or choose one that exists; then run again"
+
+
 def test_the_guide_says_what_to_do_about_every_error_code():
     from pathlib import Path
 
