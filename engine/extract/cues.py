@@ -419,7 +419,7 @@ def vertical_cylinders(
             continue
         for kept in crowded:  # the larger surface is the column; what stood beside it goes
             taken[kept.faces] = False
-        found = [kept for kept in found if all(kept is not other for other in crowded)]
+        found = [kept for kept in found if not _crowds(cylinder, kept)]
         found.append(cylinder)
         taken[support] = True
         if len(found) >= max_cylinders:
