@@ -235,6 +235,27 @@ class DepthConfig:
     )
     max_relative_depth: float = _opt(0.01, "agreement: and within this share of the depth", lo=0, hi=1, lo_open=True)
     seed: int = _opt(0, "random seed of the PatchMatch initialisation", lo=0, hi=2147483647)
+    refine_iterations: int = _opt(
+        3,
+        "iterations of the second PatchMatch pass, which moves only the pixels the filter left without "
+        "depth, drawn towards the planes their reliable surroundings span and towards the neighbours' "
+        "maps (ACMP / ACMM; 0: no second pass)",
+        lo=0,
+        hi=100,
+    )
+    prior_weight: float = _opt(
+        0.3,
+        "second pass: what a plane far from its planar prior costs, in units of 1 - NCC (0: no prior)",
+        lo=0,
+        hi=10,
+    )
+    geometric_weight: float = _opt(
+        0.2,
+        "second pass: what a pixel of round-trip error through a neighbour's map costs, up to 3 pixels "
+        "(0: photo-consistency and prior alone)",
+        lo=0,
+        hi=10,
+    )
 
     def check(self) -> None:
         """Refuse a cost or an agreement that counts more neighbours than each photo is matched

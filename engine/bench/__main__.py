@@ -4,10 +4,11 @@ owns its options (``add_arguments``), its one-line ``HELP`` and its ``main(args)
 import argparse
 import sys
 
-from . import drafts, extract, field, heldout, ipsa, labels, sfm
+from . import depth, drafts, extract, field, heldout, ipsa, labels, sfm
 
 BENCHMARKS = {
     "sfm": sfm,
+    "depth": depth,
     "field": field,
     "ipsa": ipsa,
     "extract": extract,

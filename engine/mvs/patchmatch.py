@@ -38,6 +38,8 @@ class PatchMatchOptions:
     sigma_colour: float = 0.12  # bilateral weight: grey-level difference (image in [0, 1])
     sigma_space: float = 3.0  # bilateral weight: distance in pixels
     min_texture: float = 1e-5  # pixels whose window varies less than this (weighted variance) get no depth
+    geometric_weight: float = 0.0  # ACMM's geometric consistency: cost per pixel of round-trip error (0: off)
+    geometric_clip_px: float = 3.0  # the round-trip error counts up to this many pixels
     chunk: int = 2048  # pixels scored at once (memory: chunk x hypotheses x window samples)
 
 
@@ -49,6 +51,7 @@ class Source:
     K: torch.Tensor  # [3, 3]
     R: torch.Tensor  # [3, 3] source_from_reference rotation
     t: torch.Tensor  # [3]
+    depth: torch.Tensor | None = None  # [1, 1, H, W] its own depth map (0 where unknown), for the geometric term
 
     @property
     def grid_K(self) -> torch.Tensor:
@@ -67,6 +70,29 @@ class PlaneMap:
     cost: torch.Tensor  # [H, W] aggregated 1 - NCC (INVALID_COST where unscored)
 
 
+@dataclass
+class Prior:
+    """A plane per pixel that a hypothesis is drawn towards (ACMP's planar prior; engine/mvs/prior.py
+    makes it): ``depth`` [HW] (NaN: none), ``normal`` [HW, 3]; a hypothesis at the prior's depth
+    and normal agrees 1, one ``depth_sigma`` (relative) or ``angle_sigma`` (radians) off e^-1/2."""
+
+    depth: torch.Tensor
+    normal: torch.Tensor
+    weight: float
+    depth_sigma: float
+    angle_sigma: float
+
+    def agreement(self, index: torch.Tensor, depth: torch.Tensor, normal: torch.Tensor) -> torch.Tensor:
+        """[P, K] in [0, 1] for hypotheses (depth [P, K], normal [P, K, 3]) at pixels ``index``; 0 where
+        the pixel has no prior (so the prior adds the same ``weight`` to every hypothesis there)."""
+        prior_depth = self.depth[index][:, None]
+        relative = (depth - prior_depth) / prior_depth
+        cosine = (normal * self.normal[index][:, None]).sum(-1).clamp(-1.0, 1.0)
+        angle = torch.arccos(cosine)
+        g = torch.exp(-0.5 * (relative / self.depth_sigma) ** 2 - 0.5 * (angle / self.angle_sigma) ** 2)
+        return torch.where(torch.isfinite(prior_depth), g, torch.zeros_like(g))
+
+
 class _Level:
     """The reference photo at one pyramid level: pixel rays and window statistics."""
 
@@ -77,8 +103,10 @@ class _Level:
         sources: list[Source],
         depth_range: tuple[float, float],
         options: PatchMatchOptions,
+        prior: "Prior | None" = None,
     ) -> None:
         K = intrinsics  # noqa: N806
+        self.prior = prior
         self.height, self.width = grey.shape
         self.K, self.sources, self.options = K, sources, options
         self.d_min, self.d_max = depth_range
@@ -116,6 +144,14 @@ class _Level:
         self.variance = (self.weights * self.centred**2).sum(1)
         self.weighted_centred = self.weights * self.centred
         self.textured = self.variance > options.min_texture
+
+    def energy(self, index: torch.Tensor, depth: torch.Tensor, normal: torch.Tensor) -> torch.Tensor:
+        """What the search minimises: the photo-consistency cost, plus the departure from the
+        planar prior where the level has one."""
+        cost = self.score(index, depth, normal)
+        if self.prior is None:
+            return cost
+        return cost + self.prior.weight * (1.0 - self.prior.agreement(index, depth, normal))
 
     def score(self, index: torch.Tensor, depth: torch.Tensor, normal: torch.Tensor) -> torch.Tensor:
         """Costs [P, K] of hypotheses (depth [P, K], normal [P, K, 3]) at pixels ``index`` [P]."""
@@ -160,14 +196,44 @@ class _Level:
             ncc = covariance / torch.sqrt(variance * other_variance)
             centre = grid.mean(-2)  # the window's centre (the taps are symmetric)
             inside = front & (centre.abs() <= 1.0).all(-1)
-            costs.append(torch.where(ok & inside, 1.0 - ncc.clamp(-1.0, 1.0), torch.full_like(ncc, INVALID_COST)))
+            cost = 1.0 - ncc.clamp(-1.0, 1.0)
+            if source.depth is not None and self.options.geometric_weight > 0:
+                cost = cost + self.options.geometric_weight * self._round_trip(source, centre, rays)
+            costs.append(torch.where(ok & inside, cost, torch.full_like(ncc, INVALID_COST)))
         stacked = torch.stack(costs)  # [N, P, K]
         best = min(self.options.best_k, len(self.sources))
         return stacked.topk(best, dim=0, largest=False).values.mean(0)
 
+    def _round_trip(self, source: Source, centre: torch.Tensor, rays: torch.Tensor) -> torch.Tensor:
+        """ACMM's geometric consistency (Xu & Tao, CVPR 2019): the hypothesis' point seen in ``source``
+        at ``centre`` (grid coordinates [P, K, 2]) is lifted with the source's own depth there and
+        projected back; the distance to the pixel it came from (``rays`` [P, 3], z = 1), in pixels,
+        clipped at ``geometric_clip_px``, which is also what a pixel costs where the source has no depth."""
+        assert source.depth is not None
+        p, k = centre.shape[:2]
+        clip = self.options.geometric_clip_px
+        depth = F.grid_sample(
+            source.depth, centre.reshape(1, p * k, 1, 2), mode="nearest", padding_mode="zeros", align_corners=False
+        ).reshape(p, k)
+        h, w = source.depth.shape[-2:]
+        x = (centre[..., 0] + 1.0) * (w / 2.0)  # pixel-centre coordinates, as K takes them
+        y = (centre[..., 1] + 1.0) * (h / 2.0)
+        ks = source.K
+        in_source = torch.stack(
+            [(x - ks[0, 2]) / ks[0, 0] * depth, (y - ks[1, 2]) / ks[1, 1] * depth, depth], -1
+        )  # [P, K, 3]
+        back = (in_source - source.t) @ source.R  # R^T (X - t): the reference frame
+        z = back[..., 2]
+        safe = torch.where(z > 1e-9, z, torch.ones_like(z))
+        du = (back[..., 0] / safe - rays[:, None, 0]) * self.K[0, 0]
+        dv = (back[..., 1] / safe - rays[:, None, 1]) * self.K[1, 1]
+        error = torch.sqrt(du * du + dv * dv)
+        return torch.where((depth > 0) & (z > 1e-9), error.clamp(max=clip), torch.full_like(error, clip))
+
 
 def _random_normals(rays: torch.Tensor, count: int, generator: torch.Generator) -> torch.Tensor:
-    """Random unit normals [P, count, 3] facing the camera (n . ray < 0), within 80 degrees of it."""
+    """Random unit normals [P, count, 3] facing the camera (n . ray < 0), within asin(0.6) = 37 degrees
+    of the ray (the refinement's perturbations reach steeper ones)."""
     p = len(rays)
     n = torch.randn(p, count, 3, generator=generator, device=rays.device, dtype=rays.dtype)
     n = F.normalize(n, dim=-1)
@@ -199,8 +265,16 @@ def _random_depths(
 _PROPAGATION = ((0, -1), (0, 1), (-1, 0), (1, 0), (0, -5), (0, 5), (-5, 0), (5, 0))
 
 
-def _iterate(level: _Level, state: PlaneMap, generator: torch.Generator, spread: float, thorough: bool) -> None:
-    """One red-black sweep: propagation from the neighbours, then random refinement.
+def _iterate(
+    level: _Level,
+    state: PlaneMap,
+    generator: torch.Generator,
+    spread: float,
+    thorough: bool,
+    active: torch.Tensor | None = None,
+) -> None:
+    """One red-black sweep: propagation from the neighbours, then random refinement (of the
+    ``active`` pixels alone when given: flat bool [HW]; the others still propagate their planes).
 
     ``thorough`` (the coarsest level, where hypotheses still have to travel): eight
     propagation neighbours and four refinement candidates, one of them a fresh random
@@ -212,7 +286,11 @@ def _iterate(level: _Level, state: PlaneMap, generator: torch.Generator, spread:
     depth, normal, cost = state.depth.view(-1), state.normal.view(-1, 3), state.cost.view(-1)
     for colour in (0, 1):
         mask = ((rows + cols) % 2 == colour).reshape(-1)
+        if active is not None:
+            mask &= active
         index = mask.nonzero().squeeze(1)
+        if len(index) == 0:
+            continue
         r, c = rows.reshape(-1)[index], cols.reshape(-1)[index]
         rays = level.rays[index]
         # propagation: the neighbour's plane, evaluated at this pixel
@@ -230,29 +308,50 @@ def _iterate(level: _Level, state: PlaneMap, generator: torch.Generator, spread:
         candidate = torch.where(candidate > 0, candidate, torch.full_like(candidate, -1.0))
         _take_best(level, index, candidate, _facing(nb_normal, rays), depth, normal, cost)
         # refinement: perturb depth and normal, and try one fresh random hypothesis
-        d_now, n_now = depth[index], normal[index]
-        inverse = 1.0 / d_now
-        span = spread * (1.0 / level.d_min - 1.0 / level.d_max)
-        shift = (torch.rand(len(index), 2, generator=generator, device=device, dtype=d_now.dtype) * 2 - 1) * span
-        d_perturbed = 1.0 / (inverse[:, None] + shift).clamp(min=1.0 / level.d_max, max=1.0 / level.d_min)
-        n_perturbed = _facing(
-            F.normalize(
-                n_now[:, None]
-                + spread * 2.0 * torch.randn(len(index), 2, 3, generator=generator, device=device, dtype=d_now.dtype),
-                dim=-1,
-            ),
-            rays,
-        )
-        if thorough:
-            d_random = _random_depths((len(index), 1), level.d_min, level.d_max, generator, device, d_now.dtype)
-            n_random = _random_normals(rays, 1, generator)
-        if thorough:
-            cand_depth = torch.cat([d_perturbed[:, :1], d_now[:, None], d_perturbed[:, 1:], d_random], 1)
-            cand_normal = torch.cat([n_now[:, None], n_perturbed[:, :1], n_perturbed[:, 1:], n_random], 1)
-        else:
-            cand_depth = torch.cat([d_perturbed[:, :1], d_now[:, None]], 1)
-            cand_normal = torch.cat([n_now[:, None], n_perturbed[:, :1]], 1)
+        cand_depth, cand_normal = _refinement_candidates(level, index, rays, depth, normal, generator, spread, thorough)
         _take_best(level, index, cand_depth, cand_normal, depth, normal, cost)
+
+
+def _refinement_candidates(
+    level: _Level,
+    index: torch.Tensor,
+    rays: torch.Tensor,
+    depth: torch.Tensor,
+    normal: torch.Tensor,
+    generator: torch.Generator,
+    spread: float,
+    thorough: bool,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """(depths [P, K], normals [P, K, 3]) to try at pixels ``index``: the current plane with its depth
+    or its normal perturbed (both, twice, and a fresh random plane when ``thorough``), and the
+    level's prior plane where it has one."""
+    device = depth.device
+    d_now, n_now = depth[index], normal[index]
+    inverse = 1.0 / d_now
+    span = spread * (1.0 / level.d_min - 1.0 / level.d_max)
+    shift = (torch.rand(len(index), 2, generator=generator, device=device, dtype=d_now.dtype) * 2 - 1) * span
+    d_perturbed = 1.0 / (inverse[:, None] + shift).clamp(min=1.0 / level.d_max, max=1.0 / level.d_min)
+    n_perturbed = _facing(
+        F.normalize(
+            n_now[:, None]
+            + spread * 2.0 * torch.randn(len(index), 2, 3, generator=generator, device=device, dtype=d_now.dtype),
+            dim=-1,
+        ),
+        rays,
+    )
+    if thorough:
+        d_random = _random_depths((len(index), 1), level.d_min, level.d_max, generator, device, d_now.dtype)
+        n_random = _random_normals(rays, 1, generator)
+        cand_depth = torch.cat([d_perturbed[:, :1], d_now[:, None], d_perturbed[:, 1:], d_random], 1)
+        cand_normal = torch.cat([n_now[:, None], n_perturbed[:, :1], n_perturbed[:, 1:], n_random], 1)
+    else:
+        cand_depth = torch.cat([d_perturbed[:, :1], d_now[:, None]], 1)
+        cand_normal = torch.cat([n_now[:, None], n_perturbed[:, :1]], 1)
+    if level.prior is not None:  # the prior plane itself (no depth where there is none: never taken)
+        prior_depth = torch.nan_to_num(level.prior.depth[index], nan=-1.0)
+        cand_depth = torch.cat([cand_depth, prior_depth[:, None]], 1)
+        cand_normal = torch.cat([cand_normal, _facing(level.prior.normal[index][:, None], rays)], 1)
+    return cand_depth, cand_normal
 
 
 def _take_best(
@@ -264,7 +363,7 @@ def _take_best(
     normal: torch.Tensor,
     cost: torch.Tensor,
 ) -> None:
-    scores = level.score(index, cand_depth, cand_normal)
+    scores = level.energy(index, cand_depth, cand_normal)
     best_score, best = scores.min(1)
     better = best_score < cost[index]
     chosen = index[better]
@@ -345,7 +444,7 @@ def patch_match(
             depth, normal = _upsampled(state, level, h, w)
             iterations = options.fine_iterations
         everything = torch.arange(h * w, device=device)
-        cost = level.score(everything, depth[:, None], normal[:, None])[:, 0]
+        cost = level.energy(everything, depth[:, None], normal[:, None])[:, 0]
         state = PlaneMap(depth.reshape(h, w), normal.reshape(h, w, 3), cost.reshape(h, w))
         for iteration in range(iterations):
             if check is not None:
@@ -355,6 +454,56 @@ def patch_match(
             _iterate(level, state, generator, spread, thorough=level_index == 0)
     assert state is not None
     return state
+
+
+def refine(
+    reference: torch.Tensor,
+    intrinsics: torch.Tensor,
+    sources: list[Source],
+    depth_range: tuple[float, float],
+    options: PatchMatchOptions,
+    start: PlaneMap,
+    prior: Prior,
+    iterations: int,
+    active: torch.Tensor,
+    *,
+    seed: int = 0,
+    check: Callable[[], None] | None = None,
+) -> PlaneMap:
+    """A second PatchMatch pass at full resolution drawn towards ``prior`` (ACMP) and, where the
+    sources carry depth maps, towards agreeing with them (ACMM). It starts from ``start`` (a first
+    pass' planes; NaN depths take the prior's plane, or a random one where there is none) and
+    changes only the ``active`` pixels (flat bool [HW]; the others are settled and pass their planes
+    on); every refinement also tries the prior's plane. The returned cost is the photo-consistency
+    alone (the prior decides which plane wins, not how sure the photos are): ``start.cost`` where
+    a pixel was not active."""
+    device, dtype = reference.device, reference.dtype
+    generator = torch.Generator(device=device)
+    generator.manual_seed(seed)
+    h, w = reference.shape
+    level = _Level(reference, intrinsics, sources, depth_range, options, prior)
+    depth = start.depth.reshape(-1).clone()
+    normal = start.normal.reshape(-1, 3).clone()
+    missing = ~torch.isfinite(depth)
+    from_prior = missing & torch.isfinite(prior.depth)
+    depth[from_prior], normal[from_prior] = prior.depth[from_prior], prior.normal[from_prior]
+    still = missing & ~from_prior
+    depth[still] = _random_depths((int(still.sum()),), depth_range[0], depth_range[1], generator, device, dtype)
+    normal[still] = _random_normals(level.rays[still], 1, generator)[:, 0]
+    normal = _facing(F.normalize(normal, dim=-1)[:, None], level.rays)[:, 0]
+    moving = active.nonzero().squeeze(1)
+    cost = start.cost.reshape(-1).clone()
+    cost[moving] = level.energy(moving, depth[moving, None], normal[moving, None])[:, 0]
+    state = PlaneMap(depth.reshape(h, w), normal.reshape(h, w, 3), cost.reshape(h, w))
+    for iteration in range(iterations):
+        if check is not None:
+            check()
+        _iterate(level, state, generator, 0.03 * 0.5**iteration, thorough=False, active=active)
+    photometric = start.cost.reshape(-1).clone()
+    photometric[moving] = level.score(
+        moving, state.depth.reshape(-1)[moving, None], state.normal.reshape(-1, 3)[moving, None]
+    )[:, 0]
+    return PlaneMap(state.depth, state.normal, photometric.reshape(h, w))
 
 
 def grey_tensor(image_rgb, device: str | torch.device = "cpu") -> torch.Tensor:

@@ -1,6 +1,8 @@
 """Depth maps of one photo set: neighbours, PatchMatch per photo (resumable per photo),
 then the cross-view filter; what the depth stage calls."""
 
+import dataclasses
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -15,7 +17,8 @@ from ..core.camera import PinholeCamera
 from .consistency import agreeing_views
 from .maps import DepthMap, write_preview
 from .neighbours import select_neighbours
-from .patchmatch import PatchMatchOptions, Source, grey_tensor, patch_match
+from .patchmatch import PatchMatchOptions, PlaneMap, Prior, Source, grey_tensor, patch_match, refine
+from .prior import PlanarPrior, PriorOptions, planar_prior
 
 
 @dataclass
@@ -38,6 +41,9 @@ class DepthSettings:
     max_reprojection_px: float
     max_relative_depth: float
     seed: int
+    prior: PriorOptions | None = None  # None: no planar-prior pass
+    prior_iterations: int = 2
+    geometric_weight: float = 0.0  # the planar-prior pass' geometric consistency with the first pass' maps
 
 
 def stem(name: str) -> str:
@@ -54,38 +60,25 @@ def estimate_set(
     check: Callable[[], None],
     warn: Callable[[str, str], None],
 ) -> dict[str, Any]:
-    """Raw PatchMatch maps in ``work/raw`` (kept across a cancel), filtered maps in
-    ``work/maps``, previews in ``work/previews``; returns the set's summary."""
+    """Raw PatchMatch maps in ``work/raw`` (kept across a cancel), the second pass' maps (planar
+    priors and geometric consistency; ``settings.prior`` None: none) in ``work/prior`` (likewise),
+    filtered maps in ``work/maps``, previews in ``work/previews``; returns the set's summary."""
     cameras = [c.scaled_to_side(settings.max_side) for c in inputs.cameras]
     neighbours = select_neighbours(cameras, inputs.points, settings.neighbours)
-    for folder in ("raw", "maps", "previews"):
+    for folder in ("raw", "prior", "maps", "previews"):
         (work / folder).mkdir(exist_ok=True)
     greys = _Greys(inputs.images, cameras, device)
-    photos: list[dict[str, Any]] = []
-    total = len(inputs.names)
-    for i, name in enumerate(inputs.names):
-        entry: dict[str, Any] = {"name": name, "neighbours": [inputs.names[j] for j in neighbours[i]]}
-        photos.append(entry)
-        raw_path = work / "raw" / f"{stem(name)}.npz"
-        report(i, total, f"depth of photo {i + 1} of {total} ({name})")
-        if raw_path.is_file():
-            continue  # finished before a cancel
-        if not neighbours[i]:
-            warn(
-                "DEPTH_NO_NEIGHBOURS",
-                f"{name} shares no sparse points with any other photo of the set: "
-                "it gets no depth map (take photos that overlap it by more than half)",
-            )
-            continue
-        started = time.monotonic()
-        raw_map(name, i, neighbours[i], cameras, greys, settings, device, check).save(raw_path)
-        entry["seconds"] = round(time.monotonic() - started, 2)
-    report(total, total, "filtering the depth maps across photos")
-    raw = {
-        i: DepthMap.load(work / "raw" / f"{stem(n)}.npz")
-        for i, n in enumerate(inputs.names)
-        if (work / "raw" / f"{stem(n)}.npz").is_file()
-    }
+    photos: list[dict[str, Any]] = [
+        {"name": name, "neighbours": [inputs.names[j] for j in neighbours[i]]} for i, name in enumerate(inputs.names)
+    ]
+    steps = len(photos) * (2 if settings.prior is not None else 1)
+    first_pass(inputs.names, photos, neighbours, cameras, greys, settings, work, device, steps, report, check, warn)
+    raw = _load_maps(work / "raw", inputs.names)
+    first = {i: filtered_map(raw[i], [raw[j] for j in neighbours[i] if j in raw], settings) for i in raw}
+    if settings.prior is not None:
+        second_pass(inputs.names, photos, raw, first, neighbours, cameras, greys, settings, work, device, report, check)
+        raw = _load_maps(work / "prior", inputs.names)
+    report(steps, steps, "filtering the depth maps across photos")
     for i, entry in enumerate(photos):
         check()
         if i not in raw:
@@ -100,10 +93,82 @@ def estimate_set(
                 "map": str(path),
                 "valid_share": round(filtered.valid_share, 4),
                 "raw_share": round(raw[i].valid_share, 4),
+                "first_pass_share": round(first[i].valid_share, 4),
                 "size": list(raw[i].camera.size),
             }
         )
     return {"photos": photos}
+
+
+def first_pass(
+    names: list[str],
+    photos: list[dict[str, Any]],
+    neighbours: list[list[int]],
+    cameras: list[PinholeCamera],
+    greys: "_Greys",
+    settings: DepthSettings,
+    work: Path,
+    device: str,
+    steps: int,
+    report: Callable[[int, int, str], None],
+    check: Callable[[], None],
+    warn: Callable[[str, str], None],
+) -> None:
+    """Every photo's PatchMatch map (:func:`raw_map`) in ``work/raw`` (kept across a cancel: a resumed
+    run goes on at the next photo without one); its seconds in ``photos``."""
+    total = len(names)
+    for i, (name, entry) in enumerate(zip(names, photos, strict=True)):
+        raw_path = work / "raw" / f"{stem(name)}.npz"
+        report(i, steps, f"depth of photo {i + 1} of {total} ({name})")
+        if raw_path.is_file():
+            continue  # finished before a cancel
+        if not neighbours[i]:
+            warn(
+                "DEPTH_NO_NEIGHBOURS",
+                f"{name} shares no sparse points with any other photo of the set: "
+                "it gets no depth map (take photos that overlap it by more than half)",
+            )
+            continue
+        started = time.monotonic()
+        raw_map(name, i, neighbours[i], cameras, greys, settings, device, check).save(raw_path)
+        entry["seconds"] = round(time.monotonic() - started, 2)
+
+
+def second_pass(
+    names: list[str],
+    photos: list[dict[str, Any]],
+    raw: dict[int, DepthMap],
+    first: dict[int, DepthMap],
+    neighbours: list[list[int]],
+    cameras: list[PinholeCamera],
+    greys: "_Greys",
+    settings: DepthSettings,
+    work: Path,
+    device: str,
+    report: Callable[[int, int, str], None],
+    check: Callable[[], None],
+) -> None:
+    """Every photo's second-pass map (:func:`prior_map`) in ``work/prior`` (kept across a cancel: a
+    resumed run goes on at the next photo without one); its seconds and prior share in ``photos``."""
+    total = len(names)
+    for i, entry in enumerate(photos):
+        path = work / "prior" / f"{stem(names[i])}.npz"
+        report(total + i, 2 * total, f"planar priors, photo {i + 1} of {total} ({names[i]})")
+        if i not in first or path.is_file():
+            continue
+        started = time.monotonic()
+        others = {j: raw[j] for j in neighbours[i] if j in raw}
+        second, share = prior_map(first[i], raw[i], others, i, cameras, greys, settings, device, check)
+        second.save(path)
+        entry.update({"prior_seconds": round(time.monotonic() - started, 2), "prior_share": round(share, 4)})
+
+
+def _load_maps(folder: Path, names: list[str]) -> dict[int, DepthMap]:
+    return {
+        i: DepthMap.load(folder / f"{stem(n)}.npz")
+        for i, n in enumerate(names)
+        if (folder / f"{stem(n)}.npz").is_file()
+    }
 
 
 class _Greys:
@@ -133,17 +198,7 @@ def raw_map(
     """Photo ``i``'s PatchMatch map against its neighbours: depth (NaN where the matching cost is over
     ``settings.max_cost``), normals, confidence 1 - cost."""
     ref = cameras[i]
-    sources = []
-    for j in neighbours:
-        rotation, translation = cameras[j].relative_to(ref)
-        sources.append(
-            Source(
-                greys(j)[None, None],
-                torch.tensor(cameras[j].K, dtype=torch.float32, device=device),
-                torch.tensor(rotation, dtype=torch.float32, device=device),
-                torch.tensor(translation, dtype=torch.float32, device=device),
-            )
-        )
+    sources = _sources(i, neighbours, cameras, greys, device)
     with torch.inference_mode():
         planes = patch_match(
             greys(i),
@@ -160,6 +215,94 @@ def raw_map(
     return DepthMap(
         name, ref, depth, planes.normal.float().cpu().numpy(), np.clip(1.0 - cost, 0.0, 1.0).astype(np.float32)
     )
+
+
+def prior_map(
+    first: DepthMap,
+    raw: DepthMap,
+    others: dict[int, DepthMap],
+    i: int,
+    cameras: list[PinholeCamera],
+    greys: _Greys,
+    settings: DepthSettings,
+    device: str,
+    check: Callable[[], None],
+) -> tuple[DepthMap, float]:
+    """Photo ``i``'s map from the second pass (planar priors, engine/mvs/prior.py, and geometric
+    consistency with the neighbours' first-pass maps ``others``), and the share of its pixels that had
+    a prior. It starts from the filtered first-pass map ``first``; where that has no depth, from the
+    prior's plane, else from the unfiltered ``raw``. A depth is kept where its cost is within
+    ``settings.max_cost``, or within the prior's looser ``max_cost`` where it agrees with its prior
+    (a weakly textured pixel whose plane its reliable surroundings span)."""
+    options = settings.prior
+    assert options is not None
+    ref = cameras[i]
+    if options.weight > 0:
+        prior = planar_prior(ref, first.depth, first.confidence, options)
+    else:  # geometric consistency alone
+        prior = PlanarPrior(np.full(first.depth.shape, np.nan, np.float32), np.zeros(first.normal.shape, np.float32))
+
+    def tensor(values: np.ndarray) -> torch.Tensor:
+        return torch.as_tensor(np.ascontiguousarray(values), dtype=torch.float32, device=device)
+
+    sources = _sources(i, list(others), cameras, greys, device)
+    for source, other in zip(sources, others.values(), strict=True):
+        source.depth = tensor(np.nan_to_num(other.depth, nan=0.0))[None, None]
+    h, w = first.depth.shape
+    start, active = (tensor(values) for values in _start(first, raw, prior))
+    start = PlaneMap(start[..., 0], start[..., 1:4], start[..., 4])
+    active = active > 0
+    sigmas = (options.depth_sigma, math.radians(options.angle_sigma_deg))
+    towards = Prior(tensor(prior.depth.reshape(-1)), tensor(prior.normal.reshape(-1, 3)), options.weight, *sigmas)
+    with torch.inference_mode():
+        planes = refine(
+            greys(i),
+            torch.tensor(ref.K, dtype=torch.float32, device=device),
+            sources,
+            (ref.near, ref.far),
+            dataclasses.replace(settings.options, geometric_weight=settings.geometric_weight),
+            start,
+            towards,
+            settings.prior_iterations,
+            active,
+            seed=settings.seed + i,
+            check=check,
+        )
+        index = torch.arange(h * w, device=device)
+        agreement = towards.agreement(index, planes.depth.reshape(-1, 1), planes.normal.reshape(-1, 1, 3))
+    cost = planes.cost.float().cpu().numpy()
+    agrees = agreement.reshape(h, w).float().cpu().numpy() >= 0.5
+    keep = (cost <= settings.max_cost) | (agrees & (cost <= options.max_cost))
+    depth = np.where(keep, planes.depth.float().cpu().numpy(), np.nan).astype(np.float32)
+    confidence = np.clip(1.0 - cost, 0.0, 1.0).astype(np.float32)
+    return DepthMap(first.name, ref, depth, planes.normal.float().cpu().numpy(), confidence), prior.share
+
+
+def _start(first: DepthMap, raw: DepthMap, prior: PlanarPrior) -> tuple[np.ndarray, np.ndarray]:
+    """The second pass' start, [H, W, 5] (depth, normal, cost), and the pixels it moves (flat [HW], 1):
+    the filtered first pass where it kept a depth (settled: its photo cost stays its own); elsewhere
+    the prior's plane, else the unfiltered first pass' (or NaN: a random plane)."""
+    kept = np.isfinite(first.depth)
+    depth = np.where(kept, first.depth, np.where(prior.valid, prior.depth, raw.depth))
+    normal = np.where(kept[..., None], first.normal, np.where(prior.valid[..., None], prior.normal, raw.normal))
+    cost = np.where(kept, 1.0 - raw.confidence, 0.0)
+    return np.concatenate([depth[..., None], normal, cost[..., None]], -1), (~kept).reshape(-1).astype(np.float32)
+
+
+def _sources(i: int, neighbours: list[int], cameras: list[PinholeCamera], greys: _Greys, device: str) -> list[Source]:
+    ref = cameras[i]
+    sources = []
+    for j in neighbours:
+        rotation, translation = cameras[j].relative_to(ref)
+        sources.append(
+            Source(
+                greys(j)[None, None],
+                torch.tensor(cameras[j].K, dtype=torch.float32, device=device),
+                torch.tensor(rotation, dtype=torch.float32, device=device),
+                torch.tensor(translation, dtype=torch.float32, device=device),
+            )
+        )
+    return sources
 
 
 def filtered_map(own: DepthMap, others: list[DepthMap], settings: DepthSettings) -> DepthMap:

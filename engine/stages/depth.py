@@ -25,7 +25,7 @@ if TYPE_CHECKING:
     from ..mvs.pipeline import DepthSettings
 
 NAME = "depth"
-VERSION = 1
+VERSION = 2  # 2: the second pass (planar priors, geometric consistency)
 DEPENDS: tuple[str, ...] = ("sfm",)
 MIN_MAPS = 3
 
@@ -93,6 +93,7 @@ def depth_settings(cfg: DepthConfig) -> "DepthSettings":
     """The multi-view stereo library's settings from the stage's options."""
     from ..mvs.patchmatch import PatchMatchOptions
     from ..mvs.pipeline import DepthSettings
+    from ..mvs.prior import PriorOptions
 
     options = PatchMatchOptions(
         window=cfg.window,
@@ -111,4 +112,7 @@ def depth_settings(cfg: DepthConfig) -> "DepthSettings":
         cfg.max_reprojection_px,
         cfg.max_relative_depth,
         cfg.seed,
+        prior=PriorOptions(weight=cfg.prior_weight) if cfg.refine_iterations > 0 else None,
+        prior_iterations=cfg.refine_iterations,
+        geometric_weight=cfg.geometric_weight,
     )

@@ -19,8 +19,9 @@ from engine.extract.raster import rasterize
 from engine.mvs.consistency import agreeing_views
 from engine.mvs.maps import DepthMap
 from engine.mvs.neighbours import select_neighbours
-from engine.mvs.patchmatch import PatchMatchOptions, Source, grey_tensor, patch_match
+from engine.mvs.patchmatch import PatchMatchOptions, Source, _Level, grey_tensor, patch_match
 from engine.mvs.pipeline import DepthSettings, SetInputs, estimate_set
+from engine.mvs.prior import PriorOptions, anchors, planar_prior
 from tests.engine.conftest import run_engine
 from tests.synthetic import look_at
 
@@ -231,6 +232,107 @@ def test_a_textureless_patch_gets_a_hole_or_its_true_depth_never_a_floater():
     assert (kept & ~flat).sum() > 0.7 * (~flat).sum()
 
 
+def weak_disc_photos(cameras, contrast: float) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """(photo, true depth, disc mask) per camera of the plane whose flat disc keeps ``contrast`` of its
+    texture (0.03: about +-1.5 grey levels, at the edge of what a 7 x 7 window can match)."""
+    out = []
+    for camera in cameras:
+        photo, depth, _ = render(camera, "plane")
+        disc = in_flat_disc(camera.unproject(camera.pixel_grid(), depth.reshape(-1))).reshape(depth.shape)
+        grey = photo[..., 0].astype(float)
+        grey = np.where(disc, 128.0 + (grey - 128.0) * contrast, grey)
+        out.append((np.repeat(np.round(grey)[..., None], 3, 2).astype(np.uint8), depth, disc))
+    return out
+
+
+def test_a_planar_prior_spans_a_hole_inside_a_plane_but_not_a_wide_gap():
+    camera = camera_at(ARC[1])
+    depth = render(camera, "plane")[1].astype(np.float32)
+    confidence = np.full(depth.shape, 0.9, np.float32)
+    holed = depth.copy()
+    holed[50:70, 60:90] = np.nan  # 20 x 30 px: narrower than max_edge_px
+    holed[:, 120:] = np.nan  # a 40 px wide strip at the right edge: nothing beyond it to span to
+    options = PriorOptions(stride=6, max_edge_px=40.0)
+    picked = anchors(holed, confidence, options)
+    assert np.isfinite(holed[picked[:, 0], picked[:, 1]]).all()
+    assert len(picked) == len({(r // 6, c // 6) for r, c in picked})  # one a cell
+    prior = planar_prior(camera, holed, confidence, options)
+    hole = np.zeros(depth.shape, bool)
+    hole[50:70, 60:90] = True
+    assert prior.valid[hole].all()
+    assert np.abs(prior.depth[hole] - depth[hole]).max() < 1e-4 * depth[hole].max()
+    true_normal = render(camera, "plane")[2][60, 75]
+    assert np.degrees(np.arccos(np.clip(prior.normal[60, 75] @ true_normal, -1, 1))) < 0.1
+    assert not prior.valid[:, 128:].any()  # no anchors there: no triangle reaches it
+
+
+def test_the_geometric_term_is_zero_on_the_true_plane_and_clipped_off_it():
+    cameras = [camera_at(c) for c in ARC[:2]]
+    (photo, depth, normal), (other_photo, other_depth, _) = (render(c, "plane") for c in cameras)
+    rotation, translation = cameras[1].relative_to(cameras[0])
+    source = Source(
+        grey_tensor(other_photo)[None, None],
+        torch.tensor(cameras[1].K, dtype=torch.float32),
+        torch.tensor(rotation, dtype=torch.float32),
+        torch.tensor(translation, dtype=torch.float32),
+        torch.tensor(other_depth, dtype=torch.float32)[None, None],
+    )
+    options = PatchMatchOptions(geometric_weight=1.0, geometric_clip_px=3.0)
+    with_maps = _Level(
+        grey_tensor(photo), torch.tensor(cameras[0].K, dtype=torch.float32), [source], (0.5, 8.0), options
+    )
+    photo_only = _Level(
+        grey_tensor(photo),
+        torch.tensor(cameras[0].K, dtype=torch.float32),
+        [Source(source.image, source.K, source.R, source.t)],
+        (0.5, 8.0),
+        options,
+    )
+    index = torch.tensor([60 * SIZE[0] + 80, 40 * SIZE[0] + 50])
+    true_depth = torch.tensor(depth.reshape(-1)[index.numpy()], dtype=torch.float32)
+    true_normal = torch.tensor(normal.reshape(-1, 3)[index.numpy()], dtype=torch.float32)
+    hypotheses = torch.stack([true_depth, true_depth * 1.05, true_depth * 1.3], 1)  # the plane, 5 and 30 % too far
+    normals = true_normal[:, None].expand(-1, 3, -1).contiguous()
+    extra = with_maps.score(index, hypotheses, normals) - photo_only.score(index, hypotheses, normals)
+    assert (extra[:, 0] < 0.05).all()  # under a twentieth of a pixel of round-trip error
+    assert (extra[:, 1] > 1.0).all() and (extra[:, 1] < 3.0).all()  # 5 % off: pixels off, in proportion
+    assert torch.allclose(extra[:, 2], torch.full((2,), 3.0))  # far off: the clip
+
+
+def test_the_second_pass_fills_a_weakly_textured_disc_at_its_true_depth(tmp_path):
+    cameras = [camera_at(c) for c in ARC[:4]]
+    scene = weak_disc_photos(cameras, 0.03)
+    points = np.random.default_rng(0).uniform(-0.8, 0.8, (300, 3))
+    points[:, 1] = 0.3 * points[:, 0] + 0.2 * points[:, 2]  # on PLANE
+    inputs = SetInputs([f"p{i}.png" for i in range(4)], [s[0] for s in scene], cameras, points)
+    options = PatchMatchOptions(levels=2, iterations=3, fine_iterations=2)
+    right, wrong = {}, {}
+    for passes, prior in (("one", None), ("two", PriorOptions())):
+        settings = DepthSettings(160, 3, options, 0.5, 2, 1.0, 0.01, 0, prior, 3, 0.2)
+        work = tmp_path / passes
+        work.mkdir()
+        summary = estimate_set(
+            inputs, settings, work, "cpu", report=lambda *a: None, check=lambda: None, warn=lambda *a: None
+        )
+        right[passes], wrong[passes] = [], []
+        for entry, (_, true_depth, disc) in zip(summary["photos"], scene, strict=True):
+            found = DepthMap.load(work / entry["map"]).depth
+            good = np.abs(found - true_depth) < 0.01 * true_depth
+            right[passes].append((good & disc).sum() / disc.sum())
+            wrong[passes].append((np.isfinite(found) & ~good).sum() / np.isfinite(found).sum())
+        if prior is not None:
+            assert all(0.5 < e["prior_share"] <= 1.0 for e in summary["photos"])
+            assert (work / "prior" / "p0.npz").is_file()
+    # what a 7 x 7 window can still tell apart (grey variance over min_texture): 70 % of the disc
+    textured = _Level(
+        grey_tensor(scene[0][0]), torch.tensor(cameras[0].K, dtype=torch.float32), [], (0.5, 8.0), options
+    ).textured.reshape(scene[0][2].shape)
+    assert 0.6 < textured.numpy()[scene[0][2]].mean() < 0.8
+    gained = np.array(right["two"]) - np.array(right["one"])
+    assert (gained > 0.03).all() and gained.mean() > 0.05, (right, wrong)
+    assert max(wrong["two"]) < 0.01  # the pixels it fills are on the plane: no floaters
+
+
 def test_fusion_of_exact_depth_maps_reproduces_the_plane():
     cameras = [camera_at(c) for c in ARC]
     views = [extraction.DepthView(c, render(c, "plane")[1].astype(np.float32)) for c in cameras]
@@ -333,6 +435,42 @@ def test_a_cancelled_set_resumes_at_the_next_photo_without_a_map(tmp_path):
     valid = np.isfinite(depth_map.depth)
     assert valid.mean() > 0.5
     assert np.median(np.abs(depth_map.depth[valid] - true_depth[valid]) / true_depth[valid]) < 0.003
+
+
+def test_a_set_cancelled_in_the_second_pass_resumes_there(tmp_path):
+    cameras = [camera_at(c) for c in ARC[:4]]
+    photos = [render(c, "plane")[0] for c in cameras]
+    points = np.random.default_rng(0).uniform(-0.8, 0.8, (300, 3))
+    points[:, 1] = 0.3 * points[:, 0] + 0.2 * points[:, 2]
+    inputs = SetInputs([f"p{i}.png" for i in range(4)], photos, cameras, points)
+    settings = DepthSettings(160, 3, PatchMatchOptions(levels=1, iterations=2), 0.5, 2, 1.0, 0.01, 0, PriorOptions(), 2)
+    calls = {"n": 0}
+
+    def cancel_in_the_second_photos_second_pass():
+        calls["n"] += 1
+        if calls["n"] > 10:  # 4 photos x 2 first-pass iterations, then 2 iterations of p0's second pass
+            raise CancelledRun()
+
+    with pytest.raises(CancelledRun):
+        estimate_set(
+            inputs,
+            settings,
+            tmp_path,
+            "cpu",
+            report=lambda *a: None,
+            check=cancel_in_the_second_photos_second_pass,
+            warn=lambda *a: None,
+        )
+    assert len(list((tmp_path / "raw").glob("*.npz"))) == 4
+    assert sorted(p.name for p in (tmp_path / "prior").glob("*.npz")) == ["p0.npz"]
+    kept = (tmp_path / "prior" / "p0.npz").stat().st_mtime_ns
+    summary = estimate_set(
+        inputs, settings, tmp_path, "cpu", report=lambda *a: None, check=lambda: None, warn=lambda *a: None
+    )
+    assert (tmp_path / "prior" / "p0.npz").stat().st_mtime_ns == kept  # not redone
+    assert "prior_seconds" not in summary["photos"][0] and "prior_seconds" in summary["photos"][1]
+    assert [p["name"] for p in summary["photos"] if p.get("map")] == inputs.names
+    assert all(p["valid_share"] >= p["first_pass_share"] - 0.01 for p in summary["photos"])
 
 
 def test_the_depth_stage_on_a_pipeline_job(sfm_job, tmp_path):
