@@ -437,6 +437,14 @@ class MeshConfig:
     truncation: float = _opt(
         2.0, "fusion: truncation of the signed distance, in lattice cells", lo=0, hi=100, lo_open=True
     )
+    band_stretch: float = _opt(
+        4.0,
+        "fusion: a pixel's truncation band is stretched along its ray by 1 / cos of its incidence, up to "
+        "this many times, so the band is as thick across a surface seen at a grazing angle (paving) "
+        "as across one seen head-on (1: the band along the ray)",
+        lo=1,
+        hi=100,
+    )
     min_support: int = _opt(
         3,
         "fusion: a face stays when at least this many photos' depths end on it and no more "

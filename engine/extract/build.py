@@ -39,6 +39,7 @@ class SurfaceSettings:
     density_level: float  # density's iso-level (0: the field's own default)
     depth_scale: float  # rendered depth maps' size over the photos' (fusion)
     truncation: float  # the signed distance's band, in lattice spacings
+    band_stretch: float  # the most a pixel's band is stretched along its ray at grazing incidence
     min_support: int  # depth maps that must agree with a face (mvs)
     min_component_share: float  # pieces below this share of the largest are floaters
     max_hole_edges: int  # holes with up to this many boundary edges are filled
@@ -98,9 +99,8 @@ def build_surface(
                 progress=report(f"{name}: rendering the field's depth from photo {{done}} of {{total}}"),
             )
             lap("depths")
-        tsdf, weight = extraction.fuse_depths(
-            depths, region, cfg.truncation * region.spacing, progress=report(f"{name}: fusing the depth maps")
-        )
+        band, fusing = cfg.truncation * region.spacing, report(f"{name}: fusing the depth maps")
+        tsdf, weight = extraction.fuse_depths(depths, region, band, cfg.band_stretch, progress=fusing)
         lap("fusion")
         surface = extraction.fused_surface(tsdf, weight, region)
         keep = extraction.consistent_faces(surface, depths, region.spacing, cfg.min_support)

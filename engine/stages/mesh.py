@@ -40,7 +40,8 @@ if TYPE_CHECKING:
     from ..job import Job
 
 NAME = "mesh"
-VERSION = 8  # 7: labels by graph cut with the surface's shape; 8: the network taught by them labels again
+VERSION = 9  # 7: labels by graph cut with the surface's shape; 8: the network taught by them labels again;
+# 9: the fusion's truncation band across the surface (paving seen at a grazing angle)
 DEPENDS: tuple[str, ...] = ("sfm", "ipsa", "depth", "field")
 
 
@@ -586,6 +587,7 @@ def surface_settings(cfg: MeshConfig) -> "SurfaceSettings":
         density_level=cfg.density_level,
         depth_scale=cfg.depth_scale,
         truncation=cfg.truncation,
+        band_stretch=cfg.band_stretch,
         min_support=cfg.min_support,
         min_component_share=cfg.min_component_share,
         max_hole_edges=cfg.max_hole_edges,

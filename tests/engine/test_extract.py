@@ -22,6 +22,7 @@ from engine.field.render import Sampling
 from engine.field.train import field_spec
 from engine.files import inventory
 from tests.field_scene import sphere_views
+from tests.synthetic import look_at
 
 RADIUS = 0.5
 
@@ -86,8 +87,10 @@ def test_fused_depths_of_an_analytic_sphere_have_its_radius():
     assert 0.1 < hit.mean() < 0.5  # the sphere fills part of each photo, the rest ends on nothing
     tsdf, weight = extraction.fuse_depths(depths, region, 2 * region.spacing)
     surface = extraction.fused_surface(tsdf, weight, region)
+    # the band across the surface fuses the polar caps too, which the ring sees at grazing angles only
+    assert surface.area > 0.95 * 4 * np.pi * RADIUS**2
     keep = extraction.consistent_faces(surface, depths, region.spacing, 3)
-    assert keep.mean() > 0.75  # the poles, seen by fewer than three photos, go
+    assert 0.7 < keep.mean() < 0.8  # the poles, seen by fewer than three photos, go
     surface = extraction.weld(extraction.compact(extraction.Surface(surface.vertices, surface.faces[keep])))
     error = np.abs(radii(surface) - RADIUS)
     # lattice cell 0.021; the votes weighted by incidence: mean 0.13 cells (0.18 weighted equally)
@@ -114,6 +117,38 @@ def test_a_fusion_vote_weighs_the_squared_cosine_of_its_pixels_incidence():
     weights = extraction.incidence_weights(camera, flat)
     assert weights[24, 32] == pytest.approx(1.0, abs=1e-3)
     assert weights[10, 11] == weights[0, 5] == pytest.approx(0.05)
+
+
+def test_paving_seen_at_a_grazing_angle_fuses_whole_with_the_band_across_it():
+    """Four cameras 0.35 above a plane look along it (incidence 66-80 degrees, as paving from standing
+    height). With the truncation band along the rays the fused plane comes out in stripes (the lattice
+    points beside it get no vote); stretched by 1 / cos(incidence) it is whole, as accurate."""
+    k = np.array([[120.0, 0, 64], [0, 120.0, 48], [0, 0, 1]])
+    views = []
+    for x in (-0.3, -0.1, 0.1, 0.3):
+        camera = PinholeCamera(
+            k, look_at(np.array([x, -1.6, -0.15]), np.array([x * 0.5, 0.6, -0.5])), 128, 96, 0.05, 10.0
+        )
+        origins, directions = camera.rays(camera.pixel_grid())
+        t = (-0.5 - origins[:, 2]) / directions[:, 2]
+        points = origins + t[:, None] * directions
+        on = (t > 0) & (np.abs(points[:, 0]) < 0.9) & (np.abs(points[:, 1]) < 0.9)
+        depth = np.where(on, camera.to_camera(points)[:, 2], np.nan).reshape(96, 128).astype(np.float32)
+        views.append(extraction.DepthView(camera, depth))
+    cosines = extraction.incidence_cosines(views[0].camera, views[0].depth)
+    assert 65 < np.degrees(np.arccos(np.median(cosines[cosines > 0]))) < 80
+    region = extraction.points_region(extraction.measured_points(views), [v.camera for v in views], 128, 2)
+    seen = np.isfinite(views[1].depth)
+    covered, error = {}, {}
+    for stretch in (1.0, 4.0):
+        tsdf, weight = extraction.fuse_depths(views, region, 2 * region.spacing, stretch)
+        surface = extraction.fused_surface(tsdf, weight, region)
+        uv, z = views[1].camera.project(surface.vertices)
+        raster = rasterize(uv[surface.faces], 128, 96, depth=z[surface.faces])
+        covered[stretch] = ((raster.face >= 0) & seen).sum() / seen.sum()
+        error[stretch] = np.abs(surface.vertices[:, 2] + 0.5).mean() / region.spacing
+    assert covered[1.0] < 0.65 and covered[4.0] > 0.85, covered
+    assert error[4.0] < 0.1 and error[4.0] < error[1.0] + 0.02, error
 
 
 def test_far_votes_next_to_a_depth_edge_are_the_ones_marked():
