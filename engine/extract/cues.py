@@ -141,9 +141,11 @@ def surface_cues(
     config: CueConfig = CueConfig(),
     seed: int = 0,
     adjacency: np.ndarray | None = None,
+    inferred: np.ndarray | None = None,
 ) -> Cues:
     """Every cue of a mesh (unit box) whose cameras' centres are ``camera_centres`` [N, 3];
-    ``adjacency``: the faces' ``labels.face_adjacency``, when the caller has it."""
+    ``adjacency``: the faces' ``labels.face_adjacency``, when the caller has it; ``inferred``: the
+    faces no depth map measured (``fit_ground_plane``)."""
     centroids = vertices[faces].mean(1)
     normals = face_normals(vertices, faces)
     areas = face_areas(vertices, faces)
@@ -154,7 +156,7 @@ def surface_cues(
     if n_faces < 10 or span <= 0:
         return Cues(up, span, None, values, on_plane=np.full(n_faces, -1, np.int64))
     vertical = np.abs(normals @ up) < config.vertical_cos
-    plane = fit_ground_plane(centroids, normals, areas, up, band=config.ground_band)
+    plane = fit_ground_plane(centroids, normals, areas, up, band=config.ground_band, inferred=inferred)
     if plane is not None:
         # up-facing along the plane's own normal: a street may slope (or the photos' up tilt)
         facing_up = normals @ plane.normal >= np.cos(np.radians(25.0))

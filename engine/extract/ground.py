@@ -43,8 +43,13 @@ def fit_ground_plane(
     min_share: float = 0.15,
     max_below: float = 0.03,
     max_slope_deg: float = 25.0,
+    inferred: np.ndarray | None = None,
 ) -> GroundPlane | None:
-    """The ground plane of a mesh (faces' ``centroids``, unit ``normals``, ``areas``), or None."""
+    """The ground plane of a mesh (faces' ``centroids``, unit ``normals``, ``areas``), or None.
+    ``inferred`` (bool per face): faces no photo pair measured (filled from the field's depth); they
+    do not count as standing below the plane. The field's fill under paving seen at a grazing
+    angle is a wavy sheet a few bands down (Herz-Jesus-P8: 4.2 % of the area, all of it inferred,
+    most of it facing down), and it vetoed the measured paving's plane."""
     heights = centroids @ up
     span = float(np.ptp(heights)) if len(heights) else 0.0
     facing = (normals @ up) >= np.cos(np.radians(max_tilt_deg))
@@ -63,7 +68,8 @@ def fit_ground_plane(
     distance = centroids @ normal - offset
     on = facing & (np.abs(distance) < width)
     share = float(areas[on].sum() / max(areas[facing].sum(), 1e-12))
-    below = float(areas[distance < -2 * width].sum() / max(areas.sum(), 1e-12))
+    counted = np.ones(len(areas), bool) if inferred is None else ~inferred
+    below = float(areas[counted & (distance < -2 * width)].sum() / max(areas[counted].sum(), 1e-12))
     if share < min_share or below > max_below:
         return None
     return GroundPlane(normal, offset, share, below)

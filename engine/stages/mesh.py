@@ -113,7 +113,7 @@ def mesh_set(run: SetRun, cfg: MeshConfig) -> dict[str, Any]:
     face_measured, face_source = face_sources(surface, measured, field_only, built.region.spacing)
     run.progress.check()
     result, objects, cues, corrected, teaching = label_and_teach(
-        run, cfg, data, surface, query, element_p, damage_p, built.region.spacing
+        run, cfg, data, surface, query, element_p, damage_p, built.region.spacing, face_source == 1
     )
     built.seconds["labels"] = round(time.monotonic() - started - sum(built.seconds.values()), 2)
     meshed = Meshed(built, query, result, face_measured, objects, face_source, fill)
@@ -164,15 +164,17 @@ def label_and_teach(
     element_p: np.ndarray,
     damage_p: np.ndarray,
     spacing: float,
+    inferred: np.ndarray | None = None,
 ) -> tuple[Any, list, Any, int, Any]:
-    """The faces' labels and objects (:func:`label_and_split`); then, with ``teach_steps``, the
+    """The faces' labels and objects (:func:`label_and_split`); ``inferred``: the faces filled from
+    the field's depth, which the ground plane's fit does not hold against it. Then, with ``teach_steps``, the
     IPSA network taught by those labels (engine/extract/teach.py) labels the photos again
     and the faces are labelled again from it: (labels, objects, cues or None, faces
     corrected, what the teaching did or None)."""
     from ..extract.labels import face_adjacency
 
     adjacency = face_adjacency(surface.faces)
-    cues = geometry_cues(cfg, [data.views[i] for i in data.train_views], surface, adjacency)
+    cues = geometry_cues(cfg, [data.views[i] for i in data.train_views], surface, adjacency, inferred)
     rgb = query["rgb"]
     result, objects, corrected = label_and_split(run, cfg, surface, element_p, damage_p, cues, adjacency, spacing, rgb)
     if cfg.teach_steps <= 0 or cfg.label_source == "field" or not len(surface.faces):
@@ -356,9 +358,16 @@ def follow_corrections(run: SetRun, surface: Any, result: Any, radius: float) ->
     return changed
 
 
-def geometry_cues(cfg: MeshConfig, views: list, surface: Any, adjacency: np.ndarray | None = None) -> Any:
+def geometry_cues(
+    cfg: MeshConfig,
+    views: list,
+    surface: Any,
+    adjacency: np.ndarray | None = None,
+    inferred: np.ndarray | None = None,
+) -> Any:
     """What the surface's shape says about its labels (engine/extract/cues.py), or None when
-    ``geometry_weight`` is 0 or the surface is empty; ``adjacency``: the faces', when known."""
+    ``geometry_weight`` is 0 or the surface is empty; ``adjacency``: the faces', when known;
+    ``inferred``: the faces filled from the field's depth."""
     from ..extract.cues import CueConfig, surface_cues
     from ..extract.report import up_direction
 
@@ -366,9 +375,8 @@ def geometry_cues(cfg: MeshConfig, views: list, surface: Any, adjacency: np.ndar
         return None
     up = up_direction([view.camera.R for view in views])
     centres = np.array([view.camera.center for view in views])
-    return surface_cues(
-        surface.vertices, surface.faces, up, centres, CueConfig(ground_band=cfg.ground_band), adjacency=adjacency
-    )
+    config = CueConfig(ground_band=cfg.ground_band)
+    return surface_cues(surface.vertices, surface.faces, up, centres, config, adjacency=adjacency, inferred=inferred)
 
 
 def face_sources(surface: Any, measured: list, field_only: list, spacing: float) -> tuple[np.ndarray, np.ndarray]:

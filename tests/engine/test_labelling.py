@@ -85,6 +85,25 @@ def test_the_ground_plane_is_found_under_the_portal_and_not_under_a_bracket_in_t
     assert ground.fit_ground_plane(v[f].mean(1), face_normals(v, f), face_areas(v, f), UP) is None
 
 
+def test_a_sheet_the_field_filled_under_the_paving_does_not_veto_its_ground_plane(scene):
+    """Herz-Jesus-P8: the field's depth filled holes under the paving with a wavy sheet a few bands
+    down (4 % of the area, all of it inferred); counted as standing below the plane, it vetoed it."""
+    vertices, faces, truth, areas, _ = scene
+    sheet = trimesh.creation.box((1.2, 1.2, 0.002))
+    sheet.apply_translation((0, 0, -0.25))
+    sv, sf = np.asarray(sheet.vertices), np.asarray(sheet.faces)
+    v = np.concatenate([vertices, sv])
+    f = np.concatenate([faces, sf + len(vertices)])
+    c, n, a = v[f].mean(1), face_normals(v, f), face_areas(v, f)
+    under = np.arange(len(f)) >= len(faces)
+    assert a[under].sum() > 0.04 * a.sum()
+    assert ground.fit_ground_plane(c, n, a, UP) is None  # the sheet counts: vetoed
+    plane = ground.fit_ground_plane(c, n, a, UP, inferred=under)
+    assert plane is not None and plane.normal @ UP > 0.999 and abs(plane.offset) < 0.01
+    # what the photos measured below still vetoes it
+    assert ground.fit_ground_plane(c, n, a, UP, inferred=np.zeros(len(f), bool)) is None
+
+
 def test_each_cue_lies_on_its_element(scene):
     vertices, faces, truth, areas, cues = scene
     expected = {"ground": "ground", "wall": "wall", "recess": "opening", "column": "column"}
