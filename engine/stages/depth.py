@@ -3,12 +3,17 @@
 Per photo set, every training photo (the field's held-out photos stay out, as from
 every stage that makes geometry) is matched against its best neighbours from the SfM
 model by PatchMatch with slanted planes (engine/mvs/patchmatch.py), then each map keeps
-the depths that its neighbours' maps agree with (engine/mvs/consistency.py). Textureless
-and mirror-like regions find no consistent depth and stay holes, never floaters.
+the depths that its neighbours' maps agree with (engine/mvs/consistency.py). A second
+pass (``depth.refine-iterations``) moves only the pixels that filter left without depth,
+drawn towards the planes their reliable surroundings span (ACMP's planar prior,
+engine/mvs/prior.py) and towards agreeing with the neighbours' first-pass maps (ACMM's
+geometric consistency); the filter runs again on its maps. Regions too flat to match
+stay holes, never floaters.
 
 Outputs in ``depth/<set id>/``: ``maps/<photo>.npz`` (engine/mvs/maps.py),
-``previews/<photo>.png`` (photo | depth | normal | confidence), ``raw/`` (the unfiltered
-maps: a cancelled run resumes at the next photo without one), ``depth.json``.
+``previews/<photo>.png`` (photo | depth | normal | confidence), ``raw/`` and ``prior/`` (the
+unfiltered maps of each pass: a cancelled run resumes at the next photo without one),
+``depth.json`` (per photo: ``valid_share`` kept, ``first_pass_share``, ``prior_share``, seconds).
 """
 
 from typing import TYPE_CHECKING, Any
