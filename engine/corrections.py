@@ -30,7 +30,7 @@ from . import files
 from .core import taxonomy
 from .core.names import CORRECTIONS_FILE
 from .errors import EngineError
-from .records import MESH_ARRAYS
+from .records import MeshArrays
 from .stages import outputs
 
 if TYPE_CHECKING:
@@ -87,7 +87,7 @@ def resolve(job: "Job", entries: list[dict[str, Any]]) -> list[dict[str, Any]]:
     for n, entry in enumerate(entries, 1):
         set_id = entry["set"]
         if set_id not in meshes:
-            if not (job.stage_dir("mesh") / set_id / MESH_ARRAYS).is_file():
+            if not (job.stage_dir("mesh") / set_id / MeshArrays.FILE).is_file():
                 raise EngineError(
                     "CORRECTIONS_INVALID",
                     f"correction {n}: photo set {set_id!r} has no labelled surface in this job yet",
@@ -103,7 +103,7 @@ def resolve(job: "Job", entries: list[dict[str, Any]]) -> list[dict[str, Any]]:
                 "correct an imported object of this job's latest results (import them again after a run)",
             )
         faces = objects[entry["object"]].face_index
-        centroids = mesh.arrays["vertices"][mesh.arrays["faces"][faces]].mean(1)
+        centroids = mesh.arrays.vertices[mesh.arrays.faces[faces]].mean(1)
         if entry.get("points") is not None:
             if set_id not in frames:
                 frames[set_id] = _unit_from_package(job, set_id, mesh)
@@ -124,8 +124,7 @@ def resolve(job: "Job", entries: list[dict[str, Any]]) -> list[dict[str, Any]]:
 
 def _unit_from_package(job: "Job", set_id: str, mesh: Any) -> np.ndarray:
     """The 4x4 taking the result package's frame (what Blender shows) back to the surface's own."""
-    summary = next(s for s in outputs.sfm_sets(job) if s["id"] == set_id)
-    _, scale = outputs.packaged_set(job, summary)
+    _, scale = outputs.packaged_set(job, outputs.sfm_summary(job, set_id))
     _, export_from_unit = mesh.package_frame(job, job.config.export.upright, scale)
     return np.linalg.inv(np.asarray(export_from_unit, float))
 

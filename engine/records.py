@@ -11,11 +11,12 @@ libraries (``sfm``, ``mvs``, ``field``, ``extract``, ...) < ``engine.stages``.
 """
 
 import dataclasses
+import json
 import math
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, ClassVar, Optional
+from typing import IO, Any, ClassVar, Optional
 
 import numpy as np
 
@@ -198,12 +199,89 @@ class SfmCameras:
         return _parsed(path, parse)
 
 
+@dataclass(frozen=True)
+class SetScale:
+    """How a set's frame was scaled: ``source`` "markers", "scale_bar", "typed distance" (the user
+    typed a distance, ``export.typed-scale``) or "unscaled"."""
+
+    source: str = "unscaled"
+    metres_per_unit: Optional[float] = None
+    relative_uncertainty: Optional[float] = None  # one standard error, as a fraction of the scale
+    markers: tuple[int, ...] = ()  # the marker ids the scale came from
+    note: str = ""
+
+    def to_json(self) -> dict[str, Any]:
+        return {**dataclasses.asdict(self), "markers": list(self.markers)}
+
+    @classmethod
+    def from_json(cls, data: dict[str, Any]) -> "SetScale":
+        return cls(
+            str(data.get("source", "unscaled")),
+            data.get("metres_per_unit"),
+            data.get("relative_uncertainty"),
+            tuple(int(m) for m in data.get("markers", ())),
+            str(data.get("note", "")),
+        )
+
+
+@dataclass(frozen=True)
+class SfmSummary:
+    """One set's entry in ``sfm/sfm.json``: how its reconstruction went (the quality figures the
+    report and the benchmarks give), its units and scale."""
+
+    id: str
+    name: str
+    registered: int
+    total: int
+    models: int  # the separate models mapping made (the largest is kept)
+    matching: str  # "exhaustive" or "sequential"
+    pairs: int
+    shared_intrinsics: bool
+    mean_reprojection_error_px: float
+    mean_track_length: float
+    points: int
+    units: str  # "metres" or "model"
+    scale: SetScale
+    unregistered: dict[str, str]  # photo: why it was not placed
+    seconds: dict[str, float]  # per step
+
+    @property
+    def ref(self) -> "SetRef":
+        return SetRef(self.id, self.name)
+
+    @property
+    def metres(self) -> bool:
+        return self.units == "metres"
+
+    def to_json(self) -> dict[str, Any]:
+        return {**dataclasses.asdict(self), "scale": self.scale.to_json()}
+
+    @classmethod
+    def from_json(cls, data: dict[str, Any]) -> "SfmSummary":
+        return cls(
+            id=str(data["id"]),
+            name=str(data["name"]),
+            registered=int(data["registered"]),
+            total=int(data["total"]),
+            models=int(data.get("models", 1)),
+            matching=str(data.get("matching", "")),
+            pairs=int(data.get("pairs", 0)),
+            shared_intrinsics=bool(data.get("shared_intrinsics", False)),
+            mean_reprojection_error_px=float(data["mean_reprojection_error_px"]),
+            mean_track_length=float(data.get("mean_track_length", 0.0)),
+            points=int(data["points"]),
+            units=str(data.get("units", "model")),
+            scale=SetScale.from_json(data.get("scale") or {}),
+            unregistered={str(k): str(v) for k, v in (data.get("unregistered") or {}).items()},
+            seconds={str(k): float(v) for k, v in (data.get("seconds") or {}).items()},
+        )
+
+
 # Files that stay in their own formats, named once here: the sfm stage's sparse points (binary PLY,
-# engine.sfm.outputs), the field stage's weights (torch, engine.extract.field_io) and the mesh
-# stage's arrays (npz: vertices, faces, per-face labels and sources, the objects' faces).
+# engine.sfm.outputs) and the field stage's weights (torch, engine.extract.field_io). The mesh
+# stage's arrays are :class:`MeshArrays`.
 SPARSE_POINTS = "points.ply"
 FIELD_WEIGHTS = "field.pt"
-MESH_ARRAYS = "mesh.npz"
 
 
 # ---------------------------------------------------------------------- the photo sets
@@ -226,10 +304,20 @@ class StageSets:
 
     stage: str
     sets: tuple[dict[str, Any], ...]
+    folder: Optional[Path] = field(default=None, compare=False)  # where it was read from
 
     @staticmethod
     def file_name(stage: str) -> str:
         return f"{stage}.json"
+
+    def parsed(self, parse: Callable[[dict[str, Any]], Any]) -> list[Any]:
+        """Each set's summary as a typed record (``parse``, e.g. :meth:`SfmSummary.from_json`);
+        OUTPUT_DAMAGED naming the file and the field when one does not parse."""
+        path = (self.folder or Path(".")) / self.file_name(self.stage)
+        try:
+            return [parse(summary) for summary in self.sets]
+        except (KeyError, TypeError, ValueError) as exc:
+            raise files.damaged(path, f"its field {exc} is missing or malformed") from None
 
     @property
     def refs(self) -> list[SetRef]:
@@ -254,7 +342,7 @@ class StageSets:
         sets = data.get("sets") if isinstance(data, dict) else None
         if not isinstance(sets, list) or not all(isinstance(s, dict) and "id" in s and "name" in s for s in sets):
             raise files.damaged(path, "its sets (each with an id and a name) are missing or malformed")
-        return cls(stage, tuple(sets))
+        return cls(stage, tuple(sets), Path(folder))
 
 
 @dataclass(frozen=True)
@@ -328,6 +416,58 @@ class IngestSet:
 
 
 @dataclass(frozen=True)
+class JournalLine:
+    """A line of ``photos.jsonl``, the resumable record of one photo read: taken or refused."""
+
+    set: str
+    source_name: str
+    photo: IngestPhoto | None = None
+    rejected: RejectedPhoto | None = None
+
+    def to_json(self) -> dict[str, Any]:
+        head = {"set": self.set, "source_name": self.source_name}
+        if self.photo is not None:
+            return {**head, "status": "used", **self.photo.to_json()}
+        assert self.rejected is not None
+        r = self.rejected
+        return {**head, "status": "rejected", "source": r.source, "code": r.code, "reason": r.reason}
+
+    @classmethod
+    def from_json(cls, data: dict[str, Any]) -> "JournalLine":
+        """KeyError or TypeError on a line that is not one (a line cut short: the photo is read again)."""
+        if data["status"] == "used":
+            return cls(data["set"], data["source_name"], photo=IngestPhoto.from_json(data))
+        return cls(
+            data["set"], data["source_name"], rejected=RejectedPhoto(data["source"], data["code"], data["reason"])
+        )
+
+
+class IngestJournal:
+    """``.ingest.partial/photos.jsonl``: the ingest stage's resumable record, a :class:`JournalLine`
+    per photo read, appended and flushed as each is done."""
+
+    FILE: ClassVar[str] = "photos.jsonl"
+
+    @staticmethod
+    def append(stream: IO[str], line: JournalLine) -> None:
+        stream.write(json.dumps(line.to_json(), ensure_ascii=False) + "\n")
+        stream.flush()
+
+    @staticmethod
+    def read(path: Path) -> dict[tuple[str, str], JournalLine]:
+        """The photos a cut-short run read, by (set, file name); a line cut short by a crash is left
+        out (that photo is read again)."""
+        done: dict[tuple[str, str], JournalLine] = {}
+        for text in path.read_text(encoding="utf-8").splitlines():
+            try:
+                line = JournalLine.from_json(json.loads(text))
+            except (ValueError, KeyError, TypeError):
+                continue
+            done[(line.set, line.source_name)] = line
+        return done
+
+
+@dataclass(frozen=True)
 class IngestRecord:
     """``ingest/ingest.json``: every photo set's photos taken (with their working copies) and refused."""
 
@@ -394,13 +534,38 @@ class IngestRecord:
 @dataclass(frozen=True)
 class DepthPhoto:
     """One training photo's depth map as the depth stage recorded it (``map``: its file relative to
-    the set's folder, None when the photo got none)."""
+    the set's folder, None when the photo got none). Shares are of the map's pixels; the seconds and
+    the second pass' figures are None where that pass did not run in this job (resumed, or off)."""
 
     name: str
     map: Optional[str]
     neighbours: tuple[str, ...] = ()
-    valid_share: float = 0.0  # of its pixels, after the filter across photos
+    valid_share: float = 0.0  # after the filter across photos (of the second pass' maps, when it ran)
     raw_share: float = 0.0  # before it
+    first_pass_share: float = 0.0  # the first pass' map after the filter
+    size: tuple[int, int] = (0, 0)  # the map's width and height
+    seconds: Optional[float] = None  # the first pass
+    prior_seconds: Optional[float] = None  # the second pass
+    prior_share: Optional[float] = None  # of the pixels the second pass searched, those with a plane prior
+
+    def to_json(self) -> dict[str, Any]:
+        return {**dataclasses.asdict(self), "neighbours": list(self.neighbours), "size": list(self.size)}
+
+    @classmethod
+    def from_json(cls, data: dict[str, Any]) -> "DepthPhoto":
+        size = data.get("size") or (0, 0)
+        return cls(
+            str(data["name"]),
+            data.get("map"),
+            tuple(data.get("neighbours", ())),
+            float(data.get("valid_share", 0.0)),
+            float(data.get("raw_share", 0.0)),
+            float(data.get("first_pass_share", 0.0)),
+            (int(size[0]), int(size[1])),
+            data.get("seconds"),
+            data.get("prior_seconds"),
+            data.get("prior_share"),
+        )
 
 
 @dataclass(frozen=True)
@@ -410,6 +575,11 @@ class DepthSet:
     folder: Path
     photos: tuple[DepthPhoto, ...]
     held_out: tuple[str, ...]
+    id: str = ""
+    name: str = ""
+    mean_valid_share: float = 0.0  # over the photos with a map
+    seconds: float = 0.0
+    device: str = ""
 
     @property
     def names(self) -> list[str]:
@@ -419,24 +589,141 @@ class DepthSet:
     def map_paths(self) -> list[Path]:
         return [self.folder / p.map for p in self.photos if p.map]
 
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "id": self.id,
+            "name": self.name,
+            "photos": [p.to_json() for p in self.photos],
+            "held_out": list(self.held_out),
+            "maps": len(self.names),
+            "mean_valid_share": self.mean_valid_share,
+            "seconds": self.seconds,
+            "device": self.device,
+        }
+
+    @classmethod
+    def from_json(cls, folder: Path, data: dict[str, Any]) -> "DepthSet":
+        return cls(
+            Path(folder),
+            tuple(DepthPhoto.from_json(p) for p in data["photos"]),
+            tuple(data.get("held_out", ())),
+            str(data.get("id", "")),
+            str(data.get("name", "")),
+            float(data.get("mean_valid_share", 0.0)),
+            float(data.get("seconds", 0.0)),
+            str(data.get("device", "")),
+        )
+
     @classmethod
     def read(cls, folder: Path) -> "DepthSet":
-        path = Path(folder) / StageSets.file_name("depth")
+        return _parsed(Path(folder) / StageSets.file_name("depth"), lambda data: cls.from_json(folder, data))
 
-        def parse(data: Any) -> Any:
-            photos = tuple(
-                DepthPhoto(
-                    str(p["name"]),
-                    p.get("map"),
-                    tuple(p.get("neighbours", ())),
-                    float(p.get("valid_share", 0.0)),
-                    float(p.get("raw_share", 0.0)),
-                )
-                for p in data["photos"]
-            )
-            return cls(Path(folder), photos, tuple(data.get("held_out", ())))
 
-        return _parsed(path, parse)
+# ---------------------------------------------------------------------- field
+
+
+@dataclass(frozen=True)
+class HeldOutScore:
+    """A held-out photo's render by the field, scored against the photo."""
+
+    view: str
+    psnr: float
+    ssim: float
+
+    @classmethod
+    def from_json(cls, data: dict[str, Any]) -> "HeldOutScore":
+        return cls(str(data["view"]), float(data["psnr"]), float(data["ssim"]))
+
+
+@dataclass(frozen=True)
+class FieldSummary:
+    """``field/<set>/field.json``: the split the field trained on (the train / held-out split every
+    later stage reads from here), how the training went and the held-out scores (NaN for none)."""
+
+    id: str
+    name: str
+    train: tuple[str, ...]
+    held_out: tuple[str, ...]
+    psnr: float  # the held-out photos' mean
+    ssim: float
+    scores: tuple[HeldOutScore, ...]
+    eval_scale: float  # the held-out photos were rendered at this share of their size
+    device: str
+    steps: int
+    train_seconds: float
+    eval_seconds: float
+    skipped_steps: int
+    labels: bool  # trained with label masks
+    final_train_psnr: Optional[float]
+    samples_per_ray: Optional[float]
+    occupied_share: Optional[float]
+    sampler: str
+    depth_views: int  # photos whose depth maps guided the sampling
+    soft_label_views: int  # photos whose network probabilities were the labels
+    region: Optional[tuple[tuple[float, float, float], tuple[float, float, float]]]  # contracted: (centre, half)
+    scene_from_unit: np.ndarray = field(compare=False, default_factory=lambda: np.eye(4))
+
+    def to_json(self) -> dict[str, Any]:
+        region = None if self.region is None else {"centre": list(self.region[0]), "half": list(self.region[1])}
+        return {
+            "id": self.id,
+            "name": self.name,
+            "device": self.device,
+            "steps": self.steps,
+            "train_seconds": self.train_seconds,
+            "eval_seconds": self.eval_seconds,
+            "skipped_steps": self.skipped_steps,
+            "train": list(self.train),
+            "held_out": list(self.held_out),
+            "train_photos": len(self.train),
+            "labels": self.labels,
+            "final_train_psnr": self.final_train_psnr,
+            "samples_per_ray": self.samples_per_ray,
+            "occupied_share": self.occupied_share,
+            "sampler": self.sampler,
+            "depth_views": self.depth_views,
+            "soft_label_views": self.soft_label_views,
+            "region": region,
+            "eval": {
+                "psnr": self.psnr,
+                "ssim": self.ssim,
+                "scale": self.eval_scale,
+                "views": [dataclasses.asdict(v) for v in self.scores],
+            },
+            "scene_from_unit": np.asarray(self.scene_from_unit, float).tolist(),
+        }
+
+    @classmethod
+    def from_json(cls, data: dict[str, Any]) -> "FieldSummary":
+        evaluation = data.get("eval") or {}
+        scores = tuple(HeldOutScore.from_json(v) for v in evaluation.get("views", ()))
+        # a field.json from before the split was recorded names its held-out photos as its evaluation views
+        held_out = tuple(data["held_out"]) if "held_out" in data else tuple(v.view for v in scores)
+        region = data.get("region")
+        return cls(
+            id=str(data["id"]),
+            name=str(data["name"]),
+            train=tuple(data.get("train", ())),
+            held_out=held_out,
+            psnr=float(evaluation.get("psnr", math.nan)),
+            ssim=float(evaluation.get("ssim", math.nan)),
+            scores=scores,
+            eval_scale=float(evaluation.get("scale", 1.0)),
+            device=str(data.get("device", "")),
+            steps=int(data.get("steps", 0)),
+            train_seconds=float(data.get("train_seconds", 0.0)),
+            eval_seconds=float(data.get("eval_seconds", 0.0)),
+            skipped_steps=int(data.get("skipped_steps", 0)),
+            labels=bool(data.get("labels", False)),
+            final_train_psnr=data.get("final_train_psnr"),
+            samples_per_ray=data.get("samples_per_ray"),
+            occupied_share=data.get("occupied_share"),
+            sampler=str(data.get("sampler", "")),
+            depth_views=int(data.get("depth_views", 0)),
+            soft_label_views=int(data.get("soft_label_views", 0)),
+            region=None if not region else (tuple(region["centre"]), tuple(region["half"])),
+            scene_from_unit=np.asarray(data.get("scene_from_unit", np.eye(4)), float),
+        )
 
 
 # ---------------------------------------------------------------------- mesh
@@ -477,4 +764,138 @@ class MeshObject:
             float(data.get("measured_share", 0.0)),
             float(data.get("field_share", 0.0)),
             np.asarray(face_index, np.int64),
+        )
+
+
+# Where a face of the surface comes from (``MeshArrays.source``).
+SOURCE_MEASURED, SOURCE_FIELD, SOURCE_PATCHED = 0, 1, 2
+
+
+@dataclass(frozen=True)
+class MeshArrays:
+    """``mesh/<set>/mesh.npz``: one set's labelled surface in the unit box, per face its labels,
+    their confidences, the field's colour and where it comes from; the objects' faces
+    (:class:`MeshObject`, from ``mesh.json``) as one index array with offsets."""
+
+    FILE: ClassVar[str] = "mesh.npz"
+
+    vertices: np.ndarray  # float64 [V, 3], unit box
+    faces: np.ndarray  # int64 [F, 3]
+    element: np.ndarray  # [F] element label ids (engine.core.taxonomy.ELEMENTS)
+    damage: np.ndarray  # [F] damage label ids
+    element_confidence: np.ndarray  # [F]
+    damage_probability: np.ndarray  # [F]
+    face_rgb: np.ndarray  # float32 [F, 3], the field's colour
+    measured: np.ndarray  # bool [F]: a depth map ends on the face
+    source: np.ndarray  # [F]: SOURCE_MEASURED, SOURCE_FIELD (the field's depth filled it), SOURCE_PATCHED
+    scene_from_unit: np.ndarray  # float64 [4, 4]
+    object_faces: tuple[np.ndarray, ...] = ()  # int64 face indices of each object, in mesh.json's order
+
+    def write(self, folder: Path) -> Path:
+        path = Path(folder) / self.FILE
+        files.save_npz(
+            path,
+            vertices=self.vertices.astype(np.float32),
+            faces=self.faces.astype(np.int32),
+            element=self.element,
+            damage=self.damage,
+            element_confidence=self.element_confidence,
+            damage_probability=self.damage_probability,
+            face_rgb=self.face_rgb.astype(np.float32),
+            measured=self.measured.astype(bool),
+            source=self.source,
+            object_faces=np.concatenate(self.object_faces or (np.zeros(0),)).astype(np.int32),
+            object_offsets=np.cumsum([0] + [len(f) for f in self.object_faces]).astype(np.int64),
+            scene_from_unit=np.asarray(self.scene_from_unit, np.float64),
+        )
+        return path
+
+    @classmethod
+    def read(cls, folder: Path) -> "MeshArrays":
+        path = Path(folder) / cls.FILE
+        arrays = files.load_npz(path)
+        try:
+            faces = arrays["faces"].astype(np.int64)
+            offsets, flat = arrays["object_offsets"], arrays["object_faces"].astype(np.int64)
+            return cls(
+                vertices=arrays["vertices"].astype(np.float64),
+                faces=faces,
+                element=arrays["element"],
+                damage=arrays["damage"],
+                element_confidence=arrays["element_confidence"],
+                damage_probability=arrays["damage_probability"],
+                face_rgb=arrays["face_rgb"],
+                measured=arrays["measured"].astype(bool),
+                source=arrays["source"],
+                scene_from_unit=np.asarray(arrays["scene_from_unit"], np.float64),
+                object_faces=tuple(flat[offsets[n] : offsets[n + 1]] for n in range(len(offsets) - 1)),
+            )
+        except KeyError as exc:
+            raise files.damaged(path, f"its array {exc} is missing") from None
+
+
+# ---------------------------------------------------------------------- texture
+
+
+@dataclass(frozen=True)
+class TextureObject:
+    """One object's baked atlas (``texture/<set>/<object>.npz`` and its maps' PNGs): ``maps`` names
+    each map's file in the set's folder ("color", and with ``texture.label-maps`` "label", "damage")."""
+
+    name: str
+    size: int  # texels a side
+    faces: int
+    uv_vertices: int
+    seen: float  # the share of its texels some photo sees (the rest: the field's colour)
+    maps: dict[str, str]
+    unwrap_seconds: float
+    seconds: float
+
+    @classmethod
+    def from_json(cls, data: dict[str, Any]) -> "TextureObject":
+        return cls(
+            str(data["name"]),
+            int(data["size"]),
+            int(data.get("faces", 0)),
+            int(data.get("uv_vertices", 0)),
+            float(data["seen"]),
+            {str(k): str(v) for k, v in data["maps"].items()},
+            float(data.get("unwrap_seconds", 0.0)),
+            float(data.get("seconds", 0.0)),
+        )
+
+
+@dataclass(frozen=True)
+class TextureSummary:
+    """``texture/<set>/texture.json``: the set's baked objects."""
+
+    id: str
+    name: str
+    photos: int  # baked from
+    objects: tuple[TextureObject, ...]
+    seen: float  # over all objects, by texel area
+    gains: tuple[tuple[float, float, float], ...]  # each photo's exposure gain per channel
+    seconds: float
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "id": self.id,
+            "name": self.name,
+            "photos": self.photos,
+            "objects": [dataclasses.asdict(o) for o in self.objects],
+            "seen": self.seen,
+            "gains": [list(g) for g in self.gains],
+            "seconds": self.seconds,
+        }
+
+    @classmethod
+    def from_json(cls, data: dict[str, Any]) -> "TextureSummary":
+        return cls(
+            str(data["id"]),
+            str(data["name"]),
+            int(data.get("photos", 0)),
+            tuple(TextureObject.from_json(o) for o in data["objects"]),
+            float(data["seen"]),
+            tuple(tuple(float(c) for c in g) for g in data.get("gains", ())),  # type: ignore[misc]
+            float(data.get("seconds", 0.0)),
         )

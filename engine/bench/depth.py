@@ -39,8 +39,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def main(args: Any) -> int:
     from ..job import Job
-    from ..mvs.maps import DepthMap
-    from ..mvs.pipeline import SetInputs, estimate_set
     from ..stages import outputs
     from ..stages.depth import depth_settings
 
@@ -53,53 +51,61 @@ def main(args: Any) -> int:
     for ref in outputs.stage_sets(job, "sfm").refs:
         sfm = outputs.SfmSet.load(job, ref.id)
         data = sfm.photo_set(sfm.held_out(job.config.field.eval_every))
-        views = [data.views[i] for i in data.train_views]
-        inputs = SetInputs([v.name for v in views], [v.image for v in views], [v.camera for v in views], data.points)
-        with tempfile.TemporaryDirectory(prefix="yingzao-bench-depth-") as folder:
-            one, two = Path(folder) / "one", Path(folder) / "two"
-            one.mkdir()
-            two.mkdir()
-            quiet: dict[str, Any] = {"report": lambda *a: None, "check": lambda: None, "warn": lambda *a: None}
-            started = time.monotonic()
-            first = estimate_set(inputs, dataclasses.replace(settings, prior=None), one, args.device, **quiet)
-            first_seconds = time.monotonic() - started
-            shutil.copytree(one / "raw", two / "raw", dirs_exist_ok=True)  # the same first pass
-            started = time.monotonic()
-            both = estimate_set(inputs, settings, two, args.device, **quiet)
-            second_seconds = time.monotonic() - started
-            for view, a, b in zip(views, first["photos"], both["photos"], strict=True):
-                rows.append(
-                    {
-                        "set": ref.id,
-                        "photo": view.name,
-                        "first_pass_share": a.get("valid_share"),
-                        "both_passes_share": b.get("valid_share"),
-                        "prior_share": b.get("prior_share"),
-                        "first_pass_seconds": a.get("seconds"),
-                        "second_pass_seconds": b.get("prior_seconds"),
-                    }
-                )
-                if args.pictures and a.get("map") and b.get("map"):
-                    _picture(
-                        Path(args.pictures), ref.id, view, DepthMap.load(one / a["map"]), DepthMap.load(two / b["map"])
-                    )
-            rows.append(
-                {
-                    "set": ref.id,
-                    "photo": "all (stage seconds)",
-                    "first_pass_share": _mean(rows, ref.id, "first_pass_share"),
-                    "both_passes_share": _mean(rows, ref.id, "both_passes_share"),
-                    "prior_share": _mean(rows, ref.id, "prior_share"),
-                    "first_pass_seconds": round(first_seconds, 2),
-                    "second_pass_seconds": round(second_seconds, 2),
-                }
-            )
+        rows += _measure_set(ref.id, [data.views[i] for i in data.train_views], data.points, settings, args)
     _print(rows)
     out = Path(args.out) if args.out else REPO / "bench" / "out" / f"depth-{job.root.name}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"job": str(job.root), "device": args.device, "photos": rows}, indent=2), "utf-8")
     print(f"wrote {out}")
     return 0
+
+
+def _measure_set(set_id: str, views: list, points: Any, settings: Any, args: Any) -> list[dict[str, Any]]:
+    """One set's photos through the first pass alone and through both passes (the first pass'
+    maps shared): a row per photo and one for the set."""
+    from ..mvs.maps import DepthMap
+    from ..mvs.pipeline import SetInputs, estimate_set
+
+    inputs = SetInputs([v.name for v in views], [v.image for v in views], [v.camera for v in views], points)
+    rows: list[dict[str, Any]] = []
+    with tempfile.TemporaryDirectory(prefix="yingzao-bench-depth-") as folder:
+        one, two = Path(folder) / "one", Path(folder) / "two"
+        one.mkdir()
+        two.mkdir()
+        quiet: dict[str, Any] = {"report": lambda *a: None, "check": lambda: None, "warn": lambda *a: None}
+        started = time.monotonic()
+        first = estimate_set(inputs, dataclasses.replace(settings, prior=None), one, args.device, **quiet)
+        first_seconds = time.monotonic() - started
+        shutil.copytree(one / "raw", two / "raw", dirs_exist_ok=True)  # the same first pass
+        started = time.monotonic()
+        both = estimate_set(inputs, settings, two, args.device, **quiet)
+        second_seconds = time.monotonic() - started
+        for view, a, b in zip(views, first, both, strict=True):
+            rows.append(
+                {
+                    "set": set_id,
+                    "photo": view.name,
+                    "first_pass_share": a.valid_share if a.map else None,
+                    "both_passes_share": b.valid_share if b.map else None,
+                    "prior_share": b.prior_share,
+                    "first_pass_seconds": a.seconds,
+                    "second_pass_seconds": b.prior_seconds,
+                }
+            )
+            if args.pictures and a.map and b.map:
+                _picture(Path(args.pictures), set_id, view, DepthMap.load(one / a.map), DepthMap.load(two / b.map))
+    rows.append(
+        {
+            "set": set_id,
+            "photo": "all (stage seconds)",
+            "first_pass_share": _mean(rows, set_id, "first_pass_share"),
+            "both_passes_share": _mean(rows, set_id, "both_passes_share"),
+            "prior_share": _mean(rows, set_id, "prior_share"),
+            "first_pass_seconds": round(first_seconds, 2),
+            "second_pass_seconds": round(second_seconds, 2),
+        }
+    )
+    return rows
 
 
 def _mean(rows: list[dict[str, Any]], set_id: str, key: str) -> float | None:

@@ -255,7 +255,7 @@ def surface_scores_of(
     rng = np.random.default_rng(0)
     mesh_set = outputs.MeshSet.load(job, set_id)
     gt_from_unit = (
-        package.sim.matrix() @ np.asarray(package.set_entry["export_from_sfm"]) @ mesh_set.arrays["scene_from_unit"]
+        package.sim.matrix() @ np.asarray(package.set_entry["export_from_sfm"]) @ mesh_set.arrays.scene_from_unit
     )
     unit_from_gt = np.linalg.inv(gt_from_unit)
     truth_points = truth.visible_points(stride=2)
@@ -347,8 +347,8 @@ def texture_scores(args: Any, scene: Path, job: Path, package: Package, truth: A
     set_id = package.set_entry["id"]
     source = outputs.IngestOutputs.load(job).source_names(set_id)
     views = []
-    for row in outputs.FieldSet.load(job, set_id).summary["eval"]["views"]:
-        name = source.get(row["view"], row["view"])
+    for row in outputs.FieldSet.load(job, set_id).summary.scores:
+        name = source.get(row.view, row.view)
         photo = cv2.cvtColor(cv2.imread(str(scene / "images" / name)), cv2.COLOR_BGR2RGB).astype(np.float32) / 255
         image, covered = render_textured(package.elements + package.damages, truth.cameras[name])
         mask = covered & (truth.depth(name) > 0)

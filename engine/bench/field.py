@@ -39,13 +39,17 @@ import json
 import math
 import tempfile
 import time
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from ..records import SfmCameras
 from .engine_run import REPO, run_engine
+
+if TYPE_CHECKING:
+    from ..field.train import Evaluation, ViewScore
 
 METHODS: dict[str, dict[str, Any]] = {
     "guided": {},
@@ -190,7 +194,7 @@ def train_with_probes(
 
 def method_row(
     curve: list,
-    result: dict[str, Any],
+    result: "Evaluation",
     render_samples: Any,
     last: dict[str, float],
     depth: Any,
@@ -201,18 +205,16 @@ def method_row(
     return {
         "steps": curve[-1][1],
         "seconds": curve[-1][0],
-        "psnr": result["psnr"],
-        "ssim": result["ssim"],
-        "psnr_area": result.get("psnr_area", result["psnr"]),
-        "psnr_full": result.get("psnr_full", result["psnr"]),
+        "psnr": result.psnr,
+        "ssim": result.ssim,
+        "psnr_area": result.psnr if result.psnr_area is None else result.psnr_area,
+        "psnr_full": result.psnr if result.psnr_full is None else result.psnr_full,
         "s_per_step": curve[-1][0] / max(1, curve[-1][1]),
         "samples_per_ray": render_samples,
         "train_samples_per_ray": last.get("samples_per_ray"),
         "proposal_samples_per_ray": last.get("proposal_samples"),
         "depth": depth,
-        "per_view": [
-            {k: v[k] for k in ("view", "psnr", "psnr_area", "psnr_full", "ssim") if k in v} for v in result["views"]
-        ],
+        "per_view": [v.to_json() for v in result.views],
         "curve": curve,
         "peak_rss_gib": round(peak_memory / 2**30, 2),
         "config": overrides,
@@ -244,17 +246,17 @@ def train_method(
     curve, last, peak_memory = train_with_probes(trainer, probe_set, budget, steps)
     started = time.monotonic()
     result = trainer.evaluate(scale=eval_scale, area=True)
-    depth = depth_errors(data, result["views"], truth) if truth is not None else None
+    depth = depth_errors(data, result.views, truth) if truth is not None else None
     # what a render evaluates per ray (training adds 3 on the measured depth of measured rays)
     render_samples = trainer.sampling.n_fine if trainer.proposal else last.get("samples_per_ray")
     if pictures is not None:
         from ..stages.field import write_preview
 
         pictures.mkdir(parents=True, exist_ok=True)
-        for row in result["views"]:
-            write_preview(pictures / f"{name}-{Path(row['view']).stem}.png", row["render"])
+        for row in result.views:
+            write_preview(pictures / f"{name}-{Path(row.view).stem}.png", row.render)
     print(
-        f"  {name}: {trainer.step} steps in {trainer.elapsed:.0f} s, held-out PSNR {result['psnr']:.2f} dB"
+        f"  {name}: {trainer.step} steps in {trainer.elapsed:.0f} s, held-out PSNR {result.psnr:.2f} dB"
         + (f", depth median error {depth['median_mm']:.1f} mm" if depth else "")
         + f" (render {time.monotonic() - started:.0f} s)",
         flush=True,
@@ -264,7 +266,7 @@ def train_method(
     return method_row(curve, result, render_samples, last, depth, peak_memory, overrides)
 
 
-def depth_errors(data: Any, rows: list[dict[str, Any]], truth: Any) -> dict[str, Any] | None:
+def depth_errors(data: Any, rows: "Sequence[ViewScore]", truth: Any) -> dict[str, Any] | None:
     """The held-out renders' depth against a sample scene's true depth, in mm: the cameras
     of ``data`` (unit frame) aligned to the true ones by a similarity, each rendered
     pixel's expected depth (where its opacity passes 0.5) against the true z-depth."""
@@ -280,18 +282,18 @@ def depth_errors(data: Any, rows: list[dict[str, Any]], truth: Any) -> dict[str,
     )
     errors, covered, total = [], 0, 0
     for row in rows:
-        render = row["render"]
-        h, w = render["depth"].shape
-        camera = by_name[row["view"]].camera.scaled(w, h)
-        true = truth.depth(row["view"])
+        render = row.render
+        h, w = render.depth.shape
+        camera = by_name[row.view].camera.scaled(w, h)
+        true = truth.depth(row.view)
         v, u = np.mgrid[0:h, 0:w]
         rows_true = np.minimum(((v + 0.5) * true.shape[0] / h).astype(int), true.shape[0] - 1)
         cols_true = np.minimum(((u + 0.5) * true.shape[1] / w).astype(int), true.shape[1] - 1)
         z_true = true[rows_true, cols_true]
         length = camera.ray_lengths(pixel_centres(u.ravel(), v.ravel()))
-        z = render["depth"].ravel() / length * sim.scale
+        z = render.depth.ravel() / length * sim.scale
         hit = z_true.ravel() > 0
-        shown = hit & (render["opacity"].ravel() > 0.5)
+        shown = hit & (render.opacity.ravel() > 0.5)
         total += int(hit.sum())
         covered += int(shown.sum())
         errors.append(np.abs(z[shown] - z_true.ravel()[shown]))

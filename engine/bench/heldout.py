@@ -52,8 +52,8 @@ def main(args: Any) -> int:
         registered = outputs.SfmSet.load(job, set_id).registered
         in_package = [c for c in manifest["cameras"] if c["set"] == set_id]
         by_name = dict(zip([e.name for e in registered], in_package))
-        for view in outputs.FieldSet.load(job, set_id).summary["eval"]["views"]:
-            entry = next(e for e in registered if e.name == view["view"])
+        for view in outputs.FieldSet.load(job, set_id).summary.scores:
+            entry = next(e for e in registered if e.name == view.view)
             camera = by_name[entry.name]
             photo = cv2.cvtColor(cv2.imread(str(job / "sfm" / set_id / entry.file)), cv2.COLOR_BGR2RGB)
             photo = photo.astype(np.float32) / 255.0

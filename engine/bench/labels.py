@@ -84,7 +84,7 @@ def probabilities(job: Any, photo_set: Any) -> dict[str, Any]:
     sfm = outputs.SfmSet.load(job, photo_set.id)
     data = sfm.photo_set(field.held_out)
     views = [data.views[i] for i in data.train_views]
-    surface = Surface(mesh.arrays["vertices"], mesh.arrays["faces"])
+    surface = Surface(mesh.arrays.vertices, mesh.arrays.faces)
     run = SetRun(job, photo_set, _Quiet(), Path(mesh.folder))
     query, element, damage = face_probabilities(run, job.config.mesh, field.field("cpu"), sfm, views, surface)
     return {
@@ -123,7 +123,7 @@ def label_variant(variant: str, inputs: dict[str, Any], cues: Any, cfg: Any) -> 
     p = inputs["element"]
     if variant == "taught":
         first, _, _ = label_faces_and_split(
-            cfg, inputs["surface"], p, inputs["damage"], cues, inputs["adjacency"], rgb=inputs["query"]["rgb"]
+            cfg, inputs["surface"], p, inputs["damage"], cues, inputs["adjacency"], rgb=inputs["query"].rgb
         )
         p, teaching = taught_probabilities(
             inputs["run"], cfg, inputs["data"], inputs["surface"], first, inputs["query"]
@@ -139,7 +139,7 @@ def label_variant(variant: str, inputs: dict[str, Any], cues: Any, cfg: Any) -> 
     else:
         cfg = replace(cfg, labelling="diffuse" if variant == "diffuse" else "graphcut")
     result, objects, _ = label_faces_and_split(
-        cfg, inputs["surface"], p, inputs["damage"], cues, inputs["adjacency"], rgb=inputs["query"]["rgb"]
+        cfg, inputs["surface"], p, inputs["damage"], cues, inputs["adjacency"], rgb=inputs["query"].rgb
     )
     return result, objects, time.monotonic() - started
 

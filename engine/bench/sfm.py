@@ -72,11 +72,11 @@ def run_yingzao(scene: Path, preset: str, work: Path) -> dict[str, Any]:
     (quality,) = outputs.sfm_sets(job)
     poses = {source_of[c.name]: c.cam_from_world for c in outputs.SfmSet.load(job, photo_set.id).registered}
     ingest_seconds = json.loads((job / "ingest" / STAGE_RECORD).read_text())["seconds"]
-    seconds = {"ingest": ingest_seconds, **quality["seconds"], "total": wall}
+    seconds = {"ingest": ingest_seconds, **quality.seconds, "total": wall}
     return {
         "poses": poses,
-        "reprojection_error_px": quality["mean_reprojection_error_px"],
-        "points": quality["points"],
+        "reprojection_error_px": quality.mean_reprojection_error_px,
+        "points": quality.points,
         "seconds": seconds,
     }
 

@@ -12,6 +12,26 @@ from ..field.occupancy import OccupancyGrid
 from ..field.render import Rays, Sampling, render_rays
 
 
+@dataclass(frozen=True)
+class FieldSample:
+    """What the field says at N points: colour [N, 3] (seen along the query's directions) and the
+    semantic probabilities, element [N, n_elements] and damage [N, n_damages]."""
+
+    rgb: np.ndarray
+    element: np.ndarray
+    damage: np.ndarray
+
+    @classmethod
+    def mean(cls, samples: "list[FieldSample]") -> "FieldSample":
+        """The point-wise mean of samples at the same N points."""
+        return cls(*(np.mean([getattr(s, f) for s in samples], 0) for f in ("rgb", "element", "damage")))
+
+    @classmethod
+    def concatenate(cls, samples: "list[FieldSample]") -> "FieldSample":
+        """Samples of consecutive point ranges, as one."""
+        return cls(*(np.concatenate([getattr(s, f) for s in samples]) for f in ("rgb", "element", "damage")))
+
+
 @dataclass
 class SavedField:
     field: torch.nn.Module  # the fine field (the one renders end with)
@@ -53,9 +73,8 @@ class SavedField:
         return out
 
     @torch.no_grad()
-    def query(self, points: np.ndarray, directions: np.ndarray, chunk: int = 131072) -> dict[str, np.ndarray]:
-        """colour [N, 3] (seen along ``directions``) and semantic probabilities: element
-        [N, n_elements], damage [N, n_damages]."""
+    def query(self, points: np.ndarray, directions: np.ndarray, chunk: int = 131072) -> FieldSample:
+        """The field's colour at ``points`` seen along ``directions``, and its semantic probabilities."""
         spec: FieldSpec = self.field.spec
         rgb = np.empty((len(points), 3), np.float32)
         element = np.empty((len(points), spec.n_elements), np.float32)
@@ -72,7 +91,7 @@ class SavedField:
             else:
                 element[start : start + chunk] = 1.0 / spec.n_elements
                 damage[start : start + chunk] = 1.0 / spec.n_damages
-        return {"rgb": rgb, "element": element, "damage": damage}
+        return FieldSample(rgb, element, damage)
 
 
 def load_field(path: Path, device: str = "cpu") -> SavedField:

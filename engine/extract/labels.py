@@ -20,7 +20,7 @@ import numpy as np
 import trimesh
 from scipy.sparse import coo_matrix
 
-from .field_io import SavedField
+from .field_io import FieldSample, SavedField
 from .graphcut import alpha_expansion
 from .surface import connected_labels, face_areas, face_normals
 
@@ -77,8 +77,8 @@ def graph_cut_labels(
 
 def query_faces(
     saved: SavedField, vertices_unit: np.ndarray, faces: np.ndarray, offset: float, progress=None, chunk: int = 16384
-) -> dict[str, np.ndarray]:
-    """Semantic probabilities [F, C] per head and colour [F, 3] at the faces (unit box),
+) -> FieldSample:
+    """The field's semantic probabilities [F, C] per head and colour [F, 3] at the faces (unit box),
     averaged over the centroid and +-``offset`` along the normal; ``chunk`` faces at a time,
     with ``progress(done, total)`` (a cancellation point) before each."""
     centroids = vertices_unit[faces].mean(1)
@@ -88,9 +88,8 @@ def query_faces(
         if progress is not None:
             progress(start, len(faces))
         c, n = centroids[start : start + chunk], normals[start : start + chunk]
-        parts = [saved.query(c + s * offset * n, -n) for s in (-1.0, 0.0, 1.0)]
-        pieces.append({key: np.mean([p[key] for p in parts], 0) for key in parts[0]})
-    return {key: np.concatenate([p[key] for p in pieces]) for key in pieces[0]}
+        pieces.append(FieldSample.mean([saved.query(c + s * offset * n, -n) for s in (-1.0, 0.0, 1.0)]))
+    return FieldSample.concatenate(pieces)
 
 
 def diffuse(probabilities: np.ndarray, adjacency: np.ndarray, weights: np.ndarray, iterations: int) -> np.ndarray:

@@ -14,7 +14,7 @@ import numpy as np
 
 from ..core import taxonomy
 from ..core.camera import PinholeCamera
-from ..records import CameraRecord, MeshObject
+from ..records import SOURCE_FIELD, CameraRecord, FieldSummary, MeshArrays, MeshObject, SfmSummary, TextureSummary
 
 
 def transform(m: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -68,8 +68,9 @@ def upright_transform(
     return m
 
 
-def units_of(sfm_set: dict[str, Any]) -> str:
-    return "metres" if sfm_set.get("units") == "metres" else "unscaled"
+def units_of(sfm_set: SfmSummary) -> str:
+    """The package's name for a set's units."""
+    return "metres" if sfm_set.metres else "unscaled"
 
 
 def camera_rows(
@@ -104,17 +105,23 @@ class SetMesh:
     vertices: np.ndarray  # [V, 3]
     faces: np.ndarray  # [F, 3]
     areas: np.ndarray  # [F]
-    arrays: dict[str, np.ndarray]  # per-face element_confidence, damage, damage_probability, measured
+    arrays: MeshArrays  # per face: element_confidence, damage, damage_probability, measured, source
 
     def centroid(self, which: np.ndarray) -> np.ndarray:
         centres = self.vertices[self.faces[which]].mean(1)
         area = self.areas[which].sum()
         return np.average(centres, axis=0, weights=self.areas[which]) if area > 0 else centres.mean(0)
 
-    def mean(self, key: str, which: np.ndarray) -> float:
+    def mean(self, values: np.ndarray, which: np.ndarray) -> float:
+        """The area-weighted mean of per-face ``values`` over faces ``which``."""
         if self.areas[which].sum() <= 0:
             return 0.0
-        return round(float(np.average(self.arrays[key][which], weights=self.areas[which])), 4)
+        return round(float(np.average(values[which], weights=self.areas[which])), 4)
+
+
+def object_id(set_id: str, name: str) -> str:
+    """An object's id in the package: unique across its sets."""
+    return f"{set_id}-{name}"
 
 
 def object_row(
@@ -130,9 +137,9 @@ def object_row(
     which = entry.face_index
     area = float(mesh.areas[which].sum())
     lo, hi = object_vertices.min(0), object_vertices.max(0)
-    measured = mesh.arrays["measured"][which]
+    measured = mesh.arrays.measured[which]
     row: dict[str, Any] = {
-        "id": f"{set_id}-{entry.name}",
+        "id": object_id(set_id, entry.name),
         "name": entry.name,
         "set": set_id,
         "set_name": set_name,
@@ -140,7 +147,7 @@ def object_row(
         "label": entry.label,
         "label_id": entry.label_id,
         "instance": entry.instance,
-        "parent": f"{set_id}-{entry.parent}" if entry.parent else "",
+        "parent": object_id(set_id, entry.parent) if entry.parent else "",
         "area": round(area, 6),
         "centroid": np.round(mesh.centroid(which), 5).tolist(),
         "bbox_min": np.round(lo, 5).tolist(),
@@ -149,18 +156,18 @@ def object_row(
         # the share of the surface that multi-view stereo measured (the rest is inferred)
         "measured_share": round(float(mesh.areas[which][measured].sum() / max(area, 1e-12)), 4),
     }
-    if "source" in mesh.arrays:  # of the inferred rest, the share the field's depth filled (source = field)
-        from_field = mesh.arrays["source"][which] == 1
-        row["field_share"] = round(float(mesh.areas[which][from_field].sum() / max(area, 1e-12)), 4)
+    # of the inferred rest, the share the field's depth filled (source = field)
+    from_field = mesh.arrays.source[which] == SOURCE_FIELD
+    row["field_share"] = round(float(mesh.areas[which][from_field].sum() / max(area, 1e-12)), 4)
     if entry.kind == "element":
-        row["confidence"] = mesh.mean("element_confidence", which)
+        row["confidence"] = mesh.mean(mesh.arrays.element_confidence, which)
         row["damage"] = {}
         for d in taxonomy.DAMAGES[1:]:
-            damaged = float(mesh.areas[which][mesh.arrays["damage"][which] == d.id].sum())
+            damaged = float(mesh.areas[which][mesh.arrays.damage[which] == d.id].sum())
             row["damage"][d.key] = {"area": round(damaged, 6), "share": round(damaged / max(area, 1e-12), 6)}
         row["damage_regions"] = damage_regions
     else:
-        row["confidence"] = mesh.mean("damage_probability", which)
+        row["confidence"] = mesh.mean(mesh.arrays.damage_probability, which)
     return row
 
 
@@ -215,24 +222,23 @@ class DamageTally:
 
 def quality_row(
     set_id: str,
-    sfm_set: dict[str, Any],
-    field_set: dict[str, Any],
-    texture_set: dict[str, Any],
+    sfm_set: SfmSummary,
+    field_set: Optional[FieldSummary],
+    texture_set: TextureSummary,
     mesh_summary: dict[str, Any],
     mesh: SetMesh,
     element_area: float,
 ) -> dict[str, Any]:
     """The report's quality figures of one set."""
-    evaluation = field_set.get("eval", {})
     teaching, checks = mesh_summary.get("teaching"), mesh_summary.get("damage_checks")
     return {
         "set": set_id,
-        "photos": sfm_set.get("total"),
-        "registered": sfm_set.get("registered"),
-        "reprojection_error_px": sfm_set.get("mean_reprojection_error_px"),
-        "held_out_psnr_db": evaluation.get("psnr"),
-        "held_out_ssim": evaluation.get("ssim"),
-        "texture_seen_share": texture_set["seen"],
+        "photos": sfm_set.total,
+        "registered": sfm_set.registered,
+        "reprojection_error_px": sfm_set.mean_reprojection_error_px,
+        "held_out_psnr_db": None if field_set is None else field_set.psnr,
+        "held_out_ssim": None if field_set is None else field_set.ssim,
+        "texture_seen_share": texture_set.seen,
         "faces": mesh_summary["faces"],
         "surface_area": round(float(mesh.areas.sum()), 6),
         "element_area": round(element_area, 6),
@@ -249,16 +255,16 @@ def quality_row(
     }
 
 
-def set_row(set_id: str, name: str, sfm_set: dict[str, Any], export_from_scene: np.ndarray) -> dict[str, Any]:
+def set_row(set_id: str, name: str, sfm_set: SfmSummary, export_from_scene: np.ndarray) -> dict[str, Any]:
     """The manifest's entry of one set: units, scale and its frame."""
-    scale = sfm_set.get("scale", {})
+    scale = sfm_set.scale
     return {
         "id": set_id,
         "name": name,
         "units": units_of(sfm_set),
-        "scale_source": scale.get("source", "unscaled"),
-        "metres_per_unit": scale.get("metres_per_unit"),
-        "scale_uncertainty": scale.get("relative_uncertainty"),
+        "scale_source": scale.source,
+        "metres_per_unit": scale.metres_per_unit,
+        "scale_uncertainty": scale.relative_uncertainty,
         "export_from_sfm": np.round(export_from_scene, 9).tolist(),
     }
 

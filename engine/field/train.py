@@ -14,6 +14,7 @@ line-of-sight and expected-depth terms (losses.depth_terms).
 
 import math
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Optional
 
@@ -62,6 +63,67 @@ def sampling_of(cfg: TrainSettings) -> Sampling:
             0, cfg.samples, shared_field=True, mode="proposal", n_proposal=proposal_counts(cfg.proposal_samples)
         )
     return Sampling(cfg.n_coarse, cfg.n_fine, shared_field=cfg.kind == "grid")
+
+
+@dataclass(frozen=True)
+class ViewRender:
+    """One photo rendered by the field, one ray per pixel, [H, W] at the render's size: colour
+    (0-1), depth along the ray (unit box), opacity, the semantic log-probabilities [H, W, C]
+    (None for a field without labels) and the photo at that size (uint8, ``target``)."""
+
+    rgb: np.ndarray
+    depth: np.ndarray
+    opacity: np.ndarray
+    target: np.ndarray
+    semantic: Optional[np.ndarray] = None
+
+
+@dataclass(frozen=True)
+class ViewScore:
+    """A held-out photo's render and its scores; ``psnr_area`` / ``psnr_full`` only when
+    :meth:`Trainer.evaluate` was asked for them (``area`` and a scale under 1)."""
+
+    view: str
+    psnr: float
+    ssim: float
+    render: ViewRender
+    psnr_area: Optional[float] = None
+    psnr_full: Optional[float] = None
+
+    def to_json(self) -> dict[str, Any]:
+        row = {"view": self.view, "psnr": self.psnr, "ssim": self.ssim}
+        if self.psnr_area is not None:
+            row.update(psnr_area=self.psnr_area, psnr_full=self.psnr_full)
+        return row
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """The held-out photos' scores (:meth:`Trainer.evaluate`), their means NaN for no photo."""
+
+    views: tuple[ViewScore, ...]
+
+    def _mean(self, values: list[Optional[float]]) -> Optional[float]:
+        if not values:
+            return math.nan
+        return None if any(v is None for v in values) else float(np.mean(values))
+
+    @property
+    def psnr(self) -> float:
+        return float(self._mean([v.psnr for v in self.views]))  # type: ignore[arg-type]
+
+    @property
+    def ssim(self) -> float:
+        return float(self._mean([v.ssim for v in self.views]))  # type: ignore[arg-type]
+
+    @property
+    def psnr_area(self) -> Optional[float]:
+        """The mean area-averaged PSNR, None when it was not asked for."""
+        return self._mean([v.psnr_area for v in self.views]) if self.views else None
+
+    @property
+    def psnr_full(self) -> Optional[float]:
+        return self._mean([v.psnr_full for v in self.views]) if self.views else None
 
 
 class Trainer:
@@ -271,20 +333,18 @@ class Trainer:
         self.fine.train(was)
         return {k: v.cpu() for k, v in out.items()}
 
-    def render_view(self, index: int, scale: float = 1.0) -> dict[str, Any]:
+    def render_view(self, index: int, scale: float = 1.0) -> ViewRender:
         rays, (w, h), image = self.data.image_rays(index, scale)
         out = self.render(rays)
-        result = {
-            "rgb": out["rgb"].reshape(h, w, 3).clamp(0, 1).numpy(),
-            "depth": out["depth"].reshape(h, w).numpy(),
-            "opacity": out["opacity"].reshape(h, w).numpy(),
-            "target": image,
-        }
-        if "semantic" in out:
-            result["semantic"] = out["semantic"].reshape(h, w, -1).numpy()
-        return result
+        return ViewRender(
+            rgb=out["rgb"].reshape(h, w, 3).clamp(0, 1).numpy(),
+            depth=out["depth"].reshape(h, w).numpy(),
+            opacity=out["opacity"].reshape(h, w).numpy(),
+            target=image,
+            semantic=out["semantic"].reshape(h, w, -1).numpy() if "semantic" in out else None,
+        )
 
-    def evaluate(self, views: Optional[list[int]] = None, scale: float = 1.0, area: bool = False) -> dict[str, Any]:
+    def evaluate(self, views: Optional[list[int]] = None, scale: float = 1.0, area: bool = False) -> Evaluation:
         """PSNR and SSIM of the held-out views (or ``views``) rendered at ``scale`` of their size,
         one ray per pixel. The photo at that size is an area average of its pixels (INTER_AREA),
         the render a point sample at each pixel's centre: on textured surfaces the two differ
@@ -295,34 +355,20 @@ class Trainer:
         rows = []
         for index in views:
             r = self.render_view(index, scale)
-            truth = r["target"].astype(np.float32) / 255.0
-            row = {
-                "view": self.data.views[index].name,
-                "psnr": metrics.psnr_of(r["rgb"], truth),
-                "ssim": metrics.ssim(r["rgb"], truth),
-                "render": r,
-            }
-            if area and scale < 1.0:
-                row["psnr_area"], row["psnr_full"] = self.full_size_psnr(index, truth)
-            rows.append(row)
-        summary = {
-            "psnr": float(np.mean([r["psnr"] for r in rows])) if rows else math.nan,
-            "ssim": float(np.mean([r["ssim"] for r in rows])) if rows else math.nan,
-            "views": rows,
-        }
-        if rows and "psnr_area" in rows[0]:
-            summary["psnr_area"] = float(np.mean([r["psnr_area"] for r in rows]))
-            summary["psnr_full"] = float(np.mean([r["psnr_full"] for r in rows]))
-        return summary
+            truth = r.target.astype(np.float32) / 255.0
+            area_psnr, full_psnr = self.full_size_psnr(index, truth) if area and scale < 1.0 else (None, None)
+            psnr, ssim = metrics.psnr_of(r.rgb, truth), metrics.ssim(r.rgb, truth)
+            rows.append(ViewScore(self.data.views[index].name, psnr, ssim, r, area_psnr, full_psnr))
+        return Evaluation(tuple(rows))
 
     def full_size_psnr(self, index: int, truth: np.ndarray) -> tuple[float, float]:
         """View ``index`` rendered at full size: (PSNR area-averaged to ``truth``'s size (0-1 RGB),
         PSNR at full size against the photo, NeRF's usual protocol)."""
         full = self.render_view(index, 1.0)
-        rgb = full["rgb"].astype(np.float32)
+        rgb = full.rgb.astype(np.float32)
         height, width = truth.shape[:2]
         pred = cv2.resize(rgb, (width, height), interpolation=cv2.INTER_AREA)
-        photo = full["target"].astype(np.float32) / 255.0
+        photo = full.target.astype(np.float32) / 255.0
         return metrics.psnr_of(pred, truth), metrics.psnr_of(rgb, photo)
 
     # -- checkpoints ------------------------------------------------------------------------------

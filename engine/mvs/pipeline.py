@@ -7,13 +7,13 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import cv2
 import numpy as np
 import torch
 
 from ..core.camera import PinholeCamera
+from ..records import DepthPhoto
 from .consistency import agreeing_views
 from .maps import DepthMap, write_preview
 from .neighbours import select_neighbours
@@ -59,50 +59,57 @@ def estimate_set(
     report: Callable[[int, int, str], None],
     check: Callable[[], None],
     warn: Callable[[str, str], None],
-) -> dict[str, Any]:
+) -> list[DepthPhoto]:
     """Raw PatchMatch maps in ``work/raw`` (kept across a cancel), the second pass' maps (planar
     priors and geometric consistency; ``settings.prior`` None: none) in ``work/prior`` (likewise),
-    filtered maps in ``work/maps``, previews in ``work/previews``; returns the set's summary."""
+    filtered maps in ``work/maps``, previews in ``work/previews``; returns each photo's record."""
     cameras = [c.scaled_to_side(settings.max_side) for c in inputs.cameras]
     neighbours = select_neighbours(cameras, inputs.points, settings.neighbours)
     for folder in ("raw", "prior", "maps", "previews"):
         (work / folder).mkdir(exist_ok=True)
     greys = _Greys(inputs.images, cameras, device)
-    photos: list[dict[str, Any]] = [
-        {"name": name, "neighbours": [inputs.names[j] for j in neighbours[i]]} for i, name in enumerate(inputs.names)
-    ]
-    steps = len(photos) * (2 if settings.prior is not None else 1)
-    first_pass(inputs.names, photos, neighbours, cameras, greys, settings, work, device, steps, report, check, warn)
+    steps = len(inputs.names) * (2 if settings.prior is not None else 1)
+    seconds = first_pass(inputs.names, neighbours, cameras, greys, settings, work, device, steps, report, check, warn)
     raw = _load_maps(work / "raw", inputs.names)
     first = {i: filtered_map(raw[i], [raw[j] for j in neighbours[i] if j in raw], settings) for i in raw}
+    second: dict[int, tuple[float, float]] = {}
     if settings.prior is not None:
-        second_pass(inputs.names, photos, raw, first, neighbours, cameras, greys, settings, work, device, report, check)
+        second = second_pass(
+            inputs.names, raw, first, neighbours, cameras, greys, settings, work, device, report, check
+        )
         raw = _load_maps(work / "prior", inputs.names)
     report(steps, steps, "filtering the depth maps across photos")
-    for i, entry in enumerate(photos):
+    photos = []
+    for i, name in enumerate(inputs.names):
         check()
+        seen_with = tuple(inputs.names[j] for j in neighbours[i])
         if i not in raw:
-            entry["map"] = None
+            photos.append(DepthPhoto(name, None, seen_with, seconds=seconds.get(i)))
             continue
         filtered = filtered_map(raw[i], [raw[j] for j in neighbours[i] if j in raw], settings)
         path = Path("maps") / f"{stem(filtered.name)}.npz"
         filtered.save(work / path)
         write_preview(work / "previews" / f"{stem(filtered.name)}.png", inputs.images[i], filtered)
-        entry.update(
-            {
-                "map": str(path),
-                "valid_share": round(filtered.valid_share, 4),
-                "raw_share": round(raw[i].valid_share, 4),
-                "first_pass_share": round(first[i].valid_share, 4),
-                "size": list(raw[i].camera.size),
-            }
+        prior_seconds, prior_share = second.get(i, (None, None))
+        photos.append(
+            DepthPhoto(
+                name,
+                str(path),
+                seen_with,
+                valid_share=round(filtered.valid_share, 4),
+                raw_share=round(raw[i].valid_share, 4),
+                first_pass_share=round(first[i].valid_share, 4),
+                size=raw[i].camera.size,
+                seconds=seconds.get(i),
+                prior_seconds=prior_seconds,
+                prior_share=prior_share,
+            )
         )
-    return {"photos": photos}
+    return photos
 
 
 def first_pass(
     names: list[str],
-    photos: list[dict[str, Any]],
     neighbours: list[list[int]],
     cameras: list[PinholeCamera],
     greys: "_Greys",
@@ -113,11 +120,11 @@ def first_pass(
     report: Callable[[int, int, str], None],
     check: Callable[[], None],
     warn: Callable[[str, str], None],
-) -> None:
+) -> dict[int, float]:
     """Every photo's PatchMatch map (:func:`raw_map`) in ``work/raw`` (kept across a cancel: a resumed
-    run goes on at the next photo without one); its seconds in ``photos``."""
-    total = len(names)
-    for i, (name, entry) in enumerate(zip(names, photos, strict=True)):
+    run goes on at the next photo without one); the seconds of those made now, by photo."""
+    total, seconds = len(names), {}
+    for i, name in enumerate(names):
         raw_path = work / "raw" / f"{stem(name)}.npz"
         report(i, steps, f"depth of photo {i + 1} of {total} ({name})")
         if raw_path.is_file():
@@ -131,12 +138,12 @@ def first_pass(
             continue
         started = time.monotonic()
         raw_map(name, i, neighbours[i], cameras, greys, settings, device, check).save(raw_path)
-        entry["seconds"] = round(time.monotonic() - started, 2)
+        seconds[i] = round(time.monotonic() - started, 2)
+    return seconds
 
 
 def second_pass(
     names: list[str],
-    photos: list[dict[str, Any]],
     raw: dict[int, DepthMap],
     first: dict[int, DepthMap],
     neighbours: list[list[int]],
@@ -147,11 +154,11 @@ def second_pass(
     device: str,
     report: Callable[[int, int, str], None],
     check: Callable[[], None],
-) -> None:
+) -> dict[int, tuple[float, float]]:
     """Every photo's second-pass map (:func:`prior_map`) in ``work/prior`` (kept across a cancel: a
-    resumed run goes on at the next photo without one); its seconds and prior share in ``photos``."""
-    total = len(names)
-    for i, entry in enumerate(photos):
+    resumed run goes on at the next photo without one); (seconds, prior share) of those made now."""
+    total, made = len(names), {}
+    for i in range(total):
         path = work / "prior" / f"{stem(names[i])}.npz"
         report(total + i, 2 * total, f"planar priors, photo {i + 1} of {total} ({names[i]})")
         if i not in first or path.is_file():
@@ -160,7 +167,8 @@ def second_pass(
         others = {j: raw[j] for j in neighbours[i] if j in raw}
         second, share = prior_map(first[i], raw[i], others, i, cameras, greys, settings, device, check)
         second.save(path)
-        entry.update({"prior_seconds": round(time.monotonic() - started, 2), "prior_share": round(share, 4)})
+        made[i] = (round(time.monotonic() - started, 2), round(share, 4))
+    return made
 
 
 def _load_maps(folder: Path, names: list[str]) -> dict[int, DepthMap]:

@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING, Any
 
 from ..config import DepthConfig
 from ..errors import EngineError
-from ..records import StageSets
+from ..records import DepthSet, StageSets
 from ..reporting import StageProgress
 from . import outputs
 from .per_set import SetRun, run_sets
@@ -44,7 +44,10 @@ def run(job: "Job", cfg: DepthConfig, progress: StageProgress) -> dict[str, Any]
     summaries = run_sets(job, progress, refs, lambda run: depth_set(run, cfg), keep_partial=True)
     return {
         "manifest": StageSets.file_name(NAME),
-        "maps": {s["id"]: sum(1 for p in s["photos"] if p.get("map")) for s in summaries},
+        "maps": {
+            ref.id: len(DepthSet.from_json(progress.workdir / ref.id, summary).names)
+            for ref, summary in zip(refs, summaries, strict=True)
+        },
     }
 
 
@@ -60,7 +63,7 @@ def depth_set(run: SetRun, cfg: DepthConfig) -> dict[str, Any]:
     views = [data.views[i] for i in data.train_views]
     inputs_ = SetInputs([v.name for v in views], [v.image for v in views], [v.camera for v in views], data.points)
     settings = depth_settings(cfg)
-    result = estimate_set(
+    photos = estimate_set(
         inputs_,
         settings,
         run.work,
@@ -69,29 +72,28 @@ def depth_set(run: SetRun, cfg: DepthConfig) -> dict[str, Any]:
         check=run.progress.check,
         warn=run.progress.warn,
     )
-    made = [p for p in result["photos"] if p.get("map")]
+    made = [p for p in photos if p.map]
     if len(made) < MIN_MAPS:
-        missing = ", ".join(p["name"] for p in result["photos"] if not p.get("map")) or "none"
+        missing = ", ".join(p.name for p in photos if not p.map) or "none"
         raise EngineError(
             "DEPTH_TOO_FEW_MAPS",
-            f"{run.name}: multi-view stereo found depth for {len(made)} of {len(result['photos'])} "
+            f"{run.name}: multi-view stereo found depth for {len(made)} of {len(photos)} "
             f"photos (without depth: {missing})",
             "take more photos that overlap each other by more than half, from a few steps apart",
         )
-    shares = [p["valid_share"] for p in made]
-    summary = {
-        "id": run.id,
-        "name": run.name,
-        "photos": result["photos"],
-        "held_out": held_out,
-        "maps": len(made),
-        "mean_valid_share": round(sum(shares) / len(shares), 4),
-        "seconds": round(time.monotonic() - started, 2),
-        "device": run.device,
-    }
+    summary = DepthSet(
+        run.work,
+        tuple(photos),
+        tuple(held_out),
+        run.id,
+        run.name,
+        mean_valid_share=round(sum(p.valid_share for p in made) / len(made), 4),
+        seconds=round(time.monotonic() - started, 2),
+        device=run.device,
+    )
     run.progress.metric("depth_maps", len(made))
-    run.progress.metric("depth_valid_share", summary["mean_valid_share"])
-    return summary
+    run.progress.metric("depth_valid_share", summary.mean_valid_share)
+    return summary.to_json()
 
 
 def depth_settings(cfg: DepthConfig) -> "DepthSettings":

@@ -50,20 +50,19 @@ def draft_set(run: SetRun, cfg: DraftsConfig) -> dict[str, Any]:
 
     started = time.monotonic()
     loaded = outputs.MeshSet.load(run.job, run.id)
-    summary = next(s for s in outputs.sfm_sets(run.job) if s["id"] == run.id)
-    sfm_set, scale = outputs.packaged_set(run.job, summary)
+    sfm_set, scale = outputs.packaged_set(run.job, outputs.sfm_summary(run.job, run.id))
     units = units_of(sfm_set)
     _, export_from_unit = loaded.package_frame(run.job, run.job.config.export.upright, scale)
-    vertices = transform(export_from_unit, loaded.arrays["vertices"])
+    vertices = transform(export_from_unit, loaded.arrays.vertices)
     diagonal = float(np.linalg.norm(vertices.max(0) - vertices.min(0)))
     tolerance = cfg.tolerance if units == "metres" else cfg.tolerance_unscaled * diagonal
-    measured = loaded.arrays["measured"]  # a depth map ends on the face (mesh source 0)
+    measured = loaded.arrays.measured  # a depth map ends on the face (mesh source 0)
     elements = [o for o in loaded.objects if o.kind == "element" and o.label in PRIMITIVES]
     report = run.reporter(f"{run.name}: fitting draft {{done}} of {{total}}")
     drafts = []
     for n, entry in enumerate(elements):
         report(n, len(elements))
-        object_vertices, object_faces = submesh(vertices, loaded.arrays["faces"], entry.face_index)
+        object_vertices, object_faces = submesh(vertices, loaded.arrays.faces, entry.face_index)
         record = draft_of(entry.label, object_vertices, object_faces, tolerance, measured=measured[entry.face_index])
         if record is not None:
             drafts.append({"object": entry.name, "label": entry.label, "instance": entry.instance, **record})

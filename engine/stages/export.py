@@ -28,7 +28,7 @@ from ..config import ExportConfig, config_to_dict
 from ..core import package, taxonomy
 from ..errors import EngineError
 from ..extract import report as rows
-from ..records import MeshObject
+from ..records import FieldSummary, MeshObject, SetRef, SfmSummary
 from ..reporting import StageProgress
 from . import outputs
 
@@ -53,23 +53,18 @@ def run(job: "Job", cfg: ExportConfig, progress: StageProgress) -> dict[str, Any
             shutil.rmtree(out / folder)
         (out / folder).mkdir()
     inputs_ = read_inputs(job)
-    objects, report_objects, cameras, quality, sets, damage = [], [], [], [], [], {}
-    for set_entry in inputs_["mesh_sets"]:
-        written = export_set(job, cfg, inputs_, set_entry, out, progress)
-        objects += written["objects"]
-        report_objects += [{k: v for k, v in o.items() if k not in ("glb", "textures")} for o in written["objects"]]
-        cameras += written["cameras"]
-        quality.append(written["quality"])
-        sets.append(written["set"])
-        damage[set_entry["id"]] = written["damage"]
-    units = {s["units"] for s in sets}
+    written = [export_set(job, cfg, inputs_, ref, out, progress) for ref in inputs_.mesh_sets]
+    objects = [o for w in written for o in w.objects]
+    report_objects = [{k: v for k, v in o.items() if k not in ("glb", "textures")} for o in objects]
+    sets = [w.set_row for w in written]
+    units = "metres" if {w.units for w in written} == {"metres"} else "unscaled"
     report = {
         "schema": package.SCHEMA,
-        "units": "metres" if units == {"metres"} else "unscaled",
+        "units": units,
         "damage_classes": [d.key for d in taxonomy.DAMAGES[1:]],
         "objects": report_objects,
-        "damage": damage,
-        "quality": quality,
+        "damage": {w.set_id: w.damage for w in written},
+        "quality": [w.quality for w in written],
         "drafts": rows.draft_rows(objects),
     }
     package.write_json(out / package.REPORT, report)
@@ -78,12 +73,12 @@ def run(job: "Job", cfg: ExportConfig, progress: StageProgress) -> dict[str, Any
         "schema": package.SCHEMA,
         "engine_version": __version__,
         "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-        "units": report["units"],
+        "units": units,
         "up": "+Z",
         "frame": "z-up; one frame per photo set (sets are not aligned)",
         "sets": sets,
         "config": config_to_dict(job.config),
-        "cameras": cameras,
+        "cameras": [c for w in written for c in w.cameras],
         "objects": objects,
         "report": package.REPORT,
         "report_csv": package.REPORT_CSV,
@@ -100,50 +95,73 @@ def run(job: "Job", cfg: ExportConfig, progress: StageProgress) -> dict[str, Any
     return {
         "manifest": package.MANIFEST,
         "objects": len(objects),
-        "units": report["units"],
+        "units": units,
         "seconds": round(time.monotonic() - started, 2),
     }
 
 
-def read_inputs(job: "Job") -> dict[str, Any]:
-    """The per-set summaries of the stages the package is made from."""
-    return {
-        "sfm": {s["id"]: outputs.packaged_set(job, s) for s in outputs.sfm_sets(job)},
-        "field": {s["id"]: s for s in outputs.field_sets(job)},
-        "mesh_sets": outputs.mesh_sets(job),
-        "ingest": outputs.IngestOutputs.load(job),
-        "drafts": {s["id"]: s for s in outputs.draft_sets(job)},
-    }
+@dataclass(frozen=True)
+class _Inputs:
+    """The per-set summaries of the stages the package is made from, by set id."""
+
+    sfm: dict[str, tuple[SfmSummary, float]]  # the sfm summary as packaged, and its frame's scale factor
+    field: dict[str, FieldSummary]
+    mesh_sets: list[SetRef]
+    ingest: "outputs.IngestOutputs"
+    drafts: dict[str, list[dict[str, Any]]]  # each set's fitted drafts
+
+
+def read_inputs(job: "Job") -> _Inputs:
+    return _Inputs(
+        sfm={s.id: outputs.packaged_set(job, s) for s in outputs.sfm_sets(job)},
+        field={s.id: s for s in outputs.field_sets(job)},
+        mesh_sets=outputs.stage_sets(job, "mesh").refs,
+        ingest=outputs.IngestOutputs.load(job),
+        drafts={s["id"]: s["drafts"] for s in outputs.draft_sets(job)},
+    )
+
+
+@dataclass(frozen=True)
+class _SetWritten:
+    """What one set adds to the package: its objects (their files written), cameras, damage,
+    quality and manifest entry."""
+
+    set_id: str
+    units: str
+    objects: list[dict[str, Any]]
+    cameras: list[dict[str, Any]]
+    damage: dict[str, Any]
+    quality: dict[str, Any]
+    set_row: dict[str, Any]
 
 
 def export_set(
     job: "Job",
     cfg: ExportConfig,
-    inputs_: dict[str, Any],
-    set_entry: dict[str, Any],
+    inputs_: _Inputs,
+    ref: SetRef,
     out: Path,
     progress: StageProgress,
-) -> dict[str, Any]:
+) -> _SetWritten:
     """One set's objects (glb and textures written), cameras, damage, quality and manifest entry."""
     from ..extract.surface import face_areas
 
-    set_id, name = set_entry["id"], set_entry["name"]
-    (sfm_set, scale), texture = inputs_["sfm"][set_id], outputs.TextureSet.load(job, set_id)
+    set_id, name = ref.id, ref.name
+    (sfm_set, scale), texture = inputs_.sfm[set_id], outputs.TextureSet.load(job, set_id)
     loaded = outputs.MeshSet.load(job, set_id)
     arrays, summary = loaded.arrays, loaded.summary
     sfm = outputs.SfmSet.load(job, set_id)
     export_from_scene, to_export = loaded.package_frame(job, cfg.upright, scale)
-    vertices = rows.transform(to_export, arrays["vertices"])
-    mesh = rows.SetMesh(vertices, arrays["faces"], face_areas(vertices, arrays["faces"]), arrays)
+    vertices = rows.transform(to_export, arrays.vertices)
+    mesh = rows.SetMesh(vertices, arrays.faces, face_areas(vertices, arrays.faces), arrays)
     diagonal = float(np.linalg.norm(vertices.max(0) - vertices.min(0)))
     regions_of = rows.damage_regions_of(loaded.objects)
     drafts_of = {
         d["object"]: {k: v for k, v in d.items() if k not in ("object", "label", "instance")}
-        for d in inputs_["drafts"].get(set_id, {}).get("drafts", [])
+        for d in inputs_.drafts.get(set_id, [])
     }
-    context = _SetObjects(
-        set_id, name, texture, to_export, mesh, diagonal, regions_of, drafts_of, rows.units_of(sfm_set), out, cfg
-    )
+    units = rows.units_of(sfm_set)
+    context = _SetObjects(set_id, name, texture, to_export, mesh, diagonal, regions_of, drafts_of, units, out, cfg)
     tally, objects, exchanged = rows.DamageTally(), [], []
     for n, entry in enumerate(loaded.objects):
         progress.update(n, len(loaded.objects), f"{name}: writing {entry.name}")
@@ -151,26 +169,23 @@ def export_set(
         tally.add(row, float(mesh.areas[entry.face_index].sum()))
         objects.append(row)
         exchanged.append(exchange_object)
-    damage = tally.summary()
-    set_row = rows.set_row(set_id, name, sfm_set, export_from_scene)
     maps = outputs.depth_maps(job, set_id)
     photos, map_photos = write_photos(
         sfm, out, f"sets/{set_id}/photos", cfg.photo_side, {m.name: m.depth.shape[::-1] for m in maps}
     )
-    set_row["exchange"] = write_exchange(
-        sfm, inputs_["ingest"], set_row, exchanged, (maps, map_photos), (export_from_scene, to_export), out, progress
+    frames = (export_from_scene, to_export)
+    exchange = write_exchange(sfm, inputs_.ingest, ref, units, exchanged, (maps, map_photos), frames, out, progress)
+    return _SetWritten(
+        set_id,
+        units,
+        objects,
+        rows.camera_rows(set_id, sfm.cameras.images, export_from_scene, inputs_.ingest.source_names(set_id), photos),
+        tally.summary(),
+        rows.quality_row(
+            set_id, sfm_set, inputs_.field.get(set_id), texture.summary, summary, mesh, tally.element_area
+        ),
+        {**rows.set_row(set_id, name, sfm_set, export_from_scene), "exchange": exchange},
     )
-    return {
-        "objects": objects,
-        "damage": damage,
-        "cameras": rows.camera_rows(
-            set_id, sfm.cameras.images, export_from_scene, inputs_["ingest"].source_names(set_id), photos
-        ),
-        "quality": rows.quality_row(
-            set_id, sfm_set, inputs_["field"].get(set_id, {}), texture.summary, summary, mesh, tally.element_area
-        ),
-        "set": set_row,
-    }
 
 
 @dataclass
@@ -213,18 +228,13 @@ class _SetObjects:
         for key, file_name in self.texture.maps[entry.name].items():
             textures[key] = f"textures/{self.set_id}-{file_name}"
             shutil.copyfile(self.texture.folder / file_name, self.out / textures[key])
-        glb = f"objects/{row['id']}.glb"
+        object_id, colour = rows.object_id(self.set_id, entry.name), textures["color"]
+        glb = f"objects/{object_id}.glb"
         extras = rows.glb_extras(row, self.units)
         write_glb(
-            self.out / glb,
-            row["id"],
-            object_vertices,
-            atlas_faces,
-            uvs,
-            texture_uri=f"../{textures['color']}",
-            extras=extras,
+            self.out / glb, object_id, object_vertices, atlas_faces, uvs, texture_uri=f"../{colour}", extras=extras
         )
-        exchanged = ExchangeObject(row["id"], object_vertices, atlas_faces, uvs, self.out / textures["color"], extras)
+        exchanged = ExchangeObject(object_id, object_vertices, atlas_faces, uvs, self.out / colour, extras)
         draft = self.drafts_of.get(entry.name)
         return {**row, **({"draft": draft} if draft is not None else {}), "glb": glb, "textures": textures}, exchanged
 
@@ -268,7 +278,8 @@ def write_photos(
 def write_exchange(
     sfm: "outputs.SfmSet",
     ingest: "outputs.IngestOutputs",
-    set_row: dict[str, Any],
+    ref: SetRef,
+    units: str,
     objects: list["ExchangeObject"],
     depth: tuple[list, dict[str, np.ndarray]],
     frames: tuple[np.ndarray, np.ndarray],
@@ -283,22 +294,21 @@ def write_exchange(
     from ..mvs import fusion
     from ..sfm.colmap_text import colmap_name, write_text_model
 
-    set_id, (export_from_scene, export_from_unit) = set_row["id"], frames
+    set_id, name, (export_from_scene, export_from_unit) = ref.id, ref.name, frames
     folder = out / "sets" / set_id
     folder.mkdir(parents=True, exist_ok=True)  # the photos are already there
     relative = f"sets/{set_id}"
-    units = set_row["units"]
-    header = f"Yingzao {__version__}: photo set {set_row['name']!r}; z up, {units}"
-    progress.update(0, 4, f"{set_row['name']}: one .glb and OBJ of every object")
-    exchange.write_set_glb(folder / f"{set_id}.glb", set_row["name"], objects, {"set": set_id, "units": units})
+    header = f"Yingzao {__version__}: photo set {name!r}; z up, {units}"
+    progress.update(0, 4, f"{name}: one .glb and OBJ of every object")
+    exchange.write_set_glb(folder / f"{set_id}.glb", name, objects, {"set": set_id, "units": units})
     obj_files = exchange.write_obj(folder, set_id, objects, header)
-    progress.update(1, 4, f"{set_row['name']}: the dense point cloud from the depth maps")
+    progress.update(1, 4, f"{name}: the dense point cloud from the depth maps")
     maps, map_photos = depth
     seen = [m for m in maps if m.name in map_photos]
     cloud = fusion.fuse(seen, [map_photos[m.name] for m in seen]).transformed(export_from_unit)
     exchange.write_ply(folder / f"{set_id}-points.ply", cloud, header)
     exchange.write_laz(folder / f"{set_id}-points.laz", cloud, metres=units == "metres")
-    progress.update(3, 4, f"{set_row['name']}: the COLMAP model")
+    progress.update(3, 4, f"{name}: the COLMAP model")
     names = ingest.source_names(set_id)
     counts = write_text_model(
         pycolmap.Reconstruction(str(sfm.folder / "sparse")),

@@ -25,12 +25,13 @@ import numpy as np
 from .. import files
 from ..config import FieldConfig
 from ..errors import CancelledRun, EngineError
-from ..records import FIELD_WEIGHTS, StageSets
+from ..records import FIELD_WEIGHTS, FieldSummary, HeldOutScore, StageSets
 from ..reporting import StageProgress
 from . import outputs
 from .per_set import SetRun, run_sets
 
 if TYPE_CHECKING:
+    from ..field.train import Evaluation, ViewRender
     from ..job import Job
 
 NAME = "field"
@@ -56,7 +57,10 @@ def run(job: "Job", cfg: FieldConfig, progress: StageProgress) -> dict[str, Any]
     # an unfinished set's folder may hold the checkpoint of a cut-short run: kept
     refs = outputs.stage_sets(job, "sfm").refs
     summaries = run_sets(job, progress, refs, lambda run: train_set(run, cfg, ingest), keep_partial=True)
-    return {"manifest": StageSets.file_name(NAME), "psnr": {s["id"]: s["eval"]["psnr"] for s in summaries}}
+    return {
+        "manifest": StageSets.file_name(NAME),
+        "psnr": {s.id: s.psnr for s in map(FieldSummary.from_json, summaries)},
+    }
 
 
 def label_folder(run: SetRun, cfg: FieldConfig) -> tuple[Path | None, bool]:
@@ -106,7 +110,7 @@ def train_set(run: SetRun, cfg: FieldConfig, ingest: outputs.IngestOutputs) -> d
     started = time.monotonic()
     evaluation = trainer.evaluate(scale=cfg.eval_scale)
     eval_seconds = time.monotonic() - started
-    if evaluation["views"] and not np.isfinite(evaluation["psnr"]):
+    if evaluation.views and not np.isfinite(evaluation.psnr):
         raise EngineError(
             "FIELD_DIVERGED",
             f"{name}: training diverged (the held-out renders are not numbers; "
@@ -116,9 +120,9 @@ def train_set(run: SetRun, cfg: FieldConfig, ingest: outputs.IngestOutputs) -> d
     save_field(trainer, data, cfg, evaluation, run.work)
     checkpoint.unlink(missing_ok=True)
     summary = set_summary(run, trainer, data, cfg, evaluation, eval_seconds, last)
-    if evaluation["views"]:
-        run.progress.metric("psnr", round(evaluation["psnr"], 2), "dB")
-        run.progress.metric("ssim", round(evaluation["ssim"], 4))
+    if evaluation.views:
+        run.progress.metric("psnr", round(evaluation.psnr, 2), "dB")
+        run.progress.metric("ssim", round(evaluation.ssim, 4))
     run.progress.metric("train_seconds", round(trainer.elapsed, 1), "s")
     return summary
 
@@ -154,40 +158,37 @@ def set_summary(
     trainer: Any,
     data: Any,
     cfg: FieldConfig,
-    evaluation: dict[str, Any],
+    evaluation: "Evaluation",
     eval_seconds: float,
     last: dict[str, float],
 ) -> dict[str, Any]:
-    """``field.json`` of one set: the split it trained on, steps, time, held-out scores."""
-    return {
-        "id": run.id,
-        "name": run.name,
-        "device": run.device,
-        "steps": trainer.step,
-        "train_seconds": round(trainer.elapsed, 1),
-        "eval_seconds": round(eval_seconds, 1),
-        "skipped_steps": trainer.skipped,
-        "train": [data.views[i].name for i in data.train_views],
-        "held_out": [data.views[i].name for i in data.eval_views],
-        "train_photos": len(data.train_views),
-        "labels": bool(data.has_labels),
-        "final_train_psnr": last.get("psnr"),
-        "samples_per_ray": last.get("samples_per_ray"),
-        "occupied_share": trainer.occupancy.occupied_share() if trainer.occupancy is not None else None,
-        "sampler": cfg.sampler,
-        "depth_views": data.depth_views,
-        "soft_label_views": data.soft_views,
-        "region": {"centre": list(trainer.spec.region_centre), "half": list(trainer.spec.region_half)}
-        if trainer.spec.contracted
-        else None,
-        "eval": {
-            "psnr": evaluation["psnr"],
-            "ssim": evaluation["ssim"],
-            "scale": cfg.eval_scale,
-            "views": [{k: r[k] for k in ("view", "psnr", "ssim")} for r in evaluation["views"]],
-        },
-        "scene_from_unit": data.scene_from_unit.tolist(),
-    }
+    """``field.json`` of one set (:class:`engine.records.FieldSummary`): the split it trained on,
+    steps, time, held-out scores."""
+    spec = trainer.spec
+    return FieldSummary(
+        id=run.id,
+        name=run.name,
+        train=tuple(data.views[i].name for i in data.train_views),
+        held_out=tuple(data.views[i].name for i in data.eval_views),
+        psnr=evaluation.psnr,
+        ssim=evaluation.ssim,
+        scores=tuple(HeldOutScore(r.view, r.psnr, r.ssim) for r in evaluation.views),
+        eval_scale=cfg.eval_scale,
+        device=run.device,
+        steps=trainer.step,
+        train_seconds=round(trainer.elapsed, 1),
+        eval_seconds=round(eval_seconds, 1),
+        skipped_steps=trainer.skipped,
+        labels=bool(data.has_labels),
+        final_train_psnr=last.get("psnr"),
+        samples_per_ray=last.get("samples_per_ray"),
+        occupied_share=trainer.occupancy.occupied_share() if trainer.occupancy is not None else None,
+        sampler=cfg.sampler,
+        depth_views=data.depth_views,
+        soft_label_views=data.soft_views,
+        region=(tuple(spec.region_centre), tuple(spec.region_half)) if spec.contracted else None,
+        scene_from_unit=data.scene_from_unit,
+    ).to_json()
 
 
 def train(trainer: Any, cfg: FieldConfig, checkpoint: Path, progress: StageProgress, name: str) -> dict[str, float]:
@@ -214,7 +215,7 @@ def train(trainer: Any, cfg: FieldConfig, checkpoint: Path, progress: StageProgr
     return last
 
 
-def save_field(trainer: Any, data: Any, cfg: FieldConfig, evaluation: dict[str, Any], work: Path) -> None:
+def save_field(trainer: Any, data: Any, cfg: FieldConfig, evaluation: "Evaluation", work: Path) -> None:
     """``field.pt`` (what rebuilds the field) and the held-out renders' previews."""
     import torch
 
@@ -222,8 +223,8 @@ def save_field(trainer: Any, data: Any, cfg: FieldConfig, evaluation: dict[str, 
     if renders.exists():
         shutil.rmtree(renders)
     renders.mkdir()
-    for row in evaluation["views"]:
-        write_preview(renders / f"{Path(row['view']).stem}.png", row["render"])
+    for row in evaluation.views:
+        write_preview(renders / f"{Path(row.view).stem}.png", row.render)
     sampling = trainer.sampling
     state = {
         "spec": asdict(trainer.spec),
@@ -244,23 +245,23 @@ def save_field(trainer: Any, data: Any, cfg: FieldConfig, evaluation: dict[str, 
         torch.save(state, stream)
 
 
-def write_preview(path: Path, render: dict[str, Any]) -> None:
+def write_preview(path: Path, render: "ViewRender") -> None:
     """photo | render | depth | element labels, side by side (RGB PNG)."""
     import cv2
 
     from ..core import taxonomy
     from ..image_files import write_image
 
-    truth = render["target"]
-    rgb = (render["rgb"] * 255 + 0.5).astype(np.uint8)
+    truth = render.target
+    rgb = (render.rgb * 255 + 0.5).astype(np.uint8)
     from ..mvs.maps import colourise_depth
 
     # by inverse depth, as the depth stage's previews: the contracted field's far shell (the
     # background, hundreds of units away) does not flatten the subject into one colour
-    valid = render["opacity"] > 0.5
-    depth_rgb = colourise_depth(np.where(valid, render["depth"], np.nan).astype(np.float32))
+    valid = render.opacity > 0.5
+    depth_rgb = colourise_depth(np.where(valid, render.depth, np.nan).astype(np.float32))
     tiles = [truth, rgb, depth_rgb]
-    if "semantic" in render:
+    if render.semantic is not None:
         palette = np.array([c.colour for c in taxonomy.ELEMENTS], np.uint8)
-        tiles.append(palette[render["semantic"][..., : len(taxonomy.ELEMENTS)].argmax(-1)])
+        tiles.append(palette[render.semantic[..., : len(taxonomy.ELEMENTS)].argmax(-1)])
     write_image(path, cv2.cvtColor(np.concatenate(tiles, 1), cv2.COLOR_RGB2BGR))

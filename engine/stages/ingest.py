@@ -21,7 +21,6 @@ folder, and a resumed run skips those.
 
 import hashlib
 import io
-import json
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,7 +29,7 @@ from typing import TYPE_CHECKING, Any
 from .. import files
 from ..config import IngestConfig
 from ..errors import EngineError
-from ..records import IngestPhoto, IngestRecord, IngestSet, RejectedPhoto
+from ..records import IngestJournal, IngestPhoto, IngestRecord, IngestSet, JournalLine, RejectedPhoto
 from ..reporting import StageProgress
 
 if TYPE_CHECKING:
@@ -109,19 +108,65 @@ def inputs(job: "Job", cfg: IngestConfig) -> dict[str, Any]:
     }
 
 
+@dataclass(frozen=True)
+class Exif:
+    """What the ingest uses of a photo's EXIF (defaults where a tag is absent or unreadable)."""
+
+    orientation: int = 1  # EXIF orientation, 1-8
+    focal_mm: float | None = None
+    focal_35mm: float | None = None  # the 35 mm equivalent focal length
+    make: str = ""
+    model: str = ""
+
+
+@dataclass(frozen=True)
+class PhotoFacts:
+    """What reading a photo tells of it, before its working copy is made."""
+
+    format: str
+    bit_depth: int
+    width: int  # upright, in pixels
+    height: int
+    exif: Exif
+    sha256: str  # of the file's bytes
+    pixel_sha256: str  # of its upright pixels
+
+    @property
+    def focal_px(self) -> float | None:
+        """The focal length in pixels of the upright photo, from the 35 mm equivalent (whose frame's
+        long side is 36 mm); None without one."""
+        return self.exif.focal_35mm * max(self.width, self.height) / 36.0 if self.exif.focal_35mm else None
+
+    def photo(self, source: Path, file: str, width: int, height: int, scale: float) -> IngestPhoto:
+        """The record of this photo taken, its working copy ``file`` (relative to the ingest folder)
+        ``width`` x ``height`` at ``scale`` of its size."""
+        return IngestPhoto(
+            source=str(source),
+            source_name=source.name,
+            format=self.format,
+            bit_depth=self.bit_depth,
+            original_width=self.width,
+            original_height=self.height,
+            orientation=self.exif.orientation,
+            focal_mm=self.exif.focal_mm,
+            focal_35mm=self.exif.focal_35mm,
+            camera_make=self.exif.make,
+            camera_model=self.exif.model,
+            sha256=self.sha256,
+            pixel_sha256=self.pixel_sha256,
+            file=file,
+            width=width,
+            height=height,
+            scale=scale,
+            focal_px=None if self.focal_px is None else self.focal_px * scale,
+        )
+
+
 def run(job: "Job", cfg: IngestConfig, progress: StageProgress) -> dict[str, Any]:
     found = check_folders(job)
-    checkpoint = progress.workdir / "photos.jsonl"
-    done: dict[tuple[str, str], dict[str, Any]] = {}
-    if progress.resumed and checkpoint.exists():
-        for line in checkpoint.read_text(encoding="utf-8").splitlines():
-            try:
-                entry = json.loads(line)
-            except ValueError:
-                continue  # a line cut short by a crash: redo that photo
-            done[(entry["set"], entry["source_name"])] = entry
+    checkpoint = progress.workdir / IngestJournal.FILE
+    done = IngestJournal.read(checkpoint) if progress.resumed and checkpoint.exists() else {}
     total = sum(len(f) for f in found.values())
-    count = 0
     progress.update(len(done), total, "resuming" if done else "reading photos")
     with files.user_paths(checkpoint), open(checkpoint, "a", encoding="utf-8") as journal:
         for photo_set in job.spec.photo_sets:
@@ -129,16 +174,14 @@ def run(job: "Job", cfg: IngestConfig, progress: StageProgress) -> dict[str, Any
             out_dir.mkdir(parents=True, exist_ok=True)
             seen: dict[str, str] = {}
             for entry in done.values():
-                if entry["set"] == photo_set.id and entry["status"] == "used":
-                    seen[entry["sha256"]] = seen[entry["pixel_sha256"]] = entry["source_name"]
+                if entry.set == photo_set.id and entry.photo is not None:
+                    seen[entry.photo.sha256] = seen[entry.photo.pixel_sha256] = entry.source_name
             for path in found[photo_set.id]:
-                count += 1
                 if (photo_set.id, path.name) in done:
                     continue
                 progress.check()
                 entry = _ingest_photo(path, photo_set.id, out_dir, progress.workdir, cfg, seen)
-                journal.write(json.dumps(entry, ensure_ascii=False) + "\n")
-                journal.flush()
+                IngestJournal.append(journal, entry)
                 done[(photo_set.id, path.name)] = entry
                 progress.update(len(done), total, f"{photo_set.name}: {path.name}")
 
@@ -157,33 +200,24 @@ def run(job: "Job", cfg: IngestConfig, progress: StageProgress) -> dict[str, Any
 
 def _ingest_photo(
     path: Path, set_id: str, out_dir: Path, stage_root: Path, cfg: IngestConfig, seen: dict[str, str]
-) -> dict[str, Any]:
-    entry: dict[str, Any] = {"set": set_id, "source": str(path), "source_name": path.name}
+) -> JournalLine:
     try:
-        rgb, info = read_photo(path, cfg)
-        if info["sha256"] in seen or info["pixel_sha256"] in seen:
-            original = seen.get(info["sha256"]) or seen[info["pixel_sha256"]]
+        rgb, facts = read_photo(path, cfg)
+        original = seen.get(facts.sha256) or seen.get(facts.pixel_sha256)
+        if original is not None:
             raise Rejected("DUPLICATE", f"duplicate of {original} (same content)")
-        seen[info["sha256"]] = seen[info["pixel_sha256"]] = path.name
+        seen[facts.sha256] = seen[facts.pixel_sha256] = path.name
         working, scale = downscale(rgb, cfg.max_side)
         target = _unique_name(out_dir, working_name(path.stem), ".jpg" if cfg.jpeg_quality else ".png")
         write_image(target, working, cfg.jpeg_quality)
         height, width = working.shape[:2]
-        entry.update(info)
-        entry.update(
-            status="used",
-            file=target.relative_to(stage_root).as_posix(),
-            width=width,
-            height=height,
-            scale=scale,
-            focal_px=None if info["focal_px_original"] is None else info["focal_px_original"] * scale,
-        )
+        photo = facts.photo(path, target.relative_to(stage_root).as_posix(), width, height, scale)
+        return JournalLine(set_id, path.name, photo=photo)
     except Rejected as rejected:
-        entry.update(status="rejected", code=rejected.code, reason=rejected.reason)
-    return entry
+        return JournalLine(set_id, path.name, rejected=RejectedPhoto(str(path), rejected.code, rejected.reason))
 
 
-def read_photo(path: Path, cfg: IngestConfig) -> tuple[Any, dict[str, Any]]:
+def read_photo(path: Path, cfg: IngestConfig) -> tuple[Any, PhotoFacts]:
     """The photo as an upright 8-bit RGB array [H, W, 3] and what is known about it.
 
     Raises Rejected with one reason when the file cannot be used.
@@ -193,7 +227,7 @@ def read_photo(path: Path, cfg: IngestConfig) -> tuple[Any, dict[str, Any]]:
     data, image, fmt = _open_image(path, cfg)
     exif = _exif(image)
     pixels, bit_depth = _decode_pixels(data, image)
-    pixels = apply_orientation(pixels, exif["orientation"])
+    pixels = apply_orientation(pixels, exif.orientation)
     height, width = pixels.shape[:2]
     if min(height, width) < cfg.min_side:
         raise Rejected(
@@ -201,25 +235,7 @@ def read_photo(path: Path, cfg: IngestConfig) -> tuple[Any, dict[str, Any]]:
         )
     pixels = np.ascontiguousarray(pixels)
     pixel_hash = hashlib.sha256(f"{width}x{height}".encode() + pixels.tobytes()).hexdigest()
-    focal_px = None
-    if exif["focal_35mm"]:
-        # 35 mm equivalent: the long side of the frame is 36 mm.
-        focal_px = exif["focal_35mm"] * max(width, height) / 36.0
-    info = {
-        "format": fmt,
-        "bit_depth": bit_depth,
-        "original_width": width,
-        "original_height": height,
-        "orientation": exif["orientation"],
-        "focal_mm": exif["focal_mm"],
-        "focal_35mm": exif["focal_35mm"],
-        "focal_px_original": focal_px,
-        "camera_make": exif["make"],
-        "camera_model": exif["model"],
-        "sha256": hashlib.sha256(data).hexdigest(),
-        "pixel_sha256": pixel_hash,
-    }
-    return pixels, info
+    return pixels, PhotoFacts(fmt, bit_depth, width, height, exif, hashlib.sha256(data).hexdigest(), pixel_hash)
 
 
 def _open_image(path: Path, cfg: IngestConfig) -> tuple[bytes, Any, str]:
@@ -291,7 +307,7 @@ def _identify(path: Path) -> tuple[str, int, int]:
     return fmt, width, height
 
 
-def _exif(image: Any) -> dict[str, Any]:
+def _exif(image: Any) -> Exif:
     try:
         exif = image.getexif()
         sub = exif.get_ifd(_EXIF_IFD)
@@ -313,13 +329,13 @@ def _exif(image: Any) -> dict[str, Any]:
     orientation = exif.get(_ORIENTATION, 1)
     if not isinstance(orientation, int) or not 1 <= orientation <= 8:
         orientation = 1
-    return {
-        "orientation": orientation,
-        "focal_mm": number(sub.get(_FOCAL_LENGTH)),
-        "focal_35mm": number(sub.get(_FOCAL_35MM)),
-        "make": text(exif.get(_MAKE)),
-        "model": text(exif.get(_MODEL)),
-    }
+    return Exif(
+        orientation,
+        number(sub.get(_FOCAL_LENGTH)),
+        number(sub.get(_FOCAL_35MM)),
+        text(exif.get(_MAKE)),
+        text(exif.get(_MODEL)),
+    )
 
 
 def _decode_pixels(data: bytes, image: Any) -> tuple[Any, int]:
@@ -408,14 +424,12 @@ def _unique_name(folder: Path, stem: str, suffix: str) -> Path:
     return candidate
 
 
-def _manifest(job: "Job", files: dict[str, list[Path]], done: dict[tuple[str, str], dict[str, Any]]) -> IngestRecord:
+def _manifest(job: "Job", files: dict[str, list[Path]], done: dict[tuple[str, str], JournalLine]) -> IngestRecord:
     sets = []
     for photo_set in job.spec.photo_sets:
         entries = [done[(photo_set.id, p.name)] for p in files[photo_set.id]]
-        photos = tuple(IngestPhoto.from_json(e) for e in entries if e["status"] == "used")
-        rejected = tuple(
-            RejectedPhoto(e["source"], e["code"], e["reason"]) for e in entries if e["status"] == "rejected"
-        )
+        photos = tuple(e.photo for e in entries if e.photo is not None)
+        rejected = tuple(e.rejected for e in entries if e.rejected is not None)
         sets.append(IngestSet(photo_set.id, photo_set.name, photo_set.path, photos, rejected))
     return IngestRecord(tuple(sets))
 

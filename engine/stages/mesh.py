@@ -27,16 +27,16 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from .. import files
 from ..config import MeshConfig
 from ..errors import EngineError
-from ..records import MESH_ARRAYS, MeshObject, SetRef, StageSets
+from ..records import SOURCE_FIELD, SOURCE_MEASURED, SOURCE_PATCHED, MeshArrays, MeshObject, SetRef, StageSets
 from ..reporting import StageProgress
 from . import outputs
 from .per_set import SetRun, run_sets
 
 if TYPE_CHECKING:
     from ..extract.build import SurfaceSettings
+    from ..extract.field_io import FieldSample
     from ..job import Job
 
 NAME = "mesh"
@@ -113,7 +113,7 @@ def mesh_set(run: SetRun, cfg: MeshConfig) -> dict[str, Any]:
     face_measured, face_source = face_sources(surface, measured, field_only, built.region.spacing)
     run.progress.check()
     result, objects, cues, corrected, teaching = label_and_teach(
-        run, cfg, data, surface, query, element_p, damage_p, built.region.spacing, face_source == 1
+        run, cfg, data, surface, query, element_p, damage_p, built.region.spacing, face_source == SOURCE_FIELD
     )
     built.seconds["labels"] = round(time.monotonic() - started - sum(built.seconds.values()), 2)
     meshed = Meshed(built, query, result, face_measured, objects, face_source, fill)
@@ -132,7 +132,7 @@ def mesh_set(run: SetRun, cfg: MeshConfig) -> dict[str, Any]:
 
 def face_probabilities(
     run: SetRun, cfg: MeshConfig, saved: Any, sfm: outputs.SfmSet, views: list, surface: Any
-) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
+) -> tuple["FieldSample", np.ndarray, np.ndarray]:
     """(the semantic field's per-face query, element and damage probabilities from ``mesh.label-source``)."""
     import torch
 
@@ -147,7 +147,7 @@ def face_probabilities(
             0.5 * cell,
             progress=run.reporter(f"{run.name}: the semantic field's labels of {{done}} of {{total}} faces"),
         )
-    element_p, damage_p = query["element"], query["damage"]
+    element_p, damage_p = query.element, query.damage
     if cfg.label_source != "field":
         element_p, damage_p = photo_probabilities(
             run, sfm, views, surface, element_p, damage_p, use_field=cfg.label_source == "both"
@@ -160,7 +160,7 @@ def label_and_teach(
     cfg: MeshConfig,
     data: Any,
     surface: Any,
-    query: dict[str, np.ndarray],
+    query: "FieldSample",
     element_p: np.ndarray,
     damage_p: np.ndarray,
     spacing: float,
@@ -175,7 +175,7 @@ def label_and_teach(
 
     adjacency = face_adjacency(surface.faces)
     cues = geometry_cues(cfg, [data.views[i] for i in data.train_views], surface, adjacency, inferred)
-    rgb = query["rgb"]
+    rgb = query.rgb
     result, objects, corrected = label_and_split(run, cfg, surface, element_p, damage_p, cues, adjacency, spacing, rgb)
     if cfg.teach_steps <= 0 or cfg.label_source == "field" or not len(surface.faces):
         return result, objects, cues, corrected, None
@@ -223,7 +223,7 @@ def label_and_split(
 
 
 def taught_probabilities(
-    run: SetRun, cfg: MeshConfig, data: Any, surface: Any, result: Any, query: dict[str, np.ndarray]
+    run: SetRun, cfg: MeshConfig, data: Any, surface: Any, result: Any, query: "FieldSample"
 ) -> tuple[np.ndarray, dict[str, Any]]:
     """Per-face element probabilities from the photos as a copy of the IPSA network sees them
     once the mesh's ``result`` has taught it, combined with the field's like the first time;
@@ -280,7 +280,7 @@ def taught_probabilities(
             f"{run.name}: the taught labels of {len(surface.faces)} faces ({{done}} of {{total}} photos)"
         ),
     )
-    field = query["element"] if cfg.label_source == "both" else None
+    field = query.element if cfg.label_source == "both" else None
     return combine(fused.element, field, fused.views > 0), teaching
 
 
@@ -380,17 +380,17 @@ def geometry_cues(
 
 
 def face_sources(surface: Any, measured: list, field_only: list, spacing: float) -> tuple[np.ndarray, np.ndarray]:
-    """(measured: a depth map ends on the face, bool [F]; source uint8 [F]: 0 measured, 1 the
-    field's depth filled a hole there (inferred), 2 neither (the mesh's own hole filling))."""
+    """(measured: a depth map ends on the face, bool [F]; source uint8 [F]: SOURCE_MEASURED, SOURCE_FIELD
+    (the field's depth filled a hole there: inferred), SOURCE_PATCHED (neither: the mesh's own hole filling))."""
     from ..extract import surface as extraction
 
     face_measured = (
         extraction.face_support(surface, measured, spacing) >= 1 if measured else np.zeros(len(surface.faces), bool)
     )
-    face_source = np.where(face_measured, 0, 2).astype(np.uint8)
+    face_source = np.where(face_measured, SOURCE_MEASURED, SOURCE_PATCHED).astype(np.uint8)
     if field_only:
         from_field = extraction.face_support(surface, field_only, spacing) >= 1
-        face_source[~face_measured & from_field] = 1
+        face_source[~face_measured & from_field] = SOURCE_FIELD
     return face_measured, face_source
 
 
@@ -411,7 +411,7 @@ class Meshed:
     """One set's labelled surface as the mesh stage made it, before it is written."""
 
     built: Any  # engine.extract.build.BuiltSurface
-    query: dict[str, np.ndarray]  # the field's per-face colour and probabilities
+    query: "FieldSample"  # the field's per-face colour and probabilities
     result: Any  # engine.extract.labels: per-face element / damage and confidences
     face_measured: np.ndarray  # bool [F]: a depth map ends on the face
     objects: list  # engine.extract.split objects
@@ -429,22 +429,19 @@ def write_set(work: Path, saved: Any, data: Any, meshed: Meshed) -> None:
         meshed.objects,
     )
     surface = built.surface
-    object_faces = [o.faces for o in objects]
-    files.save_npz(
-        work / MESH_ARRAYS,
-        vertices=surface.vertices.astype(np.float32),
-        faces=surface.faces.astype(np.int32),
+    MeshArrays(
+        vertices=surface.vertices,
+        faces=surface.faces,
         element=result.element,
         damage=result.damage,
         element_confidence=result.element_confidence,
         damage_probability=result.damage_probability,
-        face_rgb=query["rgb"].astype(np.float32),
+        face_rgb=query.rgb,
         measured=face_measured,
         source=meshed.face_source,
-        object_faces=np.concatenate(object_faces).astype(np.int32) if objects else np.zeros(0, np.int32),
-        object_offsets=np.cumsum([0] + [len(f) for f in object_faces]).astype(np.int64),
         scene_from_unit=saved.scene_from_unit,
-    )
+        object_faces=tuple(o.faces for o in objects),
+    ).write(work)
     write_preview(work / "preview.png", data, surface.vertices, surface.faces, result.element, result.damage)
 
 
@@ -458,7 +455,7 @@ def set_summary(photo_set: SetRef, cfg: MeshConfig, saved: Any, meshed: Meshed) 
         return round(float(areas[faces][face_measured[faces]].sum() / max(areas[faces].sum(), 1e-12)), 4)
 
     def field_share(faces: np.ndarray) -> float:
-        inferred = meshed.face_source[faces] == 1
+        inferred = meshed.face_source[faces] == SOURCE_FIELD
         return round(float(areas[faces][inferred].sum() / max(areas[faces].sum(), 1e-12)), 4)
 
     return {

@@ -12,6 +12,8 @@ field stage in its ``field.json`` (``train`` and ``held_out``): the stages after
 field read it from :class:`FieldSet` and never recompute it.
 """
 
+import dataclasses
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Optional, Union
@@ -21,14 +23,18 @@ import numpy as np
 from .. import files
 from ..records import (
     FIELD_WEIGHTS,
-    MESH_ARRAYS,
     CameraRecord,
     DepthSet,
+    FieldSummary,
     IngestRecord,
     IngestSet,
+    MeshArrays,
     MeshObject,
+    SetScale,
     SfmCameras,
+    SfmSummary,
     StageSets,
+    TextureSummary,
 )
 
 if TYPE_CHECKING:
@@ -50,6 +56,16 @@ def stage_folder(job: JobLike, stage: str) -> Path:
 def read_json(path: Path) -> Any:
     """A stage output's JSON; OUTPUT_DAMAGED naming the file when it is missing or cut short."""
     return files.read_json(path)
+
+
+def _parsed(path: Path, parse: Callable[[Any], Any]) -> Any:
+    """A stage output's JSON as a typed record (``parse``); OUTPUT_DAMAGED naming the file and the
+    field when one is missing or malformed."""
+    data = files.read_json(path)
+    try:
+        return parse(data)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise files.damaged(path, f"its field {exc} is missing or malformed") from None
 
 
 def held_out_names(registered: list[str], every: int) -> list[str]:
@@ -99,9 +115,14 @@ def stage_sets(job: JobLike, stage: str) -> StageSets:
 # ---------------------------------------------------------------------- sfm
 
 
-def sfm_sets(job: JobLike) -> list[dict[str, Any]]:
+def sfm_sets(job: JobLike) -> list[SfmSummary]:
     """The sfm stage's per-set summaries, in set order."""
-    return list(stage_sets(job, "sfm").sets)
+    return stage_sets(job, "sfm").parsed(SfmSummary.from_json)
+
+
+def sfm_summary(job: JobLike, set_id: str) -> SfmSummary:
+    """One set's sfm summary."""
+    return SfmSummary.from_json(stage_sets(job, "sfm").summary(set_id))
 
 
 @dataclass
@@ -180,27 +201,24 @@ def depth_maps(job: JobLike, set_id: str) -> list["DepthMap"]:
 # ---------------------------------------------------------------------- field
 
 
-def field_sets(job: JobLike) -> list[dict[str, Any]]:
-    return list(stage_sets(job, "field").sets)
+def field_sets(job: JobLike) -> list[FieldSummary]:
+    return stage_sets(job, "field").parsed(FieldSummary.from_json)
 
 
 @dataclass
 class FieldSet:
     folder: Path
-    summary: dict[str, Any]  # the set's field.json
+    summary: FieldSummary  # the set's field.json
 
     @classmethod
     def load(cls, job: JobLike, set_id: str) -> "FieldSet":
         folder = stage_folder(job, "field") / set_id
-        return cls(folder, read_json(folder / StageSets.file_name("field")))
+        return cls(folder, _parsed(folder / StageSets.file_name("field"), FieldSummary.from_json))
 
     @property
     def held_out(self) -> list[str]:
-        """The photos the field never trained on (recorded by the field stage; a field.json
-        from before the record names them as its evaluation views)."""
-        if "held_out" in self.summary:
-            return list(self.summary["held_out"])
-        return [row["view"] for row in self.summary["eval"]["views"]]
+        """The photos the field never trained on (recorded by the field stage)."""
+        return list(self.summary.held_out)
 
     def field(self, device: str = "cpu") -> "SavedField":
         from ..extract.field_io import load_field
@@ -217,12 +235,11 @@ def mesh_sets(job: JobLike) -> list[dict[str, Any]]:
 
 @dataclass
 class MeshSet:
-    """One set's labelled surface: ``arrays`` from ``mesh.npz`` (vertices float64, faces
-    int64, per-face labels ...) and ``summary`` from ``mesh.json``, whose ``objects``
-    carry their ``face_index`` (int64 indices into the faces)."""
+    """One set's labelled surface: ``arrays`` (:class:`engine.records.MeshArrays`, ``mesh.npz``)
+    and ``summary`` from ``mesh.json``, whose ``objects`` carry their faces."""
 
     folder: Path
-    arrays: dict[str, np.ndarray]
+    arrays: MeshArrays
     summary: dict[str, Any]  # mesh.json
     objects: list[MeshObject]  # its objects, each with its faces
 
@@ -232,19 +249,13 @@ class MeshSet:
 
     @classmethod
     def read(cls, folder: Path) -> "MeshSet":
-        arrays = files.load_npz(folder / MESH_ARRAYS)
+        arrays = MeshArrays.read(folder)
         summary = read_json(folder / StageSets.file_name("mesh"))
-        offsets = arrays.pop("object_offsets")
-        flat = arrays.pop("object_faces")
-        objects = [
-            MeshObject.from_json(entry, flat[offsets[n] : offsets[n + 1]]) for n, entry in enumerate(summary["objects"])
-        ]
-        arrays["vertices"] = arrays["vertices"].astype(np.float64)
-        arrays["faces"] = arrays["faces"].astype(np.int64)
-        if "measured" in arrays:
-            arrays["measured"] = arrays["measured"].astype(bool)
-        else:  # a mesh made before the depth stage existed: nothing measured
-            arrays["measured"] = np.zeros(len(arrays["faces"]), bool)
+        entries = summary["objects"]
+        if len(entries) != len(arrays.object_faces):
+            found = f"it has {len(arrays.object_faces)} objects, mesh.json {len(entries)}"
+            raise files.damaged(folder / MeshArrays.FILE, found)
+        objects = [MeshObject.from_json(e, faces) for e, faces in zip(entries, arrays.object_faces, strict=True)]
         return cls(folder, arrays, summary, objects)
 
     def ground_normal(self, vertices: np.ndarray, min_share: float = 0.05) -> Optional[np.ndarray]:
@@ -254,10 +265,7 @@ class MeshSet:
         from ..core.taxonomy import ELEMENT_BY_KEY
         from ..extract.surface import face_areas, face_normals
 
-        element = self.arrays.get("element")
-        if element is None:
-            return None
-        faces = self.arrays["faces"]
+        element, faces = self.arrays.element, self.arrays.faces
         areas = face_areas(vertices, faces)
         ground = element == ELEMENT_BY_KEY["ground"].id
         if areas[ground].sum() < min_share * areas.sum():
@@ -276,27 +284,27 @@ class MeshSet:
         unit), from the scene and from the unit box."""
         from ..extract.report import transform, upright_transform
 
-        scene_from_unit = np.asarray(self.arrays["scene_from_unit"], float)
+        scene_from_unit = self.arrays.scene_from_unit
         export_from_scene = np.eye(4)
         if upright:
             rotations = [e.cam_from_world[:3, :3] for e in SfmSet.load(job, self.folder.name).registered]
-            scene_vertices = transform(scene_from_unit, self.arrays["vertices"])
+            scene_vertices = transform(scene_from_unit, self.arrays.vertices)
             export_from_scene = upright_transform(rotations, scene_vertices, self.ground_normal(scene_vertices))
         export_from_scene = np.diag([scale, scale, scale, 1.0]) @ export_from_scene
         return export_from_scene, export_from_scene @ scene_from_unit
 
 
-def packaged_set(job: "Job", summary: dict[str, Any]) -> tuple[dict[str, Any], float]:
+def packaged_set(job: "Job", summary: SfmSummary) -> tuple[SfmSummary, float]:
     """A set's sfm summary (an entry of :func:`sfm_sets`) as the package sees it, and the factor
     its frame is scaled by: a set without markers that the user gave a distance for
     (``export.typed-scale``) is in metres, its scale source "typed distance"; every other set is
     as the sfm stage left it (factor 1)."""
     from ..core.names import parse_typed_scale
 
-    factor = (parse_typed_scale(job.config.export.typed_scale) or {}).get(summary["id"])
-    if factor is None or summary.get("units") == "metres":
+    factor = (parse_typed_scale(job.config.export.typed_scale) or {}).get(summary.id)
+    if factor is None or summary.metres:
         return summary, 1.0
-    return {**summary, "units": "metres", "scale": {"source": "typed distance", "metres_per_unit": factor}}, factor
+    return dataclasses.replace(summary, units="metres", scale=SetScale("typed distance", factor)), factor
 
 
 def draft_sets(job: JobLike) -> list[dict[str, Any]]:
@@ -312,17 +320,17 @@ def draft_sets(job: JobLike) -> list[dict[str, Any]]:
 @dataclass
 class TextureSet:
     folder: Path
-    summary: dict[str, Any]  # the set's texture.json
+    summary: TextureSummary  # the set's texture.json
 
     @classmethod
     def load(cls, job: JobLike, set_id: str) -> "TextureSet":
         folder = stage_folder(job, "texture") / set_id
-        return cls(folder, read_json(folder / StageSets.file_name("texture")))
+        return cls(folder, _parsed(folder / StageSets.file_name("texture"), TextureSummary.from_json))
 
     @property
     def maps(self) -> dict[str, dict[str, str]]:
         """{object name: {"color" | "label" | "damage": file name in ``folder``}}."""
-        return {r["name"]: r["maps"] for r in self.summary["objects"]}
+        return {o.name: o.maps for o in self.summary.objects}
 
     def atlas(self, name: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(vertices float64 [V, 3] unit frame, faces [F, 3], uvs [V, 2]) of object ``name``."""

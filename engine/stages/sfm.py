@@ -21,7 +21,7 @@ import numpy as np
 from ..config import SfmConfig
 from ..core.names import parse_scale_bar
 from ..errors import EngineError
-from ..records import SPARSE_POINTS, SfmCameras, StageSets
+from ..records import SPARSE_POINTS, SetScale, SfmCameras, SfmSummary, StageSets
 from ..reporting import StageProgress
 from . import outputs
 from .per_set import SetRun, run_sets
@@ -47,7 +47,8 @@ def run(job: "Job", cfg: SfmConfig, progress: StageProgress) -> dict[str, Any]:
     # an interrupted set starts over; finished sets are kept
     refs = [s.ref for s in ingest.sets]
     summaries = run_sets(job, progress, refs, lambda run: reconstruct_set(run, cfg, ingest), keep_partial=False)
-    return {"manifest": StageSets.file_name(NAME), "sets": {s["id"]: s["registered"] for s in summaries}}
+    registered = {s.id: s.registered for s in map(SfmSummary.from_json, summaries)}
+    return {"manifest": StageSets.file_name(NAME), "sets": registered}
 
 
 def reconstruct_set(run: SetRun, cfg: SfmConfig, ingest: outputs.IngestOutputs) -> dict[str, Any]:
@@ -70,31 +71,31 @@ def reconstruct_set(run: SetRun, cfg: SfmConfig, ingest: outputs.IngestOutputs) 
     pinholes, estimate = write_model(run, cfg, best, image_dir, timings)
     units = "metres" if estimate.metres_per_unit is not None else "model"
     write_cameras(run, cfg, units, share, best, pinholes, reasons, names)
-    quality = {
-        "id": run.id,
-        "name": name,
-        "registered": best.num_reg_images(),
-        "total": len(names),
-        "models": len(models),
-        "matching": mode,
-        "pairs": len(pairs),
-        "shared_intrinsics": share,
-        "mean_reprojection_error_px": float(best.compute_mean_reprojection_error()),
-        "mean_track_length": float(best.compute_mean_track_length()),
-        "points": int(best.num_points3D()),
-        "units": units,
-        "scale": {
-            "source": estimate.source,
-            "metres_per_unit": estimate.metres_per_unit,
-            "relative_uncertainty": estimate.relative_uncertainty,
-            "markers": estimate.markers_used,
-            "note": estimate.note,
-        },
-        "unregistered": reasons,
-        "seconds": {k: round(v, 2) for k, v in timings.items()},
-    }
+    quality = SfmSummary(
+        id=run.id,
+        name=name,
+        registered=best.num_reg_images(),
+        total=len(names),
+        models=len(models),
+        matching=mode,
+        pairs=len(pairs),
+        shared_intrinsics=share,
+        mean_reprojection_error_px=float(best.compute_mean_reprojection_error()),
+        mean_track_length=float(best.compute_mean_track_length()),
+        points=int(best.num_points3D()),
+        units=units,
+        scale=SetScale(
+            estimate.source,
+            estimate.metres_per_unit,
+            estimate.relative_uncertainty,
+            tuple(estimate.markers_used),
+            estimate.note,
+        ),
+        unregistered=reasons,
+        seconds={k: round(v, 2) for k, v in timings.items()},
+    )
     report_metrics(run, cfg, quality, estimate, timings)
-    return quality
+    return quality.to_json()
 
 
 def register(
@@ -220,15 +221,13 @@ def write_cameras(
     ).write(run.work)
 
 
-def report_metrics(
-    run: SetRun, cfg: SfmConfig, quality: dict[str, Any], estimate: Any, timings: dict[str, float]
-) -> None:
+def report_metrics(run: SetRun, cfg: SfmConfig, quality: SfmSummary, estimate: Any, timings: dict[str, float]) -> None:
     name, progress = run.name, run.progress
-    progress.metric("registered", quality["registered"])
-    progress.metric("registered_share", quality["registered"] / quality["total"])
-    progress.metric("reprojection_error", quality["mean_reprojection_error_px"], "px")
-    progress.metric("mean_track_length", quality["mean_track_length"])
-    progress.metric("points", quality["points"])
+    progress.metric("registered", quality.registered)
+    progress.metric("registered_share", quality.registered / quality.total)
+    progress.metric("reprojection_error", quality.mean_reprojection_error_px, "px")
+    progress.metric("mean_track_length", quality.mean_track_length)
+    progress.metric("points", quality.points)
     if estimate.metres_per_unit is not None:
         progress.metric("metres_per_unit", estimate.metres_per_unit, "m")
         if estimate.relative_uncertainty is not None and np.isfinite(estimate.relative_uncertainty):

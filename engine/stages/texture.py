@@ -23,7 +23,7 @@ import numpy as np
 from .. import files
 from ..config import TextureConfig
 from ..errors import EngineError
-from ..records import MeshObject, StageSets
+from ..records import MeshArrays, MeshObject, StageSets, TextureObject, TextureSummary
 from ..reporting import StageProgress
 from . import outputs
 from .per_set import SetRun, run_sets
@@ -43,7 +43,8 @@ def inputs(job: "Job", cfg: TextureConfig) -> dict[str, Any]:
 def run(job: "Job", cfg: TextureConfig, progress: StageProgress) -> dict[str, Any]:
     refs = outputs.stage_sets(job, "mesh").refs
     summaries = run_sets(job, progress, refs, lambda run: texture_set(run, cfg), keep_partial=False)
-    return {"manifest": StageSets.file_name(NAME), "seen": {s["id"]: s["seen"] for s in summaries}}
+    seen = {s.id: s.seen for s in map(TextureSummary.from_json, summaries)}
+    return {"manifest": StageSets.file_name(NAME), "seen": seen}
 
 
 def texture_set(run: SetRun, cfg: TextureConfig) -> dict[str, Any]:
@@ -56,7 +57,7 @@ def texture_set(run: SetRun, cfg: TextureConfig) -> dict[str, Any]:
     started = time.monotonic()
     loaded = outputs.MeshSet.load(run.job, run.id)
     mesh, summary = loaded.arrays, loaded.summary
-    vertices, faces = mesh["vertices"], mesh["faces"]
+    vertices, faces = mesh.vertices, mesh.faces
     field = outputs.FieldSet.load(run.job, run.id)
     data = outputs.SfmSet.load(run.job, run.id).photo_set(field.held_out)
     chosen = range(len(data.views)) if cfg.held_out else data.train_views
@@ -78,7 +79,7 @@ def texture_set(run: SetRun, cfg: TextureConfig) -> dict[str, Any]:
 
     def fallback(points: np.ndarray, point_normals: np.ndarray) -> np.ndarray:
         with torch.inference_mode():
-            return saved.query(points, -point_normals)["rgb"]
+            return saved.query(points, -point_normals).rgb
 
     objects = loaded.objects
     areas = face_areas(vertices, faces)
@@ -90,19 +91,17 @@ def texture_set(run: SetRun, cfg: TextureConfig) -> dict[str, Any]:
         progress.update(n, len(objects), f"{name}: baking {entry.name} ({n + 1} of {len(objects)})")
         side = bake.texture_side(float(areas[entry.face_index].sum()), density, cfg.min_size, cfg.max_size)
         rows.append(bake_object(run, cfg, entry, side, SetPhotos(mesh, photos, depths, gains, tolerance, fallback)))
-    texel_area = [r["size"] ** 2 for r in rows]
-    seen = float(np.average([r["seen"] for r in rows], weights=texel_area)) if rows else 0.0
-    result = {
-        "id": run.id,
-        "name": name,
-        "photos": len(photos),
-        "objects": rows,
-        "seen": round(seen, 4),
-        "gains": np.round(gains, 3).tolist(),
-        "seconds": round(time.monotonic() - started, 1),
-    }
+    seen = float(np.average([r.seen for r in rows], weights=[r.size**2 for r in rows])) if rows else 0.0
     progress.metric("texture_seen", round(100 * seen, 1), "%")
-    return result
+    return TextureSummary(
+        run.id,
+        name,
+        len(photos),
+        tuple(rows),
+        round(seen, 4),
+        tuple(tuple(g) for g in np.round(gains, 3).tolist()),
+        round(time.monotonic() - started, 1),
+    ).to_json()
 
 
 @dataclass
@@ -111,7 +110,7 @@ class SetPhotos:
     mesh's depth from each (visibility) and their exposure gains, the depth tolerance of
     the visibility test and the field's colour for texels no photo sees."""
 
-    mesh: dict[str, np.ndarray]
+    mesh: MeshArrays
     photos: list
     depths: list[np.ndarray]
     gains: np.ndarray
@@ -119,7 +118,7 @@ class SetPhotos:
     fallback: Callable[[np.ndarray, np.ndarray], np.ndarray]
 
 
-def bake_object(run: SetRun, cfg: TextureConfig, entry: MeshObject, side: int, seen: SetPhotos) -> dict[str, Any]:
+def bake_object(run: SetRun, cfg: TextureConfig, entry: MeshObject, side: int, seen: SetPhotos) -> TextureObject:
     """One object unwrapped (xatlas) and baked from the photos into ``side``-texel maps
     (colour; labels and damage with ``label_maps``), its atlas mesh saved; its row."""
     from ..extract import bake
@@ -127,7 +126,7 @@ def bake_object(run: SetRun, cfg: TextureConfig, entry: MeshObject, side: int, s
 
     mesh, work, set_name = seen.mesh, run.work, run.name
     which, stem = entry.face_index, entry.name
-    obj_vertices, obj_faces = submesh(mesh["vertices"], mesh["faces"], which)
+    obj_vertices, obj_faces = submesh(mesh.vertices, mesh.faces, which)
     t0 = time.monotonic()
     try:
         atlas = bake.unwrap(obj_vertices, obj_faces, side)
@@ -156,20 +155,20 @@ def bake_object(run: SetRun, cfg: TextureConfig, entry: MeshObject, side: int, s
         uvs=atlas.uvs.astype(np.float32),
         source=atlas.source.astype(np.int32),
     )
-    return {
-        "name": stem,
-        "size": side,
-        "faces": int(len(atlas.faces)),
-        "uv_vertices": int(len(atlas.vertices)),
-        "seen": round(baked.seen, 4),
-        "maps": maps,
-        "unwrap_seconds": round(unwrap_s, 2),
-        "seconds": round(time.monotonic() - t0, 2),
-    }
+    return TextureObject(
+        name=stem,
+        size=side,
+        faces=int(len(atlas.faces)),
+        uv_vertices=int(len(atlas.vertices)),
+        seen=round(baked.seen, 4),
+        maps=maps,
+        unwrap_seconds=round(unwrap_s, 2),
+        seconds=round(time.monotonic() - t0, 2),
+    )
 
 
 def write_maps(
-    work: Path, stem: str, atlas: Any, baked: Any, mesh: dict[str, Any], which: np.ndarray, cfg: TextureConfig
+    work: Path, stem: str, atlas: Any, baked: Any, mesh: MeshArrays, which: np.ndarray, cfg: TextureConfig
 ) -> dict[str, str]:
     """The object's baked colour map, and with ``label_maps`` its label and damage maps: {map: file name}."""
     import cv2
@@ -182,8 +181,8 @@ def write_maps(
     maps = {"color": f"{stem}_color.png"}
     if cfg.label_maps:
         for key, classes, ids in (
-            ("label", taxonomy.ELEMENTS, mesh["element"]),
-            ("damage", taxonomy.DAMAGES, mesh["damage"]),
+            ("label", taxonomy.ELEMENTS, mesh.element),
+            ("damage", taxonomy.DAMAGES, mesh.damage),
         ):
             palette = np.array([c.colour for c in classes], np.float32)
             image = bake.label_map(atlas, baked.texels, palette[ids[which]], cfg.padding)

@@ -315,13 +315,13 @@ def test_the_second_pass_fills_a_weakly_textured_disc_at_its_true_depth(tmp_path
             inputs, settings, work, "cpu", report=lambda *a: None, check=lambda: None, warn=lambda *a: None
         )
         right[passes], wrong[passes] = [], []
-        for entry, (_, true_depth, disc) in zip(summary["photos"], scene, strict=True):
-            found = DepthMap.load(work / entry["map"]).depth
+        for entry, (_, true_depth, disc) in zip(summary, scene, strict=True):
+            found = DepthMap.load(work / entry.map).depth
             good = np.abs(found - true_depth) < 0.01 * true_depth
             right[passes].append((good & disc).sum() / disc.sum())
             wrong[passes].append((np.isfinite(found) & ~good).sum() / np.isfinite(found).sum())
         if prior is not None:
-            assert all(0.5 < e["prior_share"] <= 1.0 for e in summary["photos"])
+            assert all(0.5 < e.prior_share <= 1.0 for e in summary)
             assert (work / "prior" / "p0.npz").is_file()
     # what a 7 x 7 window can still tell apart (grey variance over min_texture): 70 % of the disc
     textured = _Level(
@@ -428,9 +428,9 @@ def test_a_cancelled_set_resumes_at_the_next_photo_without_a_map(tmp_path):
         warn=lambda *a: None,
     )
     assert {n: (tmp_path / "raw" / n).stat().st_mtime_ns for n in done} == kept  # not redone
-    assert [p["name"] for p in summary["photos"] if p.get("map")] == inputs.names
-    assert "seconds" not in summary["photos"][0] and "seconds" in summary["photos"][2]
-    depth_map = DepthMap.load(tmp_path / summary["photos"][2]["map"])
+    assert [p.name for p in summary if p.map] == inputs.names
+    assert summary[0].seconds is None and summary[2].seconds is not None
+    depth_map = DepthMap.load(tmp_path / summary[2].map)
     true_depth = render(cameras[2], "plane")[1]
     valid = np.isfinite(depth_map.depth)
     assert valid.mean() > 0.5
@@ -468,9 +468,9 @@ def test_a_set_cancelled_in_the_second_pass_resumes_there(tmp_path):
         inputs, settings, tmp_path, "cpu", report=lambda *a: None, check=lambda: None, warn=lambda *a: None
     )
     assert (tmp_path / "prior" / "p0.npz").stat().st_mtime_ns == kept  # not redone
-    assert "prior_seconds" not in summary["photos"][0] and "prior_seconds" in summary["photos"][1]
-    assert [p["name"] for p in summary["photos"] if p.get("map")] == inputs.names
-    assert all(p["valid_share"] >= p["first_pass_share"] - 0.01 for p in summary["photos"])
+    assert summary[0].prior_seconds is None and summary[1].prior_seconds is not None
+    assert [p.name for p in summary if p.map] == inputs.names
+    assert all(p.valid_share >= p.first_pass_share - 0.01 for p in summary)
 
 
 def test_the_depth_stage_on_a_pipeline_job(sfm_job, tmp_path):

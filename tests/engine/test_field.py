@@ -193,9 +193,9 @@ def test_training_learns_held_out_views_and_labels():
     result = trainer.evaluate()
     target = data.views[3].image / 255.0
     grey = -10 * np.log10(((target - target.mean()) ** 2).mean())
-    assert result["psnr"] > grey + 6, (result["psnr"], grey)
+    assert result.psnr > grey + 6, (result.psnr, grey)
     seen = trainer.render_view(0)  # a training view: its labels are learned
-    predicted = seen["semantic"][..., :12].argmax(-1)
+    predicted = seen.semantic[..., :12].argmax(-1)
     truth = data.views[0].element
     on_sphere = truth > 0
     trivial = 1 - on_sphere.mean()  # calling every pixel background
@@ -205,18 +205,17 @@ def test_training_learns_held_out_views_and_labels():
     import cv2
 
     half = trainer.evaluate(scale=0.5, area=True)
-    full = trainer.render_view(3)["rgb"].astype(np.float32)
+    full = trainer.render_view(3).rgb.astype(np.float32)
     small = (
-        cv2.resize(data.views[3].image, half["views"][0]["render"]["target"].shape[1::-1], interpolation=cv2.INTER_AREA)
-        / 255.0
+        cv2.resize(data.views[3].image, half.views[0].render.target.shape[1::-1], interpolation=cv2.INTER_AREA) / 255.0
     )
     averaged = cv2.resize(full, small.shape[1::-1], interpolation=cv2.INTER_AREA)
     assert small.shape[:2] == (data.views[3].image.shape[0] // 2, data.views[3].image.shape[1] // 2)
-    assert half["psnr_area"] == pytest.approx(-10 * np.log10(((averaged - small) ** 2).mean()), abs=1e-3)
-    assert abs(half["psnr_area"] - half["psnr"]) > 0.01  # not the point-sampled figure
+    assert half.psnr_area == pytest.approx(-10 * np.log10(((averaged - small) ** 2).mean()), abs=1e-3)
+    assert abs(half.psnr_area - half.psnr) > 0.01  # not the point-sampled figure
     photo = data.views[3].image / 255.0
-    assert half["psnr_full"] == pytest.approx(-10 * np.log10(((full - photo) ** 2).mean()), abs=1e-3)
-    assert "psnr_area" not in trainer.evaluate(scale=1.0, area=True)  # at full size there is nothing to average
+    assert half.psnr_full == pytest.approx(-10 * np.log10(((full - photo) ** 2).mean()), abs=1e-3)
+    assert trainer.evaluate(scale=1.0, area=True).psnr_area is None  # at full size there is nothing to average
 
 
 def test_resume_continues_from_the_saved_step(tmp_path):

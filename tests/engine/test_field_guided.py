@@ -292,7 +292,7 @@ def test_soft_labels_are_looked_up_per_ray_and_taught_to_the_semantic_head():
         for _ in range(150):
             trainer.train_step()
         render = trainer.render_view(data.train_views[0])
-        probability = np.exp(render["semantic"][..., :12])
+        probability = np.exp(render.semantic[..., :12])
         upper = data.views[data.train_views[0]].element == 5
         shares[soft] = float(np.median(probability[..., 5][upper]))
     assert shares[False] - shares[True] > 0.1, shares
@@ -330,14 +330,14 @@ def test_guided_training_learns_held_out_views_and_the_spheres_depth():
     result = trainer.evaluate()
     target = data.views[3].image / 255.0
     grey = -10 * np.log10(((target - target.mean()) ** 2).mean())
-    assert result["psnr"] > grey + 6, (result["psnr"], grey)
-    render = result["views"][0]["render"]
+    assert result.psnr > grey + 6, (result.psnr, grey)
+    render = result.views[0].render
     truth = sphere_depth(data.views[3])
     hit = np.isfinite(truth)
     camera = data.views[3].camera
     v, u = np.mgrid[0 : truth.shape[0], 0 : truth.shape[1]]
     length = camera.ray_lengths(pixel_centres(u.ravel(), v.ravel()))
-    z = (render["depth"].ravel() / length).reshape(truth.shape)
+    z = (render.depth.ravel() / length).reshape(truth.shape)
     # on the sphere, not in front of it or behind it: within 6 % of the camera's distance after
     # 150 steps on 48 x 36 photos (the benchmark measures the real figure on the bracket sample)
     assert float(np.median(np.abs(z[hit] - truth[hit]))) < 0.15

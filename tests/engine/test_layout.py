@@ -246,6 +246,7 @@ def test_a_stage_reads_the_files_of_the_stages_it_declares():
     readers = {
         "IngestOutputs": "ingest",
         "sfm_sets": "sfm",
+        "sfm_summary": "sfm",
         "SfmSet": "sfm",
         "IpsaSet": "ipsa",
         "depth_set": "depth",
