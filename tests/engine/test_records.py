@@ -8,14 +8,25 @@ import pytest
 
 from engine.errors import EngineError
 from engine.records import (
+    SOURCE_FIELD,
+    DepthPhoto,
     DepthSet,
+    FieldSummary,
+    HeldOutScore,
+    IngestJournal,
     IngestPhoto,
     IngestRecord,
     IngestSet,
+    JournalLine,
+    MeshArrays,
     MeshObject,
     RejectedPhoto,
     SetRef,
+    SetScale,
+    SfmSummary,
     StageSets,
+    TextureObject,
+    TextureSummary,
 )
 
 
@@ -103,3 +114,83 @@ def test_a_mesh_object_keeps_its_faces_out_of_its_json():
     assert "face_index" not in data and list(data)[:3] == ["name", "kind", "label"]
     again = MeshObject.from_json(json.loads(json.dumps(data)), np.array([4, 5, 6, 7], np.int32))
     assert again == entry and again.face_index.dtype == np.int64
+
+
+def test_the_depth_record_reads_back_what_the_stage_wrote(tmp_path):
+    made = DepthPhoto("a.png", "maps/a.npz", ("b.png",), 0.81, 0.9, 0.75, (384, 256), 2.1, 0.8, 0.62)
+    none = DepthPhoto("b.png", None, ("a.png",), seconds=1.5)
+    record = DepthSet(tmp_path, (made, none), ("c.png",), "s", "S", 0.81, 4.2, "cpu")
+    (tmp_path / "depth.json").write_text(json.dumps(record.to_json()), encoding="utf-8")
+    again = DepthSet.read(tmp_path)
+    assert again == record and json.loads((tmp_path / "depth.json").read_text())["maps"] == 1
+    assert again.photos[1].prior_seconds is None and again.photos[0].size == (384, 256)
+
+
+def test_the_sfm_field_and_texture_summaries_read_back_what_they_wrote():
+    sfm = SfmSummary(
+        "s", "S", 11, 12, 1, "exhaustive", 66, True, 0.46, 5.2, 4120, "metres",
+        SetScale("markers", 0.012, 0.004, (3, 7), ""), {"x.png": "too few matches"}, {"map": 3.5},
+    )  # fmt: skip
+    assert SfmSummary.from_json(json.loads(json.dumps(sfm.to_json()))) == sfm and sfm.metres
+    field = FieldSummary(
+        "s", "S", ("a.png", "b.png"), ("c.png",), 28.1, 0.91, (HeldOutScore("c.png", 28.1, 0.91),), 0.5,
+        "cpu", 600, 95.0, 4.0, 0, True, 25.9, 15.0, None, "proposal", 9, 9, ((0.0, 0.0, 0.0), (1.0, 1.0, 1.0)),
+    )  # fmt: skip
+    again = FieldSummary.from_json(json.loads(json.dumps(field.to_json())))
+    assert again == field and again.held_out == ("c.png",) and again.scores[0].psnr == 28.1
+    # a field.json from before the split was recorded: its held-out photos are its evaluation views
+    old = {k: v for k, v in field.to_json().items() if k != "held_out"}
+    assert FieldSummary.from_json(old).held_out == ("c.png",)
+    texture = TextureSummary(
+        "s", "S", 9, (TextureObject("wall_01", 512, 900, 700, 0.97, {"color": "wall_01_color.png"}, 0.4, 1.2),),
+        0.97, ((1.0, 0.98, 1.02),), 3.3,
+    )  # fmt: skip
+    assert TextureSummary.from_json(json.loads(json.dumps(texture.to_json()))) == texture
+
+
+def test_a_malformed_summary_is_output_damaged_naming_its_file_and_field(tmp_path):
+    StageSets("sfm", ({"id": "a", "name": "A", "registered": "many"},)).write(tmp_path)
+    with pytest.raises(EngineError) as caught:
+        StageSets.read(tmp_path, "sfm").parsed(SfmSummary.from_json)
+    assert caught.value.code == "OUTPUT_DAMAGED" and str(tmp_path / "sfm.json") in caught.value.message
+
+
+def test_the_mesh_arrays_read_back_what_they_wrote_and_a_missing_array_is_named(tmp_path):
+    rng = np.random.default_rng(0)
+    faces = rng.integers(0, 10, (6, 3))
+    arrays = MeshArrays(
+        vertices=rng.random((10, 3)).astype(np.float32).astype(np.float64),
+        faces=faces,
+        element=np.array([1, 1, 2, 2, 5, 5], np.uint8),
+        damage=np.zeros(6, np.uint8),
+        element_confidence=np.full(6, 0.9, np.float32),
+        damage_probability=np.full(6, 0.1, np.float32),
+        face_rgb=np.full((6, 3), 0.5, np.float32),
+        measured=np.array([True, True, False, True, False, True]),
+        source=np.array([0, 0, SOURCE_FIELD, 0, 2, 0], np.uint8),
+        scene_from_unit=np.diag([2.0, 2.0, 2.0, 1.0]),
+        object_faces=(np.array([0, 1]), np.array([2, 3, 4, 5])),
+    )
+    assert arrays.write(tmp_path) == tmp_path / "mesh.npz"
+    again = MeshArrays.read(tmp_path)
+    assert np.array_equal(again.vertices, arrays.vertices) and again.faces.dtype == np.int64
+    assert [f.tolist() for f in again.object_faces] == [[0, 1], [2, 3, 4, 5]]
+    assert again.measured.dtype == bool and int((again.source == SOURCE_FIELD).sum()) == 1
+    with np.load(tmp_path / "mesh.npz") as archive:
+        kept = {k: archive[k] for k in archive.files if k != "element_confidence"}
+    np.savez(tmp_path / "mesh.npz", **kept)
+    with pytest.raises(EngineError) as caught:
+        MeshArrays.read(tmp_path)
+    assert caught.value.code == "OUTPUT_DAMAGED" and "element_confidence" in caught.value.message
+
+
+def test_the_ingest_journal_keeps_whole_lines_and_drops_a_line_cut_short(tmp_path):
+    path = tmp_path / IngestJournal.FILE
+    taken = JournalLine("east-wall", "a b.jpg", photo=photo("a b.jpg"))
+    refused = JournalLine("east-wall", "d.jpg", rejected=RejectedPhoto("/photos/d.jpg", "UNREADABLE", "not an image"))
+    with open(path, "w", encoding="utf-8") as stream:
+        IngestJournal.append(stream, taken)
+        IngestJournal.append(stream, refused)
+        stream.write('{"set": "east-wall", "source_name": "e.jpg", "sta')  # a crash mid-line
+    done = IngestJournal.read(path)
+    assert done == {("east-wall", "a b.jpg"): taken, ("east-wall", "d.jpg"): refused}
