@@ -896,6 +896,6 @@ class TextureSummary:
             int(data.get("photos", 0)),
             tuple(TextureObject.from_json(o) for o in data["objects"]),
             float(data["seen"]),
-            tuple(tuple(float(c) for c in g) for g in data.get("gains", ())),  # type: ignore[misc]
+            tuple((float(g[0]), float(g[1]), float(g[2])) for g in data.get("gains", ())),
             float(data.get("seconds", 0.0)),
         )

@@ -103,27 +103,29 @@ class Evaluation:
 
     views: tuple[ViewScore, ...]
 
-    def _mean(self, values: list[Optional[float]]) -> Optional[float]:
-        if not values:
-            return math.nan
-        return None if any(v is None for v in values) else float(np.mean(values))
-
     @property
     def psnr(self) -> float:
-        return float(self._mean([v.psnr for v in self.views]))  # type: ignore[arg-type]
+        return float(np.mean([v.psnr for v in self.views])) if self.views else math.nan
 
     @property
     def ssim(self) -> float:
-        return float(self._mean([v.ssim for v in self.views]))  # type: ignore[arg-type]
+        return float(np.mean([v.ssim for v in self.views])) if self.views else math.nan
 
     @property
     def psnr_area(self) -> Optional[float]:
         """The mean area-averaged PSNR, None when it was not asked for."""
-        return self._mean([v.psnr_area for v in self.views]) if self.views else None
+        return _mean_of_all([v.psnr_area for v in self.views])
 
     @property
     def psnr_full(self) -> Optional[float]:
-        return self._mean([v.psnr_full for v in self.views]) if self.views else None
+        return _mean_of_all([v.psnr_full for v in self.views])
+
+
+def _mean_of_all(values: list[Optional[float]]) -> Optional[float]:
+    """The mean, None when there are none or one is missing."""
+    if not values or any(v is None for v in values):
+        return None
+    return float(np.mean([v for v in values if v is not None]))
 
 
 class Trainer:

@@ -99,7 +99,7 @@ def texture_set(run: SetRun, cfg: TextureConfig) -> dict[str, Any]:
         len(photos),
         tuple(rows),
         round(seen, 4),
-        tuple(tuple(g) for g in np.round(gains, 3).tolist()),
+        tuple((g[0], g[1], g[2]) for g in np.round(gains, 3).tolist()),
         round(time.monotonic() - started, 1),
     ).to_json()
 
