@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 from typing import Any, Literal, get_args, get_origin
 
 from .core import names
-from .core.names import parse_scale_bar, parse_typed_scale
+from .core.names import parse_typed_scale
 from .errors import EngineError
 
 # The options that take one of a few words: the type is the list of them (--help, checks and the
@@ -54,7 +54,8 @@ def _opt(
 
 
 def describe_range(spec: dataclasses.Field) -> str:
-    """The values a numeric option takes, as --help and the errors write them."""
+    """The values a numeric option (each number of a list option) takes, as --help and the errors
+    write them."""
     lo, hi, lo_open = spec.metadata.get("range", (None, None, False))
     parts = []
     if lo is not None and hi is not None:
@@ -65,7 +66,8 @@ def describe_range(spec: dataclasses.Field) -> str:
         parts.append(f"at most {_num(hi)}")
     if spec.metadata.get("odd"):
         parts.append("odd")
-    return ", ".join(parts)
+    described = ", ".join(parts)
+    return f"each {described}" if described and get_origin(_field_type(spec)) is tuple else described
 
 
 def _num(value: float) -> str:
@@ -157,7 +159,9 @@ class SfmConfig:
         lo=1,
         hi=10000,
     )
-    scale_bar_ids: str = _opt("", "two marker ids at a known distance, e.g. '0,1'; empty: no scale bar")
+    scale_bar_ids: tuple[int, ...] = _opt(
+        (), "two marker ids at a known distance, e.g. 0,1; none: no scale bar", lo=0, hi=999
+    )
     scale_bar_m: float = _opt(
         0.0, "distance between the centres of the two scale-bar markers in metres", lo=0, hi=10000
     )
@@ -165,10 +169,11 @@ class SfmConfig:
 
     def check(self) -> None:
         """Refuse a scale bar that is not two marker ids and a positive distance, before any work."""
-        if self.scale_bar_ids and (parse_scale_bar(self.scale_bar_ids) is None or self.scale_bar_m <= 0):
+        ids = self.scale_bar_ids
+        if ids and (len(ids) != 2 or ids[0] == ids[1] or self.scale_bar_m <= 0):
             raise EngineError(
                 "JOB_INVALID",
-                f"the scale bar {self.scale_bar_ids!r} / {self.scale_bar_m} m is not "
+                f"the scale bar {','.join(map(str, ids))} / {self.scale_bar_m} m is not "
                 "two different marker ids and a positive distance",
                 "e.g. --sfm.scale-bar-ids 0,1 --sfm.scale-bar-m 0.5",
             )
@@ -304,7 +309,9 @@ class FieldConfig:
         "unit box with an occupancy grid and coarse-to-fine samples (the paper's NeRF)",
     )
     samples: int = _opt(12, "proposal sampler: field samples per ray", lo=2, hi=1024)
-    proposal_samples: str = _opt("64,32", "proposal sampler: proposal bins per ray, per round (comma-separated)")
+    proposal_samples: tuple[int, ...] = _opt(
+        (64, 32), "proposal sampler: proposal bins per ray, per round (comma-separated)", lo=2, hi=4096
+    )
     interlevel_weight: float = _opt(
         1.0, "proposal sampler: weight of the proposal loss (mip-NeRF 360 Eq. 13)", lo=0, hi=100
     )
@@ -388,14 +395,11 @@ class FieldConfig:
                 f"field.sampler proposal needs field.kind grid, not {self.kind!r}",
                 "use --field.sampler occupancy with --field.kind frequency",
             )
-        try:
-            counts = [int(v) for v in str(self.proposal_samples).split(",") if v.strip()]
-        except ValueError:
-            counts = []
+        counts = self.proposal_samples
         if self.sampler == "proposal" and (not counts or min(counts) < 2 or self.samples < 2):
             raise EngineError(
                 "JOB_INVALID",
-                f"field.proposal_samples {self.proposal_samples!r} and field.samples "
+                f"field.proposal_samples {','.join(map(str, counts))} and field.samples "
                 f"{self.samples} must be counts of at least 2",
                 "e.g. --field.proposal-samples 64 --field.samples 12",
             )
@@ -646,7 +650,7 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
             "levels": 6,
             "finest_resolution": 256,
             "samples": 16,
-            "proposal_samples": "96",
+            "proposal_samples": (96,),
             "n_coarse": 48,
             "n_fine": 48,
         },
@@ -665,7 +669,7 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
             "channels": 2,
             "finest_resolution": 512,
             "samples": 24,
-            "proposal_samples": "128,64",
+            "proposal_samples": (128, 64),
             "n_coarse": 64,
             "n_fine": 64,
             "occupancy_resolution": 128,
@@ -743,6 +747,8 @@ def _coerce(name: str, spec: dataclasses.Field, value: Any) -> Any:
         raise EngineError(
             "JOB_INVALID", f"option {name} must be one of {', '.join(choices)}, got {value!r}", spec.metadata["help"]
         )
+    if get_origin(kind) is tuple:
+        return _coerce_list(name, spec, value)
     if kind is bool:
         if isinstance(value, bool):
             return value
@@ -764,6 +770,25 @@ def _coerce(name: str, spec: dataclasses.Field, value: Any) -> Any:
     raise EngineError("JOB_INVALID", f"option {name} must be {kind.__name__}, got {value!r}", spec.metadata["help"])
 
 
+def _coerce_list(name: str, spec: dataclasses.Field, value: Any) -> tuple[int, ...]:
+    """A list option (``tuple[int, ...]``) from a list, or from the command line's comma-separated
+    words ("64,32"; "" is none); each number in the option's range."""
+    words = value.replace(" ", "").split(",") if isinstance(value, str) else value
+    try:
+        if not isinstance(words, (list, tuple)) or any(isinstance(w, (bool, float)) for w in words):
+            raise TypeError
+        numbers = tuple(int(w) for w in words if w != "")
+    except (TypeError, ValueError):
+        raise EngineError(
+            "JOB_INVALID",
+            f"option {name} must be whole numbers separated by commas, got {value!r}",
+            f"{name}: {spec.metadata['help']}",
+        ) from None
+    for number in numbers:
+        _check_range(name, spec, number)
+    return numbers
+
+
 def _field_type(spec: dataclasses.Field) -> type:
     hints = typing.get_type_hints(type("_", (), {"__annotations__": {"x": spec.type}}))
     return hints["x"]
@@ -774,14 +799,27 @@ def add_config_arguments(parser: argparse.ArgumentParser) -> None:
     for stage, cls in stage_sections().items():
         group = parser.add_argument_group(f"{stage} options", cls.__doc__)
         for spec in dataclasses.fields(cls):
-            kind = _field_type(spec)
             group.add_argument(
                 f"--{stage}.{spec.name.replace('_', '-')}",
                 dest=f"cfg__{stage}__{spec.name}",
-                metavar="|".join(choices) if (choices := choices_of(spec)) else kind.__name__.upper(),
+                metavar=_metavar(spec),
                 default=None,
-                help=f"{spec.metadata['help']} ({_help_values(spec)}default {spec.default!r} before the preset)",
+                help=f"{spec.metadata['help']} ({_help_values(spec)}default {_shown(spec.default)} before the preset)",
             )
+
+
+def _shown(value: Any) -> str:
+    """An option's value as the command line writes it."""
+    if isinstance(value, tuple):
+        return ",".join(map(str, value)) if value else "none"
+    return repr(value)
+
+
+def _metavar(spec: dataclasses.Field) -> str:
+    kind = _field_type(spec)
+    if (choices := choices_of(spec)) is not None:
+        return "|".join(choices)
+    return "INT,INT,..." if get_origin(kind) is tuple else kind.__name__.upper()
 
 
 def _help_values(spec: dataclasses.Field) -> str:

@@ -53,15 +53,9 @@ def field_spec(cfg: TrainSettings, region: Optional[Region] = None) -> FieldSpec
     )
 
 
-def proposal_counts(text: str) -> tuple[int, ...]:
-    return tuple(int(v) for v in str(text).split(",") if v.strip())
-
-
 def sampling_of(cfg: TrainSettings) -> Sampling:
     if cfg.sampler == "proposal":
-        return Sampling(
-            0, cfg.samples, shared_field=True, mode="proposal", n_proposal=proposal_counts(cfg.proposal_samples)
-        )
+        return Sampling(0, cfg.samples, shared_field=True, mode="proposal", n_proposal=tuple(cfg.proposal_samples))
     return Sampling(cfg.n_coarse, cfg.n_fine, shared_field=cfg.kind == "grid")
 
 

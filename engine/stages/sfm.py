@@ -19,7 +19,6 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from ..config import SfmConfig
-from ..core.names import parse_scale_bar
 from ..errors import EngineError
 from ..records import SPARSE_POINTS, SetScale, SfmCameras, SfmSummary, StageSets
 from ..reporting import StageProgress
@@ -251,8 +250,8 @@ def metric_scale(cfg: SfmConfig, model: Any, pinholes: dict, undistorted: Path, 
     except ValueError as exc:
         raise EngineError("SFM_BAD_SCALE", str(exc), "use an OpenCV name such as DICT_4X4_50") from None
     if cfg.scale_bar_ids:
-        ids = parse_scale_bar(cfg.scale_bar_ids)
-        estimate = scale.scale_from_bar(observations, projections, ids, cfg.scale_bar_m)
+        first, second = cfg.scale_bar_ids  # two ids (SfmConfig.check)
+        estimate = scale.scale_from_bar(observations, projections, (first, second), cfg.scale_bar_m)
     else:
         estimate = scale.scale_from_markers(scale.triangulate_markers(observations, projections), cfg.marker_size_m)
     return estimate

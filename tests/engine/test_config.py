@@ -1,11 +1,12 @@
 """Presets, overrides and the command-line options generated from the dataclasses."""
 
 import argparse
+import json
 from pathlib import Path
 
 import pytest
 
-from engine.config import PRESETS, add_config_arguments, build_config, overrides_from_args
+from engine.config import PRESETS, add_config_arguments, build_config, config_to_dict, overrides_from_args
 from engine.errors import EngineError
 
 
@@ -40,12 +41,38 @@ def test_overrides_are_coerced_and_win_over_the_preset():
             {"depth": {"neighbours": 2, "min_consistent": 3}},
             "depth.min-consistent (3) is more than depth.neighbours (2), the photos each photo is matched against",
         ),
+        (
+            {"field": {"proposal_samples": "64,x"}},
+            "option field.proposal-samples must be whole numbers separated by commas, got '64,x'",
+        ),
+        ({"field": {"proposal_samples": [64, 1]}}, "option field.proposal-samples must be each 2 to 4096, got 1"),
+        (
+            {"field": {"proposal_samples": [64.5]}},
+            "option field.proposal-samples must be whole numbers separated by commas, got [64.5]",
+        ),
+        (
+            {"sfm": {"scale_bar_ids": "3,3", "scale_bar_m": 0.5}},
+            "the scale bar 3,3 / 0.5 m is not two different marker ids and a positive distance",
+        ),
     ],
 )
 def test_bad_overrides_are_refused(overrides, message):
     with pytest.raises(EngineError) as info:
         build_config("draft", overrides)
     assert info.value.code == "JOB_INVALID" and info.value.message == message
+
+
+def test_list_options_are_tuples_from_the_command_line_and_from_job_json_alike(tmp_path):
+    parser = argparse.ArgumentParser()
+    add_config_arguments(parser)
+    args = parser.parse_args(["--field.proposal-samples", "96, 48", "--sfm.scale-bar-ids", "3,7"])
+    config = build_config("draft", {**overrides_from_args(args), "sfm": {"scale_bar_ids": "3,7", "scale_bar_m": 1.25}})
+    assert config.field.proposal_samples == (96, 48) and config.sfm.scale_bar_ids == (3, 7)
+    saved = json.loads(json.dumps(config_to_dict(config)))  # job.json writes lists
+    again = build_config("draft", {"field": saved["field"], "sfm": saved["sfm"]})
+    assert again.field.proposal_samples == (96, 48) and again.sfm.scale_bar_ids == (3, 7)
+    assert build_config("draft", {"sfm": {"scale_bar_ids": ""}}).sfm.scale_bar_ids == ()
+    assert "(each 2 to 4096; default 64,32 before the preset)" in " ".join(parser.format_help().split())
 
 
 def test_unknown_preset():

@@ -231,7 +231,7 @@ def test_proposal_sampler_needs_the_grid_field():
     with pytest.raises(EngineError, match="field.sampler proposal needs field.kind grid"):
         FieldConfig(kind="frequency").check()
     with pytest.raises(EngineError, match="must be counts of at least 2"):
-        FieldConfig(proposal_samples="64,x").check()
+        FieldConfig(proposal_samples=()).check()
     with pytest.raises(EngineError, match=r"^field.view_degree 5 is not a number of spherical-harmonic bands from 1"):
         FieldConfig(view_degree=5).check()
 
