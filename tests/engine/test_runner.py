@@ -151,7 +151,7 @@ def test_stdout_closed_by_the_reader_cancels(tmp_path, slow_set):
         (
             "--sfm.scale-bar-ids",
             "3",
-            "the scale bar '3' / 0.0 m is not two different marker ids and a positive distance",
+            "the scale bar 3 / 0.0 m is not two different marker ids and a positive distance",
         ),
     ],
 )
