@@ -711,6 +711,16 @@ def config_to_dict(config: JobConfig) -> dict[str, dict[str, Any]]:
     return dataclasses.asdict(config)
 
 
+def section_fingerprint_values(section: Any) -> dict[str, Any]:
+    """A stage's options as its fingerprint describes them: a list option as the command line writes it
+    ("64,32"; "" for none), as it was stored when list options were comma strings, so a job made then
+    does not redo its stages for the change of type."""
+    return {
+        name: ",".join(map(str, value)) if isinstance(value, tuple) else value
+        for name, value in dataclasses.asdict(section).items()
+    }
+
+
 def _apply(config: JobConfig, overrides: dict[str, dict[str, Any]]) -> None:
     sections = stage_sections()
     for stage, values in overrides.items():

@@ -8,11 +8,11 @@ finished (its record lists them with sizes and hashes) is redone, with a warning
 than skipped.
 """
 
-import dataclasses
 import time
 from typing import Any
 
 from . import __version__
+from .config import section_fingerprint_values
 from .core import protocol
 from .core.names import STAGE_RECORD
 from .errors import EngineError
@@ -44,7 +44,7 @@ def stage_fingerprint(job: Job, stage: Stage) -> tuple[str, dict[str, Any]]:
     description = {
         "stage": stage.NAME,
         "version": stage.VERSION,
-        "config": dataclasses.asdict(cfg),
+        "config": section_fingerprint_values(cfg),
         "upstream": upstream,
         "inputs": stage.inputs(job, cfg),
     }

@@ -6,7 +6,14 @@ from pathlib import Path
 
 import pytest
 
-from engine.config import PRESETS, add_config_arguments, build_config, config_to_dict, overrides_from_args
+from engine.config import (
+    PRESETS,
+    add_config_arguments,
+    build_config,
+    config_to_dict,
+    overrides_from_args,
+    section_fingerprint_values,
+)
 from engine.errors import EngineError
 
 
@@ -73,6 +80,9 @@ def test_list_options_are_tuples_from_the_command_line_and_from_job_json_alike(t
     assert again.field.proposal_samples == (96, 48) and again.sfm.scale_bar_ids == (3, 7)
     assert build_config("draft", {"sfm": {"scale_bar_ids": ""}}).sfm.scale_bar_ids == ()
     assert "(each 2 to 4096; default 64,32 before the preset)" in " ".join(parser.format_help().split())
+    # a stage's fingerprint describes a list as the comma string it was stored as before it was a list
+    assert section_fingerprint_values(build_config("draft").sfm)["scale_bar_ids"] == ""
+    assert section_fingerprint_values(config.field)["proposal_samples"] == "96,48"
 
 
 def test_unknown_preset():
