@@ -767,6 +767,74 @@ class MeshObject:
         )
 
 
+@dataclass(frozen=True)
+class MeshSummary:
+    """``mesh/<set>/mesh.json``: how the set's surface was made and labelled, and its objects (their
+    faces are in :class:`MeshArrays`). ``field_fill``, ``geometry``, ``teaching`` and ``damage_checks``
+    are the reports of the fill from the field, the shape cues, the network's teaching and the damage
+    checks (None where they did not run), kept as those parts wrote them."""
+
+    id: str
+    name: str
+    method: str  # mesh.method
+    resolution: int
+    lattice: tuple[int, int, int]
+    raw_faces: int
+    faces: int
+    vertices: int
+    floaters_removed: int
+    holes_filled: int
+    area_scene_units: float
+    background_share: float
+    objects: tuple[MeshObject, ...]
+    measured_share: float
+    field_share: float
+    seconds: dict[str, float]  # per step
+    corrected_faces: int = 0  # by the modeler's corrections
+    field_fill: Optional[dict[str, Any]] = None
+    geometry: Optional[dict[str, Any]] = None
+    teaching: Optional[dict[str, Any]] = None
+    damage_checks: Optional[dict[str, Any]] = None
+    scene_from_unit: np.ndarray = field(compare=False, default_factory=lambda: np.eye(4))
+
+    def to_json(self) -> dict[str, Any]:
+        data = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        return {
+            **data,
+            "lattice": list(self.lattice),
+            "objects": [o.to_json() for o in self.objects],
+            "scene_from_unit": np.asarray(self.scene_from_unit, float).tolist(),
+        }
+
+    @classmethod
+    def from_json(cls, data: dict[str, Any]) -> "MeshSummary":
+        lattice = data.get("lattice") or (0, 0, 0)
+        return cls(
+            id=str(data["id"]),
+            name=str(data["name"]),
+            method=str(data.get("method", "")),
+            resolution=int(data["resolution"]),
+            lattice=(int(lattice[0]), int(lattice[1]), int(lattice[2])),
+            raw_faces=int(data.get("raw_faces", 0)),
+            faces=int(data["faces"]),
+            vertices=int(data.get("vertices", 0)),
+            floaters_removed=int(data.get("floaters_removed", 0)),
+            holes_filled=int(data.get("holes_filled", 0)),
+            area_scene_units=float(data.get("area_scene_units", 0.0)),
+            background_share=float(data.get("background_share", 0.0)),
+            objects=tuple(MeshObject.from_json(o, np.zeros(0, np.int64)) for o in data["objects"]),
+            measured_share=float(data.get("measured_share", 0.0)),
+            field_share=float(data.get("field_share", 0.0)),
+            seconds={str(k): float(v) for k, v in (data.get("seconds") or {}).items()},
+            corrected_faces=int(data.get("corrected_faces", 0)),
+            field_fill=data.get("field_fill"),
+            geometry=data.get("geometry"),
+            teaching=data.get("teaching"),
+            damage_checks=data.get("damage_checks"),
+            scene_from_unit=np.asarray(data.get("scene_from_unit", np.eye(4)), float),
+        )
+
+
 # Where a face of the surface comes from (``MeshArrays.source``).
 SOURCE_MEASURED, SOURCE_FIELD, SOURCE_PATCHED = 0, 1, 2
 

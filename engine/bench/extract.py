@@ -273,9 +273,9 @@ def surface_scores_of(
     saved = field.field()
     data = outputs.SfmSet.load(job, set_id).photo_set(field.held_out)
     views = [data.views[i] for i in data.train_views]
-    shipped = mesh_set.summary.get("method", cfg.method)
+    shipped = mesh_set.summary.method or cfg.method
     stage_seconds = sum(
-        mesh_set.summary["seconds"].get(k, 0.0) for k in ("region", "depths", "density", "fusion", "contour", "clean")
+        mesh_set.summary.seconds.get(k, 0.0) for k in ("region", "depths", "density", "fusion", "contour", "clean")
     )
     surfaces = [
         {"method": shipped, "shipped": True, "seconds": round(stage_seconds, 1), "faces": int(len(faces)), **surface}

@@ -14,7 +14,16 @@ import numpy as np
 
 from ..core import taxonomy
 from ..core.camera import PinholeCamera
-from ..records import SOURCE_FIELD, CameraRecord, FieldSummary, MeshArrays, MeshObject, SfmSummary, TextureSummary
+from ..records import (
+    SOURCE_FIELD,
+    CameraRecord,
+    FieldSummary,
+    MeshArrays,
+    MeshObject,
+    MeshSummary,
+    SfmSummary,
+    TextureSummary,
+)
 
 
 def transform(m: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -225,12 +234,12 @@ def quality_row(
     sfm_set: SfmSummary,
     field_set: Optional[FieldSummary],
     texture_set: TextureSummary,
-    mesh_summary: dict[str, Any],
+    mesh_summary: MeshSummary,
     mesh: SetMesh,
     element_area: float,
 ) -> dict[str, Any]:
     """The report's quality figures of one set."""
-    teaching, checks = mesh_summary.get("teaching"), mesh_summary.get("damage_checks")
+    teaching, checks = mesh_summary.teaching, mesh_summary.damage_checks
     return {
         "set": set_id,
         "photos": sfm_set.total,
@@ -239,10 +248,10 @@ def quality_row(
         "held_out_psnr_db": None if field_set is None else field_set.psnr,
         "held_out_ssim": None if field_set is None else field_set.ssim,
         "texture_seen_share": texture_set.seen,
-        "faces": mesh_summary["faces"],
+        "faces": mesh_summary.faces,
         "surface_area": round(float(mesh.areas.sum()), 6),
         "element_area": round(element_area, 6),
-        "background_share": mesh_summary["background_share"],
+        "background_share": mesh_summary.background_share,
         # how the labels were checked (mesh.json): the network taught by the mesh, the damage regions that went
         "label_teaching": {
             k: v

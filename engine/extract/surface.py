@@ -207,6 +207,15 @@ def render_depths(
 FILL_REACH = 1.5
 
 
+@dataclass(frozen=True)
+class FieldFill:
+    """What the field's depth filled in one view's depth map (:func:`field_filled_depths`)."""
+
+    view: str
+    filled_share: float  # of the map's pixels
+    disagreement: float  # the field's median relative difference from the view's measured pixels
+
+
 def field_filled_depths(
     saved: SavedField,
     views: list,
@@ -215,7 +224,7 @@ def field_filled_depths(
     min_opacity: float = 0.95,
     max_disagreement: float = 0.02,
     progress=None,
-) -> tuple[list[DepthView], list[DepthView], list[dict]]:
+) -> tuple[list[DepthView], list[DepthView], list[FieldFill]]:
     """The depth stage's maps with their holes filled by the field's depth (design: the mesh
     fuses the field's depth only where multi-view stereo has none and the field is confident).
 
@@ -257,9 +266,7 @@ def field_filled_depths(
         depth = np.where(hole, z_map, measured.depth).astype(np.float32)
         filled.append(DepthView(measured.camera, depth, np.where(hole, FIELD_WEIGHT, 1.0).astype(np.float32)))
         only.append(DepthView(measured.camera, np.where(hole, z_map, np.nan).astype(np.float32)))
-        records.append(
-            {"view": view.name, "filled_share": round(float(hole.mean()), 4), "disagreement": round(disagreement, 4)}
-        )
+        records.append(FieldFill(view.name, round(float(hole.mean()), 4), round(disagreement, 4)))
     return filled, only, records
 
 

@@ -20,6 +20,7 @@ field colour / measured / source, the objects' faces), ``mesh.json`` (objects wi
 share, counts, times), ``preview.png`` (a training photo | element labels | damage).
 """
 
+import dataclasses
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,7 +30,16 @@ import numpy as np
 
 from ..config import MeshConfig
 from ..errors import EngineError
-from ..records import SOURCE_FIELD, SOURCE_MEASURED, SOURCE_PATCHED, MeshArrays, MeshObject, SetRef, StageSets
+from ..records import (
+    SOURCE_FIELD,
+    SOURCE_MEASURED,
+    SOURCE_PATCHED,
+    MeshArrays,
+    MeshObject,
+    MeshSummary,
+    SetRef,
+    StageSets,
+)
 from ..reporting import StageProgress
 from . import outputs
 from .per_set import SetRun, run_sets
@@ -37,6 +47,7 @@ from .per_set import SetRun, run_sets
 if TYPE_CHECKING:
     from ..extract.build import SurfaceSettings
     from ..extract.field_io import FieldSample
+    from ..extract.surface import FieldFill
     from ..job import Job
 
 NAME = "mesh"
@@ -58,8 +69,8 @@ def run(job: "Job", cfg: MeshConfig, progress: StageProgress) -> dict[str, Any]:
     summaries = run_sets(job, progress, refs, lambda run: mesh_set(run, cfg), keep_partial=False)
     return {
         "manifest": StageSets.file_name(NAME),
-        "faces": {s["id"]: s["faces"] for s in summaries},
-        "objects": {s["id"]: len(s["objects"]) for s in summaries},
+        "faces": {s.id: s.faces for s in map(MeshSummary.from_json, summaries)},
+        "objects": {s.id: len(s.objects) for s in map(MeshSummary.from_json, summaries)},
     }
 
 
@@ -91,7 +102,7 @@ def mesh_set(run: SetRun, cfg: MeshConfig) -> dict[str, Any]:
     started = time.monotonic()
     with torch.inference_mode():
         field_only: list[Any] = []
-        fill: list[Any] = []
+        fill: list[FieldFill] = []
         fused = measured
         if cfg.method == "mvs" and cfg.fill_from_field and saved.sampling.mode == "proposal" and measured:
             fused, field_only, fill = extraction.field_filled_depths(
@@ -118,16 +129,16 @@ def mesh_set(run: SetRun, cfg: MeshConfig) -> dict[str, Any]:
     built.seconds["labels"] = round(time.monotonic() - started - sum(built.seconds.values()), 2)
     meshed = Meshed(built, query, result, face_measured, objects, face_source, fill)
     write_set(run.work, saved, data, meshed)
-    summary = {
-        **set_summary(run.set, cfg, saved, meshed),
-        "corrected_faces": corrected,
-        "geometry": cues.summary(surface.areas) if cues is not None else None,
-        "teaching": teaching,
-        "damage_checks": damage.summary(result.damage_checks) if cfg.damage_checks else None,
-    }
+    summary = dataclasses.replace(
+        set_summary(run.set, cfg, saved, meshed),
+        corrected_faces=corrected,
+        geometry=cues.summary(surface.areas) if cues is not None else None,
+        teaching=teaching,
+        damage_checks=damage.summary(result.damage_checks) if cfg.damage_checks else None,
+    )
     run.progress.metric("faces", int(len(surface.faces)))
     run.progress.metric("objects", len(objects))
-    return summary
+    return summary.to_json()
 
 
 def face_probabilities(
@@ -416,7 +427,7 @@ class Meshed:
     face_measured: np.ndarray  # bool [F]: a depth map ends on the face
     objects: list  # engine.extract.split objects
     face_source: np.ndarray  # uint8 [F]: 0 measured, 1 field (a hole filled from the field's depth), 2 neither
-    fill: list  # per view: the share of its map the field filled (extract.surface.field_filled_depths)
+    fill: list["FieldFill"]  # per view: the share of its map the field filled
 
 
 def write_set(work: Path, saved: Any, data: Any, meshed: Meshed) -> None:
@@ -445,7 +456,7 @@ def write_set(work: Path, saved: Any, data: Any, meshed: Meshed) -> None:
     write_preview(work / "preview.png", data, surface.vertices, surface.faces, result.element, result.damage)
 
 
-def set_summary(photo_set: SetRef, cfg: MeshConfig, saved: Any, meshed: Meshed) -> dict[str, Any]:
+def set_summary(photo_set: SetRef, cfg: MeshConfig, saved: Any, meshed: Meshed) -> MeshSummary:
     """``mesh.json`` of one set: counts, objects with their measured share, times."""
     built, result, face_measured, objects = meshed.built, meshed.result, meshed.face_measured, meshed.objects
     surface, areas = built.surface, built.surface.areas
@@ -458,20 +469,22 @@ def set_summary(photo_set: SetRef, cfg: MeshConfig, saved: Any, meshed: Meshed) 
         inferred = meshed.face_source[faces] == SOURCE_FIELD
         return round(float(areas[faces][inferred].sum() / max(areas[faces].sum(), 1e-12)), 4)
 
-    return {
-        "id": photo_set.id,
-        "name": photo_set.name,
-        "method": cfg.method,
-        "resolution": cfg.resolution,
-        "lattice": list(built.region.counts),
-        "raw_faces": built.raw_faces,
-        "faces": int(len(surface.faces)),
-        "vertices": int(len(surface.vertices)),
-        "floaters_removed": built.floaters_removed,
-        "holes_filled": built.holes_filled,
-        "area_scene_units": round(float(areas.sum()) * unit_area, 6),
-        "background_share": round(float(areas[result.element == 0].sum() / max(areas.sum(), 1e-12)), 4),
-        "objects": [
+    fill = meshed.fill
+    every_face = np.arange(len(surface.faces))
+    return MeshSummary(
+        id=photo_set.id,
+        name=photo_set.name,
+        method=cfg.method,
+        resolution=cfg.resolution,
+        lattice=built.region.counts,
+        raw_faces=built.raw_faces,
+        faces=int(len(surface.faces)),
+        vertices=int(len(surface.vertices)),
+        floaters_removed=built.floaters_removed,
+        holes_filled=built.holes_filled,
+        area_scene_units=round(float(areas.sum()) * unit_area, 6),
+        background_share=round(float(areas[result.element == 0].sum() / max(areas.sum(), 1e-12)), 4),
+        objects=tuple(
             MeshObject(
                 o.name,
                 o.kind,
@@ -483,21 +496,19 @@ def set_summary(photo_set: SetRef, cfg: MeshConfig, saved: Any, meshed: Meshed) 
                 round(o.area * unit_area, 6),
                 measured_share(o.faces),
                 field_share(o.faces),
-            ).to_json()
+            )
             for o in objects
-        ],
-        "measured_share": measured_share(np.arange(len(surface.faces))),
-        "field_share": field_share(np.arange(len(surface.faces))),
-        "field_fill": {
-            "views": len(meshed.fill),
-            "mean_filled_share": round(float(np.mean([r["filled_share"] for r in meshed.fill])), 4)
-            if meshed.fill
-            else 0.0,
-            "per_view": meshed.fill,
+        ),
+        measured_share=measured_share(every_face),
+        field_share=field_share(every_face),
+        seconds=built.seconds,
+        field_fill={
+            "views": len(fill),
+            "mean_filled_share": round(float(np.mean([r.filled_share for r in fill])), 4) if fill else 0.0,
+            "per_view": [dataclasses.asdict(r) for r in fill],
         },
-        "seconds": built.seconds,
-        "scene_from_unit": saved.scene_from_unit.tolist(),
-    }
+        scene_from_unit=saved.scene_from_unit,
+    )
 
 
 def mvs_depths(run: SetRun) -> dict:

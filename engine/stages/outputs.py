@@ -30,6 +30,7 @@ from ..records import (
     IngestSet,
     MeshArrays,
     MeshObject,
+    MeshSummary,
     SetScale,
     SfmCameras,
     SfmSummary,
@@ -240,7 +241,7 @@ class MeshSet:
 
     folder: Path
     arrays: MeshArrays
-    summary: dict[str, Any]  # mesh.json
+    summary: MeshSummary  # mesh.json
     objects: list[MeshObject]  # its objects, each with its faces
 
     @classmethod
@@ -250,12 +251,14 @@ class MeshSet:
     @classmethod
     def read(cls, folder: Path) -> "MeshSet":
         arrays = MeshArrays.read(folder)
-        summary = read_json(folder / StageSets.file_name("mesh"))
-        entries = summary["objects"]
-        if len(entries) != len(arrays.object_faces):
-            found = f"it has {len(arrays.object_faces)} objects, mesh.json {len(entries)}"
+        summary = _parsed(folder / StageSets.file_name("mesh"), MeshSummary.from_json)
+        if len(summary.objects) != len(arrays.object_faces):
+            found = f"it has {len(arrays.object_faces)} objects, mesh.json {len(summary.objects)}"
             raise files.damaged(folder / MeshArrays.FILE, found)
-        objects = [MeshObject.from_json(e, faces) for e, faces in zip(entries, arrays.object_faces, strict=True)]
+        objects = [
+            dataclasses.replace(o, face_index=faces)
+            for o, faces in zip(summary.objects, arrays.object_faces, strict=True)
+        ]
         return cls(folder, arrays, summary, objects)
 
     def ground_normal(self, vertices: np.ndarray, min_share: float = 0.05) -> Optional[np.ndarray]:

@@ -63,7 +63,7 @@ def texture_set(run: SetRun, cfg: TextureConfig) -> dict[str, Any]:
     chosen = range(len(data.views)) if cfg.held_out else data.train_views
     photos = [data.views[i] for i in chosen]
     saved = field.field(run.device)
-    tolerance = 2.0 * 2.0 / summary["resolution"]  # two lattice cells of the mesh stage
+    tolerance = 2.0 * 2.0 / summary.resolution  # two lattice cells of the mesh stage
     depths = bake.depth_maps(
         photos, vertices, faces, progress=run.reporter(f"{name}: visibility from {{done}} of {{total}} photos")
     )

@@ -206,7 +206,7 @@ def test_holes_in_the_maps_take_the_fields_depth_and_their_faces_are_marked_as_t
         maps[view.name] = extraction.DepthView(rendered.camera, depth)
     maps[views[5].name] = extraction.DepthView(exact[5].camera, maps[views[5].name].depth * 1.1)
     filled, only, records = extraction.field_filled_depths(saved, views, maps, 1.0)
-    assert [r["view"] for r in records] == [v.name for v in views]
+    assert [r.view for r in records] == [v.name for v in views]
     first = filled[0].depth
     hole = np.isfinite(exact[0].depth[:20])
     assert hole.any() and np.isfinite(first[:20][hole]).all()
@@ -214,7 +214,7 @@ def test_holes_in_the_maps_take_the_fields_depth_and_their_faces_are_marked_as_t
     assert np.isnan(only[0].depth[20:]).all() and np.isfinite(only[0].depth[:20][hole]).all()
     assert np.all(filled[0].confidence[:20][hole] == extraction.FIELD_WEIGHT)
     assert np.all(filled[0].confidence[20:] == 1.0)
-    assert records[5]["filled_share"] == 0.0 and records[5]["disagreement"] == pytest.approx(0.1, abs=0.01)
+    assert records[5].filled_share == 0.0 and records[5].disagreement == pytest.approx(0.1, abs=0.01)
     assert np.isnan(only[5].depth).all()
     region = extraction.mesh_region(saved, [v.camera for v in views], 96, 2)
     tsdf, weight = extraction.fuse_depths(filled, region, 2 * region.spacing)

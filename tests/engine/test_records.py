@@ -20,6 +20,7 @@ from engine.records import (
     JournalLine,
     MeshArrays,
     MeshObject,
+    MeshSummary,
     RejectedPhoto,
     SetRef,
     SetScale,
@@ -194,3 +195,15 @@ def test_the_ingest_journal_keeps_whole_lines_and_drops_a_line_cut_short(tmp_pat
         stream.write('{"set": "east-wall", "source_name": "e.jpg", "sta')  # a crash mid-line
     done = IngestJournal.read(path)
     assert done == {("east-wall", "a b.jpg"): taken, ("east-wall", "d.jpg"): refused}
+
+
+def test_the_mesh_summary_reads_back_what_it_wrote_with_its_objects_faces_left_to_the_arrays():
+    wall = MeshObject("wall_01", "element", "wall", 2, 1, 4, "", 1.25, 0.9, 0.1, np.array([4, 5, 6, 7]))
+    summary = MeshSummary(
+        "s", "S", "mvs", 192, (190, 120, 80), 40000, 30000, 15100, 3, 2, 51.2, 0.04, (wall,), 0.93, 0.07,
+        {"fusion": 12.5}, 12, {"views": 1, "mean_filled_share": 0.1, "per_view": []}, None, {"faces_changed": 5}, None,
+    )  # fmt: skip
+    data = json.loads(json.dumps(summary.to_json()))
+    assert "face_index" not in data["objects"][0] and data["lattice"] == [190, 120, 80]
+    again = MeshSummary.from_json(data)
+    assert again == summary and again.objects[0].face_index.size == 0  # the faces are mesh.npz's
