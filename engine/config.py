@@ -242,8 +242,8 @@ class DepthConfig:
     seed: int = _opt(0, "random seed of the PatchMatch initialisation", lo=0, hi=2147483647)
     near_factor: float = _opt(
         1.0,
-        "the search's near bound is this share of the photo's near bound from the SfM points (four fifths "
-        "of the depth of its nearest percentile): lower reaches the ground in front of the camera",
+        "the search's near bound is this share of the photo's near bound from the SfM points (80 % of "
+        "its nearest 1 %): lower reaches the ground in front of the camera",
         lo=0.05,
         hi=1,
     )
