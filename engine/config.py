@@ -240,13 +240,6 @@ class DepthConfig:
     )
     max_relative_depth: float = _opt(0.01, "agreement: and within this share of the depth", lo=0, hi=1, lo_open=True)
     seed: int = _opt(0, "random seed of the PatchMatch initialisation", lo=0, hi=2147483647)
-    near_factor: float = _opt(
-        1.0,
-        "the search's near bound is this share of the photo's near bound from the SfM points (80 % of "
-        "its nearest 1 %): lower reaches the ground in front of the camera",
-        lo=0.05,
-        hi=1,
-    )
     refine_iterations: int = _opt(
         3,
         "iterations of the second PatchMatch pass, which moves only the pixels the filter left without "

@@ -44,7 +44,6 @@ class DepthSettings:
     prior: PriorOptions | None = None  # None: no planar-prior pass
     prior_iterations: int = 2
     geometric_weight: float = 0.0  # the planar-prior pass' geometric consistency with the first pass' maps
-    near_factor: float = 1.0  # the search's near bound is this share of each camera's
 
 
 def stem(name: str) -> str:
@@ -64,10 +63,7 @@ def estimate_set(
     """Raw PatchMatch maps in ``work/raw`` (kept across a cancel), the second pass' maps (planar
     priors and geometric consistency; ``settings.prior`` None: none) in ``work/prior`` (likewise),
     filtered maps in ``work/maps``, previews in ``work/previews``; returns each photo's record."""
-    cameras = [
-        dataclasses.replace(c.scaled_to_side(settings.max_side), near=c.near * settings.near_factor)
-        for c in inputs.cameras
-    ]
+    cameras = [c.scaled_to_side(settings.max_side) for c in inputs.cameras]
     neighbours = select_neighbours(cameras, inputs.points, settings.neighbours)
     for folder in ("raw", "prior", "maps", "previews"):
         (work / folder).mkdir(exist_ok=True)

@@ -122,5 +122,4 @@ def depth_settings(cfg: DepthConfig) -> "DepthSettings":
         prior=PriorOptions(weight=cfg.prior_weight) if cfg.refine_iterations > 0 else None,
         prior_iterations=cfg.refine_iterations,
         geometric_weight=cfg.geometric_weight,
-        near_factor=cfg.near_factor,
     )
