@@ -369,8 +369,8 @@ def test_the_mesh_stages_labelling_steps_are_cancellation_points():
     progress = cancel_after(0)
     chunked = labels.query_faces(saved, surface.vertices, surface.faces, 0.01, progress=progress, chunk=250)
     assert progress.seen == [(start, n) for start in range(0, n, 250)]
-    for key in whole:
-        assert np.allclose(chunked[key], whole[key], atol=1e-6)
+    for key in ("rgb", "element", "damage"):
+        assert np.allclose(getattr(chunked, key), getattr(whole, key), atol=1e-6)
     progress = cancel_after(2)
     with pytest.raises(Cancelled):
         labels.query_faces(saved, surface.vertices, surface.faces, 0.01, progress=progress, chunk=250)
