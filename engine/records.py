@@ -793,7 +793,7 @@ class MeshSummary:
     corrected_faces: int = 0  # by the modeler's corrections
     field_fill: Optional[dict[str, Any]] = None
     geometry: Optional[dict[str, Any]] = None
-    teaching: Optional[dict[str, Any]] = None
+    teaching: Optional["Teaching"] = None
     damage_checks: Optional[dict[str, Any]] = None
     scene_from_unit: np.ndarray = field(compare=False, default_factory=lambda: np.eye(4))
 
@@ -803,6 +803,7 @@ class MeshSummary:
             **data,
             "lattice": list(self.lattice),
             "objects": [o.to_json() for o in self.objects],
+            "teaching": None if self.teaching is None else self.teaching.to_json(),
             "scene_from_unit": np.asarray(self.scene_from_unit, float).tolist(),
         }
 
@@ -829,7 +830,7 @@ class MeshSummary:
             corrected_faces=int(data.get("corrected_faces", 0)),
             field_fill=data.get("field_fill"),
             geometry=data.get("geometry"),
-            teaching=data.get("teaching"),
+            teaching=None if data.get("teaching") is None else Teaching.from_json(data["teaching"]),
             damage_checks=data.get("damage_checks"),
             scene_from_unit=np.asarray(data.get("scene_from_unit", np.eye(4)), float),
         )
@@ -965,5 +966,198 @@ class TextureSummary:
             tuple(TextureObject.from_json(o) for o in data["objects"]),
             float(data["seen"]),
             tuple((float(g[0]), float(g[1]), float(g[2])) for g in data.get("gains", ())),
+            float(data.get("seconds", 0.0)),
+        )
+
+
+# ---------------------------------------------------------------------- the network's adaptation
+
+
+def _share(value: Any) -> Optional[float]:
+    return None if value is None else float(value)
+
+
+@dataclass(frozen=True)
+class Adaptation:
+    """What fine-tuning IPSA on a set's labelled photos did (``engine.ipsa.adapt.adapt``): photos,
+    steps, seconds, and the labelled-pixel accuracy on those photos before and after (a check that
+    it fit, not a held-out score; None where no pixel was labelled)."""
+
+    photos: int
+    steps: int
+    seconds: float
+    labelled_accuracy_before: Optional[float]
+    labelled_accuracy_after: Optional[float]
+
+    def to_json(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_json(cls, data: dict[str, Any]) -> "Adaptation":
+        return cls(
+            int(data["photos"]),
+            int(data["steps"]),
+            float(data["seconds"]),
+            _share(data.get("labelled_accuracy_before")),
+            _share(data.get("labelled_accuracy_after")),
+        )
+
+
+@dataclass(frozen=True)
+class Teaching:
+    """``mesh.json``'s ``teaching``: the network taught by the mesh's labels drawn into the set's photos
+    (``engine.extract.teach``): how many photos and steps, the labelled share of their pixels, the
+    agreement with the mesh's labels of the train and held-out photos before and after, and (the mesh
+    stage's) how many faces the labelling changed."""
+
+    photos: int
+    steps: int
+    seconds: float
+    labelled_share: float
+    held_out_photos: int
+    held_out_agreement_before: Optional[float]
+    held_out_agreement_after: Optional[float]
+    train_agreement_before: Optional[float] = None
+    train_agreement_after: Optional[float] = None
+    faces_changed: int = 0
+    area_changed_share: float = 0.0
+
+    def to_json(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_json(cls, data: dict[str, Any]) -> "Teaching":
+        return cls(
+            int(data["photos"]),
+            int(data["steps"]),
+            float(data["seconds"]),
+            float(data["labelled_share"]),
+            int(data["held_out_photos"]),
+            _share(data.get("held_out_agreement_before")),
+            _share(data.get("held_out_agreement_after")),
+            _share(data.get("train_agreement_before")),
+            _share(data.get("train_agreement_after")),
+            int(data.get("faces_changed", 0)),
+            float(data.get("area_changed_share", 0.0)),
+        )
+
+
+@dataclass(frozen=True)
+class IpsaSummary:
+    """``ipsa/<set>/ipsa.json``: how the set's photos were segmented. Beside it the folders ``labels``
+    (``<stem>_element.png`` / ``_damage.png``), ``probs`` (``<stem>.npz``) and ``previews``."""
+
+    id: str
+    name: str
+    photos: int
+    device: str
+    seconds_per_photo: float
+    user_labelled_photos: int
+    adaptation: Optional[Adaptation]  # to the user's labelled photos; None when there were none
+    output_side: int
+    min_confidence: float
+    element_share: dict[str, float]  # the mean share of a photo's pixels per element key
+    damage_share: dict[str, float]
+
+    def to_json(self) -> dict[str, Any]:
+        data = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        adaptation = None if self.adaptation is None else self.adaptation.to_json()
+        return {**data, "adaptation": adaptation, "labels": "labels", "probabilities": "probs", "previews": "previews"}
+
+    @classmethod
+    def from_json(cls, data: dict[str, Any]) -> "IpsaSummary":
+        adaptation = data.get("adaptation")
+        return cls(
+            str(data["id"]),
+            str(data["name"]),
+            int(data["photos"]),
+            str(data.get("device", "cpu")),
+            float(data["seconds_per_photo"]),
+            int(data.get("user_labelled_photos", 0)),
+            None if adaptation is None else Adaptation.from_json(adaptation),
+            int(data["output_side"]),
+            float(data["min_confidence"]),
+            {str(k): float(v) for k, v in data.get("element_share", {}).items()},
+            {str(k): float(v) for k, v in data.get("damage_share", {}).items()},
+        )
+
+
+# ---------------------------------------------------------------------- drafts
+
+
+@dataclass(frozen=True)
+class DraftRecord:
+    """One element object's restoration draft. ``fit`` is the draft as the package carries it (the
+    manifest's per-object ``draft``, an open format the add-on reads: ``primitive``, its parameters,
+    ``deviation``, ``outlier_share``, ``measured_share``, or ``failed`` with the reason; written by
+    ``engine.drafts.elements.draft_of``, read back by ``engine.core.primitives.primitive_of``)."""
+
+    object: str  # the mesh stage's object name
+    label: str
+    instance: int
+    fit: dict[str, Any]
+
+    @property
+    def primitive(self) -> str:
+        return str(self.fit["primitive"])
+
+    @property
+    def failed(self) -> Optional[str]:
+        """Why the fit failed, or None for a draft."""
+        reason = self.fit.get("failed")
+        return None if reason is None else str(reason)
+
+    @property
+    def rms(self) -> float:
+        """The deviation's root mean square (NaN for a failed fit)."""
+        return math.nan if self.failed else float(self.fit["deviation"]["rms"])
+
+    def to_json(self) -> dict[str, Any]:
+        return {"object": self.object, "label": self.label, "instance": self.instance, **self.fit}
+
+    @classmethod
+    def from_json(cls, data: dict[str, Any]) -> "DraftRecord":
+        fit = {k: v for k, v in data.items() if k not in ("object", "label", "instance")}
+        if "primitive" not in fit:
+            raise KeyError("primitive")
+        if "failed" not in fit and "deviation" not in fit:
+            raise KeyError("deviation")
+        return cls(str(data["object"]), str(data["label"]), int(data["instance"]), fit)
+
+
+@dataclass(frozen=True)
+class DraftSet:
+    """``drafts/<set>/drafts.json``: a set's drafts in the package's frame, their ``units`` (metres or
+    scene units) and the tolerance their deviation counts within."""
+
+    id: str
+    name: str
+    units: str
+    tolerance: float
+    drafts: tuple[DraftRecord, ...]
+    seconds: float
+
+    @property
+    def fitted(self) -> list[DraftRecord]:
+        return [d for d in self.drafts if d.failed is None]
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "id": self.id,
+            "name": self.name,
+            "units": self.units,
+            "tolerance": self.tolerance,
+            "drafts": [d.to_json() for d in self.drafts],
+            "seconds": self.seconds,
+        }
+
+    @classmethod
+    def from_json(cls, data: dict[str, Any]) -> "DraftSet":
+        return cls(
+            str(data["id"]),
+            str(data["name"]),
+            str(data["units"]),
+            float(data["tolerance"]),
+            tuple(DraftRecord.from_json(d) for d in data["drafts"]),
             float(data.get("seconds", 0.0)),
         )

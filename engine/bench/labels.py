@@ -287,7 +287,8 @@ def measure_set(
                 pictures / f"{photo_set.id}-{variant}.png", views[0], surface.vertices, surface.faces, result.element
             )
         row = variant_row(result, objects, surface, low, tolerance)
-        row.update(seconds=round(seconds, 2), teaching=inputs.pop("teaching", None))
+        teaching = inputs.pop("teaching", None)
+        row.update(seconds=round(seconds, 2), teaching=None if teaching is None else teaching.to_json())
         if matched is not None:
             nearest, scale, pieces = matched
             row.update(_truth_scores(result.element, objects, nearest, surface.areas * scale**2, truth, pieces))

@@ -254,9 +254,9 @@ def quality_row(
         "background_share": mesh_summary.background_share,
         # how the labels were checked (mesh.json): the network taught by the mesh, the damage regions that went
         "label_teaching": {
-            k: v
-            for k, v in teaching.items()
-            if k in ("faces_changed", "held_out_agreement_before", "held_out_agreement_after")
+            "faces_changed": teaching.faces_changed,
+            "held_out_agreement_before": teaching.held_out_agreement_before,
+            "held_out_agreement_after": teaching.held_out_agreement_after,
         }
         if teaching
         else None,

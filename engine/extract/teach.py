@@ -26,6 +26,7 @@ from ..core.camera import PinholeCamera
 from ..ipsa.adapt import AdaptSettings, adapt, labelled_accuracy
 from ..ipsa.data import IGNORE, Sample, shrink
 from ..ipsa.evaluate import predict, resize_probabilities
+from ..records import Adaptation, Teaching
 from .photo_labels import PhotoProbabilities
 from .raster import rasterize
 
@@ -93,7 +94,7 @@ def teach(
     settings: TeachSettings,
     device: str = "cpu",
     report: Optional[Callable[[int, dict[str, float]], None]] = None,
-) -> dict[str, Any]:
+) -> Teaching:
     """Fine-tune ``net`` in place on the mesh's labels drawn into the ``train`` photos
     (:func:`adapt_decoder`). Returns what it did: photos, labelled share, steps, seconds,
     the agreement with the mesh's labels of the train and held-out photos before / after."""
@@ -108,32 +109,24 @@ def teach(
     ]
     before = agreement(net, held_out, held_targets, device) if held_out else None
     if not samples:
-        return {
-            "photos": 0,
-            "steps": 0,
-            "seconds": 0.0,
-            "labelled_share": 0.0,
-            "held_out_photos": len(held_out),
-            "held_out_agreement_before": before,
-            "held_out_agreement_after": before,
-        }
+        return Teaching(0, 0, 0.0, 0.0, len(held_out), before, before)
     run = adapt_decoder(net, samples, settings, device, report)
     net.eval()
     after = agreement(net, held_out, held_targets, device) if held_out else None
-    return {
-        "photos": len(samples),
-        "steps": run["steps"],
-        "seconds": run["seconds"],
-        "labelled_share": round(float(np.mean(labelled)), 4),
-        "train_agreement_before": run["labelled_accuracy_before"],
-        "train_agreement_after": run["labelled_accuracy_after"],
-        "held_out_photos": len(held_out),
-        "held_out_agreement_before": None if before is None else round(before, 4),
-        "held_out_agreement_after": None if after is None else round(after, 4),
-    }
+    return Teaching(
+        photos=len(samples),
+        steps=run.steps,
+        seconds=run.seconds,
+        labelled_share=round(float(np.mean(labelled)), 4),
+        held_out_photos=len(held_out),
+        held_out_agreement_before=None if before is None else round(before, 4),
+        held_out_agreement_after=None if after is None else round(after, 4),
+        train_agreement_before=run.labelled_accuracy_before,
+        train_agreement_after=run.labelled_accuracy_after,
+    )
 
 
-def adapt_decoder(net: Any, samples: list, settings: TeachSettings, device: str, report=None) -> dict[str, Any]:
+def adapt_decoder(net: Any, samples: list, settings: TeachSettings, device: str, report=None) -> Adaptation:
     """``engine.ipsa.adapt.adapt`` with the encoder left as it is: the scene's few photos teach
     the decoder and heads (20 % faster a step on 2 cores, and the ImageNet features are not
     worn down by a few hundred crops)."""

@@ -3,10 +3,11 @@ user labelled, for a bounded number of steps, before it predicts the whole set."
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Optional
+from typing import Optional
 
 import numpy as np
 
+from ..records import Adaptation
 from .data import IGNORE, Augment, Mix, Sample
 from .evaluate import predict
 from .model import IPSANet
@@ -41,7 +42,7 @@ def adapt(
     settings: AdaptSettings,
     device: str = "cpu",
     report: Optional[Callable[[int, dict[str, float]], None]] = None,
-) -> dict[str, Any]:
+) -> Adaptation:
     """Fine-tune ``net`` in place on ``samples``; returns the steps, seconds and the
     labelled-pixel accuracy before and after (on the same photos: a check that it fit,
     not a held-out score)."""
@@ -62,13 +63,13 @@ def adapt(
         report,
     )
     after = labelled_accuracy(net, samples, device)
-    return {
-        "photos": len(samples),
-        "steps": run["steps"],
-        "seconds": run["seconds"],
-        "labelled_accuracy_before": None if before is None else round(before, 4),
-        "labelled_accuracy_after": None if after is None else round(after, 4),
-    }
+    return Adaptation(
+        len(samples),
+        run["steps"],
+        run["seconds"],
+        None if before is None else round(before, 4),
+        None if after is None else round(after, 4),
+    )
 
 
 def confident_labels(probabilities: np.ndarray, min_confidence: float) -> np.ndarray:

@@ -19,7 +19,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from ..config import DraftsConfig
-from ..records import StageSets
+from ..records import DraftRecord, DraftSet, StageSets
 from ..reporting import StageProgress
 from . import outputs
 from .per_set import SetRun, run_sets
@@ -39,11 +39,12 @@ def inputs(job: "Job", cfg: DraftsConfig) -> dict[str, Any]:
 
 def run(job: "Job", cfg: DraftsConfig, progress: StageProgress) -> dict[str, Any]:
     refs = outputs.stage_sets(job, "mesh").refs
-    summaries = run_sets(job, progress, refs, lambda run: draft_set(run, cfg), keep_partial=False)
-    return {"manifest": StageSets.file_name(NAME), "drafts": {s["id"]: len(s["drafts"]) for s in summaries}}
+    summaries = run_sets(job, progress, refs, lambda run: draft_set(run, cfg).to_json(), keep_partial=False)
+    drafted = map(DraftSet.from_json, summaries)
+    return {"manifest": StageSets.file_name(NAME), "drafts": {s.id: len(s.drafts) for s in drafted}}
 
 
-def draft_set(run: SetRun, cfg: DraftsConfig) -> dict[str, Any]:
+def draft_set(run: SetRun, cfg: DraftsConfig) -> DraftSet:
     from ..drafts.elements import PRIMITIVES, draft_of
     from ..extract.report import transform, units_of
     from ..extract.split import submesh
@@ -63,17 +64,10 @@ def draft_set(run: SetRun, cfg: DraftsConfig) -> dict[str, Any]:
     for n, entry in enumerate(elements):
         report(n, len(elements))
         object_vertices, object_faces = submesh(vertices, loaded.arrays.faces, entry.face_index)
-        record = draft_of(entry.label, object_vertices, object_faces, tolerance, measured=measured[entry.face_index])
-        if record is not None:
-            drafts.append({"object": entry.name, "label": entry.label, "instance": entry.instance, **record})
-    fitted = [d for d in drafts if "failed" not in d]
-    if fitted:
-        run.progress.metric("draft_rms", float(np.median([d["deviation"]["rms"] for d in fitted])))
-    return {
-        "id": run.id,
-        "name": run.name,
-        "units": units,
-        "tolerance": tolerance,
-        "drafts": drafts,
-        "seconds": round(time.monotonic() - started, 2),
-    }
+        fit = draft_of(entry.label, object_vertices, object_faces, tolerance, measured=measured[entry.face_index])
+        if fit is not None:
+            drafts.append(DraftRecord(entry.name, entry.label, entry.instance, fit))
+    drafted = DraftSet(run.id, run.name, units, tolerance, tuple(drafts), round(time.monotonic() - started, 2))
+    if drafted.fitted:
+        run.progress.metric("draft_rms", float(np.median([d.rms for d in drafted.fitted])))
+    return drafted

@@ -28,7 +28,7 @@ from ..config import ExportConfig, config_to_dict
 from ..core import package, taxonomy
 from ..errors import EngineError
 from ..extract import report as rows
-from ..records import FieldSummary, MeshObject, SetRef, SfmSummary
+from ..records import DraftRecord, FieldSummary, MeshObject, SetRef, SfmSummary
 from ..reporting import StageProgress
 from . import outputs
 
@@ -108,7 +108,7 @@ class _Inputs:
     field: dict[str, FieldSummary]
     mesh_sets: list[SetRef]
     ingest: "outputs.IngestOutputs"
-    drafts: dict[str, list[dict[str, Any]]]  # each set's fitted drafts
+    drafts: dict[str, tuple[DraftRecord, ...]]  # each set's drafts
 
 
 def read_inputs(job: "Job") -> _Inputs:
@@ -117,7 +117,7 @@ def read_inputs(job: "Job") -> _Inputs:
         field={s.id: s for s in outputs.field_sets(job)},
         mesh_sets=outputs.stage_sets(job, "mesh").refs,
         ingest=outputs.IngestOutputs.load(job),
-        drafts={s["id"]: s["drafts"] for s in outputs.draft_sets(job)},
+        drafts={s.id: s.drafts for s in outputs.draft_sets(job)},
     )
 
 
@@ -156,10 +156,7 @@ def export_set(
     mesh = rows.SetMesh(vertices, arrays.faces, face_areas(vertices, arrays.faces), arrays)
     diagonal = float(np.linalg.norm(vertices.max(0) - vertices.min(0)))
     regions_of = rows.damage_regions_of(loaded.objects)
-    drafts_of = {
-        d["object"]: {k: v for k, v in d.items() if k not in ("object", "label", "instance")}
-        for d in inputs_.drafts.get(set_id, [])
-    }
+    drafts_of = {d.object: d.fit for d in inputs_.drafts.get(set_id, ())}
     units = rows.units_of(sfm_set)
     context = _SetObjects(set_id, name, texture, to_export, mesh, diagonal, regions_of, drafts_of, units, out, cfg)
     tally, objects, exchanged = rows.DamageTally(), [], []

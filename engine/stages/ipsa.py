@@ -24,7 +24,7 @@ import numpy as np
 from .. import files
 from ..config import IpsaConfig
 from ..errors import EngineError
-from ..records import IngestPhoto, StageSets
+from ..records import Adaptation, IngestPhoto, IpsaSummary, StageSets
 from ..reporting import StageProgress
 from . import outputs
 from .per_set import SetRun, run_sets, torch_device
@@ -83,7 +83,7 @@ def run(job: "Job", cfg: IpsaConfig, progress: StageProgress) -> dict[str, Any]:
         job,
         progress,
         [s.ref for s in ingest.sets],
-        lambda run: segment_set(run, cfg, net, ingest, label_folders.get(run.id)),
+        lambda run: segment_set(run, cfg, net, ingest, label_folders.get(run.id)).to_json(),
         keep_partial=False,
     )
     if device == "cuda":
@@ -92,13 +92,13 @@ def run(job: "Job", cfg: IpsaConfig, progress: StageProgress) -> dict[str, Any]:
         "manifest": StageSets.file_name(NAME),
         "weights": str(path),
         "weights_commit": meta.get("commit"),
-        "adapted": [s["id"] for s in summaries if s.get("adaptation")],
+        "adapted": [s.id for s in map(IpsaSummary.from_json, summaries) if s.adaptation],
     }
 
 
 def segment_set(
     run: SetRun, cfg: IpsaConfig, base_net: Any, ingest: outputs.IngestOutputs, label_folder: Path | None
-) -> dict[str, Any]:
+) -> IpsaSummary:
     from ..core import taxonomy
 
     name, progress, work, device = run.name, run.progress, run.work, run.device
@@ -121,23 +121,20 @@ def segment_set(
         damage_share += np.bincount(damage_top.ravel(), minlength=len(damage_share)) / damage_top.size
     seconds = time.monotonic() - started
     count = max(1, len(photos))
-    summary: dict[str, Any] = {
-        "id": run.id,
-        "name": name,
-        "photos": len(photos),
-        "device": device,
-        "seconds_per_photo": round(seconds / count, 3),
-        "user_labelled_photos": len(user),
-        "adaptation": adaptation,
-        "output_side": cfg.output_side,
-        "min_confidence": cfg.min_confidence,
-        "element_share": {c.key: round(float(v / count), 4) for c, v in zip(taxonomy.ELEMENTS, element_share) if v},
-        "damage_share": {c.key: round(float(v / count), 4) for c, v in zip(taxonomy.DAMAGES, damage_share) if v},
-        "labels": "labels",
-        "probabilities": "probs",
-        "previews": "previews",
-    }
-    progress.metric("seconds_per_photo", summary["seconds_per_photo"], "s")
+    summary = IpsaSummary(
+        id=run.id,
+        name=name,
+        photos=len(photos),
+        device=device,
+        seconds_per_photo=round(seconds / count, 3),
+        user_labelled_photos=len(user),
+        adaptation=adaptation,
+        output_side=cfg.output_side,
+        min_confidence=cfg.min_confidence,
+        element_share={c.key: round(float(v / count), 4) for c, v in zip(taxonomy.ELEMENTS, element_share) if v},
+        damage_share={c.key: round(float(v / count), 4) for c, v in zip(taxonomy.DAMAGES, damage_share) if v},
+    )
+    progress.metric("seconds_per_photo", summary.seconds_per_photo, "s")
     return summary
 
 
@@ -205,7 +202,7 @@ def adapted_net(
     device: str,
     progress: StageProgress,
     name: str,
-) -> tuple[Any, dict | None]:
+) -> tuple[Any, Adaptation | None]:
     """The network fine-tuned on the set's own labelled photos (a copy), or the shipped one."""
     import copy
 
@@ -233,8 +230,8 @@ def adapted_net(
         report,
     )
     net.eval()
-    if adaptation["labelled_accuracy_after"] is not None:
-        progress.metric("adapted_labelled_accuracy", adaptation["labelled_accuracy_after"])
+    if adaptation.labelled_accuracy_after is not None:
+        progress.metric("adapted_labelled_accuracy", adaptation.labelled_accuracy_after)
     return net, adaptation
 
 

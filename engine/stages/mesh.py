@@ -39,6 +39,7 @@ from ..records import (
     MeshSummary,
     SetRef,
     StageSets,
+    Teaching,
 )
 from ..reporting import StageProgress
 from . import outputs
@@ -176,7 +177,7 @@ def label_and_teach(
     damage_p: np.ndarray,
     spacing: float,
     inferred: np.ndarray | None = None,
-) -> tuple[Any, list, Any, int, Any]:
+) -> tuple[Any, list, Any, int, Teaching | None]:
     """The faces' labels and objects (:func:`label_and_split`); ``inferred``: the faces filled from
     the field's depth, which the ground plane's fit does not hold against it. Then, with ``teach_steps``, the
     IPSA network taught by those labels (engine/extract/teach.py) labels the photos again
@@ -193,11 +194,12 @@ def label_and_teach(
     taught, teaching = taught_probabilities(run, cfg, data, surface, result, query)
     second, objects, corrected = label_and_split(run, cfg, surface, taught, damage_p, cues, adjacency, spacing, rgb)
     changed = second.element != result.element
-    teaching.update(
+    teaching = dataclasses.replace(
+        teaching,
         faces_changed=int(changed.sum()),
         area_changed_share=round(float(surface.areas[changed].sum() / max(float(surface.areas.sum()), 1e-12)), 4),
     )
-    run.progress.metric("taught_faces_changed", teaching["faces_changed"])
+    run.progress.metric("taught_faces_changed", teaching.faces_changed)
     return second, objects, cues, corrected, teaching
 
 
@@ -235,7 +237,7 @@ def label_and_split(
 
 def taught_probabilities(
     run: SetRun, cfg: MeshConfig, data: Any, surface: Any, result: Any, query: "FieldSample"
-) -> tuple[np.ndarray, dict[str, Any]]:
+) -> tuple[np.ndarray, Teaching]:
     """Per-face element probabilities from the photos as a copy of the IPSA network sees them
     once the mesh's ``result`` has taught it, combined with the field's like the first time;
     and what the teaching did (mesh.json's ``teaching``)."""

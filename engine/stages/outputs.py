@@ -25,6 +25,7 @@ from ..records import (
     FIELD_WEIGHTS,
     CameraRecord,
     DepthSet,
+    DraftSet,
     FieldSummary,
     IngestRecord,
     IngestSet,
@@ -310,11 +311,13 @@ def packaged_set(job: "Job", summary: SfmSummary) -> tuple[SfmSummary, float]:
     return dataclasses.replace(summary, units="metres", scale=SetScale("typed distance", factor)), factor
 
 
-def draft_sets(job: JobLike) -> list[dict[str, Any]]:
+def draft_sets(job: JobLike) -> list[DraftSet]:
     """The drafts stage's per-set summaries (units, tolerance, one record per fitted element);
     none for a job whose drafts stage has not run (a package exported before it existed)."""
     folder = stage_folder(job, "drafts")
-    return list(stage_sets(job, "drafts").sets) if (folder / StageSets.file_name("drafts")).is_file() else []
+    if not (folder / StageSets.file_name("drafts")).is_file():
+        return []
+    return stage_sets(job, "drafts").parsed(DraftSet.from_json)
 
 
 # ---------------------------------------------------------------------- texture

@@ -300,7 +300,9 @@ def test_adapting_to_one_labelled_photo_improves_the_others():
         AdaptSettings(steps=40, lr=1e-3, batch=4, crop=128),
     )
     after = labelled_accuracy(net.eval(), others)
-    assert result["steps"] == 40 and result["labelled_accuracy_after"] > result["labelled_accuracy_before"]
+    assert result.steps == 40 and result.photos == 1
+    assert result.labelled_accuracy_after is not None and result.labelled_accuracy_before is not None
+    assert result.labelled_accuracy_after > result.labelled_accuracy_before
     assert after > 0.9 and after > before + 0.3, (before, after)
 
 

@@ -9,14 +9,18 @@ import pytest
 from engine.errors import EngineError
 from engine.records import (
     SOURCE_FIELD,
+    Adaptation,
     DepthPhoto,
     DepthSet,
+    DraftRecord,
+    DraftSet,
     FieldSummary,
     HeldOutScore,
     IngestJournal,
     IngestPhoto,
     IngestRecord,
     IngestSet,
+    IpsaSummary,
     JournalLine,
     MeshArrays,
     MeshObject,
@@ -26,6 +30,7 @@ from engine.records import (
     SetScale,
     SfmSummary,
     StageSets,
+    Teaching,
     TextureObject,
     TextureSummary,
 )
@@ -201,9 +206,43 @@ def test_the_mesh_summary_reads_back_what_it_wrote_with_its_objects_faces_left_t
     wall = MeshObject("wall_01", "element", "wall", 2, 1, 4, "", 1.25, 0.9, 0.1, np.array([4, 5, 6, 7]))
     summary = MeshSummary(
         "s", "S", "mvs", 192, (190, 120, 80), 40000, 30000, 15100, 3, 2, 51.2, 0.04, (wall,), 0.93, 0.07,
-        {"fusion": 12.5}, 12, {"views": 1, "mean_filled_share": 0.1, "per_view": []}, None, {"faces_changed": 5}, None,
+        {"fusion": 12.5}, 12, {"views": 1, "mean_filled_share": 0.1, "per_view": []}, None,
+        Teaching(9, 150, 20.7, 0.81, 2, 0.9, 0.95, 0.88, 0.97, 5, 0.0012), None,
     )  # fmt: skip
     data = json.loads(json.dumps(summary.to_json()))
     assert "face_index" not in data["objects"][0] and data["lattice"] == [190, 120, 80]
     again = MeshSummary.from_json(data)
     assert again == summary and again.objects[0].face_index.size == 0  # the faces are mesh.npz's
+
+
+def test_the_ipsa_summary_and_its_adaptation_read_back_what_they_wrote():
+    summary = IpsaSummary(
+        "s", "S", 12, "cpu", 0.41, 1, Adaptation(1, 40, 6.2, 0.52, 0.93), 384, 0.5,
+        {"wall": 0.61, "ground": 0.2}, {"crack": 0.01},
+    )  # fmt: skip
+    data = json.loads(json.dumps(summary.to_json()))
+    assert data["adaptation"]["steps"] == 40 and data["probabilities"] == "probs"  # the folders beside it
+    assert IpsaSummary.from_json(data) == summary
+    unadapted = IpsaSummary.from_json({**data, "adaptation": None})
+    assert unadapted.adaptation is None and unadapted.element_share == {"wall": 0.61, "ground": 0.2}
+
+
+def test_a_draft_set_keeps_each_draft_as_the_package_carries_it(tmp_path):
+    column = {
+        "primitive": "cylinder", "center": [0.0, 0.0, 1.2], "axis": [0.0, 0.0, 1.0], "radius": 0.21,
+        "height": 2.4, "lean_deg": 0.3, "outlier_share": 0.04, "measured_share": 0.9,
+        "deviation": {"rms": 0.004, "max": 0.011, "within_share": 0.96, "tolerance": 0.01},
+    }  # fmt: skip
+    failed = DraftRecord("wall_02", "wall", 2, {"primitive": "plane", "failed": "too few points"})
+    drafted = DraftSet("s", "S", "metres", 0.01, (DraftRecord("column_01", "column", 1, column), failed), 0.8)
+    data = json.loads(json.dumps(drafted.to_json()))
+    assert data["drafts"][0]["object"] == "column_01" and data["drafts"][0]["radius"] == 0.21
+    again = DraftSet.from_json(data)
+    assert again == drafted and [d.object for d in again.fitted] == ["column_01"]
+    assert again.drafts[0].rms == 0.004 and again.drafts[1].failed == "too few points"
+    # a draft with neither a deviation nor a reason is damaged, named
+    broken = {**data, "drafts": [{k: v for k, v in data["drafts"][0].items() if k != "deviation"}]}
+    StageSets("drafts", (broken,)).write(tmp_path)
+    with pytest.raises(EngineError) as caught:
+        StageSets.read(tmp_path, "drafts").parsed(DraftSet.from_json)
+    assert caught.value.code == "OUTPUT_DAMAGED" and "'deviation'" in caught.value.message

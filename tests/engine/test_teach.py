@@ -108,10 +108,10 @@ def test_one_element_taught_labels_its_twin(network):
     before = fuse_photo_probabilities(vertices, faces, predicted_photos(net, views, 96))
     before_share = float((before.element[twin].argmax(1) == STELE).mean())
     record = teach(net, train, held, vertices, faces, labels, ~twin, TeachSettings(steps=40, crop=96, batch=4), "cpu")
-    assert record["photos"] == 5 and record["steps"] == 40 and record["held_out_photos"] == 1
-    assert 0.3 < record["labelled_share"] < 0.95
-    assert record["held_out_agreement_after"] > record["held_out_agreement_before"]
-    assert record["held_out_agreement_after"] >= 0.9
+    assert record.photos == 5 and record.steps == 40 and record.held_out_photos == 1
+    assert 0.3 < record.labelled_share < 0.95
+    assert record.held_out_agreement_after > record.held_out_agreement_before
+    assert record.held_out_agreement_after >= 0.9
     after = fuse_photo_probabilities(vertices, faces, predicted_photos(net, train, 96))
     share = float((after.element[twin].argmax(1) == STELE).mean())
     assert share >= 0.8 > before_share, (before_share, share)
