@@ -771,8 +771,9 @@ class MeshObject:
 class MeshSummary:
     """``mesh/<set>/mesh.json``: how the set's surface was made and labelled, and its objects (their
     faces are in :class:`MeshArrays`). ``field_fill``, ``geometry``, ``teaching`` and ``damage_checks``
-    are the reports of the fill from the field, the shape cues, the network's teaching and the damage
-    checks (None where they did not run), kept as those parts wrote them."""
+    are the reports of the fill from the field, the shape cues, the network's teaching (a
+    :class:`Teaching`) and the damage checks (None where they did not run); all but the teaching are
+    kept as those parts wrote them."""
 
     id: str
     name: str
