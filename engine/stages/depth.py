@@ -41,17 +41,14 @@ def inputs(job: "Job", cfg: DepthConfig) -> dict[str, Any]:
 
 def run(job: "Job", cfg: DepthConfig, progress: StageProgress) -> dict[str, Any]:
     refs = outputs.stage_sets(job, "sfm").refs
-    summaries = run_sets(job, progress, refs, lambda run: depth_set(run, cfg), keep_partial=True)
+    summaries = run_sets(job, progress, refs, lambda run: depth_set(run, cfg), DepthSet.from_json, keep_partial=True)
     return {
         "manifest": StageSets.file_name(NAME),
-        "maps": {
-            ref.id: len(DepthSet.from_json(progress.workdir / ref.id, summary).names)
-            for ref, summary in zip(refs, summaries, strict=True)
-        },
+        "maps": {ref.id: len(summary.names) for ref, summary in zip(refs, summaries, strict=True)},
     }
 
 
-def depth_set(run: SetRun, cfg: DepthConfig) -> dict[str, Any]:
+def depth_set(run: SetRun, cfg: DepthConfig) -> DepthSet:
     import time
 
     from ..mvs.pipeline import SetInputs, estimate_set
@@ -93,7 +90,7 @@ def depth_set(run: SetRun, cfg: DepthConfig) -> dict[str, Any]:
     )
     run.progress.metric("depth_maps", len(made))
     run.progress.metric("depth_valid_share", summary.mean_valid_share)
-    return summary.to_json()
+    return summary
 
 
 def depth_settings(cfg: DepthConfig) -> "DepthSettings":

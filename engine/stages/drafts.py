@@ -39,9 +39,15 @@ def inputs(job: "Job", cfg: DraftsConfig) -> dict[str, Any]:
 
 def run(job: "Job", cfg: DraftsConfig, progress: StageProgress) -> dict[str, Any]:
     refs = outputs.stage_sets(job, "mesh").refs
-    summaries = run_sets(job, progress, refs, lambda run: draft_set(run, cfg).to_json(), keep_partial=False)
-    drafted = map(DraftSet.from_json, summaries)
-    return {"manifest": StageSets.file_name(NAME), "drafts": {s.id: len(s.drafts) for s in drafted}}
+    summaries = run_sets(
+        job,
+        progress,
+        refs,
+        lambda run: draft_set(run, cfg),
+        lambda _, data: DraftSet.from_json(data),
+        keep_partial=False,
+    )
+    return {"manifest": StageSets.file_name(NAME), "drafts": {s.id: len(s.drafts) for s in summaries}}
 
 
 def draft_set(run: SetRun, cfg: DraftsConfig) -> DraftSet:

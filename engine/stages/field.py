@@ -56,11 +56,15 @@ def run(job: "Job", cfg: FieldConfig, progress: StageProgress) -> dict[str, Any]
     ingest = outputs.IngestOutputs.load(job)
     # an unfinished set's folder may hold the checkpoint of a cut-short run: kept
     refs = outputs.stage_sets(job, "sfm").refs
-    summaries = run_sets(job, progress, refs, lambda run: train_set(run, cfg, ingest), keep_partial=True)
-    return {
-        "manifest": StageSets.file_name(NAME),
-        "psnr": {s.id: s.psnr for s in map(FieldSummary.from_json, summaries)},
-    }
+    summaries = run_sets(
+        job,
+        progress,
+        refs,
+        lambda run: train_set(run, cfg, ingest),
+        lambda _, data: FieldSummary.from_json(data),
+        keep_partial=True,
+    )
+    return {"manifest": StageSets.file_name(NAME), "psnr": {s.id: s.psnr for s in summaries}}
 
 
 def label_folder(run: SetRun, cfg: FieldConfig) -> tuple[Path | None, bool]:
@@ -78,7 +82,7 @@ def label_folder(run: SetRun, cfg: FieldConfig) -> tuple[Path | None, bool]:
     return (folder / run.name if (folder / run.name).is_dir() else folder), True
 
 
-def train_set(run: SetRun, cfg: FieldConfig, ingest: outputs.IngestOutputs) -> dict[str, Any]:
+def train_set(run: SetRun, cfg: FieldConfig, ingest: outputs.IngestOutputs) -> FieldSummary:
     from ..field.train import Trainer
 
     name = run.name
@@ -161,7 +165,7 @@ def set_summary(
     evaluation: "Evaluation",
     eval_seconds: float,
     last: dict[str, float],
-) -> dict[str, Any]:
+) -> FieldSummary:
     """``field.json`` of one set (:class:`engine.records.FieldSummary`): the split it trained on,
     steps, time, held-out scores."""
     spec = trainer.spec
@@ -188,7 +192,7 @@ def set_summary(
         soft_label_views=data.soft_views,
         region=(tuple(spec.region_centre), tuple(spec.region_half)) if spec.contracted else None,
         scene_from_unit=data.scene_from_unit,
-    ).to_json()
+    )
 
 
 def train(trainer: Any, cfg: FieldConfig, checkpoint: Path, progress: StageProgress, name: str) -> dict[str, float]:

@@ -83,7 +83,8 @@ def run(job: "Job", cfg: IpsaConfig, progress: StageProgress) -> dict[str, Any]:
         job,
         progress,
         [s.ref for s in ingest.sets],
-        lambda run: segment_set(run, cfg, net, ingest, label_folders.get(run.id)).to_json(),
+        lambda run: segment_set(run, cfg, net, ingest, label_folders.get(run.id)),
+        lambda _, data: IpsaSummary.from_json(data),
         keep_partial=False,
     )
     if device == "cuda":
@@ -92,7 +93,7 @@ def run(job: "Job", cfg: IpsaConfig, progress: StageProgress) -> dict[str, Any]:
         "manifest": StageSets.file_name(NAME),
         "weights": str(path),
         "weights_commit": meta.get("commit"),
-        "adapted": [s.id for s in map(IpsaSummary.from_json, summaries) if s.adaptation],
+        "adapted": [s.id for s in summaries if s.adaptation],
     }
 
 

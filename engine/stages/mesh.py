@@ -67,11 +67,18 @@ def inputs(job: "Job", cfg: MeshConfig) -> dict[str, Any]:
 
 def run(job: "Job", cfg: MeshConfig, progress: StageProgress) -> dict[str, Any]:
     refs = outputs.stage_sets(job, "field").refs
-    summaries = run_sets(job, progress, refs, lambda run: mesh_set(run, cfg), keep_partial=False)
+    summaries = run_sets(
+        job,
+        progress,
+        refs,
+        lambda run: mesh_set(run, cfg),
+        lambda _, data: MeshSummary.from_json(data),
+        keep_partial=False,
+    )
     return {
         "manifest": StageSets.file_name(NAME),
-        "faces": {s.id: s.faces for s in map(MeshSummary.from_json, summaries)},
-        "objects": {s.id: len(s.objects) for s in map(MeshSummary.from_json, summaries)},
+        "faces": {s.id: s.faces for s in summaries},
+        "objects": {s.id: len(s.objects) for s in summaries},
     }
 
 
@@ -88,7 +95,7 @@ def field_inputs(run: SetRun) -> tuple[Any, outputs.SfmSet, Any]:
         ) from None
 
 
-def mesh_set(run: SetRun, cfg: MeshConfig) -> dict[str, Any]:
+def mesh_set(run: SetRun, cfg: MeshConfig) -> MeshSummary:
     import torch
 
     from ..extract import damage
@@ -139,7 +146,7 @@ def mesh_set(run: SetRun, cfg: MeshConfig) -> dict[str, Any]:
     )
     run.progress.metric("faces", int(len(surface.faces)))
     run.progress.metric("objects", len(objects))
-    return summary.to_json()
+    return summary
 
 
 def face_probabilities(

@@ -231,10 +231,6 @@ class FieldSet:
 # ---------------------------------------------------------------------- mesh
 
 
-def mesh_sets(job: JobLike) -> list[dict[str, Any]]:
-    return list(stage_sets(job, "mesh").sets)
-
-
 @dataclass
 class MeshSet:
     """One set's labelled surface: ``arrays`` (:class:`engine.records.MeshArrays`, ``mesh.npz``)

@@ -7,7 +7,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Protocol, TypeVar
 
 from .. import files
 from ..records import SetRef, StageSets
@@ -57,38 +57,63 @@ class SetRun:
         return report
 
 
+class SetSummary(Protocol):
+    """What a stage's work on one set returns: a record of :mod:`engine.records` (``SfmSummary``,
+    ``DepthSet``, ``FieldSummary``, ...), written as the set's ``<stage>.json``."""
+
+    def to_json(self) -> dict[str, Any]: ...
+
+
+Summary = TypeVar("Summary", bound=SetSummary)
+
+
 def run_sets(
     job: "Job",
     progress: "StageProgress",
     sets: Sequence[SetRef],
-    work_on: Callable[[SetRun], dict[str, Any]],
+    work_on: Callable[[SetRun], Summary],
+    parse: Callable[[Path, dict[str, Any]], Summary],
     *,
     keep_partial: bool,
-) -> list[dict[str, Any]]:
+) -> list[Summary]:
     """Run ``work_on(SetRun)`` for every set not finished yet; write the stage's manifest
     (:class:`engine.records.StageSets`, ``<stage>.json``).
 
     Each set's summary goes into its folder as ``<stage>.json`` (what later stages read) and
-    ``done.json``: a set is finished when its folder holds ``done.json``; a rerun keeps it.
-    An unfinished set's folder is wiped first unless ``keep_partial`` (a stage that
-    resumes from a checkpoint inside it). Returns the summaries in set order.
+    ``done.json``: a set is finished when its folder holds ``done.json`` and ``parse(folder,
+    its JSON)`` reads it back; a rerun keeps it. A summary cut short, or one an older version
+    wrote with other fields, has its set redone. An unfinished set's folder is wiped first
+    unless ``keep_partial`` (a stage that resumes from a checkpoint inside it). Returns the
+    summaries in set order.
     """
     summaries = []
     for ref in sets:
         work = progress.workdir / ref.id
-        done_marker = work / "done.json"
-        if done_marker.is_file():
-            try:
-                summaries.append(json.loads(done_marker.read_text(encoding="utf-8")))
-                continue
-            except (OSError, ValueError):
-                pass  # a summary cut short: the set is redone
+        done = finished(work, parse)
+        if done is not None:
+            summaries.append(done)
+            continue
         if work.exists() and not keep_partial:
             shutil.rmtree(work)
         work.mkdir(parents=True, exist_ok=True)
         summary = work_on(SetRun(job, ref, progress, work))
-        files.write_json(work / StageSets.file_name(progress.stage), summary)  # what the later stages read
-        files.write_json(done_marker, summary)
+        data = summary.to_json()
+        files.write_json(work / StageSets.file_name(progress.stage), data)  # what the later stages read
+        files.write_json(work / DONE, data)
         summaries.append(summary)
-    StageSets(progress.stage, tuple(summaries)).write(progress.workdir)
+    StageSets(progress.stage, tuple(s.to_json() for s in summaries)).write(progress.workdir)
     return summaries
+
+
+DONE = "done.json"
+
+
+def finished(work: Path, parse: Callable[[Path, dict[str, Any]], Summary]) -> Summary | None:
+    """The summary of a set finished before (its ``done.json`` read back), None when it is not."""
+    marker = work / DONE
+    if not marker.is_file():
+        return None
+    try:
+        return parse(work, json.loads(marker.read_text(encoding="utf-8")))
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return None  # cut short, or fields this version does not read: the set is redone

@@ -45,12 +45,19 @@ def run(job: "Job", cfg: SfmConfig, progress: StageProgress) -> dict[str, Any]:
     ingest = outputs.IngestOutputs.load(job)
     # an interrupted set starts over; finished sets are kept
     refs = [s.ref for s in ingest.sets]
-    summaries = run_sets(job, progress, refs, lambda run: reconstruct_set(run, cfg, ingest), keep_partial=False)
-    registered = {s.id: s.registered for s in map(SfmSummary.from_json, summaries)}
+    summaries = run_sets(
+        job,
+        progress,
+        refs,
+        lambda run: reconstruct_set(run, cfg, ingest),
+        lambda _, data: SfmSummary.from_json(data),
+        keep_partial=False,
+    )
+    registered = {s.id: s.registered for s in summaries}
     return {"manifest": StageSets.file_name(NAME), "sets": registered}
 
 
-def reconstruct_set(run: SetRun, cfg: SfmConfig, ingest: outputs.IngestOutputs) -> dict[str, Any]:
+def reconstruct_set(run: SetRun, cfg: SfmConfig, ingest: outputs.IngestOutputs) -> SfmSummary:
     from ..sfm import colmap
 
     name, work = run.name, run.work
@@ -94,7 +101,7 @@ def reconstruct_set(run: SetRun, cfg: SfmConfig, ingest: outputs.IngestOutputs) 
         seconds={k: round(v, 2) for k, v in timings.items()},
     )
     report_metrics(run, cfg, quality, estimate, timings)
-    return quality.to_json()
+    return quality
 
 
 def register(

@@ -42,12 +42,19 @@ def inputs(job: "Job", cfg: TextureConfig) -> dict[str, Any]:
 
 def run(job: "Job", cfg: TextureConfig, progress: StageProgress) -> dict[str, Any]:
     refs = outputs.stage_sets(job, "mesh").refs
-    summaries = run_sets(job, progress, refs, lambda run: texture_set(run, cfg), keep_partial=False)
-    seen = {s.id: s.seen for s in map(TextureSummary.from_json, summaries)}
+    summaries = run_sets(
+        job,
+        progress,
+        refs,
+        lambda run: texture_set(run, cfg),
+        lambda _, data: TextureSummary.from_json(data),
+        keep_partial=False,
+    )
+    seen = {s.id: s.seen for s in summaries}
     return {"manifest": StageSets.file_name(NAME), "seen": seen}
 
 
-def texture_set(run: SetRun, cfg: TextureConfig) -> dict[str, Any]:
+def texture_set(run: SetRun, cfg: TextureConfig) -> TextureSummary:
     import torch
 
     from ..extract import bake
@@ -101,7 +108,7 @@ def texture_set(run: SetRun, cfg: TextureConfig) -> dict[str, Any]:
         round(seen, 4),
         tuple((g[0], g[1], g[2]) for g in np.round(gains, 3).tolist()),
         round(time.monotonic() - started, 1),
-    ).to_json()
+    )
 
 
 @dataclass
