@@ -768,12 +768,90 @@ class MeshObject:
 
 
 @dataclass(frozen=True)
+class RegionCheck:
+    """One damage region the mesh stage checked (``engine.extract.damage.check_damage``): its class,
+    faces, share of the set's area, mean probability, the measures (``contrast`` is infinite where
+    nothing undamaged surrounds it: JSON null), whether it stayed, and the ``reason`` it went."""
+
+    damage_class: str  # "class" in the JSON
+    faces: int
+    area_share: float
+    probability: float
+    contrast: float
+    thinness: float
+    relief: float
+    carved: bool
+    kept: bool
+    reason: Optional[str] = None
+
+    def to_json(self) -> dict[str, Any]:
+        data: dict[str, Any] = {"class": self.damage_class}
+        data.update({f.name: getattr(self, f.name) for f in dataclasses.fields(self)[1:]})
+        data["contrast"] = self.contrast if math.isfinite(self.contrast) else None
+        if self.reason is None:
+            del data["reason"]
+        return data
+
+    @classmethod
+    def from_json(cls, data: dict[str, Any]) -> "RegionCheck":
+        contrast = data.get("contrast")
+        return cls(
+            str(data["class"]),
+            int(data["faces"]),
+            float(data["area_share"]),
+            float(data["probability"]),
+            math.inf if contrast is None else float(contrast),
+            float(data["thinness"]),
+            float(data["relief"]),
+            bool(data["carved"]),
+            bool(data["kept"]),
+            None if data.get("reason") is None else str(data["reason"]),
+        )
+
+
+@dataclass(frozen=True)
+class DamageCheckSummary:
+    """``mesh.json``'s ``damage_checks``: the damage regions found, how many stayed, how many went
+    for each reason, and each region's check."""
+
+    regions: int
+    kept: int
+    gone: dict[str, int]
+    per_region: tuple[RegionCheck, ...]
+
+    @classmethod
+    def of(cls, checks: "list[RegionCheck] | tuple[RegionCheck, ...]") -> "DamageCheckSummary":
+        gone: dict[str, int] = {}
+        for r in checks:
+            if not r.kept:
+                reason = r.reason or ""
+                gone[reason] = gone.get(reason, 0) + 1
+        return cls(len(checks), sum(r.kept for r in checks), gone, tuple(checks))
+
+    def counts(self) -> dict[str, Any]:
+        """What the condition report shows: the counts without the regions."""
+        return {"regions": self.regions, "kept": self.kept, "gone": dict(self.gone)}
+
+    def to_json(self) -> dict[str, Any]:
+        return {**self.counts(), "per_region": [r.to_json() for r in self.per_region]}
+
+    @classmethod
+    def from_json(cls, data: dict[str, Any]) -> "DamageCheckSummary":
+        return cls(
+            int(data["regions"]),
+            int(data["kept"]),
+            {str(k): int(v) for k, v in data["gone"].items()},
+            tuple(RegionCheck.from_json(r) for r in data["per_region"]),
+        )
+
+
+@dataclass(frozen=True)
 class MeshSummary:
     """``mesh/<set>/mesh.json``: how the set's surface was made and labelled, and its objects (their
     faces are in :class:`MeshArrays`). ``field_fill``, ``geometry``, ``teaching`` and ``damage_checks``
     are the reports of the fill from the field, the shape cues, the network's teaching (a
-    :class:`Teaching`) and the damage checks (None where they did not run); all but the teaching are
-    kept as those parts wrote them."""
+    :class:`Teaching`) and the damage checks (a :class:`DamageCheckSummary`), None where they did
+    not run; the fill and the cues are kept as those parts wrote them."""
 
     id: str
     name: str
@@ -795,7 +873,7 @@ class MeshSummary:
     field_fill: Optional[dict[str, Any]] = None
     geometry: Optional[dict[str, Any]] = None
     teaching: Optional["Teaching"] = None
-    damage_checks: Optional[dict[str, Any]] = None
+    damage_checks: Optional[DamageCheckSummary] = None
     scene_from_unit: np.ndarray = field(compare=False, default_factory=lambda: np.eye(4))
 
     def to_json(self) -> dict[str, Any]:
@@ -805,6 +883,7 @@ class MeshSummary:
             "lattice": list(self.lattice),
             "objects": [o.to_json() for o in self.objects],
             "teaching": None if self.teaching is None else self.teaching.to_json(),
+            "damage_checks": None if self.damage_checks is None else self.damage_checks.to_json(),
             "scene_from_unit": np.asarray(self.scene_from_unit, float).tolist(),
         }
 
@@ -832,7 +911,9 @@ class MeshSummary:
             field_fill=data.get("field_fill"),
             geometry=data.get("geometry"),
             teaching=None if data.get("teaching") is None else Teaching.from_json(data["teaching"]),
-            damage_checks=data.get("damage_checks"),
+            damage_checks=None
+            if data.get("damage_checks") is None
+            else DamageCheckSummary.from_json(data["damage_checks"]),
             scene_from_unit=np.asarray(data.get("scene_from_unit", np.eye(4)), float),
         )
 

@@ -328,7 +328,7 @@ def variant_row(result: Any, objects: list, surface: Any, low: np.ndarray, toler
         "columns_with_cylinder": fitted,
         "damage_share": round(float(areas[result.damage != 0].sum() / areas.sum()), 4),
         "damage_checks": [
-            {k: r[k] for k in ("class", "faces", "contrast", "thinness", "relief", "kept")}
+            {k: v for k, v in r.to_json().items() if k in ("class", "faces", "contrast", "thinness", "relief", "kept")}
             for r in result.damage_checks
         ],
         "damage_on_ornament": round(

@@ -21,11 +21,11 @@ What each region measured and why it went is returned for ``mesh.json``.
 """
 
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 
 from ..core import taxonomy
+from ..records import RegionCheck
 from .split import label_components
 
 CARVED = frozenset(taxonomy.ELEMENT_BY_KEY[k].id for k in ("ornament", "inscription", "bracket_set", "stele"))
@@ -89,7 +89,7 @@ def check_damage(
     rgb: np.ndarray,
     element: np.ndarray,
     checks: DamageChecks,
-) -> tuple[np.ndarray, list[dict[str, Any]]]:
+) -> tuple[np.ndarray, list[RegionCheck]]:
     """(damage ids [F] with the regions that fail the checks set to none, one record per
     region: class, faces, the measures and ``kept`` or the ``reason`` it went)."""
     damage = damage.copy()
@@ -104,12 +104,7 @@ def check_damage(
         region = components == comp
         ring = ring_of(region, damaged, adjacency, checks.ring)
         kind = int(damage[region][0])
-        record = {
-            "class": taxonomy.DAMAGES[kind].key,
-            "faces": int(region.sum()),
-            "area_share": round(float(areas[region].sum() / areas.sum()), 6),
-            "probability": round(float(np.average(damage_probability[region], weights=areas[region])), 3),
-        }
+        probability = round(float(np.average(damage_probability[region], weights=areas[region])), 3)
         carved = bool(np.isin(element[region], list(CARVED)).mean() >= 0.5)
         if ring.any():
             contrast = float(
@@ -118,26 +113,27 @@ def check_damage(
             thinness, relief = region_shape(centroids, areas, region, ring)
         else:  # a region with nothing undamaged around it: nothing to hold it against
             contrast, thinness, relief = float("inf"), 0.0, 0.0
-        record.update(contrast=round(contrast, 2), thinness=round(thinness, 3), relief=round(relief, 3), carved=carved)
         reason = None
         if contrast < checks.min_contrast:
             reason = "its colour is its surroundings'"
         elif kind == CRACK and thinness > checks.crack_max_thinness:
             reason = "not a line"
-        elif (carved or relief > checks.max_relief) and record["probability"] < checks.relief_min_probability:
+        elif (carved or relief > checks.max_relief) and probability < checks.relief_min_probability:
             reason = "carving or relief, the photos not sure"
-        record["kept"] = reason is None
         if reason is not None:
-            record["reason"] = reason
             damage[region] = 0
-        records.append(record)
+        records.append(
+            RegionCheck(
+                damage_class=taxonomy.DAMAGES[kind].key,
+                faces=int(region.sum()),
+                area_share=round(float(areas[region].sum() / areas.sum()), 6),
+                probability=probability,
+                contrast=round(contrast, 2),
+                thinness=round(thinness, 3),
+                relief=round(relief, 3),
+                carved=carved,
+                kept=reason is None,
+                reason=reason,
+            )
+        )
     return damage, records
-
-
-def summary(records: list[dict[str, Any]]) -> dict[str, Any]:
-    """mesh.json's ``damage_checks``: regions found, kept, and gone by reason."""
-    gone: dict[str, int] = {}
-    for r in records:
-        if not r["kept"]:
-            gone[r["reason"]] = gone.get(r["reason"], 0) + 1
-    return {"regions": len(records), "kept": sum(r["kept"] for r in records), "gone": gone, "per_region": records}

@@ -20,6 +20,7 @@ import numpy as np
 import trimesh
 from scipy.sparse import coo_matrix
 
+from ..records import RegionCheck
 from .field_io import FieldSample, SavedField
 from .graphcut import alpha_expansion
 from .surface import connected_labels, face_areas, face_normals
@@ -31,7 +32,7 @@ class FaceLabels:
     damage: np.ndarray  # [F] taxonomy damage ids
     element_confidence: np.ndarray  # [F] smoothed probability of the chosen element
     damage_probability: np.ndarray  # [F] smoothed probability of any damage
-    damage_checks: list = field(default_factory=list)  # engine/extract/damage.py: one record per region
+    damage_checks: list[RegionCheck] = field(default_factory=list)  # engine/extract/damage.py: one per region
 
 
 def face_adjacency(faces: np.ndarray) -> np.ndarray:

@@ -260,7 +260,7 @@ def quality_row(
         }
         if teaching
         else None,
-        "damage_checks": {k: v for k, v in checks.items() if k != "per_region"} if checks else None,
+        "damage_checks": checks.counts() if checks else None,
     }
 
 

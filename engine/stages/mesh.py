@@ -34,6 +34,7 @@ from ..records import (
     SOURCE_FIELD,
     SOURCE_MEASURED,
     SOURCE_PATCHED,
+    DamageCheckSummary,
     MeshArrays,
     MeshObject,
     MeshSummary,
@@ -98,7 +99,6 @@ def field_inputs(run: SetRun) -> tuple[Any, outputs.SfmSet, Any]:
 def mesh_set(run: SetRun, cfg: MeshConfig) -> MeshSummary:
     import torch
 
-    from ..extract import damage
     from ..extract import surface as extraction
     from ..extract.build import build_surface
 
@@ -142,7 +142,7 @@ def mesh_set(run: SetRun, cfg: MeshConfig) -> MeshSummary:
         corrected_faces=corrected,
         geometry=cues.summary(surface.areas) if cues is not None else None,
         teaching=teaching,
-        damage_checks=damage.summary(result.damage_checks) if cfg.damage_checks else None,
+        damage_checks=DamageCheckSummary.of(result.damage_checks) if cfg.damage_checks else None,
     )
     run.progress.metric("faces", int(len(surface.faces)))
     run.progress.metric("objects", len(objects))

@@ -2,13 +2,16 @@
 a crack stay; a crack-shaped blob, relief carving the photos are unsure of, a region on an
 ornament and a region the colour of its wall go, each for its reason."""
 
+import json
+
 import numpy as np
 import pytest
 
 from engine.core import taxonomy
-from engine.extract.damage import DamageChecks, check_damage, srgb_to_lab, summary
+from engine.extract.damage import DamageChecks, check_damage, srgb_to_lab
 from engine.extract.labels import face_adjacency
 from engine.extract.surface import face_areas
+from engine.records import DamageCheckSummary
 
 NX, NZ, CELL = 80, 60, 0.025  # a 2 x 1.5 m wall of 2.5 cm cells, two triangles a cell
 WALL, ORNAMENT = taxonomy.ELEMENT_BY_KEY["wall"].id, taxonomy.ELEMENT_BY_KEY["ornament"].id
@@ -74,7 +77,7 @@ def test_each_damage_region_stays_or_goes_for_its_reason(wall):
     regions = wall[-1]
     result, records = checked(wall)
     assert len(records) == len(regions)
-    by_faces = {r["faces"]: r for r in records}
+    by_faces = {r.faces: r for r in records}
     expected = {
         "stain": None,
         "crack": None,
@@ -87,20 +90,29 @@ def test_each_damage_region_stays_or_goes_for_its_reason(wall):
         record = next(
             r
             for r in records
-            if r["faces"] == len(where)
-            and r["class"] == taxonomy.DAMAGES[kind].key
-            and r.get("reason") == expected[name]
+            if r.faces == len(where) and r.damage_class == taxonomy.DAMAGES[kind].key and r.reason == expected[name]
         )
-        assert record["kept"] == (expected[name] is None), (name, record)
-        assert (result[where] == (kind if record["kept"] else 0)).all(), name
-    assert by_faces[len(regions["crack"][0])]["thinness"] < 0.1
-    carving = next(r for r in records if r["class"] == "spalling" and r["relief"] > 0.03)
-    assert carving["faces"] == len(regions["carving"][0])
-    assert summary(records)["kept"] == 2 and summary(records)["gone"] == {
-        "not a line": 1,
-        "carving or relief, the photos not sure": 2,
-        "its colour is its surroundings'": 1,
-    }
+        assert record.kept == (expected[name] is None), (name, record)
+        assert (result[where] == (kind if record.kept else 0)).all(), name
+    assert by_faces[len(regions["crack"][0])].thinness < 0.1
+    carving = next(r for r in records if r.damage_class == "spalling" and r.relief > 0.03)
+    assert carving.faces == len(regions["carving"][0])
+    summary = DamageCheckSummary.of(records)
+    assert (
+        summary.regions == 6
+        and summary.kept == 2
+        and summary.gone
+        == {
+            "not a line": 1,
+            "carving or relief, the photos not sure": 2,
+            "its colour is its surroundings'": 1,
+        }
+    )
+    # mesh.json carries it as it was written; the kept regions have no reason in the JSON
+    data = json.loads(json.dumps(summary.to_json(), allow_nan=False))
+    assert DamageCheckSummary.from_json(data) == summary
+    assert [("reason" in r) for r in data["per_region"]] == [not r.kept for r in records]
+    assert data["per_region"][0]["class"] == records[0].damage_class
 
 
 def test_sure_photos_keep_damage_on_carving(wall):
