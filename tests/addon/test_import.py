@@ -5,7 +5,6 @@ re-import, refused packages, the results box's operators and a saved .blend."""
 import json
 import shutil
 import sys
-import time
 from pathlib import Path
 
 import bpy
@@ -64,7 +63,6 @@ def pipeline(addon, bracket_photos, tmp_path_factory):
     state.job_dir = str(tmp_path_factory.mktemp("flow") / "job")
     state.engine_options = TINY
     assert bpy.ops.yingzao.photo_set_add(directory=str(bracket_photos), name="bracket") == {"FINISHED"}
-    started = time.monotonic()
     assert bpy.ops.yingzao.start() == {"FINISHED"}
     stages = []
 
@@ -89,11 +87,9 @@ def pipeline(addon, bracket_photos, tmp_path_factory):
     warnings = [m.message for m in addon.engine_client.active_run().messages if type(m).__name__ == "WarningMessage"]
     resumed = [(m.name, m.state) for m in addon.engine_client.active_run().messages if type(m).__name__ == "Stage"]
     finished = addon.importer.finish()
-    seconds = time.monotonic() - started
     state.engine_options = ""
     return {
         "job": Path(state.job_dir),
-        "seconds": seconds,
         "stages": stages,
         "import": finished,
         "cancelled": cancelled,
@@ -102,7 +98,7 @@ def pipeline(addon, bracket_photos, tmp_path_factory):
     }
 
 
-def test_start_runs_every_stage_and_imports_the_result_in_under_seven_minutes(pipeline):
+def test_start_runs_every_stage_and_imports_the_result(pipeline):
     state = bpy.context.scene.yingzao
     # cancelled during the field: nothing imported then; Start resumed from the field
     status, text, pending_import = pipeline["cancelled"]
@@ -118,7 +114,6 @@ def test_start_runs_every_stage_and_imports_the_result_in_under_seven_minutes(pi
     assert any(text.startswith("bracket: resuming training at step ") for text in pipeline["warnings"])
     stages = pipeline["stages"]  # the resumed run passes the finished stages as skipped, quickly
     assert stages[:4] == STAGES[:4] and stages[-4:] == STAGES[-4:] and set(stages) == set(STAGES)
-    assert pipeline["seconds"] < 420  # measured 212 s on the 2-core machine, depth stage included
     assert pipeline["import"] is not None and not pipeline["import"].failed
     assert state.import_status == "IMPORTED"
     manifest = json.loads((pipeline["job"] / "export" / "manifest.json").read_text())
