@@ -22,7 +22,7 @@ from ..config import DraftsConfig
 from ..records import DraftRecord, DraftSet, StageSets
 from ..reporting import StageProgress
 from . import outputs
-from .per_set import SetRun, run_sets
+from .per_set import SetRun, from_data, run_sets
 
 if TYPE_CHECKING:
     from ..job import Job
@@ -40,12 +40,7 @@ def inputs(job: "Job", cfg: DraftsConfig) -> dict[str, Any]:
 def run(job: "Job", cfg: DraftsConfig, progress: StageProgress) -> dict[str, Any]:
     refs = outputs.stage_sets(job, "mesh").refs
     summaries = run_sets(
-        job,
-        progress,
-        refs,
-        lambda run: draft_set(run, cfg),
-        lambda _, data: DraftSet.from_json(data),
-        keep_partial=False,
+        job, progress, refs, lambda run: draft_set(run, cfg), from_data(DraftSet.from_json), keep_partial=False
     )
     return {"manifest": StageSets.file_name(NAME), "drafts": {s.id: len(s.drafts) for s in summaries}}
 

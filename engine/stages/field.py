@@ -28,7 +28,7 @@ from ..errors import CancelledRun, EngineError
 from ..records import FIELD_WEIGHTS, FieldSummary, HeldOutScore, StageSets
 from ..reporting import StageProgress
 from . import outputs
-from .per_set import SetRun, run_sets
+from .per_set import SetRun, from_data, run_sets
 
 if TYPE_CHECKING:
     from ..field.train import Evaluation, ViewRender
@@ -61,7 +61,7 @@ def run(job: "Job", cfg: FieldConfig, progress: StageProgress) -> dict[str, Any]
         progress,
         refs,
         lambda run: train_set(run, cfg, ingest),
-        lambda _, data: FieldSummary.from_json(data),
+        from_data(FieldSummary.from_json),
         keep_partial=True,
     )
     return {"manifest": StageSets.file_name(NAME), "psnr": {s.id: s.psnr for s in summaries}}

@@ -27,7 +27,7 @@ from ..errors import EngineError
 from ..records import Adaptation, IngestPhoto, IpsaSummary, StageSets
 from ..reporting import StageProgress
 from . import outputs
-from .per_set import SetRun, run_sets, torch_device
+from .per_set import SetRun, from_data, run_sets, torch_device
 
 if TYPE_CHECKING:
     from ..job import Job
@@ -84,7 +84,7 @@ def run(job: "Job", cfg: IpsaConfig, progress: StageProgress) -> dict[str, Any]:
         progress,
         [s.ref for s in ingest.sets],
         lambda run: segment_set(run, cfg, net, ingest, label_folders.get(run.id)),
-        lambda _, data: IpsaSummary.from_json(data),
+        from_data(IpsaSummary.from_json),
         keep_partial=False,
     )
     if device == "cuda":

@@ -44,7 +44,7 @@ from ..records import (
 )
 from ..reporting import StageProgress
 from . import outputs
-from .per_set import SetRun, run_sets
+from .per_set import SetRun, from_data, run_sets
 
 if TYPE_CHECKING:
     from ..extract.build import SurfaceSettings
@@ -69,12 +69,7 @@ def inputs(job: "Job", cfg: MeshConfig) -> dict[str, Any]:
 def run(job: "Job", cfg: MeshConfig, progress: StageProgress) -> dict[str, Any]:
     refs = outputs.stage_sets(job, "field").refs
     summaries = run_sets(
-        job,
-        progress,
-        refs,
-        lambda run: mesh_set(run, cfg),
-        lambda _, data: MeshSummary.from_json(data),
-        keep_partial=False,
+        job, progress, refs, lambda run: mesh_set(run, cfg), from_data(MeshSummary.from_json), keep_partial=False
     )
     return {
         "manifest": StageSets.file_name(NAME),

@@ -108,6 +108,11 @@ def run_sets(
 DONE = "done.json"
 
 
+def from_data(from_json: Callable[[dict[str, Any]], Summary]) -> Callable[[Path, dict[str, Any]], Summary]:
+    """``run_sets``' parser for a record that does not need its folder (all but ``DepthSet``)."""
+    return lambda _folder, data: from_json(data)
+
+
 def finished(work: Path, parse: Callable[[Path, dict[str, Any]], Summary]) -> Summary | None:
     """The summary of a set finished before (its ``done.json`` read back), None when it is not."""
     marker = work / DONE

@@ -23,7 +23,7 @@ from ..errors import EngineError
 from ..records import SPARSE_POINTS, SetScale, SfmCameras, SfmSummary, StageSets
 from ..reporting import StageProgress
 from . import outputs
-from .per_set import SetRun, run_sets
+from .per_set import SetRun, from_data, run_sets
 
 if TYPE_CHECKING:
     from ..job import Job
@@ -50,7 +50,7 @@ def run(job: "Job", cfg: SfmConfig, progress: StageProgress) -> dict[str, Any]:
         progress,
         refs,
         lambda run: reconstruct_set(run, cfg, ingest),
-        lambda _, data: SfmSummary.from_json(data),
+        from_data(SfmSummary.from_json),
         keep_partial=False,
     )
     registered = {s.id: s.registered for s in summaries}

@@ -26,7 +26,7 @@ from ..errors import EngineError
 from ..records import MeshArrays, MeshObject, StageSets, TextureObject, TextureSummary
 from ..reporting import StageProgress
 from . import outputs
-from .per_set import SetRun, run_sets
+from .per_set import SetRun, from_data, run_sets
 
 if TYPE_CHECKING:
     from ..job import Job
@@ -43,12 +43,7 @@ def inputs(job: "Job", cfg: TextureConfig) -> dict[str, Any]:
 def run(job: "Job", cfg: TextureConfig, progress: StageProgress) -> dict[str, Any]:
     refs = outputs.stage_sets(job, "mesh").refs
     summaries = run_sets(
-        job,
-        progress,
-        refs,
-        lambda run: texture_set(run, cfg),
-        lambda _, data: TextureSummary.from_json(data),
-        keep_partial=False,
+        job, progress, refs, lambda run: texture_set(run, cfg), from_data(TextureSummary.from_json), keep_partial=False
     )
     seen = {s.id: s.seen for s in summaries}
     return {"manifest": StageSets.file_name(NAME), "seen": seen}
