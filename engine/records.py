@@ -811,38 +811,37 @@ class RegionCheck:
 
 @dataclass(frozen=True)
 class DamageCheckSummary:
-    """``mesh.json``'s ``damage_checks``: the damage regions found, how many stayed, how many went
-    for each reason, and each region's check."""
+    """``mesh.json``'s ``damage_checks``: each damage region's check, and from them the regions
+    found, how many stayed and how many went for each reason."""
 
-    regions: int
-    kept: int
-    gone: dict[str, int]
     per_region: tuple[RegionCheck, ...]
 
-    @classmethod
-    def of(cls, checks: "list[RegionCheck] | tuple[RegionCheck, ...]") -> "DamageCheckSummary":
+    @property
+    def regions(self) -> int:
+        return len(self.per_region)
+
+    @property
+    def kept(self) -> int:
+        return sum(r.kept for r in self.per_region)
+
+    @property
+    def gone(self) -> dict[str, int]:
         gone: dict[str, int] = {}
-        for r in checks:
+        for r in self.per_region:
             if not r.kept:
-                reason = r.reason or ""
-                gone[reason] = gone.get(reason, 0) + 1
-        return cls(len(checks), sum(r.kept for r in checks), gone, tuple(checks))
+                gone[r.reason or ""] = gone.get(r.reason or "", 0) + 1
+        return gone
 
     def counts(self) -> dict[str, Any]:
         """What the condition report shows: the counts without the regions."""
-        return {"regions": self.regions, "kept": self.kept, "gone": dict(self.gone)}
+        return {"regions": self.regions, "kept": self.kept, "gone": self.gone}
 
     def to_json(self) -> dict[str, Any]:
         return {**self.counts(), "per_region": [r.to_json() for r in self.per_region]}
 
     @classmethod
     def from_json(cls, data: dict[str, Any]) -> "DamageCheckSummary":
-        return cls(
-            int(data["regions"]),
-            int(data["kept"]),
-            {str(k): int(v) for k, v in data["gone"].items()},
-            tuple(RegionCheck.from_json(r) for r in data["per_region"]),
-        )
+        return cls(tuple(RegionCheck.from_json(r) for r in data["per_region"]))
 
 
 @dataclass(frozen=True)

@@ -137,7 +137,7 @@ def mesh_set(run: SetRun, cfg: MeshConfig) -> MeshSummary:
         corrected_faces=corrected,
         geometry=cues.summary(surface.areas) if cues is not None else None,
         teaching=teaching,
-        damage_checks=DamageCheckSummary.of(result.damage_checks) if cfg.damage_checks else None,
+        damage_checks=DamageCheckSummary(tuple(result.damage_checks)) if cfg.damage_checks else None,
     )
     run.progress.metric("faces", int(len(surface.faces)))
     run.progress.metric("objects", len(objects))

@@ -97,7 +97,7 @@ def test_each_damage_region_stays_or_goes_for_its_reason(wall):
     assert by_faces[len(regions["crack"][0])].thinness < 0.1
     carving = next(r for r in records if r.damage_class == "spalling" and r.relief > 0.03)
     assert carving.faces == len(regions["carving"][0])
-    summary = DamageCheckSummary.of(records)
+    summary = DamageCheckSummary(tuple(records))
     assert (
         summary.regions == 6
         and summary.kept == 2
