@@ -588,8 +588,8 @@ class ExportConfig:
         lo=0,
         hi=0.1,
     )
-    typed_scale: str = _opt(
-        "",
+    typed_scale: tuple[tuple[str, float], ...] = _opt(
+        (),
         "metres per model unit of unscaled photo sets, from a distance the user typed "
         "(the add-on's Scale from Distance): 'SET=FACTOR' pairs, comma-separated; sets scaled "
         "by markers keep their scale",
@@ -602,13 +602,9 @@ class ExportConfig:
         hi=16384,
     )
 
-    def check(self) -> None:
-        if parse_typed_scale(self.typed_scale) is None:
-            raise EngineError(
-                "JOB_INVALID",
-                f"export.typed_scale {self.typed_scale!r} is not SET=FACTOR pairs with positive factors",
-                "e.g. --export.typed-scale east-wall=0.6532",
-            )
+    def scale_of(self, set_id: str) -> float | None:
+        """The typed metres per unit of one set, or None when none was typed for it."""
+        return dict(self.typed_scale).get(set_id)
 
 
 @dataclass
@@ -705,11 +701,11 @@ def config_to_dict(config: JobConfig) -> dict[str, dict[str, Any]]:
 
 
 def section_fingerprint_values(section: Any) -> dict[str, Any]:
-    """A stage's options as its fingerprint describes them: a list option as the command line writes it
-    ("64,32"; "" for none), as it was stored when list options were comma strings, so a job made then
-    does not redo its stages for the change of type."""
+    """A stage's options as its fingerprint describes them: a list or pairs option as the command line
+    writes it ("64,32", "east=0.5"; "" for none), as it was stored when such options were strings, so a
+    job made then does not redo its stages for the change of type."""
     return {
-        name: ",".join(map(str, value)) if isinstance(value, tuple) else value
+        name: command_line_text(value) if isinstance(value, tuple) else value
         for name, value in dataclasses.asdict(section).items()
     }
 
@@ -750,6 +746,8 @@ def _coerce(name: str, spec: dataclasses.Field, value: Any) -> Any:
         raise EngineError(
             "JOB_INVALID", f"option {name} must be one of {', '.join(choices)}, got {value!r}", spec.metadata["help"]
         )
+    if _is_pairs(kind):
+        return _coerce_pairs(name, spec, value)
     if get_origin(kind) is tuple:
         return _coerce_list(name, spec, value)
     if kind is bool:
@@ -792,6 +790,44 @@ def _coerce_list(name: str, spec: dataclasses.Field, value: Any) -> tuple[int, .
     return numbers
 
 
+def _is_pairs(kind: Any) -> bool:
+    """A pairs option: ``tuple[tuple[str, float], ...]`` (set name, number), like ``export.typed-scale``."""
+    return get_origin(kind) is tuple and get_origin(get_args(kind)[0]) is tuple
+
+
+def _coerce_pairs(name: str, spec: dataclasses.Field, value: Any) -> tuple[tuple[str, float], ...]:
+    """A pairs option from the command line's "SET=FACTOR,SET=FACTOR" (what the add-on passes; ""
+    is none), or from job.json's [[set, factor], ...]; each factor a positive finite number, the
+    last of a set's pairs wins, sorted by set so the same scales always read the same."""
+    pairs: dict[str, float] | None
+    if isinstance(value, str):
+        pairs = parse_typed_scale(value)
+    else:
+        pairs = {}
+        for pair in value if isinstance(value, (list, tuple)) else [None]:
+            ok = isinstance(pair, (list, tuple)) and len(pair) == 2 and isinstance(pair[0], str) and pair[0].strip()
+            factor = pair[1] if ok else None
+            if not ok or isinstance(factor, bool) or not isinstance(factor, (int, float)):
+                pairs = None
+                break
+            if not (factor > 0 and math.isfinite(factor)):
+                pairs = None
+                break
+            pairs[pair[0].strip()] = float(factor)
+    if pairs is None:
+        raise EngineError(
+            "JOB_INVALID",
+            f"option {name} must be SET=FACTOR pairs with positive factors, got {value!r}",
+            f"e.g. --{name} east-wall=0.6532 (metres per unit of the set east-wall)",
+        )
+    return tuple(sorted(pairs.items()))
+
+
+def command_line_text(value: Any) -> str:
+    """A list or pairs option's value as the command line writes it: "64,32", "east=0.5,west=2"."""
+    return ",".join(f"{item[0]}={item[1]:.9g}" if isinstance(item, tuple) else str(item) for item in value)
+
+
 def _field_type(spec: dataclasses.Field) -> type:
     hints = typing.get_type_hints(type("_", (), {"__annotations__": {"x": spec.type}}))
     return hints["x"]
@@ -814,7 +850,7 @@ def add_config_arguments(parser: argparse.ArgumentParser) -> None:
 def _shown(value: Any) -> str:
     """An option's value as the command line writes it."""
     if isinstance(value, tuple):
-        return ",".join(map(str, value)) if value else "none"
+        return command_line_text(value) or "none"
     return repr(value)
 
 
@@ -822,6 +858,8 @@ def _metavar(spec: dataclasses.Field) -> str:
     kind = _field_type(spec)
     if (choices := choices_of(spec)) is not None:
         return "|".join(choices)
+    if _is_pairs(kind):
+        return "SET=FACTOR,..."
     return "INT,INT,..." if get_origin(kind) is tuple else kind.__name__.upper()
 
 

@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from ..config import DraftsConfig
+from ..config import DraftsConfig, command_line_text
 from ..records import DraftRecord, DraftSet, StageSets
 from ..reporting import StageProgress
 from . import outputs
@@ -33,8 +33,10 @@ DEPENDS: tuple[str, ...] = ("sfm", "mesh")
 
 
 def inputs(job: "Job", cfg: DraftsConfig) -> dict[str, Any]:
-    # the fits are made in the package's frame
-    return {"upright": job.config.export.upright, "typed_scale": job.config.export.typed_scale}
+    # the fits are made in the package's frame; the scales as the command line writes them (the
+    # fingerprint of a job made when the option was a string)
+    export = job.config.export
+    return {"upright": export.upright, "typed_scale": command_line_text(export.typed_scale)}
 
 
 def run(job: "Job", cfg: DraftsConfig, progress: StageProgress) -> dict[str, Any]:

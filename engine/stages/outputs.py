@@ -299,9 +299,7 @@ def packaged_set(job: "Job", summary: SfmSummary) -> tuple[SfmSummary, float]:
     its frame is scaled by: a set without markers that the user gave a distance for
     (``export.typed-scale``) is in metres, its scale source "typed distance"; every other set is
     as the sfm stage left it (factor 1)."""
-    from ..core.names import parse_typed_scale
-
-    factor = (parse_typed_scale(job.config.export.typed_scale) or {}).get(summary.id)
+    factor = job.config.export.scale_of(summary.id)
     if factor is None or summary.metres:
         return summary, 1.0
     return dataclasses.replace(summary, units="metres", scale=SetScale("typed distance", factor)), factor

@@ -58,6 +58,22 @@ def test_overrides_are_coerced_and_win_over_the_preset():
             "option field.proposal-samples must be whole numbers separated by commas, got [64.5]",
         ),
         (
+            {"export": {"typed_scale": "east=0"}},
+            "option export.typed-scale must be SET=FACTOR pairs with positive factors, got 'east=0'",
+        ),
+        (
+            {"export": {"typed_scale": "=1.5"}},
+            "option export.typed-scale must be SET=FACTOR pairs with positive factors, got '=1.5'",
+        ),
+        (
+            {"export": {"typed_scale": [["east", "1.5"]]}},
+            "option export.typed-scale must be SET=FACTOR pairs with positive factors, got [['east', '1.5']]",
+        ),
+        (
+            {"export": {"typed_scale": [["east", 1.5, 2]]}},
+            "option export.typed-scale must be SET=FACTOR pairs with positive factors, got [['east', 1.5, 2]]",
+        ),
+        (
             {"sfm": {"scale_bar_ids": "3,3", "scale_bar_m": 0.5}},
             "the scale bar 3,3 / 0.5 m is not two different marker ids and a positive distance",
         ),
@@ -83,6 +99,25 @@ def test_list_options_are_tuples_from_the_command_line_and_from_job_json_alike(t
     # a stage's fingerprint describes a list as the comma string it was stored as before it was a list
     assert section_fingerprint_values(build_config("draft").sfm)["scale_bar_ids"] == ""
     assert section_fingerprint_values(config.field)["proposal_samples"] == "96,48"
+
+
+def test_typed_scales_are_pairs_from_the_command_line_job_json_and_an_older_job_alike():
+    parser = argparse.ArgumentParser()
+    add_config_arguments(parser)
+    args = parser.parse_args(["--export.typed-scale", "west=2, east-wall=0.6532,west=3"])
+    config = build_config("draft", overrides_from_args(args))
+    # sorted by set, the last of a set's pairs wins
+    assert config.export.typed_scale == (("east-wall", 0.6532), ("west", 3.0))
+    assert config.export.scale_of("west") == 3.0 and config.export.scale_of("north") is None
+    saved = json.loads(json.dumps(config_to_dict(config)))  # job.json writes [[set, factor], ...]
+    assert saved["export"]["typed_scale"] == [["east-wall", 0.6532], ["west", 3.0]]
+    assert build_config("draft", {"export": saved["export"]}).export.typed_scale == config.export.typed_scale
+    # a job.json written when the option was a string reads the same, and fingerprints as it did
+    older = build_config("draft", {"export": {"typed_scale": "east-wall=0.6532,west=3"}})
+    assert older.export.typed_scale == config.export.typed_scale
+    assert section_fingerprint_values(older.export)["typed_scale"] == "east-wall=0.6532,west=3"
+    assert section_fingerprint_values(build_config("draft").export)["typed_scale"] == ""
+    assert "--export.typed-scale SET=FACTOR,..." in parser.format_help()
 
 
 def test_unknown_preset():
