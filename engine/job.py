@@ -31,7 +31,7 @@ import re
 import shutil
 import time
 from collections.abc import Iterator
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -50,6 +50,7 @@ from .core.names import (
 from .core.protocol import PROTOCOL_VERSION
 from .errors import EngineError
 from .files import check_inventory, inventory, os_error, user_paths, write_json
+from .records import StageRecord
 
 JOB_SCHEMA = 1
 
@@ -371,23 +372,16 @@ class Job:
     def partial_dir(self, stage: str) -> Path:
         return self.root / f".{stage}.partial"
 
-    def record(self, stage: str) -> dict[str, Any] | None:
+    def record(self, stage: str) -> StageRecord | None:
         """The record of a finished stage, or None if it has not finished (or its record is damaged)."""
-        try:
-            record = json.loads((self.stage_dir(stage) / STAGE_RECORD).read_text(encoding="utf-8"))
-        except (OSError, ValueError):
-            return None
-        return record if isinstance(record, dict) and record.get("stage") == stage else None
+        return StageRecord.read(self.stage_dir(stage), stage)
 
-    def damage(self, stage: str, record: dict[str, Any]) -> str | None:
+    def damage(self, stage: str, record: StageRecord) -> str | None:
         """What is wrong with a finished stage's files (None: all there as written).
 
         Records written before files were listed are taken as they are.
         """
-        files = record.get("files")
-        if not isinstance(files, dict):
-            return None
-        return check_inventory(self.stage_dir(stage), files)
+        return None if record.files is None else check_inventory(self.stage_dir(stage), record.files)
 
     def _ours(self, folder: Path, stage: str) -> bool:
         """Whether ``folder`` (a stage's final, partial or stale folder) was written by the engine."""
@@ -437,7 +431,7 @@ class Job:
             marker.write_text(stage_fingerprint + "\n")
         return partial, False
 
-    def commit_stage(self, stage: str, record: dict[str, Any]) -> Path:
+    def commit_stage(self, stage: str, record: StageRecord) -> Path:
         """List the partial folder's files in the record, write it there and move the folder into place."""
         partial = self.partial_dir(stage)
         final = self.stage_dir(stage)
@@ -445,8 +439,8 @@ class Job:
         for folder in (final, stale):
             self._refuse_foreign(folder, stage)
         with user_paths(partial):
-            record = {**record, "files": inventory(partial, skip=(STAGE_RECORD, ".fingerprint"))}
-            write_json(partial / STAGE_RECORD, record)  # then the marker goes: the folder is never unmarked
+            listed = replace(record, files=inventory(partial, skip=(STAGE_RECORD, ".fingerprint")))
+            listed.write(partial)  # then the marker goes: the folder is never unmarked
             (partial / ".fingerprint").unlink(missing_ok=True)
         with user_paths(final):
             if stale.exists():

@@ -1242,3 +1242,88 @@ class DraftSet:
             tuple(DraftRecord.from_json(d) for d in data["drafts"]),
             float(data.get("seconds", 0.0)),
         )
+
+
+# ------------------------------------------------------------------ the runner's record of a stage
+
+
+@dataclass(frozen=True)
+class StageOutcome:
+    """What a stage's ``run`` hands the runner (``engine.stages.stage.Stage``): the file in its folder
+    that holds its result (the protocol's ``result`` message names it when the stage is the last one
+    run) and a short summary for the people who read record.json (per-set counts and scores; no stage
+    reads it, the records above carry what stages read)."""
+
+    manifest: str
+    summary: dict[str, Any] = field(default_factory=dict)
+
+    def to_json(self) -> dict[str, Any]:
+        return {"manifest": self.manifest, **self.summary}
+
+    @classmethod
+    def from_json(cls, data: dict[str, Any]) -> "StageOutcome":
+        summary = {k: v for k, v in data.items() if k != "manifest"}
+        return cls(str(data.get("manifest", names.STAGE_RECORD)), summary)  # older records named none
+
+
+@dataclass(frozen=True)
+class StageRecord:
+    """``<stage>/record.json``: what made a finished stage's outputs (the fingerprint, and the
+    description it is the hash of: version, options, upstream fingerprints, inputs), when, and the
+    sizes and hashes of its files (``engine.files.inventory``) that the next run checks."""
+
+    FILE: ClassVar[str] = names.STAGE_RECORD
+
+    stage: str
+    fingerprint: str
+    engine_version: str
+    finished: str
+    seconds: float
+    resumed: bool
+    made_from: dict[str, Any]
+    outputs: StageOutcome
+    files: Optional[dict[str, list[Any]]] = None  # None: written before files were listed
+
+    def to_json(self) -> dict[str, Any]:
+        data = {
+            "stage": self.stage,
+            "fingerprint": self.fingerprint,
+            "engine_version": self.engine_version,
+            "finished": self.finished,
+            "seconds": self.seconds,
+            "resumed": self.resumed,
+            "made_from": self.made_from,
+            "outputs": self.outputs.to_json(),
+        }
+        return data if self.files is None else {**data, "files": self.files}
+
+    @classmethod
+    def from_json(cls, data: dict[str, Any]) -> "StageRecord":
+        listed = data.get("files")
+        return cls(
+            str(data["stage"]),
+            str(data["fingerprint"]),
+            str(data.get("engine_version", "")),
+            str(data.get("finished", "")),
+            float(data.get("seconds", 0.0)),
+            bool(data.get("resumed", False)),
+            dict(data.get("made_from", {})),
+            StageOutcome.from_json(dict(data.get("outputs", {}))),
+            listed if isinstance(listed, dict) else None,
+        )
+
+    def write(self, folder: Path) -> Path:
+        path = Path(folder) / self.FILE
+        files.write_json(path, self.to_json())
+        return path
+
+    @classmethod
+    def read(cls, folder: Path, stage: str) -> Optional["StageRecord"]:
+        """The record of a finished stage, or None when it has none, or one that is cut short, does not
+        parse or names another stage (the stage is then redone)."""
+        try:
+            data = json.loads((Path(folder) / cls.FILE).read_text(encoding="utf-8"))
+            record = cls.from_json(data)
+        except (OSError, ValueError, KeyError, TypeError, AttributeError):
+            return None
+        return record if record.stage == stage else None

@@ -17,6 +17,7 @@ from .core import protocol
 from .core.names import STAGE_RECORD
 from .errors import EngineError
 from .job import Job, fingerprint
+from .records import StageRecord
 from .reporting import Reporter, StageProgress
 from .stages import BY_NAME, PIPELINE
 from .stages.stage import Stage
@@ -40,7 +41,7 @@ def stage_fingerprint(job: Job, stage: Stage) -> tuple[str, dict[str, Any]]:
                 f"stage {stage.NAME!r} reads the outputs of {name!r}, and {damage}",
                 f"run the whole pipeline (python -m engine run --job {job.root}): it redoes {name!r} first",
             )
-        upstream[name] = record["fingerprint"]
+        upstream[name] = record.fingerprint
     description = {
         "stage": stage.NAME,
         "version": stage.VERSION,
@@ -51,13 +52,13 @@ def stage_fingerprint(job: Job, stage: Stage) -> tuple[str, dict[str, Any]]:
     return fingerprint(description), description
 
 
-def run_stage(job: Job, stage: Stage, reporter: Reporter, *, force: bool = False) -> dict[str, Any]:
+def run_stage(job: Job, stage: Stage, reporter: Reporter, *, force: bool = False) -> StageRecord:
     """Run one stage unless its outputs are current; returns its record."""
     reporter.cancel.raise_if_set()
     job.finish_commit(stage.NAME)
     stage_fp, description = stage_fingerprint(job, stage)
     record = job.record(stage.NAME)
-    if not force and record is not None and record.get("fingerprint") == stage_fp:
+    if not force and record is not None and record.fingerprint == stage_fp:
         damage = job.damage(stage.NAME, record)
         if damage is None:
             reporter.send(protocol.Stage(stage.NAME, "skipped"))
@@ -74,16 +75,9 @@ def run_stage(job: Job, stage: Stage, reporter: Reporter, *, force: bool = False
     progress = StageProgress(stage.NAME, reporter, workdir, resumed)
     outputs = stage.run(job, getattr(job.config, stage.NAME), progress)
     seconds = round(time.monotonic() - started, 3)
-    record = {
-        "stage": stage.NAME,
-        "fingerprint": stage_fp,
-        "engine_version": __version__,
-        "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-        "seconds": seconds,
-        "resumed": resumed,
-        "made_from": description,
-        "outputs": outputs,
-    }
+    record = StageRecord(
+        stage.NAME, stage_fp, __version__, time.strftime("%Y-%m-%dT%H:%M:%S%z"), seconds, resumed, description, outputs
+    )
     job.commit_stage(stage.NAME, record)
     reporter.send(protocol.Stage(stage.NAME, "finished", seconds))
     return record
@@ -104,6 +98,5 @@ def run_pipeline(
         reporter.current_stage = stage.NAME
         last_record = run_stage(job, stage, reporter, force=force and stage is stages[-1])
     assert last_record is not None
-    name = last_record["stage"]
-    manifest = last_record["outputs"].get("manifest", STAGE_RECORD)
-    reporter.send(protocol.Result(str(job.stage_dir(name) / manifest), name))
+    name = last_record.stage
+    reporter.send(protocol.Result(str(job.stage_dir(name) / last_record.outputs.manifest), name))

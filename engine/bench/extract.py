@@ -36,7 +36,6 @@ from typing import Any
 import numpy as np
 
 from ..core import metrics
-from ..core.names import STAGE_RECORD
 from . import engine_run
 from .engine_run import REPO
 
@@ -128,6 +127,7 @@ def label_scores(
 
 
 def main(args: Any) -> int:
+    from ..stages import outputs
     from .ground_truth import read_sample_truth
     from .surface_metrics import MeshDistance
 
@@ -144,9 +144,7 @@ def main(args: Any) -> int:
     vertices, faces, face_label = combined(package.elements)
     surface, surfaces = surface_scores_of(job, package, truth, to_truth, vertices, faces)
     labels = {**label_scores(vertices, faces, face_label, to_truth, truth.element), "sources": by_source}
-    seconds = {
-        name: json.loads((job / name / STAGE_RECORD).read_text())["seconds"] for name in ("mesh", "texture", "export")
-    }
+    seconds = {name: outputs.stage_record(job, name).seconds for name in ("mesh", "texture", "export")}
     report = {
         "scene": str(scene),
         "preset": args.preset,

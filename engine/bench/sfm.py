@@ -21,7 +21,6 @@ import numpy as np
 
 from ..core.camera import PinholeCamera
 from ..core.geometry import align_similarity, camera_center, rotation_angle_deg
-from ..core.names import STAGE_RECORD
 from .engine_run import REPO, run_engine
 from .ground_truth import read_strecha_scene
 
@@ -71,7 +70,7 @@ def run_yingzao(scene: Path, preset: str, work: Path) -> dict[str, Any]:
     source_of = ingest.source_names(photo_set.id)
     (quality,) = outputs.sfm_sets(job)
     poses = {source_of[c.name]: c.cam_from_world for c in outputs.SfmSet.load(job, photo_set.id).registered}
-    ingest_seconds = json.loads((job / "ingest" / STAGE_RECORD).read_text())["seconds"]
+    ingest_seconds = outputs.stage_record(job, "ingest").seconds
     seconds = {"ingest": ingest_seconds, **quality.seconds, "total": wall}
     return {
         "poses": poses,

@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING, Any
 
 from ..config import DepthConfig
 from ..errors import EngineError
-from ..records import DepthSet, StageSets
+from ..records import DepthSet, StageOutcome, StageSets
 from ..reporting import StageProgress
 from . import outputs
 from .per_set import SetRun, run_sets
@@ -39,13 +39,11 @@ def inputs(job: "Job", cfg: DepthConfig) -> dict[str, Any]:
     return {"eval_every": job.config.field.eval_every}
 
 
-def run(job: "Job", cfg: DepthConfig, progress: StageProgress) -> dict[str, Any]:
+def run(job: "Job", cfg: DepthConfig, progress: StageProgress) -> StageOutcome:
     refs = outputs.stage_sets(job, "sfm").refs
     summaries = run_sets(job, progress, refs, lambda run: depth_set(run, cfg), DepthSet.from_json, keep_partial=True)
-    return {
-        "manifest": StageSets.file_name(NAME),
-        "maps": {ref.id: len(summary.names) for ref, summary in zip(refs, summaries, strict=True)},
-    }
+    maps = {ref.id: len(summary.names) for ref, summary in zip(refs, summaries, strict=True)}
+    return StageOutcome(StageSets.file_name(NAME), {"maps": maps})
 
 
 def depth_set(run: SetRun, cfg: DepthConfig) -> DepthSet:

@@ -19,7 +19,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from ..config import DraftsConfig, command_line_text
-from ..records import DraftRecord, DraftSet, StageSets
+from ..records import DraftRecord, DraftSet, StageOutcome, StageSets
 from ..reporting import StageProgress
 from . import outputs
 from .per_set import SetRun, from_data, run_sets
@@ -39,12 +39,12 @@ def inputs(job: "Job", cfg: DraftsConfig) -> dict[str, Any]:
     return {"upright": export.upright, "typed_scale": command_line_text(export.typed_scale)}
 
 
-def run(job: "Job", cfg: DraftsConfig, progress: StageProgress) -> dict[str, Any]:
+def run(job: "Job", cfg: DraftsConfig, progress: StageProgress) -> StageOutcome:
     refs = outputs.stage_sets(job, "mesh").refs
     summaries = run_sets(
         job, progress, refs, lambda run: draft_set(run, cfg), from_data(DraftSet.from_json), keep_partial=False
     )
-    return {"manifest": StageSets.file_name(NAME), "drafts": {s.id: len(s.drafts) for s in summaries}}
+    return StageOutcome(StageSets.file_name(NAME), {"drafts": {s.id: len(s.drafts) for s in summaries}})
 
 
 def draft_set(run: SetRun, cfg: DraftsConfig) -> DraftSet:

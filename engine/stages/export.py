@@ -28,7 +28,7 @@ from ..config import ExportConfig, config_to_dict
 from ..core import package, taxonomy
 from ..errors import EngineError
 from ..extract import report as rows
-from ..records import DraftRecord, FieldSummary, MeshObject, SetRef, SfmSummary
+from ..records import DraftRecord, FieldSummary, MeshObject, SetRef, SfmSummary, StageOutcome
 from ..reporting import StageProgress
 from . import outputs
 
@@ -45,7 +45,7 @@ def inputs(job: "Job", cfg: ExportConfig) -> dict[str, Any]:
     return {}
 
 
-def run(job: "Job", cfg: ExportConfig, progress: StageProgress) -> dict[str, Any]:
+def run(job: "Job", cfg: ExportConfig, progress: StageProgress) -> StageOutcome:
     started = time.monotonic()
     out = progress.workdir
     for folder in ("objects", "textures", "sets"):
@@ -92,12 +92,8 @@ def run(job: "Job", cfg: ExportConfig, progress: StageProgress) -> dict[str, Any
             "PACKAGE_INVALID", str(exc), "this is a bug in the export stage; please report it with the job's engine.log"
         ) from None
     progress.metric("objects", len(objects))
-    return {
-        "manifest": package.MANIFEST,
-        "objects": len(objects),
-        "units": units,
-        "seconds": round(time.monotonic() - started, 2),
-    }
+    seconds = round(time.monotonic() - started, 2)
+    return StageOutcome(package.MANIFEST, {"objects": len(objects), "units": units, "seconds": seconds})
 
 
 @dataclass(frozen=True)

@@ -25,7 +25,7 @@ import numpy as np
 from .. import files
 from ..config import FieldConfig
 from ..errors import CancelledRun, EngineError
-from ..records import FIELD_WEIGHTS, FieldSummary, HeldOutScore, StageSets
+from ..records import FIELD_WEIGHTS, FieldSummary, HeldOutScore, StageOutcome, StageSets
 from ..reporting import StageProgress
 from . import outputs
 from .per_set import SetRun, from_data, run_sets
@@ -52,7 +52,7 @@ def inputs(job: "Job", cfg: FieldConfig) -> dict[str, Any]:
     return {"labels": [[str(p.relative_to(folder)), p.stat().st_size, int(p.stat().st_mtime)] for p in files]}
 
 
-def run(job: "Job", cfg: FieldConfig, progress: StageProgress) -> dict[str, Any]:
+def run(job: "Job", cfg: FieldConfig, progress: StageProgress) -> StageOutcome:
     ingest = outputs.IngestOutputs.load(job)
     # an unfinished set's folder may hold the checkpoint of a cut-short run: kept
     refs = outputs.stage_sets(job, "sfm").refs
@@ -64,7 +64,7 @@ def run(job: "Job", cfg: FieldConfig, progress: StageProgress) -> dict[str, Any]
         from_data(FieldSummary.from_json),
         keep_partial=True,
     )
-    return {"manifest": StageSets.file_name(NAME), "psnr": {s.id: s.psnr for s in summaries}}
+    return StageOutcome(StageSets.file_name(NAME), {"psnr": {s.id: s.psnr for s in summaries}})
 
 
 def label_folder(run: SetRun, cfg: FieldConfig) -> tuple[Path | None, bool]:

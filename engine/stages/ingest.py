@@ -29,7 +29,7 @@ from typing import TYPE_CHECKING, Any
 from .. import files
 from ..config import IngestConfig
 from ..errors import EngineError
-from ..records import IngestJournal, IngestPhoto, IngestRecord, IngestSet, JournalLine, RejectedPhoto
+from ..records import IngestJournal, IngestPhoto, IngestRecord, IngestSet, JournalLine, RejectedPhoto, StageOutcome
 from ..reporting import StageProgress
 
 if TYPE_CHECKING:
@@ -162,7 +162,7 @@ class PhotoFacts:
         )
 
 
-def run(job: "Job", cfg: IngestConfig, progress: StageProgress) -> dict[str, Any]:
+def run(job: "Job", cfg: IngestConfig, progress: StageProgress) -> StageOutcome:
     found = check_folders(job)
     checkpoint = progress.workdir / IngestJournal.FILE
     done = IngestJournal.read(checkpoint) if progress.resumed and checkpoint.exists() else {}
@@ -195,7 +195,7 @@ def run(job: "Job", cfg: IngestConfig, progress: StageProgress) -> dict[str, Any
     progress.metric("photos_rejected", manifest.rejected)
     manifest.write(progress.workdir)
     checkpoint.unlink()
-    return {"manifest": IngestRecord.FILE, "photos_used": manifest.used, "photos_rejected": manifest.rejected}
+    return StageOutcome(IngestRecord.FILE, {"photos_used": manifest.used, "photos_rejected": manifest.rejected})
 
 
 def _ingest_photo(

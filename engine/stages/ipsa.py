@@ -24,7 +24,7 @@ import numpy as np
 from .. import files
 from ..config import IpsaConfig
 from ..errors import EngineError
-from ..records import Adaptation, IngestPhoto, IpsaSummary, StageSets
+from ..records import Adaptation, IngestPhoto, IpsaSummary, StageOutcome, StageSets
 from ..reporting import StageProgress
 from . import outputs
 from .per_set import SetRun, from_data, run_sets, torch_device
@@ -60,7 +60,7 @@ def inputs(job: "Job", cfg: IpsaConfig) -> dict[str, Any]:
     return {"weights": digest, "labels": labels}
 
 
-def run(job: "Job", cfg: IpsaConfig, progress: StageProgress) -> dict[str, Any]:
+def run(job: "Job", cfg: IpsaConfig, progress: StageProgress) -> StageOutcome:
     import torch
 
     from ..ipsa.weights import load_weights
@@ -89,12 +89,10 @@ def run(job: "Job", cfg: IpsaConfig, progress: StageProgress) -> dict[str, Any]:
     )
     if device == "cuda":
         torch.cuda.empty_cache()
-    return {
-        "manifest": StageSets.file_name(NAME),
-        "weights": str(path),
-        "weights_commit": meta.get("commit"),
-        "adapted": [s.id for s in summaries if s.adaptation],
-    }
+    adapted = [s.id for s in summaries if s.adaptation]
+    return StageOutcome(
+        StageSets.file_name(NAME), {"weights": str(path), "weights_commit": meta.get("commit"), "adapted": adapted}
+    )
 
 
 def segment_set(

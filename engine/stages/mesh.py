@@ -39,6 +39,7 @@ from ..records import (
     MeshObject,
     MeshSummary,
     SetRef,
+    StageOutcome,
     StageSets,
     Teaching,
 )
@@ -66,16 +67,15 @@ def inputs(job: "Job", cfg: MeshConfig) -> dict[str, Any]:
     return {"corrections": corrections.fingerprint(job.root)}
 
 
-def run(job: "Job", cfg: MeshConfig, progress: StageProgress) -> dict[str, Any]:
+def run(job: "Job", cfg: MeshConfig, progress: StageProgress) -> StageOutcome:
     refs = outputs.stage_sets(job, "field").refs
     summaries = run_sets(
         job, progress, refs, lambda run: mesh_set(run, cfg), from_data(MeshSummary.from_json), keep_partial=False
     )
-    return {
-        "manifest": StageSets.file_name(NAME),
-        "faces": {s.id: s.faces for s in summaries},
-        "objects": {s.id: len(s.objects) for s in summaries},
-    }
+    return StageOutcome(
+        StageSets.file_name(NAME),
+        {"faces": {s.id: s.faces for s in summaries}, "objects": {s.id: len(s.objects) for s in summaries}},
+    )
 
 
 def field_inputs(run: SetRun) -> tuple[Any, outputs.SfmSet, Any]:

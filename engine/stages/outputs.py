@@ -35,6 +35,7 @@ from ..records import (
     SetScale,
     SfmCameras,
     SfmSummary,
+    StageRecord,
     StageSets,
     TextureSummary,
 )
@@ -53,6 +54,16 @@ def stage_folder(job: JobLike, stage: str) -> Path:
     if isinstance(job, (str, Path)):
         return Path(job) / stage
     return job.stage_dir(stage)
+
+
+def stage_record(job: JobLike, stage: str) -> StageRecord:
+    """A finished stage's ``record.json`` (what made it, how long it took); OUTPUT_DAMAGED naming the
+    file when it is missing or does not parse."""
+    folder = stage_folder(job, stage)
+    record = StageRecord.read(folder, stage)
+    if record is None:
+        raise files.damaged(folder / StageRecord.FILE, f"the {stage} stage has not finished")
+    return record
 
 
 def read_json(path: Path) -> Any:

@@ -20,7 +20,7 @@ import numpy as np
 
 from ..config import SfmConfig
 from ..errors import EngineError
-from ..records import SPARSE_POINTS, SetScale, SfmCameras, SfmSummary, StageSets
+from ..records import SPARSE_POINTS, SetScale, SfmCameras, SfmSummary, StageOutcome, StageSets
 from ..reporting import StageProgress
 from . import outputs
 from .per_set import SetRun, from_data, run_sets
@@ -38,7 +38,7 @@ def inputs(job: "Job", cfg: SfmConfig) -> dict[str, Any]:
     return {}  # everything it reads is ingest's output, covered by ingest's fingerprint
 
 
-def run(job: "Job", cfg: SfmConfig, progress: StageProgress) -> dict[str, Any]:
+def run(job: "Job", cfg: SfmConfig, progress: StageProgress) -> StageOutcome:
     from ..sfm import colmap
 
     colmap.route_logs(progress.workdir / "colmap-logs" / "colmap-")
@@ -54,7 +54,7 @@ def run(job: "Job", cfg: SfmConfig, progress: StageProgress) -> dict[str, Any]:
         keep_partial=False,
     )
     registered = {s.id: s.registered for s in summaries}
-    return {"manifest": StageSets.file_name(NAME), "sets": registered}
+    return StageOutcome(StageSets.file_name(NAME), {"sets": registered})
 
 
 def reconstruct_set(run: SetRun, cfg: SfmConfig, ingest: outputs.IngestOutputs) -> SfmSummary:

@@ -8,8 +8,9 @@ of a job it reads through ``engine.stages.outputs`` and ``engine.records``.
 - ``VERSION``: bumped when its outputs for the same inputs change, so old records are redone;
 - ``DEPENDS``: the stages whose outputs it reads, all before it in the pipeline;
 - ``inputs(job, cfg)``: what else its outputs depend on, JSON-able (folders' contents, weights);
-- ``run(job, cfg, progress)``: writes into ``progress.workdir`` and returns its summary, the
-  ``outputs`` of the stage record the runner commits (JSON-able).
+- ``run(job, cfg, progress)``: writes into ``progress.workdir`` and returns its
+  ``engine.records.StageOutcome`` (the file holding its result, and a summary for people), which
+  the runner commits in the stage's ``record.json`` (``engine.records.StageRecord``).
 
 ``cfg`` is the stage's own section of the job's configuration (``engine.config``).
 """
@@ -18,6 +19,7 @@ from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
 if TYPE_CHECKING:
     from ..job import Job
+    from ..records import StageOutcome
     from ..reporting import StageProgress
 
 
@@ -29,4 +31,4 @@ class Stage(Protocol):
 
     def inputs(self, job: "Job", cfg: Any) -> dict[str, Any]: ...
 
-    def run(self, job: "Job", cfg: Any, progress: "StageProgress") -> dict[str, Any]: ...
+    def run(self, job: "Job", cfg: Any, progress: "StageProgress") -> "StageOutcome": ...

@@ -23,7 +23,7 @@ import numpy as np
 from .. import files
 from ..config import TextureConfig
 from ..errors import EngineError
-from ..records import MeshArrays, MeshObject, StageSets, TextureObject, TextureSummary
+from ..records import MeshArrays, MeshObject, StageOutcome, StageSets, TextureObject, TextureSummary
 from ..reporting import StageProgress
 from . import outputs
 from .per_set import SetRun, from_data, run_sets
@@ -40,13 +40,13 @@ def inputs(job: "Job", cfg: TextureConfig) -> dict[str, Any]:
     return {}  # the split comes with the field's record (an upstream fingerprint)
 
 
-def run(job: "Job", cfg: TextureConfig, progress: StageProgress) -> dict[str, Any]:
+def run(job: "Job", cfg: TextureConfig, progress: StageProgress) -> StageOutcome:
     refs = outputs.stage_sets(job, "mesh").refs
     summaries = run_sets(
         job, progress, refs, lambda run: texture_set(run, cfg), from_data(TextureSummary.from_json), keep_partial=False
     )
     seen = {s.id: s.seen for s in summaries}
-    return {"manifest": StageSets.file_name(NAME), "seen": seen}
+    return StageOutcome(StageSets.file_name(NAME), {"seen": seen})
 
 
 def texture_set(run: SetRun, cfg: TextureConfig) -> TextureSummary:

@@ -224,6 +224,7 @@ def test_every_stage_module_has_the_stage_interface_and_reads_only_earlier_stage
     import inspect
 
     from engine.core import names
+    from engine.records import StageOutcome
     from engine.stages import PIPELINE
     from engine.stages.stage import Stage
 
@@ -234,6 +235,9 @@ def test_every_stage_module_has_the_stage_interface_and_reads_only_earlier_stage
         assert set(stage.DEPENDS) <= set(names.STAGES[:position]), f"{stage.NAME} reads a later stage"
         assert list(inspect.signature(stage.inputs).parameters) == ["job", "cfg"], stage.NAME
         assert list(inspect.signature(stage.run).parameters) == ["job", "cfg", "progress"], stage.NAME
+        assert inspect.signature(stage.run).return_annotation is StageOutcome, (
+            f"{stage.NAME}.run returns a StageOutcome"
+        )
     # and a module without the interface is not one
     assert not isinstance(inspect, Stage)
 

@@ -1,6 +1,7 @@
 """engine/records.py: what the stages write for each other reads back as it was written, and a damaged
 file is OUTPUT_DAMAGED naming it (the cameras' records are tested in test_camera.py)."""
 
+import dataclasses
 import json
 
 import numpy as np
@@ -246,3 +247,32 @@ def test_a_draft_set_keeps_each_draft_as_the_package_carries_it(tmp_path):
     with pytest.raises(EngineError) as caught:
         StageSets.read(tmp_path, "drafts").parsed(DraftSet.from_json)
     assert caught.value.code == "OUTPUT_DAMAGED" and "'deviation'" in caught.value.message
+
+
+def test_a_stage_record_reads_back_and_an_older_or_cut_one_is_handled(tmp_path):
+    from engine.records import StageOutcome, StageRecord
+
+    outcome = StageOutcome("sfm.json", {"sets": {"east": 12}})
+    record = StageRecord("sfm", "ab12", "0.1.0", "2026-12-25T05:00:00+0000", 3.5, False, {"version": 4}, outcome)
+    listed = dataclasses.replace(record, files={"sfm.json": [120, "ff00"]})
+    listed.write(tmp_path)
+    written = json.loads((tmp_path / "record.json").read_text())
+    assert written["outputs"] == {"manifest": "sfm.json", "sets": {"east": 12}} and written["files"]["sfm.json"] == [
+        120,
+        "ff00",
+    ]
+    assert StageRecord.read(tmp_path, "sfm") == listed
+    assert StageRecord.read(tmp_path, "mesh") is None  # another stage's record is not this one's
+    # a record written before files were listed and before outputs named their manifest
+    older = {k: v for k, v in written.items() if k != "files"} | {"outputs": {"sets": {"east": 12}}}
+    (tmp_path / "record.json").write_text(json.dumps(older))
+    again = StageRecord.read(tmp_path, "sfm")
+    assert again is not None and again.files is None and again.outputs.manifest == "record.json"
+    for damaged in (
+        '{"stage": "sfm"',
+        '{"stage": "sfm"}',
+        "[1, 2]",
+        '{"stage": "sfm", "fingerprint": "a", "outputs": 3}',
+    ):
+        (tmp_path / "record.json").write_text(damaged)
+        assert StageRecord.read(tmp_path, "sfm") is None, damaged
