@@ -156,6 +156,7 @@ def main(args: Any) -> int:
         "objects": {"element": len(package.elements), "damage": len(package.damages)},
         "surface": surface,
         "surfaces": surfaces,
+        "by_source": surface_by_source(job, package, to_truth),
         "labels": labels,
         "damage": damage_scores(truth, package.damages),
         "texture": texture_scores(args, scene, job, package, truth),
@@ -166,6 +167,38 @@ def main(args: Any) -> int:
     out.write_text(json.dumps(report, indent=2, default=float))
     print(f"wrote {out}")
     return 0
+
+
+SOURCE_NAMES = ("measured", "field", "patched")  # engine.records.SOURCE_MEASURED, _FIELD, _PATCHED
+
+
+def surface_by_source(job: Path, package: "Package", to_truth: Any) -> dict[str, dict[str, float]]:
+    """The mesh stage's faces (background aside) by where they come from (``MeshArrays.source``): each
+    source's share of the area and its faces' distance to the truth (area-weighted mean, median, share
+    within ``THRESHOLD_M``), the face centroids through the package's camera alignment (issue 37: how
+    much of a set comes from where, and how good each part is)."""
+    from ..stages import outputs
+
+    arrays = outputs.MeshSet.load(job, package.set_entry["id"]).arrays
+    gt_from_unit = package.sim.matrix() @ np.asarray(package.set_entry["export_from_sfm"]) @ arrays.scene_from_unit
+    corners = arrays.vertices[arrays.faces] @ gt_from_unit[:3, :3].T + gt_from_unit[:3, 3]
+    area = 0.5 * np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1)
+    distance, _ = to_truth(corners.mean(1))
+    kept = arrays.element != 0
+    total = max(float(area[kept].sum()), 1e-12)
+    report = {}
+    for source, name in enumerate(SOURCE_NAMES):
+        which = kept & (arrays.source == source)
+        if not which.any():
+            continue
+        weight = area[which] / max(float(area[which].sum()), 1e-12)
+        report[name] = {
+            "area_share": round(float(area[which].sum()) / total, 4),
+            "accuracy": float((weight * distance[which]).sum()),
+            "accuracy_median": float(np.median(distance[which])),
+            "within": float((weight * (distance[which] < THRESHOLD_M)).sum()),
+        }
+    return report
 
 
 def labels_by_source(args: Any, scene: Path, job: Path, truth: Any, to_truth: Any) -> dict[str, Any]:
@@ -390,6 +423,14 @@ def print_table(r: dict[str, Any]) -> None:
             f"{100 * x['completeness']:>8.1f}% {1000 * x['chamfer']:>11.1f} {x['fscore']:>6.3f} {x['seconds']:>6.1f}"
         )
     print("* shipped (the package's element objects); seconds: building the surface, labels not included")
+    print(
+        "  its faces by source (area share, mean / median mm to the truth, within 5 mm): "
+        + "; ".join(
+            f"{name} {100 * x['area_share']:.1f} %, {1000 * x['accuracy']:.1f} / {1000 * x['accuracy_median']:.1f} mm, "
+            f"{100 * x['within']:.0f} %"
+            for name, x in r["by_source"].items()
+        )
+    )
     loc = "-" if d["localisation_cm"] is None else f"{d['localisation_cm']:.1f}"
     area = "-" if d["area_error_pct"] is None else f"{d['area_error_pct']:.0f}"
     print(
