@@ -799,21 +799,7 @@ def _coerce_pairs(name: str, spec: dataclasses.Field, value: Any) -> tuple[tuple
     """A pairs option from the command line's "SET=FACTOR,SET=FACTOR" (what the add-on passes; ""
     is none), or from job.json's [[set, factor], ...]; each factor a positive finite number, the
     last of a set's pairs wins, sorted by set so the same scales always read the same."""
-    pairs: dict[str, float] | None
-    if isinstance(value, str):
-        pairs = parse_typed_scale(value)
-    else:
-        pairs = {}
-        for pair in value if isinstance(value, (list, tuple)) else [None]:
-            ok = isinstance(pair, (list, tuple)) and len(pair) == 2 and isinstance(pair[0], str) and pair[0].strip()
-            factor = pair[1] if ok else None
-            if not ok or isinstance(factor, bool) or not isinstance(factor, (int, float)):
-                pairs = None
-                break
-            if not (factor > 0 and math.isfinite(factor)):
-                pairs = None
-                break
-            pairs[pair[0].strip()] = float(factor)
+    pairs = parse_typed_scale(value) if isinstance(value, str) else _pairs_of_list(value)
     if pairs is None:
         raise EngineError(
             "JOB_INVALID",
@@ -821,6 +807,25 @@ def _coerce_pairs(name: str, spec: dataclasses.Field, value: Any) -> tuple[tuple
             f"e.g. --{name} east-wall=0.6532 (metres per unit of the set east-wall)",
         )
     return tuple(sorted(pairs.items()))
+
+
+def _pairs_of_list(value: Any) -> dict[str, float] | None:
+    """{set: factor} of job.json's [[set, factor], ...], or None when it is not such pairs."""
+    if not isinstance(value, (list, tuple)):
+        return None
+    pairs: dict[str, float] = {}
+    for pair in value:
+        if not (isinstance(pair, (list, tuple)) and len(pair) == 2 and isinstance(pair[0], str) and pair[0].strip()):
+            return None
+        factor = pair[1]
+        if (
+            isinstance(factor, bool)
+            or not isinstance(factor, (int, float))
+            or not (factor > 0 and math.isfinite(factor))
+        ):
+            return None
+        pairs[pair[0].strip()] = float(factor)
+    return pairs
 
 
 def command_line_text(value: Any) -> str:
