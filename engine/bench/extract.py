@@ -180,7 +180,7 @@ def surface_by_source(job: Path, package: "Package", to_truth: Any) -> dict[str,
     from ..stages import outputs
 
     arrays = outputs.MeshSet.load(job, package.set_entry["id"]).arrays
-    gt_from_unit = package.sim.matrix() @ np.asarray(package.set_entry["export_from_sfm"]) @ arrays.scene_from_unit
+    gt_from_unit = package.truth_from(arrays.scene_from_unit)
     corners = arrays.vertices[arrays.faces] @ gt_from_unit[:3, :3].T + gt_from_unit[:3, 3]
     area = 0.5 * np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1)
     distance, _ = to_truth(corners.mean(1))
@@ -232,6 +232,10 @@ class Package:
     alignment_m: float  # the cameras' mean distance after it
     elements: list[dict[str, Any]]  # each object's manifest entry with its vertices (truth frame), faces, uvs, texture
     damages: list[dict[str, Any]]
+
+    def truth_from(self, scene_from_unit: np.ndarray) -> np.ndarray:
+        """The 4x4 from a stage's unit frame (``scene_from_unit``: its scene frame) into the truth's."""
+        return self.sim.matrix() @ np.asarray(self.set_entry["export_from_sfm"]) @ scene_from_unit
 
 
 def read_package(job: Path, truth: Any) -> Package:
@@ -285,9 +289,7 @@ def surface_scores_of(
     set_id = package.set_entry["id"]
     rng = np.random.default_rng(0)
     mesh_set = outputs.MeshSet.load(job, set_id)
-    gt_from_unit = (
-        package.sim.matrix() @ np.asarray(package.set_entry["export_from_sfm"]) @ mesh_set.arrays.scene_from_unit
-    )
+    gt_from_unit = package.truth_from(mesh_set.arrays.scene_from_unit)
     unit_from_gt = np.linalg.inv(gt_from_unit)
     truth_points = truth.visible_points(stride=2)
     truth_points = truth_points[(np.abs(truth_points @ unit_from_gt[:3, :3].T + unit_from_gt[:3, 3]) <= 1.0).all(1)]
