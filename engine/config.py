@@ -13,11 +13,13 @@ import dataclasses
 import math
 import typing
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Literal, get_args, get_origin
 
 from .core import names
 from .core.names import parse_typed_scale
 from .errors import EngineError
+from .sfm.control import ControlFileError, ControlPoints, read_control_points
 
 # The options that take one of a few words: the type is the list of them (--help, checks and the
 # add-on's menus read it from here).
@@ -165,10 +167,42 @@ class SfmConfig:
     scale_bar_m: float = _opt(
         0.0, "distance between the centres of the two scale-bar markers in metres", lo=0, hi=10000
     )
+    control_points: str = _opt(
+        "",
+        "CSV of survey control points (ArUco marker number, x, y, z in metres with z up, optionally "
+        "'check' for a held-out point); the sets that see them are placed in those coordinates; empty: none",
+    )
+    control_crs: str = _opt(
+        "", "the control points' coordinate system, recorded in the package (e.g. EPSG:25833); empty: a local grid"
+    )
+    control_tolerance_m: float = _opt(
+        0.02,
+        "a control point further than this many metres from where the others put it is left out of the fit",
+        lo=0,
+        hi=1000,
+        lo_open=True,
+    )
     seed: int = _opt(0, "random seed of the mapper, for repeatable results", lo=0, hi=2147483647)
 
+    def control(self) -> ControlPoints | None:
+        """The control points of ``control_points`` (None when there are none), or JOB_INVALID naming
+        the file and the line that is wrong."""
+        if not self.control_points:
+            return None
+        try:
+            return read_control_points(Path(self.control_points).expanduser())
+        except ControlFileError as exc:
+            raise EngineError(
+                "JOB_INVALID",
+                str(exc),
+                "--sfm.control-points takes a CSV with one point per line: marker number, x, y, z "
+                "(metres, z up) and optionally 'check', e.g. '12,500123.412,5600411.087,231.204'",
+            ) from None
+
     def check(self) -> None:
-        """Refuse a scale bar that is not two marker ids and a positive distance, before any work."""
+        """Refuse a scale bar that is not two marker ids and a positive distance, and a control-point
+        file that does not read, before any work."""
+        self.control()
         ids = self.scale_bar_ids
         if ids and (len(ids) != 2 or ids[0] == ids[1] or self.scale_bar_m <= 0):
             raise EngineError(

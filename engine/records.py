@@ -225,6 +225,76 @@ class SetScale:
 
 
 @dataclass(frozen=True)
+class ControlResidual:
+    """One survey point of ``sfm.control-points`` as a set's fit found it."""
+
+    id: str
+    role: str  # "control" (fitted), "check" (held out), "left out" (disagreed with the others), "not seen"
+    residual_m: Optional[tuple[float, float, float]]  # where the fitted frame puts it less the survey's
+    views: int  # the registered photos its marker was triangulated from
+
+    @property
+    def distance_m(self) -> Optional[float]:
+        return math.dist(self.residual_m, (0.0, 0.0, 0.0)) if self.residual_m is not None else None
+
+    def to_json(self) -> dict[str, Any]:
+        residual = list(self.residual_m) if self.residual_m is not None else None
+        distance = round(self.distance_m, 6) if self.distance_m is not None else None
+        return {"id": self.id, "role": self.role, "residual_m": residual, "distance_m": distance, "views": self.views}
+
+    @classmethod
+    def from_json(cls, data: dict[str, Any]) -> "ControlResidual":
+        residual = data.get("residual_m")
+        return cls(
+            str(data["id"]),
+            str(data["role"]),
+            tuple(float(r) for r in residual) if residual is not None else None,  # type: ignore[arg-type]
+            int(data.get("views", 0)),
+        )
+
+
+@dataclass(frozen=True)
+class SetControl:
+    """How a set was placed in the survey's coordinates (``sfm.control-points``): the package's
+    frame is those coordinates less ``origin``; ``placed`` False keeps the set in its own frame
+    (``note`` says why)."""
+
+    file: str
+    crs: str
+    origin: tuple[float, float, float]
+    placed: bool
+    points: tuple[ControlResidual, ...]
+    note: str = ""
+
+    def rms_m(self, role: str) -> Optional[float]:
+        found = [p.distance_m for p in self.points if p.role == role and p.distance_m is not None]
+        return math.sqrt(sum(d * d for d in found) / len(found)) if found else None
+
+    def to_json(self) -> dict[str, Any]:
+        rms = {f"{role}_rms_m": self.rms_m(role) for role in ("control", "check")}
+        return {
+            "file": self.file,
+            "crs": self.crs,
+            "origin": list(self.origin),
+            "placed": self.placed,
+            **{k: round(v, 6) if v is not None else None for k, v in rms.items()},
+            "points": [p.to_json() for p in self.points],
+            "note": self.note,
+        }
+
+    @classmethod
+    def from_json(cls, data: dict[str, Any]) -> "SetControl":
+        return cls(
+            str(data["file"]),
+            str(data.get("crs", "")),
+            tuple(float(v) for v in data["origin"]),  # type: ignore[arg-type]
+            bool(data["placed"]),
+            tuple(ControlResidual.from_json(p) for p in data.get("points", ())),
+            str(data.get("note", "")),
+        )
+
+
+@dataclass(frozen=True)
 class SfmSummary:
     """One set's entry in ``sfm/sfm.json``: how its reconstruction went (the quality figures the
     report and the benchmarks give), its units and scale."""
@@ -244,6 +314,12 @@ class SfmSummary:
     scale: SetScale
     unregistered: dict[str, str]  # photo: why it was not placed
     seconds: dict[str, float]  # per step
+    control: Optional[SetControl] = None  # the fit to survey control points, when the job gives some
+
+    @property
+    def placed_by_control(self) -> bool:
+        """Whether the set's frame is the survey's coordinates (less the control origin)."""
+        return self.control is not None and self.control.placed
 
     @property
     def ref(self) -> "SetRef":
@@ -254,7 +330,8 @@ class SfmSummary:
         return self.units == "metres"
 
     def to_json(self) -> dict[str, Any]:
-        return {**dataclasses.asdict(self), "scale": self.scale.to_json()}
+        control = self.control.to_json() if self.control is not None else None
+        return {**dataclasses.asdict(self), "scale": self.scale.to_json(), "control": control}
 
     @classmethod
     def from_json(cls, data: dict[str, Any]) -> "SfmSummary":
@@ -274,6 +351,7 @@ class SfmSummary:
             scale=SetScale.from_json(data.get("scale") or {}),
             unregistered={str(k): str(v) for k, v in (data.get("unregistered") or {}).items()},
             seconds={str(k): float(v) for k, v in (data.get("seconds") or {}).items()},
+            control=SetControl.from_json(data["control"]) if data.get("control") else None,
         )
 
 

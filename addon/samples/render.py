@@ -9,6 +9,8 @@ Writes into OUT::
     gt/depth/NNN.npy       z-depth in metres (float32; 0 where the ray hits nothing)
     gt/damage.json         each damage region: class, area (m2), centroid (m), object
     gt/markers.json        ArUco marker corners (m), when markers were laid
+    gt/control.csv         survey control markers 4-7 and check marker 8 in a survey grid (id,x,y,z,role), and
+    gt/control.json        the survey grid's transform from the scene, when control markers were laid
     gt/elements.json       what each primitive was built as: cylinders, boxes, flat grids (metres)
     manifest.json          scene, seed, settings, versions, class pixel shares, times
 
@@ -271,6 +273,7 @@ def render_sample(
     samples: int = 8,
     seed: int = 0,
     marker_size_m: float = 0.0,
+    control_size_m: float = 0.0,
 ) -> dict:
     """Build ``scene_key`` from ``seed``, render it into ``out``; returns the manifest."""
     if scene_key not in scenes.SCENES:
@@ -282,6 +285,7 @@ def render_sample(
     setup_render(scene, size, samples)
     layout = scenes.SCENES[scene_key](scene.collection, random.Random(seed))
     marker_corners = _markers(scene, layout, marker_size_m) if marker_size_m > 0 else {}
+    control_corners = _control_markers(scene, layout, control_size_m) if control_size_m > 0 else {}
     cameras = add_cameras(scene, layout.rig, photos)
     truth = SceneTruth(*scene_mesh(bpy.context.evaluated_depsgraph_get()))
     for folder in ("images", "gt/labels", "gt/depth"):
@@ -290,6 +294,8 @@ def render_sample(
     entries, shares_e, shares_d, render_seconds = render_photos(scene, cameras, truth, size, out)
     report(len(cameras), len(cameras), "writing ground truth")
     write_truth(out / "gt", scene, truth, entries, marker_corners, marker_size_m)
+    if control_corners:
+        write_control(out / "gt", control_corners)
     total_pixels = max(1.0, shares_e.sum())
     manifest = {
         "schema": 1,
@@ -299,6 +305,7 @@ def render_sample(
         "size": list(size),
         "samples": samples,
         "marker_size_m": marker_size_m,
+        "control_size_m": control_size_m,
         "blender": bpy.app.version_string,
         "yingzao": engine.__version__,
         "triangles": int(len(truth.tris)),
@@ -322,6 +329,40 @@ def _markers(scene, layout, marker_size_m: float) -> dict:
     """The scale markers on the scene's floor: {marker id: its corners}."""
     materials = {"white": bpy.data.materials["marker white"], "black": bpy.data.materials["marker black"]}
     return scenes.markers(scene.collection, materials, layout.marker_origin, marker_size_m)
+
+
+def _control_markers(scene, layout, side: float) -> dict:
+    """The survey control markers at the layout's control spots: {marker id: its corners}."""
+    materials = {"white": bpy.data.materials["marker white"], "black": bpy.data.materials["marker black"]}
+    return scenes.control_markers(scene.collection, materials, layout, side)
+
+
+# The survey grid the control markers are given in: the scene turned 25 degrees about +z and moved
+# to UTM-sized coordinates, so that a sample exercises the rotation and the origin offset.
+SURVEY_TURN_DEG = 25.0
+SURVEY_SHIFT = (500123.4, 5600567.8, 231.2)
+
+
+def survey_from_scene() -> np.ndarray:
+    turn = math.radians(SURVEY_TURN_DEG)
+    m = np.eye(4)
+    m[:2, :2] = [[math.cos(turn), -math.sin(turn)], [math.sin(turn), math.cos(turn)]]
+    m[:3, 3] = SURVEY_SHIFT
+    return m
+
+
+def write_control(gt: Path, corners: dict) -> None:
+    """``gt/control.csv`` (the markers' centres in the survey grid, the last a check point) and
+    ``gt/control.json`` (the grid's transform from the scene)."""
+    m = survey_from_scene()
+    lines = ["id,x,y,z,role"]
+    last = max(corners)
+    for marker_id, quad in sorted(corners.items()):
+        x, y, z = m[:3, :3] @ np.mean(np.asarray(quad, float), 0) + m[:3, 3]
+        lines.append(f"{marker_id},{x:.4f},{y:.4f},{z:.4f},{'check' if marker_id == last else 'control'}")
+    (gt / "control.csv").write_text("\n".join(lines) + "\n")
+    payload = {"crs": "sample survey grid", "survey_from_scene": m.tolist(), "check": [last]}
+    (gt / "control.json").write_text(json.dumps(payload, indent=1))
 
 
 class SceneTruth:
@@ -403,6 +444,12 @@ def main(argv: list[str] | None = None) -> int:
         "--variants", type=int, default=1, help="render this many seeds (seed, seed+1, ...) into OUT/<scene>-<seed>"
     )
     parser.add_argument("--marker-size-m", type=float, default=0.0, help="lay ArUco markers of this side length")
+    parser.add_argument(
+        "--control-size-m",
+        type=float,
+        default=0.0,
+        help="lay survey control markers 4-8 of this side length and write gt/control.csv in a survey grid",
+    )
     args = parser.parse_args(argv)
     try:
         width, height = (int(v) for v in args.size.lower().split("x"))
@@ -418,6 +465,7 @@ def main(argv: list[str] | None = None) -> int:
             samples=args.samples,
             seed=seed,
             marker_size_m=args.marker_size_m,
+            control_size_m=args.control_size_m,
         )
         print(
             f"{args.scene} seed {seed}: {args.photos} photos in {manifest['seconds']['total']:.0f} s -> {out}",

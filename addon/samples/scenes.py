@@ -15,14 +15,23 @@ from mathutils import Matrix, Vector
 from . import build
 from .build import box, cylinder, grid, ribbon, set_labels
 
-# OpenCV's DICT_4X4_50 markers 0-3 (the 4x4 inner bits, 1 = white), so that
-# Blender can lay real, detectable markers without OpenCV.
+# OpenCV's DICT_4X4_50 markers 0-8 (the 4x4 inner bits, 1 = white), so that
+# Blender can lay real, detectable markers without OpenCV: 0-3 the scale markers, 4-8 the
+# survey control markers.
 ARUCO_4X4_50 = {
     0: ("1011", "0101", "0011", "0010"),
     1: ("0000", "1111", "1001", "1010"),
     2: ("0011", "0011", "0010", "1101"),
     3: ("1001", "1001", "0100", "0110"),
+    4: ("0101", "0100", "1001", "1110"),
+    5: ("0111", "1001", "1100", "1101"),
+    6: ("1001", "1110", "0010", "1110"),
+    7: ("1100", "0100", "1111", "0010"),
+    8: ("1111", "1110", "1101", "1010"),
 }
+DEG = math.pi / 180
+SCALE_MARKERS = (0, 1, 2, 3)
+CONTROL_MARKERS = (4, 5, 6, 7, 8)  # the last is the check point
 
 
 @dataclass
@@ -42,6 +51,9 @@ class Layout:
     name: str
     rig: Rig
     marker_origin: tuple[float, float] = (0.0, -1.2)  # where the optional markers lie on the ground
+    # where the optional survey control markers lie: (x, y, z of the centre, "up" flat on the ground or
+    # "front" on a facade facing -y); empty: on the ground around the rig
+    control_spots: tuple[tuple[float, float, float, str], ...] = ()
 
 
 def _materials(rng: random.Random) -> dict:
@@ -95,41 +107,69 @@ def ground(collection, m, size=(5.0, 5.0), cell=0.25):
 def markers(collection, m, origin, side: float) -> dict[int, list]:
     """ArUco markers 0-3 of ``side`` metres flat on the ground; {id: corners [4][3]} in OpenCV's order."""
     corners = {}
-    cell = side / 6.0
-    for marker_id, bits in ARUCO_4X4_50.items():
+    for marker_id in SCALE_MARKERS:
         cx = origin[0] + (marker_id % 2 - 0.5) * side * 2.2
         cy = origin[1] + (marker_id // 2 - 0.5) * side * 2.2
-        verts, faces, mats = [], [], []
-        # 8x8 cells: a white frame, the black border, the 4x4 bits.
-        for j in range(8):
-            for i in range(8):
-                x0, y0 = cx + (i - 4) * cell, cy + (4 - j) * cell  # row j counts down from the top (+y)
-                k = len(verts)
-                verts += [
-                    (x0, y0 - cell, 0.002),
-                    (x0 + cell, y0 - cell, 0.002),
-                    (x0 + cell, y0, 0.002),
-                    (x0, y0, 0.002),
-                ]
-                faces.append((k, k + 1, k + 2, k + 3))
-                inner = 2 <= i <= 5 and 2 <= j <= 5
-                white = i in (0, 7) or j in (0, 7) or (inner and bits[j - 2][i - 2] == "1")
-                mats.append(0 if white else 1)
-        mesh = bpy.data.meshes.new(f"marker {marker_id}")
-        mesh.from_pydata(verts, [], faces)
-        mesh.materials.append(m["white"])
-        mesh.materials.append(m["black"])
-        mesh.polygons.foreach_set("material_index", mats)
-        build.new_object(f"marker {marker_id}", mesh, collection)
-        set_labels(mesh, "ground")
-        half = 3 * cell
-        corners[marker_id] = [
-            (cx - half, cy + half, 0.002),
-            (cx + half, cy + half, 0.002),
-            (cx + half, cy - half, 0.002),
-            (cx - half, cy - half, 0.002),
-        ]
+        corners[marker_id] = lay_marker(collection, m, marker_id, (cx, cy, 0.0), side)
     return corners
+
+
+def control_markers(collection, m, layout: "Layout", side: float) -> dict[int, list]:
+    """The survey control markers 4-8 of ``side`` metres flat at the layout's control spots (or
+    spread around its rig); {id: corners [4][3]}."""
+    spots = layout.control_spots or control_spots(layout.rig)
+    return {
+        i: lay_marker(collection, m, i, (x, y, z), side, facing) for i, (x, y, z, facing) in zip(CONTROL_MARKERS, spots)
+    }
+
+
+def control_spots(rig: "Rig") -> tuple[tuple[float, float, float, str], ...]:
+    """Five spots on the ground the rig's cameras see: an orbit's cameras look across its centre, so
+    on the far side of its arc (a ring at half its radius, the fifth, the check point, among the
+    four); a sweep's in two rows in front of the facade."""
+    tx, ty, _ = rig.target
+    if rig.kind == "orbit":
+        ring = [(145.0, 0.55), (215.0, 0.55), (110.0, 0.5), (250.0, 0.5), (180.0, 0.35)]
+        spots = [(tx + rig.radius * r * math.sin(a * DEG), ty - rig.radius * r * math.cos(a * DEG)) for a, r in ring]
+        return tuple((x, y, 0.0, "up") for x, y in spots)
+    x0, x1 = rig.sweep_from
+    near, far = rig.sweep_y * 0.55, rig.sweep_y * 0.3
+    rows = ((x0 * 0.6, near), (x1 * 0.6, near), (x0 * 0.6, far), (x1 * 0.6, far), (0.0, near))
+    return tuple((x, y, 0.0, "up") for x, y in rows)
+
+
+def lay_marker(collection, m, marker_id: int, centre: tuple[float, float, float], side: float, facing="up") -> list:
+    """ArUco ``marker_id`` of ``side`` metres 2 mm proud of a surface at ``centre``: flat on the ground
+    (``facing`` "up", its top towards +y) or on a facade facing -y ("front", its top up); its
+    corners [4][3] in OpenCV's order (top-left, top-right, bottom-right, bottom-left)."""
+    bits = ARUCO_4X4_50[marker_id]
+    cx, cy, cz = centre
+
+    def at(u: float, v: float) -> tuple[float, float, float]:
+        """The point ``u`` to the marker's right and ``v`` up it from its centre."""
+        return (cx + u, cy + v, cz + 0.002) if facing == "up" else (cx + u, cy - 0.002, cz + v)
+
+    cell = side / 6.0
+    verts, faces, mats = [], [], []
+    # 8x8 cells: a white frame, the black border, the 4x4 bits.
+    for j in range(8):
+        for i in range(8):
+            u0, v0 = (i - 4) * cell, (4 - j) * cell  # row j counts down from the top
+            k = len(verts)
+            verts += [at(u0, v0 - cell), at(u0 + cell, v0 - cell), at(u0 + cell, v0), at(u0, v0)]
+            faces.append((k, k + 1, k + 2, k + 3))
+            inner = 2 <= i <= 5 and 2 <= j <= 5
+            white = i in (0, 7) or j in (0, 7) or (inner and bits[j - 2][i - 2] == "1")
+            mats.append(0 if white else 1)
+    mesh = bpy.data.meshes.new(f"marker {marker_id}")
+    mesh.from_pydata(verts, [], faces)
+    mesh.materials.append(m["white"])
+    mesh.materials.append(m["black"])
+    mesh.polygons.foreach_set("material_index", mats)
+    build.new_object(f"marker {marker_id}", mesh, collection)
+    set_labels(mesh, "ground" if facing == "up" else "wall")
+    half = 3 * cell
+    return [at(-half, half), at(half, half), at(half, -half), at(-half, -half)]
 
 
 # --------------------------------------------------------------------- scenes
@@ -301,6 +341,14 @@ def wall(collection, rng: random.Random) -> Layout:
         "wall",
         Rig("sweep", (0.0, 0.0, 1.2), heights=(1.0, 1.9), sweep_from=(-2.0, 2.0), sweep_y=-2.6, lens_mm=24),
         marker_origin=(0.0, -0.9),
+        # near the wall's corners, the check point among them
+        control_spots=(
+            (-1.65, 0.0, 0.45, "front"),
+            (1.65, 0.0, 0.45, "front"),
+            (-1.65, 0.0, 2.05, "front"),
+            (1.65, 0.0, 2.05, "front"),
+            (0.35, 0.0, 1.3, "front"),
+        ),
     )
 
 

@@ -4,7 +4,7 @@ owns its options (``add_arguments``), its one-line ``HELP`` and its ``main(args)
 import argparse
 import sys
 
-from . import depth, drafts, extract, field, heldout, ipsa, labels, sfm
+from . import control, depth, drafts, extract, field, heldout, ipsa, labels, sfm
 
 BENCHMARKS = {
     "sfm": sfm,
@@ -15,6 +15,7 @@ BENCHMARKS = {
     "labels": labels,
     "heldout": heldout,
     "drafts": drafts,
+    "control": control,
 }
 
 

@@ -90,6 +90,28 @@ def triangulate(projections: list[np.ndarray], pixels: list[np.ndarray]) -> np.n
     return x[:3] / x[3]
 
 
+def refine_point(
+    projections: list[np.ndarray], pixels: list[np.ndarray], start: np.ndarray, steps: int = 10
+) -> np.ndarray:
+    """The point [3] of least squared reprojection error in pixels (Gauss-Newton from ``start``,
+    e.g. :func:`triangulate`'s algebraic solution, which weighs the views unevenly)."""
+    p = np.asarray(projections, float)  # [V, 3, 4]
+    uv = np.asarray(pixels, float)  # [V, 2]
+    x = np.asarray(start, float).copy()
+    for _ in range(steps):
+        h = p @ np.append(x, 1.0)  # [V, 3]
+        if np.any(h[:, 2] <= 0):
+            return np.asarray(start, float)  # behind a camera: keep the linear solution
+        projected = h[:, :2] / h[:, 2:3]
+        # d(projected)/dx = (P[:2, :3] - projected P[2, :3]) / h_z
+        jacobian = (p[:, :2, :3] - projected[:, :, None] * p[:, 2:3, :3]) / h[:, 2, None, None]
+        step, *_ = np.linalg.lstsq(jacobian.reshape(-1, 3), (uv - projected).ravel(), rcond=None)
+        x = x + step
+        if float(np.linalg.norm(step)) <= 1e-12 * max(1.0, float(np.linalg.norm(x))):
+            break
+    return x
+
+
 def robust_box(points: np.ndarray, low: float = 2.0, high: float = 98.0) -> tuple[np.ndarray, np.ndarray]:
     """The per-axis percentile box [low, high] of points [N, 3]: (min corner, max corner)."""
     return np.percentile(points, low, axis=0), np.percentile(points, high, axis=0)

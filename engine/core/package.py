@@ -136,33 +136,40 @@ def write_json(path: Path, payload: Any) -> None:
         raise
 
 
+REPORT_COLUMNS = (
+    "set",
+    "object",
+    "kind",
+    "label",
+    "instance",
+    "parent",
+    "units",
+    "area",
+    "centroid_x",
+    "centroid_y",
+    "centroid_z",
+    "survey_x",
+    "survey_y",
+    "survey_z",
+    "bbox_min_x",
+    "bbox_min_y",
+    "bbox_min_z",
+    "bbox_max_x",
+    "bbox_max_y",
+    "bbox_max_z",
+    "confidence",
+    "damage_regions",
+    "measured_share",
+    "field_share",
+)  # then per damage class its area and share, then the draft's columns
+
+
 def report_csv(report: dict[str, Any]) -> str:
     """The report's objects as CSV rows: one per object (elements and damage regions), with
-    each element's restoration draft (its primitive, dimensions and deviation) when it has one."""
+    each element's restoration draft (its primitive, dimensions and deviation) when it has one;
+    ``survey_x/y/z``, the centroid in the survey's own coordinates, for a set placed by control points."""
     damages = report["damage_classes"]
-    columns = [
-        "set",
-        "object",
-        "kind",
-        "label",
-        "instance",
-        "parent",
-        "units",
-        "area",
-        "centroid_x",
-        "centroid_y",
-        "centroid_z",
-        "bbox_min_x",
-        "bbox_min_y",
-        "bbox_min_z",
-        "bbox_max_x",
-        "bbox_max_y",
-        "bbox_max_z",
-        "confidence",
-        "damage_regions",
-        "measured_share",
-        "field_share",
-    ]
+    columns = list(REPORT_COLUMNS)
     for key in damages:
         columns += [f"{key}_area", f"{key}_share"]
     columns += [f"draft_{key}" for key in DRAFT_COLUMNS]
@@ -180,6 +187,7 @@ def report_csv(report: dict[str, Any]) -> str:
             report["units"],
             row["area"],
             *row["centroid"],
+            *row.get("centroid_survey", ("", "", "")),
             *row["bbox_min"],
             *row["bbox_max"],
             row.get("confidence", ""),

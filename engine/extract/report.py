@@ -275,7 +275,34 @@ def set_row(set_id: str, name: str, sfm_set: SfmSummary, export_from_scene: np.n
         "metres_per_unit": scale.metres_per_unit,
         "scale_uncertainty": scale.relative_uncertainty,
         "export_from_sfm": np.round(export_from_scene, 9).tolist(),
+        **({"control": sfm_set.control.to_json()} if sfm_set.control is not None else {}),
     }
+
+
+def frame_entry(sets: list[SfmSummary]) -> dict[str, Any]:
+    """The manifest's ``frame`` and, when control points placed sets, ``crs``: the survey's
+    coordinate system, the origin the package's coordinates are offset by (add it to get the
+    survey's) and the sets placed in it."""
+    placed = [s for s in sets if s.placed_by_control]
+    if not placed:
+        return {"frame": "z-up; one frame per photo set (sets are not aligned)"}
+    control = placed[0].control
+    assert control is not None
+    others = [s.id for s in sets if not s.placed_by_control]
+    where = f"sets {', '.join(others)} are in their own frames" if others else "every set is in it"
+    frame = f"the control points' coordinates ({control.crs or 'a local grid'}) less the origin; {where}"
+    crs = {"code": control.crs, "origin": list(control.origin), "sets": [s.id for s in placed], "file": control.file}
+    return {"frame": frame, "crs": crs}
+
+
+def with_survey_centroid(row: dict[str, Any], sfm_set: SfmSummary) -> dict[str, Any]:
+    """A report row with ``centroid_survey``, its centroid in the survey's own coordinates (the
+    package's plus the control origin), for an object of a set placed by control points."""
+    if not sfm_set.placed_by_control:
+        return row
+    assert sfm_set.control is not None
+    survey = [round(c + o, 4) for c, o in zip(row["centroid"], sfm_set.control.origin)]
+    return {**row, "centroid_survey": survey}
 
 
 def taxonomy_entry() -> dict[str, list[dict[str, Any]]]:

@@ -19,7 +19,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..core.geometry import triangulate
+from ..core.geometry import refine_point, triangulate
 
 
 @dataclass(frozen=True)
@@ -82,7 +82,8 @@ def triangulate_markers(
         if len(views) < 2:
             continue
         ps = [projections[v.image] for v in views]
-        corners3d[marker_id] = np.array([triangulate(ps, [v.corners[k] for v in views]) for k in range(4)])
+        pixels = [[v.corners[k] for v in views] for k in range(4)]
+        corners3d[marker_id] = np.array([refine_point(ps, uv, triangulate(ps, uv)) for uv in pixels])
     return corners3d
 
 

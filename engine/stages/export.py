@@ -55,12 +55,19 @@ def run(job: "Job", cfg: ExportConfig, progress: StageProgress) -> StageOutcome:
     inputs_ = read_inputs(job)
     written = [export_set(job, cfg, inputs_, ref, out, progress) for ref in inputs_.mesh_sets]
     objects = [o for w in written for o in w.objects]
-    report_objects = [{k: v for k, v in o.items() if k not in ("glb", "textures")} for o in objects]
+    frame = rows.frame_entry([inputs_.sfm[w.set_id][0] for w in written])
+    report_objects = [
+        rows.with_survey_centroid(
+            {k: v for k, v in o.items() if k not in ("glb", "textures")}, inputs_.sfm[o["set"]][0]
+        )
+        for o in objects
+    ]
     sets = [w.set_row for w in written]
     units = "metres" if {w.units for w in written} == {"metres"} else "unscaled"
     report = {
         "schema": package.SCHEMA,
         "units": units,
+        **frame,
         "damage_classes": [d.key for d in taxonomy.DAMAGES[1:]],
         "objects": report_objects,
         "damage": {w.set_id: w.damage for w in written},
@@ -75,7 +82,7 @@ def run(job: "Job", cfg: ExportConfig, progress: StageProgress) -> StageOutcome:
         "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         "units": units,
         "up": "+Z",
-        "frame": "z-up; one frame per photo set (sets are not aligned)",
+        **frame,
         "sets": sets,
         "config": config_to_dict(job.config),
         "cameras": [c for w in written for c in w.cameras],

@@ -292,11 +292,16 @@ class MeshSet:
         """(export_from_scene, export_from_unit): the 4x4 transforms into the result
         package's frame (z up from the photos' mean up direction, lowest point at z = 0,
         centred in x and y; see ``export.upright``; then ``scale``, a typed scale's metres per
-        unit), from the scene and from the unit box."""
+        unit; a set placed by control points is in their coordinates already), from the scene and
+        from the unit box."""
         from ..extract.report import transform, upright_transform
 
         scene_from_unit = self.arrays.scene_from_unit
         export_from_scene = np.eye(4)
+        if sfm_summary(job, self.folder.name).placed_by_control:
+            # the sfm stage put the set in the survey's coordinates (less the control origin): z is up
+            # and the lengths are metres, as they are
+            return export_from_scene, scene_from_unit
         if upright:
             rotations = [e.cam_from_world[:3, :3] for e in SfmSet.load(job, self.folder.name).registered]
             scene_vertices = transform(scene_from_unit, self.arrays.vertices)

@@ -12,6 +12,7 @@ distortion, cam_from_world, size, near/far, or why it did not register),
 ``sfm/sfm.json`` listing every set. A cancelled run resumes at the first set not done.
 """
 
+import hashlib
 import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -19,14 +20,16 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from ..config import SfmConfig
+from ..core.geometry import Similarity
 from ..errors import EngineError
-from ..records import SPARSE_POINTS, SetScale, SfmCameras, SfmSummary, StageOutcome, StageSets
+from ..records import SPARSE_POINTS, SetControl, SetScale, SfmCameras, SfmSummary, StageOutcome, StageSets
 from ..reporting import StageProgress
 from . import outputs
 from .per_set import SetRun, from_data, run_sets
 
 if TYPE_CHECKING:
     from ..job import Job
+    from ..sfm.control import ControlPoints
 
 NAME = "sfm"
 VERSION = 1
@@ -35,7 +38,12 @@ DATABASE = "database.db"  # the set's COLMAP feature and match database, in its 
 
 
 def inputs(job: "Job", cfg: SfmConfig) -> dict[str, Any]:
-    return {}  # everything it reads is ingest's output, covered by ingest's fingerprint
+    """The control-point file by content (everything else it reads is ingest's output, covered by
+    ingest's fingerprint)."""
+    if not cfg.control_points:
+        return {}
+    path = Path(cfg.control_points).expanduser()
+    return {"control_points": hashlib.sha256(path.read_bytes()).hexdigest() if path.is_file() else f"missing: {path}"}
 
 
 def run(job: "Job", cfg: SfmConfig, progress: StageProgress) -> StageOutcome:
@@ -43,13 +51,14 @@ def run(job: "Job", cfg: SfmConfig, progress: StageProgress) -> StageOutcome:
 
     colmap.route_logs(progress.workdir / "colmap-logs" / "colmap-")
     ingest = outputs.IngestOutputs.load(job)
+    control = cfg.control()
     # an interrupted set starts over; finished sets are kept
     refs = [s.ref for s in ingest.sets]
     summaries = run_sets(
         job,
         progress,
         refs,
-        lambda run: reconstruct_set(run, cfg, ingest),
+        lambda run: reconstruct_set(run, cfg, ingest, control),
         from_data(SfmSummary.from_json),
         keep_partial=False,
     )
@@ -57,7 +66,9 @@ def run(job: "Job", cfg: SfmConfig, progress: StageProgress) -> StageOutcome:
     return StageOutcome(StageSets.file_name(NAME), {"sets": registered})
 
 
-def reconstruct_set(run: SetRun, cfg: SfmConfig, ingest: outputs.IngestOutputs) -> SfmSummary:
+def reconstruct_set(
+    run: SetRun, cfg: SfmConfig, ingest: outputs.IngestOutputs, control: "ControlPoints | None"
+) -> SfmSummary:
     from ..sfm import colmap
 
     name, work = run.name, run.work
@@ -74,7 +85,7 @@ def reconstruct_set(run: SetRun, cfg: SfmConfig, ingest: outputs.IngestOutputs) 
     reasons = unregistered_reasons(work / DATABASE, image_dir, names, best)
     check_registered(run, cfg, names, models, best, reasons)
     assert best is not None  # check_registered refuses a set with no model
-    pinholes, estimate = write_model(run, cfg, best, image_dir, timings)
+    pinholes, estimate, placement = write_model(run, cfg, best, image_dir, timings, control)
     units = "metres" if estimate.metres_per_unit is not None else "model"
     write_cameras(run, cfg, units, share, best, pinholes, reasons, names)
     quality = SfmSummary(
@@ -99,6 +110,7 @@ def reconstruct_set(run: SetRun, cfg: SfmConfig, ingest: outputs.IngestOutputs) 
         ),
         unregistered=reasons,
         seconds={k: round(v, 2) for k, v in timings.items()},
+        control=placement,
     )
     report_metrics(run, cfg, quality, estimate, timings)
     return quality
@@ -169,12 +181,15 @@ def check_registered(
         progress.warn("PHOTO_NOT_REGISTERED", f"{name}: {image_name} was not placed: {reason}")
 
 
-def write_model(run: SetRun, cfg: SfmConfig, best: Any, image_dir: Path, timings: dict[str, float]) -> tuple[dict, Any]:
-    """Undistorted photos, the metric scale (markers or a scale bar), the sparse model in
-    metres when scaled, and the points' PLY: (pinhole cameras, scale estimate)."""
+def write_model(
+    run: SetRun, cfg: SfmConfig, best: Any, image_dir: Path, timings: dict[str, float], control: "ControlPoints | None"
+) -> tuple[dict, Any, SetControl | None]:
+    """Undistorted photos, the frame (the survey's coordinates when control points place the set,
+    else metres when markers or a scale bar scale it, else the model's own), the sparse model in
+    it, and the points' PLY: (pinhole cameras, scale estimate, the control fit)."""
     import pycolmap
 
-    from ..sfm import colmap, outputs, scale
+    from ..sfm import colmap, outputs
 
     name, progress, work = run.name, run.progress, run.work
     pinholes = colmap.pinhole_cameras(best)
@@ -188,17 +203,74 @@ def write_model(run: SetRun, cfg: SfmConfig, best: Any, image_dir: Path, timings
         report=lambda d, t, m: progress.update(d, t, f"{name}: {m}"),
     )
     started = time.monotonic()
-    estimate = metric_scale(cfg, best, pinholes, undistorted, scale)
+    projections = outputs.projection_matrices(best, pinholes)
+    observations = marker_sightings(cfg, control, projections, undistorted)
+    estimate = metric_scale(cfg, observations, projections)
+    placement, new_from_model = None, None
+    if control is not None:
+        placement, new_from_model = place_by_control(run, cfg, control, observations, projections)
     timings["scale"] = time.monotonic() - started
-    if estimate.metres_per_unit is not None:
+    if new_from_model is not None:
+        from ..sfm import scale
+
+        ids = sorted(int(p.id) for p in placement.points if p.role == "control") if placement else []
+        estimate = scale.ScaleEstimate("control points", new_from_model.scale, None, ids)
+    elif estimate.metres_per_unit is not None:
         # Scaling about the origin keeps rotations and image coordinates; lengths become metres.
-        best.transform(pycolmap.Sim3d(estimate.metres_per_unit, pycolmap.Rotation3d(), np.zeros(3)))
+        new_from_model = Similarity(estimate.metres_per_unit, np.eye(3), np.zeros(3))
+    if new_from_model is not None:
+        best.transform(
+            pycolmap.Sim3d(
+                new_from_model.scale, pycolmap.Rotation3d(new_from_model.rotation), new_from_model.translation
+            )
+        )
     sparse = work / "sparse"
     sparse.mkdir()
     best.write(sparse)
     xyz, rgb, error, track = outputs.points_array(best)
     outputs.write_points_ply(work / SPARSE_POINTS, xyz, rgb, error, track)
-    return pinholes, estimate
+    return pinholes, estimate, placement
+
+
+def place_by_control(
+    run: SetRun, cfg: SfmConfig, control: "ControlPoints", observations: list, projections: dict
+) -> tuple[SetControl, Similarity | None]:
+    """The set's fit to the control points, warnings for what the user should look at, and the
+    transform into the package's frame (None when the set cannot be placed)."""
+    from ..sfm.control import fit_control, marker_centres
+    from ..sfm.scale import triangulate_markers
+
+    centres = marker_centres(triangulate_markers(observations, projections), observations, projections)
+    fit = fit_control(centres, control, cfg.control_tolerance_m)
+    x, y, z = (float(v) for v in control.origin)
+    placement = SetControl(
+        str(control.path), cfg.control_crs, (x, y, z), fit.local_from_model is not None, fit.points, fit.note
+    )
+    name, progress = run.name, run.progress
+    if fit.local_from_model is None:
+        progress.warn(
+            "SFM_CONTROL_NOT_PLACED",
+            f"{name}: not placed in the control points' coordinates: {fit.note}; it stays in its own frame",
+        )
+        return placement, None
+    for point in fit.points:
+        if point.role == "left out":
+            progress.warn(
+                "SFM_CONTROL_LEFT_OUT",
+                f"{name}: control point {point.id} was left out of the fit: it lies {point.distance_m:.3f} m from "
+                "where the other points put it (the marker moved, or its coordinates are mistyped?)",
+            )
+        elif point.role == "control" and (point.distance_m or 0.0) > cfg.control_tolerance_m:
+            progress.warn(
+                "SFM_CONTROL_RESIDUAL",
+                f"{name}: control point {point.id} is {point.distance_m:.3f} m off after the fit (more than "
+                f"{cfg.control_tolerance_m} m); check its coordinates, or add points",
+            )
+    for role in ("control", "check"):
+        rms = placement.rms_m(role)
+        if rms is not None:
+            progress.metric(f"{role}_rms", 1000 * rms, "mm")
+    return placement, fit.local_from_model
 
 
 def write_cameras(
@@ -244,24 +316,30 @@ def report_metrics(run: SetRun, cfg: SfmConfig, quality: SfmSummary, estimate: A
         progress.metric(f"seconds_{step}", round(seconds, 2), "s")
 
 
-def metric_scale(cfg: SfmConfig, model: Any, pinholes: dict, undistorted: Path, scale: Any) -> Any:
-    """The scale estimate from markers detected in the undistorted images."""
-    if cfg.marker_size_m <= 0 and not cfg.scale_bar_ids:
-        return scale.ScaleEstimate("unscaled", note="no markers or scale bar configured")
-    from ..sfm import outputs
+def marker_sightings(cfg: SfmConfig, control: "ControlPoints | None", projections: dict, undistorted: Path) -> list:
+    """The markers seen in the registered undistorted photos, when the job uses markers (for
+    the scale, a scale bar or control points); none otherwise."""
+    if cfg.marker_size_m <= 0 and not cfg.scale_bar_ids and control is None:
+        return []
+    from ..sfm import scale
 
-    projections = outputs.projection_matrices(model, pinholes)
     images = {name: undistorted / name for name in projections}
     try:
-        observations = scale.detect_markers(images, cfg.marker_dictionary, cfg.marker_min_px)
+        return scale.detect_markers(images, cfg.marker_dictionary, cfg.marker_min_px)
     except ValueError as exc:
         raise EngineError("SFM_BAD_SCALE", str(exc), "use an OpenCV name such as DICT_4X4_50") from None
+
+
+def metric_scale(cfg: SfmConfig, observations: list, projections: dict) -> Any:
+    """The scale estimate from the markers' sightings (``marker_sightings``)."""
+    from ..sfm import scale
+
+    if cfg.marker_size_m <= 0 and not cfg.scale_bar_ids:
+        return scale.ScaleEstimate("unscaled", note="no markers or scale bar configured")
     if cfg.scale_bar_ids:
         first, second = cfg.scale_bar_ids  # two ids (SfmConfig.check)
-        estimate = scale.scale_from_bar(observations, projections, (first, second), cfg.scale_bar_m)
-    else:
-        estimate = scale.scale_from_markers(scale.triangulate_markers(observations, projections), cfg.marker_size_m)
-    return estimate
+        return scale.scale_from_bar(observations, projections, (first, second), cfg.scale_bar_m)
+    return scale.scale_from_markers(scale.triangulate_markers(observations, projections), cfg.marker_size_m)
 
 
 def unregistered_reasons(database: Path, image_dir: Path, names: list[str], best: Any) -> dict[str, str]:

@@ -1,0 +1,289 @@
+"""Survey control points: the CSV, the fit (left-out and check points), a synthetic set placed in a
+survey grid by the sfm stage, and the package's frame entry."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import run_engine
+
+from engine.core import protocol
+from engine.core.geometry import Similarity
+from engine.extract.report import frame_entry, with_survey_centroid
+from engine.records import SetControl, SetScale, SfmSummary
+from engine.sfm.control import ControlFileError, fit_control, origin_of, read_control_points
+from tests.synthetic import render_scene
+
+CONTROL_SIDE = 0.25
+SPOTS = ((-0.9, -0.4), (0.9, -0.4), (-0.9, 0.9), (0.9, 0.9), (0.0, 0.3))  # markers 0-3 control, 4 check
+TURN = np.radians(25.0)
+SURVEY_R = np.array([[np.cos(TURN), -np.sin(TURN), 0], [np.sin(TURN), np.cos(TURN), 0], [0, 0, 1.0]])
+SURVEY_T = np.array([500123.4, 5600567.8, 231.2])
+
+
+def _write(path: Path, text: str) -> Path:
+    path.write_text(text, encoding="utf-8")
+    return path
+
+
+# ---------------------------------------------------------------------- the file
+
+
+def test_control_file_with_header_roles_and_comments(tmp_path):
+    points = read_control_points(
+        _write(
+            tmp_path / "cp.csv", "# survey 2026-11\nID,E,N,H,Use\n4,500121.5,5600567.25,231.6\n8,1,2,3,check  # pin\n"
+        )
+    )
+    assert [(p.id, p.xyz, p.role, p.line) for p in points.points] == [
+        ("4", (500121.5, 5600567.25, 231.6), "control", 3),
+        ("8", (1.0, 2.0, 3.0), "check", 4),
+    ]
+    assert points.points[0].marker == 4
+
+
+def test_control_file_semicolons_with_decimal_commas_and_no_header(tmp_path):
+    points = read_control_points(_write(tmp_path / "cp.csv", "5;12,5;-3,25;0,75\n6;1;2;3;CHECK\n"))
+    assert [(p.id, p.xyz, p.role) for p in points.points] == [
+        ("5", (12.5, -3.25, 0.75), "control"),
+        ("6", (1.0, 2.0, 3.0), "check"),
+    ]
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("id,x,y,z\n4,1,2\n", "cp.csv, line 2: '4' needs three coordinates x, y, z in metres, got '1', '2', ''"),
+        ("id,x,y,z\n4,1,2,3\n4,1,2,4\n", "cp.csv, line 3: point '4' is listed twice (first on line 2)"),
+        ("4,1,2,3,spare\n", "cp.csv, line 1: role 'spare' of '4' is not one of control, check"),
+        ("id,x,y,z\n", "holds a header but no points"),
+        ("# nothing\n\n", "holds no points"),
+        ("name,east,north\n", "does not name the column(s) z"),
+    ],
+)
+def test_control_file_errors_name_the_line(tmp_path, text, message):
+    with pytest.raises(ControlFileError) as info:
+        read_control_points(_write(tmp_path / "cp.csv", text))
+    assert message in str(info.value)
+
+
+def test_missing_control_file_is_named(tmp_path):
+    with pytest.raises(ControlFileError, match=r"control-point file .*absent\.csv does not exist"):
+        read_control_points(tmp_path / "absent.csv")
+
+
+def test_origin_is_whole_kilometres_only_for_large_coordinates():
+    assert origin_of(np.array([[500123.4, 5600567.8, 231.2], [500125.0, 5600569.0, 233.0]])).tolist() == [
+        500000.0,
+        5601000.0,
+        0.0,
+    ]
+    assert origin_of(np.array([[12.0, -40.0, 3.0]])).tolist() == [0.0, 0.0, 0.0]
+
+
+# ---------------------------------------------------------------------- the fit
+
+
+def _points(tmp_path: Path, rows: list[tuple[int, np.ndarray, str]]) -> "object":
+    lines = ["id,x,y,z,role"] + [f"{i},{x:.7f},{y:.7f},{z:.7f},{role}" for i, (x, y, z), role in rows]
+    return read_control_points(_write(tmp_path / "cp.csv", "\n".join(lines) + "\n"))
+
+
+def _survey_points(n: int = 5) -> np.ndarray:
+    corners = np.array([[-2.0, -1.0, 0.0], [2.0, -1.0, 0.0], [-2.0, 1.5, 0.1], [2.0, 1.5, 2.0], [0.3, 0.2, 1.0]])
+    return corners[:n] @ SURVEY_R.T + SURVEY_T
+
+
+def test_fit_recovers_the_similarity_and_reports_the_check_point(tmp_path):
+    survey = _survey_points()
+    control = _points(tmp_path, [(i, p, "check" if i == 4 else "control") for i, p in enumerate(survey)])
+    origin = control.origin
+    model_from_local = Similarity(0.37, np.linalg.qr(np.random.default_rng(1).normal(size=(3, 3)))[0], np.ones(3))
+    if np.linalg.det(model_from_local.rotation) < 0:
+        model_from_local = Similarity(0.37, -model_from_local.rotation, np.ones(3))
+    centres = {i: (model_from_local.apply((p - origin)[None])[0], 6) for i, p in enumerate(survey)}
+    fit = fit_control(centres, control, 0.02)
+    assert fit.local_from_model is not None and abs(fit.local_from_model.scale * 0.37 - 1) < 1e-7
+    assert [p.role for p in fit.points] == ["control"] * 4 + ["check"]
+    assert max(p.distance_m for p in fit.points) < 1e-5
+    assert fit.rms("check") < 1e-5 and fit.points[4].views == 6
+
+
+def test_a_moved_control_point_is_left_out_and_reported(tmp_path):
+    survey = _survey_points()
+    control = _points(tmp_path, [(i, p, "control") for i, p in enumerate(survey)])
+    origin = control.origin
+    centres = {i: (p - origin, 5) for i, p in enumerate(survey)}
+    centres[2] = (centres[2][0] + np.array([0.0, 0.0, 0.3]), 5)  # marker 2 was moved 30 cm up
+    fit = fit_control(centres, control, 0.02)
+    roles = {p.id: p.role for p in fit.points}
+    assert roles == {"0": "control", "1": "control", "2": "left out", "3": "control", "4": "control"}
+    left = next(p for p in fit.points if p.id == "2")
+    assert abs(left.residual_m[2] - 0.3) < 1e-6
+    assert fit.rms("control") < 1e-5
+
+
+def test_too_few_or_collinear_points_leave_the_set_in_its_own_frame(tmp_path):
+    survey = _survey_points()
+    control = _points(tmp_path, [(i, p, "control") for i, p in enumerate(survey)])
+    origin = control.origin
+    seen_two = {i: (survey[i] - origin, 3) for i in (0, 1)}
+    fit = fit_control(seen_two, control, 0.02)
+    assert fit.local_from_model is None
+    assert fit.note == (
+        "2 of the 5 control points were seen in two or more registered photos (three are needed); not seen: 2, 3, 4"
+    )
+    line = np.array([[0.0, 0, 0], [1.0, 0, 0], [2.0, 0, 0], [3.0, 0, 0.001]]) @ SURVEY_R.T + SURVEY_T
+    control = _points(tmp_path, [(i, p, "control") for i, p in enumerate(line)])
+    fit = fit_control({i: (p - control.origin, 3) for i, p in enumerate(line)}, control, 0.02)
+    assert fit.local_from_model is None and "lie on a line" in fit.note
+
+
+# ---------------------------------------------------------------------- the package's frame
+
+
+def _summary(control: SetControl | None, set_id: str = "wall") -> SfmSummary:
+    return SfmSummary(
+        set_id,
+        set_id,
+        10,
+        10,
+        1,
+        "exhaustive",
+        45,
+        True,
+        0.3,
+        4.0,
+        1000,
+        "metres",
+        SetScale("control points", 2.0),
+        {},
+        {},
+        control,
+    )
+
+
+def test_frame_entry_and_survey_centroids():
+    placed = SetControl("cp.csv", "EPSG:25833", (500000.0, 5601000.0, 0.0), True, ())
+    entry = frame_entry([_summary(placed), _summary(None, "stele")])
+    assert entry["crs"] == {
+        "code": "EPSG:25833",
+        "origin": [500000.0, 5601000.0, 0.0],
+        "sets": ["wall"],
+        "file": "cp.csv",
+    }
+    assert (
+        entry["frame"]
+        == "the control points' coordinates (EPSG:25833) less the origin; sets stele are in their own frames"
+    )
+    assert frame_entry([_summary(None)]) == {"frame": "z-up; one frame per photo set (sets are not aligned)"}
+    row = with_survey_centroid({"centroid": [123.25, -432.5, 231.0]}, _summary(placed))
+    assert row["centroid_survey"] == [500123.25, 5600567.5, 231.0]
+    assert "centroid_survey" not in with_survey_centroid({"centroid": [1.0, 2.0, 3.0]}, _summary(None))
+    # the sfm summary keeps the fit through its JSON
+    again = SfmSummary.from_json(json.loads(json.dumps(_summary(placed).to_json())))
+    assert again.placed_by_control and again.control == placed
+
+
+# ---------------------------------------------------------------------- a set placed by the sfm stage
+
+
+@pytest.fixture(scope="module")
+def control_scene(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("control")
+    scene = render_scene(folder / "floor", marker_size=CONTROL_SIDE, marker_positions=SPOTS)
+    survey = {m: SURVEY_R @ c.mean(0) + SURVEY_T for m, c in scene.markers.items()}
+    return folder, scene, survey
+
+
+def _control_csv(path: Path, survey: dict, moved: dict | None = None) -> Path:
+    lines = ["id,x,y,z,role"]
+    for m, p in survey.items():
+        p = p + (moved or {}).get(m, 0.0)
+        lines.append(f"{m},{p[0]:.4f},{p[1]:.4f},{p[2]:.4f},{'check' if m == 4 else 'control'}")
+    return _write(path, "\n".join(lines) + "\n")
+
+
+def test_sfm_places_a_set_in_the_survey_grid(tmp_path, control_scene):
+    folder, scene, survey = control_scene
+    csv_path = _control_csv(tmp_path / "control.csv", survey)
+    job = tmp_path / "job"
+    run = run_engine(
+        "run",
+        "--job",
+        str(job),
+        "--photos",
+        f"floor={folder / 'floor'}",
+        "--until",
+        "sfm",
+        "--sfm.control-points",
+        str(csv_path),
+        "--sfm.control-crs",
+        "EPSG:25833",
+    )
+    assert run.returncode == 0, run.stderr[-3000:]
+    quality = json.loads((job / "sfm" / "floor" / "sfm.json").read_text())
+    control = quality["control"]
+    assert control["placed"] and control["crs"] == "EPSG:25833" and control["origin"] == [500000.0, 5601000.0, 0.0]
+    assert quality["scale"]["source"] == "control points" and quality["units"] == "metres"
+    assert [p["role"] for p in control["points"]] == ["control"] * 4 + ["check"]
+    # measured 0.59 mm and 0.83 mm (synthetic 640x480 photos, 25 cm markers 2.5-3.5 m away)
+    assert control["control_rms_m"] < 0.0015 and control["check_rms_m"] < 0.002
+    metrics = {m.name: m for m in run.of_type(protocol.Metric)}
+    assert metrics["check_rms"].unit == "mm" and metrics["check_rms"].value < 2.0
+    # the cameras are where the survey grid (less the origin) puts them; measured 3.2 mm mean
+    cameras = json.loads((job / "sfm" / "floor" / "cameras.json").read_text())
+    origin = np.array(control["origin"])
+    errors = []
+    for entry in cameras["images"]:
+        m = np.array(entry["cam_from_world"])
+        true = SURVEY_R @ scene.centers()[entry["name"]] + SURVEY_T - origin
+        errors.append(np.linalg.norm(-m[:3, :3].T @ m[:3, 3] - true))
+    assert np.mean(errors) < 0.008, errors
+
+
+def test_a_mistyped_control_point_is_left_out_with_a_warning(tmp_path, control_scene):
+    folder, _, survey = control_scene
+    csv_path = _control_csv(tmp_path / "control.csv", survey, moved={3: np.array([0.0, 0.0, 0.25])})
+    job = tmp_path / "job"
+    run = run_engine(
+        "run",
+        "--job",
+        str(job),
+        "--photos",
+        f"floor={folder / 'floor'}",
+        "--until",
+        "sfm",
+        "--sfm.control-points",
+        str(csv_path),
+    )
+    assert run.returncode == 0, run.stderr[-3000:]
+    warnings = [w for w in run.of_type(protocol.WarningMessage) if w.code == "SFM_CONTROL_LEFT_OUT"]
+    assert len(warnings) == 1 and warnings[0].message.startswith("floor: control point 3 was left out of the fit")
+    control = json.loads((job / "sfm" / "floor" / "sfm.json").read_text())["control"]
+    assert {p["id"]: p["role"] for p in control["points"]}["3"] == "left out"
+    assert control["check_rms_m"] < 0.003
+
+
+def test_a_bad_control_file_is_refused_before_any_work(tmp_path, control_scene):
+    folder, _, _ = control_scene
+    csv_path = _write(tmp_path / "control.csv", "id,x,y,z\n4,500121.9,5600567.1\n")
+    job = tmp_path / "job"
+    run = run_engine(
+        "run",
+        "--job",
+        str(job),
+        "--photos",
+        f"floor={folder / 'floor'}",
+        "--until",
+        "sfm",
+        "--sfm.control-points",
+        str(csv_path),
+    )
+    assert run.returncode != 0 and run.error.code == "JOB_INVALID"
+    assert run.error.message == (
+        f"{csv_path}, line 2: '4' needs three coordinates x, y, z in metres, got '500121.9', '5600567.1', ''"
+    )
+    assert "marker number, x, y, z" in run.error.hint
+    assert not (job / "sfm").exists()
