@@ -136,8 +136,21 @@ def _caption(body: str, size: float, colour: tuple, collection):
     return caption
 
 
-def _annotations(frame: dict, title: str, units: str, lift: float, collection) -> list:
-    """Scale bar and caption in the footer, ``lift`` in front of the plane; their datablocks."""
+def _survey_heights(frame: dict, root) -> str:
+    """For an import placed by survey control points: the heights of the drawing's lowest and
+    highest corner in the survey's coordinates, for the caption; else nothing."""
+    if root is None or "crs_origin" not in root:
+        return ""
+    origin = [float(v) for v in root["crs_origin"]]
+    lo, hi = frame["lo"], frame["hi"]
+    corners = [frame["origin"] + x * frame["u"] + y * frame["v"] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])]
+    heights = [float(c[2]) + origin[2] for c in corners]
+    return f"    heights {min(heights):.3f} to {max(heights):.3f} m ({root.get('crs', 'survey grid')})"
+
+
+def _annotations(frame: dict, title: str, units: str, lift: float, collection, survey: str = "") -> list:
+    """Scale bar and caption in the footer, ``lift`` in front of the plane; their datablocks. ``survey``
+    ends the caption (the drawing's heights in survey coordinates)."""
     u, v, n, origin = frame["u"], frame["v"], frame["normal"], frame["origin"]
     lo, hi = frame["lo"], frame["hi"]
     width, height = hi - lo
@@ -177,7 +190,7 @@ def _annotations(frame: dict, title: str, units: str, lift: float, collection) -
     label = f"{bar:g} m" if units == "metres" else f"{bar:g} units"
     caption = _caption(
         f"{title}    scale bar {label}    {frame['pixel'] * (1000 if units == 'metres' else 1):g} "
-        f"{'mm' if units == 'metres' else 'units'} per pixel",
+        f"{'mm' if units == 'metres' else 'units'} per pixel{survey}",
         0.045 * height,
         black,
         collection,
@@ -204,7 +217,7 @@ def render_elevation(scene, obj, mm_per_pixel: float, out_dir: Path) -> Path:
     camera = _camera(f"Elevation {name}", frame, 2.0 * extent, _elevations_collection(root))
     temporary = bpy.data.collections.new("yz elevation annotations")
     scene.collection.children.link(temporary)
-    made = _annotations(frame, name, units, 0.5 * extent, temporary)
+    made = _annotations(frame, name, units, 0.5 * extent, temporary, _survey_heights(frame, root))
     # the survey alone: the import's scanned objects and damage regions, not its drafts, not the rest of the scene
     survey = {o.name for o in root.all_objects if o.get("kind") in ("element", "damage")}
     hidden = [(o, o.hide_render) for o in scene.objects if o.name not in survey and o not in made]

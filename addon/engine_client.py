@@ -137,6 +137,10 @@ def build_command(python: Path, job_dir: Path, state) -> list[str]:
         state.scale_source == "DISTANCE" and state.typed_scale and state.typed_scale_job == str(Path(job_dir).resolve())
     ):  # typed for this job's sets
         argv += ["--export.typed-scale", state.typed_scale]
+    if state.control_points.strip():
+        argv += ["--sfm.control-points", bpy.path.abspath(state.control_points.strip())]
+        if state.control_crs.strip():
+            argv += ["--sfm.control-crs", state.control_crs.strip()]
     from . import labels
 
     corrections = labels.request_file(state, job_dir)  # Set Label's, not yet in the job
@@ -206,6 +210,11 @@ def check_scale(state) -> None:
             raise StartRefused(f"Scale bar marker IDs '{state.scale_bar_ids}' must be two different numbers, e.g. 0,1")
         if state.scale_bar_mm <= 0:
             raise StartRefused("Set the distance between the scale-bar markers, or choose Scale: Unscaled")
+    control = state.control_points.strip()
+    if control and not Path(bpy.path.abspath(control)).is_file():
+        raise StartRefused(
+            f"Control Points: {bpy.path.abspath(control)} is not a file; choose the survey's CSV, or clear the field"
+        )
 
 
 def check_photo_sets(state) -> None:

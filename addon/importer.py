@@ -261,6 +261,12 @@ class ImportJob:
         root["units"] = self.units
         root["engine_version"] = manifest.get("engine_version", "")
         root["package"] = str(self.root)
+        crs = manifest.get("crs")
+        if isinstance(crs, dict):
+            # placed by survey control points: the objects are in the survey's coordinates less this
+            # origin, so that Blender works near its own origin; add it back for the survey's
+            root["crs"] = str(crs.get("code") or "local grid")
+            root["crs_origin"] = [float(v) for v in crs.get("origin", (0.0, 0.0, 0.0))]
         root["yz_set_scales"] = json.dumps(
             {
                 s["id"]: {"source": s.get("scale_source", "unscaled"), "metres_per_unit": s.get("metres_per_unit")}

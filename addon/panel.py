@@ -112,6 +112,9 @@ class YINGZAO_PT_options(_Tab, bpy.types.Panel):
                 else "Type a distance on the import: Edit Mode, two vertices, Scale from Distance",
                 icon="INFO",
             )
+        col.prop(state, "control_points")
+        if state.control_points.strip():
+            col.prop(state, "control_crs")
         col.prop(state, "job_dir")
 
 

@@ -120,6 +120,18 @@ class YINGZAO_PG_scene(bpy.types.PropertyGroup):
         default=1000.0,
         description="Distance between the centres of the two scale-bar markers",
     )
+    control_points: StringProperty(
+        name="Control Points",
+        subtype="FILE_PATH",
+        description="CSV of survey control markers: ArUco number, x, y, z in metres (z up), optionally 'check'. "
+        "The sets that see three or more are placed in those coordinates; empty: none",
+    )
+    control_crs: StringProperty(
+        name="Coordinate System",
+        default="",
+        description="The control points' coordinate system, recorded in the result (e.g. EPSG:25833); "
+        "empty: a local survey grid",
+    )
     job_dir: StringProperty(
         name="Job Folder",
         description="Where the engine keeps this job's work and results; empty: next to the .blend file",

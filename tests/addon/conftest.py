@@ -85,6 +85,8 @@ def state(addon, tmp_path):
     scene_state.run_until = "all"
     scene_state.preset = "draft"
     scene_state.scale_source = "NONE"
+    scene_state.control_points = ""
+    scene_state.control_crs = ""
     scene_state.job_dir = str(tmp_path / "job")
     scene_state.job_dir_used = ""
     scene_state.engine_options = ""

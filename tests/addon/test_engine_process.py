@@ -258,6 +258,24 @@ def test_scale_fields_reach_the_engine_command_line(addon, state, tmp_path):
         bpy.ops.yingzao.start()
 
 
+def test_control_points_reach_the_engine_and_a_missing_file_is_refused(addon, state, tmp_path):
+    item = state.photo_sets.add()
+    item.name, item.path = "wall", str(make_photos(tmp_path / "wall", 3))
+    python, job = Path("/engine/python"), Path("/jobs/j")
+    build = addon.engine_client.build_command
+    assert "--sfm.control-points" not in build(python, job, state)
+    survey = tmp_path / "survey points.csv"
+    survey.write_text("id,x,y,z\n4,1,2,3\n", encoding="utf-8")
+    state.control_points, state.control_crs = str(survey), " EPSG:25833 "
+    argv = build(python, job, state)
+    assert argv[argv.index("--sfm.control-points") + 1] == str(survey)
+    assert argv[argv.index("--sfm.control-crs") + 1] == "EPSG:25833"
+    state.control_points = str(tmp_path / "gone.csv")
+    with pytest.raises(RuntimeError, match=r"Control Points: .*gone\.csv is not a file; choose the survey's CSV"):
+        bpy.ops.yingzao.start()
+    state.control_points = ""
+
+
 def test_a_sets_label_folder_reaches_the_engine_and_a_missing_one_is_refused(addon, state, tmp_path):
     item = state.photo_sets.add()
     item.name, item.path = "gate", str(make_photos(tmp_path / "gate", 3))
