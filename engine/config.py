@@ -41,17 +41,22 @@ def _opt(
     hi: float | None = None,
     lo_open: bool = False,
     odd: bool = False,
+    added: bool = False,
 ) -> Any:
     """A configuration field: its default, its help and, for a number, its range (``lo`` to
     ``hi``, above ``lo`` with ``lo_open``; odd with ``odd``; a float is always finite). A
     word option's values are its ``Literal`` type (:func:`choices_of`). Checked when a job is
     built, from the command line, job.json and the panel alike, so a wrong value is the same
-    clear error before any stage runs; ``--help`` shows the values."""
+    clear error before any stage runs; ``--help`` shows the values. An option ``added`` to a stage
+    that finished jobs have run is left out of the stage's fingerprint while it has its default,
+    so those jobs keep their stages."""
     metadata: dict[str, Any] = {"help": doc}
     if lo is not None or hi is not None:
         metadata["range"] = (lo, hi, lo_open)
     if odd:
         metadata["odd"] = True
+    if added:
+        metadata["added"] = True
     return field(default=default, metadata=metadata)
 
 
@@ -171,9 +176,12 @@ class SfmConfig:
         "",
         "CSV of survey control points (ArUco marker number, x, y, z in metres with z up, optionally "
         "'check' for a held-out point); the sets that see them are placed in those coordinates; empty: none",
+        added=True,
     )
     control_crs: str = _opt(
-        "", "the control points' coordinate system, recorded in the package (e.g. EPSG:25833); empty: a local grid"
+        "",
+        "the control points' coordinate system, recorded in the package (e.g. EPSG:25833); empty: a local grid",
+        added=True,
     )
     control_tolerance_m: float = _opt(
         0.02,
@@ -181,6 +189,7 @@ class SfmConfig:
         lo=0,
         hi=1000,
         lo_open=True,
+        added=True,
     )
     seed: int = _opt(0, "random seed of the mapper, for repeatable results", lo=0, hi=2147483647)
 
@@ -738,10 +747,11 @@ def section_fingerprint_values(section: Any) -> dict[str, Any]:
     """A stage's options as its fingerprint describes them: a list or pairs option as the command line
     writes it ("64,32", "east=0.5"; "" for none), as it was stored when such options were strings, so a
     job made then does not redo its stages for the change of type."""
-    return {
-        name: command_line_text(value) if isinstance(value, tuple) else value
-        for name, value in dataclasses.asdict(section).items()
-    }
+    values = dataclasses.asdict(section)
+    for spec in dataclasses.fields(section):
+        if spec.metadata.get("added") and values[spec.name] == spec.default:
+            del values[spec.name]  # an option added since jobs were made, at its default: as before it was
+    return {name: command_line_text(value) if isinstance(value, tuple) else value for name, value in values.items()}
 
 
 def _apply(config: JobConfig, overrides: dict[str, dict[str, Any]]) -> None:

@@ -287,3 +287,15 @@ def test_a_bad_control_file_is_refused_before_any_work(tmp_path, control_scene):
     )
     assert "marker number, x, y, z" in run.error.hint
     assert not (job / "sfm").exists()
+
+
+def test_the_control_options_at_their_defaults_leave_the_sfm_fingerprint_as_before():
+    from engine.config import SfmConfig, section_fingerprint_values
+
+    plain = section_fingerprint_values(SfmConfig())
+    assert not {"control_points", "control_crs", "control_tolerance_m"} & set(plain)
+    placed = SfmConfig()
+    placed.control_points, placed.control_tolerance_m = "survey.csv", 0.05
+    values = section_fingerprint_values(placed)
+    assert values["control_points"] == "survey.csv" and values["control_tolerance_m"] == 0.05
+    assert "control_crs" not in values
