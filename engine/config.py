@@ -191,6 +191,14 @@ class SfmConfig:
         lo_open=True,
         added=True,
     )
+    join_min_markers: int = _opt(
+        3,
+        "sets that see this many of the same ArUco markers come out in one frame (the first set's, or the "
+        "survey's); 0: every set in its own frame",
+        lo=0,
+        hi=1000,
+        added=True,
+    )
     seed: int = _opt(0, "random seed of the mapper, for repeatable results", lo=0, hi=2147483647)
 
     def control(self) -> ControlPoints | None:

@@ -315,6 +315,9 @@ class SfmSummary:
     unregistered: dict[str, str]  # photo: why it was not placed
     seconds: dict[str, float]  # per step
     control: Optional[SetControl] = None  # the fit to survey control points, when the job gives some
+    # the ArUco markers seen in two or more registered photos: (number, its four corners [4, 3] in the
+    # set's frame, in OpenCV's order)
+    markers: tuple[tuple[int, tuple[tuple[float, float, float], ...]], ...] = ()
 
     @property
     def placed_by_control(self) -> bool:
@@ -331,7 +334,8 @@ class SfmSummary:
 
     def to_json(self) -> dict[str, Any]:
         control = self.control.to_json() if self.control is not None else None
-        return {**dataclasses.asdict(self), "scale": self.scale.to_json(), "control": control}
+        markers = {str(m): [[round(v, 7) for v in corner] for corner in corners] for m, corners in self.markers}
+        return {**dataclasses.asdict(self), "scale": self.scale.to_json(), "control": control, "markers": markers}
 
     @classmethod
     def from_json(cls, data: dict[str, Any]) -> "SfmSummary":
@@ -352,7 +356,74 @@ class SfmSummary:
             unregistered={str(k): str(v) for k, v in (data.get("unregistered") or {}).items()},
             seconds={str(k): float(v) for k, v in (data.get("seconds") or {}).items()},
             control=SetControl.from_json(data["control"]) if data.get("control") else None,
+            markers=tuple(
+                (int(m), tuple((float(c[0]), float(c[1]), float(c[2])) for c in corners))
+                for m, corners in (data.get("markers") or {}).items()
+            ),
         )
+
+
+@dataclass(frozen=True)
+class SetJoin:
+    """A set brought into another set's frame by the markers both saw (``sfm/site.json``)."""
+
+    id: str
+    to: str  # the set whose frame it joins (itself in the site's frame)
+    to_from_set: np.ndarray  # 4x4 similarity: the ``to`` set's scene frame from this set's
+    markers: tuple[int, ...]  # the markers the fit used
+    rms_m: float  # the markers' distance after the fit (the ``to`` set's units)
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "id": self.id,
+            "to": self.to,
+            "to_from_set": np.round(self.to_from_set, 12).tolist(),
+            "markers": list(self.markers),
+            "rms": round(self.rms_m, 9),
+        }
+
+    @classmethod
+    def from_json(cls, data: dict[str, Any]) -> "SetJoin":
+        return cls(
+            str(data["id"]),
+            str(data["to"]),
+            np.asarray(data["to_from_set"], float),
+            tuple(int(m) for m in data["markers"]),
+            float(data["rms"]),
+        )
+
+
+@dataclass(frozen=True)
+class SiteFrames:
+    """``sfm/site.json``: which sets the sfm stage joined into one frame by shared markers, and why the
+    others stay in their own."""
+
+    FILE: ClassVar[str] = "site.json"
+
+    joins: tuple[SetJoin, ...]
+    separate: dict[str, str]  # set id: why it stays in its own frame
+
+    def join_of(self, set_id: str) -> Optional[SetJoin]:
+        return next((j for j in self.joins if j.id == set_id), None)
+
+    def write(self, folder: Path) -> None:
+        payload = {"joins": [j.to_json() for j in self.joins], "separate": self.separate}
+        files.write_json(folder / self.FILE, payload)
+
+    @classmethod
+    def read(cls, folder: Path) -> "SiteFrames":
+        """The stage's joins; none for a job whose sfm stage ran before sets were joined."""
+        path = folder / cls.FILE
+        if not path.is_file():
+            return cls((), {})
+
+        def parse(data: dict[str, Any]) -> "SiteFrames":
+            return cls(
+                tuple(SetJoin.from_json(j) for j in data.get("joins", ())),
+                {str(k): str(v) for k, v in (data.get("separate") or {}).items()},
+            )
+
+        return _parsed(path, parse)
 
 
 # Files that stay in their own formats, named once here: the sfm stage's sparse points (binary PLY,

@@ -59,11 +59,14 @@ def render_scene(
     dictionary: str = "DICT_4X4_50",
     seed: int = 0,
     arc_deg: float = 70.0,
+    arc_centre_deg: float = 0.0,
     identical: bool = False,
 ) -> SyntheticScene:
     """Render ``views`` photos into ``out``; with ``marker_size`` > 0, markers 0, 1, ... on the floor.
 
-    ``identical`` puts every camera at the same spot (a set without parallax).
+    ``identical`` puts every camera at the same spot (a set without parallax); ``arc_centre_deg``
+    turns the cameras' arc about the scene (the same scene seen from another side with the same
+    ``seed``).
     """
     import cv2
 
@@ -106,7 +109,7 @@ def render_scene(
     rays_cam = pixels @ np.linalg.inv(k).T
     for i in range(views):
         t = 0.5 if identical else i / max(1, views - 1)
-        azimuth = np.radians(-arc_deg / 2 + arc_deg * t)
+        azimuth = np.radians(arc_centre_deg - arc_deg / 2 + arc_deg * t)
         radius = 2.6 + (0.0 if identical else 0.25 * np.sin(3 * t))
         height_m = 1.3 + (0.0 if identical else 0.35 * (i % 2))
         center = np.array([radius * np.sin(azimuth), -radius * np.cos(azimuth) + 0.3, height_m])

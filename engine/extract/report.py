@@ -282,26 +282,45 @@ def set_row(set_id: str, name: str, sfm_set: SfmSummary, export_from_scene: np.n
 def frame_entry(sets: list[SfmSummary]) -> dict[str, Any]:
     """The manifest's ``frame`` and, when control points placed sets, ``crs``: the survey's
     coordinate system, the origin the package's coordinates are offset by (add it to get the
-    survey's) and the sets placed in it."""
-    placed = [s for s in sets if s.placed_by_control]
+    survey's) and the sets in it. ``sets`` as packaged: a set joined to another by shared markers
+    has the scale source "joined to <set>"."""
+    joined = {s.id: s.scale.source.removeprefix("joined to ") for s in sets if s.scale.source.startswith("joined to ")}
+
+    def root(set_id: str) -> str:
+        seen = set()
+        while set_id in joined and set_id not in seen:
+            seen.add(set_id)
+            set_id = joined[set_id]
+        return set_id
+
+    by_id = {s.id: s for s in sets}
+    groups: dict[str, list[str]] = {}
+    for s in sets:
+        groups.setdefault(root(s.id), []).append(s.id)
+    placed = [i for i in by_id if by_id.get(root(i)) is not None and by_id[root(i)].placed_by_control]
+    parts = []
+    for anchor, members in groups.items():
+        if len(members) > 1 and anchor not in placed:
+            parts.append(f"sets {', '.join(members)} in the frame of set {anchor} (joined by shared markers)")
     if not placed:
-        return {"frame": "z-up; one frame per photo set (sets are not aligned)"}
-    control = placed[0].control
+        alone = "one frame per photo set" if not parts else "every other set in its own"
+        return {"frame": "z-up; " + "; ".join([*parts, alone]) if parts else f"z-up; {alone} (sets are not aligned)"}
+    control = next(by_id[i].control for i in placed if by_id[i].control is not None)
     assert control is not None
-    others = [s.id for s in sets if not s.placed_by_control]
+    others = [i for i in by_id if i not in placed]
     where = f"sets {', '.join(others)} are in their own frames" if others else "every set is in it"
     frame = f"the control points' coordinates ({control.crs or 'a local grid'}) less the origin; {where}"
-    crs = {"code": control.crs, "origin": list(control.origin), "sets": [s.id for s in placed], "file": control.file}
+    crs = {"code": control.crs, "origin": list(control.origin), "sets": placed, "file": control.file}
     return {"frame": frame, "crs": crs}
 
 
-def with_survey_centroid(row: dict[str, Any], sfm_set: SfmSummary) -> dict[str, Any]:
+def with_survey_centroid(row: dict[str, Any], origin: Optional[list[float]]) -> dict[str, Any]:
     """A report row with ``centroid_survey``, its centroid in the survey's own coordinates (the
-    package's plus the control origin), for an object of a set placed by control points."""
-    if not sfm_set.placed_by_control:
+    package's plus the control ``origin``, the manifest's ``crs``), for an object of a set in
+    the survey's frame (``origin`` None: any other)."""
+    if origin is None:
         return row
-    assert sfm_set.control is not None
-    survey = [round(c + o, 4) for c, o in zip(row["centroid"], sfm_set.control.origin)]
+    survey = [round(c + o, 4) for c, o in zip(row["centroid"], origin)]
     return {**row, "centroid_survey": survey}
 
 

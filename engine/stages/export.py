@@ -56,12 +56,10 @@ def run(job: "Job", cfg: ExportConfig, progress: StageProgress) -> StageOutcome:
     written = [export_set(job, cfg, inputs_, ref, out, progress) for ref in inputs_.mesh_sets]
     objects = [o for w in written for o in w.objects]
     frame = rows.frame_entry([inputs_.sfm[w.set_id][0] for w in written])
-    report_objects = [
-        rows.with_survey_centroid(
-            {k: v for k, v in o.items() if k not in ("glb", "textures")}, inputs_.sfm[o["set"]][0]
-        )
-        for o in objects
-    ]
+    kept = [{k: v for k, v in o.items() if k not in ("glb", "textures")} for o in objects]
+    surveyed = frame.get("crs", {}).get("sets", [])
+    origin = frame["crs"]["origin"] if surveyed else None
+    report_objects = [rows.with_survey_centroid(o, origin if o["set"] in surveyed else None) for o in kept]
     sets = [w.set_row for w in written]
     units = "metres" if {w.units for w in written} == {"metres"} else "unscaled"
     report = {

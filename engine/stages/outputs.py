@@ -16,7 +16,7 @@ import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Optional, Union
+from typing import TYPE_CHECKING, Any, Optional, Union, cast
 
 import numpy as np
 
@@ -32,9 +32,11 @@ from ..records import (
     MeshArrays,
     MeshObject,
     MeshSummary,
+    SetJoin,
     SetScale,
     SfmCameras,
     SfmSummary,
+    SiteFrames,
     StageRecord,
     StageSets,
     TextureSummary,
@@ -298,6 +300,15 @@ class MeshSet:
 
         scene_from_unit = self.arrays.scene_from_unit
         export_from_scene = np.eye(4)
+        join = site_join(job, self.folder.name)
+        if join is not None and (stage_folder(job, "mesh") / join.to).is_dir():
+            # joined to another set by the markers both saw: that set's package frame, through it
+            reference = MeshSet.load(job, join.to)
+            as_job = cast("Job", job)
+            reference_scale = packaged_set(as_job, sfm_summary(job, join.to))[1] if hasattr(job, "config") else 1.0
+            to_export, _ = reference.package_frame(job, upright, reference_scale)
+            export_from_scene = to_export @ join.to_from_set
+            return export_from_scene, export_from_scene @ scene_from_unit
         if sfm_summary(job, self.folder.name).placed_by_control:
             # the sfm stage put the set in the survey's coordinates (less the control origin): z is up
             # and the lengths are metres, as they are
@@ -310,11 +321,23 @@ class MeshSet:
         return export_from_scene, export_from_scene @ scene_from_unit
 
 
+def site_join(job: JobLike, set_id: str) -> SetJoin | None:
+    """How the sfm stage joined ``set_id`` into another set's frame (``sfm/site.json``); None for a
+    set in its own frame (or the survey's)."""
+    return SiteFrames.read(stage_folder(job, "sfm")).join_of(set_id)
+
+
 def packaged_set(job: "Job", summary: SfmSummary) -> tuple[SfmSummary, float]:
     """A set's sfm summary (an entry of :func:`sfm_sets`) as the package sees it, and the factor
-    its frame is scaled by: a set without markers that the user gave a distance for
+    its frame is scaled by: a set joined to another by shared markers is in that set's units (its
+    scale source "joined to <set>"); a set without markers that the user gave a distance for
     (``export.typed-scale``) is in metres, its scale source "typed distance"; every other set is
     as the sfm stage left it (factor 1)."""
+    join = site_join(job, summary.id)
+    if join is not None:
+        reference, _ = packaged_set(job, sfm_summary(job, join.to))
+        scale = SetScale(f"joined to {join.to}", reference.scale.metres_per_unit, markers=join.markers)
+        return dataclasses.replace(summary, units=reference.units, scale=scale), 1.0
     factor = job.config.export.scale_of(summary.id)
     if factor is None or summary.metres:
         return summary, 1.0

@@ -20,9 +20,19 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from ..config import SfmConfig
-from ..core.geometry import Similarity
+from ..core.geometry import Similarity, align_similarity
 from ..errors import EngineError
-from ..records import SPARSE_POINTS, SetControl, SetScale, SfmCameras, SfmSummary, StageOutcome, StageSets
+from ..records import (
+    SPARSE_POINTS,
+    SetControl,
+    SetJoin,
+    SetScale,
+    SfmCameras,
+    SfmSummary,
+    SiteFrames,
+    StageOutcome,
+    StageSets,
+)
 from ..reporting import StageProgress
 from . import outputs
 from .per_set import SetRun, from_data, run_sets
@@ -62,8 +72,66 @@ def run(job: "Job", cfg: SfmConfig, progress: StageProgress) -> StageOutcome:
         from_data(SfmSummary.from_json),
         keep_partial=False,
     )
+    site = join_sets(summaries, cfg.join_min_markers)
+    site.write(progress.workdir)
+    if len(summaries) > 1:
+        for join in site.joins:
+            progress.metric(f"joined_{join.id}_rms", join.rms_m)
+        for set_id, why in site.separate.items():
+            progress.warn("SFM_SET_SEPARATE", f"photo set {set_id!r} stays in its own frame: {why}")
     registered = {s.id: s.registered for s in summaries}
-    return StageOutcome(StageSets.file_name(NAME), {"sets": registered})
+    return StageOutcome(StageSets.file_name(NAME), {"sets": registered, "joined": len(site.joins)})
+
+
+def join_sets(summaries: list[SfmSummary], min_markers: int) -> SiteFrames:
+    """The site's frame: the survey's when control points placed sets, else the first set's; every
+    other set that shares ``min_markers`` markers (not all on a line) with a set already in it joins
+    it, by the similarity that carries its markers' corners onto that set's (Umeyama), the set
+    sharing the most first; what is left stays in its own frame, and ``separate`` says why."""
+    if len(summaries) < 2:
+        return SiteFrames((), {})
+    in_site = [s for s in summaries if s.placed_by_control] or [summaries[0]]
+    waiting = [s for s in summaries if s not in in_site]
+    joins: list[SetJoin] = []
+    while waiting and min_markers > 0:
+        best = None
+        for candidate in waiting:
+            mine = dict(candidate.markers)
+            for anchor in in_site:
+                shared = sorted(set(mine) & set(dict(anchor.markers)))
+                if len(shared) >= max(3, min_markers) and (best is None or len(shared) > len(best[2])):
+                    best = (candidate, anchor, shared)
+        if best is None:
+            break
+        candidate, anchor, shared = best
+        theirs = dict(anchor.markers)
+        # every marker's four corners, not only its centre: its turn is known too
+        source = np.concatenate([np.asarray(dict(candidate.markers)[m], float) for m in shared])
+        target = np.concatenate([np.asarray(theirs[m], float) for m in shared])
+        spread = np.linalg.svd(target - target.mean(0), compute_uv=False)
+        waiting.remove(candidate)
+        if spread[1] < 0.02 * spread[0]:
+            continue  # on a line: the turn about it is unknown
+        fit = align_similarity(source, target)
+        rms = float(np.sqrt(np.mean(np.sum((fit.apply(source) - target) ** 2, axis=1))))
+        joins.append(SetJoin(candidate.id, anchor.id, fit.matrix(), tuple(shared), rms))
+        in_site.append(candidate)
+    site_ids = {s.id for s in in_site}
+    separate = {}
+    for s in summaries:
+        if s.id in site_ids:
+            continue
+        most = max((len(set(dict(s.markers)) & set(dict(a.markers))) for a in in_site), default=0)
+        if min_markers <= 0:
+            separate[s.id] = "joining sets is off (sfm.join-min-markers 0)"
+        elif not s.markers:
+            separate[s.id] = "it sees no ArUco marker in two or more of its photos"
+        else:
+            separate[s.id] = (
+                f"it shares {most} marker(s) with the sets in the site's frame ({max(3, min_markers)} needed, "
+                "not all on a line); photograph markers both sets see"
+            )
+    return SiteFrames(tuple(joins), separate)
 
 
 def reconstruct_set(
@@ -85,7 +153,7 @@ def reconstruct_set(
     reasons = unregistered_reasons(work / DATABASE, image_dir, names, best)
     check_registered(run, cfg, names, models, best, reasons)
     assert best is not None  # check_registered refuses a set with no model
-    pinholes, estimate, placement = write_model(run, cfg, best, image_dir, timings, control)
+    pinholes, estimate, placement, markers = write_model(run, cfg, best, image_dir, timings, control)
     units = "metres" if estimate.metres_per_unit is not None else "model"
     write_cameras(run, cfg, units, share, best, pinholes, reasons, names)
     quality = SfmSummary(
@@ -111,6 +179,7 @@ def reconstruct_set(
         unregistered=reasons,
         seconds={k: round(v, 2) for k, v in timings.items()},
         control=placement,
+        markers=markers,
     )
     report_metrics(run, cfg, quality, estimate, timings)
     return quality
@@ -183,10 +252,11 @@ def check_registered(
 
 def write_model(
     run: SetRun, cfg: SfmConfig, best: Any, image_dir: Path, timings: dict[str, float], control: "ControlPoints | None"
-) -> tuple[dict, Any, SetControl | None]:
+) -> tuple[dict, Any, SetControl | None, tuple]:
     """Undistorted photos, the frame (the survey's coordinates when control points place the set,
     else metres when markers or a scale bar scale it, else the model's own), the sparse model in
-    it, and the points' PLY: (pinhole cameras, scale estimate, the control fit)."""
+    it, and the points' PLY: (pinhole cameras, scale estimate, the control fit, the markers' centres
+    in the set's frame)."""
     import pycolmap
 
     from ..sfm import colmap, outputs
@@ -204,7 +274,7 @@ def write_model(
     )
     started = time.monotonic()
     projections = outputs.projection_matrices(best, pinholes)
-    observations = marker_sightings(cfg, control, projections, undistorted)
+    observations = marker_sightings(cfg, projections, undistorted)
     estimate = metric_scale(cfg, observations, projections)
     placement, new_from_model = None, None
     if control is not None:
@@ -218,6 +288,13 @@ def write_model(
     elif estimate.metres_per_unit is not None:
         # Scaling about the origin keeps rotations and image coordinates; lengths become metres.
         new_from_model = Similarity(estimate.metres_per_unit, np.eye(3), np.zeros(3))
+    from ..sfm.scale import triangulate_markers
+
+    moved = new_from_model or Similarity(1.0, np.eye(3), np.zeros(3))
+    markers = tuple(
+        (m, tuple((float(x), float(y), float(z)) for x, y, z in moved.apply(corners)))
+        for m, corners in sorted(triangulate_markers(observations, projections).items())
+    )
     if new_from_model is not None:
         best.transform(
             pycolmap.Sim3d(
@@ -229,7 +306,7 @@ def write_model(
     best.write(sparse)
     xyz, rgb, error, track = outputs.points_array(best)
     outputs.write_points_ply(work / SPARSE_POINTS, xyz, rgb, error, track)
-    return pinholes, estimate, placement
+    return pinholes, estimate, placement, markers
 
 
 def place_by_control(
@@ -316,11 +393,9 @@ def report_metrics(run: SetRun, cfg: SfmConfig, quality: SfmSummary, estimate: A
         progress.metric(f"seconds_{step}", round(seconds, 2), "s")
 
 
-def marker_sightings(cfg: SfmConfig, control: "ControlPoints | None", projections: dict, undistorted: Path) -> list:
-    """The markers seen in the registered undistorted photos, when the job uses markers (for
-    the scale, a scale bar or control points); none otherwise."""
-    if cfg.marker_size_m <= 0 and not cfg.scale_bar_ids and control is None:
-        return []
+def marker_sightings(cfg: SfmConfig, projections: dict, undistorted: Path) -> list:
+    """The ArUco markers seen in the registered undistorted photos (for the scale, a scale bar,
+    control points and joining sets; a second or two for a set)."""
     from ..sfm import scale
 
     images = {name: undistorted / name for name in projections}

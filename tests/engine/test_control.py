@@ -1,6 +1,7 @@
 """Survey control points: the CSV, the fit (left-out and check points), a synthetic set placed in a
 survey grid by the sfm stage, and the package's frame entry."""
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -178,9 +179,16 @@ def test_frame_entry_and_survey_centroids():
         == "the control points' coordinates (EPSG:25833) less the origin; sets stele are in their own frames"
     )
     assert frame_entry([_summary(None)]) == {"frame": "z-up; one frame per photo set (sets are not aligned)"}
-    row = with_survey_centroid({"centroid": [123.25, -432.5, 231.0]}, _summary(placed))
+    joined = dataclasses.replace(_summary(None, "north"), scale=SetScale("joined to wall"))
+    assert frame_entry([_summary(None), joined, _summary(None, "stele")]) == {
+        "frame": "z-up; sets wall, north in the frame of set wall (joined by shared markers); every other set in its own"
+    }
+    surveyed = frame_entry([_summary(placed), joined, _summary(None, "stele")])
+    assert surveyed["crs"]["sets"] == ["wall", "north"]
+    assert surveyed["frame"].endswith("less the origin; sets stele are in their own frames")
+    row = with_survey_centroid({"centroid": [123.25, -432.5, 231.0]}, entry["crs"]["origin"])
     assert row["centroid_survey"] == [500123.25, 5600567.5, 231.0]
-    assert "centroid_survey" not in with_survey_centroid({"centroid": [1.0, 2.0, 3.0]}, _summary(None))
+    assert "centroid_survey" not in with_survey_centroid({"centroid": [1.0, 2.0, 3.0]}, None)
     # the sfm summary keeps the fit through its JSON
     again = SfmSummary.from_json(json.loads(json.dumps(_summary(placed).to_json())))
     assert again.placed_by_control and again.control == placed
@@ -299,3 +307,83 @@ def test_the_control_options_at_their_defaults_leave_the_sfm_fingerprint_as_befo
     values = section_fingerprint_values(placed)
     assert values["control_points"] == "survey.csv" and values["control_tolerance_m"] == 0.05
     assert "control_crs" not in values
+
+
+# ---------------------------------------------------------------------- sets joined by shared markers
+
+
+def _marker_summary(set_id: str, corners: dict[int, np.ndarray], control: SetControl | None = None) -> SfmSummary:
+    markers = tuple((m, tuple(tuple(float(v) for v in c) for c in quad)) for m, quad in sorted(corners.items()))
+    return dataclasses.replace(_summary(control, set_id), markers=markers)
+
+
+def _quads(centres: dict[int, tuple[float, float, float]]) -> dict[int, np.ndarray]:
+    square = np.array([[-0.1, 0.1, 0], [0.1, 0.1, 0], [0.1, -0.1, 0], [-0.1, -0.1, 0]])
+    return {m: np.asarray(c) + square for m, c in centres.items()}
+
+
+def test_join_sets_by_shared_markers_and_say_why_a_set_stays_apart():
+    from engine.stages.sfm import join_sets
+
+    site = _quads({0: (0, 0, 0), 1: (2, 0, 0), 2: (0, 1.5, 0), 3: (2, 1.5, 0.5), 7: (5, 5, 0)})
+    turn = Similarity(0.5, np.linalg.qr(np.array([[1.0, 2, 0], [0, 1, 3], [1, 0, 1]]))[0], np.array([3.0, -1, 2]))
+    if np.linalg.det(turn.rotation) < 0:
+        turn = Similarity(0.5, -turn.rotation, turn.translation)
+    b = {m: turn.apply(q) for m, q in site.items() if m in (0, 1, 2, 3)}
+    c = {m: q for m, q in site.items() if m in (0, 7)}  # two shared: not enough
+    frames = join_sets(
+        [_marker_summary("a", site), _marker_summary("b", b), _marker_summary("c", c), _summary(None, "d")], 3
+    )
+    (join,) = frames.joins
+    assert (join.id, join.to, join.markers) == ("b", "a", (0, 1, 2, 3)) and join.rms_m < 1e-9
+    assert np.allclose(join.to_from_set, turn.inverse().matrix(), atol=1e-9)
+    assert frames.separate == {
+        "c": "it shares 2 marker(s) with the sets in the site's frame (3 needed, not all on a line); "
+        "photograph markers both sets see",
+        "d": "it sees no ArUco marker in two or more of its photos",
+    }
+    assert join_sets([_marker_summary("a", site), _marker_summary("b", b)], 0).joins == ()
+    # a set placed by control points is the site's frame, whichever comes first
+    placed = SetControl("cp.csv", "", (0.0, 0.0, 0.0), True, ())
+    frames = join_sets([_marker_summary("b", b), _marker_summary("a", site, placed)], 3)
+    assert [(j.id, j.to) for j in frames.joins] == [("b", "a")]
+
+
+def test_two_sets_of_one_scene_come_out_in_one_frame(tmp_path):
+    from engine.core.geometry import align_similarity
+
+    left = render_scene(
+        tmp_path / "left", views=10, marker_size=CONTROL_SIDE, marker_positions=SPOTS, arc_deg=50, arc_centre_deg=-22
+    )
+    right = render_scene(
+        tmp_path / "right", views=10, marker_size=CONTROL_SIDE, marker_positions=SPOTS, arc_deg=50, arc_centre_deg=22
+    )
+    job = tmp_path / "job"
+    run = run_engine(
+        "run",
+        "--job",
+        str(job),
+        "--photos",
+        f"left={tmp_path / 'left'}",
+        "--photos",
+        f"right={tmp_path / 'right'}",
+        "--until",
+        "sfm",
+        timeout=240,
+    )
+    assert run.returncode == 0, run.stderr[-3000:]
+    site = json.loads((job / "sfm" / "site.json").read_text())
+    assert [(j["id"], j["to"], j["markers"]) for j in site["joins"]] == [("right", "left", [0, 1, 2, 3, 4])]
+
+    def centres(set_id: str) -> dict[str, np.ndarray]:
+        cameras = json.loads((job / "sfm" / set_id / "cameras.json").read_text())["images"]
+        return {
+            c["name"]: -np.array(c["cam_from_world"])[:3, :3].T @ np.array(c["cam_from_world"])[:3, 3] for c in cameras
+        }
+
+    to_left = np.array(site["joins"][0]["to_from_set"])
+    ours_left = centres("left")
+    ours_right = {n: to_left[:3, :3] @ c + to_left[:3, 3] for n, c in centres("right").items()}
+    truth = align_similarity(np.array(list(ours_left.values())), np.array([left.centers()[n] for n in ours_left]))
+    errors = [np.linalg.norm(truth.apply(c[None])[0] - right.centers()[n]) for n, c in ours_right.items()]
+    assert np.mean(errors) < 0.012, errors  # measured 5.9 mm: each set's markers triangulated from a 50-degree arc
