@@ -122,11 +122,13 @@ def write_package(
     cameras: int = 2,
     units: str = "metres",
     drafts: bool = False,
+    crs: dict | None = None,
 ) -> dict:
     """A result package of ``elements`` boxes (labels wall, column, beam in turn, 1 m
     apart) and a crack region on every ``damage_every``-th one; returns the manifest.
     With ``drafts`` every element carries a restoration draft that is close to its box but
-    not equal to it (``box_draft``): a plane for a wall, a cylinder for a column, a box for a beam."""
+    not equal to it (``box_draft``): a plane for a wall, a cylinder for a column, a box for a beam.
+    ``crs`` is the manifest's entry of a package placed by survey control points."""
     package = _engine_module("core/package")
     gltf = _engine_module("core/gltf")
     camera_type = _engine_module("core/camera").PinholeCamera
@@ -246,6 +248,7 @@ def write_package(
         "objects": objects,
         "report": "report.json",
         "report_csv": "report.csv",
+        **({"crs": crs} if crs else {}),
     }
     (root / "manifest.json").write_text(json.dumps(manifest, indent=1), encoding="utf-8")
     return manifest
