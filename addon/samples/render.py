@@ -274,6 +274,7 @@ def render_sample(
     seed: int = 0,
     marker_size_m: float = 0.0,
     control_size_m: float = 0.0,
+    part: tuple[float, float] = (0.0, 1.0),
 ) -> dict:
     """Build ``scene_key`` from ``seed``, render it into ``out``; returns the manifest."""
     if scene_key not in scenes.SCENES:
@@ -286,7 +287,8 @@ def render_sample(
     layout = scenes.SCENES[scene_key](scene.collection, random.Random(seed))
     marker_corners = _markers(scene, layout, marker_size_m) if marker_size_m > 0 else {}
     control_corners = _control_markers(scene, layout, control_size_m) if control_size_m > 0 else {}
-    cameras = add_cameras(scene, layout.rig, photos)
+    rig = scenes.rig_part(layout.rig, *part) if part != (0.0, 1.0) else layout.rig
+    cameras = add_cameras(scene, rig, photos)
     truth = SceneTruth(*scene_mesh(bpy.context.evaluated_depsgraph_get()))
     for folder in ("images", "gt/labels", "gt/depth"):
         (out / folder).mkdir(parents=True, exist_ok=True)
@@ -296,9 +298,7 @@ def render_sample(
     write_truth(out / "gt", scene, truth, entries, marker_corners, marker_size_m)
     if control_corners:
         write_control(out / "gt", control_corners)
-    total_pixels = max(1.0, shares_e.sum())
-    manifest = {
-        "schema": 1,
+    settings = {
         "scene": scene_key,
         "seed": seed,
         "photos": photos,
@@ -306,23 +306,31 @@ def render_sample(
         "samples": samples,
         "marker_size_m": marker_size_m,
         "control_size_m": control_size_m,
+        "part": list(part),
+    }
+    seconds = {"build": built, "render": render_seconds, "total": time.monotonic() - started}
+    manifest = _manifest(settings, len(truth.tris), shares_e, shares_d, seconds)
+    (out / "manifest.json").write_text(json.dumps(manifest, indent=2))
+    return manifest
+
+
+def _manifest(settings: dict, triangles: int, shares_e, shares_d, seconds: dict) -> dict:
+    """``manifest.json``: the settings, the versions, the classes' pixel shares, the times."""
+    total_pixels = max(1.0, shares_e.sum())
+    return {
+        "schema": 1,
+        **settings,
         "blender": bpy.app.version_string,
         "yingzao": engine.__version__,
-        "triangles": int(len(truth.tris)),
+        "triangles": int(triangles),
         "element_pixel_share": {
             taxonomy.ELEMENTS[i].key: round(float(v / total_pixels), 5) for i, v in enumerate(shares_e) if v
         },
         "damage_pixel_share": {
             taxonomy.DAMAGES[i].key: round(float(v / total_pixels), 5) for i, v in enumerate(shares_d) if v
         },
-        "seconds": {
-            "build": round(built, 2),
-            "render": round(render_seconds, 2),
-            "total": round(time.monotonic() - started, 2),
-        },
+        "seconds": {k: round(v, 2) for k, v in seconds.items()},
     }
-    (out / "manifest.json").write_text(json.dumps(manifest, indent=2))
-    return manifest
 
 
 def _markers(scene, layout, marker_size_m: float) -> dict:
@@ -450,11 +458,23 @@ def main(argv: list[str] | None = None) -> int:
         default=0.0,
         help="lay survey control markers 4-8 of this side length and write gt/control.csv in a survey grid",
     )
+    parser.add_argument(
+        "--part",
+        default="0,1",
+        help="FROM,TO: the photos along this part of the rig's path only (fractions, e.g. 0,0.6 and 0.4,1 "
+        "for two sets of one scene from different sides)",
+    )
     args = parser.parse_args(argv)
     try:
         width, height = (int(v) for v in args.size.lower().split("x"))
     except ValueError:
         parser.error(f"--size must be WIDTHxHEIGHT, e.g. 400x300, not {args.size!r}")
+    try:
+        start, end = (float(v) for v in args.part.split(","))
+        if not 0 <= start < end <= 1:
+            raise ValueError
+    except ValueError:
+        parser.error(f"--part must be FROM,TO with 0 <= FROM < TO <= 1, e.g. 0,0.6, not {args.part!r}")
     for seed in range(args.seed, args.seed + args.variants):
         out = args.out if args.variants == 1 else args.out / f"{args.scene}-{seed}"
         manifest = render_sample(
@@ -466,6 +486,7 @@ def main(argv: list[str] | None = None) -> int:
             seed=seed,
             marker_size_m=args.marker_size_m,
             control_size_m=args.control_size_m,
+            part=(start, end),
         )
         print(
             f"{args.scene} seed {seed}: {args.photos} photos in {manifest['seconds']['total']:.0f} s -> {out}",

@@ -5,6 +5,7 @@ where the cameras go (an orbit at two heights around an object, or sweeps along 
 facade, as a surveyor would take them) and what the scene holds.
 """
 
+import dataclasses
 import math
 import random
 from dataclasses import dataclass
@@ -40,7 +41,8 @@ class Rig:
     target: tuple[float, float, float]
     radius: float = 3.0  # orbit: distance from the target axis
     heights: tuple[float, float] = (1.5, 2.5)
-    arc_deg: float = 360.0  # orbit: the arc covered, centred on the -y direction
+    arc_deg: float = 360.0  # orbit: the arc covered, centred on the -y direction ...
+    arc_centre_deg: float = 0.0  # ... turned this far about +z
     sweep_from: tuple[float, float] = (-2.0, 2.0)  # sweep: x range
     sweep_y: float = -2.5  # sweep: the cameras' distance in front of the facade
     lens_mm: float = 24.0
@@ -686,6 +688,17 @@ def _portal_front(collection, m, ashlar, door_w: float, door_h: float, sill: flo
     )
 
 
+def rig_part(rig: Rig, start: float, end: float) -> Rig:
+    """The part ``start``-``end`` (fractions, 0-1) of the rig's path: an orbit's arc or a sweep's
+    run, for photo sets of one scene taken from different sides."""
+    if rig.kind == "orbit":
+        arc = rig.arc_deg if rig.arc_deg < 360 else 360.0
+        first = rig.arc_centre_deg - arc / 2
+        return dataclasses.replace(rig, arc_deg=arc * (end - start), arc_centre_deg=first + arc * (start + end) / 2)
+    x0, x1 = rig.sweep_from
+    return dataclasses.replace(rig, sweep_from=(x0 + (x1 - x0) * start, x0 + (x1 - x0) * end))
+
+
 SCENES = {"bracket": bracket, "wall": wall, "stele": stele, "street": street, "portal": portal}
 
 
@@ -701,7 +714,8 @@ def camera_poses(rig: Rig, photos: int) -> list[tuple[Vector, Vector]]:
                 if rig.arc_deg >= 360:
                     angle = 2 * math.pi * t
                 else:
-                    angle = math.radians(-rig.arc_deg / 2 + rig.arc_deg * (i + 0.5 * ring) / max(1, count - 0.5))
+                    step = (i + 0.5 * ring) / max(1, count - 0.5)
+                    angle = math.radians(rig.arc_centre_deg - rig.arc_deg / 2 + rig.arc_deg * step)
                 location = Vector(
                     (
                         target.x + rig.radius * math.sin(angle),

@@ -117,40 +117,52 @@ def measure(scenes: list[Path], job: Path, survey_from_scene: np.ndarray | None,
         if to_site is None:
             rows.append({**row, "in_site": False, "why": site.separate.get(summary.id, "")})
             continue
-        placed = [c for c in cameras[summary.id].images if c.registered]
-        ours = _apply(truth_from_site @ to_site, np.array([c.camera().center for c in placed]))
-        true = np.array([truth.cameras[c.name].center for c in placed])
-        distance = np.linalg.norm(ours - true, axis=1)
-        row.update(in_site=True, cameras_mean_m=float(distance.mean()), cameras_max_m=float(distance.max()))
-        row.update(sparse_surface(job / "sfm" / summary.id, truth, truth_from_site @ to_site))
-        if survey_from_scene is not None:
-            fit = align_similarity(ours, true)
-            up = fit.rotation @ np.array([0.0, 0.0, 1.0])
-            row.update(
-                tilt_deg=float(np.degrees(np.arccos(np.clip(up[2], -1.0, 1.0)))), scale_error=float(fit.scale - 1.0)
-            )
+        row.update(set_against_truth(job, summary.id, cameras[summary.id], truth, truth_from_site @ to_site))
+        if survey_from_scene is None:
+            row.pop("tilt_deg"), row.pop("scale_error")  # aligned to the truth by the cameras: nothing to say
         if exported:
             row.update(package_surface(job, summary.id, truth, truth_from_site))
         rows.append(row)
-    result: dict[str, Any] = {
-        "sets": rows,
-        "joins": [j.to_json() for j in site.joins],
-        "separate": site.separate,
-        "points": [p.to_json() for p in control.points] if control is not None else [],
-    }
-    if control is not None:
-        result.update(
-            origin=control.origin,
-            control_rms_m=control.rms_m("control"),
-            check_rms_m=control.rms_m("check"),
-            control_max_m=max((p.distance_m or 0.0) for p in control.points if p.role == "control"),
-        )
+    result: dict[str, Any] = {"sets": rows, "joins": [j.to_json() for j in site.joins], "separate": site.separate}
+    result.update(control_report(control))
     if exported:
         from ..core import package
 
         manifest = package.read_manifest(job / "export")
         result.update(manifest_frame=manifest.get("frame"), manifest_crs=manifest.get("crs"))
     return result
+
+
+def control_report(control: Any) -> dict[str, Any]:
+    """The engine's own report of the first set's fit: every point, the RMS and the largest residual."""
+    if control is None:
+        return {"points": []}
+    return {
+        "points": [p.to_json() for p in control.points],
+        "origin": control.origin,
+        "control_rms_m": control.rms_m("control"),
+        "check_rms_m": control.rms_m("check"),
+        "control_max_m": max((p.distance_m or 0.0) for p in control.points if p.role == "control"),
+    }
+
+
+def set_against_truth(job: Path, set_id: str, cameras: Any, truth: Any, truth_from_set: np.ndarray) -> dict[str, Any]:
+    """One set in the truth's frame (through ``truth_from_set``): its cameras' distance, their
+    tilt and scale against the true ones, and its sparse surface (``sparse_surface``)."""
+    placed = [c for c in cameras.images if c.registered]
+    ours = _apply(truth_from_set, np.array([c.camera().center for c in placed]))
+    true = np.array([truth.cameras[c.name].center for c in placed])
+    distance = np.linalg.norm(ours - true, axis=1)
+    fit = align_similarity(ours, true)
+    up = fit.rotation @ np.array([0.0, 0.0, 1.0])
+    return {
+        "in_site": True,
+        "cameras_mean_m": float(distance.mean()),
+        "cameras_max_m": float(distance.max()),
+        "tilt_deg": float(np.degrees(np.arccos(np.clip(up[2], -1.0, 1.0)))),
+        "scale_error": float(fit.scale - 1.0),
+        **sparse_surface(job / "sfm" / set_id, truth, truth_from_set),
+    }
 
 
 def sparse_surface(folder: Path, truth: Any, truth_from_set: np.ndarray) -> dict[str, Any]:
