@@ -365,13 +365,14 @@ class SfmSummary:
 
 @dataclass(frozen=True)
 class SetJoin:
-    """A set brought into another set's frame by the markers both saw (``sfm/site.json``)."""
+    """A set brought into another set's frame by the photos or the markers both saw (``sfm/site.json``)."""
 
     id: str
     to: str  # the set whose frame it joins (itself in the site's frame)
     to_from_set: np.ndarray  # 4x4 similarity: the ``to`` set's scene frame from this set's
-    markers: tuple[int, ...]  # the markers the fit used
-    rms_m: float  # the markers' distance after the fit (the ``to`` set's units)
+    markers: tuple[int, ...]  # the markers the fit used (none when it joined by photos)
+    rms_m: float  # the markers' corners' (or the photos' centres') distance after the fit, the ``to`` set's units
+    photos: tuple[str, ...] = ()  # the photos both sets placed that the fit used, by their names in this set
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -379,6 +380,7 @@ class SetJoin:
             "to": self.to,
             "to_from_set": np.round(self.to_from_set, 12).tolist(),
             "markers": list(self.markers),
+            "photos": list(self.photos),
             "rms": round(self.rms_m, 9),
         }
 
@@ -390,13 +392,14 @@ class SetJoin:
             np.asarray(data["to_from_set"], float),
             tuple(int(m) for m in data["markers"]),
             float(data["rms"]),
+            tuple(str(p) for p in data.get("photos", ())),
         )
 
 
 @dataclass(frozen=True)
 class SiteFrames:
-    """``sfm/site.json``: which sets the sfm stage joined into one frame by shared markers, and why the
-    others stay in their own."""
+    """``sfm/site.json``: which sets the sfm stage joined into one frame by shared photos or markers
+    (``engine.sfm.site``), and why the others stay in their own."""
 
     FILE: ClassVar[str] = "site.json"
 

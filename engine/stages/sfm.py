@@ -20,12 +20,11 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from ..config import SfmConfig
-from ..core.geometry import Similarity, align_similarity
+from ..core.geometry import Similarity
 from ..errors import EngineError
 from ..records import (
     SPARSE_POINTS,
     SetControl,
-    SetJoin,
     SetScale,
     SfmCameras,
     SfmSummary,
@@ -72,7 +71,7 @@ def run(job: "Job", cfg: SfmConfig, progress: StageProgress) -> StageOutcome:
         from_data(SfmSummary.from_json),
         keep_partial=False,
     )
-    site = join_sets(summaries, cfg.join_min_markers)
+    site = join_sets(progress.workdir, summaries, ingest, cfg.join_min_markers)
     site.write(progress.workdir)
     if len(summaries) > 1:
         for join in site.joins:
@@ -83,55 +82,27 @@ def run(job: "Job", cfg: SfmConfig, progress: StageProgress) -> StageOutcome:
     return StageOutcome(StageSets.file_name(NAME), {"sets": registered, "joined": len(site.joins)})
 
 
-def join_sets(summaries: list[SfmSummary], min_markers: int) -> SiteFrames:
-    """The site's frame: the survey's when control points placed sets, else the first set's; every
-    other set that shares ``min_markers`` markers (not all on a line) with a set already in it joins
-    it, by the similarity that carries its markers' corners onto that set's (Umeyama), the set
-    sharing the most first; what is left stays in its own frame, and ``separate`` says why."""
-    if len(summaries) < 2:
-        return SiteFrames((), {})
-    in_site = [s for s in summaries if s.placed_by_control] or [summaries[0]]
-    waiting = [s for s in summaries if s not in in_site]
-    joins: list[SetJoin] = []
-    while waiting and min_markers > 0:
-        best = None
-        for candidate in waiting:
-            mine = dict(candidate.markers)
-            for anchor in in_site:
-                shared = sorted(set(mine) & set(dict(anchor.markers)))
-                if len(shared) >= max(3, min_markers) and (best is None or len(shared) > len(best[2])):
-                    best = (candidate, anchor, shared)
-        if best is None:
-            break
-        candidate, anchor, shared = best
-        theirs = dict(anchor.markers)
-        # every marker's four corners, not only its centre: its turn is known too
-        source = np.concatenate([np.asarray(dict(candidate.markers)[m], float) for m in shared])
-        target = np.concatenate([np.asarray(theirs[m], float) for m in shared])
-        spread = np.linalg.svd(target - target.mean(0), compute_uv=False)
-        waiting.remove(candidate)
-        if spread[1] < 0.02 * spread[0]:
-            continue  # on a line: the turn about it is unknown
-        fit = align_similarity(source, target)
-        rms = float(np.sqrt(np.mean(np.sum((fit.apply(source) - target) ** 2, axis=1))))
-        joins.append(SetJoin(candidate.id, anchor.id, fit.matrix(), tuple(shared), rms))
-        in_site.append(candidate)
-    site_ids = {s.id for s in in_site}
-    separate = {}
-    for s in summaries:
-        if s.id in site_ids:
-            continue
-        most = max((len(set(dict(s.markers)) & set(dict(a.markers))) for a in in_site), default=0)
-        if min_markers <= 0:
-            separate[s.id] = "joining sets is off (sfm.join-min-markers 0)"
-        elif not s.markers:
-            separate[s.id] = "it sees no ArUco marker in two or more of its photos"
-        else:
-            separate[s.id] = (
-                f"it shares {most} marker(s) with the sets in the site's frame ({max(3, min_markers)} needed, "
-                "not all on a line); photograph markers both sets see"
+def join_sets(
+    workdir: Path, summaries: list[SfmSummary], ingest: outputs.IngestOutputs, min_markers: int
+) -> SiteFrames:
+    """The sets joined into the site's frame by the photos or the markers they share
+    (``engine.sfm.site``), from each set's summary and cameras (in the stage's ``workdir``)."""
+    from ..sfm import site
+
+    evidence = []
+    for summary in summaries:
+        pixels = {p.name: p.pixel_sha256 for p in ingest.record.set(summary.id).photos}
+        cameras = [c for c in SfmCameras.read(workdir / summary.id).images if c.registered]
+        evidence.append(
+            site.SetEvidence(
+                summary.id,
+                summary.placed_by_control,
+                {m: np.asarray(corners, float) for m, corners in summary.markers},
+                {pixels[c.name]: (c.cam_from_world[:3, :3], c.camera().center) for c in cameras if c.name in pixels},
+                {pixels[c.name]: c.name for c in cameras if c.name in pixels},
             )
-    return SiteFrames(tuple(joins), separate)
+        )
+    return site.join_sets(evidence, min_markers)
 
 
 def reconstruct_set(

@@ -313,41 +313,61 @@ def test_the_control_options_at_their_defaults_leave_the_sfm_fingerprint_as_befo
 # ---------------------------------------------------------------------- sets joined by shared markers
 
 
-def _marker_summary(set_id: str, corners: dict[int, np.ndarray], control: SetControl | None = None) -> SfmSummary:
-    markers = tuple((m, tuple(tuple(float(v) for v in c) for c in quad)) for m, quad in sorted(corners.items()))
-    return dataclasses.replace(_summary(control, set_id), markers=markers)
-
-
 def _quads(centres: dict[int, tuple[float, float, float]]) -> dict[int, np.ndarray]:
     square = np.array([[-0.1, 0.1, 0], [0.1, 0.1, 0], [0.1, -0.1, 0], [-0.1, -0.1, 0]])
     return {m: np.asarray(c) + square for m, c in centres.items()}
 
 
+def _turn() -> Similarity:
+    turn = Similarity(0.5, np.linalg.qr(np.array([[1.0, 2, 0], [0, 1, 3], [1, 0, 1]]))[0], np.array([3.0, -1, 2]))
+    return turn if np.linalg.det(turn.rotation) > 0 else Similarity(0.5, -turn.rotation, turn.translation)
+
+
 def test_join_sets_by_shared_markers_and_say_why_a_set_stays_apart():
-    from engine.stages.sfm import join_sets
+    from engine.sfm.site import SetEvidence, join_sets
 
     site = _quads({0: (0, 0, 0), 1: (2, 0, 0), 2: (0, 1.5, 0), 3: (2, 1.5, 0.5), 7: (5, 5, 0)})
-    turn = Similarity(0.5, np.linalg.qr(np.array([[1.0, 2, 0], [0, 1, 3], [1, 0, 1]]))[0], np.array([3.0, -1, 2]))
-    if np.linalg.det(turn.rotation) < 0:
-        turn = Similarity(0.5, -turn.rotation, turn.translation)
+    turn = _turn()
     b = {m: turn.apply(q) for m, q in site.items() if m in (0, 1, 2, 3)}
     c = {m: q for m, q in site.items() if m in (0, 7)}  # two shared: not enough
-    frames = join_sets(
-        [_marker_summary("a", site), _marker_summary("b", b), _marker_summary("c", c), _summary(None, "d")], 3
-    )
+    sets = [
+        SetEvidence("a", False, site),
+        SetEvidence("b", False, b),
+        SetEvidence("c", False, c),
+        SetEvidence("d", False),
+    ]
+    frames = join_sets(sets, 3)
     (join,) = frames.joins
-    assert (join.id, join.to, join.markers) == ("b", "a", (0, 1, 2, 3)) and join.rms_m < 1e-9
+    assert (join.id, join.to, join.markers, join.photos) == ("b", "a", (0, 1, 2, 3), ()) and join.rms_m < 1e-9
     assert np.allclose(join.to_from_set, turn.inverse().matrix(), atol=1e-9)
-    assert frames.separate == {
-        "c": "it shares 2 marker(s) with the sets in the site's frame (3 needed, not all on a line); "
-        "photograph markers both sets see",
-        "d": "it sees no ArUco marker in two or more of its photos",
-    }
-    assert join_sets([_marker_summary("a", site), _marker_summary("b", b)], 0).joins == ()
+    why = (
+        "it shares 0 placed photo(s) (2 needed) and {} ArUco marker(s) (3 needed, not all on a line) with the sets "
+        "in the site's frame; put two or three photos of the overlap in both sets, or photograph markers both sets see"
+    )
+    assert frames.separate == {"c": why.format(2), "d": why.format(0)}
+    assert join_sets(sets[:2], 0).joins == ()
     # a set placed by control points is the site's frame, whichever comes first
-    placed = SetControl("cp.csv", "", (0.0, 0.0, 0.0), True, ())
-    frames = join_sets([_marker_summary("b", b), _marker_summary("a", site, placed)], 3)
+    frames = join_sets([SetEvidence("b", False, b), SetEvidence("a", True, site)], 3)
     assert [(j.id, j.to) for j in frames.joins] == [("b", "a")]
+
+
+def test_join_sets_by_shared_photos():
+    from engine.sfm.site import SetEvidence, join_sets
+
+    rng = np.random.default_rng(3)
+    turn = _turn()  # set b's frame from a's
+    photos_a, photos_b = {}, {}
+    for k in range(3):
+        r = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+        r = r if np.linalg.det(r) > 0 else -r
+        centre = rng.normal(size=3) * 2
+        photos_a[f"hash{k}"] = (r, centre)
+        photos_b[f"hash{k}"] = (r @ turn.rotation.T, turn.apply(centre[None])[0])  # the same camera, b's frame
+    b_names = {f"hash{k}": f"IMG_{k}.JPG" for k in range(3)}
+    frames = join_sets([SetEvidence("a", False, {}, photos_a), SetEvidence("b", False, {}, photos_b, b_names)], 3)
+    (join,) = frames.joins
+    assert join.photos == ("IMG_0.JPG", "IMG_1.JPG", "IMG_2.JPG") and join.markers == () and join.rms_m < 1e-9
+    assert np.allclose(join.to_from_set, turn.inverse().matrix(), atol=1e-9)
 
 
 def test_two_sets_of_one_scene_come_out_in_one_frame(tmp_path):
