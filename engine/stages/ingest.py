@@ -456,5 +456,9 @@ def _warn_cross_set_duplicates(manifest: IngestRecord, progress: StageProgress) 
     for s in manifest.sets:
         for p in s.photos:
             if p.sha256 in owner and owner[p.sha256] != s.name:
-                progress.warn("DUPLICATE_ACROSS_SETS", f"{p.source} is also in photo set {owner[p.sha256]!r}")
+                progress.warn(
+                    "DUPLICATE_ACROSS_SETS",
+                    f"{p.source} is also in photo set {owner[p.sha256]!r} (two or more such photos, placed in "
+                    "both, join the sets into one frame)",
+                )
             owner.setdefault(p.sha256, s.name)

@@ -408,3 +408,56 @@ def test_two_sets_of_one_scene_come_out_in_one_frame(tmp_path):
     truth = align_similarity(np.array(list(ours_left.values())), np.array([left.centers()[n] for n in ours_left]))
     errors = [np.linalg.norm(truth.apply(c[None])[0] - right.centers()[n]) for n, c in ours_right.items()]
     assert np.mean(errors) < 0.012, errors  # measured 5.9 mm: each set's markers triangulated from a 50-degree arc
+
+
+FOUNTAIN = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "strecha" / "fountain-P11"
+
+
+@pytest.mark.skipif(not FOUNTAIN.is_dir(), reason=f"the Strecha photos ({FOUNTAIN}) are absent")
+def test_two_sets_of_real_photos_sharing_three_photos_come_out_in_one_frame(tmp_path):
+    from engine.bench.ground_truth import read_strecha_scene
+    from engine.core.geometry import align_similarity
+
+    for name, numbers in (("fountain left", range(0, 7)), ("fountain right", range(4, 11))):
+        (tmp_path / name).mkdir()
+        for n in numbers:  # the photos are read from the shared data, linked, never copied
+            (tmp_path / name / f"{n:04d}.jpg").symlink_to(FOUNTAIN / "images" / f"{n:04d}.jpg")
+    job = tmp_path / "job"
+    run = run_engine(
+        "run",
+        "--job",
+        str(job),
+        "--photos",
+        f"fountain left={tmp_path / 'fountain left'}",
+        "--photos",
+        f"fountain right={tmp_path / 'fountain right'}",
+        "--until",
+        "sfm",
+        timeout=400,
+    )
+    assert run.returncode == 0, run.stderr[-3000:]
+    site = json.loads((job / "sfm" / "site.json").read_text())
+    (join,) = site["joins"]
+    assert (join["id"], join["to"], sorted(join["photos"])) == (
+        "fountain-right",
+        "fountain-left",
+        ["0004.png", "0005.png", "0006.png"],
+    )
+    truth = read_strecha_scene(FOUNTAIN)
+
+    def centres(set_id: str) -> dict[str, np.ndarray]:
+        cameras = json.loads((job / "sfm" / set_id / "cameras.json").read_text())["images"]
+        m = {c["name"]: np.array(c["cam_from_world"]) for c in cameras if c["registered"]}
+        return {n: -p[:3, :3].T @ p[:3, 3] for n, p in m.items()}
+
+    def true(name: str) -> np.ndarray:
+        return truth[f"{Path(name).stem}.jpg"].center
+
+    left, right = centres("fountain-left"), centres("fountain-right")
+    to_left = np.array(join["to_from_set"])
+    fit = align_similarity(np.array(list(left.values())), np.array([true(n) for n in left]))
+    errors = [
+        np.linalg.norm(fit.apply((to_left[:3, :3] @ c + to_left[:3, 3])[None])[0] - true(n)) for n, c in right.items()
+    ]
+    # measured 11.9 mm mean (27 mm for the photo furthest from the shared ones); each set alone: 4.3 and 4.9 mm
+    assert np.mean(errors) < 0.025, errors

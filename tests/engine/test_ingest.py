@@ -177,7 +177,10 @@ def test_several_sets_and_duplicates_across_sets(tmp_path, photo_factory):
     summary = [(s["id"], s["name"], len(s["photos"])) for s in sets]
     assert summary == [("east", "east", 3), ("west-side", "West side", 4)]
     cross = [w.message for w in run.of_type(protocol.WarningMessage) if w.code == "DUPLICATE_ACROSS_SETS"]
-    assert cross == [f"{west / 'shared.jpg'} is also in photo set 'east'"]
+    assert cross == [
+        f"{west / 'shared.jpg'} is also in photo set 'east' (two or more such photos, placed in both, "
+        "join the sets into one frame)"
+    ]
 
 
 def test_two_sets_with_one_name_are_refused(tmp_path, photo_factory):
