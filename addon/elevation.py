@@ -136,21 +136,21 @@ def _caption(body: str, size: float, colour: tuple, collection):
     return caption
 
 
-def _survey_heights(frame: dict, root) -> str:
-    """For an import placed by survey control points: the heights of the drawing's lowest and
-    highest corner in the survey's coordinates, for the caption; else nothing."""
+def _survey_heights(draft: dict, root) -> str:
+    """For an import placed by survey control points: the heights of the lowest and highest point
+    of the plane's outline in the survey's coordinates, for the caption; else nothing."""
     if root is None or "crs_origin" not in root:
         return ""
     origin = [float(v) for v in root["crs_origin"]]
-    lo, hi = frame["lo"], frame["hi"]
-    corners = [frame["origin"] + x * frame["u"] + y * frame["v"] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])]
-    heights = [float(c[2]) + origin[2] for c in corners]
-    return f"    heights {min(heights):.3f} to {max(heights):.3f} m ({root.get('crs', 'survey grid')})"
+    outline = np.asarray(draft["outline_uv"], float)
+    points = np.asarray(draft["origin"], float) + outline @ np.array([draft["u_axis"], draft["v_axis"]], float)
+    low, high = float(points[:, 2].min()) + origin[2], float(points[:, 2].max()) + origin[2]
+    return f"from {low:.3f} to {high:.3f} m high ({root.get('crs', 'survey grid')})"
 
 
 def _annotations(frame: dict, title: str, units: str, lift: float, collection, survey: str = "") -> list:
     """Scale bar and caption in the footer, ``lift`` in front of the plane; their datablocks. ``survey``
-    ends the caption (the drawing's heights in survey coordinates)."""
+    (the drawing's heights in survey coordinates) is the caption's second line."""
     u, v, n, origin = frame["u"], frame["v"], frame["normal"], frame["origin"]
     lo, hi = frame["lo"], frame["hi"]
     width, height = hi - lo
@@ -188,16 +188,18 @@ def _annotations(frame: dict, title: str, units: str, lift: float, collection, s
         ]
         made.append(_flat(f"yz elevation bar {k}", [c + (lift_white - lift) * n for c in corners], white, collection))
     label = f"{bar:g} m" if units == "metres" else f"{bar:g} units"
-    caption = _caption(
+    text = (
         f"{title}    scale bar {label}    {frame['pixel'] * (1000 if units == 'metres' else 1):g} "
-        f"{'mm' if units == 'metres' else 'units'} per pixel{survey}",
-        0.045 * height,
-        black,
-        collection,
+        f"{'mm' if units == 'metres' else 'units'} per pixel"
     )
+    # one line beside the bar; with the survey's heights, two smaller ones
+    lines = [(text, 0.045, 0.0)] if not survey else [(text, 0.032, 0.024), (survey, 0.032, -0.014)]
     rotation = Matrix((Vector(u.tolist()), Vector(v.tolist()), Vector(n.tolist()))).transposed().to_4x4()
-    caption.matrix_world = Matrix.Translation(Vector(at(x0 + bar + 0.04 * width, y0).tolist())) @ rotation
-    made.append(caption)
+    for body, size, rise in lines:
+        caption = _caption(body, size * height, black, collection)
+        where = at(x0 + bar + 0.04 * width, y0 + rise * height)
+        caption.matrix_world = Matrix.Translation(Vector(where.tolist())) @ rotation
+        made.append(caption)
     return made
 
 
@@ -217,7 +219,7 @@ def render_elevation(scene, obj, mm_per_pixel: float, out_dir: Path) -> Path:
     camera = _camera(f"Elevation {name}", frame, 2.0 * extent, _elevations_collection(root))
     temporary = bpy.data.collections.new("yz elevation annotations")
     scene.collection.children.link(temporary)
-    made = _annotations(frame, name, units, 0.5 * extent, temporary, _survey_heights(frame, root))
+    made = _annotations(frame, name, units, 0.5 * extent, temporary, _survey_heights(draft, root))
     # the survey alone: the import's scanned objects and damage regions, not its drafts, not the rest of the scene
     survey = {o.name for o in root.all_objects if o.get("kind") in ("element", "damage")}
     hidden = [(o, o.hide_render) for o in scene.objects if o.name not in survey and o not in made]

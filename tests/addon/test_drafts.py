@@ -5,6 +5,7 @@ drafts are near their boxes but not equal to them)."""
 import importlib
 import json
 import math
+import re
 import sys
 
 import bpy
@@ -157,7 +158,7 @@ def test_the_elevation_of_a_wall_is_orthographic_at_the_typed_scale(imported, tm
 
 
 def test_a_surveyed_import_keeps_its_origin_and_its_elevation_gives_survey_heights(addon, tmp_path):
-    crs = {"code": "EPSG:25833", "origin": [500000.0, 5601000.0, 0.0], "sets": ["set"], "file": "cp.csv"}
+    crs = {"code": "EPSG:25833", "origin": [500000.0, 5601000.0, 200.0], "sets": ["set"], "file": "cp.csv"}
     manifest = packages.write_package(
         tmp_path / "job" / "export", elements=1, damage_every=0, cameras=0, drafts=True, crs=crs
     )
@@ -166,15 +167,17 @@ def test_a_surveyed_import_keeps_its_origin_and_its_elevation_gives_survey_heigh
     job = addon.importer.finish()
     assert job is not None and not job.failed, job.failed if job else None
     root = scene.yingzao.imported_collection
-    assert root["crs"] == "EPSG:25833" and list(root["crs_origin"]) == [500000.0, 5601000.0, 0.0]
+    assert root["crs"] == "EPSG:25833" and list(root["crs_origin"]) == [500000.0, 5601000.0, 200.0]
     elevation = importlib.import_module(addon.__name__ + ".elevation")
     draft = manifest["objects"][0]["draft"]
-    frame = elevation.frame_of(draft, 2.0, 0.001)
-    lo, hi = frame["lo"], frame["hi"]
-    corners = [frame["origin"] + x * frame["u"] + y * frame["v"] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])]
-    low, high = min(c[2] for c in corners), max(c[2] for c in corners)
-    assert elevation._survey_heights(frame, root) == f"    heights {low:.3f} to {high:.3f} m (EPSG:25833)"
-    assert high - low > 0.3  # a wall's drawing spans its height
+    # the wall is the package's first box, 0.5 m on z = 0; its plane draft's outline spans about that
+    low, high = (
+        float(v)
+        for v in re.fullmatch(
+            r"from (\S+) to (\S+) m high \(EPSG:25833\)", elevation._survey_heights(draft, root)
+        ).groups()
+    )
+    assert low == pytest.approx(200.0, abs=0.03) and high == pytest.approx(200.5, abs=0.03)
     scene.yingzao.job_dir_used = str(tmp_path / "job")
     wall = next(o for o in root.all_objects if o.get("label") == "wall" and o.get("kind") == "element")
     for obj in scene.objects:
@@ -182,7 +185,7 @@ def test_a_surveyed_import_keeps_its_origin_and_its_elevation_gives_survey_heigh
     bpy.context.view_layer.objects.active = wall
     assert bpy.ops.yingzao.elevation(mm_per_pixel=5.0) == {"FINISHED"}
     root.pop("crs_origin")
-    assert elevation._survey_heights(frame, root) == ""
+    assert elevation._survey_heights(draft, root) == ""
 
 
 def test_the_panels_typed_scale_makes_the_elevation_and_one_undo_takes_it_back(imported, tmp_path):
