@@ -301,10 +301,14 @@ def frame_entry(sets: list[SfmSummary]) -> dict[str, Any]:
     parts = []
     for anchor, members in groups.items():
         if len(members) > 1 and anchor not in placed:
-            parts.append(f"sets {', '.join(members)} in the frame of set {anchor} (joined by shared markers)")
+            parts.append(f"sets {', '.join(members)} in the frame of set {anchor} (joined by shared photos or markers)")
     if not placed:
-        alone = "one frame per photo set" if not parts else "every other set in its own"
-        return {"frame": "z-up; " + "; ".join([*parts, alone]) if parts else f"z-up; {alone} (sets are not aligned)"}
+        if not parts:
+            return {"frame": "z-up; one frame per photo set (sets are not aligned)"}
+        alone = [members[0] for members in groups.values() if len(members) == 1]
+        if alone:
+            parts.append(f"sets {', '.join(alone)} in their own frames")
+        return {"frame": "z-up; " + "; ".join(parts)}
     control = next(by_id[i].control for i in placed if by_id[i].control is not None)
     assert control is not None
     others = [i for i in by_id if i not in placed]

@@ -181,8 +181,11 @@ def test_frame_entry_and_survey_centroids():
     assert frame_entry([_summary(None)]) == {"frame": "z-up; one frame per photo set (sets are not aligned)"}
     joined = dataclasses.replace(_summary(None, "north"), scale=SetScale("joined to wall"))
     assert frame_entry([_summary(None), joined, _summary(None, "stele")]) == {
-        "frame": "z-up; sets wall, north in the frame of set wall (joined by shared markers); "
-        "every other set in its own"
+        "frame": "z-up; sets wall, north in the frame of set wall (joined by shared photos or markers); "
+        "sets stele in their own frames"
+    }
+    assert frame_entry([_summary(None), joined]) == {
+        "frame": "z-up; sets wall, north in the frame of set wall (joined by shared photos or markers)"
     }
     surveyed = frame_entry([_summary(placed), joined, _summary(None, "stele")])
     assert surveyed["crs"]["sets"] == ["wall", "north"]
