@@ -193,8 +193,8 @@ class SfmConfig:
     )
     join_min_markers: int = _opt(
         3,
-        "sets that see this many of the same ArUco markers come out in one frame (the first set's, or the "
-        "survey's); 0: every set in its own frame",
+        "sets that see this many of the same ArUco markers, or share two or more photos, come out in one "
+        "frame (the first set's, or the survey's); 0: every set in its own frame",
         lo=0,
         hi=1000,
         added=True,
