@@ -245,11 +245,14 @@ def write_model(
     )
     started = time.monotonic()
     projections = outputs.projection_matrices(best, pinholes)
+    from ..sfm.scale import triangulate_markers
+
     observations = marker_sightings(cfg, projections, undistorted)
-    estimate = metric_scale(cfg, observations, projections)
+    corners3d = triangulate_markers(observations, projections)  # once, for the scale, the survey and the joins
+    estimate = metric_scale(cfg, observations, projections, corners3d)
     placement, new_from_model = None, None
     if control is not None:
-        placement, new_from_model = place_by_control(run, cfg, control, observations, projections)
+        placement, new_from_model = place_by_control(run, cfg, control, corners3d, observations, projections)
     timings["scale"] = time.monotonic() - started
     if new_from_model is not None:
         from ..sfm import scale
@@ -259,12 +262,10 @@ def write_model(
     elif estimate.metres_per_unit is not None:
         # Scaling about the origin keeps rotations and image coordinates; lengths become metres.
         new_from_model = Similarity(estimate.metres_per_unit, np.eye(3), np.zeros(3))
-    from ..sfm.scale import triangulate_markers
-
     moved = new_from_model or Similarity(1.0, np.eye(3), np.zeros(3))
     markers = tuple(
         (m, tuple((float(x), float(y), float(z)) for x, y, z in moved.apply(corners)))
-        for m, corners in sorted(triangulate_markers(observations, projections).items())
+        for m, corners in sorted(corners3d.items())
     )
     if new_from_model is not None:
         best.transform(
@@ -281,14 +282,13 @@ def write_model(
 
 
 def place_by_control(
-    run: SetRun, cfg: SfmConfig, control: "ControlPoints", observations: list, projections: dict
+    run: SetRun, cfg: SfmConfig, control: "ControlPoints", corners3d: dict, observations: list, projections: dict
 ) -> tuple[SetControl, Similarity | None]:
     """The set's fit to the control points, warnings for what the user should look at, and the
     transform into the package's frame (None when the set cannot be placed)."""
     from ..sfm.control import fit_control, marker_centres
-    from ..sfm.scale import triangulate_markers
 
-    centres = marker_centres(triangulate_markers(observations, projections), observations, projections)
+    centres = marker_centres(corners3d, observations, projections)
     fit = fit_control(centres, control, cfg.control_tolerance_m)
     x, y, z = (float(v) for v in control.origin)
     placement = SetControl(
@@ -376,8 +376,9 @@ def marker_sightings(cfg: SfmConfig, projections: dict, undistorted: Path) -> li
         raise EngineError("SFM_BAD_SCALE", str(exc), "use an OpenCV name such as DICT_4X4_50") from None
 
 
-def metric_scale(cfg: SfmConfig, observations: list, projections: dict) -> Any:
-    """The scale estimate from the markers' sightings (``marker_sightings``)."""
+def metric_scale(cfg: SfmConfig, observations: list, projections: dict, corners3d: dict) -> Any:
+    """The scale estimate from the markers' sightings (``marker_sightings``) and their triangulated
+    corners."""
     from ..sfm import scale
 
     if cfg.marker_size_m <= 0 and not cfg.scale_bar_ids:
@@ -385,7 +386,7 @@ def metric_scale(cfg: SfmConfig, observations: list, projections: dict) -> Any:
     if cfg.scale_bar_ids:
         first, second = cfg.scale_bar_ids  # two ids (SfmConfig.check)
         return scale.scale_from_bar(observations, projections, (first, second), cfg.scale_bar_m)
-    return scale.scale_from_markers(scale.triangulate_markers(observations, projections), cfg.marker_size_m)
+    return scale.scale_from_markers(corners3d, cfg.marker_size_m)
 
 
 def unregistered_reasons(database: Path, image_dir: Path, names: list[str], best: Any) -> dict[str, str]:
