@@ -217,22 +217,25 @@ def _control_csv(path: Path, survey: dict, moved: dict | None = None) -> Path:
     return _write(path, "\n".join(lines) + "\n")
 
 
+def _run_sfm(job: Path, photos: list[str], *options: str, timeout: float = 120):
+    """The engine run to the sfm stage on ``photos`` (NAME=FOLDER each) with ``options``."""
+    sets = [option for photo_set in photos for option in ("--photos", photo_set)]
+    return run_engine("run", "--job", str(job), *sets, "--until", "sfm", *options, timeout=timeout)
+
+
+def _camera_centres(job: Path, set_id: str) -> dict[str, np.ndarray]:
+    """A set's registered cameras' centres, from its cameras.json."""
+    cameras = json.loads((job / "sfm" / set_id / "cameras.json").read_text())["images"]
+    poses = {c["name"]: np.array(c["cam_from_world"]) for c in cameras if c["registered"]}
+    return {name: -m[:3, :3].T @ m[:3, 3] for name, m in poses.items()}
+
+
 def test_sfm_places_a_set_in_the_survey_grid(tmp_path, control_scene):
     folder, scene, survey = control_scene
     csv_path = _control_csv(tmp_path / "control.csv", survey)
     job = tmp_path / "job"
-    run = run_engine(
-        "run",
-        "--job",
-        str(job),
-        "--photos",
-        f"floor={folder / 'floor'}",
-        "--until",
-        "sfm",
-        "--sfm.control-points",
-        str(csv_path),
-        "--sfm.control-crs",
-        "EPSG:25833",
+    run = _run_sfm(
+        job, [f"floor={folder / 'floor'}"], "--sfm.control-points", str(csv_path), "--sfm.control-crs", "EPSG:25833"
     )
     assert run.returncode == 0, run.stderr[-3000:]
     quality = json.loads((job / "sfm" / "floor" / "sfm.json").read_text())
@@ -245,13 +248,11 @@ def test_sfm_places_a_set_in_the_survey_grid(tmp_path, control_scene):
     metrics = {m.name: m for m in run.of_type(protocol.Metric)}
     assert metrics["check_rms"].unit == "mm" and metrics["check_rms"].value < 2.0
     # the cameras are where the survey grid (less the origin) puts them; measured 3.2 mm mean
-    cameras = json.loads((job / "sfm" / "floor" / "cameras.json").read_text())
     origin = np.array(control["origin"])
-    errors = []
-    for entry in cameras["images"]:
-        m = np.array(entry["cam_from_world"])
-        true = SURVEY_R @ scene.centers()[entry["name"]] + SURVEY_T - origin
-        errors.append(np.linalg.norm(-m[:3, :3].T @ m[:3, 3] - true))
+    errors = [
+        np.linalg.norm(centre - (SURVEY_R @ scene.centers()[name] + SURVEY_T - origin))
+        for name, centre in _camera_centres(job, "floor").items()
+    ]
     assert np.mean(errors) < 0.008, errors
 
 
@@ -259,17 +260,7 @@ def test_a_mistyped_control_point_is_left_out_with_a_warning(tmp_path, control_s
     folder, _, survey = control_scene
     csv_path = _control_csv(tmp_path / "control.csv", survey, moved={3: np.array([0.0, 0.0, 0.25])})
     job = tmp_path / "job"
-    run = run_engine(
-        "run",
-        "--job",
-        str(job),
-        "--photos",
-        f"floor={folder / 'floor'}",
-        "--until",
-        "sfm",
-        "--sfm.control-points",
-        str(csv_path),
-    )
+    run = _run_sfm(job, [f"floor={folder / 'floor'}"], "--sfm.control-points", str(csv_path))
     assert run.returncode == 0, run.stderr[-3000:]
     warnings = [w for w in run.of_type(protocol.WarningMessage) if w.code == "SFM_CONTROL_LEFT_OUT"]
     assert len(warnings) == 1 and warnings[0].message.startswith("floor: control point 3 was left out of the fit")
@@ -282,17 +273,7 @@ def test_a_bad_control_file_is_refused_before_any_work(tmp_path, control_scene):
     folder, _, _ = control_scene
     csv_path = _write(tmp_path / "control.csv", "id,x,y,z\n4,500121.9,5600567.1\n")
     job = tmp_path / "job"
-    run = run_engine(
-        "run",
-        "--job",
-        str(job),
-        "--photos",
-        f"floor={folder / 'floor'}",
-        "--until",
-        "sfm",
-        "--sfm.control-points",
-        str(csv_path),
-    )
+    run = _run_sfm(job, [f"floor={folder / 'floor'}"], "--sfm.control-points", str(csv_path))
     assert run.returncode != 0 and run.error.code == "JOB_INVALID"
     assert run.error.message == (
         f"{csv_path}, line 2: '4' needs three coordinates x, y, z in metres, got '500121.9', '5600567.1', ''"
@@ -383,31 +364,14 @@ def test_two_sets_of_one_scene_come_out_in_one_frame(tmp_path):
         tmp_path / "right", views=10, marker_size=CONTROL_SIDE, marker_positions=SPOTS, arc_deg=50, arc_centre_deg=22
     )
     job = tmp_path / "job"
-    run = run_engine(
-        "run",
-        "--job",
-        str(job),
-        "--photos",
-        f"left={tmp_path / 'left'}",
-        "--photos",
-        f"right={tmp_path / 'right'}",
-        "--until",
-        "sfm",
-        timeout=240,
-    )
+    run = _run_sfm(job, [f"left={tmp_path / 'left'}", f"right={tmp_path / 'right'}"], timeout=240)
     assert run.returncode == 0, run.stderr[-3000:]
     site = json.loads((job / "sfm" / "site.json").read_text())
     assert [(j["id"], j["to"], j["markers"]) for j in site["joins"]] == [("right", "left", [0, 1, 2, 3, 4])]
 
-    def centres(set_id: str) -> dict[str, np.ndarray]:
-        cameras = json.loads((job / "sfm" / set_id / "cameras.json").read_text())["images"]
-        return {
-            c["name"]: -np.array(c["cam_from_world"])[:3, :3].T @ np.array(c["cam_from_world"])[:3, 3] for c in cameras
-        }
-
     to_left = np.array(site["joins"][0]["to_from_set"])
-    ours_left = centres("left")
-    ours_right = {n: to_left[:3, :3] @ c + to_left[:3, 3] for n, c in centres("right").items()}
+    ours_left = _camera_centres(job, "left")
+    ours_right = {n: to_left[:3, :3] @ c + to_left[:3, 3] for n, c in _camera_centres(job, "right").items()}
     truth = align_similarity(np.array(list(ours_left.values())), np.array([left.centers()[n] for n in ours_left]))
     errors = [np.linalg.norm(truth.apply(c[None])[0] - right.centers()[n]) for n, c in ours_right.items()]
     assert np.mean(errors) < 0.012, errors  # measured 5.9 mm: each set's markers triangulated from a 50-degree arc
@@ -426,16 +390,9 @@ def test_two_sets_of_real_photos_sharing_three_photos_come_out_in_one_frame(tmp_
         for n in numbers:  # the photos are read from the shared data, linked, never copied
             (tmp_path / name / f"{n:04d}.jpg").symlink_to(FOUNTAIN / "images" / f"{n:04d}.jpg")
     job = tmp_path / "job"
-    run = run_engine(
-        "run",
-        "--job",
-        str(job),
-        "--photos",
-        f"fountain left={tmp_path / 'fountain left'}",
-        "--photos",
-        f"fountain right={tmp_path / 'fountain right'}",
-        "--until",
-        "sfm",
+    run = _run_sfm(
+        job,
+        [f"fountain left={tmp_path / 'fountain left'}", f"fountain right={tmp_path / 'fountain right'}"],
         timeout=400,
     )
     assert run.returncode == 0, run.stderr[-3000:]
@@ -448,15 +405,10 @@ def test_two_sets_of_real_photos_sharing_three_photos_come_out_in_one_frame(tmp_
     )
     truth = read_strecha_scene(FOUNTAIN)
 
-    def centres(set_id: str) -> dict[str, np.ndarray]:
-        cameras = json.loads((job / "sfm" / set_id / "cameras.json").read_text())["images"]
-        m = {c["name"]: np.array(c["cam_from_world"]) for c in cameras if c["registered"]}
-        return {n: -p[:3, :3].T @ p[:3, 3] for n, p in m.items()}
-
     def true(name: str) -> np.ndarray:
         return truth[f"{Path(name).stem}.jpg"].center
 
-    left, right = centres("fountain-left"), centres("fountain-right")
+    left, right = _camera_centres(job, "fountain-left"), _camera_centres(job, "fountain-right")
     to_left = np.array(join["to_from_set"])
     fit = align_similarity(np.array(list(left.values())), np.array([true(n) for n in left]))
     errors = [
