@@ -31,6 +31,7 @@ Sampler = Literal["proposal", "occupancy"]
 SurfaceMethod = Literal["mvs", "fusion", "density"]
 LabelSource = Literal["both", "photos", "field"]
 Labelling = Literal["graphcut", "diffuse"]
+Matching = Literal["auto", "exhaustive", "sequential", "retrieval"]
 
 
 def _opt(
@@ -146,14 +147,31 @@ class SfmConfig:
         "auto",
         "one camera for the whole set: auto (when every photo has the same size and camera), yes, no",
     )
+    matching: Matching = _opt(
+        "auto",
+        "photo pairs to match: auto (every pair up to exhaustive-max-images photos, retrieval beyond), "
+        "exhaustive, sequential (names in the order taken) or retrieval (each photo's most similar photos)",
+        added=True,
+    )
     exhaustive_max_images: int = _opt(
         50,
-        "match every pair of photos up to this many photos; beyond, sequential matching with loop pairs",
+        "matching auto: match every pair of photos up to this many photos; beyond, retrieval",
         lo=2,
         hi=100000,
     )
     sequential_overlap: int = _opt(
         15, "sequential matching: each photo is matched with this many successors", lo=1, hi=1000
+    )
+    retrieval_neighbours: int = _opt(
+        12,
+        "retrieval matching: each photo is matched with this many of its most similar photos "
+        "(by visual words of its SIFT features)",
+        lo=1,
+        hi=1000,
+        added=True,
+    )
+    retrieval_sequential: int = _opt(
+        3, "retrieval matching: and with this many photos that follow it by name", lo=0, hi=1000, added=True
     )
     min_registered_fraction: float = _opt(
         0.5, "fail if fewer than this share of a set's photos register", lo=0, hi=1, lo_open=True

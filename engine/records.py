@@ -304,7 +304,7 @@ class SfmSummary:
     registered: int
     total: int
     models: int  # the separate models mapping made (the largest is kept)
-    matching: str  # "exhaustive" or "sequential"
+    matching: str  # "exhaustive", "sequential" or "retrieval"
     pairs: int
     shared_intrinsics: bool
     mean_reprojection_error_px: float

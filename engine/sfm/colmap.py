@@ -149,16 +149,24 @@ def initial_params(camera_model: str, focal_px: float, width: int, height: int) 
     return ",".join(values[key] for key in layout.split(","))
 
 
-def image_pairs(names: list[str], *, exhaustive_max: int, overlap: int) -> tuple[str, list[tuple[str, str]]]:
-    """The pairs to match: all pairs up to ``exhaustive_max`` images, else sequential.
+def matching_mode(matching: str, count: int, exhaustive_max: int) -> str:
+    """The pairing a set of ``count`` photos gets from ``--sfm.matching``: ``auto`` is every pair
+    up to ``exhaustive_max`` photos and retrieval beyond."""
+    if matching != "auto":
+        return matching
+    return "exhaustive" if count <= exhaustive_max else "retrieval"
+
+
+def image_pairs(names: list[str], *, mode: str, overlap: int) -> list[tuple[str, str]]:
+    """The pairs to match, ``exhaustive`` (all pairs) or ``sequential``.
 
     Sequential pairs each image with its ``overlap`` successors and, quadratically
-    further, with images 2^k steps ahead, which closes loops around an object without
-    a vocabulary tree (none can be downloaded here).
+    further, with images 2^k steps ahead, which closes loops around an object when the
+    names follow the walk (retrieval, :mod:`.retrieval`, does not need them to).
     """
     n = len(names)
-    if n <= exhaustive_max:
-        return "exhaustive", [(names[i], names[j]) for i in range(n) for j in range(i + 1, n)]
+    if mode == "exhaustive":
+        return [(names[i], names[j]) for i in range(n) for j in range(i + 1, n)]
     pairs = set()
     for i in range(n):
         for step in range(1, overlap + 1):
@@ -168,7 +176,7 @@ def image_pairs(names: list[str], *, exhaustive_max: int, overlap: int) -> tuple
             pairs.add((i, (i + step) % n))
             step *= 2
     ordered = sorted({(min(a, b), max(a, b)) for a, b in pairs if a != b})
-    return "sequential", [(names[a], names[b]) for a, b in ordered]
+    return [(names[a], names[b]) for a, b in ordered]
 
 
 def pair_list(pairs: list[tuple[str, str]]) -> str:
@@ -301,3 +309,21 @@ def undistort(
         write_image(out_dir / image.name, warped, [cv2.IMWRITE_PNG_COMPRESSION, 1])
         report(done + 1, len(images), f"undistorted {image.name}")
     return time.monotonic() - started
+
+
+def read_descriptors(database: Path, names: list[str], per_image: int, seed: int) -> list[np.ndarray]:
+    """Up to ``per_image`` SIFT descriptors (float32 [m, 128]) of each of ``names`` from the
+    database (none for a photo it lacks), a seeded random choice where a photo has more."""
+    rng = np.random.default_rng(seed)
+    db = pycolmap.Database.open(database)
+    try:
+        ids = {image.name: image.image_id for image in db.read_all_images()}
+        out = []
+        for name in names:
+            data = np.asarray(db.read_descriptors(ids[name]).data) if name in ids else np.zeros((0, 128))
+            if len(data) > per_image:
+                data = data[np.sort(rng.choice(len(data), per_image, replace=False))]
+            out.append(data.astype(np.float32))
+        return out
+    finally:
+        db.close()

@@ -1,9 +1,9 @@
 """Stage ``sfm``: cameras and sparse points for every photo set, in metres when markers say so.
 
-Each photo set is reconstructed on its own (pycolmap: SIFT, exhaustive or sequential
-matching, incremental mapping, keep the largest model, undistort), then scaled from
-ArUco markers or a scale bar when the job gives their size, and normalised into the
-unit box the field works in.
+Each photo set is reconstructed on its own (pycolmap: SIFT, exhaustive matching or, beyond
+50 photos, the pairs retrieval chooses, incremental mapping, keep the largest model,
+undistort), then scaled from ArUco markers or a scale bar when the job gives their size, and
+normalised into the unit box the field works in.
 
 Outputs in ``sfm/<set id>/``: ``sparse/`` (the COLMAP model with the original
 cameras), ``undistorted/images/`` (pinhole images), ``cameras.json`` (per photo: K,
@@ -184,13 +184,29 @@ def register(
         cancel=progress.cancel,
         report=report,
     )
-    mode, pairs = colmap.image_pairs(names, exhaustive_max=cfg.exhaustive_max_images, overlap=cfg.sequential_overlap)
+    mode, pairs = pairs_to_match(cfg, database, names, timings)
     timings["match"] = colmap.match(database, pairs, work, cancel=progress.cancel, report=report)
     models, timings["map"] = colmap.map_images(
         database, image_dir, work / "models", total=len(names), seed=cfg.seed, cancel=progress.cancel, report=report
     )
     progress.check()
     return models, mode, pairs
+
+
+def pairs_to_match(cfg: SfmConfig, database: Path, names: list[str], timings: dict[str, float]) -> tuple[str, list]:
+    """The matching mode (``--sfm.matching``, ``auto`` resolved) and the pairs of ``names`` to
+    match; retrieval reads the descriptors extracted into ``database`` (its time: ``retrieve``)."""
+    from ..sfm import colmap, retrieval
+
+    mode = colmap.matching_mode(cfg.matching, len(names), cfg.exhaustive_max_images)
+    if mode != "retrieval":
+        return mode, colmap.image_pairs(names, mode=mode, overlap=cfg.sequential_overlap)
+    descriptors = colmap.read_descriptors(database, names, retrieval.DESCRIPTORS_PER_IMAGE, cfg.seed)
+    found = retrieval.retrieval_pairs(
+        descriptors, neighbours=cfg.retrieval_neighbours, sequential=cfg.retrieval_sequential, seed=cfg.seed
+    )
+    timings["retrieve"] = found.seconds
+    return mode, [(names[a], names[b]) for a, b in found.pairs]
 
 
 def check_registered(

@@ -243,14 +243,15 @@ def test_marker_triangulation_and_scale_are_exact_on_perfect_observations():
 
 
 def test_pairs_are_exhaustive_for_small_sets_and_sequential_with_loops_beyond():
-    from engine.sfm.colmap import image_pairs
+    from engine.sfm.colmap import image_pairs, matching_mode
 
     names = [f"{i:03d}.png" for i in range(10)]
-    mode, pairs = image_pairs(names, exhaustive_max=10, overlap=3)
-    assert mode == "exhaustive" and len(pairs) == 45 and len(set(pairs)) == 45
+    assert matching_mode("auto", 10, 10) == "exhaustive" and matching_mode("auto", 11, 10) == "retrieval"
+    assert matching_mode("sequential", 10, 10) == "sequential"
+    pairs = image_pairs(names, mode="exhaustive", overlap=3)
+    assert len(pairs) == 45 and len(set(pairs)) == 45
     names = [f"{i:03d}.png" for i in range(100)]
-    mode, pairs = image_pairs(names, exhaustive_max=50, overlap=5)
-    assert mode == "sequential"
+    pairs = image_pairs(names, mode="sequential", overlap=5)
     index = {n: i for i, n in enumerate(names)}
     steps = {(index[b] - index[a]) % 100 for a, b in pairs} | {(index[a] - index[b]) % 100 for a, b in pairs}
     assert {1, 2, 3, 4, 5, 10, 20, 40, 80} <= steps  # neighbours, then loop-closing jumps
