@@ -4,7 +4,8 @@ The mesh stage and ``python -m engine.bench extract`` both call :func:`build_sur
 so the benchmark's three surfaces side by side are exactly what ``mesh.method`` ships:
 
 - ``mvs``: the depth stage's filtered multi-view stereo maps fused into a truncated
-  signed distance field over the region their points fill (no camera sits inside it);
+  signed distance field over the region their points fill (no camera sits inside it), a
+  block of the lattice at a time (``blocks.py``: memory follows the surface);
 - ``fusion``: the field's median depth rendered from every training photo, fused the
   same way over the region the field occupies;
 - ``density``: marching cubes on the field's density.
@@ -18,6 +19,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from . import surface as extraction
+from .blocks import fused_blocks
 from .field_io import SavedField
 
 METHODS = ("mvs", "fusion", "density")
@@ -100,9 +102,8 @@ def build_surface(
             )
             lap("depths")
         band, fusing = cfg.truncation * region.spacing, report(f"{name}: fusing the depth maps")
-        tsdf, weight = extraction.fuse_depths(depths, region, band, cfg.band_stretch, progress=fusing)
+        surface = fused_blocks(depths, region, band, cfg.band_stretch, progress=fusing)
         lap("fusion")
-        surface = extraction.fused_surface(tsdf, weight, region)
         keep = extraction.consistent_faces(surface, depths, region.spacing, cfg.min_support)
         surface = extraction.compact(extraction.Surface(surface.vertices, surface.faces[keep]))
     lap("contour")

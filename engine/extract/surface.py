@@ -99,9 +99,23 @@ class Region:
     spacing: float
     counts: tuple[int, int, int]
     extent: float = 1.0  # half-side of the cube the mask covers (1: the unit box)
+    # a block of a larger lattice (:func:`fused_blocks`): the index of its first point there; ``origin``
+    # stays the larger lattice's, so a point's position is computed the same way in every block
+    first: tuple[int, int, int] = (0, 0, 0)
 
     def axes(self) -> list[np.ndarray]:
-        return [self.origin[i] + np.arange(self.counts[i]) * self.spacing for i in range(3)]
+        return [self.origin[i] + (self.first[i] + np.arange(self.counts[i])) * self.spacing for i in range(3)]
+
+    def block(self, lo: np.ndarray, hi: np.ndarray) -> "Region":
+        """The lattice points ``lo`` to ``hi`` (exclusive; indices into this lattice) as a region."""
+        counts = tuple(int(v) for v in np.asarray(hi) - np.asarray(lo))
+        first = tuple(int(a + b) for a, b in zip(self.first, lo))
+        return Region(self.mask, self.origin, self.spacing, counts, self.extent, first)  # type: ignore[arg-type]
+
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """The lattice's first and last point."""
+        first = np.asarray(self.first)
+        return self.origin + first * self.spacing, self.origin + (first + np.asarray(self.counts) - 1) * self.spacing
 
     def contains(self, points: np.ndarray) -> np.ndarray:
         c = self.mask.shape[0]
@@ -313,6 +327,11 @@ def behind_edge(depth: np.ndarray, truncation: float) -> np.ndarray:
         return nearest < depth - truncation
 
 
+def voting_views(depths: list[DepthView], truncation: float, max_stretch: float = 4.0) -> list[tuple]:
+    """Every depth map's :func:`_voting_view`: made once, used by every block of the lattice."""
+    return [_voting_view(view, truncation, max_stretch) for view in depths]
+
+
 def _voting_view(view: DepthView, truncation: float, max_stretch: float = 4.0) -> tuple:
     """(camera, depth, per-pixel vote weight, far-vote weight, per-pixel band along the ray) of one depth
     map, as tensors. A pixel whose ray ends on nothing next to one that hits carves nothing: the voxels
@@ -351,7 +370,12 @@ def _voting_view(view: DepthView, truncation: float, max_stretch: float = 4.0) -
 
 
 def fuse_depths(
-    depths: list[DepthView], region: Region, truncation: float, max_stretch: float = 4.0, progress=None
+    depths: list[DepthView],
+    region: Region,
+    truncation: float,
+    max_stretch: float = 4.0,
+    progress=None,
+    voting: list | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Truncated signed distances (Curless & Levoy 1996) of the region's lattice from the
     depth maps: (tsdf [nx, ny, nz] in [-1, 1], observation count). A lattice point a view
@@ -362,9 +386,9 @@ def fuse_depths(
     (:func:`incidence_weights`) times its ``confidence`` (a pixel filled from the field:
     :data:`FIELD_WEIGHT`); a vote far in front of the surface weighs its pixel's incidence
     (1 where the ray ends on nothing), or :data:`EDGE_FAR_WEIGHT` from a pixel next to a depth
-    edge (:func:`behind_edge`)."""
+    edge (:func:`behind_edge`). ``voting``: the views' :func:`voting_views`, when made already."""
     nx, ny, nz = region.counts
-    cams = [_voting_view(view, truncation, max_stretch) for view in depths]
+    cams = voting if voting is not None else voting_views(depths, truncation, max_stretch)
     # only the lattice points inside the region, slab by slab
     lattice = []
     for i in range(nx):
@@ -375,7 +399,7 @@ def fuse_depths(
     chunk = 2_000_000
     for first in range(0, len(flat), chunk):
         ijk = np.stack(np.unravel_index(flat[first : first + chunk], region.counts), 1)
-        x = torch.from_numpy((region.origin + ijk * region.spacing).astype(np.float32))
+        x = torch.from_numpy((region.origin + (ijk + np.asarray(region.first)) * region.spacing).astype(np.float32))
         part = slice(first, first + chunk)
         for camera, depth, pixel_weight, far_weight, pixel_band in cams:
             uv, z = camera.project_torch(x, min_depth=1e-6)
@@ -402,6 +426,16 @@ def fuse_depths(
 
 def fused_surface(tsdf: np.ndarray, weight: np.ndarray, region: Region, min_weight: float = 1.0) -> Surface:
     """The zero level of the fused distances, only in cubes all of whose corners were observed."""
+    verts, faces = observed_contour(tsdf, weight, min_weight)
+    if not len(faces):
+        raise ValueError("the fused depth maps hold no surface (no observed sign change)")
+    return compact(Surface(region.origin + (verts + np.asarray(region.first)) * region.spacing, faces))
+
+
+def observed_contour(tsdf: np.ndarray, weight: np.ndarray, min_weight: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """The zero level of ``tsdf`` in the cubes whose corners were all observed: (vertices [V, 3] in
+    the lattice's units from its first point, faces [F, 3]; empty when nothing is observed on both
+    sides)."""
     observed = weight >= min_weight
     tsdf = tsdf.copy()
     # space right behind an observed surface is solid even where no view's truncation band
@@ -423,17 +457,14 @@ def fused_surface(tsdf: np.ndarray, weight: np.ndarray, region: Region, min_weig
                 ]
     values = np.where(observed, tsdf, 1.0).astype(np.float32)
     if not ((values[observed] < 0).any() and (values[observed] > 0).any()):
-        raise ValueError("the fused depth maps hold no surface (no observed sign change)")
+        return np.zeros((0, 3)), np.zeros((0, 3), np.int64)
     # contour everything (unobserved counts as empty), then keep the faces of fully
     # observed cubes: scikit-image's own mask argument misplaces vertices next to
     # masked cubes (measured: 0.5 lattice cells of error on an analytic sphere)
-    verts, faces, _, _ = measure.marching_cubes(
-        values, level=0.0, spacing=(region.spacing,) * 3, gradient_direction="descent", allow_degenerate=False
-    )
-    centroid_cell = np.floor(verts[faces].mean(1) / region.spacing).astype(np.int64)
-    centroid_cell = np.clip(centroid_cell, 0, np.array(cube.shape) - 1)
+    verts, faces, _, _ = measure.marching_cubes(values, level=0.0, gradient_direction="descent", allow_degenerate=False)
+    centroid_cell = np.clip(np.floor(verts[faces].mean(1)).astype(np.int64), 0, np.array(cube.shape) - 1)
     keep = cube[centroid_cell[:, 0], centroid_cell[:, 1], centroid_cell[:, 2]]
-    return compact(Surface(verts.astype(np.float64) + region.origin, faces[keep].astype(np.int64)))
+    return verts.astype(np.float64), faces[keep].astype(np.int64)
 
 
 def consistent_faces(surface: Surface, depths: list[DepthView], tolerance: float, min_support: int = 2) -> np.ndarray:
