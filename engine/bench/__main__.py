@@ -4,7 +4,7 @@ owns its options (``add_arguments``), its one-line ``HELP`` and its ``main(args)
 import argparse
 import sys
 
-from . import control, depth, drafts, extract, field, heldout, ipsa, labels, sfm
+from . import control, depth, drafts, extract, field, fusion, heldout, ipsa, labels, scaling, sfm
 
 BENCHMARKS = {
     "sfm": sfm,
@@ -16,6 +16,8 @@ BENCHMARKS = {
     "heldout": heldout,
     "drafts": drafts,
     "control": control,
+    "fusion": fusion,
+    "scaling": scaling,
 }
 
 
