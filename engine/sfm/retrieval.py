@@ -106,8 +106,11 @@ def similarity(histograms: np.ndarray) -> np.ndarray:
 
 
 def photo_similarity(descriptors: list[np.ndarray], seed: int) -> tuple[np.ndarray, int]:
-    """The photos' similarity matrix from their descriptors, and the number of words learnt."""
+    """The photos' similarity matrix from their descriptors, and the number of words learnt (0,
+    and no similarity, when no photo has a feature: the mapper then says the set cannot be placed)."""
     rng = np.random.default_rng(seed)
+    if not any(len(d) for d in descriptors):
+        return np.zeros((len(descriptors), len(descriptors))), 0
     pool = np.concatenate([d for d in descriptors if len(d)], axis=0)
     training = pool[rng.choice(len(pool), min(len(pool), TRAINING_DESCRIPTORS), replace=False)]
     count = int(min(MAX_WORDS, max(64, len(training) // 30)))

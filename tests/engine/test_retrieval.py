@@ -55,6 +55,11 @@ def test_parts_that_share_nothing_are_bridged_by_their_most_similar_pair():
     assert (2, 4) in pairs and len(pairs) == 7
 
 
+def test_photos_without_features_still_get_pairs():
+    found = retrieval.retrieval_pairs([np.zeros((0, 128), np.float32)] * 5, neighbours=2, sequential=1, seed=0)
+    assert found.words == 0 and found.bridges == 0 and len(found.pairs) >= 4  # one part: the mapper decides
+
+
 def test_words_are_the_centres_of_separate_clusters():
     rng = np.random.default_rng(1)
     centres = rng.uniform(0, 200, size=(8, 128)).astype(np.float32)
