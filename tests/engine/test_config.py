@@ -167,7 +167,8 @@ def test_word_options_take_the_words_of_their_type():
         if choices_of(spec)
     }
     assert words["field.optimizer"] == ("adam", "adamw") and words["mesh.method"] == ("mvs", "fusion", "density")
-    assert len(words) == 8
+    assert words["sfm.matching"] == ("auto", "exhaustive", "sequential", "retrieval")
+    assert len(words) == 9
     for stage, cls in stage_sections().items():
         for spec in dataclasses.fields(cls):
             if choices_of(spec):
