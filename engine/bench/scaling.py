@@ -32,6 +32,7 @@ import numpy as np
 
 from ..core.geometry import align_similarity
 from .engine_run import REPO
+from .sfm import machine
 
 HELP = "structure-from-motion's pairs, time, memory and accuracy as the photos grow"
 
@@ -131,12 +132,6 @@ def against_truth(job: Path, truth: Any) -> dict[str, Any]:
         "cameras_max_mm": float(distance.max() * 1000),
         "sparse_median_mm": sparse["sparse_median_m"] * 1000,
     }
-
-
-def machine() -> dict[str, Any]:
-    import platform
-
-    return {"cpus": len(os.sched_getaffinity(0)), "platform": platform.platform()}
 
 
 HEADER = (
