@@ -39,7 +39,7 @@ demo: env
 env-engine: $(ENGINE_VENV)/.installed
 env-blender: $(BLENDER_VENV)/.installed
 
-$(ENGINE_VENV)/.installed: engine/requirements.txt tests/requirements-engine.txt
+$(ENGINE_VENV)/.installed: engine/requirements.txt engine/requirements-ray.txt tests/requirements-engine.txt
 	test -x $(ENGINE_PY) || $(PYTHON) -m venv $(ENGINE_VENV)
 	$(ENGINE_PY) -m pip install --quiet -r tests/requirements-engine.txt
 	touch $@

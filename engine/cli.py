@@ -2,8 +2,10 @@
 
     python -m engine run --job DIR --photos [NAME=]PATH [--photos ...]
                          [--preset draft|standard|high] [--device auto|cpu|cuda]
+                         [--workers N] [--cluster ADDRESS]
                          [--until STAGE] [--json] [--<stage>.<option> VALUE ...]
-    python -m engine <stage> --job DIR [--force] [--json] [--<stage>.<option> VALUE ...]
+    python -m engine <stage> --job DIR [--force] [--json] [--workers N] [--cluster ADDRESS]
+                         [--<stage>.<option> VALUE ...]
 
 ``run`` creates or updates the job and runs every stage that is not already done;
 ``<stage>`` runs one stage of an existing job. With ``--json`` stdout carries only
@@ -18,7 +20,7 @@ import sys
 import traceback
 from pathlib import Path
 
-from . import __version__
+from . import __version__, workers
 from .cancel import CancelToken
 from .config import DEVICES, PRESETS, add_config_arguments, overrides_from_args
 from .core import protocol
@@ -81,6 +83,20 @@ def _common_arguments(sub: argparse.ArgumentParser) -> None:
     """The job, the output mode and every stage's options: what ``run`` and each stage command take."""
     sub.add_argument("--job", required=True, type=Path, help="the job folder (created if needed)")
     sub.add_argument("--json", action="store_true", help="print only protocol lines (JSON, one per line) on stdout")
+    sub.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        metavar="N",
+        help="photos worked on at once, on a local Ray instance when over 1 (default: the job's, or 1: "
+        "in this process); the results are the same",
+    )
+    sub.add_argument(
+        "--cluster",
+        default=None,
+        metavar="ADDRESS",
+        help="run the per-photo work on this Ray cluster ('ray start --head' prints it; '' for none)",
+    )
     sub.add_argument(
         "--stop-with-parent",
         action="store_true",
@@ -164,6 +180,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return _main(args, reporter)
     finally:
+        workers.stop()  # a local Ray instance ends with the engine
         reporter.close()
 
 
@@ -238,12 +255,22 @@ def _prepare_job(args: argparse.Namespace, root: Path, photo_sets: list | None) 
             if photo_sets is None:
                 photo_sets = Job.open(root).spec.photo_sets
             attach_labels(photo_sets, args.labels)
-        return Job.create_or_update(
-            root, photo_sets, args.preset, getattr(args, "device", None), overrides_from_args(args)
+        job = Job.create_or_update(
+            root,
+            photo_sets,
+            args.preset,
+            getattr(args, "device", None),
+            overrides_from_args(args),
+            workers=args.workers,
+            cluster=args.cluster,
         )
-    job = Job.open(root)
-    overrides = overrides_from_args(args)
-    return Job.create_or_update(root, None, None, None, overrides) if overrides else job
+    else:
+        job = Job.open(root)
+        overrides = overrides_from_args(args)
+        if overrides or args.workers is not None or args.cluster is not None:
+            job = Job.create_or_update(root, None, None, None, overrides, workers=args.workers, cluster=args.cluster)
+    workers.require_ray(job.spec.pool_workers)
+    return job
 
 
 def _internal(reporter: Reporter, exc: BaseException) -> int:

@@ -20,6 +20,10 @@ class EngineError(Exception):
         self.message = message
         self.hint = hint
 
+    def __reduce__(self) -> tuple[type["EngineError"], tuple[str, str, str]]:
+        # pickled whole: an error a task raised on a Ray worker arrives as itself (engine/workers.py)
+        return (type(self), (self.code, self.message, self.hint))
+
 
 class CancelledRun(Exception):
     """Raised at a cancellation point; the runner saves state and reports ``cancelled``."""

@@ -2,7 +2,7 @@
 
 Layout::
 
-    JOB/job.json          the job's spec (photo sets, preset, device, overrides), the
+    JOB/job.json          the job's spec (photo sets, preset, device, overrides, workers), the
                           effective configuration and the versions that wrote it
     JOB/events.jsonl      every protocol message any run of this job sent
     JOB/engine.log        the engine's log
@@ -51,6 +51,7 @@ from .core.protocol import PROTOCOL_VERSION
 from .errors import EngineError
 from .files import check_inventory, inventory, os_error, user_paths, write_json
 from .records import StageRecord
+from .workers import Workers, check_workers
 
 JOB_SCHEMA = 1
 
@@ -73,6 +74,14 @@ class JobSpec:
     preset: str = DEFAULT_PRESET
     device: str = "auto"
     overrides: dict[str, dict[str, Any]] = field(default_factory=dict)
+    # how the per-photo work runs (engine/workers.py): never part of a stage's fingerprint, since the
+    # results are the same however the work is spread
+    workers: int = 1
+    cluster: str = ""
+
+    @property
+    def pool_workers(self) -> Workers:
+        return Workers(self.workers, self.cluster)
 
 
 def parse_photos_argument(text: str) -> PhotoSet:
@@ -265,7 +274,10 @@ class Job:
                 preset=spec_data["preset"],
                 device=spec_data["device"],
                 overrides=spec_data.get("overrides", {}),
+                workers=spec_data.get("workers", 1),
+                cluster=spec_data.get("cluster", ""),
             )
+            check_workers(spec.workers, spec.cluster)
         except FileNotFoundError:
             raise EngineError(
                 "JOB_INVALID",
@@ -297,6 +309,9 @@ class Job:
         preset: str | None,
         device: str | None,
         overrides: dict[str, dict[str, Any]],
+        *,
+        workers: int | None = None,
+        cluster: str | None = None,
     ) -> "Job":
         """Open the job at ``root`` (creating it) and apply what the command line gives.
 
@@ -329,6 +344,11 @@ class Job:
             if device not in DEVICES:
                 raise EngineError("JOB_INVALID", f"unknown device {device!r}", f"one of {DEVICES}")
             spec.device = device
+        if workers is not None or cluster is not None:
+            checked = check_workers(
+                spec.workers if workers is None else workers, spec.cluster if cluster is None else cluster
+            )
+            spec.workers, spec.cluster = checked.count, checked.cluster
         if spec.preset not in PRESETS:
             raise EngineError("JOB_INVALID", f"unknown preset {spec.preset!r}", f"one of {', '.join(PRESETS)}")
         merged = {stage: dict(values) for stage, values in spec.overrides.items()}

@@ -50,6 +50,8 @@ ERROR_CODES: dict[str, str] = {
     "PACKAGE_INVALID": "a result package's manifest is unreadable, or names paths outside the package or missing",
     "ENGINE_ENV_INCOMPLETE": "the engine's Python environment lacks a required package",
     "DEVICE_UNAVAILABLE": "the requested compute device (e.g. CUDA) is not available",
+    "WORKERS_UNAVAILABLE": "the Ray cluster given with --cluster does not answer, or Ray could not start its workers",
+    "WORKER_LOST": "a worker process computing part of a stage died (out of memory, a cluster node gone)",
     "DISK_FULL": "writing to the job folder failed for lack of disk space",
     "NO_WRITE_ACCESS": "the job folder, or a file in it, may not be written (permissions, a read-only disk)",
     "PATH_WRONG_KIND": "a path is a file where a folder is needed, or a folder where a file is needed",

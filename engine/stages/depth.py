@@ -8,7 +8,8 @@ pass (``depth.refine-iterations``) moves only the pixels that filter left withou
 drawn towards the planes their reliable surroundings span (ACMP's planar prior,
 engine/mvs/prior.py) and towards agreeing with the neighbours' first-pass maps (ACMM's
 geometric consistency); the filter runs again on its maps. Regions too flat to match
-stay holes, never floaters.
+stay holes, never floaters. Each photo of a pass is a task (engine/workers.py): one after
+the other in this process, or ``--workers N`` at once on Ray, with the same maps.
 
 Outputs in ``depth/<set id>/``: ``maps/<photo>.npz`` (engine/mvs/maps.py),
 ``previews/<photo>.png`` (photo | depth | normal | confidence), ``raw/`` and ``prior/`` (the
@@ -20,6 +21,7 @@ from typing import TYPE_CHECKING, Any
 
 from ..config import DepthConfig
 from ..errors import EngineError
+from ..pool import Pool
 from ..records import DepthSet, StageOutcome, StageSets
 from ..reporting import StageProgress
 from . import outputs
@@ -30,7 +32,7 @@ if TYPE_CHECKING:
     from ..mvs.pipeline import DepthSettings
 
 NAME = "depth"
-VERSION = 2  # 2: the second pass (planar priors, geometric consistency)
+VERSION = 3  # 2: the second pass (planar priors, geometric consistency); 3: one thread a photo (workers)
 DEPENDS: tuple[str, ...] = ("sfm",)
 MIN_MAPS = 3
 
@@ -66,6 +68,7 @@ def depth_set(run: SetRun, cfg: DepthConfig) -> DepthSet:
         report=lambda done, total, text: run.progress.update(done, total, f"{run.name}: {text}"),
         check=run.progress.check,
         warn=run.progress.warn,
+        pool=Pool(run.job.spec.pool_workers, run.device),
     )
     made = [p for p in photos if p.map]
     if len(made) < MIN_MAPS:

@@ -1014,3 +1014,26 @@ def test_the_field_records_its_split_and_the_later_stages_follow_it(extracted, t
     run = run_engine("texture", "--job", str(copy), "--force", *EXTRACT_ARGS, timeout=300)
     assert run.returncode == 0, run.stderr[-2000:]
     assert json.loads((copy / "texture" / "floor" / "texture.json").read_text())["photos"] == 11
+
+
+def test_the_same_job_on_two_local_ray_workers_gives_the_same_package(extracted, sfm_job, tmp_path):
+    """Issue 36, item 4: the depth maps made on a local 2-CPU Ray instance, and everything after them,
+    are the package made in one process, file for file."""
+    job, _ = extracted
+    other = tmp_path / "job"
+    shutil.copytree(sfm_job, other)
+    run = run_engine("run", "--job", str(other), *EXTRACT_ARGS, "--workers", "2", timeout=600)
+    assert run.returncode == 0, run.stderr[-3000:]
+    ours, theirs = (
+        sorted(p.relative_to(j / "export") for p in (j / "export").rglob("*") if p.is_file()) for j in (job, other)
+    )
+    assert ours == theirs and len(ours) > 10
+    differ = [str(p) for p in ours if (job / "export" / p).read_bytes() != (other / "export" / p).read_bytes()]
+    # the stage's own record (its timings) and the manifest's time of making, nothing else
+    assert sorted(differ) == ["manifest.json", "record.json"]
+    manifests = [json.loads((j / "export" / "manifest.json").read_text()) for j in (job, other)]
+    for manifest in manifests:
+        manifest.pop("created")
+    assert manifests[0] == manifests[1]
+    events = [json.loads(line) for line in (other / "events.jsonl").read_text().splitlines()]
+    assert any("2 local Ray workers" in e.get("message", "") for e in events if e["type"] == "progress")
