@@ -1,6 +1,8 @@
 """Running a stage's per-photo tasks as the job's workers say (engine/workers.py): one after the other
-in this process, or at once on Ray (a local instance, or a cluster), each with the same number of
-intra-op threads, so that a photo's result is the same either way (issue 36, item 4).
+in this process (each with all of torch's threads), or at once on Ray (a local instance, or a
+cluster; one thread a task), with the same results either way (issue 36, item 4): a task's
+arithmetic does not depend on the number of threads that run it (tests/engine/test_workers.py
+holds the depth maps to that, bit for bit).
 
 A stage hands a :class:`Pool` a list of tasks (a module-level function and its arguments) and a
 callback that commits each result in this process the way the stage always did; large inputs that
@@ -11,8 +13,7 @@ cluster's nodes need no shared disk, only the engine's requirements.
 import logging
 import os
 import socket
-from collections.abc import Callable, Iterator, Sequence
-from contextlib import contextmanager
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -20,6 +21,7 @@ import torch
 
 from .cancel import restore_signal_handlers
 from .errors import EngineError
+from .tasks import InProcess, Tasks
 from .workers import Workers, import_ray, on_stop
 
 try:
@@ -29,37 +31,24 @@ except ImportError:  # optional (engine/requirements-ray.txt): only --workers N 
 
 log = logging.getLogger("engine.pool")
 
-TASK_THREADS = 1  # intra-op threads of one task: photo-level parallelism instead (measured: docs/benchmarks.md)
+WORKER_THREADS = 1  # CPUs (and torch threads) of one task on a Ray worker: photo-level parallelism there
 POLL_SECONDS = 0.25  # how often the driver looks at the cancel token while tasks run
 
 
-@contextmanager
-def task_threads(threads: int) -> Iterator[None]:
-    """torch's intra-op threads set to ``threads`` for the block (and set back after)."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(threads)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(before)
-
-
-def run_task(function: Callable[..., Any], args: tuple[Any, ...], check: Callable[[], None]) -> Any:
-    """One task as every executor runs it: :data:`TASK_THREADS` threads, ``check`` passed on."""
-    with task_threads(TASK_THREADS):
-        return function(*args, check=check)
+def _remote_task(function: Callable[..., Any], *args: Any) -> Any:
+    """A task on a Ray worker: torch's threads are the CPUs Ray gave it (:data:`WORKER_THREADS`); the
+    driver cancels it with ``ray.cancel``, so it has no cancellation point of its own."""
+    torch.set_num_threads(WORKER_THREADS)
+    return function(*args, check=_no_cancel)
 
 
 def _no_cancel() -> None:
-    """A task on a Ray worker is cancelled by the driver (``ray.cancel``), not from inside."""
-
-
-def _remote_task(function: Callable[..., Any], *args: Any) -> Any:
-    return run_task(function, args, _no_cancel)
+    """The cancellation point of a task on a Ray worker: none (the driver stops it)."""
 
 
 class Pool:
-    """Where a stage's tasks run (see the module's docstring). Use one per stage run; cheap to make."""
+    """A stage's :class:`engine.tasks.TaskRunner` as the job's workers say (see the module's docstring);
+    use one per stage run, cheap to make."""
 
     def __init__(self, workers: Workers, device: str = "cpu", *, on_ray: bool | None = None) -> None:
         # one GPU is one worker: on CUDA the tasks stay in this process, whatever --workers says;
@@ -72,42 +61,36 @@ class Pool:
             start(workers)
 
     def share(self, value: Any) -> Any:
-        """``value`` as tasks take it: put in Ray's object store once (a handle that tasks given it
-        as an argument receive as the value), or the value itself in this process."""
-        if not self.ray:
-            return value
-        return _ray().put(value)
+        """``value`` put in Ray's object store once (a handle that a task given it as an argument
+        receives as the value), or the value itself in this process."""
+        return _ray().put(value) if self.ray else value
 
     def run(
-        self,
-        function: Callable[..., Any],
-        tasks: Sequence[tuple[Any, tuple[Any, ...]]],
-        done: Callable[[Any, Any], None],
-        check: Callable[[], None],
+        self, function: Callable[..., Any], tasks: Tasks, done: Callable[[Any, Any], None], check: Callable[[], None]
     ) -> None:
-        """``function(*args, check=...)`` for every ``(key, args)`` of ``tasks``; ``done(key, result)``
-        in this process as each comes back (in order here, in the order they finish on Ray). ``check``
-        is the cancellation point: in this process the task is given it (so it must call it between
-        its steps); on Ray the driver looks at it every :data:`POLL_SECONDS`, and a cancel stops the
-        tasks still running (those done were committed by ``done``). An exception a task
-        raises is raised here (an EngineError as itself)."""
-        if not self.ray:
-            for key, args in tasks:  # each task looks at ``check`` itself, as often as it should
-                done(key, run_task(function, args, check))
-            return
-        _run_on_ray(function, tasks, done, check, self.workers)
+        """As :meth:`engine.tasks.TaskRunner.run`: in this process in order (each task calls ``check``
+        between its steps); on Ray in the order they finish, the driver looking at ``check`` every
+        :data:`POLL_SECONDS` and stopping the tasks still running on a cancel (those done were
+        committed by ``done``). An exception a task raised is raised here (an EngineError as itself)."""
+        if self.ray:
+            _run_on_ray(function, tasks, done, check, self.workers)
+        else:
+            InProcess().run(function, tasks, done, check)
+
+    def describe(self) -> str:
+        return self.workers.describe() if self.ray else InProcess().describe()
 
 
 def _run_on_ray(
     function: Callable[..., Any],
-    tasks: Sequence[tuple[Any, tuple[Any, ...]]],
+    tasks: Tasks,
     done: Callable[[Any, Any], None],
     check: Callable[[], None],
     workers: Workers,
 ) -> None:
     ray = _ray()
     exceptions = ray_exceptions
-    remote = ray.remote(num_cpus=TASK_THREADS, max_retries=0)(_remote_task)
+    remote = ray.remote(num_cpus=WORKER_THREADS, max_retries=0)(_remote_task)
     pending = {remote.remote(function, *args): key for key, args in tasks}
     try:
         while pending:

@@ -16,9 +16,9 @@ grey images, the first pass' maps) are handed over once with ``Pool.share``.
   (Ray's ``py_modules``); the cluster's nodes need the engine's requirements installed. Results
   come back to this process, which alone writes the job folder: the nodes need no shared disk.
 
-Every task runs with ``engine.pool.TASK_THREADS`` intra-op torch threads wherever it runs, so a photo's
-result does not depend on how the work was spread (a parallel reduction sums in another order with
-another thread count): the packages with and without Ray are identical, byte for byte (tested).
+A task's result does not depend on where it ran or on how many threads ran it (the one operation of
+the depth stage's that did, F.interpolate on several channels, was replaced: engine/mvs/patchmatch.py),
+so the packages with and without Ray are identical, byte for byte (tested).
 """
 
 import sys

@@ -4,7 +4,7 @@ owns its options (``add_arguments``), its one-line ``HELP`` and its ``main(args)
 import argparse
 import sys
 
-from . import control, depth, drafts, extract, field, fusion, heldout, ipsa, labels, scaling, sfm
+from . import control, depth, drafts, extract, field, fusion, heldout, ipsa, labels, scaling, sfm, workers
 
 BENCHMARKS = {
     "sfm": sfm,
@@ -18,6 +18,7 @@ BENCHMARKS = {
     "control": control,
     "fusion": fusion,
     "scaling": scaling,
+    "workers": workers,
 }
 
 

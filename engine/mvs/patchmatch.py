@@ -403,10 +403,29 @@ def _scaled_inputs(
 def _upsampled(state: PlaneMap, level: "_Level", h: int, w: int) -> tuple[torch.Tensor, torch.Tensor]:
     """The coarser level's depths and normals, bilinearly up to ``h`` x ``w`` (flat), the normals made
     unit again and turned to face the level's rays."""
-    depth = F.interpolate(state.depth[None, None], size=(h, w), mode="bilinear", align_corners=False).reshape(-1)
-    normals = F.interpolate(state.normal.permute(2, 0, 1)[None], size=(h, w), mode="bilinear", align_corners=False)
-    normal = F.normalize(normals[0].permute(1, 2, 0).reshape(-1, 3), dim=-1)
+    depth = _bilinear(state.depth[..., None], h, w).reshape(-1)
+    normal = F.normalize(_bilinear(state.normal, h, w).reshape(-1, 3), dim=-1)
     return depth, _facing(normal[:, None], level.rays)[:, 0]
+
+
+def _bilinear(values: torch.Tensor, h: int, w: int) -> torch.Tensor:
+    """``values`` [H0, W0, C] resampled bilinearly to [h, w, C], pixel centres on pixel centres (as
+    ``F.interpolate(..., align_corners=False)``), in elementwise operations alone: the same numbers
+    whatever torch's thread count, which F.interpolate's kernel on several channels does not give
+    (measured: a photo's depth map then depended on how many threads made it; engine/pool.py)."""
+
+    def taps(size: int, source: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        at = (torch.arange(size, device=values.device, dtype=values.dtype) + 0.5) * (source / size) - 0.5
+        at = at.clamp(min=0.0)
+        low = at.floor().long().clamp(max=source - 1)
+        return low, (low + 1).clamp(max=source - 1), (at - low.to(values.dtype)).clamp(0.0, 1.0)
+
+    (y0, y1, fy), (x0, x1, fx) = taps(h, values.shape[0]), taps(w, values.shape[1])
+    fx, fy = fx[None, :, None], fy[:, None, None]
+    top, bottom = values[y0], values[y1]
+    top = top[:, x0] * (1.0 - fx) + top[:, x1] * fx
+    bottom = bottom[:, x0] * (1.0 - fx) + bottom[:, x1] * fx
+    return top * (1.0 - fy) + bottom * fy
 
 
 def patch_match(

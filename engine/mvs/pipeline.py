@@ -14,9 +14,8 @@ import numpy as np
 import torch
 
 from ..core.camera import PinholeCamera
-from ..pool import Pool
 from ..records import DepthPhoto
-from ..workers import Workers
+from ..tasks import InProcess, TaskRunner
 from .consistency import agreeing_views
 from .maps import DepthMap, write_preview
 from .neighbours import select_neighbours
@@ -62,13 +61,13 @@ def estimate_set(
     report: Callable[[int, int, str], None],
     check: Callable[[], None],
     warn: Callable[[str, str], None],
-    pool: Pool | None = None,
+    pool: TaskRunner | None = None,
 ) -> list[DepthPhoto]:
     """Raw PatchMatch maps in ``work/raw`` (kept across a cancel), the second pass' maps (planar
     priors and geometric consistency; ``settings.prior`` None: none) in ``work/prior`` (likewise),
     filtered maps in ``work/maps``, previews in ``work/previews``; returns each photo's record.
-    Each photo of a pass is a task of ``pool`` (engine/workers.py; None: in this process)."""
-    pool = pool or Pool(Workers(), device)
+    Each photo of a pass is a task of ``pool`` (engine/tasks.py; None: in this process)."""
+    pool = pool or InProcess()
     cameras = [c.scaled_to_side(settings.max_side) for c in inputs.cameras]
     neighbours = select_neighbours(cameras, inputs.points, settings.neighbours)
     for folder in ("raw", "prior", "maps", "previews"):
@@ -142,7 +141,7 @@ def first_pass(
     neighbours: list[list[int]],
     greys: "_Greys",
     work: Path,
-    pool: Pool,
+    pool: TaskRunner,
     steps: int,
     report: Callable[[int, int, str], None],
     check: Callable[[], None],
@@ -163,7 +162,7 @@ def first_pass(
             continue
         tasks.append((photo.index, (photo, greys(photo.index), *(greys(j) for j in neighbours[photo.index]))))
     made = total - len(tasks)
-    report(made, steps, f"depth of {total} photos ({pool.workers.describe()})")
+    report(made, steps, f"depth of {total} photos ({pool.describe()})")
 
     def commit(i: int, result: tuple[DepthMap, float]) -> None:
         nonlocal made
@@ -183,7 +182,7 @@ def second_pass(
     neighbours: list[list[int]],
     greys: "_Greys",
     work: Path,
-    pool: Pool,
+    pool: TaskRunner,
     report: Callable[[int, int, str], None],
     check: Callable[[], None],
 ) -> dict[int, tuple[float, float]]:
@@ -201,7 +200,7 @@ def second_pass(
         task = dataclasses.replace(photo, neighbours=tuple(photos[j].camera for j in others))
         tasks.append((i, (task, first[i], raw[i], greys(i), *(greys(j) for j in others), *maps)))
     count = total - len(tasks)
-    report(total + count, 2 * total, f"planar priors of {total} photos ({pool.workers.describe()})")
+    report(total + count, 2 * total, f"planar priors of {total} photos ({pool.describe()})")
 
     def commit(i: int, result: tuple[DepthMap, float, float]) -> None:
         nonlocal count
@@ -227,7 +226,7 @@ class _Greys:
     """Each photo as a grey image [H, W] float32 in [0, 1] at its camera's size, made once when first
     asked for and shared with the pool's tasks (a handle on Ray)."""
 
-    def __init__(self, images: list[np.ndarray], cameras: list[PinholeCamera], pool: Pool) -> None:
+    def __init__(self, images: list[np.ndarray], cameras: list[PinholeCamera], pool: TaskRunner) -> None:
         self.images, self.cameras, self.pool = images, cameras, pool
         self.made: dict[int, Any] = {}
 

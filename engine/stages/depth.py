@@ -32,7 +32,7 @@ if TYPE_CHECKING:
     from ..mvs.pipeline import DepthSettings
 
 NAME = "depth"
-VERSION = 3  # 2: the second pass (planar priors, geometric consistency); 3: one thread a photo (workers)
+VERSION = 3  # 2: the second pass (planar priors, geometric consistency); 3: maps the same on any thread count
 DEPENDS: tuple[str, ...] = ("sfm",)
 MIN_MAPS = 3
 

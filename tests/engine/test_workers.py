@@ -36,7 +36,7 @@ def ray_pool():
     workers.stop()
 
 
-def test_tasks_in_this_process_run_in_order_with_one_thread_and_see_the_cancel():
+def test_tasks_in_this_process_run_in_order_with_its_threads_and_see_the_cancel():
     threads = torch.get_num_threads()
     done: list[tuple[int, int, int]] = []
     Pool(Workers()).run(
@@ -45,8 +45,7 @@ def test_tasks_in_this_process_run_in_order_with_one_thread_and_see_the_cancel()
         lambda k, r: done.append((k, int(r[0][0]), r[1])),
         lambda: None,
     )
-    assert done == [(3, 9, 1), (1, 1, 1), (2, 4, 1)]  # in order, TASK_THREADS threads each
-    assert torch.get_num_threads() == threads  # and set back after
+    assert done == [(3, 9, threads), (1, 1, threads), (2, 4, threads)]  # in order, with this process' threads
 
     def cancel():
         raise CancelledRun()
@@ -65,7 +64,7 @@ def test_a_local_ray_instance_of_two_runs_tasks_side_by_side_with_the_same_resul
     seconds = time.monotonic() - started
     assert sorted(done) == [0, 1, 2, 3]
     assert all(np.array_equal(r[0], np.arange(4) ** 2) for r in done.values())
-    assert {r[1] for r in done.values()} == {1}  # one intra-op thread a task, as in this process
+    assert {r[1] for r in done.values()} == {1}  # one thread a task: the CPU Ray gave it
     assert len({r[2] for r in done.values()}) == 2 and os.getpid() not in {r[2] for r in done.values()}
     assert seconds < 3.5  # four 1 s tasks on two workers: two rounds, not four
 
@@ -184,3 +183,32 @@ def test_a_cluster_address_runs_the_tasks_on_that_cluster(tmp_path):
         Pool(Workers(1, f"127.0.0.1:{port}"))
     assert refused.value.code == "WORKERS_UNAVAILABLE" and time.monotonic() - started < 10
     assert refused.value.message.startswith(f"the Ray cluster at 127.0.0.1:{port} does not answer")
+
+
+def test_a_depth_map_is_the_same_on_one_thread_and_on_two():
+    """What makes the packages with and without Ray the same: a photo's map does not depend on the
+    number of threads that made it (F.interpolate on the normals' 3 channels did: replaced)."""
+    from engine.mvs.patchmatch import _bilinear
+    from engine.mvs.pipeline import PhotoTask, raw_map_task
+
+    cameras = [camera_at(c) for c in ARC[:3]]
+    greys = [render(c, "plane")[0].mean(-1).astype(np.float32) / 255.0 for c in cameras]
+    settings = DepthSettings(160, 2, PatchMatchOptions(levels=3, iterations=2), 0.5, 2, 1.0, 0.01, 0)
+    photo = PhotoTask.of(0, ["p0", "p1", "p2"], cameras, [[1, 2], [0, 2], [0, 1]], settings, "cpu")
+    normals = torch.nn.functional.normalize(torch.rand(30, 40, 3, generator=torch.Generator().manual_seed(0)), dim=-1)
+    threads, made = torch.get_num_threads(), {}
+    try:
+        for count in (1, 2):
+            torch.set_num_threads(count)
+            made[count] = (
+                raw_map_task(photo, greys[0], greys[1], greys[2], check=lambda: None)[0],
+                _bilinear(normals, 61, 79),
+            )
+    finally:
+        torch.set_num_threads(threads)
+    (one, up_one), (two, up_two) = made[1], made[2]
+    assert one.valid_share > 0.5 and torch.equal(up_one, up_two)
+    for a, b in ((one.depth, two.depth), (one.normal, two.normal), (one.confidence, two.confidence)):
+        assert np.array_equal(a, b, equal_nan=True)
+    reference = torch.nn.functional.interpolate(normals.permute(2, 0, 1)[None], size=(61, 79), mode="bilinear")
+    assert torch.allclose(up_one, reference[0].permute(1, 2, 0), atol=1e-5)  # the same resampling
