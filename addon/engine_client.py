@@ -41,6 +41,8 @@ RESERVED_OPTIONS = {
     "--stop-with-parent",
     "--preset",
     "--device",
+    "--workers",
+    "--cluster",
     "--until",
     "--photos",
     "--labels",
@@ -121,6 +123,11 @@ def build_command(python: Path, job_dir: Path, state) -> list[str]:
         state.preset,
         "--device",
         state.device,
+        # always given: the job keeps them, so going back to 1 worker or to no cluster must be said
+        "--workers",
+        str(state.workers),
+        "--cluster",
+        ray_cluster(),
     ]
     if state.run_until != "all":
         argv += ["--until", state.run_until]
@@ -153,6 +160,12 @@ def build_command(python: Path, job_dir: Path, state) -> list[str]:
         if photo_set.labels.strip():
             argv += ["--labels", f"{photo_set.name.strip()}={bpy.path.abspath(photo_set.labels)}"]
     return argv
+
+
+def ray_cluster() -> str:
+    """The preferences' Ray Cluster address ('' for none)."""
+    prefs = preferences()
+    return prefs.ray_cluster.strip() if prefs is not None else ""
 
 
 def engine_options(state) -> list[str]:

@@ -29,6 +29,7 @@ from .extension import ADDON_PACKAGE, EXTENSION_ROOT, preferences, tag_redraw
 from .process import ManagedProcess, child_environment
 
 RECORD = "yingzao-environment.json"
+RAY_REQUIREMENTS = "requirements-ray.txt"  # optional, beside requirements.txt: the engine's --workers N on Ray
 TORCH = "torch==2.13.0"
 # (label, PyTorch's wheel index, what it costs): the CPU figures measured on Linux x86-64
 # (.venv-engine: 1.5 GB installed, torch 754 MB of it); the CUDA wheels bring NVIDIA's
@@ -130,14 +131,18 @@ def setup_steps(
     *,
     create: bool = True,
     base_python: str | None = None,
+    ray: bool = False,
 ) -> list[list[str]]:
-    """The commands of a set-up (``create``: the venv too; ``torch_build`` None: no torch step)."""
+    """The commands of a set-up (``create``: the venv too; ``torch_build`` None: no torch step;
+    ``ray``: the optional ``requirements-ray.txt`` beside the requirements too, for Workers over 1)."""
     python = str(env_python(env_dir))
     pip = [python, "-m", "pip", "install", "--progress-bar", "off", "--disable-pip-version-check"]
     steps = [[base_python or sys.executable, "-m", "venv", str(env_dir)]] if create else []
     if torch_build is not None:
         steps.append([*pip, TORCH, "--index-url", TORCH_BUILDS[torch_build][1]])
     steps.append([*pip, "-r", str(requirements)])
+    if ray:
+        steps.append([*pip, "-r", str(Path(requirements).parent / RAY_REQUIREMENTS)])
     return steps
 
 
@@ -147,6 +152,7 @@ def start(
     torch_build: str | None = "CPU",
     *,
     repair: bool = False,
+    ray: bool = False,
 ) -> Setup:
     """Start creating (or, ``repair``, re-installing into) the engine environment; online
     access must have been checked. ``torch_build`` None leaves torch to the requirements."""
@@ -157,7 +163,7 @@ def start(
     requirements = requirements or requirements_file()
     env_dir.parent.mkdir(parents=True, exist_ok=True)
     create = not (repair and env_python(env_dir).is_file())
-    steps = setup_steps(env_dir, requirements, torch_build, create=create)
+    steps = setup_steps(env_dir, requirements, torch_build, create=create, ray=ray)
     if env_dir.is_dir():
         (env_dir / RECORD).unlink(missing_ok=True)  # a record only once every step has succeeded
     _setup = Setup(

@@ -97,6 +97,7 @@ class YINGZAO_PT_options(_Tab, bpy.types.Panel):
         col.enabled = not engine_client.is_running()
         col.prop(state, "preset")
         col.prop(state, "device")
+        col.prop(state, "workers")
         col.prop(state, "run_until")
         col.prop(state, "scale_source")
         if state.scale_source == "MARKERS":

@@ -30,6 +30,17 @@ class YINGZAO_AP_preferences(bpy.types.AddonPreferences):
         max=120.0,
         unit="TIME_ABSOLUTE",
     )
+    install_ray: BoolProperty(
+        name="Ray for More Workers",
+        default=False,
+        description="Set up engine (and Repair) also installs Ray (about 0.1 GB to download): the panel's "
+        "Workers over 1 and a Ray Cluster need it",
+    )
+    ray_cluster: StringProperty(
+        name="Ray Cluster",
+        description="Address of a Ray cluster to run the depth stage's photos on ('ray start --head' prints "
+        "it, e.g. 192.168.1.20:6379); its machines need the engine's requirements. Empty: this machine",
+    )
     setup_status: StringProperty(name="Set-up status")
     setup_progress: FloatProperty(name="Set-up progress", min=0.0, max=1.0, subtype="FACTOR")
     torch_build: EnumProperty(
@@ -82,6 +93,7 @@ class YINGZAO_AP_preferences(bpy.types.AddonPreferences):
         elif self.setup_status:
             layout.label(text=self.setup_status)
         layout.prop(self, "cancel_grace_s")
+        layout.prop(self, "ray_cluster")
         col = layout.column(heading="Import")
         col.prop(self, "auto_import")
         col.prop(self, "pack_textures")
@@ -94,6 +106,7 @@ class YINGZAO_AP_preferences(bpy.types.AddonPreferences):
         row = box.row()
         row.prop(self, "torch_build")
         row.label(text=engine_setup.TORCH_BUILDS[self.torch_build][2])
+        box.prop(self, "install_ray")
         if self.torch_build == "CPU" and _nvidia_driver():
             box.label(text="An NVIDIA driver is installed: choose the CUDA build to use the GPU", icon="INFO")
         row = box.row()
@@ -132,7 +145,7 @@ def _start_setup(operator, repair: bool) -> set:
         return {"CANCELLED"}
     build = prefs.torch_build if prefs is not None else "CPU"
     try:
-        engine_setup.start(torch_build=build, repair=repair)
+        engine_setup.start(torch_build=build, repair=repair, ray=prefs is not None and prefs.install_ray)
     except OSError as exc:
         operator.report({"ERROR"}, f"Cannot start the engine set-up: {exc}")
         return {"CANCELLED"}

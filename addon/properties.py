@@ -96,6 +96,14 @@ class YINGZAO_PG_scene(bpy.types.PropertyGroup):
     active_photo_set: IntProperty(default=0)
     preset: EnumProperty(name="Preset", items=PRESET_ITEMS, default=names.DEFAULT_PRESET)
     device: EnumProperty(name="Device", items=DEVICE_ITEMS, default="auto")
+    workers: IntProperty(
+        name="Workers",
+        min=1,
+        max=64,
+        default=1,
+        description="Photos the engine's depth stage works on at once: over 1, on a local Ray instance "
+        "(or the Ray Cluster of the preferences). The result is the same; each worker takes a CPU core",
+    )
     run_until: EnumProperty(
         name="Run",
         items=RUN_UNTIL_ITEMS,

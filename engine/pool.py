@@ -105,7 +105,7 @@ def _run_on_ray(
                 except (exceptions.WorkerCrashedError, exceptions.NodeDiedError, exceptions.ObjectLostError) as lost:
                     raise EngineError(
                         "WORKER_LOST",
-                        f"the worker computing {key!r} {workers.describe()} died ({type(lost).__name__})",
+                        f"a worker died while computing task {key!r} {workers.describe()} ({type(lost).__name__})",
                         "run again: the engine resumes at the first photo without a result; with fewer "
                         "--workers each has more memory",
                     ) from None
@@ -129,7 +129,7 @@ def _ray() -> Any:
     """The ``ray`` module, its driver connected (:func:`start`) already."""
     ray = import_ray(_started or Workers(2))
     if _started is None or not ray.is_initialized():
-        raise RuntimeError("Ray is not started: call engine.workers.start(workers) first")
+        raise RuntimeError("Ray is not started: call engine.pool.start(workers) first")
     return ray
 
 

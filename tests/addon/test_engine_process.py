@@ -201,6 +201,9 @@ def test_setup_installs_the_chosen_torch_build_before_the_requirements(addon, tm
     ]
     cpu = addon.engine_setup.setup_steps(tmp_path / "env", tmp_path / "req.txt", "CPU", create=False)
     assert [s[-1] for s in cpu] == ["https://download.pytorch.org/whl/cpu", str(tmp_path / "req.txt")]
+    with_ray = addon.engine_setup.setup_steps(tmp_path / "env", tmp_path / "req.txt", "CPU", create=False, ray=True)
+    assert with_ray[-1] == [*pip, "-r", str(tmp_path / "requirements-ray.txt")]  # Workers over 1
+    assert (REPO / "engine" / addon.engine_setup.RAY_REQUIREMENTS).is_file()
     requirements = (REPO / "engine" / "requirements.txt").read_text()
     assert "torch==2.13.0" in requirements.splitlines()  # the same pin the torch step installs
 
@@ -244,7 +247,14 @@ def test_scale_fields_reach_the_engine_command_line(addon, state, tmp_path):
     item.name, item.path = "stele", str(make_photos(tmp_path / "stele", 3))
     python, job = Path("/engine/python"), Path("/jobs/j")
     build = addon.engine_client.build_command
-    assert "--sfm.marker-size-m" not in build(python, job, state)
+    argv = build(python, job, state)
+    assert "--sfm.marker-size-m" not in argv
+    assert argv[argv.index("--workers") + 1] == "1" and argv[argv.index("--cluster") + 1] == ""  # always said
+    state.workers = 3
+    addon.extension.preferences().ray_cluster = " 10.0.0.5:6379 "
+    argv = build(python, job, state)
+    assert argv[argv.index("--workers") + 1] == "3" and argv[argv.index("--cluster") + 1] == "10.0.0.5:6379"
+    state.workers, addon.extension.preferences().ray_cluster = 1, ""
     state.scale_source, state.marker_size_mm = "MARKERS", 150.0
     argv = build(python, job, state)
     assert argv[argv.index("--sfm.marker-size-m") + 1] == "0.15"

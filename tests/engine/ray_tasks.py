@@ -18,3 +18,7 @@ def squared(x: np.ndarray, pause: float = 0.0, *, check) -> tuple[np.ndarray, in
 
 def refused(name: str, *, check) -> None:
     raise EngineError("PHOTOS_NOT_FOUND", f"{name} is gone", "put it back")
+
+
+def crash(code: int, *, check) -> None:
+    os._exit(code)  # what a worker killed for memory looks like to the driver

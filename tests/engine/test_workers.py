@@ -24,7 +24,7 @@ from engine.mvs.prior import PriorOptions
 from engine.pool import Pool
 from engine.workers import Workers
 from tests.engine.conftest import INGEST, run_engine
-from tests.engine.ray_tasks import refused, squared
+from tests.engine.ray_tasks import crash, refused, squared
 from tests.engine.test_depth import ARC, camera_at, render
 
 
@@ -74,6 +74,16 @@ def test_an_engine_error_in_a_ray_task_arrives_as_itself(ray_pool):
         ray_pool.run(refused, [("a", ("/photos/a.jpg",))], lambda k, r: None, lambda: None)
     assert raised.value.code == "PHOTOS_NOT_FOUND"
     assert raised.value.message == "/photos/a.jpg is gone" and raised.value.hint == "put it back"
+
+
+def test_a_worker_that_dies_is_worker_lost_and_the_instance_goes_on(ray_pool):
+    with pytest.raises(EngineError) as lost:
+        ray_pool.run(crash, [(7, (3,))], lambda k, r: None, lambda: None)
+    assert lost.value.code == "WORKER_LOST"
+    assert lost.value.message.startswith("a worker died while computing task 7 on 2 local Ray workers (")
+    out = []
+    ray_pool.run(squared, [(1, (np.full(1, 2.0),))], lambda k, r: out.append(r[0][0]), lambda: None)
+    assert out == [4.0]
 
 
 def test_a_cancel_stops_the_ray_tasks_still_running(ray_pool):
