@@ -21,7 +21,6 @@ from typing import TYPE_CHECKING, Any
 
 from ..config import DepthConfig
 from ..errors import EngineError
-from ..pool import Pool
 from ..records import DepthSet, StageOutcome, StageSets
 from ..reporting import StageProgress
 from . import outputs
@@ -52,6 +51,7 @@ def depth_set(run: SetRun, cfg: DepthConfig) -> DepthSet:
     import time
 
     from ..mvs.pipeline import SetInputs, estimate_set
+    from ..pool import Pool
 
     started = time.monotonic()
     sfm = outputs.SfmSet.load(run.job, run.id)

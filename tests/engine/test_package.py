@@ -40,7 +40,7 @@ def test_the_engine_starts_with_numpy_alone():
     # the command line, the runner and every stage module load before the engine knows what it runs: the
     # libraries (torch, OpenCV, pycolmap, laspy, ...) come with the stage that runs
     loaded = _modules_after("import engine.cli, engine.runner, engine.stages")
-    heavy = {"torch", "cv2", "PIL", "pycolmap", "scipy", "skimage", "trimesh", "xatlas", "laspy", "maxflow"}
+    heavy = {"torch", "cv2", "PIL", "pycolmap", "scipy", "skimage", "trimesh", "xatlas", "laspy", "maxflow", "ray"}
     assert "numpy" in loaded and not loaded & heavy
 
 
