@@ -25,9 +25,9 @@ from .tasks import InProcess, Tasks
 from .workers import Workers, import_ray, on_stop
 
 try:
-    from ray import exceptions as ray_exceptions
+    import ray
 except ImportError:  # optional (engine/requirements-ray.txt): only --workers N over 1 or --cluster need it
-    ray_exceptions = None  # type: ignore[assignment]
+    ray = None  # type: ignore[assignment]
 
 log = logging.getLogger("engine.pool")
 
@@ -63,7 +63,7 @@ class Pool:
     def share(self, value: Any) -> Any:
         """``value`` put in Ray's object store once (a handle that a task given it as an argument
         receives as the value), or the value itself in this process."""
-        return _ray().put(value) if self.ray else value
+        return _started_ray().put(value) if self.ray else value
 
     def run(
         self, function: Callable[..., Any], tasks: Tasks, done: Callable[[Any, Any], None], check: Callable[[], None]
@@ -88,8 +88,7 @@ def _run_on_ray(
     check: Callable[[], None],
     workers: Workers,
 ) -> None:
-    ray = _ray()
-    exceptions = ray_exceptions
+    exceptions = _started_ray().exceptions
     remote = ray.remote(num_cpus=WORKER_THREADS, max_retries=0)(_remote_task)
     pending = {remote.remote(function, *args): key for key, args in tasks}
     try:
@@ -125,10 +124,9 @@ def _task_failure(failed: Exception) -> BaseException:
 _started: Workers | None = None
 
 
-def _ray() -> Any:
+def _started_ray() -> Any:
     """The ``ray`` module, its driver connected (:func:`start`) already."""
-    ray = import_ray(_started or Workers(2))
-    if _started is None or not ray.is_initialized():
+    if _started is None or ray is None or not ray.is_initialized():
         raise RuntimeError("Ray is not started: call engine.pool.start(workers) first")
     return ray
 
@@ -139,7 +137,7 @@ def start(workers: Workers) -> None:
     global _started
     if _started == workers:
         return
-    ray = import_ray(workers)
+    import_ray(workers)  # ENGINE_ENV_INCOMPLETE, naming the requirements file, when it is not installed
     stop()
     engine_dir = Path(__file__).resolve().parent
     options: dict[str, Any] = {
@@ -201,9 +199,8 @@ def stop() -> None:
     global _started
     if _started is None:
         return
-    ray = import_ray(_started)
     _started = None
-    if ray.is_initialized():
+    if ray is not None and ray.is_initialized():
         ray.shutdown()
 
 

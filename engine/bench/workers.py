@@ -43,13 +43,13 @@ def main(args: argparse.Namespace) -> int:
 
     from ..job import Job
     from ..pool import Pool
-    from ..stages.depth import depth_settings
+    from ..stages.depth import depth_settings, set_inputs
     from ..workers import Workers, stop
     from .sfm import machine
 
     job = Job.open(Path(args.job).resolve())
     set_id = args.set or job.spec.photo_sets[0].id
-    inputs = depth_inputs(job, set_id)
+    inputs, _held_out = set_inputs(job, set_id)
     settings = depth_settings(job.config.depth)
     work = REPO / "bench" / "work" / f"workers-{job.root.name}"
     threads = torch.get_num_threads()
@@ -81,17 +81,6 @@ def main(args: argparse.Namespace) -> int:
     out.write_text(json.dumps(result, indent=1))
     print(f"wrote {out}")
     return 0
-
-
-def depth_inputs(job: Any, set_id: str) -> Any:
-    """The set's training photos, cameras and points, as the depth stage gives them to the library."""
-    from ..mvs.pipeline import SetInputs
-    from ..stages import outputs
-
-    sfm = outputs.SfmSet.load(job, set_id)
-    data = sfm.photo_set(sfm.held_out(job.config.field.eval_every))
-    views = [data.views[i] for i in data.train_views]
-    return SetInputs([v.name for v in views], [v.image for v in views], [v.camera for v in views], data.points)
 
 
 def estimate(inputs: Any, settings: Any, folder: Path, pool: Any) -> list[Any]:

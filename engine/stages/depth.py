@@ -28,7 +28,7 @@ from .per_set import SetRun, run_sets
 
 if TYPE_CHECKING:
     from ..job import Job
-    from ..mvs.pipeline import DepthSettings
+    from ..mvs.pipeline import DepthSettings, SetInputs
 
 NAME = "depth"
 VERSION = 3  # 2: the second pass (planar priors, geometric consistency); 3: maps the same on any thread count
@@ -50,15 +50,11 @@ def run(job: "Job", cfg: DepthConfig, progress: StageProgress) -> StageOutcome:
 def depth_set(run: SetRun, cfg: DepthConfig) -> DepthSet:
     import time
 
-    from ..mvs.pipeline import SetInputs, estimate_set
+    from ..mvs.pipeline import estimate_set
     from ..pool import Pool
 
     started = time.monotonic()
-    sfm = outputs.SfmSet.load(run.job, run.id)
-    held_out = sfm.held_out(run.job.config.field.eval_every)
-    data = sfm.photo_set(held_out)
-    views = [data.views[i] for i in data.train_views]
-    inputs_ = SetInputs([v.name for v in views], [v.image for v in views], [v.camera for v in views], data.points)
+    inputs_, held_out = set_inputs(run.job, run.id)
     settings = depth_settings(cfg)
     photos = estimate_set(
         inputs_,
@@ -92,6 +88,19 @@ def depth_set(run: SetRun, cfg: DepthConfig) -> DepthSet:
     run.progress.metric("depth_maps", len(made))
     run.progress.metric("depth_valid_share", summary.mean_valid_share)
     return summary
+
+
+def set_inputs(job: "Job", set_id: str) -> tuple["SetInputs", list[str]]:
+    """A set's training photos, their cameras and the sparse points, as the library takes them, and the
+    names of the photos held out (the field's: no stage that makes geometry sees them)."""
+    from ..mvs.pipeline import SetInputs
+
+    sfm = outputs.SfmSet.load(job, set_id)
+    held_out = sfm.held_out(job.config.field.eval_every)
+    data = sfm.photo_set(held_out)
+    views = [data.views[i] for i in data.train_views]
+    names = [v.name for v in views]
+    return SetInputs(names, [v.image for v in views], [v.camera for v in views], data.points), held_out
 
 
 def depth_settings(cfg: DepthConfig) -> "DepthSettings":
